@@ -1,2 +1,9 @@
-pub mod gpu;
+//! marie-gpu: MARIE, a sample-efficient multi-agent world model, on wgpu compute shaders.
+//!
+//! Layers, lowest first: `gpu` (adapters, device, pipelines), `graph` (ops, autodiff, executors),
+//! `nn`, `world_model`, `agent`, `env`, `train`. A lower layer never imports a higher one.
+
 pub mod env;
+pub mod gpu;
+pub mod graph;
+pub mod rng;

@@ -1,0 +1,351 @@
+//! The wgpu side: adapter choice, device, shader modules and the pipeline cache, buffers and readback.
+//!
+//! Nothing here knows about graphs or MARIE; `graph::exec` builds on it.
+
+mod shaders;
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+pub use shaders::{shader_source, SHADERS};
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum GpuError {
+    #[error(
+        "no GPU adapter found{detail}.\n  Install a Vulkan driver (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers libvulkan1` \
+         gives the lavapipe software adapter), or pick a backend with WGPU_BACKEND=vulkan|gl|metal|dx12.\n  \
+         `marie-gpu info` lists the adapters wgpu can see."
+    )]
+    NoAdapter { detail: String },
+    #[error("no adapter matches '{wanted}'. Available: {available}. Use --adapter auto|hardware|software|<name substring> (or MARIE_ADAPTER)")]
+    NoMatchingAdapter { wanted: String, available: String },
+    #[error("requesting a device from adapter '{adapter}' failed: {source}")]
+    RequestDevice {
+        adapter: String,
+        #[source]
+        source: wgpu::RequestDeviceError,
+    },
+    #[error("shader '{shader}' entry '{entry}' failed to compile: {message}")]
+    Shader { shader: String, entry: String, message: String },
+    #[error("GPU validation error: {0}")]
+    Validation(String),
+    #[error("buffer readback failed: {0}")]
+    Readback(String),
+    #[error("GPU device was lost or polling failed: {0}")]
+    Poll(String),
+    #[error("tensor of {bytes} bytes exceeds this adapter's max storage binding of {max} bytes")]
+    TooLarge { bytes: u64, max: u64 },
+}
+
+/// Which adapter to use: `auto` prefers a discrete, then an integrated GPU, else the software one.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum AdapterChoice {
+    Auto,
+    Hardware,
+    Software,
+    Name(String),
+}
+
+impl std::str::FromStr for AdapterChoice {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(match s.trim().to_ascii_lowercase().as_str() {
+            "" | "auto" => AdapterChoice::Auto,
+            "hardware" | "gpu" => AdapterChoice::Hardware,
+            "software" | "cpu" => AdapterChoice::Software,
+            _ => AdapterChoice::Name(s.trim().to_string()),
+        })
+    }
+}
+
+impl AdapterChoice {
+    /// `MARIE_ADAPTER`, or `auto` when unset.
+    pub fn from_env() -> Self {
+        std::env::var("MARIE_ADAPTER").map(|s| s.parse().unwrap()).unwrap_or(AdapterChoice::Auto)
+    }
+}
+
+fn instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = wgpu::Backends::all();
+    // Honour WGPU_BACKEND and friends.
+    wgpu::Instance::new(desc.with_env())
+}
+
+/// Every adapter wgpu can see, in enumeration order.
+pub fn enumerate_adapters() -> Vec<wgpu::Adapter> {
+    let inst = instance();
+    pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all().with_env()))
+}
+
+fn rank(info: &wgpu::AdapterInfo) -> u32 {
+    let backend_bonus = match info.backend {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 1,
+        _ => 0,
+    };
+    let kind = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 40,
+        wgpu::DeviceType::IntegratedGpu => 30,
+        wgpu::DeviceType::VirtualGpu => 20,
+        wgpu::DeviceType::Other => 15,
+        wgpu::DeviceType::Cpu => 10,
+    };
+    kind + backend_bonus
+}
+
+pub fn is_software(info: &wgpu::AdapterInfo) -> bool {
+    info.device_type == wgpu::DeviceType::Cpu
+        || info.name.to_ascii_lowercase().contains("llvmpipe")
+        || info.name.to_ascii_lowercase().contains("swiftshader")
+}
+
+pub fn describe(info: &wgpu::AdapterInfo) -> String {
+    format!("{} ({:?}, {:?}, driver {} {})", info.name, info.backend, info.device_type, info.driver, info.driver_info)
+}
+
+/// What kernels may assume about the adapter, used to pick kernel variants.
+#[derive(Clone, Debug)]
+pub struct AdapterProfile {
+    pub name: String,
+    pub driver: String,
+    pub software: bool,
+    pub subgroups: bool,
+    pub max_workgroup_storage: u32,
+    pub max_invocations: u32,
+    pub max_storage_binding: u64,
+}
+
+/// A device and queue with a cache of shader modules and compute pipelines.
+pub struct Gpu {
+    pub info: wgpu::AdapterInfo,
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub profile: AdapterProfile,
+    modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
+    pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+struct PipelineKey {
+    shader: &'static str,
+    entry: &'static str,
+    constants: Vec<(&'static str, u64)>,
+}
+
+impl Gpu {
+    /// Picks an adapter and opens a device with the adapter's own limits (compute wants the big ones).
+    pub fn new(choice: &AdapterChoice) -> Result<Gpu, GpuError> {
+        let adapters = enumerate_adapters();
+        if adapters.is_empty() {
+            let detail = match std::env::var("WGPU_BACKEND") {
+                Ok(b) => format!(" for WGPU_BACKEND={b}"),
+                Err(_) => String::new(),
+            };
+            return Err(GpuError::NoAdapter { detail });
+        }
+        let infos: Vec<wgpu::AdapterInfo> = adapters.iter().map(|a| a.get_info()).collect();
+        let available = infos.iter().map(describe).collect::<Vec<_>>().join("; ");
+        let pick = match choice {
+            AdapterChoice::Auto => (0..adapters.len()).max_by_key(|&i| (rank(&infos[i]), usize::MAX - i)),
+            AdapterChoice::Hardware => (0..adapters.len())
+                .filter(|&i| !is_software(&infos[i]))
+                .max_by_key(|&i| (rank(&infos[i]), usize::MAX - i)),
+            AdapterChoice::Software => (0..adapters.len())
+                .filter(|&i| is_software(&infos[i]))
+                .max_by_key(|&i| (rank(&infos[i]), usize::MAX - i)),
+            AdapterChoice::Name(n) => {
+                let n = n.to_ascii_lowercase();
+                (0..adapters.len()).find(|&i| describe(&infos[i]).to_ascii_lowercase().contains(&n))
+            }
+        };
+        let Some(idx) = pick else {
+            let wanted = match choice {
+                AdapterChoice::Auto => "auto".to_string(),
+                AdapterChoice::Hardware => "hardware".to_string(),
+                AdapterChoice::Software => "software".to_string(),
+                AdapterChoice::Name(n) => n.clone(),
+            };
+            return Err(GpuError::NoMatchingAdapter { wanted, available });
+        };
+        let adapter = adapters.into_iter().nth(idx).expect("index from enumerate");
+        Self::from_adapter(adapter)
+    }
+
+    pub fn from_adapter(adapter: wgpu::Adapter) -> Result<Gpu, GpuError> {
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let wanted = wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
+        let disable_subgroups = std::env::var("MARIE_NO_SUBGROUPS").is_ok_and(|v| v != "0");
+        let mut features = adapter.features() & wanted;
+        if disable_subgroups {
+            features.remove(wgpu::Features::SUBGROUP);
+        }
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("marie"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|source| GpuError::RequestDevice { adapter: info.name.clone(), source })?;
+        let profile = AdapterProfile {
+            name: info.name.clone(),
+            driver: format!("{} {}", info.driver, info.driver_info),
+            software: is_software(&info),
+            subgroups: features.contains(wgpu::Features::SUBGROUP),
+            max_workgroup_storage: limits.max_compute_workgroup_storage_size,
+            max_invocations: limits.max_compute_invocations_per_workgroup,
+            max_storage_binding: limits.max_storage_buffer_binding_size as u64,
+        };
+        Ok(Gpu { info, device, queue, profile, modules: Mutex::new(HashMap::new()), pipelines: Mutex::new(HashMap::new()) })
+    }
+
+    pub fn describe(&self) -> String {
+        describe(&self.info)
+    }
+
+    /// A compute pipeline for `entry` of the named shader, specialised by override constants; made once.
+    pub fn pipeline(
+        &self,
+        shader: &'static str,
+        entry: &'static str,
+        constants: &[(&'static str, f64)],
+    ) -> Result<wgpu::ComputePipeline, GpuError> {
+        let key = PipelineKey { shader, entry, constants: constants.iter().map(|(k, v)| (*k, v.to_bits())).collect() };
+        if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
+            return Ok(p.clone());
+        }
+        let module = {
+            let mut modules = self.modules.lock().unwrap();
+            if let Some(m) = modules.get(shader) {
+                m.clone()
+            } else {
+                let source = shader_source(shader)
+                    .ok_or_else(|| GpuError::Shader { shader: shader.into(), entry: entry.into(), message: "unknown shader".into() })?;
+                // Validate with naga first: its messages name the line, wgpu's scope errors are terser.
+                naga::front::wgsl::parse_str(source).map_err(|e| GpuError::Shader {
+                    shader: shader.into(),
+                    entry: entry.into(),
+                    message: e.emit_to_string(source),
+                })?;
+                let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+                let m = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(shader),
+                    source: wgpu::ShaderSource::Wgsl(source.into()),
+                });
+                if let Some(err) = pollster::block_on(scope.pop()) {
+                    return Err(GpuError::Shader { shader: shader.into(), entry: entry.into(), message: err.to_string() });
+                }
+                modules.insert(shader, m.clone());
+                m
+            }
+        };
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(entry),
+            layout: None,
+            module: &module,
+            entry_point: Some(entry),
+            compilation_options: wgpu::PipelineCompilationOptions { constants, zero_initialize_workgroup_memory: false },
+            cache: None,
+        });
+        if let Some(err) = pollster::block_on(scope.pop()) {
+            return Err(GpuError::Shader { shader: shader.into(), entry: entry.into(), message: err.to_string() });
+        }
+        self.pipelines.lock().unwrap().insert(key, pipeline.clone());
+        Ok(pipeline)
+    }
+
+    /// A storage buffer of at least 4 bytes (wgpu rejects empty bindings), copyable both ways.
+    pub fn storage_buffer(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer, GpuError> {
+        let size = bytes.max(4).div_ceil(4) * 4;
+        if size > self.profile.max_storage_binding {
+            return Err(GpuError::TooLarge { bytes: size, max: self.profile.max_storage_binding });
+        }
+        Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        }))
+    }
+
+    pub fn uniform_buffer(&self, label: &str, words: &[u32]) -> wgpu::Buffer {
+        // Every shader declares the same 64-word uniform, so every buffer has that size.
+        let mut data = words.to_vec();
+        data.resize(64, 0);
+        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: (data.len() * 4) as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        self.queue.write_buffer(&buf, 0, bytemuck::cast_slice(&data));
+        buf
+    }
+
+    /// Blocks until all submitted work is done.
+    pub fn wait(&self) -> Result<(), GpuError> {
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| GpuError::Poll(e.to_string()))
+    }
+
+    /// Copies `bytes` from each buffer into one staging buffer, maps it once and returns the bytes.
+    pub fn read_buffers(&self, parts: &[(&wgpu::Buffer, u64)]) -> Result<Vec<Vec<u8>>, GpuError> {
+        let total: u64 = parts.iter().map(|(_, b)| b.div_ceil(4) * 4).sum();
+        if total == 0 {
+            return Ok(parts.iter().map(|_| Vec::new()).collect());
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: total,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+        let mut off = 0;
+        for (buf, bytes) in parts {
+            let b = bytes.div_ceil(4) * 4;
+            if b > 0 {
+                enc.copy_buffer_to_buffer(buf, 0, &staging, off, b);
+            }
+            off += b;
+        }
+        self.queue.submit([enc.finish()]);
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        rx.recv().map_err(|e| GpuError::Readback(e.to_string()))?.map_err(|e| GpuError::Readback(e.to_string()))?;
+        let data = slice.get_mapped_range().map_err(|e| GpuError::Readback(e.to_string()))?;
+        let mut out = Vec::with_capacity(parts.len());
+        let mut off = 0usize;
+        for (_, bytes) in parts {
+            out.push(data[off..off + *bytes as usize].to_vec());
+            off += (bytes.div_ceil(4) * 4) as usize;
+        }
+        drop(data);
+        staging.unmap();
+        Ok(out)
+    }
+
+    pub fn read_f32(&self, buf: &wgpu::Buffer, len: usize) -> Result<Vec<f32>, GpuError> {
+        let bytes = self.read_buffers(&[(buf, (len * 4) as u64)])?.remove(0);
+        Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+}
+
+/// A 1-D launch of `threads` invocations as a 2-D grid of `wg`-wide workgroups (65535 per dimension at most).
+/// Shaders recover the linear index as `gid.x + gid.y * nwg.x * wg`.
+pub fn grid_1d(threads: u64, wg: u32) -> [u32; 3] {
+    let groups = threads.div_ceil(wg as u64).max(1);
+    if groups <= 65535 {
+        [groups as u32, 1, 1]
+    } else {
+        let y = groups.div_ceil(65535);
+        [groups.div_ceil(y) as u32, y as u32, 1]
+    }
+}

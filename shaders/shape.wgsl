@@ -1,0 +1,34 @@
+// Data movement as strided copies over raw 32-bit words (f32 and u32 alike, bits untouched).
+// P: [n, rank, dims[6], strides[6], base]: `dims` is the shape walked, `strides` map it into the strided side.
+
+@group(0) @binding(1) var<storage, read> src: array<u32>;
+@group(0) @binding(8) var<storage, read_write> dst: array<u32>;
+
+fn strided(i: u32) -> u32 {
+    let rank = prm(1u);
+    var rem = i;
+    var off = prm(14u);
+    for (var k = 0u; k < rank; k++) {
+        let axis = rank - 1u - k;
+        let d = prm(2u + axis);
+        off += (rem % d) * prm(8u + axis);
+        rem = rem / d;
+    }
+    return off;
+}
+
+// dst contiguous, src strided (permute, slice).
+@compute @workgroup_size(256)
+fn gather_strided(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 256u);
+    if i >= prm(0u) { return; }
+    dst[i] = src[strided(i)];
+}
+
+// src contiguous, dst strided (concat, slice backward).
+@compute @workgroup_size(256)
+fn scatter_strided(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 256u);
+    if i >= prm(0u) { return; }
+    dst[strided(i)] = src[i];
+}

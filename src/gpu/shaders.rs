@@ -1,0 +1,25 @@
+//! WGSL sources, one file per kernel family, each with `shaders/common.wgsl` prepended.
+
+macro_rules! shader {
+    ($file:literal) => {
+        concat!(include_str!("../../shaders/common.wgsl"), "\n", include_str!(concat!("../../shaders/", $file)))
+    };
+}
+
+/// The source of a shader family by name (`elementwise`, `matmul`, ...).
+pub fn shader_source(name: &str) -> Option<&'static str> {
+    Some(match name {
+        "elementwise" => shader!("elementwise.wgsl"),
+        "reduce" => shader!("reduce.wgsl"),
+        "matmul" => shader!("matmul.wgsl"),
+        "shape" => shader!("shape.wgsl"),
+        "softmax" => shader!("softmax.wgsl"),
+        "layernorm" => shader!("layernorm.wgsl"),
+        "embedding" => shader!("embedding.wgsl"),
+        "optim" => shader!("optim.wgsl"),
+        _ => return None,
+    })
+}
+
+/// Every shader family, for `marie-gpu info --shaders` and the shader validation test.
+pub const SHADERS: &[&str] = &["elementwise", "reduce", "matmul", "shape", "softmax", "layernorm", "embedding", "optim"];

@@ -1,0 +1,92 @@
+//! Checkpoints of a `ParamStore` (weights, optimizer moments, counters) in safetensors, so a PyTorch user
+//! can open them with `safetensors.torch.load_file`. Written to a temporary file, fsynced, then renamed.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use super::params::ParamStore;
+use super::tensor::DType;
+use super::{GraphError, Result};
+
+fn err(path: &Path, msg: impl Into<String>) -> GraphError {
+    GraphError::Checkpoint { path: path.display().to_string(), msg: msg.into() }
+}
+
+/// Writes `bytes` to `path` atomically: a sibling temporary file, fsync, rename, fsync of the directory.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let tmp = dir.join(format!(".{}.tmp-{}", path.file_name().and_then(|n| n.to_str()).unwrap_or("ckpt"), std::process::id()));
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// Serializes every entry of the store (pulling from the GPU first) plus string metadata.
+pub fn to_bytes(store: &mut ParamStore, metadata: &BTreeMap<String, String>) -> Result<Vec<u8>> {
+    store.pull()?;
+    let mut bytes: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    for e in store.entries() {
+        let dt = match e.meta.dtype {
+            DType::F32 => Dtype::F32,
+            DType::U32 => Dtype::U32,
+        };
+        bytes.push((e.name.clone(), dt, e.meta.shape.clone(), bytemuck::cast_slice(&e.data).to_vec()));
+    }
+    let views: Vec<(String, TensorView)> = bytes
+        .iter()
+        .map(|(n, dt, s, b)| Ok((n.clone(), TensorView::new(*dt, s.clone(), b).map_err(|e| GraphError::Checkpoint { path: n.clone(), msg: e.to_string() })?)))
+        .collect::<Result<_>>()?;
+    let info: HashMap<String, String> = metadata.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    safetensors::serialize(views, Some(info)).map_err(|e| GraphError::Checkpoint { path: "<memory>".into(), msg: e.to_string() })
+}
+
+pub fn save(store: &mut ParamStore, path: &Path, metadata: &BTreeMap<String, String>) -> Result<()> {
+    let bytes = to_bytes(store, metadata)?;
+    write_atomic(path, &bytes)
+}
+
+/// Loads every entry of the store from `path`; a missing, mis-shaped or mistyped tensor is an error naming
+/// it. Returns the file's metadata.
+pub fn load(store: &mut ParamStore, path: &Path) -> Result<BTreeMap<String, String>> {
+    let bytes = std::fs::read(path).map_err(|e| err(path, format!("cannot read: {e}")))?;
+    load_bytes(store, &bytes, path)
+}
+
+pub fn load_bytes(store: &mut ParamStore, bytes: &[u8], path: &Path) -> Result<BTreeMap<String, String>> {
+    let st = SafeTensors::deserialize(bytes)
+        .map_err(|e| err(path, format!("not a valid safetensors file (truncated or corrupt?): {e}")))?;
+    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| err(path, e.to_string()))?;
+    let ids: Vec<_> = store.ids().collect();
+    // Check everything before changing anything, so a bad file leaves the store as it was.
+    let mut staged = Vec::with_capacity(ids.len());
+    for id in ids {
+        let e = store.entry(id);
+        let view = st.tensor(&e.name).map_err(|_| err(path, format!("tensor '{}' is missing", e.name)))?;
+        let want = match e.meta.dtype {
+            DType::F32 => Dtype::F32,
+            DType::U32 => Dtype::U32,
+        };
+        if view.shape() != e.meta.shape.as_slice() || view.dtype() != want {
+            return Err(err(
+                path,
+                format!("tensor '{}' has shape {:?} {:?}, the model needs {:?} {:?}", e.name, view.shape(), view.dtype(), e.meta.shape, want),
+            ));
+        }
+        staged.push((id, bytemuck::pod_collect_to_vec::<u8, u32>(view.data())));
+    }
+    for (id, words) in staged {
+        store.set_words(id, &words)?;
+    }
+    Ok(header.metadata().clone().unwrap_or_default().into_iter().collect())
+}

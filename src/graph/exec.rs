@@ -1,0 +1,346 @@
+//! The GPU executor: compiles a graph once (buffers by liveness, pipelines, bind groups) and replays it
+//! with one command encoder and one submit per run.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use super::graph::{Graph, Source, Tensor};
+use super::op::{Bind, PlanCtx, PlanStep, WRITE_BINDING_BASE};
+use super::params::ParamStore;
+use super::reference::live_nodes;
+use super::tensor::{DType, Meta};
+use super::{GraphError, Result};
+use crate::gpu::Gpu;
+
+enum Step {
+    Dispatch { pipeline: wgpu::ComputePipeline, bind_group: wgpu::BindGroup, workgroups: [u32; 3], label: String },
+    Clear(wgpu::Buffer),
+}
+
+/// Where a value's bytes live.
+#[derive(Clone)]
+struct Home {
+    buffer: wgpu::Buffer,
+    meta: Meta,
+}
+
+pub struct GpuExecutor {
+    gpu: Arc<Gpu>,
+    steps: Vec<Step>,
+    homes: HashMap<Tensor, Home>,
+    inputs: HashMap<String, Home>,
+    outputs: Vec<Tensor>,
+    intermediate_bytes: u64,
+    dispatches: usize,
+}
+
+impl GpuExecutor {
+    /// Compiles the nodes needed for `outputs` (and every side-effecting node). `store` must be attached to `gpu`.
+    pub fn compile(gpu: &Arc<Gpu>, graph: &Graph, store: &ParamStore, outputs: &[Tensor]) -> Result<GpuExecutor> {
+        let live = live_nodes(graph, outputs);
+        let n_vals = graph.values.len();
+        // Every value maps to a root value that owns its buffer (views and in-place updates share one).
+        let mut root: Vec<usize> = (0..n_vals).collect();
+        for (ni, node) in graph.nodes.iter().enumerate() {
+            if !live[ni] {
+                continue;
+            }
+            for (o, i) in node.op.shares_buffer() {
+                let r = root[node.inputs[i].index()];
+                let in_place_on_intermediate = !node.op.shares_buffer().is_empty()
+                    && node.op.has_side_effects()
+                    && !matches!(graph.values[r].source, Source::Param(_));
+                if in_place_on_intermediate {
+                    return Err(GraphError::Op { op: node.op.name(), msg: "in-place update of a value that is not a parameter".into() });
+                }
+                root[node.outputs[o].index()] = r;
+            }
+        }
+        // Persistent homes: inputs, params, constants, and requested outputs.
+        let mut homes: HashMap<usize, Home> = HashMap::new();
+        let mut inputs = HashMap::new();
+        for (vi, v) in graph.values.iter().enumerate() {
+            if root[vi] != vi {
+                continue;
+            }
+            match &v.source {
+                Source::Input(name) => {
+                    let h = Home { buffer: gpu.storage_buffer(name, v.meta.bytes())?, meta: v.meta.clone() };
+                    inputs.insert(name.clone(), h.clone());
+                    homes.insert(vi, h);
+                }
+                Source::Param(id) => {
+                    let buffer = store.buffer(*id).ok_or_else(|| GraphError::Op {
+                        op: "compile".into(),
+                        msg: format!("parameter '{}' has no GPU buffer; call ParamStore::attach first", store.name(*id)),
+                    })?;
+                    homes.insert(vi, Home { buffer: buffer.clone(), meta: v.meta.clone() });
+                }
+                Source::Constant(words) => {
+                    let buffer = gpu.storage_buffer("constant", v.meta.bytes())?;
+                    gpu.queue.write_buffer(&buffer, 0, bytemuck::cast_slice(words));
+                    homes.insert(vi, Home { buffer, meta: v.meta.clone() });
+                }
+                Source::Node { .. } => {}
+            }
+        }
+        for &t in outputs {
+            let r = root[t.index()];
+            if let std::collections::hash_map::Entry::Vacant(e) = homes.entry(r) {
+                let meta = graph.values[r].meta.clone();
+                e.insert(Home { buffer: gpu.storage_buffer("output", meta.bytes())?, meta });
+            }
+        }
+        // Last use of each root among live nodes.
+        let mut last_use = vec![0usize; n_vals];
+        for (ni, node) in graph.nodes.iter().enumerate() {
+            if live[ni] {
+                for t in node.inputs.iter().chain(&node.outputs) {
+                    let r = root[t.index()];
+                    last_use[r] = last_use[r].max(ni);
+                }
+            }
+        }
+        // Greedy best-fit pool for intermediates.
+        struct PoolBuf {
+            buffer: wgpu::Buffer,
+            bytes: u64,
+            free: bool,
+        }
+        let mut pool: Vec<PoolBuf> = Vec::new();
+        let take = |bytes: u64, gpu: &Gpu, pool: &mut Vec<PoolBuf>| -> Result<usize> {
+            let bytes = bytes.max(4);
+            let best = pool
+                .iter()
+                .enumerate()
+                .filter(|(_, p)| p.free && p.bytes >= bytes && p.bytes <= bytes.saturating_mul(4))
+                .min_by_key(|(_, p)| p.bytes)
+                .map(|(i, _)| i);
+            let i = match best {
+                Some(i) => i,
+                None => {
+                    pool.push(PoolBuf { buffer: gpu.storage_buffer("intermediate", bytes)?, bytes, free: false });
+                    pool.len() - 1
+                }
+            };
+            pool[i].free = false;
+            Ok(i)
+        };
+        let mut pool_of_root: HashMap<usize, usize> = HashMap::new();
+        let cx = PlanCtx { profile: &gpu.profile };
+        let mut steps = Vec::new();
+        let mut dispatches = 0;
+        for (ni, node) in graph.nodes.iter().enumerate() {
+            if !live[ni] {
+                continue;
+            }
+            for &o in &node.outputs {
+                let r = root[o.index()];
+                if !homes.contains_key(&r) && !pool_of_root.contains_key(&r) {
+                    let idx = take(graph.values[r].meta.bytes(), gpu, &mut pool)?;
+                    pool_of_root.insert(r, idx);
+                }
+            }
+            let in_metas: Vec<Meta> = node.inputs.iter().map(|&t| graph.meta(t).clone()).collect();
+            let out_metas: Vec<Meta> = node.outputs.iter().map(|&t| graph.meta(t).clone()).collect();
+            let plan = node.op.plan(&cx, &in_metas, &out_metas)?;
+            let scratch: Vec<usize> = plan.scratch.iter().map(|&b| take(b, gpu, &mut pool)).collect::<Result<_>>()?;
+            let buffer_of = |b: Bind| -> wgpu::Buffer {
+                let t = match b {
+                    Bind::In(i) => node.inputs[i],
+                    Bind::Out(i) => node.outputs[i],
+                    Bind::Scratch(i) => return pool[scratch[i]].buffer.clone(),
+                };
+                let r = root[t.index()];
+                match homes.get(&r) {
+                    Some(h) => h.buffer.clone(),
+                    None => pool[pool_of_root[&r]].buffer.clone(),
+                }
+            };
+            for step in plan.steps {
+                match step {
+                    PlanStep::Clear(b) => steps.push(Step::Clear(buffer_of(b))),
+                    PlanStep::Dispatch(l) => {
+                        let pipeline = gpu.pipeline(l.shader, l.entry, &l.constants)?;
+                        let uniform = gpu.uniform_buffer(l.entry, &l.params);
+                        if l.params.len() > 64 || l.reads.len() >= WRITE_BINDING_BASE as usize {
+                            return Err(GraphError::Op { op: node.op.name(), msg: "launch has too many params or reads".into() });
+                        }
+                        let buffers: Vec<(u32, wgpu::Buffer)> = l
+                            .reads
+                            .iter()
+                            .enumerate()
+                            .map(|(k, &b)| (k as u32 + 1, buffer_of(b)))
+                            .chain(l.writes.iter().enumerate().map(|(k, &b)| (k as u32 + WRITE_BINDING_BASE, buffer_of(b))))
+                            .chain(l.at.iter().map(|&(k, b)| (k, buffer_of(b))))
+                            .collect();
+                        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: uniform.as_entire_binding() }];
+                        for (k, b) in &buffers {
+                            entries.push(wgpu::BindGroupEntry { binding: *k, resource: b.as_entire_binding() });
+                        }
+                        let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
+                        let bind_group = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                            label: Some(l.entry),
+                            layout: &pipeline.get_bind_group_layout(0),
+                            entries: &entries,
+                        });
+                        if let Some(err) = pollster::block_on(scope.pop()) {
+                            return Err(GraphError::Op {
+                                op: node.op.name(),
+                                msg: format!("bind group for {}::{} rejected: {err}", l.shader, l.entry),
+                            });
+                        }
+                        dispatches += 1;
+                        steps.push(Step::Dispatch {
+                            pipeline,
+                            bind_group,
+                            workgroups: l.workgroups,
+                            label: format!("{}:{}", node.op.name(), l.entry),
+                        });
+                    }
+                }
+            }
+            for s in scratch {
+                pool[s].free = true;
+            }
+            for t in node.inputs.iter().chain(&node.outputs) {
+                let r = root[t.index()];
+                if last_use[r] == ni {
+                    if let Some(&p) = pool_of_root.get(&r) {
+                        pool[p].free = true;
+                    }
+                }
+            }
+        }
+        let intermediate_bytes = pool.iter().map(|p| p.bytes).sum();
+        let homes_by_tensor: HashMap<Tensor, Home> = outputs
+            .iter()
+            .map(|&t| {
+                let r = root[t.index()];
+                let h = homes[&r].clone();
+                (t, Home { buffer: h.buffer, meta: graph.meta(t).clone() })
+            })
+            .collect();
+        Ok(GpuExecutor {
+            gpu: gpu.clone(),
+            steps,
+            homes: homes_by_tensor,
+            inputs,
+            outputs: outputs.to_vec(),
+            intermediate_bytes,
+            dispatches,
+        })
+    }
+
+    pub fn dispatch_count(&self) -> usize {
+        self.dispatches
+    }
+
+    /// Bytes of pooled intermediate buffers (after reuse by liveness).
+    pub fn intermediate_bytes(&self) -> u64 {
+        self.intermediate_bytes
+    }
+
+    fn input_home(&self, name: &str, dtype: DType, len: usize) -> Result<&Home> {
+        let h = self.inputs.get(name).ok_or_else(|| GraphError::Input {
+            name: name.into(),
+            msg: format!("no such input; the graph has {:?}", self.inputs.keys().collect::<Vec<_>>()),
+        })?;
+        if h.meta.dtype != dtype || h.meta.numel() != len {
+            return Err(GraphError::Input {
+                name: name.into(),
+                msg: format!("given {len} {dtype:?} values, graph wants shape {:?} of {:?}", h.meta.shape, h.meta.dtype),
+            });
+        }
+        Ok(h)
+    }
+
+    pub fn set_input_f32(&self, name: &str, data: &[f32]) -> Result<()> {
+        let h = self.input_home(name, DType::F32, data.len())?;
+        self.gpu.queue.write_buffer(&h.buffer, 0, bytemuck::cast_slice(data));
+        Ok(())
+    }
+
+    pub fn set_input_u32(&self, name: &str, data: &[u32]) -> Result<()> {
+        let h = self.input_home(name, DType::U32, data.len())?;
+        self.gpu.queue.write_buffer(&h.buffer, 0, bytemuck::cast_slice(data));
+        Ok(())
+    }
+
+    /// Records every step into one encoder and submits it (does not wait).
+    pub fn run(&self) -> Result<()> {
+        let mut enc = self.gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("graph") });
+        let mut i = 0;
+        while i < self.steps.len() {
+            match &self.steps[i] {
+                Step::Clear(b) => {
+                    enc.clear_buffer(b, 0, None);
+                    i += 1;
+                }
+                Step::Dispatch { .. } => {
+                    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("graph"), timestamp_writes: None });
+                    while let Some(Step::Dispatch { pipeline, bind_group, workgroups, .. }) = self.steps.get(i) {
+                        pass.set_pipeline(pipeline);
+                        pass.set_bind_group(0, bind_group, &[]);
+                        pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+                        i += 1;
+                    }
+                }
+            }
+        }
+        self.gpu.queue.submit([enc.finish()]);
+        Ok(())
+    }
+
+    /// Reads output values back (one staging copy, one wait), as f32 (U32 values are converted).
+    pub fn read(&self, ts: &[Tensor]) -> Result<Vec<Vec<f32>>> {
+        let words = self.read_words(ts)?;
+        Ok(ts
+            .iter()
+            .zip(words)
+            .map(|(t, w)| match self.homes[t].meta.dtype {
+                DType::F32 => bytemuck::cast_slice(&w).to_vec(),
+                DType::U32 => w.iter().map(|&x| x as f32).collect(),
+            })
+            .collect())
+    }
+
+    pub fn read_words(&self, ts: &[Tensor]) -> Result<Vec<Vec<u32>>> {
+        let mut parts = Vec::new();
+        for t in ts {
+            let h = self.homes.get(t).ok_or_else(|| GraphError::Op {
+                op: "read".into(),
+                msg: format!("{t:?} was not listed as an output at compile time"),
+            })?;
+            parts.push((&h.buffer, h.meta.bytes()));
+        }
+        Ok(self.gpu.read_buffers(&parts)?.into_iter().map(|b| bytemuck::pod_collect_to_vec(&b)).collect())
+    }
+
+    pub fn read_one(&self, t: Tensor) -> Result<Vec<f32>> {
+        Ok(self.read(&[t])?.remove(0))
+    }
+
+    /// The buffer holding an output (e.g. to copy into another graph's input without a host trip).
+    pub fn output_buffer(&self, t: Tensor) -> Option<&wgpu::Buffer> {
+        self.homes.get(&t).map(|h| &h.buffer)
+    }
+
+    pub fn input_buffer(&self, name: &str) -> Option<&wgpu::Buffer> {
+        self.inputs.get(name).map(|h| &h.buffer)
+    }
+
+    pub fn outputs(&self) -> &[Tensor] {
+        &self.outputs
+    }
+
+    pub fn step_labels(&self) -> Vec<String> {
+        self.steps
+            .iter()
+            .filter_map(|s| match s {
+                Step::Dispatch { label, .. } => Some(label.clone()),
+                Step::Clear(_) => None,
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,49 @@
+//! Static computation graphs: build once, differentiate, compile for a backend, run many times.
+//!
+//! `Graph` holds values (inputs, parameters, constants, op outputs) and nodes in build order, which is
+//! also a valid execution order. Each op (see `op::Op`) brings its output shapes, its f64 reference, its
+//! backward rule (written with other ops) and its GPU plan (WGSL launches). Two executors run a graph:
+//! `exec::GpuExecutor` (wgpu) and `reference::RefExecutor` (f64 on the host, used by the tests).
+
+pub mod autodiff;
+pub mod checkpoint;
+pub mod exec;
+pub mod graph;
+pub mod op;
+pub mod ops;
+pub mod params;
+pub mod reference;
+pub mod tensor;
+
+pub use exec::GpuExecutor;
+pub use graph::{Graph, Tensor};
+pub use op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+pub use params::{ParamId, ParamStore};
+pub use reference::RefExecutor;
+pub use tensor::{DType, HostTensor, Meta};
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum GraphError {
+    #[error("shape error: {0}")]
+    Shape(String),
+    #[error("op '{op}': {msg}")]
+    Op { op: String, msg: String },
+    #[error("op '{0}' has no backward rule; wrap its input in stop_gradient if no gradient is needed")]
+    NotDifferentiable(String),
+    #[error("graph input '{name}': {msg}")]
+    Input { name: String, msg: String },
+    #[error("parameter '{0}' is not in the parameter store")]
+    UnknownParam(String),
+    #[error("parameter '{0}' is already in the parameter store")]
+    DuplicateParam(String),
+    #[error("checkpoint {path}: {msg}")]
+    Checkpoint { path: String, msg: String },
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
+    #[error("io error: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+pub type Result<T, E = GraphError> = std::result::Result<T, E>;

@@ -1,0 +1,133 @@
+//! The `Op` trait: one op = output shapes + f64 reference + backward rule + GPU plan.
+
+use super::graph::{Graph, Tensor};
+use super::tensor::{HostTensor, Meta};
+use super::Result;
+use crate::gpu::AdapterProfile;
+
+/// What an op's GPU plan may look at when choosing kernel variants.
+pub struct PlanCtx<'a> {
+    pub profile: &'a AdapterProfile,
+}
+
+/// A buffer binding of a launch: the op's inputs, outputs, or its own scratch buffers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bind {
+    In(usize),
+    Out(usize),
+    Scratch(usize),
+}
+
+/// One compute dispatch. Binding 0 of the shader is a uniform with `params` (at most 64 words);
+/// read-only buffers sit at bindings 1.. (`reads`) and written ones at 8.. (`writes`), so an input bound
+/// twice (`x * x`) stays a legal read-only alias.
+#[derive(Clone, Debug)]
+pub struct Launch {
+    pub shader: &'static str,
+    pub entry: &'static str,
+    pub constants: Vec<(&'static str, f64)>,
+    pub params: Vec<u32>,
+    pub reads: Vec<Bind>,
+    pub writes: Vec<Bind>,
+    /// Buffers at explicit binding numbers, for shaders whose entries share one file's bindings.
+    pub at: Vec<(u32, Bind)>,
+    pub workgroups: [u32; 3],
+}
+
+/// First binding number of written buffers.
+pub const WRITE_BINDING_BASE: u32 = 8;
+
+impl Launch {
+    pub fn new(shader: &'static str, entry: &'static str) -> Launch {
+        Launch { shader, entry, constants: vec![], params: vec![], reads: vec![], writes: vec![], at: vec![], workgroups: [1, 1, 1] }
+    }
+    pub fn constant(mut self, name: &'static str, v: f64) -> Launch {
+        self.constants.push((name, v));
+        self
+    }
+    pub fn params(mut self, p: Vec<u32>) -> Launch {
+        self.params = p;
+        self
+    }
+    pub fn reads(mut self, b: &[Bind]) -> Launch {
+        self.reads = b.to_vec();
+        self
+    }
+    pub fn writes(mut self, b: &[Bind]) -> Launch {
+        self.writes = b.to_vec();
+        self
+    }
+    pub fn at(mut self, binding: u32, b: Bind) -> Launch {
+        self.at.push((binding, b));
+        self
+    }
+    pub fn grid(mut self, wg: [u32; 3]) -> Launch {
+        self.workgroups = wg;
+        self
+    }
+    /// A 1-D launch over `threads` invocations of 256-wide workgroups.
+    pub fn threads(self, threads: usize) -> Launch {
+        self.grid(crate::gpu::grid_1d(threads as u64, 256))
+    }
+}
+
+#[derive(Clone, Debug)]
+pub enum PlanStep {
+    Dispatch(Launch),
+    /// Zero a buffer (outside a compute pass).
+    Clear(Bind),
+}
+
+/// The GPU work of one node: its scratch buffers (bytes) and steps in order.
+#[derive(Clone, Debug, Default)]
+pub struct Plan {
+    pub scratch: Vec<u64>,
+    pub steps: Vec<PlanStep>,
+}
+
+impl Plan {
+    pub fn one(launch: Launch) -> Plan {
+        Plan { scratch: vec![], steps: vec![PlanStep::Dispatch(launch)] }
+    }
+    pub fn empty() -> Plan {
+        Plan::default()
+    }
+}
+
+pub trait Op: std::fmt::Debug + Send + Sync {
+    fn name(&self) -> String;
+
+    /// Output metadata from input metadata; shape errors name the op and the shapes.
+    fn infer(&self, inputs: &[&Meta]) -> Result<Vec<Meta>>;
+
+    /// The f64 reference. Outputs listed in `shares_buffer` must also be returned here (their new value).
+    fn reference(&self, inputs: &[&HostTensor], outputs: &[Meta]) -> Vec<HostTensor>;
+
+    /// Gradients of the inputs given the gradients of the outputs (None where an output got none).
+    /// `needs[i]` says whether input i needs a gradient; return None for the others.
+    fn backward(
+        &self,
+        g: &mut Graph,
+        inputs: &[Tensor],
+        outputs: &[Tensor],
+        grads: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let _ = (g, inputs, outputs, grads, needs);
+        Err(super::GraphError::NotDifferentiable(self.name()))
+    }
+
+    /// GPU launches for this node.
+    fn plan(&self, cx: &PlanCtx, inputs: &[Meta], outputs: &[Meta]) -> Result<Plan>;
+
+    /// `(output, input)` pairs where the output lives in the input's buffer: views (reshape) and
+    /// in-place updates of persistent state (optimizer steps). An in-place input must be a parameter.
+    fn shares_buffer(&self) -> Vec<(usize, usize)> {
+        vec![]
+    }
+
+    /// True for ops that write persistent state and must run even if no output is read.
+    fn has_side_effects(&self) -> bool {
+        false
+    }
+}

@@ -1,0 +1,615 @@
+//! Unary maps, broadcasting binary maps (with the pointwise losses), expand, fill and dropout.
+
+use super::{broadcast_words, check_rank, f};
+use crate::graph::graph::{Graph, Tensor};
+use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
+use crate::graph::tensor::{broadcast_shapes, broadcast_strides, DType, HostTensor, Meta};
+use crate::graph::{GraphError, Result};
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum UnaryKind {
+    Relu,
+    /// GELU, tanh approximation (GPT-2's).
+    Gelu,
+    Sigmoid,
+    Tanh,
+    Exp,
+    Log,
+    Neg,
+    /// `alpha * x + beta`.
+    Affine(f32, f32),
+    Square,
+    Sqrt,
+    Abs,
+    /// `sign(x) ln(1 + |x|)`.
+    Symlog,
+    Clamp(f32, f32),
+}
+
+impl UnaryKind {
+    fn code(self) -> u32 {
+        use UnaryKind::*;
+        match self {
+            Relu => 0,
+            Gelu => 1,
+            Sigmoid => 2,
+            Tanh => 3,
+            Exp => 4,
+            Log => 5,
+            Neg => 6,
+            Affine(..) => 7,
+            Square => 8,
+            Sqrt => 9,
+            Abs => 10,
+            Symlog => 11,
+            Clamp(..) => 12,
+        }
+    }
+    fn ab(self) -> (f32, f32) {
+        match self {
+            UnaryKind::Affine(a, b) | UnaryKind::Clamp(a, b) => (a, b),
+            _ => (0.0, 0.0),
+        }
+    }
+    pub fn eval(self, x: f64) -> f64 {
+        use UnaryKind::*;
+        match self {
+            Relu => x.max(0.0),
+            Gelu => {
+                let u = (GELU_C * (x + 0.044715 * x * x * x)).clamp(-15.0, 15.0);
+                0.5 * x * (1.0 + u.tanh())
+            }
+            Sigmoid => 1.0 / (1.0 + (-x).exp()),
+            Tanh => x.clamp(-15.0, 15.0).tanh(),
+            Exp => x.exp(),
+            Log => x.ln(),
+            Neg => -x,
+            Affine(a, b) => a as f64 * x + b as f64,
+            Square => x * x,
+            Sqrt => x.sqrt(),
+            Abs => x.abs(),
+            Symlog => x.signum() * (1.0 + x.abs()).ln(),
+            Clamp(lo, hi) => x.clamp(lo as f64, hi as f64),
+        }
+    }
+    fn deriv(self, x: f64, y: f64) -> f64 {
+        use UnaryKind::*;
+        match self {
+            Relu => (x > 0.0) as u8 as f64,
+            Gelu => {
+                let u = (GELU_C * (x + 0.044715 * x * x * x)).clamp(-15.0, 15.0);
+                let t = u.tanh();
+                0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C * (1.0 + 3.0 * 0.044715 * x * x)
+            }
+            Sigmoid => y * (1.0 - y),
+            Tanh => 1.0 - y * y,
+            Exp => y,
+            Log => 1.0 / x,
+            Neg => -1.0,
+            Affine(a, _) => a as f64,
+            Square => 2.0 * x,
+            Sqrt => 0.5 / y,
+            Abs => x.signum(),
+            Symlog => 1.0 / (1.0 + x.abs()),
+            Clamp(lo, hi) => (x > lo as f64 && x < hi as f64) as u8 as f64,
+        }
+    }
+}
+
+const GELU_C: f64 = 0.797_884_560_802_865_4;
+
+#[derive(Debug)]
+pub struct Unary(pub UnaryKind);
+
+impl Op for Unary {
+    fn name(&self) -> String {
+        format!("{:?}", self.0).to_lowercase()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        expect_f32(&self.name(), i)?;
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        vec![HostTensor::new(&i[0].shape, i[0].data.iter().map(|&x| self.0.eval(x)).collect())]
+    }
+    fn backward(&self, g: &mut Graph, i: &[Tensor], o: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let dy = gr[0].unwrap();
+        let dx = match self.0 {
+            UnaryKind::Neg => g.neg(dy)?,
+            UnaryKind::Affine(a, _) => g.scale(dy, a)?,
+            k => g.apply1(UnaryGrad(k), &[i[0], o[0], dy])?,
+        };
+        Ok(vec![Some(dx)])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (a, b) = self.0.ab();
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("elementwise", "unary")
+                .constant("OP", self.0.code() as f64)
+                .params(vec![n as u32, f(a), f(b)])
+                .reads(&[Bind::In(0)])
+                .writes(&[Bind::Out(0)])
+                .threads(n),
+        ))
+    }
+}
+
+/// `dy * f'(x)`, from x, y = f(x) and dy.
+#[derive(Debug)]
+pub struct UnaryGrad(pub UnaryKind);
+
+impl Op for UnaryGrad {
+    fn name(&self) -> String {
+        format!("{:?}_grad", self.0).to_lowercase()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let d = (0..i[0].numel()).map(|k| i[2].data[k] * self.0.deriv(i[0].data[k], i[1].data[k])).collect();
+        vec![HostTensor::new(&i[0].shape, d)]
+    }
+    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        // Only the linear dependence on dy is needed (second derivatives are not used in training).
+        if needs[0] || needs[1] {
+            return Err(GraphError::NotDifferentiable(format!("second derivative of {}", self.name())));
+        }
+        let ddy = g.apply1(UnaryGrad(self.0), &[i[0], i[1], gr[0].unwrap()])?;
+        Ok(vec![None, None, Some(ddy)])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (a, b) = self.0.ab();
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("elementwise", "unary_grad")
+                .constant("OP", self.0.code() as f64)
+                .params(vec![n as u32, f(a), f(b)])
+                .reads(&[Bind::In(0), Bind::In(1), Bind::In(2)])
+                .writes(&[Bind::Out(0)])
+                .threads(n),
+        ))
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum BinaryKind {
+    Add,
+    Sub,
+    Mul,
+    Div,
+    /// `(a - b)^2`
+    SquaredError,
+    /// `|a - b|`
+    AbsError,
+    /// Huber with beta 1: `0.5 d^2` if `|d| < 1`, else `|d| - 0.5`.
+    SmoothL1,
+    /// Binary cross-entropy with logits `a` and targets `b`, stable form.
+    BceWithLogits,
+    Max,
+    Min,
+}
+
+impl BinaryKind {
+    fn code(self) -> u32 {
+        self as u32
+    }
+    fn eval(self, a: f64, b: f64) -> f64 {
+        use BinaryKind::*;
+        match self {
+            Add => a + b,
+            Sub => a - b,
+            Mul => a * b,
+            Div => a / b,
+            SquaredError => (a - b) * (a - b),
+            AbsError => (a - b).abs(),
+            SmoothL1 => {
+                let d = (a - b).abs();
+                if d < 1.0 {
+                    0.5 * d * d
+                } else {
+                    d - 0.5
+                }
+            }
+            BceWithLogits => a.max(0.0) - a * b + (1.0 + (-a.abs()).exp()).ln(),
+            Max => a.max(b),
+            Min => a.min(b),
+        }
+    }
+    fn deriv(self, a: f64, b: f64, first: bool) -> f64 {
+        use BinaryKind::*;
+        let s = if first { 1.0 } else { -1.0 };
+        match self {
+            Add => 1.0,
+            Sub => s,
+            Mul => {
+                if first {
+                    b
+                } else {
+                    a
+                }
+            }
+            Div => {
+                if first {
+                    1.0 / b
+                } else {
+                    -a / (b * b)
+                }
+            }
+            SquaredError => s * 2.0 * (a - b),
+            AbsError => s * (a - b).signum(),
+            SmoothL1 => {
+                let d = a - b;
+                s * if d.abs() < 1.0 { d } else { d.signum() }
+            }
+            BceWithLogits => {
+                if first {
+                    1.0 / (1.0 + (-a).exp()) - b
+                } else {
+                    -a
+                }
+            }
+            Max => {
+                let ga = (a >= b) as u8 as f64;
+                if first {
+                    ga
+                } else {
+                    1.0 - ga
+                }
+            }
+            Min => {
+                let ga = (a <= b) as u8 as f64;
+                if first {
+                    ga
+                } else {
+                    1.0 - ga
+                }
+            }
+        }
+    }
+}
+
+#[derive(Debug)]
+pub struct Binary(pub BinaryKind);
+
+fn broadcast_ref(a: &HostTensor, b: &HostTensor, out: &[usize], mut fun: impl FnMut(f64, f64, usize) -> f64) -> HostTensor {
+    let sa = broadcast_strides(&a.shape, out);
+    let sb = broadcast_strides(&b.shape, out);
+    let n: usize = out.iter().product();
+    let data = (0..n)
+        .map(|i| {
+            let idx = super::unravel(i, out);
+            fun(a.data[super::offset(&idx, &sa)], b.data[super::offset(&idx, &sb)], i)
+        })
+        .collect();
+    HostTensor::new(out, data)
+}
+
+impl Op for Binary {
+    fn name(&self) -> String {
+        format!("{:?}", self.0).to_lowercase()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        expect_f32(&self.name(), i)?;
+        let s = broadcast_shapes(&i[0].shape, &i[1].shape)?;
+        check_rank(&self.name(), &s)?;
+        Ok(vec![Meta::f32(&s)])
+    }
+    fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        vec![broadcast_ref(i[0], i[1], &o[0].shape, |a, b, _| self.0.eval(a, b))]
+    }
+    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let dy = gr[0].unwrap();
+        let mut out = vec![None, None];
+        for which in 0..2 {
+            if !needs[which] {
+                continue;
+            }
+            let full = match (self.0, which) {
+                (BinaryKind::Add, _) | (BinaryKind::Sub, 0) => dy,
+                (BinaryKind::Sub, _) => g.neg(dy)?,
+                (BinaryKind::Mul, _) => {
+                    let other = i[1 - which];
+                    g.mul(dy, other)?
+                }
+                _ => g.apply1(BinaryGrad { kind: self.0, first: which == 0 }, &[i[0], i[1], dy])?,
+            };
+            let target = g.shape(i[which]).to_vec();
+            out[which] = Some(g.sum_to(full, &target)?);
+        }
+        Ok(out)
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
+        let n = o[0].numel();
+        let mut p = vec![n as u32];
+        p.extend(broadcast_words(&o[0].shape, &i[0].shape, &i[1].shape));
+        Ok(Plan::one(
+            Launch::new("elementwise", "binary")
+                .constant("OP", self.0.code() as f64)
+                .params(p)
+                .reads(&[Bind::In(0), Bind::In(1)])
+                .writes(&[Bind::Out(0)])
+                .threads(n),
+        ))
+    }
+}
+
+/// `dy * d op(a, b) / d a` (or `/ d b`) at the broadcast output shape.
+#[derive(Debug)]
+pub struct BinaryGrad {
+    pub kind: BinaryKind,
+    pub first: bool,
+}
+
+impl Op for BinaryGrad {
+    fn name(&self) -> String {
+        format!("{:?}_grad_{}", self.kind, if self.first { "a" } else { "b" }).to_lowercase()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        Ok(vec![i[2].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        let dy = i[2];
+        vec![broadcast_ref(i[0], i[1], &o[0].shape, |a, b, k| dy.data[k] * self.kind.deriv(a, b, self.first))]
+    }
+    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        if needs[0] || needs[1] {
+            return Err(GraphError::NotDifferentiable(format!("second derivative of {}", self.name())));
+        }
+        let d = g.apply1(BinaryGrad { kind: self.kind, first: self.first }, &[i[0], i[1], gr[0].unwrap()])?;
+        Ok(vec![None, None, Some(d)])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
+        let n = o[0].numel();
+        let mut p = vec![n as u32];
+        p.extend(broadcast_words(&o[0].shape, &i[0].shape, &i[1].shape));
+        Ok(Plan::one(
+            Launch::new("elementwise", "binary_grad")
+                .constant("OP", self.kind.code() as f64)
+                .constant("WHICH", if self.first { 0.0 } else { 1.0 })
+                .params(p)
+                .reads(&[Bind::In(0), Bind::In(1), Bind::In(2)])
+                .writes(&[Bind::Out(0)])
+                .threads(n),
+        ))
+    }
+}
+
+/// Broadcasts a tensor to a larger shape (the adjoint of `sum_to`).
+#[derive(Debug)]
+pub struct Expand(pub Vec<usize>);
+
+impl Op for Expand {
+    fn name(&self) -> String {
+        "expand".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let s = broadcast_shapes(&i[0].shape, &self.0)?;
+        if s != self.0 {
+            return Err(GraphError::Shape(format!("cannot expand {:?} to {:?}", i[0].shape, self.0)));
+        }
+        check_rank("expand", &s)?;
+        Ok(vec![Meta { shape: s, dtype: i[0].dtype }])
+    }
+    fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        vec![broadcast_ref(i[0], i[0], &o[0].shape, |a, _, _| a)]
+    }
+    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let s = g.shape(i[0]).to_vec();
+        Ok(vec![Some(g.sum_to(gr[0].unwrap(), &s)?)])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
+        let n = o[0].numel();
+        let mut p = vec![n as u32];
+        p.extend(broadcast_words(&o[0].shape, &i[0].shape, &i[0].shape));
+        Ok(Plan::one(
+            Launch::new("elementwise", "expand").params(p).reads(&[Bind::In(0)]).writes(&[Bind::Out(0)]).threads(n),
+        ))
+    }
+}
+
+/// A tensor filled with one value.
+#[derive(Debug)]
+pub struct Fill {
+    pub shape: Vec<usize>,
+    pub value: f32,
+}
+
+impl Op for Fill {
+    fn name(&self) -> String {
+        "fill".into()
+    }
+    fn infer(&self, _: &[&Meta]) -> Result<Vec<Meta>> {
+        Ok(vec![Meta::f32(&self.shape)])
+    }
+    fn reference(&self, _: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        vec![HostTensor::new(&o[0].shape, vec![self.value as f64; o[0].numel()])]
+    }
+    fn backward(&self, _: &mut Graph, _: &[Tensor], _: &[Tensor], _: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![])
+    }
+    fn plan(&self, _: &PlanCtx, _: &[Meta], o: &[Meta]) -> Result<Plan> {
+        let n = o[0].numel();
+        Ok(Plan::one(Launch::new("elementwise", "fill").params(vec![n as u32, f(self.value)]).writes(&[Bind::Out(0)]).threads(n)))
+    }
+}
+
+/// Inverted dropout with a counter-based mask from `(seed, salt, index)`: the same seed gives the same
+/// mask whatever the dispatch order. Input 1 is a `u32 [1]` seed.
+#[derive(Debug)]
+pub struct Dropout {
+    pub p: f32,
+    pub salt: u32,
+}
+
+/// The host twin of the shader's hash, so the reference draws the same mask as the GPU.
+pub fn hash_u32(mut x: u32) -> u32 {
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7feb_352d);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846c_a68b);
+    x ^= x >> 16;
+    x
+}
+
+pub fn uniform01(seed: u32, salt: u32, index: u32) -> f32 {
+    let h = hash_u32(hash_u32(hash_u32(seed) ^ salt).wrapping_add(index));
+    (h >> 8) as f32 * (1.0 / 16_777_216.0)
+}
+
+impl Op for Dropout {
+    fn name(&self) -> String {
+        "dropout".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        if i[1].dtype != DType::U32 || i[1].numel() != 1 {
+            return Err(GraphError::Shape("dropout seed must be a u32 [1]".into()));
+        }
+        if !(0.0..1.0).contains(&self.p) {
+            return Err(GraphError::Shape(format!("dropout p must be in [0, 1), got {}", self.p)));
+        }
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let seed = i[1].data[0] as u32;
+        let scale = 1.0 / (1.0 - self.p as f64);
+        let d = i[0]
+            .data
+            .iter()
+            .enumerate()
+            .map(|(k, &x)| if uniform01(seed, self.salt, k as u32) >= self.p { x * scale } else { 0.0 })
+            .collect();
+        vec![HostTensor::new(&i[0].shape, d)]
+    }
+    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let dx = g.apply1(Dropout { p: self.p, salt: self.salt }, &[gr[0].unwrap(), i[1]])?;
+        Ok(vec![Some(dx), None])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("elementwise", "dropout")
+                .params(vec![n as u32, f(self.p), f(1.0 / (1.0 - self.p)), self.salt])
+                .reads(&[Bind::In(0), Bind::In(1)])
+                .writes(&[Bind::Out(0)])
+                .threads(n),
+        ))
+    }
+}
+
+fn expect_f32(op: &str, i: &[&Meta]) -> Result<()> {
+    for m in i {
+        if m.dtype != DType::F32 {
+            return Err(GraphError::Shape(format!("{op} takes f32 tensors, got {:?}", m.dtype)));
+        }
+    }
+    Ok(())
+}
+
+impl Graph {
+    pub fn unary(&mut self, x: Tensor, k: UnaryKind) -> Result<Tensor> {
+        self.apply1(Unary(k), &[x])
+    }
+    pub fn relu(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Relu)
+    }
+    pub fn gelu(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Gelu)
+    }
+    pub fn sigmoid(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Sigmoid)
+    }
+    pub fn tanh(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Tanh)
+    }
+    pub fn exp(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Exp)
+    }
+    pub fn log(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Log)
+    }
+    pub fn neg(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Neg)
+    }
+    pub fn scale(&mut self, x: Tensor, alpha: f32) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Affine(alpha, 0.0))
+    }
+    pub fn affine(&mut self, x: Tensor, alpha: f32, beta: f32) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Affine(alpha, beta))
+    }
+    pub fn square(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Square)
+    }
+    pub fn sqrt(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Sqrt)
+    }
+    pub fn abs(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Abs)
+    }
+    pub fn clamp(&mut self, x: Tensor, lo: f32, hi: f32) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Clamp(lo, hi))
+    }
+    pub fn binary(&mut self, a: Tensor, b: Tensor, k: BinaryKind) -> Result<Tensor> {
+        self.apply1(Binary(k), &[a, b])
+    }
+    pub fn add(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        self.binary(a, b, BinaryKind::Add)
+    }
+    pub fn sub(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        self.binary(a, b, BinaryKind::Sub)
+    }
+    pub fn mul(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        self.binary(a, b, BinaryKind::Mul)
+    }
+    pub fn div(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        self.binary(a, b, BinaryKind::Div)
+    }
+    pub fn maximum(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        self.binary(a, b, BinaryKind::Max)
+    }
+    pub fn minimum(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        self.binary(a, b, BinaryKind::Min)
+    }
+    /// Adds a bias broadcast over the leading axes.
+    pub fn bias_add(&mut self, x: Tensor, bias: Tensor) -> Result<Tensor> {
+        self.add(x, bias)
+    }
+    /// Elementwise `(a - b)^2`; reduce with `mean_all` for MSE.
+    pub fn squared_error(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        self.binary(a, b, BinaryKind::SquaredError)
+    }
+    pub fn abs_error(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        self.binary(a, b, BinaryKind::AbsError)
+    }
+    pub fn smooth_l1(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        self.binary(a, b, BinaryKind::SmoothL1)
+    }
+    pub fn bce_with_logits(&mut self, logits: Tensor, targets: Tensor) -> Result<Tensor> {
+        self.binary(logits, targets, BinaryKind::BceWithLogits)
+    }
+    pub fn mse(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        let e = self.squared_error(a, b)?;
+        self.mean_all(e)
+    }
+    pub fn l1(&mut self, a: Tensor, b: Tensor) -> Result<Tensor> {
+        let e = self.abs_error(a, b)?;
+        self.mean_all(e)
+    }
+    pub fn expand(&mut self, x: Tensor, shape: &[usize]) -> Result<Tensor> {
+        if self.shape(x) == shape {
+            return Ok(x);
+        }
+        self.apply1(Expand(shape.to_vec()), &[x])
+    }
+    pub fn full(&mut self, shape: &[usize], value: f32) -> Result<Tensor> {
+        self.apply1(Fill { shape: shape.to_vec(), value }, &[])
+    }
+    /// Dropout with probability `p`, mask drawn from `seed` (a `u32 [1]` value, e.g. a per-step counter).
+    pub fn dropout(&mut self, x: Tensor, p: f32, seed: Tensor) -> Result<Tensor> {
+        if p == 0.0 {
+            return Ok(x);
+        }
+        let salt = self.fresh_salt();
+        self.apply1(Dropout { p, salt }, &[x, seed])
+    }
+}

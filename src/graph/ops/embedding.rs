@@ -1,0 +1,114 @@
+//! Embedding lookup (gather rows) and its deterministic scatter-add backward.
+
+use crate::graph::graph::{Graph, Tensor};
+use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::tensor::{DType, HostTensor, Meta};
+use crate::graph::{GraphError, Result};
+
+/// `table [V, D]`, `indices u32 [..]` -> `[.., D]`. Indices at or above V read row V - 1.
+#[derive(Debug)]
+pub struct Gather;
+
+impl Op for Gather {
+    fn name(&self) -> String {
+        "gather_rows".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        if i[0].rank() != 2 || i[0].dtype != DType::F32 || i[1].dtype != DType::U32 {
+            return Err(GraphError::Shape(format!(
+                "gather_rows takes an f32 table [V, D] and u32 indices, got {:?} {:?} and {:?} {:?}",
+                i[0].shape, i[0].dtype, i[1].shape, i[1].dtype
+            )));
+        }
+        let mut s = i[1].shape.clone();
+        s.push(i[0].shape[1]);
+        Ok(vec![Meta::f32(&s)])
+    }
+    fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        let (v, d) = (i[0].shape[0], i[0].shape[1]);
+        let mut out = Vec::with_capacity(o[0].numel());
+        for &ix in &i[1].data {
+            let r = (ix as usize).min(v - 1);
+            out.extend_from_slice(&i[0].data[r * d..(r + 1) * d]);
+        }
+        vec![HostTensor::new(&o[0].shape, out)]
+    }
+    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let v = g.shape(i[0])[0];
+        Ok(vec![Some(g.apply1(ScatterAdd { vocab: v }, &[gr[0].unwrap(), i[1]])?), None])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (v, d, n) = (i[0].shape[0], i[0].shape[1], i[1].numel());
+        Ok(Plan::one(
+            Launch::new("embedding", "gather")
+                .params(vec![n as u32, d as u32, v as u32])
+                .reads(&[Bind::In(0), Bind::In(1)])
+                .writes(&[Bind::Out(0)])
+                .threads(n * d),
+        ))
+    }
+}
+
+/// `dy [.., D]`, `indices [..]` -> `[vocab, D]` with rows summed in index order (bitwise reproducible).
+#[derive(Debug)]
+pub struct ScatterAdd {
+    pub vocab: usize,
+}
+
+impl Op for ScatterAdd {
+    fn name(&self) -> String {
+        "scatter_add_rows".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let d = i[0].last();
+        if i[0].numel() != i[1].numel() * d || i[1].dtype != DType::U32 {
+            return Err(GraphError::Shape(format!("scatter_add_rows: dy {:?} does not match indices {:?}", i[0].shape, i[1].shape)));
+        }
+        Ok(vec![Meta::f32(&[self.vocab, d])])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let d = i[0].last();
+        let mut out = HostTensor::zeros(&[self.vocab, d]);
+        for (k, &ix) in i[1].data.iter().enumerate() {
+            let r = (ix as usize).min(self.vocab - 1);
+            for j in 0..d {
+                out.data[r * d + j] += i[0].data[k * d + j];
+            }
+        }
+        vec![out]
+    }
+    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let s = g.shape(i[0]).to_vec();
+        let rows = g.apply1(Gather, &[gr[0].unwrap(), i[1]])?;
+        Ok(vec![Some(g.reshape(rows, &s)?), None])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (d, n, v) = (i[0].last(), i[1].numel(), self.vocab);
+        let p = vec![n as u32, d as u32, v as u32];
+        let l = |e: &'static str| Launch::new("embedding", e).params(p.clone());
+        let g64 = crate::gpu::grid_1d(v as u64, 64);
+        Ok(Plan {
+            scratch: vec![(v * 4) as u64, ((v + 1) * 4) as u64, (n.max(1) * 4) as u64],
+            steps: vec![
+                PlanStep::Dispatch(l("scatter_count").at(2, Bind::In(1)).at(9, Bind::Scratch(0)).grid(g64)),
+                PlanStep::Dispatch(l("scatter_scan").at(5, Bind::Scratch(0)).at(10, Bind::Scratch(1))),
+                PlanStep::Dispatch(l("scatter_order").at(2, Bind::In(1)).at(6, Bind::Scratch(1)).at(11, Bind::Scratch(2)).grid(g64)),
+                PlanStep::Dispatch(
+                    l("scatter_sum")
+                        .at(1, Bind::In(0))
+                        .at(6, Bind::Scratch(1))
+                        .at(7, Bind::Scratch(2))
+                        .at(8, Bind::Out(0))
+                        .threads(v * d),
+                ),
+            ],
+        })
+    }
+}
+
+impl Graph {
+    /// Rows of `table [V, D]` picked by `indices` (u32): the embedding lookup.
+    pub fn gather_rows(&mut self, table: Tensor, indices: Tensor) -> Result<Tensor> {
+        self.apply1(Gather, &[table, indices])
+    }
+}

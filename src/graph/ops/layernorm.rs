@@ -1,0 +1,123 @@
+//! Layer norm over the last axis (`x`, `gamma [D]`, `beta [D]`), fused forward and backward.
+
+use super::f;
+use crate::graph::graph::{Graph, Tensor};
+use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::tensor::{DType, HostTensor, Meta};
+use crate::graph::{GraphError, Result};
+
+#[derive(Debug)]
+pub struct LayerNorm {
+    pub eps: f32,
+}
+
+fn stats(row: &[f64], eps: f64) -> (f64, f64) {
+    let d = row.len() as f64;
+    let mean = row.iter().sum::<f64>() / d;
+    let var = row.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / d;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl Op for LayerNorm {
+    fn name(&self) -> String {
+        "layer_norm".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let d = i[0].last();
+        if i.iter().any(|m| m.dtype != DType::F32) || i[1].shape != [d] || i[2].shape != [d] {
+            return Err(GraphError::Shape(format!(
+                "layer_norm of {:?} needs f32 gamma and beta of shape [{d}], got {:?} and {:?}",
+                i[0].shape, i[1].shape, i[2].shape
+            )));
+        }
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let d = i[0].last();
+        let mut out = Vec::with_capacity(i[0].numel());
+        for row in i[0].data.chunks(d) {
+            let (m, r) = stats(row, self.eps as f64);
+            out.extend(row.iter().enumerate().map(|(j, x)| (x - m) * r * i[1].data[j] + i[2].data[j]));
+        }
+        vec![HostTensor::new(&i[0].shape, out)]
+    }
+    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let o = g.apply(LayerNormGrad { eps: self.eps }, &[i[0], i[1], gr[0].unwrap()])?;
+        Ok(vec![Some(o[0]), Some(o[1]), Some(o[2])])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (rows, d) = (i[0].rows(), i[0].last());
+        Ok(Plan::one(
+            Launch::new("layernorm", "layer_norm")
+                .params(vec![rows as u32, d as u32, f(self.eps)])
+                .reads(&[Bind::In(0), Bind::In(1), Bind::In(2)])
+                .writes(&[Bind::Out(0)])
+                .grid(crate::gpu::grid_1d(rows as u64, 64)),
+        ))
+    }
+}
+
+/// `(x, gamma, dy) -> (dx, dgamma, dbeta)`.
+#[derive(Debug)]
+pub struct LayerNormGrad {
+    pub eps: f32,
+}
+
+impl Op for LayerNormGrad {
+    fn name(&self) -> String {
+        "layer_norm_grad".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        Ok(vec![i[0].clone(), i[1].clone(), i[1].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let d = i[0].last();
+        let (x, gm, dy) = (i[0], i[1], i[2]);
+        let mut dx = Vec::with_capacity(x.numel());
+        let mut dg = vec![0.0; d];
+        let mut db = vec![0.0; d];
+        for (r, row) in x.data.chunks(d).enumerate() {
+            let (m, rs) = stats(row, self.eps as f64);
+            let dyr = &dy.data[r * d..(r + 1) * d];
+            let xh: Vec<f64> = row.iter().map(|v| (v - m) * rs).collect();
+            let g: Vec<f64> = (0..d).map(|j| dyr[j] * gm.data[j]).collect();
+            let m1 = g.iter().sum::<f64>() / d as f64;
+            let m2 = g.iter().zip(&xh).map(|(a, b)| a * b).sum::<f64>() / d as f64;
+            dx.extend((0..d).map(|j| rs * (g[j] - m1 - xh[j] * m2)));
+            for j in 0..d {
+                dg[j] += dyr[j] * xh[j];
+                db[j] += dyr[j];
+            }
+        }
+        vec![HostTensor::new(&x.shape, dx), HostTensor::new(&[d], dg), HostTensor::new(&[d], db)]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (rows, d) = (i[0].rows(), i[0].last());
+        let p = vec![rows as u32, d as u32, f(self.eps)];
+        Ok(Plan {
+            scratch: vec![(rows * 2 * 4) as u64],
+            steps: vec![
+                PlanStep::Dispatch(
+                    Launch::new("layernorm", "layer_norm_dx")
+                        .params(p.clone())
+                        .reads(&[Bind::In(0), Bind::In(1), Bind::In(2)])
+                        .writes(&[Bind::Out(0), Bind::Scratch(0)])
+                        .grid(crate::gpu::grid_1d(rows as u64, 64)),
+                ),
+                PlanStep::Dispatch(
+                    Launch::new("layernorm", "layer_norm_dparams")
+                        .params(p)
+                        .reads(&[Bind::In(0), Bind::In(1), Bind::In(2), Bind::Scratch(0)])
+                        .writes(&[Bind::Out(1), Bind::Out(2)])
+                        .grid(crate::gpu::grid_1d(d as u64, 64)),
+                ),
+            ],
+        })
+    }
+}
+
+impl Graph {
+    pub fn layer_norm(&mut self, x: Tensor, gamma: Tensor, beta: Tensor, eps: f32) -> Result<Tensor> {
+        self.apply1(LayerNorm { eps }, &[x, gamma, beta])
+    }
+}

@@ -1,0 +1,66 @@
+//! The ops, by family. Each file holds the op structs (shape rule, f64 reference, backward, GPU plan)
+//! and the `Graph` builder methods that create them.
+
+pub mod elementwise;
+pub mod embedding;
+pub mod layernorm;
+pub mod matmul;
+pub mod optim;
+pub mod reduce;
+pub mod shape;
+pub mod softmax;
+
+use super::tensor::{broadcast_strides, strides};
+use super::{GraphError, Result};
+
+pub const MAX_RANK: usize = 6;
+
+pub(crate) fn f(x: f32) -> u32 {
+    x.to_bits()
+}
+
+pub(crate) fn check_rank(op: &str, shape: &[usize]) -> Result<()> {
+    if shape.len() > MAX_RANK {
+        return Err(GraphError::Shape(format!("{op}: rank {} above the supported {MAX_RANK}", shape.len())));
+    }
+    Ok(())
+}
+
+/// `[rank, dims[6], a_strides[6], b_strides[6]]` for a broadcast of `a` and `b` to `out`.
+pub(crate) fn broadcast_words(out: &[usize], a: &[usize], b: &[usize]) -> Vec<u32> {
+    let mut w = vec![out.len() as u32];
+    let pad = |v: Vec<usize>| -> Vec<u32> {
+        let mut v: Vec<u32> = v.into_iter().map(|x| x as u32).collect();
+        v.resize(MAX_RANK, 0);
+        v
+    };
+    w.extend(pad(out.to_vec()));
+    w.extend(pad(broadcast_strides(a, out)));
+    w.extend(pad(broadcast_strides(b, out)));
+    w
+}
+
+pub(crate) fn padded(v: &[usize]) -> Vec<u32> {
+    let mut v: Vec<u32> = v.iter().map(|&x| x as u32).collect();
+    v.resize(MAX_RANK, 0);
+    v
+}
+
+/// Index of an element of `shape` at multi-index `idx` (row-major).
+pub(crate) fn offset(idx: &[usize], st: &[usize]) -> usize {
+    idx.iter().zip(st).map(|(i, s)| i * s).sum()
+}
+
+/// Unravels a linear index into a multi-index.
+pub(crate) fn unravel(mut i: usize, shape: &[usize]) -> Vec<usize> {
+    let mut idx = vec![0; shape.len()];
+    for k in (0..shape.len()).rev() {
+        idx[k] = i % shape[k].max(1);
+        i /= shape[k].max(1);
+    }
+    idx
+}
+
+pub(crate) fn row_major(shape: &[usize]) -> Vec<usize> {
+    strides(shape)
+}
