@@ -3,7 +3,9 @@
 //! Layers, lowest first: `gpu` (adapters, device, pipelines), `graph` (ops, autodiff, executors),
 //! `nn`, `world_model`, `agent`, `env`, `train`. A lower layer never imports a higher one.
 
+pub mod bench;
 pub mod env;
 pub mod gpu;
 pub mod graph;
+pub mod nn;
 pub mod rng;

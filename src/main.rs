@@ -1,1 +1,63 @@
-fn main(){}
+//! `marie-gpu`: train, evaluate and benchmark MARIE on any wgpu adapter.
+
+mod cli;
+
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use marie::gpu::{AdapterChoice, Gpu};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "marie-gpu",
+    version,
+    about = "MARIE multi-agent world model on wgpu compute shaders"
+)]
+struct Cli {
+    /// auto | hardware | software | <adapter name substring>
+    #[arg(long, global = true, env = "MARIE_ADAPTER", default_value = "auto")]
+    adapter: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// List adapters with their compute limits and features.
+    Info(cli::info::InfoArgs),
+    /// Benchmarks (launch overhead, kernels).
+    Bench(cli::bench::BenchArgs),
+    /// Train a small MLP regression end to end on the GPU (a smoke test of the whole runtime).
+    Demo(cli::demo::DemoArgs),
+}
+
+fn open_gpu(choice: &AdapterChoice) -> Result<Arc<Gpu>> {
+    let gpu = Gpu::new(choice).context("opening a GPU adapter")?;
+    eprintln!("adapter: {}", gpu.describe());
+    Ok(Arc::new(gpu))
+}
+
+fn run(cli: &Cli) -> Result<()> {
+    let choice: AdapterChoice = cli.adapter.parse().unwrap();
+    match &cli.command {
+        Command::Info(a) => cli::info::run(a, &choice),
+        Command::Bench(a) => cli::bench::run(a, &open_gpu(&choice)?),
+        Command::Demo(a) => cli::demo::run(a, &open_gpu(&choice)?),
+    }
+}
+
+fn main() -> std::process::ExitCode {
+    // Mesa's device-select layer prints XDG_RUNTIME_DIR warnings on headless machines; it picks nothing for us.
+    if std::env::var_os("NODEVICE_SELECT").is_none() {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+    let cli = Cli::parse();
+    match run(&cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

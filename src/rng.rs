@@ -9,7 +9,9 @@ pub struct Rng {
 
 impl Rng {
     pub fn new(seed: u64) -> Rng {
-        Rng { state: seed ^ 0x5851_F42D_4C95_7F2D }
+        Rng {
+            state: seed ^ 0x5851_F42D_4C95_7F2D,
+        }
     }
     pub fn state(&self) -> u64 {
         self.state
@@ -42,7 +44,7 @@ impl Rng {
     }
     /// Uniform integer in 0..n.
     pub fn below(&mut self, n: usize) -> usize {
-        ((self.next_u64() >> 11) as u128 * n as u128 >> 53) as usize
+        (((self.next_u64() >> 11) as u128 * n as u128) >> 53) as usize
     }
     pub fn shuffle<T>(&mut self, v: &mut [T]) {
         for i in (1..v.len()).rev() {

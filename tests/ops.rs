@@ -11,8 +11,14 @@ use common::*;
 
 use marie::graph::ops::elementwise::{BinaryKind, UnaryKind};
 
-const GRAD_TOL: Tol = Tol { atol: 2e-4, rtol: 2e-3 };
-const LOOSE: Tol = Tol { atol: 2e-3, rtol: 2e-3 };
+const GRAD_TOL: Tol = Tol {
+    atol: 2e-4,
+    rtol: 2e-3,
+};
+const LOOSE: Tol = Tol {
+    atol: 2e-3,
+    rtol: 2e-3,
+};
 
 #[test]
 fn unary_ops() {
@@ -33,7 +39,13 @@ fn unary_ops() {
     ];
     for (k, gen) in cases {
         for shape in [vec![1], vec![7, 13], vec![3, 1, 347]] {
-            check_op(&format!("{k:?} {shape:?}"), &[f(&shape, gen.clone())], F32_TOL, GRAD_TOL, |g, x| g.unary(x[0], k));
+            check_op(
+                &format!("{k:?} {shape:?}"),
+                &[f(&shape, gen.clone())],
+                F32_TOL,
+                GRAD_TOL,
+                |g, x| g.unary(x[0], k),
+            );
         }
     }
 }
@@ -41,11 +53,17 @@ fn unary_ops() {
 #[test]
 fn clamp_op() {
     // Values kept away from the clamp edges, where the derivative jumps.
-    check_op("clamp", &[f(&[5, 41], Gen::AwayFromZero(0.1, 0.9))], F32_TOL, GRAD_TOL, |g, x| {
-        let y = g.scale(x[0], 2.0)?;
-        let y = g.affine(y, 1.0, 0.0)?;
-        g.clamp(y, -1.0, 1.0)
-    });
+    check_op(
+        "clamp",
+        &[f(&[5, 41], Gen::AwayFromZero(0.1, 0.9))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| {
+            let y = g.scale(x[0], 2.0)?;
+            let y = g.affine(y, 1.0, 0.0)?;
+            g.clamp(y, -1.0, 1.0)
+        },
+    );
 }
 
 #[test]
@@ -59,49 +77,116 @@ fn binary_ops_with_broadcasting() {
         (vec![263], vec![1]),
         (vec![2, 300], vec![2, 1]),
     ];
-    for k in [Add, Sub, Mul, Div, SquaredError, SmoothL1, BceWithLogits, Max, Min] {
+    for k in [
+        Add,
+        Sub,
+        Mul,
+        Div,
+        SquaredError,
+        SmoothL1,
+        BceWithLogits,
+        Max,
+        Min,
+    ] {
         for (sa, sb) in &shapes {
             let gb = match k {
                 Div => Gen::Uniform(0.5, 2.0),
                 BceWithLogits => Gen::Uniform(0.0, 1.0),
                 _ => Gen::Uniform(-2.0, 2.0),
             };
-            check_op(&format!("{k:?} {sa:?} {sb:?}"), &[f(sa, Gen::Uniform(-2.0, 2.0)), f(sb, gb)], F32_TOL, GRAD_TOL, |g, x| {
-                g.binary(x[0], x[1], k)
-            });
+            check_op(
+                &format!("{k:?} {sa:?} {sb:?}"),
+                &[f(sa, Gen::Uniform(-2.0, 2.0)), f(sb, gb)],
+                F32_TOL,
+                GRAD_TOL,
+                |g, x| g.binary(x[0], x[1], k),
+            );
         }
     }
 }
 
 #[test]
 fn abs_error_away_from_kink() {
-    check_op("abs_error", &[f(&[4, 9], Gen::AwayFromZero(0.2, 2.0)), f(&[4, 9], Gen::Uniform(-0.1, 0.1))], F32_TOL, GRAD_TOL, |g, x| {
-        g.abs_error(x[0], x[1])
-    });
+    check_op(
+        "abs_error",
+        &[
+            f(&[4, 9], Gen::AwayFromZero(0.2, 2.0)),
+            f(&[4, 9], Gen::Uniform(-0.1, 0.1)),
+        ],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.abs_error(x[0], x[1]),
+    );
 }
 
 #[test]
 fn reductions() {
-    for shape in [vec![1], vec![3, 5, 7], vec![2, 513], vec![1, 1031], vec![9000]] {
+    for shape in [
+        vec![1],
+        vec![3, 5, 7],
+        vec![2, 513],
+        vec![1, 1031],
+        vec![9000],
+    ] {
         let s = shape.clone();
-        check_op(&format!("sum_all {s:?}"), &[f(&s, Gen::Uniform(-1.0, 1.0))], Tol { atol: 1e-3, rtol: 1e-3 }, GRAD_TOL, |g, x| g.sum_all(x[0]));
-        check_op(&format!("mean_all {s:?}"), &[f(&s, Gen::Uniform(-1.0, 1.0))], F32_TOL, GRAD_TOL, |g, x| g.mean_all(x[0]));
+        check_op(
+            &format!("sum_all {s:?}"),
+            &[f(&s, Gen::Uniform(-1.0, 1.0))],
+            Tol {
+                atol: 1e-3,
+                rtol: 1e-3,
+            },
+            GRAD_TOL,
+            |g, x| g.sum_all(x[0]),
+        );
+        check_op(
+            &format!("mean_all {s:?}"),
+            &[f(&s, Gen::Uniform(-1.0, 1.0))],
+            F32_TOL,
+            GRAD_TOL,
+            |g, x| g.mean_all(x[0]),
+        );
         for axis in 0..shape.len() as isize {
-            check_op(&format!("sum_axis {s:?} {axis}"), &[f(&s, Gen::Uniform(-1.0, 1.0))], Tol { atol: 1e-3, rtol: 1e-3 }, GRAD_TOL, |g, x| {
-                g.sum_axis(x[0], axis, false)
-            });
-            check_op(&format!("mean_axis {s:?} {axis}"), &[f(&s, Gen::Uniform(-1.0, 1.0))], F32_TOL, GRAD_TOL, |g, x| {
-                g.mean_axis(x[0], axis, true)
-            });
+            check_op(
+                &format!("sum_axis {s:?} {axis}"),
+                &[f(&s, Gen::Uniform(-1.0, 1.0))],
+                Tol {
+                    atol: 1e-3,
+                    rtol: 1e-3,
+                },
+                GRAD_TOL,
+                |g, x| g.sum_axis(x[0], axis, false),
+            );
+            check_op(
+                &format!("mean_axis {s:?} {axis}"),
+                &[f(&s, Gen::Uniform(-1.0, 1.0))],
+                F32_TOL,
+                GRAD_TOL,
+                |g, x| g.mean_axis(x[0], axis, true),
+            );
         }
     }
     // Long reductions to few outputs take the chunked two-pass path.
-    check_op("sum_axis chunked", &[f(&[3, 5000], Gen::Uniform(-1.0, 1.0))], Tol { atol: 2e-3, rtol: 1e-3 }, GRAD_TOL, |g, x| {
-        g.sum_axis(x[0], 1, false)
-    });
-    check_op("sum over leading axis", &[f(&[4097, 3], Gen::Uniform(-1.0, 1.0))], Tol { atol: 2e-3, rtol: 1e-3 }, GRAD_TOL, |g, x| {
-        g.sum_axis(x[0], 0, false)
-    });
+    check_op(
+        "sum_axis chunked",
+        &[f(&[3, 5000], Gen::Uniform(-1.0, 1.0))],
+        Tol {
+            atol: 2e-3,
+            rtol: 1e-3,
+        },
+        GRAD_TOL,
+        |g, x| g.sum_axis(x[0], 1, false),
+    );
+    check_op(
+        "sum over leading axis",
+        &[f(&[4097, 3], Gen::Uniform(-1.0, 1.0))],
+        Tol {
+            atol: 2e-3,
+            rtol: 1e-3,
+        },
+        GRAD_TOL,
+        |g, x| g.sum_axis(x[0], 0, false),
+    );
 }
 
 #[test]
@@ -122,8 +207,15 @@ fn matmul_shapes_and_transposes() {
     ];
     for (sa, sb, ta, tb) in cases {
         check_op(
-            &format!("matmul {sa:?}{} {sb:?}{}", if ta { "T" } else { "" }, if tb { "T" } else { "" }),
-            &[f(&sa, Gen::Uniform(-1.0, 1.0)), f(&sb, Gen::Uniform(-1.0, 1.0))],
+            &format!(
+                "matmul {sa:?}{} {sb:?}{}",
+                if ta { "T" } else { "" },
+                if tb { "T" } else { "" }
+            ),
+            &[
+                f(&sa, Gen::Uniform(-1.0, 1.0)),
+                f(&sb, Gen::Uniform(-1.0, 1.0)),
+            ],
             F32_TOL,
             GRAD_TOL,
             |g, x| g.matmul_t(x[0], x[1], ta, tb),
@@ -133,26 +225,75 @@ fn matmul_shapes_and_transposes() {
 
 #[test]
 fn shape_ops() {
-    check_op("reshape", &[f(&[6, 35], Gen::Uniform(-1.0, 1.0))], F32_TOL, GRAD_TOL, |g, x| {
-        let y = g.reshape(x[0], &[2, 3, 5, 7])?;
-        g.square(y)
-    });
-    check_op("permute", &[f(&[2, 3, 5, 7], Gen::Uniform(-1.0, 1.0))], F32_TOL, GRAD_TOL, |g, x| g.permute(x[0], &[2, 0, 3, 1]));
-    check_op("transpose", &[f(&[1, 17, 300], Gen::Uniform(-1.0, 1.0))], F32_TOL, GRAD_TOL, |g, x| g.transpose(x[0]));
-    check_op("slice", &[f(&[4, 11, 6], Gen::Uniform(-1.0, 1.0))], F32_TOL, GRAD_TOL, |g, x| g.slice(x[0], 1, 3, 5));
-    check_op("slice last", &[f(&[3, 263], Gen::Uniform(-1.0, 1.0))], F32_TOL, GRAD_TOL, |g, x| g.slice(x[0], -1, 262, 1));
+    check_op(
+        "reshape",
+        &[f(&[6, 35], Gen::Uniform(-1.0, 1.0))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| {
+            let y = g.reshape(x[0], &[2, 3, 5, 7])?;
+            g.square(y)
+        },
+    );
+    check_op(
+        "permute",
+        &[f(&[2, 3, 5, 7], Gen::Uniform(-1.0, 1.0))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.permute(x[0], &[2, 0, 3, 1]),
+    );
+    check_op(
+        "transpose",
+        &[f(&[1, 17, 300], Gen::Uniform(-1.0, 1.0))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.transpose(x[0]),
+    );
+    check_op(
+        "slice",
+        &[f(&[4, 11, 6], Gen::Uniform(-1.0, 1.0))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.slice(x[0], 1, 3, 5),
+    );
+    check_op(
+        "slice last",
+        &[f(&[3, 263], Gen::Uniform(-1.0, 1.0))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.slice(x[0], -1, 262, 1),
+    );
     check_op(
         "concat",
-        &[f(&[3, 2, 5], Gen::Uniform(-1.0, 1.0)), f(&[3, 7, 5], Gen::Uniform(-1.0, 1.0)), f(&[3, 1, 5], Gen::Uniform(-1.0, 1.0))],
+        &[
+            f(&[3, 2, 5], Gen::Uniform(-1.0, 1.0)),
+            f(&[3, 7, 5], Gen::Uniform(-1.0, 1.0)),
+            f(&[3, 1, 5], Gen::Uniform(-1.0, 1.0)),
+        ],
         F32_TOL,
         GRAD_TOL,
         |g, x| g.concat(x, 1),
     );
-    check_op("expand", &[f(&[3, 1, 5], Gen::Uniform(-1.0, 1.0))], F32_TOL, GRAD_TOL, |g, x| g.expand(x[0], &[2, 3, 4, 5]));
-    check_op("stop_gradient", &[f(&[5], Gen::Uniform(-1.0, 1.0)), fixed(&[5], Gen::Uniform(-1.0, 1.0))], F32_TOL, GRAD_TOL, |g, x| {
-        let s = g.stop_gradient(x[1])?;
-        g.mul(x[0], s)
-    });
+    check_op(
+        "expand",
+        &[f(&[3, 1, 5], Gen::Uniform(-1.0, 1.0))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.expand(x[0], &[2, 3, 4, 5]),
+    );
+    check_op(
+        "stop_gradient",
+        &[
+            f(&[5], Gen::Uniform(-1.0, 1.0)),
+            fixed(&[5], Gen::Uniform(-1.0, 1.0)),
+        ],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| {
+            let s = g.stop_gradient(x[1])?;
+            g.mul(x[0], s)
+        },
+    );
 }
 
 #[test]
@@ -175,10 +316,20 @@ fn stop_gradient_blocks_the_gradient() {
 #[test]
 fn softmax_family() {
     for shape in [vec![1, 2], vec![7, 5], vec![3, 2, 513], vec![300, 9]] {
-        check_op(&format!("softmax {shape:?}"), &[f(&shape, Gen::Uniform(-3.0, 3.0))], F32_TOL, GRAD_TOL, |g, x| g.softmax(x[0]));
-        check_op(&format!("log_softmax {shape:?}"), &[f(&shape, Gen::Uniform(-3.0, 3.0))], F32_TOL, GRAD_TOL, |g, x| {
-            g.log_softmax(x[0])
-        });
+        check_op(
+            &format!("softmax {shape:?}"),
+            &[f(&shape, Gen::Uniform(-3.0, 3.0))],
+            F32_TOL,
+            GRAD_TOL,
+            |g, x| g.softmax(x[0]),
+        );
+        check_op(
+            &format!("log_softmax {shape:?}"),
+            &[f(&shape, Gen::Uniform(-3.0, 3.0))],
+            F32_TOL,
+            GRAD_TOL,
+            |g, x| g.log_softmax(x[0]),
+        );
     }
 }
 
@@ -187,7 +338,11 @@ fn cross_entropy_with_mask() {
     for (rows, v) in [(1usize, 2usize), (13, 7), (300, 11), (5, 1024)] {
         check_op(
             &format!("cross_entropy {rows}x{v}"),
-            &[f(&[rows, v], Gen::Uniform(-3.0, 3.0)), fixed(&[rows], Gen::Index(v)), fixed(&[rows], Gen::Mask(0.7))],
+            &[
+                f(&[rows, v], Gen::Uniform(-3.0, 3.0)),
+                fixed(&[rows], Gen::Index(v)),
+                fixed(&[rows], Gen::Mask(0.7)),
+            ],
             F32_TOL,
             GRAD_TOL,
             |g, x| g.cross_entropy(x[0], x[1], x[2]),
@@ -200,7 +355,11 @@ fn layer_norm() {
     for (rows, d) in [(1usize, 2usize), (7, 13), (300, 64), (3, 257)] {
         check_op(
             &format!("layer_norm {rows}x{d}"),
-            &[f(&[rows, d], Gen::Uniform(-2.0, 2.0)), f(&[d], Gen::Uniform(0.5, 1.5)), f(&[d], Gen::Uniform(-0.5, 0.5))],
+            &[
+                f(&[rows, d], Gen::Uniform(-2.0, 2.0)),
+                f(&[d], Gen::Uniform(0.5, 1.5)),
+                f(&[d], Gen::Uniform(-0.5, 0.5)),
+            ],
             F32_TOL,
             LOOSE,
             |g, x| g.layer_norm(x[0], x[1], x[2], 1e-5),
@@ -210,10 +369,18 @@ fn layer_norm() {
 
 #[test]
 fn embedding_gather_and_scatter() {
-    for (v, d, idx) in [(1usize, 3usize, vec![4usize]), (17, 5, vec![3, 7]), (512, 33, vec![301]), (9, 64, vec![2, 3, 37])] {
+    for (v, d, idx) in [
+        (1usize, 3usize, vec![4usize]),
+        (17, 5, vec![3, 7]),
+        (512, 33, vec![301]),
+        (9, 64, vec![2, 3, 37]),
+    ] {
         check_op(
             &format!("gather_rows V={v} D={d} idx={idx:?}"),
-            &[f(&[v, d], Gen::Uniform(-1.0, 1.0)), fixed(&idx, Gen::Index(v))],
+            &[
+                f(&[v, d], Gen::Uniform(-1.0, 1.0)),
+                fixed(&idx, Gen::Index(v)),
+            ],
             F32_TOL,
             GRAD_TOL,
             |g, x| g.gather_rows(x[0], x[1]),
@@ -245,8 +412,14 @@ fn dropout_mask_matches_reference_and_is_unbiased() {
         exe.run().unwrap();
         let out = exe.read(&[y, dx]).unwrap();
         let mut inputs = HashMap::new();
-        inputs.insert("x".to_string(), marie::graph::HostTensor::from_f32(&[n], &xs));
-        inputs.insert("seed".to_string(), marie::graph::HostTensor::new(&[1], vec![s as f64]));
+        inputs.insert(
+            "x".to_string(),
+            marie::graph::HostTensor::from_f32(&[n], &xs),
+        );
+        inputs.insert(
+            "seed".to_string(),
+            marie::graph::HostTensor::new(&[1], vec![s as f64]),
+        );
         let r = RefExecutor::run(&g, &mut RefState::from_store(&store), &inputs, &[y, dx]).unwrap();
         assert_close("dropout y", &out[0], &r[0].data, F32_TOL);
         assert_close("dropout dx", &out[1], &r[1].data, F32_TOL);
@@ -254,7 +427,10 @@ fn dropout_mask_matches_reference_and_is_unbiased() {
         assert!((kept - 0.7).abs() < 0.02, "keep rate {kept}, want 0.7");
         masks.push(out[0].iter().map(|&v| v != 0.0).collect::<Vec<_>>());
     }
-    assert_ne!(masks[0], masks[1], "different seeds must give different masks");
+    assert_ne!(
+        masks[0], masks[1],
+        "different seeds must give different masks"
+    );
 }
 
 #[test]
@@ -263,7 +439,10 @@ fn shape_errors_are_clear() {
     let a = g.input_f32("a", &[3, 4]).unwrap();
     let b = g.input_f32("b", &[5, 6]).unwrap();
     let e = g.matmul(a, b).unwrap_err().to_string();
-    assert!(e.contains("matmul") && e.contains("[3, 4]") && e.contains("[5, 6]"), "{e}");
+    assert!(
+        e.contains("matmul") && e.contains("[3, 4]") && e.contains("[5, 6]"),
+        "{e}"
+    );
     let e = g.add(a, b).unwrap_err().to_string();
     assert!(e.contains("broadcast"), "{e}");
 }

@@ -65,9 +65,18 @@ pub struct Step {
 #[derive(Debug, Error)]
 pub enum EnvError {
     #[error("agent {agent}: action {action} is invalid: {reason}")]
-    InvalidAction { agent: usize, action: u32, reason: String },
+    InvalidAction {
+        agent: usize,
+        action: u32,
+        reason: String,
+    },
     #[error("expected {expected} action tokens ({n_agents} agents x {action_dims}), got {got}")]
-    WrongActionCount { expected: usize, got: usize, n_agents: usize, action_dims: usize },
+    WrongActionCount {
+        expected: usize,
+        got: usize,
+        n_agents: usize,
+        action_dims: usize,
+    },
     #[error("unknown environment '{name}'; known: {known}")]
     UnknownEnv { name: String, known: String },
     #[error("step called before reset, or after the episode ended; call reset first")]
@@ -109,8 +118,14 @@ pub fn validate_actions(spec: &EnvSpec, avail: &[f32], actions: &[u32]) -> Resul
                 reason: format!("out of range 0..{}", spec.n_actions),
             });
         }
-        if spec.action_space == ActionSpace::Discrete && avail[agent * spec.n_actions + a as usize] < 0.5 {
-            return Err(EnvError::InvalidAction { agent, action: a, reason: "not available now".into() });
+        if spec.action_space == ActionSpace::Discrete
+            && avail[agent * spec.n_actions + a as usize] < 0.5
+        {
+            return Err(EnvError::InvalidAction {
+                agent,
+                action: a,
+                reason: "not available now".into(),
+            });
         }
     }
     Ok(())

@@ -27,7 +27,11 @@ pub enum GpuError {
         source: wgpu::RequestDeviceError,
     },
     #[error("shader '{shader}' entry '{entry}' failed to compile: {message}")]
-    Shader { shader: String, entry: String, message: String },
+    Shader {
+        shader: String,
+        entry: String,
+        message: String,
+    },
     #[error("GPU validation error: {0}")]
     Validation(String),
     #[error("buffer readback failed: {0}")]
@@ -62,7 +66,9 @@ impl std::str::FromStr for AdapterChoice {
 impl AdapterChoice {
     /// `MARIE_ADAPTER`, or `auto` when unset.
     pub fn from_env() -> Self {
-        std::env::var("MARIE_ADAPTER").map(|s| s.parse().unwrap()).unwrap_or(AdapterChoice::Auto)
+        std::env::var("MARIE_ADAPTER")
+            .map(|s| s.parse().unwrap())
+            .unwrap_or(AdapterChoice::Auto)
     }
 }
 
@@ -101,7 +107,10 @@ pub fn is_software(info: &wgpu::AdapterInfo) -> bool {
 }
 
 pub fn describe(info: &wgpu::AdapterInfo) -> String {
-    format!("{} ({:?}, {:?}, driver {} {})", info.name, info.backend, info.device_type, info.driver, info.driver_info)
+    format!(
+        "{} ({:?}, {:?}, driver {} {})",
+        info.name, info.backend, info.device_type, info.driver, info.driver_info
+    )
 }
 
 /// What kernels may assume about the adapter, used to pick kernel variants.
@@ -147,7 +156,9 @@ impl Gpu {
         let infos: Vec<wgpu::AdapterInfo> = adapters.iter().map(|a| a.get_info()).collect();
         let available = infos.iter().map(describe).collect::<Vec<_>>().join("; ");
         let pick = match choice {
-            AdapterChoice::Auto => (0..adapters.len()).max_by_key(|&i| (rank(&infos[i]), usize::MAX - i)),
+            AdapterChoice::Auto => {
+                (0..adapters.len()).max_by_key(|&i| (rank(&infos[i]), usize::MAX - i))
+            }
             AdapterChoice::Hardware => (0..adapters.len())
                 .filter(|&i| !is_software(&infos[i]))
                 .max_by_key(|&i| (rank(&infos[i]), usize::MAX - i)),
@@ -175,7 +186,9 @@ impl Gpu {
     pub fn from_adapter(adapter: wgpu::Adapter) -> Result<Gpu, GpuError> {
         let info = adapter.get_info();
         let limits = adapter.limits();
-        let wanted = wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
+        let wanted = wgpu::Features::SUBGROUP
+            | wgpu::Features::TIMESTAMP_QUERY
+            | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
         let disable_subgroups = std::env::var("MARIE_NO_SUBGROUPS").is_ok_and(|v| v != "0");
         let mut features = adapter.features() & wanted;
         if disable_subgroups {
@@ -189,7 +202,10 @@ impl Gpu {
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         }))
-        .map_err(|source| GpuError::RequestDevice { adapter: info.name.clone(), source })?;
+        .map_err(|source| GpuError::RequestDevice {
+            adapter: info.name.clone(),
+            source,
+        })?;
         let profile = AdapterProfile {
             name: info.name.clone(),
             driver: format!("{} {}", info.driver, info.driver_info),
@@ -197,9 +213,16 @@ impl Gpu {
             subgroups: features.contains(wgpu::Features::SUBGROUP),
             max_workgroup_storage: limits.max_compute_workgroup_storage_size,
             max_invocations: limits.max_compute_invocations_per_workgroup,
-            max_storage_binding: limits.max_storage_buffer_binding_size as u64,
+            max_storage_binding: limits.max_storage_buffer_binding_size,
         };
-        Ok(Gpu { info, device, queue, profile, modules: Mutex::new(HashMap::new()), pipelines: Mutex::new(HashMap::new()) })
+        Ok(Gpu {
+            info,
+            device,
+            queue,
+            profile,
+            modules: Mutex::new(HashMap::new()),
+            pipelines: Mutex::new(HashMap::new()),
+        })
     }
 
     pub fn describe(&self) -> String {
@@ -213,7 +236,11 @@ impl Gpu {
         entry: &'static str,
         constants: &[(&'static str, f64)],
     ) -> Result<wgpu::ComputePipeline, GpuError> {
-        let key = PipelineKey { shader, entry, constants: constants.iter().map(|(k, v)| (*k, v.to_bits())).collect() };
+        let key = PipelineKey {
+            shader,
+            entry,
+            constants: constants.iter().map(|(k, v)| (*k, v.to_bits())).collect(),
+        };
         if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
             return Ok(p.clone());
         }
@@ -222,8 +249,11 @@ impl Gpu {
             if let Some(m) = modules.get(shader) {
                 m.clone()
             } else {
-                let source = shader_source(shader)
-                    .ok_or_else(|| GpuError::Shader { shader: shader.into(), entry: entry.into(), message: "unknown shader".into() })?;
+                let source = shader_source(shader).ok_or_else(|| GpuError::Shader {
+                    shader: shader.into(),
+                    entry: entry.into(),
+                    message: "unknown shader".into(),
+                })?;
                 // Validate with naga first: its messages name the line, wgpu's scope errors are terser.
                 naga::front::wgsl::parse_str(source).map_err(|e| GpuError::Shader {
                     shader: shader.into(),
@@ -231,28 +261,43 @@ impl Gpu {
                     message: e.emit_to_string(source),
                 })?;
                 let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-                let m = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                    label: Some(shader),
-                    source: wgpu::ShaderSource::Wgsl(source.into()),
-                });
+                let m = self
+                    .device
+                    .create_shader_module(wgpu::ShaderModuleDescriptor {
+                        label: Some(shader),
+                        source: wgpu::ShaderSource::Wgsl(source.into()),
+                    });
                 if let Some(err) = pollster::block_on(scope.pop()) {
-                    return Err(GpuError::Shader { shader: shader.into(), entry: entry.into(), message: err.to_string() });
+                    return Err(GpuError::Shader {
+                        shader: shader.into(),
+                        entry: entry.into(),
+                        message: err.to_string(),
+                    });
                 }
                 modules.insert(shader, m.clone());
                 m
             }
         };
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(entry),
-            layout: None,
-            module: &module,
-            entry_point: Some(entry),
-            compilation_options: wgpu::PipelineCompilationOptions { constants, zero_initialize_workgroup_memory: false },
-            cache: None,
-        });
+        let pipeline = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(entry),
+                layout: None,
+                module: &module,
+                entry_point: Some(entry),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants,
+                    zero_initialize_workgroup_memory: false,
+                },
+                cache: None,
+            });
         if let Some(err) = pollster::block_on(scope.pop()) {
-            return Err(GpuError::Shader { shader: shader.into(), entry: entry.into(), message: err.to_string() });
+            return Err(GpuError::Shader {
+                shader: shader.into(),
+                entry: entry.into(),
+                message: err.to_string(),
+            });
         }
         self.pipelines.lock().unwrap().insert(key, pipeline.clone());
         Ok(pipeline)
@@ -262,12 +307,17 @@ impl Gpu {
     pub fn storage_buffer(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer, GpuError> {
         let size = bytes.max(4).div_ceil(4) * 4;
         if size > self.profile.max_storage_binding {
-            return Err(GpuError::TooLarge { bytes: size, max: self.profile.max_storage_binding });
+            return Err(GpuError::TooLarge {
+                bytes: size,
+                max: self.profile.max_storage_binding,
+            });
         }
         Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
             mapped_at_creation: false,
         }))
     }
@@ -282,13 +332,17 @@ impl Gpu {
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        self.queue.write_buffer(&buf, 0, bytemuck::cast_slice(&data));
+        self.queue
+            .write_buffer(&buf, 0, bytemuck::cast_slice(&data));
         buf
     }
 
     /// Blocks until all submitted work is done.
     pub fn wait(&self) -> Result<(), GpuError> {
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| GpuError::Poll(e.to_string()))
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| GpuError::Poll(e.to_string()))
     }
 
     /// Copies `bytes` from each buffer into one staging buffer, maps it once and returns the bytes.
@@ -303,7 +357,11 @@ impl Gpu {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("readback"),
+            });
         let mut off = 0;
         for (buf, bytes) in parts {
             let b = bytes.div_ceil(4) * 4;
@@ -319,8 +377,12 @@ impl Gpu {
             let _ = tx.send(r);
         });
         self.wait()?;
-        rx.recv().map_err(|e| GpuError::Readback(e.to_string()))?.map_err(|e| GpuError::Readback(e.to_string()))?;
-        let data = slice.get_mapped_range().map_err(|e| GpuError::Readback(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| GpuError::Readback(e.to_string()))?
+            .map_err(|e| GpuError::Readback(e.to_string()))?;
+        let data = slice
+            .get_mapped_range()
+            .map_err(|e| GpuError::Readback(e.to_string()))?;
         let mut out = Vec::with_capacity(parts.len());
         let mut off = 0usize;
         for (_, bytes) in parts {

@@ -2,7 +2,11 @@
 
 macro_rules! shader {
     ($file:literal) => {
-        concat!(include_str!("../../shaders/common.wgsl"), "\n", include_str!(concat!("../../shaders/", $file)))
+        concat!(
+            include_str!("../../shaders/common.wgsl"),
+            "\n",
+            include_str!(concat!("../../shaders/", $file))
+        )
     };
 }
 
@@ -22,4 +26,13 @@ pub fn shader_source(name: &str) -> Option<&'static str> {
 }
 
 /// Every shader family, for `marie-gpu info --shaders` and the shader validation test.
-pub const SHADERS: &[&str] = &["elementwise", "reduce", "matmul", "shape", "softmax", "layernorm", "embedding", "optim"];
+pub const SHADERS: &[&str] = &[
+    "elementwise",
+    "reduce",
+    "matmul",
+    "shape",
+    "softmax",
+    "layernorm",
+    "embedding",
+    "optim",
+];

@@ -12,14 +12,22 @@ impl Graph {
     /// A value that `loss` does not depend on gets an all-zero gradient.
     pub fn backward(&mut self, loss: Tensor, wrt: &[Tensor]) -> Result<Vec<Tensor>> {
         if self.meta(loss).numel() != 1 {
-            return Err(GraphError::Shape(format!("backward needs a scalar loss, got shape {:?}", self.shape(loss))));
+            return Err(GraphError::Shape(format!(
+                "backward needs a scalar loss, got shape {:?}",
+                self.shape(loss)
+            )));
         }
-        let seed = self.full(self.shape(loss).to_vec().as_slice(), 1.0)?;
+        let shape = self.shape(loss).to_vec();
+        let seed = self.full(&shape, 1.0)?;
         self.backward_from(&[(loss, seed)], wrt)
     }
 
     /// Vector-Jacobian product from given output gradients.
-    pub fn backward_from(&mut self, seeds: &[(Tensor, Tensor)], wrt: &[Tensor]) -> Result<Vec<Tensor>> {
+    pub fn backward_from(
+        &mut self,
+        seeds: &[(Tensor, Tensor)],
+        wrt: &[Tensor],
+    ) -> Result<Vec<Tensor>> {
         let n_nodes = self.nodes.len();
         // Which values lie on a path from `wrt`.
         let mut requires = vec![false; self.values.len()];
@@ -39,7 +47,8 @@ impl Graph {
         }
         for ni in (0..n_nodes).rev() {
             let node = self.nodes[ni].clone();
-            let out_grads: Vec<Option<Tensor>> = node.outputs.iter().map(|o| grads.get(o).copied()).collect();
+            let out_grads: Vec<Option<Tensor>> =
+                node.outputs.iter().map(|o| grads.get(o).copied()).collect();
             if out_grads.iter().all(|g| g.is_none()) {
                 continue;
             }
@@ -51,7 +60,9 @@ impl Graph {
             if !needs.iter().any(|&b| b) {
                 continue;
             }
-            let in_grads = node.op.backward(self, &node.inputs, &node.outputs, &out_grads, &needs)?;
+            let in_grads =
+                node.op
+                    .backward(self, &node.inputs, &node.outputs, &out_grads, &needs)?;
             for (i, g) in in_grads.into_iter().enumerate() {
                 if let (true, Some(g)) = (needs[i], g) {
                     if self.shape(g) != self.shape(node.inputs[i]) {
@@ -71,12 +82,20 @@ impl Graph {
         wrt.iter()
             .map(|&t| match grads.get(&t) {
                 Some(&g) => Ok(g),
-                None => self.full(&self.shape(t).to_vec(), 0.0),
+                None => {
+                    let s = self.shape(t).to_vec();
+                    self.full(&s, 0.0)
+                }
             })
             .collect()
     }
 
-    fn accumulate(&mut self, grads: &mut HashMap<Tensor, Tensor>, t: Tensor, g: Tensor) -> Result<()> {
+    fn accumulate(
+        &mut self,
+        grads: &mut HashMap<Tensor, Tensor>,
+        t: Tensor,
+        g: Tensor,
+    ) -> Result<()> {
         let total = match grads.get(&t) {
             Some(&prev) => self.add(prev, g)?,
             None => g,

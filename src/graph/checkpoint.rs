@@ -12,14 +12,24 @@ use super::tensor::DType;
 use super::{GraphError, Result};
 
 fn err(path: &Path, msg: impl Into<String>) -> GraphError {
-    GraphError::Checkpoint { path: path.display().to_string(), msg: msg.into() }
+    GraphError::Checkpoint {
+        path: path.display().to_string(),
+        msg: msg.into(),
+    }
 }
 
 /// Writes `bytes` to `path` atomically: a sibling temporary file, fsync, rename, fsync of the directory.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir)?;
-    let tmp = dir.join(format!(".{}.tmp-{}", path.file_name().and_then(|n| n.to_str()).unwrap_or("ckpt"), std::process::id()));
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("ckpt"),
+        std::process::id()
+    ));
     {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;
@@ -41,17 +51,40 @@ pub fn to_bytes(store: &mut ParamStore, metadata: &BTreeMap<String, String>) -> 
             DType::F32 => Dtype::F32,
             DType::U32 => Dtype::U32,
         };
-        bytes.push((e.name.clone(), dt, e.meta.shape.clone(), bytemuck::cast_slice(&e.data).to_vec()));
+        bytes.push((
+            e.name.clone(),
+            dt,
+            e.meta.shape.clone(),
+            bytemuck::cast_slice(&e.data).to_vec(),
+        ));
     }
     let views: Vec<(String, TensorView)> = bytes
         .iter()
-        .map(|(n, dt, s, b)| Ok((n.clone(), TensorView::new(*dt, s.clone(), b).map_err(|e| GraphError::Checkpoint { path: n.clone(), msg: e.to_string() })?)))
+        .map(|(n, dt, s, b)| {
+            Ok((
+                n.clone(),
+                TensorView::new(*dt, s.clone(), b).map_err(|e| GraphError::Checkpoint {
+                    path: n.clone(),
+                    msg: e.to_string(),
+                })?,
+            ))
+        })
         .collect::<Result<_>>()?;
-    let info: HashMap<String, String> = metadata.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-    safetensors::serialize(views, Some(info)).map_err(|e| GraphError::Checkpoint { path: "<memory>".into(), msg: e.to_string() })
+    let info: HashMap<String, String> = metadata
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    safetensors::serialize(views, Some(info)).map_err(|e| GraphError::Checkpoint {
+        path: "<memory>".into(),
+        msg: e.to_string(),
+    })
 }
 
-pub fn save(store: &mut ParamStore, path: &Path, metadata: &BTreeMap<String, String>) -> Result<()> {
+pub fn save(
+    store: &mut ParamStore,
+    path: &Path,
+    metadata: &BTreeMap<String, String>,
+) -> Result<()> {
     let bytes = to_bytes(store, metadata)?;
     write_atomic(path, &bytes)
 }
@@ -63,16 +96,26 @@ pub fn load(store: &mut ParamStore, path: &Path) -> Result<BTreeMap<String, Stri
     load_bytes(store, &bytes, path)
 }
 
-pub fn load_bytes(store: &mut ParamStore, bytes: &[u8], path: &Path) -> Result<BTreeMap<String, String>> {
-    let st = SafeTensors::deserialize(bytes)
-        .map_err(|e| err(path, format!("not a valid safetensors file (truncated or corrupt?): {e}")))?;
+pub fn load_bytes(
+    store: &mut ParamStore,
+    bytes: &[u8],
+    path: &Path,
+) -> Result<BTreeMap<String, String>> {
+    let st = SafeTensors::deserialize(bytes).map_err(|e| {
+        err(
+            path,
+            format!("not a valid safetensors file (truncated or corrupt?): {e}"),
+        )
+    })?;
     let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| err(path, e.to_string()))?;
     let ids: Vec<_> = store.ids().collect();
     // Check everything before changing anything, so a bad file leaves the store as it was.
     let mut staged = Vec::with_capacity(ids.len());
     for id in ids {
         let e = store.entry(id);
-        let view = st.tensor(&e.name).map_err(|_| err(path, format!("tensor '{}' is missing", e.name)))?;
+        let view = st
+            .tensor(&e.name)
+            .map_err(|_| err(path, format!("tensor '{}' is missing", e.name)))?;
         let want = match e.meta.dtype {
             DType::F32 => Dtype::F32,
             DType::U32 => Dtype::U32,
@@ -80,7 +123,14 @@ pub fn load_bytes(store: &mut ParamStore, bytes: &[u8], path: &Path) -> Result<B
         if view.shape() != e.meta.shape.as_slice() || view.dtype() != want {
             return Err(err(
                 path,
-                format!("tensor '{}' has shape {:?} {:?}, the model needs {:?} {:?}", e.name, view.shape(), view.dtype(), e.meta.shape, want),
+                format!(
+                    "tensor '{}' has shape {:?} {:?}, the model needs {:?} {:?}",
+                    e.name,
+                    view.shape(),
+                    view.dtype(),
+                    e.meta.shape,
+                    want
+                ),
             ));
         }
         staged.push((id, bytemuck::pod_collect_to_vec::<u8, u32>(view.data())));
@@ -88,5 +138,10 @@ pub fn load_bytes(store: &mut ParamStore, bytes: &[u8], path: &Path) -> Result<B
     for (id, words) in staged {
         store.set_words(id, &words)?;
     }
-    Ok(header.metadata().clone().unwrap_or_default().into_iter().collect())
+    Ok(header
+        .metadata()
+        .clone()
+        .unwrap_or_default()
+        .into_iter()
+        .collect())
 }

@@ -13,7 +13,12 @@ use super::{GraphError, Result};
 use crate::gpu::Gpu;
 
 enum Step {
-    Dispatch { pipeline: wgpu::ComputePipeline, bind_group: wgpu::BindGroup, workgroups: [u32; 3], label: String },
+    Dispatch {
+        pipeline: wgpu::ComputePipeline,
+        bind_group: wgpu::BindGroup,
+        workgroups: [u32; 3],
+        label: String,
+    },
     Clear(wgpu::Buffer),
 }
 
@@ -36,7 +41,12 @@ pub struct GpuExecutor {
 
 impl GpuExecutor {
     /// Compiles the nodes needed for `outputs` (and every side-effecting node). `store` must be attached to `gpu`.
-    pub fn compile(gpu: &Arc<Gpu>, graph: &Graph, store: &ParamStore, outputs: &[Tensor]) -> Result<GpuExecutor> {
+    pub fn compile(
+        gpu: &Arc<Gpu>,
+        graph: &Graph,
+        store: &ParamStore,
+        outputs: &[Tensor],
+    ) -> Result<GpuExecutor> {
         let live = live_nodes(graph, outputs);
         let n_vals = graph.values.len();
         // Every value maps to a root value that owns its buffer (views and in-place updates share one).
@@ -51,7 +61,10 @@ impl GpuExecutor {
                     && node.op.has_side_effects()
                     && !matches!(graph.values[r].source, Source::Param(_));
                 if in_place_on_intermediate {
-                    return Err(GraphError::Op { op: node.op.name(), msg: "in-place update of a value that is not a parameter".into() });
+                    return Err(GraphError::Op {
+                        op: node.op.name(),
+                        msg: "in-place update of a value that is not a parameter".into(),
+                    });
                 }
                 root[node.outputs[o].index()] = r;
             }
@@ -65,21 +78,40 @@ impl GpuExecutor {
             }
             match &v.source {
                 Source::Input(name) => {
-                    let h = Home { buffer: gpu.storage_buffer(name, v.meta.bytes())?, meta: v.meta.clone() };
+                    let h = Home {
+                        buffer: gpu.storage_buffer(name, v.meta.bytes())?,
+                        meta: v.meta.clone(),
+                    };
                     inputs.insert(name.clone(), h.clone());
                     homes.insert(vi, h);
                 }
                 Source::Param(id) => {
                     let buffer = store.buffer(*id).ok_or_else(|| GraphError::Op {
                         op: "compile".into(),
-                        msg: format!("parameter '{}' has no GPU buffer; call ParamStore::attach first", store.name(*id)),
+                        msg: format!(
+                            "parameter '{}' has no GPU buffer; call ParamStore::attach first",
+                            store.name(*id)
+                        ),
                     })?;
-                    homes.insert(vi, Home { buffer: buffer.clone(), meta: v.meta.clone() });
+                    homes.insert(
+                        vi,
+                        Home {
+                            buffer: buffer.clone(),
+                            meta: v.meta.clone(),
+                        },
+                    );
                 }
                 Source::Constant(words) => {
                     let buffer = gpu.storage_buffer("constant", v.meta.bytes())?;
-                    gpu.queue.write_buffer(&buffer, 0, bytemuck::cast_slice(words));
-                    homes.insert(vi, Home { buffer, meta: v.meta.clone() });
+                    gpu.queue
+                        .write_buffer(&buffer, 0, bytemuck::cast_slice(words));
+                    homes.insert(
+                        vi,
+                        Home {
+                            buffer,
+                            meta: v.meta.clone(),
+                        },
+                    );
                 }
                 Source::Node { .. } => {}
             }
@@ -88,7 +120,10 @@ impl GpuExecutor {
             let r = root[t.index()];
             if let std::collections::hash_map::Entry::Vacant(e) = homes.entry(r) {
                 let meta = graph.values[r].meta.clone();
-                e.insert(Home { buffer: gpu.storage_buffer("output", meta.bytes())?, meta });
+                e.insert(Home {
+                    buffer: gpu.storage_buffer("output", meta.bytes())?,
+                    meta,
+                });
             }
         }
         // Last use of each root among live nodes.
@@ -119,7 +154,11 @@ impl GpuExecutor {
             let i = match best {
                 Some(i) => i,
                 None => {
-                    pool.push(PoolBuf { buffer: gpu.storage_buffer("intermediate", bytes)?, bytes, free: false });
+                    pool.push(PoolBuf {
+                        buffer: gpu.storage_buffer("intermediate", bytes)?,
+                        bytes,
+                        free: false,
+                    });
                     pool.len() - 1
                 }
             };
@@ -127,7 +166,9 @@ impl GpuExecutor {
             Ok(i)
         };
         let mut pool_of_root: HashMap<usize, usize> = HashMap::new();
-        let cx = PlanCtx { profile: &gpu.profile };
+        let cx = PlanCtx {
+            profile: &gpu.profile,
+        };
         let mut steps = Vec::new();
         let mut dispatches = 0;
         for (ni, node) in graph.nodes.iter().enumerate() {
@@ -142,9 +183,17 @@ impl GpuExecutor {
                 }
             }
             let in_metas: Vec<Meta> = node.inputs.iter().map(|&t| graph.meta(t).clone()).collect();
-            let out_metas: Vec<Meta> = node.outputs.iter().map(|&t| graph.meta(t).clone()).collect();
+            let out_metas: Vec<Meta> = node
+                .outputs
+                .iter()
+                .map(|&t| graph.meta(t).clone())
+                .collect();
             let plan = node.op.plan(&cx, &in_metas, &out_metas)?;
-            let scratch: Vec<usize> = plan.scratch.iter().map(|&b| take(b, gpu, &mut pool)).collect::<Result<_>>()?;
+            let scratch: Vec<usize> = plan
+                .scratch
+                .iter()
+                .map(|&b| take(b, gpu, &mut pool))
+                .collect::<Result<_>>()?;
             let buffer_of = |b: Bind| -> wgpu::Buffer {
                 let t = match b {
                     Bind::In(i) => node.inputs[i],
@@ -164,19 +213,32 @@ impl GpuExecutor {
                         let pipeline = gpu.pipeline(l.shader, l.entry, &l.constants)?;
                         let uniform = gpu.uniform_buffer(l.entry, &l.params);
                         if l.params.len() > 64 || l.reads.len() >= WRITE_BINDING_BASE as usize {
-                            return Err(GraphError::Op { op: node.op.name(), msg: "launch has too many params or reads".into() });
+                            return Err(GraphError::Op {
+                                op: node.op.name(),
+                                msg: "launch has too many params or reads".into(),
+                            });
                         }
-                        let buffers: Vec<(u32, wgpu::Buffer)> = l
-                            .reads
-                            .iter()
-                            .enumerate()
-                            .map(|(k, &b)| (k as u32 + 1, buffer_of(b)))
-                            .chain(l.writes.iter().enumerate().map(|(k, &b)| (k as u32 + WRITE_BINDING_BASE, buffer_of(b))))
-                            .chain(l.at.iter().map(|&(k, b)| (k, buffer_of(b))))
-                            .collect();
-                        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: uniform.as_entire_binding() }];
+                        let buffers: Vec<(u32, wgpu::Buffer)> =
+                            l.reads
+                                .iter()
+                                .enumerate()
+                                .map(|(k, &b)| (k as u32 + 1, buffer_of(b)))
+                                .chain(
+                                    l.writes.iter().enumerate().map(|(k, &b)| {
+                                        (k as u32 + WRITE_BINDING_BASE, buffer_of(b))
+                                    }),
+                                )
+                                .chain(l.at.iter().map(|&(k, b)| (k, buffer_of(b))))
+                                .collect();
+                        let mut entries = vec![wgpu::BindGroupEntry {
+                            binding: 0,
+                            resource: uniform.as_entire_binding(),
+                        }];
                         for (k, b) in &buffers {
-                            entries.push(wgpu::BindGroupEntry { binding: *k, resource: b.as_entire_binding() });
+                            entries.push(wgpu::BindGroupEntry {
+                                binding: *k,
+                                resource: b.as_entire_binding(),
+                            });
                         }
                         let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
                         let bind_group = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
@@ -187,7 +249,10 @@ impl GpuExecutor {
                         if let Some(err) = pollster::block_on(scope.pop()) {
                             return Err(GraphError::Op {
                                 op: node.op.name(),
-                                msg: format!("bind group for {}::{} rejected: {err}", l.shader, l.entry),
+                                msg: format!(
+                                    "bind group for {}::{} rejected: {err}",
+                                    l.shader, l.entry
+                                ),
                             });
                         }
                         dispatches += 1;
@@ -218,7 +283,13 @@ impl GpuExecutor {
             .map(|&t| {
                 let r = root[t.index()];
                 let h = homes[&r].clone();
-                (t, Home { buffer: h.buffer, meta: graph.meta(t).clone() })
+                (
+                    t,
+                    Home {
+                        buffer: h.buffer,
+                        meta: graph.meta(t).clone(),
+                    },
+                )
             })
             .collect();
         Ok(GpuExecutor {
@@ -244,12 +315,18 @@ impl GpuExecutor {
     fn input_home(&self, name: &str, dtype: DType, len: usize) -> Result<&Home> {
         let h = self.inputs.get(name).ok_or_else(|| GraphError::Input {
             name: name.into(),
-            msg: format!("no such input; the graph has {:?}", self.inputs.keys().collect::<Vec<_>>()),
+            msg: format!(
+                "no such input; the graph has {:?}",
+                self.inputs.keys().collect::<Vec<_>>()
+            ),
         })?;
         if h.meta.dtype != dtype || h.meta.numel() != len {
             return Err(GraphError::Input {
                 name: name.into(),
-                msg: format!("given {len} {dtype:?} values, graph wants shape {:?} of {:?}", h.meta.shape, h.meta.dtype),
+                msg: format!(
+                    "given {len} {dtype:?} values, graph wants shape {:?} of {:?}",
+                    h.meta.shape, h.meta.dtype
+                ),
             });
         }
         Ok(h)
@@ -257,19 +334,28 @@ impl GpuExecutor {
 
     pub fn set_input_f32(&self, name: &str, data: &[f32]) -> Result<()> {
         let h = self.input_home(name, DType::F32, data.len())?;
-        self.gpu.queue.write_buffer(&h.buffer, 0, bytemuck::cast_slice(data));
+        self.gpu
+            .queue
+            .write_buffer(&h.buffer, 0, bytemuck::cast_slice(data));
         Ok(())
     }
 
     pub fn set_input_u32(&self, name: &str, data: &[u32]) -> Result<()> {
         let h = self.input_home(name, DType::U32, data.len())?;
-        self.gpu.queue.write_buffer(&h.buffer, 0, bytemuck::cast_slice(data));
+        self.gpu
+            .queue
+            .write_buffer(&h.buffer, 0, bytemuck::cast_slice(data));
         Ok(())
     }
 
     /// Records every step into one encoder and submits it (does not wait).
     pub fn run(&self) -> Result<()> {
-        let mut enc = self.gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("graph") });
+        let mut enc = self
+            .gpu
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("graph"),
+            });
         let mut i = 0;
         while i < self.steps.len() {
             match &self.steps[i] {
@@ -278,8 +364,17 @@ impl GpuExecutor {
                     i += 1;
                 }
                 Step::Dispatch { .. } => {
-                    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("graph"), timestamp_writes: None });
-                    while let Some(Step::Dispatch { pipeline, bind_group, workgroups, .. }) = self.steps.get(i) {
+                    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some("graph"),
+                        timestamp_writes: None,
+                    });
+                    while let Some(Step::Dispatch {
+                        pipeline,
+                        bind_group,
+                        workgroups,
+                        ..
+                    }) = self.steps.get(i)
+                    {
                         pass.set_pipeline(pipeline);
                         pass.set_bind_group(0, bind_group, &[]);
                         pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
@@ -314,7 +409,12 @@ impl GpuExecutor {
             })?;
             parts.push((&h.buffer, h.meta.bytes()));
         }
-        Ok(self.gpu.read_buffers(&parts)?.into_iter().map(|b| bytemuck::pod_collect_to_vec(&b)).collect())
+        Ok(self
+            .gpu
+            .read_buffers(&parts)?
+            .into_iter()
+            .map(|b| bytemuck::pod_collect_to_vec(&b))
+            .collect())
     }
 
     pub fn read_one(&self, t: Tensor) -> Result<Vec<f32>> {

@@ -26,7 +26,10 @@ pub enum Source {
     Param(ParamId),
     /// Fixed data uploaded once at compile time (raw 32-bit words).
     Constant(Arc<Vec<u32>>),
-    Node { node: usize, index: usize },
+    Node {
+        node: usize,
+        index: usize,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -73,9 +76,18 @@ impl Graph {
     /// A value written by the caller before each run, by name.
     pub fn input(&mut self, name: &str, shape: &[usize], dtype: DType) -> Result<Tensor> {
         if self.inputs.contains_key(name) {
-            return Err(GraphError::Input { name: name.into(), msg: "declared twice".into() });
+            return Err(GraphError::Input {
+                name: name.into(),
+                msg: "declared twice".into(),
+            });
         }
-        let t = self.push_value(Meta { shape: shape.to_vec(), dtype }, Source::Input(name.into()));
+        let t = self.push_value(
+            Meta {
+                shape: shape.to_vec(),
+                dtype,
+            },
+            Source::Input(name.into()),
+        );
         self.inputs.insert(name.into(), t);
         Ok(t)
     }
@@ -107,7 +119,9 @@ impl Graph {
     }
 
     pub fn param_by_name(&mut self, store: &ParamStore, name: &str) -> Result<Tensor> {
-        let id = store.id(name).ok_or_else(|| GraphError::UnknownParam(name.into()))?;
+        let id = store
+            .id(name)
+            .ok_or_else(|| GraphError::UnknownParam(name.into()))?;
         Ok(self.param(store, id))
     }
 
@@ -122,15 +136,24 @@ impl Graph {
     pub fn constant_f32(&mut self, shape: &[usize], data: &[f32]) -> Result<Tensor> {
         let meta = Meta::f32(shape);
         if meta.numel() != data.len() {
-            return Err(GraphError::Shape(format!("constant of shape {shape:?} given {} values", data.len())));
+            return Err(GraphError::Shape(format!(
+                "constant of shape {shape:?} given {} values",
+                data.len()
+            )));
         }
-        Ok(self.push_value(meta, Source::Constant(Arc::new(bytemuck::cast_slice(data).to_vec()))))
+        Ok(self.push_value(
+            meta,
+            Source::Constant(Arc::new(bytemuck::cast_slice(data).to_vec())),
+        ))
     }
 
     pub fn constant_u32(&mut self, shape: &[usize], data: &[u32]) -> Result<Tensor> {
         let meta = Meta::u32(shape);
         if meta.numel() != data.len() {
-            return Err(GraphError::Shape(format!("constant of shape {shape:?} given {} values", data.len())));
+            return Err(GraphError::Shape(format!(
+                "constant of shape {shape:?} given {} values",
+                data.len()
+            )));
         }
         Ok(self.push_value(meta, Source::Constant(Arc::new(data.to_vec()))))
     }
@@ -150,7 +173,10 @@ impl Graph {
     }
 
     pub fn apply_arc(&mut self, op: Arc<dyn Op>, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
-        let metas: Vec<&Meta> = inputs.iter().map(|&t| &self.values[t.index()].meta).collect();
+        let metas: Vec<&Meta> = inputs
+            .iter()
+            .map(|&t| &self.values[t.index()].meta)
+            .collect();
         let outs = op.infer(&metas).map_err(|e| match e {
             GraphError::Shape(msg) => GraphError::Shape(format!("{}: {msg}", op.name())),
             other => other,
@@ -161,7 +187,11 @@ impl Graph {
             .enumerate()
             .map(|(index, meta)| self.push_value(meta, Source::Node { node, index }))
             .collect();
-        self.nodes.push(Node { op, inputs: inputs.to_vec(), outputs: outputs.clone() });
+        self.nodes.push(Node {
+            op,
+            inputs: inputs.to_vec(),
+            outputs: outputs.clone(),
+        });
         Ok(outputs)
     }
 

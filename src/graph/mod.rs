@@ -8,6 +8,7 @@
 pub mod autodiff;
 pub mod checkpoint;
 pub mod exec;
+#[allow(clippy::module_inception)]
 pub mod graph;
 pub mod op;
 pub mod ops;
@@ -30,7 +31,9 @@ pub enum GraphError {
     Shape(String),
     #[error("op '{op}': {msg}")]
     Op { op: String, msg: String },
-    #[error("op '{0}' has no backward rule; wrap its input in stop_gradient if no gradient is needed")]
+    #[error(
+        "op '{0}' has no backward rule; wrap its input in stop_gradient if no gradient is needed"
+    )]
     NotDifferentiable(String),
     #[error("graph input '{name}': {msg}")]
     Input { name: String, msg: String },

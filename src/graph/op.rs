@@ -39,7 +39,16 @@ pub const WRITE_BINDING_BASE: u32 = 8;
 
 impl Launch {
     pub fn new(shader: &'static str, entry: &'static str) -> Launch {
-        Launch { shader, entry, constants: vec![], params: vec![], reads: vec![], writes: vec![], at: vec![], workgroups: [1, 1, 1] }
+        Launch {
+            shader,
+            entry,
+            constants: vec![],
+            params: vec![],
+            reads: vec![],
+            writes: vec![],
+            at: vec![],
+            workgroups: [1, 1, 1],
+        }
     }
     pub fn constant(mut self, name: &'static str, v: f64) -> Launch {
         self.constants.push((name, v));
@@ -87,7 +96,10 @@ pub struct Plan {
 
 impl Plan {
     pub fn one(launch: Launch) -> Plan {
-        Plan { scratch: vec![], steps: vec![PlanStep::Dispatch(launch)] }
+        Plan {
+            scratch: vec![],
+            steps: vec![PlanStep::Dispatch(launch)],
+        }
     }
     pub fn empty() -> Plan {
         Plan::default()

@@ -12,17 +12,31 @@ use crate::rng::Rng;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct ParamId(pub(crate) u32);
 
+impl ParamId {
+    pub fn index(self) -> usize {
+        self.0 as usize
+    }
+}
+
 /// How a parameter starts.
 #[derive(Clone, Debug)]
 pub enum Init {
     Zeros,
     Constant(f32),
-    Normal { std: f32 },
-    Uniform { bound: f32 },
+    Normal {
+        std: f32,
+    },
+    Uniform {
+        bound: f32,
+    },
     /// PyTorch's Linear default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
-    KaimingUniform { fan_in: usize },
+    KaimingUniform {
+        fan_in: usize,
+    },
     /// Orthogonal rows/columns over the last two axes, times `gain` (Gram-Schmidt on a Gaussian matrix).
-    Orthogonal { gain: f32 },
+    Orthogonal {
+        gain: f32,
+    },
     Data(Vec<f32>),
 }
 
@@ -80,19 +94,35 @@ impl ParamStore {
         self.by_name.get(name).copied()
     }
     pub fn weights(&self) -> Vec<ParamId> {
-        self.ids().filter(|&id| self.entry(id).kind == ParamKind::Weight).collect()
+        self.ids()
+            .filter(|&id| self.entry(id).kind == ParamKind::Weight)
+            .collect()
     }
     /// Weights whose name starts with `prefix` (a module's parameters).
     pub fn weights_under(&self, prefix: &str) -> Vec<ParamId> {
-        self.ids().filter(|&id| self.entry(id).kind == ParamKind::Weight && self.name(id).starts_with(prefix)).collect()
+        self.ids()
+            .filter(|&id| {
+                self.entry(id).kind == ParamKind::Weight && self.name(id).starts_with(prefix)
+            })
+            .collect()
     }
     /// Total number of weight scalars under a prefix.
     pub fn count_under(&self, prefix: &str) -> usize {
-        self.weights_under(prefix).iter().map(|&id| self.meta(id).numel()).sum()
+        self.weights_under(prefix)
+            .iter()
+            .map(|&id| self.meta(id).numel())
+            .sum()
     }
 
     /// Adds a trainable f32 parameter.
-    pub fn add(&mut self, name: &str, shape: &[usize], init: Init, weight_decay: bool, rng: &mut Rng) -> Result<ParamId> {
+    pub fn add(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        init: Init,
+        weight_decay: bool,
+        rng: &mut Rng,
+    ) -> Result<ParamId> {
         let data = init_values(shape, &init, rng)?;
         self.insert(ParamEntry {
             name: name.into(),
@@ -107,16 +137,30 @@ impl ParamStore {
     pub fn add_state(&mut self, name: &str, meta: Meta, data: Option<Vec<u32>>) -> Result<ParamId> {
         let data = data.unwrap_or_else(|| vec![0; meta.numel()]);
         if data.len() != meta.numel() {
-            return Err(GraphError::Shape(format!("state '{name}' of shape {:?} given {} words", meta.shape, data.len())));
+            return Err(GraphError::Shape(format!(
+                "state '{name}' of shape {:?} given {} words",
+                meta.shape,
+                data.len()
+            )));
         }
-        self.insert(ParamEntry { name: name.into(), meta, kind: ParamKind::State, weight_decay: false, data })
+        self.insert(ParamEntry {
+            name: name.into(),
+            meta,
+            kind: ParamKind::State,
+            weight_decay: false,
+            data,
+        })
     }
 
     /// The state with this name, created zeroed if it does not exist yet (optimizer moments).
     pub fn state_or_zeros(&mut self, name: &str, meta: Meta) -> Result<ParamId> {
         if let Some(id) = self.id(name) {
             if self.meta(id) != &meta {
-                return Err(GraphError::Shape(format!("state '{name}' exists with {:?}, wanted {:?}", self.meta(id), meta)));
+                return Err(GraphError::Shape(format!(
+                    "state '{name}' exists with {:?}, wanted {:?}",
+                    self.meta(id),
+                    meta
+                )));
             }
             return Ok(id);
         }
@@ -157,9 +201,15 @@ impl ParamStore {
 
     /// Refreshes every host copy from the GPU in one readback.
     pub fn pull(&mut self) -> Result<()> {
-        let Some(gpu) = self.gpu.clone() else { return Ok(()) };
-        let parts: Vec<(&wgpu::Buffer, u64)> =
-            self.entries.iter().zip(&self.buffers).map(|(e, b)| (b.as_ref().unwrap(), e.meta.bytes())).collect();
+        let Some(gpu) = self.gpu.clone() else {
+            return Ok(());
+        };
+        let parts: Vec<(&wgpu::Buffer, u64)> = self
+            .entries
+            .iter()
+            .zip(&self.buffers)
+            .map(|(e, b)| (b.as_ref().unwrap(), e.meta.bytes()))
+            .collect();
         let bytes = gpu.read_buffers(&parts)?;
         for (e, b) in self.entries.iter_mut().zip(bytes) {
             e.data = bytemuck::pod_collect_to_vec(&b);
@@ -171,7 +221,12 @@ impl ParamStore {
     pub fn set_words(&mut self, id: ParamId, words: &[u32]) -> Result<()> {
         let e = &mut self.entries[id.0 as usize];
         if words.len() != e.meta.numel() {
-            return Err(GraphError::Shape(format!("'{}' has {} elements, given {}", e.name, e.meta.numel(), words.len())));
+            return Err(GraphError::Shape(format!(
+                "'{}' has {} elements, given {}",
+                e.name,
+                e.meta.numel(),
+                words.len()
+            )));
         }
         e.data = words.to_vec();
         if let (Some(gpu), Some(buf)) = (&self.gpu, &self.buffers[id.0 as usize]) {
@@ -220,7 +275,8 @@ impl ParamStore {
 fn upload(gpu: &Gpu, e: &ParamEntry) -> Result<wgpu::Buffer> {
     let buf = gpu.storage_buffer(&e.name, e.meta.bytes())?;
     if !e.data.is_empty() {
-        gpu.queue.write_buffer(&buf, 0, bytemuck::cast_slice(&e.data));
+        gpu.queue
+            .write_buffer(&buf, 0, bytemuck::cast_slice(&e.data));
     }
     Ok(buf)
 }
@@ -230,8 +286,12 @@ fn init_values(shape: &[usize], init: &Init, rng: &mut Rng) -> Result<Vec<f32>> 
     Ok(match init {
         Init::Zeros => vec![0.0; n],
         Init::Constant(c) => vec![*c; n],
-        Init::Normal { std } => (0..n).map(|_| (rng.normal() * *std as f64) as f32).collect(),
-        Init::Uniform { bound } => (0..n).map(|_| rng.uniform_range(-*bound as f64, *bound as f64) as f32).collect(),
+        Init::Normal { std } => (0..n)
+            .map(|_| (rng.normal() * *std as f64) as f32)
+            .collect(),
+        Init::Uniform { bound } => (0..n)
+            .map(|_| rng.uniform_range(-*bound as f64, *bound as f64) as f32)
+            .collect(),
         Init::KaimingUniform { fan_in } => {
             let b = 1.0 / (*fan_in.max(&1) as f64).sqrt();
             (0..n).map(|_| rng.uniform_range(-b, b) as f32).collect()
@@ -239,7 +299,10 @@ fn init_values(shape: &[usize], init: &Init, rng: &mut Rng) -> Result<Vec<f32>> 
         Init::Orthogonal { gain } => orthogonal(shape, *gain as f64, rng),
         Init::Data(d) => {
             if d.len() != n {
-                return Err(GraphError::Shape(format!("init data of {} values for shape {shape:?}", d.len())));
+                return Err(GraphError::Shape(format!(
+                    "init data of {} values for shape {shape:?}",
+                    d.len()
+                )));
             }
             d.clone()
         }
@@ -251,9 +314,16 @@ fn orthogonal(shape: &[usize], gain: f64, rng: &mut Rng) -> Vec<f32> {
     let (rows, cols) = match shape.len() {
         0 => (1, 1),
         1 => (1, shape[0]),
-        _ => (shape[..shape.len() - 1].iter().product(), shape[shape.len() - 1]),
+        _ => (
+            shape[..shape.len() - 1].iter().product(),
+            shape[shape.len() - 1],
+        ),
     };
-    let (k, len, transpose) = if rows <= cols { (rows, cols, false) } else { (cols, rows, true) };
+    let (k, len, transpose) = if rows <= cols {
+        (rows, cols, false)
+    } else {
+        (cols, rows, true)
+    };
     let mut vecs: Vec<Vec<f64>> = Vec::with_capacity(k);
     while vecs.len() < k {
         let mut v: Vec<f64> = (0..len).map(|_| rng.normal()).collect();

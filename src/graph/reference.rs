@@ -61,14 +61,20 @@ impl RefExecutor {
     ) -> Result<Vec<HostTensor>> {
         let live = live_nodes(graph, wanted);
         let mut vals: HashMap<Tensor, HostTensor> = HashMap::new();
-        let fetch = |t: Tensor, vals: &HashMap<Tensor, HostTensor>, state: &RefState| -> Result<HostTensor> {
+        let fetch = |t: Tensor,
+                     vals: &HashMap<Tensor, HostTensor>,
+                     state: &RefState|
+         -> Result<HostTensor> {
             if let Some(v) = vals.get(&t) {
                 return Ok(v.clone());
             }
             let meta = graph.meta(t);
             match &graph.values[t.index()].source {
                 Source::Input(name) => {
-                    let v = inputs.get(name).ok_or_else(|| GraphError::Input { name: name.clone(), msg: "not given".into() })?;
+                    let v = inputs.get(name).ok_or_else(|| GraphError::Input {
+                        name: name.clone(),
+                        msg: "not given".into(),
+                    })?;
                     if v.shape != meta.shape {
                         return Err(GraphError::Input {
                             name: name.clone(),
@@ -85,18 +91,34 @@ impl RefExecutor {
                         DType::U32 => words.iter().map(|&w| w as f64).collect(),
                     },
                 )),
-                Source::Node { .. } => Err(GraphError::Op { op: "reference".into(), msg: format!("value {t:?} used before it was computed") }),
+                Source::Node { .. } => Err(GraphError::Op {
+                    op: "reference".into(),
+                    msg: format!("value {t:?} used before it was computed"),
+                }),
             }
         };
         for (ni, node) in graph.nodes.iter().enumerate() {
             if !live[ni] {
                 continue;
             }
-            let ins: Vec<HostTensor> = node.inputs.iter().map(|&t| fetch(t, &vals, state)).collect::<Result<_>>()?;
+            let ins: Vec<HostTensor> = node
+                .inputs
+                .iter()
+                .map(|&t| fetch(t, &vals, state))
+                .collect::<Result<_>>()?;
             let refs: Vec<&HostTensor> = ins.iter().collect();
-            let metas: Vec<_> = node.outputs.iter().map(|&o| graph.meta(o).clone()).collect();
+            let metas: Vec<_> = node
+                .outputs
+                .iter()
+                .map(|&o| graph.meta(o).clone())
+                .collect();
             let outs = node.op.reference(&refs, &metas);
-            assert_eq!(outs.len(), node.outputs.len(), "{}: reference returned the wrong number of outputs", node.op.name());
+            assert_eq!(
+                outs.len(),
+                node.outputs.len(),
+                "{}: reference returned the wrong number of outputs",
+                node.op.name()
+            );
             for (&(o, i), _) in node.op.shares_buffer().iter().zip(0..) {
                 let input = node.inputs[i];
                 if let Source::Param(id) = graph.values[input.index()].source {
@@ -105,7 +127,12 @@ impl RefExecutor {
                 vals.insert(input, outs[o].clone());
             }
             for (t, v) in node.outputs.iter().zip(outs) {
-                debug_assert_eq!(v.shape, graph.meta(*t).shape, "{}: reference output shape", node.op.name());
+                debug_assert_eq!(
+                    v.shape,
+                    graph.meta(*t).shape,
+                    "{}: reference output shape",
+                    node.op.name()
+                );
                 vals.insert(*t, v);
             }
         }

@@ -23,10 +23,16 @@ pub struct Meta {
 
 impl Meta {
     pub fn f32(shape: &[usize]) -> Meta {
-        Meta { shape: shape.to_vec(), dtype: DType::F32 }
+        Meta {
+            shape: shape.to_vec(),
+            dtype: DType::F32,
+        }
     }
     pub fn u32(shape: &[usize]) -> Meta {
-        Meta { shape: shape.to_vec(), dtype: DType::U32 }
+        Meta {
+            shape: shape.to_vec(),
+            dtype: DType::U32,
+        }
     }
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
@@ -61,14 +67,24 @@ pub fn broadcast_shapes(a: &[usize], b: &[usize]) -> Result<Vec<usize>, GraphErr
     let r = a.len().max(b.len());
     let mut out = vec![0; r];
     for i in 0..r {
-        let da = if i + a.len() >= r { a[i + a.len() - r] } else { 1 };
-        let db = if i + b.len() >= r { b[i + b.len() - r] } else { 1 };
+        let da = if i + a.len() >= r {
+            a[i + a.len() - r]
+        } else {
+            1
+        };
+        let db = if i + b.len() >= r {
+            b[i + b.len() - r]
+        } else {
+            1
+        };
         out[i] = if da == db || db == 1 {
             da
         } else if da == 1 {
             db
         } else {
-            return Err(GraphError::Shape(format!("cannot broadcast {a:?} with {b:?}")));
+            return Err(GraphError::Shape(format!(
+                "cannot broadcast {a:?} with {b:?}"
+            )));
         };
     }
     Ok(out)
@@ -103,11 +119,21 @@ pub struct HostTensor {
 
 impl HostTensor {
     pub fn new(shape: &[usize], data: Vec<f64>) -> HostTensor {
-        assert_eq!(shape.iter().product::<usize>(), data.len(), "HostTensor data length does not match shape {shape:?}");
-        HostTensor { shape: shape.to_vec(), data }
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            data.len(),
+            "HostTensor data length does not match shape {shape:?}"
+        );
+        HostTensor {
+            shape: shape.to_vec(),
+            data,
+        }
     }
     pub fn zeros(shape: &[usize]) -> HostTensor {
-        HostTensor { shape: shape.to_vec(), data: vec![0.0; shape.iter().product()] }
+        HostTensor {
+            shape: shape.to_vec(),
+            data: vec![0.0; shape.iter().product()],
+        }
     }
     pub fn from_f32(shape: &[usize], data: &[f32]) -> HostTensor {
         HostTensor::new(shape, data.iter().map(|&x| x as f64).collect())

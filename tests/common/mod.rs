@@ -13,7 +13,8 @@ use marie::rng::Rng;
 pub fn gpu() -> Arc<Gpu> {
     static GPU: OnceLock<Arc<Gpu>> = OnceLock::new();
     GPU.get_or_init(|| {
-        let g = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("tests need a wgpu adapter: {e}"));
+        let g = Gpu::new(&AdapterChoice::from_env())
+            .unwrap_or_else(|e| panic!("tests need a wgpu adapter: {e}"));
         eprintln!("test adapter: {}", g.describe());
         Arc::new(g)
     })
@@ -22,10 +23,19 @@ pub fn gpu() -> Arc<Gpu> {
 
 /// A fresh seed per call site run, printed so a failure can be replayed with MARIE_TEST_SEED.
 pub fn seed(tag: &str) -> u64 {
-    let base = std::env::var("MARIE_TEST_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| {
-        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64
-    });
-    let s = base ^ tag.bytes().fold(0xcbf29ce484222325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100000001b3));
+    let base = std::env::var("MARIE_TEST_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .unwrap()
+                .as_nanos() as u64
+        });
+    let s = base
+        ^ tag.bytes().fold(0xcbf29ce484222325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100000001b3)
+        });
     eprintln!("{tag}: seed {s} (set MARIE_TEST_SEED to replay)");
     s
 }
@@ -50,10 +60,18 @@ pub struct InputSpec {
 }
 
 pub fn f(shape: &[usize], gen: Gen) -> InputSpec {
-    InputSpec { shape: shape.to_vec(), gen, differentiable: true }
+    InputSpec {
+        shape: shape.to_vec(),
+        gen,
+        differentiable: true,
+    }
 }
 pub fn fixed(shape: &[usize], gen: Gen) -> InputSpec {
-    InputSpec { shape: shape.to_vec(), gen, differentiable: false }
+    InputSpec {
+        shape: shape.to_vec(),
+        gen,
+        differentiable: false,
+    }
 }
 
 pub fn draw(spec: &InputSpec, rng: &mut Rng) -> HostTensor {
@@ -79,22 +97,37 @@ pub struct Tol {
     pub rtol: f64,
 }
 
-pub const F32_TOL: Tol = Tol { atol: 1e-4, rtol: 1e-3 };
+pub const F32_TOL: Tol = Tol {
+    atol: 1e-4,
+    rtol: 1e-3,
+};
 
 pub fn assert_close(what: &str, got: &[f32], want: &[f64], tol: Tol) {
-    assert_eq!(got.len(), want.len(), "{what}: length {} vs {}", got.len(), want.len());
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{what}: length {} vs {}",
+        got.len(),
+        want.len()
+    );
     let mut worst = (0usize, 0.0f64);
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
         let err = (g as f64 - w).abs();
         let allowed = tol.atol + tol.rtol * w.abs();
-        assert!(g.is_finite() || !w.is_finite(), "{what}[{i}]: got {g}, want {w}");
+        assert!(
+            g.is_finite() || !w.is_finite(),
+            "{what}[{i}]: got {g}, want {w}"
+        );
         if err - allowed > worst.1 {
             worst = (i, err - allowed);
         }
     }
     if worst.1 > 0.0 {
         let i = worst.0;
-        panic!("{what}[{i}]: gpu {} vs reference {} (atol {}, rtol {})", got[i], want[i], tol.atol, tol.rtol);
+        panic!(
+            "{what}[{i}]: gpu {} vs reference {} (atol {}, rtol {})",
+            got[i], want[i], tol.atol, tol.rtol
+        );
     }
 }
 
@@ -116,7 +149,11 @@ pub fn check_op(
         .iter()
         .enumerate()
         .map(|(i, s)| {
-            let dt = if matches!(s.gen, Gen::Index(_)) { DType::U32 } else { DType::F32 };
+            let dt = if matches!(s.gen, Gen::Index(_)) {
+                DType::U32
+            } else {
+                DType::F32
+            };
             g.input(&format!("in{i}"), &s.shape, dt).unwrap()
         })
         .collect();
@@ -126,10 +163,21 @@ pub fn check_op(
     let wt = g.constant_f32(&yshape, &w.to_f32()).unwrap();
     let prod = g.mul(y, wt).unwrap();
     let loss = g.sum_all(prod).unwrap();
-    let wrt: Vec<Tensor> = ins.iter().zip(specs).filter(|(_, s)| s.differentiable).map(|(&t, _)| t).collect();
-    let grads = g.backward(loss, &wrt).unwrap_or_else(|e| panic!("{name}: backward failed: {e}"));
+    let wrt: Vec<Tensor> = ins
+        .iter()
+        .zip(specs)
+        .filter(|(_, s)| s.differentiable)
+        .map(|(&t, _)| t)
+        .collect();
+    let grads = g
+        .backward(loss, &wrt)
+        .unwrap_or_else(|e| panic!("{name}: backward failed: {e}"));
 
-    let inputs: HashMap<String, HostTensor> = values.iter().enumerate().map(|(i, v)| (format!("in{i}"), v.clone())).collect();
+    let inputs: HashMap<String, HostTensor> = values
+        .iter()
+        .enumerate()
+        .map(|(i, v)| (format!("in{i}"), v.clone()))
+        .collect();
     let store = ParamStore::new();
     let mut state = RefState::from_store(&store);
     let mut wanted = vec![y, loss];
@@ -138,24 +186,43 @@ pub fn check_op(
 
     // GPU.
     let gpu = gpu();
-    let exe = GpuExecutor::compile(&gpu, &g, &store, &wanted).unwrap_or_else(|e| panic!("{name}: compile failed: {e}"));
+    let exe = GpuExecutor::compile(&gpu, &g, &store, &wanted)
+        .unwrap_or_else(|e| panic!("{name}: compile failed: {e}"));
     for (i, (v, s)) in values.iter().zip(specs).enumerate() {
         if matches!(s.gen, Gen::Index(_)) {
-            exe.set_input_u32(&format!("in{i}"), &v.data.iter().map(|&x| x as u32).collect::<Vec<_>>()).unwrap();
+            exe.set_input_u32(
+                &format!("in{i}"),
+                &v.data.iter().map(|&x| x as u32).collect::<Vec<_>>(),
+            )
+            .unwrap();
         } else {
             exe.set_input_f32(&format!("in{i}"), &v.to_f32()).unwrap();
         }
     }
     exe.run().unwrap();
     let gpu_out = exe.read(&wanted).unwrap();
-    assert_close(&format!("{name} forward"), &gpu_out[0], &ref_out[0].data, tol);
+    assert_close(
+        &format!("{name} forward"),
+        &gpu_out[0],
+        &ref_out[0].data,
+        tol,
+    );
     for (k, _) in grads.iter().enumerate() {
-        assert_close(&format!("{name} grad {k}"), &gpu_out[2 + k], &ref_out[2 + k].data, grad_tol);
+        assert_close(
+            &format!("{name} grad {k}"),
+            &gpu_out[2 + k],
+            &ref_out[2 + k].data,
+            grad_tol,
+        );
     }
 
     // Finite differences of the reference, on a sample of elements of each differentiable input.
     let loss_at = |vals: &[HostTensor]| -> f64 {
-        let inputs: HashMap<String, HostTensor> = vals.iter().enumerate().map(|(i, v)| (format!("in{i}"), v.clone())).collect();
+        let inputs: HashMap<String, HostTensor> = vals
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (format!("in{i}"), v.clone()))
+            .collect();
         let mut st = RefState::from_store(&store);
         RefExecutor::run(&g, &mut st, &inputs, &[loss]).unwrap()[0].data[0]
     };
@@ -165,7 +232,11 @@ pub fn check_op(
             continue;
         }
         let n = values[i].numel();
-        let picks: Vec<usize> = if n <= 12 { (0..n).collect() } else { (0..12).map(|_| rng.below(n)).collect() };
+        let picks: Vec<usize> = if n <= 12 {
+            (0..n).collect()
+        } else {
+            (0..12).map(|_| rng.below(n)).collect()
+        };
         for &e in &picks {
             let h = 1e-6 * (1.0 + values[i].data[e].abs());
             let mut plus = values.clone();

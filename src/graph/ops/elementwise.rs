@@ -110,9 +110,19 @@ impl Op for Unary {
         Ok(vec![i[0].clone()])
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
-        vec![HostTensor::new(&i[0].shape, i[0].data.iter().map(|&x| self.0.eval(x)).collect())]
+        vec![HostTensor::new(
+            &i[0].shape,
+            i[0].data.iter().map(|&x| self.0.eval(x)).collect(),
+        )]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], o: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        o: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let dy = gr[0].unwrap();
         let dx = match self.0 {
             UnaryKind::Neg => g.neg(dy)?,
@@ -147,13 +157,25 @@ impl Op for UnaryGrad {
         Ok(vec![i[0].clone()])
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
-        let d = (0..i[0].numel()).map(|k| i[2].data[k] * self.0.deriv(i[0].data[k], i[1].data[k])).collect();
+        let d = (0..i[0].numel())
+            .map(|k| i[2].data[k] * self.0.deriv(i[0].data[k], i[1].data[k]))
+            .collect();
         vec![HostTensor::new(&i[0].shape, d)]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         // Only the linear dependence on dy is needed (second derivatives are not used in training).
         if needs[0] || needs[1] {
-            return Err(GraphError::NotDifferentiable(format!("second derivative of {}", self.name())));
+            return Err(GraphError::NotDifferentiable(format!(
+                "second derivative of {}",
+                self.name()
+            )));
         }
         let ddy = g.apply1(UnaryGrad(self.0), &[i[0], i[1], gr[0].unwrap()])?;
         Ok(vec![None, None, Some(ddy)])
@@ -272,14 +294,23 @@ impl BinaryKind {
 #[derive(Debug)]
 pub struct Binary(pub BinaryKind);
 
-fn broadcast_ref(a: &HostTensor, b: &HostTensor, out: &[usize], mut fun: impl FnMut(f64, f64, usize) -> f64) -> HostTensor {
+fn broadcast_ref(
+    a: &HostTensor,
+    b: &HostTensor,
+    out: &[usize],
+    mut fun: impl FnMut(f64, f64, usize) -> f64,
+) -> HostTensor {
     let sa = broadcast_strides(&a.shape, out);
     let sb = broadcast_strides(&b.shape, out);
     let n: usize = out.iter().product();
     let data = (0..n)
         .map(|i| {
             let idx = super::unravel(i, out);
-            fun(a.data[super::offset(&idx, &sa)], b.data[super::offset(&idx, &sb)], i)
+            fun(
+                a.data[super::offset(&idx, &sa)],
+                b.data[super::offset(&idx, &sb)],
+                i,
+            )
         })
         .collect();
     HostTensor::new(out, data)
@@ -296,9 +327,18 @@ impl Op for Binary {
         Ok(vec![Meta::f32(&s)])
     }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
-        vec![broadcast_ref(i[0], i[1], &o[0].shape, |a, b, _| self.0.eval(a, b))]
+        vec![broadcast_ref(i[0], i[1], &o[0].shape, |a, b, _| {
+            self.0.eval(a, b)
+        })]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let dy = gr[0].unwrap();
         let mut out = vec![None, None];
         for which in 0..2 {
@@ -312,7 +352,13 @@ impl Op for Binary {
                     let other = i[1 - which];
                     g.mul(dy, other)?
                 }
-                _ => g.apply1(BinaryGrad { kind: self.0, first: which == 0 }, &[i[0], i[1], dy])?,
+                _ => g.apply1(
+                    BinaryGrad {
+                        kind: self.0,
+                        first: which == 0,
+                    },
+                    &[i[0], i[1], dy],
+                )?,
             };
             let target = g.shape(i[which]).to_vec();
             out[which] = Some(g.sum_to(full, &target)?);
@@ -343,20 +389,43 @@ pub struct BinaryGrad {
 
 impl Op for BinaryGrad {
     fn name(&self) -> String {
-        format!("{:?}_grad_{}", self.kind, if self.first { "a" } else { "b" }).to_lowercase()
+        format!(
+            "{:?}_grad_{}",
+            self.kind,
+            if self.first { "a" } else { "b" }
+        )
+        .to_lowercase()
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         Ok(vec![i[2].clone()])
     }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
         let dy = i[2];
-        vec![broadcast_ref(i[0], i[1], &o[0].shape, |a, b, k| dy.data[k] * self.kind.deriv(a, b, self.first))]
+        vec![broadcast_ref(i[0], i[1], &o[0].shape, |a, b, k| {
+            dy.data[k] * self.kind.deriv(a, b, self.first)
+        })]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         if needs[0] || needs[1] {
-            return Err(GraphError::NotDifferentiable(format!("second derivative of {}", self.name())));
+            return Err(GraphError::NotDifferentiable(format!(
+                "second derivative of {}",
+                self.name()
+            )));
         }
-        let d = g.apply1(BinaryGrad { kind: self.kind, first: self.first }, &[i[0], i[1], gr[0].unwrap()])?;
+        let d = g.apply1(
+            BinaryGrad {
+                kind: self.kind,
+                first: self.first,
+            },
+            &[i[0], i[1], gr[0].unwrap()],
+        )?;
         Ok(vec![None, None, Some(d)])
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
@@ -386,15 +455,28 @@ impl Op for Expand {
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         let s = broadcast_shapes(&i[0].shape, &self.0)?;
         if s != self.0 {
-            return Err(GraphError::Shape(format!("cannot expand {:?} to {:?}", i[0].shape, self.0)));
+            return Err(GraphError::Shape(format!(
+                "cannot expand {:?} to {:?}",
+                i[0].shape, self.0
+            )));
         }
         check_rank("expand", &s)?;
-        Ok(vec![Meta { shape: s, dtype: i[0].dtype }])
+        Ok(vec![Meta {
+            shape: s,
+            dtype: i[0].dtype,
+        }])
     }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
         vec![broadcast_ref(i[0], i[0], &o[0].shape, |a, _, _| a)]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let s = g.shape(i[0]).to_vec();
         Ok(vec![Some(g.sum_to(gr[0].unwrap(), &s)?)])
     }
@@ -403,7 +485,11 @@ impl Op for Expand {
         let mut p = vec![n as u32];
         p.extend(broadcast_words(&o[0].shape, &i[0].shape, &i[0].shape));
         Ok(Plan::one(
-            Launch::new("elementwise", "expand").params(p).reads(&[Bind::In(0)]).writes(&[Bind::Out(0)]).threads(n),
+            Launch::new("elementwise", "expand")
+                .params(p)
+                .reads(&[Bind::In(0)])
+                .writes(&[Bind::Out(0)])
+                .threads(n),
         ))
     }
 }
@@ -423,14 +509,29 @@ impl Op for Fill {
         Ok(vec![Meta::f32(&self.shape)])
     }
     fn reference(&self, _: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
-        vec![HostTensor::new(&o[0].shape, vec![self.value as f64; o[0].numel()])]
+        vec![HostTensor::new(
+            &o[0].shape,
+            vec![self.value as f64; o[0].numel()],
+        )]
     }
-    fn backward(&self, _: &mut Graph, _: &[Tensor], _: &[Tensor], _: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        _: &mut Graph,
+        _: &[Tensor],
+        _: &[Tensor],
+        _: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         Ok(vec![])
     }
     fn plan(&self, _: &PlanCtx, _: &[Meta], o: &[Meta]) -> Result<Plan> {
         let n = o[0].numel();
-        Ok(Plan::one(Launch::new("elementwise", "fill").params(vec![n as u32, f(self.value)]).writes(&[Bind::Out(0)]).threads(n)))
+        Ok(Plan::one(
+            Launch::new("elementwise", "fill")
+                .params(vec![n as u32, f(self.value)])
+                .writes(&[Bind::Out(0)])
+                .threads(n),
+        ))
     }
 }
 
@@ -466,7 +567,10 @@ impl Op for Dropout {
             return Err(GraphError::Shape("dropout seed must be a u32 [1]".into()));
         }
         if !(0.0..1.0).contains(&self.p) {
-            return Err(GraphError::Shape(format!("dropout p must be in [0, 1), got {}", self.p)));
+            return Err(GraphError::Shape(format!(
+                "dropout p must be in [0, 1), got {}",
+                self.p
+            )));
         }
         Ok(vec![i[0].clone()])
     }
@@ -477,19 +581,43 @@ impl Op for Dropout {
             .data
             .iter()
             .enumerate()
-            .map(|(k, &x)| if uniform01(seed, self.salt, k as u32) >= self.p { x * scale } else { 0.0 })
+            .map(|(k, &x)| {
+                if uniform01(seed, self.salt, k as u32) >= self.p {
+                    x * scale
+                } else {
+                    0.0
+                }
+            })
             .collect();
         vec![HostTensor::new(&i[0].shape, d)]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        let dx = g.apply1(Dropout { p: self.p, salt: self.salt }, &[gr[0].unwrap(), i[1]])?;
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let dx = g.apply1(
+            Dropout {
+                p: self.p,
+                salt: self.salt,
+            },
+            &[gr[0].unwrap(), i[1]],
+        )?;
         Ok(vec![Some(dx), None])
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let n = i[0].numel();
         Ok(Plan::one(
             Launch::new("elementwise", "dropout")
-                .params(vec![n as u32, f(self.p), f(1.0 / (1.0 - self.p)), self.salt])
+                .params(vec![
+                    n as u32,
+                    f(self.p),
+                    f(1.0 / (1.0 - self.p)),
+                    self.salt,
+                ])
                 .reads(&[Bind::In(0), Bind::In(1)])
                 .writes(&[Bind::Out(0)])
                 .threads(n),
@@ -500,7 +628,10 @@ impl Op for Dropout {
 fn expect_f32(op: &str, i: &[&Meta]) -> Result<()> {
     for m in i {
         if m.dtype != DType::F32 {
-            return Err(GraphError::Shape(format!("{op} takes f32 tensors, got {:?}", m.dtype)));
+            return Err(GraphError::Shape(format!(
+                "{op} takes f32 tensors, got {:?}",
+                m.dtype
+            )));
         }
     }
     Ok(())
@@ -602,7 +733,13 @@ impl Graph {
         self.apply1(Expand(shape.to_vec()), &[x])
     }
     pub fn full(&mut self, shape: &[usize], value: f32) -> Result<Tensor> {
-        self.apply1(Fill { shape: shape.to_vec(), value }, &[])
+        self.apply1(
+            Fill {
+                shape: shape.to_vec(),
+                value,
+            },
+            &[],
+        )
     }
     /// Dropout with probability `p`, mask drawn from `seed` (a `u32 [1]` value, e.g. a per-step counter).
     pub fn dropout(&mut self, x: Tensor, p: f32, seed: Tensor) -> Result<Tensor> {

@@ -33,9 +33,19 @@ impl Op for Gather {
         }
         vec![HostTensor::new(&o[0].shape, out)]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let v = g.shape(i[0])[0];
-        Ok(vec![Some(g.apply1(ScatterAdd { vocab: v }, &[gr[0].unwrap(), i[1]])?), None])
+        Ok(vec![
+            Some(g.apply1(ScatterAdd { vocab: v }, &[gr[0].unwrap(), i[1]])?),
+            None,
+        ])
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (v, d, n) = (i[0].shape[0], i[0].shape[1], i[1].numel());
@@ -62,7 +72,10 @@ impl Op for ScatterAdd {
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         let d = i[0].last();
         if i[0].numel() != i[1].numel() * d || i[1].dtype != DType::U32 {
-            return Err(GraphError::Shape(format!("scatter_add_rows: dy {:?} does not match indices {:?}", i[0].shape, i[1].shape)));
+            return Err(GraphError::Shape(format!(
+                "scatter_add_rows: dy {:?} does not match indices {:?}",
+                i[0].shape, i[1].shape
+            )));
         }
         Ok(vec![Meta::f32(&[self.vocab, d])])
     }
@@ -77,7 +90,14 @@ impl Op for ScatterAdd {
         }
         vec![out]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let s = g.shape(i[0]).to_vec();
         let rows = g.apply1(Gather, &[gr[0].unwrap(), i[1]])?;
         Ok(vec![Some(g.reshape(rows, &s)?), None])
@@ -90,9 +110,24 @@ impl Op for ScatterAdd {
         Ok(Plan {
             scratch: vec![(v * 4) as u64, ((v + 1) * 4) as u64, (n.max(1) * 4) as u64],
             steps: vec![
-                PlanStep::Dispatch(l("scatter_count").at(2, Bind::In(1)).at(9, Bind::Scratch(0)).grid(g64)),
-                PlanStep::Dispatch(l("scatter_scan").at(5, Bind::Scratch(0)).at(10, Bind::Scratch(1))),
-                PlanStep::Dispatch(l("scatter_order").at(2, Bind::In(1)).at(6, Bind::Scratch(1)).at(11, Bind::Scratch(2)).grid(g64)),
+                PlanStep::Dispatch(
+                    l("scatter_count")
+                        .at(2, Bind::In(1))
+                        .at(9, Bind::Scratch(0))
+                        .grid(g64),
+                ),
+                PlanStep::Dispatch(
+                    l("scatter_scan")
+                        .at(5, Bind::Scratch(0))
+                        .at(10, Bind::Scratch(1)),
+                ),
+                PlanStep::Dispatch(
+                    l("scatter_order")
+                        .at(2, Bind::In(1))
+                        .at(6, Bind::Scratch(1))
+                        .at(11, Bind::Scratch(2))
+                        .grid(g64),
+                ),
                 PlanStep::Dispatch(
                     l("scatter_sum")
                         .at(1, Bind::In(0))

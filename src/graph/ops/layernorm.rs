@@ -37,12 +37,26 @@ impl Op for LayerNorm {
         let mut out = Vec::with_capacity(i[0].numel());
         for row in i[0].data.chunks(d) {
             let (m, r) = stats(row, self.eps as f64);
-            out.extend(row.iter().enumerate().map(|(j, x)| (x - m) * r * i[1].data[j] + i[2].data[j]));
+            out.extend(
+                row.iter()
+                    .enumerate()
+                    .map(|(j, x)| (x - m) * r * i[1].data[j] + i[2].data[j]),
+            );
         }
         vec![HostTensor::new(&i[0].shape, out)]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        let o = g.apply(LayerNormGrad { eps: self.eps }, &[i[0], i[1], gr[0].unwrap()])?;
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let o = g.apply(
+            LayerNormGrad { eps: self.eps },
+            &[i[0], i[1], gr[0].unwrap()],
+        )?;
         Ok(vec![Some(o[0]), Some(o[1]), Some(o[2])])
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
@@ -89,7 +103,11 @@ impl Op for LayerNormGrad {
                 db[j] += dyr[j];
             }
         }
-        vec![HostTensor::new(&x.shape, dx), HostTensor::new(&[d], dg), HostTensor::new(&[d], db)]
+        vec![
+            HostTensor::new(&x.shape, dx),
+            HostTensor::new(&[d], dg),
+            HostTensor::new(&[d], db),
+        ]
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (rows, d) = (i[0].rows(), i[0].last());
@@ -117,7 +135,13 @@ impl Op for LayerNormGrad {
 }
 
 impl Graph {
-    pub fn layer_norm(&mut self, x: Tensor, gamma: Tensor, beta: Tensor, eps: f32) -> Result<Tensor> {
+    pub fn layer_norm(
+        &mut self,
+        x: Tensor,
+        gamma: Tensor,
+        beta: Tensor,
+        eps: f32,
+    ) -> Result<Tensor> {
         self.apply1(LayerNorm { eps }, &[x, gamma, beta])
     }
 }

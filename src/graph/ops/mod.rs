@@ -21,7 +21,10 @@ pub(crate) fn f(x: f32) -> u32 {
 
 pub(crate) fn check_rank(op: &str, shape: &[usize]) -> Result<()> {
     if shape.len() > MAX_RANK {
-        return Err(GraphError::Shape(format!("{op}: rank {} above the supported {MAX_RANK}", shape.len())));
+        return Err(GraphError::Shape(format!(
+            "{op}: rank {} above the supported {MAX_RANK}",
+            shape.len()
+        )));
     }
     Ok(())
 }

@@ -19,15 +19,24 @@ impl Op for Increment {
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         if i[0].dtype != DType::U32 || i[0].numel() != 1 {
-            return Err(GraphError::Shape("increment takes a u32 [1] counter".into()));
+            return Err(GraphError::Shape(
+                "increment takes a u32 [1] counter".into(),
+            ));
         }
         Ok(vec![i[0].clone()])
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
-        vec![HostTensor::new(&i[0].shape, vec![((i[0].data[0] as u64 + self.by as u64) % (1u64 << 32)) as f64])]
+        vec![HostTensor::new(
+            &i[0].shape,
+            vec![((i[0].data[0] as u64 + self.by as u64) % (1u64 << 32)) as f64],
+        )]
     }
     fn plan(&self, _: &PlanCtx, _: &[Meta], _: &[Meta]) -> Result<Plan> {
-        Ok(Plan::one(Launch::new("optim", "increment").params(vec![self.by]).at(11, Bind::Out(0))))
+        Ok(Plan::one(
+            Launch::new("optim", "increment")
+                .params(vec![self.by])
+                .at(11, Bind::Out(0)),
+        ))
     }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
         vec![(0, 0)]
@@ -51,7 +60,14 @@ pub struct AdamWConfig {
 
 impl Default for AdamWConfig {
     fn default() -> Self {
-        AdamWConfig { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, max_grad_norm: None }
+        AdamWConfig {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.0,
+            max_grad_norm: None,
+        }
     }
 }
 
@@ -91,7 +107,8 @@ impl Op for AdamW {
             v.data[k] = b2 * v.data[k] + (1.0 - b2) * g * g;
             let mhat = m.data[k] / (1.0 - b1.powf(t));
             let vhat = v.data[k] / (1.0 - b2.powf(t));
-            p.data[k] = p.data[k] * (1.0 - lr * self.weight_decay as f64) - lr * mhat / (vhat.sqrt() + self.eps as f64);
+            p.data[k] = p.data[k] * (1.0 - lr * self.weight_decay as f64)
+                - lr * mhat / (vhat.sqrt() + self.eps as f64);
         }
         vec![p, m, v]
     }
@@ -99,7 +116,14 @@ impl Op for AdamW {
         let n = i[0].numel();
         Ok(Plan::one(
             Launch::new("optim", "adamw")
-                .params(vec![n as u32, f(self.lr), f(self.beta1), f(self.beta2), f(self.eps), f(self.weight_decay)])
+                .params(vec![
+                    n as u32,
+                    f(self.lr),
+                    f(self.beta1),
+                    f(self.beta2),
+                    f(self.eps),
+                    f(self.weight_decay),
+                ])
                 .at(1, Bind::In(1))
                 .at(2, Bind::In(4))
                 .at(3, Bind::In(5))
@@ -129,17 +153,25 @@ impl Op for ClipScale {
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         if i[0].rank() != 1 {
-            return Err(GraphError::Shape("clip_scale takes a [k] vector of sums of squares".into()));
+            return Err(GraphError::Shape(
+                "clip_scale takes a [k] vector of sums of squares".into(),
+            ));
         }
         Ok(vec![Meta::f32(&[2])])
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
         let norm = i[0].data.iter().sum::<f64>().sqrt();
-        vec![HostTensor::new(&[2], vec![(self.max_norm as f64 / (norm + 1e-6)).min(1.0), norm])]
+        vec![HostTensor::new(
+            &[2],
+            vec![(self.max_norm as f64 / (norm + 1e-6)).min(1.0), norm],
+        )]
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         Ok(Plan::one(
-            Launch::new("optim", "clip_scale").params(vec![i[0].numel() as u32, f(self.max_norm)]).at(4, Bind::In(0)).at(12, Bind::Out(0)),
+            Launch::new("optim", "clip_scale")
+                .params(vec![i[0].numel() as u32, f(self.max_norm)])
+                .at(4, Bind::In(0))
+                .at(12, Bind::Out(0)),
         ))
     }
 }
@@ -159,34 +191,65 @@ impl Graph {
 
     /// Appends AdamW updates of `params` from `grads` (same order), with global-norm clipping.
     /// Optimizer state lives in `store` under `{name}.step`, `{name}.m.<param>`, `{name}.v.<param>`.
-    pub fn adamw(&mut self, store: &mut ParamStore, name: &str, params: &[Tensor], grads: &[Tensor], cfg: &AdamWConfig) -> Result<OptimStep> {
+    pub fn adamw(
+        &mut self,
+        store: &mut ParamStore,
+        name: &str,
+        params: &[Tensor],
+        grads: &[Tensor],
+        cfg: &AdamWConfig,
+    ) -> Result<OptimStep> {
         if params.len() != grads.len() {
-            return Err(GraphError::Shape(format!("adamw: {} params but {} grads", params.len(), grads.len())));
+            return Err(GraphError::Shape(format!(
+                "adamw: {} params but {} grads",
+                params.len(),
+                grads.len()
+            )));
         }
         let mut sumsq = Vec::with_capacity(grads.len());
         for &g in grads {
             let sq = self.square(g)?;
             sumsq.push(self.sum_all(sq)?);
         }
-        let all = if sumsq.is_empty() { self.full(&[1], 0.0)? } else { self.concat(&sumsq, 0)? };
-        let clip = self.apply1(ClipScale { max_norm: cfg.max_grad_norm.unwrap_or(f32::INFINITY) }, &[all])?;
+        let all = if sumsq.is_empty() {
+            self.full(&[1], 0.0)?
+        } else {
+            self.concat(&sumsq, 0)?
+        };
+        let clip = self.apply1(
+            ClipScale {
+                max_norm: cfg.max_grad_norm.unwrap_or(f32::INFINITY),
+            },
+            &[all],
+        )?;
         let scale = self.slice(clip, 0, 0, 1)?;
         let grad_norm = self.slice(clip, 0, 1, 1)?;
         let step_id = store.state_or_zeros(&format!("{name}.step"), Meta::u32(&[1]))?;
         let step_param = self.param(store, step_id);
         let step = self.increment(step_param, 1)?;
         for (&p, &g) in params.iter().zip(grads) {
-            let pid = self
-                .param_of(p)
-                .ok_or_else(|| GraphError::Op { op: "adamw".into(), msg: "can only update parameters from the store".into() })?;
+            let pid = self.param_of(p).ok_or_else(|| GraphError::Op {
+                op: "adamw".into(),
+                msg: "can only update parameters from the store".into(),
+            })?;
             let pname = store.name(pid).to_string();
             let meta = store.meta(pid).clone();
-            let decay = if store.entry(pid).weight_decay { cfg.weight_decay } else { 0.0 };
+            let decay = if store.entry(pid).weight_decay {
+                cfg.weight_decay
+            } else {
+                0.0
+            };
             let m = store.state_or_zeros(&format!("{name}.m.{pname}"), meta.clone())?;
             let v = store.state_or_zeros(&format!("{name}.v.{pname}"), meta)?;
             let (m, v) = (self.param(store, m), self.param(store, v));
             self.apply(
-                AdamW { lr: cfg.lr, beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, weight_decay: decay },
+                AdamW {
+                    lr: cfg.lr,
+                    beta1: cfg.beta1,
+                    beta2: cfg.beta2,
+                    eps: cfg.eps,
+                    weight_decay: decay,
+                },
                 &[p, g, m, v, step, scale],
             )?;
         }

@@ -37,7 +37,12 @@ fn layout(x: &[usize], target: &[usize]) -> Layout {
             kept_strides.push(st[k]);
         }
     }
-    Layout { out_keep: t, kept_strides, red_dims, red_strides }
+    Layout {
+        out_keep: t,
+        kept_strides,
+        red_dims,
+        red_strides,
+    }
 }
 
 impl Op for SumTo {
@@ -46,8 +51,13 @@ impl Op for SumTo {
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         check_rank("sum_to", &i[0].shape)?;
-        if self.shape.len() > i[0].rank() || broadcast_shapes(&i[0].shape, &self.shape)? != i[0].shape {
-            return Err(GraphError::Shape(format!("cannot sum {:?} down to {:?}", i[0].shape, self.shape)));
+        if self.shape.len() > i[0].rank()
+            || broadcast_shapes(&i[0].shape, &self.shape)? != i[0].shape
+        {
+            return Err(GraphError::Shape(format!(
+                "cannot sum {:?} down to {:?}",
+                i[0].shape, self.shape
+            )));
         }
         Ok(vec![Meta::f32(&self.shape)])
     }
@@ -69,9 +79,20 @@ impl Op for SumTo {
             .collect();
         vec![HostTensor::new(&self.shape, data)]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let s = g.shape(i[0]).to_vec();
-        let dy = if self.alpha != 1.0 { g.scale(gr[0].unwrap(), self.alpha)? } else { gr[0].unwrap() };
+        let dy = if self.alpha != 1.0 {
+            g.scale(gr[0].unwrap(), self.alpha)?
+        } else {
+            gr[0].unwrap()
+        };
         Ok(vec![Some(g.expand(dy, &s)?)])
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
@@ -79,7 +100,11 @@ impl Op for SumTo {
         let n_out = o[0].numel();
         let red_total: usize = l.red_dims.iter().product();
         // Few outputs over a long reduction: split it into chunks so many invocations share the work.
-        let chunks = if red_total >= 4096 && n_out < 4096 { (red_total / 1024).clamp(1, 1024) } else { 1 };
+        let chunks = if red_total >= 4096 && n_out < 4096 {
+            (red_total / 1024).clamp(1, 1024)
+        } else {
+            1
+        };
         let mut p = vec![n_out as u32, i[0].rank() as u32];
         p.extend(padded(&l.out_keep));
         p.extend(padded(&l.kept_strides));
@@ -90,7 +115,11 @@ impl Op for SumTo {
         debug_assert!(l.red_dims.len() <= MAX_RANK);
         if chunks == 1 {
             return Ok(Plan::one(
-                Launch::new("reduce", "sum_partial").params(p).reads(&[Bind::In(0)]).writes(&[Bind::Out(0)]).threads(n_out),
+                Launch::new("reduce", "sum_partial")
+                    .params(p)
+                    .reads(&[Bind::In(0)])
+                    .writes(&[Bind::Out(0)])
+                    .threads(n_out),
             ));
         }
         Ok(Plan {
@@ -121,7 +150,13 @@ impl Graph {
         if self.shape(x) == shape {
             return Ok(x);
         }
-        self.apply1(SumTo { shape: shape.to_vec(), alpha: 1.0 }, &[x])
+        self.apply1(
+            SumTo {
+                shape: shape.to_vec(),
+                alpha: 1.0,
+            },
+            &[x],
+        )
     }
 
     fn reduce_axis(&mut self, x: Tensor, axis: isize, keepdim: bool, mean: bool) -> Result<Tensor> {
@@ -130,7 +165,13 @@ impl Graph {
         let mut k = s.clone();
         k[a] = 1;
         let alpha = if mean { 1.0 / s[a] as f32 } else { 1.0 };
-        let y = self.apply1(SumTo { shape: k.clone(), alpha }, &[x])?;
+        let y = self.apply1(
+            SumTo {
+                shape: k.clone(),
+                alpha,
+            },
+            &[x],
+        )?;
         if keepdim {
             return Ok(y);
         }
@@ -151,21 +192,35 @@ impl Graph {
     pub fn sum_all(&mut self, x: Tensor) -> Result<Tensor> {
         let n = self.meta(x).numel();
         let flat = self.reshape(x, &[n])?;
-        self.apply1(SumTo { shape: vec![1], alpha: 1.0 }, &[flat])
+        self.apply1(
+            SumTo {
+                shape: vec![1],
+                alpha: 1.0,
+            },
+            &[flat],
+        )
     }
 
     /// Mean of every element, shape `[1]`.
     pub fn mean_all(&mut self, x: Tensor) -> Result<Tensor> {
         let n = self.meta(x).numel();
         let flat = self.reshape(x, &[n])?;
-        self.apply1(SumTo { shape: vec![1], alpha: 1.0 / n.max(1) as f32 }, &[flat])
+        self.apply1(
+            SumTo {
+                shape: vec![1],
+                alpha: 1.0 / n.max(1) as f32,
+            },
+            &[flat],
+        )
     }
 }
 
 pub fn normalize_axis(axis: isize, rank: usize) -> Result<usize> {
     let a = if axis < 0 { axis + rank as isize } else { axis };
     if a < 0 || a as usize >= rank {
-        return Err(GraphError::Shape(format!("axis {axis} out of range for rank {rank}")));
+        return Err(GraphError::Shape(format!(
+            "axis {axis} out of range for rank {rank}"
+        )));
     }
     Ok(a as usize)
 }

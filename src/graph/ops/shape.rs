@@ -17,14 +17,29 @@ impl Op for Reshape {
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         let n: usize = self.0.iter().product();
         if n != i[0].numel() {
-            return Err(GraphError::Shape(format!("cannot reshape {:?} ({} elements) to {:?}", i[0].shape, i[0].numel(), self.0)));
+            return Err(GraphError::Shape(format!(
+                "cannot reshape {:?} ({} elements) to {:?}",
+                i[0].shape,
+                i[0].numel(),
+                self.0
+            )));
         }
-        Ok(vec![Meta { shape: self.0.clone(), dtype: i[0].dtype }])
+        Ok(vec![Meta {
+            shape: self.0.clone(),
+            dtype: i[0].dtype,
+        }])
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
         vec![HostTensor::new(&self.0, i[0].data.clone())]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let s = g.shape(i[0]).to_vec();
         Ok(vec![Some(g.reshape(gr[0].unwrap(), &s)?)])
     }
@@ -50,7 +65,14 @@ impl Op for StopGradient {
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
         vec![i[0].clone()]
     }
-    fn backward(&self, _: &mut Graph, _: &[Tensor], _: &[Tensor], _: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        _: &mut Graph,
+        _: &[Tensor],
+        _: &[Tensor],
+        _: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         Ok(vec![None])
     }
     fn plan(&self, _: &PlanCtx, _: &[Meta], _: &[Meta]) -> Result<Plan> {
@@ -61,13 +83,24 @@ impl Op for StopGradient {
     }
 }
 
-fn strided_launch(entry: &'static str, dims: &[usize], strides: &[usize], base: usize, src: Bind, dst: Bind) -> Launch {
+fn strided_launch(
+    entry: &'static str,
+    dims: &[usize],
+    strides: &[usize],
+    base: usize,
+    src: Bind,
+    dst: Bind,
+) -> Launch {
     let n: usize = dims.iter().product();
     let mut p = vec![n as u32, dims.len() as u32];
     p.extend(padded(dims));
     p.extend(padded(strides));
     p.push(base as u32);
-    Launch::new("shape", entry).params(p).reads(&[src]).writes(&[dst]).threads(n)
+    Launch::new("shape", entry)
+        .params(p)
+        .reads(&[src])
+        .writes(&[dst])
+        .threads(n)
 }
 
 /// Output axis k is input axis `perm[k]`.
@@ -90,16 +123,31 @@ impl Op for Permute {
         let mut seen = self.0.clone();
         seen.sort_unstable();
         if seen != (0..i[0].rank()).collect::<Vec<_>>() {
-            return Err(GraphError::Shape(format!("{:?} is not a permutation of the axes of {:?}", self.0, i[0].shape)));
+            return Err(GraphError::Shape(format!(
+                "{:?} is not a permutation of the axes of {:?}",
+                self.0, i[0].shape
+            )));
         }
-        Ok(vec![Meta { shape: self.0.iter().map(|&p| i[0].shape[p]).collect(), dtype: i[0].dtype }])
+        Ok(vec![Meta {
+            shape: self.0.iter().map(|&p| i[0].shape[p]).collect(),
+            dtype: i[0].dtype,
+        }])
     }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
         let st = self.in_strides(&i[0].shape);
-        let d = (0..o[0].numel()).map(|k| i[0].data[super::offset(&super::unravel(k, &o[0].shape), &st)]).collect();
+        let d = (0..o[0].numel())
+            .map(|k| i[0].data[super::offset(&super::unravel(k, &o[0].shape), &st)])
+            .collect();
         vec![HostTensor::new(&o[0].shape, d)]
     }
-    fn backward(&self, g: &mut Graph, _: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        _: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let mut inv = vec![0; self.0.len()];
         for (k, &p) in self.0.iter().enumerate() {
             inv[p] = k;
@@ -107,7 +155,14 @@ impl Op for Permute {
         Ok(vec![Some(g.permute(gr[0].unwrap(), &inv)?)])
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
-        Ok(Plan::one(strided_launch("gather_strided", &o[0].shape, &self.in_strides(&i[0].shape), 0, Bind::In(0), Bind::Out(0))))
+        Ok(Plan::one(strided_launch(
+            "gather_strided",
+            &o[0].shape,
+            &self.in_strides(&i[0].shape),
+            0,
+            Bind::In(0),
+            Bind::Out(0),
+        )))
     }
 }
 
@@ -136,21 +191,47 @@ impl Op for Slice {
         }
         let mut s = i[0].shape.clone();
         s[self.axis] = self.len;
-        Ok(vec![Meta { shape: s, dtype: i[0].dtype }])
+        Ok(vec![Meta {
+            shape: s,
+            dtype: i[0].dtype,
+        }])
     }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
         let st = row_major(&i[0].shape);
         let base = self.start * st[self.axis];
-        let d = (0..o[0].numel()).map(|k| i[0].data[base + super::offset(&super::unravel(k, &o[0].shape), &st)]).collect();
+        let d = (0..o[0].numel())
+            .map(|k| i[0].data[base + super::offset(&super::unravel(k, &o[0].shape), &st)])
+            .collect();
         vec![HostTensor::new(&o[0].shape, d)]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let full = g.shape(i[0]).to_vec();
-        Ok(vec![Some(g.apply1(PadSlice { full, axis: self.axis, start: self.start }, &[gr[0].unwrap()])?)])
+        Ok(vec![Some(g.apply1(
+            PadSlice {
+                full,
+                axis: self.axis,
+                start: self.start,
+            },
+            &[gr[0].unwrap()],
+        )?)])
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
         let st = row_major(&i[0].shape);
-        Ok(Plan::one(strided_launch("gather_strided", &o[0].shape, &st, self.start * st[self.axis], Bind::In(0), Bind::Out(0))))
+        Ok(Plan::one(strided_launch(
+            "gather_strided",
+            &o[0].shape,
+            &st,
+            self.start * st[self.axis],
+            Bind::In(0),
+            Bind::Out(0),
+        )))
     }
 }
 
@@ -167,7 +248,10 @@ impl Op for PadSlice {
         "pad_slice".into()
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
-        Ok(vec![Meta { shape: self.full.clone(), dtype: i[0].dtype }])
+        Ok(vec![Meta {
+            shape: self.full.clone(),
+            dtype: i[0].dtype,
+        }])
     }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
         let st = row_major(&self.full);
@@ -178,9 +262,21 @@ impl Op for PadSlice {
         }
         vec![out]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let len = g.shape(i[0])[self.axis];
-        Ok(vec![Some(g.slice(gr[0].unwrap(), self.axis as isize, self.start, len)?)])
+        Ok(vec![Some(g.slice(
+            gr[0].unwrap(),
+            self.axis as isize,
+            self.start,
+            len,
+        )?)])
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let st = row_major(&self.full);
@@ -210,11 +306,16 @@ impl Op for Concat {
         "concat".into()
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
-        let first = i.first().ok_or_else(|| GraphError::Shape("concat of nothing".into()))?;
+        let first = i
+            .first()
+            .ok_or_else(|| GraphError::Shape("concat of nothing".into()))?;
         check_rank("concat", &first.shape)?;
         let mut s = first.shape.clone();
         if self.0 >= s.len() {
-            return Err(GraphError::Shape(format!("concat axis {} out of range for {:?}", self.0, s)));
+            return Err(GraphError::Shape(format!(
+                "concat axis {} out of range for {:?}",
+                self.0, s
+            )));
         }
         s[self.0] = 0;
         for m in i {
@@ -222,11 +323,17 @@ impl Op for Concat {
                 && m.dtype == first.dtype
                 && (0..m.rank()).all(|k| k == self.0 || m.shape[k] == first.shape[k]);
             if !ok {
-                return Err(GraphError::Shape(format!("concat on axis {}: {:?} does not match {:?}", self.0, m.shape, first.shape)));
+                return Err(GraphError::Shape(format!(
+                    "concat on axis {}: {:?} does not match {:?}",
+                    self.0, m.shape, first.shape
+                )));
             }
             s[self.0] += m.shape[self.0];
         }
-        Ok(vec![Meta { shape: s, dtype: first.dtype }])
+        Ok(vec![Meta {
+            shape: s,
+            dtype: first.dtype,
+        }])
     }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
         let st = row_major(&o[0].shape);
@@ -234,18 +341,30 @@ impl Op for Concat {
         let mut start = 0;
         for t in i {
             for k in 0..t.numel() {
-                out.data[start * st[self.0] + super::offset(&super::unravel(k, &t.shape), &st)] = t.data[k];
+                out.data[start * st[self.0] + super::offset(&super::unravel(k, &t.shape), &st)] =
+                    t.data[k];
             }
             start += t.shape[self.0];
         }
         vec![out]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         let mut start = 0;
         let mut out = vec![];
         for (k, &t) in i.iter().enumerate() {
             let len = g.shape(t)[self.0];
-            out.push(if needs[k] { Some(g.slice(gr[0].unwrap(), self.0 as isize, start, len)?) } else { None });
+            out.push(if needs[k] {
+                Some(g.slice(gr[0].unwrap(), self.0 as isize, start, len)?)
+            } else {
+                None
+            });
             start += len;
         }
         Ok(out)
@@ -267,7 +386,10 @@ impl Op for Concat {
             }
             start += m.shape[self.0];
         }
-        Ok(Plan { scratch: vec![], steps })
+        Ok(Plan {
+            scratch: vec![],
+            steps,
+        })
     }
 }
 
@@ -291,7 +413,10 @@ impl Graph {
     pub fn transpose(&mut self, x: Tensor) -> Result<Tensor> {
         let r = self.shape(x).len();
         if r < 2 {
-            return Err(GraphError::Shape(format!("transpose needs rank >= 2, got {:?}", self.shape(x))));
+            return Err(GraphError::Shape(format!(
+                "transpose needs rank >= 2, got {:?}",
+                self.shape(x)
+            )));
         }
         let mut p: Vec<usize> = (0..r).collect();
         p.swap(r - 1, r - 2);

@@ -31,7 +31,10 @@ impl Op for Softmax {
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         if i[0].dtype != DType::F32 || i[0].rank() == 0 {
-            return Err(GraphError::Shape(format!("{} takes an f32 tensor of rank >= 1", self.name())));
+            return Err(GraphError::Shape(format!(
+                "{} takes an f32 tensor of rank >= 1",
+                self.name()
+            )));
         }
         Ok(vec![i[0].clone()])
     }
@@ -40,15 +43,33 @@ impl Op for Softmax {
         let mut d = Vec::with_capacity(i[0].numel());
         for row in i[0].data.chunks(v) {
             let l = lse(row);
-            d.extend(row.iter().map(|x| if self.log { x - l } else { (x - l).exp() }));
+            d.extend(
+                row.iter()
+                    .map(|x| if self.log { x - l } else { (x - l).exp() }),
+            );
         }
         vec![HostTensor::new(&i[0].shape, d)]
     }
-    fn backward(&self, g: &mut Graph, _: &[Tensor], o: &[Tensor], gr: &[Option<Tensor>], _: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        Ok(vec![Some(g.apply1(SoftmaxGrad { log: self.log }, &[o[0], gr[0].unwrap()])?)])
+    fn backward(
+        &self,
+        g: &mut Graph,
+        _: &[Tensor],
+        o: &[Tensor],
+        gr: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![Some(g.apply1(
+            SoftmaxGrad { log: self.log },
+            &[o[0], gr[0].unwrap()],
+        )?)])
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
-        Ok(row_launch(if self.log { "log_softmax" } else { "softmax" }, i[0].rows(), i[0].last(), &[Bind::In(0)]))
+        Ok(row_launch(
+            if self.log { "log_softmax" } else { "softmax" },
+            i[0].rows(),
+            i[0].last(),
+            &[Bind::In(0)],
+        ))
     }
 }
 
@@ -80,8 +101,17 @@ impl Op for SoftmaxGrad {
         vec![HostTensor::new(&i[0].shape, d)]
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
-        let e = if self.log { "log_softmax_grad" } else { "softmax_grad" };
-        Ok(row_launch(e, i[0].rows(), i[0].last(), &[Bind::In(0), Bind::In(1)]))
+        let e = if self.log {
+            "log_softmax_grad"
+        } else {
+            "softmax_grad"
+        };
+        Ok(row_launch(
+            e,
+            i[0].rows(),
+            i[0].last(),
+            &[Bind::In(0), Bind::In(1)],
+        ))
     }
 }
 
@@ -97,7 +127,9 @@ impl Op for CrossEntropy {
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         let rows_shape = &i[0].shape[..i[0].rank().saturating_sub(1)];
         if i[0].dtype != DType::F32 || i[1].dtype != DType::U32 || i[2].dtype != DType::F32 {
-            return Err(GraphError::Shape("cross_entropy takes f32 logits, u32 targets, f32 mask".into()));
+            return Err(GraphError::Shape(
+                "cross_entropy takes f32 logits, u32 targets, f32 mask".into(),
+            ));
         }
         if i[1].shape != rows_shape || i[2].shape != rows_shape {
             return Err(GraphError::Shape(format!(
@@ -124,14 +156,32 @@ impl Op for CrossEntropy {
             .collect();
         vec![HostTensor::new(&o[0].shape, d)]
     }
-    fn backward(&self, g: &mut Graph, i: &[Tensor], _: &[Tensor], gr: &[Option<Tensor>], needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
         if needs[2] {
-            return Err(GraphError::NotDifferentiable("cross_entropy with respect to its mask".into()));
+            return Err(GraphError::NotDifferentiable(
+                "cross_entropy with respect to its mask".into(),
+            ));
         }
-        Ok(vec![Some(g.apply1(CrossEntropyGrad, &[i[0], i[1], i[2], gr[0].unwrap()])?), None, None])
+        Ok(vec![
+            Some(g.apply1(CrossEntropyGrad, &[i[0], i[1], i[2], gr[0].unwrap()])?),
+            None,
+            None,
+        ])
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
-        Ok(row_launch("cross_entropy", i[0].rows(), i[0].last(), &[Bind::In(0), Bind::In(1), Bind::In(2)]))
+        Ok(row_launch(
+            "cross_entropy",
+            i[0].rows(),
+            i[0].last(),
+            &[Bind::In(0), Bind::In(1), Bind::In(2)],
+        ))
     }
 }
 
@@ -152,12 +202,23 @@ impl Op for CrossEntropyGrad {
             let t = (i[1].data[r] as usize).min(v - 1);
             let w = i[2].data[r] * i[3].data[r];
             let l = lse(row);
-            d.extend(row.iter().enumerate().map(|(j, x)| if w == 0.0 { 0.0 } else { w * ((x - l).exp() - (j == t) as u8 as f64) }));
+            d.extend(row.iter().enumerate().map(|(j, x)| {
+                if w == 0.0 {
+                    0.0
+                } else {
+                    w * ((x - l).exp() - (j == t) as u8 as f64)
+                }
+            }));
         }
         vec![HostTensor::new(&i[0].shape, d)]
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
-        Ok(row_launch("cross_entropy_grad", i[0].rows(), i[0].last(), &[Bind::In(0), Bind::In(1), Bind::In(2), Bind::In(3)]))
+        Ok(row_launch(
+            "cross_entropy_grad",
+            i[0].rows(),
+            i[0].last(),
+            &[Bind::In(0), Bind::In(1), Bind::In(2), Bind::In(3)],
+        ))
     }
 }
 
@@ -169,7 +230,12 @@ impl Graph {
         self.apply1(Softmax { log: true }, &[x])
     }
     /// Per-row masked cross-entropy (reduce it yourself: e.g. sum / mask count).
-    pub fn cross_entropy(&mut self, logits: Tensor, targets: Tensor, mask: Tensor) -> Result<Tensor> {
+    pub fn cross_entropy(
+        &mut self,
+        logits: Tensor,
+        targets: Tensor,
+        mask: Tensor,
+    ) -> Result<Tensor> {
         self.apply1(CrossEntropy, &[logits, targets, mask])
     }
 }

@@ -1,0 +1,63 @@
+//! `marie-gpu info`: every adapter wgpu sees, with the limits and features that matter for compute.
+
+use anyhow::Result;
+use marie::gpu::{describe, enumerate_adapters, is_software, AdapterChoice, Gpu};
+
+#[derive(clap::Args, Debug)]
+pub struct InfoArgs {
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: &InfoArgs, choice: &AdapterChoice) -> Result<()> {
+    let adapters = enumerate_adapters();
+    let mut list = vec![];
+    for a in &adapters {
+        let info = a.get_info();
+        let l = a.limits();
+        let f = a.features();
+        list.push(serde_json::json!({
+            "name": info.name,
+            "backend": format!("{:?}", info.backend),
+            "device_type": format!("{:?}", info.device_type),
+            "driver": format!("{} {}", info.driver, info.driver_info),
+            "software": is_software(&info),
+            "limits": {
+                "max_compute_workgroup_storage_size": l.max_compute_workgroup_storage_size,
+                "max_compute_invocations_per_workgroup": l.max_compute_invocations_per_workgroup,
+                "max_compute_workgroup_size_x": l.max_compute_workgroup_size_x,
+                "max_compute_workgroups_per_dimension": l.max_compute_workgroups_per_dimension,
+                "max_storage_buffer_binding_size": l.max_storage_buffer_binding_size,
+                "max_buffer_size": l.max_buffer_size,
+                "max_storage_buffers_per_shader_stage": l.max_storage_buffers_per_shader_stage,
+            },
+            "features": {
+                "subgroup": f.contains(wgpu::Features::SUBGROUP),
+                "shader_f16": f.contains(wgpu::Features::SHADER_F16),
+                "timestamp_query": f.contains(wgpu::Features::TIMESTAMP_QUERY),
+                "timestamp_query_inside_passes": f.contains(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES),
+                "float32_atomic": f.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC),
+            },
+        }));
+    }
+    // The adapter `--adapter` picks; an error here (e.g. no match) makes the command fail.
+    let gpu = Gpu::new(choice)?;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({ "selected": gpu.describe(), "adapters": list })
+            )?
+        );
+        return Ok(());
+    }
+    println!("{} adapter(s):", adapters.len());
+    for (a, j) in adapters.iter().zip(&list) {
+        println!("- {}", describe(&a.get_info()));
+        println!("    limits:   {}", j["limits"]);
+        println!("    features: {}", j["features"]);
+    }
+    println!("selected: {}", gpu.describe());
+    Ok(())
+}

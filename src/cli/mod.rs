@@ -1,0 +1,5 @@
+//! The `marie-gpu` subcommands.
+
+pub mod bench;
+pub mod demo;
+pub mod info;

@@ -1,0 +1,273 @@
+//! The executor end to end: a whole MLP training step (forward, backward, clipping, AdamW) as one graph,
+//! determinism, GPU vs reference on a full step, buffer reuse, and checkpoints.
+
+mod common;
+use common::*;
+
+use std::collections::BTreeMap;
+
+use marie::graph::checkpoint;
+use marie::graph::ops::optim::AdamWConfig;
+use marie::graph::reference::RefState;
+use marie::graph::{GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
+use marie::nn::{Activation, LinearInit, Mlp};
+use marie::rng::Rng;
+
+struct Setup {
+    store: ParamStore,
+    graph: Graph,
+    loss: Tensor,
+    grad_norm: Tensor,
+    x: Vec<f32>,
+    y: Vec<f32>,
+}
+
+const N: usize = 64;
+const IN: usize = 5;
+
+/// A 2-hidden-layer MLP regressing a fixed random teacher network's outputs.
+fn setup(seed: u64, clip: Option<f32>) -> Setup {
+    let mut rng = Rng::new(seed);
+    let mut teacher_store = ParamStore::new();
+    let teacher = Mlp::new(
+        &mut teacher_store,
+        &mut rng,
+        "teacher",
+        &[IN, 16, 1],
+        Activation::Tanh,
+        LinearInit::Default,
+    )
+    .unwrap();
+    let x: Vec<f32> = (0..N * IN)
+        .map(|_| rng.uniform_range(-1.5, 1.5) as f32)
+        .collect();
+    let mut tg = Graph::new();
+    let tx = tg.input_f32("x", &[N, IN]).unwrap();
+    let ty = teacher.forward(&mut tg, &teacher_store, tx).unwrap();
+    let mut inputs = std::collections::HashMap::new();
+    inputs.insert("x".to_string(), HostTensor::from_f32(&[N, IN], &x));
+    let y = RefExecutor::run(
+        &tg,
+        &mut RefState::from_store(&teacher_store),
+        &inputs,
+        &[ty],
+    )
+    .unwrap()[0]
+        .to_f32();
+
+    let mut store = ParamStore::new();
+    let mlp = Mlp::new(
+        &mut store,
+        &mut rng,
+        "mlp",
+        &[IN, 32, 32, 1],
+        Activation::Gelu,
+        LinearInit::Default,
+    )
+    .unwrap();
+    let mut g = Graph::new();
+    let xi = g.input_f32("x", &[N, IN]).unwrap();
+    let yi = g.input_f32("y", &[N, 1]).unwrap();
+    let pred = mlp.forward(&mut g, &store, xi).unwrap();
+    let loss = g.mse(pred, yi).unwrap();
+    let params = marie::nn::param_values(&mut g, &store, &mlp.params());
+    let grads = g.backward(loss, &params).unwrap();
+    let cfg = AdamWConfig {
+        lr: 3e-3,
+        weight_decay: 1e-4,
+        max_grad_norm: clip,
+        ..Default::default()
+    };
+    let step = g.adamw(&mut store, "opt", &params, &grads, &cfg).unwrap();
+    Setup {
+        store,
+        graph: g,
+        loss,
+        grad_norm: step.grad_norm,
+        x,
+        y,
+    }
+}
+
+fn train(seed: u64, steps: usize) -> (Vec<f32>, ParamStore) {
+    let mut s = setup(seed, Some(1.0));
+    s.store.attach(&gpu()).unwrap();
+    let exe = GpuExecutor::compile(&gpu(), &s.graph, &s.store, &[s.loss]).unwrap();
+    exe.set_input_f32("x", &s.x).unwrap();
+    exe.set_input_f32("y", &s.y).unwrap();
+    let mut losses = vec![];
+    for _ in 0..steps {
+        exe.run().unwrap();
+        losses.push(exe.read_one(s.loss).unwrap()[0]);
+    }
+    s.store.pull().unwrap();
+    (losses, s.store)
+}
+
+#[test]
+fn mlp_regression_cuts_loss_100x_and_is_bitwise_deterministic() {
+    let seed = seed("mlp");
+    let (losses, store_a) = train(seed, 600);
+    let (first, last) = (losses[0], *losses.last().unwrap());
+    eprintln!("mlp loss {first} -> {last}");
+    assert!(first > 0.0 && last.is_finite());
+    assert!(
+        last * 100.0 <= first,
+        "loss only fell from {first} to {last}"
+    );
+    let (losses_b, store_b) = train(seed, 600);
+    assert_eq!(losses, losses_b, "same seed must give the same losses");
+    for id in store_a.ids() {
+        assert_eq!(
+            store_a.host_words(id),
+            store_b.host_words(id),
+            "'{}' differs between runs",
+            store_a.name(id)
+        );
+    }
+}
+
+#[test]
+fn gpu_training_step_matches_reference_step() {
+    let mut s = setup(seed("step"), Some(0.5));
+    let mut state = RefState::from_store(&s.store);
+    let mut inputs = std::collections::HashMap::new();
+    inputs.insert("x".to_string(), HostTensor::from_f32(&[N, IN], &s.x));
+    inputs.insert("y".to_string(), HostTensor::from_f32(&[N, 1], &s.y));
+    let mut ref_losses = vec![];
+    for _ in 0..3 {
+        ref_losses
+            .push(RefExecutor::run(&s.graph, &mut state, &inputs, &[s.loss, s.grad_norm]).unwrap());
+    }
+    s.store.attach(&gpu()).unwrap();
+    let exe = GpuExecutor::compile(&gpu(), &s.graph, &s.store, &[s.loss, s.grad_norm]).unwrap();
+    exe.set_input_f32("x", &s.x).unwrap();
+    exe.set_input_f32("y", &s.y).unwrap();
+    for r in &ref_losses {
+        exe.run().unwrap();
+        let out = exe.read(&[s.loss, s.grad_norm]).unwrap();
+        assert_close(
+            "loss",
+            &out[0],
+            &r[0].data,
+            Tol {
+                atol: 1e-5,
+                rtol: 1e-4,
+            },
+        );
+        assert_close(
+            "grad norm",
+            &out[1],
+            &r[1].data,
+            Tol {
+                atol: 1e-5,
+                rtol: 1e-3,
+            },
+        );
+    }
+    s.store.pull().unwrap();
+    for id in s.store.ids() {
+        let got = s.store.host_f32(id);
+        // Adam divides by sqrt(v): tiny gradient differences are amplified where v is tiny, so 1e-3.
+        assert_close(
+            s.store.name(id),
+            &got,
+            &state.values[id.index()].data,
+            Tol {
+                atol: 1e-4,
+                rtol: 1e-3,
+            },
+        );
+    }
+    assert_eq!(s.store.host_words(s.store.id("opt.step").unwrap()), &[3]);
+}
+
+#[test]
+fn intermediate_buffers_are_reused() {
+    let s = setup(1, None);
+    let mut store = s.store;
+    store.attach(&gpu()).unwrap();
+    let exe = GpuExecutor::compile(&gpu(), &s.graph, &store, &[s.loss]).unwrap();
+    let total: u64 = s
+        .graph
+        .values
+        .iter()
+        .filter(|v| matches!(v.source, marie::graph::graph::Source::Node { .. }))
+        .map(|v| v.meta.bytes())
+        .sum();
+    assert!(
+        exe.intermediate_bytes() < total / 2,
+        "pool {} bytes vs {} bytes of node outputs",
+        exe.intermediate_bytes(),
+        total
+    );
+}
+
+#[test]
+fn checkpoint_round_trip_is_bitwise_and_bad_files_are_refused() {
+    let (_, mut store) = train(seed("ckpt"), 5);
+    let dir = std::env::temp_dir().join(format!("marie-ckpt-{}", std::process::id()));
+    let path = dir.join("model.safetensors");
+    let mut meta = BTreeMap::new();
+    meta.insert("env_steps".to_string(), "1234".to_string());
+    checkpoint::save(&mut store, &path, &meta).unwrap();
+
+    let (_, mut other) = train(seed("ckpt-other") ^ 7, 2);
+    other.attach(&gpu()).unwrap();
+    let back = checkpoint::load(&mut other, &path).unwrap();
+    assert_eq!(back.get("env_steps").map(String::as_str), Some("1234"));
+    other.pull().unwrap();
+    for id in store.ids() {
+        assert_eq!(
+            store.host_words(id),
+            other.host_words(id),
+            "'{}' differs after load",
+            store.name(id)
+        );
+    }
+    assert!(
+        store.id("opt.m.mlp.0.weight").is_some(),
+        "optimizer moments are part of the checkpoint"
+    );
+
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.join("truncated.safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() - 100]).unwrap();
+    let e = checkpoint::load(&mut other, &cut).unwrap_err().to_string();
+    assert!(
+        e.contains("truncated.safetensors") && e.contains("not a valid safetensors"),
+        "{e}"
+    );
+
+    let mut bigger = ParamStore::new();
+    let mut rng = Rng::new(3);
+    Mlp::new(
+        &mut bigger,
+        &mut rng,
+        "mlp",
+        &[IN, 33, 32, 1],
+        Activation::Gelu,
+        LinearInit::Default,
+    )
+    .unwrap();
+    let e = checkpoint::load(&mut bigger, &path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("mlp.0.weight") && e.contains("[5, 32]") && e.contains("[5, 33]"),
+        "{e}"
+    );
+    let mut extra = ParamStore::new();
+    extra
+        .add(
+            "not.there",
+            &[2],
+            marie::graph::params::Init::Zeros,
+            false,
+            &mut rng,
+        )
+        .unwrap();
+    let e = checkpoint::load(&mut extra, &path).unwrap_err().to_string();
+    assert!(e.contains("'not.there' is missing"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
