@@ -172,3 +172,13 @@ fn dropout(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let keep = uniform01(seed, prm(3u), i) >= prmf(1u);
     out[i] = select(0.0, in0[i] * prmf(2u), keep);
 }
+
+@group(0) @binding(9) var<storage, read_write> out_u: array<u32>;
+
+// Rounds non-negative floats to u32 class ids. P: [n]
+@compute @workgroup_size(256)
+fn to_u32(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 256u);
+    if i >= prm(0u) { return; }
+    out_u[i] = u32(max(round(in0[i]), 0.0));
+}

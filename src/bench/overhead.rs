@@ -101,6 +101,11 @@ pub fn run(gpu: &Arc<Gpu>, small_ops: usize, reps: usize) -> Result<OverheadRepo
             .collect::<Vec<_>>(),
     )?;
     let mlp_step_ms = time_runs(gpu, &mexe, reps)?;
+    if std::env::var("MARIE_PROFILE").is_ok() {
+        for (label, ms) in mexe.profile()? {
+            eprintln!("{ms:9.3} ms  {label}");
+        }
+    }
 
     Ok(OverheadReport {
         adapter: gpu.describe(),

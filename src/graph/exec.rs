@@ -434,6 +434,46 @@ impl GpuExecutor {
         &self.outputs
     }
 
+    /// Runs every dispatch alone (own submit + wait) and returns (label, ms): a coarse per-kernel profile
+    /// that works on any adapter (it includes the per-submit overhead of about 0.1 ms).
+    pub fn profile(&self) -> Result<Vec<(String, f64)>> {
+        let mut out = Vec::new();
+        for step in &self.steps {
+            let mut enc = self
+                .gpu
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("profile"),
+                });
+            let label = match step {
+                Step::Clear(b) => {
+                    enc.clear_buffer(b, 0, None);
+                    "clear".to_string()
+                }
+                Step::Dispatch {
+                    pipeline,
+                    bind_group,
+                    workgroups,
+                    label,
+                } => {
+                    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: None,
+                        timestamp_writes: None,
+                    });
+                    pass.set_pipeline(pipeline);
+                    pass.set_bind_group(0, bind_group, &[]);
+                    pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+                    label.clone()
+                }
+            };
+            let t = std::time::Instant::now();
+            self.gpu.queue.submit([enc.finish()]);
+            self.gpu.wait()?;
+            out.push((label, t.elapsed().as_secs_f64() * 1e3));
+        }
+        Ok(out)
+    }
+
     pub fn step_labels(&self) -> Vec<String> {
         self.steps
             .iter()

@@ -1,6 +1,9 @@
 //! Layers built from graph ops. A layer owns `ParamId`s in the shared store and appends its forward
 //! to whatever graph asks; the same weights serve training and inference graphs.
 
+pub mod attention;
+pub mod blocks;
+
 use crate::graph::params::{Init, ParamId, ParamStore};
 use crate::graph::{Graph, Result, Tensor};
 use crate::rng::Rng;

@@ -750,3 +750,49 @@ impl Graph {
         self.apply1(Dropout { p, salt }, &[x, seed])
     }
 }
+
+/// Rounds non-negative floats to `u32` ids (e.g. 0/1 masks to class targets); no gradient.
+#[derive(Debug)]
+pub struct ToU32;
+
+impl Op for ToU32 {
+    fn name(&self) -> String {
+        "to_u32".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        expect_f32("to_u32", i)?;
+        Ok(vec![Meta::u32(&i[0].shape)])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        vec![HostTensor::new(
+            &i[0].shape,
+            i[0].data.iter().map(|x| x.round().max(0.0)).collect(),
+        )]
+    }
+    fn backward(
+        &self,
+        _: &mut Graph,
+        _: &[Tensor],
+        _: &[Tensor],
+        _: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![None])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("elementwise", "to_u32")
+                .params(vec![n as u32])
+                .reads(&[Bind::In(0)])
+                .at(9, Bind::Out(0))
+                .threads(n),
+        ))
+    }
+}
+
+impl Graph {
+    pub fn to_class_ids(&mut self, x: Tensor) -> Result<Tensor> {
+        self.apply1(ToU32, &[x])
+    }
+}

@@ -1,0 +1,352 @@
+//! Transformer blocks: the GPT pre-LN block, the GEGLU feed-forward and Perceiver blocks, and the
+//! post-norm encoder layer (PyTorch's `TransformerEncoderLayer` defaults) used by the critic.
+
+use super::attention::{CrossAttention, SelfAttention};
+use super::{Activation, LayerNorm, Linear, LinearInit, Mlp};
+use crate::graph::params::{ParamId, ParamStore};
+use crate::graph::{Graph, Result, Tensor};
+use crate::rng::Rng;
+
+/// Dropout settings for one forward pass: probability and the `u32 [1]` seed value (None: eval mode).
+#[derive(Clone, Copy, Debug)]
+pub struct Dropout {
+    pub p: f32,
+    pub seed: Option<Tensor>,
+}
+
+impl Dropout {
+    pub const OFF: Dropout = Dropout { p: 0.0, seed: None };
+    pub fn apply(&self, g: &mut Graph, x: Tensor) -> Result<Tensor> {
+        match self.seed {
+            Some(s) if self.p > 0.0 => g.dropout(x, self.p, s),
+            _ => Ok(x),
+        }
+    }
+    fn attn_p(&self) -> f32 {
+        if self.seed.is_some() {
+            self.p
+        } else {
+            0.0
+        }
+    }
+}
+
+/// GPT-2 block: `x + attn(ln1 x)`, then `x + mlp(ln2 x)`, GELU MLP of 4x width.
+#[derive(Clone, Debug)]
+pub struct GptBlock {
+    pub ln1: LayerNorm,
+    pub attn: SelfAttention,
+    pub ln2: LayerNorm,
+    pub mlp: Mlp,
+}
+
+impl GptBlock {
+    pub fn new(
+        store: &mut ParamStore,
+        rng: &mut Rng,
+        name: &str,
+        width: usize,
+        heads: usize,
+        mlp_mult: usize,
+    ) -> Result<GptBlock> {
+        let init = LinearInit::Normal(0.02);
+        Ok(GptBlock {
+            ln1: LayerNorm::new(store, rng, &format!("{name}.ln1"), width)?,
+            attn: SelfAttention::new(store, rng, &format!("{name}.attn"), width, heads, init)?,
+            ln2: LayerNorm::new(store, rng, &format!("{name}.ln2"), width)?,
+            mlp: Mlp::new(
+                store,
+                rng,
+                &format!("{name}.mlp"),
+                &[width, mlp_mult * width, width],
+                Activation::Gelu,
+                init,
+            )?,
+        })
+    }
+
+    pub fn forward(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        x: Tensor,
+        bias: Option<Tensor>,
+        drop: Dropout,
+    ) -> Result<Tensor> {
+        let h = self.ln1.forward(g, store, x)?;
+        let a = self
+            .attn
+            .forward(g, store, h, bias, drop.attn_p(), drop.seed)?;
+        let a = drop.apply(g, a)?;
+        let x = g.add(x, a)?;
+        let h = self.ln2.forward(g, store, x)?;
+        let m = self.mlp.forward(g, store, h)?;
+        let m = drop.apply(g, m)?;
+        g.add(x, m)
+    }
+
+    pub fn params(&self) -> Vec<ParamId> {
+        [
+            self.ln1.params(),
+            self.attn.params(),
+            self.ln2.params(),
+            self.mlp.params(),
+        ]
+        .concat()
+    }
+}
+
+/// Pre-norm GEGLU feed-forward: `W2 (a * gelu(b))` where `[a, b] = W1 ln(x)`.
+#[derive(Clone, Debug)]
+pub struct GegluFeedForward {
+    pub ln: LayerNorm,
+    pub fc1: Linear,
+    pub fc2: Linear,
+    pub hidden: usize,
+}
+
+impl GegluFeedForward {
+    pub fn new(
+        store: &mut ParamStore,
+        rng: &mut Rng,
+        name: &str,
+        width: usize,
+        hidden: usize,
+    ) -> Result<GegluFeedForward> {
+        Ok(GegluFeedForward {
+            ln: LayerNorm::new(store, rng, &format!("{name}.ln"), width)?,
+            fc1: Linear::new(
+                store,
+                rng,
+                &format!("{name}.fc1"),
+                width,
+                2 * hidden,
+                true,
+                LinearInit::Default,
+            )?,
+            fc2: Linear::new(
+                store,
+                rng,
+                &format!("{name}.fc2"),
+                hidden,
+                width,
+                true,
+                LinearInit::Default,
+            )?,
+            hidden,
+        })
+    }
+
+    pub fn forward(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        x: Tensor,
+        drop: Dropout,
+    ) -> Result<Tensor> {
+        let h = self.ln.forward(g, store, x)?;
+        let h = self.fc1.forward(g, store, h)?;
+        let a = g.slice(h, -1, 0, self.hidden)?;
+        let b = g.slice(h, -1, self.hidden, self.hidden)?;
+        let b = g.gelu(b)?;
+        let h = g.mul(a, b)?;
+        let h = drop.apply(g, h)?;
+        self.fc2.forward(g, store, h)
+    }
+
+    pub fn params(&self) -> Vec<ParamId> {
+        [self.ln.params(), self.fc1.params(), self.fc2.params()].concat()
+    }
+}
+
+/// Perceiver cross-attention block: latents attend to a normalised context, then a GEGLU feed-forward.
+#[derive(Clone, Debug)]
+pub struct CrossBlock {
+    pub ln_q: LayerNorm,
+    pub ln_ctx: LayerNorm,
+    pub attn: CrossAttention,
+    pub ff: GegluFeedForward,
+}
+
+impl CrossBlock {
+    pub fn new(
+        store: &mut ParamStore,
+        rng: &mut Rng,
+        name: &str,
+        width: usize,
+        heads: usize,
+        head_dim: usize,
+        ff_hidden: usize,
+    ) -> Result<CrossBlock> {
+        Ok(CrossBlock {
+            ln_q: LayerNorm::new(store, rng, &format!("{name}.ln_q"), width)?,
+            ln_ctx: LayerNorm::new(store, rng, &format!("{name}.ln_ctx"), width)?,
+            attn: CrossAttention::new(
+                store,
+                rng,
+                &format!("{name}.attn"),
+                width,
+                width,
+                heads,
+                head_dim,
+            )?,
+            ff: GegluFeedForward::new(store, rng, &format!("{name}.ff"), width, ff_hidden)?,
+        })
+    }
+
+    pub fn forward(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        x: Tensor,
+        ctx: Tensor,
+        drop: Dropout,
+    ) -> Result<Tensor> {
+        let q = self.ln_q.forward(g, store, x)?;
+        let c = self.ln_ctx.forward(g, store, ctx)?;
+        let a = self
+            .attn
+            .forward(g, store, q, c, drop.attn_p(), drop.seed)?;
+        let x = g.add(x, a)?;
+        let f = self.ff.forward(g, store, x, drop)?;
+        g.add(x, f)
+    }
+
+    pub fn params(&self) -> Vec<ParamId> {
+        [
+            self.ln_q.params(),
+            self.ln_ctx.params(),
+            self.attn.params(),
+            self.ff.params(),
+        ]
+        .concat()
+    }
+}
+
+/// Perceiver latent self-attention block (pre-norm attention, GEGLU feed-forward).
+#[derive(Clone, Debug)]
+pub struct LatentBlock {
+    pub ln: LayerNorm,
+    pub attn: CrossAttention,
+    pub ff: GegluFeedForward,
+}
+
+impl LatentBlock {
+    pub fn new(
+        store: &mut ParamStore,
+        rng: &mut Rng,
+        name: &str,
+        width: usize,
+        heads: usize,
+        head_dim: usize,
+        ff_hidden: usize,
+    ) -> Result<LatentBlock> {
+        Ok(LatentBlock {
+            ln: LayerNorm::new(store, rng, &format!("{name}.ln"), width)?,
+            attn: CrossAttention::new(
+                store,
+                rng,
+                &format!("{name}.attn"),
+                width,
+                width,
+                heads,
+                head_dim,
+            )?,
+            ff: GegluFeedForward::new(store, rng, &format!("{name}.ff"), width, ff_hidden)?,
+        })
+    }
+
+    pub fn forward(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        x: Tensor,
+        drop: Dropout,
+    ) -> Result<Tensor> {
+        let h = self.ln.forward(g, store, x)?;
+        let a = self
+            .attn
+            .forward(g, store, h, h, drop.attn_p(), drop.seed)?;
+        let x = g.add(x, a)?;
+        let f = self.ff.forward(g, store, x, drop)?;
+        g.add(x, f)
+    }
+
+    pub fn params(&self) -> Vec<ParamId> {
+        [self.ln.params(), self.attn.params(), self.ff.params()].concat()
+    }
+}
+
+/// PyTorch `TransformerEncoderLayer` (post-norm, ReLU feed-forward, no dropout).
+#[derive(Clone, Debug)]
+pub struct EncoderLayer {
+    pub attn: SelfAttention,
+    pub ln1: LayerNorm,
+    pub ff1: Linear,
+    pub ff2: Linear,
+    pub ln2: LayerNorm,
+}
+
+impl EncoderLayer {
+    pub fn new(
+        store: &mut ParamStore,
+        rng: &mut Rng,
+        name: &str,
+        width: usize,
+        heads: usize,
+        ff: usize,
+    ) -> Result<EncoderLayer> {
+        Ok(EncoderLayer {
+            attn: SelfAttention::new(
+                store,
+                rng,
+                &format!("{name}.attn"),
+                width,
+                heads,
+                LinearInit::Default,
+            )?,
+            ln1: LayerNorm::new(store, rng, &format!("{name}.ln1"), width)?,
+            ff1: Linear::new(
+                store,
+                rng,
+                &format!("{name}.ff1"),
+                width,
+                ff,
+                true,
+                LinearInit::Default,
+            )?,
+            ff2: Linear::new(
+                store,
+                rng,
+                &format!("{name}.ff2"),
+                ff,
+                width,
+                true,
+                LinearInit::Default,
+            )?,
+            ln2: LayerNorm::new(store, rng, &format!("{name}.ln2"), width)?,
+        })
+    }
+
+    pub fn forward(&self, g: &mut Graph, store: &ParamStore, x: Tensor) -> Result<Tensor> {
+        let a = self.attn.forward(g, store, x, None, 0.0, None)?;
+        let x = g.add(x, a)?;
+        let x = self.ln1.forward(g, store, x)?;
+        let h = self.ff1.forward(g, store, x)?;
+        let h = g.relu(h)?;
+        let h = self.ff2.forward(g, store, h)?;
+        let x = g.add(x, h)?;
+        self.ln2.forward(g, store, x)
+    }
+
+    pub fn params(&self) -> Vec<ParamId> {
+        [
+            self.attn.params(),
+            self.ln1.params(),
+            self.ff1.params(),
+            self.ff2.params(),
+            self.ln2.params(),
+        ]
+        .concat()
+    }
+}

@@ -1,0 +1,431 @@
+//! The dynamics model: token embeddings, the aggregation module, the shared GPT and the four heads,
+//! with the training graph over windows of real experience.
+
+use super::{Aggregation, RewardLoss, WorldModelDims};
+use crate::graph::params::{Init, ParamId, ParamStore};
+use crate::graph::{Graph, Result, Tensor};
+use crate::nn::attention::{sinusoidal, MASKED};
+use crate::nn::blocks::{CrossBlock, Dropout, GptBlock, LatentBlock};
+use crate::nn::{Activation, Embedding, LayerNorm, LinearInit, Mlp};
+use crate::rng::Rng;
+
+/// Aggregates all agents' step tokens into one vector per agent.
+#[derive(Clone, Debug)]
+pub enum Aggregator {
+    Perceiver {
+        latents: ParamId,
+        cross: CrossBlock,
+        blocks: Vec<LatentBlock>,
+    },
+    SelfAttention {
+        blocks: Vec<LatentBlock>,
+    },
+    Constant {
+        e: ParamId,
+    },
+}
+
+#[derive(Clone, Debug)]
+pub struct Heads {
+    pub obs: Mlp,
+    pub reward: Mlp,
+    pub discount: Mlp,
+    pub avail: Mlp,
+}
+
+#[derive(Clone, Debug)]
+pub struct Dynamics {
+    pub dims: WorldModelDims,
+    pub obs_emb: Embedding,
+    pub act_emb: Embedding,
+    pub pos_emb: ParamId,
+    pub aggregator: Aggregator,
+    pub blocks: Vec<GptBlock>,
+    pub ln_f: LayerNorm,
+    pub heads: Heads,
+}
+
+/// Graph inputs of one world-model training window (names are the graph input names).
+pub struct WindowInputs {
+    /// `u32 [B, N, L, K]` observation tokens.
+    pub tokens: Tensor,
+    /// `u32 [B, N, L]`
+    pub actions: Tensor,
+    /// `f32 [B, L]` team reward of step t.
+    pub rewards: Tensor,
+    /// `f32 [B, L]` 1 where the episode terminated at step t.
+    pub dones: Tensor,
+    /// `f32 [B, N, L, A]` available actions at t+1 (all ones after a done).
+    pub avail_next: Tensor,
+    /// `f32 [B, L]` 1 where step t is real data.
+    pub valid: Tensor,
+    /// `f32 [B, L]` 1 where step t+1 exists in the same episode.
+    pub next_valid: Tensor,
+    /// `f32 [B*N, 1, T, T]` additive attention bias: causal within the episode segment.
+    pub attn_bias: Tensor,
+}
+
+/// The four losses (scalars `[1]`) and their sum.
+#[derive(Clone, Copy, Debug)]
+pub struct WorldModelLosses {
+    pub obs: Tensor,
+    pub reward: Tensor,
+    pub discount: Tensor,
+    pub avail: Tensor,
+    pub total: Tensor,
+}
+
+impl Dynamics {
+    pub fn new(store: &mut ParamStore, rng: &mut Rng, d: &WorldModelDims) -> Result<Dynamics> {
+        let w = d.width;
+        let emb_std = 0.02;
+        let obs_emb = Embedding::new(store, rng, "wm.obs_emb", d.codes, w, emb_std)?;
+        let act_emb = Embedding::new(store, rng, "wm.act_emb", d.n_actions, w, emb_std)?;
+        let pos_emb = store.add(
+            "wm.pos_emb",
+            &[d.context_steps * d.step_tokens(), w],
+            Init::Normal { std: emb_std },
+            false,
+            rng,
+        )?;
+        let (ph, pd, pf) = (
+            d.perceiver_heads,
+            d.perceiver_head_dim,
+            d.perceiver_ff_hidden,
+        );
+        let aggregator = match d.aggregation {
+            Aggregation::Perceiver => Aggregator::Perceiver {
+                latents: store.add(
+                    "perceiver.latents",
+                    &[d.n_agents, w],
+                    Init::Normal { std: 1.0 },
+                    false,
+                    rng,
+                )?,
+                cross: CrossBlock::new(store, rng, "perceiver.cross", w, ph, pd, pf)?,
+                blocks: (0..d.perceiver_self_blocks)
+                    .map(|i| {
+                        LatentBlock::new(store, rng, &format!("perceiver.self{i}"), w, ph, pd, pf)
+                    })
+                    .collect::<Result<_>>()?,
+            },
+            Aggregation::SelfAttention => Aggregator::SelfAttention {
+                blocks: (0..1 + d.perceiver_self_blocks)
+                    .map(|i| {
+                        LatentBlock::new(store, rng, &format!("perceiver.self{i}"), w, ph, pd, pf)
+                    })
+                    .collect::<Result<_>>()?,
+            },
+            Aggregation::None => Aggregator::Constant {
+                e: store.add(
+                    "perceiver.constant",
+                    &[w],
+                    Init::Normal { std: emb_std },
+                    false,
+                    rng,
+                )?,
+            },
+        };
+        let blocks = (0..d.layers)
+            .map(|i| GptBlock::new(store, rng, &format!("wm.block{i}"), w, d.heads, d.mlp_mult))
+            .collect::<Result<_>>()?;
+        let ln_f = LayerNorm::new(store, rng, "wm.ln_f", w)?;
+        let hh = d.head_hidden;
+        let reward_out = match d.reward_loss {
+            RewardLoss::SmoothL1 => 1,
+            RewardLoss::HlGauss { bins, .. } => bins,
+        };
+        let heads = Heads {
+            obs: Mlp::new(
+                store,
+                rng,
+                "heads.obs",
+                &[w, hh, d.codes],
+                Activation::Relu,
+                LinearInit::Default,
+            )?,
+            reward: Mlp::new(
+                store,
+                rng,
+                "heads.reward",
+                &[w, hh, hh, reward_out],
+                Activation::Relu,
+                LinearInit::Default,
+            )?,
+            discount: Mlp::new(
+                store,
+                rng,
+                "heads.discount",
+                &[w, hh, hh, 1],
+                Activation::Relu,
+                LinearInit::Default,
+            )?,
+            avail: Mlp::new(
+                store,
+                rng,
+                "heads.avail",
+                &[w, hh, hh, 2 * d.n_actions],
+                Activation::Relu,
+                LinearInit::Default,
+            )?,
+        };
+        Ok(Dynamics {
+            dims: d.clone(),
+            obs_emb,
+            act_emb,
+            pos_emb,
+            aggregator,
+            blocks,
+            ln_f,
+            heads,
+        })
+    }
+
+    /// Aggregated tokens `[S, N, W]` from per-step context `[S, N, K+1, W]` (S = batch x steps).
+    pub fn aggregate(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        ctx: Tensor,
+        drop: Dropout,
+    ) -> Result<Tensor> {
+        let d = &self.dims;
+        let (s, n, k1, w) = {
+            let sh = g.shape(ctx);
+            (sh[0], sh[1], sh[2], sh[3])
+        };
+        // Fixed sinusoidal agent-id vector added to every token of that agent.
+        let ids = sinusoidal(n, w);
+        let ids = g.constant_f32(&[n, 1, w], &ids)?;
+        let ctx = g.add(ctx, ids)?;
+        let flat = g.reshape(ctx, &[s, n * k1, w])?;
+        match &self.aggregator {
+            Aggregator::Perceiver {
+                latents,
+                cross,
+                blocks,
+            } => {
+                let l = g.param(store, *latents);
+                let mut x = g.expand(l, &[s, d.n_agents, w])?;
+                x = cross.forward(g, store, x, flat, drop)?;
+                for b in blocks {
+                    x = b.forward(g, store, x, drop)?;
+                }
+                Ok(x)
+            }
+            Aggregator::SelfAttention { blocks } => {
+                let mut x = flat;
+                for b in blocks {
+                    x = b.forward(g, store, x, drop)?;
+                }
+                // Each agent's aggregated token is the output at its action token (the last of its K+1).
+                let x = g.reshape(x, &[s, n, k1, w])?;
+                let x = g.slice(x, 2, k1 - 1, 1)?;
+                g.reshape(x, &[s, n, w])
+            }
+            Aggregator::Constant { e } => {
+                let e = g.param(store, *e);
+                g.expand(e, &[s, n, w])
+            }
+        }
+    }
+
+    /// Final hidden states `[B*N, L, K+2, W]` for a window of tokens and actions.
+    pub fn hidden(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        tokens: Tensor,
+        actions: Tensor,
+        attn_bias: Option<Tensor>,
+        drop: Dropout,
+    ) -> Result<Tensor> {
+        let d = &self.dims;
+        let (b, n, l, k) = {
+            let s = g.shape(tokens);
+            (s[0], s[1], s[2], s[3])
+        };
+        let w = d.width;
+        let obs_e = self.obs_emb.forward(g, store, tokens)?; // [B, N, L, K, W]
+        let act_e = self.act_emb.forward(g, store, actions)?; // [B, N, L, W]
+        let act_e = g.reshape(act_e, &[b, n, l, 1, w])?;
+        let step = g.concat(&[obs_e, act_e], 3)?; // [B, N, L, K+1, W]
+        let per_step = g.permute(step, &[0, 2, 1, 3, 4])?; // [B, L, N, K+1, W]
+        let per_step = g.reshape(per_step, &[b * l, n, k + 1, w])?;
+        let e = self.aggregate(g, store, per_step, drop)?; // [B*L, N, W]
+        let e = g.reshape(e, &[b, l, n, 1, w])?;
+        let e = g.permute(e, &[0, 2, 1, 3, 4])?; // [B, N, L, 1, W]
+        let seq = g.concat(&[step, e], 3)?; // [B, N, L, K+2, W]
+        let t = l * (k + 2);
+        let seq = g.reshape(seq, &[b * n, t, w])?;
+        let pos = g.param(store, self.pos_emb);
+        let pos = g.slice(pos, 0, 0, t)?;
+        let mut x = g.add(seq, pos)?;
+        x = drop.apply(g, x)?;
+        for blk in &self.blocks {
+            x = blk.forward(g, store, x, attn_bias, drop)?;
+        }
+        let x = self.ln_f.forward(g, store, x)?;
+        g.reshape(x, &[b * n, l, k + 2, w])
+    }
+
+    /// The training losses on one window.
+    pub fn losses(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        inp: &WindowInputs,
+        drop: Dropout,
+    ) -> Result<WorldModelLosses> {
+        let d = &self.dims;
+        let (b, n, l, k) = {
+            let s = g.shape(inp.tokens);
+            (s[0], s[1], s[2], s[3])
+        };
+        let (r, a) = (b * n, d.n_actions);
+        let h = self.hidden(g, store, inp.tokens, inp.actions, Some(inp.attn_bias), drop)?;
+        let tokens = g.reshape(inp.tokens, &[r, l, k])?;
+        let valid_agents = {
+            let v = g.reshape(inp.valid, &[b, 1, l])?;
+            g.expand(v, &[b, n, l])?
+        };
+
+        // Observation tokens: position j < K-1 predicts token j+1; the e slot predicts the next step's token 0.
+        let mut ce_parts = vec![];
+        let mut mask_parts = vec![];
+        if k > 1 {
+            let hin = g.slice(h, 2, 0, k - 1)?;
+            let logits = self.heads.obs.forward(g, store, hin)?; // [R, L, K-1, V]
+            let tgt = g.slice(tokens, 2, 1, k - 1)?;
+            let m = g.reshape(valid_agents, &[r, l, 1])?;
+            let m = g.expand(m, &[r, l, k - 1])?;
+            ce_parts.push(g.cross_entropy(logits, tgt, m)?);
+            mask_parts.push(m);
+        }
+        if l > 1 {
+            let he = g.slice(h, 2, k + 1, 1)?;
+            let he = g.slice(he, 1, 0, l - 1)?; // [R, L-1, 1, W]
+            let logits = self.heads.obs.forward(g, store, he)?;
+            let tgt = g.slice(tokens, 1, 1, l - 1)?;
+            let tgt = g.slice(tgt, 2, 0, 1)?; // [R, L-1, 1]
+            let nv = g.reshape(inp.next_valid, &[b, 1, l])?;
+            let nv = g.expand(nv, &[b, n, l])?;
+            let nv = g.reshape(nv, &[r, l, 1])?;
+            let m = g.slice(nv, 1, 0, l - 1)?;
+            ce_parts.push(g.cross_entropy(logits, tgt, m)?);
+            mask_parts.push(m);
+        }
+        let obs = masked_mean_parts(g, &ce_parts, &mask_parts)?;
+
+        // Reward, discount and next-mask heads read the e slot of step t.
+        let he = g.slice(h, 2, k + 1, 1)?;
+        let he = g.reshape(he, &[r, l, d.width])?;
+        let vmask = g.reshape(valid_agents, &[r, l])?;
+        let rew_t = {
+            let x = g.reshape(inp.rewards, &[b, 1, l])?;
+            let x = g.expand(x, &[b, n, l])?;
+            g.reshape(x, &[r, l])?
+        };
+        let reward = match d.reward_loss {
+            RewardLoss::SmoothL1 => {
+                let p = self.heads.reward.forward(g, store, he)?;
+                let p = g.reshape(p, &[r, l])?;
+                let e = g.smooth_l1(p, rew_t)?;
+                masked_mean_parts(g, &[e], &[vmask])?
+            }
+            RewardLoss::HlGauss { .. } => {
+                return Err(crate::graph::GraphError::Op {
+                    op: "world_model".into(),
+                    msg: "the HL-Gauss reward loss is not built yet; use reward_loss = smooth_l1"
+                        .into(),
+                })
+            }
+        };
+        let disc_t = {
+            let x = g.reshape(inp.dones, &[b, 1, l])?;
+            let x = g.expand(x, &[b, n, l])?;
+            let x = g.reshape(x, &[r, l])?;
+            g.affine(x, -1.0, 1.0)?
+        };
+        let dl = self.heads.discount.forward(g, store, he)?;
+        let dl = g.reshape(dl, &[r, l])?;
+        let de = g.bce_with_logits(dl, disc_t)?;
+        let discount = masked_mean_parts(g, &[de], &[vmask])?;
+
+        let al = self.heads.avail.forward(g, store, he)?;
+        let al = g.reshape(al, &[r, l, a, 2])?;
+        let at = g.reshape(inp.avail_next, &[r, l, a])?;
+        let at = avail_targets(g, at)?;
+        let am = g.reshape(vmask, &[r, l, 1])?;
+        let am = g.expand(am, &[r, l, a])?;
+        let ace = g.cross_entropy(al, at, am)?;
+        let avail = masked_mean_parts(g, &[ace], &[am])?;
+
+        let s1 = g.add(obs, reward)?;
+        let s2 = g.add(discount, avail)?;
+        let total = g.add(s1, s2)?;
+        Ok(WorldModelLosses {
+            obs,
+            reward,
+            discount,
+            avail,
+            total,
+        })
+    }
+}
+
+/// 0/1 floats to u32 class ids via a tiny lookup (`gather_rows` on a [2, 1] table keeps it on the GPU).
+fn avail_targets(g: &mut Graph, mask: Tensor) -> Result<Tensor> {
+    g.to_class_ids(mask)
+}
+
+/// `sum(parts) / max(sum(masks), 1)` over several masked per-element losses.
+fn masked_mean_parts(g: &mut Graph, parts: &[Tensor], masks: &[Tensor]) -> Result<Tensor> {
+    let mut num = None;
+    let mut den = None;
+    for (&p, &m) in parts.iter().zip(masks) {
+        let pm = g.mul(p, m)?;
+        let sp = g.sum_all(pm)?;
+        let sm = g.sum_all(m)?;
+        num = Some(match num {
+            Some(x) => g.add(x, sp)?,
+            None => sp,
+        });
+        den = Some(match den {
+            Some(x) => g.add(x, sm)?,
+            None => sm,
+        });
+    }
+    let one = g.scalar(1.0)?;
+    let den = g.maximum(den.unwrap(), one)?;
+    g.div(num.unwrap(), den)
+}
+
+/// The additive attention bias for one window: token i sees token j iff j <= i and both steps lie in the
+/// same episode segment. `segments[b * L + t]` is step t's segment id; returns `[B*N, 1, T, T]` floats.
+pub fn window_attention_bias(
+    segments: &[u32],
+    b: usize,
+    n: usize,
+    l: usize,
+    step_tokens: usize,
+) -> Vec<f32> {
+    let t = l * step_tokens;
+    let mut out = vec![0.0f32; b * n * t * t];
+    for bi in 0..b {
+        let mut one = vec![0.0f32; t * t];
+        for i in 0..t {
+            for j in 0..t {
+                let same = segments[bi * l + i / step_tokens] == segments[bi * l + j / step_tokens];
+                if j > i || !same {
+                    one[i * t + j] = MASKED;
+                }
+            }
+        }
+        for a in 0..n {
+            let o = (bi * n + a) * t * t;
+            out[o..o + t * t].copy_from_slice(&one);
+        }
+    }
+    out
+}
