@@ -5,6 +5,8 @@
 //! Actions are discrete tokens: `action_dims` tokens per agent, each in `0..n_actions`
 //! (SMAC and MPE: one token; a continuous task binned into 256 levels per dimension: one token per dimension).
 
+pub mod bridge;
+
 use thiserror::Error;
 
 /// How the action tokens map to the environment's real action space.
@@ -65,9 +67,18 @@ pub struct Step {
 #[derive(Debug, Error)]
 pub enum EnvError {
     #[error("agent {agent}: action {action} is invalid: {reason}")]
-    InvalidAction { agent: usize, action: u32, reason: String },
+    InvalidAction {
+        agent: usize,
+        action: u32,
+        reason: String,
+    },
     #[error("expected {expected} action tokens ({n_agents} agents x {action_dims}), got {got}")]
-    WrongActionCount { expected: usize, got: usize, n_agents: usize, action_dims: usize },
+    WrongActionCount {
+        expected: usize,
+        got: usize,
+        n_agents: usize,
+        action_dims: usize,
+    },
     #[error("unknown environment '{name}'; known: {known}")]
     UnknownEnv { name: String, known: String },
     #[error("step called before reset, or after the episode ended; call reset first")]
@@ -76,6 +87,39 @@ pub enum EnvError {
     BadArgument(String),
     #[error("python bridge: {0}")]
     Bridge(String),
+    /// The Python side raised; `traceback` is Python's own.
+    #[error("python raised {kind}: {message}\n--- python traceback ---\n{traceback}")]
+    PythonException {
+        kind: String,
+        message: String,
+        traceback: String,
+    },
+    /// A package an adapter needs is not installed; `pip_command` fixes it.
+    #[error("{message}")]
+    MissingPackage {
+        module: String,
+        pip_command: String,
+        message: String,
+    },
+    /// The Python process did not answer in time and was killed.
+    #[error(
+        "python bridge timed out after {secs:.1} s while {what}; the process was killed{stderr}"
+    )]
+    Timeout {
+        what: String,
+        secs: f64,
+        stderr: String,
+    },
+    /// The Python process exited or was killed.
+    #[error("python bridge process died while {what}: {status}{stderr}")]
+    ProcessDied {
+        what: String,
+        status: String,
+        stderr: String,
+    },
+    /// A frame from Python failed validation and was refused.
+    #[error("python bridge sent a malformed frame, refused: {0}")]
+    MalformedFrame(String),
     #[error("io error in environment: {0}")]
     Io(#[from] std::io::Error),
 }
@@ -109,8 +153,14 @@ pub fn validate_actions(spec: &EnvSpec, avail: &[f32], actions: &[u32]) -> Resul
                 reason: format!("out of range 0..{}", spec.n_actions),
             });
         }
-        if spec.action_space == ActionSpace::Discrete && avail[agent * spec.n_actions + a as usize] < 0.5 {
-            return Err(EnvError::InvalidAction { agent, action: a, reason: "not available now".into() });
+        if spec.action_space == ActionSpace::Discrete
+            && avail[agent * spec.n_actions + a as usize] < 0.5
+        {
+            return Err(EnvError::InvalidAction {
+                agent,
+                action: a,
+                reason: "not available now".into(),
+            });
         }
     }
     Ok(())

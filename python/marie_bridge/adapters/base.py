@@ -1,0 +1,255 @@
+"""Adapter base classes: turn a PettingZoo-style parallel env into flat f32 arrays and action tokens."""
+
+import numpy as np
+
+DEFAULT_BINS = 256
+
+
+def tokens_to_continuous(tokens, low, high, bins):
+    """The paper's binning: token k of ``bins`` uniform levels maps to low + (high - low) * k / (bins - 1).
+
+    Computed in float64 and rounded once to float32, so that Rust (src/env/bridge/binning.rs) gets the
+    very same values. ``low``/``high`` broadcast against ``tokens``.
+    """
+    k = np.asarray(tokens, dtype=np.float64)
+    lo = np.asarray(low, dtype=np.float64)
+    hi = np.asarray(high, dtype=np.float64)
+    return (lo + (hi - lo) * (k / (bins - 1))).astype(np.float32)
+
+
+def continuous_to_tokens(values, low, high, bins):
+    """Nearest bin of each value, clipped to [0, bins)."""
+    v = np.asarray(values, dtype=np.float64)
+    lo = np.asarray(low, dtype=np.float64)
+    hi = np.asarray(high, dtype=np.float64)
+    k = np.rint((v - lo) / (hi - lo) * (bins - 1))
+    return np.clip(k, 0, bins - 1).astype(np.uint32)
+
+
+class Adapter:
+    """What the server needs from an environment.
+
+    Attributes set by subclasses: n_agents, obs_dim, state_dim, n_actions, action_dims, episode_limit,
+    action_space (dict for the handshake), agents (names), obs_dims (per agent, before padding),
+    agent_action_dims (per agent, before padding).
+    reset(seed) -> (obs f32[N,O], state f32[S], avail u8[N,A])
+    step(tokens u32[N*D]) -> (reward, terminated, truncated, won, dead_allies, dead_enemies, obs, state, avail)
+    """
+
+    extra_hello = {}
+
+    def close(self):
+        pass
+
+
+def _flat_dim(space):
+    shape = getattr(space, "shape", None)
+    if shape is None:
+        raise ValueError(f"cannot flatten observation space {space!r}")
+    return int(np.prod(shape)) if len(shape) else 1
+
+
+class ParallelEnvAdapter(Adapter):
+    """Any PettingZoo ``ParallelEnv`` with Discrete or Box action spaces.
+
+    * Observations are flattened to f32 and zero-padded to the largest per-agent observation size;
+      an agent that left the episode (``env.agents`` no longer lists it) observes zeros.
+    * Discrete actions: ``n_actions`` is the largest action count; the avail mask comes from an
+      ``action_mask`` (in a dict observation or in the agent's info), else all ones over the agent's own
+      actions. An agent that left the episode has only action 0 available (SMAC's no-op convention)
+      and its token is not sent to the env.
+    * Box actions: every dimension becomes one token with ``bins`` uniform levels (see tokens_to_continuous);
+      ``action_dims`` is the largest per-agent dimension count, padding tokens are ignored.
+    * State: ``env.state()`` if the env has one, else the concatenation of the padded observations.
+    * Team reward: ``reward=mean`` (default) of the per-agent rewards, or ``sum`` or ``first``.
+    """
+
+    def __init__(self, env, name, bins=DEFAULT_BINS, reward="mean", episode_limit=None):
+        import gymnasium
+
+        self.env = env
+        self.name = name
+        self.agents = list(env.possible_agents)
+        self.n_agents = len(self.agents)
+        if reward not in ("mean", "sum", "first"):
+            raise ValueError(f"reward must be mean, sum or first, not {reward!r}")
+        self.reward_mode = reward
+        self.bins = int(bins)
+
+        self.obs_dims = []
+        self.dict_obs = []
+        for a in self.agents:
+            space = env.observation_space(a)
+            if isinstance(space, gymnasium.spaces.Dict) and "observation" in space.spaces:
+                self.dict_obs.append(True)
+                self.obs_dims.append(_flat_dim(space["observation"]))
+            else:
+                self.dict_obs.append(False)
+                self.obs_dims.append(_flat_dim(space))
+        self.obs_dim = max(self.obs_dims)
+
+        spaces = [env.action_space(a) for a in self.agents]
+        if all(isinstance(s, gymnasium.spaces.Discrete) for s in spaces):
+            self.discrete = True
+            self.agent_n_actions = [int(s.n) for s in spaces]
+            self.n_actions = max(self.agent_n_actions)
+            self.action_dims = 1
+            self.agent_action_dims = [1] * self.n_agents
+            self.action_space = {"type": "discrete"}
+        elif all(isinstance(s, gymnasium.spaces.Box) for s in spaces):
+            if self.bins < 2 or self.bins > 65536:
+                raise ValueError(f"bins must be in 2..=65536, not {self.bins}")
+            self.discrete = False
+            self.n_actions = self.bins
+            self.agent_action_dims = [_flat_dim(s) for s in spaces]
+            self.action_dims = max(self.agent_action_dims)
+            self.lows, self.highs = [], []
+            for s in spaces:
+                lo = np.asarray(s.low, dtype=np.float32).reshape(-1)
+                hi = np.asarray(s.high, dtype=np.float32).reshape(-1)
+                if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+                    raise ValueError("Box action spaces must be bounded to be binned")
+                pad = self.action_dims - lo.size
+                self.lows.append(np.concatenate([lo, np.full(pad, -1.0, np.float32)]))
+                self.highs.append(np.concatenate([hi, np.full(pad, 1.0, np.float32)]))
+            self.box_shapes = [s.shape for s in spaces]
+            self.box_dtypes = [s.dtype for s in spaces]
+            same = all(np.array_equal(self.lows[0], lo) and np.array_equal(self.highs[0], hi)
+                       for lo, hi in zip(self.lows, self.highs))
+            if same:
+                low, high = self.lows[0], self.highs[0]
+            else:  # one bound per agent and token, agent-major
+                low, high = np.concatenate(self.lows), np.concatenate(self.highs)
+            self.action_space = {"type": "binned_continuous",
+                                 "low": [float(x) for x in low], "high": [float(x) for x in high]}
+            self.ones_avail = np.ones((self.n_agents, self.n_actions), dtype=np.uint8)
+        else:
+            raise ValueError(f"unsupported action spaces {spaces!r}: all Discrete or all Box")
+
+        self.has_state = hasattr(env, "state")
+        self.state_dim = self._probe_state_dim()
+        if episode_limit is None:
+            episode_limit = self._find_episode_limit()
+            self.enforce_limit = False
+        else:
+            self.enforce_limit = True
+        self.episode_limit = int(episode_limit or 0)
+        self.t = 0
+        self.live = set(self.agents)
+        self.dead = set()
+
+    # -- discovery -------------------------------------------------------------------------
+    def _probe_state_dim(self):
+        space = getattr(self.env, "state_space", None)
+        if space is not None and getattr(space, "shape", None) is not None:
+            return _flat_dim(space)
+        if self.has_state:
+            try:
+                self.env.reset(seed=0)
+                return int(np.asarray(self.env.state()).size)
+            except NotImplementedError:
+                self.has_state = False
+        return self.n_agents * self.obs_dim
+
+    def _find_episode_limit(self):
+        for obj in (self.env, getattr(self.env, "unwrapped", None)):
+            if obj is None:
+                continue
+            for attr in ("max_cycles", "max_steps", "episode_limit"):
+                v = getattr(obj, attr, None)
+                if isinstance(v, int):
+                    return v
+        single = getattr(self.env, "single_agent_env", None)  # MaMuJoCo
+        spec = getattr(single, "spec", None)
+        if spec is not None and spec.max_episode_steps:
+            return spec.max_episode_steps
+        return 0
+
+    # -- conversion ------------------------------------------------------------------------
+    def _pack(self, obs, infos):
+        out = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
+        avail = None if self.discrete else self.ones_avail
+        if self.discrete:
+            avail = np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
+        for i, a in enumerate(self.agents):
+            if a not in obs:
+                if self.discrete:
+                    avail[i, 0] = 1
+                continue
+            o = obs[a]
+            mask = None
+            if self.dict_obs[i]:
+                mask = o.get("action_mask")
+                o = o["observation"]
+            o = np.asarray(o, dtype=np.float32).reshape(-1)
+            out[i, : o.size] = o
+            if self.discrete:
+                if mask is None and infos is not None:
+                    mask = infos.get(a, {}).get("action_mask")
+                n = self.agent_n_actions[i]
+                if mask is None:
+                    avail[i, :n] = 1
+                else:
+                    avail[i, :n] = np.asarray(mask).reshape(-1)[:n] != 0
+        if self.has_state:
+            state = np.asarray(self.env.state(), dtype=np.float32).reshape(-1)
+        else:
+            state = out.reshape(-1)
+        return out, state, avail
+
+    def _actions(self, tokens):
+        acts = {}
+        if self.discrete:
+            for i, a in enumerate(self.agents):
+                if a in self.live:
+                    acts[a] = int(tokens[i])
+        else:
+            t = np.asarray(tokens).reshape(self.n_agents, self.action_dims)
+            for i, a in enumerate(self.agents):
+                if a in self.live:
+                    d = self.agent_action_dims[i]
+                    v = tokens_to_continuous(t[i, :d], self.lows[i][:d], self.highs[i][:d], self.bins)
+                    acts[a] = v.reshape(self.box_shapes[i]).astype(self.box_dtypes[i], copy=False)
+        return acts
+
+    # -- the two calls ---------------------------------------------------------------------
+    def reset(self, seed):
+        obs, infos = self.env.reset(seed=int(seed))
+        self.t = 0
+        self.live = set(obs.keys())
+        self.dead = set()
+        return self._pack(obs, infos)
+
+    def step(self, tokens):
+        acts = self._actions(tokens)
+        obs, rewards, terms, truncs, infos = self.env.step(acts)
+        self.t += 1
+        vals = [float(r) for r in rewards.values()]
+        if not vals:
+            reward = 0.0
+        elif self.reward_mode == "mean":
+            reward = sum(vals) / len(vals)
+        elif self.reward_mode == "sum":
+            reward = sum(vals)
+        else:
+            reward = vals[0]
+        live_agents = getattr(self.env, "agents", None)
+        if live_agents is None:
+            live_agents = [a for a in obs if not (terms.get(a) or truncs.get(a))]
+        live_agents = [a for a in live_agents if not (terms.get(a) or truncs.get(a))]
+        self.live = set(live_agents)
+        terminated = bool(any(terms.values())) and not self.live
+        truncated = (not self.live) and not terminated
+        if self.enforce_limit and self.episode_limit and self.t >= self.episode_limit and not terminated:
+            truncated = True
+        won = any(bool(i.get("won", i.get("battle_won", False))) for i in infos.values())
+        self.dead.update(a for a, t in terms.items() if t)
+        dead = len(self.dead)
+        o, s, av = self._pack({a: obs[a] for a in obs if a in self.live} if self.live else obs, infos)
+        return reward, terminated, truncated, won, dead, 0, o, s, av
+
+    def close(self):
+        try:
+            self.env.close()
+        except Exception:
+            pass

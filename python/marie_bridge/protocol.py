@@ -1,0 +1,88 @@
+"""Framed binary protocol between marie-gpu (Rust) and this package.
+
+Every message is one frame: an 8-byte header followed by ``length`` payload bytes.
+
+    offset 0: b"MB"            magic
+    offset 2: u8  version      PROTOCOL_VERSION
+    offset 3: u8  type         one of the constants below
+    offset 4: u32 length       payload bytes, little-endian
+
+Rust -> Python:
+    RESET  u64 seed (LE)
+    STEP   u32 tokens[n_agents * action_dims] (LE)
+    CLOSE  empty
+Python -> Rust:
+    HELLO        UTF-8 JSON: protocol version and sizes (see server.hello())
+    OBSERVATION  obs f32[n_agents*obs_dim] | state f32[state_dim] | avail u8[n_agents*n_actions]
+    STEP_RESULT  reward f32 | flags u8 (1 terminated, 2 truncated, 4 won) | 3 zero bytes
+                 | dead_allies u32 | dead_enemies u32 | then the OBSERVATION block
+    ERROR        UTF-8 JSON: {"kind", "message", "traceback", "module"?, "pip_command"?}
+All numbers are little-endian; f32 arrays are raw IEEE-754 bytes.
+"""
+
+import struct
+
+from marie_bridge import PROTOCOL_VERSION
+
+MAGIC = b"MB"
+HEADER = struct.Struct("<2sBBI")
+HEADER_SIZE = HEADER.size  # 8
+
+RESET = 0x01
+STEP = 0x02
+CLOSE = 0x03
+HELLO = 0x10
+OBSERVATION = 0x11
+STEP_RESULT = 0x12
+ERROR = 0x1F
+
+STEP_HEAD = struct.Struct("<fB3xII")  # 16 bytes
+
+# Largest frame this side accepts from Rust (Rust's own limit is configurable).
+MAX_INCOMING = 16 * 1024 * 1024
+
+
+class ProtocolError(Exception):
+    pass
+
+
+def header(kind: int, length: int) -> bytes:
+    return HEADER.pack(MAGIC, PROTOCOL_VERSION, kind, length)
+
+
+def read_exact(stream, n: int) -> bytes:
+    data = stream.read(n)
+    if data is None:
+        data = b""
+    while len(data) < n:
+        more = stream.read(n - len(data))
+        if not more:
+            break
+        data += more
+    return data
+
+
+def read_frame(stream):
+    """Returns (type, payload), or None on a clean EOF before a header."""
+    head = read_exact(stream, HEADER_SIZE)
+    if not head:
+        return None
+    if len(head) != HEADER_SIZE:
+        raise ProtocolError(f"truncated frame header ({len(head)} of {HEADER_SIZE} bytes)")
+    magic, version, kind, length = HEADER.unpack(head)
+    if magic != MAGIC:
+        raise ProtocolError(f"bad frame magic {magic!r}")
+    if version != PROTOCOL_VERSION:
+        raise ProtocolError(f"protocol version {version}, this side speaks {PROTOCOL_VERSION}")
+    if length > MAX_INCOMING:
+        raise ProtocolError(f"frame of {length} bytes exceeds the limit of {MAX_INCOMING}")
+    payload = read_exact(stream, length)
+    if len(payload) != length:
+        raise ProtocolError(f"truncated frame payload ({len(payload)} of {length} bytes)")
+    return kind, payload
+
+
+def write_frame(stream, kind: int, *parts: bytes) -> None:
+    length = sum(len(p) for p in parts)
+    stream.write(b"".join((header(kind, length),) + parts))
+    stream.flush()

@@ -1,0 +1,3 @@
+//! Command-line pieces of `marie-gpu`.
+
+pub mod bridge;
