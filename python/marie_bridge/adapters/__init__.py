@@ -79,7 +79,7 @@ def make(adapter, name, args):
         mod = importlib.import_module(ADAPTERS[adapter][0])
         return mod.make(name, dict(args))
     except ModuleNotFoundError as e:
-        if e.name is None or e.name.startswith("marie_bridge"):
+        if e.name is None or e.name == "marie_bridge" or e.name.startswith("marie_bridge."):
             raise
         pip, script = pip_fix(e.name, adapter)
         msg = (f"Python package providing module '{e.name}' is not installed in {sys.executable} "

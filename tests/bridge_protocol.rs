@@ -1,0 +1,361 @@
+//! Protocol and error paths of the Python bridge, against its numpy-only test adapter (`python:test:*`).
+
+mod bridge_common;
+
+use std::time::{Duration, Instant};
+
+use bridge_common::{opts, SplitMix};
+use marie::env::bridge::{binning, parse_spec, BridgeOptions, PythonEnv, PythonEnvPool};
+use marie::env::{ActionSpace, EnvError, MultiAgentEnv};
+
+fn spawn(test: &str, mode: &str) -> Option<PythonEnv> {
+    let o = opts(test, "test", mode)?;
+    Some(PythonEnv::spawn(&o).unwrap_or_else(|e| panic!("spawn python:test:{mode}: {e}")))
+}
+
+#[test]
+fn spec_parsing() {
+    assert_eq!(
+        parse_spec("python:pettingzoo:mpe2.simple_spread_v3").unwrap(),
+        (
+            "pettingzoo".to_string(),
+            "mpe2.simple_spread_v3".to_string()
+        )
+    );
+    assert_eq!(
+        parse_spec("python:smac:a:b").unwrap(),
+        ("smac".to_string(), "a:b".to_string())
+    );
+    for bad in [
+        "smac:3m",
+        "python:",
+        "python:smax",
+        "python::3m",
+        "python:smax:",
+    ] {
+        let e = parse_spec(bad).unwrap_err();
+        assert!(
+            e.to_string().contains("python:<adapter>:<name>"),
+            "{bad}: {e}"
+        );
+    }
+    let o = BridgeOptions::from_spec("python:mamujoco:HalfCheetah-2x3").unwrap();
+    assert_eq!(
+        (o.adapter.as_str(), o.name.as_str()),
+        ("mamujoco", "HalfCheetah-2x3")
+    );
+}
+
+#[test]
+fn handshake_sizes_and_rollout() {
+    let Some(mut env) = spawn("handshake_sizes_and_rollout", "counter") else {
+        return;
+    };
+    let s = env.spec().clone();
+    assert_eq!(s.name, "python:test:counter");
+    assert_eq!(
+        (
+            s.n_agents,
+            s.obs_dim,
+            s.state_dim,
+            s.n_actions,
+            s.action_dims,
+            s.episode_limit
+        ),
+        (2, 3, 4, 5, 1, 10)
+    );
+    assert_eq!(s.action_space, ActionSpace::Discrete);
+    assert_eq!(env.hello().agents, vec!["a0", "a1"]);
+    assert_eq!(env.hello().protocol, 1);
+
+    assert!(matches!(env.step(&[0, 0]), Err(EnvError::NeedsReset)));
+    let o = env.reset(7).unwrap();
+    assert_eq!(o.obs, vec![7.0, 0.0, 0.0, 7.0, 0.0, 0.0]);
+    assert_eq!(o.state, vec![7.0, 0.0, 0.5, -0.5]);
+    assert_eq!(o.avail_actions, vec![1.0; 10]);
+    // wrong count and out-of-range are refused before anything is sent
+    assert!(matches!(
+        env.step(&[0]),
+        Err(EnvError::WrongActionCount { .. })
+    ));
+    assert!(matches!(
+        env.step(&[0, 5]),
+        Err(EnvError::InvalidAction { .. })
+    ));
+    let st = env.step(&[1, 4]).unwrap();
+    assert_eq!(st.observation.obs, vec![7.0, 1.0, 1.0, 7.0, 1.0, 4.0]);
+    assert_eq!(st.reward, 5.25);
+    // action 4 unavailable on odd steps
+    assert_eq!(st.observation.avail_actions[4], 0.0);
+    assert!(matches!(
+        env.step(&[4, 0]),
+        Err(EnvError::InvalidAction {
+            agent: 0,
+            action: 4,
+            ..
+        })
+    ));
+    let mut t = 1;
+    loop {
+        let st = env.step(&[2, 3]).unwrap();
+        t += 1;
+        if st.terminated {
+            assert!(st.info.won);
+            assert_eq!(st.info.dead_enemies, 1);
+            break;
+        }
+        assert!(t < 10);
+    }
+    assert_eq!(t, 10);
+    assert!(matches!(env.step(&[0, 0]), Err(EnvError::NeedsReset)));
+    assert_eq!(env.reset(8).unwrap().obs[0], 8.0);
+    env.close();
+}
+
+#[test]
+fn binning_round_trip_through_the_bridge() {
+    let Some(o) = opts("binning_round_trip_through_the_bridge", "test", "box") else {
+        return;
+    };
+    for bins in [256usize, 7] {
+        let mut env = PythonEnv::spawn(&o.clone().arg(&format!("bins={bins}"))).unwrap();
+        let s = env.spec().clone();
+        assert_eq!((s.n_actions, s.action_dims), (bins, 2));
+        assert_eq!(
+            s.action_space,
+            ActionSpace::BinnedContinuous {
+                low: vec![-2.0, -2.0],
+                high: vec![3.0, 3.0]
+            }
+        );
+        env.reset(0).unwrap();
+        let mut rng = SplitMix(bins as u64);
+        for i in 0..9 {
+            let tokens: Vec<u32> = match i {
+                0 => vec![0, 0, 0, 0],
+                1 => vec![bins as u32 - 1; 4],
+                _ => (0..4).map(|_| rng.below(bins)).collect(),
+            };
+            let st = env.step(&tokens).unwrap();
+            // The env received exactly the values binning.rs computes ...
+            let expect = binning::decode_actions(&s, &tokens).unwrap();
+            assert_eq!(st.observation.obs, expect, "bins {bins} tokens {tokens:?}");
+            // ... and they map back to the same tokens.
+            assert_eq!(
+                binning::encode_actions(&s, &st.observation.obs).unwrap(),
+                tokens
+            );
+            if i == 0 {
+                assert_eq!(st.observation.obs, vec![-2.0; 4]);
+            }
+            if i == 1 {
+                assert_eq!(st.observation.obs, vec![3.0; 4]);
+            }
+            assert!(st.observation.avail_actions.iter().all(|&a| a == 1.0));
+        }
+    }
+}
+
+#[test]
+fn python_exception_carries_traceback_and_env_recovers() {
+    let Some(o) = opts(
+        "python_exception_carries_traceback",
+        "test",
+        "raise_on_step",
+    ) else {
+        return;
+    };
+    let mut env = PythonEnv::spawn(&o.arg("at=2")).unwrap();
+    env.reset(0).unwrap();
+    env.step(&[0, 0]).unwrap();
+    let e = env.step(&[0, 0]).unwrap_err();
+    match &e {
+        EnvError::PythonException {
+            kind,
+            message,
+            traceback,
+        } => {
+            assert_eq!(kind, "ValueError");
+            assert!(message.contains("boom from python at step 2"), "{message}");
+            assert!(
+                traceback.contains("Traceback (most recent call last)"),
+                "{traceback}"
+            );
+            assert!(traceback.contains("testing.py"), "{traceback}");
+        }
+        other => panic!("expected PythonException, got {other}"),
+    }
+    assert!(e.to_string().contains("--- python traceback ---"));
+    // the process is still alive; the episode must be restarted
+    assert!(matches!(env.step(&[0, 0]), Err(EnvError::NeedsReset)));
+    env.reset(1).unwrap();
+}
+
+#[test]
+fn exception_during_construction() {
+    let Some(o) = opts("exception_during_construction", "test", "raise_on_init") else {
+        return;
+    };
+    let e = PythonEnv::spawn(&o).err().expect("must fail");
+    let s = e.to_string();
+    assert!(matches!(e, EnvError::PythonException { .. }), "{s}");
+    assert!(
+        s.contains("refuses to start") && s.contains("Traceback"),
+        "{s}"
+    );
+    // an unknown mode / adapter is an error too, naming what is known
+    let o2 = BridgeOptions {
+        adapter: "nonesuch".into(),
+        ..o.clone()
+    };
+    let s = PythonEnv::spawn(&o2).err().unwrap().to_string();
+    assert!(
+        s.contains("unknown adapter") && s.contains("pettingzoo"),
+        "{s}"
+    );
+}
+
+#[test]
+fn missing_package_names_pip_command() {
+    let Some(o) = opts("missing_package_names_pip_command", "test", "missing") else {
+        return;
+    };
+    match PythonEnv::spawn(&o).err().expect("must fail") {
+        EnvError::MissingPackage {
+            module,
+            pip_command,
+            message,
+        } => {
+            assert_eq!(module, "marie_bridge_test_missing_package");
+            assert!(pip_command.contains("-m pip install"), "{pip_command}");
+            assert!(message.contains(&pip_command), "{message}");
+        }
+        other => panic!("expected MissingPackage, got {other}"),
+    }
+}
+
+#[test]
+fn killed_process_is_a_clear_error() {
+    let Some(mut env) = spawn("killed_process_is_a_clear_error", "counter") else {
+        return;
+    };
+    env.reset(0).unwrap();
+    let st = std::process::Command::new("kill")
+        .arg("-9")
+        .arg(env.pid().to_string())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    std::thread::sleep(Duration::from_millis(100));
+    let e = env.step(&[0, 0]).unwrap_err();
+    let s = e.to_string();
+    assert!(matches!(e, EnvError::ProcessDied { .. }), "{s}");
+    assert!(s.contains("killed by signal 9"), "{s}");
+    // later calls say the process is gone instead of hanging
+    let s2 = env.reset(0).unwrap_err().to_string();
+    assert!(s2.contains("gone"), "{s2}");
+}
+
+#[test]
+fn exiting_process_reports_code_and_stderr() {
+    let Some(mut env) = spawn("exiting_process_reports_code_and_stderr", "die_on_step") else {
+        return;
+    };
+    env.reset(0).unwrap();
+    let s = env.step(&[0, 0]).unwrap_err().to_string();
+    assert!(s.contains("exited with code 3"), "{s}");
+    assert!(s.contains("test adapter: exiting with code 3"), "{s}");
+}
+
+#[test]
+fn hanging_process_times_out() {
+    let Some(o) = opts("hanging_process_times_out", "test", "hang_on_step") else {
+        return;
+    };
+    let mut env = PythonEnv::spawn(&o.step_timeout(Duration::from_millis(700))).unwrap();
+    env.reset(0).unwrap();
+    let t = Instant::now();
+    let e = env.step(&[0, 0]).unwrap_err();
+    let took = t.elapsed();
+    assert!(matches!(e, EnvError::Timeout { .. }), "{e}");
+    assert!(
+        took >= Duration::from_millis(650) && took < Duration::from_secs(5),
+        "{took:?}"
+    );
+    assert!(
+        e.to_string()
+            .contains("timed out after 0.7 s while stepping"),
+        "{e}"
+    );
+}
+
+#[test]
+fn malformed_frames_are_refused() {
+    for (mode, want) in [
+        ("garbage", "bad magic"),
+        ("oversized", "exceeds the limit"),
+        ("wrong_size", "step result of 7 bytes"),
+    ] {
+        let Some(o) = opts("malformed_frames_are_refused", "test", mode) else {
+            return;
+        };
+        let mut env = PythonEnv::spawn(&o).unwrap();
+        env.reset(0).unwrap();
+        let t = Instant::now();
+        let e = env.step(&[0, 0]).unwrap_err();
+        assert!(matches!(e, EnvError::MalformedFrame(_)), "{mode}: {e}");
+        assert!(e.to_string().contains(want), "{mode}: {e}");
+        // refused at once (the adapter sleeps 30 s after sending), and the process is killed
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "{mode}: {:?}",
+            t.elapsed()
+        );
+        assert!(env.reset(0).unwrap_err().to_string().contains("gone"));
+    }
+}
+
+#[test]
+fn stdout_prints_do_not_corrupt_the_stream() {
+    let Some(mut env) = spawn("stdout_prints_do_not_corrupt_the_stream", "chatty") else {
+        return;
+    };
+    env.reset(3).unwrap();
+    for _ in 0..5 {
+        env.step(&[1, 1]).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(50));
+    assert!(env.stderr_tail().contains("printing to stdout on purpose"));
+}
+
+#[test]
+fn missing_interpreter_is_explained() {
+    let o = BridgeOptions::new("test", "counter").python("/nonexistent/python3");
+    let s = PythonEnv::spawn(&o).err().unwrap().to_string();
+    assert!(
+        s.contains("cannot start Python interpreter '/nonexistent/python3'")
+            && s.contains("--python"),
+        "{s}"
+    );
+}
+
+#[test]
+fn pool_steps_many_processes() {
+    let Some(o) = opts("pool_steps_many_processes", "test", "counter") else {
+        return;
+    };
+    let mut pool = PythonEnvPool::spawn(&o, 3).unwrap();
+    assert_eq!(pool.len(), 3);
+    let obs = pool.reset_all(&[10, 20, 30]).unwrap();
+    assert_eq!(
+        obs.iter().map(|o| o.obs[0]).collect::<Vec<_>>(),
+        vec![10.0, 20.0, 30.0]
+    );
+    let steps = pool.step_all(&[0, 1, 2, 3, 1, 1]).unwrap();
+    assert_eq!(
+        steps.iter().map(|s| s.reward).collect::<Vec<_>>(),
+        vec![1.25, 5.25, 2.25]
+    );
+    let pids: std::collections::HashSet<u32> = pool.envs.iter().map(|e| e.pid()).collect();
+    assert_eq!(pids.len(), 3);
+}
