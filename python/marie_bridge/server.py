@@ -63,12 +63,19 @@ class Server:
         self.obs_bytes = adapter.n_agents * adapter.obs_dim * 4
         self.state_bytes = adapter.state_dim * 4
         self.avail_bytes = adapter.n_agents * adapter.n_actions
+        self.last_avail_obj = None
+        self.last_avail_bytes = b""
 
     def _block(self, obs, state, avail):
         np = self.np
         o = np.ascontiguousarray(obs, dtype="<f4").tobytes()
         s = np.ascontiguousarray(state, dtype="<f4").tobytes()
-        v = np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
+        if avail is self.last_avail_obj:  # adapters reuse one all-ones mask for binned actions
+            v = self.last_avail_bytes
+        else:
+            v = np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
+            if getattr(self.a, "ones_avail", None) is avail:
+                self.last_avail_obj, self.last_avail_bytes = avail, v
         if len(o) != self.obs_bytes or len(s) != self.state_bytes or len(v) != self.avail_bytes:
             raise ValueError(
                 f"adapter returned obs/state/avail of {len(o)}/{len(s)}/{len(v)} bytes, "

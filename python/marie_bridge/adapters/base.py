@@ -112,6 +112,8 @@ class ParallelEnvAdapter(Adapter):
                 pad = self.action_dims - lo.size
                 self.lows.append(np.concatenate([lo, np.full(pad, -1.0, np.float32)]))
                 self.highs.append(np.concatenate([hi, np.full(pad, 1.0, np.float32)]))
+            self.lo64 = np.stack(self.lows).astype(np.float64)
+            self.span64 = np.stack(self.highs).astype(np.float64) - self.lo64
             self.box_shapes = [s.shape for s in spaces]
             self.box_dtypes = [s.dtype for s in spaces]
             same = all(np.array_equal(self.lows[0], lo) and np.array_equal(self.highs[0], hi)
@@ -204,12 +206,13 @@ class ParallelEnvAdapter(Adapter):
                 if a in self.live:
                     acts[a] = int(tokens[i])
         else:
-            t = np.asarray(tokens).reshape(self.n_agents, self.action_dims)
+            # tokens_to_continuous for all agents at once, same float64 operations in the same order
+            k = np.asarray(tokens, dtype=np.float64).reshape(self.n_agents, self.action_dims)
+            v = (self.lo64 + self.span64 * (k / (self.bins - 1))).astype(np.float32)
             for i, a in enumerate(self.agents):
                 if a in self.live:
                     d = self.agent_action_dims[i]
-                    v = tokens_to_continuous(t[i, :d], self.lows[i][:d], self.highs[i][:d], self.bins)
-                    acts[a] = v.reshape(self.box_shapes[i]).astype(self.box_dtypes[i], copy=False)
+                    acts[a] = v[i, :d].reshape(self.box_shapes[i]).astype(self.box_dtypes[i], copy=False)
         return acts
 
     # -- the two calls ---------------------------------------------------------------------
