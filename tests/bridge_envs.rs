@@ -288,10 +288,38 @@ fn smax_without_jax_names_pip_command() {
             );
         }
         Err(e) => panic!("unexpected error: {e}"),
-        Ok(env) => {
-            // JaxMARL is installed here: check the SMAC-style sizes instead.
-            let s = env.spec();
-            assert_eq!((s.n_agents, s.action_dims), (3, 1));
+        Ok(mut env) => {
+            // JaxMARL is installed here (MARIE_PYTHON=<venv with requirements-smax.txt>): check SMAC-style
+            // sizes and masks: 6 + n_enemies actions, no-op (0) available exactly for dead allies.
+            let s = env.spec().clone();
+            assert_eq!(
+                (
+                    s.n_agents,
+                    s.n_actions,
+                    s.action_dims,
+                    s.obs_dim,
+                    s.state_dim,
+                    s.episode_limit
+                ),
+                (3, 9, 1, 75, 72, 100)
+            );
+            let mut rng = SplitMix(3);
+            for ep in 0..3 {
+                let mut avail = env.reset(ep).unwrap().avail_actions;
+                loop {
+                    for agent in 0..3 {
+                        let row = &avail[agent * 9..agent * 9 + 9];
+                        let noop = row[0] == 1.0;
+                        assert_eq!(noop, row[1..].iter().all(|&a| a == 0.0), "mask {row:?}");
+                    }
+                    let st = env.step(&random_actions(&s, &avail, &mut rng)).unwrap();
+                    avail = st.observation.avail_actions;
+                    if st.terminated || st.truncated {
+                        assert!(st.info.dead_allies <= 3 && st.info.dead_enemies <= 3);
+                        break;
+                    }
+                }
+            }
         }
     }
     let _ = BridgeOptions::new("smax", "3m");

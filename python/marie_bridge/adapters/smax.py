@@ -10,7 +10,8 @@ native SMAC-rules simulator or real SMAC sees the same tokens and masks:
 ``n_actions = 6 + n_enemies``. A dead ally has only the no-op available; a live one never has it.
 With ``smac_actions=false`` the native SMAX layout (``5 + n_enemies`` actions) is kept.
 
-Other adapter args: ``reward`` (first|mean, default first: SMAX gives every ally the team reward);
+Other adapter args: ``reward`` (first|mean, default first: SMAX gives every ally the team reward),
+``warmup`` (default true: jit-compile during the handshake, a few seconds);
 everything else (``max_steps``, ``see_enemy_actions``, ``walls_cause_death``, ``attack_mode``,
 ``enemy_shoots`` ...) goes to ``HeuristicEnemySMAX``. Stepping uses ``step_env`` (no auto-reset),
 so the last observation of an episode is the real one. Install: ``bash python/install.sh smax`` (~1 GB).
@@ -29,6 +30,7 @@ class SmaxAdapter(Adapter):
         self.jax = jax
         self.smac_actions = bool(args.pop("smac_actions", True))
         self.reward_mode = args.pop("reward", "first")
+        warmup = bool(args.pop("warmup", True))
         scenario = map_name_to_scenario(name)
         self.env = HeuristicEnemySMAX(scenario=scenario, **args)
         self.agents = list(self.env.agents)
@@ -57,6 +59,12 @@ class SmaxAdapter(Adapter):
         self._avail = jax.jit(self.env.get_avail_actions)
         self.state = None
         self.key = None
+        if warmup:
+            # jit compiles reset and step (twice: the reset state's weak types differ) now, during the
+            # handshake, instead of in the first seconds of the first episode
+            self.reset(0)
+            for _ in range(2):
+                self.step(np.full(self.n_agents, 1, dtype=np.uint32))
 
     def _key(self, seed):
         jr = self.jax.random
