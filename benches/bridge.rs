@@ -1,8 +1,13 @@
 //! Bridge overhead per step: the same env stepped (a) in Python alone, (b) through the adapter class in
 //! Python (no IPC), (c) from Rust through the bridge. Overhead = (c - a) / a.
 //!
+//! Two measures: wall-clock time per step, and CPU time per step (for (c): the Python child's plus this
+//! process's, from /proc/<pid>/task/*/schedstat). On a shared, loaded machine the wall clock favours the
+//! bridge (a process that sleeps on a pipe gets the scheduler's wake-up credit), so the CPU-time overhead
+//! is the number to trust there.
+//!
 //! `cargo bench --bench bridge` (needs `bash python/install.sh ci`; `MARIE_PYTHON` overrides the venv).
-//! Env vars: BRIDGE_BENCH_STEPS (default 5000), BRIDGE_BENCH_REPEATS (default 3; the best run counts).
+//! Env vars: BRIDGE_BENCH_STEPS (default 5000), BRIDGE_BENCH_REPEATS (default 3; interleaved, best run counts).
 
 use std::process::Command;
 use std::time::Instant;
@@ -20,7 +25,25 @@ fn python() -> Option<String> {
         .then(|| venv.to_string())
 }
 
-fn python_alone(py: &str, adapter: &str, name: &str, mode: &str, steps: usize) -> f64 {
+/// CPU nanoseconds used so far by all threads of `pid` (Linux).
+fn cpu_ns(pid: u32) -> f64 {
+    let mut total = 0.0;
+    if let Ok(dir) = std::fs::read_dir(format!("/proc/{pid}/task")) {
+        for t in dir.flatten() {
+            if let Ok(s) = std::fs::read_to_string(t.path().join("schedstat")) {
+                total += s
+                    .split_whitespace()
+                    .next()
+                    .and_then(|x| x.parse::<f64>().ok())
+                    .unwrap_or(0.0);
+            }
+        }
+    }
+    total
+}
+
+/// (wall us/step, cpu us/step)
+fn python_alone(py: &str, adapter: &str, name: &str, mode: &str, steps: usize) -> (f64, f64) {
     let out = Command::new(py)
         .args([
             "-m",
@@ -40,11 +63,18 @@ fn python_alone(py: &str, adapter: &str, name: &str, mode: &str, steps: usize) -
         .expect("run python bench");
     assert!(out.status.success(), "python bench failed");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("bench json");
-    v["us_per_step"].as_f64().unwrap()
+    (
+        v["us_per_step"].as_f64().unwrap(),
+        v["cpu_us_per_step"].as_f64().unwrap(),
+    )
 }
 
-fn through_bridge(py: &str, adapter: &str, name: &str, steps: usize) -> f64 {
-    let mut env = PythonEnv::spawn(&BridgeOptions::new(adapter, name).python(py)).expect("spawn");
+fn through_bridge(py: &str, adapter: &str, name: &str, args: &[&str], steps: usize) -> (f64, f64) {
+    let mut o = BridgeOptions::new(adapter, name).python(py);
+    for a in args {
+        o = o.arg(a);
+    }
+    let mut env = PythonEnv::spawn(&o).expect("spawn");
     let s = env.spec().clone();
     let n = s.n_agents * s.action_dims;
     let mut x = 0x9E37_79B9_7F4A_7C15u64;
@@ -55,13 +85,19 @@ fn through_bridge(py: &str, adapter: &str, name: &str, steps: usize) -> f64 {
                     x ^= x << 13;
                     x ^= x >> 7;
                     x ^= x << 17;
-                    (x % s.n_actions as u64) as u32
+                    // the test env's action 4 is unavailable on odd steps
+                    (x % s
+                        .n_actions
+                        .min(if adapter == "test" { 4 } else { usize::MAX })
+                        as u64) as u32
                 })
                 .collect()
         })
         .collect();
     env.reset(0).unwrap();
     let mut ep = 1;
+    let (me, child) = (std::process::id(), env.pid());
+    let (c_me, c_child) = (cpu_ns(me), cpu_ns(child));
     let t0 = Instant::now();
     for i in 0..steps {
         let st = env.step(&table[i % 1024]).unwrap();
@@ -70,9 +106,10 @@ fn through_bridge(py: &str, adapter: &str, name: &str, steps: usize) -> f64 {
             ep += 1;
         }
     }
-    let us = t0.elapsed().as_secs_f64() / steps as f64 * 1e6;
+    let wall = t0.elapsed().as_secs_f64() / steps as f64 * 1e6;
+    let cpu = (cpu_ns(me) - c_me + cpu_ns(child) - c_child) / steps as f64 / 1e3;
     env.close();
-    us
+    (wall, cpu)
 }
 
 fn main() {
@@ -88,40 +125,35 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(3);
-    println!("bridge overhead, {steps} steps, best of {repeats}; python {py}");
-    println!("| env | python alone (us/step) | adapter, no IPC (us/step) | through bridge (us/step) | bridge steps/s | overhead vs python alone |");
+    println!("bridge overhead, {steps} steps, best of {repeats} interleaved runs; python {py}");
+    println!("| env | measure | python alone (us/step) | adapter, no IPC (us/step) | through bridge (us/step) | overhead vs python alone |");
     println!("|---|---|---|---|---|---|");
-    // Fixed cost of one round trip: the numpy-only test env, whose own step is a few microseconds.
-    let null = (0..repeats)
-        .map(|_| {
-            let o = BridgeOptions::new("test", "counter")
-                .python(&py)
-                .arg("limit=1000000000");
-            let mut env = PythonEnv::spawn(&o).expect("spawn");
-            env.reset(0).unwrap();
-            let t0 = Instant::now();
-            for i in 0..steps {
-                env.step(&[(i % 4) as u32, 0]).unwrap();
-            }
-            t0.elapsed().as_secs_f64() / steps as f64 * 1e6
-        })
-        .fold(f64::INFINITY, f64::min);
-    println!(
-        "| python:test:counter (round trip, near-empty env) | - | - | {null:.1} | {:.0} | - |",
-        1e6 / null
-    );
+    let min2 = |a: (f64, f64), b: (f64, f64)| (a.0.min(b.0), a.1.min(b.1));
+    let inf = (f64::INFINITY, f64::INFINITY);
+    let mut null = inf;
+    for _ in 0..repeats {
+        null = min2(
+            null,
+            through_bridge(&py, "test", "counter", &["limit=1000000000"], steps),
+        );
+    }
+    println!("| python:test:counter (near-empty env: the round trip itself) | wall | - | - | {:.1} | - |", null.0);
+    println!("| python:test:counter | cpu | - | - | {:.1} | - |", null.1);
     for (adapter, name) in [
         ("pettingzoo", "mpe2.simple_spread_v3"),
         ("mamujoco", "HalfCheetah-2x3"),
     ] {
-        let best = |f: &dyn Fn() -> f64| (0..repeats).map(|_| f()).fold(f64::INFINITY, f64::min);
-        let raw = best(&|| python_alone(&py, adapter, name, "raw", steps));
-        let ad = best(&|| python_alone(&py, adapter, name, "adapter", steps));
-        let br = best(&|| through_bridge(&py, adapter, name, steps));
-        println!(
-            "| python:{adapter}:{name} | {raw:.1} | {ad:.1} | {br:.1} | {:.0} | {:+.1}% |",
-            1e6 / br,
-            (br - raw) / raw * 100.0
-        );
+        let (mut raw, mut ad, mut br) = (inf, inf, inf);
+        for _ in 0..repeats {
+            raw = min2(raw, python_alone(&py, adapter, name, "raw", steps));
+            ad = min2(ad, python_alone(&py, adapter, name, "adapter", steps));
+            br = min2(br, through_bridge(&py, adapter, name, &[], steps));
+        }
+        for (m, r, a, b) in [("wall", raw.0, ad.0, br.0), ("cpu", raw.1, ad.1, br.1)] {
+            println!(
+                "| python:{adapter}:{name} | {m} | {r:.1} | {a:.1} | {b:.1} | {:+.1}% |",
+                (b - r) / r * 100.0
+            );
+        }
     }
 }

@@ -5,7 +5,7 @@
 mode ``raw``: the raw env (``parallel_env``) with pre-drawn random actions, as a Python user would step it.
 mode ``adapter``: the bridge's adapter class (flattening, padding, masks, binning) without any IPC.
 Resets (seeded 0, 1, ...) happen when an episode ends and are included in the time, as in the bridge run.
-Prints one JSON line: {"steps", "seconds", "us_per_step"}.
+Prints one JSON line: {"steps", "seconds", "us_per_step", "cpu_us_per_step"} (process CPU time).
 """
 
 import argparse
@@ -31,6 +31,7 @@ def main(argv=None):
         table = rng.integers(0, ad.n_actions, size=(1024, n)).astype(np.uint32)
         ad.reset(0)
         ep = 1
+        c0 = time.process_time()
         t0 = time.perf_counter()
         for i in range(o.steps):
             r = ad.step(table[i % 1024])
@@ -38,6 +39,7 @@ def main(argv=None):
                 ad.reset(ep)
                 ep += 1
         dt = time.perf_counter() - t0
+        cpu = time.process_time() - c0
     else:
         if o.adapter == "pettingzoo":
             from marie_bridge.adapters.pettingzoo import construct
@@ -53,6 +55,7 @@ def main(argv=None):
                      for _ in range(1024)]
         env.reset(seed=0)
         ep = 1
+        c0 = time.process_time()
         t0 = time.perf_counter()
         for i in range(o.steps):
             _, _, terms, truncs, _ = env.step(table[i % 1024])
@@ -60,7 +63,9 @@ def main(argv=None):
                 env.reset(seed=ep)
                 ep += 1
         dt = time.perf_counter() - t0
-    print(json.dumps({"steps": o.steps, "seconds": dt, "us_per_step": dt / o.steps * 1e6}))
+        cpu = time.process_time() - c0
+    print(json.dumps({"steps": o.steps, "seconds": dt, "us_per_step": dt / o.steps * 1e6,
+                      "cpu_us_per_step": cpu / o.steps * 1e6}))
     return 0
 
 

@@ -128,6 +128,7 @@ class ParallelEnvAdapter(Adapter):
         else:
             raise ValueError(f"unsupported action spaces {spaces!r}: all Discrete or all Box")
 
+        self._obs_buf = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
         self.has_state = hasattr(env, "state")
         self.state_dim = self._probe_state_dim()
         if episode_limit is None:
@@ -169,12 +170,12 @@ class ParallelEnvAdapter(Adapter):
 
     # -- conversion ------------------------------------------------------------------------
     def _pack(self, obs, infos):
-        out = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
-        avail = None if self.discrete else self.ones_avail
-        if self.discrete:
-            avail = np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
+        # one buffer, reused: the server copies it into the frame before the next step
+        out = self._obs_buf
+        avail = self.ones_avail if not self.discrete else np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
         for i, a in enumerate(self.agents):
             if a not in obs:
+                out[i] = 0.0
                 if self.discrete:
                     avail[i, 0] = 1
                 continue
@@ -183,7 +184,8 @@ class ParallelEnvAdapter(Adapter):
             if self.dict_obs[i]:
                 mask = o.get("action_mask")
                 o = o["observation"]
-            o = np.asarray(o, dtype=np.float32).reshape(-1)
+            if getattr(o, "ndim", 0) != 1:
+                o = np.asarray(o, dtype=np.float32).reshape(-1)
             out[i, : o.size] = o
             if self.discrete:
                 if mask is None and infos is not None:
@@ -196,7 +198,7 @@ class ParallelEnvAdapter(Adapter):
         if self.has_state:
             state = np.asarray(self.env.state(), dtype=np.float32).reshape(-1)
         else:
-            state = out.reshape(-1)
+            state = out.reshape(-1).copy()
         return out, state, avail
 
     def _actions(self, tokens):
