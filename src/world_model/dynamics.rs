@@ -10,6 +10,7 @@ use crate::nn::{Activation, Embedding, LayerNorm, LinearInit, Mlp};
 use crate::rng::Rng;
 
 /// Aggregates all agents' step tokens into one vector per agent.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug)]
 pub enum Aggregator {
     Perceiver {
