@@ -7,6 +7,14 @@
 
 use thiserror::Error;
 
+pub mod mpe;
+pub mod policy;
+pub mod registry;
+pub mod render;
+pub mod rng;
+pub mod smac;
+pub mod vec_env;
+
 /// How the action tokens map to the environment's real action space.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum ActionSpace {
@@ -65,9 +73,18 @@ pub struct Step {
 #[derive(Debug, Error)]
 pub enum EnvError {
     #[error("agent {agent}: action {action} is invalid: {reason}")]
-    InvalidAction { agent: usize, action: u32, reason: String },
+    InvalidAction {
+        agent: usize,
+        action: u32,
+        reason: String,
+    },
     #[error("expected {expected} action tokens ({n_agents} agents x {action_dims}), got {got}")]
-    WrongActionCount { expected: usize, got: usize, n_agents: usize, action_dims: usize },
+    WrongActionCount {
+        expected: usize,
+        got: usize,
+        n_agents: usize,
+        action_dims: usize,
+    },
     #[error("unknown environment '{name}'; known: {known}")]
     UnknownEnv { name: String, known: String },
     #[error("step called before reset, or after the episode ended; call reset first")]
@@ -87,6 +104,11 @@ pub trait MultiAgentEnv: Send {
     fn reset(&mut self, seed: u64) -> Result<Observation, EnvError>;
     /// `actions` holds `n_agents * action_dims` tokens. Unavailable or out-of-range actions are an error.
     fn step(&mut self, actions: &[u32]) -> Result<Step, EnvError>;
+    /// The environment's own scripted policy for the current state, if it has one (SMAC: attack the closest
+    /// enemy and stick to it; medivacs heal). Always returns available actions. `None` if unsupported.
+    fn heuristic_actions(&mut self) -> Option<Vec<u32>> {
+        None
+    }
 }
 
 /// Checks the action count and, for discrete spaces, range and availability; shared by every environment.
@@ -109,8 +131,14 @@ pub fn validate_actions(spec: &EnvSpec, avail: &[f32], actions: &[u32]) -> Resul
                 reason: format!("out of range 0..{}", spec.n_actions),
             });
         }
-        if spec.action_space == ActionSpace::Discrete && avail[agent * spec.n_actions + a as usize] < 0.5 {
-            return Err(EnvError::InvalidAction { agent, action: a, reason: "not available now".into() });
+        if spec.action_space == ActionSpace::Discrete
+            && avail[agent * spec.n_actions + a as usize] < 0.5
+        {
+            return Err(EnvError::InvalidAction {
+                agent,
+                action: a,
+                reason: "not available now".into(),
+            });
         }
     }
     Ok(())

@@ -1,0 +1,1425 @@
+//! Native battle simulator following SMAC's rules (see docs/env.md for the model and its deviations from SC2).
+//!
+//! One agent step is 8 game loops at Normal speed (0.5 game seconds); movement, weapon cooldowns, shield
+//! regeneration, zerg regeneration and medivac energy are integrated per loop.
+
+#![allow(clippy::needless_range_loop)] // index-based loops over units mirror SMAC's code
+
+pub mod maps;
+pub mod terrain;
+pub mod units;
+
+use crate::env::rng::Rng;
+use crate::env::{
+    validate_actions, ActionSpace, EnvError, EnvSpec, MultiAgentEnv, Observation, Step, StepInfo,
+};
+use glam::Vec2;
+use maps::{MapDef, Terrain};
+use std::sync::Arc;
+use terrain::Grid;
+use units::{Race, UnitKind, UnitStats};
+
+/// Game loops per agent step (SMAC's step_mul).
+pub const STEP_MUL: u32 = 8;
+/// Game loops per game second at Normal speed.
+pub const LOOPS_PER_S: f32 = 16.0;
+const SHIELD_DELAY_LOOPS: u32 = 160;
+const SHIELD_REGEN: f32 = 2.0;
+const ZERG_REGEN: f32 = 0.38;
+const MEDIVAC_ENERGY_MAX: f32 = 200.0;
+const MEDIVAC_ENERGY_REGEN: f32 = 0.5625;
+const HP_PER_ENERGY: f32 = 3.0;
+const MOVE_AMOUNT: f32 = 2.0;
+const COLOSSUS_LINE_LEN: f32 = 2.8;
+const COLOSSUS_LINE_WIDTH: f32 = 0.3;
+const BANELING_SPLASH: f32 = 2.2;
+const IDLE_ACQUIRE_MARGIN: f32 = 1.5;
+
+/// Reward and observation options (SMAC's defaults).
+#[derive(Clone, Debug)]
+pub struct SmacConfig {
+    /// +1 win, -1 loss, 0 otherwise, instead of the dense reward.
+    pub reward_sparse: bool,
+    pub reward_death_value: f32,
+    pub reward_win: f32,
+    /// The dense episode return is scaled to at most this.
+    pub reward_scale_rate: f32,
+}
+
+impl Default for SmacConfig {
+    fn default() -> Self {
+        SmacConfig {
+            reward_sparse: false,
+            reward_death_value: 10.0,
+            reward_win: 200.0,
+            reward_scale_rate: 20.0,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Order {
+    Idle,
+    Move(Vec2),
+    Attack(u16),
+    Heal(u16),
+    AttackMove(Vec2),
+}
+
+/// One unit on the battlefield. Allies (agents) come first in [`SmacEnv::units`], then enemies.
+#[derive(Clone, Debug)]
+pub struct Unit {
+    pub kind: UnitKind,
+    /// 0 ally, 1 enemy.
+    pub team: u8,
+    pub pos: Vec2,
+    pub health: f32,
+    pub shield: f32,
+    pub max_health: f32,
+    pub max_shield: f32,
+    pub energy: f32,
+    /// Game loops until the weapon is ready.
+    pub cooldown: f32,
+    pub alive: bool,
+    pub order: Order,
+    /// Target picked by auto-acquisition (attack-move, idle).
+    pub auto_target: Option<u16>,
+    pub last_attacker: Option<u16>,
+    pub last_hit_loop: u32,
+    /// Unit fired at or healed during the last step (for replays).
+    pub last_target: Option<u16>,
+    pub stats: UnitStats,
+    mobile: bool,
+}
+
+impl Unit {
+    fn new(kind: UnitKind, team: u8, pos: Vec2) -> Unit {
+        let s = kind.stats();
+        Unit {
+            kind,
+            team,
+            pos,
+            health: s.health,
+            shield: s.shield,
+            max_health: s.health,
+            max_shield: s.shield,
+            energy: if kind == UnitKind::Medivac { 50.0 } else { 0.0 },
+            cooldown: 0.0,
+            alive: true,
+            order: Order::Idle,
+            auto_target: None,
+            last_attacker: None,
+            last_hit_loop: 0,
+            last_target: None,
+            stats: s,
+            mobile: false,
+        }
+    }
+    fn can_hit(&self, other: &Unit) -> bool {
+        if other.stats.air {
+            matches!(
+                self.kind,
+                UnitKind::Marine | UnitKind::Stalker | UnitKind::Hydralisk
+            )
+        } else {
+            self.kind != UnitKind::Medivac
+        }
+    }
+    fn is_medivac(&self) -> bool {
+        self.kind == UnitKind::Medivac
+    }
+}
+
+enum Scenario {
+    Smac(MapDef),
+    V2 {
+        kinds: [UnitKind; 3],
+        probs: [f32; 3],
+        n: usize,
+    },
+}
+
+struct Hit {
+    target: u16,
+    attacker: u16,
+    damage: f32,
+    bonus: f32,
+    bonus_light: bool,
+    hits: u32,
+}
+
+/// A SMAC battle on one map.
+pub struct SmacEnv {
+    spec: EnvSpec,
+    cfg: SmacConfig,
+    scenario: Scenario,
+    terrain: Arc<Terrain>,
+    type_list: Vec<UnitKind>,
+    n_agents: usize,
+    n_enemies: usize,
+    shield_ally: bool,
+    shield_enemy: bool,
+    v2: bool,
+    units: Vec<Unit>,
+    rng: Rng,
+    loop_count: u32,
+    steps: usize,
+    last_actions: Vec<u32>,
+    prev_enemy_hs: Vec<f32>,
+    enemy_dead_counted: Vec<bool>,
+    max_reward: f32,
+    episode_return: f32,
+    done: bool,
+    won: bool,
+    enemy_order_reached: Vec<bool>,
+    heuristic_target: Vec<Option<u16>>,
+    /// Heuristic variant: ranged units hold position when their target is about to come into range.
+    pub hold_when_close: bool,
+    avail: Vec<f32>,
+    hits: Vec<Hit>,
+    heals: Vec<(u16, f32)>,
+    explosions: Vec<u16>,
+}
+
+impl SmacEnv {
+    /// `name`: one of the paper's maps ("3m", "corridor", ...) or a SMACv2 scenario ("protoss_5_vs_5").
+    pub fn new(name: &str, cfg: SmacConfig) -> Result<SmacEnv, EnvError> {
+        let bare = name.strip_prefix("smacv2:").unwrap_or(name);
+        let (
+            scenario,
+            terrain,
+            type_list,
+            n_agents,
+            n_enemies,
+            ally_race,
+            enemy_race,
+            limit,
+            v2,
+            spec_name,
+        ) = if let Some(&(v2name, kinds, probs)) = maps::SMACV2_MAPS.iter().find(|m| m.0 == bare) {
+            let race = kinds[0].stats().race;
+            let terrain = maps::flat_terrain()?;
+            (
+                Scenario::V2 { kinds, probs, n: 5 },
+                terrain,
+                kinds.to_vec(),
+                5,
+                5,
+                race,
+                race,
+                200,
+                true,
+                format!("smacv2:{v2name}"),
+            )
+        } else {
+            let def = maps::load_smac(bare)?;
+            let na: usize = def.allies.iter().map(|g| g.count).sum();
+            let ne: usize = def.enemies.iter().map(|g| g.count).sum();
+            let ar = def.allies[0].kind.stats().race;
+            let er = def.enemies[0].kind.stats().race;
+            let t = def.terrain.clone();
+            let tl = def.type_list.clone();
+            let limit = def.limit;
+            let n = def.name.clone();
+            (Scenario::Smac(def), t, tl, na, ne, ar, er, limit, false, n)
+        };
+        let bits = if type_list.len() > 1 {
+            type_list.len()
+        } else {
+            0
+        };
+        let sa = (ally_race == Race::Protoss) as usize;
+        let se = (enemy_race == Race::Protoss) as usize;
+        let n_actions = 6 + n_enemies;
+        let nf_en = 5 + se + bits;
+        let nf_al = 5 + sa + bits;
+        let own = 1 + sa + bits + if v2 { 2 } else { 0 };
+        let obs_dim = 4 + n_enemies * nf_en + (n_agents - 1) * nf_al + own;
+        let state_dim =
+            n_agents * (4 + sa + bits) + n_enemies * (3 + se + bits) + n_agents * n_actions;
+        let spec = EnvSpec {
+            name: spec_name,
+            n_agents,
+            obs_dim,
+            state_dim,
+            n_actions,
+            action_dims: 1,
+            episode_limit: limit,
+            action_space: ActionSpace::Discrete,
+        };
+        Ok(SmacEnv {
+            spec,
+            cfg,
+            scenario,
+            terrain,
+            type_list,
+            n_agents,
+            n_enemies,
+            shield_ally: sa == 1,
+            shield_enemy: se == 1,
+            v2,
+            units: vec![],
+            rng: Rng::new(0),
+            loop_count: 0,
+            steps: 0,
+            last_actions: vec![0; n_agents],
+            prev_enemy_hs: vec![0.0; n_enemies],
+            enemy_dead_counted: vec![false; n_enemies],
+            max_reward: 1.0,
+            episode_return: 0.0,
+            done: true,
+            won: false,
+            enemy_order_reached: vec![false; n_enemies],
+            heuristic_target: vec![None; n_agents],
+            hold_when_close: true,
+            avail: vec![0.0; n_agents * n_actions],
+            hits: vec![],
+            heals: vec![],
+            explosions: vec![],
+        })
+    }
+
+    pub fn units(&self) -> &[Unit] {
+        &self.units
+    }
+    pub fn terrain(&self) -> &Terrain {
+        &self.terrain
+    }
+    pub fn n_enemies(&self) -> usize {
+        self.n_enemies
+    }
+    /// The dense reward's normaliser (before scaling).
+    pub fn max_reward(&self) -> f32 {
+        self.max_reward
+    }
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    fn shoot_range(&self, u: &Unit) -> f32 {
+        if self.v2 {
+            u.stats.range.max(2.0)
+        } else {
+            6.0
+        }
+    }
+    fn sight_range(&self, u: &Unit) -> f32 {
+        if self.v2 {
+            u.stats.sight
+        } else {
+            9.0
+        }
+    }
+    fn grid_for(&self, kind: UnitKind) -> &Grid {
+        if kind == UnitKind::Colossus {
+            &self.terrain.cliff
+        } else {
+            &self.terrain.ground
+        }
+    }
+
+    // ---------------------------------------------------------------- episode setup
+
+    fn place_group(&mut self, kind: UnitKind, team: u8, count: usize, at: Vec2) {
+        let r = kind.stats().radius;
+        let air = kind.stats().air;
+        let spacing = 2.0 * r + 0.1;
+        let mut cands: Vec<(f32, Vec2)> = vec![];
+        let ring = ((count as f32).sqrt() as i32 + 4).max(4);
+        for j in -ring..=ring {
+            for i in -ring..=ring {
+                let p = at
+                    + Vec2::new(
+                        (i as f32 + 0.5 * (j & 1) as f32) * spacing,
+                        j as f32 * spacing * 0.866,
+                    );
+                let key = (p - at).length() + 0.3 * spacing * self.rng.next_f32();
+                cands.push((key, p));
+            }
+        }
+        cands.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut placed = 0;
+        for &(_, p) in &cands {
+            if placed == count {
+                break;
+            }
+            let p = p + Vec2::new(self.rng.uniform(-0.05, 0.05), self.rng.uniform(-0.05, 0.05));
+            if !air && self.grid_for(kind).clearance(p) < r {
+                continue;
+            }
+            if p.x < 0.0 || p.y < 0.0 || p.x > self.terrain.w as f32 || p.y > self.terrain.h as f32
+            {
+                continue;
+            }
+            let overlaps = self.units.iter().any(|u| {
+                u.stats.air == air
+                    && (u.kind == UnitKind::Colossus) == (kind == UnitKind::Colossus)
+                    && (u.pos - p).length() < u.stats.radius + r
+            });
+            if overlaps {
+                continue;
+            }
+            self.units.push(Unit::new(kind, team, p));
+            placed += 1;
+        }
+        // Extremely crowded spawns: stack the remainder at the spawn point; separation spreads them.
+        for _ in placed..count {
+            self.units.push(Unit::new(kind, team, at));
+        }
+    }
+
+    fn type_rank(&self, k: UnitKind) -> usize {
+        self.type_list.iter().position(|&t| t == k).unwrap_or(0)
+    }
+
+    fn setup_units(&mut self) {
+        self.units.clear();
+        match &self.scenario {
+            Scenario::Smac(def) => {
+                let allies: Vec<(UnitKind, usize, Vec2)> =
+                    def.allies.iter().map(|g| (g.kind, g.count, g.at)).collect();
+                let enemies: Vec<(UnitKind, usize, Vec2)> = def
+                    .enemies
+                    .iter()
+                    .map(|g| (g.kind, g.count, g.at))
+                    .collect();
+                for (k, n, at) in allies {
+                    self.place_group(k, 0, n, at);
+                }
+                for (k, n, at) in enemies {
+                    self.place_group(k, 1, n, at);
+                }
+            }
+            Scenario::V2 { kinds, probs, n } => {
+                let (kinds, probs, n) = (*kinds, *probs, *n);
+                let team: Vec<UnitKind> = loop {
+                    let t: Vec<UnitKind> = (0..n)
+                        .map(|_| {
+                            let x = self.rng.next_f32();
+                            if x < probs[0] {
+                                kinds[0]
+                            } else if x < probs[0] + probs[1] {
+                                kinds[1]
+                            } else {
+                                kinds[2]
+                            }
+                        })
+                        .collect();
+                    if !t.iter().all(|&k| k == kinds[2]) {
+                        break t;
+                    }
+                };
+                let w = self.terrain.w as f32;
+                let h = self.terrain.h as f32;
+                if self.rng.next_f32() < 0.5 {
+                    // Reflect: allies anywhere in the left half, enemies mirrored.
+                    for &k in &team {
+                        let p = Vec2::new(
+                            self.rng.uniform(1.0, w / 2.0 - 1.0),
+                            self.rng.uniform(1.0, h - 1.0),
+                        );
+                        self.place_group(k, 0, 1, p);
+                    }
+                    for i in 0..n {
+                        let p = self.units[i].pos;
+                        self.place_group(team[i], 1, 1, Vec2::new(w - p.x, p.y));
+                    }
+                } else {
+                    // Surround: allies in the centre, enemies in 1-4 groups on different diagonals.
+                    let c = Vec2::new(w / 2.0, h / 2.0);
+                    for &k in &team {
+                        self.place_group(k, 0, 1, c);
+                    }
+                    let n_groups = 1 + self.rng.below(4.min(n));
+                    let mut diags = [
+                        Vec2::new(1.0, 1.0),
+                        Vec2::new(1.0, -1.0),
+                        Vec2::new(-1.0, 1.0),
+                        Vec2::new(-1.0, -1.0),
+                    ];
+                    for i in (1..4).rev() {
+                        let j = self.rng.below(i + 1);
+                        diags.swap(i, j);
+                    }
+                    let dist = self.rng.uniform(7.0, 10.0);
+                    for (i, &k) in team.iter().enumerate() {
+                        let d = diags[i % n_groups].normalize() * dist;
+                        self.place_group(k, 1, 1, c + d);
+                    }
+                }
+            }
+        }
+        // Agent ids: allies sorted by (type, x, y), as SMAC does.
+        let (mut allies, enemies): (Vec<Unit>, Vec<Unit>) =
+            self.units.drain(..).partition(|u| u.team == 0);
+        allies.sort_by(|a, b| {
+            self.type_rank(a.kind)
+                .cmp(&self.type_rank(b.kind))
+                .then(a.pos.x.total_cmp(&b.pos.x))
+                .then(a.pos.y.total_cmp(&b.pos.y))
+        });
+        self.units = allies;
+        self.units.extend(enemies);
+    }
+
+    // ---------------------------------------------------------------- rules
+
+    fn compute_avail(&mut self) {
+        let na = self.spec.n_actions;
+        let mut avail = std::mem::take(&mut self.avail);
+        avail.iter_mut().for_each(|v| *v = 0.0);
+        for a in 0..self.n_agents {
+            let row = &mut avail[a * na..(a + 1) * na];
+            let u = &self.units[a];
+            if !u.alive {
+                row[0] = 1.0;
+                continue;
+            }
+            row[1] = 1.0;
+            let grid = self.grid_for(u.kind);
+            for (k, d) in DIRS.iter().enumerate() {
+                if grid.walkable(u.pos + *d) {
+                    row[2 + k] = 1.0;
+                }
+            }
+            let range = self.shoot_range(u);
+            if u.is_medivac() {
+                for j in 0..self.n_agents.min(self.n_enemies) {
+                    let t = &self.units[j];
+                    if t.alive && !t.is_medivac() && (t.pos - u.pos).length() <= range {
+                        row[6 + j] = 1.0;
+                    }
+                }
+            } else {
+                for e in 0..self.n_enemies {
+                    let t = &self.units[self.n_agents + e];
+                    if t.alive && (t.pos - u.pos).length() <= range {
+                        row[6 + e] = 1.0;
+                    }
+                }
+            }
+        }
+        self.avail = avail;
+    }
+
+    fn type_bits(&self) -> usize {
+        if self.type_list.len() > 1 {
+            self.type_list.len()
+        } else {
+            0
+        }
+    }
+
+    fn push_type(&self, out: &mut Vec<f32>, k: UnitKind) {
+        let bits = self.type_bits();
+        if bits > 0 {
+            let r = self.type_rank(k);
+            for i in 0..bits {
+                out.push((i == r) as u8 as f32);
+            }
+        }
+    }
+
+    fn observation(&self) -> Observation {
+        let mut obs = Vec::with_capacity(self.n_agents * self.spec.obs_dim);
+        let na = self.spec.n_actions;
+        for a in 0..self.n_agents {
+            let start = obs.len();
+            let u = &self.units[a];
+            if !u.alive {
+                obs.resize(start + self.spec.obs_dim, 0.0);
+                continue;
+            }
+            let sight = self.sight_range(u);
+            let av = &self.avail[a * na..(a + 1) * na];
+            obs.extend_from_slice(&av[2..6]);
+            for e in 0..self.n_enemies {
+                let t = &self.units[self.n_agents + e];
+                let d = t.pos - u.pos;
+                let dist = d.length();
+                if t.alive && dist < sight {
+                    obs.extend_from_slice(&[
+                        av[6 + e],
+                        dist / sight,
+                        d.x / sight,
+                        d.y / sight,
+                        t.health / t.max_health,
+                    ]);
+                    if self.shield_enemy {
+                        obs.push(t.shield / t.max_shield.max(1.0));
+                    }
+                    self.push_type(&mut obs, t.kind);
+                } else {
+                    obs.resize(
+                        obs.len() + 5 + self.shield_enemy as usize + self.type_bits(),
+                        0.0,
+                    );
+                }
+            }
+            for j in (0..self.n_agents).filter(|&j| j != a) {
+                let t = &self.units[j];
+                let d = t.pos - u.pos;
+                let dist = d.length();
+                if t.alive && dist < sight {
+                    obs.extend_from_slice(&[
+                        1.0,
+                        dist / sight,
+                        d.x / sight,
+                        d.y / sight,
+                        t.health / t.max_health,
+                    ]);
+                    if self.shield_ally {
+                        obs.push(t.shield / t.max_shield.max(1.0));
+                    }
+                    self.push_type(&mut obs, t.kind);
+                } else {
+                    obs.resize(
+                        obs.len() + 5 + self.shield_ally as usize + self.type_bits(),
+                        0.0,
+                    );
+                }
+            }
+            obs.push(u.health / u.max_health);
+            if self.shield_ally {
+                obs.push(u.shield / u.max_shield.max(1.0));
+            }
+            if self.v2 {
+                obs.push(u.pos.x / self.terrain.w as f32);
+                obs.push(u.pos.y / self.terrain.h as f32);
+            }
+            self.push_type(&mut obs, u.kind);
+            debug_assert_eq!(obs.len() - start, self.spec.obs_dim);
+        }
+        let mut state = Vec::with_capacity(self.spec.state_dim);
+        let (w, h) = (self.terrain.w as f32, self.terrain.h as f32);
+        let ally_w = 4 + self.shield_ally as usize + self.type_bits();
+        let enemy_w = 3 + self.shield_enemy as usize + self.type_bits();
+        for u in &self.units[..self.n_agents] {
+            if !u.alive {
+                state.resize(state.len() + ally_w, 0.0);
+                continue;
+            }
+            let cd = if u.is_medivac() {
+                u.energy / MEDIVAC_ENERGY_MAX
+            } else {
+                u.cooldown.max(0.0) / u.stats.max_cd
+            };
+            state.extend_from_slice(&[
+                u.health / u.max_health,
+                cd,
+                (u.pos.x - w / 2.0) / w,
+                (u.pos.y - h / 2.0) / h,
+            ]);
+            if self.shield_ally {
+                state.push(u.shield / u.max_shield.max(1.0));
+            }
+            self.push_type(&mut state, u.kind);
+        }
+        for u in &self.units[self.n_agents..] {
+            if !u.alive {
+                state.resize(state.len() + enemy_w, 0.0);
+                continue;
+            }
+            state.extend_from_slice(&[
+                u.health / u.max_health,
+                (u.pos.x - w / 2.0) / w,
+                (u.pos.y - h / 2.0) / h,
+            ]);
+            if self.shield_enemy {
+                state.push(u.shield / u.max_shield.max(1.0));
+            }
+            self.push_type(&mut state, u.kind);
+        }
+        for &a in &self.last_actions {
+            for k in 0..na {
+                state.push((k as u32 == a) as u8 as f32);
+            }
+        }
+        debug_assert_eq!(state.len(), self.spec.state_dim);
+        Observation {
+            obs,
+            state,
+            avail_actions: self.avail.clone(),
+        }
+    }
+
+    fn nearest_alive(&self, from: Vec2, team: u8, skip_medivac: bool) -> Option<u16> {
+        let mut best = None;
+        let mut bd = f32::INFINITY;
+        for (i, u) in self.units.iter().enumerate() {
+            if u.alive && u.team == team && !(skip_medivac && u.is_medivac()) {
+                let d = (u.pos - from).length_squared();
+                if d < bd {
+                    bd = d;
+                    best = Some(i as u16);
+                }
+            }
+        }
+        best
+    }
+
+    /// The built-in enemy AI's orders, refreshed every agent step.
+    fn enemy_orders(&mut self) {
+        let scripted = match &self.scenario {
+            Scenario::Smac(def) => def.enemy_order,
+            Scenario::V2 { .. } => None,
+        };
+        for e in 0..self.n_enemies {
+            let i = self.n_agents + e;
+            if !self.units[i].alive {
+                continue;
+            }
+            let pos = self.units[i].pos;
+            if self.units[i].is_medivac() {
+                // Heal the most damaged bio unit nearby, else follow the closest friend.
+                let mut best: Option<(f32, u16)> = None;
+                for (j, t) in self.units.iter().enumerate() {
+                    if t.alive
+                        && t.team == 1
+                        && t.stats.bio
+                        && t.health < t.max_health
+                        && (t.pos - pos).length() < 9.0
+                    {
+                        let f = t.health / t.max_health;
+                        if best.is_none_or(|b| f < b.0) {
+                            best = Some((f, j as u16));
+                        }
+                    }
+                }
+                self.units[i].order = if let Some((_, j)) = best {
+                    Order::Heal(j)
+                } else if let Some(j) = self.nearest_alive(pos, 1, true) {
+                    let tp = self.units[j as usize].pos;
+                    if (tp - pos).length() > 2.5 {
+                        Order::Move(tp)
+                    } else {
+                        Order::Idle
+                    }
+                } else {
+                    Order::Idle
+                };
+                continue;
+            }
+            if let (Some(p), false) = (scripted, self.enemy_order_reached[e]) {
+                if (pos - p).length() < 1.5 {
+                    self.enemy_order_reached[e] = true;
+                } else {
+                    self.units[i].order = Order::AttackMove(p);
+                    continue;
+                }
+            }
+            // No (more) scripted order: attack-move on the nearest ally, re-issued every step.
+            if let Some(j) = self.nearest_alive(pos, 0, false) {
+                self.units[i].order = Order::AttackMove(self.units[j as usize].pos);
+            }
+        }
+    }
+
+    fn edge_dist(a: &Unit, b: &Unit) -> f32 {
+        (b.pos - a.pos).length() - a.stats.radius - b.stats.radius
+    }
+
+    /// Auto-acquisition: the closest enemy in `scan` (edge distance), preferring units that can fight back.
+    fn acquire(&self, i: usize, scan: f32) -> Option<u16> {
+        let u = &self.units[i];
+        let mut best: Option<(u8, f32, u16)> = None;
+        for (j, t) in self.units.iter().enumerate() {
+            if !t.alive || t.team == u.team || !u.can_hit(t) {
+                continue;
+            }
+            let d = Self::edge_dist(u, t);
+            if d > scan {
+                continue;
+            }
+            let prio = if t.is_medivac() { 1 } else { 0 };
+            if best.is_none_or(|b| (prio, d) < (b.0, b.1)) {
+                best = Some((prio, d, j as u16));
+            }
+        }
+        best.map(|b| b.2)
+    }
+
+    fn scan_range(u: &Unit) -> f32 {
+        if u.kind == UnitKind::SpineCrawler {
+            u.stats.range
+        } else {
+            u.stats.range.max(5.0) + 0.5
+        }
+    }
+
+    /// One unit's behaviour for one game loop: returns where it moves (if it moves).
+    fn think(&mut self, i: usize) -> Option<Vec2> {
+        let order = self.units[i].order;
+        self.units[i].mobile = false;
+        match order {
+            Order::Idle => {
+                let u = &self.units[i];
+                if u.is_medivac() {
+                    // Autocast heal on the closest damaged bio unit in range.
+                    let mut best: Option<(f32, u16)> = None;
+                    for (j, t) in self.units.iter().enumerate() {
+                        if t.alive && t.team == u.team && t.stats.bio && t.health < t.max_health {
+                            let d = Self::edge_dist(u, t);
+                            if d <= u.stats.range && best.is_none_or(|b| d < b.0) {
+                                best = Some((d, j as u16));
+                            }
+                        }
+                    }
+                    if let Some((_, j)) = best {
+                        self.heal(i, j);
+                    }
+                    return None;
+                }
+                // Idle units engage enemies that come a little beyond weapon range (SC2's acquisition range),
+                // and chase them only that far.
+                let scan = u.stats.range + IDLE_ACQUIRE_MARGIN;
+                let keep = u.auto_target.filter(|&t| {
+                    let t = &self.units[t as usize];
+                    t.alive && Self::edge_dist(u, t) <= scan
+                });
+                let t = keep.or_else(|| self.acquire(i, scan));
+                self.units[i].auto_target = t;
+                if let Some(t) = t {
+                    return self.engage(i, t);
+                }
+                None
+            }
+            Order::Move(p) => {
+                if (self.units[i].pos - p).length() < 0.1 {
+                    self.units[i].order = Order::Idle;
+                    None
+                } else {
+                    Some(p)
+                }
+            }
+            Order::Attack(t) => {
+                if !self.units[t as usize].alive {
+                    self.units[i].order = Order::Idle;
+                    self.units[i].auto_target = None;
+                    return None;
+                }
+                self.engage(i, t)
+            }
+            Order::Heal(t) => {
+                let tu = &self.units[t as usize];
+                if !tu.alive {
+                    self.units[i].order = Order::Idle;
+                    return None;
+                }
+                let u = &self.units[i];
+                if Self::edge_dist(u, tu) <= u.stats.range {
+                    if tu.health < tu.max_health {
+                        self.heal(i, t);
+                    }
+                    None
+                } else {
+                    Some(tu.pos)
+                }
+            }
+            Order::AttackMove(p) => {
+                let u = &self.units[i];
+                let scan = Self::scan_range(u);
+                let leash = scan + 3.0;
+                let mut t = u.auto_target.filter(|&t| {
+                    let t = &self.units[t as usize];
+                    t.alive && Self::edge_dist(u, t) <= leash
+                });
+                // Prefer a target in weapon range over chasing one that is not.
+                let in_range =
+                    |t: u16| Self::edge_dist(u, &self.units[t as usize]) <= u.stats.range;
+                if t.is_none_or(|t| !in_range(t)) {
+                    if let Some(c) = self.acquire(i, scan) {
+                        if t.is_none() || in_range(c) {
+                            t = Some(c);
+                        }
+                    }
+                }
+                if t.is_none() {
+                    // Retaliate against whoever shot us.
+                    t = u.last_attacker.filter(|&a| {
+                        let a = &self.units[a as usize];
+                        a.alive && u.can_hit(a) && Self::edge_dist(u, a) <= leash + 3.0
+                    });
+                }
+                let arrived = (u.pos - p).length() < 0.5;
+                self.units[i].auto_target = t;
+                match t {
+                    Some(t) => self.engage(i, t),
+                    None if arrived => None,
+                    None => Some(p),
+                }
+            }
+        }
+    }
+
+    fn heal(&mut self, i: usize, j: u16) {
+        let per_loop = self.units[i].stats.damage / LOOPS_PER_S;
+        let cost = per_loop / HP_PER_ENERGY;
+        if self.units[i].energy >= cost {
+            self.units[i].energy -= cost;
+            self.heals.push((j, per_loop));
+            self.units[i].last_target = Some(j);
+        }
+    }
+
+    /// Attack `t` if in range (standing still), else close in.
+    fn engage(&mut self, i: usize, t: u16) -> Option<Vec2> {
+        let u = &self.units[i];
+        let tu = &self.units[t as usize];
+        if !u.can_hit(tu) {
+            return Some(tu.pos);
+        }
+        let d = Self::edge_dist(u, tu);
+        if d > u.stats.range {
+            return if u.stats.speed > 0.0 {
+                Some(tu.pos)
+            } else {
+                None
+            };
+        }
+        if u.kind == UnitKind::Baneling {
+            self.explosions.push(i as u16);
+            return None;
+        }
+        if u.cooldown <= 0.0 {
+            let s = u.stats;
+            let cd = s.cooldown_s * LOOPS_PER_S;
+            if u.kind == UnitKind::Colossus {
+                // Line splash perpendicular to the firing direction, centred on the target.
+                let dir = (tu.pos - u.pos).normalize_or_zero();
+                let perp = Vec2::new(-dir.y, dir.x);
+                let a = tu.pos - perp * (COLOSSUS_LINE_LEN / 2.0);
+                let b = tu.pos + perp * (COLOSSUS_LINE_LEN / 2.0);
+                let team = u.team;
+                for (j, v) in self.units.iter().enumerate() {
+                    if v.alive && v.team != team && !v.stats.air {
+                        let dd = seg_dist(v.pos, a, b);
+                        if j == t as usize || dd <= COLOSSUS_LINE_WIDTH / 2.0 + v.stats.radius {
+                            self.hits.push(Hit {
+                                target: j as u16,
+                                attacker: i as u16,
+                                damage: s.damage,
+                                bonus: s.bonus,
+                                bonus_light: s.bonus_vs_light,
+                                hits: s.hits,
+                            });
+                        }
+                    }
+                }
+            } else {
+                self.hits.push(Hit {
+                    target: t,
+                    attacker: i as u16,
+                    damage: s.damage,
+                    bonus: s.bonus,
+                    bonus_light: s.bonus_vs_light,
+                    hits: s.hits,
+                });
+            }
+            self.units[i].cooldown = cd;
+            self.units[i].last_target = Some(t);
+        }
+        None
+    }
+
+    fn apply_hit(&mut self, h: &Hit) {
+        let loop_count = self.loop_count;
+        let t = &mut self.units[h.target as usize];
+        if !t.alive {
+            return;
+        }
+        let bonus_applies = if h.bonus_light {
+            t.stats.light
+        } else {
+            t.stats.armored
+        };
+        let per_hit = h.damage + if bonus_applies { h.bonus } else { 0.0 };
+        for _ in 0..h.hits {
+            let mut dmg = per_hit;
+            if t.shield > 0.0 {
+                let absorbed = dmg.min(t.shield);
+                t.shield -= absorbed;
+                dmg -= absorbed;
+                if dmg <= 0.0 {
+                    continue;
+                }
+            }
+            t.health -= (dmg - t.stats.armor).max(0.5);
+        }
+        t.last_hit_loop = loop_count;
+        t.last_attacker = Some(h.attacker);
+        if t.health <= 0.0 {
+            t.health = 0.0;
+            t.shield = 0.0;
+            t.alive = false;
+        }
+    }
+
+    fn move_unit(&mut self, i: usize, dest: Vec2) {
+        let u = &self.units[i];
+        let s = u.stats;
+        let step = s.speed / LOOPS_PER_S;
+        if step <= 0.0 {
+            return;
+        }
+        let (w, h) = (self.terrain.w as f32, self.terrain.h as f32);
+        let pos = u.pos;
+        if s.air {
+            let d = dest - pos;
+            let l = d.length();
+            let np = if l <= step { dest } else { pos + d / l * step };
+            self.units[i].pos = np.clamp(Vec2::ZERO, Vec2::new(w, h));
+            self.units[i].mobile = true;
+            return;
+        }
+        let grid = self.grid_for(u.kind);
+        let r = s.radius;
+        let to = dest - pos;
+        let dist = to.length();
+        if dist < 1e-4 {
+            return;
+        }
+        let look = dist.min(1.5);
+        let wp =
+            if grid.clearance(pos) >= look + r || grid.line_clear(pos, pos + to / dist * look, r) {
+                dest
+            } else {
+                grid.waypoint(pos, dest, r)
+            };
+        let d = wp - pos;
+        let l = d.length();
+        if l < 1e-5 {
+            return;
+        }
+        let mv = if l <= step { d } else { d / l * step };
+        let cand = [
+            pos + mv,
+            pos + Vec2::new(mv.x, 0.0),
+            pos + Vec2::new(0.0, mv.y),
+        ];
+        for c in cand {
+            if let Some(p) = grid.resolve(c, r) {
+                if (p - pos).length() <= step * 1.5 + 0.05 {
+                    self.units[i].pos = p;
+                    self.units[i].mobile = true;
+                    return;
+                }
+            }
+        }
+    }
+
+    /// Pushes overlapping ground units apart (colossi only collide with colossi; air units with nothing).
+    fn separate(&mut self) {
+        let n = self.units.len();
+        for i in 0..n {
+            if !self.units[i].alive || self.units[i].stats.air {
+                continue;
+            }
+            for j in i + 1..n {
+                let (a, b) = (&self.units[i], &self.units[j]);
+                if !b.alive
+                    || b.stats.air
+                    || (a.kind == UnitKind::Colossus) != (b.kind == UnitKind::Colossus)
+                {
+                    continue;
+                }
+                let rr = a.stats.radius + b.stats.radius;
+                let d = b.pos - a.pos;
+                if d.x.abs() >= rr || d.y.abs() >= rr {
+                    continue;
+                }
+                let l2 = d.length_squared();
+                if l2 >= rr * rr {
+                    continue;
+                }
+                let l = l2.sqrt();
+                let dir = if l > 1e-5 {
+                    d / l
+                } else {
+                    Vec2::from_angle(i as f32 * 2.399 + j as f32)
+                };
+                let over = rr - l;
+                // Units standing to fire (or static) are pushed less than moving ones.
+                let wa = if a.stats.speed == 0.0 {
+                    0.0
+                } else if a.mobile {
+                    1.0
+                } else {
+                    0.3
+                };
+                let wb = if b.stats.speed == 0.0 {
+                    0.0
+                } else if b.mobile {
+                    1.0
+                } else {
+                    0.3
+                };
+                if wa + wb <= 0.0 {
+                    continue;
+                }
+                let pa = a.pos - dir * over * wa / (wa + wb);
+                let pb = b.pos + dir * over * wb / (wa + wb);
+                let (ka, kb) = (a.kind, b.kind);
+                let (ra, rb) = (a.stats.radius, b.stats.radius);
+                if let Some(p) = self.grid_for(ka).resolve(pa, ra) {
+                    self.units[i].pos = p;
+                }
+                if let Some(p) = self.grid_for(kb).resolve(pb, rb) {
+                    self.units[j].pos = p;
+                }
+            }
+        }
+    }
+
+    fn game_loop(&mut self) {
+        let n = self.units.len();
+        for i in 0..n {
+            if !self.units[i].alive {
+                continue;
+            }
+            if let Some(dest) = self.think(i) {
+                self.move_unit(i, dest);
+            }
+        }
+        // Damage resolves simultaneously at the end of the loop.
+        let hits = std::mem::take(&mut self.hits);
+        for h in &hits {
+            self.apply_hit(h);
+        }
+        self.hits = hits;
+        self.hits.clear();
+        let explosions = std::mem::take(&mut self.explosions);
+        for &b in &explosions {
+            if !self.units[b as usize].alive {
+                continue;
+            }
+            let (bp, team, s) = (
+                self.units[b as usize].pos,
+                self.units[b as usize].team,
+                self.units[b as usize].stats,
+            );
+            for j in 0..n {
+                let v = &self.units[j];
+                if v.alive
+                    && v.team != team
+                    && !v.stats.air
+                    && (v.pos - bp).length() <= BANELING_SPLASH + v.stats.radius
+                {
+                    let h = Hit {
+                        target: j as u16,
+                        attacker: b,
+                        damage: s.damage,
+                        bonus: s.bonus,
+                        bonus_light: true,
+                        hits: 1,
+                    };
+                    self.apply_hit(&h);
+                }
+            }
+            let u = &mut self.units[b as usize];
+            u.health = 0.0;
+            u.alive = false;
+        }
+        self.explosions = explosions;
+        self.explosions.clear();
+        for k in 0..self.heals.len() {
+            let (j, amount) = self.heals[k];
+            let t = &mut self.units[j as usize];
+            if t.alive {
+                t.health = (t.health + amount).min(t.max_health);
+            }
+        }
+        self.heals.clear();
+        self.separate();
+        self.loop_count += 1;
+        let lc = self.loop_count;
+        for u in self.units.iter_mut().filter(|u| u.alive) {
+            u.cooldown -= 1.0;
+            if u.max_shield > 0.0
+                && u.shield < u.max_shield
+                && lc.saturating_sub(u.last_hit_loop) >= SHIELD_DELAY_LOOPS
+            {
+                u.shield = (u.shield + SHIELD_REGEN / LOOPS_PER_S).min(u.max_shield);
+            }
+            if u.stats.race == Race::Zerg && u.health < u.max_health {
+                u.health = (u.health + ZERG_REGEN / LOOPS_PER_S).min(u.max_health);
+            }
+            if u.is_medivac() {
+                u.energy = (u.energy + MEDIVAC_ENERGY_REGEN / LOOPS_PER_S).min(MEDIVAC_ENERGY_MAX);
+            }
+        }
+    }
+
+    fn side_alive(&self, team: u8) -> (usize, usize) {
+        // (alive, alive non-medivac)
+        let mut a = 0;
+        let mut b = 0;
+        for u in self.units.iter().filter(|u| u.team == team && u.alive) {
+            a += 1;
+            if !u.is_medivac() {
+                b += 1;
+            }
+        }
+        (a, b)
+    }
+
+    /// Diagnostic hook (tests, docs): orders every live unit of `team` to move to `dest` and runs `loops` game
+    /// loops of movement and separation only (no combat). Returns the units' positions.
+    pub fn walk_team(&mut self, team: u8, dest: Vec2, loops: usize) -> Vec<Vec2> {
+        for u in self.units.iter_mut().filter(|u| u.team == team) {
+            u.order = Order::Move(dest);
+        }
+        for _ in 0..loops {
+            for i in 0..self.units.len() {
+                if self.units[i].alive && self.units[i].team == team {
+                    if let Some(d) = self.think(i) {
+                        self.move_unit(i, d);
+                    }
+                }
+            }
+            self.separate();
+        }
+        self.units
+            .iter()
+            .filter(|u| u.team == team)
+            .map(|u| u.pos)
+            .collect()
+    }
+
+    /// SMAC's scripted ally policy: attack the closest enemy and stick to it (moving towards it while it is
+    /// out of range); medivacs heal the closest damaged ally. Only available actions are returned.
+    pub fn heuristic(&mut self) -> Vec<u32> {
+        let na = self.spec.n_actions;
+        let mut out = vec![0u32; self.n_agents];
+        for a in 0..self.n_agents {
+            let u = &self.units[a];
+            if !u.alive {
+                continue;
+            }
+            let av = &self.avail[a * na..(a + 1) * na];
+            let target = if u.is_medivac() {
+                let mut best: Option<(f32, u16)> = None;
+                for j in 0..self.n_agents.min(self.n_enemies) {
+                    let t = &self.units[j];
+                    if t.alive && !t.is_medivac() && t.health < t.max_health {
+                        let d = (t.pos - u.pos).length();
+                        if best.is_none_or(|b| d < b.0) {
+                            best = Some((d, j as u16));
+                        }
+                    }
+                }
+                best.map(|b| b.1).or_else(|| {
+                    self.nearest_alive(u.pos, 0, true)
+                        .filter(|&j| (j as usize) < na - 6)
+                })
+            } else {
+                let keep = self.heuristic_target[a]
+                    .filter(|&t| self.units[self.n_agents + t as usize].alive);
+                let t = keep.or_else(|| {
+                    self.nearest_alive(u.pos, 1, false)
+                        .map(|j| j - self.n_agents as u16)
+                });
+                self.heuristic_target[a] = t;
+                t
+            };
+            let Some(t) = target else {
+                out[a] = 1;
+                continue;
+            };
+            if av[6 + t as usize] > 0.5
+                && !(u.is_medivac()
+                    && self.units[t as usize].health >= self.units[t as usize].max_health)
+            {
+                out[a] = 6 + t as u32;
+                continue;
+            }
+            let tp = if u.is_medivac() {
+                self.units[t as usize].pos
+            } else {
+                self.units[self.n_agents + t as usize].pos
+            };
+            // SMAC's heuristic orders the attack directly at any range (the unit walks up and fires as soon as
+            // it is in weapon range). With availability rules, the closest equivalent for ranged units is to
+            // hold (stop: idle units fire at anything entering weapon range) once the target is about to come
+            // into weapon range, instead of walking a full move order into it.
+            let reach = u.stats.range + u.stats.radius + 0.6 + 2.0 * u.stats.speed * 0.5;
+            let target_mobile =
+                u.is_medivac() || self.units[self.n_agents + t as usize].stats.speed > 0.0;
+            if self.hold_when_close
+                && target_mobile
+                && !u.is_medivac()
+                && u.stats.range >= 2.0
+                && (tp - u.pos).length() <= reach
+            {
+                out[a] = 1;
+                continue;
+            }
+            out[a] = move_towards(u.pos, tp, av);
+        }
+        out
+    }
+}
+
+/// N (+y), S, E (+x), W: SMAC's move actions 2..5, as offsets of 1 unit (the pathing check distance).
+const DIRS: [Vec2; 4] = [
+    Vec2::new(0.0, 1.0),
+    Vec2::new(0.0, -1.0),
+    Vec2::new(1.0, 0.0),
+    Vec2::new(-1.0, 0.0),
+];
+
+/// The available move action that heads most directly towards `to` (stop if none helps).
+pub fn move_towards(from: Vec2, to: Vec2, avail: &[f32]) -> u32 {
+    let d = to - from;
+    if d.length() < 0.5 {
+        return 1;
+    }
+    let mut best = (0.0f32, 1u32);
+    for (k, dir) in DIRS.iter().enumerate() {
+        let s = dir.dot(d);
+        if avail[2 + k] > 0.5 && s > best.0 {
+            best = (s, 2 + k as u32);
+        }
+    }
+    best.1
+}
+
+fn seg_dist(p: Vec2, a: Vec2, b: Vec2) -> f32 {
+    let ab = b - a;
+    let t = ((p - a).dot(ab) / ab.length_squared().max(1e-9)).clamp(0.0, 1.0);
+    (a + ab * t - p).length()
+}
+
+impl MultiAgentEnv for SmacEnv {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64) -> Result<Observation, EnvError> {
+        self.rng = Rng::new(seed);
+        self.setup_units();
+        self.loop_count = 0;
+        self.steps = 0;
+        self.last_actions.iter_mut().for_each(|a| *a = 0);
+        self.enemy_dead_counted.iter_mut().for_each(|d| *d = false);
+        self.enemy_order_reached.iter_mut().for_each(|d| *d = false);
+        self.heuristic_target.iter_mut().for_each(|d| *d = None);
+        let enemies = &self.units[self.n_agents..];
+        self.prev_enemy_hs = enemies.iter().map(|u| u.health + u.shield).collect();
+        self.max_reward = self.cfg.reward_death_value * self.n_enemies as f32
+            + self.cfg.reward_win
+            + enemies
+                .iter()
+                .map(|u| u.max_health + u.max_shield)
+                .sum::<f32>();
+        self.episode_return = 0.0;
+        self.done = false;
+        self.won = false;
+        self.compute_avail();
+        Ok(self.observation())
+    }
+
+    fn step(&mut self, actions: &[u32]) -> Result<Step, EnvError> {
+        if self.done {
+            return Err(EnvError::NeedsReset);
+        }
+        validate_actions(&self.spec, &self.avail, actions)?;
+        for u in self.units.iter_mut() {
+            u.last_target = None;
+        }
+        for (a, &act) in actions.iter().enumerate() {
+            let u = &mut self.units[a];
+            match act {
+                0 => {}
+                1 => {
+                    u.order = Order::Idle;
+                    u.auto_target = None;
+                }
+                2..=5 => u.order = Order::Move(u.pos + DIRS[act as usize - 2] * MOVE_AMOUNT),
+                _ => {
+                    let j = act as usize - 6;
+                    u.order = if u.is_medivac() {
+                        Order::Heal(j as u16)
+                    } else {
+                        Order::Attack((self.n_agents + j) as u16)
+                    };
+                }
+            }
+        }
+        self.last_actions.copy_from_slice(actions);
+        self.enemy_orders();
+        for _ in 0..STEP_MUL {
+            self.game_loop();
+        }
+        self.steps += 1;
+
+        let mut delta_deaths = 0.0;
+        let mut delta_enemy = 0.0;
+        for e in 0..self.n_enemies {
+            if self.enemy_dead_counted[e] {
+                continue;
+            }
+            let u = &self.units[self.n_agents + e];
+            let prev = self.prev_enemy_hs[e];
+            if !u.alive {
+                self.enemy_dead_counted[e] = true;
+                delta_deaths += self.cfg.reward_death_value;
+                delta_enemy += prev;
+            } else {
+                delta_enemy += prev - u.health - u.shield;
+            }
+            self.prev_enemy_hs[e] = u.health + u.shield;
+        }
+        let (ally_alive, ally_fighters) = self.side_alive(0);
+        let (enemy_alive, enemy_fighters) = self.side_alive(1);
+        let lost = ally_fighters == 0 && enemy_alive > 0;
+        let won = ally_fighters > 0 && enemy_fighters == 0;
+        let draw = ally_alive == 0 && enemy_alive == 0;
+        let terminated = won || lost || draw;
+        let truncated = !terminated && self.steps >= self.spec.episode_limit;
+        let mut reward = if self.cfg.reward_sparse {
+            if won {
+                1.0
+            } else if lost {
+                -1.0
+            } else {
+                0.0
+            }
+        } else {
+            let mut r = (delta_enemy + delta_deaths).abs();
+            if won {
+                r += self.cfg.reward_win;
+            }
+            r / (self.max_reward / self.cfg.reward_scale_rate)
+        };
+        if !self.cfg.reward_sparse {
+            // Shield and zerg regeneration can be re-damaged; keep the episode return within the cap.
+            reward = reward
+                .min(self.cfg.reward_scale_rate - self.episode_return)
+                .max(0.0);
+        }
+        self.episode_return += reward;
+        self.won = won;
+        self.done = terminated || truncated;
+        self.compute_avail();
+        let observation = self.observation();
+        Ok(Step {
+            observation,
+            reward,
+            terminated,
+            truncated,
+            info: StepInfo {
+                won,
+                dead_allies: self.n_agents - ally_alive,
+                dead_enemies: self.n_enemies - enemy_alive,
+            },
+        })
+    }
+
+    fn heuristic_actions(&mut self) -> Option<Vec<u32>> {
+        if self.done {
+            return None;
+        }
+        Some(self.heuristic())
+    }
+}
