@@ -369,3 +369,21 @@ fn colossi_walk_over_the_ridge_zerglings_go_around() {
         "only {above}/64 zerglings got around the ridge"
     );
 }
+
+#[test]
+fn time_limit_truncates_without_a_win() {
+    // 2s_vs_1sc: the spine crawler is static and out of range; stalkers that only stop never fight.
+    let mut env = make_env("2s_vs_1sc").unwrap();
+    env.reset(0).unwrap();
+    let mut n = 0;
+    loop {
+        let st = env.step(&[1, 1]).unwrap();
+        n += 1;
+        assert_eq!(st.reward, 0.0);
+        if st.terminated || st.truncated {
+            assert!(st.truncated && !st.terminated && !st.info.won);
+            break;
+        }
+    }
+    assert_eq!(n, 300);
+}

@@ -90,6 +90,8 @@ pub struct Unit {
     pub last_target: Option<u16>,
     pub stats: UnitStats,
     mobile: bool,
+    /// Cached routing waypoint: (destination it was computed for, waypoint, valid until loop).
+    route: Option<(Vec2, Vec2, u32)>,
 }
 
 impl Unit {
@@ -113,6 +115,7 @@ impl Unit {
             last_target: None,
             stats: s,
             mobile: false,
+            route: None,
         }
     }
     fn can_hit(&self, other: &Unit) -> bool {
@@ -972,7 +975,12 @@ impl SmacEnv {
             self.units[i].mobile = true;
             return;
         }
-        let grid = self.grid_for(u.kind);
+        let terrain = self.terrain.clone();
+        let grid = if u.kind == UnitKind::Colossus {
+            &terrain.cliff
+        } else {
+            &terrain.ground
+        };
         let r = s.radius;
         let to = dest - pos;
         let dist = to.length();
@@ -980,12 +988,21 @@ impl SmacEnv {
             return;
         }
         let look = dist.min(1.5);
-        let wp =
-            if grid.clearance(pos) >= look + r || grid.line_clear(pos, pos + to / dist * look, r) {
-                dest
-            } else {
-                grid.waypoint(pos, dest, r)
-            };
+        let lc = self.loop_count;
+        let cached = u
+            .route
+            .filter(|&(d, _, until)| lc < until && (d - dest).length_squared() < 0.25);
+        let wp = if let Some((_, wp, _)) = cached {
+            wp
+        } else if grid.clearance(pos) >= look + r || grid.line_clear(pos, pos + to / dist * look, r)
+        {
+            dest
+        } else {
+            // Routing around walls is the expensive part; reuse the waypoint for a few loops.
+            let wp = grid.waypoint(pos, dest, r);
+            self.units[i].route = Some((dest, wp, lc + 4));
+            wp
+        };
         let d = wp - pos;
         let l = d.length();
         if l < 1e-5 {
@@ -1178,6 +1195,7 @@ impl SmacEnv {
                 }
             }
             self.separate();
+            self.loop_count += 1;
         }
         self.units
             .iter()
