@@ -28,30 +28,12 @@ enum Command {
     Info(cli::info::InfoArgs),
     /// Benchmarks (launch overhead, kernels).
     Bench(cli::bench::BenchArgs),
-    /// Roll out a policy in an environment and print win rate, returns and steps/s.
-    Env(EnvCmd),
+    /// Run episodes of an environment with a random or heuristic policy and print statistics.
+    Env(cli::env::EnvArgs),
+    /// Write an episode replay as an animated SVG.
+    Render(cli::env::RenderArgs),
     /// Train a small MLP regression end to end on the GPU (a smoke test of the whole runtime).
     Demo(cli::demo::DemoArgs),
-}
-
-#[derive(clap::Args, Debug)]
-struct EnvCmd {
-    /// Environment, e.g. python:pettingzoo:mpe2.simple_spread_v3 or python:mamujoco:HalfCheetah-2x3.
-    #[arg(long)]
-    env: String,
-    /// Python interpreter for python:* environments (auto: $MARIE_PYTHON, .venv-bridge, python3).
-    #[arg(long, default_value = "auto")]
-    python: String,
-    /// Adapter/environment argument key=value (repeatable), e.g. --env-arg bins=128.
-    #[arg(long = "env-arg")]
-    env_arg: Vec<String>,
-    #[arg(long, default_value = "random")]
-    policy: String,
-    #[arg(long, default_value_t = 2)]
-    episodes: usize,
-    /// Print one JSON object instead of text.
-    #[arg(long)]
-    json: bool,
 }
 
 fn open_gpu(choice: &AdapterChoice) -> Result<Arc<Gpu>> {
@@ -66,18 +48,8 @@ fn run(cli: &Cli) -> Result<()> {
         Command::Info(a) => cli::info::run(a, &choice),
         Command::Bench(a) => cli::bench::run(a, &open_gpu(&choice)?),
         Command::Demo(a) => cli::demo::run(a, &open_gpu(&choice)?),
-        Command::Env(a) => {
-            if a.env.starts_with("python:") {
-                cli::bridge::run_python_env(
-                    &a.env, &a.python, &a.env_arg, &a.policy, a.episodes, a.json,
-                )
-            } else {
-                anyhow::bail!(
-                    "unknown environment '{}'; this build knows python:<adapter>:<name>",
-                    a.env
-                )
-            }
-        }
+        Command::Env(a) => cli::env::run(a),
+        Command::Render(a) => cli::env::run_render(a),
     }
 }
 

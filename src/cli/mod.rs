@@ -1,6 +1,6 @@
 //! The `marie-gpu` subcommands.
 
 pub mod bench;
-pub mod bridge;
 pub mod demo;
+pub mod env;
 pub mod info;

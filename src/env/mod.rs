@@ -9,6 +9,14 @@ pub mod bridge;
 
 use thiserror::Error;
 
+pub mod mpe;
+pub mod policy;
+pub mod registry;
+pub mod render;
+pub mod rng;
+pub mod smac;
+pub mod vec_env;
+
 /// How the action tokens map to the environment's real action space.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum ActionSpace {
@@ -131,6 +139,11 @@ pub trait MultiAgentEnv: Send {
     fn reset(&mut self, seed: u64) -> Result<Observation, EnvError>;
     /// `actions` holds `n_agents * action_dims` tokens. Unavailable or out-of-range actions are an error.
     fn step(&mut self, actions: &[u32]) -> Result<Step, EnvError>;
+    /// The environment's own scripted policy for the current state, if it has one (SMAC: attack the closest
+    /// enemy and stick to it; medivacs heal). Always returns available actions. `None` if unsupported.
+    fn heuristic_actions(&mut self) -> Option<Vec<u32>> {
+        None
+    }
 }
 
 /// Checks the action count and, for discrete spaces, range and availability; shared by every environment.

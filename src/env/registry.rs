@@ -1,0 +1,79 @@
+//! Environment names -> environments.
+//!
+//! - SMAC maps: `3m`, `8m`, `2s3z`, ..., optionally prefixed `smac:` (see [`crate::env::smac::maps::SMAC_MAPS`]);
+//! - SMACv2: `smacv2:protoss_5_vs_5` (or bare `protoss_5_vs_5`), `terran_5_vs_5`, `zerg_5_vs_5`;
+//! - MPE: `mpe:simple_spread` (or bare `simple_spread`);
+//! - Python environments through the bridge: `python:<adapter>:<name>` (see `docs/bridge.md`).
+
+use super::mpe::SimpleSpread;
+use super::smac::{maps, SmacConfig, SmacEnv};
+use super::{EnvError, MultiAgentEnv};
+
+/// Options that apply to the environments that support them.
+#[derive(Clone, Debug)]
+pub struct EnvOptions {
+    /// SMAC: +1 win / -1 loss instead of the dense reward.
+    pub reward_sparse: bool,
+    /// Python bridge: interpreter (`auto`: `$MARIE_PYTHON`, `.venv-bridge`, `python3`).
+    pub python: String,
+    /// Python bridge: adapter arguments `key=value`.
+    pub env_args: Vec<String>,
+}
+
+impl Default for EnvOptions {
+    fn default() -> Self {
+        EnvOptions {
+            reward_sparse: false,
+            python: "auto".into(),
+            env_args: vec![],
+        }
+    }
+}
+
+/// Every name `make_env` accepts (canonical spellings).
+pub fn known_envs() -> Vec<String> {
+    let mut v = maps::known_names();
+    v.push("mpe:simple_spread".into());
+    v
+}
+
+pub fn make_env(name: &str) -> Result<Box<dyn MultiAgentEnv>, EnvError> {
+    make_env_with(name, &EnvOptions::default())
+}
+
+pub fn make_env_with(name: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgentEnv>, EnvError> {
+    let smac_cfg = SmacConfig {
+        reward_sparse: opts.reward_sparse,
+        ..SmacConfig::default()
+    };
+    if let Some(rest) = name.strip_prefix("mpe:") {
+        return match rest {
+            "simple_spread" | "simple_spread_v3" => Ok(Box::new(SimpleSpread::new(3, 25))),
+            _ => Err(unknown(name)),
+        };
+    }
+    if name == "simple_spread" {
+        return Ok(Box::new(SimpleSpread::new(3, 25)));
+    }
+    if name.starts_with("python:") {
+        let mut b = super::bridge::BridgeOptions::from_spec(name)?.python(&opts.python);
+        for kv in &opts.env_args {
+            b = b.arg(kv);
+        }
+        return Ok(Box::new(super::bridge::PythonEnv::spawn(&b)?));
+    }
+    let bare = name.strip_prefix("smac:").unwrap_or(name);
+    let bare = bare.strip_prefix("smacv2:").unwrap_or(bare);
+    if maps::SMAC_MAPS.iter().any(|m| m.0 == bare) || maps::SMACV2_MAPS.iter().any(|m| m.0 == bare)
+    {
+        return Ok(Box::new(SmacEnv::new(bare, smac_cfg)?));
+    }
+    Err(unknown(name))
+}
+
+fn unknown(name: &str) -> EnvError {
+    EnvError::UnknownEnv {
+        name: name.to_string(),
+        known: known_envs().join(", "),
+    }
+}
