@@ -3,6 +3,7 @@
 //! Layers, lowest first: `gpu` (adapters, device, pipelines), `graph` (ops, autodiff, executors),
 //! `nn`, `world_model`, `agent`, `env`, `train`. A lower layer never imports a higher one.
 
+pub mod agent;
 pub mod bench;
 pub mod env;
 pub mod gpu;

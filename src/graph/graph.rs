@@ -16,6 +16,9 @@ impl Tensor {
     pub fn index(self) -> usize {
         self.0 as usize
     }
+    pub fn from_index(i: usize) -> Tensor {
+        Tensor(i as u32)
+    }
 }
 
 #[derive(Clone, Debug)]

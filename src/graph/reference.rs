@@ -65,10 +65,14 @@ impl RefExecutor {
                      vals: &HashMap<Tensor, HostTensor>,
                      state: &RefState|
          -> Result<HostTensor> {
+            let meta = graph.meta(t);
             if let Some(v) = vals.get(&t) {
+                assert_eq!(
+                    v.shape, meta.shape,
+                    "reference value {t:?} has the wrong shape"
+                );
                 return Ok(v.clone());
             }
-            let meta = graph.meta(t);
             match &graph.values[t.index()].source {
                 Source::Input(name) => {
                     let v = inputs.get(name).ok_or_else(|| GraphError::Input {
@@ -119,12 +123,15 @@ impl RefExecutor {
                 "{}: reference returned the wrong number of outputs",
                 node.op.name()
             );
-            for (&(o, i), _) in node.op.shares_buffer().iter().zip(0..) {
-                let input = node.inputs[i];
-                if let Source::Param(id) = graph.values[input.index()].source {
-                    state.values[id.0 as usize] = outs[o].clone();
+            // In-place updates of state land in the store copy; views need nothing (their output is a copy here).
+            if node.op.has_side_effects() {
+                for &(o, i) in &node.op.shares_buffer() {
+                    let input = node.inputs[i];
+                    if let Source::Param(id) = graph.values[input.index()].source {
+                        state.values[id.0 as usize] = outs[o].clone();
+                    }
+                    vals.insert(input, outs[o].clone());
                 }
-                vals.insert(input, outs[o].clone());
             }
             for (t, v) in node.outputs.iter().zip(outs) {
                 debug_assert_eq!(

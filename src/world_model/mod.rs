@@ -109,3 +109,37 @@ pub struct ParamCounts {
     pub total_params: usize,
     pub total_mib_f32: f64,
 }
+
+/// Builds every component at the given sizes in a fresh store and counts its weights.
+pub fn count_params(
+    wm: &WorldModelDims,
+    agent: &crate::agent::AgentDims,
+) -> crate::graph::Result<ParamCounts> {
+    let mut store = crate::graph::ParamStore::new();
+    let mut rng = crate::rng::Rng::new(0);
+    Tokenizer::new(&mut store, &mut rng, wm)?;
+    Dynamics::new(&mut store, &mut rng, wm)?;
+    crate::agent::Actor::new(&mut store, &mut rng, agent)?;
+    crate::agent::Critic::new(&mut store, &mut rng, agent)?;
+    let c = |p: &str| store.count_under(p);
+    let embeddings = c("wm.obs_emb") + c("wm.act_emb") + c("wm.pos_emb");
+    let mut pc = ParamCounts {
+        tokenizer: c("tokenizer."),
+        embeddings,
+        transformer: c("wm.") - embeddings,
+        perceiver: c("perceiver."),
+        heads: c("heads."),
+        actor: c("actor."),
+        critic: c("critic."),
+        ..Default::default()
+    };
+    pc.total_params = pc.tokenizer
+        + pc.embeddings
+        + pc.transformer
+        + pc.perceiver
+        + pc.heads
+        + pc.actor
+        + pc.critic;
+    pc.total_mib_f32 = pc.total_params as f64 * 4.0 / (1024.0 * 1024.0);
+    Ok(pc)
+}
