@@ -31,6 +31,7 @@ fn unary_f(x: f32, alpha: f32, beta: f32) -> f32 {
         case 10u: { return abs(x); }
         case 11u: { return sign(x) * log(1.0 + abs(x)); }
         case 12u: { return clamp(x, alpha, beta); }
+        case 13u: { return select(0.0, 1.0, x > 0.0); }
         default: { return x; }
     }
 }
@@ -54,6 +55,7 @@ fn unary_df(x: f32, y: f32, alpha: f32, beta: f32) -> f32 {
         case 10u: { return sign(x); }
         case 11u: { return 1.0 / (1.0 + abs(x)); }
         case 12u: { return select(0.0, 1.0, x > alpha && x < beta); }
+        case 13u: { return 0.0; }
         default: { return 1.0; }
     }
 }

@@ -32,3 +32,15 @@ fn scatter_strided(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_w
     if i >= prm(0u) { return; }
     dst[strided(i)] = src[i];
 }
+
+@group(0) @binding(2) var<storage, read> rows: array<u32>;
+
+// dst[i, :] = src[min(rows[i], V - 1), :] on raw words (u32 tables). P: [n_idx, D, V]
+@compute @workgroup_size(256)
+fn gather_rows_words(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = linear_id(gid, nwg, 256u);
+    let d = prm(1u);
+    if t >= prm(0u) * d { return; }
+    let r = min(rows[t / d], prm(2u) - 1u);
+    dst[t] = src[r * d + t % d];
+}

@@ -1,6 +1,9 @@
 //! MAPPO-style behaviour: an actor on stacked decoded observations and a critic with attention across
 //! agents; both are trained with PPO on imagined rollouts.
 
+pub mod act;
+pub mod ppo;
+
 use crate::graph::params::{ParamId, ParamStore};
 use crate::graph::{Graph, Result, Tensor};
 use crate::nn::attention::sinusoidal;

@@ -24,6 +24,8 @@ pub enum UnaryKind {
     /// `sign(x) ln(1 + |x|)`.
     Symlog,
     Clamp(f32, f32),
+    /// 1 where `x > 0`, else 0 (zero gradient).
+    Step,
 }
 
 impl UnaryKind {
@@ -43,6 +45,7 @@ impl UnaryKind {
             Abs => 10,
             Symlog => 11,
             Clamp(..) => 12,
+            Step => 13,
         }
     }
     fn ab(self) -> (f32, f32) {
@@ -70,6 +73,7 @@ impl UnaryKind {
             Abs => x.abs(),
             Symlog => x.signum() * (1.0 + x.abs()).ln(),
             Clamp(lo, hi) => x.clamp(lo as f64, hi as f64),
+            Step => (x > 0.0) as u8 as f64,
         }
     }
     fn deriv(self, x: f64, y: f64) -> f64 {
@@ -92,6 +96,7 @@ impl UnaryKind {
             Abs => x.signum(),
             Symlog => 1.0 / (1.0 + x.abs()),
             Clamp(lo, hi) => (x > lo as f64 && x < hi as f64) as u8 as f64,
+            Step => 0.0,
         }
     }
 }
@@ -676,6 +681,9 @@ impl Graph {
     }
     pub fn abs(&mut self, x: Tensor) -> Result<Tensor> {
         self.unary(x, UnaryKind::Abs)
+    }
+    pub fn step(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Step)
     }
     pub fn clamp(&mut self, x: Tensor, lo: f32, hi: f32) -> Result<Tensor> {
         self.unary(x, UnaryKind::Clamp(lo, hi))

@@ -14,7 +14,7 @@ impl Op for Gather {
         "gather_rows".into()
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
-        if i[0].rank() != 2 || i[0].dtype != DType::F32 || i[1].dtype != DType::U32 {
+        if i[0].rank() != 2 || i[1].dtype != DType::U32 {
             return Err(GraphError::Shape(format!(
                 "gather_rows takes an f32 table [V, D] and u32 indices, got {:?} {:?} and {:?} {:?}",
                 i[0].shape, i[0].dtype, i[1].shape, i[1].dtype
@@ -22,7 +22,10 @@ impl Op for Gather {
         }
         let mut s = i[1].shape.clone();
         s.push(i[0].shape[1]);
-        Ok(vec![Meta::f32(&s)])
+        Ok(vec![Meta {
+            shape: s,
+            dtype: i[0].dtype,
+        }])
     }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
         let (v, d) = (i[0].shape[0], i[0].shape[1]);
@@ -49,6 +52,16 @@ impl Op for Gather {
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (v, d, n) = (i[0].shape[0], i[0].shape[1], i[1].numel());
+        if i[0].dtype == DType::U32 {
+            return Ok(Plan::one(
+                Launch::new("shape", "gather_rows_words")
+                    .params(vec![n as u32, d as u32, v as u32])
+                    .at(1, Bind::In(0))
+                    .at(2, Bind::In(1))
+                    .at(8, Bind::Out(0))
+                    .threads(n * d),
+            ));
+        }
         Ok(Plan::one(
             Launch::new("embedding", "gather")
                 .params(vec![n as u32, d as u32, v as u32])
@@ -142,6 +155,22 @@ impl Op for ScatterAdd {
 }
 
 impl Graph {
+    /// Rows `[..]` of a 2-D u32 table `[V, D]` (or of a `[V]` vector) picked by `indices`.
+    pub fn gather_rows_u32(&mut self, table: Tensor, indices: Tensor) -> Result<Tensor> {
+        let s = self.shape(table).to_vec();
+        let t2 = if s.len() == 1 {
+            self.reshape(table, &[s[0], 1])?
+        } else {
+            table
+        };
+        let y = self.apply1(Gather, &[t2, indices])?;
+        if s.len() == 1 {
+            let is = self.shape(indices).to_vec();
+            return self.reshape(y, &is);
+        }
+        Ok(y)
+    }
+
     /// Rows of `table [V, D]` picked by `indices` (u32): the embedding lookup.
     pub fn gather_rows(&mut self, table: Tensor, indices: Tensor) -> Result<Tensor> {
         self.apply1(Gather, &[table, indices])

@@ -1,0 +1,100 @@
+//! PPO end to end on a toy task where the right action is known: the graph's signs, clipping and both
+//! optimizers must work together for the policy to find it.
+
+mod common;
+use common::*;
+
+use marie::agent::act::{sample_actions, ActGraph};
+use marie::agent::ppo::{normalize, PpoConfig, PpoStep};
+use marie::agent::{Actor, AgentDims, Critic};
+use marie::graph::ParamStore;
+use marie::rng::Rng;
+
+#[test]
+fn ppo_solves_a_contextual_bandit_with_masks() {
+    // 2 agents, 4 actions; the reward is 1 when an agent picks argmax of its 4-d observation, and
+    // action 3 is never available (a policy that ignores masks would be caught by sample_actions' asserts).
+    let d = AgentDims {
+        n_agents: 2,
+        obs_dim: 4,
+        n_actions: 4,
+        frame_stack: 1,
+        actor_hidden: vec![32],
+        critic_width: 16,
+        critic_heads: 2,
+    };
+    let mut rng = Rng::new(seed("ppo-bandit"));
+    let mut store = ParamStore::new();
+    let actor = Actor::new(&mut store, &mut rng, &d).unwrap();
+    let critic = Critic::new(&mut store, &mut rng, &d).unwrap();
+    let gpu = gpu();
+    let samples = 64;
+    let cfg = PpoConfig {
+        epochs: 4,
+        minibatches: 2,
+        lr: 3e-3,
+        entropy_coef: 0.0,
+        ..Default::default()
+    };
+    let mut ppo = None;
+    store.attach(&gpu).unwrap();
+    let act = ActGraph::build(&gpu, &store, &actor, &critic, &d, samples).unwrap();
+    let mut first_acc = None;
+    let mut acc = 0.0;
+    for it in 0..60 {
+        let obs: Vec<f32> = (0..samples * 2 * 4).map(|_| rng.uniform() as f32).collect();
+        let avail: Vec<f32> = (0..samples * 2)
+            .flat_map(|_| [1.0, 1.0, 1.0, 0.0])
+            .collect();
+        let (logits, values) = act.run(&obs, &avail).unwrap();
+        let (acts, logp) = sample_actions(&logits, &avail, 4, false, &mut rng);
+        let mut rew = vec![0f32; samples * 2];
+        for r in 0..samples * 2 {
+            let o = &obs[r * 4..r * 4 + 3];
+            let best = (0..3)
+                .max_by(|&i, &j| o[i].partial_cmp(&o[j]).unwrap())
+                .unwrap();
+            assert_ne!(acts[r], 3, "a masked action was sampled");
+            rew[r] = (acts[r] as usize == best) as u8 as f32;
+        }
+        acc = rew.iter().sum::<f32>() / rew.len() as f32;
+        first_acc.get_or_insert(acc);
+        let mut adv: Vec<f32> = rew.iter().zip(&values).map(|(r, v)| r - v).collect();
+        normalize(&mut adv);
+        if ppo.is_none() {
+            ppo =
+                Some(PpoStep::build(&gpu, &mut store, &actor, &critic, &d, samples, &cfg).unwrap());
+        }
+        let p = ppo.as_ref().unwrap();
+        p.exe.set_input_f32("obs", &obs).unwrap();
+        p.exe.set_input_f32("avail", &avail).unwrap();
+        p.exe.set_input_u32("actions", &acts).unwrap();
+        p.exe.set_input_f32("old_logp", &logp).unwrap();
+        p.exe.set_input_f32("advantages", &adv).unwrap();
+        p.exe.set_input_f32("returns", &rew).unwrap();
+        for _ in 0..cfg.epochs {
+            let mut perm: Vec<u32> = (0..samples as u32).collect();
+            rng.shuffle(&mut perm);
+            for chunk in perm.chunks(p.minibatch).take(cfg.minibatches) {
+                p.exe.set_input_u32("perm", chunk).unwrap();
+                p.exe.run().unwrap();
+            }
+        }
+        let stats = p.exe.read(&p.stats).unwrap();
+        if it == 0 {
+            // At the first update the new policy starts equal to the old one: the ratio is 1 at step one.
+            assert!(stats[3][0].abs() < 0.5, "approx kl {}", stats[3][0]);
+        }
+        assert!(
+            stats.iter().all(|s| s[0].is_finite()),
+            "non-finite PPO stats {stats:?}"
+        );
+    }
+    eprintln!("bandit accuracy {:?} -> {acc}", first_acc);
+    assert!(
+        first_acc.unwrap() < 0.55,
+        "a fresh policy should be near 1/3, got {:?}",
+        first_acc
+    );
+    assert!(acc > 0.8, "PPO did not learn the bandit: accuracy {acc}");
+}
