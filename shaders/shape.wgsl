@@ -44,3 +44,33 @@ fn gather_rows_words(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num
     let r = min(rows[t / d], prm(2u) - 1u);
     dst[t] = src[r * d + t % d];
 }
+
+@group(0) @binding(3) var<storage, read> counter: array<u32>;
+
+// dst[(counter[0] * P[1] + P[2]) % P[3] * P[4] + i] = src[i]: writes a block into persistent state at a
+// GPU-side position (rollout step, cache slot), so a replayed graph needs no host write.
+// P: [n, scale, offset, slots, block]
+@compute @workgroup_size(256)
+fn write_at(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 256u);
+    if i >= prm(0u) { return; }
+    let slot = (counter[0] * prm(1u) + prm(2u)) % prm(3u);
+    dst[slot * prm(4u) + i] = src[i];
+}
+
+// dst[i] = src[slot * block + i] with the same slot rule. P: [n, scale, offset, slots, block]
+@compute @workgroup_size(256)
+fn read_at(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 256u);
+    if i >= prm(0u) { return; }
+    let slot = (counter[0] * prm(1u) + prm(2u)) % prm(3u);
+    dst[i] = src[slot * prm(4u) + i];
+}
+
+// dst[i] = src[i] (assignment into persistent state). P: [n]
+@compute @workgroup_size(256)
+fn copy_words(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 256u);
+    if i >= prm(0u) { return; }
+    dst[i] = src[i];
+}

@@ -446,3 +446,70 @@ fn shape_errors_are_clear() {
     let e = g.add(a, b).unwrap_err().to_string();
     assert!(e.contains("broadcast"), "{e}");
 }
+
+#[test]
+fn state_writes_at_a_gpu_counter_across_runs() {
+    use marie::graph::ops::state::Slot;
+    use marie::graph::{reference::RefState, Graph, Meta, ParamStore, RefExecutor};
+    let mut store = ParamStore::new();
+    let buf = store
+        .add_state("rollout", Meta::f32(&[5, 3]), None)
+        .unwrap();
+    let ctr = store.add_state("step", Meta::u32(&[1]), None).unwrap();
+    let mut g = Graph::new();
+    let x = g.input_f32("x", &[3]).unwrap();
+    let (b, c) = (g.param(&store, buf), g.param(&store, ctr));
+    let read_prev = g
+        .read_at(
+            b,
+            c,
+            Slot {
+                scale: 1,
+                offset: 4,
+            },
+        )
+        .unwrap(); // the slot written last run
+    let y = g.scale(x, 2.0).unwrap();
+    g.write_at(
+        b,
+        y,
+        c,
+        Slot {
+            scale: 1,
+            offset: 0,
+        },
+    )
+    .unwrap();
+    g.increment(c, 1).unwrap();
+    let mut ref_state = RefState::from_store(&store);
+    store.attach(&gpu()).unwrap();
+    let exe = marie::graph::GpuExecutor::compile(&gpu(), &g, &store, &[read_prev]).unwrap();
+    for run in 0..7u32 {
+        let xs = [run as f32, 1.5, -(run as f32)];
+        exe.set_input_f32("x", &xs).unwrap();
+        exe.run().unwrap();
+        let got = exe.read_one(read_prev).unwrap();
+        let mut inputs = std::collections::HashMap::new();
+        inputs.insert(
+            "x".to_string(),
+            marie::graph::HostTensor::from_f32(&[3], &xs),
+        );
+        let want = RefExecutor::run(&g, &mut ref_state, &inputs, &[read_prev]).unwrap();
+        assert_close("read_at", &got, &want[0].data, F32_TOL);
+        if run > 0 {
+            assert_eq!(
+                got,
+                vec![2.0 * (run - 1) as f32, 3.0, -2.0 * (run - 1) as f32],
+                "run {run} reads the previous run's block"
+            );
+        }
+    }
+    store.pull().unwrap();
+    assert_eq!(store.host_words(ctr), &[7]);
+    assert_close(
+        "state",
+        &store.host_f32(buf),
+        &ref_state.values[buf.index()].data,
+        F32_TOL,
+    );
+}

@@ -9,6 +9,7 @@ pub mod optim;
 pub mod reduce;
 pub mod shape;
 pub mod softmax;
+pub mod state;
 
 use super::tensor::{broadcast_strides, strides};
 use super::{GraphError, Result};

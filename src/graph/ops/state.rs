@@ -1,0 +1,189 @@
+//! Writing graph values into persistent state (parameters of kind `State`): plain assignment and
+//! block writes/reads at a GPU-side counter, so multi-step procedures (imagination rollouts) can replay
+//! compiled graphs without host round trips.
+
+use crate::graph::graph::{Graph, Tensor};
+use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
+use crate::graph::tensor::{DType, HostTensor, Meta};
+use crate::graph::{GraphError, Result};
+
+/// Slot of a counter-addressed block: `(counter * scale + offset) % slots`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Slot {
+    pub scale: u32,
+    pub offset: u32,
+}
+
+impl Slot {
+    fn index(&self, counter: f64, slots: usize) -> usize {
+        ((counter as u64 * self.scale as u64 + self.offset as u64) % slots as u64) as usize
+    }
+}
+
+/// `state <- value` in place. Inputs `(state, value)`; output is the new state.
+#[derive(Debug)]
+pub struct Assign;
+
+impl Op for Assign {
+    fn name(&self) -> String {
+        "assign".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        if i[0].numel() != i[1].numel() || i[0].dtype != i[1].dtype {
+            return Err(GraphError::Shape(format!(
+                "assign {:?} {:?} into state {:?} {:?}",
+                i[1].shape, i[1].dtype, i[0].shape, i[0].dtype
+            )));
+        }
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        vec![HostTensor::new(&i[0].shape, i[1].data.clone())]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("shape", "copy_words")
+                .params(vec![n as u32])
+                .at(1, Bind::In(1))
+                .at(8, Bind::Out(0))
+                .threads(n),
+        ))
+    }
+    fn shares_buffer(&self) -> Vec<(usize, usize)> {
+        vec![(0, 0)]
+    }
+    fn has_side_effects(&self) -> bool {
+        true
+    }
+}
+
+/// `state[slot] <- value` where `state` is `[slots, ..block]`. Inputs `(state, value, counter u32[1])`.
+#[derive(Debug)]
+pub struct WriteAt(pub Slot);
+
+impl Op for WriteAt {
+    fn name(&self) -> String {
+        "write_at".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let slots = i[0].shape.first().copied().unwrap_or(1);
+        if i[0].numel() != slots * i[1].numel()
+            || i[0].dtype != i[1].dtype
+            || i[2].dtype != DType::U32
+        {
+            return Err(GraphError::Shape(format!(
+                "write_at: block {:?} {:?} does not fit state {:?} {:?} (counter {:?})",
+                i[1].shape, i[1].dtype, i[0].shape, i[0].dtype, i[2].dtype
+            )));
+        }
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let block = i[1].numel();
+        let slot = self.0.index(i[2].data[0], i[0].shape[0]);
+        let mut out = i[0].clone();
+        out.data[slot * block..(slot + 1) * block].copy_from_slice(&i[1].data);
+        vec![out]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let block = i[1].numel();
+        Ok(Plan::one(
+            Launch::new("shape", "write_at")
+                .params(vec![
+                    block as u32,
+                    self.0.scale,
+                    self.0.offset,
+                    i[0].shape[0] as u32,
+                    block as u32,
+                ])
+                .at(1, Bind::In(1))
+                .at(3, Bind::In(2))
+                .at(8, Bind::Out(0))
+                .threads(block),
+        ))
+    }
+    fn shares_buffer(&self) -> Vec<(usize, usize)> {
+        vec![(0, 0)]
+    }
+    fn has_side_effects(&self) -> bool {
+        true
+    }
+}
+
+/// `state[slot]`, a block of `[slots, ..block]`. Inputs `(state, counter u32[1])`; no gradient.
+#[derive(Debug)]
+pub struct ReadAt(pub Slot);
+
+impl Op for ReadAt {
+    fn name(&self) -> String {
+        "read_at".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        if i[0].rank() < 1 || i[1].dtype != DType::U32 {
+            return Err(GraphError::Shape(
+                "read_at takes a [slots, ..] state and a u32 counter".into(),
+            ));
+        }
+        Ok(vec![Meta {
+            shape: i[0].shape[1..].to_vec(),
+            dtype: i[0].dtype,
+        }])
+    }
+    fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        let block = o[0].numel();
+        let slot = self.0.index(i[1].data[0], i[0].shape[0]);
+        vec![HostTensor::new(
+            &o[0].shape,
+            i[0].data[slot * block..(slot + 1) * block].to_vec(),
+        )]
+    }
+    fn backward(
+        &self,
+        _: &mut Graph,
+        _: &[Tensor],
+        _: &[Tensor],
+        _: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![None, None])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
+        let block = o[0].numel();
+        Ok(Plan::one(
+            Launch::new("shape", "read_at")
+                .params(vec![
+                    block as u32,
+                    self.0.scale,
+                    self.0.offset,
+                    i[0].shape[0] as u32,
+                    block as u32,
+                ])
+                .at(1, Bind::In(0))
+                .at(3, Bind::In(1))
+                .at(8, Bind::Out(0))
+                .threads(block),
+        ))
+    }
+}
+
+impl Graph {
+    /// Writes `value` into the state `target` (same element count and dtype) when the graph runs.
+    pub fn assign(&mut self, target: Tensor, value: Tensor) -> Result<Tensor> {
+        self.apply1(Assign, &[target, value])
+    }
+    /// Writes `value` into block `(counter * slot.scale + slot.offset) % slots` of the state `target`.
+    pub fn write_at(
+        &mut self,
+        target: Tensor,
+        value: Tensor,
+        counter: Tensor,
+        slot: Slot,
+    ) -> Result<Tensor> {
+        self.apply1(WriteAt(slot), &[target, value, counter])
+    }
+    /// Reads block `(counter * slot.scale + slot.offset) % slots` of `source`.
+    pub fn read_at(&mut self, source: Tensor, counter: Tensor, slot: Slot) -> Result<Tensor> {
+        self.apply1(ReadAt(slot), &[source, counter])
+    }
+}
