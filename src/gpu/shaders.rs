@@ -21,6 +21,9 @@ pub fn shader_source(name: &str) -> Option<&'static str> {
         "layernorm" => shader!("layernorm.wgsl"),
         "embedding" => shader!("embedding.wgsl"),
         "optim" => shader!("optim.wgsl"),
+        "vq" => shader!("vq.wgsl"),
+        "sample" => shader!("sample.wgsl"),
+        "ppo" => shader!("ppo.wgsl"),
         _ => return None,
     })
 }
@@ -35,4 +38,7 @@ pub const SHADERS: &[&str] = &[
     "layernorm",
     "embedding",
     "optim",
+    "vq",
+    "sample",
+    "ppo",
 ];

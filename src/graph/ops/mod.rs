@@ -6,9 +6,12 @@ pub mod embedding;
 pub mod layernorm;
 pub mod matmul;
 pub mod optim;
+pub mod ppo;
 pub mod reduce;
+pub mod sample;
 pub mod shape;
 pub mod softmax;
+pub mod vq;
 
 use super::tensor::{broadcast_strides, strides};
 use super::{GraphError, Result};

@@ -1,0 +1,489 @@
+//! Returns and PPO on the GPU: lambda-returns, advantage normalization, the clipped surrogate with entropy
+//! bonus, the value loss, and the statistics users watch, each reduced on the GPU into a small vector.
+//!
+//! MARIE (SMAC): gamma 0.99, lambda 0.95, advantages normalized with `std + 1e-4`, clip 0.2, entropy 0.001,
+//! value loss `0.5 MSE` without clipping.
+
+use super::f;
+use crate::graph::graph::{Graph, Tensor};
+use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::tensor::{DType, HostTensor, Meta};
+use crate::graph::{GraphError, Result};
+
+/// Names of the entries of `ppo_policy_loss`'s statistics vector.
+pub const POLICY_STATS: [&str; 4] = ["policy_loss", "entropy", "approx_kl", "clip_fraction"];
+/// Names of the entries of `ppo_value_loss`'s statistics vector.
+pub const VALUE_STATS: [&str; 2] = ["value_loss", "explained_variance"];
+
+fn same_f32(op: &str, i: &[&Meta]) -> Result<usize> {
+    for m in i {
+        if m.dtype != DType::F32 || m.shape != i[0].shape {
+            return Err(GraphError::Shape(format!(
+                "{op} takes f32 tensors of one shape, got {:?}",
+                i.iter().map(|m| (&m.shape, m.dtype)).collect::<Vec<_>>()
+            )));
+        }
+    }
+    if i[0].numel() == 0 {
+        return Err(GraphError::Shape(format!("{op}: empty batch")));
+    }
+    Ok(i[0].numel())
+}
+
+/// `(rewards [H, S], values [H + 1, S], discounts [H, S])` -> `(returns [H, S], advantages [H, S])` with
+/// `R_H = V_H`, `R_t = r_t + gamma d_t ((1 - lambda) V_{t+1} + lambda R_{t+1})`, `A = R - V[:H]`.
+/// Targets, so no gradient (wrap the inputs in `stop_gradient`).
+#[derive(Debug)]
+pub struct LambdaReturns {
+    pub gamma: f32,
+    pub lambda: f32,
+}
+
+impl Op for LambdaReturns {
+    fn name(&self) -> String {
+        "lambda_returns".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let ok = i.iter().all(|m| m.dtype == DType::F32 && m.rank() == 2)
+            && i[0].shape == i[2].shape
+            && i[1].shape == [i[0].shape[0] + 1, i[0].shape[1]];
+        if !ok || i[0].numel() == 0 {
+            return Err(GraphError::Shape(format!(
+                "lambda_returns takes f32 rewards [H, S], values [H + 1, S], discounts [H, S]; got {:?} {:?} {:?}",
+                i[0].shape, i[1].shape, i[2].shape
+            )));
+        }
+        Ok(vec![i[0].clone(), i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        let (h, s) = (i[0].shape[0], i[0].shape[1]);
+        let (g, l) = (self.gamma as f64, self.lambda as f64);
+        let (r, v, d) = (&i[0].data, &i[1].data, &i[2].data);
+        let mut ret = vec![0.0; h * s];
+        let mut adv = vec![0.0; h * s];
+        for k in 0..s {
+            let mut acc = v[h * s + k];
+            for t in (0..h).rev() {
+                let x = t * s + k;
+                acc = r[x] + g * d[x] * ((1.0 - l) * v[x + s] + l * acc);
+                ret[x] = acc;
+                adv[x] = acc - v[x];
+            }
+        }
+        vec![
+            HostTensor::new(&o[0].shape, ret),
+            HostTensor::new(&o[1].shape, adv),
+        ]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (h, s) = (i[0].shape[0], i[0].shape[1]);
+        Ok(Plan::one(
+            Launch::new("ppo", "lambda_returns")
+                .params(vec![h as u32, s as u32, f(self.gamma), f(self.lambda)])
+                .reads(&[Bind::In(0), Bind::In(1), Bind::In(2)])
+                .writes(&[Bind::Out(0), Bind::Out(1)])
+                .grid(crate::gpu::grid_1d(s as u64, 64)),
+        ))
+    }
+}
+
+/// `(x - mean(x)) / (std(x) + eps)` over every element (std unbiased, as `torch.std`; 0 for one element).
+/// Advantages are targets, so no gradient.
+#[derive(Debug)]
+pub struct NormalizeAdvantages {
+    pub eps: f32,
+}
+
+/// Mean and unbiased standard deviation.
+pub fn mean_std(x: &[f64]) -> (f64, f64) {
+    let n = x.len() as f64;
+    let mean = x.iter().sum::<f64>() / n;
+    let ss: f64 = x.iter().map(|v| (v - mean) * (v - mean)).sum();
+    (
+        mean,
+        if x.len() < 2 {
+            0.0
+        } else {
+            (ss / (n - 1.0)).sqrt()
+        },
+    )
+}
+
+impl Op for NormalizeAdvantages {
+    fn name(&self) -> String {
+        "normalize_advantages".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        same_f32("normalize_advantages", i)?;
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let (m, s) = mean_std(&i[0].data);
+        vec![HostTensor::new(
+            &i[0].shape,
+            i[0].data
+                .iter()
+                .map(|x| (x - m) / (s + self.eps as f64))
+                .collect(),
+        )]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let n = i[0].numel();
+        Ok(Plan {
+            scratch: vec![8],
+            steps: vec![
+                PlanStep::Dispatch(
+                    Launch::new("ppo", "moments")
+                        .params(vec![n as u32])
+                        .reads(&[Bind::In(0)])
+                        .writes(&[Bind::Scratch(0)]),
+                ),
+                PlanStep::Dispatch(
+                    Launch::new("ppo", "normalize")
+                        .params(vec![n as u32, f(self.eps)])
+                        .reads(&[Bind::In(0), Bind::Scratch(0)])
+                        .writes(&[Bind::Out(0)])
+                        .threads(n),
+                ),
+            ],
+        })
+    }
+}
+
+/// `(new_logp, old_logp, advantages, entropy)`, one shape of B elements -> `(loss [1], stats [4])`:
+/// `loss = -mean(min(r A, clamp(r, 1 - clip, 1 + clip) A)) - ent_coef mean(entropy)`, `r = exp(new - old)`;
+/// stats as `POLICY_STATS`: surrogate loss, mean entropy, approx KL `mean((r - 1) - ln r)`, clip fraction
+/// `mean(|r - 1| > clip)`. Gradients to `new_logp` and `entropy` (through `loss`; stats have none).
+#[derive(Debug)]
+pub struct PpoPolicyLoss {
+    pub clip: f32,
+    pub ent_coef: f32,
+}
+
+impl Op for PpoPolicyLoss {
+    fn name(&self) -> String {
+        "ppo_policy_loss".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        same_f32("ppo_policy_loss", i)?;
+        Ok(vec![Meta::f32(&[1]), Meta::f32(&[4])])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let n = i[0].numel() as f64;
+        let c = self.clip as f64;
+        let mut t = [0.0f64; 4];
+        for k in 0..i[0].numel() {
+            let lr = i[0].data[k] - i[1].data[k];
+            let r = lr.exp();
+            let a = i[2].data[k];
+            t[0] += (r * a).min(r.clamp(1.0 - c, 1.0 + c) * a);
+            t[1] += i[3].data[k];
+            t[2] += (r - 1.0) - lr;
+            t[3] += ((r - 1.0).abs() > c) as u8 as f64;
+        }
+        let t = t.map(|x| x / n);
+        let loss = -t[0] - self.ent_coef as f64 * t[1];
+        vec![
+            HostTensor::new(&[1], vec![loss]),
+            HostTensor::new(&[4], vec![-t[0], t[1], t[2], t[3]]),
+        ]
+    }
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        if gr[1].is_some() {
+            return Err(GraphError::NotDifferentiable(
+                "ppo_policy_loss statistics".into(),
+            ));
+        }
+        if needs[1] || needs[2] {
+            return Err(GraphError::NotDifferentiable(
+                "ppo_policy_loss with respect to old log-probs or advantages".into(),
+            ));
+        }
+        let Some(dl) = gr[0] else {
+            return Ok(vec![None; 4]);
+        };
+        let shape = g.shape(i[0]).to_vec();
+        let n = g.meta(i[0]).numel();
+        let dnew = if needs[0] {
+            Some(g.apply1(
+                PpoPolicyLossGrad { clip: self.clip },
+                &[i[0], i[1], i[2], dl],
+            )?)
+        } else {
+            None
+        };
+        let dent = if needs[3] {
+            let s = g.scale(dl, -self.ent_coef / n as f32)?;
+            let s = g.reshape(s, &vec![1; shape.len()])?;
+            Some(g.expand(s, &shape)?)
+        } else {
+            None
+        };
+        Ok(vec![dnew, None, None, dent])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        Ok(Plan::one(
+            Launch::new("ppo", "policy_loss")
+                .params(vec![i[0].numel() as u32, f(self.clip), f(self.ent_coef)])
+                .reads(&[Bind::In(0), Bind::In(1), Bind::In(2), Bind::In(3)])
+                .writes(&[Bind::Out(0), Bind::Out(1)]),
+        ))
+    }
+}
+
+/// `(new, old, advantages, dloss [1])` -> d loss / d new.
+#[derive(Debug)]
+pub struct PpoPolicyLossGrad {
+    pub clip: f32,
+}
+
+impl Op for PpoPolicyLossGrad {
+    fn name(&self) -> String {
+        "ppo_policy_loss_grad".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let n = i[0].numel();
+        let c = self.clip as f64;
+        let d = (0..n)
+            .map(|k| {
+                let r = (i[0].data[k] - i[1].data[k]).exp();
+                let a = i[2].data[k];
+                if r * a <= r.clamp(1.0 - c, 1.0 + c) * a {
+                    -i[3].data[0] / n as f64 * a * r
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        vec![HostTensor::new(&i[0].shape, d)]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("ppo", "policy_loss_grad")
+                .params(vec![n as u32, f(self.clip)])
+                .at(1, Bind::In(0))
+                .at(2, Bind::In(1))
+                .at(3, Bind::In(2))
+                .at(5, Bind::In(3))
+                .at(8, Bind::Out(0))
+                .threads(n),
+        ))
+    }
+}
+
+/// `(values, returns, old_values)`, one shape -> `(loss [1], stats [2])`:
+/// `loss = 0.5 mean((v - R)^2)`, or with `clip`: `0.5 mean(max((v - R)^2, (v_old + clamp(v - v_old, -clip, clip) - R)^2))`;
+/// stats as `VALUE_STATS`: the loss and explained variance `1 - var(R - v) / var(R)` (0 if var(R) = 0).
+/// Gradient to `values` only (old values are used only when clipped).
+#[derive(Debug)]
+pub struct PpoValueLoss {
+    pub clip: Option<f32>,
+}
+
+impl PpoValueLoss {
+    fn words(&self, n: usize) -> Vec<u32> {
+        vec![
+            n as u32,
+            self.clip.is_some() as u32,
+            f(self.clip.unwrap_or(0.0)),
+        ]
+    }
+}
+
+impl Op for PpoValueLoss {
+    fn name(&self) -> String {
+        "ppo_value_loss".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        same_f32("ppo_value_loss", i)?;
+        Ok(vec![Meta::f32(&[1]), Meta::f32(&[2])])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let (v, r, o) = (&i[0].data, &i[1].data, &i[2].data);
+        let n = v.len() as f64;
+        let e: f64 = (0..v.len())
+            .map(|k| {
+                let e1 = (v[k] - r[k]).powi(2);
+                match self.clip {
+                    Some(c) => {
+                        e1.max((o[k] + (v[k] - o[k]).clamp(-c as f64, c as f64) - r[k]).powi(2))
+                    }
+                    None => e1,
+                }
+            })
+            .sum::<f64>()
+            / n;
+        let var = |x: &[f64]| {
+            let m = x.iter().sum::<f64>() / n;
+            x.iter().map(|a| (a - m) * (a - m)).sum::<f64>() / n
+        };
+        let resid: Vec<f64> = r.iter().zip(v).map(|(a, b)| a - b).collect();
+        let vy = var(r);
+        let ev = if vy == 0.0 {
+            0.0
+        } else {
+            1.0 - var(&resid) / vy
+        };
+        vec![
+            HostTensor::new(&[1], vec![0.5 * e]),
+            HostTensor::new(&[2], vec![0.5 * e, ev]),
+        ]
+    }
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        if gr[1].is_some() {
+            return Err(GraphError::NotDifferentiable(
+                "ppo_value_loss statistics".into(),
+            ));
+        }
+        if needs[1] || (needs[2] && self.clip.is_some() && i[2] != i[0]) {
+            return Err(GraphError::NotDifferentiable(
+                "ppo_value_loss with respect to returns or old values".into(),
+            ));
+        }
+        let Some(dl) = gr[0] else {
+            return Ok(vec![None; 3]);
+        };
+        let dv = if needs[0] {
+            Some(g.apply1(
+                PpoValueLossGrad { clip: self.clip },
+                &[i[0], i[1], i[2], dl],
+            )?)
+        } else {
+            None
+        };
+        Ok(vec![dv, None, None])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        Ok(Plan::one(
+            Launch::new("ppo", "value_loss")
+                .params(self.words(i[0].numel()))
+                .reads(&[Bind::In(0), Bind::In(1), Bind::In(2)])
+                .writes(&[Bind::Out(0), Bind::Out(1)]),
+        ))
+    }
+}
+
+/// `(values, returns, old_values, dloss [1])` -> d loss / d values.
+#[derive(Debug)]
+pub struct PpoValueLossGrad {
+    pub clip: Option<f32>,
+}
+
+impl Op for PpoValueLossGrad {
+    fn name(&self) -> String {
+        "ppo_value_loss_grad".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let (v, r, o) = (&i[0].data, &i[1].data, &i[2].data);
+        let n = v.len();
+        let d = (0..n)
+            .map(|k| {
+                let mut d = v[k] - r[k];
+                if let Some(c) = self.clip {
+                    let c = c as f64;
+                    let dv = v[k] - o[k];
+                    let vc = o[k] + dv.clamp(-c, c) - r[k];
+                    if vc * vc > d * d {
+                        d = if dv.abs() < c { vc } else { 0.0 };
+                    }
+                }
+                i[3].data[0] / n as f64 * d
+            })
+            .collect();
+        vec![HostTensor::new(&i[0].shape, d)]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("ppo", "value_loss_grad")
+                .params(PpoValueLoss { clip: self.clip }.words(n))
+                .at(1, Bind::In(0))
+                .at(2, Bind::In(1))
+                .at(3, Bind::In(2))
+                .at(5, Bind::In(3))
+                .at(8, Bind::Out(0))
+                .threads(n),
+        ))
+    }
+}
+
+impl Graph {
+    /// Lambda-returns and advantages over a horizon: `(returns [H, S], advantages [H, S])`.
+    pub fn lambda_returns(
+        &mut self,
+        rewards: Tensor,
+        values: Tensor,
+        discounts: Tensor,
+        gamma: f32,
+        lambda: f32,
+    ) -> Result<(Tensor, Tensor)> {
+        let o = self.apply(
+            LambdaReturns { gamma, lambda },
+            &[rewards, values, discounts],
+        )?;
+        Ok((o[0], o[1]))
+    }
+
+    /// `(a - mean) / (std + eps)` over all elements (MARIE: eps 1e-4).
+    pub fn normalize_advantages(&mut self, advantages: Tensor, eps: f32) -> Result<Tensor> {
+        self.apply1(NormalizeAdvantages { eps }, &[advantages])
+    }
+
+    /// PPO clipped surrogate with entropy bonus: `(loss [1], stats [4])` (see `POLICY_STATS`).
+    pub fn ppo_policy_loss(
+        &mut self,
+        new_logp: Tensor,
+        old_logp: Tensor,
+        advantages: Tensor,
+        entropy: Tensor,
+        clip: f32,
+        ent_coef: f32,
+    ) -> Result<(Tensor, Tensor)> {
+        let o = self.apply(
+            PpoPolicyLoss { clip, ent_coef },
+            &[new_logp, old_logp, advantages, entropy],
+        )?;
+        Ok((o[0], o[1]))
+    }
+
+    /// PPO value loss `0.5 MSE`, clipped around `old_values` when `clip` is given: `(loss [1], stats [2])`
+    /// (see `VALUE_STATS`).
+    pub fn ppo_value_loss(
+        &mut self,
+        values: Tensor,
+        returns: Tensor,
+        old_values: Option<Tensor>,
+        clip: Option<f32>,
+    ) -> Result<(Tensor, Tensor)> {
+        if clip.is_some() && old_values.is_none() {
+            return Err(GraphError::Op {
+                op: "ppo_value_loss".into(),
+                msg: "a clipped value loss needs the old values".into(),
+            });
+        }
+        let old = old_values.unwrap_or(values);
+        let o = self.apply(PpoValueLoss { clip }, &[values, returns, old])?;
+        Ok((o[0], o[1]))
+    }
+}
