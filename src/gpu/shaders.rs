@@ -21,6 +21,7 @@ pub fn shader_source(name: &str) -> Option<&'static str> {
         "layernorm" => shader!("layernorm.wgsl"),
         "embedding" => shader!("embedding.wgsl"),
         "optim" => shader!("optim.wgsl"),
+        "attention" => shader!("attention.wgsl"),
         _ => return None,
     })
 }
@@ -35,4 +36,5 @@ pub const SHADERS: &[&str] = &[
     "layernorm",
     "embedding",
     "optim",
+    "attention",
 ];

@@ -1,6 +1,7 @@
 //! The ops, by family. Each file holds the op structs (shape rule, f64 reference, backward, GPU plan)
 //! and the `Graph` builder methods that create them.
 
+pub mod attention;
 pub mod elementwise;
 pub mod embedding;
 pub mod layernorm;

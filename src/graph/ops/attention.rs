@@ -1,0 +1,675 @@
+//! Fused attention: causal self-attention with an optional segment mask, cross-attention, and
+//! single-query attention over a KV cache (imagination), flash-style (online softmax, no T x T matrix).
+//!
+//! Layout: heads interleaved in the last axis, as the projections write them: `q [B, Tq, H*Dh]`,
+//! `k, v [B, Tk, H*Dh]`, output `[B, Tq, H*Dh]`; the forward also returns `lse [B, H, Tq]`, the natural
+//! log of each row's softmax denominator over the scaled scores, which the fused backward recomputes
+//! the probabilities from. Head dim: a multiple of 4, at most 64. The default scale is `1/sqrt(Dh)`.
+//!
+//! Masks: `causal` (query i sees key j iff j <= i), and with `seg u32 [B, T]` also only keys of its
+//! own segment (seg[i] == seg[j]; training windows cross episode ends). Every query sees at least itself,
+//! so no row is empty; a row that is (cross-attention with Tk = 0 is rejected) would give zeros.
+//!
+//! KV cache (forward only): caches are persistent state `[B, Tmax, H*Dh]` in the `ParamStore` (one for K,
+//! one for V, per layer) and a `u32 [1]` position counter shared by all streams (they advance in lockstep).
+//! `kv_append` writes n new rows at `pos` in place; `kv_attention` attends the n new queries (at absolute
+//! positions pos..pos+n, causal within the block) against cache rows `[0, pos + n)`. Bump the counter with
+//! `increment(pos, n)` after the attention nodes (nodes run in build order). Rows past Tmax are dropped.
+//!
+//! Backward (deterministic, no atomics): one kernel per query row computes dQ (and delta = rowsum(dO*O)),
+//! a second per key row computes dK and dV.
+
+use super::f;
+use crate::graph::graph::{Graph, Tensor};
+use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::tensor::{DType, HostTensor, Meta};
+use crate::graph::{GraphError, Result};
+
+/// Queries (or keys) per workgroup: one per invocation.
+const WG: usize = 8;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Dims {
+    b: usize,
+    h: usize,
+    tq: usize,
+    tk: usize,
+    dh: usize,
+}
+
+fn dims(op: &str, heads: usize, q: &Meta, k: &Meta, v: &Meta) -> Result<Dims> {
+    let bad = |msg: String| GraphError::Shape(format!("{op}: {msg}"));
+    if q.dtype != DType::F32 || k.dtype != DType::F32 || v.dtype != DType::F32 {
+        return Err(bad("q, k, v must be f32".into()));
+    }
+    if q.rank() != 3 || k.rank() != 3 || k.shape != v.shape {
+        return Err(bad(format!(
+            "wants q [B, Tq, H*Dh], k and v [B, Tk, H*Dh]; got {:?}, {:?}, {:?}",
+            q.shape, k.shape, v.shape
+        )));
+    }
+    let (b, tq, c) = (q.shape[0], q.shape[1], q.shape[2]);
+    if k.shape[0] != b || k.shape[2] != c {
+        return Err(bad(format!(
+            "q {:?} and k {:?} differ in batch or width",
+            q.shape, k.shape
+        )));
+    }
+    if heads == 0 || c % heads != 0 {
+        return Err(bad(format!("width {c} is not a multiple of {heads} heads")));
+    }
+    let dh = c / heads;
+    if !dh.is_multiple_of(4) || dh > 64 || dh == 0 {
+        return Err(bad(format!(
+            "head dim {dh} must be a multiple of 4 in 4..=64"
+        )));
+    }
+    if tq == 0 || k.shape[1] == 0 || b == 0 {
+        return Err(bad(format!("empty shapes {:?}, {:?}", q.shape, k.shape)));
+    }
+    Ok(Dims {
+        b,
+        h: heads,
+        tq,
+        tk: k.shape[1],
+        dh,
+    })
+}
+
+/// Masking of one attention call in the reference.
+#[derive(Clone, Copy)]
+struct Mask<'a> {
+    causal: bool,
+    seg: Option<&'a [f64]>,
+    /// Absolute position of query 0 (KV cache), keys visible: `[0, tk_used)`.
+    qoff: usize,
+    tk_used: usize,
+}
+
+impl Mask<'_> {
+    fn sees(&self, d: &Dims, b: usize, i: usize, j: usize) -> bool {
+        if j >= self.tk_used || (self.causal && j > i + self.qoff) {
+            return false;
+        }
+        match self.seg {
+            Some(s) => s[b * d.tq + i] == s[b * d.tk + j],
+            None => true,
+        }
+    }
+}
+
+/// Row offset of (b, t, h) in a `[B, T, H*Dh]` tensor with `rows` rows per batch.
+fn at(d: &Dims, rows: usize, b: usize, t: usize, h: usize) -> usize {
+    ((b * rows + t) * d.h + h) * d.dh
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// f64 forward: (o [B, Tq, H*Dh], lse [B, H, Tq]); `krows` is the row count of k/v per batch.
+fn forward_ref(
+    d: &Dims,
+    krows: usize,
+    scale: f64,
+    mask: Mask,
+    q: &[f64],
+    k: &[f64],
+    v: &[f64],
+) -> (Vec<f64>, Vec<f64>) {
+    let mut o = vec![0.0; d.b * d.tq * d.h * d.dh];
+    let mut lse = vec![0.0; d.b * d.h * d.tq];
+    let mut s = vec![0.0; krows];
+    for b in 0..d.b {
+        for h in 0..d.h {
+            for i in 0..d.tq {
+                let qi = &q[at(d, d.tq, b, i, h)..][..d.dh];
+                let mut mx = f64::NEG_INFINITY;
+                for (j, sj) in s.iter_mut().enumerate() {
+                    *sj = if mask.sees(d, b, i, j) {
+                        scale * dot(qi, &k[at(d, krows, b, j, h)..][..d.dh])
+                    } else {
+                        f64::NEG_INFINITY
+                    };
+                    mx = mx.max(*sj);
+                }
+                let z: f64 = s.iter().map(|x| (x - mx).exp()).sum();
+                let oi = &mut o[at(d, d.tq, b, i, h)..][..d.dh];
+                for (j, sj) in s.iter().enumerate() {
+                    if *sj == f64::NEG_INFINITY {
+                        continue;
+                    }
+                    let p = (sj - mx).exp() / z;
+                    for (x, y) in oi.iter_mut().zip(&v[at(d, krows, b, j, h)..][..d.dh]) {
+                        *x += p * y;
+                    }
+                }
+                lse[(b * d.h + h) * d.tq + i] = mx + z.ln();
+            }
+        }
+    }
+    (o, lse)
+}
+
+/// f64 backward from the saved o and lse: (dq, dk, dv).
+#[allow(clippy::too_many_arguments)]
+fn backward_ref(
+    d: &Dims,
+    scale: f64,
+    mask: Mask,
+    q: &[f64],
+    k: &[f64],
+    v: &[f64],
+    o: &[f64],
+    lse: &[f64],
+    dout: &[f64],
+) -> [Vec<f64>; 3] {
+    let mut dq = vec![0.0; q.len()];
+    let mut dk = vec![0.0; k.len()];
+    let mut dv = vec![0.0; v.len()];
+    for b in 0..d.b {
+        for h in 0..d.h {
+            for i in 0..d.tq {
+                let qo = at(d, d.tq, b, i, h);
+                let (qi, doi) = (&q[qo..qo + d.dh], &dout[qo..qo + d.dh]);
+                let delta = dot(doi, &o[qo..qo + d.dh]);
+                let l = lse[(b * d.h + h) * d.tq + i];
+                for j in 0..d.tk {
+                    if !mask.sees(d, b, i, j) {
+                        continue;
+                    }
+                    let ko = at(d, d.tk, b, j, h);
+                    let p = (scale * dot(qi, &k[ko..ko + d.dh]) - l).exp();
+                    let ds = p * (dot(doi, &v[ko..ko + d.dh]) - delta) * scale;
+                    for c in 0..d.dh {
+                        dq[qo + c] += ds * k[ko + c];
+                        dk[ko + c] += ds * qi[c];
+                        dv[ko + c] += p * doi[c];
+                    }
+                }
+            }
+        }
+    }
+    [dq, dk, dv]
+}
+
+fn grid(d: &Dims, rows: usize) -> ([u32; 3], u32) {
+    let bh = d.b * d.h;
+    let y = bh.min(65535);
+    (
+        [rows.div_ceil(WG) as u32, y as u32, bh.div_ceil(y) as u32],
+        y as u32,
+    )
+}
+
+/// Which kernel variant a launch runs (override constants).
+#[derive(Clone, Copy)]
+struct Variant {
+    causal: bool,
+    segmented: bool,
+    kv: bool,
+}
+
+/// A launch over `rows` query (or key) rows per (batch, head); `d.tk` is Tk, or Tmax for the KV cache.
+fn launch(entry: &'static str, d: &Dims, scale: f32, var: Variant, rows: usize) -> Launch {
+    let (wg, gy) = grid(d, rows);
+    Launch::new("attention", entry)
+        .constant("DV", (d.dh / 4) as f64)
+        .constant("CAUSAL", var.causal as u8 as f64)
+        .constant("SEGMENTED", var.segmented as u8 as f64)
+        .constant("KV", var.kv as u8 as f64)
+        .constant("WG", WG as f64)
+        .params(vec![
+            d.b as u32,
+            d.h as u32,
+            d.tq as u32,
+            d.tk as u32,
+            f(scale),
+            (d.b * d.h) as u32,
+            gy,
+        ])
+        .grid(wg)
+}
+
+/// Fused attention forward: inputs `q, k, v[, seg]`, outputs `o, lse`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Attention {
+    pub heads: usize,
+    pub causal: bool,
+    pub segmented: bool,
+    /// Score scale; None means `1/sqrt(Dh)`.
+    pub scale: Option<f32>,
+}
+
+impl Attention {
+    fn scale(&self, dh: usize) -> f32 {
+        self.scale.unwrap_or(1.0 / (dh as f32).sqrt())
+    }
+    fn check(&self, i: &[&Meta]) -> Result<Dims> {
+        let want = 3 + self.segmented as usize;
+        if i.len() < want {
+            return Err(GraphError::Shape(format!(
+                "{}: wants {want} inputs, got {}",
+                self.name(),
+                i.len()
+            )));
+        }
+        let d = dims(&self.name(), self.heads, i[0], i[1], i[2])?;
+        if (self.causal || self.segmented) && d.tq != d.tk {
+            return Err(GraphError::Shape(format!(
+                "{}: causal or segmented attention needs Tq == Tk, got {} and {}",
+                self.name(),
+                d.tq,
+                d.tk
+            )));
+        }
+        if self.segmented && (i[3].dtype != DType::U32 || i[3].shape != [d.b, d.tq]) {
+            return Err(GraphError::Shape(format!(
+                "{}: segment ids must be u32 [{}, {}], got {:?} {:?}",
+                self.name(),
+                d.b,
+                d.tq,
+                i[3].dtype,
+                i[3].shape
+            )));
+        }
+        Ok(d)
+    }
+    fn variant(&self) -> Variant {
+        Variant {
+            causal: self.causal,
+            segmented: self.segmented,
+            kv: false,
+        }
+    }
+    fn mask<'a>(&self, d: &Dims, seg: Option<&'a HostTensor>) -> Mask<'a> {
+        Mask {
+            causal: self.causal,
+            seg: seg.map(|s| &s.data[..]),
+            qoff: 0,
+            tk_used: d.tk,
+        }
+    }
+}
+
+impl Op for Attention {
+    fn name(&self) -> String {
+        format!(
+            "attention{}{}",
+            if self.causal { "_causal" } else { "" },
+            if self.segmented { "_segmented" } else { "" }
+        )
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let d = self.check(i)?;
+        Ok(vec![i[0].clone(), Meta::f32(&[d.b, d.h, d.tq])])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let metas: Vec<Meta> = i
+            .iter()
+            .map(|t| Meta {
+                shape: t.shape.clone(),
+                dtype: DType::F32,
+            })
+            .collect();
+        let d = dims("attention", self.heads, &metas[0], &metas[1], &metas[2])
+            .expect("checked by infer");
+        let mask = self.mask(&d, self.segmented.then(|| i[3]));
+        let (o, lse) = forward_ref(
+            &d,
+            d.tk,
+            self.scale(d.dh) as f64,
+            mask,
+            &i[0].data,
+            &i[1].data,
+            &i[2].data,
+        );
+        vec![
+            HostTensor::new(&i[0].shape, o),
+            HostTensor::new(&[d.b, d.h, d.tq], lse),
+        ]
+    }
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        o: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        if gr[1].is_some() {
+            return Err(GraphError::NotDifferentiable(format!(
+                "{} with respect to its logsumexp output",
+                self.name()
+            )));
+        }
+        if self.segmented && needs[3] {
+            return Err(GraphError::NotDifferentiable(format!(
+                "{} with respect to its segment ids",
+                self.name()
+            )));
+        }
+        let Some(dout) = gr[0] else {
+            return Ok(vec![None; i.len()]);
+        };
+        let mut ins = i.to_vec();
+        ins.extend([o[0], o[1], dout]);
+        let grads = g.apply(AttentionGrad(*self), &ins)?;
+        let mut out: Vec<Option<Tensor>> = (0..3).map(|k| needs[k].then_some(grads[k])).collect();
+        if self.segmented {
+            out.push(None);
+        }
+        Ok(out)
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let refs: Vec<&Meta> = i.iter().collect();
+        let d = self.check(&refs)?;
+        let seg = if self.segmented {
+            Bind::In(3)
+        } else {
+            Bind::In(0)
+        };
+        Ok(Plan::one(
+            launch("attn_fwd", &d, self.scale(d.dh), self.variant(), d.tq)
+                .reads(&[Bind::In(0), Bind::In(1), Bind::In(2), seg, Bind::In(0)])
+                .writes(&[Bind::Out(0), Bind::Out(1)]),
+        ))
+    }
+}
+
+/// Fused attention backward: inputs `q, k, v[, seg], o, lse, dout`, outputs `dq, dk, dv`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttentionGrad(pub Attention);
+
+impl Op for AttentionGrad {
+    fn name(&self) -> String {
+        format!("{}_grad", self.0.name())
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let d = self.0.check(i)?;
+        let n = 3 + self.0.segmented as usize;
+        if i.len() != n + 3
+            || i[n].shape != i[0].shape
+            || i[n + 1].shape != [d.b, d.h, d.tq]
+            || i[n + 2].shape != i[0].shape
+        {
+            return Err(GraphError::Shape(format!(
+                "{}: o, lse, dout do not match q {:?}",
+                self.name(),
+                i[0].shape
+            )));
+        }
+        Ok(vec![i[0].clone(), i[1].clone(), i[2].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let metas: Vec<Meta> = i
+            .iter()
+            .map(|t| Meta {
+                shape: t.shape.clone(),
+                dtype: DType::F32,
+            })
+            .collect();
+        let d = dims(
+            "attention_grad",
+            self.0.heads,
+            &metas[0],
+            &metas[1],
+            &metas[2],
+        )
+        .expect("checked by infer");
+        let n = 3 + self.0.segmented as usize;
+        let mask = self.0.mask(&d, self.0.segmented.then(|| i[3]));
+        let [dq, dk, dv] = backward_ref(
+            &d,
+            self.0.scale(d.dh) as f64,
+            mask,
+            &i[0].data,
+            &i[1].data,
+            &i[2].data,
+            &i[n].data,
+            &i[n + 1].data,
+            &i[n + 2].data,
+        );
+        vec![
+            HostTensor::new(&i[0].shape, dq),
+            HostTensor::new(&i[1].shape, dk),
+            HostTensor::new(&i[2].shape, dv),
+        ]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let refs: Vec<&Meta> = i.iter().collect();
+        let d = self.0.check(&refs)?;
+        let a = &self.0;
+        let n = 3 + a.segmented as usize;
+        let seg = if a.segmented {
+            Bind::In(3)
+        } else {
+            Bind::In(0)
+        };
+        let scale = a.scale(d.dh);
+        let common = |l: Launch| {
+            l.at(1, Bind::In(0))
+                .at(2, Bind::In(1))
+                .at(3, Bind::In(2))
+                .at(4, seg)
+                .at(7, Bind::In(n + 1))
+                .at(10, Bind::In(n + 2))
+        };
+        let dq = common(launch("attn_bwd_dq", &d, scale, a.variant(), d.tq))
+            .at(6, Bind::In(n))
+            .at(11, Bind::Scratch(0))
+            .at(13, Bind::Out(0));
+        let dkv = common(launch("attn_bwd_dkv", &d, scale, a.variant(), d.tk))
+            .at(12, Bind::Scratch(0))
+            .at(14, Bind::Out(1))
+            .at(15, Bind::Out(2));
+        Ok(Plan {
+            scratch: vec![(d.b * d.h * d.tq * 4) as u64],
+            steps: vec![PlanStep::Dispatch(dq), PlanStep::Dispatch(dkv)],
+        })
+    }
+}
+
+fn check_pos(op: &str, pos: &Meta) -> Result<()> {
+    if pos.dtype != DType::U32 || pos.numel() != 1 {
+        return Err(GraphError::Shape(format!(
+            "{op}: the position must be a u32 [1] counter, got {:?} {:?}",
+            pos.dtype, pos.shape
+        )));
+    }
+    Ok(())
+}
+
+/// `cache[b, pos + t] = new[b, t]` in place: inputs `cache [B, Tmax, C]` (a stored state), `new [B, n, C]`,
+/// `pos u32 [1]`; the output is the updated cache (same buffer). Rows at or past Tmax are dropped.
+#[derive(Debug)]
+pub struct KvAppend;
+
+impl Op for KvAppend {
+    fn name(&self) -> String {
+        "kv_append".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        check_pos("kv_append", i[2])?;
+        let (c, n) = (&i[0].shape, &i[1].shape);
+        if i[0].dtype != DType::F32
+            || i[1].dtype != DType::F32
+            || c.len() != 3
+            || n.len() != 3
+            || c[0] != n[0]
+            || c[2] != n[2]
+        {
+            return Err(GraphError::Shape(format!(
+                "kv_append: cache [B, Tmax, C] and new rows [B, n, C] do not match: {c:?}, {n:?}"
+            )));
+        }
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let (b, tmax, c) = (i[0].shape[0], i[0].shape[1], i[0].shape[2]);
+        let n = i[1].shape[1];
+        let pos = i[2].data[0] as usize;
+        let mut out = i[0].clone();
+        for bi in 0..b {
+            for t in 0..n {
+                if pos + t < tmax {
+                    let dst = (bi * tmax + pos + t) * c;
+                    out.data[dst..dst + c].copy_from_slice(&i[1].data[(bi * n + t) * c..][..c]);
+                }
+            }
+        }
+        vec![out]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (b, tmax, c) = (i[0].shape[0], i[0].shape[1], i[0].shape[2]);
+        let n = i[1].shape[1];
+        Ok(Plan::one(
+            Launch::new("attention", "kv_append")
+                .params(vec![b as u32, n as u32, c as u32, tmax as u32])
+                .at(16, Bind::In(1))
+                .at(5, Bind::In(2))
+                .at(17, Bind::Out(0))
+                .threads(b * n * c),
+        ))
+    }
+    fn shares_buffer(&self) -> Vec<(usize, usize)> {
+        vec![(0, 0)]
+    }
+    fn has_side_effects(&self) -> bool {
+        true
+    }
+}
+
+/// Attention of n new queries `q [B, n, H*Dh]` (absolute positions pos..pos+n) against the cache rows
+/// `[0, min(pos + n, Tmax))` of `kcache, vcache [B, Tmax, H*Dh]`, causal; `pos u32 [1]`. Forward only.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KvAttention {
+    pub heads: usize,
+    pub scale: Option<f32>,
+}
+
+impl KvAttention {
+    fn check(&self, i: &[&Meta]) -> Result<Dims> {
+        check_pos("kv_attention", i[3])?;
+        dims("kv_attention", self.heads, i[0], i[1], i[2])
+    }
+}
+
+impl Op for KvAttention {
+    fn name(&self) -> String {
+        "kv_attention".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        self.check(i)?;
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let metas: Vec<Meta> = i[..3].iter().map(|t| Meta::f32(&t.shape)).collect();
+        let d = dims("kv_attention", self.heads, &metas[0], &metas[1], &metas[2])
+            .expect("checked by infer");
+        let pos = i[3].data[0] as usize;
+        let mask = Mask {
+            causal: true,
+            seg: None,
+            qoff: pos,
+            tk_used: (pos + d.tq).min(d.tk),
+        };
+        let scale = self.scale.unwrap_or(1.0 / (d.dh as f32).sqrt()) as f64;
+        let (o, _) = forward_ref(&d, d.tk, scale, mask, &i[0].data, &i[1].data, &i[2].data);
+        vec![HostTensor::new(&i[0].shape, o)]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let refs: Vec<&Meta> = i.iter().collect();
+        let d = self.check(&refs)?;
+        let scale = self.scale.unwrap_or(1.0 / (d.dh as f32).sqrt());
+        Ok(Plan {
+            scratch: vec![(d.b * d.h * d.tq * 4) as u64],
+            steps: vec![PlanStep::Dispatch(
+                launch(
+                    "attn_fwd",
+                    &d,
+                    scale,
+                    Variant {
+                        causal: true,
+                        segmented: false,
+                        kv: true,
+                    },
+                    d.tq,
+                )
+                .reads(&[
+                    Bind::In(0),
+                    Bind::In(1),
+                    Bind::In(2),
+                    Bind::In(0),
+                    Bind::In(3),
+                ])
+                .writes(&[Bind::Out(0), Bind::Scratch(0)]),
+            )],
+        })
+    }
+}
+
+impl Graph {
+    /// Fused attention returning `(o [B, Tq, H*Dh], lse [B, H, Tq])`; `seg` (u32 [B, T]) adds the segment
+    /// mask and needs Tq == Tk. Only `o` is differentiable.
+    pub fn attention_full(
+        &mut self,
+        q: Tensor,
+        k: Tensor,
+        v: Tensor,
+        heads: usize,
+        causal: bool,
+        seg: Option<Tensor>,
+    ) -> Result<(Tensor, Tensor)> {
+        let op = Attention {
+            heads,
+            causal,
+            segmented: seg.is_some(),
+            scale: None,
+        };
+        let mut ins = vec![q, k, v];
+        ins.extend(seg);
+        let o = self.apply(op, &ins)?;
+        Ok((o[0], o[1]))
+    }
+    /// Causal self-attention over `[B, T, H*Dh]` with an optional segment mask `seg u32 [B, T]`.
+    pub fn causal_attention(
+        &mut self,
+        q: Tensor,
+        k: Tensor,
+        v: Tensor,
+        heads: usize,
+        seg: Option<Tensor>,
+    ) -> Result<Tensor> {
+        Ok(self.attention_full(q, k, v, heads, true, seg)?.0)
+    }
+    /// Unmasked cross-attention: `q [B, Nq, H*Dh]` against `k, v [B, Nk, H*Dh]`.
+    pub fn cross_attention(
+        &mut self,
+        q: Tensor,
+        k: Tensor,
+        v: Tensor,
+        heads: usize,
+    ) -> Result<Tensor> {
+        Ok(self.attention_full(q, k, v, heads, false, None)?.0)
+    }
+    /// Writes `new [B, n, C]` into `cache [B, Tmax, C]` (a stored state) at rows `pos..pos+n`, in place;
+    /// returns the updated cache, which later readers must take as their input.
+    pub fn kv_append(&mut self, cache: Tensor, new: Tensor, pos: Tensor) -> Result<Tensor> {
+        self.apply1(KvAppend, &[cache, new, pos])
+    }
+    /// Attention of new queries at positions `pos..pos+n` against the caches (after `kv_append`).
+    pub fn kv_attention(
+        &mut self,
+        q: Tensor,
+        kcache: Tensor,
+        vcache: Tensor,
+        pos: Tensor,
+        heads: usize,
+    ) -> Result<Tensor> {
+        self.apply1(
+            KvAttention { heads, scale: None },
+            &[q, kcache, vcache, pos],
+        )
+    }
+}
