@@ -24,6 +24,7 @@ pub fn shader_source(name: &str) -> Option<&'static str> {
         "vq" => shader!("vq.wgsl"),
         "sample" => shader!("sample.wgsl"),
         "ppo" => shader!("ppo.wgsl"),
+        "attention" => shader!("attention.wgsl"),
         _ => return None,
     })
 }
@@ -41,4 +42,5 @@ pub const SHADERS: &[&str] = &[
     "vq",
     "sample",
     "ppo",
+    "attention",
 ];
