@@ -44,7 +44,7 @@ use marie::graph::reference::RefState;
 use marie::graph::{DType, GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor};
 use marie::nn::blocks::Dropout;
 use marie::rng::Rng;
-use marie::world_model::dynamics::{window_attention_bias, WindowInputs};
+use marie::world_model::dynamics::{token_segments, WindowInputs};
 use marie::world_model::{Aggregation, Dynamics};
 use std::collections::HashMap;
 
@@ -88,7 +88,7 @@ fn world_model_losses_match_reference_for_every_aggregation() {
             avail_next: g.input_f32("avail_next", &[b, n, l, a]).unwrap(),
             valid: g.input_f32("valid", &[b, l]).unwrap(),
             next_valid: g.input_f32("next_valid", &[b, l]).unwrap(),
-            attn_bias: g.input_f32("attn_bias", &[b * n, 1, t, t]).unwrap(),
+            segments: g.input("segments", &[b * n, t], DType::U32).unwrap(),
         };
         let losses = dynm.losses(&mut g, &store, &inp, Dropout::OFF).unwrap();
         let params = marie::nn::param_values(&mut g, &store, &store.weights());
@@ -130,13 +130,10 @@ fn world_model_losses_match_reference_for_every_aggregation() {
             "next_valid".into(),
             (vec![b, l], next_valid.iter().map(|&x| x as f64).collect()),
         );
-        let bias = window_attention_bias(&segments, b, n, l, d.step_tokens());
+        let bias = token_segments(&segments, b, n, l, d.step_tokens());
         vals.insert(
-            "attn_bias".into(),
-            (
-                vec![b * n, 1, t, t],
-                bias.iter().map(|&x| x as f64).collect(),
-            ),
+            "segments".into(),
+            (vec![b * n, t], bias.iter().map(|&x| x as f64).collect()),
         );
         let inputs: HashMap<String, HostTensor> = vals
             .iter()
@@ -155,7 +152,7 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         store.attach(&gpu()).unwrap();
         let exe = GpuExecutor::compile(&gpu(), &g, &store, &wanted).unwrap();
         for (name, (_, v)) in &vals {
-            if name == "tokens" || name == "actions" {
+            if name == "tokens" || name == "actions" || name == "segments" {
                 exe.set_input_u32(name, &v.iter().map(|&x| x as u32).collect::<Vec<_>>())
                     .unwrap();
             } else {

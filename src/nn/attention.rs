@@ -9,45 +9,25 @@ use crate::graph::params::ParamStore;
 use crate::graph::{Graph, Result, Tensor};
 use crate::rng::Rng;
 
-/// Additive attention bias: 0 where a query may attend, `-1e9` where it may not.
-pub const MASKED: f32 = -1e9;
-
 /// Options for one attention call.
 #[derive(Clone, Copy, Debug)]
 pub struct AttendOpts {
     pub heads: usize,
-    /// Additive bias broadcastable to `[B, H, Tq, Tk]` (causal and episode-segment masks).
-    pub bias: Option<Tensor>,
-    pub dropout: f32,
-    /// `u32 [1]` seed for dropout (needed when `dropout > 0`).
-    pub seed: Option<Tensor>,
+    /// Query i sees key j only if j <= i.
+    pub causal: bool,
+    /// `u32 [B, T]` segment ids: with `causal`, tokens see only their own segment (episode).
+    pub seg: Option<Tensor>,
 }
 
-/// `softmax(q k^T / sqrt(dh) + bias) v` per head; q `[B, Tq, H*dh]`, k and v `[B, Tk, H*dh]`.
+/// `softmax(q k^T / sqrt(dh) [masked]) v` per head with the fused kernels; q `[B, Tq, H*dh]`, k and v
+/// `[B, Tk, H*dh]`. (The kernels have no dropout on attention probabilities; residual dropout remains.)
 pub fn attend(g: &mut Graph, q: Tensor, k: Tensor, v: Tensor, o: AttendOpts) -> Result<Tensor> {
-    let (b, tq, c) = dims3(g, q)?;
-    let tk = g.shape(k)[1];
-    let h = o.heads;
-    let dh = c / h;
-    let split = |g: &mut Graph, x: Tensor, t: usize| -> Result<Tensor> {
-        let x = g.reshape(x, &[b, t, h, dh])?;
-        g.permute(x, &[0, 2, 1, 3])
-    };
-    let (qh, kh, vh) = (split(g, q, tq)?, split(g, k, tk)?, split(g, v, tk)?);
-    let scores = g.matmul_t(qh, kh, false, true)?;
-    let mut scores = g.scale(scores, 1.0 / (dh as f32).sqrt())?;
-    if let Some(bias) = o.bias {
-        scores = g.add(scores, bias)?;
+    dims3(g, q)?;
+    if o.causal {
+        g.causal_attention(q, k, v, o.heads, o.seg)
+    } else {
+        g.cross_attention(q, k, v, o.heads)
     }
-    let mut att = g.softmax(scores)?;
-    if o.dropout > 0.0 {
-        if let Some(seed) = o.seed {
-            att = g.dropout(att, o.dropout, seed)?;
-        }
-    }
-    let y = g.matmul(att, vh)?;
-    let y = g.permute(y, &[0, 2, 1, 3])?;
-    g.reshape(y, &[b, tq, c])
 }
 
 fn dims3(g: &Graph, x: Tensor) -> Result<(usize, usize, usize)> {
@@ -99,14 +79,14 @@ impl SelfAttention {
         })
     }
 
+    /// Self-attention over `x [B, T, C]`: causal (optionally within segments `seg u32 [B, T]`) or full.
     pub fn forward(
         &self,
         g: &mut Graph,
         store: &ParamStore,
         x: Tensor,
-        bias: Option<Tensor>,
-        dropout: f32,
-        seed: Option<Tensor>,
+        causal: bool,
+        seg: Option<Tensor>,
     ) -> Result<Tensor> {
         let c = self.qkv.in_dim;
         let qkv = self.qkv.forward(g, store, x)?;
@@ -120,9 +100,8 @@ impl SelfAttention {
             v,
             AttendOpts {
                 heads: self.heads,
-                bias,
-                dropout,
-                seed,
+                causal,
+                seg,
             },
         )?;
         self.proj.forward(g, store, y)
@@ -193,8 +172,6 @@ impl CrossAttention {
         store: &ParamStore,
         x: Tensor,
         ctx: Tensor,
-        dropout: f32,
-        seed: Option<Tensor>,
     ) -> Result<Tensor> {
         let q = self.to_q.forward(g, store, x)?;
         let kv = self.to_kv.forward(g, store, ctx)?;
@@ -207,9 +184,8 @@ impl CrossAttention {
             v,
             AttendOpts {
                 heads: self.heads,
-                bias: None,
-                dropout,
-                seed,
+                causal: false,
+                seg: None,
             },
         )?;
         self.to_out.forward(g, store, y)

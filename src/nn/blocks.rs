@@ -22,13 +22,6 @@ impl Dropout {
             _ => Ok(x),
         }
     }
-    fn attn_p(&self) -> f32 {
-        if self.seed.is_some() {
-            self.p
-        } else {
-            0.0
-        }
-    }
 }
 
 /// GPT-2 block: `x + attn(ln1 x)`, then `x + mlp(ln2 x)`, GELU MLP of 4x width.
@@ -70,13 +63,11 @@ impl GptBlock {
         g: &mut Graph,
         store: &ParamStore,
         x: Tensor,
-        bias: Option<Tensor>,
+        seg: Option<Tensor>,
         drop: Dropout,
     ) -> Result<Tensor> {
         let h = self.ln1.forward(g, store, x)?;
-        let a = self
-            .attn
-            .forward(g, store, h, bias, drop.attn_p(), drop.seed)?;
+        let a = self.attn.forward(g, store, h, true, seg)?;
         let a = drop.apply(g, a)?;
         let x = g.add(x, a)?;
         let h = self.ln2.forward(g, store, x)?;
@@ -204,9 +195,7 @@ impl CrossBlock {
     ) -> Result<Tensor> {
         let q = self.ln_q.forward(g, store, x)?;
         let c = self.ln_ctx.forward(g, store, ctx)?;
-        let a = self
-            .attn
-            .forward(g, store, q, c, drop.attn_p(), drop.seed)?;
+        let a = self.attn.forward(g, store, q, c)?;
         let x = g.add(x, a)?;
         let f = self.ff.forward(g, store, x, drop)?;
         g.add(x, f)
@@ -264,9 +253,7 @@ impl LatentBlock {
         drop: Dropout,
     ) -> Result<Tensor> {
         let h = self.ln.forward(g, store, x)?;
-        let a = self
-            .attn
-            .forward(g, store, h, h, drop.attn_p(), drop.seed)?;
+        let a = self.attn.forward(g, store, h, h)?;
         let x = g.add(x, a)?;
         let f = self.ff.forward(g, store, x, drop)?;
         g.add(x, f)
@@ -329,7 +316,7 @@ impl EncoderLayer {
     }
 
     pub fn forward(&self, g: &mut Graph, store: &ParamStore, x: Tensor) -> Result<Tensor> {
-        let a = self.attn.forward(g, store, x, None, 0.0, None)?;
+        let a = self.attn.forward(g, store, x, false, None)?;
         let x = g.add(x, a)?;
         let x = self.ln1.forward(g, store, x)?;
         let h = self.ff1.forward(g, store, x)?;

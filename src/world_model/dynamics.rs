@@ -4,7 +4,7 @@
 use super::{Aggregation, RewardLoss, WorldModelDims};
 use crate::graph::params::{Init, ParamId, ParamStore};
 use crate::graph::{Graph, Result, Tensor};
-use crate::nn::attention::{sinusoidal, MASKED};
+use crate::nn::attention::sinusoidal;
 use crate::nn::blocks::{CrossBlock, Dropout, GptBlock, LatentBlock};
 use crate::nn::{Activation, Embedding, LayerNorm, LinearInit, Mlp};
 use crate::rng::Rng;
@@ -62,8 +62,8 @@ pub struct WindowInputs {
     pub valid: Tensor,
     /// `f32 [B, L]` 1 where step t+1 exists in the same episode.
     pub next_valid: Tensor,
-    /// `f32 [B*N, 1, T, T]` additive attention bias: causal within the episode segment.
-    pub attn_bias: Tensor,
+    /// `u32 [B*N, T]` episode-segment id of every token (attention stays within a segment).
+    pub segments: Tensor,
 }
 
 /// The four losses (scalars `[1]`) and their sum.
@@ -238,7 +238,7 @@ impl Dynamics {
         store: &ParamStore,
         tokens: Tensor,
         actions: Tensor,
-        attn_bias: Option<Tensor>,
+        segments: Option<Tensor>,
         drop: Dropout,
     ) -> Result<Tensor> {
         let d = &self.dims;
@@ -264,7 +264,7 @@ impl Dynamics {
         let mut x = g.add(seq, pos)?;
         x = drop.apply(g, x)?;
         for blk in &self.blocks {
-            x = blk.forward(g, store, x, attn_bias, drop)?;
+            x = blk.forward(g, store, x, segments, drop)?;
         }
         let x = self.ln_f.forward(g, store, x)?;
         g.reshape(x, &[b * n, l, k + 2, w])
@@ -284,7 +284,7 @@ impl Dynamics {
             (s[0], s[1], s[2], s[3])
         };
         let (r, a) = (b * n, d.n_actions);
-        let h = self.hidden(g, store, inp.tokens, inp.actions, Some(inp.attn_bias), drop)?;
+        let h = self.hidden(g, store, inp.tokens, inp.actions, Some(inp.segments), drop)?;
         let tokens = g.reshape(inp.tokens, &[r, l, k])?;
         let valid_agents = {
             let v = g.reshape(inp.valid, &[b, 1, l])?;
@@ -402,30 +402,20 @@ fn masked_mean_parts(g: &mut Graph, parts: &[Tensor], masks: &[Tensor]) -> Resul
     g.div(num.unwrap(), den)
 }
 
-/// The additive attention bias for one window: token i sees token j iff j <= i and both steps lie in the
-/// same episode segment. `segments[b * L + t]` is step t's segment id; returns `[B*N, 1, T, T]` floats.
-pub fn window_attention_bias(
+/// Token-level segment ids `[B*N, L*step_tokens]` from step-level ids `segments[b * L + t]`.
+pub fn token_segments(
     segments: &[u32],
     b: usize,
     n: usize,
     l: usize,
     step_tokens: usize,
-) -> Vec<f32> {
-    let t = l * step_tokens;
-    let mut out = vec![0.0f32; b * n * t * t];
+) -> Vec<u32> {
+    let mut out = Vec::with_capacity(b * n * l * step_tokens);
     for bi in 0..b {
-        let mut one = vec![0.0f32; t * t];
-        for i in 0..t {
-            for j in 0..t {
-                let same = segments[bi * l + i / step_tokens] == segments[bi * l + j / step_tokens];
-                if j > i || !same {
-                    one[i * t + j] = MASKED;
-                }
+        for _ in 0..n {
+            for t in 0..l {
+                out.extend(std::iter::repeat_n(segments[bi * l + t], step_tokens));
             }
-        }
-        for a in 0..n {
-            let o = (bi * n + a) * t * t;
-            out[o..o + t * t].copy_from_slice(&one);
         }
     }
     out
