@@ -4,6 +4,7 @@
 
 pub mod dynamics;
 pub mod tokenizer;
+pub mod train;
 
 use serde::{Deserialize, Serialize};
 

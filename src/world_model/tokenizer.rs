@@ -51,12 +51,9 @@ impl Tokenizer {
             Meta::f32(&[d.codes, d.code_dim]),
             Some(bytemuck::cast_slice(&init).to_vec()),
         )?;
-        let ones = vec![1.0f32; d.codes];
-        let ema_cluster_size = store.add_state(
-            "tokenizer.ema_cluster_size",
-            Meta::f32(&[d.codes]),
-            Some(bytemuck::cast_slice(&ones).to_vec()),
-        )?;
+        // vector-quantize-pytorch's initial EMA state (the reference): zero cluster sizes, sums = codebook.
+        let ema_cluster_size =
+            store.add_state("tokenizer.ema_cluster_size", Meta::f32(&[d.codes]), None)?;
         let ema_embed_sum = store.add_state(
             "tokenizer.ema_embed_sum",
             Meta::f32(&[d.codes, d.code_dim]),
@@ -91,5 +88,66 @@ impl Tokenizer {
 
     pub fn params(&self) -> Vec<ParamId> {
         [self.encoder.params(), self.decoder.params()].concat()
+    }
+}
+
+/// Values a tokenizer forward produces.
+#[derive(Clone, Copy, Debug)]
+pub struct TokenizerOut {
+    /// `u32 [rows, K]`
+    pub tokens: Tensor,
+    /// Reconstruction `[rows, obs_dim]` through the straight-through codes.
+    pub recon: Tensor,
+    /// `[rows * K, code_dim]` pre-quantization codes (for the EMA update).
+    pub z: Tensor,
+    pub commitment: Tensor,
+}
+
+impl Tokenizer {
+    /// Encode, quantize, decode. `obs [rows, obs_dim]`.
+    pub fn forward(&self, g: &mut Graph, store: &ParamStore, obs: Tensor) -> Result<TokenizerOut> {
+        let rows = g.shape(obs)[0];
+        let z = self.encode(g, store, obs)?;
+        let z = g.reshape(z, &[rows * self.tokens, self.code_dim])?;
+        let cb = g.param(store, self.codebook);
+        let vq = g.vq(z, cb)?;
+        let st = g.reshape(vq.straight_through, &[rows, self.tokens, self.code_dim])?;
+        let recon = self.decode(g, store, st)?;
+        let tokens = g.reshape(vq.indices, &[rows, self.tokens])?;
+        Ok(TokenizerOut {
+            tokens,
+            recon,
+            z,
+            commitment: vq.commitment,
+        })
+    }
+
+    /// Observations from tokens `u32 [rows, K]`: codebook rows, then the decoder, clamped to [-1, 1]
+    /// when `clamp` (SMAC observations live there).
+    pub fn decode_tokens(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        tokens: Tensor,
+        clamp: bool,
+    ) -> Result<Tensor> {
+        let cb = g.param(store, self.codebook);
+        let codes = g.gather_rows(cb, tokens)?; // [rows, K, D]
+        let x = self.decode(g, store, codes)?;
+        if clamp {
+            g.clamp(x, -1.0, 1.0)
+        } else {
+            Ok(x)
+        }
+    }
+
+    /// Tokens only (no gradient), for the world model and imagination start states.
+    pub fn tokenize(&self, g: &mut Graph, store: &ParamStore, obs: Tensor) -> Result<Tensor> {
+        let rows = g.shape(obs)[0];
+        let z = self.encode(g, store, obs)?;
+        let z = g.reshape(z, &[rows * self.tokens, self.code_dim])?;
+        let cb = g.param(store, self.codebook);
+        let (idx, _) = g.vq_nearest(z, cb)?;
+        g.reshape(idx, &[rows, self.tokens])
     }
 }

@@ -1,0 +1,199 @@
+//! Compiled training steps: the tokenizer (VQ-VAE with EMA codebook) and the world model (all heads).
+
+use std::sync::Arc;
+
+use super::dynamics::{Dynamics, WindowInputs};
+use super::tokenizer::Tokenizer;
+use crate::gpu::Gpu;
+use crate::graph::ops::optim::AdamWConfig;
+use crate::graph::ops::vq::{VqEmaState, MARIE_VQ_DECAY, MARIE_VQ_EPS};
+use crate::graph::params::ParamStore;
+use crate::graph::{DType, GpuExecutor, Graph, Meta, Result, Tensor};
+use crate::nn::blocks::Dropout;
+
+/// One tokenizer step on `obs [rows, obs_dim]`: L1 reconstruction + beta x commitment, AdamW, EMA codebook.
+pub struct TokenizerStep {
+    pub exe: GpuExecutor,
+    /// `[recon_l1, commitment, perplexity, dead_codes, used_codes, grad_norm]`
+    pub stats: Vec<Tensor>,
+    pub rows: usize,
+}
+
+pub const TOKENIZER_STATS: [&str; 6] = [
+    "losses/tokenizer_recon",
+    "losses/tokenizer_commit",
+    "charts/codebook_perplexity",
+    "charts/codebook_dead",
+    "charts/codebook_used",
+    "losses/tokenizer_grad_norm",
+];
+
+impl TokenizerStep {
+    pub fn build(
+        gpu: &Arc<Gpu>,
+        store: &mut ParamStore,
+        tok: &Tokenizer,
+        rows: usize,
+        beta: f32,
+        opt: &AdamWConfig,
+    ) -> Result<TokenizerStep> {
+        let mut g = Graph::new();
+        let obs = g.input_f32("obs", &[rows, tok.obs_dim])?;
+        let out = tok.forward(&mut g, store, obs)?;
+        let recon = g.l1(out.recon, obs)?;
+        let commit = g.scale(out.commitment, beta)?;
+        let loss = g.add(recon, commit)?;
+        let params = crate::nn::param_values(&mut g, store, &tok.params());
+        let grads = g.backward(loss, &params)?;
+        let step = g.adamw(store, "tokenizer_opt", &params, &grads, opt)?;
+        let usage = g.vq_usage(out.tokens, tok.codes)?;
+        let perplexity = g.slice(usage, 0, 0, 1)?;
+        let dead = g.slice(usage, 0, 1, 1)?;
+        let used = g.slice(usage, 0, 2, 1)?;
+        let state = VqEmaState {
+            cluster_size: g.param(store, tok.ema_cluster_size),
+            embed_sum: g.param(store, tok.ema_embed_sum),
+            codebook: g.param(store, tok.codebook),
+        };
+        let flat_idx = g.reshape(out.tokens, &[rows * tok.tokens])?;
+        g.vq_ema_update(out.z, flat_idx, state, MARIE_VQ_DECAY, MARIE_VQ_EPS)?;
+        let stats = vec![
+            recon,
+            out.commitment,
+            perplexity,
+            dead,
+            used,
+            step.grad_norm,
+        ];
+        let exe = GpuExecutor::compile(gpu, &g, store, &stats)?;
+        Ok(TokenizerStep { exe, stats, rows })
+    }
+}
+
+/// Encodes and reconstructs observations for acting: `obs [rows, obs_dim]` -> `(tokens, recon)`.
+pub struct Reconstruct {
+    pub exe: GpuExecutor,
+    pub tokens: Tensor,
+    pub recon: Tensor,
+    pub rows: usize,
+}
+
+impl Reconstruct {
+    pub fn build(
+        gpu: &Arc<Gpu>,
+        store: &ParamStore,
+        tok: &Tokenizer,
+        rows: usize,
+        clamp: bool,
+    ) -> Result<Reconstruct> {
+        let mut g = Graph::new();
+        let obs = g.input_f32("obs", &[rows, tok.obs_dim])?;
+        let tokens = tok.tokenize(&mut g, store, obs)?;
+        let recon = tok.decode_tokens(&mut g, store, tokens, clamp)?;
+        let exe = GpuExecutor::compile(gpu, &g, store, &[tokens, recon])?;
+        Ok(Reconstruct {
+            exe,
+            tokens,
+            recon,
+            rows,
+        })
+    }
+
+    pub fn run(&self, obs: &[f32]) -> Result<Vec<f32>> {
+        self.exe.set_input_f32("obs", obs)?;
+        self.exe.run()?;
+        self.exe.read_one(self.recon)
+    }
+}
+
+/// Sizes of one world-model training batch.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WindowShape {
+    pub batch: usize,
+    pub agents: usize,
+    pub steps: usize,
+}
+
+/// One world-model step on a window of real experience. Inputs: `obs [B, N, L, obs_dim]` (tokenized in
+/// the graph by the current tokenizer, no gradient), `actions u32 [B, N, L]`, `rewards [B, L]`,
+/// `dones [B, L]`, `avail_next [B, N, L, A]`, `valid [B, L]`, `next_valid [B, L]`,
+/// `segments u32 [B*N, L*(K+2)]`.
+pub struct WorldModelStep {
+    pub exe: GpuExecutor,
+    /// `[obs, reward, discount, avail, total, grad_norm]`
+    pub stats: Vec<Tensor>,
+    pub shape: WindowShape,
+}
+
+pub const WORLD_MODEL_STATS: [&str; 6] = [
+    "losses/world_model_obs",
+    "losses/world_model_reward",
+    "losses/world_model_discount",
+    "losses/world_model_avail",
+    "losses/world_model_total",
+    "losses/world_model_grad_norm",
+];
+
+impl WorldModelStep {
+    pub fn build(
+        gpu: &Arc<Gpu>,
+        store: &mut ParamStore,
+        tok: &Tokenizer,
+        dynm: &Dynamics,
+        shape: WindowShape,
+        opt: &AdamWConfig,
+    ) -> Result<WorldModelStep> {
+        let d = &dynm.dims;
+        let WindowShape {
+            batch: b,
+            agents: n,
+            steps: l,
+        } = shape;
+        let (k, a) = (d.tokens, d.n_actions);
+        let t = l * d.step_tokens();
+        let mut g = Graph::new();
+        let obs = g.input_f32("obs", &[b * n * l, d.obs_dim])?;
+        let tokens = tok.tokenize(&mut g, store, obs)?;
+        let tokens = g.reshape(tokens, &[b, n, l, k])?;
+        let inp = WindowInputs {
+            tokens,
+            actions: g.input("actions", &[b, n, l], DType::U32)?,
+            rewards: g.input_f32("rewards", &[b, l])?,
+            dones: g.input_f32("dones", &[b, l])?,
+            avail_next: g.input_f32("avail_next", &[b, n, l, a])?,
+            valid: g.input_f32("valid", &[b, l])?,
+            next_valid: g.input_f32("next_valid", &[b, l])?,
+            segments: g.input("segments", &[b * n, t], DType::U32)?,
+        };
+        let seed_id = store.state_or_zeros("wm.dropout_seed", Meta::u32(&[1]))?;
+        let seed_p = g.param(store, seed_id);
+        let seed = g.increment(seed_p, 1)?;
+        let drop = Dropout {
+            p: d.dropout,
+            seed: Some(seed),
+        };
+        let losses = dynm.losses(&mut g, store, &inp, drop)?;
+        let mut ids: Vec<_> = store
+            .weights()
+            .into_iter()
+            .filter(|&id| {
+                let nm = store.name(id);
+                nm.starts_with("wm.") || nm.starts_with("perceiver.") || nm.starts_with("heads.")
+            })
+            .collect();
+        ids.sort();
+        let params = crate::nn::param_values(&mut g, store, &ids);
+        let grads = g.backward(losses.total, &params)?;
+        let step = g.adamw(store, "wm_opt", &params, &grads, opt)?;
+        let stats = vec![
+            losses.obs,
+            losses.reward,
+            losses.discount,
+            losses.avail,
+            losses.total,
+            step.grad_norm,
+        ];
+        let exe = GpuExecutor::compile(gpu, &g, store, &stats)?;
+        Ok(WorldModelStep { exe, stats, shape })
+    }
+}
