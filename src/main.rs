@@ -30,6 +30,8 @@ enum Command {
     Bench(cli::bench::BenchArgs),
     /// Train a small MLP regression end to end on the GPU (a smoke test of the whole runtime).
     Demo(cli::demo::DemoArgs),
+    /// Learning curves (PNG or SVG) from run directories' metrics.csv.
+    Plot(cli::plot::PlotArgs),
 }
 
 fn open_gpu(choice: &AdapterChoice) -> Result<Arc<Gpu>> {
@@ -44,6 +46,7 @@ fn run(cli: &Cli) -> Result<()> {
         Command::Info(a) => cli::info::run(a, &choice),
         Command::Bench(a) => cli::bench::run(a, &open_gpu(&choice)?),
         Command::Demo(a) => cli::demo::run(a, &open_gpu(&choice)?),
+        Command::Plot(a) => cli::plot::run(a),
     }
 }
 

@@ -1,0 +1,53 @@
+//! `marie-gpu plot DIR... [--metric charts/win_rate] [--out FILE.svg|.png]`: learning curves from run
+//! directories (mean and 95% bootstrap band over seeds per config; IQM over maps when several maps are given).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use marie::train::plot;
+
+#[derive(clap::Args, Debug)]
+pub struct PlotArgs {
+    /// Run directories, or folders containing run directories (searched 3 levels down for metrics.csv).
+    #[arg(required = true)]
+    pub dirs: Vec<PathBuf>,
+    /// Scalar to plot (a name from metrics.csv).
+    #[arg(long, default_value = "charts/win_rate")]
+    pub metric: String,
+    /// Output file; the extension (.svg or .png) picks the format.
+    #[arg(long, default_value = "curves.png")]
+    pub out: PathBuf,
+    /// Points of the step grid the curves are sampled on.
+    #[arg(long, default_value_t = 100)]
+    pub grid: usize,
+    /// Leave out the IQM-over-maps aggregate.
+    #[arg(long)]
+    pub no_aggregate: bool,
+    #[arg(long, default_value_t = 960)]
+    pub width: usize,
+    #[arg(long, default_value_t = 540)]
+    pub height: usize,
+}
+
+pub fn run(args: &PlotArgs) -> Result<()> {
+    let runs = plot::load_runs(&args.dirs, &args.metric).context("reading run directories")?;
+    if runs.is_empty() {
+        bail!(
+            "no run under {:?} logged '{}' (looked for metrics.csv)",
+            args.dirs,
+            args.metric
+        );
+    }
+    let chart = plot::build_chart(&runs, &args.metric, args.grid, !args.no_aggregate);
+    plot::write_chart(&args.out, &chart, args.width, args.height)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    let groups: std::collections::BTreeSet<&str> = runs.iter().map(|r| r.group.as_str()).collect();
+    eprintln!(
+        "wrote {} ({} runs in {} groups: {})",
+        args.out.display(),
+        runs.len(),
+        groups.len(),
+        groups.into_iter().collect::<Vec<_>>().join(", ")
+    );
+    Ok(())
+}

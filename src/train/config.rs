@@ -1,0 +1,1009 @@
+//! `TrainConfig`: every hyperparameter of a MARIE run, loaded from TOML with `--set key.path=value` overrides.
+//!
+//! Defaults ([`TrainConfig::default`]) are the reference implementation's SMAC numbers
+//! (breez3young/MARIE; see `configs/README.md`). Loading is strict: an unknown or mistyped key is an error that
+//! names the key and the nearest valid one; a value of the wrong type names the key and the expected type.
+//!
+//! ```no_run
+//! use marie::train::config::TrainConfig;
+//! let cfg = TrainConfig::load("small/3m", &["ppo.lr=1e-3".to_string()]).unwrap();
+//! std::fs::write("run/config.toml", cfg.to_toml()).unwrap();
+//! ```
+//!
+//! Every section rejects unknown fields, every field has a default (a file only lists what it changes), and
+//! no field is optional, so `to_toml()` always writes the complete configuration.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// Errors from loading or validating a configuration.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("unknown config key '{key}'{}", suggestion(.nearest))]
+    UnknownKey {
+        key: String,
+        nearest: Option<String>,
+    },
+    #[error("config key '{key}': expected {expected}, got {got}")]
+    WrongType {
+        key: String,
+        expected: String,
+        got: String,
+    },
+    #[error("config key '{key}': {reason}")]
+    Invalid { key: String, reason: String },
+    #[error("bad --set '{arg}': expected key.path=value")]
+    BadOverride { arg: String },
+    #[error("config '{name}' not found: not a file, and not an embedded preset (known: {known})")]
+    NotFound { name: String, known: String },
+    #[error("TOML syntax error in {source_name}: {message}")]
+    Syntax {
+        source_name: String,
+        message: String,
+    },
+    #[error("io error reading {path}: {err}")]
+    Io { path: String, err: std::io::Error },
+}
+
+fn suggestion(nearest: &Option<String>) -> String {
+    match nearest {
+        Some(n) => format!("; did you mean '{n}'?"),
+        None => String::new(),
+    }
+}
+
+/// Which real environment, and how it is run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvConfig {
+    /// Environment id as the env registry spells it: `smac:3m`, `smacv2:protoss_5_vs_5`, `mpe:simple_spread`,
+    /// `python:mamujoco:HalfCheetah-2x3`.
+    pub name: String,
+    /// Short task name for logs, plots and marl-eval (`3m`, `HalfCheetah-2x3`).
+    pub map: String,
+    /// Benchmark family for marl-eval's `env_name` (`smac`, `smacv2`, `mamujoco`, `mpe`).
+    pub family: String,
+    /// Base seed of the run (the reference uses 23 + 100 * seed; we use the seed as given).
+    pub seed: u64,
+    /// Parallel environments for collection (the reference: one worker).
+    pub n_envs: usize,
+    /// SMAC: +1 win / -1 loss instead of the dense shaped reward.
+    pub reward_sparse: bool,
+    /// Append a one-hot agent id to each observation (paper: on for 2c_vs_64zg only).
+    pub obs_agent_id: bool,
+    /// Append the agent's own last action one-hot (paper: on for 2c_vs_64zg only).
+    pub obs_last_action: bool,
+    /// Treat the time limit as a terminal (discount 0) in the world model's targets (reference: true on SMAC).
+    pub time_limit_as_done: bool,
+    /// Bins per continuous action dimension (MaMuJoCo).
+    pub action_bins: usize,
+}
+
+/// Step budget, evaluation and checkpoint cadence.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BudgetConfig {
+    /// Real environment steps of the run (paper: 100k Easy, 200k Hard, 400k SuperHard SMAC maps).
+    pub total_env_steps: u64,
+    /// Evaluate every this many env steps (reference: >= 500).
+    pub eval_every: u64,
+    /// Episodes per evaluation (reference: 10).
+    pub eval_episodes: usize,
+    /// Greedy (arg-max) actions at evaluation; false samples, as the paper does on SMAC.
+    pub eval_greedy: bool,
+    /// Checkpoint every this many env steps (0: only at the end).
+    pub checkpoint_every: u64,
+    /// Print the progress line at most every this many seconds.
+    pub progress_every_secs: f64,
+}
+
+/// VQ-VAE observation tokenizer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TokenizerConfig {
+    /// `vq` (VQ-VAE with EMA codebook) or `fsq`.
+    pub kind: String,
+    /// Tokens per observation K.
+    pub tokens_per_obs: usize,
+    /// Codebook size N.
+    pub codebook_size: usize,
+    /// Code dimension (128 SMAC, 64 MaMuJoCo).
+    pub code_dim: usize,
+    /// Encoder/decoder hidden width (the code uses 256; the paper's table says 512).
+    pub hidden: usize,
+    /// Linear layers in the encoder (and in the decoder).
+    pub layers: usize,
+    /// EMA decay of the codebook.
+    pub ema_decay: f64,
+    /// Laplace smoothing epsilon of the EMA cluster sizes.
+    pub ema_eps: f64,
+    /// Weight of the commitment loss.
+    pub commitment_beta: f64,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub grad_clip: f64,
+    /// Batch in timesteps (each contributes all agents' observations).
+    pub batch: usize,
+    /// Clamp decoded observations to [-1, 1] (SMAC observations live there).
+    pub clamp_recon: bool,
+}
+
+/// The shared GPT dynamics model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct WorldModelConfig {
+    pub layers: usize,
+    pub width: usize,
+    pub heads: usize,
+    /// MLP hidden = mlp_mult * width.
+    pub mlp_mult: usize,
+    /// Embedding, attention and residual dropout.
+    pub dropout: f64,
+    /// Timesteps per training window / attention context (L; 15 * (K + 2) tokens).
+    pub context_steps: usize,
+    pub lr: f64,
+    /// AdamW weight decay, Linear weights only.
+    pub weight_decay: f64,
+    pub grad_clip: f64,
+    /// Sequences per batch (each a window of `context_steps` steps of one agent, for every agent).
+    pub batch: usize,
+    /// Std of the normal init of weights.
+    pub init_std: f64,
+    /// `smooth_l1` (raw reward regression) or `hl_gauss` (symlog two-hot HL-Gauss, reference `--ce_for_r`).
+    pub reward_loss: String,
+    pub hl_gauss_bins: usize,
+    /// HL-Gauss support [-range, range] in symlog space.
+    pub hl_gauss_range: f64,
+    /// HL-Gauss sigma in bin widths.
+    pub hl_gauss_sigma: f64,
+    /// Predict the next available-action mask (SMAC, reference `--ce_for_av`).
+    pub predict_avail: bool,
+    /// `perceiver`, `self_attention` or `none` (agent-wise aggregation).
+    pub aggregation: String,
+    /// `vq` (tokenizer codes) or `bins` (per-dimension uniform bins, an ablation).
+    pub tokenization: String,
+    /// Centralized ablation: one sequence of the joint observation-action, no aggregation.
+    pub centralized: bool,
+}
+
+/// Perceiver aggregation module.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PerceiverConfig {
+    pub cross_heads: usize,
+    pub heads: usize,
+    pub head_dim: usize,
+    /// Latent self-attention blocks after the cross-attention.
+    pub self_attn_blocks: usize,
+    /// GEGLU feed-forward hidden = ff_mult * width (reference: 256 -> 2048 gated -> 1024 -> 256, i.e. 4).
+    pub ff_mult: usize,
+    pub dropout: f64,
+}
+
+/// Rollouts in the world model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ImaginationConfig {
+    /// Imagined steps per rollout H (reference: 15 everywhere; the paper's table: 15, 8 or 5).
+    pub horizon: usize,
+    /// Start states (streams) per rollout.
+    pub n_rollouts: usize,
+    /// Imagination + PPO rounds per training iteration.
+    pub rollouts_per_iter: usize,
+    /// Temperature of observation-token sampling.
+    pub obs_temperature: f64,
+    /// `less_visited` (reference: prob ~ 1 - visits/total, without replacement) or `uniform`.
+    pub start_sampling: String,
+}
+
+/// Policy network.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActorConfig {
+    /// Decoded observations stacked as the policy input (SMAC 5; MaMuJoCo, MPE 1).
+    pub frame_stack: usize,
+    pub hidden: Vec<usize>,
+    /// LayerNorm after every hidden layer (MaMuJoCo).
+    pub layer_norm: bool,
+    /// `categorical` (masked), `gaussian` or `binned` (256-bin categorical per continuous dimension).
+    pub policy: String,
+    /// Gaussian std = std_scale * sigmoid(log_std).
+    pub std_scale: f64,
+}
+
+/// Value network (agent-index encoding + self-attention across agents).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CriticConfig {
+    pub hidden: usize,
+    pub attn_heads: usize,
+    pub attn_layers: usize,
+    pub attn_ff: usize,
+    /// PopArt-style value normalisation (MaMuJoCo).
+    pub value_norm: bool,
+    /// Huber delta of the value loss; 0 means 0.5 * MSE.
+    pub huber_delta: f64,
+}
+
+/// PPO in imagination.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    pub gamma: f64,
+    pub lambda: f64,
+    pub clip: f64,
+    pub entropy_coef: f64,
+    pub value_coef: f64,
+    pub epochs: usize,
+    pub minibatches: usize,
+    /// Actor and critic learning rate (Adam).
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub grad_clip: f64,
+    /// Advantage normalisation epsilon (A - mean) / (std + eps).
+    pub adv_eps: f64,
+}
+
+/// Algorithm 1's schedule.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoopConfig {
+    /// A training iteration fires after at least this many new env steps.
+    pub train_every: u64,
+    /// ... and once the buffer holds at least this many steps.
+    pub min_buffer: u64,
+    pub tokenizer_steps_per_iter: usize,
+    pub wm_steps_per_iter: usize,
+    /// World-model training starts at this iteration.
+    pub wm_warmup_iters: usize,
+    /// Imagination + PPO starts at this iteration.
+    pub actor_warmup_iters: usize,
+}
+
+/// Replay buffer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReplayConfig {
+    /// Transitions kept (ring).
+    pub capacity: usize,
+}
+
+/// Everything a run needs, grouped as the config files are.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Config name (`smac/3m`, `small/3m`): groups runs in plots and names marl-eval's algorithm entry.
+    pub name: String,
+    /// `marie` or `mappo` (the model-free baseline).
+    pub algo: String,
+    pub env: EnvConfig,
+    pub budget: BudgetConfig,
+    pub tokenizer: TokenizerConfig,
+    pub world_model: WorldModelConfig,
+    pub perceiver: PerceiverConfig,
+    pub imagination: ImaginationConfig,
+    pub actor: ActorConfig,
+    pub critic: CriticConfig,
+    pub ppo: PpoConfig,
+    #[serde(rename = "loop")]
+    pub train_loop: LoopConfig,
+    pub replay: ReplayConfig,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            name: "smac:3m".into(),
+            map: "3m".into(),
+            family: "smac".into(),
+            seed: 0,
+            n_envs: 1,
+            reward_sparse: false,
+            obs_agent_id: false,
+            obs_last_action: false,
+            time_limit_as_done: true,
+            action_bins: 256,
+        }
+    }
+}
+
+impl Default for BudgetConfig {
+    fn default() -> Self {
+        BudgetConfig {
+            total_env_steps: 100_000,
+            eval_every: 500,
+            eval_episodes: 10,
+            eval_greedy: false,
+            checkpoint_every: 10_000,
+            progress_every_secs: 5.0,
+        }
+    }
+}
+
+impl Default for TokenizerConfig {
+    fn default() -> Self {
+        TokenizerConfig {
+            kind: "vq".into(),
+            tokens_per_obs: 16,
+            codebook_size: 512,
+            code_dim: 128,
+            hidden: 256,
+            layers: 3,
+            ema_decay: 0.8,
+            ema_eps: 1e-5,
+            commitment_beta: 10.0,
+            lr: 3e-4,
+            weight_decay: 0.01,
+            grad_clip: 10.0,
+            batch: 256,
+            clamp_recon: true,
+        }
+    }
+}
+
+impl Default for WorldModelConfig {
+    fn default() -> Self {
+        WorldModelConfig {
+            layers: 10,
+            width: 256,
+            heads: 4,
+            mlp_mult: 4,
+            dropout: 0.1,
+            context_steps: 15,
+            lr: 1e-4,
+            weight_decay: 0.01,
+            grad_clip: 10.0,
+            batch: 30,
+            init_std: 0.02,
+            reward_loss: "smooth_l1".into(),
+            hl_gauss_bins: 128,
+            hl_gauss_range: 3.0,
+            hl_gauss_sigma: 0.75,
+            predict_avail: true,
+            aggregation: "perceiver".into(),
+            tokenization: "vq".into(),
+            centralized: false,
+        }
+    }
+}
+
+impl Default for PerceiverConfig {
+    fn default() -> Self {
+        PerceiverConfig {
+            cross_heads: 8,
+            heads: 8,
+            head_dim: 64,
+            self_attn_blocks: 2,
+            ff_mult: 4,
+            dropout: 0.1,
+        }
+    }
+}
+
+impl Default for ImaginationConfig {
+    fn default() -> Self {
+        ImaginationConfig {
+            horizon: 15,
+            n_rollouts: 600,
+            rollouts_per_iter: 5,
+            obs_temperature: 1.0,
+            start_sampling: "less_visited".into(),
+        }
+    }
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        ActorConfig {
+            frame_stack: 5,
+            hidden: vec![256, 256],
+            layer_norm: false,
+            policy: "categorical".into(),
+            std_scale: 0.5,
+        }
+    }
+}
+
+impl Default for CriticConfig {
+    fn default() -> Self {
+        CriticConfig {
+            hidden: 256,
+            attn_heads: 8,
+            attn_layers: 1,
+            attn_ff: 256,
+            value_norm: false,
+            huber_delta: 0.0,
+        }
+    }
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            gamma: 0.99,
+            lambda: 0.95,
+            clip: 0.2,
+            entropy_coef: 0.001,
+            value_coef: 0.5,
+            epochs: 5,
+            minibatches: 5,
+            lr: 5e-4,
+            weight_decay: 1e-5,
+            grad_clip: 100.0,
+            adv_eps: 1e-4,
+        }
+    }
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        LoopConfig {
+            train_every: 100,
+            min_buffer: 1000,
+            tokenizer_steps_per_iter: 200,
+            wm_steps_per_iter: 200,
+            wm_warmup_iters: 10,
+            actor_warmup_iters: 20,
+        }
+    }
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        ReplayConfig { capacity: 250_000 }
+    }
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            name: "default".into(),
+            algo: "marie".into(),
+            env: EnvConfig::default(),
+            budget: BudgetConfig::default(),
+            tokenizer: TokenizerConfig::default(),
+            world_model: WorldModelConfig::default(),
+            perceiver: PerceiverConfig::default(),
+            imagination: ImaginationConfig::default(),
+            actor: ActorConfig::default(),
+            critic: CriticConfig::default(),
+            ppo: PpoConfig::default(),
+            train_loop: LoopConfig::default(),
+            replay: ReplayConfig::default(),
+        }
+    }
+}
+
+/// The configs shipped in `configs/`, embedded in the binary: (name without `.toml`, file text).
+pub const EMBEDDED: &[(&str, &str)] = &[
+    (
+        "smac/1c3s5z",
+        include_str!("../../configs/smac/1c3s5z.toml"),
+    ),
+    (
+        "smac/2m_vs_1z",
+        include_str!("../../configs/smac/2m_vs_1z.toml"),
+    ),
+    (
+        "smac/2s_vs_1sc",
+        include_str!("../../configs/smac/2s_vs_1sc.toml"),
+    ),
+    ("smac/2s3z", include_str!("../../configs/smac/2s3z.toml")),
+    ("smac/3m", include_str!("../../configs/smac/3m.toml")),
+    (
+        "smac/3s_vs_3z",
+        include_str!("../../configs/smac/3s_vs_3z.toml"),
+    ),
+    (
+        "smac/3s_vs_4z",
+        include_str!("../../configs/smac/3s_vs_4z.toml"),
+    ),
+    ("smac/8m", include_str!("../../configs/smac/8m.toml")),
+    ("smac/MMM", include_str!("../../configs/smac/MMM.toml")),
+    (
+        "smac/so_many_baneling",
+        include_str!("../../configs/smac/so_many_baneling.toml"),
+    ),
+    (
+        "smac/3s_vs_5z",
+        include_str!("../../configs/smac/3s_vs_5z.toml"),
+    ),
+    (
+        "smac/2c_vs_64zg",
+        include_str!("../../configs/smac/2c_vs_64zg.toml"),
+    ),
+    (
+        "smac/corridor",
+        include_str!("../../configs/smac/corridor.toml"),
+    ),
+    (
+        "smacv2/protoss_5_vs_5",
+        include_str!("../../configs/smacv2/protoss_5_vs_5.toml"),
+    ),
+    (
+        "smacv2/terran_5_vs_5",
+        include_str!("../../configs/smacv2/terran_5_vs_5.toml"),
+    ),
+    (
+        "smacv2/zerg_5_vs_5",
+        include_str!("../../configs/smacv2/zerg_5_vs_5.toml"),
+    ),
+    (
+        "mamujoco/HalfCheetah-2x3",
+        include_str!("../../configs/mamujoco/HalfCheetah-2x3.toml"),
+    ),
+    (
+        "mamujoco/HalfCheetah-3x2",
+        include_str!("../../configs/mamujoco/HalfCheetah-3x2.toml"),
+    ),
+    (
+        "mamujoco/Walker2d-2x3",
+        include_str!("../../configs/mamujoco/Walker2d-2x3.toml"),
+    ),
+    ("small/3m", include_str!("../../configs/small/3m.toml")),
+    (
+        "small/2m_vs_1z",
+        include_str!("../../configs/small/2m_vs_1z.toml"),
+    ),
+    ("small/mpe", include_str!("../../configs/small/mpe.toml")),
+    ("small/tiny", include_str!("../../configs/small/tiny.toml")),
+];
+
+/// Names of the embedded configs.
+pub fn embedded_names() -> Vec<&'static str> {
+    EMBEDDED.iter().map(|e| e.0).collect()
+}
+
+impl TrainConfig {
+    /// Loads `source` (a TOML file path, or an embedded config name such as `small/3m`; `configs/small/3m.toml`
+    /// also resolves to the embedded copy when the file is absent) and applies `overrides` (`key.path=value`),
+    /// then validates. A config without a `name` gets the embedded name or the file stem.
+    pub fn load(source: &str, overrides: &[String]) -> Result<TrainConfig, ConfigError> {
+        let (text, source_name, default_name) = resolve_source(source)?;
+        let mut cfg = Self::from_toml_str_named(&text, &source_name, overrides)?;
+        if cfg.name == TrainConfig::default().name {
+            cfg.name = default_name;
+        }
+        Ok(cfg)
+    }
+
+    /// An embedded config by name (`smac/3m`), without overrides.
+    pub fn embedded(name: &str) -> Result<TrainConfig, ConfigError> {
+        Self::load(name, &[])
+    }
+
+    /// Parses TOML text (missing keys take defaults) and applies overrides; strict about keys and types.
+    pub fn from_toml_str(text: &str, overrides: &[String]) -> Result<TrainConfig, ConfigError> {
+        Self::from_toml_str_named(text, "<string>", overrides)
+    }
+
+    fn from_toml_str_named(
+        text: &str,
+        source_name: &str,
+        overrides: &[String],
+    ) -> Result<TrainConfig, ConfigError> {
+        let mut value: toml::Table =
+            text.parse()
+                .map_err(|e: toml::de::Error| ConfigError::Syntax {
+                    source_name: source_name.to_string(),
+                    message: e.to_string(),
+                })?;
+        let schema = default_table();
+        check_table(&value, &schema, "")?;
+        for ov in overrides {
+            apply_override(&mut value, &schema, ov)?;
+        }
+        coerce_table(&mut value, &schema);
+        let cfg: TrainConfig =
+            toml::Value::Table(value)
+                .try_into()
+                .map_err(|e: toml::de::Error| ConfigError::Invalid {
+                    key: "<config>".into(),
+                    reason: e.message().to_string(),
+                })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The complete configuration as TOML (every key), for a run directory's `config.toml`.
+    /// `TrainConfig::from_toml_str(&c.to_toml(), &[])` gives `c` back.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("TrainConfig always serializes")
+    }
+
+    /// Every valid dotted key path (`world_model.lr`, ...), in file order.
+    pub fn key_paths() -> Vec<String> {
+        let mut out = Vec::new();
+        collect_paths(&default_table(), "", &mut out);
+        out
+    }
+
+    /// Checks value ranges and enumerations; `load` calls it.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        fn one_of(key: &str, v: &str, allowed: &[&str]) -> Result<(), ConfigError> {
+            if allowed.contains(&v) {
+                Ok(())
+            } else {
+                Err(ConfigError::Invalid {
+                    key: key.into(),
+                    reason: format!("'{v}' is not one of {}", allowed.join(", ")),
+                })
+            }
+        }
+        fn positive(key: &str, v: usize) -> Result<(), ConfigError> {
+            if v > 0 {
+                Ok(())
+            } else {
+                Err(ConfigError::Invalid {
+                    key: key.into(),
+                    reason: "must be > 0".into(),
+                })
+            }
+        }
+        fn unit(key: &str, v: f64) -> Result<(), ConfigError> {
+            if (0.0..=1.0).contains(&v) {
+                Ok(())
+            } else {
+                Err(ConfigError::Invalid {
+                    key: key.into(),
+                    reason: format!("{v} is outside [0, 1]"),
+                })
+            }
+        }
+        one_of("algo", &self.algo, &["marie", "mappo"])?;
+        one_of("tokenizer.kind", &self.tokenizer.kind, &["vq", "fsq"])?;
+        one_of(
+            "world_model.reward_loss",
+            &self.world_model.reward_loss,
+            &["smooth_l1", "hl_gauss"],
+        )?;
+        one_of(
+            "world_model.aggregation",
+            &self.world_model.aggregation,
+            &["perceiver", "self_attention", "none"],
+        )?;
+        one_of(
+            "world_model.tokenization",
+            &self.world_model.tokenization,
+            &["vq", "bins"],
+        )?;
+        one_of(
+            "imagination.start_sampling",
+            &self.imagination.start_sampling,
+            &["less_visited", "uniform"],
+        )?;
+        one_of(
+            "actor.policy",
+            &self.actor.policy,
+            &["categorical", "gaussian", "binned"],
+        )?;
+        positive("env.n_envs", self.env.n_envs)?;
+        positive("budget.eval_episodes", self.budget.eval_episodes)?;
+        positive("tokenizer.tokens_per_obs", self.tokenizer.tokens_per_obs)?;
+        positive("tokenizer.codebook_size", self.tokenizer.codebook_size)?;
+        positive("tokenizer.code_dim", self.tokenizer.code_dim)?;
+        positive("tokenizer.batch", self.tokenizer.batch)?;
+        positive("world_model.layers", self.world_model.layers)?;
+        positive("world_model.heads", self.world_model.heads)?;
+        positive("world_model.context_steps", self.world_model.context_steps)?;
+        positive("world_model.batch", self.world_model.batch)?;
+        positive("imagination.horizon", self.imagination.horizon)?;
+        positive("imagination.n_rollouts", self.imagination.n_rollouts)?;
+        positive("actor.frame_stack", self.actor.frame_stack)?;
+        positive("ppo.epochs", self.ppo.epochs)?;
+        positive("ppo.minibatches", self.ppo.minibatches)?;
+        positive("replay.capacity", self.replay.capacity)?;
+        if !self
+            .world_model
+            .width
+            .is_multiple_of(self.world_model.heads)
+        {
+            return Err(ConfigError::Invalid {
+                key: "world_model.width".into(),
+                reason: format!(
+                    "{} is not divisible by world_model.heads = {}",
+                    self.world_model.width, self.world_model.heads
+                ),
+            });
+        }
+        if !self
+            .critic
+            .hidden
+            .is_multiple_of(self.critic.attn_heads.max(1))
+        {
+            return Err(ConfigError::Invalid {
+                key: "critic.hidden".into(),
+                reason: format!(
+                    "{} is not divisible by critic.attn_heads = {}",
+                    self.critic.hidden, self.critic.attn_heads
+                ),
+            });
+        }
+        unit("tokenizer.ema_decay", self.tokenizer.ema_decay)?;
+        unit("world_model.dropout", self.world_model.dropout)?;
+        unit("perceiver.dropout", self.perceiver.dropout)?;
+        unit("ppo.gamma", self.ppo.gamma)?;
+        unit("ppo.lambda", self.ppo.lambda)?;
+        if self.imagination.obs_temperature.is_nan() || self.imagination.obs_temperature <= 0.0 {
+            return Err(ConfigError::Invalid {
+                key: "imagination.obs_temperature".into(),
+                reason: "must be > 0".into(),
+            });
+        }
+        if (self.replay.capacity as u64) < self.train_loop.min_buffer {
+            return Err(ConfigError::Invalid {
+                key: "replay.capacity".into(),
+                reason: format!(
+                    "{} is below loop.min_buffer = {}",
+                    self.replay.capacity, self.train_loop.min_buffer
+                ),
+            });
+        }
+        Ok(())
+    }
+}
+
+fn resolve_source(source: &str) -> Result<(String, String, String), ConfigError> {
+    let path = Path::new(source);
+    let stem_name = |p: &Path| -> String {
+        // `configs/smac/3m.toml` -> `smac/3m`; `/x/y/foo.toml` -> `y/foo`.
+        let stem = p
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_default();
+        match p.parent().and_then(|d| d.file_name()) {
+            Some(d) if d != "configs" && !d.is_empty() => {
+                format!("{}/{}", d.to_string_lossy(), stem)
+            }
+            _ => stem,
+        }
+    };
+    if path.is_file() {
+        let text = std::fs::read_to_string(path).map_err(|err| ConfigError::Io {
+            path: source.to_string(),
+            err,
+        })?;
+        return Ok((text, source.to_string(), stem_name(path)));
+    }
+    let key = source
+        .trim_start_matches("./")
+        .trim_start_matches("configs/")
+        .trim_end_matches(".toml");
+    if let Some((name, text)) = EMBEDDED.iter().find(|e| e.0 == key) {
+        return Ok((
+            text.to_string(),
+            format!("embedded {name}"),
+            name.to_string(),
+        ));
+    }
+    Err(ConfigError::NotFound {
+        name: source.to_string(),
+        known: embedded_names().join(", "),
+    })
+}
+
+fn default_table() -> toml::Table {
+    match toml::Value::try_from(TrainConfig::default()).expect("default serializes") {
+        toml::Value::Table(t) => t,
+        _ => unreachable!(),
+    }
+}
+
+fn collect_paths(t: &toml::Table, prefix: &str, out: &mut Vec<String>) {
+    for (k, v) in t {
+        let p = join(prefix, k);
+        match v {
+            toml::Value::Table(sub) => collect_paths(sub, &p, out),
+            _ => out.push(p),
+        }
+    }
+}
+
+fn join(prefix: &str, k: &str) -> String {
+    if prefix.is_empty() {
+        k.to_string()
+    } else {
+        format!("{prefix}.{k}")
+    }
+}
+
+fn type_name(v: &toml::Value) -> &'static str {
+    match v {
+        toml::Value::String(_) => "a string",
+        toml::Value::Integer(_) => "an integer",
+        toml::Value::Float(_) => "a float",
+        toml::Value::Boolean(_) => "a boolean",
+        toml::Value::Datetime(_) => "a datetime",
+        toml::Value::Array(_) => "an array",
+        toml::Value::Table(_) => "a table",
+    }
+}
+
+fn describe(v: &toml::Value) -> String {
+    match v {
+        toml::Value::Table(_) => "a table".into(),
+        _ => format!("{} ({v})", type_name(v)),
+    }
+}
+
+/// Expected-vs-got type check; integers are accepted where floats are expected.
+fn types_match(expected: &toml::Value, got: &toml::Value) -> bool {
+    use toml::Value as V;
+    match (expected, got) {
+        (V::Float(_), V::Integer(_)) => true,
+        (V::Array(e), V::Array(g)) => match e.first() {
+            Some(e0) => g.iter().all(|x| types_match(e0, x)),
+            None => true,
+        },
+        _ => std::mem::discriminant(expected) == std::mem::discriminant(got),
+    }
+}
+
+fn expected_name(v: &toml::Value) -> String {
+    match v {
+        toml::Value::Array(a) => match a.first() {
+            Some(e) => format!(
+                "an array of {}s",
+                type_name(e)
+                    .trim_start_matches("an ")
+                    .trim_start_matches("a ")
+            ),
+            None => "an array".into(),
+        },
+        toml::Value::Integer(_) => "an integer".into(),
+        toml::Value::Float(_) => "a number".into(),
+        other => type_name(other).into(),
+    }
+}
+
+fn unknown_key(path: &str) -> ConfigError {
+    ConfigError::UnknownKey {
+        key: path.to_string(),
+        nearest: nearest_key(path),
+    }
+}
+
+/// The valid key path closest to `path` (edit distance on the full path and on the last segment).
+pub fn nearest_key(path: &str) -> Option<String> {
+    let all = TrainConfig::key_paths();
+    let mut sections: Vec<String> = Vec::new();
+    for p in &all {
+        if let Some((s, _)) = p.split_once('.') {
+            if !sections.iter().any(|x| x == s) {
+                sections.push(s.to_string());
+            }
+        }
+    }
+    let last = path.rsplit('.').next().unwrap_or(path);
+    let mut best: Option<(usize, String)> = None;
+    for cand in all.iter().chain(sections.iter()) {
+        let cand_last = cand.rsplit('.').next().unwrap_or(cand);
+        let d = edit_distance(path, cand).min(edit_distance(last, cand_last) + 1);
+        if best.as_ref().is_none_or(|(bd, _)| d < *bd) {
+            best = Some((d, cand.clone()));
+        }
+    }
+    best.filter(|(d, _)| *d <= path.len().max(4) / 2 + 2)
+        .map(|(_, c)| c)
+}
+
+/// Levenshtein distance on chars.
+pub fn edit_distance(a: &str, b: &str) -> usize {
+    let a: Vec<char> = a.chars().collect();
+    let b: Vec<char> = b.chars().collect();
+    let mut prev: Vec<usize> = (0..=b.len()).collect();
+    let mut cur = vec![0; b.len() + 1];
+    for i in 1..=a.len() {
+        cur[0] = i;
+        for j in 1..=b.len() {
+            let sub = prev[j - 1] + usize::from(a[i - 1] != b[j - 1]);
+            cur[j] = sub.min(prev[j] + 1).min(cur[j - 1] + 1);
+        }
+        std::mem::swap(&mut prev, &mut cur);
+    }
+    prev[b.len()]
+}
+
+fn check_table(t: &toml::Table, schema: &toml::Table, prefix: &str) -> Result<(), ConfigError> {
+    for (k, v) in t {
+        let p = join(prefix, k);
+        let Some(expected) = schema.get(k) else {
+            return Err(unknown_key(&p));
+        };
+        match (expected, v) {
+            (toml::Value::Table(es), toml::Value::Table(vs)) => check_table(vs, es, &p)?,
+            _ if types_match(expected, v) => {}
+            _ => {
+                return Err(ConfigError::WrongType {
+                    key: p,
+                    expected: expected_name(expected),
+                    got: describe(v),
+                })
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Integers given for float keys become floats, so that serde accepts `lr = 1` as 1.0.
+fn coerce_table(t: &mut toml::Table, schema: &toml::Table) {
+    for (k, v) in t.iter_mut() {
+        match (schema.get(k), v) {
+            (Some(toml::Value::Table(es)), toml::Value::Table(vs)) => coerce_table(vs, es),
+            (Some(toml::Value::Float(_)), v @ toml::Value::Integer(_)) => {
+                let i = v.as_integer().unwrap();
+                *v = toml::Value::Float(i as f64);
+            }
+            _ => {}
+        }
+    }
+}
+
+fn apply_override(
+    root: &mut toml::Table,
+    schema: &toml::Table,
+    arg: &str,
+) -> Result<(), ConfigError> {
+    let (path, raw) = arg
+        .split_once('=')
+        .ok_or_else(|| ConfigError::BadOverride { arg: arg.into() })?;
+    let path = path.trim();
+    let raw = raw.trim();
+    if path.is_empty() {
+        return Err(ConfigError::BadOverride { arg: arg.into() });
+    }
+    let parts: Vec<&str> = path.split('.').collect();
+    // Walk the schema to find the expected type.
+    let mut sch = schema;
+    for (i, part) in parts.iter().enumerate() {
+        let Some(next) = sch.get(*part) else {
+            return Err(unknown_key(path));
+        };
+        if i + 1 < parts.len() {
+            match next {
+                toml::Value::Table(t) => sch = t,
+                _ => return Err(unknown_key(path)),
+            }
+        } else if let toml::Value::Table(_) = next {
+            return Err(ConfigError::WrongType {
+                key: path.into(),
+                expected: "a section (set one of its keys)".into(),
+                got: raw.into(),
+            });
+        }
+    }
+    let expected = sch.get(*parts.last().unwrap()).unwrap();
+    let parsed: Option<toml::Value> = format!("v = {raw}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"));
+    let value = match (expected, parsed) {
+        // Strings may be given bare: `--set env.name=smac:8m`.
+        (toml::Value::String(_), Some(toml::Value::String(s))) => toml::Value::String(s),
+        (toml::Value::String(_), _) => toml::Value::String(raw.to_string()),
+        (e, Some(v)) if types_match(e, &v) => v,
+        (e, got) => {
+            return Err(ConfigError::WrongType {
+                key: path.into(),
+                expected: expected_name(e),
+                got: match got {
+                    Some(v) => describe(&v),
+                    None => format!("'{raw}'"),
+                },
+            })
+        }
+    };
+    let mut t = root;
+    for part in &parts[..parts.len() - 1] {
+        let entry = t
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        t = entry
+            .as_table_mut()
+            .expect("checked above against the schema");
+    }
+    t.insert(parts.last().unwrap().to_string(), value);
+    Ok(())
+}
