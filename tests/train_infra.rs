@@ -203,6 +203,20 @@ fn set_overrides_and_type_errors() {
     let e = TrainConfig::load("nope/none", &[]).unwrap_err();
     assert!(e.to_string().contains("small/3m"), "{e}");
     assert!(TrainConfig::key_paths().contains(&"loop.train_every".to_string()));
+    // A section the file does not have, and a renamed section (`loop`).
+    let c = TrainConfig::load(
+        "smac/3m",
+        &[
+            "critic.value_norm=true".into(),
+            "loop.min_buffer=2000".into(),
+            "env.seed=3".into(),
+        ],
+    )
+    .unwrap();
+    assert!(c.critic.value_norm);
+    assert_eq!(c.train_loop.min_buffer, 2000);
+    assert_eq!(c.env.seed, 3);
+    assert!(c.to_toml().contains("[loop]"));
 }
 
 // ---------------------------------------------------------------- replay
