@@ -11,3 +11,4 @@ pub mod graph;
 pub mod nn;
 pub mod rng;
 pub mod world_model;
+pub mod train;

@@ -34,6 +34,8 @@ enum Command {
     Render(cli::env::RenderArgs),
     /// Train a small MLP regression end to end on the GPU (a smoke test of the whole runtime).
     Demo(cli::demo::DemoArgs),
+    /// Learning curves (PNG or SVG) from run directories' metrics.csv.
+    Plot(cli::plot::PlotArgs),
 }
 
 fn open_gpu(choice: &AdapterChoice) -> Result<Arc<Gpu>> {
@@ -50,6 +52,7 @@ fn run(cli: &Cli) -> Result<()> {
         Command::Demo(a) => cli::demo::run(a, &open_gpu(&choice)?),
         Command::Env(a) => cli::env::run(a),
         Command::Render(a) => cli::env::run_render(a),
+        Command::Plot(a) => cli::plot::run(a),
     }
 }
 
