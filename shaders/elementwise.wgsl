@@ -184,3 +184,13 @@ fn to_u32(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     if i >= prm(0u) { return; }
     out_u[i] = u32(max(round(in0[i]), 0.0));
 }
+
+@group(0) @binding(4) var<storage, read> in_u: array<u32>;
+
+// u32 ids to floats. P: [n]
+@compute @workgroup_size(256)
+fn to_f32(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 256u);
+    if i >= prm(0u) { return; }
+    out[i] = f32(in_u[i]);
+}

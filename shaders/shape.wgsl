@@ -74,3 +74,11 @@ fn copy_words(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     if i >= prm(0u) { return; }
     dst[i] = src[i];
 }
+
+// dst[i] = min(counter[0] + i, limit - 1): positions of the next n tokens. P: [n, limit]
+@compute @workgroup_size(64)
+fn counter_range(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 64u);
+    if i >= prm(0u) { return; }
+    dst[i] = min(counter[0] + i, prm(1u) - 1u);
+}

@@ -10,5 +10,5 @@ pub mod gpu;
 pub mod graph;
 pub mod nn;
 pub mod rng;
-pub mod world_model;
 pub mod train;
+pub mod world_model;

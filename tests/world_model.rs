@@ -196,3 +196,88 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         }
     }
 }
+
+#[test]
+fn kv_cached_passes_equal_the_full_sequence_forward() {
+    use marie::world_model::dynamics::KvCaches;
+    let d = tiny_dims(Aggregation::Perceiver);
+    let (n, l, k, w) = (d.n_agents, 3usize, d.tokens, d.width);
+    let mut rng = Rng::new(seed("kv-consistency"));
+    let mut store = ParamStore::new();
+    let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
+    let tokens: Vec<u32> = (0..n * l * k).map(|_| rng.below(d.codes) as u32).collect();
+    let actions: Vec<u32> = (0..n * l).map(|_| rng.below(d.n_actions) as u32).collect();
+    let mut g = Graph::new();
+    let tk = g.constant_u32(&[1, n, l, k], &tokens).unwrap();
+    let ac = g.constant_u32(&[1, n, l], &actions).unwrap();
+    let full = dynm
+        .hidden(&mut g, &store, tk, ac, None, Dropout::OFF)
+        .unwrap(); // [N, L, K+2, W]
+                   // The same sequence through the cache: K tokens, then [a, e], then per step token by token and [a, e].
+    let caches = KvCaches::new(&mut store, "test", d.layers, n, l * d.step_tokens(), w).unwrap();
+    let pos_id = store
+        .state_or_zeros("test.pos", marie::graph::Meta::u32(&[1]))
+        .unwrap();
+    let pos = g.param(&store, pos_id);
+    let tk_r = g.reshape(tk, &[n, l, k]).unwrap();
+    let ac_r = g.reshape(ac, &[n, l]).unwrap();
+    let mut cached = vec![]; // (step, first slot, hidden [N, m, W])
+    for t in 0..l {
+        let tt = g.slice(tk_r, 1, t, 1).unwrap();
+        let tt = g.reshape(tt, &[n, k]).unwrap();
+        let at = g.slice(ac_r, 1, t, 1).unwrap();
+        let at = g.reshape(at, &[n]).unwrap();
+        let (oe, ae) = dynm.step_embeddings(&mut g, &store, tt, at).unwrap();
+        if t == 0 {
+            let h = dynm.cached_pass(&mut g, &store, oe, pos, &caches).unwrap();
+            g.increment(pos, k as u32).unwrap();
+            cached.push((t, 0, h));
+        } else {
+            for j in 0..k {
+                let x = g.slice(oe, 1, j, 1).unwrap();
+                let h = dynm.cached_pass(&mut g, &store, x, pos, &caches).unwrap();
+                g.increment(pos, 1).unwrap();
+                cached.push((t, j, h));
+            }
+        }
+        let ctx = g.concat(&[oe, ae], 1).unwrap();
+        let ctx = g.reshape(ctx, &[1, n, k + 1, w]).unwrap();
+        let e = dynm.aggregate(&mut g, &store, ctx, Dropout::OFF).unwrap();
+        let e = g.reshape(e, &[n, 1, w]).unwrap();
+        let x = g.concat(&[ae, e], 1).unwrap();
+        let h = dynm.cached_pass(&mut g, &store, x, pos, &caches).unwrap();
+        g.increment(pos, 2).unwrap();
+        cached.push((t, k, h));
+    }
+    store.attach(&gpu()).unwrap();
+    let mut outs = vec![full];
+    outs.extend(cached.iter().map(|c| c.2));
+    let exe = GpuExecutor::compile(&gpu(), &g, &store, &outs).unwrap();
+    exe.run().unwrap();
+    let got = exe.read(&outs).unwrap();
+    let full_v = &got[0];
+    let st = d.step_tokens();
+    for (ci, &(t, slot, _)) in cached.iter().enumerate() {
+        let h = &got[1 + ci];
+        let m = h.len() / (n * w);
+        for agent in 0..n {
+            for q in 0..m {
+                let pos = t * st + slot + q;
+                let want: Vec<f64> = (0..w)
+                    .map(|c| full_v[(agent * l * st + pos) * w + c] as f64)
+                    .collect();
+                let row = &h[(agent * m + q) * w..(agent * m + q + 1) * w];
+                // f32 both ways, different summation order inside attention: 1e-4.
+                assert_close(
+                    &format!("step {t} slot {} agent {agent}", slot + q),
+                    row,
+                    &want,
+                    Tol {
+                        atol: 1e-4,
+                        rtol: 1e-3,
+                    },
+                );
+            }
+        }
+    }
+}

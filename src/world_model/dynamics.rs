@@ -420,3 +420,87 @@ pub fn token_segments(
     }
     out
 }
+
+/// Per-layer KV caches (persistent state `[R, Tmax, W]`) for imagination.
+#[derive(Clone, Debug)]
+pub struct KvCaches {
+    pub k: Vec<ParamId>,
+    pub v: Vec<ParamId>,
+    pub tmax: usize,
+}
+
+impl KvCaches {
+    pub fn new(
+        store: &mut ParamStore,
+        prefix: &str,
+        layers: usize,
+        rows: usize,
+        tmax: usize,
+        width: usize,
+    ) -> Result<KvCaches> {
+        let meta = crate::graph::Meta::f32(&[rows, tmax, width]);
+        let k = (0..layers)
+            .map(|l| store.state_or_zeros(&format!("{prefix}.kcache{l}"), meta.clone()))
+            .collect::<Result<_>>()?;
+        let v = (0..layers)
+            .map(|l| store.state_or_zeros(&format!("{prefix}.vcache{l}"), meta.clone()))
+            .collect::<Result<_>>()?;
+        Ok(KvCaches { k, v, tmax })
+    }
+}
+
+impl Dynamics {
+    /// Embeds `x [R, n, W]` at positions `pos..pos+n`, appends its keys and values to the caches and runs
+    /// the transformer on the new tokens only; returns final hidden states `[R, n, W]`. Bump `pos` by n
+    /// after this (nodes run in build order). No dropout: imagination is inference.
+    pub fn cached_pass(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        x: Tensor,
+        pos: Tensor,
+        caches: &KvCaches,
+    ) -> Result<Tensor> {
+        let n = g.shape(x)[1];
+        let table = g.param(store, self.pos_emb);
+        let rows = store.meta(self.pos_emb).shape[0];
+        let idx = g.counter_range(pos, n, rows)?;
+        let pe = g.gather_rows(table, idx)?; // [n, W]
+        let mut x = g.add(x, pe)?;
+        for (l, blk) in self.blocks.iter().enumerate() {
+            let h = blk.ln1.forward(g, store, x)?;
+            let c = self.dims.width;
+            let qkv = blk.attn.qkv.forward(g, store, h)?;
+            let q = g.slice(qkv, -1, 0, c)?;
+            let k = g.slice(qkv, -1, c, c)?;
+            let v = g.slice(qkv, -1, 2 * c, c)?;
+            let kc = g.param(store, caches.k[l]);
+            let vc = g.param(store, caches.v[l]);
+            let kc = g.kv_append(kc, k, pos)?;
+            let vc = g.kv_append(vc, v, pos)?;
+            let a = g.kv_attention(q, kc, vc, pos, blk.attn.heads)?;
+            let a = blk.attn.proj.forward(g, store, a)?;
+            x = g.add(x, a)?;
+            let h = blk.ln2.forward(g, store, x)?;
+            let m = blk.mlp.forward(g, store, h)?;
+            x = g.add(x, m)?;
+        }
+        self.ln_f.forward(g, store, x)
+    }
+
+    /// Embeddings of one step's obs tokens `u32 [R, K]` and actions `u32 [R]`: `[R, K+1, W]`.
+    pub fn step_embeddings(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        tokens: Tensor,
+        actions: Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let r = g.shape(tokens)[0];
+        let w = self.dims.width;
+        let oe = self.obs_emb.forward(g, store, tokens)?; // [R, K, W]
+        let ae = self.act_emb.forward(g, store, actions)?; // [R, W]
+        let ae = g.reshape(ae, &[r, 1, w])?;
+        Ok((oe, ae))
+    }
+}

@@ -3,6 +3,7 @@
 //! agent's `e`, and heads for next tokens, reward, discount and next available actions.
 
 pub mod dynamics;
+pub mod imagine;
 pub mod tokenizer;
 pub mod train;
 

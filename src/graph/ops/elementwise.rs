@@ -804,3 +804,48 @@ impl Graph {
         self.apply1(ToU32, &[x])
     }
 }
+
+/// `u32` ids as floats; no gradient.
+#[derive(Debug)]
+pub struct ToF32;
+
+impl Op for ToF32 {
+    fn name(&self) -> String {
+        "to_f32".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        if i[0].dtype != DType::U32 {
+            return Err(GraphError::Shape("to_f32 takes a u32 tensor".into()));
+        }
+        Ok(vec![Meta::f32(&i[0].shape)])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        vec![i[0].clone()]
+    }
+    fn backward(
+        &self,
+        _: &mut Graph,
+        _: &[Tensor],
+        _: &[Tensor],
+        _: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![None])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("elementwise", "to_f32")
+                .params(vec![n as u32])
+                .at(4, Bind::In(0))
+                .at(8, Bind::Out(0))
+                .threads(n),
+        ))
+    }
+}
+
+impl Graph {
+    pub fn to_float(&mut self, x: Tensor) -> Result<Tensor> {
+        self.apply1(ToF32, &[x])
+    }
+}

@@ -187,3 +187,59 @@ impl Graph {
         self.apply1(ReadAt(slot), &[source, counter])
     }
 }
+
+/// `min(counter + i, limit - 1)` for `i in 0..n`, as `u32 [n]` (positions of new tokens).
+#[derive(Debug)]
+pub struct CounterRange {
+    pub n: usize,
+    pub limit: usize,
+}
+
+impl Op for CounterRange {
+    fn name(&self) -> String {
+        "counter_range".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        if i[0].dtype != DType::U32 || i[0].numel() != 1 || self.limit == 0 {
+            return Err(GraphError::Shape(
+                "counter_range takes a u32 [1] counter and a positive limit".into(),
+            ));
+        }
+        Ok(vec![Meta::u32(&[self.n])])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let c = i[0].data[0] as usize;
+        vec![HostTensor::new(
+            &[self.n],
+            (0..self.n)
+                .map(|k| (c + k).min(self.limit - 1) as f64)
+                .collect(),
+        )]
+    }
+    fn backward(
+        &self,
+        _: &mut Graph,
+        _: &[Tensor],
+        _: &[Tensor],
+        _: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![None])
+    }
+    fn plan(&self, _: &PlanCtx, _: &[Meta], _: &[Meta]) -> Result<Plan> {
+        Ok(Plan::one(
+            Launch::new("shape", "counter_range")
+                .params(vec![self.n as u32, self.limit as u32])
+                .at(3, Bind::In(0))
+                .at(8, Bind::Out(0))
+                .grid(crate::gpu::grid_1d(self.n as u64, 64)),
+        ))
+    }
+}
+
+impl Graph {
+    /// Positions `counter .. counter + n` (clamped below `limit`) as `u32 [n]`.
+    pub fn counter_range(&mut self, counter: Tensor, n: usize, limit: usize) -> Result<Tensor> {
+        self.apply1(CounterRange { n, limit }, &[counter])
+    }
+}

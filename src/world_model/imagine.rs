@@ -1,0 +1,319 @@
+//! Imagination: rollouts of the actor inside the world model, all agents of all rollouts as one batch,
+//! autoregressive over a KV cache, with every intermediate kept on the GPU. Per imagined step:
+//! - `act`: the actor samples actions from decoded frames masked by the current availability, the critic
+//!   values the state, the aggregator turns the step's tokens into each agent's `e`, the transformer
+//!   consumes `[a, e]`, and the heads give reward, soft discount, the next mask and obs token 0;
+//! - `token` (K-1 times): feed token j-1, sample token j;
+//! - `finish`: feed token K-1, decode the new observation into the frame stack.
+//!   Everything PPO needs lands in rollout arrays in the `ParamStore` (`imag.r_*`), read by the PPO graph.
+
+use std::sync::Arc;
+
+use super::dynamics::{Dynamics, KvCaches};
+use super::tokenizer::Tokenizer;
+use crate::agent::{Actor, AgentDims, Critic};
+use crate::gpu::Gpu;
+use crate::graph::ops::state::Slot;
+use crate::graph::params::{ParamId, ParamStore};
+use crate::graph::{GpuExecutor, Graph, Meta, Result};
+
+/// Sizes of one batch of imagined rollouts.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ImagineShape {
+    pub streams: usize,
+    pub horizon: usize,
+    pub obs_temperature: f32,
+    pub clamp_obs: bool,
+}
+
+/// Rollout arrays (state ids) a PPO graph reads: `[H, S, ..]` per step, values `[H+1, S, N]`.
+#[derive(Clone, Debug)]
+pub struct RolloutArrays {
+    pub obs: ParamId,
+    pub avail: ParamId,
+    pub actions: ParamId,
+    pub logp: ParamId,
+    pub reward: ParamId,
+    pub discount: ParamId,
+    pub values: ParamId,
+}
+
+pub struct Imagination {
+    pub shape: ImagineShape,
+    pub start: GpuExecutor,
+    pub act: GpuExecutor,
+    pub token: GpuExecutor,
+    pub finish: GpuExecutor,
+    pub final_value: GpuExecutor,
+    pub arrays: RolloutArrays,
+    pub tokens_per_obs: usize,
+    /// Dispatches of one imagined step, and per generated observation token.
+    pub dispatches_per_step: usize,
+}
+
+struct St {
+    pos: ParamId,
+    tok_ctr: ParamId,
+    step: ParamId,
+    seed: ParamId,
+    cur_tokens: ParamId,
+    frames: ParamId,
+    avail: ParamId,
+}
+
+impl Imagination {
+    #[allow(clippy::too_many_arguments)]
+    pub fn build(
+        gpu: &Arc<Gpu>,
+        store: &mut ParamStore,
+        tok: &Tokenizer,
+        dynm: &Dynamics,
+        actor: &Actor,
+        critic: &Critic,
+        ad: &AgentDims,
+        shape: ImagineShape,
+    ) -> Result<Imagination> {
+        let d = dynm.dims.clone();
+        let (s, n, h) = (shape.streams, d.n_agents, shape.horizon);
+        let (k, a, od, f, w) = (d.tokens, d.n_actions, d.obs_dim, ad.frame_stack, d.width);
+        let r = s * n;
+        let inp = f * od;
+        let tmax = k + h * d.step_tokens();
+        let caches = KvCaches::new(store, "imag", d.layers, r, tmax, w)?;
+        let u1 = Meta::u32(&[1]);
+        let st = St {
+            pos: store.state_or_zeros("imag.pos", u1.clone())?,
+            tok_ctr: store.state_or_zeros("imag.tok_ctr", u1.clone())?,
+            step: store.state_or_zeros("imag.step", u1.clone())?,
+            seed: store.state_or_zeros("imag.seed", u1)?,
+            cur_tokens: store.state_or_zeros("imag.cur_tokens", Meta::u32(&[k, r]))?,
+            frames: store.state_or_zeros("imag.frames", Meta::f32(&[r, f, od]))?,
+            avail: store.state_or_zeros("imag.avail", Meta::f32(&[r, a]))?,
+        };
+        let arrays = RolloutArrays {
+            obs: store.state_or_zeros("imag.r_obs", Meta::f32(&[h, s, n * inp]))?,
+            avail: store.state_or_zeros("imag.r_avail", Meta::f32(&[h, s, n * a]))?,
+            actions: store.state_or_zeros("imag.r_actions", Meta::u32(&[h, s, n]))?,
+            logp: store.state_or_zeros("imag.r_logp", Meta::f32(&[h, s, n]))?,
+            reward: store.state_or_zeros("imag.r_reward", Meta::f32(&[h, s, n]))?,
+            discount: store.state_or_zeros("imag.r_discount", Meta::f32(&[h, s, n]))?,
+            values: store.state_or_zeros("imag.r_values", Meta::f32(&[h + 1, s, n]))?,
+        };
+        let at = Slot {
+            scale: 1,
+            offset: 0,
+        };
+        let prev_tok = Slot {
+            scale: 1,
+            offset: k as u32 - 1,
+        };
+
+        // start: real frames (oldest first) and masks -> tokens, decoded frames, caches filled with K tokens.
+        let start = {
+            let mut g = Graph::new();
+            let frames_in = g.input_f32("frames", &[r, f, od])?;
+            let frame_valid = g.input_f32("frame_valid", &[r, f])?;
+            let avail_in = g.input_f32("avail", &[r, a])?;
+            let flat = g.reshape(frames_in, &[r * f, od])?;
+            let toks = tok.tokenize(&mut g, store, flat)?; // [R*F, K]
+            let dec = tok.decode_tokens(&mut g, store, toks, shape.clamp_obs)?; // [R*F, od]
+            let dec = g.reshape(dec, &[r, f, od])?;
+            let fv = g.reshape(frame_valid, &[r, f, 1])?;
+            let dec = g.mul(dec, fv)?;
+            let fr = g.param(store, st.frames);
+            g.assign(fr, dec)?;
+            let av = g.param(store, st.avail);
+            g.assign(av, avail_in)?;
+            let toks = g.reshape(toks, &[r, f, k])?;
+            let cur = g.slice(toks, 1, f - 1, 1)?;
+            let cur = g.reshape(cur, &[r, k])?;
+            let cur_t = g.permute(cur, &[1, 0])?;
+            let ct = g.param(store, st.cur_tokens);
+            g.assign(ct, cur_t)?;
+            let zero = g.constant_u32(&[1], &[0])?;
+            for id in [st.step, st.tok_ctr] {
+                let p = g.param(store, id);
+                g.assign(p, zero)?;
+            }
+            let pos0 = g.param(store, st.pos);
+            let pos = g.assign(pos0, zero)?;
+            let oe = dynm.obs_emb.forward(&mut g, store, cur)?; // [R, K, W]
+            dynm.cached_pass(&mut g, store, oe, pos, &caches)?;
+            g.increment(pos, k as u32)?;
+            GpuExecutor::compile(gpu, &g, store, &[])?
+        };
+
+        // act: policy step, aggregation, [a, e] pass, heads, token 0.
+        let (act, act_dispatch) = {
+            let mut g = Graph::new();
+            let fr = g.param(store, st.frames);
+            let obs_stack = g.reshape(fr, &[s, n, inp])?;
+            let av = g.param(store, st.avail);
+            let av_s = g.reshape(av, &[s, n, a])?;
+            let logits = actor.logits(&mut g, store, obs_stack, av_s)?;
+            let seed0 = g.param(store, st.seed);
+            let seed = g.increment(seed0, 1)?;
+            let (acts, logp) = g.sample_categorical(logits, av_s, seed, 1.0)?; // [S, N]
+            let values = critic.values(&mut g, store, obs_stack)?;
+            let step = g.param(store, st.step);
+            for (id, v) in [
+                (arrays.obs, g.reshape(obs_stack, &[s, n * inp])?),
+                (arrays.avail, g.reshape(av_s, &[s, n * a])?),
+                (arrays.actions, acts),
+                (arrays.logp, logp),
+                (arrays.values, values),
+            ] {
+                let arr = g.param(store, id);
+                g.write_at(arr, v, step, at)?;
+            }
+            let ct = g.param(store, st.cur_tokens);
+            let cur = g.permute(ct, &[1, 0])?; // [R, K]
+            let acts_r = g.reshape(acts, &[r])?;
+            let (oe, ae) = dynm.step_embeddings(&mut g, store, cur, acts_r)?;
+            let ctx = g.concat(&[oe, ae], 1)?; // [R, K+1, W]
+            let ctx = g.reshape(ctx, &[s, n, k + 1, w])?;
+            let e = dynm.aggregate(&mut g, store, ctx, crate::nn::blocks::Dropout::OFF)?; // [S, N, W]
+            let e = g.reshape(e, &[r, 1, w])?;
+            let x = g.concat(&[ae, e], 1)?; // [R, 2, W]
+            let pos = g.param(store, st.pos);
+            let hid = dynm.cached_pass(&mut g, store, x, pos, &caches)?;
+            let he = g.slice(hid, 1, 1, 1)?;
+            let he = g.reshape(he, &[r, w])?;
+            let rew = dynm.heads.reward.forward(&mut g, store, he)?;
+            let rew = g.reshape(rew, &[s, n])?;
+            let dl = dynm.heads.discount.forward(&mut g, store, he)?;
+            let disc = g.sigmoid(dl)?;
+            let disc = g.reshape(disc, &[s, n])?;
+            for (id, v) in [(arrays.reward, rew), (arrays.discount, disc)] {
+                let arr = g.param(store, id);
+                g.write_at(arr, v, step, at)?;
+            }
+            // Next availability: one 2-way draw per action; an agent left with none gets the no-op.
+            let al = dynm.heads.avail.forward(&mut g, store, he)?;
+            let al = g.reshape(al, &[r, a, 2])?;
+            let ones = g.full(&[r, a, 2], 1.0)?;
+            let (bits, _) = g.sample_categorical(al, ones, seed, 1.0)?; // [R, A] u32
+            let bits_f = g.to_float(bits)?;
+            let any = g.sum_axis(bits_f, -1, true)?;
+            let none = g.step(any)?;
+            let none = g.affine(none, -1.0, 1.0)?;
+            let mut noop = vec![0f32; a];
+            noop[0] = 1.0;
+            let noop = g.constant_f32(&[a], &noop)?;
+            let fix = g.mul(none, noop)?;
+            let next_avail = g.add(bits_f, fix)?;
+            g.assign(av, next_avail)?;
+            let ol = dynm.heads.obs.forward(&mut g, store, he)?;
+            let full = g.full(&[r, d.codes], 1.0)?;
+            let (t0, _) = g.sample_categorical(ol, full, seed, shape.obs_temperature)?;
+            let tc0 = g.param(store, st.tok_ctr);
+            let zero = g.constant_u32(&[1], &[0])?;
+            let tc = g.assign(tc0, zero)?;
+            g.write_at(ct, t0, tc, at)?;
+            g.increment(tc, 1)?;
+            g.increment(pos, 2)?;
+            let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
+            let dc = exe.dispatch_count();
+            (exe, dc)
+        };
+
+        // token: feed token j-1, sample token j.
+        let (token, token_dispatch) = {
+            let mut g = Graph::new();
+            let ct = g.param(store, st.cur_tokens);
+            let tc = g.param(store, st.tok_ctr);
+            let prev = g.read_at(ct, tc, prev_tok)?; // [R]
+            let prev = g.reshape(prev, &[r, 1])?;
+            let x = dynm.obs_emb.forward(&mut g, store, prev)?; // [R, 1, W]
+            let pos = g.param(store, st.pos);
+            let hid = dynm.cached_pass(&mut g, store, x, pos, &caches)?;
+            let hid = g.reshape(hid, &[r, w])?;
+            let ol = dynm.heads.obs.forward(&mut g, store, hid)?;
+            let full = g.full(&[r, d.codes], 1.0)?;
+            let seed0 = g.param(store, st.seed);
+            let seed = g.increment(seed0, 1)?;
+            let (tj, _) = g.sample_categorical(ol, full, seed, shape.obs_temperature)?;
+            g.write_at(ct, tj, tc, at)?;
+            g.increment(tc, 1)?;
+            g.increment(pos, 1)?;
+            let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
+            let dc = exe.dispatch_count();
+            (exe, dc)
+        };
+
+        // finish: feed token K-1, decode the new observation into the frame stack, next step.
+        let (finish, finish_dispatch) = {
+            let mut g = Graph::new();
+            let ct = g.param(store, st.cur_tokens);
+            let tc = g.param(store, st.tok_ctr);
+            let prev = g.read_at(ct, tc, prev_tok)?;
+            let prev = g.reshape(prev, &[r, 1])?;
+            let x = dynm.obs_emb.forward(&mut g, store, prev)?;
+            let pos = g.param(store, st.pos);
+            dynm.cached_pass(&mut g, store, x, pos, &caches)?;
+            g.increment(pos, 1)?;
+            let cur = g.permute(ct, &[1, 0])?;
+            let new = tok.decode_tokens(&mut g, store, cur, shape.clamp_obs)?; // [R, od]
+            let new = g.reshape(new, &[r, 1, od])?;
+            let fr = g.param(store, st.frames);
+            let shifted = if f > 1 {
+                let old = g.slice(fr, 1, 1, f - 1)?;
+                g.concat(&[old, new], 1)?
+            } else {
+                new
+            };
+            g.assign(fr, shifted)?;
+            let step = g.param(store, st.step);
+            g.increment(step, 1)?;
+            let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
+            let dc = exe.dispatch_count();
+            (exe, dc)
+        };
+
+        // final_value: bootstrap value of the last state into values[H].
+        let final_value = {
+            let mut g = Graph::new();
+            let fr = g.param(store, st.frames);
+            let obs_stack = g.reshape(fr, &[s, n, inp])?;
+            let values = critic.values(&mut g, store, obs_stack)?;
+            let step = g.param(store, st.step);
+            let arr = g.param(store, arrays.values);
+            g.write_at(arr, values, step, at)?;
+            GpuExecutor::compile(gpu, &g, store, &[])?
+        };
+        let dispatches_per_step = act_dispatch + (k - 1) * token_dispatch + finish_dispatch;
+        Ok(Imagination {
+            shape,
+            start,
+            act,
+            token,
+            finish,
+            final_value,
+            arrays,
+            tokens_per_obs: k,
+            dispatches_per_step,
+        })
+    }
+
+    /// Runs one batch of rollouts from start frames `[R, F, obs]` (oldest first), their validity `[R, F]`
+    /// and masks `[R, A]`. Submits only; nothing is read back.
+    pub fn rollout(&self, frames: &[f32], frame_valid: &[f32], avail: &[f32]) -> Result<()> {
+        self.start.set_input_f32("frames", frames)?;
+        self.start.set_input_f32("frame_valid", frame_valid)?;
+        self.start.set_input_f32("avail", avail)?;
+        self.start.run()?;
+        for _ in 0..self.shape.horizon {
+            self.act.run()?;
+            for _ in 1..self.tokens_per_obs {
+                self.token.run()?;
+            }
+            self.finish.run()?;
+        }
+        self.final_value.run()
+    }
+
+    /// Dispatches per generated observation token.
+    pub fn dispatches_per_token(&self) -> f64 {
+        self.dispatches_per_step as f64 / self.tokens_per_obs as f64
+    }
+}
