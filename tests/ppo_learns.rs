@@ -5,7 +5,7 @@ mod common;
 use common::*;
 
 use marie::agent::act::{sample_actions, ActGraph};
-use marie::agent::ppo::{normalize, PpoConfig, PpoStep};
+use marie::agent::ppo::{normalize, PpoConfig, PpoSource, PpoStep};
 use marie::agent::{Actor, AgentDims, Critic};
 use marie::graph::ParamStore;
 use marie::rng::Rng;
@@ -62,8 +62,19 @@ fn ppo_solves_a_contextual_bandit_with_masks() {
         let mut adv: Vec<f32> = rew.iter().zip(&values).map(|(r, v)| r - v).collect();
         normalize(&mut adv);
         if ppo.is_none() {
-            ppo =
-                Some(PpoStep::build(&gpu, &mut store, &actor, &critic, &d, samples, &cfg).unwrap());
+            ppo = Some(
+                PpoStep::build(
+                    &gpu,
+                    &mut store,
+                    &actor,
+                    &critic,
+                    &d,
+                    samples,
+                    &cfg,
+                    &PpoSource::Inputs,
+                )
+                .unwrap(),
+            );
         }
         let p = ppo.as_ref().unwrap();
         p.exe.set_input_f32("obs", &obs).unwrap();
@@ -72,21 +83,13 @@ fn ppo_solves_a_contextual_bandit_with_masks() {
         p.exe.set_input_f32("old_logp", &logp).unwrap();
         p.exe.set_input_f32("advantages", &adv).unwrap();
         p.exe.set_input_f32("returns", &rew).unwrap();
-        for _ in 0..cfg.epochs {
-            let mut perm: Vec<u32> = (0..samples as u32).collect();
-            rng.shuffle(&mut perm);
-            for chunk in perm.chunks(p.minibatch).take(cfg.minibatches) {
-                p.exe.set_input_u32("perm", chunk).unwrap();
-                p.exe.run().unwrap();
-            }
-        }
-        let stats = p.exe.read(&p.stats).unwrap();
+        let stats = p.update(&cfg, &mut rng).unwrap();
         if it == 0 {
-            // At the first update the new policy starts equal to the old one: the ratio is 1 at step one.
-            assert!(stats[3][0].abs() < 0.5, "approx kl {}", stats[3][0]);
+            // The first minibatch starts from the behaviour policy, so the KL stays small.
+            assert!(stats[2].abs() < 0.5, "approx kl {}", stats[2]);
         }
         assert!(
-            stats.iter().all(|s| s[0].is_finite()),
+            stats.iter().all(|s| s.is_finite()),
             "non-finite PPO stats {stats:?}"
         );
     }

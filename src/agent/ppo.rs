@@ -7,7 +7,7 @@ use std::sync::Arc;
 use super::{Actor, AgentDims, Critic};
 use crate::gpu::Gpu;
 use crate::graph::ops::optim::AdamWConfig;
-use crate::graph::params::ParamStore;
+use crate::graph::params::{ParamId, ParamStore};
 use crate::graph::{DType, GpuExecutor, Graph, Result, Tensor};
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -82,16 +82,31 @@ pub fn normalize(adv: &mut [f32]) {
 /// Scalars a PPO update reports, in this order.
 pub const PPO_STATS: [&str; 6] = [
     "losses/policy_loss",
-    "losses/value_loss",
     "losses/entropy",
     "losses/approx_kl",
     "losses/clipfrac",
+    "losses/value_loss",
     "losses/explained_variance",
 ];
 
-/// The compiled PPO minibatch step. Inputs (whole batch of `samples` rows, each row one time step of all
-/// agents): `obs [samples, N, in]`, `avail [samples, N, A]`, `actions u32 [samples, N]`,
-/// `old_logp [samples, N]`, `advantages [samples, N]`, `returns [samples, N]`; and per step `perm u32 [mb]`.
+/// Where the PPO graph reads its whole batch: graph inputs written by the host (model-free MAPPO), or
+/// rollout arrays already on the GPU (imagination), each `[samples, ..]` once flattened.
+#[derive(Clone, Debug)]
+pub enum PpoSource {
+    Inputs,
+    State {
+        obs: ParamId,
+        avail: ParamId,
+        actions: ParamId,
+        old_logp: ParamId,
+        advantages: ParamId,
+        returns: ParamId,
+    },
+}
+
+/// The compiled PPO minibatch step. Whole batch (`samples` rows, each one time step of all agents):
+/// `obs [samples, N*in]`, `avail [samples, N*A]`, `actions u32 [samples, N]`, `old_logp`, `advantages`,
+/// `returns [samples, N]`; per run `perm u32 [minibatch]` picks the rows.
 pub struct PpoStep {
     pub exe: GpuExecutor,
     pub stats: Vec<Tensor>,
@@ -100,6 +115,7 @@ pub struct PpoStep {
 }
 
 impl PpoStep {
+    #[allow(clippy::too_many_arguments)]
     pub fn build(
         gpu: &Arc<Gpu>,
         store: &mut ParamStore,
@@ -108,18 +124,50 @@ impl PpoStep {
         d: &AgentDims,
         samples: usize,
         cfg: &PpoConfig,
+        source: &PpoSource,
     ) -> Result<PpoStep> {
         let mb = (samples / cfg.minibatches.max(1)).max(1);
         let (n, a, inp) = (d.n_agents, d.n_actions, d.input_dim());
         let mut g = Graph::new();
-        let obs = g.input_f32("obs", &[samples, n * inp])?;
-        let avail = g.input_f32("avail", &[samples, n * a])?;
-        let actions = g.input("actions", &[samples, n], DType::U32)?;
-        let old_logp = g.input_f32("old_logp", &[samples, n])?;
-        let adv = g.input_f32("advantages", &[samples, n])?;
-        let ret = g.input_f32("returns", &[samples, n])?;
+        let batch = |g: &mut Graph,
+                     name: &str,
+                     cols: usize,
+                     dt: DType,
+                     id: Option<ParamId>|
+         -> Result<Tensor> {
+            match id {
+                None => g.input(name, &[samples, cols], dt),
+                Some(id) => {
+                    let p = g.param(store, id);
+                    g.reshape(p, &[samples, cols])
+                }
+            }
+        };
+        let ids = match source {
+            PpoSource::Inputs => [None; 6],
+            PpoSource::State {
+                obs,
+                avail,
+                actions,
+                old_logp,
+                advantages,
+                returns,
+            } => [
+                Some(*obs),
+                Some(*avail),
+                Some(*actions),
+                Some(*old_logp),
+                Some(*advantages),
+                Some(*returns),
+            ],
+        };
+        let obs = batch(&mut g, "obs", n * inp, DType::F32, ids[0])?;
+        let avail = batch(&mut g, "avail", n * a, DType::F32, ids[1])?;
+        let actions = batch(&mut g, "actions", n, DType::U32, ids[2])?;
+        let old_logp = batch(&mut g, "old_logp", n, DType::F32, ids[3])?;
+        let adv = batch(&mut g, "advantages", n, DType::F32, ids[4])?;
+        let ret = batch(&mut g, "returns", n, DType::F32, ids[5])?;
         let perm = g.input("perm", &[mb], DType::U32)?;
-        // The minibatch: rows of the whole batch picked by `perm` (a fresh permutation slice per step).
         let obs_m = g.gather_rows(obs, perm)?;
         let obs_m = g.reshape(obs_m, &[mb, n, inp])?;
         let avail_m = g.gather_rows(avail, perm)?;
@@ -130,42 +178,17 @@ impl PpoStep {
         let act_m = g.gather_rows_u32(actions, perm)?;
 
         let logits = actor.logits(&mut g, store, obs_m, avail_m)?; // [mb, N, A]
-        let ones = g.full(&[mb, n], 1.0)?;
-        let nll = g.cross_entropy(logits, act_m, ones)?;
-        let logp = g.neg(nll)?;
-        let lsm = g.log_softmax(logits)?;
-        let p = g.softmax(logits)?;
-        let plogp = g.mul(p, lsm)?;
-        let neg_ent = g.sum_axis(plogp, -1, false)?; // [mb, N]
-        let entropy = g.neg(neg_ent)?;
-        let entropy_mean = g.mean_all(entropy)?;
-
-        let diff = g.sub(logp, old_m)?;
-        let ratio = g.exp(diff)?;
-        let s1 = g.mul(ratio, adv_m)?;
-        let clipped = g.clamp(ratio, 1.0 - cfg.clip, 1.0 + cfg.clip)?;
-        let s2 = g.mul(clipped, adv_m)?;
-        let surr = g.minimum(s1, s2)?;
-        let surr_mean = g.mean_all(surr)?;
-        let policy_loss = g.neg(surr_mean)?;
-        let ent_term = g.scale(entropy_mean, -cfg.entropy_coef)?;
-        let actor_loss = g.add(policy_loss, ent_term)?;
-
+        let logp = g.masked_log_prob(logits, avail_m, act_m)?;
+        let entropy = g.masked_entropy(logits, avail_m)?;
+        let (actor_loss, pstats) =
+            g.ppo_policy_loss(logp, old_m, adv_m, entropy, cfg.clip, cfg.entropy_coef)?;
         let values = critic.values(&mut g, store, obs_m)?; // [mb, N]
-        let verr = g.squared_error(values, ret_m)?;
-        let vmean = g.mean_all(verr)?;
-        let value_loss = g.scale(vmean, cfg.value_coef)?;
-
-        // Statistics, all reduced on the GPU.
-        let ratio_m1 = g.affine(ratio, 1.0, -1.0)?;
-        let kl = g.sub(ratio_m1, diff)?;
-        let approx_kl = g.mean_all(kl)?;
-        let dev = g.abs(ratio_m1)?;
-        let over = g.affine(dev, 1.0, -cfg.clip)?;
-        let over = g.stop_gradient(over)?;
-        let clip_ind = g.step(over)?;
-        let clipfrac = g.mean_all(clip_ind)?;
-        let ev = explained_variance(&mut g, values, ret_m)?;
+        let (value_loss, vstats) = g.ppo_value_loss(values, ret_m, None, None)?;
+        let value_loss = if cfg.value_coef != 0.5 {
+            g.scale(value_loss, cfg.value_coef / 0.5)?
+        } else {
+            value_loss
+        };
 
         let ap = crate::nn::param_values(&mut g, store, &actor.params());
         let cp = crate::nn::param_values(&mut g, store, &critic.params());
@@ -180,31 +203,29 @@ impl PpoStep {
         };
         g.adamw(store, "actor_opt", &ap, &ag, &opt)?;
         g.adamw(store, "critic_opt", &cp, &cg, &opt)?;
-        let stats = vec![policy_loss, vmean, entropy_mean, approx_kl, clipfrac, ev];
-        let exe = GpuExecutor::compile(gpu, &g, store, &stats)?;
+        let stats = g.concat(&[pstats, vstats], 0)?;
+        let exe = GpuExecutor::compile(gpu, &g, store, &[stats])?;
         Ok(PpoStep {
             exe,
-            stats,
+            stats: vec![stats],
             samples,
             minibatch: mb,
         })
     }
-}
 
-/// `1 - Var(returns - values) / Var(returns)`, as a `[1]` tensor (no gradient).
-fn explained_variance(g: &mut Graph, values: Tensor, returns: Tensor) -> Result<Tensor> {
-    let v = g.stop_gradient(values)?;
-    let resid = g.sub(returns, v)?;
-    let var = |g: &mut Graph, x: Tensor| -> Result<Tensor> {
-        let m = g.mean_all(x)?;
-        let c = g.sub(x, m)?;
-        let c2 = g.square(c)?;
-        g.mean_all(c2)
-    };
-    let vr = var(g, resid)?;
-    let vy = var(g, returns)?;
-    let eps = g.scalar(1e-8)?;
-    let vy = g.add(vy, eps)?;
-    let frac = g.div(vr, vy)?;
-    g.affine(frac, -1.0, 1.0)
+    /// Runs `epochs` passes of `minibatches` steps over a fresh permutation each; returns the last stats.
+    pub fn update(&self, cfg: &PpoConfig, rng: &mut crate::rng::Rng) -> Result<Vec<f32>> {
+        for _ in 0..cfg.epochs {
+            let mut perm: Vec<u32> = (0..self.samples as u32).collect();
+            rng.shuffle(&mut perm);
+            for chunk in perm
+                .chunks_exact(self.minibatch)
+                .take(cfg.minibatches.max(1))
+            {
+                self.exe.set_input_u32("perm", chunk)?;
+                self.exe.run()?;
+            }
+        }
+        self.exe.read_one(self.stats[0])
+    }
 }

@@ -4,6 +4,7 @@
 pub mod checksum;
 pub mod config;
 pub mod logger;
+pub mod marie;
 pub mod plot;
 pub mod replay;
 pub mod tensorboard;

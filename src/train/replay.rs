@@ -306,6 +306,15 @@ impl ReplayBuffer {
         let n = self.spec.obs_len();
         &self.obs[p * n..(p + 1) * n]
     }
+    /// Available-action mask of logical step `i` (the mask the agents acted under).
+    pub fn avail(&self, i: usize) -> Vec<f32> {
+        let p = self.phys(i);
+        let n = self.spec.avail_len();
+        self.avail[p * n..(p + 1) * n]
+            .iter()
+            .map(|&b| b as f32)
+            .collect()
+    }
     /// Actions of logical step `i`.
     pub fn actions(&self, i: usize) -> &[u32] {
         let p = self.phys(i);

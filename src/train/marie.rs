@@ -1,0 +1,978 @@
+//! The MARIE loop (Algorithm 1 of the paper) and the model-free MAPPO baseline, with evaluation,
+//! logging, checkpoints and exact resume.
+//!
+//! Collect full episodes with the current actor acting on tokenizer reconstructions; every
+//! `train_every` new steps (once the buffer holds `min_buffer`): tokenizer steps, world-model steps
+//! (after `wm_warmup_iters`), then imagination + PPO rounds (after `actor_warmup_iters`).
+//! Checkpoints are taken between episodes, so a resumed run replays exactly what the uninterrupted one does.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::agent::act::sample_actions;
+use crate::agent::ppo::{lambda_returns, normalize, PpoConfig, PpoSource, PpoStep};
+use crate::agent::{Actor, AgentDims, Critic};
+use crate::env::registry::{make_env_with, EnvOptions};
+use crate::env::{EnvSpec, MultiAgentEnv};
+use crate::gpu::Gpu;
+use crate::graph::checkpoint;
+use crate::graph::ops::optim::AdamWConfig;
+use crate::graph::params::ParamStore;
+use crate::graph::{DType, GpuExecutor, Graph, Meta, Tensor};
+use crate::rng::Rng;
+use crate::train::config::TrainConfig;
+use crate::train::logger::{names, EvalRecord, Logger, Progress, RunInfo};
+use crate::train::replay::{ReplayBuffer, ReplaySpec, Sampling, Transition};
+use crate::world_model::dynamics::token_segments;
+use crate::world_model::imagine::{Imagination, ImagineShape};
+use crate::world_model::train::{
+    TokenizerStep, WindowShape, WorldModelStep, TOKENIZER_STATS, WORLD_MODEL_STATS,
+};
+use crate::world_model::{Aggregation, Dynamics, RewardLoss, Tokenizer, WorldModelDims};
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Graph(#[from] crate::graph::GraphError),
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
+    #[error(transparent)]
+    Config(#[from] crate::train::config::ConfigError),
+    #[error("io error: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("{what} became {value} at env step {step}; stopping (the last good checkpoint is kept in {dir})")]
+    NonFinite {
+        what: String,
+        value: f32,
+        step: u64,
+        dir: String,
+    },
+    #[error("cannot resume from {dir}: {msg}")]
+    Resume { dir: String, msg: String },
+    #[error("config: {0}")]
+    Unsupported(String),
+}
+
+pub type Result<T> = std::result::Result<T, TrainError>;
+
+/// The world-model and agent sizes a config asks for on an environment.
+pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModelDims, AgentDims)> {
+    if spec.action_dims != 1 {
+        return Err(TrainError::Unsupported(format!(
+            "{} has {} action tokens per agent; this build trains one discrete action per agent",
+            spec.name, spec.action_dims
+        )));
+    }
+    let t = &cfg.tokenizer;
+    let w = &cfg.world_model;
+    let p = &cfg.perceiver;
+    let aggregation = match w.aggregation.as_str() {
+        "perceiver" => Aggregation::Perceiver,
+        "self_attention" => Aggregation::SelfAttention,
+        "none" => Aggregation::None,
+        o => {
+            return Err(TrainError::Unsupported(format!(
+                "world_model.aggregation = '{o}' (perceiver | self_attention | none)"
+            )))
+        }
+    };
+    if w.reward_loss != "smooth_l1" {
+        return Err(TrainError::Unsupported(format!(
+            "world_model.reward_loss = '{}': only smooth_l1 is built",
+            w.reward_loss
+        )));
+    }
+    if w.tokenization != "vq" || w.centralized {
+        return Err(TrainError::Unsupported("the bins tokenization and the centralized ablation are not built yet; use tokenization = \"vq\", centralized = false".into()));
+    }
+    let wm = WorldModelDims {
+        n_agents: spec.n_agents,
+        obs_dim: spec.obs_dim,
+        n_actions: spec.n_actions,
+        tokens: t.tokens_per_obs,
+        codes: t.codebook_size,
+        code_dim: t.code_dim,
+        tokenizer_hidden: t.hidden,
+        width: w.width,
+        layers: w.layers,
+        heads: w.heads,
+        mlp_mult: w.mlp_mult,
+        dropout: w.dropout as f32,
+        context_steps: w.context_steps.max(cfg.imagination.horizon + 1),
+        perceiver_heads: p.heads,
+        perceiver_head_dim: p.head_dim,
+        perceiver_self_blocks: p.self_attn_blocks,
+        perceiver_ff_hidden: p.ff_mult * w.width,
+        aggregation,
+        reward_loss: RewardLoss::SmoothL1,
+        head_hidden: w.width,
+    };
+    let ad = AgentDims {
+        n_agents: spec.n_agents,
+        obs_dim: spec.obs_dim,
+        n_actions: spec.n_actions,
+        frame_stack: cfg.actor.frame_stack.max(1),
+        actor_hidden: cfg.actor.hidden.clone(),
+        critic_width: cfg.critic.hidden,
+        critic_heads: cfg.critic.attn_heads,
+    };
+    Ok((wm, ad))
+}
+
+fn ppo_config(cfg: &TrainConfig) -> PpoConfig {
+    let p = &cfg.ppo;
+    PpoConfig {
+        gamma: p.gamma as f32,
+        lambda: p.lambda as f32,
+        clip: p.clip as f32,
+        entropy_coef: p.entropy_coef as f32,
+        value_coef: p.value_coef as f32,
+        epochs: p.epochs,
+        minibatches: p.minibatches,
+        lr: p.lr as f32,
+        weight_decay: p.weight_decay as f32,
+        max_grad_norm: p.grad_clip as f32,
+    }
+}
+
+/// The actor acting on (reconstructed) observations: `obs [N, od]`, `prev [N, (F-1)*od]` (earlier
+/// reconstructions, oldest first), `avail [N, A]` -> masked logits and the reconstruction.
+struct PolicyGraph {
+    exe: GpuExecutor,
+    logits: Tensor,
+    recon: Tensor,
+}
+
+impl PolicyGraph {
+    fn build(
+        gpu: &Arc<Gpu>,
+        store: &ParamStore,
+        tok: Option<&Tokenizer>,
+        actor: &Actor,
+        ad: &AgentDims,
+        clamp: bool,
+    ) -> Result<PolicyGraph> {
+        let (n, od, f) = (ad.n_agents, ad.obs_dim, ad.frame_stack);
+        let mut g = Graph::new();
+        let obs = g.input_f32("obs", &[n, od])?;
+        let avail = g.input_f32("avail", &[n, ad.n_actions])?;
+        let recon = match tok {
+            Some(t) => {
+                let toks = t.tokenize(&mut g, store, obs)?;
+                t.decode_tokens(&mut g, store, toks, clamp)?
+            }
+            None => g.affine(obs, 1.0, 0.0)?,
+        };
+        let stack = if f > 1 {
+            let prev = g.input_f32("prev", &[n, (f - 1) * od])?;
+            g.concat(&[prev, recon], 1)?
+        } else {
+            recon
+        };
+        let logits = actor.logits(&mut g, store, stack, avail)?;
+        let exe = GpuExecutor::compile(gpu, &g, store, &[logits, recon])?;
+        Ok(PolicyGraph { exe, logits, recon })
+    }
+}
+
+/// Everything a run owns. `state()` and `restore()` cover what a checkpoint must hold beyond the store.
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    pub gpu: Arc<Gpu>,
+    pub store: ParamStore,
+    pub spec: EnvSpec,
+    env: Box<dyn MultiAgentEnv>,
+    eval_env: Box<dyn MultiAgentEnv>,
+    ad: AgentDims,
+    tok: Option<Tokenizer>,
+    policy: PolicyGraph,
+    tok_step: Option<TokenizerStep>,
+    wm_step: Option<WorldModelStep>,
+    imag: Option<(Imagination, GpuExecutor)>,
+    ppo: PpoStep,
+    ppo_cfg: PpoConfig,
+    critic_batch: Option<(GpuExecutor, Tensor)>,
+    pub replay: ReplayBuffer,
+    rng: Rng,
+    act_rng: Rng,
+    pub counters: Counters,
+    logger: Logger,
+    progress: Progress,
+    pub out: PathBuf,
+    started: Instant,
+}
+
+/// Loop counters (saved in checkpoints).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Counters {
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub iterations: u64,
+    pub steps_since_train: u64,
+    pub next_eval: u64,
+    pub next_checkpoint: u64,
+    pub eval_rounds: u64,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedState {
+    counters: Counters,
+    rng: u64,
+    act_rng: u64,
+    adapter: String,
+}
+
+/// Time spent per phase, for `charts/time_*` and the benchmark split.
+#[derive(Clone, Debug, Default)]
+pub struct PhaseTimes {
+    pub collect: f64,
+    pub tokenizer: f64,
+    pub world_model: f64,
+    pub imagination: f64,
+    pub ppo: f64,
+}
+
+impl Trainer {
+    /// Builds every model and graph. `resume` restores a checkpoint from `out` when it has one.
+    pub fn new(gpu: Arc<Gpu>, cfg: TrainConfig, out: &Path, resume: bool) -> Result<Trainer> {
+        cfg.validate()?;
+        let opts = EnvOptions {
+            reward_sparse: cfg.env.reward_sparse,
+            ..EnvOptions::default()
+        };
+        let env = make_env_with(&cfg.env.name, &opts)?;
+        let eval_env = make_env_with(&cfg.env.name, &opts)?;
+        let spec = env.spec().clone();
+        let (wmd, ad) = dims_from_config(&cfg, &spec)?;
+        let marie = match cfg.algo.as_str() {
+            "marie" => true,
+            "mappo" => false,
+            o => {
+                return Err(TrainError::Unsupported(format!(
+                    "algo = '{o}' (marie | mappo)"
+                )))
+            }
+        };
+        let mut rng = Rng::new(23 + 100 * cfg.env.seed);
+        let mut init_rng = rng.fork(1);
+        let mut store = ParamStore::new();
+        let (tok, dynm) = if marie {
+            (
+                Some(Tokenizer::new(&mut store, &mut init_rng, &wmd)?),
+                Some(Dynamics::new(&mut store, &mut init_rng, &wmd)?),
+            )
+        } else {
+            (None, None)
+        };
+        let actor = Actor::new(&mut store, &mut init_rng, &ad)?;
+        let critic = Critic::new(&mut store, &mut init_rng, &ad)?;
+        store.attach(&gpu)?;
+        let clamp = cfg.tokenizer.clamp_recon;
+        let policy = PolicyGraph::build(&gpu, &store, tok.as_ref(), &actor, &ad, clamp)?;
+        let ppo_cfg = ppo_config(&cfg);
+        let n = spec.n_agents;
+        let (tok_step, wm_step, imag, ppo, critic_batch) = if let (Some(t), Some(d)) = (&tok, &dynm)
+        {
+            let tc = &cfg.tokenizer;
+            let topt = AdamWConfig {
+                lr: tc.lr as f32,
+                weight_decay: tc.weight_decay as f32,
+                max_grad_norm: Some(tc.grad_clip as f32),
+                ..Default::default()
+            };
+            let ts = TokenizerStep::build(
+                &gpu,
+                &mut store,
+                t,
+                tc.batch * n,
+                tc.commitment_beta as f32,
+                &topt,
+            )?;
+            let wc = &cfg.world_model;
+            let wopt = AdamWConfig {
+                lr: wc.lr as f32,
+                weight_decay: wc.weight_decay as f32,
+                max_grad_norm: Some(wc.grad_clip as f32),
+                ..Default::default()
+            };
+            let shape = WindowShape {
+                batch: wc.batch,
+                agents: n,
+                steps: wc.context_steps,
+            };
+            let ws = WorldModelStep::build(&gpu, &mut store, t, d, shape, &wopt)?;
+            let ic = &cfg.imagination;
+            let ishape = ImagineShape {
+                streams: ic.n_rollouts,
+                horizon: ic.horizon,
+                obs_temperature: ic.obs_temperature as f32,
+                clamp_obs: clamp,
+            };
+            let im = Imagination::build(&gpu, &mut store, t, d, &actor, &critic, &ad, ishape)?;
+            let (ret_exe, ret_ids) =
+                returns_graph(&gpu, &mut store, &im, &ppo_cfg, cfg.ppo.adv_eps as f32)?;
+            let a = &im.arrays;
+            let src = PpoSource::State {
+                obs: a.obs,
+                avail: a.avail,
+                actions: a.actions,
+                old_logp: a.logp,
+                advantages: ret_ids.0,
+                returns: ret_ids.1,
+            };
+            let ppo = PpoStep::build(
+                &gpu,
+                &mut store,
+                &actor,
+                &critic,
+                &ad,
+                ic.horizon * ic.n_rollouts,
+                &ppo_cfg,
+                &src,
+            )?;
+            (Some(ts), Some(ws), Some((im, ret_exe)), ppo, None)
+        } else {
+            let samples = cfg.train_loop.train_every as usize;
+            let ppo = PpoStep::build(
+                &gpu,
+                &mut store,
+                &actor,
+                &critic,
+                &ad,
+                samples,
+                &ppo_cfg,
+                &PpoSource::Inputs,
+            )?;
+            let mut g = Graph::new();
+            let obs = g.input_f32("obs", &[samples + 1, n, ad.input_dim()])?;
+            let v = critic.values(&mut g, &store, obs)?;
+            let exe = GpuExecutor::compile(&gpu, &g, &store, &[v])?;
+            (None, None, None, ppo, Some((exe, v)))
+        };
+        let act_rng = rng.fork(2);
+        let replay = ReplayBuffer::new(ReplaySpec::from_env(&spec), cfg.replay.capacity);
+        let run = RunInfo::from_config(&cfg);
+        std::fs::create_dir_all(out)?;
+        let mut counters = Counters {
+            next_eval: 0,
+            next_checkpoint: cfg.budget.checkpoint_every,
+            ..Counters::default()
+        };
+        let mut t = Trainer {
+            logger: Logger::create(&out.join(".probe"), run.clone(), false)
+                .map(|_| ())
+                .and_then(|_| Logger::create(out, run.clone(), true))?,
+            cfg,
+            gpu,
+            store,
+            spec,
+            env,
+            eval_env,
+            ad,
+            tok,
+            policy,
+            tok_step,
+            wm_step,
+            imag,
+            ppo,
+            ppo_cfg,
+            critic_batch,
+            replay,
+            rng,
+            act_rng,
+            counters: counters.clone(),
+            progress: Progress::new(1.0, 0),
+            out: out.to_path_buf(),
+            started: Instant::now(),
+        };
+        let _ = std::fs::remove_dir_all(out.join(".probe"));
+        t.progress = Progress::new(
+            t.cfg.budget.progress_every_secs,
+            t.cfg.budget.total_env_steps,
+        );
+        if resume {
+            t.restore()?;
+            counters = t.counters.clone();
+            t.logger = Logger::resume(out, run, counters.env_steps, true)?;
+        }
+        std::fs::write(out.join("config.toml"), t.cfg.to_toml())?;
+        Ok(t)
+    }
+
+    fn ckpt_dir(&self) -> PathBuf {
+        self.out.join("checkpoint")
+    }
+
+    /// Writes weights, optimizer state and every GPU counter (safetensors), the replay buffer, RNG states and
+    /// counters. Each file is written atomically; `checkpoint/state.json` is written last and names the step,
+    /// so a crash in between leaves the previous complete checkpoint in force.
+    pub fn save_checkpoint(&mut self) -> Result<()> {
+        let dir = self.ckpt_dir();
+        std::fs::create_dir_all(&dir)?;
+        let step = self.counters.env_steps;
+        let mut meta = BTreeMap::new();
+        meta.insert("env_steps".to_string(), step.to_string());
+        meta.insert("config".to_string(), self.cfg.name.clone());
+        checkpoint::save(
+            &mut self.store,
+            &dir.join(format!("model-{step}.safetensors")),
+            &meta,
+        )?;
+        checkpoint::write_atomic(
+            &dir.join(format!("replay-{step}.bin")),
+            &self.replay.to_bytes(),
+        )?;
+        let st = SavedState {
+            counters: self.counters.clone(),
+            rng: self.rng.state(),
+            act_rng: self.act_rng.state(),
+            adapter: self.gpu.describe(),
+        };
+        checkpoint::write_atomic(
+            &dir.join("state.json"),
+            serde_json::to_string_pretty(&st).unwrap().as_bytes(),
+        )?;
+        // Older snapshots are superseded now that state.json names this one.
+        for e in std::fs::read_dir(&dir)?.flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            let keep = name == "state.json"
+                || name.ends_with(&format!("-{step}.safetensors"))
+                || name.ends_with(&format!("-{step}.bin"));
+            if !keep {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+        Ok(())
+    }
+
+    fn restore(&mut self) -> Result<()> {
+        let dir = self.ckpt_dir();
+        let err = |msg: String| TrainError::Resume {
+            dir: self.out.display().to_string(),
+            msg,
+        };
+        let text = std::fs::read_to_string(dir.join("state.json")).map_err(|e| {
+            err(format!(
+                "no checkpoint/state.json ({e}); was the run started with --checkpoint-every?"
+            ))
+        })?;
+        let st: SavedState = serde_json::from_str(&text)
+            .map_err(|e| err(format!("checkpoint/state.json is not valid: {e}")))?;
+        let step = st.counters.env_steps;
+        checkpoint::load(
+            &mut self.store,
+            &dir.join(format!("model-{step}.safetensors")),
+        )?;
+        let bytes = std::fs::read(dir.join(format!("replay-{step}.bin")))?;
+        self.replay =
+            ReplayBuffer::from_bytes(&bytes).map_err(|e| err(format!("replay-{step}.bin: {e}")))?;
+        self.rng = Rng::from_state(st.rng);
+        self.act_rng = Rng::from_state(st.act_rng);
+        self.counters = st.counters;
+        if st.adapter != self.gpu.describe() {
+            eprintln!("note: checkpoint written on '{}', resuming on '{}': results may differ in the last bits", st.adapter, self.gpu.describe());
+        }
+        eprintln!("resumed from env step {step}");
+        Ok(())
+    }
+
+    /// Runs one episode in `env` with the current actor; returns (return, length, won) and pushes the
+    /// transitions into the replay buffer when `record`.
+    fn episode(&mut self, eval: bool) -> Result<(f32, usize, bool)> {
+        let (n, od, a, f) = (
+            self.spec.n_agents,
+            self.spec.obs_dim,
+            self.spec.n_actions,
+            self.ad.frame_stack,
+        );
+        let seed = if eval {
+            self.counters.eval_rounds.wrapping_mul(7919)
+                ^ 0x5EED_0000_0000
+                ^ (self.cfg.env.seed << 20)
+        } else {
+            self.counters.episodes ^ (self.cfg.env.seed << 32)
+        };
+        let env: &mut dyn MultiAgentEnv = if eval {
+            self.eval_env.as_mut()
+        } else {
+            self.env.as_mut()
+        };
+        let mut o = env.reset(seed)?;
+        let mut prev = vec![0f32; n * (f - 1) * od];
+        let (mut ret, mut len) = (0f32, 0usize);
+        let greedy = eval && self.cfg.budget.eval_greedy;
+        loop {
+            let x = &self.policy.exe;
+            x.set_input_f32("obs", &o.obs)?;
+            x.set_input_f32("avail", &o.avail_actions)?;
+            if f > 1 {
+                x.set_input_f32("prev", &prev)?;
+            }
+            x.run()?;
+            let out = x.read(&[self.policy.logits, self.policy.recon])?;
+            let (acts, _) = sample_actions(&out[0], &o.avail_actions, a, greedy, &mut self.act_rng);
+            if f > 1 {
+                // Shift each agent's frame history by one reconstruction.
+                let mut next = Vec::with_capacity(prev.len());
+                for ag in 0..n {
+                    let row = &prev[ag * (f - 1) * od..(ag + 1) * (f - 1) * od];
+                    next.extend_from_slice(&row[od..]);
+                    next.extend_from_slice(&out[1][ag * od..(ag + 1) * od]);
+                }
+                prev = next;
+            }
+            let env: &mut dyn MultiAgentEnv = if eval {
+                self.eval_env.as_mut()
+            } else {
+                self.env.as_mut()
+            };
+            let s = env.step(&acts)?;
+            ret += s.reward;
+            len += 1;
+            if !eval {
+                let terminated = s.terminated || (s.truncated && self.cfg.env.time_limit_as_done);
+                self.replay.push(&Transition {
+                    obs: &o.obs,
+                    avail: &o.avail_actions,
+                    actions: &acts,
+                    state: &[],
+                    reward: s.reward,
+                    terminated,
+                    truncated: s.truncated && !terminated,
+                });
+                self.counters.env_steps += 1;
+                self.counters.steps_since_train += 1;
+            }
+            if s.terminated || s.truncated {
+                return Ok((ret, len, s.info.won));
+            }
+            o = s.observation;
+        }
+    }
+
+    fn check(&self, what: &str, v: f32) -> Result<()> {
+        if !v.is_finite() {
+            return Err(TrainError::NonFinite {
+                what: what.into(),
+                value: v,
+                step: self.counters.env_steps,
+                dir: self.ckpt_dir().display().to_string(),
+            });
+        }
+        Ok(())
+    }
+
+    fn log_stats(&mut self, names_: &[&str], values: &[f32]) -> Result<()> {
+        let step = self.counters.env_steps;
+        for (n, &v) in names_.iter().zip(values) {
+            self.check(n, v)?;
+            self.logger.scalar(step, n, v as f64)?;
+        }
+        Ok(())
+    }
+
+    /// One training iteration of the configured algorithm.
+    fn train_iteration(&mut self, times: &mut PhaseTimes) -> Result<()> {
+        self.counters.iterations += 1;
+        let it = self.counters.iterations as usize;
+        let lc = self.cfg.train_loop.clone();
+        let (n, od, a) = (self.spec.n_agents, self.spec.obs_dim, self.spec.n_actions);
+        if self.tok.is_none() {
+            return self.mappo_iteration(times);
+        }
+        // Tokenizer.
+        let t0 = Instant::now();
+        let mut last = vec![];
+        for _ in 0..lc.tokenizer_steps_per_iter {
+            let ts = self.tok_step.as_ref().unwrap();
+            let rows = self.cfg.tokenizer.batch;
+            let idx: Vec<usize> = (0..rows)
+                .map(|_| self.rng.below(self.replay.len()))
+                .collect();
+            let mut obs = Vec::with_capacity(rows * n * od);
+            for &i in &idx {
+                obs.extend_from_slice(self.replay.obs(i));
+            }
+            ts.exe.set_input_f32("obs", &obs)?;
+            ts.exe.run()?;
+            last = vec![ts.exe.read(&ts.stats)?];
+        }
+        if let Some(v) = last.first() {
+            let vals: Vec<f32> = v.iter().map(|x| x[0]).collect();
+            let nm: Vec<&str> = TOKENIZER_STATS
+                .iter()
+                .map(|s| {
+                    if *s == "losses/tokenizer_commit" {
+                        names::TOKENIZER_COMMIT
+                    } else {
+                        s
+                    }
+                })
+                .collect();
+            self.log_stats(&nm, &vals)?;
+        }
+        times.tokenizer += t0.elapsed().as_secs_f64();
+        // World model.
+        if it > lc.wm_warmup_iters {
+            let t0 = Instant::now();
+            let mut last = None;
+            for _ in 0..lc.wm_steps_per_iter {
+                let ws = self.wm_step.as_ref().unwrap();
+                let WindowShape {
+                    batch: b, steps: l, ..
+                } = ws.shape;
+                let w = self
+                    .replay
+                    .sample_windows(&mut self.rng, b, l, Sampling::Uniform, false);
+                let (mut obs, mut act, mut avn) = (
+                    vec![0f32; b * n * l * od],
+                    vec![0u32; b * n * l],
+                    vec![0f32; b * n * l * a],
+                );
+                let mut dones = vec![0f32; b * l];
+                let mut next_valid = vec![0f32; b * l];
+                for bi in 0..b {
+                    for t in 0..l {
+                        let bt = bi * l + t;
+                        dones[bt] = w.terminated[bt];
+                        let nxt = t + 1 < l
+                            && w.valid[bt + 1] > 0.5
+                            && w.segment[bt + 1] == w.segment[bt];
+                        next_valid[bt] = nxt as u8 as f32;
+                        for ag in 0..n {
+                            let dst = (bi * n + ag) * l + t;
+                            let src = bt * n + ag;
+                            obs[dst * od..(dst + 1) * od]
+                                .copy_from_slice(&w.obs[src * od..(src + 1) * od]);
+                            act[dst] = w.actions[src];
+                            // Next mask: the next step's if it is in the window, all ones after an episode end,
+                            // else (window edge) the current mask.
+                            let m = &mut avn[dst * a..(dst + 1) * a];
+                            if nxt {
+                                m.copy_from_slice(&w.avail[(src + n) * a..(src + n + 1) * a]);
+                            } else if w.terminated[bt] > 0.5 || w.truncated[bt] > 0.5 {
+                                m.iter_mut().for_each(|x| *x = 1.0);
+                            } else {
+                                m.copy_from_slice(&w.avail[src * a..(src + 1) * a]);
+                            }
+                        }
+                    }
+                }
+                let seg =
+                    token_segments(&w.segment, b, n, l, self.cfg.tokenizer.tokens_per_obs + 2);
+                let x = &ws.exe;
+                x.set_input_f32("obs", &obs)?;
+                x.set_input_u32("actions", &act)?;
+                x.set_input_f32("rewards", &w.reward)?;
+                x.set_input_f32("dones", &dones)?;
+                x.set_input_f32("avail_next", &avn)?;
+                x.set_input_f32("valid", &w.valid)?;
+                x.set_input_f32("next_valid", &next_valid)?;
+                x.set_input_u32("segments", &seg)?;
+                x.run()?;
+                last = Some(x.read(&ws.stats)?);
+            }
+            if let Some(v) = last {
+                let vals: Vec<f32> = v.iter().map(|x| x[0]).collect();
+                self.log_stats(&WORLD_MODEL_STATS, &vals)?;
+            }
+            times.world_model += t0.elapsed().as_secs_f64();
+        }
+        // Imagination + PPO.
+        if it > lc.actor_warmup_iters {
+            let ic = self.cfg.imagination.clone();
+            let sampling: Sampling = ic.start_sampling.parse().unwrap_or(Sampling::Uniform);
+            let mut stats = vec![];
+            let mut imagined = 0.0;
+            for _ in 0..ic.rollouts_per_iter {
+                let t0 = Instant::now();
+                let sb = self.replay.sample_starts(
+                    &mut self.rng,
+                    ic.n_rollouts,
+                    self.ad.frame_stack,
+                    sampling,
+                );
+                let (im, ret_exe) = self.imag.as_ref().unwrap();
+                // [M, F, N, od] -> [M*N, F, od]; [M, F] -> [M*N, F]
+                let (m, f) = (sb.count, sb.frame_stack);
+                let mut frames = vec![0f32; m * n * f * od];
+                let mut fv = vec![0f32; m * n * f];
+                for s in 0..m {
+                    for fi in 0..f {
+                        for ag in 0..n {
+                            let src = ((s * f + fi) * n + ag) * od;
+                            let dst = ((s * n + ag) * f + fi) * od;
+                            frames[dst..dst + od].copy_from_slice(&sb.frames[src..src + od]);
+                            fv[(s * n + ag) * f + fi] = sb.frame_valid[s * f + fi];
+                        }
+                    }
+                }
+                im.rollout(&frames, &fv, &sb.avail)?;
+                ret_exe.run()?;
+                imagined = ret_exe.read_one(ret_exe.outputs()[0])?[0];
+                times.imagination += t0.elapsed().as_secs_f64();
+                let t0 = Instant::now();
+                stats = self.ppo.update(&self.ppo_cfg, &mut self.rng)?;
+                times.ppo += t0.elapsed().as_secs_f64();
+            }
+            self.log_stats(&crate::agent::ppo::PPO_STATS, &stats)?;
+            self.log_stats(&[names::IMAGINED_RETURN], &[imagined])?;
+        }
+        Ok(())
+    }
+
+    /// Model-free MAPPO on the last `train_every` real steps (the same actor, critic and PPO graph).
+    fn mappo_iteration(&mut self, times: &mut PhaseTimes) -> Result<()> {
+        let t0 = Instant::now();
+        let (n, od, a, f) = (
+            self.spec.n_agents,
+            self.spec.obs_dim,
+            self.spec.n_actions,
+            self.ad.frame_stack,
+        );
+        let samples = self.ppo.samples;
+        let end = self.replay.len();
+        let start = end - samples;
+        let inp = self.ad.input_dim();
+        // Stacked raw observations per step (zero before the episode start), plus one step for bootstrap.
+        let stacked = |rb: &ReplayBuffer, i: usize| -> Vec<f32> {
+            let mut frames: Vec<Vec<f32>> = vec![];
+            let mut j = i;
+            for _ in 0..f {
+                frames.push(rb.obs(j).to_vec());
+                if rb.is_first(j) || j == 0 {
+                    break;
+                }
+                j -= 1;
+            }
+            while frames.len() < f {
+                frames.push(vec![0.0; n * od]);
+            }
+            frames.reverse();
+            let mut out = Vec::with_capacity(n * inp);
+            for ag in 0..n {
+                for fr in &frames {
+                    out.extend_from_slice(&fr[ag * od..(ag + 1) * od]);
+                }
+            }
+            out
+        };
+        let mut obs = Vec::with_capacity((samples + 1) * n * inp);
+        for i in start..end {
+            obs.extend(stacked(&self.replay, i));
+        }
+        obs.extend(stacked(&self.replay, end - 1));
+        let (cexe, ct) = self.critic_batch.as_ref().unwrap();
+        cexe.set_input_f32("obs", &obs)?;
+        cexe.run()?;
+        let values = cexe.read_one(*ct)?;
+        let mut rew = vec![0f32; samples * n];
+        let mut disc = vec![0f32; samples * n];
+        let mut vals = values.clone();
+        let mut avail = Vec::with_capacity(samples * n * a);
+        let mut acts = Vec::with_capacity(samples * n);
+        for (k, i) in (start..end).enumerate() {
+            let done = self.replay.terminated(i);
+            let cut = done || self.replay.truncated(i) || i + 1 == end;
+            for ag in 0..n {
+                rew[k * n + ag] = self.replay.reward(i);
+                disc[k * n + ag] = if cut && done { 0.0 } else { 1.0 };
+            }
+            if cut && !done && i + 1 != end {
+                // Truncated by the time limit: bootstrap from the value of the step itself.
+                for ag in 0..n {
+                    vals[(k + 1) * n + ag] = values[k * n + ag];
+                }
+            }
+            avail.extend(self.replay.avail(i));
+            acts.extend_from_slice(self.replay.actions(i));
+        }
+        let ret = lambda_returns(
+            &rew,
+            &disc,
+            &vals,
+            samples,
+            n,
+            self.ppo_cfg.gamma,
+            self.ppo_cfg.lambda,
+        );
+        let mut adv: Vec<f32> = ret.iter().zip(&values).map(|(r, v)| r - v).collect();
+        normalize(&mut adv);
+        // Old log-probs from the acting policy's logits (recomputed: the actor has not changed since).
+        let old_logp = self.old_logp(&obs[..samples * n * inp], &avail, &acts)?;
+        let x = &self.ppo.exe;
+        x.set_input_f32("obs", &obs[..samples * n * inp])?;
+        x.set_input_f32("avail", &avail)?;
+        x.set_input_u32("actions", &acts)?;
+        x.set_input_f32("old_logp", &old_logp)?;
+        x.set_input_f32("advantages", &adv)?;
+        x.set_input_f32("returns", &ret)?;
+        let stats = self.ppo.update(&self.ppo_cfg, &mut self.rng)?;
+        times.ppo += t0.elapsed().as_secs_f64();
+        self.log_stats(&crate::agent::ppo::PPO_STATS, &stats)
+    }
+
+    fn old_logp(&self, obs: &[f32], avail: &[f32], acts: &[u32]) -> Result<Vec<f32>> {
+        // The policy graph acts on one env step at a time; for the batch use it row by row.
+        let (n, a, od, f) = (
+            self.spec.n_agents,
+            self.spec.n_actions,
+            self.spec.obs_dim,
+            self.ad.frame_stack,
+        );
+        let inp = self.ad.input_dim();
+        let mut out = Vec::with_capacity(acts.len());
+        for k in 0..acts.len() / n {
+            let row = &obs[k * n * inp..(k + 1) * n * inp];
+            let mut cur = Vec::with_capacity(n * od);
+            let mut prev = Vec::with_capacity(n * (f - 1) * od);
+            for ag in 0..n {
+                let r = &row[ag * inp..(ag + 1) * inp];
+                prev.extend_from_slice(&r[..(f - 1) * od]);
+                cur.extend_from_slice(&r[(f - 1) * od..]);
+            }
+            let x = &self.policy.exe;
+            x.set_input_f32("obs", &cur)?;
+            x.set_input_f32("avail", &avail[k * n * a..(k + 1) * n * a])?;
+            if f > 1 {
+                x.set_input_f32("prev", &prev)?;
+            }
+            x.run()?;
+            let l = x.read_one(self.policy.logits)?;
+            for ag in 0..n {
+                let lr = &l[ag * a..(ag + 1) * a];
+                let m = &avail[(k * n + ag) * a..(k * n + ag + 1) * a];
+                let max = lr
+                    .iter()
+                    .zip(m)
+                    .filter(|(_, &m)| m > 0.5)
+                    .map(|(&x, _)| x as f64)
+                    .fold(f64::NEG_INFINITY, f64::max);
+                let lse = max
+                    + lr.iter()
+                        .zip(m)
+                        .filter(|(_, &m)| m > 0.5)
+                        .map(|(&x, _)| (x as f64 - max).exp())
+                        .sum::<f64>()
+                        .ln();
+                out.push((lr[acts[k * n + ag] as usize] as f64 - lse) as f32);
+            }
+        }
+        Ok(out)
+    }
+
+    fn evaluate(&mut self) -> Result<EvalRecord> {
+        let mut rec = EvalRecord {
+            step: self.counters.env_steps,
+            returns: vec![],
+            wins: vec![],
+        };
+        for _ in 0..self.cfg.budget.eval_episodes {
+            let (r, _, w) = self.episode(true)?;
+            self.counters.eval_rounds += 1;
+            rec.returns.push(r as f64);
+            rec.wins.push(w);
+        }
+        self.logger.eval(rec.clone())?;
+        Ok(rec)
+    }
+
+    /// Runs until the step budget is spent (or `stop_after` env steps, for tests), then evaluates once more.
+    pub fn run(&mut self, stop_after: Option<u64>) -> Result<PhaseTimes> {
+        let mut times = PhaseTimes::default();
+        let total = self.cfg.budget.total_env_steps;
+        let lc = self.cfg.train_loop.clone();
+        let mut last_win = f64::NAN;
+        let mut last_ret;
+        let sps_start = (Instant::now(), self.counters.env_steps);
+        while self.counters.env_steps < total {
+            if self.counters.env_steps >= self.counters.next_eval {
+                let rec = self.evaluate()?;
+                last_win = rec.win_rate();
+                self.counters.next_eval += self.cfg.budget.eval_every.max(1);
+            }
+            let t0 = Instant::now();
+            let (ret, len, won) = self.episode(false)?;
+            times.collect += t0.elapsed().as_secs_f64();
+            self.counters.episodes += 1;
+            last_ret = ret as f64;
+            let step = self.counters.env_steps;
+            let sps = (step - sps_start.1) as f64 / sps_start.0.elapsed().as_secs_f64().max(1e-9);
+            self.logger.scalars(
+                step,
+                &[
+                    (names::EPISODIC_RETURN, ret as f64),
+                    (names::EPISODIC_LENGTH, len as f64),
+                    (names::TRAIN_WIN_RATE, won as u8 as f64),
+                ],
+            )?;
+            let ready = self.counters.steps_since_train >= lc.train_every
+                && self.replay.len() as u64 >= lc.min_buffer.max(lc.train_every);
+            if ready {
+                self.counters.steps_since_train = 0;
+                self.train_iteration(&mut times)?;
+                self.logger.scalar(step, names::SPS, sps)?;
+            }
+            if let Some(line) = self.progress.tick(
+                step,
+                &[
+                    ("win", last_win),
+                    ("return", last_ret),
+                    ("iter", self.counters.iterations as f64),
+                ],
+            ) {
+                eprintln!("{line}");
+            }
+            if self.cfg.budget.checkpoint_every > 0 && step >= self.counters.next_checkpoint {
+                while self.counters.next_checkpoint <= step {
+                    self.counters.next_checkpoint += self.cfg.budget.checkpoint_every;
+                }
+                self.logger.flush()?;
+                self.save_checkpoint()?;
+            }
+            if stop_after.is_some_and(|s| step >= s) {
+                self.logger.flush()?;
+                return Ok(times);
+            }
+        }
+        let rec = self.evaluate()?;
+        self.logger.absolute_metrics(rec)?;
+        self.logger.flush()?;
+        let _ = self.started;
+        Ok(times)
+    }
+}
+
+/// Lambda-returns and normalised advantages over a batch of imagined rollouts, into rollout state arrays.
+/// Returns the executor (its one output: the mean imagined return per step) and the (advantages, returns) ids.
+fn returns_graph(
+    gpu: &Arc<Gpu>,
+    store: &mut ParamStore,
+    im: &Imagination,
+    cfg: &PpoConfig,
+    adv_eps: f32,
+) -> Result<(GpuExecutor, (crate::graph::ParamId, crate::graph::ParamId))> {
+    let a = &im.arrays;
+    let shp = store.meta(a.reward).shape.clone(); // [H, S, N]
+    let (h, sn) = (shp[0], shp[1] * shp[2]);
+    let adv_id = store.state_or_zeros("imag.r_advantages", Meta::f32(&shp))?;
+    let ret_id = store.state_or_zeros("imag.r_returns", Meta::f32(&shp))?;
+    let mut g = Graph::new();
+    let r = g.param(store, a.reward);
+    let r = g.reshape(r, &[h, sn])?;
+    let d = g.param(store, a.discount);
+    let d = g.reshape(d, &[h, sn])?;
+    let v = g.param(store, a.values);
+    let v = g.reshape(v, &[h + 1, sn])?;
+    let (ret, adv) = g.lambda_returns(r, v, d, cfg.gamma, cfg.lambda)?;
+    let adv = g.normalize_advantages(adv, adv_eps)?;
+    let (ap, rp) = (g.param(store, adv_id), g.param(store, ret_id));
+    g.assign(ap, adv)?;
+    g.assign(rp, ret)?;
+    let mean_r = g.mean_all(r)?;
+    let _ = DType::F32;
+    let exe = GpuExecutor::compile(gpu, &g, store, &[mean_r])?;
+    Ok((exe, (adv_id, ret_id)))
+}
