@@ -22,6 +22,32 @@ pub enum BenchWhat {
         #[arg(long)]
         json: Option<std::path::PathBuf>,
     },
+    /// GFLOP/s and GB/s of the kernels at MARIE's shapes, with the CPU sgemm (matrixmultiply, 2 threads)
+    /// of the same matmuls and the ratio. Matmuls use the autotuned variant (cached per adapter).
+    Kernels(KernelsArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct KernelsArgs {
+    /// Write the rows as a JSON list.
+    #[arg(long)]
+    pub json: Option<std::path::PathBuf>,
+    /// Comma-separated case-name substrings (e.g. `wm.,ppo`) and/or square sizes (`4096`: a 4096^3
+    /// matmul). Default: every MARIE case.
+    #[arg(long, value_delimiter = ',')]
+    pub shapes: Vec<String>,
+    /// Time every candidate variant instead of only the autotuned one.
+    #[arg(long)]
+    pub all_variants: bool,
+    /// Skip the CPU sgemm comparison.
+    #[arg(long)]
+    pub no_cpu: bool,
+    /// Seconds of timed runs per measurement.
+    #[arg(long, default_value_t = 2.0)]
+    pub budget: f64,
+    /// Also print the rows as a markdown table.
+    #[arg(long)]
+    pub markdown: bool,
 }
 
 pub fn run(args: &BenchArgs, gpu: &Arc<Gpu>) -> Result<()> {
@@ -40,6 +66,34 @@ pub fn run(args: &BenchArgs, gpu: &Arc<Gpu>) -> Result<()> {
                 std::fs::write(p, serde_json::to_string_pretty(&r)?)?;
             }
         }
+        BenchWhat::Kernels(k) => kernels(k, gpu)?,
+    }
+    Ok(())
+}
+
+fn kernels(k: &KernelsArgs, gpu: &Arc<Gpu>) -> Result<()> {
+    use marie::bench::kernels;
+    let opts = kernels::BenchOptions {
+        shapes: k.shapes.clone(),
+        all_variants: k.all_variants,
+        no_cpu: k.no_cpu,
+        budget_s: k.budget,
+    };
+    let cases = kernels::select_cases(&opts.shapes);
+    anyhow::ensure!(
+        !cases.is_empty(),
+        "no case matches --shapes {:?}",
+        opts.shapes
+    );
+    println!("adapter: {}", gpu.describe());
+    println!("{}", kernels::header());
+    let rows = kernels::run(gpu, &cases, &opts)?;
+    if k.markdown {
+        println!("\n{}", kernels::markdown(&rows));
+    }
+    if let Some(p) = &k.json {
+        std::fs::write(p, serde_json::to_string_pretty(&rows)?)?;
+        eprintln!("wrote {}", p.display());
     }
     Ok(())
 }

@@ -2,7 +2,9 @@
 //!
 //! Nothing here knows about graphs or MARIE; `graph::exec` builds on it.
 
+pub mod autotune;
 mod shaders;
+pub mod timing;
 
 use std::collections::HashMap;
 use std::sync::Mutex;

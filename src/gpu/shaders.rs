@@ -16,6 +16,8 @@ pub fn shader_source(name: &str) -> Option<&'static str> {
         "elementwise" => shader!("elementwise.wgsl"),
         "reduce" => shader!("reduce.wgsl"),
         "matmul" => shader!("matmul.wgsl"),
+        "matmul_sw" => shader!("matmul_sw.wgsl"),
+        "matmul_swu" => shader!("matmul_swu.wgsl"),
         "shape" => shader!("shape.wgsl"),
         "softmax" => shader!("softmax.wgsl"),
         "layernorm" => shader!("layernorm.wgsl"),
@@ -26,10 +28,13 @@ pub fn shader_source(name: &str) -> Option<&'static str> {
 }
 
 /// Every shader family, for `marie-gpu info --shaders` and the shader validation test.
+/// (`matmul_sw` uses subgroup operations: it validates only where the SUBGROUP feature is on.)
 pub const SHADERS: &[&str] = &[
     "elementwise",
     "reduce",
     "matmul",
+    "matmul_sw",
+    "matmul_swu",
     "shape",
     "softmax",
     "layernorm",

@@ -1,7 +1,25 @@
 //! Batched matmul with transpose flags; `[.., M, K] x [K, N]` folds the batch into M (one big GEMM).
+//!
+//! Kernel variants (`MatmulVariant`), chosen per adapter and shape by `choose`: the autotune cache
+//! (`gpu::autotune`, filled by `autotune_gemm` / `autotune_graph`) when it has an entry, else `heuristic`.
+//! - `portable`: 64x64 shared-memory tiles, 4x4 per invocation (the reference variant; any shape).
+//! - `regblock`: real GPUs; 128x128 shared-memory tiles, 8x8 per invocation, vec4 loads when aligned.
+//! - `sw_sg_*`: the software adapter (llvmpipe): one 8-lane subgroup per workgroup, vec4 loads, rows of A by
+//!   `subgroupBroadcast`, big register tiles (see shaders/matmul_sw_gen.py). Need N and K multiples of 4
+//!   (and M when A is transposed) and the SUBGROUP feature.
+//! - `sw_u_32x64`: the same without subgroups (A by uniform-address loads), for software adapters without them.
+//!
+//! Every variant handles transposes, batch strides and ragged edges; `MatmulEx` adds a fused bias and
+//! activation epilogue (`Graph::linear`) and lets tests force a variant.
 
+use std::sync::Arc;
+
+use super::elementwise::{UnaryGrad, UnaryKind};
+use crate::gpu::{autotune, timing, AdapterProfile, Gpu};
+use crate::graph::exec::GpuExecutor;
 use crate::graph::graph::{Graph, Tensor};
 use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
+use crate::graph::params::ParamStore;
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -110,6 +128,274 @@ pub fn gemm_ref(g: &Gemm, trans_a: bool, trans_b: bool, a: &[f64], b: &[f64]) ->
     c
 }
 
+/// A matmul kernel variant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum MatmulVariant {
+    Portable,
+    RegBlock,
+    SwSg64x64,
+    SwSg16x64,
+    SwSg32x128,
+    SwU32x64,
+}
+
+impl MatmulVariant {
+    pub const ALL: [MatmulVariant; 6] = [
+        MatmulVariant::Portable,
+        MatmulVariant::RegBlock,
+        MatmulVariant::SwSg64x64,
+        MatmulVariant::SwSg16x64,
+        MatmulVariant::SwSg32x128,
+        MatmulVariant::SwU32x64,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            MatmulVariant::Portable => "portable",
+            MatmulVariant::RegBlock => "regblock",
+            MatmulVariant::SwSg64x64 => "sw_sg_64x64",
+            MatmulVariant::SwSg16x64 => "sw_sg_16x64",
+            MatmulVariant::SwSg32x128 => "sw_sg_32x128",
+            MatmulVariant::SwU32x64 => "sw_u_32x64",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<MatmulVariant> {
+        Self::ALL.into_iter().find(|v| v.name() == s)
+    }
+
+    /// (shader, entry, tile rows, tile columns)
+    fn kernel(self) -> (&'static str, &'static str, usize, usize) {
+        match self {
+            MatmulVariant::Portable => ("matmul", "matmul_tiled", 64, 64),
+            MatmulVariant::RegBlock => ("matmul", "matmul_rb", 128, 128),
+            MatmulVariant::SwSg64x64 => ("matmul_sw", "mm_sg_64x64", 64, 64),
+            MatmulVariant::SwSg16x64 => ("matmul_sw", "mm_sg_16x64", 16, 64),
+            MatmulVariant::SwSg32x128 => ("matmul_sw", "mm_sg_32x128", 32, 128),
+            MatmulVariant::SwU32x64 => ("matmul_swu", "mm_u_32x64", 32, 64),
+        }
+    }
+
+    fn is_sw(self) -> bool {
+        matches!(
+            self,
+            MatmulVariant::SwSg64x64
+                | MatmulVariant::SwSg16x64
+                | MatmulVariant::SwSg32x128
+                | MatmulVariant::SwU32x64
+        )
+    }
+
+    fn uses_subgroups(self) -> bool {
+        self.is_sw() && self != MatmulVariant::SwU32x64
+    }
+
+    /// Whether this variant can run this GEMM on this adapter (features, alignment, grid limits).
+    pub fn supports(self, p: &AdapterProfile, g: &Gemm, trans_a: bool) -> bool {
+        let (_, _, tm, tn) = self.kernel();
+        if g.n.div_ceil(tn) > 65535 || g.m.div_ceil(tm) > 65535 || g.batch > 65535 {
+            return false;
+        }
+        if self.is_sw() {
+            // vec4 loads along every contiguous dim; 8-lane subgroups (llvmpipe's width) for the broadcasts.
+            let aligned = g.n.is_multiple_of(4)
+                && g.k.is_multiple_of(4)
+                && (!trans_a || g.m.is_multiple_of(4))
+                && g.n > 0
+                && g.k > 0
+                && g.m > 0;
+            let lanes_ok = !self.uses_subgroups()
+                || (p.subgroups && p.name.to_ascii_lowercase().contains("llvmpipe"));
+            return aligned && lanes_ok;
+        }
+        if self == MatmulVariant::RegBlock {
+            // Its vec4 views of A and B need bindings of at least 16 bytes.
+            return g.m * g.k >= 4 && g.k * g.n >= 4;
+        }
+        true
+    }
+}
+
+/// A fused activation after the bias (`Graph::linear`). The backward uses only the output, so only
+/// activations whose derivative is a function of their output are offered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Act {
+    None,
+    Relu,
+    Tanh,
+    Sigmoid,
+}
+
+impl Act {
+    fn code(self) -> u32 {
+        match self {
+            Act::None => 0,
+            Act::Relu => 1,
+            Act::Tanh => 2,
+            Act::Sigmoid => 3,
+        }
+    }
+    fn unary(self) -> Option<UnaryKind> {
+        match self {
+            Act::None => None,
+            Act::Relu => Some(UnaryKind::Relu),
+            Act::Tanh => Some(UnaryKind::Tanh),
+            Act::Sigmoid => Some(UnaryKind::Sigmoid),
+        }
+    }
+    pub fn eval(self, x: f64) -> f64 {
+        self.unary().map_or(x, |u| u.eval(x))
+    }
+}
+
+/// The autotune key of a GEMM: shape class (dims rounded up to powers of two, batched or not, 4-aligned or
+/// not) and transposes.
+pub fn tune_key(g: &Gemm, trans_a: bool, trans_b: bool) -> String {
+    let b = |x: usize| x.max(1).next_power_of_two();
+    let aligned =
+        g.n.is_multiple_of(4) && g.k.is_multiple_of(4) && (!trans_a || g.m.is_multiple_of(4));
+    format!(
+        "matmul m{} n{} k{} b{} {}{}{}",
+        b(g.m),
+        b(g.n),
+        b(g.k),
+        if g.batch > 1 { "N" } else { "1" },
+        if aligned { "a4" } else { "u" },
+        if trans_a { " ta" } else { "" },
+        if trans_b { " tb" } else { "" }
+    )
+}
+
+/// The static choice: on llvmpipe the subgroup kernels (16-row tiles for short matrices), else the
+/// uniform-load one where aligned; on real GPUs the register-blocked kernel unless the output is tiny.
+pub fn heuristic(p: &AdapterProfile, g: &Gemm, trans_a: bool) -> MatmulVariant {
+    let pick = if p.software {
+        // Short matrices, and GEMMs that would be one 64x64 workgroup: a single-workgroup dispatch of the
+        // big-tile kernel runs ~100x slower than expected on llvmpipe (measured: 64^3 in 16 ms, in a
+        // process that has not yet run a multi-workgroup dispatch of it), the 16-row tile does not.
+        if g.m <= 16 || g.m.div_ceil(64) * g.n.div_ceil(64) * g.batch < 2 {
+            MatmulVariant::SwSg16x64
+        } else {
+            MatmulVariant::SwSg64x64
+        }
+    } else if g.m * g.n >= 128 * 128 {
+        MatmulVariant::RegBlock
+    } else {
+        MatmulVariant::Portable
+    };
+    if pick.supports(p, g, trans_a) {
+        return pick;
+    }
+    if p.software && MatmulVariant::SwU32x64.supports(p, g, trans_a) {
+        return MatmulVariant::SwU32x64;
+    }
+    MatmulVariant::Portable
+}
+
+/// The variants worth timing for this GEMM on this adapter. On the software adapter the slow
+/// fallbacks (uniform loads, portable) are only candidates where no subgroup kernel applies: timing
+/// them at MARIE's shapes costs seconds for a known answer.
+pub fn candidates(p: &AdapterProfile, g: &Gemm, trans_a: bool) -> Vec<MatmulVariant> {
+    use MatmulVariant::*;
+    let ok = |v: &MatmulVariant| v.supports(p, g, trans_a);
+    if p.software {
+        let mut sg: Vec<MatmulVariant> = [SwSg64x64, SwSg32x128].into_iter().filter(ok).collect();
+        if g.m <= 64 && ok(&SwSg16x64) {
+            sg.push(SwSg16x64);
+        }
+        if !sg.is_empty() {
+            return sg;
+        }
+        if ok(&SwU32x64) {
+            return vec![SwU32x64];
+        }
+        return vec![Portable];
+    }
+    [RegBlock, Portable].into_iter().filter(ok).collect()
+}
+
+/// The cached autotune choice if there is one (and it still applies), else the heuristic.
+/// `MARIE_MATMUL_VARIANT=<name>` forces a variant wherever it can run (debugging, comparisons).
+pub fn choose(p: &AdapterProfile, g: &Gemm, trans_a: bool, trans_b: bool) -> MatmulVariant {
+    if let Some(v) = std::env::var("MARIE_MATMUL_VARIANT")
+        .ok()
+        .and_then(|s| MatmulVariant::from_name(&s))
+    {
+        if v.supports(p, g, trans_a) {
+            return v;
+        }
+    }
+    if let Some(v) = autotune::lookup(p, &tune_key(g, trans_a, trans_b))
+        .and_then(|s| MatmulVariant::from_name(&s))
+    {
+        if v.supports(p, g, trans_a) {
+            return v;
+        }
+    }
+    heuristic(p, g, trans_a)
+}
+
+/// The launch of one variant. `bias`: whether input 2 is a bias over N; `act` is applied after it.
+pub fn variant_launch(
+    v: MatmulVariant,
+    g: &Gemm,
+    trans_a: bool,
+    trans_b: bool,
+    bias: bool,
+    act: Act,
+) -> Launch {
+    let (shader, entry, tm, tn) = v.kernel();
+    let bias_bind = if bias { Bind::In(2) } else { Bind::In(1) };
+    let mut l = Launch::new(shader, entry)
+        .constant("TRANS_A", trans_a as u8 as f64)
+        .constant("TRANS_B", trans_b as u8 as f64)
+        .constant("BIAS", bias as u8 as f64)
+        .constant("ACT", act.code() as f64)
+        .params(vec![
+            g.m as u32,
+            g.n as u32,
+            g.k as u32,
+            g.batch as u32,
+            g.a_batch_stride as u32,
+            g.b_batch_stride as u32,
+        ])
+        .writes(&[Bind::Out(0)])
+        .grid([
+            g.n.div_ceil(tn) as u32,
+            g.m.div_ceil(tm) as u32,
+            g.batch as u32,
+        ]);
+    l = match v {
+        MatmulVariant::RegBlock => {
+            let aligned = (if trans_a { g.m } else { g.k }).is_multiple_of(4)
+                && (if trans_b { g.k } else { g.n }).is_multiple_of(4);
+            l.constant("ALIGNED", aligned as u8 as f64).reads(&[
+                Bind::In(0),
+                Bind::In(1),
+                bias_bind,
+                Bind::In(0),
+                Bind::In(1),
+            ])
+        }
+        // The portable kernel does not declare the vec4 views.
+        MatmulVariant::Portable => l.reads(&[Bind::In(0), Bind::In(1), bias_bind]),
+        _ => l.reads(&[Bind::In(0), Bind::In(1), bias_bind]),
+    };
+    l
+}
+
+/// Chooses the kernel variant for a GEMM on this adapter (no epilogue).
+pub fn matmul_launch(cx: &PlanCtx, g: &Gemm, trans_a: bool, trans_b: bool) -> Launch {
+    variant_launch(
+        choose(cx.profile, g, trans_a, trans_b),
+        g,
+        trans_a,
+        trans_b,
+        false,
+        Act::None,
+    )
+}
+
 impl Op for Matmul {
     fn name(&self) -> String {
         format!(
@@ -142,51 +428,15 @@ impl Op for Matmul {
         gr: &[Option<Tensor>],
         needs: &[bool],
     ) -> Result<Vec<Option<Tensor>>> {
-        let (a, b, dc) = (i[0], i[1], gr[0].unwrap());
-        let (sa, sb) = (g.shape(a).to_vec(), g.shape(b).to_vec());
-        let mut out = vec![None, None];
-        if needs[0] {
-            let da = if !self.trans_a {
-                g.matmul_t(dc, b, false, !self.trans_b)?
-            } else {
-                g.matmul_t(b, dc, self.trans_b, true)?
-            };
-            out[0] = Some(g.sum_to(da, &sa)?);
-        }
-        if needs[1] {
-            let db = if sb.len() == 2 && sa.len() > 2 {
-                // Fold the batch of A and dC into rows so dB is one GEMM instead of a batch plus a sum.
-                let rows = g.meta(dc).numel() / g.shape(dc).last().unwrap();
-                let n = *g.shape(dc).last().unwrap();
-                let ka = *sa.last().unwrap();
-                let dc2 = g.reshape(dc, &[rows, n])?;
-                if self.trans_a {
-                    // A is [.., K, M]: dB needs A^T per batch; fall back to the batched form and sum.
-                    let db = if !self.trans_b {
-                        g.matmul_t(a, dc, !self.trans_a, false)?
-                    } else {
-                        g.matmul_t(dc, a, true, self.trans_a)?
-                    };
-                    g.sum_to(db, &sb)?
-                } else {
-                    let a2 = g.reshape(a, &[rows, ka])?;
-                    if !self.trans_b {
-                        g.matmul_t(a2, dc2, true, false)?
-                    } else {
-                        g.matmul_t(dc2, a2, true, false)?
-                    }
-                }
-            } else {
-                let db = if !self.trans_b {
-                    g.matmul_t(a, dc, !self.trans_a, false)?
-                } else {
-                    g.matmul_t(dc, a, true, self.trans_a)?
-                };
-                g.sum_to(db, &sb)?
-            };
-            out[1] = Some(db);
-        }
-        Ok(out)
+        matmul_backward(
+            self.trans_a,
+            self.trans_b,
+            g,
+            i[0],
+            i[1],
+            gr[0].unwrap(),
+            needs,
+        )
     }
     fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (g, _) = self.gemm(&i[0].shape, &i[1].shape)?;
@@ -194,26 +444,307 @@ impl Op for Matmul {
     }
 }
 
-/// Chooses the kernel variant for a GEMM on this adapter.
-pub fn matmul_launch(_cx: &PlanCtx, g: &Gemm, trans_a: bool, trans_b: bool) -> Launch {
-    Launch::new("matmul", "matmul_tiled")
-        .constant("TRANS_A", trans_a as u8 as f64)
-        .constant("TRANS_B", trans_b as u8 as f64)
-        .params(vec![
-            g.m as u32,
-            g.n as u32,
-            g.k as u32,
-            g.batch as u32,
-            g.a_batch_stride as u32,
-            g.b_batch_stride as u32,
-        ])
-        .reads(&[Bind::In(0), Bind::In(1)])
-        .writes(&[Bind::Out(0)])
-        .grid([
-            g.n.div_ceil(64) as u32,
-            g.m.div_ceil(64) as u32,
-            g.batch as u32,
-        ])
+fn matmul_backward(
+    ta: bool,
+    tb: bool,
+    g: &mut Graph,
+    a: Tensor,
+    b: Tensor,
+    dc: Tensor,
+    needs: &[bool],
+) -> Result<Vec<Option<Tensor>>> {
+    let (sa, sb) = (g.shape(a).to_vec(), g.shape(b).to_vec());
+    let mut out = vec![None, None];
+    if needs[0] {
+        let da = if !ta {
+            g.matmul_t(dc, b, false, !tb)?
+        } else {
+            g.matmul_t(b, dc, tb, true)?
+        };
+        out[0] = Some(g.sum_to(da, &sa)?);
+    }
+    if needs[1] {
+        let db = if sb.len() == 2 && sa.len() > 2 {
+            // Fold the batch of A and dC into rows so dB is one GEMM instead of a batch plus a sum.
+            let rows = g.meta(dc).numel() / g.shape(dc).last().unwrap();
+            let n = *g.shape(dc).last().unwrap();
+            let ka = *sa.last().unwrap();
+            let dc2 = g.reshape(dc, &[rows, n])?;
+            if ta {
+                // A is [.., K, M]: dB needs A^T per batch; fall back to the batched form and sum.
+                let db = if !tb {
+                    g.matmul_t(a, dc, !ta, false)?
+                } else {
+                    g.matmul_t(dc, a, true, ta)?
+                };
+                g.sum_to(db, &sb)?
+            } else {
+                let a2 = g.reshape(a, &[rows, ka])?;
+                if !tb {
+                    g.matmul_t(a2, dc2, true, false)?
+                } else {
+                    g.matmul_t(dc2, a2, true, false)?
+                }
+            }
+        } else {
+            let db = if !tb {
+                g.matmul_t(a, dc, !ta, false)?
+            } else {
+                g.matmul_t(dc, a, true, ta)?
+            };
+            g.sum_to(db, &sb)?
+        };
+        out[1] = Some(db);
+    }
+    Ok(out)
+}
+
+/// Matmul with a fused epilogue and an optional forced variant: `act(op(A) op(B) + bias)`.
+/// Inputs `[a, b]` or `[a, b, bias]` with bias of shape `[N]`. The backward's matmuls use `choose`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MatmulEx {
+    pub trans_a: bool,
+    pub trans_b: bool,
+    pub bias: bool,
+    pub act: Act,
+    pub variant: Option<MatmulVariant>,
+}
+
+impl MatmulEx {
+    fn mm(&self) -> Matmul {
+        Matmul {
+            trans_a: self.trans_a,
+            trans_b: self.trans_b,
+        }
+    }
+}
+
+impl Op for MatmulEx {
+    fn name(&self) -> String {
+        format!(
+            "{}{}{}{}",
+            if self.bias || self.act != Act::None {
+                "linear"
+            } else {
+                "matmul"
+            },
+            if self.trans_a { "_ta" } else { "" },
+            if self.trans_b { "_tb" } else { "" },
+            match self.act {
+                Act::None => "",
+                Act::Relu => "_relu",
+                Act::Tanh => "_tanh",
+                Act::Sigmoid => "_sigmoid",
+            }
+        )
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let want = 2 + self.bias as usize;
+        if i.len() != want {
+            return Err(GraphError::Shape(format!(
+                "{} takes {want} inputs, got {}",
+                self.name(),
+                i.len()
+            )));
+        }
+        let out = self.mm().infer(&i[..2])?;
+        if self.bias {
+            let n = *out[0].shape.last().unwrap();
+            if i[2].shape != [n] || i[2].dtype != DType::F32 {
+                return Err(GraphError::Shape(format!(
+                    "{}: bias must be f32 [{n}], got {:?}",
+                    self.name(),
+                    i[2].shape
+                )));
+            }
+        }
+        Ok(out)
+    }
+    fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        let mut c = self.mm().reference(&i[..2], o).remove(0);
+        let n = *c.shape.last().unwrap();
+        for (k, v) in c.data.iter_mut().enumerate() {
+            let x = if self.bias { *v + i[2].data[k % n] } else { *v };
+            *v = self.act.eval(x);
+        }
+        vec![c]
+    }
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        o: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let dy = gr[0].unwrap();
+        // Relu, tanh and sigmoid derivatives are functions of the output (relu: y > 0 iff x > 0).
+        let dpre = match self.act.unary() {
+            None => dy,
+            Some(k) => g.apply1(UnaryGrad(k), &[o[0], o[0], dy])?,
+        };
+        let mut out =
+            matmul_backward(self.trans_a, self.trans_b, g, i[0], i[1], dpre, &needs[..2])?;
+        if self.bias {
+            let n = g.shape(i[2]).to_vec();
+            out.push(if needs[2] {
+                Some(g.sum_to(dpre, &n)?)
+            } else {
+                None
+            });
+        }
+        Ok(out)
+    }
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (gm, _) = self.mm().gemm(&i[0].shape, &i[1].shape)?;
+        let v = match self.variant {
+            Some(v) if !v.supports(cx.profile, &gm, self.trans_a) => {
+                return Err(GraphError::Op {
+                    op: self.name(),
+                    msg: format!(
+                        "variant {} cannot run {gm:?} on {}",
+                        v.name(),
+                        cx.profile.name
+                    ),
+                })
+            }
+            Some(v) => v,
+            None => choose(cx.profile, &gm, self.trans_a, self.trans_b),
+        };
+        Ok(Plan::one(variant_launch(
+            v,
+            &gm,
+            self.trans_a,
+            self.trans_b,
+            self.bias,
+            self.act,
+        )))
+    }
+}
+
+/// Times every candidate for this GEMM once (unless the cache already has an answer or tuning is off)
+/// and records the fastest in the autotune cache. Returns the choice.
+pub fn autotune_gemm(
+    gpu: &Arc<Gpu>,
+    g: &Gemm,
+    trans_a: bool,
+    trans_b: bool,
+) -> Result<MatmulVariant> {
+    let p = &gpu.profile;
+    if !autotune::enabled() {
+        return Ok(heuristic(p, g, trans_a));
+    }
+    let key = tune_key(g, trans_a, trans_b);
+    if let Some(v) = autotune::lookup(p, &key).and_then(|s| MatmulVariant::from_name(&s)) {
+        if v.supports(p, g, trans_a) {
+            return Ok(v);
+        }
+    }
+    let cands = candidates(p, g, trans_a);
+    let mut best: Option<(f64, MatmulVariant)> = None;
+    if cands.len() > 1 {
+        for &v in &cands {
+            let t = time_variant(gpu, g, trans_a, trans_b, v, 5, 1.0)?;
+            if best.is_none_or(|(bt, _)| t.median < bt) {
+                best = Some((t.median, v));
+            }
+        }
+    }
+    let choice = best
+        .map(|(_, v)| v)
+        .unwrap_or_else(|| heuristic(p, g, trans_a));
+    // Persisting is best effort: a read-only cache directory only costs re-tuning next run.
+    let _ = autotune::record(p, &key, choice.name());
+    Ok(choice)
+}
+
+/// The operand shapes of a GEMM: `([batch?] m x k or k x m, [batch?] k x n or n x k)`.
+pub fn gemm_operand_shapes(g: &Gemm, trans_a: bool, trans_b: bool) -> (Vec<usize>, Vec<usize>) {
+    let mut sa = if trans_a {
+        vec![g.k, g.m]
+    } else {
+        vec![g.m, g.k]
+    };
+    let mut sb = if trans_b {
+        vec![g.n, g.k]
+    } else {
+        vec![g.k, g.n]
+    };
+    if g.batch > 1 {
+        if g.a_batch_stride > 0 {
+            sa.insert(0, g.batch);
+        }
+        if g.b_batch_stride > 0 {
+            sb.insert(0, g.batch);
+        }
+        if g.a_batch_stride == 0 && g.b_batch_stride == 0 {
+            sa.insert(0, g.batch);
+        }
+    }
+    (sa, sb)
+}
+
+/// Times one forced variant on random data (wall clock, first run untimed).
+pub fn time_variant(
+    gpu: &Arc<Gpu>,
+    g: &Gemm,
+    trans_a: bool,
+    trans_b: bool,
+    v: MatmulVariant,
+    runs: usize,
+    budget_s: f64,
+) -> Result<timing::Timing> {
+    let (sa, sb) = gemm_operand_shapes(g, trans_a, trans_b);
+    let mut gr = Graph::new();
+    let a = gr.input_f32("a", &sa)?;
+    let b = gr.input_f32("b", &sb)?;
+    let c = gr.apply1(
+        MatmulEx {
+            trans_a,
+            trans_b,
+            bias: false,
+            act: Act::None,
+            variant: Some(v),
+        },
+        &[a, b],
+    )?;
+    let store = ParamStore::new();
+    let ex = GpuExecutor::compile(gpu, &gr, &store, &[c])?;
+    let mut rng = crate::rng::Rng::new(7);
+    for (name, s) in [("a", &sa), ("b", &sb)] {
+        let n: usize = s.iter().product();
+        let data: Vec<f32> = (0..n)
+            .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+            .collect();
+        ex.set_input_f32(name, &data)?;
+    }
+    let t = timing::time_gpu(gpu, runs, budget_s, || {
+        ex.run()
+            .map_err(|e| crate::gpu::GpuError::Validation(e.to_string()))
+    })?;
+    Ok(t)
+}
+
+/// Tunes every matmul node of a graph (call before `GpuExecutor::compile`). Returns how many GEMM keys
+/// were looked at.
+pub fn autotune_graph(gpu: &Arc<Gpu>, graph: &Graph) -> Result<usize> {
+    let mut n = 0;
+    for node in &graph.nodes {
+        let name = node.op.name();
+        if !(name.starts_with("matmul") || name.starts_with("linear")) || node.inputs.len() < 2 {
+            continue;
+        }
+        let (ta, tb) = (name.contains("_ta"), name.contains("_tb"));
+        let mm = Matmul {
+            trans_a: ta,
+            trans_b: tb,
+        };
+        if let Ok((gm, _)) = mm.gemm(graph.shape(node.inputs[0]), graph.shape(node.inputs[1])) {
+            autotune_gemm(gpu, &gm, ta, tb)?;
+            n += 1;
+        }
+    }
+    Ok(n)
 }
 
 impl Graph {
@@ -234,5 +765,49 @@ impl Graph {
         trans_b: bool,
     ) -> Result<Tensor> {
         self.apply1(Matmul { trans_a, trans_b }, &[a, b])
+    }
+    /// A matmul forced onto one kernel variant (tests, benchmarks).
+    pub fn matmul_variant(
+        &mut self,
+        a: Tensor,
+        b: Tensor,
+        trans_a: bool,
+        trans_b: bool,
+        variant: MatmulVariant,
+    ) -> Result<Tensor> {
+        self.apply1(
+            MatmulEx {
+                trans_a,
+                trans_b,
+                bias: false,
+                act: Act::None,
+                variant: Some(variant),
+            },
+            &[a, b],
+        )
+    }
+    /// `act(x w + b)` in one kernel: x `[.., K]`, w `[K, N]`, b `[N]`.
+    pub fn linear(&mut self, x: Tensor, w: Tensor, b: Option<Tensor>, act: Act) -> Result<Tensor> {
+        self.linear_variant(x, w, b, act, None)
+    }
+    pub fn linear_variant(
+        &mut self,
+        x: Tensor,
+        w: Tensor,
+        b: Option<Tensor>,
+        act: Act,
+        variant: Option<MatmulVariant>,
+    ) -> Result<Tensor> {
+        let op = MatmulEx {
+            trans_a: false,
+            trans_b: false,
+            bias: b.is_some(),
+            act,
+            variant,
+        };
+        match b {
+            Some(b) => self.apply1(op, &[x, w, b]),
+            None => self.apply1(op, &[x, w]),
+        }
     }
 }

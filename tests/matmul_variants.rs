@@ -1,0 +1,252 @@
+//! Every matmul kernel variant forced explicitly against the f64 reference, on awkward shapes (1, primes,
+//! non-multiples of the tile, more than one workgroup), all transposes and batch strides; plus the fused
+//! bias + activation epilogue (forward and gradients via `check_op`).
+//!
+//! Tolerances: inputs are U(-1, 1) and K <= 260, so an fp32 dot product is off by at most about
+//! K * 2^-24 * K (worst case, ~4e-3 for K = 260) and typically sqrt(K) * 2^-24 * sqrt(K) (~1.6e-5): `atol
+//! 1e-4, rtol 1e-3` (the op suite's F32_TOL) catches indexing errors (which are O(1)) without flaking.
+//! Variants differ only in summation order, so they agree with each other to the same tolerance.
+//!
+//! Shader compile of the big unrolled software kernels takes seconds on lavapipe per (variant, transpose,
+//! epilogue) combination, so the big tiles are compiled for few flag combinations.
+
+mod common;
+
+use common::*;
+use marie::graph::ops::matmul::{heuristic, tune_key, Act, Gemm, Matmul, MatmulVariant};
+use marie::graph::{GpuExecutor, Graph, ParamStore};
+use marie::rng::Rng;
+
+/// (a shape, b shape, trans_a, trans_b)
+type Case = (Vec<usize>, Vec<usize>, bool, bool);
+
+fn run_forced(v: MatmulVariant, cases: &[Case]) {
+    let gpu = gpu();
+    for (sa, sb, ta, tb) in cases {
+        let (ta, tb) = (*ta, *tb);
+        let name = format!(
+            "{} {sa:?}{} x {sb:?}{}",
+            v.name(),
+            if ta { "^T" } else { "" },
+            if tb { "^T" } else { "" }
+        );
+        let mm = Matmul {
+            trans_a: ta,
+            trans_b: tb,
+        };
+        let (gm, _) = mm.gemm(sa, sb).unwrap();
+        assert!(
+            v.supports(&gpu.profile, &gm, ta),
+            "{name}: test case not supported by the variant"
+        );
+        let mut rng = Rng::new(seed(&name));
+        let av = draw(&f(sa, Gen::Uniform(-1.0, 1.0)), &mut rng);
+        let bv = draw(&f(sb, Gen::Uniform(-1.0, 1.0)), &mut rng);
+        let mut g = Graph::new();
+        let a = g.input_f32("a", sa).unwrap();
+        let b = g.input_f32("b", sb).unwrap();
+        let c = g.matmul_variant(a, b, ta, tb, v).unwrap();
+        let ex = GpuExecutor::compile(&gpu, &g, &ParamStore::new(), &[c])
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        ex.set_input_f32("a", &av.to_f32()).unwrap();
+        ex.set_input_f32("b", &bv.to_f32()).unwrap();
+        ex.run().unwrap();
+        let got = ex.read_one(c).unwrap();
+        let want = marie::graph::ops::matmul::gemm_ref(&gm, ta, tb, &av.data, &bv.data);
+        assert_close(&name, &got, &want, F32_TOL);
+    }
+}
+
+fn c(a: &[usize], b: &[usize], ta: bool, tb: bool) -> Case {
+    (a.to_vec(), b.to_vec(), ta, tb)
+}
+
+/// Shapes any variant must take: 1, primes, ragged edges, several workgroups, batches and broadcasts.
+fn general_cases() -> Vec<Case> {
+    vec![
+        c(&[1, 1], &[1, 1], false, false),
+        c(&[7, 13], &[13, 5], false, false),
+        c(&[131, 37], &[37, 259], false, false),
+        c(&[13, 7], &[13, 5], true, false),
+        c(&[7, 13], &[5, 13], false, true),
+        c(&[67, 129], &[71, 67], true, true),
+        c(&[3, 11, 17], &[3, 17, 19], false, false),
+        c(&[5, 7], &[3, 7, 4], false, false),
+        c(&[2, 17, 11], &[2, 19, 17], true, true),
+    ]
+}
+
+/// Shapes for the software kernels (N, K and, with A transposed, M multiples of 4).
+fn sw_cases(all_transposes: bool) -> Vec<Case> {
+    let mut v = vec![
+        c(&[1, 4], &[4, 4], false, false),
+        c(&[5, 20], &[20, 68], false, false),
+        c(&[67, 132], &[132, 136], false, false),
+        c(&[3, 13, 8], &[3, 8, 12], false, false),
+        c(&[13, 8], &[2, 8, 12], false, false),
+    ];
+    if all_transposes {
+        v.extend([
+            c(&[20, 68], &[20, 4], true, false),
+            c(&[5, 20], &[68, 20], false, true),
+            c(&[2, 12, 68], &[2, 132, 12], true, true),
+        ]);
+    } else {
+        v.push(c(&[2, 132, 68], &[2, 36, 132], true, true));
+    }
+    v
+}
+
+fn sw_available(v: MatmulVariant) -> bool {
+    let gpu = gpu();
+    let g = Gemm {
+        batch: 1,
+        m: 4,
+        n: 4,
+        k: 4,
+        a_batch_stride: 0,
+        b_batch_stride: 0,
+    };
+    let ok = v.supports(&gpu.profile, &g, false);
+    if !ok {
+        eprintln!(
+            "skipping {}: needs llvmpipe with subgroups (adapter: {})",
+            v.name(),
+            gpu.describe()
+        );
+    }
+    ok
+}
+
+#[test]
+fn portable_variant() {
+    run_forced(MatmulVariant::Portable, &general_cases());
+}
+
+#[test]
+fn regblock_variant() {
+    let mut cases = general_cases();
+    cases.remove(0); // 1x1: too small for its vec4 bindings (it declines; `supports` is false)
+                     // Aligned (vec4 global loads) and ragged in one: N = 260, K = 36 with every transpose.
+    cases.extend([
+        c(&[129, 36], &[36, 260], false, false),
+        c(&[36, 132], &[260, 36], true, true),
+    ]);
+    run_forced(MatmulVariant::RegBlock, &cases);
+}
+
+#[test]
+fn software_subgroup_variants() {
+    for (v, all) in [
+        (MatmulVariant::SwSg16x64, true),
+        (MatmulVariant::SwSg64x64, false),
+        (MatmulVariant::SwSg32x128, false),
+    ] {
+        if sw_available(v) {
+            let mut cases = sw_cases(all);
+            if !all {
+                cases.truncate(3);
+                cases.push(c(&[2, 132, 68], &[2, 36, 132], true, true));
+            }
+            run_forced(v, &cases);
+        }
+    }
+}
+
+#[test]
+fn software_uniform_variant() {
+    let mut cases = sw_cases(false);
+    cases.truncate(3);
+    cases.push(c(&[2, 12, 68], &[2, 132, 12], true, true));
+    run_forced(MatmulVariant::SwU32x64, &cases);
+}
+
+#[test]
+fn forced_variant_that_cannot_run_is_an_error() {
+    let gpu = gpu();
+    let mut g = Graph::new();
+    let a = g.input_f32("a", &[5, 7]).unwrap();
+    let b = g.input_f32("b", &[7, 5]).unwrap();
+    let y = g
+        .matmul_variant(a, b, false, false, MatmulVariant::SwU32x64)
+        .unwrap();
+    let e = GpuExecutor::compile(&gpu, &g, &ParamStore::new(), &[y])
+        .err()
+        .expect("K = 7 is not 4-aligned")
+        .to_string();
+    assert!(e.contains("sw_u_32x64"), "{e}");
+}
+
+#[test]
+fn fused_linear_forward_and_backward() {
+    // Default choice (heuristic) and, on aligned shapes, the software kernel's epilogue.
+    const GRAD_TOL: Tol = Tol {
+        atol: 1e-3,
+        rtol: 1e-3,
+    };
+    for (act, x, n) in [
+        (Act::Relu, vec![2, 7, 13], 5),
+        (Act::Tanh, vec![9, 12], 8),
+        (Act::None, vec![3, 8], 12),
+        (Act::Sigmoid, vec![17, 8], 4),
+    ] {
+        let k = *x.last().unwrap();
+        check_op(
+            &format!("linear {act:?} {x:?} -> {n}"),
+            &[
+                f(&x, Gen::AwayFromZero(0.05, 1.0)),
+                f(&[k, n], Gen::Uniform(-1.0, 1.0)),
+                f(&[n], Gen::Uniform(-1.0, 1.0)),
+            ],
+            F32_TOL,
+            GRAD_TOL,
+            |g, v| g.linear(v[0], v[1], Some(v[2]), act),
+        );
+    }
+    // No bias, forced portable epilogue.
+    check_op(
+        "linear relu portable no bias",
+        &[
+            f(&[6, 5], Gen::AwayFromZero(0.05, 1.0)),
+            f(&[5, 3], Gen::Uniform(-1.0, 1.0)),
+        ],
+        F32_TOL,
+        Tol {
+            atol: 1e-3,
+            rtol: 1e-3,
+        },
+        |g, v| g.linear_variant(v[0], v[1], None, Act::Relu, Some(MatmulVariant::Portable)),
+    );
+}
+
+#[test]
+fn heuristic_and_keys() {
+    let gpu = gpu();
+    let p = &gpu.profile;
+    let g = Gemm {
+        batch: 1,
+        m: 24300,
+        n: 768,
+        k: 256,
+        a_batch_stride: 0,
+        b_batch_stride: 0,
+    };
+    let v = heuristic(p, &g, false);
+    assert!(v.supports(p, &g, false));
+    if p.software && p.subgroups && p.name.contains("llvmpipe") {
+        assert_eq!(v, MatmulVariant::SwSg64x64);
+    }
+    let odd = Gemm { k: 7, ..g };
+    assert!(heuristic(p, &odd, false).supports(p, &odd, false));
+    assert_eq!(
+        tune_key(&g, false, true),
+        "matmul m32768 n1024 k256 b1 a4 tb"
+    );
+    assert_eq!(
+        tune_key(&odd, true, false),
+        "matmul m32768 n1024 k8 b1 u ta"
+    );
+    for v in MatmulVariant::ALL {
+        assert_eq!(MatmulVariant::from_name(v.name()), Some(v));
+    }
+}
