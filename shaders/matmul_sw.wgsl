@@ -7,11 +7,26 @@ override TRANS_B: bool = false;
 override BIAS: bool = false;
 // 0 none, 1 relu, 2 tanh, 3 sigmoid
 override ACT: u32 = 0u;
+// N % 4 == 0: C rows hold whole vec4s (else scalar stores; only with TRANS_B).
+override VEC_STORE: bool = true;
 
 @group(0) @binding(1) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read_write> c4: array<vec4<f32>>;
+
+// Stores 4 outputs at flat index i, of which `left` (>= 1) are inside the row.
+fn st(i: u32, left: u32, v: vec4<f32>) {
+    if VEC_STORE { c4[i >> 2u] = v; return; }
+    for (var j = 0u; j < min(left, 4u); j++) { c4[(i + j) >> 2u][(i + j) & 3u] = v[j]; }
+}
+
+fn ldbias(n: u32, N: u32) -> vec4<f32> {
+    if VEC_STORE { return bias4[n >> 2u]; }
+    var v = vec4<f32>(0.0);
+    for (var j = 0u; j < 4u; j++) { if n + j < N { v[j] = bias4[(n + j) >> 2u][(n + j) & 3u]; } }
+    return v;
+}
 
 fn act4(v: vec4<f32>) -> vec4<f32> {
     if ACT == 1u { return max(v, vec4<f32>(0.0)); }
@@ -27,9 +42,9 @@ fn mm_sg_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
     let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
     let m0 = wid.y * 64u; let n0 = wid.x * 64u;
     let nq0 = n0 + 0u + 4u * l;
-    let nc0 = min(nq0, N - 4u);
+    let nc0 = min(nq0, max(N, 4u) - 4u);
     let nq1 = n0 + 32u + 4u * l;
-    let nc1 = min(nq1, N - 4u);
+    let nc1 = min(nq1, max(N, 4u) - 4u);
     var ra0: u32;
     if TRANS_A { ra0 = min(m0 + 0u + 4u * (l & 1u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
     var ra1: u32;
@@ -180,10 +195,10 @@ fn mm_sg_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
         var b2_0: vec4<f32>;
         var b3_0: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nc0 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nc0 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nc0 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nc0 + 3u, N - 1u) * K + k) >> 2u];
+            let t0 = b4[(bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u];
+            let t1 = b4[(bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u];
+            let t2 = b4[(bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u];
+            let t3 = b4[(bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u];
             b0_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
             b1_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
             b2_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
@@ -199,10 +214,10 @@ fn mm_sg_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
         var b2_1: vec4<f32>;
         var b3_1: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nc1 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nc1 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nc1 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nc1 + 3u, N - 1u) * K + k) >> 2u];
+            let t0 = b4[(bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u];
+            let t1 = b4[(bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u];
+            let t2 = b4[(bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u];
+            let t3 = b4[(bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u];
             b0_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
             b1_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
             b2_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
@@ -871,137 +886,137 @@ fn mm_sg_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
         acc_63_1 = fma(vec4<f32>(s63.w), b3_1, acc_63_1);
     }
     var bv0 = vec4<f32>(0.0);
-    if BIAS { bv0 = bias4[nc0 >> 2u]; }
+    if BIAS { bv0 = ldbias(nq0, N); }
     var bv1 = vec4<f32>(0.0);
-    if BIAS { bv1 = bias4[nc1 >> 2u]; }
-    if m0 + 0u < M && nq0 < N { c4[(cbase + (m0 + 0u) * N + nq0) >> 2u] = act4(acc_0_0 + bv0); }
-    if m0 + 0u < M && nq1 < N { c4[(cbase + (m0 + 0u) * N + nq1) >> 2u] = act4(acc_0_1 + bv1); }
-    if m0 + 1u < M && nq0 < N { c4[(cbase + (m0 + 1u) * N + nq0) >> 2u] = act4(acc_1_0 + bv0); }
-    if m0 + 1u < M && nq1 < N { c4[(cbase + (m0 + 1u) * N + nq1) >> 2u] = act4(acc_1_1 + bv1); }
-    if m0 + 2u < M && nq0 < N { c4[(cbase + (m0 + 2u) * N + nq0) >> 2u] = act4(acc_2_0 + bv0); }
-    if m0 + 2u < M && nq1 < N { c4[(cbase + (m0 + 2u) * N + nq1) >> 2u] = act4(acc_2_1 + bv1); }
-    if m0 + 3u < M && nq0 < N { c4[(cbase + (m0 + 3u) * N + nq0) >> 2u] = act4(acc_3_0 + bv0); }
-    if m0 + 3u < M && nq1 < N { c4[(cbase + (m0 + 3u) * N + nq1) >> 2u] = act4(acc_3_1 + bv1); }
-    if m0 + 4u < M && nq0 < N { c4[(cbase + (m0 + 4u) * N + nq0) >> 2u] = act4(acc_4_0 + bv0); }
-    if m0 + 4u < M && nq1 < N { c4[(cbase + (m0 + 4u) * N + nq1) >> 2u] = act4(acc_4_1 + bv1); }
-    if m0 + 5u < M && nq0 < N { c4[(cbase + (m0 + 5u) * N + nq0) >> 2u] = act4(acc_5_0 + bv0); }
-    if m0 + 5u < M && nq1 < N { c4[(cbase + (m0 + 5u) * N + nq1) >> 2u] = act4(acc_5_1 + bv1); }
-    if m0 + 6u < M && nq0 < N { c4[(cbase + (m0 + 6u) * N + nq0) >> 2u] = act4(acc_6_0 + bv0); }
-    if m0 + 6u < M && nq1 < N { c4[(cbase + (m0 + 6u) * N + nq1) >> 2u] = act4(acc_6_1 + bv1); }
-    if m0 + 7u < M && nq0 < N { c4[(cbase + (m0 + 7u) * N + nq0) >> 2u] = act4(acc_7_0 + bv0); }
-    if m0 + 7u < M && nq1 < N { c4[(cbase + (m0 + 7u) * N + nq1) >> 2u] = act4(acc_7_1 + bv1); }
-    if m0 + 8u < M && nq0 < N { c4[(cbase + (m0 + 8u) * N + nq0) >> 2u] = act4(acc_8_0 + bv0); }
-    if m0 + 8u < M && nq1 < N { c4[(cbase + (m0 + 8u) * N + nq1) >> 2u] = act4(acc_8_1 + bv1); }
-    if m0 + 9u < M && nq0 < N { c4[(cbase + (m0 + 9u) * N + nq0) >> 2u] = act4(acc_9_0 + bv0); }
-    if m0 + 9u < M && nq1 < N { c4[(cbase + (m0 + 9u) * N + nq1) >> 2u] = act4(acc_9_1 + bv1); }
-    if m0 + 10u < M && nq0 < N { c4[(cbase + (m0 + 10u) * N + nq0) >> 2u] = act4(acc_10_0 + bv0); }
-    if m0 + 10u < M && nq1 < N { c4[(cbase + (m0 + 10u) * N + nq1) >> 2u] = act4(acc_10_1 + bv1); }
-    if m0 + 11u < M && nq0 < N { c4[(cbase + (m0 + 11u) * N + nq0) >> 2u] = act4(acc_11_0 + bv0); }
-    if m0 + 11u < M && nq1 < N { c4[(cbase + (m0 + 11u) * N + nq1) >> 2u] = act4(acc_11_1 + bv1); }
-    if m0 + 12u < M && nq0 < N { c4[(cbase + (m0 + 12u) * N + nq0) >> 2u] = act4(acc_12_0 + bv0); }
-    if m0 + 12u < M && nq1 < N { c4[(cbase + (m0 + 12u) * N + nq1) >> 2u] = act4(acc_12_1 + bv1); }
-    if m0 + 13u < M && nq0 < N { c4[(cbase + (m0 + 13u) * N + nq0) >> 2u] = act4(acc_13_0 + bv0); }
-    if m0 + 13u < M && nq1 < N { c4[(cbase + (m0 + 13u) * N + nq1) >> 2u] = act4(acc_13_1 + bv1); }
-    if m0 + 14u < M && nq0 < N { c4[(cbase + (m0 + 14u) * N + nq0) >> 2u] = act4(acc_14_0 + bv0); }
-    if m0 + 14u < M && nq1 < N { c4[(cbase + (m0 + 14u) * N + nq1) >> 2u] = act4(acc_14_1 + bv1); }
-    if m0 + 15u < M && nq0 < N { c4[(cbase + (m0 + 15u) * N + nq0) >> 2u] = act4(acc_15_0 + bv0); }
-    if m0 + 15u < M && nq1 < N { c4[(cbase + (m0 + 15u) * N + nq1) >> 2u] = act4(acc_15_1 + bv1); }
-    if m0 + 16u < M && nq0 < N { c4[(cbase + (m0 + 16u) * N + nq0) >> 2u] = act4(acc_16_0 + bv0); }
-    if m0 + 16u < M && nq1 < N { c4[(cbase + (m0 + 16u) * N + nq1) >> 2u] = act4(acc_16_1 + bv1); }
-    if m0 + 17u < M && nq0 < N { c4[(cbase + (m0 + 17u) * N + nq0) >> 2u] = act4(acc_17_0 + bv0); }
-    if m0 + 17u < M && nq1 < N { c4[(cbase + (m0 + 17u) * N + nq1) >> 2u] = act4(acc_17_1 + bv1); }
-    if m0 + 18u < M && nq0 < N { c4[(cbase + (m0 + 18u) * N + nq0) >> 2u] = act4(acc_18_0 + bv0); }
-    if m0 + 18u < M && nq1 < N { c4[(cbase + (m0 + 18u) * N + nq1) >> 2u] = act4(acc_18_1 + bv1); }
-    if m0 + 19u < M && nq0 < N { c4[(cbase + (m0 + 19u) * N + nq0) >> 2u] = act4(acc_19_0 + bv0); }
-    if m0 + 19u < M && nq1 < N { c4[(cbase + (m0 + 19u) * N + nq1) >> 2u] = act4(acc_19_1 + bv1); }
-    if m0 + 20u < M && nq0 < N { c4[(cbase + (m0 + 20u) * N + nq0) >> 2u] = act4(acc_20_0 + bv0); }
-    if m0 + 20u < M && nq1 < N { c4[(cbase + (m0 + 20u) * N + nq1) >> 2u] = act4(acc_20_1 + bv1); }
-    if m0 + 21u < M && nq0 < N { c4[(cbase + (m0 + 21u) * N + nq0) >> 2u] = act4(acc_21_0 + bv0); }
-    if m0 + 21u < M && nq1 < N { c4[(cbase + (m0 + 21u) * N + nq1) >> 2u] = act4(acc_21_1 + bv1); }
-    if m0 + 22u < M && nq0 < N { c4[(cbase + (m0 + 22u) * N + nq0) >> 2u] = act4(acc_22_0 + bv0); }
-    if m0 + 22u < M && nq1 < N { c4[(cbase + (m0 + 22u) * N + nq1) >> 2u] = act4(acc_22_1 + bv1); }
-    if m0 + 23u < M && nq0 < N { c4[(cbase + (m0 + 23u) * N + nq0) >> 2u] = act4(acc_23_0 + bv0); }
-    if m0 + 23u < M && nq1 < N { c4[(cbase + (m0 + 23u) * N + nq1) >> 2u] = act4(acc_23_1 + bv1); }
-    if m0 + 24u < M && nq0 < N { c4[(cbase + (m0 + 24u) * N + nq0) >> 2u] = act4(acc_24_0 + bv0); }
-    if m0 + 24u < M && nq1 < N { c4[(cbase + (m0 + 24u) * N + nq1) >> 2u] = act4(acc_24_1 + bv1); }
-    if m0 + 25u < M && nq0 < N { c4[(cbase + (m0 + 25u) * N + nq0) >> 2u] = act4(acc_25_0 + bv0); }
-    if m0 + 25u < M && nq1 < N { c4[(cbase + (m0 + 25u) * N + nq1) >> 2u] = act4(acc_25_1 + bv1); }
-    if m0 + 26u < M && nq0 < N { c4[(cbase + (m0 + 26u) * N + nq0) >> 2u] = act4(acc_26_0 + bv0); }
-    if m0 + 26u < M && nq1 < N { c4[(cbase + (m0 + 26u) * N + nq1) >> 2u] = act4(acc_26_1 + bv1); }
-    if m0 + 27u < M && nq0 < N { c4[(cbase + (m0 + 27u) * N + nq0) >> 2u] = act4(acc_27_0 + bv0); }
-    if m0 + 27u < M && nq1 < N { c4[(cbase + (m0 + 27u) * N + nq1) >> 2u] = act4(acc_27_1 + bv1); }
-    if m0 + 28u < M && nq0 < N { c4[(cbase + (m0 + 28u) * N + nq0) >> 2u] = act4(acc_28_0 + bv0); }
-    if m0 + 28u < M && nq1 < N { c4[(cbase + (m0 + 28u) * N + nq1) >> 2u] = act4(acc_28_1 + bv1); }
-    if m0 + 29u < M && nq0 < N { c4[(cbase + (m0 + 29u) * N + nq0) >> 2u] = act4(acc_29_0 + bv0); }
-    if m0 + 29u < M && nq1 < N { c4[(cbase + (m0 + 29u) * N + nq1) >> 2u] = act4(acc_29_1 + bv1); }
-    if m0 + 30u < M && nq0 < N { c4[(cbase + (m0 + 30u) * N + nq0) >> 2u] = act4(acc_30_0 + bv0); }
-    if m0 + 30u < M && nq1 < N { c4[(cbase + (m0 + 30u) * N + nq1) >> 2u] = act4(acc_30_1 + bv1); }
-    if m0 + 31u < M && nq0 < N { c4[(cbase + (m0 + 31u) * N + nq0) >> 2u] = act4(acc_31_0 + bv0); }
-    if m0 + 31u < M && nq1 < N { c4[(cbase + (m0 + 31u) * N + nq1) >> 2u] = act4(acc_31_1 + bv1); }
-    if m0 + 32u < M && nq0 < N { c4[(cbase + (m0 + 32u) * N + nq0) >> 2u] = act4(acc_32_0 + bv0); }
-    if m0 + 32u < M && nq1 < N { c4[(cbase + (m0 + 32u) * N + nq1) >> 2u] = act4(acc_32_1 + bv1); }
-    if m0 + 33u < M && nq0 < N { c4[(cbase + (m0 + 33u) * N + nq0) >> 2u] = act4(acc_33_0 + bv0); }
-    if m0 + 33u < M && nq1 < N { c4[(cbase + (m0 + 33u) * N + nq1) >> 2u] = act4(acc_33_1 + bv1); }
-    if m0 + 34u < M && nq0 < N { c4[(cbase + (m0 + 34u) * N + nq0) >> 2u] = act4(acc_34_0 + bv0); }
-    if m0 + 34u < M && nq1 < N { c4[(cbase + (m0 + 34u) * N + nq1) >> 2u] = act4(acc_34_1 + bv1); }
-    if m0 + 35u < M && nq0 < N { c4[(cbase + (m0 + 35u) * N + nq0) >> 2u] = act4(acc_35_0 + bv0); }
-    if m0 + 35u < M && nq1 < N { c4[(cbase + (m0 + 35u) * N + nq1) >> 2u] = act4(acc_35_1 + bv1); }
-    if m0 + 36u < M && nq0 < N { c4[(cbase + (m0 + 36u) * N + nq0) >> 2u] = act4(acc_36_0 + bv0); }
-    if m0 + 36u < M && nq1 < N { c4[(cbase + (m0 + 36u) * N + nq1) >> 2u] = act4(acc_36_1 + bv1); }
-    if m0 + 37u < M && nq0 < N { c4[(cbase + (m0 + 37u) * N + nq0) >> 2u] = act4(acc_37_0 + bv0); }
-    if m0 + 37u < M && nq1 < N { c4[(cbase + (m0 + 37u) * N + nq1) >> 2u] = act4(acc_37_1 + bv1); }
-    if m0 + 38u < M && nq0 < N { c4[(cbase + (m0 + 38u) * N + nq0) >> 2u] = act4(acc_38_0 + bv0); }
-    if m0 + 38u < M && nq1 < N { c4[(cbase + (m0 + 38u) * N + nq1) >> 2u] = act4(acc_38_1 + bv1); }
-    if m0 + 39u < M && nq0 < N { c4[(cbase + (m0 + 39u) * N + nq0) >> 2u] = act4(acc_39_0 + bv0); }
-    if m0 + 39u < M && nq1 < N { c4[(cbase + (m0 + 39u) * N + nq1) >> 2u] = act4(acc_39_1 + bv1); }
-    if m0 + 40u < M && nq0 < N { c4[(cbase + (m0 + 40u) * N + nq0) >> 2u] = act4(acc_40_0 + bv0); }
-    if m0 + 40u < M && nq1 < N { c4[(cbase + (m0 + 40u) * N + nq1) >> 2u] = act4(acc_40_1 + bv1); }
-    if m0 + 41u < M && nq0 < N { c4[(cbase + (m0 + 41u) * N + nq0) >> 2u] = act4(acc_41_0 + bv0); }
-    if m0 + 41u < M && nq1 < N { c4[(cbase + (m0 + 41u) * N + nq1) >> 2u] = act4(acc_41_1 + bv1); }
-    if m0 + 42u < M && nq0 < N { c4[(cbase + (m0 + 42u) * N + nq0) >> 2u] = act4(acc_42_0 + bv0); }
-    if m0 + 42u < M && nq1 < N { c4[(cbase + (m0 + 42u) * N + nq1) >> 2u] = act4(acc_42_1 + bv1); }
-    if m0 + 43u < M && nq0 < N { c4[(cbase + (m0 + 43u) * N + nq0) >> 2u] = act4(acc_43_0 + bv0); }
-    if m0 + 43u < M && nq1 < N { c4[(cbase + (m0 + 43u) * N + nq1) >> 2u] = act4(acc_43_1 + bv1); }
-    if m0 + 44u < M && nq0 < N { c4[(cbase + (m0 + 44u) * N + nq0) >> 2u] = act4(acc_44_0 + bv0); }
-    if m0 + 44u < M && nq1 < N { c4[(cbase + (m0 + 44u) * N + nq1) >> 2u] = act4(acc_44_1 + bv1); }
-    if m0 + 45u < M && nq0 < N { c4[(cbase + (m0 + 45u) * N + nq0) >> 2u] = act4(acc_45_0 + bv0); }
-    if m0 + 45u < M && nq1 < N { c4[(cbase + (m0 + 45u) * N + nq1) >> 2u] = act4(acc_45_1 + bv1); }
-    if m0 + 46u < M && nq0 < N { c4[(cbase + (m0 + 46u) * N + nq0) >> 2u] = act4(acc_46_0 + bv0); }
-    if m0 + 46u < M && nq1 < N { c4[(cbase + (m0 + 46u) * N + nq1) >> 2u] = act4(acc_46_1 + bv1); }
-    if m0 + 47u < M && nq0 < N { c4[(cbase + (m0 + 47u) * N + nq0) >> 2u] = act4(acc_47_0 + bv0); }
-    if m0 + 47u < M && nq1 < N { c4[(cbase + (m0 + 47u) * N + nq1) >> 2u] = act4(acc_47_1 + bv1); }
-    if m0 + 48u < M && nq0 < N { c4[(cbase + (m0 + 48u) * N + nq0) >> 2u] = act4(acc_48_0 + bv0); }
-    if m0 + 48u < M && nq1 < N { c4[(cbase + (m0 + 48u) * N + nq1) >> 2u] = act4(acc_48_1 + bv1); }
-    if m0 + 49u < M && nq0 < N { c4[(cbase + (m0 + 49u) * N + nq0) >> 2u] = act4(acc_49_0 + bv0); }
-    if m0 + 49u < M && nq1 < N { c4[(cbase + (m0 + 49u) * N + nq1) >> 2u] = act4(acc_49_1 + bv1); }
-    if m0 + 50u < M && nq0 < N { c4[(cbase + (m0 + 50u) * N + nq0) >> 2u] = act4(acc_50_0 + bv0); }
-    if m0 + 50u < M && nq1 < N { c4[(cbase + (m0 + 50u) * N + nq1) >> 2u] = act4(acc_50_1 + bv1); }
-    if m0 + 51u < M && nq0 < N { c4[(cbase + (m0 + 51u) * N + nq0) >> 2u] = act4(acc_51_0 + bv0); }
-    if m0 + 51u < M && nq1 < N { c4[(cbase + (m0 + 51u) * N + nq1) >> 2u] = act4(acc_51_1 + bv1); }
-    if m0 + 52u < M && nq0 < N { c4[(cbase + (m0 + 52u) * N + nq0) >> 2u] = act4(acc_52_0 + bv0); }
-    if m0 + 52u < M && nq1 < N { c4[(cbase + (m0 + 52u) * N + nq1) >> 2u] = act4(acc_52_1 + bv1); }
-    if m0 + 53u < M && nq0 < N { c4[(cbase + (m0 + 53u) * N + nq0) >> 2u] = act4(acc_53_0 + bv0); }
-    if m0 + 53u < M && nq1 < N { c4[(cbase + (m0 + 53u) * N + nq1) >> 2u] = act4(acc_53_1 + bv1); }
-    if m0 + 54u < M && nq0 < N { c4[(cbase + (m0 + 54u) * N + nq0) >> 2u] = act4(acc_54_0 + bv0); }
-    if m0 + 54u < M && nq1 < N { c4[(cbase + (m0 + 54u) * N + nq1) >> 2u] = act4(acc_54_1 + bv1); }
-    if m0 + 55u < M && nq0 < N { c4[(cbase + (m0 + 55u) * N + nq0) >> 2u] = act4(acc_55_0 + bv0); }
-    if m0 + 55u < M && nq1 < N { c4[(cbase + (m0 + 55u) * N + nq1) >> 2u] = act4(acc_55_1 + bv1); }
-    if m0 + 56u < M && nq0 < N { c4[(cbase + (m0 + 56u) * N + nq0) >> 2u] = act4(acc_56_0 + bv0); }
-    if m0 + 56u < M && nq1 < N { c4[(cbase + (m0 + 56u) * N + nq1) >> 2u] = act4(acc_56_1 + bv1); }
-    if m0 + 57u < M && nq0 < N { c4[(cbase + (m0 + 57u) * N + nq0) >> 2u] = act4(acc_57_0 + bv0); }
-    if m0 + 57u < M && nq1 < N { c4[(cbase + (m0 + 57u) * N + nq1) >> 2u] = act4(acc_57_1 + bv1); }
-    if m0 + 58u < M && nq0 < N { c4[(cbase + (m0 + 58u) * N + nq0) >> 2u] = act4(acc_58_0 + bv0); }
-    if m0 + 58u < M && nq1 < N { c4[(cbase + (m0 + 58u) * N + nq1) >> 2u] = act4(acc_58_1 + bv1); }
-    if m0 + 59u < M && nq0 < N { c4[(cbase + (m0 + 59u) * N + nq0) >> 2u] = act4(acc_59_0 + bv0); }
-    if m0 + 59u < M && nq1 < N { c4[(cbase + (m0 + 59u) * N + nq1) >> 2u] = act4(acc_59_1 + bv1); }
-    if m0 + 60u < M && nq0 < N { c4[(cbase + (m0 + 60u) * N + nq0) >> 2u] = act4(acc_60_0 + bv0); }
-    if m0 + 60u < M && nq1 < N { c4[(cbase + (m0 + 60u) * N + nq1) >> 2u] = act4(acc_60_1 + bv1); }
-    if m0 + 61u < M && nq0 < N { c4[(cbase + (m0 + 61u) * N + nq0) >> 2u] = act4(acc_61_0 + bv0); }
-    if m0 + 61u < M && nq1 < N { c4[(cbase + (m0 + 61u) * N + nq1) >> 2u] = act4(acc_61_1 + bv1); }
-    if m0 + 62u < M && nq0 < N { c4[(cbase + (m0 + 62u) * N + nq0) >> 2u] = act4(acc_62_0 + bv0); }
-    if m0 + 62u < M && nq1 < N { c4[(cbase + (m0 + 62u) * N + nq1) >> 2u] = act4(acc_62_1 + bv1); }
-    if m0 + 63u < M && nq0 < N { c4[(cbase + (m0 + 63u) * N + nq0) >> 2u] = act4(acc_63_0 + bv0); }
-    if m0 + 63u < M && nq1 < N { c4[(cbase + (m0 + 63u) * N + nq1) >> 2u] = act4(acc_63_1 + bv1); }
+    if BIAS { bv1 = ldbias(nq1, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 0u < M && nq1 < N { st(cbase + (m0 + 0u) * N + nq1, N - nq1, act4(acc_0_1 + bv1)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 1u < M && nq1 < N { st(cbase + (m0 + 1u) * N + nq1, N - nq1, act4(acc_1_1 + bv1)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 2u < M && nq1 < N { st(cbase + (m0 + 2u) * N + nq1, N - nq1, act4(acc_2_1 + bv1)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 3u < M && nq1 < N { st(cbase + (m0 + 3u) * N + nq1, N - nq1, act4(acc_3_1 + bv1)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 4u < M && nq1 < N { st(cbase + (m0 + 4u) * N + nq1, N - nq1, act4(acc_4_1 + bv1)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 5u < M && nq1 < N { st(cbase + (m0 + 5u) * N + nq1, N - nq1, act4(acc_5_1 + bv1)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 6u < M && nq1 < N { st(cbase + (m0 + 6u) * N + nq1, N - nq1, act4(acc_6_1 + bv1)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 7u < M && nq1 < N { st(cbase + (m0 + 7u) * N + nq1, N - nq1, act4(acc_7_1 + bv1)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 8u < M && nq1 < N { st(cbase + (m0 + 8u) * N + nq1, N - nq1, act4(acc_8_1 + bv1)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 9u < M && nq1 < N { st(cbase + (m0 + 9u) * N + nq1, N - nq1, act4(acc_9_1 + bv1)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 10u < M && nq1 < N { st(cbase + (m0 + 10u) * N + nq1, N - nq1, act4(acc_10_1 + bv1)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 11u < M && nq1 < N { st(cbase + (m0 + 11u) * N + nq1, N - nq1, act4(acc_11_1 + bv1)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 12u < M && nq1 < N { st(cbase + (m0 + 12u) * N + nq1, N - nq1, act4(acc_12_1 + bv1)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 13u < M && nq1 < N { st(cbase + (m0 + 13u) * N + nq1, N - nq1, act4(acc_13_1 + bv1)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 14u < M && nq1 < N { st(cbase + (m0 + 14u) * N + nq1, N - nq1, act4(acc_14_1 + bv1)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 16u < M && nq1 < N { st(cbase + (m0 + 16u) * N + nq1, N - nq1, act4(acc_16_1 + bv1)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 17u < M && nq1 < N { st(cbase + (m0 + 17u) * N + nq1, N - nq1, act4(acc_17_1 + bv1)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 18u < M && nq1 < N { st(cbase + (m0 + 18u) * N + nq1, N - nq1, act4(acc_18_1 + bv1)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 19u < M && nq1 < N { st(cbase + (m0 + 19u) * N + nq1, N - nq1, act4(acc_19_1 + bv1)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 20u < M && nq1 < N { st(cbase + (m0 + 20u) * N + nq1, N - nq1, act4(acc_20_1 + bv1)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 21u < M && nq1 < N { st(cbase + (m0 + 21u) * N + nq1, N - nq1, act4(acc_21_1 + bv1)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 22u < M && nq1 < N { st(cbase + (m0 + 22u) * N + nq1, N - nq1, act4(acc_22_1 + bv1)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 23u < M && nq1 < N { st(cbase + (m0 + 23u) * N + nq1, N - nq1, act4(acc_23_1 + bv1)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 24u < M && nq1 < N { st(cbase + (m0 + 24u) * N + nq1, N - nq1, act4(acc_24_1 + bv1)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 25u < M && nq1 < N { st(cbase + (m0 + 25u) * N + nq1, N - nq1, act4(acc_25_1 + bv1)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 26u < M && nq1 < N { st(cbase + (m0 + 26u) * N + nq1, N - nq1, act4(acc_26_1 + bv1)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 27u < M && nq1 < N { st(cbase + (m0 + 27u) * N + nq1, N - nq1, act4(acc_27_1 + bv1)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 28u < M && nq1 < N { st(cbase + (m0 + 28u) * N + nq1, N - nq1, act4(acc_28_1 + bv1)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 29u < M && nq1 < N { st(cbase + (m0 + 29u) * N + nq1, N - nq1, act4(acc_29_1 + bv1)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 30u < M && nq1 < N { st(cbase + (m0 + 30u) * N + nq1, N - nq1, act4(acc_30_1 + bv1)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 31u < M && nq1 < N { st(cbase + (m0 + 31u) * N + nq1, N - nq1, act4(acc_31_1 + bv1)); }
+    if m0 + 32u < M && nq0 < N { st(cbase + (m0 + 32u) * N + nq0, N - nq0, act4(acc_32_0 + bv0)); }
+    if m0 + 32u < M && nq1 < N { st(cbase + (m0 + 32u) * N + nq1, N - nq1, act4(acc_32_1 + bv1)); }
+    if m0 + 33u < M && nq0 < N { st(cbase + (m0 + 33u) * N + nq0, N - nq0, act4(acc_33_0 + bv0)); }
+    if m0 + 33u < M && nq1 < N { st(cbase + (m0 + 33u) * N + nq1, N - nq1, act4(acc_33_1 + bv1)); }
+    if m0 + 34u < M && nq0 < N { st(cbase + (m0 + 34u) * N + nq0, N - nq0, act4(acc_34_0 + bv0)); }
+    if m0 + 34u < M && nq1 < N { st(cbase + (m0 + 34u) * N + nq1, N - nq1, act4(acc_34_1 + bv1)); }
+    if m0 + 35u < M && nq0 < N { st(cbase + (m0 + 35u) * N + nq0, N - nq0, act4(acc_35_0 + bv0)); }
+    if m0 + 35u < M && nq1 < N { st(cbase + (m0 + 35u) * N + nq1, N - nq1, act4(acc_35_1 + bv1)); }
+    if m0 + 36u < M && nq0 < N { st(cbase + (m0 + 36u) * N + nq0, N - nq0, act4(acc_36_0 + bv0)); }
+    if m0 + 36u < M && nq1 < N { st(cbase + (m0 + 36u) * N + nq1, N - nq1, act4(acc_36_1 + bv1)); }
+    if m0 + 37u < M && nq0 < N { st(cbase + (m0 + 37u) * N + nq0, N - nq0, act4(acc_37_0 + bv0)); }
+    if m0 + 37u < M && nq1 < N { st(cbase + (m0 + 37u) * N + nq1, N - nq1, act4(acc_37_1 + bv1)); }
+    if m0 + 38u < M && nq0 < N { st(cbase + (m0 + 38u) * N + nq0, N - nq0, act4(acc_38_0 + bv0)); }
+    if m0 + 38u < M && nq1 < N { st(cbase + (m0 + 38u) * N + nq1, N - nq1, act4(acc_38_1 + bv1)); }
+    if m0 + 39u < M && nq0 < N { st(cbase + (m0 + 39u) * N + nq0, N - nq0, act4(acc_39_0 + bv0)); }
+    if m0 + 39u < M && nq1 < N { st(cbase + (m0 + 39u) * N + nq1, N - nq1, act4(acc_39_1 + bv1)); }
+    if m0 + 40u < M && nq0 < N { st(cbase + (m0 + 40u) * N + nq0, N - nq0, act4(acc_40_0 + bv0)); }
+    if m0 + 40u < M && nq1 < N { st(cbase + (m0 + 40u) * N + nq1, N - nq1, act4(acc_40_1 + bv1)); }
+    if m0 + 41u < M && nq0 < N { st(cbase + (m0 + 41u) * N + nq0, N - nq0, act4(acc_41_0 + bv0)); }
+    if m0 + 41u < M && nq1 < N { st(cbase + (m0 + 41u) * N + nq1, N - nq1, act4(acc_41_1 + bv1)); }
+    if m0 + 42u < M && nq0 < N { st(cbase + (m0 + 42u) * N + nq0, N - nq0, act4(acc_42_0 + bv0)); }
+    if m0 + 42u < M && nq1 < N { st(cbase + (m0 + 42u) * N + nq1, N - nq1, act4(acc_42_1 + bv1)); }
+    if m0 + 43u < M && nq0 < N { st(cbase + (m0 + 43u) * N + nq0, N - nq0, act4(acc_43_0 + bv0)); }
+    if m0 + 43u < M && nq1 < N { st(cbase + (m0 + 43u) * N + nq1, N - nq1, act4(acc_43_1 + bv1)); }
+    if m0 + 44u < M && nq0 < N { st(cbase + (m0 + 44u) * N + nq0, N - nq0, act4(acc_44_0 + bv0)); }
+    if m0 + 44u < M && nq1 < N { st(cbase + (m0 + 44u) * N + nq1, N - nq1, act4(acc_44_1 + bv1)); }
+    if m0 + 45u < M && nq0 < N { st(cbase + (m0 + 45u) * N + nq0, N - nq0, act4(acc_45_0 + bv0)); }
+    if m0 + 45u < M && nq1 < N { st(cbase + (m0 + 45u) * N + nq1, N - nq1, act4(acc_45_1 + bv1)); }
+    if m0 + 46u < M && nq0 < N { st(cbase + (m0 + 46u) * N + nq0, N - nq0, act4(acc_46_0 + bv0)); }
+    if m0 + 46u < M && nq1 < N { st(cbase + (m0 + 46u) * N + nq1, N - nq1, act4(acc_46_1 + bv1)); }
+    if m0 + 47u < M && nq0 < N { st(cbase + (m0 + 47u) * N + nq0, N - nq0, act4(acc_47_0 + bv0)); }
+    if m0 + 47u < M && nq1 < N { st(cbase + (m0 + 47u) * N + nq1, N - nq1, act4(acc_47_1 + bv1)); }
+    if m0 + 48u < M && nq0 < N { st(cbase + (m0 + 48u) * N + nq0, N - nq0, act4(acc_48_0 + bv0)); }
+    if m0 + 48u < M && nq1 < N { st(cbase + (m0 + 48u) * N + nq1, N - nq1, act4(acc_48_1 + bv1)); }
+    if m0 + 49u < M && nq0 < N { st(cbase + (m0 + 49u) * N + nq0, N - nq0, act4(acc_49_0 + bv0)); }
+    if m0 + 49u < M && nq1 < N { st(cbase + (m0 + 49u) * N + nq1, N - nq1, act4(acc_49_1 + bv1)); }
+    if m0 + 50u < M && nq0 < N { st(cbase + (m0 + 50u) * N + nq0, N - nq0, act4(acc_50_0 + bv0)); }
+    if m0 + 50u < M && nq1 < N { st(cbase + (m0 + 50u) * N + nq1, N - nq1, act4(acc_50_1 + bv1)); }
+    if m0 + 51u < M && nq0 < N { st(cbase + (m0 + 51u) * N + nq0, N - nq0, act4(acc_51_0 + bv0)); }
+    if m0 + 51u < M && nq1 < N { st(cbase + (m0 + 51u) * N + nq1, N - nq1, act4(acc_51_1 + bv1)); }
+    if m0 + 52u < M && nq0 < N { st(cbase + (m0 + 52u) * N + nq0, N - nq0, act4(acc_52_0 + bv0)); }
+    if m0 + 52u < M && nq1 < N { st(cbase + (m0 + 52u) * N + nq1, N - nq1, act4(acc_52_1 + bv1)); }
+    if m0 + 53u < M && nq0 < N { st(cbase + (m0 + 53u) * N + nq0, N - nq0, act4(acc_53_0 + bv0)); }
+    if m0 + 53u < M && nq1 < N { st(cbase + (m0 + 53u) * N + nq1, N - nq1, act4(acc_53_1 + bv1)); }
+    if m0 + 54u < M && nq0 < N { st(cbase + (m0 + 54u) * N + nq0, N - nq0, act4(acc_54_0 + bv0)); }
+    if m0 + 54u < M && nq1 < N { st(cbase + (m0 + 54u) * N + nq1, N - nq1, act4(acc_54_1 + bv1)); }
+    if m0 + 55u < M && nq0 < N { st(cbase + (m0 + 55u) * N + nq0, N - nq0, act4(acc_55_0 + bv0)); }
+    if m0 + 55u < M && nq1 < N { st(cbase + (m0 + 55u) * N + nq1, N - nq1, act4(acc_55_1 + bv1)); }
+    if m0 + 56u < M && nq0 < N { st(cbase + (m0 + 56u) * N + nq0, N - nq0, act4(acc_56_0 + bv0)); }
+    if m0 + 56u < M && nq1 < N { st(cbase + (m0 + 56u) * N + nq1, N - nq1, act4(acc_56_1 + bv1)); }
+    if m0 + 57u < M && nq0 < N { st(cbase + (m0 + 57u) * N + nq0, N - nq0, act4(acc_57_0 + bv0)); }
+    if m0 + 57u < M && nq1 < N { st(cbase + (m0 + 57u) * N + nq1, N - nq1, act4(acc_57_1 + bv1)); }
+    if m0 + 58u < M && nq0 < N { st(cbase + (m0 + 58u) * N + nq0, N - nq0, act4(acc_58_0 + bv0)); }
+    if m0 + 58u < M && nq1 < N { st(cbase + (m0 + 58u) * N + nq1, N - nq1, act4(acc_58_1 + bv1)); }
+    if m0 + 59u < M && nq0 < N { st(cbase + (m0 + 59u) * N + nq0, N - nq0, act4(acc_59_0 + bv0)); }
+    if m0 + 59u < M && nq1 < N { st(cbase + (m0 + 59u) * N + nq1, N - nq1, act4(acc_59_1 + bv1)); }
+    if m0 + 60u < M && nq0 < N { st(cbase + (m0 + 60u) * N + nq0, N - nq0, act4(acc_60_0 + bv0)); }
+    if m0 + 60u < M && nq1 < N { st(cbase + (m0 + 60u) * N + nq1, N - nq1, act4(acc_60_1 + bv1)); }
+    if m0 + 61u < M && nq0 < N { st(cbase + (m0 + 61u) * N + nq0, N - nq0, act4(acc_61_0 + bv0)); }
+    if m0 + 61u < M && nq1 < N { st(cbase + (m0 + 61u) * N + nq1, N - nq1, act4(acc_61_1 + bv1)); }
+    if m0 + 62u < M && nq0 < N { st(cbase + (m0 + 62u) * N + nq0, N - nq0, act4(acc_62_0 + bv0)); }
+    if m0 + 62u < M && nq1 < N { st(cbase + (m0 + 62u) * N + nq1, N - nq1, act4(acc_62_1 + bv1)); }
+    if m0 + 63u < M && nq0 < N { st(cbase + (m0 + 63u) * N + nq0, N - nq0, act4(acc_63_0 + bv0)); }
+    if m0 + 63u < M && nq1 < N { st(cbase + (m0 + 63u) * N + nq1, N - nq1, act4(acc_63_1 + bv1)); }
 }
 
 // 16 x 64 tile per workgroup (A rows by subgroupBroadcast)
@@ -1011,9 +1026,9 @@ fn mm_sg_16x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
     let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
     let m0 = wid.y * 16u; let n0 = wid.x * 64u;
     let nq0 = n0 + 0u + 4u * l;
-    let nc0 = min(nq0, N - 4u);
+    let nc0 = min(nq0, max(N, 4u) - 4u);
     let nq1 = n0 + 32u + 4u * l;
-    let nc1 = min(nq1, N - 4u);
+    let nc1 = min(nq1, max(N, 4u) - 4u);
     var ra0: u32;
     if TRANS_A { ra0 = min(m0 + 0u + 4u * (l & 1u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
     var ra1: u32;
@@ -1056,10 +1071,10 @@ fn mm_sg_16x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
         var b2_0: vec4<f32>;
         var b3_0: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nc0 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nc0 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nc0 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nc0 + 3u, N - 1u) * K + k) >> 2u];
+            let t0 = b4[(bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u];
+            let t1 = b4[(bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u];
+            let t2 = b4[(bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u];
+            let t3 = b4[(bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u];
             b0_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
             b1_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
             b2_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
@@ -1075,10 +1090,10 @@ fn mm_sg_16x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
         var b2_1: vec4<f32>;
         var b3_1: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nc1 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nc1 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nc1 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nc1 + 3u, N - 1u) * K + k) >> 2u];
+            let t0 = b4[(bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u];
+            let t1 = b4[(bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u];
+            let t2 = b4[(bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u];
+            let t3 = b4[(bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u];
             b0_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
             b1_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
             b2_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
@@ -1255,41 +1270,41 @@ fn mm_sg_16x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
         acc_15_1 = fma(vec4<f32>(s15.w), b3_1, acc_15_1);
     }
     var bv0 = vec4<f32>(0.0);
-    if BIAS { bv0 = bias4[nc0 >> 2u]; }
+    if BIAS { bv0 = ldbias(nq0, N); }
     var bv1 = vec4<f32>(0.0);
-    if BIAS { bv1 = bias4[nc1 >> 2u]; }
-    if m0 + 0u < M && nq0 < N { c4[(cbase + (m0 + 0u) * N + nq0) >> 2u] = act4(acc_0_0 + bv0); }
-    if m0 + 0u < M && nq1 < N { c4[(cbase + (m0 + 0u) * N + nq1) >> 2u] = act4(acc_0_1 + bv1); }
-    if m0 + 1u < M && nq0 < N { c4[(cbase + (m0 + 1u) * N + nq0) >> 2u] = act4(acc_1_0 + bv0); }
-    if m0 + 1u < M && nq1 < N { c4[(cbase + (m0 + 1u) * N + nq1) >> 2u] = act4(acc_1_1 + bv1); }
-    if m0 + 2u < M && nq0 < N { c4[(cbase + (m0 + 2u) * N + nq0) >> 2u] = act4(acc_2_0 + bv0); }
-    if m0 + 2u < M && nq1 < N { c4[(cbase + (m0 + 2u) * N + nq1) >> 2u] = act4(acc_2_1 + bv1); }
-    if m0 + 3u < M && nq0 < N { c4[(cbase + (m0 + 3u) * N + nq0) >> 2u] = act4(acc_3_0 + bv0); }
-    if m0 + 3u < M && nq1 < N { c4[(cbase + (m0 + 3u) * N + nq1) >> 2u] = act4(acc_3_1 + bv1); }
-    if m0 + 4u < M && nq0 < N { c4[(cbase + (m0 + 4u) * N + nq0) >> 2u] = act4(acc_4_0 + bv0); }
-    if m0 + 4u < M && nq1 < N { c4[(cbase + (m0 + 4u) * N + nq1) >> 2u] = act4(acc_4_1 + bv1); }
-    if m0 + 5u < M && nq0 < N { c4[(cbase + (m0 + 5u) * N + nq0) >> 2u] = act4(acc_5_0 + bv0); }
-    if m0 + 5u < M && nq1 < N { c4[(cbase + (m0 + 5u) * N + nq1) >> 2u] = act4(acc_5_1 + bv1); }
-    if m0 + 6u < M && nq0 < N { c4[(cbase + (m0 + 6u) * N + nq0) >> 2u] = act4(acc_6_0 + bv0); }
-    if m0 + 6u < M && nq1 < N { c4[(cbase + (m0 + 6u) * N + nq1) >> 2u] = act4(acc_6_1 + bv1); }
-    if m0 + 7u < M && nq0 < N { c4[(cbase + (m0 + 7u) * N + nq0) >> 2u] = act4(acc_7_0 + bv0); }
-    if m0 + 7u < M && nq1 < N { c4[(cbase + (m0 + 7u) * N + nq1) >> 2u] = act4(acc_7_1 + bv1); }
-    if m0 + 8u < M && nq0 < N { c4[(cbase + (m0 + 8u) * N + nq0) >> 2u] = act4(acc_8_0 + bv0); }
-    if m0 + 8u < M && nq1 < N { c4[(cbase + (m0 + 8u) * N + nq1) >> 2u] = act4(acc_8_1 + bv1); }
-    if m0 + 9u < M && nq0 < N { c4[(cbase + (m0 + 9u) * N + nq0) >> 2u] = act4(acc_9_0 + bv0); }
-    if m0 + 9u < M && nq1 < N { c4[(cbase + (m0 + 9u) * N + nq1) >> 2u] = act4(acc_9_1 + bv1); }
-    if m0 + 10u < M && nq0 < N { c4[(cbase + (m0 + 10u) * N + nq0) >> 2u] = act4(acc_10_0 + bv0); }
-    if m0 + 10u < M && nq1 < N { c4[(cbase + (m0 + 10u) * N + nq1) >> 2u] = act4(acc_10_1 + bv1); }
-    if m0 + 11u < M && nq0 < N { c4[(cbase + (m0 + 11u) * N + nq0) >> 2u] = act4(acc_11_0 + bv0); }
-    if m0 + 11u < M && nq1 < N { c4[(cbase + (m0 + 11u) * N + nq1) >> 2u] = act4(acc_11_1 + bv1); }
-    if m0 + 12u < M && nq0 < N { c4[(cbase + (m0 + 12u) * N + nq0) >> 2u] = act4(acc_12_0 + bv0); }
-    if m0 + 12u < M && nq1 < N { c4[(cbase + (m0 + 12u) * N + nq1) >> 2u] = act4(acc_12_1 + bv1); }
-    if m0 + 13u < M && nq0 < N { c4[(cbase + (m0 + 13u) * N + nq0) >> 2u] = act4(acc_13_0 + bv0); }
-    if m0 + 13u < M && nq1 < N { c4[(cbase + (m0 + 13u) * N + nq1) >> 2u] = act4(acc_13_1 + bv1); }
-    if m0 + 14u < M && nq0 < N { c4[(cbase + (m0 + 14u) * N + nq0) >> 2u] = act4(acc_14_0 + bv0); }
-    if m0 + 14u < M && nq1 < N { c4[(cbase + (m0 + 14u) * N + nq1) >> 2u] = act4(acc_14_1 + bv1); }
-    if m0 + 15u < M && nq0 < N { c4[(cbase + (m0 + 15u) * N + nq0) >> 2u] = act4(acc_15_0 + bv0); }
-    if m0 + 15u < M && nq1 < N { c4[(cbase + (m0 + 15u) * N + nq1) >> 2u] = act4(acc_15_1 + bv1); }
+    if BIAS { bv1 = ldbias(nq1, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 0u < M && nq1 < N { st(cbase + (m0 + 0u) * N + nq1, N - nq1, act4(acc_0_1 + bv1)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 1u < M && nq1 < N { st(cbase + (m0 + 1u) * N + nq1, N - nq1, act4(acc_1_1 + bv1)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 2u < M && nq1 < N { st(cbase + (m0 + 2u) * N + nq1, N - nq1, act4(acc_2_1 + bv1)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 3u < M && nq1 < N { st(cbase + (m0 + 3u) * N + nq1, N - nq1, act4(acc_3_1 + bv1)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 4u < M && nq1 < N { st(cbase + (m0 + 4u) * N + nq1, N - nq1, act4(acc_4_1 + bv1)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 5u < M && nq1 < N { st(cbase + (m0 + 5u) * N + nq1, N - nq1, act4(acc_5_1 + bv1)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 6u < M && nq1 < N { st(cbase + (m0 + 6u) * N + nq1, N - nq1, act4(acc_6_1 + bv1)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 7u < M && nq1 < N { st(cbase + (m0 + 7u) * N + nq1, N - nq1, act4(acc_7_1 + bv1)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 8u < M && nq1 < N { st(cbase + (m0 + 8u) * N + nq1, N - nq1, act4(acc_8_1 + bv1)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 9u < M && nq1 < N { st(cbase + (m0 + 9u) * N + nq1, N - nq1, act4(acc_9_1 + bv1)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 10u < M && nq1 < N { st(cbase + (m0 + 10u) * N + nq1, N - nq1, act4(acc_10_1 + bv1)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 11u < M && nq1 < N { st(cbase + (m0 + 11u) * N + nq1, N - nq1, act4(acc_11_1 + bv1)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 12u < M && nq1 < N { st(cbase + (m0 + 12u) * N + nq1, N - nq1, act4(acc_12_1 + bv1)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 13u < M && nq1 < N { st(cbase + (m0 + 13u) * N + nq1, N - nq1, act4(acc_13_1 + bv1)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 14u < M && nq1 < N { st(cbase + (m0 + 14u) * N + nq1, N - nq1, act4(acc_14_1 + bv1)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
 }
 
 // 32 x 128 tile per workgroup (A rows by subgroupBroadcast)
@@ -1299,13 +1314,13 @@ fn mm_sg_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
     let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
     let m0 = wid.y * 32u; let n0 = wid.x * 128u;
     let nq0 = n0 + 0u + 4u * l;
-    let nc0 = min(nq0, N - 4u);
+    let nc0 = min(nq0, max(N, 4u) - 4u);
     let nq1 = n0 + 32u + 4u * l;
-    let nc1 = min(nq1, N - 4u);
+    let nc1 = min(nq1, max(N, 4u) - 4u);
     let nq2 = n0 + 64u + 4u * l;
-    let nc2 = min(nq2, N - 4u);
+    let nc2 = min(nq2, max(N, 4u) - 4u);
     let nq3 = n0 + 96u + 4u * l;
-    let nc3 = min(nq3, N - 4u);
+    let nc3 = min(nq3, max(N, 4u) - 4u);
     var ra0: u32;
     if TRANS_A { ra0 = min(m0 + 0u + 4u * (l & 1u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
     var ra1: u32;
@@ -1448,10 +1463,10 @@ fn mm_sg_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
         var b2_0: vec4<f32>;
         var b3_0: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nc0 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nc0 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nc0 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nc0 + 3u, N - 1u) * K + k) >> 2u];
+            let t0 = b4[(bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u];
+            let t1 = b4[(bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u];
+            let t2 = b4[(bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u];
+            let t3 = b4[(bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u];
             b0_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
             b1_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
             b2_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
@@ -1467,10 +1482,10 @@ fn mm_sg_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
         var b2_1: vec4<f32>;
         var b3_1: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nc1 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nc1 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nc1 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nc1 + 3u, N - 1u) * K + k) >> 2u];
+            let t0 = b4[(bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u];
+            let t1 = b4[(bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u];
+            let t2 = b4[(bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u];
+            let t3 = b4[(bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u];
             b0_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
             b1_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
             b2_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
@@ -1486,10 +1501,10 @@ fn mm_sg_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
         var b2_2: vec4<f32>;
         var b3_2: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nc2 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nc2 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nc2 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nc2 + 3u, N - 1u) * K + k) >> 2u];
+            let t0 = b4[(bbase + min(nq2 + 0u, N - 1u) * K + k) >> 2u];
+            let t1 = b4[(bbase + min(nq2 + 1u, N - 1u) * K + k) >> 2u];
+            let t2 = b4[(bbase + min(nq2 + 2u, N - 1u) * K + k) >> 2u];
+            let t3 = b4[(bbase + min(nq2 + 3u, N - 1u) * K + k) >> 2u];
             b0_2 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
             b1_2 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
             b2_2 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
@@ -1505,10 +1520,10 @@ fn mm_sg_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
         var b2_3: vec4<f32>;
         var b3_3: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nc3 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nc3 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nc3 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nc3 + 3u, N - 1u) * K + k) >> 2u];
+            let t0 = b4[(bbase + min(nq3 + 0u, N - 1u) * K + k) >> 2u];
+            let t1 = b4[(bbase + min(nq3 + 1u, N - 1u) * K + k) >> 2u];
+            let t2 = b4[(bbase + min(nq3 + 2u, N - 1u) * K + k) >> 2u];
+            let t3 = b4[(bbase + min(nq3 + 3u, N - 1u) * K + k) >> 2u];
             b0_3 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
             b1_3 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
             b2_3 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
@@ -2105,139 +2120,139 @@ fn mm_sg_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
         acc_31_3 = fma(vec4<f32>(s31.w), b3_3, acc_31_3);
     }
     var bv0 = vec4<f32>(0.0);
-    if BIAS { bv0 = bias4[nc0 >> 2u]; }
+    if BIAS { bv0 = ldbias(nq0, N); }
     var bv1 = vec4<f32>(0.0);
-    if BIAS { bv1 = bias4[nc1 >> 2u]; }
+    if BIAS { bv1 = ldbias(nq1, N); }
     var bv2 = vec4<f32>(0.0);
-    if BIAS { bv2 = bias4[nc2 >> 2u]; }
+    if BIAS { bv2 = ldbias(nq2, N); }
     var bv3 = vec4<f32>(0.0);
-    if BIAS { bv3 = bias4[nc3 >> 2u]; }
-    if m0 + 0u < M && nq0 < N { c4[(cbase + (m0 + 0u) * N + nq0) >> 2u] = act4(acc_0_0 + bv0); }
-    if m0 + 0u < M && nq1 < N { c4[(cbase + (m0 + 0u) * N + nq1) >> 2u] = act4(acc_0_1 + bv1); }
-    if m0 + 0u < M && nq2 < N { c4[(cbase + (m0 + 0u) * N + nq2) >> 2u] = act4(acc_0_2 + bv2); }
-    if m0 + 0u < M && nq3 < N { c4[(cbase + (m0 + 0u) * N + nq3) >> 2u] = act4(acc_0_3 + bv3); }
-    if m0 + 1u < M && nq0 < N { c4[(cbase + (m0 + 1u) * N + nq0) >> 2u] = act4(acc_1_0 + bv0); }
-    if m0 + 1u < M && nq1 < N { c4[(cbase + (m0 + 1u) * N + nq1) >> 2u] = act4(acc_1_1 + bv1); }
-    if m0 + 1u < M && nq2 < N { c4[(cbase + (m0 + 1u) * N + nq2) >> 2u] = act4(acc_1_2 + bv2); }
-    if m0 + 1u < M && nq3 < N { c4[(cbase + (m0 + 1u) * N + nq3) >> 2u] = act4(acc_1_3 + bv3); }
-    if m0 + 2u < M && nq0 < N { c4[(cbase + (m0 + 2u) * N + nq0) >> 2u] = act4(acc_2_0 + bv0); }
-    if m0 + 2u < M && nq1 < N { c4[(cbase + (m0 + 2u) * N + nq1) >> 2u] = act4(acc_2_1 + bv1); }
-    if m0 + 2u < M && nq2 < N { c4[(cbase + (m0 + 2u) * N + nq2) >> 2u] = act4(acc_2_2 + bv2); }
-    if m0 + 2u < M && nq3 < N { c4[(cbase + (m0 + 2u) * N + nq3) >> 2u] = act4(acc_2_3 + bv3); }
-    if m0 + 3u < M && nq0 < N { c4[(cbase + (m0 + 3u) * N + nq0) >> 2u] = act4(acc_3_0 + bv0); }
-    if m0 + 3u < M && nq1 < N { c4[(cbase + (m0 + 3u) * N + nq1) >> 2u] = act4(acc_3_1 + bv1); }
-    if m0 + 3u < M && nq2 < N { c4[(cbase + (m0 + 3u) * N + nq2) >> 2u] = act4(acc_3_2 + bv2); }
-    if m0 + 3u < M && nq3 < N { c4[(cbase + (m0 + 3u) * N + nq3) >> 2u] = act4(acc_3_3 + bv3); }
-    if m0 + 4u < M && nq0 < N { c4[(cbase + (m0 + 4u) * N + nq0) >> 2u] = act4(acc_4_0 + bv0); }
-    if m0 + 4u < M && nq1 < N { c4[(cbase + (m0 + 4u) * N + nq1) >> 2u] = act4(acc_4_1 + bv1); }
-    if m0 + 4u < M && nq2 < N { c4[(cbase + (m0 + 4u) * N + nq2) >> 2u] = act4(acc_4_2 + bv2); }
-    if m0 + 4u < M && nq3 < N { c4[(cbase + (m0 + 4u) * N + nq3) >> 2u] = act4(acc_4_3 + bv3); }
-    if m0 + 5u < M && nq0 < N { c4[(cbase + (m0 + 5u) * N + nq0) >> 2u] = act4(acc_5_0 + bv0); }
-    if m0 + 5u < M && nq1 < N { c4[(cbase + (m0 + 5u) * N + nq1) >> 2u] = act4(acc_5_1 + bv1); }
-    if m0 + 5u < M && nq2 < N { c4[(cbase + (m0 + 5u) * N + nq2) >> 2u] = act4(acc_5_2 + bv2); }
-    if m0 + 5u < M && nq3 < N { c4[(cbase + (m0 + 5u) * N + nq3) >> 2u] = act4(acc_5_3 + bv3); }
-    if m0 + 6u < M && nq0 < N { c4[(cbase + (m0 + 6u) * N + nq0) >> 2u] = act4(acc_6_0 + bv0); }
-    if m0 + 6u < M && nq1 < N { c4[(cbase + (m0 + 6u) * N + nq1) >> 2u] = act4(acc_6_1 + bv1); }
-    if m0 + 6u < M && nq2 < N { c4[(cbase + (m0 + 6u) * N + nq2) >> 2u] = act4(acc_6_2 + bv2); }
-    if m0 + 6u < M && nq3 < N { c4[(cbase + (m0 + 6u) * N + nq3) >> 2u] = act4(acc_6_3 + bv3); }
-    if m0 + 7u < M && nq0 < N { c4[(cbase + (m0 + 7u) * N + nq0) >> 2u] = act4(acc_7_0 + bv0); }
-    if m0 + 7u < M && nq1 < N { c4[(cbase + (m0 + 7u) * N + nq1) >> 2u] = act4(acc_7_1 + bv1); }
-    if m0 + 7u < M && nq2 < N { c4[(cbase + (m0 + 7u) * N + nq2) >> 2u] = act4(acc_7_2 + bv2); }
-    if m0 + 7u < M && nq3 < N { c4[(cbase + (m0 + 7u) * N + nq3) >> 2u] = act4(acc_7_3 + bv3); }
-    if m0 + 8u < M && nq0 < N { c4[(cbase + (m0 + 8u) * N + nq0) >> 2u] = act4(acc_8_0 + bv0); }
-    if m0 + 8u < M && nq1 < N { c4[(cbase + (m0 + 8u) * N + nq1) >> 2u] = act4(acc_8_1 + bv1); }
-    if m0 + 8u < M && nq2 < N { c4[(cbase + (m0 + 8u) * N + nq2) >> 2u] = act4(acc_8_2 + bv2); }
-    if m0 + 8u < M && nq3 < N { c4[(cbase + (m0 + 8u) * N + nq3) >> 2u] = act4(acc_8_3 + bv3); }
-    if m0 + 9u < M && nq0 < N { c4[(cbase + (m0 + 9u) * N + nq0) >> 2u] = act4(acc_9_0 + bv0); }
-    if m0 + 9u < M && nq1 < N { c4[(cbase + (m0 + 9u) * N + nq1) >> 2u] = act4(acc_9_1 + bv1); }
-    if m0 + 9u < M && nq2 < N { c4[(cbase + (m0 + 9u) * N + nq2) >> 2u] = act4(acc_9_2 + bv2); }
-    if m0 + 9u < M && nq3 < N { c4[(cbase + (m0 + 9u) * N + nq3) >> 2u] = act4(acc_9_3 + bv3); }
-    if m0 + 10u < M && nq0 < N { c4[(cbase + (m0 + 10u) * N + nq0) >> 2u] = act4(acc_10_0 + bv0); }
-    if m0 + 10u < M && nq1 < N { c4[(cbase + (m0 + 10u) * N + nq1) >> 2u] = act4(acc_10_1 + bv1); }
-    if m0 + 10u < M && nq2 < N { c4[(cbase + (m0 + 10u) * N + nq2) >> 2u] = act4(acc_10_2 + bv2); }
-    if m0 + 10u < M && nq3 < N { c4[(cbase + (m0 + 10u) * N + nq3) >> 2u] = act4(acc_10_3 + bv3); }
-    if m0 + 11u < M && nq0 < N { c4[(cbase + (m0 + 11u) * N + nq0) >> 2u] = act4(acc_11_0 + bv0); }
-    if m0 + 11u < M && nq1 < N { c4[(cbase + (m0 + 11u) * N + nq1) >> 2u] = act4(acc_11_1 + bv1); }
-    if m0 + 11u < M && nq2 < N { c4[(cbase + (m0 + 11u) * N + nq2) >> 2u] = act4(acc_11_2 + bv2); }
-    if m0 + 11u < M && nq3 < N { c4[(cbase + (m0 + 11u) * N + nq3) >> 2u] = act4(acc_11_3 + bv3); }
-    if m0 + 12u < M && nq0 < N { c4[(cbase + (m0 + 12u) * N + nq0) >> 2u] = act4(acc_12_0 + bv0); }
-    if m0 + 12u < M && nq1 < N { c4[(cbase + (m0 + 12u) * N + nq1) >> 2u] = act4(acc_12_1 + bv1); }
-    if m0 + 12u < M && nq2 < N { c4[(cbase + (m0 + 12u) * N + nq2) >> 2u] = act4(acc_12_2 + bv2); }
-    if m0 + 12u < M && nq3 < N { c4[(cbase + (m0 + 12u) * N + nq3) >> 2u] = act4(acc_12_3 + bv3); }
-    if m0 + 13u < M && nq0 < N { c4[(cbase + (m0 + 13u) * N + nq0) >> 2u] = act4(acc_13_0 + bv0); }
-    if m0 + 13u < M && nq1 < N { c4[(cbase + (m0 + 13u) * N + nq1) >> 2u] = act4(acc_13_1 + bv1); }
-    if m0 + 13u < M && nq2 < N { c4[(cbase + (m0 + 13u) * N + nq2) >> 2u] = act4(acc_13_2 + bv2); }
-    if m0 + 13u < M && nq3 < N { c4[(cbase + (m0 + 13u) * N + nq3) >> 2u] = act4(acc_13_3 + bv3); }
-    if m0 + 14u < M && nq0 < N { c4[(cbase + (m0 + 14u) * N + nq0) >> 2u] = act4(acc_14_0 + bv0); }
-    if m0 + 14u < M && nq1 < N { c4[(cbase + (m0 + 14u) * N + nq1) >> 2u] = act4(acc_14_1 + bv1); }
-    if m0 + 14u < M && nq2 < N { c4[(cbase + (m0 + 14u) * N + nq2) >> 2u] = act4(acc_14_2 + bv2); }
-    if m0 + 14u < M && nq3 < N { c4[(cbase + (m0 + 14u) * N + nq3) >> 2u] = act4(acc_14_3 + bv3); }
-    if m0 + 15u < M && nq0 < N { c4[(cbase + (m0 + 15u) * N + nq0) >> 2u] = act4(acc_15_0 + bv0); }
-    if m0 + 15u < M && nq1 < N { c4[(cbase + (m0 + 15u) * N + nq1) >> 2u] = act4(acc_15_1 + bv1); }
-    if m0 + 15u < M && nq2 < N { c4[(cbase + (m0 + 15u) * N + nq2) >> 2u] = act4(acc_15_2 + bv2); }
-    if m0 + 15u < M && nq3 < N { c4[(cbase + (m0 + 15u) * N + nq3) >> 2u] = act4(acc_15_3 + bv3); }
-    if m0 + 16u < M && nq0 < N { c4[(cbase + (m0 + 16u) * N + nq0) >> 2u] = act4(acc_16_0 + bv0); }
-    if m0 + 16u < M && nq1 < N { c4[(cbase + (m0 + 16u) * N + nq1) >> 2u] = act4(acc_16_1 + bv1); }
-    if m0 + 16u < M && nq2 < N { c4[(cbase + (m0 + 16u) * N + nq2) >> 2u] = act4(acc_16_2 + bv2); }
-    if m0 + 16u < M && nq3 < N { c4[(cbase + (m0 + 16u) * N + nq3) >> 2u] = act4(acc_16_3 + bv3); }
-    if m0 + 17u < M && nq0 < N { c4[(cbase + (m0 + 17u) * N + nq0) >> 2u] = act4(acc_17_0 + bv0); }
-    if m0 + 17u < M && nq1 < N { c4[(cbase + (m0 + 17u) * N + nq1) >> 2u] = act4(acc_17_1 + bv1); }
-    if m0 + 17u < M && nq2 < N { c4[(cbase + (m0 + 17u) * N + nq2) >> 2u] = act4(acc_17_2 + bv2); }
-    if m0 + 17u < M && nq3 < N { c4[(cbase + (m0 + 17u) * N + nq3) >> 2u] = act4(acc_17_3 + bv3); }
-    if m0 + 18u < M && nq0 < N { c4[(cbase + (m0 + 18u) * N + nq0) >> 2u] = act4(acc_18_0 + bv0); }
-    if m0 + 18u < M && nq1 < N { c4[(cbase + (m0 + 18u) * N + nq1) >> 2u] = act4(acc_18_1 + bv1); }
-    if m0 + 18u < M && nq2 < N { c4[(cbase + (m0 + 18u) * N + nq2) >> 2u] = act4(acc_18_2 + bv2); }
-    if m0 + 18u < M && nq3 < N { c4[(cbase + (m0 + 18u) * N + nq3) >> 2u] = act4(acc_18_3 + bv3); }
-    if m0 + 19u < M && nq0 < N { c4[(cbase + (m0 + 19u) * N + nq0) >> 2u] = act4(acc_19_0 + bv0); }
-    if m0 + 19u < M && nq1 < N { c4[(cbase + (m0 + 19u) * N + nq1) >> 2u] = act4(acc_19_1 + bv1); }
-    if m0 + 19u < M && nq2 < N { c4[(cbase + (m0 + 19u) * N + nq2) >> 2u] = act4(acc_19_2 + bv2); }
-    if m0 + 19u < M && nq3 < N { c4[(cbase + (m0 + 19u) * N + nq3) >> 2u] = act4(acc_19_3 + bv3); }
-    if m0 + 20u < M && nq0 < N { c4[(cbase + (m0 + 20u) * N + nq0) >> 2u] = act4(acc_20_0 + bv0); }
-    if m0 + 20u < M && nq1 < N { c4[(cbase + (m0 + 20u) * N + nq1) >> 2u] = act4(acc_20_1 + bv1); }
-    if m0 + 20u < M && nq2 < N { c4[(cbase + (m0 + 20u) * N + nq2) >> 2u] = act4(acc_20_2 + bv2); }
-    if m0 + 20u < M && nq3 < N { c4[(cbase + (m0 + 20u) * N + nq3) >> 2u] = act4(acc_20_3 + bv3); }
-    if m0 + 21u < M && nq0 < N { c4[(cbase + (m0 + 21u) * N + nq0) >> 2u] = act4(acc_21_0 + bv0); }
-    if m0 + 21u < M && nq1 < N { c4[(cbase + (m0 + 21u) * N + nq1) >> 2u] = act4(acc_21_1 + bv1); }
-    if m0 + 21u < M && nq2 < N { c4[(cbase + (m0 + 21u) * N + nq2) >> 2u] = act4(acc_21_2 + bv2); }
-    if m0 + 21u < M && nq3 < N { c4[(cbase + (m0 + 21u) * N + nq3) >> 2u] = act4(acc_21_3 + bv3); }
-    if m0 + 22u < M && nq0 < N { c4[(cbase + (m0 + 22u) * N + nq0) >> 2u] = act4(acc_22_0 + bv0); }
-    if m0 + 22u < M && nq1 < N { c4[(cbase + (m0 + 22u) * N + nq1) >> 2u] = act4(acc_22_1 + bv1); }
-    if m0 + 22u < M && nq2 < N { c4[(cbase + (m0 + 22u) * N + nq2) >> 2u] = act4(acc_22_2 + bv2); }
-    if m0 + 22u < M && nq3 < N { c4[(cbase + (m0 + 22u) * N + nq3) >> 2u] = act4(acc_22_3 + bv3); }
-    if m0 + 23u < M && nq0 < N { c4[(cbase + (m0 + 23u) * N + nq0) >> 2u] = act4(acc_23_0 + bv0); }
-    if m0 + 23u < M && nq1 < N { c4[(cbase + (m0 + 23u) * N + nq1) >> 2u] = act4(acc_23_1 + bv1); }
-    if m0 + 23u < M && nq2 < N { c4[(cbase + (m0 + 23u) * N + nq2) >> 2u] = act4(acc_23_2 + bv2); }
-    if m0 + 23u < M && nq3 < N { c4[(cbase + (m0 + 23u) * N + nq3) >> 2u] = act4(acc_23_3 + bv3); }
-    if m0 + 24u < M && nq0 < N { c4[(cbase + (m0 + 24u) * N + nq0) >> 2u] = act4(acc_24_0 + bv0); }
-    if m0 + 24u < M && nq1 < N { c4[(cbase + (m0 + 24u) * N + nq1) >> 2u] = act4(acc_24_1 + bv1); }
-    if m0 + 24u < M && nq2 < N { c4[(cbase + (m0 + 24u) * N + nq2) >> 2u] = act4(acc_24_2 + bv2); }
-    if m0 + 24u < M && nq3 < N { c4[(cbase + (m0 + 24u) * N + nq3) >> 2u] = act4(acc_24_3 + bv3); }
-    if m0 + 25u < M && nq0 < N { c4[(cbase + (m0 + 25u) * N + nq0) >> 2u] = act4(acc_25_0 + bv0); }
-    if m0 + 25u < M && nq1 < N { c4[(cbase + (m0 + 25u) * N + nq1) >> 2u] = act4(acc_25_1 + bv1); }
-    if m0 + 25u < M && nq2 < N { c4[(cbase + (m0 + 25u) * N + nq2) >> 2u] = act4(acc_25_2 + bv2); }
-    if m0 + 25u < M && nq3 < N { c4[(cbase + (m0 + 25u) * N + nq3) >> 2u] = act4(acc_25_3 + bv3); }
-    if m0 + 26u < M && nq0 < N { c4[(cbase + (m0 + 26u) * N + nq0) >> 2u] = act4(acc_26_0 + bv0); }
-    if m0 + 26u < M && nq1 < N { c4[(cbase + (m0 + 26u) * N + nq1) >> 2u] = act4(acc_26_1 + bv1); }
-    if m0 + 26u < M && nq2 < N { c4[(cbase + (m0 + 26u) * N + nq2) >> 2u] = act4(acc_26_2 + bv2); }
-    if m0 + 26u < M && nq3 < N { c4[(cbase + (m0 + 26u) * N + nq3) >> 2u] = act4(acc_26_3 + bv3); }
-    if m0 + 27u < M && nq0 < N { c4[(cbase + (m0 + 27u) * N + nq0) >> 2u] = act4(acc_27_0 + bv0); }
-    if m0 + 27u < M && nq1 < N { c4[(cbase + (m0 + 27u) * N + nq1) >> 2u] = act4(acc_27_1 + bv1); }
-    if m0 + 27u < M && nq2 < N { c4[(cbase + (m0 + 27u) * N + nq2) >> 2u] = act4(acc_27_2 + bv2); }
-    if m0 + 27u < M && nq3 < N { c4[(cbase + (m0 + 27u) * N + nq3) >> 2u] = act4(acc_27_3 + bv3); }
-    if m0 + 28u < M && nq0 < N { c4[(cbase + (m0 + 28u) * N + nq0) >> 2u] = act4(acc_28_0 + bv0); }
-    if m0 + 28u < M && nq1 < N { c4[(cbase + (m0 + 28u) * N + nq1) >> 2u] = act4(acc_28_1 + bv1); }
-    if m0 + 28u < M && nq2 < N { c4[(cbase + (m0 + 28u) * N + nq2) >> 2u] = act4(acc_28_2 + bv2); }
-    if m0 + 28u < M && nq3 < N { c4[(cbase + (m0 + 28u) * N + nq3) >> 2u] = act4(acc_28_3 + bv3); }
-    if m0 + 29u < M && nq0 < N { c4[(cbase + (m0 + 29u) * N + nq0) >> 2u] = act4(acc_29_0 + bv0); }
-    if m0 + 29u < M && nq1 < N { c4[(cbase + (m0 + 29u) * N + nq1) >> 2u] = act4(acc_29_1 + bv1); }
-    if m0 + 29u < M && nq2 < N { c4[(cbase + (m0 + 29u) * N + nq2) >> 2u] = act4(acc_29_2 + bv2); }
-    if m0 + 29u < M && nq3 < N { c4[(cbase + (m0 + 29u) * N + nq3) >> 2u] = act4(acc_29_3 + bv3); }
-    if m0 + 30u < M && nq0 < N { c4[(cbase + (m0 + 30u) * N + nq0) >> 2u] = act4(acc_30_0 + bv0); }
-    if m0 + 30u < M && nq1 < N { c4[(cbase + (m0 + 30u) * N + nq1) >> 2u] = act4(acc_30_1 + bv1); }
-    if m0 + 30u < M && nq2 < N { c4[(cbase + (m0 + 30u) * N + nq2) >> 2u] = act4(acc_30_2 + bv2); }
-    if m0 + 30u < M && nq3 < N { c4[(cbase + (m0 + 30u) * N + nq3) >> 2u] = act4(acc_30_3 + bv3); }
-    if m0 + 31u < M && nq0 < N { c4[(cbase + (m0 + 31u) * N + nq0) >> 2u] = act4(acc_31_0 + bv0); }
-    if m0 + 31u < M && nq1 < N { c4[(cbase + (m0 + 31u) * N + nq1) >> 2u] = act4(acc_31_1 + bv1); }
-    if m0 + 31u < M && nq2 < N { c4[(cbase + (m0 + 31u) * N + nq2) >> 2u] = act4(acc_31_2 + bv2); }
-    if m0 + 31u < M && nq3 < N { c4[(cbase + (m0 + 31u) * N + nq3) >> 2u] = act4(acc_31_3 + bv3); }
+    if BIAS { bv3 = ldbias(nq3, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 0u < M && nq1 < N { st(cbase + (m0 + 0u) * N + nq1, N - nq1, act4(acc_0_1 + bv1)); }
+    if m0 + 0u < M && nq2 < N { st(cbase + (m0 + 0u) * N + nq2, N - nq2, act4(acc_0_2 + bv2)); }
+    if m0 + 0u < M && nq3 < N { st(cbase + (m0 + 0u) * N + nq3, N - nq3, act4(acc_0_3 + bv3)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 1u < M && nq1 < N { st(cbase + (m0 + 1u) * N + nq1, N - nq1, act4(acc_1_1 + bv1)); }
+    if m0 + 1u < M && nq2 < N { st(cbase + (m0 + 1u) * N + nq2, N - nq2, act4(acc_1_2 + bv2)); }
+    if m0 + 1u < M && nq3 < N { st(cbase + (m0 + 1u) * N + nq3, N - nq3, act4(acc_1_3 + bv3)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 2u < M && nq1 < N { st(cbase + (m0 + 2u) * N + nq1, N - nq1, act4(acc_2_1 + bv1)); }
+    if m0 + 2u < M && nq2 < N { st(cbase + (m0 + 2u) * N + nq2, N - nq2, act4(acc_2_2 + bv2)); }
+    if m0 + 2u < M && nq3 < N { st(cbase + (m0 + 2u) * N + nq3, N - nq3, act4(acc_2_3 + bv3)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 3u < M && nq1 < N { st(cbase + (m0 + 3u) * N + nq1, N - nq1, act4(acc_3_1 + bv1)); }
+    if m0 + 3u < M && nq2 < N { st(cbase + (m0 + 3u) * N + nq2, N - nq2, act4(acc_3_2 + bv2)); }
+    if m0 + 3u < M && nq3 < N { st(cbase + (m0 + 3u) * N + nq3, N - nq3, act4(acc_3_3 + bv3)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 4u < M && nq1 < N { st(cbase + (m0 + 4u) * N + nq1, N - nq1, act4(acc_4_1 + bv1)); }
+    if m0 + 4u < M && nq2 < N { st(cbase + (m0 + 4u) * N + nq2, N - nq2, act4(acc_4_2 + bv2)); }
+    if m0 + 4u < M && nq3 < N { st(cbase + (m0 + 4u) * N + nq3, N - nq3, act4(acc_4_3 + bv3)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 5u < M && nq1 < N { st(cbase + (m0 + 5u) * N + nq1, N - nq1, act4(acc_5_1 + bv1)); }
+    if m0 + 5u < M && nq2 < N { st(cbase + (m0 + 5u) * N + nq2, N - nq2, act4(acc_5_2 + bv2)); }
+    if m0 + 5u < M && nq3 < N { st(cbase + (m0 + 5u) * N + nq3, N - nq3, act4(acc_5_3 + bv3)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 6u < M && nq1 < N { st(cbase + (m0 + 6u) * N + nq1, N - nq1, act4(acc_6_1 + bv1)); }
+    if m0 + 6u < M && nq2 < N { st(cbase + (m0 + 6u) * N + nq2, N - nq2, act4(acc_6_2 + bv2)); }
+    if m0 + 6u < M && nq3 < N { st(cbase + (m0 + 6u) * N + nq3, N - nq3, act4(acc_6_3 + bv3)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 7u < M && nq1 < N { st(cbase + (m0 + 7u) * N + nq1, N - nq1, act4(acc_7_1 + bv1)); }
+    if m0 + 7u < M && nq2 < N { st(cbase + (m0 + 7u) * N + nq2, N - nq2, act4(acc_7_2 + bv2)); }
+    if m0 + 7u < M && nq3 < N { st(cbase + (m0 + 7u) * N + nq3, N - nq3, act4(acc_7_3 + bv3)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 8u < M && nq1 < N { st(cbase + (m0 + 8u) * N + nq1, N - nq1, act4(acc_8_1 + bv1)); }
+    if m0 + 8u < M && nq2 < N { st(cbase + (m0 + 8u) * N + nq2, N - nq2, act4(acc_8_2 + bv2)); }
+    if m0 + 8u < M && nq3 < N { st(cbase + (m0 + 8u) * N + nq3, N - nq3, act4(acc_8_3 + bv3)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 9u < M && nq1 < N { st(cbase + (m0 + 9u) * N + nq1, N - nq1, act4(acc_9_1 + bv1)); }
+    if m0 + 9u < M && nq2 < N { st(cbase + (m0 + 9u) * N + nq2, N - nq2, act4(acc_9_2 + bv2)); }
+    if m0 + 9u < M && nq3 < N { st(cbase + (m0 + 9u) * N + nq3, N - nq3, act4(acc_9_3 + bv3)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 10u < M && nq1 < N { st(cbase + (m0 + 10u) * N + nq1, N - nq1, act4(acc_10_1 + bv1)); }
+    if m0 + 10u < M && nq2 < N { st(cbase + (m0 + 10u) * N + nq2, N - nq2, act4(acc_10_2 + bv2)); }
+    if m0 + 10u < M && nq3 < N { st(cbase + (m0 + 10u) * N + nq3, N - nq3, act4(acc_10_3 + bv3)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 11u < M && nq1 < N { st(cbase + (m0 + 11u) * N + nq1, N - nq1, act4(acc_11_1 + bv1)); }
+    if m0 + 11u < M && nq2 < N { st(cbase + (m0 + 11u) * N + nq2, N - nq2, act4(acc_11_2 + bv2)); }
+    if m0 + 11u < M && nq3 < N { st(cbase + (m0 + 11u) * N + nq3, N - nq3, act4(acc_11_3 + bv3)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 12u < M && nq1 < N { st(cbase + (m0 + 12u) * N + nq1, N - nq1, act4(acc_12_1 + bv1)); }
+    if m0 + 12u < M && nq2 < N { st(cbase + (m0 + 12u) * N + nq2, N - nq2, act4(acc_12_2 + bv2)); }
+    if m0 + 12u < M && nq3 < N { st(cbase + (m0 + 12u) * N + nq3, N - nq3, act4(acc_12_3 + bv3)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 13u < M && nq1 < N { st(cbase + (m0 + 13u) * N + nq1, N - nq1, act4(acc_13_1 + bv1)); }
+    if m0 + 13u < M && nq2 < N { st(cbase + (m0 + 13u) * N + nq2, N - nq2, act4(acc_13_2 + bv2)); }
+    if m0 + 13u < M && nq3 < N { st(cbase + (m0 + 13u) * N + nq3, N - nq3, act4(acc_13_3 + bv3)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 14u < M && nq1 < N { st(cbase + (m0 + 14u) * N + nq1, N - nq1, act4(acc_14_1 + bv1)); }
+    if m0 + 14u < M && nq2 < N { st(cbase + (m0 + 14u) * N + nq2, N - nq2, act4(acc_14_2 + bv2)); }
+    if m0 + 14u < M && nq3 < N { st(cbase + (m0 + 14u) * N + nq3, N - nq3, act4(acc_14_3 + bv3)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
+    if m0 + 15u < M && nq2 < N { st(cbase + (m0 + 15u) * N + nq2, N - nq2, act4(acc_15_2 + bv2)); }
+    if m0 + 15u < M && nq3 < N { st(cbase + (m0 + 15u) * N + nq3, N - nq3, act4(acc_15_3 + bv3)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 16u < M && nq1 < N { st(cbase + (m0 + 16u) * N + nq1, N - nq1, act4(acc_16_1 + bv1)); }
+    if m0 + 16u < M && nq2 < N { st(cbase + (m0 + 16u) * N + nq2, N - nq2, act4(acc_16_2 + bv2)); }
+    if m0 + 16u < M && nq3 < N { st(cbase + (m0 + 16u) * N + nq3, N - nq3, act4(acc_16_3 + bv3)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 17u < M && nq1 < N { st(cbase + (m0 + 17u) * N + nq1, N - nq1, act4(acc_17_1 + bv1)); }
+    if m0 + 17u < M && nq2 < N { st(cbase + (m0 + 17u) * N + nq2, N - nq2, act4(acc_17_2 + bv2)); }
+    if m0 + 17u < M && nq3 < N { st(cbase + (m0 + 17u) * N + nq3, N - nq3, act4(acc_17_3 + bv3)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 18u < M && nq1 < N { st(cbase + (m0 + 18u) * N + nq1, N - nq1, act4(acc_18_1 + bv1)); }
+    if m0 + 18u < M && nq2 < N { st(cbase + (m0 + 18u) * N + nq2, N - nq2, act4(acc_18_2 + bv2)); }
+    if m0 + 18u < M && nq3 < N { st(cbase + (m0 + 18u) * N + nq3, N - nq3, act4(acc_18_3 + bv3)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 19u < M && nq1 < N { st(cbase + (m0 + 19u) * N + nq1, N - nq1, act4(acc_19_1 + bv1)); }
+    if m0 + 19u < M && nq2 < N { st(cbase + (m0 + 19u) * N + nq2, N - nq2, act4(acc_19_2 + bv2)); }
+    if m0 + 19u < M && nq3 < N { st(cbase + (m0 + 19u) * N + nq3, N - nq3, act4(acc_19_3 + bv3)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 20u < M && nq1 < N { st(cbase + (m0 + 20u) * N + nq1, N - nq1, act4(acc_20_1 + bv1)); }
+    if m0 + 20u < M && nq2 < N { st(cbase + (m0 + 20u) * N + nq2, N - nq2, act4(acc_20_2 + bv2)); }
+    if m0 + 20u < M && nq3 < N { st(cbase + (m0 + 20u) * N + nq3, N - nq3, act4(acc_20_3 + bv3)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 21u < M && nq1 < N { st(cbase + (m0 + 21u) * N + nq1, N - nq1, act4(acc_21_1 + bv1)); }
+    if m0 + 21u < M && nq2 < N { st(cbase + (m0 + 21u) * N + nq2, N - nq2, act4(acc_21_2 + bv2)); }
+    if m0 + 21u < M && nq3 < N { st(cbase + (m0 + 21u) * N + nq3, N - nq3, act4(acc_21_3 + bv3)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 22u < M && nq1 < N { st(cbase + (m0 + 22u) * N + nq1, N - nq1, act4(acc_22_1 + bv1)); }
+    if m0 + 22u < M && nq2 < N { st(cbase + (m0 + 22u) * N + nq2, N - nq2, act4(acc_22_2 + bv2)); }
+    if m0 + 22u < M && nq3 < N { st(cbase + (m0 + 22u) * N + nq3, N - nq3, act4(acc_22_3 + bv3)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 23u < M && nq1 < N { st(cbase + (m0 + 23u) * N + nq1, N - nq1, act4(acc_23_1 + bv1)); }
+    if m0 + 23u < M && nq2 < N { st(cbase + (m0 + 23u) * N + nq2, N - nq2, act4(acc_23_2 + bv2)); }
+    if m0 + 23u < M && nq3 < N { st(cbase + (m0 + 23u) * N + nq3, N - nq3, act4(acc_23_3 + bv3)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 24u < M && nq1 < N { st(cbase + (m0 + 24u) * N + nq1, N - nq1, act4(acc_24_1 + bv1)); }
+    if m0 + 24u < M && nq2 < N { st(cbase + (m0 + 24u) * N + nq2, N - nq2, act4(acc_24_2 + bv2)); }
+    if m0 + 24u < M && nq3 < N { st(cbase + (m0 + 24u) * N + nq3, N - nq3, act4(acc_24_3 + bv3)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 25u < M && nq1 < N { st(cbase + (m0 + 25u) * N + nq1, N - nq1, act4(acc_25_1 + bv1)); }
+    if m0 + 25u < M && nq2 < N { st(cbase + (m0 + 25u) * N + nq2, N - nq2, act4(acc_25_2 + bv2)); }
+    if m0 + 25u < M && nq3 < N { st(cbase + (m0 + 25u) * N + nq3, N - nq3, act4(acc_25_3 + bv3)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 26u < M && nq1 < N { st(cbase + (m0 + 26u) * N + nq1, N - nq1, act4(acc_26_1 + bv1)); }
+    if m0 + 26u < M && nq2 < N { st(cbase + (m0 + 26u) * N + nq2, N - nq2, act4(acc_26_2 + bv2)); }
+    if m0 + 26u < M && nq3 < N { st(cbase + (m0 + 26u) * N + nq3, N - nq3, act4(acc_26_3 + bv3)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 27u < M && nq1 < N { st(cbase + (m0 + 27u) * N + nq1, N - nq1, act4(acc_27_1 + bv1)); }
+    if m0 + 27u < M && nq2 < N { st(cbase + (m0 + 27u) * N + nq2, N - nq2, act4(acc_27_2 + bv2)); }
+    if m0 + 27u < M && nq3 < N { st(cbase + (m0 + 27u) * N + nq3, N - nq3, act4(acc_27_3 + bv3)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 28u < M && nq1 < N { st(cbase + (m0 + 28u) * N + nq1, N - nq1, act4(acc_28_1 + bv1)); }
+    if m0 + 28u < M && nq2 < N { st(cbase + (m0 + 28u) * N + nq2, N - nq2, act4(acc_28_2 + bv2)); }
+    if m0 + 28u < M && nq3 < N { st(cbase + (m0 + 28u) * N + nq3, N - nq3, act4(acc_28_3 + bv3)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 29u < M && nq1 < N { st(cbase + (m0 + 29u) * N + nq1, N - nq1, act4(acc_29_1 + bv1)); }
+    if m0 + 29u < M && nq2 < N { st(cbase + (m0 + 29u) * N + nq2, N - nq2, act4(acc_29_2 + bv2)); }
+    if m0 + 29u < M && nq3 < N { st(cbase + (m0 + 29u) * N + nq3, N - nq3, act4(acc_29_3 + bv3)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 30u < M && nq1 < N { st(cbase + (m0 + 30u) * N + nq1, N - nq1, act4(acc_30_1 + bv1)); }
+    if m0 + 30u < M && nq2 < N { st(cbase + (m0 + 30u) * N + nq2, N - nq2, act4(acc_30_2 + bv2)); }
+    if m0 + 30u < M && nq3 < N { st(cbase + (m0 + 30u) * N + nq3, N - nq3, act4(acc_30_3 + bv3)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 31u < M && nq1 < N { st(cbase + (m0 + 31u) * N + nq1, N - nq1, act4(acc_31_1 + bv1)); }
+    if m0 + 31u < M && nq2 < N { st(cbase + (m0 + 31u) * N + nq2, N - nq2, act4(acc_31_2 + bv2)); }
+    if m0 + 31u < M && nq3 < N { st(cbase + (m0 + 31u) * N + nq3, N - nq3, act4(acc_31_3 + bv3)); }
 }

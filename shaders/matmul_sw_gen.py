@@ -9,7 +9,8 @@ column block (vec4 loads of B, vec4 accumulators = 4 SIMD registers in llvmpipe'
 reach the lanes through one vec4 load per 8 rows and `subgroupBroadcast` with a constant lane (an extract plus a
 splat, no memory loop). A tile is RM rows x 32*CV columns; the FMA loop runs row by row so one row's
 accumulators stay in registers while the B block (4 k-steps) is read from the stack.
-Requirements (checked on the host): N % 4 == 0, K % 4 == 0, and M % 4 == 0 when TRANS_A.
+Requirements (checked on the host): K % 4 == 0, N % 4 == 0 unless TRANS_B (then C is stored by scalars,
+VEC_STORE false), and M % 4 == 0 when TRANS_A.
 Edges: rows and columns past M / N are clamped for loads and skipped for stores.
 """
 
@@ -24,11 +25,26 @@ override TRANS_B: bool = false;
 override BIAS: bool = false;
 // 0 none, 1 relu, 2 tanh, 3 sigmoid
 override ACT: u32 = 0u;
+// N % 4 == 0: C rows hold whole vec4s (else scalar stores; only with TRANS_B).
+override VEC_STORE: bool = true;
 
 @group(0) @binding(1) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read_write> c4: array<vec4<f32>>;
+
+// Stores 4 outputs at flat index i, of which `left` (>= 1) are inside the row.
+fn st(i: u32, left: u32, v: vec4<f32>) {
+    if VEC_STORE { c4[i >> 2u] = v; return; }
+    for (var j = 0u; j < min(left, 4u); j++) { c4[(i + j) >> 2u][(i + j) & 3u] = v[j]; }
+}
+
+fn ldbias(n: u32, N: u32) -> vec4<f32> {
+    if VEC_STORE { return bias4[n >> 2u]; }
+    var v = vec4<f32>(0.0);
+    for (var j = 0u; j < 4u; j++) { if n + j < N { v[j] = bias4[(n + j) >> 2u][(n + j) & 3u]; } }
+    return v;
+}
 
 fn act4(v: vec4<f32>) -> vec4<f32> {
     if ACT == 1u { return max(v, vec4<f32>(0.0)); }
@@ -51,7 +67,7 @@ def kernel(name, RM, CV, sg):
     # per-lane column (clamped for loads)
     for c in range(CV):
         w(f"    let nq{c} = n0 + {32 * c}u + 4u * l;")
-        w(f"    let nc{c} = min(nq{c}, N - 4u);")
+        w(f"    let nc{c} = min(nq{c}, max(N, 4u) - 4u);")
     if sg:
         for q in range(RM // 8):
             w(f"    var ra{q}: u32;")
@@ -69,7 +85,7 @@ def kernel(name, RM, CV, sg):
             w(f"        var b{kk}_{c}: vec4<f32>;")
         w("        if TRANS_B {")
         for j in range(4):
-            w(f"            let t{j} = b4[(bbase + min(nc{c} + {j}u, N - 1u) * K + k) >> 2u];")
+            w(f"            let t{j} = b4[(bbase + min(nq{c} + {j}u, N - 1u) * K + k) >> 2u];")
         for kk in range(4):
             w(f"            b{kk}_{c} = vec4<f32>(t0.{COMPS[kk]}, t1.{COMPS[kk]}, t2.{COMPS[kk]}, t3.{COMPS[kk]});")
         w("        } else {")
@@ -96,10 +112,10 @@ def kernel(name, RM, CV, sg):
     w("    }")
     for c in range(CV):
         w(f"    var bv{c} = vec4<f32>(0.0);")
-        w(f"    if BIAS {{ bv{c} = bias4[nc{c} >> 2u]; }}")
+        w(f"    if BIAS {{ bv{c} = ldbias(nq{c}, N); }}")
     for r in range(RM):
         for c in range(CV):
-            w(f"    if m0 + {r}u < M && nq{c} < N {{ c4[(cbase + (m0 + {r}u) * N + nq{c}) >> 2u] = act4(acc_{r}_{c} + bv{c}); }}")
+            w(f"    if m0 + {r}u < M && nq{c} < N {{ st(cbase + (m0 + {r}u) * N + nq{c}, N - nq{c}, act4(acc_{r}_{c} + bv{c})); }}")
     w("}")
     return "\n".join(L) + "\n"
 

@@ -7,11 +7,26 @@ override TRANS_B: bool = false;
 override BIAS: bool = false;
 // 0 none, 1 relu, 2 tanh, 3 sigmoid
 override ACT: u32 = 0u;
+// N % 4 == 0: C rows hold whole vec4s (else scalar stores; only with TRANS_B).
+override VEC_STORE: bool = true;
 
 @group(0) @binding(1) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read_write> c4: array<vec4<f32>>;
+
+// Stores 4 outputs at flat index i, of which `left` (>= 1) are inside the row.
+fn st(i: u32, left: u32, v: vec4<f32>) {
+    if VEC_STORE { c4[i >> 2u] = v; return; }
+    for (var j = 0u; j < min(left, 4u); j++) { c4[(i + j) >> 2u][(i + j) & 3u] = v[j]; }
+}
+
+fn ldbias(n: u32, N: u32) -> vec4<f32> {
+    if VEC_STORE { return bias4[n >> 2u]; }
+    var v = vec4<f32>(0.0);
+    for (var j = 0u; j < 4u; j++) { if n + j < N { v[j] = bias4[(n + j) >> 2u][(n + j) & 3u]; } }
+    return v;
+}
 
 fn act4(v: vec4<f32>) -> vec4<f32> {
     if ACT == 1u { return max(v, vec4<f32>(0.0)); }
@@ -27,9 +42,9 @@ fn mm_u_32x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wi
     let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
     let m0 = wid.y * 32u; let n0 = wid.x * 64u;
     let nq0 = n0 + 0u + 4u * l;
-    let nc0 = min(nq0, N - 4u);
+    let nc0 = min(nq0, max(N, 4u) - 4u);
     let nq1 = n0 + 32u + 4u * l;
-    let nc1 = min(nq1, N - 4u);
+    let nc1 = min(nq1, max(N, 4u) - 4u);
     let ra0 = min(m0 + 0u, M - 1u);
     let ra1 = min(m0 + 1u, M - 1u);
     let ra2 = min(m0 + 2u, M - 1u);
@@ -132,10 +147,10 @@ fn mm_u_32x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wi
         var b2_0: vec4<f32>;
         var b3_0: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nc0 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nc0 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nc0 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nc0 + 3u, N - 1u) * K + k) >> 2u];
+            let t0 = b4[(bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u];
+            let t1 = b4[(bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u];
+            let t2 = b4[(bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u];
+            let t3 = b4[(bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u];
             b0_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
             b1_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
             b2_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
@@ -151,10 +166,10 @@ fn mm_u_32x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wi
         var b2_1: vec4<f32>;
         var b3_1: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nc1 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nc1 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nc1 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nc1 + 3u, N - 1u) * K + k) >> 2u];
+            let t0 = b4[(bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u];
+            let t1 = b4[(bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u];
+            let t2 = b4[(bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u];
+            let t3 = b4[(bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u];
             b0_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
             b1_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
             b2_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
@@ -487,71 +502,71 @@ fn mm_u_32x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wi
         acc_31_1 = fma(vec4<f32>(s31.w), b3_1, acc_31_1);
     }
     var bv0 = vec4<f32>(0.0);
-    if BIAS { bv0 = bias4[nc0 >> 2u]; }
+    if BIAS { bv0 = ldbias(nq0, N); }
     var bv1 = vec4<f32>(0.0);
-    if BIAS { bv1 = bias4[nc1 >> 2u]; }
-    if m0 + 0u < M && nq0 < N { c4[(cbase + (m0 + 0u) * N + nq0) >> 2u] = act4(acc_0_0 + bv0); }
-    if m0 + 0u < M && nq1 < N { c4[(cbase + (m0 + 0u) * N + nq1) >> 2u] = act4(acc_0_1 + bv1); }
-    if m0 + 1u < M && nq0 < N { c4[(cbase + (m0 + 1u) * N + nq0) >> 2u] = act4(acc_1_0 + bv0); }
-    if m0 + 1u < M && nq1 < N { c4[(cbase + (m0 + 1u) * N + nq1) >> 2u] = act4(acc_1_1 + bv1); }
-    if m0 + 2u < M && nq0 < N { c4[(cbase + (m0 + 2u) * N + nq0) >> 2u] = act4(acc_2_0 + bv0); }
-    if m0 + 2u < M && nq1 < N { c4[(cbase + (m0 + 2u) * N + nq1) >> 2u] = act4(acc_2_1 + bv1); }
-    if m0 + 3u < M && nq0 < N { c4[(cbase + (m0 + 3u) * N + nq0) >> 2u] = act4(acc_3_0 + bv0); }
-    if m0 + 3u < M && nq1 < N { c4[(cbase + (m0 + 3u) * N + nq1) >> 2u] = act4(acc_3_1 + bv1); }
-    if m0 + 4u < M && nq0 < N { c4[(cbase + (m0 + 4u) * N + nq0) >> 2u] = act4(acc_4_0 + bv0); }
-    if m0 + 4u < M && nq1 < N { c4[(cbase + (m0 + 4u) * N + nq1) >> 2u] = act4(acc_4_1 + bv1); }
-    if m0 + 5u < M && nq0 < N { c4[(cbase + (m0 + 5u) * N + nq0) >> 2u] = act4(acc_5_0 + bv0); }
-    if m0 + 5u < M && nq1 < N { c4[(cbase + (m0 + 5u) * N + nq1) >> 2u] = act4(acc_5_1 + bv1); }
-    if m0 + 6u < M && nq0 < N { c4[(cbase + (m0 + 6u) * N + nq0) >> 2u] = act4(acc_6_0 + bv0); }
-    if m0 + 6u < M && nq1 < N { c4[(cbase + (m0 + 6u) * N + nq1) >> 2u] = act4(acc_6_1 + bv1); }
-    if m0 + 7u < M && nq0 < N { c4[(cbase + (m0 + 7u) * N + nq0) >> 2u] = act4(acc_7_0 + bv0); }
-    if m0 + 7u < M && nq1 < N { c4[(cbase + (m0 + 7u) * N + nq1) >> 2u] = act4(acc_7_1 + bv1); }
-    if m0 + 8u < M && nq0 < N { c4[(cbase + (m0 + 8u) * N + nq0) >> 2u] = act4(acc_8_0 + bv0); }
-    if m0 + 8u < M && nq1 < N { c4[(cbase + (m0 + 8u) * N + nq1) >> 2u] = act4(acc_8_1 + bv1); }
-    if m0 + 9u < M && nq0 < N { c4[(cbase + (m0 + 9u) * N + nq0) >> 2u] = act4(acc_9_0 + bv0); }
-    if m0 + 9u < M && nq1 < N { c4[(cbase + (m0 + 9u) * N + nq1) >> 2u] = act4(acc_9_1 + bv1); }
-    if m0 + 10u < M && nq0 < N { c4[(cbase + (m0 + 10u) * N + nq0) >> 2u] = act4(acc_10_0 + bv0); }
-    if m0 + 10u < M && nq1 < N { c4[(cbase + (m0 + 10u) * N + nq1) >> 2u] = act4(acc_10_1 + bv1); }
-    if m0 + 11u < M && nq0 < N { c4[(cbase + (m0 + 11u) * N + nq0) >> 2u] = act4(acc_11_0 + bv0); }
-    if m0 + 11u < M && nq1 < N { c4[(cbase + (m0 + 11u) * N + nq1) >> 2u] = act4(acc_11_1 + bv1); }
-    if m0 + 12u < M && nq0 < N { c4[(cbase + (m0 + 12u) * N + nq0) >> 2u] = act4(acc_12_0 + bv0); }
-    if m0 + 12u < M && nq1 < N { c4[(cbase + (m0 + 12u) * N + nq1) >> 2u] = act4(acc_12_1 + bv1); }
-    if m0 + 13u < M && nq0 < N { c4[(cbase + (m0 + 13u) * N + nq0) >> 2u] = act4(acc_13_0 + bv0); }
-    if m0 + 13u < M && nq1 < N { c4[(cbase + (m0 + 13u) * N + nq1) >> 2u] = act4(acc_13_1 + bv1); }
-    if m0 + 14u < M && nq0 < N { c4[(cbase + (m0 + 14u) * N + nq0) >> 2u] = act4(acc_14_0 + bv0); }
-    if m0 + 14u < M && nq1 < N { c4[(cbase + (m0 + 14u) * N + nq1) >> 2u] = act4(acc_14_1 + bv1); }
-    if m0 + 15u < M && nq0 < N { c4[(cbase + (m0 + 15u) * N + nq0) >> 2u] = act4(acc_15_0 + bv0); }
-    if m0 + 15u < M && nq1 < N { c4[(cbase + (m0 + 15u) * N + nq1) >> 2u] = act4(acc_15_1 + bv1); }
-    if m0 + 16u < M && nq0 < N { c4[(cbase + (m0 + 16u) * N + nq0) >> 2u] = act4(acc_16_0 + bv0); }
-    if m0 + 16u < M && nq1 < N { c4[(cbase + (m0 + 16u) * N + nq1) >> 2u] = act4(acc_16_1 + bv1); }
-    if m0 + 17u < M && nq0 < N { c4[(cbase + (m0 + 17u) * N + nq0) >> 2u] = act4(acc_17_0 + bv0); }
-    if m0 + 17u < M && nq1 < N { c4[(cbase + (m0 + 17u) * N + nq1) >> 2u] = act4(acc_17_1 + bv1); }
-    if m0 + 18u < M && nq0 < N { c4[(cbase + (m0 + 18u) * N + nq0) >> 2u] = act4(acc_18_0 + bv0); }
-    if m0 + 18u < M && nq1 < N { c4[(cbase + (m0 + 18u) * N + nq1) >> 2u] = act4(acc_18_1 + bv1); }
-    if m0 + 19u < M && nq0 < N { c4[(cbase + (m0 + 19u) * N + nq0) >> 2u] = act4(acc_19_0 + bv0); }
-    if m0 + 19u < M && nq1 < N { c4[(cbase + (m0 + 19u) * N + nq1) >> 2u] = act4(acc_19_1 + bv1); }
-    if m0 + 20u < M && nq0 < N { c4[(cbase + (m0 + 20u) * N + nq0) >> 2u] = act4(acc_20_0 + bv0); }
-    if m0 + 20u < M && nq1 < N { c4[(cbase + (m0 + 20u) * N + nq1) >> 2u] = act4(acc_20_1 + bv1); }
-    if m0 + 21u < M && nq0 < N { c4[(cbase + (m0 + 21u) * N + nq0) >> 2u] = act4(acc_21_0 + bv0); }
-    if m0 + 21u < M && nq1 < N { c4[(cbase + (m0 + 21u) * N + nq1) >> 2u] = act4(acc_21_1 + bv1); }
-    if m0 + 22u < M && nq0 < N { c4[(cbase + (m0 + 22u) * N + nq0) >> 2u] = act4(acc_22_0 + bv0); }
-    if m0 + 22u < M && nq1 < N { c4[(cbase + (m0 + 22u) * N + nq1) >> 2u] = act4(acc_22_1 + bv1); }
-    if m0 + 23u < M && nq0 < N { c4[(cbase + (m0 + 23u) * N + nq0) >> 2u] = act4(acc_23_0 + bv0); }
-    if m0 + 23u < M && nq1 < N { c4[(cbase + (m0 + 23u) * N + nq1) >> 2u] = act4(acc_23_1 + bv1); }
-    if m0 + 24u < M && nq0 < N { c4[(cbase + (m0 + 24u) * N + nq0) >> 2u] = act4(acc_24_0 + bv0); }
-    if m0 + 24u < M && nq1 < N { c4[(cbase + (m0 + 24u) * N + nq1) >> 2u] = act4(acc_24_1 + bv1); }
-    if m0 + 25u < M && nq0 < N { c4[(cbase + (m0 + 25u) * N + nq0) >> 2u] = act4(acc_25_0 + bv0); }
-    if m0 + 25u < M && nq1 < N { c4[(cbase + (m0 + 25u) * N + nq1) >> 2u] = act4(acc_25_1 + bv1); }
-    if m0 + 26u < M && nq0 < N { c4[(cbase + (m0 + 26u) * N + nq0) >> 2u] = act4(acc_26_0 + bv0); }
-    if m0 + 26u < M && nq1 < N { c4[(cbase + (m0 + 26u) * N + nq1) >> 2u] = act4(acc_26_1 + bv1); }
-    if m0 + 27u < M && nq0 < N { c4[(cbase + (m0 + 27u) * N + nq0) >> 2u] = act4(acc_27_0 + bv0); }
-    if m0 + 27u < M && nq1 < N { c4[(cbase + (m0 + 27u) * N + nq1) >> 2u] = act4(acc_27_1 + bv1); }
-    if m0 + 28u < M && nq0 < N { c4[(cbase + (m0 + 28u) * N + nq0) >> 2u] = act4(acc_28_0 + bv0); }
-    if m0 + 28u < M && nq1 < N { c4[(cbase + (m0 + 28u) * N + nq1) >> 2u] = act4(acc_28_1 + bv1); }
-    if m0 + 29u < M && nq0 < N { c4[(cbase + (m0 + 29u) * N + nq0) >> 2u] = act4(acc_29_0 + bv0); }
-    if m0 + 29u < M && nq1 < N { c4[(cbase + (m0 + 29u) * N + nq1) >> 2u] = act4(acc_29_1 + bv1); }
-    if m0 + 30u < M && nq0 < N { c4[(cbase + (m0 + 30u) * N + nq0) >> 2u] = act4(acc_30_0 + bv0); }
-    if m0 + 30u < M && nq1 < N { c4[(cbase + (m0 + 30u) * N + nq1) >> 2u] = act4(acc_30_1 + bv1); }
-    if m0 + 31u < M && nq0 < N { c4[(cbase + (m0 + 31u) * N + nq0) >> 2u] = act4(acc_31_0 + bv0); }
-    if m0 + 31u < M && nq1 < N { c4[(cbase + (m0 + 31u) * N + nq1) >> 2u] = act4(acc_31_1 + bv1); }
+    if BIAS { bv1 = ldbias(nq1, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 0u < M && nq1 < N { st(cbase + (m0 + 0u) * N + nq1, N - nq1, act4(acc_0_1 + bv1)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 1u < M && nq1 < N { st(cbase + (m0 + 1u) * N + nq1, N - nq1, act4(acc_1_1 + bv1)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 2u < M && nq1 < N { st(cbase + (m0 + 2u) * N + nq1, N - nq1, act4(acc_2_1 + bv1)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 3u < M && nq1 < N { st(cbase + (m0 + 3u) * N + nq1, N - nq1, act4(acc_3_1 + bv1)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 4u < M && nq1 < N { st(cbase + (m0 + 4u) * N + nq1, N - nq1, act4(acc_4_1 + bv1)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 5u < M && nq1 < N { st(cbase + (m0 + 5u) * N + nq1, N - nq1, act4(acc_5_1 + bv1)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 6u < M && nq1 < N { st(cbase + (m0 + 6u) * N + nq1, N - nq1, act4(acc_6_1 + bv1)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 7u < M && nq1 < N { st(cbase + (m0 + 7u) * N + nq1, N - nq1, act4(acc_7_1 + bv1)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 8u < M && nq1 < N { st(cbase + (m0 + 8u) * N + nq1, N - nq1, act4(acc_8_1 + bv1)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 9u < M && nq1 < N { st(cbase + (m0 + 9u) * N + nq1, N - nq1, act4(acc_9_1 + bv1)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 10u < M && nq1 < N { st(cbase + (m0 + 10u) * N + nq1, N - nq1, act4(acc_10_1 + bv1)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 11u < M && nq1 < N { st(cbase + (m0 + 11u) * N + nq1, N - nq1, act4(acc_11_1 + bv1)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 12u < M && nq1 < N { st(cbase + (m0 + 12u) * N + nq1, N - nq1, act4(acc_12_1 + bv1)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 13u < M && nq1 < N { st(cbase + (m0 + 13u) * N + nq1, N - nq1, act4(acc_13_1 + bv1)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 14u < M && nq1 < N { st(cbase + (m0 + 14u) * N + nq1, N - nq1, act4(acc_14_1 + bv1)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 16u < M && nq1 < N { st(cbase + (m0 + 16u) * N + nq1, N - nq1, act4(acc_16_1 + bv1)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 17u < M && nq1 < N { st(cbase + (m0 + 17u) * N + nq1, N - nq1, act4(acc_17_1 + bv1)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 18u < M && nq1 < N { st(cbase + (m0 + 18u) * N + nq1, N - nq1, act4(acc_18_1 + bv1)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 19u < M && nq1 < N { st(cbase + (m0 + 19u) * N + nq1, N - nq1, act4(acc_19_1 + bv1)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 20u < M && nq1 < N { st(cbase + (m0 + 20u) * N + nq1, N - nq1, act4(acc_20_1 + bv1)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 21u < M && nq1 < N { st(cbase + (m0 + 21u) * N + nq1, N - nq1, act4(acc_21_1 + bv1)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 22u < M && nq1 < N { st(cbase + (m0 + 22u) * N + nq1, N - nq1, act4(acc_22_1 + bv1)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 23u < M && nq1 < N { st(cbase + (m0 + 23u) * N + nq1, N - nq1, act4(acc_23_1 + bv1)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 24u < M && nq1 < N { st(cbase + (m0 + 24u) * N + nq1, N - nq1, act4(acc_24_1 + bv1)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 25u < M && nq1 < N { st(cbase + (m0 + 25u) * N + nq1, N - nq1, act4(acc_25_1 + bv1)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 26u < M && nq1 < N { st(cbase + (m0 + 26u) * N + nq1, N - nq1, act4(acc_26_1 + bv1)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 27u < M && nq1 < N { st(cbase + (m0 + 27u) * N + nq1, N - nq1, act4(acc_27_1 + bv1)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 28u < M && nq1 < N { st(cbase + (m0 + 28u) * N + nq1, N - nq1, act4(acc_28_1 + bv1)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 29u < M && nq1 < N { st(cbase + (m0 + 29u) * N + nq1, N - nq1, act4(acc_29_1 + bv1)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 30u < M && nq1 < N { st(cbase + (m0 + 30u) * N + nq1, N - nq1, act4(acc_30_1 + bv1)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 31u < M && nq1 < N { st(cbase + (m0 + 31u) * N + nq1, N - nq1, act4(acc_31_1 + bv1)); }
 }

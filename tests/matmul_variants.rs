@@ -36,7 +36,7 @@ fn run_forced(v: MatmulVariant, cases: &[Case]) {
         };
         let (gm, _) = mm.gemm(sa, sb).unwrap();
         assert!(
-            v.supports(&gpu.profile, &gm, ta),
+            v.supports(&gpu.profile, &gm, ta, tb),
             "{name}: test case not supported by the variant"
         );
         let mut rng = Rng::new(seed(&name));
@@ -90,6 +90,9 @@ fn sw_cases(all_transposes: bool) -> Vec<Case> {
             c(&[20, 68], &[20, 4], true, false),
             c(&[5, 20], &[68, 20], false, true),
             c(&[2, 12, 68], &[2, 132, 12], true, true),
+            // Ragged N (scalar stores of C): allowed with B transposed.
+            c(&[3, 9, 8], &[3, 7, 8], false, true),
+            c(&[70, 12], &[67, 12], false, true),
         ]);
     } else {
         v.push(c(&[2, 132, 68], &[2, 36, 132], true, true));
@@ -107,7 +110,7 @@ fn sw_available(v: MatmulVariant) -> bool {
         a_batch_stride: 0,
         b_batch_stride: 0,
     };
-    let ok = v.supports(&gpu.profile, &g, false);
+    let ok = v.supports(&gpu.profile, &g, false, false);
     if !ok {
         eprintln!(
             "skipping {}: needs llvmpipe with subgroups (adapter: {})",
@@ -231,13 +234,13 @@ fn heuristic_and_keys() {
         a_batch_stride: 0,
         b_batch_stride: 0,
     };
-    let v = heuristic(p, &g, false);
-    assert!(v.supports(p, &g, false));
+    let v = heuristic(p, &g, false, false);
+    assert!(v.supports(p, &g, false, false));
     if p.software && p.subgroups && p.name.contains("llvmpipe") {
         assert_eq!(v, MatmulVariant::SwSg64x64);
     }
     let odd = Gemm { k: 7, ..g };
-    assert!(heuristic(p, &odd, false).supports(p, &odd, false));
+    assert!(heuristic(p, &odd, false, false).supports(p, &odd, false, false));
     assert_eq!(
         tune_key(&g, false, true),
         "matmul m32768 n1024 k256 b1 a4 tb"

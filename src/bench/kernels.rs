@@ -31,6 +31,12 @@ pub enum CaseKind {
     Launches { n: usize },
 }
 
+impl BenchCase {
+    fn kind_name(&self) -> &'static str {
+        self.kernel
+    }
+}
+
 pub struct BenchCase {
     /// Kernel family ("matmul", "launch", ...).
     pub kernel: &'static str,
@@ -280,99 +286,112 @@ pub fn run(gpu: &Arc<Gpu>, cases: &[BenchCase], opts: &BenchOptions) -> Result<V
     }
     let mut rows = Vec::new();
     for case in cases {
-        match &case.kind {
-            CaseKind::Matmul {
-                gemm,
-                trans_a,
-                trans_b,
-            } => {
-                let (g, ta, tb) = (*gemm, *trans_a, *trans_b);
-                let flops = 2.0 * (g.batch * g.m * g.n * g.k) as f64;
-                let bytes = 4.0
-                    * (g.batch * (g.m * g.k + g.m * g.n)
-                        + if g.b_batch_stride > 0 { g.batch } else { 1 } * g.k * g.n)
-                        as f64;
-                let variants: Vec<MatmulVariant> = if opts.all_variants {
-                    candidates(&gpu.profile, &g, ta)
-                } else {
-                    vec![autotune_gemm(gpu, &g, ta, tb)?]
-                };
-                let cpu = if opts.no_cpu {
-                    None
-                } else {
-                    Some(cpu_sgemm_gflops(&g, ta, tb, opts.budget_s))
-                };
-                for v in variants {
-                    let t = time_variant(gpu, &g, ta, tb, v, 20, opts.budget_s)?;
-                    let gflops = flops / t.median / 1e9;
-                    let row = BenchRow {
-                        kernel: case.kernel.into(),
-                        name: case.name.clone(),
-                        shape: shape_text(&g, ta, tb),
-                        variant: v.name().into(),
-                        ms: t.median * 1e3,
-                        gflops,
-                        gbps: bytes / t.median / 1e9,
-                        cpu_sgemm_gflops: cpu,
-                        ratio_vs_cpu: cpu.map(|c| gflops / c),
-                        dispatches_per_second: None,
-                        runs: t.runs,
-                    };
-                    print_row(&row);
-                    rows.push(row);
-                }
-            }
-            CaseKind::Graph {
-                build,
-                flops,
-                bytes,
-            } => {
-                let mut g = Graph::new();
-                let out = build(&mut g)?;
-                let t = time_graph(gpu, &g, out, opts.budget_s)?;
+        // A case that cannot run here (too big for a binding, unsupported) is reported and skipped.
+        if let Err(e) = run_case(gpu, case, opts, &mut rows) {
+            println!("{:<6} {:<40} error: {e}", case.kind_name(), case.name);
+        }
+    }
+    Ok(rows)
+}
+
+fn run_case(
+    gpu: &Arc<Gpu>,
+    case: &BenchCase,
+    opts: &BenchOptions,
+    rows: &mut Vec<BenchRow>,
+) -> Result<()> {
+    match &case.kind {
+        CaseKind::Matmul {
+            gemm,
+            trans_a,
+            trans_b,
+        } => {
+            let (g, ta, tb) = (*gemm, *trans_a, *trans_b);
+            let flops = 2.0 * (g.batch * g.m * g.n * g.k) as f64;
+            let bytes = 4.0
+                * (g.batch * (g.m * g.k + g.m * g.n)
+                    + if g.b_batch_stride > 0 { g.batch } else { 1 } * g.k * g.n)
+                    as f64;
+            let variants: Vec<MatmulVariant> = if opts.all_variants {
+                candidates(&gpu.profile, &g, ta, tb)
+            } else {
+                vec![autotune_gemm(gpu, &g, ta, tb)?]
+            };
+            let cpu = if opts.no_cpu {
+                None
+            } else {
+                Some(cpu_sgemm_gflops(&g, ta, tb, opts.budget_s))
+            };
+            for v in variants {
+                let t = time_variant(gpu, &g, ta, tb, v, 20, opts.budget_s)?;
+                let gflops = flops / t.median / 1e9;
                 let row = BenchRow {
                     kernel: case.kernel.into(),
                     name: case.name.clone(),
-                    shape: format!("{:?}", g.shape(out)),
-                    variant: "default".into(),
+                    shape: shape_text(&g, ta, tb),
+                    variant: v.name().into(),
                     ms: t.median * 1e3,
-                    gflops: flops / t.median / 1e9,
+                    gflops,
                     gbps: bytes / t.median / 1e9,
-                    cpu_sgemm_gflops: None,
-                    ratio_vs_cpu: None,
+                    cpu_sgemm_gflops: cpu,
+                    ratio_vs_cpu: cpu.map(|c| gflops / c),
                     dispatches_per_second: None,
                     runs: t.runs,
                 };
                 print_row(&row);
                 rows.push(row);
             }
-            CaseKind::Launches { n } => {
-                let mut g = Graph::new();
-                let x = g.input_f32("x", &[4])?;
-                let mut y = x;
-                for _ in 0..*n {
-                    y = g.scale(y, 1.0)?;
-                }
-                let t = time_graph(gpu, &g, y, opts.budget_s)?;
-                let row = BenchRow {
-                    kernel: case.kernel.into(),
-                    name: case.name.clone(),
-                    shape: format!("{n} dispatches x 4 floats, one submit"),
-                    variant: "scale".into(),
-                    ms: t.median * 1e3,
-                    gflops: 0.0,
-                    gbps: 0.0,
-                    cpu_sgemm_gflops: None,
-                    ratio_vs_cpu: None,
-                    dispatches_per_second: Some(*n as f64 / t.median),
-                    runs: t.runs,
-                };
-                print_row(&row);
-                rows.push(row);
+        }
+        CaseKind::Graph {
+            build,
+            flops,
+            bytes,
+        } => {
+            let mut g = Graph::new();
+            let out = build(&mut g)?;
+            let t = time_graph(gpu, &g, out, opts.budget_s)?;
+            let row = BenchRow {
+                kernel: case.kernel.into(),
+                name: case.name.clone(),
+                shape: format!("{:?}", g.shape(out)),
+                variant: "default".into(),
+                ms: t.median * 1e3,
+                gflops: flops / t.median / 1e9,
+                gbps: bytes / t.median / 1e9,
+                cpu_sgemm_gflops: None,
+                ratio_vs_cpu: None,
+                dispatches_per_second: None,
+                runs: t.runs,
+            };
+            print_row(&row);
+            rows.push(row);
+        }
+        CaseKind::Launches { n } => {
+            let mut g = Graph::new();
+            let x = g.input_f32("x", &[4])?;
+            let mut y = x;
+            for _ in 0..*n {
+                y = g.scale(y, 1.0)?;
             }
+            let t = time_graph(gpu, &g, y, opts.budget_s)?;
+            let row = BenchRow {
+                kernel: case.kernel.into(),
+                name: case.name.clone(),
+                shape: format!("{n} dispatches x 4 floats, one submit"),
+                variant: "scale".into(),
+                ms: t.median * 1e3,
+                gflops: 0.0,
+                gbps: 0.0,
+                cpu_sgemm_gflops: None,
+                ratio_vs_cpu: None,
+                dispatches_per_second: Some(*n as f64 / t.median),
+                runs: t.runs,
+            };
+            print_row(&row);
+            rows.push(row);
         }
     }
-    Ok(rows)
+    Ok(())
 }
 
 fn time_graph(gpu: &Arc<Gpu>, g: &Graph, out: Tensor, budget_s: f64) -> Result<timing::Timing> {

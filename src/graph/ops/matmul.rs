@@ -191,14 +191,15 @@ impl MatmulVariant {
     }
 
     /// Whether this variant can run this GEMM on this adapter (features, alignment, grid limits).
-    pub fn supports(self, p: &AdapterProfile, g: &Gemm, trans_a: bool) -> bool {
+    pub fn supports(self, p: &AdapterProfile, g: &Gemm, trans_a: bool, trans_b: bool) -> bool {
         let (_, _, tm, tn) = self.kernel();
         if g.n.div_ceil(tn) > 65535 || g.m.div_ceil(tm) > 65535 || g.batch > 65535 {
             return false;
         }
         if self.is_sw() {
             // vec4 loads along every contiguous dim; 8-lane subgroups (llvmpipe's width) for the broadcasts.
-            let aligned = g.n.is_multiple_of(4)
+            // (C by scalar stores when N is ragged: only with B transposed, whose loads run along K.)
+            let aligned = (g.n.is_multiple_of(4) || trans_b)
                 && g.k.is_multiple_of(4)
                 && (!trans_a || g.m.is_multiple_of(4))
                 && g.n > 0
@@ -268,7 +269,7 @@ pub fn tune_key(g: &Gemm, trans_a: bool, trans_b: bool) -> String {
 
 /// The static choice: on llvmpipe the subgroup kernels (16-row tiles for short matrices), else the
 /// uniform-load one where aligned; on real GPUs the register-blocked kernel unless the output is tiny.
-pub fn heuristic(p: &AdapterProfile, g: &Gemm, trans_a: bool) -> MatmulVariant {
+pub fn heuristic(p: &AdapterProfile, g: &Gemm, trans_a: bool, trans_b: bool) -> MatmulVariant {
     let pick = if p.software {
         // Short matrices, and GEMMs that would be one 64x64 workgroup: a single-workgroup dispatch of the
         // big-tile kernel runs ~100x slower than expected on llvmpipe (measured: 64^3 in 16 ms, in a
@@ -283,10 +284,10 @@ pub fn heuristic(p: &AdapterProfile, g: &Gemm, trans_a: bool) -> MatmulVariant {
     } else {
         MatmulVariant::Portable
     };
-    if pick.supports(p, g, trans_a) {
+    if pick.supports(p, g, trans_a, trans_b) {
         return pick;
     }
-    if p.software && MatmulVariant::SwU32x64.supports(p, g, trans_a) {
+    if p.software && MatmulVariant::SwU32x64.supports(p, g, trans_a, trans_b) {
         return MatmulVariant::SwU32x64;
     }
     MatmulVariant::Portable
@@ -295,9 +296,14 @@ pub fn heuristic(p: &AdapterProfile, g: &Gemm, trans_a: bool) -> MatmulVariant {
 /// The variants worth timing for this GEMM on this adapter. On the software adapter the slow
 /// fallbacks (uniform loads, portable) are only candidates where no subgroup kernel applies: timing
 /// them at MARIE's shapes costs seconds for a known answer.
-pub fn candidates(p: &AdapterProfile, g: &Gemm, trans_a: bool) -> Vec<MatmulVariant> {
+pub fn candidates(
+    p: &AdapterProfile,
+    g: &Gemm,
+    trans_a: bool,
+    trans_b: bool,
+) -> Vec<MatmulVariant> {
     use MatmulVariant::*;
-    let ok = |v: &MatmulVariant| v.supports(p, g, trans_a);
+    let ok = |v: &MatmulVariant| v.supports(p, g, trans_a, trans_b);
     if p.software {
         let mut sg: Vec<MatmulVariant> = [SwSg64x64, SwSg32x128].into_iter().filter(ok).collect();
         if g.m <= 64 && ok(&SwSg16x64) {
@@ -321,18 +327,18 @@ pub fn choose(p: &AdapterProfile, g: &Gemm, trans_a: bool, trans_b: bool) -> Mat
         .ok()
         .and_then(|s| MatmulVariant::from_name(&s))
     {
-        if v.supports(p, g, trans_a) {
+        if v.supports(p, g, trans_a, trans_b) {
             return v;
         }
     }
     if let Some(v) = autotune::lookup(p, &tune_key(g, trans_a, trans_b))
         .and_then(|s| MatmulVariant::from_name(&s))
     {
-        if v.supports(p, g, trans_a) {
+        if v.supports(p, g, trans_a, trans_b) {
             return v;
         }
     }
-    heuristic(p, g, trans_a)
+    heuristic(p, g, trans_a, trans_b)
 }
 
 /// The launch of one variant. `bias`: whether input 2 is a bias over N; `act` is applied after it.
@@ -379,7 +385,9 @@ pub fn variant_launch(
         }
         // The portable kernel does not declare the vec4 views.
         MatmulVariant::Portable => l.reads(&[Bind::In(0), Bind::In(1), bias_bind]),
-        _ => l.reads(&[Bind::In(0), Bind::In(1), bias_bind]),
+        _ => l
+            .constant("VEC_STORE", g.n.is_multiple_of(4) as u8 as f64)
+            .reads(&[Bind::In(0), Bind::In(1), bias_bind]),
     };
     l
 }
@@ -598,7 +606,7 @@ impl Op for MatmulEx {
     fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (gm, _) = self.mm().gemm(&i[0].shape, &i[1].shape)?;
         let v = match self.variant {
-            Some(v) if !v.supports(cx.profile, &gm, self.trans_a) => {
+            Some(v) if !v.supports(cx.profile, &gm, self.trans_a, self.trans_b) => {
                 return Err(GraphError::Op {
                     op: self.name(),
                     msg: format!(
@@ -632,15 +640,15 @@ pub fn autotune_gemm(
 ) -> Result<MatmulVariant> {
     let p = &gpu.profile;
     if !autotune::enabled() {
-        return Ok(heuristic(p, g, trans_a));
+        return Ok(heuristic(p, g, trans_a, trans_b));
     }
     let key = tune_key(g, trans_a, trans_b);
     if let Some(v) = autotune::lookup(p, &key).and_then(|s| MatmulVariant::from_name(&s)) {
-        if v.supports(p, g, trans_a) {
+        if v.supports(p, g, trans_a, trans_b) {
             return Ok(v);
         }
     }
-    let cands = candidates(p, g, trans_a);
+    let cands = candidates(p, g, trans_a, trans_b);
     let mut best: Option<(f64, MatmulVariant)> = None;
     if cands.len() > 1 {
         for &v in &cands {
@@ -652,7 +660,7 @@ pub fn autotune_gemm(
     }
     let choice = best
         .map(|(_, v)| v)
-        .unwrap_or_else(|| heuristic(p, g, trans_a));
+        .unwrap_or_else(|| heuristic(p, g, trans_a, trans_b));
     // Persisting is best effort: a read-only cache directory only costs re-tuning next run.
     let _ = autotune::record(p, &key, choice.name());
     Ok(choice)
