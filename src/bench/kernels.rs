@@ -117,7 +117,8 @@ fn mm(
 
 /// MARIE's shapes with N = 3 agents: tokenizer MLP on 256 observations (obs_dim 80); world model over
 /// 30 * N = 90 sequences of 15 * 18 = 270 tokens (24300 rows), width 256, 4 heads, FFN 1024; Perceiver
-/// (N latents against N * 17 tokens per step, 8 heads of 64); imagination (600 * N streams, one token);
+/// (N latents against N * 17 tokens per step, 8 heads of 64; K/V projected a third of the batch at a
+/// time); imagination (600 * N streams, one token);
 /// PPO actor/critic MLP on 8400 samples. Backward GEMMs appear as the transposed cases.
 pub fn default_cases() -> Vec<BenchCase> {
     let rows = 90 * 270;
@@ -162,9 +163,10 @@ pub fn default_cases() -> Vec<BenchCase> {
             true,
         ),
         mm(
-            "perceiver.kv 256->2x8x64",
+            // 90 * 15 * 51 rows x 1024 outputs would exceed a 128 MiB binding: a third of the batch per launch.
+            "perceiver.kv 256->2x8x64 (30 seqs)",
             1,
-            90 * 15 * 51,
+            30 * 15 * 51,
             256,
             1024,
             false,
@@ -317,13 +319,18 @@ fn run_case(
             } else {
                 vec![autotune_gemm(gpu, &g, ta, tb)?]
             };
-            let cpu = if opts.no_cpu {
-                None
-            } else {
-                Some(cpu_sgemm_gflops(&g, ta, tb, opts.budget_s))
-            };
+            // The machine is shared, so its speed drifts: the CPU sgemm is timed right before and right
+            // after the GPU runs and the two medians are averaged.
+            let cpu_time =
+                || (!opts.no_cpu).then(|| cpu_sgemm_gflops(&g, ta, tb, opts.budget_s / 2.0));
+            let before = cpu_time();
+            let mut timed = Vec::new();
             for v in variants {
-                let t = time_variant(gpu, &g, ta, tb, v, 20, opts.budget_s)?;
+                timed.push((v, time_variant(gpu, &g, ta, tb, v, 20, opts.budget_s)?));
+            }
+            let after = cpu_time();
+            let cpu = before.zip(after).map(|(a, b)| 0.5 * (a + b));
+            for (v, t) in timed {
                 let gflops = flops / t.median / 1e9;
                 let row = BenchRow {
                     kernel: case.kernel.into(),
