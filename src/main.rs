@@ -34,6 +34,8 @@ enum Command {
     Render(cli::env::RenderArgs),
     /// Train a small MLP regression end to end on the GPU (a smoke test of the whole runtime).
     Demo(cli::demo::DemoArgs),
+    /// Train MARIE (or the MAPPO baseline) on an environment.
+    Train(cli::train::TrainArgs),
     /// Learning curves (PNG or SVG) from run directories' metrics.csv.
     Plot(cli::plot::PlotArgs),
 }
@@ -53,6 +55,7 @@ fn run(cli: &Cli) -> Result<()> {
         Command::Env(a) => cli::env::run(a),
         Command::Render(a) => cli::env::run_render(a),
         Command::Plot(a) => cli::plot::run(a),
+        Command::Train(a) => cli::train::run(a, &open_gpu(&choice)?),
     }
 }
 

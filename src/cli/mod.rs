@@ -5,3 +5,4 @@ pub mod demo;
 pub mod env;
 pub mod info;
 pub mod plot;
+pub mod train;

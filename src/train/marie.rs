@@ -355,15 +355,22 @@ impl Trainer {
         let replay = ReplayBuffer::new(ReplaySpec::from_env(&spec), cfg.replay.capacity);
         let run = RunInfo::from_config(&cfg);
         std::fs::create_dir_all(out)?;
-        let mut counters = Counters {
+        let counters = Counters {
             next_eval: 0,
             next_checkpoint: cfg.budget.checkpoint_every,
             ..Counters::default()
         };
         let mut t = Trainer {
-            logger: Logger::create(&out.join(".probe"), run.clone(), false)
-                .map(|_| ())
-                .and_then(|_| Logger::create(out, run.clone(), true))?,
+            logger: if resume {
+                // The real resume point is read in `restore`; until then append nothing.
+                let step = saved_step(out).map_err(|msg| TrainError::Resume {
+                    dir: out.display().to_string(),
+                    msg,
+                })?;
+                Logger::resume(out, run.clone(), step, true)?
+            } else {
+                Logger::create(out, run.clone(), true)?
+            },
             cfg,
             gpu,
             store,
@@ -387,15 +394,12 @@ impl Trainer {
             out: out.to_path_buf(),
             started: Instant::now(),
         };
-        let _ = std::fs::remove_dir_all(out.join(".probe"));
         t.progress = Progress::new(
             t.cfg.budget.progress_every_secs,
             t.cfg.budget.total_env_steps,
         );
         if resume {
             t.restore()?;
-            counters = t.counters.clone();
-            t.logger = Logger::resume(out, run, counters.env_steps, true)?;
         }
         std::fs::write(out.join("config.toml"), t.cfg.to_toml())?;
         Ok(t)
@@ -887,12 +891,12 @@ impl Trainer {
         let mut last_win = f64::NAN;
         let mut last_ret;
         let sps_start = (Instant::now(), self.counters.env_steps);
+        if self.counters.env_steps == 0 && self.counters.next_eval == 0 {
+            let rec = self.evaluate()?;
+            last_win = rec.win_rate();
+            self.counters.next_eval = self.cfg.budget.eval_every.max(1);
+        }
         while self.counters.env_steps < total {
-            if self.counters.env_steps >= self.counters.next_eval {
-                let rec = self.evaluate()?;
-                last_win = rec.win_rate();
-                self.counters.next_eval += self.cfg.budget.eval_every.max(1);
-            }
             let t0 = Instant::now();
             let (ret, len, won) = self.episode(false)?;
             times.collect += t0.elapsed().as_secs_f64();
@@ -915,16 +919,23 @@ impl Trainer {
                 self.train_iteration(&mut times)?;
                 self.logger.scalar(step, names::SPS, sps)?;
             }
-            if let Some(line) = self.progress.tick(
+            // Evaluation and checkpoints close the episode's iteration, so a resumed run starts cleanly
+            // with the next episode.
+            if step >= self.counters.next_eval {
+                let rec = self.evaluate()?;
+                last_win = rec.win_rate();
+                while self.counters.next_eval <= step {
+                    self.counters.next_eval += self.cfg.budget.eval_every.max(1);
+                }
+            }
+            self.progress.tick(
                 step,
                 &[
                     ("win", last_win),
                     ("return", last_ret),
                     ("iter", self.counters.iterations as f64),
                 ],
-            ) {
-                eprintln!("{line}");
-            }
+            );
             if self.cfg.budget.checkpoint_every > 0 && step >= self.counters.next_checkpoint {
                 while self.counters.next_checkpoint <= step {
                     self.counters.next_checkpoint += self.cfg.budget.checkpoint_every;
@@ -943,6 +954,16 @@ impl Trainer {
         let _ = self.started;
         Ok(times)
     }
+}
+
+/// The env step a run directory's checkpoint was taken at.
+fn saved_step(out: &Path) -> std::result::Result<u64, String> {
+    let text = std::fs::read_to_string(out.join("checkpoint/state.json")).map_err(|e| {
+        format!("no checkpoint/state.json ({e}); was the run started with --checkpoint-every?")
+    })?;
+    let st: SavedState = serde_json::from_str(&text)
+        .map_err(|e| format!("checkpoint/state.json is not valid: {e}"))?;
+    Ok(st.counters.env_steps)
 }
 
 /// Lambda-returns and normalised advantages over a batch of imagined rollouts, into rollout state arrays.

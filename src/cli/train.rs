@@ -1,0 +1,95 @@
+//! `marie-gpu train` and `marie-gpu eval`.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use marie::gpu::Gpu;
+use marie::train::marie::Trainer;
+use marie::train::TrainConfig;
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// A config file, or an embedded preset name (small/3m, small/tiny, smac/3m, ...).
+    #[arg(long, default_value = "small/3m")]
+    pub config: String,
+    /// Override a config value, e.g. --set ppo.lr=3e-4 (repeatable).
+    #[arg(long = "set")]
+    pub set: Vec<String>,
+    /// marie | mappo (the model-free baseline on the same simulator).
+    #[arg(long)]
+    pub algo: Option<String>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Run directory (logs, config, checkpoints). Default: runs/<config>-<algo>-s<seed>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue the run in this directory from its last checkpoint.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Checkpoint every N env steps (overrides budget.checkpoint_every).
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// Stop after this many env steps (the budget stays as configured; for interrupted-run tests).
+    #[arg(long, hide = true)]
+    pub stop_after: Option<u64>,
+}
+
+pub fn run(args: &TrainArgs, gpu: &Arc<Gpu>) -> Result<()> {
+    let (cfg, out, resume) = if let Some(dir) = &args.resume {
+        let text = std::fs::read_to_string(dir.join("config.toml"))
+            .with_context(|| format!("reading {}/config.toml", dir.display()))?;
+        (
+            TrainConfig::from_toml_str(&text, &args.set)?,
+            dir.clone(),
+            true,
+        )
+    } else {
+        let mut sets = args.set.clone();
+        if let Some(a) = &args.algo {
+            sets.push(format!("algo=\"{a}\""));
+        }
+        if let Some(s) = args.seed {
+            sets.push(format!("env.seed={s}"));
+        }
+        if let Some(c) = args.checkpoint_every {
+            sets.push(format!("budget.checkpoint_every={c}"));
+        }
+        let cfg = TrainConfig::load(&args.config, &sets)?;
+        let out = args.out.clone().unwrap_or_else(|| {
+            PathBuf::from(format!(
+                "runs/{}-{}-s{}",
+                cfg.name.replace('/', "_"),
+                cfg.algo,
+                cfg.env.seed
+            ))
+        });
+        (cfg, out, false)
+    };
+    eprintln!(
+        "training {} ({}) on {} for {} env steps -> {}",
+        cfg.name,
+        cfg.algo,
+        cfg.env.name,
+        cfg.budget.total_env_steps,
+        out.display()
+    );
+    let t0 = std::time::Instant::now();
+    let mut trainer = Trainer::new(gpu.clone(), cfg, &out, resume)?;
+    let times = trainer.run(args.stop_after)?;
+    let c = &trainer.counters;
+    println!(
+        "done: {} env steps, {} episodes, {} iterations in {:.1} s (collect {:.1} s, tokenizer {:.1} s, world model {:.1} s, imagination {:.1} s, ppo {:.1} s); logs in {}",
+        c.env_steps,
+        c.episodes,
+        c.iterations,
+        t0.elapsed().as_secs_f64(),
+        times.collect,
+        times.tokenizer,
+        times.world_model,
+        times.imagination,
+        times.ppo,
+        out.display()
+    );
+    Ok(())
+}
