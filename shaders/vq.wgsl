@@ -288,3 +288,21 @@ fn usage(@builtin(local_invocation_id) lid: vec3<u32>) {
         of1[2] = f32(N) - red2[0];
     }
 }
+
+// Argmin over codes from precomputed dot products (the matmul-composed lookup): one invocation per query
+// row, codes in increasing order with strict <, so ties go to the lowest index.
+// P: [M, N]. Bindings: z = dots [M, N], fa = code norms -> ou1 = indices.
+@compute @workgroup_size(64)
+fn argmin_dots(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = linear_id(gid, nwg, 64u);
+    let M = prm(0u);
+    let N = prm(1u);
+    if r >= M { return; }
+    var bd = fa[0] - 2.0 * z[r * N];
+    var bi = 0u;
+    for (var n = 1u; n < N; n++) {
+        let dist = fa[n] - 2.0 * z[r * N + n];
+        if dist < bd { bd = dist; bi = n; }
+    }
+    ou1[r] = bi;
+}

@@ -12,7 +12,7 @@ use common::*;
 
 use std::collections::HashMap;
 
-use marie::graph::ops::sample::gumbel;
+use marie::graph::ops::sample::{gumbel, MaskedEntropy, MaskedLogProb, SampleCategorical};
 use marie::graph::reference::RefState;
 use marie::graph::{GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
 use marie::rng::Rng;
@@ -25,24 +25,33 @@ struct Sampler {
     salt: u32,
 }
 
-fn sampler(r: usize, v: usize, temperature: Option<f32>) -> Sampler {
+/// A sampling graph; `tpr` forces the invocations per row (None: the adapter's choice), so every kernel
+/// variant is tested on whatever adapter runs the tests.
+fn sampler_tpr(r: usize, v: usize, temperature: Option<f32>, tpr: Option<usize>) -> Sampler {
     let mut g = Graph::new();
     let x = g.input_f32("logits", &[r, v]).unwrap();
     let m = g.input_f32("mask", &[r, v]).unwrap();
     let s = g.input_u32("seed", &[1]).unwrap();
-    let (a, lp) = match temperature {
-        Some(t) => g.sample_categorical(x, m, s, t).unwrap(),
-        None => g.argmax_categorical(x, m).unwrap(),
+    let salt = g.fresh_salt();
+    let op = SampleCategorical {
+        tpr,
+        salt,
+        temperature: temperature.unwrap_or(1.0),
+        greedy: temperature.is_none(),
     };
-    let exe = GpuExecutor::compile(&gpu(), &g, &ParamStore::new(), &[a, lp]).unwrap();
-    // Salts are a fixed sequence per graph: the sampling node took the first.
+    let o = g.apply(op, &[x, m, s]).unwrap();
+    let exe = GpuExecutor::compile(&gpu(), &g, &ParamStore::new(), &o).unwrap();
     Sampler {
         exe,
         g,
-        a,
-        lp,
-        salt: Graph::new().fresh_salt(),
+        a: o[0],
+        lp: o[1],
+        salt,
     }
+}
+
+fn sampler(r: usize, v: usize, temperature: Option<f32>) -> Sampler {
+    sampler_tpr(r, v, temperature, None)
 }
 
 fn run(s: &Sampler, logits: &[f32], mask: &[f32], seed: u32) -> (Vec<u32>, Vec<f32>) {
@@ -270,8 +279,12 @@ fn sampling_distribution_matches_the_masked_softmax() {
 #[test]
 fn argmax_matches_reference_with_ties() {
     let mut rng = Rng::new(seed("argmax"));
-    for (r, v) in [(1usize, 2usize), (300, 11), (70, 1024)] {
-        let s = sampler(r, v, None);
+    let cases = [(1usize, 2usize), (300, 11), (70, 1024)];
+    for ((r, v), tpr) in cases
+        .into_iter()
+        .flat_map(|c| [None, Some(2), Some(64)].map(|k| (c, k)))
+    {
+        let s = sampler_tpr(r, v, None, tpr);
         // Integer logits: many exact ties, resolved to the lowest available index.
         let logits: Vec<f32> = (0..r * v).map(|_| rng.below(3) as f32).collect();
         let mask = draw_mask(&mut rng, r * v, 0.6);
@@ -308,16 +321,20 @@ fn argmax_matches_reference_with_ties() {
 
 #[test]
 fn masked_entropy_and_log_prob_with_gradients() {
-    for (r, v) in [
+    let cases = [
         (1usize, 2usize),
         (37, 11),
         (300, 7),
         (5, 64),
         (3, 513),
         (2, 1024),
-    ] {
+    ];
+    for ((r, v), tpr) in cases
+        .into_iter()
+        .flat_map(|c| [None, Some(8), Some(64)].map(|k| (c, k)))
+    {
         check_op(
-            &format!("masked_entropy {r}x{v}"),
+            &format!("masked_entropy {r}x{v} tpr {tpr:?}"),
             &[
                 f(&[r, v], Gen::Uniform(-3.0, 3.0)),
                 fixed(&[r, v], Gen::Mask(0.7)),
@@ -327,10 +344,10 @@ fn masked_entropy_and_log_prob_with_gradients() {
                 atol: 2e-4,
                 rtol: 2e-3,
             },
-            |g, x| g.masked_entropy(x[0], x[1]),
+            |g, x| g.apply1(MaskedEntropy { tpr }, &[x[0], x[1]]),
         );
         check_op(
-            &format!("masked_log_prob {r}x{v}"),
+            &format!("masked_log_prob {r}x{v} tpr {tpr:?}"),
             &[
                 f(&[r, v], Gen::Uniform(-3.0, 3.0)),
                 fixed(&[r, v], Gen::Mask(0.7)),
@@ -341,7 +358,18 @@ fn masked_entropy_and_log_prob_with_gradients() {
                 atol: 2e-4,
                 rtol: 2e-3,
             },
-            |g, x| g.masked_log_prob(x[0], x[1], x[2]),
+            |g, x| g.apply1(MaskedLogProb { tpr }, &[x[0], x[1], x[2]]),
         );
     }
+    // The builders pick the adapter's variant.
+    check_op(
+        "masked_entropy builder",
+        &[
+            f(&[9, 5], Gen::Uniform(-3.0, 3.0)),
+            fixed(&[9, 5], Gen::Mask(0.7)),
+        ],
+        F32_TOL,
+        F32_TOL,
+        |g, x| g.masked_entropy(x[0], x[1]),
+    );
 }

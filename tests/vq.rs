@@ -22,12 +22,46 @@ fn uniform(rng: &mut Rng, n: usize, lo: f64, hi: f64) -> Vec<f32> {
     (0..n).map(|_| rng.uniform_range(lo, hi) as f32).collect()
 }
 
-/// Runs `vq_nearest` on the GPU: (indices, quantized).
+/// Runs `vq_nearest` (matmul + argmin) and `vq_nearest_fused` on the GPU; checks they agree and returns
+/// (indices, quantized).
 fn gpu_nearest(z: &[f32], cb: &[f32], m: usize, n: usize, d: usize) -> (Vec<u32>, Vec<f32>) {
+    let a = gpu_nearest_variant(z, cb, m, n, d, false);
+    let b = gpu_nearest_variant(z, cb, m, n, d, true);
+    for r in 0..m {
+        if a.0[r] != b.0[r] {
+            // Only a near-tie may split them (different f32 rounding of the distance).
+            let zr = &z[r * d..(r + 1) * d];
+            let (da, db) = (
+                dist(zr, &cb[a.0[r] as usize * d..][..d]),
+                dist(zr, &cb[b.0[r] as usize * d..][..d]),
+            );
+            assert!(
+                (da - db).abs() <= 1e-4 * (1.0 + da),
+                "row {r}: composed {} ({da}) vs fused {} ({db})",
+                a.0[r],
+                b.0[r]
+            );
+        }
+    }
+    a
+}
+
+fn gpu_nearest_variant(
+    z: &[f32],
+    cb: &[f32],
+    m: usize,
+    n: usize,
+    d: usize,
+    fused: bool,
+) -> (Vec<u32>, Vec<f32>) {
     let mut g = Graph::new();
     let zt = g.input_f32("z", &[m, d]).unwrap();
     let ct = g.input_f32("cb", &[n, d]).unwrap();
-    let (idx, q) = g.vq_nearest(zt, ct).unwrap();
+    let (idx, q) = if fused {
+        g.vq_nearest_fused(zt, ct).unwrap()
+    } else {
+        g.vq_nearest(zt, ct).unwrap()
+    };
     let store = ParamStore::new();
     let exe = GpuExecutor::compile(&gpu(), &g, &store, &[idx, q]).unwrap();
     exe.set_input_f32("z", z).unwrap();

@@ -24,20 +24,35 @@ pub fn gumbel(seed: u32, salt: u32, index: u32) -> f64 {
     -(-(uniform_open(seed, salt, index) as f64).ln()).ln()
 }
 
-/// Invocations per row for vocabulary `v` (a power of two, at most 64: about 8 columns each).
-fn tpr(v: usize) -> usize {
+/// Invocations per row for vocabulary `v`: on GPUs a power of two, at most 64, about 8 columns each; on the
+/// software adapter 1 (its workgroup barriers cost more than a serial row). An op's `tpr` field, then
+/// `MARIE_ROW_TPR`, override (so tests cover every variant on one adapter).
+fn tpr(cx: &PlanCtx, v: usize, forced: Option<usize>) -> usize {
+    let env = || {
+        std::env::var("MARIE_ROW_TPR")
+            .ok()
+            .and_then(|s| s.parse::<usize>().ok())
+    };
+    if let Some(t) = forced.or_else(env) {
+        return t.clamp(1, 64).next_power_of_two();
+    }
+    if cx.profile.software {
+        return 1;
+    }
     v.div_ceil(8).next_power_of_two().min(64)
 }
 
 fn row_plan(
+    cx: &PlanCtx,
+    forced: Option<usize>,
     entry: &'static str,
-    rows: usize,
-    v: usize,
+    logits: &Meta,
     extra: Vec<u32>,
     reads: &[(u32, Bind)],
     writes: &[(u32, Bind)],
 ) -> Plan {
-    let t = tpr(v);
+    let (rows, v) = (logits.rows(), logits.last());
+    let t = tpr(cx, v, forced);
     let groups = rows.div_ceil(64 / t);
     let mut p = vec![rows as u32, v as u32];
     p.extend(extra);
@@ -94,6 +109,8 @@ fn lse(row: &[f64], av: &[bool], scale: f64) -> f64 {
 /// log-probability of the action under the masked softmax at that temperature (T = 1 when greedy).
 #[derive(Debug)]
 pub struct SampleCategorical {
+    /// Invocations per row (None: chosen per adapter).
+    pub tpr: Option<usize>,
     pub salt: u32,
     pub temperature: f32,
     pub greedy: bool,
@@ -181,11 +198,12 @@ impl Op for SampleCategorical {
         }
         Ok(vec![None, None, None])
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         Ok(row_plan(
+            cx,
+            self.tpr,
             "sample",
-            i[0].rows(),
-            i[0].last(),
+            &i[0],
             vec![self.salt, self.greedy as u32, f(self.inv_temp())],
             &[(1, Bind::In(0)), (2, Bind::In(1)), (3, Bind::In(2))],
             &[(8, Bind::Out(1)), (9, Bind::Out(0))],
@@ -195,7 +213,10 @@ impl Op for SampleCategorical {
 
 /// `(logits [.., V], mask [.., V])` -> entropy of the masked softmax, `[..]`.
 #[derive(Debug)]
-pub struct MaskedEntropy;
+pub struct MaskedEntropy {
+    /// Invocations per row (None: chosen per adapter).
+    pub tpr: Option<usize>,
+}
 
 fn entropy_row(row: &[f64], av: &[bool]) -> (f64, f64) {
     let l = lse(row, av, 1.0);
@@ -239,15 +260,19 @@ impl Op for MaskedEntropy {
             ));
         }
         Ok(vec![
-            Some(g.apply1(MaskedEntropyGrad, &[i[0], i[1], gr[0].unwrap()])?),
+            Some(g.apply1(
+                MaskedEntropyGrad { tpr: self.tpr },
+                &[i[0], i[1], gr[0].unwrap()],
+            )?),
             None,
         ])
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         Ok(row_plan(
+            cx,
+            self.tpr,
             "entropy",
-            i[0].rows(),
-            i[0].last(),
+            &i[0],
             vec![],
             &[(1, Bind::In(0)), (2, Bind::In(1))],
             &[(8, Bind::Out(0))],
@@ -257,7 +282,10 @@ impl Op for MaskedEntropy {
 
 /// `dlogits_j = -dH p_j (log p_j + H)` on available columns, 0 elsewhere.
 #[derive(Debug)]
-pub struct MaskedEntropyGrad;
+pub struct MaskedEntropyGrad {
+    /// Invocations per row (None: chosen per adapter).
+    pub tpr: Option<usize>,
+}
 
 impl Op for MaskedEntropyGrad {
     fn name(&self) -> String {
@@ -283,11 +311,12 @@ impl Op for MaskedEntropyGrad {
         }
         vec![HostTensor::new(&i[0].shape, d)]
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         Ok(row_plan(
+            cx,
+            self.tpr,
             "entropy_grad",
-            i[0].rows(),
-            i[0].last(),
+            &i[0],
             vec![],
             &[(1, Bind::In(0)), (2, Bind::In(1)), (4, Bind::In(2))],
             &[(8, Bind::Out(0))],
@@ -298,7 +327,10 @@ impl Op for MaskedEntropyGrad {
 /// `(logits [.., V], mask [.., V], actions u32 [..])` -> `log softmax(logits)[action]` over available
 /// columns (an unavailable action is not excluded from its own numerator: keep actions available).
 #[derive(Debug)]
-pub struct MaskedLogProb;
+pub struct MaskedLogProb {
+    /// Invocations per row (None: chosen per adapter).
+    pub tpr: Option<usize>,
+}
 
 impl Op for MaskedLogProb {
     fn name(&self) -> String {
@@ -339,16 +371,20 @@ impl Op for MaskedLogProb {
             ));
         }
         Ok(vec![
-            Some(g.apply1(MaskedLogProbGrad, &[i[0], i[1], i[2], gr[0].unwrap()])?),
+            Some(g.apply1(
+                MaskedLogProbGrad { tpr: self.tpr },
+                &[i[0], i[1], i[2], gr[0].unwrap()],
+            )?),
             None,
             None,
         ])
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         Ok(row_plan(
+            cx,
+            self.tpr,
             "log_prob",
-            i[0].rows(),
-            i[0].last(),
+            &i[0],
             vec![],
             &[(1, Bind::In(0)), (2, Bind::In(1)), (3, Bind::In(2))],
             &[(8, Bind::Out(0))],
@@ -358,7 +394,10 @@ impl Op for MaskedLogProb {
 
 /// `dlogits_j = dy ([j == a] - p_j [j available])`.
 #[derive(Debug)]
-pub struct MaskedLogProbGrad;
+pub struct MaskedLogProbGrad {
+    /// Invocations per row (None: chosen per adapter).
+    pub tpr: Option<usize>,
+}
 
 impl Op for MaskedLogProbGrad {
     fn name(&self) -> String {
@@ -381,11 +420,12 @@ impl Op for MaskedLogProbGrad {
         }
         vec![HostTensor::new(&i[0].shape, d)]
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         Ok(row_plan(
+            cx,
+            self.tpr,
             "log_prob_grad",
-            i[0].rows(),
-            i[0].last(),
+            &i[0],
             vec![],
             &[
                 (1, Bind::In(0)),
@@ -411,6 +451,7 @@ impl Graph {
         let salt = self.fresh_salt();
         let o = self.apply(
             SampleCategorical {
+                tpr: None,
                 salt,
                 temperature,
                 greedy: false,
@@ -425,6 +466,7 @@ impl Graph {
         let seed = self.constant_u32(&[1], &[0])?;
         let o = self.apply(
             SampleCategorical {
+                tpr: None,
                 salt: 0,
                 temperature: 1.0,
                 greedy: true,
@@ -436,7 +478,7 @@ impl Graph {
 
     /// Entropy of the masked softmax of each row.
     pub fn masked_entropy(&mut self, logits: Tensor, mask: Tensor) -> Result<Tensor> {
-        self.apply1(MaskedEntropy, &[logits, mask])
+        self.apply1(MaskedEntropy { tpr: None }, &[logits, mask])
     }
 
     /// Log-probability of `actions` under the masked softmax of each row.
@@ -446,6 +488,6 @@ impl Graph {
         mask: Tensor,
         actions: Tensor,
     ) -> Result<Tensor> {
-        self.apply1(MaskedLogProb, &[logits, mask, actions])
+        self.apply1(MaskedLogProb { tpr: None }, &[logits, mask, actions])
     }
 }

@@ -116,6 +116,114 @@ impl Op for VqNearest {
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (m, n, d) = (i[0].shape[0], i[1].shape[0], i[0].shape[1]);
         let l = |e: &'static str| Launch::new("vq", e);
+        // 64x64 shared-memory distance tiles with a workgroup argmin, one workgroup per 64 queries.
+        let nearest = l("nearest").grid(crate::gpu::grid_1d(m.div_ceil(64) as u64, 1));
+        let nearest = nearest
+            .params(vec![m as u32, n as u32, d as u32])
+            .at(1, Bind::In(0))
+            .at(2, Bind::In(1))
+            .at(6, Bind::Scratch(0))
+            .at(9, Bind::Out(0));
+        Ok(Plan {
+            scratch: vec![(n * 4) as u64],
+            steps: vec![
+                PlanStep::Dispatch(
+                    l("code_norms")
+                        .params(vec![n as u32, d as u32])
+                        .at(2, Bind::In(1))
+                        .at(8, Bind::Scratch(0))
+                        .grid(crate::gpu::grid_1d(n as u64, 64)),
+                ),
+                PlanStep::Dispatch(nearest),
+                PlanStep::Dispatch(
+                    l("gather_codes")
+                        .params(vec![m as u32, d as u32, n as u32])
+                        .at(2, Bind::In(1))
+                        .at(3, Bind::Out(0))
+                        .at(8, Bind::Out(1))
+                        .threads(m * d),
+                ),
+            ],
+        })
+    }
+}
+
+/// `dots [M, N] = z codebook^T`, `codebook [N, D]` -> `indices u32 [M]`, `quantized [M, D]`: the argmin of
+/// `||c||^2 - 2 z.c` per row (ties to the lowest index) and the chosen rows. With the product from the
+/// matmul op this is the lookup `Graph::vq_nearest` builds, so it runs at the tuned matmul's speed.
+/// Gradients: none to the dot products, rows of `dquantized` summed into the codebook.
+#[derive(Debug)]
+pub struct VqArgmin;
+
+impl Op for VqArgmin {
+    fn name(&self) -> String {
+        "vq_argmin".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let ok = i[0].rank() == 2
+            && i[1].rank() == 2
+            && i[0].dtype == DType::F32
+            && i[1].dtype == DType::F32
+            && i[0].shape[1] == i[1].shape[0];
+        if !ok || i[0].numel() == 0 || i[1].numel() == 0 {
+            return Err(GraphError::Shape(format!(
+                "vq_argmin takes f32 dots [M, N] and codebook [N, D], got {:?} and {:?}",
+                i[0].shape, i[1].shape
+            )));
+        }
+        Ok(vec![
+            Meta::u32(&[i[0].shape[0]]),
+            Meta::f32(&[i[0].shape[0], i[1].shape[1]]),
+        ])
+    }
+    fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        let (n, d) = (i[1].shape[0], i[1].shape[1]);
+        let norms: Vec<f64> = i[1]
+            .data
+            .chunks(d)
+            .map(|c| c.iter().map(|x| x * x).sum())
+            .collect();
+        let idx: Vec<usize> = i[0]
+            .data
+            .chunks(n)
+            .map(|row| {
+                let mut best = (f64::INFINITY, 0usize);
+                for k in 0..n {
+                    let dist = norms[k] - 2.0 * row[k];
+                    if dist < best.0 {
+                        best = (dist, k);
+                    }
+                }
+                best.1
+            })
+            .collect();
+        let q = idx
+            .iter()
+            .flat_map(|&k| i[1].data[k * d..(k + 1) * d].iter().copied())
+            .collect();
+        vec![
+            HostTensor::new(&o[0].shape, idx.iter().map(|&k| k as f64).collect()),
+            HostTensor::new(&o[1].shape, q),
+        ]
+    }
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        o: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let n = g.shape(i[1])[0];
+        let dcb = match (&gr[1], needs[1]) {
+            (Some(dq), true) => Some(g.apply1(ScatterAdd { vocab: n }, &[*dq, o[0]])?),
+            _ => None,
+        };
+        Ok(vec![None, dcb])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (m, n, d) = (i[0].shape[0], i[1].shape[0], i[1].shape[1]);
+        let l = |e: &'static str| Launch::new("vq", e);
         Ok(Plan {
             scratch: vec![(n * 4) as u64],
             steps: vec![
@@ -127,13 +235,12 @@ impl Op for VqNearest {
                         .grid(crate::gpu::grid_1d(n as u64, 64)),
                 ),
                 PlanStep::Dispatch(
-                    l("nearest")
-                        .params(vec![m as u32, n as u32, d as u32])
+                    l("argmin_dots")
+                        .params(vec![m as u32, n as u32])
                         .at(1, Bind::In(0))
-                        .at(2, Bind::In(1))
                         .at(6, Bind::Scratch(0))
                         .at(9, Bind::Out(0))
-                        .grid(crate::gpu::grid_1d(m.div_ceil(64) as u64, 1)),
+                        .grid(crate::gpu::grid_1d(m as u64, 64)),
                 ),
                 PlanStep::Dispatch(
                     l("gather_codes")
@@ -393,8 +500,17 @@ pub const MARIE_VQ_DECAY: f32 = 0.8;
 pub const MARIE_VQ_EPS: f32 = 1e-5;
 
 impl Graph {
-    /// Nearest codes of `z [M, D]` in `codebook [N, D]`: indices and quantized rows.
+    /// Nearest codes of `z [M, D]` in `codebook [N, D]`: indices and quantized rows. Composed as the
+    /// matmul `z codebook^T` plus a row argmin (`VqArgmin`), so it follows the tuned matmul.
     pub fn vq_nearest(&mut self, z: Tensor, codebook: Tensor) -> Result<(Tensor, Tensor)> {
+        let dots = self.matmul_t(z, codebook, false, true)?;
+        let o = self.apply(VqArgmin, &[dots, codebook])?;
+        Ok((o[0], o[1]))
+    }
+
+    /// `vq_nearest` as one fused op (`VqNearest`: distance tiles and argmin in one kernel, no `[M, N]`
+    /// product in memory).
+    pub fn vq_nearest_fused(&mut self, z: Tensor, codebook: Tensor) -> Result<(Tensor, Tensor)> {
         let o = self.apply(VqNearest, &[z, codebook])?;
         Ok((o[0], o[1]))
     }
