@@ -31,6 +31,7 @@ fn unary_f(x: f32, alpha: f32, beta: f32) -> f32 {
         case 10u: { return abs(x); }
         case 11u: { return sign(x) * log(1.0 + abs(x)); }
         case 12u: { return clamp(x, alpha, beta); }
+        case 13u: { return select(0.0, 1.0, x > 0.0); }
         default: { return x; }
     }
 }
@@ -54,6 +55,7 @@ fn unary_df(x: f32, y: f32, alpha: f32, beta: f32) -> f32 {
         case 10u: { return sign(x); }
         case 11u: { return 1.0 / (1.0 + abs(x)); }
         case 12u: { return select(0.0, 1.0, x > alpha && x < beta); }
+        case 13u: { return 0.0; }
         default: { return 1.0; }
     }
 }
@@ -181,4 +183,14 @@ fn to_u32(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     let i = linear_id(gid, nwg, 256u);
     if i >= prm(0u) { return; }
     out_u[i] = u32(max(round(in0[i]), 0.0));
+}
+
+@group(0) @binding(4) var<storage, read> in_u: array<u32>;
+
+// u32 ids to floats. P: [n]
+@compute @workgroup_size(256)
+fn to_f32(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 256u);
+    if i >= prm(0u) { return; }
+    out[i] = f32(in_u[i]);
 }

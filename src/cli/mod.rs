@@ -4,3 +4,4 @@ pub mod bench;
 pub mod demo;
 pub mod env;
 pub mod info;
+pub mod plot;

@@ -4,7 +4,7 @@
 use super::{Aggregation, RewardLoss, WorldModelDims};
 use crate::graph::params::{Init, ParamId, ParamStore};
 use crate::graph::{Graph, Result, Tensor};
-use crate::nn::attention::{sinusoidal, MASKED};
+use crate::nn::attention::sinusoidal;
 use crate::nn::blocks::{CrossBlock, Dropout, GptBlock, LatentBlock};
 use crate::nn::{Activation, Embedding, LayerNorm, LinearInit, Mlp};
 use crate::rng::Rng;
@@ -62,8 +62,8 @@ pub struct WindowInputs {
     pub valid: Tensor,
     /// `f32 [B, L]` 1 where step t+1 exists in the same episode.
     pub next_valid: Tensor,
-    /// `f32 [B*N, 1, T, T]` additive attention bias: causal within the episode segment.
-    pub attn_bias: Tensor,
+    /// `u32 [B*N, T]` episode-segment id of every token (attention stays within a segment).
+    pub segments: Tensor,
 }
 
 /// The four losses (scalars `[1]`) and their sum.
@@ -238,7 +238,7 @@ impl Dynamics {
         store: &ParamStore,
         tokens: Tensor,
         actions: Tensor,
-        attn_bias: Option<Tensor>,
+        segments: Option<Tensor>,
         drop: Dropout,
     ) -> Result<Tensor> {
         let d = &self.dims;
@@ -264,7 +264,7 @@ impl Dynamics {
         let mut x = g.add(seq, pos)?;
         x = drop.apply(g, x)?;
         for blk in &self.blocks {
-            x = blk.forward(g, store, x, attn_bias, drop)?;
+            x = blk.forward(g, store, x, segments, drop)?;
         }
         let x = self.ln_f.forward(g, store, x)?;
         g.reshape(x, &[b * n, l, k + 2, w])
@@ -284,7 +284,7 @@ impl Dynamics {
             (s[0], s[1], s[2], s[3])
         };
         let (r, a) = (b * n, d.n_actions);
-        let h = self.hidden(g, store, inp.tokens, inp.actions, Some(inp.attn_bias), drop)?;
+        let h = self.hidden(g, store, inp.tokens, inp.actions, Some(inp.segments), drop)?;
         let tokens = g.reshape(inp.tokens, &[r, l, k])?;
         let valid_agents = {
             let v = g.reshape(inp.valid, &[b, 1, l])?;
@@ -402,31 +402,105 @@ fn masked_mean_parts(g: &mut Graph, parts: &[Tensor], masks: &[Tensor]) -> Resul
     g.div(num.unwrap(), den)
 }
 
-/// The additive attention bias for one window: token i sees token j iff j <= i and both steps lie in the
-/// same episode segment. `segments[b * L + t]` is step t's segment id; returns `[B*N, 1, T, T]` floats.
-pub fn window_attention_bias(
+/// Token-level segment ids `[B*N, L*step_tokens]` from step-level ids `segments[b * L + t]`.
+pub fn token_segments(
     segments: &[u32],
     b: usize,
     n: usize,
     l: usize,
     step_tokens: usize,
-) -> Vec<f32> {
-    let t = l * step_tokens;
-    let mut out = vec![0.0f32; b * n * t * t];
+) -> Vec<u32> {
+    let mut out = Vec::with_capacity(b * n * l * step_tokens);
     for bi in 0..b {
-        let mut one = vec![0.0f32; t * t];
-        for i in 0..t {
-            for j in 0..t {
-                let same = segments[bi * l + i / step_tokens] == segments[bi * l + j / step_tokens];
-                if j > i || !same {
-                    one[i * t + j] = MASKED;
-                }
+        for _ in 0..n {
+            for t in 0..l {
+                out.extend(std::iter::repeat_n(segments[bi * l + t], step_tokens));
             }
-        }
-        for a in 0..n {
-            let o = (bi * n + a) * t * t;
-            out[o..o + t * t].copy_from_slice(&one);
         }
     }
     out
+}
+
+/// Per-layer KV caches (persistent state `[R, Tmax, W]`) for imagination.
+#[derive(Clone, Debug)]
+pub struct KvCaches {
+    pub k: Vec<ParamId>,
+    pub v: Vec<ParamId>,
+    pub tmax: usize,
+}
+
+impl KvCaches {
+    pub fn new(
+        store: &mut ParamStore,
+        prefix: &str,
+        layers: usize,
+        rows: usize,
+        tmax: usize,
+        width: usize,
+    ) -> Result<KvCaches> {
+        let meta = crate::graph::Meta::f32(&[rows, tmax, width]);
+        let k = (0..layers)
+            .map(|l| store.state_or_zeros(&format!("{prefix}.kcache{l}"), meta.clone()))
+            .collect::<Result<_>>()?;
+        let v = (0..layers)
+            .map(|l| store.state_or_zeros(&format!("{prefix}.vcache{l}"), meta.clone()))
+            .collect::<Result<_>>()?;
+        Ok(KvCaches { k, v, tmax })
+    }
+}
+
+impl Dynamics {
+    /// Embeds `x [R, n, W]` at positions `pos..pos+n`, appends its keys and values to the caches and runs
+    /// the transformer on the new tokens only; returns final hidden states `[R, n, W]`. Bump `pos` by n
+    /// after this (nodes run in build order). No dropout: imagination is inference.
+    pub fn cached_pass(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        x: Tensor,
+        pos: Tensor,
+        caches: &KvCaches,
+    ) -> Result<Tensor> {
+        let n = g.shape(x)[1];
+        let table = g.param(store, self.pos_emb);
+        let rows = store.meta(self.pos_emb).shape[0];
+        let idx = g.counter_range(pos, n, rows)?;
+        let pe = g.gather_rows(table, idx)?; // [n, W]
+        let mut x = g.add(x, pe)?;
+        for (l, blk) in self.blocks.iter().enumerate() {
+            let h = blk.ln1.forward(g, store, x)?;
+            let c = self.dims.width;
+            let qkv = blk.attn.qkv.forward(g, store, h)?;
+            let q = g.slice(qkv, -1, 0, c)?;
+            let k = g.slice(qkv, -1, c, c)?;
+            let v = g.slice(qkv, -1, 2 * c, c)?;
+            let kc = g.param(store, caches.k[l]);
+            let vc = g.param(store, caches.v[l]);
+            let kc = g.kv_append(kc, k, pos)?;
+            let vc = g.kv_append(vc, v, pos)?;
+            let a = g.kv_attention(q, kc, vc, pos, blk.attn.heads)?;
+            let a = blk.attn.proj.forward(g, store, a)?;
+            x = g.add(x, a)?;
+            let h = blk.ln2.forward(g, store, x)?;
+            let m = blk.mlp.forward(g, store, h)?;
+            x = g.add(x, m)?;
+        }
+        self.ln_f.forward(g, store, x)
+    }
+
+    /// Embeddings of one step's obs tokens `u32 [R, K]` and actions `u32 [R]`: `[R, K+1, W]`.
+    pub fn step_embeddings(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        tokens: Tensor,
+        actions: Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let r = g.shape(tokens)[0];
+        let w = self.dims.width;
+        let oe = self.obs_emb.forward(g, store, tokens)?; // [R, K, W]
+        let ae = self.act_emb.forward(g, store, actions)?; // [R, W]
+        let ae = g.reshape(ae, &[r, 1, w])?;
+        Ok((oe, ae))
+    }
 }

@@ -24,6 +24,8 @@ pub enum UnaryKind {
     /// `sign(x) ln(1 + |x|)`.
     Symlog,
     Clamp(f32, f32),
+    /// 1 where `x > 0`, else 0 (zero gradient).
+    Step,
 }
 
 impl UnaryKind {
@@ -43,6 +45,7 @@ impl UnaryKind {
             Abs => 10,
             Symlog => 11,
             Clamp(..) => 12,
+            Step => 13,
         }
     }
     fn ab(self) -> (f32, f32) {
@@ -70,6 +73,7 @@ impl UnaryKind {
             Abs => x.abs(),
             Symlog => x.signum() * (1.0 + x.abs()).ln(),
             Clamp(lo, hi) => x.clamp(lo as f64, hi as f64),
+            Step => (x > 0.0) as u8 as f64,
         }
     }
     fn deriv(self, x: f64, y: f64) -> f64 {
@@ -92,6 +96,7 @@ impl UnaryKind {
             Abs => x.signum(),
             Symlog => 1.0 / (1.0 + x.abs()),
             Clamp(lo, hi) => (x > lo as f64 && x < hi as f64) as u8 as f64,
+            Step => 0.0,
         }
     }
 }
@@ -677,6 +682,9 @@ impl Graph {
     pub fn abs(&mut self, x: Tensor) -> Result<Tensor> {
         self.unary(x, UnaryKind::Abs)
     }
+    pub fn step(&mut self, x: Tensor) -> Result<Tensor> {
+        self.unary(x, UnaryKind::Step)
+    }
     pub fn clamp(&mut self, x: Tensor, lo: f32, hi: f32) -> Result<Tensor> {
         self.unary(x, UnaryKind::Clamp(lo, hi))
     }
@@ -794,5 +802,50 @@ impl Op for ToU32 {
 impl Graph {
     pub fn to_class_ids(&mut self, x: Tensor) -> Result<Tensor> {
         self.apply1(ToU32, &[x])
+    }
+}
+
+/// `u32` ids as floats; no gradient.
+#[derive(Debug)]
+pub struct ToF32;
+
+impl Op for ToF32 {
+    fn name(&self) -> String {
+        "to_f32".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        if i[0].dtype != DType::U32 {
+            return Err(GraphError::Shape("to_f32 takes a u32 tensor".into()));
+        }
+        Ok(vec![Meta::f32(&i[0].shape)])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        vec![i[0].clone()]
+    }
+    fn backward(
+        &self,
+        _: &mut Graph,
+        _: &[Tensor],
+        _: &[Tensor],
+        _: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![None])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("elementwise", "to_f32")
+                .params(vec![n as u32])
+                .at(4, Bind::In(0))
+                .at(8, Bind::Out(0))
+                .threads(n),
+        ))
+    }
+}
+
+impl Graph {
+    pub fn to_float(&mut self, x: Tensor) -> Result<Tensor> {
+        self.apply1(ToF32, &[x])
     }
 }

@@ -1,6 +1,7 @@
 //! The ops, by family. Each file holds the op structs (shape rule, f64 reference, backward, GPU plan)
 //! and the `Graph` builder methods that create them.
 
+pub mod attention;
 pub mod elementwise;
 pub mod embedding;
 pub mod layernorm;
@@ -11,6 +12,7 @@ pub mod reduce;
 pub mod sample;
 pub mod shape;
 pub mod softmax;
+pub mod state;
 pub mod vq;
 
 use super::tensor::{broadcast_strides, strides};

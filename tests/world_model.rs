@@ -1,0 +1,283 @@
+//! World-model structure: parameter counts at the paper's dims, and the training losses on the GPU
+//! against the f64 reference at a tiny size.
+
+mod common;
+
+use marie::agent::AgentDims;
+use marie::world_model::{count_params, WorldModelDims};
+
+#[test]
+fn parameter_counts_match_the_reference_code_on_3s_vs_5z() {
+    // 3s_vs_5z: obs 48, 11 actions, 3 agents. Reference counts from the MARIE code (marie-code-facts.md).
+    let pc = count_params(
+        &WorldModelDims::smac(3, 48, 11),
+        &AgentDims::smac(3, 48, 11),
+    )
+    .unwrap();
+    let want = [
+        ("tokenizer", pc.tokenizer, 1_207_344usize),
+        ("embeddings", pc.embeddings, 203_008),
+        ("transformer", pc.transformer, 7_898_112),
+        ("perceiver", pc.perceiver, 3_948_800),
+        ("heads", pc.heads, 598_296),
+        ("actor", pc.actor, 130_315),
+        ("critic", pc.critic, 523_521),
+        ("total", pc.total_params, 14_509_396),
+    ];
+    for (name, got, want) in want {
+        let rel = (got as f64 - want as f64).abs() / want as f64;
+        assert!(
+            rel <= 0.01,
+            "{name}: {got} vs reference {want} ({:.3}% off)",
+            rel * 100.0
+        );
+    }
+    assert_eq!(pc.transformer, 7_898_112);
+    assert_eq!(pc.tokenizer, 1_207_344);
+    assert_eq!(pc.heads, 598_296);
+    assert_eq!(pc.actor, 130_315);
+    assert_eq!(pc.critic, 523_521);
+}
+
+use common::*;
+use marie::graph::reference::RefState;
+use marie::graph::{DType, GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor};
+use marie::nn::blocks::Dropout;
+use marie::rng::Rng;
+use marie::world_model::dynamics::{token_segments, WindowInputs};
+use marie::world_model::{Aggregation, Dynamics};
+use std::collections::HashMap;
+
+fn tiny_dims(aggregation: Aggregation) -> WorldModelDims {
+    let mut d = WorldModelDims::smac(3, 10, 5);
+    d.tokens = 3;
+    d.codes = 11;
+    d.code_dim = 4;
+    d.width = 16;
+    d.layers = 2;
+    d.heads = 2;
+    d.context_steps = 4;
+    d.perceiver_heads = 2;
+    d.perceiver_head_dim = 8;
+    d.perceiver_self_blocks = 1;
+    d.perceiver_ff_hidden = 24;
+    d.head_hidden = 16;
+    d.aggregation = aggregation;
+    d
+}
+
+#[test]
+fn world_model_losses_match_reference_for_every_aggregation() {
+    for agg in [
+        Aggregation::Perceiver,
+        Aggregation::SelfAttention,
+        Aggregation::None,
+    ] {
+        let d = tiny_dims(agg);
+        let (b, n, l, k, a) = (2usize, d.n_agents, 4usize, d.tokens, d.n_actions);
+        let mut rng = Rng::new(seed("wm-losses"));
+        let mut store = ParamStore::new();
+        let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
+        let mut g = Graph::new();
+        let t = l * d.step_tokens();
+        let inp = WindowInputs {
+            tokens: g.input("tokens", &[b, n, l, k], DType::U32).unwrap(),
+            actions: g.input("actions", &[b, n, l], DType::U32).unwrap(),
+            rewards: g.input_f32("rewards", &[b, l]).unwrap(),
+            dones: g.input_f32("dones", &[b, l]).unwrap(),
+            avail_next: g.input_f32("avail_next", &[b, n, l, a]).unwrap(),
+            valid: g.input_f32("valid", &[b, l]).unwrap(),
+            next_valid: g.input_f32("next_valid", &[b, l]).unwrap(),
+            segments: g.input("segments", &[b * n, t], DType::U32).unwrap(),
+        };
+        let losses = dynm.losses(&mut g, &store, &inp, Dropout::OFF).unwrap();
+        let params = marie::nn::param_values(&mut g, &store, &store.weights());
+        let grads = g.backward(losses.total, &params).unwrap();
+        // Episode 0 ends at step 1 in the first window; the second window is one episode with a padded last step.
+        let segments = [0u32, 0, 1, 1, 5, 5, 5, 5];
+        let dones = [0f32, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let valid = [1f32, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0];
+        let next_valid = [1f32, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0];
+        let mut vals: HashMap<String, (Vec<usize>, Vec<f64>)> = HashMap::new();
+        let r = |rng: &mut Rng, n: usize, k: usize| {
+            (0..n).map(|_| rng.below(k) as f64).collect::<Vec<_>>()
+        };
+        vals.insert(
+            "tokens".into(),
+            (vec![b, n, l, k], r(&mut rng, b * n * l * k, d.codes)),
+        );
+        vals.insert("actions".into(), (vec![b, n, l], r(&mut rng, b * n * l, a)));
+        vals.insert(
+            "rewards".into(),
+            (
+                vec![b, l],
+                (0..b * l).map(|_| rng.uniform_range(0.0, 2.0)).collect(),
+            ),
+        );
+        vals.insert(
+            "dones".into(),
+            (vec![b, l], dones.iter().map(|&x| x as f64).collect()),
+        );
+        vals.insert(
+            "avail_next".into(),
+            (vec![b, n, l, a], r(&mut rng, b * n * l * a, 2)),
+        );
+        vals.insert(
+            "valid".into(),
+            (vec![b, l], valid.iter().map(|&x| x as f64).collect()),
+        );
+        vals.insert(
+            "next_valid".into(),
+            (vec![b, l], next_valid.iter().map(|&x| x as f64).collect()),
+        );
+        let bias = token_segments(&segments, b, n, l, d.step_tokens());
+        vals.insert(
+            "segments".into(),
+            (vec![b * n, t], bias.iter().map(|&x| x as f64).collect()),
+        );
+        let inputs: HashMap<String, HostTensor> = vals
+            .iter()
+            .map(|(k, (s, v))| (k.clone(), HostTensor::new(s, v.clone())))
+            .collect();
+        let mut wanted = vec![
+            losses.obs,
+            losses.reward,
+            losses.discount,
+            losses.avail,
+            losses.total,
+        ];
+        wanted.extend(&grads);
+        let reference =
+            RefExecutor::run(&g, &mut RefState::from_store(&store), &inputs, &wanted).unwrap();
+        store.attach(&gpu()).unwrap();
+        let exe = GpuExecutor::compile(&gpu(), &g, &store, &wanted).unwrap();
+        for (name, (_, v)) in &vals {
+            if name == "tokens" || name == "actions" || name == "segments" {
+                exe.set_input_u32(name, &v.iter().map(|&x| x as u32).collect::<Vec<_>>())
+                    .unwrap();
+            } else {
+                exe.set_input_f32(name, &v.iter().map(|&x| x as f32).collect::<Vec<_>>())
+                    .unwrap();
+            }
+        }
+        exe.run().unwrap();
+        let got = exe.read(&wanted).unwrap();
+        for (i, name) in ["obs", "reward", "discount", "avail", "total"]
+            .iter()
+            .enumerate()
+        {
+            assert_close(
+                &format!("{agg:?} loss {name}"),
+                &got[i],
+                &reference[i].data,
+                Tol {
+                    atol: 1e-4,
+                    rtol: 1e-4,
+                },
+            );
+        }
+        // The obs loss starts near ln(codes) for a fresh model.
+        assert!(
+            (reference[0].data[0] - (d.codes as f64).ln()).abs() < 0.5,
+            "obs loss {}",
+            reference[0].data[0]
+        );
+        for (j, &p) in params.iter().enumerate() {
+            let name = store.name(g.param_of(p).unwrap()).to_string();
+            assert_close(
+                &format!("{agg:?} grad {name}"),
+                &got[5 + j],
+                &reference[5 + j].data,
+                Tol {
+                    atol: 1e-4,
+                    rtol: 2e-3,
+                },
+            );
+        }
+    }
+}
+
+#[test]
+fn kv_cached_passes_equal_the_full_sequence_forward() {
+    use marie::world_model::dynamics::KvCaches;
+    let d = tiny_dims(Aggregation::Perceiver);
+    let (n, l, k, w) = (d.n_agents, 3usize, d.tokens, d.width);
+    let mut rng = Rng::new(seed("kv-consistency"));
+    let mut store = ParamStore::new();
+    let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
+    let tokens: Vec<u32> = (0..n * l * k).map(|_| rng.below(d.codes) as u32).collect();
+    let actions: Vec<u32> = (0..n * l).map(|_| rng.below(d.n_actions) as u32).collect();
+    let mut g = Graph::new();
+    let tk = g.constant_u32(&[1, n, l, k], &tokens).unwrap();
+    let ac = g.constant_u32(&[1, n, l], &actions).unwrap();
+    let full = dynm
+        .hidden(&mut g, &store, tk, ac, None, Dropout::OFF)
+        .unwrap(); // [N, L, K+2, W]
+                   // The same sequence through the cache: K tokens, then [a, e], then per step token by token and [a, e].
+    let caches = KvCaches::new(&mut store, "test", d.layers, n, l * d.step_tokens(), w).unwrap();
+    let pos_id = store
+        .state_or_zeros("test.pos", marie::graph::Meta::u32(&[1]))
+        .unwrap();
+    let pos = g.param(&store, pos_id);
+    let tk_r = g.reshape(tk, &[n, l, k]).unwrap();
+    let ac_r = g.reshape(ac, &[n, l]).unwrap();
+    let mut cached = vec![]; // (step, first slot, hidden [N, m, W])
+    for t in 0..l {
+        let tt = g.slice(tk_r, 1, t, 1).unwrap();
+        let tt = g.reshape(tt, &[n, k]).unwrap();
+        let at = g.slice(ac_r, 1, t, 1).unwrap();
+        let at = g.reshape(at, &[n]).unwrap();
+        let (oe, ae) = dynm.step_embeddings(&mut g, &store, tt, at).unwrap();
+        if t == 0 {
+            let h = dynm.cached_pass(&mut g, &store, oe, pos, &caches).unwrap();
+            g.increment(pos, k as u32).unwrap();
+            cached.push((t, 0, h));
+        } else {
+            for j in 0..k {
+                let x = g.slice(oe, 1, j, 1).unwrap();
+                let h = dynm.cached_pass(&mut g, &store, x, pos, &caches).unwrap();
+                g.increment(pos, 1).unwrap();
+                cached.push((t, j, h));
+            }
+        }
+        let ctx = g.concat(&[oe, ae], 1).unwrap();
+        let ctx = g.reshape(ctx, &[1, n, k + 1, w]).unwrap();
+        let e = dynm.aggregate(&mut g, &store, ctx, Dropout::OFF).unwrap();
+        let e = g.reshape(e, &[n, 1, w]).unwrap();
+        let x = g.concat(&[ae, e], 1).unwrap();
+        let h = dynm.cached_pass(&mut g, &store, x, pos, &caches).unwrap();
+        g.increment(pos, 2).unwrap();
+        cached.push((t, k, h));
+    }
+    store.attach(&gpu()).unwrap();
+    let mut outs = vec![full];
+    outs.extend(cached.iter().map(|c| c.2));
+    let exe = GpuExecutor::compile(&gpu(), &g, &store, &outs).unwrap();
+    exe.run().unwrap();
+    let got = exe.read(&outs).unwrap();
+    let full_v = &got[0];
+    let st = d.step_tokens();
+    for (ci, &(t, slot, _)) in cached.iter().enumerate() {
+        let h = &got[1 + ci];
+        let m = h.len() / (n * w);
+        for agent in 0..n {
+            for q in 0..m {
+                let pos = t * st + slot + q;
+                let want: Vec<f64> = (0..w)
+                    .map(|c| full_v[(agent * l * st + pos) * w + c] as f64)
+                    .collect();
+                let row = &h[(agent * m + q) * w..(agent * m + q + 1) * w];
+                // f32 both ways, different summation order inside attention: 1e-4.
+                assert_close(
+                    &format!("step {t} slot {} agent {agent}", slot + q),
+                    row,
+                    &want,
+                    Tol {
+                        atol: 1e-4,
+                        rtol: 1e-3,
+                    },
+                );
+            }
+        }
+    }
+}
