@@ -13,6 +13,10 @@ use marie::rng::Rng;
 pub fn gpu() -> Arc<Gpu> {
     static GPU: OnceLock<Arc<Gpu>> = OnceLock::new();
     GPU.get_or_init(|| {
+        // Kernel variants from the static heuristic, not from a machine's autotune cache: same choice everywhere.
+        if std::env::var_os("MARIE_AUTOTUNE").is_none() {
+            std::env::set_var("MARIE_AUTOTUNE", "off");
+        }
         let g = Gpu::new(&AdapterChoice::from_env())
             .unwrap_or_else(|e| panic!("tests need a wgpu adapter: {e}"));
         eprintln!("test adapter: {}", g.describe());
