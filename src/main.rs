@@ -36,6 +36,8 @@ enum Command {
     Demo(cli::demo::DemoArgs),
     /// Train MARIE (or the MAPPO baseline) on an environment.
     Train(cli::train::TrainArgs),
+    /// Evaluate the policy of a run's last checkpoint in the real environment (no world model).
+    Eval(cli::train::EvalArgs),
     /// Learning curves (PNG or SVG) from run directories' metrics.csv.
     Plot(cli::plot::PlotArgs),
 }
@@ -53,9 +55,10 @@ fn run(cli: &Cli) -> Result<()> {
         Command::Bench(a) => cli::bench::run(a, &open_gpu(&choice)?),
         Command::Demo(a) => cli::demo::run(a, &open_gpu(&choice)?),
         Command::Env(a) => cli::env::run(a),
-        Command::Render(a) => cli::env::run_render(a),
+        Command::Render(a) => cli::env::run_render(a, || open_gpu(&choice)),
         Command::Plot(a) => cli::plot::run(a),
         Command::Train(a) => cli::train::run(a, &open_gpu(&choice)?),
+        Command::Eval(a) => cli::train::run_eval(a, &open_gpu(&choice)?),
     }
 }
 

@@ -110,12 +110,38 @@ pub struct RenderArgs {
     /// Seconds of replay per agent step.
     #[arg(long, default_value_t = 0.25)]
     pub step_seconds: f32,
+    /// Act with the policy of this run directory's last checkpoint (the map comes from its config).
+    #[arg(long)]
+    pub checkpoint: Option<std::path::PathBuf>,
+    /// With --checkpoint: take the most likely action instead of sampling.
+    #[arg(long)]
+    pub greedy: bool,
 }
 
-pub fn run_render(args: &RenderArgs) -> anyhow::Result<()> {
-    let mut actor = Actor::from_name(&args.policy, args.seed ^ 0x5EED)?;
+pub fn run_render(
+    args: &RenderArgs,
+    gpu: impl FnOnce() -> anyhow::Result<std::sync::Arc<marie::gpu::Gpu>>,
+) -> anyhow::Result<()> {
+    let (mut actor, map) = match &args.checkpoint {
+        Some(dir) => {
+            let t = marie::train::marie::Trainer::load(gpu()?, dir)?;
+            let map = t.cfg.env.name.clone();
+            let map = map.strip_prefix("smac:").unwrap_or(&map).to_string();
+            (
+                Actor::Policy(Box::new(marie::train::marie::CheckpointPolicy::new(
+                    t,
+                    args.greedy,
+                ))),
+                map,
+            )
+        }
+        None => (
+            Actor::from_name(&args.policy, args.seed ^ 0x5EED)?,
+            args.map.clone(),
+        ),
+    };
     let (svg, stats) =
-        marie::env::render::render_episode(&args.map, &mut actor, args.seed, args.step_seconds)?;
+        marie::env::render::render_episode(&map, &mut actor, args.seed, args.step_seconds)?;
     std::fs::write(&args.out, svg).with_context(|| format!("writing {}", args.out.display()))?;
     println!(
         "wrote {} ({} steps, return {:.2}, {})",

@@ -8,9 +8,49 @@ pub struct InfoArgs {
     /// Print JSON instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Count the parameters of the model a training config builds (e.g. smac/3s_vs_5z, small/3m).
+    #[arg(long)]
+    pub model: Option<String>,
+}
+
+fn model_info(args: &InfoArgs, config: &str) -> Result<()> {
+    let cfg = marie::train::TrainConfig::load(config, &[])?;
+    let env = marie::env::registry::make_env(&cfg.env.name)?;
+    let (wm, ad) = marie::train::marie::dims_from_config(&cfg, env.spec())?;
+    let pc = marie::world_model::count_params(&wm, &ad)?;
+    if args.json {
+        let mut v = serde_json::to_value(&pc)?;
+        v["config"] = serde_json::json!(config);
+        v["env"] = serde_json::json!(cfg.env.name);
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!(
+        "{config} on {} ({} agents, obs {}, {} actions):",
+        cfg.env.name, ad.n_agents, ad.obs_dim, ad.n_actions
+    );
+    for (name, n) in [
+        ("tokenizer", pc.tokenizer),
+        ("embeddings", pc.embeddings),
+        ("transformer", pc.transformer),
+        ("perceiver", pc.perceiver),
+        ("heads", pc.heads),
+        ("actor", pc.actor),
+        ("critic", pc.critic),
+    ] {
+        println!("  {name:12} {n:>12}");
+    }
+    println!(
+        "  {:12} {:>12}  ({:.1} MiB in f32)",
+        "total", pc.total_params, pc.total_mib_f32
+    );
+    Ok(())
 }
 
 pub fn run(args: &InfoArgs, choice: &AdapterChoice) -> Result<()> {
+    if let Some(config) = &args.model {
+        return model_info(args, config);
+    }
     let adapters = enumerate_adapters();
     let mut list = vec![];
     for a in &adapters {

@@ -93,3 +93,49 @@ pub fn run(args: &TrainArgs, gpu: &Arc<Gpu>) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// Run directory with a checkpoint (from `train --checkpoint-every` or the end of a run).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// Take the most likely action instead of sampling (the paper samples).
+    #[arg(long)]
+    pub greedy: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run_eval(args: &EvalArgs, gpu: &Arc<Gpu>) -> Result<()> {
+    let mut t = Trainer::load(gpu.clone(), &args.checkpoint)?;
+    let rec = t.evaluate_episodes(args.episodes, args.greedy)?;
+    let out = serde_json::json!({
+        "checkpoint": args.checkpoint.display().to_string(),
+        "env": t.cfg.env.name,
+        "env_steps": t.counters.env_steps,
+        "episodes": args.episodes,
+        "greedy": args.greedy,
+        "win_rate": rec.win_rate(),
+        "mean_return": rec.mean_return(),
+    });
+    if args.json {
+        println!("{out}");
+    } else {
+        println!(
+            "{} after {} env steps: win rate {:.3}, mean return {:.3} over {} episodes ({})",
+            t.cfg.env.name,
+            t.counters.env_steps,
+            rec.win_rate(),
+            rec.mean_return(),
+            args.episodes,
+            if args.greedy {
+                "greedy"
+            } else {
+                "sampled actions"
+            }
+        );
+    }
+    Ok(())
+}

@@ -100,7 +100,9 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         heads: w.heads,
         mlp_mult: w.mlp_mult,
         dropout: w.dropout as f32,
-        context_steps: w.context_steps.max(cfg.imagination.horizon + 1),
+        // Imagination runs K + H (K + 2) positions; past the table the last row is reused (as positions
+        // past the reference's 270-slot table must be).
+        context_steps: w.context_steps,
         perceiver_heads: p.heads,
         perceiver_head_dim: p.head_dim,
         perceiver_self_blocks: p.self_attn_blocks,
@@ -198,7 +200,8 @@ pub struct Trainer {
     rng: Rng,
     act_rng: Rng,
     pub counters: Counters,
-    logger: Logger,
+    /// None when a checkpoint is only loaded to act (eval, render): the run directory stays untouched.
+    logger: Option<Logger>,
     progress: Progress,
     pub out: PathBuf,
     started: Instant,
@@ -224,6 +227,46 @@ struct SavedState {
     adapter: String,
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Mode {
+    Fresh,
+    Resume,
+    Load,
+}
+
+/// A trained policy as an environment `Policy` (for `marie-gpu render --checkpoint`).
+pub struct CheckpointPolicy {
+    pub trainer: Trainer,
+    pub greedy: bool,
+    prev: Vec<f32>,
+}
+
+impl CheckpointPolicy {
+    pub fn new(trainer: Trainer, greedy: bool) -> CheckpointPolicy {
+        let prev = trainer.fresh_history();
+        CheckpointPolicy {
+            trainer,
+            greedy,
+            prev,
+        }
+    }
+}
+
+impl crate::env::policy::Policy for CheckpointPolicy {
+    fn act(&mut self, obs: &crate::env::Observation, _: &EnvSpec) -> Vec<u32> {
+        let mut prev = std::mem::take(&mut self.prev);
+        let acts = self
+            .trainer
+            .act(&obs.obs, &obs.avail_actions, &mut prev, self.greedy)
+            .unwrap_or_else(|e| panic!("policy failed: {e}"));
+        self.prev = prev;
+        acts
+    }
+    fn reset(&mut self) {
+        self.prev = self.trainer.fresh_history();
+    }
+}
+
 /// Time spent per phase, for `charts/time_*` and the benchmark split.
 #[derive(Clone, Debug, Default)]
 pub struct PhaseTimes {
@@ -237,6 +280,23 @@ pub struct PhaseTimes {
 impl Trainer {
     /// Builds every model and graph. `resume` restores a checkpoint from `out` when it has one.
     pub fn new(gpu: Arc<Gpu>, cfg: TrainConfig, out: &Path, resume: bool) -> Result<Trainer> {
+        Self::build(
+            gpu,
+            cfg,
+            out,
+            if resume { Mode::Resume } else { Mode::Fresh },
+        )
+    }
+
+    /// Loads the last checkpoint of a run directory to act with its policy (no logging, no training).
+    pub fn load(gpu: Arc<Gpu>, dir: &Path) -> Result<Trainer> {
+        let text = std::fs::read_to_string(dir.join("config.toml"))?;
+        let cfg = TrainConfig::from_toml_str(&text, &[])?;
+        Self::build(gpu, cfg, dir, Mode::Load)
+    }
+
+    fn build(gpu: Arc<Gpu>, cfg: TrainConfig, out: &Path, mode: Mode) -> Result<Trainer> {
+        let resume = mode != Mode::Fresh;
         cfg.validate()?;
         let opts = EnvOptions {
             reward_sparse: cfg.env.reward_sparse,
@@ -354,22 +414,26 @@ impl Trainer {
         let act_rng = rng.fork(2);
         let replay = ReplayBuffer::new(ReplaySpec::from_env(&spec), cfg.replay.capacity);
         let run = RunInfo::from_config(&cfg);
-        std::fs::create_dir_all(out)?;
+        if mode != Mode::Load {
+            std::fs::create_dir_all(out)?;
+        }
         let counters = Counters {
             next_eval: 0,
             next_checkpoint: cfg.budget.checkpoint_every,
             ..Counters::default()
         };
         let mut t = Trainer {
-            logger: if resume {
-                // The real resume point is read in `restore`; until then append nothing.
-                let step = saved_step(out).map_err(|msg| TrainError::Resume {
-                    dir: out.display().to_string(),
-                    msg,
-                })?;
-                Logger::resume(out, run.clone(), step, true)?
-            } else {
-                Logger::create(out, run.clone(), true)?
+            logger: match mode {
+                Mode::Load => None,
+                Mode::Resume => {
+                    // The real resume point is read in `restore`; the logs are cut back to it.
+                    let step = saved_step(out).map_err(|msg| TrainError::Resume {
+                        dir: out.display().to_string(),
+                        msg,
+                    })?;
+                    Some(Logger::resume(out, run.clone(), step, true)?)
+                }
+                Mode::Fresh => Some(Logger::create(out, run.clone(), true)?),
             },
             cfg,
             gpu,
@@ -401,7 +465,9 @@ impl Trainer {
         if resume {
             t.restore()?;
         }
-        std::fs::write(out.join("config.toml"), t.cfg.to_toml())?;
+        if mode != Mode::Load {
+            std::fs::write(out.join("config.toml"), t.cfg.to_toml())?;
+        }
         Ok(t)
     }
 
@@ -485,12 +551,6 @@ impl Trainer {
     /// Runs one episode in `env` with the current actor; returns (return, length, won) and pushes the
     /// transitions into the replay buffer when `record`.
     fn episode(&mut self, eval: bool) -> Result<(f32, usize, bool)> {
-        let (n, od, a, f) = (
-            self.spec.n_agents,
-            self.spec.obs_dim,
-            self.spec.n_actions,
-            self.ad.frame_stack,
-        );
         let seed = if eval {
             self.counters.eval_rounds.wrapping_mul(7919)
                 ^ 0x5EED_0000_0000
@@ -504,29 +564,11 @@ impl Trainer {
             self.env.as_mut()
         };
         let mut o = env.reset(seed)?;
-        let mut prev = vec![0f32; n * (f - 1) * od];
+        let mut prev = self.fresh_history();
         let (mut ret, mut len) = (0f32, 0usize);
         let greedy = eval && self.cfg.budget.eval_greedy;
         loop {
-            let x = &self.policy.exe;
-            x.set_input_f32("obs", &o.obs)?;
-            x.set_input_f32("avail", &o.avail_actions)?;
-            if f > 1 {
-                x.set_input_f32("prev", &prev)?;
-            }
-            x.run()?;
-            let out = x.read(&[self.policy.logits, self.policy.recon])?;
-            let (acts, _) = sample_actions(&out[0], &o.avail_actions, a, greedy, &mut self.act_rng);
-            if f > 1 {
-                // Shift each agent's frame history by one reconstruction.
-                let mut next = Vec::with_capacity(prev.len());
-                for ag in 0..n {
-                    let row = &prev[ag * (f - 1) * od..(ag + 1) * (f - 1) * od];
-                    next.extend_from_slice(&row[od..]);
-                    next.extend_from_slice(&out[1][ag * od..(ag + 1) * od]);
-                }
-                prev = next;
-            }
+            let acts = self.act(&o.obs, &o.avail_actions, &mut prev, greedy)?;
             let env: &mut dyn MultiAgentEnv = if eval {
                 self.eval_env.as_mut()
             } else {
@@ -556,6 +598,72 @@ impl Trainer {
         }
     }
 
+    fn log_mut(&mut self) -> Result<&mut Logger> {
+        self.logger.as_mut().ok_or_else(|| {
+            TrainError::Unsupported("this run was loaded to act only; it cannot train".into())
+        })
+    }
+
+    /// Evaluation episodes with the current policy (sampled actions, or greedy), without logging.
+    pub fn evaluate_episodes(&mut self, episodes: usize, greedy: bool) -> Result<EvalRecord> {
+        let keep = self.cfg.budget.eval_greedy;
+        self.cfg.budget.eval_greedy = greedy;
+        let mut rec = EvalRecord {
+            step: self.counters.env_steps,
+            returns: vec![],
+            wins: vec![],
+        };
+        for _ in 0..episodes {
+            let (r, _, w) = self.episode(true)?;
+            self.counters.eval_rounds += 1;
+            rec.returns.push(r as f64);
+            rec.wins.push(w);
+        }
+        self.cfg.budget.eval_greedy = keep;
+        Ok(rec)
+    }
+
+    /// Actions for one step from the policy on reconstructed observations; `prev` holds each agent's
+    /// earlier reconstructions (`[N, (F-1) * obs_dim]`, oldest first) and is advanced in place.
+    pub fn act(
+        &mut self,
+        obs: &[f32],
+        avail: &[f32],
+        prev: &mut Vec<f32>,
+        greedy: bool,
+    ) -> Result<Vec<u32>> {
+        let (n, od, a, f) = (
+            self.spec.n_agents,
+            self.spec.obs_dim,
+            self.spec.n_actions,
+            self.ad.frame_stack,
+        );
+        let x = &self.policy.exe;
+        x.set_input_f32("obs", obs)?;
+        x.set_input_f32("avail", avail)?;
+        if f > 1 {
+            x.set_input_f32("prev", prev)?;
+        }
+        x.run()?;
+        let out = x.read(&[self.policy.logits, self.policy.recon])?;
+        let (acts, _) = sample_actions(&out[0], avail, a, greedy, &mut self.act_rng);
+        if f > 1 {
+            let mut next = Vec::with_capacity(prev.len());
+            for ag in 0..n {
+                let row = &prev[ag * (f - 1) * od..(ag + 1) * (f - 1) * od];
+                next.extend_from_slice(&row[od..]);
+                next.extend_from_slice(&out[1][ag * od..(ag + 1) * od]);
+            }
+            *prev = next;
+        }
+        Ok(acts)
+    }
+
+    /// Zeroed frame history for `act` at an episode start.
+    pub fn fresh_history(&self) -> Vec<f32> {
+        vec![0.0; self.spec.n_agents * (self.ad.frame_stack - 1) * self.spec.obs_dim]
+    }
+
     fn check(&self, what: &str, v: f32) -> Result<()> {
         if !v.is_finite() {
             return Err(TrainError::NonFinite {
@@ -572,7 +680,9 @@ impl Trainer {
         let step = self.counters.env_steps;
         for (n, &v) in names_.iter().zip(values) {
             self.check(n, v)?;
-            self.logger.scalar(step, n, v as f64)?;
+            if let Some(l) = self.logger.as_mut() {
+                l.scalar(step, n, v as f64)?;
+            }
         }
         Ok(())
     }
@@ -879,7 +989,9 @@ impl Trainer {
             rec.returns.push(r as f64);
             rec.wins.push(w);
         }
-        self.logger.eval(rec.clone())?;
+        if let Some(l) = self.logger.as_mut() {
+            l.eval(rec.clone())?;
+        }
         Ok(rec)
     }
 
@@ -904,7 +1016,7 @@ impl Trainer {
             last_ret = ret as f64;
             let step = self.counters.env_steps;
             let sps = (step - sps_start.1) as f64 / sps_start.0.elapsed().as_secs_f64().max(1e-9);
-            self.logger.scalars(
+            self.log_mut()?.scalars(
                 step,
                 &[
                     (names::EPISODIC_RETURN, ret as f64),
@@ -917,7 +1029,7 @@ impl Trainer {
             if ready {
                 self.counters.steps_since_train = 0;
                 self.train_iteration(&mut times)?;
-                self.logger.scalar(step, names::SPS, sps)?;
+                self.log_mut()?.scalar(step, names::SPS, sps)?;
             }
             // Evaluation and checkpoints close the episode's iteration, so a resumed run starts cleanly
             // with the next episode.
@@ -940,17 +1052,19 @@ impl Trainer {
                 while self.counters.next_checkpoint <= step {
                     self.counters.next_checkpoint += self.cfg.budget.checkpoint_every;
                 }
-                self.logger.flush()?;
+                self.log_mut()?.flush()?;
                 self.save_checkpoint()?;
             }
             if stop_after.is_some_and(|s| step >= s) {
-                self.logger.flush()?;
+                self.log_mut()?.flush()?;
                 return Ok(times);
             }
         }
         let rec = self.evaluate()?;
-        self.logger.absolute_metrics(rec)?;
-        self.logger.flush()?;
+        self.log_mut()?.absolute_metrics(rec)?;
+        self.log_mut()?.flush()?;
+        // A final checkpoint, so `eval` and `render --checkpoint` can use a finished run.
+        self.save_checkpoint()?;
         let _ = self.started;
         Ok(times)
     }
