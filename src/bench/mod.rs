@@ -2,3 +2,4 @@
 
 pub mod kernels;
 pub mod overhead;
+pub mod world_model;

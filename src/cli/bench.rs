@@ -25,6 +25,22 @@ pub enum BenchWhat {
     /// GFLOP/s and GB/s of the kernels at MARIE's shapes, with the CPU sgemm (matrixmultiply, 2 threads)
     /// of the same matmuls and the ratio. Matmuls use the autotuned variant (cached per adapter).
     Kernels(KernelsArgs),
+    /// World-model training step and imagination at a config's sizes.
+    WorldModel {
+        /// Training configs to measure (embedded names or files).
+        #[arg(long, value_delimiter = ',', default_value = "small/3m")]
+        configs: Vec<String>,
+        /// Override the world-model batch (sequences of all agents).
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Override the number of imagined rollouts.
+        #[arg(long)]
+        streams: Option<usize>,
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+        #[arg(long)]
+        json: Option<std::path::PathBuf>,
+    },
 }
 
 #[derive(clap::Args, Debug)]
@@ -52,6 +68,27 @@ pub struct KernelsArgs {
 
 pub fn run(args: &BenchArgs, gpu: &Arc<Gpu>) -> Result<()> {
     match &args.what {
+        BenchWhat::WorldModel {
+            configs,
+            batch,
+            streams,
+            reps,
+            json,
+        } => {
+            let mut rows = vec![];
+            for c in configs {
+                let r = marie::bench::world_model::run(gpu, c, *batch, *streams, *reps)?;
+                println!(
+                    "{}: train step {:.1} ms for B={} x N={} x L={} ({} tokens) -> {:.0} tokens/s, {} dispatches, {:.1} MiB pooled + {:.1} MiB params/state; imagination {} streams x H={} in {:.1} ms -> {:.0} agent-steps/s, {:.1} dispatches per generated token",
+                    r.config, r.train_step_ms, r.batch, r.agents, r.steps, r.tokens_per_step, r.tokens_per_second, r.train_dispatches, r.train_intermediate_mib, r.store_mib,
+                    r.imagination_streams, r.imagination_horizon, r.imagination_rollout_ms, r.imagination_agent_steps_per_second, r.dispatches_per_token
+                );
+                rows.push(r);
+            }
+            if let Some(p) = json {
+                std::fs::write(p, serde_json::to_string_pretty(&rows)?)?;
+            }
+        }
         BenchWhat::Overhead { ops, reps, json } => {
             let r = marie::bench::overhead::run(gpu, *ops, *reps)?;
             println!(

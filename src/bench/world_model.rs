@@ -1,0 +1,158 @@
+//! World-model benchmark: one training step (time, tokens per second, memory) and imagination
+//! (agent-steps per second, dispatches per generated token) at a config's sizes.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::agent::{Actor, Critic};
+use crate::env::registry::make_env;
+use crate::gpu::Gpu;
+use crate::graph::ops::optim::AdamWConfig;
+use crate::graph::ParamStore;
+use crate::rng::Rng;
+use crate::train::marie::{dims_from_config, TrainError};
+use crate::train::TrainConfig;
+use crate::world_model::dynamics::token_segments;
+use crate::world_model::imagine::{Imagination, ImagineShape};
+use crate::world_model::train::{WindowShape, WorldModelStep};
+use crate::world_model::{Dynamics, Tokenizer};
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct WorldModelReport {
+    pub config: String,
+    pub adapter: String,
+    pub batch: usize,
+    pub agents: usize,
+    pub steps: usize,
+    pub tokens_per_step: usize,
+    pub train_step_ms: f64,
+    pub tokens_per_second: f64,
+    pub train_dispatches: usize,
+    pub train_intermediate_mib: f64,
+    pub store_mib: f64,
+    pub imagination_streams: usize,
+    pub imagination_horizon: usize,
+    pub imagination_rollout_ms: f64,
+    pub imagination_agent_steps_per_second: f64,
+    pub dispatches_per_token: f64,
+}
+
+/// `batch` and `streams` override the config's world-model batch and rollout count (None: as configured).
+pub fn run(
+    gpu: &Arc<Gpu>,
+    config: &str,
+    batch: Option<usize>,
+    streams: Option<usize>,
+    reps: usize,
+) -> Result<WorldModelReport, TrainError> {
+    let mut cfg = TrainConfig::load(config, &[])?;
+    if let Some(b) = batch {
+        cfg.world_model.batch = b;
+    }
+    if let Some(s) = streams {
+        cfg.imagination.n_rollouts = s;
+    }
+    let env = make_env(&cfg.env.name)?;
+    let spec = env.spec().clone();
+    let (wmd, ad) = dims_from_config(&cfg, &spec)?;
+    let mut rng = Rng::new(1);
+    let mut store = ParamStore::new();
+    let tok = Tokenizer::new(&mut store, &mut rng, &wmd)?;
+    let dynm = Dynamics::new(&mut store, &mut rng, &wmd)?;
+    let actor = Actor::new(&mut store, &mut rng, &ad)?;
+    let critic = Critic::new(&mut store, &mut rng, &ad)?;
+    store.attach(gpu)?;
+    let (n, l, b) = (
+        spec.n_agents,
+        cfg.world_model.context_steps,
+        cfg.world_model.batch,
+    );
+    let shape = WindowShape {
+        batch: b,
+        agents: n,
+        steps: l,
+    };
+    let ws = WorldModelStep::build(
+        gpu,
+        &mut store,
+        &tok,
+        &dynm,
+        shape,
+        &AdamWConfig {
+            lr: 1e-4,
+            max_grad_norm: Some(10.0),
+            ..Default::default()
+        },
+    )?;
+    let x = &ws.exe;
+    let (od, a) = (spec.obs_dim, spec.n_actions);
+    x.set_input_f32(
+        "obs",
+        &(0..b * n * l * od)
+            .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+            .collect::<Vec<_>>(),
+    )?;
+    x.set_input_u32(
+        "actions",
+        &(0..b * n * l)
+            .map(|_| rng.below(a) as u32)
+            .collect::<Vec<_>>(),
+    )?;
+    x.set_input_f32("rewards", &vec![0.1; b * l])?;
+    x.set_input_f32("dones", &vec![0.0; b * l])?;
+    x.set_input_f32("avail_next", &vec![1.0; b * n * l * a])?;
+    x.set_input_f32("valid", &vec![1.0; b * l])?;
+    x.set_input_f32("next_valid", &vec![1.0; b * l])?;
+    x.set_input_u32(
+        "segments",
+        &token_segments(&vec![0; b * l], b, n, l, wmd.step_tokens()),
+    )?;
+    let train_step_ms = crate::bench::overhead::time_runs(gpu, x, reps)?;
+    let tokens = b * n * l * wmd.step_tokens();
+
+    let ic = &cfg.imagination;
+    let ishape = ImagineShape {
+        streams: ic.n_rollouts,
+        horizon: ic.horizon,
+        obs_temperature: 1.0,
+        clamp_obs: true,
+    };
+    let im = Imagination::build(gpu, &mut store, &tok, &dynm, &actor, &critic, &ad, ishape)?;
+    let f = ad.frame_stack;
+    let r = ic.n_rollouts * n;
+    let frames: Vec<f32> = (0..r * f * od)
+        .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+        .collect();
+    let fv = vec![1.0; r * f];
+    let av = vec![1.0; r * a];
+    im.rollout(&frames, &fv, &av)?;
+    gpu.wait().map_err(crate::graph::GraphError::from)?;
+    let mut ts = vec![];
+    for _ in 0..reps.max(1) {
+        let t = Instant::now();
+        im.rollout(&frames, &fv, &av)?;
+        gpu.wait().map_err(crate::graph::GraphError::from)?;
+        ts.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    ts.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    let roll_ms = ts[ts.len() / 2];
+    let store_bytes: u64 = store.entries().iter().map(|e| e.meta.bytes()).sum();
+    Ok(WorldModelReport {
+        config: config.into(),
+        adapter: gpu.describe(),
+        batch: b,
+        agents: n,
+        steps: l,
+        tokens_per_step: tokens,
+        train_step_ms,
+        tokens_per_second: tokens as f64 / (train_step_ms / 1e3),
+        train_dispatches: ws.exe.dispatch_count(),
+        train_intermediate_mib: ws.exe.intermediate_bytes() as f64 / (1 << 20) as f64,
+        store_mib: store_bytes as f64 / (1 << 20) as f64,
+        imagination_streams: ic.n_rollouts,
+        imagination_horizon: ic.horizon,
+        imagination_rollout_ms: roll_ms,
+        imagination_agent_steps_per_second: (r * ic.horizon) as f64 / (roll_ms / 1e3),
+        dispatches_per_token: im.dispatches_per_token(),
+    })
+}
