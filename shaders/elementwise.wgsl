@@ -4,6 +4,10 @@
 
 override OP: u32 = 0u;
 override WHICH: u32 = 0u;
+// Index mode: 0 general broadcast; 1 both operands have the output's shape; 2 b repeats over leading axes
+// (bias-like, b index = i % P[20]); 3 a repeats over leading axes. The fast modes skip the per-axis
+// divisions, which llvmpipe runs lane by lane.
+override MODE: u32 = 0u;
 
 // Read-only inputs at bindings 1.., outputs at 8 (the convention of every shader here).
 @group(0) @binding(1) var<storage, read> in0: array<f32>;
@@ -100,6 +104,9 @@ fn binary_df(a: f32, b: f32) -> f32 {
 
 // Offsets of output element i into a and b under broadcasting.
 fn bcast_offsets(i: u32) -> vec2<u32> {
+    if MODE == 1u { return vec2<u32>(i, i); }
+    if MODE == 2u { return vec2<u32>(i, i % prm(20u)); }
+    if MODE == 3u { return vec2<u32>(i % prm(20u), i); }
     let rank = prm(1u);
     var rem = i;
     var oa = 0u;

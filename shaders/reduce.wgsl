@@ -61,3 +61,36 @@ fn sum_chunks(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     }
     out[o] = acc * prmf(2u);
 }
+
+// Sums over leading axes: x viewed as [R, n_out], one invocation per (output, chunk of rows), rows in order.
+// P: [n_out, R, chunks, alpha (applied when chunks == 1)]
+@compute @workgroup_size(256)
+fn sum_leading(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let n_out = prm(0u);
+    let chunks = prm(2u);
+    let t = linear_id(gid, nwg, 256u);
+    if t >= n_out * chunks { return; }
+    let o = t % n_out;
+    let c = t / n_out;
+    let rows = prm(1u);
+    let len = (rows + chunks - 1u) / chunks;
+    let end = min(rows, (c + 1u) * len);
+    var acc = 0.0;
+    for (var r = c * len; r < end; r++) {
+        acc += x[r * n_out + o];
+    }
+    out[c * n_out + o] = acc * select(1.0, prmf(3u), chunks == 1u);
+}
+
+// out[o] = alpha * sum_c x[c * n_out + o]. P: [n_out, chunks, alpha]
+@compute @workgroup_size(256)
+fn sum_leading_chunks(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let o = linear_id(gid, nwg, 256u);
+    let n_out = prm(0u);
+    if o >= n_out { return; }
+    var acc = 0.0;
+    for (var c = 0u; c < prm(1u); c++) {
+        acc += x[c * n_out + o];
+    }
+    out[o] = acc * prmf(2u);
+}

@@ -76,6 +76,8 @@ fn binary_ops_with_broadcasting() {
         (vec![3, 1, 7], vec![1, 5, 1]),
         (vec![263], vec![1]),
         (vec![2, 300], vec![2, 1]),
+        (vec![13], vec![2, 3, 13]),
+        (vec![1, 300], vec![3, 300]),
     ];
     for k in [
         Add,

@@ -108,6 +108,19 @@ pub fn run(
         &token_segments(&vec![0; b * l], b, n, l, wmd.step_tokens()),
     )?;
     let train_step_ms = crate::bench::overhead::time_runs(gpu, x, reps)?;
+    if std::env::var("MARIE_PROFILE").is_ok() {
+        // Per-dispatch times (each alone, own submit): where a step spends its time.
+        let mut prof = x.profile()?;
+        prof.sort_by(|a, b| b.1.partial_cmp(&a.1).unwrap());
+        let total: f64 = prof.iter().map(|p| p.1).sum();
+        eprintln!(
+            "world-model step profile: {total:.1} ms over {} dispatches; slowest:",
+            prof.len()
+        );
+        for (label, ms) in prof.iter().take(25) {
+            eprintln!("{ms:9.3} ms  {label}");
+        }
+    }
     let tokens = b * n * l * wmd.step_tokens();
 
     let ic = &cfg.imagination;

@@ -1,6 +1,6 @@
 //! Unary maps, broadcasting binary maps (with the pointwise losses), expand, fill and dropout.
 
-use super::{broadcast_words, check_rank, f};
+use super::{broadcast_mode, broadcast_words, check_rank, f};
 use crate::graph::graph::{Graph, Tensor};
 use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
 use crate::graph::tensor::{broadcast_shapes, broadcast_strides, DType, HostTensor, Meta};
@@ -374,9 +374,12 @@ impl Op for Binary {
         let n = o[0].numel();
         let mut p = vec![n as u32];
         p.extend(broadcast_words(&o[0].shape, &i[0].shape, &i[1].shape));
+        let (mode, rep) = broadcast_mode(&o[0].shape, &i[0].shape, &i[1].shape);
+        p.push(rep);
         Ok(Plan::one(
             Launch::new("elementwise", "binary")
                 .constant("OP", self.0.code() as f64)
+                .constant("MODE", mode as f64)
                 .params(p)
                 .reads(&[Bind::In(0), Bind::In(1)])
                 .writes(&[Bind::Out(0)])
@@ -437,8 +440,11 @@ impl Op for BinaryGrad {
         let n = o[0].numel();
         let mut p = vec![n as u32];
         p.extend(broadcast_words(&o[0].shape, &i[0].shape, &i[1].shape));
+        let (mode, rep) = broadcast_mode(&o[0].shape, &i[0].shape, &i[1].shape);
+        p.push(rep);
         Ok(Plan::one(
             Launch::new("elementwise", "binary_grad")
+                .constant("MODE", mode as f64)
                 .constant("OP", self.kind.code() as f64)
                 .constant("WHICH", if self.first { 0.0 } else { 1.0 })
                 .params(p)
@@ -489,8 +495,16 @@ impl Op for Expand {
         let n = o[0].numel();
         let mut p = vec![n as u32];
         p.extend(broadcast_words(&o[0].shape, &i[0].shape, &i[0].shape));
+        // Only `a` is read: mode 3 when it repeats over leading axes, else the general walk.
+        let (mode, rep) = match broadcast_mode(&o[0].shape, &o[0].shape, &i[0].shape) {
+            (2, r) => (3, r),
+            (1, _) => (1, 0),
+            _ => (0, 0),
+        };
+        p.push(rep);
         Ok(Plan::one(
             Launch::new("elementwise", "expand")
+                .constant("MODE", mode as f64)
                 .params(p)
                 .reads(&[Bind::In(0)])
                 .writes(&[Bind::Out(0)])

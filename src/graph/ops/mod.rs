@@ -48,6 +48,28 @@ pub(crate) fn broadcast_words(out: &[usize], a: &[usize], b: &[usize]) -> Vec<u3
     w
 }
 
+/// The elementwise shader's index mode for operands `a`, `b` of a broadcast to `out`, and the repeat length
+/// (see `MODE` in elementwise.wgsl).
+pub(crate) fn broadcast_mode(out: &[usize], a: &[usize], b: &[usize]) -> (u32, u32) {
+    let n: usize = out.iter().product();
+    let suffix = |x: &[usize]| -> Option<usize> {
+        let first = x.iter().position(|&d| d != 1).unwrap_or(x.len());
+        let core = &x[first..];
+        (core.len() <= out.len() && out[out.len() - core.len()..] == *core)
+            .then(|| core.iter().product())
+    };
+    let (na, nb): (usize, usize) = (a.iter().product(), b.iter().product());
+    if na == n && nb == n && a == out && b == out {
+        (1, 0)
+    } else if na == n && a == out && suffix(b).is_some() {
+        (2, nb as u32)
+    } else if nb == n && b == out && suffix(a).is_some() {
+        (3, na as u32)
+    } else {
+        (0, 0)
+    }
+}
+
 pub(crate) fn padded(v: &[usize]) -> Vec<u32> {
     let mut v: Vec<u32> = v.iter().map(|&x| x as u32).collect();
     v.resize(MAX_RANK, 0);

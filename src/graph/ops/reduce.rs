@@ -99,6 +99,52 @@ impl Op for SumTo {
         let l = layout(&i[0].shape, &self.shape);
         let n_out = o[0].numel();
         let red_total: usize = l.red_dims.iter().product();
+        // Reductions over a leading block of axes (bias gradients, batch sums) read x as [R, n_out]: no
+        // per-element index arithmetic, and enough chunks of rows to keep both cores busy.
+        let r = i[0].rank();
+        let first_kept = l.out_keep.iter().position(|&d| d != 1).unwrap_or(r);
+        let leading = (0..r).all(|k| {
+            (k < first_kept) == (l.out_keep[k] == 1 && i[0].shape[k] != 1) || i[0].shape[k] == 1
+        });
+        if leading && n_out > 1 && red_total > 1 {
+            let chunks = (red_total / 64).clamp(1, (16384 / n_out).max(1));
+            let leading_launch =
+                |entry: &'static str, p: Vec<u32>, src: Bind, dst: Bind, threads: usize| {
+                    Launch::new("reduce", entry)
+                        .params(p)
+                        .reads(&[src])
+                        .writes(&[dst])
+                        .threads(threads)
+                };
+            if chunks == 1 {
+                return Ok(Plan::one(leading_launch(
+                    "sum_leading",
+                    vec![n_out as u32, red_total as u32, 1, f(self.alpha)],
+                    Bind::In(0),
+                    Bind::Out(0),
+                    n_out,
+                )));
+            }
+            return Ok(Plan {
+                scratch: vec![(n_out * chunks * 4) as u64],
+                steps: vec![
+                    PlanStep::Dispatch(leading_launch(
+                        "sum_leading",
+                        vec![n_out as u32, red_total as u32, chunks as u32, f(self.alpha)],
+                        Bind::In(0),
+                        Bind::Scratch(0),
+                        n_out * chunks,
+                    )),
+                    PlanStep::Dispatch(leading_launch(
+                        "sum_leading_chunks",
+                        vec![n_out as u32, chunks as u32, f(self.alpha)],
+                        Bind::Scratch(0),
+                        Bind::Out(0),
+                        n_out,
+                    )),
+                ],
+            });
+        }
         // Few outputs over a long reduction: split it into chunks so many invocations share the work.
         let chunks = if red_total >= 4096 && n_out < 4096 {
             (red_total / 1024).clamp(1, 1024)
