@@ -106,10 +106,46 @@ pub struct EvalArgs {
     pub greedy: bool,
     #[arg(long)]
     pub json: bool,
+    /// Also run one batch of imagined rollouts from replay start states and print what the world model
+    /// predicts (reward, discount, values, returns) next to the real rewards in the replay buffer.
+    #[arg(long)]
+    pub imagination: bool,
+}
+
+fn summary(v: &[f32]) -> String {
+    let n = v.len().max(1) as f32;
+    let mean = v.iter().sum::<f32>() / n;
+    let sd = (v.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() / n).sqrt();
+    let (mn, mx) = v
+        .iter()
+        .fold((f32::MAX, f32::MIN), |a, &x| (a.0.min(x), a.1.max(x)));
+    format!("mean {mean:.4}  sd {sd:.4}  min {mn:.4}  max {mx:.4}")
 }
 
 pub fn run_eval(args: &EvalArgs, gpu: &Arc<Gpu>) -> Result<()> {
     let mut t = Trainer::load(gpu.clone(), &args.checkpoint)?;
+    if args.imagination {
+        t.imagine_once()?;
+        for name in [
+            "imag.r_reward",
+            "imag.r_discount",
+            "imag.r_values",
+            "imag.r_returns",
+        ] {
+            let id = t.store.id(name).context("this run has no world model")?;
+            println!(
+                "imagined {:10} {}",
+                name.trim_start_matches("imag.r_"),
+                summary(&t.store.read_f32(id)?)
+            );
+        }
+        let real: Vec<f32> = (0..t.replay.len()).map(|i| t.replay.reward(i)).collect();
+        println!(
+            "real     reward     {}  ({} steps in the replay buffer)",
+            summary(&real),
+            real.len()
+        );
+    }
     let rec = t.evaluate_episodes(args.episodes, args.greedy)?;
     let out = serde_json::json!({
         "checkpoint": args.checkpoint.display().to_string(),

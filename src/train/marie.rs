@@ -659,6 +659,40 @@ impl Trainer {
         Ok(acts)
     }
 
+    /// One batch of imagined rollouts from replay start states, with returns computed (diagnostics: read
+    /// `imag.r_*` from the store afterwards).
+    pub fn imagine_once(&mut self) -> Result<()> {
+        let (n, od) = (self.spec.n_agents, self.spec.obs_dim);
+        let ic = self.cfg.imagination.clone();
+        let sb = self.replay.sample_starts(
+            &mut self.rng,
+            ic.n_rollouts,
+            self.ad.frame_stack,
+            Sampling::Uniform,
+        );
+        let Some((im, ret_exe)) = self.imag.as_ref() else {
+            return Err(TrainError::Unsupported(
+                "this run has no world model".into(),
+            ));
+        };
+        let (m, f) = (sb.count, sb.frame_stack);
+        let mut frames = vec![0f32; m * n * f * od];
+        let mut fv = vec![0f32; m * n * f];
+        for s in 0..m {
+            for fi in 0..f {
+                for ag in 0..n {
+                    let src = ((s * f + fi) * n + ag) * od;
+                    let dst = ((s * n + ag) * f + fi) * od;
+                    frames[dst..dst + od].copy_from_slice(&sb.frames[src..src + od]);
+                    fv[(s * n + ag) * f + fi] = sb.frame_valid[s * f + fi];
+                }
+            }
+        }
+        im.rollout(&frames, &fv, &sb.avail)?;
+        ret_exe.run()?;
+        Ok(())
+    }
+
     /// Zeroed frame history for `act` at an episode start.
     pub fn fresh_history(&self) -> Vec<f32> {
         vec![0.0; self.spec.n_agents * (self.ad.frame_stack - 1) * self.spec.obs_dim]
