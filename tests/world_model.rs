@@ -68,12 +68,22 @@ fn tiny_dims(aggregation: Aggregation) -> WorldModelDims {
 
 #[test]
 fn world_model_losses_match_reference_for_every_aggregation() {
-    for agg in [
-        Aggregation::Perceiver,
-        Aggregation::SelfAttention,
-        Aggregation::None,
+    let hl = marie::world_model::RewardLoss::HlGauss {
+        bins: 9,
+        low: -3.0,
+        high: 3.0,
+        sigma_bins: 0.75,
+    };
+    for (agg, rl) in [
+        (Aggregation::Perceiver, None),
+        (Aggregation::SelfAttention, None),
+        (Aggregation::None, None),
+        (Aggregation::Perceiver, Some(hl)),
     ] {
-        let d = tiny_dims(agg);
+        let mut d = tiny_dims(agg);
+        if let Some(rl) = rl {
+            d.reward_loss = rl;
+        }
         let (b, n, l, k, a) = (2usize, d.n_agents, 4usize, d.tokens, d.n_actions);
         let mut rng = Rng::new(seed("wm-losses"));
         let mut store = ParamStore::new();
@@ -84,6 +94,7 @@ fn world_model_losses_match_reference_for_every_aggregation() {
             tokens: g.input("tokens", &[b, n, l, k], DType::U32).unwrap(),
             actions: g.input("actions", &[b, n, l], DType::U32).unwrap(),
             rewards: g.input_f32("rewards", &[b, l]).unwrap(),
+            reward_target: rl.map(|_| g.input_f32("reward_target", &[b, l, 9]).unwrap()),
             dones: g.input_f32("dones", &[b, l]).unwrap(),
             avail_next: g.input_f32("avail_next", &[b, n, l, a]).unwrap(),
             valid: g.input_f32("valid", &[b, l]).unwrap(),
@@ -114,6 +125,17 @@ fn world_model_losses_match_reference_for_every_aggregation() {
                 (0..b * l).map(|_| rng.uniform_range(0.0, 2.0)).collect(),
             ),
         );
+        if rl.is_some() {
+            let r = &vals["rewards"].1;
+            let t: Vec<f64> = r
+                .iter()
+                .flat_map(|&x| {
+                    marie::world_model::reward::hl_gauss_target(x as f32, 9, -3.0, 3.0, 0.75)
+                })
+                .map(|x| x as f64)
+                .collect();
+            vals.insert("reward_target".into(), (vec![b, l, 9], t));
+        }
         vals.insert(
             "dones".into(),
             (vec![b, l], dones.iter().map(|&x| x as f64).collect()),
@@ -279,5 +301,25 @@ fn kv_cached_passes_equal_the_full_sequence_forward() {
                 );
             }
         }
+    }
+}
+
+#[test]
+fn hl_gauss_targets_are_distributions_centred_on_symlog_reward() {
+    use marie::world_model::reward::{bin_centers, hl_gauss_target, symexp, symlog};
+    let c = bin_centers(128, -3.0, 3.0);
+    for r in [-4.0f32, -0.7, 0.0, 0.013, 0.4, 1.0, 5.0] {
+        let t = hl_gauss_target(r, 128, -3.0, 3.0, 0.75);
+        let sum: f32 = t.iter().sum();
+        assert!((sum - 1.0).abs() < 1e-5, "sum {sum}");
+        assert!(t.iter().all(|&p| p >= 0.0));
+        let mean: f64 = t.iter().zip(&c).map(|(&p, &x)| p as f64 * x as f64).sum();
+        // A truncated Gaussian: the mean sits on symlog(r) unless the support cuts it.
+        assert!(
+            (mean - symlog(r as f64)).abs() < 1e-3,
+            "r {r}: mean {mean} vs {}",
+            symlog(r as f64)
+        );
+        assert!((symexp(symlog(r as f64)) - r as f64).abs() < 1e-5);
     }
 }

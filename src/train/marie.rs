@@ -78,12 +78,20 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
             )))
         }
     };
-    if w.reward_loss != "smooth_l1" {
-        return Err(TrainError::Unsupported(format!(
-            "world_model.reward_loss = '{}': only smooth_l1 is built",
-            w.reward_loss
-        )));
-    }
+    let reward_loss = match w.reward_loss.as_str() {
+        "smooth_l1" => RewardLoss::SmoothL1,
+        "hl_gauss" => RewardLoss::HlGauss {
+            bins: w.hl_gauss_bins,
+            low: -(w.hl_gauss_range as f32),
+            high: w.hl_gauss_range as f32,
+            sigma_bins: w.hl_gauss_sigma as f32,
+        },
+        o => {
+            return Err(TrainError::Unsupported(format!(
+                "world_model.reward_loss = '{o}' (smooth_l1 | hl_gauss)"
+            )))
+        }
+    };
     if w.tokenization != "vq" || w.centralized {
         return Err(TrainError::Unsupported("the bins tokenization and the centralized ablation are not built yet; use tokenization = \"vq\", centralized = false".into()));
     }
@@ -108,7 +116,7 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         perceiver_self_blocks: p.self_attn_blocks,
         perceiver_ff_hidden: p.ff_mult * w.width,
         aggregation,
-        reward_loss: RewardLoss::SmoothL1,
+        reward_loss,
         head_hidden: w.width,
     };
     let ad = AgentDims {
@@ -188,6 +196,7 @@ pub struct Trainer {
     env: Box<dyn MultiAgentEnv>,
     eval_env: Box<dyn MultiAgentEnv>,
     ad: AgentDims,
+    reward_loss: RewardLoss,
     tok: Option<Tokenizer>,
     policy: PolicyGraph,
     tok_step: Option<TokenizerStep>,
@@ -442,6 +451,7 @@ impl Trainer {
             env,
             eval_env,
             ad,
+            reward_loss: wmd.reward_loss,
             tok,
             policy,
             tok_step,
@@ -814,6 +824,24 @@ impl Trainer {
                 x.set_input_f32("obs", &obs)?;
                 x.set_input_u32("actions", &act)?;
                 x.set_input_f32("rewards", &w.reward)?;
+                if let RewardLoss::HlGauss {
+                    bins,
+                    low,
+                    high,
+                    sigma_bins,
+                } = self.reward_loss
+                {
+                    let t: Vec<f32> = w
+                        .reward
+                        .iter()
+                        .flat_map(|&r| {
+                            crate::world_model::reward::hl_gauss_target(
+                                r, bins, low, high, sigma_bins,
+                            )
+                        })
+                        .collect();
+                    x.set_input_f32("reward_target", &t)?;
+                }
                 x.set_input_f32("dones", &dones)?;
                 x.set_input_f32("avail_next", &avn)?;
                 x.set_input_f32("valid", &w.valid)?;

@@ -54,6 +54,8 @@ pub struct WindowInputs {
     pub actions: Tensor,
     /// `f32 [B, L]` team reward of step t.
     pub rewards: Tensor,
+    /// `f32 [B, L, bins]` HL-Gauss targets of the rewards (only with `RewardLoss::HlGauss`).
+    pub reward_target: Option<Tensor>,
     /// `f32 [B, L]` 1 where the episode terminated at step t.
     pub dones: Tensor,
     /// `f32 [B, N, L, A]` available actions at t+1 (all ones after a done).
@@ -334,12 +336,22 @@ impl Dynamics {
                 let e = g.smooth_l1(p, rew_t)?;
                 masked_mean_parts(g, &[e], &[vmask])?
             }
-            RewardLoss::HlGauss { .. } => {
-                return Err(crate::graph::GraphError::Op {
-                    op: "world_model".into(),
-                    msg: "the HL-Gauss reward loss is not built yet; use reward_loss = smooth_l1"
-                        .into(),
-                })
+            RewardLoss::HlGauss { bins, .. } => {
+                let tgt = inp
+                    .reward_target
+                    .ok_or_else(|| crate::graph::GraphError::Input {
+                        name: "reward_target".into(),
+                        msg: "the HL-Gauss reward loss needs its target distributions".into(),
+                    })?;
+                let logits = self.heads.reward.forward(g, store, he)?; // [R, L, bins]
+                let t = g.reshape(tgt, &[b, 1, l, bins])?;
+                let t = g.expand(t, &[b, n, l, bins])?;
+                let t = g.reshape(t, &[r, l, bins])?;
+                let lsm = g.log_softmax(logits)?;
+                let tl = g.mul(t, lsm)?;
+                let s = g.sum_axis(tl, -1, false)?;
+                let ce = g.neg(s)?;
+                masked_mean_parts(g, &[ce], &[vmask])?
             }
         };
         let disc_t = {
@@ -486,6 +498,30 @@ impl Dynamics {
             x = g.add(x, m)?;
         }
         self.ln_f.forward(g, store, x)
+    }
+
+    /// The predicted reward `[R]` from e-slot states `he [R, W]`: the regression value, or for HL-Gauss
+    /// `symexp` of the expected bin centre.
+    pub fn predict_reward(&self, g: &mut Graph, store: &ParamStore, he: Tensor) -> Result<Tensor> {
+        let r = g.shape(he)[0];
+        let out = self.heads.reward.forward(g, store, he)?;
+        match self.dims.reward_loss {
+            RewardLoss::SmoothL1 => g.reshape(out, &[r]),
+            RewardLoss::HlGauss {
+                bins, low, high, ..
+            } => {
+                let p = g.softmax(out)?;
+                let c = g.constant_f32(&[bins, 1], &super::reward::bin_centers(bins, low, high))?;
+                let y = g.matmul(p, c)?;
+                let y = g.reshape(y, &[r])?;
+                let pos = g.relu(y)?;
+                let negy = g.neg(y)?;
+                let neg = g.relu(negy)?;
+                let ep = g.exp(pos)?;
+                let en = g.exp(neg)?;
+                g.sub(ep, en)
+            }
+        }
     }
 
     /// Embeddings of one step's obs tokens `u32 [R, K]` and actions `u32 [R]`: `[R, K+1, W]`.

@@ -179,7 +179,7 @@ impl Imagination {
             let hid = dynm.cached_pass(&mut g, store, x, pos, &caches)?;
             let he = g.slice(hid, 1, 1, 1)?;
             let he = g.reshape(he, &[r, w])?;
-            let rew = dynm.heads.reward.forward(&mut g, store, he)?;
+            let rew = dynm.predict_reward(&mut g, store, he)?;
             let rew = g.reshape(rew, &[s, n])?;
             let dl = dynm.heads.discount.forward(&mut g, store, he)?;
             let disc = g.sigmoid(dl)?;

@@ -4,6 +4,7 @@
 
 pub mod dynamics;
 pub mod imagine;
+pub mod reward;
 pub mod tokenizer;
 pub mod train;
 

@@ -159,6 +159,12 @@ impl WorldModelStep {
             tokens,
             actions: g.input("actions", &[b, n, l], DType::U32)?,
             rewards: g.input_f32("rewards", &[b, l])?,
+            reward_target: match d.reward_loss {
+                super::RewardLoss::HlGauss { bins, .. } => {
+                    Some(g.input_f32("reward_target", &[b, l, bins])?)
+                }
+                super::RewardLoss::SmoothL1 => None,
+            },
             dones: g.input_f32("dones", &[b, l])?,
             avail_next: g.input_f32("avail_next", &[b, n, l, a])?,
             valid: g.input_f32("valid", &[b, l])?,
