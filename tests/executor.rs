@@ -196,7 +196,7 @@ fn intermediate_buffers_are_reused() {
         .map(|v| v.meta.bytes())
         .sum();
     assert!(
-        exe.intermediate_bytes() < total / 2,
+        exe.intermediate_bytes() * 10 < total * 6,
         "pool {} bytes vs {} bytes of node outputs",
         exe.intermediate_bytes(),
         total

@@ -81,15 +81,23 @@ impl Linear {
     }
 
     pub fn forward(&self, g: &mut Graph, store: &ParamStore, x: Tensor) -> Result<Tensor> {
+        self.forward_act(g, store, x, crate::graph::ops::matmul::Act::None)
+    }
+
+    /// `act(x W + b)` as one fused matmul with a bias and activation epilogue.
+    pub fn forward_act(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        x: Tensor,
+        act: crate::graph::ops::matmul::Act,
+    ) -> Result<Tensor> {
         let w = g.param(store, self.w);
-        let y = g.matmul(x, w)?;
-        match self.b {
-            Some(b) => {
-                let b = g.param(store, b);
-                g.bias_add(y, b)
-            }
-            None => Ok(y),
+        let b = self.b.map(|b| g.param(store, b));
+        if b.is_none() && act == crate::graph::ops::matmul::Act::None {
+            return g.matmul(x, w);
         }
+        g.linear(x, w, b, act)
     }
 
     pub fn params(&self) -> Vec<ParamId> {
@@ -130,10 +138,22 @@ impl Mlp {
     pub fn forward(&self, g: &mut Graph, store: &ParamStore, mut x: Tensor) -> Result<Tensor> {
         let n = self.layers.len();
         for (i, l) in self.layers.iter().enumerate() {
-            x = l.forward(g, store, x)?;
-            if i + 1 < n || self.final_act {
-                x = self.act.apply(g, x)?;
-            }
+            let activate = i + 1 < n || self.final_act;
+            let fused = match (activate, self.act) {
+                (false, _) | (true, Activation::Identity) => {
+                    Some(crate::graph::ops::matmul::Act::None)
+                }
+                (true, Activation::Relu) => Some(crate::graph::ops::matmul::Act::Relu),
+                (true, Activation::Tanh) => Some(crate::graph::ops::matmul::Act::Tanh),
+                (true, Activation::Gelu) => None,
+            };
+            x = match fused {
+                Some(act) => l.forward_act(g, store, x, act)?,
+                None => {
+                    let y = l.forward(g, store, x)?;
+                    self.act.apply(g, y)?
+                }
+            };
         }
         Ok(x)
     }
