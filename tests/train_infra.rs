@@ -687,7 +687,7 @@ fn plots_write_valid_png_and_svg() {
     plot::write_chart(&svg_path, &chart, 640, 400).unwrap();
     let svg = std::fs::read_to_string(&svg_path).unwrap();
     assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
-    assert!(svg.contains("smac/3m (n=3)") && svg.contains("IQM over 2 maps"));
+    assert!(svg.contains("smac/3m (marie) (n=3)") && svg.contains("IQM over 2 maps"));
     assert!(plot::write_chart(&root.join("x.jpg"), &chart, 10, 10).is_err());
 }
 

@@ -109,6 +109,15 @@ fn run_identity(dir: &Path) -> (String, String) {
         .and_then(|v| v.as_str())
         .map(|s| s.to_string())
         .unwrap_or(fallback);
+    // Seeds of one experiment share config name and algorithm; MARIE and MAPPO on one preset are two curves.
+    let name = match cfg
+        .as_ref()
+        .and_then(|c| c.get("algo"))
+        .and_then(|v| v.as_str())
+    {
+        Some(algo) => format!("{name} ({algo})"),
+        None => name,
+    };
     let map = cfg
         .as_ref()
         .and_then(|c| c.get("env"))
