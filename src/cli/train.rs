@@ -110,6 +110,10 @@ pub struct EvalArgs {
     /// predicts (reward, discount, values, returns) next to the real rewards in the replay buffer.
     #[arg(long)]
     pub imagination: bool,
+    /// Diagnostic: then run this many imagination + PPO rounds on the loaded world model and print the
+    /// imagined reward per step after each (it should rise: PPO exploiting the model). Changes nothing on disk.
+    #[arg(long, default_value_t = 0)]
+    pub ppo_rounds: usize,
 }
 
 fn summary(v: &[f32]) -> String {

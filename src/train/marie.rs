@@ -703,6 +703,22 @@ impl Trainer {
         Ok(())
     }
 
+    /// Diagnostic: `rounds` of imagination + PPO on the current world model, returning per round the mean
+    /// imagined reward per step and the mean lambda-return (both should rise if PPO exploits the model).
+    pub fn improve_in_imagination(&mut self, rounds: usize) -> Result<Vec<(f32, f32)>> {
+        let mut out = vec![];
+        for _ in 0..rounds {
+            self.imagine_once()?;
+            let (_, ret_exe) = self.imag.as_ref().unwrap();
+            let r = ret_exe.read_one(ret_exe.outputs()[0])?[0];
+            let id = self.store.id("imag.r_returns").unwrap();
+            let rets = self.store.read_f32(id)?;
+            out.push((r, rets.iter().sum::<f32>() / rets.len() as f32));
+            self.ppo.update(&self.ppo_cfg, &mut self.rng)?;
+        }
+        Ok(out)
+    }
+
     /// Zeroed frame history for `act` at an episode start.
     pub fn fresh_history(&self) -> Vec<f32> {
         vec![0.0; self.spec.n_agents * (self.ad.frame_stack - 1) * self.spec.obs_dim]
