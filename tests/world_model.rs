@@ -323,3 +323,40 @@ fn hl_gauss_targets_are_distributions_centred_on_symlog_reward() {
         assert!((symexp(symlog(r as f64)) - r as f64).abs() < 1e-5);
     }
 }
+
+#[test]
+fn bins_tokenization_round_trips_within_half_a_bin() {
+    use marie::world_model::tokenizer::BinTokenizer;
+    let bt = BinTokenizer {
+        obs_dim: 37,
+        bins: 13,
+        low: -1.0,
+        high: 1.0,
+    };
+    let mut rng = Rng::new(seed("bins"));
+    let rows = 11;
+    let x: Vec<f32> = (0..rows * 37)
+        .map(|_| rng.uniform_range(-1.2, 1.2) as f32)
+        .collect();
+    let mut g = Graph::new();
+    let xi = g.input_f32("x", &[rows, 37]).unwrap();
+    let t = bt.tokenize(&mut g, xi).unwrap();
+    let y = bt.decode_tokens(&mut g, t).unwrap();
+    let store = ParamStore::new();
+    let exe = GpuExecutor::compile(&gpu(), &g, &store, &[t, y]).unwrap();
+    exe.set_input_f32("x", &x).unwrap();
+    exe.run().unwrap();
+    let out = exe.read(&[t, y]).unwrap();
+    let w = 2.0 / 13.0;
+    for (i, &v) in x.iter().enumerate() {
+        let tok = out[0][i];
+        assert!((0.0..13.0).contains(&tok), "token {tok}");
+        let want = ((v.clamp(-1.0, 1.0) + 1.0) / w).floor().min(12.0);
+        assert_eq!(tok, want, "x = {v}");
+        assert!(
+            (out[1][i] - v.clamp(-1.0, 1.0)).abs() <= w / 2.0 + 1e-5,
+            "x {v} decoded {}",
+            out[1][i]
+        );
+    }
+}

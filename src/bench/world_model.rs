@@ -15,7 +15,7 @@ use crate::train::TrainConfig;
 use crate::world_model::dynamics::token_segments;
 use crate::world_model::imagine::{Imagination, ImagineShape};
 use crate::world_model::train::{WindowShape, WorldModelStep};
-use crate::world_model::{Dynamics, Tokenizer};
+use crate::world_model::{Dynamics, ObsTokenizer};
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct WorldModelReport {
@@ -57,7 +57,7 @@ pub fn run(
     let (wmd, ad) = dims_from_config(&cfg, &spec)?;
     let mut rng = Rng::new(1);
     let mut store = ParamStore::new();
-    let tok = Tokenizer::new(&mut store, &mut rng, &wmd)?;
+    let tok = ObsTokenizer::new(&mut store, &mut rng, &wmd)?;
     let dynm = Dynamics::new(&mut store, &mut rng, &wmd)?;
     let actor = Actor::new(&mut store, &mut rng, &ad)?;
     let critic = Critic::new(&mut store, &mut rng, &ad)?;

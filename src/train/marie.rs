@@ -30,7 +30,7 @@ use crate::world_model::imagine::{Imagination, ImagineShape};
 use crate::world_model::train::{
     TokenizerStep, WindowShape, WorldModelStep, TOKENIZER_STATS, WORLD_MODEL_STATS,
 };
-use crate::world_model::{Aggregation, Dynamics, RewardLoss, Tokenizer, WorldModelDims};
+use crate::world_model::{Aggregation, Dynamics, ObsTokenizer, RewardLoss, WorldModelDims};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -92,15 +92,38 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
             )))
         }
     };
-    if w.tokenization != "vq" || w.centralized {
-        return Err(TrainError::Unsupported("the bins tokenization and the centralized ablation are not built yet; use tokenization = \"vq\", centralized = false".into()));
+    if w.centralized {
+        return Err(TrainError::Unsupported(
+            "the centralized ablation is not built yet; use world_model.centralized = false".into(),
+        ));
     }
+    let (tokens, codes, tokenization) = match w.tokenization.as_str() {
+        "vq" => (
+            t.tokens_per_obs,
+            t.codebook_size,
+            crate::world_model::Tokenization::Vq,
+        ),
+        // One token per observation dimension; SMAC observations lie in [-1, 1].
+        "bins" => (
+            spec.obs_dim,
+            t.codebook_size,
+            crate::world_model::Tokenization::Bins {
+                low: -1.0,
+                high: 1.0,
+            },
+        ),
+        o => {
+            return Err(TrainError::Unsupported(format!(
+                "world_model.tokenization = '{o}' (vq | bins)"
+            )))
+        }
+    };
     let wm = WorldModelDims {
         n_agents: spec.n_agents,
         obs_dim: spec.obs_dim,
         n_actions: spec.n_actions,
-        tokens: t.tokens_per_obs,
-        codes: t.codebook_size,
+        tokens,
+        codes,
         code_dim: t.code_dim,
         tokenizer_hidden: t.hidden,
         width: w.width,
@@ -117,6 +140,7 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         perceiver_ff_hidden: p.ff_mult * w.width,
         aggregation,
         reward_loss,
+        tokenization,
         head_hidden: w.width,
     };
     let ad = AgentDims {
@@ -159,7 +183,7 @@ impl PolicyGraph {
     fn build(
         gpu: &Arc<Gpu>,
         store: &ParamStore,
-        tok: Option<&Tokenizer>,
+        tok: Option<&ObsTokenizer>,
         actor: &Actor,
         ad: &AgentDims,
         clamp: bool,
@@ -197,7 +221,9 @@ pub struct Trainer {
     eval_env: Box<dyn MultiAgentEnv>,
     ad: AgentDims,
     reward_loss: RewardLoss,
-    tok: Option<Tokenizer>,
+    /// Tokens per agent per step in the world model (K + 2).
+    step_tokens: usize,
+    tok: Option<ObsTokenizer>,
     policy: PolicyGraph,
     tok_step: Option<TokenizerStep>,
     wm_step: Option<WorldModelStep>,
@@ -329,7 +355,7 @@ impl Trainer {
         let mut store = ParamStore::new();
         let (tok, dynm) = if marie {
             (
-                Some(Tokenizer::new(&mut store, &mut init_rng, &wmd)?),
+                Some(ObsTokenizer::new(&mut store, &mut init_rng, &wmd)?),
                 Some(Dynamics::new(&mut store, &mut init_rng, &wmd)?),
             )
         } else {
@@ -351,14 +377,18 @@ impl Trainer {
                 max_grad_norm: Some(tc.grad_clip as f32),
                 ..Default::default()
             };
-            let ts = TokenizerStep::build(
-                &gpu,
-                &mut store,
-                t,
-                tc.batch * n,
-                tc.commitment_beta as f32,
-                &topt,
-            )?;
+            // The bins ablation has no tokenizer to train.
+            let ts = match t.vq() {
+                Some(vq) => Some(TokenizerStep::build(
+                    &gpu,
+                    &mut store,
+                    vq,
+                    tc.batch * n,
+                    tc.commitment_beta as f32,
+                    &topt,
+                )?),
+                None => None,
+            };
             let wc = &cfg.world_model;
             let wopt = AdamWConfig {
                 lr: wc.lr as f32,
@@ -401,7 +431,7 @@ impl Trainer {
                 &ppo_cfg,
                 &src,
             )?;
-            (Some(ts), Some(ws), Some((im, ret_exe)), ppo, None)
+            (ts, Some(ws), Some((im, ret_exe)), ppo, None)
         } else {
             let samples = cfg.train_loop.train_every as usize;
             let ppo = PpoStep::build(
@@ -452,6 +482,7 @@ impl Trainer {
             eval_env,
             ad,
             reward_loss: wmd.reward_loss,
+            step_tokens: wmd.step_tokens(),
             tok,
             policy,
             tok_step,
@@ -759,7 +790,12 @@ impl Trainer {
         // Tokenizer.
         let t0 = Instant::now();
         let mut last = vec![];
-        for _ in 0..lc.tokenizer_steps_per_iter {
+        let tok_steps = if self.tok_step.is_some() {
+            lc.tokenizer_steps_per_iter
+        } else {
+            0
+        };
+        for _ in 0..tok_steps {
             let ts = self.tok_step.as_ref().unwrap();
             let rows = self.cfg.tokenizer.batch;
             let idx: Vec<usize> = (0..rows)
@@ -834,8 +870,7 @@ impl Trainer {
                         }
                     }
                 }
-                let seg =
-                    token_segments(&w.segment, b, n, l, self.cfg.tokenizer.tokens_per_obs + 2);
+                let seg = token_segments(&w.segment, b, n, l, self.step_tokens);
                 let x = &ws.exe;
                 x.set_input_f32("obs", &obs)?;
                 x.set_input_u32("actions", &act)?;

@@ -10,7 +10,7 @@
 use std::sync::Arc;
 
 use super::dynamics::{Dynamics, KvCaches};
-use super::tokenizer::Tokenizer;
+use super::tokenizer::ObsTokenizer;
 use crate::agent::{Actor, AgentDims, Critic};
 use crate::gpu::Gpu;
 use crate::graph::ops::state::Slot;
@@ -66,7 +66,7 @@ impl Imagination {
     pub fn build(
         gpu: &Arc<Gpu>,
         store: &mut ParamStore,
-        tok: &Tokenizer,
+        tok: &ObsTokenizer,
         dynm: &Dynamics,
         actor: &Actor,
         critic: &Critic,

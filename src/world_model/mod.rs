@@ -11,7 +11,7 @@ pub mod train;
 use serde::{Deserialize, Serialize};
 
 pub use dynamics::Dynamics;
-pub use tokenizer::Tokenizer;
+pub use tokenizer::{ObsTokenizer, Tokenizer};
 
 /// How the agents' step tokens are aggregated into `e`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -36,6 +36,16 @@ pub enum RewardLoss {
         high: f32,
         sigma_bins: f32,
     },
+}
+
+/// How observations become tokens.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Tokenization {
+    /// The VQ-VAE tokenizer (K tokens per observation, `codes` codes).
+    Vq,
+    /// One token per observation dimension, `codes` fixed-width bins over `[low, high]`.
+    Bins { low: f32, high: f32 },
 }
 
 /// Every size the world model needs; defaults are the reference code's SMAC settings.
@@ -65,6 +75,7 @@ pub struct WorldModelDims {
     pub aggregation: Aggregation,
     pub reward_loss: RewardLoss,
     pub head_hidden: usize,
+    pub tokenization: Tokenization,
 }
 
 impl WorldModelDims {
@@ -90,6 +101,7 @@ impl WorldModelDims {
             aggregation: Aggregation::Perceiver,
             reward_loss: RewardLoss::SmoothL1,
             head_hidden: 256,
+            tokenization: Tokenization::Vq,
         }
     }
 
@@ -120,7 +132,7 @@ pub fn count_params(
 ) -> crate::graph::Result<ParamCounts> {
     let mut store = crate::graph::ParamStore::new();
     let mut rng = crate::rng::Rng::new(0);
-    Tokenizer::new(&mut store, &mut rng, wm)?;
+    ObsTokenizer::new(&mut store, &mut rng, wm)?;
     Dynamics::new(&mut store, &mut rng, wm)?;
     crate::agent::Actor::new(&mut store, &mut rng, agent)?;
     crate::agent::Critic::new(&mut store, &mut rng, agent)?;

@@ -151,3 +151,82 @@ impl Tokenizer {
         g.reshape(idx, &[rows, self.tokens])
     }
 }
+
+/// The bins ablation: each observation dimension is its own token, its value clamped to `[low, high]` and
+/// cut into `bins` equal bins; decoding returns the bin centre. Nothing to train.
+#[derive(Clone, Debug)]
+pub struct BinTokenizer {
+    pub obs_dim: usize,
+    pub bins: usize,
+    pub low: f32,
+    pub high: f32,
+}
+
+impl BinTokenizer {
+    pub fn tokenize(&self, g: &mut Graph, obs: Tensor) -> Result<Tensor> {
+        let w = (self.high - self.low) / self.bins as f32;
+        let x = g.clamp(obs, self.low, self.high)?;
+        // floor((x - low) / w) as round(. - 0.5), kept inside [0, bins - 1].
+        let x = g.affine(x, 1.0 / w, -self.low / w - 0.5)?;
+        let x = g.clamp(x, 0.0, self.bins as f32 - 1.0)?;
+        g.to_class_ids(x)
+    }
+
+    pub fn decode_tokens(&self, g: &mut Graph, tokens: Tensor) -> Result<Tensor> {
+        let rows = g.shape(tokens)[0];
+        let centers = super::reward::bin_centers(self.bins, self.low, self.high);
+        let table = g.constant_f32(&[self.bins, 1], &centers)?;
+        let x = g.gather_rows(table, tokens)?; // [rows, obs_dim, 1]
+        g.reshape(x, &[rows, self.obs_dim])
+    }
+}
+
+/// How observations become tokens: the VQ-VAE (the method) or fixed bins (the ablation).
+#[derive(Clone, Debug)]
+pub enum ObsTokenizer {
+    Vq(Tokenizer),
+    Bins(BinTokenizer),
+}
+
+impl ObsTokenizer {
+    pub fn new(store: &mut ParamStore, rng: &mut Rng, d: &WorldModelDims) -> Result<ObsTokenizer> {
+        Ok(match d.tokenization {
+            super::Tokenization::Vq => ObsTokenizer::Vq(Tokenizer::new(store, rng, d)?),
+            super::Tokenization::Bins { low, high } => ObsTokenizer::Bins(BinTokenizer {
+                obs_dim: d.obs_dim,
+                bins: d.codes,
+                low,
+                high,
+            }),
+        })
+    }
+
+    /// Tokens `u32 [rows, K]` of observations `[rows, obs_dim]` (no gradient).
+    pub fn tokenize(&self, g: &mut Graph, store: &ParamStore, obs: Tensor) -> Result<Tensor> {
+        match self {
+            ObsTokenizer::Vq(t) => t.tokenize(g, store, obs),
+            ObsTokenizer::Bins(b) => b.tokenize(g, obs),
+        }
+    }
+
+    /// Observations from tokens, clamped to [-1, 1] when `clamp` (VQ decoder only; bins are in range).
+    pub fn decode_tokens(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        tokens: Tensor,
+        clamp: bool,
+    ) -> Result<Tensor> {
+        match self {
+            ObsTokenizer::Vq(t) => t.decode_tokens(g, store, tokens, clamp),
+            ObsTokenizer::Bins(b) => b.decode_tokens(g, tokens),
+        }
+    }
+
+    pub fn vq(&self) -> Option<&Tokenizer> {
+        match self {
+            ObsTokenizer::Vq(t) => Some(t),
+            ObsTokenizer::Bins(_) => None,
+        }
+    }
+}

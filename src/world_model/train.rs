@@ -3,7 +3,7 @@
 use std::sync::Arc;
 
 use super::dynamics::{Dynamics, WindowInputs};
-use super::tokenizer::Tokenizer;
+use super::tokenizer::{ObsTokenizer, Tokenizer};
 use crate::gpu::Gpu;
 use crate::graph::ops::optim::AdamWConfig;
 use crate::graph::ops::vq::{VqEmaState, MARIE_VQ_DECAY, MARIE_VQ_EPS};
@@ -138,7 +138,7 @@ impl WorldModelStep {
     pub fn build(
         gpu: &Arc<Gpu>,
         store: &mut ParamStore,
-        tok: &Tokenizer,
+        tok: &ObsTokenizer,
         dynm: &Dynamics,
         shape: WindowShape,
         opt: &AdamWConfig,
