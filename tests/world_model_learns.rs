@@ -127,10 +127,11 @@ fn tokenizer_and_world_model_losses_fall_on_recorded_3m_data() {
         steps: 5,
     };
     let l = shape.steps;
+    let otok = marie::world_model::ObsTokenizer::Vq(tok.clone());
     let wm = WorldModelStep::build(
         &gpu,
         &mut store,
-        &tok,
+        &otok,
         &dynm,
         shape,
         &AdamWConfig {
