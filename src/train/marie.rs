@@ -20,7 +20,7 @@ use crate::gpu::Gpu;
 use crate::graph::checkpoint;
 use crate::graph::ops::optim::AdamWConfig;
 use crate::graph::params::ParamStore;
-use crate::graph::{DType, GpuExecutor, Graph, Meta, Tensor};
+use crate::graph::{GpuExecutor, Graph, Meta, Tensor};
 use crate::rng::Rng;
 use crate::train::config::TrainConfig;
 use crate::train::logger::{names, EvalRecord, Logger, Progress, RunInfo};
@@ -239,7 +239,6 @@ pub struct Trainer {
     logger: Option<Logger>,
     progress: Progress,
     pub out: PathBuf,
-    started: Instant,
 }
 
 /// Loop counters (saved in checkpoints).
@@ -497,7 +496,6 @@ impl Trainer {
             counters: counters.clone(),
             progress: Progress::new(1.0, 0),
             out: out.to_path_buf(),
-            started: Instant::now(),
         };
         t.progress = Progress::new(
             t.cfg.budget.progress_every_secs,
@@ -1178,7 +1176,6 @@ impl Trainer {
         self.log_mut()?.flush()?;
         // A final checkpoint, so `eval` and `render --checkpoint` can use a finished run.
         self.save_checkpoint()?;
-        let _ = self.started;
         Ok(times)
     }
 }
@@ -1220,7 +1217,6 @@ fn returns_graph(
     g.assign(ap, adv)?;
     g.assign(rp, ret)?;
     let mean_r = g.mean_all(r)?;
-    let _ = DType::F32;
     let exe = GpuExecutor::compile(gpu, &g, store, &[mean_r])?;
     Ok((exe, (adv_id, ret_id)))
 }
