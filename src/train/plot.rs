@@ -372,7 +372,13 @@ impl Layout {
             w: w as f64,
             h: h as f64,
             left: 70.0,
-            right: 210.0,
+            // Room for the legend: swatch, gap and the longest label (capped at half the width).
+            right: chart
+                .series
+                .iter()
+                .map(|ser| 56.0 + Canvas::text_width(&ser.label, 2))
+                .fold(210.0, f64::max)
+                .min(w as f64 / 2.0),
             top: 40.0,
             bottom: 55.0,
             x0: 0.0,
