@@ -129,7 +129,7 @@ fn summary(v: &[f32]) -> String {
 pub fn run_eval(args: &EvalArgs, gpu: &Arc<Gpu>) -> Result<()> {
     let mut t = Trainer::load(gpu.clone(), &args.checkpoint)?;
     if args.imagination {
-        t.imagine_once()?;
+        t.imagine_once(marie::train::Sampling::Uniform)?;
         for name in [
             "imag.r_reward",
             "imag.r_discount",

@@ -700,20 +700,18 @@ impl Trainer {
 
     /// One batch of imagined rollouts from replay start states, with returns computed (diagnostics: read
     /// `imag.r_*` from the store afterwards).
-    pub fn imagine_once(&mut self) -> Result<()> {
+    pub fn imagine_once(&mut self, sampling: Sampling) -> Result<f32> {
         let (n, od) = (self.spec.n_agents, self.spec.obs_dim);
         let ic = self.cfg.imagination.clone();
-        let sb = self.replay.sample_starts(
-            &mut self.rng,
-            ic.n_rollouts,
-            self.ad.frame_stack,
-            Sampling::Uniform,
-        );
+        let sb =
+            self.replay
+                .sample_starts(&mut self.rng, ic.n_rollouts, self.ad.frame_stack, sampling);
         let Some((im, ret_exe)) = self.imag.as_ref() else {
             return Err(TrainError::Unsupported(
                 "this run has no world model".into(),
             ));
         };
+        // [M, F, N, od] -> [M*N, F, od]; [M, F] -> [M*N, F]
         let (m, f) = (sb.count, sb.frame_stack);
         let mut frames = vec![0f32; m * n * f * od];
         let mut fv = vec![0f32; m * n * f];
@@ -729,7 +727,7 @@ impl Trainer {
         }
         im.rollout(&frames, &fv, &sb.avail)?;
         ret_exe.run()?;
-        Ok(())
+        Ok(ret_exe.read_one(ret_exe.outputs()[0])?[0])
     }
 
     /// Diagnostic: `rounds` of imagination + PPO on the current world model, returning per round the mean
@@ -737,9 +735,7 @@ impl Trainer {
     pub fn improve_in_imagination(&mut self, rounds: usize) -> Result<Vec<(f32, f32)>> {
         let mut out = vec![];
         for _ in 0..rounds {
-            self.imagine_once()?;
-            let (_, ret_exe) = self.imag.as_ref().unwrap();
-            let r = ret_exe.read_one(ret_exe.outputs()[0])?[0];
+            let r = self.imagine_once(Sampling::Uniform)?;
             let id = self.store.id("imag.r_returns").unwrap();
             let rets = self.store.read_f32(id)?;
             out.push((r, rets.iter().sum::<f32>() / rets.len() as f32));
@@ -913,30 +909,7 @@ impl Trainer {
             let mut imagined = 0.0;
             for _ in 0..ic.rollouts_per_iter {
                 let t0 = Instant::now();
-                let sb = self.replay.sample_starts(
-                    &mut self.rng,
-                    ic.n_rollouts,
-                    self.ad.frame_stack,
-                    sampling,
-                );
-                let (im, ret_exe) = self.imag.as_ref().unwrap();
-                // [M, F, N, od] -> [M*N, F, od]; [M, F] -> [M*N, F]
-                let (m, f) = (sb.count, sb.frame_stack);
-                let mut frames = vec![0f32; m * n * f * od];
-                let mut fv = vec![0f32; m * n * f];
-                for s in 0..m {
-                    for fi in 0..f {
-                        for ag in 0..n {
-                            let src = ((s * f + fi) * n + ag) * od;
-                            let dst = ((s * n + ag) * f + fi) * od;
-                            frames[dst..dst + od].copy_from_slice(&sb.frames[src..src + od]);
-                            fv[(s * n + ag) * f + fi] = sb.frame_valid[s * f + fi];
-                        }
-                    }
-                }
-                im.rollout(&frames, &fv, &sb.avail)?;
-                ret_exe.run()?;
-                imagined = ret_exe.read_one(ret_exe.outputs()[0])?[0];
+                imagined = self.imagine_once(sampling)?;
                 times.imagination += t0.elapsed().as_secs_f64();
                 let t0 = Instant::now();
                 stats = self.ppo.update(&self.ppo_cfg, &mut self.rng)?;
