@@ -773,68 +773,39 @@ impl Graph {
     }
 }
 
-/// Rounds non-negative floats to `u32` ids (e.g. 0/1 masks to class targets); no gradient.
+/// Casts between f32 and u32 (no gradient): f32 -> u32 rounds non-negative floats to ids (0/1 masks to
+/// class targets), u32 -> f32 converts ids to floats.
 #[derive(Debug)]
-pub struct ToU32;
-
-impl Op for ToU32 {
-    fn name(&self) -> String {
-        "to_u32".into()
-    }
-    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
-        expect_f32("to_u32", i)?;
-        Ok(vec![Meta::u32(&i[0].shape)])
-    }
-    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
-        vec![HostTensor::new(
-            &i[0].shape,
-            i[0].data.iter().map(|x| x.round().max(0.0)).collect(),
-        )]
-    }
-    fn backward(
-        &self,
-        _: &mut Graph,
-        _: &[Tensor],
-        _: &[Tensor],
-        _: &[Option<Tensor>],
-        _: &[bool],
-    ) -> Result<Vec<Option<Tensor>>> {
-        Ok(vec![None])
-    }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
-        let n = i[0].numel();
-        Ok(Plan::one(
-            Launch::new("elementwise", "to_u32")
-                .params(vec![n as u32])
-                .reads(&[Bind::In(0)])
-                .at(9, Bind::Out(0))
-                .threads(n),
-        ))
-    }
+pub struct Cast {
+    pub to: DType,
 }
 
-impl Graph {
-    pub fn to_class_ids(&mut self, x: Tensor) -> Result<Tensor> {
-        self.apply1(ToU32, &[x])
-    }
-}
-
-/// `u32` ids as floats; no gradient.
-#[derive(Debug)]
-pub struct ToF32;
-
-impl Op for ToF32 {
+impl Op for Cast {
     fn name(&self) -> String {
-        "to_f32".into()
-    }
-    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
-        if i[0].dtype != DType::U32 {
-            return Err(GraphError::Shape("to_f32 takes a u32 tensor".into()));
+        match self.to {
+            DType::U32 => "to_u32".into(),
+            DType::F32 => "to_f32".into(),
         }
-        Ok(vec![Meta::f32(&i[0].shape)])
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        if i[0].dtype == self.to {
+            return Err(GraphError::Shape(format!(
+                "{}: the input is already {:?}",
+                self.name(),
+                self.to
+            )));
+        }
+        Ok(vec![Meta {
+            shape: i[0].shape.clone(),
+            dtype: self.to,
+        }])
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
-        vec![i[0].clone()]
+        let data = match self.to {
+            DType::U32 => i[0].data.iter().map(|x| x.round().max(0.0)).collect(),
+            DType::F32 => i[0].data.clone(),
+        };
+        vec![HostTensor::new(&i[0].shape, data)]
     }
     fn backward(
         &self,
@@ -848,18 +819,28 @@ impl Op for ToF32 {
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let n = i[0].numel();
+        // Binding slots of the shader's u32 views: in_u at 4, out_u at 9.
+        let (entry, src, dst) = match self.to {
+            DType::U32 => ("to_u32", 1, 9),
+            DType::F32 => ("to_f32", 4, 8),
+        };
         Ok(Plan::one(
-            Launch::new("elementwise", "to_f32")
+            Launch::new("elementwise", entry)
                 .params(vec![n as u32])
-                .at(4, Bind::In(0))
-                .at(8, Bind::Out(0))
+                .at(src, Bind::In(0))
+                .at(dst, Bind::Out(0))
                 .threads(n),
         ))
     }
 }
 
 impl Graph {
+    /// Non-negative floats rounded to `u32` ids.
+    pub fn to_class_ids(&mut self, x: Tensor) -> Result<Tensor> {
+        self.apply1(Cast { to: DType::U32 }, &[x])
+    }
+    /// `u32` ids as floats.
     pub fn to_float(&mut self, x: Tensor) -> Result<Tensor> {
-        self.apply1(ToF32, &[x])
+        self.apply1(Cast { to: DType::F32 }, &[x])
     }
 }
