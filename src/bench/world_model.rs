@@ -129,6 +129,7 @@ pub fn run(
         horizon: ic.horizon,
         obs_temperature: 1.0,
         clamp_obs: true,
+        max_chunk_streams: 0,
     };
     let im = Imagination::build(gpu, &mut store, &tok, &dynm, &actor, &critic, &ad, ishape)?;
     let f = ad.frame_stack;

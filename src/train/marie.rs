@@ -407,8 +407,17 @@ impl Trainer {
                 horizon: ic.horizon,
                 obs_temperature: ic.obs_temperature as f32,
                 clamp_obs: clamp,
+                max_chunk_streams: 0,
             };
             let im = Imagination::build(&gpu, &mut store, t, d, &actor, &critic, &ad, ishape)?;
+            if im.chunks > 1 {
+                eprintln!(
+                    "imagination: {} rollouts in {} chunks (one chunk's KV cache must fit the adapter's {} MiB storage binding)",
+                    ic.n_rollouts,
+                    im.chunks,
+                    gpu.profile.max_storage_binding >> 20
+                );
+            }
             let (ret_exe, ret_ids) =
                 returns_graph(&gpu, &mut store, &im, &ppo_cfg, cfg.ppo.adv_eps as f32)?;
             let a = &im.arrays;

@@ -24,6 +24,32 @@ pub struct ImagineShape {
     pub horizon: usize,
     pub obs_temperature: f32,
     pub clamp_obs: bool,
+    /// Upper bound on the streams imagined at once (0: only the adapter's storage-binding limit bounds
+    /// it). The rollout runs in equal chunks of streams, one after another, into the same arrays.
+    pub max_chunk_streams: usize,
+}
+
+impl ImagineShape {
+    /// The number of equal chunks the streams run in: the fewest that divide `streams` and keep one
+    /// chunk's KV cache (`rows_per_stream * tokens * width` f32 per layer) within `max_binding` bytes.
+    pub fn chunks(
+        &self,
+        rows_per_stream: usize,
+        tokens: usize,
+        width: usize,
+        max_binding: u64,
+    ) -> usize {
+        let per_stream = (rows_per_stream * tokens * width * 4) as u64;
+        let cap = (max_binding / per_stream.max(1)).max(1) as usize;
+        let cap = if self.max_chunk_streams > 0 {
+            cap.min(self.max_chunk_streams)
+        } else {
+            cap
+        };
+        (1..=self.streams)
+            .find(|&c| self.streams.is_multiple_of(c) && self.streams / c <= cap)
+            .unwrap_or(self.streams)
+    }
 }
 
 /// Rollout arrays (state ids) a PPO graph reads: `[H, S, ..]` per step, values `[H+1, S, N]`.
@@ -47,7 +73,9 @@ pub struct Imagination {
     pub final_value: GpuExecutor,
     pub arrays: RolloutArrays,
     pub tokens_per_obs: usize,
-    /// Dispatches of one imagined step, and per generated observation token.
+    /// Chunks of streams run one after another (see [`ImagineShape::chunks`]).
+    pub chunks: usize,
+    /// Dispatches of one imagined step of one chunk.
     pub dispatches_per_step: usize,
 }
 
@@ -74,11 +102,15 @@ impl Imagination {
         shape: ImagineShape,
     ) -> Result<Imagination> {
         let d = dynm.dims.clone();
-        let (s, n, h) = (shape.streams, d.n_agents, shape.horizon);
+        let (n, h) = (d.n_agents, shape.horizon);
         let (k, a, od, f, w) = (d.tokens, d.n_actions, d.obs_dim, ad.frame_stack, d.width);
+        let tmax = k + h * d.step_tokens();
+        let chunks = shape.chunks(n, tmax, w, gpu.profile.max_storage_binding);
+        // The graphs below see one chunk of `s` streams; the rollout arrays hold all of them, viewed as
+        // `[H * chunks, s, ..]` so step t of chunk c is block `t * chunks + c` (the `step` counter).
+        let (s_all, s) = (shape.streams, shape.streams / chunks);
         let r = s * n;
         let inp = f * od;
-        let tmax = k + h * d.step_tokens();
         let caches = KvCaches::new(store, "imag", d.layers, r, tmax, w)?;
         let u1 = Meta::u32(&[1]);
         let st = St {
@@ -91,13 +123,13 @@ impl Imagination {
             avail: store.state_or_zeros("imag.avail", Meta::f32(&[r, a]))?,
         };
         let arrays = RolloutArrays {
-            obs: store.state_or_zeros("imag.r_obs", Meta::f32(&[h, s, n * inp]))?,
-            avail: store.state_or_zeros("imag.r_avail", Meta::f32(&[h, s, n * a]))?,
-            actions: store.state_or_zeros("imag.r_actions", Meta::u32(&[h, s, n]))?,
-            logp: store.state_or_zeros("imag.r_logp", Meta::f32(&[h, s, n]))?,
-            reward: store.state_or_zeros("imag.r_reward", Meta::f32(&[h, s, n]))?,
-            discount: store.state_or_zeros("imag.r_discount", Meta::f32(&[h, s, n]))?,
-            values: store.state_or_zeros("imag.r_values", Meta::f32(&[h + 1, s, n]))?,
+            obs: store.state_or_zeros("imag.r_obs", Meta::f32(&[h, s_all, n * inp]))?,
+            avail: store.state_or_zeros("imag.r_avail", Meta::f32(&[h, s_all, n * a]))?,
+            actions: store.state_or_zeros("imag.r_actions", Meta::u32(&[h, s_all, n]))?,
+            logp: store.state_or_zeros("imag.r_logp", Meta::f32(&[h, s_all, n]))?,
+            reward: store.state_or_zeros("imag.r_reward", Meta::f32(&[h, s_all, n]))?,
+            discount: store.state_or_zeros("imag.r_discount", Meta::f32(&[h, s_all, n]))?,
+            values: store.state_or_zeros("imag.r_values", Meta::f32(&[h + 1, s_all, n]))?,
         };
         let at = Slot {
             scale: 1,
@@ -131,10 +163,11 @@ impl Imagination {
             let ct = g.param(store, st.cur_tokens);
             g.assign(ct, cur_t)?;
             let zero = g.constant_u32(&[1], &[0])?;
-            for id in [st.step, st.tok_ctr] {
-                let p = g.param(store, id);
-                g.assign(p, zero)?;
-            }
+            let chunk = g.input_u32("chunk", &[1])?;
+            let step = g.param(store, st.step);
+            g.assign(step, chunk)?;
+            let tc = g.param(store, st.tok_ctr);
+            g.assign(tc, zero)?;
             let pos0 = g.param(store, st.pos);
             let pos = g.assign(pos0, zero)?;
             let oe = dynm.obs_emb.forward(&mut g, store, cur)?; // [R, K, W]
@@ -163,7 +196,7 @@ impl Imagination {
                 (arrays.logp, logp),
                 (arrays.values, values),
             ] {
-                let arr = g.param(store, id);
+                let arr = chunked(&mut g, store, id, chunks)?;
                 g.write_at(arr, v, step, at)?;
             }
             let ct = g.param(store, st.cur_tokens);
@@ -185,7 +218,7 @@ impl Imagination {
             let disc = g.sigmoid(dl)?;
             let disc = g.reshape(disc, &[s, n])?;
             for (id, v) in [(arrays.reward, rew), (arrays.discount, disc)] {
-                let arr = g.param(store, id);
+                let arr = chunked(&mut g, store, id, chunks)?;
                 g.write_at(arr, v, step, at)?;
             }
             // Next availability: one 2-way draw per action; an agent left with none gets the no-op.
@@ -264,7 +297,7 @@ impl Imagination {
             };
             g.assign(fr, shifted)?;
             let step = g.param(store, st.step);
-            g.increment(step, 1)?;
+            g.increment(step, chunks as u32)?;
             let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
             let dc = exe.dispatch_count();
             (exe, dc)
@@ -277,7 +310,7 @@ impl Imagination {
             let obs_stack = g.reshape(fr, &[s, n, inp])?;
             let values = critic.values(&mut g, store, obs_stack)?;
             let step = g.param(store, st.step);
-            let arr = g.param(store, arrays.values);
+            let arr = chunked(&mut g, store, arrays.values, chunks)?;
             g.write_at(arr, values, step, at)?;
             GpuExecutor::compile(gpu, &g, store, &[])?
         };
@@ -291,6 +324,7 @@ impl Imagination {
             final_value,
             arrays,
             tokens_per_obs: k,
+            chunks,
             dispatches_per_step,
         })
     }
@@ -298,22 +332,45 @@ impl Imagination {
     /// Runs one batch of rollouts from start frames `[R, F, obs]` (oldest first), their validity `[R, F]`
     /// and masks `[R, A]`. Submits only; nothing is read back.
     pub fn rollout(&self, frames: &[f32], frame_valid: &[f32], avail: &[f32]) -> Result<()> {
-        self.start.set_input_f32("frames", frames)?;
-        self.start.set_input_f32("frame_valid", frame_valid)?;
-        self.start.set_input_f32("avail", avail)?;
-        self.start.run()?;
-        for _ in 0..self.shape.horizon {
-            self.act.run()?;
-            for _ in 1..self.tokens_per_obs {
-                self.token.run()?;
+        let c = self.chunks;
+        let (fl, vl, al) = (frames.len() / c, frame_valid.len() / c, avail.len() / c);
+        for chunk in 0..c {
+            self.start
+                .set_input_f32("frames", &frames[chunk * fl..(chunk + 1) * fl])?;
+            self.start
+                .set_input_f32("frame_valid", &frame_valid[chunk * vl..(chunk + 1) * vl])?;
+            self.start
+                .set_input_f32("avail", &avail[chunk * al..(chunk + 1) * al])?;
+            self.start.set_input_u32("chunk", &[chunk as u32])?;
+            self.start.run()?;
+            for _ in 0..self.shape.horizon {
+                self.act.run()?;
+                for _ in 1..self.tokens_per_obs {
+                    self.token.run()?;
+                }
+                self.finish.run()?;
             }
-            self.finish.run()?;
+            self.final_value.run()?;
         }
-        self.final_value.run()
+        Ok(())
     }
 
     /// Dispatches per generated observation token.
     pub fn dispatches_per_token(&self) -> f64 {
         self.dispatches_per_step as f64 / self.tokens_per_obs as f64
     }
+}
+
+/// A rollout array `[slots, streams, ..]` viewed as `[slots * chunks, streams / chunks, ..]`.
+fn chunked(
+    g: &mut Graph,
+    store: &ParamStore,
+    id: ParamId,
+    chunks: usize,
+) -> Result<crate::graph::Tensor> {
+    let arr = g.param(store, id);
+    let mut shape = store.meta(id).shape.clone();
+    shape[0] *= chunks;
+    shape[1] /= chunks;
+    g.reshape(arr, &shape)
 }

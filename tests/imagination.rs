@@ -1,0 +1,100 @@
+//! Imagination in chunks of streams: a rollout run in several chunks writes every stream's data at the same
+//! place as one run over all streams, and repeated runs are bitwise equal.
+
+mod common;
+
+use marie::agent::{Actor, Critic};
+use marie::env::registry::make_env;
+use marie::graph::ParamStore;
+use marie::rng::Rng;
+use marie::train::marie::dims_from_config;
+use marie::train::TrainConfig;
+use marie::world_model::imagine::{Imagination, ImagineShape};
+use marie::world_model::{Dynamics, ObsTokenizer};
+
+const STREAMS: usize = 6;
+
+/// Builds the small/tiny model from a fixed seed, imagines from fixed start frames and returns
+/// `(chunks, values, obs, rewards, actions)` read back from the rollout arrays.
+fn imagine(max_chunk_streams: usize) -> (usize, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+    let gpu = common::gpu();
+    let cfg = TrainConfig::load("small/tiny", &[]).unwrap();
+    let spec = make_env(&cfg.env.name).unwrap().spec().clone();
+    let (wmd, ad) = dims_from_config(&cfg, &spec).unwrap();
+    let mut rng = Rng::new(7);
+    let mut store = ParamStore::new();
+    let tok = ObsTokenizer::new(&mut store, &mut rng, &wmd).unwrap();
+    let dynm = Dynamics::new(&mut store, &mut rng, &wmd).unwrap();
+    let actor = Actor::new(&mut store, &mut rng, &ad).unwrap();
+    let critic = Critic::new(&mut store, &mut rng, &ad).unwrap();
+    store.attach(&gpu).unwrap();
+    let shape = ImagineShape {
+        streams: STREAMS,
+        horizon: 3,
+        obs_temperature: 1.0,
+        clamp_obs: true,
+        max_chunk_streams,
+    };
+    let im =
+        Imagination::build(&gpu, &mut store, &tok, &dynm, &actor, &critic, &ad, shape).unwrap();
+    let (n, f, od, a) = (spec.n_agents, ad.frame_stack, spec.obs_dim, spec.n_actions);
+    let r = STREAMS * n;
+    let frames: Vec<f32> = (0..r * f * od)
+        .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+        .collect();
+    let valid = vec![1.0; r * f];
+    let avail: Vec<f32> = (0..r * a)
+        .map(|i| {
+            if i % a == 0 || rng.uniform() < 0.7 {
+                1.0
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    im.rollout(&frames, &valid, &avail).unwrap();
+    let arr = &im.arrays;
+    (
+        im.chunks,
+        store.read_f32(arr.values).unwrap(),
+        store.read_f32(arr.obs).unwrap(),
+        store.read_f32(arr.reward).unwrap(),
+        store.read_f32(arr.actions).unwrap(),
+    )
+}
+
+#[test]
+fn chunked_rollout_places_streams_like_one_batch() {
+    let (c1, v1, o1, r1, a1) = imagine(0);
+    let (c3, v3, o3, r3, a3) = imagine(2);
+    assert_eq!((c1, c3), (1, 3), "chunk counts");
+    let (h, s) = (3, STREAMS);
+    // Step 0 depends only on the start frames: values and decoded observations match stream by stream.
+    let per_v = v1.len() / (h + 1);
+    let per_o = o1.len() / h;
+    for (what, one, three) in [
+        ("values[0]", &v1[..per_v], &v3[..per_v]),
+        ("obs[0]", &o1[..per_o], &o3[..per_o]),
+    ] {
+        for (i, (x, y)) in one.iter().zip(three.iter()).enumerate() {
+            assert!(
+                (x - y).abs() <= 1e-5 + 1e-4 * x.abs(),
+                "{what} element {i} (stream {}): one batch {x}, three chunks {y}",
+                i / (one.len() / s)
+            );
+        }
+    }
+    // Every slot of every chunk was written: rewards and values finite, actions in range; later steps
+    // differ between the two layouts only through the samples.
+    assert!(v3.iter().chain(&r3).chain(&o3).all(|x| x.is_finite()));
+    let n_actions = make_env("smac:3m").unwrap().spec().n_actions as f32;
+    assert!(a3
+        .iter()
+        .all(|&x| x >= 0.0 && x < n_actions && x.fract() == 0.0));
+    assert_eq!((r1.len(), a1.len()), (r3.len(), a3.len()));
+    // Same chunking, same seed: bitwise the same rollout.
+    let again = imagine(2);
+    assert_eq!(again.1, v3);
+    assert_eq!(again.3, r3);
+    assert_eq!(again.4, a3);
+}
