@@ -618,11 +618,17 @@ fn csv_and_logs_resume_without_duplicates() {
 
 #[test]
 fn progress_line_format() {
-    let s = logger::format_progress(500, 1000, 50.0, &[("win", 0.3), ("wm", 1.5), ("kl", 1e-5)]);
+    let s = logger::format_progress(
+        500,
+        1000,
+        50.0,
+        &[("win", 0.3), ("wm", 1.5), ("kl", 1e-5), ("iter", 7.0)],
+    );
     assert!(s.contains("steps 500/1000"), "{s}");
     assert!(s.contains("SPS 50.0"), "{s}");
     assert!(s.contains("win 0.3000"), "{s}");
     assert!(s.contains("kl 1.000e-5"), "{s}");
+    assert!(s.contains("iter 7 |"), "{s}");
     assert!(s.contains("eta 0:00:10"), "{s}");
     let mut p = logger::Progress::new(1000.0, 10);
     assert!(p.tick(1, &[]).is_some());

@@ -420,7 +420,10 @@ pub fn format_progress(env_steps: u64, total: u64, sps: f64, fields: &[(&str, f6
     };
     let mut s = format!("[{pct:6.1}%] steps {env_steps}/{total} | SPS {sps:.1}");
     for (k, v) in fields {
-        if v.abs() >= 1e4 || (v.abs() < 1e-3 && *v != 0.0) {
+        if v.fract() == 0.0 && v.abs() < 1e15 {
+            // Counters (iterations, episodes) read as integers.
+            s.push_str(&format!(" | {k} {v:.0}"));
+        } else if v.abs() >= 1e4 || v.abs() < 1e-3 {
             s.push_str(&format!(" | {k} {v:.3e}"));
         } else {
             s.push_str(&format!(" | {k} {v:.4}"));
