@@ -71,6 +71,36 @@ pub fn nearest_ref(z: &[f64], cb: &[f64], d: usize) -> Vec<usize> {
         .collect()
 }
 
+/// Outputs of a nearest-code op: the indices and the chosen codebook rows.
+fn chosen_codes(idx: &[usize], codebook: &HostTensor, o: &[Meta]) -> Vec<HostTensor> {
+    let d = codebook.shape[1];
+    let q = idx
+        .iter()
+        .flat_map(|&k| codebook.data[k * d..(k + 1) * d].iter().copied())
+        .collect();
+    vec![
+        HostTensor::new(&o[0].shape, idx.iter().map(|&k| k as f64).collect()),
+        HostTensor::new(&o[1].shape, q),
+    ]
+}
+
+/// Gradient of a nearest-code op `(.., codebook) -> (indices, quantized)`: none to the first input (the
+/// choice is locally constant), rows of `dquantized` summed into the chosen codes.
+fn codebook_grad(
+    g: &mut Graph,
+    i: &[Tensor],
+    o: &[Tensor],
+    gr: &[Option<Tensor>],
+    needs: &[bool],
+) -> Result<Vec<Option<Tensor>>> {
+    let n = g.shape(i[1])[0];
+    let dcb = match (&gr[1], needs[1]) {
+        (Some(dq), true) => Some(g.apply1(ScatterAdd { vocab: n }, &[*dq, o[0]])?),
+        _ => None,
+    };
+    Ok(vec![None, dcb])
+}
+
 /// `z [M, D]`, `codebook [N, D]` -> `indices u32 [M]`, `quantized [M, D]` (the chosen codebook rows).
 /// The GPU ranks codes by `||c||^2 - 2 z.c` in f32; the reference by the exact distance in f64, so the
 /// two can differ only where two codes are within f32 rounding of each other.
@@ -89,14 +119,7 @@ impl Op for VqNearest {
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
         let d = i[0].shape[1];
         let idx = nearest_ref(&i[0].data, &i[1].data, d);
-        let q = idx
-            .iter()
-            .flat_map(|&k| i[1].data[k * d..(k + 1) * d].iter().copied())
-            .collect();
-        vec![
-            HostTensor::new(&o[0].shape, idx.iter().map(|&k| k as f64).collect()),
-            HostTensor::new(&o[1].shape, q),
-        ]
+        chosen_codes(&idx, i[1], o)
     }
     fn backward(
         &self,
@@ -106,12 +129,7 @@ impl Op for VqNearest {
         gr: &[Option<Tensor>],
         needs: &[bool],
     ) -> Result<Vec<Option<Tensor>>> {
-        let n = g.shape(i[1])[0];
-        let dcb = match (&gr[1], needs[1]) {
-            (Some(dq), true) => Some(g.apply1(ScatterAdd { vocab: n }, &[*dq, o[0]])?),
-            _ => None,
-        };
-        Ok(vec![None, dcb])
+        codebook_grad(g, i, o, gr, needs)
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (m, n, d) = (i[0].shape[0], i[1].shape[0], i[0].shape[1]);
@@ -197,14 +215,7 @@ impl Op for VqArgmin {
                 best.1
             })
             .collect();
-        let q = idx
-            .iter()
-            .flat_map(|&k| i[1].data[k * d..(k + 1) * d].iter().copied())
-            .collect();
-        vec![
-            HostTensor::new(&o[0].shape, idx.iter().map(|&k| k as f64).collect()),
-            HostTensor::new(&o[1].shape, q),
-        ]
+        chosen_codes(&idx, i[1], o)
     }
     fn backward(
         &self,
@@ -214,12 +225,7 @@ impl Op for VqArgmin {
         gr: &[Option<Tensor>],
         needs: &[bool],
     ) -> Result<Vec<Option<Tensor>>> {
-        let n = g.shape(i[1])[0];
-        let dcb = match (&gr[1], needs[1]) {
-            (Some(dq), true) => Some(g.apply1(ScatterAdd { vocab: n }, &[*dq, o[0]])?),
-            _ => None,
-        };
-        Ok(vec![None, dcb])
+        codebook_grad(g, i, o, gr, needs)
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (m, n, d) = (i[0].shape[0], i[1].shape[0], i[1].shape[1]);
