@@ -60,7 +60,7 @@ fn ppo_solves_a_contextual_bandit_with_masks() {
         acc = rew.iter().sum::<f32>() / rew.len() as f32;
         first_acc.get_or_insert(acc);
         let mut adv: Vec<f32> = rew.iter().zip(&values).map(|(r, v)| r - v).collect();
-        normalize(&mut adv);
+        normalize(&mut adv, 1e-4);
         if ppo.is_none() {
             ppo = Some(
                 PpoStep::build(

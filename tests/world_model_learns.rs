@@ -88,7 +88,7 @@ fn tokenizer_and_world_model_losses_fall_on_recorded_3m_data() {
         &mut store,
         &tok,
         rows,
-        10.0,
+        &marie::world_model::train::TokenizerTraining::default(),
         &AdamWConfig {
             lr: 3e-3,
             max_grad_norm: Some(10.0),

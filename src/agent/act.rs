@@ -10,7 +10,7 @@ use crate::graph::{GpuExecutor, Graph, Result, Tensor};
 use crate::rng::Rng;
 
 /// Actor logits and critic values for `envs` environments at once. Inputs `obs [envs, N, in]`,
-/// `avail [envs, N, A]`.
+/// `avail [envs, N, A]`; logits `[envs, N, D, A]`.
 pub struct ActGraph {
     pub exe: GpuExecutor,
     pub logits: Tensor,
@@ -41,7 +41,7 @@ impl ActGraph {
         })
     }
 
-    /// Logits `[envs * N * A]` and values `[envs * N]`.
+    /// Logits `[envs * N * D * A]` and values `[envs * N]`.
     pub fn run(&self, obs: &[f32], avail: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
         self.exe.set_input_f32("obs", obs)?;
         self.exe.set_input_f32("avail", avail)?;
@@ -50,6 +50,37 @@ impl ActGraph {
         let v = out.pop().unwrap();
         Ok((out.pop().unwrap(), v))
     }
+}
+
+/// Each agent's mask `[rows, A]` repeated for its `dims` action tokens: `[rows * dims, A]`, aligned with
+/// logits `[rows, dims, A]`.
+pub fn token_masks(avail: &[f32], a: usize, dims: usize) -> Vec<f32> {
+    avail
+        .chunks(a)
+        .flat_map(|m| std::iter::repeat_n(m, dims).flatten().copied())
+        .collect()
+}
+
+/// `log sum exp` of a row's available logits, in f64; `None` when nothing is available.
+pub fn masked_logsumexp(logits: &[f32], avail: &[f32]) -> Option<f64> {
+    let max = logits
+        .iter()
+        .zip(avail)
+        .filter(|(_, &m)| m > 0.5)
+        .map(|(&x, _)| x as f64)
+        .fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() {
+        return None;
+    }
+    Some(
+        max + logits
+            .iter()
+            .zip(avail)
+            .filter(|(_, &m)| m > 0.5)
+            .map(|(&x, _)| (x as f64 - max).exp())
+            .sum::<f64>()
+            .ln(),
+    )
 }
 
 /// Samples one action per row of masked logits `[rows, A]` (or takes the argmax when `greedy`); returns the
@@ -67,24 +98,11 @@ pub fn sample_actions(
     for r in 0..rows {
         let l = &logits[r * a..(r + 1) * a];
         let m = &avail[r * a..(r + 1) * a];
-        let max = l
-            .iter()
-            .zip(m)
-            .filter(|(_, &m)| m > 0.5)
-            .map(|(&x, _)| x as f64)
-            .fold(f64::NEG_INFINITY, f64::max);
-        if !max.is_finite() {
+        let Some(lse) = masked_logsumexp(l, m) else {
             acts.push(0);
             logps.push(0.0);
             continue;
-        }
-        let lse = max
-            + l.iter()
-                .zip(m)
-                .filter(|(_, &m)| m > 0.5)
-                .map(|(&x, _)| (x as f64 - max).exp())
-                .sum::<f64>()
-                .ln();
+        };
         let choice = if greedy {
             (0..a)
                 .filter(|&j| m[j] > 0.5)

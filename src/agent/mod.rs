@@ -8,7 +8,7 @@ use crate::graph::params::{ParamId, ParamStore};
 use crate::graph::{Graph, Result, Tensor};
 use crate::nn::attention::sinusoidal;
 use crate::nn::blocks::EncoderLayer;
-use crate::nn::{Activation, Linear, LinearInit, Mlp};
+use crate::nn::{Activation, LayerNorm, Linear, LinearInit, Mlp};
 use crate::rng::Rng;
 
 /// Sizes of the actor and critic.
@@ -16,11 +16,32 @@ use crate::rng::Rng;
 pub struct AgentDims {
     pub n_agents: usize,
     pub obs_dim: usize,
+    /// Choices per action token.
     pub n_actions: usize,
+    /// Action tokens per agent (D): one categorical per token, all under the agent's mask.
+    #[serde(default = "one")]
+    pub action_dims: usize,
     pub frame_stack: usize,
     pub actor_hidden: Vec<usize>,
+    /// LayerNorm after every hidden layer of the actor (the MaMuJoCo policy).
+    #[serde(default)]
+    pub actor_layer_norm: bool,
     pub critic_width: usize,
     pub critic_heads: usize,
+    /// Encoder layers across agents in the critic.
+    #[serde(default = "one")]
+    pub critic_layers: usize,
+    /// Feed-forward width of the critic's encoder layers.
+    #[serde(default = "critic_ff")]
+    pub critic_ff: usize,
+}
+
+fn critic_ff() -> usize {
+    256
+}
+
+fn one() -> usize {
+    1
 }
 
 impl AgentDims {
@@ -29,10 +50,14 @@ impl AgentDims {
             n_agents,
             obs_dim,
             n_actions,
+            action_dims: 1,
             frame_stack: 5,
             actor_hidden: vec![256, 256],
+            actor_layer_norm: false,
             critic_width: 256,
             critic_heads: 8,
+            critic_layers: 1,
+            critic_ff: 256,
         }
     }
     pub fn input_dim(&self) -> usize {
@@ -40,18 +65,23 @@ impl AgentDims {
     }
 }
 
-/// Masked categorical policy over one discrete action per agent.
+/// Masked categorical policy over D action tokens per agent (one discrete action, or one 256-bin
+/// categorical per continuous dimension); the tokens are independent given the observation, so the
+/// agent's log-probability and entropy are sums over its D tokens.
 #[derive(Clone, Debug)]
 pub struct Actor {
     pub mlp: Mlp,
+    /// One per hidden layer when the actor normalises its hidden activations.
+    pub norms: Vec<LayerNorm>,
     pub n_actions: usize,
+    pub action_dims: usize,
 }
 
 impl Actor {
     pub fn new(store: &mut ParamStore, rng: &mut Rng, d: &AgentDims) -> Result<Actor> {
         let mut dims = vec![d.input_dim()];
         dims.extend(&d.actor_hidden);
-        dims.push(d.n_actions);
+        dims.push(d.action_dims * d.n_actions);
         let mut mlp = Mlp::new(
             store,
             rng,
@@ -68,13 +98,25 @@ impl Actor {
             .map(|x| x * 0.01 / 2f32.sqrt())
             .collect::<Vec<_>>();
         store.set_f32(last.w, &w)?;
+        let norms = if d.actor_layer_norm {
+            d.actor_hidden
+                .iter()
+                .enumerate()
+                .map(|(i, &h)| LayerNorm::new(store, rng, &format!("actor.norm{i}"), h))
+                .collect::<Result<_>>()?
+        } else {
+            vec![]
+        };
         Ok(Actor {
             mlp,
+            norms,
             n_actions: d.n_actions,
+            action_dims: d.action_dims,
         })
     }
 
-    /// Masked logits `[.., A]`: unavailable actions get -1e10 (the reference's masking).
+    /// Masked logits `[.., D, A]` from inputs `[.., in]` and the agents' masks `[.., A]`: unavailable
+    /// actions get -1e10 (the reference's masking).
     pub fn logits(
         &self,
         g: &mut Graph,
@@ -82,22 +124,70 @@ impl Actor {
         obs_stack: Tensor,
         avail: Tensor,
     ) -> Result<Tensor> {
-        let l = self.mlp.forward(g, store, obs_stack)?;
-        let penalty = g.affine(avail, 1e10, -1e10)?;
+        let l = self.features(g, store, obs_stack)?;
+        let mut shape = g.shape(l).to_vec();
+        shape.pop();
+        shape.extend([self.action_dims, self.n_actions]);
+        let l = g.reshape(l, &shape)?;
+        let mask = self.token_mask(g, avail)?;
+        let penalty = g.affine(mask, 1e10, -1e10)?;
         g.add(l, penalty)
     }
 
+    /// The MLP's output `[.., D * A]`; with layer norm, `Linear -> ReLU -> LayerNorm` per hidden layer
+    /// (MAPPO's MLP base, which the MaMuJoCo policy follows).
+    fn features(&self, g: &mut Graph, store: &ParamStore, x: Tensor) -> Result<Tensor> {
+        if self.norms.is_empty() {
+            return self.mlp.forward(g, store, x);
+        }
+        let (last, hidden) = self.mlp.layers.split_last().expect("an MLP has layers");
+        let mut x = x;
+        for (layer, norm) in hidden.iter().zip(&self.norms) {
+            let h = layer.forward_act(g, store, x, crate::graph::ops::matmul::Act::Relu)?;
+            x = norm.forward(g, store, h)?;
+        }
+        last.forward(g, store, x)
+    }
+
+    /// Each agent's mask `[.., A]` repeated for its D action tokens: `[.., D, A]`.
+    pub fn token_mask(&self, g: &mut Graph, avail: Tensor) -> Result<Tensor> {
+        let mut shape = g.shape(avail).to_vec();
+        let a = shape.pop().expect("a mask has an action axis");
+        shape.extend([1, a]);
+        let m = g.reshape(avail, &shape)?;
+        if self.action_dims == 1 {
+            return Ok(m);
+        }
+        let rank = shape.len();
+        shape[rank - 2] = self.action_dims;
+        g.expand(m, &shape)
+    }
+
+    /// Per-agent totals `[..]` of per-token values `[.., D]` (log-probabilities, entropies).
+    pub fn sum_tokens(&self, g: &mut Graph, x: Tensor) -> Result<Tensor> {
+        if self.action_dims == 1 {
+            let mut shape = g.shape(x).to_vec();
+            shape.pop();
+            return g.reshape(x, &shape);
+        }
+        g.sum_axis(x, -1, false)
+    }
+
     pub fn params(&self) -> Vec<ParamId> {
-        self.mlp.params()
+        let mut p = self.mlp.params();
+        for n in &self.norms {
+            p.extend(n.params());
+        }
+        p
     }
 }
 
-/// Per-agent values from all agents' inputs: Linear + ReLU, agent-index encoding, one encoder layer
-/// across agents, then an MLP to one value.
+/// Per-agent values from all agents' inputs: Linear + ReLU, agent-index encoding, encoder layers
+/// across agents (the reference: one), then an MLP to one value.
 #[derive(Clone, Debug)]
 pub struct Critic {
     pub input: Linear,
-    pub encoder: EncoderLayer,
+    pub encoders: Vec<EncoderLayer>,
     pub hidden: Linear,
     pub out: Linear,
     pub n_agents: usize,
@@ -117,7 +207,16 @@ impl Critic {
                 true,
                 LinearInit::Default,
             )?,
-            encoder: EncoderLayer::new(store, rng, "critic.encoder", w, d.critic_heads, w)?,
+            // The first layer keeps the reference's parameter names.
+            encoders: (0..d.critic_layers)
+                .map(|i| {
+                    let name = match i {
+                        0 => "critic.encoder".to_string(),
+                        _ => format!("critic.encoder{i}"),
+                    };
+                    EncoderLayer::new(store, rng, &name, w, d.critic_heads, d.critic_ff)
+                })
+                .collect::<Result<_>>()?,
             hidden: Linear::new(store, rng, "critic.hidden", w, w, true, LinearInit::Default)?,
             out: Linear::new(store, rng, "critic.out", w, 1, true, LinearInit::Default)?,
             n_agents: d.n_agents,
@@ -132,7 +231,10 @@ impl Critic {
         let h = g.relu(h)?;
         let ids = g.constant_f32(&[n, self.width], &sinusoidal(n, self.width))?;
         let h = g.add(h, ids)?;
-        let h = self.encoder.forward(g, store, h)?;
+        let mut h = h;
+        for enc in &self.encoders {
+            h = enc.forward(g, store, h)?;
+        }
         let h = g.relu(h)?;
         let h = self.hidden.forward(g, store, h)?;
         let h = g.relu(h)?;
@@ -143,7 +245,7 @@ impl Critic {
     pub fn params(&self) -> Vec<ParamId> {
         [
             self.input.params(),
-            self.encoder.params(),
+            self.encoders.iter().flat_map(|e| e.params()).collect(),
             self.hidden.params(),
             self.out.params(),
         ]

@@ -22,6 +22,8 @@ pub struct PpoConfig {
     pub lr: f32,
     pub weight_decay: f32,
     pub max_grad_norm: f32,
+    /// Huber delta of the value loss (> 0), or `None` for `0.5 * MSE`.
+    pub huber_delta: Option<f32>,
 }
 
 impl Default for PpoConfig {
@@ -38,6 +40,7 @@ impl Default for PpoConfig {
             lr: 5e-4,
             weight_decay: 1e-5,
             max_grad_norm: 100.0,
+            huber_delta: None,
         }
     }
 }
@@ -68,14 +71,14 @@ pub fn lambda_returns(
     out
 }
 
-/// Normalises advantages over the whole batch: `(a - mean) / (std + 1e-4)` (the reference's epsilon).
-pub fn normalize(adv: &mut [f32]) {
+/// Normalises advantages over the whole batch: `(a - mean) / (std + eps)` (the reference's eps: 1e-4).
+pub fn normalize(adv: &mut [f32], eps: f64) {
     let n = adv.len().max(1) as f64;
     let mean = adv.iter().map(|&x| x as f64).sum::<f64>() / n;
     let var = adv.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n;
     let std = var.sqrt();
     for a in adv.iter_mut() {
-        *a = ((*a as f64 - mean) / (std + 1e-4)) as f32;
+        *a = ((*a as f64 - mean) / (std + eps)) as f32;
     }
 }
 
@@ -105,8 +108,9 @@ pub enum PpoSource {
 }
 
 /// The compiled PPO minibatch step. Whole batch (`samples` rows, each one time step of all agents):
-/// `obs [samples, N*in]`, `avail [samples, N*A]`, `actions u32 [samples, N]`, `old_logp`, `advantages`,
-/// `returns [samples, N]`; per run `perm u32 [minibatch]` picks the rows.
+/// `obs [samples, N*in]`, `avail [samples, N*A]`, `actions u32 [samples, N*D]`, `old_logp` (per agent,
+/// summed over its D tokens), `advantages`, `returns [samples, N]`; per run `perm u32 [minibatch]` picks
+/// the rows.
 pub struct PpoStep {
     pub exe: GpuExecutor,
     pub stats: Vec<Tensor>,
@@ -127,7 +131,7 @@ impl PpoStep {
         source: &PpoSource,
     ) -> Result<PpoStep> {
         let mb = (samples / cfg.minibatches.max(1)).max(1);
-        let (n, a, inp) = (d.n_agents, d.n_actions, d.input_dim());
+        let (n, a, inp, dims) = (d.n_agents, d.n_actions, d.input_dim(), d.action_dims);
         let mut g = Graph::new();
         let batch = |g: &mut Graph,
                      name: &str,
@@ -163,7 +167,7 @@ impl PpoStep {
         };
         let obs = batch(&mut g, "obs", n * inp, DType::F32, ids[0])?;
         let avail = batch(&mut g, "avail", n * a, DType::F32, ids[1])?;
-        let actions = batch(&mut g, "actions", n, DType::U32, ids[2])?;
+        let actions = batch(&mut g, "actions", n * dims, DType::U32, ids[2])?;
         let old_logp = batch(&mut g, "old_logp", n, DType::F32, ids[3])?;
         let adv = batch(&mut g, "advantages", n, DType::F32, ids[4])?;
         let ret = batch(&mut g, "returns", n, DType::F32, ids[5])?;
@@ -176,14 +180,30 @@ impl PpoStep {
         let adv_m = g.gather_rows(adv, perm)?;
         let ret_m = g.gather_rows(ret, perm)?;
         let act_m = g.gather_rows_u32(actions, perm)?;
+        let act_m = g.reshape(act_m, &[mb, n, dims])?;
 
-        let logits = actor.logits(&mut g, store, obs_m, avail_m)?; // [mb, N, A]
-        let logp = g.masked_log_prob(logits, avail_m, act_m)?;
-        let entropy = g.masked_entropy(logits, avail_m)?;
+        let logits = actor.logits(&mut g, store, obs_m, avail_m)?; // [mb, N, D, A]
+        let mask_m = actor.token_mask(&mut g, avail_m)?;
+        let logp = g.masked_log_prob(logits, mask_m, act_m)?;
+        let logp = actor.sum_tokens(&mut g, logp)?;
+        let entropy = g.masked_entropy(logits, mask_m)?;
+        let entropy = actor.sum_tokens(&mut g, entropy)?;
         let (actor_loss, pstats) =
             g.ppo_policy_loss(logp, old_m, adv_m, entropy, cfg.clip, cfg.entropy_coef)?;
         let values = critic.values(&mut g, store, obs_m)?; // [mb, N]
-        let (value_loss, vstats) = g.ppo_value_loss(values, ret_m, None, None)?;
+        let (mse_loss, vstats) = g.ppo_value_loss(values, ret_m, None, None)?;
+        let value_loss = match cfg.huber_delta {
+            None => mse_loss,
+            // huber_delta(x) = delta^2 smooth_l1(x / delta): 0.5 x^2 inside the delta, linear outside, so
+            // the loss equals the 0.5 MSE one for small errors.
+            Some(delta) => {
+                let v = g.scale(values, 1.0 / delta)?;
+                let r = g.scale(ret_m, 1.0 / delta)?;
+                let h = g.smooth_l1(v, r)?;
+                let h = g.mean_all(h)?;
+                g.scale(h, delta * delta)?
+            }
+        };
         let value_loss = if cfg.value_coef != 0.5 {
             g.scale(value_loss, cfg.value_coef / 0.5)?
         } else {

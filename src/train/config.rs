@@ -679,12 +679,17 @@ impl TrainConfig {
             &self.actor.policy,
             &["categorical", "gaussian", "binned"],
         )?;
+        self.reject_unimplemented()?;
         positive("env.n_envs", self.env.n_envs)?;
         positive("budget.eval_episodes", self.budget.eval_episodes)?;
         positive("tokenizer.tokens_per_obs", self.tokenizer.tokens_per_obs)?;
         positive("tokenizer.codebook_size", self.tokenizer.codebook_size)?;
         positive("tokenizer.code_dim", self.tokenizer.code_dim)?;
         positive("tokenizer.batch", self.tokenizer.batch)?;
+        positive("tokenizer.layers", self.tokenizer.layers)?;
+        positive("critic.attn_layers", self.critic.attn_layers)?;
+        positive("critic.attn_ff", self.critic.attn_ff)?;
+        positive("env.action_bins", self.env.action_bins)?;
         positive("world_model.layers", self.world_model.layers)?;
         positive("world_model.heads", self.world_model.heads)?;
         positive("world_model.context_steps", self.world_model.context_steps)?;
@@ -721,6 +726,15 @@ impl TrainConfig {
                 ),
             });
         }
+        if self.critic.huber_delta.is_nan() || self.critic.huber_delta < 0.0 {
+            return Err(ConfigError::Invalid {
+                key: "critic.huber_delta".into(),
+                reason: format!(
+                    "{} must be >= 0 (0: the 0.5 * MSE value loss)",
+                    self.critic.huber_delta
+                ),
+            });
+        }
         unit("tokenizer.ema_decay", self.tokenizer.ema_decay)?;
         unit("world_model.dropout", self.world_model.dropout)?;
         unit("perceiver.dropout", self.perceiver.dropout)?;
@@ -740,6 +754,76 @@ impl TrainConfig {
                     self.replay.capacity, self.train_loop.min_buffer
                 ),
             });
+        }
+        Ok(())
+    }
+}
+
+impl TrainConfig {
+    /// Keys whose non-default values this build does not implement: an error naming the key and the
+    /// value to use, never a silently ignored setting.
+    fn reject_unimplemented(&self) -> Result<(), ConfigError> {
+        let d = TrainConfig::default();
+        let not_yet = |key: &str, value: String, fix: &str| ConfigError::Invalid {
+            key: key.into(),
+            reason: format!("{value} is not implemented yet; {fix}"),
+        };
+        if self.env.n_envs != d.env.n_envs {
+            return Err(not_yet(
+                "env.n_envs",
+                format!("{} parallel environments", self.env.n_envs),
+                "collection runs one environment: set env.n_envs = 1",
+            ));
+        }
+        if self.env.obs_agent_id {
+            return Err(not_yet(
+                "env.obs_agent_id",
+                "appending a one-hot agent id".into(),
+                "set env.obs_agent_id = false",
+            ));
+        }
+        if self.env.obs_last_action {
+            return Err(not_yet(
+                "env.obs_last_action",
+                "appending the last action".into(),
+                "set env.obs_last_action = false",
+            ));
+        }
+        if self.tokenizer.kind != d.tokenizer.kind {
+            return Err(not_yet(
+                "tokenizer.kind",
+                format!("'{}'", self.tokenizer.kind),
+                "use tokenizer.kind = \"vq\"",
+            ));
+        }
+        if self.world_model.init_std != d.world_model.init_std {
+            return Err(not_yet(
+                "world_model.init_std",
+                format!("{}", self.world_model.init_std),
+                "the world model's init std is fixed at 0.02 (the reference's): remove the key",
+            ));
+        }
+        if self.actor.policy == "gaussian" {
+            return Err(not_yet(
+                "actor.policy",
+                "'gaussian'".into(),
+                "for continuous actions use actor.policy = \"binned\" (a 256-bin categorical per \
+                 action dimension)",
+            ));
+        }
+        if self.actor.std_scale != d.actor.std_scale {
+            return Err(not_yet(
+                "actor.std_scale",
+                format!("{} (it scales the std of the Gaussian policy)", self.actor.std_scale),
+                "remove the key",
+            ));
+        }
+        if self.critic.value_norm {
+            return Err(not_yet(
+                "critic.value_norm",
+                "true (value normalisation)".into(),
+                "set critic.value_norm = false",
+            ));
         }
         Ok(())
     }

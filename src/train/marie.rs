@@ -11,11 +11,11 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use crate::agent::act::sample_actions;
+use crate::agent::act::{masked_logsumexp, sample_actions, token_masks};
 use crate::agent::ppo::{lambda_returns, normalize, PpoConfig, PpoSource, PpoStep};
 use crate::agent::{Actor, AgentDims, Critic};
 use crate::env::registry::{make_env_with, EnvOptions};
-use crate::env::{EnvSpec, MultiAgentEnv};
+use crate::env::{ActionSpace, EnvSpec, MultiAgentEnv};
 use crate::gpu::Gpu;
 use crate::graph::checkpoint;
 use crate::graph::ops::optim::AdamWConfig;
@@ -59,11 +59,31 @@ pub type Result<T> = std::result::Result<T, TrainError>;
 
 /// The world-model and agent sizes a config asks for on an environment.
 pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModelDims, AgentDims)> {
-    if spec.action_dims != 1 {
-        return Err(TrainError::Unsupported(format!(
-            "{} has {} action tokens per agent; this build trains one discrete action per agent",
-            spec.name, spec.action_dims
-        )));
+    match (&spec.action_space, cfg.actor.policy.as_str()) {
+        (ActionSpace::Discrete, "categorical") => {}
+        (ActionSpace::BinnedContinuous { .. }, "binned") => {
+            if spec.n_actions != cfg.env.action_bins {
+                return Err(TrainError::Unsupported(format!(
+                    "env.action_bins = {} but {} bins each continuous action into {} levels; set \
+                     env.action_bins = {}",
+                    cfg.env.action_bins, spec.name, spec.n_actions, spec.n_actions
+                )));
+            }
+        }
+        (ActionSpace::Discrete, p) => {
+            return Err(TrainError::Unsupported(format!(
+                "actor.policy = '{p}' is for continuous actions, but {} has discrete actions; use \
+                 actor.policy = \"categorical\"",
+                spec.name
+            )))
+        }
+        (ActionSpace::BinnedContinuous { .. }, p) => {
+            return Err(TrainError::Unsupported(format!(
+                "actor.policy = '{p}' does not fit {}: its {} continuous action dimensions per agent are \
+                 binned into {} levels; use actor.policy = \"binned\"",
+                spec.name, spec.action_dims, spec.n_actions
+            )))
+        }
     }
     let t = &cfg.tokenizer;
     let w = &cfg.world_model;
@@ -122,10 +142,12 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         n_agents: spec.n_agents,
         obs_dim: spec.obs_dim,
         n_actions: spec.n_actions,
+        action_dims: spec.action_dims,
         tokens,
         codes,
         code_dim: t.code_dim,
         tokenizer_hidden: t.hidden,
+        tokenizer_layers: t.layers,
         width: w.width,
         layers: w.layers,
         heads: w.heads,
@@ -134,7 +156,9 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         // Imagination runs K + H (K + 2) positions; past the table the last row is reused (as positions
         // past the reference's 270-slot table must be).
         context_steps: w.context_steps,
+        perceiver_cross_heads: p.cross_heads,
         perceiver_heads: p.heads,
+        perceiver_dropout: p.dropout as f32,
         perceiver_head_dim: p.head_dim,
         perceiver_self_blocks: p.self_attn_blocks,
         perceiver_ff_hidden: p.ff_mult * w.width,
@@ -142,15 +166,20 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         reward_loss,
         tokenization,
         head_hidden: w.width,
+        predict_avail: w.predict_avail,
     };
     let ad = AgentDims {
         n_agents: spec.n_agents,
         obs_dim: spec.obs_dim,
         n_actions: spec.n_actions,
+        action_dims: spec.action_dims,
         frame_stack: cfg.actor.frame_stack.max(1),
         actor_hidden: cfg.actor.hidden.clone(),
+        actor_layer_norm: cfg.actor.layer_norm,
         critic_width: cfg.critic.hidden,
         critic_heads: cfg.critic.attn_heads,
+        critic_layers: cfg.critic.attn_layers,
+        critic_ff: cfg.critic.attn_ff,
     };
     Ok((wm, ad))
 }
@@ -168,11 +197,12 @@ fn ppo_config(cfg: &TrainConfig) -> PpoConfig {
         lr: p.lr as f32,
         weight_decay: p.weight_decay as f32,
         max_grad_norm: p.grad_clip as f32,
+        huber_delta: (cfg.critic.huber_delta > 0.0).then_some(cfg.critic.huber_delta as f32),
     }
 }
 
 /// The actor acting on (reconstructed) observations: `obs [N, od]`, `prev [N, (F-1)*od]` (earlier
-/// reconstructions, oldest first), `avail [N, A]` -> masked logits and the reconstruction.
+/// reconstructions, oldest first), `avail [N, A]` -> masked logits `[N, D, A]` and the reconstruction.
 struct PolicyGraph {
     exe: GpuExecutor,
     logits: Tensor,
@@ -332,10 +362,20 @@ impl Trainer {
     fn build(gpu: Arc<Gpu>, cfg: TrainConfig, out: &Path, mode: Mode) -> Result<Trainer> {
         let resume = mode != Mode::Fresh;
         cfg.validate()?;
-        let opts = EnvOptions {
+        let mut opts = EnvOptions {
             reward_sparse: cfg.env.reward_sparse,
             ..EnvOptions::default()
         };
+        if cfg.env.action_bins != crate::train::config::EnvConfig::default().action_bins {
+            if !cfg.env.name.starts_with("python:") {
+                return Err(TrainError::Unsupported(format!(
+                    "env.action_bins = {} applies to binned continuous actions, which only Python \
+                     bridge environments have; {} has discrete actions: remove env.action_bins",
+                    cfg.env.action_bins, cfg.env.name
+                )));
+            }
+            opts.env_args.push(format!("bins={}", cfg.env.action_bins));
+        }
         let env = make_env_with(&cfg.env.name, &opts)?;
         let eval_env = make_env_with(&cfg.env.name, &opts)?;
         let spec = env.spec().clone();
@@ -383,7 +423,11 @@ impl Trainer {
                     &mut store,
                     vq,
                     tc.batch * n,
-                    tc.commitment_beta as f32,
+                    &crate::world_model::train::TokenizerTraining {
+                        commitment_beta: tc.commitment_beta as f32,
+                        ema_decay: tc.ema_decay as f32,
+                        ema_eps: tc.ema_eps as f32,
+                    },
                     &topt,
                 )?),
                 None => None,
@@ -685,7 +729,8 @@ impl Trainer {
         }
         x.run()?;
         let out = x.read(&[self.policy.logits, self.policy.recon])?;
-        let (acts, _) = sample_actions(&out[0], avail, a, greedy, &mut self.act_rng);
+        let masks = token_masks(avail, a, self.ad.action_dims);
+        let (acts, _) = sample_actions(&out[0], &masks, a, greedy, &mut self.act_rng);
         if f > 1 {
             let mut next = Vec::with_capacity(prev.len());
             for ag in 0..n {
@@ -778,6 +823,7 @@ impl Trainer {
         let it = self.counters.iterations as usize;
         let lc = self.cfg.train_loop.clone();
         let (n, od, a) = (self.spec.n_agents, self.spec.obs_dim, self.spec.n_actions);
+        let dims = self.ad.action_dims;
         if self.tok.is_none() {
             return self.mappo_iteration(times);
         }
@@ -832,7 +878,7 @@ impl Trainer {
                     .sample_windows(&mut self.rng, b, l, Sampling::Uniform, false);
                 let (mut obs, mut act, mut avn) = (
                     vec![0f32; b * n * l * od],
-                    vec![0u32; b * n * l],
+                    vec![0u32; b * n * l * dims],
                     vec![0f32; b * n * l * a],
                 );
                 let mut dones = vec![0f32; b * l];
@@ -850,7 +896,8 @@ impl Trainer {
                             let src = bt * n + ag;
                             obs[dst * od..(dst + 1) * od]
                                 .copy_from_slice(&w.obs[src * od..(src + 1) * od]);
-                            act[dst] = w.actions[src];
+                            act[dst * dims..(dst + 1) * dims]
+                                .copy_from_slice(&w.actions[src * dims..(src + 1) * dims]);
                             // Next mask: the next step's if it is in the window, all ones after an episode end,
                             // else (window edge) the current mask.
                             let m = &mut avn[dst * a..(dst + 1) * a];
@@ -970,7 +1017,7 @@ impl Trainer {
         let mut disc = vec![0f32; samples * n];
         let mut vals = values.clone();
         let mut avail = Vec::with_capacity(samples * n * a);
-        let mut acts = Vec::with_capacity(samples * n);
+        let mut acts = Vec::with_capacity(samples * n * self.ad.action_dims);
         for (k, i) in (start..end).enumerate() {
             let done = self.replay.terminated(i);
             let cut = done || self.replay.truncated(i) || i + 1 == end;
@@ -997,7 +1044,7 @@ impl Trainer {
             self.ppo_cfg.lambda,
         );
         let mut adv: Vec<f32> = ret.iter().zip(&values).map(|(r, v)| r - v).collect();
-        normalize(&mut adv);
+        normalize(&mut adv, self.cfg.ppo.adv_eps);
         // Old log-probs from the acting policy's logits (recomputed: the actor has not changed since).
         let old_logp = self.old_logp(&obs[..samples * n * inp], &avail, &acts)?;
         let x = &self.ppo.exe;
@@ -1012,17 +1059,19 @@ impl Trainer {
         self.log_stats(&crate::agent::ppo::PPO_STATS, &stats)
     }
 
+    /// Per-agent log-probabilities (summed over the agent's action tokens) of `acts [samples, N*D]`.
     fn old_logp(&self, obs: &[f32], avail: &[f32], acts: &[u32]) -> Result<Vec<f32>> {
         // The policy graph acts on one env step at a time; for the batch use it row by row.
-        let (n, a, od, f) = (
+        let (n, a, od, f, dims) = (
             self.spec.n_agents,
             self.spec.n_actions,
             self.spec.obs_dim,
             self.ad.frame_stack,
+            self.ad.action_dims,
         );
         let inp = self.ad.input_dim();
-        let mut out = Vec::with_capacity(acts.len());
-        for k in 0..acts.len() / n {
+        let mut out = Vec::with_capacity(acts.len() / dims);
+        for k in 0..acts.len() / (n * dims) {
             let row = &obs[k * n * inp..(k + 1) * n * inp];
             let mut cur = Vec::with_capacity(n * od);
             let mut prev = Vec::with_capacity(n * (f - 1) * od);
@@ -1040,22 +1089,16 @@ impl Trainer {
             x.run()?;
             let l = x.read_one(self.policy.logits)?;
             for ag in 0..n {
-                let lr = &l[ag * a..(ag + 1) * a];
                 let m = &avail[(k * n + ag) * a..(k * n + ag + 1) * a];
-                let max = lr
-                    .iter()
-                    .zip(m)
-                    .filter(|(_, &m)| m > 0.5)
-                    .map(|(&x, _)| x as f64)
-                    .fold(f64::NEG_INFINITY, f64::max);
-                let lse = max
-                    + lr.iter()
-                        .zip(m)
-                        .filter(|(_, &m)| m > 0.5)
-                        .map(|(&x, _)| (x as f64 - max).exp())
-                        .sum::<f64>()
-                        .ln();
-                out.push((lr[acts[k * n + ag] as usize] as f64 - lse) as f32);
+                let mut logp = 0f64;
+                for j in 0..dims {
+                    let row = (k * n + ag) * dims + j;
+                    let lr = &l[(ag * dims + j) * a..(ag * dims + j + 1) * a];
+                    // Acting never picks from an empty mask, so the sum exists.
+                    let lse = masked_logsumexp(lr, m).unwrap_or(0.0);
+                    logp += lr[acts[row] as usize] as f64 - lse;
+                }
+                out.push(logp as f32);
             }
         }
         Ok(out)

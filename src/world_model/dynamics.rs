@@ -31,7 +31,8 @@ pub struct Heads {
     pub obs: Mlp,
     pub reward: Mlp,
     pub discount: Mlp,
-    pub avail: Mlp,
+    /// Next available actions (absent when the world model does not predict masks).
+    pub avail: Option<Mlp>,
 }
 
 #[derive(Clone, Debug)]
@@ -50,7 +51,7 @@ pub struct Dynamics {
 pub struct WindowInputs {
     /// `u32 [B, N, L, K]` observation tokens.
     pub tokens: Tensor,
-    /// `u32 [B, N, L]`
+    /// `u32 [B, N, L, D]` action tokens.
     pub actions: Tensor,
     /// `f32 [B, L]` team reward of step t.
     pub rewards: Tensor,
@@ -83,7 +84,16 @@ impl Dynamics {
         let w = d.width;
         let emb_std = 0.02;
         let obs_emb = Embedding::new(store, rng, "wm.obs_emb", d.codes, w, emb_std)?;
-        let act_emb = Embedding::new(store, rng, "wm.act_emb", d.n_actions, w, emb_std)?;
+        // One table row per (action dimension, choice): the Perceiver sees no positions, so dimension d's
+        // tokens need their own embeddings (rows d * A .. (d + 1) * A).
+        let act_emb = Embedding::new(
+            store,
+            rng,
+            "wm.act_emb",
+            d.action_dims * d.n_actions,
+            w,
+            emb_std,
+        )?;
         let pos_emb = store.add(
             "wm.pos_emb",
             &[d.context_steps * d.step_tokens(), w],
@@ -105,7 +115,15 @@ impl Dynamics {
                     false,
                     rng,
                 )?,
-                cross: CrossBlock::new(store, rng, "perceiver.cross", w, ph, pd, pf)?,
+                cross: CrossBlock::new(
+                    store,
+                    rng,
+                    "perceiver.cross",
+                    w,
+                    d.perceiver_cross_heads,
+                    pd,
+                    pf,
+                )?,
                 blocks: (0..d.perceiver_self_blocks)
                     .map(|i| {
                         LatentBlock::new(store, rng, &format!("perceiver.self{i}"), w, ph, pd, pf)
@@ -163,14 +181,18 @@ impl Dynamics {
                 Activation::Relu,
                 LinearInit::Default,
             )?,
-            avail: Mlp::new(
-                store,
-                rng,
-                "heads.avail",
-                &[w, hh, hh, 2 * d.n_actions],
-                Activation::Relu,
-                LinearInit::Default,
-            )?,
+            avail: if d.predict_avail {
+                Some(Mlp::new(
+                    store,
+                    rng,
+                    "heads.avail",
+                    &[w, hh, hh, 2 * d.n_actions],
+                    Activation::Relu,
+                    LinearInit::Default,
+                )?)
+            } else {
+                None
+            },
         };
         Ok(Dynamics {
             dims: d.clone(),
@@ -184,7 +206,7 @@ impl Dynamics {
         })
     }
 
-    /// Aggregated tokens `[S, N, W]` from per-step context `[S, N, K+1, W]` (S = batch x steps).
+    /// Aggregated tokens `[S, N, W]` from per-step context `[S, N, K+D, W]` (S = batch x steps).
     pub fn aggregate(
         &self,
         g: &mut Graph,
@@ -221,7 +243,7 @@ impl Dynamics {
                 for b in blocks {
                     x = b.forward(g, store, x, drop)?;
                 }
-                // Each agent's aggregated token is the output at its action token (the last of its K+1).
+                // Each agent's aggregated token is the output at its last action token (the last of its K+D).
                 let x = g.reshape(x, &[s, n, k1, w])?;
                 let x = g.slice(x, 2, k1 - 1, 1)?;
                 g.reshape(x, &[s, n, w])
@@ -233,7 +255,29 @@ impl Dynamics {
         }
     }
 
-    /// Final hidden states `[B*N, L, K+2, W]` for a window of tokens and actions.
+    /// Embeddings `[.., D, W]` of action tokens `u32 [.., D]`; dimension d reads table rows `d * A ..`.
+    pub fn action_embeddings(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        actions: Tensor,
+    ) -> Result<Tensor> {
+        let (dims, a) = (self.dims.action_dims, self.dims.n_actions);
+        let rows = if dims > 1 {
+            // Exact in f32: the table has far fewer than 2^24 rows.
+            let offsets: Vec<f32> = (0..dims).map(|j| (j * a) as f32).collect();
+            let offsets = g.constant_f32(&[dims], &offsets)?;
+            let af = g.to_float(actions)?;
+            let af = g.add(af, offsets)?;
+            g.to_class_ids(af)?
+        } else {
+            actions
+        };
+        self.act_emb.forward(g, store, rows)
+    }
+
+    /// Final hidden states `[B*N, L, K+D+1, W]` for a window of tokens `[B, N, L, K]` and actions
+    /// `[B, N, L, D]`.
     pub fn hidden(
         &self,
         g: &mut Graph,
@@ -248,18 +292,22 @@ impl Dynamics {
             let s = g.shape(tokens);
             (s[0], s[1], s[2], s[3])
         };
-        let w = d.width;
+        let (w, ctx) = (d.width, k + d.action_dims);
+        let st = ctx + 1;
         let obs_e = self.obs_emb.forward(g, store, tokens)?; // [B, N, L, K, W]
-        let act_e = self.act_emb.forward(g, store, actions)?; // [B, N, L, W]
-        let act_e = g.reshape(act_e, &[b, n, l, 1, w])?;
-        let step = g.concat(&[obs_e, act_e], 3)?; // [B, N, L, K+1, W]
-        let per_step = g.permute(step, &[0, 2, 1, 3, 4])?; // [B, L, N, K+1, W]
-        let per_step = g.reshape(per_step, &[b * l, n, k + 1, w])?;
-        let e = self.aggregate(g, store, per_step, drop)?; // [B*L, N, W]
+        let act_e = self.action_embeddings(g, store, actions)?; // [B, N, L, D, W]
+        let step = g.concat(&[obs_e, act_e], 3)?; // [B, N, L, K+D, W]
+        let per_step = g.permute(step, &[0, 2, 1, 3, 4])?; // [B, L, N, K+D, W]
+        let per_step = g.reshape(per_step, &[b * l, n, ctx, w])?;
+        let agg_drop = Dropout {
+            p: d.perceiver_dropout,
+            seed: drop.seed,
+        };
+        let e = self.aggregate(g, store, per_step, agg_drop)?; // [B*L, N, W]
         let e = g.reshape(e, &[b, l, n, 1, w])?;
         let e = g.permute(e, &[0, 2, 1, 3, 4])?; // [B, N, L, 1, W]
-        let seq = g.concat(&[step, e], 3)?; // [B, N, L, K+2, W]
-        let t = l * (k + 2);
+        let seq = g.concat(&[step, e], 3)?; // [B, N, L, K+D+1, W]
+        let t = l * st;
         let seq = g.reshape(seq, &[b * n, t, w])?;
         let pos = g.param(store, self.pos_emb);
         let pos = g.slice(pos, 0, 0, t)?;
@@ -269,7 +317,7 @@ impl Dynamics {
             x = blk.forward(g, store, x, segments, drop)?;
         }
         let x = self.ln_f.forward(g, store, x)?;
-        g.reshape(x, &[b * n, l, k + 2, w])
+        g.reshape(x, &[b * n, l, st, w])
     }
 
     /// The training losses on one window.
@@ -286,6 +334,8 @@ impl Dynamics {
             (s[0], s[1], s[2], s[3])
         };
         let (r, a) = (b * n, d.n_actions);
+        // The e slot follows the K obs and D action tokens; action positions predict nothing.
+        let e_slot = k + d.action_dims;
         let h = self.hidden(g, store, inp.tokens, inp.actions, Some(inp.segments), drop)?;
         let tokens = g.reshape(inp.tokens, &[r, l, k])?;
         let valid_agents = {
@@ -306,7 +356,7 @@ impl Dynamics {
             mask_parts.push(m);
         }
         if l > 1 {
-            let he = g.slice(h, 2, k + 1, 1)?;
+            let he = g.slice(h, 2, e_slot, 1)?;
             let he = g.slice(he, 1, 0, l - 1)?; // [R, L-1, 1, W]
             let logits = self.heads.obs.forward(g, store, he)?;
             let tgt = g.slice(tokens, 1, 1, l - 1)?;
@@ -321,7 +371,7 @@ impl Dynamics {
         let obs = masked_mean_parts(g, &ce_parts, &mask_parts)?;
 
         // Reward, discount and next-mask heads read the e slot of step t.
-        let he = g.slice(h, 2, k + 1, 1)?;
+        let he = g.slice(h, 2, e_slot, 1)?;
         let he = g.reshape(he, &[r, l, d.width])?;
         let vmask = g.reshape(valid_agents, &[r, l])?;
         let rew_t = {
@@ -365,14 +415,19 @@ impl Dynamics {
         let de = g.bce_with_logits(dl, disc_t)?;
         let discount = masked_mean_parts(g, &[de], &[vmask])?;
 
-        let al = self.heads.avail.forward(g, store, he)?;
-        let al = g.reshape(al, &[r, l, a, 2])?;
-        let at = g.reshape(inp.avail_next, &[r, l, a])?;
-        let at = avail_targets(g, at)?;
-        let am = g.reshape(vmask, &[r, l, 1])?;
-        let am = g.expand(am, &[r, l, a])?;
-        let ace = g.cross_entropy(al, at, am)?;
-        let avail = masked_mean_parts(g, &[ace], &[am])?;
+        let avail = match &self.heads.avail {
+            Some(head) => {
+                let al = head.forward(g, store, he)?;
+                let al = g.reshape(al, &[r, l, a, 2])?;
+                let at = g.reshape(inp.avail_next, &[r, l, a])?;
+                let at = avail_targets(g, at)?;
+                let am = g.reshape(vmask, &[r, l, 1])?;
+                let am = g.expand(am, &[r, l, a])?;
+                let ace = g.cross_entropy(al, at, am)?;
+                masked_mean_parts(g, &[ace], &[am])?
+            }
+            None => g.scalar(0.0)?,
+        };
 
         let s1 = g.add(obs, reward)?;
         let s2 = g.add(discount, avail)?;
@@ -524,7 +579,8 @@ impl Dynamics {
         }
     }
 
-    /// Embeddings of one step's obs tokens `u32 [R, K]` and actions `u32 [R]`: `[R, K+1, W]`.
+    /// Embeddings of one step's obs tokens `u32 [R, K]` and action tokens `u32 [R, D]`:
+    /// `([R, K, W], [R, D, W])`.
     pub fn step_embeddings(
         &self,
         g: &mut Graph,
@@ -532,11 +588,8 @@ impl Dynamics {
         tokens: Tensor,
         actions: Tensor,
     ) -> Result<(Tensor, Tensor)> {
-        let r = g.shape(tokens)[0];
-        let w = self.dims.width;
-        let oe = self.obs_emb.forward(g, store, tokens)?; // [R, K, W]
-        let ae = self.act_emb.forward(g, store, actions)?; // [R, W]
-        let ae = g.reshape(ae, &[r, 1, w])?;
+        let oe = self.obs_emb.forward(g, store, tokens)?;
+        let ae = self.action_embeddings(g, store, actions)?;
         Ok((oe, ae))
     }
 }

@@ -1,8 +1,9 @@
 //! Imagination: rollouts of the actor inside the world model, all agents of all rollouts as one batch,
 //! autoregressive over a KV cache, with every intermediate kept on the GPU. Per imagined step:
-//! - `act`: the actor samples actions from decoded frames masked by the current availability, the critic
-//!   values the state, the aggregator turns the step's tokens into each agent's `e`, the transformer
-//!   consumes `[a, e]`, and the heads give reward, soft discount, the next mask and obs token 0;
+//! - `act`: the actor samples each agent's D action tokens from decoded frames masked by the current
+//!   availability, the critic values the state, the aggregator turns the step's tokens into each agent's
+//!   `e`, the transformer consumes `[a_1..a_D, e]`, and the heads give reward, soft discount, the next mask
+//!   (when the model predicts masks; else the start mask stays) and obs token 0;
 //! - `token` (K-1 times): feed token j-1, sample token j;
 //! - `finish`: feed token K-1, decode the new observation into the frame stack.
 //!   Everything PPO needs lands in rollout arrays in the `ParamStore` (`imag.r_*`), read by the PPO graph.
@@ -26,7 +27,8 @@ pub struct ImagineShape {
     pub clamp_obs: bool,
 }
 
-/// Rollout arrays (state ids) a PPO graph reads: `[H, S, ..]` per step, values `[H+1, S, N]`.
+/// Rollout arrays (state ids) a PPO graph reads: `[H, S, ..]` per step (actions `[H, S, N*D]`, log-probs
+/// per agent summed over its tokens), values `[H+1, S, N]`.
 #[derive(Clone, Debug)]
 pub struct RolloutArrays {
     pub obs: ParamId,
@@ -76,6 +78,7 @@ impl Imagination {
         let d = dynm.dims.clone();
         let (s, n, h) = (shape.streams, d.n_agents, shape.horizon);
         let (k, a, od, f, w) = (d.tokens, d.n_actions, d.obs_dim, ad.frame_stack, d.width);
+        let dims = d.action_dims;
         let r = s * n;
         let inp = f * od;
         let tmax = k + h * d.step_tokens();
@@ -93,7 +96,7 @@ impl Imagination {
         let arrays = RolloutArrays {
             obs: store.state_or_zeros("imag.r_obs", Meta::f32(&[h, s, n * inp]))?,
             avail: store.state_or_zeros("imag.r_avail", Meta::f32(&[h, s, n * a]))?,
-            actions: store.state_or_zeros("imag.r_actions", Meta::u32(&[h, s, n]))?,
+            actions: store.state_or_zeros("imag.r_actions", Meta::u32(&[h, s, n * dims]))?,
             logp: store.state_or_zeros("imag.r_logp", Meta::f32(&[h, s, n]))?,
             reward: store.state_or_zeros("imag.r_reward", Meta::f32(&[h, s, n]))?,
             discount: store.state_or_zeros("imag.r_discount", Meta::f32(&[h, s, n]))?,
@@ -143,17 +146,20 @@ impl Imagination {
             GpuExecutor::compile(gpu, &g, store, &[])?
         };
 
-        // act: policy step, aggregation, [a, e] pass, heads, token 0.
+        // act: policy step, aggregation, [a_1..a_D, e] pass, heads, token 0.
         let (act, act_dispatch) = {
             let mut g = Graph::new();
             let fr = g.param(store, st.frames);
             let obs_stack = g.reshape(fr, &[s, n, inp])?;
             let av = g.param(store, st.avail);
             let av_s = g.reshape(av, &[s, n, a])?;
-            let logits = actor.logits(&mut g, store, obs_stack, av_s)?;
+            let logits = actor.logits(&mut g, store, obs_stack, av_s)?; // [S, N, D, A]
+            let token_mask = actor.token_mask(&mut g, av_s)?;
             let seed0 = g.param(store, st.seed);
             let seed = g.increment(seed0, 1)?;
-            let (acts, logp) = g.sample_categorical(logits, av_s, seed, 1.0)?; // [S, N]
+            let (acts, logp) = g.sample_categorical(logits, token_mask, seed, 1.0)?; // [S, N, D]
+            let logp = actor.sum_tokens(&mut g, logp)?;
+            let acts = g.reshape(acts, &[s, n * dims])?;
             let values = critic.values(&mut g, store, obs_stack)?;
             let step = g.param(store, st.step);
             for (id, v) in [
@@ -168,16 +174,16 @@ impl Imagination {
             }
             let ct = g.param(store, st.cur_tokens);
             let cur = g.permute(ct, &[1, 0])?; // [R, K]
-            let acts_r = g.reshape(acts, &[r])?;
+            let acts_r = g.reshape(acts, &[r, dims])?;
             let (oe, ae) = dynm.step_embeddings(&mut g, store, cur, acts_r)?;
-            let ctx = g.concat(&[oe, ae], 1)?; // [R, K+1, W]
-            let ctx = g.reshape(ctx, &[s, n, k + 1, w])?;
+            let ctx = g.concat(&[oe, ae], 1)?; // [R, K+D, W]
+            let ctx = g.reshape(ctx, &[s, n, k + dims, w])?;
             let e = dynm.aggregate(&mut g, store, ctx, crate::nn::blocks::Dropout::OFF)?; // [S, N, W]
             let e = g.reshape(e, &[r, 1, w])?;
-            let x = g.concat(&[ae, e], 1)?; // [R, 2, W]
+            let x = g.concat(&[ae, e], 1)?; // [R, D+1, W]
             let pos = g.param(store, st.pos);
             let hid = dynm.cached_pass(&mut g, store, x, pos, &caches)?;
-            let he = g.slice(hid, 1, 1, 1)?;
+            let he = g.slice(hid, 1, dims, 1)?;
             let he = g.reshape(he, &[r, w])?;
             let rew = dynm.predict_reward(&mut g, store, he)?;
             let rew = g.reshape(rew, &[s, n])?;
@@ -189,20 +195,22 @@ impl Imagination {
                 g.write_at(arr, v, step, at)?;
             }
             // Next availability: one 2-way draw per action; an agent left with none gets the no-op.
-            let al = dynm.heads.avail.forward(&mut g, store, he)?;
-            let al = g.reshape(al, &[r, a, 2])?;
-            let ones = g.full(&[r, a, 2], 1.0)?;
-            let (bits, _) = g.sample_categorical(al, ones, seed, 1.0)?; // [R, A] u32
-            let bits_f = g.to_float(bits)?;
-            let any = g.sum_axis(bits_f, -1, true)?;
-            let none = g.step(any)?;
-            let none = g.affine(none, -1.0, 1.0)?;
-            let mut noop = vec![0f32; a];
-            noop[0] = 1.0;
-            let noop = g.constant_f32(&[a], &noop)?;
-            let fix = g.mul(none, noop)?;
-            let next_avail = g.add(bits_f, fix)?;
-            g.assign(av, next_avail)?;
+            if let Some(avail_head) = &dynm.heads.avail {
+                let al = avail_head.forward(&mut g, store, he)?;
+                let al = g.reshape(al, &[r, a, 2])?;
+                let ones = g.full(&[r, a, 2], 1.0)?;
+                let (bits, _) = g.sample_categorical(al, ones, seed, 1.0)?; // [R, A] u32
+                let bits_f = g.to_float(bits)?;
+                let any = g.sum_axis(bits_f, -1, true)?;
+                let none = g.step(any)?;
+                let none = g.affine(none, -1.0, 1.0)?;
+                let mut noop = vec![0f32; a];
+                noop[0] = 1.0;
+                let noop = g.constant_f32(&[a], &noop)?;
+                let fix = g.mul(none, noop)?;
+                let next_avail = g.add(bits_f, fix)?;
+                g.assign(av, next_avail)?;
+            }
             let ol = dynm.heads.obs.forward(&mut g, store, he)?;
             let full = g.full(&[r, d.codes], 1.0)?;
             let (t0, _) = g.sample_categorical(ol, full, seed, shape.obs_temperature)?;
@@ -211,7 +219,7 @@ impl Imagination {
             let tc = g.assign(tc0, zero)?;
             g.write_at(ct, t0, tc, at)?;
             g.increment(tc, 1)?;
-            g.increment(pos, 2)?;
+            g.increment(pos, dims as u32 + 1)?;
             let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
             let dc = exe.dispatch_count();
             (exe, dc)

@@ -1,6 +1,7 @@
 //! The MARIE world model: a VQ-VAE tokenizer per agent observation, one shared GPT over each agent's
-//! `[o_1..o_K, a, e]` token sequence, a Perceiver that aggregates all agents' step tokens into each
-//! agent's `e`, and heads for next tokens, reward, discount and next available actions.
+//! `[o_1..o_K, a_1..a_D, e]` token sequence (D action tokens: 1 for discrete actions, one per dimension for
+//! binned continuous ones), a Perceiver that aggregates all agents' step tokens into each agent's `e`, and
+//! heads for next tokens, reward, discount and next available actions.
 
 pub mod dynamics;
 pub mod imagine;
@@ -19,7 +20,7 @@ pub use tokenizer::{ObsTokenizer, Tokenizer};
 pub enum Aggregation {
     /// N learned latents cross-attend to all agents' tokens (the paper's method).
     Perceiver,
-    /// Plain self-attention over all N*(K+1) tokens, read at each agent's action token (FLOPs comparison).
+    /// Plain self-attention over all N*(K+D) tokens, read at each agent's last action token (FLOPs comparison).
     SelfAttention,
     /// No aggregation: `e` is a learned constant (the "without aggregation" ablation).
     None,
@@ -53,22 +54,36 @@ pub enum Tokenization {
 pub struct WorldModelDims {
     pub n_agents: usize,
     pub obs_dim: usize,
+    /// Choices per action token (discrete actions, or bins per continuous dimension).
     pub n_actions: usize,
+    /// Action tokens per agent per step (D): 1 for discrete actions, the dimension count for binned ones.
+    #[serde(default = "one")]
+    pub action_dims: usize,
     /// Observation tokens per agent per step (K).
     pub tokens: usize,
     /// Codebook size (obs vocabulary).
     pub codes: usize,
     pub code_dim: usize,
     pub tokenizer_hidden: usize,
+    /// Linear layers of the tokenizer's encoder (and of its decoder).
+    #[serde(default = "three")]
+    pub tokenizer_layers: usize,
     pub width: usize,
     pub layers: usize,
     pub heads: usize,
     pub mlp_mult: usize,
     pub dropout: f32,
-    /// Steps of context the transformer sees (its position table covers `context_steps * (K + 2)`).
+    /// Steps of context the transformer sees (its position table covers `context_steps * (K + D + 1)`).
     pub context_steps: usize,
+    /// Heads of the Perceiver's cross-attention block.
+    #[serde(default = "eight")]
+    pub perceiver_cross_heads: usize,
+    /// Heads of the latent self-attention blocks.
     pub perceiver_heads: usize,
     pub perceiver_head_dim: usize,
+    /// Dropout inside the aggregator (the transformer's is `dropout`).
+    #[serde(default = "tenth")]
+    pub perceiver_dropout: f32,
     pub perceiver_self_blocks: usize,
     /// GEGLU hidden size (the first projection is twice this).
     pub perceiver_ff_hidden: usize,
@@ -76,6 +91,29 @@ pub struct WorldModelDims {
     pub reward_loss: RewardLoss,
     pub head_hidden: usize,
     pub tokenization: Tokenization,
+    /// Train and sample the next-available-actions head; without it imagination keeps the start masks.
+    #[serde(default = "yes")]
+    pub predict_avail: bool,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn three() -> usize {
+    3
+}
+
+fn eight() -> usize {
+    8
+}
+
+fn tenth() -> f32 {
+    0.1
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl WorldModelDims {
@@ -84,30 +122,40 @@ impl WorldModelDims {
             n_agents,
             obs_dim,
             n_actions,
+            action_dims: 1,
             tokens: 16,
             codes: 512,
             code_dim: 128,
             tokenizer_hidden: 256,
+            tokenizer_layers: 3,
             width: 256,
             layers: 10,
             heads: 4,
             mlp_mult: 4,
             dropout: 0.1,
             context_steps: 15,
+            perceiver_cross_heads: 8,
             perceiver_heads: 8,
             perceiver_head_dim: 64,
+            perceiver_dropout: 0.1,
             perceiver_self_blocks: 2,
             perceiver_ff_hidden: 1024,
             aggregation: Aggregation::Perceiver,
             reward_loss: RewardLoss::SmoothL1,
             head_hidden: 256,
             tokenization: Tokenization::Vq,
+            predict_avail: true,
         }
     }
 
-    /// Tokens per agent per step: K observation tokens, the action, the aggregated token.
+    /// Tokens per agent per step: K observation tokens, D action tokens, the aggregated token.
     pub fn step_tokens(&self) -> usize {
-        self.tokens + 2
+        self.tokens + self.action_dims + 1
+    }
+
+    /// Tokens per agent per step the aggregator sees (all but `e`): K + D.
+    pub fn context_tokens(&self) -> usize {
+        self.tokens + self.action_dims
     }
 }
 

@@ -25,11 +25,12 @@ impl Tokenizer {
     pub fn new(store: &mut ParamStore, rng: &mut Rng, d: &WorldModelDims) -> Result<Tokenizer> {
         let h = d.tokenizer_hidden;
         let z = d.tokens * d.code_dim;
+        let hidden = vec![h; d.tokenizer_layers.max(1) - 1];
         let encoder = Mlp::new(
             store,
             rng,
             "tokenizer.encoder",
-            &[d.obs_dim, h, h, z],
+            &[&[d.obs_dim][..], &hidden, &[z]].concat(),
             Activation::Gelu,
             LinearInit::Default,
         )?;
@@ -37,7 +38,7 @@ impl Tokenizer {
             store,
             rng,
             "tokenizer.decoder",
-            &[z, h, h, d.obs_dim],
+            &[&[z][..], &hidden, &[d.obs_dim]].concat(),
             Activation::Gelu,
             LinearInit::Default,
         )?;

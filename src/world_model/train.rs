@@ -7,6 +7,27 @@ use super::tokenizer::{ObsTokenizer, Tokenizer};
 use crate::gpu::Gpu;
 use crate::graph::ops::optim::AdamWConfig;
 use crate::graph::ops::vq::{VqEmaState, MARIE_VQ_DECAY, MARIE_VQ_EPS};
+
+/// The tokenizer's loss weight and EMA codebook settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TokenizerTraining {
+    /// Weight of the commitment loss.
+    pub commitment_beta: f32,
+    pub ema_decay: f32,
+    /// Laplace smoothing of the EMA cluster sizes.
+    pub ema_eps: f32,
+}
+
+impl Default for TokenizerTraining {
+    /// The reference's settings.
+    fn default() -> Self {
+        TokenizerTraining {
+            commitment_beta: 10.0,
+            ema_decay: MARIE_VQ_DECAY,
+            ema_eps: MARIE_VQ_EPS,
+        }
+    }
+}
 use crate::graph::params::ParamStore;
 use crate::graph::{DType, GpuExecutor, Graph, Meta, Result, Tensor};
 use crate::nn::blocks::Dropout;
@@ -34,14 +55,14 @@ impl TokenizerStep {
         store: &mut ParamStore,
         tok: &Tokenizer,
         rows: usize,
-        beta: f32,
+        hyper: &TokenizerTraining,
         opt: &AdamWConfig,
     ) -> Result<TokenizerStep> {
         let mut g = Graph::new();
         let obs = g.input_f32("obs", &[rows, tok.obs_dim])?;
         let out = tok.forward(&mut g, store, obs)?;
         let recon = g.l1(out.recon, obs)?;
-        let commit = g.scale(out.commitment, beta)?;
+        let commit = g.scale(out.commitment, hyper.commitment_beta)?;
         let loss = g.add(recon, commit)?;
         let params = crate::nn::param_values(&mut g, store, &tok.params());
         let grads = g.backward(loss, &params)?;
@@ -56,7 +77,7 @@ impl TokenizerStep {
             codebook: g.param(store, tok.codebook),
         };
         let flat_idx = g.reshape(out.tokens, &[rows * tok.tokens])?;
-        g.vq_ema_update(out.z, flat_idx, state, MARIE_VQ_DECAY, MARIE_VQ_EPS)?;
+        g.vq_ema_update(out.z, flat_idx, state, hyper.ema_decay, hyper.ema_eps)?;
         let stats = vec![
             recon,
             out.commitment,
@@ -115,9 +136,9 @@ pub struct WindowShape {
 }
 
 /// One world-model step on a window of real experience. Inputs: `obs [B, N, L, obs_dim]` (tokenized in
-/// the graph by the current tokenizer, no gradient), `actions u32 [B, N, L]`, `rewards [B, L]`,
+/// the graph by the current tokenizer, no gradient), `actions u32 [B, N, L, D]`, `rewards [B, L]`,
 /// `dones [B, L]`, `avail_next [B, N, L, A]`, `valid [B, L]`, `next_valid [B, L]`,
-/// `segments u32 [B*N, L*(K+2)]`.
+/// `segments u32 [B*N, L*(K+D+1)]`.
 pub struct WorldModelStep {
     pub exe: GpuExecutor,
     /// `[obs, reward, discount, avail, total, grad_norm]`
@@ -157,7 +178,7 @@ impl WorldModelStep {
         let tokens = g.reshape(tokens, &[b, n, l, k])?;
         let inp = WindowInputs {
             tokens,
-            actions: g.input("actions", &[b, n, l], DType::U32)?,
+            actions: g.input("actions", &[b, n, l, d.action_dims], DType::U32)?,
             rewards: g.input_f32("rewards", &[b, l])?,
             reward_target: match d.reward_loss {
                 super::RewardLoss::HlGauss { bins, .. } => {
