@@ -1,5 +1,6 @@
 //! Imagination in chunks of streams: a rollout run in several chunks writes every stream's data at the same
-//! place as one run over all streams, and repeated runs are bitwise equal.
+//! place as one run over all streams, and repeated runs are bitwise equal; for the per-agent world model and
+//! the centralized ablation.
 
 mod common;
 
@@ -16,9 +17,12 @@ const STREAMS: usize = 6;
 
 /// Builds the small/tiny model from a fixed seed, imagines from fixed start frames and returns
 /// `(chunks, values, obs, rewards, actions)` read back from the rollout arrays.
-fn imagine(max_chunk_streams: usize) -> (usize, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+fn imagine(
+    max_chunk_streams: usize,
+    sets: &[String],
+) -> (usize, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
     let gpu = common::gpu();
-    let cfg = TrainConfig::load("small/tiny", &[]).unwrap();
+    let cfg = TrainConfig::load("small/tiny", sets).unwrap();
     let spec = make_env(&cfg.env.name).unwrap().spec().clone();
     let (wmd, ad) = dims_from_config(&cfg, &spec).unwrap();
     let mut rng = Rng::new(7);
@@ -63,10 +67,24 @@ fn imagine(max_chunk_streams: usize) -> (usize, Vec<f32>, Vec<f32>, Vec<f32>, Ve
     )
 }
 
+const CENTRALIZED: [&str; 2] = [
+    "world_model.centralized=true",
+    "world_model.aggregation=none",
+];
+
 #[test]
 fn chunked_rollout_places_streams_like_one_batch() {
-    let (c1, v1, o1, r1, a1) = imagine(0);
-    let (c3, v3, o3, r3, a3) = imagine(2);
+    chunked_rollout_case(&[]);
+}
+
+#[test]
+fn centralized_chunked_rollout_places_streams_like_one_batch() {
+    chunked_rollout_case(&CENTRALIZED.map(String::from));
+}
+
+fn chunked_rollout_case(sets: &[String]) {
+    let (c1, v1, o1, r1, a1) = imagine(0, sets);
+    let (c3, v3, o3, r3, a3) = imagine(2, sets);
     assert_eq!((c1, c3), (1, 3), "chunk counts");
     let (h, s) = (3, STREAMS);
     // Step 0 depends only on the start frames: values and decoded observations match stream by stream.
@@ -93,7 +111,7 @@ fn chunked_rollout_places_streams_like_one_batch() {
         .all(|&x| x >= 0.0 && x < n_actions && x.fract() == 0.0));
     assert_eq!((r1.len(), a1.len()), (r3.len(), a3.len()));
     // Same chunking, same seed: bitwise the same rollout.
-    let again = imagine(2);
+    let again = imagine(2, sets);
     assert_eq!(again.1, v3);
     assert_eq!(again.3, r3);
     assert_eq!(again.4, a3);

@@ -105,7 +105,7 @@ pub fn run(
     x.set_input_f32("next_valid", &vec![1.0; b * l])?;
     x.set_input_u32(
         "segments",
-        &token_segments(&vec![0; b * l], b, n, l, wmd.step_tokens()),
+        &token_segments(&vec![0; b * l], b, wmd.sequences(), l, wmd.step_tokens()),
     )?;
     let train_step_ms = crate::bench::overhead::time_runs(gpu, x, reps)?;
     if std::env::var("MARIE_PROFILE").is_ok() {
@@ -121,7 +121,7 @@ pub fn run(
             eprintln!("{ms:9.3} ms  {label}");
         }
     }
-    let tokens = b * n * l * wmd.step_tokens();
+    let tokens = b * wmd.sequences() * l * wmd.step_tokens();
 
     let ic = &cfg.imagination;
     let ishape = ImagineShape {

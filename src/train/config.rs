@@ -814,7 +814,10 @@ impl TrainConfig {
         if self.actor.std_scale != d.actor.std_scale {
             return Err(not_yet(
                 "actor.std_scale",
-                format!("{} (it scales the std of the Gaussian policy)", self.actor.std_scale),
+                format!(
+                    "{} (it scales the std of the Gaussian policy)",
+                    self.actor.std_scale
+                ),
                 "remove the key",
             ));
         }

@@ -112,10 +112,11 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
             )))
         }
     };
-    if w.centralized {
-        return Err(TrainError::Unsupported(
-            "the centralized ablation is not built yet; use world_model.centralized = false".into(),
-        ));
+    if w.centralized && aggregation != Aggregation::None {
+        return Err(TrainError::Unsupported(format!(
+            "world_model.centralized = true models the joint sequence without aggregation; set world_model.aggregation = \"none\" (it is '{}')",
+            w.aggregation
+        )));
     }
     let (tokens, codes, tokenization) = match w.tokenization.as_str() {
         "vq" => (
@@ -167,6 +168,7 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         tokenization,
         head_hidden: w.width,
         predict_avail: w.predict_avail,
+        centralized: w.centralized,
     };
     let ad = AgentDims {
         n_agents: spec.n_agents,
@@ -251,8 +253,10 @@ pub struct Trainer {
     eval_env: Box<dyn MultiAgentEnv>,
     ad: AgentDims,
     reward_loss: RewardLoss,
-    /// Tokens per agent per step in the world model (K + 2).
+    /// Tokens per world-model sequence and step.
     step_tokens: usize,
+    /// World-model sequences per environment step (agents, or 1 when centralized).
+    wm_sequences: usize,
     tok: Option<ObsTokenizer>,
     policy: PolicyGraph,
     tok_step: Option<TokenizerStep>,
@@ -535,6 +539,7 @@ impl Trainer {
             ad,
             reward_loss: wmd.reward_loss,
             step_tokens: wmd.step_tokens(),
+            wm_sequences: wmd.sequences(),
             tok,
             policy,
             tok_step,
@@ -920,7 +925,7 @@ impl Trainer {
                         }
                     }
                 }
-                let seg = token_segments(&w.segment, b, n, l, self.step_tokens);
+                let seg = token_segments(&w.segment, b, self.wm_sequences, l, self.step_tokens);
                 let x = &ws.exe;
                 x.set_input_f32("obs", &obs)?;
                 x.set_input_u32("actions", &act)?;

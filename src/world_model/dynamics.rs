@@ -65,7 +65,8 @@ pub struct WindowInputs {
     pub valid: Tensor,
     /// `f32 [B, L]` 1 where step t+1 exists in the same episode.
     pub next_valid: Tensor,
-    /// `u32 [B*N, T]` episode-segment id of every token (attention stays within a segment).
+    /// `u32 [B*S, T]` episode-segment id of every token of the S sequences per window (attention stays
+    /// within a segment).
     pub segments: Tensor,
 }
 
@@ -81,6 +82,12 @@ pub struct WorldModelLosses {
 
 impl Dynamics {
     pub fn new(store: &mut ParamStore, rng: &mut Rng, d: &WorldModelDims) -> Result<Dynamics> {
+        if d.centralized && d.aggregation != Aggregation::None {
+            return Err(crate::graph::GraphError::Shape(format!(
+                "the centralized world model has no aggregation, got {:?}; use Aggregation::None",
+                d.aggregation
+            )));
+        }
         let w = d.width;
         let emb_std = 0.02;
         let obs_emb = Embedding::new(store, rng, "wm.obs_emb", d.codes, w, emb_std)?;
@@ -90,7 +97,7 @@ impl Dynamics {
             store,
             rng,
             "wm.act_emb",
-            d.action_dims * d.n_actions,
+            d.seq_action_tokens() * d.n_actions,
             w,
             emb_std,
         )?;
@@ -186,7 +193,7 @@ impl Dynamics {
                     store,
                     rng,
                     "heads.avail",
-                    &[w, hh, hh, 2 * d.n_actions],
+                    &[w, hh, hh, 2 * d.seq_avail()],
                     Activation::Relu,
                     LinearInit::Default,
                 )?)
@@ -262,7 +269,7 @@ impl Dynamics {
         store: &ParamStore,
         actions: Tensor,
     ) -> Result<Tensor> {
-        let (dims, a) = (self.dims.action_dims, self.dims.n_actions);
+        let (dims, a) = (self.dims.seq_action_tokens(), self.dims.n_actions);
         let rows = if dims > 1 {
             // Exact in f32: the table has far fewer than 2^24 rows.
             let offsets: Vec<f32> = (0..dims).map(|j| (j * a) as f32).collect();
@@ -276,8 +283,22 @@ impl Dynamics {
         self.act_emb.forward(g, store, rows)
     }
 
-    /// Final hidden states `[B*N, L, K+D+1, W]` for a window of tokens `[B, N, L, K]` and actions
-    /// `[B, N, L, D]`.
+    /// Per-agent window data `[B, N, L, X]` as the transformer's sequences: unchanged, or, when
+    /// centralized, `[B, 1, L, N*X]` (agent-major within a step).
+    pub fn to_sequences(&self, g: &mut Graph, x: Tensor) -> Result<Tensor> {
+        if !self.dims.centralized {
+            return Ok(x);
+        }
+        let (b, n, l, k) = {
+            let s = g.shape(x);
+            (s[0], s[1], s[2], s[3])
+        };
+        let x = g.permute(x, &[0, 2, 1, 3])?;
+        g.reshape(x, &[b, 1, l, n * k])
+    }
+
+    /// Final hidden states `[B*S, L, step_tokens, W]` for a window of sequence tokens `[B, S, L, K']` and
+    /// actions `[B, S, L, D']` (S sequences per step; see [`Dynamics::to_sequences`]).
     pub fn hidden(
         &self,
         g: &mut Graph,
@@ -292,7 +313,7 @@ impl Dynamics {
             let s = g.shape(tokens);
             (s[0], s[1], s[2], s[3])
         };
-        let (w, ctx) = (d.width, k + d.action_dims);
+        let (w, ctx) = (d.width, k + d.seq_action_tokens());
         let st = ctx + 1;
         let obs_e = self.obs_emb.forward(g, store, tokens)?; // [B, N, L, K, W]
         let act_e = self.action_embeddings(g, store, actions)?; // [B, N, L, D, W]
@@ -329,15 +350,18 @@ impl Dynamics {
         drop: Dropout,
     ) -> Result<WorldModelLosses> {
         let d = &self.dims;
+        let seq_tokens = self.to_sequences(g, inp.tokens)?;
+        let seq_actions = self.to_sequences(g, inp.actions)?;
+        let avail_next = self.to_sequences(g, inp.avail_next)?;
         let (b, n, l, k) = {
-            let s = g.shape(inp.tokens);
+            let s = g.shape(seq_tokens);
             (s[0], s[1], s[2], s[3])
         };
-        let (r, a) = (b * n, d.n_actions);
-        // The e slot follows the K obs and D action tokens; action positions predict nothing.
-        let e_slot = k + d.action_dims;
-        let h = self.hidden(g, store, inp.tokens, inp.actions, Some(inp.segments), drop)?;
-        let tokens = g.reshape(inp.tokens, &[r, l, k])?;
+        let (r, a) = (b * n, d.seq_avail());
+        // The e slot follows the obs and action tokens; action positions predict nothing.
+        let e_slot = k + d.seq_action_tokens();
+        let h = self.hidden(g, store, seq_tokens, seq_actions, Some(inp.segments), drop)?;
+        let tokens = g.reshape(seq_tokens, &[r, l, k])?;
         let valid_agents = {
             let v = g.reshape(inp.valid, &[b, 1, l])?;
             g.expand(v, &[b, n, l])?
@@ -419,7 +443,7 @@ impl Dynamics {
             Some(head) => {
                 let al = head.forward(g, store, he)?;
                 let al = g.reshape(al, &[r, l, a, 2])?;
-                let at = g.reshape(inp.avail_next, &[r, l, a])?;
+                let at = g.reshape(avail_next, &[r, l, a])?;
                 let at = avail_targets(g, at)?;
                 let am = g.reshape(vmask, &[r, l, 1])?;
                 let am = g.expand(am, &[r, l, a])?;
@@ -469,7 +493,8 @@ fn masked_mean_parts(g: &mut Graph, parts: &[Tensor], masks: &[Tensor]) -> Resul
     g.div(num.unwrap(), den)
 }
 
-/// Token-level segment ids `[B*N, L*step_tokens]` from step-level ids `segments[b * L + t]`.
+/// Token-level segment ids `[B*S, L*step_tokens]` for S sequences per window, from step-level ids
+/// `segments[b * L + t]`.
 pub fn token_segments(
     segments: &[u32],
     b: usize,

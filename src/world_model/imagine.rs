@@ -74,6 +74,7 @@ pub struct Imagination {
     pub finish: GpuExecutor,
     pub final_value: GpuExecutor,
     pub arrays: RolloutArrays,
+    /// Observation tokens generated per sequence and step (K, or N*K when centralized).
     pub tokens_per_obs: usize,
     /// Chunks of streams run one after another (see [`ImagineShape::chunks`]).
     pub chunks: usize,
@@ -106,22 +107,26 @@ impl Imagination {
         let d = dynm.dims.clone();
         let (n, h) = (d.n_agents, shape.horizon);
         let (k, a, od, f, w) = (d.tokens, d.n_actions, d.obs_dim, ad.frame_stack, d.width);
-        let tmax = k + h * d.step_tokens();
-        let chunks = shape.chunks(n, tmax, w, gpu.profile.max_storage_binding);
+        // The transformer's rows: one sequence per agent, or one per stream when centralized; `kq` obs
+        // tokens and `dq` action tokens per sequence and step.
+        let (nq, kq, dq) = (d.sequences(), d.seq_obs_tokens(), d.seq_action_tokens());
+        let tmax = kq + h * d.step_tokens();
+        let chunks = shape.chunks(nq, tmax, w, gpu.profile.max_storage_binding);
         // The graphs below see one chunk of `s` streams; the rollout arrays hold all of them, viewed as
         // `[H * chunks, s, ..]` so step t of chunk c is block `t * chunks + c` (the `step` counter).
         let (s_all, s) = (shape.streams, shape.streams / chunks);
         let dims = d.action_dims;
         let r = s * n;
+        let rq = s * nq;
         let inp = f * od;
-        let caches = KvCaches::new(store, "imag", d.layers, r, tmax, w)?;
+        let caches = KvCaches::new(store, "imag", d.layers, rq, tmax, w)?;
         let u1 = Meta::u32(&[1]);
         let st = St {
             pos: store.state_or_zeros("imag.pos", u1.clone())?,
             tok_ctr: store.state_or_zeros("imag.tok_ctr", u1.clone())?,
             step: store.state_or_zeros("imag.step", u1.clone())?,
             seed: store.state_or_zeros("imag.seed", u1)?,
-            cur_tokens: store.state_or_zeros("imag.cur_tokens", Meta::u32(&[k, r]))?,
+            cur_tokens: store.state_or_zeros("imag.cur_tokens", Meta::u32(&[kq, rq]))?,
             frames: store.state_or_zeros("imag.frames", Meta::f32(&[r, f, od]))?,
             avail: store.state_or_zeros("imag.avail", Meta::f32(&[r, a]))?,
         };
@@ -140,7 +145,7 @@ impl Imagination {
         };
         let prev_tok = Slot {
             scale: 1,
-            offset: k as u32 - 1,
+            offset: kq as u32 - 1,
         };
 
         // start: real frames (oldest first) and masks -> tokens, decoded frames, caches filled with K tokens.
@@ -161,7 +166,7 @@ impl Imagination {
             g.assign(av, avail_in)?;
             let toks = g.reshape(toks, &[r, f, k])?;
             let cur = g.slice(toks, 1, f - 1, 1)?;
-            let cur = g.reshape(cur, &[r, k])?;
+            let cur = g.reshape(cur, &[rq, kq])?;
             let cur_t = g.permute(cur, &[1, 0])?;
             let ct = g.param(store, st.cur_tokens);
             g.assign(ct, cur_t)?;
@@ -173,9 +178,9 @@ impl Imagination {
             g.assign(tc, zero)?;
             let pos0 = g.param(store, st.pos);
             let pos = g.assign(pos0, zero)?;
-            let oe = dynm.obs_emb.forward(&mut g, store, cur)?; // [R, K, W]
+            let oe = dynm.obs_emb.forward(&mut g, store, cur)?; // [Rq, Kq, W]
             dynm.cached_pass(&mut g, store, oe, pos, &caches)?;
-            g.increment(pos, k as u32)?;
+            g.increment(pos, kq as u32)?;
             GpuExecutor::compile(gpu, &g, store, &[])?
         };
 
@@ -206,30 +211,39 @@ impl Imagination {
                 g.write_at(arr, v, step, at)?;
             }
             let ct = g.param(store, st.cur_tokens);
-            let cur = g.permute(ct, &[1, 0])?; // [R, K]
-            let acts_r = g.reshape(acts, &[r, dims])?;
+            let cur = g.permute(ct, &[1, 0])?; // [Rq, Kq]
+            let acts_r = g.reshape(acts, &[rq, dq])?;
             let (oe, ae) = dynm.step_embeddings(&mut g, store, cur, acts_r)?;
-            let ctx = g.concat(&[oe, ae], 1)?; // [R, K+D, W]
-            let ctx = g.reshape(ctx, &[s, n, k + dims, w])?;
-            let e = dynm.aggregate(&mut g, store, ctx, crate::nn::blocks::Dropout::OFF)?; // [S, N, W]
-            let e = g.reshape(e, &[r, 1, w])?;
-            let x = g.concat(&[ae, e], 1)?; // [R, D+1, W]
+            let ctx = g.concat(&[oe, ae], 1)?; // [Rq, Kq+Dq, W]
+            let ctx = g.reshape(ctx, &[s, nq, kq + dq, w])?;
+            let e = dynm.aggregate(&mut g, store, ctx, crate::nn::blocks::Dropout::OFF)?; // [S, Nq, W]
+            let e = g.reshape(e, &[rq, 1, w])?;
+            let x = g.concat(&[ae, e], 1)?; // [Rq, Dq+1, W]
             let pos = g.param(store, st.pos);
             let hid = dynm.cached_pass(&mut g, store, x, pos, &caches)?;
-            let he = g.slice(hid, 1, dims, 1)?;
-            let he = g.reshape(he, &[r, w])?;
+            let he = g.slice(hid, 1, dq, 1)?;
+            let he = g.reshape(he, &[rq, w])?;
+            // Per-agent rollout values; a centralized sequence's team prediction goes to each agent.
+            let per_agent = |g: &mut Graph, x| -> Result<crate::graph::Tensor> {
+                let x = g.reshape(x, &[s, nq])?;
+                if nq == n {
+                    Ok(x)
+                } else {
+                    g.expand(x, &[s, n])
+                }
+            };
             let rew = dynm.predict_reward(&mut g, store, he)?;
-            let rew = g.reshape(rew, &[s, n])?;
+            let rew = per_agent(&mut g, rew)?;
             let dl = dynm.heads.discount.forward(&mut g, store, he)?;
             let disc = g.sigmoid(dl)?;
-            let disc = g.reshape(disc, &[s, n])?;
+            let disc = per_agent(&mut g, disc)?;
             for (id, v) in [(arrays.reward, rew), (arrays.discount, disc)] {
                 let arr = chunked(&mut g, store, id, chunks)?;
                 g.write_at(arr, v, step, at)?;
             }
             // Next availability: one 2-way draw per action; an agent left with none gets the no-op.
             if let Some(avail_head) = &dynm.heads.avail {
-                let al = avail_head.forward(&mut g, store, he)?;
+                let al = avail_head.forward(&mut g, store, he)?; // [Rq, Nq/N * A * 2]
                 let al = g.reshape(al, &[r, a, 2])?;
                 let ones = g.full(&[r, a, 2], 1.0)?;
                 let (bits, _) = g.sample_categorical(al, ones, seed, 1.0)?; // [R, A] u32
@@ -245,14 +259,14 @@ impl Imagination {
                 g.assign(av, next_avail)?;
             }
             let ol = dynm.heads.obs.forward(&mut g, store, he)?;
-            let full = g.full(&[r, d.codes], 1.0)?;
+            let full = g.full(&[rq, d.codes], 1.0)?;
             let (t0, _) = g.sample_categorical(ol, full, seed, shape.obs_temperature)?;
             let tc0 = g.param(store, st.tok_ctr);
             let zero = g.constant_u32(&[1], &[0])?;
             let tc = g.assign(tc0, zero)?;
             g.write_at(ct, t0, tc, at)?;
             g.increment(tc, 1)?;
-            g.increment(pos, dims as u32 + 1)?;
+            g.increment(pos, dq as u32 + 1)?;
             let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
             let dc = exe.dispatch_count();
             (exe, dc)
@@ -263,14 +277,14 @@ impl Imagination {
             let mut g = Graph::new();
             let ct = g.param(store, st.cur_tokens);
             let tc = g.param(store, st.tok_ctr);
-            let prev = g.read_at(ct, tc, prev_tok)?; // [R]
-            let prev = g.reshape(prev, &[r, 1])?;
-            let x = dynm.obs_emb.forward(&mut g, store, prev)?; // [R, 1, W]
+            let prev = g.read_at(ct, tc, prev_tok)?; // [Rq]
+            let prev = g.reshape(prev, &[rq, 1])?;
+            let x = dynm.obs_emb.forward(&mut g, store, prev)?; // [Rq, 1, W]
             let pos = g.param(store, st.pos);
             let hid = dynm.cached_pass(&mut g, store, x, pos, &caches)?;
-            let hid = g.reshape(hid, &[r, w])?;
+            let hid = g.reshape(hid, &[rq, w])?;
             let ol = dynm.heads.obs.forward(&mut g, store, hid)?;
-            let full = g.full(&[r, d.codes], 1.0)?;
+            let full = g.full(&[rq, d.codes], 1.0)?;
             let seed0 = g.param(store, st.seed);
             let seed = g.increment(seed0, 1)?;
             let (tj, _) = g.sample_categorical(ol, full, seed, shape.obs_temperature)?;
@@ -288,12 +302,13 @@ impl Imagination {
             let ct = g.param(store, st.cur_tokens);
             let tc = g.param(store, st.tok_ctr);
             let prev = g.read_at(ct, tc, prev_tok)?;
-            let prev = g.reshape(prev, &[r, 1])?;
+            let prev = g.reshape(prev, &[rq, 1])?;
             let x = dynm.obs_emb.forward(&mut g, store, prev)?;
             let pos = g.param(store, st.pos);
             dynm.cached_pass(&mut g, store, x, pos, &caches)?;
             g.increment(pos, 1)?;
-            let cur = g.permute(ct, &[1, 0])?;
+            let cur = g.permute(ct, &[1, 0])?; // [Rq, Kq]
+            let cur = g.reshape(cur, &[r, k])?;
             let new = tok.decode_tokens(&mut g, store, cur, shape.clamp_obs)?; // [R, od]
             let new = g.reshape(new, &[r, 1, od])?;
             let fr = g.param(store, st.frames);
@@ -322,7 +337,7 @@ impl Imagination {
             g.write_at(arr, values, step, at)?;
             GpuExecutor::compile(gpu, &g, store, &[])?
         };
-        let dispatches_per_step = act_dispatch + (k - 1) * token_dispatch + finish_dispatch;
+        let dispatches_per_step = act_dispatch + (kq - 1) * token_dispatch + finish_dispatch;
         Ok(Imagination {
             shape,
             start,
@@ -331,7 +346,7 @@ impl Imagination {
             finish,
             final_value,
             arrays,
-            tokens_per_obs: k,
+            tokens_per_obs: kq,
             chunks,
             dispatches_per_step,
         })

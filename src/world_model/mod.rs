@@ -94,6 +94,11 @@ pub struct WorldModelDims {
     /// Train and sample the next-available-actions head; without it imagination keeps the start masks.
     #[serde(default = "yes")]
     pub predict_avail: bool,
+    /// The centralized ablation: one sequence over the joint observation and action per step
+    /// (`[o^1_1..o^N_K, a^1_1..a^N_D, e]`, agent-major), no aggregation (`e` is a learned constant read-out
+    /// slot for the heads), instead of one sequence per agent.
+    #[serde(default)]
+    pub centralized: bool,
 }
 
 fn one() -> usize {
@@ -145,17 +150,47 @@ impl WorldModelDims {
             head_hidden: 256,
             tokenization: Tokenization::Vq,
             predict_avail: true,
+            centralized: false,
         }
     }
 
-    /// Tokens per agent per step: K observation tokens, D action tokens, the aggregated token.
-    pub fn step_tokens(&self) -> usize {
-        self.tokens + self.action_dims + 1
+    /// Agents folded into one transformer sequence: 1, or all of them in the centralized ablation.
+    pub fn agents_per_sequence(&self) -> usize {
+        if self.centralized {
+            self.n_agents
+        } else {
+            1
+        }
     }
 
-    /// Tokens per agent per step the aggregator sees (all but `e`): K + D.
+    /// Transformer sequences per step of one environment: N, or 1 when centralized.
+    pub fn sequences(&self) -> usize {
+        self.n_agents / self.agents_per_sequence()
+    }
+
+    /// Observation tokens per sequence and step (K, or N*K when centralized).
+    pub fn seq_obs_tokens(&self) -> usize {
+        self.tokens * self.agents_per_sequence()
+    }
+
+    /// Action tokens per sequence and step (D, or N*D when centralized).
+    pub fn seq_action_tokens(&self) -> usize {
+        self.action_dims * self.agents_per_sequence()
+    }
+
+    /// Availability bits the avail head predicts per sequence (A, or N*A when centralized).
+    pub fn seq_avail(&self) -> usize {
+        self.n_actions * self.agents_per_sequence()
+    }
+
+    /// Tokens per sequence and step: the observation tokens, the action tokens, the aggregated token.
+    pub fn step_tokens(&self) -> usize {
+        self.seq_obs_tokens() + self.seq_action_tokens() + 1
+    }
+
+    /// Tokens per sequence and step the aggregator sees (all but `e`).
     pub fn context_tokens(&self) -> usize {
-        self.tokens + self.action_dims
+        self.seq_obs_tokens() + self.seq_action_tokens()
     }
 }
 

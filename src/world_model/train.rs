@@ -138,7 +138,7 @@ pub struct WindowShape {
 /// One world-model step on a window of real experience. Inputs: `obs [B, N, L, obs_dim]` (tokenized in
 /// the graph by the current tokenizer, no gradient), `actions u32 [B, N, L, D]`, `rewards [B, L]`,
 /// `dones [B, L]`, `avail_next [B, N, L, A]`, `valid [B, L]`, `next_valid [B, L]`,
-/// `segments u32 [B*N, L*(K+D+1)]`.
+/// `segments u32 [B*S, L*step_tokens]` (S = `dims.sequences()`).
 pub struct WorldModelStep {
     pub exe: GpuExecutor,
     /// `[obs, reward, discount, avail, total, grad_norm]`
@@ -190,7 +190,7 @@ impl WorldModelStep {
             avail_next: g.input_f32("avail_next", &[b, n, l, a])?,
             valid: g.input_f32("valid", &[b, l])?,
             next_valid: g.input_f32("next_valid", &[b, l])?,
-            segments: g.input("segments", &[b * n, t], DType::U32)?,
+            segments: g.input("segments", &[b * d.sequences(), t], DType::U32)?,
         };
         let seed_id = store.state_or_zeros("wm.dropout_seed", Meta::u32(&[1]))?;
         let seed_p = g.param(store, seed_id);
