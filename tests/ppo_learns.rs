@@ -4,7 +4,7 @@
 mod common;
 use common::*;
 
-use marie::agent::act::{sample_actions, ActGraph};
+use marie::agent::act::{sample_actions, token_masks, ActGraph};
 use marie::agent::ppo::{normalize, PpoConfig, PpoSource, PpoStep};
 use marie::agent::{Actor, AgentDims, Critic};
 use marie::graph::ParamStore;
@@ -12,16 +12,31 @@ use marie::rng::Rng;
 
 #[test]
 fn ppo_solves_a_contextual_bandit_with_masks() {
-    // 2 agents, 4 actions; the reward is 1 when an agent picks argmax of its 4-d observation, and
-    // action 3 is never available (a policy that ignores masks would be caught by sample_actions' asserts).
+    bandit(1, false, None);
+}
+
+#[test]
+fn ppo_solves_a_bandit_with_two_action_tokens_layer_norm_and_huber_loss() {
+    // The binned-continuous actor: two categorical tokens per agent, log-probs summed over tokens.
+    bandit(2, true, Some(1.0));
+}
+
+/// 2 agents, 4 choices per token, `dims` tokens; token j pays when it is the argmax (j even) or argmin
+/// (j odd) of the first 3 observation entries, and choice 3 is never available (a policy that ignores
+/// masks would be caught by the asserts). The reward is the fraction of tokens that pay.
+fn bandit(dims: usize, layer_norm: bool, huber_delta: Option<f32>) {
     let d = AgentDims {
         n_agents: 2,
         obs_dim: 4,
         n_actions: 4,
+        action_dims: dims,
         frame_stack: 1,
         actor_hidden: vec![32],
+        actor_layer_norm: layer_norm,
         critic_width: 16,
         critic_heads: 2,
+        critic_layers: 1,
+        critic_ff: 16,
     };
     let mut rng = Rng::new(seed("ppo-bandit"));
     let mut store = ParamStore::new();
@@ -34,6 +49,7 @@ fn ppo_solves_a_contextual_bandit_with_masks() {
         minibatches: 2,
         lr: 3e-3,
         entropy_coef: 0.0,
+        huber_delta,
         ..Default::default()
     };
     let mut ppo = None;
@@ -47,15 +63,20 @@ fn ppo_solves_a_contextual_bandit_with_masks() {
             .flat_map(|_| [1.0, 1.0, 1.0, 0.0])
             .collect();
         let (logits, values) = act.run(&obs, &avail).unwrap();
-        let (acts, logp) = sample_actions(&logits, &avail, 4, false, &mut rng);
+        let masks = token_masks(&avail, 4, dims);
+        let (acts, token_logp) = sample_actions(&logits, &masks, 4, false, &mut rng);
+        let logp: Vec<f32> = token_logp.chunks(dims).map(|c| c.iter().sum()).collect();
         let mut rew = vec![0f32; samples * 2];
         for r in 0..samples * 2 {
             let o = &obs[r * 4..r * 4 + 3];
-            let best = (0..3)
-                .max_by(|&i, &j| o[i].partial_cmp(&o[j]).unwrap())
-                .unwrap();
-            assert_ne!(acts[r], 3, "a masked action was sampled");
-            rew[r] = (acts[r] as usize == best) as u8 as f32;
+            let by = |i: &usize, j: &usize| o[*i].partial_cmp(&o[*j]).unwrap();
+            let (best, worst) = ((0..3).max_by(by).unwrap(), (0..3).min_by(by).unwrap());
+            for j in 0..dims {
+                let a = acts[r * dims + j];
+                assert_ne!(a, 3, "a masked action was sampled");
+                let want = if j % 2 == 0 { best } else { worst };
+                rew[r] += (a as usize == want) as u8 as f32 / dims as f32;
+            }
         }
         acc = rew.iter().sum::<f32>() / rew.len() as f32;
         first_acc.get_or_insert(acc);
@@ -87,6 +108,13 @@ fn ppo_solves_a_contextual_bandit_with_masks() {
         if it == 0 {
             // The first minibatch starts from the behaviour policy, so the KL stays small.
             assert!(stats[2].abs() < 0.5, "approx kl {}", stats[2]);
+            // A near-uniform fresh policy over 3 available choices per token, summed over tokens.
+            let want = dims as f32 * 3f32.ln();
+            assert!(
+                (stats[1] - want).abs() < 0.05,
+                "entropy {} vs {want}",
+                stats[1]
+            );
         }
         assert!(
             stats.iter().all(|s| s.is_finite()),

@@ -136,6 +136,70 @@ fn every_shipped_config_parses_and_round_trips() {
 }
 
 #[test]
+fn unimplemented_settings_are_errors_that_name_the_key() {
+    for (set, key) in [
+        ("critic.value_norm=true", "critic.value_norm"),
+        ("actor.policy=gaussian", "actor.policy"),
+        ("actor.std_scale=0.3", "actor.std_scale"),
+        ("tokenizer.kind=fsq", "tokenizer.kind"),
+        ("env.obs_agent_id=true", "env.obs_agent_id"),
+        ("env.obs_last_action=true", "env.obs_last_action"),
+        ("env.n_envs=4", "env.n_envs"),
+        ("world_model.init_std=0.05", "world_model.init_std"),
+    ] {
+        let e = TrainConfig::load("small/tiny", &[set.into()]).unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains(key) && msg.contains("not implemented"),
+            "{set}: {msg}"
+        );
+    }
+    let e = TrainConfig::load("small/tiny", &["critic.huber_delta=-1".into()]).unwrap_err();
+    assert!(e.to_string().contains("critic.huber_delta"), "{e}");
+}
+
+#[test]
+fn the_policy_must_fit_the_action_space() {
+    use marie::env::{ActionSpace, EnvSpec};
+    use marie::train::marie::dims_from_config;
+    let spec = |space: ActionSpace, dims: usize, bins: usize| EnvSpec {
+        name: "test-env".into(),
+        n_agents: 2,
+        obs_dim: 3,
+        state_dim: 4,
+        n_actions: bins,
+        action_dims: dims,
+        episode_limit: 10,
+        action_space: space,
+    };
+    let boxed = ActionSpace::BinnedContinuous {
+        low: vec![-1.0; 3],
+        high: vec![1.0; 3],
+    };
+    let tiny = |sets: &[&str]| {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        TrainConfig::load("small/tiny", &sets).unwrap()
+    };
+    let e = dims_from_config(&tiny(&[]), &spec(boxed.clone(), 3, 256)).unwrap_err();
+    assert!(e.to_string().contains("binned"), "{e}");
+    let e = dims_from_config(
+        &tiny(&["actor.policy=binned"]),
+        &spec(ActionSpace::Discrete, 1, 5),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("categorical"), "{e}");
+    let e = dims_from_config(
+        &tiny(&["actor.policy=binned", "env.action_bins=64"]),
+        &spec(boxed.clone(), 3, 256),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("env.action_bins = 256"), "{e}");
+    let (wm, ad) = dims_from_config(&tiny(&["actor.policy=binned"]), &spec(boxed, 3, 256)).unwrap();
+    assert_eq!((wm.action_dims, ad.action_dims), (3, 3));
+    assert_eq!(wm.step_tokens(), wm.tokens + 3 + 1);
+}
+
+#[test]
 fn unknown_key_names_the_nearest() {
     let e = TrainConfig::from_toml_str("[world_model]\nlayer = 3\n", &[]).unwrap_err();
     match &e {
@@ -207,13 +271,13 @@ fn set_overrides_and_type_errors() {
     let c = TrainConfig::load(
         "smac/3m",
         &[
-            "critic.value_norm=true".into(),
+            "critic.huber_delta=2.5".into(),
             "loop.min_buffer=2000".into(),
             "env.seed=3".into(),
         ],
     )
     .unwrap();
-    assert!(c.critic.value_norm);
+    assert_eq!(c.critic.huber_delta, 2.5);
     assert_eq!(c.train_loop.min_buffer, 2000);
     assert_eq!(c.env.seed, 3);
     assert!(c.to_toml().contains("[loop]"));

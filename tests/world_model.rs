@@ -74,16 +74,23 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         high: 3.0,
         sigma_bins: 0.75,
     };
-    for (agg, rl) in [
-        (Aggregation::Perceiver, None),
-        (Aggregation::SelfAttention, None),
-        (Aggregation::None, None),
-        (Aggregation::Perceiver, Some(hl)),
+    // (aggregation, reward loss, action tokens per agent D, avail head): D > 1 is the binned continuous
+    // layout [o_1..o_K, a_1..a_D, e], with and without the avail head (MaMuJoCo trains without it).
+    for (agg, rl, dims, predict_avail) in [
+        (Aggregation::Perceiver, None, 1, true),
+        (Aggregation::SelfAttention, None, 1, true),
+        (Aggregation::None, None, 1, true),
+        (Aggregation::Perceiver, Some(hl), 1, true),
+        (Aggregation::Perceiver, Some(hl), 3, false),
+        (Aggregation::SelfAttention, None, 2, true),
     ] {
         let mut d = tiny_dims(agg);
         if let Some(rl) = rl {
             d.reward_loss = rl;
         }
+        d.action_dims = dims;
+        d.predict_avail = predict_avail;
+        let case = format!("{agg:?} D={dims} avail head {predict_avail}");
         let (b, n, l, k, a) = (2usize, d.n_agents, 4usize, d.tokens, d.n_actions);
         let mut rng = Rng::new(seed("wm-losses"));
         let mut store = ParamStore::new();
@@ -92,7 +99,7 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         let t = l * d.step_tokens();
         let inp = WindowInputs {
             tokens: g.input("tokens", &[b, n, l, k], DType::U32).unwrap(),
-            actions: g.input("actions", &[b, n, l], DType::U32).unwrap(),
+            actions: g.input("actions", &[b, n, l, dims], DType::U32).unwrap(),
             rewards: g.input_f32("rewards", &[b, l]).unwrap(),
             reward_target: rl.map(|_| g.input_f32("reward_target", &[b, l, 9]).unwrap()),
             dones: g.input_f32("dones", &[b, l]).unwrap(),
@@ -117,7 +124,10 @@ fn world_model_losses_match_reference_for_every_aggregation() {
             "tokens".into(),
             (vec![b, n, l, k], r(&mut rng, b * n * l * k, d.codes)),
         );
-        vals.insert("actions".into(), (vec![b, n, l], r(&mut rng, b * n * l, a)));
+        vals.insert(
+            "actions".into(),
+            (vec![b, n, l, dims], r(&mut rng, b * n * l * dims, a)),
+        );
         vals.insert(
             "rewards".into(),
             (
@@ -189,7 +199,7 @@ fn world_model_losses_match_reference_for_every_aggregation() {
             .enumerate()
         {
             assert_close(
-                &format!("{agg:?} loss {name}"),
+                &format!("{case} loss {name}"),
                 &got[i],
                 &reference[i].data,
                 Tol {
@@ -207,7 +217,7 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         for (j, &p) in params.iter().enumerate() {
             let name = store.name(g.param_of(p).unwrap()).to_string();
             assert_close(
-                &format!("{agg:?} grad {name}"),
+                &format!("{case} grad {name}"),
                 &got[5 + j],
                 &reference[5 + j].data,
                 Tol {
@@ -221,34 +231,45 @@ fn world_model_losses_match_reference_for_every_aggregation() {
 
 #[test]
 fn kv_cached_passes_equal_the_full_sequence_forward() {
+    // D = 2 is the binned continuous layout: [a_1, a_2, e] go through the cache in one pass.
+    for dims in [1usize, 2] {
+        kv_cached_passes_equal_the_full_sequence_forward_with(dims);
+    }
+}
+
+fn kv_cached_passes_equal_the_full_sequence_forward_with(dims: usize) {
     use marie::world_model::dynamics::KvCaches;
-    let d = tiny_dims(Aggregation::Perceiver);
+    let mut d = tiny_dims(Aggregation::Perceiver);
+    d.action_dims = dims;
     let (n, l, k, w) = (d.n_agents, 3usize, d.tokens, d.width);
     let mut rng = Rng::new(seed("kv-consistency"));
     let mut store = ParamStore::new();
     let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
     let tokens: Vec<u32> = (0..n * l * k).map(|_| rng.below(d.codes) as u32).collect();
-    let actions: Vec<u32> = (0..n * l).map(|_| rng.below(d.n_actions) as u32).collect();
+    let actions: Vec<u32> = (0..n * l * dims)
+        .map(|_| rng.below(d.n_actions) as u32)
+        .collect();
     let mut g = Graph::new();
     let tk = g.constant_u32(&[1, n, l, k], &tokens).unwrap();
-    let ac = g.constant_u32(&[1, n, l], &actions).unwrap();
+    let ac = g.constant_u32(&[1, n, l, dims], &actions).unwrap();
     let full = dynm
         .hidden(&mut g, &store, tk, ac, None, Dropout::OFF)
-        .unwrap(); // [N, L, K+2, W]
-                   // The same sequence through the cache: K tokens, then [a, e], then per step token by token and [a, e].
+        .unwrap(); // [N, L, K+D+1, W]
+                   // The same sequence through the cache: K tokens, then [a_1..a_D, e], then per step token by token
+                   // and [a_1..a_D, e].
     let caches = KvCaches::new(&mut store, "test", d.layers, n, l * d.step_tokens(), w).unwrap();
     let pos_id = store
         .state_or_zeros("test.pos", marie::graph::Meta::u32(&[1]))
         .unwrap();
     let pos = g.param(&store, pos_id);
     let tk_r = g.reshape(tk, &[n, l, k]).unwrap();
-    let ac_r = g.reshape(ac, &[n, l]).unwrap();
+    let ac_r = g.reshape(ac, &[n, l, dims]).unwrap();
     let mut cached = vec![]; // (step, first slot, hidden [N, m, W])
     for t in 0..l {
         let tt = g.slice(tk_r, 1, t, 1).unwrap();
         let tt = g.reshape(tt, &[n, k]).unwrap();
         let at = g.slice(ac_r, 1, t, 1).unwrap();
-        let at = g.reshape(at, &[n]).unwrap();
+        let at = g.reshape(at, &[n, dims]).unwrap();
         let (oe, ae) = dynm.step_embeddings(&mut g, &store, tt, at).unwrap();
         if t == 0 {
             let h = dynm.cached_pass(&mut g, &store, oe, pos, &caches).unwrap();
@@ -263,12 +284,12 @@ fn kv_cached_passes_equal_the_full_sequence_forward() {
             }
         }
         let ctx = g.concat(&[oe, ae], 1).unwrap();
-        let ctx = g.reshape(ctx, &[1, n, k + 1, w]).unwrap();
+        let ctx = g.reshape(ctx, &[1, n, k + dims, w]).unwrap();
         let e = dynm.aggregate(&mut g, &store, ctx, Dropout::OFF).unwrap();
         let e = g.reshape(e, &[n, 1, w]).unwrap();
         let x = g.concat(&[ae, e], 1).unwrap();
         let h = dynm.cached_pass(&mut g, &store, x, pos, &caches).unwrap();
-        g.increment(pos, 2).unwrap();
+        g.increment(pos, dims as u32 + 1).unwrap();
         cached.push((t, k, h));
     }
     store.attach(&gpu()).unwrap();
@@ -291,7 +312,7 @@ fn kv_cached_passes_equal_the_full_sequence_forward() {
                 let row = &h[(agent * m + q) * w..(agent * m + q + 1) * w];
                 // f32 both ways, different summation order inside attention: 1e-4.
                 assert_close(
-                    &format!("step {t} slot {} agent {agent}", slot + q),
+                    &format!("D={dims} step {t} slot {} agent {agent}", slot + q),
                     row,
                     &want,
                     Tol {

@@ -549,6 +549,10 @@ pub const EMBEDDED: &[(&str, &str)] = &[
     ),
     ("small/mpe", include_str!("../../configs/small/mpe.toml")),
     ("small/tiny", include_str!("../../configs/small/tiny.toml")),
+    (
+        "small/halfcheetah",
+        include_str!("../../configs/small/halfcheetah.toml"),
+    ),
 ];
 
 /// Names of the embedded configs.
@@ -814,7 +818,10 @@ impl TrainConfig {
         if self.actor.std_scale != d.actor.std_scale {
             return Err(not_yet(
                 "actor.std_scale",
-                format!("{} (it scales the std of the Gaussian policy)", self.actor.std_scale),
+                format!(
+                    "{} (it scales the std of the Gaussian policy)",
+                    self.actor.std_scale
+                ),
                 "remove the key",
             ));
         }
