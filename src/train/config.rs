@@ -549,6 +549,10 @@ pub const EMBEDDED: &[(&str, &str)] = &[
     ),
     ("small/mpe", include_str!("../../configs/small/mpe.toml")),
     ("small/tiny", include_str!("../../configs/small/tiny.toml")),
+    (
+        "small/halfcheetah",
+        include_str!("../../configs/small/halfcheetah.toml"),
+    ),
 ];
 
 /// Names of the embedded configs.
