@@ -74,15 +74,18 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         high: 3.0,
         sigma_bins: 0.75,
     };
-    // (aggregation, reward loss, action tokens per agent D, avail head): D > 1 is the binned continuous
-    // layout [o_1..o_K, a_1..a_D, e], with and without the avail head (MaMuJoCo trains without it).
-    for (agg, rl, dims, predict_avail) in [
-        (Aggregation::Perceiver, None, 1, true),
-        (Aggregation::SelfAttention, None, 1, true),
-        (Aggregation::None, None, 1, true),
-        (Aggregation::Perceiver, Some(hl), 1, true),
-        (Aggregation::Perceiver, Some(hl), 3, false),
-        (Aggregation::SelfAttention, None, 2, true),
+    // (aggregation, reward loss, action tokens per agent D, avail head, centralized): D > 1 is the binned
+    // continuous layout [o_1..o_K, a_1..a_D, e], with and without the avail head (MaMuJoCo trains without
+    // it); centralized is the joint-sequence ablation.
+    for (agg, rl, dims, predict_avail, centralized) in [
+        (Aggregation::Perceiver, None, 1, true, false),
+        (Aggregation::SelfAttention, None, 1, true, false),
+        (Aggregation::None, None, 1, true, false),
+        (Aggregation::Perceiver, Some(hl), 1, true, false),
+        (Aggregation::Perceiver, Some(hl), 3, false, false),
+        (Aggregation::SelfAttention, None, 2, true, false),
+        (Aggregation::None, None, 1, true, true),
+        (Aggregation::None, Some(hl), 2, true, true),
     ] {
         let mut d = tiny_dims(agg);
         if let Some(rl) = rl {
@@ -90,7 +93,9 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         }
         d.action_dims = dims;
         d.predict_avail = predict_avail;
-        let case = format!("{agg:?} D={dims} avail head {predict_avail}");
+        d.centralized = centralized;
+        let case = format!("{agg:?} D={dims} avail head {predict_avail} centralized {centralized}");
+        let seqs = d.sequences();
         let (b, n, l, k, a) = (2usize, d.n_agents, 4usize, d.tokens, d.n_actions);
         let mut rng = Rng::new(seed("wm-losses"));
         let mut store = ParamStore::new();
@@ -106,7 +111,7 @@ fn world_model_losses_match_reference_for_every_aggregation() {
             avail_next: g.input_f32("avail_next", &[b, n, l, a]).unwrap(),
             valid: g.input_f32("valid", &[b, l]).unwrap(),
             next_valid: g.input_f32("next_valid", &[b, l]).unwrap(),
-            segments: g.input("segments", &[b * n, t], DType::U32).unwrap(),
+            segments: g.input("segments", &[b * seqs, t], DType::U32).unwrap(),
         };
         let losses = dynm.losses(&mut g, &store, &inp, Dropout::OFF).unwrap();
         let params = marie::nn::param_values(&mut g, &store, &store.weights());
@@ -162,10 +167,10 @@ fn world_model_losses_match_reference_for_every_aggregation() {
             "next_valid".into(),
             (vec![b, l], next_valid.iter().map(|&x| x as f64).collect()),
         );
-        let bias = token_segments(&segments, b, n, l, d.step_tokens());
+        let bias = token_segments(&segments, b, seqs, l, d.step_tokens());
         vals.insert(
             "segments".into(),
-            (vec![b * n, t], bias.iter().map(|&x| x as f64).collect()),
+            (vec![b * seqs, t], bias.iter().map(|&x| x as f64).collect()),
         );
         let inputs: HashMap<String, HostTensor> = vals
             .iter()
@@ -231,17 +236,25 @@ fn world_model_losses_match_reference_for_every_aggregation() {
 
 #[test]
 fn kv_cached_passes_equal_the_full_sequence_forward() {
-    // D = 2 is the binned continuous layout: [a_1, a_2, e] go through the cache in one pass.
-    for dims in [1usize, 2] {
-        kv_cached_passes_equal_the_full_sequence_forward_with(dims);
+    // D = 2 is the binned continuous layout: [a_1, a_2, e] go through the cache in one pass; centralized
+    // runs one joint sequence [o^1..o^N, a^1..a^N, e] per step, as imagination feeds it.
+    for (dims, centralized) in [(1usize, false), (2, false), (1, true), (2, true)] {
+        kv_cached_passes_equal_the_full_sequence_forward_with(dims, centralized);
     }
 }
 
-fn kv_cached_passes_equal_the_full_sequence_forward_with(dims: usize) {
+fn kv_cached_passes_equal_the_full_sequence_forward_with(agent_dims: usize, centralized: bool) {
     use marie::world_model::dynamics::KvCaches;
-    let mut d = tiny_dims(Aggregation::Perceiver);
-    d.action_dims = dims;
-    let (n, l, k, w) = (d.n_agents, 3usize, d.tokens, d.width);
+    let mut d = tiny_dims(if centralized {
+        Aggregation::None
+    } else {
+        Aggregation::Perceiver
+    });
+    d.action_dims = agent_dims;
+    d.centralized = centralized;
+    let (agents, l, w) = (d.n_agents, 3usize, d.width);
+    // Sizes of the transformer's sequences.
+    let (n, k, dims) = (d.sequences(), d.seq_obs_tokens(), d.seq_action_tokens());
     let mut rng = Rng::new(seed("kv-consistency"));
     let mut store = ParamStore::new();
     let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
@@ -250,8 +263,12 @@ fn kv_cached_passes_equal_the_full_sequence_forward_with(dims: usize) {
         .map(|_| rng.below(d.n_actions) as u32)
         .collect();
     let mut g = Graph::new();
-    let tk = g.constant_u32(&[1, n, l, k], &tokens).unwrap();
-    let ac = g.constant_u32(&[1, n, l, dims], &actions).unwrap();
+    let tk = g.constant_u32(&[1, agents, l, d.tokens], &tokens).unwrap();
+    let ac = g
+        .constant_u32(&[1, agents, l, agent_dims], &actions)
+        .unwrap();
+    let tk = dynm.to_sequences(&mut g, tk).unwrap();
+    let ac = dynm.to_sequences(&mut g, ac).unwrap();
     let full = dynm
         .hidden(&mut g, &store, tk, ac, None, Dropout::OFF)
         .unwrap(); // [N, L, K+D+1, W]
@@ -312,7 +329,10 @@ fn kv_cached_passes_equal_the_full_sequence_forward_with(dims: usize) {
                 let row = &h[(agent * m + q) * w..(agent * m + q + 1) * w];
                 // f32 both ways, different summation order inside attention: 1e-4.
                 assert_close(
-                    &format!("D={dims} step {t} slot {} agent {agent}", slot + q),
+                    &format!(
+                        "D={agent_dims} centralized {centralized} step {t} slot {} sequence {agent}",
+                        slot + q
+                    ),
                     row,
                     &want,
                     Tol {
