@@ -271,3 +271,23 @@ fn checkpoint_round_trip_is_bitwise_and_bad_files_are_refused() {
     assert!(e.contains("'not.there' is missing"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn matmul_flops_count_products_of_every_node() {
+    let mut g = Graph::new();
+    let a = g.input_f32("a", &[5, 7, 13]).unwrap();
+    let b = g.input_f32("b", &[13, 3]).unwrap();
+    let ab = g.matmul(a, b).unwrap(); // [5, 7, 3]: 2 * 5*7*3*13
+    let r = g.relu(ab).unwrap(); // elementwise: not counted
+    let w = g.input_f32("w", &[3, 8]).unwrap();
+    let bias = g.input_f32("bias", &[8]).unwrap();
+    let x = g
+        .linear(r, w, Some(bias), marie::graph::ops::matmul::Act::Relu)
+        .unwrap(); // [5, 7, 8]: 2 * 35*8*3
+    let q = g.reshape(x, &[5, 7, 8]).unwrap();
+    g.causal_attention(q, q, q, 2, None).unwrap(); // 4 * 5 * 2 heads * 28 pairs * 4
+    let kv = g.input_f32("kv", &[5, 11, 8]).unwrap();
+    g.cross_attention(q, kv, kv, 2).unwrap(); // 4 * 5 * 2 * 7*11 * 4
+    let want = 2 * 5 * 7 * 3 * 13 + 2 * 35 * 8 * 3 + 4 * 5 * 2 * 28 * 4 + 4 * 5 * 2 * 77 * 4;
+    assert_eq!(g.matmul_flops(), want as u64);
+}

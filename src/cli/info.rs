@@ -11,10 +11,13 @@ pub struct InfoArgs {
     /// Count the parameters of the model a training config builds (e.g. smac/3s_vs_5z, small/3m).
     #[arg(long)]
     pub model: Option<String>,
+    /// With --model: override config keys, e.g. `--set world_model.aggregation=self_attention`.
+    #[arg(long = "set")]
+    pub set: Vec<String>,
 }
 
 fn model_info(args: &InfoArgs, config: &str) -> Result<()> {
-    let cfg = marie::train::TrainConfig::load(config, &[])?;
+    let cfg = marie::train::TrainConfig::load(config, &args.set)?;
     let env = marie::env::registry::make_env(&cfg.env.name)?;
     let (wm, ad) = marie::train::marie::dims_from_config(&cfg, env.spec())?;
     let pc = marie::world_model::count_params(&wm, &ad)?;
@@ -43,6 +46,13 @@ fn model_info(args: &InfoArgs, config: &str) -> Result<()> {
     println!(
         "  {:12} {:>12}  ({:.1} MiB in f32)",
         "total", pc.total_params, pc.total_mib_f32
+    );
+    println!(
+        "forward FLOPs per env step ({} aggregation{}): aggregation {:.3} GFLOP, world model {:.3} GFLOP",
+        cfg.world_model.aggregation,
+        if wm.centralized { ", centralized" } else { "" },
+        pc.aggregation_flops_per_step as f64 / 1e9,
+        pc.world_model_flops_per_step as f64 / 1e9
     );
     Ok(())
 }

@@ -199,6 +199,17 @@ impl Graph {
     }
 
     /// `apply` for single-output ops.
+    /// Matrix-product FLOPs of every node (see [`Op::matmul_flops`]).
+    pub fn matmul_flops(&self) -> u64 {
+        self.nodes
+            .iter()
+            .map(|n| {
+                let metas: Vec<Meta> = n.inputs.iter().map(|&t| self.meta(t).clone()).collect();
+                n.op.matmul_flops(&metas)
+            })
+            .sum()
+    }
+
     pub fn apply1(&mut self, op: impl Op + 'static, inputs: &[Tensor]) -> Result<Tensor> {
         Ok(self.apply(op, inputs)?[0])
     }

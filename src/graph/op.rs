@@ -142,4 +142,11 @@ pub trait Op: std::fmt::Debug + Send + Sync {
     fn has_side_effects(&self) -> bool {
         false
     }
+
+    /// Floating-point operations of the op's matrix products (2 per multiply-add), for model FLOPs
+    /// counts; 0 for ops whose cost is memory traffic (elementwise, reductions, copies).
+    fn matmul_flops(&self, inputs: &[Meta]) -> u64 {
+        let _ = inputs;
+        0
+    }
 }

@@ -206,6 +206,12 @@ pub struct ParamCounts {
     pub critic: usize,
     pub total_params: usize,
     pub total_mib_f32: f64,
+    /// Forward matrix-product FLOPs of the aggregation for one environment step (all agents): the
+    /// paper's Perceiver vs self-attention comparison.
+    pub aggregation_flops_per_step: u64,
+    /// Forward matrix-product FLOPs of the whole dynamics model (embeddings, aggregation, transformer over
+    /// the full context window, heads) per environment step of the window.
+    pub world_model_flops_per_step: u64,
 }
 
 /// Builds every component at the given sizes in a fresh store and counts its weights.
@@ -216,7 +222,8 @@ pub fn count_params(
     let mut store = crate::graph::ParamStore::new();
     let mut rng = crate::rng::Rng::new(0);
     ObsTokenizer::new(&mut store, &mut rng, wm)?;
-    Dynamics::new(&mut store, &mut rng, wm)?;
+    let dynm = Dynamics::new(&mut store, &mut rng, wm)?;
+    let (aggregation_flops_per_step, world_model_flops_per_step) = forward_flops(&dynm, &store)?;
     crate::agent::Actor::new(&mut store, &mut rng, agent)?;
     crate::agent::Critic::new(&mut store, &mut rng, agent)?;
     let c = |p: &str| store.count_under(p);
@@ -229,6 +236,8 @@ pub fn count_params(
         heads: c("heads."),
         actor: c("actor."),
         critic: c("critic."),
+        aggregation_flops_per_step,
+        world_model_flops_per_step,
         ..Default::default()
     };
     pc.total_params = pc.tokenizer
@@ -240,4 +249,48 @@ pub fn count_params(
         + pc.critic;
     pc.total_mib_f32 = pc.total_params as f64 * 4.0 / (1024.0 * 1024.0);
     Ok(pc)
+}
+
+/// Forward matrix-product FLOPs per environment step: the aggregation alone, and the dynamics model over a
+/// full context window divided by its steps (counted from the graphs the model builds).
+fn forward_flops(
+    dynm: &Dynamics,
+    store: &crate::graph::ParamStore,
+) -> crate::graph::Result<(u64, u64)> {
+    use crate::graph::{DType, Graph};
+    let d = &dynm.dims;
+    let mut g = Graph::new();
+    let ctx = g.input_f32("ctx", &[1, d.sequences(), d.context_tokens(), d.width])?;
+    dynm.aggregate(&mut g, store, ctx, crate::nn::blocks::Dropout::OFF)?;
+    let aggregation = g.matmul_flops();
+    let l = d.context_steps;
+    let mut g = Graph::new();
+    let per_agent = |g: &mut Graph, name: &str, last: usize| {
+        g.input(name, &[1, d.n_agents, l, last], DType::U32)
+    };
+    let tokens = per_agent(&mut g, "tokens", d.tokens)?;
+    let actions = per_agent(&mut g, "actions", d.action_dims)?;
+    let tokens = dynm.to_sequences(&mut g, tokens)?;
+    let actions = dynm.to_sequences(&mut g, actions)?;
+    let h = dynm.hidden(
+        &mut g,
+        store,
+        tokens,
+        actions,
+        None,
+        crate::nn::blocks::Dropout::OFF,
+    )?;
+    // Heads as training applies them: next-token logits at obs slots 0..K-1 and at e; the rest at e.
+    let he = g.slice(h, 2, d.context_tokens(), 1)?;
+    if d.seq_obs_tokens() > 1 {
+        let ho = g.slice(h, 2, 0, d.seq_obs_tokens() - 1)?;
+        dynm.heads.obs.forward(&mut g, store, ho)?;
+    }
+    dynm.heads.obs.forward(&mut g, store, he)?;
+    dynm.heads.reward.forward(&mut g, store, he)?;
+    dynm.heads.discount.forward(&mut g, store, he)?;
+    if let Some(avail) = &dynm.heads.avail {
+        avail.forward(&mut g, store, he)?;
+    }
+    Ok((aggregation, g.matmul_flops() / l as u64))
 }

@@ -300,6 +300,17 @@ impl Op for Attention {
             if self.segmented { "_segmented" } else { "" }
         )
     }
+    fn matmul_flops(&self, i: &[Meta]) -> u64 {
+        let refs: Vec<&Meta> = i.iter().collect();
+        let Ok(d) = self.check(&refs) else { return 0 };
+        // Scores and the weighted sum: 2 products of dh multiply-adds per visible (query, key) pair.
+        let pairs = if self.causal {
+            d.tq * (d.tq + 1) / 2
+        } else {
+            d.tq * d.tk
+        };
+        4 * (d.b * d.h * pairs * d.dh) as u64
+    }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         let d = self.check(i)?;
         Ok(vec![i[0].clone(), Meta::f32(&[d.b, d.h, d.tq])])

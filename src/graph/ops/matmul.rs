@@ -419,6 +419,11 @@ impl Op for Matmul {
         let (_, out) = self.gemm(&i[0].shape, &i[1].shape)?;
         Ok(vec![Meta::f32(&out)])
     }
+    fn matmul_flops(&self, i: &[Meta]) -> u64 {
+        self.gemm(&i[0].shape, &i[1].shape)
+            .map(|(g, _)| 2 * (g.batch * g.m * g.n * g.k) as u64)
+            .unwrap_or(0)
+    }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
         let (g, _) = self
             .gemm(&i[0].shape, &i[1].shape)
@@ -545,6 +550,9 @@ impl Op for MatmulEx {
                 Act::Sigmoid => "_sigmoid",
             }
         )
+    }
+    fn matmul_flops(&self, i: &[Meta]) -> u64 {
+        self.mm().matmul_flops(&i[..2])
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         let want = 2 + self.bias as usize;
