@@ -155,6 +155,53 @@ fn ppo_value_loss_and_gradient() {
 }
 
 #[test]
+fn huber_value_loss_and_gradient() {
+    use marie::agent::ppo::huber_value_loss;
+    // Errors spread over [-6, 6] with delta 1.5 and 4: both the quadratic and the linear branch.
+    for (b, delta) in [(1usize, 1.5f32), (37, 1.5), (500, 4.0)] {
+        let specs = vec![
+            f(&[b, 3], Gen::Uniform(-3.0, 3.0)),
+            fixed(&[b, 3], Gen::Uniform(-3.0, 3.0)),
+        ];
+        let gt = Tol {
+            atol: 1e-4 / b as f64,
+            rtol: 1e-3,
+        };
+        check_op(
+            &format!("huber_value_loss B={b} delta={delta}"),
+            &specs,
+            TOL,
+            gt,
+            |g, x| huber_value_loss(g, x[0], x[1], delta),
+        );
+    }
+    // Against the textbook definition on known errors.
+    let errors = [0.5f32, -1.0, 3.0, -7.0];
+    let delta = 2.0f32;
+    let mut g = marie::graph::Graph::new();
+    let v = g.constant_f32(&[4], &errors).unwrap();
+    let r = g.constant_f32(&[4], &[0.0; 4]).unwrap();
+    let loss = huber_value_loss(&mut g, v, r, delta).unwrap();
+    let store = marie::graph::ParamStore::new();
+    let exe = marie::graph::GpuExecutor::compile(&gpu(), &g, &store, &[loss]).unwrap();
+    exe.run().unwrap();
+    let got = exe.read_one(loss).unwrap()[0] as f64;
+    let want = errors
+        .iter()
+        .map(|&x| {
+            let (x, d) = (x.abs() as f64, delta as f64);
+            if x <= d {
+                0.5 * x * x
+            } else {
+                d * (x - 0.5 * d)
+            }
+        })
+        .sum::<f64>()
+        / 4.0;
+    assert!((got - want).abs() < 1e-5, "huber {got} vs {want}");
+}
+
+#[test]
 fn ppo_from_logits_end_to_end() {
     // Actor loss from masked logits: log-prob of taken actions and entropy, back to the logits.
     for (b, a) in [(1usize, 2usize), (37, 11), (300, 15)] {

@@ -189,6 +189,12 @@ fn the_policy_must_fit_the_action_space() {
     .unwrap_err();
     assert!(e.to_string().contains("categorical"), "{e}");
     let e = dims_from_config(
+        &tiny(&["env.action_bins=64"]),
+        &spec(ActionSpace::Discrete, 1, 5),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("env.action_bins"), "{e}");
+    let e = dims_from_config(
         &tiny(&["actor.policy=binned", "env.action_bins=64"]),
         &spec(boxed.clone(), 3, 256),
     )

@@ -82,6 +82,22 @@ pub fn normalize(adv: &mut [f32], eps: f64) {
     }
 }
 
+/// Mean Huber loss `[1]` of values against returns: `0.5 x^2` for errors `|x| <= delta`, `delta (|x| - delta / 2)`
+/// beyond, so it equals the 0.5 MSE value loss for small errors.
+pub fn huber_value_loss(
+    g: &mut Graph,
+    values: Tensor,
+    returns: Tensor,
+    delta: f32,
+) -> Result<Tensor> {
+    // huber_delta(x) = delta^2 smooth_l1(x / delta).
+    let v = g.scale(values, 1.0 / delta)?;
+    let r = g.scale(returns, 1.0 / delta)?;
+    let h = g.smooth_l1(v, r)?;
+    let h = g.mean_all(h)?;
+    g.scale(h, delta * delta)
+}
+
 /// Scalars a PPO update reports, in this order.
 pub const PPO_STATS: [&str; 6] = [
     "losses/policy_loss",
@@ -191,18 +207,11 @@ impl PpoStep {
         let (actor_loss, pstats) =
             g.ppo_policy_loss(logp, old_m, adv_m, entropy, cfg.clip, cfg.entropy_coef)?;
         let values = critic.values(&mut g, store, obs_m)?; // [mb, N]
+                                                           // The logged value loss stays the 0.5 MSE whichever loss trains the critic.
         let (mse_loss, vstats) = g.ppo_value_loss(values, ret_m, None, None)?;
         let value_loss = match cfg.huber_delta {
             None => mse_loss,
-            // huber_delta(x) = delta^2 smooth_l1(x / delta): 0.5 x^2 inside the delta, linear outside, so
-            // the loss equals the 0.5 MSE one for small errors.
-            Some(delta) => {
-                let v = g.scale(values, 1.0 / delta)?;
-                let r = g.scale(ret_m, 1.0 / delta)?;
-                let h = g.smooth_l1(v, r)?;
-                let h = g.mean_all(h)?;
-                g.scale(h, delta * delta)?
-            }
+            Some(delta) => huber_value_loss(&mut g, values, ret_m, delta)?,
         };
         let value_loss = if cfg.value_coef != 0.5 {
             g.scale(value_loss, cfg.value_coef / 0.5)?

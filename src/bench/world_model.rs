@@ -94,7 +94,7 @@ pub fn run(
     )?;
     x.set_input_u32(
         "actions",
-        &(0..b * n * l)
+        &(0..b * n * l * wmd.action_dims)
             .map(|_| rng.below(a) as u32)
             .collect::<Vec<_>>(),
     )?;

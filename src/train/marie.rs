@@ -60,7 +60,16 @@ pub type Result<T> = std::result::Result<T, TrainError>;
 /// The world-model and agent sizes a config asks for on an environment.
 pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModelDims, AgentDims)> {
     match (&spec.action_space, cfg.actor.policy.as_str()) {
-        (ActionSpace::Discrete, "categorical") => {}
+        (ActionSpace::Discrete, "categorical") => {
+            let default_bins = crate::train::config::EnvConfig::default().action_bins;
+            if cfg.env.action_bins != default_bins {
+                return Err(TrainError::Unsupported(format!(
+                    "env.action_bins = {} bins continuous actions, but {} has discrete actions: remove \
+                     env.action_bins",
+                    cfg.env.action_bins, spec.name
+                )));
+            }
+        }
         (ActionSpace::BinnedContinuous { .. }, "binned") => {
             if spec.n_actions != cfg.env.action_bins {
                 return Err(TrainError::Unsupported(format!(
@@ -153,7 +162,7 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         heads: w.heads,
         mlp_mult: w.mlp_mult,
         dropout: w.dropout as f32,
-        // Imagination runs K + H (K + 2) positions; past the table the last row is reused (as positions
+        // Imagination runs K + H (K + D + 1) positions; past the table the last row is reused (as positions
         // past the reference's 270-slot table must be).
         context_steps: w.context_steps,
         perceiver_cross_heads: p.cross_heads,
@@ -366,6 +375,7 @@ impl Trainer {
             reward_sparse: cfg.env.reward_sparse,
             ..EnvOptions::default()
         };
+        // Bridge adapters bin continuous actions themselves (`bins`); `dims_from_config` checks the result.
         if cfg.env.action_bins != crate::train::config::EnvConfig::default().action_bins {
             if !cfg.env.name.starts_with("python:") {
                 return Err(TrainError::Unsupported(format!(
