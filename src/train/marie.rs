@@ -651,7 +651,7 @@ impl Trainer {
         if st.adapter != self.gpu.describe() {
             eprintln!("note: checkpoint written on '{}', resuming on '{}': results may differ in the last bits", st.adapter, self.gpu.describe());
         }
-        eprintln!("resumed from env step {step}");
+        eprintln!("restored the checkpoint at env step {step}");
         Ok(())
     }
 
