@@ -221,12 +221,24 @@ fn world_model_losses_match_reference_for_every_aggregation() {
 
 #[test]
 fn kv_cached_passes_equal_the_full_sequence_forward() {
+    kv_cached_passes_equal_full_forward(true);
+}
+
+#[test]
+fn unfused_kv_cached_passes_equal_the_full_sequence_forward() {
+    kv_cached_passes_equal_full_forward(false);
+}
+
+/// Step-by-step cached passes (K tokens, [a, e], then token by token) equal the training forward, through
+/// the fused decode kernel or the unfused graph ops (`MARIE_FUSED_DECODE=0`).
+fn kv_cached_passes_equal_full_forward(fused: bool) {
     use marie::world_model::dynamics::KvCaches;
     let d = tiny_dims(Aggregation::Perceiver);
     let (n, l, k, w) = (d.n_agents, 3usize, d.tokens, d.width);
-    let mut rng = Rng::new(seed("kv-consistency"));
+    let mut rng = Rng::new(seed(&format!("kv-consistency fused={fused}")));
     let mut store = ParamStore::new();
-    let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
+    let mut dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
+    dynm.fused_decode = fused;
     let tokens: Vec<u32> = (0..n * l * k).map(|_| rng.below(d.codes) as u32).collect();
     let actions: Vec<u32> = (0..n * l).map(|_| rng.below(d.n_actions) as u32).collect();
     let mut g = Graph::new();

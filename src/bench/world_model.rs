@@ -25,32 +25,57 @@ pub struct WorldModelReport {
     pub agents: usize,
     pub steps: usize,
     pub tokens_per_step: usize,
-    pub train_step_ms: f64,
-    pub tokens_per_second: f64,
-    pub train_dispatches: usize,
-    pub train_intermediate_mib: f64,
+    /// None with `skip_train`.
+    pub train: Option<TrainStepReport>,
     pub store_mib: f64,
     pub imagination_streams: usize,
     pub imagination_horizon: usize,
-    pub imagination_rollout_ms: f64,
-    pub imagination_agent_steps_per_second: f64,
+    /// Fused decode first, then unfused; their rollouts alternate, so both see the same load.
+    pub imagination: Vec<ImaginationReport>,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TrainStepReport {
+    pub step_ms: f64,
+    pub tokens_per_second: f64,
+    pub dispatches: usize,
+    pub intermediate_mib: f64,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ImaginationReport {
+    pub fused_decode: bool,
+    pub rollout_ms: f64,
+    pub agent_steps_per_second: f64,
     pub dispatches_per_token: f64,
 }
 
-/// `batch` and `streams` override the config's world-model batch and rollout count (None: as configured).
+/// What to measure; `batch`, `streams` and `horizon` override the config (None: as configured).
+#[derive(Clone, Debug, Default)]
+pub struct WorldModelBench {
+    pub batch: Option<usize>,
+    pub streams: Option<usize>,
+    pub horizon: Option<usize>,
+    pub reps: usize,
+    /// Imagination only (the paper's training step takes minutes on the software adapter).
+    pub skip_train: bool,
+}
+
 pub fn run(
     gpu: &Arc<Gpu>,
     config: &str,
-    batch: Option<usize>,
-    streams: Option<usize>,
-    reps: usize,
+    opts: &WorldModelBench,
 ) -> Result<WorldModelReport, TrainError> {
+    let reps = opts.reps;
     let mut cfg = TrainConfig::load(config, &[])?;
-    if let Some(b) = batch {
+    if let Some(b) = opts.batch {
         cfg.world_model.batch = b;
     }
-    if let Some(s) = streams {
+    if let Some(s) = opts.streams {
         cfg.imagination.n_rollouts = s;
+    }
+    if let Some(h) = opts.horizon {
+        cfg.imagination.horizon = h;
     }
     let env = make_env(&cfg.env.name)?;
     let spec = env.spec().clone();
@@ -67,61 +92,71 @@ pub fn run(
         cfg.world_model.context_steps,
         cfg.world_model.batch,
     );
-    let shape = WindowShape {
-        batch: b,
-        agents: n,
-        steps: l,
-    };
-    let ws = WorldModelStep::build(
-        gpu,
-        &mut store,
-        &tok,
-        &dynm,
-        shape,
-        &AdamWConfig {
-            lr: 1e-4,
-            max_grad_norm: Some(10.0),
-            ..Default::default()
-        },
-    )?;
-    let x = &ws.exe;
     let (od, a) = (spec.obs_dim, spec.n_actions);
-    x.set_input_f32(
-        "obs",
-        &(0..b * n * l * od)
-            .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
-            .collect::<Vec<_>>(),
-    )?;
-    x.set_input_u32(
-        "actions",
-        &(0..b * n * l)
-            .map(|_| rng.below(a) as u32)
-            .collect::<Vec<_>>(),
-    )?;
-    x.set_input_f32("rewards", &vec![0.1; b * l])?;
-    x.set_input_f32("dones", &vec![0.0; b * l])?;
-    x.set_input_f32("avail_next", &vec![1.0; b * n * l * a])?;
-    x.set_input_f32("valid", &vec![1.0; b * l])?;
-    x.set_input_f32("next_valid", &vec![1.0; b * l])?;
-    x.set_input_u32(
-        "segments",
-        &token_segments(&vec![0; b * l], b, n, l, wmd.step_tokens()),
-    )?;
-    let train_step_ms = crate::bench::overhead::time_runs(gpu, x, reps)?;
-    if std::env::var("MARIE_PROFILE").is_ok() {
-        // Per-dispatch times (each alone, own submit): where a step spends its time.
-        let mut prof = x.profile()?;
-        prof.sort_by(|a, b| b.1.partial_cmp(&a.1).unwrap());
-        let total: f64 = prof.iter().map(|p| p.1).sum();
-        eprintln!(
-            "world-model step profile: {total:.1} ms over {} dispatches; slowest:",
-            prof.len()
-        );
-        for (label, ms) in prof.iter().take(25) {
-            eprintln!("{ms:9.3} ms  {label}");
-        }
-    }
     let tokens = b * n * l * wmd.step_tokens();
+    let train = if opts.skip_train {
+        None
+    } else {
+        let shape = WindowShape {
+            batch: b,
+            agents: n,
+            steps: l,
+        };
+        let ws = WorldModelStep::build(
+            gpu,
+            &mut store,
+            &tok,
+            &dynm,
+            shape,
+            &AdamWConfig {
+                lr: 1e-4,
+                max_grad_norm: Some(10.0),
+                ..Default::default()
+            },
+        )?;
+        let x = &ws.exe;
+        x.set_input_f32(
+            "obs",
+            &(0..b * n * l * od)
+                .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+                .collect::<Vec<_>>(),
+        )?;
+        x.set_input_u32(
+            "actions",
+            &(0..b * n * l)
+                .map(|_| rng.below(a) as u32)
+                .collect::<Vec<_>>(),
+        )?;
+        x.set_input_f32("rewards", &vec![0.1; b * l])?;
+        x.set_input_f32("dones", &vec![0.0; b * l])?;
+        x.set_input_f32("avail_next", &vec![1.0; b * n * l * a])?;
+        x.set_input_f32("valid", &vec![1.0; b * l])?;
+        x.set_input_f32("next_valid", &vec![1.0; b * l])?;
+        x.set_input_u32(
+            "segments",
+            &token_segments(&vec![0; b * l], b, n, l, wmd.step_tokens()),
+        )?;
+        let step_ms = crate::bench::overhead::time_runs(gpu, x, reps)?;
+        if std::env::var("MARIE_PROFILE").is_ok() {
+            // Per-dispatch times (each alone, own submit): where a step spends its time.
+            let mut prof = x.profile()?;
+            prof.sort_by(|a, b| b.1.partial_cmp(&a.1).unwrap());
+            let total: f64 = prof.iter().map(|p| p.1).sum();
+            eprintln!(
+                "world-model step profile: {total:.1} ms over {} dispatches; slowest:",
+                prof.len()
+            );
+            for (label, ms) in prof.iter().take(25) {
+                eprintln!("{ms:9.3} ms  {label}");
+            }
+        }
+        Some(TrainStepReport {
+            step_ms,
+            tokens_per_second: tokens as f64 / (step_ms / 1e3),
+            dispatches: ws.exe.dispatch_count(),
+            intermediate_mib: ws.exe.intermediate_bytes() as f64 / (1 << 20) as f64,
+        })
+    };
 
     let ic = &cfg.imagination;
     let ishape = ImagineShape {
@@ -130,7 +165,16 @@ pub fn run(
         obs_temperature: 1.0,
         clamp_obs: true,
     };
-    let im = Imagination::build(gpu, &mut store, &tok, &dynm, &actor, &critic, &ad, ishape)?;
+    let mut unfused = dynm.clone();
+    unfused.fused_decode = false;
+    let mut fused = dynm;
+    fused.fused_decode = true;
+    let paths = [
+        Imagination::build(gpu, &mut store, &tok, &fused, &actor, &critic, &ad, ishape)?,
+        Imagination::build(
+            gpu, &mut store, &tok, &unfused, &actor, &critic, &ad, ishape,
+        )?,
+    ];
     let f = ad.frame_stack;
     let r = ic.n_rollouts * n;
     let frames: Vec<f32> = (0..r * f * od)
@@ -138,17 +182,33 @@ pub fn run(
         .collect();
     let fv = vec![1.0; r * f];
     let av = vec![1.0; r * a];
-    im.rollout(&frames, &fv, &av)?;
-    gpu.wait().map_err(crate::graph::GraphError::from)?;
-    let mut ts = vec![];
-    for _ in 0..reps.max(1) {
-        let t = Instant::now();
-        im.rollout(&frames, &fv, &av)?;
-        gpu.wait().map_err(crate::graph::GraphError::from)?;
-        ts.push(t.elapsed().as_secs_f64() * 1e3);
+    let mut times: [Vec<f64>; 2] = [vec![], vec![]];
+    // A warm-up rollout each (shader compilation), then alternating timed rollouts.
+    for rep in 0..=reps.max(1) {
+        for (im, ts) in paths.iter().zip(&mut times) {
+            let t = Instant::now();
+            im.rollout(&frames, &fv, &av)?;
+            gpu.wait().map_err(crate::graph::GraphError::from)?;
+            if rep > 0 {
+                ts.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
     }
-    ts.sort_by(|x, y| x.partial_cmp(y).unwrap());
-    let roll_ms = ts[ts.len() / 2];
+    let imagination = paths
+        .iter()
+        .zip(&mut times)
+        .zip([true, false])
+        .map(|((im, ts), fused_decode)| {
+            ts.sort_by(|x, y| x.partial_cmp(y).unwrap());
+            let rollout_ms = ts[ts.len() / 2];
+            ImaginationReport {
+                fused_decode,
+                rollout_ms,
+                agent_steps_per_second: (r * ic.horizon) as f64 / (rollout_ms / 1e3),
+                dispatches_per_token: im.dispatches_per_token(),
+            }
+        })
+        .collect();
     let store_bytes: u64 = store.entries().iter().map(|e| e.meta.bytes()).sum();
     Ok(WorldModelReport {
         config: config.into(),
@@ -157,15 +217,10 @@ pub fn run(
         agents: n,
         steps: l,
         tokens_per_step: tokens,
-        train_step_ms,
-        tokens_per_second: tokens as f64 / (train_step_ms / 1e3),
-        train_dispatches: ws.exe.dispatch_count(),
-        train_intermediate_mib: ws.exe.intermediate_bytes() as f64 / (1 << 20) as f64,
+        train,
         store_mib: store_bytes as f64 / (1 << 20) as f64,
         imagination_streams: ic.n_rollouts,
         imagination_horizon: ic.horizon,
-        imagination_rollout_ms: roll_ms,
-        imagination_agent_steps_per_second: (r * ic.horizon) as f64 / (roll_ms / 1e3),
-        dispatches_per_token: im.dispatches_per_token(),
+        imagination,
     })
 }

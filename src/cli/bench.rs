@@ -36,6 +36,12 @@ pub enum BenchWhat {
         /// Override the number of imagined rollouts.
         #[arg(long)]
         streams: Option<usize>,
+        /// Override the imagination horizon.
+        #[arg(long)]
+        horizon: Option<usize>,
+        /// Measure imagination only (fused and unfused decode), not the training step.
+        #[arg(long)]
+        skip_train: bool,
         #[arg(long, default_value_t = 3)]
         reps: usize,
         #[arg(long)]
@@ -72,17 +78,33 @@ pub fn run(args: &BenchArgs, gpu: &Arc<Gpu>) -> Result<()> {
             configs,
             batch,
             streams,
+            horizon,
+            skip_train,
             reps,
             json,
         } => {
+            let opts = marie::bench::world_model::WorldModelBench {
+                batch: *batch,
+                streams: *streams,
+                horizon: *horizon,
+                reps: *reps,
+                skip_train: *skip_train,
+            };
             let mut rows = vec![];
             for c in configs {
-                let r = marie::bench::world_model::run(gpu, c, *batch, *streams, *reps)?;
-                println!(
-                    "{}: train step {:.1} ms for B={} x N={} x L={} ({} tokens) -> {:.0} tokens/s, {} dispatches, {:.1} MiB pooled + {:.1} MiB params/state; imagination {} streams x H={} in {:.1} ms -> {:.0} agent-steps/s, {:.1} dispatches per generated token",
-                    r.config, r.train_step_ms, r.batch, r.agents, r.steps, r.tokens_per_step, r.tokens_per_second, r.train_dispatches, r.train_intermediate_mib, r.store_mib,
-                    r.imagination_streams, r.imagination_horizon, r.imagination_rollout_ms, r.imagination_agent_steps_per_second, r.dispatches_per_token
-                );
+                let r = marie::bench::world_model::run(gpu, c, &opts)?;
+                if let Some(t) = &r.train {
+                    println!(
+                        "{}: train step {:.1} ms for B={} x N={} x L={} ({} tokens) -> {:.0} tokens/s, {} dispatches, {:.1} MiB pooled + {:.1} MiB params/state",
+                        r.config, t.step_ms, r.batch, r.agents, r.steps, r.tokens_per_step, t.tokens_per_second, t.dispatches, t.intermediate_mib, r.store_mib
+                    );
+                }
+                for im in &r.imagination {
+                    println!(
+                        "{}: imagination ({} decode) {} streams x N={} x H={} in {:.1} ms -> {:.0} agent-steps/s, {:.1} dispatches per generated token",
+                        r.config, if im.fused_decode { "fused" } else { "unfused" }, r.imagination_streams, r.agents, r.imagination_horizon, im.rollout_ms, im.agent_steps_per_second, im.dispatches_per_token
+                    );
+                }
                 rows.push(r);
             }
             if let Some(p) = json {

@@ -125,6 +125,7 @@ pub struct AdapterProfile {
     pub max_workgroup_storage: u32,
     pub max_invocations: u32,
     pub max_storage_binding: u64,
+    pub max_storage_buffers_per_stage: u32,
 }
 
 /// A device and queue with a cache of shader modules and compute pipelines.
@@ -216,6 +217,7 @@ impl Gpu {
             max_workgroup_storage: limits.max_compute_workgroup_storage_size,
             max_invocations: limits.max_compute_invocations_per_workgroup,
             max_storage_binding: limits.max_storage_buffer_binding_size,
+            max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
         };
         Ok(Gpu {
             info,

@@ -27,6 +27,7 @@ pub fn shader_source(name: &str) -> Option<&'static str> {
         "sample" => shader!("sample.wgsl"),
         "ppo" => shader!("ppo.wgsl"),
         "attention" => shader!("attention.wgsl"),
+        "decode" => shader!("decode.wgsl"),
         _ => return None,
     })
 }
@@ -48,4 +49,5 @@ pub const SHADERS: &[&str] = &[
     "sample",
     "ppo",
     "attention",
+    "decode",
 ];

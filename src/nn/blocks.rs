@@ -3,8 +3,9 @@
 
 use super::attention::{CrossAttention, SelfAttention};
 use super::{Activation, LayerNorm, Linear, LinearInit, Mlp};
+use crate::graph::ops::decode::{DecodeBlockInputs, DecodeBlockOutputs};
 use crate::graph::params::{ParamId, ParamStore};
-use crate::graph::{Graph, Result, Tensor};
+use crate::graph::{Graph, GraphError, Result, Tensor};
 use crate::rng::Rng;
 
 /// Dropout settings for one forward pass: probability and the `u32 [1]` seed value (None: eval mode).
@@ -74,6 +75,67 @@ impl GptBlock {
         let m = self.mlp.forward(g, store, h)?;
         let m = drop.apply(g, m)?;
         g.add(x, m)
+    }
+
+    /// The block over n new tokens per stream `x [R, n, W]` at positions `pos..pos+n` with its KV caches
+    /// `[R, Tmax, W]`, as one fused inference-only kernel (`ops/decode.rs`): same math as `forward` via
+    /// `kv_append` + `kv_attention`. `positional` (a `[P, W]` table) is added to x first; `final_norm`
+    /// is applied to the output.
+    #[allow(clippy::too_many_arguments)]
+    pub fn decode(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        x: Tensor,
+        pos: Tensor,
+        caches: (Tensor, Tensor),
+        positional: Option<Tensor>,
+        final_norm: Option<&LayerNorm>,
+    ) -> Result<DecodeBlockOutputs> {
+        let [fc1, fc2] = &self.mlp.layers[..] else {
+            return Err(GraphError::Shape(format!(
+                "decode_block: the GPT block's MLP must have 2 layers, has {}",
+                self.mlp.layers.len()
+            )));
+        };
+        if !matches!(self.mlp.act, Activation::Gelu) || self.mlp.final_act {
+            return Err(GraphError::Shape(
+                "decode_block: the fused kernel implements a GELU MLP without a final activation"
+                    .into(),
+            ));
+        }
+        let mut weights = vec![];
+        for l in [&self.attn.qkv, &self.attn.proj, fc1, fc2] {
+            let b = l.b.ok_or_else(|| {
+                GraphError::Shape("decode_block: the GPT block's linears must have biases".into())
+            })?;
+            weights.push([l.w, b]);
+        }
+        let ids = [
+            [self.ln1.gamma, self.ln1.beta],
+            weights[0],
+            weights[1],
+            [self.ln2.gamma, self.ln2.beta],
+            weights[2],
+            weights[3],
+        ];
+        let ids = ids.concat();
+        let weights = std::array::from_fn(|k| g.param(store, ids[k]));
+        let final_norm =
+            final_norm.map(|ln| (g.param(store, ln.gamma), g.param(store, ln.beta), ln.eps));
+        g.decode_block(
+            self.attn.heads,
+            [self.ln1.eps, self.ln2.eps],
+            DecodeBlockInputs {
+                x,
+                pos,
+                weights,
+                kcache: caches.0,
+                vcache: caches.1,
+                positional,
+                final_norm,
+            },
+        )
     }
 
     pub fn params(&self) -> Vec<ParamId> {

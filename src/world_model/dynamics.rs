@@ -44,6 +44,9 @@ pub struct Dynamics {
     pub blocks: Vec<GptBlock>,
     pub ln_f: LayerNorm,
     pub heads: Heads,
+    /// `cached_pass` runs each GPT block as one fused decode kernel (default), or unfused (graph ops,
+    /// about 13 dispatches per block) with `MARIE_FUSED_DECODE=0`; the bench compares both.
+    pub fused_decode: bool,
 }
 
 /// Graph inputs of one world-model training window (names are the graph input names).
@@ -181,6 +184,7 @@ impl Dynamics {
             blocks,
             ln_f,
             heads,
+            fused_decode: std::env::var("MARIE_FUSED_DECODE").map_or(true, |v| v != "0"),
         })
     }
 
@@ -466,6 +470,34 @@ impl Dynamics {
     /// the transformer on the new tokens only; returns final hidden states `[R, n, W]`. Bump `pos` by n
     /// after this (nodes run in build order). No dropout: imagination is inference.
     pub fn cached_pass(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        x: Tensor,
+        pos: Tensor,
+        caches: &KvCaches,
+    ) -> Result<Tensor> {
+        if !self.fused_decode || self.blocks.is_empty() {
+            return self.cached_pass_unfused(g, store, x, pos, caches);
+        }
+        // One dispatch per block: the positional embedding folded into the first, ln_f into the last.
+        let table = g.param(store, self.pos_emb);
+        let last = self.blocks.len() - 1;
+        let mut x = x;
+        for (l, blk) in self.blocks.iter().enumerate() {
+            let kc = g.param(store, caches.k[l]);
+            let vc = g.param(store, caches.v[l]);
+            let positional = (l == 0).then_some(table);
+            let final_norm = (l == last).then_some(&self.ln_f);
+            x = blk
+                .decode(g, store, x, pos, (kc, vc), positional, final_norm)?
+                .y;
+        }
+        Ok(x)
+    }
+
+    /// `cached_pass` from graph ops (LN, linears, kv_append, kv_attention, adds).
+    fn cached_pass_unfused(
         &self,
         g: &mut Graph,
         store: &ParamStore,

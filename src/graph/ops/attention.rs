@@ -480,6 +480,52 @@ fn check_pos(op: &str, pos: &Meta) -> Result<()> {
     Ok(())
 }
 
+/// f64 `kv_append`: the cache `[B, Tmax, C]` with `new [B, n, C]` written at rows `pos..` (past Tmax dropped).
+pub(crate) fn kv_append_ref(cache: &HostTensor, new: &HostTensor, pos: usize) -> HostTensor {
+    let (b, tmax, c) = (cache.shape[0], cache.shape[1], cache.shape[2]);
+    let n = new.shape[1];
+    let mut out = cache.clone();
+    for bi in 0..b {
+        for t in 0..n {
+            if pos + t < tmax {
+                let dst = (bi * tmax + pos + t) * c;
+                out.data[dst..dst + c].copy_from_slice(&new.data[(bi * n + t) * c..][..c]);
+            }
+        }
+    }
+    out
+}
+
+/// f64 `kv_attention`: `q [B, n, H*Dh]` at positions `pos..` against the caches (None: scale 1/sqrt(Dh)).
+pub(crate) fn kv_attention_ref(
+    heads: usize,
+    scale: Option<f32>,
+    q: &HostTensor,
+    kcache: &HostTensor,
+    vcache: &HostTensor,
+    pos: usize,
+) -> Vec<f64> {
+    let metas = [q, kcache, vcache].map(|t| Meta::f32(&t.shape));
+    let d = dims("kv_attention", heads, &metas[0], &metas[1], &metas[2]).expect("checked by infer");
+    let mask = Mask {
+        causal: true,
+        seg: None,
+        qoff: pos,
+        tk_used: (pos + d.tq).min(d.tk),
+    };
+    let scale = scale.unwrap_or(1.0 / (d.dh as f32).sqrt());
+    forward_ref(
+        &d,
+        d.tk,
+        scale as f64,
+        mask,
+        &q.data,
+        &kcache.data,
+        &vcache.data,
+    )
+    .0
+}
+
 /// `cache[b, pos + t] = new[b, t]` in place: inputs `cache [B, Tmax, C]` (a stored state), `new [B, n, C]`,
 /// `pos u32 [1]`; the output is the updated cache (same buffer). Rows at or past Tmax are dropped.
 #[derive(Debug)]
@@ -506,19 +552,7 @@ impl Op for KvAppend {
         Ok(vec![i[0].clone()])
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
-        let (b, tmax, c) = (i[0].shape[0], i[0].shape[1], i[0].shape[2]);
-        let n = i[1].shape[1];
-        let pos = i[2].data[0] as usize;
-        let mut out = i[0].clone();
-        for bi in 0..b {
-            for t in 0..n {
-                if pos + t < tmax {
-                    let dst = (bi * tmax + pos + t) * c;
-                    out.data[dst..dst + c].copy_from_slice(&i[1].data[(bi * n + t) * c..][..c]);
-                }
-            }
-        }
-        vec![out]
+        vec![kv_append_ref(i[0], i[1], i[2].data[0] as usize)]
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (b, tmax, c) = (i[0].shape[0], i[0].shape[1], i[0].shape[2]);
@@ -564,18 +598,14 @@ impl Op for KvAttention {
         Ok(vec![i[0].clone()])
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
-        let metas: Vec<Meta> = i[..3].iter().map(|t| Meta::f32(&t.shape)).collect();
-        let d = dims("kv_attention", self.heads, &metas[0], &metas[1], &metas[2])
-            .expect("checked by infer");
-        let pos = i[3].data[0] as usize;
-        let mask = Mask {
-            causal: true,
-            seg: None,
-            qoff: pos,
-            tk_used: (pos + d.tq).min(d.tk),
-        };
-        let scale = self.scale.unwrap_or(1.0 / (d.dh as f32).sqrt()) as f64;
-        let (o, _) = forward_ref(&d, d.tk, scale, mask, &i[0].data, &i[1].data, &i[2].data);
+        let o = kv_attention_ref(
+            self.heads,
+            self.scale,
+            i[0],
+            i[1],
+            i[2],
+            i[3].data[0] as usize,
+        );
         vec![HostTensor::new(&i[0].shape, o)]
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {

@@ -18,6 +18,20 @@ fn stats(row: &[f64], eps: f64) -> (f64, f64) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
+/// f64 layer norm of the rows of `x` (row length `gamma.len()`).
+pub(crate) fn layer_norm_ref(x: &[f64], gamma: &[f64], beta: &[f64], eps: f32) -> Vec<f64> {
+    let mut out = Vec::with_capacity(x.len());
+    for row in x.chunks(gamma.len()) {
+        let (m, r) = stats(row, eps as f64);
+        out.extend(
+            row.iter()
+                .enumerate()
+                .map(|(j, x)| (x - m) * r * gamma[j] + beta[j]),
+        );
+    }
+    out
+}
+
 impl Op for LayerNorm {
     fn name(&self) -> String {
         "layer_norm".into()
@@ -33,16 +47,7 @@ impl Op for LayerNorm {
         Ok(vec![i[0].clone()])
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
-        let d = i[0].last();
-        let mut out = Vec::with_capacity(i[0].numel());
-        for row in i[0].data.chunks(d) {
-            let (m, r) = stats(row, self.eps as f64);
-            out.extend(
-                row.iter()
-                    .enumerate()
-                    .map(|(j, x)| (x - m) * r * i[1].data[j] + i[2].data[j]),
-            );
-        }
+        let out = layer_norm_ref(&i[0].data, &i[1].data, &i[2].data, self.eps);
         vec![HostTensor::new(&i[0].shape, out)]
     }
     fn backward(
