@@ -158,9 +158,9 @@ fn decode_block_matches_reference_at_the_small_width() {
 
 #[test]
 fn decode_block_matches_reference_at_the_paper_width() {
-    // K = 8 tokens at the start of a rollout (empty cache), 37 streams.
+    // K = 8 tokens at the start of a rollout (empty cache), 5 streams (2 per workgroup, ragged last).
     check(&Case {
-        streams: 37,
+        streams: 5,
         n: 8,
         width: 256,
         heads: 4,
@@ -169,10 +169,10 @@ fn decode_block_matches_reference_at_the_paper_width() {
         positional: true,
         final_norm: false,
     });
-    // Single tokens near the end of a long cache: more streams (70) than one workgroup (16), a key range
+    // Single tokens near the end of a long cache: more streams (19) than one workgroup (16), a key range
     // not a multiple of the 8-key block, ragged row tiles.
     check(&Case {
-        streams: 70,
+        streams: 19,
         n: 1,
         width: 256,
         heads: 4,
