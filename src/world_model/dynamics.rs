@@ -184,7 +184,7 @@ impl Dynamics {
             blocks,
             ln_f,
             heads,
-            fused_decode: std::env::var("MARIE_FUSED_DECODE").map_or(true, |v| v != "0"),
+            fused_decode: !std::env::var("MARIE_FUSED_DECODE").is_ok_and(|v| v == "0"),
         })
     }
 
