@@ -236,14 +236,29 @@ fn world_model_losses_match_reference_for_every_aggregation() {
 
 #[test]
 fn kv_cached_passes_equal_the_full_sequence_forward() {
-    // D = 2 is the binned continuous layout: [a_1, a_2, e] go through the cache in one pass; centralized
-    // runs one joint sequence [o^1..o^N, a^1..a^N, e] per step, as imagination feeds it.
+    kv_cached_passes_equal_full_forward(true);
+}
+
+#[test]
+fn unfused_kv_cached_passes_equal_the_full_sequence_forward() {
+    kv_cached_passes_equal_full_forward(false);
+}
+
+/// Step-by-step cached passes (K tokens, [a, e], then token by token) equal the training forward, through
+/// the fused decode kernel or the unfused graph ops (`MARIE_FUSED_DECODE=0`). D = 2 is the binned
+/// continuous layout: [a_1, a_2, e] go through the cache in one pass; centralized runs one joint sequence
+/// [o^1..o^N, a^1..a^N, e] per step, as imagination feeds it.
+fn kv_cached_passes_equal_full_forward(fused: bool) {
     for (dims, centralized) in [(1usize, false), (2, false), (1, true), (2, true)] {
-        kv_cached_passes_equal_the_full_sequence_forward_with(dims, centralized);
+        kv_cached_passes_equal_the_full_sequence_forward_with(dims, centralized, fused);
     }
 }
 
-fn kv_cached_passes_equal_the_full_sequence_forward_with(agent_dims: usize, centralized: bool) {
+fn kv_cached_passes_equal_the_full_sequence_forward_with(
+    agent_dims: usize,
+    centralized: bool,
+    fused: bool,
+) {
     use marie::world_model::dynamics::KvCaches;
     let mut d = tiny_dims(if centralized {
         Aggregation::None
@@ -255,9 +270,10 @@ fn kv_cached_passes_equal_the_full_sequence_forward_with(agent_dims: usize, cent
     let (agents, l, w) = (d.n_agents, 3usize, d.width);
     // Sizes of the transformer's sequences.
     let (n, k, dims) = (d.sequences(), d.seq_obs_tokens(), d.seq_action_tokens());
-    let mut rng = Rng::new(seed("kv-consistency"));
+    let mut rng = Rng::new(seed(&format!("kv-consistency fused={fused}")));
     let mut store = ParamStore::new();
-    let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
+    let mut dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
+    dynm.fused_decode = fused;
     let tokens: Vec<u32> = (0..n * l * k).map(|_| rng.below(d.codes) as u32).collect();
     let actions: Vec<u32> = (0..n * l * dims)
         .map(|_| rng.below(d.n_actions) as u32)
@@ -330,7 +346,7 @@ fn kv_cached_passes_equal_the_full_sequence_forward_with(agent_dims: usize, cent
                 // f32 both ways, different summation order inside attention: 1e-4.
                 assert_close(
                     &format!(
-                        "D={agent_dims} centralized {centralized} step {t} slot {} sequence {agent}",
+                        "fused {fused} D={agent_dims} centralized {centralized} step {t} slot {} sequence {agent}",
                         slot + q
                     ),
                     row,
