@@ -3,6 +3,7 @@
 
 @group(0) @binding(1) var<storage, read> table_or_dy: array<f32>;
 @group(0) @binding(2) var<storage, read> idx: array<u32>;
+@group(0) @binding(3) var<storage, read> counter: array<u32>;
 @group(0) @binding(5) var<storage, read> counts_in: array<u32>;
 @group(0) @binding(6) var<storage, read> offsets_in: array<u32>;
 @group(0) @binding(7) var<storage, read> order_in: array<u32>;
@@ -21,6 +22,20 @@ fn gather(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     let j = t % d;
     let row = min(idx[i], prm(2u) - 1u);
     out[t] = table_or_dy[row * d + j];
+}
+
+// P: [n, D, V, scale, offset, slots]; out[i, :] = table[min(idx[slot * n + i], V - 1), :] with
+// slot = (counter * scale + offset) % slots.
+@compute @workgroup_size(256)
+fn gather_at(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = linear_id(gid, nwg, 256u);
+    let n = prm(0u);
+    let d = prm(1u);
+    if t >= n * d { return; }
+    let slot = (counter[0] * prm(3u) + prm(4u)) % prm(5u);
+    let i = t / d;
+    let row = min(idx[slot * n + i], prm(2u) - 1u);
+    out[t] = table_or_dy[row * d + (t % d)];
 }
 
 @compute @workgroup_size(64)

@@ -11,9 +11,35 @@
 @group(0) @binding(11) var<storage, read_write> counter: array<u32>;
 @group(0) @binding(12) var<storage, read_write> clip_out: array<f32>;
 
+@group(0) @binding(13) var<storage, read_write> counter1: array<u32>;
+@group(0) @binding(14) var<storage, read_write> counter2: array<u32>;
+@group(0) @binding(15) var<storage, read_write> counter3: array<u32>;
+
+// Counters bumped by P[i]: one to four in one dispatch (imagination bumps several per token).
 @compute @workgroup_size(1)
 fn increment() {
     counter[0] = counter[0] + prm(0u);
+}
+
+@compute @workgroup_size(1)
+fn increment2() {
+    counter[0] = counter[0] + prm(0u);
+    counter1[0] = counter1[0] + prm(1u);
+}
+
+@compute @workgroup_size(1)
+fn increment3() {
+    counter[0] = counter[0] + prm(0u);
+    counter1[0] = counter1[0] + prm(1u);
+    counter2[0] = counter2[0] + prm(2u);
+}
+
+@compute @workgroup_size(1)
+fn increment4() {
+    counter[0] = counter[0] + prm(0u);
+    counter1[0] = counter1[0] + prm(1u);
+    counter2[0] = counter2[0] + prm(2u);
+    counter3[0] = counter3[0] + prm(3u);
 }
 
 // P: [n, lr, beta1, beta2, eps, weight_decay]

@@ -291,3 +291,41 @@ fn matmul_flops_count_products_of_every_node() {
     let want = 2 * 5 * 7 * 3 * 13 + 2 * 35 * 8 * 3 + 4 * 5 * 2 * 28 * 4 + 4 * 5 * 2 * 77 * 4;
     assert_eq!(g.matmul_flops(), want as u64);
 }
+
+#[test]
+fn increment_each_bumps_every_counter_in_one_dispatch() {
+    let mut store = ParamStore::new();
+    let u1 = marie::graph::Meta::u32(&[1]);
+    let ids: Vec<_> = (0..4)
+        .map(|i| store.state_or_zeros(&format!("c{i}"), u1.clone()).unwrap())
+        .collect();
+    let mut g = Graph::new();
+    let cs: Vec<Tensor> = ids.iter().map(|&id| g.param(&store, id)).collect();
+    let bumps = [3u32, 1, 4_000_000_000, 7];
+    let pairs: Vec<(Tensor, u32)> = cs.iter().copied().zip(bumps).collect();
+    g.increment_each(&pairs).unwrap();
+    assert!(
+        g.increment_each(&[(cs[0], 1), (cs[0], 2)]).is_err(),
+        "a counter twice"
+    );
+    // The reference wraps at 2^32 like the GPU's u32 add.
+    let mut st = RefState::from_store(&store);
+    for _ in 0..2 {
+        RefExecutor::run(&g, &mut st, &Default::default(), &[]).unwrap();
+    }
+    store.attach(&gpu()).unwrap();
+    let exe = GpuExecutor::compile(&gpu(), &g, &store, &[]).unwrap();
+    assert_eq!(exe.dispatch_count(), 1);
+    exe.run().unwrap();
+    exe.run().unwrap();
+    for (i, &id) in ids.iter().enumerate() {
+        let want = (2 * bumps[i] as u64 % (1u64 << 32)) as f32;
+        assert_eq!(store.read_f32(id).unwrap(), vec![want], "counter {i}");
+        // A fresh store: counter i is entry i.
+        assert_eq!(
+            st.values[i].data,
+            vec![want as f64],
+            "reference counter {i}"
+        );
+    }
+}

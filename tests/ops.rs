@@ -515,3 +515,36 @@ fn state_writes_at_a_gpu_counter_across_runs() {
         F32_TOL,
     );
 }
+
+#[test]
+fn gather_rows_at_a_counter_slot() {
+    use marie::graph::ops::state::Slot;
+    // Ids past the table read its last row, like gather_rows; the slot wraps modulo the block count.
+    for (v, d, slots, n) in [
+        (1usize, 4usize, 1usize, 1usize),
+        (13, 7, 5, 37),
+        (64, 33, 3, 300),
+    ] {
+        check_op(
+            &format!("gather_rows_at V={v} D={d} slots={slots} n={n}"),
+            &[
+                fixed(&[v, d], Gen::Uniform(-2.0, 2.0)),
+                fixed(&[slots, n], Gen::Index(v + 2)),
+                fixed(&[1], Gen::Index(50)),
+            ],
+            F32_TOL,
+            GRAD_TOL,
+            |g, x| {
+                g.gather_rows_at(
+                    x[0],
+                    x[1],
+                    x[2],
+                    Slot {
+                        scale: 3,
+                        offset: 1,
+                    },
+                )
+            },
+        );
+    }
+}

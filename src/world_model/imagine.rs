@@ -193,8 +193,9 @@ impl Imagination {
             let av_s = g.reshape(av, &[s, n, a])?;
             let logits = actor.logits(&mut g, store, obs_stack, av_s)?; // [S, N, D, A]
             let token_mask = actor.token_mask(&mut g, av_s)?;
-            let seed0 = g.param(store, st.seed);
-            let seed = g.increment(seed0, 1)?;
+            // Every draw of this run uses the seed's current value; it is bumped with the other counters at
+            // the end (one dispatch).
+            let seed = g.param(store, st.seed);
             let (acts, logp) = g.sample_categorical(logits, token_mask, seed, 1.0)?; // [S, N, D]
             let logp = actor.sum_tokens(&mut g, logp)?;
             let acts = g.reshape(acts, &[s, n * dims])?;
@@ -245,7 +246,7 @@ impl Imagination {
             if let Some(avail_head) = &dynm.heads.avail {
                 let al = avail_head.forward(&mut g, store, he)?; // [Rq, Nq/N * A * 2]
                 let al = g.reshape(al, &[r, a, 2])?;
-                let ones = g.full(&[r, a, 2], 1.0)?;
+                let ones = ones(&mut g, &[r, a, 2])?;
                 let (bits, _) = g.sample_categorical(al, ones, seed, 1.0)?; // [R, A] u32
                 let bits_f = g.to_float(bits)?;
                 let any = g.sum_axis(bits_f, -1, true)?;
@@ -259,14 +260,13 @@ impl Imagination {
                 g.assign(av, next_avail)?;
             }
             let ol = dynm.heads.obs.forward(&mut g, store, he)?;
-            let full = g.full(&[rq, d.codes], 1.0)?;
-            let (t0, _) = g.sample_categorical(ol, full, seed, shape.obs_temperature)?;
+            let all_codes = ones(&mut g, &[rq, d.codes])?;
+            let (t0, _) = g.sample_categorical(ol, all_codes, seed, shape.obs_temperature)?;
             let tc0 = g.param(store, st.tok_ctr);
             let zero = g.constant_u32(&[1], &[0])?;
             let tc = g.assign(tc0, zero)?;
             g.write_at(ct, t0, tc, at)?;
-            g.increment(tc, 1)?;
-            g.increment(pos, dq as u32 + 1)?;
+            g.increment_each(&[(tc, 1), (pos, dq as u32 + 1), (seed, 1)])?;
             let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
             let dc = exe.dispatch_count();
             (exe, dc)
@@ -277,20 +277,18 @@ impl Imagination {
             let mut g = Graph::new();
             let ct = g.param(store, st.cur_tokens);
             let tc = g.param(store, st.tok_ctr);
-            let prev = g.read_at(ct, tc, prev_tok)?; // [Rq]
-            let prev = g.reshape(prev, &[rq, 1])?;
-            let x = dynm.obs_emb.forward(&mut g, store, prev)?; // [Rq, 1, W]
+            let table = g.param(store, dynm.obs_emb.table);
+            let x = g.gather_rows_at(table, ct, tc, prev_tok)?; // token j-1's embedding [Rq, W]
+            let x = g.reshape(x, &[rq, 1, w])?;
             let pos = g.param(store, st.pos);
             let hid = dynm.cached_pass(&mut g, store, x, pos, &caches)?;
             let hid = g.reshape(hid, &[rq, w])?;
             let ol = dynm.heads.obs.forward(&mut g, store, hid)?;
-            let full = g.full(&[rq, d.codes], 1.0)?;
-            let seed0 = g.param(store, st.seed);
-            let seed = g.increment(seed0, 1)?;
-            let (tj, _) = g.sample_categorical(ol, full, seed, shape.obs_temperature)?;
+            let all_codes = ones(&mut g, &[rq, d.codes])?;
+            let seed = g.param(store, st.seed);
+            let (tj, _) = g.sample_categorical(ol, all_codes, seed, shape.obs_temperature)?;
             g.write_at(ct, tj, tc, at)?;
-            g.increment(tc, 1)?;
-            g.increment(pos, 1)?;
+            g.increment_each(&[(tc, 1), (pos, 1), (seed, 1)])?;
             let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
             let dc = exe.dispatch_count();
             (exe, dc)
@@ -301,12 +299,11 @@ impl Imagination {
             let mut g = Graph::new();
             let ct = g.param(store, st.cur_tokens);
             let tc = g.param(store, st.tok_ctr);
-            let prev = g.read_at(ct, tc, prev_tok)?;
-            let prev = g.reshape(prev, &[rq, 1])?;
-            let x = dynm.obs_emb.forward(&mut g, store, prev)?;
+            let table = g.param(store, dynm.obs_emb.table);
+            let x = g.gather_rows_at(table, ct, tc, prev_tok)?; // token j-1's embedding [Rq, W]
+            let x = g.reshape(x, &[rq, 1, w])?;
             let pos = g.param(store, st.pos);
             dynm.cached_pass(&mut g, store, x, pos, &caches)?;
-            g.increment(pos, 1)?;
             let cur = g.permute(ct, &[1, 0])?; // [Rq, Kq]
             let cur = g.reshape(cur, &[r, k])?;
             let new = tok.decode_tokens(&mut g, store, cur, shape.clamp_obs)?; // [R, od]
@@ -320,7 +317,7 @@ impl Imagination {
             };
             g.assign(fr, shifted)?;
             let step = g.param(store, st.step);
-            g.increment(step, chunks as u32)?;
+            g.increment_each(&[(pos, 1), (step, chunks as u32)])?;
             let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
             let dc = exe.dispatch_count();
             (exe, dc)
@@ -382,6 +379,11 @@ impl Imagination {
     pub fn dispatches_per_token(&self) -> f64 {
         self.dispatches_per_step as f64 / self.tokens_per_obs as f64
     }
+}
+
+/// An all-ones mask (a constant: no dispatch per run).
+fn ones(g: &mut Graph, shape: &[usize]) -> Result<crate::graph::Tensor> {
+    g.constant_f32(shape, &vec![1.0; shape.iter().product()])
 }
 
 /// A rollout array `[slots, streams, ..]` viewed as `[slots * chunks, streams / chunks, ..]`.

@@ -154,6 +154,64 @@ impl Op for ScatterAdd {
     }
 }
 
+/// `table[ids[slot, i]]` for `ids u32 [slots, n]` and the block `slot = (counter * scale + offset) % slots`:
+/// an embedding lookup of ids kept in persistent state at a GPU counter (imagination's previous token),
+/// in one dispatch. Inputs `(table [V, D], ids, counter u32 [1])`; output `[n, D]`. Not differentiable.
+#[derive(Debug)]
+pub struct GatherAt(pub crate::graph::ops::state::Slot);
+
+impl Op for GatherAt {
+    fn name(&self) -> String {
+        "gather_rows_at".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let ok = i[0].rank() == 2
+            && i[0].dtype == DType::F32
+            && i[1].rank() == 2
+            && i[1].dtype == DType::U32
+            && i[2].dtype == DType::U32
+            && i[2].numel() == 1;
+        if !ok {
+            return Err(GraphError::Shape(format!(
+                "gather_rows_at takes an f32 table [V, D], u32 ids [slots, n] and a u32 [1] counter, got {:?} {:?}, {:?} {:?}, {:?} {:?}",
+                i[0].shape, i[0].dtype, i[1].shape, i[1].dtype, i[2].shape, i[2].dtype
+            )));
+        }
+        Ok(vec![Meta::f32(&[i[1].shape[1], i[0].shape[1]])])
+    }
+    fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        let (v, d) = (i[0].shape[0], i[0].shape[1]);
+        let (slots, n) = (i[1].shape[0], i[1].shape[1]);
+        let slot = self.0.index(i[2].data[0], slots);
+        let mut out = Vec::with_capacity(o[0].numel());
+        for &ix in &i[1].data[slot * n..(slot + 1) * n] {
+            let r = (ix as usize).min(v - 1);
+            out.extend_from_slice(&i[0].data[r * d..(r + 1) * d]);
+        }
+        vec![HostTensor::new(&o[0].shape, out)]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let (v, d) = (i[0].shape[0], i[0].shape[1]);
+        let (slots, n) = (i[1].shape[0], i[1].shape[1]);
+        Ok(Plan::one(
+            Launch::new("embedding", "gather_at")
+                .params(vec![
+                    n as u32,
+                    d as u32,
+                    v as u32,
+                    self.0.scale,
+                    self.0.offset,
+                    slots as u32,
+                ])
+                .at(1, Bind::In(0))
+                .at(2, Bind::In(1))
+                .at(3, Bind::In(2))
+                .at(8, Bind::Out(0))
+                .threads(n * d),
+        ))
+    }
+}
+
 impl Graph {
     /// Rows `[..]` of a 2-D u32 table `[V, D]` (or of a `[V]` vector) picked by `indices`.
     pub fn gather_rows_u32(&mut self, table: Tensor, indices: Tensor) -> Result<Tensor> {
@@ -174,5 +232,15 @@ impl Graph {
     /// Rows of `table [V, D]` picked by `indices` (u32): the embedding lookup.
     pub fn gather_rows(&mut self, table: Tensor, indices: Tensor) -> Result<Tensor> {
         self.apply1(Gather, &[table, indices])
+    }
+    /// Rows of `table` for the ids in block `slot` of `ids [slots, n]` at `counter` (see [`GatherAt`]).
+    pub fn gather_rows_at(
+        &mut self,
+        table: Tensor,
+        ids: Tensor,
+        counter: Tensor,
+        slot: crate::graph::ops::state::Slot,
+    ) -> Result<Tensor> {
+        self.apply1(GatherAt(slot), &[table, ids, counter])
     }
 }

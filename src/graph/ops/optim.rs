@@ -10,36 +10,51 @@ use crate::graph::{GraphError, Result};
 /// `counter += by`, in place on a `u32 [1]` state (the optimizer's step, a dropout seed).
 #[derive(Debug)]
 pub struct Increment {
-    pub by: u32,
+    /// One amount per counter input (1 to 4 counters, bumped by one dispatch).
+    pub by: Vec<u32>,
 }
+
+/// Counters one increment dispatch can bump (the shader's counter bindings).
+pub const MAX_COUNTERS_PER_INCREMENT: usize = 4;
 
 impl Op for Increment {
     fn name(&self) -> String {
         "increment".into()
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
-        if i[0].dtype != DType::U32 || i[0].numel() != 1 {
-            return Err(GraphError::Shape(
-                "increment takes a u32 [1] counter".into(),
-            ));
+        if i.len() != self.by.len() || i.is_empty() || i.len() > MAX_COUNTERS_PER_INCREMENT {
+            return Err(GraphError::Shape(format!(
+                "increment takes 1 to {MAX_COUNTERS_PER_INCREMENT} counters with one amount each, got {} counters and {} amounts",
+                i.len(),
+                self.by.len()
+            )));
         }
-        Ok(vec![i[0].clone()])
+        if i.iter().any(|m| m.dtype != DType::U32 || m.numel() != 1) {
+            return Err(GraphError::Shape("increment takes u32 [1] counters".into()));
+        }
+        Ok(i.iter().map(|m| (*m).clone()).collect())
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
-        vec![HostTensor::new(
-            &i[0].shape,
-            vec![((i[0].data[0] as u64 + self.by as u64) % (1u64 << 32)) as f64],
-        )]
+        i.iter()
+            .zip(&self.by)
+            .map(|(c, &by)| {
+                HostTensor::new(
+                    &c.shape,
+                    vec![((c.data[0] as u64 + by as u64) % (1u64 << 32)) as f64],
+                )
+            })
+            .collect()
     }
     fn plan(&self, _: &PlanCtx, _: &[Meta], _: &[Meta]) -> Result<Plan> {
-        Ok(Plan::one(
-            Launch::new("optim", "increment")
-                .params(vec![self.by])
-                .at(11, Bind::Out(0)),
-        ))
+        let entry = ["increment", "increment2", "increment3", "increment4"][self.by.len() - 1];
+        let mut l = Launch::new("optim", entry).params(self.by.clone());
+        for (j, bind) in [11, 13, 14, 15].into_iter().take(self.by.len()).enumerate() {
+            l = l.at(bind, Bind::Out(j));
+        }
+        Ok(Plan::one(l))
     }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
-        vec![(0, 0)]
+        (0..self.by.len()).map(|j| (j, j)).collect()
     }
     fn has_side_effects(&self) -> bool {
         true
@@ -186,7 +201,21 @@ pub struct OptimStep {
 impl Graph {
     /// Increments a `u32 [1]` state in place and returns the new value (read it after this node).
     pub fn increment(&mut self, counter: Tensor, by: u32) -> Result<Tensor> {
-        self.apply1(Increment { by }, &[counter])
+        self.apply1(Increment { by: vec![by] }, &[counter])
+    }
+
+    /// Bumps several distinct counters in one dispatch: `(counter, by)` pairs, at most
+    /// [`MAX_COUNTERS_PER_INCREMENT`]; returns the new counters in order.
+    pub fn increment_each(&mut self, counters: &[(Tensor, u32)]) -> Result<Vec<Tensor>> {
+        for (i, (a, _)) in counters.iter().enumerate() {
+            if counters[..i].iter().any(|(b, _)| b == a) {
+                return Err(GraphError::Shape(
+                    "increment_each: a counter appears twice; bump it once by the sum".into(),
+                ));
+            }
+        }
+        let (ts, by): (Vec<Tensor>, Vec<u32>) = counters.iter().copied().unzip();
+        self.apply(Increment { by }, &ts)
     }
 
     /// Appends AdamW updates of `params` from `grads` (same order), with global-norm clipping.

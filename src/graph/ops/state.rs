@@ -15,7 +15,7 @@ pub struct Slot {
 }
 
 impl Slot {
-    fn index(&self, counter: f64, slots: usize) -> usize {
+    pub(crate) fn index(&self, counter: f64, slots: usize) -> usize {
         ((counter as u64 * self.scale as u64 + self.offset as u64) % slots as u64) as usize
     }
 }
