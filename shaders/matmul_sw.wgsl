@@ -14,6 +14,15 @@ override VEC_STORE: bool = true;
 @group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read_write> c4: array<vec4<f32>>;
+// Texture twins: A and B as rgba32float, texel i at (i % 4096, i / 4096) (graph::op::TEXTURE_ROW_TEXELS).
+@group(0) @binding(4) var a_tex: texture_2d<f32>;
+@group(0) @binding(5) var b_tex: texture_2d<f32>;
+
+// Loads of vec4 number i of A or B.
+fn la_buf(i: u32) -> vec4<f32> { return a4[i]; }
+fn lb_buf(i: u32) -> vec4<f32> { return b4[i]; }
+fn la_tex(i: u32) -> vec4<f32> { return textureLoad(a_tex, vec2<u32>(i & 4095u, i >> 12u), 0); }
+fn lb_tex(i: u32) -> vec4<f32> { return textureLoad(b_tex, vec2<u32>(i & 4095u, i >> 12u), 0); }
 
 // Stores 4 outputs at flat index i, of which `left` (>= 1) are inside the row.
 fn st(i: u32, left: u32, v: vec4<f32>) {
@@ -35,7 +44,7 @@ fn act4(v: vec4<f32>) -> vec4<f32> {
     return v;
 }
 
-// 64 x 64 tile per workgroup (A rows by subgroupBroadcast)
+// 64 x 64 tile per workgroup of 8 lanes (A rows by subgroupBroadcast)
 @compute @workgroup_size(8)
 fn mm_sg_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
     let M = prm(0u); let N = prm(1u); let K = prm(2u);
@@ -46,21 +55,21 @@ fn mm_sg_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
     let nq1 = n0 + 32u + 4u * l;
     let nc1 = min(nq1, max(N, 4u) - 4u);
     var ra0: u32;
-    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l & 1u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
+    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l % 2u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
     var ra1: u32;
-    if TRANS_A { ra1 = min(m0 + 8u + 4u * (l & 1u), M - 4u); } else { ra1 = min(m0 + 8u + l, M - 1u); }
+    if TRANS_A { ra1 = min(m0 + 8u + 4u * (l % 2u), M - 4u); } else { ra1 = min(m0 + 8u + l, M - 1u); }
     var ra2: u32;
-    if TRANS_A { ra2 = min(m0 + 16u + 4u * (l & 1u), M - 4u); } else { ra2 = min(m0 + 16u + l, M - 1u); }
+    if TRANS_A { ra2 = min(m0 + 16u + 4u * (l % 2u), M - 4u); } else { ra2 = min(m0 + 16u + l, M - 1u); }
     var ra3: u32;
-    if TRANS_A { ra3 = min(m0 + 24u + 4u * (l & 1u), M - 4u); } else { ra3 = min(m0 + 24u + l, M - 1u); }
+    if TRANS_A { ra3 = min(m0 + 24u + 4u * (l % 2u), M - 4u); } else { ra3 = min(m0 + 24u + l, M - 1u); }
     var ra4: u32;
-    if TRANS_A { ra4 = min(m0 + 32u + 4u * (l & 1u), M - 4u); } else { ra4 = min(m0 + 32u + l, M - 1u); }
+    if TRANS_A { ra4 = min(m0 + 32u + 4u * (l % 2u), M - 4u); } else { ra4 = min(m0 + 32u + l, M - 1u); }
     var ra5: u32;
-    if TRANS_A { ra5 = min(m0 + 40u + 4u * (l & 1u), M - 4u); } else { ra5 = min(m0 + 40u + l, M - 1u); }
+    if TRANS_A { ra5 = min(m0 + 40u + 4u * (l % 2u), M - 4u); } else { ra5 = min(m0 + 40u + l, M - 1u); }
     var ra6: u32;
-    if TRANS_A { ra6 = min(m0 + 48u + 4u * (l & 1u), M - 4u); } else { ra6 = min(m0 + 48u + l, M - 1u); }
+    if TRANS_A { ra6 = min(m0 + 48u + 4u * (l % 2u), M - 4u); } else { ra6 = min(m0 + 48u + l, M - 1u); }
     var ra7: u32;
-    if TRANS_A { ra7 = min(m0 + 56u + 4u * (l & 1u), M - 4u); } else { ra7 = min(m0 + 56u + l, M - 1u); }
+    if TRANS_A { ra7 = min(m0 + 56u + 4u * (l % 2u), M - 4u); } else { ra7 = min(m0 + 56u + l, M - 1u); }
     var acc_0_0 = vec4<f32>(0.0);
     var acc_0_1 = vec4<f32>(0.0);
     var acc_1_0 = vec4<f32>(0.0);
@@ -190,700 +199,700 @@ fn mm_sg_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
     var acc_63_0 = vec4<f32>(0.0);
     var acc_63_1 = vec4<f32>(0.0);
     for (var k = 0u; k < K; k += 4u) {
-        var b0_0: vec4<f32>;
-        var b1_0: vec4<f32>;
-        var b2_0: vec4<f32>;
-        var b3_0: vec4<f32>;
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u];
-            b0_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
-            b1_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
-            b2_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
-            b3_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            let t0 = lb_buf((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
         } else {
-            b0_0 = b4[(bbase + (k + 0u) * N + nc0) >> 2u];
-            b1_0 = b4[(bbase + (k + 1u) * N + nc0) >> 2u];
-            b2_0 = b4[(bbase + (k + 2u) * N + nc0) >> 2u];
-            b3_0 = b4[(bbase + (k + 3u) * N + nc0) >> 2u];
+            b00_0 = lb_buf((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_buf((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_buf((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_buf((bbase + (k + 3u) * N + nc0) >> 2u);
         }
-        var b0_1: vec4<f32>;
-        var b1_1: vec4<f32>;
-        var b2_1: vec4<f32>;
-        var b3_1: vec4<f32>;
+        var b00_1: vec4<f32>;
+        var b01_1: vec4<f32>;
+        var b02_1: vec4<f32>;
+        var b03_1: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u];
-            b0_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
-            b1_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
-            b2_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
-            b3_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            let t0 = lb_buf((bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u);
+            b00_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
         } else {
-            b0_1 = b4[(bbase + (k + 0u) * N + nc1) >> 2u];
-            b1_1 = b4[(bbase + (k + 1u) * N + nc1) >> 2u];
-            b2_1 = b4[(bbase + (k + 2u) * N + nc1) >> 2u];
-            b3_1 = b4[(bbase + (k + 3u) * N + nc1) >> 2u];
+            b00_1 = lb_buf((bbase + (k + 0u) * N + nc1) >> 2u);
+            b01_1 = lb_buf((bbase + (k + 1u) * N + nc1) >> 2u);
+            b02_1 = lb_buf((bbase + (k + 2u) * N + nc1) >> 2u);
+            b03_1 = lb_buf((bbase + (k + 3u) * N + nc1) >> 2u);
         }
-        var av0: vec4<f32>;
-        if TRANS_A { av0 = a4[(abase + (k + (l >> 1u)) * M + ra0) >> 2u]; } else { av0 = a4[(abase + ra0 * K + k) >> 2u]; }
-        var av1: vec4<f32>;
-        if TRANS_A { av1 = a4[(abase + (k + (l >> 1u)) * M + ra1) >> 2u]; } else { av1 = a4[(abase + ra1 * K + k) >> 2u]; }
-        var av2: vec4<f32>;
-        if TRANS_A { av2 = a4[(abase + (k + (l >> 1u)) * M + ra2) >> 2u]; } else { av2 = a4[(abase + ra2 * K + k) >> 2u]; }
-        var av3: vec4<f32>;
-        if TRANS_A { av3 = a4[(abase + (k + (l >> 1u)) * M + ra3) >> 2u]; } else { av3 = a4[(abase + ra3 * K + k) >> 2u]; }
-        var av4: vec4<f32>;
-        if TRANS_A { av4 = a4[(abase + (k + (l >> 1u)) * M + ra4) >> 2u]; } else { av4 = a4[(abase + ra4 * K + k) >> 2u]; }
-        var av5: vec4<f32>;
-        if TRANS_A { av5 = a4[(abase + (k + (l >> 1u)) * M + ra5) >> 2u]; } else { av5 = a4[(abase + ra5 * K + k) >> 2u]; }
-        var av6: vec4<f32>;
-        if TRANS_A { av6 = a4[(abase + (k + (l >> 1u)) * M + ra6) >> 2u]; } else { av6 = a4[(abase + ra6 * K + k) >> 2u]; }
-        var av7: vec4<f32>;
-        if TRANS_A { av7 = a4[(abase + (k + (l >> 1u)) * M + ra7) >> 2u]; } else { av7 = a4[(abase + ra7 * K + k) >> 2u]; }
-        var s0: vec4<f32>;
-        if TRANS_A { s0 = vec4<f32>(subgroupBroadcast(av0.x, 0u), subgroupBroadcast(av0.x, 2u), subgroupBroadcast(av0.x, 4u), subgroupBroadcast(av0.x, 6u)); } else { s0 = subgroupBroadcast(av0, 0u); }
-        acc_0_0 = fma(vec4<f32>(s0.x), b0_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.x), b0_1, acc_0_1);
-        acc_0_0 = fma(vec4<f32>(s0.y), b1_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.y), b1_1, acc_0_1);
-        acc_0_0 = fma(vec4<f32>(s0.z), b2_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.z), b2_1, acc_0_1);
-        acc_0_0 = fma(vec4<f32>(s0.w), b3_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.w), b3_1, acc_0_1);
-        var s1: vec4<f32>;
-        if TRANS_A { s1 = vec4<f32>(subgroupBroadcast(av0.y, 0u), subgroupBroadcast(av0.y, 2u), subgroupBroadcast(av0.y, 4u), subgroupBroadcast(av0.y, 6u)); } else { s1 = subgroupBroadcast(av0, 1u); }
-        acc_1_0 = fma(vec4<f32>(s1.x), b0_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.x), b0_1, acc_1_1);
-        acc_1_0 = fma(vec4<f32>(s1.y), b1_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.y), b1_1, acc_1_1);
-        acc_1_0 = fma(vec4<f32>(s1.z), b2_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.z), b2_1, acc_1_1);
-        acc_1_0 = fma(vec4<f32>(s1.w), b3_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.w), b3_1, acc_1_1);
-        var s2: vec4<f32>;
-        if TRANS_A { s2 = vec4<f32>(subgroupBroadcast(av0.z, 0u), subgroupBroadcast(av0.z, 2u), subgroupBroadcast(av0.z, 4u), subgroupBroadcast(av0.z, 6u)); } else { s2 = subgroupBroadcast(av0, 2u); }
-        acc_2_0 = fma(vec4<f32>(s2.x), b0_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.x), b0_1, acc_2_1);
-        acc_2_0 = fma(vec4<f32>(s2.y), b1_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.y), b1_1, acc_2_1);
-        acc_2_0 = fma(vec4<f32>(s2.z), b2_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.z), b2_1, acc_2_1);
-        acc_2_0 = fma(vec4<f32>(s2.w), b3_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.w), b3_1, acc_2_1);
-        var s3: vec4<f32>;
-        if TRANS_A { s3 = vec4<f32>(subgroupBroadcast(av0.w, 0u), subgroupBroadcast(av0.w, 2u), subgroupBroadcast(av0.w, 4u), subgroupBroadcast(av0.w, 6u)); } else { s3 = subgroupBroadcast(av0, 3u); }
-        acc_3_0 = fma(vec4<f32>(s3.x), b0_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.x), b0_1, acc_3_1);
-        acc_3_0 = fma(vec4<f32>(s3.y), b1_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.y), b1_1, acc_3_1);
-        acc_3_0 = fma(vec4<f32>(s3.z), b2_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.z), b2_1, acc_3_1);
-        acc_3_0 = fma(vec4<f32>(s3.w), b3_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.w), b3_1, acc_3_1);
-        var s4: vec4<f32>;
-        if TRANS_A { s4 = vec4<f32>(subgroupBroadcast(av0.x, 1u), subgroupBroadcast(av0.x, 3u), subgroupBroadcast(av0.x, 5u), subgroupBroadcast(av0.x, 7u)); } else { s4 = subgroupBroadcast(av0, 4u); }
-        acc_4_0 = fma(vec4<f32>(s4.x), b0_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.x), b0_1, acc_4_1);
-        acc_4_0 = fma(vec4<f32>(s4.y), b1_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.y), b1_1, acc_4_1);
-        acc_4_0 = fma(vec4<f32>(s4.z), b2_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.z), b2_1, acc_4_1);
-        acc_4_0 = fma(vec4<f32>(s4.w), b3_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.w), b3_1, acc_4_1);
-        var s5: vec4<f32>;
-        if TRANS_A { s5 = vec4<f32>(subgroupBroadcast(av0.y, 1u), subgroupBroadcast(av0.y, 3u), subgroupBroadcast(av0.y, 5u), subgroupBroadcast(av0.y, 7u)); } else { s5 = subgroupBroadcast(av0, 5u); }
-        acc_5_0 = fma(vec4<f32>(s5.x), b0_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.x), b0_1, acc_5_1);
-        acc_5_0 = fma(vec4<f32>(s5.y), b1_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.y), b1_1, acc_5_1);
-        acc_5_0 = fma(vec4<f32>(s5.z), b2_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.z), b2_1, acc_5_1);
-        acc_5_0 = fma(vec4<f32>(s5.w), b3_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.w), b3_1, acc_5_1);
-        var s6: vec4<f32>;
-        if TRANS_A { s6 = vec4<f32>(subgroupBroadcast(av0.z, 1u), subgroupBroadcast(av0.z, 3u), subgroupBroadcast(av0.z, 5u), subgroupBroadcast(av0.z, 7u)); } else { s6 = subgroupBroadcast(av0, 6u); }
-        acc_6_0 = fma(vec4<f32>(s6.x), b0_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.x), b0_1, acc_6_1);
-        acc_6_0 = fma(vec4<f32>(s6.y), b1_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.y), b1_1, acc_6_1);
-        acc_6_0 = fma(vec4<f32>(s6.z), b2_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.z), b2_1, acc_6_1);
-        acc_6_0 = fma(vec4<f32>(s6.w), b3_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.w), b3_1, acc_6_1);
-        var s7: vec4<f32>;
-        if TRANS_A { s7 = vec4<f32>(subgroupBroadcast(av0.w, 1u), subgroupBroadcast(av0.w, 3u), subgroupBroadcast(av0.w, 5u), subgroupBroadcast(av0.w, 7u)); } else { s7 = subgroupBroadcast(av0, 7u); }
-        acc_7_0 = fma(vec4<f32>(s7.x), b0_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.x), b0_1, acc_7_1);
-        acc_7_0 = fma(vec4<f32>(s7.y), b1_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.y), b1_1, acc_7_1);
-        acc_7_0 = fma(vec4<f32>(s7.z), b2_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.z), b2_1, acc_7_1);
-        acc_7_0 = fma(vec4<f32>(s7.w), b3_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.w), b3_1, acc_7_1);
-        var s8: vec4<f32>;
-        if TRANS_A { s8 = vec4<f32>(subgroupBroadcast(av1.x, 0u), subgroupBroadcast(av1.x, 2u), subgroupBroadcast(av1.x, 4u), subgroupBroadcast(av1.x, 6u)); } else { s8 = subgroupBroadcast(av1, 0u); }
-        acc_8_0 = fma(vec4<f32>(s8.x), b0_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.x), b0_1, acc_8_1);
-        acc_8_0 = fma(vec4<f32>(s8.y), b1_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.y), b1_1, acc_8_1);
-        acc_8_0 = fma(vec4<f32>(s8.z), b2_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.z), b2_1, acc_8_1);
-        acc_8_0 = fma(vec4<f32>(s8.w), b3_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.w), b3_1, acc_8_1);
-        var s9: vec4<f32>;
-        if TRANS_A { s9 = vec4<f32>(subgroupBroadcast(av1.y, 0u), subgroupBroadcast(av1.y, 2u), subgroupBroadcast(av1.y, 4u), subgroupBroadcast(av1.y, 6u)); } else { s9 = subgroupBroadcast(av1, 1u); }
-        acc_9_0 = fma(vec4<f32>(s9.x), b0_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.x), b0_1, acc_9_1);
-        acc_9_0 = fma(vec4<f32>(s9.y), b1_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.y), b1_1, acc_9_1);
-        acc_9_0 = fma(vec4<f32>(s9.z), b2_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.z), b2_1, acc_9_1);
-        acc_9_0 = fma(vec4<f32>(s9.w), b3_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.w), b3_1, acc_9_1);
-        var s10: vec4<f32>;
-        if TRANS_A { s10 = vec4<f32>(subgroupBroadcast(av1.z, 0u), subgroupBroadcast(av1.z, 2u), subgroupBroadcast(av1.z, 4u), subgroupBroadcast(av1.z, 6u)); } else { s10 = subgroupBroadcast(av1, 2u); }
-        acc_10_0 = fma(vec4<f32>(s10.x), b0_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.x), b0_1, acc_10_1);
-        acc_10_0 = fma(vec4<f32>(s10.y), b1_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.y), b1_1, acc_10_1);
-        acc_10_0 = fma(vec4<f32>(s10.z), b2_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.z), b2_1, acc_10_1);
-        acc_10_0 = fma(vec4<f32>(s10.w), b3_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.w), b3_1, acc_10_1);
-        var s11: vec4<f32>;
-        if TRANS_A { s11 = vec4<f32>(subgroupBroadcast(av1.w, 0u), subgroupBroadcast(av1.w, 2u), subgroupBroadcast(av1.w, 4u), subgroupBroadcast(av1.w, 6u)); } else { s11 = subgroupBroadcast(av1, 3u); }
-        acc_11_0 = fma(vec4<f32>(s11.x), b0_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.x), b0_1, acc_11_1);
-        acc_11_0 = fma(vec4<f32>(s11.y), b1_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.y), b1_1, acc_11_1);
-        acc_11_0 = fma(vec4<f32>(s11.z), b2_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.z), b2_1, acc_11_1);
-        acc_11_0 = fma(vec4<f32>(s11.w), b3_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.w), b3_1, acc_11_1);
-        var s12: vec4<f32>;
-        if TRANS_A { s12 = vec4<f32>(subgroupBroadcast(av1.x, 1u), subgroupBroadcast(av1.x, 3u), subgroupBroadcast(av1.x, 5u), subgroupBroadcast(av1.x, 7u)); } else { s12 = subgroupBroadcast(av1, 4u); }
-        acc_12_0 = fma(vec4<f32>(s12.x), b0_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.x), b0_1, acc_12_1);
-        acc_12_0 = fma(vec4<f32>(s12.y), b1_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.y), b1_1, acc_12_1);
-        acc_12_0 = fma(vec4<f32>(s12.z), b2_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.z), b2_1, acc_12_1);
-        acc_12_0 = fma(vec4<f32>(s12.w), b3_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.w), b3_1, acc_12_1);
-        var s13: vec4<f32>;
-        if TRANS_A { s13 = vec4<f32>(subgroupBroadcast(av1.y, 1u), subgroupBroadcast(av1.y, 3u), subgroupBroadcast(av1.y, 5u), subgroupBroadcast(av1.y, 7u)); } else { s13 = subgroupBroadcast(av1, 5u); }
-        acc_13_0 = fma(vec4<f32>(s13.x), b0_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.x), b0_1, acc_13_1);
-        acc_13_0 = fma(vec4<f32>(s13.y), b1_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.y), b1_1, acc_13_1);
-        acc_13_0 = fma(vec4<f32>(s13.z), b2_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.z), b2_1, acc_13_1);
-        acc_13_0 = fma(vec4<f32>(s13.w), b3_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.w), b3_1, acc_13_1);
-        var s14: vec4<f32>;
-        if TRANS_A { s14 = vec4<f32>(subgroupBroadcast(av1.z, 1u), subgroupBroadcast(av1.z, 3u), subgroupBroadcast(av1.z, 5u), subgroupBroadcast(av1.z, 7u)); } else { s14 = subgroupBroadcast(av1, 6u); }
-        acc_14_0 = fma(vec4<f32>(s14.x), b0_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.x), b0_1, acc_14_1);
-        acc_14_0 = fma(vec4<f32>(s14.y), b1_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.y), b1_1, acc_14_1);
-        acc_14_0 = fma(vec4<f32>(s14.z), b2_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.z), b2_1, acc_14_1);
-        acc_14_0 = fma(vec4<f32>(s14.w), b3_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.w), b3_1, acc_14_1);
-        var s15: vec4<f32>;
-        if TRANS_A { s15 = vec4<f32>(subgroupBroadcast(av1.w, 1u), subgroupBroadcast(av1.w, 3u), subgroupBroadcast(av1.w, 5u), subgroupBroadcast(av1.w, 7u)); } else { s15 = subgroupBroadcast(av1, 7u); }
-        acc_15_0 = fma(vec4<f32>(s15.x), b0_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.x), b0_1, acc_15_1);
-        acc_15_0 = fma(vec4<f32>(s15.y), b1_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.y), b1_1, acc_15_1);
-        acc_15_0 = fma(vec4<f32>(s15.z), b2_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.z), b2_1, acc_15_1);
-        acc_15_0 = fma(vec4<f32>(s15.w), b3_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.w), b3_1, acc_15_1);
-        var s16: vec4<f32>;
-        if TRANS_A { s16 = vec4<f32>(subgroupBroadcast(av2.x, 0u), subgroupBroadcast(av2.x, 2u), subgroupBroadcast(av2.x, 4u), subgroupBroadcast(av2.x, 6u)); } else { s16 = subgroupBroadcast(av2, 0u); }
-        acc_16_0 = fma(vec4<f32>(s16.x), b0_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.x), b0_1, acc_16_1);
-        acc_16_0 = fma(vec4<f32>(s16.y), b1_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.y), b1_1, acc_16_1);
-        acc_16_0 = fma(vec4<f32>(s16.z), b2_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.z), b2_1, acc_16_1);
-        acc_16_0 = fma(vec4<f32>(s16.w), b3_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.w), b3_1, acc_16_1);
-        var s17: vec4<f32>;
-        if TRANS_A { s17 = vec4<f32>(subgroupBroadcast(av2.y, 0u), subgroupBroadcast(av2.y, 2u), subgroupBroadcast(av2.y, 4u), subgroupBroadcast(av2.y, 6u)); } else { s17 = subgroupBroadcast(av2, 1u); }
-        acc_17_0 = fma(vec4<f32>(s17.x), b0_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.x), b0_1, acc_17_1);
-        acc_17_0 = fma(vec4<f32>(s17.y), b1_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.y), b1_1, acc_17_1);
-        acc_17_0 = fma(vec4<f32>(s17.z), b2_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.z), b2_1, acc_17_1);
-        acc_17_0 = fma(vec4<f32>(s17.w), b3_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.w), b3_1, acc_17_1);
-        var s18: vec4<f32>;
-        if TRANS_A { s18 = vec4<f32>(subgroupBroadcast(av2.z, 0u), subgroupBroadcast(av2.z, 2u), subgroupBroadcast(av2.z, 4u), subgroupBroadcast(av2.z, 6u)); } else { s18 = subgroupBroadcast(av2, 2u); }
-        acc_18_0 = fma(vec4<f32>(s18.x), b0_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.x), b0_1, acc_18_1);
-        acc_18_0 = fma(vec4<f32>(s18.y), b1_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.y), b1_1, acc_18_1);
-        acc_18_0 = fma(vec4<f32>(s18.z), b2_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.z), b2_1, acc_18_1);
-        acc_18_0 = fma(vec4<f32>(s18.w), b3_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.w), b3_1, acc_18_1);
-        var s19: vec4<f32>;
-        if TRANS_A { s19 = vec4<f32>(subgroupBroadcast(av2.w, 0u), subgroupBroadcast(av2.w, 2u), subgroupBroadcast(av2.w, 4u), subgroupBroadcast(av2.w, 6u)); } else { s19 = subgroupBroadcast(av2, 3u); }
-        acc_19_0 = fma(vec4<f32>(s19.x), b0_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.x), b0_1, acc_19_1);
-        acc_19_0 = fma(vec4<f32>(s19.y), b1_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.y), b1_1, acc_19_1);
-        acc_19_0 = fma(vec4<f32>(s19.z), b2_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.z), b2_1, acc_19_1);
-        acc_19_0 = fma(vec4<f32>(s19.w), b3_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.w), b3_1, acc_19_1);
-        var s20: vec4<f32>;
-        if TRANS_A { s20 = vec4<f32>(subgroupBroadcast(av2.x, 1u), subgroupBroadcast(av2.x, 3u), subgroupBroadcast(av2.x, 5u), subgroupBroadcast(av2.x, 7u)); } else { s20 = subgroupBroadcast(av2, 4u); }
-        acc_20_0 = fma(vec4<f32>(s20.x), b0_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.x), b0_1, acc_20_1);
-        acc_20_0 = fma(vec4<f32>(s20.y), b1_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.y), b1_1, acc_20_1);
-        acc_20_0 = fma(vec4<f32>(s20.z), b2_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.z), b2_1, acc_20_1);
-        acc_20_0 = fma(vec4<f32>(s20.w), b3_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.w), b3_1, acc_20_1);
-        var s21: vec4<f32>;
-        if TRANS_A { s21 = vec4<f32>(subgroupBroadcast(av2.y, 1u), subgroupBroadcast(av2.y, 3u), subgroupBroadcast(av2.y, 5u), subgroupBroadcast(av2.y, 7u)); } else { s21 = subgroupBroadcast(av2, 5u); }
-        acc_21_0 = fma(vec4<f32>(s21.x), b0_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.x), b0_1, acc_21_1);
-        acc_21_0 = fma(vec4<f32>(s21.y), b1_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.y), b1_1, acc_21_1);
-        acc_21_0 = fma(vec4<f32>(s21.z), b2_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.z), b2_1, acc_21_1);
-        acc_21_0 = fma(vec4<f32>(s21.w), b3_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.w), b3_1, acc_21_1);
-        var s22: vec4<f32>;
-        if TRANS_A { s22 = vec4<f32>(subgroupBroadcast(av2.z, 1u), subgroupBroadcast(av2.z, 3u), subgroupBroadcast(av2.z, 5u), subgroupBroadcast(av2.z, 7u)); } else { s22 = subgroupBroadcast(av2, 6u); }
-        acc_22_0 = fma(vec4<f32>(s22.x), b0_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.x), b0_1, acc_22_1);
-        acc_22_0 = fma(vec4<f32>(s22.y), b1_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.y), b1_1, acc_22_1);
-        acc_22_0 = fma(vec4<f32>(s22.z), b2_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.z), b2_1, acc_22_1);
-        acc_22_0 = fma(vec4<f32>(s22.w), b3_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.w), b3_1, acc_22_1);
-        var s23: vec4<f32>;
-        if TRANS_A { s23 = vec4<f32>(subgroupBroadcast(av2.w, 1u), subgroupBroadcast(av2.w, 3u), subgroupBroadcast(av2.w, 5u), subgroupBroadcast(av2.w, 7u)); } else { s23 = subgroupBroadcast(av2, 7u); }
-        acc_23_0 = fma(vec4<f32>(s23.x), b0_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.x), b0_1, acc_23_1);
-        acc_23_0 = fma(vec4<f32>(s23.y), b1_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.y), b1_1, acc_23_1);
-        acc_23_0 = fma(vec4<f32>(s23.z), b2_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.z), b2_1, acc_23_1);
-        acc_23_0 = fma(vec4<f32>(s23.w), b3_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.w), b3_1, acc_23_1);
-        var s24: vec4<f32>;
-        if TRANS_A { s24 = vec4<f32>(subgroupBroadcast(av3.x, 0u), subgroupBroadcast(av3.x, 2u), subgroupBroadcast(av3.x, 4u), subgroupBroadcast(av3.x, 6u)); } else { s24 = subgroupBroadcast(av3, 0u); }
-        acc_24_0 = fma(vec4<f32>(s24.x), b0_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.x), b0_1, acc_24_1);
-        acc_24_0 = fma(vec4<f32>(s24.y), b1_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.y), b1_1, acc_24_1);
-        acc_24_0 = fma(vec4<f32>(s24.z), b2_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.z), b2_1, acc_24_1);
-        acc_24_0 = fma(vec4<f32>(s24.w), b3_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.w), b3_1, acc_24_1);
-        var s25: vec4<f32>;
-        if TRANS_A { s25 = vec4<f32>(subgroupBroadcast(av3.y, 0u), subgroupBroadcast(av3.y, 2u), subgroupBroadcast(av3.y, 4u), subgroupBroadcast(av3.y, 6u)); } else { s25 = subgroupBroadcast(av3, 1u); }
-        acc_25_0 = fma(vec4<f32>(s25.x), b0_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.x), b0_1, acc_25_1);
-        acc_25_0 = fma(vec4<f32>(s25.y), b1_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.y), b1_1, acc_25_1);
-        acc_25_0 = fma(vec4<f32>(s25.z), b2_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.z), b2_1, acc_25_1);
-        acc_25_0 = fma(vec4<f32>(s25.w), b3_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.w), b3_1, acc_25_1);
-        var s26: vec4<f32>;
-        if TRANS_A { s26 = vec4<f32>(subgroupBroadcast(av3.z, 0u), subgroupBroadcast(av3.z, 2u), subgroupBroadcast(av3.z, 4u), subgroupBroadcast(av3.z, 6u)); } else { s26 = subgroupBroadcast(av3, 2u); }
-        acc_26_0 = fma(vec4<f32>(s26.x), b0_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.x), b0_1, acc_26_1);
-        acc_26_0 = fma(vec4<f32>(s26.y), b1_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.y), b1_1, acc_26_1);
-        acc_26_0 = fma(vec4<f32>(s26.z), b2_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.z), b2_1, acc_26_1);
-        acc_26_0 = fma(vec4<f32>(s26.w), b3_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.w), b3_1, acc_26_1);
-        var s27: vec4<f32>;
-        if TRANS_A { s27 = vec4<f32>(subgroupBroadcast(av3.w, 0u), subgroupBroadcast(av3.w, 2u), subgroupBroadcast(av3.w, 4u), subgroupBroadcast(av3.w, 6u)); } else { s27 = subgroupBroadcast(av3, 3u); }
-        acc_27_0 = fma(vec4<f32>(s27.x), b0_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.x), b0_1, acc_27_1);
-        acc_27_0 = fma(vec4<f32>(s27.y), b1_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.y), b1_1, acc_27_1);
-        acc_27_0 = fma(vec4<f32>(s27.z), b2_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.z), b2_1, acc_27_1);
-        acc_27_0 = fma(vec4<f32>(s27.w), b3_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.w), b3_1, acc_27_1);
-        var s28: vec4<f32>;
-        if TRANS_A { s28 = vec4<f32>(subgroupBroadcast(av3.x, 1u), subgroupBroadcast(av3.x, 3u), subgroupBroadcast(av3.x, 5u), subgroupBroadcast(av3.x, 7u)); } else { s28 = subgroupBroadcast(av3, 4u); }
-        acc_28_0 = fma(vec4<f32>(s28.x), b0_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.x), b0_1, acc_28_1);
-        acc_28_0 = fma(vec4<f32>(s28.y), b1_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.y), b1_1, acc_28_1);
-        acc_28_0 = fma(vec4<f32>(s28.z), b2_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.z), b2_1, acc_28_1);
-        acc_28_0 = fma(vec4<f32>(s28.w), b3_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.w), b3_1, acc_28_1);
-        var s29: vec4<f32>;
-        if TRANS_A { s29 = vec4<f32>(subgroupBroadcast(av3.y, 1u), subgroupBroadcast(av3.y, 3u), subgroupBroadcast(av3.y, 5u), subgroupBroadcast(av3.y, 7u)); } else { s29 = subgroupBroadcast(av3, 5u); }
-        acc_29_0 = fma(vec4<f32>(s29.x), b0_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.x), b0_1, acc_29_1);
-        acc_29_0 = fma(vec4<f32>(s29.y), b1_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.y), b1_1, acc_29_1);
-        acc_29_0 = fma(vec4<f32>(s29.z), b2_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.z), b2_1, acc_29_1);
-        acc_29_0 = fma(vec4<f32>(s29.w), b3_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.w), b3_1, acc_29_1);
-        var s30: vec4<f32>;
-        if TRANS_A { s30 = vec4<f32>(subgroupBroadcast(av3.z, 1u), subgroupBroadcast(av3.z, 3u), subgroupBroadcast(av3.z, 5u), subgroupBroadcast(av3.z, 7u)); } else { s30 = subgroupBroadcast(av3, 6u); }
-        acc_30_0 = fma(vec4<f32>(s30.x), b0_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.x), b0_1, acc_30_1);
-        acc_30_0 = fma(vec4<f32>(s30.y), b1_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.y), b1_1, acc_30_1);
-        acc_30_0 = fma(vec4<f32>(s30.z), b2_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.z), b2_1, acc_30_1);
-        acc_30_0 = fma(vec4<f32>(s30.w), b3_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.w), b3_1, acc_30_1);
-        var s31: vec4<f32>;
-        if TRANS_A { s31 = vec4<f32>(subgroupBroadcast(av3.w, 1u), subgroupBroadcast(av3.w, 3u), subgroupBroadcast(av3.w, 5u), subgroupBroadcast(av3.w, 7u)); } else { s31 = subgroupBroadcast(av3, 7u); }
-        acc_31_0 = fma(vec4<f32>(s31.x), b0_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.x), b0_1, acc_31_1);
-        acc_31_0 = fma(vec4<f32>(s31.y), b1_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.y), b1_1, acc_31_1);
-        acc_31_0 = fma(vec4<f32>(s31.z), b2_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.z), b2_1, acc_31_1);
-        acc_31_0 = fma(vec4<f32>(s31.w), b3_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.w), b3_1, acc_31_1);
-        var s32: vec4<f32>;
-        if TRANS_A { s32 = vec4<f32>(subgroupBroadcast(av4.x, 0u), subgroupBroadcast(av4.x, 2u), subgroupBroadcast(av4.x, 4u), subgroupBroadcast(av4.x, 6u)); } else { s32 = subgroupBroadcast(av4, 0u); }
-        acc_32_0 = fma(vec4<f32>(s32.x), b0_0, acc_32_0);
-        acc_32_1 = fma(vec4<f32>(s32.x), b0_1, acc_32_1);
-        acc_32_0 = fma(vec4<f32>(s32.y), b1_0, acc_32_0);
-        acc_32_1 = fma(vec4<f32>(s32.y), b1_1, acc_32_1);
-        acc_32_0 = fma(vec4<f32>(s32.z), b2_0, acc_32_0);
-        acc_32_1 = fma(vec4<f32>(s32.z), b2_1, acc_32_1);
-        acc_32_0 = fma(vec4<f32>(s32.w), b3_0, acc_32_0);
-        acc_32_1 = fma(vec4<f32>(s32.w), b3_1, acc_32_1);
-        var s33: vec4<f32>;
-        if TRANS_A { s33 = vec4<f32>(subgroupBroadcast(av4.y, 0u), subgroupBroadcast(av4.y, 2u), subgroupBroadcast(av4.y, 4u), subgroupBroadcast(av4.y, 6u)); } else { s33 = subgroupBroadcast(av4, 1u); }
-        acc_33_0 = fma(vec4<f32>(s33.x), b0_0, acc_33_0);
-        acc_33_1 = fma(vec4<f32>(s33.x), b0_1, acc_33_1);
-        acc_33_0 = fma(vec4<f32>(s33.y), b1_0, acc_33_0);
-        acc_33_1 = fma(vec4<f32>(s33.y), b1_1, acc_33_1);
-        acc_33_0 = fma(vec4<f32>(s33.z), b2_0, acc_33_0);
-        acc_33_1 = fma(vec4<f32>(s33.z), b2_1, acc_33_1);
-        acc_33_0 = fma(vec4<f32>(s33.w), b3_0, acc_33_0);
-        acc_33_1 = fma(vec4<f32>(s33.w), b3_1, acc_33_1);
-        var s34: vec4<f32>;
-        if TRANS_A { s34 = vec4<f32>(subgroupBroadcast(av4.z, 0u), subgroupBroadcast(av4.z, 2u), subgroupBroadcast(av4.z, 4u), subgroupBroadcast(av4.z, 6u)); } else { s34 = subgroupBroadcast(av4, 2u); }
-        acc_34_0 = fma(vec4<f32>(s34.x), b0_0, acc_34_0);
-        acc_34_1 = fma(vec4<f32>(s34.x), b0_1, acc_34_1);
-        acc_34_0 = fma(vec4<f32>(s34.y), b1_0, acc_34_0);
-        acc_34_1 = fma(vec4<f32>(s34.y), b1_1, acc_34_1);
-        acc_34_0 = fma(vec4<f32>(s34.z), b2_0, acc_34_0);
-        acc_34_1 = fma(vec4<f32>(s34.z), b2_1, acc_34_1);
-        acc_34_0 = fma(vec4<f32>(s34.w), b3_0, acc_34_0);
-        acc_34_1 = fma(vec4<f32>(s34.w), b3_1, acc_34_1);
-        var s35: vec4<f32>;
-        if TRANS_A { s35 = vec4<f32>(subgroupBroadcast(av4.w, 0u), subgroupBroadcast(av4.w, 2u), subgroupBroadcast(av4.w, 4u), subgroupBroadcast(av4.w, 6u)); } else { s35 = subgroupBroadcast(av4, 3u); }
-        acc_35_0 = fma(vec4<f32>(s35.x), b0_0, acc_35_0);
-        acc_35_1 = fma(vec4<f32>(s35.x), b0_1, acc_35_1);
-        acc_35_0 = fma(vec4<f32>(s35.y), b1_0, acc_35_0);
-        acc_35_1 = fma(vec4<f32>(s35.y), b1_1, acc_35_1);
-        acc_35_0 = fma(vec4<f32>(s35.z), b2_0, acc_35_0);
-        acc_35_1 = fma(vec4<f32>(s35.z), b2_1, acc_35_1);
-        acc_35_0 = fma(vec4<f32>(s35.w), b3_0, acc_35_0);
-        acc_35_1 = fma(vec4<f32>(s35.w), b3_1, acc_35_1);
-        var s36: vec4<f32>;
-        if TRANS_A { s36 = vec4<f32>(subgroupBroadcast(av4.x, 1u), subgroupBroadcast(av4.x, 3u), subgroupBroadcast(av4.x, 5u), subgroupBroadcast(av4.x, 7u)); } else { s36 = subgroupBroadcast(av4, 4u); }
-        acc_36_0 = fma(vec4<f32>(s36.x), b0_0, acc_36_0);
-        acc_36_1 = fma(vec4<f32>(s36.x), b0_1, acc_36_1);
-        acc_36_0 = fma(vec4<f32>(s36.y), b1_0, acc_36_0);
-        acc_36_1 = fma(vec4<f32>(s36.y), b1_1, acc_36_1);
-        acc_36_0 = fma(vec4<f32>(s36.z), b2_0, acc_36_0);
-        acc_36_1 = fma(vec4<f32>(s36.z), b2_1, acc_36_1);
-        acc_36_0 = fma(vec4<f32>(s36.w), b3_0, acc_36_0);
-        acc_36_1 = fma(vec4<f32>(s36.w), b3_1, acc_36_1);
-        var s37: vec4<f32>;
-        if TRANS_A { s37 = vec4<f32>(subgroupBroadcast(av4.y, 1u), subgroupBroadcast(av4.y, 3u), subgroupBroadcast(av4.y, 5u), subgroupBroadcast(av4.y, 7u)); } else { s37 = subgroupBroadcast(av4, 5u); }
-        acc_37_0 = fma(vec4<f32>(s37.x), b0_0, acc_37_0);
-        acc_37_1 = fma(vec4<f32>(s37.x), b0_1, acc_37_1);
-        acc_37_0 = fma(vec4<f32>(s37.y), b1_0, acc_37_0);
-        acc_37_1 = fma(vec4<f32>(s37.y), b1_1, acc_37_1);
-        acc_37_0 = fma(vec4<f32>(s37.z), b2_0, acc_37_0);
-        acc_37_1 = fma(vec4<f32>(s37.z), b2_1, acc_37_1);
-        acc_37_0 = fma(vec4<f32>(s37.w), b3_0, acc_37_0);
-        acc_37_1 = fma(vec4<f32>(s37.w), b3_1, acc_37_1);
-        var s38: vec4<f32>;
-        if TRANS_A { s38 = vec4<f32>(subgroupBroadcast(av4.z, 1u), subgroupBroadcast(av4.z, 3u), subgroupBroadcast(av4.z, 5u), subgroupBroadcast(av4.z, 7u)); } else { s38 = subgroupBroadcast(av4, 6u); }
-        acc_38_0 = fma(vec4<f32>(s38.x), b0_0, acc_38_0);
-        acc_38_1 = fma(vec4<f32>(s38.x), b0_1, acc_38_1);
-        acc_38_0 = fma(vec4<f32>(s38.y), b1_0, acc_38_0);
-        acc_38_1 = fma(vec4<f32>(s38.y), b1_1, acc_38_1);
-        acc_38_0 = fma(vec4<f32>(s38.z), b2_0, acc_38_0);
-        acc_38_1 = fma(vec4<f32>(s38.z), b2_1, acc_38_1);
-        acc_38_0 = fma(vec4<f32>(s38.w), b3_0, acc_38_0);
-        acc_38_1 = fma(vec4<f32>(s38.w), b3_1, acc_38_1);
-        var s39: vec4<f32>;
-        if TRANS_A { s39 = vec4<f32>(subgroupBroadcast(av4.w, 1u), subgroupBroadcast(av4.w, 3u), subgroupBroadcast(av4.w, 5u), subgroupBroadcast(av4.w, 7u)); } else { s39 = subgroupBroadcast(av4, 7u); }
-        acc_39_0 = fma(vec4<f32>(s39.x), b0_0, acc_39_0);
-        acc_39_1 = fma(vec4<f32>(s39.x), b0_1, acc_39_1);
-        acc_39_0 = fma(vec4<f32>(s39.y), b1_0, acc_39_0);
-        acc_39_1 = fma(vec4<f32>(s39.y), b1_1, acc_39_1);
-        acc_39_0 = fma(vec4<f32>(s39.z), b2_0, acc_39_0);
-        acc_39_1 = fma(vec4<f32>(s39.z), b2_1, acc_39_1);
-        acc_39_0 = fma(vec4<f32>(s39.w), b3_0, acc_39_0);
-        acc_39_1 = fma(vec4<f32>(s39.w), b3_1, acc_39_1);
-        var s40: vec4<f32>;
-        if TRANS_A { s40 = vec4<f32>(subgroupBroadcast(av5.x, 0u), subgroupBroadcast(av5.x, 2u), subgroupBroadcast(av5.x, 4u), subgroupBroadcast(av5.x, 6u)); } else { s40 = subgroupBroadcast(av5, 0u); }
-        acc_40_0 = fma(vec4<f32>(s40.x), b0_0, acc_40_0);
-        acc_40_1 = fma(vec4<f32>(s40.x), b0_1, acc_40_1);
-        acc_40_0 = fma(vec4<f32>(s40.y), b1_0, acc_40_0);
-        acc_40_1 = fma(vec4<f32>(s40.y), b1_1, acc_40_1);
-        acc_40_0 = fma(vec4<f32>(s40.z), b2_0, acc_40_0);
-        acc_40_1 = fma(vec4<f32>(s40.z), b2_1, acc_40_1);
-        acc_40_0 = fma(vec4<f32>(s40.w), b3_0, acc_40_0);
-        acc_40_1 = fma(vec4<f32>(s40.w), b3_1, acc_40_1);
-        var s41: vec4<f32>;
-        if TRANS_A { s41 = vec4<f32>(subgroupBroadcast(av5.y, 0u), subgroupBroadcast(av5.y, 2u), subgroupBroadcast(av5.y, 4u), subgroupBroadcast(av5.y, 6u)); } else { s41 = subgroupBroadcast(av5, 1u); }
-        acc_41_0 = fma(vec4<f32>(s41.x), b0_0, acc_41_0);
-        acc_41_1 = fma(vec4<f32>(s41.x), b0_1, acc_41_1);
-        acc_41_0 = fma(vec4<f32>(s41.y), b1_0, acc_41_0);
-        acc_41_1 = fma(vec4<f32>(s41.y), b1_1, acc_41_1);
-        acc_41_0 = fma(vec4<f32>(s41.z), b2_0, acc_41_0);
-        acc_41_1 = fma(vec4<f32>(s41.z), b2_1, acc_41_1);
-        acc_41_0 = fma(vec4<f32>(s41.w), b3_0, acc_41_0);
-        acc_41_1 = fma(vec4<f32>(s41.w), b3_1, acc_41_1);
-        var s42: vec4<f32>;
-        if TRANS_A { s42 = vec4<f32>(subgroupBroadcast(av5.z, 0u), subgroupBroadcast(av5.z, 2u), subgroupBroadcast(av5.z, 4u), subgroupBroadcast(av5.z, 6u)); } else { s42 = subgroupBroadcast(av5, 2u); }
-        acc_42_0 = fma(vec4<f32>(s42.x), b0_0, acc_42_0);
-        acc_42_1 = fma(vec4<f32>(s42.x), b0_1, acc_42_1);
-        acc_42_0 = fma(vec4<f32>(s42.y), b1_0, acc_42_0);
-        acc_42_1 = fma(vec4<f32>(s42.y), b1_1, acc_42_1);
-        acc_42_0 = fma(vec4<f32>(s42.z), b2_0, acc_42_0);
-        acc_42_1 = fma(vec4<f32>(s42.z), b2_1, acc_42_1);
-        acc_42_0 = fma(vec4<f32>(s42.w), b3_0, acc_42_0);
-        acc_42_1 = fma(vec4<f32>(s42.w), b3_1, acc_42_1);
-        var s43: vec4<f32>;
-        if TRANS_A { s43 = vec4<f32>(subgroupBroadcast(av5.w, 0u), subgroupBroadcast(av5.w, 2u), subgroupBroadcast(av5.w, 4u), subgroupBroadcast(av5.w, 6u)); } else { s43 = subgroupBroadcast(av5, 3u); }
-        acc_43_0 = fma(vec4<f32>(s43.x), b0_0, acc_43_0);
-        acc_43_1 = fma(vec4<f32>(s43.x), b0_1, acc_43_1);
-        acc_43_0 = fma(vec4<f32>(s43.y), b1_0, acc_43_0);
-        acc_43_1 = fma(vec4<f32>(s43.y), b1_1, acc_43_1);
-        acc_43_0 = fma(vec4<f32>(s43.z), b2_0, acc_43_0);
-        acc_43_1 = fma(vec4<f32>(s43.z), b2_1, acc_43_1);
-        acc_43_0 = fma(vec4<f32>(s43.w), b3_0, acc_43_0);
-        acc_43_1 = fma(vec4<f32>(s43.w), b3_1, acc_43_1);
-        var s44: vec4<f32>;
-        if TRANS_A { s44 = vec4<f32>(subgroupBroadcast(av5.x, 1u), subgroupBroadcast(av5.x, 3u), subgroupBroadcast(av5.x, 5u), subgroupBroadcast(av5.x, 7u)); } else { s44 = subgroupBroadcast(av5, 4u); }
-        acc_44_0 = fma(vec4<f32>(s44.x), b0_0, acc_44_0);
-        acc_44_1 = fma(vec4<f32>(s44.x), b0_1, acc_44_1);
-        acc_44_0 = fma(vec4<f32>(s44.y), b1_0, acc_44_0);
-        acc_44_1 = fma(vec4<f32>(s44.y), b1_1, acc_44_1);
-        acc_44_0 = fma(vec4<f32>(s44.z), b2_0, acc_44_0);
-        acc_44_1 = fma(vec4<f32>(s44.z), b2_1, acc_44_1);
-        acc_44_0 = fma(vec4<f32>(s44.w), b3_0, acc_44_0);
-        acc_44_1 = fma(vec4<f32>(s44.w), b3_1, acc_44_1);
-        var s45: vec4<f32>;
-        if TRANS_A { s45 = vec4<f32>(subgroupBroadcast(av5.y, 1u), subgroupBroadcast(av5.y, 3u), subgroupBroadcast(av5.y, 5u), subgroupBroadcast(av5.y, 7u)); } else { s45 = subgroupBroadcast(av5, 5u); }
-        acc_45_0 = fma(vec4<f32>(s45.x), b0_0, acc_45_0);
-        acc_45_1 = fma(vec4<f32>(s45.x), b0_1, acc_45_1);
-        acc_45_0 = fma(vec4<f32>(s45.y), b1_0, acc_45_0);
-        acc_45_1 = fma(vec4<f32>(s45.y), b1_1, acc_45_1);
-        acc_45_0 = fma(vec4<f32>(s45.z), b2_0, acc_45_0);
-        acc_45_1 = fma(vec4<f32>(s45.z), b2_1, acc_45_1);
-        acc_45_0 = fma(vec4<f32>(s45.w), b3_0, acc_45_0);
-        acc_45_1 = fma(vec4<f32>(s45.w), b3_1, acc_45_1);
-        var s46: vec4<f32>;
-        if TRANS_A { s46 = vec4<f32>(subgroupBroadcast(av5.z, 1u), subgroupBroadcast(av5.z, 3u), subgroupBroadcast(av5.z, 5u), subgroupBroadcast(av5.z, 7u)); } else { s46 = subgroupBroadcast(av5, 6u); }
-        acc_46_0 = fma(vec4<f32>(s46.x), b0_0, acc_46_0);
-        acc_46_1 = fma(vec4<f32>(s46.x), b0_1, acc_46_1);
-        acc_46_0 = fma(vec4<f32>(s46.y), b1_0, acc_46_0);
-        acc_46_1 = fma(vec4<f32>(s46.y), b1_1, acc_46_1);
-        acc_46_0 = fma(vec4<f32>(s46.z), b2_0, acc_46_0);
-        acc_46_1 = fma(vec4<f32>(s46.z), b2_1, acc_46_1);
-        acc_46_0 = fma(vec4<f32>(s46.w), b3_0, acc_46_0);
-        acc_46_1 = fma(vec4<f32>(s46.w), b3_1, acc_46_1);
-        var s47: vec4<f32>;
-        if TRANS_A { s47 = vec4<f32>(subgroupBroadcast(av5.w, 1u), subgroupBroadcast(av5.w, 3u), subgroupBroadcast(av5.w, 5u), subgroupBroadcast(av5.w, 7u)); } else { s47 = subgroupBroadcast(av5, 7u); }
-        acc_47_0 = fma(vec4<f32>(s47.x), b0_0, acc_47_0);
-        acc_47_1 = fma(vec4<f32>(s47.x), b0_1, acc_47_1);
-        acc_47_0 = fma(vec4<f32>(s47.y), b1_0, acc_47_0);
-        acc_47_1 = fma(vec4<f32>(s47.y), b1_1, acc_47_1);
-        acc_47_0 = fma(vec4<f32>(s47.z), b2_0, acc_47_0);
-        acc_47_1 = fma(vec4<f32>(s47.z), b2_1, acc_47_1);
-        acc_47_0 = fma(vec4<f32>(s47.w), b3_0, acc_47_0);
-        acc_47_1 = fma(vec4<f32>(s47.w), b3_1, acc_47_1);
-        var s48: vec4<f32>;
-        if TRANS_A { s48 = vec4<f32>(subgroupBroadcast(av6.x, 0u), subgroupBroadcast(av6.x, 2u), subgroupBroadcast(av6.x, 4u), subgroupBroadcast(av6.x, 6u)); } else { s48 = subgroupBroadcast(av6, 0u); }
-        acc_48_0 = fma(vec4<f32>(s48.x), b0_0, acc_48_0);
-        acc_48_1 = fma(vec4<f32>(s48.x), b0_1, acc_48_1);
-        acc_48_0 = fma(vec4<f32>(s48.y), b1_0, acc_48_0);
-        acc_48_1 = fma(vec4<f32>(s48.y), b1_1, acc_48_1);
-        acc_48_0 = fma(vec4<f32>(s48.z), b2_0, acc_48_0);
-        acc_48_1 = fma(vec4<f32>(s48.z), b2_1, acc_48_1);
-        acc_48_0 = fma(vec4<f32>(s48.w), b3_0, acc_48_0);
-        acc_48_1 = fma(vec4<f32>(s48.w), b3_1, acc_48_1);
-        var s49: vec4<f32>;
-        if TRANS_A { s49 = vec4<f32>(subgroupBroadcast(av6.y, 0u), subgroupBroadcast(av6.y, 2u), subgroupBroadcast(av6.y, 4u), subgroupBroadcast(av6.y, 6u)); } else { s49 = subgroupBroadcast(av6, 1u); }
-        acc_49_0 = fma(vec4<f32>(s49.x), b0_0, acc_49_0);
-        acc_49_1 = fma(vec4<f32>(s49.x), b0_1, acc_49_1);
-        acc_49_0 = fma(vec4<f32>(s49.y), b1_0, acc_49_0);
-        acc_49_1 = fma(vec4<f32>(s49.y), b1_1, acc_49_1);
-        acc_49_0 = fma(vec4<f32>(s49.z), b2_0, acc_49_0);
-        acc_49_1 = fma(vec4<f32>(s49.z), b2_1, acc_49_1);
-        acc_49_0 = fma(vec4<f32>(s49.w), b3_0, acc_49_0);
-        acc_49_1 = fma(vec4<f32>(s49.w), b3_1, acc_49_1);
-        var s50: vec4<f32>;
-        if TRANS_A { s50 = vec4<f32>(subgroupBroadcast(av6.z, 0u), subgroupBroadcast(av6.z, 2u), subgroupBroadcast(av6.z, 4u), subgroupBroadcast(av6.z, 6u)); } else { s50 = subgroupBroadcast(av6, 2u); }
-        acc_50_0 = fma(vec4<f32>(s50.x), b0_0, acc_50_0);
-        acc_50_1 = fma(vec4<f32>(s50.x), b0_1, acc_50_1);
-        acc_50_0 = fma(vec4<f32>(s50.y), b1_0, acc_50_0);
-        acc_50_1 = fma(vec4<f32>(s50.y), b1_1, acc_50_1);
-        acc_50_0 = fma(vec4<f32>(s50.z), b2_0, acc_50_0);
-        acc_50_1 = fma(vec4<f32>(s50.z), b2_1, acc_50_1);
-        acc_50_0 = fma(vec4<f32>(s50.w), b3_0, acc_50_0);
-        acc_50_1 = fma(vec4<f32>(s50.w), b3_1, acc_50_1);
-        var s51: vec4<f32>;
-        if TRANS_A { s51 = vec4<f32>(subgroupBroadcast(av6.w, 0u), subgroupBroadcast(av6.w, 2u), subgroupBroadcast(av6.w, 4u), subgroupBroadcast(av6.w, 6u)); } else { s51 = subgroupBroadcast(av6, 3u); }
-        acc_51_0 = fma(vec4<f32>(s51.x), b0_0, acc_51_0);
-        acc_51_1 = fma(vec4<f32>(s51.x), b0_1, acc_51_1);
-        acc_51_0 = fma(vec4<f32>(s51.y), b1_0, acc_51_0);
-        acc_51_1 = fma(vec4<f32>(s51.y), b1_1, acc_51_1);
-        acc_51_0 = fma(vec4<f32>(s51.z), b2_0, acc_51_0);
-        acc_51_1 = fma(vec4<f32>(s51.z), b2_1, acc_51_1);
-        acc_51_0 = fma(vec4<f32>(s51.w), b3_0, acc_51_0);
-        acc_51_1 = fma(vec4<f32>(s51.w), b3_1, acc_51_1);
-        var s52: vec4<f32>;
-        if TRANS_A { s52 = vec4<f32>(subgroupBroadcast(av6.x, 1u), subgroupBroadcast(av6.x, 3u), subgroupBroadcast(av6.x, 5u), subgroupBroadcast(av6.x, 7u)); } else { s52 = subgroupBroadcast(av6, 4u); }
-        acc_52_0 = fma(vec4<f32>(s52.x), b0_0, acc_52_0);
-        acc_52_1 = fma(vec4<f32>(s52.x), b0_1, acc_52_1);
-        acc_52_0 = fma(vec4<f32>(s52.y), b1_0, acc_52_0);
-        acc_52_1 = fma(vec4<f32>(s52.y), b1_1, acc_52_1);
-        acc_52_0 = fma(vec4<f32>(s52.z), b2_0, acc_52_0);
-        acc_52_1 = fma(vec4<f32>(s52.z), b2_1, acc_52_1);
-        acc_52_0 = fma(vec4<f32>(s52.w), b3_0, acc_52_0);
-        acc_52_1 = fma(vec4<f32>(s52.w), b3_1, acc_52_1);
-        var s53: vec4<f32>;
-        if TRANS_A { s53 = vec4<f32>(subgroupBroadcast(av6.y, 1u), subgroupBroadcast(av6.y, 3u), subgroupBroadcast(av6.y, 5u), subgroupBroadcast(av6.y, 7u)); } else { s53 = subgroupBroadcast(av6, 5u); }
-        acc_53_0 = fma(vec4<f32>(s53.x), b0_0, acc_53_0);
-        acc_53_1 = fma(vec4<f32>(s53.x), b0_1, acc_53_1);
-        acc_53_0 = fma(vec4<f32>(s53.y), b1_0, acc_53_0);
-        acc_53_1 = fma(vec4<f32>(s53.y), b1_1, acc_53_1);
-        acc_53_0 = fma(vec4<f32>(s53.z), b2_0, acc_53_0);
-        acc_53_1 = fma(vec4<f32>(s53.z), b2_1, acc_53_1);
-        acc_53_0 = fma(vec4<f32>(s53.w), b3_0, acc_53_0);
-        acc_53_1 = fma(vec4<f32>(s53.w), b3_1, acc_53_1);
-        var s54: vec4<f32>;
-        if TRANS_A { s54 = vec4<f32>(subgroupBroadcast(av6.z, 1u), subgroupBroadcast(av6.z, 3u), subgroupBroadcast(av6.z, 5u), subgroupBroadcast(av6.z, 7u)); } else { s54 = subgroupBroadcast(av6, 6u); }
-        acc_54_0 = fma(vec4<f32>(s54.x), b0_0, acc_54_0);
-        acc_54_1 = fma(vec4<f32>(s54.x), b0_1, acc_54_1);
-        acc_54_0 = fma(vec4<f32>(s54.y), b1_0, acc_54_0);
-        acc_54_1 = fma(vec4<f32>(s54.y), b1_1, acc_54_1);
-        acc_54_0 = fma(vec4<f32>(s54.z), b2_0, acc_54_0);
-        acc_54_1 = fma(vec4<f32>(s54.z), b2_1, acc_54_1);
-        acc_54_0 = fma(vec4<f32>(s54.w), b3_0, acc_54_0);
-        acc_54_1 = fma(vec4<f32>(s54.w), b3_1, acc_54_1);
-        var s55: vec4<f32>;
-        if TRANS_A { s55 = vec4<f32>(subgroupBroadcast(av6.w, 1u), subgroupBroadcast(av6.w, 3u), subgroupBroadcast(av6.w, 5u), subgroupBroadcast(av6.w, 7u)); } else { s55 = subgroupBroadcast(av6, 7u); }
-        acc_55_0 = fma(vec4<f32>(s55.x), b0_0, acc_55_0);
-        acc_55_1 = fma(vec4<f32>(s55.x), b0_1, acc_55_1);
-        acc_55_0 = fma(vec4<f32>(s55.y), b1_0, acc_55_0);
-        acc_55_1 = fma(vec4<f32>(s55.y), b1_1, acc_55_1);
-        acc_55_0 = fma(vec4<f32>(s55.z), b2_0, acc_55_0);
-        acc_55_1 = fma(vec4<f32>(s55.z), b2_1, acc_55_1);
-        acc_55_0 = fma(vec4<f32>(s55.w), b3_0, acc_55_0);
-        acc_55_1 = fma(vec4<f32>(s55.w), b3_1, acc_55_1);
-        var s56: vec4<f32>;
-        if TRANS_A { s56 = vec4<f32>(subgroupBroadcast(av7.x, 0u), subgroupBroadcast(av7.x, 2u), subgroupBroadcast(av7.x, 4u), subgroupBroadcast(av7.x, 6u)); } else { s56 = subgroupBroadcast(av7, 0u); }
-        acc_56_0 = fma(vec4<f32>(s56.x), b0_0, acc_56_0);
-        acc_56_1 = fma(vec4<f32>(s56.x), b0_1, acc_56_1);
-        acc_56_0 = fma(vec4<f32>(s56.y), b1_0, acc_56_0);
-        acc_56_1 = fma(vec4<f32>(s56.y), b1_1, acc_56_1);
-        acc_56_0 = fma(vec4<f32>(s56.z), b2_0, acc_56_0);
-        acc_56_1 = fma(vec4<f32>(s56.z), b2_1, acc_56_1);
-        acc_56_0 = fma(vec4<f32>(s56.w), b3_0, acc_56_0);
-        acc_56_1 = fma(vec4<f32>(s56.w), b3_1, acc_56_1);
-        var s57: vec4<f32>;
-        if TRANS_A { s57 = vec4<f32>(subgroupBroadcast(av7.y, 0u), subgroupBroadcast(av7.y, 2u), subgroupBroadcast(av7.y, 4u), subgroupBroadcast(av7.y, 6u)); } else { s57 = subgroupBroadcast(av7, 1u); }
-        acc_57_0 = fma(vec4<f32>(s57.x), b0_0, acc_57_0);
-        acc_57_1 = fma(vec4<f32>(s57.x), b0_1, acc_57_1);
-        acc_57_0 = fma(vec4<f32>(s57.y), b1_0, acc_57_0);
-        acc_57_1 = fma(vec4<f32>(s57.y), b1_1, acc_57_1);
-        acc_57_0 = fma(vec4<f32>(s57.z), b2_0, acc_57_0);
-        acc_57_1 = fma(vec4<f32>(s57.z), b2_1, acc_57_1);
-        acc_57_0 = fma(vec4<f32>(s57.w), b3_0, acc_57_0);
-        acc_57_1 = fma(vec4<f32>(s57.w), b3_1, acc_57_1);
-        var s58: vec4<f32>;
-        if TRANS_A { s58 = vec4<f32>(subgroupBroadcast(av7.z, 0u), subgroupBroadcast(av7.z, 2u), subgroupBroadcast(av7.z, 4u), subgroupBroadcast(av7.z, 6u)); } else { s58 = subgroupBroadcast(av7, 2u); }
-        acc_58_0 = fma(vec4<f32>(s58.x), b0_0, acc_58_0);
-        acc_58_1 = fma(vec4<f32>(s58.x), b0_1, acc_58_1);
-        acc_58_0 = fma(vec4<f32>(s58.y), b1_0, acc_58_0);
-        acc_58_1 = fma(vec4<f32>(s58.y), b1_1, acc_58_1);
-        acc_58_0 = fma(vec4<f32>(s58.z), b2_0, acc_58_0);
-        acc_58_1 = fma(vec4<f32>(s58.z), b2_1, acc_58_1);
-        acc_58_0 = fma(vec4<f32>(s58.w), b3_0, acc_58_0);
-        acc_58_1 = fma(vec4<f32>(s58.w), b3_1, acc_58_1);
-        var s59: vec4<f32>;
-        if TRANS_A { s59 = vec4<f32>(subgroupBroadcast(av7.w, 0u), subgroupBroadcast(av7.w, 2u), subgroupBroadcast(av7.w, 4u), subgroupBroadcast(av7.w, 6u)); } else { s59 = subgroupBroadcast(av7, 3u); }
-        acc_59_0 = fma(vec4<f32>(s59.x), b0_0, acc_59_0);
-        acc_59_1 = fma(vec4<f32>(s59.x), b0_1, acc_59_1);
-        acc_59_0 = fma(vec4<f32>(s59.y), b1_0, acc_59_0);
-        acc_59_1 = fma(vec4<f32>(s59.y), b1_1, acc_59_1);
-        acc_59_0 = fma(vec4<f32>(s59.z), b2_0, acc_59_0);
-        acc_59_1 = fma(vec4<f32>(s59.z), b2_1, acc_59_1);
-        acc_59_0 = fma(vec4<f32>(s59.w), b3_0, acc_59_0);
-        acc_59_1 = fma(vec4<f32>(s59.w), b3_1, acc_59_1);
-        var s60: vec4<f32>;
-        if TRANS_A { s60 = vec4<f32>(subgroupBroadcast(av7.x, 1u), subgroupBroadcast(av7.x, 3u), subgroupBroadcast(av7.x, 5u), subgroupBroadcast(av7.x, 7u)); } else { s60 = subgroupBroadcast(av7, 4u); }
-        acc_60_0 = fma(vec4<f32>(s60.x), b0_0, acc_60_0);
-        acc_60_1 = fma(vec4<f32>(s60.x), b0_1, acc_60_1);
-        acc_60_0 = fma(vec4<f32>(s60.y), b1_0, acc_60_0);
-        acc_60_1 = fma(vec4<f32>(s60.y), b1_1, acc_60_1);
-        acc_60_0 = fma(vec4<f32>(s60.z), b2_0, acc_60_0);
-        acc_60_1 = fma(vec4<f32>(s60.z), b2_1, acc_60_1);
-        acc_60_0 = fma(vec4<f32>(s60.w), b3_0, acc_60_0);
-        acc_60_1 = fma(vec4<f32>(s60.w), b3_1, acc_60_1);
-        var s61: vec4<f32>;
-        if TRANS_A { s61 = vec4<f32>(subgroupBroadcast(av7.y, 1u), subgroupBroadcast(av7.y, 3u), subgroupBroadcast(av7.y, 5u), subgroupBroadcast(av7.y, 7u)); } else { s61 = subgroupBroadcast(av7, 5u); }
-        acc_61_0 = fma(vec4<f32>(s61.x), b0_0, acc_61_0);
-        acc_61_1 = fma(vec4<f32>(s61.x), b0_1, acc_61_1);
-        acc_61_0 = fma(vec4<f32>(s61.y), b1_0, acc_61_0);
-        acc_61_1 = fma(vec4<f32>(s61.y), b1_1, acc_61_1);
-        acc_61_0 = fma(vec4<f32>(s61.z), b2_0, acc_61_0);
-        acc_61_1 = fma(vec4<f32>(s61.z), b2_1, acc_61_1);
-        acc_61_0 = fma(vec4<f32>(s61.w), b3_0, acc_61_0);
-        acc_61_1 = fma(vec4<f32>(s61.w), b3_1, acc_61_1);
-        var s62: vec4<f32>;
-        if TRANS_A { s62 = vec4<f32>(subgroupBroadcast(av7.z, 1u), subgroupBroadcast(av7.z, 3u), subgroupBroadcast(av7.z, 5u), subgroupBroadcast(av7.z, 7u)); } else { s62 = subgroupBroadcast(av7, 6u); }
-        acc_62_0 = fma(vec4<f32>(s62.x), b0_0, acc_62_0);
-        acc_62_1 = fma(vec4<f32>(s62.x), b0_1, acc_62_1);
-        acc_62_0 = fma(vec4<f32>(s62.y), b1_0, acc_62_0);
-        acc_62_1 = fma(vec4<f32>(s62.y), b1_1, acc_62_1);
-        acc_62_0 = fma(vec4<f32>(s62.z), b2_0, acc_62_0);
-        acc_62_1 = fma(vec4<f32>(s62.z), b2_1, acc_62_1);
-        acc_62_0 = fma(vec4<f32>(s62.w), b3_0, acc_62_0);
-        acc_62_1 = fma(vec4<f32>(s62.w), b3_1, acc_62_1);
-        var s63: vec4<f32>;
-        if TRANS_A { s63 = vec4<f32>(subgroupBroadcast(av7.w, 1u), subgroupBroadcast(av7.w, 3u), subgroupBroadcast(av7.w, 5u), subgroupBroadcast(av7.w, 7u)); } else { s63 = subgroupBroadcast(av7, 7u); }
-        acc_63_0 = fma(vec4<f32>(s63.x), b0_0, acc_63_0);
-        acc_63_1 = fma(vec4<f32>(s63.x), b0_1, acc_63_1);
-        acc_63_0 = fma(vec4<f32>(s63.y), b1_0, acc_63_0);
-        acc_63_1 = fma(vec4<f32>(s63.y), b1_1, acc_63_1);
-        acc_63_0 = fma(vec4<f32>(s63.z), b2_0, acc_63_0);
-        acc_63_1 = fma(vec4<f32>(s63.z), b2_1, acc_63_1);
-        acc_63_0 = fma(vec4<f32>(s63.w), b3_0, acc_63_0);
-        acc_63_1 = fma(vec4<f32>(s63.w), b3_1, acc_63_1);
+        var av0_0: vec4<f32>;
+        if TRANS_A { av0_0 = la_buf((abase + (k + l / 2u) * M + ra0) >> 2u); } else { av0_0 = la_buf((abase + ra0 * K + k) >> 2u); }
+        var av0_1: vec4<f32>;
+        if TRANS_A { av0_1 = la_buf((abase + (k + l / 2u) * M + ra1) >> 2u); } else { av0_1 = la_buf((abase + ra1 * K + k) >> 2u); }
+        var av0_2: vec4<f32>;
+        if TRANS_A { av0_2 = la_buf((abase + (k + l / 2u) * M + ra2) >> 2u); } else { av0_2 = la_buf((abase + ra2 * K + k) >> 2u); }
+        var av0_3: vec4<f32>;
+        if TRANS_A { av0_3 = la_buf((abase + (k + l / 2u) * M + ra3) >> 2u); } else { av0_3 = la_buf((abase + ra3 * K + k) >> 2u); }
+        var av0_4: vec4<f32>;
+        if TRANS_A { av0_4 = la_buf((abase + (k + l / 2u) * M + ra4) >> 2u); } else { av0_4 = la_buf((abase + ra4 * K + k) >> 2u); }
+        var av0_5: vec4<f32>;
+        if TRANS_A { av0_5 = la_buf((abase + (k + l / 2u) * M + ra5) >> 2u); } else { av0_5 = la_buf((abase + ra5 * K + k) >> 2u); }
+        var av0_6: vec4<f32>;
+        if TRANS_A { av0_6 = la_buf((abase + (k + l / 2u) * M + ra6) >> 2u); } else { av0_6 = la_buf((abase + ra6 * K + k) >> 2u); }
+        var av0_7: vec4<f32>;
+        if TRANS_A { av0_7 = la_buf((abase + (k + l / 2u) * M + ra7) >> 2u); } else { av0_7 = la_buf((abase + ra7 * K + k) >> 2u); }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(subgroupBroadcast(av0_0.x, 0u), subgroupBroadcast(av0_0.x, 2u), subgroupBroadcast(av0_0.x, 4u), subgroupBroadcast(av0_0.x, 6u)); } else { s0_0 = subgroupBroadcast(av0_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.x), b00_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.y), b01_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.z), b02_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.w), b03_1, acc_0_1);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(subgroupBroadcast(av0_0.y, 0u), subgroupBroadcast(av0_0.y, 2u), subgroupBroadcast(av0_0.y, 4u), subgroupBroadcast(av0_0.y, 6u)); } else { s0_1 = subgroupBroadcast(av0_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.x), b00_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.y), b01_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.z), b02_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.w), b03_1, acc_1_1);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(subgroupBroadcast(av0_0.z, 0u), subgroupBroadcast(av0_0.z, 2u), subgroupBroadcast(av0_0.z, 4u), subgroupBroadcast(av0_0.z, 6u)); } else { s0_2 = subgroupBroadcast(av0_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.x), b00_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.y), b01_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.z), b02_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.w), b03_1, acc_2_1);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(subgroupBroadcast(av0_0.w, 0u), subgroupBroadcast(av0_0.w, 2u), subgroupBroadcast(av0_0.w, 4u), subgroupBroadcast(av0_0.w, 6u)); } else { s0_3 = subgroupBroadcast(av0_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.x), b00_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.y), b01_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.z), b02_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.w), b03_1, acc_3_1);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(subgroupBroadcast(av0_0.x, 1u), subgroupBroadcast(av0_0.x, 3u), subgroupBroadcast(av0_0.x, 5u), subgroupBroadcast(av0_0.x, 7u)); } else { s0_4 = subgroupBroadcast(av0_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.x), b00_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.y), b01_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.z), b02_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.w), b03_1, acc_4_1);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(subgroupBroadcast(av0_0.y, 1u), subgroupBroadcast(av0_0.y, 3u), subgroupBroadcast(av0_0.y, 5u), subgroupBroadcast(av0_0.y, 7u)); } else { s0_5 = subgroupBroadcast(av0_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.x), b00_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.y), b01_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.z), b02_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.w), b03_1, acc_5_1);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(subgroupBroadcast(av0_0.z, 1u), subgroupBroadcast(av0_0.z, 3u), subgroupBroadcast(av0_0.z, 5u), subgroupBroadcast(av0_0.z, 7u)); } else { s0_6 = subgroupBroadcast(av0_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.x), b00_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.y), b01_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.z), b02_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.w), b03_1, acc_6_1);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(subgroupBroadcast(av0_0.w, 1u), subgroupBroadcast(av0_0.w, 3u), subgroupBroadcast(av0_0.w, 5u), subgroupBroadcast(av0_0.w, 7u)); } else { s0_7 = subgroupBroadcast(av0_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.x), b00_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.y), b01_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.z), b02_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.w), b03_1, acc_7_1);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(subgroupBroadcast(av0_1.x, 0u), subgroupBroadcast(av0_1.x, 2u), subgroupBroadcast(av0_1.x, 4u), subgroupBroadcast(av0_1.x, 6u)); } else { s0_8 = subgroupBroadcast(av0_1, 0u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.x), b00_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.y), b01_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.z), b02_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.w), b03_1, acc_8_1);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(subgroupBroadcast(av0_1.y, 0u), subgroupBroadcast(av0_1.y, 2u), subgroupBroadcast(av0_1.y, 4u), subgroupBroadcast(av0_1.y, 6u)); } else { s0_9 = subgroupBroadcast(av0_1, 1u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.x), b00_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.y), b01_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.z), b02_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.w), b03_1, acc_9_1);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(subgroupBroadcast(av0_1.z, 0u), subgroupBroadcast(av0_1.z, 2u), subgroupBroadcast(av0_1.z, 4u), subgroupBroadcast(av0_1.z, 6u)); } else { s0_10 = subgroupBroadcast(av0_1, 2u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.x), b00_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.y), b01_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.z), b02_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.w), b03_1, acc_10_1);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(subgroupBroadcast(av0_1.w, 0u), subgroupBroadcast(av0_1.w, 2u), subgroupBroadcast(av0_1.w, 4u), subgroupBroadcast(av0_1.w, 6u)); } else { s0_11 = subgroupBroadcast(av0_1, 3u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.x), b00_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.y), b01_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.z), b02_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.w), b03_1, acc_11_1);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(subgroupBroadcast(av0_1.x, 1u), subgroupBroadcast(av0_1.x, 3u), subgroupBroadcast(av0_1.x, 5u), subgroupBroadcast(av0_1.x, 7u)); } else { s0_12 = subgroupBroadcast(av0_1, 4u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.x), b00_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.y), b01_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.z), b02_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.w), b03_1, acc_12_1);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(subgroupBroadcast(av0_1.y, 1u), subgroupBroadcast(av0_1.y, 3u), subgroupBroadcast(av0_1.y, 5u), subgroupBroadcast(av0_1.y, 7u)); } else { s0_13 = subgroupBroadcast(av0_1, 5u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.x), b00_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.y), b01_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.z), b02_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.w), b03_1, acc_13_1);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(subgroupBroadcast(av0_1.z, 1u), subgroupBroadcast(av0_1.z, 3u), subgroupBroadcast(av0_1.z, 5u), subgroupBroadcast(av0_1.z, 7u)); } else { s0_14 = subgroupBroadcast(av0_1, 6u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.x), b00_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.y), b01_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.z), b02_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.w), b03_1, acc_14_1);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(subgroupBroadcast(av0_1.w, 1u), subgroupBroadcast(av0_1.w, 3u), subgroupBroadcast(av0_1.w, 5u), subgroupBroadcast(av0_1.w, 7u)); } else { s0_15 = subgroupBroadcast(av0_1, 7u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.x), b00_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.y), b01_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.z), b02_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.w), b03_1, acc_15_1);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(subgroupBroadcast(av0_2.x, 0u), subgroupBroadcast(av0_2.x, 2u), subgroupBroadcast(av0_2.x, 4u), subgroupBroadcast(av0_2.x, 6u)); } else { s0_16 = subgroupBroadcast(av0_2, 0u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.x), b00_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.y), b01_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.z), b02_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.w), b03_1, acc_16_1);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(subgroupBroadcast(av0_2.y, 0u), subgroupBroadcast(av0_2.y, 2u), subgroupBroadcast(av0_2.y, 4u), subgroupBroadcast(av0_2.y, 6u)); } else { s0_17 = subgroupBroadcast(av0_2, 1u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.x), b00_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.y), b01_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.z), b02_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.w), b03_1, acc_17_1);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(subgroupBroadcast(av0_2.z, 0u), subgroupBroadcast(av0_2.z, 2u), subgroupBroadcast(av0_2.z, 4u), subgroupBroadcast(av0_2.z, 6u)); } else { s0_18 = subgroupBroadcast(av0_2, 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.x), b00_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.y), b01_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.z), b02_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.w), b03_1, acc_18_1);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(subgroupBroadcast(av0_2.w, 0u), subgroupBroadcast(av0_2.w, 2u), subgroupBroadcast(av0_2.w, 4u), subgroupBroadcast(av0_2.w, 6u)); } else { s0_19 = subgroupBroadcast(av0_2, 3u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.x), b00_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.y), b01_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.z), b02_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.w), b03_1, acc_19_1);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(subgroupBroadcast(av0_2.x, 1u), subgroupBroadcast(av0_2.x, 3u), subgroupBroadcast(av0_2.x, 5u), subgroupBroadcast(av0_2.x, 7u)); } else { s0_20 = subgroupBroadcast(av0_2, 4u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.x), b00_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.y), b01_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.z), b02_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.w), b03_1, acc_20_1);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(subgroupBroadcast(av0_2.y, 1u), subgroupBroadcast(av0_2.y, 3u), subgroupBroadcast(av0_2.y, 5u), subgroupBroadcast(av0_2.y, 7u)); } else { s0_21 = subgroupBroadcast(av0_2, 5u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.x), b00_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.y), b01_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.z), b02_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.w), b03_1, acc_21_1);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(subgroupBroadcast(av0_2.z, 1u), subgroupBroadcast(av0_2.z, 3u), subgroupBroadcast(av0_2.z, 5u), subgroupBroadcast(av0_2.z, 7u)); } else { s0_22 = subgroupBroadcast(av0_2, 6u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.x), b00_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.y), b01_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.z), b02_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.w), b03_1, acc_22_1);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(subgroupBroadcast(av0_2.w, 1u), subgroupBroadcast(av0_2.w, 3u), subgroupBroadcast(av0_2.w, 5u), subgroupBroadcast(av0_2.w, 7u)); } else { s0_23 = subgroupBroadcast(av0_2, 7u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.x), b00_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.y), b01_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.z), b02_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.w), b03_1, acc_23_1);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(subgroupBroadcast(av0_3.x, 0u), subgroupBroadcast(av0_3.x, 2u), subgroupBroadcast(av0_3.x, 4u), subgroupBroadcast(av0_3.x, 6u)); } else { s0_24 = subgroupBroadcast(av0_3, 0u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.x), b00_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.y), b01_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.z), b02_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.w), b03_1, acc_24_1);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(subgroupBroadcast(av0_3.y, 0u), subgroupBroadcast(av0_3.y, 2u), subgroupBroadcast(av0_3.y, 4u), subgroupBroadcast(av0_3.y, 6u)); } else { s0_25 = subgroupBroadcast(av0_3, 1u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.x), b00_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.y), b01_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.z), b02_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.w), b03_1, acc_25_1);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(subgroupBroadcast(av0_3.z, 0u), subgroupBroadcast(av0_3.z, 2u), subgroupBroadcast(av0_3.z, 4u), subgroupBroadcast(av0_3.z, 6u)); } else { s0_26 = subgroupBroadcast(av0_3, 2u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.x), b00_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.y), b01_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.z), b02_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.w), b03_1, acc_26_1);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(subgroupBroadcast(av0_3.w, 0u), subgroupBroadcast(av0_3.w, 2u), subgroupBroadcast(av0_3.w, 4u), subgroupBroadcast(av0_3.w, 6u)); } else { s0_27 = subgroupBroadcast(av0_3, 3u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.x), b00_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.y), b01_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.z), b02_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.w), b03_1, acc_27_1);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(subgroupBroadcast(av0_3.x, 1u), subgroupBroadcast(av0_3.x, 3u), subgroupBroadcast(av0_3.x, 5u), subgroupBroadcast(av0_3.x, 7u)); } else { s0_28 = subgroupBroadcast(av0_3, 4u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.x), b00_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.y), b01_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.z), b02_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.w), b03_1, acc_28_1);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(subgroupBroadcast(av0_3.y, 1u), subgroupBroadcast(av0_3.y, 3u), subgroupBroadcast(av0_3.y, 5u), subgroupBroadcast(av0_3.y, 7u)); } else { s0_29 = subgroupBroadcast(av0_3, 5u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.x), b00_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.y), b01_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.z), b02_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.w), b03_1, acc_29_1);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(subgroupBroadcast(av0_3.z, 1u), subgroupBroadcast(av0_3.z, 3u), subgroupBroadcast(av0_3.z, 5u), subgroupBroadcast(av0_3.z, 7u)); } else { s0_30 = subgroupBroadcast(av0_3, 6u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.x), b00_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.y), b01_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.z), b02_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.w), b03_1, acc_30_1);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(subgroupBroadcast(av0_3.w, 1u), subgroupBroadcast(av0_3.w, 3u), subgroupBroadcast(av0_3.w, 5u), subgroupBroadcast(av0_3.w, 7u)); } else { s0_31 = subgroupBroadcast(av0_3, 7u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.x), b00_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.y), b01_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.z), b02_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.w), b03_1, acc_31_1);
+        var s0_32: vec4<f32>;
+        if TRANS_A { s0_32 = vec4<f32>(subgroupBroadcast(av0_4.x, 0u), subgroupBroadcast(av0_4.x, 2u), subgroupBroadcast(av0_4.x, 4u), subgroupBroadcast(av0_4.x, 6u)); } else { s0_32 = subgroupBroadcast(av0_4, 0u); }
+        acc_32_0 = fma(vec4<f32>(s0_32.x), b00_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.x), b00_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.y), b01_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.y), b01_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.z), b02_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.z), b02_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.w), b03_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.w), b03_1, acc_32_1);
+        var s0_33: vec4<f32>;
+        if TRANS_A { s0_33 = vec4<f32>(subgroupBroadcast(av0_4.y, 0u), subgroupBroadcast(av0_4.y, 2u), subgroupBroadcast(av0_4.y, 4u), subgroupBroadcast(av0_4.y, 6u)); } else { s0_33 = subgroupBroadcast(av0_4, 1u); }
+        acc_33_0 = fma(vec4<f32>(s0_33.x), b00_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.x), b00_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.y), b01_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.y), b01_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.z), b02_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.z), b02_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.w), b03_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.w), b03_1, acc_33_1);
+        var s0_34: vec4<f32>;
+        if TRANS_A { s0_34 = vec4<f32>(subgroupBroadcast(av0_4.z, 0u), subgroupBroadcast(av0_4.z, 2u), subgroupBroadcast(av0_4.z, 4u), subgroupBroadcast(av0_4.z, 6u)); } else { s0_34 = subgroupBroadcast(av0_4, 2u); }
+        acc_34_0 = fma(vec4<f32>(s0_34.x), b00_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.x), b00_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.y), b01_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.y), b01_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.z), b02_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.z), b02_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.w), b03_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.w), b03_1, acc_34_1);
+        var s0_35: vec4<f32>;
+        if TRANS_A { s0_35 = vec4<f32>(subgroupBroadcast(av0_4.w, 0u), subgroupBroadcast(av0_4.w, 2u), subgroupBroadcast(av0_4.w, 4u), subgroupBroadcast(av0_4.w, 6u)); } else { s0_35 = subgroupBroadcast(av0_4, 3u); }
+        acc_35_0 = fma(vec4<f32>(s0_35.x), b00_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.x), b00_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.y), b01_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.y), b01_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.z), b02_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.z), b02_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.w), b03_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.w), b03_1, acc_35_1);
+        var s0_36: vec4<f32>;
+        if TRANS_A { s0_36 = vec4<f32>(subgroupBroadcast(av0_4.x, 1u), subgroupBroadcast(av0_4.x, 3u), subgroupBroadcast(av0_4.x, 5u), subgroupBroadcast(av0_4.x, 7u)); } else { s0_36 = subgroupBroadcast(av0_4, 4u); }
+        acc_36_0 = fma(vec4<f32>(s0_36.x), b00_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.x), b00_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.y), b01_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.y), b01_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.z), b02_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.z), b02_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.w), b03_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.w), b03_1, acc_36_1);
+        var s0_37: vec4<f32>;
+        if TRANS_A { s0_37 = vec4<f32>(subgroupBroadcast(av0_4.y, 1u), subgroupBroadcast(av0_4.y, 3u), subgroupBroadcast(av0_4.y, 5u), subgroupBroadcast(av0_4.y, 7u)); } else { s0_37 = subgroupBroadcast(av0_4, 5u); }
+        acc_37_0 = fma(vec4<f32>(s0_37.x), b00_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.x), b00_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.y), b01_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.y), b01_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.z), b02_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.z), b02_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.w), b03_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.w), b03_1, acc_37_1);
+        var s0_38: vec4<f32>;
+        if TRANS_A { s0_38 = vec4<f32>(subgroupBroadcast(av0_4.z, 1u), subgroupBroadcast(av0_4.z, 3u), subgroupBroadcast(av0_4.z, 5u), subgroupBroadcast(av0_4.z, 7u)); } else { s0_38 = subgroupBroadcast(av0_4, 6u); }
+        acc_38_0 = fma(vec4<f32>(s0_38.x), b00_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.x), b00_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.y), b01_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.y), b01_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.z), b02_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.z), b02_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.w), b03_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.w), b03_1, acc_38_1);
+        var s0_39: vec4<f32>;
+        if TRANS_A { s0_39 = vec4<f32>(subgroupBroadcast(av0_4.w, 1u), subgroupBroadcast(av0_4.w, 3u), subgroupBroadcast(av0_4.w, 5u), subgroupBroadcast(av0_4.w, 7u)); } else { s0_39 = subgroupBroadcast(av0_4, 7u); }
+        acc_39_0 = fma(vec4<f32>(s0_39.x), b00_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.x), b00_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.y), b01_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.y), b01_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.z), b02_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.z), b02_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.w), b03_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.w), b03_1, acc_39_1);
+        var s0_40: vec4<f32>;
+        if TRANS_A { s0_40 = vec4<f32>(subgroupBroadcast(av0_5.x, 0u), subgroupBroadcast(av0_5.x, 2u), subgroupBroadcast(av0_5.x, 4u), subgroupBroadcast(av0_5.x, 6u)); } else { s0_40 = subgroupBroadcast(av0_5, 0u); }
+        acc_40_0 = fma(vec4<f32>(s0_40.x), b00_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.x), b00_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.y), b01_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.y), b01_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.z), b02_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.z), b02_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.w), b03_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.w), b03_1, acc_40_1);
+        var s0_41: vec4<f32>;
+        if TRANS_A { s0_41 = vec4<f32>(subgroupBroadcast(av0_5.y, 0u), subgroupBroadcast(av0_5.y, 2u), subgroupBroadcast(av0_5.y, 4u), subgroupBroadcast(av0_5.y, 6u)); } else { s0_41 = subgroupBroadcast(av0_5, 1u); }
+        acc_41_0 = fma(vec4<f32>(s0_41.x), b00_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.x), b00_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.y), b01_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.y), b01_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.z), b02_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.z), b02_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.w), b03_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.w), b03_1, acc_41_1);
+        var s0_42: vec4<f32>;
+        if TRANS_A { s0_42 = vec4<f32>(subgroupBroadcast(av0_5.z, 0u), subgroupBroadcast(av0_5.z, 2u), subgroupBroadcast(av0_5.z, 4u), subgroupBroadcast(av0_5.z, 6u)); } else { s0_42 = subgroupBroadcast(av0_5, 2u); }
+        acc_42_0 = fma(vec4<f32>(s0_42.x), b00_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.x), b00_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.y), b01_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.y), b01_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.z), b02_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.z), b02_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.w), b03_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.w), b03_1, acc_42_1);
+        var s0_43: vec4<f32>;
+        if TRANS_A { s0_43 = vec4<f32>(subgroupBroadcast(av0_5.w, 0u), subgroupBroadcast(av0_5.w, 2u), subgroupBroadcast(av0_5.w, 4u), subgroupBroadcast(av0_5.w, 6u)); } else { s0_43 = subgroupBroadcast(av0_5, 3u); }
+        acc_43_0 = fma(vec4<f32>(s0_43.x), b00_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.x), b00_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.y), b01_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.y), b01_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.z), b02_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.z), b02_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.w), b03_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.w), b03_1, acc_43_1);
+        var s0_44: vec4<f32>;
+        if TRANS_A { s0_44 = vec4<f32>(subgroupBroadcast(av0_5.x, 1u), subgroupBroadcast(av0_5.x, 3u), subgroupBroadcast(av0_5.x, 5u), subgroupBroadcast(av0_5.x, 7u)); } else { s0_44 = subgroupBroadcast(av0_5, 4u); }
+        acc_44_0 = fma(vec4<f32>(s0_44.x), b00_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.x), b00_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.y), b01_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.y), b01_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.z), b02_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.z), b02_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.w), b03_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.w), b03_1, acc_44_1);
+        var s0_45: vec4<f32>;
+        if TRANS_A { s0_45 = vec4<f32>(subgroupBroadcast(av0_5.y, 1u), subgroupBroadcast(av0_5.y, 3u), subgroupBroadcast(av0_5.y, 5u), subgroupBroadcast(av0_5.y, 7u)); } else { s0_45 = subgroupBroadcast(av0_5, 5u); }
+        acc_45_0 = fma(vec4<f32>(s0_45.x), b00_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.x), b00_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.y), b01_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.y), b01_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.z), b02_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.z), b02_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.w), b03_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.w), b03_1, acc_45_1);
+        var s0_46: vec4<f32>;
+        if TRANS_A { s0_46 = vec4<f32>(subgroupBroadcast(av0_5.z, 1u), subgroupBroadcast(av0_5.z, 3u), subgroupBroadcast(av0_5.z, 5u), subgroupBroadcast(av0_5.z, 7u)); } else { s0_46 = subgroupBroadcast(av0_5, 6u); }
+        acc_46_0 = fma(vec4<f32>(s0_46.x), b00_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.x), b00_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.y), b01_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.y), b01_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.z), b02_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.z), b02_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.w), b03_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.w), b03_1, acc_46_1);
+        var s0_47: vec4<f32>;
+        if TRANS_A { s0_47 = vec4<f32>(subgroupBroadcast(av0_5.w, 1u), subgroupBroadcast(av0_5.w, 3u), subgroupBroadcast(av0_5.w, 5u), subgroupBroadcast(av0_5.w, 7u)); } else { s0_47 = subgroupBroadcast(av0_5, 7u); }
+        acc_47_0 = fma(vec4<f32>(s0_47.x), b00_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.x), b00_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.y), b01_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.y), b01_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.z), b02_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.z), b02_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.w), b03_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.w), b03_1, acc_47_1);
+        var s0_48: vec4<f32>;
+        if TRANS_A { s0_48 = vec4<f32>(subgroupBroadcast(av0_6.x, 0u), subgroupBroadcast(av0_6.x, 2u), subgroupBroadcast(av0_6.x, 4u), subgroupBroadcast(av0_6.x, 6u)); } else { s0_48 = subgroupBroadcast(av0_6, 0u); }
+        acc_48_0 = fma(vec4<f32>(s0_48.x), b00_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.x), b00_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.y), b01_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.y), b01_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.z), b02_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.z), b02_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.w), b03_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.w), b03_1, acc_48_1);
+        var s0_49: vec4<f32>;
+        if TRANS_A { s0_49 = vec4<f32>(subgroupBroadcast(av0_6.y, 0u), subgroupBroadcast(av0_6.y, 2u), subgroupBroadcast(av0_6.y, 4u), subgroupBroadcast(av0_6.y, 6u)); } else { s0_49 = subgroupBroadcast(av0_6, 1u); }
+        acc_49_0 = fma(vec4<f32>(s0_49.x), b00_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.x), b00_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.y), b01_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.y), b01_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.z), b02_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.z), b02_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.w), b03_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.w), b03_1, acc_49_1);
+        var s0_50: vec4<f32>;
+        if TRANS_A { s0_50 = vec4<f32>(subgroupBroadcast(av0_6.z, 0u), subgroupBroadcast(av0_6.z, 2u), subgroupBroadcast(av0_6.z, 4u), subgroupBroadcast(av0_6.z, 6u)); } else { s0_50 = subgroupBroadcast(av0_6, 2u); }
+        acc_50_0 = fma(vec4<f32>(s0_50.x), b00_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.x), b00_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.y), b01_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.y), b01_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.z), b02_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.z), b02_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.w), b03_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.w), b03_1, acc_50_1);
+        var s0_51: vec4<f32>;
+        if TRANS_A { s0_51 = vec4<f32>(subgroupBroadcast(av0_6.w, 0u), subgroupBroadcast(av0_6.w, 2u), subgroupBroadcast(av0_6.w, 4u), subgroupBroadcast(av0_6.w, 6u)); } else { s0_51 = subgroupBroadcast(av0_6, 3u); }
+        acc_51_0 = fma(vec4<f32>(s0_51.x), b00_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.x), b00_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.y), b01_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.y), b01_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.z), b02_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.z), b02_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.w), b03_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.w), b03_1, acc_51_1);
+        var s0_52: vec4<f32>;
+        if TRANS_A { s0_52 = vec4<f32>(subgroupBroadcast(av0_6.x, 1u), subgroupBroadcast(av0_6.x, 3u), subgroupBroadcast(av0_6.x, 5u), subgroupBroadcast(av0_6.x, 7u)); } else { s0_52 = subgroupBroadcast(av0_6, 4u); }
+        acc_52_0 = fma(vec4<f32>(s0_52.x), b00_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.x), b00_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.y), b01_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.y), b01_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.z), b02_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.z), b02_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.w), b03_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.w), b03_1, acc_52_1);
+        var s0_53: vec4<f32>;
+        if TRANS_A { s0_53 = vec4<f32>(subgroupBroadcast(av0_6.y, 1u), subgroupBroadcast(av0_6.y, 3u), subgroupBroadcast(av0_6.y, 5u), subgroupBroadcast(av0_6.y, 7u)); } else { s0_53 = subgroupBroadcast(av0_6, 5u); }
+        acc_53_0 = fma(vec4<f32>(s0_53.x), b00_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.x), b00_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.y), b01_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.y), b01_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.z), b02_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.z), b02_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.w), b03_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.w), b03_1, acc_53_1);
+        var s0_54: vec4<f32>;
+        if TRANS_A { s0_54 = vec4<f32>(subgroupBroadcast(av0_6.z, 1u), subgroupBroadcast(av0_6.z, 3u), subgroupBroadcast(av0_6.z, 5u), subgroupBroadcast(av0_6.z, 7u)); } else { s0_54 = subgroupBroadcast(av0_6, 6u); }
+        acc_54_0 = fma(vec4<f32>(s0_54.x), b00_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.x), b00_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.y), b01_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.y), b01_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.z), b02_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.z), b02_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.w), b03_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.w), b03_1, acc_54_1);
+        var s0_55: vec4<f32>;
+        if TRANS_A { s0_55 = vec4<f32>(subgroupBroadcast(av0_6.w, 1u), subgroupBroadcast(av0_6.w, 3u), subgroupBroadcast(av0_6.w, 5u), subgroupBroadcast(av0_6.w, 7u)); } else { s0_55 = subgroupBroadcast(av0_6, 7u); }
+        acc_55_0 = fma(vec4<f32>(s0_55.x), b00_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.x), b00_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.y), b01_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.y), b01_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.z), b02_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.z), b02_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.w), b03_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.w), b03_1, acc_55_1);
+        var s0_56: vec4<f32>;
+        if TRANS_A { s0_56 = vec4<f32>(subgroupBroadcast(av0_7.x, 0u), subgroupBroadcast(av0_7.x, 2u), subgroupBroadcast(av0_7.x, 4u), subgroupBroadcast(av0_7.x, 6u)); } else { s0_56 = subgroupBroadcast(av0_7, 0u); }
+        acc_56_0 = fma(vec4<f32>(s0_56.x), b00_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.x), b00_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.y), b01_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.y), b01_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.z), b02_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.z), b02_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.w), b03_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.w), b03_1, acc_56_1);
+        var s0_57: vec4<f32>;
+        if TRANS_A { s0_57 = vec4<f32>(subgroupBroadcast(av0_7.y, 0u), subgroupBroadcast(av0_7.y, 2u), subgroupBroadcast(av0_7.y, 4u), subgroupBroadcast(av0_7.y, 6u)); } else { s0_57 = subgroupBroadcast(av0_7, 1u); }
+        acc_57_0 = fma(vec4<f32>(s0_57.x), b00_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.x), b00_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.y), b01_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.y), b01_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.z), b02_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.z), b02_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.w), b03_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.w), b03_1, acc_57_1);
+        var s0_58: vec4<f32>;
+        if TRANS_A { s0_58 = vec4<f32>(subgroupBroadcast(av0_7.z, 0u), subgroupBroadcast(av0_7.z, 2u), subgroupBroadcast(av0_7.z, 4u), subgroupBroadcast(av0_7.z, 6u)); } else { s0_58 = subgroupBroadcast(av0_7, 2u); }
+        acc_58_0 = fma(vec4<f32>(s0_58.x), b00_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.x), b00_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.y), b01_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.y), b01_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.z), b02_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.z), b02_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.w), b03_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.w), b03_1, acc_58_1);
+        var s0_59: vec4<f32>;
+        if TRANS_A { s0_59 = vec4<f32>(subgroupBroadcast(av0_7.w, 0u), subgroupBroadcast(av0_7.w, 2u), subgroupBroadcast(av0_7.w, 4u), subgroupBroadcast(av0_7.w, 6u)); } else { s0_59 = subgroupBroadcast(av0_7, 3u); }
+        acc_59_0 = fma(vec4<f32>(s0_59.x), b00_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.x), b00_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.y), b01_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.y), b01_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.z), b02_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.z), b02_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.w), b03_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.w), b03_1, acc_59_1);
+        var s0_60: vec4<f32>;
+        if TRANS_A { s0_60 = vec4<f32>(subgroupBroadcast(av0_7.x, 1u), subgroupBroadcast(av0_7.x, 3u), subgroupBroadcast(av0_7.x, 5u), subgroupBroadcast(av0_7.x, 7u)); } else { s0_60 = subgroupBroadcast(av0_7, 4u); }
+        acc_60_0 = fma(vec4<f32>(s0_60.x), b00_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.x), b00_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.y), b01_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.y), b01_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.z), b02_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.z), b02_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.w), b03_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.w), b03_1, acc_60_1);
+        var s0_61: vec4<f32>;
+        if TRANS_A { s0_61 = vec4<f32>(subgroupBroadcast(av0_7.y, 1u), subgroupBroadcast(av0_7.y, 3u), subgroupBroadcast(av0_7.y, 5u), subgroupBroadcast(av0_7.y, 7u)); } else { s0_61 = subgroupBroadcast(av0_7, 5u); }
+        acc_61_0 = fma(vec4<f32>(s0_61.x), b00_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.x), b00_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.y), b01_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.y), b01_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.z), b02_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.z), b02_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.w), b03_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.w), b03_1, acc_61_1);
+        var s0_62: vec4<f32>;
+        if TRANS_A { s0_62 = vec4<f32>(subgroupBroadcast(av0_7.z, 1u), subgroupBroadcast(av0_7.z, 3u), subgroupBroadcast(av0_7.z, 5u), subgroupBroadcast(av0_7.z, 7u)); } else { s0_62 = subgroupBroadcast(av0_7, 6u); }
+        acc_62_0 = fma(vec4<f32>(s0_62.x), b00_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.x), b00_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.y), b01_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.y), b01_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.z), b02_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.z), b02_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.w), b03_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.w), b03_1, acc_62_1);
+        var s0_63: vec4<f32>;
+        if TRANS_A { s0_63 = vec4<f32>(subgroupBroadcast(av0_7.w, 1u), subgroupBroadcast(av0_7.w, 3u), subgroupBroadcast(av0_7.w, 5u), subgroupBroadcast(av0_7.w, 7u)); } else { s0_63 = subgroupBroadcast(av0_7, 7u); }
+        acc_63_0 = fma(vec4<f32>(s0_63.x), b00_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.x), b00_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.y), b01_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.y), b01_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.z), b02_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.z), b02_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.w), b03_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.w), b03_1, acc_63_1);
     }
     var bv0 = vec4<f32>(0.0);
     if BIAS { bv0 = ldbias(nq0, N); }
@@ -1019,7 +1028,7 @@ fn mm_sg_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
     if m0 + 63u < M && nq1 < N { st(cbase + (m0 + 63u) * N + nq1, N - nq1, act4(acc_63_1 + bv1)); }
 }
 
-// 16 x 64 tile per workgroup (A rows by subgroupBroadcast)
+// 16 x 64 tile per workgroup of 8 lanes (A rows by subgroupBroadcast)
 @compute @workgroup_size(8)
 fn mm_sg_16x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
     let M = prm(0u); let N = prm(1u); let K = prm(2u);
@@ -1030,9 +1039,9 @@ fn mm_sg_16x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
     let nq1 = n0 + 32u + 4u * l;
     let nc1 = min(nq1, max(N, 4u) - 4u);
     var ra0: u32;
-    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l & 1u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
+    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l % 2u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
     var ra1: u32;
-    if TRANS_A { ra1 = min(m0 + 8u + 4u * (l & 1u), M - 4u); } else { ra1 = min(m0 + 8u + l, M - 1u); }
+    if TRANS_A { ra1 = min(m0 + 8u + 4u * (l % 2u), M - 4u); } else { ra1 = min(m0 + 8u + l, M - 1u); }
     var acc_0_0 = vec4<f32>(0.0);
     var acc_0_1 = vec4<f32>(0.0);
     var acc_1_0 = vec4<f32>(0.0);
@@ -1066,208 +1075,208 @@ fn mm_sg_16x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
     var acc_15_0 = vec4<f32>(0.0);
     var acc_15_1 = vec4<f32>(0.0);
     for (var k = 0u; k < K; k += 4u) {
-        var b0_0: vec4<f32>;
-        var b1_0: vec4<f32>;
-        var b2_0: vec4<f32>;
-        var b3_0: vec4<f32>;
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u];
-            b0_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
-            b1_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
-            b2_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
-            b3_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            let t0 = lb_buf((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
         } else {
-            b0_0 = b4[(bbase + (k + 0u) * N + nc0) >> 2u];
-            b1_0 = b4[(bbase + (k + 1u) * N + nc0) >> 2u];
-            b2_0 = b4[(bbase + (k + 2u) * N + nc0) >> 2u];
-            b3_0 = b4[(bbase + (k + 3u) * N + nc0) >> 2u];
+            b00_0 = lb_buf((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_buf((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_buf((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_buf((bbase + (k + 3u) * N + nc0) >> 2u);
         }
-        var b0_1: vec4<f32>;
-        var b1_1: vec4<f32>;
-        var b2_1: vec4<f32>;
-        var b3_1: vec4<f32>;
+        var b00_1: vec4<f32>;
+        var b01_1: vec4<f32>;
+        var b02_1: vec4<f32>;
+        var b03_1: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u];
-            b0_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
-            b1_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
-            b2_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
-            b3_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            let t0 = lb_buf((bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u);
+            b00_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
         } else {
-            b0_1 = b4[(bbase + (k + 0u) * N + nc1) >> 2u];
-            b1_1 = b4[(bbase + (k + 1u) * N + nc1) >> 2u];
-            b2_1 = b4[(bbase + (k + 2u) * N + nc1) >> 2u];
-            b3_1 = b4[(bbase + (k + 3u) * N + nc1) >> 2u];
+            b00_1 = lb_buf((bbase + (k + 0u) * N + nc1) >> 2u);
+            b01_1 = lb_buf((bbase + (k + 1u) * N + nc1) >> 2u);
+            b02_1 = lb_buf((bbase + (k + 2u) * N + nc1) >> 2u);
+            b03_1 = lb_buf((bbase + (k + 3u) * N + nc1) >> 2u);
         }
-        var av0: vec4<f32>;
-        if TRANS_A { av0 = a4[(abase + (k + (l >> 1u)) * M + ra0) >> 2u]; } else { av0 = a4[(abase + ra0 * K + k) >> 2u]; }
-        var av1: vec4<f32>;
-        if TRANS_A { av1 = a4[(abase + (k + (l >> 1u)) * M + ra1) >> 2u]; } else { av1 = a4[(abase + ra1 * K + k) >> 2u]; }
-        var s0: vec4<f32>;
-        if TRANS_A { s0 = vec4<f32>(subgroupBroadcast(av0.x, 0u), subgroupBroadcast(av0.x, 2u), subgroupBroadcast(av0.x, 4u), subgroupBroadcast(av0.x, 6u)); } else { s0 = subgroupBroadcast(av0, 0u); }
-        acc_0_0 = fma(vec4<f32>(s0.x), b0_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.x), b0_1, acc_0_1);
-        acc_0_0 = fma(vec4<f32>(s0.y), b1_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.y), b1_1, acc_0_1);
-        acc_0_0 = fma(vec4<f32>(s0.z), b2_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.z), b2_1, acc_0_1);
-        acc_0_0 = fma(vec4<f32>(s0.w), b3_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.w), b3_1, acc_0_1);
-        var s1: vec4<f32>;
-        if TRANS_A { s1 = vec4<f32>(subgroupBroadcast(av0.y, 0u), subgroupBroadcast(av0.y, 2u), subgroupBroadcast(av0.y, 4u), subgroupBroadcast(av0.y, 6u)); } else { s1 = subgroupBroadcast(av0, 1u); }
-        acc_1_0 = fma(vec4<f32>(s1.x), b0_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.x), b0_1, acc_1_1);
-        acc_1_0 = fma(vec4<f32>(s1.y), b1_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.y), b1_1, acc_1_1);
-        acc_1_0 = fma(vec4<f32>(s1.z), b2_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.z), b2_1, acc_1_1);
-        acc_1_0 = fma(vec4<f32>(s1.w), b3_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.w), b3_1, acc_1_1);
-        var s2: vec4<f32>;
-        if TRANS_A { s2 = vec4<f32>(subgroupBroadcast(av0.z, 0u), subgroupBroadcast(av0.z, 2u), subgroupBroadcast(av0.z, 4u), subgroupBroadcast(av0.z, 6u)); } else { s2 = subgroupBroadcast(av0, 2u); }
-        acc_2_0 = fma(vec4<f32>(s2.x), b0_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.x), b0_1, acc_2_1);
-        acc_2_0 = fma(vec4<f32>(s2.y), b1_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.y), b1_1, acc_2_1);
-        acc_2_0 = fma(vec4<f32>(s2.z), b2_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.z), b2_1, acc_2_1);
-        acc_2_0 = fma(vec4<f32>(s2.w), b3_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.w), b3_1, acc_2_1);
-        var s3: vec4<f32>;
-        if TRANS_A { s3 = vec4<f32>(subgroupBroadcast(av0.w, 0u), subgroupBroadcast(av0.w, 2u), subgroupBroadcast(av0.w, 4u), subgroupBroadcast(av0.w, 6u)); } else { s3 = subgroupBroadcast(av0, 3u); }
-        acc_3_0 = fma(vec4<f32>(s3.x), b0_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.x), b0_1, acc_3_1);
-        acc_3_0 = fma(vec4<f32>(s3.y), b1_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.y), b1_1, acc_3_1);
-        acc_3_0 = fma(vec4<f32>(s3.z), b2_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.z), b2_1, acc_3_1);
-        acc_3_0 = fma(vec4<f32>(s3.w), b3_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.w), b3_1, acc_3_1);
-        var s4: vec4<f32>;
-        if TRANS_A { s4 = vec4<f32>(subgroupBroadcast(av0.x, 1u), subgroupBroadcast(av0.x, 3u), subgroupBroadcast(av0.x, 5u), subgroupBroadcast(av0.x, 7u)); } else { s4 = subgroupBroadcast(av0, 4u); }
-        acc_4_0 = fma(vec4<f32>(s4.x), b0_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.x), b0_1, acc_4_1);
-        acc_4_0 = fma(vec4<f32>(s4.y), b1_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.y), b1_1, acc_4_1);
-        acc_4_0 = fma(vec4<f32>(s4.z), b2_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.z), b2_1, acc_4_1);
-        acc_4_0 = fma(vec4<f32>(s4.w), b3_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.w), b3_1, acc_4_1);
-        var s5: vec4<f32>;
-        if TRANS_A { s5 = vec4<f32>(subgroupBroadcast(av0.y, 1u), subgroupBroadcast(av0.y, 3u), subgroupBroadcast(av0.y, 5u), subgroupBroadcast(av0.y, 7u)); } else { s5 = subgroupBroadcast(av0, 5u); }
-        acc_5_0 = fma(vec4<f32>(s5.x), b0_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.x), b0_1, acc_5_1);
-        acc_5_0 = fma(vec4<f32>(s5.y), b1_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.y), b1_1, acc_5_1);
-        acc_5_0 = fma(vec4<f32>(s5.z), b2_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.z), b2_1, acc_5_1);
-        acc_5_0 = fma(vec4<f32>(s5.w), b3_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.w), b3_1, acc_5_1);
-        var s6: vec4<f32>;
-        if TRANS_A { s6 = vec4<f32>(subgroupBroadcast(av0.z, 1u), subgroupBroadcast(av0.z, 3u), subgroupBroadcast(av0.z, 5u), subgroupBroadcast(av0.z, 7u)); } else { s6 = subgroupBroadcast(av0, 6u); }
-        acc_6_0 = fma(vec4<f32>(s6.x), b0_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.x), b0_1, acc_6_1);
-        acc_6_0 = fma(vec4<f32>(s6.y), b1_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.y), b1_1, acc_6_1);
-        acc_6_0 = fma(vec4<f32>(s6.z), b2_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.z), b2_1, acc_6_1);
-        acc_6_0 = fma(vec4<f32>(s6.w), b3_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.w), b3_1, acc_6_1);
-        var s7: vec4<f32>;
-        if TRANS_A { s7 = vec4<f32>(subgroupBroadcast(av0.w, 1u), subgroupBroadcast(av0.w, 3u), subgroupBroadcast(av0.w, 5u), subgroupBroadcast(av0.w, 7u)); } else { s7 = subgroupBroadcast(av0, 7u); }
-        acc_7_0 = fma(vec4<f32>(s7.x), b0_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.x), b0_1, acc_7_1);
-        acc_7_0 = fma(vec4<f32>(s7.y), b1_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.y), b1_1, acc_7_1);
-        acc_7_0 = fma(vec4<f32>(s7.z), b2_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.z), b2_1, acc_7_1);
-        acc_7_0 = fma(vec4<f32>(s7.w), b3_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.w), b3_1, acc_7_1);
-        var s8: vec4<f32>;
-        if TRANS_A { s8 = vec4<f32>(subgroupBroadcast(av1.x, 0u), subgroupBroadcast(av1.x, 2u), subgroupBroadcast(av1.x, 4u), subgroupBroadcast(av1.x, 6u)); } else { s8 = subgroupBroadcast(av1, 0u); }
-        acc_8_0 = fma(vec4<f32>(s8.x), b0_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.x), b0_1, acc_8_1);
-        acc_8_0 = fma(vec4<f32>(s8.y), b1_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.y), b1_1, acc_8_1);
-        acc_8_0 = fma(vec4<f32>(s8.z), b2_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.z), b2_1, acc_8_1);
-        acc_8_0 = fma(vec4<f32>(s8.w), b3_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.w), b3_1, acc_8_1);
-        var s9: vec4<f32>;
-        if TRANS_A { s9 = vec4<f32>(subgroupBroadcast(av1.y, 0u), subgroupBroadcast(av1.y, 2u), subgroupBroadcast(av1.y, 4u), subgroupBroadcast(av1.y, 6u)); } else { s9 = subgroupBroadcast(av1, 1u); }
-        acc_9_0 = fma(vec4<f32>(s9.x), b0_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.x), b0_1, acc_9_1);
-        acc_9_0 = fma(vec4<f32>(s9.y), b1_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.y), b1_1, acc_9_1);
-        acc_9_0 = fma(vec4<f32>(s9.z), b2_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.z), b2_1, acc_9_1);
-        acc_9_0 = fma(vec4<f32>(s9.w), b3_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.w), b3_1, acc_9_1);
-        var s10: vec4<f32>;
-        if TRANS_A { s10 = vec4<f32>(subgroupBroadcast(av1.z, 0u), subgroupBroadcast(av1.z, 2u), subgroupBroadcast(av1.z, 4u), subgroupBroadcast(av1.z, 6u)); } else { s10 = subgroupBroadcast(av1, 2u); }
-        acc_10_0 = fma(vec4<f32>(s10.x), b0_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.x), b0_1, acc_10_1);
-        acc_10_0 = fma(vec4<f32>(s10.y), b1_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.y), b1_1, acc_10_1);
-        acc_10_0 = fma(vec4<f32>(s10.z), b2_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.z), b2_1, acc_10_1);
-        acc_10_0 = fma(vec4<f32>(s10.w), b3_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.w), b3_1, acc_10_1);
-        var s11: vec4<f32>;
-        if TRANS_A { s11 = vec4<f32>(subgroupBroadcast(av1.w, 0u), subgroupBroadcast(av1.w, 2u), subgroupBroadcast(av1.w, 4u), subgroupBroadcast(av1.w, 6u)); } else { s11 = subgroupBroadcast(av1, 3u); }
-        acc_11_0 = fma(vec4<f32>(s11.x), b0_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.x), b0_1, acc_11_1);
-        acc_11_0 = fma(vec4<f32>(s11.y), b1_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.y), b1_1, acc_11_1);
-        acc_11_0 = fma(vec4<f32>(s11.z), b2_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.z), b2_1, acc_11_1);
-        acc_11_0 = fma(vec4<f32>(s11.w), b3_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.w), b3_1, acc_11_1);
-        var s12: vec4<f32>;
-        if TRANS_A { s12 = vec4<f32>(subgroupBroadcast(av1.x, 1u), subgroupBroadcast(av1.x, 3u), subgroupBroadcast(av1.x, 5u), subgroupBroadcast(av1.x, 7u)); } else { s12 = subgroupBroadcast(av1, 4u); }
-        acc_12_0 = fma(vec4<f32>(s12.x), b0_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.x), b0_1, acc_12_1);
-        acc_12_0 = fma(vec4<f32>(s12.y), b1_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.y), b1_1, acc_12_1);
-        acc_12_0 = fma(vec4<f32>(s12.z), b2_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.z), b2_1, acc_12_1);
-        acc_12_0 = fma(vec4<f32>(s12.w), b3_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.w), b3_1, acc_12_1);
-        var s13: vec4<f32>;
-        if TRANS_A { s13 = vec4<f32>(subgroupBroadcast(av1.y, 1u), subgroupBroadcast(av1.y, 3u), subgroupBroadcast(av1.y, 5u), subgroupBroadcast(av1.y, 7u)); } else { s13 = subgroupBroadcast(av1, 5u); }
-        acc_13_0 = fma(vec4<f32>(s13.x), b0_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.x), b0_1, acc_13_1);
-        acc_13_0 = fma(vec4<f32>(s13.y), b1_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.y), b1_1, acc_13_1);
-        acc_13_0 = fma(vec4<f32>(s13.z), b2_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.z), b2_1, acc_13_1);
-        acc_13_0 = fma(vec4<f32>(s13.w), b3_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.w), b3_1, acc_13_1);
-        var s14: vec4<f32>;
-        if TRANS_A { s14 = vec4<f32>(subgroupBroadcast(av1.z, 1u), subgroupBroadcast(av1.z, 3u), subgroupBroadcast(av1.z, 5u), subgroupBroadcast(av1.z, 7u)); } else { s14 = subgroupBroadcast(av1, 6u); }
-        acc_14_0 = fma(vec4<f32>(s14.x), b0_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.x), b0_1, acc_14_1);
-        acc_14_0 = fma(vec4<f32>(s14.y), b1_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.y), b1_1, acc_14_1);
-        acc_14_0 = fma(vec4<f32>(s14.z), b2_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.z), b2_1, acc_14_1);
-        acc_14_0 = fma(vec4<f32>(s14.w), b3_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.w), b3_1, acc_14_1);
-        var s15: vec4<f32>;
-        if TRANS_A { s15 = vec4<f32>(subgroupBroadcast(av1.w, 1u), subgroupBroadcast(av1.w, 3u), subgroupBroadcast(av1.w, 5u), subgroupBroadcast(av1.w, 7u)); } else { s15 = subgroupBroadcast(av1, 7u); }
-        acc_15_0 = fma(vec4<f32>(s15.x), b0_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.x), b0_1, acc_15_1);
-        acc_15_0 = fma(vec4<f32>(s15.y), b1_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.y), b1_1, acc_15_1);
-        acc_15_0 = fma(vec4<f32>(s15.z), b2_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.z), b2_1, acc_15_1);
-        acc_15_0 = fma(vec4<f32>(s15.w), b3_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.w), b3_1, acc_15_1);
+        var av0_0: vec4<f32>;
+        if TRANS_A { av0_0 = la_buf((abase + (k + l / 2u) * M + ra0) >> 2u); } else { av0_0 = la_buf((abase + ra0 * K + k) >> 2u); }
+        var av0_1: vec4<f32>;
+        if TRANS_A { av0_1 = la_buf((abase + (k + l / 2u) * M + ra1) >> 2u); } else { av0_1 = la_buf((abase + ra1 * K + k) >> 2u); }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(subgroupBroadcast(av0_0.x, 0u), subgroupBroadcast(av0_0.x, 2u), subgroupBroadcast(av0_0.x, 4u), subgroupBroadcast(av0_0.x, 6u)); } else { s0_0 = subgroupBroadcast(av0_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.x), b00_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.y), b01_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.z), b02_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.w), b03_1, acc_0_1);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(subgroupBroadcast(av0_0.y, 0u), subgroupBroadcast(av0_0.y, 2u), subgroupBroadcast(av0_0.y, 4u), subgroupBroadcast(av0_0.y, 6u)); } else { s0_1 = subgroupBroadcast(av0_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.x), b00_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.y), b01_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.z), b02_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.w), b03_1, acc_1_1);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(subgroupBroadcast(av0_0.z, 0u), subgroupBroadcast(av0_0.z, 2u), subgroupBroadcast(av0_0.z, 4u), subgroupBroadcast(av0_0.z, 6u)); } else { s0_2 = subgroupBroadcast(av0_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.x), b00_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.y), b01_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.z), b02_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.w), b03_1, acc_2_1);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(subgroupBroadcast(av0_0.w, 0u), subgroupBroadcast(av0_0.w, 2u), subgroupBroadcast(av0_0.w, 4u), subgroupBroadcast(av0_0.w, 6u)); } else { s0_3 = subgroupBroadcast(av0_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.x), b00_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.y), b01_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.z), b02_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.w), b03_1, acc_3_1);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(subgroupBroadcast(av0_0.x, 1u), subgroupBroadcast(av0_0.x, 3u), subgroupBroadcast(av0_0.x, 5u), subgroupBroadcast(av0_0.x, 7u)); } else { s0_4 = subgroupBroadcast(av0_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.x), b00_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.y), b01_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.z), b02_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.w), b03_1, acc_4_1);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(subgroupBroadcast(av0_0.y, 1u), subgroupBroadcast(av0_0.y, 3u), subgroupBroadcast(av0_0.y, 5u), subgroupBroadcast(av0_0.y, 7u)); } else { s0_5 = subgroupBroadcast(av0_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.x), b00_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.y), b01_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.z), b02_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.w), b03_1, acc_5_1);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(subgroupBroadcast(av0_0.z, 1u), subgroupBroadcast(av0_0.z, 3u), subgroupBroadcast(av0_0.z, 5u), subgroupBroadcast(av0_0.z, 7u)); } else { s0_6 = subgroupBroadcast(av0_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.x), b00_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.y), b01_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.z), b02_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.w), b03_1, acc_6_1);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(subgroupBroadcast(av0_0.w, 1u), subgroupBroadcast(av0_0.w, 3u), subgroupBroadcast(av0_0.w, 5u), subgroupBroadcast(av0_0.w, 7u)); } else { s0_7 = subgroupBroadcast(av0_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.x), b00_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.y), b01_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.z), b02_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.w), b03_1, acc_7_1);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(subgroupBroadcast(av0_1.x, 0u), subgroupBroadcast(av0_1.x, 2u), subgroupBroadcast(av0_1.x, 4u), subgroupBroadcast(av0_1.x, 6u)); } else { s0_8 = subgroupBroadcast(av0_1, 0u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.x), b00_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.y), b01_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.z), b02_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.w), b03_1, acc_8_1);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(subgroupBroadcast(av0_1.y, 0u), subgroupBroadcast(av0_1.y, 2u), subgroupBroadcast(av0_1.y, 4u), subgroupBroadcast(av0_1.y, 6u)); } else { s0_9 = subgroupBroadcast(av0_1, 1u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.x), b00_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.y), b01_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.z), b02_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.w), b03_1, acc_9_1);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(subgroupBroadcast(av0_1.z, 0u), subgroupBroadcast(av0_1.z, 2u), subgroupBroadcast(av0_1.z, 4u), subgroupBroadcast(av0_1.z, 6u)); } else { s0_10 = subgroupBroadcast(av0_1, 2u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.x), b00_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.y), b01_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.z), b02_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.w), b03_1, acc_10_1);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(subgroupBroadcast(av0_1.w, 0u), subgroupBroadcast(av0_1.w, 2u), subgroupBroadcast(av0_1.w, 4u), subgroupBroadcast(av0_1.w, 6u)); } else { s0_11 = subgroupBroadcast(av0_1, 3u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.x), b00_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.y), b01_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.z), b02_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.w), b03_1, acc_11_1);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(subgroupBroadcast(av0_1.x, 1u), subgroupBroadcast(av0_1.x, 3u), subgroupBroadcast(av0_1.x, 5u), subgroupBroadcast(av0_1.x, 7u)); } else { s0_12 = subgroupBroadcast(av0_1, 4u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.x), b00_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.y), b01_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.z), b02_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.w), b03_1, acc_12_1);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(subgroupBroadcast(av0_1.y, 1u), subgroupBroadcast(av0_1.y, 3u), subgroupBroadcast(av0_1.y, 5u), subgroupBroadcast(av0_1.y, 7u)); } else { s0_13 = subgroupBroadcast(av0_1, 5u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.x), b00_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.y), b01_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.z), b02_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.w), b03_1, acc_13_1);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(subgroupBroadcast(av0_1.z, 1u), subgroupBroadcast(av0_1.z, 3u), subgroupBroadcast(av0_1.z, 5u), subgroupBroadcast(av0_1.z, 7u)); } else { s0_14 = subgroupBroadcast(av0_1, 6u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.x), b00_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.y), b01_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.z), b02_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.w), b03_1, acc_14_1);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(subgroupBroadcast(av0_1.w, 1u), subgroupBroadcast(av0_1.w, 3u), subgroupBroadcast(av0_1.w, 5u), subgroupBroadcast(av0_1.w, 7u)); } else { s0_15 = subgroupBroadcast(av0_1, 7u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.x), b00_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.y), b01_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.z), b02_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.w), b03_1, acc_15_1);
     }
     var bv0 = vec4<f32>(0.0);
     if BIAS { bv0 = ldbias(nq0, N); }
@@ -1307,7 +1316,7 @@ fn mm_sg_16x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) w
     if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
 }
 
-// 32 x 128 tile per workgroup (A rows by subgroupBroadcast)
+// 32 x 128 tile per workgroup of 8 lanes (A rows by subgroupBroadcast)
 @compute @workgroup_size(8)
 fn mm_sg_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
     let M = prm(0u); let N = prm(1u); let K = prm(2u);
@@ -1322,13 +1331,13 @@ fn mm_sg_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
     let nq3 = n0 + 96u + 4u * l;
     let nc3 = min(nq3, max(N, 4u) - 4u);
     var ra0: u32;
-    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l & 1u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
+    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l % 2u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
     var ra1: u32;
-    if TRANS_A { ra1 = min(m0 + 8u + 4u * (l & 1u), M - 4u); } else { ra1 = min(m0 + 8u + l, M - 1u); }
+    if TRANS_A { ra1 = min(m0 + 8u + 4u * (l % 2u), M - 4u); } else { ra1 = min(m0 + 8u + l, M - 1u); }
     var ra2: u32;
-    if TRANS_A { ra2 = min(m0 + 16u + 4u * (l & 1u), M - 4u); } else { ra2 = min(m0 + 16u + l, M - 1u); }
+    if TRANS_A { ra2 = min(m0 + 16u + 4u * (l % 2u), M - 4u); } else { ra2 = min(m0 + 16u + l, M - 1u); }
     var ra3: u32;
-    if TRANS_A { ra3 = min(m0 + 24u + 4u * (l & 1u), M - 4u); } else { ra3 = min(m0 + 24u + l, M - 1u); }
+    if TRANS_A { ra3 = min(m0 + 24u + 4u * (l % 2u), M - 4u); } else { ra3 = min(m0 + 24u + l, M - 1u); }
     var acc_0_0 = vec4<f32>(0.0);
     var acc_0_1 = vec4<f32>(0.0);
     var acc_0_2 = vec4<f32>(0.0);
@@ -1458,666 +1467,666 @@ fn mm_sg_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
     var acc_31_2 = vec4<f32>(0.0);
     var acc_31_3 = vec4<f32>(0.0);
     for (var k = 0u; k < K; k += 4u) {
-        var b0_0: vec4<f32>;
-        var b1_0: vec4<f32>;
-        var b2_0: vec4<f32>;
-        var b3_0: vec4<f32>;
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u];
-            b0_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
-            b1_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
-            b2_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
-            b3_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            let t0 = lb_buf((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
         } else {
-            b0_0 = b4[(bbase + (k + 0u) * N + nc0) >> 2u];
-            b1_0 = b4[(bbase + (k + 1u) * N + nc0) >> 2u];
-            b2_0 = b4[(bbase + (k + 2u) * N + nc0) >> 2u];
-            b3_0 = b4[(bbase + (k + 3u) * N + nc0) >> 2u];
+            b00_0 = lb_buf((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_buf((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_buf((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_buf((bbase + (k + 3u) * N + nc0) >> 2u);
         }
-        var b0_1: vec4<f32>;
-        var b1_1: vec4<f32>;
-        var b2_1: vec4<f32>;
-        var b3_1: vec4<f32>;
+        var b00_1: vec4<f32>;
+        var b01_1: vec4<f32>;
+        var b02_1: vec4<f32>;
+        var b03_1: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u];
-            b0_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
-            b1_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
-            b2_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
-            b3_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            let t0 = lb_buf((bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u);
+            b00_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
         } else {
-            b0_1 = b4[(bbase + (k + 0u) * N + nc1) >> 2u];
-            b1_1 = b4[(bbase + (k + 1u) * N + nc1) >> 2u];
-            b2_1 = b4[(bbase + (k + 2u) * N + nc1) >> 2u];
-            b3_1 = b4[(bbase + (k + 3u) * N + nc1) >> 2u];
+            b00_1 = lb_buf((bbase + (k + 0u) * N + nc1) >> 2u);
+            b01_1 = lb_buf((bbase + (k + 1u) * N + nc1) >> 2u);
+            b02_1 = lb_buf((bbase + (k + 2u) * N + nc1) >> 2u);
+            b03_1 = lb_buf((bbase + (k + 3u) * N + nc1) >> 2u);
         }
-        var b0_2: vec4<f32>;
-        var b1_2: vec4<f32>;
-        var b2_2: vec4<f32>;
-        var b3_2: vec4<f32>;
+        var b00_2: vec4<f32>;
+        var b01_2: vec4<f32>;
+        var b02_2: vec4<f32>;
+        var b03_2: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nq2 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nq2 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nq2 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nq2 + 3u, N - 1u) * K + k) >> 2u];
-            b0_2 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
-            b1_2 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
-            b2_2 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
-            b3_2 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            let t0 = lb_buf((bbase + min(nq2 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq2 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq2 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq2 + 3u, N - 1u) * K + k) >> 2u);
+            b00_2 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_2 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_2 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_2 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
         } else {
-            b0_2 = b4[(bbase + (k + 0u) * N + nc2) >> 2u];
-            b1_2 = b4[(bbase + (k + 1u) * N + nc2) >> 2u];
-            b2_2 = b4[(bbase + (k + 2u) * N + nc2) >> 2u];
-            b3_2 = b4[(bbase + (k + 3u) * N + nc2) >> 2u];
+            b00_2 = lb_buf((bbase + (k + 0u) * N + nc2) >> 2u);
+            b01_2 = lb_buf((bbase + (k + 1u) * N + nc2) >> 2u);
+            b02_2 = lb_buf((bbase + (k + 2u) * N + nc2) >> 2u);
+            b03_2 = lb_buf((bbase + (k + 3u) * N + nc2) >> 2u);
         }
-        var b0_3: vec4<f32>;
-        var b1_3: vec4<f32>;
-        var b2_3: vec4<f32>;
-        var b3_3: vec4<f32>;
+        var b00_3: vec4<f32>;
+        var b01_3: vec4<f32>;
+        var b02_3: vec4<f32>;
+        var b03_3: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nq3 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nq3 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nq3 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nq3 + 3u, N - 1u) * K + k) >> 2u];
-            b0_3 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
-            b1_3 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
-            b2_3 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
-            b3_3 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            let t0 = lb_buf((bbase + min(nq3 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq3 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq3 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq3 + 3u, N - 1u) * K + k) >> 2u);
+            b00_3 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_3 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_3 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_3 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
         } else {
-            b0_3 = b4[(bbase + (k + 0u) * N + nc3) >> 2u];
-            b1_3 = b4[(bbase + (k + 1u) * N + nc3) >> 2u];
-            b2_3 = b4[(bbase + (k + 2u) * N + nc3) >> 2u];
-            b3_3 = b4[(bbase + (k + 3u) * N + nc3) >> 2u];
+            b00_3 = lb_buf((bbase + (k + 0u) * N + nc3) >> 2u);
+            b01_3 = lb_buf((bbase + (k + 1u) * N + nc3) >> 2u);
+            b02_3 = lb_buf((bbase + (k + 2u) * N + nc3) >> 2u);
+            b03_3 = lb_buf((bbase + (k + 3u) * N + nc3) >> 2u);
         }
-        var av0: vec4<f32>;
-        if TRANS_A { av0 = a4[(abase + (k + (l >> 1u)) * M + ra0) >> 2u]; } else { av0 = a4[(abase + ra0 * K + k) >> 2u]; }
-        var av1: vec4<f32>;
-        if TRANS_A { av1 = a4[(abase + (k + (l >> 1u)) * M + ra1) >> 2u]; } else { av1 = a4[(abase + ra1 * K + k) >> 2u]; }
-        var av2: vec4<f32>;
-        if TRANS_A { av2 = a4[(abase + (k + (l >> 1u)) * M + ra2) >> 2u]; } else { av2 = a4[(abase + ra2 * K + k) >> 2u]; }
-        var av3: vec4<f32>;
-        if TRANS_A { av3 = a4[(abase + (k + (l >> 1u)) * M + ra3) >> 2u]; } else { av3 = a4[(abase + ra3 * K + k) >> 2u]; }
-        var s0: vec4<f32>;
-        if TRANS_A { s0 = vec4<f32>(subgroupBroadcast(av0.x, 0u), subgroupBroadcast(av0.x, 2u), subgroupBroadcast(av0.x, 4u), subgroupBroadcast(av0.x, 6u)); } else { s0 = subgroupBroadcast(av0, 0u); }
-        acc_0_0 = fma(vec4<f32>(s0.x), b0_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.x), b0_1, acc_0_1);
-        acc_0_2 = fma(vec4<f32>(s0.x), b0_2, acc_0_2);
-        acc_0_3 = fma(vec4<f32>(s0.x), b0_3, acc_0_3);
-        acc_0_0 = fma(vec4<f32>(s0.y), b1_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.y), b1_1, acc_0_1);
-        acc_0_2 = fma(vec4<f32>(s0.y), b1_2, acc_0_2);
-        acc_0_3 = fma(vec4<f32>(s0.y), b1_3, acc_0_3);
-        acc_0_0 = fma(vec4<f32>(s0.z), b2_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.z), b2_1, acc_0_1);
-        acc_0_2 = fma(vec4<f32>(s0.z), b2_2, acc_0_2);
-        acc_0_3 = fma(vec4<f32>(s0.z), b2_3, acc_0_3);
-        acc_0_0 = fma(vec4<f32>(s0.w), b3_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.w), b3_1, acc_0_1);
-        acc_0_2 = fma(vec4<f32>(s0.w), b3_2, acc_0_2);
-        acc_0_3 = fma(vec4<f32>(s0.w), b3_3, acc_0_3);
-        var s1: vec4<f32>;
-        if TRANS_A { s1 = vec4<f32>(subgroupBroadcast(av0.y, 0u), subgroupBroadcast(av0.y, 2u), subgroupBroadcast(av0.y, 4u), subgroupBroadcast(av0.y, 6u)); } else { s1 = subgroupBroadcast(av0, 1u); }
-        acc_1_0 = fma(vec4<f32>(s1.x), b0_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.x), b0_1, acc_1_1);
-        acc_1_2 = fma(vec4<f32>(s1.x), b0_2, acc_1_2);
-        acc_1_3 = fma(vec4<f32>(s1.x), b0_3, acc_1_3);
-        acc_1_0 = fma(vec4<f32>(s1.y), b1_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.y), b1_1, acc_1_1);
-        acc_1_2 = fma(vec4<f32>(s1.y), b1_2, acc_1_2);
-        acc_1_3 = fma(vec4<f32>(s1.y), b1_3, acc_1_3);
-        acc_1_0 = fma(vec4<f32>(s1.z), b2_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.z), b2_1, acc_1_1);
-        acc_1_2 = fma(vec4<f32>(s1.z), b2_2, acc_1_2);
-        acc_1_3 = fma(vec4<f32>(s1.z), b2_3, acc_1_3);
-        acc_1_0 = fma(vec4<f32>(s1.w), b3_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.w), b3_1, acc_1_1);
-        acc_1_2 = fma(vec4<f32>(s1.w), b3_2, acc_1_2);
-        acc_1_3 = fma(vec4<f32>(s1.w), b3_3, acc_1_3);
-        var s2: vec4<f32>;
-        if TRANS_A { s2 = vec4<f32>(subgroupBroadcast(av0.z, 0u), subgroupBroadcast(av0.z, 2u), subgroupBroadcast(av0.z, 4u), subgroupBroadcast(av0.z, 6u)); } else { s2 = subgroupBroadcast(av0, 2u); }
-        acc_2_0 = fma(vec4<f32>(s2.x), b0_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.x), b0_1, acc_2_1);
-        acc_2_2 = fma(vec4<f32>(s2.x), b0_2, acc_2_2);
-        acc_2_3 = fma(vec4<f32>(s2.x), b0_3, acc_2_3);
-        acc_2_0 = fma(vec4<f32>(s2.y), b1_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.y), b1_1, acc_2_1);
-        acc_2_2 = fma(vec4<f32>(s2.y), b1_2, acc_2_2);
-        acc_2_3 = fma(vec4<f32>(s2.y), b1_3, acc_2_3);
-        acc_2_0 = fma(vec4<f32>(s2.z), b2_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.z), b2_1, acc_2_1);
-        acc_2_2 = fma(vec4<f32>(s2.z), b2_2, acc_2_2);
-        acc_2_3 = fma(vec4<f32>(s2.z), b2_3, acc_2_3);
-        acc_2_0 = fma(vec4<f32>(s2.w), b3_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.w), b3_1, acc_2_1);
-        acc_2_2 = fma(vec4<f32>(s2.w), b3_2, acc_2_2);
-        acc_2_3 = fma(vec4<f32>(s2.w), b3_3, acc_2_3);
-        var s3: vec4<f32>;
-        if TRANS_A { s3 = vec4<f32>(subgroupBroadcast(av0.w, 0u), subgroupBroadcast(av0.w, 2u), subgroupBroadcast(av0.w, 4u), subgroupBroadcast(av0.w, 6u)); } else { s3 = subgroupBroadcast(av0, 3u); }
-        acc_3_0 = fma(vec4<f32>(s3.x), b0_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.x), b0_1, acc_3_1);
-        acc_3_2 = fma(vec4<f32>(s3.x), b0_2, acc_3_2);
-        acc_3_3 = fma(vec4<f32>(s3.x), b0_3, acc_3_3);
-        acc_3_0 = fma(vec4<f32>(s3.y), b1_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.y), b1_1, acc_3_1);
-        acc_3_2 = fma(vec4<f32>(s3.y), b1_2, acc_3_2);
-        acc_3_3 = fma(vec4<f32>(s3.y), b1_3, acc_3_3);
-        acc_3_0 = fma(vec4<f32>(s3.z), b2_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.z), b2_1, acc_3_1);
-        acc_3_2 = fma(vec4<f32>(s3.z), b2_2, acc_3_2);
-        acc_3_3 = fma(vec4<f32>(s3.z), b2_3, acc_3_3);
-        acc_3_0 = fma(vec4<f32>(s3.w), b3_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.w), b3_1, acc_3_1);
-        acc_3_2 = fma(vec4<f32>(s3.w), b3_2, acc_3_2);
-        acc_3_3 = fma(vec4<f32>(s3.w), b3_3, acc_3_3);
-        var s4: vec4<f32>;
-        if TRANS_A { s4 = vec4<f32>(subgroupBroadcast(av0.x, 1u), subgroupBroadcast(av0.x, 3u), subgroupBroadcast(av0.x, 5u), subgroupBroadcast(av0.x, 7u)); } else { s4 = subgroupBroadcast(av0, 4u); }
-        acc_4_0 = fma(vec4<f32>(s4.x), b0_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.x), b0_1, acc_4_1);
-        acc_4_2 = fma(vec4<f32>(s4.x), b0_2, acc_4_2);
-        acc_4_3 = fma(vec4<f32>(s4.x), b0_3, acc_4_3);
-        acc_4_0 = fma(vec4<f32>(s4.y), b1_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.y), b1_1, acc_4_1);
-        acc_4_2 = fma(vec4<f32>(s4.y), b1_2, acc_4_2);
-        acc_4_3 = fma(vec4<f32>(s4.y), b1_3, acc_4_3);
-        acc_4_0 = fma(vec4<f32>(s4.z), b2_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.z), b2_1, acc_4_1);
-        acc_4_2 = fma(vec4<f32>(s4.z), b2_2, acc_4_2);
-        acc_4_3 = fma(vec4<f32>(s4.z), b2_3, acc_4_3);
-        acc_4_0 = fma(vec4<f32>(s4.w), b3_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.w), b3_1, acc_4_1);
-        acc_4_2 = fma(vec4<f32>(s4.w), b3_2, acc_4_2);
-        acc_4_3 = fma(vec4<f32>(s4.w), b3_3, acc_4_3);
-        var s5: vec4<f32>;
-        if TRANS_A { s5 = vec4<f32>(subgroupBroadcast(av0.y, 1u), subgroupBroadcast(av0.y, 3u), subgroupBroadcast(av0.y, 5u), subgroupBroadcast(av0.y, 7u)); } else { s5 = subgroupBroadcast(av0, 5u); }
-        acc_5_0 = fma(vec4<f32>(s5.x), b0_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.x), b0_1, acc_5_1);
-        acc_5_2 = fma(vec4<f32>(s5.x), b0_2, acc_5_2);
-        acc_5_3 = fma(vec4<f32>(s5.x), b0_3, acc_5_3);
-        acc_5_0 = fma(vec4<f32>(s5.y), b1_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.y), b1_1, acc_5_1);
-        acc_5_2 = fma(vec4<f32>(s5.y), b1_2, acc_5_2);
-        acc_5_3 = fma(vec4<f32>(s5.y), b1_3, acc_5_3);
-        acc_5_0 = fma(vec4<f32>(s5.z), b2_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.z), b2_1, acc_5_1);
-        acc_5_2 = fma(vec4<f32>(s5.z), b2_2, acc_5_2);
-        acc_5_3 = fma(vec4<f32>(s5.z), b2_3, acc_5_3);
-        acc_5_0 = fma(vec4<f32>(s5.w), b3_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.w), b3_1, acc_5_1);
-        acc_5_2 = fma(vec4<f32>(s5.w), b3_2, acc_5_2);
-        acc_5_3 = fma(vec4<f32>(s5.w), b3_3, acc_5_3);
-        var s6: vec4<f32>;
-        if TRANS_A { s6 = vec4<f32>(subgroupBroadcast(av0.z, 1u), subgroupBroadcast(av0.z, 3u), subgroupBroadcast(av0.z, 5u), subgroupBroadcast(av0.z, 7u)); } else { s6 = subgroupBroadcast(av0, 6u); }
-        acc_6_0 = fma(vec4<f32>(s6.x), b0_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.x), b0_1, acc_6_1);
-        acc_6_2 = fma(vec4<f32>(s6.x), b0_2, acc_6_2);
-        acc_6_3 = fma(vec4<f32>(s6.x), b0_3, acc_6_3);
-        acc_6_0 = fma(vec4<f32>(s6.y), b1_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.y), b1_1, acc_6_1);
-        acc_6_2 = fma(vec4<f32>(s6.y), b1_2, acc_6_2);
-        acc_6_3 = fma(vec4<f32>(s6.y), b1_3, acc_6_3);
-        acc_6_0 = fma(vec4<f32>(s6.z), b2_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.z), b2_1, acc_6_1);
-        acc_6_2 = fma(vec4<f32>(s6.z), b2_2, acc_6_2);
-        acc_6_3 = fma(vec4<f32>(s6.z), b2_3, acc_6_3);
-        acc_6_0 = fma(vec4<f32>(s6.w), b3_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.w), b3_1, acc_6_1);
-        acc_6_2 = fma(vec4<f32>(s6.w), b3_2, acc_6_2);
-        acc_6_3 = fma(vec4<f32>(s6.w), b3_3, acc_6_3);
-        var s7: vec4<f32>;
-        if TRANS_A { s7 = vec4<f32>(subgroupBroadcast(av0.w, 1u), subgroupBroadcast(av0.w, 3u), subgroupBroadcast(av0.w, 5u), subgroupBroadcast(av0.w, 7u)); } else { s7 = subgroupBroadcast(av0, 7u); }
-        acc_7_0 = fma(vec4<f32>(s7.x), b0_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.x), b0_1, acc_7_1);
-        acc_7_2 = fma(vec4<f32>(s7.x), b0_2, acc_7_2);
-        acc_7_3 = fma(vec4<f32>(s7.x), b0_3, acc_7_3);
-        acc_7_0 = fma(vec4<f32>(s7.y), b1_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.y), b1_1, acc_7_1);
-        acc_7_2 = fma(vec4<f32>(s7.y), b1_2, acc_7_2);
-        acc_7_3 = fma(vec4<f32>(s7.y), b1_3, acc_7_3);
-        acc_7_0 = fma(vec4<f32>(s7.z), b2_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.z), b2_1, acc_7_1);
-        acc_7_2 = fma(vec4<f32>(s7.z), b2_2, acc_7_2);
-        acc_7_3 = fma(vec4<f32>(s7.z), b2_3, acc_7_3);
-        acc_7_0 = fma(vec4<f32>(s7.w), b3_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.w), b3_1, acc_7_1);
-        acc_7_2 = fma(vec4<f32>(s7.w), b3_2, acc_7_2);
-        acc_7_3 = fma(vec4<f32>(s7.w), b3_3, acc_7_3);
-        var s8: vec4<f32>;
-        if TRANS_A { s8 = vec4<f32>(subgroupBroadcast(av1.x, 0u), subgroupBroadcast(av1.x, 2u), subgroupBroadcast(av1.x, 4u), subgroupBroadcast(av1.x, 6u)); } else { s8 = subgroupBroadcast(av1, 0u); }
-        acc_8_0 = fma(vec4<f32>(s8.x), b0_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.x), b0_1, acc_8_1);
-        acc_8_2 = fma(vec4<f32>(s8.x), b0_2, acc_8_2);
-        acc_8_3 = fma(vec4<f32>(s8.x), b0_3, acc_8_3);
-        acc_8_0 = fma(vec4<f32>(s8.y), b1_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.y), b1_1, acc_8_1);
-        acc_8_2 = fma(vec4<f32>(s8.y), b1_2, acc_8_2);
-        acc_8_3 = fma(vec4<f32>(s8.y), b1_3, acc_8_3);
-        acc_8_0 = fma(vec4<f32>(s8.z), b2_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.z), b2_1, acc_8_1);
-        acc_8_2 = fma(vec4<f32>(s8.z), b2_2, acc_8_2);
-        acc_8_3 = fma(vec4<f32>(s8.z), b2_3, acc_8_3);
-        acc_8_0 = fma(vec4<f32>(s8.w), b3_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.w), b3_1, acc_8_1);
-        acc_8_2 = fma(vec4<f32>(s8.w), b3_2, acc_8_2);
-        acc_8_3 = fma(vec4<f32>(s8.w), b3_3, acc_8_3);
-        var s9: vec4<f32>;
-        if TRANS_A { s9 = vec4<f32>(subgroupBroadcast(av1.y, 0u), subgroupBroadcast(av1.y, 2u), subgroupBroadcast(av1.y, 4u), subgroupBroadcast(av1.y, 6u)); } else { s9 = subgroupBroadcast(av1, 1u); }
-        acc_9_0 = fma(vec4<f32>(s9.x), b0_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.x), b0_1, acc_9_1);
-        acc_9_2 = fma(vec4<f32>(s9.x), b0_2, acc_9_2);
-        acc_9_3 = fma(vec4<f32>(s9.x), b0_3, acc_9_3);
-        acc_9_0 = fma(vec4<f32>(s9.y), b1_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.y), b1_1, acc_9_1);
-        acc_9_2 = fma(vec4<f32>(s9.y), b1_2, acc_9_2);
-        acc_9_3 = fma(vec4<f32>(s9.y), b1_3, acc_9_3);
-        acc_9_0 = fma(vec4<f32>(s9.z), b2_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.z), b2_1, acc_9_1);
-        acc_9_2 = fma(vec4<f32>(s9.z), b2_2, acc_9_2);
-        acc_9_3 = fma(vec4<f32>(s9.z), b2_3, acc_9_3);
-        acc_9_0 = fma(vec4<f32>(s9.w), b3_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.w), b3_1, acc_9_1);
-        acc_9_2 = fma(vec4<f32>(s9.w), b3_2, acc_9_2);
-        acc_9_3 = fma(vec4<f32>(s9.w), b3_3, acc_9_3);
-        var s10: vec4<f32>;
-        if TRANS_A { s10 = vec4<f32>(subgroupBroadcast(av1.z, 0u), subgroupBroadcast(av1.z, 2u), subgroupBroadcast(av1.z, 4u), subgroupBroadcast(av1.z, 6u)); } else { s10 = subgroupBroadcast(av1, 2u); }
-        acc_10_0 = fma(vec4<f32>(s10.x), b0_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.x), b0_1, acc_10_1);
-        acc_10_2 = fma(vec4<f32>(s10.x), b0_2, acc_10_2);
-        acc_10_3 = fma(vec4<f32>(s10.x), b0_3, acc_10_3);
-        acc_10_0 = fma(vec4<f32>(s10.y), b1_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.y), b1_1, acc_10_1);
-        acc_10_2 = fma(vec4<f32>(s10.y), b1_2, acc_10_2);
-        acc_10_3 = fma(vec4<f32>(s10.y), b1_3, acc_10_3);
-        acc_10_0 = fma(vec4<f32>(s10.z), b2_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.z), b2_1, acc_10_1);
-        acc_10_2 = fma(vec4<f32>(s10.z), b2_2, acc_10_2);
-        acc_10_3 = fma(vec4<f32>(s10.z), b2_3, acc_10_3);
-        acc_10_0 = fma(vec4<f32>(s10.w), b3_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.w), b3_1, acc_10_1);
-        acc_10_2 = fma(vec4<f32>(s10.w), b3_2, acc_10_2);
-        acc_10_3 = fma(vec4<f32>(s10.w), b3_3, acc_10_3);
-        var s11: vec4<f32>;
-        if TRANS_A { s11 = vec4<f32>(subgroupBroadcast(av1.w, 0u), subgroupBroadcast(av1.w, 2u), subgroupBroadcast(av1.w, 4u), subgroupBroadcast(av1.w, 6u)); } else { s11 = subgroupBroadcast(av1, 3u); }
-        acc_11_0 = fma(vec4<f32>(s11.x), b0_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.x), b0_1, acc_11_1);
-        acc_11_2 = fma(vec4<f32>(s11.x), b0_2, acc_11_2);
-        acc_11_3 = fma(vec4<f32>(s11.x), b0_3, acc_11_3);
-        acc_11_0 = fma(vec4<f32>(s11.y), b1_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.y), b1_1, acc_11_1);
-        acc_11_2 = fma(vec4<f32>(s11.y), b1_2, acc_11_2);
-        acc_11_3 = fma(vec4<f32>(s11.y), b1_3, acc_11_3);
-        acc_11_0 = fma(vec4<f32>(s11.z), b2_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.z), b2_1, acc_11_1);
-        acc_11_2 = fma(vec4<f32>(s11.z), b2_2, acc_11_2);
-        acc_11_3 = fma(vec4<f32>(s11.z), b2_3, acc_11_3);
-        acc_11_0 = fma(vec4<f32>(s11.w), b3_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.w), b3_1, acc_11_1);
-        acc_11_2 = fma(vec4<f32>(s11.w), b3_2, acc_11_2);
-        acc_11_3 = fma(vec4<f32>(s11.w), b3_3, acc_11_3);
-        var s12: vec4<f32>;
-        if TRANS_A { s12 = vec4<f32>(subgroupBroadcast(av1.x, 1u), subgroupBroadcast(av1.x, 3u), subgroupBroadcast(av1.x, 5u), subgroupBroadcast(av1.x, 7u)); } else { s12 = subgroupBroadcast(av1, 4u); }
-        acc_12_0 = fma(vec4<f32>(s12.x), b0_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.x), b0_1, acc_12_1);
-        acc_12_2 = fma(vec4<f32>(s12.x), b0_2, acc_12_2);
-        acc_12_3 = fma(vec4<f32>(s12.x), b0_3, acc_12_3);
-        acc_12_0 = fma(vec4<f32>(s12.y), b1_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.y), b1_1, acc_12_1);
-        acc_12_2 = fma(vec4<f32>(s12.y), b1_2, acc_12_2);
-        acc_12_3 = fma(vec4<f32>(s12.y), b1_3, acc_12_3);
-        acc_12_0 = fma(vec4<f32>(s12.z), b2_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.z), b2_1, acc_12_1);
-        acc_12_2 = fma(vec4<f32>(s12.z), b2_2, acc_12_2);
-        acc_12_3 = fma(vec4<f32>(s12.z), b2_3, acc_12_3);
-        acc_12_0 = fma(vec4<f32>(s12.w), b3_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.w), b3_1, acc_12_1);
-        acc_12_2 = fma(vec4<f32>(s12.w), b3_2, acc_12_2);
-        acc_12_3 = fma(vec4<f32>(s12.w), b3_3, acc_12_3);
-        var s13: vec4<f32>;
-        if TRANS_A { s13 = vec4<f32>(subgroupBroadcast(av1.y, 1u), subgroupBroadcast(av1.y, 3u), subgroupBroadcast(av1.y, 5u), subgroupBroadcast(av1.y, 7u)); } else { s13 = subgroupBroadcast(av1, 5u); }
-        acc_13_0 = fma(vec4<f32>(s13.x), b0_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.x), b0_1, acc_13_1);
-        acc_13_2 = fma(vec4<f32>(s13.x), b0_2, acc_13_2);
-        acc_13_3 = fma(vec4<f32>(s13.x), b0_3, acc_13_3);
-        acc_13_0 = fma(vec4<f32>(s13.y), b1_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.y), b1_1, acc_13_1);
-        acc_13_2 = fma(vec4<f32>(s13.y), b1_2, acc_13_2);
-        acc_13_3 = fma(vec4<f32>(s13.y), b1_3, acc_13_3);
-        acc_13_0 = fma(vec4<f32>(s13.z), b2_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.z), b2_1, acc_13_1);
-        acc_13_2 = fma(vec4<f32>(s13.z), b2_2, acc_13_2);
-        acc_13_3 = fma(vec4<f32>(s13.z), b2_3, acc_13_3);
-        acc_13_0 = fma(vec4<f32>(s13.w), b3_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.w), b3_1, acc_13_1);
-        acc_13_2 = fma(vec4<f32>(s13.w), b3_2, acc_13_2);
-        acc_13_3 = fma(vec4<f32>(s13.w), b3_3, acc_13_3);
-        var s14: vec4<f32>;
-        if TRANS_A { s14 = vec4<f32>(subgroupBroadcast(av1.z, 1u), subgroupBroadcast(av1.z, 3u), subgroupBroadcast(av1.z, 5u), subgroupBroadcast(av1.z, 7u)); } else { s14 = subgroupBroadcast(av1, 6u); }
-        acc_14_0 = fma(vec4<f32>(s14.x), b0_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.x), b0_1, acc_14_1);
-        acc_14_2 = fma(vec4<f32>(s14.x), b0_2, acc_14_2);
-        acc_14_3 = fma(vec4<f32>(s14.x), b0_3, acc_14_3);
-        acc_14_0 = fma(vec4<f32>(s14.y), b1_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.y), b1_1, acc_14_1);
-        acc_14_2 = fma(vec4<f32>(s14.y), b1_2, acc_14_2);
-        acc_14_3 = fma(vec4<f32>(s14.y), b1_3, acc_14_3);
-        acc_14_0 = fma(vec4<f32>(s14.z), b2_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.z), b2_1, acc_14_1);
-        acc_14_2 = fma(vec4<f32>(s14.z), b2_2, acc_14_2);
-        acc_14_3 = fma(vec4<f32>(s14.z), b2_3, acc_14_3);
-        acc_14_0 = fma(vec4<f32>(s14.w), b3_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.w), b3_1, acc_14_1);
-        acc_14_2 = fma(vec4<f32>(s14.w), b3_2, acc_14_2);
-        acc_14_3 = fma(vec4<f32>(s14.w), b3_3, acc_14_3);
-        var s15: vec4<f32>;
-        if TRANS_A { s15 = vec4<f32>(subgroupBroadcast(av1.w, 1u), subgroupBroadcast(av1.w, 3u), subgroupBroadcast(av1.w, 5u), subgroupBroadcast(av1.w, 7u)); } else { s15 = subgroupBroadcast(av1, 7u); }
-        acc_15_0 = fma(vec4<f32>(s15.x), b0_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.x), b0_1, acc_15_1);
-        acc_15_2 = fma(vec4<f32>(s15.x), b0_2, acc_15_2);
-        acc_15_3 = fma(vec4<f32>(s15.x), b0_3, acc_15_3);
-        acc_15_0 = fma(vec4<f32>(s15.y), b1_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.y), b1_1, acc_15_1);
-        acc_15_2 = fma(vec4<f32>(s15.y), b1_2, acc_15_2);
-        acc_15_3 = fma(vec4<f32>(s15.y), b1_3, acc_15_3);
-        acc_15_0 = fma(vec4<f32>(s15.z), b2_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.z), b2_1, acc_15_1);
-        acc_15_2 = fma(vec4<f32>(s15.z), b2_2, acc_15_2);
-        acc_15_3 = fma(vec4<f32>(s15.z), b2_3, acc_15_3);
-        acc_15_0 = fma(vec4<f32>(s15.w), b3_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.w), b3_1, acc_15_1);
-        acc_15_2 = fma(vec4<f32>(s15.w), b3_2, acc_15_2);
-        acc_15_3 = fma(vec4<f32>(s15.w), b3_3, acc_15_3);
-        var s16: vec4<f32>;
-        if TRANS_A { s16 = vec4<f32>(subgroupBroadcast(av2.x, 0u), subgroupBroadcast(av2.x, 2u), subgroupBroadcast(av2.x, 4u), subgroupBroadcast(av2.x, 6u)); } else { s16 = subgroupBroadcast(av2, 0u); }
-        acc_16_0 = fma(vec4<f32>(s16.x), b0_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.x), b0_1, acc_16_1);
-        acc_16_2 = fma(vec4<f32>(s16.x), b0_2, acc_16_2);
-        acc_16_3 = fma(vec4<f32>(s16.x), b0_3, acc_16_3);
-        acc_16_0 = fma(vec4<f32>(s16.y), b1_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.y), b1_1, acc_16_1);
-        acc_16_2 = fma(vec4<f32>(s16.y), b1_2, acc_16_2);
-        acc_16_3 = fma(vec4<f32>(s16.y), b1_3, acc_16_3);
-        acc_16_0 = fma(vec4<f32>(s16.z), b2_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.z), b2_1, acc_16_1);
-        acc_16_2 = fma(vec4<f32>(s16.z), b2_2, acc_16_2);
-        acc_16_3 = fma(vec4<f32>(s16.z), b2_3, acc_16_3);
-        acc_16_0 = fma(vec4<f32>(s16.w), b3_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.w), b3_1, acc_16_1);
-        acc_16_2 = fma(vec4<f32>(s16.w), b3_2, acc_16_2);
-        acc_16_3 = fma(vec4<f32>(s16.w), b3_3, acc_16_3);
-        var s17: vec4<f32>;
-        if TRANS_A { s17 = vec4<f32>(subgroupBroadcast(av2.y, 0u), subgroupBroadcast(av2.y, 2u), subgroupBroadcast(av2.y, 4u), subgroupBroadcast(av2.y, 6u)); } else { s17 = subgroupBroadcast(av2, 1u); }
-        acc_17_0 = fma(vec4<f32>(s17.x), b0_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.x), b0_1, acc_17_1);
-        acc_17_2 = fma(vec4<f32>(s17.x), b0_2, acc_17_2);
-        acc_17_3 = fma(vec4<f32>(s17.x), b0_3, acc_17_3);
-        acc_17_0 = fma(vec4<f32>(s17.y), b1_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.y), b1_1, acc_17_1);
-        acc_17_2 = fma(vec4<f32>(s17.y), b1_2, acc_17_2);
-        acc_17_3 = fma(vec4<f32>(s17.y), b1_3, acc_17_3);
-        acc_17_0 = fma(vec4<f32>(s17.z), b2_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.z), b2_1, acc_17_1);
-        acc_17_2 = fma(vec4<f32>(s17.z), b2_2, acc_17_2);
-        acc_17_3 = fma(vec4<f32>(s17.z), b2_3, acc_17_3);
-        acc_17_0 = fma(vec4<f32>(s17.w), b3_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.w), b3_1, acc_17_1);
-        acc_17_2 = fma(vec4<f32>(s17.w), b3_2, acc_17_2);
-        acc_17_3 = fma(vec4<f32>(s17.w), b3_3, acc_17_3);
-        var s18: vec4<f32>;
-        if TRANS_A { s18 = vec4<f32>(subgroupBroadcast(av2.z, 0u), subgroupBroadcast(av2.z, 2u), subgroupBroadcast(av2.z, 4u), subgroupBroadcast(av2.z, 6u)); } else { s18 = subgroupBroadcast(av2, 2u); }
-        acc_18_0 = fma(vec4<f32>(s18.x), b0_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.x), b0_1, acc_18_1);
-        acc_18_2 = fma(vec4<f32>(s18.x), b0_2, acc_18_2);
-        acc_18_3 = fma(vec4<f32>(s18.x), b0_3, acc_18_3);
-        acc_18_0 = fma(vec4<f32>(s18.y), b1_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.y), b1_1, acc_18_1);
-        acc_18_2 = fma(vec4<f32>(s18.y), b1_2, acc_18_2);
-        acc_18_3 = fma(vec4<f32>(s18.y), b1_3, acc_18_3);
-        acc_18_0 = fma(vec4<f32>(s18.z), b2_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.z), b2_1, acc_18_1);
-        acc_18_2 = fma(vec4<f32>(s18.z), b2_2, acc_18_2);
-        acc_18_3 = fma(vec4<f32>(s18.z), b2_3, acc_18_3);
-        acc_18_0 = fma(vec4<f32>(s18.w), b3_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.w), b3_1, acc_18_1);
-        acc_18_2 = fma(vec4<f32>(s18.w), b3_2, acc_18_2);
-        acc_18_3 = fma(vec4<f32>(s18.w), b3_3, acc_18_3);
-        var s19: vec4<f32>;
-        if TRANS_A { s19 = vec4<f32>(subgroupBroadcast(av2.w, 0u), subgroupBroadcast(av2.w, 2u), subgroupBroadcast(av2.w, 4u), subgroupBroadcast(av2.w, 6u)); } else { s19 = subgroupBroadcast(av2, 3u); }
-        acc_19_0 = fma(vec4<f32>(s19.x), b0_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.x), b0_1, acc_19_1);
-        acc_19_2 = fma(vec4<f32>(s19.x), b0_2, acc_19_2);
-        acc_19_3 = fma(vec4<f32>(s19.x), b0_3, acc_19_3);
-        acc_19_0 = fma(vec4<f32>(s19.y), b1_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.y), b1_1, acc_19_1);
-        acc_19_2 = fma(vec4<f32>(s19.y), b1_2, acc_19_2);
-        acc_19_3 = fma(vec4<f32>(s19.y), b1_3, acc_19_3);
-        acc_19_0 = fma(vec4<f32>(s19.z), b2_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.z), b2_1, acc_19_1);
-        acc_19_2 = fma(vec4<f32>(s19.z), b2_2, acc_19_2);
-        acc_19_3 = fma(vec4<f32>(s19.z), b2_3, acc_19_3);
-        acc_19_0 = fma(vec4<f32>(s19.w), b3_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.w), b3_1, acc_19_1);
-        acc_19_2 = fma(vec4<f32>(s19.w), b3_2, acc_19_2);
-        acc_19_3 = fma(vec4<f32>(s19.w), b3_3, acc_19_3);
-        var s20: vec4<f32>;
-        if TRANS_A { s20 = vec4<f32>(subgroupBroadcast(av2.x, 1u), subgroupBroadcast(av2.x, 3u), subgroupBroadcast(av2.x, 5u), subgroupBroadcast(av2.x, 7u)); } else { s20 = subgroupBroadcast(av2, 4u); }
-        acc_20_0 = fma(vec4<f32>(s20.x), b0_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.x), b0_1, acc_20_1);
-        acc_20_2 = fma(vec4<f32>(s20.x), b0_2, acc_20_2);
-        acc_20_3 = fma(vec4<f32>(s20.x), b0_3, acc_20_3);
-        acc_20_0 = fma(vec4<f32>(s20.y), b1_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.y), b1_1, acc_20_1);
-        acc_20_2 = fma(vec4<f32>(s20.y), b1_2, acc_20_2);
-        acc_20_3 = fma(vec4<f32>(s20.y), b1_3, acc_20_3);
-        acc_20_0 = fma(vec4<f32>(s20.z), b2_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.z), b2_1, acc_20_1);
-        acc_20_2 = fma(vec4<f32>(s20.z), b2_2, acc_20_2);
-        acc_20_3 = fma(vec4<f32>(s20.z), b2_3, acc_20_3);
-        acc_20_0 = fma(vec4<f32>(s20.w), b3_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.w), b3_1, acc_20_1);
-        acc_20_2 = fma(vec4<f32>(s20.w), b3_2, acc_20_2);
-        acc_20_3 = fma(vec4<f32>(s20.w), b3_3, acc_20_3);
-        var s21: vec4<f32>;
-        if TRANS_A { s21 = vec4<f32>(subgroupBroadcast(av2.y, 1u), subgroupBroadcast(av2.y, 3u), subgroupBroadcast(av2.y, 5u), subgroupBroadcast(av2.y, 7u)); } else { s21 = subgroupBroadcast(av2, 5u); }
-        acc_21_0 = fma(vec4<f32>(s21.x), b0_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.x), b0_1, acc_21_1);
-        acc_21_2 = fma(vec4<f32>(s21.x), b0_2, acc_21_2);
-        acc_21_3 = fma(vec4<f32>(s21.x), b0_3, acc_21_3);
-        acc_21_0 = fma(vec4<f32>(s21.y), b1_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.y), b1_1, acc_21_1);
-        acc_21_2 = fma(vec4<f32>(s21.y), b1_2, acc_21_2);
-        acc_21_3 = fma(vec4<f32>(s21.y), b1_3, acc_21_3);
-        acc_21_0 = fma(vec4<f32>(s21.z), b2_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.z), b2_1, acc_21_1);
-        acc_21_2 = fma(vec4<f32>(s21.z), b2_2, acc_21_2);
-        acc_21_3 = fma(vec4<f32>(s21.z), b2_3, acc_21_3);
-        acc_21_0 = fma(vec4<f32>(s21.w), b3_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.w), b3_1, acc_21_1);
-        acc_21_2 = fma(vec4<f32>(s21.w), b3_2, acc_21_2);
-        acc_21_3 = fma(vec4<f32>(s21.w), b3_3, acc_21_3);
-        var s22: vec4<f32>;
-        if TRANS_A { s22 = vec4<f32>(subgroupBroadcast(av2.z, 1u), subgroupBroadcast(av2.z, 3u), subgroupBroadcast(av2.z, 5u), subgroupBroadcast(av2.z, 7u)); } else { s22 = subgroupBroadcast(av2, 6u); }
-        acc_22_0 = fma(vec4<f32>(s22.x), b0_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.x), b0_1, acc_22_1);
-        acc_22_2 = fma(vec4<f32>(s22.x), b0_2, acc_22_2);
-        acc_22_3 = fma(vec4<f32>(s22.x), b0_3, acc_22_3);
-        acc_22_0 = fma(vec4<f32>(s22.y), b1_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.y), b1_1, acc_22_1);
-        acc_22_2 = fma(vec4<f32>(s22.y), b1_2, acc_22_2);
-        acc_22_3 = fma(vec4<f32>(s22.y), b1_3, acc_22_3);
-        acc_22_0 = fma(vec4<f32>(s22.z), b2_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.z), b2_1, acc_22_1);
-        acc_22_2 = fma(vec4<f32>(s22.z), b2_2, acc_22_2);
-        acc_22_3 = fma(vec4<f32>(s22.z), b2_3, acc_22_3);
-        acc_22_0 = fma(vec4<f32>(s22.w), b3_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.w), b3_1, acc_22_1);
-        acc_22_2 = fma(vec4<f32>(s22.w), b3_2, acc_22_2);
-        acc_22_3 = fma(vec4<f32>(s22.w), b3_3, acc_22_3);
-        var s23: vec4<f32>;
-        if TRANS_A { s23 = vec4<f32>(subgroupBroadcast(av2.w, 1u), subgroupBroadcast(av2.w, 3u), subgroupBroadcast(av2.w, 5u), subgroupBroadcast(av2.w, 7u)); } else { s23 = subgroupBroadcast(av2, 7u); }
-        acc_23_0 = fma(vec4<f32>(s23.x), b0_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.x), b0_1, acc_23_1);
-        acc_23_2 = fma(vec4<f32>(s23.x), b0_2, acc_23_2);
-        acc_23_3 = fma(vec4<f32>(s23.x), b0_3, acc_23_3);
-        acc_23_0 = fma(vec4<f32>(s23.y), b1_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.y), b1_1, acc_23_1);
-        acc_23_2 = fma(vec4<f32>(s23.y), b1_2, acc_23_2);
-        acc_23_3 = fma(vec4<f32>(s23.y), b1_3, acc_23_3);
-        acc_23_0 = fma(vec4<f32>(s23.z), b2_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.z), b2_1, acc_23_1);
-        acc_23_2 = fma(vec4<f32>(s23.z), b2_2, acc_23_2);
-        acc_23_3 = fma(vec4<f32>(s23.z), b2_3, acc_23_3);
-        acc_23_0 = fma(vec4<f32>(s23.w), b3_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.w), b3_1, acc_23_1);
-        acc_23_2 = fma(vec4<f32>(s23.w), b3_2, acc_23_2);
-        acc_23_3 = fma(vec4<f32>(s23.w), b3_3, acc_23_3);
-        var s24: vec4<f32>;
-        if TRANS_A { s24 = vec4<f32>(subgroupBroadcast(av3.x, 0u), subgroupBroadcast(av3.x, 2u), subgroupBroadcast(av3.x, 4u), subgroupBroadcast(av3.x, 6u)); } else { s24 = subgroupBroadcast(av3, 0u); }
-        acc_24_0 = fma(vec4<f32>(s24.x), b0_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.x), b0_1, acc_24_1);
-        acc_24_2 = fma(vec4<f32>(s24.x), b0_2, acc_24_2);
-        acc_24_3 = fma(vec4<f32>(s24.x), b0_3, acc_24_3);
-        acc_24_0 = fma(vec4<f32>(s24.y), b1_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.y), b1_1, acc_24_1);
-        acc_24_2 = fma(vec4<f32>(s24.y), b1_2, acc_24_2);
-        acc_24_3 = fma(vec4<f32>(s24.y), b1_3, acc_24_3);
-        acc_24_0 = fma(vec4<f32>(s24.z), b2_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.z), b2_1, acc_24_1);
-        acc_24_2 = fma(vec4<f32>(s24.z), b2_2, acc_24_2);
-        acc_24_3 = fma(vec4<f32>(s24.z), b2_3, acc_24_3);
-        acc_24_0 = fma(vec4<f32>(s24.w), b3_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.w), b3_1, acc_24_1);
-        acc_24_2 = fma(vec4<f32>(s24.w), b3_2, acc_24_2);
-        acc_24_3 = fma(vec4<f32>(s24.w), b3_3, acc_24_3);
-        var s25: vec4<f32>;
-        if TRANS_A { s25 = vec4<f32>(subgroupBroadcast(av3.y, 0u), subgroupBroadcast(av3.y, 2u), subgroupBroadcast(av3.y, 4u), subgroupBroadcast(av3.y, 6u)); } else { s25 = subgroupBroadcast(av3, 1u); }
-        acc_25_0 = fma(vec4<f32>(s25.x), b0_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.x), b0_1, acc_25_1);
-        acc_25_2 = fma(vec4<f32>(s25.x), b0_2, acc_25_2);
-        acc_25_3 = fma(vec4<f32>(s25.x), b0_3, acc_25_3);
-        acc_25_0 = fma(vec4<f32>(s25.y), b1_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.y), b1_1, acc_25_1);
-        acc_25_2 = fma(vec4<f32>(s25.y), b1_2, acc_25_2);
-        acc_25_3 = fma(vec4<f32>(s25.y), b1_3, acc_25_3);
-        acc_25_0 = fma(vec4<f32>(s25.z), b2_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.z), b2_1, acc_25_1);
-        acc_25_2 = fma(vec4<f32>(s25.z), b2_2, acc_25_2);
-        acc_25_3 = fma(vec4<f32>(s25.z), b2_3, acc_25_3);
-        acc_25_0 = fma(vec4<f32>(s25.w), b3_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.w), b3_1, acc_25_1);
-        acc_25_2 = fma(vec4<f32>(s25.w), b3_2, acc_25_2);
-        acc_25_3 = fma(vec4<f32>(s25.w), b3_3, acc_25_3);
-        var s26: vec4<f32>;
-        if TRANS_A { s26 = vec4<f32>(subgroupBroadcast(av3.z, 0u), subgroupBroadcast(av3.z, 2u), subgroupBroadcast(av3.z, 4u), subgroupBroadcast(av3.z, 6u)); } else { s26 = subgroupBroadcast(av3, 2u); }
-        acc_26_0 = fma(vec4<f32>(s26.x), b0_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.x), b0_1, acc_26_1);
-        acc_26_2 = fma(vec4<f32>(s26.x), b0_2, acc_26_2);
-        acc_26_3 = fma(vec4<f32>(s26.x), b0_3, acc_26_3);
-        acc_26_0 = fma(vec4<f32>(s26.y), b1_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.y), b1_1, acc_26_1);
-        acc_26_2 = fma(vec4<f32>(s26.y), b1_2, acc_26_2);
-        acc_26_3 = fma(vec4<f32>(s26.y), b1_3, acc_26_3);
-        acc_26_0 = fma(vec4<f32>(s26.z), b2_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.z), b2_1, acc_26_1);
-        acc_26_2 = fma(vec4<f32>(s26.z), b2_2, acc_26_2);
-        acc_26_3 = fma(vec4<f32>(s26.z), b2_3, acc_26_3);
-        acc_26_0 = fma(vec4<f32>(s26.w), b3_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.w), b3_1, acc_26_1);
-        acc_26_2 = fma(vec4<f32>(s26.w), b3_2, acc_26_2);
-        acc_26_3 = fma(vec4<f32>(s26.w), b3_3, acc_26_3);
-        var s27: vec4<f32>;
-        if TRANS_A { s27 = vec4<f32>(subgroupBroadcast(av3.w, 0u), subgroupBroadcast(av3.w, 2u), subgroupBroadcast(av3.w, 4u), subgroupBroadcast(av3.w, 6u)); } else { s27 = subgroupBroadcast(av3, 3u); }
-        acc_27_0 = fma(vec4<f32>(s27.x), b0_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.x), b0_1, acc_27_1);
-        acc_27_2 = fma(vec4<f32>(s27.x), b0_2, acc_27_2);
-        acc_27_3 = fma(vec4<f32>(s27.x), b0_3, acc_27_3);
-        acc_27_0 = fma(vec4<f32>(s27.y), b1_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.y), b1_1, acc_27_1);
-        acc_27_2 = fma(vec4<f32>(s27.y), b1_2, acc_27_2);
-        acc_27_3 = fma(vec4<f32>(s27.y), b1_3, acc_27_3);
-        acc_27_0 = fma(vec4<f32>(s27.z), b2_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.z), b2_1, acc_27_1);
-        acc_27_2 = fma(vec4<f32>(s27.z), b2_2, acc_27_2);
-        acc_27_3 = fma(vec4<f32>(s27.z), b2_3, acc_27_3);
-        acc_27_0 = fma(vec4<f32>(s27.w), b3_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.w), b3_1, acc_27_1);
-        acc_27_2 = fma(vec4<f32>(s27.w), b3_2, acc_27_2);
-        acc_27_3 = fma(vec4<f32>(s27.w), b3_3, acc_27_3);
-        var s28: vec4<f32>;
-        if TRANS_A { s28 = vec4<f32>(subgroupBroadcast(av3.x, 1u), subgroupBroadcast(av3.x, 3u), subgroupBroadcast(av3.x, 5u), subgroupBroadcast(av3.x, 7u)); } else { s28 = subgroupBroadcast(av3, 4u); }
-        acc_28_0 = fma(vec4<f32>(s28.x), b0_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.x), b0_1, acc_28_1);
-        acc_28_2 = fma(vec4<f32>(s28.x), b0_2, acc_28_2);
-        acc_28_3 = fma(vec4<f32>(s28.x), b0_3, acc_28_3);
-        acc_28_0 = fma(vec4<f32>(s28.y), b1_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.y), b1_1, acc_28_1);
-        acc_28_2 = fma(vec4<f32>(s28.y), b1_2, acc_28_2);
-        acc_28_3 = fma(vec4<f32>(s28.y), b1_3, acc_28_3);
-        acc_28_0 = fma(vec4<f32>(s28.z), b2_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.z), b2_1, acc_28_1);
-        acc_28_2 = fma(vec4<f32>(s28.z), b2_2, acc_28_2);
-        acc_28_3 = fma(vec4<f32>(s28.z), b2_3, acc_28_3);
-        acc_28_0 = fma(vec4<f32>(s28.w), b3_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.w), b3_1, acc_28_1);
-        acc_28_2 = fma(vec4<f32>(s28.w), b3_2, acc_28_2);
-        acc_28_3 = fma(vec4<f32>(s28.w), b3_3, acc_28_3);
-        var s29: vec4<f32>;
-        if TRANS_A { s29 = vec4<f32>(subgroupBroadcast(av3.y, 1u), subgroupBroadcast(av3.y, 3u), subgroupBroadcast(av3.y, 5u), subgroupBroadcast(av3.y, 7u)); } else { s29 = subgroupBroadcast(av3, 5u); }
-        acc_29_0 = fma(vec4<f32>(s29.x), b0_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.x), b0_1, acc_29_1);
-        acc_29_2 = fma(vec4<f32>(s29.x), b0_2, acc_29_2);
-        acc_29_3 = fma(vec4<f32>(s29.x), b0_3, acc_29_3);
-        acc_29_0 = fma(vec4<f32>(s29.y), b1_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.y), b1_1, acc_29_1);
-        acc_29_2 = fma(vec4<f32>(s29.y), b1_2, acc_29_2);
-        acc_29_3 = fma(vec4<f32>(s29.y), b1_3, acc_29_3);
-        acc_29_0 = fma(vec4<f32>(s29.z), b2_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.z), b2_1, acc_29_1);
-        acc_29_2 = fma(vec4<f32>(s29.z), b2_2, acc_29_2);
-        acc_29_3 = fma(vec4<f32>(s29.z), b2_3, acc_29_3);
-        acc_29_0 = fma(vec4<f32>(s29.w), b3_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.w), b3_1, acc_29_1);
-        acc_29_2 = fma(vec4<f32>(s29.w), b3_2, acc_29_2);
-        acc_29_3 = fma(vec4<f32>(s29.w), b3_3, acc_29_3);
-        var s30: vec4<f32>;
-        if TRANS_A { s30 = vec4<f32>(subgroupBroadcast(av3.z, 1u), subgroupBroadcast(av3.z, 3u), subgroupBroadcast(av3.z, 5u), subgroupBroadcast(av3.z, 7u)); } else { s30 = subgroupBroadcast(av3, 6u); }
-        acc_30_0 = fma(vec4<f32>(s30.x), b0_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.x), b0_1, acc_30_1);
-        acc_30_2 = fma(vec4<f32>(s30.x), b0_2, acc_30_2);
-        acc_30_3 = fma(vec4<f32>(s30.x), b0_3, acc_30_3);
-        acc_30_0 = fma(vec4<f32>(s30.y), b1_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.y), b1_1, acc_30_1);
-        acc_30_2 = fma(vec4<f32>(s30.y), b1_2, acc_30_2);
-        acc_30_3 = fma(vec4<f32>(s30.y), b1_3, acc_30_3);
-        acc_30_0 = fma(vec4<f32>(s30.z), b2_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.z), b2_1, acc_30_1);
-        acc_30_2 = fma(vec4<f32>(s30.z), b2_2, acc_30_2);
-        acc_30_3 = fma(vec4<f32>(s30.z), b2_3, acc_30_3);
-        acc_30_0 = fma(vec4<f32>(s30.w), b3_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.w), b3_1, acc_30_1);
-        acc_30_2 = fma(vec4<f32>(s30.w), b3_2, acc_30_2);
-        acc_30_3 = fma(vec4<f32>(s30.w), b3_3, acc_30_3);
-        var s31: vec4<f32>;
-        if TRANS_A { s31 = vec4<f32>(subgroupBroadcast(av3.w, 1u), subgroupBroadcast(av3.w, 3u), subgroupBroadcast(av3.w, 5u), subgroupBroadcast(av3.w, 7u)); } else { s31 = subgroupBroadcast(av3, 7u); }
-        acc_31_0 = fma(vec4<f32>(s31.x), b0_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.x), b0_1, acc_31_1);
-        acc_31_2 = fma(vec4<f32>(s31.x), b0_2, acc_31_2);
-        acc_31_3 = fma(vec4<f32>(s31.x), b0_3, acc_31_3);
-        acc_31_0 = fma(vec4<f32>(s31.y), b1_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.y), b1_1, acc_31_1);
-        acc_31_2 = fma(vec4<f32>(s31.y), b1_2, acc_31_2);
-        acc_31_3 = fma(vec4<f32>(s31.y), b1_3, acc_31_3);
-        acc_31_0 = fma(vec4<f32>(s31.z), b2_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.z), b2_1, acc_31_1);
-        acc_31_2 = fma(vec4<f32>(s31.z), b2_2, acc_31_2);
-        acc_31_3 = fma(vec4<f32>(s31.z), b2_3, acc_31_3);
-        acc_31_0 = fma(vec4<f32>(s31.w), b3_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.w), b3_1, acc_31_1);
-        acc_31_2 = fma(vec4<f32>(s31.w), b3_2, acc_31_2);
-        acc_31_3 = fma(vec4<f32>(s31.w), b3_3, acc_31_3);
+        var av0_0: vec4<f32>;
+        if TRANS_A { av0_0 = la_buf((abase + (k + l / 2u) * M + ra0) >> 2u); } else { av0_0 = la_buf((abase + ra0 * K + k) >> 2u); }
+        var av0_1: vec4<f32>;
+        if TRANS_A { av0_1 = la_buf((abase + (k + l / 2u) * M + ra1) >> 2u); } else { av0_1 = la_buf((abase + ra1 * K + k) >> 2u); }
+        var av0_2: vec4<f32>;
+        if TRANS_A { av0_2 = la_buf((abase + (k + l / 2u) * M + ra2) >> 2u); } else { av0_2 = la_buf((abase + ra2 * K + k) >> 2u); }
+        var av0_3: vec4<f32>;
+        if TRANS_A { av0_3 = la_buf((abase + (k + l / 2u) * M + ra3) >> 2u); } else { av0_3 = la_buf((abase + ra3 * K + k) >> 2u); }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(subgroupBroadcast(av0_0.x, 0u), subgroupBroadcast(av0_0.x, 2u), subgroupBroadcast(av0_0.x, 4u), subgroupBroadcast(av0_0.x, 6u)); } else { s0_0 = subgroupBroadcast(av0_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.x), b00_1, acc_0_1);
+        acc_0_2 = fma(vec4<f32>(s0_0.x), b00_2, acc_0_2);
+        acc_0_3 = fma(vec4<f32>(s0_0.x), b00_3, acc_0_3);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.y), b01_1, acc_0_1);
+        acc_0_2 = fma(vec4<f32>(s0_0.y), b01_2, acc_0_2);
+        acc_0_3 = fma(vec4<f32>(s0_0.y), b01_3, acc_0_3);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.z), b02_1, acc_0_1);
+        acc_0_2 = fma(vec4<f32>(s0_0.z), b02_2, acc_0_2);
+        acc_0_3 = fma(vec4<f32>(s0_0.z), b02_3, acc_0_3);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.w), b03_1, acc_0_1);
+        acc_0_2 = fma(vec4<f32>(s0_0.w), b03_2, acc_0_2);
+        acc_0_3 = fma(vec4<f32>(s0_0.w), b03_3, acc_0_3);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(subgroupBroadcast(av0_0.y, 0u), subgroupBroadcast(av0_0.y, 2u), subgroupBroadcast(av0_0.y, 4u), subgroupBroadcast(av0_0.y, 6u)); } else { s0_1 = subgroupBroadcast(av0_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.x), b00_1, acc_1_1);
+        acc_1_2 = fma(vec4<f32>(s0_1.x), b00_2, acc_1_2);
+        acc_1_3 = fma(vec4<f32>(s0_1.x), b00_3, acc_1_3);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.y), b01_1, acc_1_1);
+        acc_1_2 = fma(vec4<f32>(s0_1.y), b01_2, acc_1_2);
+        acc_1_3 = fma(vec4<f32>(s0_1.y), b01_3, acc_1_3);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.z), b02_1, acc_1_1);
+        acc_1_2 = fma(vec4<f32>(s0_1.z), b02_2, acc_1_2);
+        acc_1_3 = fma(vec4<f32>(s0_1.z), b02_3, acc_1_3);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.w), b03_1, acc_1_1);
+        acc_1_2 = fma(vec4<f32>(s0_1.w), b03_2, acc_1_2);
+        acc_1_3 = fma(vec4<f32>(s0_1.w), b03_3, acc_1_3);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(subgroupBroadcast(av0_0.z, 0u), subgroupBroadcast(av0_0.z, 2u), subgroupBroadcast(av0_0.z, 4u), subgroupBroadcast(av0_0.z, 6u)); } else { s0_2 = subgroupBroadcast(av0_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.x), b00_1, acc_2_1);
+        acc_2_2 = fma(vec4<f32>(s0_2.x), b00_2, acc_2_2);
+        acc_2_3 = fma(vec4<f32>(s0_2.x), b00_3, acc_2_3);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.y), b01_1, acc_2_1);
+        acc_2_2 = fma(vec4<f32>(s0_2.y), b01_2, acc_2_2);
+        acc_2_3 = fma(vec4<f32>(s0_2.y), b01_3, acc_2_3);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.z), b02_1, acc_2_1);
+        acc_2_2 = fma(vec4<f32>(s0_2.z), b02_2, acc_2_2);
+        acc_2_3 = fma(vec4<f32>(s0_2.z), b02_3, acc_2_3);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.w), b03_1, acc_2_1);
+        acc_2_2 = fma(vec4<f32>(s0_2.w), b03_2, acc_2_2);
+        acc_2_3 = fma(vec4<f32>(s0_2.w), b03_3, acc_2_3);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(subgroupBroadcast(av0_0.w, 0u), subgroupBroadcast(av0_0.w, 2u), subgroupBroadcast(av0_0.w, 4u), subgroupBroadcast(av0_0.w, 6u)); } else { s0_3 = subgroupBroadcast(av0_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.x), b00_1, acc_3_1);
+        acc_3_2 = fma(vec4<f32>(s0_3.x), b00_2, acc_3_2);
+        acc_3_3 = fma(vec4<f32>(s0_3.x), b00_3, acc_3_3);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.y), b01_1, acc_3_1);
+        acc_3_2 = fma(vec4<f32>(s0_3.y), b01_2, acc_3_2);
+        acc_3_3 = fma(vec4<f32>(s0_3.y), b01_3, acc_3_3);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.z), b02_1, acc_3_1);
+        acc_3_2 = fma(vec4<f32>(s0_3.z), b02_2, acc_3_2);
+        acc_3_3 = fma(vec4<f32>(s0_3.z), b02_3, acc_3_3);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.w), b03_1, acc_3_1);
+        acc_3_2 = fma(vec4<f32>(s0_3.w), b03_2, acc_3_2);
+        acc_3_3 = fma(vec4<f32>(s0_3.w), b03_3, acc_3_3);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(subgroupBroadcast(av0_0.x, 1u), subgroupBroadcast(av0_0.x, 3u), subgroupBroadcast(av0_0.x, 5u), subgroupBroadcast(av0_0.x, 7u)); } else { s0_4 = subgroupBroadcast(av0_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.x), b00_1, acc_4_1);
+        acc_4_2 = fma(vec4<f32>(s0_4.x), b00_2, acc_4_2);
+        acc_4_3 = fma(vec4<f32>(s0_4.x), b00_3, acc_4_3);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.y), b01_1, acc_4_1);
+        acc_4_2 = fma(vec4<f32>(s0_4.y), b01_2, acc_4_2);
+        acc_4_3 = fma(vec4<f32>(s0_4.y), b01_3, acc_4_3);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.z), b02_1, acc_4_1);
+        acc_4_2 = fma(vec4<f32>(s0_4.z), b02_2, acc_4_2);
+        acc_4_3 = fma(vec4<f32>(s0_4.z), b02_3, acc_4_3);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.w), b03_1, acc_4_1);
+        acc_4_2 = fma(vec4<f32>(s0_4.w), b03_2, acc_4_2);
+        acc_4_3 = fma(vec4<f32>(s0_4.w), b03_3, acc_4_3);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(subgroupBroadcast(av0_0.y, 1u), subgroupBroadcast(av0_0.y, 3u), subgroupBroadcast(av0_0.y, 5u), subgroupBroadcast(av0_0.y, 7u)); } else { s0_5 = subgroupBroadcast(av0_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.x), b00_1, acc_5_1);
+        acc_5_2 = fma(vec4<f32>(s0_5.x), b00_2, acc_5_2);
+        acc_5_3 = fma(vec4<f32>(s0_5.x), b00_3, acc_5_3);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.y), b01_1, acc_5_1);
+        acc_5_2 = fma(vec4<f32>(s0_5.y), b01_2, acc_5_2);
+        acc_5_3 = fma(vec4<f32>(s0_5.y), b01_3, acc_5_3);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.z), b02_1, acc_5_1);
+        acc_5_2 = fma(vec4<f32>(s0_5.z), b02_2, acc_5_2);
+        acc_5_3 = fma(vec4<f32>(s0_5.z), b02_3, acc_5_3);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.w), b03_1, acc_5_1);
+        acc_5_2 = fma(vec4<f32>(s0_5.w), b03_2, acc_5_2);
+        acc_5_3 = fma(vec4<f32>(s0_5.w), b03_3, acc_5_3);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(subgroupBroadcast(av0_0.z, 1u), subgroupBroadcast(av0_0.z, 3u), subgroupBroadcast(av0_0.z, 5u), subgroupBroadcast(av0_0.z, 7u)); } else { s0_6 = subgroupBroadcast(av0_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.x), b00_1, acc_6_1);
+        acc_6_2 = fma(vec4<f32>(s0_6.x), b00_2, acc_6_2);
+        acc_6_3 = fma(vec4<f32>(s0_6.x), b00_3, acc_6_3);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.y), b01_1, acc_6_1);
+        acc_6_2 = fma(vec4<f32>(s0_6.y), b01_2, acc_6_2);
+        acc_6_3 = fma(vec4<f32>(s0_6.y), b01_3, acc_6_3);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.z), b02_1, acc_6_1);
+        acc_6_2 = fma(vec4<f32>(s0_6.z), b02_2, acc_6_2);
+        acc_6_3 = fma(vec4<f32>(s0_6.z), b02_3, acc_6_3);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.w), b03_1, acc_6_1);
+        acc_6_2 = fma(vec4<f32>(s0_6.w), b03_2, acc_6_2);
+        acc_6_3 = fma(vec4<f32>(s0_6.w), b03_3, acc_6_3);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(subgroupBroadcast(av0_0.w, 1u), subgroupBroadcast(av0_0.w, 3u), subgroupBroadcast(av0_0.w, 5u), subgroupBroadcast(av0_0.w, 7u)); } else { s0_7 = subgroupBroadcast(av0_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.x), b00_1, acc_7_1);
+        acc_7_2 = fma(vec4<f32>(s0_7.x), b00_2, acc_7_2);
+        acc_7_3 = fma(vec4<f32>(s0_7.x), b00_3, acc_7_3);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.y), b01_1, acc_7_1);
+        acc_7_2 = fma(vec4<f32>(s0_7.y), b01_2, acc_7_2);
+        acc_7_3 = fma(vec4<f32>(s0_7.y), b01_3, acc_7_3);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.z), b02_1, acc_7_1);
+        acc_7_2 = fma(vec4<f32>(s0_7.z), b02_2, acc_7_2);
+        acc_7_3 = fma(vec4<f32>(s0_7.z), b02_3, acc_7_3);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.w), b03_1, acc_7_1);
+        acc_7_2 = fma(vec4<f32>(s0_7.w), b03_2, acc_7_2);
+        acc_7_3 = fma(vec4<f32>(s0_7.w), b03_3, acc_7_3);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(subgroupBroadcast(av0_1.x, 0u), subgroupBroadcast(av0_1.x, 2u), subgroupBroadcast(av0_1.x, 4u), subgroupBroadcast(av0_1.x, 6u)); } else { s0_8 = subgroupBroadcast(av0_1, 0u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.x), b00_1, acc_8_1);
+        acc_8_2 = fma(vec4<f32>(s0_8.x), b00_2, acc_8_2);
+        acc_8_3 = fma(vec4<f32>(s0_8.x), b00_3, acc_8_3);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.y), b01_1, acc_8_1);
+        acc_8_2 = fma(vec4<f32>(s0_8.y), b01_2, acc_8_2);
+        acc_8_3 = fma(vec4<f32>(s0_8.y), b01_3, acc_8_3);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.z), b02_1, acc_8_1);
+        acc_8_2 = fma(vec4<f32>(s0_8.z), b02_2, acc_8_2);
+        acc_8_3 = fma(vec4<f32>(s0_8.z), b02_3, acc_8_3);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.w), b03_1, acc_8_1);
+        acc_8_2 = fma(vec4<f32>(s0_8.w), b03_2, acc_8_2);
+        acc_8_3 = fma(vec4<f32>(s0_8.w), b03_3, acc_8_3);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(subgroupBroadcast(av0_1.y, 0u), subgroupBroadcast(av0_1.y, 2u), subgroupBroadcast(av0_1.y, 4u), subgroupBroadcast(av0_1.y, 6u)); } else { s0_9 = subgroupBroadcast(av0_1, 1u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.x), b00_1, acc_9_1);
+        acc_9_2 = fma(vec4<f32>(s0_9.x), b00_2, acc_9_2);
+        acc_9_3 = fma(vec4<f32>(s0_9.x), b00_3, acc_9_3);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.y), b01_1, acc_9_1);
+        acc_9_2 = fma(vec4<f32>(s0_9.y), b01_2, acc_9_2);
+        acc_9_3 = fma(vec4<f32>(s0_9.y), b01_3, acc_9_3);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.z), b02_1, acc_9_1);
+        acc_9_2 = fma(vec4<f32>(s0_9.z), b02_2, acc_9_2);
+        acc_9_3 = fma(vec4<f32>(s0_9.z), b02_3, acc_9_3);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.w), b03_1, acc_9_1);
+        acc_9_2 = fma(vec4<f32>(s0_9.w), b03_2, acc_9_2);
+        acc_9_3 = fma(vec4<f32>(s0_9.w), b03_3, acc_9_3);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(subgroupBroadcast(av0_1.z, 0u), subgroupBroadcast(av0_1.z, 2u), subgroupBroadcast(av0_1.z, 4u), subgroupBroadcast(av0_1.z, 6u)); } else { s0_10 = subgroupBroadcast(av0_1, 2u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.x), b00_1, acc_10_1);
+        acc_10_2 = fma(vec4<f32>(s0_10.x), b00_2, acc_10_2);
+        acc_10_3 = fma(vec4<f32>(s0_10.x), b00_3, acc_10_3);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.y), b01_1, acc_10_1);
+        acc_10_2 = fma(vec4<f32>(s0_10.y), b01_2, acc_10_2);
+        acc_10_3 = fma(vec4<f32>(s0_10.y), b01_3, acc_10_3);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.z), b02_1, acc_10_1);
+        acc_10_2 = fma(vec4<f32>(s0_10.z), b02_2, acc_10_2);
+        acc_10_3 = fma(vec4<f32>(s0_10.z), b02_3, acc_10_3);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.w), b03_1, acc_10_1);
+        acc_10_2 = fma(vec4<f32>(s0_10.w), b03_2, acc_10_2);
+        acc_10_3 = fma(vec4<f32>(s0_10.w), b03_3, acc_10_3);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(subgroupBroadcast(av0_1.w, 0u), subgroupBroadcast(av0_1.w, 2u), subgroupBroadcast(av0_1.w, 4u), subgroupBroadcast(av0_1.w, 6u)); } else { s0_11 = subgroupBroadcast(av0_1, 3u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.x), b00_1, acc_11_1);
+        acc_11_2 = fma(vec4<f32>(s0_11.x), b00_2, acc_11_2);
+        acc_11_3 = fma(vec4<f32>(s0_11.x), b00_3, acc_11_3);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.y), b01_1, acc_11_1);
+        acc_11_2 = fma(vec4<f32>(s0_11.y), b01_2, acc_11_2);
+        acc_11_3 = fma(vec4<f32>(s0_11.y), b01_3, acc_11_3);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.z), b02_1, acc_11_1);
+        acc_11_2 = fma(vec4<f32>(s0_11.z), b02_2, acc_11_2);
+        acc_11_3 = fma(vec4<f32>(s0_11.z), b02_3, acc_11_3);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.w), b03_1, acc_11_1);
+        acc_11_2 = fma(vec4<f32>(s0_11.w), b03_2, acc_11_2);
+        acc_11_3 = fma(vec4<f32>(s0_11.w), b03_3, acc_11_3);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(subgroupBroadcast(av0_1.x, 1u), subgroupBroadcast(av0_1.x, 3u), subgroupBroadcast(av0_1.x, 5u), subgroupBroadcast(av0_1.x, 7u)); } else { s0_12 = subgroupBroadcast(av0_1, 4u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.x), b00_1, acc_12_1);
+        acc_12_2 = fma(vec4<f32>(s0_12.x), b00_2, acc_12_2);
+        acc_12_3 = fma(vec4<f32>(s0_12.x), b00_3, acc_12_3);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.y), b01_1, acc_12_1);
+        acc_12_2 = fma(vec4<f32>(s0_12.y), b01_2, acc_12_2);
+        acc_12_3 = fma(vec4<f32>(s0_12.y), b01_3, acc_12_3);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.z), b02_1, acc_12_1);
+        acc_12_2 = fma(vec4<f32>(s0_12.z), b02_2, acc_12_2);
+        acc_12_3 = fma(vec4<f32>(s0_12.z), b02_3, acc_12_3);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.w), b03_1, acc_12_1);
+        acc_12_2 = fma(vec4<f32>(s0_12.w), b03_2, acc_12_2);
+        acc_12_3 = fma(vec4<f32>(s0_12.w), b03_3, acc_12_3);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(subgroupBroadcast(av0_1.y, 1u), subgroupBroadcast(av0_1.y, 3u), subgroupBroadcast(av0_1.y, 5u), subgroupBroadcast(av0_1.y, 7u)); } else { s0_13 = subgroupBroadcast(av0_1, 5u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.x), b00_1, acc_13_1);
+        acc_13_2 = fma(vec4<f32>(s0_13.x), b00_2, acc_13_2);
+        acc_13_3 = fma(vec4<f32>(s0_13.x), b00_3, acc_13_3);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.y), b01_1, acc_13_1);
+        acc_13_2 = fma(vec4<f32>(s0_13.y), b01_2, acc_13_2);
+        acc_13_3 = fma(vec4<f32>(s0_13.y), b01_3, acc_13_3);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.z), b02_1, acc_13_1);
+        acc_13_2 = fma(vec4<f32>(s0_13.z), b02_2, acc_13_2);
+        acc_13_3 = fma(vec4<f32>(s0_13.z), b02_3, acc_13_3);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.w), b03_1, acc_13_1);
+        acc_13_2 = fma(vec4<f32>(s0_13.w), b03_2, acc_13_2);
+        acc_13_3 = fma(vec4<f32>(s0_13.w), b03_3, acc_13_3);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(subgroupBroadcast(av0_1.z, 1u), subgroupBroadcast(av0_1.z, 3u), subgroupBroadcast(av0_1.z, 5u), subgroupBroadcast(av0_1.z, 7u)); } else { s0_14 = subgroupBroadcast(av0_1, 6u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.x), b00_1, acc_14_1);
+        acc_14_2 = fma(vec4<f32>(s0_14.x), b00_2, acc_14_2);
+        acc_14_3 = fma(vec4<f32>(s0_14.x), b00_3, acc_14_3);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.y), b01_1, acc_14_1);
+        acc_14_2 = fma(vec4<f32>(s0_14.y), b01_2, acc_14_2);
+        acc_14_3 = fma(vec4<f32>(s0_14.y), b01_3, acc_14_3);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.z), b02_1, acc_14_1);
+        acc_14_2 = fma(vec4<f32>(s0_14.z), b02_2, acc_14_2);
+        acc_14_3 = fma(vec4<f32>(s0_14.z), b02_3, acc_14_3);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.w), b03_1, acc_14_1);
+        acc_14_2 = fma(vec4<f32>(s0_14.w), b03_2, acc_14_2);
+        acc_14_3 = fma(vec4<f32>(s0_14.w), b03_3, acc_14_3);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(subgroupBroadcast(av0_1.w, 1u), subgroupBroadcast(av0_1.w, 3u), subgroupBroadcast(av0_1.w, 5u), subgroupBroadcast(av0_1.w, 7u)); } else { s0_15 = subgroupBroadcast(av0_1, 7u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.x), b00_1, acc_15_1);
+        acc_15_2 = fma(vec4<f32>(s0_15.x), b00_2, acc_15_2);
+        acc_15_3 = fma(vec4<f32>(s0_15.x), b00_3, acc_15_3);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.y), b01_1, acc_15_1);
+        acc_15_2 = fma(vec4<f32>(s0_15.y), b01_2, acc_15_2);
+        acc_15_3 = fma(vec4<f32>(s0_15.y), b01_3, acc_15_3);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.z), b02_1, acc_15_1);
+        acc_15_2 = fma(vec4<f32>(s0_15.z), b02_2, acc_15_2);
+        acc_15_3 = fma(vec4<f32>(s0_15.z), b02_3, acc_15_3);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.w), b03_1, acc_15_1);
+        acc_15_2 = fma(vec4<f32>(s0_15.w), b03_2, acc_15_2);
+        acc_15_3 = fma(vec4<f32>(s0_15.w), b03_3, acc_15_3);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(subgroupBroadcast(av0_2.x, 0u), subgroupBroadcast(av0_2.x, 2u), subgroupBroadcast(av0_2.x, 4u), subgroupBroadcast(av0_2.x, 6u)); } else { s0_16 = subgroupBroadcast(av0_2, 0u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.x), b00_1, acc_16_1);
+        acc_16_2 = fma(vec4<f32>(s0_16.x), b00_2, acc_16_2);
+        acc_16_3 = fma(vec4<f32>(s0_16.x), b00_3, acc_16_3);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.y), b01_1, acc_16_1);
+        acc_16_2 = fma(vec4<f32>(s0_16.y), b01_2, acc_16_2);
+        acc_16_3 = fma(vec4<f32>(s0_16.y), b01_3, acc_16_3);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.z), b02_1, acc_16_1);
+        acc_16_2 = fma(vec4<f32>(s0_16.z), b02_2, acc_16_2);
+        acc_16_3 = fma(vec4<f32>(s0_16.z), b02_3, acc_16_3);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.w), b03_1, acc_16_1);
+        acc_16_2 = fma(vec4<f32>(s0_16.w), b03_2, acc_16_2);
+        acc_16_3 = fma(vec4<f32>(s0_16.w), b03_3, acc_16_3);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(subgroupBroadcast(av0_2.y, 0u), subgroupBroadcast(av0_2.y, 2u), subgroupBroadcast(av0_2.y, 4u), subgroupBroadcast(av0_2.y, 6u)); } else { s0_17 = subgroupBroadcast(av0_2, 1u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.x), b00_1, acc_17_1);
+        acc_17_2 = fma(vec4<f32>(s0_17.x), b00_2, acc_17_2);
+        acc_17_3 = fma(vec4<f32>(s0_17.x), b00_3, acc_17_3);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.y), b01_1, acc_17_1);
+        acc_17_2 = fma(vec4<f32>(s0_17.y), b01_2, acc_17_2);
+        acc_17_3 = fma(vec4<f32>(s0_17.y), b01_3, acc_17_3);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.z), b02_1, acc_17_1);
+        acc_17_2 = fma(vec4<f32>(s0_17.z), b02_2, acc_17_2);
+        acc_17_3 = fma(vec4<f32>(s0_17.z), b02_3, acc_17_3);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.w), b03_1, acc_17_1);
+        acc_17_2 = fma(vec4<f32>(s0_17.w), b03_2, acc_17_2);
+        acc_17_3 = fma(vec4<f32>(s0_17.w), b03_3, acc_17_3);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(subgroupBroadcast(av0_2.z, 0u), subgroupBroadcast(av0_2.z, 2u), subgroupBroadcast(av0_2.z, 4u), subgroupBroadcast(av0_2.z, 6u)); } else { s0_18 = subgroupBroadcast(av0_2, 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.x), b00_1, acc_18_1);
+        acc_18_2 = fma(vec4<f32>(s0_18.x), b00_2, acc_18_2);
+        acc_18_3 = fma(vec4<f32>(s0_18.x), b00_3, acc_18_3);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.y), b01_1, acc_18_1);
+        acc_18_2 = fma(vec4<f32>(s0_18.y), b01_2, acc_18_2);
+        acc_18_3 = fma(vec4<f32>(s0_18.y), b01_3, acc_18_3);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.z), b02_1, acc_18_1);
+        acc_18_2 = fma(vec4<f32>(s0_18.z), b02_2, acc_18_2);
+        acc_18_3 = fma(vec4<f32>(s0_18.z), b02_3, acc_18_3);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.w), b03_1, acc_18_1);
+        acc_18_2 = fma(vec4<f32>(s0_18.w), b03_2, acc_18_2);
+        acc_18_3 = fma(vec4<f32>(s0_18.w), b03_3, acc_18_3);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(subgroupBroadcast(av0_2.w, 0u), subgroupBroadcast(av0_2.w, 2u), subgroupBroadcast(av0_2.w, 4u), subgroupBroadcast(av0_2.w, 6u)); } else { s0_19 = subgroupBroadcast(av0_2, 3u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.x), b00_1, acc_19_1);
+        acc_19_2 = fma(vec4<f32>(s0_19.x), b00_2, acc_19_2);
+        acc_19_3 = fma(vec4<f32>(s0_19.x), b00_3, acc_19_3);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.y), b01_1, acc_19_1);
+        acc_19_2 = fma(vec4<f32>(s0_19.y), b01_2, acc_19_2);
+        acc_19_3 = fma(vec4<f32>(s0_19.y), b01_3, acc_19_3);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.z), b02_1, acc_19_1);
+        acc_19_2 = fma(vec4<f32>(s0_19.z), b02_2, acc_19_2);
+        acc_19_3 = fma(vec4<f32>(s0_19.z), b02_3, acc_19_3);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.w), b03_1, acc_19_1);
+        acc_19_2 = fma(vec4<f32>(s0_19.w), b03_2, acc_19_2);
+        acc_19_3 = fma(vec4<f32>(s0_19.w), b03_3, acc_19_3);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(subgroupBroadcast(av0_2.x, 1u), subgroupBroadcast(av0_2.x, 3u), subgroupBroadcast(av0_2.x, 5u), subgroupBroadcast(av0_2.x, 7u)); } else { s0_20 = subgroupBroadcast(av0_2, 4u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.x), b00_1, acc_20_1);
+        acc_20_2 = fma(vec4<f32>(s0_20.x), b00_2, acc_20_2);
+        acc_20_3 = fma(vec4<f32>(s0_20.x), b00_3, acc_20_3);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.y), b01_1, acc_20_1);
+        acc_20_2 = fma(vec4<f32>(s0_20.y), b01_2, acc_20_2);
+        acc_20_3 = fma(vec4<f32>(s0_20.y), b01_3, acc_20_3);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.z), b02_1, acc_20_1);
+        acc_20_2 = fma(vec4<f32>(s0_20.z), b02_2, acc_20_2);
+        acc_20_3 = fma(vec4<f32>(s0_20.z), b02_3, acc_20_3);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.w), b03_1, acc_20_1);
+        acc_20_2 = fma(vec4<f32>(s0_20.w), b03_2, acc_20_2);
+        acc_20_3 = fma(vec4<f32>(s0_20.w), b03_3, acc_20_3);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(subgroupBroadcast(av0_2.y, 1u), subgroupBroadcast(av0_2.y, 3u), subgroupBroadcast(av0_2.y, 5u), subgroupBroadcast(av0_2.y, 7u)); } else { s0_21 = subgroupBroadcast(av0_2, 5u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.x), b00_1, acc_21_1);
+        acc_21_2 = fma(vec4<f32>(s0_21.x), b00_2, acc_21_2);
+        acc_21_3 = fma(vec4<f32>(s0_21.x), b00_3, acc_21_3);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.y), b01_1, acc_21_1);
+        acc_21_2 = fma(vec4<f32>(s0_21.y), b01_2, acc_21_2);
+        acc_21_3 = fma(vec4<f32>(s0_21.y), b01_3, acc_21_3);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.z), b02_1, acc_21_1);
+        acc_21_2 = fma(vec4<f32>(s0_21.z), b02_2, acc_21_2);
+        acc_21_3 = fma(vec4<f32>(s0_21.z), b02_3, acc_21_3);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.w), b03_1, acc_21_1);
+        acc_21_2 = fma(vec4<f32>(s0_21.w), b03_2, acc_21_2);
+        acc_21_3 = fma(vec4<f32>(s0_21.w), b03_3, acc_21_3);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(subgroupBroadcast(av0_2.z, 1u), subgroupBroadcast(av0_2.z, 3u), subgroupBroadcast(av0_2.z, 5u), subgroupBroadcast(av0_2.z, 7u)); } else { s0_22 = subgroupBroadcast(av0_2, 6u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.x), b00_1, acc_22_1);
+        acc_22_2 = fma(vec4<f32>(s0_22.x), b00_2, acc_22_2);
+        acc_22_3 = fma(vec4<f32>(s0_22.x), b00_3, acc_22_3);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.y), b01_1, acc_22_1);
+        acc_22_2 = fma(vec4<f32>(s0_22.y), b01_2, acc_22_2);
+        acc_22_3 = fma(vec4<f32>(s0_22.y), b01_3, acc_22_3);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.z), b02_1, acc_22_1);
+        acc_22_2 = fma(vec4<f32>(s0_22.z), b02_2, acc_22_2);
+        acc_22_3 = fma(vec4<f32>(s0_22.z), b02_3, acc_22_3);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.w), b03_1, acc_22_1);
+        acc_22_2 = fma(vec4<f32>(s0_22.w), b03_2, acc_22_2);
+        acc_22_3 = fma(vec4<f32>(s0_22.w), b03_3, acc_22_3);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(subgroupBroadcast(av0_2.w, 1u), subgroupBroadcast(av0_2.w, 3u), subgroupBroadcast(av0_2.w, 5u), subgroupBroadcast(av0_2.w, 7u)); } else { s0_23 = subgroupBroadcast(av0_2, 7u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.x), b00_1, acc_23_1);
+        acc_23_2 = fma(vec4<f32>(s0_23.x), b00_2, acc_23_2);
+        acc_23_3 = fma(vec4<f32>(s0_23.x), b00_3, acc_23_3);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.y), b01_1, acc_23_1);
+        acc_23_2 = fma(vec4<f32>(s0_23.y), b01_2, acc_23_2);
+        acc_23_3 = fma(vec4<f32>(s0_23.y), b01_3, acc_23_3);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.z), b02_1, acc_23_1);
+        acc_23_2 = fma(vec4<f32>(s0_23.z), b02_2, acc_23_2);
+        acc_23_3 = fma(vec4<f32>(s0_23.z), b02_3, acc_23_3);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.w), b03_1, acc_23_1);
+        acc_23_2 = fma(vec4<f32>(s0_23.w), b03_2, acc_23_2);
+        acc_23_3 = fma(vec4<f32>(s0_23.w), b03_3, acc_23_3);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(subgroupBroadcast(av0_3.x, 0u), subgroupBroadcast(av0_3.x, 2u), subgroupBroadcast(av0_3.x, 4u), subgroupBroadcast(av0_3.x, 6u)); } else { s0_24 = subgroupBroadcast(av0_3, 0u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.x), b00_1, acc_24_1);
+        acc_24_2 = fma(vec4<f32>(s0_24.x), b00_2, acc_24_2);
+        acc_24_3 = fma(vec4<f32>(s0_24.x), b00_3, acc_24_3);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.y), b01_1, acc_24_1);
+        acc_24_2 = fma(vec4<f32>(s0_24.y), b01_2, acc_24_2);
+        acc_24_3 = fma(vec4<f32>(s0_24.y), b01_3, acc_24_3);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.z), b02_1, acc_24_1);
+        acc_24_2 = fma(vec4<f32>(s0_24.z), b02_2, acc_24_2);
+        acc_24_3 = fma(vec4<f32>(s0_24.z), b02_3, acc_24_3);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.w), b03_1, acc_24_1);
+        acc_24_2 = fma(vec4<f32>(s0_24.w), b03_2, acc_24_2);
+        acc_24_3 = fma(vec4<f32>(s0_24.w), b03_3, acc_24_3);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(subgroupBroadcast(av0_3.y, 0u), subgroupBroadcast(av0_3.y, 2u), subgroupBroadcast(av0_3.y, 4u), subgroupBroadcast(av0_3.y, 6u)); } else { s0_25 = subgroupBroadcast(av0_3, 1u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.x), b00_1, acc_25_1);
+        acc_25_2 = fma(vec4<f32>(s0_25.x), b00_2, acc_25_2);
+        acc_25_3 = fma(vec4<f32>(s0_25.x), b00_3, acc_25_3);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.y), b01_1, acc_25_1);
+        acc_25_2 = fma(vec4<f32>(s0_25.y), b01_2, acc_25_2);
+        acc_25_3 = fma(vec4<f32>(s0_25.y), b01_3, acc_25_3);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.z), b02_1, acc_25_1);
+        acc_25_2 = fma(vec4<f32>(s0_25.z), b02_2, acc_25_2);
+        acc_25_3 = fma(vec4<f32>(s0_25.z), b02_3, acc_25_3);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.w), b03_1, acc_25_1);
+        acc_25_2 = fma(vec4<f32>(s0_25.w), b03_2, acc_25_2);
+        acc_25_3 = fma(vec4<f32>(s0_25.w), b03_3, acc_25_3);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(subgroupBroadcast(av0_3.z, 0u), subgroupBroadcast(av0_3.z, 2u), subgroupBroadcast(av0_3.z, 4u), subgroupBroadcast(av0_3.z, 6u)); } else { s0_26 = subgroupBroadcast(av0_3, 2u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.x), b00_1, acc_26_1);
+        acc_26_2 = fma(vec4<f32>(s0_26.x), b00_2, acc_26_2);
+        acc_26_3 = fma(vec4<f32>(s0_26.x), b00_3, acc_26_3);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.y), b01_1, acc_26_1);
+        acc_26_2 = fma(vec4<f32>(s0_26.y), b01_2, acc_26_2);
+        acc_26_3 = fma(vec4<f32>(s0_26.y), b01_3, acc_26_3);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.z), b02_1, acc_26_1);
+        acc_26_2 = fma(vec4<f32>(s0_26.z), b02_2, acc_26_2);
+        acc_26_3 = fma(vec4<f32>(s0_26.z), b02_3, acc_26_3);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.w), b03_1, acc_26_1);
+        acc_26_2 = fma(vec4<f32>(s0_26.w), b03_2, acc_26_2);
+        acc_26_3 = fma(vec4<f32>(s0_26.w), b03_3, acc_26_3);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(subgroupBroadcast(av0_3.w, 0u), subgroupBroadcast(av0_3.w, 2u), subgroupBroadcast(av0_3.w, 4u), subgroupBroadcast(av0_3.w, 6u)); } else { s0_27 = subgroupBroadcast(av0_3, 3u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.x), b00_1, acc_27_1);
+        acc_27_2 = fma(vec4<f32>(s0_27.x), b00_2, acc_27_2);
+        acc_27_3 = fma(vec4<f32>(s0_27.x), b00_3, acc_27_3);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.y), b01_1, acc_27_1);
+        acc_27_2 = fma(vec4<f32>(s0_27.y), b01_2, acc_27_2);
+        acc_27_3 = fma(vec4<f32>(s0_27.y), b01_3, acc_27_3);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.z), b02_1, acc_27_1);
+        acc_27_2 = fma(vec4<f32>(s0_27.z), b02_2, acc_27_2);
+        acc_27_3 = fma(vec4<f32>(s0_27.z), b02_3, acc_27_3);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.w), b03_1, acc_27_1);
+        acc_27_2 = fma(vec4<f32>(s0_27.w), b03_2, acc_27_2);
+        acc_27_3 = fma(vec4<f32>(s0_27.w), b03_3, acc_27_3);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(subgroupBroadcast(av0_3.x, 1u), subgroupBroadcast(av0_3.x, 3u), subgroupBroadcast(av0_3.x, 5u), subgroupBroadcast(av0_3.x, 7u)); } else { s0_28 = subgroupBroadcast(av0_3, 4u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.x), b00_1, acc_28_1);
+        acc_28_2 = fma(vec4<f32>(s0_28.x), b00_2, acc_28_2);
+        acc_28_3 = fma(vec4<f32>(s0_28.x), b00_3, acc_28_3);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.y), b01_1, acc_28_1);
+        acc_28_2 = fma(vec4<f32>(s0_28.y), b01_2, acc_28_2);
+        acc_28_3 = fma(vec4<f32>(s0_28.y), b01_3, acc_28_3);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.z), b02_1, acc_28_1);
+        acc_28_2 = fma(vec4<f32>(s0_28.z), b02_2, acc_28_2);
+        acc_28_3 = fma(vec4<f32>(s0_28.z), b02_3, acc_28_3);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.w), b03_1, acc_28_1);
+        acc_28_2 = fma(vec4<f32>(s0_28.w), b03_2, acc_28_2);
+        acc_28_3 = fma(vec4<f32>(s0_28.w), b03_3, acc_28_3);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(subgroupBroadcast(av0_3.y, 1u), subgroupBroadcast(av0_3.y, 3u), subgroupBroadcast(av0_3.y, 5u), subgroupBroadcast(av0_3.y, 7u)); } else { s0_29 = subgroupBroadcast(av0_3, 5u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.x), b00_1, acc_29_1);
+        acc_29_2 = fma(vec4<f32>(s0_29.x), b00_2, acc_29_2);
+        acc_29_3 = fma(vec4<f32>(s0_29.x), b00_3, acc_29_3);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.y), b01_1, acc_29_1);
+        acc_29_2 = fma(vec4<f32>(s0_29.y), b01_2, acc_29_2);
+        acc_29_3 = fma(vec4<f32>(s0_29.y), b01_3, acc_29_3);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.z), b02_1, acc_29_1);
+        acc_29_2 = fma(vec4<f32>(s0_29.z), b02_2, acc_29_2);
+        acc_29_3 = fma(vec4<f32>(s0_29.z), b02_3, acc_29_3);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.w), b03_1, acc_29_1);
+        acc_29_2 = fma(vec4<f32>(s0_29.w), b03_2, acc_29_2);
+        acc_29_3 = fma(vec4<f32>(s0_29.w), b03_3, acc_29_3);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(subgroupBroadcast(av0_3.z, 1u), subgroupBroadcast(av0_3.z, 3u), subgroupBroadcast(av0_3.z, 5u), subgroupBroadcast(av0_3.z, 7u)); } else { s0_30 = subgroupBroadcast(av0_3, 6u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.x), b00_1, acc_30_1);
+        acc_30_2 = fma(vec4<f32>(s0_30.x), b00_2, acc_30_2);
+        acc_30_3 = fma(vec4<f32>(s0_30.x), b00_3, acc_30_3);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.y), b01_1, acc_30_1);
+        acc_30_2 = fma(vec4<f32>(s0_30.y), b01_2, acc_30_2);
+        acc_30_3 = fma(vec4<f32>(s0_30.y), b01_3, acc_30_3);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.z), b02_1, acc_30_1);
+        acc_30_2 = fma(vec4<f32>(s0_30.z), b02_2, acc_30_2);
+        acc_30_3 = fma(vec4<f32>(s0_30.z), b02_3, acc_30_3);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.w), b03_1, acc_30_1);
+        acc_30_2 = fma(vec4<f32>(s0_30.w), b03_2, acc_30_2);
+        acc_30_3 = fma(vec4<f32>(s0_30.w), b03_3, acc_30_3);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(subgroupBroadcast(av0_3.w, 1u), subgroupBroadcast(av0_3.w, 3u), subgroupBroadcast(av0_3.w, 5u), subgroupBroadcast(av0_3.w, 7u)); } else { s0_31 = subgroupBroadcast(av0_3, 7u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.x), b00_1, acc_31_1);
+        acc_31_2 = fma(vec4<f32>(s0_31.x), b00_2, acc_31_2);
+        acc_31_3 = fma(vec4<f32>(s0_31.x), b00_3, acc_31_3);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.y), b01_1, acc_31_1);
+        acc_31_2 = fma(vec4<f32>(s0_31.y), b01_2, acc_31_2);
+        acc_31_3 = fma(vec4<f32>(s0_31.y), b01_3, acc_31_3);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.z), b02_1, acc_31_1);
+        acc_31_2 = fma(vec4<f32>(s0_31.z), b02_2, acc_31_2);
+        acc_31_3 = fma(vec4<f32>(s0_31.z), b02_3, acc_31_3);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.w), b03_1, acc_31_1);
+        acc_31_2 = fma(vec4<f32>(s0_31.w), b03_2, acc_31_2);
+        acc_31_3 = fma(vec4<f32>(s0_31.w), b03_3, acc_31_3);
     }
     var bv0 = vec4<f32>(0.0);
     if BIAS { bv0 = ldbias(nq0, N); }
@@ -2255,4 +2264,6674 @@ fn mm_sg_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
     if m0 + 31u < M && nq1 < N { st(cbase + (m0 + 31u) * N + nq1, N - nq1, act4(acc_31_1 + bv1)); }
     if m0 + 31u < M && nq2 < N { st(cbase + (m0 + 31u) * N + nq2, N - nq2, act4(acc_31_2 + bv2)); }
     if m0 + 31u < M && nq3 < N { st(cbase + (m0 + 31u) * N + nq3, N - nq3, act4(acc_31_3 + bv3)); }
+}
+
+// 64 x 64 tile per workgroup of 8 lanes (A rows by subgroupBroadcast), A and B from textures
+@compute @workgroup_size(8)
+fn mm_sgt_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let M = prm(0u); let N = prm(1u); let K = prm(2u);
+    let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
+    let m0 = wid.y * 64u; let n0 = wid.x * 64u;
+    let nq0 = n0 + 0u + 4u * l;
+    let nc0 = min(nq0, max(N, 4u) - 4u);
+    let nq1 = n0 + 32u + 4u * l;
+    let nc1 = min(nq1, max(N, 4u) - 4u);
+    var ra0: u32;
+    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l % 2u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
+    var ra1: u32;
+    if TRANS_A { ra1 = min(m0 + 8u + 4u * (l % 2u), M - 4u); } else { ra1 = min(m0 + 8u + l, M - 1u); }
+    var ra2: u32;
+    if TRANS_A { ra2 = min(m0 + 16u + 4u * (l % 2u), M - 4u); } else { ra2 = min(m0 + 16u + l, M - 1u); }
+    var ra3: u32;
+    if TRANS_A { ra3 = min(m0 + 24u + 4u * (l % 2u), M - 4u); } else { ra3 = min(m0 + 24u + l, M - 1u); }
+    var ra4: u32;
+    if TRANS_A { ra4 = min(m0 + 32u + 4u * (l % 2u), M - 4u); } else { ra4 = min(m0 + 32u + l, M - 1u); }
+    var ra5: u32;
+    if TRANS_A { ra5 = min(m0 + 40u + 4u * (l % 2u), M - 4u); } else { ra5 = min(m0 + 40u + l, M - 1u); }
+    var ra6: u32;
+    if TRANS_A { ra6 = min(m0 + 48u + 4u * (l % 2u), M - 4u); } else { ra6 = min(m0 + 48u + l, M - 1u); }
+    var ra7: u32;
+    if TRANS_A { ra7 = min(m0 + 56u + 4u * (l % 2u), M - 4u); } else { ra7 = min(m0 + 56u + l, M - 1u); }
+    var acc_0_0 = vec4<f32>(0.0);
+    var acc_0_1 = vec4<f32>(0.0);
+    var acc_1_0 = vec4<f32>(0.0);
+    var acc_1_1 = vec4<f32>(0.0);
+    var acc_2_0 = vec4<f32>(0.0);
+    var acc_2_1 = vec4<f32>(0.0);
+    var acc_3_0 = vec4<f32>(0.0);
+    var acc_3_1 = vec4<f32>(0.0);
+    var acc_4_0 = vec4<f32>(0.0);
+    var acc_4_1 = vec4<f32>(0.0);
+    var acc_5_0 = vec4<f32>(0.0);
+    var acc_5_1 = vec4<f32>(0.0);
+    var acc_6_0 = vec4<f32>(0.0);
+    var acc_6_1 = vec4<f32>(0.0);
+    var acc_7_0 = vec4<f32>(0.0);
+    var acc_7_1 = vec4<f32>(0.0);
+    var acc_8_0 = vec4<f32>(0.0);
+    var acc_8_1 = vec4<f32>(0.0);
+    var acc_9_0 = vec4<f32>(0.0);
+    var acc_9_1 = vec4<f32>(0.0);
+    var acc_10_0 = vec4<f32>(0.0);
+    var acc_10_1 = vec4<f32>(0.0);
+    var acc_11_0 = vec4<f32>(0.0);
+    var acc_11_1 = vec4<f32>(0.0);
+    var acc_12_0 = vec4<f32>(0.0);
+    var acc_12_1 = vec4<f32>(0.0);
+    var acc_13_0 = vec4<f32>(0.0);
+    var acc_13_1 = vec4<f32>(0.0);
+    var acc_14_0 = vec4<f32>(0.0);
+    var acc_14_1 = vec4<f32>(0.0);
+    var acc_15_0 = vec4<f32>(0.0);
+    var acc_15_1 = vec4<f32>(0.0);
+    var acc_16_0 = vec4<f32>(0.0);
+    var acc_16_1 = vec4<f32>(0.0);
+    var acc_17_0 = vec4<f32>(0.0);
+    var acc_17_1 = vec4<f32>(0.0);
+    var acc_18_0 = vec4<f32>(0.0);
+    var acc_18_1 = vec4<f32>(0.0);
+    var acc_19_0 = vec4<f32>(0.0);
+    var acc_19_1 = vec4<f32>(0.0);
+    var acc_20_0 = vec4<f32>(0.0);
+    var acc_20_1 = vec4<f32>(0.0);
+    var acc_21_0 = vec4<f32>(0.0);
+    var acc_21_1 = vec4<f32>(0.0);
+    var acc_22_0 = vec4<f32>(0.0);
+    var acc_22_1 = vec4<f32>(0.0);
+    var acc_23_0 = vec4<f32>(0.0);
+    var acc_23_1 = vec4<f32>(0.0);
+    var acc_24_0 = vec4<f32>(0.0);
+    var acc_24_1 = vec4<f32>(0.0);
+    var acc_25_0 = vec4<f32>(0.0);
+    var acc_25_1 = vec4<f32>(0.0);
+    var acc_26_0 = vec4<f32>(0.0);
+    var acc_26_1 = vec4<f32>(0.0);
+    var acc_27_0 = vec4<f32>(0.0);
+    var acc_27_1 = vec4<f32>(0.0);
+    var acc_28_0 = vec4<f32>(0.0);
+    var acc_28_1 = vec4<f32>(0.0);
+    var acc_29_0 = vec4<f32>(0.0);
+    var acc_29_1 = vec4<f32>(0.0);
+    var acc_30_0 = vec4<f32>(0.0);
+    var acc_30_1 = vec4<f32>(0.0);
+    var acc_31_0 = vec4<f32>(0.0);
+    var acc_31_1 = vec4<f32>(0.0);
+    var acc_32_0 = vec4<f32>(0.0);
+    var acc_32_1 = vec4<f32>(0.0);
+    var acc_33_0 = vec4<f32>(0.0);
+    var acc_33_1 = vec4<f32>(0.0);
+    var acc_34_0 = vec4<f32>(0.0);
+    var acc_34_1 = vec4<f32>(0.0);
+    var acc_35_0 = vec4<f32>(0.0);
+    var acc_35_1 = vec4<f32>(0.0);
+    var acc_36_0 = vec4<f32>(0.0);
+    var acc_36_1 = vec4<f32>(0.0);
+    var acc_37_0 = vec4<f32>(0.0);
+    var acc_37_1 = vec4<f32>(0.0);
+    var acc_38_0 = vec4<f32>(0.0);
+    var acc_38_1 = vec4<f32>(0.0);
+    var acc_39_0 = vec4<f32>(0.0);
+    var acc_39_1 = vec4<f32>(0.0);
+    var acc_40_0 = vec4<f32>(0.0);
+    var acc_40_1 = vec4<f32>(0.0);
+    var acc_41_0 = vec4<f32>(0.0);
+    var acc_41_1 = vec4<f32>(0.0);
+    var acc_42_0 = vec4<f32>(0.0);
+    var acc_42_1 = vec4<f32>(0.0);
+    var acc_43_0 = vec4<f32>(0.0);
+    var acc_43_1 = vec4<f32>(0.0);
+    var acc_44_0 = vec4<f32>(0.0);
+    var acc_44_1 = vec4<f32>(0.0);
+    var acc_45_0 = vec4<f32>(0.0);
+    var acc_45_1 = vec4<f32>(0.0);
+    var acc_46_0 = vec4<f32>(0.0);
+    var acc_46_1 = vec4<f32>(0.0);
+    var acc_47_0 = vec4<f32>(0.0);
+    var acc_47_1 = vec4<f32>(0.0);
+    var acc_48_0 = vec4<f32>(0.0);
+    var acc_48_1 = vec4<f32>(0.0);
+    var acc_49_0 = vec4<f32>(0.0);
+    var acc_49_1 = vec4<f32>(0.0);
+    var acc_50_0 = vec4<f32>(0.0);
+    var acc_50_1 = vec4<f32>(0.0);
+    var acc_51_0 = vec4<f32>(0.0);
+    var acc_51_1 = vec4<f32>(0.0);
+    var acc_52_0 = vec4<f32>(0.0);
+    var acc_52_1 = vec4<f32>(0.0);
+    var acc_53_0 = vec4<f32>(0.0);
+    var acc_53_1 = vec4<f32>(0.0);
+    var acc_54_0 = vec4<f32>(0.0);
+    var acc_54_1 = vec4<f32>(0.0);
+    var acc_55_0 = vec4<f32>(0.0);
+    var acc_55_1 = vec4<f32>(0.0);
+    var acc_56_0 = vec4<f32>(0.0);
+    var acc_56_1 = vec4<f32>(0.0);
+    var acc_57_0 = vec4<f32>(0.0);
+    var acc_57_1 = vec4<f32>(0.0);
+    var acc_58_0 = vec4<f32>(0.0);
+    var acc_58_1 = vec4<f32>(0.0);
+    var acc_59_0 = vec4<f32>(0.0);
+    var acc_59_1 = vec4<f32>(0.0);
+    var acc_60_0 = vec4<f32>(0.0);
+    var acc_60_1 = vec4<f32>(0.0);
+    var acc_61_0 = vec4<f32>(0.0);
+    var acc_61_1 = vec4<f32>(0.0);
+    var acc_62_0 = vec4<f32>(0.0);
+    var acc_62_1 = vec4<f32>(0.0);
+    var acc_63_0 = vec4<f32>(0.0);
+    var acc_63_1 = vec4<f32>(0.0);
+    for (var k = 0u; k < K; k += 4u) {
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_0 = lb_tex((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_tex((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_tex((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_tex((bbase + (k + 3u) * N + nc0) >> 2u);
+        }
+        var b00_1: vec4<f32>;
+        var b01_1: vec4<f32>;
+        var b02_1: vec4<f32>;
+        var b03_1: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u);
+            b00_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_1 = lb_tex((bbase + (k + 0u) * N + nc1) >> 2u);
+            b01_1 = lb_tex((bbase + (k + 1u) * N + nc1) >> 2u);
+            b02_1 = lb_tex((bbase + (k + 2u) * N + nc1) >> 2u);
+            b03_1 = lb_tex((bbase + (k + 3u) * N + nc1) >> 2u);
+        }
+        var av0_0: vec4<f32>;
+        if TRANS_A { av0_0 = la_tex((abase + (k + l / 2u) * M + ra0) >> 2u); } else { av0_0 = la_tex((abase + ra0 * K + k) >> 2u); }
+        var av0_1: vec4<f32>;
+        if TRANS_A { av0_1 = la_tex((abase + (k + l / 2u) * M + ra1) >> 2u); } else { av0_1 = la_tex((abase + ra1 * K + k) >> 2u); }
+        var av0_2: vec4<f32>;
+        if TRANS_A { av0_2 = la_tex((abase + (k + l / 2u) * M + ra2) >> 2u); } else { av0_2 = la_tex((abase + ra2 * K + k) >> 2u); }
+        var av0_3: vec4<f32>;
+        if TRANS_A { av0_3 = la_tex((abase + (k + l / 2u) * M + ra3) >> 2u); } else { av0_3 = la_tex((abase + ra3 * K + k) >> 2u); }
+        var av0_4: vec4<f32>;
+        if TRANS_A { av0_4 = la_tex((abase + (k + l / 2u) * M + ra4) >> 2u); } else { av0_4 = la_tex((abase + ra4 * K + k) >> 2u); }
+        var av0_5: vec4<f32>;
+        if TRANS_A { av0_5 = la_tex((abase + (k + l / 2u) * M + ra5) >> 2u); } else { av0_5 = la_tex((abase + ra5 * K + k) >> 2u); }
+        var av0_6: vec4<f32>;
+        if TRANS_A { av0_6 = la_tex((abase + (k + l / 2u) * M + ra6) >> 2u); } else { av0_6 = la_tex((abase + ra6 * K + k) >> 2u); }
+        var av0_7: vec4<f32>;
+        if TRANS_A { av0_7 = la_tex((abase + (k + l / 2u) * M + ra7) >> 2u); } else { av0_7 = la_tex((abase + ra7 * K + k) >> 2u); }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(subgroupBroadcast(av0_0.x, 0u), subgroupBroadcast(av0_0.x, 2u), subgroupBroadcast(av0_0.x, 4u), subgroupBroadcast(av0_0.x, 6u)); } else { s0_0 = subgroupBroadcast(av0_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.x), b00_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.y), b01_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.z), b02_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.w), b03_1, acc_0_1);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(subgroupBroadcast(av0_0.y, 0u), subgroupBroadcast(av0_0.y, 2u), subgroupBroadcast(av0_0.y, 4u), subgroupBroadcast(av0_0.y, 6u)); } else { s0_1 = subgroupBroadcast(av0_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.x), b00_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.y), b01_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.z), b02_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.w), b03_1, acc_1_1);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(subgroupBroadcast(av0_0.z, 0u), subgroupBroadcast(av0_0.z, 2u), subgroupBroadcast(av0_0.z, 4u), subgroupBroadcast(av0_0.z, 6u)); } else { s0_2 = subgroupBroadcast(av0_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.x), b00_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.y), b01_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.z), b02_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.w), b03_1, acc_2_1);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(subgroupBroadcast(av0_0.w, 0u), subgroupBroadcast(av0_0.w, 2u), subgroupBroadcast(av0_0.w, 4u), subgroupBroadcast(av0_0.w, 6u)); } else { s0_3 = subgroupBroadcast(av0_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.x), b00_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.y), b01_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.z), b02_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.w), b03_1, acc_3_1);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(subgroupBroadcast(av0_0.x, 1u), subgroupBroadcast(av0_0.x, 3u), subgroupBroadcast(av0_0.x, 5u), subgroupBroadcast(av0_0.x, 7u)); } else { s0_4 = subgroupBroadcast(av0_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.x), b00_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.y), b01_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.z), b02_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.w), b03_1, acc_4_1);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(subgroupBroadcast(av0_0.y, 1u), subgroupBroadcast(av0_0.y, 3u), subgroupBroadcast(av0_0.y, 5u), subgroupBroadcast(av0_0.y, 7u)); } else { s0_5 = subgroupBroadcast(av0_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.x), b00_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.y), b01_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.z), b02_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.w), b03_1, acc_5_1);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(subgroupBroadcast(av0_0.z, 1u), subgroupBroadcast(av0_0.z, 3u), subgroupBroadcast(av0_0.z, 5u), subgroupBroadcast(av0_0.z, 7u)); } else { s0_6 = subgroupBroadcast(av0_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.x), b00_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.y), b01_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.z), b02_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.w), b03_1, acc_6_1);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(subgroupBroadcast(av0_0.w, 1u), subgroupBroadcast(av0_0.w, 3u), subgroupBroadcast(av0_0.w, 5u), subgroupBroadcast(av0_0.w, 7u)); } else { s0_7 = subgroupBroadcast(av0_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.x), b00_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.y), b01_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.z), b02_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.w), b03_1, acc_7_1);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(subgroupBroadcast(av0_1.x, 0u), subgroupBroadcast(av0_1.x, 2u), subgroupBroadcast(av0_1.x, 4u), subgroupBroadcast(av0_1.x, 6u)); } else { s0_8 = subgroupBroadcast(av0_1, 0u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.x), b00_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.y), b01_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.z), b02_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.w), b03_1, acc_8_1);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(subgroupBroadcast(av0_1.y, 0u), subgroupBroadcast(av0_1.y, 2u), subgroupBroadcast(av0_1.y, 4u), subgroupBroadcast(av0_1.y, 6u)); } else { s0_9 = subgroupBroadcast(av0_1, 1u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.x), b00_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.y), b01_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.z), b02_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.w), b03_1, acc_9_1);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(subgroupBroadcast(av0_1.z, 0u), subgroupBroadcast(av0_1.z, 2u), subgroupBroadcast(av0_1.z, 4u), subgroupBroadcast(av0_1.z, 6u)); } else { s0_10 = subgroupBroadcast(av0_1, 2u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.x), b00_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.y), b01_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.z), b02_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.w), b03_1, acc_10_1);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(subgroupBroadcast(av0_1.w, 0u), subgroupBroadcast(av0_1.w, 2u), subgroupBroadcast(av0_1.w, 4u), subgroupBroadcast(av0_1.w, 6u)); } else { s0_11 = subgroupBroadcast(av0_1, 3u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.x), b00_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.y), b01_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.z), b02_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.w), b03_1, acc_11_1);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(subgroupBroadcast(av0_1.x, 1u), subgroupBroadcast(av0_1.x, 3u), subgroupBroadcast(av0_1.x, 5u), subgroupBroadcast(av0_1.x, 7u)); } else { s0_12 = subgroupBroadcast(av0_1, 4u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.x), b00_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.y), b01_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.z), b02_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.w), b03_1, acc_12_1);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(subgroupBroadcast(av0_1.y, 1u), subgroupBroadcast(av0_1.y, 3u), subgroupBroadcast(av0_1.y, 5u), subgroupBroadcast(av0_1.y, 7u)); } else { s0_13 = subgroupBroadcast(av0_1, 5u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.x), b00_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.y), b01_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.z), b02_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.w), b03_1, acc_13_1);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(subgroupBroadcast(av0_1.z, 1u), subgroupBroadcast(av0_1.z, 3u), subgroupBroadcast(av0_1.z, 5u), subgroupBroadcast(av0_1.z, 7u)); } else { s0_14 = subgroupBroadcast(av0_1, 6u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.x), b00_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.y), b01_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.z), b02_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.w), b03_1, acc_14_1);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(subgroupBroadcast(av0_1.w, 1u), subgroupBroadcast(av0_1.w, 3u), subgroupBroadcast(av0_1.w, 5u), subgroupBroadcast(av0_1.w, 7u)); } else { s0_15 = subgroupBroadcast(av0_1, 7u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.x), b00_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.y), b01_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.z), b02_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.w), b03_1, acc_15_1);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(subgroupBroadcast(av0_2.x, 0u), subgroupBroadcast(av0_2.x, 2u), subgroupBroadcast(av0_2.x, 4u), subgroupBroadcast(av0_2.x, 6u)); } else { s0_16 = subgroupBroadcast(av0_2, 0u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.x), b00_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.y), b01_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.z), b02_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.w), b03_1, acc_16_1);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(subgroupBroadcast(av0_2.y, 0u), subgroupBroadcast(av0_2.y, 2u), subgroupBroadcast(av0_2.y, 4u), subgroupBroadcast(av0_2.y, 6u)); } else { s0_17 = subgroupBroadcast(av0_2, 1u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.x), b00_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.y), b01_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.z), b02_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.w), b03_1, acc_17_1);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(subgroupBroadcast(av0_2.z, 0u), subgroupBroadcast(av0_2.z, 2u), subgroupBroadcast(av0_2.z, 4u), subgroupBroadcast(av0_2.z, 6u)); } else { s0_18 = subgroupBroadcast(av0_2, 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.x), b00_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.y), b01_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.z), b02_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.w), b03_1, acc_18_1);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(subgroupBroadcast(av0_2.w, 0u), subgroupBroadcast(av0_2.w, 2u), subgroupBroadcast(av0_2.w, 4u), subgroupBroadcast(av0_2.w, 6u)); } else { s0_19 = subgroupBroadcast(av0_2, 3u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.x), b00_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.y), b01_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.z), b02_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.w), b03_1, acc_19_1);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(subgroupBroadcast(av0_2.x, 1u), subgroupBroadcast(av0_2.x, 3u), subgroupBroadcast(av0_2.x, 5u), subgroupBroadcast(av0_2.x, 7u)); } else { s0_20 = subgroupBroadcast(av0_2, 4u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.x), b00_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.y), b01_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.z), b02_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.w), b03_1, acc_20_1);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(subgroupBroadcast(av0_2.y, 1u), subgroupBroadcast(av0_2.y, 3u), subgroupBroadcast(av0_2.y, 5u), subgroupBroadcast(av0_2.y, 7u)); } else { s0_21 = subgroupBroadcast(av0_2, 5u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.x), b00_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.y), b01_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.z), b02_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.w), b03_1, acc_21_1);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(subgroupBroadcast(av0_2.z, 1u), subgroupBroadcast(av0_2.z, 3u), subgroupBroadcast(av0_2.z, 5u), subgroupBroadcast(av0_2.z, 7u)); } else { s0_22 = subgroupBroadcast(av0_2, 6u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.x), b00_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.y), b01_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.z), b02_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.w), b03_1, acc_22_1);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(subgroupBroadcast(av0_2.w, 1u), subgroupBroadcast(av0_2.w, 3u), subgroupBroadcast(av0_2.w, 5u), subgroupBroadcast(av0_2.w, 7u)); } else { s0_23 = subgroupBroadcast(av0_2, 7u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.x), b00_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.y), b01_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.z), b02_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.w), b03_1, acc_23_1);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(subgroupBroadcast(av0_3.x, 0u), subgroupBroadcast(av0_3.x, 2u), subgroupBroadcast(av0_3.x, 4u), subgroupBroadcast(av0_3.x, 6u)); } else { s0_24 = subgroupBroadcast(av0_3, 0u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.x), b00_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.y), b01_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.z), b02_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.w), b03_1, acc_24_1);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(subgroupBroadcast(av0_3.y, 0u), subgroupBroadcast(av0_3.y, 2u), subgroupBroadcast(av0_3.y, 4u), subgroupBroadcast(av0_3.y, 6u)); } else { s0_25 = subgroupBroadcast(av0_3, 1u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.x), b00_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.y), b01_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.z), b02_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.w), b03_1, acc_25_1);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(subgroupBroadcast(av0_3.z, 0u), subgroupBroadcast(av0_3.z, 2u), subgroupBroadcast(av0_3.z, 4u), subgroupBroadcast(av0_3.z, 6u)); } else { s0_26 = subgroupBroadcast(av0_3, 2u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.x), b00_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.y), b01_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.z), b02_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.w), b03_1, acc_26_1);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(subgroupBroadcast(av0_3.w, 0u), subgroupBroadcast(av0_3.w, 2u), subgroupBroadcast(av0_3.w, 4u), subgroupBroadcast(av0_3.w, 6u)); } else { s0_27 = subgroupBroadcast(av0_3, 3u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.x), b00_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.y), b01_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.z), b02_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.w), b03_1, acc_27_1);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(subgroupBroadcast(av0_3.x, 1u), subgroupBroadcast(av0_3.x, 3u), subgroupBroadcast(av0_3.x, 5u), subgroupBroadcast(av0_3.x, 7u)); } else { s0_28 = subgroupBroadcast(av0_3, 4u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.x), b00_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.y), b01_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.z), b02_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.w), b03_1, acc_28_1);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(subgroupBroadcast(av0_3.y, 1u), subgroupBroadcast(av0_3.y, 3u), subgroupBroadcast(av0_3.y, 5u), subgroupBroadcast(av0_3.y, 7u)); } else { s0_29 = subgroupBroadcast(av0_3, 5u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.x), b00_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.y), b01_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.z), b02_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.w), b03_1, acc_29_1);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(subgroupBroadcast(av0_3.z, 1u), subgroupBroadcast(av0_3.z, 3u), subgroupBroadcast(av0_3.z, 5u), subgroupBroadcast(av0_3.z, 7u)); } else { s0_30 = subgroupBroadcast(av0_3, 6u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.x), b00_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.y), b01_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.z), b02_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.w), b03_1, acc_30_1);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(subgroupBroadcast(av0_3.w, 1u), subgroupBroadcast(av0_3.w, 3u), subgroupBroadcast(av0_3.w, 5u), subgroupBroadcast(av0_3.w, 7u)); } else { s0_31 = subgroupBroadcast(av0_3, 7u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.x), b00_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.y), b01_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.z), b02_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.w), b03_1, acc_31_1);
+        var s0_32: vec4<f32>;
+        if TRANS_A { s0_32 = vec4<f32>(subgroupBroadcast(av0_4.x, 0u), subgroupBroadcast(av0_4.x, 2u), subgroupBroadcast(av0_4.x, 4u), subgroupBroadcast(av0_4.x, 6u)); } else { s0_32 = subgroupBroadcast(av0_4, 0u); }
+        acc_32_0 = fma(vec4<f32>(s0_32.x), b00_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.x), b00_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.y), b01_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.y), b01_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.z), b02_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.z), b02_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.w), b03_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.w), b03_1, acc_32_1);
+        var s0_33: vec4<f32>;
+        if TRANS_A { s0_33 = vec4<f32>(subgroupBroadcast(av0_4.y, 0u), subgroupBroadcast(av0_4.y, 2u), subgroupBroadcast(av0_4.y, 4u), subgroupBroadcast(av0_4.y, 6u)); } else { s0_33 = subgroupBroadcast(av0_4, 1u); }
+        acc_33_0 = fma(vec4<f32>(s0_33.x), b00_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.x), b00_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.y), b01_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.y), b01_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.z), b02_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.z), b02_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.w), b03_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.w), b03_1, acc_33_1);
+        var s0_34: vec4<f32>;
+        if TRANS_A { s0_34 = vec4<f32>(subgroupBroadcast(av0_4.z, 0u), subgroupBroadcast(av0_4.z, 2u), subgroupBroadcast(av0_4.z, 4u), subgroupBroadcast(av0_4.z, 6u)); } else { s0_34 = subgroupBroadcast(av0_4, 2u); }
+        acc_34_0 = fma(vec4<f32>(s0_34.x), b00_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.x), b00_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.y), b01_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.y), b01_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.z), b02_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.z), b02_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.w), b03_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.w), b03_1, acc_34_1);
+        var s0_35: vec4<f32>;
+        if TRANS_A { s0_35 = vec4<f32>(subgroupBroadcast(av0_4.w, 0u), subgroupBroadcast(av0_4.w, 2u), subgroupBroadcast(av0_4.w, 4u), subgroupBroadcast(av0_4.w, 6u)); } else { s0_35 = subgroupBroadcast(av0_4, 3u); }
+        acc_35_0 = fma(vec4<f32>(s0_35.x), b00_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.x), b00_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.y), b01_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.y), b01_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.z), b02_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.z), b02_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.w), b03_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.w), b03_1, acc_35_1);
+        var s0_36: vec4<f32>;
+        if TRANS_A { s0_36 = vec4<f32>(subgroupBroadcast(av0_4.x, 1u), subgroupBroadcast(av0_4.x, 3u), subgroupBroadcast(av0_4.x, 5u), subgroupBroadcast(av0_4.x, 7u)); } else { s0_36 = subgroupBroadcast(av0_4, 4u); }
+        acc_36_0 = fma(vec4<f32>(s0_36.x), b00_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.x), b00_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.y), b01_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.y), b01_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.z), b02_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.z), b02_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.w), b03_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.w), b03_1, acc_36_1);
+        var s0_37: vec4<f32>;
+        if TRANS_A { s0_37 = vec4<f32>(subgroupBroadcast(av0_4.y, 1u), subgroupBroadcast(av0_4.y, 3u), subgroupBroadcast(av0_4.y, 5u), subgroupBroadcast(av0_4.y, 7u)); } else { s0_37 = subgroupBroadcast(av0_4, 5u); }
+        acc_37_0 = fma(vec4<f32>(s0_37.x), b00_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.x), b00_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.y), b01_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.y), b01_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.z), b02_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.z), b02_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.w), b03_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.w), b03_1, acc_37_1);
+        var s0_38: vec4<f32>;
+        if TRANS_A { s0_38 = vec4<f32>(subgroupBroadcast(av0_4.z, 1u), subgroupBroadcast(av0_4.z, 3u), subgroupBroadcast(av0_4.z, 5u), subgroupBroadcast(av0_4.z, 7u)); } else { s0_38 = subgroupBroadcast(av0_4, 6u); }
+        acc_38_0 = fma(vec4<f32>(s0_38.x), b00_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.x), b00_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.y), b01_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.y), b01_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.z), b02_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.z), b02_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.w), b03_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.w), b03_1, acc_38_1);
+        var s0_39: vec4<f32>;
+        if TRANS_A { s0_39 = vec4<f32>(subgroupBroadcast(av0_4.w, 1u), subgroupBroadcast(av0_4.w, 3u), subgroupBroadcast(av0_4.w, 5u), subgroupBroadcast(av0_4.w, 7u)); } else { s0_39 = subgroupBroadcast(av0_4, 7u); }
+        acc_39_0 = fma(vec4<f32>(s0_39.x), b00_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.x), b00_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.y), b01_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.y), b01_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.z), b02_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.z), b02_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.w), b03_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.w), b03_1, acc_39_1);
+        var s0_40: vec4<f32>;
+        if TRANS_A { s0_40 = vec4<f32>(subgroupBroadcast(av0_5.x, 0u), subgroupBroadcast(av0_5.x, 2u), subgroupBroadcast(av0_5.x, 4u), subgroupBroadcast(av0_5.x, 6u)); } else { s0_40 = subgroupBroadcast(av0_5, 0u); }
+        acc_40_0 = fma(vec4<f32>(s0_40.x), b00_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.x), b00_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.y), b01_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.y), b01_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.z), b02_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.z), b02_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.w), b03_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.w), b03_1, acc_40_1);
+        var s0_41: vec4<f32>;
+        if TRANS_A { s0_41 = vec4<f32>(subgroupBroadcast(av0_5.y, 0u), subgroupBroadcast(av0_5.y, 2u), subgroupBroadcast(av0_5.y, 4u), subgroupBroadcast(av0_5.y, 6u)); } else { s0_41 = subgroupBroadcast(av0_5, 1u); }
+        acc_41_0 = fma(vec4<f32>(s0_41.x), b00_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.x), b00_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.y), b01_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.y), b01_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.z), b02_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.z), b02_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.w), b03_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.w), b03_1, acc_41_1);
+        var s0_42: vec4<f32>;
+        if TRANS_A { s0_42 = vec4<f32>(subgroupBroadcast(av0_5.z, 0u), subgroupBroadcast(av0_5.z, 2u), subgroupBroadcast(av0_5.z, 4u), subgroupBroadcast(av0_5.z, 6u)); } else { s0_42 = subgroupBroadcast(av0_5, 2u); }
+        acc_42_0 = fma(vec4<f32>(s0_42.x), b00_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.x), b00_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.y), b01_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.y), b01_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.z), b02_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.z), b02_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.w), b03_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.w), b03_1, acc_42_1);
+        var s0_43: vec4<f32>;
+        if TRANS_A { s0_43 = vec4<f32>(subgroupBroadcast(av0_5.w, 0u), subgroupBroadcast(av0_5.w, 2u), subgroupBroadcast(av0_5.w, 4u), subgroupBroadcast(av0_5.w, 6u)); } else { s0_43 = subgroupBroadcast(av0_5, 3u); }
+        acc_43_0 = fma(vec4<f32>(s0_43.x), b00_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.x), b00_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.y), b01_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.y), b01_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.z), b02_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.z), b02_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.w), b03_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.w), b03_1, acc_43_1);
+        var s0_44: vec4<f32>;
+        if TRANS_A { s0_44 = vec4<f32>(subgroupBroadcast(av0_5.x, 1u), subgroupBroadcast(av0_5.x, 3u), subgroupBroadcast(av0_5.x, 5u), subgroupBroadcast(av0_5.x, 7u)); } else { s0_44 = subgroupBroadcast(av0_5, 4u); }
+        acc_44_0 = fma(vec4<f32>(s0_44.x), b00_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.x), b00_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.y), b01_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.y), b01_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.z), b02_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.z), b02_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.w), b03_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.w), b03_1, acc_44_1);
+        var s0_45: vec4<f32>;
+        if TRANS_A { s0_45 = vec4<f32>(subgroupBroadcast(av0_5.y, 1u), subgroupBroadcast(av0_5.y, 3u), subgroupBroadcast(av0_5.y, 5u), subgroupBroadcast(av0_5.y, 7u)); } else { s0_45 = subgroupBroadcast(av0_5, 5u); }
+        acc_45_0 = fma(vec4<f32>(s0_45.x), b00_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.x), b00_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.y), b01_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.y), b01_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.z), b02_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.z), b02_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.w), b03_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.w), b03_1, acc_45_1);
+        var s0_46: vec4<f32>;
+        if TRANS_A { s0_46 = vec4<f32>(subgroupBroadcast(av0_5.z, 1u), subgroupBroadcast(av0_5.z, 3u), subgroupBroadcast(av0_5.z, 5u), subgroupBroadcast(av0_5.z, 7u)); } else { s0_46 = subgroupBroadcast(av0_5, 6u); }
+        acc_46_0 = fma(vec4<f32>(s0_46.x), b00_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.x), b00_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.y), b01_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.y), b01_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.z), b02_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.z), b02_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.w), b03_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.w), b03_1, acc_46_1);
+        var s0_47: vec4<f32>;
+        if TRANS_A { s0_47 = vec4<f32>(subgroupBroadcast(av0_5.w, 1u), subgroupBroadcast(av0_5.w, 3u), subgroupBroadcast(av0_5.w, 5u), subgroupBroadcast(av0_5.w, 7u)); } else { s0_47 = subgroupBroadcast(av0_5, 7u); }
+        acc_47_0 = fma(vec4<f32>(s0_47.x), b00_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.x), b00_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.y), b01_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.y), b01_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.z), b02_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.z), b02_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.w), b03_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.w), b03_1, acc_47_1);
+        var s0_48: vec4<f32>;
+        if TRANS_A { s0_48 = vec4<f32>(subgroupBroadcast(av0_6.x, 0u), subgroupBroadcast(av0_6.x, 2u), subgroupBroadcast(av0_6.x, 4u), subgroupBroadcast(av0_6.x, 6u)); } else { s0_48 = subgroupBroadcast(av0_6, 0u); }
+        acc_48_0 = fma(vec4<f32>(s0_48.x), b00_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.x), b00_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.y), b01_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.y), b01_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.z), b02_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.z), b02_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.w), b03_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.w), b03_1, acc_48_1);
+        var s0_49: vec4<f32>;
+        if TRANS_A { s0_49 = vec4<f32>(subgroupBroadcast(av0_6.y, 0u), subgroupBroadcast(av0_6.y, 2u), subgroupBroadcast(av0_6.y, 4u), subgroupBroadcast(av0_6.y, 6u)); } else { s0_49 = subgroupBroadcast(av0_6, 1u); }
+        acc_49_0 = fma(vec4<f32>(s0_49.x), b00_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.x), b00_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.y), b01_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.y), b01_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.z), b02_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.z), b02_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.w), b03_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.w), b03_1, acc_49_1);
+        var s0_50: vec4<f32>;
+        if TRANS_A { s0_50 = vec4<f32>(subgroupBroadcast(av0_6.z, 0u), subgroupBroadcast(av0_6.z, 2u), subgroupBroadcast(av0_6.z, 4u), subgroupBroadcast(av0_6.z, 6u)); } else { s0_50 = subgroupBroadcast(av0_6, 2u); }
+        acc_50_0 = fma(vec4<f32>(s0_50.x), b00_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.x), b00_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.y), b01_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.y), b01_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.z), b02_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.z), b02_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.w), b03_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.w), b03_1, acc_50_1);
+        var s0_51: vec4<f32>;
+        if TRANS_A { s0_51 = vec4<f32>(subgroupBroadcast(av0_6.w, 0u), subgroupBroadcast(av0_6.w, 2u), subgroupBroadcast(av0_6.w, 4u), subgroupBroadcast(av0_6.w, 6u)); } else { s0_51 = subgroupBroadcast(av0_6, 3u); }
+        acc_51_0 = fma(vec4<f32>(s0_51.x), b00_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.x), b00_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.y), b01_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.y), b01_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.z), b02_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.z), b02_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.w), b03_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.w), b03_1, acc_51_1);
+        var s0_52: vec4<f32>;
+        if TRANS_A { s0_52 = vec4<f32>(subgroupBroadcast(av0_6.x, 1u), subgroupBroadcast(av0_6.x, 3u), subgroupBroadcast(av0_6.x, 5u), subgroupBroadcast(av0_6.x, 7u)); } else { s0_52 = subgroupBroadcast(av0_6, 4u); }
+        acc_52_0 = fma(vec4<f32>(s0_52.x), b00_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.x), b00_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.y), b01_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.y), b01_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.z), b02_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.z), b02_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.w), b03_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.w), b03_1, acc_52_1);
+        var s0_53: vec4<f32>;
+        if TRANS_A { s0_53 = vec4<f32>(subgroupBroadcast(av0_6.y, 1u), subgroupBroadcast(av0_6.y, 3u), subgroupBroadcast(av0_6.y, 5u), subgroupBroadcast(av0_6.y, 7u)); } else { s0_53 = subgroupBroadcast(av0_6, 5u); }
+        acc_53_0 = fma(vec4<f32>(s0_53.x), b00_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.x), b00_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.y), b01_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.y), b01_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.z), b02_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.z), b02_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.w), b03_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.w), b03_1, acc_53_1);
+        var s0_54: vec4<f32>;
+        if TRANS_A { s0_54 = vec4<f32>(subgroupBroadcast(av0_6.z, 1u), subgroupBroadcast(av0_6.z, 3u), subgroupBroadcast(av0_6.z, 5u), subgroupBroadcast(av0_6.z, 7u)); } else { s0_54 = subgroupBroadcast(av0_6, 6u); }
+        acc_54_0 = fma(vec4<f32>(s0_54.x), b00_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.x), b00_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.y), b01_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.y), b01_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.z), b02_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.z), b02_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.w), b03_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.w), b03_1, acc_54_1);
+        var s0_55: vec4<f32>;
+        if TRANS_A { s0_55 = vec4<f32>(subgroupBroadcast(av0_6.w, 1u), subgroupBroadcast(av0_6.w, 3u), subgroupBroadcast(av0_6.w, 5u), subgroupBroadcast(av0_6.w, 7u)); } else { s0_55 = subgroupBroadcast(av0_6, 7u); }
+        acc_55_0 = fma(vec4<f32>(s0_55.x), b00_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.x), b00_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.y), b01_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.y), b01_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.z), b02_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.z), b02_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.w), b03_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.w), b03_1, acc_55_1);
+        var s0_56: vec4<f32>;
+        if TRANS_A { s0_56 = vec4<f32>(subgroupBroadcast(av0_7.x, 0u), subgroupBroadcast(av0_7.x, 2u), subgroupBroadcast(av0_7.x, 4u), subgroupBroadcast(av0_7.x, 6u)); } else { s0_56 = subgroupBroadcast(av0_7, 0u); }
+        acc_56_0 = fma(vec4<f32>(s0_56.x), b00_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.x), b00_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.y), b01_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.y), b01_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.z), b02_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.z), b02_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.w), b03_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.w), b03_1, acc_56_1);
+        var s0_57: vec4<f32>;
+        if TRANS_A { s0_57 = vec4<f32>(subgroupBroadcast(av0_7.y, 0u), subgroupBroadcast(av0_7.y, 2u), subgroupBroadcast(av0_7.y, 4u), subgroupBroadcast(av0_7.y, 6u)); } else { s0_57 = subgroupBroadcast(av0_7, 1u); }
+        acc_57_0 = fma(vec4<f32>(s0_57.x), b00_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.x), b00_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.y), b01_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.y), b01_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.z), b02_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.z), b02_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.w), b03_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.w), b03_1, acc_57_1);
+        var s0_58: vec4<f32>;
+        if TRANS_A { s0_58 = vec4<f32>(subgroupBroadcast(av0_7.z, 0u), subgroupBroadcast(av0_7.z, 2u), subgroupBroadcast(av0_7.z, 4u), subgroupBroadcast(av0_7.z, 6u)); } else { s0_58 = subgroupBroadcast(av0_7, 2u); }
+        acc_58_0 = fma(vec4<f32>(s0_58.x), b00_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.x), b00_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.y), b01_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.y), b01_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.z), b02_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.z), b02_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.w), b03_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.w), b03_1, acc_58_1);
+        var s0_59: vec4<f32>;
+        if TRANS_A { s0_59 = vec4<f32>(subgroupBroadcast(av0_7.w, 0u), subgroupBroadcast(av0_7.w, 2u), subgroupBroadcast(av0_7.w, 4u), subgroupBroadcast(av0_7.w, 6u)); } else { s0_59 = subgroupBroadcast(av0_7, 3u); }
+        acc_59_0 = fma(vec4<f32>(s0_59.x), b00_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.x), b00_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.y), b01_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.y), b01_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.z), b02_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.z), b02_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.w), b03_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.w), b03_1, acc_59_1);
+        var s0_60: vec4<f32>;
+        if TRANS_A { s0_60 = vec4<f32>(subgroupBroadcast(av0_7.x, 1u), subgroupBroadcast(av0_7.x, 3u), subgroupBroadcast(av0_7.x, 5u), subgroupBroadcast(av0_7.x, 7u)); } else { s0_60 = subgroupBroadcast(av0_7, 4u); }
+        acc_60_0 = fma(vec4<f32>(s0_60.x), b00_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.x), b00_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.y), b01_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.y), b01_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.z), b02_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.z), b02_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.w), b03_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.w), b03_1, acc_60_1);
+        var s0_61: vec4<f32>;
+        if TRANS_A { s0_61 = vec4<f32>(subgroupBroadcast(av0_7.y, 1u), subgroupBroadcast(av0_7.y, 3u), subgroupBroadcast(av0_7.y, 5u), subgroupBroadcast(av0_7.y, 7u)); } else { s0_61 = subgroupBroadcast(av0_7, 5u); }
+        acc_61_0 = fma(vec4<f32>(s0_61.x), b00_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.x), b00_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.y), b01_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.y), b01_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.z), b02_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.z), b02_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.w), b03_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.w), b03_1, acc_61_1);
+        var s0_62: vec4<f32>;
+        if TRANS_A { s0_62 = vec4<f32>(subgroupBroadcast(av0_7.z, 1u), subgroupBroadcast(av0_7.z, 3u), subgroupBroadcast(av0_7.z, 5u), subgroupBroadcast(av0_7.z, 7u)); } else { s0_62 = subgroupBroadcast(av0_7, 6u); }
+        acc_62_0 = fma(vec4<f32>(s0_62.x), b00_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.x), b00_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.y), b01_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.y), b01_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.z), b02_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.z), b02_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.w), b03_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.w), b03_1, acc_62_1);
+        var s0_63: vec4<f32>;
+        if TRANS_A { s0_63 = vec4<f32>(subgroupBroadcast(av0_7.w, 1u), subgroupBroadcast(av0_7.w, 3u), subgroupBroadcast(av0_7.w, 5u), subgroupBroadcast(av0_7.w, 7u)); } else { s0_63 = subgroupBroadcast(av0_7, 7u); }
+        acc_63_0 = fma(vec4<f32>(s0_63.x), b00_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.x), b00_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.y), b01_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.y), b01_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.z), b02_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.z), b02_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.w), b03_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.w), b03_1, acc_63_1);
+    }
+    var bv0 = vec4<f32>(0.0);
+    if BIAS { bv0 = ldbias(nq0, N); }
+    var bv1 = vec4<f32>(0.0);
+    if BIAS { bv1 = ldbias(nq1, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 0u < M && nq1 < N { st(cbase + (m0 + 0u) * N + nq1, N - nq1, act4(acc_0_1 + bv1)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 1u < M && nq1 < N { st(cbase + (m0 + 1u) * N + nq1, N - nq1, act4(acc_1_1 + bv1)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 2u < M && nq1 < N { st(cbase + (m0 + 2u) * N + nq1, N - nq1, act4(acc_2_1 + bv1)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 3u < M && nq1 < N { st(cbase + (m0 + 3u) * N + nq1, N - nq1, act4(acc_3_1 + bv1)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 4u < M && nq1 < N { st(cbase + (m0 + 4u) * N + nq1, N - nq1, act4(acc_4_1 + bv1)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 5u < M && nq1 < N { st(cbase + (m0 + 5u) * N + nq1, N - nq1, act4(acc_5_1 + bv1)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 6u < M && nq1 < N { st(cbase + (m0 + 6u) * N + nq1, N - nq1, act4(acc_6_1 + bv1)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 7u < M && nq1 < N { st(cbase + (m0 + 7u) * N + nq1, N - nq1, act4(acc_7_1 + bv1)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 8u < M && nq1 < N { st(cbase + (m0 + 8u) * N + nq1, N - nq1, act4(acc_8_1 + bv1)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 9u < M && nq1 < N { st(cbase + (m0 + 9u) * N + nq1, N - nq1, act4(acc_9_1 + bv1)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 10u < M && nq1 < N { st(cbase + (m0 + 10u) * N + nq1, N - nq1, act4(acc_10_1 + bv1)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 11u < M && nq1 < N { st(cbase + (m0 + 11u) * N + nq1, N - nq1, act4(acc_11_1 + bv1)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 12u < M && nq1 < N { st(cbase + (m0 + 12u) * N + nq1, N - nq1, act4(acc_12_1 + bv1)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 13u < M && nq1 < N { st(cbase + (m0 + 13u) * N + nq1, N - nq1, act4(acc_13_1 + bv1)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 14u < M && nq1 < N { st(cbase + (m0 + 14u) * N + nq1, N - nq1, act4(acc_14_1 + bv1)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 16u < M && nq1 < N { st(cbase + (m0 + 16u) * N + nq1, N - nq1, act4(acc_16_1 + bv1)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 17u < M && nq1 < N { st(cbase + (m0 + 17u) * N + nq1, N - nq1, act4(acc_17_1 + bv1)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 18u < M && nq1 < N { st(cbase + (m0 + 18u) * N + nq1, N - nq1, act4(acc_18_1 + bv1)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 19u < M && nq1 < N { st(cbase + (m0 + 19u) * N + nq1, N - nq1, act4(acc_19_1 + bv1)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 20u < M && nq1 < N { st(cbase + (m0 + 20u) * N + nq1, N - nq1, act4(acc_20_1 + bv1)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 21u < M && nq1 < N { st(cbase + (m0 + 21u) * N + nq1, N - nq1, act4(acc_21_1 + bv1)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 22u < M && nq1 < N { st(cbase + (m0 + 22u) * N + nq1, N - nq1, act4(acc_22_1 + bv1)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 23u < M && nq1 < N { st(cbase + (m0 + 23u) * N + nq1, N - nq1, act4(acc_23_1 + bv1)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 24u < M && nq1 < N { st(cbase + (m0 + 24u) * N + nq1, N - nq1, act4(acc_24_1 + bv1)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 25u < M && nq1 < N { st(cbase + (m0 + 25u) * N + nq1, N - nq1, act4(acc_25_1 + bv1)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 26u < M && nq1 < N { st(cbase + (m0 + 26u) * N + nq1, N - nq1, act4(acc_26_1 + bv1)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 27u < M && nq1 < N { st(cbase + (m0 + 27u) * N + nq1, N - nq1, act4(acc_27_1 + bv1)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 28u < M && nq1 < N { st(cbase + (m0 + 28u) * N + nq1, N - nq1, act4(acc_28_1 + bv1)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 29u < M && nq1 < N { st(cbase + (m0 + 29u) * N + nq1, N - nq1, act4(acc_29_1 + bv1)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 30u < M && nq1 < N { st(cbase + (m0 + 30u) * N + nq1, N - nq1, act4(acc_30_1 + bv1)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 31u < M && nq1 < N { st(cbase + (m0 + 31u) * N + nq1, N - nq1, act4(acc_31_1 + bv1)); }
+    if m0 + 32u < M && nq0 < N { st(cbase + (m0 + 32u) * N + nq0, N - nq0, act4(acc_32_0 + bv0)); }
+    if m0 + 32u < M && nq1 < N { st(cbase + (m0 + 32u) * N + nq1, N - nq1, act4(acc_32_1 + bv1)); }
+    if m0 + 33u < M && nq0 < N { st(cbase + (m0 + 33u) * N + nq0, N - nq0, act4(acc_33_0 + bv0)); }
+    if m0 + 33u < M && nq1 < N { st(cbase + (m0 + 33u) * N + nq1, N - nq1, act4(acc_33_1 + bv1)); }
+    if m0 + 34u < M && nq0 < N { st(cbase + (m0 + 34u) * N + nq0, N - nq0, act4(acc_34_0 + bv0)); }
+    if m0 + 34u < M && nq1 < N { st(cbase + (m0 + 34u) * N + nq1, N - nq1, act4(acc_34_1 + bv1)); }
+    if m0 + 35u < M && nq0 < N { st(cbase + (m0 + 35u) * N + nq0, N - nq0, act4(acc_35_0 + bv0)); }
+    if m0 + 35u < M && nq1 < N { st(cbase + (m0 + 35u) * N + nq1, N - nq1, act4(acc_35_1 + bv1)); }
+    if m0 + 36u < M && nq0 < N { st(cbase + (m0 + 36u) * N + nq0, N - nq0, act4(acc_36_0 + bv0)); }
+    if m0 + 36u < M && nq1 < N { st(cbase + (m0 + 36u) * N + nq1, N - nq1, act4(acc_36_1 + bv1)); }
+    if m0 + 37u < M && nq0 < N { st(cbase + (m0 + 37u) * N + nq0, N - nq0, act4(acc_37_0 + bv0)); }
+    if m0 + 37u < M && nq1 < N { st(cbase + (m0 + 37u) * N + nq1, N - nq1, act4(acc_37_1 + bv1)); }
+    if m0 + 38u < M && nq0 < N { st(cbase + (m0 + 38u) * N + nq0, N - nq0, act4(acc_38_0 + bv0)); }
+    if m0 + 38u < M && nq1 < N { st(cbase + (m0 + 38u) * N + nq1, N - nq1, act4(acc_38_1 + bv1)); }
+    if m0 + 39u < M && nq0 < N { st(cbase + (m0 + 39u) * N + nq0, N - nq0, act4(acc_39_0 + bv0)); }
+    if m0 + 39u < M && nq1 < N { st(cbase + (m0 + 39u) * N + nq1, N - nq1, act4(acc_39_1 + bv1)); }
+    if m0 + 40u < M && nq0 < N { st(cbase + (m0 + 40u) * N + nq0, N - nq0, act4(acc_40_0 + bv0)); }
+    if m0 + 40u < M && nq1 < N { st(cbase + (m0 + 40u) * N + nq1, N - nq1, act4(acc_40_1 + bv1)); }
+    if m0 + 41u < M && nq0 < N { st(cbase + (m0 + 41u) * N + nq0, N - nq0, act4(acc_41_0 + bv0)); }
+    if m0 + 41u < M && nq1 < N { st(cbase + (m0 + 41u) * N + nq1, N - nq1, act4(acc_41_1 + bv1)); }
+    if m0 + 42u < M && nq0 < N { st(cbase + (m0 + 42u) * N + nq0, N - nq0, act4(acc_42_0 + bv0)); }
+    if m0 + 42u < M && nq1 < N { st(cbase + (m0 + 42u) * N + nq1, N - nq1, act4(acc_42_1 + bv1)); }
+    if m0 + 43u < M && nq0 < N { st(cbase + (m0 + 43u) * N + nq0, N - nq0, act4(acc_43_0 + bv0)); }
+    if m0 + 43u < M && nq1 < N { st(cbase + (m0 + 43u) * N + nq1, N - nq1, act4(acc_43_1 + bv1)); }
+    if m0 + 44u < M && nq0 < N { st(cbase + (m0 + 44u) * N + nq0, N - nq0, act4(acc_44_0 + bv0)); }
+    if m0 + 44u < M && nq1 < N { st(cbase + (m0 + 44u) * N + nq1, N - nq1, act4(acc_44_1 + bv1)); }
+    if m0 + 45u < M && nq0 < N { st(cbase + (m0 + 45u) * N + nq0, N - nq0, act4(acc_45_0 + bv0)); }
+    if m0 + 45u < M && nq1 < N { st(cbase + (m0 + 45u) * N + nq1, N - nq1, act4(acc_45_1 + bv1)); }
+    if m0 + 46u < M && nq0 < N { st(cbase + (m0 + 46u) * N + nq0, N - nq0, act4(acc_46_0 + bv0)); }
+    if m0 + 46u < M && nq1 < N { st(cbase + (m0 + 46u) * N + nq1, N - nq1, act4(acc_46_1 + bv1)); }
+    if m0 + 47u < M && nq0 < N { st(cbase + (m0 + 47u) * N + nq0, N - nq0, act4(acc_47_0 + bv0)); }
+    if m0 + 47u < M && nq1 < N { st(cbase + (m0 + 47u) * N + nq1, N - nq1, act4(acc_47_1 + bv1)); }
+    if m0 + 48u < M && nq0 < N { st(cbase + (m0 + 48u) * N + nq0, N - nq0, act4(acc_48_0 + bv0)); }
+    if m0 + 48u < M && nq1 < N { st(cbase + (m0 + 48u) * N + nq1, N - nq1, act4(acc_48_1 + bv1)); }
+    if m0 + 49u < M && nq0 < N { st(cbase + (m0 + 49u) * N + nq0, N - nq0, act4(acc_49_0 + bv0)); }
+    if m0 + 49u < M && nq1 < N { st(cbase + (m0 + 49u) * N + nq1, N - nq1, act4(acc_49_1 + bv1)); }
+    if m0 + 50u < M && nq0 < N { st(cbase + (m0 + 50u) * N + nq0, N - nq0, act4(acc_50_0 + bv0)); }
+    if m0 + 50u < M && nq1 < N { st(cbase + (m0 + 50u) * N + nq1, N - nq1, act4(acc_50_1 + bv1)); }
+    if m0 + 51u < M && nq0 < N { st(cbase + (m0 + 51u) * N + nq0, N - nq0, act4(acc_51_0 + bv0)); }
+    if m0 + 51u < M && nq1 < N { st(cbase + (m0 + 51u) * N + nq1, N - nq1, act4(acc_51_1 + bv1)); }
+    if m0 + 52u < M && nq0 < N { st(cbase + (m0 + 52u) * N + nq0, N - nq0, act4(acc_52_0 + bv0)); }
+    if m0 + 52u < M && nq1 < N { st(cbase + (m0 + 52u) * N + nq1, N - nq1, act4(acc_52_1 + bv1)); }
+    if m0 + 53u < M && nq0 < N { st(cbase + (m0 + 53u) * N + nq0, N - nq0, act4(acc_53_0 + bv0)); }
+    if m0 + 53u < M && nq1 < N { st(cbase + (m0 + 53u) * N + nq1, N - nq1, act4(acc_53_1 + bv1)); }
+    if m0 + 54u < M && nq0 < N { st(cbase + (m0 + 54u) * N + nq0, N - nq0, act4(acc_54_0 + bv0)); }
+    if m0 + 54u < M && nq1 < N { st(cbase + (m0 + 54u) * N + nq1, N - nq1, act4(acc_54_1 + bv1)); }
+    if m0 + 55u < M && nq0 < N { st(cbase + (m0 + 55u) * N + nq0, N - nq0, act4(acc_55_0 + bv0)); }
+    if m0 + 55u < M && nq1 < N { st(cbase + (m0 + 55u) * N + nq1, N - nq1, act4(acc_55_1 + bv1)); }
+    if m0 + 56u < M && nq0 < N { st(cbase + (m0 + 56u) * N + nq0, N - nq0, act4(acc_56_0 + bv0)); }
+    if m0 + 56u < M && nq1 < N { st(cbase + (m0 + 56u) * N + nq1, N - nq1, act4(acc_56_1 + bv1)); }
+    if m0 + 57u < M && nq0 < N { st(cbase + (m0 + 57u) * N + nq0, N - nq0, act4(acc_57_0 + bv0)); }
+    if m0 + 57u < M && nq1 < N { st(cbase + (m0 + 57u) * N + nq1, N - nq1, act4(acc_57_1 + bv1)); }
+    if m0 + 58u < M && nq0 < N { st(cbase + (m0 + 58u) * N + nq0, N - nq0, act4(acc_58_0 + bv0)); }
+    if m0 + 58u < M && nq1 < N { st(cbase + (m0 + 58u) * N + nq1, N - nq1, act4(acc_58_1 + bv1)); }
+    if m0 + 59u < M && nq0 < N { st(cbase + (m0 + 59u) * N + nq0, N - nq0, act4(acc_59_0 + bv0)); }
+    if m0 + 59u < M && nq1 < N { st(cbase + (m0 + 59u) * N + nq1, N - nq1, act4(acc_59_1 + bv1)); }
+    if m0 + 60u < M && nq0 < N { st(cbase + (m0 + 60u) * N + nq0, N - nq0, act4(acc_60_0 + bv0)); }
+    if m0 + 60u < M && nq1 < N { st(cbase + (m0 + 60u) * N + nq1, N - nq1, act4(acc_60_1 + bv1)); }
+    if m0 + 61u < M && nq0 < N { st(cbase + (m0 + 61u) * N + nq0, N - nq0, act4(acc_61_0 + bv0)); }
+    if m0 + 61u < M && nq1 < N { st(cbase + (m0 + 61u) * N + nq1, N - nq1, act4(acc_61_1 + bv1)); }
+    if m0 + 62u < M && nq0 < N { st(cbase + (m0 + 62u) * N + nq0, N - nq0, act4(acc_62_0 + bv0)); }
+    if m0 + 62u < M && nq1 < N { st(cbase + (m0 + 62u) * N + nq1, N - nq1, act4(acc_62_1 + bv1)); }
+    if m0 + 63u < M && nq0 < N { st(cbase + (m0 + 63u) * N + nq0, N - nq0, act4(acc_63_0 + bv0)); }
+    if m0 + 63u < M && nq1 < N { st(cbase + (m0 + 63u) * N + nq1, N - nq1, act4(acc_63_1 + bv1)); }
+}
+
+// 32 x 128 tile per workgroup of 8 lanes (A rows by subgroupBroadcast), A and B from textures
+@compute @workgroup_size(8)
+fn mm_sgt_32x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let M = prm(0u); let N = prm(1u); let K = prm(2u);
+    let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
+    let m0 = wid.y * 32u; let n0 = wid.x * 128u;
+    let nq0 = n0 + 0u + 4u * l;
+    let nc0 = min(nq0, max(N, 4u) - 4u);
+    let nq1 = n0 + 32u + 4u * l;
+    let nc1 = min(nq1, max(N, 4u) - 4u);
+    let nq2 = n0 + 64u + 4u * l;
+    let nc2 = min(nq2, max(N, 4u) - 4u);
+    let nq3 = n0 + 96u + 4u * l;
+    let nc3 = min(nq3, max(N, 4u) - 4u);
+    var ra0: u32;
+    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l % 2u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
+    var ra1: u32;
+    if TRANS_A { ra1 = min(m0 + 8u + 4u * (l % 2u), M - 4u); } else { ra1 = min(m0 + 8u + l, M - 1u); }
+    var ra2: u32;
+    if TRANS_A { ra2 = min(m0 + 16u + 4u * (l % 2u), M - 4u); } else { ra2 = min(m0 + 16u + l, M - 1u); }
+    var ra3: u32;
+    if TRANS_A { ra3 = min(m0 + 24u + 4u * (l % 2u), M - 4u); } else { ra3 = min(m0 + 24u + l, M - 1u); }
+    var acc_0_0 = vec4<f32>(0.0);
+    var acc_0_1 = vec4<f32>(0.0);
+    var acc_0_2 = vec4<f32>(0.0);
+    var acc_0_3 = vec4<f32>(0.0);
+    var acc_1_0 = vec4<f32>(0.0);
+    var acc_1_1 = vec4<f32>(0.0);
+    var acc_1_2 = vec4<f32>(0.0);
+    var acc_1_3 = vec4<f32>(0.0);
+    var acc_2_0 = vec4<f32>(0.0);
+    var acc_2_1 = vec4<f32>(0.0);
+    var acc_2_2 = vec4<f32>(0.0);
+    var acc_2_3 = vec4<f32>(0.0);
+    var acc_3_0 = vec4<f32>(0.0);
+    var acc_3_1 = vec4<f32>(0.0);
+    var acc_3_2 = vec4<f32>(0.0);
+    var acc_3_3 = vec4<f32>(0.0);
+    var acc_4_0 = vec4<f32>(0.0);
+    var acc_4_1 = vec4<f32>(0.0);
+    var acc_4_2 = vec4<f32>(0.0);
+    var acc_4_3 = vec4<f32>(0.0);
+    var acc_5_0 = vec4<f32>(0.0);
+    var acc_5_1 = vec4<f32>(0.0);
+    var acc_5_2 = vec4<f32>(0.0);
+    var acc_5_3 = vec4<f32>(0.0);
+    var acc_6_0 = vec4<f32>(0.0);
+    var acc_6_1 = vec4<f32>(0.0);
+    var acc_6_2 = vec4<f32>(0.0);
+    var acc_6_3 = vec4<f32>(0.0);
+    var acc_7_0 = vec4<f32>(0.0);
+    var acc_7_1 = vec4<f32>(0.0);
+    var acc_7_2 = vec4<f32>(0.0);
+    var acc_7_3 = vec4<f32>(0.0);
+    var acc_8_0 = vec4<f32>(0.0);
+    var acc_8_1 = vec4<f32>(0.0);
+    var acc_8_2 = vec4<f32>(0.0);
+    var acc_8_3 = vec4<f32>(0.0);
+    var acc_9_0 = vec4<f32>(0.0);
+    var acc_9_1 = vec4<f32>(0.0);
+    var acc_9_2 = vec4<f32>(0.0);
+    var acc_9_3 = vec4<f32>(0.0);
+    var acc_10_0 = vec4<f32>(0.0);
+    var acc_10_1 = vec4<f32>(0.0);
+    var acc_10_2 = vec4<f32>(0.0);
+    var acc_10_3 = vec4<f32>(0.0);
+    var acc_11_0 = vec4<f32>(0.0);
+    var acc_11_1 = vec4<f32>(0.0);
+    var acc_11_2 = vec4<f32>(0.0);
+    var acc_11_3 = vec4<f32>(0.0);
+    var acc_12_0 = vec4<f32>(0.0);
+    var acc_12_1 = vec4<f32>(0.0);
+    var acc_12_2 = vec4<f32>(0.0);
+    var acc_12_3 = vec4<f32>(0.0);
+    var acc_13_0 = vec4<f32>(0.0);
+    var acc_13_1 = vec4<f32>(0.0);
+    var acc_13_2 = vec4<f32>(0.0);
+    var acc_13_3 = vec4<f32>(0.0);
+    var acc_14_0 = vec4<f32>(0.0);
+    var acc_14_1 = vec4<f32>(0.0);
+    var acc_14_2 = vec4<f32>(0.0);
+    var acc_14_3 = vec4<f32>(0.0);
+    var acc_15_0 = vec4<f32>(0.0);
+    var acc_15_1 = vec4<f32>(0.0);
+    var acc_15_2 = vec4<f32>(0.0);
+    var acc_15_3 = vec4<f32>(0.0);
+    var acc_16_0 = vec4<f32>(0.0);
+    var acc_16_1 = vec4<f32>(0.0);
+    var acc_16_2 = vec4<f32>(0.0);
+    var acc_16_3 = vec4<f32>(0.0);
+    var acc_17_0 = vec4<f32>(0.0);
+    var acc_17_1 = vec4<f32>(0.0);
+    var acc_17_2 = vec4<f32>(0.0);
+    var acc_17_3 = vec4<f32>(0.0);
+    var acc_18_0 = vec4<f32>(0.0);
+    var acc_18_1 = vec4<f32>(0.0);
+    var acc_18_2 = vec4<f32>(0.0);
+    var acc_18_3 = vec4<f32>(0.0);
+    var acc_19_0 = vec4<f32>(0.0);
+    var acc_19_1 = vec4<f32>(0.0);
+    var acc_19_2 = vec4<f32>(0.0);
+    var acc_19_3 = vec4<f32>(0.0);
+    var acc_20_0 = vec4<f32>(0.0);
+    var acc_20_1 = vec4<f32>(0.0);
+    var acc_20_2 = vec4<f32>(0.0);
+    var acc_20_3 = vec4<f32>(0.0);
+    var acc_21_0 = vec4<f32>(0.0);
+    var acc_21_1 = vec4<f32>(0.0);
+    var acc_21_2 = vec4<f32>(0.0);
+    var acc_21_3 = vec4<f32>(0.0);
+    var acc_22_0 = vec4<f32>(0.0);
+    var acc_22_1 = vec4<f32>(0.0);
+    var acc_22_2 = vec4<f32>(0.0);
+    var acc_22_3 = vec4<f32>(0.0);
+    var acc_23_0 = vec4<f32>(0.0);
+    var acc_23_1 = vec4<f32>(0.0);
+    var acc_23_2 = vec4<f32>(0.0);
+    var acc_23_3 = vec4<f32>(0.0);
+    var acc_24_0 = vec4<f32>(0.0);
+    var acc_24_1 = vec4<f32>(0.0);
+    var acc_24_2 = vec4<f32>(0.0);
+    var acc_24_3 = vec4<f32>(0.0);
+    var acc_25_0 = vec4<f32>(0.0);
+    var acc_25_1 = vec4<f32>(0.0);
+    var acc_25_2 = vec4<f32>(0.0);
+    var acc_25_3 = vec4<f32>(0.0);
+    var acc_26_0 = vec4<f32>(0.0);
+    var acc_26_1 = vec4<f32>(0.0);
+    var acc_26_2 = vec4<f32>(0.0);
+    var acc_26_3 = vec4<f32>(0.0);
+    var acc_27_0 = vec4<f32>(0.0);
+    var acc_27_1 = vec4<f32>(0.0);
+    var acc_27_2 = vec4<f32>(0.0);
+    var acc_27_3 = vec4<f32>(0.0);
+    var acc_28_0 = vec4<f32>(0.0);
+    var acc_28_1 = vec4<f32>(0.0);
+    var acc_28_2 = vec4<f32>(0.0);
+    var acc_28_3 = vec4<f32>(0.0);
+    var acc_29_0 = vec4<f32>(0.0);
+    var acc_29_1 = vec4<f32>(0.0);
+    var acc_29_2 = vec4<f32>(0.0);
+    var acc_29_3 = vec4<f32>(0.0);
+    var acc_30_0 = vec4<f32>(0.0);
+    var acc_30_1 = vec4<f32>(0.0);
+    var acc_30_2 = vec4<f32>(0.0);
+    var acc_30_3 = vec4<f32>(0.0);
+    var acc_31_0 = vec4<f32>(0.0);
+    var acc_31_1 = vec4<f32>(0.0);
+    var acc_31_2 = vec4<f32>(0.0);
+    var acc_31_3 = vec4<f32>(0.0);
+    for (var k = 0u; k < K; k += 4u) {
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_0 = lb_tex((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_tex((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_tex((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_tex((bbase + (k + 3u) * N + nc0) >> 2u);
+        }
+        var b00_1: vec4<f32>;
+        var b01_1: vec4<f32>;
+        var b02_1: vec4<f32>;
+        var b03_1: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u);
+            b00_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_1 = lb_tex((bbase + (k + 0u) * N + nc1) >> 2u);
+            b01_1 = lb_tex((bbase + (k + 1u) * N + nc1) >> 2u);
+            b02_1 = lb_tex((bbase + (k + 2u) * N + nc1) >> 2u);
+            b03_1 = lb_tex((bbase + (k + 3u) * N + nc1) >> 2u);
+        }
+        var b00_2: vec4<f32>;
+        var b01_2: vec4<f32>;
+        var b02_2: vec4<f32>;
+        var b03_2: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq2 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq2 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq2 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq2 + 3u, N - 1u) * K + k) >> 2u);
+            b00_2 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_2 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_2 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_2 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_2 = lb_tex((bbase + (k + 0u) * N + nc2) >> 2u);
+            b01_2 = lb_tex((bbase + (k + 1u) * N + nc2) >> 2u);
+            b02_2 = lb_tex((bbase + (k + 2u) * N + nc2) >> 2u);
+            b03_2 = lb_tex((bbase + (k + 3u) * N + nc2) >> 2u);
+        }
+        var b00_3: vec4<f32>;
+        var b01_3: vec4<f32>;
+        var b02_3: vec4<f32>;
+        var b03_3: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq3 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq3 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq3 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq3 + 3u, N - 1u) * K + k) >> 2u);
+            b00_3 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_3 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_3 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_3 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_3 = lb_tex((bbase + (k + 0u) * N + nc3) >> 2u);
+            b01_3 = lb_tex((bbase + (k + 1u) * N + nc3) >> 2u);
+            b02_3 = lb_tex((bbase + (k + 2u) * N + nc3) >> 2u);
+            b03_3 = lb_tex((bbase + (k + 3u) * N + nc3) >> 2u);
+        }
+        var av0_0: vec4<f32>;
+        if TRANS_A { av0_0 = la_tex((abase + (k + l / 2u) * M + ra0) >> 2u); } else { av0_0 = la_tex((abase + ra0 * K + k) >> 2u); }
+        var av0_1: vec4<f32>;
+        if TRANS_A { av0_1 = la_tex((abase + (k + l / 2u) * M + ra1) >> 2u); } else { av0_1 = la_tex((abase + ra1 * K + k) >> 2u); }
+        var av0_2: vec4<f32>;
+        if TRANS_A { av0_2 = la_tex((abase + (k + l / 2u) * M + ra2) >> 2u); } else { av0_2 = la_tex((abase + ra2 * K + k) >> 2u); }
+        var av0_3: vec4<f32>;
+        if TRANS_A { av0_3 = la_tex((abase + (k + l / 2u) * M + ra3) >> 2u); } else { av0_3 = la_tex((abase + ra3 * K + k) >> 2u); }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(subgroupBroadcast(av0_0.x, 0u), subgroupBroadcast(av0_0.x, 2u), subgroupBroadcast(av0_0.x, 4u), subgroupBroadcast(av0_0.x, 6u)); } else { s0_0 = subgroupBroadcast(av0_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.x), b00_1, acc_0_1);
+        acc_0_2 = fma(vec4<f32>(s0_0.x), b00_2, acc_0_2);
+        acc_0_3 = fma(vec4<f32>(s0_0.x), b00_3, acc_0_3);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.y), b01_1, acc_0_1);
+        acc_0_2 = fma(vec4<f32>(s0_0.y), b01_2, acc_0_2);
+        acc_0_3 = fma(vec4<f32>(s0_0.y), b01_3, acc_0_3);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.z), b02_1, acc_0_1);
+        acc_0_2 = fma(vec4<f32>(s0_0.z), b02_2, acc_0_2);
+        acc_0_3 = fma(vec4<f32>(s0_0.z), b02_3, acc_0_3);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.w), b03_1, acc_0_1);
+        acc_0_2 = fma(vec4<f32>(s0_0.w), b03_2, acc_0_2);
+        acc_0_3 = fma(vec4<f32>(s0_0.w), b03_3, acc_0_3);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(subgroupBroadcast(av0_0.y, 0u), subgroupBroadcast(av0_0.y, 2u), subgroupBroadcast(av0_0.y, 4u), subgroupBroadcast(av0_0.y, 6u)); } else { s0_1 = subgroupBroadcast(av0_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.x), b00_1, acc_1_1);
+        acc_1_2 = fma(vec4<f32>(s0_1.x), b00_2, acc_1_2);
+        acc_1_3 = fma(vec4<f32>(s0_1.x), b00_3, acc_1_3);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.y), b01_1, acc_1_1);
+        acc_1_2 = fma(vec4<f32>(s0_1.y), b01_2, acc_1_2);
+        acc_1_3 = fma(vec4<f32>(s0_1.y), b01_3, acc_1_3);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.z), b02_1, acc_1_1);
+        acc_1_2 = fma(vec4<f32>(s0_1.z), b02_2, acc_1_2);
+        acc_1_3 = fma(vec4<f32>(s0_1.z), b02_3, acc_1_3);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.w), b03_1, acc_1_1);
+        acc_1_2 = fma(vec4<f32>(s0_1.w), b03_2, acc_1_2);
+        acc_1_3 = fma(vec4<f32>(s0_1.w), b03_3, acc_1_3);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(subgroupBroadcast(av0_0.z, 0u), subgroupBroadcast(av0_0.z, 2u), subgroupBroadcast(av0_0.z, 4u), subgroupBroadcast(av0_0.z, 6u)); } else { s0_2 = subgroupBroadcast(av0_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.x), b00_1, acc_2_1);
+        acc_2_2 = fma(vec4<f32>(s0_2.x), b00_2, acc_2_2);
+        acc_2_3 = fma(vec4<f32>(s0_2.x), b00_3, acc_2_3);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.y), b01_1, acc_2_1);
+        acc_2_2 = fma(vec4<f32>(s0_2.y), b01_2, acc_2_2);
+        acc_2_3 = fma(vec4<f32>(s0_2.y), b01_3, acc_2_3);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.z), b02_1, acc_2_1);
+        acc_2_2 = fma(vec4<f32>(s0_2.z), b02_2, acc_2_2);
+        acc_2_3 = fma(vec4<f32>(s0_2.z), b02_3, acc_2_3);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.w), b03_1, acc_2_1);
+        acc_2_2 = fma(vec4<f32>(s0_2.w), b03_2, acc_2_2);
+        acc_2_3 = fma(vec4<f32>(s0_2.w), b03_3, acc_2_3);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(subgroupBroadcast(av0_0.w, 0u), subgroupBroadcast(av0_0.w, 2u), subgroupBroadcast(av0_0.w, 4u), subgroupBroadcast(av0_0.w, 6u)); } else { s0_3 = subgroupBroadcast(av0_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.x), b00_1, acc_3_1);
+        acc_3_2 = fma(vec4<f32>(s0_3.x), b00_2, acc_3_2);
+        acc_3_3 = fma(vec4<f32>(s0_3.x), b00_3, acc_3_3);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.y), b01_1, acc_3_1);
+        acc_3_2 = fma(vec4<f32>(s0_3.y), b01_2, acc_3_2);
+        acc_3_3 = fma(vec4<f32>(s0_3.y), b01_3, acc_3_3);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.z), b02_1, acc_3_1);
+        acc_3_2 = fma(vec4<f32>(s0_3.z), b02_2, acc_3_2);
+        acc_3_3 = fma(vec4<f32>(s0_3.z), b02_3, acc_3_3);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.w), b03_1, acc_3_1);
+        acc_3_2 = fma(vec4<f32>(s0_3.w), b03_2, acc_3_2);
+        acc_3_3 = fma(vec4<f32>(s0_3.w), b03_3, acc_3_3);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(subgroupBroadcast(av0_0.x, 1u), subgroupBroadcast(av0_0.x, 3u), subgroupBroadcast(av0_0.x, 5u), subgroupBroadcast(av0_0.x, 7u)); } else { s0_4 = subgroupBroadcast(av0_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.x), b00_1, acc_4_1);
+        acc_4_2 = fma(vec4<f32>(s0_4.x), b00_2, acc_4_2);
+        acc_4_3 = fma(vec4<f32>(s0_4.x), b00_3, acc_4_3);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.y), b01_1, acc_4_1);
+        acc_4_2 = fma(vec4<f32>(s0_4.y), b01_2, acc_4_2);
+        acc_4_3 = fma(vec4<f32>(s0_4.y), b01_3, acc_4_3);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.z), b02_1, acc_4_1);
+        acc_4_2 = fma(vec4<f32>(s0_4.z), b02_2, acc_4_2);
+        acc_4_3 = fma(vec4<f32>(s0_4.z), b02_3, acc_4_3);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.w), b03_1, acc_4_1);
+        acc_4_2 = fma(vec4<f32>(s0_4.w), b03_2, acc_4_2);
+        acc_4_3 = fma(vec4<f32>(s0_4.w), b03_3, acc_4_3);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(subgroupBroadcast(av0_0.y, 1u), subgroupBroadcast(av0_0.y, 3u), subgroupBroadcast(av0_0.y, 5u), subgroupBroadcast(av0_0.y, 7u)); } else { s0_5 = subgroupBroadcast(av0_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.x), b00_1, acc_5_1);
+        acc_5_2 = fma(vec4<f32>(s0_5.x), b00_2, acc_5_2);
+        acc_5_3 = fma(vec4<f32>(s0_5.x), b00_3, acc_5_3);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.y), b01_1, acc_5_1);
+        acc_5_2 = fma(vec4<f32>(s0_5.y), b01_2, acc_5_2);
+        acc_5_3 = fma(vec4<f32>(s0_5.y), b01_3, acc_5_3);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.z), b02_1, acc_5_1);
+        acc_5_2 = fma(vec4<f32>(s0_5.z), b02_2, acc_5_2);
+        acc_5_3 = fma(vec4<f32>(s0_5.z), b02_3, acc_5_3);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.w), b03_1, acc_5_1);
+        acc_5_2 = fma(vec4<f32>(s0_5.w), b03_2, acc_5_2);
+        acc_5_3 = fma(vec4<f32>(s0_5.w), b03_3, acc_5_3);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(subgroupBroadcast(av0_0.z, 1u), subgroupBroadcast(av0_0.z, 3u), subgroupBroadcast(av0_0.z, 5u), subgroupBroadcast(av0_0.z, 7u)); } else { s0_6 = subgroupBroadcast(av0_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.x), b00_1, acc_6_1);
+        acc_6_2 = fma(vec4<f32>(s0_6.x), b00_2, acc_6_2);
+        acc_6_3 = fma(vec4<f32>(s0_6.x), b00_3, acc_6_3);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.y), b01_1, acc_6_1);
+        acc_6_2 = fma(vec4<f32>(s0_6.y), b01_2, acc_6_2);
+        acc_6_3 = fma(vec4<f32>(s0_6.y), b01_3, acc_6_3);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.z), b02_1, acc_6_1);
+        acc_6_2 = fma(vec4<f32>(s0_6.z), b02_2, acc_6_2);
+        acc_6_3 = fma(vec4<f32>(s0_6.z), b02_3, acc_6_3);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.w), b03_1, acc_6_1);
+        acc_6_2 = fma(vec4<f32>(s0_6.w), b03_2, acc_6_2);
+        acc_6_3 = fma(vec4<f32>(s0_6.w), b03_3, acc_6_3);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(subgroupBroadcast(av0_0.w, 1u), subgroupBroadcast(av0_0.w, 3u), subgroupBroadcast(av0_0.w, 5u), subgroupBroadcast(av0_0.w, 7u)); } else { s0_7 = subgroupBroadcast(av0_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.x), b00_1, acc_7_1);
+        acc_7_2 = fma(vec4<f32>(s0_7.x), b00_2, acc_7_2);
+        acc_7_3 = fma(vec4<f32>(s0_7.x), b00_3, acc_7_3);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.y), b01_1, acc_7_1);
+        acc_7_2 = fma(vec4<f32>(s0_7.y), b01_2, acc_7_2);
+        acc_7_3 = fma(vec4<f32>(s0_7.y), b01_3, acc_7_3);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.z), b02_1, acc_7_1);
+        acc_7_2 = fma(vec4<f32>(s0_7.z), b02_2, acc_7_2);
+        acc_7_3 = fma(vec4<f32>(s0_7.z), b02_3, acc_7_3);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.w), b03_1, acc_7_1);
+        acc_7_2 = fma(vec4<f32>(s0_7.w), b03_2, acc_7_2);
+        acc_7_3 = fma(vec4<f32>(s0_7.w), b03_3, acc_7_3);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(subgroupBroadcast(av0_1.x, 0u), subgroupBroadcast(av0_1.x, 2u), subgroupBroadcast(av0_1.x, 4u), subgroupBroadcast(av0_1.x, 6u)); } else { s0_8 = subgroupBroadcast(av0_1, 0u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.x), b00_1, acc_8_1);
+        acc_8_2 = fma(vec4<f32>(s0_8.x), b00_2, acc_8_2);
+        acc_8_3 = fma(vec4<f32>(s0_8.x), b00_3, acc_8_3);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.y), b01_1, acc_8_1);
+        acc_8_2 = fma(vec4<f32>(s0_8.y), b01_2, acc_8_2);
+        acc_8_3 = fma(vec4<f32>(s0_8.y), b01_3, acc_8_3);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.z), b02_1, acc_8_1);
+        acc_8_2 = fma(vec4<f32>(s0_8.z), b02_2, acc_8_2);
+        acc_8_3 = fma(vec4<f32>(s0_8.z), b02_3, acc_8_3);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.w), b03_1, acc_8_1);
+        acc_8_2 = fma(vec4<f32>(s0_8.w), b03_2, acc_8_2);
+        acc_8_3 = fma(vec4<f32>(s0_8.w), b03_3, acc_8_3);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(subgroupBroadcast(av0_1.y, 0u), subgroupBroadcast(av0_1.y, 2u), subgroupBroadcast(av0_1.y, 4u), subgroupBroadcast(av0_1.y, 6u)); } else { s0_9 = subgroupBroadcast(av0_1, 1u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.x), b00_1, acc_9_1);
+        acc_9_2 = fma(vec4<f32>(s0_9.x), b00_2, acc_9_2);
+        acc_9_3 = fma(vec4<f32>(s0_9.x), b00_3, acc_9_3);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.y), b01_1, acc_9_1);
+        acc_9_2 = fma(vec4<f32>(s0_9.y), b01_2, acc_9_2);
+        acc_9_3 = fma(vec4<f32>(s0_9.y), b01_3, acc_9_3);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.z), b02_1, acc_9_1);
+        acc_9_2 = fma(vec4<f32>(s0_9.z), b02_2, acc_9_2);
+        acc_9_3 = fma(vec4<f32>(s0_9.z), b02_3, acc_9_3);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.w), b03_1, acc_9_1);
+        acc_9_2 = fma(vec4<f32>(s0_9.w), b03_2, acc_9_2);
+        acc_9_3 = fma(vec4<f32>(s0_9.w), b03_3, acc_9_3);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(subgroupBroadcast(av0_1.z, 0u), subgroupBroadcast(av0_1.z, 2u), subgroupBroadcast(av0_1.z, 4u), subgroupBroadcast(av0_1.z, 6u)); } else { s0_10 = subgroupBroadcast(av0_1, 2u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.x), b00_1, acc_10_1);
+        acc_10_2 = fma(vec4<f32>(s0_10.x), b00_2, acc_10_2);
+        acc_10_3 = fma(vec4<f32>(s0_10.x), b00_3, acc_10_3);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.y), b01_1, acc_10_1);
+        acc_10_2 = fma(vec4<f32>(s0_10.y), b01_2, acc_10_2);
+        acc_10_3 = fma(vec4<f32>(s0_10.y), b01_3, acc_10_3);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.z), b02_1, acc_10_1);
+        acc_10_2 = fma(vec4<f32>(s0_10.z), b02_2, acc_10_2);
+        acc_10_3 = fma(vec4<f32>(s0_10.z), b02_3, acc_10_3);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.w), b03_1, acc_10_1);
+        acc_10_2 = fma(vec4<f32>(s0_10.w), b03_2, acc_10_2);
+        acc_10_3 = fma(vec4<f32>(s0_10.w), b03_3, acc_10_3);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(subgroupBroadcast(av0_1.w, 0u), subgroupBroadcast(av0_1.w, 2u), subgroupBroadcast(av0_1.w, 4u), subgroupBroadcast(av0_1.w, 6u)); } else { s0_11 = subgroupBroadcast(av0_1, 3u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.x), b00_1, acc_11_1);
+        acc_11_2 = fma(vec4<f32>(s0_11.x), b00_2, acc_11_2);
+        acc_11_3 = fma(vec4<f32>(s0_11.x), b00_3, acc_11_3);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.y), b01_1, acc_11_1);
+        acc_11_2 = fma(vec4<f32>(s0_11.y), b01_2, acc_11_2);
+        acc_11_3 = fma(vec4<f32>(s0_11.y), b01_3, acc_11_3);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.z), b02_1, acc_11_1);
+        acc_11_2 = fma(vec4<f32>(s0_11.z), b02_2, acc_11_2);
+        acc_11_3 = fma(vec4<f32>(s0_11.z), b02_3, acc_11_3);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.w), b03_1, acc_11_1);
+        acc_11_2 = fma(vec4<f32>(s0_11.w), b03_2, acc_11_2);
+        acc_11_3 = fma(vec4<f32>(s0_11.w), b03_3, acc_11_3);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(subgroupBroadcast(av0_1.x, 1u), subgroupBroadcast(av0_1.x, 3u), subgroupBroadcast(av0_1.x, 5u), subgroupBroadcast(av0_1.x, 7u)); } else { s0_12 = subgroupBroadcast(av0_1, 4u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.x), b00_1, acc_12_1);
+        acc_12_2 = fma(vec4<f32>(s0_12.x), b00_2, acc_12_2);
+        acc_12_3 = fma(vec4<f32>(s0_12.x), b00_3, acc_12_3);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.y), b01_1, acc_12_1);
+        acc_12_2 = fma(vec4<f32>(s0_12.y), b01_2, acc_12_2);
+        acc_12_3 = fma(vec4<f32>(s0_12.y), b01_3, acc_12_3);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.z), b02_1, acc_12_1);
+        acc_12_2 = fma(vec4<f32>(s0_12.z), b02_2, acc_12_2);
+        acc_12_3 = fma(vec4<f32>(s0_12.z), b02_3, acc_12_3);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.w), b03_1, acc_12_1);
+        acc_12_2 = fma(vec4<f32>(s0_12.w), b03_2, acc_12_2);
+        acc_12_3 = fma(vec4<f32>(s0_12.w), b03_3, acc_12_3);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(subgroupBroadcast(av0_1.y, 1u), subgroupBroadcast(av0_1.y, 3u), subgroupBroadcast(av0_1.y, 5u), subgroupBroadcast(av0_1.y, 7u)); } else { s0_13 = subgroupBroadcast(av0_1, 5u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.x), b00_1, acc_13_1);
+        acc_13_2 = fma(vec4<f32>(s0_13.x), b00_2, acc_13_2);
+        acc_13_3 = fma(vec4<f32>(s0_13.x), b00_3, acc_13_3);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.y), b01_1, acc_13_1);
+        acc_13_2 = fma(vec4<f32>(s0_13.y), b01_2, acc_13_2);
+        acc_13_3 = fma(vec4<f32>(s0_13.y), b01_3, acc_13_3);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.z), b02_1, acc_13_1);
+        acc_13_2 = fma(vec4<f32>(s0_13.z), b02_2, acc_13_2);
+        acc_13_3 = fma(vec4<f32>(s0_13.z), b02_3, acc_13_3);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.w), b03_1, acc_13_1);
+        acc_13_2 = fma(vec4<f32>(s0_13.w), b03_2, acc_13_2);
+        acc_13_3 = fma(vec4<f32>(s0_13.w), b03_3, acc_13_3);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(subgroupBroadcast(av0_1.z, 1u), subgroupBroadcast(av0_1.z, 3u), subgroupBroadcast(av0_1.z, 5u), subgroupBroadcast(av0_1.z, 7u)); } else { s0_14 = subgroupBroadcast(av0_1, 6u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.x), b00_1, acc_14_1);
+        acc_14_2 = fma(vec4<f32>(s0_14.x), b00_2, acc_14_2);
+        acc_14_3 = fma(vec4<f32>(s0_14.x), b00_3, acc_14_3);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.y), b01_1, acc_14_1);
+        acc_14_2 = fma(vec4<f32>(s0_14.y), b01_2, acc_14_2);
+        acc_14_3 = fma(vec4<f32>(s0_14.y), b01_3, acc_14_3);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.z), b02_1, acc_14_1);
+        acc_14_2 = fma(vec4<f32>(s0_14.z), b02_2, acc_14_2);
+        acc_14_3 = fma(vec4<f32>(s0_14.z), b02_3, acc_14_3);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.w), b03_1, acc_14_1);
+        acc_14_2 = fma(vec4<f32>(s0_14.w), b03_2, acc_14_2);
+        acc_14_3 = fma(vec4<f32>(s0_14.w), b03_3, acc_14_3);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(subgroupBroadcast(av0_1.w, 1u), subgroupBroadcast(av0_1.w, 3u), subgroupBroadcast(av0_1.w, 5u), subgroupBroadcast(av0_1.w, 7u)); } else { s0_15 = subgroupBroadcast(av0_1, 7u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.x), b00_1, acc_15_1);
+        acc_15_2 = fma(vec4<f32>(s0_15.x), b00_2, acc_15_2);
+        acc_15_3 = fma(vec4<f32>(s0_15.x), b00_3, acc_15_3);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.y), b01_1, acc_15_1);
+        acc_15_2 = fma(vec4<f32>(s0_15.y), b01_2, acc_15_2);
+        acc_15_3 = fma(vec4<f32>(s0_15.y), b01_3, acc_15_3);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.z), b02_1, acc_15_1);
+        acc_15_2 = fma(vec4<f32>(s0_15.z), b02_2, acc_15_2);
+        acc_15_3 = fma(vec4<f32>(s0_15.z), b02_3, acc_15_3);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.w), b03_1, acc_15_1);
+        acc_15_2 = fma(vec4<f32>(s0_15.w), b03_2, acc_15_2);
+        acc_15_3 = fma(vec4<f32>(s0_15.w), b03_3, acc_15_3);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(subgroupBroadcast(av0_2.x, 0u), subgroupBroadcast(av0_2.x, 2u), subgroupBroadcast(av0_2.x, 4u), subgroupBroadcast(av0_2.x, 6u)); } else { s0_16 = subgroupBroadcast(av0_2, 0u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.x), b00_1, acc_16_1);
+        acc_16_2 = fma(vec4<f32>(s0_16.x), b00_2, acc_16_2);
+        acc_16_3 = fma(vec4<f32>(s0_16.x), b00_3, acc_16_3);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.y), b01_1, acc_16_1);
+        acc_16_2 = fma(vec4<f32>(s0_16.y), b01_2, acc_16_2);
+        acc_16_3 = fma(vec4<f32>(s0_16.y), b01_3, acc_16_3);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.z), b02_1, acc_16_1);
+        acc_16_2 = fma(vec4<f32>(s0_16.z), b02_2, acc_16_2);
+        acc_16_3 = fma(vec4<f32>(s0_16.z), b02_3, acc_16_3);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.w), b03_1, acc_16_1);
+        acc_16_2 = fma(vec4<f32>(s0_16.w), b03_2, acc_16_2);
+        acc_16_3 = fma(vec4<f32>(s0_16.w), b03_3, acc_16_3);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(subgroupBroadcast(av0_2.y, 0u), subgroupBroadcast(av0_2.y, 2u), subgroupBroadcast(av0_2.y, 4u), subgroupBroadcast(av0_2.y, 6u)); } else { s0_17 = subgroupBroadcast(av0_2, 1u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.x), b00_1, acc_17_1);
+        acc_17_2 = fma(vec4<f32>(s0_17.x), b00_2, acc_17_2);
+        acc_17_3 = fma(vec4<f32>(s0_17.x), b00_3, acc_17_3);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.y), b01_1, acc_17_1);
+        acc_17_2 = fma(vec4<f32>(s0_17.y), b01_2, acc_17_2);
+        acc_17_3 = fma(vec4<f32>(s0_17.y), b01_3, acc_17_3);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.z), b02_1, acc_17_1);
+        acc_17_2 = fma(vec4<f32>(s0_17.z), b02_2, acc_17_2);
+        acc_17_3 = fma(vec4<f32>(s0_17.z), b02_3, acc_17_3);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.w), b03_1, acc_17_1);
+        acc_17_2 = fma(vec4<f32>(s0_17.w), b03_2, acc_17_2);
+        acc_17_3 = fma(vec4<f32>(s0_17.w), b03_3, acc_17_3);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(subgroupBroadcast(av0_2.z, 0u), subgroupBroadcast(av0_2.z, 2u), subgroupBroadcast(av0_2.z, 4u), subgroupBroadcast(av0_2.z, 6u)); } else { s0_18 = subgroupBroadcast(av0_2, 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.x), b00_1, acc_18_1);
+        acc_18_2 = fma(vec4<f32>(s0_18.x), b00_2, acc_18_2);
+        acc_18_3 = fma(vec4<f32>(s0_18.x), b00_3, acc_18_3);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.y), b01_1, acc_18_1);
+        acc_18_2 = fma(vec4<f32>(s0_18.y), b01_2, acc_18_2);
+        acc_18_3 = fma(vec4<f32>(s0_18.y), b01_3, acc_18_3);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.z), b02_1, acc_18_1);
+        acc_18_2 = fma(vec4<f32>(s0_18.z), b02_2, acc_18_2);
+        acc_18_3 = fma(vec4<f32>(s0_18.z), b02_3, acc_18_3);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.w), b03_1, acc_18_1);
+        acc_18_2 = fma(vec4<f32>(s0_18.w), b03_2, acc_18_2);
+        acc_18_3 = fma(vec4<f32>(s0_18.w), b03_3, acc_18_3);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(subgroupBroadcast(av0_2.w, 0u), subgroupBroadcast(av0_2.w, 2u), subgroupBroadcast(av0_2.w, 4u), subgroupBroadcast(av0_2.w, 6u)); } else { s0_19 = subgroupBroadcast(av0_2, 3u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.x), b00_1, acc_19_1);
+        acc_19_2 = fma(vec4<f32>(s0_19.x), b00_2, acc_19_2);
+        acc_19_3 = fma(vec4<f32>(s0_19.x), b00_3, acc_19_3);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.y), b01_1, acc_19_1);
+        acc_19_2 = fma(vec4<f32>(s0_19.y), b01_2, acc_19_2);
+        acc_19_3 = fma(vec4<f32>(s0_19.y), b01_3, acc_19_3);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.z), b02_1, acc_19_1);
+        acc_19_2 = fma(vec4<f32>(s0_19.z), b02_2, acc_19_2);
+        acc_19_3 = fma(vec4<f32>(s0_19.z), b02_3, acc_19_3);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.w), b03_1, acc_19_1);
+        acc_19_2 = fma(vec4<f32>(s0_19.w), b03_2, acc_19_2);
+        acc_19_3 = fma(vec4<f32>(s0_19.w), b03_3, acc_19_3);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(subgroupBroadcast(av0_2.x, 1u), subgroupBroadcast(av0_2.x, 3u), subgroupBroadcast(av0_2.x, 5u), subgroupBroadcast(av0_2.x, 7u)); } else { s0_20 = subgroupBroadcast(av0_2, 4u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.x), b00_1, acc_20_1);
+        acc_20_2 = fma(vec4<f32>(s0_20.x), b00_2, acc_20_2);
+        acc_20_3 = fma(vec4<f32>(s0_20.x), b00_3, acc_20_3);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.y), b01_1, acc_20_1);
+        acc_20_2 = fma(vec4<f32>(s0_20.y), b01_2, acc_20_2);
+        acc_20_3 = fma(vec4<f32>(s0_20.y), b01_3, acc_20_3);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.z), b02_1, acc_20_1);
+        acc_20_2 = fma(vec4<f32>(s0_20.z), b02_2, acc_20_2);
+        acc_20_3 = fma(vec4<f32>(s0_20.z), b02_3, acc_20_3);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.w), b03_1, acc_20_1);
+        acc_20_2 = fma(vec4<f32>(s0_20.w), b03_2, acc_20_2);
+        acc_20_3 = fma(vec4<f32>(s0_20.w), b03_3, acc_20_3);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(subgroupBroadcast(av0_2.y, 1u), subgroupBroadcast(av0_2.y, 3u), subgroupBroadcast(av0_2.y, 5u), subgroupBroadcast(av0_2.y, 7u)); } else { s0_21 = subgroupBroadcast(av0_2, 5u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.x), b00_1, acc_21_1);
+        acc_21_2 = fma(vec4<f32>(s0_21.x), b00_2, acc_21_2);
+        acc_21_3 = fma(vec4<f32>(s0_21.x), b00_3, acc_21_3);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.y), b01_1, acc_21_1);
+        acc_21_2 = fma(vec4<f32>(s0_21.y), b01_2, acc_21_2);
+        acc_21_3 = fma(vec4<f32>(s0_21.y), b01_3, acc_21_3);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.z), b02_1, acc_21_1);
+        acc_21_2 = fma(vec4<f32>(s0_21.z), b02_2, acc_21_2);
+        acc_21_3 = fma(vec4<f32>(s0_21.z), b02_3, acc_21_3);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.w), b03_1, acc_21_1);
+        acc_21_2 = fma(vec4<f32>(s0_21.w), b03_2, acc_21_2);
+        acc_21_3 = fma(vec4<f32>(s0_21.w), b03_3, acc_21_3);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(subgroupBroadcast(av0_2.z, 1u), subgroupBroadcast(av0_2.z, 3u), subgroupBroadcast(av0_2.z, 5u), subgroupBroadcast(av0_2.z, 7u)); } else { s0_22 = subgroupBroadcast(av0_2, 6u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.x), b00_1, acc_22_1);
+        acc_22_2 = fma(vec4<f32>(s0_22.x), b00_2, acc_22_2);
+        acc_22_3 = fma(vec4<f32>(s0_22.x), b00_3, acc_22_3);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.y), b01_1, acc_22_1);
+        acc_22_2 = fma(vec4<f32>(s0_22.y), b01_2, acc_22_2);
+        acc_22_3 = fma(vec4<f32>(s0_22.y), b01_3, acc_22_3);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.z), b02_1, acc_22_1);
+        acc_22_2 = fma(vec4<f32>(s0_22.z), b02_2, acc_22_2);
+        acc_22_3 = fma(vec4<f32>(s0_22.z), b02_3, acc_22_3);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.w), b03_1, acc_22_1);
+        acc_22_2 = fma(vec4<f32>(s0_22.w), b03_2, acc_22_2);
+        acc_22_3 = fma(vec4<f32>(s0_22.w), b03_3, acc_22_3);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(subgroupBroadcast(av0_2.w, 1u), subgroupBroadcast(av0_2.w, 3u), subgroupBroadcast(av0_2.w, 5u), subgroupBroadcast(av0_2.w, 7u)); } else { s0_23 = subgroupBroadcast(av0_2, 7u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.x), b00_1, acc_23_1);
+        acc_23_2 = fma(vec4<f32>(s0_23.x), b00_2, acc_23_2);
+        acc_23_3 = fma(vec4<f32>(s0_23.x), b00_3, acc_23_3);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.y), b01_1, acc_23_1);
+        acc_23_2 = fma(vec4<f32>(s0_23.y), b01_2, acc_23_2);
+        acc_23_3 = fma(vec4<f32>(s0_23.y), b01_3, acc_23_3);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.z), b02_1, acc_23_1);
+        acc_23_2 = fma(vec4<f32>(s0_23.z), b02_2, acc_23_2);
+        acc_23_3 = fma(vec4<f32>(s0_23.z), b02_3, acc_23_3);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.w), b03_1, acc_23_1);
+        acc_23_2 = fma(vec4<f32>(s0_23.w), b03_2, acc_23_2);
+        acc_23_3 = fma(vec4<f32>(s0_23.w), b03_3, acc_23_3);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(subgroupBroadcast(av0_3.x, 0u), subgroupBroadcast(av0_3.x, 2u), subgroupBroadcast(av0_3.x, 4u), subgroupBroadcast(av0_3.x, 6u)); } else { s0_24 = subgroupBroadcast(av0_3, 0u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.x), b00_1, acc_24_1);
+        acc_24_2 = fma(vec4<f32>(s0_24.x), b00_2, acc_24_2);
+        acc_24_3 = fma(vec4<f32>(s0_24.x), b00_3, acc_24_3);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.y), b01_1, acc_24_1);
+        acc_24_2 = fma(vec4<f32>(s0_24.y), b01_2, acc_24_2);
+        acc_24_3 = fma(vec4<f32>(s0_24.y), b01_3, acc_24_3);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.z), b02_1, acc_24_1);
+        acc_24_2 = fma(vec4<f32>(s0_24.z), b02_2, acc_24_2);
+        acc_24_3 = fma(vec4<f32>(s0_24.z), b02_3, acc_24_3);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.w), b03_1, acc_24_1);
+        acc_24_2 = fma(vec4<f32>(s0_24.w), b03_2, acc_24_2);
+        acc_24_3 = fma(vec4<f32>(s0_24.w), b03_3, acc_24_3);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(subgroupBroadcast(av0_3.y, 0u), subgroupBroadcast(av0_3.y, 2u), subgroupBroadcast(av0_3.y, 4u), subgroupBroadcast(av0_3.y, 6u)); } else { s0_25 = subgroupBroadcast(av0_3, 1u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.x), b00_1, acc_25_1);
+        acc_25_2 = fma(vec4<f32>(s0_25.x), b00_2, acc_25_2);
+        acc_25_3 = fma(vec4<f32>(s0_25.x), b00_3, acc_25_3);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.y), b01_1, acc_25_1);
+        acc_25_2 = fma(vec4<f32>(s0_25.y), b01_2, acc_25_2);
+        acc_25_3 = fma(vec4<f32>(s0_25.y), b01_3, acc_25_3);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.z), b02_1, acc_25_1);
+        acc_25_2 = fma(vec4<f32>(s0_25.z), b02_2, acc_25_2);
+        acc_25_3 = fma(vec4<f32>(s0_25.z), b02_3, acc_25_3);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.w), b03_1, acc_25_1);
+        acc_25_2 = fma(vec4<f32>(s0_25.w), b03_2, acc_25_2);
+        acc_25_3 = fma(vec4<f32>(s0_25.w), b03_3, acc_25_3);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(subgroupBroadcast(av0_3.z, 0u), subgroupBroadcast(av0_3.z, 2u), subgroupBroadcast(av0_3.z, 4u), subgroupBroadcast(av0_3.z, 6u)); } else { s0_26 = subgroupBroadcast(av0_3, 2u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.x), b00_1, acc_26_1);
+        acc_26_2 = fma(vec4<f32>(s0_26.x), b00_2, acc_26_2);
+        acc_26_3 = fma(vec4<f32>(s0_26.x), b00_3, acc_26_3);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.y), b01_1, acc_26_1);
+        acc_26_2 = fma(vec4<f32>(s0_26.y), b01_2, acc_26_2);
+        acc_26_3 = fma(vec4<f32>(s0_26.y), b01_3, acc_26_3);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.z), b02_1, acc_26_1);
+        acc_26_2 = fma(vec4<f32>(s0_26.z), b02_2, acc_26_2);
+        acc_26_3 = fma(vec4<f32>(s0_26.z), b02_3, acc_26_3);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.w), b03_1, acc_26_1);
+        acc_26_2 = fma(vec4<f32>(s0_26.w), b03_2, acc_26_2);
+        acc_26_3 = fma(vec4<f32>(s0_26.w), b03_3, acc_26_3);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(subgroupBroadcast(av0_3.w, 0u), subgroupBroadcast(av0_3.w, 2u), subgroupBroadcast(av0_3.w, 4u), subgroupBroadcast(av0_3.w, 6u)); } else { s0_27 = subgroupBroadcast(av0_3, 3u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.x), b00_1, acc_27_1);
+        acc_27_2 = fma(vec4<f32>(s0_27.x), b00_2, acc_27_2);
+        acc_27_3 = fma(vec4<f32>(s0_27.x), b00_3, acc_27_3);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.y), b01_1, acc_27_1);
+        acc_27_2 = fma(vec4<f32>(s0_27.y), b01_2, acc_27_2);
+        acc_27_3 = fma(vec4<f32>(s0_27.y), b01_3, acc_27_3);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.z), b02_1, acc_27_1);
+        acc_27_2 = fma(vec4<f32>(s0_27.z), b02_2, acc_27_2);
+        acc_27_3 = fma(vec4<f32>(s0_27.z), b02_3, acc_27_3);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.w), b03_1, acc_27_1);
+        acc_27_2 = fma(vec4<f32>(s0_27.w), b03_2, acc_27_2);
+        acc_27_3 = fma(vec4<f32>(s0_27.w), b03_3, acc_27_3);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(subgroupBroadcast(av0_3.x, 1u), subgroupBroadcast(av0_3.x, 3u), subgroupBroadcast(av0_3.x, 5u), subgroupBroadcast(av0_3.x, 7u)); } else { s0_28 = subgroupBroadcast(av0_3, 4u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.x), b00_1, acc_28_1);
+        acc_28_2 = fma(vec4<f32>(s0_28.x), b00_2, acc_28_2);
+        acc_28_3 = fma(vec4<f32>(s0_28.x), b00_3, acc_28_3);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.y), b01_1, acc_28_1);
+        acc_28_2 = fma(vec4<f32>(s0_28.y), b01_2, acc_28_2);
+        acc_28_3 = fma(vec4<f32>(s0_28.y), b01_3, acc_28_3);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.z), b02_1, acc_28_1);
+        acc_28_2 = fma(vec4<f32>(s0_28.z), b02_2, acc_28_2);
+        acc_28_3 = fma(vec4<f32>(s0_28.z), b02_3, acc_28_3);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.w), b03_1, acc_28_1);
+        acc_28_2 = fma(vec4<f32>(s0_28.w), b03_2, acc_28_2);
+        acc_28_3 = fma(vec4<f32>(s0_28.w), b03_3, acc_28_3);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(subgroupBroadcast(av0_3.y, 1u), subgroupBroadcast(av0_3.y, 3u), subgroupBroadcast(av0_3.y, 5u), subgroupBroadcast(av0_3.y, 7u)); } else { s0_29 = subgroupBroadcast(av0_3, 5u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.x), b00_1, acc_29_1);
+        acc_29_2 = fma(vec4<f32>(s0_29.x), b00_2, acc_29_2);
+        acc_29_3 = fma(vec4<f32>(s0_29.x), b00_3, acc_29_3);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.y), b01_1, acc_29_1);
+        acc_29_2 = fma(vec4<f32>(s0_29.y), b01_2, acc_29_2);
+        acc_29_3 = fma(vec4<f32>(s0_29.y), b01_3, acc_29_3);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.z), b02_1, acc_29_1);
+        acc_29_2 = fma(vec4<f32>(s0_29.z), b02_2, acc_29_2);
+        acc_29_3 = fma(vec4<f32>(s0_29.z), b02_3, acc_29_3);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.w), b03_1, acc_29_1);
+        acc_29_2 = fma(vec4<f32>(s0_29.w), b03_2, acc_29_2);
+        acc_29_3 = fma(vec4<f32>(s0_29.w), b03_3, acc_29_3);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(subgroupBroadcast(av0_3.z, 1u), subgroupBroadcast(av0_3.z, 3u), subgroupBroadcast(av0_3.z, 5u), subgroupBroadcast(av0_3.z, 7u)); } else { s0_30 = subgroupBroadcast(av0_3, 6u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.x), b00_1, acc_30_1);
+        acc_30_2 = fma(vec4<f32>(s0_30.x), b00_2, acc_30_2);
+        acc_30_3 = fma(vec4<f32>(s0_30.x), b00_3, acc_30_3);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.y), b01_1, acc_30_1);
+        acc_30_2 = fma(vec4<f32>(s0_30.y), b01_2, acc_30_2);
+        acc_30_3 = fma(vec4<f32>(s0_30.y), b01_3, acc_30_3);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.z), b02_1, acc_30_1);
+        acc_30_2 = fma(vec4<f32>(s0_30.z), b02_2, acc_30_2);
+        acc_30_3 = fma(vec4<f32>(s0_30.z), b02_3, acc_30_3);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.w), b03_1, acc_30_1);
+        acc_30_2 = fma(vec4<f32>(s0_30.w), b03_2, acc_30_2);
+        acc_30_3 = fma(vec4<f32>(s0_30.w), b03_3, acc_30_3);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(subgroupBroadcast(av0_3.w, 1u), subgroupBroadcast(av0_3.w, 3u), subgroupBroadcast(av0_3.w, 5u), subgroupBroadcast(av0_3.w, 7u)); } else { s0_31 = subgroupBroadcast(av0_3, 7u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.x), b00_1, acc_31_1);
+        acc_31_2 = fma(vec4<f32>(s0_31.x), b00_2, acc_31_2);
+        acc_31_3 = fma(vec4<f32>(s0_31.x), b00_3, acc_31_3);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.y), b01_1, acc_31_1);
+        acc_31_2 = fma(vec4<f32>(s0_31.y), b01_2, acc_31_2);
+        acc_31_3 = fma(vec4<f32>(s0_31.y), b01_3, acc_31_3);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.z), b02_1, acc_31_1);
+        acc_31_2 = fma(vec4<f32>(s0_31.z), b02_2, acc_31_2);
+        acc_31_3 = fma(vec4<f32>(s0_31.z), b02_3, acc_31_3);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.w), b03_1, acc_31_1);
+        acc_31_2 = fma(vec4<f32>(s0_31.w), b03_2, acc_31_2);
+        acc_31_3 = fma(vec4<f32>(s0_31.w), b03_3, acc_31_3);
+    }
+    var bv0 = vec4<f32>(0.0);
+    if BIAS { bv0 = ldbias(nq0, N); }
+    var bv1 = vec4<f32>(0.0);
+    if BIAS { bv1 = ldbias(nq1, N); }
+    var bv2 = vec4<f32>(0.0);
+    if BIAS { bv2 = ldbias(nq2, N); }
+    var bv3 = vec4<f32>(0.0);
+    if BIAS { bv3 = ldbias(nq3, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 0u < M && nq1 < N { st(cbase + (m0 + 0u) * N + nq1, N - nq1, act4(acc_0_1 + bv1)); }
+    if m0 + 0u < M && nq2 < N { st(cbase + (m0 + 0u) * N + nq2, N - nq2, act4(acc_0_2 + bv2)); }
+    if m0 + 0u < M && nq3 < N { st(cbase + (m0 + 0u) * N + nq3, N - nq3, act4(acc_0_3 + bv3)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 1u < M && nq1 < N { st(cbase + (m0 + 1u) * N + nq1, N - nq1, act4(acc_1_1 + bv1)); }
+    if m0 + 1u < M && nq2 < N { st(cbase + (m0 + 1u) * N + nq2, N - nq2, act4(acc_1_2 + bv2)); }
+    if m0 + 1u < M && nq3 < N { st(cbase + (m0 + 1u) * N + nq3, N - nq3, act4(acc_1_3 + bv3)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 2u < M && nq1 < N { st(cbase + (m0 + 2u) * N + nq1, N - nq1, act4(acc_2_1 + bv1)); }
+    if m0 + 2u < M && nq2 < N { st(cbase + (m0 + 2u) * N + nq2, N - nq2, act4(acc_2_2 + bv2)); }
+    if m0 + 2u < M && nq3 < N { st(cbase + (m0 + 2u) * N + nq3, N - nq3, act4(acc_2_3 + bv3)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 3u < M && nq1 < N { st(cbase + (m0 + 3u) * N + nq1, N - nq1, act4(acc_3_1 + bv1)); }
+    if m0 + 3u < M && nq2 < N { st(cbase + (m0 + 3u) * N + nq2, N - nq2, act4(acc_3_2 + bv2)); }
+    if m0 + 3u < M && nq3 < N { st(cbase + (m0 + 3u) * N + nq3, N - nq3, act4(acc_3_3 + bv3)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 4u < M && nq1 < N { st(cbase + (m0 + 4u) * N + nq1, N - nq1, act4(acc_4_1 + bv1)); }
+    if m0 + 4u < M && nq2 < N { st(cbase + (m0 + 4u) * N + nq2, N - nq2, act4(acc_4_2 + bv2)); }
+    if m0 + 4u < M && nq3 < N { st(cbase + (m0 + 4u) * N + nq3, N - nq3, act4(acc_4_3 + bv3)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 5u < M && nq1 < N { st(cbase + (m0 + 5u) * N + nq1, N - nq1, act4(acc_5_1 + bv1)); }
+    if m0 + 5u < M && nq2 < N { st(cbase + (m0 + 5u) * N + nq2, N - nq2, act4(acc_5_2 + bv2)); }
+    if m0 + 5u < M && nq3 < N { st(cbase + (m0 + 5u) * N + nq3, N - nq3, act4(acc_5_3 + bv3)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 6u < M && nq1 < N { st(cbase + (m0 + 6u) * N + nq1, N - nq1, act4(acc_6_1 + bv1)); }
+    if m0 + 6u < M && nq2 < N { st(cbase + (m0 + 6u) * N + nq2, N - nq2, act4(acc_6_2 + bv2)); }
+    if m0 + 6u < M && nq3 < N { st(cbase + (m0 + 6u) * N + nq3, N - nq3, act4(acc_6_3 + bv3)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 7u < M && nq1 < N { st(cbase + (m0 + 7u) * N + nq1, N - nq1, act4(acc_7_1 + bv1)); }
+    if m0 + 7u < M && nq2 < N { st(cbase + (m0 + 7u) * N + nq2, N - nq2, act4(acc_7_2 + bv2)); }
+    if m0 + 7u < M && nq3 < N { st(cbase + (m0 + 7u) * N + nq3, N - nq3, act4(acc_7_3 + bv3)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 8u < M && nq1 < N { st(cbase + (m0 + 8u) * N + nq1, N - nq1, act4(acc_8_1 + bv1)); }
+    if m0 + 8u < M && nq2 < N { st(cbase + (m0 + 8u) * N + nq2, N - nq2, act4(acc_8_2 + bv2)); }
+    if m0 + 8u < M && nq3 < N { st(cbase + (m0 + 8u) * N + nq3, N - nq3, act4(acc_8_3 + bv3)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 9u < M && nq1 < N { st(cbase + (m0 + 9u) * N + nq1, N - nq1, act4(acc_9_1 + bv1)); }
+    if m0 + 9u < M && nq2 < N { st(cbase + (m0 + 9u) * N + nq2, N - nq2, act4(acc_9_2 + bv2)); }
+    if m0 + 9u < M && nq3 < N { st(cbase + (m0 + 9u) * N + nq3, N - nq3, act4(acc_9_3 + bv3)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 10u < M && nq1 < N { st(cbase + (m0 + 10u) * N + nq1, N - nq1, act4(acc_10_1 + bv1)); }
+    if m0 + 10u < M && nq2 < N { st(cbase + (m0 + 10u) * N + nq2, N - nq2, act4(acc_10_2 + bv2)); }
+    if m0 + 10u < M && nq3 < N { st(cbase + (m0 + 10u) * N + nq3, N - nq3, act4(acc_10_3 + bv3)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 11u < M && nq1 < N { st(cbase + (m0 + 11u) * N + nq1, N - nq1, act4(acc_11_1 + bv1)); }
+    if m0 + 11u < M && nq2 < N { st(cbase + (m0 + 11u) * N + nq2, N - nq2, act4(acc_11_2 + bv2)); }
+    if m0 + 11u < M && nq3 < N { st(cbase + (m0 + 11u) * N + nq3, N - nq3, act4(acc_11_3 + bv3)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 12u < M && nq1 < N { st(cbase + (m0 + 12u) * N + nq1, N - nq1, act4(acc_12_1 + bv1)); }
+    if m0 + 12u < M && nq2 < N { st(cbase + (m0 + 12u) * N + nq2, N - nq2, act4(acc_12_2 + bv2)); }
+    if m0 + 12u < M && nq3 < N { st(cbase + (m0 + 12u) * N + nq3, N - nq3, act4(acc_12_3 + bv3)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 13u < M && nq1 < N { st(cbase + (m0 + 13u) * N + nq1, N - nq1, act4(acc_13_1 + bv1)); }
+    if m0 + 13u < M && nq2 < N { st(cbase + (m0 + 13u) * N + nq2, N - nq2, act4(acc_13_2 + bv2)); }
+    if m0 + 13u < M && nq3 < N { st(cbase + (m0 + 13u) * N + nq3, N - nq3, act4(acc_13_3 + bv3)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 14u < M && nq1 < N { st(cbase + (m0 + 14u) * N + nq1, N - nq1, act4(acc_14_1 + bv1)); }
+    if m0 + 14u < M && nq2 < N { st(cbase + (m0 + 14u) * N + nq2, N - nq2, act4(acc_14_2 + bv2)); }
+    if m0 + 14u < M && nq3 < N { st(cbase + (m0 + 14u) * N + nq3, N - nq3, act4(acc_14_3 + bv3)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
+    if m0 + 15u < M && nq2 < N { st(cbase + (m0 + 15u) * N + nq2, N - nq2, act4(acc_15_2 + bv2)); }
+    if m0 + 15u < M && nq3 < N { st(cbase + (m0 + 15u) * N + nq3, N - nq3, act4(acc_15_3 + bv3)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 16u < M && nq1 < N { st(cbase + (m0 + 16u) * N + nq1, N - nq1, act4(acc_16_1 + bv1)); }
+    if m0 + 16u < M && nq2 < N { st(cbase + (m0 + 16u) * N + nq2, N - nq2, act4(acc_16_2 + bv2)); }
+    if m0 + 16u < M && nq3 < N { st(cbase + (m0 + 16u) * N + nq3, N - nq3, act4(acc_16_3 + bv3)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 17u < M && nq1 < N { st(cbase + (m0 + 17u) * N + nq1, N - nq1, act4(acc_17_1 + bv1)); }
+    if m0 + 17u < M && nq2 < N { st(cbase + (m0 + 17u) * N + nq2, N - nq2, act4(acc_17_2 + bv2)); }
+    if m0 + 17u < M && nq3 < N { st(cbase + (m0 + 17u) * N + nq3, N - nq3, act4(acc_17_3 + bv3)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 18u < M && nq1 < N { st(cbase + (m0 + 18u) * N + nq1, N - nq1, act4(acc_18_1 + bv1)); }
+    if m0 + 18u < M && nq2 < N { st(cbase + (m0 + 18u) * N + nq2, N - nq2, act4(acc_18_2 + bv2)); }
+    if m0 + 18u < M && nq3 < N { st(cbase + (m0 + 18u) * N + nq3, N - nq3, act4(acc_18_3 + bv3)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 19u < M && nq1 < N { st(cbase + (m0 + 19u) * N + nq1, N - nq1, act4(acc_19_1 + bv1)); }
+    if m0 + 19u < M && nq2 < N { st(cbase + (m0 + 19u) * N + nq2, N - nq2, act4(acc_19_2 + bv2)); }
+    if m0 + 19u < M && nq3 < N { st(cbase + (m0 + 19u) * N + nq3, N - nq3, act4(acc_19_3 + bv3)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 20u < M && nq1 < N { st(cbase + (m0 + 20u) * N + nq1, N - nq1, act4(acc_20_1 + bv1)); }
+    if m0 + 20u < M && nq2 < N { st(cbase + (m0 + 20u) * N + nq2, N - nq2, act4(acc_20_2 + bv2)); }
+    if m0 + 20u < M && nq3 < N { st(cbase + (m0 + 20u) * N + nq3, N - nq3, act4(acc_20_3 + bv3)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 21u < M && nq1 < N { st(cbase + (m0 + 21u) * N + nq1, N - nq1, act4(acc_21_1 + bv1)); }
+    if m0 + 21u < M && nq2 < N { st(cbase + (m0 + 21u) * N + nq2, N - nq2, act4(acc_21_2 + bv2)); }
+    if m0 + 21u < M && nq3 < N { st(cbase + (m0 + 21u) * N + nq3, N - nq3, act4(acc_21_3 + bv3)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 22u < M && nq1 < N { st(cbase + (m0 + 22u) * N + nq1, N - nq1, act4(acc_22_1 + bv1)); }
+    if m0 + 22u < M && nq2 < N { st(cbase + (m0 + 22u) * N + nq2, N - nq2, act4(acc_22_2 + bv2)); }
+    if m0 + 22u < M && nq3 < N { st(cbase + (m0 + 22u) * N + nq3, N - nq3, act4(acc_22_3 + bv3)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 23u < M && nq1 < N { st(cbase + (m0 + 23u) * N + nq1, N - nq1, act4(acc_23_1 + bv1)); }
+    if m0 + 23u < M && nq2 < N { st(cbase + (m0 + 23u) * N + nq2, N - nq2, act4(acc_23_2 + bv2)); }
+    if m0 + 23u < M && nq3 < N { st(cbase + (m0 + 23u) * N + nq3, N - nq3, act4(acc_23_3 + bv3)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 24u < M && nq1 < N { st(cbase + (m0 + 24u) * N + nq1, N - nq1, act4(acc_24_1 + bv1)); }
+    if m0 + 24u < M && nq2 < N { st(cbase + (m0 + 24u) * N + nq2, N - nq2, act4(acc_24_2 + bv2)); }
+    if m0 + 24u < M && nq3 < N { st(cbase + (m0 + 24u) * N + nq3, N - nq3, act4(acc_24_3 + bv3)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 25u < M && nq1 < N { st(cbase + (m0 + 25u) * N + nq1, N - nq1, act4(acc_25_1 + bv1)); }
+    if m0 + 25u < M && nq2 < N { st(cbase + (m0 + 25u) * N + nq2, N - nq2, act4(acc_25_2 + bv2)); }
+    if m0 + 25u < M && nq3 < N { st(cbase + (m0 + 25u) * N + nq3, N - nq3, act4(acc_25_3 + bv3)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 26u < M && nq1 < N { st(cbase + (m0 + 26u) * N + nq1, N - nq1, act4(acc_26_1 + bv1)); }
+    if m0 + 26u < M && nq2 < N { st(cbase + (m0 + 26u) * N + nq2, N - nq2, act4(acc_26_2 + bv2)); }
+    if m0 + 26u < M && nq3 < N { st(cbase + (m0 + 26u) * N + nq3, N - nq3, act4(acc_26_3 + bv3)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 27u < M && nq1 < N { st(cbase + (m0 + 27u) * N + nq1, N - nq1, act4(acc_27_1 + bv1)); }
+    if m0 + 27u < M && nq2 < N { st(cbase + (m0 + 27u) * N + nq2, N - nq2, act4(acc_27_2 + bv2)); }
+    if m0 + 27u < M && nq3 < N { st(cbase + (m0 + 27u) * N + nq3, N - nq3, act4(acc_27_3 + bv3)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 28u < M && nq1 < N { st(cbase + (m0 + 28u) * N + nq1, N - nq1, act4(acc_28_1 + bv1)); }
+    if m0 + 28u < M && nq2 < N { st(cbase + (m0 + 28u) * N + nq2, N - nq2, act4(acc_28_2 + bv2)); }
+    if m0 + 28u < M && nq3 < N { st(cbase + (m0 + 28u) * N + nq3, N - nq3, act4(acc_28_3 + bv3)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 29u < M && nq1 < N { st(cbase + (m0 + 29u) * N + nq1, N - nq1, act4(acc_29_1 + bv1)); }
+    if m0 + 29u < M && nq2 < N { st(cbase + (m0 + 29u) * N + nq2, N - nq2, act4(acc_29_2 + bv2)); }
+    if m0 + 29u < M && nq3 < N { st(cbase + (m0 + 29u) * N + nq3, N - nq3, act4(acc_29_3 + bv3)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 30u < M && nq1 < N { st(cbase + (m0 + 30u) * N + nq1, N - nq1, act4(acc_30_1 + bv1)); }
+    if m0 + 30u < M && nq2 < N { st(cbase + (m0 + 30u) * N + nq2, N - nq2, act4(acc_30_2 + bv2)); }
+    if m0 + 30u < M && nq3 < N { st(cbase + (m0 + 30u) * N + nq3, N - nq3, act4(acc_30_3 + bv3)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 31u < M && nq1 < N { st(cbase + (m0 + 31u) * N + nq1, N - nq1, act4(acc_31_1 + bv1)); }
+    if m0 + 31u < M && nq2 < N { st(cbase + (m0 + 31u) * N + nq2, N - nq2, act4(acc_31_2 + bv2)); }
+    if m0 + 31u < M && nq3 < N { st(cbase + (m0 + 31u) * N + nq3, N - nq3, act4(acc_31_3 + bv3)); }
+}
+
+// 64 x 64 tile per workgroup of 8 lanes (A rows by subgroupBroadcast), A and B from textures, 8 k-steps per loop trip
+@compute @workgroup_size(8)
+fn mm_sgt8_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let M = prm(0u); let N = prm(1u); let K = prm(2u);
+    let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
+    let m0 = wid.y * 64u; let n0 = wid.x * 64u;
+    let nq0 = n0 + 0u + 4u * l;
+    let nc0 = min(nq0, max(N, 4u) - 4u);
+    let nq1 = n0 + 32u + 4u * l;
+    let nc1 = min(nq1, max(N, 4u) - 4u);
+    var ra0: u32;
+    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l % 2u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
+    var ra1: u32;
+    if TRANS_A { ra1 = min(m0 + 8u + 4u * (l % 2u), M - 4u); } else { ra1 = min(m0 + 8u + l, M - 1u); }
+    var ra2: u32;
+    if TRANS_A { ra2 = min(m0 + 16u + 4u * (l % 2u), M - 4u); } else { ra2 = min(m0 + 16u + l, M - 1u); }
+    var ra3: u32;
+    if TRANS_A { ra3 = min(m0 + 24u + 4u * (l % 2u), M - 4u); } else { ra3 = min(m0 + 24u + l, M - 1u); }
+    var ra4: u32;
+    if TRANS_A { ra4 = min(m0 + 32u + 4u * (l % 2u), M - 4u); } else { ra4 = min(m0 + 32u + l, M - 1u); }
+    var ra5: u32;
+    if TRANS_A { ra5 = min(m0 + 40u + 4u * (l % 2u), M - 4u); } else { ra5 = min(m0 + 40u + l, M - 1u); }
+    var ra6: u32;
+    if TRANS_A { ra6 = min(m0 + 48u + 4u * (l % 2u), M - 4u); } else { ra6 = min(m0 + 48u + l, M - 1u); }
+    var ra7: u32;
+    if TRANS_A { ra7 = min(m0 + 56u + 4u * (l % 2u), M - 4u); } else { ra7 = min(m0 + 56u + l, M - 1u); }
+    var acc_0_0 = vec4<f32>(0.0);
+    var acc_0_1 = vec4<f32>(0.0);
+    var acc_1_0 = vec4<f32>(0.0);
+    var acc_1_1 = vec4<f32>(0.0);
+    var acc_2_0 = vec4<f32>(0.0);
+    var acc_2_1 = vec4<f32>(0.0);
+    var acc_3_0 = vec4<f32>(0.0);
+    var acc_3_1 = vec4<f32>(0.0);
+    var acc_4_0 = vec4<f32>(0.0);
+    var acc_4_1 = vec4<f32>(0.0);
+    var acc_5_0 = vec4<f32>(0.0);
+    var acc_5_1 = vec4<f32>(0.0);
+    var acc_6_0 = vec4<f32>(0.0);
+    var acc_6_1 = vec4<f32>(0.0);
+    var acc_7_0 = vec4<f32>(0.0);
+    var acc_7_1 = vec4<f32>(0.0);
+    var acc_8_0 = vec4<f32>(0.0);
+    var acc_8_1 = vec4<f32>(0.0);
+    var acc_9_0 = vec4<f32>(0.0);
+    var acc_9_1 = vec4<f32>(0.0);
+    var acc_10_0 = vec4<f32>(0.0);
+    var acc_10_1 = vec4<f32>(0.0);
+    var acc_11_0 = vec4<f32>(0.0);
+    var acc_11_1 = vec4<f32>(0.0);
+    var acc_12_0 = vec4<f32>(0.0);
+    var acc_12_1 = vec4<f32>(0.0);
+    var acc_13_0 = vec4<f32>(0.0);
+    var acc_13_1 = vec4<f32>(0.0);
+    var acc_14_0 = vec4<f32>(0.0);
+    var acc_14_1 = vec4<f32>(0.0);
+    var acc_15_0 = vec4<f32>(0.0);
+    var acc_15_1 = vec4<f32>(0.0);
+    var acc_16_0 = vec4<f32>(0.0);
+    var acc_16_1 = vec4<f32>(0.0);
+    var acc_17_0 = vec4<f32>(0.0);
+    var acc_17_1 = vec4<f32>(0.0);
+    var acc_18_0 = vec4<f32>(0.0);
+    var acc_18_1 = vec4<f32>(0.0);
+    var acc_19_0 = vec4<f32>(0.0);
+    var acc_19_1 = vec4<f32>(0.0);
+    var acc_20_0 = vec4<f32>(0.0);
+    var acc_20_1 = vec4<f32>(0.0);
+    var acc_21_0 = vec4<f32>(0.0);
+    var acc_21_1 = vec4<f32>(0.0);
+    var acc_22_0 = vec4<f32>(0.0);
+    var acc_22_1 = vec4<f32>(0.0);
+    var acc_23_0 = vec4<f32>(0.0);
+    var acc_23_1 = vec4<f32>(0.0);
+    var acc_24_0 = vec4<f32>(0.0);
+    var acc_24_1 = vec4<f32>(0.0);
+    var acc_25_0 = vec4<f32>(0.0);
+    var acc_25_1 = vec4<f32>(0.0);
+    var acc_26_0 = vec4<f32>(0.0);
+    var acc_26_1 = vec4<f32>(0.0);
+    var acc_27_0 = vec4<f32>(0.0);
+    var acc_27_1 = vec4<f32>(0.0);
+    var acc_28_0 = vec4<f32>(0.0);
+    var acc_28_1 = vec4<f32>(0.0);
+    var acc_29_0 = vec4<f32>(0.0);
+    var acc_29_1 = vec4<f32>(0.0);
+    var acc_30_0 = vec4<f32>(0.0);
+    var acc_30_1 = vec4<f32>(0.0);
+    var acc_31_0 = vec4<f32>(0.0);
+    var acc_31_1 = vec4<f32>(0.0);
+    var acc_32_0 = vec4<f32>(0.0);
+    var acc_32_1 = vec4<f32>(0.0);
+    var acc_33_0 = vec4<f32>(0.0);
+    var acc_33_1 = vec4<f32>(0.0);
+    var acc_34_0 = vec4<f32>(0.0);
+    var acc_34_1 = vec4<f32>(0.0);
+    var acc_35_0 = vec4<f32>(0.0);
+    var acc_35_1 = vec4<f32>(0.0);
+    var acc_36_0 = vec4<f32>(0.0);
+    var acc_36_1 = vec4<f32>(0.0);
+    var acc_37_0 = vec4<f32>(0.0);
+    var acc_37_1 = vec4<f32>(0.0);
+    var acc_38_0 = vec4<f32>(0.0);
+    var acc_38_1 = vec4<f32>(0.0);
+    var acc_39_0 = vec4<f32>(0.0);
+    var acc_39_1 = vec4<f32>(0.0);
+    var acc_40_0 = vec4<f32>(0.0);
+    var acc_40_1 = vec4<f32>(0.0);
+    var acc_41_0 = vec4<f32>(0.0);
+    var acc_41_1 = vec4<f32>(0.0);
+    var acc_42_0 = vec4<f32>(0.0);
+    var acc_42_1 = vec4<f32>(0.0);
+    var acc_43_0 = vec4<f32>(0.0);
+    var acc_43_1 = vec4<f32>(0.0);
+    var acc_44_0 = vec4<f32>(0.0);
+    var acc_44_1 = vec4<f32>(0.0);
+    var acc_45_0 = vec4<f32>(0.0);
+    var acc_45_1 = vec4<f32>(0.0);
+    var acc_46_0 = vec4<f32>(0.0);
+    var acc_46_1 = vec4<f32>(0.0);
+    var acc_47_0 = vec4<f32>(0.0);
+    var acc_47_1 = vec4<f32>(0.0);
+    var acc_48_0 = vec4<f32>(0.0);
+    var acc_48_1 = vec4<f32>(0.0);
+    var acc_49_0 = vec4<f32>(0.0);
+    var acc_49_1 = vec4<f32>(0.0);
+    var acc_50_0 = vec4<f32>(0.0);
+    var acc_50_1 = vec4<f32>(0.0);
+    var acc_51_0 = vec4<f32>(0.0);
+    var acc_51_1 = vec4<f32>(0.0);
+    var acc_52_0 = vec4<f32>(0.0);
+    var acc_52_1 = vec4<f32>(0.0);
+    var acc_53_0 = vec4<f32>(0.0);
+    var acc_53_1 = vec4<f32>(0.0);
+    var acc_54_0 = vec4<f32>(0.0);
+    var acc_54_1 = vec4<f32>(0.0);
+    var acc_55_0 = vec4<f32>(0.0);
+    var acc_55_1 = vec4<f32>(0.0);
+    var acc_56_0 = vec4<f32>(0.0);
+    var acc_56_1 = vec4<f32>(0.0);
+    var acc_57_0 = vec4<f32>(0.0);
+    var acc_57_1 = vec4<f32>(0.0);
+    var acc_58_0 = vec4<f32>(0.0);
+    var acc_58_1 = vec4<f32>(0.0);
+    var acc_59_0 = vec4<f32>(0.0);
+    var acc_59_1 = vec4<f32>(0.0);
+    var acc_60_0 = vec4<f32>(0.0);
+    var acc_60_1 = vec4<f32>(0.0);
+    var acc_61_0 = vec4<f32>(0.0);
+    var acc_61_1 = vec4<f32>(0.0);
+    var acc_62_0 = vec4<f32>(0.0);
+    var acc_62_1 = vec4<f32>(0.0);
+    var acc_63_0 = vec4<f32>(0.0);
+    var acc_63_1 = vec4<f32>(0.0);
+    for (var k = 0u; k < K; k += 8u) {
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_0 = lb_tex((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_tex((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_tex((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_tex((bbase + (k + 3u) * N + nc0) >> 2u);
+        }
+        var b00_1: vec4<f32>;
+        var b01_1: vec4<f32>;
+        var b02_1: vec4<f32>;
+        var b03_1: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u);
+            b00_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_1 = lb_tex((bbase + (k + 0u) * N + nc1) >> 2u);
+            b01_1 = lb_tex((bbase + (k + 1u) * N + nc1) >> 2u);
+            b02_1 = lb_tex((bbase + (k + 2u) * N + nc1) >> 2u);
+            b03_1 = lb_tex((bbase + (k + 3u) * N + nc1) >> 2u);
+        }
+        var av0_0: vec4<f32>;
+        if TRANS_A { av0_0 = la_tex((abase + (k + l / 2u) * M + ra0) >> 2u); } else { av0_0 = la_tex((abase + ra0 * K + k) >> 2u); }
+        var av0_1: vec4<f32>;
+        if TRANS_A { av0_1 = la_tex((abase + (k + l / 2u) * M + ra1) >> 2u); } else { av0_1 = la_tex((abase + ra1 * K + k) >> 2u); }
+        var av0_2: vec4<f32>;
+        if TRANS_A { av0_2 = la_tex((abase + (k + l / 2u) * M + ra2) >> 2u); } else { av0_2 = la_tex((abase + ra2 * K + k) >> 2u); }
+        var av0_3: vec4<f32>;
+        if TRANS_A { av0_3 = la_tex((abase + (k + l / 2u) * M + ra3) >> 2u); } else { av0_3 = la_tex((abase + ra3 * K + k) >> 2u); }
+        var av0_4: vec4<f32>;
+        if TRANS_A { av0_4 = la_tex((abase + (k + l / 2u) * M + ra4) >> 2u); } else { av0_4 = la_tex((abase + ra4 * K + k) >> 2u); }
+        var av0_5: vec4<f32>;
+        if TRANS_A { av0_5 = la_tex((abase + (k + l / 2u) * M + ra5) >> 2u); } else { av0_5 = la_tex((abase + ra5 * K + k) >> 2u); }
+        var av0_6: vec4<f32>;
+        if TRANS_A { av0_6 = la_tex((abase + (k + l / 2u) * M + ra6) >> 2u); } else { av0_6 = la_tex((abase + ra6 * K + k) >> 2u); }
+        var av0_7: vec4<f32>;
+        if TRANS_A { av0_7 = la_tex((abase + (k + l / 2u) * M + ra7) >> 2u); } else { av0_7 = la_tex((abase + ra7 * K + k) >> 2u); }
+        var b10_0: vec4<f32>;
+        var b11_0: vec4<f32>;
+        var b12_0: vec4<f32>;
+        var b13_0: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq0 + 0u, N - 1u) * K + (k + 4u)) >> 2u);
+            let t1 = lb_tex((bbase + min(nq0 + 1u, N - 1u) * K + (k + 4u)) >> 2u);
+            let t2 = lb_tex((bbase + min(nq0 + 2u, N - 1u) * K + (k + 4u)) >> 2u);
+            let t3 = lb_tex((bbase + min(nq0 + 3u, N - 1u) * K + (k + 4u)) >> 2u);
+            b10_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b11_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b12_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b13_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b10_0 = lb_tex((bbase + ((k + 4u) + 0u) * N + nc0) >> 2u);
+            b11_0 = lb_tex((bbase + ((k + 4u) + 1u) * N + nc0) >> 2u);
+            b12_0 = lb_tex((bbase + ((k + 4u) + 2u) * N + nc0) >> 2u);
+            b13_0 = lb_tex((bbase + ((k + 4u) + 3u) * N + nc0) >> 2u);
+        }
+        var b10_1: vec4<f32>;
+        var b11_1: vec4<f32>;
+        var b12_1: vec4<f32>;
+        var b13_1: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq1 + 0u, N - 1u) * K + (k + 4u)) >> 2u);
+            let t1 = lb_tex((bbase + min(nq1 + 1u, N - 1u) * K + (k + 4u)) >> 2u);
+            let t2 = lb_tex((bbase + min(nq1 + 2u, N - 1u) * K + (k + 4u)) >> 2u);
+            let t3 = lb_tex((bbase + min(nq1 + 3u, N - 1u) * K + (k + 4u)) >> 2u);
+            b10_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b11_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b12_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b13_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b10_1 = lb_tex((bbase + ((k + 4u) + 0u) * N + nc1) >> 2u);
+            b11_1 = lb_tex((bbase + ((k + 4u) + 1u) * N + nc1) >> 2u);
+            b12_1 = lb_tex((bbase + ((k + 4u) + 2u) * N + nc1) >> 2u);
+            b13_1 = lb_tex((bbase + ((k + 4u) + 3u) * N + nc1) >> 2u);
+        }
+        var av1_0: vec4<f32>;
+        if TRANS_A { av1_0 = la_tex((abase + ((k + 4u) + l / 2u) * M + ra0) >> 2u); } else { av1_0 = la_tex((abase + ra0 * K + (k + 4u)) >> 2u); }
+        var av1_1: vec4<f32>;
+        if TRANS_A { av1_1 = la_tex((abase + ((k + 4u) + l / 2u) * M + ra1) >> 2u); } else { av1_1 = la_tex((abase + ra1 * K + (k + 4u)) >> 2u); }
+        var av1_2: vec4<f32>;
+        if TRANS_A { av1_2 = la_tex((abase + ((k + 4u) + l / 2u) * M + ra2) >> 2u); } else { av1_2 = la_tex((abase + ra2 * K + (k + 4u)) >> 2u); }
+        var av1_3: vec4<f32>;
+        if TRANS_A { av1_3 = la_tex((abase + ((k + 4u) + l / 2u) * M + ra3) >> 2u); } else { av1_3 = la_tex((abase + ra3 * K + (k + 4u)) >> 2u); }
+        var av1_4: vec4<f32>;
+        if TRANS_A { av1_4 = la_tex((abase + ((k + 4u) + l / 2u) * M + ra4) >> 2u); } else { av1_4 = la_tex((abase + ra4 * K + (k + 4u)) >> 2u); }
+        var av1_5: vec4<f32>;
+        if TRANS_A { av1_5 = la_tex((abase + ((k + 4u) + l / 2u) * M + ra5) >> 2u); } else { av1_5 = la_tex((abase + ra5 * K + (k + 4u)) >> 2u); }
+        var av1_6: vec4<f32>;
+        if TRANS_A { av1_6 = la_tex((abase + ((k + 4u) + l / 2u) * M + ra6) >> 2u); } else { av1_6 = la_tex((abase + ra6 * K + (k + 4u)) >> 2u); }
+        var av1_7: vec4<f32>;
+        if TRANS_A { av1_7 = la_tex((abase + ((k + 4u) + l / 2u) * M + ra7) >> 2u); } else { av1_7 = la_tex((abase + ra7 * K + (k + 4u)) >> 2u); }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(subgroupBroadcast(av0_0.x, 0u), subgroupBroadcast(av0_0.x, 2u), subgroupBroadcast(av0_0.x, 4u), subgroupBroadcast(av0_0.x, 6u)); } else { s0_0 = subgroupBroadcast(av0_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.x), b00_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.y), b01_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.z), b02_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.w), b03_1, acc_0_1);
+        var s1_0: vec4<f32>;
+        if TRANS_A { s1_0 = vec4<f32>(subgroupBroadcast(av1_0.x, 0u), subgroupBroadcast(av1_0.x, 2u), subgroupBroadcast(av1_0.x, 4u), subgroupBroadcast(av1_0.x, 6u)); } else { s1_0 = subgroupBroadcast(av1_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s1_0.x), b10_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s1_0.x), b10_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s1_0.y), b11_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s1_0.y), b11_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s1_0.z), b12_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s1_0.z), b12_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s1_0.w), b13_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s1_0.w), b13_1, acc_0_1);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(subgroupBroadcast(av0_0.y, 0u), subgroupBroadcast(av0_0.y, 2u), subgroupBroadcast(av0_0.y, 4u), subgroupBroadcast(av0_0.y, 6u)); } else { s0_1 = subgroupBroadcast(av0_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.x), b00_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.y), b01_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.z), b02_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.w), b03_1, acc_1_1);
+        var s1_1: vec4<f32>;
+        if TRANS_A { s1_1 = vec4<f32>(subgroupBroadcast(av1_0.y, 0u), subgroupBroadcast(av1_0.y, 2u), subgroupBroadcast(av1_0.y, 4u), subgroupBroadcast(av1_0.y, 6u)); } else { s1_1 = subgroupBroadcast(av1_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s1_1.x), b10_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s1_1.x), b10_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s1_1.y), b11_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s1_1.y), b11_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s1_1.z), b12_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s1_1.z), b12_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s1_1.w), b13_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s1_1.w), b13_1, acc_1_1);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(subgroupBroadcast(av0_0.z, 0u), subgroupBroadcast(av0_0.z, 2u), subgroupBroadcast(av0_0.z, 4u), subgroupBroadcast(av0_0.z, 6u)); } else { s0_2 = subgroupBroadcast(av0_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.x), b00_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.y), b01_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.z), b02_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.w), b03_1, acc_2_1);
+        var s1_2: vec4<f32>;
+        if TRANS_A { s1_2 = vec4<f32>(subgroupBroadcast(av1_0.z, 0u), subgroupBroadcast(av1_0.z, 2u), subgroupBroadcast(av1_0.z, 4u), subgroupBroadcast(av1_0.z, 6u)); } else { s1_2 = subgroupBroadcast(av1_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s1_2.x), b10_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s1_2.x), b10_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s1_2.y), b11_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s1_2.y), b11_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s1_2.z), b12_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s1_2.z), b12_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s1_2.w), b13_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s1_2.w), b13_1, acc_2_1);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(subgroupBroadcast(av0_0.w, 0u), subgroupBroadcast(av0_0.w, 2u), subgroupBroadcast(av0_0.w, 4u), subgroupBroadcast(av0_0.w, 6u)); } else { s0_3 = subgroupBroadcast(av0_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.x), b00_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.y), b01_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.z), b02_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.w), b03_1, acc_3_1);
+        var s1_3: vec4<f32>;
+        if TRANS_A { s1_3 = vec4<f32>(subgroupBroadcast(av1_0.w, 0u), subgroupBroadcast(av1_0.w, 2u), subgroupBroadcast(av1_0.w, 4u), subgroupBroadcast(av1_0.w, 6u)); } else { s1_3 = subgroupBroadcast(av1_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s1_3.x), b10_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s1_3.x), b10_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s1_3.y), b11_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s1_3.y), b11_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s1_3.z), b12_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s1_3.z), b12_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s1_3.w), b13_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s1_3.w), b13_1, acc_3_1);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(subgroupBroadcast(av0_0.x, 1u), subgroupBroadcast(av0_0.x, 3u), subgroupBroadcast(av0_0.x, 5u), subgroupBroadcast(av0_0.x, 7u)); } else { s0_4 = subgroupBroadcast(av0_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.x), b00_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.y), b01_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.z), b02_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.w), b03_1, acc_4_1);
+        var s1_4: vec4<f32>;
+        if TRANS_A { s1_4 = vec4<f32>(subgroupBroadcast(av1_0.x, 1u), subgroupBroadcast(av1_0.x, 3u), subgroupBroadcast(av1_0.x, 5u), subgroupBroadcast(av1_0.x, 7u)); } else { s1_4 = subgroupBroadcast(av1_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s1_4.x), b10_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s1_4.x), b10_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s1_4.y), b11_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s1_4.y), b11_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s1_4.z), b12_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s1_4.z), b12_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s1_4.w), b13_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s1_4.w), b13_1, acc_4_1);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(subgroupBroadcast(av0_0.y, 1u), subgroupBroadcast(av0_0.y, 3u), subgroupBroadcast(av0_0.y, 5u), subgroupBroadcast(av0_0.y, 7u)); } else { s0_5 = subgroupBroadcast(av0_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.x), b00_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.y), b01_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.z), b02_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.w), b03_1, acc_5_1);
+        var s1_5: vec4<f32>;
+        if TRANS_A { s1_5 = vec4<f32>(subgroupBroadcast(av1_0.y, 1u), subgroupBroadcast(av1_0.y, 3u), subgroupBroadcast(av1_0.y, 5u), subgroupBroadcast(av1_0.y, 7u)); } else { s1_5 = subgroupBroadcast(av1_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s1_5.x), b10_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s1_5.x), b10_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s1_5.y), b11_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s1_5.y), b11_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s1_5.z), b12_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s1_5.z), b12_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s1_5.w), b13_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s1_5.w), b13_1, acc_5_1);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(subgroupBroadcast(av0_0.z, 1u), subgroupBroadcast(av0_0.z, 3u), subgroupBroadcast(av0_0.z, 5u), subgroupBroadcast(av0_0.z, 7u)); } else { s0_6 = subgroupBroadcast(av0_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.x), b00_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.y), b01_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.z), b02_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.w), b03_1, acc_6_1);
+        var s1_6: vec4<f32>;
+        if TRANS_A { s1_6 = vec4<f32>(subgroupBroadcast(av1_0.z, 1u), subgroupBroadcast(av1_0.z, 3u), subgroupBroadcast(av1_0.z, 5u), subgroupBroadcast(av1_0.z, 7u)); } else { s1_6 = subgroupBroadcast(av1_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s1_6.x), b10_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s1_6.x), b10_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s1_6.y), b11_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s1_6.y), b11_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s1_6.z), b12_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s1_6.z), b12_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s1_6.w), b13_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s1_6.w), b13_1, acc_6_1);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(subgroupBroadcast(av0_0.w, 1u), subgroupBroadcast(av0_0.w, 3u), subgroupBroadcast(av0_0.w, 5u), subgroupBroadcast(av0_0.w, 7u)); } else { s0_7 = subgroupBroadcast(av0_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.x), b00_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.y), b01_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.z), b02_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.w), b03_1, acc_7_1);
+        var s1_7: vec4<f32>;
+        if TRANS_A { s1_7 = vec4<f32>(subgroupBroadcast(av1_0.w, 1u), subgroupBroadcast(av1_0.w, 3u), subgroupBroadcast(av1_0.w, 5u), subgroupBroadcast(av1_0.w, 7u)); } else { s1_7 = subgroupBroadcast(av1_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s1_7.x), b10_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s1_7.x), b10_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s1_7.y), b11_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s1_7.y), b11_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s1_7.z), b12_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s1_7.z), b12_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s1_7.w), b13_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s1_7.w), b13_1, acc_7_1);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(subgroupBroadcast(av0_1.x, 0u), subgroupBroadcast(av0_1.x, 2u), subgroupBroadcast(av0_1.x, 4u), subgroupBroadcast(av0_1.x, 6u)); } else { s0_8 = subgroupBroadcast(av0_1, 0u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.x), b00_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.y), b01_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.z), b02_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.w), b03_1, acc_8_1);
+        var s1_8: vec4<f32>;
+        if TRANS_A { s1_8 = vec4<f32>(subgroupBroadcast(av1_1.x, 0u), subgroupBroadcast(av1_1.x, 2u), subgroupBroadcast(av1_1.x, 4u), subgroupBroadcast(av1_1.x, 6u)); } else { s1_8 = subgroupBroadcast(av1_1, 0u); }
+        acc_8_0 = fma(vec4<f32>(s1_8.x), b10_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s1_8.x), b10_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s1_8.y), b11_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s1_8.y), b11_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s1_8.z), b12_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s1_8.z), b12_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s1_8.w), b13_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s1_8.w), b13_1, acc_8_1);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(subgroupBroadcast(av0_1.y, 0u), subgroupBroadcast(av0_1.y, 2u), subgroupBroadcast(av0_1.y, 4u), subgroupBroadcast(av0_1.y, 6u)); } else { s0_9 = subgroupBroadcast(av0_1, 1u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.x), b00_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.y), b01_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.z), b02_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.w), b03_1, acc_9_1);
+        var s1_9: vec4<f32>;
+        if TRANS_A { s1_9 = vec4<f32>(subgroupBroadcast(av1_1.y, 0u), subgroupBroadcast(av1_1.y, 2u), subgroupBroadcast(av1_1.y, 4u), subgroupBroadcast(av1_1.y, 6u)); } else { s1_9 = subgroupBroadcast(av1_1, 1u); }
+        acc_9_0 = fma(vec4<f32>(s1_9.x), b10_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s1_9.x), b10_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s1_9.y), b11_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s1_9.y), b11_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s1_9.z), b12_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s1_9.z), b12_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s1_9.w), b13_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s1_9.w), b13_1, acc_9_1);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(subgroupBroadcast(av0_1.z, 0u), subgroupBroadcast(av0_1.z, 2u), subgroupBroadcast(av0_1.z, 4u), subgroupBroadcast(av0_1.z, 6u)); } else { s0_10 = subgroupBroadcast(av0_1, 2u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.x), b00_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.y), b01_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.z), b02_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.w), b03_1, acc_10_1);
+        var s1_10: vec4<f32>;
+        if TRANS_A { s1_10 = vec4<f32>(subgroupBroadcast(av1_1.z, 0u), subgroupBroadcast(av1_1.z, 2u), subgroupBroadcast(av1_1.z, 4u), subgroupBroadcast(av1_1.z, 6u)); } else { s1_10 = subgroupBroadcast(av1_1, 2u); }
+        acc_10_0 = fma(vec4<f32>(s1_10.x), b10_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s1_10.x), b10_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s1_10.y), b11_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s1_10.y), b11_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s1_10.z), b12_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s1_10.z), b12_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s1_10.w), b13_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s1_10.w), b13_1, acc_10_1);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(subgroupBroadcast(av0_1.w, 0u), subgroupBroadcast(av0_1.w, 2u), subgroupBroadcast(av0_1.w, 4u), subgroupBroadcast(av0_1.w, 6u)); } else { s0_11 = subgroupBroadcast(av0_1, 3u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.x), b00_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.y), b01_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.z), b02_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.w), b03_1, acc_11_1);
+        var s1_11: vec4<f32>;
+        if TRANS_A { s1_11 = vec4<f32>(subgroupBroadcast(av1_1.w, 0u), subgroupBroadcast(av1_1.w, 2u), subgroupBroadcast(av1_1.w, 4u), subgroupBroadcast(av1_1.w, 6u)); } else { s1_11 = subgroupBroadcast(av1_1, 3u); }
+        acc_11_0 = fma(vec4<f32>(s1_11.x), b10_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s1_11.x), b10_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s1_11.y), b11_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s1_11.y), b11_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s1_11.z), b12_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s1_11.z), b12_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s1_11.w), b13_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s1_11.w), b13_1, acc_11_1);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(subgroupBroadcast(av0_1.x, 1u), subgroupBroadcast(av0_1.x, 3u), subgroupBroadcast(av0_1.x, 5u), subgroupBroadcast(av0_1.x, 7u)); } else { s0_12 = subgroupBroadcast(av0_1, 4u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.x), b00_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.y), b01_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.z), b02_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.w), b03_1, acc_12_1);
+        var s1_12: vec4<f32>;
+        if TRANS_A { s1_12 = vec4<f32>(subgroupBroadcast(av1_1.x, 1u), subgroupBroadcast(av1_1.x, 3u), subgroupBroadcast(av1_1.x, 5u), subgroupBroadcast(av1_1.x, 7u)); } else { s1_12 = subgroupBroadcast(av1_1, 4u); }
+        acc_12_0 = fma(vec4<f32>(s1_12.x), b10_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s1_12.x), b10_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s1_12.y), b11_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s1_12.y), b11_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s1_12.z), b12_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s1_12.z), b12_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s1_12.w), b13_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s1_12.w), b13_1, acc_12_1);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(subgroupBroadcast(av0_1.y, 1u), subgroupBroadcast(av0_1.y, 3u), subgroupBroadcast(av0_1.y, 5u), subgroupBroadcast(av0_1.y, 7u)); } else { s0_13 = subgroupBroadcast(av0_1, 5u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.x), b00_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.y), b01_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.z), b02_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.w), b03_1, acc_13_1);
+        var s1_13: vec4<f32>;
+        if TRANS_A { s1_13 = vec4<f32>(subgroupBroadcast(av1_1.y, 1u), subgroupBroadcast(av1_1.y, 3u), subgroupBroadcast(av1_1.y, 5u), subgroupBroadcast(av1_1.y, 7u)); } else { s1_13 = subgroupBroadcast(av1_1, 5u); }
+        acc_13_0 = fma(vec4<f32>(s1_13.x), b10_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s1_13.x), b10_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s1_13.y), b11_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s1_13.y), b11_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s1_13.z), b12_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s1_13.z), b12_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s1_13.w), b13_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s1_13.w), b13_1, acc_13_1);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(subgroupBroadcast(av0_1.z, 1u), subgroupBroadcast(av0_1.z, 3u), subgroupBroadcast(av0_1.z, 5u), subgroupBroadcast(av0_1.z, 7u)); } else { s0_14 = subgroupBroadcast(av0_1, 6u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.x), b00_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.y), b01_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.z), b02_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.w), b03_1, acc_14_1);
+        var s1_14: vec4<f32>;
+        if TRANS_A { s1_14 = vec4<f32>(subgroupBroadcast(av1_1.z, 1u), subgroupBroadcast(av1_1.z, 3u), subgroupBroadcast(av1_1.z, 5u), subgroupBroadcast(av1_1.z, 7u)); } else { s1_14 = subgroupBroadcast(av1_1, 6u); }
+        acc_14_0 = fma(vec4<f32>(s1_14.x), b10_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s1_14.x), b10_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s1_14.y), b11_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s1_14.y), b11_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s1_14.z), b12_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s1_14.z), b12_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s1_14.w), b13_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s1_14.w), b13_1, acc_14_1);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(subgroupBroadcast(av0_1.w, 1u), subgroupBroadcast(av0_1.w, 3u), subgroupBroadcast(av0_1.w, 5u), subgroupBroadcast(av0_1.w, 7u)); } else { s0_15 = subgroupBroadcast(av0_1, 7u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.x), b00_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.y), b01_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.z), b02_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.w), b03_1, acc_15_1);
+        var s1_15: vec4<f32>;
+        if TRANS_A { s1_15 = vec4<f32>(subgroupBroadcast(av1_1.w, 1u), subgroupBroadcast(av1_1.w, 3u), subgroupBroadcast(av1_1.w, 5u), subgroupBroadcast(av1_1.w, 7u)); } else { s1_15 = subgroupBroadcast(av1_1, 7u); }
+        acc_15_0 = fma(vec4<f32>(s1_15.x), b10_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s1_15.x), b10_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s1_15.y), b11_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s1_15.y), b11_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s1_15.z), b12_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s1_15.z), b12_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s1_15.w), b13_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s1_15.w), b13_1, acc_15_1);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(subgroupBroadcast(av0_2.x, 0u), subgroupBroadcast(av0_2.x, 2u), subgroupBroadcast(av0_2.x, 4u), subgroupBroadcast(av0_2.x, 6u)); } else { s0_16 = subgroupBroadcast(av0_2, 0u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.x), b00_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.y), b01_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.z), b02_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.w), b03_1, acc_16_1);
+        var s1_16: vec4<f32>;
+        if TRANS_A { s1_16 = vec4<f32>(subgroupBroadcast(av1_2.x, 0u), subgroupBroadcast(av1_2.x, 2u), subgroupBroadcast(av1_2.x, 4u), subgroupBroadcast(av1_2.x, 6u)); } else { s1_16 = subgroupBroadcast(av1_2, 0u); }
+        acc_16_0 = fma(vec4<f32>(s1_16.x), b10_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s1_16.x), b10_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s1_16.y), b11_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s1_16.y), b11_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s1_16.z), b12_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s1_16.z), b12_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s1_16.w), b13_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s1_16.w), b13_1, acc_16_1);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(subgroupBroadcast(av0_2.y, 0u), subgroupBroadcast(av0_2.y, 2u), subgroupBroadcast(av0_2.y, 4u), subgroupBroadcast(av0_2.y, 6u)); } else { s0_17 = subgroupBroadcast(av0_2, 1u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.x), b00_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.y), b01_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.z), b02_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.w), b03_1, acc_17_1);
+        var s1_17: vec4<f32>;
+        if TRANS_A { s1_17 = vec4<f32>(subgroupBroadcast(av1_2.y, 0u), subgroupBroadcast(av1_2.y, 2u), subgroupBroadcast(av1_2.y, 4u), subgroupBroadcast(av1_2.y, 6u)); } else { s1_17 = subgroupBroadcast(av1_2, 1u); }
+        acc_17_0 = fma(vec4<f32>(s1_17.x), b10_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s1_17.x), b10_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s1_17.y), b11_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s1_17.y), b11_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s1_17.z), b12_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s1_17.z), b12_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s1_17.w), b13_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s1_17.w), b13_1, acc_17_1);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(subgroupBroadcast(av0_2.z, 0u), subgroupBroadcast(av0_2.z, 2u), subgroupBroadcast(av0_2.z, 4u), subgroupBroadcast(av0_2.z, 6u)); } else { s0_18 = subgroupBroadcast(av0_2, 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.x), b00_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.y), b01_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.z), b02_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.w), b03_1, acc_18_1);
+        var s1_18: vec4<f32>;
+        if TRANS_A { s1_18 = vec4<f32>(subgroupBroadcast(av1_2.z, 0u), subgroupBroadcast(av1_2.z, 2u), subgroupBroadcast(av1_2.z, 4u), subgroupBroadcast(av1_2.z, 6u)); } else { s1_18 = subgroupBroadcast(av1_2, 2u); }
+        acc_18_0 = fma(vec4<f32>(s1_18.x), b10_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s1_18.x), b10_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s1_18.y), b11_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s1_18.y), b11_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s1_18.z), b12_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s1_18.z), b12_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s1_18.w), b13_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s1_18.w), b13_1, acc_18_1);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(subgroupBroadcast(av0_2.w, 0u), subgroupBroadcast(av0_2.w, 2u), subgroupBroadcast(av0_2.w, 4u), subgroupBroadcast(av0_2.w, 6u)); } else { s0_19 = subgroupBroadcast(av0_2, 3u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.x), b00_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.y), b01_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.z), b02_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.w), b03_1, acc_19_1);
+        var s1_19: vec4<f32>;
+        if TRANS_A { s1_19 = vec4<f32>(subgroupBroadcast(av1_2.w, 0u), subgroupBroadcast(av1_2.w, 2u), subgroupBroadcast(av1_2.w, 4u), subgroupBroadcast(av1_2.w, 6u)); } else { s1_19 = subgroupBroadcast(av1_2, 3u); }
+        acc_19_0 = fma(vec4<f32>(s1_19.x), b10_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s1_19.x), b10_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s1_19.y), b11_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s1_19.y), b11_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s1_19.z), b12_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s1_19.z), b12_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s1_19.w), b13_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s1_19.w), b13_1, acc_19_1);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(subgroupBroadcast(av0_2.x, 1u), subgroupBroadcast(av0_2.x, 3u), subgroupBroadcast(av0_2.x, 5u), subgroupBroadcast(av0_2.x, 7u)); } else { s0_20 = subgroupBroadcast(av0_2, 4u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.x), b00_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.y), b01_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.z), b02_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.w), b03_1, acc_20_1);
+        var s1_20: vec4<f32>;
+        if TRANS_A { s1_20 = vec4<f32>(subgroupBroadcast(av1_2.x, 1u), subgroupBroadcast(av1_2.x, 3u), subgroupBroadcast(av1_2.x, 5u), subgroupBroadcast(av1_2.x, 7u)); } else { s1_20 = subgroupBroadcast(av1_2, 4u); }
+        acc_20_0 = fma(vec4<f32>(s1_20.x), b10_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s1_20.x), b10_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s1_20.y), b11_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s1_20.y), b11_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s1_20.z), b12_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s1_20.z), b12_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s1_20.w), b13_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s1_20.w), b13_1, acc_20_1);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(subgroupBroadcast(av0_2.y, 1u), subgroupBroadcast(av0_2.y, 3u), subgroupBroadcast(av0_2.y, 5u), subgroupBroadcast(av0_2.y, 7u)); } else { s0_21 = subgroupBroadcast(av0_2, 5u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.x), b00_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.y), b01_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.z), b02_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.w), b03_1, acc_21_1);
+        var s1_21: vec4<f32>;
+        if TRANS_A { s1_21 = vec4<f32>(subgroupBroadcast(av1_2.y, 1u), subgroupBroadcast(av1_2.y, 3u), subgroupBroadcast(av1_2.y, 5u), subgroupBroadcast(av1_2.y, 7u)); } else { s1_21 = subgroupBroadcast(av1_2, 5u); }
+        acc_21_0 = fma(vec4<f32>(s1_21.x), b10_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s1_21.x), b10_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s1_21.y), b11_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s1_21.y), b11_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s1_21.z), b12_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s1_21.z), b12_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s1_21.w), b13_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s1_21.w), b13_1, acc_21_1);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(subgroupBroadcast(av0_2.z, 1u), subgroupBroadcast(av0_2.z, 3u), subgroupBroadcast(av0_2.z, 5u), subgroupBroadcast(av0_2.z, 7u)); } else { s0_22 = subgroupBroadcast(av0_2, 6u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.x), b00_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.y), b01_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.z), b02_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.w), b03_1, acc_22_1);
+        var s1_22: vec4<f32>;
+        if TRANS_A { s1_22 = vec4<f32>(subgroupBroadcast(av1_2.z, 1u), subgroupBroadcast(av1_2.z, 3u), subgroupBroadcast(av1_2.z, 5u), subgroupBroadcast(av1_2.z, 7u)); } else { s1_22 = subgroupBroadcast(av1_2, 6u); }
+        acc_22_0 = fma(vec4<f32>(s1_22.x), b10_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s1_22.x), b10_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s1_22.y), b11_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s1_22.y), b11_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s1_22.z), b12_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s1_22.z), b12_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s1_22.w), b13_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s1_22.w), b13_1, acc_22_1);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(subgroupBroadcast(av0_2.w, 1u), subgroupBroadcast(av0_2.w, 3u), subgroupBroadcast(av0_2.w, 5u), subgroupBroadcast(av0_2.w, 7u)); } else { s0_23 = subgroupBroadcast(av0_2, 7u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.x), b00_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.y), b01_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.z), b02_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.w), b03_1, acc_23_1);
+        var s1_23: vec4<f32>;
+        if TRANS_A { s1_23 = vec4<f32>(subgroupBroadcast(av1_2.w, 1u), subgroupBroadcast(av1_2.w, 3u), subgroupBroadcast(av1_2.w, 5u), subgroupBroadcast(av1_2.w, 7u)); } else { s1_23 = subgroupBroadcast(av1_2, 7u); }
+        acc_23_0 = fma(vec4<f32>(s1_23.x), b10_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s1_23.x), b10_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s1_23.y), b11_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s1_23.y), b11_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s1_23.z), b12_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s1_23.z), b12_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s1_23.w), b13_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s1_23.w), b13_1, acc_23_1);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(subgroupBroadcast(av0_3.x, 0u), subgroupBroadcast(av0_3.x, 2u), subgroupBroadcast(av0_3.x, 4u), subgroupBroadcast(av0_3.x, 6u)); } else { s0_24 = subgroupBroadcast(av0_3, 0u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.x), b00_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.y), b01_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.z), b02_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.w), b03_1, acc_24_1);
+        var s1_24: vec4<f32>;
+        if TRANS_A { s1_24 = vec4<f32>(subgroupBroadcast(av1_3.x, 0u), subgroupBroadcast(av1_3.x, 2u), subgroupBroadcast(av1_3.x, 4u), subgroupBroadcast(av1_3.x, 6u)); } else { s1_24 = subgroupBroadcast(av1_3, 0u); }
+        acc_24_0 = fma(vec4<f32>(s1_24.x), b10_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s1_24.x), b10_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s1_24.y), b11_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s1_24.y), b11_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s1_24.z), b12_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s1_24.z), b12_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s1_24.w), b13_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s1_24.w), b13_1, acc_24_1);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(subgroupBroadcast(av0_3.y, 0u), subgroupBroadcast(av0_3.y, 2u), subgroupBroadcast(av0_3.y, 4u), subgroupBroadcast(av0_3.y, 6u)); } else { s0_25 = subgroupBroadcast(av0_3, 1u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.x), b00_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.y), b01_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.z), b02_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.w), b03_1, acc_25_1);
+        var s1_25: vec4<f32>;
+        if TRANS_A { s1_25 = vec4<f32>(subgroupBroadcast(av1_3.y, 0u), subgroupBroadcast(av1_3.y, 2u), subgroupBroadcast(av1_3.y, 4u), subgroupBroadcast(av1_3.y, 6u)); } else { s1_25 = subgroupBroadcast(av1_3, 1u); }
+        acc_25_0 = fma(vec4<f32>(s1_25.x), b10_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s1_25.x), b10_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s1_25.y), b11_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s1_25.y), b11_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s1_25.z), b12_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s1_25.z), b12_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s1_25.w), b13_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s1_25.w), b13_1, acc_25_1);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(subgroupBroadcast(av0_3.z, 0u), subgroupBroadcast(av0_3.z, 2u), subgroupBroadcast(av0_3.z, 4u), subgroupBroadcast(av0_3.z, 6u)); } else { s0_26 = subgroupBroadcast(av0_3, 2u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.x), b00_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.y), b01_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.z), b02_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.w), b03_1, acc_26_1);
+        var s1_26: vec4<f32>;
+        if TRANS_A { s1_26 = vec4<f32>(subgroupBroadcast(av1_3.z, 0u), subgroupBroadcast(av1_3.z, 2u), subgroupBroadcast(av1_3.z, 4u), subgroupBroadcast(av1_3.z, 6u)); } else { s1_26 = subgroupBroadcast(av1_3, 2u); }
+        acc_26_0 = fma(vec4<f32>(s1_26.x), b10_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s1_26.x), b10_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s1_26.y), b11_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s1_26.y), b11_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s1_26.z), b12_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s1_26.z), b12_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s1_26.w), b13_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s1_26.w), b13_1, acc_26_1);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(subgroupBroadcast(av0_3.w, 0u), subgroupBroadcast(av0_3.w, 2u), subgroupBroadcast(av0_3.w, 4u), subgroupBroadcast(av0_3.w, 6u)); } else { s0_27 = subgroupBroadcast(av0_3, 3u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.x), b00_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.y), b01_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.z), b02_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.w), b03_1, acc_27_1);
+        var s1_27: vec4<f32>;
+        if TRANS_A { s1_27 = vec4<f32>(subgroupBroadcast(av1_3.w, 0u), subgroupBroadcast(av1_3.w, 2u), subgroupBroadcast(av1_3.w, 4u), subgroupBroadcast(av1_3.w, 6u)); } else { s1_27 = subgroupBroadcast(av1_3, 3u); }
+        acc_27_0 = fma(vec4<f32>(s1_27.x), b10_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s1_27.x), b10_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s1_27.y), b11_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s1_27.y), b11_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s1_27.z), b12_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s1_27.z), b12_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s1_27.w), b13_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s1_27.w), b13_1, acc_27_1);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(subgroupBroadcast(av0_3.x, 1u), subgroupBroadcast(av0_3.x, 3u), subgroupBroadcast(av0_3.x, 5u), subgroupBroadcast(av0_3.x, 7u)); } else { s0_28 = subgroupBroadcast(av0_3, 4u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.x), b00_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.y), b01_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.z), b02_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.w), b03_1, acc_28_1);
+        var s1_28: vec4<f32>;
+        if TRANS_A { s1_28 = vec4<f32>(subgroupBroadcast(av1_3.x, 1u), subgroupBroadcast(av1_3.x, 3u), subgroupBroadcast(av1_3.x, 5u), subgroupBroadcast(av1_3.x, 7u)); } else { s1_28 = subgroupBroadcast(av1_3, 4u); }
+        acc_28_0 = fma(vec4<f32>(s1_28.x), b10_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s1_28.x), b10_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s1_28.y), b11_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s1_28.y), b11_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s1_28.z), b12_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s1_28.z), b12_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s1_28.w), b13_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s1_28.w), b13_1, acc_28_1);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(subgroupBroadcast(av0_3.y, 1u), subgroupBroadcast(av0_3.y, 3u), subgroupBroadcast(av0_3.y, 5u), subgroupBroadcast(av0_3.y, 7u)); } else { s0_29 = subgroupBroadcast(av0_3, 5u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.x), b00_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.y), b01_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.z), b02_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.w), b03_1, acc_29_1);
+        var s1_29: vec4<f32>;
+        if TRANS_A { s1_29 = vec4<f32>(subgroupBroadcast(av1_3.y, 1u), subgroupBroadcast(av1_3.y, 3u), subgroupBroadcast(av1_3.y, 5u), subgroupBroadcast(av1_3.y, 7u)); } else { s1_29 = subgroupBroadcast(av1_3, 5u); }
+        acc_29_0 = fma(vec4<f32>(s1_29.x), b10_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s1_29.x), b10_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s1_29.y), b11_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s1_29.y), b11_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s1_29.z), b12_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s1_29.z), b12_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s1_29.w), b13_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s1_29.w), b13_1, acc_29_1);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(subgroupBroadcast(av0_3.z, 1u), subgroupBroadcast(av0_3.z, 3u), subgroupBroadcast(av0_3.z, 5u), subgroupBroadcast(av0_3.z, 7u)); } else { s0_30 = subgroupBroadcast(av0_3, 6u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.x), b00_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.y), b01_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.z), b02_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.w), b03_1, acc_30_1);
+        var s1_30: vec4<f32>;
+        if TRANS_A { s1_30 = vec4<f32>(subgroupBroadcast(av1_3.z, 1u), subgroupBroadcast(av1_3.z, 3u), subgroupBroadcast(av1_3.z, 5u), subgroupBroadcast(av1_3.z, 7u)); } else { s1_30 = subgroupBroadcast(av1_3, 6u); }
+        acc_30_0 = fma(vec4<f32>(s1_30.x), b10_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s1_30.x), b10_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s1_30.y), b11_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s1_30.y), b11_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s1_30.z), b12_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s1_30.z), b12_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s1_30.w), b13_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s1_30.w), b13_1, acc_30_1);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(subgroupBroadcast(av0_3.w, 1u), subgroupBroadcast(av0_3.w, 3u), subgroupBroadcast(av0_3.w, 5u), subgroupBroadcast(av0_3.w, 7u)); } else { s0_31 = subgroupBroadcast(av0_3, 7u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.x), b00_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.y), b01_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.z), b02_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.w), b03_1, acc_31_1);
+        var s1_31: vec4<f32>;
+        if TRANS_A { s1_31 = vec4<f32>(subgroupBroadcast(av1_3.w, 1u), subgroupBroadcast(av1_3.w, 3u), subgroupBroadcast(av1_3.w, 5u), subgroupBroadcast(av1_3.w, 7u)); } else { s1_31 = subgroupBroadcast(av1_3, 7u); }
+        acc_31_0 = fma(vec4<f32>(s1_31.x), b10_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s1_31.x), b10_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s1_31.y), b11_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s1_31.y), b11_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s1_31.z), b12_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s1_31.z), b12_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s1_31.w), b13_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s1_31.w), b13_1, acc_31_1);
+        var s0_32: vec4<f32>;
+        if TRANS_A { s0_32 = vec4<f32>(subgroupBroadcast(av0_4.x, 0u), subgroupBroadcast(av0_4.x, 2u), subgroupBroadcast(av0_4.x, 4u), subgroupBroadcast(av0_4.x, 6u)); } else { s0_32 = subgroupBroadcast(av0_4, 0u); }
+        acc_32_0 = fma(vec4<f32>(s0_32.x), b00_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.x), b00_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.y), b01_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.y), b01_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.z), b02_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.z), b02_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.w), b03_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.w), b03_1, acc_32_1);
+        var s1_32: vec4<f32>;
+        if TRANS_A { s1_32 = vec4<f32>(subgroupBroadcast(av1_4.x, 0u), subgroupBroadcast(av1_4.x, 2u), subgroupBroadcast(av1_4.x, 4u), subgroupBroadcast(av1_4.x, 6u)); } else { s1_32 = subgroupBroadcast(av1_4, 0u); }
+        acc_32_0 = fma(vec4<f32>(s1_32.x), b10_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s1_32.x), b10_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s1_32.y), b11_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s1_32.y), b11_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s1_32.z), b12_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s1_32.z), b12_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s1_32.w), b13_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s1_32.w), b13_1, acc_32_1);
+        var s0_33: vec4<f32>;
+        if TRANS_A { s0_33 = vec4<f32>(subgroupBroadcast(av0_4.y, 0u), subgroupBroadcast(av0_4.y, 2u), subgroupBroadcast(av0_4.y, 4u), subgroupBroadcast(av0_4.y, 6u)); } else { s0_33 = subgroupBroadcast(av0_4, 1u); }
+        acc_33_0 = fma(vec4<f32>(s0_33.x), b00_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.x), b00_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.y), b01_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.y), b01_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.z), b02_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.z), b02_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.w), b03_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.w), b03_1, acc_33_1);
+        var s1_33: vec4<f32>;
+        if TRANS_A { s1_33 = vec4<f32>(subgroupBroadcast(av1_4.y, 0u), subgroupBroadcast(av1_4.y, 2u), subgroupBroadcast(av1_4.y, 4u), subgroupBroadcast(av1_4.y, 6u)); } else { s1_33 = subgroupBroadcast(av1_4, 1u); }
+        acc_33_0 = fma(vec4<f32>(s1_33.x), b10_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s1_33.x), b10_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s1_33.y), b11_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s1_33.y), b11_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s1_33.z), b12_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s1_33.z), b12_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s1_33.w), b13_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s1_33.w), b13_1, acc_33_1);
+        var s0_34: vec4<f32>;
+        if TRANS_A { s0_34 = vec4<f32>(subgroupBroadcast(av0_4.z, 0u), subgroupBroadcast(av0_4.z, 2u), subgroupBroadcast(av0_4.z, 4u), subgroupBroadcast(av0_4.z, 6u)); } else { s0_34 = subgroupBroadcast(av0_4, 2u); }
+        acc_34_0 = fma(vec4<f32>(s0_34.x), b00_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.x), b00_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.y), b01_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.y), b01_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.z), b02_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.z), b02_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.w), b03_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.w), b03_1, acc_34_1);
+        var s1_34: vec4<f32>;
+        if TRANS_A { s1_34 = vec4<f32>(subgroupBroadcast(av1_4.z, 0u), subgroupBroadcast(av1_4.z, 2u), subgroupBroadcast(av1_4.z, 4u), subgroupBroadcast(av1_4.z, 6u)); } else { s1_34 = subgroupBroadcast(av1_4, 2u); }
+        acc_34_0 = fma(vec4<f32>(s1_34.x), b10_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s1_34.x), b10_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s1_34.y), b11_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s1_34.y), b11_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s1_34.z), b12_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s1_34.z), b12_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s1_34.w), b13_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s1_34.w), b13_1, acc_34_1);
+        var s0_35: vec4<f32>;
+        if TRANS_A { s0_35 = vec4<f32>(subgroupBroadcast(av0_4.w, 0u), subgroupBroadcast(av0_4.w, 2u), subgroupBroadcast(av0_4.w, 4u), subgroupBroadcast(av0_4.w, 6u)); } else { s0_35 = subgroupBroadcast(av0_4, 3u); }
+        acc_35_0 = fma(vec4<f32>(s0_35.x), b00_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.x), b00_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.y), b01_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.y), b01_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.z), b02_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.z), b02_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.w), b03_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.w), b03_1, acc_35_1);
+        var s1_35: vec4<f32>;
+        if TRANS_A { s1_35 = vec4<f32>(subgroupBroadcast(av1_4.w, 0u), subgroupBroadcast(av1_4.w, 2u), subgroupBroadcast(av1_4.w, 4u), subgroupBroadcast(av1_4.w, 6u)); } else { s1_35 = subgroupBroadcast(av1_4, 3u); }
+        acc_35_0 = fma(vec4<f32>(s1_35.x), b10_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s1_35.x), b10_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s1_35.y), b11_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s1_35.y), b11_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s1_35.z), b12_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s1_35.z), b12_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s1_35.w), b13_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s1_35.w), b13_1, acc_35_1);
+        var s0_36: vec4<f32>;
+        if TRANS_A { s0_36 = vec4<f32>(subgroupBroadcast(av0_4.x, 1u), subgroupBroadcast(av0_4.x, 3u), subgroupBroadcast(av0_4.x, 5u), subgroupBroadcast(av0_4.x, 7u)); } else { s0_36 = subgroupBroadcast(av0_4, 4u); }
+        acc_36_0 = fma(vec4<f32>(s0_36.x), b00_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.x), b00_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.y), b01_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.y), b01_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.z), b02_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.z), b02_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.w), b03_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.w), b03_1, acc_36_1);
+        var s1_36: vec4<f32>;
+        if TRANS_A { s1_36 = vec4<f32>(subgroupBroadcast(av1_4.x, 1u), subgroupBroadcast(av1_4.x, 3u), subgroupBroadcast(av1_4.x, 5u), subgroupBroadcast(av1_4.x, 7u)); } else { s1_36 = subgroupBroadcast(av1_4, 4u); }
+        acc_36_0 = fma(vec4<f32>(s1_36.x), b10_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s1_36.x), b10_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s1_36.y), b11_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s1_36.y), b11_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s1_36.z), b12_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s1_36.z), b12_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s1_36.w), b13_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s1_36.w), b13_1, acc_36_1);
+        var s0_37: vec4<f32>;
+        if TRANS_A { s0_37 = vec4<f32>(subgroupBroadcast(av0_4.y, 1u), subgroupBroadcast(av0_4.y, 3u), subgroupBroadcast(av0_4.y, 5u), subgroupBroadcast(av0_4.y, 7u)); } else { s0_37 = subgroupBroadcast(av0_4, 5u); }
+        acc_37_0 = fma(vec4<f32>(s0_37.x), b00_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.x), b00_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.y), b01_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.y), b01_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.z), b02_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.z), b02_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.w), b03_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.w), b03_1, acc_37_1);
+        var s1_37: vec4<f32>;
+        if TRANS_A { s1_37 = vec4<f32>(subgroupBroadcast(av1_4.y, 1u), subgroupBroadcast(av1_4.y, 3u), subgroupBroadcast(av1_4.y, 5u), subgroupBroadcast(av1_4.y, 7u)); } else { s1_37 = subgroupBroadcast(av1_4, 5u); }
+        acc_37_0 = fma(vec4<f32>(s1_37.x), b10_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s1_37.x), b10_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s1_37.y), b11_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s1_37.y), b11_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s1_37.z), b12_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s1_37.z), b12_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s1_37.w), b13_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s1_37.w), b13_1, acc_37_1);
+        var s0_38: vec4<f32>;
+        if TRANS_A { s0_38 = vec4<f32>(subgroupBroadcast(av0_4.z, 1u), subgroupBroadcast(av0_4.z, 3u), subgroupBroadcast(av0_4.z, 5u), subgroupBroadcast(av0_4.z, 7u)); } else { s0_38 = subgroupBroadcast(av0_4, 6u); }
+        acc_38_0 = fma(vec4<f32>(s0_38.x), b00_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.x), b00_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.y), b01_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.y), b01_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.z), b02_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.z), b02_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.w), b03_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.w), b03_1, acc_38_1);
+        var s1_38: vec4<f32>;
+        if TRANS_A { s1_38 = vec4<f32>(subgroupBroadcast(av1_4.z, 1u), subgroupBroadcast(av1_4.z, 3u), subgroupBroadcast(av1_4.z, 5u), subgroupBroadcast(av1_4.z, 7u)); } else { s1_38 = subgroupBroadcast(av1_4, 6u); }
+        acc_38_0 = fma(vec4<f32>(s1_38.x), b10_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s1_38.x), b10_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s1_38.y), b11_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s1_38.y), b11_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s1_38.z), b12_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s1_38.z), b12_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s1_38.w), b13_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s1_38.w), b13_1, acc_38_1);
+        var s0_39: vec4<f32>;
+        if TRANS_A { s0_39 = vec4<f32>(subgroupBroadcast(av0_4.w, 1u), subgroupBroadcast(av0_4.w, 3u), subgroupBroadcast(av0_4.w, 5u), subgroupBroadcast(av0_4.w, 7u)); } else { s0_39 = subgroupBroadcast(av0_4, 7u); }
+        acc_39_0 = fma(vec4<f32>(s0_39.x), b00_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.x), b00_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.y), b01_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.y), b01_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.z), b02_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.z), b02_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.w), b03_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.w), b03_1, acc_39_1);
+        var s1_39: vec4<f32>;
+        if TRANS_A { s1_39 = vec4<f32>(subgroupBroadcast(av1_4.w, 1u), subgroupBroadcast(av1_4.w, 3u), subgroupBroadcast(av1_4.w, 5u), subgroupBroadcast(av1_4.w, 7u)); } else { s1_39 = subgroupBroadcast(av1_4, 7u); }
+        acc_39_0 = fma(vec4<f32>(s1_39.x), b10_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s1_39.x), b10_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s1_39.y), b11_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s1_39.y), b11_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s1_39.z), b12_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s1_39.z), b12_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s1_39.w), b13_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s1_39.w), b13_1, acc_39_1);
+        var s0_40: vec4<f32>;
+        if TRANS_A { s0_40 = vec4<f32>(subgroupBroadcast(av0_5.x, 0u), subgroupBroadcast(av0_5.x, 2u), subgroupBroadcast(av0_5.x, 4u), subgroupBroadcast(av0_5.x, 6u)); } else { s0_40 = subgroupBroadcast(av0_5, 0u); }
+        acc_40_0 = fma(vec4<f32>(s0_40.x), b00_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.x), b00_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.y), b01_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.y), b01_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.z), b02_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.z), b02_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.w), b03_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.w), b03_1, acc_40_1);
+        var s1_40: vec4<f32>;
+        if TRANS_A { s1_40 = vec4<f32>(subgroupBroadcast(av1_5.x, 0u), subgroupBroadcast(av1_5.x, 2u), subgroupBroadcast(av1_5.x, 4u), subgroupBroadcast(av1_5.x, 6u)); } else { s1_40 = subgroupBroadcast(av1_5, 0u); }
+        acc_40_0 = fma(vec4<f32>(s1_40.x), b10_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s1_40.x), b10_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s1_40.y), b11_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s1_40.y), b11_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s1_40.z), b12_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s1_40.z), b12_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s1_40.w), b13_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s1_40.w), b13_1, acc_40_1);
+        var s0_41: vec4<f32>;
+        if TRANS_A { s0_41 = vec4<f32>(subgroupBroadcast(av0_5.y, 0u), subgroupBroadcast(av0_5.y, 2u), subgroupBroadcast(av0_5.y, 4u), subgroupBroadcast(av0_5.y, 6u)); } else { s0_41 = subgroupBroadcast(av0_5, 1u); }
+        acc_41_0 = fma(vec4<f32>(s0_41.x), b00_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.x), b00_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.y), b01_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.y), b01_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.z), b02_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.z), b02_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.w), b03_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.w), b03_1, acc_41_1);
+        var s1_41: vec4<f32>;
+        if TRANS_A { s1_41 = vec4<f32>(subgroupBroadcast(av1_5.y, 0u), subgroupBroadcast(av1_5.y, 2u), subgroupBroadcast(av1_5.y, 4u), subgroupBroadcast(av1_5.y, 6u)); } else { s1_41 = subgroupBroadcast(av1_5, 1u); }
+        acc_41_0 = fma(vec4<f32>(s1_41.x), b10_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s1_41.x), b10_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s1_41.y), b11_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s1_41.y), b11_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s1_41.z), b12_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s1_41.z), b12_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s1_41.w), b13_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s1_41.w), b13_1, acc_41_1);
+        var s0_42: vec4<f32>;
+        if TRANS_A { s0_42 = vec4<f32>(subgroupBroadcast(av0_5.z, 0u), subgroupBroadcast(av0_5.z, 2u), subgroupBroadcast(av0_5.z, 4u), subgroupBroadcast(av0_5.z, 6u)); } else { s0_42 = subgroupBroadcast(av0_5, 2u); }
+        acc_42_0 = fma(vec4<f32>(s0_42.x), b00_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.x), b00_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.y), b01_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.y), b01_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.z), b02_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.z), b02_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.w), b03_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.w), b03_1, acc_42_1);
+        var s1_42: vec4<f32>;
+        if TRANS_A { s1_42 = vec4<f32>(subgroupBroadcast(av1_5.z, 0u), subgroupBroadcast(av1_5.z, 2u), subgroupBroadcast(av1_5.z, 4u), subgroupBroadcast(av1_5.z, 6u)); } else { s1_42 = subgroupBroadcast(av1_5, 2u); }
+        acc_42_0 = fma(vec4<f32>(s1_42.x), b10_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s1_42.x), b10_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s1_42.y), b11_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s1_42.y), b11_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s1_42.z), b12_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s1_42.z), b12_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s1_42.w), b13_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s1_42.w), b13_1, acc_42_1);
+        var s0_43: vec4<f32>;
+        if TRANS_A { s0_43 = vec4<f32>(subgroupBroadcast(av0_5.w, 0u), subgroupBroadcast(av0_5.w, 2u), subgroupBroadcast(av0_5.w, 4u), subgroupBroadcast(av0_5.w, 6u)); } else { s0_43 = subgroupBroadcast(av0_5, 3u); }
+        acc_43_0 = fma(vec4<f32>(s0_43.x), b00_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.x), b00_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.y), b01_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.y), b01_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.z), b02_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.z), b02_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.w), b03_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.w), b03_1, acc_43_1);
+        var s1_43: vec4<f32>;
+        if TRANS_A { s1_43 = vec4<f32>(subgroupBroadcast(av1_5.w, 0u), subgroupBroadcast(av1_5.w, 2u), subgroupBroadcast(av1_5.w, 4u), subgroupBroadcast(av1_5.w, 6u)); } else { s1_43 = subgroupBroadcast(av1_5, 3u); }
+        acc_43_0 = fma(vec4<f32>(s1_43.x), b10_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s1_43.x), b10_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s1_43.y), b11_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s1_43.y), b11_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s1_43.z), b12_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s1_43.z), b12_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s1_43.w), b13_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s1_43.w), b13_1, acc_43_1);
+        var s0_44: vec4<f32>;
+        if TRANS_A { s0_44 = vec4<f32>(subgroupBroadcast(av0_5.x, 1u), subgroupBroadcast(av0_5.x, 3u), subgroupBroadcast(av0_5.x, 5u), subgroupBroadcast(av0_5.x, 7u)); } else { s0_44 = subgroupBroadcast(av0_5, 4u); }
+        acc_44_0 = fma(vec4<f32>(s0_44.x), b00_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.x), b00_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.y), b01_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.y), b01_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.z), b02_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.z), b02_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.w), b03_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.w), b03_1, acc_44_1);
+        var s1_44: vec4<f32>;
+        if TRANS_A { s1_44 = vec4<f32>(subgroupBroadcast(av1_5.x, 1u), subgroupBroadcast(av1_5.x, 3u), subgroupBroadcast(av1_5.x, 5u), subgroupBroadcast(av1_5.x, 7u)); } else { s1_44 = subgroupBroadcast(av1_5, 4u); }
+        acc_44_0 = fma(vec4<f32>(s1_44.x), b10_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s1_44.x), b10_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s1_44.y), b11_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s1_44.y), b11_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s1_44.z), b12_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s1_44.z), b12_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s1_44.w), b13_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s1_44.w), b13_1, acc_44_1);
+        var s0_45: vec4<f32>;
+        if TRANS_A { s0_45 = vec4<f32>(subgroupBroadcast(av0_5.y, 1u), subgroupBroadcast(av0_5.y, 3u), subgroupBroadcast(av0_5.y, 5u), subgroupBroadcast(av0_5.y, 7u)); } else { s0_45 = subgroupBroadcast(av0_5, 5u); }
+        acc_45_0 = fma(vec4<f32>(s0_45.x), b00_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.x), b00_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.y), b01_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.y), b01_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.z), b02_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.z), b02_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.w), b03_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.w), b03_1, acc_45_1);
+        var s1_45: vec4<f32>;
+        if TRANS_A { s1_45 = vec4<f32>(subgroupBroadcast(av1_5.y, 1u), subgroupBroadcast(av1_5.y, 3u), subgroupBroadcast(av1_5.y, 5u), subgroupBroadcast(av1_5.y, 7u)); } else { s1_45 = subgroupBroadcast(av1_5, 5u); }
+        acc_45_0 = fma(vec4<f32>(s1_45.x), b10_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s1_45.x), b10_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s1_45.y), b11_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s1_45.y), b11_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s1_45.z), b12_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s1_45.z), b12_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s1_45.w), b13_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s1_45.w), b13_1, acc_45_1);
+        var s0_46: vec4<f32>;
+        if TRANS_A { s0_46 = vec4<f32>(subgroupBroadcast(av0_5.z, 1u), subgroupBroadcast(av0_5.z, 3u), subgroupBroadcast(av0_5.z, 5u), subgroupBroadcast(av0_5.z, 7u)); } else { s0_46 = subgroupBroadcast(av0_5, 6u); }
+        acc_46_0 = fma(vec4<f32>(s0_46.x), b00_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.x), b00_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.y), b01_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.y), b01_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.z), b02_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.z), b02_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.w), b03_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.w), b03_1, acc_46_1);
+        var s1_46: vec4<f32>;
+        if TRANS_A { s1_46 = vec4<f32>(subgroupBroadcast(av1_5.z, 1u), subgroupBroadcast(av1_5.z, 3u), subgroupBroadcast(av1_5.z, 5u), subgroupBroadcast(av1_5.z, 7u)); } else { s1_46 = subgroupBroadcast(av1_5, 6u); }
+        acc_46_0 = fma(vec4<f32>(s1_46.x), b10_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s1_46.x), b10_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s1_46.y), b11_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s1_46.y), b11_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s1_46.z), b12_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s1_46.z), b12_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s1_46.w), b13_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s1_46.w), b13_1, acc_46_1);
+        var s0_47: vec4<f32>;
+        if TRANS_A { s0_47 = vec4<f32>(subgroupBroadcast(av0_5.w, 1u), subgroupBroadcast(av0_5.w, 3u), subgroupBroadcast(av0_5.w, 5u), subgroupBroadcast(av0_5.w, 7u)); } else { s0_47 = subgroupBroadcast(av0_5, 7u); }
+        acc_47_0 = fma(vec4<f32>(s0_47.x), b00_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.x), b00_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.y), b01_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.y), b01_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.z), b02_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.z), b02_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.w), b03_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.w), b03_1, acc_47_1);
+        var s1_47: vec4<f32>;
+        if TRANS_A { s1_47 = vec4<f32>(subgroupBroadcast(av1_5.w, 1u), subgroupBroadcast(av1_5.w, 3u), subgroupBroadcast(av1_5.w, 5u), subgroupBroadcast(av1_5.w, 7u)); } else { s1_47 = subgroupBroadcast(av1_5, 7u); }
+        acc_47_0 = fma(vec4<f32>(s1_47.x), b10_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s1_47.x), b10_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s1_47.y), b11_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s1_47.y), b11_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s1_47.z), b12_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s1_47.z), b12_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s1_47.w), b13_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s1_47.w), b13_1, acc_47_1);
+        var s0_48: vec4<f32>;
+        if TRANS_A { s0_48 = vec4<f32>(subgroupBroadcast(av0_6.x, 0u), subgroupBroadcast(av0_6.x, 2u), subgroupBroadcast(av0_6.x, 4u), subgroupBroadcast(av0_6.x, 6u)); } else { s0_48 = subgroupBroadcast(av0_6, 0u); }
+        acc_48_0 = fma(vec4<f32>(s0_48.x), b00_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.x), b00_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.y), b01_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.y), b01_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.z), b02_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.z), b02_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.w), b03_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.w), b03_1, acc_48_1);
+        var s1_48: vec4<f32>;
+        if TRANS_A { s1_48 = vec4<f32>(subgroupBroadcast(av1_6.x, 0u), subgroupBroadcast(av1_6.x, 2u), subgroupBroadcast(av1_6.x, 4u), subgroupBroadcast(av1_6.x, 6u)); } else { s1_48 = subgroupBroadcast(av1_6, 0u); }
+        acc_48_0 = fma(vec4<f32>(s1_48.x), b10_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s1_48.x), b10_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s1_48.y), b11_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s1_48.y), b11_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s1_48.z), b12_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s1_48.z), b12_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s1_48.w), b13_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s1_48.w), b13_1, acc_48_1);
+        var s0_49: vec4<f32>;
+        if TRANS_A { s0_49 = vec4<f32>(subgroupBroadcast(av0_6.y, 0u), subgroupBroadcast(av0_6.y, 2u), subgroupBroadcast(av0_6.y, 4u), subgroupBroadcast(av0_6.y, 6u)); } else { s0_49 = subgroupBroadcast(av0_6, 1u); }
+        acc_49_0 = fma(vec4<f32>(s0_49.x), b00_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.x), b00_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.y), b01_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.y), b01_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.z), b02_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.z), b02_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.w), b03_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.w), b03_1, acc_49_1);
+        var s1_49: vec4<f32>;
+        if TRANS_A { s1_49 = vec4<f32>(subgroupBroadcast(av1_6.y, 0u), subgroupBroadcast(av1_6.y, 2u), subgroupBroadcast(av1_6.y, 4u), subgroupBroadcast(av1_6.y, 6u)); } else { s1_49 = subgroupBroadcast(av1_6, 1u); }
+        acc_49_0 = fma(vec4<f32>(s1_49.x), b10_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s1_49.x), b10_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s1_49.y), b11_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s1_49.y), b11_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s1_49.z), b12_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s1_49.z), b12_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s1_49.w), b13_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s1_49.w), b13_1, acc_49_1);
+        var s0_50: vec4<f32>;
+        if TRANS_A { s0_50 = vec4<f32>(subgroupBroadcast(av0_6.z, 0u), subgroupBroadcast(av0_6.z, 2u), subgroupBroadcast(av0_6.z, 4u), subgroupBroadcast(av0_6.z, 6u)); } else { s0_50 = subgroupBroadcast(av0_6, 2u); }
+        acc_50_0 = fma(vec4<f32>(s0_50.x), b00_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.x), b00_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.y), b01_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.y), b01_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.z), b02_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.z), b02_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.w), b03_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.w), b03_1, acc_50_1);
+        var s1_50: vec4<f32>;
+        if TRANS_A { s1_50 = vec4<f32>(subgroupBroadcast(av1_6.z, 0u), subgroupBroadcast(av1_6.z, 2u), subgroupBroadcast(av1_6.z, 4u), subgroupBroadcast(av1_6.z, 6u)); } else { s1_50 = subgroupBroadcast(av1_6, 2u); }
+        acc_50_0 = fma(vec4<f32>(s1_50.x), b10_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s1_50.x), b10_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s1_50.y), b11_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s1_50.y), b11_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s1_50.z), b12_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s1_50.z), b12_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s1_50.w), b13_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s1_50.w), b13_1, acc_50_1);
+        var s0_51: vec4<f32>;
+        if TRANS_A { s0_51 = vec4<f32>(subgroupBroadcast(av0_6.w, 0u), subgroupBroadcast(av0_6.w, 2u), subgroupBroadcast(av0_6.w, 4u), subgroupBroadcast(av0_6.w, 6u)); } else { s0_51 = subgroupBroadcast(av0_6, 3u); }
+        acc_51_0 = fma(vec4<f32>(s0_51.x), b00_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.x), b00_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.y), b01_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.y), b01_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.z), b02_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.z), b02_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.w), b03_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.w), b03_1, acc_51_1);
+        var s1_51: vec4<f32>;
+        if TRANS_A { s1_51 = vec4<f32>(subgroupBroadcast(av1_6.w, 0u), subgroupBroadcast(av1_6.w, 2u), subgroupBroadcast(av1_6.w, 4u), subgroupBroadcast(av1_6.w, 6u)); } else { s1_51 = subgroupBroadcast(av1_6, 3u); }
+        acc_51_0 = fma(vec4<f32>(s1_51.x), b10_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s1_51.x), b10_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s1_51.y), b11_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s1_51.y), b11_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s1_51.z), b12_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s1_51.z), b12_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s1_51.w), b13_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s1_51.w), b13_1, acc_51_1);
+        var s0_52: vec4<f32>;
+        if TRANS_A { s0_52 = vec4<f32>(subgroupBroadcast(av0_6.x, 1u), subgroupBroadcast(av0_6.x, 3u), subgroupBroadcast(av0_6.x, 5u), subgroupBroadcast(av0_6.x, 7u)); } else { s0_52 = subgroupBroadcast(av0_6, 4u); }
+        acc_52_0 = fma(vec4<f32>(s0_52.x), b00_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.x), b00_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.y), b01_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.y), b01_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.z), b02_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.z), b02_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.w), b03_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.w), b03_1, acc_52_1);
+        var s1_52: vec4<f32>;
+        if TRANS_A { s1_52 = vec4<f32>(subgroupBroadcast(av1_6.x, 1u), subgroupBroadcast(av1_6.x, 3u), subgroupBroadcast(av1_6.x, 5u), subgroupBroadcast(av1_6.x, 7u)); } else { s1_52 = subgroupBroadcast(av1_6, 4u); }
+        acc_52_0 = fma(vec4<f32>(s1_52.x), b10_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s1_52.x), b10_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s1_52.y), b11_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s1_52.y), b11_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s1_52.z), b12_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s1_52.z), b12_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s1_52.w), b13_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s1_52.w), b13_1, acc_52_1);
+        var s0_53: vec4<f32>;
+        if TRANS_A { s0_53 = vec4<f32>(subgroupBroadcast(av0_6.y, 1u), subgroupBroadcast(av0_6.y, 3u), subgroupBroadcast(av0_6.y, 5u), subgroupBroadcast(av0_6.y, 7u)); } else { s0_53 = subgroupBroadcast(av0_6, 5u); }
+        acc_53_0 = fma(vec4<f32>(s0_53.x), b00_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.x), b00_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.y), b01_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.y), b01_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.z), b02_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.z), b02_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.w), b03_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.w), b03_1, acc_53_1);
+        var s1_53: vec4<f32>;
+        if TRANS_A { s1_53 = vec4<f32>(subgroupBroadcast(av1_6.y, 1u), subgroupBroadcast(av1_6.y, 3u), subgroupBroadcast(av1_6.y, 5u), subgroupBroadcast(av1_6.y, 7u)); } else { s1_53 = subgroupBroadcast(av1_6, 5u); }
+        acc_53_0 = fma(vec4<f32>(s1_53.x), b10_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s1_53.x), b10_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s1_53.y), b11_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s1_53.y), b11_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s1_53.z), b12_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s1_53.z), b12_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s1_53.w), b13_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s1_53.w), b13_1, acc_53_1);
+        var s0_54: vec4<f32>;
+        if TRANS_A { s0_54 = vec4<f32>(subgroupBroadcast(av0_6.z, 1u), subgroupBroadcast(av0_6.z, 3u), subgroupBroadcast(av0_6.z, 5u), subgroupBroadcast(av0_6.z, 7u)); } else { s0_54 = subgroupBroadcast(av0_6, 6u); }
+        acc_54_0 = fma(vec4<f32>(s0_54.x), b00_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.x), b00_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.y), b01_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.y), b01_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.z), b02_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.z), b02_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.w), b03_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.w), b03_1, acc_54_1);
+        var s1_54: vec4<f32>;
+        if TRANS_A { s1_54 = vec4<f32>(subgroupBroadcast(av1_6.z, 1u), subgroupBroadcast(av1_6.z, 3u), subgroupBroadcast(av1_6.z, 5u), subgroupBroadcast(av1_6.z, 7u)); } else { s1_54 = subgroupBroadcast(av1_6, 6u); }
+        acc_54_0 = fma(vec4<f32>(s1_54.x), b10_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s1_54.x), b10_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s1_54.y), b11_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s1_54.y), b11_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s1_54.z), b12_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s1_54.z), b12_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s1_54.w), b13_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s1_54.w), b13_1, acc_54_1);
+        var s0_55: vec4<f32>;
+        if TRANS_A { s0_55 = vec4<f32>(subgroupBroadcast(av0_6.w, 1u), subgroupBroadcast(av0_6.w, 3u), subgroupBroadcast(av0_6.w, 5u), subgroupBroadcast(av0_6.w, 7u)); } else { s0_55 = subgroupBroadcast(av0_6, 7u); }
+        acc_55_0 = fma(vec4<f32>(s0_55.x), b00_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.x), b00_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.y), b01_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.y), b01_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.z), b02_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.z), b02_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.w), b03_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.w), b03_1, acc_55_1);
+        var s1_55: vec4<f32>;
+        if TRANS_A { s1_55 = vec4<f32>(subgroupBroadcast(av1_6.w, 1u), subgroupBroadcast(av1_6.w, 3u), subgroupBroadcast(av1_6.w, 5u), subgroupBroadcast(av1_6.w, 7u)); } else { s1_55 = subgroupBroadcast(av1_6, 7u); }
+        acc_55_0 = fma(vec4<f32>(s1_55.x), b10_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s1_55.x), b10_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s1_55.y), b11_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s1_55.y), b11_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s1_55.z), b12_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s1_55.z), b12_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s1_55.w), b13_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s1_55.w), b13_1, acc_55_1);
+        var s0_56: vec4<f32>;
+        if TRANS_A { s0_56 = vec4<f32>(subgroupBroadcast(av0_7.x, 0u), subgroupBroadcast(av0_7.x, 2u), subgroupBroadcast(av0_7.x, 4u), subgroupBroadcast(av0_7.x, 6u)); } else { s0_56 = subgroupBroadcast(av0_7, 0u); }
+        acc_56_0 = fma(vec4<f32>(s0_56.x), b00_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.x), b00_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.y), b01_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.y), b01_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.z), b02_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.z), b02_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.w), b03_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.w), b03_1, acc_56_1);
+        var s1_56: vec4<f32>;
+        if TRANS_A { s1_56 = vec4<f32>(subgroupBroadcast(av1_7.x, 0u), subgroupBroadcast(av1_7.x, 2u), subgroupBroadcast(av1_7.x, 4u), subgroupBroadcast(av1_7.x, 6u)); } else { s1_56 = subgroupBroadcast(av1_7, 0u); }
+        acc_56_0 = fma(vec4<f32>(s1_56.x), b10_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s1_56.x), b10_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s1_56.y), b11_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s1_56.y), b11_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s1_56.z), b12_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s1_56.z), b12_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s1_56.w), b13_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s1_56.w), b13_1, acc_56_1);
+        var s0_57: vec4<f32>;
+        if TRANS_A { s0_57 = vec4<f32>(subgroupBroadcast(av0_7.y, 0u), subgroupBroadcast(av0_7.y, 2u), subgroupBroadcast(av0_7.y, 4u), subgroupBroadcast(av0_7.y, 6u)); } else { s0_57 = subgroupBroadcast(av0_7, 1u); }
+        acc_57_0 = fma(vec4<f32>(s0_57.x), b00_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.x), b00_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.y), b01_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.y), b01_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.z), b02_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.z), b02_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.w), b03_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.w), b03_1, acc_57_1);
+        var s1_57: vec4<f32>;
+        if TRANS_A { s1_57 = vec4<f32>(subgroupBroadcast(av1_7.y, 0u), subgroupBroadcast(av1_7.y, 2u), subgroupBroadcast(av1_7.y, 4u), subgroupBroadcast(av1_7.y, 6u)); } else { s1_57 = subgroupBroadcast(av1_7, 1u); }
+        acc_57_0 = fma(vec4<f32>(s1_57.x), b10_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s1_57.x), b10_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s1_57.y), b11_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s1_57.y), b11_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s1_57.z), b12_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s1_57.z), b12_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s1_57.w), b13_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s1_57.w), b13_1, acc_57_1);
+        var s0_58: vec4<f32>;
+        if TRANS_A { s0_58 = vec4<f32>(subgroupBroadcast(av0_7.z, 0u), subgroupBroadcast(av0_7.z, 2u), subgroupBroadcast(av0_7.z, 4u), subgroupBroadcast(av0_7.z, 6u)); } else { s0_58 = subgroupBroadcast(av0_7, 2u); }
+        acc_58_0 = fma(vec4<f32>(s0_58.x), b00_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.x), b00_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.y), b01_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.y), b01_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.z), b02_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.z), b02_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.w), b03_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.w), b03_1, acc_58_1);
+        var s1_58: vec4<f32>;
+        if TRANS_A { s1_58 = vec4<f32>(subgroupBroadcast(av1_7.z, 0u), subgroupBroadcast(av1_7.z, 2u), subgroupBroadcast(av1_7.z, 4u), subgroupBroadcast(av1_7.z, 6u)); } else { s1_58 = subgroupBroadcast(av1_7, 2u); }
+        acc_58_0 = fma(vec4<f32>(s1_58.x), b10_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s1_58.x), b10_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s1_58.y), b11_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s1_58.y), b11_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s1_58.z), b12_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s1_58.z), b12_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s1_58.w), b13_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s1_58.w), b13_1, acc_58_1);
+        var s0_59: vec4<f32>;
+        if TRANS_A { s0_59 = vec4<f32>(subgroupBroadcast(av0_7.w, 0u), subgroupBroadcast(av0_7.w, 2u), subgroupBroadcast(av0_7.w, 4u), subgroupBroadcast(av0_7.w, 6u)); } else { s0_59 = subgroupBroadcast(av0_7, 3u); }
+        acc_59_0 = fma(vec4<f32>(s0_59.x), b00_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.x), b00_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.y), b01_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.y), b01_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.z), b02_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.z), b02_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.w), b03_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.w), b03_1, acc_59_1);
+        var s1_59: vec4<f32>;
+        if TRANS_A { s1_59 = vec4<f32>(subgroupBroadcast(av1_7.w, 0u), subgroupBroadcast(av1_7.w, 2u), subgroupBroadcast(av1_7.w, 4u), subgroupBroadcast(av1_7.w, 6u)); } else { s1_59 = subgroupBroadcast(av1_7, 3u); }
+        acc_59_0 = fma(vec4<f32>(s1_59.x), b10_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s1_59.x), b10_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s1_59.y), b11_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s1_59.y), b11_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s1_59.z), b12_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s1_59.z), b12_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s1_59.w), b13_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s1_59.w), b13_1, acc_59_1);
+        var s0_60: vec4<f32>;
+        if TRANS_A { s0_60 = vec4<f32>(subgroupBroadcast(av0_7.x, 1u), subgroupBroadcast(av0_7.x, 3u), subgroupBroadcast(av0_7.x, 5u), subgroupBroadcast(av0_7.x, 7u)); } else { s0_60 = subgroupBroadcast(av0_7, 4u); }
+        acc_60_0 = fma(vec4<f32>(s0_60.x), b00_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.x), b00_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.y), b01_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.y), b01_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.z), b02_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.z), b02_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.w), b03_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.w), b03_1, acc_60_1);
+        var s1_60: vec4<f32>;
+        if TRANS_A { s1_60 = vec4<f32>(subgroupBroadcast(av1_7.x, 1u), subgroupBroadcast(av1_7.x, 3u), subgroupBroadcast(av1_7.x, 5u), subgroupBroadcast(av1_7.x, 7u)); } else { s1_60 = subgroupBroadcast(av1_7, 4u); }
+        acc_60_0 = fma(vec4<f32>(s1_60.x), b10_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s1_60.x), b10_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s1_60.y), b11_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s1_60.y), b11_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s1_60.z), b12_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s1_60.z), b12_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s1_60.w), b13_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s1_60.w), b13_1, acc_60_1);
+        var s0_61: vec4<f32>;
+        if TRANS_A { s0_61 = vec4<f32>(subgroupBroadcast(av0_7.y, 1u), subgroupBroadcast(av0_7.y, 3u), subgroupBroadcast(av0_7.y, 5u), subgroupBroadcast(av0_7.y, 7u)); } else { s0_61 = subgroupBroadcast(av0_7, 5u); }
+        acc_61_0 = fma(vec4<f32>(s0_61.x), b00_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.x), b00_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.y), b01_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.y), b01_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.z), b02_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.z), b02_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.w), b03_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.w), b03_1, acc_61_1);
+        var s1_61: vec4<f32>;
+        if TRANS_A { s1_61 = vec4<f32>(subgroupBroadcast(av1_7.y, 1u), subgroupBroadcast(av1_7.y, 3u), subgroupBroadcast(av1_7.y, 5u), subgroupBroadcast(av1_7.y, 7u)); } else { s1_61 = subgroupBroadcast(av1_7, 5u); }
+        acc_61_0 = fma(vec4<f32>(s1_61.x), b10_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s1_61.x), b10_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s1_61.y), b11_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s1_61.y), b11_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s1_61.z), b12_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s1_61.z), b12_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s1_61.w), b13_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s1_61.w), b13_1, acc_61_1);
+        var s0_62: vec4<f32>;
+        if TRANS_A { s0_62 = vec4<f32>(subgroupBroadcast(av0_7.z, 1u), subgroupBroadcast(av0_7.z, 3u), subgroupBroadcast(av0_7.z, 5u), subgroupBroadcast(av0_7.z, 7u)); } else { s0_62 = subgroupBroadcast(av0_7, 6u); }
+        acc_62_0 = fma(vec4<f32>(s0_62.x), b00_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.x), b00_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.y), b01_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.y), b01_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.z), b02_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.z), b02_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.w), b03_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.w), b03_1, acc_62_1);
+        var s1_62: vec4<f32>;
+        if TRANS_A { s1_62 = vec4<f32>(subgroupBroadcast(av1_7.z, 1u), subgroupBroadcast(av1_7.z, 3u), subgroupBroadcast(av1_7.z, 5u), subgroupBroadcast(av1_7.z, 7u)); } else { s1_62 = subgroupBroadcast(av1_7, 6u); }
+        acc_62_0 = fma(vec4<f32>(s1_62.x), b10_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s1_62.x), b10_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s1_62.y), b11_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s1_62.y), b11_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s1_62.z), b12_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s1_62.z), b12_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s1_62.w), b13_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s1_62.w), b13_1, acc_62_1);
+        var s0_63: vec4<f32>;
+        if TRANS_A { s0_63 = vec4<f32>(subgroupBroadcast(av0_7.w, 1u), subgroupBroadcast(av0_7.w, 3u), subgroupBroadcast(av0_7.w, 5u), subgroupBroadcast(av0_7.w, 7u)); } else { s0_63 = subgroupBroadcast(av0_7, 7u); }
+        acc_63_0 = fma(vec4<f32>(s0_63.x), b00_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.x), b00_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.y), b01_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.y), b01_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.z), b02_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.z), b02_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.w), b03_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.w), b03_1, acc_63_1);
+        var s1_63: vec4<f32>;
+        if TRANS_A { s1_63 = vec4<f32>(subgroupBroadcast(av1_7.w, 1u), subgroupBroadcast(av1_7.w, 3u), subgroupBroadcast(av1_7.w, 5u), subgroupBroadcast(av1_7.w, 7u)); } else { s1_63 = subgroupBroadcast(av1_7, 7u); }
+        acc_63_0 = fma(vec4<f32>(s1_63.x), b10_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s1_63.x), b10_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s1_63.y), b11_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s1_63.y), b11_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s1_63.z), b12_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s1_63.z), b12_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s1_63.w), b13_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s1_63.w), b13_1, acc_63_1);
+    }
+    var bv0 = vec4<f32>(0.0);
+    if BIAS { bv0 = ldbias(nq0, N); }
+    var bv1 = vec4<f32>(0.0);
+    if BIAS { bv1 = ldbias(nq1, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 0u < M && nq1 < N { st(cbase + (m0 + 0u) * N + nq1, N - nq1, act4(acc_0_1 + bv1)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 1u < M && nq1 < N { st(cbase + (m0 + 1u) * N + nq1, N - nq1, act4(acc_1_1 + bv1)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 2u < M && nq1 < N { st(cbase + (m0 + 2u) * N + nq1, N - nq1, act4(acc_2_1 + bv1)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 3u < M && nq1 < N { st(cbase + (m0 + 3u) * N + nq1, N - nq1, act4(acc_3_1 + bv1)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 4u < M && nq1 < N { st(cbase + (m0 + 4u) * N + nq1, N - nq1, act4(acc_4_1 + bv1)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 5u < M && nq1 < N { st(cbase + (m0 + 5u) * N + nq1, N - nq1, act4(acc_5_1 + bv1)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 6u < M && nq1 < N { st(cbase + (m0 + 6u) * N + nq1, N - nq1, act4(acc_6_1 + bv1)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 7u < M && nq1 < N { st(cbase + (m0 + 7u) * N + nq1, N - nq1, act4(acc_7_1 + bv1)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 8u < M && nq1 < N { st(cbase + (m0 + 8u) * N + nq1, N - nq1, act4(acc_8_1 + bv1)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 9u < M && nq1 < N { st(cbase + (m0 + 9u) * N + nq1, N - nq1, act4(acc_9_1 + bv1)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 10u < M && nq1 < N { st(cbase + (m0 + 10u) * N + nq1, N - nq1, act4(acc_10_1 + bv1)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 11u < M && nq1 < N { st(cbase + (m0 + 11u) * N + nq1, N - nq1, act4(acc_11_1 + bv1)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 12u < M && nq1 < N { st(cbase + (m0 + 12u) * N + nq1, N - nq1, act4(acc_12_1 + bv1)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 13u < M && nq1 < N { st(cbase + (m0 + 13u) * N + nq1, N - nq1, act4(acc_13_1 + bv1)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 14u < M && nq1 < N { st(cbase + (m0 + 14u) * N + nq1, N - nq1, act4(acc_14_1 + bv1)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 16u < M && nq1 < N { st(cbase + (m0 + 16u) * N + nq1, N - nq1, act4(acc_16_1 + bv1)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 17u < M && nq1 < N { st(cbase + (m0 + 17u) * N + nq1, N - nq1, act4(acc_17_1 + bv1)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 18u < M && nq1 < N { st(cbase + (m0 + 18u) * N + nq1, N - nq1, act4(acc_18_1 + bv1)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 19u < M && nq1 < N { st(cbase + (m0 + 19u) * N + nq1, N - nq1, act4(acc_19_1 + bv1)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 20u < M && nq1 < N { st(cbase + (m0 + 20u) * N + nq1, N - nq1, act4(acc_20_1 + bv1)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 21u < M && nq1 < N { st(cbase + (m0 + 21u) * N + nq1, N - nq1, act4(acc_21_1 + bv1)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 22u < M && nq1 < N { st(cbase + (m0 + 22u) * N + nq1, N - nq1, act4(acc_22_1 + bv1)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 23u < M && nq1 < N { st(cbase + (m0 + 23u) * N + nq1, N - nq1, act4(acc_23_1 + bv1)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 24u < M && nq1 < N { st(cbase + (m0 + 24u) * N + nq1, N - nq1, act4(acc_24_1 + bv1)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 25u < M && nq1 < N { st(cbase + (m0 + 25u) * N + nq1, N - nq1, act4(acc_25_1 + bv1)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 26u < M && nq1 < N { st(cbase + (m0 + 26u) * N + nq1, N - nq1, act4(acc_26_1 + bv1)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 27u < M && nq1 < N { st(cbase + (m0 + 27u) * N + nq1, N - nq1, act4(acc_27_1 + bv1)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 28u < M && nq1 < N { st(cbase + (m0 + 28u) * N + nq1, N - nq1, act4(acc_28_1 + bv1)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 29u < M && nq1 < N { st(cbase + (m0 + 29u) * N + nq1, N - nq1, act4(acc_29_1 + bv1)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 30u < M && nq1 < N { st(cbase + (m0 + 30u) * N + nq1, N - nq1, act4(acc_30_1 + bv1)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 31u < M && nq1 < N { st(cbase + (m0 + 31u) * N + nq1, N - nq1, act4(acc_31_1 + bv1)); }
+    if m0 + 32u < M && nq0 < N { st(cbase + (m0 + 32u) * N + nq0, N - nq0, act4(acc_32_0 + bv0)); }
+    if m0 + 32u < M && nq1 < N { st(cbase + (m0 + 32u) * N + nq1, N - nq1, act4(acc_32_1 + bv1)); }
+    if m0 + 33u < M && nq0 < N { st(cbase + (m0 + 33u) * N + nq0, N - nq0, act4(acc_33_0 + bv0)); }
+    if m0 + 33u < M && nq1 < N { st(cbase + (m0 + 33u) * N + nq1, N - nq1, act4(acc_33_1 + bv1)); }
+    if m0 + 34u < M && nq0 < N { st(cbase + (m0 + 34u) * N + nq0, N - nq0, act4(acc_34_0 + bv0)); }
+    if m0 + 34u < M && nq1 < N { st(cbase + (m0 + 34u) * N + nq1, N - nq1, act4(acc_34_1 + bv1)); }
+    if m0 + 35u < M && nq0 < N { st(cbase + (m0 + 35u) * N + nq0, N - nq0, act4(acc_35_0 + bv0)); }
+    if m0 + 35u < M && nq1 < N { st(cbase + (m0 + 35u) * N + nq1, N - nq1, act4(acc_35_1 + bv1)); }
+    if m0 + 36u < M && nq0 < N { st(cbase + (m0 + 36u) * N + nq0, N - nq0, act4(acc_36_0 + bv0)); }
+    if m0 + 36u < M && nq1 < N { st(cbase + (m0 + 36u) * N + nq1, N - nq1, act4(acc_36_1 + bv1)); }
+    if m0 + 37u < M && nq0 < N { st(cbase + (m0 + 37u) * N + nq0, N - nq0, act4(acc_37_0 + bv0)); }
+    if m0 + 37u < M && nq1 < N { st(cbase + (m0 + 37u) * N + nq1, N - nq1, act4(acc_37_1 + bv1)); }
+    if m0 + 38u < M && nq0 < N { st(cbase + (m0 + 38u) * N + nq0, N - nq0, act4(acc_38_0 + bv0)); }
+    if m0 + 38u < M && nq1 < N { st(cbase + (m0 + 38u) * N + nq1, N - nq1, act4(acc_38_1 + bv1)); }
+    if m0 + 39u < M && nq0 < N { st(cbase + (m0 + 39u) * N + nq0, N - nq0, act4(acc_39_0 + bv0)); }
+    if m0 + 39u < M && nq1 < N { st(cbase + (m0 + 39u) * N + nq1, N - nq1, act4(acc_39_1 + bv1)); }
+    if m0 + 40u < M && nq0 < N { st(cbase + (m0 + 40u) * N + nq0, N - nq0, act4(acc_40_0 + bv0)); }
+    if m0 + 40u < M && nq1 < N { st(cbase + (m0 + 40u) * N + nq1, N - nq1, act4(acc_40_1 + bv1)); }
+    if m0 + 41u < M && nq0 < N { st(cbase + (m0 + 41u) * N + nq0, N - nq0, act4(acc_41_0 + bv0)); }
+    if m0 + 41u < M && nq1 < N { st(cbase + (m0 + 41u) * N + nq1, N - nq1, act4(acc_41_1 + bv1)); }
+    if m0 + 42u < M && nq0 < N { st(cbase + (m0 + 42u) * N + nq0, N - nq0, act4(acc_42_0 + bv0)); }
+    if m0 + 42u < M && nq1 < N { st(cbase + (m0 + 42u) * N + nq1, N - nq1, act4(acc_42_1 + bv1)); }
+    if m0 + 43u < M && nq0 < N { st(cbase + (m0 + 43u) * N + nq0, N - nq0, act4(acc_43_0 + bv0)); }
+    if m0 + 43u < M && nq1 < N { st(cbase + (m0 + 43u) * N + nq1, N - nq1, act4(acc_43_1 + bv1)); }
+    if m0 + 44u < M && nq0 < N { st(cbase + (m0 + 44u) * N + nq0, N - nq0, act4(acc_44_0 + bv0)); }
+    if m0 + 44u < M && nq1 < N { st(cbase + (m0 + 44u) * N + nq1, N - nq1, act4(acc_44_1 + bv1)); }
+    if m0 + 45u < M && nq0 < N { st(cbase + (m0 + 45u) * N + nq0, N - nq0, act4(acc_45_0 + bv0)); }
+    if m0 + 45u < M && nq1 < N { st(cbase + (m0 + 45u) * N + nq1, N - nq1, act4(acc_45_1 + bv1)); }
+    if m0 + 46u < M && nq0 < N { st(cbase + (m0 + 46u) * N + nq0, N - nq0, act4(acc_46_0 + bv0)); }
+    if m0 + 46u < M && nq1 < N { st(cbase + (m0 + 46u) * N + nq1, N - nq1, act4(acc_46_1 + bv1)); }
+    if m0 + 47u < M && nq0 < N { st(cbase + (m0 + 47u) * N + nq0, N - nq0, act4(acc_47_0 + bv0)); }
+    if m0 + 47u < M && nq1 < N { st(cbase + (m0 + 47u) * N + nq1, N - nq1, act4(acc_47_1 + bv1)); }
+    if m0 + 48u < M && nq0 < N { st(cbase + (m0 + 48u) * N + nq0, N - nq0, act4(acc_48_0 + bv0)); }
+    if m0 + 48u < M && nq1 < N { st(cbase + (m0 + 48u) * N + nq1, N - nq1, act4(acc_48_1 + bv1)); }
+    if m0 + 49u < M && nq0 < N { st(cbase + (m0 + 49u) * N + nq0, N - nq0, act4(acc_49_0 + bv0)); }
+    if m0 + 49u < M && nq1 < N { st(cbase + (m0 + 49u) * N + nq1, N - nq1, act4(acc_49_1 + bv1)); }
+    if m0 + 50u < M && nq0 < N { st(cbase + (m0 + 50u) * N + nq0, N - nq0, act4(acc_50_0 + bv0)); }
+    if m0 + 50u < M && nq1 < N { st(cbase + (m0 + 50u) * N + nq1, N - nq1, act4(acc_50_1 + bv1)); }
+    if m0 + 51u < M && nq0 < N { st(cbase + (m0 + 51u) * N + nq0, N - nq0, act4(acc_51_0 + bv0)); }
+    if m0 + 51u < M && nq1 < N { st(cbase + (m0 + 51u) * N + nq1, N - nq1, act4(acc_51_1 + bv1)); }
+    if m0 + 52u < M && nq0 < N { st(cbase + (m0 + 52u) * N + nq0, N - nq0, act4(acc_52_0 + bv0)); }
+    if m0 + 52u < M && nq1 < N { st(cbase + (m0 + 52u) * N + nq1, N - nq1, act4(acc_52_1 + bv1)); }
+    if m0 + 53u < M && nq0 < N { st(cbase + (m0 + 53u) * N + nq0, N - nq0, act4(acc_53_0 + bv0)); }
+    if m0 + 53u < M && nq1 < N { st(cbase + (m0 + 53u) * N + nq1, N - nq1, act4(acc_53_1 + bv1)); }
+    if m0 + 54u < M && nq0 < N { st(cbase + (m0 + 54u) * N + nq0, N - nq0, act4(acc_54_0 + bv0)); }
+    if m0 + 54u < M && nq1 < N { st(cbase + (m0 + 54u) * N + nq1, N - nq1, act4(acc_54_1 + bv1)); }
+    if m0 + 55u < M && nq0 < N { st(cbase + (m0 + 55u) * N + nq0, N - nq0, act4(acc_55_0 + bv0)); }
+    if m0 + 55u < M && nq1 < N { st(cbase + (m0 + 55u) * N + nq1, N - nq1, act4(acc_55_1 + bv1)); }
+    if m0 + 56u < M && nq0 < N { st(cbase + (m0 + 56u) * N + nq0, N - nq0, act4(acc_56_0 + bv0)); }
+    if m0 + 56u < M && nq1 < N { st(cbase + (m0 + 56u) * N + nq1, N - nq1, act4(acc_56_1 + bv1)); }
+    if m0 + 57u < M && nq0 < N { st(cbase + (m0 + 57u) * N + nq0, N - nq0, act4(acc_57_0 + bv0)); }
+    if m0 + 57u < M && nq1 < N { st(cbase + (m0 + 57u) * N + nq1, N - nq1, act4(acc_57_1 + bv1)); }
+    if m0 + 58u < M && nq0 < N { st(cbase + (m0 + 58u) * N + nq0, N - nq0, act4(acc_58_0 + bv0)); }
+    if m0 + 58u < M && nq1 < N { st(cbase + (m0 + 58u) * N + nq1, N - nq1, act4(acc_58_1 + bv1)); }
+    if m0 + 59u < M && nq0 < N { st(cbase + (m0 + 59u) * N + nq0, N - nq0, act4(acc_59_0 + bv0)); }
+    if m0 + 59u < M && nq1 < N { st(cbase + (m0 + 59u) * N + nq1, N - nq1, act4(acc_59_1 + bv1)); }
+    if m0 + 60u < M && nq0 < N { st(cbase + (m0 + 60u) * N + nq0, N - nq0, act4(acc_60_0 + bv0)); }
+    if m0 + 60u < M && nq1 < N { st(cbase + (m0 + 60u) * N + nq1, N - nq1, act4(acc_60_1 + bv1)); }
+    if m0 + 61u < M && nq0 < N { st(cbase + (m0 + 61u) * N + nq0, N - nq0, act4(acc_61_0 + bv0)); }
+    if m0 + 61u < M && nq1 < N { st(cbase + (m0 + 61u) * N + nq1, N - nq1, act4(acc_61_1 + bv1)); }
+    if m0 + 62u < M && nq0 < N { st(cbase + (m0 + 62u) * N + nq0, N - nq0, act4(acc_62_0 + bv0)); }
+    if m0 + 62u < M && nq1 < N { st(cbase + (m0 + 62u) * N + nq1, N - nq1, act4(acc_62_1 + bv1)); }
+    if m0 + 63u < M && nq0 < N { st(cbase + (m0 + 63u) * N + nq0, N - nq0, act4(acc_63_0 + bv0)); }
+    if m0 + 63u < M && nq1 < N { st(cbase + (m0 + 63u) * N + nq1, N - nq1, act4(acc_63_1 + bv1)); }
+}
+
+// 64 x 64 tile per workgroup of 16 lanes (A rows by subgroupBroadcast)
+@compute @workgroup_size(16)
+fn mm_sg16_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let M = prm(0u); let N = prm(1u); let K = prm(2u);
+    let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
+    let m0 = wid.y * 64u; let n0 = wid.x * 64u;
+    let nq0 = n0 + 0u + 4u * l;
+    let nc0 = min(nq0, max(N, 4u) - 4u);
+    var ra0: u32;
+    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l % 4u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
+    var ra1: u32;
+    if TRANS_A { ra1 = min(m0 + 16u + 4u * (l % 4u), M - 4u); } else { ra1 = min(m0 + 16u + l, M - 1u); }
+    var ra2: u32;
+    if TRANS_A { ra2 = min(m0 + 32u + 4u * (l % 4u), M - 4u); } else { ra2 = min(m0 + 32u + l, M - 1u); }
+    var ra3: u32;
+    if TRANS_A { ra3 = min(m0 + 48u + 4u * (l % 4u), M - 4u); } else { ra3 = min(m0 + 48u + l, M - 1u); }
+    var acc_0_0 = vec4<f32>(0.0);
+    var acc_1_0 = vec4<f32>(0.0);
+    var acc_2_0 = vec4<f32>(0.0);
+    var acc_3_0 = vec4<f32>(0.0);
+    var acc_4_0 = vec4<f32>(0.0);
+    var acc_5_0 = vec4<f32>(0.0);
+    var acc_6_0 = vec4<f32>(0.0);
+    var acc_7_0 = vec4<f32>(0.0);
+    var acc_8_0 = vec4<f32>(0.0);
+    var acc_9_0 = vec4<f32>(0.0);
+    var acc_10_0 = vec4<f32>(0.0);
+    var acc_11_0 = vec4<f32>(0.0);
+    var acc_12_0 = vec4<f32>(0.0);
+    var acc_13_0 = vec4<f32>(0.0);
+    var acc_14_0 = vec4<f32>(0.0);
+    var acc_15_0 = vec4<f32>(0.0);
+    var acc_16_0 = vec4<f32>(0.0);
+    var acc_17_0 = vec4<f32>(0.0);
+    var acc_18_0 = vec4<f32>(0.0);
+    var acc_19_0 = vec4<f32>(0.0);
+    var acc_20_0 = vec4<f32>(0.0);
+    var acc_21_0 = vec4<f32>(0.0);
+    var acc_22_0 = vec4<f32>(0.0);
+    var acc_23_0 = vec4<f32>(0.0);
+    var acc_24_0 = vec4<f32>(0.0);
+    var acc_25_0 = vec4<f32>(0.0);
+    var acc_26_0 = vec4<f32>(0.0);
+    var acc_27_0 = vec4<f32>(0.0);
+    var acc_28_0 = vec4<f32>(0.0);
+    var acc_29_0 = vec4<f32>(0.0);
+    var acc_30_0 = vec4<f32>(0.0);
+    var acc_31_0 = vec4<f32>(0.0);
+    var acc_32_0 = vec4<f32>(0.0);
+    var acc_33_0 = vec4<f32>(0.0);
+    var acc_34_0 = vec4<f32>(0.0);
+    var acc_35_0 = vec4<f32>(0.0);
+    var acc_36_0 = vec4<f32>(0.0);
+    var acc_37_0 = vec4<f32>(0.0);
+    var acc_38_0 = vec4<f32>(0.0);
+    var acc_39_0 = vec4<f32>(0.0);
+    var acc_40_0 = vec4<f32>(0.0);
+    var acc_41_0 = vec4<f32>(0.0);
+    var acc_42_0 = vec4<f32>(0.0);
+    var acc_43_0 = vec4<f32>(0.0);
+    var acc_44_0 = vec4<f32>(0.0);
+    var acc_45_0 = vec4<f32>(0.0);
+    var acc_46_0 = vec4<f32>(0.0);
+    var acc_47_0 = vec4<f32>(0.0);
+    var acc_48_0 = vec4<f32>(0.0);
+    var acc_49_0 = vec4<f32>(0.0);
+    var acc_50_0 = vec4<f32>(0.0);
+    var acc_51_0 = vec4<f32>(0.0);
+    var acc_52_0 = vec4<f32>(0.0);
+    var acc_53_0 = vec4<f32>(0.0);
+    var acc_54_0 = vec4<f32>(0.0);
+    var acc_55_0 = vec4<f32>(0.0);
+    var acc_56_0 = vec4<f32>(0.0);
+    var acc_57_0 = vec4<f32>(0.0);
+    var acc_58_0 = vec4<f32>(0.0);
+    var acc_59_0 = vec4<f32>(0.0);
+    var acc_60_0 = vec4<f32>(0.0);
+    var acc_61_0 = vec4<f32>(0.0);
+    var acc_62_0 = vec4<f32>(0.0);
+    var acc_63_0 = vec4<f32>(0.0);
+    for (var k = 0u; k < K; k += 4u) {
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_buf((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_0 = lb_buf((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_buf((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_buf((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_buf((bbase + (k + 3u) * N + nc0) >> 2u);
+        }
+        var av0_0: vec4<f32>;
+        if TRANS_A { av0_0 = la_buf((abase + (k + l / 4u) * M + ra0) >> 2u); } else { av0_0 = la_buf((abase + ra0 * K + k) >> 2u); }
+        var av0_1: vec4<f32>;
+        if TRANS_A { av0_1 = la_buf((abase + (k + l / 4u) * M + ra1) >> 2u); } else { av0_1 = la_buf((abase + ra1 * K + k) >> 2u); }
+        var av0_2: vec4<f32>;
+        if TRANS_A { av0_2 = la_buf((abase + (k + l / 4u) * M + ra2) >> 2u); } else { av0_2 = la_buf((abase + ra2 * K + k) >> 2u); }
+        var av0_3: vec4<f32>;
+        if TRANS_A { av0_3 = la_buf((abase + (k + l / 4u) * M + ra3) >> 2u); } else { av0_3 = la_buf((abase + ra3 * K + k) >> 2u); }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(subgroupBroadcast(av0_0.x, 0u), subgroupBroadcast(av0_0.x, 4u), subgroupBroadcast(av0_0.x, 8u), subgroupBroadcast(av0_0.x, 12u)); } else { s0_0 = subgroupBroadcast(av0_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(subgroupBroadcast(av0_0.y, 0u), subgroupBroadcast(av0_0.y, 4u), subgroupBroadcast(av0_0.y, 8u), subgroupBroadcast(av0_0.y, 12u)); } else { s0_1 = subgroupBroadcast(av0_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(subgroupBroadcast(av0_0.z, 0u), subgroupBroadcast(av0_0.z, 4u), subgroupBroadcast(av0_0.z, 8u), subgroupBroadcast(av0_0.z, 12u)); } else { s0_2 = subgroupBroadcast(av0_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(subgroupBroadcast(av0_0.w, 0u), subgroupBroadcast(av0_0.w, 4u), subgroupBroadcast(av0_0.w, 8u), subgroupBroadcast(av0_0.w, 12u)); } else { s0_3 = subgroupBroadcast(av0_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(subgroupBroadcast(av0_0.x, 1u), subgroupBroadcast(av0_0.x, 5u), subgroupBroadcast(av0_0.x, 9u), subgroupBroadcast(av0_0.x, 13u)); } else { s0_4 = subgroupBroadcast(av0_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(subgroupBroadcast(av0_0.y, 1u), subgroupBroadcast(av0_0.y, 5u), subgroupBroadcast(av0_0.y, 9u), subgroupBroadcast(av0_0.y, 13u)); } else { s0_5 = subgroupBroadcast(av0_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(subgroupBroadcast(av0_0.z, 1u), subgroupBroadcast(av0_0.z, 5u), subgroupBroadcast(av0_0.z, 9u), subgroupBroadcast(av0_0.z, 13u)); } else { s0_6 = subgroupBroadcast(av0_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(subgroupBroadcast(av0_0.w, 1u), subgroupBroadcast(av0_0.w, 5u), subgroupBroadcast(av0_0.w, 9u), subgroupBroadcast(av0_0.w, 13u)); } else { s0_7 = subgroupBroadcast(av0_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(subgroupBroadcast(av0_0.x, 2u), subgroupBroadcast(av0_0.x, 6u), subgroupBroadcast(av0_0.x, 10u), subgroupBroadcast(av0_0.x, 14u)); } else { s0_8 = subgroupBroadcast(av0_0, 8u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(subgroupBroadcast(av0_0.y, 2u), subgroupBroadcast(av0_0.y, 6u), subgroupBroadcast(av0_0.y, 10u), subgroupBroadcast(av0_0.y, 14u)); } else { s0_9 = subgroupBroadcast(av0_0, 9u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(subgroupBroadcast(av0_0.z, 2u), subgroupBroadcast(av0_0.z, 6u), subgroupBroadcast(av0_0.z, 10u), subgroupBroadcast(av0_0.z, 14u)); } else { s0_10 = subgroupBroadcast(av0_0, 10u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(subgroupBroadcast(av0_0.w, 2u), subgroupBroadcast(av0_0.w, 6u), subgroupBroadcast(av0_0.w, 10u), subgroupBroadcast(av0_0.w, 14u)); } else { s0_11 = subgroupBroadcast(av0_0, 11u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(subgroupBroadcast(av0_0.x, 3u), subgroupBroadcast(av0_0.x, 7u), subgroupBroadcast(av0_0.x, 11u), subgroupBroadcast(av0_0.x, 15u)); } else { s0_12 = subgroupBroadcast(av0_0, 12u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(subgroupBroadcast(av0_0.y, 3u), subgroupBroadcast(av0_0.y, 7u), subgroupBroadcast(av0_0.y, 11u), subgroupBroadcast(av0_0.y, 15u)); } else { s0_13 = subgroupBroadcast(av0_0, 13u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(subgroupBroadcast(av0_0.z, 3u), subgroupBroadcast(av0_0.z, 7u), subgroupBroadcast(av0_0.z, 11u), subgroupBroadcast(av0_0.z, 15u)); } else { s0_14 = subgroupBroadcast(av0_0, 14u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(subgroupBroadcast(av0_0.w, 3u), subgroupBroadcast(av0_0.w, 7u), subgroupBroadcast(av0_0.w, 11u), subgroupBroadcast(av0_0.w, 15u)); } else { s0_15 = subgroupBroadcast(av0_0, 15u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(subgroupBroadcast(av0_1.x, 0u), subgroupBroadcast(av0_1.x, 4u), subgroupBroadcast(av0_1.x, 8u), subgroupBroadcast(av0_1.x, 12u)); } else { s0_16 = subgroupBroadcast(av0_1, 0u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(subgroupBroadcast(av0_1.y, 0u), subgroupBroadcast(av0_1.y, 4u), subgroupBroadcast(av0_1.y, 8u), subgroupBroadcast(av0_1.y, 12u)); } else { s0_17 = subgroupBroadcast(av0_1, 1u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(subgroupBroadcast(av0_1.z, 0u), subgroupBroadcast(av0_1.z, 4u), subgroupBroadcast(av0_1.z, 8u), subgroupBroadcast(av0_1.z, 12u)); } else { s0_18 = subgroupBroadcast(av0_1, 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(subgroupBroadcast(av0_1.w, 0u), subgroupBroadcast(av0_1.w, 4u), subgroupBroadcast(av0_1.w, 8u), subgroupBroadcast(av0_1.w, 12u)); } else { s0_19 = subgroupBroadcast(av0_1, 3u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(subgroupBroadcast(av0_1.x, 1u), subgroupBroadcast(av0_1.x, 5u), subgroupBroadcast(av0_1.x, 9u), subgroupBroadcast(av0_1.x, 13u)); } else { s0_20 = subgroupBroadcast(av0_1, 4u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(subgroupBroadcast(av0_1.y, 1u), subgroupBroadcast(av0_1.y, 5u), subgroupBroadcast(av0_1.y, 9u), subgroupBroadcast(av0_1.y, 13u)); } else { s0_21 = subgroupBroadcast(av0_1, 5u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(subgroupBroadcast(av0_1.z, 1u), subgroupBroadcast(av0_1.z, 5u), subgroupBroadcast(av0_1.z, 9u), subgroupBroadcast(av0_1.z, 13u)); } else { s0_22 = subgroupBroadcast(av0_1, 6u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(subgroupBroadcast(av0_1.w, 1u), subgroupBroadcast(av0_1.w, 5u), subgroupBroadcast(av0_1.w, 9u), subgroupBroadcast(av0_1.w, 13u)); } else { s0_23 = subgroupBroadcast(av0_1, 7u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(subgroupBroadcast(av0_1.x, 2u), subgroupBroadcast(av0_1.x, 6u), subgroupBroadcast(av0_1.x, 10u), subgroupBroadcast(av0_1.x, 14u)); } else { s0_24 = subgroupBroadcast(av0_1, 8u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(subgroupBroadcast(av0_1.y, 2u), subgroupBroadcast(av0_1.y, 6u), subgroupBroadcast(av0_1.y, 10u), subgroupBroadcast(av0_1.y, 14u)); } else { s0_25 = subgroupBroadcast(av0_1, 9u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(subgroupBroadcast(av0_1.z, 2u), subgroupBroadcast(av0_1.z, 6u), subgroupBroadcast(av0_1.z, 10u), subgroupBroadcast(av0_1.z, 14u)); } else { s0_26 = subgroupBroadcast(av0_1, 10u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(subgroupBroadcast(av0_1.w, 2u), subgroupBroadcast(av0_1.w, 6u), subgroupBroadcast(av0_1.w, 10u), subgroupBroadcast(av0_1.w, 14u)); } else { s0_27 = subgroupBroadcast(av0_1, 11u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(subgroupBroadcast(av0_1.x, 3u), subgroupBroadcast(av0_1.x, 7u), subgroupBroadcast(av0_1.x, 11u), subgroupBroadcast(av0_1.x, 15u)); } else { s0_28 = subgroupBroadcast(av0_1, 12u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(subgroupBroadcast(av0_1.y, 3u), subgroupBroadcast(av0_1.y, 7u), subgroupBroadcast(av0_1.y, 11u), subgroupBroadcast(av0_1.y, 15u)); } else { s0_29 = subgroupBroadcast(av0_1, 13u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(subgroupBroadcast(av0_1.z, 3u), subgroupBroadcast(av0_1.z, 7u), subgroupBroadcast(av0_1.z, 11u), subgroupBroadcast(av0_1.z, 15u)); } else { s0_30 = subgroupBroadcast(av0_1, 14u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(subgroupBroadcast(av0_1.w, 3u), subgroupBroadcast(av0_1.w, 7u), subgroupBroadcast(av0_1.w, 11u), subgroupBroadcast(av0_1.w, 15u)); } else { s0_31 = subgroupBroadcast(av0_1, 15u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        var s0_32: vec4<f32>;
+        if TRANS_A { s0_32 = vec4<f32>(subgroupBroadcast(av0_2.x, 0u), subgroupBroadcast(av0_2.x, 4u), subgroupBroadcast(av0_2.x, 8u), subgroupBroadcast(av0_2.x, 12u)); } else { s0_32 = subgroupBroadcast(av0_2, 0u); }
+        acc_32_0 = fma(vec4<f32>(s0_32.x), b00_0, acc_32_0);
+        acc_32_0 = fma(vec4<f32>(s0_32.y), b01_0, acc_32_0);
+        acc_32_0 = fma(vec4<f32>(s0_32.z), b02_0, acc_32_0);
+        acc_32_0 = fma(vec4<f32>(s0_32.w), b03_0, acc_32_0);
+        var s0_33: vec4<f32>;
+        if TRANS_A { s0_33 = vec4<f32>(subgroupBroadcast(av0_2.y, 0u), subgroupBroadcast(av0_2.y, 4u), subgroupBroadcast(av0_2.y, 8u), subgroupBroadcast(av0_2.y, 12u)); } else { s0_33 = subgroupBroadcast(av0_2, 1u); }
+        acc_33_0 = fma(vec4<f32>(s0_33.x), b00_0, acc_33_0);
+        acc_33_0 = fma(vec4<f32>(s0_33.y), b01_0, acc_33_0);
+        acc_33_0 = fma(vec4<f32>(s0_33.z), b02_0, acc_33_0);
+        acc_33_0 = fma(vec4<f32>(s0_33.w), b03_0, acc_33_0);
+        var s0_34: vec4<f32>;
+        if TRANS_A { s0_34 = vec4<f32>(subgroupBroadcast(av0_2.z, 0u), subgroupBroadcast(av0_2.z, 4u), subgroupBroadcast(av0_2.z, 8u), subgroupBroadcast(av0_2.z, 12u)); } else { s0_34 = subgroupBroadcast(av0_2, 2u); }
+        acc_34_0 = fma(vec4<f32>(s0_34.x), b00_0, acc_34_0);
+        acc_34_0 = fma(vec4<f32>(s0_34.y), b01_0, acc_34_0);
+        acc_34_0 = fma(vec4<f32>(s0_34.z), b02_0, acc_34_0);
+        acc_34_0 = fma(vec4<f32>(s0_34.w), b03_0, acc_34_0);
+        var s0_35: vec4<f32>;
+        if TRANS_A { s0_35 = vec4<f32>(subgroupBroadcast(av0_2.w, 0u), subgroupBroadcast(av0_2.w, 4u), subgroupBroadcast(av0_2.w, 8u), subgroupBroadcast(av0_2.w, 12u)); } else { s0_35 = subgroupBroadcast(av0_2, 3u); }
+        acc_35_0 = fma(vec4<f32>(s0_35.x), b00_0, acc_35_0);
+        acc_35_0 = fma(vec4<f32>(s0_35.y), b01_0, acc_35_0);
+        acc_35_0 = fma(vec4<f32>(s0_35.z), b02_0, acc_35_0);
+        acc_35_0 = fma(vec4<f32>(s0_35.w), b03_0, acc_35_0);
+        var s0_36: vec4<f32>;
+        if TRANS_A { s0_36 = vec4<f32>(subgroupBroadcast(av0_2.x, 1u), subgroupBroadcast(av0_2.x, 5u), subgroupBroadcast(av0_2.x, 9u), subgroupBroadcast(av0_2.x, 13u)); } else { s0_36 = subgroupBroadcast(av0_2, 4u); }
+        acc_36_0 = fma(vec4<f32>(s0_36.x), b00_0, acc_36_0);
+        acc_36_0 = fma(vec4<f32>(s0_36.y), b01_0, acc_36_0);
+        acc_36_0 = fma(vec4<f32>(s0_36.z), b02_0, acc_36_0);
+        acc_36_0 = fma(vec4<f32>(s0_36.w), b03_0, acc_36_0);
+        var s0_37: vec4<f32>;
+        if TRANS_A { s0_37 = vec4<f32>(subgroupBroadcast(av0_2.y, 1u), subgroupBroadcast(av0_2.y, 5u), subgroupBroadcast(av0_2.y, 9u), subgroupBroadcast(av0_2.y, 13u)); } else { s0_37 = subgroupBroadcast(av0_2, 5u); }
+        acc_37_0 = fma(vec4<f32>(s0_37.x), b00_0, acc_37_0);
+        acc_37_0 = fma(vec4<f32>(s0_37.y), b01_0, acc_37_0);
+        acc_37_0 = fma(vec4<f32>(s0_37.z), b02_0, acc_37_0);
+        acc_37_0 = fma(vec4<f32>(s0_37.w), b03_0, acc_37_0);
+        var s0_38: vec4<f32>;
+        if TRANS_A { s0_38 = vec4<f32>(subgroupBroadcast(av0_2.z, 1u), subgroupBroadcast(av0_2.z, 5u), subgroupBroadcast(av0_2.z, 9u), subgroupBroadcast(av0_2.z, 13u)); } else { s0_38 = subgroupBroadcast(av0_2, 6u); }
+        acc_38_0 = fma(vec4<f32>(s0_38.x), b00_0, acc_38_0);
+        acc_38_0 = fma(vec4<f32>(s0_38.y), b01_0, acc_38_0);
+        acc_38_0 = fma(vec4<f32>(s0_38.z), b02_0, acc_38_0);
+        acc_38_0 = fma(vec4<f32>(s0_38.w), b03_0, acc_38_0);
+        var s0_39: vec4<f32>;
+        if TRANS_A { s0_39 = vec4<f32>(subgroupBroadcast(av0_2.w, 1u), subgroupBroadcast(av0_2.w, 5u), subgroupBroadcast(av0_2.w, 9u), subgroupBroadcast(av0_2.w, 13u)); } else { s0_39 = subgroupBroadcast(av0_2, 7u); }
+        acc_39_0 = fma(vec4<f32>(s0_39.x), b00_0, acc_39_0);
+        acc_39_0 = fma(vec4<f32>(s0_39.y), b01_0, acc_39_0);
+        acc_39_0 = fma(vec4<f32>(s0_39.z), b02_0, acc_39_0);
+        acc_39_0 = fma(vec4<f32>(s0_39.w), b03_0, acc_39_0);
+        var s0_40: vec4<f32>;
+        if TRANS_A { s0_40 = vec4<f32>(subgroupBroadcast(av0_2.x, 2u), subgroupBroadcast(av0_2.x, 6u), subgroupBroadcast(av0_2.x, 10u), subgroupBroadcast(av0_2.x, 14u)); } else { s0_40 = subgroupBroadcast(av0_2, 8u); }
+        acc_40_0 = fma(vec4<f32>(s0_40.x), b00_0, acc_40_0);
+        acc_40_0 = fma(vec4<f32>(s0_40.y), b01_0, acc_40_0);
+        acc_40_0 = fma(vec4<f32>(s0_40.z), b02_0, acc_40_0);
+        acc_40_0 = fma(vec4<f32>(s0_40.w), b03_0, acc_40_0);
+        var s0_41: vec4<f32>;
+        if TRANS_A { s0_41 = vec4<f32>(subgroupBroadcast(av0_2.y, 2u), subgroupBroadcast(av0_2.y, 6u), subgroupBroadcast(av0_2.y, 10u), subgroupBroadcast(av0_2.y, 14u)); } else { s0_41 = subgroupBroadcast(av0_2, 9u); }
+        acc_41_0 = fma(vec4<f32>(s0_41.x), b00_0, acc_41_0);
+        acc_41_0 = fma(vec4<f32>(s0_41.y), b01_0, acc_41_0);
+        acc_41_0 = fma(vec4<f32>(s0_41.z), b02_0, acc_41_0);
+        acc_41_0 = fma(vec4<f32>(s0_41.w), b03_0, acc_41_0);
+        var s0_42: vec4<f32>;
+        if TRANS_A { s0_42 = vec4<f32>(subgroupBroadcast(av0_2.z, 2u), subgroupBroadcast(av0_2.z, 6u), subgroupBroadcast(av0_2.z, 10u), subgroupBroadcast(av0_2.z, 14u)); } else { s0_42 = subgroupBroadcast(av0_2, 10u); }
+        acc_42_0 = fma(vec4<f32>(s0_42.x), b00_0, acc_42_0);
+        acc_42_0 = fma(vec4<f32>(s0_42.y), b01_0, acc_42_0);
+        acc_42_0 = fma(vec4<f32>(s0_42.z), b02_0, acc_42_0);
+        acc_42_0 = fma(vec4<f32>(s0_42.w), b03_0, acc_42_0);
+        var s0_43: vec4<f32>;
+        if TRANS_A { s0_43 = vec4<f32>(subgroupBroadcast(av0_2.w, 2u), subgroupBroadcast(av0_2.w, 6u), subgroupBroadcast(av0_2.w, 10u), subgroupBroadcast(av0_2.w, 14u)); } else { s0_43 = subgroupBroadcast(av0_2, 11u); }
+        acc_43_0 = fma(vec4<f32>(s0_43.x), b00_0, acc_43_0);
+        acc_43_0 = fma(vec4<f32>(s0_43.y), b01_0, acc_43_0);
+        acc_43_0 = fma(vec4<f32>(s0_43.z), b02_0, acc_43_0);
+        acc_43_0 = fma(vec4<f32>(s0_43.w), b03_0, acc_43_0);
+        var s0_44: vec4<f32>;
+        if TRANS_A { s0_44 = vec4<f32>(subgroupBroadcast(av0_2.x, 3u), subgroupBroadcast(av0_2.x, 7u), subgroupBroadcast(av0_2.x, 11u), subgroupBroadcast(av0_2.x, 15u)); } else { s0_44 = subgroupBroadcast(av0_2, 12u); }
+        acc_44_0 = fma(vec4<f32>(s0_44.x), b00_0, acc_44_0);
+        acc_44_0 = fma(vec4<f32>(s0_44.y), b01_0, acc_44_0);
+        acc_44_0 = fma(vec4<f32>(s0_44.z), b02_0, acc_44_0);
+        acc_44_0 = fma(vec4<f32>(s0_44.w), b03_0, acc_44_0);
+        var s0_45: vec4<f32>;
+        if TRANS_A { s0_45 = vec4<f32>(subgroupBroadcast(av0_2.y, 3u), subgroupBroadcast(av0_2.y, 7u), subgroupBroadcast(av0_2.y, 11u), subgroupBroadcast(av0_2.y, 15u)); } else { s0_45 = subgroupBroadcast(av0_2, 13u); }
+        acc_45_0 = fma(vec4<f32>(s0_45.x), b00_0, acc_45_0);
+        acc_45_0 = fma(vec4<f32>(s0_45.y), b01_0, acc_45_0);
+        acc_45_0 = fma(vec4<f32>(s0_45.z), b02_0, acc_45_0);
+        acc_45_0 = fma(vec4<f32>(s0_45.w), b03_0, acc_45_0);
+        var s0_46: vec4<f32>;
+        if TRANS_A { s0_46 = vec4<f32>(subgroupBroadcast(av0_2.z, 3u), subgroupBroadcast(av0_2.z, 7u), subgroupBroadcast(av0_2.z, 11u), subgroupBroadcast(av0_2.z, 15u)); } else { s0_46 = subgroupBroadcast(av0_2, 14u); }
+        acc_46_0 = fma(vec4<f32>(s0_46.x), b00_0, acc_46_0);
+        acc_46_0 = fma(vec4<f32>(s0_46.y), b01_0, acc_46_0);
+        acc_46_0 = fma(vec4<f32>(s0_46.z), b02_0, acc_46_0);
+        acc_46_0 = fma(vec4<f32>(s0_46.w), b03_0, acc_46_0);
+        var s0_47: vec4<f32>;
+        if TRANS_A { s0_47 = vec4<f32>(subgroupBroadcast(av0_2.w, 3u), subgroupBroadcast(av0_2.w, 7u), subgroupBroadcast(av0_2.w, 11u), subgroupBroadcast(av0_2.w, 15u)); } else { s0_47 = subgroupBroadcast(av0_2, 15u); }
+        acc_47_0 = fma(vec4<f32>(s0_47.x), b00_0, acc_47_0);
+        acc_47_0 = fma(vec4<f32>(s0_47.y), b01_0, acc_47_0);
+        acc_47_0 = fma(vec4<f32>(s0_47.z), b02_0, acc_47_0);
+        acc_47_0 = fma(vec4<f32>(s0_47.w), b03_0, acc_47_0);
+        var s0_48: vec4<f32>;
+        if TRANS_A { s0_48 = vec4<f32>(subgroupBroadcast(av0_3.x, 0u), subgroupBroadcast(av0_3.x, 4u), subgroupBroadcast(av0_3.x, 8u), subgroupBroadcast(av0_3.x, 12u)); } else { s0_48 = subgroupBroadcast(av0_3, 0u); }
+        acc_48_0 = fma(vec4<f32>(s0_48.x), b00_0, acc_48_0);
+        acc_48_0 = fma(vec4<f32>(s0_48.y), b01_0, acc_48_0);
+        acc_48_0 = fma(vec4<f32>(s0_48.z), b02_0, acc_48_0);
+        acc_48_0 = fma(vec4<f32>(s0_48.w), b03_0, acc_48_0);
+        var s0_49: vec4<f32>;
+        if TRANS_A { s0_49 = vec4<f32>(subgroupBroadcast(av0_3.y, 0u), subgroupBroadcast(av0_3.y, 4u), subgroupBroadcast(av0_3.y, 8u), subgroupBroadcast(av0_3.y, 12u)); } else { s0_49 = subgroupBroadcast(av0_3, 1u); }
+        acc_49_0 = fma(vec4<f32>(s0_49.x), b00_0, acc_49_0);
+        acc_49_0 = fma(vec4<f32>(s0_49.y), b01_0, acc_49_0);
+        acc_49_0 = fma(vec4<f32>(s0_49.z), b02_0, acc_49_0);
+        acc_49_0 = fma(vec4<f32>(s0_49.w), b03_0, acc_49_0);
+        var s0_50: vec4<f32>;
+        if TRANS_A { s0_50 = vec4<f32>(subgroupBroadcast(av0_3.z, 0u), subgroupBroadcast(av0_3.z, 4u), subgroupBroadcast(av0_3.z, 8u), subgroupBroadcast(av0_3.z, 12u)); } else { s0_50 = subgroupBroadcast(av0_3, 2u); }
+        acc_50_0 = fma(vec4<f32>(s0_50.x), b00_0, acc_50_0);
+        acc_50_0 = fma(vec4<f32>(s0_50.y), b01_0, acc_50_0);
+        acc_50_0 = fma(vec4<f32>(s0_50.z), b02_0, acc_50_0);
+        acc_50_0 = fma(vec4<f32>(s0_50.w), b03_0, acc_50_0);
+        var s0_51: vec4<f32>;
+        if TRANS_A { s0_51 = vec4<f32>(subgroupBroadcast(av0_3.w, 0u), subgroupBroadcast(av0_3.w, 4u), subgroupBroadcast(av0_3.w, 8u), subgroupBroadcast(av0_3.w, 12u)); } else { s0_51 = subgroupBroadcast(av0_3, 3u); }
+        acc_51_0 = fma(vec4<f32>(s0_51.x), b00_0, acc_51_0);
+        acc_51_0 = fma(vec4<f32>(s0_51.y), b01_0, acc_51_0);
+        acc_51_0 = fma(vec4<f32>(s0_51.z), b02_0, acc_51_0);
+        acc_51_0 = fma(vec4<f32>(s0_51.w), b03_0, acc_51_0);
+        var s0_52: vec4<f32>;
+        if TRANS_A { s0_52 = vec4<f32>(subgroupBroadcast(av0_3.x, 1u), subgroupBroadcast(av0_3.x, 5u), subgroupBroadcast(av0_3.x, 9u), subgroupBroadcast(av0_3.x, 13u)); } else { s0_52 = subgroupBroadcast(av0_3, 4u); }
+        acc_52_0 = fma(vec4<f32>(s0_52.x), b00_0, acc_52_0);
+        acc_52_0 = fma(vec4<f32>(s0_52.y), b01_0, acc_52_0);
+        acc_52_0 = fma(vec4<f32>(s0_52.z), b02_0, acc_52_0);
+        acc_52_0 = fma(vec4<f32>(s0_52.w), b03_0, acc_52_0);
+        var s0_53: vec4<f32>;
+        if TRANS_A { s0_53 = vec4<f32>(subgroupBroadcast(av0_3.y, 1u), subgroupBroadcast(av0_3.y, 5u), subgroupBroadcast(av0_3.y, 9u), subgroupBroadcast(av0_3.y, 13u)); } else { s0_53 = subgroupBroadcast(av0_3, 5u); }
+        acc_53_0 = fma(vec4<f32>(s0_53.x), b00_0, acc_53_0);
+        acc_53_0 = fma(vec4<f32>(s0_53.y), b01_0, acc_53_0);
+        acc_53_0 = fma(vec4<f32>(s0_53.z), b02_0, acc_53_0);
+        acc_53_0 = fma(vec4<f32>(s0_53.w), b03_0, acc_53_0);
+        var s0_54: vec4<f32>;
+        if TRANS_A { s0_54 = vec4<f32>(subgroupBroadcast(av0_3.z, 1u), subgroupBroadcast(av0_3.z, 5u), subgroupBroadcast(av0_3.z, 9u), subgroupBroadcast(av0_3.z, 13u)); } else { s0_54 = subgroupBroadcast(av0_3, 6u); }
+        acc_54_0 = fma(vec4<f32>(s0_54.x), b00_0, acc_54_0);
+        acc_54_0 = fma(vec4<f32>(s0_54.y), b01_0, acc_54_0);
+        acc_54_0 = fma(vec4<f32>(s0_54.z), b02_0, acc_54_0);
+        acc_54_0 = fma(vec4<f32>(s0_54.w), b03_0, acc_54_0);
+        var s0_55: vec4<f32>;
+        if TRANS_A { s0_55 = vec4<f32>(subgroupBroadcast(av0_3.w, 1u), subgroupBroadcast(av0_3.w, 5u), subgroupBroadcast(av0_3.w, 9u), subgroupBroadcast(av0_3.w, 13u)); } else { s0_55 = subgroupBroadcast(av0_3, 7u); }
+        acc_55_0 = fma(vec4<f32>(s0_55.x), b00_0, acc_55_0);
+        acc_55_0 = fma(vec4<f32>(s0_55.y), b01_0, acc_55_0);
+        acc_55_0 = fma(vec4<f32>(s0_55.z), b02_0, acc_55_0);
+        acc_55_0 = fma(vec4<f32>(s0_55.w), b03_0, acc_55_0);
+        var s0_56: vec4<f32>;
+        if TRANS_A { s0_56 = vec4<f32>(subgroupBroadcast(av0_3.x, 2u), subgroupBroadcast(av0_3.x, 6u), subgroupBroadcast(av0_3.x, 10u), subgroupBroadcast(av0_3.x, 14u)); } else { s0_56 = subgroupBroadcast(av0_3, 8u); }
+        acc_56_0 = fma(vec4<f32>(s0_56.x), b00_0, acc_56_0);
+        acc_56_0 = fma(vec4<f32>(s0_56.y), b01_0, acc_56_0);
+        acc_56_0 = fma(vec4<f32>(s0_56.z), b02_0, acc_56_0);
+        acc_56_0 = fma(vec4<f32>(s0_56.w), b03_0, acc_56_0);
+        var s0_57: vec4<f32>;
+        if TRANS_A { s0_57 = vec4<f32>(subgroupBroadcast(av0_3.y, 2u), subgroupBroadcast(av0_3.y, 6u), subgroupBroadcast(av0_3.y, 10u), subgroupBroadcast(av0_3.y, 14u)); } else { s0_57 = subgroupBroadcast(av0_3, 9u); }
+        acc_57_0 = fma(vec4<f32>(s0_57.x), b00_0, acc_57_0);
+        acc_57_0 = fma(vec4<f32>(s0_57.y), b01_0, acc_57_0);
+        acc_57_0 = fma(vec4<f32>(s0_57.z), b02_0, acc_57_0);
+        acc_57_0 = fma(vec4<f32>(s0_57.w), b03_0, acc_57_0);
+        var s0_58: vec4<f32>;
+        if TRANS_A { s0_58 = vec4<f32>(subgroupBroadcast(av0_3.z, 2u), subgroupBroadcast(av0_3.z, 6u), subgroupBroadcast(av0_3.z, 10u), subgroupBroadcast(av0_3.z, 14u)); } else { s0_58 = subgroupBroadcast(av0_3, 10u); }
+        acc_58_0 = fma(vec4<f32>(s0_58.x), b00_0, acc_58_0);
+        acc_58_0 = fma(vec4<f32>(s0_58.y), b01_0, acc_58_0);
+        acc_58_0 = fma(vec4<f32>(s0_58.z), b02_0, acc_58_0);
+        acc_58_0 = fma(vec4<f32>(s0_58.w), b03_0, acc_58_0);
+        var s0_59: vec4<f32>;
+        if TRANS_A { s0_59 = vec4<f32>(subgroupBroadcast(av0_3.w, 2u), subgroupBroadcast(av0_3.w, 6u), subgroupBroadcast(av0_3.w, 10u), subgroupBroadcast(av0_3.w, 14u)); } else { s0_59 = subgroupBroadcast(av0_3, 11u); }
+        acc_59_0 = fma(vec4<f32>(s0_59.x), b00_0, acc_59_0);
+        acc_59_0 = fma(vec4<f32>(s0_59.y), b01_0, acc_59_0);
+        acc_59_0 = fma(vec4<f32>(s0_59.z), b02_0, acc_59_0);
+        acc_59_0 = fma(vec4<f32>(s0_59.w), b03_0, acc_59_0);
+        var s0_60: vec4<f32>;
+        if TRANS_A { s0_60 = vec4<f32>(subgroupBroadcast(av0_3.x, 3u), subgroupBroadcast(av0_3.x, 7u), subgroupBroadcast(av0_3.x, 11u), subgroupBroadcast(av0_3.x, 15u)); } else { s0_60 = subgroupBroadcast(av0_3, 12u); }
+        acc_60_0 = fma(vec4<f32>(s0_60.x), b00_0, acc_60_0);
+        acc_60_0 = fma(vec4<f32>(s0_60.y), b01_0, acc_60_0);
+        acc_60_0 = fma(vec4<f32>(s0_60.z), b02_0, acc_60_0);
+        acc_60_0 = fma(vec4<f32>(s0_60.w), b03_0, acc_60_0);
+        var s0_61: vec4<f32>;
+        if TRANS_A { s0_61 = vec4<f32>(subgroupBroadcast(av0_3.y, 3u), subgroupBroadcast(av0_3.y, 7u), subgroupBroadcast(av0_3.y, 11u), subgroupBroadcast(av0_3.y, 15u)); } else { s0_61 = subgroupBroadcast(av0_3, 13u); }
+        acc_61_0 = fma(vec4<f32>(s0_61.x), b00_0, acc_61_0);
+        acc_61_0 = fma(vec4<f32>(s0_61.y), b01_0, acc_61_0);
+        acc_61_0 = fma(vec4<f32>(s0_61.z), b02_0, acc_61_0);
+        acc_61_0 = fma(vec4<f32>(s0_61.w), b03_0, acc_61_0);
+        var s0_62: vec4<f32>;
+        if TRANS_A { s0_62 = vec4<f32>(subgroupBroadcast(av0_3.z, 3u), subgroupBroadcast(av0_3.z, 7u), subgroupBroadcast(av0_3.z, 11u), subgroupBroadcast(av0_3.z, 15u)); } else { s0_62 = subgroupBroadcast(av0_3, 14u); }
+        acc_62_0 = fma(vec4<f32>(s0_62.x), b00_0, acc_62_0);
+        acc_62_0 = fma(vec4<f32>(s0_62.y), b01_0, acc_62_0);
+        acc_62_0 = fma(vec4<f32>(s0_62.z), b02_0, acc_62_0);
+        acc_62_0 = fma(vec4<f32>(s0_62.w), b03_0, acc_62_0);
+        var s0_63: vec4<f32>;
+        if TRANS_A { s0_63 = vec4<f32>(subgroupBroadcast(av0_3.w, 3u), subgroupBroadcast(av0_3.w, 7u), subgroupBroadcast(av0_3.w, 11u), subgroupBroadcast(av0_3.w, 15u)); } else { s0_63 = subgroupBroadcast(av0_3, 15u); }
+        acc_63_0 = fma(vec4<f32>(s0_63.x), b00_0, acc_63_0);
+        acc_63_0 = fma(vec4<f32>(s0_63.y), b01_0, acc_63_0);
+        acc_63_0 = fma(vec4<f32>(s0_63.z), b02_0, acc_63_0);
+        acc_63_0 = fma(vec4<f32>(s0_63.w), b03_0, acc_63_0);
+    }
+    var bv0 = vec4<f32>(0.0);
+    if BIAS { bv0 = ldbias(nq0, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 32u < M && nq0 < N { st(cbase + (m0 + 32u) * N + nq0, N - nq0, act4(acc_32_0 + bv0)); }
+    if m0 + 33u < M && nq0 < N { st(cbase + (m0 + 33u) * N + nq0, N - nq0, act4(acc_33_0 + bv0)); }
+    if m0 + 34u < M && nq0 < N { st(cbase + (m0 + 34u) * N + nq0, N - nq0, act4(acc_34_0 + bv0)); }
+    if m0 + 35u < M && nq0 < N { st(cbase + (m0 + 35u) * N + nq0, N - nq0, act4(acc_35_0 + bv0)); }
+    if m0 + 36u < M && nq0 < N { st(cbase + (m0 + 36u) * N + nq0, N - nq0, act4(acc_36_0 + bv0)); }
+    if m0 + 37u < M && nq0 < N { st(cbase + (m0 + 37u) * N + nq0, N - nq0, act4(acc_37_0 + bv0)); }
+    if m0 + 38u < M && nq0 < N { st(cbase + (m0 + 38u) * N + nq0, N - nq0, act4(acc_38_0 + bv0)); }
+    if m0 + 39u < M && nq0 < N { st(cbase + (m0 + 39u) * N + nq0, N - nq0, act4(acc_39_0 + bv0)); }
+    if m0 + 40u < M && nq0 < N { st(cbase + (m0 + 40u) * N + nq0, N - nq0, act4(acc_40_0 + bv0)); }
+    if m0 + 41u < M && nq0 < N { st(cbase + (m0 + 41u) * N + nq0, N - nq0, act4(acc_41_0 + bv0)); }
+    if m0 + 42u < M && nq0 < N { st(cbase + (m0 + 42u) * N + nq0, N - nq0, act4(acc_42_0 + bv0)); }
+    if m0 + 43u < M && nq0 < N { st(cbase + (m0 + 43u) * N + nq0, N - nq0, act4(acc_43_0 + bv0)); }
+    if m0 + 44u < M && nq0 < N { st(cbase + (m0 + 44u) * N + nq0, N - nq0, act4(acc_44_0 + bv0)); }
+    if m0 + 45u < M && nq0 < N { st(cbase + (m0 + 45u) * N + nq0, N - nq0, act4(acc_45_0 + bv0)); }
+    if m0 + 46u < M && nq0 < N { st(cbase + (m0 + 46u) * N + nq0, N - nq0, act4(acc_46_0 + bv0)); }
+    if m0 + 47u < M && nq0 < N { st(cbase + (m0 + 47u) * N + nq0, N - nq0, act4(acc_47_0 + bv0)); }
+    if m0 + 48u < M && nq0 < N { st(cbase + (m0 + 48u) * N + nq0, N - nq0, act4(acc_48_0 + bv0)); }
+    if m0 + 49u < M && nq0 < N { st(cbase + (m0 + 49u) * N + nq0, N - nq0, act4(acc_49_0 + bv0)); }
+    if m0 + 50u < M && nq0 < N { st(cbase + (m0 + 50u) * N + nq0, N - nq0, act4(acc_50_0 + bv0)); }
+    if m0 + 51u < M && nq0 < N { st(cbase + (m0 + 51u) * N + nq0, N - nq0, act4(acc_51_0 + bv0)); }
+    if m0 + 52u < M && nq0 < N { st(cbase + (m0 + 52u) * N + nq0, N - nq0, act4(acc_52_0 + bv0)); }
+    if m0 + 53u < M && nq0 < N { st(cbase + (m0 + 53u) * N + nq0, N - nq0, act4(acc_53_0 + bv0)); }
+    if m0 + 54u < M && nq0 < N { st(cbase + (m0 + 54u) * N + nq0, N - nq0, act4(acc_54_0 + bv0)); }
+    if m0 + 55u < M && nq0 < N { st(cbase + (m0 + 55u) * N + nq0, N - nq0, act4(acc_55_0 + bv0)); }
+    if m0 + 56u < M && nq0 < N { st(cbase + (m0 + 56u) * N + nq0, N - nq0, act4(acc_56_0 + bv0)); }
+    if m0 + 57u < M && nq0 < N { st(cbase + (m0 + 57u) * N + nq0, N - nq0, act4(acc_57_0 + bv0)); }
+    if m0 + 58u < M && nq0 < N { st(cbase + (m0 + 58u) * N + nq0, N - nq0, act4(acc_58_0 + bv0)); }
+    if m0 + 59u < M && nq0 < N { st(cbase + (m0 + 59u) * N + nq0, N - nq0, act4(acc_59_0 + bv0)); }
+    if m0 + 60u < M && nq0 < N { st(cbase + (m0 + 60u) * N + nq0, N - nq0, act4(acc_60_0 + bv0)); }
+    if m0 + 61u < M && nq0 < N { st(cbase + (m0 + 61u) * N + nq0, N - nq0, act4(acc_61_0 + bv0)); }
+    if m0 + 62u < M && nq0 < N { st(cbase + (m0 + 62u) * N + nq0, N - nq0, act4(acc_62_0 + bv0)); }
+    if m0 + 63u < M && nq0 < N { st(cbase + (m0 + 63u) * N + nq0, N - nq0, act4(acc_63_0 + bv0)); }
+}
+
+// 64 x 128 tile per workgroup of 16 lanes (A rows by subgroupBroadcast)
+@compute @workgroup_size(16)
+fn mm_sg16_64x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let M = prm(0u); let N = prm(1u); let K = prm(2u);
+    let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
+    let m0 = wid.y * 64u; let n0 = wid.x * 128u;
+    let nq0 = n0 + 0u + 4u * l;
+    let nc0 = min(nq0, max(N, 4u) - 4u);
+    let nq1 = n0 + 64u + 4u * l;
+    let nc1 = min(nq1, max(N, 4u) - 4u);
+    var ra0: u32;
+    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l % 4u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
+    var ra1: u32;
+    if TRANS_A { ra1 = min(m0 + 16u + 4u * (l % 4u), M - 4u); } else { ra1 = min(m0 + 16u + l, M - 1u); }
+    var ra2: u32;
+    if TRANS_A { ra2 = min(m0 + 32u + 4u * (l % 4u), M - 4u); } else { ra2 = min(m0 + 32u + l, M - 1u); }
+    var ra3: u32;
+    if TRANS_A { ra3 = min(m0 + 48u + 4u * (l % 4u), M - 4u); } else { ra3 = min(m0 + 48u + l, M - 1u); }
+    var acc_0_0 = vec4<f32>(0.0);
+    var acc_0_1 = vec4<f32>(0.0);
+    var acc_1_0 = vec4<f32>(0.0);
+    var acc_1_1 = vec4<f32>(0.0);
+    var acc_2_0 = vec4<f32>(0.0);
+    var acc_2_1 = vec4<f32>(0.0);
+    var acc_3_0 = vec4<f32>(0.0);
+    var acc_3_1 = vec4<f32>(0.0);
+    var acc_4_0 = vec4<f32>(0.0);
+    var acc_4_1 = vec4<f32>(0.0);
+    var acc_5_0 = vec4<f32>(0.0);
+    var acc_5_1 = vec4<f32>(0.0);
+    var acc_6_0 = vec4<f32>(0.0);
+    var acc_6_1 = vec4<f32>(0.0);
+    var acc_7_0 = vec4<f32>(0.0);
+    var acc_7_1 = vec4<f32>(0.0);
+    var acc_8_0 = vec4<f32>(0.0);
+    var acc_8_1 = vec4<f32>(0.0);
+    var acc_9_0 = vec4<f32>(0.0);
+    var acc_9_1 = vec4<f32>(0.0);
+    var acc_10_0 = vec4<f32>(0.0);
+    var acc_10_1 = vec4<f32>(0.0);
+    var acc_11_0 = vec4<f32>(0.0);
+    var acc_11_1 = vec4<f32>(0.0);
+    var acc_12_0 = vec4<f32>(0.0);
+    var acc_12_1 = vec4<f32>(0.0);
+    var acc_13_0 = vec4<f32>(0.0);
+    var acc_13_1 = vec4<f32>(0.0);
+    var acc_14_0 = vec4<f32>(0.0);
+    var acc_14_1 = vec4<f32>(0.0);
+    var acc_15_0 = vec4<f32>(0.0);
+    var acc_15_1 = vec4<f32>(0.0);
+    var acc_16_0 = vec4<f32>(0.0);
+    var acc_16_1 = vec4<f32>(0.0);
+    var acc_17_0 = vec4<f32>(0.0);
+    var acc_17_1 = vec4<f32>(0.0);
+    var acc_18_0 = vec4<f32>(0.0);
+    var acc_18_1 = vec4<f32>(0.0);
+    var acc_19_0 = vec4<f32>(0.0);
+    var acc_19_1 = vec4<f32>(0.0);
+    var acc_20_0 = vec4<f32>(0.0);
+    var acc_20_1 = vec4<f32>(0.0);
+    var acc_21_0 = vec4<f32>(0.0);
+    var acc_21_1 = vec4<f32>(0.0);
+    var acc_22_0 = vec4<f32>(0.0);
+    var acc_22_1 = vec4<f32>(0.0);
+    var acc_23_0 = vec4<f32>(0.0);
+    var acc_23_1 = vec4<f32>(0.0);
+    var acc_24_0 = vec4<f32>(0.0);
+    var acc_24_1 = vec4<f32>(0.0);
+    var acc_25_0 = vec4<f32>(0.0);
+    var acc_25_1 = vec4<f32>(0.0);
+    var acc_26_0 = vec4<f32>(0.0);
+    var acc_26_1 = vec4<f32>(0.0);
+    var acc_27_0 = vec4<f32>(0.0);
+    var acc_27_1 = vec4<f32>(0.0);
+    var acc_28_0 = vec4<f32>(0.0);
+    var acc_28_1 = vec4<f32>(0.0);
+    var acc_29_0 = vec4<f32>(0.0);
+    var acc_29_1 = vec4<f32>(0.0);
+    var acc_30_0 = vec4<f32>(0.0);
+    var acc_30_1 = vec4<f32>(0.0);
+    var acc_31_0 = vec4<f32>(0.0);
+    var acc_31_1 = vec4<f32>(0.0);
+    var acc_32_0 = vec4<f32>(0.0);
+    var acc_32_1 = vec4<f32>(0.0);
+    var acc_33_0 = vec4<f32>(0.0);
+    var acc_33_1 = vec4<f32>(0.0);
+    var acc_34_0 = vec4<f32>(0.0);
+    var acc_34_1 = vec4<f32>(0.0);
+    var acc_35_0 = vec4<f32>(0.0);
+    var acc_35_1 = vec4<f32>(0.0);
+    var acc_36_0 = vec4<f32>(0.0);
+    var acc_36_1 = vec4<f32>(0.0);
+    var acc_37_0 = vec4<f32>(0.0);
+    var acc_37_1 = vec4<f32>(0.0);
+    var acc_38_0 = vec4<f32>(0.0);
+    var acc_38_1 = vec4<f32>(0.0);
+    var acc_39_0 = vec4<f32>(0.0);
+    var acc_39_1 = vec4<f32>(0.0);
+    var acc_40_0 = vec4<f32>(0.0);
+    var acc_40_1 = vec4<f32>(0.0);
+    var acc_41_0 = vec4<f32>(0.0);
+    var acc_41_1 = vec4<f32>(0.0);
+    var acc_42_0 = vec4<f32>(0.0);
+    var acc_42_1 = vec4<f32>(0.0);
+    var acc_43_0 = vec4<f32>(0.0);
+    var acc_43_1 = vec4<f32>(0.0);
+    var acc_44_0 = vec4<f32>(0.0);
+    var acc_44_1 = vec4<f32>(0.0);
+    var acc_45_0 = vec4<f32>(0.0);
+    var acc_45_1 = vec4<f32>(0.0);
+    var acc_46_0 = vec4<f32>(0.0);
+    var acc_46_1 = vec4<f32>(0.0);
+    var acc_47_0 = vec4<f32>(0.0);
+    var acc_47_1 = vec4<f32>(0.0);
+    var acc_48_0 = vec4<f32>(0.0);
+    var acc_48_1 = vec4<f32>(0.0);
+    var acc_49_0 = vec4<f32>(0.0);
+    var acc_49_1 = vec4<f32>(0.0);
+    var acc_50_0 = vec4<f32>(0.0);
+    var acc_50_1 = vec4<f32>(0.0);
+    var acc_51_0 = vec4<f32>(0.0);
+    var acc_51_1 = vec4<f32>(0.0);
+    var acc_52_0 = vec4<f32>(0.0);
+    var acc_52_1 = vec4<f32>(0.0);
+    var acc_53_0 = vec4<f32>(0.0);
+    var acc_53_1 = vec4<f32>(0.0);
+    var acc_54_0 = vec4<f32>(0.0);
+    var acc_54_1 = vec4<f32>(0.0);
+    var acc_55_0 = vec4<f32>(0.0);
+    var acc_55_1 = vec4<f32>(0.0);
+    var acc_56_0 = vec4<f32>(0.0);
+    var acc_56_1 = vec4<f32>(0.0);
+    var acc_57_0 = vec4<f32>(0.0);
+    var acc_57_1 = vec4<f32>(0.0);
+    var acc_58_0 = vec4<f32>(0.0);
+    var acc_58_1 = vec4<f32>(0.0);
+    var acc_59_0 = vec4<f32>(0.0);
+    var acc_59_1 = vec4<f32>(0.0);
+    var acc_60_0 = vec4<f32>(0.0);
+    var acc_60_1 = vec4<f32>(0.0);
+    var acc_61_0 = vec4<f32>(0.0);
+    var acc_61_1 = vec4<f32>(0.0);
+    var acc_62_0 = vec4<f32>(0.0);
+    var acc_62_1 = vec4<f32>(0.0);
+    var acc_63_0 = vec4<f32>(0.0);
+    var acc_63_1 = vec4<f32>(0.0);
+    for (var k = 0u; k < K; k += 4u) {
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_buf((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_0 = lb_buf((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_buf((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_buf((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_buf((bbase + (k + 3u) * N + nc0) >> 2u);
+        }
+        var b00_1: vec4<f32>;
+        var b01_1: vec4<f32>;
+        var b02_1: vec4<f32>;
+        var b03_1: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_buf((bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u);
+            b00_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_1 = lb_buf((bbase + (k + 0u) * N + nc1) >> 2u);
+            b01_1 = lb_buf((bbase + (k + 1u) * N + nc1) >> 2u);
+            b02_1 = lb_buf((bbase + (k + 2u) * N + nc1) >> 2u);
+            b03_1 = lb_buf((bbase + (k + 3u) * N + nc1) >> 2u);
+        }
+        var av0_0: vec4<f32>;
+        if TRANS_A { av0_0 = la_buf((abase + (k + l / 4u) * M + ra0) >> 2u); } else { av0_0 = la_buf((abase + ra0 * K + k) >> 2u); }
+        var av0_1: vec4<f32>;
+        if TRANS_A { av0_1 = la_buf((abase + (k + l / 4u) * M + ra1) >> 2u); } else { av0_1 = la_buf((abase + ra1 * K + k) >> 2u); }
+        var av0_2: vec4<f32>;
+        if TRANS_A { av0_2 = la_buf((abase + (k + l / 4u) * M + ra2) >> 2u); } else { av0_2 = la_buf((abase + ra2 * K + k) >> 2u); }
+        var av0_3: vec4<f32>;
+        if TRANS_A { av0_3 = la_buf((abase + (k + l / 4u) * M + ra3) >> 2u); } else { av0_3 = la_buf((abase + ra3 * K + k) >> 2u); }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(subgroupBroadcast(av0_0.x, 0u), subgroupBroadcast(av0_0.x, 4u), subgroupBroadcast(av0_0.x, 8u), subgroupBroadcast(av0_0.x, 12u)); } else { s0_0 = subgroupBroadcast(av0_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.x), b00_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.y), b01_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.z), b02_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.w), b03_1, acc_0_1);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(subgroupBroadcast(av0_0.y, 0u), subgroupBroadcast(av0_0.y, 4u), subgroupBroadcast(av0_0.y, 8u), subgroupBroadcast(av0_0.y, 12u)); } else { s0_1 = subgroupBroadcast(av0_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.x), b00_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.y), b01_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.z), b02_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.w), b03_1, acc_1_1);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(subgroupBroadcast(av0_0.z, 0u), subgroupBroadcast(av0_0.z, 4u), subgroupBroadcast(av0_0.z, 8u), subgroupBroadcast(av0_0.z, 12u)); } else { s0_2 = subgroupBroadcast(av0_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.x), b00_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.y), b01_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.z), b02_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.w), b03_1, acc_2_1);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(subgroupBroadcast(av0_0.w, 0u), subgroupBroadcast(av0_0.w, 4u), subgroupBroadcast(av0_0.w, 8u), subgroupBroadcast(av0_0.w, 12u)); } else { s0_3 = subgroupBroadcast(av0_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.x), b00_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.y), b01_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.z), b02_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.w), b03_1, acc_3_1);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(subgroupBroadcast(av0_0.x, 1u), subgroupBroadcast(av0_0.x, 5u), subgroupBroadcast(av0_0.x, 9u), subgroupBroadcast(av0_0.x, 13u)); } else { s0_4 = subgroupBroadcast(av0_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.x), b00_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.y), b01_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.z), b02_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.w), b03_1, acc_4_1);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(subgroupBroadcast(av0_0.y, 1u), subgroupBroadcast(av0_0.y, 5u), subgroupBroadcast(av0_0.y, 9u), subgroupBroadcast(av0_0.y, 13u)); } else { s0_5 = subgroupBroadcast(av0_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.x), b00_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.y), b01_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.z), b02_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.w), b03_1, acc_5_1);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(subgroupBroadcast(av0_0.z, 1u), subgroupBroadcast(av0_0.z, 5u), subgroupBroadcast(av0_0.z, 9u), subgroupBroadcast(av0_0.z, 13u)); } else { s0_6 = subgroupBroadcast(av0_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.x), b00_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.y), b01_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.z), b02_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.w), b03_1, acc_6_1);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(subgroupBroadcast(av0_0.w, 1u), subgroupBroadcast(av0_0.w, 5u), subgroupBroadcast(av0_0.w, 9u), subgroupBroadcast(av0_0.w, 13u)); } else { s0_7 = subgroupBroadcast(av0_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.x), b00_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.y), b01_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.z), b02_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.w), b03_1, acc_7_1);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(subgroupBroadcast(av0_0.x, 2u), subgroupBroadcast(av0_0.x, 6u), subgroupBroadcast(av0_0.x, 10u), subgroupBroadcast(av0_0.x, 14u)); } else { s0_8 = subgroupBroadcast(av0_0, 8u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.x), b00_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.y), b01_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.z), b02_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.w), b03_1, acc_8_1);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(subgroupBroadcast(av0_0.y, 2u), subgroupBroadcast(av0_0.y, 6u), subgroupBroadcast(av0_0.y, 10u), subgroupBroadcast(av0_0.y, 14u)); } else { s0_9 = subgroupBroadcast(av0_0, 9u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.x), b00_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.y), b01_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.z), b02_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.w), b03_1, acc_9_1);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(subgroupBroadcast(av0_0.z, 2u), subgroupBroadcast(av0_0.z, 6u), subgroupBroadcast(av0_0.z, 10u), subgroupBroadcast(av0_0.z, 14u)); } else { s0_10 = subgroupBroadcast(av0_0, 10u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.x), b00_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.y), b01_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.z), b02_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.w), b03_1, acc_10_1);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(subgroupBroadcast(av0_0.w, 2u), subgroupBroadcast(av0_0.w, 6u), subgroupBroadcast(av0_0.w, 10u), subgroupBroadcast(av0_0.w, 14u)); } else { s0_11 = subgroupBroadcast(av0_0, 11u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.x), b00_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.y), b01_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.z), b02_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.w), b03_1, acc_11_1);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(subgroupBroadcast(av0_0.x, 3u), subgroupBroadcast(av0_0.x, 7u), subgroupBroadcast(av0_0.x, 11u), subgroupBroadcast(av0_0.x, 15u)); } else { s0_12 = subgroupBroadcast(av0_0, 12u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.x), b00_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.y), b01_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.z), b02_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.w), b03_1, acc_12_1);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(subgroupBroadcast(av0_0.y, 3u), subgroupBroadcast(av0_0.y, 7u), subgroupBroadcast(av0_0.y, 11u), subgroupBroadcast(av0_0.y, 15u)); } else { s0_13 = subgroupBroadcast(av0_0, 13u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.x), b00_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.y), b01_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.z), b02_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.w), b03_1, acc_13_1);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(subgroupBroadcast(av0_0.z, 3u), subgroupBroadcast(av0_0.z, 7u), subgroupBroadcast(av0_0.z, 11u), subgroupBroadcast(av0_0.z, 15u)); } else { s0_14 = subgroupBroadcast(av0_0, 14u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.x), b00_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.y), b01_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.z), b02_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.w), b03_1, acc_14_1);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(subgroupBroadcast(av0_0.w, 3u), subgroupBroadcast(av0_0.w, 7u), subgroupBroadcast(av0_0.w, 11u), subgroupBroadcast(av0_0.w, 15u)); } else { s0_15 = subgroupBroadcast(av0_0, 15u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.x), b00_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.y), b01_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.z), b02_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.w), b03_1, acc_15_1);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(subgroupBroadcast(av0_1.x, 0u), subgroupBroadcast(av0_1.x, 4u), subgroupBroadcast(av0_1.x, 8u), subgroupBroadcast(av0_1.x, 12u)); } else { s0_16 = subgroupBroadcast(av0_1, 0u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.x), b00_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.y), b01_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.z), b02_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.w), b03_1, acc_16_1);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(subgroupBroadcast(av0_1.y, 0u), subgroupBroadcast(av0_1.y, 4u), subgroupBroadcast(av0_1.y, 8u), subgroupBroadcast(av0_1.y, 12u)); } else { s0_17 = subgroupBroadcast(av0_1, 1u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.x), b00_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.y), b01_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.z), b02_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.w), b03_1, acc_17_1);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(subgroupBroadcast(av0_1.z, 0u), subgroupBroadcast(av0_1.z, 4u), subgroupBroadcast(av0_1.z, 8u), subgroupBroadcast(av0_1.z, 12u)); } else { s0_18 = subgroupBroadcast(av0_1, 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.x), b00_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.y), b01_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.z), b02_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.w), b03_1, acc_18_1);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(subgroupBroadcast(av0_1.w, 0u), subgroupBroadcast(av0_1.w, 4u), subgroupBroadcast(av0_1.w, 8u), subgroupBroadcast(av0_1.w, 12u)); } else { s0_19 = subgroupBroadcast(av0_1, 3u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.x), b00_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.y), b01_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.z), b02_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.w), b03_1, acc_19_1);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(subgroupBroadcast(av0_1.x, 1u), subgroupBroadcast(av0_1.x, 5u), subgroupBroadcast(av0_1.x, 9u), subgroupBroadcast(av0_1.x, 13u)); } else { s0_20 = subgroupBroadcast(av0_1, 4u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.x), b00_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.y), b01_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.z), b02_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.w), b03_1, acc_20_1);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(subgroupBroadcast(av0_1.y, 1u), subgroupBroadcast(av0_1.y, 5u), subgroupBroadcast(av0_1.y, 9u), subgroupBroadcast(av0_1.y, 13u)); } else { s0_21 = subgroupBroadcast(av0_1, 5u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.x), b00_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.y), b01_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.z), b02_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.w), b03_1, acc_21_1);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(subgroupBroadcast(av0_1.z, 1u), subgroupBroadcast(av0_1.z, 5u), subgroupBroadcast(av0_1.z, 9u), subgroupBroadcast(av0_1.z, 13u)); } else { s0_22 = subgroupBroadcast(av0_1, 6u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.x), b00_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.y), b01_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.z), b02_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.w), b03_1, acc_22_1);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(subgroupBroadcast(av0_1.w, 1u), subgroupBroadcast(av0_1.w, 5u), subgroupBroadcast(av0_1.w, 9u), subgroupBroadcast(av0_1.w, 13u)); } else { s0_23 = subgroupBroadcast(av0_1, 7u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.x), b00_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.y), b01_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.z), b02_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.w), b03_1, acc_23_1);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(subgroupBroadcast(av0_1.x, 2u), subgroupBroadcast(av0_1.x, 6u), subgroupBroadcast(av0_1.x, 10u), subgroupBroadcast(av0_1.x, 14u)); } else { s0_24 = subgroupBroadcast(av0_1, 8u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.x), b00_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.y), b01_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.z), b02_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.w), b03_1, acc_24_1);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(subgroupBroadcast(av0_1.y, 2u), subgroupBroadcast(av0_1.y, 6u), subgroupBroadcast(av0_1.y, 10u), subgroupBroadcast(av0_1.y, 14u)); } else { s0_25 = subgroupBroadcast(av0_1, 9u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.x), b00_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.y), b01_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.z), b02_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.w), b03_1, acc_25_1);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(subgroupBroadcast(av0_1.z, 2u), subgroupBroadcast(av0_1.z, 6u), subgroupBroadcast(av0_1.z, 10u), subgroupBroadcast(av0_1.z, 14u)); } else { s0_26 = subgroupBroadcast(av0_1, 10u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.x), b00_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.y), b01_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.z), b02_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.w), b03_1, acc_26_1);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(subgroupBroadcast(av0_1.w, 2u), subgroupBroadcast(av0_1.w, 6u), subgroupBroadcast(av0_1.w, 10u), subgroupBroadcast(av0_1.w, 14u)); } else { s0_27 = subgroupBroadcast(av0_1, 11u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.x), b00_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.y), b01_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.z), b02_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.w), b03_1, acc_27_1);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(subgroupBroadcast(av0_1.x, 3u), subgroupBroadcast(av0_1.x, 7u), subgroupBroadcast(av0_1.x, 11u), subgroupBroadcast(av0_1.x, 15u)); } else { s0_28 = subgroupBroadcast(av0_1, 12u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.x), b00_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.y), b01_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.z), b02_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.w), b03_1, acc_28_1);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(subgroupBroadcast(av0_1.y, 3u), subgroupBroadcast(av0_1.y, 7u), subgroupBroadcast(av0_1.y, 11u), subgroupBroadcast(av0_1.y, 15u)); } else { s0_29 = subgroupBroadcast(av0_1, 13u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.x), b00_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.y), b01_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.z), b02_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.w), b03_1, acc_29_1);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(subgroupBroadcast(av0_1.z, 3u), subgroupBroadcast(av0_1.z, 7u), subgroupBroadcast(av0_1.z, 11u), subgroupBroadcast(av0_1.z, 15u)); } else { s0_30 = subgroupBroadcast(av0_1, 14u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.x), b00_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.y), b01_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.z), b02_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.w), b03_1, acc_30_1);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(subgroupBroadcast(av0_1.w, 3u), subgroupBroadcast(av0_1.w, 7u), subgroupBroadcast(av0_1.w, 11u), subgroupBroadcast(av0_1.w, 15u)); } else { s0_31 = subgroupBroadcast(av0_1, 15u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.x), b00_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.y), b01_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.z), b02_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.w), b03_1, acc_31_1);
+        var s0_32: vec4<f32>;
+        if TRANS_A { s0_32 = vec4<f32>(subgroupBroadcast(av0_2.x, 0u), subgroupBroadcast(av0_2.x, 4u), subgroupBroadcast(av0_2.x, 8u), subgroupBroadcast(av0_2.x, 12u)); } else { s0_32 = subgroupBroadcast(av0_2, 0u); }
+        acc_32_0 = fma(vec4<f32>(s0_32.x), b00_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.x), b00_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.y), b01_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.y), b01_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.z), b02_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.z), b02_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.w), b03_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.w), b03_1, acc_32_1);
+        var s0_33: vec4<f32>;
+        if TRANS_A { s0_33 = vec4<f32>(subgroupBroadcast(av0_2.y, 0u), subgroupBroadcast(av0_2.y, 4u), subgroupBroadcast(av0_2.y, 8u), subgroupBroadcast(av0_2.y, 12u)); } else { s0_33 = subgroupBroadcast(av0_2, 1u); }
+        acc_33_0 = fma(vec4<f32>(s0_33.x), b00_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.x), b00_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.y), b01_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.y), b01_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.z), b02_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.z), b02_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.w), b03_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.w), b03_1, acc_33_1);
+        var s0_34: vec4<f32>;
+        if TRANS_A { s0_34 = vec4<f32>(subgroupBroadcast(av0_2.z, 0u), subgroupBroadcast(av0_2.z, 4u), subgroupBroadcast(av0_2.z, 8u), subgroupBroadcast(av0_2.z, 12u)); } else { s0_34 = subgroupBroadcast(av0_2, 2u); }
+        acc_34_0 = fma(vec4<f32>(s0_34.x), b00_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.x), b00_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.y), b01_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.y), b01_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.z), b02_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.z), b02_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.w), b03_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.w), b03_1, acc_34_1);
+        var s0_35: vec4<f32>;
+        if TRANS_A { s0_35 = vec4<f32>(subgroupBroadcast(av0_2.w, 0u), subgroupBroadcast(av0_2.w, 4u), subgroupBroadcast(av0_2.w, 8u), subgroupBroadcast(av0_2.w, 12u)); } else { s0_35 = subgroupBroadcast(av0_2, 3u); }
+        acc_35_0 = fma(vec4<f32>(s0_35.x), b00_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.x), b00_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.y), b01_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.y), b01_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.z), b02_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.z), b02_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.w), b03_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.w), b03_1, acc_35_1);
+        var s0_36: vec4<f32>;
+        if TRANS_A { s0_36 = vec4<f32>(subgroupBroadcast(av0_2.x, 1u), subgroupBroadcast(av0_2.x, 5u), subgroupBroadcast(av0_2.x, 9u), subgroupBroadcast(av0_2.x, 13u)); } else { s0_36 = subgroupBroadcast(av0_2, 4u); }
+        acc_36_0 = fma(vec4<f32>(s0_36.x), b00_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.x), b00_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.y), b01_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.y), b01_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.z), b02_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.z), b02_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.w), b03_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.w), b03_1, acc_36_1);
+        var s0_37: vec4<f32>;
+        if TRANS_A { s0_37 = vec4<f32>(subgroupBroadcast(av0_2.y, 1u), subgroupBroadcast(av0_2.y, 5u), subgroupBroadcast(av0_2.y, 9u), subgroupBroadcast(av0_2.y, 13u)); } else { s0_37 = subgroupBroadcast(av0_2, 5u); }
+        acc_37_0 = fma(vec4<f32>(s0_37.x), b00_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.x), b00_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.y), b01_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.y), b01_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.z), b02_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.z), b02_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.w), b03_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.w), b03_1, acc_37_1);
+        var s0_38: vec4<f32>;
+        if TRANS_A { s0_38 = vec4<f32>(subgroupBroadcast(av0_2.z, 1u), subgroupBroadcast(av0_2.z, 5u), subgroupBroadcast(av0_2.z, 9u), subgroupBroadcast(av0_2.z, 13u)); } else { s0_38 = subgroupBroadcast(av0_2, 6u); }
+        acc_38_0 = fma(vec4<f32>(s0_38.x), b00_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.x), b00_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.y), b01_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.y), b01_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.z), b02_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.z), b02_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.w), b03_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.w), b03_1, acc_38_1);
+        var s0_39: vec4<f32>;
+        if TRANS_A { s0_39 = vec4<f32>(subgroupBroadcast(av0_2.w, 1u), subgroupBroadcast(av0_2.w, 5u), subgroupBroadcast(av0_2.w, 9u), subgroupBroadcast(av0_2.w, 13u)); } else { s0_39 = subgroupBroadcast(av0_2, 7u); }
+        acc_39_0 = fma(vec4<f32>(s0_39.x), b00_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.x), b00_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.y), b01_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.y), b01_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.z), b02_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.z), b02_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.w), b03_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.w), b03_1, acc_39_1);
+        var s0_40: vec4<f32>;
+        if TRANS_A { s0_40 = vec4<f32>(subgroupBroadcast(av0_2.x, 2u), subgroupBroadcast(av0_2.x, 6u), subgroupBroadcast(av0_2.x, 10u), subgroupBroadcast(av0_2.x, 14u)); } else { s0_40 = subgroupBroadcast(av0_2, 8u); }
+        acc_40_0 = fma(vec4<f32>(s0_40.x), b00_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.x), b00_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.y), b01_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.y), b01_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.z), b02_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.z), b02_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.w), b03_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.w), b03_1, acc_40_1);
+        var s0_41: vec4<f32>;
+        if TRANS_A { s0_41 = vec4<f32>(subgroupBroadcast(av0_2.y, 2u), subgroupBroadcast(av0_2.y, 6u), subgroupBroadcast(av0_2.y, 10u), subgroupBroadcast(av0_2.y, 14u)); } else { s0_41 = subgroupBroadcast(av0_2, 9u); }
+        acc_41_0 = fma(vec4<f32>(s0_41.x), b00_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.x), b00_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.y), b01_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.y), b01_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.z), b02_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.z), b02_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.w), b03_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.w), b03_1, acc_41_1);
+        var s0_42: vec4<f32>;
+        if TRANS_A { s0_42 = vec4<f32>(subgroupBroadcast(av0_2.z, 2u), subgroupBroadcast(av0_2.z, 6u), subgroupBroadcast(av0_2.z, 10u), subgroupBroadcast(av0_2.z, 14u)); } else { s0_42 = subgroupBroadcast(av0_2, 10u); }
+        acc_42_0 = fma(vec4<f32>(s0_42.x), b00_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.x), b00_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.y), b01_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.y), b01_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.z), b02_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.z), b02_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.w), b03_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.w), b03_1, acc_42_1);
+        var s0_43: vec4<f32>;
+        if TRANS_A { s0_43 = vec4<f32>(subgroupBroadcast(av0_2.w, 2u), subgroupBroadcast(av0_2.w, 6u), subgroupBroadcast(av0_2.w, 10u), subgroupBroadcast(av0_2.w, 14u)); } else { s0_43 = subgroupBroadcast(av0_2, 11u); }
+        acc_43_0 = fma(vec4<f32>(s0_43.x), b00_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.x), b00_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.y), b01_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.y), b01_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.z), b02_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.z), b02_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.w), b03_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.w), b03_1, acc_43_1);
+        var s0_44: vec4<f32>;
+        if TRANS_A { s0_44 = vec4<f32>(subgroupBroadcast(av0_2.x, 3u), subgroupBroadcast(av0_2.x, 7u), subgroupBroadcast(av0_2.x, 11u), subgroupBroadcast(av0_2.x, 15u)); } else { s0_44 = subgroupBroadcast(av0_2, 12u); }
+        acc_44_0 = fma(vec4<f32>(s0_44.x), b00_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.x), b00_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.y), b01_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.y), b01_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.z), b02_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.z), b02_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.w), b03_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.w), b03_1, acc_44_1);
+        var s0_45: vec4<f32>;
+        if TRANS_A { s0_45 = vec4<f32>(subgroupBroadcast(av0_2.y, 3u), subgroupBroadcast(av0_2.y, 7u), subgroupBroadcast(av0_2.y, 11u), subgroupBroadcast(av0_2.y, 15u)); } else { s0_45 = subgroupBroadcast(av0_2, 13u); }
+        acc_45_0 = fma(vec4<f32>(s0_45.x), b00_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.x), b00_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.y), b01_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.y), b01_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.z), b02_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.z), b02_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.w), b03_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.w), b03_1, acc_45_1);
+        var s0_46: vec4<f32>;
+        if TRANS_A { s0_46 = vec4<f32>(subgroupBroadcast(av0_2.z, 3u), subgroupBroadcast(av0_2.z, 7u), subgroupBroadcast(av0_2.z, 11u), subgroupBroadcast(av0_2.z, 15u)); } else { s0_46 = subgroupBroadcast(av0_2, 14u); }
+        acc_46_0 = fma(vec4<f32>(s0_46.x), b00_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.x), b00_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.y), b01_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.y), b01_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.z), b02_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.z), b02_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.w), b03_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.w), b03_1, acc_46_1);
+        var s0_47: vec4<f32>;
+        if TRANS_A { s0_47 = vec4<f32>(subgroupBroadcast(av0_2.w, 3u), subgroupBroadcast(av0_2.w, 7u), subgroupBroadcast(av0_2.w, 11u), subgroupBroadcast(av0_2.w, 15u)); } else { s0_47 = subgroupBroadcast(av0_2, 15u); }
+        acc_47_0 = fma(vec4<f32>(s0_47.x), b00_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.x), b00_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.y), b01_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.y), b01_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.z), b02_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.z), b02_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.w), b03_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.w), b03_1, acc_47_1);
+        var s0_48: vec4<f32>;
+        if TRANS_A { s0_48 = vec4<f32>(subgroupBroadcast(av0_3.x, 0u), subgroupBroadcast(av0_3.x, 4u), subgroupBroadcast(av0_3.x, 8u), subgroupBroadcast(av0_3.x, 12u)); } else { s0_48 = subgroupBroadcast(av0_3, 0u); }
+        acc_48_0 = fma(vec4<f32>(s0_48.x), b00_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.x), b00_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.y), b01_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.y), b01_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.z), b02_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.z), b02_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.w), b03_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.w), b03_1, acc_48_1);
+        var s0_49: vec4<f32>;
+        if TRANS_A { s0_49 = vec4<f32>(subgroupBroadcast(av0_3.y, 0u), subgroupBroadcast(av0_3.y, 4u), subgroupBroadcast(av0_3.y, 8u), subgroupBroadcast(av0_3.y, 12u)); } else { s0_49 = subgroupBroadcast(av0_3, 1u); }
+        acc_49_0 = fma(vec4<f32>(s0_49.x), b00_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.x), b00_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.y), b01_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.y), b01_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.z), b02_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.z), b02_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.w), b03_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.w), b03_1, acc_49_1);
+        var s0_50: vec4<f32>;
+        if TRANS_A { s0_50 = vec4<f32>(subgroupBroadcast(av0_3.z, 0u), subgroupBroadcast(av0_3.z, 4u), subgroupBroadcast(av0_3.z, 8u), subgroupBroadcast(av0_3.z, 12u)); } else { s0_50 = subgroupBroadcast(av0_3, 2u); }
+        acc_50_0 = fma(vec4<f32>(s0_50.x), b00_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.x), b00_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.y), b01_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.y), b01_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.z), b02_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.z), b02_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.w), b03_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.w), b03_1, acc_50_1);
+        var s0_51: vec4<f32>;
+        if TRANS_A { s0_51 = vec4<f32>(subgroupBroadcast(av0_3.w, 0u), subgroupBroadcast(av0_3.w, 4u), subgroupBroadcast(av0_3.w, 8u), subgroupBroadcast(av0_3.w, 12u)); } else { s0_51 = subgroupBroadcast(av0_3, 3u); }
+        acc_51_0 = fma(vec4<f32>(s0_51.x), b00_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.x), b00_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.y), b01_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.y), b01_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.z), b02_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.z), b02_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.w), b03_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.w), b03_1, acc_51_1);
+        var s0_52: vec4<f32>;
+        if TRANS_A { s0_52 = vec4<f32>(subgroupBroadcast(av0_3.x, 1u), subgroupBroadcast(av0_3.x, 5u), subgroupBroadcast(av0_3.x, 9u), subgroupBroadcast(av0_3.x, 13u)); } else { s0_52 = subgroupBroadcast(av0_3, 4u); }
+        acc_52_0 = fma(vec4<f32>(s0_52.x), b00_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.x), b00_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.y), b01_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.y), b01_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.z), b02_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.z), b02_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.w), b03_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.w), b03_1, acc_52_1);
+        var s0_53: vec4<f32>;
+        if TRANS_A { s0_53 = vec4<f32>(subgroupBroadcast(av0_3.y, 1u), subgroupBroadcast(av0_3.y, 5u), subgroupBroadcast(av0_3.y, 9u), subgroupBroadcast(av0_3.y, 13u)); } else { s0_53 = subgroupBroadcast(av0_3, 5u); }
+        acc_53_0 = fma(vec4<f32>(s0_53.x), b00_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.x), b00_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.y), b01_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.y), b01_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.z), b02_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.z), b02_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.w), b03_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.w), b03_1, acc_53_1);
+        var s0_54: vec4<f32>;
+        if TRANS_A { s0_54 = vec4<f32>(subgroupBroadcast(av0_3.z, 1u), subgroupBroadcast(av0_3.z, 5u), subgroupBroadcast(av0_3.z, 9u), subgroupBroadcast(av0_3.z, 13u)); } else { s0_54 = subgroupBroadcast(av0_3, 6u); }
+        acc_54_0 = fma(vec4<f32>(s0_54.x), b00_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.x), b00_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.y), b01_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.y), b01_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.z), b02_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.z), b02_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.w), b03_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.w), b03_1, acc_54_1);
+        var s0_55: vec4<f32>;
+        if TRANS_A { s0_55 = vec4<f32>(subgroupBroadcast(av0_3.w, 1u), subgroupBroadcast(av0_3.w, 5u), subgroupBroadcast(av0_3.w, 9u), subgroupBroadcast(av0_3.w, 13u)); } else { s0_55 = subgroupBroadcast(av0_3, 7u); }
+        acc_55_0 = fma(vec4<f32>(s0_55.x), b00_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.x), b00_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.y), b01_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.y), b01_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.z), b02_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.z), b02_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.w), b03_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.w), b03_1, acc_55_1);
+        var s0_56: vec4<f32>;
+        if TRANS_A { s0_56 = vec4<f32>(subgroupBroadcast(av0_3.x, 2u), subgroupBroadcast(av0_3.x, 6u), subgroupBroadcast(av0_3.x, 10u), subgroupBroadcast(av0_3.x, 14u)); } else { s0_56 = subgroupBroadcast(av0_3, 8u); }
+        acc_56_0 = fma(vec4<f32>(s0_56.x), b00_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.x), b00_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.y), b01_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.y), b01_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.z), b02_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.z), b02_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.w), b03_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.w), b03_1, acc_56_1);
+        var s0_57: vec4<f32>;
+        if TRANS_A { s0_57 = vec4<f32>(subgroupBroadcast(av0_3.y, 2u), subgroupBroadcast(av0_3.y, 6u), subgroupBroadcast(av0_3.y, 10u), subgroupBroadcast(av0_3.y, 14u)); } else { s0_57 = subgroupBroadcast(av0_3, 9u); }
+        acc_57_0 = fma(vec4<f32>(s0_57.x), b00_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.x), b00_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.y), b01_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.y), b01_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.z), b02_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.z), b02_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.w), b03_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.w), b03_1, acc_57_1);
+        var s0_58: vec4<f32>;
+        if TRANS_A { s0_58 = vec4<f32>(subgroupBroadcast(av0_3.z, 2u), subgroupBroadcast(av0_3.z, 6u), subgroupBroadcast(av0_3.z, 10u), subgroupBroadcast(av0_3.z, 14u)); } else { s0_58 = subgroupBroadcast(av0_3, 10u); }
+        acc_58_0 = fma(vec4<f32>(s0_58.x), b00_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.x), b00_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.y), b01_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.y), b01_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.z), b02_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.z), b02_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.w), b03_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.w), b03_1, acc_58_1);
+        var s0_59: vec4<f32>;
+        if TRANS_A { s0_59 = vec4<f32>(subgroupBroadcast(av0_3.w, 2u), subgroupBroadcast(av0_3.w, 6u), subgroupBroadcast(av0_3.w, 10u), subgroupBroadcast(av0_3.w, 14u)); } else { s0_59 = subgroupBroadcast(av0_3, 11u); }
+        acc_59_0 = fma(vec4<f32>(s0_59.x), b00_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.x), b00_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.y), b01_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.y), b01_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.z), b02_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.z), b02_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.w), b03_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.w), b03_1, acc_59_1);
+        var s0_60: vec4<f32>;
+        if TRANS_A { s0_60 = vec4<f32>(subgroupBroadcast(av0_3.x, 3u), subgroupBroadcast(av0_3.x, 7u), subgroupBroadcast(av0_3.x, 11u), subgroupBroadcast(av0_3.x, 15u)); } else { s0_60 = subgroupBroadcast(av0_3, 12u); }
+        acc_60_0 = fma(vec4<f32>(s0_60.x), b00_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.x), b00_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.y), b01_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.y), b01_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.z), b02_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.z), b02_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.w), b03_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.w), b03_1, acc_60_1);
+        var s0_61: vec4<f32>;
+        if TRANS_A { s0_61 = vec4<f32>(subgroupBroadcast(av0_3.y, 3u), subgroupBroadcast(av0_3.y, 7u), subgroupBroadcast(av0_3.y, 11u), subgroupBroadcast(av0_3.y, 15u)); } else { s0_61 = subgroupBroadcast(av0_3, 13u); }
+        acc_61_0 = fma(vec4<f32>(s0_61.x), b00_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.x), b00_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.y), b01_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.y), b01_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.z), b02_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.z), b02_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.w), b03_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.w), b03_1, acc_61_1);
+        var s0_62: vec4<f32>;
+        if TRANS_A { s0_62 = vec4<f32>(subgroupBroadcast(av0_3.z, 3u), subgroupBroadcast(av0_3.z, 7u), subgroupBroadcast(av0_3.z, 11u), subgroupBroadcast(av0_3.z, 15u)); } else { s0_62 = subgroupBroadcast(av0_3, 14u); }
+        acc_62_0 = fma(vec4<f32>(s0_62.x), b00_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.x), b00_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.y), b01_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.y), b01_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.z), b02_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.z), b02_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.w), b03_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.w), b03_1, acc_62_1);
+        var s0_63: vec4<f32>;
+        if TRANS_A { s0_63 = vec4<f32>(subgroupBroadcast(av0_3.w, 3u), subgroupBroadcast(av0_3.w, 7u), subgroupBroadcast(av0_3.w, 11u), subgroupBroadcast(av0_3.w, 15u)); } else { s0_63 = subgroupBroadcast(av0_3, 15u); }
+        acc_63_0 = fma(vec4<f32>(s0_63.x), b00_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.x), b00_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.y), b01_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.y), b01_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.z), b02_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.z), b02_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.w), b03_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.w), b03_1, acc_63_1);
+    }
+    var bv0 = vec4<f32>(0.0);
+    if BIAS { bv0 = ldbias(nq0, N); }
+    var bv1 = vec4<f32>(0.0);
+    if BIAS { bv1 = ldbias(nq1, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 0u < M && nq1 < N { st(cbase + (m0 + 0u) * N + nq1, N - nq1, act4(acc_0_1 + bv1)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 1u < M && nq1 < N { st(cbase + (m0 + 1u) * N + nq1, N - nq1, act4(acc_1_1 + bv1)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 2u < M && nq1 < N { st(cbase + (m0 + 2u) * N + nq1, N - nq1, act4(acc_2_1 + bv1)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 3u < M && nq1 < N { st(cbase + (m0 + 3u) * N + nq1, N - nq1, act4(acc_3_1 + bv1)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 4u < M && nq1 < N { st(cbase + (m0 + 4u) * N + nq1, N - nq1, act4(acc_4_1 + bv1)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 5u < M && nq1 < N { st(cbase + (m0 + 5u) * N + nq1, N - nq1, act4(acc_5_1 + bv1)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 6u < M && nq1 < N { st(cbase + (m0 + 6u) * N + nq1, N - nq1, act4(acc_6_1 + bv1)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 7u < M && nq1 < N { st(cbase + (m0 + 7u) * N + nq1, N - nq1, act4(acc_7_1 + bv1)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 8u < M && nq1 < N { st(cbase + (m0 + 8u) * N + nq1, N - nq1, act4(acc_8_1 + bv1)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 9u < M && nq1 < N { st(cbase + (m0 + 9u) * N + nq1, N - nq1, act4(acc_9_1 + bv1)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 10u < M && nq1 < N { st(cbase + (m0 + 10u) * N + nq1, N - nq1, act4(acc_10_1 + bv1)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 11u < M && nq1 < N { st(cbase + (m0 + 11u) * N + nq1, N - nq1, act4(acc_11_1 + bv1)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 12u < M && nq1 < N { st(cbase + (m0 + 12u) * N + nq1, N - nq1, act4(acc_12_1 + bv1)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 13u < M && nq1 < N { st(cbase + (m0 + 13u) * N + nq1, N - nq1, act4(acc_13_1 + bv1)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 14u < M && nq1 < N { st(cbase + (m0 + 14u) * N + nq1, N - nq1, act4(acc_14_1 + bv1)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 16u < M && nq1 < N { st(cbase + (m0 + 16u) * N + nq1, N - nq1, act4(acc_16_1 + bv1)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 17u < M && nq1 < N { st(cbase + (m0 + 17u) * N + nq1, N - nq1, act4(acc_17_1 + bv1)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 18u < M && nq1 < N { st(cbase + (m0 + 18u) * N + nq1, N - nq1, act4(acc_18_1 + bv1)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 19u < M && nq1 < N { st(cbase + (m0 + 19u) * N + nq1, N - nq1, act4(acc_19_1 + bv1)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 20u < M && nq1 < N { st(cbase + (m0 + 20u) * N + nq1, N - nq1, act4(acc_20_1 + bv1)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 21u < M && nq1 < N { st(cbase + (m0 + 21u) * N + nq1, N - nq1, act4(acc_21_1 + bv1)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 22u < M && nq1 < N { st(cbase + (m0 + 22u) * N + nq1, N - nq1, act4(acc_22_1 + bv1)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 23u < M && nq1 < N { st(cbase + (m0 + 23u) * N + nq1, N - nq1, act4(acc_23_1 + bv1)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 24u < M && nq1 < N { st(cbase + (m0 + 24u) * N + nq1, N - nq1, act4(acc_24_1 + bv1)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 25u < M && nq1 < N { st(cbase + (m0 + 25u) * N + nq1, N - nq1, act4(acc_25_1 + bv1)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 26u < M && nq1 < N { st(cbase + (m0 + 26u) * N + nq1, N - nq1, act4(acc_26_1 + bv1)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 27u < M && nq1 < N { st(cbase + (m0 + 27u) * N + nq1, N - nq1, act4(acc_27_1 + bv1)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 28u < M && nq1 < N { st(cbase + (m0 + 28u) * N + nq1, N - nq1, act4(acc_28_1 + bv1)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 29u < M && nq1 < N { st(cbase + (m0 + 29u) * N + nq1, N - nq1, act4(acc_29_1 + bv1)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 30u < M && nq1 < N { st(cbase + (m0 + 30u) * N + nq1, N - nq1, act4(acc_30_1 + bv1)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 31u < M && nq1 < N { st(cbase + (m0 + 31u) * N + nq1, N - nq1, act4(acc_31_1 + bv1)); }
+    if m0 + 32u < M && nq0 < N { st(cbase + (m0 + 32u) * N + nq0, N - nq0, act4(acc_32_0 + bv0)); }
+    if m0 + 32u < M && nq1 < N { st(cbase + (m0 + 32u) * N + nq1, N - nq1, act4(acc_32_1 + bv1)); }
+    if m0 + 33u < M && nq0 < N { st(cbase + (m0 + 33u) * N + nq0, N - nq0, act4(acc_33_0 + bv0)); }
+    if m0 + 33u < M && nq1 < N { st(cbase + (m0 + 33u) * N + nq1, N - nq1, act4(acc_33_1 + bv1)); }
+    if m0 + 34u < M && nq0 < N { st(cbase + (m0 + 34u) * N + nq0, N - nq0, act4(acc_34_0 + bv0)); }
+    if m0 + 34u < M && nq1 < N { st(cbase + (m0 + 34u) * N + nq1, N - nq1, act4(acc_34_1 + bv1)); }
+    if m0 + 35u < M && nq0 < N { st(cbase + (m0 + 35u) * N + nq0, N - nq0, act4(acc_35_0 + bv0)); }
+    if m0 + 35u < M && nq1 < N { st(cbase + (m0 + 35u) * N + nq1, N - nq1, act4(acc_35_1 + bv1)); }
+    if m0 + 36u < M && nq0 < N { st(cbase + (m0 + 36u) * N + nq0, N - nq0, act4(acc_36_0 + bv0)); }
+    if m0 + 36u < M && nq1 < N { st(cbase + (m0 + 36u) * N + nq1, N - nq1, act4(acc_36_1 + bv1)); }
+    if m0 + 37u < M && nq0 < N { st(cbase + (m0 + 37u) * N + nq0, N - nq0, act4(acc_37_0 + bv0)); }
+    if m0 + 37u < M && nq1 < N { st(cbase + (m0 + 37u) * N + nq1, N - nq1, act4(acc_37_1 + bv1)); }
+    if m0 + 38u < M && nq0 < N { st(cbase + (m0 + 38u) * N + nq0, N - nq0, act4(acc_38_0 + bv0)); }
+    if m0 + 38u < M && nq1 < N { st(cbase + (m0 + 38u) * N + nq1, N - nq1, act4(acc_38_1 + bv1)); }
+    if m0 + 39u < M && nq0 < N { st(cbase + (m0 + 39u) * N + nq0, N - nq0, act4(acc_39_0 + bv0)); }
+    if m0 + 39u < M && nq1 < N { st(cbase + (m0 + 39u) * N + nq1, N - nq1, act4(acc_39_1 + bv1)); }
+    if m0 + 40u < M && nq0 < N { st(cbase + (m0 + 40u) * N + nq0, N - nq0, act4(acc_40_0 + bv0)); }
+    if m0 + 40u < M && nq1 < N { st(cbase + (m0 + 40u) * N + nq1, N - nq1, act4(acc_40_1 + bv1)); }
+    if m0 + 41u < M && nq0 < N { st(cbase + (m0 + 41u) * N + nq0, N - nq0, act4(acc_41_0 + bv0)); }
+    if m0 + 41u < M && nq1 < N { st(cbase + (m0 + 41u) * N + nq1, N - nq1, act4(acc_41_1 + bv1)); }
+    if m0 + 42u < M && nq0 < N { st(cbase + (m0 + 42u) * N + nq0, N - nq0, act4(acc_42_0 + bv0)); }
+    if m0 + 42u < M && nq1 < N { st(cbase + (m0 + 42u) * N + nq1, N - nq1, act4(acc_42_1 + bv1)); }
+    if m0 + 43u < M && nq0 < N { st(cbase + (m0 + 43u) * N + nq0, N - nq0, act4(acc_43_0 + bv0)); }
+    if m0 + 43u < M && nq1 < N { st(cbase + (m0 + 43u) * N + nq1, N - nq1, act4(acc_43_1 + bv1)); }
+    if m0 + 44u < M && nq0 < N { st(cbase + (m0 + 44u) * N + nq0, N - nq0, act4(acc_44_0 + bv0)); }
+    if m0 + 44u < M && nq1 < N { st(cbase + (m0 + 44u) * N + nq1, N - nq1, act4(acc_44_1 + bv1)); }
+    if m0 + 45u < M && nq0 < N { st(cbase + (m0 + 45u) * N + nq0, N - nq0, act4(acc_45_0 + bv0)); }
+    if m0 + 45u < M && nq1 < N { st(cbase + (m0 + 45u) * N + nq1, N - nq1, act4(acc_45_1 + bv1)); }
+    if m0 + 46u < M && nq0 < N { st(cbase + (m0 + 46u) * N + nq0, N - nq0, act4(acc_46_0 + bv0)); }
+    if m0 + 46u < M && nq1 < N { st(cbase + (m0 + 46u) * N + nq1, N - nq1, act4(acc_46_1 + bv1)); }
+    if m0 + 47u < M && nq0 < N { st(cbase + (m0 + 47u) * N + nq0, N - nq0, act4(acc_47_0 + bv0)); }
+    if m0 + 47u < M && nq1 < N { st(cbase + (m0 + 47u) * N + nq1, N - nq1, act4(acc_47_1 + bv1)); }
+    if m0 + 48u < M && nq0 < N { st(cbase + (m0 + 48u) * N + nq0, N - nq0, act4(acc_48_0 + bv0)); }
+    if m0 + 48u < M && nq1 < N { st(cbase + (m0 + 48u) * N + nq1, N - nq1, act4(acc_48_1 + bv1)); }
+    if m0 + 49u < M && nq0 < N { st(cbase + (m0 + 49u) * N + nq0, N - nq0, act4(acc_49_0 + bv0)); }
+    if m0 + 49u < M && nq1 < N { st(cbase + (m0 + 49u) * N + nq1, N - nq1, act4(acc_49_1 + bv1)); }
+    if m0 + 50u < M && nq0 < N { st(cbase + (m0 + 50u) * N + nq0, N - nq0, act4(acc_50_0 + bv0)); }
+    if m0 + 50u < M && nq1 < N { st(cbase + (m0 + 50u) * N + nq1, N - nq1, act4(acc_50_1 + bv1)); }
+    if m0 + 51u < M && nq0 < N { st(cbase + (m0 + 51u) * N + nq0, N - nq0, act4(acc_51_0 + bv0)); }
+    if m0 + 51u < M && nq1 < N { st(cbase + (m0 + 51u) * N + nq1, N - nq1, act4(acc_51_1 + bv1)); }
+    if m0 + 52u < M && nq0 < N { st(cbase + (m0 + 52u) * N + nq0, N - nq0, act4(acc_52_0 + bv0)); }
+    if m0 + 52u < M && nq1 < N { st(cbase + (m0 + 52u) * N + nq1, N - nq1, act4(acc_52_1 + bv1)); }
+    if m0 + 53u < M && nq0 < N { st(cbase + (m0 + 53u) * N + nq0, N - nq0, act4(acc_53_0 + bv0)); }
+    if m0 + 53u < M && nq1 < N { st(cbase + (m0 + 53u) * N + nq1, N - nq1, act4(acc_53_1 + bv1)); }
+    if m0 + 54u < M && nq0 < N { st(cbase + (m0 + 54u) * N + nq0, N - nq0, act4(acc_54_0 + bv0)); }
+    if m0 + 54u < M && nq1 < N { st(cbase + (m0 + 54u) * N + nq1, N - nq1, act4(acc_54_1 + bv1)); }
+    if m0 + 55u < M && nq0 < N { st(cbase + (m0 + 55u) * N + nq0, N - nq0, act4(acc_55_0 + bv0)); }
+    if m0 + 55u < M && nq1 < N { st(cbase + (m0 + 55u) * N + nq1, N - nq1, act4(acc_55_1 + bv1)); }
+    if m0 + 56u < M && nq0 < N { st(cbase + (m0 + 56u) * N + nq0, N - nq0, act4(acc_56_0 + bv0)); }
+    if m0 + 56u < M && nq1 < N { st(cbase + (m0 + 56u) * N + nq1, N - nq1, act4(acc_56_1 + bv1)); }
+    if m0 + 57u < M && nq0 < N { st(cbase + (m0 + 57u) * N + nq0, N - nq0, act4(acc_57_0 + bv0)); }
+    if m0 + 57u < M && nq1 < N { st(cbase + (m0 + 57u) * N + nq1, N - nq1, act4(acc_57_1 + bv1)); }
+    if m0 + 58u < M && nq0 < N { st(cbase + (m0 + 58u) * N + nq0, N - nq0, act4(acc_58_0 + bv0)); }
+    if m0 + 58u < M && nq1 < N { st(cbase + (m0 + 58u) * N + nq1, N - nq1, act4(acc_58_1 + bv1)); }
+    if m0 + 59u < M && nq0 < N { st(cbase + (m0 + 59u) * N + nq0, N - nq0, act4(acc_59_0 + bv0)); }
+    if m0 + 59u < M && nq1 < N { st(cbase + (m0 + 59u) * N + nq1, N - nq1, act4(acc_59_1 + bv1)); }
+    if m0 + 60u < M && nq0 < N { st(cbase + (m0 + 60u) * N + nq0, N - nq0, act4(acc_60_0 + bv0)); }
+    if m0 + 60u < M && nq1 < N { st(cbase + (m0 + 60u) * N + nq1, N - nq1, act4(acc_60_1 + bv1)); }
+    if m0 + 61u < M && nq0 < N { st(cbase + (m0 + 61u) * N + nq0, N - nq0, act4(acc_61_0 + bv0)); }
+    if m0 + 61u < M && nq1 < N { st(cbase + (m0 + 61u) * N + nq1, N - nq1, act4(acc_61_1 + bv1)); }
+    if m0 + 62u < M && nq0 < N { st(cbase + (m0 + 62u) * N + nq0, N - nq0, act4(acc_62_0 + bv0)); }
+    if m0 + 62u < M && nq1 < N { st(cbase + (m0 + 62u) * N + nq1, N - nq1, act4(acc_62_1 + bv1)); }
+    if m0 + 63u < M && nq0 < N { st(cbase + (m0 + 63u) * N + nq0, N - nq0, act4(acc_63_0 + bv0)); }
+    if m0 + 63u < M && nq1 < N { st(cbase + (m0 + 63u) * N + nq1, N - nq1, act4(acc_63_1 + bv1)); }
+}
+
+// 64 x 64 tile per workgroup of 16 lanes (A rows by subgroupBroadcast), A and B from textures
+@compute @workgroup_size(16)
+fn mm_sgt16_64x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let M = prm(0u); let N = prm(1u); let K = prm(2u);
+    let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
+    let m0 = wid.y * 64u; let n0 = wid.x * 64u;
+    let nq0 = n0 + 0u + 4u * l;
+    let nc0 = min(nq0, max(N, 4u) - 4u);
+    var ra0: u32;
+    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l % 4u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
+    var ra1: u32;
+    if TRANS_A { ra1 = min(m0 + 16u + 4u * (l % 4u), M - 4u); } else { ra1 = min(m0 + 16u + l, M - 1u); }
+    var ra2: u32;
+    if TRANS_A { ra2 = min(m0 + 32u + 4u * (l % 4u), M - 4u); } else { ra2 = min(m0 + 32u + l, M - 1u); }
+    var ra3: u32;
+    if TRANS_A { ra3 = min(m0 + 48u + 4u * (l % 4u), M - 4u); } else { ra3 = min(m0 + 48u + l, M - 1u); }
+    var acc_0_0 = vec4<f32>(0.0);
+    var acc_1_0 = vec4<f32>(0.0);
+    var acc_2_0 = vec4<f32>(0.0);
+    var acc_3_0 = vec4<f32>(0.0);
+    var acc_4_0 = vec4<f32>(0.0);
+    var acc_5_0 = vec4<f32>(0.0);
+    var acc_6_0 = vec4<f32>(0.0);
+    var acc_7_0 = vec4<f32>(0.0);
+    var acc_8_0 = vec4<f32>(0.0);
+    var acc_9_0 = vec4<f32>(0.0);
+    var acc_10_0 = vec4<f32>(0.0);
+    var acc_11_0 = vec4<f32>(0.0);
+    var acc_12_0 = vec4<f32>(0.0);
+    var acc_13_0 = vec4<f32>(0.0);
+    var acc_14_0 = vec4<f32>(0.0);
+    var acc_15_0 = vec4<f32>(0.0);
+    var acc_16_0 = vec4<f32>(0.0);
+    var acc_17_0 = vec4<f32>(0.0);
+    var acc_18_0 = vec4<f32>(0.0);
+    var acc_19_0 = vec4<f32>(0.0);
+    var acc_20_0 = vec4<f32>(0.0);
+    var acc_21_0 = vec4<f32>(0.0);
+    var acc_22_0 = vec4<f32>(0.0);
+    var acc_23_0 = vec4<f32>(0.0);
+    var acc_24_0 = vec4<f32>(0.0);
+    var acc_25_0 = vec4<f32>(0.0);
+    var acc_26_0 = vec4<f32>(0.0);
+    var acc_27_0 = vec4<f32>(0.0);
+    var acc_28_0 = vec4<f32>(0.0);
+    var acc_29_0 = vec4<f32>(0.0);
+    var acc_30_0 = vec4<f32>(0.0);
+    var acc_31_0 = vec4<f32>(0.0);
+    var acc_32_0 = vec4<f32>(0.0);
+    var acc_33_0 = vec4<f32>(0.0);
+    var acc_34_0 = vec4<f32>(0.0);
+    var acc_35_0 = vec4<f32>(0.0);
+    var acc_36_0 = vec4<f32>(0.0);
+    var acc_37_0 = vec4<f32>(0.0);
+    var acc_38_0 = vec4<f32>(0.0);
+    var acc_39_0 = vec4<f32>(0.0);
+    var acc_40_0 = vec4<f32>(0.0);
+    var acc_41_0 = vec4<f32>(0.0);
+    var acc_42_0 = vec4<f32>(0.0);
+    var acc_43_0 = vec4<f32>(0.0);
+    var acc_44_0 = vec4<f32>(0.0);
+    var acc_45_0 = vec4<f32>(0.0);
+    var acc_46_0 = vec4<f32>(0.0);
+    var acc_47_0 = vec4<f32>(0.0);
+    var acc_48_0 = vec4<f32>(0.0);
+    var acc_49_0 = vec4<f32>(0.0);
+    var acc_50_0 = vec4<f32>(0.0);
+    var acc_51_0 = vec4<f32>(0.0);
+    var acc_52_0 = vec4<f32>(0.0);
+    var acc_53_0 = vec4<f32>(0.0);
+    var acc_54_0 = vec4<f32>(0.0);
+    var acc_55_0 = vec4<f32>(0.0);
+    var acc_56_0 = vec4<f32>(0.0);
+    var acc_57_0 = vec4<f32>(0.0);
+    var acc_58_0 = vec4<f32>(0.0);
+    var acc_59_0 = vec4<f32>(0.0);
+    var acc_60_0 = vec4<f32>(0.0);
+    var acc_61_0 = vec4<f32>(0.0);
+    var acc_62_0 = vec4<f32>(0.0);
+    var acc_63_0 = vec4<f32>(0.0);
+    for (var k = 0u; k < K; k += 4u) {
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_0 = lb_tex((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_tex((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_tex((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_tex((bbase + (k + 3u) * N + nc0) >> 2u);
+        }
+        var av0_0: vec4<f32>;
+        if TRANS_A { av0_0 = la_tex((abase + (k + l / 4u) * M + ra0) >> 2u); } else { av0_0 = la_tex((abase + ra0 * K + k) >> 2u); }
+        var av0_1: vec4<f32>;
+        if TRANS_A { av0_1 = la_tex((abase + (k + l / 4u) * M + ra1) >> 2u); } else { av0_1 = la_tex((abase + ra1 * K + k) >> 2u); }
+        var av0_2: vec4<f32>;
+        if TRANS_A { av0_2 = la_tex((abase + (k + l / 4u) * M + ra2) >> 2u); } else { av0_2 = la_tex((abase + ra2 * K + k) >> 2u); }
+        var av0_3: vec4<f32>;
+        if TRANS_A { av0_3 = la_tex((abase + (k + l / 4u) * M + ra3) >> 2u); } else { av0_3 = la_tex((abase + ra3 * K + k) >> 2u); }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(subgroupBroadcast(av0_0.x, 0u), subgroupBroadcast(av0_0.x, 4u), subgroupBroadcast(av0_0.x, 8u), subgroupBroadcast(av0_0.x, 12u)); } else { s0_0 = subgroupBroadcast(av0_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(subgroupBroadcast(av0_0.y, 0u), subgroupBroadcast(av0_0.y, 4u), subgroupBroadcast(av0_0.y, 8u), subgroupBroadcast(av0_0.y, 12u)); } else { s0_1 = subgroupBroadcast(av0_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(subgroupBroadcast(av0_0.z, 0u), subgroupBroadcast(av0_0.z, 4u), subgroupBroadcast(av0_0.z, 8u), subgroupBroadcast(av0_0.z, 12u)); } else { s0_2 = subgroupBroadcast(av0_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(subgroupBroadcast(av0_0.w, 0u), subgroupBroadcast(av0_0.w, 4u), subgroupBroadcast(av0_0.w, 8u), subgroupBroadcast(av0_0.w, 12u)); } else { s0_3 = subgroupBroadcast(av0_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(subgroupBroadcast(av0_0.x, 1u), subgroupBroadcast(av0_0.x, 5u), subgroupBroadcast(av0_0.x, 9u), subgroupBroadcast(av0_0.x, 13u)); } else { s0_4 = subgroupBroadcast(av0_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(subgroupBroadcast(av0_0.y, 1u), subgroupBroadcast(av0_0.y, 5u), subgroupBroadcast(av0_0.y, 9u), subgroupBroadcast(av0_0.y, 13u)); } else { s0_5 = subgroupBroadcast(av0_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(subgroupBroadcast(av0_0.z, 1u), subgroupBroadcast(av0_0.z, 5u), subgroupBroadcast(av0_0.z, 9u), subgroupBroadcast(av0_0.z, 13u)); } else { s0_6 = subgroupBroadcast(av0_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(subgroupBroadcast(av0_0.w, 1u), subgroupBroadcast(av0_0.w, 5u), subgroupBroadcast(av0_0.w, 9u), subgroupBroadcast(av0_0.w, 13u)); } else { s0_7 = subgroupBroadcast(av0_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(subgroupBroadcast(av0_0.x, 2u), subgroupBroadcast(av0_0.x, 6u), subgroupBroadcast(av0_0.x, 10u), subgroupBroadcast(av0_0.x, 14u)); } else { s0_8 = subgroupBroadcast(av0_0, 8u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(subgroupBroadcast(av0_0.y, 2u), subgroupBroadcast(av0_0.y, 6u), subgroupBroadcast(av0_0.y, 10u), subgroupBroadcast(av0_0.y, 14u)); } else { s0_9 = subgroupBroadcast(av0_0, 9u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(subgroupBroadcast(av0_0.z, 2u), subgroupBroadcast(av0_0.z, 6u), subgroupBroadcast(av0_0.z, 10u), subgroupBroadcast(av0_0.z, 14u)); } else { s0_10 = subgroupBroadcast(av0_0, 10u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(subgroupBroadcast(av0_0.w, 2u), subgroupBroadcast(av0_0.w, 6u), subgroupBroadcast(av0_0.w, 10u), subgroupBroadcast(av0_0.w, 14u)); } else { s0_11 = subgroupBroadcast(av0_0, 11u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(subgroupBroadcast(av0_0.x, 3u), subgroupBroadcast(av0_0.x, 7u), subgroupBroadcast(av0_0.x, 11u), subgroupBroadcast(av0_0.x, 15u)); } else { s0_12 = subgroupBroadcast(av0_0, 12u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(subgroupBroadcast(av0_0.y, 3u), subgroupBroadcast(av0_0.y, 7u), subgroupBroadcast(av0_0.y, 11u), subgroupBroadcast(av0_0.y, 15u)); } else { s0_13 = subgroupBroadcast(av0_0, 13u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(subgroupBroadcast(av0_0.z, 3u), subgroupBroadcast(av0_0.z, 7u), subgroupBroadcast(av0_0.z, 11u), subgroupBroadcast(av0_0.z, 15u)); } else { s0_14 = subgroupBroadcast(av0_0, 14u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(subgroupBroadcast(av0_0.w, 3u), subgroupBroadcast(av0_0.w, 7u), subgroupBroadcast(av0_0.w, 11u), subgroupBroadcast(av0_0.w, 15u)); } else { s0_15 = subgroupBroadcast(av0_0, 15u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(subgroupBroadcast(av0_1.x, 0u), subgroupBroadcast(av0_1.x, 4u), subgroupBroadcast(av0_1.x, 8u), subgroupBroadcast(av0_1.x, 12u)); } else { s0_16 = subgroupBroadcast(av0_1, 0u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(subgroupBroadcast(av0_1.y, 0u), subgroupBroadcast(av0_1.y, 4u), subgroupBroadcast(av0_1.y, 8u), subgroupBroadcast(av0_1.y, 12u)); } else { s0_17 = subgroupBroadcast(av0_1, 1u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(subgroupBroadcast(av0_1.z, 0u), subgroupBroadcast(av0_1.z, 4u), subgroupBroadcast(av0_1.z, 8u), subgroupBroadcast(av0_1.z, 12u)); } else { s0_18 = subgroupBroadcast(av0_1, 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(subgroupBroadcast(av0_1.w, 0u), subgroupBroadcast(av0_1.w, 4u), subgroupBroadcast(av0_1.w, 8u), subgroupBroadcast(av0_1.w, 12u)); } else { s0_19 = subgroupBroadcast(av0_1, 3u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(subgroupBroadcast(av0_1.x, 1u), subgroupBroadcast(av0_1.x, 5u), subgroupBroadcast(av0_1.x, 9u), subgroupBroadcast(av0_1.x, 13u)); } else { s0_20 = subgroupBroadcast(av0_1, 4u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(subgroupBroadcast(av0_1.y, 1u), subgroupBroadcast(av0_1.y, 5u), subgroupBroadcast(av0_1.y, 9u), subgroupBroadcast(av0_1.y, 13u)); } else { s0_21 = subgroupBroadcast(av0_1, 5u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(subgroupBroadcast(av0_1.z, 1u), subgroupBroadcast(av0_1.z, 5u), subgroupBroadcast(av0_1.z, 9u), subgroupBroadcast(av0_1.z, 13u)); } else { s0_22 = subgroupBroadcast(av0_1, 6u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(subgroupBroadcast(av0_1.w, 1u), subgroupBroadcast(av0_1.w, 5u), subgroupBroadcast(av0_1.w, 9u), subgroupBroadcast(av0_1.w, 13u)); } else { s0_23 = subgroupBroadcast(av0_1, 7u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(subgroupBroadcast(av0_1.x, 2u), subgroupBroadcast(av0_1.x, 6u), subgroupBroadcast(av0_1.x, 10u), subgroupBroadcast(av0_1.x, 14u)); } else { s0_24 = subgroupBroadcast(av0_1, 8u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(subgroupBroadcast(av0_1.y, 2u), subgroupBroadcast(av0_1.y, 6u), subgroupBroadcast(av0_1.y, 10u), subgroupBroadcast(av0_1.y, 14u)); } else { s0_25 = subgroupBroadcast(av0_1, 9u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(subgroupBroadcast(av0_1.z, 2u), subgroupBroadcast(av0_1.z, 6u), subgroupBroadcast(av0_1.z, 10u), subgroupBroadcast(av0_1.z, 14u)); } else { s0_26 = subgroupBroadcast(av0_1, 10u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(subgroupBroadcast(av0_1.w, 2u), subgroupBroadcast(av0_1.w, 6u), subgroupBroadcast(av0_1.w, 10u), subgroupBroadcast(av0_1.w, 14u)); } else { s0_27 = subgroupBroadcast(av0_1, 11u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(subgroupBroadcast(av0_1.x, 3u), subgroupBroadcast(av0_1.x, 7u), subgroupBroadcast(av0_1.x, 11u), subgroupBroadcast(av0_1.x, 15u)); } else { s0_28 = subgroupBroadcast(av0_1, 12u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(subgroupBroadcast(av0_1.y, 3u), subgroupBroadcast(av0_1.y, 7u), subgroupBroadcast(av0_1.y, 11u), subgroupBroadcast(av0_1.y, 15u)); } else { s0_29 = subgroupBroadcast(av0_1, 13u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(subgroupBroadcast(av0_1.z, 3u), subgroupBroadcast(av0_1.z, 7u), subgroupBroadcast(av0_1.z, 11u), subgroupBroadcast(av0_1.z, 15u)); } else { s0_30 = subgroupBroadcast(av0_1, 14u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(subgroupBroadcast(av0_1.w, 3u), subgroupBroadcast(av0_1.w, 7u), subgroupBroadcast(av0_1.w, 11u), subgroupBroadcast(av0_1.w, 15u)); } else { s0_31 = subgroupBroadcast(av0_1, 15u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        var s0_32: vec4<f32>;
+        if TRANS_A { s0_32 = vec4<f32>(subgroupBroadcast(av0_2.x, 0u), subgroupBroadcast(av0_2.x, 4u), subgroupBroadcast(av0_2.x, 8u), subgroupBroadcast(av0_2.x, 12u)); } else { s0_32 = subgroupBroadcast(av0_2, 0u); }
+        acc_32_0 = fma(vec4<f32>(s0_32.x), b00_0, acc_32_0);
+        acc_32_0 = fma(vec4<f32>(s0_32.y), b01_0, acc_32_0);
+        acc_32_0 = fma(vec4<f32>(s0_32.z), b02_0, acc_32_0);
+        acc_32_0 = fma(vec4<f32>(s0_32.w), b03_0, acc_32_0);
+        var s0_33: vec4<f32>;
+        if TRANS_A { s0_33 = vec4<f32>(subgroupBroadcast(av0_2.y, 0u), subgroupBroadcast(av0_2.y, 4u), subgroupBroadcast(av0_2.y, 8u), subgroupBroadcast(av0_2.y, 12u)); } else { s0_33 = subgroupBroadcast(av0_2, 1u); }
+        acc_33_0 = fma(vec4<f32>(s0_33.x), b00_0, acc_33_0);
+        acc_33_0 = fma(vec4<f32>(s0_33.y), b01_0, acc_33_0);
+        acc_33_0 = fma(vec4<f32>(s0_33.z), b02_0, acc_33_0);
+        acc_33_0 = fma(vec4<f32>(s0_33.w), b03_0, acc_33_0);
+        var s0_34: vec4<f32>;
+        if TRANS_A { s0_34 = vec4<f32>(subgroupBroadcast(av0_2.z, 0u), subgroupBroadcast(av0_2.z, 4u), subgroupBroadcast(av0_2.z, 8u), subgroupBroadcast(av0_2.z, 12u)); } else { s0_34 = subgroupBroadcast(av0_2, 2u); }
+        acc_34_0 = fma(vec4<f32>(s0_34.x), b00_0, acc_34_0);
+        acc_34_0 = fma(vec4<f32>(s0_34.y), b01_0, acc_34_0);
+        acc_34_0 = fma(vec4<f32>(s0_34.z), b02_0, acc_34_0);
+        acc_34_0 = fma(vec4<f32>(s0_34.w), b03_0, acc_34_0);
+        var s0_35: vec4<f32>;
+        if TRANS_A { s0_35 = vec4<f32>(subgroupBroadcast(av0_2.w, 0u), subgroupBroadcast(av0_2.w, 4u), subgroupBroadcast(av0_2.w, 8u), subgroupBroadcast(av0_2.w, 12u)); } else { s0_35 = subgroupBroadcast(av0_2, 3u); }
+        acc_35_0 = fma(vec4<f32>(s0_35.x), b00_0, acc_35_0);
+        acc_35_0 = fma(vec4<f32>(s0_35.y), b01_0, acc_35_0);
+        acc_35_0 = fma(vec4<f32>(s0_35.z), b02_0, acc_35_0);
+        acc_35_0 = fma(vec4<f32>(s0_35.w), b03_0, acc_35_0);
+        var s0_36: vec4<f32>;
+        if TRANS_A { s0_36 = vec4<f32>(subgroupBroadcast(av0_2.x, 1u), subgroupBroadcast(av0_2.x, 5u), subgroupBroadcast(av0_2.x, 9u), subgroupBroadcast(av0_2.x, 13u)); } else { s0_36 = subgroupBroadcast(av0_2, 4u); }
+        acc_36_0 = fma(vec4<f32>(s0_36.x), b00_0, acc_36_0);
+        acc_36_0 = fma(vec4<f32>(s0_36.y), b01_0, acc_36_0);
+        acc_36_0 = fma(vec4<f32>(s0_36.z), b02_0, acc_36_0);
+        acc_36_0 = fma(vec4<f32>(s0_36.w), b03_0, acc_36_0);
+        var s0_37: vec4<f32>;
+        if TRANS_A { s0_37 = vec4<f32>(subgroupBroadcast(av0_2.y, 1u), subgroupBroadcast(av0_2.y, 5u), subgroupBroadcast(av0_2.y, 9u), subgroupBroadcast(av0_2.y, 13u)); } else { s0_37 = subgroupBroadcast(av0_2, 5u); }
+        acc_37_0 = fma(vec4<f32>(s0_37.x), b00_0, acc_37_0);
+        acc_37_0 = fma(vec4<f32>(s0_37.y), b01_0, acc_37_0);
+        acc_37_0 = fma(vec4<f32>(s0_37.z), b02_0, acc_37_0);
+        acc_37_0 = fma(vec4<f32>(s0_37.w), b03_0, acc_37_0);
+        var s0_38: vec4<f32>;
+        if TRANS_A { s0_38 = vec4<f32>(subgroupBroadcast(av0_2.z, 1u), subgroupBroadcast(av0_2.z, 5u), subgroupBroadcast(av0_2.z, 9u), subgroupBroadcast(av0_2.z, 13u)); } else { s0_38 = subgroupBroadcast(av0_2, 6u); }
+        acc_38_0 = fma(vec4<f32>(s0_38.x), b00_0, acc_38_0);
+        acc_38_0 = fma(vec4<f32>(s0_38.y), b01_0, acc_38_0);
+        acc_38_0 = fma(vec4<f32>(s0_38.z), b02_0, acc_38_0);
+        acc_38_0 = fma(vec4<f32>(s0_38.w), b03_0, acc_38_0);
+        var s0_39: vec4<f32>;
+        if TRANS_A { s0_39 = vec4<f32>(subgroupBroadcast(av0_2.w, 1u), subgroupBroadcast(av0_2.w, 5u), subgroupBroadcast(av0_2.w, 9u), subgroupBroadcast(av0_2.w, 13u)); } else { s0_39 = subgroupBroadcast(av0_2, 7u); }
+        acc_39_0 = fma(vec4<f32>(s0_39.x), b00_0, acc_39_0);
+        acc_39_0 = fma(vec4<f32>(s0_39.y), b01_0, acc_39_0);
+        acc_39_0 = fma(vec4<f32>(s0_39.z), b02_0, acc_39_0);
+        acc_39_0 = fma(vec4<f32>(s0_39.w), b03_0, acc_39_0);
+        var s0_40: vec4<f32>;
+        if TRANS_A { s0_40 = vec4<f32>(subgroupBroadcast(av0_2.x, 2u), subgroupBroadcast(av0_2.x, 6u), subgroupBroadcast(av0_2.x, 10u), subgroupBroadcast(av0_2.x, 14u)); } else { s0_40 = subgroupBroadcast(av0_2, 8u); }
+        acc_40_0 = fma(vec4<f32>(s0_40.x), b00_0, acc_40_0);
+        acc_40_0 = fma(vec4<f32>(s0_40.y), b01_0, acc_40_0);
+        acc_40_0 = fma(vec4<f32>(s0_40.z), b02_0, acc_40_0);
+        acc_40_0 = fma(vec4<f32>(s0_40.w), b03_0, acc_40_0);
+        var s0_41: vec4<f32>;
+        if TRANS_A { s0_41 = vec4<f32>(subgroupBroadcast(av0_2.y, 2u), subgroupBroadcast(av0_2.y, 6u), subgroupBroadcast(av0_2.y, 10u), subgroupBroadcast(av0_2.y, 14u)); } else { s0_41 = subgroupBroadcast(av0_2, 9u); }
+        acc_41_0 = fma(vec4<f32>(s0_41.x), b00_0, acc_41_0);
+        acc_41_0 = fma(vec4<f32>(s0_41.y), b01_0, acc_41_0);
+        acc_41_0 = fma(vec4<f32>(s0_41.z), b02_0, acc_41_0);
+        acc_41_0 = fma(vec4<f32>(s0_41.w), b03_0, acc_41_0);
+        var s0_42: vec4<f32>;
+        if TRANS_A { s0_42 = vec4<f32>(subgroupBroadcast(av0_2.z, 2u), subgroupBroadcast(av0_2.z, 6u), subgroupBroadcast(av0_2.z, 10u), subgroupBroadcast(av0_2.z, 14u)); } else { s0_42 = subgroupBroadcast(av0_2, 10u); }
+        acc_42_0 = fma(vec4<f32>(s0_42.x), b00_0, acc_42_0);
+        acc_42_0 = fma(vec4<f32>(s0_42.y), b01_0, acc_42_0);
+        acc_42_0 = fma(vec4<f32>(s0_42.z), b02_0, acc_42_0);
+        acc_42_0 = fma(vec4<f32>(s0_42.w), b03_0, acc_42_0);
+        var s0_43: vec4<f32>;
+        if TRANS_A { s0_43 = vec4<f32>(subgroupBroadcast(av0_2.w, 2u), subgroupBroadcast(av0_2.w, 6u), subgroupBroadcast(av0_2.w, 10u), subgroupBroadcast(av0_2.w, 14u)); } else { s0_43 = subgroupBroadcast(av0_2, 11u); }
+        acc_43_0 = fma(vec4<f32>(s0_43.x), b00_0, acc_43_0);
+        acc_43_0 = fma(vec4<f32>(s0_43.y), b01_0, acc_43_0);
+        acc_43_0 = fma(vec4<f32>(s0_43.z), b02_0, acc_43_0);
+        acc_43_0 = fma(vec4<f32>(s0_43.w), b03_0, acc_43_0);
+        var s0_44: vec4<f32>;
+        if TRANS_A { s0_44 = vec4<f32>(subgroupBroadcast(av0_2.x, 3u), subgroupBroadcast(av0_2.x, 7u), subgroupBroadcast(av0_2.x, 11u), subgroupBroadcast(av0_2.x, 15u)); } else { s0_44 = subgroupBroadcast(av0_2, 12u); }
+        acc_44_0 = fma(vec4<f32>(s0_44.x), b00_0, acc_44_0);
+        acc_44_0 = fma(vec4<f32>(s0_44.y), b01_0, acc_44_0);
+        acc_44_0 = fma(vec4<f32>(s0_44.z), b02_0, acc_44_0);
+        acc_44_0 = fma(vec4<f32>(s0_44.w), b03_0, acc_44_0);
+        var s0_45: vec4<f32>;
+        if TRANS_A { s0_45 = vec4<f32>(subgroupBroadcast(av0_2.y, 3u), subgroupBroadcast(av0_2.y, 7u), subgroupBroadcast(av0_2.y, 11u), subgroupBroadcast(av0_2.y, 15u)); } else { s0_45 = subgroupBroadcast(av0_2, 13u); }
+        acc_45_0 = fma(vec4<f32>(s0_45.x), b00_0, acc_45_0);
+        acc_45_0 = fma(vec4<f32>(s0_45.y), b01_0, acc_45_0);
+        acc_45_0 = fma(vec4<f32>(s0_45.z), b02_0, acc_45_0);
+        acc_45_0 = fma(vec4<f32>(s0_45.w), b03_0, acc_45_0);
+        var s0_46: vec4<f32>;
+        if TRANS_A { s0_46 = vec4<f32>(subgroupBroadcast(av0_2.z, 3u), subgroupBroadcast(av0_2.z, 7u), subgroupBroadcast(av0_2.z, 11u), subgroupBroadcast(av0_2.z, 15u)); } else { s0_46 = subgroupBroadcast(av0_2, 14u); }
+        acc_46_0 = fma(vec4<f32>(s0_46.x), b00_0, acc_46_0);
+        acc_46_0 = fma(vec4<f32>(s0_46.y), b01_0, acc_46_0);
+        acc_46_0 = fma(vec4<f32>(s0_46.z), b02_0, acc_46_0);
+        acc_46_0 = fma(vec4<f32>(s0_46.w), b03_0, acc_46_0);
+        var s0_47: vec4<f32>;
+        if TRANS_A { s0_47 = vec4<f32>(subgroupBroadcast(av0_2.w, 3u), subgroupBroadcast(av0_2.w, 7u), subgroupBroadcast(av0_2.w, 11u), subgroupBroadcast(av0_2.w, 15u)); } else { s0_47 = subgroupBroadcast(av0_2, 15u); }
+        acc_47_0 = fma(vec4<f32>(s0_47.x), b00_0, acc_47_0);
+        acc_47_0 = fma(vec4<f32>(s0_47.y), b01_0, acc_47_0);
+        acc_47_0 = fma(vec4<f32>(s0_47.z), b02_0, acc_47_0);
+        acc_47_0 = fma(vec4<f32>(s0_47.w), b03_0, acc_47_0);
+        var s0_48: vec4<f32>;
+        if TRANS_A { s0_48 = vec4<f32>(subgroupBroadcast(av0_3.x, 0u), subgroupBroadcast(av0_3.x, 4u), subgroupBroadcast(av0_3.x, 8u), subgroupBroadcast(av0_3.x, 12u)); } else { s0_48 = subgroupBroadcast(av0_3, 0u); }
+        acc_48_0 = fma(vec4<f32>(s0_48.x), b00_0, acc_48_0);
+        acc_48_0 = fma(vec4<f32>(s0_48.y), b01_0, acc_48_0);
+        acc_48_0 = fma(vec4<f32>(s0_48.z), b02_0, acc_48_0);
+        acc_48_0 = fma(vec4<f32>(s0_48.w), b03_0, acc_48_0);
+        var s0_49: vec4<f32>;
+        if TRANS_A { s0_49 = vec4<f32>(subgroupBroadcast(av0_3.y, 0u), subgroupBroadcast(av0_3.y, 4u), subgroupBroadcast(av0_3.y, 8u), subgroupBroadcast(av0_3.y, 12u)); } else { s0_49 = subgroupBroadcast(av0_3, 1u); }
+        acc_49_0 = fma(vec4<f32>(s0_49.x), b00_0, acc_49_0);
+        acc_49_0 = fma(vec4<f32>(s0_49.y), b01_0, acc_49_0);
+        acc_49_0 = fma(vec4<f32>(s0_49.z), b02_0, acc_49_0);
+        acc_49_0 = fma(vec4<f32>(s0_49.w), b03_0, acc_49_0);
+        var s0_50: vec4<f32>;
+        if TRANS_A { s0_50 = vec4<f32>(subgroupBroadcast(av0_3.z, 0u), subgroupBroadcast(av0_3.z, 4u), subgroupBroadcast(av0_3.z, 8u), subgroupBroadcast(av0_3.z, 12u)); } else { s0_50 = subgroupBroadcast(av0_3, 2u); }
+        acc_50_0 = fma(vec4<f32>(s0_50.x), b00_0, acc_50_0);
+        acc_50_0 = fma(vec4<f32>(s0_50.y), b01_0, acc_50_0);
+        acc_50_0 = fma(vec4<f32>(s0_50.z), b02_0, acc_50_0);
+        acc_50_0 = fma(vec4<f32>(s0_50.w), b03_0, acc_50_0);
+        var s0_51: vec4<f32>;
+        if TRANS_A { s0_51 = vec4<f32>(subgroupBroadcast(av0_3.w, 0u), subgroupBroadcast(av0_3.w, 4u), subgroupBroadcast(av0_3.w, 8u), subgroupBroadcast(av0_3.w, 12u)); } else { s0_51 = subgroupBroadcast(av0_3, 3u); }
+        acc_51_0 = fma(vec4<f32>(s0_51.x), b00_0, acc_51_0);
+        acc_51_0 = fma(vec4<f32>(s0_51.y), b01_0, acc_51_0);
+        acc_51_0 = fma(vec4<f32>(s0_51.z), b02_0, acc_51_0);
+        acc_51_0 = fma(vec4<f32>(s0_51.w), b03_0, acc_51_0);
+        var s0_52: vec4<f32>;
+        if TRANS_A { s0_52 = vec4<f32>(subgroupBroadcast(av0_3.x, 1u), subgroupBroadcast(av0_3.x, 5u), subgroupBroadcast(av0_3.x, 9u), subgroupBroadcast(av0_3.x, 13u)); } else { s0_52 = subgroupBroadcast(av0_3, 4u); }
+        acc_52_0 = fma(vec4<f32>(s0_52.x), b00_0, acc_52_0);
+        acc_52_0 = fma(vec4<f32>(s0_52.y), b01_0, acc_52_0);
+        acc_52_0 = fma(vec4<f32>(s0_52.z), b02_0, acc_52_0);
+        acc_52_0 = fma(vec4<f32>(s0_52.w), b03_0, acc_52_0);
+        var s0_53: vec4<f32>;
+        if TRANS_A { s0_53 = vec4<f32>(subgroupBroadcast(av0_3.y, 1u), subgroupBroadcast(av0_3.y, 5u), subgroupBroadcast(av0_3.y, 9u), subgroupBroadcast(av0_3.y, 13u)); } else { s0_53 = subgroupBroadcast(av0_3, 5u); }
+        acc_53_0 = fma(vec4<f32>(s0_53.x), b00_0, acc_53_0);
+        acc_53_0 = fma(vec4<f32>(s0_53.y), b01_0, acc_53_0);
+        acc_53_0 = fma(vec4<f32>(s0_53.z), b02_0, acc_53_0);
+        acc_53_0 = fma(vec4<f32>(s0_53.w), b03_0, acc_53_0);
+        var s0_54: vec4<f32>;
+        if TRANS_A { s0_54 = vec4<f32>(subgroupBroadcast(av0_3.z, 1u), subgroupBroadcast(av0_3.z, 5u), subgroupBroadcast(av0_3.z, 9u), subgroupBroadcast(av0_3.z, 13u)); } else { s0_54 = subgroupBroadcast(av0_3, 6u); }
+        acc_54_0 = fma(vec4<f32>(s0_54.x), b00_0, acc_54_0);
+        acc_54_0 = fma(vec4<f32>(s0_54.y), b01_0, acc_54_0);
+        acc_54_0 = fma(vec4<f32>(s0_54.z), b02_0, acc_54_0);
+        acc_54_0 = fma(vec4<f32>(s0_54.w), b03_0, acc_54_0);
+        var s0_55: vec4<f32>;
+        if TRANS_A { s0_55 = vec4<f32>(subgroupBroadcast(av0_3.w, 1u), subgroupBroadcast(av0_3.w, 5u), subgroupBroadcast(av0_3.w, 9u), subgroupBroadcast(av0_3.w, 13u)); } else { s0_55 = subgroupBroadcast(av0_3, 7u); }
+        acc_55_0 = fma(vec4<f32>(s0_55.x), b00_0, acc_55_0);
+        acc_55_0 = fma(vec4<f32>(s0_55.y), b01_0, acc_55_0);
+        acc_55_0 = fma(vec4<f32>(s0_55.z), b02_0, acc_55_0);
+        acc_55_0 = fma(vec4<f32>(s0_55.w), b03_0, acc_55_0);
+        var s0_56: vec4<f32>;
+        if TRANS_A { s0_56 = vec4<f32>(subgroupBroadcast(av0_3.x, 2u), subgroupBroadcast(av0_3.x, 6u), subgroupBroadcast(av0_3.x, 10u), subgroupBroadcast(av0_3.x, 14u)); } else { s0_56 = subgroupBroadcast(av0_3, 8u); }
+        acc_56_0 = fma(vec4<f32>(s0_56.x), b00_0, acc_56_0);
+        acc_56_0 = fma(vec4<f32>(s0_56.y), b01_0, acc_56_0);
+        acc_56_0 = fma(vec4<f32>(s0_56.z), b02_0, acc_56_0);
+        acc_56_0 = fma(vec4<f32>(s0_56.w), b03_0, acc_56_0);
+        var s0_57: vec4<f32>;
+        if TRANS_A { s0_57 = vec4<f32>(subgroupBroadcast(av0_3.y, 2u), subgroupBroadcast(av0_3.y, 6u), subgroupBroadcast(av0_3.y, 10u), subgroupBroadcast(av0_3.y, 14u)); } else { s0_57 = subgroupBroadcast(av0_3, 9u); }
+        acc_57_0 = fma(vec4<f32>(s0_57.x), b00_0, acc_57_0);
+        acc_57_0 = fma(vec4<f32>(s0_57.y), b01_0, acc_57_0);
+        acc_57_0 = fma(vec4<f32>(s0_57.z), b02_0, acc_57_0);
+        acc_57_0 = fma(vec4<f32>(s0_57.w), b03_0, acc_57_0);
+        var s0_58: vec4<f32>;
+        if TRANS_A { s0_58 = vec4<f32>(subgroupBroadcast(av0_3.z, 2u), subgroupBroadcast(av0_3.z, 6u), subgroupBroadcast(av0_3.z, 10u), subgroupBroadcast(av0_3.z, 14u)); } else { s0_58 = subgroupBroadcast(av0_3, 10u); }
+        acc_58_0 = fma(vec4<f32>(s0_58.x), b00_0, acc_58_0);
+        acc_58_0 = fma(vec4<f32>(s0_58.y), b01_0, acc_58_0);
+        acc_58_0 = fma(vec4<f32>(s0_58.z), b02_0, acc_58_0);
+        acc_58_0 = fma(vec4<f32>(s0_58.w), b03_0, acc_58_0);
+        var s0_59: vec4<f32>;
+        if TRANS_A { s0_59 = vec4<f32>(subgroupBroadcast(av0_3.w, 2u), subgroupBroadcast(av0_3.w, 6u), subgroupBroadcast(av0_3.w, 10u), subgroupBroadcast(av0_3.w, 14u)); } else { s0_59 = subgroupBroadcast(av0_3, 11u); }
+        acc_59_0 = fma(vec4<f32>(s0_59.x), b00_0, acc_59_0);
+        acc_59_0 = fma(vec4<f32>(s0_59.y), b01_0, acc_59_0);
+        acc_59_0 = fma(vec4<f32>(s0_59.z), b02_0, acc_59_0);
+        acc_59_0 = fma(vec4<f32>(s0_59.w), b03_0, acc_59_0);
+        var s0_60: vec4<f32>;
+        if TRANS_A { s0_60 = vec4<f32>(subgroupBroadcast(av0_3.x, 3u), subgroupBroadcast(av0_3.x, 7u), subgroupBroadcast(av0_3.x, 11u), subgroupBroadcast(av0_3.x, 15u)); } else { s0_60 = subgroupBroadcast(av0_3, 12u); }
+        acc_60_0 = fma(vec4<f32>(s0_60.x), b00_0, acc_60_0);
+        acc_60_0 = fma(vec4<f32>(s0_60.y), b01_0, acc_60_0);
+        acc_60_0 = fma(vec4<f32>(s0_60.z), b02_0, acc_60_0);
+        acc_60_0 = fma(vec4<f32>(s0_60.w), b03_0, acc_60_0);
+        var s0_61: vec4<f32>;
+        if TRANS_A { s0_61 = vec4<f32>(subgroupBroadcast(av0_3.y, 3u), subgroupBroadcast(av0_3.y, 7u), subgroupBroadcast(av0_3.y, 11u), subgroupBroadcast(av0_3.y, 15u)); } else { s0_61 = subgroupBroadcast(av0_3, 13u); }
+        acc_61_0 = fma(vec4<f32>(s0_61.x), b00_0, acc_61_0);
+        acc_61_0 = fma(vec4<f32>(s0_61.y), b01_0, acc_61_0);
+        acc_61_0 = fma(vec4<f32>(s0_61.z), b02_0, acc_61_0);
+        acc_61_0 = fma(vec4<f32>(s0_61.w), b03_0, acc_61_0);
+        var s0_62: vec4<f32>;
+        if TRANS_A { s0_62 = vec4<f32>(subgroupBroadcast(av0_3.z, 3u), subgroupBroadcast(av0_3.z, 7u), subgroupBroadcast(av0_3.z, 11u), subgroupBroadcast(av0_3.z, 15u)); } else { s0_62 = subgroupBroadcast(av0_3, 14u); }
+        acc_62_0 = fma(vec4<f32>(s0_62.x), b00_0, acc_62_0);
+        acc_62_0 = fma(vec4<f32>(s0_62.y), b01_0, acc_62_0);
+        acc_62_0 = fma(vec4<f32>(s0_62.z), b02_0, acc_62_0);
+        acc_62_0 = fma(vec4<f32>(s0_62.w), b03_0, acc_62_0);
+        var s0_63: vec4<f32>;
+        if TRANS_A { s0_63 = vec4<f32>(subgroupBroadcast(av0_3.w, 3u), subgroupBroadcast(av0_3.w, 7u), subgroupBroadcast(av0_3.w, 11u), subgroupBroadcast(av0_3.w, 15u)); } else { s0_63 = subgroupBroadcast(av0_3, 15u); }
+        acc_63_0 = fma(vec4<f32>(s0_63.x), b00_0, acc_63_0);
+        acc_63_0 = fma(vec4<f32>(s0_63.y), b01_0, acc_63_0);
+        acc_63_0 = fma(vec4<f32>(s0_63.z), b02_0, acc_63_0);
+        acc_63_0 = fma(vec4<f32>(s0_63.w), b03_0, acc_63_0);
+    }
+    var bv0 = vec4<f32>(0.0);
+    if BIAS { bv0 = ldbias(nq0, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 32u < M && nq0 < N { st(cbase + (m0 + 32u) * N + nq0, N - nq0, act4(acc_32_0 + bv0)); }
+    if m0 + 33u < M && nq0 < N { st(cbase + (m0 + 33u) * N + nq0, N - nq0, act4(acc_33_0 + bv0)); }
+    if m0 + 34u < M && nq0 < N { st(cbase + (m0 + 34u) * N + nq0, N - nq0, act4(acc_34_0 + bv0)); }
+    if m0 + 35u < M && nq0 < N { st(cbase + (m0 + 35u) * N + nq0, N - nq0, act4(acc_35_0 + bv0)); }
+    if m0 + 36u < M && nq0 < N { st(cbase + (m0 + 36u) * N + nq0, N - nq0, act4(acc_36_0 + bv0)); }
+    if m0 + 37u < M && nq0 < N { st(cbase + (m0 + 37u) * N + nq0, N - nq0, act4(acc_37_0 + bv0)); }
+    if m0 + 38u < M && nq0 < N { st(cbase + (m0 + 38u) * N + nq0, N - nq0, act4(acc_38_0 + bv0)); }
+    if m0 + 39u < M && nq0 < N { st(cbase + (m0 + 39u) * N + nq0, N - nq0, act4(acc_39_0 + bv0)); }
+    if m0 + 40u < M && nq0 < N { st(cbase + (m0 + 40u) * N + nq0, N - nq0, act4(acc_40_0 + bv0)); }
+    if m0 + 41u < M && nq0 < N { st(cbase + (m0 + 41u) * N + nq0, N - nq0, act4(acc_41_0 + bv0)); }
+    if m0 + 42u < M && nq0 < N { st(cbase + (m0 + 42u) * N + nq0, N - nq0, act4(acc_42_0 + bv0)); }
+    if m0 + 43u < M && nq0 < N { st(cbase + (m0 + 43u) * N + nq0, N - nq0, act4(acc_43_0 + bv0)); }
+    if m0 + 44u < M && nq0 < N { st(cbase + (m0 + 44u) * N + nq0, N - nq0, act4(acc_44_0 + bv0)); }
+    if m0 + 45u < M && nq0 < N { st(cbase + (m0 + 45u) * N + nq0, N - nq0, act4(acc_45_0 + bv0)); }
+    if m0 + 46u < M && nq0 < N { st(cbase + (m0 + 46u) * N + nq0, N - nq0, act4(acc_46_0 + bv0)); }
+    if m0 + 47u < M && nq0 < N { st(cbase + (m0 + 47u) * N + nq0, N - nq0, act4(acc_47_0 + bv0)); }
+    if m0 + 48u < M && nq0 < N { st(cbase + (m0 + 48u) * N + nq0, N - nq0, act4(acc_48_0 + bv0)); }
+    if m0 + 49u < M && nq0 < N { st(cbase + (m0 + 49u) * N + nq0, N - nq0, act4(acc_49_0 + bv0)); }
+    if m0 + 50u < M && nq0 < N { st(cbase + (m0 + 50u) * N + nq0, N - nq0, act4(acc_50_0 + bv0)); }
+    if m0 + 51u < M && nq0 < N { st(cbase + (m0 + 51u) * N + nq0, N - nq0, act4(acc_51_0 + bv0)); }
+    if m0 + 52u < M && nq0 < N { st(cbase + (m0 + 52u) * N + nq0, N - nq0, act4(acc_52_0 + bv0)); }
+    if m0 + 53u < M && nq0 < N { st(cbase + (m0 + 53u) * N + nq0, N - nq0, act4(acc_53_0 + bv0)); }
+    if m0 + 54u < M && nq0 < N { st(cbase + (m0 + 54u) * N + nq0, N - nq0, act4(acc_54_0 + bv0)); }
+    if m0 + 55u < M && nq0 < N { st(cbase + (m0 + 55u) * N + nq0, N - nq0, act4(acc_55_0 + bv0)); }
+    if m0 + 56u < M && nq0 < N { st(cbase + (m0 + 56u) * N + nq0, N - nq0, act4(acc_56_0 + bv0)); }
+    if m0 + 57u < M && nq0 < N { st(cbase + (m0 + 57u) * N + nq0, N - nq0, act4(acc_57_0 + bv0)); }
+    if m0 + 58u < M && nq0 < N { st(cbase + (m0 + 58u) * N + nq0, N - nq0, act4(acc_58_0 + bv0)); }
+    if m0 + 59u < M && nq0 < N { st(cbase + (m0 + 59u) * N + nq0, N - nq0, act4(acc_59_0 + bv0)); }
+    if m0 + 60u < M && nq0 < N { st(cbase + (m0 + 60u) * N + nq0, N - nq0, act4(acc_60_0 + bv0)); }
+    if m0 + 61u < M && nq0 < N { st(cbase + (m0 + 61u) * N + nq0, N - nq0, act4(acc_61_0 + bv0)); }
+    if m0 + 62u < M && nq0 < N { st(cbase + (m0 + 62u) * N + nq0, N - nq0, act4(acc_62_0 + bv0)); }
+    if m0 + 63u < M && nq0 < N { st(cbase + (m0 + 63u) * N + nq0, N - nq0, act4(acc_63_0 + bv0)); }
+}
+
+// 64 x 128 tile per workgroup of 16 lanes (A rows by subgroupBroadcast), A and B from textures
+@compute @workgroup_size(16)
+fn mm_sgt16_64x128(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let M = prm(0u); let N = prm(1u); let K = prm(2u);
+    let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
+    let m0 = wid.y * 64u; let n0 = wid.x * 128u;
+    let nq0 = n0 + 0u + 4u * l;
+    let nc0 = min(nq0, max(N, 4u) - 4u);
+    let nq1 = n0 + 64u + 4u * l;
+    let nc1 = min(nq1, max(N, 4u) - 4u);
+    var ra0: u32;
+    if TRANS_A { ra0 = min(m0 + 0u + 4u * (l % 4u), M - 4u); } else { ra0 = min(m0 + 0u + l, M - 1u); }
+    var ra1: u32;
+    if TRANS_A { ra1 = min(m0 + 16u + 4u * (l % 4u), M - 4u); } else { ra1 = min(m0 + 16u + l, M - 1u); }
+    var ra2: u32;
+    if TRANS_A { ra2 = min(m0 + 32u + 4u * (l % 4u), M - 4u); } else { ra2 = min(m0 + 32u + l, M - 1u); }
+    var ra3: u32;
+    if TRANS_A { ra3 = min(m0 + 48u + 4u * (l % 4u), M - 4u); } else { ra3 = min(m0 + 48u + l, M - 1u); }
+    var acc_0_0 = vec4<f32>(0.0);
+    var acc_0_1 = vec4<f32>(0.0);
+    var acc_1_0 = vec4<f32>(0.0);
+    var acc_1_1 = vec4<f32>(0.0);
+    var acc_2_0 = vec4<f32>(0.0);
+    var acc_2_1 = vec4<f32>(0.0);
+    var acc_3_0 = vec4<f32>(0.0);
+    var acc_3_1 = vec4<f32>(0.0);
+    var acc_4_0 = vec4<f32>(0.0);
+    var acc_4_1 = vec4<f32>(0.0);
+    var acc_5_0 = vec4<f32>(0.0);
+    var acc_5_1 = vec4<f32>(0.0);
+    var acc_6_0 = vec4<f32>(0.0);
+    var acc_6_1 = vec4<f32>(0.0);
+    var acc_7_0 = vec4<f32>(0.0);
+    var acc_7_1 = vec4<f32>(0.0);
+    var acc_8_0 = vec4<f32>(0.0);
+    var acc_8_1 = vec4<f32>(0.0);
+    var acc_9_0 = vec4<f32>(0.0);
+    var acc_9_1 = vec4<f32>(0.0);
+    var acc_10_0 = vec4<f32>(0.0);
+    var acc_10_1 = vec4<f32>(0.0);
+    var acc_11_0 = vec4<f32>(0.0);
+    var acc_11_1 = vec4<f32>(0.0);
+    var acc_12_0 = vec4<f32>(0.0);
+    var acc_12_1 = vec4<f32>(0.0);
+    var acc_13_0 = vec4<f32>(0.0);
+    var acc_13_1 = vec4<f32>(0.0);
+    var acc_14_0 = vec4<f32>(0.0);
+    var acc_14_1 = vec4<f32>(0.0);
+    var acc_15_0 = vec4<f32>(0.0);
+    var acc_15_1 = vec4<f32>(0.0);
+    var acc_16_0 = vec4<f32>(0.0);
+    var acc_16_1 = vec4<f32>(0.0);
+    var acc_17_0 = vec4<f32>(0.0);
+    var acc_17_1 = vec4<f32>(0.0);
+    var acc_18_0 = vec4<f32>(0.0);
+    var acc_18_1 = vec4<f32>(0.0);
+    var acc_19_0 = vec4<f32>(0.0);
+    var acc_19_1 = vec4<f32>(0.0);
+    var acc_20_0 = vec4<f32>(0.0);
+    var acc_20_1 = vec4<f32>(0.0);
+    var acc_21_0 = vec4<f32>(0.0);
+    var acc_21_1 = vec4<f32>(0.0);
+    var acc_22_0 = vec4<f32>(0.0);
+    var acc_22_1 = vec4<f32>(0.0);
+    var acc_23_0 = vec4<f32>(0.0);
+    var acc_23_1 = vec4<f32>(0.0);
+    var acc_24_0 = vec4<f32>(0.0);
+    var acc_24_1 = vec4<f32>(0.0);
+    var acc_25_0 = vec4<f32>(0.0);
+    var acc_25_1 = vec4<f32>(0.0);
+    var acc_26_0 = vec4<f32>(0.0);
+    var acc_26_1 = vec4<f32>(0.0);
+    var acc_27_0 = vec4<f32>(0.0);
+    var acc_27_1 = vec4<f32>(0.0);
+    var acc_28_0 = vec4<f32>(0.0);
+    var acc_28_1 = vec4<f32>(0.0);
+    var acc_29_0 = vec4<f32>(0.0);
+    var acc_29_1 = vec4<f32>(0.0);
+    var acc_30_0 = vec4<f32>(0.0);
+    var acc_30_1 = vec4<f32>(0.0);
+    var acc_31_0 = vec4<f32>(0.0);
+    var acc_31_1 = vec4<f32>(0.0);
+    var acc_32_0 = vec4<f32>(0.0);
+    var acc_32_1 = vec4<f32>(0.0);
+    var acc_33_0 = vec4<f32>(0.0);
+    var acc_33_1 = vec4<f32>(0.0);
+    var acc_34_0 = vec4<f32>(0.0);
+    var acc_34_1 = vec4<f32>(0.0);
+    var acc_35_0 = vec4<f32>(0.0);
+    var acc_35_1 = vec4<f32>(0.0);
+    var acc_36_0 = vec4<f32>(0.0);
+    var acc_36_1 = vec4<f32>(0.0);
+    var acc_37_0 = vec4<f32>(0.0);
+    var acc_37_1 = vec4<f32>(0.0);
+    var acc_38_0 = vec4<f32>(0.0);
+    var acc_38_1 = vec4<f32>(0.0);
+    var acc_39_0 = vec4<f32>(0.0);
+    var acc_39_1 = vec4<f32>(0.0);
+    var acc_40_0 = vec4<f32>(0.0);
+    var acc_40_1 = vec4<f32>(0.0);
+    var acc_41_0 = vec4<f32>(0.0);
+    var acc_41_1 = vec4<f32>(0.0);
+    var acc_42_0 = vec4<f32>(0.0);
+    var acc_42_1 = vec4<f32>(0.0);
+    var acc_43_0 = vec4<f32>(0.0);
+    var acc_43_1 = vec4<f32>(0.0);
+    var acc_44_0 = vec4<f32>(0.0);
+    var acc_44_1 = vec4<f32>(0.0);
+    var acc_45_0 = vec4<f32>(0.0);
+    var acc_45_1 = vec4<f32>(0.0);
+    var acc_46_0 = vec4<f32>(0.0);
+    var acc_46_1 = vec4<f32>(0.0);
+    var acc_47_0 = vec4<f32>(0.0);
+    var acc_47_1 = vec4<f32>(0.0);
+    var acc_48_0 = vec4<f32>(0.0);
+    var acc_48_1 = vec4<f32>(0.0);
+    var acc_49_0 = vec4<f32>(0.0);
+    var acc_49_1 = vec4<f32>(0.0);
+    var acc_50_0 = vec4<f32>(0.0);
+    var acc_50_1 = vec4<f32>(0.0);
+    var acc_51_0 = vec4<f32>(0.0);
+    var acc_51_1 = vec4<f32>(0.0);
+    var acc_52_0 = vec4<f32>(0.0);
+    var acc_52_1 = vec4<f32>(0.0);
+    var acc_53_0 = vec4<f32>(0.0);
+    var acc_53_1 = vec4<f32>(0.0);
+    var acc_54_0 = vec4<f32>(0.0);
+    var acc_54_1 = vec4<f32>(0.0);
+    var acc_55_0 = vec4<f32>(0.0);
+    var acc_55_1 = vec4<f32>(0.0);
+    var acc_56_0 = vec4<f32>(0.0);
+    var acc_56_1 = vec4<f32>(0.0);
+    var acc_57_0 = vec4<f32>(0.0);
+    var acc_57_1 = vec4<f32>(0.0);
+    var acc_58_0 = vec4<f32>(0.0);
+    var acc_58_1 = vec4<f32>(0.0);
+    var acc_59_0 = vec4<f32>(0.0);
+    var acc_59_1 = vec4<f32>(0.0);
+    var acc_60_0 = vec4<f32>(0.0);
+    var acc_60_1 = vec4<f32>(0.0);
+    var acc_61_0 = vec4<f32>(0.0);
+    var acc_61_1 = vec4<f32>(0.0);
+    var acc_62_0 = vec4<f32>(0.0);
+    var acc_62_1 = vec4<f32>(0.0);
+    var acc_63_0 = vec4<f32>(0.0);
+    var acc_63_1 = vec4<f32>(0.0);
+    for (var k = 0u; k < K; k += 4u) {
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_0 = lb_tex((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_tex((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_tex((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_tex((bbase + (k + 3u) * N + nc0) >> 2u);
+        }
+        var b00_1: vec4<f32>;
+        var b01_1: vec4<f32>;
+        var b02_1: vec4<f32>;
+        var b03_1: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u);
+            b00_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_1 = lb_tex((bbase + (k + 0u) * N + nc1) >> 2u);
+            b01_1 = lb_tex((bbase + (k + 1u) * N + nc1) >> 2u);
+            b02_1 = lb_tex((bbase + (k + 2u) * N + nc1) >> 2u);
+            b03_1 = lb_tex((bbase + (k + 3u) * N + nc1) >> 2u);
+        }
+        var av0_0: vec4<f32>;
+        if TRANS_A { av0_0 = la_tex((abase + (k + l / 4u) * M + ra0) >> 2u); } else { av0_0 = la_tex((abase + ra0 * K + k) >> 2u); }
+        var av0_1: vec4<f32>;
+        if TRANS_A { av0_1 = la_tex((abase + (k + l / 4u) * M + ra1) >> 2u); } else { av0_1 = la_tex((abase + ra1 * K + k) >> 2u); }
+        var av0_2: vec4<f32>;
+        if TRANS_A { av0_2 = la_tex((abase + (k + l / 4u) * M + ra2) >> 2u); } else { av0_2 = la_tex((abase + ra2 * K + k) >> 2u); }
+        var av0_3: vec4<f32>;
+        if TRANS_A { av0_3 = la_tex((abase + (k + l / 4u) * M + ra3) >> 2u); } else { av0_3 = la_tex((abase + ra3 * K + k) >> 2u); }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(subgroupBroadcast(av0_0.x, 0u), subgroupBroadcast(av0_0.x, 4u), subgroupBroadcast(av0_0.x, 8u), subgroupBroadcast(av0_0.x, 12u)); } else { s0_0 = subgroupBroadcast(av0_0, 0u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.x), b00_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.y), b01_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.z), b02_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.w), b03_1, acc_0_1);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(subgroupBroadcast(av0_0.y, 0u), subgroupBroadcast(av0_0.y, 4u), subgroupBroadcast(av0_0.y, 8u), subgroupBroadcast(av0_0.y, 12u)); } else { s0_1 = subgroupBroadcast(av0_0, 1u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.x), b00_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.y), b01_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.z), b02_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.w), b03_1, acc_1_1);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(subgroupBroadcast(av0_0.z, 0u), subgroupBroadcast(av0_0.z, 4u), subgroupBroadcast(av0_0.z, 8u), subgroupBroadcast(av0_0.z, 12u)); } else { s0_2 = subgroupBroadcast(av0_0, 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.x), b00_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.y), b01_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.z), b02_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.w), b03_1, acc_2_1);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(subgroupBroadcast(av0_0.w, 0u), subgroupBroadcast(av0_0.w, 4u), subgroupBroadcast(av0_0.w, 8u), subgroupBroadcast(av0_0.w, 12u)); } else { s0_3 = subgroupBroadcast(av0_0, 3u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.x), b00_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.y), b01_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.z), b02_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.w), b03_1, acc_3_1);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(subgroupBroadcast(av0_0.x, 1u), subgroupBroadcast(av0_0.x, 5u), subgroupBroadcast(av0_0.x, 9u), subgroupBroadcast(av0_0.x, 13u)); } else { s0_4 = subgroupBroadcast(av0_0, 4u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.x), b00_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.y), b01_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.z), b02_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.w), b03_1, acc_4_1);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(subgroupBroadcast(av0_0.y, 1u), subgroupBroadcast(av0_0.y, 5u), subgroupBroadcast(av0_0.y, 9u), subgroupBroadcast(av0_0.y, 13u)); } else { s0_5 = subgroupBroadcast(av0_0, 5u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.x), b00_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.y), b01_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.z), b02_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.w), b03_1, acc_5_1);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(subgroupBroadcast(av0_0.z, 1u), subgroupBroadcast(av0_0.z, 5u), subgroupBroadcast(av0_0.z, 9u), subgroupBroadcast(av0_0.z, 13u)); } else { s0_6 = subgroupBroadcast(av0_0, 6u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.x), b00_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.y), b01_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.z), b02_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.w), b03_1, acc_6_1);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(subgroupBroadcast(av0_0.w, 1u), subgroupBroadcast(av0_0.w, 5u), subgroupBroadcast(av0_0.w, 9u), subgroupBroadcast(av0_0.w, 13u)); } else { s0_7 = subgroupBroadcast(av0_0, 7u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.x), b00_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.y), b01_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.z), b02_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.w), b03_1, acc_7_1);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(subgroupBroadcast(av0_0.x, 2u), subgroupBroadcast(av0_0.x, 6u), subgroupBroadcast(av0_0.x, 10u), subgroupBroadcast(av0_0.x, 14u)); } else { s0_8 = subgroupBroadcast(av0_0, 8u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.x), b00_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.y), b01_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.z), b02_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.w), b03_1, acc_8_1);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(subgroupBroadcast(av0_0.y, 2u), subgroupBroadcast(av0_0.y, 6u), subgroupBroadcast(av0_0.y, 10u), subgroupBroadcast(av0_0.y, 14u)); } else { s0_9 = subgroupBroadcast(av0_0, 9u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.x), b00_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.y), b01_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.z), b02_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.w), b03_1, acc_9_1);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(subgroupBroadcast(av0_0.z, 2u), subgroupBroadcast(av0_0.z, 6u), subgroupBroadcast(av0_0.z, 10u), subgroupBroadcast(av0_0.z, 14u)); } else { s0_10 = subgroupBroadcast(av0_0, 10u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.x), b00_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.y), b01_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.z), b02_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.w), b03_1, acc_10_1);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(subgroupBroadcast(av0_0.w, 2u), subgroupBroadcast(av0_0.w, 6u), subgroupBroadcast(av0_0.w, 10u), subgroupBroadcast(av0_0.w, 14u)); } else { s0_11 = subgroupBroadcast(av0_0, 11u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.x), b00_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.y), b01_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.z), b02_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.w), b03_1, acc_11_1);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(subgroupBroadcast(av0_0.x, 3u), subgroupBroadcast(av0_0.x, 7u), subgroupBroadcast(av0_0.x, 11u), subgroupBroadcast(av0_0.x, 15u)); } else { s0_12 = subgroupBroadcast(av0_0, 12u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.x), b00_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.y), b01_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.z), b02_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.w), b03_1, acc_12_1);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(subgroupBroadcast(av0_0.y, 3u), subgroupBroadcast(av0_0.y, 7u), subgroupBroadcast(av0_0.y, 11u), subgroupBroadcast(av0_0.y, 15u)); } else { s0_13 = subgroupBroadcast(av0_0, 13u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.x), b00_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.y), b01_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.z), b02_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.w), b03_1, acc_13_1);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(subgroupBroadcast(av0_0.z, 3u), subgroupBroadcast(av0_0.z, 7u), subgroupBroadcast(av0_0.z, 11u), subgroupBroadcast(av0_0.z, 15u)); } else { s0_14 = subgroupBroadcast(av0_0, 14u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.x), b00_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.y), b01_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.z), b02_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.w), b03_1, acc_14_1);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(subgroupBroadcast(av0_0.w, 3u), subgroupBroadcast(av0_0.w, 7u), subgroupBroadcast(av0_0.w, 11u), subgroupBroadcast(av0_0.w, 15u)); } else { s0_15 = subgroupBroadcast(av0_0, 15u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.x), b00_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.y), b01_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.z), b02_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.w), b03_1, acc_15_1);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(subgroupBroadcast(av0_1.x, 0u), subgroupBroadcast(av0_1.x, 4u), subgroupBroadcast(av0_1.x, 8u), subgroupBroadcast(av0_1.x, 12u)); } else { s0_16 = subgroupBroadcast(av0_1, 0u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.x), b00_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.y), b01_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.z), b02_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.w), b03_1, acc_16_1);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(subgroupBroadcast(av0_1.y, 0u), subgroupBroadcast(av0_1.y, 4u), subgroupBroadcast(av0_1.y, 8u), subgroupBroadcast(av0_1.y, 12u)); } else { s0_17 = subgroupBroadcast(av0_1, 1u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.x), b00_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.y), b01_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.z), b02_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.w), b03_1, acc_17_1);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(subgroupBroadcast(av0_1.z, 0u), subgroupBroadcast(av0_1.z, 4u), subgroupBroadcast(av0_1.z, 8u), subgroupBroadcast(av0_1.z, 12u)); } else { s0_18 = subgroupBroadcast(av0_1, 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.x), b00_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.y), b01_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.z), b02_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.w), b03_1, acc_18_1);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(subgroupBroadcast(av0_1.w, 0u), subgroupBroadcast(av0_1.w, 4u), subgroupBroadcast(av0_1.w, 8u), subgroupBroadcast(av0_1.w, 12u)); } else { s0_19 = subgroupBroadcast(av0_1, 3u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.x), b00_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.y), b01_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.z), b02_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.w), b03_1, acc_19_1);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(subgroupBroadcast(av0_1.x, 1u), subgroupBroadcast(av0_1.x, 5u), subgroupBroadcast(av0_1.x, 9u), subgroupBroadcast(av0_1.x, 13u)); } else { s0_20 = subgroupBroadcast(av0_1, 4u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.x), b00_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.y), b01_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.z), b02_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.w), b03_1, acc_20_1);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(subgroupBroadcast(av0_1.y, 1u), subgroupBroadcast(av0_1.y, 5u), subgroupBroadcast(av0_1.y, 9u), subgroupBroadcast(av0_1.y, 13u)); } else { s0_21 = subgroupBroadcast(av0_1, 5u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.x), b00_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.y), b01_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.z), b02_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.w), b03_1, acc_21_1);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(subgroupBroadcast(av0_1.z, 1u), subgroupBroadcast(av0_1.z, 5u), subgroupBroadcast(av0_1.z, 9u), subgroupBroadcast(av0_1.z, 13u)); } else { s0_22 = subgroupBroadcast(av0_1, 6u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.x), b00_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.y), b01_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.z), b02_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.w), b03_1, acc_22_1);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(subgroupBroadcast(av0_1.w, 1u), subgroupBroadcast(av0_1.w, 5u), subgroupBroadcast(av0_1.w, 9u), subgroupBroadcast(av0_1.w, 13u)); } else { s0_23 = subgroupBroadcast(av0_1, 7u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.x), b00_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.y), b01_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.z), b02_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.w), b03_1, acc_23_1);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(subgroupBroadcast(av0_1.x, 2u), subgroupBroadcast(av0_1.x, 6u), subgroupBroadcast(av0_1.x, 10u), subgroupBroadcast(av0_1.x, 14u)); } else { s0_24 = subgroupBroadcast(av0_1, 8u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.x), b00_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.y), b01_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.z), b02_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.w), b03_1, acc_24_1);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(subgroupBroadcast(av0_1.y, 2u), subgroupBroadcast(av0_1.y, 6u), subgroupBroadcast(av0_1.y, 10u), subgroupBroadcast(av0_1.y, 14u)); } else { s0_25 = subgroupBroadcast(av0_1, 9u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.x), b00_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.y), b01_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.z), b02_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.w), b03_1, acc_25_1);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(subgroupBroadcast(av0_1.z, 2u), subgroupBroadcast(av0_1.z, 6u), subgroupBroadcast(av0_1.z, 10u), subgroupBroadcast(av0_1.z, 14u)); } else { s0_26 = subgroupBroadcast(av0_1, 10u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.x), b00_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.y), b01_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.z), b02_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.w), b03_1, acc_26_1);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(subgroupBroadcast(av0_1.w, 2u), subgroupBroadcast(av0_1.w, 6u), subgroupBroadcast(av0_1.w, 10u), subgroupBroadcast(av0_1.w, 14u)); } else { s0_27 = subgroupBroadcast(av0_1, 11u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.x), b00_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.y), b01_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.z), b02_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.w), b03_1, acc_27_1);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(subgroupBroadcast(av0_1.x, 3u), subgroupBroadcast(av0_1.x, 7u), subgroupBroadcast(av0_1.x, 11u), subgroupBroadcast(av0_1.x, 15u)); } else { s0_28 = subgroupBroadcast(av0_1, 12u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.x), b00_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.y), b01_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.z), b02_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.w), b03_1, acc_28_1);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(subgroupBroadcast(av0_1.y, 3u), subgroupBroadcast(av0_1.y, 7u), subgroupBroadcast(av0_1.y, 11u), subgroupBroadcast(av0_1.y, 15u)); } else { s0_29 = subgroupBroadcast(av0_1, 13u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.x), b00_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.y), b01_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.z), b02_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.w), b03_1, acc_29_1);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(subgroupBroadcast(av0_1.z, 3u), subgroupBroadcast(av0_1.z, 7u), subgroupBroadcast(av0_1.z, 11u), subgroupBroadcast(av0_1.z, 15u)); } else { s0_30 = subgroupBroadcast(av0_1, 14u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.x), b00_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.y), b01_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.z), b02_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.w), b03_1, acc_30_1);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(subgroupBroadcast(av0_1.w, 3u), subgroupBroadcast(av0_1.w, 7u), subgroupBroadcast(av0_1.w, 11u), subgroupBroadcast(av0_1.w, 15u)); } else { s0_31 = subgroupBroadcast(av0_1, 15u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.x), b00_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.y), b01_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.z), b02_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.w), b03_1, acc_31_1);
+        var s0_32: vec4<f32>;
+        if TRANS_A { s0_32 = vec4<f32>(subgroupBroadcast(av0_2.x, 0u), subgroupBroadcast(av0_2.x, 4u), subgroupBroadcast(av0_2.x, 8u), subgroupBroadcast(av0_2.x, 12u)); } else { s0_32 = subgroupBroadcast(av0_2, 0u); }
+        acc_32_0 = fma(vec4<f32>(s0_32.x), b00_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.x), b00_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.y), b01_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.y), b01_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.z), b02_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.z), b02_1, acc_32_1);
+        acc_32_0 = fma(vec4<f32>(s0_32.w), b03_0, acc_32_0);
+        acc_32_1 = fma(vec4<f32>(s0_32.w), b03_1, acc_32_1);
+        var s0_33: vec4<f32>;
+        if TRANS_A { s0_33 = vec4<f32>(subgroupBroadcast(av0_2.y, 0u), subgroupBroadcast(av0_2.y, 4u), subgroupBroadcast(av0_2.y, 8u), subgroupBroadcast(av0_2.y, 12u)); } else { s0_33 = subgroupBroadcast(av0_2, 1u); }
+        acc_33_0 = fma(vec4<f32>(s0_33.x), b00_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.x), b00_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.y), b01_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.y), b01_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.z), b02_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.z), b02_1, acc_33_1);
+        acc_33_0 = fma(vec4<f32>(s0_33.w), b03_0, acc_33_0);
+        acc_33_1 = fma(vec4<f32>(s0_33.w), b03_1, acc_33_1);
+        var s0_34: vec4<f32>;
+        if TRANS_A { s0_34 = vec4<f32>(subgroupBroadcast(av0_2.z, 0u), subgroupBroadcast(av0_2.z, 4u), subgroupBroadcast(av0_2.z, 8u), subgroupBroadcast(av0_2.z, 12u)); } else { s0_34 = subgroupBroadcast(av0_2, 2u); }
+        acc_34_0 = fma(vec4<f32>(s0_34.x), b00_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.x), b00_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.y), b01_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.y), b01_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.z), b02_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.z), b02_1, acc_34_1);
+        acc_34_0 = fma(vec4<f32>(s0_34.w), b03_0, acc_34_0);
+        acc_34_1 = fma(vec4<f32>(s0_34.w), b03_1, acc_34_1);
+        var s0_35: vec4<f32>;
+        if TRANS_A { s0_35 = vec4<f32>(subgroupBroadcast(av0_2.w, 0u), subgroupBroadcast(av0_2.w, 4u), subgroupBroadcast(av0_2.w, 8u), subgroupBroadcast(av0_2.w, 12u)); } else { s0_35 = subgroupBroadcast(av0_2, 3u); }
+        acc_35_0 = fma(vec4<f32>(s0_35.x), b00_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.x), b00_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.y), b01_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.y), b01_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.z), b02_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.z), b02_1, acc_35_1);
+        acc_35_0 = fma(vec4<f32>(s0_35.w), b03_0, acc_35_0);
+        acc_35_1 = fma(vec4<f32>(s0_35.w), b03_1, acc_35_1);
+        var s0_36: vec4<f32>;
+        if TRANS_A { s0_36 = vec4<f32>(subgroupBroadcast(av0_2.x, 1u), subgroupBroadcast(av0_2.x, 5u), subgroupBroadcast(av0_2.x, 9u), subgroupBroadcast(av0_2.x, 13u)); } else { s0_36 = subgroupBroadcast(av0_2, 4u); }
+        acc_36_0 = fma(vec4<f32>(s0_36.x), b00_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.x), b00_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.y), b01_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.y), b01_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.z), b02_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.z), b02_1, acc_36_1);
+        acc_36_0 = fma(vec4<f32>(s0_36.w), b03_0, acc_36_0);
+        acc_36_1 = fma(vec4<f32>(s0_36.w), b03_1, acc_36_1);
+        var s0_37: vec4<f32>;
+        if TRANS_A { s0_37 = vec4<f32>(subgroupBroadcast(av0_2.y, 1u), subgroupBroadcast(av0_2.y, 5u), subgroupBroadcast(av0_2.y, 9u), subgroupBroadcast(av0_2.y, 13u)); } else { s0_37 = subgroupBroadcast(av0_2, 5u); }
+        acc_37_0 = fma(vec4<f32>(s0_37.x), b00_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.x), b00_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.y), b01_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.y), b01_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.z), b02_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.z), b02_1, acc_37_1);
+        acc_37_0 = fma(vec4<f32>(s0_37.w), b03_0, acc_37_0);
+        acc_37_1 = fma(vec4<f32>(s0_37.w), b03_1, acc_37_1);
+        var s0_38: vec4<f32>;
+        if TRANS_A { s0_38 = vec4<f32>(subgroupBroadcast(av0_2.z, 1u), subgroupBroadcast(av0_2.z, 5u), subgroupBroadcast(av0_2.z, 9u), subgroupBroadcast(av0_2.z, 13u)); } else { s0_38 = subgroupBroadcast(av0_2, 6u); }
+        acc_38_0 = fma(vec4<f32>(s0_38.x), b00_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.x), b00_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.y), b01_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.y), b01_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.z), b02_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.z), b02_1, acc_38_1);
+        acc_38_0 = fma(vec4<f32>(s0_38.w), b03_0, acc_38_0);
+        acc_38_1 = fma(vec4<f32>(s0_38.w), b03_1, acc_38_1);
+        var s0_39: vec4<f32>;
+        if TRANS_A { s0_39 = vec4<f32>(subgroupBroadcast(av0_2.w, 1u), subgroupBroadcast(av0_2.w, 5u), subgroupBroadcast(av0_2.w, 9u), subgroupBroadcast(av0_2.w, 13u)); } else { s0_39 = subgroupBroadcast(av0_2, 7u); }
+        acc_39_0 = fma(vec4<f32>(s0_39.x), b00_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.x), b00_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.y), b01_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.y), b01_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.z), b02_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.z), b02_1, acc_39_1);
+        acc_39_0 = fma(vec4<f32>(s0_39.w), b03_0, acc_39_0);
+        acc_39_1 = fma(vec4<f32>(s0_39.w), b03_1, acc_39_1);
+        var s0_40: vec4<f32>;
+        if TRANS_A { s0_40 = vec4<f32>(subgroupBroadcast(av0_2.x, 2u), subgroupBroadcast(av0_2.x, 6u), subgroupBroadcast(av0_2.x, 10u), subgroupBroadcast(av0_2.x, 14u)); } else { s0_40 = subgroupBroadcast(av0_2, 8u); }
+        acc_40_0 = fma(vec4<f32>(s0_40.x), b00_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.x), b00_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.y), b01_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.y), b01_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.z), b02_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.z), b02_1, acc_40_1);
+        acc_40_0 = fma(vec4<f32>(s0_40.w), b03_0, acc_40_0);
+        acc_40_1 = fma(vec4<f32>(s0_40.w), b03_1, acc_40_1);
+        var s0_41: vec4<f32>;
+        if TRANS_A { s0_41 = vec4<f32>(subgroupBroadcast(av0_2.y, 2u), subgroupBroadcast(av0_2.y, 6u), subgroupBroadcast(av0_2.y, 10u), subgroupBroadcast(av0_2.y, 14u)); } else { s0_41 = subgroupBroadcast(av0_2, 9u); }
+        acc_41_0 = fma(vec4<f32>(s0_41.x), b00_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.x), b00_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.y), b01_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.y), b01_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.z), b02_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.z), b02_1, acc_41_1);
+        acc_41_0 = fma(vec4<f32>(s0_41.w), b03_0, acc_41_0);
+        acc_41_1 = fma(vec4<f32>(s0_41.w), b03_1, acc_41_1);
+        var s0_42: vec4<f32>;
+        if TRANS_A { s0_42 = vec4<f32>(subgroupBroadcast(av0_2.z, 2u), subgroupBroadcast(av0_2.z, 6u), subgroupBroadcast(av0_2.z, 10u), subgroupBroadcast(av0_2.z, 14u)); } else { s0_42 = subgroupBroadcast(av0_2, 10u); }
+        acc_42_0 = fma(vec4<f32>(s0_42.x), b00_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.x), b00_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.y), b01_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.y), b01_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.z), b02_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.z), b02_1, acc_42_1);
+        acc_42_0 = fma(vec4<f32>(s0_42.w), b03_0, acc_42_0);
+        acc_42_1 = fma(vec4<f32>(s0_42.w), b03_1, acc_42_1);
+        var s0_43: vec4<f32>;
+        if TRANS_A { s0_43 = vec4<f32>(subgroupBroadcast(av0_2.w, 2u), subgroupBroadcast(av0_2.w, 6u), subgroupBroadcast(av0_2.w, 10u), subgroupBroadcast(av0_2.w, 14u)); } else { s0_43 = subgroupBroadcast(av0_2, 11u); }
+        acc_43_0 = fma(vec4<f32>(s0_43.x), b00_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.x), b00_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.y), b01_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.y), b01_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.z), b02_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.z), b02_1, acc_43_1);
+        acc_43_0 = fma(vec4<f32>(s0_43.w), b03_0, acc_43_0);
+        acc_43_1 = fma(vec4<f32>(s0_43.w), b03_1, acc_43_1);
+        var s0_44: vec4<f32>;
+        if TRANS_A { s0_44 = vec4<f32>(subgroupBroadcast(av0_2.x, 3u), subgroupBroadcast(av0_2.x, 7u), subgroupBroadcast(av0_2.x, 11u), subgroupBroadcast(av0_2.x, 15u)); } else { s0_44 = subgroupBroadcast(av0_2, 12u); }
+        acc_44_0 = fma(vec4<f32>(s0_44.x), b00_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.x), b00_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.y), b01_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.y), b01_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.z), b02_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.z), b02_1, acc_44_1);
+        acc_44_0 = fma(vec4<f32>(s0_44.w), b03_0, acc_44_0);
+        acc_44_1 = fma(vec4<f32>(s0_44.w), b03_1, acc_44_1);
+        var s0_45: vec4<f32>;
+        if TRANS_A { s0_45 = vec4<f32>(subgroupBroadcast(av0_2.y, 3u), subgroupBroadcast(av0_2.y, 7u), subgroupBroadcast(av0_2.y, 11u), subgroupBroadcast(av0_2.y, 15u)); } else { s0_45 = subgroupBroadcast(av0_2, 13u); }
+        acc_45_0 = fma(vec4<f32>(s0_45.x), b00_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.x), b00_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.y), b01_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.y), b01_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.z), b02_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.z), b02_1, acc_45_1);
+        acc_45_0 = fma(vec4<f32>(s0_45.w), b03_0, acc_45_0);
+        acc_45_1 = fma(vec4<f32>(s0_45.w), b03_1, acc_45_1);
+        var s0_46: vec4<f32>;
+        if TRANS_A { s0_46 = vec4<f32>(subgroupBroadcast(av0_2.z, 3u), subgroupBroadcast(av0_2.z, 7u), subgroupBroadcast(av0_2.z, 11u), subgroupBroadcast(av0_2.z, 15u)); } else { s0_46 = subgroupBroadcast(av0_2, 14u); }
+        acc_46_0 = fma(vec4<f32>(s0_46.x), b00_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.x), b00_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.y), b01_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.y), b01_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.z), b02_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.z), b02_1, acc_46_1);
+        acc_46_0 = fma(vec4<f32>(s0_46.w), b03_0, acc_46_0);
+        acc_46_1 = fma(vec4<f32>(s0_46.w), b03_1, acc_46_1);
+        var s0_47: vec4<f32>;
+        if TRANS_A { s0_47 = vec4<f32>(subgroupBroadcast(av0_2.w, 3u), subgroupBroadcast(av0_2.w, 7u), subgroupBroadcast(av0_2.w, 11u), subgroupBroadcast(av0_2.w, 15u)); } else { s0_47 = subgroupBroadcast(av0_2, 15u); }
+        acc_47_0 = fma(vec4<f32>(s0_47.x), b00_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.x), b00_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.y), b01_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.y), b01_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.z), b02_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.z), b02_1, acc_47_1);
+        acc_47_0 = fma(vec4<f32>(s0_47.w), b03_0, acc_47_0);
+        acc_47_1 = fma(vec4<f32>(s0_47.w), b03_1, acc_47_1);
+        var s0_48: vec4<f32>;
+        if TRANS_A { s0_48 = vec4<f32>(subgroupBroadcast(av0_3.x, 0u), subgroupBroadcast(av0_3.x, 4u), subgroupBroadcast(av0_3.x, 8u), subgroupBroadcast(av0_3.x, 12u)); } else { s0_48 = subgroupBroadcast(av0_3, 0u); }
+        acc_48_0 = fma(vec4<f32>(s0_48.x), b00_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.x), b00_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.y), b01_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.y), b01_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.z), b02_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.z), b02_1, acc_48_1);
+        acc_48_0 = fma(vec4<f32>(s0_48.w), b03_0, acc_48_0);
+        acc_48_1 = fma(vec4<f32>(s0_48.w), b03_1, acc_48_1);
+        var s0_49: vec4<f32>;
+        if TRANS_A { s0_49 = vec4<f32>(subgroupBroadcast(av0_3.y, 0u), subgroupBroadcast(av0_3.y, 4u), subgroupBroadcast(av0_3.y, 8u), subgroupBroadcast(av0_3.y, 12u)); } else { s0_49 = subgroupBroadcast(av0_3, 1u); }
+        acc_49_0 = fma(vec4<f32>(s0_49.x), b00_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.x), b00_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.y), b01_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.y), b01_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.z), b02_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.z), b02_1, acc_49_1);
+        acc_49_0 = fma(vec4<f32>(s0_49.w), b03_0, acc_49_0);
+        acc_49_1 = fma(vec4<f32>(s0_49.w), b03_1, acc_49_1);
+        var s0_50: vec4<f32>;
+        if TRANS_A { s0_50 = vec4<f32>(subgroupBroadcast(av0_3.z, 0u), subgroupBroadcast(av0_3.z, 4u), subgroupBroadcast(av0_3.z, 8u), subgroupBroadcast(av0_3.z, 12u)); } else { s0_50 = subgroupBroadcast(av0_3, 2u); }
+        acc_50_0 = fma(vec4<f32>(s0_50.x), b00_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.x), b00_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.y), b01_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.y), b01_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.z), b02_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.z), b02_1, acc_50_1);
+        acc_50_0 = fma(vec4<f32>(s0_50.w), b03_0, acc_50_0);
+        acc_50_1 = fma(vec4<f32>(s0_50.w), b03_1, acc_50_1);
+        var s0_51: vec4<f32>;
+        if TRANS_A { s0_51 = vec4<f32>(subgroupBroadcast(av0_3.w, 0u), subgroupBroadcast(av0_3.w, 4u), subgroupBroadcast(av0_3.w, 8u), subgroupBroadcast(av0_3.w, 12u)); } else { s0_51 = subgroupBroadcast(av0_3, 3u); }
+        acc_51_0 = fma(vec4<f32>(s0_51.x), b00_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.x), b00_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.y), b01_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.y), b01_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.z), b02_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.z), b02_1, acc_51_1);
+        acc_51_0 = fma(vec4<f32>(s0_51.w), b03_0, acc_51_0);
+        acc_51_1 = fma(vec4<f32>(s0_51.w), b03_1, acc_51_1);
+        var s0_52: vec4<f32>;
+        if TRANS_A { s0_52 = vec4<f32>(subgroupBroadcast(av0_3.x, 1u), subgroupBroadcast(av0_3.x, 5u), subgroupBroadcast(av0_3.x, 9u), subgroupBroadcast(av0_3.x, 13u)); } else { s0_52 = subgroupBroadcast(av0_3, 4u); }
+        acc_52_0 = fma(vec4<f32>(s0_52.x), b00_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.x), b00_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.y), b01_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.y), b01_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.z), b02_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.z), b02_1, acc_52_1);
+        acc_52_0 = fma(vec4<f32>(s0_52.w), b03_0, acc_52_0);
+        acc_52_1 = fma(vec4<f32>(s0_52.w), b03_1, acc_52_1);
+        var s0_53: vec4<f32>;
+        if TRANS_A { s0_53 = vec4<f32>(subgroupBroadcast(av0_3.y, 1u), subgroupBroadcast(av0_3.y, 5u), subgroupBroadcast(av0_3.y, 9u), subgroupBroadcast(av0_3.y, 13u)); } else { s0_53 = subgroupBroadcast(av0_3, 5u); }
+        acc_53_0 = fma(vec4<f32>(s0_53.x), b00_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.x), b00_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.y), b01_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.y), b01_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.z), b02_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.z), b02_1, acc_53_1);
+        acc_53_0 = fma(vec4<f32>(s0_53.w), b03_0, acc_53_0);
+        acc_53_1 = fma(vec4<f32>(s0_53.w), b03_1, acc_53_1);
+        var s0_54: vec4<f32>;
+        if TRANS_A { s0_54 = vec4<f32>(subgroupBroadcast(av0_3.z, 1u), subgroupBroadcast(av0_3.z, 5u), subgroupBroadcast(av0_3.z, 9u), subgroupBroadcast(av0_3.z, 13u)); } else { s0_54 = subgroupBroadcast(av0_3, 6u); }
+        acc_54_0 = fma(vec4<f32>(s0_54.x), b00_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.x), b00_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.y), b01_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.y), b01_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.z), b02_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.z), b02_1, acc_54_1);
+        acc_54_0 = fma(vec4<f32>(s0_54.w), b03_0, acc_54_0);
+        acc_54_1 = fma(vec4<f32>(s0_54.w), b03_1, acc_54_1);
+        var s0_55: vec4<f32>;
+        if TRANS_A { s0_55 = vec4<f32>(subgroupBroadcast(av0_3.w, 1u), subgroupBroadcast(av0_3.w, 5u), subgroupBroadcast(av0_3.w, 9u), subgroupBroadcast(av0_3.w, 13u)); } else { s0_55 = subgroupBroadcast(av0_3, 7u); }
+        acc_55_0 = fma(vec4<f32>(s0_55.x), b00_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.x), b00_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.y), b01_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.y), b01_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.z), b02_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.z), b02_1, acc_55_1);
+        acc_55_0 = fma(vec4<f32>(s0_55.w), b03_0, acc_55_0);
+        acc_55_1 = fma(vec4<f32>(s0_55.w), b03_1, acc_55_1);
+        var s0_56: vec4<f32>;
+        if TRANS_A { s0_56 = vec4<f32>(subgroupBroadcast(av0_3.x, 2u), subgroupBroadcast(av0_3.x, 6u), subgroupBroadcast(av0_3.x, 10u), subgroupBroadcast(av0_3.x, 14u)); } else { s0_56 = subgroupBroadcast(av0_3, 8u); }
+        acc_56_0 = fma(vec4<f32>(s0_56.x), b00_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.x), b00_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.y), b01_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.y), b01_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.z), b02_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.z), b02_1, acc_56_1);
+        acc_56_0 = fma(vec4<f32>(s0_56.w), b03_0, acc_56_0);
+        acc_56_1 = fma(vec4<f32>(s0_56.w), b03_1, acc_56_1);
+        var s0_57: vec4<f32>;
+        if TRANS_A { s0_57 = vec4<f32>(subgroupBroadcast(av0_3.y, 2u), subgroupBroadcast(av0_3.y, 6u), subgroupBroadcast(av0_3.y, 10u), subgroupBroadcast(av0_3.y, 14u)); } else { s0_57 = subgroupBroadcast(av0_3, 9u); }
+        acc_57_0 = fma(vec4<f32>(s0_57.x), b00_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.x), b00_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.y), b01_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.y), b01_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.z), b02_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.z), b02_1, acc_57_1);
+        acc_57_0 = fma(vec4<f32>(s0_57.w), b03_0, acc_57_0);
+        acc_57_1 = fma(vec4<f32>(s0_57.w), b03_1, acc_57_1);
+        var s0_58: vec4<f32>;
+        if TRANS_A { s0_58 = vec4<f32>(subgroupBroadcast(av0_3.z, 2u), subgroupBroadcast(av0_3.z, 6u), subgroupBroadcast(av0_3.z, 10u), subgroupBroadcast(av0_3.z, 14u)); } else { s0_58 = subgroupBroadcast(av0_3, 10u); }
+        acc_58_0 = fma(vec4<f32>(s0_58.x), b00_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.x), b00_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.y), b01_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.y), b01_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.z), b02_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.z), b02_1, acc_58_1);
+        acc_58_0 = fma(vec4<f32>(s0_58.w), b03_0, acc_58_0);
+        acc_58_1 = fma(vec4<f32>(s0_58.w), b03_1, acc_58_1);
+        var s0_59: vec4<f32>;
+        if TRANS_A { s0_59 = vec4<f32>(subgroupBroadcast(av0_3.w, 2u), subgroupBroadcast(av0_3.w, 6u), subgroupBroadcast(av0_3.w, 10u), subgroupBroadcast(av0_3.w, 14u)); } else { s0_59 = subgroupBroadcast(av0_3, 11u); }
+        acc_59_0 = fma(vec4<f32>(s0_59.x), b00_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.x), b00_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.y), b01_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.y), b01_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.z), b02_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.z), b02_1, acc_59_1);
+        acc_59_0 = fma(vec4<f32>(s0_59.w), b03_0, acc_59_0);
+        acc_59_1 = fma(vec4<f32>(s0_59.w), b03_1, acc_59_1);
+        var s0_60: vec4<f32>;
+        if TRANS_A { s0_60 = vec4<f32>(subgroupBroadcast(av0_3.x, 3u), subgroupBroadcast(av0_3.x, 7u), subgroupBroadcast(av0_3.x, 11u), subgroupBroadcast(av0_3.x, 15u)); } else { s0_60 = subgroupBroadcast(av0_3, 12u); }
+        acc_60_0 = fma(vec4<f32>(s0_60.x), b00_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.x), b00_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.y), b01_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.y), b01_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.z), b02_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.z), b02_1, acc_60_1);
+        acc_60_0 = fma(vec4<f32>(s0_60.w), b03_0, acc_60_0);
+        acc_60_1 = fma(vec4<f32>(s0_60.w), b03_1, acc_60_1);
+        var s0_61: vec4<f32>;
+        if TRANS_A { s0_61 = vec4<f32>(subgroupBroadcast(av0_3.y, 3u), subgroupBroadcast(av0_3.y, 7u), subgroupBroadcast(av0_3.y, 11u), subgroupBroadcast(av0_3.y, 15u)); } else { s0_61 = subgroupBroadcast(av0_3, 13u); }
+        acc_61_0 = fma(vec4<f32>(s0_61.x), b00_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.x), b00_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.y), b01_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.y), b01_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.z), b02_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.z), b02_1, acc_61_1);
+        acc_61_0 = fma(vec4<f32>(s0_61.w), b03_0, acc_61_0);
+        acc_61_1 = fma(vec4<f32>(s0_61.w), b03_1, acc_61_1);
+        var s0_62: vec4<f32>;
+        if TRANS_A { s0_62 = vec4<f32>(subgroupBroadcast(av0_3.z, 3u), subgroupBroadcast(av0_3.z, 7u), subgroupBroadcast(av0_3.z, 11u), subgroupBroadcast(av0_3.z, 15u)); } else { s0_62 = subgroupBroadcast(av0_3, 14u); }
+        acc_62_0 = fma(vec4<f32>(s0_62.x), b00_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.x), b00_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.y), b01_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.y), b01_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.z), b02_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.z), b02_1, acc_62_1);
+        acc_62_0 = fma(vec4<f32>(s0_62.w), b03_0, acc_62_0);
+        acc_62_1 = fma(vec4<f32>(s0_62.w), b03_1, acc_62_1);
+        var s0_63: vec4<f32>;
+        if TRANS_A { s0_63 = vec4<f32>(subgroupBroadcast(av0_3.w, 3u), subgroupBroadcast(av0_3.w, 7u), subgroupBroadcast(av0_3.w, 11u), subgroupBroadcast(av0_3.w, 15u)); } else { s0_63 = subgroupBroadcast(av0_3, 15u); }
+        acc_63_0 = fma(vec4<f32>(s0_63.x), b00_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.x), b00_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.y), b01_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.y), b01_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.z), b02_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.z), b02_1, acc_63_1);
+        acc_63_0 = fma(vec4<f32>(s0_63.w), b03_0, acc_63_0);
+        acc_63_1 = fma(vec4<f32>(s0_63.w), b03_1, acc_63_1);
+    }
+    var bv0 = vec4<f32>(0.0);
+    if BIAS { bv0 = ldbias(nq0, N); }
+    var bv1 = vec4<f32>(0.0);
+    if BIAS { bv1 = ldbias(nq1, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 0u < M && nq1 < N { st(cbase + (m0 + 0u) * N + nq1, N - nq1, act4(acc_0_1 + bv1)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 1u < M && nq1 < N { st(cbase + (m0 + 1u) * N + nq1, N - nq1, act4(acc_1_1 + bv1)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 2u < M && nq1 < N { st(cbase + (m0 + 2u) * N + nq1, N - nq1, act4(acc_2_1 + bv1)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 3u < M && nq1 < N { st(cbase + (m0 + 3u) * N + nq1, N - nq1, act4(acc_3_1 + bv1)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 4u < M && nq1 < N { st(cbase + (m0 + 4u) * N + nq1, N - nq1, act4(acc_4_1 + bv1)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 5u < M && nq1 < N { st(cbase + (m0 + 5u) * N + nq1, N - nq1, act4(acc_5_1 + bv1)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 6u < M && nq1 < N { st(cbase + (m0 + 6u) * N + nq1, N - nq1, act4(acc_6_1 + bv1)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 7u < M && nq1 < N { st(cbase + (m0 + 7u) * N + nq1, N - nq1, act4(acc_7_1 + bv1)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 8u < M && nq1 < N { st(cbase + (m0 + 8u) * N + nq1, N - nq1, act4(acc_8_1 + bv1)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 9u < M && nq1 < N { st(cbase + (m0 + 9u) * N + nq1, N - nq1, act4(acc_9_1 + bv1)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 10u < M && nq1 < N { st(cbase + (m0 + 10u) * N + nq1, N - nq1, act4(acc_10_1 + bv1)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 11u < M && nq1 < N { st(cbase + (m0 + 11u) * N + nq1, N - nq1, act4(acc_11_1 + bv1)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 12u < M && nq1 < N { st(cbase + (m0 + 12u) * N + nq1, N - nq1, act4(acc_12_1 + bv1)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 13u < M && nq1 < N { st(cbase + (m0 + 13u) * N + nq1, N - nq1, act4(acc_13_1 + bv1)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 14u < M && nq1 < N { st(cbase + (m0 + 14u) * N + nq1, N - nq1, act4(acc_14_1 + bv1)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 16u < M && nq1 < N { st(cbase + (m0 + 16u) * N + nq1, N - nq1, act4(acc_16_1 + bv1)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 17u < M && nq1 < N { st(cbase + (m0 + 17u) * N + nq1, N - nq1, act4(acc_17_1 + bv1)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 18u < M && nq1 < N { st(cbase + (m0 + 18u) * N + nq1, N - nq1, act4(acc_18_1 + bv1)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 19u < M && nq1 < N { st(cbase + (m0 + 19u) * N + nq1, N - nq1, act4(acc_19_1 + bv1)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 20u < M && nq1 < N { st(cbase + (m0 + 20u) * N + nq1, N - nq1, act4(acc_20_1 + bv1)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 21u < M && nq1 < N { st(cbase + (m0 + 21u) * N + nq1, N - nq1, act4(acc_21_1 + bv1)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 22u < M && nq1 < N { st(cbase + (m0 + 22u) * N + nq1, N - nq1, act4(acc_22_1 + bv1)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 23u < M && nq1 < N { st(cbase + (m0 + 23u) * N + nq1, N - nq1, act4(acc_23_1 + bv1)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 24u < M && nq1 < N { st(cbase + (m0 + 24u) * N + nq1, N - nq1, act4(acc_24_1 + bv1)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 25u < M && nq1 < N { st(cbase + (m0 + 25u) * N + nq1, N - nq1, act4(acc_25_1 + bv1)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 26u < M && nq1 < N { st(cbase + (m0 + 26u) * N + nq1, N - nq1, act4(acc_26_1 + bv1)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 27u < M && nq1 < N { st(cbase + (m0 + 27u) * N + nq1, N - nq1, act4(acc_27_1 + bv1)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 28u < M && nq1 < N { st(cbase + (m0 + 28u) * N + nq1, N - nq1, act4(acc_28_1 + bv1)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 29u < M && nq1 < N { st(cbase + (m0 + 29u) * N + nq1, N - nq1, act4(acc_29_1 + bv1)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 30u < M && nq1 < N { st(cbase + (m0 + 30u) * N + nq1, N - nq1, act4(acc_30_1 + bv1)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 31u < M && nq1 < N { st(cbase + (m0 + 31u) * N + nq1, N - nq1, act4(acc_31_1 + bv1)); }
+    if m0 + 32u < M && nq0 < N { st(cbase + (m0 + 32u) * N + nq0, N - nq0, act4(acc_32_0 + bv0)); }
+    if m0 + 32u < M && nq1 < N { st(cbase + (m0 + 32u) * N + nq1, N - nq1, act4(acc_32_1 + bv1)); }
+    if m0 + 33u < M && nq0 < N { st(cbase + (m0 + 33u) * N + nq0, N - nq0, act4(acc_33_0 + bv0)); }
+    if m0 + 33u < M && nq1 < N { st(cbase + (m0 + 33u) * N + nq1, N - nq1, act4(acc_33_1 + bv1)); }
+    if m0 + 34u < M && nq0 < N { st(cbase + (m0 + 34u) * N + nq0, N - nq0, act4(acc_34_0 + bv0)); }
+    if m0 + 34u < M && nq1 < N { st(cbase + (m0 + 34u) * N + nq1, N - nq1, act4(acc_34_1 + bv1)); }
+    if m0 + 35u < M && nq0 < N { st(cbase + (m0 + 35u) * N + nq0, N - nq0, act4(acc_35_0 + bv0)); }
+    if m0 + 35u < M && nq1 < N { st(cbase + (m0 + 35u) * N + nq1, N - nq1, act4(acc_35_1 + bv1)); }
+    if m0 + 36u < M && nq0 < N { st(cbase + (m0 + 36u) * N + nq0, N - nq0, act4(acc_36_0 + bv0)); }
+    if m0 + 36u < M && nq1 < N { st(cbase + (m0 + 36u) * N + nq1, N - nq1, act4(acc_36_1 + bv1)); }
+    if m0 + 37u < M && nq0 < N { st(cbase + (m0 + 37u) * N + nq0, N - nq0, act4(acc_37_0 + bv0)); }
+    if m0 + 37u < M && nq1 < N { st(cbase + (m0 + 37u) * N + nq1, N - nq1, act4(acc_37_1 + bv1)); }
+    if m0 + 38u < M && nq0 < N { st(cbase + (m0 + 38u) * N + nq0, N - nq0, act4(acc_38_0 + bv0)); }
+    if m0 + 38u < M && nq1 < N { st(cbase + (m0 + 38u) * N + nq1, N - nq1, act4(acc_38_1 + bv1)); }
+    if m0 + 39u < M && nq0 < N { st(cbase + (m0 + 39u) * N + nq0, N - nq0, act4(acc_39_0 + bv0)); }
+    if m0 + 39u < M && nq1 < N { st(cbase + (m0 + 39u) * N + nq1, N - nq1, act4(acc_39_1 + bv1)); }
+    if m0 + 40u < M && nq0 < N { st(cbase + (m0 + 40u) * N + nq0, N - nq0, act4(acc_40_0 + bv0)); }
+    if m0 + 40u < M && nq1 < N { st(cbase + (m0 + 40u) * N + nq1, N - nq1, act4(acc_40_1 + bv1)); }
+    if m0 + 41u < M && nq0 < N { st(cbase + (m0 + 41u) * N + nq0, N - nq0, act4(acc_41_0 + bv0)); }
+    if m0 + 41u < M && nq1 < N { st(cbase + (m0 + 41u) * N + nq1, N - nq1, act4(acc_41_1 + bv1)); }
+    if m0 + 42u < M && nq0 < N { st(cbase + (m0 + 42u) * N + nq0, N - nq0, act4(acc_42_0 + bv0)); }
+    if m0 + 42u < M && nq1 < N { st(cbase + (m0 + 42u) * N + nq1, N - nq1, act4(acc_42_1 + bv1)); }
+    if m0 + 43u < M && nq0 < N { st(cbase + (m0 + 43u) * N + nq0, N - nq0, act4(acc_43_0 + bv0)); }
+    if m0 + 43u < M && nq1 < N { st(cbase + (m0 + 43u) * N + nq1, N - nq1, act4(acc_43_1 + bv1)); }
+    if m0 + 44u < M && nq0 < N { st(cbase + (m0 + 44u) * N + nq0, N - nq0, act4(acc_44_0 + bv0)); }
+    if m0 + 44u < M && nq1 < N { st(cbase + (m0 + 44u) * N + nq1, N - nq1, act4(acc_44_1 + bv1)); }
+    if m0 + 45u < M && nq0 < N { st(cbase + (m0 + 45u) * N + nq0, N - nq0, act4(acc_45_0 + bv0)); }
+    if m0 + 45u < M && nq1 < N { st(cbase + (m0 + 45u) * N + nq1, N - nq1, act4(acc_45_1 + bv1)); }
+    if m0 + 46u < M && nq0 < N { st(cbase + (m0 + 46u) * N + nq0, N - nq0, act4(acc_46_0 + bv0)); }
+    if m0 + 46u < M && nq1 < N { st(cbase + (m0 + 46u) * N + nq1, N - nq1, act4(acc_46_1 + bv1)); }
+    if m0 + 47u < M && nq0 < N { st(cbase + (m0 + 47u) * N + nq0, N - nq0, act4(acc_47_0 + bv0)); }
+    if m0 + 47u < M && nq1 < N { st(cbase + (m0 + 47u) * N + nq1, N - nq1, act4(acc_47_1 + bv1)); }
+    if m0 + 48u < M && nq0 < N { st(cbase + (m0 + 48u) * N + nq0, N - nq0, act4(acc_48_0 + bv0)); }
+    if m0 + 48u < M && nq1 < N { st(cbase + (m0 + 48u) * N + nq1, N - nq1, act4(acc_48_1 + bv1)); }
+    if m0 + 49u < M && nq0 < N { st(cbase + (m0 + 49u) * N + nq0, N - nq0, act4(acc_49_0 + bv0)); }
+    if m0 + 49u < M && nq1 < N { st(cbase + (m0 + 49u) * N + nq1, N - nq1, act4(acc_49_1 + bv1)); }
+    if m0 + 50u < M && nq0 < N { st(cbase + (m0 + 50u) * N + nq0, N - nq0, act4(acc_50_0 + bv0)); }
+    if m0 + 50u < M && nq1 < N { st(cbase + (m0 + 50u) * N + nq1, N - nq1, act4(acc_50_1 + bv1)); }
+    if m0 + 51u < M && nq0 < N { st(cbase + (m0 + 51u) * N + nq0, N - nq0, act4(acc_51_0 + bv0)); }
+    if m0 + 51u < M && nq1 < N { st(cbase + (m0 + 51u) * N + nq1, N - nq1, act4(acc_51_1 + bv1)); }
+    if m0 + 52u < M && nq0 < N { st(cbase + (m0 + 52u) * N + nq0, N - nq0, act4(acc_52_0 + bv0)); }
+    if m0 + 52u < M && nq1 < N { st(cbase + (m0 + 52u) * N + nq1, N - nq1, act4(acc_52_1 + bv1)); }
+    if m0 + 53u < M && nq0 < N { st(cbase + (m0 + 53u) * N + nq0, N - nq0, act4(acc_53_0 + bv0)); }
+    if m0 + 53u < M && nq1 < N { st(cbase + (m0 + 53u) * N + nq1, N - nq1, act4(acc_53_1 + bv1)); }
+    if m0 + 54u < M && nq0 < N { st(cbase + (m0 + 54u) * N + nq0, N - nq0, act4(acc_54_0 + bv0)); }
+    if m0 + 54u < M && nq1 < N { st(cbase + (m0 + 54u) * N + nq1, N - nq1, act4(acc_54_1 + bv1)); }
+    if m0 + 55u < M && nq0 < N { st(cbase + (m0 + 55u) * N + nq0, N - nq0, act4(acc_55_0 + bv0)); }
+    if m0 + 55u < M && nq1 < N { st(cbase + (m0 + 55u) * N + nq1, N - nq1, act4(acc_55_1 + bv1)); }
+    if m0 + 56u < M && nq0 < N { st(cbase + (m0 + 56u) * N + nq0, N - nq0, act4(acc_56_0 + bv0)); }
+    if m0 + 56u < M && nq1 < N { st(cbase + (m0 + 56u) * N + nq1, N - nq1, act4(acc_56_1 + bv1)); }
+    if m0 + 57u < M && nq0 < N { st(cbase + (m0 + 57u) * N + nq0, N - nq0, act4(acc_57_0 + bv0)); }
+    if m0 + 57u < M && nq1 < N { st(cbase + (m0 + 57u) * N + nq1, N - nq1, act4(acc_57_1 + bv1)); }
+    if m0 + 58u < M && nq0 < N { st(cbase + (m0 + 58u) * N + nq0, N - nq0, act4(acc_58_0 + bv0)); }
+    if m0 + 58u < M && nq1 < N { st(cbase + (m0 + 58u) * N + nq1, N - nq1, act4(acc_58_1 + bv1)); }
+    if m0 + 59u < M && nq0 < N { st(cbase + (m0 + 59u) * N + nq0, N - nq0, act4(acc_59_0 + bv0)); }
+    if m0 + 59u < M && nq1 < N { st(cbase + (m0 + 59u) * N + nq1, N - nq1, act4(acc_59_1 + bv1)); }
+    if m0 + 60u < M && nq0 < N { st(cbase + (m0 + 60u) * N + nq0, N - nq0, act4(acc_60_0 + bv0)); }
+    if m0 + 60u < M && nq1 < N { st(cbase + (m0 + 60u) * N + nq1, N - nq1, act4(acc_60_1 + bv1)); }
+    if m0 + 61u < M && nq0 < N { st(cbase + (m0 + 61u) * N + nq0, N - nq0, act4(acc_61_0 + bv0)); }
+    if m0 + 61u < M && nq1 < N { st(cbase + (m0 + 61u) * N + nq1, N - nq1, act4(acc_61_1 + bv1)); }
+    if m0 + 62u < M && nq0 < N { st(cbase + (m0 + 62u) * N + nq0, N - nq0, act4(acc_62_0 + bv0)); }
+    if m0 + 62u < M && nq1 < N { st(cbase + (m0 + 62u) * N + nq1, N - nq1, act4(acc_62_1 + bv1)); }
+    if m0 + 63u < M && nq0 < N { st(cbase + (m0 + 63u) * N + nq0, N - nq0, act4(acc_63_0 + bv0)); }
+    if m0 + 63u < M && nq1 < N { st(cbase + (m0 + 63u) * N + nq1, N - nq1, act4(acc_63_1 + bv1)); }
 }

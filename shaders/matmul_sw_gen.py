@@ -4,14 +4,18 @@ software (llvmpipe) adapter. Run from the repository root: python3 shaders/matmu
 
 Why this shape (see ../shared/reference/wgpu-software.md): llvmpipe runs 8 invocations as one 256-bit SIMD
 vector and turns every storage load with a per-lane address into a loop over the 8 lanes, while a vec4 load costs
-about as much as a scalar one. So each workgroup is one subgroup of 8 lanes; lane l owns 4 adjacent columns per
+about as much as a scalar one. So each workgroup is one subgroup of 8 lanes (16 with 512-bit vectors); lane l owns 4 adjacent columns per
 column block (vec4 loads of B, vec4 accumulators = 4 SIMD registers in llvmpipe's SoA layout), and the rows of A
 reach the lanes through one vec4 load per 8 rows and `subgroupBroadcast` with a constant lane (an extract plus a
 splat, no memory loop). A tile is RM rows x 32*CV columns; the FMA loop runs row by row so one row's
 accumulators stay in registers while the B block (4 k-steps) is read from the stack.
-Requirements (checked on the host): K % 4 == 0, N % 4 == 0 unless TRANS_B (then C is stored by scalars,
+Requirements (checked on the host): K % 4 == 0 (K % 8 == 0 for 8 k-steps per trip), N % 4 == 0 unless TRANS_B (then C is stored by scalars,
 VEC_STORE false), and M % 4 == 0 when TRANS_A.
 Edges: rows and columns past M / N are clamped for loads and skipped for stores.
+
+Texture twins (`tex`): A and B are read with textureLoad from rgba32float copies (the executor fills them in the
+same encoder right before the dispatch, graph::op::FlatTexture): on llvmpipe a texel fetch is a vector gather
+without the per-lane loop and bounds check of a storage load (measured ~1.7x cheaper). Same tiles, same math.
 """
 
 COMPS = "xyzw"
@@ -32,6 +36,15 @@ override VEC_STORE: bool = true;
 @group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read_write> c4: array<vec4<f32>>;
+// Texture twins: A and B as rgba32float, texel i at (i % 4096, i / 4096) (graph::op::TEXTURE_ROW_TEXELS).
+@group(0) @binding(4) var a_tex: texture_2d<f32>;
+@group(0) @binding(5) var b_tex: texture_2d<f32>;
+
+// Loads of vec4 number i of A or B.
+fn la_buf(i: u32) -> vec4<f32> { return a4[i]; }
+fn lb_buf(i: u32) -> vec4<f32> { return b4[i]; }
+fn la_tex(i: u32) -> vec4<f32> { return textureLoad(a_tex, vec2<u32>(i & 4095u, i >> 12u), 0); }
+fn lb_tex(i: u32) -> vec4<f32> { return textureLoad(b_tex, vec2<u32>(i & 4095u, i >> 12u), 0); }
 
 // Stores 4 outputs at flat index i, of which `left` (>= 1) are inside the row.
 fn st(i: u32, left: u32, v: vec4<f32>) {
@@ -55,60 +68,69 @@ fn act4(v: vec4<f32>) -> vec4<f32> {
 """
 
 
-def kernel(name, RM, CV, sg):
+def kernel(name, RM, CV, sg, tex=False, KS=1, LANES=8):
     L = []
     w = L.append
-    w(f"// {RM} x {32 * CV} tile per workgroup{' (A rows by subgroupBroadcast)' if sg else ' (A by uniform-address loads)'}")
-    w("@compute @workgroup_size(8)")
+    src = "tex" if tex else "buf"
+    la, lb = f"la_{src}", f"lb_{src}"
+    W = 4 * LANES  # columns per column block (4 per lane)
+    G = LANES // 4  # groups of 4 rows in one transposed-A vec4 load
+    w(f"// {RM} x {W * CV} tile per workgroup of {LANES} lanes{' (A rows by subgroupBroadcast)' if sg else ' (A by uniform-address loads)'}"
+      f"{', A and B from textures' if tex else ''}{f', {4 * KS} k-steps per loop trip' if KS > 1 else ''}")
+    w(f"@compute @workgroup_size({LANES})")
     w(f"fn {name}(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {{")
     w("    let M = prm(0u); let N = prm(1u); let K = prm(2u);")
     w("    let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;")
-    w(f"    let m0 = wid.y * {RM}u; let n0 = wid.x * {32 * CV}u;")
+    w(f"    let m0 = wid.y * {RM}u; let n0 = wid.x * {W * CV}u;")
     # per-lane column (clamped for loads)
     for c in range(CV):
-        w(f"    let nq{c} = n0 + {32 * c}u + 4u * l;")
+        w(f"    let nq{c} = n0 + {W * c}u + 4u * l;")
         w(f"    let nc{c} = min(nq{c}, max(N, 4u) - 4u);")
     if sg:
-        for q in range(RM // 8):
+        for q in range(RM // LANES):
             w(f"    var ra{q}: u32;")
-            w(f"    if TRANS_A {{ ra{q} = min(m0 + {8 * q}u + 4u * (l & 1u), M - 4u); }} else {{ ra{q} = min(m0 + {8 * q}u + l, M - 1u); }}")
+            w(f"    if TRANS_A {{ ra{q} = min(m0 + {LANES * q}u + 4u * (l % {G}u), M - 4u); }} else {{ ra{q} = min(m0 + {LANES * q}u + l, M - 1u); }}")
     else:
         for r in range(RM):
             w(f"    let ra{r} = min(m0 + {r}u, M - 1u);")
     for r in range(RM):
         for c in range(CV):
             w(f"    var acc_{r}_{c} = vec4<f32>(0.0);")
-    w("    for (var k = 0u; k < K; k += 4u) {")
-    # B block
-    for c in range(CV):
-        for kk in range(4):
-            w(f"        var b{kk}_{c}: vec4<f32>;")
-        w("        if TRANS_B {")
-        for j in range(4):
-            w(f"            let t{j} = b4[(bbase + min(nq{c} + {j}u, N - 1u) * K + k) >> 2u];")
-        for kk in range(4):
-            w(f"            b{kk}_{c} = vec4<f32>(t0.{COMPS[kk]}, t1.{COMPS[kk]}, t2.{COMPS[kk]}, t3.{COMPS[kk]});")
-        w("        } else {")
-        for kk in range(4):
-            w(f"            b{kk}_{c} = b4[(bbase + (k + {kk}u) * N + nc{c}) >> 2u];")
-        w("        }")
-    if sg:
-        for q in range(RM // 8):
-            w(f"        var av{q}: vec4<f32>;")
-            w(f"        if TRANS_A {{ av{q} = a4[(abase + (k + (l >> 1u)) * M + ra{q}) >> 2u]; }} else {{ av{q} = a4[(abase + ra{q} * K + k) >> 2u]; }}")
-    for r in range(RM):
-        q, i = divmod(r, 8)
-        w(f"        var s{r}: vec4<f32>;")
+    w(f"    for (var k = 0u; k < K; k += {4 * KS}u) {{")
+    for g in range(KS):
+        kg = f"(k + {4 * g}u)" if g else "k"
+        # B block
+        for c in range(CV):
+            for kk in range(4):
+                w(f"        var b{g}{kk}_{c}: vec4<f32>;")
+            w("        if TRANS_B {")
+            for j in range(4):
+                w(f"            let t{j} = {lb}((bbase + min(nq{c} + {j}u, N - 1u) * K + {kg}) >> 2u);")
+            for kk in range(4):
+                w(f"            b{g}{kk}_{c} = vec4<f32>(t0.{COMPS[kk]}, t1.{COMPS[kk]}, t2.{COMPS[kk]}, t3.{COMPS[kk]});")
+            w("        } else {")
+            for kk in range(4):
+                w(f"            b{g}{kk}_{c} = {lb}((bbase + ({kg} + {kk}u) * N + nc{c}) >> 2u);")
+            w("        }")
         if sg:
-            cc = COMPS[i % 4]
-            tr = ", ".join(f"subgroupBroadcast(av{q}.{cc}, {2 * kk + i // 4}u)" for kk in range(4))
-            w(f"        if TRANS_A {{ s{r} = vec4<f32>({tr}); }} else {{ s{r} = subgroupBroadcast(av{q}, {i}u); }}")
-        else:
-            tr = ", ".join(f"a4[(abase + (k + {kk}u) * M + ra{r}) >> 2u][ra{r} & 3u]" for kk in range(4))
-            w(f"        if TRANS_A {{ s{r} = vec4<f32>({tr}); }} else {{ s{r} = a4[(abase + ra{r} * K + k) >> 2u]; }}")
-        for kk in range(4):
-            for c in range(CV):
-                w(f"        acc_{r}_{c} = fma(vec4<f32>(s{r}.{COMPS[kk]}), b{kk}_{c}, acc_{r}_{c});")
+            for q in range(RM // LANES):
+                w(f"        var av{g}_{q}: vec4<f32>;")
+                w(f"        if TRANS_A {{ av{g}_{q} = {la}((abase + ({kg} + l / {G}u) * M + ra{q}) >> 2u); }} else {{ av{g}_{q} = {la}((abase + ra{q} * K + {kg}) >> 2u); }}")
+    for r in range(RM):
+        q, i = divmod(r, LANES)
+        for g in range(KS):
+            kg = f"(k + {4 * g}u)" if g else "k"
+            w(f"        var s{g}_{r}: vec4<f32>;")
+            if sg:
+                cc = COMPS[i % 4]
+                tr = ", ".join(f"subgroupBroadcast(av{g}_{q}.{cc}, {G * kk + i // 4}u)" for kk in range(4))
+                w(f"        if TRANS_A {{ s{g}_{r} = vec4<f32>({tr}); }} else {{ s{g}_{r} = subgroupBroadcast(av{g}_{q}, {i}u); }}")
+            else:
+                tr = ", ".join(f"{la}((abase + ({kg} + {kk}u) * M + ra{r}) >> 2u)[ra{r} & 3u]" for kk in range(4))
+                w(f"        if TRANS_A {{ s{g}_{r} = vec4<f32>({tr}); }} else {{ s{g}_{r} = {la}((abase + ra{r} * K + {kg}) >> 2u); }}")
+            for kk in range(4):
+                for c in range(CV):
+                    w(f"        acc_{r}_{c} = fma(vec4<f32>(s{g}_{r}.{COMPS[kk]}), b{g}{kk}_{c}, acc_{r}_{c});")
     w("    }")
     for c in range(CV):
         w(f"    var bv{c} = vec4<f32>(0.0);")
@@ -120,12 +142,16 @@ def kernel(name, RM, CV, sg):
     return "\n".join(L) + "\n"
 
 
-# (entry, rows, vec4 column blocks per lane)
-SG = [("mm_sg_64x64", 64, 2), ("mm_sg_16x64", 16, 2), ("mm_sg_32x128", 32, 4)]
-SGU = [("mm_u_32x64", 32, 2)]
+# (entry, rows, vec4 column blocks per lane, textures, groups of 4 k-steps per loop trip, lanes)
+# 16 lanes: llvmpipe with 512-bit vectors (LP_NATIVE_VECTOR_WIDTH=512 on an AVX-512 CPU), subgroups of 16.
+SG = [("mm_sg_64x64", 64, 2, False, 1, 8), ("mm_sg_16x64", 16, 2, False, 1, 8), ("mm_sg_32x128", 32, 4, False, 1, 8),
+      ("mm_sgt_64x64", 64, 2, True, 1, 8), ("mm_sgt_32x128", 32, 4, True, 1, 8), ("mm_sgt8_64x64", 64, 2, True, 2, 8),
+      ("mm_sg16_64x64", 64, 1, False, 1, 16), ("mm_sg16_64x128", 64, 2, False, 1, 16),
+      ("mm_sgt16_64x64", 64, 1, True, 1, 16), ("mm_sgt16_64x128", 64, 2, True, 1, 16)]
+SGU = [("mm_u_32x64", 32, 2, False, 1, 8), ("mm_ut_32x64", 32, 2, True, 1, 8)]
 
 if __name__ == "__main__":
     with open("shaders/matmul_sw.wgsl", "w") as f:
-        f.write(HEADER + "\n" + "\n".join(kernel(n, r, c, True) for n, r, c in SG))
+        f.write(HEADER + "\n" + "\n".join(kernel(n, r, c, True, t, ks, ln) for n, r, c, t, ks, ln in SG))
     with open("shaders/matmul_swu.wgsl", "w") as f:
-        f.write(HEADER + "\n" + "\n".join(kernel(n, r, c, False) for n, r, c in SGU))
+        f.write(HEADER + "\n" + "\n".join(kernel(n, r, c, False, t, ks, ln) for n, r, c, t, ks, ln in SGU))

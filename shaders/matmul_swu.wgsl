@@ -14,6 +14,15 @@ override VEC_STORE: bool = true;
 @group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read_write> c4: array<vec4<f32>>;
+// Texture twins: A and B as rgba32float, texel i at (i % 4096, i / 4096) (graph::op::TEXTURE_ROW_TEXELS).
+@group(0) @binding(4) var a_tex: texture_2d<f32>;
+@group(0) @binding(5) var b_tex: texture_2d<f32>;
+
+// Loads of vec4 number i of A or B.
+fn la_buf(i: u32) -> vec4<f32> { return a4[i]; }
+fn lb_buf(i: u32) -> vec4<f32> { return b4[i]; }
+fn la_tex(i: u32) -> vec4<f32> { return textureLoad(a_tex, vec2<u32>(i & 4095u, i >> 12u), 0); }
+fn lb_tex(i: u32) -> vec4<f32> { return textureLoad(b_tex, vec2<u32>(i & 4095u, i >> 12u), 0); }
 
 // Stores 4 outputs at flat index i, of which `left` (>= 1) are inside the row.
 fn st(i: u32, left: u32, v: vec4<f32>) {
@@ -35,7 +44,7 @@ fn act4(v: vec4<f32>) -> vec4<f32> {
     return v;
 }
 
-// 32 x 64 tile per workgroup (A by uniform-address loads)
+// 32 x 64 tile per workgroup of 8 lanes (A by uniform-address loads)
 @compute @workgroup_size(8)
 fn mm_u_32x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
     let M = prm(0u); let N = prm(1u); let K = prm(2u);
@@ -142,364 +151,900 @@ fn mm_u_32x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wi
     var acc_31_0 = vec4<f32>(0.0);
     var acc_31_1 = vec4<f32>(0.0);
     for (var k = 0u; k < K; k += 4u) {
-        var b0_0: vec4<f32>;
-        var b1_0: vec4<f32>;
-        var b2_0: vec4<f32>;
-        var b3_0: vec4<f32>;
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u];
-            b0_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
-            b1_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
-            b2_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
-            b3_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            let t0 = lb_buf((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
         } else {
-            b0_0 = b4[(bbase + (k + 0u) * N + nc0) >> 2u];
-            b1_0 = b4[(bbase + (k + 1u) * N + nc0) >> 2u];
-            b2_0 = b4[(bbase + (k + 2u) * N + nc0) >> 2u];
-            b3_0 = b4[(bbase + (k + 3u) * N + nc0) >> 2u];
+            b00_0 = lb_buf((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_buf((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_buf((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_buf((bbase + (k + 3u) * N + nc0) >> 2u);
         }
-        var b0_1: vec4<f32>;
-        var b1_1: vec4<f32>;
-        var b2_1: vec4<f32>;
-        var b3_1: vec4<f32>;
+        var b00_1: vec4<f32>;
+        var b01_1: vec4<f32>;
+        var b02_1: vec4<f32>;
+        var b03_1: vec4<f32>;
         if TRANS_B {
-            let t0 = b4[(bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u];
-            let t1 = b4[(bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u];
-            let t2 = b4[(bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u];
-            let t3 = b4[(bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u];
-            b0_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
-            b1_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
-            b2_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
-            b3_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            let t0 = lb_buf((bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_buf((bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_buf((bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_buf((bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u);
+            b00_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
         } else {
-            b0_1 = b4[(bbase + (k + 0u) * N + nc1) >> 2u];
-            b1_1 = b4[(bbase + (k + 1u) * N + nc1) >> 2u];
-            b2_1 = b4[(bbase + (k + 2u) * N + nc1) >> 2u];
-            b3_1 = b4[(bbase + (k + 3u) * N + nc1) >> 2u];
+            b00_1 = lb_buf((bbase + (k + 0u) * N + nc1) >> 2u);
+            b01_1 = lb_buf((bbase + (k + 1u) * N + nc1) >> 2u);
+            b02_1 = lb_buf((bbase + (k + 2u) * N + nc1) >> 2u);
+            b03_1 = lb_buf((bbase + (k + 3u) * N + nc1) >> 2u);
         }
-        var s0: vec4<f32>;
-        if TRANS_A { s0 = vec4<f32>(a4[(abase + (k + 0u) * M + ra0) >> 2u][ra0 & 3u], a4[(abase + (k + 1u) * M + ra0) >> 2u][ra0 & 3u], a4[(abase + (k + 2u) * M + ra0) >> 2u][ra0 & 3u], a4[(abase + (k + 3u) * M + ra0) >> 2u][ra0 & 3u]); } else { s0 = a4[(abase + ra0 * K + k) >> 2u]; }
-        acc_0_0 = fma(vec4<f32>(s0.x), b0_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.x), b0_1, acc_0_1);
-        acc_0_0 = fma(vec4<f32>(s0.y), b1_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.y), b1_1, acc_0_1);
-        acc_0_0 = fma(vec4<f32>(s0.z), b2_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.z), b2_1, acc_0_1);
-        acc_0_0 = fma(vec4<f32>(s0.w), b3_0, acc_0_0);
-        acc_0_1 = fma(vec4<f32>(s0.w), b3_1, acc_0_1);
-        var s1: vec4<f32>;
-        if TRANS_A { s1 = vec4<f32>(a4[(abase + (k + 0u) * M + ra1) >> 2u][ra1 & 3u], a4[(abase + (k + 1u) * M + ra1) >> 2u][ra1 & 3u], a4[(abase + (k + 2u) * M + ra1) >> 2u][ra1 & 3u], a4[(abase + (k + 3u) * M + ra1) >> 2u][ra1 & 3u]); } else { s1 = a4[(abase + ra1 * K + k) >> 2u]; }
-        acc_1_0 = fma(vec4<f32>(s1.x), b0_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.x), b0_1, acc_1_1);
-        acc_1_0 = fma(vec4<f32>(s1.y), b1_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.y), b1_1, acc_1_1);
-        acc_1_0 = fma(vec4<f32>(s1.z), b2_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.z), b2_1, acc_1_1);
-        acc_1_0 = fma(vec4<f32>(s1.w), b3_0, acc_1_0);
-        acc_1_1 = fma(vec4<f32>(s1.w), b3_1, acc_1_1);
-        var s2: vec4<f32>;
-        if TRANS_A { s2 = vec4<f32>(a4[(abase + (k + 0u) * M + ra2) >> 2u][ra2 & 3u], a4[(abase + (k + 1u) * M + ra2) >> 2u][ra2 & 3u], a4[(abase + (k + 2u) * M + ra2) >> 2u][ra2 & 3u], a4[(abase + (k + 3u) * M + ra2) >> 2u][ra2 & 3u]); } else { s2 = a4[(abase + ra2 * K + k) >> 2u]; }
-        acc_2_0 = fma(vec4<f32>(s2.x), b0_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.x), b0_1, acc_2_1);
-        acc_2_0 = fma(vec4<f32>(s2.y), b1_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.y), b1_1, acc_2_1);
-        acc_2_0 = fma(vec4<f32>(s2.z), b2_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.z), b2_1, acc_2_1);
-        acc_2_0 = fma(vec4<f32>(s2.w), b3_0, acc_2_0);
-        acc_2_1 = fma(vec4<f32>(s2.w), b3_1, acc_2_1);
-        var s3: vec4<f32>;
-        if TRANS_A { s3 = vec4<f32>(a4[(abase + (k + 0u) * M + ra3) >> 2u][ra3 & 3u], a4[(abase + (k + 1u) * M + ra3) >> 2u][ra3 & 3u], a4[(abase + (k + 2u) * M + ra3) >> 2u][ra3 & 3u], a4[(abase + (k + 3u) * M + ra3) >> 2u][ra3 & 3u]); } else { s3 = a4[(abase + ra3 * K + k) >> 2u]; }
-        acc_3_0 = fma(vec4<f32>(s3.x), b0_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.x), b0_1, acc_3_1);
-        acc_3_0 = fma(vec4<f32>(s3.y), b1_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.y), b1_1, acc_3_1);
-        acc_3_0 = fma(vec4<f32>(s3.z), b2_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.z), b2_1, acc_3_1);
-        acc_3_0 = fma(vec4<f32>(s3.w), b3_0, acc_3_0);
-        acc_3_1 = fma(vec4<f32>(s3.w), b3_1, acc_3_1);
-        var s4: vec4<f32>;
-        if TRANS_A { s4 = vec4<f32>(a4[(abase + (k + 0u) * M + ra4) >> 2u][ra4 & 3u], a4[(abase + (k + 1u) * M + ra4) >> 2u][ra4 & 3u], a4[(abase + (k + 2u) * M + ra4) >> 2u][ra4 & 3u], a4[(abase + (k + 3u) * M + ra4) >> 2u][ra4 & 3u]); } else { s4 = a4[(abase + ra4 * K + k) >> 2u]; }
-        acc_4_0 = fma(vec4<f32>(s4.x), b0_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.x), b0_1, acc_4_1);
-        acc_4_0 = fma(vec4<f32>(s4.y), b1_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.y), b1_1, acc_4_1);
-        acc_4_0 = fma(vec4<f32>(s4.z), b2_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.z), b2_1, acc_4_1);
-        acc_4_0 = fma(vec4<f32>(s4.w), b3_0, acc_4_0);
-        acc_4_1 = fma(vec4<f32>(s4.w), b3_1, acc_4_1);
-        var s5: vec4<f32>;
-        if TRANS_A { s5 = vec4<f32>(a4[(abase + (k + 0u) * M + ra5) >> 2u][ra5 & 3u], a4[(abase + (k + 1u) * M + ra5) >> 2u][ra5 & 3u], a4[(abase + (k + 2u) * M + ra5) >> 2u][ra5 & 3u], a4[(abase + (k + 3u) * M + ra5) >> 2u][ra5 & 3u]); } else { s5 = a4[(abase + ra5 * K + k) >> 2u]; }
-        acc_5_0 = fma(vec4<f32>(s5.x), b0_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.x), b0_1, acc_5_1);
-        acc_5_0 = fma(vec4<f32>(s5.y), b1_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.y), b1_1, acc_5_1);
-        acc_5_0 = fma(vec4<f32>(s5.z), b2_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.z), b2_1, acc_5_1);
-        acc_5_0 = fma(vec4<f32>(s5.w), b3_0, acc_5_0);
-        acc_5_1 = fma(vec4<f32>(s5.w), b3_1, acc_5_1);
-        var s6: vec4<f32>;
-        if TRANS_A { s6 = vec4<f32>(a4[(abase + (k + 0u) * M + ra6) >> 2u][ra6 & 3u], a4[(abase + (k + 1u) * M + ra6) >> 2u][ra6 & 3u], a4[(abase + (k + 2u) * M + ra6) >> 2u][ra6 & 3u], a4[(abase + (k + 3u) * M + ra6) >> 2u][ra6 & 3u]); } else { s6 = a4[(abase + ra6 * K + k) >> 2u]; }
-        acc_6_0 = fma(vec4<f32>(s6.x), b0_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.x), b0_1, acc_6_1);
-        acc_6_0 = fma(vec4<f32>(s6.y), b1_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.y), b1_1, acc_6_1);
-        acc_6_0 = fma(vec4<f32>(s6.z), b2_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.z), b2_1, acc_6_1);
-        acc_6_0 = fma(vec4<f32>(s6.w), b3_0, acc_6_0);
-        acc_6_1 = fma(vec4<f32>(s6.w), b3_1, acc_6_1);
-        var s7: vec4<f32>;
-        if TRANS_A { s7 = vec4<f32>(a4[(abase + (k + 0u) * M + ra7) >> 2u][ra7 & 3u], a4[(abase + (k + 1u) * M + ra7) >> 2u][ra7 & 3u], a4[(abase + (k + 2u) * M + ra7) >> 2u][ra7 & 3u], a4[(abase + (k + 3u) * M + ra7) >> 2u][ra7 & 3u]); } else { s7 = a4[(abase + ra7 * K + k) >> 2u]; }
-        acc_7_0 = fma(vec4<f32>(s7.x), b0_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.x), b0_1, acc_7_1);
-        acc_7_0 = fma(vec4<f32>(s7.y), b1_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.y), b1_1, acc_7_1);
-        acc_7_0 = fma(vec4<f32>(s7.z), b2_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.z), b2_1, acc_7_1);
-        acc_7_0 = fma(vec4<f32>(s7.w), b3_0, acc_7_0);
-        acc_7_1 = fma(vec4<f32>(s7.w), b3_1, acc_7_1);
-        var s8: vec4<f32>;
-        if TRANS_A { s8 = vec4<f32>(a4[(abase + (k + 0u) * M + ra8) >> 2u][ra8 & 3u], a4[(abase + (k + 1u) * M + ra8) >> 2u][ra8 & 3u], a4[(abase + (k + 2u) * M + ra8) >> 2u][ra8 & 3u], a4[(abase + (k + 3u) * M + ra8) >> 2u][ra8 & 3u]); } else { s8 = a4[(abase + ra8 * K + k) >> 2u]; }
-        acc_8_0 = fma(vec4<f32>(s8.x), b0_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.x), b0_1, acc_8_1);
-        acc_8_0 = fma(vec4<f32>(s8.y), b1_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.y), b1_1, acc_8_1);
-        acc_8_0 = fma(vec4<f32>(s8.z), b2_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.z), b2_1, acc_8_1);
-        acc_8_0 = fma(vec4<f32>(s8.w), b3_0, acc_8_0);
-        acc_8_1 = fma(vec4<f32>(s8.w), b3_1, acc_8_1);
-        var s9: vec4<f32>;
-        if TRANS_A { s9 = vec4<f32>(a4[(abase + (k + 0u) * M + ra9) >> 2u][ra9 & 3u], a4[(abase + (k + 1u) * M + ra9) >> 2u][ra9 & 3u], a4[(abase + (k + 2u) * M + ra9) >> 2u][ra9 & 3u], a4[(abase + (k + 3u) * M + ra9) >> 2u][ra9 & 3u]); } else { s9 = a4[(abase + ra9 * K + k) >> 2u]; }
-        acc_9_0 = fma(vec4<f32>(s9.x), b0_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.x), b0_1, acc_9_1);
-        acc_9_0 = fma(vec4<f32>(s9.y), b1_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.y), b1_1, acc_9_1);
-        acc_9_0 = fma(vec4<f32>(s9.z), b2_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.z), b2_1, acc_9_1);
-        acc_9_0 = fma(vec4<f32>(s9.w), b3_0, acc_9_0);
-        acc_9_1 = fma(vec4<f32>(s9.w), b3_1, acc_9_1);
-        var s10: vec4<f32>;
-        if TRANS_A { s10 = vec4<f32>(a4[(abase + (k + 0u) * M + ra10) >> 2u][ra10 & 3u], a4[(abase + (k + 1u) * M + ra10) >> 2u][ra10 & 3u], a4[(abase + (k + 2u) * M + ra10) >> 2u][ra10 & 3u], a4[(abase + (k + 3u) * M + ra10) >> 2u][ra10 & 3u]); } else { s10 = a4[(abase + ra10 * K + k) >> 2u]; }
-        acc_10_0 = fma(vec4<f32>(s10.x), b0_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.x), b0_1, acc_10_1);
-        acc_10_0 = fma(vec4<f32>(s10.y), b1_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.y), b1_1, acc_10_1);
-        acc_10_0 = fma(vec4<f32>(s10.z), b2_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.z), b2_1, acc_10_1);
-        acc_10_0 = fma(vec4<f32>(s10.w), b3_0, acc_10_0);
-        acc_10_1 = fma(vec4<f32>(s10.w), b3_1, acc_10_1);
-        var s11: vec4<f32>;
-        if TRANS_A { s11 = vec4<f32>(a4[(abase + (k + 0u) * M + ra11) >> 2u][ra11 & 3u], a4[(abase + (k + 1u) * M + ra11) >> 2u][ra11 & 3u], a4[(abase + (k + 2u) * M + ra11) >> 2u][ra11 & 3u], a4[(abase + (k + 3u) * M + ra11) >> 2u][ra11 & 3u]); } else { s11 = a4[(abase + ra11 * K + k) >> 2u]; }
-        acc_11_0 = fma(vec4<f32>(s11.x), b0_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.x), b0_1, acc_11_1);
-        acc_11_0 = fma(vec4<f32>(s11.y), b1_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.y), b1_1, acc_11_1);
-        acc_11_0 = fma(vec4<f32>(s11.z), b2_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.z), b2_1, acc_11_1);
-        acc_11_0 = fma(vec4<f32>(s11.w), b3_0, acc_11_0);
-        acc_11_1 = fma(vec4<f32>(s11.w), b3_1, acc_11_1);
-        var s12: vec4<f32>;
-        if TRANS_A { s12 = vec4<f32>(a4[(abase + (k + 0u) * M + ra12) >> 2u][ra12 & 3u], a4[(abase + (k + 1u) * M + ra12) >> 2u][ra12 & 3u], a4[(abase + (k + 2u) * M + ra12) >> 2u][ra12 & 3u], a4[(abase + (k + 3u) * M + ra12) >> 2u][ra12 & 3u]); } else { s12 = a4[(abase + ra12 * K + k) >> 2u]; }
-        acc_12_0 = fma(vec4<f32>(s12.x), b0_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.x), b0_1, acc_12_1);
-        acc_12_0 = fma(vec4<f32>(s12.y), b1_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.y), b1_1, acc_12_1);
-        acc_12_0 = fma(vec4<f32>(s12.z), b2_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.z), b2_1, acc_12_1);
-        acc_12_0 = fma(vec4<f32>(s12.w), b3_0, acc_12_0);
-        acc_12_1 = fma(vec4<f32>(s12.w), b3_1, acc_12_1);
-        var s13: vec4<f32>;
-        if TRANS_A { s13 = vec4<f32>(a4[(abase + (k + 0u) * M + ra13) >> 2u][ra13 & 3u], a4[(abase + (k + 1u) * M + ra13) >> 2u][ra13 & 3u], a4[(abase + (k + 2u) * M + ra13) >> 2u][ra13 & 3u], a4[(abase + (k + 3u) * M + ra13) >> 2u][ra13 & 3u]); } else { s13 = a4[(abase + ra13 * K + k) >> 2u]; }
-        acc_13_0 = fma(vec4<f32>(s13.x), b0_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.x), b0_1, acc_13_1);
-        acc_13_0 = fma(vec4<f32>(s13.y), b1_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.y), b1_1, acc_13_1);
-        acc_13_0 = fma(vec4<f32>(s13.z), b2_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.z), b2_1, acc_13_1);
-        acc_13_0 = fma(vec4<f32>(s13.w), b3_0, acc_13_0);
-        acc_13_1 = fma(vec4<f32>(s13.w), b3_1, acc_13_1);
-        var s14: vec4<f32>;
-        if TRANS_A { s14 = vec4<f32>(a4[(abase + (k + 0u) * M + ra14) >> 2u][ra14 & 3u], a4[(abase + (k + 1u) * M + ra14) >> 2u][ra14 & 3u], a4[(abase + (k + 2u) * M + ra14) >> 2u][ra14 & 3u], a4[(abase + (k + 3u) * M + ra14) >> 2u][ra14 & 3u]); } else { s14 = a4[(abase + ra14 * K + k) >> 2u]; }
-        acc_14_0 = fma(vec4<f32>(s14.x), b0_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.x), b0_1, acc_14_1);
-        acc_14_0 = fma(vec4<f32>(s14.y), b1_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.y), b1_1, acc_14_1);
-        acc_14_0 = fma(vec4<f32>(s14.z), b2_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.z), b2_1, acc_14_1);
-        acc_14_0 = fma(vec4<f32>(s14.w), b3_0, acc_14_0);
-        acc_14_1 = fma(vec4<f32>(s14.w), b3_1, acc_14_1);
-        var s15: vec4<f32>;
-        if TRANS_A { s15 = vec4<f32>(a4[(abase + (k + 0u) * M + ra15) >> 2u][ra15 & 3u], a4[(abase + (k + 1u) * M + ra15) >> 2u][ra15 & 3u], a4[(abase + (k + 2u) * M + ra15) >> 2u][ra15 & 3u], a4[(abase + (k + 3u) * M + ra15) >> 2u][ra15 & 3u]); } else { s15 = a4[(abase + ra15 * K + k) >> 2u]; }
-        acc_15_0 = fma(vec4<f32>(s15.x), b0_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.x), b0_1, acc_15_1);
-        acc_15_0 = fma(vec4<f32>(s15.y), b1_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.y), b1_1, acc_15_1);
-        acc_15_0 = fma(vec4<f32>(s15.z), b2_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.z), b2_1, acc_15_1);
-        acc_15_0 = fma(vec4<f32>(s15.w), b3_0, acc_15_0);
-        acc_15_1 = fma(vec4<f32>(s15.w), b3_1, acc_15_1);
-        var s16: vec4<f32>;
-        if TRANS_A { s16 = vec4<f32>(a4[(abase + (k + 0u) * M + ra16) >> 2u][ra16 & 3u], a4[(abase + (k + 1u) * M + ra16) >> 2u][ra16 & 3u], a4[(abase + (k + 2u) * M + ra16) >> 2u][ra16 & 3u], a4[(abase + (k + 3u) * M + ra16) >> 2u][ra16 & 3u]); } else { s16 = a4[(abase + ra16 * K + k) >> 2u]; }
-        acc_16_0 = fma(vec4<f32>(s16.x), b0_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.x), b0_1, acc_16_1);
-        acc_16_0 = fma(vec4<f32>(s16.y), b1_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.y), b1_1, acc_16_1);
-        acc_16_0 = fma(vec4<f32>(s16.z), b2_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.z), b2_1, acc_16_1);
-        acc_16_0 = fma(vec4<f32>(s16.w), b3_0, acc_16_0);
-        acc_16_1 = fma(vec4<f32>(s16.w), b3_1, acc_16_1);
-        var s17: vec4<f32>;
-        if TRANS_A { s17 = vec4<f32>(a4[(abase + (k + 0u) * M + ra17) >> 2u][ra17 & 3u], a4[(abase + (k + 1u) * M + ra17) >> 2u][ra17 & 3u], a4[(abase + (k + 2u) * M + ra17) >> 2u][ra17 & 3u], a4[(abase + (k + 3u) * M + ra17) >> 2u][ra17 & 3u]); } else { s17 = a4[(abase + ra17 * K + k) >> 2u]; }
-        acc_17_0 = fma(vec4<f32>(s17.x), b0_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.x), b0_1, acc_17_1);
-        acc_17_0 = fma(vec4<f32>(s17.y), b1_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.y), b1_1, acc_17_1);
-        acc_17_0 = fma(vec4<f32>(s17.z), b2_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.z), b2_1, acc_17_1);
-        acc_17_0 = fma(vec4<f32>(s17.w), b3_0, acc_17_0);
-        acc_17_1 = fma(vec4<f32>(s17.w), b3_1, acc_17_1);
-        var s18: vec4<f32>;
-        if TRANS_A { s18 = vec4<f32>(a4[(abase + (k + 0u) * M + ra18) >> 2u][ra18 & 3u], a4[(abase + (k + 1u) * M + ra18) >> 2u][ra18 & 3u], a4[(abase + (k + 2u) * M + ra18) >> 2u][ra18 & 3u], a4[(abase + (k + 3u) * M + ra18) >> 2u][ra18 & 3u]); } else { s18 = a4[(abase + ra18 * K + k) >> 2u]; }
-        acc_18_0 = fma(vec4<f32>(s18.x), b0_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.x), b0_1, acc_18_1);
-        acc_18_0 = fma(vec4<f32>(s18.y), b1_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.y), b1_1, acc_18_1);
-        acc_18_0 = fma(vec4<f32>(s18.z), b2_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.z), b2_1, acc_18_1);
-        acc_18_0 = fma(vec4<f32>(s18.w), b3_0, acc_18_0);
-        acc_18_1 = fma(vec4<f32>(s18.w), b3_1, acc_18_1);
-        var s19: vec4<f32>;
-        if TRANS_A { s19 = vec4<f32>(a4[(abase + (k + 0u) * M + ra19) >> 2u][ra19 & 3u], a4[(abase + (k + 1u) * M + ra19) >> 2u][ra19 & 3u], a4[(abase + (k + 2u) * M + ra19) >> 2u][ra19 & 3u], a4[(abase + (k + 3u) * M + ra19) >> 2u][ra19 & 3u]); } else { s19 = a4[(abase + ra19 * K + k) >> 2u]; }
-        acc_19_0 = fma(vec4<f32>(s19.x), b0_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.x), b0_1, acc_19_1);
-        acc_19_0 = fma(vec4<f32>(s19.y), b1_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.y), b1_1, acc_19_1);
-        acc_19_0 = fma(vec4<f32>(s19.z), b2_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.z), b2_1, acc_19_1);
-        acc_19_0 = fma(vec4<f32>(s19.w), b3_0, acc_19_0);
-        acc_19_1 = fma(vec4<f32>(s19.w), b3_1, acc_19_1);
-        var s20: vec4<f32>;
-        if TRANS_A { s20 = vec4<f32>(a4[(abase + (k + 0u) * M + ra20) >> 2u][ra20 & 3u], a4[(abase + (k + 1u) * M + ra20) >> 2u][ra20 & 3u], a4[(abase + (k + 2u) * M + ra20) >> 2u][ra20 & 3u], a4[(abase + (k + 3u) * M + ra20) >> 2u][ra20 & 3u]); } else { s20 = a4[(abase + ra20 * K + k) >> 2u]; }
-        acc_20_0 = fma(vec4<f32>(s20.x), b0_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.x), b0_1, acc_20_1);
-        acc_20_0 = fma(vec4<f32>(s20.y), b1_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.y), b1_1, acc_20_1);
-        acc_20_0 = fma(vec4<f32>(s20.z), b2_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.z), b2_1, acc_20_1);
-        acc_20_0 = fma(vec4<f32>(s20.w), b3_0, acc_20_0);
-        acc_20_1 = fma(vec4<f32>(s20.w), b3_1, acc_20_1);
-        var s21: vec4<f32>;
-        if TRANS_A { s21 = vec4<f32>(a4[(abase + (k + 0u) * M + ra21) >> 2u][ra21 & 3u], a4[(abase + (k + 1u) * M + ra21) >> 2u][ra21 & 3u], a4[(abase + (k + 2u) * M + ra21) >> 2u][ra21 & 3u], a4[(abase + (k + 3u) * M + ra21) >> 2u][ra21 & 3u]); } else { s21 = a4[(abase + ra21 * K + k) >> 2u]; }
-        acc_21_0 = fma(vec4<f32>(s21.x), b0_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.x), b0_1, acc_21_1);
-        acc_21_0 = fma(vec4<f32>(s21.y), b1_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.y), b1_1, acc_21_1);
-        acc_21_0 = fma(vec4<f32>(s21.z), b2_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.z), b2_1, acc_21_1);
-        acc_21_0 = fma(vec4<f32>(s21.w), b3_0, acc_21_0);
-        acc_21_1 = fma(vec4<f32>(s21.w), b3_1, acc_21_1);
-        var s22: vec4<f32>;
-        if TRANS_A { s22 = vec4<f32>(a4[(abase + (k + 0u) * M + ra22) >> 2u][ra22 & 3u], a4[(abase + (k + 1u) * M + ra22) >> 2u][ra22 & 3u], a4[(abase + (k + 2u) * M + ra22) >> 2u][ra22 & 3u], a4[(abase + (k + 3u) * M + ra22) >> 2u][ra22 & 3u]); } else { s22 = a4[(abase + ra22 * K + k) >> 2u]; }
-        acc_22_0 = fma(vec4<f32>(s22.x), b0_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.x), b0_1, acc_22_1);
-        acc_22_0 = fma(vec4<f32>(s22.y), b1_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.y), b1_1, acc_22_1);
-        acc_22_0 = fma(vec4<f32>(s22.z), b2_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.z), b2_1, acc_22_1);
-        acc_22_0 = fma(vec4<f32>(s22.w), b3_0, acc_22_0);
-        acc_22_1 = fma(vec4<f32>(s22.w), b3_1, acc_22_1);
-        var s23: vec4<f32>;
-        if TRANS_A { s23 = vec4<f32>(a4[(abase + (k + 0u) * M + ra23) >> 2u][ra23 & 3u], a4[(abase + (k + 1u) * M + ra23) >> 2u][ra23 & 3u], a4[(abase + (k + 2u) * M + ra23) >> 2u][ra23 & 3u], a4[(abase + (k + 3u) * M + ra23) >> 2u][ra23 & 3u]); } else { s23 = a4[(abase + ra23 * K + k) >> 2u]; }
-        acc_23_0 = fma(vec4<f32>(s23.x), b0_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.x), b0_1, acc_23_1);
-        acc_23_0 = fma(vec4<f32>(s23.y), b1_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.y), b1_1, acc_23_1);
-        acc_23_0 = fma(vec4<f32>(s23.z), b2_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.z), b2_1, acc_23_1);
-        acc_23_0 = fma(vec4<f32>(s23.w), b3_0, acc_23_0);
-        acc_23_1 = fma(vec4<f32>(s23.w), b3_1, acc_23_1);
-        var s24: vec4<f32>;
-        if TRANS_A { s24 = vec4<f32>(a4[(abase + (k + 0u) * M + ra24) >> 2u][ra24 & 3u], a4[(abase + (k + 1u) * M + ra24) >> 2u][ra24 & 3u], a4[(abase + (k + 2u) * M + ra24) >> 2u][ra24 & 3u], a4[(abase + (k + 3u) * M + ra24) >> 2u][ra24 & 3u]); } else { s24 = a4[(abase + ra24 * K + k) >> 2u]; }
-        acc_24_0 = fma(vec4<f32>(s24.x), b0_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.x), b0_1, acc_24_1);
-        acc_24_0 = fma(vec4<f32>(s24.y), b1_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.y), b1_1, acc_24_1);
-        acc_24_0 = fma(vec4<f32>(s24.z), b2_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.z), b2_1, acc_24_1);
-        acc_24_0 = fma(vec4<f32>(s24.w), b3_0, acc_24_0);
-        acc_24_1 = fma(vec4<f32>(s24.w), b3_1, acc_24_1);
-        var s25: vec4<f32>;
-        if TRANS_A { s25 = vec4<f32>(a4[(abase + (k + 0u) * M + ra25) >> 2u][ra25 & 3u], a4[(abase + (k + 1u) * M + ra25) >> 2u][ra25 & 3u], a4[(abase + (k + 2u) * M + ra25) >> 2u][ra25 & 3u], a4[(abase + (k + 3u) * M + ra25) >> 2u][ra25 & 3u]); } else { s25 = a4[(abase + ra25 * K + k) >> 2u]; }
-        acc_25_0 = fma(vec4<f32>(s25.x), b0_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.x), b0_1, acc_25_1);
-        acc_25_0 = fma(vec4<f32>(s25.y), b1_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.y), b1_1, acc_25_1);
-        acc_25_0 = fma(vec4<f32>(s25.z), b2_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.z), b2_1, acc_25_1);
-        acc_25_0 = fma(vec4<f32>(s25.w), b3_0, acc_25_0);
-        acc_25_1 = fma(vec4<f32>(s25.w), b3_1, acc_25_1);
-        var s26: vec4<f32>;
-        if TRANS_A { s26 = vec4<f32>(a4[(abase + (k + 0u) * M + ra26) >> 2u][ra26 & 3u], a4[(abase + (k + 1u) * M + ra26) >> 2u][ra26 & 3u], a4[(abase + (k + 2u) * M + ra26) >> 2u][ra26 & 3u], a4[(abase + (k + 3u) * M + ra26) >> 2u][ra26 & 3u]); } else { s26 = a4[(abase + ra26 * K + k) >> 2u]; }
-        acc_26_0 = fma(vec4<f32>(s26.x), b0_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.x), b0_1, acc_26_1);
-        acc_26_0 = fma(vec4<f32>(s26.y), b1_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.y), b1_1, acc_26_1);
-        acc_26_0 = fma(vec4<f32>(s26.z), b2_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.z), b2_1, acc_26_1);
-        acc_26_0 = fma(vec4<f32>(s26.w), b3_0, acc_26_0);
-        acc_26_1 = fma(vec4<f32>(s26.w), b3_1, acc_26_1);
-        var s27: vec4<f32>;
-        if TRANS_A { s27 = vec4<f32>(a4[(abase + (k + 0u) * M + ra27) >> 2u][ra27 & 3u], a4[(abase + (k + 1u) * M + ra27) >> 2u][ra27 & 3u], a4[(abase + (k + 2u) * M + ra27) >> 2u][ra27 & 3u], a4[(abase + (k + 3u) * M + ra27) >> 2u][ra27 & 3u]); } else { s27 = a4[(abase + ra27 * K + k) >> 2u]; }
-        acc_27_0 = fma(vec4<f32>(s27.x), b0_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.x), b0_1, acc_27_1);
-        acc_27_0 = fma(vec4<f32>(s27.y), b1_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.y), b1_1, acc_27_1);
-        acc_27_0 = fma(vec4<f32>(s27.z), b2_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.z), b2_1, acc_27_1);
-        acc_27_0 = fma(vec4<f32>(s27.w), b3_0, acc_27_0);
-        acc_27_1 = fma(vec4<f32>(s27.w), b3_1, acc_27_1);
-        var s28: vec4<f32>;
-        if TRANS_A { s28 = vec4<f32>(a4[(abase + (k + 0u) * M + ra28) >> 2u][ra28 & 3u], a4[(abase + (k + 1u) * M + ra28) >> 2u][ra28 & 3u], a4[(abase + (k + 2u) * M + ra28) >> 2u][ra28 & 3u], a4[(abase + (k + 3u) * M + ra28) >> 2u][ra28 & 3u]); } else { s28 = a4[(abase + ra28 * K + k) >> 2u]; }
-        acc_28_0 = fma(vec4<f32>(s28.x), b0_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.x), b0_1, acc_28_1);
-        acc_28_0 = fma(vec4<f32>(s28.y), b1_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.y), b1_1, acc_28_1);
-        acc_28_0 = fma(vec4<f32>(s28.z), b2_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.z), b2_1, acc_28_1);
-        acc_28_0 = fma(vec4<f32>(s28.w), b3_0, acc_28_0);
-        acc_28_1 = fma(vec4<f32>(s28.w), b3_1, acc_28_1);
-        var s29: vec4<f32>;
-        if TRANS_A { s29 = vec4<f32>(a4[(abase + (k + 0u) * M + ra29) >> 2u][ra29 & 3u], a4[(abase + (k + 1u) * M + ra29) >> 2u][ra29 & 3u], a4[(abase + (k + 2u) * M + ra29) >> 2u][ra29 & 3u], a4[(abase + (k + 3u) * M + ra29) >> 2u][ra29 & 3u]); } else { s29 = a4[(abase + ra29 * K + k) >> 2u]; }
-        acc_29_0 = fma(vec4<f32>(s29.x), b0_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.x), b0_1, acc_29_1);
-        acc_29_0 = fma(vec4<f32>(s29.y), b1_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.y), b1_1, acc_29_1);
-        acc_29_0 = fma(vec4<f32>(s29.z), b2_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.z), b2_1, acc_29_1);
-        acc_29_0 = fma(vec4<f32>(s29.w), b3_0, acc_29_0);
-        acc_29_1 = fma(vec4<f32>(s29.w), b3_1, acc_29_1);
-        var s30: vec4<f32>;
-        if TRANS_A { s30 = vec4<f32>(a4[(abase + (k + 0u) * M + ra30) >> 2u][ra30 & 3u], a4[(abase + (k + 1u) * M + ra30) >> 2u][ra30 & 3u], a4[(abase + (k + 2u) * M + ra30) >> 2u][ra30 & 3u], a4[(abase + (k + 3u) * M + ra30) >> 2u][ra30 & 3u]); } else { s30 = a4[(abase + ra30 * K + k) >> 2u]; }
-        acc_30_0 = fma(vec4<f32>(s30.x), b0_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.x), b0_1, acc_30_1);
-        acc_30_0 = fma(vec4<f32>(s30.y), b1_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.y), b1_1, acc_30_1);
-        acc_30_0 = fma(vec4<f32>(s30.z), b2_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.z), b2_1, acc_30_1);
-        acc_30_0 = fma(vec4<f32>(s30.w), b3_0, acc_30_0);
-        acc_30_1 = fma(vec4<f32>(s30.w), b3_1, acc_30_1);
-        var s31: vec4<f32>;
-        if TRANS_A { s31 = vec4<f32>(a4[(abase + (k + 0u) * M + ra31) >> 2u][ra31 & 3u], a4[(abase + (k + 1u) * M + ra31) >> 2u][ra31 & 3u], a4[(abase + (k + 2u) * M + ra31) >> 2u][ra31 & 3u], a4[(abase + (k + 3u) * M + ra31) >> 2u][ra31 & 3u]); } else { s31 = a4[(abase + ra31 * K + k) >> 2u]; }
-        acc_31_0 = fma(vec4<f32>(s31.x), b0_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.x), b0_1, acc_31_1);
-        acc_31_0 = fma(vec4<f32>(s31.y), b1_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.y), b1_1, acc_31_1);
-        acc_31_0 = fma(vec4<f32>(s31.z), b2_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.z), b2_1, acc_31_1);
-        acc_31_0 = fma(vec4<f32>(s31.w), b3_0, acc_31_0);
-        acc_31_1 = fma(vec4<f32>(s31.w), b3_1, acc_31_1);
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra0) >> 2u)[ra0 & 3u], la_buf((abase + (k + 1u) * M + ra0) >> 2u)[ra0 & 3u], la_buf((abase + (k + 2u) * M + ra0) >> 2u)[ra0 & 3u], la_buf((abase + (k + 3u) * M + ra0) >> 2u)[ra0 & 3u]); } else { s0_0 = la_buf((abase + ra0 * K + k) >> 2u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.x), b00_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.y), b01_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.z), b02_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.w), b03_1, acc_0_1);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra1) >> 2u)[ra1 & 3u], la_buf((abase + (k + 1u) * M + ra1) >> 2u)[ra1 & 3u], la_buf((abase + (k + 2u) * M + ra1) >> 2u)[ra1 & 3u], la_buf((abase + (k + 3u) * M + ra1) >> 2u)[ra1 & 3u]); } else { s0_1 = la_buf((abase + ra1 * K + k) >> 2u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.x), b00_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.y), b01_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.z), b02_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.w), b03_1, acc_1_1);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra2) >> 2u)[ra2 & 3u], la_buf((abase + (k + 1u) * M + ra2) >> 2u)[ra2 & 3u], la_buf((abase + (k + 2u) * M + ra2) >> 2u)[ra2 & 3u], la_buf((abase + (k + 3u) * M + ra2) >> 2u)[ra2 & 3u]); } else { s0_2 = la_buf((abase + ra2 * K + k) >> 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.x), b00_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.y), b01_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.z), b02_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.w), b03_1, acc_2_1);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra3) >> 2u)[ra3 & 3u], la_buf((abase + (k + 1u) * M + ra3) >> 2u)[ra3 & 3u], la_buf((abase + (k + 2u) * M + ra3) >> 2u)[ra3 & 3u], la_buf((abase + (k + 3u) * M + ra3) >> 2u)[ra3 & 3u]); } else { s0_3 = la_buf((abase + ra3 * K + k) >> 2u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.x), b00_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.y), b01_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.z), b02_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.w), b03_1, acc_3_1);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra4) >> 2u)[ra4 & 3u], la_buf((abase + (k + 1u) * M + ra4) >> 2u)[ra4 & 3u], la_buf((abase + (k + 2u) * M + ra4) >> 2u)[ra4 & 3u], la_buf((abase + (k + 3u) * M + ra4) >> 2u)[ra4 & 3u]); } else { s0_4 = la_buf((abase + ra4 * K + k) >> 2u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.x), b00_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.y), b01_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.z), b02_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.w), b03_1, acc_4_1);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra5) >> 2u)[ra5 & 3u], la_buf((abase + (k + 1u) * M + ra5) >> 2u)[ra5 & 3u], la_buf((abase + (k + 2u) * M + ra5) >> 2u)[ra5 & 3u], la_buf((abase + (k + 3u) * M + ra5) >> 2u)[ra5 & 3u]); } else { s0_5 = la_buf((abase + ra5 * K + k) >> 2u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.x), b00_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.y), b01_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.z), b02_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.w), b03_1, acc_5_1);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra6) >> 2u)[ra6 & 3u], la_buf((abase + (k + 1u) * M + ra6) >> 2u)[ra6 & 3u], la_buf((abase + (k + 2u) * M + ra6) >> 2u)[ra6 & 3u], la_buf((abase + (k + 3u) * M + ra6) >> 2u)[ra6 & 3u]); } else { s0_6 = la_buf((abase + ra6 * K + k) >> 2u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.x), b00_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.y), b01_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.z), b02_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.w), b03_1, acc_6_1);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra7) >> 2u)[ra7 & 3u], la_buf((abase + (k + 1u) * M + ra7) >> 2u)[ra7 & 3u], la_buf((abase + (k + 2u) * M + ra7) >> 2u)[ra7 & 3u], la_buf((abase + (k + 3u) * M + ra7) >> 2u)[ra7 & 3u]); } else { s0_7 = la_buf((abase + ra7 * K + k) >> 2u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.x), b00_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.y), b01_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.z), b02_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.w), b03_1, acc_7_1);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra8) >> 2u)[ra8 & 3u], la_buf((abase + (k + 1u) * M + ra8) >> 2u)[ra8 & 3u], la_buf((abase + (k + 2u) * M + ra8) >> 2u)[ra8 & 3u], la_buf((abase + (k + 3u) * M + ra8) >> 2u)[ra8 & 3u]); } else { s0_8 = la_buf((abase + ra8 * K + k) >> 2u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.x), b00_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.y), b01_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.z), b02_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.w), b03_1, acc_8_1);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra9) >> 2u)[ra9 & 3u], la_buf((abase + (k + 1u) * M + ra9) >> 2u)[ra9 & 3u], la_buf((abase + (k + 2u) * M + ra9) >> 2u)[ra9 & 3u], la_buf((abase + (k + 3u) * M + ra9) >> 2u)[ra9 & 3u]); } else { s0_9 = la_buf((abase + ra9 * K + k) >> 2u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.x), b00_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.y), b01_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.z), b02_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.w), b03_1, acc_9_1);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra10) >> 2u)[ra10 & 3u], la_buf((abase + (k + 1u) * M + ra10) >> 2u)[ra10 & 3u], la_buf((abase + (k + 2u) * M + ra10) >> 2u)[ra10 & 3u], la_buf((abase + (k + 3u) * M + ra10) >> 2u)[ra10 & 3u]); } else { s0_10 = la_buf((abase + ra10 * K + k) >> 2u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.x), b00_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.y), b01_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.z), b02_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.w), b03_1, acc_10_1);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra11) >> 2u)[ra11 & 3u], la_buf((abase + (k + 1u) * M + ra11) >> 2u)[ra11 & 3u], la_buf((abase + (k + 2u) * M + ra11) >> 2u)[ra11 & 3u], la_buf((abase + (k + 3u) * M + ra11) >> 2u)[ra11 & 3u]); } else { s0_11 = la_buf((abase + ra11 * K + k) >> 2u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.x), b00_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.y), b01_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.z), b02_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.w), b03_1, acc_11_1);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra12) >> 2u)[ra12 & 3u], la_buf((abase + (k + 1u) * M + ra12) >> 2u)[ra12 & 3u], la_buf((abase + (k + 2u) * M + ra12) >> 2u)[ra12 & 3u], la_buf((abase + (k + 3u) * M + ra12) >> 2u)[ra12 & 3u]); } else { s0_12 = la_buf((abase + ra12 * K + k) >> 2u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.x), b00_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.y), b01_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.z), b02_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.w), b03_1, acc_12_1);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra13) >> 2u)[ra13 & 3u], la_buf((abase + (k + 1u) * M + ra13) >> 2u)[ra13 & 3u], la_buf((abase + (k + 2u) * M + ra13) >> 2u)[ra13 & 3u], la_buf((abase + (k + 3u) * M + ra13) >> 2u)[ra13 & 3u]); } else { s0_13 = la_buf((abase + ra13 * K + k) >> 2u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.x), b00_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.y), b01_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.z), b02_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.w), b03_1, acc_13_1);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra14) >> 2u)[ra14 & 3u], la_buf((abase + (k + 1u) * M + ra14) >> 2u)[ra14 & 3u], la_buf((abase + (k + 2u) * M + ra14) >> 2u)[ra14 & 3u], la_buf((abase + (k + 3u) * M + ra14) >> 2u)[ra14 & 3u]); } else { s0_14 = la_buf((abase + ra14 * K + k) >> 2u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.x), b00_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.y), b01_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.z), b02_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.w), b03_1, acc_14_1);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra15) >> 2u)[ra15 & 3u], la_buf((abase + (k + 1u) * M + ra15) >> 2u)[ra15 & 3u], la_buf((abase + (k + 2u) * M + ra15) >> 2u)[ra15 & 3u], la_buf((abase + (k + 3u) * M + ra15) >> 2u)[ra15 & 3u]); } else { s0_15 = la_buf((abase + ra15 * K + k) >> 2u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.x), b00_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.y), b01_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.z), b02_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.w), b03_1, acc_15_1);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra16) >> 2u)[ra16 & 3u], la_buf((abase + (k + 1u) * M + ra16) >> 2u)[ra16 & 3u], la_buf((abase + (k + 2u) * M + ra16) >> 2u)[ra16 & 3u], la_buf((abase + (k + 3u) * M + ra16) >> 2u)[ra16 & 3u]); } else { s0_16 = la_buf((abase + ra16 * K + k) >> 2u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.x), b00_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.y), b01_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.z), b02_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.w), b03_1, acc_16_1);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra17) >> 2u)[ra17 & 3u], la_buf((abase + (k + 1u) * M + ra17) >> 2u)[ra17 & 3u], la_buf((abase + (k + 2u) * M + ra17) >> 2u)[ra17 & 3u], la_buf((abase + (k + 3u) * M + ra17) >> 2u)[ra17 & 3u]); } else { s0_17 = la_buf((abase + ra17 * K + k) >> 2u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.x), b00_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.y), b01_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.z), b02_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.w), b03_1, acc_17_1);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra18) >> 2u)[ra18 & 3u], la_buf((abase + (k + 1u) * M + ra18) >> 2u)[ra18 & 3u], la_buf((abase + (k + 2u) * M + ra18) >> 2u)[ra18 & 3u], la_buf((abase + (k + 3u) * M + ra18) >> 2u)[ra18 & 3u]); } else { s0_18 = la_buf((abase + ra18 * K + k) >> 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.x), b00_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.y), b01_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.z), b02_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.w), b03_1, acc_18_1);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra19) >> 2u)[ra19 & 3u], la_buf((abase + (k + 1u) * M + ra19) >> 2u)[ra19 & 3u], la_buf((abase + (k + 2u) * M + ra19) >> 2u)[ra19 & 3u], la_buf((abase + (k + 3u) * M + ra19) >> 2u)[ra19 & 3u]); } else { s0_19 = la_buf((abase + ra19 * K + k) >> 2u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.x), b00_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.y), b01_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.z), b02_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.w), b03_1, acc_19_1);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra20) >> 2u)[ra20 & 3u], la_buf((abase + (k + 1u) * M + ra20) >> 2u)[ra20 & 3u], la_buf((abase + (k + 2u) * M + ra20) >> 2u)[ra20 & 3u], la_buf((abase + (k + 3u) * M + ra20) >> 2u)[ra20 & 3u]); } else { s0_20 = la_buf((abase + ra20 * K + k) >> 2u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.x), b00_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.y), b01_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.z), b02_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.w), b03_1, acc_20_1);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra21) >> 2u)[ra21 & 3u], la_buf((abase + (k + 1u) * M + ra21) >> 2u)[ra21 & 3u], la_buf((abase + (k + 2u) * M + ra21) >> 2u)[ra21 & 3u], la_buf((abase + (k + 3u) * M + ra21) >> 2u)[ra21 & 3u]); } else { s0_21 = la_buf((abase + ra21 * K + k) >> 2u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.x), b00_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.y), b01_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.z), b02_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.w), b03_1, acc_21_1);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra22) >> 2u)[ra22 & 3u], la_buf((abase + (k + 1u) * M + ra22) >> 2u)[ra22 & 3u], la_buf((abase + (k + 2u) * M + ra22) >> 2u)[ra22 & 3u], la_buf((abase + (k + 3u) * M + ra22) >> 2u)[ra22 & 3u]); } else { s0_22 = la_buf((abase + ra22 * K + k) >> 2u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.x), b00_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.y), b01_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.z), b02_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.w), b03_1, acc_22_1);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra23) >> 2u)[ra23 & 3u], la_buf((abase + (k + 1u) * M + ra23) >> 2u)[ra23 & 3u], la_buf((abase + (k + 2u) * M + ra23) >> 2u)[ra23 & 3u], la_buf((abase + (k + 3u) * M + ra23) >> 2u)[ra23 & 3u]); } else { s0_23 = la_buf((abase + ra23 * K + k) >> 2u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.x), b00_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.y), b01_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.z), b02_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.w), b03_1, acc_23_1);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra24) >> 2u)[ra24 & 3u], la_buf((abase + (k + 1u) * M + ra24) >> 2u)[ra24 & 3u], la_buf((abase + (k + 2u) * M + ra24) >> 2u)[ra24 & 3u], la_buf((abase + (k + 3u) * M + ra24) >> 2u)[ra24 & 3u]); } else { s0_24 = la_buf((abase + ra24 * K + k) >> 2u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.x), b00_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.y), b01_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.z), b02_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.w), b03_1, acc_24_1);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra25) >> 2u)[ra25 & 3u], la_buf((abase + (k + 1u) * M + ra25) >> 2u)[ra25 & 3u], la_buf((abase + (k + 2u) * M + ra25) >> 2u)[ra25 & 3u], la_buf((abase + (k + 3u) * M + ra25) >> 2u)[ra25 & 3u]); } else { s0_25 = la_buf((abase + ra25 * K + k) >> 2u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.x), b00_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.y), b01_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.z), b02_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.w), b03_1, acc_25_1);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra26) >> 2u)[ra26 & 3u], la_buf((abase + (k + 1u) * M + ra26) >> 2u)[ra26 & 3u], la_buf((abase + (k + 2u) * M + ra26) >> 2u)[ra26 & 3u], la_buf((abase + (k + 3u) * M + ra26) >> 2u)[ra26 & 3u]); } else { s0_26 = la_buf((abase + ra26 * K + k) >> 2u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.x), b00_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.y), b01_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.z), b02_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.w), b03_1, acc_26_1);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra27) >> 2u)[ra27 & 3u], la_buf((abase + (k + 1u) * M + ra27) >> 2u)[ra27 & 3u], la_buf((abase + (k + 2u) * M + ra27) >> 2u)[ra27 & 3u], la_buf((abase + (k + 3u) * M + ra27) >> 2u)[ra27 & 3u]); } else { s0_27 = la_buf((abase + ra27 * K + k) >> 2u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.x), b00_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.y), b01_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.z), b02_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.w), b03_1, acc_27_1);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra28) >> 2u)[ra28 & 3u], la_buf((abase + (k + 1u) * M + ra28) >> 2u)[ra28 & 3u], la_buf((abase + (k + 2u) * M + ra28) >> 2u)[ra28 & 3u], la_buf((abase + (k + 3u) * M + ra28) >> 2u)[ra28 & 3u]); } else { s0_28 = la_buf((abase + ra28 * K + k) >> 2u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.x), b00_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.y), b01_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.z), b02_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.w), b03_1, acc_28_1);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra29) >> 2u)[ra29 & 3u], la_buf((abase + (k + 1u) * M + ra29) >> 2u)[ra29 & 3u], la_buf((abase + (k + 2u) * M + ra29) >> 2u)[ra29 & 3u], la_buf((abase + (k + 3u) * M + ra29) >> 2u)[ra29 & 3u]); } else { s0_29 = la_buf((abase + ra29 * K + k) >> 2u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.x), b00_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.y), b01_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.z), b02_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.w), b03_1, acc_29_1);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra30) >> 2u)[ra30 & 3u], la_buf((abase + (k + 1u) * M + ra30) >> 2u)[ra30 & 3u], la_buf((abase + (k + 2u) * M + ra30) >> 2u)[ra30 & 3u], la_buf((abase + (k + 3u) * M + ra30) >> 2u)[ra30 & 3u]); } else { s0_30 = la_buf((abase + ra30 * K + k) >> 2u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.x), b00_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.y), b01_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.z), b02_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.w), b03_1, acc_30_1);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(la_buf((abase + (k + 0u) * M + ra31) >> 2u)[ra31 & 3u], la_buf((abase + (k + 1u) * M + ra31) >> 2u)[ra31 & 3u], la_buf((abase + (k + 2u) * M + ra31) >> 2u)[ra31 & 3u], la_buf((abase + (k + 3u) * M + ra31) >> 2u)[ra31 & 3u]); } else { s0_31 = la_buf((abase + ra31 * K + k) >> 2u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.x), b00_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.y), b01_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.z), b02_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.w), b03_1, acc_31_1);
+    }
+    var bv0 = vec4<f32>(0.0);
+    if BIAS { bv0 = ldbias(nq0, N); }
+    var bv1 = vec4<f32>(0.0);
+    if BIAS { bv1 = ldbias(nq1, N); }
+    if m0 + 0u < M && nq0 < N { st(cbase + (m0 + 0u) * N + nq0, N - nq0, act4(acc_0_0 + bv0)); }
+    if m0 + 0u < M && nq1 < N { st(cbase + (m0 + 0u) * N + nq1, N - nq1, act4(acc_0_1 + bv1)); }
+    if m0 + 1u < M && nq0 < N { st(cbase + (m0 + 1u) * N + nq0, N - nq0, act4(acc_1_0 + bv0)); }
+    if m0 + 1u < M && nq1 < N { st(cbase + (m0 + 1u) * N + nq1, N - nq1, act4(acc_1_1 + bv1)); }
+    if m0 + 2u < M && nq0 < N { st(cbase + (m0 + 2u) * N + nq0, N - nq0, act4(acc_2_0 + bv0)); }
+    if m0 + 2u < M && nq1 < N { st(cbase + (m0 + 2u) * N + nq1, N - nq1, act4(acc_2_1 + bv1)); }
+    if m0 + 3u < M && nq0 < N { st(cbase + (m0 + 3u) * N + nq0, N - nq0, act4(acc_3_0 + bv0)); }
+    if m0 + 3u < M && nq1 < N { st(cbase + (m0 + 3u) * N + nq1, N - nq1, act4(acc_3_1 + bv1)); }
+    if m0 + 4u < M && nq0 < N { st(cbase + (m0 + 4u) * N + nq0, N - nq0, act4(acc_4_0 + bv0)); }
+    if m0 + 4u < M && nq1 < N { st(cbase + (m0 + 4u) * N + nq1, N - nq1, act4(acc_4_1 + bv1)); }
+    if m0 + 5u < M && nq0 < N { st(cbase + (m0 + 5u) * N + nq0, N - nq0, act4(acc_5_0 + bv0)); }
+    if m0 + 5u < M && nq1 < N { st(cbase + (m0 + 5u) * N + nq1, N - nq1, act4(acc_5_1 + bv1)); }
+    if m0 + 6u < M && nq0 < N { st(cbase + (m0 + 6u) * N + nq0, N - nq0, act4(acc_6_0 + bv0)); }
+    if m0 + 6u < M && nq1 < N { st(cbase + (m0 + 6u) * N + nq1, N - nq1, act4(acc_6_1 + bv1)); }
+    if m0 + 7u < M && nq0 < N { st(cbase + (m0 + 7u) * N + nq0, N - nq0, act4(acc_7_0 + bv0)); }
+    if m0 + 7u < M && nq1 < N { st(cbase + (m0 + 7u) * N + nq1, N - nq1, act4(acc_7_1 + bv1)); }
+    if m0 + 8u < M && nq0 < N { st(cbase + (m0 + 8u) * N + nq0, N - nq0, act4(acc_8_0 + bv0)); }
+    if m0 + 8u < M && nq1 < N { st(cbase + (m0 + 8u) * N + nq1, N - nq1, act4(acc_8_1 + bv1)); }
+    if m0 + 9u < M && nq0 < N { st(cbase + (m0 + 9u) * N + nq0, N - nq0, act4(acc_9_0 + bv0)); }
+    if m0 + 9u < M && nq1 < N { st(cbase + (m0 + 9u) * N + nq1, N - nq1, act4(acc_9_1 + bv1)); }
+    if m0 + 10u < M && nq0 < N { st(cbase + (m0 + 10u) * N + nq0, N - nq0, act4(acc_10_0 + bv0)); }
+    if m0 + 10u < M && nq1 < N { st(cbase + (m0 + 10u) * N + nq1, N - nq1, act4(acc_10_1 + bv1)); }
+    if m0 + 11u < M && nq0 < N { st(cbase + (m0 + 11u) * N + nq0, N - nq0, act4(acc_11_0 + bv0)); }
+    if m0 + 11u < M && nq1 < N { st(cbase + (m0 + 11u) * N + nq1, N - nq1, act4(acc_11_1 + bv1)); }
+    if m0 + 12u < M && nq0 < N { st(cbase + (m0 + 12u) * N + nq0, N - nq0, act4(acc_12_0 + bv0)); }
+    if m0 + 12u < M && nq1 < N { st(cbase + (m0 + 12u) * N + nq1, N - nq1, act4(acc_12_1 + bv1)); }
+    if m0 + 13u < M && nq0 < N { st(cbase + (m0 + 13u) * N + nq0, N - nq0, act4(acc_13_0 + bv0)); }
+    if m0 + 13u < M && nq1 < N { st(cbase + (m0 + 13u) * N + nq1, N - nq1, act4(acc_13_1 + bv1)); }
+    if m0 + 14u < M && nq0 < N { st(cbase + (m0 + 14u) * N + nq0, N - nq0, act4(acc_14_0 + bv0)); }
+    if m0 + 14u < M && nq1 < N { st(cbase + (m0 + 14u) * N + nq1, N - nq1, act4(acc_14_1 + bv1)); }
+    if m0 + 15u < M && nq0 < N { st(cbase + (m0 + 15u) * N + nq0, N - nq0, act4(acc_15_0 + bv0)); }
+    if m0 + 15u < M && nq1 < N { st(cbase + (m0 + 15u) * N + nq1, N - nq1, act4(acc_15_1 + bv1)); }
+    if m0 + 16u < M && nq0 < N { st(cbase + (m0 + 16u) * N + nq0, N - nq0, act4(acc_16_0 + bv0)); }
+    if m0 + 16u < M && nq1 < N { st(cbase + (m0 + 16u) * N + nq1, N - nq1, act4(acc_16_1 + bv1)); }
+    if m0 + 17u < M && nq0 < N { st(cbase + (m0 + 17u) * N + nq0, N - nq0, act4(acc_17_0 + bv0)); }
+    if m0 + 17u < M && nq1 < N { st(cbase + (m0 + 17u) * N + nq1, N - nq1, act4(acc_17_1 + bv1)); }
+    if m0 + 18u < M && nq0 < N { st(cbase + (m0 + 18u) * N + nq0, N - nq0, act4(acc_18_0 + bv0)); }
+    if m0 + 18u < M && nq1 < N { st(cbase + (m0 + 18u) * N + nq1, N - nq1, act4(acc_18_1 + bv1)); }
+    if m0 + 19u < M && nq0 < N { st(cbase + (m0 + 19u) * N + nq0, N - nq0, act4(acc_19_0 + bv0)); }
+    if m0 + 19u < M && nq1 < N { st(cbase + (m0 + 19u) * N + nq1, N - nq1, act4(acc_19_1 + bv1)); }
+    if m0 + 20u < M && nq0 < N { st(cbase + (m0 + 20u) * N + nq0, N - nq0, act4(acc_20_0 + bv0)); }
+    if m0 + 20u < M && nq1 < N { st(cbase + (m0 + 20u) * N + nq1, N - nq1, act4(acc_20_1 + bv1)); }
+    if m0 + 21u < M && nq0 < N { st(cbase + (m0 + 21u) * N + nq0, N - nq0, act4(acc_21_0 + bv0)); }
+    if m0 + 21u < M && nq1 < N { st(cbase + (m0 + 21u) * N + nq1, N - nq1, act4(acc_21_1 + bv1)); }
+    if m0 + 22u < M && nq0 < N { st(cbase + (m0 + 22u) * N + nq0, N - nq0, act4(acc_22_0 + bv0)); }
+    if m0 + 22u < M && nq1 < N { st(cbase + (m0 + 22u) * N + nq1, N - nq1, act4(acc_22_1 + bv1)); }
+    if m0 + 23u < M && nq0 < N { st(cbase + (m0 + 23u) * N + nq0, N - nq0, act4(acc_23_0 + bv0)); }
+    if m0 + 23u < M && nq1 < N { st(cbase + (m0 + 23u) * N + nq1, N - nq1, act4(acc_23_1 + bv1)); }
+    if m0 + 24u < M && nq0 < N { st(cbase + (m0 + 24u) * N + nq0, N - nq0, act4(acc_24_0 + bv0)); }
+    if m0 + 24u < M && nq1 < N { st(cbase + (m0 + 24u) * N + nq1, N - nq1, act4(acc_24_1 + bv1)); }
+    if m0 + 25u < M && nq0 < N { st(cbase + (m0 + 25u) * N + nq0, N - nq0, act4(acc_25_0 + bv0)); }
+    if m0 + 25u < M && nq1 < N { st(cbase + (m0 + 25u) * N + nq1, N - nq1, act4(acc_25_1 + bv1)); }
+    if m0 + 26u < M && nq0 < N { st(cbase + (m0 + 26u) * N + nq0, N - nq0, act4(acc_26_0 + bv0)); }
+    if m0 + 26u < M && nq1 < N { st(cbase + (m0 + 26u) * N + nq1, N - nq1, act4(acc_26_1 + bv1)); }
+    if m0 + 27u < M && nq0 < N { st(cbase + (m0 + 27u) * N + nq0, N - nq0, act4(acc_27_0 + bv0)); }
+    if m0 + 27u < M && nq1 < N { st(cbase + (m0 + 27u) * N + nq1, N - nq1, act4(acc_27_1 + bv1)); }
+    if m0 + 28u < M && nq0 < N { st(cbase + (m0 + 28u) * N + nq0, N - nq0, act4(acc_28_0 + bv0)); }
+    if m0 + 28u < M && nq1 < N { st(cbase + (m0 + 28u) * N + nq1, N - nq1, act4(acc_28_1 + bv1)); }
+    if m0 + 29u < M && nq0 < N { st(cbase + (m0 + 29u) * N + nq0, N - nq0, act4(acc_29_0 + bv0)); }
+    if m0 + 29u < M && nq1 < N { st(cbase + (m0 + 29u) * N + nq1, N - nq1, act4(acc_29_1 + bv1)); }
+    if m0 + 30u < M && nq0 < N { st(cbase + (m0 + 30u) * N + nq0, N - nq0, act4(acc_30_0 + bv0)); }
+    if m0 + 30u < M && nq1 < N { st(cbase + (m0 + 30u) * N + nq1, N - nq1, act4(acc_30_1 + bv1)); }
+    if m0 + 31u < M && nq0 < N { st(cbase + (m0 + 31u) * N + nq0, N - nq0, act4(acc_31_0 + bv0)); }
+    if m0 + 31u < M && nq1 < N { st(cbase + (m0 + 31u) * N + nq1, N - nq1, act4(acc_31_1 + bv1)); }
+}
+
+// 32 x 64 tile per workgroup of 8 lanes (A by uniform-address loads), A and B from textures
+@compute @workgroup_size(8)
+fn mm_ut_32x64(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let M = prm(0u); let N = prm(1u); let K = prm(2u);
+    let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;
+    let m0 = wid.y * 32u; let n0 = wid.x * 64u;
+    let nq0 = n0 + 0u + 4u * l;
+    let nc0 = min(nq0, max(N, 4u) - 4u);
+    let nq1 = n0 + 32u + 4u * l;
+    let nc1 = min(nq1, max(N, 4u) - 4u);
+    let ra0 = min(m0 + 0u, M - 1u);
+    let ra1 = min(m0 + 1u, M - 1u);
+    let ra2 = min(m0 + 2u, M - 1u);
+    let ra3 = min(m0 + 3u, M - 1u);
+    let ra4 = min(m0 + 4u, M - 1u);
+    let ra5 = min(m0 + 5u, M - 1u);
+    let ra6 = min(m0 + 6u, M - 1u);
+    let ra7 = min(m0 + 7u, M - 1u);
+    let ra8 = min(m0 + 8u, M - 1u);
+    let ra9 = min(m0 + 9u, M - 1u);
+    let ra10 = min(m0 + 10u, M - 1u);
+    let ra11 = min(m0 + 11u, M - 1u);
+    let ra12 = min(m0 + 12u, M - 1u);
+    let ra13 = min(m0 + 13u, M - 1u);
+    let ra14 = min(m0 + 14u, M - 1u);
+    let ra15 = min(m0 + 15u, M - 1u);
+    let ra16 = min(m0 + 16u, M - 1u);
+    let ra17 = min(m0 + 17u, M - 1u);
+    let ra18 = min(m0 + 18u, M - 1u);
+    let ra19 = min(m0 + 19u, M - 1u);
+    let ra20 = min(m0 + 20u, M - 1u);
+    let ra21 = min(m0 + 21u, M - 1u);
+    let ra22 = min(m0 + 22u, M - 1u);
+    let ra23 = min(m0 + 23u, M - 1u);
+    let ra24 = min(m0 + 24u, M - 1u);
+    let ra25 = min(m0 + 25u, M - 1u);
+    let ra26 = min(m0 + 26u, M - 1u);
+    let ra27 = min(m0 + 27u, M - 1u);
+    let ra28 = min(m0 + 28u, M - 1u);
+    let ra29 = min(m0 + 29u, M - 1u);
+    let ra30 = min(m0 + 30u, M - 1u);
+    let ra31 = min(m0 + 31u, M - 1u);
+    var acc_0_0 = vec4<f32>(0.0);
+    var acc_0_1 = vec4<f32>(0.0);
+    var acc_1_0 = vec4<f32>(0.0);
+    var acc_1_1 = vec4<f32>(0.0);
+    var acc_2_0 = vec4<f32>(0.0);
+    var acc_2_1 = vec4<f32>(0.0);
+    var acc_3_0 = vec4<f32>(0.0);
+    var acc_3_1 = vec4<f32>(0.0);
+    var acc_4_0 = vec4<f32>(0.0);
+    var acc_4_1 = vec4<f32>(0.0);
+    var acc_5_0 = vec4<f32>(0.0);
+    var acc_5_1 = vec4<f32>(0.0);
+    var acc_6_0 = vec4<f32>(0.0);
+    var acc_6_1 = vec4<f32>(0.0);
+    var acc_7_0 = vec4<f32>(0.0);
+    var acc_7_1 = vec4<f32>(0.0);
+    var acc_8_0 = vec4<f32>(0.0);
+    var acc_8_1 = vec4<f32>(0.0);
+    var acc_9_0 = vec4<f32>(0.0);
+    var acc_9_1 = vec4<f32>(0.0);
+    var acc_10_0 = vec4<f32>(0.0);
+    var acc_10_1 = vec4<f32>(0.0);
+    var acc_11_0 = vec4<f32>(0.0);
+    var acc_11_1 = vec4<f32>(0.0);
+    var acc_12_0 = vec4<f32>(0.0);
+    var acc_12_1 = vec4<f32>(0.0);
+    var acc_13_0 = vec4<f32>(0.0);
+    var acc_13_1 = vec4<f32>(0.0);
+    var acc_14_0 = vec4<f32>(0.0);
+    var acc_14_1 = vec4<f32>(0.0);
+    var acc_15_0 = vec4<f32>(0.0);
+    var acc_15_1 = vec4<f32>(0.0);
+    var acc_16_0 = vec4<f32>(0.0);
+    var acc_16_1 = vec4<f32>(0.0);
+    var acc_17_0 = vec4<f32>(0.0);
+    var acc_17_1 = vec4<f32>(0.0);
+    var acc_18_0 = vec4<f32>(0.0);
+    var acc_18_1 = vec4<f32>(0.0);
+    var acc_19_0 = vec4<f32>(0.0);
+    var acc_19_1 = vec4<f32>(0.0);
+    var acc_20_0 = vec4<f32>(0.0);
+    var acc_20_1 = vec4<f32>(0.0);
+    var acc_21_0 = vec4<f32>(0.0);
+    var acc_21_1 = vec4<f32>(0.0);
+    var acc_22_0 = vec4<f32>(0.0);
+    var acc_22_1 = vec4<f32>(0.0);
+    var acc_23_0 = vec4<f32>(0.0);
+    var acc_23_1 = vec4<f32>(0.0);
+    var acc_24_0 = vec4<f32>(0.0);
+    var acc_24_1 = vec4<f32>(0.0);
+    var acc_25_0 = vec4<f32>(0.0);
+    var acc_25_1 = vec4<f32>(0.0);
+    var acc_26_0 = vec4<f32>(0.0);
+    var acc_26_1 = vec4<f32>(0.0);
+    var acc_27_0 = vec4<f32>(0.0);
+    var acc_27_1 = vec4<f32>(0.0);
+    var acc_28_0 = vec4<f32>(0.0);
+    var acc_28_1 = vec4<f32>(0.0);
+    var acc_29_0 = vec4<f32>(0.0);
+    var acc_29_1 = vec4<f32>(0.0);
+    var acc_30_0 = vec4<f32>(0.0);
+    var acc_30_1 = vec4<f32>(0.0);
+    var acc_31_0 = vec4<f32>(0.0);
+    var acc_31_1 = vec4<f32>(0.0);
+    for (var k = 0u; k < K; k += 4u) {
+        var b00_0: vec4<f32>;
+        var b01_0: vec4<f32>;
+        var b02_0: vec4<f32>;
+        var b03_0: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq0 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq0 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq0 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq0 + 3u, N - 1u) * K + k) >> 2u);
+            b00_0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_0 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_0 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_0 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_0 = lb_tex((bbase + (k + 0u) * N + nc0) >> 2u);
+            b01_0 = lb_tex((bbase + (k + 1u) * N + nc0) >> 2u);
+            b02_0 = lb_tex((bbase + (k + 2u) * N + nc0) >> 2u);
+            b03_0 = lb_tex((bbase + (k + 3u) * N + nc0) >> 2u);
+        }
+        var b00_1: vec4<f32>;
+        var b01_1: vec4<f32>;
+        var b02_1: vec4<f32>;
+        var b03_1: vec4<f32>;
+        if TRANS_B {
+            let t0 = lb_tex((bbase + min(nq1 + 0u, N - 1u) * K + k) >> 2u);
+            let t1 = lb_tex((bbase + min(nq1 + 1u, N - 1u) * K + k) >> 2u);
+            let t2 = lb_tex((bbase + min(nq1 + 2u, N - 1u) * K + k) >> 2u);
+            let t3 = lb_tex((bbase + min(nq1 + 3u, N - 1u) * K + k) >> 2u);
+            b00_1 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            b01_1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            b02_1 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            b03_1 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+        } else {
+            b00_1 = lb_tex((bbase + (k + 0u) * N + nc1) >> 2u);
+            b01_1 = lb_tex((bbase + (k + 1u) * N + nc1) >> 2u);
+            b02_1 = lb_tex((bbase + (k + 2u) * N + nc1) >> 2u);
+            b03_1 = lb_tex((bbase + (k + 3u) * N + nc1) >> 2u);
+        }
+        var s0_0: vec4<f32>;
+        if TRANS_A { s0_0 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra0) >> 2u)[ra0 & 3u], la_tex((abase + (k + 1u) * M + ra0) >> 2u)[ra0 & 3u], la_tex((abase + (k + 2u) * M + ra0) >> 2u)[ra0 & 3u], la_tex((abase + (k + 3u) * M + ra0) >> 2u)[ra0 & 3u]); } else { s0_0 = la_tex((abase + ra0 * K + k) >> 2u); }
+        acc_0_0 = fma(vec4<f32>(s0_0.x), b00_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.x), b00_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.y), b01_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.y), b01_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.z), b02_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.z), b02_1, acc_0_1);
+        acc_0_0 = fma(vec4<f32>(s0_0.w), b03_0, acc_0_0);
+        acc_0_1 = fma(vec4<f32>(s0_0.w), b03_1, acc_0_1);
+        var s0_1: vec4<f32>;
+        if TRANS_A { s0_1 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra1) >> 2u)[ra1 & 3u], la_tex((abase + (k + 1u) * M + ra1) >> 2u)[ra1 & 3u], la_tex((abase + (k + 2u) * M + ra1) >> 2u)[ra1 & 3u], la_tex((abase + (k + 3u) * M + ra1) >> 2u)[ra1 & 3u]); } else { s0_1 = la_tex((abase + ra1 * K + k) >> 2u); }
+        acc_1_0 = fma(vec4<f32>(s0_1.x), b00_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.x), b00_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.y), b01_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.y), b01_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.z), b02_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.z), b02_1, acc_1_1);
+        acc_1_0 = fma(vec4<f32>(s0_1.w), b03_0, acc_1_0);
+        acc_1_1 = fma(vec4<f32>(s0_1.w), b03_1, acc_1_1);
+        var s0_2: vec4<f32>;
+        if TRANS_A { s0_2 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra2) >> 2u)[ra2 & 3u], la_tex((abase + (k + 1u) * M + ra2) >> 2u)[ra2 & 3u], la_tex((abase + (k + 2u) * M + ra2) >> 2u)[ra2 & 3u], la_tex((abase + (k + 3u) * M + ra2) >> 2u)[ra2 & 3u]); } else { s0_2 = la_tex((abase + ra2 * K + k) >> 2u); }
+        acc_2_0 = fma(vec4<f32>(s0_2.x), b00_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.x), b00_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.y), b01_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.y), b01_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.z), b02_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.z), b02_1, acc_2_1);
+        acc_2_0 = fma(vec4<f32>(s0_2.w), b03_0, acc_2_0);
+        acc_2_1 = fma(vec4<f32>(s0_2.w), b03_1, acc_2_1);
+        var s0_3: vec4<f32>;
+        if TRANS_A { s0_3 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra3) >> 2u)[ra3 & 3u], la_tex((abase + (k + 1u) * M + ra3) >> 2u)[ra3 & 3u], la_tex((abase + (k + 2u) * M + ra3) >> 2u)[ra3 & 3u], la_tex((abase + (k + 3u) * M + ra3) >> 2u)[ra3 & 3u]); } else { s0_3 = la_tex((abase + ra3 * K + k) >> 2u); }
+        acc_3_0 = fma(vec4<f32>(s0_3.x), b00_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.x), b00_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.y), b01_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.y), b01_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.z), b02_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.z), b02_1, acc_3_1);
+        acc_3_0 = fma(vec4<f32>(s0_3.w), b03_0, acc_3_0);
+        acc_3_1 = fma(vec4<f32>(s0_3.w), b03_1, acc_3_1);
+        var s0_4: vec4<f32>;
+        if TRANS_A { s0_4 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra4) >> 2u)[ra4 & 3u], la_tex((abase + (k + 1u) * M + ra4) >> 2u)[ra4 & 3u], la_tex((abase + (k + 2u) * M + ra4) >> 2u)[ra4 & 3u], la_tex((abase + (k + 3u) * M + ra4) >> 2u)[ra4 & 3u]); } else { s0_4 = la_tex((abase + ra4 * K + k) >> 2u); }
+        acc_4_0 = fma(vec4<f32>(s0_4.x), b00_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.x), b00_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.y), b01_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.y), b01_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.z), b02_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.z), b02_1, acc_4_1);
+        acc_4_0 = fma(vec4<f32>(s0_4.w), b03_0, acc_4_0);
+        acc_4_1 = fma(vec4<f32>(s0_4.w), b03_1, acc_4_1);
+        var s0_5: vec4<f32>;
+        if TRANS_A { s0_5 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra5) >> 2u)[ra5 & 3u], la_tex((abase + (k + 1u) * M + ra5) >> 2u)[ra5 & 3u], la_tex((abase + (k + 2u) * M + ra5) >> 2u)[ra5 & 3u], la_tex((abase + (k + 3u) * M + ra5) >> 2u)[ra5 & 3u]); } else { s0_5 = la_tex((abase + ra5 * K + k) >> 2u); }
+        acc_5_0 = fma(vec4<f32>(s0_5.x), b00_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.x), b00_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.y), b01_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.y), b01_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.z), b02_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.z), b02_1, acc_5_1);
+        acc_5_0 = fma(vec4<f32>(s0_5.w), b03_0, acc_5_0);
+        acc_5_1 = fma(vec4<f32>(s0_5.w), b03_1, acc_5_1);
+        var s0_6: vec4<f32>;
+        if TRANS_A { s0_6 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra6) >> 2u)[ra6 & 3u], la_tex((abase + (k + 1u) * M + ra6) >> 2u)[ra6 & 3u], la_tex((abase + (k + 2u) * M + ra6) >> 2u)[ra6 & 3u], la_tex((abase + (k + 3u) * M + ra6) >> 2u)[ra6 & 3u]); } else { s0_6 = la_tex((abase + ra6 * K + k) >> 2u); }
+        acc_6_0 = fma(vec4<f32>(s0_6.x), b00_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.x), b00_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.y), b01_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.y), b01_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.z), b02_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.z), b02_1, acc_6_1);
+        acc_6_0 = fma(vec4<f32>(s0_6.w), b03_0, acc_6_0);
+        acc_6_1 = fma(vec4<f32>(s0_6.w), b03_1, acc_6_1);
+        var s0_7: vec4<f32>;
+        if TRANS_A { s0_7 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra7) >> 2u)[ra7 & 3u], la_tex((abase + (k + 1u) * M + ra7) >> 2u)[ra7 & 3u], la_tex((abase + (k + 2u) * M + ra7) >> 2u)[ra7 & 3u], la_tex((abase + (k + 3u) * M + ra7) >> 2u)[ra7 & 3u]); } else { s0_7 = la_tex((abase + ra7 * K + k) >> 2u); }
+        acc_7_0 = fma(vec4<f32>(s0_7.x), b00_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.x), b00_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.y), b01_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.y), b01_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.z), b02_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.z), b02_1, acc_7_1);
+        acc_7_0 = fma(vec4<f32>(s0_7.w), b03_0, acc_7_0);
+        acc_7_1 = fma(vec4<f32>(s0_7.w), b03_1, acc_7_1);
+        var s0_8: vec4<f32>;
+        if TRANS_A { s0_8 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra8) >> 2u)[ra8 & 3u], la_tex((abase + (k + 1u) * M + ra8) >> 2u)[ra8 & 3u], la_tex((abase + (k + 2u) * M + ra8) >> 2u)[ra8 & 3u], la_tex((abase + (k + 3u) * M + ra8) >> 2u)[ra8 & 3u]); } else { s0_8 = la_tex((abase + ra8 * K + k) >> 2u); }
+        acc_8_0 = fma(vec4<f32>(s0_8.x), b00_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.x), b00_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.y), b01_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.y), b01_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.z), b02_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.z), b02_1, acc_8_1);
+        acc_8_0 = fma(vec4<f32>(s0_8.w), b03_0, acc_8_0);
+        acc_8_1 = fma(vec4<f32>(s0_8.w), b03_1, acc_8_1);
+        var s0_9: vec4<f32>;
+        if TRANS_A { s0_9 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra9) >> 2u)[ra9 & 3u], la_tex((abase + (k + 1u) * M + ra9) >> 2u)[ra9 & 3u], la_tex((abase + (k + 2u) * M + ra9) >> 2u)[ra9 & 3u], la_tex((abase + (k + 3u) * M + ra9) >> 2u)[ra9 & 3u]); } else { s0_9 = la_tex((abase + ra9 * K + k) >> 2u); }
+        acc_9_0 = fma(vec4<f32>(s0_9.x), b00_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.x), b00_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.y), b01_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.y), b01_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.z), b02_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.z), b02_1, acc_9_1);
+        acc_9_0 = fma(vec4<f32>(s0_9.w), b03_0, acc_9_0);
+        acc_9_1 = fma(vec4<f32>(s0_9.w), b03_1, acc_9_1);
+        var s0_10: vec4<f32>;
+        if TRANS_A { s0_10 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra10) >> 2u)[ra10 & 3u], la_tex((abase + (k + 1u) * M + ra10) >> 2u)[ra10 & 3u], la_tex((abase + (k + 2u) * M + ra10) >> 2u)[ra10 & 3u], la_tex((abase + (k + 3u) * M + ra10) >> 2u)[ra10 & 3u]); } else { s0_10 = la_tex((abase + ra10 * K + k) >> 2u); }
+        acc_10_0 = fma(vec4<f32>(s0_10.x), b00_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.x), b00_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.y), b01_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.y), b01_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.z), b02_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.z), b02_1, acc_10_1);
+        acc_10_0 = fma(vec4<f32>(s0_10.w), b03_0, acc_10_0);
+        acc_10_1 = fma(vec4<f32>(s0_10.w), b03_1, acc_10_1);
+        var s0_11: vec4<f32>;
+        if TRANS_A { s0_11 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra11) >> 2u)[ra11 & 3u], la_tex((abase + (k + 1u) * M + ra11) >> 2u)[ra11 & 3u], la_tex((abase + (k + 2u) * M + ra11) >> 2u)[ra11 & 3u], la_tex((abase + (k + 3u) * M + ra11) >> 2u)[ra11 & 3u]); } else { s0_11 = la_tex((abase + ra11 * K + k) >> 2u); }
+        acc_11_0 = fma(vec4<f32>(s0_11.x), b00_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.x), b00_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.y), b01_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.y), b01_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.z), b02_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.z), b02_1, acc_11_1);
+        acc_11_0 = fma(vec4<f32>(s0_11.w), b03_0, acc_11_0);
+        acc_11_1 = fma(vec4<f32>(s0_11.w), b03_1, acc_11_1);
+        var s0_12: vec4<f32>;
+        if TRANS_A { s0_12 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra12) >> 2u)[ra12 & 3u], la_tex((abase + (k + 1u) * M + ra12) >> 2u)[ra12 & 3u], la_tex((abase + (k + 2u) * M + ra12) >> 2u)[ra12 & 3u], la_tex((abase + (k + 3u) * M + ra12) >> 2u)[ra12 & 3u]); } else { s0_12 = la_tex((abase + ra12 * K + k) >> 2u); }
+        acc_12_0 = fma(vec4<f32>(s0_12.x), b00_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.x), b00_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.y), b01_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.y), b01_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.z), b02_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.z), b02_1, acc_12_1);
+        acc_12_0 = fma(vec4<f32>(s0_12.w), b03_0, acc_12_0);
+        acc_12_1 = fma(vec4<f32>(s0_12.w), b03_1, acc_12_1);
+        var s0_13: vec4<f32>;
+        if TRANS_A { s0_13 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra13) >> 2u)[ra13 & 3u], la_tex((abase + (k + 1u) * M + ra13) >> 2u)[ra13 & 3u], la_tex((abase + (k + 2u) * M + ra13) >> 2u)[ra13 & 3u], la_tex((abase + (k + 3u) * M + ra13) >> 2u)[ra13 & 3u]); } else { s0_13 = la_tex((abase + ra13 * K + k) >> 2u); }
+        acc_13_0 = fma(vec4<f32>(s0_13.x), b00_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.x), b00_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.y), b01_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.y), b01_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.z), b02_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.z), b02_1, acc_13_1);
+        acc_13_0 = fma(vec4<f32>(s0_13.w), b03_0, acc_13_0);
+        acc_13_1 = fma(vec4<f32>(s0_13.w), b03_1, acc_13_1);
+        var s0_14: vec4<f32>;
+        if TRANS_A { s0_14 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra14) >> 2u)[ra14 & 3u], la_tex((abase + (k + 1u) * M + ra14) >> 2u)[ra14 & 3u], la_tex((abase + (k + 2u) * M + ra14) >> 2u)[ra14 & 3u], la_tex((abase + (k + 3u) * M + ra14) >> 2u)[ra14 & 3u]); } else { s0_14 = la_tex((abase + ra14 * K + k) >> 2u); }
+        acc_14_0 = fma(vec4<f32>(s0_14.x), b00_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.x), b00_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.y), b01_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.y), b01_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.z), b02_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.z), b02_1, acc_14_1);
+        acc_14_0 = fma(vec4<f32>(s0_14.w), b03_0, acc_14_0);
+        acc_14_1 = fma(vec4<f32>(s0_14.w), b03_1, acc_14_1);
+        var s0_15: vec4<f32>;
+        if TRANS_A { s0_15 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra15) >> 2u)[ra15 & 3u], la_tex((abase + (k + 1u) * M + ra15) >> 2u)[ra15 & 3u], la_tex((abase + (k + 2u) * M + ra15) >> 2u)[ra15 & 3u], la_tex((abase + (k + 3u) * M + ra15) >> 2u)[ra15 & 3u]); } else { s0_15 = la_tex((abase + ra15 * K + k) >> 2u); }
+        acc_15_0 = fma(vec4<f32>(s0_15.x), b00_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.x), b00_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.y), b01_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.y), b01_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.z), b02_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.z), b02_1, acc_15_1);
+        acc_15_0 = fma(vec4<f32>(s0_15.w), b03_0, acc_15_0);
+        acc_15_1 = fma(vec4<f32>(s0_15.w), b03_1, acc_15_1);
+        var s0_16: vec4<f32>;
+        if TRANS_A { s0_16 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra16) >> 2u)[ra16 & 3u], la_tex((abase + (k + 1u) * M + ra16) >> 2u)[ra16 & 3u], la_tex((abase + (k + 2u) * M + ra16) >> 2u)[ra16 & 3u], la_tex((abase + (k + 3u) * M + ra16) >> 2u)[ra16 & 3u]); } else { s0_16 = la_tex((abase + ra16 * K + k) >> 2u); }
+        acc_16_0 = fma(vec4<f32>(s0_16.x), b00_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.x), b00_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.y), b01_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.y), b01_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.z), b02_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.z), b02_1, acc_16_1);
+        acc_16_0 = fma(vec4<f32>(s0_16.w), b03_0, acc_16_0);
+        acc_16_1 = fma(vec4<f32>(s0_16.w), b03_1, acc_16_1);
+        var s0_17: vec4<f32>;
+        if TRANS_A { s0_17 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra17) >> 2u)[ra17 & 3u], la_tex((abase + (k + 1u) * M + ra17) >> 2u)[ra17 & 3u], la_tex((abase + (k + 2u) * M + ra17) >> 2u)[ra17 & 3u], la_tex((abase + (k + 3u) * M + ra17) >> 2u)[ra17 & 3u]); } else { s0_17 = la_tex((abase + ra17 * K + k) >> 2u); }
+        acc_17_0 = fma(vec4<f32>(s0_17.x), b00_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.x), b00_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.y), b01_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.y), b01_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.z), b02_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.z), b02_1, acc_17_1);
+        acc_17_0 = fma(vec4<f32>(s0_17.w), b03_0, acc_17_0);
+        acc_17_1 = fma(vec4<f32>(s0_17.w), b03_1, acc_17_1);
+        var s0_18: vec4<f32>;
+        if TRANS_A { s0_18 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra18) >> 2u)[ra18 & 3u], la_tex((abase + (k + 1u) * M + ra18) >> 2u)[ra18 & 3u], la_tex((abase + (k + 2u) * M + ra18) >> 2u)[ra18 & 3u], la_tex((abase + (k + 3u) * M + ra18) >> 2u)[ra18 & 3u]); } else { s0_18 = la_tex((abase + ra18 * K + k) >> 2u); }
+        acc_18_0 = fma(vec4<f32>(s0_18.x), b00_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.x), b00_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.y), b01_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.y), b01_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.z), b02_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.z), b02_1, acc_18_1);
+        acc_18_0 = fma(vec4<f32>(s0_18.w), b03_0, acc_18_0);
+        acc_18_1 = fma(vec4<f32>(s0_18.w), b03_1, acc_18_1);
+        var s0_19: vec4<f32>;
+        if TRANS_A { s0_19 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra19) >> 2u)[ra19 & 3u], la_tex((abase + (k + 1u) * M + ra19) >> 2u)[ra19 & 3u], la_tex((abase + (k + 2u) * M + ra19) >> 2u)[ra19 & 3u], la_tex((abase + (k + 3u) * M + ra19) >> 2u)[ra19 & 3u]); } else { s0_19 = la_tex((abase + ra19 * K + k) >> 2u); }
+        acc_19_0 = fma(vec4<f32>(s0_19.x), b00_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.x), b00_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.y), b01_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.y), b01_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.z), b02_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.z), b02_1, acc_19_1);
+        acc_19_0 = fma(vec4<f32>(s0_19.w), b03_0, acc_19_0);
+        acc_19_1 = fma(vec4<f32>(s0_19.w), b03_1, acc_19_1);
+        var s0_20: vec4<f32>;
+        if TRANS_A { s0_20 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra20) >> 2u)[ra20 & 3u], la_tex((abase + (k + 1u) * M + ra20) >> 2u)[ra20 & 3u], la_tex((abase + (k + 2u) * M + ra20) >> 2u)[ra20 & 3u], la_tex((abase + (k + 3u) * M + ra20) >> 2u)[ra20 & 3u]); } else { s0_20 = la_tex((abase + ra20 * K + k) >> 2u); }
+        acc_20_0 = fma(vec4<f32>(s0_20.x), b00_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.x), b00_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.y), b01_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.y), b01_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.z), b02_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.z), b02_1, acc_20_1);
+        acc_20_0 = fma(vec4<f32>(s0_20.w), b03_0, acc_20_0);
+        acc_20_1 = fma(vec4<f32>(s0_20.w), b03_1, acc_20_1);
+        var s0_21: vec4<f32>;
+        if TRANS_A { s0_21 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra21) >> 2u)[ra21 & 3u], la_tex((abase + (k + 1u) * M + ra21) >> 2u)[ra21 & 3u], la_tex((abase + (k + 2u) * M + ra21) >> 2u)[ra21 & 3u], la_tex((abase + (k + 3u) * M + ra21) >> 2u)[ra21 & 3u]); } else { s0_21 = la_tex((abase + ra21 * K + k) >> 2u); }
+        acc_21_0 = fma(vec4<f32>(s0_21.x), b00_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.x), b00_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.y), b01_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.y), b01_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.z), b02_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.z), b02_1, acc_21_1);
+        acc_21_0 = fma(vec4<f32>(s0_21.w), b03_0, acc_21_0);
+        acc_21_1 = fma(vec4<f32>(s0_21.w), b03_1, acc_21_1);
+        var s0_22: vec4<f32>;
+        if TRANS_A { s0_22 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra22) >> 2u)[ra22 & 3u], la_tex((abase + (k + 1u) * M + ra22) >> 2u)[ra22 & 3u], la_tex((abase + (k + 2u) * M + ra22) >> 2u)[ra22 & 3u], la_tex((abase + (k + 3u) * M + ra22) >> 2u)[ra22 & 3u]); } else { s0_22 = la_tex((abase + ra22 * K + k) >> 2u); }
+        acc_22_0 = fma(vec4<f32>(s0_22.x), b00_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.x), b00_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.y), b01_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.y), b01_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.z), b02_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.z), b02_1, acc_22_1);
+        acc_22_0 = fma(vec4<f32>(s0_22.w), b03_0, acc_22_0);
+        acc_22_1 = fma(vec4<f32>(s0_22.w), b03_1, acc_22_1);
+        var s0_23: vec4<f32>;
+        if TRANS_A { s0_23 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra23) >> 2u)[ra23 & 3u], la_tex((abase + (k + 1u) * M + ra23) >> 2u)[ra23 & 3u], la_tex((abase + (k + 2u) * M + ra23) >> 2u)[ra23 & 3u], la_tex((abase + (k + 3u) * M + ra23) >> 2u)[ra23 & 3u]); } else { s0_23 = la_tex((abase + ra23 * K + k) >> 2u); }
+        acc_23_0 = fma(vec4<f32>(s0_23.x), b00_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.x), b00_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.y), b01_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.y), b01_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.z), b02_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.z), b02_1, acc_23_1);
+        acc_23_0 = fma(vec4<f32>(s0_23.w), b03_0, acc_23_0);
+        acc_23_1 = fma(vec4<f32>(s0_23.w), b03_1, acc_23_1);
+        var s0_24: vec4<f32>;
+        if TRANS_A { s0_24 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra24) >> 2u)[ra24 & 3u], la_tex((abase + (k + 1u) * M + ra24) >> 2u)[ra24 & 3u], la_tex((abase + (k + 2u) * M + ra24) >> 2u)[ra24 & 3u], la_tex((abase + (k + 3u) * M + ra24) >> 2u)[ra24 & 3u]); } else { s0_24 = la_tex((abase + ra24 * K + k) >> 2u); }
+        acc_24_0 = fma(vec4<f32>(s0_24.x), b00_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.x), b00_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.y), b01_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.y), b01_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.z), b02_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.z), b02_1, acc_24_1);
+        acc_24_0 = fma(vec4<f32>(s0_24.w), b03_0, acc_24_0);
+        acc_24_1 = fma(vec4<f32>(s0_24.w), b03_1, acc_24_1);
+        var s0_25: vec4<f32>;
+        if TRANS_A { s0_25 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra25) >> 2u)[ra25 & 3u], la_tex((abase + (k + 1u) * M + ra25) >> 2u)[ra25 & 3u], la_tex((abase + (k + 2u) * M + ra25) >> 2u)[ra25 & 3u], la_tex((abase + (k + 3u) * M + ra25) >> 2u)[ra25 & 3u]); } else { s0_25 = la_tex((abase + ra25 * K + k) >> 2u); }
+        acc_25_0 = fma(vec4<f32>(s0_25.x), b00_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.x), b00_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.y), b01_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.y), b01_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.z), b02_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.z), b02_1, acc_25_1);
+        acc_25_0 = fma(vec4<f32>(s0_25.w), b03_0, acc_25_0);
+        acc_25_1 = fma(vec4<f32>(s0_25.w), b03_1, acc_25_1);
+        var s0_26: vec4<f32>;
+        if TRANS_A { s0_26 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra26) >> 2u)[ra26 & 3u], la_tex((abase + (k + 1u) * M + ra26) >> 2u)[ra26 & 3u], la_tex((abase + (k + 2u) * M + ra26) >> 2u)[ra26 & 3u], la_tex((abase + (k + 3u) * M + ra26) >> 2u)[ra26 & 3u]); } else { s0_26 = la_tex((abase + ra26 * K + k) >> 2u); }
+        acc_26_0 = fma(vec4<f32>(s0_26.x), b00_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.x), b00_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.y), b01_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.y), b01_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.z), b02_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.z), b02_1, acc_26_1);
+        acc_26_0 = fma(vec4<f32>(s0_26.w), b03_0, acc_26_0);
+        acc_26_1 = fma(vec4<f32>(s0_26.w), b03_1, acc_26_1);
+        var s0_27: vec4<f32>;
+        if TRANS_A { s0_27 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra27) >> 2u)[ra27 & 3u], la_tex((abase + (k + 1u) * M + ra27) >> 2u)[ra27 & 3u], la_tex((abase + (k + 2u) * M + ra27) >> 2u)[ra27 & 3u], la_tex((abase + (k + 3u) * M + ra27) >> 2u)[ra27 & 3u]); } else { s0_27 = la_tex((abase + ra27 * K + k) >> 2u); }
+        acc_27_0 = fma(vec4<f32>(s0_27.x), b00_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.x), b00_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.y), b01_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.y), b01_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.z), b02_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.z), b02_1, acc_27_1);
+        acc_27_0 = fma(vec4<f32>(s0_27.w), b03_0, acc_27_0);
+        acc_27_1 = fma(vec4<f32>(s0_27.w), b03_1, acc_27_1);
+        var s0_28: vec4<f32>;
+        if TRANS_A { s0_28 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra28) >> 2u)[ra28 & 3u], la_tex((abase + (k + 1u) * M + ra28) >> 2u)[ra28 & 3u], la_tex((abase + (k + 2u) * M + ra28) >> 2u)[ra28 & 3u], la_tex((abase + (k + 3u) * M + ra28) >> 2u)[ra28 & 3u]); } else { s0_28 = la_tex((abase + ra28 * K + k) >> 2u); }
+        acc_28_0 = fma(vec4<f32>(s0_28.x), b00_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.x), b00_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.y), b01_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.y), b01_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.z), b02_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.z), b02_1, acc_28_1);
+        acc_28_0 = fma(vec4<f32>(s0_28.w), b03_0, acc_28_0);
+        acc_28_1 = fma(vec4<f32>(s0_28.w), b03_1, acc_28_1);
+        var s0_29: vec4<f32>;
+        if TRANS_A { s0_29 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra29) >> 2u)[ra29 & 3u], la_tex((abase + (k + 1u) * M + ra29) >> 2u)[ra29 & 3u], la_tex((abase + (k + 2u) * M + ra29) >> 2u)[ra29 & 3u], la_tex((abase + (k + 3u) * M + ra29) >> 2u)[ra29 & 3u]); } else { s0_29 = la_tex((abase + ra29 * K + k) >> 2u); }
+        acc_29_0 = fma(vec4<f32>(s0_29.x), b00_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.x), b00_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.y), b01_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.y), b01_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.z), b02_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.z), b02_1, acc_29_1);
+        acc_29_0 = fma(vec4<f32>(s0_29.w), b03_0, acc_29_0);
+        acc_29_1 = fma(vec4<f32>(s0_29.w), b03_1, acc_29_1);
+        var s0_30: vec4<f32>;
+        if TRANS_A { s0_30 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra30) >> 2u)[ra30 & 3u], la_tex((abase + (k + 1u) * M + ra30) >> 2u)[ra30 & 3u], la_tex((abase + (k + 2u) * M + ra30) >> 2u)[ra30 & 3u], la_tex((abase + (k + 3u) * M + ra30) >> 2u)[ra30 & 3u]); } else { s0_30 = la_tex((abase + ra30 * K + k) >> 2u); }
+        acc_30_0 = fma(vec4<f32>(s0_30.x), b00_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.x), b00_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.y), b01_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.y), b01_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.z), b02_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.z), b02_1, acc_30_1);
+        acc_30_0 = fma(vec4<f32>(s0_30.w), b03_0, acc_30_0);
+        acc_30_1 = fma(vec4<f32>(s0_30.w), b03_1, acc_30_1);
+        var s0_31: vec4<f32>;
+        if TRANS_A { s0_31 = vec4<f32>(la_tex((abase + (k + 0u) * M + ra31) >> 2u)[ra31 & 3u], la_tex((abase + (k + 1u) * M + ra31) >> 2u)[ra31 & 3u], la_tex((abase + (k + 2u) * M + ra31) >> 2u)[ra31 & 3u], la_tex((abase + (k + 3u) * M + ra31) >> 2u)[ra31 & 3u]); } else { s0_31 = la_tex((abase + ra31 * K + k) >> 2u); }
+        acc_31_0 = fma(vec4<f32>(s0_31.x), b00_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.x), b00_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.y), b01_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.y), b01_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.z), b02_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.z), b02_1, acc_31_1);
+        acc_31_0 = fma(vec4<f32>(s0_31.w), b03_0, acc_31_0);
+        acc_31_1 = fma(vec4<f32>(s0_31.w), b03_1, acc_31_1);
     }
     var bv0 = vec4<f32>(0.0);
     if BIAS { bv0 = ldbias(nq0, N); }

@@ -113,8 +113,9 @@ fn sw_available(v: MatmulVariant) -> bool {
     let ok = v.supports(&gpu.profile, &g, false, false);
     if !ok {
         eprintln!(
-            "skipping {}: needs llvmpipe with subgroups (adapter: {})",
+            "skipping {}: needs llvmpipe with {}-lane subgroups (adapter: {})",
             v.name(),
+            v.lanes(),
             gpu.describe()
         );
     }
@@ -162,6 +163,136 @@ fn software_uniform_variant() {
     cases.truncate(3);
     cases.push(c(&[2, 12, 68], &[2, 132, 12], true, true));
     run_forced(MatmulVariant::SwU32x64, &cases);
+}
+
+/// Texture twins: A and B go through rgba32float copies in the flat layout. Cases include operands of more
+/// than one texture row (4096 texels: a full-row copy plus a partial one), every transpose and batch.
+#[test]
+fn software_texture_variants() {
+    let big = c(&[67, 264], &[264, 20], false, false); // A: 4422 texels, two rows
+    for (v, all) in [
+        (MatmulVariant::SwSgT64x64, true),
+        (MatmulVariant::SwSgT32x128, false),
+        (MatmulVariant::SwSgT8x64x64, false),
+    ] {
+        if !sw_available(v) {
+            continue;
+        }
+        let mut cases = if v == MatmulVariant::SwSgT8x64x64 {
+            // K % 8 == 0
+            vec![
+                c(&[5, 24], &[24, 68], false, false),
+                c(&[3, 16, 8], &[3, 8, 12], true, true),
+            ]
+        } else {
+            sw_cases(all)
+        };
+        if !all {
+            cases.truncate(2);
+        }
+        cases.push(big.clone());
+        run_forced(v, &cases);
+    }
+}
+
+/// The 16-lane kernels need llvmpipe with 512-bit vectors, which Mesa sets up once per process from
+/// `LP_NATIVE_VECTOR_WIDTH`: on an 8-lane llvmpipe this test reruns itself in a child process with
+/// `LP_NATIVE_VECTOR_WIDTH=512` (LLVM splits the vectors where the CPU has no AVX-512: slower, same results).
+#[test]
+fn software_16_lane_variants() {
+    const CHILD: &str = "MARIE_TEST_16_LANE_CHILD";
+    let gpu = gpu();
+    let p = &gpu.profile;
+    if p.subgroup_size != 16
+        && p.subgroups
+        && p.name.contains("llvmpipe")
+        && std::env::var_os(CHILD).is_none()
+    {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["software_16_lane_variants", "--exact", "--nocapture"])
+            .env("LP_NATIVE_VECTOR_WIDTH", "512")
+            .env(CHILD, "1")
+            .output()
+            .expect("running the test binary again");
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "16-lane child run failed:\n{text}");
+        assert!(
+            text.contains("1 passed"),
+            "16-lane child did not run the test:\n{text}"
+        );
+        assert!(
+            !text.contains("skipping"),
+            "16-lane child skipped variants:\n{text}"
+        );
+        return;
+    }
+    for v in [
+        MatmulVariant::Sw16SgT64x64,
+        MatmulVariant::Sw16Sg64x128,
+        MatmulVariant::Sw16SgT64x128,
+        MatmulVariant::Sw16Sg64x64,
+    ] {
+        if !sw_available(v) {
+            continue;
+        }
+        let mut cases = sw_cases(v == MatmulVariant::Sw16SgT64x64);
+        if v != MatmulVariant::Sw16SgT64x64 {
+            cases.truncate(2);
+            cases.push(c(&[2, 132, 68], &[2, 36, 132], true, true));
+        }
+        cases.push(c(&[67, 264], &[264, 20], false, false));
+        run_forced(v, &cases);
+    }
+}
+
+#[test]
+fn software_uniform_texture_variant() {
+    run_forced(
+        MatmulVariant::SwUT32x64,
+        &[
+            c(&[5, 20], &[20, 68], false, false),
+            c(&[2, 12, 68], &[2, 132, 12], true, true),
+            c(&[67, 264], &[264, 20], false, false),
+        ],
+    );
+}
+
+/// Two texture matmuls in one graph: the second reads the first's output through a texture filled in the
+/// same encoder (fill order), and the pool hands the same-size textures to both nodes (reuse).
+#[test]
+fn texture_variant_chain_reuses_textures() {
+    let v = MatmulVariant::SwUT32x64;
+    let gpu = gpu();
+    let (sa, sb, sd) = ([9usize, 16], [16usize, 16], [16usize, 12]);
+    let mut rng = Rng::new(seed("texture chain"));
+    let av = draw(&f(&sa, Gen::Uniform(-1.0, 1.0)), &mut rng);
+    let bv = draw(&f(&sb, Gen::Uniform(-1.0, 1.0)), &mut rng);
+    let dv = draw(&f(&sd, Gen::Uniform(-1.0, 1.0)), &mut rng);
+    let mut g = Graph::new();
+    let a = g.input_f32("a", &sa).unwrap();
+    let b = g.input_f32("b", &sb).unwrap();
+    let d = g.input_f32("d", &sd).unwrap();
+    let ab = g.matmul_variant(a, b, false, false, v).unwrap();
+    let abb = g.matmul_variant(ab, b, false, false, v).unwrap();
+    let y = g.matmul_variant(abb, d, false, false, v).unwrap();
+    let ex = GpuExecutor::compile(&gpu, &g, &ParamStore::new(), &[y]).unwrap();
+    ex.set_input_f32("a", &av.to_f32()).unwrap();
+    ex.set_input_f32("b", &bv.to_f32()).unwrap();
+    ex.set_input_f32("d", &dv.to_f32()).unwrap();
+    ex.run().unwrap();
+    let got = ex.read_one(y).unwrap();
+    let g1 = Matmul {
+        trans_a: false,
+        trans_b: false,
+    };
+    let gm = |x: &[usize], w: &[usize]| g1.gemm(x, w).unwrap().0;
+    let ref_ab =
+        marie::graph::ops::matmul::gemm_ref(&gm(&sa, &sb), false, false, &av.data, &bv.data);
+    let ref_abb =
+        marie::graph::ops::matmul::gemm_ref(&gm(&sa, &sb), false, false, &ref_ab, &bv.data);
+    let want = marie::graph::ops::matmul::gemm_ref(&gm(&sa, &sd), false, false, &ref_abb, &dv.data);
+    assert_close("texture chain", &got, &want, F32_TOL);
 }
 
 #[test]
@@ -237,7 +368,11 @@ fn heuristic_and_keys() {
     let v = heuristic(p, &g, false, false);
     assert!(v.supports(p, &g, false, false));
     if p.software && p.subgroups && p.name.contains("llvmpipe") {
-        assert_eq!(v, MatmulVariant::SwSg64x64);
+        let want = match p.subgroup_size {
+            16 => MatmulVariant::Sw16SgT64x128,
+            _ => MatmulVariant::SwSg64x64,
+        };
+        assert_eq!(v, want);
     }
     let odd = Gemm { k: 7, ..g };
     assert!(heuristic(p, &odd, false, false).supports(p, &odd, false, false));

@@ -1,18 +1,39 @@
-//! Kernel throughput at MARIE's shapes (`marie-gpu bench kernels`, `cargo bench --bench kernels`).
+//! Kernel throughput at MARIE's shapes (`marie-gpu bench kernels`, `cargo bench --bench kernels`,
+//! `--bench attention`, `--bench rl_kernels`: all of them run these cases).
 //!
-//! A case is an entry of `default_cases()`: a name, the shape text, and what to run. Matmul cases time the
-//! autotuned variant (or every candidate) and, in the same run, the CPU sgemm of the `matrixmultiply` crate
-//! on 2 threads for the ratio. More kernel families (attention, VQ, PPO) are added as `CaseKind::Graph`
-//! entries: a graph builder plus the FLOP and byte counts of one run.
+//! A case is an entry of `default_cases()`: a kernel family, a name, and what to run. Matmul cases time the
+//! autotuned variant (or every candidate) and the CPU sgemm of the `matrixmultiply` crate on 2 threads
+//! interleaved (alternating runs, medians), so machine load hits both alike. Other kernels (attention,
+//! layer norm, softmax-CE, VQ, sampling, PPO) are `CaseKind::Graph` entries: a builder of one graph plus
+//! the FLOP and byte counts of one run.
 
 use std::sync::Arc;
 
 use crate::gpu::{autotune, timing, Gpu};
 use crate::graph::ops::matmul::{
-    autotune_gemm, candidates, gemm_operand_shapes, time_variant, Gemm, MatmulVariant,
+    autotune_gemm, candidates, executor_run, gemm_operand_shapes, variant_executor, Gemm,
+    MatmulVariant,
 };
-use crate::graph::{GpuExecutor, Graph, ParamStore, Result, Tensor};
+use crate::graph::ops::vq::{VqEmaState, MARIE_VQ_DECAY, MARIE_VQ_EPS};
+use crate::graph::{GpuExecutor, Graph, Meta, ParamStore, Result, Tensor};
 use crate::rng::Rng;
+
+/// One graph to time, as a `CaseKind::Graph` builder returns it.
+pub struct GraphBench {
+    pub graph: Graph,
+    /// Parameters and state the graph uses (attached by the runner).
+    pub store: ParamStore,
+    pub outputs: Vec<Tensor>,
+    /// Input data; f32 inputs not listed get U(-1, 1), u32 inputs not listed get zeros.
+    pub f32_inputs: Vec<(String, Vec<f32>)>,
+    pub u32_inputs: Vec<(String, Vec<u32>)>,
+    pub shape: String,
+    pub variant: String,
+    /// FLOPs of one run where they mean something (None for memory-bound kernels).
+    pub flops: Option<f64>,
+    /// Bytes one run must read and write at least once.
+    pub bytes: f64,
+}
 
 /// What a case runs.
 pub enum CaseKind {
@@ -21,24 +42,15 @@ pub enum CaseKind {
         trans_a: bool,
         trans_b: bool,
     },
-    /// Any graph: `build` returns the output to compute; every f32 input is filled with U(-1, 1).
-    Graph {
-        build: fn(&mut Graph) -> Result<Tensor>,
-        flops: f64,
-        bytes: f64,
-    },
+    Graph(Box<dyn Fn() -> Result<GraphBench>>),
     /// Launch overhead: a chain of `n` dispatches on 4 floats each.
-    Launches { n: usize },
-}
-
-impl BenchCase {
-    fn kind_name(&self) -> &'static str {
-        self.kernel
-    }
+    Launches {
+        n: usize,
+    },
 }
 
 pub struct BenchCase {
-    /// Kernel family ("matmul", "launch", ...).
+    /// Kernel family ("matmul", "attention", "vq", ...).
     pub kernel: &'static str,
     /// Where the shape comes from in MARIE ("wm.ffn_up", ...).
     pub name: String,
@@ -53,7 +65,8 @@ pub struct BenchRow {
     pub shape: String,
     pub variant: String,
     pub ms: f64,
-    pub gflops: f64,
+    /// None (JSON null) where FLOPs are not meaningful.
+    pub gflops: Option<f64>,
     pub gbps: f64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cpu_sgemm_gflops: Option<f64>,
@@ -61,18 +74,19 @@ pub struct BenchRow {
     pub ratio_vs_cpu: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dispatches_per_second: Option<f64>,
+    pub dispatches: usize,
     pub runs: usize,
 }
 
 #[derive(Clone, Debug)]
 pub struct BenchOptions {
-    /// Case name substrings or square sizes ("4096"); empty = the default list.
+    /// Case name substrings, kernel families or square sizes ("4096"); empty = the default list.
     pub shapes: Vec<String>,
     /// Time every candidate variant, not only the autotuned choice.
     pub all_variants: bool,
     /// Skip the CPU sgemm comparison.
     pub no_cpu: bool,
-    /// Seconds of timed runs per measurement (at least one run).
+    /// Seconds of timed runs per case (at least one run of each alternative).
     pub budget_s: f64,
 }
 
@@ -122,7 +136,7 @@ fn mm(
 /// PPO actor/critic MLP on 8400 samples. Backward GEMMs appear as the transposed cases.
 pub fn default_cases() -> Vec<BenchCase> {
     let rows = 90 * 270;
-    vec![
+    [
         BenchCase {
             kernel: "launch",
             name: "empty dispatches".into(),
@@ -186,9 +200,456 @@ pub fn default_cases() -> Vec<BenchCase> {
         mm("ppo.mlp2 8400x256->256", 1, 8400, 256, 256, false, false),
         mm("ppo.head 8400x256->16", 1, 8400, 256, 16, false, false),
     ]
+    .into_iter()
+    .chain(graph_cases())
+    .collect()
 }
 
-/// The cases an option list selects: names containing any entry, and `S` (a number) as an S^3 matmul.
+fn graph_case(
+    kernel: &'static str,
+    name: &str,
+    build: impl Fn() -> Result<GraphBench> + 'static,
+) -> BenchCase {
+    BenchCase {
+        kernel,
+        name: name.into(),
+        kind: CaseKind::Graph(Box::new(build)),
+    }
+}
+
+fn uniform(rng: &mut Rng, n: usize, lo: f64, hi: f64) -> Vec<f32> {
+    (0..n).map(|_| rng.uniform_range(lo, hi) as f32).collect()
+}
+
+/// A graph over f32 inputs of these shapes: forward only, or forward and the input gradients from an
+/// upstream gradient input `dout` (outputs = the gradients).
+fn fwd_or_bwd(
+    inputs: &[(&str, Vec<usize>)],
+    backward: bool,
+    build: impl Fn(&mut Graph, &[Tensor]) -> Result<Tensor>,
+) -> Result<(Graph, Vec<Tensor>)> {
+    let mut g = Graph::new();
+    let ins = inputs
+        .iter()
+        .map(|(n, s)| g.input_f32(n, s))
+        .collect::<Result<Vec<_>>>()?;
+    let o = build(&mut g, &ins)?;
+    if !backward {
+        return Ok((g, vec![o]));
+    }
+    let shape = g.shape(o).to_vec();
+    let dout = g.input_f32("dout", &shape)?;
+    let grads = g.backward_from(&[(o, dout)], &ins)?;
+    Ok((g, grads))
+}
+
+fn plain(graph: Graph, outputs: Vec<Tensor>, shape: String, variant: &str) -> GraphBench {
+    GraphBench {
+        graph,
+        store: ParamStore::new(),
+        outputs,
+        f32_inputs: vec![],
+        u32_inputs: vec![],
+        shape,
+        variant: variant.into(),
+        flops: None,
+        bytes: 0.0,
+    }
+}
+
+/// Attention, layer norm, softmax-CE, VQ, sampling and PPO at MARIE's shapes (N = 3 agents).
+///
+/// Attention FLOPs are counted the usual way for fused and unfused alike, so GFLOP/s compare: forward
+/// 4*Dh per visible (query, key) pair, backward 10*Dh (the fused backward really does 14*Dh, the unfused
+/// composition the full square). Self-attention runs 30 of the world model's 90 sequences per graph (time
+/// is linear in the sequence count; the unfused backward at 90 takes most of a minute here).
+fn graph_cases() -> Vec<BenchCase> {
+    let mut v = Vec::new();
+    let (t, h, dh) = (270usize, 4usize, 64usize);
+    let c = h * dh;
+    let bseq = 30;
+    let pairs = (bseq * h * t * (t + 1) / 2) as f64;
+    for (fused, backward) in [(true, false), (true, true), (false, false), (false, true)] {
+        let variant = match (fused, backward) {
+            (true, false) => "fused fwd",
+            (true, true) => "fused fwd+bwd",
+            (false, false) => "unfused fwd",
+            (false, true) => "unfused fwd+bwd",
+        };
+        v.push(graph_case(
+            "attention",
+            &format!("attn.causal self-attention {variant}"),
+            move || {
+                let mask: Vec<f32> = (0..t * t)
+                    .map(|k| if k % t <= k / t { 0.0 } else { -1e9 })
+                    .collect();
+                let (g, outs) = if fused {
+                    let s = vec![bseq, t, c];
+                    fwd_or_bwd(
+                        &[("q", s.clone()), ("k", s.clone()), ("v", s)],
+                        backward,
+                        |g, x| g.causal_attention(x[0], x[1], x[2], h, None),
+                    )?
+                } else {
+                    // On [B*H, T, Dh], already split into heads (the transposes are not counted).
+                    let s = vec![bseq * h, t, dh];
+                    fwd_or_bwd(
+                        &[("q", s.clone()), ("k", s.clone()), ("v", s)],
+                        backward,
+                        |g, x| {
+                            let s = g.matmul_t(x[0], x[1], false, true)?;
+                            let s = g.scale(s, 1.0 / (dh as f32).sqrt())?;
+                            let m = g.constant_f32(&[t, t], &mask)?;
+                            let s = g.add(s, m)?;
+                            let p = g.softmax(s)?;
+                            g.matmul(p, x[2])
+                        },
+                    )?
+                };
+                let per_pair = if backward { 14.0 } else { 4.0 } * dh as f64;
+                let moved = (bseq * t * c) as f64 * 4.0 * if backward { 8.0 } else { 4.0 };
+                Ok(GraphBench {
+                    flops: Some(pairs * per_pair),
+                    bytes: moved,
+                    ..plain(g, outs, format!("B={bseq} T={t} H={h} Dh={dh}"), variant)
+                })
+            },
+        ));
+    }
+    // Perceiver: N latents against N * 17 tokens, 8 heads of 64, one aggregation per (sequence, step).
+    let (bp, nq, nk, hp) = (90 * 15, 3usize, 51usize, 8usize);
+    let cp = hp * dh;
+    for (fused, backward) in [(true, false), (true, true), (false, false), (false, true)] {
+        let variant = match (fused, backward) {
+            (true, false) => "fused fwd",
+            (true, true) => "fused fwd+bwd",
+            (false, false) => "unfused fwd",
+            (false, true) => "unfused fwd+bwd",
+        };
+        v.push(graph_case(
+            "attention",
+            &format!("attn.cross perceiver {variant}"),
+            move || {
+                let (g, outs) = if fused {
+                    let (sq, sk) = (vec![bp, nq, cp], vec![bp, nk, cp]);
+                    fwd_or_bwd(
+                        &[("q", sq), ("k", sk.clone()), ("v", sk)],
+                        backward,
+                        |g, x| g.cross_attention(x[0], x[1], x[2], hp),
+                    )?
+                } else {
+                    let (sq, sk) = (vec![bp * hp, nq, dh], vec![bp * hp, nk, dh]);
+                    fwd_or_bwd(
+                        &[("q", sq), ("k", sk.clone()), ("v", sk)],
+                        backward,
+                        |g, x| {
+                            let s = g.matmul_t(x[0], x[1], false, true)?;
+                            let s = g.scale(s, 1.0 / (dh as f32).sqrt())?;
+                            let p = g.softmax(s)?;
+                            g.matmul(p, x[2])
+                        },
+                    )?
+                };
+                let pp = (bp * hp * nq * nk) as f64;
+                let per_pair = if backward { 14.0 } else { 4.0 } * dh as f64;
+                let moved =
+                    (bp * (2 * nq + 2 * nk) * cp) as f64 * 4.0 * if backward { 2.0 } else { 1.0 };
+                Ok(GraphBench {
+                    flops: Some(pp * per_pair),
+                    bytes: moved,
+                    ..plain(
+                        g,
+                        outs,
+                        format!("B={bp} Nq={nq} Nk={nk} H={hp} Dh={dh}"),
+                        variant,
+                    )
+                })
+            },
+        ));
+    }
+    // Imagination: one decode step of one layer (append K and V, attend one query) for 600 * N streams
+    // against a full 270-token cache. A [1800, 270, 256] f32 cache is 498 MB, over lavapipe's 128 MiB
+    // binding limit, so the graph holds 4 caches of 450 streams (as imagination chunks them).
+    for at in [135usize, 269] {
+        v.push(graph_case(
+            "attention",
+            &format!("attn.kv-cache decode 1800 streams pos {at}"),
+            move || {
+                let (chunks, per, tmax) = (4usize, 450usize, 270usize);
+                let mut store = ParamStore::new();
+                let pos = store.add_state("pos", Meta::u32(&[1]), Some(vec![at as u32]))?;
+                let mut g = Graph::new();
+                let pos = g.param(&store, pos);
+                let mut outs = vec![];
+                for i in 0..chunks {
+                    let kc = store.add_state(&format!("k{i}"), Meta::f32(&[per, tmax, c]), None)?;
+                    let vc = store.add_state(&format!("v{i}"), Meta::f32(&[per, tmax, c]), None)?;
+                    let (kc, vc) = (g.param(&store, kc), g.param(&store, vc));
+                    let q = g.input_f32(&format!("q{i}"), &[per, 1, c])?;
+                    let kn = g.input_f32(&format!("kn{i}"), &[per, 1, c])?;
+                    let vn = g.input_f32(&format!("vn{i}"), &[per, 1, c])?;
+                    let kc = g.kv_append(kc, kn, pos)?;
+                    let vc = g.kv_append(vc, vn, pos)?;
+                    outs.push(g.kv_attention(q, kc, vc, pos, h)?);
+                }
+                let streams = (chunks * per) as f64;
+                let keys = (at + 1) as f64;
+                Ok(GraphBench {
+                    store,
+                    flops: Some(streams * h as f64 * keys * 4.0 * dh as f64),
+                    bytes: streams * (keys * 2.0 + 5.0) * c as f64 * 4.0,
+                    ..plain(
+                        g,
+                        outs,
+                        format!("{chunks}x{per} streams, cache {tmax}, pos {at}, H={h} Dh={dh}"),
+                        "fused",
+                    )
+                })
+            },
+        ));
+    }
+    // Layer norm and the observation-token loss over the world model's 24300 tokens.
+    let rows = 90 * 270;
+    for backward in [false, true] {
+        let variant = if backward { "fwd+bwd" } else { "fwd" };
+        v.push(graph_case(
+            "layernorm",
+            &format!("layernorm wm 24300x256 {variant}"),
+            move || {
+                let (g, outs) = fwd_or_bwd(
+                    &[
+                        ("x", vec![rows, 256]),
+                        ("gamma", vec![256]),
+                        ("beta", vec![256]),
+                    ],
+                    backward,
+                    |g, x| g.layer_norm(x[0], x[1], x[2], 1e-5),
+                )?;
+                let moved = (rows * 256) as f64 * 4.0 * if backward { 4.0 } else { 2.0 };
+                Ok(GraphBench {
+                    bytes: moved,
+                    ..plain(g, outs, format!("[{rows}, 256]"), variant)
+                })
+            },
+        ));
+    }
+    v.push(graph_case(
+        "softmax_ce",
+        "softmax_ce wm obs tokens 24300x512 fwd+bwd",
+        move || {
+            let vocab = 512;
+            let mut g = Graph::new();
+            let x = g.input_f32("logits", &[rows, vocab])?;
+            let tg = g.input_u32("targets", &[rows])?;
+            let m = g.input_f32("mask", &[rows])?;
+            let ce = g.cross_entropy(x, tg, m)?;
+            let loss = g.sum_all(ce)?;
+            let dx = g.backward(loss, &[x])?[0];
+            let mut rng = Rng::new(5);
+            Ok(GraphBench {
+                u32_inputs: vec![(
+                    "targets".into(),
+                    (0..rows).map(|_| rng.below(vocab) as u32).collect(),
+                )],
+                f32_inputs: vec![("mask".into(), vec![1.0; rows])],
+                bytes: (rows * vocab) as f64 * 4.0 * 2.0,
+                ..plain(g, vec![loss, dx], format!("[{rows}, {vocab}]"), "fwd+bwd")
+            })
+        },
+    ));
+    v.extend(rl_cases());
+    v
+}
+
+/// VQ at the tokenizer's shape (256 timesteps x 3 agents x 16 tokens, 512 codes of 128), sampling for
+/// 600 imagination streams x 3 agents, PPO on 8400 samples (14 steps x 600 starts, 11 actions).
+fn rl_cases() -> Vec<BenchCase> {
+    let mut v = Vec::new();
+    let (m, n, d) = (256 * 3 * 16, 512usize, 128usize);
+    // Codes near the inputs, so the argmin is not degenerate.
+    let vq_data = move || {
+        let mut rng = Rng::new(1);
+        let cb = uniform(&mut rng, n * d, -1.0, 1.0);
+        let z: Vec<f32> = (0..m)
+            .flat_map(|_| {
+                let k = rng.below(n);
+                cb[k * d..(k + 1) * d]
+                    .iter()
+                    .map(|&x| x + 0.1)
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        (z, cb)
+    };
+    for fused in [false, true] {
+        v.push(graph_case(
+            "vq",
+            if fused {
+                "vq.nearest fused (distance tiles + argmin)"
+            } else {
+                "vq.nearest (matmul + argmin + gather)"
+            },
+            move || {
+                let mut g = Graph::new();
+                let z = g.input_f32("z", &[m, d])?;
+                let cb = g.input_f32("cb", &[n, d])?;
+                let (idx, q) = if fused {
+                    g.vq_nearest_fused(z, cb)?
+                } else {
+                    g.vq_nearest(z, cb)?
+                };
+                let (zd, cbd) = vq_data();
+                Ok(GraphBench {
+                    f32_inputs: vec![("z".into(), zd), ("cb".into(), cbd)],
+                    flops: Some(2.0 * (m * n * d) as f64),
+                    bytes: 4.0 * (2 * m * d + n * d + m) as f64,
+                    ..plain(
+                        g,
+                        vec![idx, q],
+                        format!("M={m} N={n} D={d}"),
+                        if fused { "fused" } else { "composed" },
+                    )
+                })
+            },
+        ));
+    }
+    v.push(graph_case("vq", "vq.ema_update", move || {
+        let (zd, cbd) = vq_data();
+        let init: Vec<u32> = bytemuck::cast_slice(&cbd).to_vec();
+        let mut store = ParamStore::new();
+        let cs = store.add_state("cs", Meta::f32(&[n]), None)?;
+        let es = store.add_state("es", Meta::f32(&[n, d]), Some(init.clone()))?;
+        let cbp = store.add_state("cb", Meta::f32(&[n, d]), Some(init))?;
+        let mut g = Graph::new();
+        let z = g.input_f32("z", &[m, d])?;
+        let idx = g.input_u32("idx", &[m])?;
+        let st = VqEmaState {
+            cluster_size: g.param(&store, cs),
+            embed_sum: g.param(&store, es),
+            codebook: g.param(&store, cbp),
+        };
+        g.vq_ema_update(z, idx, st, MARIE_VQ_DECAY, MARIE_VQ_EPS)?;
+        let mut rng = Rng::new(2);
+        Ok(GraphBench {
+            store,
+            f32_inputs: vec![("z".into(), zd)],
+            u32_inputs: vec![("idx".into(), (0..m).map(|_| rng.below(n) as u32).collect())],
+            bytes: 4.0 * (m * d + m + 2 * n + 5 * n * d) as f64,
+            ..plain(g, vec![], format!("M={m} N={n} D={d}"), "default")
+        })
+    }));
+    v.push(graph_case(
+        "vq",
+        "vq.usage (perplexity, dead codes)",
+        move || {
+            let mut g = Graph::new();
+            let idx = g.input_u32("idx", &[m])?;
+            let u = g.vq_usage(idx, n)?;
+            let mut rng = Rng::new(3);
+            Ok(GraphBench {
+                u32_inputs: vec![("idx".into(), (0..m).map(|_| rng.below(n) as u32).collect())],
+                bytes: 4.0 * m as f64,
+                ..plain(g, vec![u], format!("M={m} N={n}"), "default")
+            })
+        },
+    ));
+    for (vocab, what) in [(512usize, "obs tokens"), (11, "actions")] {
+        for greedy in [false, true] {
+            let kind = if greedy { "argmax" } else { "gumbel" };
+            v.push(graph_case(
+                "sample",
+                &format!("sample.{kind} {what} 1800xV{vocab}"),
+                move || {
+                    let r = 1800;
+                    let mut g = Graph::new();
+                    let x = g.input_f32("x", &[r, vocab])?;
+                    let mk = g.input_f32("m", &[r, vocab])?;
+                    let seed = g.input_u32("seed", &[1])?;
+                    let (a, lp) = if greedy {
+                        g.argmax_categorical(x, mk)?
+                    } else {
+                        g.sample_categorical(x, mk, seed, 1.0)?
+                    };
+                    let mut rng = Rng::new(4);
+                    Ok(GraphBench {
+                        f32_inputs: vec![
+                            ("x".into(), uniform(&mut rng, r * vocab, -3.0, 3.0)),
+                            ("m".into(), vec![1.0; r * vocab]),
+                        ],
+                        u32_inputs: vec![("seed".into(), vec![7])],
+                        bytes: 4.0 * (2 * r * vocab + 2 * r) as f64,
+                        ..plain(g, vec![a, lp], format!("R={r} V={vocab}"), kind)
+                    })
+                },
+            ));
+        }
+    }
+    let (hz, st, b, na) = (14usize, 600usize, 8400usize, 11usize);
+    v.push(graph_case(
+        "ppo",
+        "ppo.lambda_returns + normalize",
+        move || {
+            let mut g = Graph::new();
+            let r = g.input_f32("r", &[hz, st])?;
+            let val = g.input_f32("v", &[hz + 1, st])?;
+            let dd = g.input_f32("d", &[hz, st])?;
+            let (ret, adv) = g.lambda_returns(r, val, dd, 0.99, 0.95)?;
+            let an = g.normalize_advantages(adv, 1e-4)?;
+            let mut rng = Rng::new(6);
+            Ok(GraphBench {
+                f32_inputs: vec![("d".into(), uniform(&mut rng, hz * st, 0.9, 1.0))],
+                bytes: 4.0 * (6 * hz * st + st) as f64,
+                ..plain(g, vec![ret, an], format!("H={hz} S={st}"), "default")
+            })
+        },
+    ));
+    v.push(graph_case(
+        "ppo",
+        "ppo.actor loss fwd+bwd from logits",
+        move || {
+            let mut g = Graph::new();
+            let x = g.input_f32("x", &[b, na])?;
+            let mk = g.input_f32("m", &[b, na])?;
+            let act = g.input_u32("a", &[b])?;
+            let old = g.input_f32("old", &[b])?;
+            let adv = g.input_f32("adv", &[b])?;
+            let lp = g.masked_log_prob(x, mk, act)?;
+            let ent = g.masked_entropy(x, mk)?;
+            let (loss, stats) = g.ppo_policy_loss(lp, old, adv, ent, 0.2, 0.001)?;
+            let dx = g.backward(loss, &[x])?[0];
+            let mut rng = Rng::new(8);
+            Ok(GraphBench {
+                f32_inputs: vec![
+                    ("x".into(), uniform(&mut rng, b * na, -2.0, 2.0)),
+                    ("m".into(), vec![1.0; b * na]),
+                    ("old".into(), uniform(&mut rng, b, -3.0, -1.0)),
+                ],
+                u32_inputs: vec![("a".into(), (0..b).map(|_| rng.below(na) as u32).collect())],
+                bytes: 4.0 * (3 * b * na + 4 * b) as f64,
+                ..plain(g, vec![loss, stats, dx], format!("B={b} A={na}"), "default")
+            })
+        },
+    ));
+    v.push(graph_case(
+        "ppo",
+        "ppo.value loss fwd+bwd + EV",
+        move || {
+            let mut g = Graph::new();
+            let val = g.input_f32("v", &[b])?;
+            let ret = g.input_f32("ret", &[b])?;
+            let (loss, stats) = g.ppo_value_loss(val, ret, None, None)?;
+            let dv = g.backward(loss, &[val])?[0];
+            Ok(GraphBench {
+                bytes: 4.0 * (3 * b) as f64,
+                ..plain(g, vec![loss, stats, dv], format!("B={b}"), "default")
+            })
+        },
+    ));
+    v
+}
+
+/// The cases an option list selects: names containing any entry, kernel families named exactly, `S` (a
+/// number) as an S^3 matmul and `MxKxN` as that matmul.
 pub fn select_cases(shapes: &[String]) -> Vec<BenchCase> {
     if shapes.is_empty() {
         return default_cases();
@@ -210,7 +671,7 @@ pub fn select_cases(shapes: &[String]) -> Vec<BenchCase> {
     out.extend(default_cases().into_iter().filter(|c| {
         shapes
             .iter()
-            .any(|s| s.parse::<usize>().is_err() && c.name.contains(s.as_str()))
+            .any(|s| s.parse::<usize>().is_err() && (c.name.contains(s.as_str()) || c.kernel == s))
     }));
     out
 }
@@ -231,53 +692,68 @@ fn shape_text(g: &Gemm, ta: bool, tb: bool) -> String {
     )
 }
 
-/// CPU sgemm (matrixmultiply) of the same GEMM, GFLOP/s.
-pub fn cpu_sgemm_gflops(g: &Gemm, ta: bool, tb: bool, budget_s: f64) -> f64 {
-    let (sa, sb) = gemm_operand_shapes(g, ta, tb);
-    let mut rng = Rng::new(3);
-    let a: Vec<f32> = (0..sa.iter().product::<usize>())
-        .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
-        .collect();
-    let b: Vec<f32> = (0..sb.iter().product::<usize>())
-        .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
-        .collect();
-    let mut c = vec![0f32; g.batch * g.m * g.n];
-    // Row/column strides of op(A) [m, k] and op(B) [k, n].
-    let (rsa, csa) = if ta {
-        (1isize, g.m as isize)
-    } else {
-        (g.k as isize, 1)
-    };
-    let (rsb, csb) = if tb {
-        (1isize, g.k as isize)
-    } else {
-        (g.n as isize, 1)
-    };
-    let t = timing::time_host(5, budget_s, || {
+/// The CPU reference of a GEMM: `matrixmultiply` sgemm on random operands.
+pub struct CpuSgemm {
+    g: Gemm,
+    trans_a: bool,
+    trans_b: bool,
+    a: Vec<f32>,
+    b: Vec<f32>,
+    c: Vec<f32>,
+}
+
+impl CpuSgemm {
+    pub fn new(g: &Gemm, trans_a: bool, trans_b: bool) -> CpuSgemm {
+        let (sa, sb) = gemm_operand_shapes(g, trans_a, trans_b);
+        let mut rng = Rng::new(3);
+        let a = uniform(&mut rng, sa.iter().product(), -1.0, 1.0);
+        let b = uniform(&mut rng, sb.iter().product(), -1.0, 1.0);
+        CpuSgemm {
+            g: *g,
+            trans_a,
+            trans_b,
+            a,
+            b,
+            c: vec![0f32; g.batch * g.m * g.n],
+        }
+    }
+
+    pub fn run(&mut self) {
+        let g = &self.g;
+        // Row/column strides of op(A) [m, k] and op(B) [k, n].
+        let (rsa, csa) = if self.trans_a {
+            (1isize, g.m as isize)
+        } else {
+            (g.k as isize, 1)
+        };
+        let (rsb, csb) = if self.trans_b {
+            (1isize, g.k as isize)
+        } else {
+            (g.n as isize, 1)
+        };
         for bi in 0..g.batch {
             let (ao, bo, co) = (bi * g.a_batch_stride, bi * g.b_batch_stride, bi * g.m * g.n);
-            // SAFETY: the strides describe matrices inside the slices (checked by construction above).
+            // SAFETY: the strides describe matrices inside the slices (sized from the same GEMM in `new`).
             unsafe {
                 matrixmultiply::sgemm(
                     g.m,
                     g.k,
                     g.n,
                     1.0,
-                    a.as_ptr().add(ao),
+                    self.a.as_ptr().add(ao),
                     rsa,
                     csa,
-                    b.as_ptr().add(bo),
+                    self.b.as_ptr().add(bo),
                     rsb,
                     csb,
                     0.0,
-                    c.as_mut_ptr().add(co),
+                    self.c.as_mut_ptr().add(co),
                     g.n as isize,
                     1,
                 );
             }
         }
-    });
-    2.0 * (g.batch * g.m * g.n * g.k) as f64 / t.median / 1e9
+    }
 }
 
 /// Runs the cases, printing one line per row as it goes.
@@ -290,11 +766,14 @@ pub fn run(gpu: &Arc<Gpu>, cases: &[BenchCase], opts: &BenchOptions) -> Result<V
     for case in cases {
         // A case that cannot run here (too big for a binding, unsupported) is reported and skipped.
         if let Err(e) = run_case(gpu, case, opts, &mut rows) {
-            println!("{:<6} {:<40} error: {e}", case.kind_name(), case.name);
+            println!("{:<10} {:<44} error: {e}", case.kernel, case.name);
         }
     }
     Ok(rows)
 }
+
+/// Timed rounds per case at most (the budget usually stops earlier).
+const ROUNDS: usize = 20;
 
 fn run_case(
     gpu: &Arc<Gpu>,
@@ -319,18 +798,28 @@ fn run_case(
             } else {
                 vec![autotune_gemm(gpu, &g, ta, tb)?]
             };
-            // The machine is shared, so its speed drifts: the CPU sgemm is timed right before and right
-            // after the GPU runs and the two medians are averaged.
-            let cpu_time =
-                || (!opts.no_cpu).then(|| cpu_sgemm_gflops(&g, ta, tb, opts.budget_s / 2.0));
-            let before = cpu_time();
-            let mut timed = Vec::new();
-            for v in variants {
-                timed.push((v, time_variant(gpu, &g, ta, tb, v, 20, opts.budget_s)?));
+            let executors = variants
+                .iter()
+                .map(|&v| variant_executor(gpu, &g, ta, tb, v))
+                .collect::<Result<Vec<_>>>()?;
+            let mut gpu_runs: Vec<_> = executors.iter().map(|ex| executor_run(gpu, ex)).collect();
+            let mut cpu = (!opts.no_cpu).then(|| CpuSgemm::new(&g, ta, tb));
+            let mut cpu_run = || {
+                if let Some(c) = cpu.as_mut() {
+                    c.run();
+                }
+                Ok(())
+            };
+            // GPU variants and the CPU sgemm alternate run by run, so machine load hits all alike.
+            let mut timed: Vec<timing::Timed> =
+                gpu_runs.iter_mut().map(|f| f as timing::Timed).collect();
+            if !opts.no_cpu {
+                timed.push(&mut cpu_run);
             }
-            let after = cpu_time();
-            let cpu = before.zip(after).map(|(a, b)| 0.5 * (a + b));
-            for (v, t) in timed {
+            let times = timing::time_interleaved(ROUNDS, opts.budget_s, &mut timed)?;
+            let cpu_gflops = (!opts.no_cpu).then(|| flops / times[variants.len()].median / 1e9);
+            for (i, v) in variants.iter().enumerate() {
+                let t = times[i];
                 let gflops = flops / t.median / 1e9;
                 let row = BenchRow {
                     kernel: case.kernel.into(),
@@ -338,36 +827,39 @@ fn run_case(
                     shape: shape_text(&g, ta, tb),
                     variant: v.name().into(),
                     ms: t.median * 1e3,
-                    gflops,
+                    gflops: Some(gflops),
                     gbps: bytes / t.median / 1e9,
-                    cpu_sgemm_gflops: cpu,
-                    ratio_vs_cpu: cpu.map(|c| gflops / c),
+                    cpu_sgemm_gflops: cpu_gflops,
+                    ratio_vs_cpu: cpu_gflops.map(|c| gflops / c),
                     dispatches_per_second: None,
+                    dispatches: executors[i].dispatch_count(),
                     runs: t.runs,
                 };
                 print_row(&row);
                 rows.push(row);
             }
         }
-        CaseKind::Graph {
-            build,
-            flops,
-            bytes,
-        } => {
-            let mut g = Graph::new();
-            let out = build(&mut g)?;
-            let t = time_graph(gpu, &g, out, opts.budget_s)?;
+        CaseKind::Graph(build) => {
+            let mut b = build()?;
+            b.store.attach(gpu)?;
+            let ex = GpuExecutor::compile(gpu, &b.graph, &b.store, &b.outputs)?;
+            fill_inputs(&ex, &b)?;
+            let t = timing::time_gpu(gpu, ROUNDS, opts.budget_s, || {
+                ex.run()
+                    .map_err(|e| crate::gpu::GpuError::Validation(e.to_string()))
+            })?;
             let row = BenchRow {
                 kernel: case.kernel.into(),
                 name: case.name.clone(),
-                shape: format!("{:?}", g.shape(out)),
-                variant: "default".into(),
+                shape: b.shape.clone(),
+                variant: b.variant.clone(),
                 ms: t.median * 1e3,
-                gflops: flops / t.median / 1e9,
-                gbps: bytes / t.median / 1e9,
+                gflops: b.flops.map(|f| f / t.median / 1e9),
+                gbps: b.bytes / t.median / 1e9,
                 cpu_sgemm_gflops: None,
                 ratio_vs_cpu: None,
                 dispatches_per_second: None,
+                dispatches: ex.dispatch_count(),
                 runs: t.runs,
             };
             print_row(&row);
@@ -380,18 +872,30 @@ fn run_case(
             for _ in 0..*n {
                 y = g.scale(y, 1.0)?;
             }
-            let t = time_graph(gpu, &g, y, opts.budget_s)?;
+            let b = plain(
+                g,
+                vec![y],
+                format!("{n} dispatches x 4 floats, one submit"),
+                "scale",
+            );
+            let ex = GpuExecutor::compile(gpu, &b.graph, &b.store, &b.outputs)?;
+            fill_inputs(&ex, &b)?;
+            let t = timing::time_gpu(gpu, ROUNDS, opts.budget_s, || {
+                ex.run()
+                    .map_err(|e| crate::gpu::GpuError::Validation(e.to_string()))
+            })?;
             let row = BenchRow {
                 kernel: case.kernel.into(),
                 name: case.name.clone(),
-                shape: format!("{n} dispatches x 4 floats, one submit"),
-                variant: "scale".into(),
+                shape: b.shape,
+                variant: b.variant,
                 ms: t.median * 1e3,
-                gflops: 0.0,
+                gflops: None,
                 gbps: 0.0,
                 cpu_sgemm_gflops: None,
                 ratio_vs_cpu: None,
                 dispatches_per_second: Some(*n as f64 / t.median),
+                dispatches: ex.dispatch_count(),
                 runs: t.runs,
             };
             print_row(&row);
@@ -401,39 +905,41 @@ fn run_case(
     Ok(())
 }
 
-fn time_graph(gpu: &Arc<Gpu>, g: &Graph, out: Tensor, budget_s: f64) -> Result<timing::Timing> {
-    let ex = GpuExecutor::compile(gpu, g, &ParamStore::new(), &[out])?;
+/// Writes the case's input data; other f32 inputs get U(-1, 1), other u32 inputs zeros.
+fn fill_inputs(ex: &GpuExecutor, b: &GraphBench) -> Result<()> {
     let mut rng = Rng::new(11);
-    for (name, t) in g.inputs() {
-        let n = g.meta(*t).numel();
-        if g.meta(*t).dtype == crate::graph::DType::F32 {
-            ex.set_input_f32(
-                name,
-                &(0..n)
-                    .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
-                    .collect::<Vec<_>>(),
-            )?;
+    for (name, t) in b.graph.inputs() {
+        let n = b.graph.meta(*t).numel();
+        if b.graph.meta(*t).dtype == crate::graph::DType::F32 {
+            match b.f32_inputs.iter().find(|(k, _)| k == name) {
+                Some((_, v)) => ex.set_input_f32(name, v)?,
+                None => ex.set_input_f32(name, &uniform(&mut rng, n, -1.0, 1.0))?,
+            }
         } else {
-            ex.set_input_u32(name, &vec![0; n])?;
+            match b.u32_inputs.iter().find(|(k, _)| k == name) {
+                Some((_, v)) => ex.set_input_u32(name, v)?,
+                None => ex.set_input_u32(name, &vec![0; n])?,
+            }
         }
     }
-    Ok(timing::time_gpu(gpu, 20, budget_s, || {
-        ex.run()
-            .map_err(|e| crate::gpu::GpuError::Validation(e.to_string()))
-    })?)
+    Ok(())
 }
 
 pub fn header() -> String {
     format!(
-        "{:<6} {:<40} {:<26} {:<13} {:>9} {:>8} {:>7} {:>8} {:>6}",
-        "kernel", "case", "shape (MxKxN)", "variant", "ms", "GFLOP/s", "GB/s", "CPU GF/s", "ratio"
+        "{:<10} {:<44} {:<26} {:<15} {:>9} {:>8} {:>7} {:>8} {:>6}",
+        "kernel", "case", "shape", "variant", "ms", "GFLOP/s", "GB/s", "CPU GF/s", "ratio"
     )
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("-".to_string(), |x| format!("{x:.digits$}"))
 }
 
 pub fn print_row(r: &BenchRow) {
     if let Some(d) = r.dispatches_per_second {
         println!(
-            "{:<6} {:<40} {:<26} {:<13} {:>9.3}  {:.0} dispatches/s ({:.1} us each)",
+            "{:<10} {:<44} {:<26} {:<15} {:>9.3}  {:.0} dispatches/s ({:.1} us each)",
             r.kernel,
             r.name,
             r.shape,
@@ -444,21 +950,23 @@ pub fn print_row(r: &BenchRow) {
         );
         return;
     }
-    let cpu = r
-        .cpu_sgemm_gflops
-        .map_or("-".to_string(), |c| format!("{c:.1}"));
-    let ratio = r
-        .ratio_vs_cpu
-        .map_or("-".to_string(), |c| format!("{c:.2}"));
     println!(
-        "{:<6} {:<40} {:<26} {:<13} {:>9.3} {:>8.2} {:>7.2} {:>8} {:>6}",
-        r.kernel, r.name, r.shape, r.variant, r.ms, r.gflops, r.gbps, cpu, ratio
+        "{:<10} {:<44} {:<26} {:<15} {:>9.3} {:>8} {:>7.2} {:>8} {:>6}",
+        r.kernel,
+        r.name,
+        r.shape,
+        r.variant,
+        r.ms,
+        opt(r.gflops, 2),
+        r.gbps,
+        opt(r.cpu_sgemm_gflops, 1),
+        opt(r.ratio_vs_cpu, 2)
     );
 }
 
 /// Markdown table of rows (for BENCHMARKS files).
 pub fn markdown(rows: &[BenchRow]) -> String {
-    let mut s = String::from("| kernel | case | shape (MxKxN) | variant | ms | GFLOP/s | GB/s | CPU sgemm GFLOP/s | ratio |\n|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| kernel | case | shape | variant | ms | GFLOP/s | GB/s | CPU sgemm GFLOP/s | ratio |\n|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         if let Some(d) = r.dispatches_per_second {
             s += &format!(
@@ -473,16 +981,16 @@ pub fn markdown(rows: &[BenchRow]) -> String {
             );
         } else {
             s += &format!(
-                "| {} | {} | {} | {} | {:.3} | {:.2} | {:.2} | {} | {} |\n",
+                "| {} | {} | {} | {} | {:.3} | {} | {:.2} | {} | {} |\n",
                 r.kernel,
                 r.name,
                 r.shape,
                 r.variant,
                 r.ms,
-                r.gflops,
+                opt(r.gflops, 2),
                 r.gbps,
-                r.cpu_sgemm_gflops.map_or("-".into(), |c| format!("{c:.1}")),
-                r.ratio_vs_cpu.map_or("-".into(), |c| format!("{c:.2}"))
+                opt(r.cpu_sgemm_gflops, 1),
+                opt(r.ratio_vs_cpu, 2)
             );
         }
     }
@@ -492,4 +1000,56 @@ pub fn markdown(rows: &[BenchRow]) -> String {
 /// The autotune cache entries of this adapter, for the report.
 pub fn tuned(gpu: &Gpu) -> Vec<(String, String)> {
     autotune::entries(&gpu.profile).into_iter().collect()
+}
+
+/// The `main` of the `cargo bench` binaries over these cases: `families` selects the default cases (empty:
+/// all), a filter argument or `MARIE_BENCH_SHAPES` (comma-separated, as `--shapes`) overrides it,
+/// `MARIE_BENCH_JSON` writes the rows, `MARIE_ADAPTER` picks the adapter. Without `--bench` (as `cargo
+/// test --all-targets` runs bench binaries) it is a smoke run of the `smoke` cases with a tiny budget and
+/// the autotuner off.
+pub fn cargo_bench_main(families: &[&str], smoke: &[&str]) -> Result<()> {
+    let is_smoke = !std::env::args().any(|a| a == "--bench");
+    let mut shapes: Vec<String> = if is_smoke {
+        smoke.iter().map(|s| s.to_string()).collect()
+    } else {
+        std::env::args()
+            .skip(1)
+            .filter(|a| !a.starts_with('-'))
+            .collect()
+    };
+    if !is_smoke {
+        if let Ok(s) = std::env::var("MARIE_BENCH_SHAPES") {
+            shapes.extend(s.split(',').map(str::to_string));
+        }
+        if shapes.is_empty() {
+            shapes = families.iter().map(|s| s.to_string()).collect();
+        }
+    }
+    if is_smoke && shapes.is_empty() {
+        println!("smoke run: nothing to do (run with `cargo bench`)");
+        return Ok(());
+    }
+    let gpu = Arc::new(Gpu::new(&crate::gpu::AdapterChoice::from_env())?);
+    println!("adapter: {}", gpu.describe());
+    let mut opts = BenchOptions {
+        shapes,
+        ..Default::default()
+    };
+    if is_smoke {
+        opts.budget_s = 0.05;
+        // Tests use the static heuristic and leave the autotune cache alone.
+        std::env::set_var("MARIE_AUTOTUNE", "off");
+    }
+    let cases = select_cases(&opts.shapes);
+    println!("{}", header());
+    let rows = run(&gpu, &cases, &opts)?;
+    println!("\n{}", markdown(&rows));
+    if let Ok(p) = std::env::var("MARIE_BENCH_JSON") {
+        let json = serde_json::to_string_pretty(&rows).expect("rows serialize");
+        std::fs::write(&p, json).map_err(|e| crate::graph::GraphError::Op {
+            op: "bench".into(),
+            msg: format!("writing MARIE_BENCH_JSON={p}: {e}"),
+        })?;
+    }
+    Ok(())
 }

@@ -22,8 +22,9 @@ pub enum BenchWhat {
         #[arg(long)]
         json: Option<std::path::PathBuf>,
     },
-    /// GFLOP/s and GB/s of the kernels at MARIE's shapes, with the CPU sgemm (matrixmultiply, 2 threads)
-    /// of the same matmuls and the ratio. Matmuls use the autotuned variant (cached per adapter).
+    /// GFLOP/s and GB/s of the kernels at MARIE's shapes (matmul, attention, layer norm, softmax-CE, VQ,
+    /// sampling, PPO, launch overhead), with the CPU sgemm (matrixmultiply, 2 threads) of the same matmuls
+    /// timed interleaved with them, and the ratio. Matmuls use the autotuned variant (cached per adapter).
     Kernels(KernelsArgs),
     /// World-model training step and imagination at a config's sizes.
     WorldModel {
@@ -48,8 +49,9 @@ pub struct KernelsArgs {
     /// Write the rows as a JSON list.
     #[arg(long)]
     pub json: Option<std::path::PathBuf>,
-    /// Comma-separated case-name substrings (e.g. `wm.,ppo`) and/or square sizes (`4096`: a 4096^3
-    /// matmul). Default: every MARIE case.
+    /// Comma-separated case-name substrings (e.g. `wm.,ppo.`), kernel families (`matmul`, `attention`,
+    /// `layernorm`, `softmax_ce`, `vq`, `sample`, `ppo`, `launch`) and/or matmul sizes (`4096`: 4096^3,
+    /// `2048x256x768`: MxKxN). Default: every MARIE case.
     #[arg(long, value_delimiter = ',')]
     pub shapes: Vec<String>,
     /// Time every candidate variant instead of only the autotuned one.
@@ -58,9 +60,12 @@ pub struct KernelsArgs {
     /// Skip the CPU sgemm comparison.
     #[arg(long)]
     pub no_cpu: bool,
-    /// Seconds of timed runs per measurement.
+    /// Seconds of timed runs per case (the GPU variants and the CPU sgemm alternate within it).
     #[arg(long, default_value_t = 2.0)]
     pub budget: f64,
+    /// A quick pass: 0.25 s per case instead of --budget (each alternative still runs at least once).
+    #[arg(long)]
+    pub quick: bool,
     /// Also print the rows as a markdown table.
     #[arg(long)]
     pub markdown: bool,
@@ -114,7 +119,7 @@ fn kernels(k: &KernelsArgs, gpu: &Arc<Gpu>) -> Result<()> {
         shapes: k.shapes.clone(),
         all_variants: k.all_variants,
         no_cpu: k.no_cpu,
-        budget_s: k.budget,
+        budget_s: if k.quick { 0.25 } else { k.budget },
     };
     let cases = kernels::select_cases(&opts.shapes);
     anyhow::ensure!(

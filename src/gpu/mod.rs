@@ -125,6 +125,9 @@ pub struct AdapterProfile {
     pub max_workgroup_storage: u32,
     pub max_invocations: u32,
     pub max_storage_binding: u64,
+    pub max_texture_2d: u32,
+    /// The subgroup width when the adapter has exactly one (lavapipe: 8, or 16 with 512-bit vectors), else 0.
+    pub subgroup_size: u32,
 }
 
 /// A device and queue with a cache of shader modules and compute pipelines.
@@ -216,6 +219,12 @@ impl Gpu {
             max_workgroup_storage: limits.max_compute_workgroup_storage_size,
             max_invocations: limits.max_compute_invocations_per_workgroup,
             max_storage_binding: limits.max_storage_buffer_binding_size,
+            max_texture_2d: limits.max_texture_dimension_2d,
+            subgroup_size: if info.subgroup_min_size == info.subgroup_max_size {
+                info.subgroup_min_size
+            } else {
+                0
+            },
         };
         Ok(Gpu {
             info,

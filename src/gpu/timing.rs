@@ -24,36 +24,52 @@ pub fn time_gpu(
     budget_s: f64,
     mut f: impl FnMut() -> Result<(), GpuError>,
 ) -> Result<Timing, GpuError> {
-    f()?;
-    gpu.wait()?;
-    let start = Instant::now();
-    let mut ts = Vec::with_capacity(runs);
-    for _ in 0..runs.max(1) {
-        let t = Instant::now();
+    let mut run = || {
         f()?;
-        gpu.wait()?;
-        ts.push(t.elapsed().as_secs_f64());
-        if start.elapsed().as_secs_f64() > budget_s {
-            break;
-        }
-    }
-    Ok(summarize(ts))
+        gpu.wait()
+    };
+    Ok(time_interleaved(runs, budget_s, &mut [&mut run])?.remove(0))
 }
 
 /// Times a host closure the same way (used for the CPU sgemm comparison).
 pub fn time_host(runs: usize, budget_s: f64, mut f: impl FnMut()) -> Timing {
-    f();
-    let start = Instant::now();
-    let mut ts = Vec::with_capacity(runs);
-    for _ in 0..runs.max(1) {
-        let t = Instant::now();
+    let mut run = || {
         f();
-        ts.push(t.elapsed().as_secs_f64());
+        Ok(())
+    };
+    time_interleaved(runs, budget_s, &mut [&mut run])
+        .expect("host closure cannot fail")
+        .remove(0)
+}
+
+/// One alternative for `time_interleaved`: runs its work to completion.
+pub type Timed<'a> = &'a mut dyn FnMut() -> Result<(), GpuError>;
+
+/// Times alternatives against each other on a shared machine: one untimed warm-up round, then rounds in
+/// which each runs once, in turn, so a change of machine load hits all of them alike; `rounds` rounds or
+/// until `budget_s` is spent (at least one). Each closure must finish its work before it returns (GPU work:
+/// submit and wait). Returns one summary per closure, in order.
+pub fn time_interleaved(
+    rounds: usize,
+    budget_s: f64,
+    fs: &mut [Timed<'_>],
+) -> Result<Vec<Timing>, GpuError> {
+    for f in fs.iter_mut() {
+        f()?;
+    }
+    let start = Instant::now();
+    let mut ts: Vec<Vec<f64>> = vec![Vec::with_capacity(rounds); fs.len()];
+    for _ in 0..rounds.max(1) {
+        for (f, t) in fs.iter_mut().zip(&mut ts) {
+            let t0 = Instant::now();
+            f()?;
+            t.push(t0.elapsed().as_secs_f64());
+        }
         if start.elapsed().as_secs_f64() > budget_s {
             break;
         }
     }
-    summarize(ts)
+    Ok(ts.into_iter().map(summarize).collect())
 }
 
 fn summarize(mut ts: Vec<f64>) -> Timing {

@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use super::graph::{Graph, Source, Tensor};
-use super::op::{Bind, PlanCtx, PlanStep, WRITE_BINDING_BASE};
+use super::op::{Bind, FlatTexture, PlanCtx, PlanStep, TEXTURE_ROW_TEXELS, WRITE_BINDING_BASE};
 use super::params::ParamStore;
 use super::reference::live_nodes;
 use super::tensor::{DType, Meta};
@@ -20,6 +20,59 @@ enum Step {
         label: String,
     },
     Clear(wgpu::Buffer),
+    FillTexture {
+        src: wgpu::Buffer,
+        texture: wgpu::Texture,
+        texels: u64,
+    },
+}
+
+/// Records the copy of a buffer's first `texels` vec4s into a texture in the flat layout
+/// (`op::TEXTURE_ROW_TEXELS` per row): the whole rows in one copy, the last partial row in another.
+fn record_fill(
+    enc: &mut wgpu::CommandEncoder,
+    src: &wgpu::Buffer,
+    tex: &wgpu::Texture,
+    texels: u64,
+) {
+    let w = TEXTURE_ROW_TEXELS as u64;
+    let (rows, rest) = (texels / w, texels % w);
+    let copy = |enc: &mut wgpu::CommandEncoder, offset: u64, y: u32, width: u32, height: u32| {
+        enc.copy_buffer_to_texture(
+            wgpu::TexelCopyBufferInfo {
+                buffer: src,
+                layout: wgpu::TexelCopyBufferLayout {
+                    offset,
+                    // Only a copy of several rows has a row pitch (and its 256-byte alignment rule).
+                    bytes_per_row: (height > 1).then_some(width * 16),
+                    rows_per_image: None,
+                },
+            },
+            wgpu::TexelCopyTextureInfo {
+                texture: tex,
+                mip_level: 0,
+                origin: wgpu::Origin3d { x: 0, y, z: 0 },
+                aspect: wgpu::TextureAspect::All,
+            },
+            wgpu::Extent3d {
+                width,
+                height,
+                depth_or_array_layers: 1,
+            },
+        );
+    };
+    if rows > 0 {
+        copy(enc, 0, 0, w as u32, rows as u32);
+    }
+    if rest > 0 {
+        copy(enc, rows * w * 16, rows as u32, rest as u32, 1);
+    }
+}
+
+/// What a binding of a dispatch points at.
+enum Resource {
+    Buffer(wgpu::Buffer),
+    Texture(wgpu::TextureView),
 }
 
 /// Where a value's bytes live.
@@ -166,6 +219,14 @@ impl GpuExecutor {
             Ok(i)
         };
         let mut pool_of_root: HashMap<usize, usize> = HashMap::new();
+        // Scratch textures, reused by later nodes that ask for the same size.
+        struct PoolTexture {
+            size: FlatTexture,
+            texture: wgpu::Texture,
+            view: wgpu::TextureView,
+            free: bool,
+        }
+        let mut texture_pool: Vec<PoolTexture> = Vec::new();
         let cx = PlanCtx {
             profile: &gpu.profile,
         };
@@ -194,21 +255,81 @@ impl GpuExecutor {
                 .iter()
                 .map(|&b| take(b, gpu, &mut pool))
                 .collect::<Result<_>>()?;
-            let buffer_of = |b: Bind| -> wgpu::Buffer {
+            let mut textures: Vec<usize> = Vec::new();
+            for step in &plan.steps {
+                if let PlanStep::FillTexture { texture: size, .. } = step {
+                    let found = texture_pool.iter().position(|t| t.free && t.size == *size);
+                    let i = match found {
+                        Some(i) => i,
+                        None => {
+                            let texture = flat_texture(gpu, *size, &node.op.name())?;
+                            let view = texture.create_view(&Default::default());
+                            texture_pool.push(PoolTexture {
+                                size: *size,
+                                texture,
+                                view,
+                                free: false,
+                            });
+                            texture_pool.len() - 1
+                        }
+                    };
+                    texture_pool[i].free = false;
+                    textures.push(i);
+                }
+            }
+            let resource_of = |b: Bind| -> Result<Resource> {
                 let t = match b {
                     Bind::In(i) => node.inputs[i],
                     Bind::Out(i) => node.outputs[i],
-                    Bind::Scratch(i) => return pool[scratch[i]].buffer.clone(),
+                    Bind::Scratch(i) => {
+                        return Ok(Resource::Buffer(pool[scratch[i]].buffer.clone()))
+                    }
+                    Bind::Texture(i) => {
+                        let p = textures.get(i).ok_or_else(|| GraphError::Op {
+                            op: node.op.name(),
+                            msg: format!("binds texture {i} but its plan fills {}", textures.len()),
+                        })?;
+                        return Ok(Resource::Texture(texture_pool[*p].view.clone()));
+                    }
                 };
                 let r = root[t.index()];
-                match homes.get(&r) {
+                Ok(Resource::Buffer(match homes.get(&r) {
                     Some(h) => h.buffer.clone(),
                     None => pool[pool_of_root[&r]].buffer.clone(),
+                }))
+            };
+            let buffer_of = |b: Bind| -> Result<wgpu::Buffer> {
+                match resource_of(b)? {
+                    Resource::Buffer(buf) => Ok(buf),
+                    Resource::Texture(_) => Err(GraphError::Op {
+                        op: node.op.name(),
+                        msg: format!("{b:?} is a texture where a buffer is needed"),
+                    }),
                 }
             };
+            let mut fills = 0;
             for step in plan.steps {
                 match step {
-                    PlanStep::Clear(b) => steps.push(Step::Clear(buffer_of(b))),
+                    PlanStep::Clear(b) => steps.push(Step::Clear(buffer_of(b)?)),
+                    PlanStep::FillTexture { src, texture } => {
+                        let src = buffer_of(src)?;
+                        if src.size() < texture.texels * 16 {
+                            return Err(GraphError::Op {
+                                op: node.op.name(),
+                                msg: format!(
+                                    "texture fill of {} texels from a {}-byte buffer",
+                                    texture.texels,
+                                    src.size()
+                                ),
+                            });
+                        }
+                        steps.push(Step::FillTexture {
+                            src,
+                            texture: texture_pool[textures[fills]].texture.clone(),
+                            texels: texture.texels,
+                        });
+                        fills += 1;
+                    }
                     PlanStep::Dispatch(l) => {
                         let pipeline = gpu.pipeline(l.shader, l.entry, &l.constants)?;
                         let uniform = gpu.uniform_buffer(l.entry, &l.params);
@@ -218,26 +339,31 @@ impl GpuExecutor {
                                 msg: "launch has too many params or reads".into(),
                             });
                         }
-                        let buffers: Vec<(u32, wgpu::Buffer)> =
-                            l.reads
-                                .iter()
-                                .enumerate()
-                                .map(|(k, &b)| (k as u32 + 1, buffer_of(b)))
-                                .chain(
-                                    l.writes.iter().enumerate().map(|(k, &b)| {
-                                        (k as u32 + WRITE_BINDING_BASE, buffer_of(b))
-                                    }),
-                                )
-                                .chain(l.at.iter().map(|&(k, b)| (k, buffer_of(b))))
-                                .collect();
+                        let resources: Vec<(u32, Resource)> = l
+                            .reads
+                            .iter()
+                            .enumerate()
+                            .map(|(k, &b)| (k as u32 + 1, b))
+                            .chain(
+                                l.writes
+                                    .iter()
+                                    .enumerate()
+                                    .map(|(k, &b)| (k as u32 + WRITE_BINDING_BASE, b)),
+                            )
+                            .chain(l.at.iter().copied())
+                            .map(|(k, b)| Ok((k, resource_of(b)?)))
+                            .collect::<Result<_>>()?;
                         let mut entries = vec![wgpu::BindGroupEntry {
                             binding: 0,
                             resource: uniform.as_entire_binding(),
                         }];
-                        for (k, b) in &buffers {
+                        for (k, r) in &resources {
                             entries.push(wgpu::BindGroupEntry {
                                 binding: *k,
-                                resource: b.as_entire_binding(),
+                                resource: match r {
+                                    Resource::Buffer(b) => b.as_entire_binding(),
+                                    Resource::Texture(v) => wgpu::BindingResource::TextureView(v),
+                                },
                             });
                         }
                         let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
@@ -267,6 +393,9 @@ impl GpuExecutor {
             }
             for s in scratch {
                 pool[s].free = true;
+            }
+            for t in textures {
+                texture_pool[t].free = true;
             }
             for t in node.inputs.iter().chain(&node.outputs) {
                 let r = root[t.index()];
@@ -363,6 +492,14 @@ impl GpuExecutor {
                     enc.clear_buffer(b, 0, None);
                     i += 1;
                 }
+                Step::FillTexture {
+                    src,
+                    texture,
+                    texels,
+                } => {
+                    record_fill(&mut enc, src, texture, *texels);
+                    i += 1;
+                }
                 Step::Dispatch { .. } => {
                     let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                         label: Some("graph"),
@@ -450,6 +587,14 @@ impl GpuExecutor {
                     enc.clear_buffer(b, 0, None);
                     "clear".to_string()
                 }
+                Step::FillTexture {
+                    src,
+                    texture,
+                    texels,
+                } => {
+                    record_fill(&mut enc, src, texture, *texels);
+                    "fill texture".to_string()
+                }
                 Step::Dispatch {
                     pipeline,
                     bind_group,
@@ -479,8 +624,38 @@ impl GpuExecutor {
             .iter()
             .filter_map(|s| match s {
                 Step::Dispatch { label, .. } => Some(label.clone()),
-                Step::Clear(_) => None,
+                Step::Clear(_) | Step::FillTexture { .. } => None,
             })
             .collect()
     }
+}
+
+/// An rgba32float texture for `textureLoad` in the flat layout; its size is checked against the device.
+fn flat_texture(gpu: &Gpu, size: FlatTexture, op: &str) -> Result<wgpu::Texture> {
+    let (width, height) = size.size();
+    let max = gpu.device.limits().max_texture_dimension_2d;
+    if height > max {
+        return Err(GraphError::Op {
+            op: op.into(),
+            msg: format!(
+                "a texture of {} texels needs {height} rows of {TEXTURE_ROW_TEXELS}, over the device's {max}; \
+                 use a buffer-based kernel variant for this size",
+                size.texels
+            ),
+        });
+    }
+    Ok(gpu.device.create_texture(&wgpu::TextureDescriptor {
+        label: Some(op),
+        size: wgpu::Extent3d {
+            width,
+            height,
+            depth_or_array_layers: 1,
+        },
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format: wgpu::TextureFormat::Rgba32Float,
+        usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+        view_formats: &[],
+    }))
 }

@@ -10,12 +10,37 @@ pub struct PlanCtx<'a> {
     pub profile: &'a AdapterProfile,
 }
 
-/// A buffer binding of a launch: the op's inputs, outputs, or its own scratch buffers.
+/// A binding of a launch: the op's inputs, outputs, its own scratch buffers, or its textures.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Bind {
     In(usize),
     Out(usize),
     Scratch(usize),
+    /// The texture filled by the plan's i-th `PlanStep::FillTexture`, bound as a `texture_2d<f32>`
+    /// (only at an explicit binding, `Launch::at`).
+    Texture(usize),
+}
+
+/// Texels per row of a plan texture. Values are laid out flat (texel `i` at `(i % W, i / W)`), so a
+/// buffer of any length copies in whole rows plus one partial row and no row padding is needed.
+/// Shaders hard-code it as `TEX_ROW_SHIFT` (2^12).
+pub const TEXTURE_ROW_TEXELS: u32 = 4096;
+
+/// An rgba32float texture holding `texels` vec4s of a buffer in the flat layout above.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct FlatTexture {
+    pub texels: u64,
+}
+
+impl FlatTexture {
+    /// The texture's (width, height) in texels.
+    pub fn size(&self) -> (u32, u32) {
+        let w = TEXTURE_ROW_TEXELS as u64;
+        (
+            self.texels.clamp(1, w) as u32,
+            self.texels.div_ceil(w).max(1) as u32,
+        )
+    }
 }
 
 /// One compute dispatch. Binding 0 of the shader is a uniform with `params` (at most 64 words);
@@ -85,6 +110,12 @@ pub enum PlanStep {
     Dispatch(Launch),
     /// Zero a buffer (outside a compute pass).
     Clear(Bind),
+    /// Copy a buffer's first `texels * 16` bytes into a fresh scratch texture in the flat layout
+    /// (outside a pass); the plan's i-th fill is `Bind::Texture(i)`. Lives while the node runs.
+    FillTexture {
+        src: Bind,
+        texture: FlatTexture,
+    },
 }
 
 /// The GPU work of one node: its scratch buffers (bytes) and steps in order.

@@ -8,6 +8,12 @@
 //!   `subgroupBroadcast`, big register tiles (see shaders/matmul_sw_gen.py). Need N and K multiples of 4
 //!   (and M when A is transposed) and the SUBGROUP feature.
 //! - `sw_u_32x64`: the same without subgroups (A by uniform-address loads), for software adapters without them.
+//! - `sw_sgt_*`, `sw_ut_32x64`: texture twins of those: A and B copied into rgba32float textures in the same
+//!   encoder right before the dispatch (`PlanStep::FillTexture`) and read with `textureLoad`, which llvmpipe
+//!   runs as a vector gather instead of a per-lane loop. `sw_sgt8_64x64` does 8 k-steps per loop trip
+//!   (half the per-trip accumulator blends; needs K % 8 == 0).
+//! - `sw_sg16_*`, `sw_sgt16_*`: the same for 16-lane subgroups: llvmpipe with 512-bit vectors
+//!   (`LP_NATIVE_VECTOR_WIDTH=512`, Mesa's knob, on an AVX-512 CPU), twice the FLOPs per instruction.
 //!
 //! Every variant handles transposes, batch strides and ragged edges; `MatmulEx` adds a fused bias and
 //! activation epilogue (`Graph::linear`) and lets tests force a variant.
@@ -18,7 +24,7 @@ use super::elementwise::{UnaryGrad, UnaryKind};
 use crate::gpu::{autotune, timing, AdapterProfile, Gpu};
 use crate::graph::exec::GpuExecutor;
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
+use crate::graph::op::{Bind, FlatTexture, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::params::ParamStore;
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
@@ -137,16 +143,32 @@ pub enum MatmulVariant {
     SwSg16x64,
     SwSg32x128,
     SwU32x64,
+    SwSgT64x64,
+    SwSgT32x128,
+    SwSgT8x64x64,
+    SwUT32x64,
+    Sw16Sg64x64,
+    Sw16Sg64x128,
+    Sw16SgT64x64,
+    Sw16SgT64x128,
 }
 
 impl MatmulVariant {
-    pub const ALL: [MatmulVariant; 6] = [
+    pub const ALL: [MatmulVariant; 14] = [
         MatmulVariant::Portable,
         MatmulVariant::RegBlock,
         MatmulVariant::SwSg64x64,
         MatmulVariant::SwSg16x64,
         MatmulVariant::SwSg32x128,
         MatmulVariant::SwU32x64,
+        MatmulVariant::SwSgT64x64,
+        MatmulVariant::SwSgT32x128,
+        MatmulVariant::SwSgT8x64x64,
+        MatmulVariant::SwUT32x64,
+        MatmulVariant::Sw16Sg64x64,
+        MatmulVariant::Sw16Sg64x128,
+        MatmulVariant::Sw16SgT64x64,
+        MatmulVariant::Sw16SgT64x128,
     ];
 
     pub fn name(self) -> &'static str {
@@ -157,6 +179,14 @@ impl MatmulVariant {
             MatmulVariant::SwSg16x64 => "sw_sg_16x64",
             MatmulVariant::SwSg32x128 => "sw_sg_32x128",
             MatmulVariant::SwU32x64 => "sw_u_32x64",
+            MatmulVariant::SwSgT64x64 => "sw_sgt_64x64",
+            MatmulVariant::SwSgT32x128 => "sw_sgt_32x128",
+            MatmulVariant::SwSgT8x64x64 => "sw_sgt8_64x64",
+            MatmulVariant::SwUT32x64 => "sw_ut_32x64",
+            MatmulVariant::Sw16Sg64x64 => "sw_sg16_64x64",
+            MatmulVariant::Sw16Sg64x128 => "sw_sg16_64x128",
+            MatmulVariant::Sw16SgT64x64 => "sw_sgt16_64x64",
+            MatmulVariant::Sw16SgT64x128 => "sw_sgt16_64x128",
         }
     }
 
@@ -173,21 +203,56 @@ impl MatmulVariant {
             MatmulVariant::SwSg16x64 => ("matmul_sw", "mm_sg_16x64", 16, 64),
             MatmulVariant::SwSg32x128 => ("matmul_sw", "mm_sg_32x128", 32, 128),
             MatmulVariant::SwU32x64 => ("matmul_swu", "mm_u_32x64", 32, 64),
+            MatmulVariant::SwSgT64x64 => ("matmul_sw", "mm_sgt_64x64", 64, 64),
+            MatmulVariant::SwSgT32x128 => ("matmul_sw", "mm_sgt_32x128", 32, 128),
+            MatmulVariant::SwSgT8x64x64 => ("matmul_sw", "mm_sgt8_64x64", 64, 64),
+            MatmulVariant::SwUT32x64 => ("matmul_swu", "mm_ut_32x64", 32, 64),
+            MatmulVariant::Sw16Sg64x64 => ("matmul_sw", "mm_sg16_64x64", 64, 64),
+            MatmulVariant::Sw16Sg64x128 => ("matmul_sw", "mm_sg16_64x128", 64, 128),
+            MatmulVariant::Sw16SgT64x64 => ("matmul_sw", "mm_sgt16_64x64", 64, 64),
+            MatmulVariant::Sw16SgT64x128 => ("matmul_sw", "mm_sgt16_64x128", 64, 128),
         }
     }
 
     fn is_sw(self) -> bool {
+        !matches!(self, MatmulVariant::Portable | MatmulVariant::RegBlock)
+    }
+
+    pub fn uses_subgroups(self) -> bool {
+        self.is_sw() && !matches!(self, MatmulVariant::SwU32x64 | MatmulVariant::SwUT32x64)
+    }
+
+    /// Reads A and B from texture copies (`PlanStep::FillTexture`) instead of storage buffers.
+    pub fn uses_textures(self) -> bool {
         matches!(
             self,
-            MatmulVariant::SwSg64x64
-                | MatmulVariant::SwSg16x64
-                | MatmulVariant::SwSg32x128
-                | MatmulVariant::SwU32x64
+            MatmulVariant::SwSgT64x64
+                | MatmulVariant::SwSgT32x128
+                | MatmulVariant::SwSgT8x64x64
+                | MatmulVariant::SwUT32x64
+                | MatmulVariant::Sw16SgT64x64
+                | MatmulVariant::Sw16SgT64x128
         )
     }
 
-    fn uses_subgroups(self) -> bool {
-        self.is_sw() && self != MatmulVariant::SwU32x64
+    /// The subgroup width the kernel is written for (its workgroup is one subgroup).
+    pub fn lanes(self) -> u32 {
+        match self {
+            MatmulVariant::Sw16Sg64x64
+            | MatmulVariant::Sw16Sg64x128
+            | MatmulVariant::Sw16SgT64x64
+            | MatmulVariant::Sw16SgT64x128 => 16,
+            _ => 8,
+        }
+    }
+
+    /// k-steps per loop trip of the software kernels (K must be a multiple).
+    fn k_step(self) -> usize {
+        if self == MatmulVariant::SwSgT8x64x64 {
+            8
+        } else {
+            4
+        }
     }
 
     /// Whether this variant can run this GEMM on this adapter (features, alignment, grid limits).
@@ -197,17 +262,24 @@ impl MatmulVariant {
             return false;
         }
         if self.is_sw() {
-            // vec4 loads along every contiguous dim; 8-lane subgroups (llvmpipe's width) for the broadcasts.
+            // vec4 loads along every contiguous dim; subgroups of the kernel's width (llvmpipe: 8 lanes, 16
+            // with 512-bit vectors) for the broadcasts.
             // (C by scalar stores when N is ragged: only with B transposed, whose loads run along K.)
             let aligned = (g.n.is_multiple_of(4) || trans_b)
-                && g.k.is_multiple_of(4)
+                && g.k.is_multiple_of(self.k_step())
                 && (!trans_a || g.m.is_multiple_of(4))
                 && g.n > 0
                 && g.k > 0
                 && g.m > 0;
             let lanes_ok = !self.uses_subgroups()
-                || (p.subgroups && p.name.to_ascii_lowercase().contains("llvmpipe"));
-            return aligned && lanes_ok;
+                || (p.subgroups
+                    && p.subgroup_size == self.lanes()
+                    && p.name.to_ascii_lowercase().contains("llvmpipe"));
+            let (ta_texels, tb_texels) = operand_texels(g);
+            let rows = |t: u64| t.div_ceil(crate::graph::op::TEXTURE_ROW_TEXELS as u64);
+            let textures_fit = !self.uses_textures()
+                || rows(ta_texels).max(rows(tb_texels)) <= p.max_texture_2d as u64;
+            return aligned && lanes_ok && textures_fit;
         }
         if self == MatmulVariant::RegBlock {
             // Its vec4 views of A and B need bindings of at least 16 bytes.
@@ -267,30 +339,30 @@ pub fn tune_key(g: &Gemm, trans_a: bool, trans_b: bool) -> String {
     )
 }
 
-/// The static choice: on llvmpipe the subgroup kernels (16-row tiles for short matrices), else the
-/// uniform-load one where aligned; on real GPUs the register-blocked kernel unless the output is tiny.
+/// The static choice: on llvmpipe the subgroup kernels (16-row tiles for short matrices; with 16-lane
+/// subgroups the texture kernel, 1.5x its buffer twin there), else the uniform-load one where aligned; on
+/// real GPUs the register-blocked kernel unless the output is tiny.
 pub fn heuristic(p: &AdapterProfile, g: &Gemm, trans_a: bool, trans_b: bool) -> MatmulVariant {
-    let pick = if p.software {
+    use MatmulVariant::*;
+    let order: &[MatmulVariant] = if p.software {
         // Short matrices, and GEMMs that would be one 64x64 workgroup: a single-workgroup dispatch of the
         // big-tile kernel runs ~100x slower than expected on llvmpipe (measured: 64^3 in 16 ms, in a
         // process that has not yet run a multi-workgroup dispatch of it), the 16-row tile does not.
         if g.m <= 16 || g.m.div_ceil(64) * g.n.div_ceil(64) * g.batch < 2 {
-            MatmulVariant::SwSg16x64
+            &[SwSg16x64, SwU32x64]
         } else {
-            MatmulVariant::SwSg64x64
+            &[SwSg64x64, Sw16SgT64x128, Sw16Sg64x128, SwU32x64]
         }
     } else if g.m * g.n >= 128 * 128 {
-        MatmulVariant::RegBlock
+        &[RegBlock]
     } else {
-        MatmulVariant::Portable
+        &[Portable]
     };
-    if pick.supports(p, g, trans_a, trans_b) {
-        return pick;
-    }
-    if p.software && MatmulVariant::SwU32x64.supports(p, g, trans_a, trans_b) {
-        return MatmulVariant::SwU32x64;
-    }
-    MatmulVariant::Portable
+    order
+        .iter()
+        .copied()
+        .find(|v| v.supports(p, g, trans_a, trans_b))
+        .unwrap_or(Portable)
 }
 
 /// The variants worth timing for this GEMM on this adapter. On the software adapter the slow
@@ -305,15 +377,29 @@ pub fn candidates(
     use MatmulVariant::*;
     let ok = |v: &MatmulVariant| v.supports(p, g, trans_a, trans_b);
     if p.software {
-        let mut sg: Vec<MatmulVariant> = [SwSg64x64, SwSg32x128].into_iter().filter(ok).collect();
+        let mut sg: Vec<MatmulVariant> = [
+            SwSgT64x64,
+            SwSgT8x64x64,
+            SwSg64x64,
+            SwSgT32x128,
+            SwSg32x128,
+            Sw16SgT64x64,
+            Sw16Sg64x64,
+            Sw16SgT64x128,
+            Sw16Sg64x128,
+        ]
+        .into_iter()
+        .filter(ok)
+        .collect();
         if g.m <= 64 && ok(&SwSg16x64) {
             sg.push(SwSg16x64);
         }
         if !sg.is_empty() {
             return sg;
         }
-        if ok(&SwU32x64) {
-            return vec![SwU32x64];
+        let uniform: Vec<MatmulVariant> = [SwUT32x64, SwU32x64].into_iter().filter(ok).collect();
+        if !uniform.is_empty() {
+            return uniform;
         }
         return vec![Portable];
     }
@@ -341,15 +427,24 @@ pub fn choose(p: &AdapterProfile, g: &Gemm, trans_a: bool, trans_b: bool) -> Mat
     heuristic(p, g, trans_a, trans_b)
 }
 
-/// The launch of one variant. `bias`: whether input 2 is a bias over N; `act` is applied after it.
-pub fn variant_launch(
+/// The vec4 counts of A's and B's buffers (what a texture variant copies).
+fn operand_texels(g: &Gemm) -> (u64, u64) {
+    let copies = |stride: usize| if stride > 0 { g.batch } else { 1 } as u64;
+    (
+        copies(g.a_batch_stride) * (g.m * g.k) as u64 / 4,
+        copies(g.b_batch_stride) * (g.k * g.n) as u64 / 4,
+    )
+}
+
+/// The plan of one variant. `bias`: whether input 2 is a bias over N; `act` is applied after it.
+pub fn variant_plan(
     v: MatmulVariant,
     g: &Gemm,
     trans_a: bool,
     trans_b: bool,
     bias: bool,
     act: Act,
-) -> Launch {
+) -> Plan {
     let (shader, entry, tm, tn) = v.kernel();
     let bias_bind = if bias { Bind::In(2) } else { Bind::In(1) };
     let mut l = Launch::new(shader, entry)
@@ -385,16 +480,38 @@ pub fn variant_launch(
         }
         // The portable kernel does not declare the vec4 views.
         MatmulVariant::Portable => l.reads(&[Bind::In(0), Bind::In(1), bias_bind]),
+        _ if v.uses_textures() => {
+            let (ta, tb) = operand_texels(g);
+            let l = l
+                .constant("VEC_STORE", g.n.is_multiple_of(4) as u8 as f64)
+                .at(3, bias_bind)
+                .at(4, Bind::Texture(0))
+                .at(5, Bind::Texture(1));
+            return Plan {
+                scratch: vec![],
+                steps: vec![
+                    PlanStep::FillTexture {
+                        src: Bind::In(0),
+                        texture: FlatTexture { texels: ta },
+                    },
+                    PlanStep::FillTexture {
+                        src: Bind::In(1),
+                        texture: FlatTexture { texels: tb },
+                    },
+                    PlanStep::Dispatch(l),
+                ],
+            };
+        }
         _ => l
             .constant("VEC_STORE", g.n.is_multiple_of(4) as u8 as f64)
             .reads(&[Bind::In(0), Bind::In(1), bias_bind]),
     };
-    l
+    Plan::one(l)
 }
 
 /// Chooses the kernel variant for a GEMM on this adapter (no epilogue).
-pub fn matmul_launch(cx: &PlanCtx, g: &Gemm, trans_a: bool, trans_b: bool) -> Launch {
-    variant_launch(
+pub fn matmul_plan(cx: &PlanCtx, g: &Gemm, trans_a: bool, trans_b: bool) -> Plan {
+    variant_plan(
         choose(cx.profile, g, trans_a, trans_b),
         g,
         trans_a,
@@ -448,7 +565,7 @@ impl Op for Matmul {
     }
     fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (g, _) = self.gemm(&i[0].shape, &i[1].shape)?;
-        Ok(Plan::one(matmul_launch(cx, &g, self.trans_a, self.trans_b)))
+        Ok(matmul_plan(cx, &g, self.trans_a, self.trans_b))
     }
 }
 
@@ -619,14 +736,14 @@ impl Op for MatmulEx {
             Some(v) => v,
             None => choose(cx.profile, &gm, self.trans_a, self.trans_b),
         };
-        Ok(Plan::one(variant_launch(
+        Ok(variant_plan(
             v,
             &gm,
             self.trans_a,
             self.trans_b,
             self.bias,
             self.act,
-        )))
+        ))
     }
 }
 
@@ -649,18 +766,21 @@ pub fn autotune_gemm(
         }
     }
     let cands = candidates(p, g, trans_a, trans_b);
-    let mut best: Option<(f64, MatmulVariant)> = None;
-    if cands.len() > 1 {
-        for &v in &cands {
-            let t = time_variant(gpu, g, trans_a, trans_b, v, 5, 1.0)?;
-            if best.is_none_or(|(bt, _)| t.median < bt) {
-                best = Some((t.median, v));
-            }
-        }
-    }
-    let choice = best
-        .map(|(_, v)| v)
-        .unwrap_or_else(|| heuristic(p, g, trans_a, trans_b));
+    let choice = if cands.len() > 1 {
+        let executors = cands
+            .iter()
+            .map(|&v| variant_executor(gpu, g, trans_a, trans_b, v))
+            .collect::<Result<Vec<_>>>()?;
+        let mut runs: Vec<_> = executors.iter().map(|ex| executor_run(gpu, ex)).collect();
+        let mut refs: Vec<timing::Timed> = runs.iter_mut().map(|f| f as timing::Timed).collect();
+        let times = timing::time_interleaved(5, cands.len() as f64, &mut refs)?;
+        let best = (0..cands.len())
+            .min_by(|&i, &j| times[i].median.total_cmp(&times[j].median))
+            .expect("two or more candidates");
+        cands[best]
+    } else {
+        heuristic(p, g, trans_a, trans_b)
+    };
     // Persisting is best effort: a read-only cache directory only costs re-tuning next run.
     let _ = autotune::record(p, &key, choice.name());
     Ok(choice)
@@ -692,16 +812,14 @@ pub fn gemm_operand_shapes(g: &Gemm, trans_a: bool, trans_b: bool) -> (Vec<usize
     (sa, sb)
 }
 
-/// Times one forced variant on random data (wall clock, first run untimed).
-pub fn time_variant(
+/// A compiled graph of one forced variant for this GEMM, inputs filled with U(-1, 1) (for timing).
+pub fn variant_executor(
     gpu: &Arc<Gpu>,
     g: &Gemm,
     trans_a: bool,
     trans_b: bool,
     v: MatmulVariant,
-    runs: usize,
-    budget_s: f64,
-) -> Result<timing::Timing> {
+) -> Result<GpuExecutor> {
     let (sa, sb) = gemm_operand_shapes(g, trans_a, trans_b);
     let mut gr = Graph::new();
     let a = gr.input_f32("a", &sa)?;
@@ -726,11 +844,19 @@ pub fn time_variant(
             .collect();
         ex.set_input_f32(name, &data)?;
     }
-    let t = timing::time_gpu(gpu, runs, budget_s, || {
+    Ok(ex)
+}
+
+/// One run of a compiled graph to completion (submit and wait), as the timing helpers want it.
+pub fn executor_run<'a>(
+    gpu: &'a Gpu,
+    ex: &'a GpuExecutor,
+) -> impl FnMut() -> std::result::Result<(), crate::gpu::GpuError> + 'a {
+    move || {
         ex.run()
-            .map_err(|e| crate::gpu::GpuError::Validation(e.to_string()))
-    })?;
-    Ok(t)
+            .map_err(|e| crate::gpu::GpuError::Validation(e.to_string()))?;
+        gpu.wait()
+    }
 }
 
 /// Tunes every matmul node of a graph (call before `GpuExecutor::compile`). Returns how many GEMM keys
