@@ -317,7 +317,8 @@ fn graph_cases() -> Vec<BenchCase> {
         ));
     }
     // Perceiver: N latents against N * 17 tokens, 8 heads of 64, one aggregation per (sequence, step).
-    let (bp, nq, nk, hp) = (90 * 15, 3usize, 51usize, 8usize);
+    // 30 of the 90 sequences per graph: all 90 (1350 x 51 x 512 floats of K) exceed a 128 MiB binding.
+    let (bp, nq, nk, hp) = (30 * 15, 3usize, 51usize, 8usize);
     let cp = hp * dh;
     for (fused, backward) in [(true, false), (true, true), (false, false), (false, true)] {
         let variant = match (fused, backward) {
