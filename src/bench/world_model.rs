@@ -25,6 +25,12 @@ pub struct WorldModelReport {
     pub agents: usize,
     pub steps: usize,
     pub tokens_per_step: usize,
+    /// The headline numbers (the training step, and imagination on the path the model runs by default:
+    /// the fused decode); null where not measured.
+    pub train_step_ms: Option<f64>,
+    pub tokens_per_second: Option<f64>,
+    pub imagination_agent_steps_per_second: f64,
+    pub dispatches_per_token: f64,
     /// None with `skip_train`.
     pub train: Option<TrainStepReport>,
     pub store_mib: f64,
@@ -168,6 +174,7 @@ pub fn run(
     };
     let mut unfused = dynm.clone();
     unfused.fused_decode = false;
+    let default_fused = dynm.fused_decode;
     let mut fused = dynm;
     fused.fused_decode = true;
     let paths = [
@@ -195,7 +202,7 @@ pub fn run(
             }
         }
     }
-    let imagination = paths
+    let imagination: Vec<ImaginationReport> = paths
         .iter()
         .zip(&mut times)
         .zip([true, false])
@@ -211,6 +218,10 @@ pub fn run(
         })
         .collect();
     let store_bytes: u64 = store.entries().iter().map(|e| e.meta.bytes()).sum();
+    let default_path = imagination
+        .iter()
+        .find(|i| i.fused_decode == default_fused)
+        .unwrap_or(&imagination[0]);
     Ok(WorldModelReport {
         config: config.into(),
         adapter: gpu.describe(),
@@ -218,6 +229,10 @@ pub fn run(
         agents: n,
         steps: l,
         tokens_per_step: tokens,
+        train_step_ms: train.as_ref().map(|t| t.step_ms),
+        tokens_per_second: train.as_ref().map(|t| t.tokens_per_second),
+        imagination_agent_steps_per_second: default_path.agent_steps_per_second,
+        dispatches_per_token: default_path.dispatches_per_token,
         train,
         store_mib: store_bytes as f64 / (1 << 20) as f64,
         imagination_streams: ic.n_rollouts,
