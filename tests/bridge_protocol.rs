@@ -66,7 +66,7 @@ fn handshake_sizes_and_rollout() {
     );
     assert_eq!(s.action_space, ActionSpace::Discrete);
     assert_eq!(env.hello().agents, vec!["a0", "a1"]);
-    assert_eq!(env.hello().protocol, 1);
+    assert_eq!((env.hello().protocol, env.hello().n_envs), (2, 1));
 
     assert!(matches!(env.step(&[0, 0]), Err(EnvError::NeedsReset)));
     let o = env.reset(7).unwrap();
@@ -171,10 +171,12 @@ fn python_exception_carries_traceback_and_env_recovers() {
     let e = env.step(&[0, 0]).unwrap_err();
     match &e {
         EnvError::PythonException {
+            env,
             kind,
             message,
             traceback,
         } => {
+            assert_eq!(*env, None, "a lone env has no pool index");
             assert_eq!(kind, "ValueError");
             assert!(message.contains("boom from python at step 2"), "{message}");
             assert!(
@@ -294,7 +296,10 @@ fn malformed_frames_are_refused() {
     for (mode, want) in [
         ("garbage", "bad magic"),
         ("oversized", "exceeds the limit"),
-        ("wrong_size", "step result of 7 bytes"),
+        (
+            "wrong_size",
+            "reply of 11 bytes, the handshake implies 70 for 1 envs",
+        ),
     ] {
         let Some(o) = opts("malformed_frames_are_refused", "test", mode) else {
             return;
@@ -356,6 +361,224 @@ fn pool_steps_many_processes() {
         steps.iter().map(|s| s.reward).collect::<Vec<_>>(),
         vec![1.25, 5.25, 2.25]
     );
-    let pids: std::collections::HashSet<u32> = pool.envs.iter().map(|e| e.pid()).collect();
+    let pids: std::collections::HashSet<u32> = pool.pids().into_iter().collect();
     assert_eq!(pids.len(), 3);
+}
+
+/// Envs `0..n` of a pool, with obs\[0] = seed % 1000 and obs\[1] = t (the counter env).
+fn seeds_and_times(obs: &[&marie::env::Observation]) -> Vec<(f32, f32)> {
+    obs.iter().map(|o| (o.obs[0], o.obs[1])).collect()
+}
+
+#[test]
+fn pool_serves_several_envs_per_process() {
+    let Some(o) = opts("pool_serves_several_envs_per_process", "test", "counter") else {
+        return;
+    };
+    // 5 envs, 2 per process: 3 processes, the last serving one (an uneven split on purpose)
+    let mut pool = PythonEnvPool::spawn(&o.clone().arg("limit=3").envs_per_process(2), 5).unwrap();
+    assert_eq!((pool.len(), pool.n_processes()), (5, 3));
+    let served: Vec<usize> = (0..3).map(|p| pool.hello(p).n_envs).collect();
+    assert_eq!(
+        served,
+        vec![2, 2, 1],
+        "the handshakes say how many envs each serves"
+    );
+    assert_eq!(
+        (0..5).map(|e| pool.process_of(e)).collect::<Vec<_>>(),
+        vec![0, 0, 1, 1, 2]
+    );
+    let obs = pool.reset_all(&[10, 20, 30, 40, 50]).unwrap();
+    assert_eq!(
+        seeds_and_times(&obs.iter().collect::<Vec<_>>()),
+        vec![(10., 0.), (20., 0.), (30., 0.), (40., 0.), (50., 0.)]
+    );
+    let steps = pool.step_all(&[0, 1, 2, 3, 1, 1, 3, 3, 0, 2]).unwrap();
+    // reward = sum of the env's own tokens + 0.25: each env got its own actions
+    assert_eq!(
+        steps.iter().map(|s| s.reward).collect::<Vec<_>>(),
+        vec![1.25, 5.25, 2.25, 6.25, 2.25]
+    );
+    assert_eq!(
+        steps[3].observation.obs,
+        vec![40.0, 1.0, 3.0, 40.0, 1.0, 3.0]
+    );
+    // a subset, in any order, comes back in the caller's order
+    let obs = pool.reset_envs(&[4, 1], &[77, 66]).unwrap();
+    assert_eq!(
+        seeds_and_times(&obs.iter().collect::<Vec<_>>()),
+        vec![(77., 0.), (66., 0.)]
+    );
+    let steps = pool.step_all(&[0; 10]).unwrap();
+    let obs: Vec<_> = steps.iter().map(|s| &s.observation).collect();
+    assert_eq!(
+        seeds_and_times(&obs),
+        vec![(10., 2.), (66., 1.), (30., 2.), (40., 2.), (77., 1.)]
+    );
+    // envs 0, 2, 3 end their episodes (limit 3); stepping the pool then needs them reset first, and the
+    // refused call steps nobody
+    let steps = pool.step_all(&[0; 10]).unwrap();
+    let ended: Vec<bool> = steps.iter().map(|s| s.terminated).collect();
+    assert_eq!(ended, vec![true, false, true, true, false]);
+    assert!(matches!(pool.step_all(&[0; 10]), Err(EnvError::NeedsReset)));
+    pool.reset_envs(&[0, 2, 3], &[1, 2, 3]).unwrap();
+    let obs: Vec<_> = pool
+        .step_all(&[0; 10])
+        .unwrap()
+        .into_iter()
+        .map(|s| s.observation)
+        .collect();
+    assert_eq!(
+        seeds_and_times(&obs.iter().collect::<Vec<_>>()),
+        vec![(1., 1.), (66., 3.), (2., 1.), (3., 1.), (77., 3.)]
+    );
+    // bad calls are refused with what is wrong
+    let e = pool.step_all(&[0; 9]).unwrap_err().to_string();
+    assert!(e.contains("got 9 action tokens, expected 10"), "{e}");
+    let e = pool.reset_envs(&[1, 1], &[0, 0]).unwrap_err().to_string();
+    assert!(e.contains("named twice"), "{e}");
+    let e = pool.reset_envs(&[5], &[0]).unwrap_err().to_string();
+    assert!(e.contains("out of range 0..5"), "{e}");
+    let e = PythonEnvPool::spawn(&o.clone().envs_per_process(0), 2)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("one env per process"), "{e}");
+}
+
+#[test]
+fn invalid_action_in_a_batch_is_refused_before_sending() {
+    let Some(o) = opts("invalid_action_in_a_batch", "test", "counter") else {
+        return;
+    };
+    let mut pool = PythonEnvPool::spawn(&o.envs_per_process(2), 4).unwrap();
+    pool.reset_all(&[1, 2, 3, 4]).unwrap();
+    pool.step_all(&[0; 8]).unwrap();
+    // action 4 is unavailable on odd steps: env 3's agent 1 asks for it
+    let e = pool.step_all(&[0, 0, 0, 0, 0, 0, 0, 4]).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            EnvError::InvalidAction {
+                agent: 1,
+                action: 4,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    // nothing was sent: every env is still at t = 1 and steps on
+    let steps = pool.step_all(&[1; 8]).unwrap();
+    assert!(steps.iter().all(|s| s.observation.obs[1] == 2.0));
+}
+
+#[test]
+fn exception_in_env_j_of_a_batch_names_j() {
+    let Some(o) = opts(
+        "exception_in_env_j_of_a_batch_names_j",
+        "test",
+        "raise_on_step",
+    ) else {
+        return;
+    };
+    // env 3 (the second env of process 1) raises when its episode was seeded with 40
+    let mut pool = PythonEnvPool::spawn(&o.arg("seed=40").envs_per_process(2), 5).unwrap();
+    let pids = pool.pids();
+    pool.reset_all(&[10, 20, 30, 40, 50]).unwrap();
+    let e = pool.step_all(&[0; 10]).unwrap_err();
+    match &e {
+        EnvError::PythonException {
+            env,
+            kind,
+            message,
+            traceback,
+        } => {
+            assert_eq!(*env, Some(3));
+            assert_eq!(kind, "ValueError");
+            assert!(message.contains("boom from python at step 1"), "{message}");
+            assert!(traceback.contains("testing.py"), "{traceback}");
+        }
+        other => panic!("expected PythonException, got {other}"),
+    }
+    assert!(e.to_string().contains("in env 3 of the pool"), "{e}");
+    // the call's results are dropped: every env must be reset; the processes live on
+    assert!(matches!(pool.step_all(&[0; 10]), Err(EnvError::NeedsReset)));
+    pool.reset_all(&[10, 20, 30, 41, 50]).unwrap();
+    let steps = pool.step_all(&[1; 10]).unwrap();
+    assert!(steps.iter().all(|s| s.observation.obs[1] == 1.0));
+    assert_eq!(pool.pids(), pids);
+}
+
+#[test]
+fn dead_or_hung_process_in_a_pool() {
+    let Some(o) = opts("dead_or_hung_process_in_a_pool", "test", "counter") else {
+        return;
+    };
+    let mut pool = PythonEnvPool::spawn(&o.envs_per_process(2), 6).unwrap();
+    pool.reset_all(&[0, 1, 2, 3, 4, 5]).unwrap();
+    let killed = pool.pids()[1];
+    assert!(std::process::Command::new("kill")
+        .arg("-9")
+        .arg(killed.to_string())
+        .status()
+        .unwrap()
+        .success());
+    std::thread::sleep(Duration::from_millis(100));
+    let e = pool.step_all(&[0; 12]).unwrap_err();
+    assert!(matches!(e, EnvError::ProcessDied { .. }), "{e}");
+    assert!(e.to_string().contains("killed by signal 9"), "{e}");
+    // the live processes' answers were read (no stale reply is left): their envs reset and step again
+    let obs = pool.reset_envs(&[0, 1, 4, 5], &[7, 7, 7, 7]).unwrap();
+    assert!(obs.iter().all(|o| o.obs[0] == 7.0));
+    assert!(pool
+        .reset_envs(&[2], &[7])
+        .unwrap_err()
+        .to_string()
+        .contains("gone"));
+
+    let Some(o) = opts("dead_or_hung_process_in_a_pool", "test", "hang_on_step") else {
+        return;
+    };
+    let mut pool = PythonEnvPool::spawn(
+        &o.envs_per_process(2)
+            .step_timeout(Duration::from_millis(700)),
+        4,
+    )
+    .unwrap();
+    pool.reset_all(&[0, 1, 2, 3]).unwrap();
+    let t = Instant::now();
+    let e = pool.step_all(&[0; 8]).unwrap_err();
+    assert!(matches!(e, EnvError::Timeout { .. }), "{e}");
+    // both processes hang; their deadlines run in parallel
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+}
+
+#[test]
+fn handshake_must_match_the_envs_asked_for() {
+    let Some(o) = opts(
+        "handshake_must_match_the_envs_asked_for",
+        "test",
+        "wrong_envs",
+    ) else {
+        return;
+    };
+    let e = PythonEnv::spawn(&o).err().expect("must fail");
+    assert!(matches!(e, EnvError::MalformedFrame(_)), "{e}");
+    assert!(
+        e.to_string().contains("serves 99 envs, 1 were asked for"),
+        "{e}"
+    );
+    // a batch whose step result cannot fit the frame limit is refused at the handshake
+    let Some(o) = opts("handshake_must_match_the_envs_asked_for", "test", "counter") else {
+        return;
+    };
+    let small = BridgeOptions {
+        max_frame_bytes: 1000,
+        ..o.envs_per_process(20)
+    };
+    let e = PythonEnvPool::spawn(&small, 20).err().expect("must fail");
+    assert!(
+        e.to_string().contains("serve fewer envs per process"),
+        "{e}"
+    );
 }

@@ -1,8 +1,9 @@
-"""marie_bridge: serve one Python multi-agent environment to marie-gpu over stdin/stdout.
+"""marie_bridge: serve Python multi-agent environments to marie-gpu over stdin/stdout.
 
-Run as ``python -m marie_bridge --adapter ADAPTER --name NAME [--arg k=v ...]``.
+Run as ``python -m marie_bridge --adapter ADAPTER --name NAME [--envs M] [--arg k=v ...]``: one process serves
+``M`` independent copies of the environment, stepped together by one frame per request.
 The wire format is described in ``protocol.py`` and in ``docs/bridge.md``.
 """
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 __all__ = ["PROTOCOL_VERSION"]

@@ -1,4 +1,4 @@
-"""Framed binary protocol between marie-gpu (Rust) and this package.
+"""Framed binary protocol between marie-gpu (Rust) and this package (version 2).
 
 Every message is one frame: an 8-byte header followed by ``length`` payload bytes.
 
@@ -7,16 +7,21 @@ Every message is one frame: an 8-byte header followed by ``length`` payload byte
     offset 3: u8  type         one of the constants below
     offset 4: u32 length       payload bytes, little-endian
 
+One process serves ``n_envs`` copies of the environment (the handshake says how many). Requests name the
+copies they address; replies carry one block per named copy, in the request's order.
+
 Rust -> Python:
-    RESET  u64 seed (LE)
-    STEP   u32 tokens[n_agents * action_dims] (LE)
+    RESET  u32 count | u32 env[count] | u64 seed[count]
+    STEP   u32 count | u32 env[count] | u32 tokens[count * n_agents * action_dims]
     CLOSE  empty
 Python -> Rust:
-    HELLO        UTF-8 JSON: protocol version and sizes (see server.hello())
-    OBSERVATION  obs f32[n_agents*obs_dim] | state f32[state_dim] | avail u8[n_agents*n_actions]
-    STEP_RESULT  reward f32 | flags u8 (1 terminated, 2 truncated, 4 won) | 3 zero bytes
-                 | dead_allies u32 | dead_enemies u32 | then the OBSERVATION block
-    ERROR        UTF-8 JSON: {"kind", "message", "traceback", "module"?, "pip_command"?}
+    HELLO         UTF-8 JSON: protocol version, n_envs and sizes (see server.hello())
+    OBSERVATIONS  u32 count | count x OBSERVATION block
+    STEP_RESULTS  u32 count | count x (STEP head | OBSERVATION block)
+    ERROR         UTF-8 JSON: {"kind", "message", "traceback", "env" (index or null), "module"?, "pip_command"?}
+OBSERVATION block: obs f32[n_agents*obs_dim] | state f32[state_dim] | avail u8[n_agents*n_actions]
+STEP head (16 bytes): reward f32 | flags u8 (1 terminated, 2 truncated, 4 won) | 3 zero bytes
+                      | dead_allies u32 | dead_enemies u32
 All numbers are little-endian; f32 arrays are raw IEEE-754 bytes.
 """
 
@@ -27,13 +32,14 @@ from marie_bridge import PROTOCOL_VERSION
 MAGIC = b"MB"
 HEADER = struct.Struct("<2sBBI")
 HEADER_SIZE = HEADER.size  # 8
+COUNT = struct.Struct("<I")
 
 RESET = 0x01
 STEP = 0x02
 CLOSE = 0x03
 HELLO = 0x10
-OBSERVATION = 0x11
-STEP_RESULT = 0x12
+OBSERVATIONS = 0x11
+STEP_RESULTS = 0x12
 ERROR = 0x1F
 
 STEP_HEAD = struct.Struct("<fB3xII")  # 16 bytes
@@ -83,6 +89,8 @@ def read_frame(stream):
 
 
 def write_frame(stream, kind: int, *parts: bytes) -> None:
+    """One write call per frame (``stream`` is unbuffered); loops only if the pipe takes it in pieces."""
     length = sum(len(p) for p in parts)
-    stream.write(b"".join((header(kind, length),) + parts))
-    stream.flush()
+    data = memoryview(b"".join((header(kind, length),) + parts))
+    while data:
+        data = data[stream.write(data):]

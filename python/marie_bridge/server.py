@@ -1,4 +1,4 @@
-"""The bridge server: one environment, one process, frames on stdin/stdout.
+"""The bridge server: ``n_envs`` copies of one environment in one process, frames on stdin/stdout.
 
 stdout is reserved for frames: at start the real fd 1 is duplicated for the protocol and fd 1 is pointed at
 stderr, so a stray ``print`` (or a C library writing to stdout) cannot corrupt the stream.
@@ -7,20 +7,24 @@ stderr, so a stray ``print`` (or a C library writing to stdout) cannot corrupt t
 import argparse
 import json
 import os
-import struct
 import sys
 import traceback
 
 from marie_bridge import PROTOCOL_VERSION, protocol
 
+# Copies one process may serve; a limit so that a typo cannot start thousands of simulators.
+MAX_ENVS = 4096
 
-def hello(adapter, adapter_name, name):
+
+def hello(adapter, adapter_name, name, n_envs):
     import numpy as np
 
-    return {
+    h = dict(adapter.extra_hello)
+    h.update({
         "protocol": PROTOCOL_VERSION,
         "adapter": adapter_name,
         "name": name,
+        "n_envs": int(n_envs),
         "n_agents": int(adapter.n_agents),
         "obs_dim": int(adapter.obs_dim),
         "state_dim": int(adapter.state_dim),
@@ -33,16 +37,31 @@ def hello(adapter, adapter_name, name):
         "agent_action_dims": [int(d) for d in adapter.agent_action_dims],
         "python": sys.version.split()[0],
         "numpy": np.__version__,
-    }
+    })
+    h.update(getattr(adapter, "hello_override", {}))  # only the test adapter's lying modes set this
+    return h
+
+
+class EnvFailure(Exception):
+    """An exception raised by environment copy ``env``; reported with that index."""
+
+    def __init__(self, env, exc):
+        super().__init__(str(exc))
+        self.env = env
+        self.exc = exc
 
 
 def error_payload(exc, kind=None):
     from marie_bridge.adapters import MissingPackage
 
+    env = None
+    if isinstance(exc, EnvFailure):
+        env, exc = exc.env, exc.exc
     d = {
         "kind": kind or type(exc).__name__,
         "message": str(exc),
         "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)),
+        "env": env,
     }
     if isinstance(exc, MissingPackage):
         d["kind"] = "MissingPackage"
@@ -52,38 +71,86 @@ def error_payload(exc, kind=None):
 
 
 class Server:
-    def __init__(self, adapter, inp, out):
+    def __init__(self, adapters, inp, out):
         import numpy as np
 
         self.np = np
-        self.a = adapter
+        self.envs = adapters
+        a = adapters[0]
+        self.n_actions = a.n_actions
+        self.n_tokens = a.n_agents * a.action_dims
+        self.sizes = (a.n_agents * a.obs_dim * 4, a.state_dim * 4, a.n_agents * a.n_actions)
+        # adapters reuse one all-ones mask for binned actions: its bytes are made once
+        self.avail_cache = {}
         self.inp = inp
         self.out = out
-        self.n_tokens = adapter.n_agents * adapter.action_dims
-        self.obs_bytes = adapter.n_agents * adapter.obs_dim * 4
-        self.state_bytes = adapter.state_dim * 4
-        self.avail_bytes = adapter.n_agents * adapter.n_actions
-        self.last_avail_obj = None
-        self.last_avail_bytes = b""
 
-    def _block(self, obs, state, avail):
+    def _block(self, adapter, obs, state, avail, parts):
         np = self.np
         o = np.ascontiguousarray(obs, dtype="<f4").tobytes()
         s = np.ascontiguousarray(state, dtype="<f4").tobytes()
-        if avail is self.last_avail_obj:  # adapters reuse one all-ones mask for binned actions
-            v = self.last_avail_bytes
+        if avail is getattr(adapter, "ones_avail", None):
+            v = self.avail_cache.get(id(avail))
+            if v is None:
+                v = self.avail_cache[id(avail)] = np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
         else:
             v = np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
-            if getattr(self.a, "ones_avail", None) is avail:
-                self.last_avail_obj, self.last_avail_bytes = avail, v
-        if len(o) != self.obs_bytes or len(s) != self.state_bytes or len(v) != self.avail_bytes:
+        if (len(o), len(s), len(v)) != self.sizes:
             raise ValueError(
                 f"adapter returned obs/state/avail of {len(o)}/{len(s)}/{len(v)} bytes, "
-                f"handshake promised {self.obs_bytes}/{self.state_bytes}/{self.avail_bytes}")
-        return o, s, v
+                f"handshake promised {'/'.join(map(str, self.sizes))}")
+        parts += (o, s, v)
+
+    def _targets(self, payload, what, body_bytes):
+        """Parses ``u32 count | u32 env[count]`` and checks the body that follows has ``count * body_bytes``."""
+        np = self.np
+        if len(payload) < 4:
+            raise protocol.ProtocolError(f"{what} payload of {len(payload)} bytes has no env count")
+        (count,) = protocol.COUNT.unpack_from(payload)
+        if not 1 <= count <= len(self.envs):
+            raise protocol.ProtocolError(f"{what} for {count} envs; this process serves {len(self.envs)}")
+        want = 4 + 4 * count + count * body_bytes
+        if len(payload) != want:
+            raise protocol.ProtocolError(f"{what} payload of {len(payload)} bytes, expected {want} for {count} envs")
+        envs = np.frombuffer(payload, dtype="<u4", count=count, offset=4).tolist()
+        if max(envs) >= len(self.envs) or len(set(envs)) != count:
+            raise protocol.ProtocolError(
+                f"{what} names envs {envs}: each must be distinct and below {len(self.envs)}")
+        return envs, 4 + 4 * count
+
+    def reset(self, payload):
+        np = self.np
+        envs, at = self._targets(payload, "RESET", 8)
+        seeds = np.frombuffer(payload, dtype="<u8", count=len(envs), offset=at).tolist()
+        parts = [protocol.COUNT.pack(len(envs))]
+        for e, seed in zip(envs, seeds):
+            ad = self.envs[e]
+            try:
+                self._block(ad, *ad.reset(seed), parts)
+            except Exception as exc:
+                raise EnvFailure(e, exc) from exc
+        protocol.write_frame(self.out, protocol.OBSERVATIONS, *parts)
+
+    def step(self, payload):
+        np = self.np
+        envs, at = self._targets(payload, "STEP", 4 * self.n_tokens)
+        tokens = np.frombuffer(payload, dtype="<u4", offset=at).reshape(len(envs), self.n_tokens)
+        if tokens.size and int(tokens.max()) >= self.n_actions:
+            raise protocol.ProtocolError(f"action token {int(tokens.max())} >= {self.n_actions}")
+        parts = [protocol.COUNT.pack(len(envs))]
+        pack_head = protocol.STEP_HEAD.pack
+        for j, e in enumerate(envs):
+            ad = self.envs[e]
+            try:
+                rew, term, trunc, won, da, de, obs, state, avail = ad.step(tokens[j])
+                flags = (1 if term else 0) | (2 if trunc else 0) | (4 if won else 0)
+                parts.append(pack_head(float(rew), flags, int(da), int(de)))
+                self._block(ad, obs, state, avail, parts)
+            except Exception as exc:
+                raise EnvFailure(e, exc) from exc
+        protocol.write_frame(self.out, protocol.STEP_RESULTS, *parts)
 
     def serve(self):
-        np = self.np
         while True:
             try:
                 frame = protocol.read_frame(self.inp)
@@ -94,26 +161,13 @@ class Server:
                 return 0
             kind, payload = frame
             try:
-                if kind == protocol.RESET:
-                    if len(payload) != 8:
-                        raise protocol.ProtocolError(f"RESET payload of {len(payload)} bytes, expected 8")
-                    (seed,) = struct.unpack("<Q", payload)
-                    o, s, v = self._block(*self.a.reset(seed))
-                    protocol.write_frame(self.out, protocol.OBSERVATION, o, s, v)
-                elif kind == protocol.STEP:
-                    if len(payload) != 4 * self.n_tokens:
-                        raise protocol.ProtocolError(
-                            f"STEP payload of {len(payload)} bytes, expected {4 * self.n_tokens}")
-                    tokens = np.frombuffer(payload, dtype="<u4")
-                    if tokens.size and int(tokens.max()) >= self.a.n_actions:
-                        raise protocol.ProtocolError(f"action token {int(tokens.max())} >= {self.a.n_actions}")
-                    rew, term, trunc, won, da, de, obs, state, avail = self.a.step(tokens)
-                    o, s, v = self._block(obs, state, avail)
-                    flags = (1 if term else 0) | (2 if trunc else 0) | (4 if won else 0)
-                    head = protocol.STEP_HEAD.pack(float(rew), flags, int(da), int(de))
-                    protocol.write_frame(self.out, protocol.STEP_RESULT, head, o, s, v)
+                if kind == protocol.STEP:
+                    self.step(payload)
+                elif kind == protocol.RESET:
+                    self.reset(payload)
                 elif kind == protocol.CLOSE:
-                    self.a.close()
+                    for ad in self.envs:
+                        ad.close()
                     return 0
                 else:
                     raise protocol.ProtocolError(f"unknown frame type 0x{kind:02x}")
@@ -126,6 +180,7 @@ def main(argv):
     p.add_argument("--adapter", required=True)
     p.add_argument("--name", required=True)
     p.add_argument("--arg", action="append", default=[], help="k=v, repeatable")
+    p.add_argument("--envs", type=int, default=1, help="copies of the environment this process serves")
     p.add_argument("--protocol", type=int, default=PROTOCOL_VERSION)
     opts = p.parse_args(argv)
 
@@ -141,13 +196,28 @@ def main(argv):
         protocol.write_frame(out, protocol.ERROR, error_payload(e, "ProtocolMismatch"))
         return 1
     try:
+        if not 1 <= opts.envs <= MAX_ENVS:
+            raise ValueError(f"--envs {opts.envs}: one process serves 1..={MAX_ENVS} environment copies")
         from marie_bridge.adapters import make, parse_args
 
-        adapter = make(opts.adapter, opts.name, parse_args(opts.arg))
-        adapter.raw_out = out
-        h = json.dumps(hello(adapter, opts.adapter, opts.name)).encode()
+        adapters = []
+        for e in range(opts.envs):
+            try:
+                adapters.append(make(opts.adapter, opts.name, parse_args(opts.arg)))
+                adapters[-1].raw_out = out
+                h = hello(adapters[-1], opts.adapter, opts.name, opts.envs)
+                if e > 0 and h != first:
+                    raise ValueError(f"copy {e} of the environment has a different handshake than copy 0: "
+                                     f"{json.dumps(h)} vs {json.dumps(first)}")
+            except Exception as exc:
+                if e == 0:
+                    raise
+                raise EnvFailure(e, exc) from exc
+            if e == 0:
+                first = h
+        h = json.dumps(first).encode()
     except BaseException as e:  # noqa: BLE001 - everything goes back to Rust
         protocol.write_frame(out, protocol.ERROR, error_payload(e))
         return 1
     protocol.write_frame(out, protocol.HELLO, h)
-    return Server(adapter, inp, out).serve()
+    return Server(adapters, inp, out).serve()

@@ -37,6 +37,7 @@ pub fn run(args: &EnvArgs) -> anyhow::Result<()> {
         reward_sparse: args.sparse,
         python: args.python.clone(),
         env_args: args.env_arg.clone(),
+        ..EnvOptions::default()
     };
     let mut env = make_env_with(&args.map, &opts)?;
     let mut actor = Actor::from_name(&args.policy, args.seed ^ 0x5EED)?;

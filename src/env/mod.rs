@@ -95,9 +95,14 @@ pub enum EnvError {
     BadArgument(String),
     #[error("python bridge: {0}")]
     Bridge(String),
-    /// The Python side raised; `traceback` is Python's own.
-    #[error("python raised {kind}: {message}\n--- python traceback ---\n{traceback}")]
+    /// The Python side raised; `traceback` is Python's own. `env` is the index, in its
+    /// [`PythonEnvPool`](crate::env::bridge::PythonEnvPool), of the env that raised.
+    #[error(
+        "python raised {kind}{}: {message}\n--- python traceback ---\n{traceback}",
+        env.map(|e| format!(" in env {e} of the pool")).unwrap_or_default()
+    )]
     PythonException {
+        env: Option<usize>,
         kind: String,
         message: String,
         traceback: String,

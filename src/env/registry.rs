@@ -5,8 +5,10 @@
 //! - MPE: `mpe:simple_spread` (or bare `simple_spread`);
 //! - Python environments through the bridge: `python:<adapter>:<name>` (see `docs/bridge.md`).
 
+use super::bridge::{BridgeOptions, PythonEnv, PythonEnvPool};
 use super::mpe::SimpleSpread;
 use super::smac::{maps, SmacConfig, SmacEnv};
+use super::vec_env::VecEnv;
 use super::{EnvError, MultiAgentEnv};
 
 /// Options that apply to the environments that support them.
@@ -18,6 +20,8 @@ pub struct EnvOptions {
     pub python: String,
     /// Python bridge: adapter arguments `key=value`.
     pub env_args: Vec<String>,
+    /// Python bridge, vectorized use ([`make_vec_env`]): environment copies per Python process.
+    pub envs_per_process: usize,
 }
 
 impl Default for EnvOptions {
@@ -26,6 +30,7 @@ impl Default for EnvOptions {
             reward_sparse: false,
             python: "auto".into(),
             env_args: vec![],
+            envs_per_process: 1,
         }
     }
 }
@@ -56,11 +61,7 @@ pub fn make_env_with(name: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgent
         return Ok(Box::new(SimpleSpread::new(3, 25)));
     }
     if name.starts_with("python:") {
-        let mut b = super::bridge::BridgeOptions::from_spec(name)?.python(&opts.python);
-        for kv in &opts.env_args {
-            b = b.arg(kv);
-        }
-        return Ok(Box::new(super::bridge::PythonEnv::spawn(&b)?));
+        return Ok(Box::new(PythonEnv::spawn(&bridge_options(name, opts)?)?));
     }
     let bare = name.strip_prefix("smac:").unwrap_or(name);
     let bare = bare.strip_prefix("smacv2:").unwrap_or(bare);
@@ -69,6 +70,37 @@ pub fn make_env_with(name: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgent
         return Ok(Box::new(SmacEnv::new(bare, smac_cfg)?));
     }
     Err(unknown(name))
+}
+
+/// `n` environments stepped together: Python specs through a [`PythonEnvPool`] with
+/// `opts.envs_per_process` copies per process, everything else on `threads` threads (0: all cores).
+pub fn make_vec_env(
+    name: &str,
+    n: usize,
+    threads: usize,
+    auto_reset: bool,
+    opts: &EnvOptions,
+) -> Result<VecEnv, EnvError> {
+    if name.starts_with("python:") {
+        let pool = PythonEnvPool::spawn(&bridge_options(name, opts)?, n)?;
+        return Ok(VecEnv::from_python_pool(pool, auto_reset));
+    }
+    if n == 0 {
+        return Err(EnvError::BadArgument(
+            "a vectorized environment needs at least one copy".into(),
+        ));
+    }
+    VecEnv::from_fn(n, threads, auto_reset, || make_env_with(name, opts))
+}
+
+fn bridge_options(name: &str, opts: &EnvOptions) -> Result<BridgeOptions, EnvError> {
+    let mut b = BridgeOptions::from_spec(name)?
+        .python(&opts.python)
+        .envs_per_process(opts.envs_per_process);
+    for kv in &opts.env_args {
+        b = b.arg(kv);
+    }
+    Ok(b)
 }
 
 fn unknown(name: &str) -> EnvError {

@@ -1,6 +1,9 @@
-//! Steps many environments in parallel on threads. Every environment is independent and seeded from
-//! `(base seed, env index, episode index)`, so results do not depend on the thread count or timing.
+//! Steps many environments in parallel on threads, or, for Python environments, through a
+//! [`PythonEnvPool`] (processes in parallel, several envs per process and frame). Every environment is
+//! independent and seeded from `(base seed, env index, episode index)`, so results do not depend on the
+//! thread count, the envs per process or timing.
 
+use super::bridge::PythonEnvPool;
 use super::rng::Rng;
 use super::{EnvError, EnvSpec, MultiAgentEnv, Observation, Step};
 
@@ -60,6 +63,8 @@ pub struct VecEnv {
     /// Environments stepped on the calling thread (single-threaded mode).
     local: Vec<Box<dyn MultiAgentEnv>>,
     workers: Vec<Worker>,
+    /// Python environments: the pool steps them (its processes run in parallel; no threads here).
+    python: Option<PythonEnvPool>,
     spec: EnvSpec,
     n: usize,
     seed: u64,
@@ -91,6 +96,7 @@ impl VecEnv {
         let mut v = VecEnv {
             local: vec![],
             workers: vec![],
+            python: None,
             spec,
             n,
             seed: 0,
@@ -126,6 +132,21 @@ impl VecEnv {
             start += len;
         }
         v
+    }
+
+    /// The envs of a Python pool, stepped one frame per process.
+    pub fn from_python_pool(pool: PythonEnvPool, auto_reset: bool) -> Self {
+        let n = pool.len();
+        VecEnv {
+            local: vec![],
+            workers: vec![],
+            spec: pool.spec().clone(),
+            python: Some(pool),
+            n,
+            seed: 0,
+            episodes: vec![0; n],
+            auto_reset,
+        }
     }
 
     /// `n` copies made by `make`.
@@ -177,6 +198,9 @@ impl VecEnv {
         self.seed = seed;
         self.episodes.iter_mut().for_each(|e| *e = 0);
         let seeds: Vec<u64> = (0..self.n).map(|i| self.seed_for(i, 0)).collect();
+        if let Some(pool) = &mut self.python {
+            return pool.reset_all(&seeds);
+        }
         let mut out = Vec::with_capacity(self.n);
         for r in self.dispatch(|s, l| Cmd::Reset(seeds[s..s + l].to_vec())) {
             match r {
@@ -200,6 +224,24 @@ impl VecEnv {
         let next_seeds: Vec<u64> = (0..self.n)
             .map(|i| self.seed_for(i, self.episodes[i] + 1))
             .collect();
+        let out = match &mut self.python {
+            Some(pool) => step_pool(pool, actions, &next_seeds, auto)?,
+            None => self.step_threads(actions, &next_seeds, auto)?,
+        };
+        for (i, s) in out.iter().enumerate() {
+            if s.reset_obs.is_some() {
+                self.episodes[i] += 1;
+            }
+        }
+        Ok(out)
+    }
+
+    fn step_threads(
+        &mut self,
+        actions: &[Vec<u32>],
+        next_seeds: &[u64],
+        auto: bool,
+    ) -> Result<Vec<VecStep>, EnvError> {
         let mut out = Vec::with_capacity(self.n);
         for r in self.dispatch(|s, l| {
             Cmd::Step(
@@ -213,16 +255,14 @@ impl VecEnv {
                 _ => unreachable!(),
             }
         }
-        for (i, s) in out.iter().enumerate() {
-            if s.reset_obs.is_some() {
-                self.episodes[i] += 1;
-            }
-        }
         Ok(out)
     }
 
     /// The environments' scripted heuristic actions (`None` where unsupported).
     pub fn heuristic_actions(&mut self) -> Vec<Option<Vec<u32>>> {
+        if self.python.is_some() {
+            return vec![None; self.n];
+        }
         let mut out = Vec::with_capacity(self.n);
         for r in self.dispatch(|_, _| Cmd::Heuristic) {
             match r {
@@ -232,6 +272,36 @@ impl VecEnv {
         }
         out
     }
+}
+
+/// One frame per process for the step, one more for the envs whose episodes ended (auto-reset).
+fn step_pool(
+    pool: &mut PythonEnvPool,
+    actions: &[Vec<u32>],
+    next_seeds: &[u64],
+    auto: bool,
+) -> Result<Vec<VecStep>, EnvError> {
+    let steps = pool.step_all(&actions.concat())?;
+    let ended: Vec<usize> = (0..steps.len())
+        .filter(|&i| auto && (steps[i].terminated || steps[i].truncated))
+        .collect();
+    let seeds: Vec<u64> = ended.iter().map(|&i| next_seeds[i]).collect();
+    let mut resets = if ended.is_empty() {
+        Vec::new()
+    } else {
+        pool.reset_envs(&ended, &seeds)?
+    }
+    .into_iter();
+    let mut ended = ended.into_iter().peekable();
+    Ok(steps
+        .into_iter()
+        .enumerate()
+        .map(|(i, step)| {
+            let reset_obs =
+                (ended.next_if_eq(&i).is_some()).then(|| resets.next().expect("one per ended env"));
+            VecStep { step, reset_obs }
+        })
+        .collect())
 }
 
 impl Drop for VecEnv {

@@ -112,10 +112,15 @@ class ParallelEnvAdapter(Adapter):
                 pad = self.action_dims - lo.size
                 self.lows.append(np.concatenate([lo, np.full(pad, -1.0, np.float32)]))
                 self.highs.append(np.concatenate([hi, np.full(pad, 1.0, np.float32)]))
-            self.lo64 = np.stack(self.lows).astype(np.float64)
-            self.span64 = np.stack(self.highs).astype(np.float64) - self.lo64
-            self.box_shapes = [s.shape for s in spaces]
-            self.box_dtypes = [s.dtype for s in spaces]
+            # Every token's value, per agent and token position, by the one binning rule; decoding a step
+            # is then one gather (bit-identical to tokens_to_continuous on the tokens themselves).
+            levels = tokens_to_continuous(np.arange(self.bins)[None, None, :], np.stack(self.lows)[:, :, None],
+                                          np.stack(self.highs)[:, :, None], self.bins)
+            self.decode_table = levels.reshape(-1)
+            self.decode_offsets = (np.arange(self.n_agents * self.action_dims) * self.bins).astype(np.int64)
+            # (agent, row, own dims, shape, dtype): a float32 vector action is passed as a view
+            self.box_agents = [(a, i, d, s.shape, None if (s.shape == (d,) and s.dtype == np.float32) else s.dtype)
+                               for i, (a, d, s) in enumerate(zip(self.agents, self.agent_action_dims, spaces))]
             same = all(np.array_equal(self.lows[0], lo) and np.array_equal(self.highs[0], hi)
                        for lo, hi in zip(self.lows, self.highs))
             if same:
@@ -129,7 +134,14 @@ class ParallelEnvAdapter(Adapter):
             raise ValueError(f"unsupported action spaces {spaces!r}: all Discrete or all Box")
 
         self._obs_buf = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
+        self._obs_flat = self._obs_buf.reshape(-1)
+        # binned actions (all-ones masks), unpadded flat observations: _pack's fast path applies
+        self.plain_obs = (not self.discrete and not any(self.dict_obs)
+                          and all(d == self.obs_dim for d in self.obs_dims)
+                          and all(len(env.observation_space(a).shape) == 1 for a in self.agents))
         self.has_state = hasattr(env, "state")
+        # what env.state() computes; an adapter may bind it past the env's wrapper chain
+        self.state_fn = getattr(env, "state", None)
         self.state_dim = self._probe_state_dim()
         if episode_limit is None:
             episode_limit = self._find_episode_limit()
@@ -172,6 +184,10 @@ class ParallelEnvAdapter(Adapter):
     def _pack(self, obs, infos):
         # one buffer, reused: the server copies it into the frame before the next step
         out = self._obs_buf
+        if self.plain_obs and len(obs) == self.n_agents:
+            # every agent present with a flat vector of the padded size: one numpy call
+            np.concatenate([obs[a] for a in self.agents], out=self._obs_flat, casting="same_kind")
+            return out, self._state(out), self.ones_avail
         avail = self.ones_avail if not self.discrete else np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
         for i, a in enumerate(self.agents):
             if a not in obs:
@@ -195,26 +211,22 @@ class ParallelEnvAdapter(Adapter):
                     avail[i, :n] = 1
                 else:
                     avail[i, :n] = np.asarray(mask).reshape(-1)[:n] != 0
+        return out, self._state(out), avail
+
+    def _state(self, obs):
         if self.has_state:
-            state = np.asarray(self.env.state(), dtype=np.float32).reshape(-1)
-        else:
-            state = out.reshape(-1).copy()
-        return out, state, avail
+            return np.asarray(self.state_fn(), dtype=np.float32).reshape(-1)
+        return obs.reshape(-1).copy()
 
     def _actions(self, tokens):
-        acts = {}
+        live = self.live
         if self.discrete:
-            for i, a in enumerate(self.agents):
-                if a in self.live:
-                    acts[a] = int(tokens[i])
-        else:
-            # tokens_to_continuous for all agents at once, same float64 operations in the same order
-            k = np.asarray(tokens, dtype=np.float64).reshape(self.n_agents, self.action_dims)
-            v = (self.lo64 + self.span64 * (k / (self.bins - 1))).astype(np.float32)
-            for i, a in enumerate(self.agents):
-                if a in self.live:
-                    d = self.agent_action_dims[i]
-                    acts[a] = v[i, :d].reshape(self.box_shapes[i]).astype(self.box_dtypes[i], copy=False)
+            return {a: t for a, t in zip(self.agents, np.asarray(tokens).tolist()) if a in live}
+        v = self.decode_table.take(self.decode_offsets + tokens).reshape(self.n_agents, self.action_dims)
+        acts = {}
+        for a, i, d, shape, dtype in self.box_agents:
+            if a in live:
+                acts[a] = v[i, :d] if dtype is None else v[i, :d].reshape(shape).astype(dtype, copy=False)
         return acts
 
     # -- the two calls ---------------------------------------------------------------------
@@ -226,32 +238,32 @@ class ParallelEnvAdapter(Adapter):
         return self._pack(obs, infos)
 
     def step(self, tokens):
-        acts = self._actions(tokens)
-        obs, rewards, terms, truncs, infos = self.env.step(acts)
+        obs, rewards, terms, truncs, infos = self.env.step(self._actions(tokens))
         self.t += 1
-        vals = [float(r) for r in rewards.values()]
-        if not vals:
+        if not rewards:
             reward = 0.0
         elif self.reward_mode == "mean":
-            reward = sum(vals) / len(vals)
+            reward = sum([float(r) for r in rewards.values()]) / len(rewards)
         elif self.reward_mode == "sum":
-            reward = sum(vals)
+            reward = sum([float(r) for r in rewards.values()])
         else:
-            reward = vals[0]
+            reward = float(next(iter(rewards.values())))
         live_agents = getattr(self.env, "agents", None)
         if live_agents is None:
-            live_agents = [a for a in obs if not (terms.get(a) or truncs.get(a))]
-        live_agents = [a for a in live_agents if not (terms.get(a) or truncs.get(a))]
-        self.live = set(live_agents)
-        terminated = bool(any(terms.values())) and not self.live
-        truncated = (not self.live) and not terminated
+            live_agents = obs
+        live = {a for a in live_agents if not (terms.get(a) or truncs.get(a))}
+        self.live = live
+        terminated = not live and any(terms.values())
+        truncated = not live and not terminated
         if self.enforce_limit and self.episode_limit and self.t >= self.episode_limit and not terminated:
             truncated = True
         won = any(bool(i.get("won", i.get("battle_won", False))) for i in infos.values())
-        self.dead.update(a for a, t in terms.items() if t)
-        dead = len(self.dead)
-        o, s, av = self._pack({a: obs[a] for a in obs if a in self.live} if self.live else obs, infos)
-        return reward, terminated, truncated, won, dead, 0, o, s, av
+        if any(terms.values()):
+            self.dead.update(a for a, t in terms.items() if t)
+        if live and not live.issuperset(obs):
+            obs = {a: obs[a] for a in obs if a in live}
+        o, s, av = self._pack(obs, infos)
+        return reward, terminated, truncated, won, len(self.dead), 0, o, s, av
 
     def close(self):
         try:

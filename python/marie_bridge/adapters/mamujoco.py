@@ -48,10 +48,14 @@ def construct(name, kwargs):
 def make(name, args):
     own = {k: args.pop(k) for k in OWN_ARGS if k in args}
     env = construct(name, args)
-    return ParallelEnvAdapter(
+    adapter = ParallelEnvAdapter(
         env,
         "mamujoco:" + name,
         bins=own.get("bins", DEFAULT_BINS),
         reward=own.get("reward", "first"),
         episode_limit=own.get("episode_limit"),
     )
+    # MaMuJoCo's state() is single_agent_env.unwrapped._get_obs(); binding it once skips the wrapper chain
+    # walk on every step (tests/bridge_envs.rs checks it bit for bit against env.state())
+    adapter.state_fn = env.single_agent_env.unwrapped._get_obs
+    return adapter

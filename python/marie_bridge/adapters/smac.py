@@ -1,6 +1,7 @@
 """``python:smac:<map>`` — real StarCraft II through oxwhirl SMAC (``smac.env.StarCraft2Env``), e.g. ``3m``.
 
-Needs StarCraft II and its maps installed separately (SC2PATH); see docs/bridge.md. Tokens and masks are
+Needs StarCraft II and its maps installed separately (SC2PATH); without them the handshake fails with a
+MissingPackage error that lists what is missing and how to install it (see docs/bridge.md). Tokens and masks are
 SMAC's own (0 no-op, 1 stop, 2..5 move, 6+ attack). SMAC seeds at construction, not per reset: the seed of
 the first ``reset`` creates the game; later resets with a different seed restart the game only when
 ``reseed=true`` is passed (slow: it relaunches SC2), otherwise they continue its random stream.
@@ -8,9 +9,49 @@ Adapter args go to ``StarCraft2Env`` (``difficulty``, ``step_mul``, ``reward_onl
 ``reseed``. Not tested in CI (no StarCraft II there).
 """
 
+import os
+
 import numpy as np
 
 from marie_bridge.adapters.base import Adapter
+
+SC2_DOWNLOAD = "https://github.com/Blizzard/s2client-proto#downloads"
+SMAC_MAPS = "https://github.com/oxwhirl/smac/releases/download/v0.1-beta1/SMAC_Maps.zip"
+
+
+def sc2_path():
+    """Where pysc2 looks for StarCraft II on Linux: $SC2PATH, else ~/StarCraftII."""
+    return os.path.expanduser(os.environ.get("SC2PATH") or "~/StarCraftII")
+
+
+def check_installation():
+    """Raises MissingPackage naming everything that is missing (StarCraft II, its SMAC maps, the smac
+    package) and how to install it, before SMAC would fail somewhere inside pysc2."""
+    from marie_bridge.adapters import MissingPackage, pip_fix
+
+    problems = []
+    base = sc2_path()
+    where = f"SC2PATH={os.environ['SC2PATH']}" if os.environ.get("SC2PATH") else "SC2PATH is unset"
+    if not os.path.isdir(os.path.join(base, "Versions")):
+        problems.append(
+            f"StarCraft II is not installed at {base} ({where}). Install the Linux package (SC2.4.10) from "
+            f"{SC2_DOWNLOAD}, unzip it, and set SC2PATH to its StarCraftII folder")
+    elif not os.path.isdir(os.path.join(base, "Maps", "SMAC_Maps")):
+        problems.append(f"the SMAC maps are not in {base}/Maps/SMAC_Maps: unzip {SMAC_MAPS} into {base}/Maps/")
+    pip = ""
+    module = "StarCraftII"
+    try:
+        import smac.env  # noqa: F401
+    except ModuleNotFoundError as e:
+        module = e.name or "smac"
+        pip, script = pip_fix("smac", "smac")
+        problems.append(
+            f"the Python package oxwhirl SMAC (module '{module}') is not installed in this interpreter. Fix: {pip}"
+            f"  (or: {script}); note that PyPI's package called 'smac' is a different project (SMAC3)")
+    if problems:
+        msg = "python:smac needs StarCraft II, the SMAC maps and oxwhirl SMAC; missing here:\n  - " + \
+            "\n  - ".join(problems)
+        raise MissingPackage(module, "smac", pip, msg)
 
 
 class SmacAdapter(Adapter):
@@ -63,4 +104,5 @@ class SmacAdapter(Adapter):
 
 
 def make(name, args):
+    check_installation()
     return SmacAdapter(name, args)

@@ -5,12 +5,15 @@ protocol and error paths. Modes:
                  action 4 is unavailable on odd steps; terminates after ``limit`` steps (default 10)
   box            2 agents with Box(-2, 3, (2,)) actions, binned (``bins`` arg); obs = the decoded continuous
                  action the env received
-  raise_on_init  raises in the constructor          raise_on_step  raises ValueError on step ``at`` (1)
+  raise_on_init  raises in the constructor
+  raise_on_step  raises ValueError from step ``at`` (1) on; with ``seed=S`` only in an episode reset with seed S
+                 (so that one copy of a batch fails)
+  wrong_envs     counter, but its handshake claims 99 envs (a server that lies about what it serves)
   missing        imports a module that does not exist (missing-package path)
   hang_on_step   sleeps forever on step             die_on_step    exits the process (code 3) on step
   garbage        answers a step with bytes that are no frame
   oversized      answers a step with a header announcing a 3 GiB frame
-  wrong_size     answers a step with a STEP_RESULT of the wrong length
+  wrong_size     answers a step with a STEP_RESULTS frame of the wrong length
   chatty         prints to stdout on every step (must not corrupt the protocol)
 """
 
@@ -24,7 +27,7 @@ from marie_bridge import protocol
 from marie_bridge.adapters.base import DEFAULT_BINS, Adapter, tokens_to_continuous
 
 MODES = ("counter", "box", "raise_on_init", "raise_on_step", "missing", "hang_on_step", "die_on_step",
-         "garbage", "oversized", "wrong_size", "chatty")
+         "garbage", "oversized", "wrong_size", "chatty", "wrong_envs")
 
 
 class TestEnv(Adapter):
@@ -39,6 +42,8 @@ class TestEnv(Adapter):
         self.limit = int(args.get("limit", 10))
         self.episode_limit = self.limit
         self.raw_out = None  # set by the server for the misbehaving modes
+        if mode == "wrong_envs":
+            self.hello_override = {"n_envs": 99}
         if mode == "box":
             self.bins = int(args.get("bins", DEFAULT_BINS))
             self.n_actions = self.bins
@@ -75,7 +80,8 @@ class TestEnv(Adapter):
     def step(self, tokens):
         self.t += 1
         m = self.mode
-        if m == "raise_on_step" and self.t >= int(self.args.get("at", 1)):
+        if (m == "raise_on_step" and self.t >= int(self.args.get("at", 1))
+                and int(self.args.get("seed", self.seed)) == self.seed):
             raise ValueError(f"boom from python at step {self.t}")
         if m == "hang_on_step":
             while True:
@@ -89,11 +95,11 @@ class TestEnv(Adapter):
             self.raw_out.flush()
             time.sleep(30)
         if m == "oversized":
-            self.raw_out.write(protocol.header(protocol.STEP_RESULT, 3 * 1024 * 1024 * 1024))
+            self.raw_out.write(protocol.header(protocol.STEP_RESULTS, 3 * 1024 * 1024 * 1024))
             self.raw_out.flush()
             time.sleep(30)
         if m == "wrong_size":
-            protocol.write_frame(self.raw_out, protocol.STEP_RESULT, b"\x00" * 7)
+            protocol.write_frame(self.raw_out, protocol.STEP_RESULTS, protocol.COUNT.pack(1), b"\x00" * 7)
             time.sleep(30)
         if m == "chatty":
             print(f"chatty adapter: step {self.t}, printing to stdout on purpose")

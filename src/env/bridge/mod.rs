@@ -57,6 +57,11 @@ pub struct BridgeOptions {
     pub max_frame_bytes: usize,
     /// Copy the child's stderr to ours as it comes (it is always kept, last 16 KiB, for error messages).
     pub forward_stderr: bool,
+    /// Copies of the environment one process serves in a [`PythonEnvPool`] (each request carries all of
+    /// them in one frame); [`PythonEnv`] always has one.
+    pub envs_per_process: usize,
+    /// Extra environment variables for the child (e.g. `SC2PATH`).
+    pub env_vars: Vec<(String, String)>,
 }
 
 impl BridgeOptions {
@@ -71,6 +76,8 @@ impl BridgeOptions {
             step_timeout: Duration::from_secs(60),
             max_frame_bytes: 64 << 20,
             forward_stderr: false,
+            envs_per_process: 1,
+            env_vars: Vec::new(),
         }
     }
 
@@ -92,6 +99,16 @@ impl BridgeOptions {
 
     pub fn step_timeout(mut self, t: Duration) -> Self {
         self.step_timeout = t;
+        self
+    }
+
+    pub fn envs_per_process(mut self, m: usize) -> Self {
+        self.envs_per_process = m;
+        self
+    }
+
+    pub fn env_var(mut self, key: &str, value: &str) -> Self {
+        self.env_vars.push((key.into(), value.into()));
         self
     }
 
@@ -251,16 +268,9 @@ fn spawn_stderr_reader(
     (tail, h)
 }
 
-enum State {
-    NeedsReset,
-    Running,
-    Dead(String),
-}
-
-/// One Python environment in its own process.
-pub struct PythonEnv {
-    spec: EnvSpec,
-    hello: Hello,
+/// One `python -m marie_bridge` process serving `n_envs` copies of the environment. [`PythonEnv`] is one
+/// such process with one copy; [`PythonEnvPool`] drives several, each stepping its copies per frame.
+struct BridgeProcess {
     opts: BridgeOptions,
     python: String,
     child: Arc<Mutex<Child>>,
@@ -270,34 +280,32 @@ pub struct PythonEnv {
     stderr: Arc<Mutex<StderrTail>>,
     stderr_thread: Option<JoinHandle<()>>,
     watchdog: Watchdog,
+    /// Copies asked for on the command line; the handshake must say the same.
+    n_envs: usize,
+    /// Index of this process's copy 0 in its pool (errors name pool indices); `None` for a lone env.
+    first_env: Option<usize>,
+    /// `None` until the handshake is read.
+    hello: Option<Hello>,
+    spec: EnvSpec,
     sizes: Sizes,
-    state: State,
-    avail: Vec<f32>,
+    /// Why the process is unusable (it has been killed), if it is.
+    dead: Option<String>,
+    /// Per copy: an episode is running (else it needs a reset).
+    running: Vec<bool>,
+    avail: Vec<Vec<f32>>,
+    /// Copies named by the request in flight.
+    pending: Vec<u32>,
     wbuf: Vec<u8>,
     rbuf: Vec<u8>,
 }
 
-/// A started process whose handshake has not been read yet (lets many processes import in parallel).
-pub struct PendingEnv {
-    env: PythonEnv,
-}
-
-impl PythonEnv {
-    /// Starts the process and waits for its handshake.
-    pub fn spawn(opts: &BridgeOptions) -> Result<PythonEnv, EnvError> {
-        Self::start(opts)?.finish()
-    }
-
-    /// Starts `n` processes at once, then reads their handshakes (startup costs overlap).
-    pub fn spawn_many(opts: &BridgeOptions, n: usize) -> Result<Vec<PythonEnv>, EnvError> {
-        let pending = (0..n)
-            .map(|_| Self::start(opts))
-            .collect::<Result<Vec<_>, _>>()?;
-        pending.into_iter().map(PendingEnv::finish).collect()
-    }
-
-    /// Starts the process without waiting for the handshake.
-    pub fn start(opts: &BridgeOptions) -> Result<PendingEnv, EnvError> {
+impl BridgeProcess {
+    /// Starts the process without waiting for its handshake (many processes then import in parallel).
+    fn start(
+        opts: &BridgeOptions,
+        n_envs: usize,
+        first_env: Option<usize>,
+    ) -> Result<BridgeProcess, EnvError> {
         let python = resolve_python(&opts.python);
         let pypath = opts.python_path.clone().unwrap_or_else(default_python_path);
         let mut joined = pypath.clone().into_os_string();
@@ -312,12 +320,15 @@ impl PythonEnv {
             .arg(&opts.adapter)
             .arg("--name")
             .arg(&opts.name)
+            .arg("--envs")
+            .arg(n_envs.to_string())
             .arg("--protocol")
             .arg(protocol::VERSION.to_string());
         for a in &opts.args {
             cmd.arg("--arg").arg(a);
         }
-        cmd.env("PYTHONPATH", joined)
+        cmd.envs(opts.env_vars.iter().map(|(k, v)| (k, v)))
+            .env("PYTHONPATH", joined)
             .env("PYTHONUNBUFFERED", "1")
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
@@ -338,76 +349,44 @@ impl PythonEnv {
         let child = Arc::new(Mutex::new(child));
         let watchdog = Watchdog::start(child.clone());
         watchdog.arm(opts.startup_timeout);
-        let placeholder = EnvSpec {
-            name: opts.spec_name(),
-            n_agents: 0,
-            obs_dim: 0,
-            state_dim: 0,
-            n_actions: 0,
-            action_dims: 0,
-            episode_limit: 0,
-            action_space: crate::env::ActionSpace::Discrete,
-        };
-        let hello = Hello {
-            protocol: 0,
-            adapter: opts.adapter.clone(),
-            name: opts.name.clone(),
-            n_agents: 0,
-            obs_dim: 0,
-            state_dim: 0,
-            n_actions: 0,
-            action_dims: 0,
-            episode_limit: 0,
-            action_space: protocol::WireActionSpace::Discrete,
-            agents: vec![],
-            obs_dims: vec![],
-            agent_action_dims: vec![],
-            python: String::new(),
-            numpy: String::new(),
-        };
-        Ok(PendingEnv {
-            env: PythonEnv {
-                spec: placeholder,
-                hello,
-                opts: opts.clone(),
-                python,
-                child,
-                pid,
-                stdin,
-                stdout,
-                stderr,
-                stderr_thread: Some(stderr_thread),
-                watchdog,
-                sizes: Sizes {
-                    obs: 0,
-                    state: 0,
-                    avail: 0,
-                },
-                state: State::Dead("handshake not read yet".into()),
-                avail: Vec::new(),
-                wbuf: Vec::new(),
-                rbuf: Vec::new(),
+        Ok(BridgeProcess {
+            spec: EnvSpec {
+                name: opts.spec_name(),
+                n_agents: 0,
+                obs_dim: 0,
+                state_dim: 0,
+                n_actions: 0,
+                action_dims: 0,
+                episode_limit: 0,
+                action_space: crate::env::ActionSpace::Discrete,
             },
+            opts: opts.clone(),
+            python,
+            child,
+            pid,
+            stdin,
+            stdout,
+            stderr,
+            stderr_thread: Some(stderr_thread),
+            watchdog,
+            n_envs,
+            first_env,
+            hello: None,
+            sizes: Sizes {
+                obs: 0,
+                state: 0,
+                avail: 0,
+            },
+            dead: None,
+            running: vec![false; n_envs],
+            avail: vec![Vec::new(); n_envs],
+            pending: Vec::new(),
+            wbuf: Vec::new(),
+            rbuf: Vec::new(),
         })
     }
 
-    /// The handshake as Python sent it (agent names, unpadded sizes, versions).
-    pub fn hello(&self) -> &Hello {
-        &self.hello
-    }
-
-    /// Process id of the Python child.
-    pub fn pid(&self) -> u32 {
-        self.pid
-    }
-
-    /// The interpreter actually run.
-    pub fn python(&self) -> &str {
-        &self.python
-    }
-
-    /// The last lines the child wrote to stderr.
-    pub fn stderr_tail(&self) -> String {
+    fn stderr_tail(&self) -> String {
         let g = self.stderr.lock().unwrap();
         let (a, b) = g.bytes.as_slices();
         let mut v = a.to_vec();
@@ -458,19 +437,27 @@ impl PythonEnv {
     }
 
     fn fail(&mut self, e: EnvError) -> EnvError {
-        self.state = State::Dead(e.to_string());
+        self.dead = Some(e.to_string());
+        self.running.iter_mut().for_each(|r| *r = false);
         self.kill();
         e
     }
 
-    fn send(&mut self, kind: u8, payload: &[u8], what: &str) -> Result<(), EnvError> {
-        if let State::Dead(why) = &self.state {
-            return Err(EnvError::Bridge(format!(
+    fn malformed(&mut self, m: String) -> EnvError {
+        self.fail(EnvError::MalformedFrame(m))
+    }
+
+    fn check_alive(&self) -> Result<(), EnvError> {
+        match &self.dead {
+            Some(why) => Err(EnvError::Bridge(format!(
                 "the Python process is gone (earlier: {why}); spawn a new env"
-            )));
+            ))),
+            None => Ok(()),
         }
-        self.wbuf.clear();
-        protocol::encode_frame(kind, payload, &mut self.wbuf);
+    }
+
+    /// Writes the frame in `self.wbuf` (one write) and arms the watchdog.
+    fn send(&mut self, what: &str) -> Result<(), EnvError> {
         self.watchdog.arm(self.opts.step_timeout);
         let stdin = self.stdin.as_mut().expect("stdin open while alive");
         if let Err(e) = stdin.write_all(&self.wbuf).and_then(|_| stdin.flush()) {
@@ -490,7 +477,7 @@ impl PythonEnv {
     }
 
     fn timeout_error(&self, what: &str) -> EnvError {
-        let secs = if matches!(self.state, State::Dead(_)) && self.hello.protocol == 0 {
+        let secs = if self.hello.is_none() {
             self.opts.startup_timeout
         } else {
             self.opts.step_timeout
@@ -509,11 +496,8 @@ impl PythonEnv {
         let kind = match r {
             Ok(k) => k,
             Err(ReadError::Malformed(m)) => {
-                let e = EnvError::MalformedFrame(format!(
-                    "{m} (while {what}){}",
-                    self.stderr_section()
-                ));
-                return Err(self.fail(e));
+                let m = format!("{m} (while {what}){}", self.stderr_section());
+                return Err(self.malformed(m));
             }
             Err(ReadError::Eof) | Err(ReadError::Io(_)) => {
                 let e = if self.watchdog.fired() {
@@ -539,19 +523,16 @@ impl PythonEnv {
         if kind == protocol::ERROR {
             let msg: ErrorMsg = match serde_json::from_slice(&self.rbuf) {
                 Ok(m) => m,
-                Err(e) => {
-                    return Err(self.fail(EnvError::MalformedFrame(format!(
-                        "ERROR frame is not valid JSON: {e}"
-                    ))))
-                }
+                Err(e) => return Err(self.malformed(format!("ERROR frame is not valid JSON: {e}"))),
             };
-            return Err(match (msg.kind.as_str(), msg.pip_command) {
-                ("MissingPackage", Some(pip_command)) => EnvError::MissingPackage {
+            return Err(match msg.kind.as_str() {
+                "MissingPackage" => EnvError::MissingPackage {
                     module: msg.module.unwrap_or_default(),
-                    pip_command,
+                    pip_command: msg.pip_command.unwrap_or_default(),
                     message: msg.message,
                 },
                 _ => EnvError::PythonException {
+                    env: msg.env.and_then(|j| self.first_env.map(|f| f + j)),
                     kind: msg.kind,
                     message: msg.message,
                     traceback: msg.traceback,
@@ -561,83 +542,25 @@ impl PythonEnv {
         Ok(kind)
     }
 
-    fn check_hello(&mut self) -> Result<(), EnvError> {
-        let kind = match self.recv("starting (waiting for the handshake)") {
-            Ok(k) => k,
-            Err(e) => return Err(self.fail(e)),
-        };
-        let bad = |m: String| EnvError::MalformedFrame(format!("handshake: {m}"));
+    /// Reads and checks the handshake.
+    fn finish_handshake(&mut self) -> Result<(), EnvError> {
+        let kind = self.recv("starting (waiting for the handshake)");
+        let kind = kind.map_err(|e| self.fail(e))?;
+        let bad = |m: String| format!("handshake: {m}");
         if kind != protocol::HELLO {
-            return Err(self.fail(bad(format!("expected HELLO, got frame type 0x{kind:02x}"))));
+            return Err(self.malformed(bad(format!("expected HELLO, got frame type 0x{kind:02x}"))));
         }
         let h: Hello = match serde_json::from_slice(&self.rbuf) {
             Ok(h) => h,
-            Err(e) => return Err(self.fail(bad(format!("not valid JSON: {e}")))),
-        };
-        let problem = if h.protocol != protocol::VERSION as u32 {
-            Some(format!(
-                "protocol {} but this side speaks {}",
-                h.protocol,
-                protocol::VERSION
-            ))
-        } else if h.n_agents == 0 || h.n_actions == 0 || h.action_dims == 0 || h.obs_dim == 0 {
-            Some(format!(
-                "zero size (n_agents {}, obs_dim {}, n_actions {}, action_dims {})",
-                h.n_agents, h.obs_dim, h.n_actions, h.action_dims
-            ))
-        } else if h.agents.len() != h.n_agents
-            || h.obs_dims.len() != h.n_agents
-            || h.agent_action_dims.len() != h.n_agents
-        {
-            Some("per-agent lists do not have n_agents entries".into())
-        } else if h.obs_dims.iter().any(|&d| d > h.obs_dim)
-            || h.agent_action_dims.iter().any(|&d| d > h.action_dims)
-        {
-            Some("a per-agent size exceeds the padded size".into())
-        } else {
-            match &h.action_space {
-                protocol::WireActionSpace::BinnedContinuous { low, high } => {
-                    let ok_len = |n: usize| n == h.action_dims || n == h.n_agents * h.action_dims;
-                    if !ok_len(low.len()) || low.len() != high.len() {
-                        Some(format!(
-                            "binned bounds of {}/{} entries for action_dims {}",
-                            low.len(),
-                            high.len(),
-                            h.action_dims
-                        ))
-                    } else if low
-                        .iter()
-                        .zip(high)
-                        .any(|(l, u)| !(l.is_finite() && u.is_finite() && l < u))
-                    {
-                        Some("binned bounds must be finite with low < high".into())
-                    } else if h.n_actions < 2 {
-                        Some("binned actions need at least 2 bins".into())
-                    } else {
-                        None
-                    }
-                }
-                protocol::WireActionSpace::Discrete => None,
-            }
+            Err(e) => return Err(self.malformed(bad(format!("not valid JSON: {e}")))),
         };
         let sizes = Sizes {
             obs: h.n_agents.saturating_mul(h.obs_dim),
             state: h.state_dim,
             avail: h.n_agents.saturating_mul(h.n_actions),
         };
-        let problem = problem.or_else(|| {
-            let need = sizes
-                .observation_bytes()
-                .saturating_add(protocol::STEP_HEAD_LEN);
-            (need > self.opts.max_frame_bytes).then(|| {
-                format!(
-                    "a step result needs {need} bytes, over the frame limit {}",
-                    self.opts.max_frame_bytes
-                )
-            })
-        });
-        if let Some(p) = problem {
-            return Err(self.fail(bad(p)));
+        if let Some(p) = handshake_problem(&h, self.n_envs, sizes, self.opts.max_frame_bytes) {
+            return Err(self.malformed(bad(p)));
         }
         self.spec = EnvSpec {
             name: self.opts.spec_name(),
@@ -650,78 +573,124 @@ impl PythonEnv {
             action_space: h.action_space.clone().into(),
         };
         self.sizes = sizes;
-        self.hello = h;
-        self.state = State::NeedsReset;
+        self.hello = Some(h);
         Ok(())
     }
 
-    /// Sends a reset without waiting (see [`PythonEnvPool`]).
-    pub fn send_reset(&mut self, seed: u64) -> Result<(), EnvError> {
-        self.send(protocol::RESET, &seed.to_le_bytes(), "resetting")
+    /// Sends RESET for copies `envs` (distinct, below `n_envs`) with `seeds`.
+    fn send_reset(&mut self, envs: &[u32], seeds: &[u64]) -> Result<(), EnvError> {
+        self.check_alive()?;
+        self.wbuf.clear();
+        protocol::encode_request(
+            protocol::RESET,
+            envs,
+            bytemuck::cast_slice(seeds),
+            &mut self.wbuf,
+        );
+        self.pending.clear();
+        self.pending.extend_from_slice(envs);
+        self.send("resetting")
     }
 
-    pub fn recv_reset(&mut self) -> Result<Observation, EnvError> {
+    fn recv_reset(&mut self) -> Result<Vec<Observation>, EnvError> {
+        let pending = std::mem::take(&mut self.pending);
+        for &e in &pending {
+            self.running[e as usize] = false;
+        }
         let kind = self.recv("resetting")?;
-        if kind != protocol::OBSERVATION {
-            return Err(self.fail(EnvError::MalformedFrame(format!(
-                "reply to RESET has type 0x{kind:02x}"
-            ))));
+        if kind != protocol::OBSERVATIONS {
+            return Err(self.malformed(format!("reply to RESET has type 0x{kind:02x}")));
         }
-        let mut obs = Observation::default();
-        if let Err(m) = protocol::decode_observation(&self.rbuf, self.sizes, &mut obs) {
-            return Err(self.fail(EnvError::MalformedFrame(m)));
+        let blocks =
+            protocol::reply_blocks(&self.rbuf, pending.len(), self.sizes.observation_bytes())
+                .and_then(|blocks| {
+                    blocks
+                        .into_iter()
+                        .map(|b| {
+                            let mut obs = Observation::default();
+                            protocol::decode_observation(b, self.sizes, &mut obs).map(|_| obs)
+                        })
+                        .collect::<Result<Vec<_>, _>>()
+                });
+        let obs = blocks.map_err(|m| self.malformed(m))?;
+        for (&e, o) in pending.iter().zip(&obs) {
+            self.avail[e as usize].clone_from(&o.avail_actions);
+            self.running[e as usize] = true;
         }
-        self.avail.clone_from(&obs.avail_actions);
-        self.state = State::Running;
+        self.pending = pending;
         Ok(obs)
     }
 
-    /// Validates and sends a step without waiting (see [`PythonEnvPool`]).
-    pub fn send_step(&mut self, actions: &[u32]) -> Result<(), EnvError> {
-        match self.state {
-            State::NeedsReset => return Err(EnvError::NeedsReset),
-            State::Running | State::Dead(_) => {}
-        }
-        if matches!(self.state, State::Running) {
-            validate_actions(&self.spec, &self.avail, actions)?;
-        }
+    /// Validates every copy's tokens (`actions`: `envs.len()` blocks back to back), then sends one STEP.
+    fn send_step(&mut self, envs: &[u32], actions: &[u32]) -> Result<(), EnvError> {
+        self.check_step(envs, actions)?;
+        self.check_alive()?;
+        self.wbuf.clear();
         // Tokens go out as raw u32s: the wire is little-endian, and so is every host we build for.
-        self.send(protocol::STEP, bytemuck::cast_slice(actions), "stepping")
+        protocol::encode_request(
+            protocol::STEP,
+            envs,
+            bytemuck::cast_slice(actions),
+            &mut self.wbuf,
+        );
+        self.pending.clear();
+        self.pending.extend_from_slice(envs);
+        self.send("stepping")
     }
 
-    pub fn recv_step(&mut self) -> Result<Step, EnvError> {
-        let kind = match self.recv("stepping") {
-            Ok(k) => k,
-            Err(e) => {
-                if matches!(self.state, State::Running) {
-                    self.state = State::NeedsReset; // env state after a Python exception is unknown
-                }
-                return Err(e);
-            }
-        };
-        if kind != protocol::STEP_RESULT {
-            return Err(self.fail(EnvError::MalformedFrame(format!(
-                "reply to STEP has type 0x{kind:02x}"
-            ))));
+    /// Refuses a step before anything is sent: a copy without a running episode, a wrong token count,
+    /// an out-of-range or unavailable action.
+    fn check_step(&self, envs: &[u32], actions: &[u32]) -> Result<(), EnvError> {
+        let per = self.spec.n_agents * self.spec.action_dims;
+        if envs.iter().any(|&e| !self.running[e as usize]) {
+            return Err(EnvError::NeedsReset);
         }
-        let step = match protocol::decode_step(&self.rbuf, self.sizes) {
-            Ok(s) => s,
-            Err(m) => return Err(self.fail(EnvError::MalformedFrame(m))),
-        };
-        self.avail.clone_from(&step.observation.avail_actions);
-        if step.terminated || step.truncated {
-            self.state = State::NeedsReset;
+        if actions.len() != per * envs.len() {
+            return Err(EnvError::WrongActionCount {
+                expected: per * envs.len(),
+                got: actions.len(),
+                n_agents: self.spec.n_agents,
+                action_dims: self.spec.action_dims,
+            });
         }
-        Ok(step)
+        for (&e, mine) in envs.iter().zip(actions.chunks_exact(per)) {
+            validate_actions(&self.spec, &self.avail[e as usize], mine)?;
+        }
+        Ok(())
+    }
+
+    fn recv_step(&mut self) -> Result<Vec<Step>, EnvError> {
+        let pending = std::mem::take(&mut self.pending);
+        // Until the answer is in, the copies' states are unknown (a Python exception leaves them so).
+        for &e in &pending {
+            self.running[e as usize] = false;
+        }
+        let kind = self.recv("stepping")?;
+        if kind != protocol::STEP_RESULTS {
+            return Err(self.malformed(format!("reply to STEP has type 0x{kind:02x}")));
+        }
+        let block = protocol::STEP_HEAD_LEN + self.sizes.observation_bytes();
+        let steps = protocol::reply_blocks(&self.rbuf, pending.len(), block).and_then(|blocks| {
+            blocks
+                .into_iter()
+                .map(|b| protocol::decode_step(b, self.sizes))
+                .collect::<Result<Vec<_>, _>>()
+        });
+        let steps = steps.map_err(|m| self.malformed(m))?;
+        for (&e, st) in pending.iter().zip(&steps) {
+            self.avail[e as usize].clone_from(&st.observation.avail_actions);
+            self.running[e as usize] = !(st.terminated || st.truncated);
+        }
+        self.pending = pending;
+        Ok(steps)
     }
 
     /// Asks the process to exit and waits up to one second before killing it.
-    pub fn close(mut self) {
-        self.shutdown();
-    }
-
     fn shutdown(&mut self) {
-        if !matches!(self.state, State::Dead(_)) || self.hello.protocol != 0 {
+        if self.stderr_thread.is_none() {
+            return;
+        }
+        if self.dead.is_none() {
             self.wbuf.clear();
             protocol::encode_frame(protocol::CLOSE, &[], &mut self.wbuf);
             if let Some(s) = self.stdin.as_mut() {
@@ -742,27 +711,92 @@ impl PythonEnv {
             std::thread::sleep(Duration::from_millis(2));
         }
         self.kill();
-        self.state = State::Dead("closed".into());
+        self.dead = Some("closed".into());
         if let Some(t) = self.stderr_thread.take() {
             let _ = t.join();
         }
     }
 }
 
-impl PendingEnv {
-    /// Reads the handshake.
-    pub fn finish(mut self) -> Result<PythonEnv, EnvError> {
-        self.env.check_hello()?;
-        Ok(self.env)
+impl Drop for BridgeProcess {
+    fn drop(&mut self) {
+        self.shutdown();
     }
 }
 
-impl Drop for PythonEnv {
-    fn drop(&mut self) {
-        if self.stderr_thread.is_some() {
-            self.shutdown();
+/// What is wrong with a handshake, if anything.
+fn handshake_problem(h: &Hello, n_envs: usize, sizes: Sizes, max_frame: usize) -> Option<String> {
+    if h.protocol != protocol::VERSION as u32 {
+        return Some(format!(
+            "protocol {} but this side speaks {}",
+            h.protocol,
+            protocol::VERSION
+        ));
+    }
+    if h.n_envs != n_envs {
+        return Some(format!(
+            "the process says it serves {} envs, {n_envs} were asked for",
+            h.n_envs
+        ));
+    }
+    if h.n_agents == 0 || h.n_actions == 0 || h.action_dims == 0 || h.obs_dim == 0 {
+        return Some(format!(
+            "zero size (n_agents {}, obs_dim {}, n_actions {}, action_dims {})",
+            h.n_agents, h.obs_dim, h.n_actions, h.action_dims
+        ));
+    }
+    if h.agents.len() != h.n_agents
+        || h.obs_dims.len() != h.n_agents
+        || h.agent_action_dims.len() != h.n_agents
+    {
+        return Some("per-agent lists do not have n_agents entries".into());
+    }
+    if h.obs_dims.iter().any(|&d| d > h.obs_dim)
+        || h.agent_action_dims.iter().any(|&d| d > h.action_dims)
+    {
+        return Some("a per-agent size exceeds the padded size".into());
+    }
+    if let protocol::WireActionSpace::BinnedContinuous { low, high } = &h.action_space {
+        let ok_len = |n: usize| n == h.action_dims || n == h.n_agents * h.action_dims;
+        if !ok_len(low.len()) || low.len() != high.len() {
+            return Some(format!(
+                "binned bounds of {}/{} entries for action_dims {}",
+                low.len(),
+                high.len(),
+                h.action_dims
+            ));
+        }
+        if low
+            .iter()
+            .zip(high)
+            .any(|(l, u)| !(l.is_finite() && u.is_finite() && l < u))
+        {
+            return Some("binned bounds must be finite with low < high".into());
+        }
+        if h.n_actions < 2 {
+            return Some("binned actions need at least 2 bins".into());
         }
     }
+    let reply = sizes
+        .observation_bytes()
+        .saturating_add(protocol::STEP_HEAD_LEN)
+        .saturating_mul(n_envs)
+        .saturating_add(4);
+    if reply > max_frame {
+        return Some(format!(
+            "a step result for {n_envs} envs needs {reply} bytes, over the frame limit {max_frame}; \
+             serve fewer envs per process or raise max_frame_bytes"
+        ));
+    }
+    let request = protocol::request_len(n_envs, 4 * h.n_agents * h.action_dims);
+    if request > protocol::MAX_REQUEST_BYTES {
+        return Some(format!(
+            "a step request for {n_envs} envs needs {request} bytes, over the Python side's limit {}; \
+             serve fewer envs per process",
+            protocol::MAX_REQUEST_BYTES
+        ));
+    }
+    None
 }
 
 fn describe_status(st: ExitStatus) -> String {
@@ -786,63 +820,302 @@ fn describe_status(st: ExitStatus) -> String {
     }
 }
 
+/// One Python environment in its own process.
+pub struct PythonEnv {
+    process: BridgeProcess,
+}
+
+impl PythonEnv {
+    /// Starts the process and waits for its handshake.
+    pub fn spawn(opts: &BridgeOptions) -> Result<PythonEnv, EnvError> {
+        let mut process = BridgeProcess::start(opts, 1, None)?;
+        process.finish_handshake()?;
+        Ok(PythonEnv { process })
+    }
+
+    /// The handshake as Python sent it (agent names, unpadded sizes, versions).
+    pub fn hello(&self) -> &Hello {
+        self.process
+            .hello
+            .as_ref()
+            .expect("handshake read at spawn")
+    }
+
+    /// Process id of the Python child.
+    pub fn pid(&self) -> u32 {
+        self.process.pid
+    }
+
+    /// The interpreter actually run.
+    pub fn python(&self) -> &str {
+        &self.process.python
+    }
+
+    /// The last lines the child wrote to stderr.
+    pub fn stderr_tail(&self) -> String {
+        self.process.stderr_tail()
+    }
+
+    /// Asks the process to exit and waits up to one second before killing it.
+    pub fn close(mut self) {
+        self.process.shutdown();
+    }
+}
+
 impl MultiAgentEnv for PythonEnv {
     fn spec(&self) -> &EnvSpec {
-        &self.spec
+        &self.process.spec
     }
 
     fn reset(&mut self, seed: u64) -> Result<Observation, EnvError> {
-        self.send_reset(seed)?;
-        self.recv_reset()
+        self.process.send_reset(&[0], &[seed])?;
+        Ok(self.process.recv_reset()?.remove(0))
     }
 
     fn step(&mut self, actions: &[u32]) -> Result<Step, EnvError> {
-        self.send_step(actions)?;
-        self.recv_step()
+        self.process.send_step(&[0], actions)?;
+        Ok(self.process.recv_step()?.remove(0))
     }
 }
 
-/// Many bridge processes stepped together: requests go out to every process before any answer is read,
-/// so the Python envs run in parallel.
+/// `n` copies of one Python environment in `ceil(n / envs_per_process)` processes (the last may serve fewer).
+/// A reset or step sends one frame to every process before reading any answer, so the processes run in
+/// parallel, and each process handles all of its copies per frame, so the pipe round trip is paid once per
+/// process rather than once per env.
+///
+/// Envs are numbered `0..n` across the pool; process `p` serves `p * envs_per_process ..`. When a call
+/// fails (a Python exception names its env; a dead or hung process names its cause), the results of that
+/// call are dropped and every env it addressed must be reset before it is stepped again.
 pub struct PythonEnvPool {
-    pub envs: Vec<PythonEnv>,
+    processes: Vec<BridgeProcess>,
+    per_process: usize,
+    n_envs: usize,
+    tokens_per_env: usize,
+    /// Per process, for the call being made: (position in the caller's list, local env index) ...
+    routes: Vec<Vec<(usize, u32)>>,
+    /// ... the local env indices alone, and their seeds or action tokens (reused buffers).
+    local_envs: Vec<Vec<u32>>,
+    seeds: Vec<Vec<u64>>,
+    actions: Vec<Vec<u32>>,
 }
 
 impl PythonEnvPool {
-    pub fn spawn(opts: &BridgeOptions, n: usize) -> Result<Self, EnvError> {
+    /// Starts every process at once, then reads their handshakes (startup costs overlap).
+    pub fn spawn(opts: &BridgeOptions, n_envs: usize) -> Result<Self, EnvError> {
+        if n_envs == 0 || opts.envs_per_process == 0 {
+            return Err(EnvError::BadArgument(format!(
+                "a Python env pool needs at least one env and one env per process (asked for {n_envs} envs, \
+                 {} per process)",
+                opts.envs_per_process
+            )));
+        }
+        let per = opts.envs_per_process;
+        let mut processes = (0..n_envs.div_ceil(per))
+            .map(|p| BridgeProcess::start(opts, per.min(n_envs - p * per), Some(p * per)))
+            .collect::<Result<Vec<_>, _>>()?;
+        for p in &mut processes {
+            p.finish_handshake()?;
+        }
+        let first = processes[0].spec.clone();
+        if let Some(i) = processes.iter().position(|p| p.spec != first) {
+            return Err(EnvError::Bridge(format!(
+                "process {i} of the pool describes a different environment than process 0: {:?} vs {first:?}",
+                processes[i].spec
+            )));
+        }
+        let n_proc = processes.len();
         Ok(PythonEnvPool {
-            envs: PythonEnv::spawn_many(opts, n)?,
+            tokens_per_env: first.n_agents * first.action_dims,
+            processes,
+            per_process: per,
+            n_envs,
+            routes: vec![Vec::new(); n_proc],
+            local_envs: vec![Vec::new(); n_proc],
+            seeds: vec![Vec::new(); n_proc],
+            actions: vec![Vec::new(); n_proc],
         })
     }
 
+    /// Envs in the pool.
     pub fn len(&self) -> usize {
-        self.envs.len()
+        self.n_envs
     }
 
     pub fn is_empty(&self) -> bool {
-        self.envs.is_empty()
+        self.n_envs == 0
+    }
+
+    pub fn n_processes(&self) -> usize {
+        self.processes.len()
+    }
+
+    pub fn envs_per_process(&self) -> usize {
+        self.per_process
     }
 
     pub fn spec(&self) -> &EnvSpec {
-        self.envs[0].spec()
+        &self.processes[0].spec
     }
 
-    /// `seeds[i]` for env `i`.
+    /// Process `p`'s handshake (its `n_envs` says how many copies it serves).
+    pub fn hello(&self, process: usize) -> &Hello {
+        self.processes[process]
+            .hello
+            .as_ref()
+            .expect("handshake read")
+    }
+
+    /// Process ids, one per process.
+    pub fn pids(&self) -> Vec<u32> {
+        self.processes.iter().map(|p| p.pid).collect()
+    }
+
+    /// The process that serves env `env`.
+    pub fn process_of(&self, env: usize) -> usize {
+        env / self.per_process
+    }
+
+    /// Resets every env; `seeds[i]` for env `i`.
     pub fn reset_all(&mut self, seeds: &[u64]) -> Result<Vec<Observation>, EnvError> {
-        assert_eq!(seeds.len(), self.envs.len());
-        for (e, &s) in self.envs.iter_mut().zip(seeds) {
-            e.send_reset(s)?;
-        }
-        self.envs.iter_mut().map(|e| e.recv_reset()).collect()
+        self.check_len("seeds", seeds.len(), self.n_envs)?;
+        let envs: Vec<usize> = (0..self.n_envs).collect();
+        self.reset_envs(&envs, seeds)
     }
 
-    /// `actions` holds every env's tokens back to back.
-    pub fn step_all(&mut self, actions: &[u32]) -> Result<Vec<Step>, EnvError> {
-        let per = self.spec().n_agents * self.spec().action_dims;
-        assert_eq!(actions.len(), per * self.envs.len());
-        for (e, a) in self.envs.iter_mut().zip(actions.chunks(per)) {
-            e.send_step(a)?;
+    /// Resets envs `envs` (distinct) with `seeds`; the observations come back in the order of `envs`.
+    pub fn reset_envs(
+        &mut self,
+        envs: &[usize],
+        seeds: &[u64],
+    ) -> Result<Vec<Observation>, EnvError> {
+        self.check_len("seeds", seeds.len(), envs.len())?;
+        self.route(envs)?;
+        let mut bufs = std::mem::take(&mut self.seeds);
+        for (route, buf) in self.routes.iter().zip(&mut bufs) {
+            buf.clear();
+            buf.extend(route.iter().map(|&(at, _)| seeds[at]));
         }
-        self.envs.iter_mut().map(|e| e.recv_step()).collect()
+        let r = self.exchange(
+            |p, envs, i| p.send_reset(envs, &bufs[i]),
+            BridgeProcess::recv_reset,
+        );
+        self.seeds = bufs;
+        Ok(self.in_caller_order(r?, envs.len()))
+    }
+
+    /// Steps every env; `actions` holds env 0's tokens, then env 1's, ... (`n_agents * action_dims` each).
+    /// Every env's actions are checked before anything is sent, so a refused call changes nothing.
+    pub fn step_all(&mut self, actions: &[u32]) -> Result<Vec<Step>, EnvError> {
+        let per = self.tokens_per_env;
+        self.check_len("action tokens", actions.len(), per * self.n_envs)?;
+        let envs: Vec<usize> = (0..self.n_envs).collect();
+        self.route(&envs)?;
+        let mut bufs = std::mem::take(&mut self.actions);
+        let mut checked = Ok(());
+        for (i, buf) in bufs.iter_mut().enumerate() {
+            buf.clear();
+            for &(at, _) in &self.routes[i] {
+                buf.extend_from_slice(&actions[at * per..(at + 1) * per]);
+            }
+            if checked.is_ok() {
+                checked = self.processes[i].check_step(&self.local_envs[i], buf);
+            }
+        }
+        let r = checked.and_then(|()| {
+            self.exchange(
+                |p, envs, i| p.send_step(envs, &bufs[i]),
+                BridgeProcess::recv_step,
+            )
+        });
+        self.actions = bufs;
+        Ok(self.in_caller_order(r?, self.n_envs))
+    }
+
+    fn check_len(&self, what: &str, got: usize, want: usize) -> Result<(), EnvError> {
+        if got == want {
+            return Ok(());
+        }
+        Err(EnvError::BadArgument(format!(
+            "python env pool of {} envs: got {got} {what}, expected {want}",
+            self.n_envs
+        )))
+    }
+
+    /// Fills `routes` and `local_envs` for a call addressing `envs`.
+    fn route(&mut self, envs: &[usize]) -> Result<(), EnvError> {
+        self.routes.iter_mut().for_each(Vec::clear);
+        self.local_envs.iter_mut().for_each(Vec::clear);
+        let mut seen = vec![false; self.n_envs];
+        for (at, &e) in envs.iter().enumerate() {
+            if e >= self.n_envs || std::mem::replace(&mut seen[e], true) {
+                return Err(EnvError::BadArgument(format!(
+                    "python env pool: env index {e} is out of range 0..{} or named twice",
+                    self.n_envs
+                )));
+            }
+            let (p, local) = (e / self.per_process, (e % self.per_process) as u32);
+            self.routes[p].push((at, local));
+            self.local_envs[p].push(local);
+        }
+        Ok(())
+    }
+
+    /// Sends to every routed process (`send(process, local envs, process index)`), then reads every
+    /// answer that is owed, also after an error, so that no stale answer is left in a pipe. On error
+    /// every addressed env is left needing a reset.
+    fn exchange<T>(
+        &mut self,
+        send: impl Fn(&mut BridgeProcess, &[u32], usize) -> Result<(), EnvError>,
+        recv: fn(&mut BridgeProcess) -> Result<Vec<T>, EnvError>,
+    ) -> Result<Vec<Vec<T>>, EnvError> {
+        let mut first_err = None;
+        let mut sent = vec![false; self.processes.len()];
+        for (i, (p, envs)) in self.processes.iter_mut().zip(&self.local_envs).enumerate() {
+            if envs.is_empty() {
+                continue;
+            }
+            match send(p, envs, i) {
+                Ok(()) => sent[i] = true,
+                Err(e) => {
+                    first_err = Some(e);
+                    break;
+                }
+            }
+        }
+        let mut out = Vec::with_capacity(self.processes.len());
+        for (p, &was_sent) in self.processes.iter_mut().zip(&sent) {
+            match if was_sent { recv(p) } else { Ok(Vec::new()) } {
+                Ok(v) => out.push(v),
+                Err(e) => {
+                    first_err.get_or_insert(e);
+                    out.push(Vec::new());
+                }
+            }
+        }
+        match first_err {
+            None => Ok(out),
+            Some(e) => {
+                for (p, envs) in self.processes.iter_mut().zip(&self.local_envs) {
+                    for &e in envs {
+                        p.running[e as usize] = false;
+                    }
+                }
+                Err(e)
+            }
+        }
+    }
+
+    /// Puts per-process results back in the order of the caller's env list.
+    fn in_caller_order<T>(&self, per_process: Vec<Vec<T>>, n: usize) -> Vec<T> {
+        let mut slots: Vec<Option<T>> = (0..n).map(|_| None).collect();
+        for (route, results) in self.routes.iter().zip(per_process) {
+            for (&(at, _), r) in route.iter().zip(results) {
+                slots[at] = Some(r);
+            }
+        }
+        slots
+            .into_iter()
+            .map(|s| s.expect("every routed env answered"))
+            .collect()
     }
 }

@@ -1,6 +1,8 @@
 //! Wire format shared with `python/marie_bridge/protocol.py` (see `docs/bridge.md`).
 //!
 //! Frame: `b"MB"`, `u8` protocol version, `u8` type, `u32` payload length (little-endian), payload.
+//! One process serves `n_envs` copies of an environment: RESET and STEP name the copies they address
+//! (`u32 count | u32 env[count] | body per env`), and the reply holds one block per named copy, in order.
 //! Nothing read from the pipe is trusted: the magic, version, type and length are checked before any
 //! allocation, and every payload must have exactly the size the handshake implies.
 
@@ -11,17 +13,19 @@ use serde::Deserialize;
 use crate::env::{ActionSpace, Observation, Step, StepInfo};
 
 pub const MAGIC: [u8; 2] = *b"MB";
-pub const VERSION: u8 = 1;
+pub const VERSION: u8 = 2;
 pub const HEADER_LEN: usize = 8;
 /// reward f32, flags u8, 3 pad bytes, dead_allies u32, dead_enemies u32
 pub const STEP_HEAD_LEN: usize = 16;
+/// Largest request the Python side accepts (`MAX_INCOMING` in `protocol.py`).
+pub const MAX_REQUEST_BYTES: usize = 16 << 20;
 
 pub const RESET: u8 = 0x01;
 pub const STEP: u8 = 0x02;
 pub const CLOSE: u8 = 0x03;
 pub const HELLO: u8 = 0x10;
-pub const OBSERVATION: u8 = 0x11;
-pub const STEP_RESULT: u8 = 0x12;
+pub const OBSERVATIONS: u8 = 0x11;
+pub const STEP_RESULTS: u8 = 0x12;
 pub const ERROR: u8 = 0x1F;
 
 const FLAG_TERMINATED: u8 = 1;
@@ -47,6 +51,44 @@ pub fn encode_frame(kind: u8, payload: &[u8], out: &mut Vec<u8>) {
     out.extend_from_slice(payload);
 }
 
+/// Bytes of a RESET or STEP frame for `count` envs with `body` bytes each.
+pub fn request_len(count: usize, body: usize) -> usize {
+    HEADER_LEN + 4 + count * (4 + body)
+}
+
+/// Appends a RESET or STEP frame: `u32 count | u32 env[count] | body` (`body` holds every env's part).
+pub fn encode_request(kind: u8, envs: &[u32], body: &[u8], out: &mut Vec<u8>) {
+    let len = 4 + 4 * envs.len() + body.len();
+    out.extend_from_slice(&MAGIC);
+    out.push(VERSION);
+    out.push(kind);
+    out.extend_from_slice(&(len as u32).to_le_bytes());
+    out.extend_from_slice(&(envs.len() as u32).to_le_bytes());
+    out.extend_from_slice(bytemuck::cast_slice(envs));
+    out.extend_from_slice(body);
+}
+
+/// Splits a reply (`u32 count | count blocks of block_len bytes`) into its blocks; `count` must be `expect`.
+pub fn reply_blocks(p: &[u8], expect: usize, block_len: usize) -> Result<Vec<&[u8]>, String> {
+    if p.len() < 4 {
+        return Err(format!("reply of {} bytes has no env count", p.len()));
+    }
+    let count = u32::from_le_bytes([p[0], p[1], p[2], p[3]]) as usize;
+    if count != expect {
+        return Err(format!(
+            "reply for {count} envs, the request named {expect}"
+        ));
+    }
+    let want = 4 + expect * block_len;
+    if p.len() != want {
+        return Err(format!(
+            "reply of {} bytes, the handshake implies {want} for {expect} envs",
+            p.len()
+        ));
+    }
+    Ok(p[4..].chunks_exact(block_len).collect())
+}
+
 /// Checks a header; returns (type, payload length).
 pub fn parse_header(h: &[u8; HEADER_LEN], max_payload: usize) -> Result<(u8, usize), String> {
     if h[0..2] != MAGIC {
@@ -63,7 +105,7 @@ pub fn parse_header(h: &[u8; HEADER_LEN], max_payload: usize) -> Result<(u8, usi
         ));
     }
     let kind = h[3];
-    if !matches!(kind, HELLO | OBSERVATION | STEP_RESULT | ERROR) {
+    if !matches!(kind, HELLO | OBSERVATIONS | STEP_RESULTS | ERROR) {
         return Err(format!("unknown frame type 0x{kind:02x}"));
     }
     let len = u32::from_le_bytes([h[4], h[5], h[6], h[7]]) as usize;
@@ -105,6 +147,8 @@ pub struct Hello {
     pub protocol: u32,
     pub adapter: String,
     pub name: String,
+    /// Copies of the environment the process serves.
+    pub n_envs: usize,
     pub n_agents: usize,
     pub obs_dim: usize,
     pub state_dim: usize,
@@ -148,6 +192,9 @@ pub struct ErrorMsg {
     pub message: String,
     #[serde(default)]
     pub traceback: String,
+    /// The env copy (index within the process) that raised, if the error belongs to one.
+    #[serde(default)]
+    pub env: Option<usize>,
     #[serde(default)]
     pub module: Option<String>,
     #[serde(default)]
@@ -198,7 +245,7 @@ pub fn decode_observation(p: &[u8], sizes: Sizes, out: &mut Observation) -> Resu
     Ok(())
 }
 
-/// Decodes a STEP_RESULT payload.
+/// Decodes one env's STEP_RESULTS block (head and observation block).
 pub fn decode_step(p: &[u8], sizes: Sizes) -> Result<Step, String> {
     if p.len() != STEP_HEAD_LEN + sizes.observation_bytes() {
         return Err(format!(
@@ -257,13 +304,49 @@ mod tests {
     #[test]
     fn truncated_frame_is_eof() {
         let mut f = Vec::new();
-        encode_frame(OBSERVATION, &[1, 2, 3, 4], &mut f);
+        encode_frame(OBSERVATIONS, &[1, 2, 3, 4], &mut f);
         f.truncate(10);
         let mut buf = Vec::new();
         assert!(matches!(
             read_frame(&mut &f[..], 100, &mut buf),
             Err(ReadError::Eof)
         ));
+    }
+
+    #[test]
+    fn requests_and_replies_carry_env_lists() {
+        let mut f = Vec::new();
+        encode_request(
+            STEP,
+            &[0, 2],
+            bytemuck::cast_slice(&[7u32, 8, 9, 10]),
+            &mut f,
+        );
+        assert_eq!(f.len(), request_len(2, 8));
+        let h: [u8; 8] = f[..8].try_into().unwrap();
+        assert_eq!(
+            u32::from_le_bytes(h[4..8].try_into().unwrap()) as usize,
+            f.len() - 8
+        );
+        let words: Vec<u32> = f[8..]
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        assert_eq!(words, vec![2, 0, 2, 7, 8, 9, 10]);
+
+        let mut reply = 3u32.to_le_bytes().to_vec();
+        reply.extend_from_slice(&[1, 2, 3, 4, 5, 6]);
+        let blocks = reply_blocks(&reply, 3, 2).unwrap();
+        assert_eq!(blocks, vec![&[1u8, 2][..], &[3, 4], &[5, 6]]);
+        assert!(reply_blocks(&reply, 2, 2)
+            .unwrap_err()
+            .contains("request named 2"));
+        assert!(reply_blocks(&reply[..9], 3, 2)
+            .unwrap_err()
+            .contains("9 bytes"));
+        assert!(reply_blocks(&reply[..3], 3, 2)
+            .unwrap_err()
+            .contains("no env count"));
     }
 
     #[test]
