@@ -1,6 +1,7 @@
-//! The bridge against real Python environments (PettingZoo MPE, MaMuJoCo): handshake sizes, and a
-//! 1000-step random rollout through the bridge that must equal, bit for bit, the same seeds and actions
-//! replayed directly on the raw env in Python (`python -m marie_bridge.replay`).
+//! The bridge against real Python environments (PettingZoo MPE, MaMuJoCo): handshake sizes, and random
+//! rollouts through the bridge (one env per process, and batches of several envs per process) that must
+//! equal, bit for bit, the same seeds and actions replayed directly on the raw env in Python
+//! (`python -m marie_bridge.replay`).
 
 mod bridge_common;
 
@@ -9,8 +10,10 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use bridge_common::{opts, random_actions, SplitMix};
-use marie::env::bridge::{BridgeOptions, PythonEnv};
-use marie::env::{ActionSpace, MultiAgentEnv};
+use marie::env::bridge::{BridgeOptions, PythonEnv, PythonEnvPool};
+use marie::env::registry::{make_env_with, make_vec_env, EnvOptions};
+use marie::env::vec_env::VecEnv;
+use marie::env::{ActionSpace, EnvError, EnvSpec, MultiAgentEnv, Observation, Step};
 use serde_json::Value;
 
 struct Rec {
@@ -21,58 +24,31 @@ struct Rec {
     truncated: bool,
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
-        .join(format!("bridge-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// What one env returned, and the script (`reset SEED` / `step TOKENS`) that replays its inputs.
+#[derive(Default)]
+struct Trace {
+    script: String,
+    recs: Vec<Rec>,
+    episodes_done: usize,
 }
 
-/// Runs `steps` random steps through the bridge, replays them in Python, compares every record.
-fn rollout_equals_python(test: &str, adapter: &str, name: &str, steps: usize) {
-    let Some(o) = opts(test, adapter, name) else {
-        return;
-    };
-    let mut env = PythonEnv::spawn(&o).unwrap();
-    let spec = env.spec().clone();
-    let obs_dims = env.hello().obs_dims.clone();
-    let mut rng = SplitMix(0xC0FFEE);
-    let mut script = String::new();
-    let mut recs = Vec::new();
-    let mut episode = 0u64;
-    let mut avail = Vec::new();
-    let mut need_reset = true;
-    let mut episodes_done = 0;
-    for _ in 0..steps {
-        if need_reset {
-            let seed = 1000 + episode;
-            episode += 1;
-            let ob = env.reset(seed).unwrap();
-            writeln!(script, "reset {seed}").unwrap();
-            avail = ob.avail_actions.clone();
-            recs.push(Rec {
-                obs: ob.obs,
-                state: ob.state,
-                reward: 0.0,
-                terminated: false,
-                truncated: false,
-            });
-        }
-        let a = random_actions(&spec, &avail, &mut rng);
-        writeln!(
-            script,
-            "step {}",
-            a.iter()
-                .map(|t| t.to_string())
-                .collect::<Vec<_>>()
-                .join(" ")
-        )
-        .unwrap();
-        let st = env.step(&a).unwrap();
-        need_reset = st.terminated || st.truncated;
-        episodes_done += need_reset as usize;
-        avail = st.observation.avail_actions.clone();
-        recs.push(Rec {
+impl Trace {
+    fn reset(&mut self, seed: u64, ob: Observation) {
+        writeln!(self.script, "reset {seed}").unwrap();
+        self.recs.push(Rec {
+            obs: ob.obs,
+            state: ob.state,
+            reward: 0.0,
+            terminated: false,
+            truncated: false,
+        });
+    }
+
+    fn step(&mut self, actions: &[u32], st: Step) {
+        let tokens: Vec<String> = actions.iter().map(|t| t.to_string()).collect();
+        writeln!(self.script, "step {}", tokens.join(" ")).unwrap();
+        self.episodes_done += (st.terminated || st.truncated) as usize;
+        self.recs.push(Rec {
             obs: st.observation.obs,
             state: st.observation.state,
             reward: st.reward,
@@ -80,11 +56,27 @@ fn rollout_equals_python(test: &str, adapter: &str, name: &str, steps: usize) {
             truncated: st.truncated,
         });
     }
-    env.close();
+}
 
+fn scratch(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("bridge-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Replays `trace`'s script directly on the raw env in Python and compares every record bit for bit.
+fn check_against_python(
+    test: &str,
+    adapter: &str,
+    name: &str,
+    spec: &EnvSpec,
+    obs_dims: &[usize],
+    trace: &Trace,
+) {
     let dir = scratch(test);
     let (actions, out) = (dir.join("actions.txt"), dir.join("replay.jsonl"));
-    std::fs::write(&actions, &script).unwrap();
+    std::fs::write(&actions, &trace.script).unwrap();
     let py = bridge_common::python(test).unwrap();
     let status = Command::new(&py)
         .args([
@@ -105,7 +97,7 @@ fn rollout_equals_python(test: &str, adapter: &str, name: &str, steps: usize) {
     assert!(status.success(), "replay failed");
     let text = std::fs::read_to_string(&out).unwrap();
     let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(lines.len(), recs.len(), "record count");
+    assert_eq!(lines.len(), trace.recs.len(), "record count");
     let f32s = |v: &Value| -> Vec<f32> {
         v.as_array()
             .unwrap()
@@ -113,7 +105,7 @@ fn rollout_equals_python(test: &str, adapter: &str, name: &str, steps: usize) {
             .map(|x| x.as_f64().unwrap() as f32)
             .collect()
     };
-    for (i, (line, r)) in lines.iter().zip(&recs).enumerate() {
+    for (i, (line, r)) in lines.iter().zip(&trace.recs).enumerate() {
         let v: Value = serde_json::from_str(line).unwrap();
         let per_agent = v["obs"].as_array().unwrap();
         assert_eq!(per_agent.len(), spec.n_agents);
@@ -152,11 +144,113 @@ fn rollout_equals_python(test: &str, adapter: &str, name: &str, steps: usize) {
             "record {i}: truncated"
         );
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Runs `steps` random steps through one bridge env, replays them in Python, compares every record.
+fn rollout_equals_python(test: &str, adapter: &str, name: &str, steps: usize) {
+    let Some(o) = opts(test, adapter, name) else {
+        return;
+    };
+    let mut env = PythonEnv::spawn(&o).unwrap();
+    let spec = env.spec().clone();
+    let obs_dims = env.hello().obs_dims.clone();
+    let mut rng = SplitMix(0xC0FFEE);
+    let mut trace = Trace::default();
+    let mut avail = Vec::new();
+    let mut need_reset = true;
+    for _ in 0..steps {
+        if need_reset {
+            let seed = 1000 + trace.episodes_done as u64;
+            let ob = env.reset(seed).unwrap();
+            avail = ob.avail_actions.clone();
+            trace.reset(seed, ob);
+        }
+        let a = random_actions(&spec, &avail, &mut rng);
+        let st = env.step(&a).unwrap();
+        need_reset = st.terminated || st.truncated;
+        avail = st.observation.avail_actions.clone();
+        trace.step(&a, st);
+    }
+    env.close();
+    check_against_python(test, adapter, name, &spec, &obs_dims, &trace);
     assert!(
-        episodes_done >= 1 || steps < spec.episode_limit,
+        trace.episodes_done >= 1 || steps < spec.episode_limit,
         "{test}: no episode finished"
     );
-    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `n_envs` envs, `per_process` to a process, stepped together for `steps` pool steps with random
+/// actions; envs whose episodes end are reset together (seed 100 * env + episode). Every env's stream
+/// must equal its own inputs replayed directly on the raw env in Python.
+fn batched_rollouts_equal_python(
+    test: &str,
+    adapter: &str,
+    name: &str,
+    n_envs: usize,
+    per_process: usize,
+    steps: usize,
+) -> usize {
+    let Some(o) = opts(test, adapter, name) else {
+        return 0;
+    };
+    let mut pool = PythonEnvPool::spawn(&o.envs_per_process(per_process), n_envs).unwrap();
+    assert_eq!(pool.n_processes(), n_envs.div_ceil(per_process));
+    let spec = pool.spec().clone();
+    let obs_dims = pool.hello(0).obs_dims.clone();
+    let mut rng = SplitMix(0xBA7C4);
+    let mut traces: Vec<Trace> = (0..n_envs).map(|_| Trace::default()).collect();
+    let seed = |env: usize, t: &Trace| (100 * env + t.episodes_done) as u64;
+    let seeds: Vec<u64> = (0..n_envs).map(|e| seed(e, &traces[e])).collect();
+    let mut avail: Vec<Vec<f32>> = Vec::new();
+    for (e, ob) in pool.reset_all(&seeds).unwrap().into_iter().enumerate() {
+        avail.push(ob.avail_actions.clone());
+        traces[e].reset(seeds[e], ob);
+    }
+    for _ in 0..steps {
+        let actions: Vec<Vec<u32>> = avail
+            .iter()
+            .map(|a| random_actions(&spec, a, &mut rng))
+            .collect();
+        let mut ended = Vec::new();
+        for (e, st) in pool
+            .step_all(&actions.concat())
+            .unwrap()
+            .into_iter()
+            .enumerate()
+        {
+            if st.terminated || st.truncated {
+                ended.push(e);
+            }
+            avail[e] = st.observation.avail_actions.clone();
+            traces[e].step(&actions[e], st);
+        }
+        let seeds: Vec<u64> = ended.iter().map(|&e| seed(e, &traces[e])).collect();
+        if !ended.is_empty() {
+            for ((&e, &s), ob) in ended
+                .iter()
+                .zip(&seeds)
+                .zip(pool.reset_envs(&ended, &seeds).unwrap())
+            {
+                avail[e] = ob.avail_actions.clone();
+                traces[e].reset(s, ob);
+            }
+        }
+    }
+    drop(pool);
+    for (e, trace) in traces.iter().enumerate() {
+        check_against_python(
+            &format!("{test}-env{e}"),
+            adapter,
+            name,
+            &spec,
+            &obs_dims,
+            trace,
+        );
+    }
+    // copies are independent: different seeds gave different streams
+    assert_ne!(traces[0].recs[1].obs, traces[1].recs[1].obs);
+    traces.iter().map(|t| t.episodes_done).sum()
 }
 
 #[test]
@@ -323,4 +417,115 @@ fn smax_without_jax_names_pip_command() {
         }
     }
     let _ = BridgeOptions::new("smax", "3m");
+}
+
+#[test]
+fn mpe_batched_rollouts_equal_python() {
+    // 5 envs, 2 per process (the last process serves one); 25-step episodes: every env resets 3 times
+    let done = batched_rollouts_equal_python(
+        "mpe_batched_rollouts_equal_python",
+        "pettingzoo",
+        "mpe2.simple_spread_v3",
+        5,
+        2,
+        80,
+    );
+    assert!(done == 0 || done == 15, "episodes done: {done}");
+}
+
+#[test]
+fn halfcheetah_batched_rollouts_equal_python() {
+    batched_rollouts_equal_python(
+        "halfcheetah_batched_rollouts_equal_python",
+        "mamujoco",
+        "HalfCheetah-2x3",
+        3,
+        3,
+        200,
+    );
+}
+
+#[test]
+fn vec_env_through_a_pool_equals_threads() {
+    // VecEnv's pool path (one frame per process, auto-reset of the ended envs in a second frame) gives
+    // exactly what VecEnv over lone bridge envs on threads gives, for the same seed.
+    let name = "python:pettingzoo:mpe2.simple_spread_v3";
+    let Some(py) = bridge_common::python("vec_env_through_a_pool_equals_threads") else {
+        return;
+    };
+    let opts = EnvOptions {
+        python: py,
+        envs_per_process: 3,
+        ..EnvOptions::default()
+    };
+    let mut pooled = make_vec_env(name, 4, 0, true, &opts).unwrap();
+    let mut threaded = VecEnv::from_fn(4, 2, true, || make_env_with(name, &opts)).unwrap();
+    let spec = pooled.spec().clone();
+    assert_eq!(&spec, threaded.spec());
+    let (a, b) = (pooled.reset(42).unwrap(), threaded.reset(42).unwrap());
+    assert_eq!(format!("{a:?}"), format!("{b:?}"));
+    let mut avail: Vec<Vec<f32>> = a.iter().map(|o| o.avail_actions.clone()).collect();
+    let mut rng = SplitMix(5);
+    let mut resets = 0;
+    for _ in 0..60 {
+        let actions: Vec<Vec<u32>> = avail
+            .iter()
+            .map(|m| random_actions(&spec, m, &mut rng))
+            .collect();
+        let (a, b) = (
+            pooled.step(&actions).unwrap(),
+            threaded.step(&actions).unwrap(),
+        );
+        assert_eq!(format!("{a:?}"), format!("{b:?}"));
+        for (i, s) in a.iter().enumerate() {
+            let next = s.reset_obs.as_ref().unwrap_or(&s.step.observation);
+            avail[i] = next.avail_actions.clone();
+            resets += s.reset_obs.is_some() as usize;
+        }
+    }
+    assert_eq!(
+        resets, 8,
+        "two episode ends per env in 60 steps of 25-step episodes"
+    );
+    assert_eq!(pooled.heuristic_actions(), vec![None; 4]);
+}
+
+#[test]
+fn smac_without_starcraft_names_what_to_install() {
+    // No StarCraft II here (nor in CI): the handshake must say what is missing and how to install it.
+    let Some(o) = opts("smac_without_starcraft_names_what_to_install", "smac", "3m") else {
+        return;
+    };
+    let missing = "/nonexistent/StarCraftII";
+    match PythonEnv::spawn(&o.env_var("SC2PATH", missing)) {
+        Err(EnvError::MissingPackage {
+            module,
+            pip_command,
+            message,
+        }) => {
+            assert!(
+                message.contains(&format!("StarCraft II is not installed at {missing}")),
+                "{message}"
+            );
+            assert!(
+                message.contains("SC2PATH=") && message.contains("s2client-proto"),
+                "{message}"
+            );
+            if module.starts_with("smac") {
+                // the oxwhirl package is missing too (as in CI): both are named
+                assert!(
+                    pip_command.contains("requirements-smac.txt"),
+                    "{pip_command}"
+                );
+                assert!(
+                    message.contains(&pip_command) && message.contains("different project"),
+                    "{message}"
+                );
+            } else {
+                assert_eq!((module.as_str(), pip_command.as_str()), ("StarCraftII", ""));
+            }
+        }
+        Err(e) => panic!("expected MissingPackage, got {e}"),
+        Ok(_) => panic!("python:smac started without StarCraft II at {missing}"),
+    }
 }
