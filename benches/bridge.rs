@@ -1,5 +1,6 @@
-//! Bridge overhead per step: the same env stepped (a) in Python alone, (b) through the adapter class in
-//! Python (no IPC), (c) from Rust through the bridge. Overhead = (c - a) / a.
+//! Bridge overhead per env step: the same env stepped (a) in Python alone, (b) through the adapter class
+//! in Python (no IPC), (c) from Rust through the bridge, with M copies per Python process (one frame per
+//! M env steps; (a) and (b) then step M copies in turn too). Overhead = (c - a) / a.
 //!
 //! Two measures: wall-clock time per step, and CPU time per step (for (c): the Python child's plus this
 //! process's, from /proc/<pid>/task/*/schedstat). On a shared, loaded machine the wall clock favours the
@@ -7,13 +8,13 @@
 //! is the number to trust there.
 //!
 //! `cargo bench --bench bridge` (needs `bash python/install.sh ci`; `MARIE_PYTHON` overrides the venv).
-//! Env vars: BRIDGE_BENCH_STEPS (default 5000), BRIDGE_BENCH_REPEATS (default 3; interleaved, best run counts).
+//! Env vars: BRIDGE_BENCH_STEPS (env steps per run, default 5000), BRIDGE_BENCH_REPEATS (default 3;
+//! interleaved, best run counts), BRIDGE_BENCH_ENVS (envs per process to compare, default "1,8").
 
 use std::process::Command;
 use std::time::Instant;
 
-use marie::env::bridge::{BridgeOptions, PythonEnv};
-use marie::env::MultiAgentEnv;
+use marie::env::bridge::{BridgeOptions, PythonEnvPool};
 
 fn python() -> Option<String> {
     if let Ok(p) = std::env::var("MARIE_PYTHON") {
@@ -42,8 +43,15 @@ fn cpu_ns(pid: u32) -> f64 {
     total
 }
 
-/// (wall us/step, cpu us/step)
-fn python_alone(py: &str, adapter: &str, name: &str, mode: &str, steps: usize) -> (f64, f64) {
+/// (wall us/step, cpu us/step), per env step.
+fn python_alone(
+    py: &str,
+    adapter: &str,
+    name: &str,
+    mode: &str,
+    envs: usize,
+    steps: usize,
+) -> (f64, f64) {
     let out = Command::new(py)
         .args([
             "-m",
@@ -57,6 +65,8 @@ fn python_alone(py: &str, adapter: &str, name: &str, mode: &str, steps: usize) -
         ])
         .arg("--steps")
         .arg(steps.to_string())
+        .arg("--envs")
+        .arg(envs.to_string())
         .env("PYTHONPATH", concat!(env!("CARGO_MANIFEST_DIR"), "/python"))
         .stderr(std::process::Stdio::null())
         .output()
@@ -69,15 +79,29 @@ fn python_alone(py: &str, adapter: &str, name: &str, mode: &str, steps: usize) -
     )
 }
 
-fn through_bridge(py: &str, adapter: &str, name: &str, args: &[&str], steps: usize) -> (f64, f64) {
-    let mut o = BridgeOptions::new(adapter, name).python(py);
+/// One process serving `envs` copies, stepped `steps / envs` times (ended episodes reset in one frame).
+fn through_bridge(
+    py: &str,
+    adapter: &str,
+    name: &str,
+    args: &[&str],
+    envs: usize,
+    steps: usize,
+) -> (f64, f64) {
+    let mut o = BridgeOptions::new(adapter, name)
+        .python(py)
+        .envs_per_process(envs);
     for a in args {
         o = o.arg(a);
     }
-    let mut env = PythonEnv::spawn(&o).expect("spawn");
-    let s = env.spec().clone();
-    let n = s.n_agents * s.action_dims;
+    let mut pool = PythonEnvPool::spawn(&o, envs).expect("spawn");
+    let s = pool.spec().clone();
+    let n = s.n_agents * s.action_dims * envs;
     let mut x = 0x9E37_79B9_7F4A_7C15u64;
+    // the test env's action 4 is unavailable on odd steps
+    let n_actions = s
+        .n_actions
+        .min(if adapter == "test" { 4 } else { usize::MAX }) as u64;
     let table: Vec<Vec<u32>> = (0..1024)
         .map(|_| {
             (0..n)
@@ -85,31 +109,43 @@ fn through_bridge(py: &str, adapter: &str, name: &str, args: &[&str], steps: usi
                     x ^= x << 13;
                     x ^= x >> 7;
                     x ^= x << 17;
-                    // the test env's action 4 is unavailable on odd steps
-                    (x % s
-                        .n_actions
-                        .min(if adapter == "test" { 4 } else { usize::MAX })
-                        as u64) as u32
+                    (x % n_actions) as u32
                 })
                 .collect()
         })
         .collect();
-    env.reset(0).unwrap();
-    let mut ep = 1;
-    let (me, child) = (std::process::id(), env.pid());
+    let seeds: Vec<u64> = (0..envs as u64).map(|j| 100 * j).collect();
+    pool.reset_all(&seeds).unwrap();
+    let mut episodes = vec![0u64; envs];
+    let rounds = (steps / envs).max(1);
+    let (me, child) = (std::process::id(), pool.pids()[0]);
     let (c_me, c_child) = (cpu_ns(me), cpu_ns(child));
     let t0 = Instant::now();
-    for i in 0..steps {
-        let st = env.step(&table[i % 1024]).unwrap();
-        if st.terminated || st.truncated {
-            env.reset(ep).unwrap();
-            ep += 1;
+    for i in 0..rounds {
+        let st = pool.step_all(&table[i % 1024]).unwrap();
+        let ended: Vec<usize> = (0..envs)
+            .filter(|&j| st[j].terminated || st[j].truncated)
+            .collect();
+        if !ended.is_empty() {
+            let seeds: Vec<u64> = ended
+                .iter()
+                .map(|&j| {
+                    episodes[j] += 1;
+                    100 * j as u64 + episodes[j]
+                })
+                .collect();
+            pool.reset_envs(&ended, &seeds).unwrap();
         }
     }
-    let wall = t0.elapsed().as_secs_f64() / steps as f64 * 1e6;
-    let cpu = (cpu_ns(me) - c_me + cpu_ns(child) - c_child) / steps as f64 / 1e3;
-    env.close();
-    (wall, cpu)
+    let env_steps = (rounds * envs) as f64;
+    let wall = t0.elapsed().as_secs_f64() / env_steps * 1e6;
+    let (rust, python) = (cpu_ns(me) - c_me, cpu_ns(child) - c_child);
+    eprintln!(
+        "  {adapter}:{name} x{envs}: cpu us/env step: rust {:.1}, python child {:.1}",
+        rust / env_steps / 1e3,
+        python / env_steps / 1e3
+    );
+    (wall, (rust + python) / env_steps / 1e3)
 }
 
 fn main() {
@@ -117,43 +153,57 @@ fn main() {
         eprintln!("bridge bench SKIPPED: no .venv-bridge; run `bash python/install.sh ci`");
         return;
     };
-    let steps: usize = std::env::var("BRIDGE_BENCH_STEPS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(5000);
-    let repeats: usize = std::env::var("BRIDGE_BENCH_REPEATS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(3);
-    println!("bridge overhead, {steps} steps, best of {repeats} interleaved runs; python {py}");
-    println!("| env | measure | python alone (us/step) | adapter, no IPC (us/step) | through bridge (us/step) | overhead vs python alone |");
-    println!("|---|---|---|---|---|---|");
+    let var = |k: &str, d: &str| std::env::var(k).unwrap_or_else(|_| d.to_string());
+    let steps: usize = var("BRIDGE_BENCH_STEPS", "5000")
+        .parse()
+        .expect("BRIDGE_BENCH_STEPS");
+    let repeats: usize = var("BRIDGE_BENCH_REPEATS", "3")
+        .parse()
+        .expect("BRIDGE_BENCH_REPEATS");
+    let per_process: Vec<usize> = var("BRIDGE_BENCH_ENVS", "1,8")
+        .split(',')
+        .map(|m| {
+            m.trim()
+                .parse()
+                .expect("BRIDGE_BENCH_ENVS: comma-separated counts")
+        })
+        .collect();
+    println!(
+        "bridge overhead per env step, {steps} env steps per run, best of {repeats} interleaved runs; python {py}"
+    );
+    println!("| env | envs per process | measure | python alone (us/step) | adapter, no IPC (us/step) | through bridge (us/step) | overhead vs python alone |");
+    println!("|---|---|---|---|---|---|---|");
     let min2 = |a: (f64, f64), b: (f64, f64)| (a.0.min(b.0), a.1.min(b.1));
     let inf = (f64::INFINITY, f64::INFINITY);
-    let mut null = inf;
-    for _ in 0..repeats {
-        null = min2(
-            null,
-            through_bridge(&py, "test", "counter", &["limit=1000000000"], steps),
-        );
+    for &m in &per_process {
+        let mut null = inf;
+        for _ in 0..repeats {
+            null = min2(
+                null,
+                through_bridge(&py, "test", "counter", &["limit=1000000000"], m, steps),
+            );
+        }
+        for (measure, v) in [("wall", null.0), ("cpu", null.1)] {
+            println!("| python:test:counter (near-empty env: the round trip itself) | {m} | {measure} | - | - | {v:.1} | - |");
+        }
     }
-    println!("| python:test:counter (near-empty env: the round trip itself) | wall | - | - | {:.1} | - |", null.0);
-    println!("| python:test:counter | cpu | - | - | {:.1} | - |", null.1);
     for (adapter, name) in [
         ("pettingzoo", "mpe2.simple_spread_v3"),
         ("mamujoco", "HalfCheetah-2x3"),
     ] {
-        let (mut raw, mut ad, mut br) = (inf, inf, inf);
-        for _ in 0..repeats {
-            raw = min2(raw, python_alone(&py, adapter, name, "raw", steps));
-            ad = min2(ad, python_alone(&py, adapter, name, "adapter", steps));
-            br = min2(br, through_bridge(&py, adapter, name, &[], steps));
-        }
-        for (m, r, a, b) in [("wall", raw.0, ad.0, br.0), ("cpu", raw.1, ad.1, br.1)] {
-            println!(
-                "| python:{adapter}:{name} | {m} | {r:.1} | {a:.1} | {b:.1} | {:+.1}% |",
-                (b - r) / r * 100.0
-            );
+        for &m in &per_process {
+            let (mut raw, mut ad, mut br) = (inf, inf, inf);
+            for _ in 0..repeats {
+                raw = min2(raw, python_alone(&py, adapter, name, "raw", m, steps));
+                ad = min2(ad, python_alone(&py, adapter, name, "adapter", m, steps));
+                br = min2(br, through_bridge(&py, adapter, name, &[], m, steps));
+            }
+            for (measure, r, a, b) in [("wall", raw.0, ad.0, br.0), ("cpu", raw.1, ad.1, br.1)] {
+                println!(
+                    "| python:{adapter}:{name} | {m} | {measure} | {r:.1} | {a:.1} | {b:.1} | {:+.1}% |",
+                    (b - r) / r * 100.0
+                );
+            }
         }
     }
 }

@@ -88,9 +88,8 @@ def read_frame(stream):
     return kind, payload
 
 
-def write_frame(stream, kind: int, *parts: bytes) -> None:
+def write_frame(stream, kind: int, payload: bytes) -> None:
     """One write call per frame (``stream`` is unbuffered); loops only if the pipe takes it in pieces."""
-    length = sum(len(p) for p in parts)
-    data = memoryview(b"".join((header(kind, length),) + parts))
+    data = memoryview(header(kind, len(payload)) + payload)
     while data:
         data = data[stream.write(data):]

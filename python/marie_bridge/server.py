@@ -80,7 +80,7 @@ class Server:
         self.n_actions = a.n_actions
         self.n_tokens = a.n_agents * a.action_dims
         self.sizes = (a.n_agents * a.obs_dim * 4, a.state_dim * 4, a.n_agents * a.n_actions)
-        # adapters reuse one all-ones mask for binned actions: its bytes are made once
+        # adapters reuse one constant mask when the env gives none: its bytes are made once
         self.avail_cache = {}
         self.inp = inp
         self.out = out
@@ -89,7 +89,7 @@ class Server:
         np = self.np
         o = np.ascontiguousarray(obs, dtype="<f4").tobytes()
         s = np.ascontiguousarray(state, dtype="<f4").tobytes()
-        if avail is getattr(adapter, "ones_avail", None):
+        if avail is getattr(adapter, "default_avail", None):
             v = self.avail_cache.get(id(avail))
             if v is None:
                 v = self.avail_cache[id(avail)] = np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
@@ -129,7 +129,7 @@ class Server:
                 self._block(ad, *ad.reset(seed), parts)
             except Exception as exc:
                 raise EnvFailure(e, exc) from exc
-        protocol.write_frame(self.out, protocol.OBSERVATIONS, *parts)
+        protocol.write_frame(self.out, protocol.OBSERVATIONS, b"".join(parts))
 
     def step(self, payload):
         np = self.np
@@ -148,7 +148,7 @@ class Server:
                 self._block(ad, obs, state, avail, parts)
             except Exception as exc:
                 raise EnvFailure(e, exc) from exc
-        protocol.write_frame(self.out, protocol.STEP_RESULTS, *parts)
+        protocol.write_frame(self.out, protocol.STEP_RESULTS, b"".join(parts))
 
     def serve(self):
         while True:

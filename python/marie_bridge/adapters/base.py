@@ -96,6 +96,9 @@ class ParallelEnvAdapter(Adapter):
             self.action_dims = 1
             self.agent_action_dims = [1] * self.n_agents
             self.action_space = {"type": "discrete"}
+            self.default_avail = np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
+            for i, n in enumerate(self.agent_n_actions):
+                self.default_avail[i, :n] = 1
         elif all(isinstance(s, gymnasium.spaces.Box) for s in spaces):
             if self.bins < 2 or self.bins > 65536:
                 raise ValueError(f"bins must be in 2..=65536, not {self.bins}")
@@ -121,6 +124,7 @@ class ParallelEnvAdapter(Adapter):
             # (agent, row, own dims, shape, dtype): a float32 vector action is passed as a view
             self.box_agents = [(a, i, d, s.shape, None if (s.shape == (d,) and s.dtype == np.float32) else s.dtype)
                                for i, (a, d, s) in enumerate(zip(self.agents, self.agent_action_dims, spaces))]
+            self.rows_are_actions = all(dtype is None and d == self.action_dims for _, _, d, _, dtype in self.box_agents)
             same = all(np.array_equal(self.lows[0], lo) and np.array_equal(self.highs[0], hi)
                        for lo, hi in zip(self.lows, self.highs))
             if same:
@@ -129,14 +133,14 @@ class ParallelEnvAdapter(Adapter):
                 low, high = np.concatenate(self.lows), np.concatenate(self.highs)
             self.action_space = {"type": "binned_continuous",
                                  "low": [float(x) for x in low], "high": [float(x) for x in high]}
-            self.ones_avail = np.ones((self.n_agents, self.n_actions), dtype=np.uint8)
+            self.default_avail = np.ones((self.n_agents, self.n_actions), dtype=np.uint8)
         else:
             raise ValueError(f"unsupported action spaces {spaces!r}: all Discrete or all Box")
 
         self._obs_buf = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
         self._obs_flat = self._obs_buf.reshape(-1)
-        # binned actions (all-ones masks), unpadded flat observations: _pack's fast path applies
-        self.plain_obs = (not self.discrete and not any(self.dict_obs)
+        # flat observations of the padded size, masks (if any) only in infos: _pack's fast path applies
+        self.plain_obs = (not any(self.dict_obs)
                           and all(d == self.obs_dim for d in self.obs_dims)
                           and all(len(env.observation_space(a).shape) == 1 for a in self.agents))
         self.has_state = hasattr(env, "state")
@@ -184,11 +188,12 @@ class ParallelEnvAdapter(Adapter):
     def _pack(self, obs, infos):
         # one buffer, reused: the server copies it into the frame before the next step
         out = self._obs_buf
-        if self.plain_obs and len(obs) == self.n_agents:
-            # every agent present with a flat vector of the padded size: one numpy call
+        if (self.plain_obs and len(obs) == self.n_agents
+                and not (self.discrete and infos and any("action_mask" in i for i in infos.values()))):
+            # every agent present with a flat vector of the padded size and its default mask: one numpy call
             np.concatenate([obs[a] for a in self.agents], out=self._obs_flat, casting="same_kind")
-            return out, self._state(out), self.ones_avail
-        avail = self.ones_avail if not self.discrete else np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
+            return out, self._state(out), self.default_avail
+        avail = self.default_avail if not self.discrete else np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
         for i, a in enumerate(self.agents):
             if a not in obs:
                 out[i] = 0.0
@@ -223,6 +228,8 @@ class ParallelEnvAdapter(Adapter):
         if self.discrete:
             return {a: t for a, t in zip(self.agents, np.asarray(tokens).tolist()) if a in live}
         v = self.decode_table.take(self.decode_offsets + tokens).reshape(self.n_agents, self.action_dims)
+        if self.rows_are_actions and len(live) == self.n_agents:
+            return dict(zip(self.agents, v))  # each agent's action is its row (a view)
         acts = {}
         for a, i, d, shape, dtype in self.box_agents:
             if a in live:
@@ -253,12 +260,17 @@ class ParallelEnvAdapter(Adapter):
             live_agents = obs
         live = {a for a in live_agents if not (terms.get(a) or truncs.get(a))}
         self.live = live
-        terminated = not live and any(terms.values())
+        any_term = any(terms.values())
+        terminated = not live and any_term
         truncated = not live and not terminated
         if self.enforce_limit and self.episode_limit and self.t >= self.episode_limit and not terminated:
             truncated = True
-        won = any(bool(i.get("won", i.get("battle_won", False))) for i in infos.values())
-        if any(terms.values()):
+        won = False
+        for i in infos.values():
+            if i.get("won", i.get("battle_won", False)):
+                won = True
+                break
+        if any_term:
             self.dead.update(a for a, t in terms.items() if t)
         if live and not live.issuperset(obs):
             obs = {a: obs[a] for a in obs if a in live}

@@ -99,7 +99,7 @@ class TestEnv(Adapter):
             self.raw_out.flush()
             time.sleep(30)
         if m == "wrong_size":
-            protocol.write_frame(self.raw_out, protocol.STEP_RESULTS, protocol.COUNT.pack(1), b"\x00" * 7)
+            protocol.write_frame(self.raw_out, protocol.STEP_RESULTS, protocol.COUNT.pack(1) + b"\x00" * 7)
             time.sleep(30)
         if m == "chatty":
             print(f"chatty adapter: step {self.t}, printing to stdout on purpose")
