@@ -79,27 +79,14 @@ class Server:
         a = adapters[0]
         self.n_actions = a.n_actions
         self.n_tokens = a.n_agents * a.action_dims
-        self.sizes = (a.n_agents * a.obs_dim * 4, a.state_dim * 4, a.n_agents * a.n_actions)
-        # adapters reuse one constant mask when the env gives none: its bytes are made once
-        self.avail_cache = {}
+        self.block_bytes = a.n_agents * a.obs_dim * 4 + a.state_dim * 4 + a.n_agents * a.n_actions
         self.inp = inp
         self.out = out
 
-    def _block(self, adapter, obs, state, avail, parts):
-        np = self.np
-        o = np.ascontiguousarray(obs, dtype="<f4").tobytes()
-        s = np.ascontiguousarray(state, dtype="<f4").tobytes()
-        if avail is getattr(adapter, "default_avail", None):
-            v = self.avail_cache.get(id(avail))
-            if v is None:
-                v = self.avail_cache[id(avail)] = np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
-        else:
-            v = np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
-        if (len(o), len(s), len(v)) != self.sizes:
-            raise ValueError(
-                f"adapter returned obs/state/avail of {len(o)}/{len(s)}/{len(v)} bytes, "
-                f"handshake promised {'/'.join(map(str, self.sizes))}")
-        parts += (o, s, v)
+    def _checked(self, block):
+        if len(block) != self.block_bytes:
+            raise ValueError(f"adapter's observation block has {len(block)} bytes, handshake promised {self.block_bytes}")
+        return block
 
     def _targets(self, payload, what, body_bytes):
         """Parses ``u32 count | u32 env[count]`` and checks the body that follows has ``count * body_bytes``."""
@@ -126,7 +113,7 @@ class Server:
         for e, seed in zip(envs, seeds):
             ad = self.envs[e]
             try:
-                self._block(ad, *ad.reset(seed), parts)
+                parts.append(self._checked(ad.block(*ad.reset(seed))))
             except Exception as exc:
                 raise EnvFailure(e, exc) from exc
         protocol.write_frame(self.out, protocol.OBSERVATIONS, b"".join(parts))
@@ -145,7 +132,7 @@ class Server:
                 rew, term, trunc, won, da, de, obs, state, avail = ad.step(tokens[j])
                 flags = (1 if term else 0) | (2 if trunc else 0) | (4 if won else 0)
                 parts.append(pack_head(float(rew), flags, int(da), int(de)))
-                self._block(ad, obs, state, avail, parts)
+                parts.append(self._checked(ad.block(obs, state, avail)))
             except Exception as exc:
                 raise EnvFailure(e, exc) from exc
         protocol.write_frame(self.out, protocol.STEP_RESULTS, b"".join(parts))

@@ -281,6 +281,16 @@ fn step_pool(
     next_seeds: &[u64],
     auto: bool,
 ) -> Result<Vec<VecStep>, EnvError> {
+    let spec = pool.spec();
+    let per = spec.n_agents * spec.action_dims;
+    if let Some(bad) = actions.iter().find(|a| a.len() != per) {
+        return Err(EnvError::WrongActionCount {
+            expected: per,
+            got: bad.len(),
+            n_agents: spec.n_agents,
+            action_dims: spec.action_dims,
+        });
+    }
     let steps = pool.step_all(&actions.concat())?;
     let ended: Vec<usize> = (0..steps.len())
         .filter(|&i| auto && (steps[i].terminated || steps[i].truncated))

@@ -38,6 +38,27 @@ class Adapter:
 
     extra_hello = {}
 
+    def block(self, obs, state, avail):
+        """One OBSERVATION block of the protocol: obs f32 | state f32 | avail u8, sizes checked."""
+        o = np.ascontiguousarray(obs, dtype="<f4").tobytes()
+        s = np.ascontiguousarray(state, dtype="<f4").tobytes()
+        v = self._avail_bytes(avail)
+        sizes = (self.n_agents * self.obs_dim * 4, self.state_dim * 4, self.n_agents * self.n_actions)
+        if (len(o), len(s), len(v)) != sizes:
+            raise ValueError(
+                f"adapter returned obs/state/avail of {len(o)}/{len(s)}/{len(v)} bytes, "
+                f"handshake promised {'/'.join(map(str, sizes))}")
+        return o + s + v
+
+    def _avail_bytes(self, avail):
+        # adapters reuse one constant mask when the env gives none: its bytes are made once
+        if avail is getattr(self, "default_avail", None):
+            cached = getattr(self, "_default_avail_bytes", None)
+            if cached is None:
+                cached = self._default_avail_bytes = np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
+            return cached
+        return np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
+
     def close(self):
         pass
 
@@ -137,8 +158,6 @@ class ParallelEnvAdapter(Adapter):
         else:
             raise ValueError(f"unsupported action spaces {spaces!r}: all Discrete or all Box")
 
-        self._obs_buf = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
-        self._obs_flat = self._obs_buf.reshape(-1)
         # flat observations of the padded size, masks (if any) only in infos: _pack's fast path applies
         self.plain_obs = (not any(self.dict_obs)
                           and all(d == self.obs_dim for d in self.obs_dims)
@@ -147,6 +166,14 @@ class ParallelEnvAdapter(Adapter):
         # what env.state() computes; an adapter may bind it past the env's wrapper chain
         self.state_fn = getattr(env, "state", None)
         self.state_dim = self._probe_state_dim()
+        # obs and state live in one f32 buffer, reused: a step's block is then one tobytes (see block())
+        n_obs = self.n_agents * self.obs_dim
+        self._frame = np.zeros(n_obs + self.state_dim, dtype=np.float32)
+        self._obs_flat = self._frame[:n_obs]
+        self._obs_buf = self._obs_flat.reshape(self.n_agents, self.obs_dim)
+        self._state_buf = self._frame[n_obs:]
+        # every agent always shares reward, termination and truncation (set by adapters that know it)
+        self.shared_outcome = False
         if episode_limit is None:
             episode_limit = self._find_episode_limit()
             self.enforce_limit = False
@@ -186,13 +213,18 @@ class ParallelEnvAdapter(Adapter):
 
     # -- conversion ------------------------------------------------------------------------
     def _pack(self, obs, infos):
-        # one buffer, reused: the server copies it into the frame before the next step
         out = self._obs_buf
         if (self.plain_obs and len(obs) == self.n_agents
                 and not (self.discrete and infos and any("action_mask" in i for i in infos.values()))):
             # every agent present with a flat vector of the padded size and its default mask: one numpy call
-            np.concatenate([obs[a] for a in self.agents], out=self._obs_flat, casting="same_kind")
-            return out, self._state(out), self.default_avail
+            parts = [obs[a] for a in self.agents]
+            if self.has_state:
+                parts.append(np.ravel(self.state_fn()))
+                np.concatenate(parts, out=self._frame, casting="same_kind")
+            else:
+                np.concatenate(parts, out=self._obs_flat, casting="same_kind")
+                self._state_buf[:] = self._obs_flat
+            return out, self._state_buf, self.default_avail
         avail = self.default_avail if not self.discrete else np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
         for i, a in enumerate(self.agents):
             if a not in obs:
@@ -216,12 +248,13 @@ class ParallelEnvAdapter(Adapter):
                     avail[i, :n] = 1
                 else:
                     avail[i, :n] = np.asarray(mask).reshape(-1)[:n] != 0
-        return out, self._state(out), avail
+        self._state_buf[:] = np.ravel(self.state_fn()) if self.has_state else self._obs_flat
+        return out, self._state_buf, avail
 
-    def _state(self, obs):
-        if self.has_state:
-            return np.asarray(self.state_fn(), dtype=np.float32).reshape(-1)
-        return obs.reshape(-1).copy()
+    def block(self, obs, state, avail):
+        if obs is self._obs_buf and state is self._state_buf:  # sizes fixed at construction
+            return self._frame.tobytes() + self._avail_bytes(avail)
+        return super().block(obs, state, avail)
 
     def _actions(self, tokens):
         live = self.live
@@ -255,6 +288,19 @@ class ParallelEnvAdapter(Adapter):
             reward = sum([float(r) for r in rewards.values()])
         else:
             reward = float(next(iter(rewards.values())))
+        if self.shared_outcome:
+            # the same outcome as below, read off one agent: all agents leave together
+            a0 = self.agents[0]
+            terminated = bool(terms[a0])
+            truncated = bool(truncs[a0]) and not terminated
+            if terminated or truncated:
+                self.live = set()
+            if terminated:
+                self.dead.update(self.agents)
+            if self.enforce_limit and self.episode_limit and self.t >= self.episode_limit and not terminated:
+                truncated = True
+            o, s, av = self._pack(obs, infos)
+            return reward, terminated, truncated, self._won(infos), len(self.dead), 0, o, s, av
         live_agents = getattr(self.env, "agents", None)
         if live_agents is None:
             live_agents = obs
@@ -265,17 +311,20 @@ class ParallelEnvAdapter(Adapter):
         truncated = not live and not terminated
         if self.enforce_limit and self.episode_limit and self.t >= self.episode_limit and not terminated:
             truncated = True
-        won = False
-        for i in infos.values():
-            if i.get("won", i.get("battle_won", False)):
-                won = True
-                break
+        won = self._won(infos)
         if any_term:
             self.dead.update(a for a, t in terms.items() if t)
         if live and not live.issuperset(obs):
             obs = {a: obs[a] for a in obs if a in live}
         o, s, av = self._pack(obs, infos)
         return reward, terminated, truncated, won, len(self.dead), 0, o, s, av
+
+    @staticmethod
+    def _won(infos):
+        for i in infos.values():
+            if i.get("won", i.get("battle_won", False)):
+                return True
+        return False
 
     def close(self):
         try:

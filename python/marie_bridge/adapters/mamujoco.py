@@ -58,4 +58,6 @@ def make(name, args):
     # MaMuJoCo's state() is single_agent_env.unwrapped._get_obs(); binding it once skips the wrapper chain
     # walk on every step (tests/bridge_envs.rs checks it bit for bit against env.state())
     adapter.state_fn = env.single_agent_env.unwrapped._get_obs
+    # MaMuJoCo gives every agent the single-agent env's reward and flags, and ends all agents together
+    adapter.shared_outcome = True
     return adapter

@@ -5,6 +5,10 @@
 //! `python:pettingzoo:mpe2.simple_spread_v3`, `python:mamujoco:HalfCheetah-2x3`, `python:smax:3m`,
 //! `python:smac:3m`, and `python:test:<mode>` (the bridge's own test env).
 //!
+//! One process may serve several copies of the environment ([`PythonEnvPool`] with
+//! [`BridgeOptions::envs_per_process`]): a reset or step for all of them is one frame each way, which
+//! makes the pipe round trip (~15 us of CPU) cheap per env step for fast environments.
+//!
 //! Nothing from the child is trusted: frames are size-checked before allocation and must match the
 //! handshake exactly; a Python exception comes back as [`EnvError::PythonException`] with its traceback;
 //! a process that dies gives [`EnvError::ProcessDied`] with its exit status and the tail of its stderr;
