@@ -7,7 +7,7 @@
 //!
 //! One process may serve several copies of the environment ([`PythonEnvPool`] with
 //! [`BridgeOptions::envs_per_process`]): a reset or step for all of them is one frame each way, which
-//! makes the pipe round trip (~15 us of CPU) cheap per env step for fast environments.
+//! makes the pipe round trip (~10-12 us of CPU) cheap per env step for fast environments.
 //!
 //! Nothing from the child is trusted: frames are size-checked before allocation and must match the
 //! handshake exactly; a Python exception comes back as [`EnvError::PythonException`] with its traceback;
