@@ -174,6 +174,8 @@ class ParallelEnvAdapter(Adapter):
         self._state_buf = self._frame[n_obs:]
         # every agent always shares reward, termination and truncation (set by adapters that know it)
         self.shared_outcome = False
+        # env.state() is the concatenation of all agents' observations (set by adapters that know it)
+        self.state_from_obs = False
         if episode_limit is None:
             episode_limit = self._find_episode_limit()
             self.enforce_limit = False
@@ -218,7 +220,7 @@ class ParallelEnvAdapter(Adapter):
                 and not (self.discrete and infos and any("action_mask" in i for i in infos.values()))):
             # every agent present with a flat vector of the padded size and its default mask: one numpy call
             parts = [obs[a] for a in self.agents]
-            if self.has_state:
+            if self.has_state and not self.state_from_obs:
                 parts.append(np.ravel(self.state_fn()))
                 np.concatenate(parts, out=self._frame, casting="same_kind")
             else:
