@@ -38,6 +38,27 @@ class Adapter:
 
     extra_hello = {}
 
+    def block(self, obs, state, avail):
+        """One OBSERVATION block of the protocol: obs f32 | state f32 | avail u8, sizes checked."""
+        o = np.ascontiguousarray(obs, dtype="<f4").tobytes()
+        s = np.ascontiguousarray(state, dtype="<f4").tobytes()
+        v = self._avail_bytes(avail)
+        sizes = (self.n_agents * self.obs_dim * 4, self.state_dim * 4, self.n_agents * self.n_actions)
+        if (len(o), len(s), len(v)) != sizes:
+            raise ValueError(
+                f"adapter returned obs/state/avail of {len(o)}/{len(s)}/{len(v)} bytes, "
+                f"handshake promised {'/'.join(map(str, sizes))}")
+        return o + s + v
+
+    def _avail_bytes(self, avail):
+        # adapters reuse one constant mask when the env gives none: its bytes are made once
+        if avail is getattr(self, "default_avail", None):
+            cached = getattr(self, "_default_avail_bytes", None)
+            if cached is None:
+                cached = self._default_avail_bytes = np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
+            return cached
+        return np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
+
     def close(self):
         pass
 
@@ -96,6 +117,9 @@ class ParallelEnvAdapter(Adapter):
             self.action_dims = 1
             self.agent_action_dims = [1] * self.n_agents
             self.action_space = {"type": "discrete"}
+            self.default_avail = np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
+            for i, n in enumerate(self.agent_n_actions):
+                self.default_avail[i, :n] = 1
         elif all(isinstance(s, gymnasium.spaces.Box) for s in spaces):
             if self.bins < 2 or self.bins > 65536:
                 raise ValueError(f"bins must be in 2..=65536, not {self.bins}")
@@ -112,10 +136,16 @@ class ParallelEnvAdapter(Adapter):
                 pad = self.action_dims - lo.size
                 self.lows.append(np.concatenate([lo, np.full(pad, -1.0, np.float32)]))
                 self.highs.append(np.concatenate([hi, np.full(pad, 1.0, np.float32)]))
-            self.lo64 = np.stack(self.lows).astype(np.float64)
-            self.span64 = np.stack(self.highs).astype(np.float64) - self.lo64
-            self.box_shapes = [s.shape for s in spaces]
-            self.box_dtypes = [s.dtype for s in spaces]
+            # Every token's value, per agent and token position, by the one binning rule; decoding a step
+            # is then one gather (bit-identical to tokens_to_continuous on the tokens themselves).
+            levels = tokens_to_continuous(np.arange(self.bins)[None, None, :], np.stack(self.lows)[:, :, None],
+                                          np.stack(self.highs)[:, :, None], self.bins)
+            self.decode_table = levels.reshape(-1)
+            self.decode_offsets = (np.arange(self.n_agents * self.action_dims) * self.bins).astype(np.int64)
+            # (agent, row, own dims, shape, dtype): a float32 vector action is passed as a view
+            self.box_agents = [(a, i, d, s.shape, None if (s.shape == (d,) and s.dtype == np.float32) else s.dtype)
+                               for i, (a, d, s) in enumerate(zip(self.agents, self.agent_action_dims, spaces))]
+            self.rows_are_actions = all(dtype is None and d == self.action_dims for _, _, d, _, dtype in self.box_agents)
             same = all(np.array_equal(self.lows[0], lo) and np.array_equal(self.highs[0], hi)
                        for lo, hi in zip(self.lows, self.highs))
             if same:
@@ -124,13 +154,28 @@ class ParallelEnvAdapter(Adapter):
                 low, high = np.concatenate(self.lows), np.concatenate(self.highs)
             self.action_space = {"type": "binned_continuous",
                                  "low": [float(x) for x in low], "high": [float(x) for x in high]}
-            self.ones_avail = np.ones((self.n_agents, self.n_actions), dtype=np.uint8)
+            self.default_avail = np.ones((self.n_agents, self.n_actions), dtype=np.uint8)
         else:
             raise ValueError(f"unsupported action spaces {spaces!r}: all Discrete or all Box")
 
-        self._obs_buf = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
+        # flat observations of the padded size, masks (if any) only in infos: _pack's fast path applies
+        self.plain_obs = (not any(self.dict_obs)
+                          and all(d == self.obs_dim for d in self.obs_dims)
+                          and all(len(env.observation_space(a).shape) == 1 for a in self.agents))
         self.has_state = hasattr(env, "state")
+        # what env.state() computes; an adapter may bind it past the env's wrapper chain
+        self.state_fn = getattr(env, "state", None)
         self.state_dim = self._probe_state_dim()
+        # obs and state live in one f32 buffer, reused: a step's block is then one tobytes (see block())
+        n_obs = self.n_agents * self.obs_dim
+        self._frame = np.zeros(n_obs + self.state_dim, dtype=np.float32)
+        self._obs_flat = self._frame[:n_obs]
+        self._obs_buf = self._obs_flat.reshape(self.n_agents, self.obs_dim)
+        self._state_buf = self._frame[n_obs:]
+        # every agent always shares reward, termination and truncation (set by adapters that know it)
+        self.shared_outcome = False
+        # env.state() is the concatenation of all agents' observations (set by adapters that know it)
+        self.state_from_obs = False
         if episode_limit is None:
             episode_limit = self._find_episode_limit()
             self.enforce_limit = False
@@ -170,9 +215,19 @@ class ParallelEnvAdapter(Adapter):
 
     # -- conversion ------------------------------------------------------------------------
     def _pack(self, obs, infos):
-        # one buffer, reused: the server copies it into the frame before the next step
         out = self._obs_buf
-        avail = self.ones_avail if not self.discrete else np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
+        if (self.plain_obs and len(obs) == self.n_agents
+                and not (self.discrete and infos and any("action_mask" in i for i in infos.values()))):
+            # every agent present with a flat vector of the padded size and its default mask: one numpy call
+            parts = [obs[a] for a in self.agents]
+            if self.has_state and not self.state_from_obs:
+                parts.append(np.ravel(self.state_fn()))
+                np.concatenate(parts, out=self._frame, casting="same_kind")
+            else:
+                np.concatenate(parts, out=self._obs_flat, casting="same_kind")
+                self._state_buf[:] = self._obs_flat
+            return out, self._state_buf, self.default_avail
+        avail = self.default_avail if not self.discrete else np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
         for i, a in enumerate(self.agents):
             if a not in obs:
                 out[i] = 0.0
@@ -195,26 +250,25 @@ class ParallelEnvAdapter(Adapter):
                     avail[i, :n] = 1
                 else:
                     avail[i, :n] = np.asarray(mask).reshape(-1)[:n] != 0
-        if self.has_state:
-            state = np.asarray(self.env.state(), dtype=np.float32).reshape(-1)
-        else:
-            state = out.reshape(-1).copy()
-        return out, state, avail
+        self._state_buf[:] = np.ravel(self.state_fn()) if self.has_state else self._obs_flat
+        return out, self._state_buf, avail
+
+    def block(self, obs, state, avail):
+        if obs is self._obs_buf and state is self._state_buf:  # sizes fixed at construction
+            return self._frame.tobytes() + self._avail_bytes(avail)
+        return super().block(obs, state, avail)
 
     def _actions(self, tokens):
-        acts = {}
+        live = self.live
         if self.discrete:
-            for i, a in enumerate(self.agents):
-                if a in self.live:
-                    acts[a] = int(tokens[i])
-        else:
-            # tokens_to_continuous for all agents at once, same float64 operations in the same order
-            k = np.asarray(tokens, dtype=np.float64).reshape(self.n_agents, self.action_dims)
-            v = (self.lo64 + self.span64 * (k / (self.bins - 1))).astype(np.float32)
-            for i, a in enumerate(self.agents):
-                if a in self.live:
-                    d = self.agent_action_dims[i]
-                    acts[a] = v[i, :d].reshape(self.box_shapes[i]).astype(self.box_dtypes[i], copy=False)
+            return {a: t for a, t in zip(self.agents, np.asarray(tokens).tolist()) if a in live}
+        v = self.decode_table.take(self.decode_offsets + tokens).reshape(self.n_agents, self.action_dims)
+        if self.rows_are_actions and len(live) == self.n_agents:
+            return dict(zip(self.agents, v))  # each agent's action is its row (a view)
+        acts = {}
+        for a, i, d, shape, dtype in self.box_agents:
+            if a in live:
+                acts[a] = v[i, :d] if dtype is None else v[i, :d].reshape(shape).astype(dtype, copy=False)
         return acts
 
     # -- the two calls ---------------------------------------------------------------------
@@ -226,32 +280,53 @@ class ParallelEnvAdapter(Adapter):
         return self._pack(obs, infos)
 
     def step(self, tokens):
-        acts = self._actions(tokens)
-        obs, rewards, terms, truncs, infos = self.env.step(acts)
+        obs, rewards, terms, truncs, infos = self.env.step(self._actions(tokens))
         self.t += 1
-        vals = [float(r) for r in rewards.values()]
-        if not vals:
+        if not rewards:
             reward = 0.0
         elif self.reward_mode == "mean":
-            reward = sum(vals) / len(vals)
+            reward = sum([float(r) for r in rewards.values()]) / len(rewards)
         elif self.reward_mode == "sum":
-            reward = sum(vals)
+            reward = sum([float(r) for r in rewards.values()])
         else:
-            reward = vals[0]
+            reward = float(next(iter(rewards.values())))
+        if self.shared_outcome:
+            # the same outcome as below, read off one agent: all agents leave together
+            a0 = self.agents[0]
+            terminated = bool(terms[a0])
+            truncated = bool(truncs[a0]) and not terminated
+            if terminated or truncated:
+                self.live = set()
+            if terminated:
+                self.dead.update(self.agents)
+            if self.enforce_limit and self.episode_limit and self.t >= self.episode_limit and not terminated:
+                truncated = True
+            o, s, av = self._pack(obs, infos)
+            return reward, terminated, truncated, self._won(infos), len(self.dead), 0, o, s, av
         live_agents = getattr(self.env, "agents", None)
         if live_agents is None:
-            live_agents = [a for a in obs if not (terms.get(a) or truncs.get(a))]
-        live_agents = [a for a in live_agents if not (terms.get(a) or truncs.get(a))]
-        self.live = set(live_agents)
-        terminated = bool(any(terms.values())) and not self.live
-        truncated = (not self.live) and not terminated
+            live_agents = obs
+        live = {a for a in live_agents if not (terms.get(a) or truncs.get(a))}
+        self.live = live
+        any_term = any(terms.values())
+        terminated = not live and any_term
+        truncated = not live and not terminated
         if self.enforce_limit and self.episode_limit and self.t >= self.episode_limit and not terminated:
             truncated = True
-        won = any(bool(i.get("won", i.get("battle_won", False))) for i in infos.values())
-        self.dead.update(a for a, t in terms.items() if t)
-        dead = len(self.dead)
-        o, s, av = self._pack({a: obs[a] for a in obs if a in self.live} if self.live else obs, infos)
-        return reward, terminated, truncated, won, dead, 0, o, s, av
+        won = self._won(infos)
+        if any_term:
+            self.dead.update(a for a, t in terms.items() if t)
+        if live and not live.issuperset(obs):
+            obs = {a: obs[a] for a in obs if a in live}
+        o, s, av = self._pack(obs, infos)
+        return reward, terminated, truncated, won, len(self.dead), 0, o, s, av
+
+    @staticmethod
+    def _won(infos):
+        for i in infos.values():
+            if i.get("won", i.get("battle_won", False)):
+                return True
+        return False
 
     def close(self):
         try:
