@@ -4,7 +4,8 @@
 //! A run directory holds `metrics.csv` (see [`crate::train::logger`]) and usually `config.toml`; runs are grouped
 //! by the config's `name` (else the directory's parent name), maps come from `env.map`.
 //! Curves are sampled on a regular grid of env steps; a run's value at `x` is its latest logged value at a step
-//! `<= x`, and a run contributes only between its first and last logged step. The aggregate at `x` is the
+//! `<= x`, and a run contributes only between its first and last logged step (plus one grid cell, since runs of one
+//! budget end a few steps apart). The aggregate at `x` is the
 //! interquartile mean (25% trimmed mean, as rliable) over every (map, seed) curve that reaches `x`, with a
 //! stratified bootstrap band (seeds resampled within each map).
 
@@ -28,11 +29,12 @@ pub struct RunCurve {
 }
 
 impl RunCurve {
-    /// Latest value at a step `<= x`, within the run's logged range.
-    pub fn value_at(&self, x: f64) -> Option<f64> {
+    /// Latest value at a step `<= x`, within the run's logged range extended by `slack` steps past its
+    /// end (runs of one budget stop a few env steps apart: the episode that crosses the budget finishes).
+    pub fn value_at(&self, x: f64, slack: f64) -> Option<f64> {
         let first = self.points.first()?.0;
         let last = self.points.last()?.0;
-        if x < first || x > last {
+        if x < first || x > last + slack {
             return None;
         }
         let i = self.points.partition_point(|p| p.0 <= x);
@@ -202,6 +204,8 @@ pub fn build_chart(runs: &[RunCurve], metric: &str, grid: usize, aggregate: bool
     let xs: Vec<f64> = (0..grid)
         .map(|i| x_max * i as f64 / (grid - 1) as f64)
         .collect();
+    // A run that ends within one grid cell of a point still counts there.
+    let slack = x_max / (grid - 1) as f64;
     let mut rng = Rng::new(0xB007);
     let mut groups: BTreeMap<&str, Vec<&RunCurve>> = BTreeMap::new();
     for r in runs {
@@ -218,7 +222,10 @@ pub fn build_chart(runs: &[RunCurve], metric: &str, grid: usize, aggregate: bool
             dashed: false,
         };
         for &x in &xs {
-            let vals: Vec<f64> = members.iter().filter_map(|r| r.value_at(x)).collect();
+            let vals: Vec<f64> = members
+                .iter()
+                .filter_map(|r| r.value_at(x, slack))
+                .collect();
             if vals.is_empty() {
                 continue;
             }
@@ -246,7 +253,11 @@ pub fn build_chart(runs: &[RunCurve], metric: &str, grid: usize, aggregate: bool
         for &x in &xs {
             let strata: Vec<Vec<f64>> = maps
                 .values()
-                .map(|m| m.iter().filter_map(|r| r.value_at(x)).collect::<Vec<f64>>())
+                .map(|m| {
+                    m.iter()
+                        .filter_map(|r| r.value_at(x, slack))
+                        .collect::<Vec<f64>>()
+                })
                 .filter(|v| !v.is_empty())
                 .collect();
             if strata.is_empty() {
