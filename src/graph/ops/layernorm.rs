@@ -82,6 +82,9 @@ pub struct LayerNormGrad {
     pub eps: f32,
 }
 
+/// Rows per partial sum of the layer-norm parameter gradients.
+const LN_PARAM_CHUNK_ROWS: usize = 64;
+
 impl Op for LayerNormGrad {
     fn name(&self) -> String {
         "layer_norm_grad".into()
@@ -117,8 +120,14 @@ impl Op for LayerNormGrad {
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (rows, d) = (i[0].rows(), i[0].last());
         let p = vec![rows as u32, d as u32, f(self.eps)];
+        // dgamma/dbeta: per-column sums over row chunks, then the chunks summed in order (deterministic,
+        // and parallel over rows as well as columns).
+        let chunks = rows.div_ceil(LN_PARAM_CHUNK_ROWS);
+        let mut pp = p.clone();
+        pp.extend([LN_PARAM_CHUNK_ROWS as u32, chunks as u32]);
+        let partial = (chunks * d * 4) as u64;
         Ok(Plan {
-            scratch: vec![(rows * 2 * 4) as u64],
+            scratch: vec![(rows * 2 * 4) as u64, partial, partial],
             steps: vec![
                 PlanStep::Dispatch(
                     Launch::new("layernorm", "layer_norm_dx")
@@ -128,11 +137,23 @@ impl Op for LayerNormGrad {
                         .grid(crate::gpu::grid_1d(rows as u64, 64)),
                 ),
                 PlanStep::Dispatch(
-                    Launch::new("layernorm", "layer_norm_dparams")
-                        .params(p)
-                        .reads(&[Bind::In(0), Bind::In(1), Bind::In(2), Bind::Scratch(0)])
-                        .writes(&[Bind::Out(1), Bind::Out(2)])
-                        .grid(crate::gpu::grid_1d(d as u64, 64)),
+                    Launch::new("layernorm", "layer_norm_dparams_partial")
+                        .params(pp.clone())
+                        .at(1, Bind::In(0))
+                        .at(3, Bind::In(2))
+                        .at(4, Bind::Scratch(0))
+                        .at(8, Bind::Scratch(1))
+                        .at(9, Bind::Scratch(2))
+                        .threads(chunks * d),
+                ),
+                PlanStep::Dispatch(
+                    Launch::new("layernorm", "layer_norm_dparams_sum")
+                        .params(pp)
+                        .at(5, Bind::Scratch(1))
+                        .at(6, Bind::Scratch(2))
+                        .at(8, Bind::Out(1))
+                        .at(9, Bind::Out(2))
+                        .threads(d),
                 ),
             ],
         })
