@@ -84,6 +84,32 @@ fn chosen_codes(idx: &[usize], codebook: &HostTensor, o: &[Meta]) -> Vec<HostTen
     ]
 }
 
+/// The plan of a nearest-code op over `m` queries and an `[n, d]` codebook (input 1): squared code norms
+/// into scratch 0, then `pick` (writes the indices, output 0), then the chosen rows gathered into output 1.
+fn pick_codes_plan(m: usize, n: usize, d: usize, pick: Launch) -> Plan {
+    Plan {
+        scratch: vec![(n * 4) as u64],
+        steps: vec![
+            PlanStep::Dispatch(
+                Launch::new("vq", "code_norms")
+                    .params(vec![n as u32, d as u32])
+                    .at(2, Bind::In(1))
+                    .at(8, Bind::Scratch(0))
+                    .grid(crate::gpu::grid_1d(n as u64, 64)),
+            ),
+            PlanStep::Dispatch(pick),
+            PlanStep::Dispatch(
+                Launch::new("vq", "gather_codes")
+                    .params(vec![m as u32, d as u32, n as u32])
+                    .at(2, Bind::In(1))
+                    .at(3, Bind::Out(0))
+                    .at(8, Bind::Out(1))
+                    .threads(m * d),
+            ),
+        ],
+    }
+}
+
 /// Gradient of a nearest-code op `(.., codebook) -> (indices, quantized)`: none to the first input (the
 /// choice is locally constant), rows of `dquantized` summed into the chosen codes.
 fn codebook_grad(
@@ -133,36 +159,15 @@ impl Op for VqNearest {
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (m, n, d) = (i[0].shape[0], i[1].shape[0], i[0].shape[1]);
-        let l = |e: &'static str| Launch::new("vq", e);
         // 64x64 shared-memory distance tiles with a workgroup argmin, one workgroup per 64 queries.
-        let nearest = l("nearest").grid(crate::gpu::grid_1d(m.div_ceil(64) as u64, 1));
-        let nearest = nearest
+        let nearest = Launch::new("vq", "nearest")
+            .grid(crate::gpu::grid_1d(m.div_ceil(64) as u64, 1))
             .params(vec![m as u32, n as u32, d as u32])
             .at(1, Bind::In(0))
             .at(2, Bind::In(1))
             .at(6, Bind::Scratch(0))
             .at(9, Bind::Out(0));
-        Ok(Plan {
-            scratch: vec![(n * 4) as u64],
-            steps: vec![
-                PlanStep::Dispatch(
-                    l("code_norms")
-                        .params(vec![n as u32, d as u32])
-                        .at(2, Bind::In(1))
-                        .at(8, Bind::Scratch(0))
-                        .grid(crate::gpu::grid_1d(n as u64, 64)),
-                ),
-                PlanStep::Dispatch(nearest),
-                PlanStep::Dispatch(
-                    l("gather_codes")
-                        .params(vec![m as u32, d as u32, n as u32])
-                        .at(2, Bind::In(1))
-                        .at(3, Bind::Out(0))
-                        .at(8, Bind::Out(1))
-                        .threads(m * d),
-                ),
-            ],
-        })
+        Ok(pick_codes_plan(m, n, d, nearest))
     }
 }
 
@@ -229,35 +234,13 @@ impl Op for VqArgmin {
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (m, n, d) = (i[0].shape[0], i[1].shape[0], i[1].shape[1]);
-        let l = |e: &'static str| Launch::new("vq", e);
-        Ok(Plan {
-            scratch: vec![(n * 4) as u64],
-            steps: vec![
-                PlanStep::Dispatch(
-                    l("code_norms")
-                        .params(vec![n as u32, d as u32])
-                        .at(2, Bind::In(1))
-                        .at(8, Bind::Scratch(0))
-                        .grid(crate::gpu::grid_1d(n as u64, 64)),
-                ),
-                PlanStep::Dispatch(
-                    l("argmin_dots")
-                        .params(vec![m as u32, n as u32])
-                        .at(1, Bind::In(0))
-                        .at(6, Bind::Scratch(0))
-                        .at(9, Bind::Out(0))
-                        .grid(crate::gpu::grid_1d(m as u64, 64)),
-                ),
-                PlanStep::Dispatch(
-                    l("gather_codes")
-                        .params(vec![m as u32, d as u32, n as u32])
-                        .at(2, Bind::In(1))
-                        .at(3, Bind::Out(0))
-                        .at(8, Bind::Out(1))
-                        .threads(m * d),
-                ),
-            ],
-        })
+        let argmin = Launch::new("vq", "argmin_dots")
+            .params(vec![m as u32, n as u32])
+            .at(1, Bind::In(0))
+            .at(6, Bind::Scratch(0))
+            .at(9, Bind::Out(0))
+            .grid(crate::gpu::grid_1d(m as u64, 64));
+        Ok(pick_codes_plan(m, n, d, argmin))
     }
 }
 
