@@ -259,6 +259,32 @@ fn plain(graph: Graph, outputs: Vec<Tensor>, shape: String, variant: &str) -> Gr
 
 /// Attention, layer norm, softmax-CE, VQ, sampling and PPO at MARIE's shapes (N = 3 agents).
 ///
+/// (fused, backward, label) of the attention cases: the fused kernels against their composition.
+const ATTENTION_VARIANTS: [(bool, bool, &str); 4] = [
+    (true, false, "fused fwd"),
+    (true, true, "fused fwd+bwd"),
+    (false, false, "unfused fwd"),
+    (false, true, "unfused fwd+bwd"),
+];
+
+/// Attention composed from graph ops on `[B*H, T, Dh]` inputs `x = [q, k, v]`, with an optional additive
+/// `[T, T]` mask: the baseline the fused kernels are measured against.
+fn unfused_attention(
+    g: &mut Graph,
+    x: &[Tensor],
+    dh: usize,
+    mask: Option<(usize, &[f32])>,
+) -> crate::graph::Result<Tensor> {
+    let s = g.matmul_t(x[0], x[1], false, true)?;
+    let mut s = g.scale(s, 1.0 / (dh as f32).sqrt())?;
+    if let Some((t, m)) = mask {
+        let m = g.constant_f32(&[t, t], m)?;
+        s = g.add(s, m)?;
+    }
+    let p = g.softmax(s)?;
+    g.matmul(p, x[2])
+}
+
 /// Attention FLOPs are counted the usual way for fused and unfused alike, so GFLOP/s compare: forward
 /// 4*Dh per visible (query, key) pair, backward 10*Dh (the fused backward really does 14*Dh, the unfused
 /// composition the full square). Self-attention runs 30 of the world model's 90 sequences per graph (time
@@ -269,13 +295,7 @@ fn graph_cases() -> Vec<BenchCase> {
     let c = h * dh;
     let bseq = 30;
     let pairs = (bseq * h * t * (t + 1) / 2) as f64;
-    for (fused, backward) in [(true, false), (true, true), (false, false), (false, true)] {
-        let variant = match (fused, backward) {
-            (true, false) => "fused fwd",
-            (true, true) => "fused fwd+bwd",
-            (false, false) => "unfused fwd",
-            (false, true) => "unfused fwd+bwd",
-        };
+    for (fused, backward, variant) in ATTENTION_VARIANTS {
         v.push(graph_case(
             "attention",
             &format!("attn.causal self-attention {variant}"),
@@ -296,14 +316,7 @@ fn graph_cases() -> Vec<BenchCase> {
                     fwd_or_bwd(
                         &[("q", s.clone()), ("k", s.clone()), ("v", s)],
                         backward,
-                        |g, x| {
-                            let s = g.matmul_t(x[0], x[1], false, true)?;
-                            let s = g.scale(s, 1.0 / (dh as f32).sqrt())?;
-                            let m = g.constant_f32(&[t, t], &mask)?;
-                            let s = g.add(s, m)?;
-                            let p = g.softmax(s)?;
-                            g.matmul(p, x[2])
-                        },
+                        |g, x| unfused_attention(g, x, dh, Some((t, &mask))),
                     )?
                 };
                 let per_pair = if backward { 14.0 } else { 4.0 } * dh as f64;
@@ -320,13 +333,7 @@ fn graph_cases() -> Vec<BenchCase> {
     // 30 of the 90 sequences per graph: all 90 (1350 x 51 x 512 floats of K) exceed a 128 MiB binding.
     let (bp, nq, nk, hp) = (30 * 15, 3usize, 51usize, 8usize);
     let cp = hp * dh;
-    for (fused, backward) in [(true, false), (true, true), (false, false), (false, true)] {
-        let variant = match (fused, backward) {
-            (true, false) => "fused fwd",
-            (true, true) => "fused fwd+bwd",
-            (false, false) => "unfused fwd",
-            (false, true) => "unfused fwd+bwd",
-        };
+    for (fused, backward, variant) in ATTENTION_VARIANTS {
         v.push(graph_case(
             "attention",
             &format!("attn.cross perceiver {variant}"),
@@ -343,12 +350,7 @@ fn graph_cases() -> Vec<BenchCase> {
                     fwd_or_bwd(
                         &[("q", sq), ("k", sk.clone()), ("v", sk)],
                         backward,
-                        |g, x| {
-                            let s = g.matmul_t(x[0], x[1], false, true)?;
-                            let s = g.scale(s, 1.0 / (dh as f32).sqrt())?;
-                            let p = g.softmax(s)?;
-                            g.matmul(p, x[2])
-                        },
+                        |g, x| unfused_attention(g, x, dh, None),
                     )?
                 };
                 let pp = (bp * hp * nq * nk) as f64;
