@@ -424,12 +424,7 @@ impl Trainer {
         let (tok_step, wm_step, imag, ppo, critic_batch) = if let (Some(t), Some(d)) = (&tok, &dynm)
         {
             let tc = &cfg.tokenizer;
-            let topt = AdamWConfig {
-                lr: tc.lr as f32,
-                weight_decay: tc.weight_decay as f32,
-                max_grad_norm: Some(tc.grad_clip as f32),
-                ..Default::default()
-            };
+            let topt = clipped_adamw(tc.lr, tc.weight_decay, tc.grad_clip);
             // The bins ablation has no tokenizer to train.
             let ts = match t.vq() {
                 Some(vq) => Some(TokenizerStep::build(
@@ -447,12 +442,7 @@ impl Trainer {
                 None => None,
             };
             let wc = &cfg.world_model;
-            let wopt = AdamWConfig {
-                lr: wc.lr as f32,
-                weight_decay: wc.weight_decay as f32,
-                max_grad_norm: Some(wc.grad_clip as f32),
-                ..Default::default()
-            };
+            let wopt = clipped_adamw(wc.lr, wc.weight_decay, wc.grad_clip);
             let shape = WindowShape {
                 batch: wc.batch,
                 agents: n,
@@ -1232,6 +1222,16 @@ fn saved_step(out: &Path) -> std::result::Result<u64, String> {
 
 /// Lambda-returns and normalised advantages over a batch of imagined rollouts, into rollout state arrays.
 /// Returns the executor (its one output: the mean imagined return per step) and the (advantages, returns) ids.
+/// AdamW with decoupled weight decay and global-norm clipping, from a config's f64 numbers.
+fn clipped_adamw(lr: f64, weight_decay: f64, grad_clip: f64) -> AdamWConfig {
+    AdamWConfig {
+        lr: lr as f32,
+        weight_decay: weight_decay as f32,
+        max_grad_norm: Some(grad_clip as f32),
+        ..Default::default()
+    }
+}
+
 fn returns_graph(
     gpu: &Arc<Gpu>,
     store: &mut ParamStore,
