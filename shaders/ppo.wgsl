@@ -1,7 +1,7 @@
 // Returns and PPO: lambda-returns (reverse scan over the horizon per stream), advantage normalization,
-// clipped surrogate with entropy bonus, value loss (optionally clipped), their gradients, and the
-// statistics (approx KL, clip fraction, entropy, explained variance). Batch reductions run in one
-// 256-wide workgroup in a fixed order (deterministic; PPO batches are thousands, not millions).
+// clipped surrogate with entropy bonus, value loss (optionally clipped), their gradients, the statistics
+// (approx KL, clip fraction, entropy, explained variance), and value normalisation. Batch reductions run in
+// one 256-wide workgroup in a fixed order (deterministic; PPO batches are thousands, not millions).
 
 @group(0) @binding(1) var<storage, read> a1: array<f32>;
 @group(0) @binding(2) var<storage, read> a2: array<f32>;
@@ -165,4 +165,45 @@ fn value_loss_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_w
         if vc * vc > d * d { d = select(0.0, vc, abs(dv) < c); }
     }
     o1[i] = a5[0] / f32(n) * d;
+}
+
+// MAPPO's ValueNorm (see VALUE_NORM_BETA in src/graph/ops/ppo.rs). State: [running mean, running mean of
+// squares, debiasing term].
+// P: [n, beta]. o1 = state, updated in place: o1 <- beta o1 + (1 - beta) [mean(a1), mean(a1^2), 1] over the n
+// returns in a1. One workgroup, fixed reduction order.
+@compute @workgroup_size(256)
+fn value_norm_update(@builtin(local_invocation_id) lid3: vec3<u32>) {
+    let lid = lid3.x;
+    let n = prm(0u);
+    let beta = prmf(1u);
+    var acc = vec4(0.0);
+    for (var i = lid; i < n; i += 256u) {
+        let x = a1[i];
+        acc += vec4(x, x * x, 0.0, 0.0);
+    }
+    let t = wg_sum(lid, acc) / f32(n);
+    if lid == 0u {
+        let w = 1.0 - beta;
+        o1[0] = beta * o1[0] + w * t.x;
+        o1[1] = beta * o1[1] + w * t.y;
+        o1[2] = beta * o1[2] + w;
+    }
+}
+
+// P: [n, denormalize, shift, eps, min_var]. a2 = state; mean = s0 / max(s2, eps),
+// std = sqrt(max(s1 / max(s2, eps) - mean^2, min_var)). o1 = (a1 - mean) / std, or a1 std + mean when
+// denormalizing; without shift the mean is left out (the gradients of the two maps).
+@compute @workgroup_size(256)
+fn value_norm_map(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 256u);
+    if i >= prm(0u) { return; }
+    let d = max(a2[2], prmf(3u));
+    let mean = a2[0] / d;
+    let sd = sqrt(max(a2[1] / d - mean * mean, prmf(4u)));
+    let shift = select(0.0, mean, prm(2u) != 0u);
+    if prm(1u) != 0u {
+        o1[i] = a1[i] * sd + shift;
+    } else {
+        o1[i] = (a1[i] - shift) / sd;
+    }
 }

@@ -138,7 +138,6 @@ fn every_shipped_config_parses_and_round_trips() {
 #[test]
 fn unimplemented_settings_are_errors_that_name_the_key() {
     for (set, key) in [
-        ("critic.value_norm=true", "critic.value_norm"),
         ("actor.policy=gaussian", "actor.policy"),
         ("actor.std_scale=0.3", "actor.std_scale"),
         ("tokenizer.kind=fsq", "tokenizer.kind"),

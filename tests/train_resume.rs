@@ -40,14 +40,31 @@ fn metrics(dir: &Path) -> Vec<(u64, String, String)> {
 
 #[test]
 fn killed_and_resumed_run_matches_the_uninterrupted_run() {
-    let root = std::env::temp_dir().join(format!("marie-resume-{}", std::process::id()));
+    killed_and_resumed_matches("plain", &[]);
+}
+
+#[test]
+fn killed_and_resumed_run_with_value_norm_matches() {
+    // The value normaliser's running moments are state the resumed run must restore exactly.
+    killed_and_resumed_matches("value-norm", &["--set", "critic.value_norm=true"]);
+}
+
+fn killed_and_resumed_matches(tag: &str, extra: &[&str]) {
+    let root = std::env::temp_dir().join(format!("marie-resume-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let (a, b) = (root.join("a"), root.join("b"));
-    let st = bin().args(ARGS).arg("--out").arg(&a).status().unwrap();
+    let st = bin()
+        .args(ARGS)
+        .args(extra)
+        .arg("--out")
+        .arg(&a)
+        .status()
+        .unwrap();
     assert!(st.success(), "uninterrupted run failed");
 
     let mut child = bin()
         .args(ARGS)
+        .args(extra)
         .arg("--out")
         .arg(&b)
         .stderr(std::process::Stdio::null())

@@ -1,14 +1,17 @@
 //! PPO on a batch of (imagined or real) experience: one graph that gathers a minibatch by index, runs the
 //! actor and critic, computes the clipped surrogate, entropy bonus and value loss, and updates both
-//! networks with their own Adam optimizers. Returns and advantages come from `lambda_returns`.
+//! networks with their own Adam optimizers. Returns and advantages come from `lambda_returns`. With value
+//! normalisation (`PpoConfig::value_norm`, MAPPO's `ValueNorm`) the critic regresses normalized targets and
+//! its outputs are denormalized (`ValueNorm::denormalize`) wherever they feed returns and advantages.
 
 use std::sync::Arc;
 
 use super::{Actor, AgentDims, Critic};
 use crate::gpu::Gpu;
 use crate::graph::ops::optim::AdamWConfig;
+use crate::graph::ops::ppo::{VALUE_NORM_BETA, VALUE_NORM_STATE_LEN};
 use crate::graph::params::{ParamId, ParamStore};
-use crate::graph::{DType, GpuExecutor, Graph, Result, Tensor};
+use crate::graph::{DType, GpuExecutor, Graph, Meta, Result, Tensor};
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PpoConfig {
@@ -24,6 +27,8 @@ pub struct PpoConfig {
     pub max_grad_norm: f32,
     /// Huber delta of the value loss (> 0), or `None` for `0.5 * MSE`.
     pub huber_delta: Option<f32>,
+    /// MAPPO's value normalisation (see [`ValueNorm`]).
+    pub value_norm: bool,
 }
 
 impl Default for PpoConfig {
@@ -41,7 +46,56 @@ impl Default for PpoConfig {
             weight_decay: 1e-5,
             max_grad_norm: 100.0,
             huber_delta: None,
+            value_norm: false,
         }
+    }
+}
+
+/// The critic's running value normaliser (MAPPO's `ValueNorm`, MARIE's on MaMuJoCo): persistent state
+/// `critic.value_norm` `[running_mean, running_mean_sq, debiasing_term]` in the store, so checkpoints save it
+/// and `--resume` restores it. Update rule and constants: `graph::ops::ppo::VALUE_NORM_BETA`.
+///
+/// Order, as in MAPPO's `cal_value_loss` and MARIE's `train_agent_with_transformer`: every PPO minibatch
+/// first updates the statistics with its return targets, then normalizes those targets with the updated
+/// statistics for the value loss; rollout values (critic outputs, normalized) are denormalized with the
+/// statistics as they stand before the PPO update, for the lambda-returns and advantages.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ValueNorm {
+    pub state: ParamId,
+}
+
+impl ValueNorm {
+    /// Name of the state in the store (and in checkpoints).
+    pub const STATE: &'static str = "critic.value_norm";
+
+    /// The store's normaliser, created (zero, as MAPPO's) on first use.
+    pub fn new(store: &mut ParamStore) -> Result<ValueNorm> {
+        let state = store.state_or_zeros(Self::STATE, Meta::f32(&[VALUE_NORM_STATE_LEN]))?;
+        Ok(ValueNorm { state })
+    }
+
+    /// The normaliser when `cfg.value_norm`, else None (the store is left as it is).
+    pub fn from_config(store: &mut ParamStore, cfg: &PpoConfig) -> Result<Option<ValueNorm>> {
+        cfg.value_norm.then(|| ValueNorm::new(store)).transpose()
+    }
+
+    /// Appends the update from a batch of return targets and returns their normalized values, computed
+    /// with the updated statistics (the update runs first: later readers take the node's output).
+    pub fn update_and_normalize(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        returns: Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let st = g.param(store, self.state);
+        let st = g.value_norm_update(st, returns, VALUE_NORM_BETA)?;
+        Ok((g.value_normalize(returns, st)?, st))
+    }
+
+    /// Critic outputs to returns' units with the statistics as they stand: `v std + mean`.
+    pub fn denormalize(&self, g: &mut Graph, store: &ParamStore, values: Tensor) -> Result<Tensor> {
+        let st = g.param(store, self.state);
+        g.value_denormalize(values, st)
     }
 }
 
@@ -132,6 +186,8 @@ pub struct PpoStep {
     pub stats: Vec<Tensor>,
     pub samples: usize,
     pub minibatch: usize,
+    /// The critic's value normaliser, when `PpoConfig::value_norm`.
+    pub value_norm: Option<ValueNorm>,
 }
 
 impl PpoStep {
@@ -207,11 +263,25 @@ impl PpoStep {
         let (actor_loss, pstats) =
             g.ppo_policy_loss(logp, old_m, adv_m, entropy, cfg.clip, cfg.entropy_coef)?;
         let values = critic.values(&mut g, store, obs_m)?; // [mb, N]
-                                                           // The logged value loss stays the 0.5 MSE whichever loss trains the critic.
-        let (mse_loss, vstats) = g.ppo_value_loss(values, ret_m, None, None)?;
+        let value_norm = ValueNorm::from_config(store, cfg)?;
+        // The logged value loss stays the 0.5 MSE in returns' units whichever loss trains the critic (with
+        // value normalisation the critic regresses normalized targets; the logged one is `std^2` times it).
+        let (targets, mse_loss, vstats) = match value_norm {
+            None => {
+                let (mse, vstats) = g.ppo_value_loss(values, ret_m, None, None)?;
+                (ret_m, mse, vstats)
+            }
+            Some(vn) => {
+                let (targets, st) = vn.update_and_normalize(&mut g, store, ret_m)?;
+                let (mse, _) = g.ppo_value_loss(values, targets, None, None)?;
+                let values_dn = g.value_denormalize(values, st)?;
+                let (_, vstats) = g.ppo_value_loss(values_dn, ret_m, None, None)?;
+                (targets, mse, vstats)
+            }
+        };
         let value_loss = match cfg.huber_delta {
             None => mse_loss,
-            Some(delta) => huber_value_loss(&mut g, values, ret_m, delta)?,
+            Some(delta) => huber_value_loss(&mut g, values, targets, delta)?,
         };
         let value_loss = if cfg.value_coef != 0.5 {
             g.scale(value_loss, cfg.value_coef / 0.5)?
@@ -239,6 +309,7 @@ impl PpoStep {
             stats: vec![stats],
             samples,
             minibatch: mb,
+            value_norm,
         })
     }
 

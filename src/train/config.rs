@@ -221,7 +221,7 @@ pub struct CriticConfig {
     pub attn_heads: usize,
     pub attn_layers: usize,
     pub attn_ff: usize,
-    /// PopArt-style value normalisation (MaMuJoCo).
+    /// MAPPO's running value normalisation of the critic's targets (MaMuJoCo; `agent::ppo::ValueNorm`).
     pub value_norm: bool,
     /// Huber delta of the value loss; 0 means 0.5 * MSE.
     pub huber_delta: f64,
@@ -823,13 +823,6 @@ impl TrainConfig {
                     self.actor.std_scale
                 ),
                 "remove the key",
-            ));
-        }
-        if self.critic.value_norm {
-            return Err(not_yet(
-                "critic.value_norm",
-                "true (value normalisation)".into(),
-                "set critic.value_norm = false",
             ));
         }
         Ok(())

@@ -12,7 +12,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crate::agent::act::{masked_logsumexp, sample_actions, token_masks};
-use crate::agent::ppo::{lambda_returns, normalize, PpoConfig, PpoSource, PpoStep};
+use crate::agent::ppo::{lambda_returns, normalize, PpoConfig, PpoSource, PpoStep, ValueNorm};
 use crate::agent::{Actor, AgentDims, Critic};
 use crate::env::registry::{make_env_with, EnvOptions};
 use crate::env::{ActionSpace, EnvSpec, MultiAgentEnv};
@@ -209,6 +209,7 @@ fn ppo_config(cfg: &TrainConfig) -> PpoConfig {
         weight_decay: p.weight_decay as f32,
         max_grad_norm: p.grad_clip as f32,
         huber_delta: (cfg.critic.huber_delta > 0.0).then_some(cfg.critic.huber_delta as f32),
+        value_norm: cfg.critic.value_norm,
     }
 }
 
@@ -503,6 +504,11 @@ impl Trainer {
             let mut g = Graph::new();
             let obs = g.input_f32("obs", &[samples + 1, n, ad.input_dim()])?;
             let v = critic.values(&mut g, &store, obs)?;
+            // Returns and advantages are built from values in returns' units.
+            let v = match ValueNorm::from_config(&mut store, &ppo_cfg)? {
+                Some(vn) => vn.denormalize(&mut g, &store, v)?,
+                None => v,
+            };
             let exe = GpuExecutor::compile(&gpu, &g, &store, &[v])?;
             (None, None, None, ppo, Some((exe, v)))
         };
@@ -1220,8 +1226,6 @@ fn saved_step(out: &Path) -> std::result::Result<u64, String> {
     Ok(st.counters.env_steps)
 }
 
-/// Lambda-returns and normalised advantages over a batch of imagined rollouts, into rollout state arrays.
-/// Returns the executor (its one output: the mean imagined return per step) and the (advantages, returns) ids.
 /// AdamW with decoupled weight decay and global-norm clipping, from a config's f64 numbers.
 fn clipped_adamw(lr: f64, weight_decay: f64, grad_clip: f64) -> AdamWConfig {
     AdamWConfig {
@@ -1232,6 +1236,9 @@ fn clipped_adamw(lr: f64, weight_decay: f64, grad_clip: f64) -> AdamWConfig {
     }
 }
 
+/// Lambda-returns and normalised advantages over a batch of imagined rollouts, into rollout state arrays.
+/// Returns the executor (its one output: the mean imagined return per step) and the (advantages, returns) ids.
+/// With value normalisation the rollout values (critic outputs) are denormalized first.
 fn returns_graph(
     gpu: &Arc<Gpu>,
     store: &mut ParamStore,
@@ -1244,6 +1251,7 @@ fn returns_graph(
     let (h, sn) = (shp[0], shp[1] * shp[2]);
     let adv_id = store.state_or_zeros("imag.r_advantages", Meta::f32(&shp))?;
     let ret_id = store.state_or_zeros("imag.r_returns", Meta::f32(&shp))?;
+    let value_norm = ValueNorm::from_config(store, cfg)?;
     let mut g = Graph::new();
     let r = g.param(store, a.reward);
     let r = g.reshape(r, &[h, sn])?;
@@ -1251,6 +1259,10 @@ fn returns_graph(
     let d = g.reshape(d, &[h, sn])?;
     let v = g.param(store, a.values);
     let v = g.reshape(v, &[h + 1, sn])?;
+    let v = match value_norm {
+        Some(vn) => vn.denormalize(&mut g, store, v)?,
+        None => v,
+    };
     let (ret, adv) = g.lambda_returns(r, v, d, cfg.gamma, cfg.lambda)?;
     let adv = g.normalize_advantages(adv, adv_eps)?;
     let (ap, rp) = (g.param(store, adv_id), g.param(store, ret_id));

@@ -2,7 +2,8 @@
 //! bonus, the value loss, and the statistics users watch, each reduced on the GPU into a small vector.
 //!
 //! MARIE (SMAC): gamma 0.99, lambda 0.95, advantages normalized with `std + 1e-4`, clip 0.2, entropy 0.001,
-//! value loss `0.5 MSE` without clipping.
+//! value loss `0.5 MSE` without clipping. MaMuJoCo adds MAPPO's value normalisation (`ValueNormUpdate`,
+//! `ValueNormMap`).
 
 use super::f;
 use crate::graph::graph::{Graph, Tensor};
@@ -428,6 +429,189 @@ impl Op for PpoValueLossGrad {
     }
 }
 
+/// MAPPO's `ValueNorm` (`onpolicy/algorithms/utils/valuenorm.py`, which MARIE uses on MaMuJoCo as
+/// `ValueNorm(1)` with its defaults): the state is `[running_mean, running_mean_sq, debiasing_term]`, zero at
+/// the start. An update with a batch of return targets `x` (`per_element_update` off, so the weight is
+/// `beta` whatever the batch size) does `state <- beta state + (1 - beta) [mean(x), mean(x^2), 1]`.
+/// Normalizing uses the debiased statistics `mean = s0 / max(s2, eps)`,
+/// `var = max(s1 / max(s2, eps) - mean^2, 1e-2)`: `(x - mean) / sqrt(var)`; denormalizing `x sqrt(var) + mean`.
+pub const VALUE_NORM_BETA: f32 = 0.99999;
+/// Floor of the debiasing term (MAPPO's `epsilon`).
+pub const VALUE_NORM_EPS: f32 = 1e-5;
+/// Floor of the debiased variance (MAPPO's `clamp(min=1e-2)`), so the std is at least 0.1.
+pub const VALUE_NORM_MIN_VAR: f32 = 1e-2;
+/// Length of the value-norm state vector.
+pub const VALUE_NORM_STATE_LEN: usize = 3;
+
+/// Debiased `(mean, std)` of a value-norm state, in f64 (see [`VALUE_NORM_BETA`]).
+pub fn value_norm_mean_std(state: &[f64]) -> (f64, f64) {
+    let d = state[2].max(VALUE_NORM_EPS as f64);
+    let mean = state[0] / d;
+    let var = (state[1] / d - mean * mean).max(VALUE_NORM_MIN_VAR as f64);
+    (mean, var.sqrt())
+}
+
+fn check_value_norm_state(op: &str, m: &Meta) -> Result<()> {
+    if m.dtype != DType::F32 || m.shape != [VALUE_NORM_STATE_LEN] {
+        return Err(GraphError::Shape(format!(
+            "{op}: the value-norm state must be f32 [{VALUE_NORM_STATE_LEN}] (running mean, running mean \
+             of squares, debiasing term), got {:?} {:?}",
+            m.shape, m.dtype
+        )));
+    }
+    Ok(())
+}
+
+/// `(state [3], returns)` -> the state updated in place from the batch `returns` (any shape, not empty):
+/// the update of [`VALUE_NORM_BETA`]. Targets only, so no gradient.
+#[derive(Debug)]
+pub struct ValueNormUpdate {
+    pub beta: f32,
+}
+
+impl Op for ValueNormUpdate {
+    fn name(&self) -> String {
+        "value_norm_update".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        check_value_norm_state("value_norm_update", i[0])?;
+        if i[1].dtype != DType::F32 || i[1].numel() == 0 {
+            return Err(GraphError::Shape(format!(
+                "value_norm_update takes a non-empty f32 batch of returns, got {:?} {:?}",
+                i[1].shape, i[1].dtype
+            )));
+        }
+        if !(self.beta > 0.0 && self.beta < 1.0) {
+            return Err(GraphError::Op {
+                op: "value_norm_update".into(),
+                msg: format!("beta must be in (0, 1), got {}", self.beta),
+            });
+        }
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let x = &i[1].data;
+        let n = x.len() as f64;
+        let mean = x.iter().sum::<f64>() / n;
+        let mean_sq = x.iter().map(|v| v * v).sum::<f64>() / n;
+        let b = self.beta as f64;
+        let s = &i[0].data;
+        vec![HostTensor::new(
+            &[VALUE_NORM_STATE_LEN],
+            vec![
+                b * s[0] + (1.0 - b) * mean,
+                b * s[1] + (1.0 - b) * mean_sq,
+                b * s[2] + (1.0 - b),
+            ],
+        )]
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        Ok(Plan::one(
+            Launch::new("ppo", "value_norm_update")
+                .params(vec![i[1].numel() as u32, f(self.beta)])
+                .at(1, Bind::In(1))
+                .at(8, Bind::Out(0)),
+        ))
+    }
+    fn shares_buffer(&self) -> Vec<(usize, usize)> {
+        vec![(0, 0)]
+    }
+    fn has_side_effects(&self) -> bool {
+        true
+    }
+}
+
+/// `(x, state [3])` -> x mapped elementwise with the debiased statistics of a value-norm state (see
+/// [`VALUE_NORM_BETA`]): `(x - mean) / std`, or with `denormalize` `x std + mean`; without `shift` the mean
+/// is left out (`x / std`, `x std`: the maps' gradients). Differentiable in `x` only.
+#[derive(Debug)]
+pub struct ValueNormMap {
+    pub denormalize: bool,
+    pub shift: bool,
+}
+
+impl Op for ValueNormMap {
+    fn name(&self) -> String {
+        match (self.denormalize, self.shift) {
+            (false, true) => "value_normalize",
+            (true, true) => "value_denormalize",
+            (false, false) => "value_norm_scale_inv_std",
+            (true, false) => "value_norm_scale_std",
+        }
+        .into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        check_value_norm_state(&self.name(), i[1])?;
+        if i[0].dtype != DType::F32 || i[0].numel() == 0 {
+            return Err(GraphError::Shape(format!(
+                "{} takes a non-empty f32 tensor, got {:?} {:?}",
+                self.name(),
+                i[0].shape,
+                i[0].dtype
+            )));
+        }
+        Ok(vec![i[0].clone()])
+    }
+    fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
+        let (mean, std) = value_norm_mean_std(&i[1].data);
+        let shift = if self.shift { mean } else { 0.0 };
+        let y = i[0]
+            .data
+            .iter()
+            .map(|&x| {
+                if self.denormalize {
+                    x * std + shift
+                } else {
+                    (x - shift) / std
+                }
+            })
+            .collect();
+        vec![HostTensor::new(&i[0].shape, y)]
+    }
+    fn backward(
+        &self,
+        g: &mut Graph,
+        i: &[Tensor],
+        _: &[Tensor],
+        gr: &[Option<Tensor>],
+        needs: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        if needs[1] {
+            return Err(GraphError::NotDifferentiable(format!(
+                "{} with respect to the value-norm statistics (running state, not trained)",
+                self.name()
+            )));
+        }
+        let dx = match gr[0] {
+            Some(dy) if needs[0] => Some(g.apply1(
+                ValueNormMap {
+                    denormalize: self.denormalize,
+                    shift: false,
+                },
+                &[dy, i[1]],
+            )?),
+            _ => None,
+        };
+        Ok(vec![dx, None])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("ppo", "value_norm_map")
+                .params(vec![
+                    n as u32,
+                    self.denormalize as u32,
+                    self.shift as u32,
+                    f(VALUE_NORM_EPS),
+                    f(VALUE_NORM_MIN_VAR),
+                ])
+                .reads(&[Bind::In(0), Bind::In(1)])
+                .writes(&[Bind::Out(0)])
+                .threads(n),
+        ))
+    }
+}
+
 impl Graph {
     /// Lambda-returns and advantages over a horizon: `(returns [H, S], advantages [H, S])`.
     pub fn lambda_returns(
@@ -485,5 +669,34 @@ impl Graph {
         let old = old_values.unwrap_or(values);
         let o = self.apply(PpoValueLoss { clip }, &[values, returns, old])?;
         Ok((o[0], o[1]))
+    }
+
+    /// Updates the value-norm `state [3]` in place from a batch of return targets (MAPPO's
+    /// `ValueNorm.update`, weight `beta`); returns the new state, which later readers must take.
+    pub fn value_norm_update(
+        &mut self,
+        state: Tensor,
+        returns: Tensor,
+        beta: f32,
+    ) -> Result<Tensor> {
+        self.apply1(ValueNormUpdate { beta }, &[state, returns])
+    }
+
+    /// `(x - mean) / std` with the debiased statistics of a value-norm `state [3]`.
+    pub fn value_normalize(&mut self, x: Tensor, state: Tensor) -> Result<Tensor> {
+        let op = ValueNormMap {
+            denormalize: false,
+            shift: true,
+        };
+        self.apply1(op, &[x, state])
+    }
+
+    /// `x std + mean` with the debiased statistics of a value-norm `state [3]`.
+    pub fn value_denormalize(&mut self, x: Tensor, state: Tensor) -> Result<Tensor> {
+        let op = ValueNormMap {
+            denormalize: true,
+            shift: true,
+        };
+        self.apply1(op, &[x, state])
     }
 }
