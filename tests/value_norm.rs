@@ -7,7 +7,9 @@
 //!   fixed tree: relative error up to ~ (n / 256 + 8) * 6e-8, ~ 2e-6 at n = 8400) plus two roundings; the
 //!   entries differ in scale (s0 ~ 1e-5 * 100, s1 ~ 1e-5 * 1e4), so relative: rtol 2e-6 [1.5e-7].
 //! - Normalized returns: the debiased variance is `E[x^2] - mean^2` with E[x^2] ~ 1.1e4 against var ~ 400, so
-//!   the state's relative error grows ~30x in the variance; z-scores (|z| <= 3): atol 5e-5, rtol 5e-5 [6e-6].
+//!   the state's relative error grows ~30x in the variance; z-scores (|z| <= 3): atol 5e-5, rtol 5e-5 [6e-6]
+//!   at batch sizes >= 7. One- and two-element batches have a tiny or floored variance against E[x^2] ~ 1e4:
+//!   `map_tols` widens both tolerances by the conditioning of the debiased statistics [7.6e-5 at n = 1].
 //!   Denormalized values (~100) carry the mean's relative error: atol 5e-4, rtol 1e-5 [2.4e-4 absolute].
 
 mod common;
@@ -17,7 +19,7 @@ use std::collections::HashMap;
 
 use marie::agent::ppo::{normalize, PpoConfig, PpoSource, PpoStep, ValueNorm};
 use marie::agent::{Actor, AgentDims, Critic};
-use marie::graph::ops::ppo::{value_norm_mean_std, VALUE_NORM_BETA};
+use marie::graph::ops::ppo::{value_norm_mean_std, VALUE_NORM_BETA, VALUE_NORM_EPS};
 use marie::graph::reference::RefState;
 use marie::graph::{GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor};
 use marie::rng::Rng;
@@ -34,6 +36,27 @@ const DENORM_TOL: Tol = Tol {
     atol: 5e-4,
     rtol: 1e-5,
 };
+
+/// `NORM_TOL` and `DENORM_TOL` widened by the f32 conditioning of the debiased statistics: the mean is off
+/// by a few ulps of |mean| (bound 1e-6 |mean|, ~16 ulps) and the variance `E[x^2] - mean^2` by a few ulps of
+/// E[x^2], so the std's relative error is up to ~1e-6 E[x^2] / var. That dominates where the variance is
+/// small against E[x^2] (one- or two-element batches: std 0.1 .. a few, E[x^2] ~ 1e4).
+fn map_tols(state: &[f64]) -> (Tol, Tol) {
+    let (mean, std) = value_norm_mean_std(state);
+    let d = state[2].max(VALUE_NORM_EPS as f64);
+    let mean_err = 1e-6 * mean.abs();
+    let std_rel_err = 1e-6 * (state[1] / d) / (std * std);
+    let norm = Tol {
+        atol: NORM_TOL.atol + mean_err / std,
+        rtol: NORM_TOL.rtol + std_rel_err,
+    };
+    // Denormalized inputs are |x| <= 3.
+    let denorm = Tol {
+        atol: DENORM_TOL.atol + mean_err + 3.0 * std * std_rel_err,
+        rtol: DENORM_TOL.rtol,
+    };
+    (norm, denorm)
+}
 
 /// Uniform with mean `offset` and std `scale`.
 fn returns(rng: &mut Rng, n: usize, offset: f64, scale: f64) -> Vec<f32> {
@@ -87,6 +110,7 @@ fn update_and_maps_match_the_reference_over_updates() {
             let want = RefExecutor::run(&g, &mut state, &inputs, &[z, v]).unwrap();
             let what = format!("n={n} beta={beta} update {k}");
             let ref_state = &state.values[vn.state.index()].data;
+            let (norm_tol, denorm_tol) = map_tols(ref_state);
             assert_close(
                 &format!("{what} state"),
                 &store.read_f32(vn.state).unwrap(),
@@ -97,13 +121,13 @@ fn update_and_maps_match_the_reference_over_updates() {
                 &format!("{what} normalized"),
                 &got[0],
                 &want[0].data,
-                NORM_TOL,
+                norm_tol,
             );
             assert_close(
                 &format!("{what} denormalized"),
                 &got[1],
                 &want[1].data,
-                DENORM_TOL,
+                denorm_tol,
             );
             // The reference itself: after k + 1 updates the debiasing term is 1 - beta^(k+1) and, with one
             // batch, the debiased mean is that batch's mean.
