@@ -79,8 +79,8 @@ impl ValueNorm {
         cfg.value_norm.then(|| ValueNorm::new(store)).transpose()
     }
 
-    /// Appends the update from a batch of return targets and returns their normalized values, computed
-    /// with the updated statistics (the update runs first: later readers take the node's output).
+    /// Appends the update from a batch of return targets; returns `(normalized targets, updated state)`,
+    /// the targets normalized with the updated statistics (later readers of the state take the second).
     pub fn update_and_normalize(
         &self,
         g: &mut Graph,
@@ -264,8 +264,8 @@ impl PpoStep {
             g.ppo_policy_loss(logp, old_m, adv_m, entropy, cfg.clip, cfg.entropy_coef)?;
         let values = critic.values(&mut g, store, obs_m)?; // [mb, N]
         let value_norm = ValueNorm::from_config(store, cfg)?;
-        // The logged value loss stays the 0.5 MSE in returns' units whichever loss trains the critic (with
-        // value normalisation the critic regresses normalized targets; the logged one is `std^2` times it).
+        // The logged value loss and explained variance stay in returns' units whichever loss trains the
+        // critic (with value normalisation it regresses normalized targets: its MSE is the logged one / std^2).
         let (targets, mse_loss, vstats) = match value_norm {
             None => {
                 let (mse, vstats) = g.ppo_value_loss(values, ret_m, None, None)?;

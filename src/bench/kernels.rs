@@ -648,6 +648,29 @@ fn rl_cases() -> Vec<BenchCase> {
             })
         },
     ));
+    // The same with MAPPO's value normalisation, as the PPO step runs it: update the running moments,
+    // normalize the targets, loss on them, stats on denormalized values.
+    v.push(graph_case(
+        "ppo",
+        "ppo.value loss with value norm fwd+bwd + EV",
+        move || {
+            let mut store = ParamStore::new();
+            let vn = crate::agent::ppo::ValueNorm::new(&mut store)?;
+            let mut g = Graph::new();
+            let val = g.input_f32("v", &[b])?;
+            let ret = g.input_f32("ret", &[b])?;
+            let (target, st) = vn.update_and_normalize(&mut g, &store, ret)?;
+            let (loss, _) = g.ppo_value_loss(val, target, None, None)?;
+            let dv = g.backward(loss, &[val])?[0];
+            let val_dn = g.value_denormalize(val, st)?;
+            let (_, stats) = g.ppo_value_loss(val_dn, ret, None, None)?;
+            Ok(GraphBench {
+                store,
+                bytes: 4.0 * (3 * b) as f64,
+                ..plain(g, vec![loss, stats, dv], format!("B={b}"), "default")
+            })
+        },
+    ));
     v
 }
 
