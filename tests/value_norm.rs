@@ -184,6 +184,44 @@ fn maps_and_gradients_match_the_reference() {
 }
 
 #[test]
+fn lambda_returns_from_denormalized_values() {
+    // What `returns_graph` builds for imagination with value normalisation: critic outputs (normalized, ~N(0, 1))
+    // to returns' units, then lambda-returns and normalized advantages. One MAPPO update of returns
+    // ~ 100 +- 20: mean 100, std 20.
+    let b = 1.0 - VALUE_NORM_BETA as f64;
+    let s = [(b * 100.0) as f32, (b * 10400.0) as f32, b as f32];
+    for (h, streams) in [(1usize, 1usize), (15, 7), (8, 257)] {
+        let specs = [
+            fixed(&[h, streams], Gen::Uniform(-1.0, 3.0)),
+            fixed(&[h + 1, streams], Gen::Uniform(-2.0, 2.0)),
+            fixed(&[h, streams], Gen::Uniform(0.9, 1.0)),
+        ];
+        for advantages in [false, true] {
+            check_op(
+                &format!("returns from denormalized values H={h} S={streams} adv={advantages}"),
+                &specs,
+                // Returns ~ 100 + 15 steps of order-1 terms: f32 relative rounding ~1e-6.
+                Tol {
+                    atol: 1e-4,
+                    rtol: 2e-5,
+                },
+                NORM_TOL,
+                |g, x| {
+                    let st = g.constant_f32(&[3], &s)?;
+                    let v = g.value_denormalize(x[1], st)?;
+                    let (ret, adv) = g.lambda_returns(x[0], v, x[2], 0.99, 0.95)?;
+                    if advantages {
+                        g.normalize_advantages(adv, 1e-4)
+                    } else {
+                        Ok(ret)
+                    }
+                },
+            );
+        }
+    }
+}
+
+#[test]
 fn bad_states_and_batches_are_errors_naming_the_shape() {
     let mut g = Graph::new();
     let x = g.input_f32("x", &[5]).unwrap();
