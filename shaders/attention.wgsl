@@ -6,19 +6,27 @@
 // Optional causal mask (query i attends key j iff j <= i + qoff), optional segment mask (u32 [B, T]:
 // also seg[i] == seg[j]), and a KV-cache mode where qoff = pos[0] and Tk = min(pos[0] + Tq, Tmax).
 //
+// Dropout on the probabilities (DROPOUT, training only): O = (D * P / (1 - p)) V with the keep mask
+// D[b, h, i, j] = uniform01(seed, salt, (bh * Tq + i) * Tk + j) >= p, the same draw as the dropout op,
+// regenerated in the backward. lse stays that of the undropped softmax. Backward (FlashAttention-2 with
+// dropout): dV = (D * P / (1 - p))^T dO, dP = D * (dO V^T) / (1 - p), dS = P * (dP - delta) with
+// delta = rowsum(dO * O) of the dropped O (sum_j P dP = dO . O). DROPOUT = false is the plain kernel.
+//
 // Design for the software adapter (lavapipe): one invocation per query row (forward, dq) or key row
 // (dk/dv); the loop over the other side runs in lockstep over the workgroup, so every K/V (or Q/dO) load
 // has a workgroup-uniform address: llvmpipe turns it into one scalar load and a broadcast, where a
 // divergent load costs a loop over the 8 lanes. The row held by an invocation lives in registers
 // (DV vec4s). No workgroup memory is needed: the uniform loads already share each K/V row.
 //
-// P: [B, H, Tq, Tk (Tmax in KV mode), scale (f32 bits), BH, grid_y]
+// P: [B, H, Tq, Tk (Tmax in KV mode), scale (f32 bits), BH, grid_y, dropout p (f32 bits),
+//     1 / (1 - p) (f32 bits), dropout salt]
 
 override DV: u32 = 16u;          // head dim / 4 (at most 16: head dim <= 64)
 override CAUSAL: bool = true;
 override SEGMENTED: bool = false;
 override KV: bool = false;
 override WG: u32 = 8u;
+override DROPOUT: bool = false;
 
 const KB: u32 = 8u;               // keys per online-softmax block in the forward
 const MASKED: f32 = -3.0e38;
@@ -28,6 +36,7 @@ const MASKED: f32 = -3.0e38;
 @group(0) @binding(3) var<storage, read> v: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read> seg: array<u32>;
 @group(0) @binding(5) var<storage, read> pos: array<u32>;
+@group(0) @binding(18) var<storage, read> drop_seed: array<u32>;   // u32 [1], read only with DROPOUT
 @group(0) @binding(8) var<storage, read_write> o: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> lse: array<f32>;
 
@@ -43,6 +52,15 @@ const MASKED: f32 = -3.0e38;
 
 fn hsum(a: vec4<f32>) -> f32 {
     return (a.x + a.y) + (a.z + a.w);
+}
+
+// The dropout draw's stream (hoisted out of the loops) and whether mask element `index` is kept.
+fn drop_stream() -> u32 {
+    return random_stream(drop_seed[0], prm(9u));
+}
+
+fn kept(stream: u32, index: u32) -> bool {
+    return uniform01_in(stream, index) >= prmf(7u);
 }
 
 @compute @workgroup_size(WG)
@@ -139,6 +157,9 @@ if 15u < DV {
     if CAUSAL { kend = min(Tk, i0 + WG + qoff); }
     var m = -1.0e30;
     var l = 0.0;
+    var stream = 0u;
+    if DROPOUT { stream = drop_stream(); }
+    let mrow = (bh * Tq + ic) * Tk;   // mask index of (i, 0)
     for (var j0 = 0u; j0 < kend; j0 += KB) {
         var s: array<f32, KB>;
         var mb = m;
@@ -387,183 +408,208 @@ if 15u < DV { acc[15u] *= alpha; }
         {
             let p = exp(s[0u] - mb);
             l += p;
+            // The denominator sums the undropped p; only the weighted sum sees the mask.
+            var pw = p;
+            if DROPOUT { pw = select(0.0, p, kept(stream, mrow + j0 + 0u)); }
             let jc = min(j0 + 0u, Tk - 1u);
             let vb = (b * Tkmax + jc) * C4 + h * DV;
-            if 0u < DV { acc[0u] = fma(vec4<f32>(p), v[vb + 0u], acc[0u]); }
-if 1u < DV { acc[1u] = fma(vec4<f32>(p), v[vb + 1u], acc[1u]); }
-if 2u < DV { acc[2u] = fma(vec4<f32>(p), v[vb + 2u], acc[2u]); }
-if 3u < DV { acc[3u] = fma(vec4<f32>(p), v[vb + 3u], acc[3u]); }
-if 4u < DV { acc[4u] = fma(vec4<f32>(p), v[vb + 4u], acc[4u]); }
-if 5u < DV { acc[5u] = fma(vec4<f32>(p), v[vb + 5u], acc[5u]); }
-if 6u < DV { acc[6u] = fma(vec4<f32>(p), v[vb + 6u], acc[6u]); }
-if 7u < DV { acc[7u] = fma(vec4<f32>(p), v[vb + 7u], acc[7u]); }
-if 8u < DV { acc[8u] = fma(vec4<f32>(p), v[vb + 8u], acc[8u]); }
-if 9u < DV { acc[9u] = fma(vec4<f32>(p), v[vb + 9u], acc[9u]); }
-if 10u < DV { acc[10u] = fma(vec4<f32>(p), v[vb + 10u], acc[10u]); }
-if 11u < DV { acc[11u] = fma(vec4<f32>(p), v[vb + 11u], acc[11u]); }
-if 12u < DV { acc[12u] = fma(vec4<f32>(p), v[vb + 12u], acc[12u]); }
-if 13u < DV { acc[13u] = fma(vec4<f32>(p), v[vb + 13u], acc[13u]); }
-if 14u < DV { acc[14u] = fma(vec4<f32>(p), v[vb + 14u], acc[14u]); }
-if 15u < DV { acc[15u] = fma(vec4<f32>(p), v[vb + 15u], acc[15u]); }
+            if 0u < DV { acc[0u] = fma(vec4<f32>(pw), v[vb + 0u], acc[0u]); }
+if 1u < DV { acc[1u] = fma(vec4<f32>(pw), v[vb + 1u], acc[1u]); }
+if 2u < DV { acc[2u] = fma(vec4<f32>(pw), v[vb + 2u], acc[2u]); }
+if 3u < DV { acc[3u] = fma(vec4<f32>(pw), v[vb + 3u], acc[3u]); }
+if 4u < DV { acc[4u] = fma(vec4<f32>(pw), v[vb + 4u], acc[4u]); }
+if 5u < DV { acc[5u] = fma(vec4<f32>(pw), v[vb + 5u], acc[5u]); }
+if 6u < DV { acc[6u] = fma(vec4<f32>(pw), v[vb + 6u], acc[6u]); }
+if 7u < DV { acc[7u] = fma(vec4<f32>(pw), v[vb + 7u], acc[7u]); }
+if 8u < DV { acc[8u] = fma(vec4<f32>(pw), v[vb + 8u], acc[8u]); }
+if 9u < DV { acc[9u] = fma(vec4<f32>(pw), v[vb + 9u], acc[9u]); }
+if 10u < DV { acc[10u] = fma(vec4<f32>(pw), v[vb + 10u], acc[10u]); }
+if 11u < DV { acc[11u] = fma(vec4<f32>(pw), v[vb + 11u], acc[11u]); }
+if 12u < DV { acc[12u] = fma(vec4<f32>(pw), v[vb + 12u], acc[12u]); }
+if 13u < DV { acc[13u] = fma(vec4<f32>(pw), v[vb + 13u], acc[13u]); }
+if 14u < DV { acc[14u] = fma(vec4<f32>(pw), v[vb + 14u], acc[14u]); }
+if 15u < DV { acc[15u] = fma(vec4<f32>(pw), v[vb + 15u], acc[15u]); }
         }
 {
             let p = exp(s[1u] - mb);
             l += p;
+            // The denominator sums the undropped p; only the weighted sum sees the mask.
+            var pw = p;
+            if DROPOUT { pw = select(0.0, p, kept(stream, mrow + j0 + 1u)); }
             let jc = min(j0 + 1u, Tk - 1u);
             let vb = (b * Tkmax + jc) * C4 + h * DV;
-            if 0u < DV { acc[0u] = fma(vec4<f32>(p), v[vb + 0u], acc[0u]); }
-if 1u < DV { acc[1u] = fma(vec4<f32>(p), v[vb + 1u], acc[1u]); }
-if 2u < DV { acc[2u] = fma(vec4<f32>(p), v[vb + 2u], acc[2u]); }
-if 3u < DV { acc[3u] = fma(vec4<f32>(p), v[vb + 3u], acc[3u]); }
-if 4u < DV { acc[4u] = fma(vec4<f32>(p), v[vb + 4u], acc[4u]); }
-if 5u < DV { acc[5u] = fma(vec4<f32>(p), v[vb + 5u], acc[5u]); }
-if 6u < DV { acc[6u] = fma(vec4<f32>(p), v[vb + 6u], acc[6u]); }
-if 7u < DV { acc[7u] = fma(vec4<f32>(p), v[vb + 7u], acc[7u]); }
-if 8u < DV { acc[8u] = fma(vec4<f32>(p), v[vb + 8u], acc[8u]); }
-if 9u < DV { acc[9u] = fma(vec4<f32>(p), v[vb + 9u], acc[9u]); }
-if 10u < DV { acc[10u] = fma(vec4<f32>(p), v[vb + 10u], acc[10u]); }
-if 11u < DV { acc[11u] = fma(vec4<f32>(p), v[vb + 11u], acc[11u]); }
-if 12u < DV { acc[12u] = fma(vec4<f32>(p), v[vb + 12u], acc[12u]); }
-if 13u < DV { acc[13u] = fma(vec4<f32>(p), v[vb + 13u], acc[13u]); }
-if 14u < DV { acc[14u] = fma(vec4<f32>(p), v[vb + 14u], acc[14u]); }
-if 15u < DV { acc[15u] = fma(vec4<f32>(p), v[vb + 15u], acc[15u]); }
+            if 0u < DV { acc[0u] = fma(vec4<f32>(pw), v[vb + 0u], acc[0u]); }
+if 1u < DV { acc[1u] = fma(vec4<f32>(pw), v[vb + 1u], acc[1u]); }
+if 2u < DV { acc[2u] = fma(vec4<f32>(pw), v[vb + 2u], acc[2u]); }
+if 3u < DV { acc[3u] = fma(vec4<f32>(pw), v[vb + 3u], acc[3u]); }
+if 4u < DV { acc[4u] = fma(vec4<f32>(pw), v[vb + 4u], acc[4u]); }
+if 5u < DV { acc[5u] = fma(vec4<f32>(pw), v[vb + 5u], acc[5u]); }
+if 6u < DV { acc[6u] = fma(vec4<f32>(pw), v[vb + 6u], acc[6u]); }
+if 7u < DV { acc[7u] = fma(vec4<f32>(pw), v[vb + 7u], acc[7u]); }
+if 8u < DV { acc[8u] = fma(vec4<f32>(pw), v[vb + 8u], acc[8u]); }
+if 9u < DV { acc[9u] = fma(vec4<f32>(pw), v[vb + 9u], acc[9u]); }
+if 10u < DV { acc[10u] = fma(vec4<f32>(pw), v[vb + 10u], acc[10u]); }
+if 11u < DV { acc[11u] = fma(vec4<f32>(pw), v[vb + 11u], acc[11u]); }
+if 12u < DV { acc[12u] = fma(vec4<f32>(pw), v[vb + 12u], acc[12u]); }
+if 13u < DV { acc[13u] = fma(vec4<f32>(pw), v[vb + 13u], acc[13u]); }
+if 14u < DV { acc[14u] = fma(vec4<f32>(pw), v[vb + 14u], acc[14u]); }
+if 15u < DV { acc[15u] = fma(vec4<f32>(pw), v[vb + 15u], acc[15u]); }
         }
 {
             let p = exp(s[2u] - mb);
             l += p;
+            // The denominator sums the undropped p; only the weighted sum sees the mask.
+            var pw = p;
+            if DROPOUT { pw = select(0.0, p, kept(stream, mrow + j0 + 2u)); }
             let jc = min(j0 + 2u, Tk - 1u);
             let vb = (b * Tkmax + jc) * C4 + h * DV;
-            if 0u < DV { acc[0u] = fma(vec4<f32>(p), v[vb + 0u], acc[0u]); }
-if 1u < DV { acc[1u] = fma(vec4<f32>(p), v[vb + 1u], acc[1u]); }
-if 2u < DV { acc[2u] = fma(vec4<f32>(p), v[vb + 2u], acc[2u]); }
-if 3u < DV { acc[3u] = fma(vec4<f32>(p), v[vb + 3u], acc[3u]); }
-if 4u < DV { acc[4u] = fma(vec4<f32>(p), v[vb + 4u], acc[4u]); }
-if 5u < DV { acc[5u] = fma(vec4<f32>(p), v[vb + 5u], acc[5u]); }
-if 6u < DV { acc[6u] = fma(vec4<f32>(p), v[vb + 6u], acc[6u]); }
-if 7u < DV { acc[7u] = fma(vec4<f32>(p), v[vb + 7u], acc[7u]); }
-if 8u < DV { acc[8u] = fma(vec4<f32>(p), v[vb + 8u], acc[8u]); }
-if 9u < DV { acc[9u] = fma(vec4<f32>(p), v[vb + 9u], acc[9u]); }
-if 10u < DV { acc[10u] = fma(vec4<f32>(p), v[vb + 10u], acc[10u]); }
-if 11u < DV { acc[11u] = fma(vec4<f32>(p), v[vb + 11u], acc[11u]); }
-if 12u < DV { acc[12u] = fma(vec4<f32>(p), v[vb + 12u], acc[12u]); }
-if 13u < DV { acc[13u] = fma(vec4<f32>(p), v[vb + 13u], acc[13u]); }
-if 14u < DV { acc[14u] = fma(vec4<f32>(p), v[vb + 14u], acc[14u]); }
-if 15u < DV { acc[15u] = fma(vec4<f32>(p), v[vb + 15u], acc[15u]); }
+            if 0u < DV { acc[0u] = fma(vec4<f32>(pw), v[vb + 0u], acc[0u]); }
+if 1u < DV { acc[1u] = fma(vec4<f32>(pw), v[vb + 1u], acc[1u]); }
+if 2u < DV { acc[2u] = fma(vec4<f32>(pw), v[vb + 2u], acc[2u]); }
+if 3u < DV { acc[3u] = fma(vec4<f32>(pw), v[vb + 3u], acc[3u]); }
+if 4u < DV { acc[4u] = fma(vec4<f32>(pw), v[vb + 4u], acc[4u]); }
+if 5u < DV { acc[5u] = fma(vec4<f32>(pw), v[vb + 5u], acc[5u]); }
+if 6u < DV { acc[6u] = fma(vec4<f32>(pw), v[vb + 6u], acc[6u]); }
+if 7u < DV { acc[7u] = fma(vec4<f32>(pw), v[vb + 7u], acc[7u]); }
+if 8u < DV { acc[8u] = fma(vec4<f32>(pw), v[vb + 8u], acc[8u]); }
+if 9u < DV { acc[9u] = fma(vec4<f32>(pw), v[vb + 9u], acc[9u]); }
+if 10u < DV { acc[10u] = fma(vec4<f32>(pw), v[vb + 10u], acc[10u]); }
+if 11u < DV { acc[11u] = fma(vec4<f32>(pw), v[vb + 11u], acc[11u]); }
+if 12u < DV { acc[12u] = fma(vec4<f32>(pw), v[vb + 12u], acc[12u]); }
+if 13u < DV { acc[13u] = fma(vec4<f32>(pw), v[vb + 13u], acc[13u]); }
+if 14u < DV { acc[14u] = fma(vec4<f32>(pw), v[vb + 14u], acc[14u]); }
+if 15u < DV { acc[15u] = fma(vec4<f32>(pw), v[vb + 15u], acc[15u]); }
         }
 {
             let p = exp(s[3u] - mb);
             l += p;
+            // The denominator sums the undropped p; only the weighted sum sees the mask.
+            var pw = p;
+            if DROPOUT { pw = select(0.0, p, kept(stream, mrow + j0 + 3u)); }
             let jc = min(j0 + 3u, Tk - 1u);
             let vb = (b * Tkmax + jc) * C4 + h * DV;
-            if 0u < DV { acc[0u] = fma(vec4<f32>(p), v[vb + 0u], acc[0u]); }
-if 1u < DV { acc[1u] = fma(vec4<f32>(p), v[vb + 1u], acc[1u]); }
-if 2u < DV { acc[2u] = fma(vec4<f32>(p), v[vb + 2u], acc[2u]); }
-if 3u < DV { acc[3u] = fma(vec4<f32>(p), v[vb + 3u], acc[3u]); }
-if 4u < DV { acc[4u] = fma(vec4<f32>(p), v[vb + 4u], acc[4u]); }
-if 5u < DV { acc[5u] = fma(vec4<f32>(p), v[vb + 5u], acc[5u]); }
-if 6u < DV { acc[6u] = fma(vec4<f32>(p), v[vb + 6u], acc[6u]); }
-if 7u < DV { acc[7u] = fma(vec4<f32>(p), v[vb + 7u], acc[7u]); }
-if 8u < DV { acc[8u] = fma(vec4<f32>(p), v[vb + 8u], acc[8u]); }
-if 9u < DV { acc[9u] = fma(vec4<f32>(p), v[vb + 9u], acc[9u]); }
-if 10u < DV { acc[10u] = fma(vec4<f32>(p), v[vb + 10u], acc[10u]); }
-if 11u < DV { acc[11u] = fma(vec4<f32>(p), v[vb + 11u], acc[11u]); }
-if 12u < DV { acc[12u] = fma(vec4<f32>(p), v[vb + 12u], acc[12u]); }
-if 13u < DV { acc[13u] = fma(vec4<f32>(p), v[vb + 13u], acc[13u]); }
-if 14u < DV { acc[14u] = fma(vec4<f32>(p), v[vb + 14u], acc[14u]); }
-if 15u < DV { acc[15u] = fma(vec4<f32>(p), v[vb + 15u], acc[15u]); }
+            if 0u < DV { acc[0u] = fma(vec4<f32>(pw), v[vb + 0u], acc[0u]); }
+if 1u < DV { acc[1u] = fma(vec4<f32>(pw), v[vb + 1u], acc[1u]); }
+if 2u < DV { acc[2u] = fma(vec4<f32>(pw), v[vb + 2u], acc[2u]); }
+if 3u < DV { acc[3u] = fma(vec4<f32>(pw), v[vb + 3u], acc[3u]); }
+if 4u < DV { acc[4u] = fma(vec4<f32>(pw), v[vb + 4u], acc[4u]); }
+if 5u < DV { acc[5u] = fma(vec4<f32>(pw), v[vb + 5u], acc[5u]); }
+if 6u < DV { acc[6u] = fma(vec4<f32>(pw), v[vb + 6u], acc[6u]); }
+if 7u < DV { acc[7u] = fma(vec4<f32>(pw), v[vb + 7u], acc[7u]); }
+if 8u < DV { acc[8u] = fma(vec4<f32>(pw), v[vb + 8u], acc[8u]); }
+if 9u < DV { acc[9u] = fma(vec4<f32>(pw), v[vb + 9u], acc[9u]); }
+if 10u < DV { acc[10u] = fma(vec4<f32>(pw), v[vb + 10u], acc[10u]); }
+if 11u < DV { acc[11u] = fma(vec4<f32>(pw), v[vb + 11u], acc[11u]); }
+if 12u < DV { acc[12u] = fma(vec4<f32>(pw), v[vb + 12u], acc[12u]); }
+if 13u < DV { acc[13u] = fma(vec4<f32>(pw), v[vb + 13u], acc[13u]); }
+if 14u < DV { acc[14u] = fma(vec4<f32>(pw), v[vb + 14u], acc[14u]); }
+if 15u < DV { acc[15u] = fma(vec4<f32>(pw), v[vb + 15u], acc[15u]); }
         }
 {
             let p = exp(s[4u] - mb);
             l += p;
+            // The denominator sums the undropped p; only the weighted sum sees the mask.
+            var pw = p;
+            if DROPOUT { pw = select(0.0, p, kept(stream, mrow + j0 + 4u)); }
             let jc = min(j0 + 4u, Tk - 1u);
             let vb = (b * Tkmax + jc) * C4 + h * DV;
-            if 0u < DV { acc[0u] = fma(vec4<f32>(p), v[vb + 0u], acc[0u]); }
-if 1u < DV { acc[1u] = fma(vec4<f32>(p), v[vb + 1u], acc[1u]); }
-if 2u < DV { acc[2u] = fma(vec4<f32>(p), v[vb + 2u], acc[2u]); }
-if 3u < DV { acc[3u] = fma(vec4<f32>(p), v[vb + 3u], acc[3u]); }
-if 4u < DV { acc[4u] = fma(vec4<f32>(p), v[vb + 4u], acc[4u]); }
-if 5u < DV { acc[5u] = fma(vec4<f32>(p), v[vb + 5u], acc[5u]); }
-if 6u < DV { acc[6u] = fma(vec4<f32>(p), v[vb + 6u], acc[6u]); }
-if 7u < DV { acc[7u] = fma(vec4<f32>(p), v[vb + 7u], acc[7u]); }
-if 8u < DV { acc[8u] = fma(vec4<f32>(p), v[vb + 8u], acc[8u]); }
-if 9u < DV { acc[9u] = fma(vec4<f32>(p), v[vb + 9u], acc[9u]); }
-if 10u < DV { acc[10u] = fma(vec4<f32>(p), v[vb + 10u], acc[10u]); }
-if 11u < DV { acc[11u] = fma(vec4<f32>(p), v[vb + 11u], acc[11u]); }
-if 12u < DV { acc[12u] = fma(vec4<f32>(p), v[vb + 12u], acc[12u]); }
-if 13u < DV { acc[13u] = fma(vec4<f32>(p), v[vb + 13u], acc[13u]); }
-if 14u < DV { acc[14u] = fma(vec4<f32>(p), v[vb + 14u], acc[14u]); }
-if 15u < DV { acc[15u] = fma(vec4<f32>(p), v[vb + 15u], acc[15u]); }
+            if 0u < DV { acc[0u] = fma(vec4<f32>(pw), v[vb + 0u], acc[0u]); }
+if 1u < DV { acc[1u] = fma(vec4<f32>(pw), v[vb + 1u], acc[1u]); }
+if 2u < DV { acc[2u] = fma(vec4<f32>(pw), v[vb + 2u], acc[2u]); }
+if 3u < DV { acc[3u] = fma(vec4<f32>(pw), v[vb + 3u], acc[3u]); }
+if 4u < DV { acc[4u] = fma(vec4<f32>(pw), v[vb + 4u], acc[4u]); }
+if 5u < DV { acc[5u] = fma(vec4<f32>(pw), v[vb + 5u], acc[5u]); }
+if 6u < DV { acc[6u] = fma(vec4<f32>(pw), v[vb + 6u], acc[6u]); }
+if 7u < DV { acc[7u] = fma(vec4<f32>(pw), v[vb + 7u], acc[7u]); }
+if 8u < DV { acc[8u] = fma(vec4<f32>(pw), v[vb + 8u], acc[8u]); }
+if 9u < DV { acc[9u] = fma(vec4<f32>(pw), v[vb + 9u], acc[9u]); }
+if 10u < DV { acc[10u] = fma(vec4<f32>(pw), v[vb + 10u], acc[10u]); }
+if 11u < DV { acc[11u] = fma(vec4<f32>(pw), v[vb + 11u], acc[11u]); }
+if 12u < DV { acc[12u] = fma(vec4<f32>(pw), v[vb + 12u], acc[12u]); }
+if 13u < DV { acc[13u] = fma(vec4<f32>(pw), v[vb + 13u], acc[13u]); }
+if 14u < DV { acc[14u] = fma(vec4<f32>(pw), v[vb + 14u], acc[14u]); }
+if 15u < DV { acc[15u] = fma(vec4<f32>(pw), v[vb + 15u], acc[15u]); }
         }
 {
             let p = exp(s[5u] - mb);
             l += p;
+            // The denominator sums the undropped p; only the weighted sum sees the mask.
+            var pw = p;
+            if DROPOUT { pw = select(0.0, p, kept(stream, mrow + j0 + 5u)); }
             let jc = min(j0 + 5u, Tk - 1u);
             let vb = (b * Tkmax + jc) * C4 + h * DV;
-            if 0u < DV { acc[0u] = fma(vec4<f32>(p), v[vb + 0u], acc[0u]); }
-if 1u < DV { acc[1u] = fma(vec4<f32>(p), v[vb + 1u], acc[1u]); }
-if 2u < DV { acc[2u] = fma(vec4<f32>(p), v[vb + 2u], acc[2u]); }
-if 3u < DV { acc[3u] = fma(vec4<f32>(p), v[vb + 3u], acc[3u]); }
-if 4u < DV { acc[4u] = fma(vec4<f32>(p), v[vb + 4u], acc[4u]); }
-if 5u < DV { acc[5u] = fma(vec4<f32>(p), v[vb + 5u], acc[5u]); }
-if 6u < DV { acc[6u] = fma(vec4<f32>(p), v[vb + 6u], acc[6u]); }
-if 7u < DV { acc[7u] = fma(vec4<f32>(p), v[vb + 7u], acc[7u]); }
-if 8u < DV { acc[8u] = fma(vec4<f32>(p), v[vb + 8u], acc[8u]); }
-if 9u < DV { acc[9u] = fma(vec4<f32>(p), v[vb + 9u], acc[9u]); }
-if 10u < DV { acc[10u] = fma(vec4<f32>(p), v[vb + 10u], acc[10u]); }
-if 11u < DV { acc[11u] = fma(vec4<f32>(p), v[vb + 11u], acc[11u]); }
-if 12u < DV { acc[12u] = fma(vec4<f32>(p), v[vb + 12u], acc[12u]); }
-if 13u < DV { acc[13u] = fma(vec4<f32>(p), v[vb + 13u], acc[13u]); }
-if 14u < DV { acc[14u] = fma(vec4<f32>(p), v[vb + 14u], acc[14u]); }
-if 15u < DV { acc[15u] = fma(vec4<f32>(p), v[vb + 15u], acc[15u]); }
+            if 0u < DV { acc[0u] = fma(vec4<f32>(pw), v[vb + 0u], acc[0u]); }
+if 1u < DV { acc[1u] = fma(vec4<f32>(pw), v[vb + 1u], acc[1u]); }
+if 2u < DV { acc[2u] = fma(vec4<f32>(pw), v[vb + 2u], acc[2u]); }
+if 3u < DV { acc[3u] = fma(vec4<f32>(pw), v[vb + 3u], acc[3u]); }
+if 4u < DV { acc[4u] = fma(vec4<f32>(pw), v[vb + 4u], acc[4u]); }
+if 5u < DV { acc[5u] = fma(vec4<f32>(pw), v[vb + 5u], acc[5u]); }
+if 6u < DV { acc[6u] = fma(vec4<f32>(pw), v[vb + 6u], acc[6u]); }
+if 7u < DV { acc[7u] = fma(vec4<f32>(pw), v[vb + 7u], acc[7u]); }
+if 8u < DV { acc[8u] = fma(vec4<f32>(pw), v[vb + 8u], acc[8u]); }
+if 9u < DV { acc[9u] = fma(vec4<f32>(pw), v[vb + 9u], acc[9u]); }
+if 10u < DV { acc[10u] = fma(vec4<f32>(pw), v[vb + 10u], acc[10u]); }
+if 11u < DV { acc[11u] = fma(vec4<f32>(pw), v[vb + 11u], acc[11u]); }
+if 12u < DV { acc[12u] = fma(vec4<f32>(pw), v[vb + 12u], acc[12u]); }
+if 13u < DV { acc[13u] = fma(vec4<f32>(pw), v[vb + 13u], acc[13u]); }
+if 14u < DV { acc[14u] = fma(vec4<f32>(pw), v[vb + 14u], acc[14u]); }
+if 15u < DV { acc[15u] = fma(vec4<f32>(pw), v[vb + 15u], acc[15u]); }
         }
 {
             let p = exp(s[6u] - mb);
             l += p;
+            // The denominator sums the undropped p; only the weighted sum sees the mask.
+            var pw = p;
+            if DROPOUT { pw = select(0.0, p, kept(stream, mrow + j0 + 6u)); }
             let jc = min(j0 + 6u, Tk - 1u);
             let vb = (b * Tkmax + jc) * C4 + h * DV;
-            if 0u < DV { acc[0u] = fma(vec4<f32>(p), v[vb + 0u], acc[0u]); }
-if 1u < DV { acc[1u] = fma(vec4<f32>(p), v[vb + 1u], acc[1u]); }
-if 2u < DV { acc[2u] = fma(vec4<f32>(p), v[vb + 2u], acc[2u]); }
-if 3u < DV { acc[3u] = fma(vec4<f32>(p), v[vb + 3u], acc[3u]); }
-if 4u < DV { acc[4u] = fma(vec4<f32>(p), v[vb + 4u], acc[4u]); }
-if 5u < DV { acc[5u] = fma(vec4<f32>(p), v[vb + 5u], acc[5u]); }
-if 6u < DV { acc[6u] = fma(vec4<f32>(p), v[vb + 6u], acc[6u]); }
-if 7u < DV { acc[7u] = fma(vec4<f32>(p), v[vb + 7u], acc[7u]); }
-if 8u < DV { acc[8u] = fma(vec4<f32>(p), v[vb + 8u], acc[8u]); }
-if 9u < DV { acc[9u] = fma(vec4<f32>(p), v[vb + 9u], acc[9u]); }
-if 10u < DV { acc[10u] = fma(vec4<f32>(p), v[vb + 10u], acc[10u]); }
-if 11u < DV { acc[11u] = fma(vec4<f32>(p), v[vb + 11u], acc[11u]); }
-if 12u < DV { acc[12u] = fma(vec4<f32>(p), v[vb + 12u], acc[12u]); }
-if 13u < DV { acc[13u] = fma(vec4<f32>(p), v[vb + 13u], acc[13u]); }
-if 14u < DV { acc[14u] = fma(vec4<f32>(p), v[vb + 14u], acc[14u]); }
-if 15u < DV { acc[15u] = fma(vec4<f32>(p), v[vb + 15u], acc[15u]); }
+            if 0u < DV { acc[0u] = fma(vec4<f32>(pw), v[vb + 0u], acc[0u]); }
+if 1u < DV { acc[1u] = fma(vec4<f32>(pw), v[vb + 1u], acc[1u]); }
+if 2u < DV { acc[2u] = fma(vec4<f32>(pw), v[vb + 2u], acc[2u]); }
+if 3u < DV { acc[3u] = fma(vec4<f32>(pw), v[vb + 3u], acc[3u]); }
+if 4u < DV { acc[4u] = fma(vec4<f32>(pw), v[vb + 4u], acc[4u]); }
+if 5u < DV { acc[5u] = fma(vec4<f32>(pw), v[vb + 5u], acc[5u]); }
+if 6u < DV { acc[6u] = fma(vec4<f32>(pw), v[vb + 6u], acc[6u]); }
+if 7u < DV { acc[7u] = fma(vec4<f32>(pw), v[vb + 7u], acc[7u]); }
+if 8u < DV { acc[8u] = fma(vec4<f32>(pw), v[vb + 8u], acc[8u]); }
+if 9u < DV { acc[9u] = fma(vec4<f32>(pw), v[vb + 9u], acc[9u]); }
+if 10u < DV { acc[10u] = fma(vec4<f32>(pw), v[vb + 10u], acc[10u]); }
+if 11u < DV { acc[11u] = fma(vec4<f32>(pw), v[vb + 11u], acc[11u]); }
+if 12u < DV { acc[12u] = fma(vec4<f32>(pw), v[vb + 12u], acc[12u]); }
+if 13u < DV { acc[13u] = fma(vec4<f32>(pw), v[vb + 13u], acc[13u]); }
+if 14u < DV { acc[14u] = fma(vec4<f32>(pw), v[vb + 14u], acc[14u]); }
+if 15u < DV { acc[15u] = fma(vec4<f32>(pw), v[vb + 15u], acc[15u]); }
         }
 {
             let p = exp(s[7u] - mb);
             l += p;
+            // The denominator sums the undropped p; only the weighted sum sees the mask.
+            var pw = p;
+            if DROPOUT { pw = select(0.0, p, kept(stream, mrow + j0 + 7u)); }
             let jc = min(j0 + 7u, Tk - 1u);
             let vb = (b * Tkmax + jc) * C4 + h * DV;
-            if 0u < DV { acc[0u] = fma(vec4<f32>(p), v[vb + 0u], acc[0u]); }
-if 1u < DV { acc[1u] = fma(vec4<f32>(p), v[vb + 1u], acc[1u]); }
-if 2u < DV { acc[2u] = fma(vec4<f32>(p), v[vb + 2u], acc[2u]); }
-if 3u < DV { acc[3u] = fma(vec4<f32>(p), v[vb + 3u], acc[3u]); }
-if 4u < DV { acc[4u] = fma(vec4<f32>(p), v[vb + 4u], acc[4u]); }
-if 5u < DV { acc[5u] = fma(vec4<f32>(p), v[vb + 5u], acc[5u]); }
-if 6u < DV { acc[6u] = fma(vec4<f32>(p), v[vb + 6u], acc[6u]); }
-if 7u < DV { acc[7u] = fma(vec4<f32>(p), v[vb + 7u], acc[7u]); }
-if 8u < DV { acc[8u] = fma(vec4<f32>(p), v[vb + 8u], acc[8u]); }
-if 9u < DV { acc[9u] = fma(vec4<f32>(p), v[vb + 9u], acc[9u]); }
-if 10u < DV { acc[10u] = fma(vec4<f32>(p), v[vb + 10u], acc[10u]); }
-if 11u < DV { acc[11u] = fma(vec4<f32>(p), v[vb + 11u], acc[11u]); }
-if 12u < DV { acc[12u] = fma(vec4<f32>(p), v[vb + 12u], acc[12u]); }
-if 13u < DV { acc[13u] = fma(vec4<f32>(p), v[vb + 13u], acc[13u]); }
-if 14u < DV { acc[14u] = fma(vec4<f32>(p), v[vb + 14u], acc[14u]); }
-if 15u < DV { acc[15u] = fma(vec4<f32>(p), v[vb + 15u], acc[15u]); }
+            if 0u < DV { acc[0u] = fma(vec4<f32>(pw), v[vb + 0u], acc[0u]); }
+if 1u < DV { acc[1u] = fma(vec4<f32>(pw), v[vb + 1u], acc[1u]); }
+if 2u < DV { acc[2u] = fma(vec4<f32>(pw), v[vb + 2u], acc[2u]); }
+if 3u < DV { acc[3u] = fma(vec4<f32>(pw), v[vb + 3u], acc[3u]); }
+if 4u < DV { acc[4u] = fma(vec4<f32>(pw), v[vb + 4u], acc[4u]); }
+if 5u < DV { acc[5u] = fma(vec4<f32>(pw), v[vb + 5u], acc[5u]); }
+if 6u < DV { acc[6u] = fma(vec4<f32>(pw), v[vb + 6u], acc[6u]); }
+if 7u < DV { acc[7u] = fma(vec4<f32>(pw), v[vb + 7u], acc[7u]); }
+if 8u < DV { acc[8u] = fma(vec4<f32>(pw), v[vb + 8u], acc[8u]); }
+if 9u < DV { acc[9u] = fma(vec4<f32>(pw), v[vb + 9u], acc[9u]); }
+if 10u < DV { acc[10u] = fma(vec4<f32>(pw), v[vb + 10u], acc[10u]); }
+if 11u < DV { acc[11u] = fma(vec4<f32>(pw), v[vb + 11u], acc[11u]); }
+if 12u < DV { acc[12u] = fma(vec4<f32>(pw), v[vb + 12u], acc[12u]); }
+if 13u < DV { acc[13u] = fma(vec4<f32>(pw), v[vb + 13u], acc[13u]); }
+if 14u < DV { acc[14u] = fma(vec4<f32>(pw), v[vb + 14u], acc[14u]); }
+if 15u < DV { acc[15u] = fma(vec4<f32>(pw), v[vb + 15u], acc[15u]); }
         }
         m = mb;
     }
     if i < Tq {
-        let inv = select(0.0, 1.0 / l, l > 0.0);
+        var inv = select(0.0, 1.0 / l, l > 0.0);
+        if DROPOUT { inv *= prmf(8u); }
         if 0u < DV { o[qbase + 0u] = acc[0u] * inv; }
 if 1u < DV { o[qbase + 1u] = acc[1u] * inv; }
 if 2u < DV { o[qbase + 2u] = acc[2u] * inv; }
@@ -706,6 +752,9 @@ if 15u < DV {
     if SEGMENTED { si = seg[b * Tq + ic]; }
     var kend = Tk;
     if CAUSAL { kend = min(Tk, i0 + WG); }
+    var stream = 0u;
+    if DROPOUT { stream = drop_stream(); }
+    let mrow = (bh * Tq + ic) * Tk;
     for (var j = 0u; j < kend; j++) {
         let kb = (b * Tk + j) * C4 + h * DV;
         var a = vec4<f32>(0.0);
@@ -778,7 +827,9 @@ if 15u < DV {
         if CAUSAL { ok = j <= ic; }
         if SEGMENTED { ok = ok && seg[b * Tk + j] == si; }
         let p = select(0.0, exp(hsum(a) - L), ok);
-        let ds = p * (hsum(e) - D);
+        var dp = hsum(e);
+        if DROPOUT { dp = select(0.0, dp * prmf(8u), kept(stream, mrow + j)); }
+        let ds = p * (dp - D);
         if 0u < DV { acc[0u] = fma(vec4<f32>(ds), k[kb + 0u], acc[0u]); }
 if 1u < DV { acc[1u] = fma(vec4<f32>(ds), k[kb + 1u], acc[1u]); }
 if 2u < DV { acc[2u] = fma(vec4<f32>(ds), k[kb + 2u], acc[2u]); }
@@ -937,6 +988,8 @@ if 15u < DV {
     if SEGMENTED { sj = seg[b * Tk + jc]; }
     var istart = 0u;
     if CAUSAL { istart = j0; }
+    var stream = 0u;
+    if DROPOUT { stream = drop_stream(); }
     for (var i = istart; i < Tq; i++) {
         let qb = (b * Tq + i) * C4 + h * DV;
         let r = bh * Tq + i;
@@ -1010,69 +1063,76 @@ if 15u < DV {
         if CAUSAL { ok = jc <= i; }
         if SEGMENTED { ok = ok && seg[b * Tq + i] == sj; }
         let p = select(0.0, exp(hsum(a) - lse_in[r]), ok);
-        let ds = p * (hsum(e) - delta_in[r]);
+        var dp = hsum(e);
+        var pw = p;
+        if DROPOUT {
+            let keep = kept(stream, r * Tk + jc);
+            dp = select(0.0, dp * prmf(8u), keep);
+            pw = select(0.0, p * prmf(8u), keep);
+        }
+        let ds = p * (dp - delta_in[r]);
         if 0u < DV {
-            av[0u] = fma(vec4<f32>(p), d_o[qb + 0u], av[0u]);
+            av[0u] = fma(vec4<f32>(pw), d_o[qb + 0u], av[0u]);
             ak[0u] = fma(vec4<f32>(ds), q[qb + 0u], ak[0u]);
         }
 if 1u < DV {
-            av[1u] = fma(vec4<f32>(p), d_o[qb + 1u], av[1u]);
+            av[1u] = fma(vec4<f32>(pw), d_o[qb + 1u], av[1u]);
             ak[1u] = fma(vec4<f32>(ds), q[qb + 1u], ak[1u]);
         }
 if 2u < DV {
-            av[2u] = fma(vec4<f32>(p), d_o[qb + 2u], av[2u]);
+            av[2u] = fma(vec4<f32>(pw), d_o[qb + 2u], av[2u]);
             ak[2u] = fma(vec4<f32>(ds), q[qb + 2u], ak[2u]);
         }
 if 3u < DV {
-            av[3u] = fma(vec4<f32>(p), d_o[qb + 3u], av[3u]);
+            av[3u] = fma(vec4<f32>(pw), d_o[qb + 3u], av[3u]);
             ak[3u] = fma(vec4<f32>(ds), q[qb + 3u], ak[3u]);
         }
 if 4u < DV {
-            av[4u] = fma(vec4<f32>(p), d_o[qb + 4u], av[4u]);
+            av[4u] = fma(vec4<f32>(pw), d_o[qb + 4u], av[4u]);
             ak[4u] = fma(vec4<f32>(ds), q[qb + 4u], ak[4u]);
         }
 if 5u < DV {
-            av[5u] = fma(vec4<f32>(p), d_o[qb + 5u], av[5u]);
+            av[5u] = fma(vec4<f32>(pw), d_o[qb + 5u], av[5u]);
             ak[5u] = fma(vec4<f32>(ds), q[qb + 5u], ak[5u]);
         }
 if 6u < DV {
-            av[6u] = fma(vec4<f32>(p), d_o[qb + 6u], av[6u]);
+            av[6u] = fma(vec4<f32>(pw), d_o[qb + 6u], av[6u]);
             ak[6u] = fma(vec4<f32>(ds), q[qb + 6u], ak[6u]);
         }
 if 7u < DV {
-            av[7u] = fma(vec4<f32>(p), d_o[qb + 7u], av[7u]);
+            av[7u] = fma(vec4<f32>(pw), d_o[qb + 7u], av[7u]);
             ak[7u] = fma(vec4<f32>(ds), q[qb + 7u], ak[7u]);
         }
 if 8u < DV {
-            av[8u] = fma(vec4<f32>(p), d_o[qb + 8u], av[8u]);
+            av[8u] = fma(vec4<f32>(pw), d_o[qb + 8u], av[8u]);
             ak[8u] = fma(vec4<f32>(ds), q[qb + 8u], ak[8u]);
         }
 if 9u < DV {
-            av[9u] = fma(vec4<f32>(p), d_o[qb + 9u], av[9u]);
+            av[9u] = fma(vec4<f32>(pw), d_o[qb + 9u], av[9u]);
             ak[9u] = fma(vec4<f32>(ds), q[qb + 9u], ak[9u]);
         }
 if 10u < DV {
-            av[10u] = fma(vec4<f32>(p), d_o[qb + 10u], av[10u]);
+            av[10u] = fma(vec4<f32>(pw), d_o[qb + 10u], av[10u]);
             ak[10u] = fma(vec4<f32>(ds), q[qb + 10u], ak[10u]);
         }
 if 11u < DV {
-            av[11u] = fma(vec4<f32>(p), d_o[qb + 11u], av[11u]);
+            av[11u] = fma(vec4<f32>(pw), d_o[qb + 11u], av[11u]);
             ak[11u] = fma(vec4<f32>(ds), q[qb + 11u], ak[11u]);
         }
 if 12u < DV {
-            av[12u] = fma(vec4<f32>(p), d_o[qb + 12u], av[12u]);
+            av[12u] = fma(vec4<f32>(pw), d_o[qb + 12u], av[12u]);
             ak[12u] = fma(vec4<f32>(ds), q[qb + 12u], ak[12u]);
         }
 if 13u < DV {
-            av[13u] = fma(vec4<f32>(p), d_o[qb + 13u], av[13u]);
+            av[13u] = fma(vec4<f32>(pw), d_o[qb + 13u], av[13u]);
             ak[13u] = fma(vec4<f32>(ds), q[qb + 13u], ak[13u]);
         }
 if 14u < DV {
-            av[14u] = fma(vec4<f32>(p), d_o[qb + 14u], av[14u]);
+            av[14u] = fma(vec4<f32>(pw), d_o[qb + 14u], av[14u]);
             ak[14u] = fma(vec4<f32>(ds), q[qb + 14u], ak[14u]);
         }
 if 15u < DV {
-            av[15u] = fma(vec4<f32>(p), d_o[qb + 15u], av[15u]);
+            av[15u] = fma(vec4<f32>(pw), d_o[qb + 15u], av[15u]);
             ak[15u] = fma(vec4<f32>(ds), q[qb + 15u], ak[15u]);
         }
     }

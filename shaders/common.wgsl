@@ -31,11 +31,20 @@ fn hash_u32(x_in: u32) -> u32 {
     return x;
 }
 
-fn hash3(seed: u32, salt: u32, index: u32) -> u32 {
-    return hash_u32(hash_u32(hash_u32(seed) ^ salt) + index);
+// The (seed, salt) part of hash3, for kernels that draw many indices of one stream (hoisted out of loops).
+fn random_stream(seed: u32, salt: u32) -> u32 {
+    return hash_u32(hash_u32(seed) ^ salt);
 }
 
-// Uniform in [0, 1) with 24 random bits.
+fn hash3(seed: u32, salt: u32, index: u32) -> u32 {
+    return hash_u32(random_stream(seed, salt) + index);
+}
+
+// Uniform in [0, 1) with 24 random bits: uniform01(seed, salt, i) == uniform01_in(random_stream(seed, salt), i).
+fn uniform01_in(stream: u32, index: u32) -> f32 {
+    return f32(hash_u32(stream + index) >> 8u) * (1.0 / 16777216.0);
+}
+
 fn uniform01(seed: u32, salt: u32, index: u32) -> f32 {
-    return f32(hash3(seed, salt, index) >> 8u) * (1.0 / 16777216.0);
+    return uniform01_in(random_stream(seed, salt), index);
 }

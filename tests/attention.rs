@@ -1,5 +1,6 @@
 //! Fused attention against the f64 reference: causal self-attention (with and without segment masks),
-//! cross-attention, and KV-cache decoding step by step against full causal attention.
+//! cross-attention, dropout on the attention probabilities, and KV-cache decoding step by step against
+//! full causal attention.
 //!
 //! Shapes are awkward on purpose: T = 1, primes (13, 37), T above a workgroup (8 queries) and not a multiple
 //! of the 8-key block, T = 270 (the world model's sequence), B*H above one workgroup row, head dims 32 and 64.
@@ -9,11 +10,14 @@
 //! ~ sqrt(n) * 6e-8 per sum, ~1e-6 here), so forward uses atol 1e-4 + rtol 1e-3. Gradients chain
 //! three such sums (score, dP, dS·K) and subtract delta = rowsum(dO*O) from dP, which cancels: atol 5e-4 +
 //! rtol 2e-3 (2e-3 / 5e-3 at T = 270). Reference gradients vs central differences: 1e-5 (check_op).
+//! Dropout keeps the same tolerances: kept probabilities are scaled by 1/(1-p) <= 2, which moves values by
+//! at most 2x (well inside the slack above), and the mask itself is exact (the same f32 draw on both sides).
 
 mod common;
 use common::*;
 
-use marie::graph::{GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor};
+use marie::graph::ops::attention::{Attention, AttentionDropout};
+use marie::graph::{GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
 
 const GRAD_TOL: Tol = Tol {
     atol: 5e-4,
@@ -253,4 +257,251 @@ fn kv_ops_reference_on_random_cache() {
     check_op("kv_attention", &specs, F32_TOL, GRAD_TOL, |g, x| {
         g.kv_attention(x[0], x[1], x[2], x[3], h)
     });
+}
+
+/// The dropout seed as a check_op input: a fixed random u32 [1].
+fn seed_input() -> InputSpec {
+    fixed(&[1], Gen::Index(1 << 30))
+}
+
+#[test]
+fn causal_attention_dropout_matches_reference() {
+    // (B, T, H, Dh, p): T = 1, primes, more rows than a workgroup (8), head dims 32 and 64.
+    for (b, t, h, dh, p) in [
+        (1, 1, 1, 32, 0.5),
+        (2, 37, 2, 32, 0.1),
+        (1, 7, 1, 64, 0.5),
+        (3, 13, 4, 64, 0.1),
+    ] {
+        let mut specs = qkv(b, t, t, h * dh);
+        specs.push(seed_input());
+        check_op(
+            &format!("causal dropout {p} B{b} T{t} H{h} Dh{dh}"),
+            &specs,
+            F32_TOL,
+            GRAD_TOL,
+            |g, x| {
+                Ok(
+                    g.attention_full(x[0], x[1], x[2], h, true, None, Some((p, x[3])))?
+                        .0,
+                )
+            },
+        );
+    }
+}
+
+#[test]
+fn segmented_attention_dropout_matches_reference() {
+    for (b, t, h, dh, nseg, p) in [(2, 37, 2, 32, 3, 0.5), (1, 13, 1, 64, 5, 0.1)] {
+        let mut specs = qkv(b, t, t, h * dh);
+        specs.push(fixed(&[b, t], Gen::Index(nseg)));
+        specs.push(seed_input());
+        check_op(
+            &format!("segmented dropout {p} B{b} T{t}"),
+            &specs,
+            F32_TOL,
+            GRAD_TOL,
+            |g, x| {
+                let drop = Some((p, x[4]));
+                Ok(
+                    g.attention_full(x[0], x[1], x[2], h, true, Some(x[3]), drop)?
+                        .0,
+                )
+            },
+        );
+    }
+}
+
+#[test]
+fn cross_attention_dropout_matches_reference() {
+    // The Perceiver's shape (3 latents, 51 tokens, 8 heads of 64), one key, and an odd case.
+    for (b, nq, nk, h, dh, p) in [
+        (2, 3, 51, 8, 64, 0.1),
+        (3, 5, 1, 2, 32, 0.5),
+        (1, 11, 23, 1, 64, 0.5),
+    ] {
+        let mut specs = qkv(b, nq, nk, h * dh);
+        specs.push(seed_input());
+        check_op(
+            &format!("cross dropout {p} B{b} Nq{nq} Nk{nk} H{h}"),
+            &specs,
+            F32_TOL,
+            GRAD_TOL,
+            |g, x| {
+                Ok(
+                    g.attention_full(x[0], x[1], x[2], h, false, None, Some((p, x[3])))?
+                        .0,
+                )
+            },
+        );
+    }
+}
+
+/// Runs `o = attention(q, k, v)` on the GPU for each seed, with `v` one-hot per key within each head
+/// (key j has a 1 in column j of every head, Tk = Dh), so `o[b, i, h*Dh + j] = D[b,h,i,j] P / (1-p)` and
+/// the kept set is read off exactly: `P > 0` for every pair (random q, k give O(1) scores). Returns the
+/// masks of the two attention calls in the graph (each call draws its own salt) per seed.
+fn dropout_masks(
+    b: usize,
+    tq: usize,
+    h: usize,
+    dh: usize,
+    p: f32,
+    seeds: &[u32],
+) -> Vec<Vec<bool>> {
+    let c = h * dh;
+    let mut rng = marie::rng::Rng::new(seed(&format!("dropout mask p{p}")));
+    let q = draw(&f(&[b, tq, c], Gen::Uniform(-1.0, 1.0)), &mut rng).to_f32();
+    let k = draw(&f(&[b, dh, c], Gen::Uniform(-1.0, 1.0)), &mut rng).to_f32();
+    let v: Vec<f32> = (0..b * dh * c)
+        .map(|x| ((x / c) % dh == x % c % dh) as u8 as f32)
+        .collect();
+    let mut g = Graph::new();
+    let qt = g.input_f32("q", &[b, tq, c]).unwrap();
+    let kt = g.input_f32("k", &[b, dh, c]).unwrap();
+    let vt = g.input_f32("v", &[b, dh, c]).unwrap();
+    let st = g.input_u32("seed", &[1]).unwrap();
+    let outs: Vec<Tensor> = (0..2)
+        .map(|_| {
+            g.attention_full(qt, kt, vt, h, false, None, Some((p, st)))
+                .unwrap()
+                .0
+        })
+        .collect();
+    let exe = GpuExecutor::compile(&gpu(), &g, &ParamStore::new(), &outs).unwrap();
+    exe.set_input_f32("q", &q).unwrap();
+    exe.set_input_f32("k", &k).unwrap();
+    exe.set_input_f32("v", &v).unwrap();
+    let mut masks = vec![];
+    for &s in seeds {
+        exe.set_input_u32("seed", &[s]).unwrap();
+        exe.run().unwrap();
+        for o in exe.read(&outs).unwrap() {
+            // Reorder [B, Tq, H, Dh] to the mask's (b, h, i, j) order.
+            let mut m = vec![false; o.len()];
+            for (x, &y) in o.iter().enumerate() {
+                let (j, hh, i, bb) = (x % dh, x / dh % h, x / c % tq, x / (c * tq));
+                m[((bb * h + hh) * tq + i) * dh + j] = y != 0.0;
+            }
+            masks.push(m);
+        }
+    }
+    masks
+}
+
+#[test]
+fn attention_dropout_mask_is_the_hash_and_keeps_one_minus_p() {
+    // 8 x 4 heads x 300 queries x 64 keys = 614400 mask elements per call.
+    let (b, tq, h, dh) = (8, 300, 4, 64);
+    for p in [0.1f32, 0.5] {
+        let seeds = [7u32, 7, 8];
+        let m = dropout_masks(b, tq, h, dh, p, &seeds);
+        let n = m[0].len() as f64;
+        // Same seed: the same masks (and the same outputs); the two calls have different salts.
+        assert_eq!(m[0], m[2], "p {p}: the same seed gave different masks");
+        assert_eq!(m[1], m[3], "p {p}: the same seed gave different masks");
+        for (x, y, what) in [(0, 1, "two calls in one graph"), (0, 4, "seeds 7 and 8")] {
+            // Independent masks agree on a fraction (1-p)^2 + p^2 of the elements.
+            let agree = m[x].iter().zip(&m[y]).filter(|(a, b)| a == b).count() as f64 / n;
+            let want = (1.0 - p as f64).powi(2) + (p as f64).powi(2);
+            assert!(
+                (agree - want).abs() < 0.01,
+                "p {p}: {what} agree on {agree}, independent masks would on {want}"
+            );
+        }
+        // The first call's mask is exactly the host draw the reference uses (salt of the first call).
+        let salt = Graph::new().fresh_salt();
+        for (x, &kept) in m[0].iter().enumerate() {
+            let want = marie::graph::ops::elementwise::uniform01(7, salt, x as u32) >= p;
+            assert_eq!(
+                kept, want,
+                "p {p}: mask element {x} differs from the host hash"
+            );
+        }
+        // Keep rate: binomial, sd sqrt(p(1-p)/n) <= 6.4e-4 here; 5 sd.
+        let kept = m[0].iter().filter(|&&x| x).count() as f64 / n;
+        let sd = (p as f64 * (1.0 - p as f64) / n).sqrt();
+        assert!(
+            (kept - (1.0 - p as f64)).abs() < 5.0 * sd,
+            "p {p}: keep rate {kept}, want {} +- {}",
+            1.0 - p,
+            5.0 * sd
+        );
+    }
+}
+
+#[test]
+fn attention_dropout_p0_is_bitwise_the_plain_kernel() {
+    // The dropout kernels with p = 0 keep everything and scale by 1: outputs and gradients must be the
+    // plain kernels' bit for bit (same arithmetic order), for causal + segments and for cross-attention.
+    for (causal, b, tq, tk, h, dh) in [(true, 2, 37, 37, 2, 32), (false, 3, 5, 23, 2, 64)] {
+        let c = h * dh;
+        let mut rng = marie::rng::Rng::new(seed(&format!("dropout p0 causal {causal}")));
+        let data = [tq, tk, tk, tq]
+            .map(|t| draw(&f(&[b, t, c], Gen::Uniform(-1.0, 1.0)), &mut rng).to_f32());
+        let segs: Vec<u32> = (0..b * tq).map(|_| rng.below(3) as u32).collect();
+        let mut g = Graph::new();
+        let q = g.input_f32("q", &[b, tq, c]).unwrap();
+        let k = g.input_f32("k", &[b, tk, c]).unwrap();
+        let v = g.input_f32("v", &[b, tk, c]).unwrap();
+        let w = g.input_f32("w", &[b, tq, c]).unwrap();
+        let seed_t = g.constant_u32(&[1], &[12345]).unwrap();
+        let mut ins = vec![q, k, v];
+        if causal {
+            ins.push(g.constant_u32(&[b, tq], &segs).unwrap());
+        }
+        let mut wanted = vec![];
+        for dropout in [None, Some(AttentionDropout { p: 0.0, salt: 99 })] {
+            let op = Attention {
+                heads: h,
+                causal,
+                segmented: causal,
+                scale: None,
+                dropout,
+            };
+            let mut op_ins = ins.clone();
+            op_ins.extend(dropout.map(|_| seed_t));
+            let o = g.apply(op, &op_ins).unwrap()[0];
+            let ow = g.mul(o, w).unwrap();
+            let loss = g.sum_all(ow).unwrap();
+            wanted.push(o);
+            wanted.extend(g.backward(loss, &[q, k, v]).unwrap());
+        }
+        let exe = GpuExecutor::compile(&gpu(), &g, &ParamStore::new(), &wanted).unwrap();
+        for (name, x) in ["q", "k", "v", "w"].iter().zip(&data) {
+            exe.set_input_f32(name, x).unwrap();
+        }
+        exe.run().unwrap();
+        let out = exe.read(&wanted).unwrap();
+        for (x, what) in ["o", "dq", "dk", "dv"].iter().enumerate() {
+            let (plain, dropped) = (&out[x], &out[4 + x]);
+            assert!(plain.iter().any(|&y| y != 0.0), "{what} is all zeros");
+            let same = plain
+                .iter()
+                .zip(dropped)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(
+                same,
+                "causal {causal}: {what} with p = 0 differs from the plain kernel"
+            );
+        }
+    }
+}
+
+#[test]
+fn attention_dropout_errors_are_reported() {
+    let mut g = Graph::new();
+    let q = g.input_f32("q", &[2, 5, 64]).unwrap();
+    let seed = g.input_u32("seed", &[1]).unwrap();
+    let e = g
+        .attention_full(q, q, q, 2, true, None, Some((1.0, seed)))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("dropout p must be in [0, 1)"), "{e}");
+    let bad_seed = g.input_f32("bad_seed", &[1]).unwrap();
+    let e = g
+        .attention_full(q, q, q, 2, true, None, Some((0.1, bad_seed)))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("dropout seed must be a u32 [1]"), "{e}");
 }

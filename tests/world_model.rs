@@ -76,8 +76,9 @@ fn world_model_losses_match_reference_for_every_aggregation() {
     };
     // (aggregation, reward loss, action tokens per agent D, avail head, centralized): D > 1 is the binned
     // continuous layout [o_1..o_K, a_1..a_D, e], with and without the avail head (MaMuJoCo trains without
-    // it); centralized is the joint-sequence ablation.
-    for (agg, rl, dims, predict_avail, centralized) in [
+    // it); centralized is the joint-sequence ablation. Every other case trains with dropout 0.1 (embedding,
+    // attention probabilities, residual, Perceiver), the GPU drawing the reference's masks.
+    for (case_index, (agg, rl, dims, predict_avail, centralized)) in [
         (Aggregation::Perceiver, None, 1, true, false),
         (Aggregation::SelfAttention, None, 1, true, false),
         (Aggregation::None, None, 1, true, false),
@@ -86,7 +87,10 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         (Aggregation::SelfAttention, None, 2, true, false),
         (Aggregation::None, None, 1, true, true),
         (Aggregation::None, Some(hl), 2, true, true),
-    ] {
+    ]
+    .into_iter()
+    .enumerate()
+    {
         let mut d = tiny_dims(agg);
         if let Some(rl) = rl {
             d.reward_loss = rl;
@@ -94,7 +98,12 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         d.action_dims = dims;
         d.predict_avail = predict_avail;
         d.centralized = centralized;
-        let case = format!("{agg:?} D={dims} avail head {predict_avail} centralized {centralized}");
+        let dropout = if case_index % 2 == 1 { 0.1 } else { 0.0 };
+        d.dropout = dropout;
+        d.perceiver_dropout = dropout;
+        let case = format!(
+            "{agg:?} D={dims} avail head {predict_avail} centralized {centralized} dropout {dropout}"
+        );
         let seqs = d.sequences();
         let (b, n, l, k, a) = (2usize, d.n_agents, 4usize, d.tokens, d.n_actions);
         let mut rng = Rng::new(seed("wm-losses"));
@@ -113,7 +122,11 @@ fn world_model_losses_match_reference_for_every_aggregation() {
             next_valid: g.input_f32("next_valid", &[b, l]).unwrap(),
             segments: g.input("segments", &[b * seqs, t], DType::U32).unwrap(),
         };
-        let losses = dynm.losses(&mut g, &store, &inp, Dropout::OFF).unwrap();
+        let drop = Dropout {
+            p: dropout,
+            seed: Some(g.constant_u32(&[1], &[rng.below(1 << 30) as u32]).unwrap()),
+        };
+        let losses = dynm.losses(&mut g, &store, &inp, drop).unwrap();
         let params = marie::nn::param_values(&mut g, &store, &store.weights());
         let grads = g.backward(losses.total, &params).unwrap();
         // Episode 0 ends at step 1 in the first window; the second window is one episode with a padded last step.

@@ -259,13 +259,34 @@ fn plain(graph: Graph, outputs: Vec<Tensor>, shape: String, variant: &str) -> Gr
 
 /// Attention, layer norm, softmax-CE, VQ, sampling and PPO at MARIE's shapes (N = 3 agents).
 ///
-/// (fused, backward, label) of the attention cases: the fused kernels against their composition.
-const ATTENTION_VARIANTS: [(bool, bool, &str); 4] = [
-    (true, false, "fused fwd"),
-    (true, true, "fused fwd+bwd"),
-    (false, false, "unfused fwd"),
-    (false, true, "unfused fwd+bwd"),
+/// (fused, backward, attention-probability dropout, label) of the attention cases: the fused kernels
+/// (plain, and with the training dropout of 0.1) against their composition.
+const ATTENTION_VARIANTS: [(bool, bool, Option<f32>, &str); 6] = [
+    (true, false, None, "fused fwd"),
+    (true, true, None, "fused fwd+bwd"),
+    (true, false, Some(0.1), "fused fwd dropout 0.1"),
+    (true, true, Some(0.1), "fused fwd+bwd dropout 0.1"),
+    (false, false, None, "unfused fwd"),
+    (false, true, None, "unfused fwd+bwd"),
 ];
+
+/// The fused attention with an optional dropout (seed a constant: every run draws the same mask).
+fn fused_attention(
+    g: &mut Graph,
+    x: &[Tensor],
+    heads: usize,
+    causal: bool,
+    dropout: Option<f32>,
+) -> crate::graph::Result<Tensor> {
+    let dropout = match dropout {
+        Some(p) => Some((p, g.constant_u32(&[1], &[1])?)),
+        None => None,
+    };
+    Ok(
+        g.attention_full(x[0], x[1], x[2], heads, causal, None, dropout)?
+            .0,
+    )
+}
 
 /// Attention composed from graph ops on `[B*H, T, Dh]` inputs `x = [q, k, v]`, with an optional additive
 /// `[T, T]` mask: the baseline the fused kernels are measured against.
@@ -295,7 +316,7 @@ fn graph_cases() -> Vec<BenchCase> {
     let c = h * dh;
     let bseq = 30;
     let pairs = (bseq * h * t * (t + 1) / 2) as f64;
-    for (fused, backward, variant) in ATTENTION_VARIANTS {
+    for (fused, backward, dropout, variant) in ATTENTION_VARIANTS {
         v.push(graph_case(
             "attention",
             &format!("attn.causal self-attention {variant}"),
@@ -308,7 +329,7 @@ fn graph_cases() -> Vec<BenchCase> {
                     fwd_or_bwd(
                         &[("q", s.clone()), ("k", s.clone()), ("v", s)],
                         backward,
-                        |g, x| g.causal_attention(x[0], x[1], x[2], h, None),
+                        |g, x| fused_attention(g, x, h, true, dropout),
                     )?
                 } else {
                     // On [B*H, T, Dh], already split into heads (the transposes are not counted).
@@ -333,7 +354,7 @@ fn graph_cases() -> Vec<BenchCase> {
     // 30 of the 90 sequences per graph: all 90 (1350 x 51 x 512 floats of K) exceed a 128 MiB binding.
     let (bp, nq, nk, hp) = (30 * 15, 3usize, 51usize, 8usize);
     let cp = hp * dh;
-    for (fused, backward, variant) in ATTENTION_VARIANTS {
+    for (fused, backward, dropout, variant) in ATTENTION_VARIANTS {
         v.push(graph_case(
             "attention",
             &format!("attn.cross perceiver {variant}"),
@@ -343,7 +364,7 @@ fn graph_cases() -> Vec<BenchCase> {
                     fwd_or_bwd(
                         &[("q", sq), ("k", sk.clone()), ("v", sk)],
                         backward,
-                        |g, x| g.cross_attention(x[0], x[1], x[2], hp),
+                        |g, x| fused_attention(g, x, hp, false, dropout),
                     )?
                 } else {
                     let (sq, sk) = (vec![bp * hp, nq, dh], vec![bp * hp, nk, dh]);

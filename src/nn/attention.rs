@@ -4,6 +4,7 @@
 //! `attend` is the one place that turns projected q, k, v into attention outputs, so a fused kernel can
 //! replace the composition here without touching the layers.
 
+use super::blocks::Dropout;
 use super::{Linear, LinearInit};
 use crate::graph::params::ParamStore;
 use crate::graph::{Graph, Result, Tensor};
@@ -17,17 +18,19 @@ pub struct AttendOpts {
     pub causal: bool,
     /// `u32 [B, T]` segment ids: with `causal`, tokens see only their own segment (episode).
     pub seg: Option<Tensor>,
+    /// Dropout on the attention probabilities (minGPT's `attn_pdrop`); `Dropout::OFF` for inference.
+    pub drop: Dropout,
 }
 
-/// `softmax(q k^T / sqrt(dh) [masked]) v` per head with the fused kernels; q `[B, Tq, H*dh]`, k and v
-/// `[B, Tk, H*dh]`. (The kernels have no dropout on attention probabilities; residual dropout remains.)
+/// `dropout(softmax(q k^T / sqrt(dh) [masked])) v` per head with the fused kernels; q `[B, Tq, H*dh]`,
+/// k and v `[B, Tk, H*dh]`. The kernels drop probabilities with a mask regenerated from the seed in the
+/// backward (no T x T matrix); with `Dropout::OFF` (or p = 0) they are the plain kernels.
 pub fn attend(g: &mut Graph, q: Tensor, k: Tensor, v: Tensor, o: AttendOpts) -> Result<Tensor> {
     dims3(g, q)?;
-    if o.causal {
-        g.causal_attention(q, k, v, o.heads, o.seg)
-    } else {
-        g.cross_attention(q, k, v, o.heads)
-    }
+    let dropout = o.drop.seed.map(|seed| (o.drop.p, seed));
+    let seg = if o.causal { o.seg } else { None };
+    Ok(g.attention_full(q, k, v, o.heads, o.causal, seg, dropout)?
+        .0)
 }
 
 fn dims3(g: &Graph, x: Tensor) -> Result<(usize, usize, usize)> {
@@ -79,7 +82,8 @@ impl SelfAttention {
         })
     }
 
-    /// Self-attention over `x [B, T, C]`: causal (optionally within segments `seg u32 [B, T]`) or full.
+    /// Self-attention over `x [B, T, C]`: causal (optionally within segments `seg u32 [B, T]`) or full;
+    /// `drop` acts on the attention probabilities.
     pub fn forward(
         &self,
         g: &mut Graph,
@@ -87,6 +91,7 @@ impl SelfAttention {
         x: Tensor,
         causal: bool,
         seg: Option<Tensor>,
+        drop: Dropout,
     ) -> Result<Tensor> {
         let c = self.qkv.in_dim;
         let qkv = self.qkv.forward(g, store, x)?;
@@ -102,6 +107,7 @@ impl SelfAttention {
                 heads: self.heads,
                 causal,
                 seg,
+                drop,
             },
         )?;
         self.proj.forward(g, store, y)
@@ -166,12 +172,14 @@ impl CrossAttention {
         })
     }
 
+    /// Queries from `x`, keys and values from `ctx`; `drop` acts on the attention probabilities.
     pub fn forward(
         &self,
         g: &mut Graph,
         store: &ParamStore,
         x: Tensor,
         ctx: Tensor,
+        drop: Dropout,
     ) -> Result<Tensor> {
         let q = self.to_q.forward(g, store, x)?;
         let kv = self.to_kv.forward(g, store, ctx)?;
@@ -186,6 +194,7 @@ impl CrossAttention {
                 heads: self.heads,
                 causal: false,
                 seg: None,
+                drop,
             },
         )?;
         self.to_out.forward(g, store, y)

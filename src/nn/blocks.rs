@@ -25,7 +25,8 @@ impl Dropout {
     }
 }
 
-/// GPT-2 block: `x + attn(ln1 x)`, then `x + mlp(ln2 x)`, GELU MLP of 4x width.
+/// GPT-2 block: `x + attn(ln1 x)`, then `x + mlp(ln2 x)`, GELU MLP of 4x width; `drop` acts on the
+/// attention probabilities and on both residual branches (minGPT's attn_pdrop and resid_pdrop).
 #[derive(Clone, Debug)]
 pub struct GptBlock {
     pub ln1: LayerNorm,
@@ -68,7 +69,7 @@ impl GptBlock {
         drop: Dropout,
     ) -> Result<Tensor> {
         let h = self.ln1.forward(g, store, x)?;
-        let a = self.attn.forward(g, store, h, true, seg)?;
+        let a = self.attn.forward(g, store, h, true, seg, drop)?;
         let a = drop.apply(g, a)?;
         let x = g.add(x, a)?;
         let h = self.ln2.forward(g, store, x)?;
@@ -257,7 +258,7 @@ impl CrossBlock {
     ) -> Result<Tensor> {
         let q = self.ln_q.forward(g, store, x)?;
         let c = self.ln_ctx.forward(g, store, ctx)?;
-        let a = self.attn.forward(g, store, q, c)?;
+        let a = self.attn.forward(g, store, q, c, drop)?;
         let x = g.add(x, a)?;
         let f = self.ff.forward(g, store, x, drop)?;
         g.add(x, f)
@@ -315,7 +316,7 @@ impl LatentBlock {
         drop: Dropout,
     ) -> Result<Tensor> {
         let h = self.ln.forward(g, store, x)?;
-        let a = self.attn.forward(g, store, h, h)?;
+        let a = self.attn.forward(g, store, h, h, drop)?;
         let x = g.add(x, a)?;
         let f = self.ff.forward(g, store, x, drop)?;
         g.add(x, f)
@@ -378,7 +379,7 @@ impl EncoderLayer {
     }
 
     pub fn forward(&self, g: &mut Graph, store: &ParamStore, x: Tensor) -> Result<Tensor> {
-        let a = self.attn.forward(g, store, x, false, None)?;
+        let a = self.attn.forward(g, store, x, false, None, Dropout::OFF)?;
         let x = g.add(x, a)?;
         let x = self.ln1.forward(g, store, x)?;
         let h = self.ff1.forward(g, store, x)?;

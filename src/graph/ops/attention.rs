@@ -16,9 +16,17 @@
 //! positions pos..pos+n, causal within the block) against cache rows `[0, pos + n)`. Bump the counter with
 //! `increment(pos, n)` after the attention nodes (nodes run in build order). Rows past Tmax are dropped.
 //!
+//! Dropout on the attention probabilities (training): `O = (D * P / (1 - p)) V` with a keep mask
+//! `D[b, h, i, j]` drawn like the dropout op's, `uniform01(seed, salt, (b*H + h)*Tq*Tk + i*Tk + j) >= p`,
+//! and regenerated in the backward, so no T x T matrix exists; `lse` stays the undropped softmax's. It is
+//! an extra `u32 [1]` seed input and an override constant: without it the kernels are the plain ones.
+//!
 //! Backward (deterministic, no atomics): one kernel per query row computes dQ (and delta = rowsum(dO*O)),
-//! a second per key row computes dK and dV.
+//! a second per key row computes dK and dV. With dropout (FlashAttention-2): dV = (D*P/(1-p))^T dO,
+//! dP = D * (dO V^T) / (1-p), dS = P * (dP - delta), where delta = rowsum(dO * O) of the dropped O
+//! still equals sum_j P dP.
 
+use super::elementwise::uniform01;
 use super::f;
 use crate::graph::graph::{Graph, Tensor};
 use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
@@ -98,6 +106,30 @@ impl Mask<'_> {
     }
 }
 
+/// The dropout of one attention call in the reference: `scale(b, h, i, j)` is the factor on P (0 or 1/(1-p)).
+#[derive(Clone, Copy)]
+struct RefDropout {
+    p: f32,
+    salt: u32,
+    seed: u32,
+}
+
+impl RefDropout {
+    fn scale(&self, d: &Dims, b: usize, h: usize, i: usize, j: usize) -> f64 {
+        let index = (((b * d.h + h) * d.tq + i) * d.tk + j) as u32;
+        if uniform01(self.seed, self.salt, index) >= self.p {
+            1.0 / (1.0 - self.p as f64)
+        } else {
+            0.0
+        }
+    }
+}
+
+/// The factor on P_ij: 1 without dropout.
+fn drop_scale(drop: Option<RefDropout>, d: &Dims, b: usize, h: usize, i: usize, j: usize) -> f64 {
+    drop.map_or(1.0, |r| r.scale(d, b, h, i, j))
+}
+
 /// Row offset of (b, t, h) in a `[B, T, H*Dh]` tensor with `rows` rows per batch.
 fn at(d: &Dims, rows: usize, b: usize, t: usize, h: usize) -> usize {
     ((b * rows + t) * d.h + h) * d.dh
@@ -108,11 +140,13 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 }
 
 /// f64 forward: (o [B, Tq, H*Dh], lse [B, H, Tq]); `krows` is the row count of k/v per batch.
+#[allow(clippy::too_many_arguments)]
 fn forward_ref(
     d: &Dims,
     krows: usize,
     scale: f64,
     mask: Mask,
+    drop: Option<RefDropout>,
     q: &[f64],
     k: &[f64],
     v: &[f64],
@@ -139,7 +173,7 @@ fn forward_ref(
                     if *sj == f64::NEG_INFINITY {
                         continue;
                     }
-                    let p = (sj - mx).exp() / z;
+                    let p = (sj - mx).exp() / z * drop_scale(drop, d, b, h, i, j);
                     for (x, y) in oi.iter_mut().zip(&v[at(d, krows, b, j, h)..][..d.dh]) {
                         *x += p * y;
                     }
@@ -157,6 +191,7 @@ fn backward_ref(
     d: &Dims,
     scale: f64,
     mask: Mask,
+    drop: Option<RefDropout>,
     q: &[f64],
     k: &[f64],
     v: &[f64],
@@ -180,11 +215,12 @@ fn backward_ref(
                     }
                     let ko = at(d, d.tk, b, j, h);
                     let p = (scale * dot(qi, &k[ko..ko + d.dh]) - l).exp();
-                    let ds = p * (dot(doi, &v[ko..ko + d.dh]) - delta) * scale;
+                    let keep = drop_scale(drop, d, b, h, i, j);
+                    let ds = p * (keep * dot(doi, &v[ko..ko + d.dh]) - delta) * scale;
                     for c in 0..d.dh {
                         dq[qo + c] += ds * k[ko + c];
                         dk[ko + c] += ds * qi[c];
-                        dv[ko + c] += p * doi[c];
+                        dv[ko + c] += keep * p * doi[c];
                     }
                 }
             }
@@ -208,17 +244,28 @@ struct Variant {
     causal: bool,
     segmented: bool,
     kv: bool,
+    dropout: Option<AttentionDropout>,
 }
 
 /// A launch over `rows` query (or key) rows per (batch, head); `d.tk` is Tk, or Tmax for the KV cache.
-fn launch(entry: &'static str, d: &Dims, scale: f32, var: Variant, rows: usize) -> Launch {
+/// `seed` is the dropout seed's binding (any buffer when there is no dropout: the shader never reads it).
+fn launch(
+    entry: &'static str,
+    d: &Dims,
+    scale: f32,
+    var: Variant,
+    rows: usize,
+    seed: Bind,
+) -> Launch {
     let (wg, gy) = grid(d, rows);
+    let (p, salt) = var.dropout.map_or((0.0, 0), |x| (x.p, x.salt));
     Launch::new("attention", entry)
         .constant("DV", (d.dh / 4) as f64)
         .constant("CAUSAL", var.causal as u8 as f64)
         .constant("SEGMENTED", var.segmented as u8 as f64)
         .constant("KV", var.kv as u8 as f64)
         .constant("WG", WG as f64)
+        .constant("DROPOUT", var.dropout.is_some() as u8 as f64)
         .params(vec![
             d.b as u32,
             d.h as u32,
@@ -227,11 +274,23 @@ fn launch(entry: &'static str, d: &Dims, scale: f32, var: Variant, rows: usize) 
             f(scale),
             (d.b * d.h) as u32,
             gy,
+            f(p),
+            f(1.0 / (1.0 - p)),
+            salt,
         ])
+        .at(18, seed)
         .grid(wg)
 }
 
-/// Fused attention forward: inputs `q, k, v[, seg]`, outputs `o, lse`.
+/// Dropout on the attention probabilities: probability `p` in [0, 1) and the mask's salt (from
+/// `Graph::fresh_salt`); the op then takes a `u32 [1]` seed after q, k, v[, seg].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttentionDropout {
+    pub p: f32,
+    pub salt: u32,
+}
+
+/// Fused attention forward: inputs `q, k, v[, seg][, seed]`, outputs `o, lse`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Attention {
     pub heads: usize,
@@ -239,14 +298,24 @@ pub struct Attention {
     pub segmented: bool,
     /// Score scale; None means `1/sqrt(Dh)`.
     pub scale: Option<f32>,
+    /// Dropout on the probabilities (training); None is the plain kernel.
+    pub dropout: Option<AttentionDropout>,
 }
 
 impl Attention {
     fn scale(&self, dh: usize) -> f32 {
         self.scale.unwrap_or(1.0 / (dh as f32).sqrt())
     }
+    /// The forward's input count: q, k, v, then seg and seed when present.
+    fn inputs(&self) -> usize {
+        3 + self.segmented as usize + self.dropout.is_some() as usize
+    }
+    /// Index of the dropout seed input.
+    fn seed_input(&self) -> usize {
+        3 + self.segmented as usize
+    }
     fn check(&self, i: &[&Meta]) -> Result<Dims> {
-        let want = 3 + self.segmented as usize;
+        let want = self.inputs();
         if i.len() < want {
             return Err(GraphError::Shape(format!(
                 "{}: wants {want} inputs, got {}",
@@ -273,6 +342,33 @@ impl Attention {
                 i[3].shape
             )));
         }
+        if let Some(drop) = self.dropout {
+            if !(0.0..1.0).contains(&drop.p) {
+                return Err(GraphError::Shape(format!(
+                    "{}: dropout p must be in [0, 1), got {}",
+                    self.name(),
+                    drop.p
+                )));
+            }
+            let seed = i[self.seed_input()];
+            if seed.dtype != DType::U32 || seed.numel() != 1 {
+                return Err(GraphError::Shape(format!(
+                    "{}: the dropout seed must be a u32 [1], got {:?} {:?}",
+                    self.name(),
+                    seed.dtype,
+                    seed.shape
+                )));
+            }
+            // The mask is indexed by one u32 counter per (batch, head, query, key).
+            let pairs = (d.b * d.h * d.tq) as u64 * d.tk as u64;
+            if pairs > u32::MAX as u64 {
+                return Err(GraphError::Shape(format!(
+                    "{}: dropout needs B*H*Tq*Tk <= 2^32 - 1 mask counters, got {pairs} \
+                     (split the batch into several calls)",
+                    self.name()
+                )));
+            }
+        }
         Ok(d)
     }
     fn variant(&self) -> Variant {
@@ -280,7 +376,23 @@ impl Attention {
             causal: self.causal,
             segmented: self.segmented,
             kv: false,
+            dropout: self.dropout,
         }
+    }
+    /// The seed's binding in a plan: the input, or q as an unread stand-in without dropout.
+    fn seed_bind(&self) -> Bind {
+        if self.dropout.is_some() {
+            Bind::In(self.seed_input())
+        } else {
+            Bind::In(0)
+        }
+    }
+    fn ref_dropout(&self, i: &[&HostTensor]) -> Option<RefDropout> {
+        self.dropout.map(|x| RefDropout {
+            p: x.p,
+            salt: x.salt,
+            seed: i[self.seed_input()].data[0] as u32,
+        })
     }
     fn mask<'a>(&self, d: &Dims, seg: Option<&'a HostTensor>) -> Mask<'a> {
         Mask {
@@ -295,9 +407,14 @@ impl Attention {
 impl Op for Attention {
     fn name(&self) -> String {
         format!(
-            "attention{}{}",
+            "attention{}{}{}",
             if self.causal { "_causal" } else { "" },
-            if self.segmented { "_segmented" } else { "" }
+            if self.segmented { "_segmented" } else { "" },
+            if self.dropout.is_some() {
+                "_dropout"
+            } else {
+                ""
+            }
         )
     }
     fn matmul_flops(&self, i: &[Meta]) -> u64 {
@@ -331,6 +448,7 @@ impl Op for Attention {
             d.tk,
             self.scale(d.dh) as f64,
             mask,
+            self.ref_dropout(i),
             &i[0].data,
             &i[1].data,
             &i[2].data,
@@ -366,10 +484,9 @@ impl Op for Attention {
         let mut ins = i.to_vec();
         ins.extend([o[0], o[1], dout]);
         let grads = g.apply(AttentionGrad(*self), &ins)?;
+        // No gradient for the segment ids or the seed.
         let mut out: Vec<Option<Tensor>> = (0..3).map(|k| needs[k].then_some(grads[k])).collect();
-        if self.segmented {
-            out.push(None);
-        }
+        out.resize(self.inputs(), None);
         Ok(out)
     }
     fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
@@ -380,15 +497,22 @@ impl Op for Attention {
         } else {
             Bind::In(0)
         };
+        let fwd = launch(
+            "attn_fwd",
+            &d,
+            self.scale(d.dh),
+            self.variant(),
+            d.tq,
+            self.seed_bind(),
+        );
         Ok(Plan::one(
-            launch("attn_fwd", &d, self.scale(d.dh), self.variant(), d.tq)
-                .reads(&[Bind::In(0), Bind::In(1), Bind::In(2), seg, Bind::In(0)])
+            fwd.reads(&[Bind::In(0), Bind::In(1), Bind::In(2), seg, Bind::In(0)])
                 .writes(&[Bind::Out(0), Bind::Out(1)]),
         ))
     }
 }
 
-/// Fused attention backward: inputs `q, k, v[, seg], o, lse, dout`, outputs `dq, dk, dv`.
+/// Fused attention backward: inputs `q, k, v[, seg][, seed], o, lse, dout`, outputs `dq, dk, dv`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AttentionGrad(pub Attention);
 
@@ -398,7 +522,7 @@ impl Op for AttentionGrad {
     }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         let d = self.0.check(i)?;
-        let n = 3 + self.0.segmented as usize;
+        let n = self.0.inputs();
         if i.len() != n + 3
             || i[n].shape != i[0].shape
             || i[n + 1].shape != [d.b, d.h, d.tq]
@@ -428,12 +552,13 @@ impl Op for AttentionGrad {
             &metas[2],
         )
         .expect("checked by infer");
-        let n = 3 + self.0.segmented as usize;
+        let n = self.0.inputs();
         let mask = self.0.mask(&d, self.0.segmented.then(|| i[3]));
         let [dq, dk, dv] = backward_ref(
             &d,
             self.0.scale(d.dh) as f64,
             mask,
+            self.0.ref_dropout(i),
             &i[0].data,
             &i[1].data,
             &i[2].data,
@@ -451,7 +576,7 @@ impl Op for AttentionGrad {
         let refs: Vec<&Meta> = i.iter().collect();
         let d = self.0.check(&refs)?;
         let a = &self.0;
-        let n = 3 + a.segmented as usize;
+        let n = a.inputs();
         let seg = if a.segmented {
             Bind::In(3)
         } else {
@@ -466,11 +591,12 @@ impl Op for AttentionGrad {
                 .at(7, Bind::In(n + 1))
                 .at(10, Bind::In(n + 2))
         };
-        let dq = common(launch("attn_bwd_dq", &d, scale, a.variant(), d.tq))
+        let seed = a.seed_bind();
+        let dq = common(launch("attn_bwd_dq", &d, scale, a.variant(), d.tq, seed))
             .at(6, Bind::In(n))
             .at(11, Bind::Scratch(0))
             .at(13, Bind::Out(0));
-        let dkv = common(launch("attn_bwd_dkv", &d, scale, a.variant(), d.tk))
+        let dkv = common(launch("attn_bwd_dkv", &d, scale, a.variant(), d.tk, seed))
             .at(12, Bind::Scratch(0))
             .at(14, Bind::Out(1))
             .at(15, Bind::Out(2));
@@ -530,6 +656,7 @@ pub(crate) fn kv_attention_ref(
         d.tk,
         scale as f64,
         mask,
+        None,
         &q.data,
         &kcache.data,
         &vcache.data,
@@ -634,8 +761,10 @@ impl Op for KvAttention {
                         causal: true,
                         segmented: false,
                         kv: true,
+                        dropout: None,
                     },
                     d.tq,
+                    Bind::In(0),
                 )
                 .reads(&[
                     Bind::In(0),
@@ -652,7 +781,9 @@ impl Op for KvAttention {
 
 impl Graph {
     /// Fused attention returning `(o [B, Tq, H*Dh], lse [B, H, Tq])`; `seg` (u32 [B, T]) adds the segment
-    /// mask and needs Tq == Tk. Only `o` is differentiable.
+    /// mask and needs Tq == Tk; `dropout` = (p, `u32 [1]` seed) drops probabilities with a mask of its own
+    /// salt (p = 0 builds the plain op). Only `o` is differentiable.
+    #[allow(clippy::too_many_arguments)]
     pub fn attention_full(
         &mut self,
         q: Tensor,
@@ -661,15 +792,22 @@ impl Graph {
         heads: usize,
         causal: bool,
         seg: Option<Tensor>,
+        dropout: Option<(f32, Tensor)>,
     ) -> Result<(Tensor, Tensor)> {
+        let dropout = dropout.filter(|&(p, _)| p != 0.0);
         let op = Attention {
             heads,
             causal,
             segmented: seg.is_some(),
             scale: None,
+            dropout: dropout.map(|(p, _)| AttentionDropout {
+                p,
+                salt: self.fresh_salt(),
+            }),
         };
         let mut ins = vec![q, k, v];
         ins.extend(seg);
+        ins.extend(dropout.map(|(_, seed)| seed));
         let o = self.apply(op, &ins)?;
         Ok((o[0], o[1]))
     }
@@ -682,7 +820,7 @@ impl Graph {
         heads: usize,
         seg: Option<Tensor>,
     ) -> Result<Tensor> {
-        Ok(self.attention_full(q, k, v, heads, true, seg)?.0)
+        Ok(self.attention_full(q, k, v, heads, true, seg, None)?.0)
     }
     /// Unmasked cross-attention: `q [B, Nq, H*Dh]` against `k, v [B, Nk, H*Dh]`.
     pub fn cross_attention(
@@ -692,7 +830,7 @@ impl Graph {
         v: Tensor,
         heads: usize,
     ) -> Result<Tensor> {
-        Ok(self.attention_full(q, k, v, heads, false, None)?.0)
+        Ok(self.attention_full(q, k, v, heads, false, None, None)?.0)
     }
     /// Writes `new [B, n, C]` into `cache [B, Tmax, C]` (a stored state) at rows `pos..pos+n`, in place;
     /// returns the updated cache, which later readers must take as their input.
