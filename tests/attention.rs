@@ -340,7 +340,7 @@ fn cross_attention_dropout_matches_reference() {
 /// Runs `o = attention(q, k, v)` on the GPU for each seed, with `v` one-hot per key within each head
 /// (key j has a 1 in column j of every head, Tk = Dh), so `o[b, i, h*Dh + j] = D[b,h,i,j] P / (1-p)` and
 /// the kept set is read off exactly: `P > 0` for every pair (random q, k give O(1) scores). Returns the
-/// masks of the two attention calls in the graph (each call draws its own salt) per seed.
+/// outputs and the masks of the two attention calls in the graph (each call draws its own salt) per seed.
 fn dropout_masks(
     b: usize,
     tq: usize,
@@ -348,7 +348,7 @@ fn dropout_masks(
     dh: usize,
     p: f32,
     seeds: &[u32],
-) -> Vec<Vec<bool>> {
+) -> (Vec<Vec<f32>>, Vec<Vec<bool>>) {
     let c = h * dh;
     let mut rng = marie::rng::Rng::new(seed(&format!("dropout mask p{p}")));
     let q = draw(&f(&[b, tq, c], Gen::Uniform(-1.0, 1.0)), &mut rng).to_f32();
@@ -372,7 +372,7 @@ fn dropout_masks(
     exe.set_input_f32("q", &q).unwrap();
     exe.set_input_f32("k", &k).unwrap();
     exe.set_input_f32("v", &v).unwrap();
-    let mut masks = vec![];
+    let (mut outputs, mut masks) = (vec![], vec![]);
     for &s in seeds {
         exe.set_input_u32("seed", &[s]).unwrap();
         exe.run().unwrap();
@@ -384,9 +384,10 @@ fn dropout_masks(
                 m[((bb * h + hh) * tq + i) * dh + j] = y != 0.0;
             }
             masks.push(m);
+            outputs.push(o);
         }
     }
-    masks
+    (outputs, masks)
 }
 
 #[test]
@@ -395,11 +396,16 @@ fn attention_dropout_mask_is_the_hash_and_keeps_one_minus_p() {
     let (b, tq, h, dh) = (8, 300, 4, 64);
     for p in [0.1f32, 0.5] {
         let seeds = [7u32, 7, 8];
-        let m = dropout_masks(b, tq, h, dh, p, &seeds);
+        let (o, m) = dropout_masks(b, tq, h, dh, p, &seeds);
         let n = m[0].len() as f64;
-        // Same seed: the same masks (and the same outputs); the two calls have different salts.
-        assert_eq!(m[0], m[2], "p {p}: the same seed gave different masks");
-        assert_eq!(m[1], m[3], "p {p}: the same seed gave different masks");
+        // Same seed: bitwise the same outputs; the two calls have different salts.
+        let bits = |x: &[f32]| x.iter().map(|y| y.to_bits()).collect::<Vec<_>>();
+        for (x, y) in [(0, 2), (1, 3)] {
+            assert!(
+                bits(&o[x]) == bits(&o[y]),
+                "p {p}: the same seed gave other outputs"
+            );
+        }
         for (x, y, what) in [(0, 1, "two calls in one graph"), (0, 4, "seeds 7 and 8")] {
             // Independent masks agree on a fraction (1-p)^2 + p^2 of the elements.
             let agree = m[x].iter().zip(&m[y]).filter(|(a, b)| a == b).count() as f64 / n;
