@@ -291,6 +291,28 @@ fn causal_attention_dropout_matches_reference() {
 }
 
 #[test]
+fn segmented_attention_dropout_world_model_length() {
+    // T = 270 (15 steps x 18 tokens) with episode segments, as the world model trains.
+    let (t, h, dh) = (270, 2, 32);
+    let mut specs = qkv(1, t, t, h * dh);
+    specs.push(fixed(&[1, t], Gen::Index(2)));
+    specs.push(seed_input());
+    check_op(
+        "segmented dropout T270",
+        &specs,
+        F32_TOL,
+        LONG_TOL,
+        |g, x| {
+            let drop = Some((0.1, x[4]));
+            Ok(
+                g.attention_full(x[0], x[1], x[2], h, true, Some(x[3]), drop)?
+                    .0,
+            )
+        },
+    );
+}
+
+#[test]
 fn segmented_attention_dropout_matches_reference() {
     for (b, t, h, dh, nseg, p) in [(2, 37, 2, 32, 3, 0.5), (1, 13, 1, 64, 5, 0.1)] {
         let mut specs = qkv(b, t, t, h * dh);
