@@ -233,3 +233,18 @@ fn log_prob_grad(@builtin(local_invocation_id) lid3: vec3<u32>, @builtin(workgro
         out[c.row * v + j] = g * (select(0.0, 1.0, j == a) - p);
     }
 }
+
+// P: [n, D, salt, bins]. out_u[i] = nearest of `bins` levels over [-1, 1] to clamp(mean_i + std_(i % D) z_i, -1, 1),
+// z_i standard normal by Box-Muller (cosine branch) on the hash's uniforms at 2i (open, for the log) and 2i + 1.
+// Bindings: logits = means, mask = stds [D], uin = seed -> out_u = tokens.
+@compute @workgroup_size(256)
+fn gaussian_tokens(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg, 256u);
+    if i >= prm(0u) { return; }
+    let seed = uin[0];
+    let u1 = (f32(hash3(seed, prm(2u), 2u * i) >> 8u) + 0.5) * (1.0 / 16777216.0);
+    let u2 = uniform01(seed, prm(2u), 2u * i + 1u);
+    let z = sqrt(-2.0 * log(u1)) * cos(6.2831853 * u2);
+    let x = clamp(logits[i] + mask[i % prm(1u)] * z, -1.0, 1.0);
+    out_u[i] = u32(round((x + 1.0) * 0.5 * f32(prm(3u) - 1u)));
+}

@@ -4,7 +4,7 @@
 mod common;
 use common::*;
 
-use marie::agent::act::{sample_actions, token_masks, ActGraph};
+use marie::agent::act::{ActGraph, HeadValues};
 use marie::agent::ppo::{normalize, PpoConfig, PpoSource, PpoStep};
 use marie::agent::{Actor, AgentDims, Critic};
 use marie::graph::ParamStore;
@@ -31,6 +31,7 @@ fn bandit(dims: usize, layer_norm: bool, huber_delta: Option<f32>) {
         n_actions: 4,
         action_dims: dims,
         frame_stack: 1,
+        policy: marie::agent::PolicyKind::Categorical,
         actor_hidden: vec![32],
         actor_layer_norm: layer_norm,
         critic_width: 16,
@@ -62,9 +63,9 @@ fn bandit(dims: usize, layer_norm: bool, huber_delta: Option<f32>) {
         let avail: Vec<f32> = (0..samples * 2)
             .flat_map(|_| [1.0, 1.0, 1.0, 0.0])
             .collect();
-        let (logits, values) = act.run(&obs, &avail).unwrap();
-        let masks = token_masks(&avail, 4, dims);
-        let (acts, token_logp) = sample_actions(&logits, &masks, 4, false, &mut rng);
+        let (head, values) = act.run(&obs, &avail).unwrap();
+        let (acts, token_logp) =
+            HeadValues::new(d.policy, &head).sample(&avail, 4, dims, false, &mut rng);
         let logp: Vec<f32> = token_logp.chunks(dims).map(|c| c.iter().sum()).collect();
         let mut rew = vec![0f32; samples * 2];
         for r in 0..samples * 2 {

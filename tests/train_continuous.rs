@@ -1,29 +1,29 @@
 //! MARIE end to end with several action tokens per agent: the bridge's `python:test:box` env (2 agents,
 //! 2 binned continuous action dimensions each; the next observation is the decoded action) trained at the
-//! tiny preset's sizes through every phase, then resumed from a checkpoint. Needs the bridge's Python
-//! (numpy only), gated like the other bridge tests.
+//! tiny preset's sizes through every phase, then resumed from a checkpoint, once with the 8-bin categorical
+//! per dimension (`binned`) and once with the Gaussian policy snapped to the bins (`gaussian`, evaluated with
+//! the mean action). Needs the bridge's Python (numpy only), gated like the other bridge tests.
 
 mod bridge_common;
 
 use std::path::Path;
 use std::process::Command;
 
-const SETS: [&str; 7] = [
+const SETS: [&str; 6] = [
     "env.name=python:test:box",
     "env.map=box",
     "env.family=test",
     "env.action_bins=8",
-    "actor.policy=binned",
     "world_model.predict_avail=false",
     "tokenizer.clamp_recon=false",
 ];
 
-fn train(python: &str, out: &Path, extra: &[&str]) -> std::process::Output {
+fn train(python: &str, out: &Path, policy: &[&str], extra: &[&str]) -> std::process::Output {
     let mut c = Command::new(env!("CARGO_BIN_EXE_marie-gpu"));
     c.env("MARIE_AUTOTUNE", "off").env("MARIE_PYTHON", python);
     c.args(["train", "--config", "small/tiny", "--out"])
         .arg(out);
-    for s in SETS {
+    for s in SETS.iter().chain(policy) {
         c.args(["--set", s]);
     }
     c.args(extra);
@@ -44,13 +44,32 @@ fn metric_rows(dir: &Path) -> Vec<(u64, String, f64)> {
 
 #[test]
 fn two_action_tokens_per_agent_train_through_every_phase_and_resume() {
-    let Some(py) = bridge_common::python("two_action_tokens_per_agent_train") else {
+    // An agent's entropy sums its two tokens' (each at most ln 8): above one token's maximum, below two.
+    let two_tokens = |h: f64| h > 8f64.ln() && h <= 2.0 * 8f64.ln() + 1e-4;
+    every_phase_and_resume("binned", &["actor.policy=binned"], &two_tokens);
+}
+
+#[test]
+fn the_gaussian_policy_trains_through_every_phase_and_resumes() {
+    // Two dimensions' analytic entropies, each 0.5 ln(2 pi e) + ln std with std < std_scale = 0.5.
+    let below_scale = |h: f64| {
+        h <= 2.0 * (0.5 * (std::f64::consts::TAU * std::f64::consts::E).ln() + 0.5f64.ln()) + 1e-4
+    };
+    every_phase_and_resume(
+        "gaussian",
+        &["actor.policy=gaussian", "budget.eval_greedy=true"],
+        &below_scale,
+    );
+}
+
+fn every_phase_and_resume(tag: &str, policy: &[&str], entropy_ok: &dyn Fn(f64) -> bool) {
+    let Some(py) = bridge_common::python(&format!("train_continuous_{tag}")) else {
         return;
     };
-    let root = std::env::temp_dir().join(format!("marie-continuous-{}", std::process::id()));
+    let root = std::env::temp_dir().join(format!("marie-continuous-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let (a, b) = (root.join("a"), root.join("b"));
-    let out = train(&py, &a, &[]);
+    let out = train(&py, &a, policy, &[]);
     assert!(
         out.status.success(),
         "training on python:test:box failed:\n{}",
@@ -73,20 +92,33 @@ fn two_action_tokens_per_agent_train_through_every_phase_and_resume() {
         .iter()
         .filter(|r| r.1 == "losses/world_model_avail")
         .all(|r| r.2 == 0.0));
-    // An agent's entropy sums its two tokens' (each at most ln 8): above one token's maximum, below two.
     for r in rows.iter().filter(|r| r.1 == "losses/entropy") {
         assert!(
-            r.2 > 8f64.ln() && r.2 <= 2.0 * 8f64.ln() + 1e-4,
-            "policy entropy {} at step {} is not a sum over two 8-way tokens",
+            entropy_ok(r.2),
+            "{tag}: policy entropy {} at step {}",
             r.2,
             r.0
         );
     }
+    // The final checkpoint holds the Gaussian's learned log_std (a categorical actor has none).
+    let model = std::fs::read_dir(a.join("checkpoint"))
+        .unwrap()
+        .flatten()
+        .find(|e| e.file_name().to_string_lossy().ends_with(".safetensors"))
+        .expect("a final checkpoint");
+    let bytes = std::fs::read(model.path()).unwrap();
+    let has_log_std = bytes.windows(13).any(|w| w == b"actor.log_std");
+    assert_eq!(
+        has_log_std,
+        tag == "gaussian",
+        "{tag}: actor.log_std in the checkpoint"
+    );
 
     // The same run stopped at 300 steps and resumed gives the same metrics (wall-clock ones aside).
     let out = train(
         &py,
         &b,
+        policy,
         &["--checkpoint-every", "300", "--stop-after", "300"],
     );
     assert!(

@@ -139,8 +139,6 @@ fn every_shipped_config_parses_and_round_trips() {
 fn unimplemented_settings_are_errors_that_name_the_key() {
     for (set, key) in [
         ("critic.value_norm=true", "critic.value_norm"),
-        ("actor.policy=gaussian", "actor.policy"),
-        ("actor.std_scale=0.3", "actor.std_scale"),
         ("tokenizer.kind=fsq", "tokenizer.kind"),
         ("env.obs_agent_id=true", "env.obs_agent_id"),
         ("env.obs_last_action=true", "env.obs_last_action"),
@@ -200,9 +198,49 @@ fn the_policy_must_fit_the_action_space() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("env.action_bins = 256"), "{e}");
-    let (wm, ad) = dims_from_config(&tiny(&["actor.policy=binned"]), &spec(boxed, 3, 256)).unwrap();
+    let (wm, ad) = dims_from_config(
+        &tiny(&["actor.policy=binned"]),
+        &spec(boxed.clone(), 3, 256),
+    )
+    .unwrap();
     assert_eq!((wm.action_dims, ad.action_dims), (3, 3));
     assert_eq!(wm.step_tokens(), wm.tokens + 3 + 1);
+    // The Gaussian policy: continuous actions only, its std scale carried into the actor's sizes.
+    let e = dims_from_config(
+        &tiny(&["actor.policy=gaussian"]),
+        &spec(ActionSpace::Discrete, 1, 5),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("categorical"), "{e}");
+    let (_, ad) = dims_from_config(
+        &tiny(&["actor.policy=gaussian", "actor.std_scale=0.3"]),
+        &spec(boxed, 3, 256),
+    )
+    .unwrap();
+    assert_eq!(
+        ad.policy,
+        marie::agent::PolicyKind::Gaussian { std_scale: 0.3 }
+    );
+    for (sets, why) in [
+        (&["actor.std_scale=0.3"][..], "remove the key"),
+        (
+            &["actor.policy=gaussian", "actor.std_scale=0"][..],
+            "positive",
+        ),
+        (
+            &["actor.policy=gaussian", "actor.std_scale=-1"][..],
+            "positive",
+        ),
+    ] {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        let e = TrainConfig::load("small/tiny", &sets)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("actor.std_scale") && e.contains(why),
+            "{sets:?}: {e}"
+        );
+    }
 }
 
 #[test]

@@ -1,19 +1,21 @@
-//! Acting in a real environment: the actor (and critic) on a batch of stacked observations, logits read
-//! back once per step, actions sampled on the host from the masked categorical.
+//! Acting in a real environment: the actor (and critic) on a batch of stacked observations, the head's
+//! outputs (categorical logits, or Gaussian means and stds) read back once per step, actions sampled on the
+//! host from the same distribution the GPU samples in imagination.
 
 use std::sync::Arc;
 
-use super::{Actor, AgentDims, Critic};
+use super::{Actor, AgentDims, Critic, PolicyKind};
 use crate::gpu::Gpu;
+use crate::graph::ops::sample::{token_to_unit, unit_to_token};
 use crate::graph::params::ParamStore;
 use crate::graph::{GpuExecutor, Graph, Result, Tensor};
 use crate::rng::Rng;
 
-/// Actor logits and critic values for `envs` environments at once. Inputs `obs [envs, N, in]`,
-/// `avail [envs, N, A]`; logits `[envs, N, D, A]`.
+/// Actor head outputs and critic values for `envs` environments at once. Inputs `obs [envs, N, in]`,
+/// `avail [envs, N, A]`; head: logits `[envs, N, D, A]`, or Gaussian means `[envs, N, D]` and stds `[D]`.
 pub struct ActGraph {
     pub exe: GpuExecutor,
-    pub logits: Tensor,
+    pub head: Vec<Tensor>,
     pub values: Tensor,
     pub envs: usize,
 }
@@ -30,26 +32,116 @@ impl ActGraph {
         let mut g = Graph::new();
         let obs = g.input_f32("obs", &[envs, d.n_agents, d.input_dim()])?;
         let avail = g.input_f32("avail", &[envs, d.n_agents, d.n_actions])?;
-        let logits = actor.logits(&mut g, store, obs, avail)?;
+        let head = actor.dist(&mut g, store, obs, avail)?.head();
         let values = critic.values(&mut g, store, obs)?;
-        let exe = GpuExecutor::compile(gpu, &g, store, &[logits, values])?;
+        let mut outs = head.clone();
+        outs.push(values);
+        let exe = GpuExecutor::compile(gpu, &g, store, &outs)?;
         Ok(ActGraph {
             exe,
-            logits,
+            head,
             values,
             envs,
         })
     }
 
-    /// Logits `[envs * N * D * A]` and values `[envs * N]`.
-    pub fn run(&self, obs: &[f32], avail: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+    /// The head's outputs (see [`HeadValues::new`]) and values `[envs * N]`.
+    pub fn run(&self, obs: &[f32], avail: &[f32]) -> Result<(Vec<Vec<f32>>, Vec<f32>)> {
         self.exe.set_input_f32("obs", obs)?;
         self.exe.set_input_f32("avail", avail)?;
         self.exe.run()?;
-        let mut out = self.exe.read(&[self.logits, self.values])?;
+        let mut outs = self.head.clone();
+        outs.push(self.values);
+        let mut out = self.exe.read(&outs)?;
         let v = out.pop().unwrap();
-        Ok((out.pop().unwrap(), v))
+        Ok((out, v))
     }
+}
+
+/// The actor head's outputs read back for `rows` agents: categorical logits `[rows * D, A]`, or Gaussian means
+/// `[rows * D]` and stds `[D]`.
+#[derive(Clone, Copy, Debug)]
+pub enum HeadValues<'a> {
+    Logits(&'a [f32]),
+    Gaussian { mean: &'a [f32], std: &'a [f32] },
+}
+
+impl<'a> HeadValues<'a> {
+    /// Views what an [`super::ActionDist::head`] read returned.
+    pub fn new(policy: PolicyKind, head: &'a [Vec<f32>]) -> HeadValues<'a> {
+        match policy {
+            PolicyKind::Categorical => HeadValues::Logits(&head[0]),
+            PolicyKind::Gaussian { .. } => HeadValues::Gaussian {
+                mean: &head[0],
+                std: &head[1],
+            },
+        }
+    }
+
+    /// Samples (or, `greedy`, takes the mode of) every token: actions `[rows * D]` and per-token
+    /// log-probabilities. `avail [rows, A]` masks categorical tokens (each agent's mask for all its D tokens).
+    pub fn sample(
+        &self,
+        avail: &[f32],
+        a: usize,
+        dims: usize,
+        greedy: bool,
+        rng: &mut Rng,
+    ) -> (Vec<u32>, Vec<f32>) {
+        match *self {
+            HeadValues::Logits(logits) => {
+                sample_actions(logits, &token_masks(avail, a, dims), a, greedy, rng)
+            }
+            HeadValues::Gaussian { mean, std } => {
+                let acts: Vec<u32> = mean
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &m)| {
+                        let noise = if greedy { 0.0 } else { rng.normal() };
+                        unit_to_token(m as f64 + std[i % dims] as f64 * noise, a)
+                    })
+                    .collect();
+                let logp = self.token_log_probs(avail, a, dims, &acts);
+                (acts, logp.into_iter().map(|x| x as f32).collect())
+            }
+        }
+    }
+
+    /// Per-token log-probabilities `[rows * D]` of `actions [rows * D]`, in f64.
+    pub fn token_log_probs(
+        &self,
+        avail: &[f32],
+        a: usize,
+        dims: usize,
+        actions: &[u32],
+    ) -> Vec<f64> {
+        match *self {
+            HeadValues::Logits(logits) => actions
+                .iter()
+                .enumerate()
+                .map(|(i, &t)| {
+                    let l = &logits[i * a..(i + 1) * a];
+                    let m = &avail[(i / dims) * a..(i / dims + 1) * a];
+                    // Acting never picks from an empty mask, so the sum exists.
+                    let lse = masked_logsumexp(l, m).unwrap_or(0.0);
+                    l[t as usize] as f64 - lse
+                })
+                .collect(),
+            HeadValues::Gaussian { mean, std } => actions
+                .iter()
+                .enumerate()
+                .map(|(i, &t)| {
+                    gaussian_log_density(token_to_unit(t, a), mean[i] as f64, std[i % dims] as f64)
+                })
+                .collect(),
+        }
+    }
+}
+
+/// `ln N(x; mean, std^2)`.
+pub fn gaussian_log_density(x: f64, mean: f64, std: f64) -> f64 {
+    let z = (x - mean) / std;
+    -0.5 * z * z - std.ln() - 0.5 * std::f64::consts::TAU.ln()
 }
 
 /// Each agent's mask `[rows, A]` repeated for its `dims` action tokens: `[rows * dims, A]`, aligned with

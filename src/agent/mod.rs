@@ -22,6 +22,9 @@ pub struct AgentDims {
     #[serde(default = "one")]
     pub action_dims: usize,
     pub frame_stack: usize,
+    /// The actor's action distribution.
+    #[serde(default)]
+    pub policy: PolicyKind,
     pub actor_hidden: Vec<usize>,
     /// LayerNorm after every hidden layer of the actor (the MaMuJoCo policy).
     #[serde(default)]
@@ -52,6 +55,7 @@ impl AgentDims {
             n_actions,
             action_dims: 1,
             frame_stack: 5,
+            policy: PolicyKind::Categorical,
             actor_hidden: vec![256, 256],
             actor_layer_norm: false,
             critic_width: 256,
@@ -65,9 +69,30 @@ impl AgentDims {
     }
 }
 
-/// Masked categorical policy over D action tokens per agent (one discrete action, or one 256-bin
-/// categorical per continuous dimension); the tokens are independent given the observation, so the
-/// agent's log-probability and entropy are sums over its D tokens.
+/// What the actor's head parameterises for each of an agent's D action tokens.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub enum PolicyKind {
+    /// A masked categorical over the token's `n_actions` choices (a discrete action, or one 256-bin
+    /// categorical per continuous dimension: `actor.policy = "binned"`).
+    #[default]
+    Categorical,
+    /// MAPPO's diagonal Gaussian (the reference's MaMuJoCo policy): a mean per dimension from the MLP and a
+    /// learned state-independent `log_std` per dimension, `std = std_scale * sigmoid(log_std)`. It lives on
+    /// the action normalised to `[-1, 1]` (the bounds map linearly onto it: the env's own units for
+    /// MaMuJoCo's `[-1, 1]` boxes). A draw is clipped to `[-1, 1]` and snapped to the nearest of the
+    /// `n_actions` bin levels, so the action is a bin token exactly as for `binned` (bridge and world model
+    /// unchanged). PPO's log-probability, old and new, is the Gaussian log-density at the token's level
+    /// (the bin width is a constant and cancels in the ratio; a draw clipped at a bound is scored at the
+    /// bound, which pulls the mean back toward the box rather than past it); the entropy is the analytic
+    /// Gaussian entropy. Greedy acting (evaluation) snaps the mean.
+    Gaussian { std_scale: f32 },
+}
+
+/// The initial `log_std` (MAPPO's `std_x_coef = 1`): std = 0.5 * sigmoid(1) = 0.366 at the default scale.
+pub const INITIAL_LOG_STD: f32 = 1.0;
+
+/// The policy over D action tokens per agent (see [`PolicyKind`]); the tokens are independent given the
+/// observation, so the agent's log-probability and entropy are sums over its D tokens.
 #[derive(Clone, Debug)]
 pub struct Actor {
     pub mlp: Mlp,
@@ -75,13 +100,37 @@ pub struct Actor {
     pub norms: Vec<LayerNorm>,
     pub n_actions: usize,
     pub action_dims: usize,
+    pub policy: PolicyKind,
+    /// The Gaussian's `log_std [D]` (None for a categorical policy).
+    pub log_std: Option<ParamId>,
+}
+
+/// The actor's distribution on a batch, as graph values: masked logits `[.., D, A]` with the token mask, or
+/// Gaussian means `[.., D]` with the shared stds `[D]`.
+#[derive(Clone, Copy, Debug)]
+pub enum ActionDist {
+    Categorical { logits: Tensor, mask: Tensor },
+    Gaussian { mean: Tensor, std: Tensor },
+}
+
+impl ActionDist {
+    /// The tensors acting reads back: `[logits]` or `[mean, std]` (see `act::HeadValues`).
+    pub fn head(&self) -> Vec<Tensor> {
+        match *self {
+            ActionDist::Categorical { logits, .. } => vec![logits],
+            ActionDist::Gaussian { mean, std } => vec![mean, std],
+        }
+    }
 }
 
 impl Actor {
     pub fn new(store: &mut ParamStore, rng: &mut Rng, d: &AgentDims) -> Result<Actor> {
         let mut dims = vec![d.input_dim()];
         dims.extend(&d.actor_hidden);
-        dims.push(d.action_dims * d.n_actions);
+        dims.push(match d.policy {
+            PolicyKind::Categorical => d.action_dims * d.n_actions,
+            PolicyKind::Gaussian { .. } => d.action_dims,
+        });
         let mut mlp = Mlp::new(
             store,
             rng,
@@ -90,7 +139,7 @@ impl Actor {
             Activation::Relu,
             LinearInit::Orthogonal(2f32.sqrt()),
         )?;
-        // A small output gain keeps the initial policy close to uniform (MAPPO's 0.01).
+        // A small output gain keeps the initial policy close to uniform, or the mean near 0 (MAPPO's 0.01).
         let last = mlp.layers.last_mut().unwrap();
         let w = store
             .host_f32(last.w)
@@ -107,12 +156,96 @@ impl Actor {
         } else {
             vec![]
         };
+        let log_std = match d.policy {
+            PolicyKind::Categorical => None,
+            PolicyKind::Gaussian { .. } => Some(store.add(
+                "actor.log_std",
+                &[d.action_dims],
+                crate::graph::params::Init::Constant(INITIAL_LOG_STD),
+                false,
+                rng,
+            )?),
+        };
         Ok(Actor {
             mlp,
             norms,
             n_actions: d.n_actions,
             action_dims: d.action_dims,
+            policy: d.policy,
+            log_std,
         })
+    }
+
+    /// The distribution for inputs `[.., in]` and masks `[.., A]` (a Gaussian ignores the masks: its
+    /// actions, binned continuous, are always all available).
+    pub fn dist(
+        &self,
+        g: &mut Graph,
+        store: &ParamStore,
+        obs_stack: Tensor,
+        avail: Tensor,
+    ) -> Result<ActionDist> {
+        match self.policy {
+            PolicyKind::Categorical => Ok(ActionDist::Categorical {
+                logits: self.logits(g, store, obs_stack, avail)?,
+                mask: self.token_mask(g, avail)?,
+            }),
+            PolicyKind::Gaussian { std_scale } => {
+                let mean = self.features(g, store, obs_stack)?;
+                let log_std = g.param(store, self.log_std.expect("a Gaussian actor has log_std"));
+                let std = g.sigmoid(log_std)?;
+                let std = g.scale(std, std_scale)?;
+                Ok(ActionDist::Gaussian { mean, std })
+            }
+        }
+    }
+
+    /// Samples each agent's D tokens on the GPU: `(actions u32 [.., D], per-agent log-probs [..])`. `seed`
+    /// is a `u32 [1]` graph value (a counter bumped between runs).
+    pub fn sample(
+        &self,
+        g: &mut Graph,
+        dist: &ActionDist,
+        seed: Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        match *dist {
+            ActionDist::Categorical { logits, mask } => {
+                let (acts, logp) = g.sample_categorical(logits, mask, seed, 1.0)?;
+                Ok((acts, self.sum_tokens(g, logp)?))
+            }
+            ActionDist::Gaussian { mean, std } => {
+                let acts = g.sample_gaussian_tokens(mean, std, seed, self.n_actions)?;
+                let logp = g.gaussian_token_log_prob(mean, std, acts, self.n_actions)?;
+                Ok((acts, self.sum_tokens(g, logp)?))
+            }
+        }
+    }
+
+    /// Per-agent log-probabilities of `actions` (u32 `[.., D]`) and entropies, both `[..]` (summed over the
+    /// agent's D tokens), differentiable with respect to the distribution.
+    pub fn log_prob_entropy(
+        &self,
+        g: &mut Graph,
+        dist: &ActionDist,
+        actions: Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        match *dist {
+            ActionDist::Categorical { logits, mask } => {
+                let logp = g.masked_log_prob(logits, mask, actions)?;
+                let logp = self.sum_tokens(g, logp)?;
+                let entropy = g.masked_entropy(logits, mask)?;
+                Ok((logp, self.sum_tokens(g, entropy)?))
+            }
+            ActionDist::Gaussian { mean, std } => {
+                let logp = g.gaussian_token_log_prob(mean, std, actions, self.n_actions)?;
+                let logp = self.sum_tokens(g, logp)?;
+                let entropy = g.gaussian_entropy(std)?;
+                let entropy = g.sum_all(entropy)?;
+                let rows = g.shape(logp).to_vec();
+                let entropy = g.reshape(entropy, &vec![1; rows.len()])?;
+                Ok((logp, g.expand(entropy, &rows)?))
+            }
+        }
     }
 
     /// Masked logits `[.., D, A]` from inputs `[.., in]` and the agents' masks `[.., A]`: unavailable
@@ -178,6 +311,7 @@ impl Actor {
         for n in &self.norms {
             p.extend(n.params());
         }
+        p.extend(self.log_std);
         p
     }
 }

@@ -198,12 +198,8 @@ impl PpoStep {
         let act_m = g.gather_rows_u32(actions, perm)?;
         let act_m = g.reshape(act_m, &[mb, n, dims])?;
 
-        let logits = actor.logits(&mut g, store, obs_m, avail_m)?; // [mb, N, D, A]
-        let mask_m = actor.token_mask(&mut g, avail_m)?;
-        let logp = g.masked_log_prob(logits, mask_m, act_m)?;
-        let logp = actor.sum_tokens(&mut g, logp)?;
-        let entropy = g.masked_entropy(logits, mask_m)?;
-        let entropy = actor.sum_tokens(&mut g, entropy)?;
+        let dist = actor.dist(&mut g, store, obs_m, avail_m)?;
+        let (logp, entropy) = actor.log_prob_entropy(&mut g, &dist, act_m)?; // [mb, N] each
         let (actor_loss, pstats) =
             g.ppo_policy_loss(logp, old_m, adv_m, entropy, cfg.clip, cfg.entropy_coef)?;
         let values = critic.values(&mut g, store, obs_m)?; // [mb, N]

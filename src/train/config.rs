@@ -207,9 +207,11 @@ pub struct ActorConfig {
     pub hidden: Vec<usize>,
     /// LayerNorm after every hidden layer (MaMuJoCo).
     pub layer_norm: bool,
-    /// `categorical` (masked), `gaussian` or `binned` (256-bin categorical per continuous dimension).
+    /// `categorical` (masked, discrete actions); for continuous actions `gaussian` (the reference's
+    /// MaMuJoCo policy: a diagonal Gaussian snapped to bin tokens) or `binned` (a 256-bin categorical per
+    /// dimension).
     pub policy: String,
-    /// Gaussian std = std_scale * sigmoid(log_std).
+    /// Gaussian std = std_scale * sigmoid(log_std) (only with `policy = "gaussian"`).
     pub std_scale: f64,
 }
 
@@ -684,6 +686,29 @@ impl TrainConfig {
             &["categorical", "gaussian", "binned"],
         )?;
         self.reject_unimplemented()?;
+        if self.actor.policy == "gaussian"
+            && !(self.actor.std_scale > 0.0 && self.actor.std_scale.is_finite())
+        {
+            return Err(ConfigError::Invalid {
+                key: "actor.std_scale".into(),
+                reason: format!(
+                    "{} must be positive and finite (std = std_scale * sigmoid(log_std))",
+                    self.actor.std_scale
+                ),
+            });
+        }
+        if self.actor.policy != "gaussian"
+            && self.actor.std_scale != ActorConfig::default().std_scale
+        {
+            return Err(ConfigError::Invalid {
+                key: "actor.std_scale".into(),
+                reason: format!(
+                    "{} scales the Gaussian policy's std, but actor.policy = '{}': remove the key or \
+                     set actor.policy = \"gaussian\"",
+                    self.actor.std_scale, self.actor.policy
+                ),
+            });
+        }
         positive("env.n_envs", self.env.n_envs)?;
         positive("budget.eval_episodes", self.budget.eval_episodes)?;
         positive("tokenizer.tokens_per_obs", self.tokenizer.tokens_per_obs)?;
@@ -805,24 +830,6 @@ impl TrainConfig {
                 "world_model.init_std",
                 format!("{}", self.world_model.init_std),
                 "the world model's init std is fixed at 0.02 (the reference's): remove the key",
-            ));
-        }
-        if self.actor.policy == "gaussian" {
-            return Err(not_yet(
-                "actor.policy",
-                "'gaussian'".into(),
-                "for continuous actions use actor.policy = \"binned\" (a 256-bin categorical per \
-                 action dimension)",
-            ));
-        }
-        if self.actor.std_scale != d.actor.std_scale {
-            return Err(not_yet(
-                "actor.std_scale",
-                format!(
-                    "{} (it scales the std of the Gaussian policy)",
-                    self.actor.std_scale
-                ),
-                "remove the key",
             ));
         }
         if self.critic.value_norm {

@@ -11,9 +11,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use crate::agent::act::{masked_logsumexp, sample_actions, token_masks};
+use crate::agent::act::HeadValues;
 use crate::agent::ppo::{lambda_returns, normalize, PpoConfig, PpoSource, PpoStep};
-use crate::agent::{Actor, AgentDims, Critic};
+use crate::agent::{Actor, AgentDims, Critic, PolicyKind};
 use crate::env::registry::{make_env_with, EnvOptions};
 use crate::env::{ActionSpace, EnvSpec, MultiAgentEnv};
 use crate::gpu::Gpu;
@@ -70,7 +70,7 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
                 )));
             }
         }
-        (ActionSpace::BinnedContinuous { .. }, "binned") => {
+        (ActionSpace::BinnedContinuous { .. }, "binned" | "gaussian") => {
             if spec.n_actions != cfg.env.action_bins {
                 return Err(TrainError::Unsupported(format!(
                     "env.action_bins = {} but {} bins each continuous action into {} levels; set \
@@ -89,7 +89,7 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         (ActionSpace::BinnedContinuous { .. }, p) => {
             return Err(TrainError::Unsupported(format!(
                 "actor.policy = '{p}' does not fit {}: its {} continuous action dimensions per agent are \
-                 binned into {} levels; use actor.policy = \"binned\"",
+                 binned into {} levels; use actor.policy = \"gaussian\" or \"binned\"",
                 spec.name, spec.action_dims, spec.n_actions
             )))
         }
@@ -185,6 +185,12 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         n_actions: spec.n_actions,
         action_dims: spec.action_dims,
         frame_stack: cfg.actor.frame_stack.max(1),
+        policy: match cfg.actor.policy.as_str() {
+            "gaussian" => PolicyKind::Gaussian {
+                std_scale: cfg.actor.std_scale as f32,
+            },
+            _ => PolicyKind::Categorical,
+        },
         actor_hidden: cfg.actor.hidden.clone(),
         actor_layer_norm: cfg.actor.layer_norm,
         critic_width: cfg.critic.hidden,
@@ -213,10 +219,11 @@ fn ppo_config(cfg: &TrainConfig) -> PpoConfig {
 }
 
 /// The actor acting on (reconstructed) observations: `obs [N, od]`, `prev [N, (F-1)*od]` (earlier
-/// reconstructions, oldest first), `avail [N, A]` -> masked logits `[N, D, A]` and the reconstruction.
+/// reconstructions, oldest first), `avail [N, A]` -> the head's outputs (masked logits `[N, D, A]`, or
+/// Gaussian means `[N, D]` and stds `[D]`: `ActionDist::head`) and the reconstruction.
 struct PolicyGraph {
     exe: GpuExecutor,
-    logits: Tensor,
+    head: Vec<Tensor>,
     recon: Tensor,
 }
 
@@ -246,9 +253,11 @@ impl PolicyGraph {
         } else {
             recon
         };
-        let logits = actor.logits(&mut g, store, stack, avail)?;
-        let exe = GpuExecutor::compile(gpu, &g, store, &[logits, recon])?;
-        Ok(PolicyGraph { exe, logits, recon })
+        let head = actor.dist(&mut g, store, stack, avail)?.head();
+        let mut outs = head.clone();
+        outs.push(recon);
+        let exe = GpuExecutor::compile(gpu, &g, store, &outs)?;
+        Ok(PolicyGraph { exe, head, recon })
     }
 }
 
@@ -742,15 +751,18 @@ impl Trainer {
             x.set_input_f32("prev", prev)?;
         }
         x.run()?;
-        let out = x.read(&[self.policy.logits, self.policy.recon])?;
-        let masks = token_masks(avail, a, self.ad.action_dims);
-        let (acts, _) = sample_actions(&out[0], &masks, a, greedy, &mut self.act_rng);
+        let mut outs = self.policy.head.clone();
+        outs.push(self.policy.recon);
+        let mut out = x.read(&outs)?;
+        let recon = out.pop().unwrap();
+        let head = HeadValues::new(self.ad.policy, &out);
+        let (acts, _) = head.sample(avail, a, self.ad.action_dims, greedy, &mut self.act_rng);
         if f > 1 {
             let mut next = Vec::with_capacity(prev.len());
             for ag in 0..n {
                 let row = &prev[ag * (f - 1) * od..(ag + 1) * (f - 1) * od];
                 next.extend_from_slice(&row[od..]);
-                next.extend_from_slice(&out[1][ag * od..(ag + 1) * od]);
+                next.extend_from_slice(&recon[ag * od..(ag + 1) * od]);
             }
             *prev = next;
         }
@@ -1101,19 +1113,12 @@ impl Trainer {
                 x.set_input_f32("prev", &prev)?;
             }
             x.run()?;
-            let l = x.read_one(self.policy.logits)?;
-            for ag in 0..n {
-                let m = &avail[(k * n + ag) * a..(k * n + ag + 1) * a];
-                let mut logp = 0f64;
-                for j in 0..dims {
-                    let row = (k * n + ag) * dims + j;
-                    let lr = &l[(ag * dims + j) * a..(ag * dims + j + 1) * a];
-                    // Acting never picks from an empty mask, so the sum exists.
-                    let lse = masked_logsumexp(lr, m).unwrap_or(0.0);
-                    logp += lr[acts[row] as usize] as f64 - lse;
-                }
-                out.push(logp as f32);
-            }
+            let head = x.read(&self.policy.head)?;
+            let step_acts = &acts[k * n * dims..(k + 1) * n * dims];
+            let step_avail = &avail[k * n * a..(k + 1) * n * a];
+            let logp = HeadValues::new(self.ad.policy, &head)
+                .token_log_probs(step_avail, a, dims, step_acts);
+            out.extend(logp.chunks(dims).map(|c| c.iter().sum::<f64>() as f32));
         }
         Ok(out)
     }

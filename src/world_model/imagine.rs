@@ -1,7 +1,7 @@
 //! Imagination: rollouts of the actor inside the world model, all agents of all rollouts as one batch,
 //! autoregressive over a KV cache, with every intermediate kept on the GPU. Per imagined step:
 //! - `act`: the actor samples each agent's D action tokens from decoded frames masked by the current
-//!   availability, the critic values the state, the aggregator turns the step's tokens into each agent's
+//!   availability (categorical, or Gaussian snapped to bin tokens: `Actor::sample`), the critic values the state, the aggregator turns the step's tokens into each agent's
 //!   `e`, the transformer consumes `[a_1..a_D, e]`, and the heads give reward, soft discount, the next mask
 //!   (when the model predicts masks; else the start mask stays) and obs token 0;
 //! - `token` (K-1 times): feed token j-1, sample token j;
@@ -191,13 +191,11 @@ impl Imagination {
             let obs_stack = g.reshape(fr, &[s, n, inp])?;
             let av = g.param(store, st.avail);
             let av_s = g.reshape(av, &[s, n, a])?;
-            let logits = actor.logits(&mut g, store, obs_stack, av_s)?; // [S, N, D, A]
-            let token_mask = actor.token_mask(&mut g, av_s)?;
+            let dist = actor.dist(&mut g, store, obs_stack, av_s)?;
             // Every draw of this run uses the seed's current value; it is bumped with the other counters at
             // the end (one dispatch).
             let seed = g.param(store, st.seed);
-            let (acts, logp) = g.sample_categorical(logits, token_mask, seed, 1.0)?; // [S, N, D]
-            let logp = actor.sum_tokens(&mut g, logp)?;
+            let (acts, logp) = actor.sample(&mut g, &dist, seed)?; // [S, N, D], [S, N]
             let acts = g.reshape(acts, &[s, n * dims])?;
             let values = critic.values(&mut g, store, obs_stack)?;
             let step = g.param(store, st.step);

@@ -1,12 +1,14 @@
 //! Masked categorical distributions over the last axis: Gumbel-max sampling with a temperature (and argmax),
-//! the log-prob of given actions and the entropy, with gradients.
+//! the log-prob of given actions and the entropy, with gradients. Diagonal Gaussians over continuous
+//! action dimensions snapped to bin tokens: the sampler here, the log-density and entropy composed from
+//! elementwise ops (their gradients come from autodiff).
 //!
 //! Masks are f32 (> 0 = available) of the logits' shape; a row with no available action counts as all
 //! available. Sampling draws its noise from the counter-based hash of `(seed, salt, row * V + column)`
 //! (`seed` a `u32 [1]` graph value, `salt` fixed per node), mirrored here on the host, so the reference
 //! picks the same actions as the GPU and the same seed gives the same samples.
 
-use super::elementwise::hash_u32;
+use super::elementwise::{hash_u32, uniform01};
 use super::f;
 use crate::graph::graph::{Graph, Tensor};
 use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
@@ -438,6 +440,110 @@ impl Op for MaskedLogProbGrad {
     }
 }
 
+/// Token of a continuous value in the normalised range `[-1, 1]`: `x` clipped to the range, then the nearest of
+/// `bins` uniform levels `-1 + 2 k / (bins - 1)` (ties to the even token), so token `k` is exactly the bridge's
+/// `binning::token_to_value(k, low, high, bins)` after the linear map of `[-1, 1]` onto `[low, high]`.
+pub fn unit_to_token(x: f64, bins: usize) -> u32 {
+    let k = ((x.clamp(-1.0, 1.0) + 1.0) * 0.5 * (bins - 1) as f64).round_ties_even();
+    if k.is_nan() {
+        return 0;
+    }
+    k as u32
+}
+
+/// The normalised value `-1 + 2 k / (bins - 1)` of token `k`.
+pub fn token_to_unit(token: u32, bins: usize) -> f64 {
+    -1.0 + 2.0 * token.min(bins as u32 - 1) as f64 / (bins - 1) as f64
+}
+
+/// The standard normal draw the Gaussian sampler makes for element `index`: Box-Muller (cosine branch) on
+/// the hash's uniforms at `2 index` (open interval, for the log) and `2 index + 1`, in f64 from the same f32
+/// uniforms as the shader.
+pub fn gaussian_noise(seed: u32, salt: u32, index: u32) -> f64 {
+    let u1 = uniform_open(seed, salt, index.wrapping_mul(2)) as f64;
+    let u2 = uniform01(seed, salt, index.wrapping_mul(2).wrapping_add(1)) as f64;
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// `(mean [.., D], std [D], seed u32 [1])` -> tokens u32 `[.., D]`: per element `x = mean + std z` with `z`
+/// from [`gaussian_noise`], snapped by [`unit_to_token`] to one of `bins` levels over `[-1, 1]`.
+/// Not differentiable: the policy's log-probability is recomputed from the tokens
+/// ([`Graph::gaussian_token_log_prob`]).
+#[derive(Debug)]
+pub struct SampleGaussianTokens {
+    pub salt: u32,
+    pub bins: usize,
+}
+
+impl Op for SampleGaussianTokens {
+    fn name(&self) -> String {
+        "sample_gaussian_tokens".into()
+    }
+    fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
+        let ok = i[0].dtype == DType::F32
+            && i[0].rank() >= 1
+            && i[1].dtype == DType::F32
+            && i[1].shape == [i[0].last()]
+            && i[2].dtype == DType::U32
+            && i[2].numel() == 1;
+        if !ok {
+            return Err(GraphError::Shape(format!(
+                "sample_gaussian_tokens takes f32 means [.., D], f32 stds [D] and a u32 seed [1], got {:?}, \
+                 {:?} and {:?}",
+                i[0].shape, i[1].shape, i[2].shape
+            )));
+        }
+        if self.bins < 2 {
+            return Err(GraphError::Shape(format!(
+                "sample_gaussian_tokens needs at least 2 bins, got {}",
+                self.bins
+            )));
+        }
+        Ok(vec![Meta::u32(&i[0].shape)])
+    }
+    fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
+        let d = i[0].last();
+        let seed = i[2].data[0] as u32;
+        let tokens = i[0]
+            .data
+            .iter()
+            .enumerate()
+            .map(|(k, &m)| {
+                let x = m + i[1].data[k % d] * gaussian_noise(seed, self.salt, k as u32);
+                unit_to_token(x, self.bins) as f64
+            })
+            .collect();
+        vec![HostTensor::new(&o[0].shape, tokens)]
+    }
+    fn backward(
+        &self,
+        _: &mut Graph,
+        _: &[Tensor],
+        _: &[Tensor],
+        _: &[Option<Tensor>],
+        _: &[bool],
+    ) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![None, None, None])
+    }
+    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+        let n = i[0].numel();
+        Ok(Plan::one(
+            Launch::new("sample", "gaussian_tokens")
+                .params(vec![
+                    n as u32,
+                    i[0].last() as u32,
+                    self.salt,
+                    self.bins as u32,
+                ])
+                .at(1, Bind::In(0))
+                .at(2, Bind::In(1))
+                .at(3, Bind::In(2))
+                .at(9, Bind::Out(0))
+                .threads(n),
+        ))
+    }
+}
+
 impl Graph {
     /// Samples one action per row by Gumbel-max at `temperature`: `(actions u32, logp)`. Each call gets
     /// its own salt; `seed` (`u32 [1]`, e.g. a counter bumped by `increment`) varies the draw between runs.
@@ -474,6 +580,44 @@ impl Graph {
             &[logits, mask, seed],
         )?;
         Ok((o[0], o[1]))
+    }
+
+    /// Samples Gaussian action tokens `[.., D]` (see [`SampleGaussianTokens`]); each call gets its own salt.
+    pub fn sample_gaussian_tokens(
+        &mut self,
+        mean: Tensor,
+        std: Tensor,
+        seed: Tensor,
+        bins: usize,
+    ) -> Result<Tensor> {
+        let salt = self.fresh_salt();
+        self.apply1(SampleGaussianTokens { salt, bins }, &[mean, std, seed])
+    }
+
+    /// Log-density `[.., D]` of `N(mean, std^2)` at the normalised values of `tokens` (u32 `[.., D]`, see
+    /// [`token_to_unit`]); `std [D]` is shared by every row. The density at the bin's level stands for the
+    /// bin's probability: the bin width is a constant that cancels in PPO's ratio.
+    pub fn gaussian_token_log_prob(
+        &mut self,
+        mean: Tensor,
+        std: Tensor,
+        tokens: Tensor,
+        bins: usize,
+    ) -> Result<Tensor> {
+        let x = self.to_float(tokens)?;
+        let x = self.affine(x, 2.0 / (bins - 1) as f32, -1.0)?;
+        let z = self.sub(x, mean)?;
+        let z = self.div(z, std)?;
+        let q = self.square(z)?;
+        let q = self.affine(q, -0.5, -0.5 * std::f32::consts::TAU.ln())?;
+        let log_std = self.log(std)?;
+        self.sub(q, log_std)
+    }
+
+    /// Entropy `[D]` of each dimension's Gaussian: `0.5 ln(2 pi e) + ln std`.
+    pub fn gaussian_entropy(&mut self, std: Tensor) -> Result<Tensor> {
+        let log_std = self.log(std)?;
+        self.affine(log_std, 1.0, 0.5 * (1.0 + std::f32::consts::TAU.ln()))
     }
 
     /// Entropy of the masked softmax of each row.
