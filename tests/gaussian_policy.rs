@@ -401,3 +401,111 @@ fn ppo_moves_the_gaussian_mean_to_the_rewarded_action() {
         "log_std {log_std:?}"
     );
 }
+
+/// Imagination with the Gaussian actor on a continuous spec (2 agents, 3 dimensions, 256 bins): the rollout
+/// arrays' actions are draws around the actor's means at the recorded observations (standardised: mean ~ 0,
+/// variance ~ 1), and their stored log-probs are the Gaussian log-density the host computes from the same
+/// means (so PPO's first ratio is 1 in imagination too).
+#[test]
+fn imagination_samples_the_gaussian_on_the_gpu() {
+    use marie::env::{ActionSpace, EnvSpec};
+    use marie::train::marie::dims_from_config;
+    use marie::train::TrainConfig;
+    use marie::world_model::imagine::{Imagination, ImagineShape};
+    use marie::world_model::{Dynamics, ObsTokenizer};
+    let gpu = gpu();
+    let sets = ["actor.policy=gaussian", "world_model.predict_avail=false"].map(String::from);
+    let cfg = TrainConfig::load("small/tiny", &sets).unwrap();
+    let (n, od, dims, bins) = (2usize, 5usize, 3usize, 256usize);
+    let spec = EnvSpec {
+        name: "test-box".into(),
+        n_agents: n,
+        obs_dim: od,
+        state_dim: 4,
+        n_actions: bins,
+        action_dims: dims,
+        episode_limit: 10,
+        action_space: ActionSpace::BinnedContinuous {
+            low: vec![-1.0; dims],
+            high: vec![1.0; dims],
+        },
+    };
+    let (wmd, ad) = dims_from_config(&cfg, &spec).unwrap();
+    let mut rng = Rng::new(seed("gaussian-imagination"));
+    let mut store = ParamStore::new();
+    let tok = ObsTokenizer::new(&mut store, &mut rng, &wmd).unwrap();
+    let dynm = Dynamics::new(&mut store, &mut rng, &wmd).unwrap();
+    let actor = Actor::new(&mut store, &mut rng, &ad).unwrap();
+    let critic = Critic::new(&mut store, &mut rng, &ad).unwrap();
+    // Means that vary with the observation and a different std per dimension (std in [0.06, 0.13]).
+    let last = actor.mlp.layers.last().unwrap().w;
+    let w: Vec<f32> = store.host_f32(last).iter().map(|x| x * 100.0).collect();
+    store.set_f32(last, &w).unwrap();
+    let log_std = draw(&mut rng, dims, -2.0, -1.0);
+    store.set_f32(actor.log_std.unwrap(), &log_std).unwrap();
+    store.attach(&gpu).unwrap();
+    let (streams, horizon) = (200usize, 3usize);
+    let shape = ImagineShape {
+        streams,
+        horizon,
+        obs_temperature: 1.0,
+        clamp_obs: false,
+        max_chunk_streams: 0,
+    };
+    let im =
+        Imagination::build(&gpu, &mut store, &tok, &dynm, &actor, &critic, &ad, shape).unwrap();
+    let (f, r) = (ad.frame_stack, streams * n);
+    let frames = draw(&mut rng, r * f * od, -1.0, 1.0);
+    im.rollout(&frames, &vec![1.0; r * f], &vec![1.0; r * bins])
+        .unwrap();
+    let obs = store.read_f32(im.arrays.obs).unwrap();
+    let acts: Vec<u32> = store
+        .read_f32(im.arrays.actions)
+        .unwrap()
+        .iter()
+        .map(|&x| x as u32)
+        .collect();
+    let logp = store.read_f32(im.arrays.logp).unwrap();
+    let rows = horizon * streams;
+    let act = ActGraph::build(&gpu, &store, &actor, &critic, &ad, rows).unwrap();
+    let avail = vec![1f32; rows * n * bins];
+    let (head, _) = act.run(&obs, &avail).unwrap();
+    let hv = HeadValues::new(ad.policy, &head);
+    let host = hv.token_log_probs(&avail, bins, dims, &acts);
+    for (k, (&got, want)) in logp.iter().zip(host.chunks(dims)).enumerate() {
+        let want: f64 = want.iter().sum();
+        assert!(
+            (got as f64 - want).abs() <= 1e-3 + 1e-4 * want.abs(),
+            "agent-step {k}: imagined log-prob {got}, host {want}"
+        );
+    }
+    let (mean, std) = (&head[0], &head[1]);
+    let z: Vec<f64> = acts
+        .iter()
+        .enumerate()
+        .filter(|&(i, _)| (mean[i] as f64).abs() + 5.0 * std[i % dims] as f64 <= 1.0)
+        .map(|(i, &t)| (token_to_unit(t, bins) - mean[i] as f64) / std[i % dims] as f64)
+        .collect();
+    assert!(
+        z.len() * 2 >= acts.len(),
+        "only {} of {} draws away from the bounds",
+        z.len(),
+        acts.len()
+    );
+    let spread = mean.iter().map(|&m| m as f64).fold(0.0, f64::max)
+        - mean.iter().map(|&m| m as f64).fold(0.0, f64::min);
+    assert!(spread > 0.1, "the means hardly vary ({spread})");
+    let nz = z.len() as f64;
+    let m = z.iter().sum::<f64>() / nz;
+    let var = z.iter().map(|x| (x - m).powi(2)).sum::<f64>() / nz;
+    eprintln!("imagined draws: {nz} standardised, mean {m}, variance {var}, means spread {spread}");
+    // Quantisation adds at most w^2 / 12 / std^2 = 0.004 to the variance at std 0.06.
+    assert!(
+        m.abs() < 5.0 / nz.sqrt(),
+        "standardised imagined actions: mean {m}"
+    );
+    assert!(
+        (var - 1.0).abs() < 5.0 * (2.0 / nz).sqrt() + 0.005,
+        "variance {var}"
+    );
+}
