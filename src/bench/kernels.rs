@@ -587,6 +587,57 @@ fn rl_cases() -> Vec<BenchCase> {
             ));
         }
     }
+    // The two continuous-action heads at MaMuJoCo HalfCheetah-2x3's imagination batch (600 streams x 2
+    // agents x 3 dimensions, 256 bins): a 256-way categorical per dimension, or the Gaussian's draw and
+    // log-density (the sampler plus the composed elementwise ops, as `Actor::sample` runs them).
+    let (agents, dims, bins) = (1200usize, 3usize, 256usize);
+    v.push(graph_case(
+        "sample",
+        &format!("sample.gumbel binned {}xV{bins}", agents * dims),
+        move || {
+            let r = agents * dims;
+            let mut g = Graph::new();
+            let x = g.input_f32("x", &[r, bins])?;
+            let mk = g.input_f32("m", &[r, bins])?;
+            let seed = g.input_u32("seed", &[1])?;
+            let (a, lp) = g.sample_categorical(x, mk, seed, 1.0)?;
+            let mut rng = Rng::new(4);
+            Ok(GraphBench {
+                f32_inputs: vec![
+                    ("x".into(), uniform(&mut rng, r * bins, -3.0, 3.0)),
+                    ("m".into(), vec![1.0; r * bins]),
+                ],
+                u32_inputs: vec![("seed".into(), vec![7])],
+                bytes: 4.0 * (2 * r * bins + 2 * r) as f64,
+                ..plain(g, vec![a, lp], format!("R={r} V={bins}"), "gumbel")
+            })
+        },
+    ));
+    v.push(graph_case(
+        "sample",
+        &format!("sample.gaussian tokens + log-density {agents}x{dims}"),
+        move || {
+            let mut g = Graph::new();
+            let mean = g.input_f32("mean", &[agents, dims])?;
+            let log_std = g.input_f32("log_std", &[dims])?;
+            let seed = g.input_u32("seed", &[1])?;
+            let std = g.sigmoid(log_std)?;
+            let std = g.scale(std, 0.5)?;
+            let a = g.sample_gaussian_tokens(mean, std, seed, bins)?;
+            let lp = g.gaussian_token_log_prob(mean, std, a, bins)?;
+            let lp = g.sum_axis(lp, -1, false)?;
+            let mut rng = Rng::new(4);
+            Ok(GraphBench {
+                f32_inputs: vec![
+                    ("mean".into(), uniform(&mut rng, agents * dims, -0.5, 0.5)),
+                    ("log_std".into(), vec![1.0; dims]),
+                ],
+                u32_inputs: vec![("seed".into(), vec![7])],
+                bytes: 4.0 * (3 * agents * dims + agents) as f64,
+                ..plain(g, vec![a, lp], format!("R={agents} D={dims}"), "composed")
+            })
+        },
+    ));
     let (hz, st, b, na) = (14usize, 600usize, 8400usize, 11usize);
     v.push(graph_case(
         "ppo",
