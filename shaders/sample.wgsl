@@ -244,7 +244,8 @@ fn gaussian_tokens(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_w
     let seed = uin[0];
     let u1 = (f32(hash3(seed, prm(2u), 2u * i) >> 8u) + 0.5) * (1.0 / 16777216.0);
     let u2 = uniform01(seed, prm(2u), 2u * i + 1u);
-    let z = sqrt(-2.0 * log(u1)) * cos(6.2831853 * u2);
+    // cos(2 pi u2) as -cos(2 pi u2 - pi): WGSL bounds cos's error only on [-pi, pi].
+    let z = -sqrt(-2.0 * log(u1)) * cos(6.2831853 * u2 - 3.14159265);
     let x = clamp(logits[i] + mask[i % prm(1u)] * z, -1.0, 1.0);
     out_u[i] = u32(round((x + 1.0) * 0.5 * f32(prm(3u) - 1u)));
 }

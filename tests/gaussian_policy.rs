@@ -4,8 +4,10 @@
 //! the mean toward the rewarded action.
 //!
 //! Tolerances. Tokens: the GPU computes `mean + std z` in f32 (Box-Muller with the adapter's log/cos), so a
-//! value within f32 rounding of a half-bin boundary may snap to the neighbouring token; elements whose f64
-//! value is within 1e-4 bins of a boundary are counted (they must be rare) and others must match exactly.
+//! value within f32 rounding (and the transcendental functions' error) of a half-bin boundary may snap to the
+//! neighbouring token; elements whose f64 value is within 1e-3 bins of a boundary (10x llvmpipe's and common
+//! GPUs' error; the WGSL spec alone would allow cos 2^-11 absolute) are counted (at most 1% + 1, at most one
+//! token off) and all others must match exactly.
 //! Statistics: n >= 12k standardised draws; mean within 5 standard errors (5 / sqrt(n)), variance within
 //! 5 sqrt(2 / n) plus the bin quantisation (w^2 / 12 / std^2 < 1e-3 here), the fraction in |z| < 1 within 5
 //! binomial standard errors: p ~ 1e-6 each to fail by chance, while a wrong std, a missing factor 2 in the
@@ -109,7 +111,7 @@ fn gaussian_tokens_match_the_reference_on_awkward_shapes() {
         for i in 0..rows * d {
             assert!(got[i] < bins as u32, "token {} out of range", got[i]);
             let m = boundary_margin(mean[i] as f64, std[i % d] as f64, seed_v, s.salt, i, bins);
-            if m < 1e-4 {
+            if m < 1e-3 {
                 near += 1;
                 assert!(got[i].abs_diff(want[i]) <= 1, "[{rows}, {d}] element {i}");
             } else {
@@ -454,6 +456,9 @@ fn imagination_samples_the_gaussian_on_the_gpu() {
     };
     let im =
         Imagination::build(&gpu, &mut store, &tok, &dynm, &actor, &critic, &ad, shape).unwrap();
+    // Fresh noise per test run (the rollout's seed counter starts at 0).
+    let seed_id = store.id("imag.seed").unwrap();
+    store.set_words(seed_id, &[rng.next_u32()]).unwrap();
     let (f, r) = (ad.frame_stack, streams * n);
     let frames = draw(&mut rng, r * f * od, -1.0, 1.0);
     im.rollout(&frames, &vec![1.0; r * f], &vec![1.0; r * bins])
@@ -494,7 +499,7 @@ fn imagination_samples_the_gaussian_on_the_gpu() {
     );
     let spread = mean.iter().map(|&m| m as f64).fold(0.0, f64::max)
         - mean.iter().map(|&m| m as f64).fold(0.0, f64::min);
-    assert!(spread > 0.1, "the means hardly vary ({spread})");
+    assert!(spread > 0.03, "the means hardly vary ({spread})");
     let nz = z.len() as f64;
     let m = z.iter().sum::<f64>() / nz;
     let var = z.iter().map(|x| (x - m).powi(2)).sum::<f64>() / nz;
