@@ -514,3 +514,44 @@ fn imagination_samples_the_gaussian_on_the_gpu() {
         "variance {var}"
     );
 }
+
+#[test]
+fn host_acting_samples_around_the_mean_and_greedy_snaps_it() {
+    let mut rng = Rng::new(seed("gaussian-host-acting"));
+    let (rows, dims, bins) = (2000usize, 2usize, 256usize);
+    let mean = draw(&mut rng, rows * dims, -0.4, 0.4);
+    let std = [0.05f32, 0.2];
+    let head = [mean.clone(), std.to_vec()];
+    let hv = HeadValues::new(PolicyKind::Gaussian { std_scale: 0.5 }, &head);
+    // Greedy: the mean's token, and no draw from the acting RNG.
+    let before = rng.state();
+    let (greedy, logp) = hv.sample(&[], bins, dims, true, &mut rng);
+    assert_eq!(rng.state(), before);
+    for i in 0..rows * dims {
+        assert_eq!(greedy[i], unit_to_token(mean[i] as f64, bins));
+        let want = gaussian_log_density(
+            token_to_unit(greedy[i], bins),
+            mean[i] as f64,
+            std[i % dims] as f64,
+        );
+        assert!((logp[i] as f64 - want).abs() < 1e-5 * (1.0 + want.abs()));
+    }
+    // Sampled: standardised draws per dimension with mean ~ 0 and variance ~ 1 (tolerances as above).
+    let (acts, _) = hv.sample(&[], bins, dims, false, &mut rng);
+    for (c, &sd) in std.iter().enumerate() {
+        let z: Vec<f64> = (0..rows)
+            .map(|r| {
+                (token_to_unit(acts[r * dims + c], bins) - mean[r * dims + c] as f64) / sd as f64
+            })
+            .collect();
+        let n = z.len() as f64;
+        let m = z.iter().sum::<f64>() / n;
+        let var = z.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n;
+        let quant = (2.0 / (bins - 1) as f64).powi(2) / 12.0 / (sd as f64).powi(2);
+        assert!(m.abs() < 5.0 / n.sqrt(), "dimension {c}: mean of z {m}");
+        assert!(
+            (var - 1.0 - quant).abs() < 5.0 * (2.0 / n).sqrt(),
+            "dimension {c}: variance {var}"
+        );
+    }
+}
