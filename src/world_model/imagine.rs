@@ -1,8 +1,9 @@
 //! Imagination: rollouts of the actor inside the world model, all agents of all rollouts as one batch,
 //! autoregressive over a KV cache, with every intermediate kept on the GPU. Per imagined step:
 //! - `act`: the actor samples each agent's D action tokens from decoded frames masked by the current
-//!   availability (categorical, or Gaussian snapped to bin tokens: `Actor::sample`), the critic values the state, the aggregator turns the step's tokens into each agent's
-//!   `e`, the transformer consumes `[a_1..a_D, e]`, and the heads give reward, soft discount, the next mask
+//!   availability (categorical, or Gaussian snapped to bin tokens: `Actor::sample`), the critic values
+//!   the state, the aggregator turns the step's tokens into each agent's `e`, the transformer consumes
+//!   `[a_1..a_D, e]`, and the heads give reward, soft discount, the next mask
 //!   (when the model predicts masks; else the start mask stays) and obs token 0;
 //! - `token` (K-1 times): feed token j-1, sample token j;
 //! - `finish`: feed token K-1, decode the new observation into the frame stack.
