@@ -1,6 +1,8 @@
 //! Bridge overhead per env step: the same env stepped (a) in Python alone, (b) through the adapter class
 //! in Python (no IPC), (c) from Rust through the bridge, with M copies per Python process (one frame per
 //! M env steps; (a) and (b) then step M copies in turn too). Overhead = (c - a) / a.
+//! (b) and (c) run without the global state (`--no-state`, what the trainer asks for: the raw loop (a)
+//! computes no state either); (d), the bridge with the state, is shown next to them.
 //!
 //! Two measures: wall-clock time per step, and CPU time per step (for (c): the Python child's plus this
 //! process's, from /proc/<pid>/task/*/schedstat). On a shared, loaded machine the wall clock favours the
@@ -43,7 +45,7 @@ fn cpu_ns(pid: u32) -> f64 {
     total
 }
 
-/// (wall us/step, cpu us/step), per env step.
+/// (wall us/step, cpu us/step), per env step; the adapter mode without the global state.
 fn python_alone(
     py: &str,
     adapter: &str,
@@ -63,6 +65,11 @@ fn python_alone(
             "--mode",
             mode,
         ])
+        .args(if mode == "adapter" {
+            &["--no-state"][..]
+        } else {
+            &[]
+        })
         .arg("--steps")
         .arg(steps.to_string())
         .arg("--envs")
@@ -87,10 +94,12 @@ fn through_bridge(
     args: &[&str],
     envs: usize,
     steps: usize,
+    global_state: bool,
 ) -> (f64, f64) {
     let mut o = BridgeOptions::new(adapter, name)
         .python(py)
-        .envs_per_process(envs);
+        .envs_per_process(envs)
+        .global_state(global_state);
     for a in args {
         o = o.arg(a);
     }
@@ -141,7 +150,7 @@ fn through_bridge(
     let wall = t0.elapsed().as_secs_f64() / env_steps * 1e6;
     let (rust, python) = (cpu_ns(me) - c_me, cpu_ns(child) - c_child);
     eprintln!(
-        "  {adapter}:{name} x{envs}: cpu us/env step: rust {:.1}, python child {:.1}",
+        "  {adapter}:{name} x{envs} (state {global_state}): cpu us/env step: rust {:.1}, python child {:.1}",
         rust / env_steps / 1e3,
         python / env_steps / 1e3
     );
@@ -171,8 +180,8 @@ fn main() {
     println!(
         "bridge overhead per env step, {steps} env steps per run, best of {repeats} interleaved runs; python {py}"
     );
-    println!("| env | envs per process | measure | python alone (us/step) | adapter, no IPC (us/step) | through bridge (us/step) | overhead vs python alone |");
-    println!("|---|---|---|---|---|---|---|");
+    println!("| env | envs per process | measure | python alone (us/step) | adapter, no IPC (us/step) | through bridge (us/step) | overhead vs python alone | bridge with state (us/step) | overhead with state |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     let min2 = |a: (f64, f64), b: (f64, f64)| (a.0.min(b.0), a.1.min(b.1));
     let inf = (f64::INFINITY, f64::INFINITY);
     for &m in &per_process {
@@ -180,11 +189,19 @@ fn main() {
         for _ in 0..repeats {
             null = min2(
                 null,
-                through_bridge(&py, "test", "counter", &["limit=1000000000"], m, steps),
+                through_bridge(
+                    &py,
+                    "test",
+                    "counter",
+                    &["limit=1000000000"],
+                    m,
+                    steps,
+                    false,
+                ),
             );
         }
         for (measure, v) in [("wall", null.0), ("cpu", null.1)] {
-            println!("| python:test:counter (near-empty env: the round trip itself) | {m} | {measure} | - | - | {v:.1} | - |");
+            println!("| python:test:counter (near-empty env: the round trip itself) | {m} | {measure} | - | - | {v:.1} | - | - | - |");
         }
     }
     for (adapter, name) in [
@@ -192,16 +209,24 @@ fn main() {
         ("mamujoco", "HalfCheetah-2x3"),
     ] {
         for &m in &per_process {
-            let (mut raw, mut ad, mut br) = (inf, inf, inf);
+            let (mut raw, mut ad, mut br, mut br_state) = (inf, inf, inf, inf);
             for _ in 0..repeats {
                 raw = min2(raw, python_alone(&py, adapter, name, "raw", m, steps));
                 ad = min2(ad, python_alone(&py, adapter, name, "adapter", m, steps));
-                br = min2(br, through_bridge(&py, adapter, name, &[], m, steps));
+                br = min2(br, through_bridge(&py, adapter, name, &[], m, steps, false));
+                br_state = min2(
+                    br_state,
+                    through_bridge(&py, adapter, name, &[], m, steps, true),
+                );
             }
-            for (measure, r, a, b) in [("wall", raw.0, ad.0, br.0), ("cpu", raw.1, ad.1, br.1)] {
+            for (measure, r, a, b, bs) in [
+                ("wall", raw.0, ad.0, br.0, br_state.0),
+                ("cpu", raw.1, ad.1, br.1, br_state.1),
+            ] {
                 println!(
-                    "| python:{adapter}:{name} | {m} | {measure} | {r:.1} | {a:.1} | {b:.1} | {:+.1}% |",
-                    (b - r) / r * 100.0
+                    "| python:{adapter}:{name} | {m} | {measure} | {r:.1} | {a:.1} | {b:.1} | {:+.1}% | {bs:.1} | {:+.1}% |",
+                    (b - r) / r * 100.0,
+                    (bs - r) / r * 100.0
                 );
             }
         }

@@ -1,7 +1,8 @@
 //! The bridge against real Python environments (PettingZoo MPE, MaMuJoCo): handshake sizes, and random
 //! rollouts through the bridge (one env per process, and batches of several envs per process) that must
 //! equal, bit for bit, the same seeds and actions replayed directly on the raw env in Python
-//! (`python -m marie_bridge.replay`).
+//! (`python -m marie_bridge.replay`). Lone envs carry the global state (compared with `env.state()`);
+//! the batches run without it (`global_state(false)`, as the trainer does) and must carry none.
 
 mod bridge_common;
 
@@ -127,7 +128,14 @@ fn check_against_python(
                 "record {i} agent {agent}: padding"
             );
         }
-        assert_eq!(r.state, f32s(&v["state"]), "record {i}: state");
+        if spec.state_dim == 0 {
+            assert!(
+                r.state.is_empty(),
+                "record {i}: state sent though not asked for"
+            );
+        } else {
+            assert_eq!(r.state, f32s(&v["state"]), "record {i}: state");
+        }
         assert_eq!(
             r.reward,
             v["reward"].as_f64().unwrap() as f32,
@@ -180,9 +188,9 @@ fn rollout_equals_python(test: &str, adapter: &str, name: &str, steps: usize) {
     );
 }
 
-/// `n_envs` envs, `per_process` to a process, stepped together for `steps` pool steps with random
-/// actions; envs whose episodes end are reset together (seed 100 * env + episode). Every env's stream
-/// must equal its own inputs replayed directly on the raw env in Python.
+/// `n_envs` envs, `per_process` to a process, without the global state, stepped together for `steps`
+/// pool steps with random actions; envs whose episodes end are reset together (seed 100 * env + episode).
+/// Every env's stream must equal its own inputs replayed directly on the raw env in Python.
 fn batched_rollouts_equal_python(
     test: &str,
     adapter: &str,
@@ -194,9 +202,11 @@ fn batched_rollouts_equal_python(
     let Some(o) = opts(test, adapter, name) else {
         return 0;
     };
-    let mut pool = PythonEnvPool::spawn(&o.envs_per_process(per_process), n_envs).unwrap();
+    let o = o.envs_per_process(per_process).global_state(false);
+    let mut pool = PythonEnvPool::spawn(&o, n_envs).unwrap();
     assert_eq!(pool.n_processes(), n_envs.div_ceil(per_process));
     let spec = pool.spec().clone();
+    assert_eq!(spec.state_dim, 0);
     let obs_dims = pool.hello(0).obs_dims.clone();
     let mut rng = SplitMix(0xBA7C4);
     let mut traces: Vec<Trace> = (0..n_envs).map(|_| Trace::default()).collect();

@@ -66,7 +66,8 @@ fn handshake_sizes_and_rollout() {
     );
     assert_eq!(s.action_space, ActionSpace::Discrete);
     assert_eq!(env.hello().agents, vec!["a0", "a1"]);
-    assert_eq!((env.hello().protocol, env.hello().n_envs), (2, 1));
+    assert_eq!((env.hello().protocol, env.hello().n_envs), (3, 1));
+    assert!(env.hello().sends_state);
 
     assert!(matches!(env.step(&[0, 0]), Err(EnvError::NeedsReset)));
     let o = env.reset(7).unwrap();
@@ -581,4 +582,85 @@ fn handshake_must_match_the_envs_asked_for() {
         e.to_string().contains("serve fewer envs per process"),
         "{e}"
     );
+}
+
+#[test]
+fn state_is_sent_only_when_asked_for() {
+    // The same seeds and actions with and without the state: everything but the state is identical;
+    // without it the spec says state_dim 0 and every observation's state is empty (lone env and a pool
+    // of several copies per process, discrete and binned envs).
+    let test = "state_is_sent_only_when_asked_for";
+    for mode in ["counter", "box"] {
+        let Some(o) = opts(test, "test", mode) else {
+            return;
+        };
+        let mut with = PythonEnv::spawn(&o).unwrap();
+        let mut without = PythonEnv::spawn(&o.clone().global_state(false)).unwrap();
+        assert_eq!((with.spec().state_dim, without.spec().state_dim), (4, 0));
+        let h = without.hello();
+        assert_eq!((h.state_dim, h.sends_state), (4, false), "{mode}");
+        let (a, b) = (with.reset(3).unwrap(), without.reset(3).unwrap());
+        assert_eq!(a.state.len(), 4);
+        assert!(b.state.is_empty());
+        assert_eq!((&a.obs, &a.avail_actions), (&b.obs, &b.avail_actions));
+        let mut rng = SplitMix(11);
+        for _ in 0..6 {
+            let n = with.spec().n_agents * with.spec().action_dims;
+            let actions: Vec<u32> = (0..n).map(|_| rng.below(4)).collect();
+            let (x, y) = (
+                with.step(&actions).unwrap(),
+                without.step(&actions).unwrap(),
+            );
+            assert_eq!(x.observation.state.len(), 4);
+            assert!(y.observation.state.is_empty());
+            assert_eq!(x.observation.obs, y.observation.obs, "{mode}");
+            assert_eq!(x.observation.avail_actions, y.observation.avail_actions);
+            assert_eq!(
+                (x.reward, x.terminated, x.truncated),
+                (y.reward, y.terminated, y.truncated)
+            );
+        }
+    }
+    let Some(o) = opts(test, "test", "counter") else {
+        return;
+    };
+    let mut pool = PythonEnvPool::spawn(&o.global_state(false).envs_per_process(3), 4).unwrap();
+    assert_eq!(pool.spec().state_dim, 0);
+    let obs = pool.reset_all(&[10, 11, 12, 13]).unwrap();
+    assert!(obs.iter().all(|ob| ob.state.is_empty()));
+    let seeds: Vec<f32> = obs.iter().map(|ob| ob.obs[0]).collect();
+    assert_eq!(seeds, vec![10.0, 11.0, 12.0, 13.0]);
+    let steps = pool.step_all(&[1, 2, 3, 0, 0, 1, 2, 2]).unwrap();
+    let last_actions: Vec<(f32, f32)> = steps
+        .iter()
+        .map(|st| (st.observation.obs[2], st.observation.obs[5]))
+        .collect();
+    assert_eq!(
+        last_actions,
+        vec![(1.0, 2.0), (3.0, 0.0), (0.0, 1.0), (2.0, 2.0)]
+    );
+    assert!(steps.iter().all(|st| st.observation.state.is_empty()));
+}
+
+#[test]
+fn handshake_must_say_whether_state_is_sent_as_asked() {
+    // python:test:wrong_state claims the opposite of what it was asked for: refused either way
+    for state in [true, false] {
+        let Some(o) = opts(
+            "handshake_must_say_whether_state_is_sent_as_asked",
+            "test",
+            "wrong_state",
+        ) else {
+            return;
+        };
+        let e = PythonEnv::spawn(&o.global_state(state))
+            .err()
+            .expect("must fail");
+        assert!(matches!(e, EnvError::MalformedFrame(_)), "{e}");
+        assert!(
+            e.to_string()
+                .contains(&format!("says sends_state {}", !state)),
+            "{e}"
+        );
+    }
 }

@@ -7,6 +7,7 @@ stderr, so a stray ``print`` (or a C library writing to stdout) cannot corrupt t
 import argparse
 import json
 import os
+import struct
 import sys
 import traceback
 
@@ -28,6 +29,7 @@ def hello(adapter, adapter_name, name, n_envs):
         "n_agents": int(adapter.n_agents),
         "obs_dim": int(adapter.obs_dim),
         "state_dim": int(adapter.state_dim),
+        "sends_state": bool(adapter.send_state),
         "n_actions": int(adapter.n_actions),
         "action_dims": int(adapter.action_dims),
         "episode_limit": int(adapter.episode_limit),
@@ -79,7 +81,7 @@ class Server:
         a = adapters[0]
         self.n_actions = a.n_actions
         self.n_tokens = a.n_agents * a.action_dims
-        self.block_bytes = a.n_agents * a.obs_dim * 4 + a.state_dim * 4 + a.n_agents * a.n_actions
+        self.block_bytes = a.n_agents * a.obs_dim * 4 + a.sent_state_dim() * 4 + a.n_agents * a.n_actions
         self.inp = inp
         self.out = out
 
@@ -90,7 +92,6 @@ class Server:
 
     def _targets(self, payload, what, body_bytes):
         """Parses ``u32 count | u32 env[count]`` and checks the body that follows has ``count * body_bytes``."""
-        np = self.np
         if len(payload) < 4:
             raise protocol.ProtocolError(f"{what} payload of {len(payload)} bytes has no env count")
         (count,) = protocol.COUNT.unpack_from(payload)
@@ -99,7 +100,7 @@ class Server:
         want = 4 + 4 * count + count * body_bytes
         if len(payload) != want:
             raise protocol.ProtocolError(f"{what} payload of {len(payload)} bytes, expected {want} for {count} envs")
-        envs = np.frombuffer(payload, dtype="<u4", count=count, offset=4).tolist()
+        envs = list(struct.unpack_from(f"<{count}I", payload, 4))
         if max(envs) >= len(self.envs) or len(set(envs)) != count:
             raise protocol.ProtocolError(
                 f"{what} names envs {envs}: each must be distinct and below {len(self.envs)}")
@@ -124,12 +125,13 @@ class Server:
         tokens = np.frombuffer(payload, dtype="<u4", offset=at).reshape(len(envs), self.n_tokens)
         if tokens.size and int(tokens.max()) >= self.n_actions:
             raise protocol.ProtocolError(f"action token {int(tokens.max())} >= {self.n_actions}")
+        actions = self.envs[0].decode(tokens)  # every copy's at once: copies share one action space
         parts = [protocol.COUNT.pack(len(envs))]
         pack_head = protocol.STEP_HEAD.pack
         for j, e in enumerate(envs):
             ad = self.envs[e]
             try:
-                rew, term, trunc, won, da, de, obs, state, avail = ad.step(tokens[j])
+                rew, term, trunc, won, da, de, obs, state, avail = ad.step(actions[j])
                 flags = (1 if term else 0) | (2 if trunc else 0) | (4 if won else 0)
                 parts.append(pack_head(float(rew), flags, int(da), int(de)))
                 parts.append(self._checked(ad.block(obs, state, avail)))
@@ -169,6 +171,8 @@ def main(argv):
     p.add_argument("--arg", action="append", default=[], help="k=v, repeatable")
     p.add_argument("--envs", type=int, default=1, help="copies of the environment this process serves")
     p.add_argument("--protocol", type=int, default=PROTOCOL_VERSION)
+    p.add_argument("--no-state", action="store_true",
+                   help="leave the global state out of observation blocks (HELLO says sends_state false)")
     opts = p.parse_args(argv)
 
     # Keep the real stdout for frames only; everything else that writes to fd 1 lands on stderr.
@@ -192,6 +196,8 @@ def main(argv):
             try:
                 adapters.append(make(opts.adapter, opts.name, parse_args(opts.arg)))
                 adapters[-1].raw_out = out
+                if opts.no_state:
+                    adapters[-1].omit_state()
                 h = hello(adapters[-1], opts.adapter, opts.name, opts.envs)
                 if e > 0 and h != first:
                     raise ValueError(f"copy {e} of the environment has a different handshake than copy 0: "

@@ -22,6 +22,9 @@ pub struct EnvOptions {
     pub env_args: Vec<String>,
     /// Python bridge, vectorized use ([`make_vec_env`]): environment copies per Python process.
     pub envs_per_process: usize,
+    /// Python bridge: send the global state with every observation ([`BridgeOptions::global_state`];
+    /// `false`: `state_dim` 0, and the Python side skips computing it).
+    pub global_state: bool,
 }
 
 impl Default for EnvOptions {
@@ -31,6 +34,7 @@ impl Default for EnvOptions {
             python: "auto".into(),
             env_args: vec![],
             envs_per_process: 1,
+            global_state: true,
         }
     }
 }
@@ -96,7 +100,8 @@ pub fn make_vec_env(
 fn bridge_options(name: &str, opts: &EnvOptions) -> Result<BridgeOptions, EnvError> {
     let mut b = BridgeOptions::from_spec(name)?
         .python(&opts.python)
-        .envs_per_process(opts.envs_per_process);
+        .envs_per_process(opts.envs_per_process)
+        .global_state(opts.global_state);
     for kv in &opts.env_args {
         b = b.arg(kv);
     }

@@ -33,22 +33,38 @@ class Adapter:
     action_space (dict for the handshake), agents (names), obs_dims (per agent, before padding),
     agent_action_dims (per agent, before padding).
     reset(seed) -> (obs f32[N,O], state f32[S], avail u8[N,A])
-    step(tokens u32[N*D]) -> (reward, terminated, truncated, won, dead_allies, dead_enemies, obs, state, avail)
+    decode(tokens u32[count, N*D]) -> ``count`` per-copy actions, in the form ``step`` takes (the server
+        decodes all copies of a frame with copy 0's adapter: copies share one handshake, so one action space)
+    step(actions) -> (reward, terminated, truncated, won, dead_allies, dead_enemies, obs, state, avail)
+    When ``send_state`` is False (Rust asked for no state) the state may be empty and is not sent.
     """
 
     extra_hello = {}
+    # cleared by omit_state() when Rust says it does not use the global state (``--no-state``)
+    send_state = True
+
+    def omit_state(self):
+        """Observation blocks carry obs and avail only; adapters may then skip computing the state."""
+        self.send_state = False
+
+    def decode(self, tokens):
+        """Each copy's action tokens as they are (a row of ``tokens`` per copy)."""
+        return tokens
 
     def block(self, obs, state, avail):
         """One OBSERVATION block of the protocol: obs f32 | state f32 | avail u8, sizes checked."""
         o = np.ascontiguousarray(obs, dtype="<f4").tobytes()
-        s = np.ascontiguousarray(state, dtype="<f4").tobytes()
+        s = np.ascontiguousarray(state, dtype="<f4").tobytes() if self.send_state else b""
         v = self._avail_bytes(avail)
-        sizes = (self.n_agents * self.obs_dim * 4, self.state_dim * 4, self.n_agents * self.n_actions)
+        sizes = (self.n_agents * self.obs_dim * 4, self.sent_state_dim() * 4, self.n_agents * self.n_actions)
         if (len(o), len(s), len(v)) != sizes:
             raise ValueError(
                 f"adapter returned obs/state/avail of {len(o)}/{len(s)}/{len(v)} bytes, "
                 f"handshake promised {'/'.join(map(str, sizes))}")
         return o + s + v
+
+    def sent_state_dim(self):
+        return self.state_dim if self.send_state else 0
 
     def _avail_bytes(self, avail):
         # adapters reuse one constant mask when the env gives none: its bytes are made once
@@ -166,12 +182,7 @@ class ParallelEnvAdapter(Adapter):
         # what env.state() computes; an adapter may bind it past the env's wrapper chain
         self.state_fn = getattr(env, "state", None)
         self.state_dim = self._probe_state_dim()
-        # obs and state live in one f32 buffer, reused: a step's block is then one tobytes (see block())
-        n_obs = self.n_agents * self.obs_dim
-        self._frame = np.zeros(n_obs + self.state_dim, dtype=np.float32)
-        self._obs_flat = self._frame[:n_obs]
-        self._obs_buf = self._obs_flat.reshape(self.n_agents, self.obs_dim)
-        self._state_buf = self._frame[n_obs:]
+        self._alloc_frame()
         # every agent always shares reward, termination and truncation (set by adapters that know it)
         self.shared_outcome = False
         # env.state() is the concatenation of all agents' observations (set by adapters that know it)
@@ -185,6 +196,18 @@ class ParallelEnvAdapter(Adapter):
         self.t = 0
         self.live = set(self.agents)
         self.dead = set()
+
+    def _alloc_frame(self):
+        # obs and the sent state live in one f32 buffer, reused: a step's block is then one tobytes
+        n_obs = self.n_agents * self.obs_dim
+        self._frame = np.zeros(n_obs + self.sent_state_dim(), dtype=np.float32)
+        self._obs_flat = self._frame[:n_obs]
+        self._obs_buf = self._obs_flat.reshape(self.n_agents, self.obs_dim)
+        self._state_buf = self._frame[n_obs:]
+
+    def omit_state(self):
+        super().omit_state()
+        self._alloc_frame()
 
     # -- discovery -------------------------------------------------------------------------
     def _probe_state_dim(self):
@@ -220,12 +243,13 @@ class ParallelEnvAdapter(Adapter):
                 and not (self.discrete and infos and any("action_mask" in i for i in infos.values()))):
             # every agent present with a flat vector of the padded size and its default mask: one numpy call
             parts = [obs[a] for a in self.agents]
-            if self.has_state and not self.state_from_obs:
+            if self.send_state and self.has_state and not self.state_from_obs:
                 parts.append(np.ravel(self.state_fn()))
                 np.concatenate(parts, out=self._frame, casting="same_kind")
             else:
                 np.concatenate(parts, out=self._obs_flat, casting="same_kind")
-                self._state_buf[:] = self._obs_flat
+                if self.send_state:
+                    self._state_buf[:] = self._obs_flat
             return out, self._state_buf, self.default_avail
         avail = self.default_avail if not self.discrete else np.zeros((self.n_agents, self.n_actions), dtype=np.uint8)
         for i, a in enumerate(self.agents):
@@ -250,7 +274,8 @@ class ParallelEnvAdapter(Adapter):
                     avail[i, :n] = 1
                 else:
                     avail[i, :n] = np.asarray(mask).reshape(-1)[:n] != 0
-        self._state_buf[:] = np.ravel(self.state_fn()) if self.has_state else self._obs_flat
+        if self.send_state:
+            self._state_buf[:] = np.ravel(self.state_fn()) if self.has_state else self._obs_flat
         return out, self._state_buf, avail
 
     def block(self, obs, state, avail):
@@ -258,11 +283,20 @@ class ParallelEnvAdapter(Adapter):
             return self._frame.tobytes() + self._avail_bytes(avail)
         return super().block(obs, state, avail)
 
-    def _actions(self, tokens):
+    def decode(self, tokens):
+        """Discrete: each copy's tokens as a list. Box: every copy's continuous values [count, N, D], by one
+        gather from the table for all copies of the frame."""
+        if self.discrete:
+            return tokens.tolist()
+        v = self.decode_table.take(self.decode_offsets + tokens)
+        return v.reshape(len(tokens), self.n_agents, self.action_dims)
+
+    def _actions(self, decoded):
+        """The env's action dict from one copy's ``decode`` output (agents that left get none)."""
         live = self.live
         if self.discrete:
-            return {a: t for a, t in zip(self.agents, np.asarray(tokens).tolist()) if a in live}
-        v = self.decode_table.take(self.decode_offsets + tokens).reshape(self.n_agents, self.action_dims)
+            return {a: t for a, t in zip(self.agents, decoded) if a in live}
+        v = decoded
         if self.rows_are_actions and len(live) == self.n_agents:
             return dict(zip(self.agents, v))  # each agent's action is its row (a view)
         acts = {}
@@ -279,8 +313,8 @@ class ParallelEnvAdapter(Adapter):
         self.dead = set()
         return self._pack(obs, infos)
 
-    def step(self, tokens):
-        obs, rewards, terms, truncs, infos = self.env.step(self._actions(tokens))
+    def step(self, actions):
+        obs, rewards, terms, truncs, infos = self.env.step(self._actions(actions))
         self.t += 1
         if not rewards:
             reward = 0.0

@@ -9,6 +9,7 @@ protocol and error paths. Modes:
   raise_on_step  raises ValueError from step ``at`` (1) on; with ``seed=S`` only in an episode reset with seed S
                  (so that one copy of a batch fails)
   wrong_envs     counter, but its handshake claims 99 envs (a server that lies about what it serves)
+  wrong_state    counter, but its handshake's sends_state says the opposite of what was asked for
   missing        imports a module that does not exist (missing-package path)
   hang_on_step   sleeps forever on step             die_on_step    exits the process (code 3) on step
   garbage        answers a step with bytes that are no frame
@@ -27,7 +28,7 @@ from marie_bridge import protocol
 from marie_bridge.adapters.base import DEFAULT_BINS, Adapter, tokens_to_continuous
 
 MODES = ("counter", "box", "raise_on_init", "raise_on_step", "missing", "hang_on_step", "die_on_step",
-         "garbage", "oversized", "wrong_size", "chatty", "wrong_envs")
+         "garbage", "oversized", "wrong_size", "chatty", "wrong_envs", "wrong_state")
 
 
 class TestEnv(Adapter):
@@ -44,6 +45,8 @@ class TestEnv(Adapter):
         self.raw_out = None  # set by the server for the misbehaving modes
         if mode == "wrong_envs":
             self.hello_override = {"n_envs": 99}
+        if mode == "wrong_state":
+            self.hello_override = {"sends_state": False}
         if mode == "box":
             self.bins = int(args.get("bins", DEFAULT_BINS))
             self.n_actions = self.bins
@@ -59,6 +62,11 @@ class TestEnv(Adapter):
             self.action_space = {"type": "discrete"}
         self.seed = 0
         self.t = 0
+
+    def omit_state(self):
+        super().omit_state()
+        if self.mode == "wrong_state":
+            self.hello_override = {"sends_state": True}
 
     def _avail(self):
         av = np.ones((self.n_agents, self.n_actions), dtype=np.uint8)

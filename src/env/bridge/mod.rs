@@ -66,6 +66,10 @@ pub struct BridgeOptions {
     pub envs_per_process: usize,
     /// Extra environment variables for the child (e.g. `SC2PATH`).
     pub env_vars: Vec<(String, String)>,
+    /// Ask for the global state with every observation (default). `false` starts the process with
+    /// `--no-state`: it neither computes nor sends the state, `Observation::state` is empty and
+    /// `EnvSpec::state_dim` is 0. The MARIE trainer does not use the state (critics see observations).
+    pub global_state: bool,
 }
 
 impl BridgeOptions {
@@ -82,6 +86,7 @@ impl BridgeOptions {
             forward_stderr: false,
             envs_per_process: 1,
             env_vars: Vec::new(),
+            global_state: true,
         }
     }
 
@@ -108,6 +113,11 @@ impl BridgeOptions {
 
     pub fn envs_per_process(mut self, m: usize) -> Self {
         self.envs_per_process = m;
+        self
+    }
+
+    pub fn global_state(mut self, on: bool) -> Self {
+        self.global_state = on;
         self
     }
 
@@ -328,6 +338,9 @@ impl BridgeProcess {
             .arg(n_envs.to_string())
             .arg("--protocol")
             .arg(protocol::VERSION.to_string());
+        if !opts.global_state {
+            cmd.arg("--no-state");
+        }
         for a in &opts.args {
             cmd.arg("--arg").arg(a);
         }
@@ -560,17 +573,17 @@ impl BridgeProcess {
         };
         let sizes = Sizes {
             obs: h.n_agents.saturating_mul(h.obs_dim),
-            state: h.state_dim,
+            state: if h.sends_state { h.state_dim } else { 0 },
             avail: h.n_agents.saturating_mul(h.n_actions),
         };
-        if let Some(p) = handshake_problem(&h, self.n_envs, sizes, self.opts.max_frame_bytes) {
+        if let Some(p) = handshake_problem(&h, &self.opts, self.n_envs, sizes) {
             return Err(self.malformed(bad(p)));
         }
         self.spec = EnvSpec {
             name: self.opts.spec_name(),
             n_agents: h.n_agents,
             obs_dim: h.obs_dim,
-            state_dim: h.state_dim,
+            state_dim: sizes.state,
             n_actions: h.n_actions,
             action_dims: h.action_dims,
             episode_limit: h.episode_limit,
@@ -729,12 +742,34 @@ impl Drop for BridgeProcess {
 }
 
 /// What is wrong with a handshake, if anything.
-fn handshake_problem(h: &Hello, n_envs: usize, sizes: Sizes, max_frame: usize) -> Option<String> {
+fn handshake_problem(
+    h: &Hello,
+    opts: &BridgeOptions,
+    n_envs: usize,
+    sizes: Sizes,
+) -> Option<String> {
+    let max_frame = opts.max_frame_bytes;
     if h.protocol != protocol::VERSION as u32 {
         return Some(format!(
             "protocol {} but this side speaks {}",
             h.protocol,
             protocol::VERSION
+        ));
+    }
+    if h.sends_state != opts.global_state {
+        return Some(format!(
+            "the process says sends_state {}, but the state was {} (--no-state {})",
+            h.sends_state,
+            if opts.global_state {
+                "asked for"
+            } else {
+                "not asked for"
+            },
+            if opts.global_state {
+                "not given"
+            } else {
+                "given"
+            }
         ));
     }
     if h.n_envs != n_envs {

@@ -3,6 +3,8 @@
 //! Frame: `b"MB"`, `u8` protocol version, `u8` type, `u32` payload length (little-endian), payload.
 //! One process serves `n_envs` copies of an environment: RESET and STEP name the copies they address
 //! (`u32 count | u32 env[count] | body per env`), and the reply holds one block per named copy, in order.
+//! Version 3: the process may be asked (`--no-state`) to leave the global state out of observation blocks;
+//! HELLO's `sends_state` says whether blocks carry it.
 //! Nothing read from the pipe is trusted: the magic, version, type and length are checked before any
 //! allocation, and every payload must have exactly the size the handshake implies.
 
@@ -13,7 +15,7 @@ use serde::Deserialize;
 use crate::env::{ActionSpace, Observation, Step, StepInfo};
 
 pub const MAGIC: [u8; 2] = *b"MB";
-pub const VERSION: u8 = 2;
+pub const VERSION: u8 = 3;
 pub const HEADER_LEN: usize = 8;
 /// reward f32, flags u8, 3 pad bytes, dead_allies u32, dead_enemies u32
 pub const STEP_HEAD_LEN: usize = 16;
@@ -151,7 +153,10 @@ pub struct Hello {
     pub n_envs: usize,
     pub n_agents: usize,
     pub obs_dim: usize,
+    /// The environment's global state size (sent only if `sends_state`).
     pub state_dim: usize,
+    /// Observation blocks carry the state (false when the process was started with `--no-state`).
+    pub sends_state: bool,
     pub n_actions: usize,
     pub action_dims: usize,
     pub episode_limit: usize,
@@ -205,6 +210,7 @@ pub struct ErrorMsg {
 #[derive(Clone, Copy, Debug)]
 pub struct Sizes {
     pub obs: usize,
+    /// State floats per block (0 when the state is not sent).
     pub state: usize,
     pub avail: usize,
 }
