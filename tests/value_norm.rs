@@ -264,6 +264,7 @@ fn ppo_critic_learns_offset_returns_through_value_norm() {
         critic_heads: 2,
         critic_layers: 1,
         critic_ff: 32,
+        policy: marie::agent::PolicyKind::Categorical,
     };
     let mut rng = Rng::new(seed("ppo value norm"));
     let mut store = ParamStore::new();
