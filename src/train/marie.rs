@@ -387,6 +387,9 @@ impl Trainer {
         cfg.validate()?;
         let mut opts = EnvOptions {
             reward_sparse: cfg.env.reward_sparse,
+            // Nothing here reads the global state (the critic sees decoded observations), so a Python
+            // env need not compute or send it.
+            global_state: false,
             ..EnvOptions::default()
         };
         // Bridge adapters bin continuous actions themselves (`bins`); `dims_from_config` checks the result.
