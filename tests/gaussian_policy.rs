@@ -299,18 +299,8 @@ fn host_log_density_matches_the_graph() {
 fn ppo_moves_the_gaussian_mean_to_the_rewarded_action() {
     let (dims, bins) = (2usize, 64usize);
     let d = AgentDims {
-        n_agents: 2,
-        obs_dim: 4,
-        n_actions: bins,
-        action_dims: dims,
-        frame_stack: 1,
-        policy: PolicyKind::Gaussian { std_scale: 0.5 },
-        actor_hidden: vec![32],
         actor_layer_norm: true,
-        critic_width: 16,
-        critic_heads: 2,
-        critic_layers: 1,
-        critic_ff: 16,
+        ..small_agents(bins, dims, PolicyKind::Gaussian { std_scale: 0.5 })
     };
     let mut rng = Rng::new(seed("ppo-gaussian-bandit"));
     let mut store = ParamStore::new();

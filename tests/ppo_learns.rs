@@ -26,18 +26,8 @@ fn ppo_solves_a_bandit_with_two_action_tokens_layer_norm_and_huber_loss() {
 /// masks would be caught by the asserts). The reward is the fraction of tokens that pay.
 fn bandit(dims: usize, layer_norm: bool, huber_delta: Option<f32>) {
     let d = AgentDims {
-        n_agents: 2,
-        obs_dim: 4,
-        n_actions: 4,
-        action_dims: dims,
-        frame_stack: 1,
-        policy: marie::agent::PolicyKind::Categorical,
-        actor_hidden: vec![32],
         actor_layer_norm: layer_norm,
-        critic_width: 16,
-        critic_heads: 2,
-        critic_layers: 1,
-        critic_ff: 16,
+        ..small_agents(4, dims, marie::agent::PolicyKind::Categorical)
     };
     let mut rng = Rng::new(seed("ppo-bandit"));
     let mut store = ParamStore::new();

@@ -253,18 +253,10 @@ fn true_return(o: &[f32]) -> f32 {
 #[test]
 fn ppo_critic_learns_offset_returns_through_value_norm() {
     let d = AgentDims {
-        n_agents: 2,
-        obs_dim: 4,
-        n_actions: 3,
-        action_dims: 1,
-        frame_stack: 1,
         actor_hidden: vec![16],
-        actor_layer_norm: false,
         critic_width: 32,
-        critic_heads: 2,
-        critic_layers: 1,
         critic_ff: 32,
-        policy: marie::agent::PolicyKind::Categorical,
+        ..small_agents(3, 1, marie::agent::PolicyKind::Categorical)
     };
     let mut rng = Rng::new(seed("ppo value norm"));
     let mut store = ParamStore::new();

@@ -257,3 +257,26 @@ pub fn check_op(
         k += 1;
     }
 }
+
+/// Agent sizes for the small PPO tests: 2 agents with 4-dim observations, one frame, a 32-wide actor and a
+/// 16-wide critic; tests override what they vary (`AgentDims { actor_layer_norm: true, ..small_agents(..) }`).
+pub fn small_agents(
+    n_actions: usize,
+    action_dims: usize,
+    policy: marie::agent::PolicyKind,
+) -> marie::agent::AgentDims {
+    marie::agent::AgentDims {
+        n_agents: 2,
+        obs_dim: 4,
+        n_actions,
+        action_dims,
+        frame_stack: 1,
+        policy,
+        actor_hidden: vec![32],
+        actor_layer_norm: false,
+        critic_width: 16,
+        critic_heads: 2,
+        critic_layers: 1,
+        critic_ff: 16,
+    }
+}
