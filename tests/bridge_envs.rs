@@ -290,6 +290,7 @@ fn mpe_handshake_sizes() {
         (54, 54, 15)
     );
     assert!(ob.avail_actions.iter().all(|&a| a == 1.0));
+    assert!(env.hello().sends_avail, "discrete masks travel");
     // env args reach the constructor
     let env2 = PythonEnv::spawn(&o.clone().arg("N=4").arg("max_cycles=50")).unwrap();
     assert_eq!((env2.spec().n_agents, env2.spec().episode_limit), (4, 50));
@@ -328,9 +329,13 @@ fn mamujoco_handshake_sizes() {
             },
             "{name}"
         );
+        // binned masks are always all ones: not sent, filled by the Rust side
+        assert!(!env.hello().sends_avail, "{name}");
         let ob = env.reset(0).unwrap();
         assert_eq!(ob.avail_actions.len(), n_agents * 256);
         assert!(ob.avail_actions.iter().all(|&a| a == 1.0));
+        let st = env.step(&vec![255; n_agents * dims]).unwrap();
+        assert_eq!(st.observation.avail_actions, vec![1.0; n_agents * 256]);
     }
     let o = opts("mamujoco_handshake_sizes", "mamujoco", "HalfCheetah-2x3").unwrap();
     let env = PythonEnv::spawn(&o.arg("bins=64")).unwrap();

@@ -66,8 +66,8 @@ fn handshake_sizes_and_rollout() {
     );
     assert_eq!(s.action_space, ActionSpace::Discrete);
     assert_eq!(env.hello().agents, vec!["a0", "a1"]);
-    assert_eq!((env.hello().protocol, env.hello().n_envs), (3, 1));
-    assert!(env.hello().sends_state);
+    assert_eq!((env.hello().protocol, env.hello().n_envs), (4, 1));
+    assert!(env.hello().sends_state && env.hello().sends_avail);
 
     assert!(matches!(env.step(&[0, 0]), Err(EnvError::NeedsReset)));
     let o = env.reset(7).unwrap();
@@ -663,4 +663,79 @@ fn handshake_must_say_whether_state_is_sent_as_asked() {
             "{e}"
         );
     }
+}
+
+#[test]
+fn binned_masks_are_not_sent_yet_arrive_as_all_ones() {
+    // The box test env is binned: its handshake says sends_avail false, its blocks carry no mask, and
+    // every observation still has an all-ones mask of n_agents * n_actions (lone env and pool, with and
+    // without the state); the discrete counter keeps sending its varying masks.
+    let test = "binned_masks_are_not_sent_yet_arrive_as_all_ones";
+    let Some(o) = opts(test, "test", "box") else {
+        return;
+    };
+    let o = o.arg("bins=7");
+    for state in [true, false] {
+        let mut env = PythonEnv::spawn(&o.clone().global_state(state)).unwrap();
+        assert!(!env.hello().sends_avail);
+        let ones = vec![1.0; 2 * 7];
+        assert_eq!(env.reset(1).unwrap().avail_actions, ones);
+        for t in 0..3u32 {
+            let st = env.step(&[t, 6, 0, 3]).unwrap();
+            assert_eq!(st.observation.avail_actions, ones, "state {state}");
+            assert_eq!(st.observation.state.len(), if state { 4 } else { 0 });
+        }
+    }
+    let mut pool = PythonEnvPool::spawn(&o.clone().envs_per_process(2), 3).unwrap();
+    let obs = pool.reset_all(&[1, 2, 3]).unwrap();
+    assert!(obs.iter().all(|ob| ob.avail_actions == vec![1.0; 14]));
+    let steps = pool
+        .step_all(&[0, 1, 2, 3, 4, 5, 6, 0, 1, 2, 3, 4])
+        .unwrap();
+    assert!(steps
+        .iter()
+        .all(|st| st.observation.avail_actions == vec![1.0; 14]));
+    // the box env observes the values it received (the binning rule, in f64 rounded once)
+    let level = |k: f64| (-2.0 + 5.0 * (k / 6.0)) as f32;
+    assert_eq!(
+        steps[1].observation.obs,
+        vec![level(4.0), level(5.0), 3.0, -2.0]
+    );
+
+    let Some(c) = opts(test, "test", "counter") else {
+        return;
+    };
+    let mut env = PythonEnv::spawn(&c).unwrap();
+    assert!(env.hello().sends_avail);
+    env.reset(0).unwrap();
+    let st = env.step(&[0, 0]).unwrap();
+    assert_eq!(
+        st.observation.avail_actions,
+        vec![1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0]
+    );
+}
+
+#[test]
+fn handshake_lying_about_masks_is_refused() {
+    let test = "handshake_lying_about_masks_is_refused";
+    // a discrete env claiming its masks need not be sent: refused at the handshake
+    let Some(o) = opts(test, "test", "wrong_avail") else {
+        return;
+    };
+    let e = PythonEnv::spawn(&o).err().expect("must fail");
+    assert!(matches!(e, EnvError::MalformedFrame(_)), "{e}");
+    assert!(
+        e.to_string().contains("sends_avail false for discrete"),
+        "{e}"
+    );
+    // a binned env that leaves masks out while its handshake says it sends them: its first reply has
+    // the wrong size and is refused
+    let Some(o) = opts(test, "test", "wrong_avail_box") else {
+        return;
+    };
+    let mut env = PythonEnv::spawn(&o).unwrap();
+    assert!(env.hello().sends_avail);
+    let e = env.reset(0).err().expect("must fail");
+    assert!(matches!(e, EnvError::MalformedFrame(_)), "{e}");
+    assert!(e.to_string().contains("handshake implies"), "{e}");
 }

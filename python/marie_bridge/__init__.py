@@ -6,5 +6,5 @@ process serves ``M`` independent copies of the environment, stepped together by 
 The wire format is described in ``protocol.py`` and in ``docs/bridge.md``.
 """
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 __all__ = ["PROTOCOL_VERSION"]

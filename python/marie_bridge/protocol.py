@@ -1,4 +1,4 @@
-"""Framed binary protocol between marie-gpu (Rust) and this package (version 3).
+"""Framed binary protocol between marie-gpu (Rust) and this package (version 4).
 
 Every message is one frame: an 8-byte header followed by ``length`` payload bytes.
 
@@ -11,6 +11,8 @@ One process serves ``n_envs`` copies of the environment (the handshake says how 
 copies they address; replies carry one block per named copy, in the request's order.
 Started with ``--no-state`` (Rust does not use the global state), the process says ``"sends_state": false``
 in HELLO and OBSERVATION blocks leave the state out (version 3; version 2 always sent it).
+An env whose every action is always available (binned continuous actions) says ``"sends_avail": false``
+and OBSERVATION blocks leave the avail mask out; Rust fills all ones (version 4; version 3 always sent it).
 
 Rust -> Python:
     RESET  u32 count | u32 env[count] | u64 seed[count]
@@ -21,7 +23,8 @@ Python -> Rust:
     OBSERVATIONS  u32 count | count x OBSERVATION block
     STEP_RESULTS  u32 count | count x (STEP head | OBSERVATION block)
     ERROR         UTF-8 JSON: {"kind", "message", "traceback", "env" (index or null), "module"?, "pip_command"?}
-OBSERVATION block: obs f32[n_agents*obs_dim] | state f32[state_dim, only if sends_state] | avail u8[n_agents*n_actions]
+OBSERVATION block: obs f32[n_agents*obs_dim] | state f32[state_dim, only if sends_state]
+                   | avail u8[n_agents*n_actions, only if sends_avail]
 STEP head (16 bytes): reward f32 | flags u8 (1 terminated, 2 truncated, 4 won) | 3 zero bytes
                       | dead_allies u32 | dead_enemies u32
 All numbers are little-endian; f32 arrays are raw IEEE-754 bytes.
@@ -90,8 +93,13 @@ def read_frame(stream):
     return kind, payload
 
 
-def write_frame(stream, kind: int, payload: bytes) -> None:
-    """One write call per frame (``stream`` is unbuffered); loops only if the pipe takes it in pieces."""
-    data = memoryview(header(kind, len(payload)) + payload)
+def write_all(stream, data) -> None:
+    """One write call (``stream`` is unbuffered); loops only if the pipe takes ``data`` in pieces."""
+    data = memoryview(data)
     while data:
         data = data[stream.write(data):]
+
+
+def write_frame(stream, kind: int, payload: bytes) -> None:
+    """One frame in one write call."""
+    write_all(stream, header(kind, len(payload)) + payload)

@@ -30,6 +30,7 @@ def hello(adapter, adapter_name, name, n_envs):
         "obs_dim": int(adapter.obs_dim),
         "state_dim": int(adapter.state_dim),
         "sends_state": bool(adapter.send_state),
+        "sends_avail": bool(adapter.sends_avail),
         "n_actions": int(adapter.n_actions),
         "action_dims": int(adapter.action_dims),
         "episode_limit": int(adapter.episode_limit),
@@ -72,6 +73,53 @@ def error_payload(exc, kind=None):
     return json.dumps(d).encode()
 
 
+class Reply:
+    """One preallocated reply frame: header, ``u32 count``, then a fixed-size slot per named copy, each an
+    optional head (STEP_RESULTS) and an OBSERVATION block. Slot j's obs/state/avail are numpy views into the
+    buffer, so a copy's result is written in place and the whole frame goes out with one ``write``."""
+
+    def __init__(self, np, kind, adapter, n_envs, head_bytes):
+        n, o, s = adapter.n_agents, adapter.obs_dim, adapter.sent_state_dim()
+        a = adapter.n_actions if adapter.sends_avail else 0
+        self.ndarray, self.asarray = np.ndarray, np.asarray
+        self.kind = kind
+        self.head_bytes = head_bytes
+        self.slot_bytes = head_bytes + 4 * n * o + 4 * s + n * a
+        self.buf = bytearray(protocol.HEADER_SIZE + 4 + n_envs * self.slot_bytes)
+        self.view = memoryview(self.buf)
+        self.slots = []
+        for j in range(n_envs):
+            at = protocol.HEADER_SIZE + 4 + j * self.slot_bytes
+            obs = np.frombuffer(self.buf, "<f4", n * o, at + head_bytes).reshape(n, o)
+            state = np.frombuffer(self.buf, "<f4", s, at + head_bytes + 4 * n * o)
+            avail = np.frombuffer(self.buf, np.uint8, n * a, at + head_bytes + 4 * (n * o + s)).reshape(n, a)
+            self.slots.append((at, obs, state if s else None, avail if a else None))
+
+    def _put(self, view, values, what):
+        """Copies one array of the adapter's result into its slot (cast to the wire type), size checked:
+        numpy would otherwise broadcast a wrong-sized array silently."""
+        if type(values) is not self.ndarray:
+            values = self.asarray(values)
+        if values.size != view.size:
+            raise ValueError(f"adapter returned {what} of {values.size} values, handshake promised {view.size}")
+        view[...] = values.reshape(view.shape)
+
+    def fill(self, j, obs, state, avail):
+        _, o, s, a = self.slots[j]
+        put = self._put
+        put(o, obs, "an observation")
+        if s is not None:
+            put(s, state, "a state")
+        if a is not None:
+            put(a, avail, "an avail mask")
+
+    def send(self, out, count):
+        length = 4 + count * self.slot_bytes
+        protocol.HEADER.pack_into(self.buf, 0, protocol.MAGIC, PROTOCOL_VERSION, self.kind, length)
+        protocol.COUNT.pack_into(self.buf, protocol.HEADER_SIZE, count)
+        protocol.write_all(out, self.view[: protocol.HEADER_SIZE + length])
+
+
 class Server:
     def __init__(self, adapters, inp, out):
         import numpy as np
@@ -81,14 +129,10 @@ class Server:
         a = adapters[0]
         self.n_actions = a.n_actions
         self.n_tokens = a.n_agents * a.action_dims
-        self.block_bytes = a.n_agents * a.obs_dim * 4 + a.sent_state_dim() * 4 + a.n_agents * a.n_actions
+        self.observations = Reply(np, protocol.OBSERVATIONS, a, len(adapters), 0)
+        self.results = Reply(np, protocol.STEP_RESULTS, a, len(adapters), protocol.STEP_HEAD.size)
         self.inp = inp
         self.out = out
-
-    def _checked(self, block):
-        if len(block) != self.block_bytes:
-            raise ValueError(f"adapter's observation block has {len(block)} bytes, handshake promised {self.block_bytes}")
-        return block
 
     def _targets(self, payload, what, body_bytes):
         """Parses ``u32 count | u32 env[count]`` and checks the body that follows has ``count * body_bytes``."""
@@ -110,14 +154,13 @@ class Server:
         np = self.np
         envs, at = self._targets(payload, "RESET", 8)
         seeds = np.frombuffer(payload, dtype="<u8", count=len(envs), offset=at).tolist()
-        parts = [protocol.COUNT.pack(len(envs))]
-        for e, seed in zip(envs, seeds):
-            ad = self.envs[e]
+        reply = self.observations
+        for j, (e, seed) in enumerate(zip(envs, seeds)):
             try:
-                parts.append(self._checked(ad.block(*ad.reset(seed))))
+                reply.fill(j, *self.envs[e].reset(seed))
             except Exception as exc:
                 raise EnvFailure(e, exc) from exc
-        protocol.write_frame(self.out, protocol.OBSERVATIONS, b"".join(parts))
+        reply.send(self.out, len(envs))
 
     def step(self, payload):
         np = self.np
@@ -126,18 +169,18 @@ class Server:
         if tokens.size and int(tokens.max()) >= self.n_actions:
             raise protocol.ProtocolError(f"action token {int(tokens.max())} >= {self.n_actions}")
         actions = self.envs[0].decode(tokens)  # every copy's at once: copies share one action space
-        parts = [protocol.COUNT.pack(len(envs))]
-        pack_head = protocol.STEP_HEAD.pack
+        reply = self.results
+        buf, slots, fill = reply.buf, reply.slots, reply.fill
+        pack_head = protocol.STEP_HEAD.pack_into
         for j, e in enumerate(envs):
-            ad = self.envs[e]
             try:
-                rew, term, trunc, won, da, de, obs, state, avail = ad.step(actions[j])
+                rew, term, trunc, won, da, de, obs, state, avail = self.envs[e].step(actions[j])
                 flags = (1 if term else 0) | (2 if trunc else 0) | (4 if won else 0)
-                parts.append(pack_head(float(rew), flags, int(da), int(de)))
-                parts.append(self._checked(ad.block(obs, state, avail)))
+                pack_head(buf, slots[j][0], float(rew), flags, int(da), int(de))
+                fill(j, obs, state, avail)
             except Exception as exc:
                 raise EnvFailure(e, exc) from exc
-        protocol.write_frame(self.out, protocol.STEP_RESULTS, b"".join(parts))
+        reply.send(self.out, len(envs))
 
     def serve(self):
         while True:

@@ -37,9 +37,12 @@ class Adapter:
         decodes all copies of a frame with copy 0's adapter: copies share one handshake, so one action space)
     step(actions) -> (reward, terminated, truncated, won, dead_allies, dead_enemies, obs, state, avail)
     When ``send_state`` is False (Rust asked for no state) the state may be empty and is not sent.
+    ``sends_avail`` False (set by adapters whose every action is always available, e.g. binned continuous
+    ones): the masks ``reset``/``step`` return are not sent; Rust fills all ones.
     """
 
     extra_hello = {}
+    sends_avail = True
     # cleared by omit_state() when Rust says it does not use the global state (``--no-state``)
     send_state = True
 
@@ -51,29 +54,8 @@ class Adapter:
         """Each copy's action tokens as they are (a row of ``tokens`` per copy)."""
         return tokens
 
-    def block(self, obs, state, avail):
-        """One OBSERVATION block of the protocol: obs f32 | state f32 | avail u8, sizes checked."""
-        o = np.ascontiguousarray(obs, dtype="<f4").tobytes()
-        s = np.ascontiguousarray(state, dtype="<f4").tobytes() if self.send_state else b""
-        v = self._avail_bytes(avail)
-        sizes = (self.n_agents * self.obs_dim * 4, self.sent_state_dim() * 4, self.n_agents * self.n_actions)
-        if (len(o), len(s), len(v)) != sizes:
-            raise ValueError(
-                f"adapter returned obs/state/avail of {len(o)}/{len(s)}/{len(v)} bytes, "
-                f"handshake promised {'/'.join(map(str, sizes))}")
-        return o + s + v
-
     def sent_state_dim(self):
         return self.state_dim if self.send_state else 0
-
-    def _avail_bytes(self, avail):
-        # adapters reuse one constant mask when the env gives none: its bytes are made once
-        if avail is getattr(self, "default_avail", None):
-            cached = getattr(self, "_default_avail_bytes", None)
-            if cached is None:
-                cached = self._default_avail_bytes = np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
-            return cached
-        return np.ascontiguousarray(avail, dtype=np.uint8).tobytes()
 
     def close(self):
         pass
@@ -171,6 +153,7 @@ class ParallelEnvAdapter(Adapter):
             self.action_space = {"type": "binned_continuous",
                                  "low": [float(x) for x in low], "high": [float(x) for x in high]}
             self.default_avail = np.ones((self.n_agents, self.n_actions), dtype=np.uint8)
+            self.sends_avail = False  # every bin of every dimension is always available
         else:
             raise ValueError(f"unsupported action spaces {spaces!r}: all Discrete or all Box")
 
@@ -198,7 +181,7 @@ class ParallelEnvAdapter(Adapter):
         self.dead = set()
 
     def _alloc_frame(self):
-        # obs and the sent state live in one f32 buffer, reused: a step's block is then one tobytes
+        # obs and the sent state live in one f32 buffer, reused: _pack fills both with one concatenate
         n_obs = self.n_agents * self.obs_dim
         self._frame = np.zeros(n_obs + self.sent_state_dim(), dtype=np.float32)
         self._obs_flat = self._frame[:n_obs]
@@ -277,11 +260,6 @@ class ParallelEnvAdapter(Adapter):
         if self.send_state:
             self._state_buf[:] = np.ravel(self.state_fn()) if self.has_state else self._obs_flat
         return out, self._state_buf, avail
-
-    def block(self, obs, state, avail):
-        if obs is self._obs_buf and state is self._state_buf:  # sizes fixed at construction
-            return self._frame.tobytes() + self._avail_bytes(avail)
-        return super().block(obs, state, avail)
 
     def decode(self, tokens):
         """Discrete: each copy's tokens as a list. Box: every copy's continuous values [count, N, D], by one

@@ -10,6 +10,8 @@ protocol and error paths. Modes:
                  (so that one copy of a batch fails)
   wrong_envs     counter, but its handshake claims 99 envs (a server that lies about what it serves)
   wrong_state    counter, but its handshake's sends_state says the opposite of what was asked for
+  wrong_avail    counter (discrete, masks vary), but its handshake says sends_avail false
+  wrong_avail_box  box (masks not sent), but its handshake says sends_avail true
   missing        imports a module that does not exist (missing-package path)
   hang_on_step   sleeps forever on step             die_on_step    exits the process (code 3) on step
   garbage        answers a step with bytes that are no frame
@@ -28,7 +30,8 @@ from marie_bridge import protocol
 from marie_bridge.adapters.base import DEFAULT_BINS, Adapter, tokens_to_continuous
 
 MODES = ("counter", "box", "raise_on_init", "raise_on_step", "missing", "hang_on_step", "die_on_step",
-         "garbage", "oversized", "wrong_size", "chatty", "wrong_envs", "wrong_state")
+         "garbage", "oversized", "wrong_size", "chatty", "wrong_envs", "wrong_state",
+         "wrong_avail", "wrong_avail_box")
 
 
 class TestEnv(Adapter):
@@ -47,7 +50,13 @@ class TestEnv(Adapter):
             self.hello_override = {"n_envs": 99}
         if mode == "wrong_state":
             self.hello_override = {"sends_state": False}
-        if mode == "box":
+        if mode == "wrong_avail":
+            self.hello_override = {"sends_avail": False}
+        if mode == "wrong_avail_box":
+            self.hello_override = {"sends_avail": True}
+        if mode in ("box", "wrong_avail_box"):
+            self.mode = mode = "box"
+            self.sends_avail = False  # binned: every bin is always available
             self.bins = int(args.get("bins", DEFAULT_BINS))
             self.n_actions = self.bins
             self.action_dims = 2

@@ -393,6 +393,7 @@ impl BridgeProcess {
                 obs: 0,
                 state: 0,
                 avail: 0,
+                sends_avail: true,
             },
             dead: None,
             running: vec![false; n_envs],
@@ -575,6 +576,7 @@ impl BridgeProcess {
             obs: h.n_agents.saturating_mul(h.obs_dim),
             state: if h.sends_state { h.state_dim } else { 0 },
             avail: h.n_agents.saturating_mul(h.n_actions),
+            sends_avail: h.sends_avail,
         };
         if let Some(p) = handshake_problem(&h, &self.opts, self.n_envs, sizes) {
             return Err(self.malformed(bad(p)));
@@ -771,6 +773,13 @@ fn handshake_problem(
                 "given"
             }
         ));
+    }
+    if !h.sends_avail && h.action_space == protocol::WireActionSpace::Discrete {
+        return Some(
+            "the process says sends_avail false for discrete actions, whose masks can vary; \
+             only binned continuous actions (every bin always available) may leave masks out"
+                .into(),
+        );
     }
     if h.n_envs != n_envs {
         return Some(format!(

@@ -5,6 +5,8 @@
 //! (`u32 count | u32 env[count] | body per env`), and the reply holds one block per named copy, in order.
 //! Version 3: the process may be asked (`--no-state`) to leave the global state out of observation blocks;
 //! HELLO's `sends_state` says whether blocks carry it.
+//! Version 4: an env whose every action is always available (binned continuous actions) says
+//! `sends_avail: false` and blocks leave the avail mask out; this side fills all ones.
 //! Nothing read from the pipe is trusted: the magic, version, type and length are checked before any
 //! allocation, and every payload must have exactly the size the handshake implies.
 
@@ -15,7 +17,7 @@ use serde::Deserialize;
 use crate::env::{ActionSpace, Observation, Step, StepInfo};
 
 pub const MAGIC: [u8; 2] = *b"MB";
-pub const VERSION: u8 = 3;
+pub const VERSION: u8 = 4;
 pub const HEADER_LEN: usize = 8;
 /// reward f32, flags u8, 3 pad bytes, dead_allies u32, dead_enemies u32
 pub const STEP_HEAD_LEN: usize = 16;
@@ -157,6 +159,8 @@ pub struct Hello {
     pub state_dim: usize,
     /// Observation blocks carry the state (false when the process was started with `--no-state`).
     pub sends_state: bool,
+    /// Observation blocks carry the avail mask (false: every action is always available, all ones).
+    pub sends_avail: bool,
     pub n_actions: usize,
     pub action_dims: usize,
     pub episode_limit: usize,
@@ -212,12 +216,24 @@ pub struct Sizes {
     pub obs: usize,
     /// State floats per block (0 when the state is not sent).
     pub state: usize,
+    /// Avail mask entries per observation (`n_agents * n_actions`).
     pub avail: usize,
+    /// Blocks carry the mask (else it is all ones and not on the wire).
+    pub sends_avail: bool,
 }
 
 impl Sizes {
     pub fn observation_bytes(&self) -> usize {
-        4 * self.obs + 4 * self.state + self.avail
+        4 * self.obs + 4 * self.state + self.avail_bytes()
+    }
+
+    /// Mask bytes per block on the wire.
+    pub fn avail_bytes(&self) -> usize {
+        if self.sends_avail {
+            self.avail
+        } else {
+            0
+        }
     }
 }
 
@@ -247,7 +263,11 @@ pub fn decode_observation(p: &[u8], sizes: Sizes, out: &mut Observation) -> Resu
     f32s(o, &mut out.obs);
     f32s(s, &mut out.state);
     out.avail_actions.clear();
-    out.avail_actions.extend(a.iter().map(|&b| b as f32));
+    if sizes.sends_avail {
+        out.avail_actions.extend(a.iter().map(|&b| b as f32));
+    } else {
+        out.avail_actions.resize(sizes.avail, 1.0);
+    }
     Ok(())
 }
 
@@ -361,6 +381,7 @@ mod tests {
             obs: 2,
             state: 1,
             avail: 2,
+            sends_avail: true,
         };
         let mut p = vec![0u8; STEP_HEAD_LEN + sizes.observation_bytes()];
         p[0..4].copy_from_slice(&1.5f32.to_le_bytes());
@@ -374,5 +395,26 @@ mod tests {
         assert!(decode_step(&p[..n - 1], sizes).is_err());
         p[n - 1] = 7;
         assert!(decode_step(&p, sizes).unwrap_err().contains("avail"));
+    }
+
+    #[test]
+    fn masks_not_sent_are_all_ones() {
+        let sizes = Sizes {
+            obs: 2,
+            state: 0,
+            avail: 3,
+            sends_avail: false,
+        };
+        assert_eq!(sizes.observation_bytes(), 8);
+        let mut p = vec![0u8; STEP_HEAD_LEN + 8];
+        p[STEP_HEAD_LEN..STEP_HEAD_LEN + 4].copy_from_slice(&2.5f32.to_le_bytes());
+        let s = decode_step(&p, sizes).unwrap();
+        assert_eq!(s.observation.obs, vec![2.5, 0.0]);
+        assert_eq!(s.observation.avail_actions, vec![1.0; 3]);
+        // a block that carries a mask anyway has the wrong size
+        p.extend_from_slice(&[1, 1, 1]);
+        assert!(decode_step(&p, sizes)
+            .unwrap_err()
+            .contains("handshake implies"));
     }
 }
