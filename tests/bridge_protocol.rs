@@ -735,7 +735,7 @@ fn handshake_lying_about_masks_is_refused() {
     };
     let mut env = PythonEnv::spawn(&o).unwrap();
     assert!(env.hello().sends_avail);
-    let e = env.reset(0).err().expect("must fail");
+    let e = env.reset(0).expect_err("must fail");
     assert!(matches!(e, EnvError::MalformedFrame(_)), "{e}");
     assert!(e.to_string().contains("handshake implies"), "{e}");
 }
