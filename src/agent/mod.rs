@@ -186,10 +186,13 @@ impl Actor {
         avail: Tensor,
     ) -> Result<ActionDist> {
         match self.policy {
-            PolicyKind::Categorical => Ok(ActionDist::Categorical {
-                logits: self.logits(g, store, obs_stack, avail)?,
-                mask: self.token_mask(g, avail)?,
-            }),
+            PolicyKind::Categorical => {
+                let mask = self.token_mask(g, avail)?;
+                Ok(ActionDist::Categorical {
+                    logits: self.masked_logits(g, store, obs_stack, mask)?,
+                    mask,
+                })
+            }
             PolicyKind::Gaussian { std_scale } => {
                 let mean = self.features(g, store, obs_stack)?;
                 let log_std = g.param(store, self.log_std.expect("a Gaussian actor has log_std"));
@@ -248,21 +251,20 @@ impl Actor {
         }
     }
 
-    /// Masked logits `[.., D, A]` from inputs `[.., in]` and the agents' masks `[.., A]`: unavailable
-    /// actions get -1e10 (the reference's masking).
-    pub fn logits(
+    /// Masked logits `[.., D, A]` from inputs `[.., in]` and the token mask `[.., D, A]`
+    /// ([`Actor::token_mask`]): unavailable actions get -1e10 (the reference's masking).
+    fn masked_logits(
         &self,
         g: &mut Graph,
         store: &ParamStore,
         obs_stack: Tensor,
-        avail: Tensor,
+        mask: Tensor,
     ) -> Result<Tensor> {
         let l = self.features(g, store, obs_stack)?;
         let mut shape = g.shape(l).to_vec();
         shape.pop();
         shape.extend([self.action_dims, self.n_actions]);
         let l = g.reshape(l, &shape)?;
-        let mask = self.token_mask(g, avail)?;
         let penalty = g.affine(mask, 1e10, -1e10)?;
         g.add(l, penalty)
     }
