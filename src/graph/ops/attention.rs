@@ -26,7 +26,7 @@
 //! dP = D * (dO V^T) / (1-p), dS = P * (dP - delta), where delta = rowsum(dO * O) of the dropped O
 //! still equals sum_j P dP.
 
-use super::elementwise::uniform01;
+use super::elementwise::dropout_scale;
 use super::f;
 use crate::graph::graph::{Graph, Tensor};
 use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
@@ -117,11 +117,7 @@ struct RefDropout {
 impl RefDropout {
     fn scale(&self, d: &Dims, b: usize, h: usize, i: usize, j: usize) -> f64 {
         let index = (((b * d.h + h) * d.tq + i) * d.tk + j) as u32;
-        if uniform01(self.seed, self.salt, index) >= self.p {
-            1.0 / (1.0 - self.p as f64)
-        } else {
-            0.0
-        }
+        dropout_scale(self.seed, self.salt, index, self.p)
     }
 }
 

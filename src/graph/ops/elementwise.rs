@@ -577,6 +577,16 @@ pub fn uniform01(seed: u32, salt: u32, index: u32) -> f32 {
     (h >> 8) as f32 * (1.0 / 16_777_216.0)
 }
 
+/// The inverted-dropout factor of element `index`: 0 (dropped) or `1 / (1 - p)` (kept), as the shaders
+/// decide it (`uniform01 >= p` keeps).
+pub fn dropout_scale(seed: u32, salt: u32, index: u32, p: f32) -> f64 {
+    if uniform01(seed, salt, index) >= p {
+        1.0 / (1.0 - p as f64)
+    } else {
+        0.0
+    }
+}
+
 impl Op for Dropout {
     fn name(&self) -> String {
         "dropout".into()
@@ -595,18 +605,11 @@ impl Op for Dropout {
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
         let seed = i[1].data[0] as u32;
-        let scale = 1.0 / (1.0 - self.p as f64);
         let d = i[0]
             .data
             .iter()
             .enumerate()
-            .map(|(k, &x)| {
-                if uniform01(seed, self.salt, k as u32) >= self.p {
-                    x * scale
-                } else {
-                    0.0
-                }
-            })
+            .map(|(k, &x)| x * dropout_scale(seed, self.salt, k as u32, self.p))
             .collect();
         vec![HostTensor::new(&i[0].shape, d)]
     }
