@@ -92,6 +92,20 @@ impl ValueNorm {
         Ok((g.value_normalize(returns, st)?, st))
     }
 
+    /// Critic outputs in returns' units for lambda-returns and advantages: denormalized by the store's
+    /// normaliser when `cfg.value_norm`, else as they are.
+    pub fn in_return_units(
+        g: &mut Graph,
+        store: &mut ParamStore,
+        cfg: &PpoConfig,
+        values: Tensor,
+    ) -> Result<Tensor> {
+        match ValueNorm::from_config(store, cfg)? {
+            Some(vn) => vn.denormalize(g, store, values),
+            None => Ok(values),
+        }
+    }
+
     /// Critic outputs to returns' units with the statistics as they stand: `v std + mean`.
     pub fn denormalize(&self, g: &mut Graph, store: &ParamStore, values: Tensor) -> Result<Tensor> {
         let st = g.param(store, self.state);

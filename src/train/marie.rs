@@ -516,11 +516,7 @@ impl Trainer {
             let mut g = Graph::new();
             let obs = g.input_f32("obs", &[samples + 1, n, ad.input_dim()])?;
             let v = critic.values(&mut g, &store, obs)?;
-            // Returns and advantages are built from values in returns' units.
-            let v = match ValueNorm::from_config(&mut store, &ppo_cfg)? {
-                Some(vn) => vn.denormalize(&mut g, &store, v)?,
-                None => v,
-            };
+            let v = ValueNorm::in_return_units(&mut g, &mut store, &ppo_cfg, v)?;
             let exe = GpuExecutor::compile(&gpu, &g, &store, &[v])?;
             (None, None, None, ppo, Some((exe, v)))
         };
@@ -1259,7 +1255,6 @@ fn returns_graph(
     let (h, sn) = (shp[0], shp[1] * shp[2]);
     let adv_id = store.state_or_zeros("imag.r_advantages", Meta::f32(&shp))?;
     let ret_id = store.state_or_zeros("imag.r_returns", Meta::f32(&shp))?;
-    let value_norm = ValueNorm::from_config(store, cfg)?;
     let mut g = Graph::new();
     let r = g.param(store, a.reward);
     let r = g.reshape(r, &[h, sn])?;
@@ -1267,10 +1262,7 @@ fn returns_graph(
     let d = g.reshape(d, &[h, sn])?;
     let v = g.param(store, a.values);
     let v = g.reshape(v, &[h + 1, sn])?;
-    let v = match value_norm {
-        Some(vn) => vn.denormalize(&mut g, store, v)?,
-        None => v,
-    };
+    let v = ValueNorm::in_return_units(&mut g, store, cfg, v)?;
     let (ret, adv) = g.lambda_returns(r, v, d, cfg.gamma, cfg.lambda)?;
     let adv = g.normalize_advantages(adv, adv_eps)?;
     let (ap, rp) = (g.param(store, adv_id), g.param(store, ret_id));
