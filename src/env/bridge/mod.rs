@@ -759,19 +759,14 @@ fn handshake_problem(
         ));
     }
     if h.sends_state != opts.global_state {
+        let asked = if opts.global_state {
+            "asked for (--no-state not given)"
+        } else {
+            "not asked for (--no-state given)"
+        };
         return Some(format!(
-            "the process says sends_state {}, but the state was {} (--no-state {})",
-            h.sends_state,
-            if opts.global_state {
-                "asked for"
-            } else {
-                "not asked for"
-            },
-            if opts.global_state {
-                "not given"
-            } else {
-                "given"
-            }
+            "the process says sends_state {}, but the state was {asked}",
+            h.sends_state
         ));
     }
     if !h.sends_avail && h.action_space == protocol::WireActionSpace::Discrete {
