@@ -1,6 +1,9 @@
 //! Bridge overhead per env step: the same env stepped (a) in Python alone, (b) through the adapter class
 //! in Python (no IPC), (c) from Rust through the bridge, with M copies per Python process (one frame per
-//! M env steps; (a) and (b) then step M copies in turn too). Overhead = (c - a) / a.
+//! M env steps; (a) and (b) then step M copies in turn too). Overhead = (c - a) / a; the transport alone
+//! (frames, pipes, process hand-offs, the Rust side) = (c - b) / b. For MaMuJoCo (b) is faster than (a):
+//! the adapter steps the single-agent env and gathers observations itself (python/marie_bridge/adapters/
+//! mamujoco.py), the same values without MaMuJoCo's per-agent Python.
 //! (b) and (c) run without the global state (`--no-state`, what the trainer asks for: the raw loop (a)
 //! computes no state either); (d), the bridge with the state, is shown next to them.
 //!
@@ -11,7 +14,9 @@
 //!
 //! `cargo bench --bench bridge` (needs `bash python/install.sh ci`; `MARIE_PYTHON` overrides the venv).
 //! Env vars: BRIDGE_BENCH_STEPS (env steps per run, default 5000), BRIDGE_BENCH_REPEATS (default 3;
-//! interleaved, best run counts), BRIDGE_BENCH_ENVS (envs per process to compare, default "1,8").
+//! interleaved, best run counts), BRIDGE_BENCH_ENVS (envs per process to compare, default "1,8"),
+//! BRIDGE_BENCH_CASES (comma-separated `adapter:name`, default MPE simple_spread and the paper's three
+//! MaMuJoCo tasks).
 
 use std::process::Command;
 use std::time::Instant;
@@ -180,8 +185,20 @@ fn main() {
     println!(
         "bridge overhead per env step, {steps} env steps per run, best of {repeats} interleaved runs; python {py}"
     );
-    println!("| env | envs per process | measure | python alone (us/step) | adapter, no IPC (us/step) | through bridge (us/step) | overhead vs python alone | bridge with state (us/step) | overhead with state |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    let cases = var(
+        "BRIDGE_BENCH_CASES",
+        "pettingzoo:mpe2.simple_spread_v3,mamujoco:HalfCheetah-2x3,mamujoco:HalfCheetah-3x2,mamujoco:Walker2d-2x3",
+    );
+    let cases: Vec<(&str, &str)> = cases
+        .split(',')
+        .map(|c| {
+            c.trim()
+                .split_once(':')
+                .expect("BRIDGE_BENCH_CASES: comma-separated adapter:name")
+        })
+        .collect();
+    println!("| env | envs per process | measure | python alone (us/step) | adapter, no IPC (us/step) | through bridge (us/step) | overhead vs python alone | transport (bridge vs adapter) | bridge with state (us/step) | overhead with state |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     let min2 = |a: (f64, f64), b: (f64, f64)| (a.0.min(b.0), a.1.min(b.1));
     let inf = (f64::INFINITY, f64::INFINITY);
     for &m in &per_process {
@@ -201,13 +218,10 @@ fn main() {
             );
         }
         for (measure, v) in [("wall", null.0), ("cpu", null.1)] {
-            println!("| python:test:counter (near-empty env: the round trip itself) | {m} | {measure} | - | - | {v:.1} | - | - | - |");
+            println!("| python:test:counter (near-empty env: the round trip itself) | {m} | {measure} | - | - | {v:.1} | - | - | - | - |");
         }
     }
-    for (adapter, name) in [
-        ("pettingzoo", "mpe2.simple_spread_v3"),
-        ("mamujoco", "HalfCheetah-2x3"),
-    ] {
+    for &(adapter, name) in &cases {
         for &m in &per_process {
             let (mut raw, mut ad, mut br, mut br_state) = (inf, inf, inf, inf);
             for _ in 0..repeats {
@@ -224,8 +238,9 @@ fn main() {
                 ("cpu", raw.1, ad.1, br.1, br_state.1),
             ] {
                 println!(
-                    "| python:{adapter}:{name} | {m} | {measure} | {r:.1} | {a:.1} | {b:.1} | {:+.1}% | {bs:.1} | {:+.1}% |",
+                    "| python:{adapter}:{name} | {m} | {measure} | {r:.1} | {a:.1} | {b:.1} | {:+.1}% | {:+.1}% | {bs:.1} | {:+.1}% |",
                     (b - r) / r * 100.0,
+                    (b - a) / a * 100.0,
                     (bs - r) / r * 100.0
                 );
             }

@@ -342,6 +342,67 @@ fn mamujoco_handshake_sizes() {
     assert_eq!(env.spec().n_actions, 64);
 }
 
+/// The MaMuJoCo adapter steps the single-agent env itself and gathers observations by precomputed index
+/// arrays where MaMuJoCo's observations are plain joint reads: check in Python that this fast path is
+/// the one in use for the paper's three tasks (so the 1000-step comparisons below test it), that it
+/// returns exactly what MaMuJoCo's own `step` returns over 2500 random steps with resets, that scenarios
+/// whose observations compute (Hopper clips velocities, Ant reads contact forces) keep MaMuJoCo's
+/// step, and that a wrong gather is caught at the next reset.
+#[test]
+fn mamujoco_fast_step_equals_its_own_step() {
+    let Some(py) = bridge_common::python("mamujoco_fast_step_equals_its_own_step") else {
+        return;
+    };
+    let script = r#"
+import numpy as np
+from marie_bridge.adapters import make
+for name, fast in [("HalfCheetah-2x3", True), ("HalfCheetah-3x2", True), ("Walker2d-2x3", True),
+                   ("Hopper-3x1", False), ("Ant-2x4", False)]:
+    a, b = make("mamujoco", name, {}), make("mamujoco", name, {})
+    assert (a.fast is not None) == fast, (name, "fast path built" if a.fast is not None else "no fast path")
+    b.fast = None  # MaMuJoCo's own step
+    rng = np.random.default_rng(3)
+    for x, y in zip(a.reset(11), b.reset(11)):
+        assert np.array_equal(x, y), name
+    episodes = 0
+    for i in range(2500):
+        tokens = rng.integers(0, 256, size=(1, a.n_agents * a.action_dims)).astype(np.uint32)
+        got, want = a.step(a.decode(tokens)[0]), b.step(b.decode(tokens)[0])
+        for x, y in zip(got, want):
+            assert np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y, (name, i, x, y)
+        if got[1] or got[2]:
+            episodes += 1
+            for x, y in zip(a.reset(100 + episodes), b.reset(100 + episodes)):
+                assert np.array_equal(x, y), name
+    assert episodes >= 2, (name, episodes)
+    assert (a.fast is not None) == fast, (name, "fast path dropped")
+a = make("mamujoco", "HalfCheetah-2x3", {})
+a.fast.obs_index = a.fast.obs_index[::-1].copy()
+a.reset(5)
+assert a.fast is None, "a wrong gather survived the reset check"
+print("ok")
+"#;
+    let out = Command::new(&py)
+        .args(["-c", script])
+        .env("PYTHONPATH", concat!(env!("CARGO_MANIFEST_DIR"), "/python"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && stdout.trim_end().ends_with("ok"),
+        "fast-step check failed:\n{stdout}\n{stderr}"
+    );
+    // the one wrong gather said so; the real ones never did
+    assert_eq!(
+        stderr
+            .matches("precomputed observation gathers differ")
+            .count(),
+        1,
+        "{stderr}"
+    );
+}
+
 #[test]
 fn mpe_1000_steps_equal_python() {
     rollout_equals_python(

@@ -2,7 +2,8 @@
 
     python -m marie_bridge.bench --adapter pettingzoo --name mpe2.simple_spread_v3 --steps 5000 --mode raw --envs 8
 
-mode ``raw``: the raw env (``parallel_env``) with pre-drawn random actions, as a Python user would step it.
+mode ``raw``: the raw env (``parallel_env``) with pre-drawn random actions, as a Python user would step it
+(for MaMuJoCo: through MaMuJoCo's own ``step``, which the adapter's fast path skips).
 mode ``adapter``: the bridge's adapter class (flattening, padding, masks, binning) without any IPC, doing
 what the server does per frame: one ``decode`` for all copies, then each copy's ``step``; ``--no-state``
 as the server started with ``--no-state`` (no global state computed).
