@@ -18,7 +18,7 @@ fn single(map: &str) -> (f64, usize) {
     let t0 = Instant::now();
     while t0.elapsed().as_secs_f64() < SECONDS {
         for _ in 0..64 {
-            let a = pol.act(&obs, env.spec());
+            let a = pol.act(&obs, env.spec()).unwrap();
             let st = env.step(&a).unwrap();
             steps += 1;
             obs = if st.terminated || st.truncated {
@@ -40,7 +40,7 @@ fn vectorized(map: &str, n_envs: usize, threads: usize) -> f64 {
     let t0 = Instant::now();
     while t0.elapsed().as_secs_f64() < SECONDS {
         let acts: Vec<Vec<u32>> = (0..n_envs)
-            .map(|i| pols[i].act(&obs[i], v.spec()))
+            .map(|i| pols[i].act(&obs[i], v.spec()).unwrap())
             .collect();
         obs = v
             .step(&acts)

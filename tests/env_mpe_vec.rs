@@ -82,7 +82,7 @@ fn simple_spread_covering_landmarks_beats_random() {
         }
         let mut o = env.reset(seed).unwrap();
         for _ in 0..25 {
-            let st = env.step(&pol.act(&o, env.spec())).unwrap();
+            let st = env.step(&pol.act(&o, env.spec()).unwrap()).unwrap();
             random += st.reward;
             o = st.observation;
         }
@@ -96,7 +96,9 @@ fn run_vec(threads: usize) -> Vec<(f32, bool)> {
     let mut pols: Vec<RandomPolicy> = (0..6).map(RandomPolicy::new).collect();
     let mut out = vec![];
     for _ in 0..80 {
-        let acts: Vec<Vec<u32>> = (0..6).map(|i| pols[i].act(&obs[i], v.spec())).collect();
+        let acts: Vec<Vec<u32>> = (0..6)
+            .map(|i| pols[i].act(&obs[i], v.spec()).unwrap())
+            .collect();
         let steps = v.step(&acts).unwrap();
         obs = steps
             .into_iter()

@@ -152,7 +152,7 @@ fn availability_rules() {
             let act = if env.steps().is_multiple_of(2) {
                 env.heuristic_actions().unwrap()
             } else {
-                pol.act(&obs, env.spec())
+                pol.act(&obs, env.spec()).unwrap()
             };
             let st = env.step(&act).unwrap();
             obs = st.observation;
@@ -236,7 +236,7 @@ fn trajectory(name: &str, seed: u64, policy_seed: u64) -> Vec<(Vec<f32>, Vec<f32
     let mut obs = env.reset(seed).unwrap();
     let mut out = vec![];
     for _ in 0..env.spec().episode_limit {
-        let a = pol.act(&obs, env.spec());
+        let a = pol.act(&obs, env.spec()).unwrap();
         let st = env.step(&a).unwrap();
         out.push((
             st.observation.obs.clone(),

@@ -5,6 +5,8 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+mod common;
+
 fn bin() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_marie-gpu"));
     c.env("MARIE_AUTOTUNE", "off");
@@ -94,5 +96,81 @@ fn killed_and_resumed_matches(tag: &str, extra: &[&str]) {
     for (x, y) in ma.iter().zip(&mb) {
         assert_eq!(x, y, "metrics differ after resume");
     }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn a_fresh_run_refuses_a_directory_that_holds_a_run_unless_forced() {
+    let root = std::env::temp_dir().join(format!("marie-overwrite-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(root.join("checkpoint")).unwrap();
+    std::fs::write(root.join("metrics.csv"), "old run\n").unwrap();
+    std::fs::write(root.join("checkpoint/state.json"), "{\"old\": true}").unwrap();
+    let run = |force: bool| {
+        let mut c = bin();
+        c.args([
+            "train",
+            "--config",
+            "small/tiny",
+            "--set",
+            "budget.total_env_steps=60",
+            "--out",
+        ])
+        .arg(&root);
+        if force {
+            c.arg("--force");
+        }
+        c.output().unwrap()
+    };
+    let out = run(false);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "overwrote a run without --force");
+    assert!(
+        err.contains("already holds a run") && err.contains("--resume") && err.contains("--force"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(root.join("metrics.csv")).unwrap(),
+        "old run\n"
+    );
+    assert!(root.join("checkpoint/state.json").exists());
+
+    let out = run(true);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let metrics = std::fs::read_to_string(root.join("metrics.csv")).unwrap();
+    assert!(!metrics.contains("old run"), "{metrics}");
+    // the old checkpoint is gone (the new run may have written its own)
+    let state = std::fs::read_to_string(root.join("checkpoint/state.json")).unwrap_or_default();
+    assert!(!state.contains("old"), "{state}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// The GPU's random streams (imagination draws, world-model dropout) start from the run's seed: the same
+/// seed gives the same counters, another seed others.
+#[test]
+fn gpu_random_streams_start_from_the_run_seed() {
+    use marie::train::marie::Trainer;
+    use marie::train::TrainConfig;
+    let gpu = common::gpu();
+    let root = std::env::temp_dir().join(format!("marie-gpu-seeds-{}", std::process::id()));
+    let counters = |seed: u64, tag: &str| -> Vec<u32> {
+        let cfg = TrainConfig::load("small/tiny", &[format!("env.seed={seed}")]).unwrap();
+        let t = Trainer::new(gpu.clone(), cfg, &root.join(tag), false).unwrap();
+        ["imag.seed", "wm.dropout_seed"]
+            .iter()
+            .map(|n| t.store.host_words(t.store.id(n).expect(n))[0])
+            .collect()
+    };
+    let (a, a_again, b) = (counters(0, "a"), counters(0, "a2"), counters(1, "b"));
+    assert_eq!(a, a_again, "same seed, different GPU streams");
+    assert!(
+        a[0] != b[0] && a[1] != b[1],
+        "seeds 0 and 1 share GPU streams: {a:?} {b:?}"
+    );
+    assert_ne!(a[0], a[1], "imagination and dropout share a stream start");
     let _ = std::fs::remove_dir_all(&root);
 }

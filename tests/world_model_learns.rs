@@ -36,7 +36,7 @@ fn record(episodes: usize, seed: u64) -> (Vec<Episode>, marie::env::EnvSpec) {
             dones: vec![],
         };
         loop {
-            let a = pol.act(&o, &spec);
+            let a = pol.act(&o, &spec).unwrap();
             let s = env.step(&a).unwrap();
             ep.obs.push(o.obs.clone());
             ep.avail.push(s.observation.avail_actions.clone());

@@ -198,7 +198,7 @@ pub fn sample_actions(
         let choice = if greedy {
             (0..a)
                 .filter(|&j| m[j] > 0.5)
-                .max_by(|&i, &j| l[i].partial_cmp(&l[j]).unwrap().then(j.cmp(&i)))
+                .max_by(|&i, &j| l[i].total_cmp(&l[j]).then(j.cmp(&i)))
                 .unwrap()
         } else {
             let u = rng.uniform();

@@ -27,6 +27,9 @@ pub struct TrainArgs {
     /// Continue the run in this directory from its last checkpoint.
     #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// Start over in an --out directory that already holds a run (its logs and checkpoints are deleted).
+    #[arg(long, conflicts_with = "resume")]
+    pub force: bool,
     /// Checkpoint every N env steps (overrides budget.checkpoint_every).
     #[arg(long)]
     pub checkpoint_every: Option<u64>,
@@ -64,6 +67,7 @@ pub fn run(args: &TrainArgs, gpu: &Arc<Gpu>) -> Result<()> {
                 cfg.env.seed
             ))
         });
+        refuse_to_overwrite(&out, args.force)?;
         (cfg, out, false)
     };
     eprintln!(
@@ -94,6 +98,33 @@ pub fn run(args: &TrainArgs, gpu: &Arc<Gpu>) -> Result<()> {
     Ok(())
 }
 
+/// A fresh run replaces the logs in its directory, so one that already holds a run (metrics or a
+/// checkpoint) is refused unless `--force`; then its checkpoint goes too, so that a later `--resume` cannot
+/// restore the old run's weights under the new config.
+fn refuse_to_overwrite(out: &std::path::Path, force: bool) -> Result<()> {
+    let held: Vec<&str> = ["metrics.csv", "checkpoint"]
+        .into_iter()
+        .filter(|f| out.join(f).exists())
+        .collect();
+    if held.is_empty() {
+        return Ok(());
+    }
+    if !force {
+        anyhow::bail!(
+            "{} already holds a run ({}): continue it with `--resume {}`, choose another --out, or pass \
+             --force to start over (deletes its logs and checkpoints)",
+            out.display(),
+            held.join(", "),
+            out.display()
+        );
+    }
+    let ckpt = out.join("checkpoint");
+    if ckpt.exists() {
+        std::fs::remove_dir_all(&ckpt).with_context(|| format!("removing {}", ckpt.display()))?;
+    }
+    Ok(())
+}
+
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
     /// Run directory with a checkpoint (from `train --checkpoint-every` or the end of a run).
@@ -101,9 +132,13 @@ pub struct EvalArgs {
     pub checkpoint: PathBuf,
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,
-    /// Take the most likely action instead of sampling (the paper samples).
-    #[arg(long)]
+    /// Take the most likely action (the mean action of a Gaussian policy). Default: the run's
+    /// `budget.eval_greedy`, as its training-time evaluations (SMAC configs sample, MaMuJoCo ones do not).
+    #[arg(long, conflicts_with = "sampled")]
     pub greedy: bool,
+    /// Sample actions from the policy (overrides a run's `budget.eval_greedy = true`).
+    #[arg(long)]
+    pub sampled: bool,
     #[arg(long)]
     pub json: bool,
     /// Also run one batch of imagined rollouts from replay start states and print what the world model
@@ -150,13 +185,18 @@ pub fn run_eval(args: &EvalArgs, gpu: &Arc<Gpu>) -> Result<()> {
             real.len()
         );
     }
-    let rec = t.evaluate_episodes(args.episodes, args.greedy)?;
+    let greedy = if args.greedy || args.sampled {
+        args.greedy
+    } else {
+        t.cfg.budget.eval_greedy
+    };
+    let rec = t.evaluate_episodes(args.episodes, greedy)?;
     let out = serde_json::json!({
         "checkpoint": args.checkpoint.display().to_string(),
         "env": t.cfg.env.name,
         "env_steps": t.counters.env_steps,
         "episodes": args.episodes,
-        "greedy": args.greedy,
+        "greedy": greedy,
         "win_rate": rec.win_rate(),
         "mean_return": rec.mean_return(),
     });
@@ -170,12 +210,28 @@ pub fn run_eval(args: &EvalArgs, gpu: &Arc<Gpu>) -> Result<()> {
             rec.win_rate(),
             rec.mean_return(),
             args.episodes,
-            if args.greedy {
-                "greedy"
-            } else {
-                "sampled actions"
-            }
+            if greedy { "greedy" } else { "sampled actions" }
         );
+    }
+    if args.ppo_rounds > 0 {
+        if t.cfg.algo != "marie" {
+            anyhow::bail!(
+                "--ppo-rounds needs a world model to imagine in; {} was trained with algo = '{}'",
+                args.checkpoint.display(),
+                t.cfg.algo
+            );
+        }
+        // after the evaluation above, so that it is the checkpoint's own policy; nothing is written
+        for (round, (reward, ret)) in t
+            .improve_in_imagination(args.ppo_rounds)?
+            .iter()
+            .enumerate()
+        {
+            println!(
+                "imagination + PPO round {}: imagined reward per step {reward:.4}, mean lambda-return {ret:.4}",
+                round + 1
+            );
+        }
     }
     Ok(())
 }

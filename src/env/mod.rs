@@ -95,6 +95,10 @@ pub enum EnvError {
     BadArgument(String),
     #[error("python bridge: {0}")]
     Bridge(String),
+    /// The policy acting in the env failed (e.g. a trained policy whose GPU run failed or whose outputs
+    /// are not finite).
+    #[error("policy failed: {0}")]
+    Policy(String),
     /// The Python side raised; `traceback` is Python's own. `env` is the index, in its
     /// [`PythonEnvPool`](crate::env::bridge::PythonEnvPool), of the env that raised.
     #[error(

@@ -6,7 +6,9 @@ use super::{ActionSpace, EnvError, EnvSpec, MultiAgentEnv, Observation};
 
 /// Chooses every agent's action tokens from an observation: `n_agents * action_dims` tokens.
 pub trait Policy: Send {
-    fn act(&mut self, obs: &Observation, spec: &EnvSpec) -> Vec<u32>;
+    /// The action tokens for every agent; an error (e.g. a GPU failure or a diverged network) ends the
+    /// episode runner with it instead of a panic.
+    fn act(&mut self, obs: &Observation, spec: &EnvSpec) -> Result<Vec<u32>, EnvError>;
     /// Called at the start of every episode (recurrent policies reset their state here).
     fn reset(&mut self) {}
 }
@@ -25,7 +27,7 @@ impl RandomPolicy {
 }
 
 impl Policy for RandomPolicy {
-    fn act(&mut self, obs: &Observation, spec: &EnvSpec) -> Vec<u32> {
+    fn act(&mut self, obs: &Observation, spec: &EnvSpec) -> Result<Vec<u32>, EnvError> {
         let na = spec.n_actions;
         let mut out = Vec::with_capacity(spec.n_agents * spec.action_dims);
         for a in 0..spec.n_agents {
@@ -50,7 +52,7 @@ impl Policy for RandomPolicy {
                 out.push(pick as u32);
             }
         }
-        out
+        Ok(out)
     }
 }
 
@@ -90,7 +92,7 @@ impl Actor {
                     env.spec().name
                 ))
             }),
-            Actor::Policy(p) => Ok(p.act(obs, env.spec())),
+            Actor::Policy(p) => p.act(obs, env.spec()),
         }
     }
 }

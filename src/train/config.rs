@@ -65,7 +65,7 @@ pub struct EnvConfig {
     pub map: String,
     /// Benchmark family for marl-eval's `env_name` (`smac`, `smacv2`, `mamujoco`, `mpe`).
     pub family: String,
-    /// Base seed of the run (the reference uses 23 + 100 * seed; we use the seed as given).
+    /// Run seed: the trainer's generator starts from 23 + 100 * seed, as the reference's.
     pub seed: u64,
     /// Parallel environments for collection (the reference: one worker).
     pub n_envs: usize,

@@ -340,14 +340,18 @@ impl CheckpointPolicy {
 }
 
 impl crate::env::policy::Policy for CheckpointPolicy {
-    fn act(&mut self, obs: &crate::env::Observation, _: &EnvSpec) -> Vec<u32> {
+    fn act(
+        &mut self,
+        obs: &crate::env::Observation,
+        _: &EnvSpec,
+    ) -> std::result::Result<Vec<u32>, crate::env::EnvError> {
         let mut prev = std::mem::take(&mut self.prev);
         let acts = self
             .trainer
             .act(&obs.obs, &obs.avail_actions, &mut prev, self.greedy)
-            .unwrap_or_else(|e| panic!("policy failed: {e}"));
+            .map_err(|e| crate::env::EnvError::Policy(e.to_string()))?;
         self.prev = prev;
-        acts
+        Ok(acts)
     }
     fn reset(&mut self) {
         self.prev = self.trainer.fresh_history();
@@ -521,6 +525,16 @@ impl Trainer {
             (None, None, None, ppo, Some((exe, v)))
         };
         let act_rng = rng.fork(2);
+        // The GPU's random streams (imagination's Gumbel/Box-Muller draws, the world model's dropout masks)
+        // are counters the kernels hash; they start from the run's seed so that seeds differ there too (a
+        // resumed run restores them from the checkpoint).
+        let mut gpu_seeds = rng.fork(3);
+        // (created by `Imagination::build` and the world model's training step)
+        for name in ["imag.seed", "wm.dropout_seed"] {
+            if let Some(id) = store.id(name) {
+                store.set_words(id, &[gpu_seeds.next_u32()])?;
+            }
+        }
         let replay = ReplayBuffer::new(ReplaySpec::from_env(&spec), cfg.replay.capacity);
         let run = RunInfo::from_config(&cfg);
         if mode != Mode::Load {

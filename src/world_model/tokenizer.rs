@@ -42,7 +42,7 @@ impl Tokenizer {
             Activation::Gelu,
             LinearInit::Default,
         )?;
-        // Kaiming-uniform codebook (the reference), mirrored into the EMA sum with unit cluster sizes.
+        // Kaiming-uniform codebook (the reference), mirrored into the EMA sum (cluster sizes start at zero).
         let bound = (3.0f64 / d.code_dim as f64).sqrt();
         let init: Vec<f32> = (0..d.codes * d.code_dim)
             .map(|_| rng.uniform_range(-bound, bound) as f32)
