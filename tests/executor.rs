@@ -329,3 +329,57 @@ fn increment_each_bumps_every_counter_in_one_dispatch() {
         );
     }
 }
+
+/// Scratch entries (imagination's KV caches and rollout arrays) live on the GPU only: graphs write and
+/// read them like state, but `pull` leaves no host copy and checkpoints neither carry nor need them.
+#[test]
+fn scratch_lives_on_the_gpu_only_and_stays_out_of_checkpoints() {
+    let (_, mut store) = train(seed("scratch"), 2);
+    let meta = marie::graph::Meta::f32(&[3, 7]);
+    let buf = store.scratch("work.buf", meta.clone()).unwrap();
+    assert_eq!(
+        store.scratch("work.buf", meta).unwrap(),
+        buf,
+        "same name, same entry"
+    );
+    assert!(
+        store
+            .scratch("work.buf", marie::graph::Meta::f32(&[2]))
+            .is_err(),
+        "a different shape under the same name"
+    );
+    let values: Vec<f32> = (0..21).map(|i| (i as f32 * 0.37).sin() - 0.2).collect();
+    let mut g = Graph::new();
+    let x = g.input_f32("x", &[3, 7]).unwrap();
+    let p = g.param(&store, buf);
+    g.assign(p, x).unwrap();
+    let exe = GpuExecutor::compile(&gpu(), &g, &store, &[]).unwrap();
+    exe.set_input_f32("x", &values).unwrap();
+    exe.run().unwrap();
+    assert_eq!(
+        store.read_f32(buf).unwrap(),
+        values,
+        "the GPU holds what was written"
+    );
+    store.pull().unwrap();
+    assert!(
+        store.host_words(buf).is_empty(),
+        "pull made a host copy of scratch"
+    );
+
+    let dir = std::env::temp_dir().join(format!("marie-scratch-{}", std::process::id()));
+    let path = dir.join("model.safetensors");
+    checkpoint::save(&mut store, &path, &BTreeMap::new()).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header = std::str::from_utf8(&bytes[8..8 + header_len]).unwrap();
+    assert!(
+        !header.contains("work.buf"),
+        "scratch was checkpointed: {header}"
+    );
+    assert!(header.contains("mlp.0.weight"), "{header}");
+    // a store with the scratch entry loads the file that lacks it; the scratch keeps its GPU value
+    checkpoint::load(&mut store, &path).unwrap();
+    assert_eq!(store.read_f32(buf).unwrap(), values);
+    let _ = std::fs::remove_dir_all(&dir);
+}

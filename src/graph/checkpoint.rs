@@ -7,7 +7,7 @@ use std::path::Path;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use super::params::ParamStore;
+use super::params::{ParamKind, ParamStore};
 use super::tensor::DType;
 use super::{GraphError, Result};
 
@@ -42,11 +42,16 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
-/// Serializes every entry of the store (pulling from the GPU first) plus string metadata.
+/// Serializes every persistent entry of the store (pulling from the GPU first; scratch is left out) plus
+/// string metadata.
 pub fn to_bytes(store: &mut ParamStore, metadata: &BTreeMap<String, String>) -> Result<Vec<u8>> {
     store.pull()?;
     let mut bytes: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
-    for e in store.entries() {
+    for e in store
+        .entries()
+        .iter()
+        .filter(|e| e.kind != ParamKind::Scratch)
+    {
         let dt = match e.meta.dtype {
             DType::F32 => Dtype::F32,
             DType::U32 => Dtype::U32,
@@ -89,7 +94,7 @@ pub fn save(
     write_atomic(path, &bytes)
 }
 
-/// Loads every entry of the store from `path`; a missing, mis-shaped or mistyped tensor is an error naming
+/// Loads every persistent entry of the store (scratch is not in checkpoints) from `path`; a missing, mis-shaped or mistyped tensor is an error naming
 /// it. Returns the file's metadata.
 pub fn load(store: &mut ParamStore, path: &Path) -> Result<BTreeMap<String, String>> {
     let bytes = std::fs::read(path).map_err(|e| err(path, format!("cannot read: {e}")))?;
@@ -108,7 +113,7 @@ pub fn load_bytes(
         )
     })?;
     let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| err(path, e.to_string()))?;
-    let ids: Vec<_> = store.ids().collect();
+    let ids: Vec<_> = store.ids().filter(|&id| store.is_persistent(id)).collect();
     // Check everything before changing anything, so a bad file leaves the store as it was.
     let mut staged = Vec::with_capacity(ids.len());
     for id in ids {

@@ -46,6 +46,10 @@ pub enum ParamKind {
     Weight,
     /// Persistent state that is not a weight: optimizer moments, counters, EMA statistics.
     State,
+    /// GPU working memory that every use writes before it reads (imagination's KV caches and rollout
+    /// arrays): no host copy, never read back by `pull`, not checkpointed. At the paper's sizes the KV
+    /// caches alone are about 10 GB, which a checkpoint or a host mirror must not carry.
+    Scratch,
 }
 
 #[derive(Clone, Debug)]
@@ -56,6 +60,7 @@ pub struct ParamEntry {
     /// AdamW applies decoupled weight decay only where this is set (Linear weights, not biases or norms).
     pub weight_decay: bool,
     /// Host copy as raw 32-bit words; authoritative until a GPU is attached, then refreshed by `pull`.
+    /// Empty for `Scratch`.
     pub data: Vec<u32>,
 }
 
@@ -167,6 +172,33 @@ impl ParamStore {
         self.add_state(name, meta, None)
     }
 
+    /// GPU scratch memory with this name (zeroed when created), created if it does not exist yet;
+    /// see [`ParamKind::Scratch`].
+    pub fn scratch(&mut self, name: &str, meta: Meta) -> Result<ParamId> {
+        if let Some(id) = self.id(name) {
+            let e = self.entry(id);
+            if e.meta != meta || e.kind != ParamKind::Scratch {
+                return Err(GraphError::Shape(format!(
+                    "'{name}' exists as {:?} {:?}, wanted scratch {:?}",
+                    e.kind, e.meta, meta
+                )));
+            }
+            return Ok(id);
+        }
+        self.insert(ParamEntry {
+            name: name.into(),
+            meta,
+            kind: ParamKind::Scratch,
+            weight_decay: false,
+            data: Vec::new(),
+        })
+    }
+
+    /// Whether checkpoints and `pull` carry this entry (everything but scratch).
+    pub fn is_persistent(&self, id: ParamId) -> bool {
+        self.entry(id).kind != ParamKind::Scratch
+    }
+
     fn insert(&mut self, e: ParamEntry) -> Result<ParamId> {
         if self.by_name.contains_key(&e.name) {
             return Err(GraphError::DuplicateParam(e.name));
@@ -199,20 +231,22 @@ impl ParamStore {
         self.buffers[id.0 as usize].as_ref()
     }
 
-    /// Refreshes every host copy from the GPU in one readback.
+    /// Refreshes every host copy (all but scratch) from the GPU in one readback.
     pub fn pull(&mut self) -> Result<()> {
         let Some(gpu) = self.gpu.clone() else {
             return Ok(());
         };
+        let kept = |e: &ParamEntry| e.kind != ParamKind::Scratch;
         let parts: Vec<(&wgpu::Buffer, u64)> = self
             .entries
             .iter()
             .zip(&self.buffers)
+            .filter(|(e, _)| kept(e))
             .map(|(e, b)| (b.as_ref().unwrap(), e.meta.bytes()))
             .collect();
-        let bytes = gpu.read_buffers(&parts)?;
-        for (e, b) in self.entries.iter_mut().zip(bytes) {
-            e.data = bytemuck::pod_collect_to_vec(&b);
+        let mut bytes = gpu.read_buffers(&parts)?.into_iter();
+        for e in self.entries.iter_mut().filter(|e| kept(e)) {
+            e.data = bytemuck::pod_collect_to_vec(&bytes.next().unwrap());
         }
         Ok(())
     }
@@ -228,7 +262,9 @@ impl ParamStore {
                 words.len()
             )));
         }
-        e.data = words.to_vec();
+        if e.kind != ParamKind::Scratch {
+            e.data = words.to_vec();
+        }
         if let (Some(gpu), Some(buf)) = (&self.gpu, &self.buffers[id.0 as usize]) {
             gpu.queue.write_buffer(buf, 0, bytemuck::cast_slice(words));
         }
@@ -239,7 +275,7 @@ impl ParamStore {
         self.set_words(id, bytemuck::cast_slice(values))
     }
 
-    /// Host copy as f32 (call `pull` first if a GPU has trained it).
+    /// Host copy as f32 (call `pull` first if a GPU has trained it; empty for scratch: use `read_f32`).
     pub fn host_f32(&self, id: ParamId) -> Vec<f32> {
         let e = self.entry(id);
         match e.meta.dtype {

@@ -21,6 +21,8 @@ impl RefState {
             .map(|id| {
                 let e = store.entry(id);
                 let data = match e.meta.dtype {
+                    // scratch has no host copy; its GPU buffer starts zeroed, and so does this
+                    _ if !store.is_persistent(id) => vec![0.0; e.meta.numel()],
                     DType::F32 => e.data.iter().map(|&w| f32::from_bits(w) as f64).collect(),
                     DType::U32 => e.data.iter().map(|&w| w as f64).collect(),
                 };

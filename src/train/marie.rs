@@ -1267,8 +1267,8 @@ fn returns_graph(
     let a = &im.arrays;
     let shp = store.meta(a.reward).shape.clone(); // [H, S, N]
     let (h, sn) = (shp[0], shp[1] * shp[2]);
-    let adv_id = store.state_or_zeros("imag.r_advantages", Meta::f32(&shp))?;
-    let ret_id = store.state_or_zeros("imag.r_returns", Meta::f32(&shp))?;
+    let adv_id = store.scratch("imag.r_advantages", Meta::f32(&shp))?;
+    let ret_id = store.scratch("imag.r_returns", Meta::f32(&shp))?;
     let mut g = Graph::new();
     let r = g.param(store, a.reward);
     let r = g.reshape(r, &[h, sn])?;

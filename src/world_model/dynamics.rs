@@ -536,10 +536,10 @@ impl KvCaches {
     ) -> Result<KvCaches> {
         let meta = crate::graph::Meta::f32(&[rows, tmax, width]);
         let k = (0..layers)
-            .map(|l| store.state_or_zeros(&format!("{prefix}.kcache{l}"), meta.clone()))
+            .map(|l| store.scratch(&format!("{prefix}.kcache{l}"), meta.clone()))
             .collect::<Result<_>>()?;
         let v = (0..layers)
-            .map(|l| store.state_or_zeros(&format!("{prefix}.vcache{l}"), meta.clone()))
+            .map(|l| store.scratch(&format!("{prefix}.vcache{l}"), meta.clone()))
             .collect::<Result<_>>()?;
         Ok(KvCaches { k, v, tmax })
     }

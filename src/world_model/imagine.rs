@@ -123,22 +123,22 @@ impl Imagination {
         let caches = KvCaches::new(store, "imag", d.layers, rq, tmax, w)?;
         let u1 = Meta::u32(&[1]);
         let st = St {
-            pos: store.state_or_zeros("imag.pos", u1.clone())?,
-            tok_ctr: store.state_or_zeros("imag.tok_ctr", u1.clone())?,
-            step: store.state_or_zeros("imag.step", u1.clone())?,
+            pos: store.scratch("imag.pos", u1.clone())?,
+            tok_ctr: store.scratch("imag.tok_ctr", u1.clone())?,
+            step: store.scratch("imag.step", u1.clone())?,
             seed: store.state_or_zeros("imag.seed", u1)?,
-            cur_tokens: store.state_or_zeros("imag.cur_tokens", Meta::u32(&[kq, rq]))?,
-            frames: store.state_or_zeros("imag.frames", Meta::f32(&[r, f, od]))?,
-            avail: store.state_or_zeros("imag.avail", Meta::f32(&[r, a]))?,
+            cur_tokens: store.scratch("imag.cur_tokens", Meta::u32(&[kq, rq]))?,
+            frames: store.scratch("imag.frames", Meta::f32(&[r, f, od]))?,
+            avail: store.scratch("imag.avail", Meta::f32(&[r, a]))?,
         };
         let arrays = RolloutArrays {
-            obs: store.state_or_zeros("imag.r_obs", Meta::f32(&[h, s_all, n * inp]))?,
-            avail: store.state_or_zeros("imag.r_avail", Meta::f32(&[h, s_all, n * a]))?,
-            actions: store.state_or_zeros("imag.r_actions", Meta::u32(&[h, s_all, n * dims]))?,
-            logp: store.state_or_zeros("imag.r_logp", Meta::f32(&[h, s_all, n]))?,
-            reward: store.state_or_zeros("imag.r_reward", Meta::f32(&[h, s_all, n]))?,
-            discount: store.state_or_zeros("imag.r_discount", Meta::f32(&[h, s_all, n]))?,
-            values: store.state_or_zeros("imag.r_values", Meta::f32(&[h + 1, s_all, n]))?,
+            obs: store.scratch("imag.r_obs", Meta::f32(&[h, s_all, n * inp]))?,
+            avail: store.scratch("imag.r_avail", Meta::f32(&[h, s_all, n * a]))?,
+            actions: store.scratch("imag.r_actions", Meta::u32(&[h, s_all, n * dims]))?,
+            logp: store.scratch("imag.r_logp", Meta::f32(&[h, s_all, n]))?,
+            reward: store.scratch("imag.r_reward", Meta::f32(&[h, s_all, n]))?,
+            discount: store.scratch("imag.r_discount", Meta::f32(&[h, s_all, n]))?,
+            values: store.scratch("imag.r_values", Meta::f32(&[h + 1, s_all, n]))?,
         };
         let at = Slot {
             scale: 1,
