@@ -387,3 +387,60 @@ fn time_limit_truncates_without_a_win() {
     }
     assert_eq!(n, 300);
 }
+
+/// `env.obs_agent_id` / `env.obs_last_action` (the paper's 2c_vs_64zg setting): each agent's observation is
+/// the plain one followed by its one-hot id and its own previous action one-hot (zeros after a reset).
+#[test]
+fn observations_can_carry_agent_ids_and_last_actions() {
+    use marie::env::registry::{make_env_with, EnvOptions};
+    let opts = EnvOptions {
+        obs_agent_id: true,
+        obs_last_action: true,
+        ..EnvOptions::default()
+    };
+    for map in ["3m", "2c_vs_64zg"] {
+        let mut plain = make_env(map).unwrap();
+        let mut aug = make_env_with(map, &opts).unwrap();
+        let (s, sa) = (plain.spec().clone(), aug.spec().clone());
+        let (n, od, a) = (s.n_agents, s.obs_dim, s.n_actions);
+        assert_eq!(sa.obs_dim, od + n + a, "{map}");
+        assert_eq!((sa.state_dim, sa.n_actions), (s.state_dim, s.n_actions));
+        let mut pol = RandomPolicy::new(9);
+        let mut prev: Option<Vec<u32>> = None;
+        let (mut o, mut oa) = (plain.reset(4).unwrap(), aug.reset(4).unwrap());
+        let mut seen_nonzero_last = false;
+        for step in 0..400 {
+            for i in 0..n {
+                let row = &oa.obs[i * sa.obs_dim..(i + 1) * sa.obs_dim];
+                assert_eq!(
+                    &row[..od],
+                    &o.obs[i * od..(i + 1) * od],
+                    "{map} step {step}"
+                );
+                let id: Vec<f32> = (0..n).map(|j| (j == i) as u8 as f32).collect();
+                assert_eq!(&row[od..od + n], &id[..], "{map} agent {i} id");
+                let last: Vec<f32> = (0..a)
+                    .map(|j| prev.as_ref().is_some_and(|p| p[i] as usize == j) as u8 as f32)
+                    .collect();
+                assert_eq!(&row[od + n..], &last[..], "{map} agent {i} last action");
+                seen_nonzero_last |= last.iter().any(|&x| x > 0.0);
+            }
+            assert_eq!(oa.avail_actions, o.avail_actions);
+            assert_eq!(oa.state, o.state);
+            let acts = pol.act(&o, &s).unwrap();
+            let (st, sta) = (plain.step(&acts).unwrap(), aug.step(&acts).unwrap());
+            assert_eq!(
+                (st.reward, st.terminated, st.truncated),
+                (sta.reward, sta.terminated, sta.truncated)
+            );
+            prev = Some(acts);
+            (o, oa) = (st.observation, sta.observation);
+            if st.terminated || st.truncated {
+                let seed = 10 + step as u64;
+                (o, oa) = (plain.reset(seed).unwrap(), aug.reset(seed).unwrap());
+                prev = None;
+            }
+        }
+        assert!(seen_nonzero_last);
+    }
+}

@@ -139,8 +139,6 @@ fn every_shipped_config_parses_and_round_trips() {
 fn unimplemented_settings_are_errors_that_name_the_key() {
     for (set, key) in [
         ("tokenizer.kind=fsq", "tokenizer.kind"),
-        ("env.obs_agent_id=true", "env.obs_agent_id"),
-        ("env.obs_last_action=true", "env.obs_last_action"),
         ("env.n_envs=4", "env.n_envs"),
         ("world_model.init_std=0.05", "world_model.init_std"),
     ] {

@@ -5,6 +5,7 @@
 //! Actions are discrete tokens: `action_dims` tokens per agent, each in `0..n_actions`
 //! (SMAC and MPE: one token; a continuous task binned into 256 levels per dimension: one token per dimension).
 
+pub mod augment;
 pub mod bridge;
 
 use thiserror::Error;

@@ -5,6 +5,7 @@
 //! - MPE: `mpe:simple_spread` (or bare `simple_spread`);
 //! - Python environments through the bridge: `python:<adapter>:<name>` (see `docs/bridge.md`).
 
+use super::augment::ObsAugment;
 use super::bridge::{BridgeOptions, PythonEnv, PythonEnvPool};
 use super::mpe::SimpleSpread;
 use super::smac::{maps, SmacConfig, SmacEnv};
@@ -25,6 +26,10 @@ pub struct EnvOptions {
     /// Python bridge: send the global state with every observation ([`BridgeOptions::global_state`];
     /// `false`: `state_dim` 0, and the Python side skips computing it).
     pub global_state: bool,
+    /// Append each agent's one-hot id to its observation ([`ObsAugment`]).
+    pub obs_agent_id: bool,
+    /// Append each agent's own last action, one-hot, to its observation ([`ObsAugment`]).
+    pub obs_last_action: bool,
 }
 
 impl Default for EnvOptions {
@@ -35,6 +40,8 @@ impl Default for EnvOptions {
             env_args: vec![],
             envs_per_process: 1,
             global_state: true,
+            obs_agent_id: false,
+            obs_last_action: false,
         }
     }
 }
@@ -51,6 +58,18 @@ pub fn make_env(name: &str) -> Result<Box<dyn MultiAgentEnv>, EnvError> {
 }
 
 pub fn make_env_with(name: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgentEnv>, EnvError> {
+    let env = make_base_env(name, opts)?;
+    if opts.obs_agent_id || opts.obs_last_action {
+        return Ok(Box::new(ObsAugment::new(
+            env,
+            opts.obs_agent_id,
+            opts.obs_last_action,
+        )?));
+    }
+    Ok(env)
+}
+
+fn make_base_env(name: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgentEnv>, EnvError> {
     let smac_cfg = SmacConfig {
         reward_sparse: opts.reward_sparse,
         ..SmacConfig::default()
@@ -86,6 +105,13 @@ pub fn make_vec_env(
     opts: &EnvOptions,
 ) -> Result<VecEnv, EnvError> {
     if name.starts_with("python:") {
+        if opts.obs_agent_id || opts.obs_last_action {
+            return Err(EnvError::BadArgument(
+                "agent ids and last actions in the observation are not built for a pool of Python \
+                 processes; step one env (make_env_with) or leave them off"
+                    .into(),
+            ));
+        }
         let pool = PythonEnvPool::spawn(&bridge_options(name, opts)?, n)?;
         return Ok(VecEnv::from_python_pool(pool, auto_reset));
     }

@@ -804,20 +804,6 @@ impl TrainConfig {
                 "collection runs one environment: set env.n_envs = 1",
             ));
         }
-        if self.env.obs_agent_id {
-            return Err(not_yet(
-                "env.obs_agent_id",
-                "appending a one-hot agent id".into(),
-                "set env.obs_agent_id = false",
-            ));
-        }
-        if self.env.obs_last_action {
-            return Err(not_yet(
-                "env.obs_last_action",
-                "appending the last action".into(),
-                "set env.obs_last_action = false",
-            ));
-        }
         if self.tokenizer.kind != d.tokenizer.kind {
             return Err(not_yet(
                 "tokenizer.kind",

@@ -321,6 +321,31 @@ enum Mode {
     Load,
 }
 
+/// How the trainer (and `info`) builds its environments from the config.
+pub fn env_options(cfg: &TrainConfig) -> Result<EnvOptions> {
+    let mut opts = EnvOptions {
+        reward_sparse: cfg.env.reward_sparse,
+        // Nothing here reads the global state (the critic sees decoded observations), so a Python
+        // env need not compute or send it.
+        global_state: false,
+        obs_agent_id: cfg.env.obs_agent_id,
+        obs_last_action: cfg.env.obs_last_action,
+        ..EnvOptions::default()
+    };
+    // Bridge adapters bin continuous actions themselves (`bins`); `dims_from_config` checks the result.
+    if cfg.env.action_bins != crate::train::config::EnvConfig::default().action_bins {
+        if !cfg.env.name.starts_with("python:") {
+            return Err(TrainError::Unsupported(format!(
+                "env.action_bins = {} applies to binned continuous actions, which only Python \
+                 bridge environments have; {} has discrete actions: remove env.action_bins",
+                cfg.env.action_bins, cfg.env.name
+            )));
+        }
+        opts.env_args.push(format!("bins={}", cfg.env.action_bins));
+    }
+    Ok(opts)
+}
+
 /// A trained policy as an environment `Policy` (for `marie-gpu render --checkpoint`).
 pub struct CheckpointPolicy {
     pub trainer: Trainer,
@@ -389,24 +414,7 @@ impl Trainer {
     fn build(gpu: Arc<Gpu>, cfg: TrainConfig, out: &Path, mode: Mode) -> Result<Trainer> {
         let resume = mode != Mode::Fresh;
         cfg.validate()?;
-        let mut opts = EnvOptions {
-            reward_sparse: cfg.env.reward_sparse,
-            // Nothing here reads the global state (the critic sees decoded observations), so a Python
-            // env need not compute or send it.
-            global_state: false,
-            ..EnvOptions::default()
-        };
-        // Bridge adapters bin continuous actions themselves (`bins`); `dims_from_config` checks the result.
-        if cfg.env.action_bins != crate::train::config::EnvConfig::default().action_bins {
-            if !cfg.env.name.starts_with("python:") {
-                return Err(TrainError::Unsupported(format!(
-                    "env.action_bins = {} applies to binned continuous actions, which only Python \
-                     bridge environments have; {} has discrete actions: remove env.action_bins",
-                    cfg.env.action_bins, cfg.env.name
-                )));
-            }
-            opts.env_args.push(format!("bins={}", cfg.env.action_bins));
-        }
+        let opts = env_options(&cfg)?;
         let env = make_env_with(&cfg.env.name, &opts)?;
         let eval_env = make_env_with(&cfg.env.name, &opts)?;
         let spec = env.spec().clone();
