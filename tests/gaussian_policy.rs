@@ -436,7 +436,8 @@ fn imagination_samples_the_gaussian_on_the_gpu() {
     let log_std = draw(&mut rng, dims, -2.0, -1.0);
     store.set_f32(actor.log_std.unwrap(), &log_std).unwrap();
     store.attach(&gpu).unwrap();
-    let (streams, horizon) = (200usize, 3usize);
+    // Horizon 4: three imagined transitions per stream (small/tiny's position table fits 4 steps).
+    let (streams, horizon) = (200usize, 4usize);
     let shape = ImagineShape {
         streams,
         horizon,
@@ -461,7 +462,8 @@ fn imagination_samples_the_gaussian_on_the_gpu() {
         .map(|&x| x as u32)
         .collect();
     let logp = store.read_f32(im.arrays.logp).unwrap();
-    let rows = horizon * streams;
+    // H - 1 imagined transitions per stream.
+    let rows = (horizon - 1) * streams;
     let act = ActGraph::build(&gpu, &store, &actor, &critic, &ad, rows).unwrap();
     let avail = vec![1f32; rows * n * bins];
     let (head, _) = act.run(&obs, &avail).unwrap();

@@ -1,6 +1,7 @@
 //! Imagination in chunks of streams: a rollout run in several chunks writes every stream's data at the same
-//! place as one run over all streams, and repeated runs are bitwise equal; for the per-agent world model and
-//! the centralized ablation.
+//! place as one run over all streams, fills every slot of the rollout arrays (H observations' values, H - 1
+//! transitions), and repeated runs are bitwise equal; for the per-agent world model and the centralized
+//! ablation.
 
 mod common;
 
@@ -14,6 +15,8 @@ use marie::world_model::imagine::{Imagination, ImagineShape};
 use marie::world_model::{Dynamics, ObsTokenizer};
 
 const STREAMS: usize = 6;
+/// Observations per rollout (the start observation and `HORIZON - 1` imagined transitions).
+const HORIZON: usize = 3;
 
 /// Builds the small/tiny model from a fixed seed, imagines from fixed start frames and returns
 /// `(chunks, values, obs, rewards, actions)` read back from the rollout arrays.
@@ -34,7 +37,7 @@ fn imagine(
     store.attach(&gpu).unwrap();
     let shape = ImagineShape {
         streams: STREAMS,
-        horizon: 3,
+        horizon: HORIZON,
         obs_temperature: 1.0,
         clamp_obs: true,
         max_chunk_streams,
@@ -42,6 +45,28 @@ fn imagine(
     let im =
         Imagination::build(&gpu, &mut store, &tok, &dynm, &actor, &critic, &ad, shape).unwrap();
     let (n, f, od, a) = (spec.n_agents, ad.frame_stack, spec.obs_dim, spec.n_actions);
+    let arr = &im.arrays;
+    // H - 1 transitions per stream, H values (the last bootstraps the returns).
+    let rows = |store: &ParamStore, id| store.meta(id).shape[0];
+    assert_eq!(rows(&store, arr.obs), HORIZON - 1);
+    assert_eq!(rows(&store, arr.actions), HORIZON - 1);
+    assert_eq!(rows(&store, arr.reward), HORIZON - 1);
+    assert_eq!(rows(&store, arr.values), HORIZON);
+    // Sentinels in every slot (NaN, u32::MAX actions), so a slot the rollout skips fails the checks below.
+    let all = [
+        arr.obs,
+        arr.avail,
+        arr.logp,
+        arr.reward,
+        arr.discount,
+        arr.values,
+    ];
+    for id in all {
+        let len = store.meta(id).numel();
+        store.set_f32(id, &vec![f32::NAN; len]).unwrap();
+    }
+    let len = store.meta(arr.actions).numel();
+    store.set_words(arr.actions, &vec![u32::MAX; len]).unwrap();
     let r = STREAMS * n;
     let frames: Vec<f32> = (0..r * f * od)
         .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
@@ -57,7 +82,24 @@ fn imagine(
         })
         .collect();
     im.rollout(&frames, &valid, &avail).unwrap();
-    let arr = &im.arrays;
+    // Every slot of every chunk was written: all finite, actions in range.
+    for id in all {
+        let v = store.read_f32(id).unwrap();
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            panic!(
+                "{} slot {i} (row {}) not written or not finite: {}",
+                store.name(id),
+                i / (v.len() / rows(&store, id)),
+                v[i]
+            );
+        }
+    }
+    let acts = store.read_f32(arr.actions).unwrap();
+    assert!(
+        acts.iter()
+            .all(|&x| x >= 0.0 && x < a as f32 && x.fract() == 0.0),
+        "actions not written or out of range"
+    );
     (
         im.chunks,
         store.read_f32(arr.values).unwrap(),
@@ -86,10 +128,10 @@ fn chunked_rollout_case(sets: &[String]) {
     let (c1, v1, o1, r1, a1) = imagine(0, sets);
     let (c3, v3, o3, r3, a3) = imagine(2, sets);
     assert_eq!((c1, c3), (1, 3), "chunk counts");
-    let (h, s) = (3, STREAMS);
+    let (h, s) = (HORIZON, STREAMS);
     // Step 0 depends only on the start frames: values and decoded observations match stream by stream.
-    let per_v = v1.len() / (h + 1);
-    let per_o = o1.len() / h;
+    let per_v = v1.len() / h;
+    let per_o = o1.len() / (h - 1);
     for (what, one, three) in [
         ("values[0]", &v1[..per_v], &v3[..per_v]),
         ("obs[0]", &o1[..per_o], &o3[..per_o]),
@@ -102,13 +144,8 @@ fn chunked_rollout_case(sets: &[String]) {
             );
         }
     }
-    // Every slot of every chunk was written: rewards and values finite, actions in range; later steps
-    // differ between the two layouts only through the samples.
-    assert!(v3.iter().chain(&r3).chain(&o3).all(|x| x.is_finite()));
-    let n_actions = make_env("smac:3m").unwrap().spec().n_actions as f32;
-    assert!(a3
-        .iter()
-        .all(|&x| x >= 0.0 && x < n_actions && x.fract() == 0.0));
+    // Every slot was written (checked in `imagine`, sentinels first); later steps differ between the two
+    // layouts only through the samples.
     assert_eq!((r1.len(), a1.len()), (r3.len(), a3.len()));
     // Same chunking, same seed: bitwise the same rollout.
     let again = imagine(2, sets);

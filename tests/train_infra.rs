@@ -818,3 +818,44 @@ fn iqm_and_bootstrap() {
         (0.7, 0.7)
     );
 }
+
+/// A rollout of H observations feeds K + (H-1)(K+D+1) positions into the KV cache, so the horizon must fit
+/// the position table of `world_model.context_steps` steps: a longer one (or one with no transition) is a
+/// config error naming both keys and the fix, never positions past the table.
+#[test]
+fn imagination_horizon_must_fit_the_position_table() {
+    for (sets, why) in [
+        (
+            &["imagination.horizon=25"][..],
+            "world_model.context_steps = 15",
+        ),
+        (&["imagination.horizon=1"][..], "at least 2"),
+        (
+            &["world_model.context_steps=8", "imagination.horizon=9"][..],
+            "raise world_model.context_steps to at least 9",
+        ),
+    ] {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        let e = TrainConfig::load("smac/3m", &sets).unwrap_err().to_string();
+        assert!(
+            e.contains("imagination.horizon") && e.contains("world_model.context_steps"),
+            "{sets:?}: {e}"
+        );
+        assert!(e.contains(why), "{sets:?}: {e}");
+    }
+    // The paper's H = 25 experiment with a position table to match; MAPPO has no imagination to check.
+    let c = TrainConfig::load(
+        "smac/3m",
+        &[
+            "imagination.horizon=25".into(),
+            "world_model.context_steps=25".into(),
+        ],
+    )
+    .unwrap();
+    assert_eq!(c.imagination.horizon, 25);
+    TrainConfig::load(
+        "smac/3m",
+        &["algo=mappo".into(), "imagination.horizon=25".into()],
+    )
+    .unwrap();
+}

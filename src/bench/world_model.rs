@@ -35,6 +35,7 @@ pub struct WorldModelReport {
     pub train: Option<TrainStepReport>,
     pub store_mib: f64,
     pub imagination_streams: usize,
+    /// Rollout horizon H: observations per rollout, H - 1 imagined transitions.
     pub imagination_horizon: usize,
     /// Fused decode first, then unfused; their rollouts alternate, so both see the same load.
     pub imagination: Vec<ImaginationReport>,
@@ -52,6 +53,7 @@ pub struct TrainStepReport {
 pub struct ImaginationReport {
     pub fused_decode: bool,
     pub rollout_ms: f64,
+    /// Imagined transitions of every agent per second (streams x agents x (H - 1) per rollout).
     pub agent_steps_per_second: f64,
     pub dispatches_per_token: f64,
 }
@@ -83,6 +85,7 @@ pub fn run(
     if let Some(h) = opts.horizon {
         cfg.imagination.horizon = h;
     }
+    cfg.validate()?;
     let env = make_env(&cfg.env.name)?;
     let spec = env.spec().clone();
     let (wmd, ad) = dims_from_config(&cfg, &spec)?;
@@ -212,7 +215,8 @@ pub fn run(
             ImaginationReport {
                 fused_decode,
                 rollout_ms,
-                agent_steps_per_second: (r * ic.horizon) as f64 / (rollout_ms / 1e3),
+                // Imagined transitions (H - 1 per rollout) of every agent per second.
+                agent_steps_per_second: (r * im.shape.transitions()) as f64 / (rollout_ms / 1e3),
                 dispatches_per_token: im.dispatches_per_token(),
             }
         })

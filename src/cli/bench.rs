@@ -37,7 +37,7 @@ pub enum BenchWhat {
         /// Override the number of imagined rollouts.
         #[arg(long)]
         streams: Option<usize>,
-        /// Override the imagination horizon.
+        /// Override the imagination horizon (observations per rollout: H - 1 imagined transitions).
         #[arg(long)]
         horizon: Option<usize>,
         /// Measure imagination only (fused and unfused decode), not the training step.

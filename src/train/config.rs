@@ -186,7 +186,12 @@ pub struct PerceiverConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ImaginationConfig {
-    /// Imagined steps per rollout H (reference: 15 everywhere; the paper's table: 15, 8 or 5).
+    /// Rollout horizon H: observations per imagined rollout, the real start observation and H - 1
+    /// imagined transitions (action, reward, discount, next observation); the critic's value of the last
+    /// observation bootstraps the lambda-return and PPO trains on the H - 1 transitions per start state
+    /// (reference: 15 everywhere, 14 x 600 = 8400 samples; the paper's table: 15, 8 or 5). At least 2 and at
+    /// most `world_model.context_steps` (the KV cache, K + (H-1)(K+D+1) positions, must fit the position
+    /// table of context_steps * (K+D+1) rows).
     pub horizon: usize,
     /// Start states (streams) per rollout.
     pub n_rollouts: usize,
@@ -769,6 +774,19 @@ impl TrainConfig {
         unit("perceiver.dropout", self.perceiver.dropout)?;
         unit("ppo.gamma", self.ppo.gamma)?;
         unit("ppo.lambda", self.ppo.lambda)?;
+        let (h, ctx) = (self.imagination.horizon, self.world_model.context_steps);
+        if self.algo == "marie" && (h < 2 || h > ctx) {
+            return Err(ConfigError::Invalid {
+                key: "imagination.horizon".into(),
+                reason: format!(
+                    "{h} must be at least 2 (the start observation and one imagined transition) and at \
+                     most world_model.context_steps = {ctx}: a rollout of H observations feeds \
+                     K + (H-1)(K+D+1) positions into the KV cache and the position table has \
+                     context_steps * (K+D+1) rows; lower imagination.horizon or raise \
+                     world_model.context_steps to at least {h}"
+                ),
+            });
+        }
         if self.imagination.obs_temperature.is_nan() || self.imagination.obs_temperature <= 0.0 {
             return Err(ConfigError::Invalid {
                 key: "imagination.obs_temperature".into(),

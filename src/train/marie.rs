@@ -163,8 +163,8 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         heads: w.heads,
         mlp_mult: w.mlp_mult,
         dropout: w.dropout as f32,
-        // Imagination runs K + H (K + D + 1) positions; past the table the last row is reused (as positions
-        // past the reference's 270-slot table must be).
+        // Imagination of horizon H runs K + (H-1)(K + D + 1) positions, within the table's
+        // context_steps * (K + D + 1) rows (the config requires imagination.horizon <= context_steps).
         context_steps: w.context_steps,
         perceiver_cross_heads: p.cross_heads,
         perceiver_heads: p.heads,
@@ -496,7 +496,7 @@ impl Trainer {
                 &actor,
                 &critic,
                 &ad,
-                ic.horizon * ic.n_rollouts,
+                im.shape.transitions() * ic.n_rollouts,
                 &ppo_cfg,
                 &src,
             )?;

@@ -548,7 +548,9 @@ impl KvCaches {
 impl Dynamics {
     /// Embeds `x [R, n, W]` at positions `pos..pos+n`, appends its keys and values to the caches and runs
     /// the transformer on the new tokens only; returns final hidden states `[R, n, W]`. Bump `pos` by n
-    /// after this (nodes run in build order). No dropout: imagination is inference.
+    /// after this (nodes run in build order). No dropout: imagination is inference. The caches may hold at
+    /// most the position table's `context_steps * step_tokens` positions (an error otherwise), so every
+    /// position fed has its own trained row.
     pub fn cached_pass(
         &self,
         g: &mut Graph,
@@ -557,6 +559,14 @@ impl Dynamics {
         pos: Tensor,
         caches: &KvCaches,
     ) -> Result<Tensor> {
+        let rows = store.meta(self.pos_emb).shape[0];
+        if caches.tmax > rows {
+            return Err(crate::graph::GraphError::Shape(format!(
+                "a KV cache of {} positions runs past the position table's {rows} rows \
+                 (context_steps * step_tokens)",
+                caches.tmax
+            )));
+        }
         if !self.fused_decode || self.blocks.is_empty() {
             return self.cached_pass_unfused(g, store, x, pos, caches);
         }

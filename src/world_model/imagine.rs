@@ -8,6 +8,12 @@
 //! - `token` (K-1 times): feed token j-1, sample token j;
 //! - `finish`: feed token K-1, decode the new observation into the frame stack.
 //!   Everything PPO needs lands in rollout arrays in the `ParamStore` (`imag.r_*`), read by the PPO graph.
+//!
+//! A rollout of horizon H holds H observations, as the reference's: the real start observation and H-1
+//! imagined transitions (action, reward, discount, next observation); the critic's value of the last
+//! observation bootstraps the lambda-return, and PPO trains on the H-1 transitions (reference: H = 15, 14 x 600
+//! samples). The KV cache then holds `K + (H-1)(K+D+1)` positions, within the position table's
+//! `context_steps * (K+D+1)` rows when H <= context_steps; `build` rejects a longer rollout.
 
 use std::sync::Arc;
 
@@ -23,6 +29,7 @@ use crate::graph::{GpuExecutor, Graph, Meta, Result};
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ImagineShape {
     pub streams: usize,
+    /// Observations per rollout: the start observation plus `horizon - 1` imagined transitions (>= 2).
     pub horizon: usize,
     pub obs_temperature: f32,
     pub clamp_obs: bool,
@@ -32,6 +39,11 @@ pub struct ImagineShape {
 }
 
 impl ImagineShape {
+    /// Imagined transitions per rollout (`horizon - 1`): the rows of the per-step rollout arrays.
+    pub fn transitions(&self) -> usize {
+        self.horizon.saturating_sub(1)
+    }
+
     /// The number of equal chunks the streams run in: the fewest that divide `streams` and keep one
     /// chunk's KV cache (`rows_per_stream * tokens * width` f32 per layer) within `max_binding` bytes.
     pub fn chunks(
@@ -54,8 +66,9 @@ impl ImagineShape {
     }
 }
 
-/// Rollout arrays (state ids) a PPO graph reads: `[H, S, ..]` per step (actions `[H, S, N*D]`, log-probs
-/// per agent summed over its tokens), values `[H+1, S, N]`.
+/// Rollout arrays (state ids) a PPO graph reads: `[H-1, S, ..]` per transition (observation, mask, actions
+/// `[H-1, S, N*D]`, log-probs per agent summed over its tokens, reward and discount of that transition), values
+/// `[H, S, N]` of all H observations (the last one bootstraps the returns).
 #[derive(Clone, Debug)]
 pub struct RolloutArrays {
     pub obs: ParamId,
@@ -106,15 +119,26 @@ impl Imagination {
         shape: ImagineShape,
     ) -> Result<Imagination> {
         let d = dynm.dims.clone();
-        let (n, h) = (d.n_agents, shape.horizon);
+        let n = d.n_agents;
+        // `h` imagined transitions: the per-step arrays have `h` rows, the values `h + 1`.
+        let h = shape.transitions();
         let (k, a, od, f, w) = (d.tokens, d.n_actions, d.obs_dim, ad.frame_stack, d.width);
         // The transformer's rows: one sequence per agent, or one per stream when centralized; `kq` obs
         // tokens and `dq` action tokens per sequence and step.
         let (nq, kq, dq) = (d.sequences(), d.seq_obs_tokens(), d.seq_action_tokens());
+        // The start observation, then `[a, e]` and the next observation per transition.
         let tmax = kq + h * d.step_tokens();
+        let table_rows = d.context_steps * d.step_tokens();
+        if h == 0 || tmax > table_rows {
+            return Err(crate::graph::GraphError::Shape(format!(
+                "imagination horizon {} (the start observation and {h} imagined transitions: {tmax} \
+                 positions) needs 2 <= horizon <= context_steps = {} (the position table's {table_rows} rows)",
+                shape.horizon, d.context_steps
+            )));
+        }
         let chunks = shape.chunks(nq, tmax, w, gpu.profile.max_storage_binding);
         // The graphs below see one chunk of `s` streams; the rollout arrays hold all of them, viewed as
-        // `[H * chunks, s, ..]` so step t of chunk c is block `t * chunks + c` (the `step` counter).
+        // `[(H-1) * chunks, s, ..]` so step t of chunk c is block `t * chunks + c` (the `step` counter).
         let (s_all, s) = (shape.streams, shape.streams / chunks);
         let dims = d.action_dims;
         let r = s * n;
@@ -322,7 +346,7 @@ impl Imagination {
             (exe, dc)
         };
 
-        // final_value: bootstrap value of the last state into values[H].
+        // final_value: bootstrap value of the last observation into values[H-1].
         let final_value = {
             let mut g = Graph::new();
             let fr = g.param(store, st.frames);
@@ -362,7 +386,7 @@ impl Imagination {
                 .set_input_f32("avail", &avail[chunk * al..(chunk + 1) * al])?;
             self.start.set_input_u32("chunk", &[chunk as u32])?;
             self.start.run()?;
-            for _ in 0..self.shape.horizon {
+            for _ in 0..self.shape.transitions() {
                 self.act.run()?;
                 for _ in 1..self.tokens_per_obs {
                     self.token.run()?;

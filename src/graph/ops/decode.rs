@@ -7,8 +7,9 @@
 //! Inputs, in order: `x [R, n, C]`, `pos u32 [1]`, ln1 gamma, beta `[C]`, qkv weight `[C, 3C]`, bias `[3C]`,
 //! proj weight `[C, C]`, bias `[C]`, ln2 gamma, beta `[C]`, fc1 weight `[C, F]`, bias `[F]`, fc2 weight
 //! `[F, C]`, bias `[C]`, `kcache, vcache [R, Tmax, C]` (stored states), then the positional table
-//! `[P, C]` if `positional` (row `min(pos + t, P - 1)`, as `counter_range` + `gather_rows`), then ln_f gamma,
-//! beta if `final_norm`. Outputs: `y [R, n, C]` and the two caches, updated in place.
+//! `[P, C]` if `positional` (row `min(pos + t, P - 1)`, as `counter_range` + `gather_rows`; the clamp only
+//! keeps a stray index in bounds: `Dynamics::cached_pass` rejects caches longer than P, so positions stay
+//! below it), then ln_f gamma, beta if `final_norm`. Outputs: `y [R, n, C]` and the two caches, updated in place.
 //! Width: a multiple of 4; head dim a multiple of 4 in 4..=64; any R, n, F (multiple of 4), Tmax.
 
 use super::attention::{kv_append_ref, kv_attention_ref};
