@@ -120,6 +120,7 @@ fn world_model_losses_match_reference_for_every_aggregation() {
             avail_next: g.input_f32("avail_next", &[b, n, l, a]).unwrap(),
             valid: g.input_f32("valid", &[b, l]).unwrap(),
             next_valid: g.input_f32("next_valid", &[b, l]).unwrap(),
+            avail_valid: g.input_f32("avail_valid", &[b, l]).unwrap(),
             segments: g.input("segments", &[b * seqs, t], DType::U32).unwrap(),
         };
         let drop = Dropout {
@@ -134,6 +135,8 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         let dones = [0f32, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
         let valid = [1f32, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0];
         let next_valid = [1f32, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0];
+        // Next-mask labels: known except at the first window's edge and the second's last real step.
+        let avail_valid = [1f32, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0];
         let mut vals: HashMap<String, (Vec<usize>, Vec<f64>)> = HashMap::new();
         let r = |rng: &mut Rng, n: usize, k: usize| {
             (0..n).map(|_| rng.below(k) as f64).collect::<Vec<_>>()
@@ -179,6 +182,10 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         vals.insert(
             "next_valid".into(),
             (vec![b, l], next_valid.iter().map(|&x| x as f64).collect()),
+        );
+        vals.insert(
+            "avail_valid".into(),
+            (vec![b, l], avail_valid.iter().map(|&x| x as f64).collect()),
         );
         let bias = token_segments(&segments, b, seqs, l, d.step_tokens());
         vals.insert(
@@ -429,4 +436,137 @@ fn bins_tokenization_round_trips_within_half_a_bin() {
             out[1][i]
         );
     }
+}
+
+/// The avail head's label of a running episode's last in-window step is unknown (its next step is not in the
+/// batch): `window_targets` leaves that row out (`avail_valid` 0, and not the current mask as a stand-in for
+/// the next one), so whatever label it holds, the row adds nothing to the avail loss; rows whose next mask is
+/// in the window train on it, and an episode end keeps the all-ones label.
+#[test]
+fn next_mask_at_the_window_edge_is_left_out_of_the_avail_loss() {
+    use marie::train::replay::WindowBatch;
+    use marie::world_model::train::window_targets;
+    let mut d = tiny_dims(Aggregation::Perceiver);
+    d.predict_avail = true;
+    d.dropout = 0.0;
+    d.perceiver_dropout = 0.0;
+    let (b, n, l, k, a, od) = (2usize, d.n_agents, 4usize, d.tokens, d.n_actions, d.obs_dim);
+    let mut rng = Rng::new(seed("wm-avail-window-edge"));
+    // Window 0: one episode running past the window's last step. Window 1: an episode that terminates at
+    // step 1, then padding.
+    let valid = vec![1f32, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0];
+    let terminated = vec![0f32, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0];
+    let segment = vec![0u32, 0, 0, 0, 0, 0, 1, 1];
+    // Masks `[B, L, N, A]`: the no-op always available, the rest drawn, so consecutive steps differ.
+    let avail: Vec<f32> = (0..b * l * n * a)
+        .map(|i| {
+            let real = valid[i / (n * a)] > 0.5;
+            (real && (i % a == 0 || rng.uniform() < 0.5)) as u8 as f32
+        })
+        .collect();
+    let w = WindowBatch {
+        batch: b,
+        len: l,
+        obs: (0..b * l * n * od)
+            .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+            .collect(),
+        avail: avail.clone(),
+        actions: (0..b * l * n).map(|_| rng.below(a) as u32).collect(),
+        reward: vec![0.0; b * l],
+        terminated: terminated.clone(),
+        truncated: vec![0.0; b * l],
+        segment: segment.clone(),
+        valid: valid.clone(),
+        ..Default::default()
+    };
+    let wt = window_targets(&w, n, od, a, 1);
+    assert_eq!(wt.next_valid, [1.0, 1.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0]);
+    assert_eq!(wt.avail_valid, [1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0]);
+    // Labels `[B, N, L, A]` against the window's masks `[B, L, N, A]`.
+    let label = |bi: usize, ag: usize, t: usize| -> &[f32] {
+        let r = (bi * n + ag) * l + t;
+        &wt.avail_next[r * a..(r + 1) * a]
+    };
+    let mask = |bi: usize, t: usize, ag: usize| -> &[f32] {
+        let r = (bi * l + t) * n + ag;
+        &avail[r * a..(r + 1) * a]
+    };
+    for ag in 0..n {
+        for t in 0..3 {
+            assert_eq!(label(0, ag, t), mask(0, t + 1, ag), "agent {ag} step {t}");
+        }
+        assert_eq!(label(1, ag, 0), mask(1, 1, ag));
+        assert!(label(1, ag, 1).iter().all(|&x| x == 1.0), "after the end");
+        assert_ne!(
+            label(0, ag, 3),
+            mask(0, 3, ag),
+            "agent {ag}: the current mask stands in for the unknown next one"
+        );
+    }
+
+    // The avail loss on these inputs, through the training losses on the GPU.
+    let mut store = ParamStore::new();
+    let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
+    let mut g = Graph::new();
+    let t = l * d.step_tokens();
+    let inp = WindowInputs {
+        tokens: g.input("tokens", &[b, n, l, k], DType::U32).unwrap(),
+        actions: g.input("actions", &[b, n, l, 1], DType::U32).unwrap(),
+        rewards: g.input_f32("rewards", &[b, l]).unwrap(),
+        reward_target: None,
+        dones: g.input_f32("dones", &[b, l]).unwrap(),
+        avail_next: g.input_f32("avail_next", &[b, n, l, a]).unwrap(),
+        valid: g.input_f32("valid", &[b, l]).unwrap(),
+        next_valid: g.input_f32("next_valid", &[b, l]).unwrap(),
+        avail_valid: g.input_f32("avail_valid", &[b, l]).unwrap(),
+        segments: g
+            .input("segments", &[b * d.sequences(), t], DType::U32)
+            .unwrap(),
+    };
+    let losses = dynm.losses(&mut g, &store, &inp, Dropout::OFF).unwrap();
+    store.attach(&gpu()).unwrap();
+    let exe = GpuExecutor::compile(&gpu(), &g, &store, &[losses.avail]).unwrap();
+    let tokens: Vec<u32> = (0..b * n * l * k)
+        .map(|_| rng.below(d.codes) as u32)
+        .collect();
+    exe.set_input_u32("tokens", &tokens).unwrap();
+    exe.set_input_u32("actions", &wt.actions).unwrap();
+    exe.set_input_f32("rewards", &w.reward).unwrap();
+    exe.set_input_f32("dones", &wt.dones).unwrap();
+    exe.set_input_f32("valid", &valid).unwrap();
+    exe.set_input_f32("next_valid", &wt.next_valid).unwrap();
+    exe.set_input_f32("avail_valid", &wt.avail_valid).unwrap();
+    exe.set_input_u32(
+        "segments",
+        &token_segments(&segment, b, d.sequences(), l, d.step_tokens()),
+    )
+    .unwrap();
+    let avail_loss = |labels: &[f32]| -> f32 {
+        exe.set_input_f32("avail_next", labels).unwrap();
+        exe.run().unwrap();
+        exe.read(&[losses.avail]).unwrap()[0][0]
+    };
+    let base = avail_loss(&wt.avail_next);
+    assert!(base.is_finite() && base > 0.0, "avail loss {base}");
+    // Rewriting the edge rows' labels (here: to the current mask, the old stand-in) changes nothing.
+    let mut edge = wt.avail_next.clone();
+    for ag in 0..n {
+        let r = ag * l + 3;
+        edge[r * a..(r + 1) * a].copy_from_slice(mask(0, 3, ag));
+    }
+    assert_eq!(
+        avail_loss(&edge),
+        base,
+        "the window-edge rows entered the avail loss"
+    );
+    // Rewriting a known label does change it.
+    let mut known = wt.avail_next.clone();
+    for x in &mut known[2 * a..3 * a] {
+        *x = 1.0 - *x;
+    }
+    let changed = avail_loss(&known);
+    assert!(
+        (changed - base).abs() > 1e-4,
+        "a known label does not reach the avail loss: {base} vs {changed}"
+    );
 }

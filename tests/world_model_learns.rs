@@ -190,6 +190,7 @@ fn tokenizer_and_world_model_losses_fall_on_recorded_3m_data() {
         x.set_input_f32("avail_next", &avn).unwrap();
         x.set_input_f32("valid", &valid).unwrap();
         x.set_input_f32("next_valid", &nv).unwrap();
+        x.set_input_f32("avail_valid", &valid).unwrap();
         x.set_input_u32("segments", &tseg).unwrap();
         x.run().unwrap();
         hist.push(x.read(&wm.stats).unwrap());

@@ -141,6 +141,7 @@ pub fn run(
         x.set_input_f32("avail_next", &vec![1.0; b * n * l * a])?;
         x.set_input_f32("valid", &vec![1.0; b * l])?;
         x.set_input_f32("next_valid", &vec![1.0; b * l])?;
+        x.set_input_f32("avail_valid", &vec![1.0; b * l])?;
         x.set_input_u32(
             "segments",
             &token_segments(&vec![0; b * l], b, wmd.sequences(), l, wmd.step_tokens()),

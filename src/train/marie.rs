@@ -907,45 +907,11 @@ impl Trainer {
                 let w = self
                     .replay
                     .sample_windows(&mut self.rng, b, l, Sampling::Uniform, false);
-                let (mut obs, mut act, mut avn) = (
-                    vec![0f32; b * n * l * od],
-                    vec![0u32; b * n * l * dims],
-                    vec![0f32; b * n * l * a],
-                );
-                let mut dones = vec![0f32; b * l];
-                let mut next_valid = vec![0f32; b * l];
-                for bi in 0..b {
-                    for t in 0..l {
-                        let bt = bi * l + t;
-                        dones[bt] = w.terminated[bt];
-                        let nxt = t + 1 < l
-                            && w.valid[bt + 1] > 0.5
-                            && w.segment[bt + 1] == w.segment[bt];
-                        next_valid[bt] = nxt as u8 as f32;
-                        for ag in 0..n {
-                            let dst = (bi * n + ag) * l + t;
-                            let src = bt * n + ag;
-                            obs[dst * od..(dst + 1) * od]
-                                .copy_from_slice(&w.obs[src * od..(src + 1) * od]);
-                            act[dst * dims..(dst + 1) * dims]
-                                .copy_from_slice(&w.actions[src * dims..(src + 1) * dims]);
-                            // Next mask: the next step's if it is in the window, all ones after an episode end,
-                            // else (window edge) the current mask.
-                            let m = &mut avn[dst * a..(dst + 1) * a];
-                            if nxt {
-                                m.copy_from_slice(&w.avail[(src + n) * a..(src + n + 1) * a]);
-                            } else if w.terminated[bt] > 0.5 || w.truncated[bt] > 0.5 {
-                                m.iter_mut().for_each(|x| *x = 1.0);
-                            } else {
-                                m.copy_from_slice(&w.avail[src * a..(src + 1) * a]);
-                            }
-                        }
-                    }
-                }
+                let wt = crate::world_model::train::window_targets(&w, n, od, a, dims);
                 let seg = token_segments(&w.segment, b, self.wm_sequences, l, self.step_tokens);
                 let x = &ws.exe;
-                x.set_input_f32("obs", &obs)?;
-                x.set_input_u32("actions", &act)?;
+                x.set_input_f32("obs", &wt.obs)?;
+                x.set_input_u32("actions", &wt.actions)?;
                 x.set_input_f32("rewards", &w.reward)?;
                 if let RewardLoss::HlGauss {
                     bins,
@@ -965,10 +931,11 @@ impl Trainer {
                         .collect();
                     x.set_input_f32("reward_target", &t)?;
                 }
-                x.set_input_f32("dones", &dones)?;
-                x.set_input_f32("avail_next", &avn)?;
+                x.set_input_f32("dones", &wt.dones)?;
+                x.set_input_f32("avail_next", &wt.avail_next)?;
+                x.set_input_f32("avail_valid", &wt.avail_valid)?;
                 x.set_input_f32("valid", &w.valid)?;
-                x.set_input_f32("next_valid", &next_valid)?;
+                x.set_input_f32("next_valid", &wt.next_valid)?;
                 x.set_input_u32("segments", &seg)?;
                 x.run()?;
                 last = Some(x.read(&ws.stats)?);

@@ -62,12 +62,15 @@ pub struct WindowInputs {
     pub reward_target: Option<Tensor>,
     /// `f32 [B, L]` 1 where the episode terminated at step t.
     pub dones: Tensor,
-    /// `f32 [B, N, L, A]` available actions at t+1 (all ones after a done).
+    /// `f32 [B, N, L, A]` available actions at t+1 (all ones after a done; ignored where `avail_valid` is 0).
     pub avail_next: Tensor,
     /// `f32 [B, L]` 1 where step t is real data.
     pub valid: Tensor,
     /// `f32 [B, L]` 1 where step t+1 exists in the same episode.
     pub next_valid: Tensor,
+    /// `f32 [B, L]` 1 where `avail_next` of step t is a known label (step t+1 in the window and episode, or
+    /// the episode ended at t); the avail loss leaves the other rows out.
+    pub avail_valid: Tensor,
     /// `u32 [B*S, T]` episode-segment id of every token of the S sequences per window (attention stays
     /// within a segment).
     pub segments: Tensor,
@@ -449,7 +452,12 @@ impl Dynamics {
                 let al = g.reshape(al, &[r, l, a, 2])?;
                 let at = g.reshape(avail_next, &[r, l, a])?;
                 let at = avail_targets(g, at)?;
-                let am = g.reshape(vmask, &[r, l, 1])?;
+                // Real steps whose next mask is known (not the window edge of a running episode).
+                let av = g.reshape(inp.avail_valid, &[b, 1, l])?;
+                let av = g.expand(av, &[b, n, l])?;
+                let av = g.reshape(av, &[r, l])?;
+                let am = g.mul(vmask, av)?;
+                let am = g.reshape(am, &[r, l, 1])?;
                 let am = g.expand(am, &[r, l, a])?;
                 let ace = g.cross_entropy(al, at, am)?;
                 masked_mean_parts(g, &[ace], &[am])?

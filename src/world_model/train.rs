@@ -137,8 +137,9 @@ pub struct WindowShape {
 
 /// One world-model step on a window of real experience. Inputs: `obs [B, N, L, obs_dim]` (tokenized in
 /// the graph by the current tokenizer, no gradient), `actions u32 [B, N, L, D]`, `rewards [B, L]`,
-/// `dones [B, L]`, `avail_next [B, N, L, A]`, `valid [B, L]`, `next_valid [B, L]`,
-/// `segments u32 [B*S, L*step_tokens]` (S = `dims.sequences()`).
+/// `dones [B, L]`, `avail_next [B, N, L, A]`, `avail_valid [B, L]`, `valid [B, L]`, `next_valid [B, L]`,
+/// `segments u32 [B*S, L*step_tokens]` (S = `dims.sequences()`); [`window_targets`] builds all but the
+/// rewards and segments from a replay window.
 pub struct WorldModelStep {
     pub exe: GpuExecutor,
     /// `[obs, reward, discount, avail, total, grad_norm]`
@@ -190,6 +191,7 @@ impl WorldModelStep {
             avail_next: g.input_f32("avail_next", &[b, n, l, a])?,
             valid: g.input_f32("valid", &[b, l])?,
             next_valid: g.input_f32("next_valid", &[b, l])?,
+            avail_valid: g.input_f32("avail_valid", &[b, l])?,
             segments: g.input("segments", &[b * d.sequences(), t], DType::U32)?,
         };
         let seed_id = store.state_or_zeros("wm.dropout_seed", Meta::u32(&[1]))?;
@@ -223,4 +225,69 @@ impl WorldModelStep {
         let exe = GpuExecutor::compile(gpu, &g, store, &stats)?;
         Ok(WorldModelStep { exe, stats, shape })
     }
+}
+
+/// Host inputs of a [`WorldModelStep`] from one replay window batch, in the step's per-agent layout.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct WindowTargets {
+    /// `[B, N, L, obs_dim]`
+    pub obs: Vec<f32>,
+    /// `[B, N, L, D]`
+    pub actions: Vec<u32>,
+    /// `[B, N, L, A]` the avail head's label of step t: the mask at t+1, all ones after an episode end,
+    /// zeros where unknown (`avail_valid` 0).
+    pub avail_next: Vec<f32>,
+    /// `[B, L]` 1 where step t is real and its next mask is known: step t+1 is in the window and the same
+    /// episode, or the episode ended at t (terminated or truncated). At the window's edge (or the replay's
+    /// last step) of a running episode the next mask is not in the batch and the row is left out of the
+    /// avail loss, as the e slot's next-token loss is by `next_valid`.
+    pub avail_valid: Vec<f32>,
+    /// `[B, L]` termination (the discount head's label).
+    pub dones: Vec<f32>,
+    /// `[B, L]` 1 where step t+1 is real and in the same episode.
+    pub next_valid: Vec<f32>,
+}
+
+/// Builds a [`WorldModelStep`]'s host inputs from `w` (`n` agents, `od` obs floats, `a` actions, `dims`
+/// action tokens per agent).
+pub fn window_targets(
+    w: &crate::train::replay::WindowBatch,
+    n: usize,
+    od: usize,
+    a: usize,
+    dims: usize,
+) -> WindowTargets {
+    let (b, l) = (w.batch, w.len);
+    let mut out = WindowTargets {
+        obs: vec![0.0; b * n * l * od],
+        actions: vec![0; b * n * l * dims],
+        avail_next: vec![0.0; b * n * l * a],
+        avail_valid: vec![0.0; b * l],
+        dones: vec![0.0; b * l],
+        next_valid: vec![0.0; b * l],
+    };
+    for bi in 0..b {
+        for t in 0..l {
+            let bt = bi * l + t;
+            out.dones[bt] = w.terminated[bt];
+            let nxt = t + 1 < l && w.valid[bt + 1] > 0.5 && w.segment[bt + 1] == w.segment[bt];
+            let ended = w.terminated[bt] > 0.5 || w.truncated[bt] > 0.5;
+            out.next_valid[bt] = nxt as u8 as f32;
+            out.avail_valid[bt] = (w.valid[bt] > 0.5 && (nxt || ended)) as u8 as f32;
+            for ag in 0..n {
+                let dst = (bi * n + ag) * l + t;
+                let src = bt * n + ag;
+                out.obs[dst * od..(dst + 1) * od].copy_from_slice(&w.obs[src * od..(src + 1) * od]);
+                out.actions[dst * dims..(dst + 1) * dims]
+                    .copy_from_slice(&w.actions[src * dims..(src + 1) * dims]);
+                let m = &mut out.avail_next[dst * a..(dst + 1) * a];
+                if nxt {
+                    m.copy_from_slice(&w.avail[(src + n) * a..(src + n + 1) * a]);
+                } else if ended {
+                    m.iter_mut().for_each(|x| *x = 1.0);
+                }
+            }
+        }
+    }
+    out
 }
