@@ -49,6 +49,30 @@ fn killed_and_resumed_run_with_value_norm_matches() {
     killed_and_resumed_matches("value-norm", &["--set", "critic.value_norm=true"]);
 }
 
+#[test]
+fn killed_and_resumed_mappo_run_matches() {
+    // MAPPO keeps the acting log-probs and truncated episodes' bootstrap observations between training
+    // iterations: the checkpoint must carry them. On MPE every episode (25 steps) is truncated, and with
+    // 160 steps per iteration the checkpoint at step 300 falls 125 steps (5 truncations) into one.
+    killed_and_resumed_matches(
+        "mappo",
+        &[
+            "--algo",
+            "mappo",
+            "--set",
+            "env.name=\"mpe:simple_spread\"",
+            "--set",
+            "env.map=simple_spread",
+            "--set",
+            "env.family=mpe",
+            "--set",
+            "env.time_limit_as_done=false",
+            "--set",
+            "loop.train_every=160",
+        ],
+    );
+}
+
 fn killed_and_resumed_matches(tag: &str, extra: &[&str]) {
     let root = std::env::temp_dir().join(format!("marie-resume-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);

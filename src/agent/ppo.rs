@@ -1,6 +1,7 @@
 //! PPO on a batch of (imagined or real) experience: one graph that gathers a minibatch by index, runs the
 //! actor and critic, computes the clipped surrogate, entropy bonus and value loss, and updates both
-//! networks with their own Adam optimizers. Returns and advantages come from `lambda_returns`. With value
+//! networks with their own Adam optimizers. Returns and advantages come from the `lambda_returns` op (for
+//! MAPPO's real steps through [`episode_lambda_returns`], cut at episode ends). With value
 //! normalisation (`PpoConfig::value_norm`, MAPPO's `ValueNorm`) the critic regresses normalized targets and
 //! its outputs are denormalized (`ValueNorm::denormalize`) wherever they feed returns and advantages.
 
@@ -113,38 +114,46 @@ impl ValueNorm {
     }
 }
 
-/// `R_t = r_t + gamma d_t ((1 - lambda) V_{t+1} + lambda R_{t+1})`, `R_H = V_H`, per stream, in f64.
-/// `rewards`, `discounts`: `[H][S]`; `values`: `[H+1][S]`. Returns `[H][S]`.
-pub fn lambda_returns(
-    rewards: &[f32],
-    discounts: &[f32],
-    values: &[f32],
-    h: usize,
-    s: usize,
-    gamma: f32,
-    lambda: f32,
-) -> Vec<f32> {
-    let (g, l) = (gamma as f64, lambda as f64);
-    let mut out = vec![0f32; h * s];
-    for j in 0..s {
-        let mut next = values[h * s + j] as f64;
-        for t in (0..h).rev() {
-            let v1 = values[(t + 1) * s + j] as f64;
-            let r = rewards[t * s + j] as f64
-                + g * discounts[t * s + j] as f64 * ((1.0 - l) * v1 + l * next);
-            out[t * s + j] = r as f32;
-            next = r;
-        }
-    }
-    out
+/// MAPPO's lambda-returns and normalized advantages over a batch of real steps that may span several
+/// episodes, on the GPU: `(returns, advantages)`, each `[H, S]` (S streams, e.g. agents).
+///
+/// Inputs, `[H, S]` unless said: `rewards`; `values [H + 1, S]`, `V(o_t)` in returns' units (row `H` is
+/// read only when the batch's last step does not end an episode); `boot` the value of the observation
+/// *after* a step whose episode the time limit truncated (read only where `truncated` is 1); `cont` 1
+/// where the next step continues the episode, 0 at every episode end (terminated or truncated);
+/// `truncated` 1 at a time-limit truncation, else 0. The recursion is cut at every episode end:
+///
+/// - within an episode: `R_t = r_t + gamma ((1 - lambda) V_{t+1} + lambda R_{t+1})`,
+/// - at a termination: `R_t = r_t`,
+/// - at a truncation: `R_t = r_t + gamma boot_t` (no return of the next episode leaks in),
+///
+/// which is the existing `lambda_returns` op with discounts `cont` on rewards `r_t + gamma truncated_t
+/// boot_t`. Advantages are `R_t - V_t`, normalized over the whole batch as MARIE's imagination batch is
+/// (`normalize_advantages`: unbiased std, `(a - mean) / (std + adv_eps)`).
+#[allow(clippy::too_many_arguments)]
+pub fn episode_lambda_returns(
+    g: &mut Graph,
+    rewards: Tensor,
+    values: Tensor,
+    boot: Tensor,
+    cont: Tensor,
+    truncated: Tensor,
+    cfg: &PpoConfig,
+    adv_eps: f32,
+) -> Result<(Tensor, Tensor)> {
+    let b = g.mul(truncated, boot)?;
+    let b = g.scale(b, cfg.gamma)?;
+    let r = g.add(rewards, b)?;
+    let (ret, adv) = g.lambda_returns(r, values, cont, cfg.gamma, cfg.lambda)?;
+    let adv = g.normalize_advantages(adv, adv_eps)?;
+    Ok((ret, adv))
 }
 
-/// Normalises advantages over the whole batch: `(a - mean) / (std + eps)` (the reference's eps: 1e-4).
+/// Normalises advantages over the whole batch on the host: `(a - mean) / (std + eps)` with the unbiased std
+/// (0 for one element), as the graph's `normalize_advantages` (MARIE's and MAPPO's returns graphs).
 pub fn normalize(adv: &mut [f32], eps: f64) {
-    let n = adv.len().max(1) as f64;
-    let mean = adv.iter().map(|&x| x as f64).sum::<f64>() / n;
-    let var = adv.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n;
-    let std = var.sqrt();
+    let (mean, std) =
+        crate::graph::ops::ppo::mean_std(&adv.iter().map(|&x| x as f64).collect::<Vec<_>>());
     for a in adv.iter_mut() {
         *a = ((*a as f64 - mean) / (std + eps)) as f32;
     }

@@ -12,7 +12,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crate::agent::act::HeadValues;
-use crate::agent::ppo::{lambda_returns, normalize, PpoConfig, PpoSource, PpoStep, ValueNorm};
+use crate::agent::ppo::{episode_lambda_returns, PpoConfig, PpoSource, PpoStep, ValueNorm};
 use crate::agent::{Actor, AgentDims, Critic, PolicyKind};
 use crate::env::registry::{make_env_with, EnvOptions};
 use crate::env::{ActionSpace, EnvSpec, MultiAgentEnv};
@@ -283,7 +283,10 @@ pub struct Trainer {
     imag: Option<(Imagination, GpuExecutor)>,
     ppo: PpoStep,
     ppo_cfg: PpoConfig,
-    critic_batch: Option<(GpuExecutor, Tensor)>,
+    mappo: Option<MappoReturns>,
+    /// MAPPO: one record per real step since the last training iteration (at most `train_every`),
+    /// aligned with the replay buffer's newest steps.
+    mappo_pending: Vec<PendingStep>,
     pub replay: ReplayBuffer,
     rng: Rng,
     act_rng: Rng,
@@ -434,8 +437,7 @@ impl Trainer {
         let policy = PolicyGraph::build(&gpu, &store, tok.as_ref(), &actor, &ad, clamp)?;
         let ppo_cfg = ppo_config(&cfg);
         let n = spec.n_agents;
-        let (tok_step, wm_step, imag, ppo, critic_batch) = if let (Some(t), Some(d)) = (&tok, &dynm)
-        {
+        let (tok_step, wm_step, imag, ppo, mappo) = if let (Some(t), Some(d)) = (&tok, &dynm) {
             let tc = &cfg.tokenizer;
             let topt = clipped_adamw(tc.lr, tc.weight_decay, tc.grad_clip);
             // The bins ablation has no tokenizer to train.
@@ -513,12 +515,10 @@ impl Trainer {
                 &ppo_cfg,
                 &PpoSource::Inputs,
             )?;
-            let mut g = Graph::new();
-            let obs = g.input_f32("obs", &[samples + 1, n, ad.input_dim()])?;
-            let v = critic.values(&mut g, &store, obs)?;
-            let v = ValueNorm::in_return_units(&mut g, &mut store, &ppo_cfg, v)?;
-            let exe = GpuExecutor::compile(&gpu, &g, &store, &[v])?;
-            (None, None, None, ppo, Some((exe, v)))
+            let adv_eps = cfg.ppo.adv_eps as f32;
+            let m =
+                MappoReturns::build(&gpu, &mut store, &critic, &ad, samples, &ppo_cfg, adv_eps)?;
+            (None, None, None, ppo, Some(m))
         };
         let act_rng = rng.fork(2);
         let replay = ReplayBuffer::new(ReplaySpec::from_env(&spec), cfg.replay.capacity);
@@ -561,7 +561,8 @@ impl Trainer {
             imag,
             ppo,
             ppo_cfg,
-            critic_batch,
+            mappo,
+            mappo_pending: vec![],
             replay,
             rng,
             act_rng,
@@ -605,6 +606,7 @@ impl Trainer {
             &dir.join(format!("replay-{step}.bin")),
             &self.replay.to_bytes(),
         )?;
+        self.save_mappo_pending(&dir, step)?;
         let st = SavedState {
             counters: self.counters.clone(),
             rng: self.rng.state(),
@@ -649,6 +651,7 @@ impl Trainer {
         let bytes = std::fs::read(dir.join(format!("replay-{step}.bin")))?;
         self.replay =
             ReplayBuffer::from_bytes(&bytes).map_err(|e| err(format!("replay-{step}.bin: {e}")))?;
+        self.restore_mappo_pending(&dir, step)?;
         self.rng = Rng::from_state(st.rng);
         self.act_rng = Rng::from_state(st.act_rng);
         self.counters = st.counters;
@@ -679,7 +682,7 @@ impl Trainer {
         let (mut ret, mut len) = (0f32, 0usize);
         let greedy = eval && self.cfg.budget.eval_greedy;
         loop {
-            let acts = self.act(&o.obs, &o.avail_actions, &mut prev, greedy)?;
+            let (acts, logp) = self.act_logp(&o.obs, &o.avail_actions, &mut prev, greedy)?;
             let env: &mut dyn MultiAgentEnv = if eval {
                 self.eval_env.as_mut()
             } else {
@@ -699,6 +702,14 @@ impl Trainer {
                     terminated,
                     truncated: s.truncated && !terminated,
                 });
+                if self.mappo.is_some() {
+                    // The bootstrap of a truncated episode: the stacked observation after its last step.
+                    let boot_obs = (s.truncated && !terminated)
+                        .then(|| self.stack_next(&prev, &s.observation.obs));
+                    self.mappo_pending.push(PendingStep { logp, boot_obs });
+                    let extra = self.mappo_pending.len().saturating_sub(self.ppo.samples);
+                    self.mappo_pending.drain(..extra);
+                }
                 self.counters.env_steps += 1;
                 self.counters.steps_since_train += 1;
             }
@@ -743,6 +754,19 @@ impl Trainer {
         prev: &mut Vec<f32>,
         greedy: bool,
     ) -> Result<Vec<u32>> {
+        Ok(self.act_logp(obs, avail, prev, greedy)?.0)
+    }
+
+    /// `act`, with each agent's log-probability of its actions (summed over its action tokens, in f64,
+    /// under the acting head: masked logits or the Gaussian density at the binned action's level), the
+    /// quantity PPO's graph computes for the same policy (`Actor::log_prob_entropy`).
+    pub fn act_logp(
+        &mut self,
+        obs: &[f32],
+        avail: &[f32],
+        prev: &mut Vec<f32>,
+        greedy: bool,
+    ) -> Result<(Vec<u32>, Vec<f32>)> {
         let (n, od, a, f) = (
             self.spec.n_agents,
             self.spec.obs_dim,
@@ -761,7 +785,9 @@ impl Trainer {
         let mut out = x.read(&outs)?;
         let recon = out.pop().unwrap();
         let head = HeadValues::new(self.ad.policy, &out);
-        let (acts, _) = head.sample(avail, a, self.ad.action_dims, greedy, &mut self.act_rng);
+        let dims = self.ad.action_dims;
+        let (acts, _) = head.sample(avail, a, dims, greedy, &mut self.act_rng);
+        let logp = agent_log_probs(&head, avail, a, dims, &acts);
         if f > 1 {
             let mut next = Vec::with_capacity(prev.len());
             for ag in 0..n {
@@ -771,7 +797,20 @@ impl Trainer {
             }
             *prev = next;
         }
-        Ok(acts)
+        Ok((acts, logp))
+    }
+
+    /// The stacked input `[N, F * od]` after a step: each agent's `prev` row (advanced past the step)
+    /// followed by its next observation.
+    fn stack_next(&self, prev: &[f32], next_obs: &[f32]) -> Vec<f32> {
+        let (n, od, f) = (self.spec.n_agents, self.spec.obs_dim, self.ad.frame_stack);
+        let p = (f - 1) * od;
+        let mut out = Vec::with_capacity(n * f * od);
+        for ag in 0..n {
+            out.extend_from_slice(&prev[ag * p..(ag + 1) * p]);
+            out.extend_from_slice(&next_obs[ag * od..(ag + 1) * od]);
+        }
+        out
     }
 
     /// One batch of imagined rollouts from replay start states, with returns computed (diagnostics: read
@@ -1000,6 +1039,11 @@ impl Trainer {
     }
 
     /// Model-free MAPPO on the last `train_every` real steps (the same actor, critic and PPO graph).
+    ///
+    /// The policy has not changed since those steps were acted (an iteration needs `train_every` new
+    /// steps and only iterations update it), so the acting log-probs kept in `mappo_pending` are PPO's old
+    /// log-probs. Returns and normalized advantages are computed on the GPU (`MappoReturns`); what stays
+    /// on the host is gathering the batch from the replay buffer and the masks.
     fn mappo_iteration(&mut self, times: &mut PhaseTimes) -> Result<()> {
         let t0 = Instant::now();
         let (n, od, a, f) = (
@@ -1008,6 +1052,7 @@ impl Trainer {
             self.spec.n_actions,
             self.ad.frame_stack,
         );
+        let dims = self.ad.action_dims;
         let samples = self.ppo.samples;
         let end = self.replay.len();
         let start = end - samples;
@@ -1039,45 +1084,64 @@ impl Trainer {
         for i in start..end {
             obs.extend(stacked(&self.replay, i));
         }
+        // Row `samples` is read only if the last step did not end an episode, which cannot happen:
+        // iterations start right after an episode ends.
         obs.extend(stacked(&self.replay, end - 1));
-        let (cexe, ct) = self.critic_batch.as_ref().unwrap();
-        cexe.set_input_f32("obs", &obs)?;
-        cexe.run()?;
-        let values = cexe.read_one(*ct)?;
+        // The pending records of the batch's steps; a run resumed from a checkpoint written without them
+        // lacks the first `missing`.
+        let have = self.mappo_pending.len().min(samples);
+        let missing = samples - have;
+        let pending = &self.mappo_pending[self.mappo_pending.len() - have..];
         let mut rew = vec![0f32; samples * n];
-        let mut disc = vec![0f32; samples * n];
-        let mut vals = values.clone();
+        let mut cont = vec![0f32; samples * n];
+        let mut trunc = vec![0f32; samples * n];
+        let mut boot_obs = vec![0f32; samples * n * inp];
         let mut avail = Vec::with_capacity(samples * n * a);
-        let mut acts = Vec::with_capacity(samples * n * self.ad.action_dims);
+        let mut acts = Vec::with_capacity(samples * n * dims);
         for (k, i) in (start..end).enumerate() {
-            let done = self.replay.terminated(i);
-            let cut = done || self.replay.truncated(i) || i + 1 == end;
+            let (done, cut) = (self.replay.terminated(i), self.replay.truncated(i));
             for ag in 0..n {
                 rew[k * n + ag] = self.replay.reward(i);
-                disc[k * n + ag] = if cut && done { 0.0 } else { 1.0 };
+                cont[k * n + ag] = (!done && !cut) as u8 as f32;
+                trunc[k * n + ag] = cut as u8 as f32;
             }
-            if cut && !done && i + 1 != end {
-                // Truncated by the time limit: bootstrap from the value of the step itself.
-                for ag in 0..n {
-                    vals[(k + 1) * n + ag] = values[k * n + ag];
+            if cut {
+                let row = &mut boot_obs[k * n * inp..(k + 1) * n * inp];
+                match k
+                    .checked_sub(missing)
+                    .and_then(|p| pending[p].boot_obs.as_ref())
+                {
+                    Some(b) => row.copy_from_slice(b),
+                    // No record (see above): the step's own observation stands in.
+                    None => row.copy_from_slice(&obs[k * n * inp..(k + 1) * n * inp]),
                 }
             }
             avail.extend(self.replay.avail(i));
             acts.extend_from_slice(self.replay.actions(i));
         }
-        let ret = lambda_returns(
-            &rew,
-            &disc,
-            &vals,
-            samples,
-            n,
-            self.ppo_cfg.gamma,
-            self.ppo_cfg.lambda,
-        );
-        let mut adv: Vec<f32> = ret.iter().zip(&values).map(|(r, v)| r - v).collect();
-        normalize(&mut adv, self.cfg.ppo.adv_eps);
-        // Old log-probs from the acting policy's logits (recomputed: the actor has not changed since).
-        let old_logp = self.old_logp(&obs[..samples * n * inp], &avail, &acts)?;
+        let mut old_logp = if missing > 0 {
+            self.old_logp(
+                &obs[..missing * n * inp],
+                &avail[..missing * n * a],
+                &acts[..missing * n * dims],
+            )?
+        } else {
+            Vec::with_capacity(samples * n)
+        };
+        for p in pending {
+            old_logp.extend_from_slice(&p.logp);
+        }
+        self.mappo_pending.clear();
+        let m = self.mappo.as_ref().unwrap();
+        let x = &m.exe;
+        x.set_input_f32("obs", &obs)?;
+        x.set_input_f32("boot_obs", &boot_obs)?;
+        x.set_input_f32("rewards", &rew)?;
+        x.set_input_f32("cont", &cont)?;
+        x.set_input_f32("truncated", &trunc)?;
+        x.run()?;
+        let mut out = x.read(&[m.returns, m.advantages])?;
+        let (adv, ret) = (out.pop().unwrap(), out.pop().unwrap());
         let x = &self.ppo.exe;
         x.set_input_f32("obs", &obs[..samples * n * inp])?;
         x.set_input_f32("avail", &avail)?;
@@ -1090,9 +1154,10 @@ impl Trainer {
         self.log_stats(&crate::agent::ppo::PPO_STATS, &stats)
     }
 
-    /// Per-agent log-probabilities (summed over the agent's action tokens) of `acts [samples, N*D]`.
+    /// Per-agent log-probabilities (summed over the agent's action tokens) of `acts [samples, N*D]`,
+    /// recomputed with the policy graph row by row: only for steps acted before a resume from a
+    /// checkpoint that did not keep the acting log-probs. Equal to `act_logp`'s for the same parameters.
     fn old_logp(&self, obs: &[f32], avail: &[f32], acts: &[u32]) -> Result<Vec<f32>> {
-        // The policy graph acts on one env step at a time; for the batch use it row by row.
         let (n, a, od, f, dims) = (
             self.spec.n_agents,
             self.spec.n_actions,
@@ -1121,11 +1186,38 @@ impl Trainer {
             let head = x.read(&self.policy.head)?;
             let step_acts = &acts[k * n * dims..(k + 1) * n * dims];
             let step_avail = &avail[k * n * a..(k + 1) * n * a];
-            let logp = HeadValues::new(self.ad.policy, &head)
-                .token_log_probs(step_avail, a, dims, step_acts);
-            out.extend(logp.chunks(dims).map(|c| c.iter().sum::<f64>() as f32));
+            let head = HeadValues::new(self.ad.policy, &head);
+            out.extend(agent_log_probs(&head, step_avail, a, dims, step_acts));
         }
         Ok(out)
+    }
+
+    /// MAPPO: writes the pending records next to the checkpoint (`mappo-STEP.bin`; MARIE keeps none).
+    fn save_mappo_pending(&self, dir: &Path, step: u64) -> Result<()> {
+        if self.mappo.is_some() {
+            let bytes = pending_to_bytes(&self.mappo_pending);
+            checkpoint::write_atomic(&dir.join(format!("mappo-{step}.bin")), &bytes)?;
+        }
+        Ok(())
+    }
+
+    /// MAPPO: the pending records saved with the checkpoint at `step`, or none when it has no file (a
+    /// checkpoint written before they were saved: the first iteration then recomputes old log-probs).
+    fn restore_mappo_pending(&mut self, dir: &Path, step: u64) -> Result<()> {
+        let path = dir.join(format!("mappo-{step}.bin"));
+        self.mappo_pending = match std::fs::read(&path) {
+            Ok(b) if self.mappo.is_some() => pending_from_bytes(
+                &b,
+                self.spec.n_agents,
+                self.spec.n_agents * self.ad.input_dim(),
+            )
+            .ok_or_else(|| TrainError::Resume {
+                dir: self.out.display().to_string(),
+                msg: format!("{} is not valid", path.display()),
+            })?,
+            _ => vec![],
+        };
+        Ok(())
     }
 
     fn evaluate(&mut self) -> Result<EvalRecord> {
@@ -1271,4 +1363,108 @@ fn returns_graph(
     let mean_r = g.mean_all(r)?;
     let exe = GpuExecutor::compile(gpu, &g, store, &[mean_r])?;
     Ok((exe, (adv_id, ret_id)))
+}
+
+/// Per-agent log-probabilities of `acts [rows * D]`: each agent's token log-probs summed in f64.
+fn agent_log_probs(
+    head: &HeadValues,
+    avail: &[f32],
+    a: usize,
+    dims: usize,
+    acts: &[u32],
+) -> Vec<f32> {
+    let logp = head.token_log_probs(avail, a, dims, acts);
+    logp.chunks(dims)
+        .map(|c| c.iter().sum::<f64>() as f32)
+        .collect()
+}
+
+/// What MAPPO keeps per real step beyond the replay buffer, from acting to the next training iteration.
+#[derive(Clone, Debug, PartialEq)]
+struct PendingStep {
+    /// The acting policy's log-probability of each agent's actions `[N]` (PPO's old log-probs).
+    logp: Vec<f32>,
+    /// At a time-limit truncation, the stacked observation after the step `[N * in]` (the value bootstrap).
+    boot_obs: Option<Vec<f32>>,
+}
+
+/// `u64` count, then per record: `logp` f32s, a `u8` flag, the bootstrap f32s when flagged (little endian).
+fn pending_to_bytes(p: &[PendingStep]) -> Vec<u8> {
+    let mut out = (p.len() as u64).to_le_bytes().to_vec();
+    for s in p {
+        s.logp.iter().for_each(|x| out.extend(x.to_le_bytes()));
+        out.push(s.boot_obs.is_some() as u8);
+        if let Some(b) = &s.boot_obs {
+            b.iter().for_each(|x| out.extend(x.to_le_bytes()));
+        }
+    }
+    out
+}
+
+fn pending_from_bytes(b: &[u8], n: usize, boot_len: usize) -> Option<Vec<PendingStep>> {
+    let mut pos = 0;
+    let mut take = |len: usize| -> Option<&[u8]> {
+        let s = b.get(pos..pos + len)?;
+        pos += len;
+        Some(s)
+    };
+    let f32s = |s: &[u8]| -> Vec<f32> {
+        s.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    let count = u64::from_le_bytes(take(8)?.try_into().ok()?) as usize;
+    let mut out = Vec::with_capacity(count.min(1 << 20));
+    for _ in 0..count {
+        let logp = f32s(take(4 * n)?);
+        let boot_obs = match take(1)?[0] {
+            0 => None,
+            1 => Some(f32s(take(4 * boot_len)?)),
+            _ => return None,
+        };
+        out.push(PendingStep { logp, boot_obs });
+    }
+    (pos == b.len()).then_some(out)
+}
+
+/// MAPPO's returns graph: the critic on a batch of real steps' stacked observations `obs [samples + 1,
+/// N, in]` and on the bootstrap observations `boot_obs [samples, N, in]` (the observation after a step
+/// the time limit truncated; other rows are unused), values in returns' units (denormalized with value
+/// normalisation), then `episode_lambda_returns` with inputs `rewards`, `cont`, `truncated [samples, N]`.
+struct MappoReturns {
+    exe: GpuExecutor,
+    returns: Tensor,
+    advantages: Tensor,
+}
+
+impl MappoReturns {
+    fn build(
+        gpu: &Arc<Gpu>,
+        store: &mut ParamStore,
+        critic: &Critic,
+        ad: &AgentDims,
+        samples: usize,
+        cfg: &PpoConfig,
+        adv_eps: f32,
+    ) -> Result<MappoReturns> {
+        let (n, inp) = (ad.n_agents, ad.input_dim());
+        let mut g = Graph::new();
+        let obs = g.input_f32("obs", &[samples + 1, n, inp])?;
+        let boot_obs = g.input_f32("boot_obs", &[samples, n, inp])?;
+        let rewards = g.input_f32("rewards", &[samples, n])?;
+        let cont = g.input_f32("cont", &[samples, n])?;
+        let trunc = g.input_f32("truncated", &[samples, n])?;
+        let v = critic.values(&mut g, store, obs)?;
+        let v = ValueNorm::in_return_units(&mut g, store, cfg, v)?;
+        let vb = critic.values(&mut g, store, boot_obs)?;
+        let vb = ValueNorm::in_return_units(&mut g, store, cfg, vb)?;
+        let (returns, advantages) =
+            episode_lambda_returns(&mut g, rewards, v, vb, cont, trunc, cfg, adv_eps)?;
+        let exe = GpuExecutor::compile(gpu, &g, store, &[returns, advantages])?;
+        Ok(MappoReturns {
+            exe,
+            returns,
+            advantages,
+        })
+    }
 }
