@@ -1132,6 +1132,19 @@ impl Trainer {
             old_logp.extend_from_slice(&p.logp);
         }
         self.mappo_pending.clear();
+        if cfg!(debug_assertions) && missing == 0 {
+            // Debug builds (the tests' binary) check that the kept acting log-probs are what the policy graph
+            // gives for the batch (bit for bit on llvmpipe; a tolerance for other adapters' reductions).
+            let re = self.old_logp(&obs[..samples * n * inp], &avail, &acts)?;
+            let ok = re
+                .iter()
+                .zip(&old_logp)
+                .all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + y.abs()));
+            assert!(
+                ok,
+                "MAPPO: the acting log-probs differ from the policy graph's for the batch"
+            );
+        }
         let m = self.mappo.as_ref().unwrap();
         let x = &m.exe;
         x.set_input_f32("obs", &obs)?;
