@@ -805,6 +805,11 @@ impl Trainer {
         let mut outs = self.policy.head.clone();
         outs.push(self.policy.recon);
         let mut out = x.read(&outs)?;
+        // A diverged policy (or world model, whose reconstructions it reads) must stop the run with a
+        // clear error rather than act on NaNs.
+        if let Some(&v) = out.iter().flatten().find(|v| !v.is_finite()) {
+            self.check("the policy's outputs while acting", v)?;
+        }
         let recon = out.pop().unwrap();
         let head = HeadValues::new(self.ad.policy, &out);
         let dims = self.ad.action_dims;
