@@ -111,18 +111,8 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
         let mut g = Graph::new();
         let t = l * d.step_tokens();
-        let inp = WindowInputs {
-            tokens: g.input("tokens", &[b, n, l, k], DType::U32).unwrap(),
-            actions: g.input("actions", &[b, n, l, dims], DType::U32).unwrap(),
-            rewards: g.input_f32("rewards", &[b, l]).unwrap(),
-            reward_target: rl.map(|_| g.input_f32("reward_target", &[b, l, 9]).unwrap()),
-            dones: g.input_f32("dones", &[b, l]).unwrap(),
-            avail_next: g.input_f32("avail_next", &[b, n, l, a]).unwrap(),
-            valid: g.input_f32("valid", &[b, l]).unwrap(),
-            next_valid: g.input_f32("next_valid", &[b, l]).unwrap(),
-            avail_valid: g.input_f32("avail_valid", &[b, l]).unwrap(),
-            segments: g.input("segments", &[b * seqs, t], DType::U32).unwrap(),
-        };
+        let tokens = g.input("tokens", &[b, n, l, k], DType::U32).unwrap();
+        let inp = WindowInputs::declare(&mut g, &d, b, l, tokens).unwrap();
         let drop = Dropout {
             p: dropout,
             seed: Some(g.constant_u32(&[1], &[rng.below(1 << 30) as u32]).unwrap()),
@@ -508,21 +498,8 @@ fn next_mask_at_the_window_edge_is_left_out_of_the_avail_loss() {
     let mut store = ParamStore::new();
     let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
     let mut g = Graph::new();
-    let t = l * d.step_tokens();
-    let inp = WindowInputs {
-        tokens: g.input("tokens", &[b, n, l, k], DType::U32).unwrap(),
-        actions: g.input("actions", &[b, n, l, 1], DType::U32).unwrap(),
-        rewards: g.input_f32("rewards", &[b, l]).unwrap(),
-        reward_target: None,
-        dones: g.input_f32("dones", &[b, l]).unwrap(),
-        avail_next: g.input_f32("avail_next", &[b, n, l, a]).unwrap(),
-        valid: g.input_f32("valid", &[b, l]).unwrap(),
-        next_valid: g.input_f32("next_valid", &[b, l]).unwrap(),
-        avail_valid: g.input_f32("avail_valid", &[b, l]).unwrap(),
-        segments: g
-            .input("segments", &[b * d.sequences(), t], DType::U32)
-            .unwrap(),
-    };
+    let tokens = g.input("tokens", &[b, n, l, k], DType::U32).unwrap();
+    let inp = WindowInputs::declare(&mut g, &d, b, l, tokens).unwrap();
     let losses = dynm.losses(&mut g, &store, &inp, Dropout::OFF).unwrap();
     store.attach(&gpu()).unwrap();
     let exe = GpuExecutor::compile(&gpu(), &g, &store, &[losses.avail]).unwrap();

@@ -76,6 +76,43 @@ pub struct WindowInputs {
     pub segments: Tensor,
 }
 
+impl WindowInputs {
+    /// Declares every input of a `[batch, steps]` window under its standard name, for the model `d`
+    /// (action tokens, reward targets, sequences per window), around `tokens` (an input, or the
+    /// tokenizer's output inside the same graph).
+    pub fn declare(
+        g: &mut Graph,
+        d: &WorldModelDims,
+        batch: usize,
+        steps: usize,
+        tokens: Tensor,
+    ) -> Result<WindowInputs> {
+        let (b, n, l) = (batch, d.n_agents, steps);
+        let u32_input = crate::graph::DType::U32;
+        Ok(WindowInputs {
+            tokens,
+            actions: g.input("actions", &[b, n, l, d.action_dims], u32_input)?,
+            rewards: g.input_f32("rewards", &[b, l])?,
+            reward_target: match d.reward_loss {
+                RewardLoss::HlGauss { bins, .. } => {
+                    Some(g.input_f32("reward_target", &[b, l, bins])?)
+                }
+                RewardLoss::SmoothL1 => None,
+            },
+            dones: g.input_f32("dones", &[b, l])?,
+            avail_next: g.input_f32("avail_next", &[b, n, l, d.n_actions])?,
+            valid: g.input_f32("valid", &[b, l])?,
+            next_valid: g.input_f32("next_valid", &[b, l])?,
+            avail_valid: g.input_f32("avail_valid", &[b, l])?,
+            segments: g.input(
+                "segments",
+                &[b * d.sequences(), l * d.step_tokens()],
+                u32_input,
+            )?,
+        })
+    }
+}
+
 /// The four losses (scalars `[1]`) and their sum.
 #[derive(Clone, Copy, Debug)]
 pub struct WorldModelLosses {

@@ -29,7 +29,7 @@ impl Default for TokenizerTraining {
     }
 }
 use crate::graph::params::ParamStore;
-use crate::graph::{DType, GpuExecutor, Graph, Meta, Result, Tensor};
+use crate::graph::{GpuExecutor, Graph, Meta, Result, Tensor};
 use crate::nn::blocks::Dropout;
 
 /// One tokenizer step on `obs [rows, obs_dim]`: L1 reconstruction + beta x commitment, AdamW, EMA codebook.
@@ -171,29 +171,12 @@ impl WorldModelStep {
             agents: n,
             steps: l,
         } = shape;
-        let (k, a) = (d.tokens, d.n_actions);
-        let t = l * d.step_tokens();
+        let k = d.tokens;
         let mut g = Graph::new();
         let obs = g.input_f32("obs", &[b * n * l, d.obs_dim])?;
         let tokens = tok.tokenize(&mut g, store, obs)?;
         let tokens = g.reshape(tokens, &[b, n, l, k])?;
-        let inp = WindowInputs {
-            tokens,
-            actions: g.input("actions", &[b, n, l, d.action_dims], DType::U32)?,
-            rewards: g.input_f32("rewards", &[b, l])?,
-            reward_target: match d.reward_loss {
-                super::RewardLoss::HlGauss { bins, .. } => {
-                    Some(g.input_f32("reward_target", &[b, l, bins])?)
-                }
-                super::RewardLoss::SmoothL1 => None,
-            },
-            dones: g.input_f32("dones", &[b, l])?,
-            avail_next: g.input_f32("avail_next", &[b, n, l, a])?,
-            valid: g.input_f32("valid", &[b, l])?,
-            next_valid: g.input_f32("next_valid", &[b, l])?,
-            avail_valid: g.input_f32("avail_valid", &[b, l])?,
-            segments: g.input("segments", &[b * d.sequences(), t], DType::U32)?,
-        };
+        let inp = WindowInputs::declare(&mut g, d, b, l, tokens)?;
         let seed_id = store.state_or_zeros("wm.dropout_seed", Meta::u32(&[1]))?;
         let seed_p = g.param(store, seed_id);
         let seed = g.increment(seed_p, 1)?;
