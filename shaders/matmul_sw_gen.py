@@ -16,6 +16,7 @@ Edges: rows and columns past M / N are clamped for loads and skipped for stores.
 Texture twins (`tex`): A and B are read with textureLoad from rgba32float copies (the executor fills them in the
 same encoder right before the dispatch, graph::op::FlatTexture): on llvmpipe a texel fetch is a vector gather
 without the per-lane loop and bounds check of a storage load (measured ~1.7x cheaper). Same tiles, same math.
+
 """
 
 COMPS = "xyzw"
@@ -68,7 +69,35 @@ fn act4(v: vec4<f32>) -> vec4<f32> {
 """
 
 
-def kernel(name, RM, CV, sg, tex=False, KS=1, LANES=8):
+# The uniform-store file: C and the bias as scalars, and immediates that let Mesa see C's store addresses as
+# uniform.
+HEADER_US = (HEADER.replace("@group(0) @binding(8) var<storage, read_write> c4: array<vec4<f32>>;",
+                            "@group(0) @binding(8) var<storage, read_write> c1: array<f32>;")
+             .split("// Stores 4 outputs")[0] + "fn act4" + HEADER.split("fn act4")[1] + """
+fn act1(v: f32) -> f32 {
+    if ACT == 1u { return max(v, 0.0); }
+    if ACT == 2u { return tanh(v); }
+    if ACT == 3u { return 1.0 / (1.0 + exp(-v)); }
+    return v;
+}
+
+// Immediates: [M, N, batch, 0] and the numbers 0..15. Mesa's NIR (nir_src_is_always_uniform) counts a
+// push-constant load as uniform whatever its offset, so a workgroup id read back through this table is
+// uniform to llvmpipe, and a store whose address is built from such values alone, outside any branch or
+// loop, is one scalar store per component from lane 0 instead of a loop over the lanes.
+struct Imm { dims: vec4<u32>, ids: array<vec4<u32>, 4> }
+var<immediate> IM: Imm;
+
+fn id16(i: u32) -> u32 { return IM.ids[i >> 2u][i & 3u]; }
+
+// x (< 65536), the same number rebuilt from table entries (uniform to llvmpipe when x is per workgroup).
+fn uni(x: u32) -> u32 {
+    return id16(x & 15u) | (id16((x >> 4u) & 15u) << 4u) | (id16((x >> 8u) & 15u) << 8u) | (id16((x >> 12u) & 15u) << 12u);
+}
+""")
+
+
+def kernel(name, RM, CV, sg, tex=False, KS=1, LANES=8, us=False):
     L = []
     w = L.append
     src = "tex" if tex else "buf"
@@ -76,7 +105,8 @@ def kernel(name, RM, CV, sg, tex=False, KS=1, LANES=8):
     W = 4 * LANES  # columns per column block (4 per lane)
     G = LANES // 4  # groups of 4 rows in one transposed-A vec4 load
     w(f"// {RM} x {W * CV} tile per workgroup of {LANES} lanes{' (A rows by subgroupBroadcast)' if sg else ' (A by uniform-address loads)'}"
-      f"{', A and B from textures' if tex else ''}{f', {4 * KS} k-steps per loop trip' if KS > 1 else ''}")
+      f"{', A and B from textures' if tex else ''}{f', {4 * KS} k-steps per loop trip' if KS > 1 else ''}"
+      f"{', C by uniform-address stores (one per lane and vec4, from lane 0)' if us else ''}")
     w(f"@compute @workgroup_size({LANES})")
     w(f"fn {name}(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {{")
     w("    let M = prm(0u); let N = prm(1u); let K = prm(2u);")
@@ -132,6 +162,29 @@ def kernel(name, RM, CV, sg, tex=False, KS=1, LANES=8):
                 for c in range(CV):
                     w(f"        acc_{r}_{c} = fma(vec4<f32>(s{g}_{r}.{COMPS[kk]}), b{g}{kk}_{c}, acc_{r}_{c});")
     w("    }")
+    if us:
+        # Rows and columns past M / N are clamped exactly as the loads clamped them (B by 4-column block,
+        # B^T by column), so each store writes a correct value (a duplicate of the last row or column) and no
+        # branch is needed; the bias is read per stored column (uniform loads).
+        w("    let Mu = IM.dims.x; let Nu = IM.dims.y;")
+        w(f"    let cb = uni(wid.z) * Mu * Nu; let m0u = uni(wid.y) * {RM}u; let n0u = uni(wid.x) * {W * CV}u;")
+        for r in range(RM):
+            w(f"    let row{r} = cb + select(min(m0u + {r}u, Mu - 1u), min(m0u + {r - r % 4}u, Mu - 4u) + {r % 4}u, TRANS_A) * Nu;")
+        for c in range(CV):
+            for j in range(LANES):
+                for t in range(4):
+                    q = W * c + 4 * j
+                    w(f"    let col{c}_{j}_{t} = select(min(n0u + {q}u, Nu - 4u) + {t}u, min(n0u + {q + t}u, Nu - 1u), TRANS_B);")
+                    w(f"    var bs{c}_{j}_{t} = 0.0;")
+                    w(f"    if BIAS {{ bs{c}_{j}_{t} = bias4[col{c}_{j}_{t} >> 2u][col{c}_{j}_{t} & 3u]; }}")
+        for r in range(RM):
+            for c in range(CV):
+                for j in range(LANES):
+                    w(f"    let o{r}_{c}_{j} = subgroupBroadcast(acc_{r}_{c}, {j}u);")
+                    for t in range(4):
+                        w(f"    c1[row{r} + col{c}_{j}_{t}] = act1(o{r}_{c}_{j}.{COMPS[t]} + bs{c}_{j}_{t});")
+        w("}")
+        return "\n".join(L) + "\n"
     for c in range(CV):
         w(f"    var bv{c} = vec4<f32>(0.0);")
         w(f"    if BIAS {{ bv{c} = ldbias(nq{c}, N); }}")
@@ -148,10 +201,15 @@ SG = [("mm_sg_64x64", 64, 2, False, 1, 8), ("mm_sg_16x64", 16, 2, False, 1, 8), 
       ("mm_sgt_64x64", 64, 2, True, 1, 8), ("mm_sgt_32x128", 32, 4, True, 1, 8), ("mm_sgt8_64x64", 64, 2, True, 2, 8),
       ("mm_sg16_64x64", 64, 1, False, 1, 16), ("mm_sg16_64x128", 64, 2, False, 1, 16),
       ("mm_sgt16_64x64", 64, 1, True, 1, 16), ("mm_sgt16_64x128", 64, 2, True, 1, 16)]
+# Uniform-store twins (need IMMEDIATES and N % 4 == 0)
+SGUS = [("mm_sgt16us_64x64", 64, 1, True, 1, 16), ("mm_sgt16us_128x64", 128, 1, True, 1, 16),
+        ("mm_sgtus_64x64", 64, 2, True, 1, 8)]
 SGU = [("mm_u_32x64", 32, 2, False, 1, 8), ("mm_ut_32x64", 32, 2, True, 1, 8)]
 
 if __name__ == "__main__":
     with open("shaders/matmul_sw.wgsl", "w") as f:
         f.write(HEADER + "\n" + "\n".join(kernel(n, r, c, True, t, ks, ln) for n, r, c, t, ks, ln in SG))
+    with open("shaders/matmul_sw_us.wgsl", "w") as f:
+        f.write(HEADER_US + "\n" + "\n".join(kernel(n, r, c, True, t, ks, ln, us=True) for n, r, c, t, ks, ln in SGUS))
     with open("shaders/matmul_swu.wgsl", "w") as f:
         f.write(HEADER + "\n" + "\n".join(kernel(n, r, c, False, t, ks, ln) for n, r, c, t, ks, ln in SGU))

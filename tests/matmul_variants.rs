@@ -172,6 +172,7 @@ fn software_texture_variants() {
     let big = c(&[67, 264], &[264, 20], false, false); // A: 4422 texels, two rows
     for (v, all) in [
         (MatmulVariant::SwSgT64x64, true),
+        (MatmulVariant::SwSgTUs64x64, true),
         (MatmulVariant::SwSgT32x128, false),
         (MatmulVariant::SwSgT8x64x64, false),
     ] {
@@ -191,6 +192,10 @@ fn software_texture_variants() {
             cases.truncate(2);
         }
         cases.push(big.clone());
+        if v.stores_uniform() {
+            cases.push(c(&[3, 131, 12], &[3, 139, 12], false, true));
+            cases.push(c(&[2, 8, 132], &[2, 8, 136], true, false));
+        }
         run_forced(v, &cases);
     }
 }
@@ -232,16 +237,28 @@ fn software_16_lane_variants() {
         MatmulVariant::Sw16Sg64x128,
         MatmulVariant::Sw16SgT64x128,
         MatmulVariant::Sw16Sg64x64,
+        MatmulVariant::Sw16SgTUs64x64,
+        MatmulVariant::Sw16SgTUs128x64,
     ] {
         if !sw_available(v) {
             continue;
         }
-        let mut cases = sw_cases(v == MatmulVariant::Sw16SgT64x64);
-        if v != MatmulVariant::Sw16SgT64x64 {
+        // Every transpose (incl. ragged N with B^T) for one kernel of each C-store kind.
+        let all = matches!(
+            v,
+            MatmulVariant::Sw16SgT64x64 | MatmulVariant::Sw16SgTUs64x64
+        );
+        let mut cases = sw_cases(all);
+        if !all {
             cases.truncate(2);
             cases.push(c(&[2, 132, 68], &[2, 36, 132], true, true));
         }
         cases.push(c(&[67, 264], &[264, 20], false, false));
+        if v.stores_uniform() {
+            // Clamped rows and columns of several tiles in each direction, batched (store addresses).
+            cases.push(c(&[3, 131, 12], &[3, 139, 12], false, true));
+            cases.push(c(&[2, 8, 132], &[2, 8, 136], true, false));
+        }
         run_forced(v, &cases);
     }
 }

@@ -127,6 +127,8 @@ pub struct AdapterProfile {
     pub max_storage_binding: u64,
     pub max_storage_buffers_per_stage: u32,
     pub max_texture_2d: u32,
+    /// Immediates (push constants) of at least 128 bytes (the software matmuls' uniform-address stores).
+    pub immediates: bool,
     /// The subgroup width when the adapter has exactly one (lavapipe: 8, or 16 with 512-bit vectors), else 0.
     pub subgroup_size: u32,
 }
@@ -193,6 +195,7 @@ impl Gpu {
         let info = adapter.get_info();
         let limits = adapter.limits();
         let wanted = wgpu::Features::SUBGROUP
+            | wgpu::Features::IMMEDIATES
             | wgpu::Features::TIMESTAMP_QUERY
             | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
         let disable_subgroups = std::env::var("MARIE_NO_SUBGROUPS").is_ok_and(|v| v != "0");
@@ -217,6 +220,8 @@ impl Gpu {
             driver: format!("{} {}", info.driver, info.driver_info),
             software: is_software(&info),
             subgroups: features.contains(wgpu::Features::SUBGROUP),
+            immediates: features.contains(wgpu::Features::IMMEDIATES)
+                && limits.max_immediate_size >= 128,
             max_workgroup_storage: limits.max_compute_workgroup_storage_size,
             max_invocations: limits.max_compute_invocations_per_workgroup,
             max_storage_binding: limits.max_storage_buffer_binding_size,

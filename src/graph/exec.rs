@@ -17,6 +17,7 @@ enum Step {
         pipeline: wgpu::ComputePipeline,
         bind_group: wgpu::BindGroup,
         workgroups: [u32; 3],
+        immediates: Vec<u32>,
         label: String,
     },
     Clear(wgpu::Buffer),
@@ -386,6 +387,7 @@ impl GpuExecutor {
                             pipeline,
                             bind_group,
                             workgroups: l.workgroups,
+                            immediates: l.immediates.clone(),
                             label: format!("{}:{}", node.op.name(), l.entry),
                         });
                     }
@@ -509,11 +511,15 @@ impl GpuExecutor {
                         pipeline,
                         bind_group,
                         workgroups,
+                        immediates,
                         ..
                     }) = self.steps.get(i)
                     {
                         pass.set_pipeline(pipeline);
                         pass.set_bind_group(0, bind_group, &[]);
+                        if !immediates.is_empty() {
+                            pass.set_immediates(0, bytemuck::cast_slice(immediates));
+                        }
                         pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
                         i += 1;
                     }
@@ -599,6 +605,7 @@ impl GpuExecutor {
                     pipeline,
                     bind_group,
                     workgroups,
+                    immediates,
                     label,
                 } => {
                     let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
@@ -607,6 +614,9 @@ impl GpuExecutor {
                     });
                     pass.set_pipeline(pipeline);
                     pass.set_bind_group(0, bind_group, &[]);
+                    if !immediates.is_empty() {
+                        pass.set_immediates(0, bytemuck::cast_slice(immediates));
+                    }
                     pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
                     label.clone()
                 }

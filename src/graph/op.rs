@@ -56,6 +56,8 @@ pub struct Launch {
     pub writes: Vec<Bind>,
     /// Buffers at explicit binding numbers, for shaders whose entries share one file's bindings.
     pub at: Vec<(u32, Bind)>,
+    /// Immediate (push-constant) words, set before the dispatch; empty for most shaders.
+    pub immediates: Vec<u32>,
     pub workgroups: [u32; 3],
 }
 
@@ -72,6 +74,7 @@ impl Launch {
             reads: vec![],
             writes: vec![],
             at: vec![],
+            immediates: vec![],
             workgroups: [1, 1, 1],
         }
     }
@@ -93,6 +96,10 @@ impl Launch {
     }
     pub fn at(mut self, binding: u32, b: Bind) -> Launch {
         self.at.push((binding, b));
+        self
+    }
+    pub fn immediates(mut self, words: Vec<u32>) -> Launch {
+        self.immediates = words;
         self
     }
     pub fn grid(mut self, wg: [u32; 3]) -> Launch {

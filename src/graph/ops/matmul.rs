@@ -14,6 +14,11 @@
 //!   (half the per-trip accumulator blends; needs K % 8 == 0).
 //! - `sw_sg16_*`, `sw_sgt16_*`: the same for 16-lane subgroups: llvmpipe with 512-bit vectors
 //!   (`LP_NATIVE_VECTOR_WIDTH=512`, Mesa's knob, on an AVX-512 CPU), twice the FLOPs per instruction.
+//! - `sw_sgtus_64x64`, `sw_sgt16us_64x64`, `sw_sgt16us_128x64` (shaders/matmul_sw_us.wgsl): texture kernels
+//!   whose C stores have addresses llvmpipe can prove uniform (built from immediates only, see the
+//!   generator), so each store is a scalar store from lane 0 instead of a loop over the lanes with a stack
+//!   round trip per component: that loop was over half of the 16-lane kernel's time at K = 256. Clamped rows
+//!   and columns are stored as duplicates instead of skipped. Need the IMMEDIATES feature.
 //!
 //! Every variant handles transposes, batch strides and ragged edges; `MatmulEx` adds a fused bias and
 //! activation epilogue (`Graph::linear`) and lets tests force a variant.
@@ -151,10 +156,13 @@ pub enum MatmulVariant {
     Sw16Sg64x128,
     Sw16SgT64x64,
     Sw16SgT64x128,
+    SwSgTUs64x64,
+    Sw16SgTUs64x64,
+    Sw16SgTUs128x64,
 }
 
 impl MatmulVariant {
-    pub const ALL: [MatmulVariant; 14] = [
+    pub const ALL: [MatmulVariant; 17] = [
         MatmulVariant::Portable,
         MatmulVariant::RegBlock,
         MatmulVariant::SwSg64x64,
@@ -169,6 +177,9 @@ impl MatmulVariant {
         MatmulVariant::Sw16Sg64x128,
         MatmulVariant::Sw16SgT64x64,
         MatmulVariant::Sw16SgT64x128,
+        MatmulVariant::SwSgTUs64x64,
+        MatmulVariant::Sw16SgTUs64x64,
+        MatmulVariant::Sw16SgTUs128x64,
     ];
 
     pub fn name(self) -> &'static str {
@@ -187,6 +198,9 @@ impl MatmulVariant {
             MatmulVariant::Sw16Sg64x128 => "sw_sg16_64x128",
             MatmulVariant::Sw16SgT64x64 => "sw_sgt16_64x64",
             MatmulVariant::Sw16SgT64x128 => "sw_sgt16_64x128",
+            MatmulVariant::SwSgTUs64x64 => "sw_sgtus_64x64",
+            MatmulVariant::Sw16SgTUs64x64 => "sw_sgt16us_64x64",
+            MatmulVariant::Sw16SgTUs128x64 => "sw_sgt16us_128x64",
         }
     }
 
@@ -211,6 +225,9 @@ impl MatmulVariant {
             MatmulVariant::Sw16Sg64x128 => ("matmul_sw", "mm_sg16_64x128", 64, 128),
             MatmulVariant::Sw16SgT64x64 => ("matmul_sw", "mm_sgt16_64x64", 64, 64),
             MatmulVariant::Sw16SgT64x128 => ("matmul_sw", "mm_sgt16_64x128", 64, 128),
+            MatmulVariant::SwSgTUs64x64 => ("matmul_sw_us", "mm_sgtus_64x64", 64, 64),
+            MatmulVariant::Sw16SgTUs64x64 => ("matmul_sw_us", "mm_sgt16us_64x64", 64, 64),
+            MatmulVariant::Sw16SgTUs128x64 => ("matmul_sw_us", "mm_sgt16us_128x64", 128, 64),
         }
     }
 
@@ -232,6 +249,19 @@ impl MatmulVariant {
                 | MatmulVariant::SwUT32x64
                 | MatmulVariant::Sw16SgT64x64
                 | MatmulVariant::Sw16SgT64x128
+                | MatmulVariant::SwSgTUs64x64
+                | MatmulVariant::Sw16SgTUs64x64
+                | MatmulVariant::Sw16SgTUs128x64
+        )
+    }
+
+    /// Stores C from lane 0 at addresses llvmpipe sees as uniform (needs IMMEDIATES).
+    pub fn stores_uniform(self) -> bool {
+        matches!(
+            self,
+            MatmulVariant::SwSgTUs64x64
+                | MatmulVariant::Sw16SgTUs64x64
+                | MatmulVariant::Sw16SgTUs128x64
         )
     }
 
@@ -241,7 +271,9 @@ impl MatmulVariant {
             MatmulVariant::Sw16Sg64x64
             | MatmulVariant::Sw16Sg64x128
             | MatmulVariant::Sw16SgT64x64
-            | MatmulVariant::Sw16SgT64x128 => 16,
+            | MatmulVariant::Sw16SgT64x128
+            | MatmulVariant::Sw16SgTUs64x64
+            | MatmulVariant::Sw16SgTUs128x64 => 16,
             _ => 8,
         }
     }
@@ -279,7 +311,8 @@ impl MatmulVariant {
             let rows = |t: u64| t.div_ceil(crate::graph::op::TEXTURE_ROW_TEXELS as u64);
             let textures_fit = !self.uses_textures()
                 || rows(ta_texels).max(rows(tb_texels)) <= p.max_texture_2d as u64;
-            return aligned && lanes_ok && textures_fit;
+            let uniform_ok = !self.stores_uniform() || p.immediates;
+            return aligned && lanes_ok && textures_fit && uniform_ok;
         }
         if self == MatmulVariant::RegBlock {
             // Its vec4 views of A and B need bindings of at least 16 bytes.
@@ -387,6 +420,9 @@ pub fn candidates(
             Sw16Sg64x64,
             Sw16SgT64x128,
             Sw16Sg64x128,
+            SwSgTUs64x64,
+            Sw16SgTUs64x64,
+            Sw16SgTUs128x64,
         ]
         .into_iter()
         .filter(ok)
@@ -482,11 +518,17 @@ pub fn variant_plan(
         MatmulVariant::Portable => l.reads(&[Bind::In(0), Bind::In(1), bias_bind]),
         _ if v.uses_textures() => {
             let (ta, tb) = operand_texels(g);
-            let l = l
+            let mut l = l
                 .constant("VEC_STORE", g.n.is_multiple_of(4) as u8 as f64)
                 .at(3, bias_bind)
                 .at(4, Bind::Texture(0))
                 .at(5, Bind::Texture(1));
+            if v.stores_uniform() {
+                // [M, N, batch, 0] and the identity table 0..15 (see shaders/matmul_sw_gen.py).
+                let mut words = vec![g.m as u32, g.n as u32, g.batch as u32, 0];
+                words.extend(0..16u32);
+                l = l.immediates(words);
+            }
             return Plan {
                 scratch: vec![],
                 steps: vec![
