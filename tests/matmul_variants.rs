@@ -57,6 +57,39 @@ fn run_forced(v: MatmulVariant, cases: &[Case]) {
     }
 }
 
+/// A forced variant's fused epilogue: `act(x w + bias)` against the f64 reference, x `[m, k]`, w `[k, n]`.
+fn run_forced_linear(v: MatmulVariant, m: usize, k: usize, n: usize, act: Act) {
+    let gpu = gpu();
+    let name = format!("{} linear {act:?} {m}x{k}x{n}", v.name());
+    let mut rng = Rng::new(seed(&name));
+    let xv = draw(&f(&[m, k], Gen::Uniform(-1.0, 1.0)), &mut rng);
+    let wv = draw(&f(&[k, n], Gen::Uniform(-1.0, 1.0)), &mut rng);
+    let bv = draw(&f(&[n], Gen::Uniform(-1.0, 1.0)), &mut rng);
+    let mut g = Graph::new();
+    let x = g.input_f32("x", &[m, k]).unwrap();
+    let w = g.input_f32("w", &[k, n]).unwrap();
+    let b = g.input_f32("b", &[n]).unwrap();
+    let y = g.linear_variant(x, w, Some(b), act, Some(v)).unwrap();
+    let ex = GpuExecutor::compile(&gpu, &g, &ParamStore::new(), &[y])
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+    ex.set_input_f32("x", &xv.to_f32()).unwrap();
+    ex.set_input_f32("w", &wv.to_f32()).unwrap();
+    ex.set_input_f32("b", &bv.to_f32()).unwrap();
+    ex.run().unwrap();
+    let got = ex.read_one(y).unwrap();
+    let (gm, _) = Matmul {
+        trans_a: false,
+        trans_b: false,
+    }
+    .gemm(&[m, k], &[k, n])
+    .unwrap();
+    let mut want = marie::graph::ops::matmul::gemm_ref(&gm, false, false, &xv.data, &wv.data);
+    for (i, y) in want.iter_mut().enumerate() {
+        *y = act.eval(*y + bv.data[i % n]);
+    }
+    assert_close(&name, &got, &want, F32_TOL);
+}
+
 fn c(a: &[usize], b: &[usize], ta: bool, tb: bool) -> Case {
     (a.to_vec(), b.to_vec(), ta, tb)
 }
@@ -197,6 +230,10 @@ fn software_texture_variants() {
             cases.push(c(&[2, 8, 132], &[2, 8, 136], true, false));
         }
         run_forced(v, &cases);
+        if v.stores_uniform() {
+            run_forced_linear(v, 67, 20, 132, Act::Relu);
+            run_forced_linear(v, 5, 8, 68, Act::Tanh);
+        }
     }
 }
 
@@ -260,6 +297,10 @@ fn software_16_lane_variants() {
             cases.push(c(&[2, 8, 132], &[2, 8, 136], true, false));
         }
         run_forced(v, &cases);
+        if v.stores_uniform() {
+            // The epilogue reads the bias per stored (clamped) column.
+            run_forced_linear(v, 67, 20, 132, Act::Relu);
+        }
     }
 }
 
