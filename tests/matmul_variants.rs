@@ -57,6 +57,39 @@ fn run_forced(v: MatmulVariant, cases: &[Case]) {
     }
 }
 
+/// A forced variant's fused epilogue: `act(x w + bias)` against the f64 reference, x `[m, k]`, w `[k, n]`.
+fn run_forced_linear(v: MatmulVariant, m: usize, k: usize, n: usize, act: Act) {
+    let gpu = gpu();
+    let name = format!("{} linear {act:?} {m}x{k}x{n}", v.name());
+    let mut rng = Rng::new(seed(&name));
+    let xv = draw(&f(&[m, k], Gen::Uniform(-1.0, 1.0)), &mut rng);
+    let wv = draw(&f(&[k, n], Gen::Uniform(-1.0, 1.0)), &mut rng);
+    let bv = draw(&f(&[n], Gen::Uniform(-1.0, 1.0)), &mut rng);
+    let mut g = Graph::new();
+    let x = g.input_f32("x", &[m, k]).unwrap();
+    let w = g.input_f32("w", &[k, n]).unwrap();
+    let b = g.input_f32("b", &[n]).unwrap();
+    let y = g.linear_variant(x, w, Some(b), act, Some(v)).unwrap();
+    let ex = GpuExecutor::compile(&gpu, &g, &ParamStore::new(), &[y])
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+    ex.set_input_f32("x", &xv.to_f32()).unwrap();
+    ex.set_input_f32("w", &wv.to_f32()).unwrap();
+    ex.set_input_f32("b", &bv.to_f32()).unwrap();
+    ex.run().unwrap();
+    let got = ex.read_one(y).unwrap();
+    let (gm, _) = Matmul {
+        trans_a: false,
+        trans_b: false,
+    }
+    .gemm(&[m, k], &[k, n])
+    .unwrap();
+    let mut want = marie::graph::ops::matmul::gemm_ref(&gm, false, false, &xv.data, &wv.data);
+    for (i, y) in want.iter_mut().enumerate() {
+        *y = act.eval(*y + bv.data[i % n]);
+    }
+    assert_close(&name, &got, &want, F32_TOL);
+}
+
 fn c(a: &[usize], b: &[usize], ta: bool, tb: bool) -> Case {
     (a.to_vec(), b.to_vec(), ta, tb)
 }
@@ -172,6 +205,7 @@ fn software_texture_variants() {
     let big = c(&[67, 264], &[264, 20], false, false); // A: 4422 texels, two rows
     for (v, all) in [
         (MatmulVariant::SwSgT64x64, true),
+        (MatmulVariant::SwSgTUs64x64, true),
         (MatmulVariant::SwSgT32x128, false),
         (MatmulVariant::SwSgT8x64x64, false),
     ] {
@@ -191,7 +225,15 @@ fn software_texture_variants() {
             cases.truncate(2);
         }
         cases.push(big.clone());
+        if v.stores_uniform() {
+            cases.push(c(&[3, 131, 12], &[3, 139, 12], false, true));
+            cases.push(c(&[2, 8, 132], &[2, 8, 136], true, false));
+        }
         run_forced(v, &cases);
+        if v.stores_uniform() {
+            run_forced_linear(v, 67, 20, 132, Act::Relu);
+            run_forced_linear(v, 5, 8, 68, Act::Tanh);
+        }
     }
 }
 
@@ -232,17 +274,33 @@ fn software_16_lane_variants() {
         MatmulVariant::Sw16Sg64x128,
         MatmulVariant::Sw16SgT64x128,
         MatmulVariant::Sw16Sg64x64,
+        MatmulVariant::Sw16SgTUs64x64,
+        MatmulVariant::Sw16SgTUs128x64,
     ] {
         if !sw_available(v) {
             continue;
         }
-        let mut cases = sw_cases(v == MatmulVariant::Sw16SgT64x64);
-        if v != MatmulVariant::Sw16SgT64x64 {
+        // Every transpose (incl. ragged N with B^T) for one kernel of each C-store kind.
+        let all = matches!(
+            v,
+            MatmulVariant::Sw16SgT64x64 | MatmulVariant::Sw16SgTUs64x64
+        );
+        let mut cases = sw_cases(all);
+        if !all {
             cases.truncate(2);
             cases.push(c(&[2, 132, 68], &[2, 36, 132], true, true));
         }
         cases.push(c(&[67, 264], &[264, 20], false, false));
+        if v.stores_uniform() {
+            // Clamped rows and columns of several tiles in each direction, batched (store addresses).
+            cases.push(c(&[3, 131, 12], &[3, 139, 12], false, true));
+            cases.push(c(&[2, 8, 132], &[2, 8, 136], true, false));
+        }
         run_forced(v, &cases);
+        if v.stores_uniform() {
+            // The epilogue reads the bias per stored (clamped) column.
+            run_forced_linear(v, 67, 20, 132, Act::Relu);
+        }
     }
 }
 
