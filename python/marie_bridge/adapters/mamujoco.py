@@ -77,7 +77,7 @@ class FastStep:
 
     @classmethod
     def build(cls, env, n_agents, action_dims, obs_dim):
-        """None where MaMuJoCo's observations are not joint reads alone (bodies, tendons, extra_obs)."""
+        """None where MaMuJoCo's observations are not joint reads alone (bodies, tendons, extra_obs that compute)."""
         from gymnasium_robotics.envs.multiagent_mujoco.obsk import build_obs
 
         k_dicts = getattr(env, "k_dicts", None)
