@@ -97,7 +97,7 @@ fn uni(x: u32) -> u32 {
 """)
 
 
-def kernel(name, RM, CV, sg, tex=False, KS=1, LANES=8, us=False, tail=False):
+def kernel(name, RM, CV, sg, tex=False, KS=1, LANES=8, us=False):
     L = []
     w = L.append
     src = "tex" if tex else "buf"
@@ -126,51 +126,42 @@ def kernel(name, RM, CV, sg, tex=False, KS=1, LANES=8, us=False, tail=False):
     for r in range(RM):
         for c in range(CV):
             w(f"    var acc_{r}_{c} = vec4<f32>(0.0);")
-    def trips(header, KS):
-        w(header)
+    w(f"    for (var k = 0u; k < K; k += {4 * KS}u) {{")
+    for g in range(KS):
+        kg = f"(k + {4 * g}u)" if g else "k"
+        # B block
+        for c in range(CV):
+            for kk in range(4):
+                w(f"        var b{g}{kk}_{c}: vec4<f32>;")
+            w("        if TRANS_B {")
+            for j in range(4):
+                w(f"            let t{j} = {lb}((bbase + min(nq{c} + {j}u, N - 1u) * K + {kg}) >> 2u);")
+            for kk in range(4):
+                w(f"            b{g}{kk}_{c} = vec4<f32>(t0.{COMPS[kk]}, t1.{COMPS[kk]}, t2.{COMPS[kk]}, t3.{COMPS[kk]});")
+            w("        } else {")
+            for kk in range(4):
+                w(f"            b{g}{kk}_{c} = {lb}((bbase + ({kg} + {kk}u) * N + nc{c}) >> 2u);")
+            w("        }")
+        if sg:
+            for q in range(RM // LANES):
+                w(f"        var av{g}_{q}: vec4<f32>;")
+                w(f"        if TRANS_A {{ av{g}_{q} = {la}((abase + ({kg} + l / {G}u) * M + ra{q}) >> 2u); }} else {{ av{g}_{q} = {la}((abase + ra{q} * K + {kg}) >> 2u); }}")
+    for r in range(RM):
+        q, i = divmod(r, LANES)
         for g in range(KS):
             kg = f"(k + {4 * g}u)" if g else "k"
-            # B block
-            for c in range(CV):
-                for kk in range(4):
-                    w(f"        var b{g}{kk}_{c}: vec4<f32>;")
-                w("        if TRANS_B {")
-                for j in range(4):
-                    w(f"            let t{j} = {lb}((bbase + min(nq{c} + {j}u, N - 1u) * K + {kg}) >> 2u);")
-                for kk in range(4):
-                    w(f"            b{g}{kk}_{c} = vec4<f32>(t0.{COMPS[kk]}, t1.{COMPS[kk]}, t2.{COMPS[kk]}, t3.{COMPS[kk]});")
-                w("        } else {")
-                for kk in range(4):
-                    w(f"            b{g}{kk}_{c} = {lb}((bbase + ({kg} + {kk}u) * N + nc{c}) >> 2u);")
-                w("        }")
+            w(f"        var s{g}_{r}: vec4<f32>;")
             if sg:
-                for q in range(RM // LANES):
-                    w(f"        var av{g}_{q}: vec4<f32>;")
-                    w(f"        if TRANS_A {{ av{g}_{q} = {la}((abase + ({kg} + l / {G}u) * M + ra{q}) >> 2u); }} else {{ av{g}_{q} = {la}((abase + ra{q} * K + {kg}) >> 2u); }}")
-        for r in range(RM):
-            q, i = divmod(r, LANES)
-            for g in range(KS):
-                kg = f"(k + {4 * g}u)" if g else "k"
-                w(f"        var s{g}_{r}: vec4<f32>;")
-                if sg:
-                    cc = COMPS[i % 4]
-                    tr = ", ".join(f"subgroupBroadcast(av{g}_{q}.{cc}, {G * kk + i // 4}u)" for kk in range(4))
-                    w(f"        if TRANS_A {{ s{g}_{r} = vec4<f32>({tr}); }} else {{ s{g}_{r} = subgroupBroadcast(av{g}_{q}, {i}u); }}")
-                else:
-                    tr = ", ".join(f"{la}((abase + ({kg} + {kk}u) * M + ra{r}) >> 2u)[ra{r} & 3u]" for kk in range(4))
-                    w(f"        if TRANS_A {{ s{g}_{r} = vec4<f32>({tr}); }} else {{ s{g}_{r} = {la}((abase + ra{r} * K + {kg}) >> 2u); }}")
-                for kk in range(4):
-                    for c in range(CV):
-                        w(f"        acc_{r}_{c} = fma(vec4<f32>(s{g}_{r}.{COMPS[kk]}), b{g}{kk}_{c}, acc_{r}_{c});")
-        w("    }")
-
-    if KS == 1 or not tail:
-        trips(f"    for (var k = 0u; k < K; k += {4 * KS}u) {{", KS)
-    else:
-        # KS groups of 4 k-steps per trip while they fit, then single groups: any K % 4 == 0.
-        w("    var k = 0u;")
-        trips(f"    for (; k + {4 * KS}u <= K; k += {4 * KS}u) {{", KS)
-        trips("    for (; k < K; k += 4u) {", 1)
+                cc = COMPS[i % 4]
+                tr = ", ".join(f"subgroupBroadcast(av{g}_{q}.{cc}, {G * kk + i // 4}u)" for kk in range(4))
+                w(f"        if TRANS_A {{ s{g}_{r} = vec4<f32>({tr}); }} else {{ s{g}_{r} = subgroupBroadcast(av{g}_{q}, {i}u); }}")
+            else:
+                tr = ", ".join(f"{la}((abase + ({kg} + {kk}u) * M + ra{r}) >> 2u)[ra{r} & 3u]" for kk in range(4))
+                w(f"        if TRANS_A {{ s{g}_{r} = vec4<f32>({tr}); }} else {{ s{g}_{r} = {la}((abase + ra{r} * K + {kg}) >> 2u); }}")
+            for kk in range(4):
+                for c in range(CV):
+                    w(f"        acc_{r}_{c} = fma(vec4<f32>(s{g}_{r}.{COMPS[kk]}), b{g}{kk}_{c}, acc_{r}_{c});")
+    w("    }")
     if us:
         # Rows and columns past M / N are clamped exactly as the loads clamped them (B by 4-column block,
         # B^T by column), so each store writes a correct value (a duplicate of the last row or column) and no
@@ -211,7 +202,7 @@ SG = [("mm_sg_64x64", 64, 2, False, 1, 8), ("mm_sg_16x64", 16, 2, False, 1, 8), 
       ("mm_sg16_64x64", 64, 1, False, 1, 16), ("mm_sg16_64x128", 64, 2, False, 1, 16),
       ("mm_sgt16_64x64", 64, 1, True, 1, 16), ("mm_sgt16_64x128", 64, 2, True, 1, 16)]
 # Uniform-store twins (need IMMEDIATES and N % 4 == 0)
-SGUS = [("mm_sgt16us_64x64", 64, 1, True, 1, 16), ("mm_sgt16us32_64x64", 64, 1, True, 8, 16),
+SGUS = [("mm_sgt16us_64x64", 64, 1, True, 1, 16), ("mm_sgt16us_128x64", 128, 1, True, 1, 16),
         ("mm_sgtus_64x64", 64, 2, True, 1, 8)]
 SGU = [("mm_u_32x64", 32, 2, False, 1, 8), ("mm_ut_32x64", 32, 2, True, 1, 8)]
 
@@ -219,6 +210,6 @@ if __name__ == "__main__":
     with open("shaders/matmul_sw.wgsl", "w") as f:
         f.write(HEADER + "\n" + "\n".join(kernel(n, r, c, True, t, ks, ln) for n, r, c, t, ks, ln in SG))
     with open("shaders/matmul_sw_us.wgsl", "w") as f:
-        f.write(HEADER_US + "\n" + "\n".join(kernel(n, r, c, True, t, ks, ln, us=True, tail=True) for n, r, c, t, ks, ln in SGUS))
+        f.write(HEADER_US + "\n" + "\n".join(kernel(n, r, c, True, t, ks, ln, us=True) for n, r, c, t, ks, ln in SGUS))
     with open("shaders/matmul_swu.wgsl", "w") as f:
         f.write(HEADER + "\n" + "\n".join(kernel(n, r, c, False, t, ks, ln) for n, r, c, t, ks, ln in SGU))

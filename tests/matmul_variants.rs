@@ -275,7 +275,7 @@ fn software_16_lane_variants() {
         MatmulVariant::Sw16SgT64x128,
         MatmulVariant::Sw16Sg64x64,
         MatmulVariant::Sw16SgTUs64x64,
-        MatmulVariant::Sw16SgTUs32x64x64,
+        MatmulVariant::Sw16SgTUs128x64,
     ] {
         if !sw_available(v) {
             continue;
@@ -283,9 +283,7 @@ fn software_16_lane_variants() {
         // Every transpose (incl. ragged N with B^T) for one kernel of each C-store kind.
         let all = matches!(
             v,
-            MatmulVariant::Sw16SgT64x64
-                | MatmulVariant::Sw16SgTUs64x64
-                | MatmulVariant::Sw16SgTUs32x64x64
+            MatmulVariant::Sw16SgT64x64 | MatmulVariant::Sw16SgTUs64x64
         );
         let mut cases = sw_cases(all);
         if !all {
@@ -293,14 +291,6 @@ fn software_16_lane_variants() {
             cases.push(c(&[2, 132, 68], &[2, 36, 132], true, true));
         }
         cases.push(c(&[67, 264], &[264, 20], false, false));
-        if v == MatmulVariant::Sw16SgTUs32x64x64 {
-            // Its 32-k-step trips, then 4-k-step trips for the rest of K: K = 96 (main trips only), 36
-            // and 68 (both loops; A^T and B^T), 264 below (8 main trips, 2 tail trips), 4 and 20 above
-            // (tail only).
-            cases.push(c(&[37, 96], &[96, 68], false, false));
-            cases.push(c(&[2, 36, 100], &[2, 12, 36], true, true));
-            cases.push(c(&[9, 68], &[20, 68], false, true));
-        }
         if v.stores_uniform() {
             // Clamped rows and columns of several tiles in each direction, batched (store addresses).
             cases.push(c(&[3, 131, 12], &[3, 139, 12], false, true));

@@ -854,6 +854,37 @@ impl CpuSgemm {
     }
 }
 
+/// A timed matmul must also be right: a variant that computes part of C (a tile size out of step with its
+/// dispatch, say) would otherwise show up as a speed-up. Indexing errors are O(rms(C)); two fp32 summation
+/// orders differ by about sqrt(K) 2^-24 rms(C) (1e-5 relative at K = 24300), so 1e-3 relative to the rms
+/// separates them with room to spare.
+fn check_against_cpu(got: &[f32], want: &[f32], variant: &str) -> Result<()> {
+    let rms =
+        (want.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / want.len().max(1) as f64).sqrt();
+    let (worst, at) = got
+        .iter()
+        .zip(want)
+        .enumerate()
+        .map(|(i, (&g, &w))| ((g as f64 - w as f64).abs(), i))
+        .fold((0.0f64, 0usize), |m, x| {
+            if x.0 > m.0 || x.0.is_nan() {
+                x
+            } else {
+                m
+            }
+        });
+    if got.len() != want.len() || worst.is_nan() || worst > 1e-3 * rms + 1e-5 {
+        return Err(crate::graph::GraphError::Op {
+            op: format!("matmul variant {variant}"),
+            msg: format!(
+                "wrong C against the CPU sgemm: |gpu - cpu| = {worst:.3e} at element {at} of {} (rms of C {rms:.3e}); its timing is not reported",
+                want.len()
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// Runs the cases, printing one line per row as it goes.
 pub fn run(gpu: &Arc<Gpu>, cases: &[BenchCase], opts: &BenchOptions) -> Result<Vec<BenchRow>> {
     // The comparison is defined as matrixmultiply on 2 threads; its pool reads this once, at first use.
@@ -900,12 +931,15 @@ fn run_case(
                 .iter()
                 .map(|&v| variant_executor(gpu, &g, ta, tb, v))
                 .collect::<Result<Vec<_>>>()?;
+            // Every variant gets the CPU sgemm's operands, so each timed output is checked against it.
+            let mut cpu = CpuSgemm::new(&g, ta, tb);
+            for ex in &executors {
+                ex.set_input_f32("a", &cpu.a)?;
+                ex.set_input_f32("b", &cpu.b)?;
+            }
             let mut gpu_runs: Vec<_> = executors.iter().map(|ex| executor_run(gpu, ex)).collect();
-            let mut cpu = (!opts.no_cpu).then(|| CpuSgemm::new(&g, ta, tb));
             let mut cpu_run = || {
-                if let Some(c) = cpu.as_mut() {
-                    c.run();
-                }
+                cpu.run();
                 Ok(())
             };
             // GPU variants and the CPU sgemm alternate run by run, so machine load hits all alike.
@@ -915,7 +949,15 @@ fn run_case(
                 timed.push(&mut cpu_run);
             }
             let times = timing::time_interleaved(ROUNDS, opts.budget_s, &mut timed)?;
+            drop(timed);
+            drop(gpu_runs);
             let cpu_gflops = (!opts.no_cpu).then(|| flops / times[variants.len()].median / 1e9);
+            if opts.no_cpu {
+                cpu.run();
+            }
+            for (ex, v) in executors.iter().zip(&variants) {
+                check_against_cpu(&ex.read_one(ex.outputs()[0])?, &cpu.c, v.name())?;
+            }
             for (i, v) in variants.iter().enumerate() {
                 let t = times[i];
                 let gflops = flops / t.median / 1e9;

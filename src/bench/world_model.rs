@@ -159,6 +159,22 @@ pub fn run(
             for (label, ms) in prof.iter().take(25) {
                 eprintln!("{ms:9.3} ms  {label}");
             }
+            // The same time summed per kernel (label), which is where a speed-up pays.
+            let mut per_kernel: Vec<(String, f64, usize)> = Vec::new();
+            for (label, ms) in &prof {
+                match per_kernel.iter_mut().find(|k| &k.0 == label) {
+                    Some(k) => {
+                        k.1 += ms;
+                        k.2 += 1;
+                    }
+                    None => per_kernel.push((label.clone(), *ms, 1)),
+                }
+            }
+            per_kernel.sort_by(|a, b| b.1.total_cmp(&a.1));
+            eprintln!("per kernel:");
+            for (label, ms, n) in per_kernel.iter().take(15) {
+                eprintln!("{ms:9.1} ms {:5.1}%  {n:4} x  {label}", 100.0 * ms / total);
+            }
         }
         Some(TrainStepReport {
             step_ms,

@@ -14,15 +14,11 @@
 //!   (half the per-trip accumulator blends; needs K % 8 == 0).
 //! - `sw_sg16_*`, `sw_sgt16_*`: the same for 16-lane subgroups: llvmpipe with 512-bit vectors
 //!   (`LP_NATIVE_VECTOR_WIDTH=512`, Mesa's knob, on an AVX-512 CPU), twice the FLOPs per instruction.
-//! - `sw_sgtus_64x64`, `sw_sgt16us_64x64`, `sw_sgt16us32_64x64` (shaders/matmul_sw_us.wgsl): texture kernels
+//! - `sw_sgtus_64x64`, `sw_sgt16us_64x64`, `sw_sgt16us_128x64` (shaders/matmul_sw_us.wgsl): texture kernels
 //!   whose C stores have addresses llvmpipe can prove uniform (built from immediates only, see the
 //!   generator), so each store is a scalar store from lane 0 instead of a loop over the lanes with a stack
 //!   round trip per component: that loop was over half of the 16-lane kernel's time at K = 256. Clamped rows
 //!   and columns are stored as duplicates instead of skipped. Need the IMMEDIATES feature.
-//!   `sw_sgt16us32_64x64` runs 32 k-steps per loop trip, then 4 per trip for the rest of K (any K % 4 == 0):
-//!   llvmpipe blends every variable written inside a loop with the execution mask and round-trips the
-//!   spilled accumulators through the stack once per trip, so longer trips amortize that; 1.7-2.3x the
-//!   4-step kernel at the world model's shapes (BENCHMARKS.md), while 16 k-steps per trip was not faster.
 //!
 //! Every variant handles transposes, batch strides and ragged edges; `MatmulEx` adds a fused bias and
 //! activation epilogue (`Graph::linear`) and lets tests force a variant.
@@ -162,7 +158,7 @@ pub enum MatmulVariant {
     Sw16SgT64x128,
     SwSgTUs64x64,
     Sw16SgTUs64x64,
-    Sw16SgTUs32x64x64,
+    Sw16SgTUs128x64,
 }
 
 impl MatmulVariant {
@@ -183,7 +179,7 @@ impl MatmulVariant {
         MatmulVariant::Sw16SgT64x128,
         MatmulVariant::SwSgTUs64x64,
         MatmulVariant::Sw16SgTUs64x64,
-        MatmulVariant::Sw16SgTUs32x64x64,
+        MatmulVariant::Sw16SgTUs128x64,
     ];
 
     pub fn name(self) -> &'static str {
@@ -204,7 +200,7 @@ impl MatmulVariant {
             MatmulVariant::Sw16SgT64x128 => "sw_sgt16_64x128",
             MatmulVariant::SwSgTUs64x64 => "sw_sgtus_64x64",
             MatmulVariant::Sw16SgTUs64x64 => "sw_sgt16us_64x64",
-            MatmulVariant::Sw16SgTUs32x64x64 => "sw_sgt16us32_64x64",
+            MatmulVariant::Sw16SgTUs128x64 => "sw_sgt16us_128x64",
         }
     }
 
@@ -231,7 +227,7 @@ impl MatmulVariant {
             MatmulVariant::Sw16SgT64x128 => ("matmul_sw", "mm_sgt16_64x128", 64, 128),
             MatmulVariant::SwSgTUs64x64 => ("matmul_sw_us", "mm_sgtus_64x64", 64, 64),
             MatmulVariant::Sw16SgTUs64x64 => ("matmul_sw_us", "mm_sgt16us_64x64", 64, 64),
-            MatmulVariant::Sw16SgTUs32x64x64 => ("matmul_sw_us", "mm_sgt16us32_64x64", 64, 64),
+            MatmulVariant::Sw16SgTUs128x64 => ("matmul_sw_us", "mm_sgt16us_128x64", 128, 64),
         }
     }
 
@@ -255,7 +251,7 @@ impl MatmulVariant {
                 | MatmulVariant::Sw16SgT64x128
                 | MatmulVariant::SwSgTUs64x64
                 | MatmulVariant::Sw16SgTUs64x64
-                | MatmulVariant::Sw16SgTUs32x64x64
+                | MatmulVariant::Sw16SgTUs128x64
         )
     }
 
@@ -265,7 +261,7 @@ impl MatmulVariant {
             self,
             MatmulVariant::SwSgTUs64x64
                 | MatmulVariant::Sw16SgTUs64x64
-                | MatmulVariant::Sw16SgTUs32x64x64
+                | MatmulVariant::Sw16SgTUs128x64
         )
     }
 
@@ -277,7 +273,7 @@ impl MatmulVariant {
             | MatmulVariant::Sw16SgT64x64
             | MatmulVariant::Sw16SgT64x128
             | MatmulVariant::Sw16SgTUs64x64
-            | MatmulVariant::Sw16SgTUs32x64x64 => 16,
+            | MatmulVariant::Sw16SgTUs128x64 => 16,
             _ => 8,
         }
     }
@@ -388,13 +384,7 @@ pub fn heuristic(p: &AdapterProfile, g: &Gemm, trans_a: bool, trans_b: bool) -> 
         if g.m <= 16 || g.m.div_ceil(64) * g.n.div_ceil(64) * g.batch < 2 {
             &[SwSg16x64, SwU32x64]
         } else {
-            &[
-                SwSg64x64,
-                Sw16SgTUs32x64x64,
-                Sw16SgT64x128,
-                Sw16Sg64x128,
-                SwU32x64,
-            ]
+            &[SwSg64x64, Sw16SgT64x128, Sw16Sg64x128, SwU32x64]
         }
     } else if g.m * g.n >= 128 * 128 {
         &[RegBlock]
@@ -432,7 +422,7 @@ pub fn candidates(
             Sw16Sg64x128,
             SwSgTUs64x64,
             Sw16SgTUs64x64,
-            Sw16SgTUs32x64x64,
+            Sw16SgTUs128x64,
         ]
         .into_iter()
         .filter(ok)
