@@ -373,7 +373,8 @@ pub fn tune_key(g: &Gemm, trans_a: bool, trans_b: bool) -> String {
 }
 
 /// The static choice: on llvmpipe the subgroup kernels (16-row tiles for short matrices; with 16-lane
-/// subgroups the texture kernel, 1.5x its buffer twin there), else the uniform-load one where aligned; on
+/// subgroups the uniform-store texture kernel, or with A transposed the 64x128 texture kernel, 1.5x its
+/// buffer twin there), else the uniform-load one where aligned; on
 /// real GPUs the register-blocked kernel unless the output is tiny.
 pub fn heuristic(p: &AdapterProfile, g: &Gemm, trans_a: bool, trans_b: bool) -> MatmulVariant {
     use MatmulVariant::*;
@@ -383,8 +384,18 @@ pub fn heuristic(p: &AdapterProfile, g: &Gemm, trans_a: bool, trans_b: bool) -> 
         // process that has not yet run a multi-workgroup dispatch of it), the 16-row tile does not.
         if g.m <= 16 || g.m.div_ceil(64) * g.n.div_ceil(64) * g.batch < 2 {
             &[SwSg16x64, SwU32x64]
-        } else {
+        } else if trans_a {
             &[SwSg64x64, Sw16SgT64x128, Sw16Sg64x128, SwU32x64]
+        } else {
+            // 16 lanes: the uniform-store kernel was fastest at 12 of the 16 bench shapes on a quiet
+            // machine (BENCHMARKS.md, 2026-12-12 12:29), not with A transposed (dW: 423 vs 296 ms).
+            &[
+                SwSg64x64,
+                Sw16SgTUs64x64,
+                Sw16SgT64x128,
+                Sw16Sg64x128,
+                SwU32x64,
+            ]
         }
     } else if g.m * g.n >= 128 * 128 {
         &[RegBlock]
