@@ -1193,3 +1193,34 @@ pub fn cargo_bench_main(families: &[&str], smoke: &[&str]) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::check_against_cpu;
+
+    #[test]
+    fn the_cpu_check_passes_rounding_and_fails_a_partial_or_wrong_c() {
+        let mut rng = crate::rng::Rng::new(11);
+        let want: Vec<f32> = (0..4096)
+            .map(|_| rng.uniform_range(-8.0, 8.0) as f32)
+            .collect();
+        // fp32 rounding of another summation order: passes.
+        let rounded: Vec<f32> = want.iter().map(|&x| x * (1.0 + 3e-6)).collect();
+        assert!(check_against_cpu(&rounded, &want, "v").is_ok());
+        // Half of C never written (a dispatch covering half the rows): fails.
+        let mut half = want.clone();
+        half[2048..].iter_mut().for_each(|x| *x = 0.0);
+        let err = check_against_cpu(&half, &want, "v")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("wrong C"), "{err}");
+        // One element off by an indexing slip, a NaN, a short C: fail.
+        let mut one = want.clone();
+        one[77] = want[78];
+        assert!(check_against_cpu(&one, &want, "v").is_err());
+        let mut nan = want.clone();
+        nan[5] = f32::NAN;
+        assert!(check_against_cpu(&nan, &want, "v").is_err());
+        assert!(check_against_cpu(&want[..100], &want, "v").is_err());
+    }
+}
