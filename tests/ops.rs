@@ -94,11 +94,18 @@ fn binary_ops_with_broadcasting() {
             let gb = match k {
                 Div => Gen::Uniform(0.5, 2.0),
                 BceWithLogits => Gen::Uniform(0.0, 1.0),
+                // Max/Min have a kink at a == b: with b broadcast over 300 elements of a, a finite
+                // difference step could cross one (CI hit it once). |a| >= 0.05 > |b| keeps them apart.
+                Max | Min => Gen::Uniform(-0.04, 0.04),
+                _ => Gen::Uniform(-2.0, 2.0),
+            };
+            let ga = match k {
+                Max | Min => Gen::AwayFromZero(0.05, 2.0),
                 _ => Gen::Uniform(-2.0, 2.0),
             };
             check_op(
                 &format!("{k:?} {sa:?} {sb:?}"),
-                &[f(sa, Gen::Uniform(-2.0, 2.0)), f(sb, gb)],
+                &[f(sa, ga), f(sb, gb)],
                 F32_TOL,
                 GRAD_TOL,
                 |g, x| g.binary(x[0], x[1], k),
