@@ -533,3 +533,36 @@ fn attention_dropout_errors_are_reported() {
         .to_string();
     assert!(e.contains("dropout seed must be a u32 [1]"), "{e}");
 }
+
+/// Where the adapter has subgroups (llvmpipe) the kernels read the other side's rows one per lane and
+/// share them by subgroup broadcasts; the plain kernels (no SUBGROUP feature: GL, other adapters) are
+/// checked by rerunning this file's tests in a child process with `MARIE_NO_SUBGROUPS=1`.
+#[test]
+fn attention_tests_pass_without_subgroups() {
+    const CHILD: &str = "MARIE_TEST_NO_SUBGROUPS_CHILD";
+    if std::env::var_os(CHILD).is_some() || !gpu().profile.subgroups {
+        return; // the child itself, or already the plain kernels
+    }
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--skip", "attention_tests_pass_without_subgroups"])
+        .env("MARIE_NO_SUBGROUPS", "1")
+        .env(CHILD, "1")
+        .output()
+        .expect("running the test binary again");
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "no-subgroup child run failed:\n{text}"
+    );
+    let passed: usize = text
+        .split("test result: ok. ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
+    assert!(
+        passed >= 15,
+        "no-subgroup child ran {passed} tests:\n{text}"
+    );
+}

@@ -28,13 +28,15 @@ pub fn shader_source(name: &str) -> Option<&'static str> {
         "sample" => shader!("sample.wgsl"),
         "ppo" => shader!("ppo.wgsl"),
         "attention" => shader!("attention.wgsl"),
+        "attention_sg" => shader!("attention_sg.wgsl"),
         "decode" => shader!("decode.wgsl"),
         _ => return None,
     })
 }
 
 /// Every shader family, for `marie-gpu info --shaders` and the shader validation test.
-/// (`matmul_sw` uses subgroup operations: it validates only where the SUBGROUP feature is on.)
+/// (`matmul_sw`, `matmul_sw_us` and `attention_sg` use subgroup operations: they validate only where the
+/// SUBGROUP feature is on.)
 pub const SHADERS: &[&str] = &[
     "elementwise",
     "reduce",
@@ -51,5 +53,6 @@ pub const SHADERS: &[&str] = &[
     "sample",
     "ppo",
     "attention",
+    "attention_sg",
     "decode",
 ];

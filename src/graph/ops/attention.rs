@@ -28,6 +28,7 @@
 
 use super::elementwise::dropout_scale;
 use super::f;
+use crate::gpu::AdapterProfile;
 use crate::graph::graph::{Graph, Tensor};
 use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{DType, HostTensor, Meta};
@@ -243,6 +244,15 @@ struct Variant {
     dropout: Option<AttentionDropout>,
 }
 
+/// Whether the kernels read the other side's rows one per lane and share them by `subgroupBroadcast`:
+/// on llvmpipe, where a workgroup of WG invocations is lanes 0..WG of one subgroup and a load inside a
+/// loop costs a loop over the lanes whatever its address (`MARIE_NO_SUBGROUPS=1` turns it off).
+fn lane_loads(p: &AdapterProfile) -> bool {
+    p.subgroups
+        && p.subgroup_size as usize >= WG
+        && p.name.to_ascii_lowercase().contains("llvmpipe")
+}
+
 /// A launch over `rows` query (or key) rows per (batch, head); `d.tk` is Tk, or Tmax for the KV cache.
 /// `seed` is the dropout seed's binding (any buffer when there is no dropout: the shader never reads it).
 fn launch(
@@ -252,16 +262,19 @@ fn launch(
     var: Variant,
     rows: usize,
     seed: Bind,
+    profile: &AdapterProfile,
 ) -> Launch {
     let (wg, gy) = grid(d, rows);
     let (p, salt) = var.dropout.map_or((0.0, 0), |x| (x.p, x.salt));
-    Launch::new("attention", entry)
+    let lanes = lane_loads(profile);
+    Launch::new(if lanes { "attention_sg" } else { "attention" }, entry)
         .constant("DV", (d.dh / 4) as f64)
         .constant("CAUSAL", var.causal as u8 as f64)
         .constant("SEGMENTED", var.segmented as u8 as f64)
         .constant("KV", var.kv as u8 as f64)
         .constant("WG", WG as f64)
         .constant("DROPOUT", var.dropout.is_some() as u8 as f64)
+        .constant("LANE_LOADS", lanes as u8 as f64)
         .params(vec![
             d.b as u32,
             d.h as u32,
@@ -485,7 +498,7 @@ impl Op for Attention {
         out.resize(self.inputs(), None);
         Ok(out)
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, ctx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let refs: Vec<&Meta> = i.iter().collect();
         let d = self.check(&refs)?;
         let seg = if self.segmented {
@@ -500,6 +513,7 @@ impl Op for Attention {
             self.variant(),
             d.tq,
             self.seed_bind(),
+            ctx.profile,
         );
         Ok(Plan::one(
             fwd.reads(&[Bind::In(0), Bind::In(1), Bind::In(2), seg, Bind::In(0)])
@@ -568,7 +582,7 @@ impl Op for AttentionGrad {
             HostTensor::new(&i[2].shape, dv),
         ]
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, ctx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let refs: Vec<&Meta> = i.iter().collect();
         let d = self.0.check(&refs)?;
         let a = &self.0;
@@ -588,14 +602,30 @@ impl Op for AttentionGrad {
                 .at(10, Bind::In(n + 2))
         };
         let seed = a.seed_bind();
-        let dq = common(launch("attn_bwd_dq", &d, scale, a.variant(), d.tq, seed))
-            .at(6, Bind::In(n))
-            .at(11, Bind::Scratch(0))
-            .at(13, Bind::Out(0));
-        let dkv = common(launch("attn_bwd_dkv", &d, scale, a.variant(), d.tk, seed))
-            .at(12, Bind::Scratch(0))
-            .at(14, Bind::Out(1))
-            .at(15, Bind::Out(2));
+        let dq = common(launch(
+            "attn_bwd_dq",
+            &d,
+            scale,
+            a.variant(),
+            d.tq,
+            seed,
+            ctx.profile,
+        ))
+        .at(6, Bind::In(n))
+        .at(11, Bind::Scratch(0))
+        .at(13, Bind::Out(0));
+        let dkv = common(launch(
+            "attn_bwd_dkv",
+            &d,
+            scale,
+            a.variant(),
+            d.tk,
+            seed,
+            ctx.profile,
+        ))
+        .at(12, Bind::Scratch(0))
+        .at(14, Bind::Out(1))
+        .at(15, Bind::Out(2));
         Ok(Plan {
             scratch: vec![(d.b * d.h * d.tq * 4) as u64],
             steps: vec![PlanStep::Dispatch(dq), PlanStep::Dispatch(dkv)],
@@ -742,7 +772,7 @@ impl Op for KvAttention {
         );
         vec![HostTensor::new(&i[0].shape, o)]
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, ctx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let refs: Vec<&Meta> = i.iter().collect();
         let d = self.check(&refs)?;
         let scale = self.scale.unwrap_or(1.0 / (d.dh as f32).sqrt());
@@ -761,6 +791,7 @@ impl Op for KvAttention {
                     },
                     d.tq,
                     Bind::In(0),
+                    ctx.profile,
                 )
                 .reads(&[
                     Bind::In(0),
