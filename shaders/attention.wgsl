@@ -1129,6 +1129,9 @@ if 15u < DV {
     var stream = 0u;
     if DROPOUT { stream = drop_stream(); }
     let mrow = (bh * Tq + ic) * Tk;
+    // Two loops on purpose: the lane-load one by blocks of KB keys, the plain one key by key. Folding the
+    // plain path into the blocked loop (loads where the broadcasts are) was measured 15-25% slower on
+    // llvmpipe without subgroups (2026-12-12), so the mask and dropout lines stand in both.
     if LANE_LOADS {
         for (var j0 = 0u; j0 < kend; j0 += KB) {
             let jl = min(j0 + lid.x, Tk - 1u);
@@ -2150,6 +2153,7 @@ if 15u < DV {
     if CAUSAL { istart = j0; }
     var stream = 0u;
     if DROPOUT { stream = drop_stream(); }
+    // Two loops on purpose, as in attn_bwd_dq.
     if LANE_LOADS {
         for (var i0 = istart; i0 < Tq; i0 += KB) {
             let il = min(i0 + lid.x, Tq - 1u);

@@ -133,6 +133,14 @@ pub struct AdapterProfile {
     pub subgroup_size: u32,
 }
 
+impl AdapterProfile {
+    /// Mesa's llvmpipe (lavapipe), whose subgroup = one SIMD vector of a workgroup's invocations in order:
+    /// the software kernels' lane tricks (broadcast rows, per-lane loads) are written for it.
+    pub fn is_llvmpipe(&self) -> bool {
+        self.name.to_ascii_lowercase().contains("llvmpipe")
+    }
+}
+
 /// A device and queue with a cache of shader modules and compute pipelines.
 pub struct Gpu {
     pub info: wgpu::AdapterInfo,

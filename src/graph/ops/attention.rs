@@ -248,9 +248,7 @@ struct Variant {
 /// on llvmpipe, where a workgroup of WG invocations is lanes 0..WG of one subgroup and a load inside a
 /// loop costs a loop over the lanes whatever its address (`MARIE_NO_SUBGROUPS=1` turns it off).
 fn lane_loads(p: &AdapterProfile) -> bool {
-    p.subgroups
-        && p.subgroup_size as usize >= WG
-        && p.name.to_ascii_lowercase().contains("llvmpipe")
+    p.subgroups && p.subgroup_size as usize >= WG && p.is_llvmpipe()
 }
 
 /// A launch over `rows` query (or key) rows per (batch, head); `d.tk` is Tk, or Tmax for the KV cache.

@@ -304,9 +304,7 @@ impl MatmulVariant {
                 && g.k > 0
                 && g.m > 0;
             let lanes_ok = !self.uses_subgroups()
-                || (p.subgroups
-                    && p.subgroup_size == self.lanes()
-                    && p.name.to_ascii_lowercase().contains("llvmpipe"));
+                || (p.subgroups && p.subgroup_size == self.lanes() && p.is_llvmpipe());
             let (ta_texels, tb_texels) = operand_texels(g);
             let rows = |t: u64| t.div_ceil(crate::graph::op::TEXTURE_ROW_TEXELS as u64);
             let textures_fit = !self.uses_textures()
