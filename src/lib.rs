@@ -1,10 +1,11 @@
 //! marie-gpu: MARIE, a sample-efficient multi-agent world model, on wgpu compute shaders.
 //!
-//! Layers, lowest first: `gpu` (adapters, device, pipelines), `graph` (ops, autodiff, executors),
+//! Layers, lowest first: `gpu` (adapters, device, pipelines) and `cpu` (the native backend's pool and buffers), `graph` (ops, autodiff, executors),
 //! `nn`, `world_model`, `agent`, `env`, `train`. A lower layer never imports a higher one.
 
 pub mod agent;
 pub mod bench;
+pub mod cpu;
 pub mod env;
 pub mod gpu;
 pub mod graph;

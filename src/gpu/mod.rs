@@ -20,7 +20,7 @@ pub enum GpuError {
          `marie-gpu info` lists the adapters wgpu can see."
     )]
     NoAdapter { detail: String },
-    #[error("no adapter matches '{wanted}'. Available: {available}. Use --adapter auto|hardware|software|<name substring> (or MARIE_ADAPTER)")]
+    #[error("no adapter matches '{wanted}'. Available: {available}. Use --adapter auto|cpu|hardware|software|<name substring> (or MARIE_ADAPTER)")]
     NoMatchingAdapter { wanted: String, available: String },
     #[error("requesting a device from adapter '{adapter}' failed: {source}")]
     RequestDevice {
@@ -44,10 +44,13 @@ pub enum GpuError {
     TooLarge { bytes: u64, max: u64 },
 }
 
-/// Which adapter to use: `auto` prefers a discrete, then an integrated GPU, else the software one.
+/// Which adapter to use. For `Gpu::new`, `auto` prefers a discrete, then an integrated GPU, else the
+/// software one; `graph::Device::open` takes `auto` as a hardware GPU, else the native CPU backend,
+/// and `cpu` as that backend (not a wgpu adapter).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum AdapterChoice {
     Auto,
+    Cpu,
     Hardware,
     Software,
     Name(String),
@@ -59,7 +62,8 @@ impl std::str::FromStr for AdapterChoice {
         Ok(match s.trim().to_ascii_lowercase().as_str() {
             "" | "auto" => AdapterChoice::Auto,
             "hardware" | "gpu" => AdapterChoice::Hardware,
-            "software" | "cpu" => AdapterChoice::Software,
+            "software" => AdapterChoice::Software,
+            "cpu" => AdapterChoice::Cpu,
             _ => AdapterChoice::Name(s.trim().to_string()),
         })
     }
@@ -172,6 +176,12 @@ impl Gpu {
         let infos: Vec<wgpu::AdapterInfo> = adapters.iter().map(|a| a.get_info()).collect();
         let available = infos.iter().map(describe).collect::<Vec<_>>().join("; ");
         let pick = match choice {
+            AdapterChoice::Cpu => {
+                return Err(GpuError::NoMatchingAdapter {
+                    wanted: "cpu (the native CPU backend is not a wgpu adapter; open it with graph::Device::open)".into(),
+                    available,
+                })
+            }
             AdapterChoice::Auto => {
                 (0..adapters.len()).max_by_key(|&i| (rank(&infos[i]), usize::MAX - i))
             }
@@ -189,6 +199,7 @@ impl Gpu {
         let Some(idx) = pick else {
             let wanted = match choice {
                 AdapterChoice::Auto => "auto".to_string(),
+                AdapterChoice::Cpu => "cpu".to_string(),
                 AdapterChoice::Hardware => "hardware".to_string(),
                 AdapterChoice::Software => "software".to_string(),
                 AdapterChoice::Name(n) => n.clone(),

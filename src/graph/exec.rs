@@ -5,9 +5,9 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use super::graph::{Graph, Source, Tensor};
+use super::memory::{BufferPool, MemoryPlan};
 use super::op::{Bind, FlatTexture, PlanCtx, PlanStep, TEXTURE_ROW_TEXELS, WRITE_BINDING_BASE};
 use super::params::ParamStore;
-use super::reference::live_nodes;
 use super::tensor::{DType, Meta};
 use super::{GraphError, Result};
 use crate::gpu::Gpu;
@@ -101,28 +101,8 @@ impl GpuExecutor {
         store: &ParamStore,
         outputs: &[Tensor],
     ) -> Result<GpuExecutor> {
-        let live = live_nodes(graph, outputs);
-        let n_vals = graph.values.len();
-        // Every value maps to a root value that owns its buffer (views and in-place updates share one).
-        let mut root: Vec<usize> = (0..n_vals).collect();
-        for (ni, node) in graph.nodes.iter().enumerate() {
-            if !live[ni] {
-                continue;
-            }
-            for (o, i) in node.op.shares_buffer() {
-                let r = root[node.inputs[i].index()];
-                let in_place_on_intermediate = !node.op.shares_buffer().is_empty()
-                    && node.op.has_side_effects()
-                    && !matches!(graph.values[r].source, Source::Param(_));
-                if in_place_on_intermediate {
-                    return Err(GraphError::Op {
-                        op: node.op.name(),
-                        msg: "in-place update of a value that is not a parameter".into(),
-                    });
-                }
-                root[node.outputs[o].index()] = r;
-            }
-        }
+        let mem = MemoryPlan::new(graph, outputs)?;
+        let (live, root) = (&mem.live, &mem.root);
         // Persistent homes: inputs, params, constants, and requested outputs.
         let mut homes: HashMap<usize, Home> = HashMap::new();
         let mut inputs = HashMap::new();
@@ -180,44 +160,10 @@ impl GpuExecutor {
                 });
             }
         }
-        // Last use of each root among live nodes.
-        let mut last_use = vec![0usize; n_vals];
-        for (ni, node) in graph.nodes.iter().enumerate() {
-            if live[ni] {
-                for t in node.inputs.iter().chain(&node.outputs) {
-                    let r = root[t.index()];
-                    last_use[r] = last_use[r].max(ni);
-                }
-            }
-        }
-        // Greedy best-fit pool for intermediates.
-        struct PoolBuf {
-            buffer: wgpu::Buffer,
-            bytes: u64,
-            free: bool,
-        }
-        let mut pool: Vec<PoolBuf> = Vec::new();
-        let take = |bytes: u64, gpu: &Gpu, pool: &mut Vec<PoolBuf>| -> Result<usize> {
-            let bytes = bytes.max(4);
-            let best = pool
-                .iter()
-                .enumerate()
-                .filter(|(_, p)| p.free && p.bytes >= bytes && p.bytes <= bytes.saturating_mul(4))
-                .min_by_key(|(_, p)| p.bytes)
-                .map(|(i, _)| i);
-            let i = match best {
-                Some(i) => i,
-                None => {
-                    pool.push(PoolBuf {
-                        buffer: gpu.storage_buffer("intermediate", bytes)?,
-                        bytes,
-                        free: false,
-                    });
-                    pool.len() - 1
-                }
-            };
-            pool[i].free = false;
-            Ok(i)
+        let last_use = &mem.last_use;
+        let mut pool: BufferPool<wgpu::Buffer> = BufferPool::new();
+        let take = |bytes: u64, gpu: &Gpu, pool: &mut BufferPool<wgpu::Buffer>| -> Result<usize> {
+            pool.take(bytes, |b| Ok(gpu.storage_buffer("intermediate", b)?))
         };
         let mut pool_of_root: HashMap<usize, usize> = HashMap::new();
         // Scratch textures, reused by later nodes that ask for the same size.
@@ -282,9 +228,7 @@ impl GpuExecutor {
                 let t = match b {
                     Bind::In(i) => node.inputs[i],
                     Bind::Out(i) => node.outputs[i],
-                    Bind::Scratch(i) => {
-                        return Ok(Resource::Buffer(pool[scratch[i]].buffer.clone()))
-                    }
+                    Bind::Scratch(i) => return Ok(Resource::Buffer(pool.get(scratch[i]).clone())),
                     Bind::Texture(i) => {
                         let p = textures.get(i).ok_or_else(|| GraphError::Op {
                             op: node.op.name(),
@@ -296,7 +240,7 @@ impl GpuExecutor {
                 let r = root[t.index()];
                 Ok(Resource::Buffer(match homes.get(&r) {
                     Some(h) => h.buffer.clone(),
-                    None => pool[pool_of_root[&r]].buffer.clone(),
+                    None => pool.get(pool_of_root[&r]).clone(),
                 }))
             };
             let buffer_of = |b: Bind| -> Result<wgpu::Buffer> {
@@ -394,7 +338,7 @@ impl GpuExecutor {
                 }
             }
             for s in scratch {
-                pool[s].free = true;
+                pool.release(s);
             }
             for t in textures {
                 texture_pool[t].free = true;
@@ -403,12 +347,12 @@ impl GpuExecutor {
                 let r = root[t.index()];
                 if last_use[r] == ni {
                     if let Some(&p) = pool_of_root.get(&r) {
-                        pool[p].free = true;
+                        pool.release(p);
                     }
                 }
             }
         }
-        let intermediate_bytes = pool.iter().map(|p| p.bytes).sum();
+        let intermediate_bytes = pool.total_bytes();
         let homes_by_tensor: HashMap<Tensor, Home> = outputs
             .iter()
             .map(|&t| {

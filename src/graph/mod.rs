@@ -2,23 +2,30 @@
 //!
 //! `Graph` holds values (inputs, parameters, constants, op outputs) and nodes in build order, which is
 //! also a valid execution order. Each op (see `op::Op`) brings its output shapes, its f64 reference, its
-//! backward rule (written with other ops) and its GPU plan (WGSL launches). Two executors run a graph:
-//! `exec::GpuExecutor` (wgpu) and `reference::RefExecutor` (f64 on the host, used by the tests).
+//! backward rule (written with other ops), its GPU plan (WGSL launches) and its CPU kernel. Three
+//! executors run a graph: `exec::GpuExecutor` (wgpu), `exec_cpu::CpuExecutor` (native f32 on the
+//! host's cores) and `reference::RefExecutor` (f64, used by the tests); `device::Executor` is the one
+//! interface the rest of the crate uses for the first two.
 
 pub mod autodiff;
 pub mod checkpoint;
+pub mod device;
 pub mod exec;
+pub mod exec_cpu;
 #[allow(clippy::module_inception)]
 pub mod graph;
+pub(crate) mod memory;
 pub mod op;
 pub mod ops;
 pub mod params;
 pub mod reference;
 pub mod tensor;
 
+pub use device::{Device, Executor};
 pub use exec::GpuExecutor;
+pub use exec_cpu::CpuExecutor;
 pub use graph::{Graph, Tensor};
-pub use op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+pub use op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 pub use params::{ParamId, ParamStore};
 pub use reference::RefExecutor;
 pub use tensor::{DType, HostTensor, Meta};

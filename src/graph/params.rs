@@ -4,8 +4,10 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
+use super::device::Device;
 use super::tensor::{DType, Meta};
 use super::{GraphError, Result};
+use crate::cpu::CpuBuffer;
 use crate::gpu::Gpu;
 use crate::rng::Rng;
 
@@ -68,8 +70,14 @@ pub struct ParamEntry {
 pub struct ParamStore {
     entries: Vec<ParamEntry>,
     by_name: HashMap<String, ParamId>,
-    gpu: Option<Arc<Gpu>>,
-    buffers: Vec<Option<wgpu::Buffer>>,
+    device: Option<Device>,
+    buffers: Vec<Option<Storage>>,
+}
+
+/// Where an entry's device copy lives.
+enum Storage {
+    Gpu(wgpu::Buffer),
+    Cpu(CpuBuffer),
 }
 
 impl ParamStore {
@@ -205,8 +213,8 @@ impl ParamStore {
         }
         let id = ParamId(self.entries.len() as u32);
         self.by_name.insert(e.name.clone(), id);
-        let buffer = match &self.gpu {
-            Some(gpu) => Some(upload(gpu, &e)?),
+        let buffer = match &self.device {
+            Some(d) => Some(upload(d, &e)?),
             None => None,
         };
         self.entries.push(e);
@@ -214,41 +222,71 @@ impl ParamStore {
         Ok(id)
     }
 
-    /// Gives every entry (present and future) a GPU buffer holding its current value.
-    pub fn attach(&mut self, gpu: &Arc<Gpu>) -> Result<()> {
+    /// Gives every entry (present and future) a buffer on `device` holding its current value.
+    pub fn attach(&mut self, device: impl Into<Device>) -> Result<()> {
+        let device = device.into();
         for (i, e) in self.entries.iter().enumerate() {
-            self.buffers[i] = Some(upload(gpu, e)?);
+            self.buffers[i] = Some(upload(&device, e)?);
         }
-        self.gpu = Some(gpu.clone());
+        self.device = Some(device);
         Ok(())
+    }
+
+    pub fn device(&self) -> Option<&Device> {
+        self.device.as_ref()
     }
 
     pub fn gpu(&self) -> Option<&Arc<Gpu>> {
-        self.gpu.as_ref()
+        self.device.as_ref().and_then(|d| d.as_gpu())
     }
 
+    /// The entry's GPU buffer (when attached to a GPU).
     pub fn buffer(&self, id: ParamId) -> Option<&wgpu::Buffer> {
-        self.buffers[id.0 as usize].as_ref()
+        match &self.buffers[id.0 as usize] {
+            Some(Storage::Gpu(b)) => Some(b),
+            _ => None,
+        }
     }
 
-    /// Refreshes every host copy (all but scratch) from the GPU in one readback.
-    pub fn pull(&mut self) -> Result<()> {
-        let Some(gpu) = self.gpu.clone() else {
-            return Ok(());
-        };
-        let kept = |e: &ParamEntry| e.kind != ParamKind::Scratch;
-        let parts: Vec<(&wgpu::Buffer, u64)> = self
-            .entries
-            .iter()
-            .zip(&self.buffers)
-            .filter(|(e, _)| kept(e))
-            .map(|(e, b)| (b.as_ref().unwrap(), e.meta.bytes()))
-            .collect();
-        let mut bytes = gpu.read_buffers(&parts)?.into_iter();
-        for e in self.entries.iter_mut().filter(|e| kept(e)) {
-            e.data = bytemuck::pod_collect_to_vec(&bytes.next().unwrap());
+    /// The entry's host buffer (when attached to the CPU backend).
+    pub fn cpu_buffer(&self, id: ParamId) -> Option<&CpuBuffer> {
+        match &self.buffers[id.0 as usize] {
+            Some(Storage::Cpu(b)) => Some(b),
+            _ => None,
         }
-        Ok(())
+    }
+
+    /// Refreshes every host copy (all but scratch) from the device (one readback on a GPU).
+    pub fn pull(&mut self) -> Result<()> {
+        let kept = |e: &ParamEntry| e.kind != ParamKind::Scratch;
+        match self.device.clone() {
+            None => Ok(()),
+            Some(Device::Cpu(_)) => {
+                for (e, b) in self.entries.iter_mut().zip(&self.buffers) {
+                    if let (true, Some(Storage::Cpu(b))) = (kept(e), b) {
+                        e.data = b.read(e.meta.numel());
+                    }
+                }
+                Ok(())
+            }
+            Some(Device::Gpu(gpu)) => {
+                let parts: Vec<(&wgpu::Buffer, u64)> = self
+                    .entries
+                    .iter()
+                    .zip(&self.buffers)
+                    .filter(|(e, _)| kept(e))
+                    .map(|(e, b)| match b {
+                        Some(Storage::Gpu(b)) => (b, e.meta.bytes()),
+                        _ => unreachable!("every entry has a buffer once attached"),
+                    })
+                    .collect();
+                let mut bytes = gpu.read_buffers(&parts)?.into_iter();
+                for e in self.entries.iter_mut().filter(|e| kept(e)) {
+                    e.data = bytemuck::pod_collect_to_vec(&bytes.next().unwrap());
+                }
+                Ok(())
+            }
+        }
     }
 
     /// Sets an entry's value (host copy and GPU buffer).
@@ -265,8 +303,12 @@ impl ParamStore {
         if e.kind != ParamKind::Scratch {
             e.data = words.to_vec();
         }
-        if let (Some(gpu), Some(buf)) = (&self.gpu, &self.buffers[id.0 as usize]) {
-            gpu.queue.write_buffer(buf, 0, bytemuck::cast_slice(words));
+        match (&self.device, &self.buffers[id.0 as usize]) {
+            (Some(Device::Gpu(gpu)), Some(Storage::Gpu(buf))) => {
+                gpu.queue.write_buffer(buf, 0, bytemuck::cast_slice(words))
+            }
+            (_, Some(Storage::Cpu(buf))) => buf.write(words),
+            _ => {}
         }
         Ok(())
     }
@@ -288,19 +330,20 @@ impl ParamStore {
         &self.entries[id.0 as usize].data
     }
 
-    /// Reads one entry from the GPU if attached, else the host copy.
+    /// Reads one entry from its device if attached, else the host copy.
     pub fn read_f32(&self, id: ParamId) -> Result<Vec<f32>> {
-        match (&self.gpu, &self.buffers[id.0 as usize]) {
-            (Some(gpu), Some(buf)) => {
+        let words: Vec<u32> = match (&self.device, &self.buffers[id.0 as usize]) {
+            (Some(Device::Gpu(gpu)), Some(Storage::Gpu(buf))) => {
                 let b = gpu.read_buffers(&[(buf, self.meta(id).bytes())])?.remove(0);
-                let words: Vec<u32> = bytemuck::pod_collect_to_vec(&b);
-                Ok(match self.meta(id).dtype {
-                    DType::F32 => bytemuck::cast_slice(&words).to_vec(),
-                    DType::U32 => words.iter().map(|&w| w as f32).collect(),
-                })
+                bytemuck::pod_collect_to_vec(&b)
             }
-            _ => Ok(self.host_f32(id)),
-        }
+            (_, Some(Storage::Cpu(buf))) => buf.read(self.meta(id).numel()),
+            _ => return Ok(self.host_f32(id)),
+        };
+        Ok(match self.meta(id).dtype {
+            DType::F32 => bytemuck::cast_slice(&words).to_vec(),
+            DType::U32 => words.iter().map(|&w| w as f32).collect(),
+        })
     }
 
     pub fn entries(&self) -> &[ParamEntry] {
@@ -308,13 +351,24 @@ impl ParamStore {
     }
 }
 
-fn upload(gpu: &Gpu, e: &ParamEntry) -> Result<wgpu::Buffer> {
-    let buf = gpu.storage_buffer(&e.name, e.meta.bytes())?;
-    if !e.data.is_empty() {
-        gpu.queue
-            .write_buffer(&buf, 0, bytemuck::cast_slice(&e.data));
+fn upload(device: &Device, e: &ParamEntry) -> Result<Storage> {
+    match device {
+        Device::Gpu(gpu) => {
+            let buf = gpu.storage_buffer(&e.name, e.meta.bytes())?;
+            if !e.data.is_empty() {
+                gpu.queue
+                    .write_buffer(&buf, 0, bytemuck::cast_slice(&e.data));
+            }
+            Ok(Storage::Gpu(buf))
+        }
+        Device::Cpu(_) => {
+            let buf = CpuBuffer::zeroed(e.meta.numel());
+            if !e.data.is_empty() {
+                buf.write(&e.data);
+            }
+            Ok(Storage::Cpu(buf))
+        }
     }
-    Ok(buf)
 }
 
 fn init_values(shape: &[usize], init: &Init, rng: &mut Rng) -> Result<Vec<f32>> {

@@ -1,5 +1,5 @@
 //! Shared test helpers: one GPU per test binary, random data, and the op checker
-//! (GPU vs f64 reference, reference backward vs central finite differences).
+//! (each device vs the f64 reference, reference backward vs central finite differences).
 #![allow(dead_code)]
 
 use std::collections::HashMap;
@@ -7,7 +7,7 @@ use std::sync::{Arc, OnceLock};
 
 use marie::gpu::{AdapterChoice, Gpu};
 use marie::graph::reference::RefState;
-use marie::graph::{DType, GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
+use marie::graph::{DType, Device, Executor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
 use marie::rng::Rng;
 
 pub fn gpu() -> Arc<Gpu> {
@@ -23,6 +23,26 @@ pub fn gpu() -> Arc<Gpu> {
         Arc::new(g)
     })
     .clone()
+}
+
+/// The native CPU backend, one per test binary (`MARIE_THREADS` sets its pool, default every core).
+pub fn cpu() -> Device {
+    static CPU: OnceLock<Device> = OnceLock::new();
+    CPU.get_or_init(|| Device::cpu(None)).clone()
+}
+
+/// Every device the op suite runs on: the wgpu adapter (`MARIE_ADAPTER`, the software adapter in CI)
+/// and the native CPU backend, so an op cannot land on one backend only.
+pub fn devices() -> Vec<Device> {
+    vec![Device::Gpu(gpu()), cpu()]
+}
+
+pub fn device_tag(d: &Device) -> &'static str {
+    if d.is_cpu() {
+        "cpu"
+    } else {
+        "gpu"
+    }
 }
 
 /// A fresh seed per call site run, printed so a failure can be replayed with MARIE_TEST_SEED.
@@ -136,8 +156,8 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f64], tol: Tol) {
 }
 
 /// Builds `op(inputs)`, a loss `sum(op * W)` with random W, and checks:
-/// 1. GPU forward equals the f64 reference within `tol`;
-/// 2. GPU gradients equal the reference gradients within `grad_tol`;
+/// 1. each device's forward (GPU and CPU) equals the f64 reference within `tol`;
+/// 2. its gradients equal the reference gradients within `grad_tol`;
 /// 3. the reference gradients equal central finite differences of the reference loss.
 pub fn check_op(
     name: &str,
@@ -188,36 +208,38 @@ pub fn check_op(
     wanted.extend(&grads);
     let ref_out = RefExecutor::run(&g, &mut state, &inputs, &wanted).unwrap();
 
-    // GPU.
-    let gpu = gpu();
-    let exe = GpuExecutor::compile(&gpu, &g, &store, &wanted)
-        .unwrap_or_else(|e| panic!("{name}: compile failed: {e}"));
-    for (i, (v, s)) in values.iter().zip(specs).enumerate() {
-        if matches!(s.gen, Gen::Index(_)) {
-            exe.set_input_u32(
-                &format!("in{i}"),
-                &v.data.iter().map(|&x| x as u32).collect::<Vec<_>>(),
-            )
-            .unwrap();
-        } else {
-            exe.set_input_f32(&format!("in{i}"), &v.to_f32()).unwrap();
+    // Every device: the GPU (software adapter in CI) and the native CPU backend, each against the reference.
+    for device in devices() {
+        let exe = Executor::compile(&device, &g, &store, &wanted)
+            .unwrap_or_else(|e| panic!("{name}: compile failed: {e}"));
+        for (i, (v, s)) in values.iter().zip(specs).enumerate() {
+            if matches!(s.gen, Gen::Index(_)) {
+                exe.set_input_u32(
+                    &format!("in{i}"),
+                    &v.data.iter().map(|&x| x as u32).collect::<Vec<_>>(),
+                )
+                .unwrap();
+            } else {
+                exe.set_input_f32(&format!("in{i}"), &v.to_f32()).unwrap();
+            }
         }
-    }
-    exe.run().unwrap();
-    let gpu_out = exe.read(&wanted).unwrap();
-    assert_close(
-        &format!("{name} forward"),
-        &gpu_out[0],
-        &ref_out[0].data,
-        tol,
-    );
-    for (k, _) in grads.iter().enumerate() {
+        exe.run().unwrap();
+        let out = exe.read(&wanted).unwrap();
+        let on = device_tag(&device);
         assert_close(
-            &format!("{name} grad {k}"),
-            &gpu_out[2 + k],
-            &ref_out[2 + k].data,
-            grad_tol,
+            &format!("{name} forward ({on})"),
+            &out[0],
+            &ref_out[0].data,
+            tol,
         );
+        for (k, _) in grads.iter().enumerate() {
+            assert_close(
+                &format!("{name} grad {k} ({on})"),
+                &out[2 + k],
+                &ref_out[2 + k].data,
+                grad_tol,
+            );
+        }
     }
 
     // Finite differences of the reference, on a sample of elements of each differentiable input.

@@ -1,0 +1,166 @@
+//! One interface over the backends: a `Device` (a wgpu GPU, or the native CPU backend) and an
+//! `Executor` compiled for it. World model, imagination, agent, trainer, benches and CLI use these and
+//! never name a backend. (The f64 `RefExecutor` is the third way to run a graph; tests compare both
+//! devices against it.)
+
+use std::sync::Arc;
+
+use super::exec::GpuExecutor;
+use super::exec_cpu::CpuExecutor;
+use super::graph::{Graph, Tensor};
+use super::params::ParamStore;
+use super::Result;
+use crate::cpu::Cpu;
+use crate::gpu::{AdapterChoice, Gpu, GpuError};
+
+#[derive(Clone)]
+pub enum Device {
+    Gpu(Arc<Gpu>),
+    Cpu(Arc<Cpu>),
+}
+
+impl Device {
+    /// Opens what `choice` names: `cpu` is the native CPU backend; `auto` takes a hardware GPU when
+    /// there is one, else the CPU backend; the others are wgpu adapters.
+    pub fn open(choice: &AdapterChoice) -> Result<Device, GpuError> {
+        match choice {
+            AdapterChoice::Cpu => Ok(Device::Cpu(Arc::new(Cpu::new(None)))),
+            AdapterChoice::Auto => match Gpu::new(&AdapterChoice::Hardware) {
+                Ok(gpu) => Ok(Device::Gpu(Arc::new(gpu))),
+                Err(_) => Ok(Device::Cpu(Arc::new(Cpu::new(None)))),
+            },
+            other => Ok(Device::Gpu(Arc::new(Gpu::new(other)?))),
+        }
+    }
+
+    pub fn cpu(threads: Option<usize>) -> Device {
+        Device::Cpu(Arc::new(Cpu::new(threads)))
+    }
+
+    pub fn describe(&self) -> String {
+        match self {
+            Device::Gpu(g) => g.describe(),
+            Device::Cpu(c) => c.describe(),
+        }
+    }
+
+    /// Waits for submitted work (the CPU runs synchronously).
+    pub fn wait(&self) -> Result<(), GpuError> {
+        match self {
+            Device::Gpu(g) => g.wait(),
+            Device::Cpu(_) => Ok(()),
+        }
+    }
+
+    /// The largest single buffer a kernel may bind (imagination sizes its stream chunks by it).
+    pub fn max_binding_bytes(&self) -> u64 {
+        match self {
+            Device::Gpu(g) => g.profile.max_storage_binding,
+            Device::Cpu(_) => u64::MAX / 4,
+        }
+    }
+
+    pub fn as_gpu(&self) -> Option<&Arc<Gpu>> {
+        match self {
+            Device::Gpu(g) => Some(g),
+            Device::Cpu(_) => None,
+        }
+    }
+
+    pub fn is_cpu(&self) -> bool {
+        matches!(self, Device::Cpu(_))
+    }
+}
+
+impl From<Arc<Gpu>> for Device {
+    fn from(g: Arc<Gpu>) -> Device {
+        Device::Gpu(g)
+    }
+}
+
+impl From<&Arc<Gpu>> for Device {
+    fn from(g: &Arc<Gpu>) -> Device {
+        Device::Gpu(g.clone())
+    }
+}
+
+impl From<&Device> for Device {
+    fn from(d: &Device) -> Device {
+        d.clone()
+    }
+}
+
+/// A graph compiled for a device: inputs set by name, `run`, outputs read back.
+pub enum Executor {
+    Gpu(GpuExecutor),
+    Cpu(CpuExecutor),
+}
+
+macro_rules! both {
+    ($self:ident, $e:ident => $body:expr) => {
+        match $self {
+            Executor::Gpu($e) => $body,
+            Executor::Cpu($e) => $body,
+        }
+    };
+}
+
+impl Executor {
+    /// Compiles the nodes needed for `outputs` (and every side-effecting node); `store` must be
+    /// attached to `device`.
+    pub fn compile(
+        device: &Device,
+        graph: &Graph,
+        store: &ParamStore,
+        outputs: &[Tensor],
+    ) -> Result<Executor> {
+        Ok(match device {
+            Device::Gpu(g) => Executor::Gpu(GpuExecutor::compile(g, graph, store, outputs)?),
+            Device::Cpu(c) => Executor::Cpu(CpuExecutor::compile(c, graph, store, outputs)?),
+        })
+    }
+
+    pub fn set_input_f32(&self, name: &str, data: &[f32]) -> Result<()> {
+        both!(self, e => e.set_input_f32(name, data))
+    }
+    pub fn set_input_u32(&self, name: &str, data: &[u32]) -> Result<()> {
+        both!(self, e => e.set_input_u32(name, data))
+    }
+    /// Runs the graph once (the GPU submits and returns; reads wait).
+    pub fn run(&self) -> Result<()> {
+        both!(self, e => e.run())
+    }
+    pub fn read(&self, ts: &[Tensor]) -> Result<Vec<Vec<f32>>> {
+        both!(self, e => e.read(ts))
+    }
+    pub fn read_words(&self, ts: &[Tensor]) -> Result<Vec<Vec<u32>>> {
+        both!(self, e => e.read_words(ts))
+    }
+    pub fn read_one(&self, t: Tensor) -> Result<Vec<f32>> {
+        Ok(self.read(&[t])?.remove(0))
+    }
+    /// GPU dispatches, or CPU kernel calls, per run.
+    pub fn dispatch_count(&self) -> usize {
+        both!(self, e => e.dispatch_count())
+    }
+    pub fn intermediate_bytes(&self) -> u64 {
+        both!(self, e => e.intermediate_bytes())
+    }
+    pub fn outputs(&self) -> &[Tensor] {
+        both!(self, e => e.outputs())
+    }
+    /// Each kernel run alone: (label, ms).
+    pub fn profile(&self) -> Result<Vec<(String, f64)>> {
+        both!(self, e => e.profile())
+    }
+    pub fn step_labels(&self) -> Vec<String> {
+        both!(self, e => e.step_labels())
+    }
+    /// Nodes that ran through the f64 reference (CPU ops without a native kernel); empty on a GPU.
+    pub fn fallback_ops(&self) -> Vec<String> {
+        match self {
+            Executor::Gpu(_) => vec![],
+            Executor::Cpu(e) => e.fallback_ops().to_vec(),
+        }
+    }
+}
