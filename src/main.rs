@@ -2,22 +2,25 @@
 
 mod cli;
 
-use std::sync::Arc;
-
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use marie::gpu::{AdapterChoice, Gpu};
+use marie::gpu::AdapterChoice;
+use marie::graph::Device;
 
 #[derive(Parser, Debug)]
 #[command(
     name = "marie-gpu",
     version,
-    about = "MARIE multi-agent world model on wgpu compute shaders"
+    about = "MARIE multi-agent world model on wgpu compute shaders, or the native CPU backend"
 )]
 struct Cli {
-    /// auto | hardware | software | <adapter name substring>
+    /// auto (a hardware GPU, else the native CPU backend) | cpu (the native CPU backend) | hardware |
+    /// software (wgpu's software adapter, lavapipe) | <adapter name substring>
     #[arg(long, global = true, env = "MARIE_ADAPTER", default_value = "auto")]
     adapter: String,
+    /// Threads of the CPU backend (default: every core)
+    #[arg(long, global = true, env = "MARIE_THREADS")]
+    threads: Option<usize>,
     #[command(subcommand)]
     command: Command,
 }
@@ -42,23 +45,31 @@ enum Command {
     Plot(cli::plot::PlotArgs),
 }
 
-fn open_gpu(choice: &AdapterChoice) -> Result<Arc<Gpu>> {
-    let gpu = Gpu::new(choice).context("opening a GPU adapter")?;
-    eprintln!("adapter: {}", gpu.describe());
-    Ok(Arc::new(gpu))
+fn open_device(choice: &AdapterChoice, threads: Option<usize>) -> Result<Device> {
+    let device = match (choice, threads) {
+        (AdapterChoice::Cpu, Some(n)) => Device::cpu(Some(n)),
+        _ => Device::open(choice).context("opening a device")?,
+    };
+    let device = match (device, threads) {
+        (Device::Cpu(_), Some(n)) => Device::cpu(Some(n)),
+        (d, _) => d,
+    };
+    eprintln!("adapter: {}", device.describe());
+    Ok(device)
 }
 
 fn run(cli: &Cli) -> Result<()> {
     let choice: AdapterChoice = cli.adapter.parse().unwrap();
+    let open = || open_device(&choice, cli.threads);
     match &cli.command {
-        Command::Info(a) => cli::info::run(a, &choice),
-        Command::Bench(a) => cli::bench::run(a, &open_gpu(&choice)?),
-        Command::Demo(a) => cli::demo::run(a, &open_gpu(&choice)?),
+        Command::Info(a) => cli::info::run(a, &choice, cli.threads),
+        Command::Bench(a) => cli::bench::run(a, &open()?),
+        Command::Demo(a) => cli::demo::run(a, &open()?),
         Command::Env(a) => cli::env::run(a),
-        Command::Render(a) => cli::env::run_render(a, || open_gpu(&choice)),
+        Command::Render(a) => cli::env::run_render(a, open),
         Command::Plot(a) => cli::plot::run(a),
-        Command::Train(a) => cli::train::run(a, &open_gpu(&choice)?),
-        Command::Eval(a) => cli::train::run_eval(a, &open_gpu(&choice)?),
+        Command::Train(a) => cli::train::run(a, &open()?),
+        Command::Eval(a) => cli::train::run_eval(a, &open()?),
     }
 }
 

@@ -307,6 +307,7 @@ fn ppo_moves_the_gaussian_mean_to_the_rewarded_action() {
     let actor = Actor::new(&mut store, &mut rng, &d).unwrap();
     let critic = Critic::new(&mut store, &mut rng, &d).unwrap();
     let gpu = gpu();
+    let dev = marie::graph::Device::Gpu(gpu.clone());
     let samples = 64;
     let cfg = PpoConfig {
         epochs: 4,
@@ -316,9 +317,9 @@ fn ppo_moves_the_gaussian_mean_to_the_rewarded_action() {
         ..Default::default()
     };
     store.attach(&gpu).unwrap();
-    let act = ActGraph::build(&gpu, &store, &actor, &critic, &d, samples).unwrap();
+    let act = ActGraph::build(&dev, &store, &actor, &critic, &d, samples).unwrap();
     let ppo = PpoStep::build(
-        &gpu,
+        &dev,
         &mut store,
         &actor,
         &critic,
@@ -406,6 +407,7 @@ fn imagination_samples_the_gaussian_on_the_gpu() {
     use marie::world_model::imagine::{Imagination, ImagineShape};
     use marie::world_model::{Dynamics, ObsTokenizer};
     let gpu = gpu();
+    let dev = marie::graph::Device::Gpu(gpu.clone());
     let sets = ["actor.policy=gaussian", "world_model.predict_avail=false"].map(String::from);
     let cfg = TrainConfig::load("small/tiny", &sets).unwrap();
     let (n, od, dims, bins) = (2usize, 5usize, 3usize, 256usize);
@@ -446,7 +448,7 @@ fn imagination_samples_the_gaussian_on_the_gpu() {
         max_chunk_streams: 0,
     };
     let im =
-        Imagination::build(&gpu, &mut store, &tok, &dynm, &actor, &critic, &ad, shape).unwrap();
+        Imagination::build(&dev, &mut store, &tok, &dynm, &actor, &critic, &ad, shape).unwrap();
     // Fresh noise per test run (the rollout's seed counter starts at 0).
     let seed_id = store.id("imag.seed").unwrap();
     store.set_words(seed_id, &[rng.next_u32()]).unwrap();
@@ -464,7 +466,7 @@ fn imagination_samples_the_gaussian_on_the_gpu() {
     let logp = store.read_f32(im.arrays.logp).unwrap();
     // H - 1 imagined transitions per stream.
     let rows = (horizon - 1) * streams;
-    let act = ActGraph::build(&gpu, &store, &actor, &critic, &ad, rows).unwrap();
+    let act = ActGraph::build(&dev, &store, &actor, &critic, &ad, rows).unwrap();
     let avail = vec![1f32; rows * n * bins];
     let (head, _) = act.run(&obs, &avail).unwrap();
     let hv = HeadValues::new(ad.policy, &head);

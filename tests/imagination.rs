@@ -25,6 +25,7 @@ fn imagine(
     sets: &[String],
 ) -> (usize, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
     let gpu = common::gpu();
+    let dev = marie::graph::Device::Gpu(gpu.clone());
     let cfg = TrainConfig::load("small/tiny", sets).unwrap();
     let spec = make_env(&cfg.env.name).unwrap().spec().clone();
     let (wmd, ad) = dims_from_config(&cfg, &spec).unwrap();
@@ -43,7 +44,7 @@ fn imagine(
         max_chunk_streams,
     };
     let im =
-        Imagination::build(&gpu, &mut store, &tok, &dynm, &actor, &critic, &ad, shape).unwrap();
+        Imagination::build(&dev, &mut store, &tok, &dynm, &actor, &critic, &ad, shape).unwrap();
     let (n, f, od, a) = (spec.n_agents, ad.frame_stack, spec.obs_dim, spec.n_actions);
     let arr = &im.arrays;
     // H - 1 transitions per stream, H values (the last bootstraps the returns).

@@ -34,6 +34,7 @@ fn bandit(dims: usize, layer_norm: bool, huber_delta: Option<f32>) {
     let actor = Actor::new(&mut store, &mut rng, &d).unwrap();
     let critic = Critic::new(&mut store, &mut rng, &d).unwrap();
     let gpu = gpu();
+    let dev = marie::graph::Device::Gpu(gpu.clone());
     let samples = 64;
     let cfg = PpoConfig {
         epochs: 4,
@@ -45,7 +46,7 @@ fn bandit(dims: usize, layer_norm: bool, huber_delta: Option<f32>) {
     };
     let mut ppo = None;
     store.attach(&gpu).unwrap();
-    let act = ActGraph::build(&gpu, &store, &actor, &critic, &d, samples).unwrap();
+    let act = ActGraph::build(&dev, &store, &actor, &critic, &d, samples).unwrap();
     let mut first_acc = None;
     let mut acc = 0.0;
     for it in 0..60 {
@@ -76,7 +77,7 @@ fn bandit(dims: usize, layer_norm: bool, huber_delta: Option<f32>) {
         if ppo.is_none() {
             ppo = Some(
                 PpoStep::build(
-                    &gpu,
+                    &dev,
                     &mut store,
                     &actor,
                     &critic,

@@ -180,10 +180,11 @@ fn gpu_random_streams_start_from_the_run_seed() {
     use marie::train::marie::Trainer;
     use marie::train::TrainConfig;
     let gpu = common::gpu();
+    let dev = marie::graph::Device::Gpu(gpu.clone());
     let root = std::env::temp_dir().join(format!("marie-gpu-seeds-{}", std::process::id()));
     let counters = |seed: u64, tag: &str| -> Vec<u32> {
         let cfg = TrainConfig::load("small/tiny", &[format!("env.seed={seed}")]).unwrap();
-        let t = Trainer::new(gpu.clone(), cfg, &root.join(tag), false).unwrap();
+        let t = Trainer::new(dev.clone(), cfg, &root.join(tag), false).unwrap();
         ["imag.seed", "wm.dropout_seed"]
             .iter()
             .map(|n| t.store.host_words(t.store.id(n).expect(n))[0])

@@ -263,6 +263,7 @@ fn ppo_critic_learns_offset_returns_through_value_norm() {
     let actor = Actor::new(&mut store, &mut rng, &d).unwrap();
     let critic = Critic::new(&mut store, &mut rng, &d).unwrap();
     let gpu = gpu();
+    let dev = marie::graph::Device::Gpu(gpu.clone());
     store.attach(&gpu).unwrap();
     let samples = 64;
     // The MaMuJoCo critic: value norm and Huber 10 on the normalized targets.
@@ -275,7 +276,7 @@ fn ppo_critic_learns_offset_returns_through_value_norm() {
         ..Default::default()
     };
     let ppo = PpoStep::build(
-        &gpu,
+        &dev,
         &mut store,
         &actor,
         &critic,

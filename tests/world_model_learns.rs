@@ -77,6 +77,7 @@ fn tokenizer_and_world_model_losses_fall_on_recorded_3m_data() {
     let tok = Tokenizer::new(&mut store, &mut rng, &d).unwrap();
     let dynm = Dynamics::new(&mut store, &mut rng, &d).unwrap();
     let gpu = gpu();
+    let dev = marie::graph::Device::Gpu(gpu.clone());
     store.attach(&gpu).unwrap();
     let all_obs: Vec<&[f32]> = eps
         .iter()
@@ -84,7 +85,7 @@ fn tokenizer_and_world_model_losses_fall_on_recorded_3m_data() {
         .collect();
     let rows = 96;
     let ts = TokenizerStep::build(
-        &gpu,
+        &dev,
         &mut store,
         &tok,
         rows,
@@ -129,7 +130,7 @@ fn tokenizer_and_world_model_losses_fall_on_recorded_3m_data() {
     let l = shape.steps;
     let otok = marie::world_model::ObsTokenizer::Vq(tok.clone());
     let wm = WorldModelStep::build(
-        &gpu,
+        &dev,
         &mut store,
         &otok,
         &dynm,

@@ -2,19 +2,17 @@
 //! outputs (categorical logits, or Gaussian means and stds) read back once per step, actions sampled on the
 //! host from the same distribution the GPU samples in imagination.
 
-use std::sync::Arc;
-
 use super::{Actor, AgentDims, Critic, PolicyKind};
-use crate::gpu::Gpu;
+
 use crate::graph::ops::sample::{token_to_unit, unit_to_token};
 use crate::graph::params::ParamStore;
-use crate::graph::{GpuExecutor, Graph, Result, Tensor};
+use crate::graph::{Device, Executor, Graph, Result, Tensor};
 use crate::rng::Rng;
 
 /// Actor head outputs and critic values for `envs` environments at once. Inputs `obs [envs, N, in]`,
 /// `avail [envs, N, A]`; head: logits `[envs, N, D, A]`, or Gaussian means `[envs, N, D]` and stds `[D]`.
 pub struct ActGraph {
-    pub exe: GpuExecutor,
+    pub exe: Executor,
     pub head: Vec<Tensor>,
     pub values: Tensor,
     pub envs: usize,
@@ -22,7 +20,7 @@ pub struct ActGraph {
 
 impl ActGraph {
     pub fn build(
-        gpu: &Arc<Gpu>,
+        device: &Device,
         store: &ParamStore,
         actor: &Actor,
         critic: &Critic,
@@ -36,7 +34,7 @@ impl ActGraph {
         let values = critic.values(&mut g, store, obs)?;
         let mut outs = head.clone();
         outs.push(values);
-        let exe = GpuExecutor::compile(gpu, &g, store, &outs)?;
+        let exe = Executor::compile(device, &g, store, &outs)?;
         Ok(ActGraph {
             exe,
             head,

@@ -5,14 +5,12 @@
 //! normalisation (`PpoConfig::value_norm`, MAPPO's `ValueNorm`) the critic regresses normalized targets and
 //! its outputs are denormalized (`ValueNorm::denormalize`) wherever they feed returns and advantages.
 
-use std::sync::Arc;
-
 use super::{Actor, AgentDims, Critic};
-use crate::gpu::Gpu;
+
 use crate::graph::ops::optim::AdamWConfig;
 use crate::graph::ops::ppo::{VALUE_NORM_BETA, VALUE_NORM_STATE_LEN};
 use crate::graph::params::{ParamId, ParamStore};
-use crate::graph::{DType, GpuExecutor, Graph, Meta, Result, Tensor};
+use crate::graph::{DType, Device, Executor, Graph, Meta, Result, Tensor};
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PpoConfig {
@@ -205,7 +203,7 @@ pub enum PpoSource {
 /// summed over its D tokens), `advantages`, `returns [samples, N]`; per run `perm u32 [minibatch]` picks
 /// the rows.
 pub struct PpoStep {
-    pub exe: GpuExecutor,
+    pub exe: Executor,
     pub stats: Vec<Tensor>,
     pub samples: usize,
     pub minibatch: usize,
@@ -216,7 +214,7 @@ pub struct PpoStep {
 impl PpoStep {
     #[allow(clippy::too_many_arguments)]
     pub fn build(
-        gpu: &Arc<Gpu>,
+        device: &Device,
         store: &mut ParamStore,
         actor: &Actor,
         critic: &Critic,
@@ -322,7 +320,7 @@ impl PpoStep {
         g.adamw(store, "actor_opt", &ap, &ag, &opt)?;
         g.adamw(store, "critic_opt", &cp, &cg, &opt)?;
         let stats = g.concat(&[pstats, vstats], 0)?;
-        let exe = GpuExecutor::compile(gpu, &g, store, &[stats])?;
+        let exe = Executor::compile(device, &g, store, &[stats])?;
         Ok(PpoStep {
             exe,
             stats: vec![stats],

@@ -1,11 +1,9 @@
 //! Launch overhead: dispatches per second for a graph of many small ops, and one MLP training step.
 
-use std::sync::Arc;
 use std::time::Instant;
 
-use crate::gpu::Gpu;
 use crate::graph::ops::optim::AdamWConfig;
-use crate::graph::{GpuExecutor, Graph, ParamStore, Result};
+use crate::graph::{Device, Executor, Graph, ParamStore, Result};
 use crate::nn::{Activation, LinearInit, Mlp};
 use crate::rng::Rng;
 
@@ -27,20 +25,20 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Times `run` + wait, median of `reps` after one warm-up.
-pub fn time_runs(gpu: &Gpu, exe: &GpuExecutor, reps: usize) -> Result<f64> {
+pub fn time_runs(device: &Device, exe: &Executor, reps: usize) -> Result<f64> {
     exe.run()?;
-    gpu.wait()?;
+    device.wait()?;
     let mut ts = Vec::with_capacity(reps);
     for _ in 0..reps {
         let t = Instant::now();
         exe.run()?;
-        gpu.wait()?;
+        device.wait()?;
         ts.push(t.elapsed().as_secs_f64() * 1e3);
     }
     Ok(median(ts))
 }
 
-pub fn run(gpu: &Arc<Gpu>, small_ops: usize, reps: usize) -> Result<OverheadReport> {
+pub fn run(device: &Device, small_ops: usize, reps: usize) -> Result<OverheadReport> {
     // A chain of tiny elementwise ops: each one is a dispatch on 256 floats.
     let mut g = Graph::new();
     let x = g.input_f32("x", &[256])?;
@@ -53,9 +51,9 @@ pub fn run(gpu: &Arc<Gpu>, small_ops: usize, reps: usize) -> Result<OverheadRepo
         };
     }
     let store = ParamStore::new();
-    let exe = GpuExecutor::compile(gpu, &g, &store, &[y])?;
+    let exe = Executor::compile(device, &g, &store, &[y])?;
     exe.set_input_f32("x", &vec![1.0; 256])?;
-    let run_ms = time_runs(gpu, &exe, reps)?;
+    let run_ms = time_runs(device, &exe, reps)?;
 
     // One MLP training step (forward, backward, clip, AdamW) at a batch of 256.
     let batch = 256;
@@ -86,8 +84,8 @@ pub fn run(gpu: &Arc<Gpu>, small_ops: usize, reps: usize) -> Result<OverheadRepo
             ..Default::default()
         },
     )?;
-    store.attach(gpu)?;
-    let mexe = GpuExecutor::compile(gpu, &g, &store, &[loss])?;
+    store.attach(device)?;
+    let mexe = Executor::compile(device, &g, &store, &[loss])?;
     mexe.set_input_f32(
         "x",
         &(0..batch * 64)
@@ -100,7 +98,7 @@ pub fn run(gpu: &Arc<Gpu>, small_ops: usize, reps: usize) -> Result<OverheadRepo
             .map(|_| rng.normal() as f32)
             .collect::<Vec<_>>(),
     )?;
-    let mlp_step_ms = time_runs(gpu, &mexe, reps)?;
+    let mlp_step_ms = time_runs(device, &mexe, reps)?;
     if std::env::var("MARIE_PROFILE").is_ok() {
         for (label, ms) in mexe.profile()? {
             eprintln!("{ms:9.3} ms  {label}");
@@ -108,7 +106,7 @@ pub fn run(gpu: &Arc<Gpu>, small_ops: usize, reps: usize) -> Result<OverheadRepo
     }
 
     Ok(OverheadReport {
-        adapter: gpu.describe(),
+        adapter: device.describe(),
         small_ops,
         dispatches: exe.dispatch_count(),
         run_ms,

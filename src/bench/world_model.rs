@@ -1,14 +1,13 @@
 //! World-model benchmark: one training step (time, tokens per second, memory) and imagination
 //! (agent-steps per second, dispatches per generated token) at a config's sizes.
 
-use std::sync::Arc;
 use std::time::Instant;
 
 use crate::agent::{Actor, Critic};
 use crate::env::registry::make_env;
-use crate::gpu::Gpu;
+
 use crate::graph::ops::optim::AdamWConfig;
-use crate::graph::ParamStore;
+use crate::graph::{Device, ParamStore};
 use crate::rng::Rng;
 use crate::train::marie::{dims_from_config, TrainError};
 use crate::train::TrainConfig;
@@ -70,7 +69,7 @@ pub struct WorldModelBench {
 }
 
 pub fn run(
-    gpu: &Arc<Gpu>,
+    device: &Device,
     config: &str,
     opts: &WorldModelBench,
 ) -> Result<WorldModelReport, TrainError> {
@@ -95,7 +94,7 @@ pub fn run(
     let dynm = Dynamics::new(&mut store, &mut rng, &wmd)?;
     let actor = Actor::new(&mut store, &mut rng, &ad)?;
     let critic = Critic::new(&mut store, &mut rng, &ad)?;
-    store.attach(gpu)?;
+    store.attach(device)?;
     let (n, l, b) = (
         spec.n_agents,
         cfg.world_model.context_steps,
@@ -112,7 +111,7 @@ pub fn run(
             steps: l,
         };
         let ws = WorldModelStep::build(
-            gpu,
+            device,
             &mut store,
             &tok,
             &dynm,
@@ -146,7 +145,7 @@ pub fn run(
             "segments",
             &token_segments(&vec![0; b * l], b, wmd.sequences(), l, wmd.step_tokens()),
         )?;
-        let step_ms = crate::bench::overhead::time_runs(gpu, x, reps)?;
+        let step_ms = crate::bench::overhead::time_runs(device, x, reps)?;
         if std::env::var("MARIE_PROFILE").is_ok() {
             // Per-dispatch times (each alone, own submit): where a step spends its time.
             let mut prof = x.profile()?;
@@ -198,9 +197,11 @@ pub fn run(
     let mut fused = dynm;
     fused.fused_decode = true;
     let paths = [
-        Imagination::build(gpu, &mut store, &tok, &fused, &actor, &critic, &ad, ishape)?,
         Imagination::build(
-            gpu, &mut store, &tok, &unfused, &actor, &critic, &ad, ishape,
+            device, &mut store, &tok, &fused, &actor, &critic, &ad, ishape,
+        )?,
+        Imagination::build(
+            device, &mut store, &tok, &unfused, &actor, &critic, &ad, ishape,
         )?,
     ];
     let f = ad.frame_stack;
@@ -216,7 +217,7 @@ pub fn run(
         for (im, ts) in paths.iter().zip(&mut times) {
             let t = Instant::now();
             im.rollout(&frames, &fv, &av)?;
-            gpu.wait().map_err(crate::graph::GraphError::from)?;
+            device.wait().map_err(crate::graph::GraphError::from)?;
             if rep > 0 {
                 ts.push(t.elapsed().as_secs_f64() * 1e3);
             }
@@ -245,7 +246,7 @@ pub fn run(
         .unwrap_or(&imagination[0]);
     Ok(WorldModelReport {
         config: config.into(),
-        adapter: gpu.describe(),
+        adapter: device.describe(),
         batch: b,
         agents: n,
         steps: l,

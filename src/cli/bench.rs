@@ -3,7 +3,9 @@
 use std::sync::Arc;
 
 use anyhow::Result;
+use marie::cpu::Cpu;
 use marie::gpu::Gpu;
+use marie::graph::Device;
 
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
@@ -77,7 +79,7 @@ pub struct KernelsArgs {
     pub markdown: bool,
 }
 
-pub fn run(args: &BenchArgs, gpu: &Arc<Gpu>) -> Result<()> {
+pub fn run(args: &BenchArgs, device: &Device) -> Result<()> {
     match &args.what {
         BenchWhat::WorldModel {
             configs,
@@ -97,7 +99,7 @@ pub fn run(args: &BenchArgs, gpu: &Arc<Gpu>) -> Result<()> {
             };
             let mut rows = vec![];
             for c in configs {
-                let r = marie::bench::world_model::run(gpu, c, &opts)?;
+                let r = marie::bench::world_model::run(device, c, &opts)?;
                 if let Some(t) = &r.train {
                     println!(
                         "{}: train step {:.1} ms for B={} x N={} x L={} ({} tokens) -> {:.0} tokens/s, {} dispatches, {:.1} MiB pooled + {:.1} MiB params/state",
@@ -117,7 +119,7 @@ pub fn run(args: &BenchArgs, gpu: &Arc<Gpu>) -> Result<()> {
             }
         }
         BenchWhat::Overhead { ops, reps, json } => {
-            let r = marie::bench::overhead::run(gpu, *ops, *reps)?;
+            let r = marie::bench::overhead::run(device, *ops, *reps)?;
             println!(
                 "graph of {} small ops: {} dispatches in {:.2} ms -> {:.0} dispatches/s",
                 r.small_ops, r.dispatches, r.run_ms, r.dispatches_per_second
@@ -130,9 +132,16 @@ pub fn run(args: &BenchArgs, gpu: &Arc<Gpu>) -> Result<()> {
                 std::fs::write(p, serde_json::to_string_pretty(&r)?)?;
             }
         }
-        BenchWhat::Kernels(k) => kernels(k, gpu)?,
+        BenchWhat::Kernels(k) => match device {
+            Device::Gpu(gpu) => kernels(k, gpu)?,
+            Device::Cpu(cpu) => cpu_kernels(k, cpu)?,
+        },
     }
     Ok(())
+}
+
+fn cpu_kernels(_k: &KernelsArgs, _cpu: &Arc<Cpu>) -> Result<()> {
+    anyhow::bail!("bench kernels on the CPU backend: TODO(lead, this session)")
 }
 
 fn kernels(k: &KernelsArgs, gpu: &Arc<Gpu>) -> Result<()> {

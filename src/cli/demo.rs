@@ -1,12 +1,11 @@
 //! `marie-gpu demo`: a 2-hidden-layer MLP fits a random teacher network; every step is one graph run.
 
-use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Result;
-use marie::gpu::Gpu;
 use marie::graph::ops::optim::AdamWConfig;
-use marie::graph::{GpuExecutor, Graph, ParamStore};
+use marie::graph::Device;
+use marie::graph::{Executor, Graph, ParamStore};
 use marie::nn::{Activation, LinearInit, Mlp};
 use marie::rng::Rng;
 
@@ -18,7 +17,7 @@ pub struct DemoArgs {
     pub seed: u64,
 }
 
-pub fn run(args: &DemoArgs, gpu: &Arc<Gpu>) -> Result<()> {
+pub fn run(args: &DemoArgs, device: &Device) -> Result<()> {
     let (n, d) = (256, 8);
     let mut rng = Rng::new(args.seed);
     let mut store = ParamStore::new();
@@ -52,8 +51,8 @@ pub fn run(args: &DemoArgs, gpu: &Arc<Gpu>) -> Result<()> {
         ..Default::default()
     };
     let opt = g.adamw(&mut store, "opt", &params, &grads, &cfg)?;
-    store.attach(gpu)?;
-    let exe = GpuExecutor::compile(gpu, &g, &store, &[loss, opt.grad_norm])?;
+    store.attach(device)?;
+    let exe = Executor::compile(device, &g, &store, &[loss, opt.grad_norm])?;
     exe.set_input_f32(
         "x",
         &(0..n * d)

@@ -121,11 +121,11 @@ pub struct RenderArgs {
 
 pub fn run_render(
     args: &RenderArgs,
-    gpu: impl FnOnce() -> anyhow::Result<std::sync::Arc<marie::gpu::Gpu>>,
+    device: impl FnOnce() -> anyhow::Result<marie::graph::Device>,
 ) -> anyhow::Result<()> {
     let (mut actor, map) = match &args.checkpoint {
         Some(dir) => {
-            let t = marie::train::marie::Trainer::load(gpu()?, dir)?;
+            let t = marie::train::marie::Trainer::load(device()?, dir)?;
             let map = t.cfg.env.name.clone();
             let map = map.strip_prefix("smac:").unwrap_or(&map).to_string();
             (

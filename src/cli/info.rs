@@ -1,7 +1,10 @@
-//! `marie-gpu info`: every adapter wgpu sees, with the limits and features that matter for compute.
+//! `marie-gpu info`: the native CPU backend (threads, SIMD features) and every adapter wgpu sees, with
+//! the limits and features that matter for compute.
 
 use anyhow::Result;
-use marie::gpu::{describe, enumerate_adapters, is_software, AdapterChoice, Gpu};
+use marie::cpu::Cpu;
+use marie::gpu::{describe, enumerate_adapters, is_software, AdapterChoice};
+use marie::graph::Device;
 
 #[derive(clap::Args, Debug)]
 pub struct InfoArgs {
@@ -58,7 +61,7 @@ fn model_info(args: &InfoArgs, config: &str) -> Result<()> {
     Ok(())
 }
 
-pub fn run(args: &InfoArgs, choice: &AdapterChoice) -> Result<()> {
+pub fn run(args: &InfoArgs, choice: &AdapterChoice, threads: Option<usize>) -> Result<()> {
     if let Some(config) = &args.model {
         return model_info(args, config);
     }
@@ -92,23 +95,37 @@ pub fn run(args: &InfoArgs, choice: &AdapterChoice) -> Result<()> {
             },
         }));
     }
-    // The adapter `--adapter` picks; an error here (e.g. no match) makes the command fail.
-    let gpu = Gpu::new(choice)?;
+    let cpu = Cpu::new(threads);
+    let cpu_json = serde_json::json!({
+        "name": "cpu",
+        "threads": cpu.threads(),
+        "arch": std::env::consts::ARCH,
+        "simd": Cpu::simd_features(),
+    });
+    // What `--adapter` picks; an error here (e.g. no match) makes the command fail.
+    let selected = match (choice, threads) {
+        (AdapterChoice::Cpu, _) => cpu.describe(),
+        _ => match Device::open(choice)? {
+            Device::Cpu(_) => cpu.describe(),
+            d => d.describe(),
+        },
+    };
     if args.json {
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &serde_json::json!({ "selected": gpu.describe(), "adapters": list })
+                &serde_json::json!({ "selected": selected, "cpu": cpu_json, "adapters": list })
             )?
         );
         return Ok(());
     }
-    println!("{} adapter(s):", adapters.len());
+    println!("native CPU backend (--adapter cpu): {}", cpu.describe());
+    println!("{} wgpu adapter(s):", adapters.len());
     for (a, j) in adapters.iter().zip(&list) {
         println!("- {}", describe(&a.get_info()));
         println!("    limits:   {}", j["limits"]);
         println!("    features: {}", j["features"]);
     }
-    println!("selected: {}", gpu.describe());
+    println!("selected: {selected}");
     Ok(())
 }

@@ -1,10 +1,9 @@
 //! `marie-gpu train` and `marie-gpu eval`.
 
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use marie::gpu::Gpu;
+use marie::graph::Device;
 use marie::train::marie::Trainer;
 use marie::train::TrainConfig;
 
@@ -38,7 +37,7 @@ pub struct TrainArgs {
     pub stop_after: Option<u64>,
 }
 
-pub fn run(args: &TrainArgs, gpu: &Arc<Gpu>) -> Result<()> {
+pub fn run(args: &TrainArgs, device: &Device) -> Result<()> {
     let (cfg, out, resume) = if let Some(dir) = &args.resume {
         let text = std::fs::read_to_string(dir.join("config.toml"))
             .with_context(|| format!("reading {}/config.toml", dir.display()))?;
@@ -79,7 +78,7 @@ pub fn run(args: &TrainArgs, gpu: &Arc<Gpu>) -> Result<()> {
         out.display()
     );
     let t0 = std::time::Instant::now();
-    let mut trainer = Trainer::new(gpu.clone(), cfg, &out, resume)?;
+    let mut trainer = Trainer::new(device.clone(), cfg, &out, resume)?;
     let times = trainer.run(args.stop_after)?;
     let c = &trainer.counters;
     println!(
@@ -161,8 +160,8 @@ fn summary(v: &[f32]) -> String {
     format!("mean {mean:.4}  sd {sd:.4}  min {mn:.4}  max {mx:.4}")
 }
 
-pub fn run_eval(args: &EvalArgs, gpu: &Arc<Gpu>) -> Result<()> {
-    let mut t = Trainer::load(gpu.clone(), &args.checkpoint)?;
+pub fn run_eval(args: &EvalArgs, device: &Device) -> Result<()> {
+    let mut t = Trainer::load(device.clone(), &args.checkpoint)?;
     if args.imagination {
         t.imagine_once(marie::train::Sampling::Uniform)?;
         for name in [

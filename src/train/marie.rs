@@ -8,7 +8,6 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 
 use crate::agent::act::HeadValues;
@@ -16,11 +15,11 @@ use crate::agent::ppo::{episode_lambda_returns, PpoConfig, PpoSource, PpoStep, V
 use crate::agent::{Actor, AgentDims, Critic, PolicyKind};
 use crate::env::registry::{make_env_with, EnvOptions};
 use crate::env::{ActionSpace, EnvSpec, MultiAgentEnv};
-use crate::gpu::Gpu;
+
 use crate::graph::checkpoint;
 use crate::graph::ops::optim::AdamWConfig;
 use crate::graph::params::ParamStore;
-use crate::graph::{GpuExecutor, Graph, Meta, Tensor};
+use crate::graph::{Device, Executor, Graph, Meta, Tensor};
 use crate::rng::Rng;
 use crate::train::config::TrainConfig;
 use crate::train::logger::{names, EvalRecord, Logger, Progress, RunInfo};
@@ -223,14 +222,14 @@ fn ppo_config(cfg: &TrainConfig) -> PpoConfig {
 /// reconstructions, oldest first), `avail [N, A]` -> the head's outputs (masked logits `[N, D, A]`, or
 /// Gaussian means `[N, D]` and stds `[D]`: `ActionDist::head`) and the reconstruction.
 struct PolicyGraph {
-    exe: GpuExecutor,
+    exe: Executor,
     head: Vec<Tensor>,
     recon: Tensor,
 }
 
 impl PolicyGraph {
     fn build(
-        gpu: &Arc<Gpu>,
+        device: &Device,
         store: &ParamStore,
         tok: Option<&ObsTokenizer>,
         actor: &Actor,
@@ -257,7 +256,7 @@ impl PolicyGraph {
         let head = actor.dist(&mut g, store, stack, avail)?.head();
         let mut outs = head.clone();
         outs.push(recon);
-        let exe = GpuExecutor::compile(gpu, &g, store, &outs)?;
+        let exe = Executor::compile(device, &g, store, &outs)?;
         Ok(PolicyGraph { exe, head, recon })
     }
 }
@@ -265,7 +264,7 @@ impl PolicyGraph {
 /// Everything a run owns. `state()` and `restore()` cover what a checkpoint must hold beyond the store.
 pub struct Trainer {
     pub cfg: TrainConfig,
-    pub gpu: Arc<Gpu>,
+    pub device: Device,
     pub store: ParamStore,
     pub spec: EnvSpec,
     env: Box<dyn MultiAgentEnv>,
@@ -280,7 +279,7 @@ pub struct Trainer {
     policy: PolicyGraph,
     tok_step: Option<TokenizerStep>,
     wm_step: Option<WorldModelStep>,
-    imag: Option<(Imagination, GpuExecutor)>,
+    imag: Option<(Imagination, Executor)>,
     ppo: PpoStep,
     ppo_cfg: PpoConfig,
     mappo: Option<MappoReturns>,
@@ -398,9 +397,9 @@ pub struct PhaseTimes {
 
 impl Trainer {
     /// Builds every model and graph. `resume` restores a checkpoint from `out` when it has one.
-    pub fn new(gpu: Arc<Gpu>, cfg: TrainConfig, out: &Path, resume: bool) -> Result<Trainer> {
+    pub fn new(device: Device, cfg: TrainConfig, out: &Path, resume: bool) -> Result<Trainer> {
         Self::build(
-            gpu,
+            device,
             cfg,
             out,
             if resume { Mode::Resume } else { Mode::Fresh },
@@ -408,13 +407,13 @@ impl Trainer {
     }
 
     /// Loads the last checkpoint of a run directory to act with its policy (no logging, no training).
-    pub fn load(gpu: Arc<Gpu>, dir: &Path) -> Result<Trainer> {
+    pub fn load(device: Device, dir: &Path) -> Result<Trainer> {
         let text = std::fs::read_to_string(dir.join("config.toml"))?;
         let cfg = TrainConfig::from_toml_str(&text, &[])?;
-        Self::build(gpu, cfg, dir, Mode::Load)
+        Self::build(device, cfg, dir, Mode::Load)
     }
 
-    fn build(gpu: Arc<Gpu>, cfg: TrainConfig, out: &Path, mode: Mode) -> Result<Trainer> {
+    fn build(device: Device, cfg: TrainConfig, out: &Path, mode: Mode) -> Result<Trainer> {
         let resume = mode != Mode::Fresh;
         cfg.validate()?;
         let opts = env_options(&cfg)?;
@@ -444,9 +443,9 @@ impl Trainer {
         };
         let actor = Actor::new(&mut store, &mut init_rng, &ad)?;
         let critic = Critic::new(&mut store, &mut init_rng, &ad)?;
-        store.attach(&gpu)?;
+        store.attach(&device)?;
         let clamp = cfg.tokenizer.clamp_recon;
-        let policy = PolicyGraph::build(&gpu, &store, tok.as_ref(), &actor, &ad, clamp)?;
+        let policy = PolicyGraph::build(&device, &store, tok.as_ref(), &actor, &ad, clamp)?;
         let ppo_cfg = ppo_config(&cfg);
         let n = spec.n_agents;
         let (tok_step, wm_step, imag, ppo, mappo) = if let (Some(t), Some(d)) = (&tok, &dynm) {
@@ -455,7 +454,7 @@ impl Trainer {
             // The bins ablation has no tokenizer to train.
             let ts = match t.vq() {
                 Some(vq) => Some(TokenizerStep::build(
-                    &gpu,
+                    &device,
                     &mut store,
                     vq,
                     tc.batch * n,
@@ -475,7 +474,7 @@ impl Trainer {
                 agents: n,
                 steps: wc.context_steps,
             };
-            let ws = WorldModelStep::build(&gpu, &mut store, t, d, shape, &wopt)?;
+            let ws = WorldModelStep::build(&device, &mut store, t, d, shape, &wopt)?;
             let ic = &cfg.imagination;
             let ishape = ImagineShape {
                 streams: ic.n_rollouts,
@@ -484,17 +483,17 @@ impl Trainer {
                 clamp_obs: clamp,
                 max_chunk_streams: 0,
             };
-            let im = Imagination::build(&gpu, &mut store, t, d, &actor, &critic, &ad, ishape)?;
+            let im = Imagination::build(&device, &mut store, t, d, &actor, &critic, &ad, ishape)?;
             if im.chunks > 1 {
                 eprintln!(
                     "imagination: {} rollouts in {} chunks (one chunk's KV cache must fit the adapter's {} MiB storage binding)",
                     ic.n_rollouts,
                     im.chunks,
-                    gpu.profile.max_storage_binding >> 20
+                    device.max_binding_bytes() >> 20
                 );
             }
             let (ret_exe, ret_ids) =
-                returns_graph(&gpu, &mut store, &im, &ppo_cfg, cfg.ppo.adv_eps as f32)?;
+                returns_graph(&device, &mut store, &im, &ppo_cfg, cfg.ppo.adv_eps as f32)?;
             let a = &im.arrays;
             let src = PpoSource::State {
                 obs: a.obs,
@@ -505,7 +504,7 @@ impl Trainer {
                 returns: ret_ids.1,
             };
             let ppo = PpoStep::build(
-                &gpu,
+                &device,
                 &mut store,
                 &actor,
                 &critic,
@@ -518,7 +517,7 @@ impl Trainer {
         } else {
             let samples = cfg.train_loop.train_every as usize;
             let ppo = PpoStep::build(
-                &gpu,
+                &device,
                 &mut store,
                 &actor,
                 &critic,
@@ -528,8 +527,9 @@ impl Trainer {
                 &PpoSource::Inputs,
             )?;
             let adv_eps = cfg.ppo.adv_eps as f32;
-            let m =
-                MappoReturns::build(&gpu, &mut store, &critic, &ad, samples, &ppo_cfg, adv_eps)?;
+            let m = MappoReturns::build(
+                &device, &mut store, &critic, &ad, samples, &ppo_cfg, adv_eps,
+            )?;
             (None, None, None, ppo, Some(m))
         };
         let act_rng = rng.fork(2);
@@ -567,7 +567,7 @@ impl Trainer {
                 Mode::Fresh => Some(Logger::create(out, run.clone(), true)?),
             },
             cfg,
-            gpu,
+            device,
             store,
             spec,
             env,
@@ -633,7 +633,7 @@ impl Trainer {
             counters: self.counters.clone(),
             rng: self.rng.state(),
             act_rng: self.act_rng.state(),
-            adapter: self.gpu.describe(),
+            adapter: self.device.describe(),
         };
         checkpoint::write_atomic(
             &dir.join("state.json"),
@@ -677,8 +677,8 @@ impl Trainer {
         self.rng = Rng::from_state(st.rng);
         self.act_rng = Rng::from_state(st.act_rng);
         self.counters = st.counters;
-        if st.adapter != self.gpu.describe() {
-            eprintln!("note: checkpoint written on '{}', resuming on '{}': results may differ in the last bits", st.adapter, self.gpu.describe());
+        if st.adapter != self.device.describe() {
+            eprintln!("note: checkpoint written on '{}', resuming on '{}': results may differ in the last bits", st.adapter, self.device.describe());
         }
         eprintln!("restored the checkpoint at env step {step}");
         Ok(())
@@ -1343,12 +1343,12 @@ fn clipped_adamw(lr: f64, weight_decay: f64, grad_clip: f64) -> AdamWConfig {
 /// Returns the executor (its one output: the mean imagined return per step) and the (advantages, returns) ids.
 /// With value normalisation the rollout values (critic outputs) are denormalized first.
 fn returns_graph(
-    gpu: &Arc<Gpu>,
+    device: &Device,
     store: &mut ParamStore,
     im: &Imagination,
     cfg: &PpoConfig,
     adv_eps: f32,
-) -> Result<(GpuExecutor, (crate::graph::ParamId, crate::graph::ParamId))> {
+) -> Result<(Executor, (crate::graph::ParamId, crate::graph::ParamId))> {
     let a = &im.arrays;
     let shp = store.meta(a.reward).shape.clone(); // [H, S, N]
     let (h, sn) = (shp[0], shp[1] * shp[2]);
@@ -1368,7 +1368,7 @@ fn returns_graph(
     g.assign(ap, adv)?;
     g.assign(rp, ret)?;
     let mean_r = g.mean_all(r)?;
-    let exe = GpuExecutor::compile(gpu, &g, store, &[mean_r])?;
+    let exe = Executor::compile(device, &g, store, &[mean_r])?;
     Ok((exe, (adv_id, ret_id)))
 }
 
@@ -1439,14 +1439,14 @@ fn pending_from_bytes(b: &[u8], n: usize, boot_len: usize) -> Option<Vec<Pending
 /// the time limit truncated; other rows are unused), values in returns' units (denormalized with value
 /// normalisation), then `episode_lambda_returns` with inputs `rewards`, `cont`, `truncated [samples, N]`.
 struct MappoReturns {
-    exe: GpuExecutor,
+    exe: Executor,
     returns: Tensor,
     advantages: Tensor,
 }
 
 impl MappoReturns {
     fn build(
-        gpu: &Arc<Gpu>,
+        device: &Device,
         store: &mut ParamStore,
         critic: &Critic,
         ad: &AgentDims,
@@ -1467,7 +1467,7 @@ impl MappoReturns {
         let vb = ValueNorm::in_return_units(&mut g, store, cfg, vb)?;
         let (returns, advantages) =
             episode_lambda_returns(&mut g, rewards, v, vb, cont, trunc, cfg, adv_eps)?;
-        let exe = GpuExecutor::compile(gpu, &g, store, &[returns, advantages])?;
+        let exe = Executor::compile(device, &g, store, &[returns, advantages])?;
         Ok(MappoReturns {
             exe,
             returns,

@@ -15,15 +15,13 @@
 //! samples). The KV cache then holds `K + (H-1)(K+D+1)` positions, within the position table's
 //! `context_steps * (K+D+1)` rows when H <= context_steps; `build` rejects a longer rollout.
 
-use std::sync::Arc;
-
 use super::dynamics::{Dynamics, KvCaches};
 use super::tokenizer::ObsTokenizer;
 use crate::agent::{Actor, AgentDims, Critic};
-use crate::gpu::Gpu;
+
 use crate::graph::ops::state::Slot;
 use crate::graph::params::{ParamId, ParamStore};
-use crate::graph::{GpuExecutor, Graph, Meta, Result};
+use crate::graph::{Device, Executor, Graph, Meta, Result};
 
 /// Sizes of one batch of imagined rollouts.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -82,11 +80,11 @@ pub struct RolloutArrays {
 
 pub struct Imagination {
     pub shape: ImagineShape,
-    pub start: GpuExecutor,
-    pub act: GpuExecutor,
-    pub token: GpuExecutor,
-    pub finish: GpuExecutor,
-    pub final_value: GpuExecutor,
+    pub start: Executor,
+    pub act: Executor,
+    pub token: Executor,
+    pub finish: Executor,
+    pub final_value: Executor,
     pub arrays: RolloutArrays,
     /// Observation tokens generated per sequence and step (K, or N*K when centralized).
     pub tokens_per_obs: usize,
@@ -109,7 +107,7 @@ struct St {
 impl Imagination {
     #[allow(clippy::too_many_arguments)]
     pub fn build(
-        gpu: &Arc<Gpu>,
+        device: &Device,
         store: &mut ParamStore,
         tok: &ObsTokenizer,
         dynm: &Dynamics,
@@ -136,7 +134,7 @@ impl Imagination {
                 shape.horizon, d.context_steps
             )));
         }
-        let chunks = shape.chunks(nq, tmax, w, gpu.profile.max_storage_binding);
+        let chunks = shape.chunks(nq, tmax, w, device.max_binding_bytes());
         // The graphs below see one chunk of `s` streams; the rollout arrays hold all of them, viewed as
         // `[(H-1) * chunks, s, ..]` so step t of chunk c is block `t * chunks + c` (the `step` counter).
         let (s_all, s) = (shape.streams, shape.streams / chunks);
@@ -206,7 +204,7 @@ impl Imagination {
             let oe = dynm.obs_emb.forward(&mut g, store, cur)?; // [Rq, Kq, W]
             dynm.cached_pass(&mut g, store, oe, pos, &caches)?;
             g.increment(pos, kq as u32)?;
-            GpuExecutor::compile(gpu, &g, store, &[])?
+            Executor::compile(device, &g, store, &[])?
         };
 
         // act: policy step, aggregation, [a_1..a_D, e] pass, heads, token 0.
@@ -290,7 +288,7 @@ impl Imagination {
             let tc = g.assign(tc0, zero)?;
             g.write_at(ct, t0, tc, at)?;
             g.increment_each(&[(tc, 1), (pos, dq as u32 + 1), (seed, 1)])?;
-            let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
+            let exe = Executor::compile(device, &g, store, &[])?;
             let dc = exe.dispatch_count();
             (exe, dc)
         };
@@ -312,7 +310,7 @@ impl Imagination {
             let (tj, _) = g.sample_categorical(ol, all_codes, seed, shape.obs_temperature)?;
             g.write_at(ct, tj, tc, at)?;
             g.increment_each(&[(tc, 1), (pos, 1), (seed, 1)])?;
-            let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
+            let exe = Executor::compile(device, &g, store, &[])?;
             let dc = exe.dispatch_count();
             (exe, dc)
         };
@@ -341,7 +339,7 @@ impl Imagination {
             g.assign(fr, shifted)?;
             let step = g.param(store, st.step);
             g.increment_each(&[(pos, 1), (step, chunks as u32)])?;
-            let exe = GpuExecutor::compile(gpu, &g, store, &[])?;
+            let exe = Executor::compile(device, &g, store, &[])?;
             let dc = exe.dispatch_count();
             (exe, dc)
         };
@@ -355,7 +353,7 @@ impl Imagination {
             let step = g.param(store, st.step);
             let arr = chunked(&mut g, store, arrays.values, chunks)?;
             g.write_at(arr, values, step, at)?;
-            GpuExecutor::compile(gpu, &g, store, &[])?
+            Executor::compile(device, &g, store, &[])?
         };
         let dispatches_per_step = act_dispatch + (kq - 1) * token_dispatch + finish_dispatch;
         Ok(Imagination {

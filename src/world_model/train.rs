@@ -1,10 +1,8 @@
 //! Compiled training steps: the tokenizer (VQ-VAE with EMA codebook) and the world model (all heads).
 
-use std::sync::Arc;
-
 use super::dynamics::{Dynamics, WindowInputs};
 use super::tokenizer::{ObsTokenizer, Tokenizer};
-use crate::gpu::Gpu;
+
 use crate::graph::ops::optim::AdamWConfig;
 use crate::graph::ops::vq::{VqEmaState, MARIE_VQ_DECAY, MARIE_VQ_EPS};
 
@@ -29,12 +27,12 @@ impl Default for TokenizerTraining {
     }
 }
 use crate::graph::params::ParamStore;
-use crate::graph::{GpuExecutor, Graph, Meta, Result, Tensor};
+use crate::graph::{Device, Executor, Graph, Meta, Result, Tensor};
 use crate::nn::blocks::Dropout;
 
 /// One tokenizer step on `obs [rows, obs_dim]`: L1 reconstruction + beta x commitment, AdamW, EMA codebook.
 pub struct TokenizerStep {
-    pub exe: GpuExecutor,
+    pub exe: Executor,
     /// `[recon_l1, commitment, perplexity, dead_codes, used_codes, grad_norm]`
     pub stats: Vec<Tensor>,
     pub rows: usize,
@@ -51,7 +49,7 @@ pub const TOKENIZER_STATS: [&str; 6] = [
 
 impl TokenizerStep {
     pub fn build(
-        gpu: &Arc<Gpu>,
+        device: &Device,
         store: &mut ParamStore,
         tok: &Tokenizer,
         rows: usize,
@@ -86,14 +84,14 @@ impl TokenizerStep {
             used,
             step.grad_norm,
         ];
-        let exe = GpuExecutor::compile(gpu, &g, store, &stats)?;
+        let exe = Executor::compile(device, &g, store, &stats)?;
         Ok(TokenizerStep { exe, stats, rows })
     }
 }
 
 /// Encodes and reconstructs observations for acting: `obs [rows, obs_dim]` -> `(tokens, recon)`.
 pub struct Reconstruct {
-    pub exe: GpuExecutor,
+    pub exe: Executor,
     pub tokens: Tensor,
     pub recon: Tensor,
     pub rows: usize,
@@ -101,7 +99,7 @@ pub struct Reconstruct {
 
 impl Reconstruct {
     pub fn build(
-        gpu: &Arc<Gpu>,
+        device: &Device,
         store: &ParamStore,
         tok: &Tokenizer,
         rows: usize,
@@ -111,7 +109,7 @@ impl Reconstruct {
         let obs = g.input_f32("obs", &[rows, tok.obs_dim])?;
         let tokens = tok.tokenize(&mut g, store, obs)?;
         let recon = tok.decode_tokens(&mut g, store, tokens, clamp)?;
-        let exe = GpuExecutor::compile(gpu, &g, store, &[tokens, recon])?;
+        let exe = Executor::compile(device, &g, store, &[tokens, recon])?;
         Ok(Reconstruct {
             exe,
             tokens,
@@ -141,7 +139,7 @@ pub struct WindowShape {
 /// `segments u32 [B*S, L*step_tokens]` (S = `dims.sequences()`); [`window_targets`] builds all but the
 /// rewards and segments from a replay window.
 pub struct WorldModelStep {
-    pub exe: GpuExecutor,
+    pub exe: Executor,
     /// `[obs, reward, discount, avail, total, grad_norm]`
     pub stats: Vec<Tensor>,
     pub shape: WindowShape,
@@ -158,7 +156,7 @@ pub const WORLD_MODEL_STATS: [&str; 6] = [
 
 impl WorldModelStep {
     pub fn build(
-        gpu: &Arc<Gpu>,
+        device: &Device,
         store: &mut ParamStore,
         tok: &ObsTokenizer,
         dynm: &Dynamics,
@@ -205,7 +203,7 @@ impl WorldModelStep {
             losses.total,
             step.grad_norm,
         ];
-        let exe = GpuExecutor::compile(gpu, &g, store, &stats)?;
+        let exe = Executor::compile(device, &g, store, &stats)?;
         Ok(WorldModelStep { exe, stats, shape })
     }
 }
