@@ -38,6 +38,18 @@ pub struct WorldModelReport {
     pub imagination_horizon: usize,
     /// Fused decode first, then unfused; their rollouts alternate, so both see the same load.
     pub imagination: Vec<ImaginationReport>,
+    /// A CPU sgemm (the CPU backend's GEMM crate called directly, every thread of the run) at a
+    /// world-model shape (rows of the training step x embed x 4 embed), measured in this run: the
+    /// machine's yardstick, since its speed changes from day to day.
+    pub cpu_sgemm_gflops: f64,
+    /// Matrix-product FLOPs of one training step and of one imagination rollout (`Op::matmul_flops`).
+    pub train_step_matmul_flops: Option<u64>,
+    pub imagination_matmul_flops: u64,
+    /// Achieved matmul FLOP rate over `cpu_sgemm_gflops` (imagination: on the default decode path).
+    pub train_step_efficiency: Option<f64>,
+    pub imagination_efficiency: f64,
+    /// Peak resident memory of the process so far (Linux VmHWM), MiB.
+    pub peak_rss_mib: Option<f64>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -46,6 +58,7 @@ pub struct TrainStepReport {
     pub tokens_per_second: f64,
     pub dispatches: usize,
     pub intermediate_mib: f64,
+    pub matmul_flops: u64,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -55,6 +68,7 @@ pub struct ImaginationReport {
     /// Imagined transitions of every agent per second (streams x agents x (H - 1) per rollout).
     pub agent_steps_per_second: f64,
     pub dispatches_per_token: f64,
+    pub matmul_flops: u64,
 }
 
 /// What to measure; `batch`, `streams` and `horizon` override the config (None: as configured).
@@ -180,6 +194,7 @@ pub fn run(
             tokens_per_second: tokens as f64 / (step_ms / 1e3),
             dispatches: ws.exe.dispatch_count(),
             intermediate_mib: ws.exe.intermediate_bytes() as f64 / (1 << 20) as f64,
+            matmul_flops: ws.exe.matmul_flops(),
         })
     };
 
@@ -236,6 +251,7 @@ pub fn run(
                 // Imagined transitions (H - 1 per rollout) of every agent per second.
                 agent_steps_per_second: (r * im.shape.transitions()) as f64 / (rollout_ms / 1e3),
                 dispatches_per_token: im.dispatches_per_token(),
+                matmul_flops: im.matmul_flops_per_rollout(),
             }
         })
         .collect();
@@ -244,6 +260,13 @@ pub fn run(
         .iter()
         .find(|i| i.fused_decode == default_fused)
         .unwrap_or(&imagination[0]);
+    let (width, hidden) = (wmd.width, wmd.mlp_mult * wmd.width);
+    let sgemm = cpu_sgemm_gflops(device, tokens.clamp(256, 8192), width, hidden, reps.max(3));
+    let gflops = |flops: u64, ms: f64| flops as f64 / (ms / 1e3) / 1e9;
+    let train_eff = train
+        .as_ref()
+        .map(|t| gflops(t.matmul_flops, t.step_ms) / sgemm);
+    let imag_eff = gflops(default_path.matmul_flops, default_path.rollout_ms) / sgemm;
     Ok(WorldModelReport {
         config: config.into(),
         adapter: device.describe(),
@@ -252,6 +275,7 @@ pub fn run(
         steps: l,
         tokens_per_step: tokens,
         train_step_ms: train.as_ref().map(|t| t.step_ms),
+        train_step_matmul_flops: train.as_ref().map(|t| t.matmul_flops),
         tokens_per_second: train.as_ref().map(|t| t.tokens_per_second),
         imagination_agent_steps_per_second: default_path.agent_steps_per_second,
         dispatches_per_token: default_path.dispatches_per_token,
@@ -259,6 +283,68 @@ pub fn run(
         store_mib: store_bytes as f64 / (1 << 20) as f64,
         imagination_streams: ic.n_rollouts,
         imagination_horizon: ic.horizon,
+        imagination_matmul_flops: default_path.matmul_flops,
         imagination,
+        cpu_sgemm_gflops: sgemm,
+        train_step_efficiency: train_eff,
+        imagination_efficiency: imag_eff,
+        peak_rss_mib: peak_rss_mib(),
     })
+}
+
+/// GFLOP/s of the CPU backend's GEMM called directly on random `[m, k] x [k, n]` operands (median of
+/// `reps` after a warm-up), with every thread of the CPU device (or of the machine on a GPU run).
+pub fn cpu_sgemm_gflops(device: &Device, m: usize, k: usize, n: usize, reps: usize) -> f64 {
+    let mut rng = Rng::new(7);
+    let a: Vec<f32> = (0..m * k)
+        .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+        .collect();
+    let b: Vec<f32> = (0..k * n)
+        .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+        .collect();
+    let mut c = vec![0f32; m * n];
+    let cpu = match device {
+        Device::Cpu(c) => c.clone(),
+        Device::Gpu(_) => std::sync::Arc::new(crate::cpu::Cpu::new(None)),
+    };
+    let mut ts = Vec::new();
+    for rep in 0..=reps {
+        let t = Instant::now();
+        cpu.install(|| raw_sgemm(m, k, n, &a, &b, &mut c));
+        if rep > 0 {
+            ts.push(t.elapsed().as_secs_f64());
+        }
+    }
+    ts.sort_by(f64::total_cmp);
+    2.0 * (m * k * n) as f64 / ts[ts.len() / 2] / 1e9
+}
+
+/// Peak resident set size of this process in MiB (Linux `VmHWM`), None elsewhere.
+pub fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// `C = A B` row-major through the GEMM crate directly (no executor, no epilogue).
+fn raw_sgemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            k as isize,
+            1,
+            b.as_ptr(),
+            n as isize,
+            1,
+            0.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        )
+    }
 }

@@ -112,6 +112,16 @@ pub fn run(args: &BenchArgs, device: &Device) -> Result<()> {
                         r.config, if im.fused_decode { "fused" } else { "unfused" }, r.imagination_streams, r.agents, r.imagination_horizon, im.rollout_ms, im.agent_steps_per_second, im.dispatches_per_token
                     );
                 }
+                println!(
+                    "{}: cpu sgemm {:.1} GFLOP/s; efficiency (matmul FLOP rate / cpu sgemm): train step {} ({:.3} TFLOP), imagination {:.3} ({:.3} TFLOP per rollout); peak RSS {}",
+                    r.config,
+                    r.cpu_sgemm_gflops,
+                    r.train_step_efficiency.map_or("-".into(), |e| format!("{e:.3}")),
+                    r.train_step_matmul_flops.unwrap_or(0) as f64 / 1e12,
+                    r.imagination_efficiency,
+                    r.imagination_matmul_flops as f64 / 1e12,
+                    r.peak_rss_mib.map_or("-".into(), |m| format!("{m:.0} MiB")),
+                );
                 rows.push(r);
             }
             if let Some(p) = json {

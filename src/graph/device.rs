@@ -143,6 +143,10 @@ impl Executor {
     pub fn dispatch_count(&self) -> usize {
         both!(self, e => e.dispatch_count())
     }
+    /// Matrix-product FLOPs of one run (`Op::matmul_flops` of the live nodes).
+    pub fn matmul_flops(&self) -> u64 {
+        both!(self, e => e.matmul_flops())
+    }
     pub fn intermediate_bytes(&self) -> u64 {
         both!(self, e => e.intermediate_bytes())
     }

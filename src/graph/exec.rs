@@ -91,6 +91,7 @@ pub struct GpuExecutor {
     outputs: Vec<Tensor>,
     intermediate_bytes: u64,
     dispatches: usize,
+    matmul_flops: u64,
 }
 
 impl GpuExecutor {
@@ -375,7 +376,13 @@ impl GpuExecutor {
             outputs: outputs.to_vec(),
             intermediate_bytes,
             dispatches,
+            matmul_flops: mem.matmul_flops(graph),
         })
+    }
+
+    /// Matrix-product FLOPs of one run.
+    pub fn matmul_flops(&self) -> u64 {
+        self.matmul_flops
     }
 
     pub fn dispatch_count(&self) -> usize {

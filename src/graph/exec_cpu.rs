@@ -2,8 +2,8 @@
 //! (`Op::cpu`) on the `crate::cpu` thread pool, in f32 with host buffers planned by the shared
 //! memory plan (liveness pooling, views, in-place state).
 
-use std::collections::HashMap;
-use std::sync::Arc;
+use std::collections::{BTreeSet, HashMap};
+use std::sync::{Arc, Mutex};
 
 use super::graph::{Graph, Source, Tensor};
 use super::memory::{BufferPool, MemoryPlan};
@@ -12,6 +12,15 @@ use super::params::ParamStore;
 use super::tensor::{DType, Meta};
 use super::{GraphError, Result};
 use crate::cpu::{Cpu, CpuBuffer};
+
+/// Every op name this process compiled for the CPU without a native kernel (see `fallback_ops_compiled`).
+static FALLBACKS: Mutex<BTreeSet<String>> = Mutex::new(BTreeSet::new());
+
+/// The ops that any `CpuExecutor` of this process runs through the f64 reference (no native CPU
+/// kernel): empty when every graph compiled so far is fully native. The trainer warns with it.
+pub fn fallback_ops_compiled() -> Vec<String> {
+    FALLBACKS.lock().unwrap().iter().cloned().collect()
+}
 
 struct Step {
     op: Arc<dyn Op>,
@@ -38,6 +47,7 @@ pub struct CpuExecutor {
     outputs: Vec<Tensor>,
     intermediate_bytes: u64,
     fallbacks: Vec<String>,
+    matmul_flops: u64,
 }
 
 impl CpuExecutor {
@@ -134,6 +144,7 @@ impl CpuExecutor {
                 }
                 if !node.op.native_cpu() {
                     fallbacks.push(node.op.name());
+                    FALLBACKS.lock().unwrap().insert(node.op.name());
                 }
                 steps.push(Step {
                     op: node.op.clone(),
@@ -179,6 +190,7 @@ impl CpuExecutor {
             outputs: outputs.to_vec(),
             intermediate_bytes: pool.total_bytes(),
             fallbacks,
+            matmul_flops: mem.matmul_flops(graph),
         })
     }
 
@@ -190,6 +202,11 @@ impl CpuExecutor {
     /// Kernel calls per run (the CPU's counterpart of dispatches).
     pub fn dispatch_count(&self) -> usize {
         self.steps.len()
+    }
+
+    /// Matrix-product FLOPs of one run.
+    pub fn matmul_flops(&self) -> u64 {
+        self.matmul_flops
     }
 
     pub fn intermediate_bytes(&self) -> u64 {

@@ -53,6 +53,20 @@ impl MemoryPlan {
         })
     }
 
+    /// Matrix-product FLOPs of one run (the live nodes' `Op::matmul_flops`).
+    pub fn matmul_flops(&self, graph: &Graph) -> u64 {
+        graph
+            .nodes
+            .iter()
+            .zip(&self.live)
+            .filter(|(_, &live)| live)
+            .map(|(n, _)| {
+                let metas: Vec<_> = n.inputs.iter().map(|&t| graph.meta(t).clone()).collect();
+                n.op.matmul_flops(&metas)
+            })
+            .sum()
+    }
+
     pub fn root_of(&self, t: Tensor) -> usize {
         self.root[t.index()]
     }

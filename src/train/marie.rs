@@ -543,6 +543,16 @@ impl Trainer {
                 store.set_words(id, &[gpu_seeds.next_u32()])?;
             }
         }
+        if device.is_cpu() {
+            let slow = crate::graph::exec_cpu::fallback_ops_compiled();
+            if !slow.is_empty() {
+                eprintln!(
+                    "warning: {} op(s) have no native CPU kernel and run through the f64 reference (slow): {}",
+                    slow.len(),
+                    slow.join(", ")
+                );
+            }
+        }
         let replay = ReplayBuffer::new(ReplaySpec::from_env(&spec), cfg.replay.capacity);
         let run = RunInfo::from_config(&cfg);
         if mode != Mode::Load {

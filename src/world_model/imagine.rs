@@ -396,6 +396,17 @@ impl Imagination {
         Ok(())
     }
 
+    /// Matrix-product FLOPs of one rollout of every chunk (as `rollout` runs the graphs).
+    pub fn matmul_flops_per_rollout(&self) -> u64 {
+        let per_transition = self.act.matmul_flops()
+            + (self.tokens_per_obs as u64 - 1) * self.token.matmul_flops()
+            + self.finish.matmul_flops();
+        self.chunks as u64
+            * (self.start.matmul_flops()
+                + self.shape.transitions() as u64 * per_transition
+                + self.final_value.matmul_flops())
+    }
+
     /// Dispatches per generated observation token.
     pub fn dispatches_per_token(&self) -> f64 {
         self.dispatches_per_step as f64 / self.tokens_per_obs as f64
