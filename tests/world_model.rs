@@ -41,7 +41,7 @@ fn parameter_counts_match_the_reference_code_on_3s_vs_5z() {
 
 use common::*;
 use marie::graph::reference::RefState;
-use marie::graph::{DType, GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor};
+use marie::graph::{DType, Executor, GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor};
 use marie::nn::blocks::Dropout;
 use marie::rng::Rng;
 use marie::world_model::dynamics::{token_segments, WindowInputs};
@@ -196,50 +196,54 @@ fn world_model_losses_match_reference_for_every_aggregation() {
         wanted.extend(&grads);
         let reference =
             RefExecutor::run(&g, &mut RefState::from_store(&store), &inputs, &wanted).unwrap();
-        store.attach(&gpu()).unwrap();
-        let exe = GpuExecutor::compile(&gpu(), &g, &store, &wanted).unwrap();
-        for (name, (_, v)) in &vals {
-            if name == "tokens" || name == "actions" || name == "segments" {
-                exe.set_input_u32(name, &v.iter().map(|&x| x as u32).collect::<Vec<_>>())
-                    .unwrap();
-            } else {
-                exe.set_input_f32(name, &v.iter().map(|&x| x as f32).collect::<Vec<_>>())
-                    .unwrap();
+        // Every device (the wgpu adapter and the native CPU backend) against the same reference.
+        for device in common::devices() {
+            let on = common::device_tag(&device);
+            store.attach(&device).unwrap();
+            let exe = Executor::compile(&device, &g, &store, &wanted).unwrap();
+            for (name, (_, v)) in &vals {
+                if name == "tokens" || name == "actions" || name == "segments" {
+                    exe.set_input_u32(name, &v.iter().map(|&x| x as u32).collect::<Vec<_>>())
+                        .unwrap();
+                } else {
+                    exe.set_input_f32(name, &v.iter().map(|&x| x as f32).collect::<Vec<_>>())
+                        .unwrap();
+                }
             }
-        }
-        exe.run().unwrap();
-        let got = exe.read(&wanted).unwrap();
-        for (i, name) in ["obs", "reward", "discount", "avail", "total"]
-            .iter()
-            .enumerate()
-        {
-            assert_close(
-                &format!("{case} loss {name}"),
-                &got[i],
-                &reference[i].data,
-                Tol {
-                    atol: 1e-4,
-                    rtol: 1e-4,
-                },
+            exe.run().unwrap();
+            let got = exe.read(&wanted).unwrap();
+            for (i, name) in ["obs", "reward", "discount", "avail", "total"]
+                .iter()
+                .enumerate()
+            {
+                assert_close(
+                    &format!("{case} loss {name} ({on})"),
+                    &got[i],
+                    &reference[i].data,
+                    Tol {
+                        atol: 1e-4,
+                        rtol: 1e-4,
+                    },
+                );
+            }
+            // The obs loss starts near ln(codes) for a fresh model.
+            assert!(
+                (reference[0].data[0] - (d.codes as f64).ln()).abs() < 0.5,
+                "obs loss {}",
+                reference[0].data[0]
             );
-        }
-        // The obs loss starts near ln(codes) for a fresh model.
-        assert!(
-            (reference[0].data[0] - (d.codes as f64).ln()).abs() < 0.5,
-            "obs loss {}",
-            reference[0].data[0]
-        );
-        for (j, &p) in params.iter().enumerate() {
-            let name = store.name(g.param_of(p).unwrap()).to_string();
-            assert_close(
-                &format!("{case} grad {name}"),
-                &got[5 + j],
-                &reference[5 + j].data,
-                Tol {
-                    atol: 1e-4,
-                    rtol: 2e-3,
-                },
-            );
+            for (j, &p) in params.iter().enumerate() {
+                let name = store.name(g.param_of(p).unwrap()).to_string();
+                assert_close(
+                    &format!("{case} grad {name} ({on})"),
+                    &got[5 + j],
+                    &reference[5 + j].data,
+                    Tol {
+                        atol: 1e-4,
+                        rtol: 2e-3,
+                    },
+                );
+            }
         }
     }
 }
@@ -335,28 +339,30 @@ fn kv_cached_passes_equal_the_full_sequence_forward_with(
         g.increment(pos, dims as u32 + 1).unwrap();
         cached.push((t, k, h));
     }
-    store.attach(&gpu()).unwrap();
     let mut outs = vec![full];
     outs.extend(cached.iter().map(|c| c.2));
-    let exe = GpuExecutor::compile(&gpu(), &g, &store, &outs).unwrap();
-    exe.run().unwrap();
-    let got = exe.read(&outs).unwrap();
-    let full_v = &got[0];
-    let st = d.step_tokens();
-    for (ci, &(t, slot, _)) in cached.iter().enumerate() {
-        let h = &got[1 + ci];
-        let m = h.len() / (n * w);
-        for agent in 0..n {
-            for q in 0..m {
-                let pos = t * st + slot + q;
-                let want: Vec<f64> = (0..w)
-                    .map(|c| full_v[(agent * l * st + pos) * w + c] as f64)
-                    .collect();
-                let row = &h[(agent * m + q) * w..(agent * m + q + 1) * w];
-                // f32 both ways, different summation order inside attention: 1e-4.
-                assert_close(
+    for device in common::devices() {
+        let on = common::device_tag(&device);
+        store.attach(&device).unwrap();
+        let exe = Executor::compile(&device, &g, &store, &outs).unwrap();
+        exe.run().unwrap();
+        let got = exe.read(&outs).unwrap();
+        let full_v = &got[0];
+        let st = d.step_tokens();
+        for (ci, &(t, slot, _)) in cached.iter().enumerate() {
+            let h = &got[1 + ci];
+            let m = h.len() / (n * w);
+            for agent in 0..n {
+                for q in 0..m {
+                    let pos = t * st + slot + q;
+                    let want: Vec<f64> = (0..w)
+                        .map(|c| full_v[(agent * l * st + pos) * w + c] as f64)
+                        .collect();
+                    let row = &h[(agent * m + q) * w..(agent * m + q + 1) * w];
+                    // f32 both ways, different summation order inside attention: 1e-4.
+                    assert_close(
                     &format!(
-                        "fused {fused} D={agent_dims} centralized {centralized} step {t} slot {} sequence {agent}",
+                        "fused {fused} D={agent_dims} centralized {centralized} step {t} slot {} sequence {agent} ({on})",
                         slot + q
                     ),
                     row,
@@ -366,6 +372,7 @@ fn kv_cached_passes_equal_the_full_sequence_forward_with(
                         rtol: 1e-3,
                     },
                 );
+                }
             }
         }
     }
