@@ -11,6 +11,8 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
+pub mod norm;
+
 /// The CPU device: a rayon pool of `threads` workers.
 pub struct Cpu {
     pool: rayon::ThreadPool,

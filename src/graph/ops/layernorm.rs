@@ -1,8 +1,9 @@
 //! Layer norm over the last axis (`x`, `gamma [D]`, `beta [D]`), fused forward and backward.
 
 use super::f;
+use crate::cpu::{f32s, f32s_mut};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -73,6 +74,14 @@ impl Op for LayerNorm {
                 .writes(&[Bind::Out(0)])
                 .grid(crate::gpu::grid_1d(rows as u64, 64)),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (x, gamma, beta) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        crate::cpu::norm::layer_norm(x, gamma, beta, self.eps, f32s_mut(io.outs[0]));
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -157,6 +166,25 @@ impl Op for LayerNormGrad {
                 ),
             ],
         })
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (x, gamma, dy) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        let (dx, rest) = io.outs.split_first_mut().expect("three outputs");
+        let (dg, db) = rest.split_at_mut(1);
+        crate::cpu::norm::layer_norm_grad(
+            x,
+            gamma,
+            dy,
+            self.eps,
+            LN_PARAM_CHUNK_ROWS,
+            f32s_mut(dx),
+            f32s_mut(dg[0]),
+            f32s_mut(db[0]),
+        );
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 

@@ -1,7 +1,8 @@
 //! Softmax and log-softmax over the last axis, and fused masked softmax-cross-entropy.
 
+use crate::cpu::{f32s, f32s_mut, norm};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx};
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -71,6 +72,14 @@ impl Op for Softmax {
             &[Bind::In(0)],
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let v = io.in_metas[0].last();
+        norm::softmax(f32s(io.ins[0]), v, self.log, f32s_mut(io.outs[0]));
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// Backward of (log-)softmax from its output `y` and `dy`.
@@ -112,6 +121,20 @@ impl Op for SoftmaxGrad {
             i[0].last(),
             &[Bind::In(0), Bind::In(1)],
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let v = io.in_metas[0].last();
+        norm::softmax_grad(
+            f32s(io.ins[0]),
+            f32s(io.ins[1]),
+            v,
+            self.log,
+            f32s_mut(io.outs[0]),
+        );
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -183,6 +206,20 @@ impl Op for CrossEntropy {
             &[Bind::In(0), Bind::In(1), Bind::In(2)],
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let v = io.in_metas[0].last();
+        norm::cross_entropy(
+            f32s(io.ins[0]),
+            io.ins[1],
+            f32s(io.ins[2]),
+            v,
+            f32s_mut(io.outs[0]),
+        );
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 #[derive(Debug)]
@@ -219,6 +256,21 @@ impl Op for CrossEntropyGrad {
             i[0].last(),
             &[Bind::In(0), Bind::In(1), Bind::In(2), Bind::In(3)],
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let v = io.in_metas[0].last();
+        norm::cross_entropy_grad(
+            f32s(io.ins[0]),
+            io.ins[1],
+            f32s(io.ins[2]),
+            f32s(io.ins[3]),
+            v,
+            f32s_mut(io.outs[0]),
+        );
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 

@@ -1,0 +1,269 @@
+//! Row kernels of the CPU backend: layer norm (forward and backward) and softmax / log-softmax /
+//! cross-entropy over the last axis, with the formulas of `shaders/layernorm.wgsl` and
+//! `shaders/softmax.wgsl` in f32.
+//!
+//! Rows go to tasks with `par_rows` (one row computed by one task, in a fixed order), row sums use
+//! eight fixed lanes combined in a fixed order (so they vectorize and stay bitwise the same whatever
+//! the thread count), and the layer-norm parameter gradients are summed over fixed chunks of rows
+//! (`chunk_rows`, the GPU's chunking) whose partial sums are then added in chunk order.
+
+use std::cell::RefCell;
+
+use super::{par_chunks, par_for, par_rows, SharedMut, MIN_PARALLEL_WORK};
+
+/// Lanes of the row sums.
+const LANES: usize = 8;
+
+/// `sum_j f(j)` for `j in 0..n` over `LANES` fixed accumulators (lane k takes `j % LANES == k`),
+/// the lanes combined pairwise in a fixed order. Deterministic; vectorizes when `f` inlines.
+#[inline(always)]
+pub(crate) fn lane_sum(n: usize, f: impl Fn(usize) -> f32) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let full = n / LANES * LANES;
+    let mut j = 0;
+    while j < full {
+        for (k, a) in acc.iter_mut().enumerate() {
+            *a += f(j + k);
+        }
+        j += LANES;
+    }
+    for (k, a) in acc.iter_mut().enumerate().take(n - full) {
+        *a += f(full + k);
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+}
+
+/// A scratch `[f32]` of `len` elements (contents unspecified) from a per-thread buffer that grows
+/// once, so steady-state runs do not allocate. If this thread's buffer is already in use (a worker
+/// that stole another kernel while waiting), a fresh one is allocated for this call.
+pub(crate) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    thread_local! {
+        static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    }
+    SCRATCH.with(|s| match s.try_borrow_mut() {
+        Ok(mut v) => {
+            if v.len() < len {
+                v.resize(len, 0.0);
+            }
+            f(&mut v[..len])
+        }
+        Err(_) => f(&mut vec![0.0; len]),
+    })
+}
+
+/// `(mean, 1 / sqrt(biased variance + eps))` of a row, two passes as in the shader.
+#[inline(always)]
+fn mean_rstd(x: &[f32], eps: f32) -> (f32, f32) {
+    let d = x.len();
+    let mean = lane_sum(d, |j| x[j]) / d as f32;
+    let var = lane_sum(d, |j| {
+        let c = x[j] - mean;
+        c * c
+    }) / d as f32;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// `y = (x - mean) * rstd * gamma + beta` per row of `d = gamma.len()`.
+pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, y: &mut [f32]) {
+    let d = gamma.len();
+    if d == 0 || y.is_empty() {
+        return;
+    }
+    par_rows(y, d, |r0, ys| {
+        for (k, yr) in ys.chunks_exact_mut(d).enumerate() {
+            let xr = &x[(r0 + k) * d..(r0 + k + 1) * d];
+            let (mean, rstd) = mean_rstd(xr, eps);
+            for j in 0..d {
+                yr[j] = (xr[j] - mean) * rstd * gamma[j] + beta[j];
+            }
+        }
+    });
+}
+
+/// Layer-norm backward: `dx` per row (`rstd * (g - mean(g) - xh * mean(g * xh))` with
+/// `g = dy * gamma`), and `dgamma = sum_r dy * xh`, `dbeta = sum_r dy` summed per chunk of
+/// `chunk_rows` rows, then over chunks in order.
+#[allow(clippy::too_many_arguments)]
+pub fn layer_norm_grad(
+    x: &[f32],
+    gamma: &[f32],
+    dy: &[f32],
+    eps: f32,
+    chunk_rows: usize,
+    dx: &mut [f32],
+    dgamma: &mut [f32],
+    dbeta: &mut [f32],
+) {
+    let d = gamma.len();
+    if d == 0 {
+        return;
+    }
+    let rows = x.len() / d;
+    if rows == 0 {
+        dgamma.fill(0.0);
+        dbeta.fill(0.0);
+        return;
+    }
+    let chunk_rows = chunk_rows.max(1);
+    let chunks = rows.div_ceil(chunk_rows);
+    // Chunks per task: about MIN_PARALLEL_WORK elements each.
+    let per_task = (MIN_PARALLEL_WORK / (chunk_rows * d)).max(1);
+    let tasks = chunks.div_ceil(per_task);
+    // partial: [chunks, 2, d] (dgamma then dbeta of each chunk).
+    with_scratch(chunks * 2 * d, |partial| {
+        let dx_w = SharedMut::new(dx);
+        let part_w = SharedMut::new(partial);
+        par_for(tasks, |t| {
+            let c0 = t * per_task;
+            let c1 = (c0 + per_task).min(chunks);
+            for c in c0..c1 {
+                // SAFETY: chunk c's rows of dx and its partial slab belong to this task only.
+                let (pg, pb) = unsafe { part_w.slice(c * 2 * d, 2 * d) }.split_at_mut(d);
+                pg.fill(0.0);
+                pb.fill(0.0);
+                let r0 = c * chunk_rows;
+                let r1 = (r0 + chunk_rows).min(rows);
+                for r in r0..r1 {
+                    let xr = &x[r * d..(r + 1) * d];
+                    let dyr = &dy[r * d..(r + 1) * d];
+                    let dxr = unsafe { dx_w.slice(r * d, d) };
+                    let (mean, rstd) = mean_rstd(xr, eps);
+                    let m1 = lane_sum(d, |j| dyr[j] * gamma[j]) / d as f32;
+                    let m2 =
+                        lane_sum(d, |j| dyr[j] * gamma[j] * ((xr[j] - mean) * rstd)) / d as f32;
+                    for j in 0..d {
+                        let xh = (xr[j] - mean) * rstd;
+                        let g = dyr[j] * gamma[j];
+                        dxr[j] = rstd * (g - m1 - xh * m2);
+                        pg[j] += dyr[j] * xh;
+                        pb[j] += dyr[j];
+                    }
+                }
+            }
+        });
+        let partial: &[f32] = partial;
+        // Columns in blocks; each column's chunk sums added in chunk order.
+        let col_block = (MIN_PARALLEL_WORK / chunks).max(64);
+        for (which, out) in [(0usize, &mut *dgamma), (1, &mut *dbeta)] {
+            par_chunks(out, col_block, |b, o| {
+                let j0 = b * col_block;
+                o.fill(0.0);
+                for c in 0..chunks {
+                    let p = &partial[(c * 2 + which) * d + j0..][..o.len()];
+                    for (a, &v) in o.iter_mut().zip(p) {
+                        *a += v;
+                    }
+                }
+            });
+        }
+    });
+}
+
+/// `m + ln(sum exp(x - m))` with `m` the row max (from -3.4e38, as the shader).
+#[inline(always)]
+fn row_lse(x: &[f32]) -> f32 {
+    let m = x.iter().fold(-3.4e38f32, |a, &b| a.max(b));
+    m + lane_sum(x.len(), |j| (x[j] - m).exp()).ln()
+}
+
+/// Softmax (`log`: log-softmax) of each row of `v`.
+pub fn softmax(x: &[f32], v: usize, log: bool, y: &mut [f32]) {
+    if v == 0 {
+        return;
+    }
+    par_rows(y, v, |r0, ys| {
+        for (k, yr) in ys.chunks_exact_mut(v).enumerate() {
+            let xr = &x[(r0 + k) * v..(r0 + k + 1) * v];
+            let lse = row_lse(xr);
+            if log {
+                for (o, &a) in yr.iter_mut().zip(xr) {
+                    *o = a - lse;
+                }
+            } else {
+                for (o, &a) in yr.iter_mut().zip(xr) {
+                    *o = (a - lse).exp();
+                }
+            }
+        }
+    });
+}
+
+/// Backward of softmax from its output `y`: `y * (dy - sum(y * dy))`; of log-softmax (y holds
+/// log-probabilities): `dy - exp(y) * sum(dy)`.
+pub fn softmax_grad(y: &[f32], dy: &[f32], v: usize, log: bool, dx: &mut [f32]) {
+    if v == 0 {
+        return;
+    }
+    par_rows(dx, v, |r0, ds| {
+        for (k, dr) in ds.chunks_exact_mut(v).enumerate() {
+            let yr = &y[(r0 + k) * v..(r0 + k + 1) * v];
+            let gr = &dy[(r0 + k) * v..(r0 + k + 1) * v];
+            if log {
+                let s = lane_sum(v, |j| gr[j]);
+                for j in 0..v {
+                    dr[j] = gr[j] - yr[j].exp() * s;
+                }
+            } else {
+                let s = lane_sum(v, |j| yr[j] * gr[j]);
+                for j in 0..v {
+                    dr[j] = yr[j] * (gr[j] - s);
+                }
+            }
+        }
+    });
+}
+
+/// `loss[r] = mask[r] * (lse(logits[r]) - logits[r, min(target[r], v - 1)])`, 0 where the mask is 0
+/// (the row is not read, so infinite logits there give no NaN).
+pub fn cross_entropy(logits: &[f32], targets: &[u32], mask: &[f32], v: usize, loss: &mut [f32]) {
+    if v == 0 {
+        loss.fill(0.0);
+        return;
+    }
+    let rows_per_task = (MIN_PARALLEL_WORK / v).max(1);
+    par_chunks(loss, rows_per_task, |c, ls| {
+        let r0 = c * rows_per_task;
+        for (k, l) in ls.iter_mut().enumerate() {
+            let r = r0 + k;
+            let w = mask[r];
+            if w == 0.0 {
+                *l = 0.0;
+                continue;
+            }
+            let row = &logits[r * v..(r + 1) * v];
+            let t = (targets[r] as usize).min(v - 1);
+            *l = w * (row_lse(row) - row[t]);
+        }
+    });
+}
+
+/// `dlogits[r] = dloss[r] * mask[r] * (softmax(logits[r]) - onehot(target[r]))`, zero rows where
+/// that weight is 0.
+pub fn cross_entropy_grad(
+    logits: &[f32],
+    targets: &[u32],
+    mask: &[f32],
+    dloss: &[f32],
+    v: usize,
+    dlogits: &mut [f32],
+) {
+    if v == 0 {
+        return;
+    }
+    par_rows(dlogits, v, |r0, ds| {
+        for (k, dr) in ds.chunks_exact_mut(v).enumerate() {
+            let r = r0 + k;
+            let w = mask[r] * dloss[r];
+            if w == 0.0 {
+                dr.fill(0.0);
+                continue;
+            }
+            let row = &logits[r * v..(r + 1) * v];
+            let t = (targets[r] as usize).min(v - 1);
+            let lse = row_lse(row);
+            for (j, (o, &a)) in dr.iter_mut().zip(row).enumerate() {
+                *o = w * ((a - lse).exp() - if j == t { 1.0 } else { 0.0 });
+            }
+        }
+    });
+}
