@@ -1,8 +1,9 @@
 //! Optimizers as graph ops, so a whole training step (forward, backward, clip, update) is one `run`.
 
 use super::f;
+use crate::cpu::{f32s, f32s_mut, par_chunks, par_sum, SharedMut, MIN_PARALLEL_WORK, REDUCE_BLOCK};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx};
 use crate::graph::params::ParamStore;
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
@@ -52,6 +53,16 @@ impl Op for Increment {
             l = l.at(bind, Bind::Out(j));
         }
         Ok(Plan::one(l))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Every counter is updated in place: outs[j] is counter j's buffer.
+        for (o, &by) in io.outs.iter_mut().zip(&self.by) {
+            o[0] = o[0].wrapping_add(by);
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
         (0..self.by.len()).map(|j| (j, j)).collect()
@@ -148,6 +159,42 @@ impl Op for AdamW {
                 .threads(n),
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // param, m and v are updated in place (outs 0, 1, 2 are their buffers); grad, step and
+        // grad_scale are inputs 1, 4 and 5. The shader's formula, in its order of operations.
+        let grad = f32s(io.ins[1]);
+        let t = io.ins[4][0].max(1) as f32;
+        let scale = f32s(io.ins[5])[0];
+        let (b1, b2, lr, eps) = (self.beta1, self.beta2, self.lr, self.eps);
+        let bc1 = 1.0 - b1.powf(t);
+        let bc2 = 1.0 - b2.powf(t);
+        let keep = 1.0 - lr * self.weight_decay;
+        let (p, mv) = io.outs.split_first_mut().expect("three outputs");
+        let (m, v) = mv.split_at_mut(1);
+        let m = SharedMut::new(f32s_mut(m[0]));
+        let v = SharedMut::new(f32s_mut(v[0]));
+        par_chunks(f32s_mut(p), MIN_PARALLEL_WORK, |c, ps| {
+            let at = c * MIN_PARALLEL_WORK;
+            // SAFETY: this task alone touches elements at..at + ps.len() of m and v.
+            let (ms, vs) = unsafe { (m.slice(at, ps.len()), v.slice(at, ps.len())) };
+            let gs = &grad[at..at + ps.len()];
+            for k in 0..ps.len() {
+                let g = gs[k] * scale;
+                let mk = b1 * ms[k] + (1.0 - b1) * g;
+                let vk = b2 * vs[k] + (1.0 - b2) * g * g;
+                ms[k] = mk;
+                vs[k] = vk;
+                let mhat = mk / bc1;
+                let vhat = vk / bc2;
+                let pk = ps[k] * keep;
+                ps[k] = pk - lr * mhat / (vhat.sqrt() + eps);
+            }
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
         vec![(0, 0), (1, 2), (2, 3)]
     }
@@ -188,6 +235,24 @@ impl Op for ClipScale {
                 .at(4, Bind::In(0))
                 .at(12, Bind::Out(0)),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // The sum of the per-tensor sums of squares in f64 (as the reference): one block in order when
+        // short, else `par_sum`'s fixed blocks, so the value does not depend on the thread count.
+        let sq = f32s(io.ins[0]);
+        let total = if sq.len() <= REDUCE_BLOCK {
+            sq.iter().map(|&x| x as f64).sum::<f64>()
+        } else {
+            par_sum(sq.len(), |i| sq[i] as f64)
+        };
+        let norm = total.sqrt();
+        let out = f32s_mut(io.outs[0]);
+        out[0] = (self.max_norm as f64 / (norm + 1e-6)).min(1.0) as f32;
+        out[1] = norm as f32;
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 

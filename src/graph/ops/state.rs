@@ -2,8 +2,9 @@
 //! block writes/reads at a GPU-side counter, so multi-step procedures (imagination rollouts) can replay
 //! compiled graphs without host round trips.
 
+use crate::cpu::{par_chunks, MIN_PARALLEL_WORK};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx};
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -18,6 +19,20 @@ impl Slot {
     pub(crate) fn index(&self, counter: f64, slots: usize) -> usize {
         ((counter as u64 * self.scale as u64 + self.offset as u64) % slots as u64) as usize
     }
+
+    /// The slot as the GPU computes it (u32 arithmetic, wrapping past 2^32), for the CPU kernels;
+    /// equal to `index` whenever `counter * scale + offset < 2^32`. None for a state of no slots.
+    pub(crate) fn index_u32(&self, counter: u32, slots: usize) -> Option<usize> {
+        let slots = u32::try_from(slots).ok().filter(|&s| s > 0)?;
+        Some((counter.wrapping_mul(self.scale).wrapping_add(self.offset) % slots) as usize)
+    }
+}
+
+/// `dst <- src` word for word, in parallel chunks when large.
+fn copy_words(dst: &mut [u32], src: &[u32]) {
+    par_chunks(dst, MIN_PARALLEL_WORK, |c, d| {
+        d.copy_from_slice(&src[c * MIN_PARALLEL_WORK..][..d.len()])
+    });
 }
 
 /// `state <- value` in place. Inputs `(state, value)`; output is the new state.
@@ -49,6 +64,14 @@ impl Op for Assign {
                 .at(8, Bind::Out(0))
                 .threads(n),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Input 0 (the state) is updated in place: outs[0] is its buffer.
+        copy_words(io.outs[0], io.ins[1]);
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
         vec![(0, 0)]
@@ -102,6 +125,18 @@ impl Op for WriteAt {
                 .at(8, Bind::Out(0))
                 .threads(block),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Input 0 (the state) is updated in place: outs[0] is its buffer.
+        let block = io.in_metas[1].numel();
+        let slots = io.out_metas[0].shape.first().copied().unwrap_or(1);
+        if let Some(slot) = self.0.index_u32(io.ins[2][0], slots) {
+            copy_words(&mut io.outs[0][slot * block..(slot + 1) * block], io.ins[1]);
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
         vec![(0, 0)]
@@ -164,6 +199,18 @@ impl Op for ReadAt {
                 .at(8, Bind::Out(0))
                 .threads(block),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let block = io.out_metas[0].numel();
+        let slots = io.in_metas[0].shape[0];
+        match self.0.index_u32(io.ins[1][0], slots) {
+            Some(slot) => copy_words(io.outs[0], &io.ins[0][slot * block..(slot + 1) * block]),
+            None => io.outs[0].fill(0),
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -234,6 +281,17 @@ impl Op for CounterRange {
                 .at(8, Bind::Out(0))
                 .grid(crate::gpu::grid_1d(self.n as u64, 64)),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // u32 arithmetic as on the GPU: `counter + i` wraps past 2^32.
+        let (c, last) = (io.ins[0][0], self.limit as u32 - 1);
+        for (i, o) in io.outs[0].iter_mut().enumerate() {
+            *o = c.wrapping_add(i as u32).min(last);
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
