@@ -169,6 +169,8 @@ fn adamw_matches_steps_worked_by_hand() {
                 .collect();
             let mut m: Vec<Vec<f64>> = sizes.iter().map(|s| vec![0.0; s.0]).collect();
             let mut v = m.clone();
+            // The same steps without any decay, to show the tolerance below would catch its loss.
+            let (mut p_nd, mut m_nd, mut v_nd) = (p.clone(), m.clone(), v.clone());
             // Three steps: the bias corrections 1 - beta^t change every step.
             for (t, grads) in steps.iter().enumerate() {
                 for (i, g) in grads.iter().enumerate() {
@@ -176,6 +178,19 @@ fn adamw_matches_steps_worked_by_hand() {
                 }
                 exe.run().unwrap();
                 let norm = adam_by_hand(&cfg, t as u32 + 1, grads, &decays, &mut p, &mut m, &mut v);
+                let t1 = t as u32 + 1;
+                adam_by_hand(
+                    &cfg,
+                    t1,
+                    grads,
+                    &[false, false],
+                    &mut p_nd,
+                    &mut m_nd,
+                    &mut v_nd,
+                );
+                for (a, b) in p[0].iter().zip(&p_nd[0]) {
+                    assert!((a - b).abs() > 1000.0 * (1e-6 + 1e-5 * a.abs()));
+                }
                 let what = format!("{on} clip {clip:?} step {}", t + 1);
                 // f32 rounding of ~10 operations per element and step: a few 1e-7 relative.
                 assert_rel(

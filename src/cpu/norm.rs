@@ -14,23 +14,68 @@ use super::{par_chunks, par_for, par_rows, SharedMut, MIN_PARALLEL_WORK};
 /// Lanes of the row sums.
 const LANES: usize = 8;
 
-/// `sum_j f(j)` for `j in 0..n` over `LANES` fixed accumulators (lane k takes `j % LANES == k`),
-/// the lanes combined pairwise in a fixed order. Deterministic; vectorizes when `f` inlines.
+/// The lanes combined pairwise in a fixed order.
 #[inline(always)]
-pub(crate) fn lane_sum(n: usize, f: impl Fn(usize) -> f32) -> f32 {
-    let mut acc = [0.0f32; LANES];
-    let full = n / LANES * LANES;
-    let mut j = 0;
-    while j < full {
-        for (k, a) in acc.iter_mut().enumerate() {
-            *a += f(j + k);
-        }
-        j += LANES;
-    }
-    for (k, a) in acc.iter_mut().enumerate().take(n - full) {
-        *a += f(full + k);
-    }
+fn fold_lanes(acc: [f32; LANES]) -> f32 {
     ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+}
+
+/// `sum_j f(a[j])` over `LANES` fixed accumulators (lane k takes `j % LANES == k`), combined in a
+/// fixed order: deterministic, and it vectorizes (no bounds checks in the fixed-width chunks).
+#[inline(always)]
+pub(crate) fn lane_sum1(a: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let ca = a.chunks_exact(LANES);
+    let ra = ca.remainder();
+    for x in ca {
+        for k in 0..LANES {
+            acc[k] += f(x[k]);
+        }
+    }
+    for (k, &x) in ra.iter().enumerate() {
+        acc[k] += f(x);
+    }
+    fold_lanes(acc)
+}
+
+/// `sum_j f(a[j], b[j])` in the lanes of `lane_sum1` (`a` and `b` of equal length).
+#[inline(always)]
+pub(crate) fn lane_sum2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f32 {
+    debug_assert_eq!(a.len(), b.len());
+    let mut acc = [0.0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..LANES {
+            acc[k] += f(x[k], y[k]);
+        }
+    }
+    for (k, (&x, &y)) in ra.iter().zip(rb).enumerate() {
+        acc[k] += f(x, y);
+    }
+    fold_lanes(acc)
+}
+
+/// `sum_j f(a[j], b[j], c[j])` in the lanes of `lane_sum1` (slices of equal length).
+#[inline(always)]
+pub(crate) fn lane_sum3(a: &[f32], b: &[f32], c: &[f32], f: impl Fn(f32, f32, f32) -> f32) -> f32 {
+    debug_assert!(a.len() == b.len() && a.len() == c.len());
+    let mut acc = [0.0f32; LANES];
+    let (ca, cb, cc) = (
+        a.chunks_exact(LANES),
+        b.chunks_exact(LANES),
+        c.chunks_exact(LANES),
+    );
+    let (ra, rb, rc) = (ca.remainder(), cb.remainder(), cc.remainder());
+    for ((x, y), z) in ca.zip(cb).zip(cc) {
+        for k in 0..LANES {
+            acc[k] += f(x[k], y[k], z[k]);
+        }
+    }
+    for (k, ((&x, &y), &z)) in ra.iter().zip(rb).zip(rc).enumerate() {
+        acc[k] += f(x, y, z);
+    }
+    fold_lanes(acc)
 }
 
 /// A scratch `[f32]` of `len` elements (contents unspecified) from a per-thread buffer that grows
@@ -54,12 +99,12 @@ pub(crate) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R 
 /// `(mean, 1 / sqrt(biased variance + eps))` of a row, two passes as in the shader.
 #[inline(always)]
 fn mean_rstd(x: &[f32], eps: f32) -> (f32, f32) {
-    let d = x.len();
-    let mean = lane_sum(d, |j| x[j]) / d as f32;
-    let var = lane_sum(d, |j| {
-        let c = x[j] - mean;
+    let d = x.len() as f32;
+    let mean = lane_sum1(x, |a| a) / d;
+    let var = lane_sum1(x, |a| {
+        let c = a - mean;
         c * c
-    }) / d as f32;
+    }) / d;
     (mean, 1.0 / (var + eps).sqrt())
 }
 
@@ -73,8 +118,8 @@ pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, y: &mut [f32
         for (k, yr) in ys.chunks_exact_mut(d).enumerate() {
             let xr = &x[(r0 + k) * d..(r0 + k + 1) * d];
             let (mean, rstd) = mean_rstd(xr, eps);
-            for j in 0..d {
-                yr[j] = (xr[j] - mean) * rstd * gamma[j] + beta[j];
+            for (((o, &a), &g), &b) in yr.iter_mut().zip(xr).zip(gamma).zip(&beta[..d]) {
+                *o = (a - mean) * rstd * g + b;
             }
         }
     });
@@ -128,15 +173,16 @@ pub fn layer_norm_grad(
                     let dyr = &dy[r * d..(r + 1) * d];
                     let dxr = unsafe { dx_w.slice(r * d, d) };
                     let (mean, rstd) = mean_rstd(xr, eps);
-                    let m1 = lane_sum(d, |j| dyr[j] * gamma[j]) / d as f32;
+                    let m1 = lane_sum2(dyr, gamma, |u, g| u * g) / d as f32;
                     let m2 =
-                        lane_sum(d, |j| dyr[j] * gamma[j] * ((xr[j] - mean) * rstd)) / d as f32;
-                    for j in 0..d {
-                        let xh = (xr[j] - mean) * rstd;
-                        let g = dyr[j] * gamma[j];
-                        dxr[j] = rstd * (g - m1 - xh * m2);
-                        pg[j] += dyr[j] * xh;
-                        pb[j] += dyr[j];
+                        lane_sum3(dyr, gamma, xr, |u, g, a| u * g * ((a - mean) * rstd)) / d as f32;
+                    for (((o, &u), &g), &a) in dxr.iter_mut().zip(dyr).zip(gamma).zip(xr) {
+                        let xh = (a - mean) * rstd;
+                        *o = rstd * (u * g - m1 - xh * m2);
+                    }
+                    for (((pg, pb), &u), &a) in pg.iter_mut().zip(pb.iter_mut()).zip(dyr).zip(xr) {
+                        *pg += u * ((a - mean) * rstd);
+                        *pb += u;
                     }
                 }
             }
@@ -163,7 +209,7 @@ pub fn layer_norm_grad(
 #[inline(always)]
 fn row_lse(x: &[f32]) -> f32 {
     let m = x.iter().fold(-3.4e38f32, |a, &b| a.max(b));
-    m + lane_sum(x.len(), |j| (x[j] - m).exp()).ln()
+    m + lane_sum1(x, |a| (a - m).exp()).ln()
 }
 
 /// Softmax (`log`: log-softmax) of each row of `v`.
@@ -199,14 +245,14 @@ pub fn softmax_grad(y: &[f32], dy: &[f32], v: usize, log: bool, dx: &mut [f32]) 
             let yr = &y[(r0 + k) * v..(r0 + k + 1) * v];
             let gr = &dy[(r0 + k) * v..(r0 + k + 1) * v];
             if log {
-                let s = lane_sum(v, |j| gr[j]);
-                for j in 0..v {
-                    dr[j] = gr[j] - yr[j].exp() * s;
+                let s = lane_sum1(gr, |a| a);
+                for ((o, &g), &y) in dr.iter_mut().zip(gr).zip(yr) {
+                    *o = g - y.exp() * s;
                 }
             } else {
-                let s = lane_sum(v, |j| yr[j] * gr[j]);
-                for j in 0..v {
-                    dr[j] = yr[j] * (gr[j] - s);
+                let s = lane_sum2(yr, gr, |a, b| a * b);
+                for ((o, &g), &y) in dr.iter_mut().zip(gr).zip(yr) {
+                    *o = y * (g - s);
                 }
             }
         }
