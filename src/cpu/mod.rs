@@ -11,6 +11,8 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
+pub mod rl;
+
 /// The CPU device: a rayon pool of `threads` workers.
 pub struct Cpu {
     pool: rayon::ThreadPool,

@@ -6,8 +6,9 @@
 //! `ValueNormMap`).
 
 use super::f;
+use crate::cpu::{f32s, f32s_mut, rl, SharedMut};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -86,6 +87,41 @@ impl Op for LambdaReturns {
                 .grid(crate::gpu::grid_1d(s as u64, 64)),
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Blocks of streams, each a reverse scan over the horizon with the block's accumulators in
+        // registers/stack: rows of the block are contiguous, and each element is one task's.
+        const W: usize = 256;
+        let (h, s) = (io.in_metas[0].shape[0], io.in_metas[0].shape[1]);
+        let (r, v, d) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        let (o_ret, o_adv) = io.outs.split_at_mut(1);
+        let ret = SharedMut::new(f32s_mut(o_ret[0]));
+        let adv = SharedMut::new(f32s_mut(o_adv[0]));
+        let (g, l) = (self.gamma, self.lambda);
+        rl::row_blocks(s.div_ceil(W), W * h, |lo, hi| {
+            for blk in lo..hi {
+                let c0 = blk * W;
+                let w = W.min(s - c0);
+                let mut acc = [0.0f32; W];
+                acc[..w].copy_from_slice(&v[h * s + c0..][..w]);
+                for t in (0..h).rev() {
+                    let base = t * s + c0;
+                    // SAFETY: columns c0..c0 + w of every row belong to this block only.
+                    let (ro, ao) = unsafe { (ret.slice(base, w), adv.slice(base, w)) };
+                    for k in 0..w {
+                        let i = base + k;
+                        let x = r[i] + g * d[i] * ((1.0 - l) * v[i + s] + l * acc[k]);
+                        acc[k] = x;
+                        ro[k] = x;
+                        ao[k] = x - v[i];
+                    }
+                }
+            }
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `(x - mean(x)) / (std(x) + eps)` over every element (std unbiased, as `torch.std`; 0 for one element).
@@ -148,6 +184,29 @@ impl Op for NormalizeAdvantages {
                 ),
             ],
         })
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Two passes of blocked f64 sums (mean, then squared deviations), so the statistics do not
+        // depend on the thread count; the map in f64 rounded once.
+        let x = f32s(io.ins[0]);
+        let n = x.len();
+        let [sum] = rl::blocked_sums(n, |i| [x[i] as f64]);
+        let mean = sum / n as f64;
+        let [ss] = rl::blocked_sums(n, |i| {
+            let d = x[i] as f64 - mean;
+            [d * d]
+        });
+        let std = if n < 2 {
+            0.0
+        } else {
+            (ss / (n - 1) as f64).sqrt()
+        };
+        let den = std + self.eps as f64;
+        rl::par_fill(f32s_mut(io.outs[0]), |i| ((x[i] as f64 - mean) / den) as f32);
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -237,6 +296,41 @@ impl Op for PpoPolicyLoss {
                 .writes(&[Bind::Out(0), Bind::Out(1)]),
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Per-sample terms in f32 as the shader (so the clip decisions agree with the gradient kernel),
+        // summed in f64 by fixed blocks.
+        let (nl, ol, a, e) = (
+            f32s(io.ins[0]),
+            f32s(io.ins[1]),
+            f32s(io.ins[2]),
+            f32s(io.ins[3]),
+        );
+        let n = nl.len();
+        let c = self.clip;
+        let t = rl::blocked_sums(n, |i| {
+            let lr = nl[i] - ol[i];
+            let r = lr.exp();
+            let surr = (r * a[i]).min(r.clamp(1.0 - c, 1.0 + c) * a[i]);
+            [
+                surr as f64,
+                e[i] as f64,
+                ((r - 1.0) - lr) as f64,
+                ((r - 1.0).abs() > c) as u8 as f64,
+            ]
+        })
+        .map(|x| x / n as f64);
+        let (o_loss, o_stats) = io.outs.split_at_mut(1);
+        f32s_mut(o_loss[0])[0] = (-t[0] - self.ent_coef as f64 * t[1]) as f32;
+        let st = f32s_mut(o_stats[0]);
+        st[0] = -t[0] as f32;
+        st[1] = t[1] as f32;
+        st[2] = t[2] as f32;
+        st[3] = t[3] as f32;
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `(new, old, advantages, dloss [1])` -> d loss / d new.
@@ -280,6 +374,24 @@ impl Op for PpoPolicyLossGrad {
                 .at(8, Bind::Out(0))
                 .threads(n),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (nl, ol, a) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        let n = nl.len();
+        let c = self.clip;
+        let scale = -f32s(io.ins[3])[0] / n as f32;
+        rl::par_fill(f32s_mut(io.outs[0]), |i| {
+            let r = (nl[i] - ol[i]).exp();
+            if r * a[i] <= r.clamp(1.0 - c, 1.0 + c) * a[i] {
+                scale * a[i] * r
+            } else {
+                0.0
+            }
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -380,6 +492,38 @@ impl Op for PpoValueLoss {
                 .writes(&[Bind::Out(0), Bind::Out(1)]),
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Squared errors in f32 as the shader (the gradient kernel's clip decisions), sums and the two
+        // centred variances in f64 by fixed blocks.
+        let (v, r, o) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        let n = v.len();
+        let clip = self.clip;
+        let t = rl::blocked_sums(n, |i| {
+            let mut e = (v[i] - r[i]) * (v[i] - r[i]);
+            if let Some(c) = clip {
+                let vc = o[i] + (v[i] - o[i]).clamp(-c, c) - r[i];
+                e = e.max(vc * vc);
+            }
+            [e as f64, r[i] as f64, r[i] as f64 - v[i] as f64]
+        })
+        .map(|x| x / n as f64);
+        let q = rl::blocked_sums(n, |i| {
+            let dy = r[i] as f64 - t[1];
+            let dr = r[i] as f64 - v[i] as f64 - t[2];
+            [dy * dy, dr * dr]
+        })
+        .map(|x| x / n as f64);
+        let ev = if q[0] == 0.0 { 0.0 } else { 1.0 - q[1] / q[0] };
+        let (o_loss, o_stats) = io.outs.split_at_mut(1);
+        f32s_mut(o_loss[0])[0] = (0.5 * t[0]) as f32;
+        let st = f32s_mut(o_stats[0]);
+        st[0] = (0.5 * t[0]) as f32;
+        st[1] = ev as f32;
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `(values, returns, old_values, dloss [1])` -> d loss / d values.
@@ -426,6 +570,26 @@ impl Op for PpoValueLossGrad {
                 .at(8, Bind::Out(0))
                 .threads(n),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (v, r, o) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        let scale = f32s(io.ins[3])[0] / v.len() as f32;
+        let clip = self.clip;
+        rl::par_fill(f32s_mut(io.outs[0]), |i| {
+            let mut d = v[i] - r[i];
+            if let Some(c) = clip {
+                let dv = v[i] - o[i];
+                let vc = o[i] + dv.clamp(-c, c) - r[i];
+                if vc * vc > d * d {
+                    d = if dv.abs() < c { vc } else { 0.0 };
+                }
+            }
+            scale * d
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -519,6 +683,29 @@ impl Op for ValueNormUpdate {
     fn has_side_effects(&self) -> bool {
         true
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // The state is updated in place: input 0 arrives empty, its value is in output 0.
+        let x = f32s(io.ins[1]);
+        let n = x.len() as f64;
+        let [s, sq] = rl::blocked_sums(x.len(), |i| {
+            let v = x[i] as f64;
+            [v, v * v]
+        });
+        let b = self.beta as f64;
+        let st = f32s_mut(io.outs[0]);
+        let new = [
+            b * st[0] as f64 + (1.0 - b) * (s / n),
+            b * st[1] as f64 + (1.0 - b) * (sq / n),
+            b * st[2] as f64 + (1.0 - b),
+        ];
+        for (d, v) in st.iter_mut().zip(new) {
+            *d = v as f32;
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `(x, state [3])` -> x mapped elementwise with the debiased statistics of a value-norm state (see
@@ -609,6 +796,24 @@ impl Op for ValueNormMap {
                 .writes(&[Bind::Out(0)])
                 .threads(n),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // The debiased statistics in f64 from the f32 state, the map in f32.
+        let x = f32s(io.ins[0]);
+        let s = f32s(io.ins[1]);
+        let st = [s[0] as f64, s[1] as f64, s[2] as f64];
+        let (mean, std) = value_norm_mean_std(&st);
+        let shift = if self.shift { mean as f32 } else { 0.0 };
+        let sd = std as f32;
+        if self.denormalize {
+            rl::par_fill(f32s_mut(io.outs[0]), |i| x[i] * sd + shift);
+        } else {
+            rl::par_fill(f32s_mut(io.outs[0]), |i| (x[i] - shift) / sd);
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
