@@ -10,8 +10,9 @@
 
 use super::elementwise::{hash_u32, uniform01};
 use super::f;
+use crate::cpu::{f32s, f32s_mut, rl, SharedMut};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx};
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -104,6 +105,78 @@ fn lse(row: &[f64], av: &[bool], scale: f64) -> f64 {
         .map(|(x, _)| (x * scale - m).exp())
         .sum::<f64>()
         .ln()
+}
+
+// ---- CPU kernels: one task per block of rows, each row in column order as the shader's one-invocation-
+// per-row variant (the software adapter's), in f32. ----
+
+/// Work of one row of `v` columns for the row-block split (a few exps per column).
+fn row_work(v: usize) -> usize {
+    8 * v
+}
+
+/// `(max, sum exp(x - max), sum exp(x - max) x)` of `x * scale` over the available columns of a row
+/// (`any`: whether the mask has an available column; without one every column counts). Two passes:
+/// the max first, then the sums, so no rescaling rounds.
+fn lse_cpu(x: &[f32], mask: &[f32], any: bool, scale: f32) -> (f32, f32, f32) {
+    let ok = |j: usize| !any || mask[j] > 0.0;
+    let mut m = f32::NEG_INFINITY;
+    for (j, &xj) in x.iter().enumerate() {
+        if ok(j) {
+            m = m.max(xj * scale);
+        }
+    }
+    let (mut s, mut t) = (0.0f32, 0.0f32);
+    for (j, &xj) in x.iter().enumerate() {
+        if ok(j) {
+            let y = xj * scale;
+            let e = (y - m).exp();
+            s += e;
+            t += e * y;
+        }
+    }
+    (m, s, t)
+}
+
+/// Rows per task: about `MIN_PARALLEL_WORK` work each.
+fn rows_per_task(v: usize) -> usize {
+    (crate::cpu::MIN_PARALLEL_WORK / row_work(v)).max(1)
+}
+
+fn any_available(mask: &[f32]) -> bool {
+    mask.iter().any(|&m| m > 0.0)
+}
+
+/// Per-row kernel `f(row, logits_row, mask_row, any) -> value` into an `[R]` f32 output.
+fn rows_to_f32(io: &mut CpuIo, f: impl Fn(usize, &[f32], &[f32], bool) -> f32 + Sync + Send) {
+    let v = io.in_metas[0].last();
+    let (x, mask) = (f32s(io.ins[0]), f32s(io.ins[1]));
+    let out = f32s_mut(io.outs[0]);
+    let per = rows_per_task(v);
+    crate::cpu::par_chunks(out, per, |c, chunk| {
+        let r0 = c * per;
+        for (k, o) in chunk.iter_mut().enumerate() {
+            let r = r0 + k;
+            let (xr, mr) = (&x[r * v..(r + 1) * v], &mask[r * v..(r + 1) * v]);
+            *o = f(r, xr, mr, any_available(mr));
+        }
+    });
+}
+
+/// Per-row kernel `f(row, logits_row, mask_row, any, out_row)` into an `[R, V]` f32 output.
+fn rows_to_rows(io: &mut CpuIo, f: impl Fn(usize, &[f32], &[f32], bool, &mut [f32]) + Sync + Send) {
+    let v = io.in_metas[0].last();
+    let (x, mask) = (f32s(io.ins[0]), f32s(io.ins[1]));
+    let out = f32s_mut(io.outs[0]);
+    let per = rows_per_task(v);
+    crate::cpu::par_chunks(out, per * v, |c, chunk| {
+        let r0 = c * per;
+        for (k, o) in chunk.chunks_mut(v).enumerate() {
+            let r = r0 + k;
+            let (xr, mr) = (&x[r * v..(r + 1) * v], &mask[r * v..(r + 1) * v]);
+            f(r, xr, mr, any_available(mr), o);
+        }
+    });
 }
 
 /// `(logits [.., V], mask [.., V], seed u32 [1])` -> `(actions u32 [..], logp [..])`.
@@ -211,6 +284,50 @@ impl Op for SampleCategorical {
             &[(8, Bind::Out(1)), (9, Bind::Out(0))],
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // The shader's draw: Gumbel noise of the same counter hash at (seed, salt, row * V + j), the
+        // first available column with the largest perturbed value, the log-prob at the same scale.
+        let v = io.in_metas[0].last();
+        let rows = io.out_metas[0].numel();
+        let (x, mask) = (f32s(io.ins[0]), f32s(io.ins[1]));
+        let stream = hash_u32(hash_u32(io.ins[2][0]) ^ self.salt);
+        let (greedy, scale) = (self.greedy, self.inv_temp());
+        let (o_act, o_lp) = io.outs.split_at_mut(1);
+        let acts = SharedMut::new(&mut *o_act[0]);
+        let logps = SharedMut::new(f32s_mut(o_lp[0]));
+        rl::row_blocks(rows, row_work(v), |lo, hi| {
+            for r in lo..hi {
+                let (xr, mr) = (&x[r * v..(r + 1) * v], &mask[r * v..(r + 1) * v]);
+                let any = any_available(mr);
+                let (mut bv, mut bi) = (f32::NEG_INFINITY, usize::MAX);
+                for j in 0..v {
+                    if any && mr[j] <= 0.0 {
+                        continue;
+                    }
+                    let mut p = xr[j] * scale;
+                    if !greedy {
+                        let h = hash_u32(stream.wrapping_add((r * v + j) as u32));
+                        let u = ((h >> 8) as f32 + 0.5) * (1.0 / 16_777_216.0);
+                        p += -(-u.ln()).ln();
+                    }
+                    if bi == usize::MAX || p > bv {
+                        bv = p;
+                        bi = j;
+                    }
+                }
+                let (m, s, _) = lse_cpu(xr, mr, any, scale);
+                // SAFETY: row r is this task's.
+                unsafe {
+                    acts.write(r, bi as u32);
+                    logps.write(r, xr[bi] * scale - (m + s.ln()));
+                }
+            }
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `(logits [.., V], mask [.., V])` -> entropy of the masked softmax, `[..]`.
@@ -280,6 +397,16 @@ impl Op for MaskedEntropy {
             &[(8, Bind::Out(0))],
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        rows_to_f32(io, |_, x, m, any| {
+            let (mx, s, t) = lse_cpu(x, m, any, 1.0);
+            mx + s.ln() - t / s
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `dlogits_j = -dH p_j (log p_j + H)` on available columns, 0 elsewhere.
@@ -323,6 +450,27 @@ impl Op for MaskedEntropyGrad {
             &[(1, Bind::In(0)), (2, Bind::In(1)), (4, Bind::In(2))],
             &[(8, Bind::Out(0))],
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let dy = f32s(io.ins[2]);
+        rows_to_rows(io, |r, x, m, any, out| {
+            let (mx, s, t) = lse_cpu(x, m, any, 1.0);
+            let lse = mx + s.ln();
+            let h = lse - t / s;
+            let g = dy[r];
+            for (j, o) in out.iter_mut().enumerate() {
+                *o = if !any || m[j] > 0.0 {
+                    let lp = x[j] - lse;
+                    -g * lp.exp() * (lp + h)
+                } else {
+                    0.0
+                };
+            }
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -392,6 +540,17 @@ impl Op for MaskedLogProb {
             &[(8, Bind::Out(0))],
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let acts = io.ins[2];
+        rows_to_f32(io, |r, x, m, any| {
+            let (mx, s, _) = lse_cpu(x, m, any, 1.0);
+            x[(acts[r] as usize).min(x.len() - 1)] - (mx + s.ln())
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `dlogits_j = dy ([j == a] - p_j [j available])`.
@@ -437,6 +596,27 @@ impl Op for MaskedLogProbGrad {
             ],
             &[(8, Bind::Out(0))],
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (acts, dy) = (io.ins[2], f32s(io.ins[3]));
+        rows_to_rows(io, |r, x, m, any, out| {
+            let (mx, s, _) = lse_cpu(x, m, any, 1.0);
+            let lse = mx + s.ln();
+            let a = (acts[r] as usize).min(x.len() - 1);
+            let g = dy[r];
+            for (j, o) in out.iter_mut().enumerate() {
+                let p = if !any || m[j] > 0.0 {
+                    (x[j] - lse).exp()
+                } else {
+                    0.0
+                };
+                *o = g * ((j == a) as u8 as f32 - p);
+            }
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -541,6 +721,28 @@ impl Op for SampleGaussianTokens {
                 .at(9, Bind::Out(0))
                 .threads(n),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // The shader's draw in f32: Box-Muller (cosine branch, as -cos(2 pi u2 - pi)) on the hash's
+        // uniforms at 2i (open interval) and 2i + 1, clamped and rounded half to even onto the bins.
+        use std::f32::consts::{PI, TAU};
+        let d = io.in_metas[0].last();
+        let (mean, std) = (f32s(io.ins[0]), f32s(io.ins[1]));
+        let stream = hash_u32(hash_u32(io.ins[2][0]) ^ self.salt);
+        let levels = (self.bins - 1) as f32;
+        rl::par_fill(&mut *io.outs[0], |i| {
+            let k = (i as u32).wrapping_mul(2);
+            let u1 = ((hash_u32(stream.wrapping_add(k)) >> 8) as f32 + 0.5) * (1.0 / 16_777_216.0);
+            let u2 = (hash_u32(stream.wrapping_add(k).wrapping_add(1)) >> 8) as f32
+                * (1.0 / 16_777_216.0);
+            let z = -(-2.0 * u1.ln()).sqrt() * (TAU * u2 - PI).cos();
+            let x = (mean[i] + std[i % d] * z).clamp(-1.0, 1.0);
+            ((x + 1.0) * 0.5 * levels).round_ties_even() as u32
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 

@@ -9,8 +9,9 @@
 
 use super::embedding::ScatterAdd;
 use super::f;
+use crate::cpu::{f32s, f32s_mut, rl, SharedMut};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -127,6 +128,48 @@ fn codebook_grad(
     Ok(vec![None, dcb])
 }
 
+// ---- CPU kernels ----
+
+/// Squared Euclidean distance in f32, eight partial sums combined in a fixed order (vectorizes).
+fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            let d = x[k] - y[k];
+            acc[k] += d * d;
+        }
+    }
+    let mut tail = 0.0f32;
+    for (x, y) in ra.iter().zip(rb) {
+        let d = x - y;
+        tail += d * d;
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
+/// The CPU body of a nearest-code op: `pick(row)` chooses row `row`'s code (in range), written to
+/// output 0 with the chosen codebook row (input 1) in output 1. `work` is the cost of one pick.
+fn pick_codes_cpu(io: &mut CpuIo, work: usize, pick: impl Fn(usize) -> usize + Sync + Send) {
+    let d = io.in_metas[1].shape[1];
+    let m = io.out_metas[0].numel();
+    let cb = f32s(io.ins[1]);
+    let (o_idx, o_q) = io.outs.split_at_mut(1);
+    let idx = SharedMut::new(&mut *o_idx[0]);
+    let q = SharedMut::new(f32s_mut(o_q[0]));
+    rl::row_blocks(m, work + d, |lo, hi| {
+        for r in lo..hi {
+            let k = pick(r);
+            // SAFETY: row r (its index and quantized row) is this task's.
+            unsafe {
+                idx.write(r, k as u32);
+                q.slice(r * d, d).copy_from_slice(&cb[k * d..(k + 1) * d]);
+            }
+        }
+    });
+}
+
 /// `z [M, D]`, `codebook [N, D]` -> `indices u32 [M]`, `quantized [M, D]` (the chosen codebook rows).
 /// The GPU ranks codes by `||c||^2 - 2 z.c` in f32; the reference by the exact distance in f64, so the
 /// two can differ only where two codes are within f32 rounding of each other.
@@ -168,6 +211,28 @@ impl Op for VqNearest {
             .at(6, Bind::Scratch(0))
             .at(9, Bind::Out(0));
         Ok(pick_codes_plan(m, n, d, nearest))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Exact squared distances in f32 (closer to the reference than the GPU's ||c||^2 - 2 z.c),
+        // codes in increasing order with strict <: exact ties go to the lowest index, as on the GPU.
+        let (n, d) = (io.in_metas[1].shape[0], io.in_metas[1].shape[1]);
+        let (z, cb) = (f32s(io.ins[0]), f32s(io.ins[1]));
+        pick_codes_cpu(io, n * d, |r| {
+            let zr = &z[r * d..(r + 1) * d];
+            let (mut bd, mut bi) = (sq_dist(zr, &cb[..d]), 0);
+            for k in 1..n {
+                let dist = sq_dist(zr, &cb[k * d..(k + 1) * d]);
+                if dist < bd {
+                    bd = dist;
+                    bi = k;
+                }
+            }
+            bi
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -242,6 +307,36 @@ impl Op for VqArgmin {
             .grid(crate::gpu::grid_1d(m as u64, 64));
         Ok(pick_codes_plan(m, n, d, argmin))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // The shader's ranking: code norms as a sequential fma chain, `||c||^2 - 2 dot` in f32, codes
+        // in increasing order with strict < (ties to the lowest index).
+        let (n, d) = (io.in_metas[1].shape[0], io.in_metas[1].shape[1]);
+        let (dots, cb) = (f32s(io.ins[0]), f32s(io.ins[1]));
+        rl::with_scratch_f32(n, |norms| {
+            for (k, nk) in norms.iter_mut().enumerate() {
+                *nk = cb[k * d..(k + 1) * d]
+                    .iter()
+                    .fold(0.0f32, |s, &c| c.mul_add(c, s));
+            }
+            let norms = &*norms;
+            pick_codes_cpu(io, n, |r| {
+                let row = &dots[r * n..(r + 1) * n];
+                let (mut bd, mut bi) = (norms[0] - 2.0 * row[0], 0);
+                for k in 1..n {
+                    let dist = norms[k] - 2.0 * row[k];
+                    if dist < bd {
+                        bd = dist;
+                        bi = k;
+                    }
+                }
+                bi
+            });
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `(z, q) -> q` forward, `dz = dy` backward (q gets none): the straight-through estimator, without the
@@ -280,6 +375,16 @@ impl Op for StraightThrough {
     }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
         vec![(0, 1)]
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // A view: the executor never runs it (its output is q's memory); a copy if it ever does.
+        if !io.ins[1].is_empty() {
+            io.outs[0].copy_from_slice(io.ins[1]);
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -410,6 +515,70 @@ impl Op for VqEmaUpdate {
     fn has_side_effects(&self) -> bool {
         true
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // As the shaders: a counting sort of the batch by code (rows of a code in batch order), the EMA of
+        // the counts, their total by the shader's 256-lane tree, then per code (in parallel) the rows'
+        // sums in batch order and the smoothed codebook, all in f32. The state arrives in the outputs
+        // (in-place inputs are empty).
+        let (m, d) = (io.in_metas[0].shape[0], io.in_metas[0].shape[1]);
+        let n = io.out_metas[0].numel();
+        let (z, idx) = (f32s(io.ins[0]), io.ins[1]);
+        let (decay, eps) = (self.decay, self.eps);
+        let (o_cs, rest) = io.outs.split_at_mut(1);
+        let (o_es, o_cb) = rest.split_at_mut(1);
+        let cs = f32s_mut(o_cs[0]);
+        let es = SharedMut::new(f32s_mut(o_es[0]));
+        let cb = SharedMut::new(f32s_mut(o_cb[0]));
+        rl::with_scratch_u32(2 * n + 1 + m, |sc| {
+            let (cursor, rest) = sc.split_at_mut(n);
+            let (offs, order) = rest.split_at_mut(n + 1);
+            cursor.fill(0);
+            for &k in idx {
+                cursor[(k as usize).min(n - 1)] += 1;
+            }
+            let mut acc = 0u32;
+            for k in 0..n {
+                offs[k] = acc;
+                acc += cursor[k];
+                cursor[k] = offs[k];
+            }
+            offs[n] = acc;
+            for (i, &k) in idx.iter().enumerate() {
+                let k = (k as usize).min(n - 1);
+                order[cursor[k] as usize] = i as u32;
+                cursor[k] += 1;
+            }
+            for (k, c) in cs.iter_mut().enumerate() {
+                *c = decay * *c + (1.0 - decay) * (offs[k + 1] - offs[k]) as f32;
+            }
+            let tot = rl::workgroup_tree_sum(n, |k| cs[k]);
+            let denom = tot + n as f32 * eps;
+            let (cs, offs, order) = (&*cs, &*offs, &*order);
+            rl::row_blocks(n, d * (m / n + 2), |lo, hi| {
+                for k in lo..hi {
+                    // SAFETY: code k's rows of embed_sum and codebook are this task's.
+                    let (es_k, cb_k) = unsafe { (es.slice(k * d, d), cb.slice(k * d, d)) };
+                    // The batch sums accumulate in the codebook row (overwritten below).
+                    cb_k.fill(0.0);
+                    for &row in &order[offs[k] as usize..offs[k + 1] as usize] {
+                        let zr = &z[row as usize * d..][..d];
+                        for (s, &x) in cb_k.iter_mut().zip(zr) {
+                            *s += x;
+                        }
+                    }
+                    let smoothed = (cs[k] + eps) / denom * tot;
+                    for (e, c) in es_k.iter_mut().zip(cb_k.iter_mut()) {
+                        *e = decay * *e + (1.0 - decay) * *c;
+                        *c = *e / smoothed;
+                    }
+                }
+            });
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `indices u32 [M]` -> `[perplexity, dead codes, used codes]` over a codebook of `codes` entries, with
@@ -458,6 +627,44 @@ impl Op for VqUsage {
                 .at(8, Bind::Out(0)),
         ));
         Ok(Plan { scratch, steps })
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Per-code counts, then the shader's 256-lane strided sums and tree in f32.
+        let idx = io.ins[0];
+        let (m, n) = (idx.len(), self.codes);
+        let out = f32s_mut(io.outs[0]);
+        rl::with_scratch_u32(n, |counts| {
+            counts.fill(0);
+            for &k in idx {
+                counts[(k as usize).min(n - 1)] += 1;
+            }
+            let (mut h, mut dead) = ([0.0f32; 256], [0.0f32; 256]);
+            for l in 0..256 {
+                for &k in counts.iter().skip(l).step_by(256) {
+                    if k == 0 {
+                        dead[l] += 1.0;
+                    } else {
+                        let p = k as f32 / m as f32;
+                        h[l] -= p * (p + 1e-10).ln();
+                    }
+                }
+            }
+            let mut off = 128;
+            while off > 0 {
+                for l in 0..off {
+                    h[l] += h[l + off];
+                    dead[l] += dead[l + off];
+                }
+                off >>= 1;
+            }
+            out[0] = h[0].exp();
+            out[1] = dead[0];
+            out[2] = n as f32 - dead[0];
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
