@@ -8,7 +8,7 @@
 mod common;
 use common::*;
 use marie::agent::ppo::{episode_lambda_returns, PpoConfig};
-use marie::graph::{GpuExecutor, Graph, ParamStore};
+use marie::graph::{Executor, Graph, ParamStore};
 
 const TOL: Tol = Tol {
     atol: 1e-4,
@@ -103,14 +103,20 @@ fn check(ends_per_stream: &[Vec<End>], tag: &str) {
     let ci = g.input_f32("cont", &[h, s]).unwrap();
     let ti = g.input_f32("trunc", &[h, s]).unwrap();
     let (ret, adv) = episode_lambda_returns(&mut g, ri, vi, bi, ci, ti, &cfg, eps).unwrap();
-    let exe = GpuExecutor::compile(&gpu(), &g, &ParamStore::new(), &[ret, adv]).unwrap();
-    exe.set_input_f32("r", &r).unwrap();
-    exe.set_input_f32("v", &v).unwrap();
-    exe.set_input_f32("boot", &boot).unwrap();
-    exe.set_input_f32("cont", &cont).unwrap();
-    exe.set_input_f32("trunc", &trunc).unwrap();
-    exe.run().unwrap();
-    let out = exe.read(&[ret, adv]).unwrap();
+    // Each device: the wgpu adapter and the native CPU backend.
+    let outs: Vec<(&str, Vec<Vec<f32>>)> = devices()
+        .iter()
+        .map(|device| {
+            let exe = Executor::compile(device, &g, &ParamStore::new(), &[ret, adv]).unwrap();
+            exe.set_input_f32("r", &r).unwrap();
+            exe.set_input_f32("v", &v).unwrap();
+            exe.set_input_f32("boot", &boot).unwrap();
+            exe.set_input_f32("cont", &cont).unwrap();
+            exe.set_input_f32("trunc", &trunc).unwrap();
+            exe.run().unwrap();
+            (device_tag(device), exe.read(&[ret, adv]).unwrap())
+        })
+        .collect();
 
     let f = |x: &[f32]| -> Vec<f64> { x.iter().map(|&y| y as f64).collect() };
     let (r64, v64, b64) = (f(&r), f(&v), f(&boot));
@@ -121,13 +127,22 @@ fn check(ends_per_stream: &[Vec<End>], tag: &str) {
             want_ret[t * s + j] = reference(&ends, &r64, &v64, &b64, h, s, j, t, gm, lm);
         }
     }
-    assert_close(&format!("{tag}: returns"), &out[0], &want_ret, TOL);
+    for (on, out) in &outs {
+        assert_close(&format!("{tag} ({on}): returns"), &out[0], &want_ret, TOL);
+    }
     // Advantages R - V, normalized over the batch with the unbiased std (as torch.std), + eps.
     let raw: Vec<f64> = (0..h * s).map(|x| want_ret[x] - v64[x]).collect();
     let m = raw.iter().sum::<f64>() / raw.len() as f64;
     let sd = (raw.iter().map(|a| (a - m).powi(2)).sum::<f64>() / (raw.len() - 1) as f64).sqrt();
     let want_adv: Vec<f64> = raw.iter().map(|a| (a - m) / (sd + eps as f64)).collect();
-    assert_close(&format!("{tag}: advantages"), &out[1], &want_adv, TOL);
+    for (on, out) in &outs {
+        assert_close(
+            &format!("{tag} ({on}): advantages"),
+            &out[1],
+            &want_adv,
+            TOL,
+        );
+    }
 }
 
 #[test]

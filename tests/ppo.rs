@@ -50,22 +50,25 @@ fn lambda_returns_and_advantages() {
 #[test]
 fn lambda_returns_by_hand() {
     // H = 2, S = 1: R_1 = r_1 + g d_1 V_2; R_0 = r_0 + g d_0 ((1 - l) V_1 + l R_1).
-    use marie::graph::{GpuExecutor, Graph, ParamStore};
+    use marie::graph::{Executor, Graph, ParamStore};
     let mut g = Graph::new();
     let r = g.input_f32("r", &[2, 1]).unwrap();
     let v = g.input_f32("v", &[3, 1]).unwrap();
     let d = g.input_f32("d", &[2, 1]).unwrap();
     let (ret, adv) = g.lambda_returns(r, v, d, 0.5, 0.25).unwrap();
-    let exe = GpuExecutor::compile(&gpu(), &g, &ParamStore::new(), &[ret, adv]).unwrap();
-    exe.set_input_f32("r", &[1.0, 2.0]).unwrap();
-    exe.set_input_f32("v", &[10.0, 20.0, 40.0]).unwrap();
-    exe.set_input_f32("d", &[1.0, 0.5]).unwrap();
-    exe.run().unwrap();
-    let out = exe.read(&[ret, adv]).unwrap();
-    let r1 = 2.0 + 0.5 * 0.5 * 40.0; // 12
-    let r0 = 1.0 + 0.5 * 1.0 * (0.75 * 20.0 + 0.25 * r1); // 10
-    assert_eq!(out[0], vec![r0, r1]);
-    assert_eq!(out[1], vec![r0 - 10.0, r1 - 20.0]);
+    for device in devices() {
+        let exe = Executor::compile(&device, &g, &ParamStore::new(), &[ret, adv]).unwrap();
+        exe.set_input_f32("r", &[1.0, 2.0]).unwrap();
+        exe.set_input_f32("v", &[10.0, 20.0, 40.0]).unwrap();
+        exe.set_input_f32("d", &[1.0, 0.5]).unwrap();
+        exe.run().unwrap();
+        let out = exe.read(&[ret, adv]).unwrap();
+        let r1 = 2.0 + 0.5 * 0.5 * 40.0; // 12
+        let r0 = 1.0 + 0.5 * 1.0 * (0.75 * 20.0 + 0.25 * r1); // 10
+        let on = device_tag(&device);
+        assert_eq!(out[0], vec![r0, r1], "{on}");
+        assert_eq!(out[1], vec![r0 - 10.0, r1 - 20.0], "{on}");
+    }
 }
 
 #[test]
@@ -183,9 +186,6 @@ fn huber_value_loss_and_gradient() {
     let r = g.constant_f32(&[4], &[0.0; 4]).unwrap();
     let loss = huber_value_loss(&mut g, v, r, delta).unwrap();
     let store = marie::graph::ParamStore::new();
-    let exe = marie::graph::GpuExecutor::compile(&gpu(), &g, &store, &[loss]).unwrap();
-    exe.run().unwrap();
-    let got = exe.read_one(loss).unwrap()[0] as f64;
     let want = errors
         .iter()
         .map(|&x| {
@@ -198,7 +198,13 @@ fn huber_value_loss_and_gradient() {
         })
         .sum::<f64>()
         / 4.0;
-    assert!((got - want).abs() < 1e-5, "huber {got} vs {want}");
+    for device in devices() {
+        let exe = marie::graph::Executor::compile(&device, &g, &store, &[loss]).unwrap();
+        exe.run().unwrap();
+        let got = exe.read_one(loss).unwrap()[0] as f64;
+        let on = device_tag(&device);
+        assert!((got - want).abs() < 1e-5, "{on}: huber {got} vs {want}");
+    }
 }
 
 #[test]

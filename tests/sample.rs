@@ -5,7 +5,8 @@
 //! reference margin is below 1e-4 are counted (and must be rare) instead of compared. Log-probs: atol 1e-4 +
 //! rtol 1e-4 (one log-sum-exp of up to 1024 terms in f32). The distribution is checked by chi-square over
 //! many rows: thresholds far in the tail (p < 1e-5) so the test is not flaky, yet a wrong temperature,
-//! mask or off-by-one in the noise moves the statistic by orders of magnitude.
+//! mask or off-by-one in the noise moves the statistic by orders of magnitude. Every test runs on each
+//! device (the wgpu adapter and the native CPU backend); `tests/cpu_rl.rs` compares their ids.
 
 mod common;
 use common::*;
@@ -14,11 +15,11 @@ use std::collections::HashMap;
 
 use marie::graph::ops::sample::{gumbel, MaskedEntropy, MaskedLogProb, SampleCategorical};
 use marie::graph::reference::RefState;
-use marie::graph::{GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
+use marie::graph::{Device, Executor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
 use marie::rng::Rng;
 
 struct Sampler {
-    exe: GpuExecutor,
+    exe: Executor,
     g: Graph,
     a: Tensor,
     lp: Tensor,
@@ -27,7 +28,13 @@ struct Sampler {
 
 /// A sampling graph; `tpr` forces the invocations per row (None: the adapter's choice), so every kernel
 /// variant is tested on whatever adapter runs the tests.
-fn sampler_tpr(r: usize, v: usize, temperature: Option<f32>, tpr: Option<usize>) -> Sampler {
+fn sampler_tpr(
+    device: &Device,
+    r: usize,
+    v: usize,
+    temperature: Option<f32>,
+    tpr: Option<usize>,
+) -> Sampler {
     let mut g = Graph::new();
     let x = g.input_f32("logits", &[r, v]).unwrap();
     let m = g.input_f32("mask", &[r, v]).unwrap();
@@ -40,7 +47,7 @@ fn sampler_tpr(r: usize, v: usize, temperature: Option<f32>, tpr: Option<usize>)
         greedy: temperature.is_none(),
     };
     let o = g.apply(op, &[x, m, s]).unwrap();
-    let exe = GpuExecutor::compile(&gpu(), &g, &ParamStore::new(), &o).unwrap();
+    let exe = Executor::compile(device, &g, &ParamStore::new(), &o).unwrap();
     Sampler {
         exe,
         g,
@@ -50,8 +57,8 @@ fn sampler_tpr(r: usize, v: usize, temperature: Option<f32>, tpr: Option<usize>)
     }
 }
 
-fn sampler(r: usize, v: usize, temperature: Option<f32>) -> Sampler {
-    sampler_tpr(r, v, temperature, None)
+fn sampler(device: &Device, r: usize, v: usize, temperature: Option<f32>) -> Sampler {
+    sampler_tpr(device, r, v, temperature, None)
 }
 
 fn run(s: &Sampler, logits: &[f32], mask: &[f32], seed: u32) -> (Vec<u32>, Vec<f32>) {
@@ -111,15 +118,21 @@ fn margin(row: &[f32], mrow: &[f32], r: usize, seed: u32, salt: u32, inv_t: f64)
 #[test]
 fn samples_match_the_reference_and_respect_the_mask() {
     let mut rng = Rng::new(seed("sample vs reference"));
-    for (r, v, t) in [
-        (1usize, 2usize, 1.0f32),
-        (300, 2, 1.0),
-        (257, 7, 0.7),
-        (100, 33, 1.0),
-        (61, 512, 1.0),
-        (13, 1024, 2.0),
-    ] {
-        let s = sampler(r, v, Some(t));
+    // Up to 2200 x 33 elements: several row blocks of the CPU kernel.
+    for (device, (r, v, t)) in devices().iter().flat_map(|d| {
+        [
+            (1usize, 2usize, 1.0f32),
+            (300, 2, 1.0),
+            (257, 7, 0.7),
+            (100, 33, 1.0),
+            (61, 512, 1.0),
+            (13, 1024, 2.0),
+            (2200, 33, 1.3),
+        ]
+        .map(|c| (d.clone(), c))
+    }) {
+        let on = device_tag(&device);
+        let s = sampler(&device, r, v, Some(t));
         let logits = draw(&mut rng, r * v, -3.0, 3.0);
         let mask = draw_mask(&mut rng, r * v, 0.7);
         let seed_v = rng.next_u32();
@@ -148,7 +161,7 @@ fn samples_match_the_reference_and_respect_the_mask() {
                 );
                 assert!(
                     mg < 1e-4,
-                    "R={r} V={v}: row {row} GPU {} vs reference {} with margin {mg}",
+                    "R={r} V={v}: row {row} {on} {} vs reference {} with margin {mg}",
                     a[row],
                     ra[row]
                 );
@@ -173,21 +186,34 @@ fn samples_match_the_reference_and_respect_the_mask() {
 fn same_seed_same_samples_other_seed_other_samples() {
     let mut rng = Rng::new(seed("sample seeds"));
     let (r, v) = (1800usize, 64usize);
-    let s = sampler(r, v, Some(1.0));
     let logits = draw(&mut rng, r * v, -1.0, 1.0);
     let mask = vec![1.0f32; r * v];
-    let a1 = run(&s, &logits, &mask, 42).0;
-    let a2 = run(&s, &logits, &mask, 42).0;
-    let a3 = run(&s, &logits, &mask, 43).0;
-    assert_eq!(a1, a2, "same seed must give the same samples");
-    let same = a1.iter().zip(&a3).filter(|(x, y)| x == y).count();
-    assert!(same < r / 4, "seeds 42 and 43 agree on {same} of {r} rows");
+    for device in devices() {
+        let s = sampler(&device, r, v, Some(1.0));
+        let a1 = run(&s, &logits, &mask, 42).0;
+        let a2 = run(&s, &logits, &mask, 42).0;
+        let a3 = run(&s, &logits, &mask, 43).0;
+        let on = device_tag(&device);
+        assert_eq!(a1, a2, "{on}: same seed must give the same samples");
+        let same = a1.iter().zip(&a3).filter(|(x, y)| x == y).count();
+        assert!(
+            same < r / 4,
+            "{on}: seeds 42 and 43 agree on {same} of {r} rows"
+        );
+    }
 }
 
 /// Chi-square of action counts over `rows` copies of one row against softmax(logits / t) on the available set.
-fn chi_square(logits: &[f32], mask: &[f32], t: f32, rows: usize, seed_v: u32) -> (f64, usize) {
+fn chi_square(
+    device: &Device,
+    logits: &[f32],
+    mask: &[f32],
+    t: f32,
+    rows: usize,
+    seed_v: u32,
+) -> (f64, usize) {
     let v = logits.len();
-    let s = sampler(rows, v, Some(t));
+    let s = sampler(device, rows, v, Some(t));
     let all_l: Vec<f32> = (0..rows).flat_map(|_| logits.iter().copied()).collect();
     let all_m: Vec<f32> = (0..rows).flat_map(|_| mask.iter().copied()).collect();
     let (a, lp) = run(&s, &all_l, &all_m, seed_v);
@@ -235,28 +261,35 @@ fn chi_square(logits: &[f32], mask: &[f32], t: f32, rows: usize, seed_v: u32) ->
 
 #[test]
 fn sampling_distribution_matches_the_masked_softmax() {
-    let mut rng = Rng::new(seed("sample chi-square"));
+    for device in devices() {
+        distribution_on(&device);
+    }
+}
+
+fn distribution_on(device: &Device) {
+    let on = device_tag(device);
+    let mut rng = Rng::new(seed(&format!("sample chi-square {on}")));
     let logits = [0.5f32, -1.0, 2.0, 0.0, 1.0, -0.5];
     let mask = [1.0f32, 1.0, 0.0, 1.0, 1.0, 1.0];
     for t in [1.0f32, 0.5, 3.0] {
-        let (chi, df) = chi_square(&logits, &mask, t, 20_000, rng.next_u32());
+        let (chi, df) = chi_square(device, &logits, &mask, t, 20_000, rng.next_u32());
         // df 4: P(chi2 > 30) ~ 5e-6.
         assert!(
             chi < 30.0,
-            "T={t}: chi-square {chi} with {df} degrees of freedom"
+            "{on} T={t}: chi-square {chi} with {df} degrees of freedom"
         );
     }
     let logits: Vec<f32> = (0..64)
         .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
         .collect();
-    let (chi, df) = chi_square(&logits, &[1.0; 64], 2.0, 30_000, rng.next_u32());
+    let (chi, df) = chi_square(device, &logits, &[1.0; 64], 2.0, 30_000, rng.next_u32());
     // df 63: mean 63, sd 11.2; 135 is more than 6 sd out.
     assert!(
         chi < 135.0,
-        "V=64: chi-square {chi} with {df} degrees of freedom"
+        "{on} V=64: chi-square {chi} with {df} degrees of freedom"
     );
     // A wrong temperature must be caught: the T=1 samples scored against T=2 probabilities.
-    let s = sampler(30_000, 64, Some(1.0));
+    let s = sampler(device, 30_000, 64, Some(1.0));
     let all: Vec<f32> = (0..30_000).flat_map(|_| logits.iter().copied()).collect();
     let a = run(&s, &all, &vec![1.0; all.len()], 7).0;
     let mut counts = [0usize; 64];
@@ -272,7 +305,7 @@ fn sampling_distribution_matches_the_masked_softmax() {
         .sum();
     assert!(
         wrong > 200.0,
-        "the test cannot tell T=1 from T=2 (chi-square {wrong})"
+        "{on}: the test cannot tell T=1 from T=2 (chi-square {wrong})"
     );
 }
 
@@ -280,11 +313,15 @@ fn sampling_distribution_matches_the_masked_softmax() {
 fn argmax_matches_reference_with_ties() {
     let mut rng = Rng::new(seed("argmax"));
     let cases = [(1usize, 2usize), (300, 11), (70, 1024)];
-    for ((r, v), tpr) in cases
-        .into_iter()
-        .flat_map(|c| [None, Some(2), Some(64)].map(|k| (c, k)))
-    {
-        let s = sampler_tpr(r, v, None, tpr);
+    // The forced variants matter on the GPU only; the CPU runs each case once.
+    let runs = cases.into_iter().flat_map(|c| {
+        [None, Some(2), Some(64)]
+            .map(|k| (Device::Gpu(gpu()), c, k))
+            .into_iter()
+            .chain([(cpu(), c, None)])
+    });
+    for (device, (r, v), tpr) in runs {
+        let s = sampler_tpr(&device, r, v, None, tpr);
         // Integer logits: many exact ties, resolved to the lowest available index.
         let logits: Vec<f32> = (0..r * v).map(|_| rng.below(3) as f32).collect();
         let mask = draw_mask(&mut rng, r * v, 0.6);
@@ -293,7 +330,8 @@ fn argmax_matches_reference_with_ties() {
         assert_eq!(
             a.iter().map(|&x| x as f64).collect::<Vec<_>>(),
             ra,
-            "R={r} V={v}"
+            "{} R={r} V={v}",
+            device_tag(&device)
         );
         assert_close(
             "argmax logp",

@@ -21,7 +21,7 @@ use marie::agent::ppo::{normalize, PpoConfig, PpoSource, PpoStep, ValueNorm};
 use marie::agent::{Actor, AgentDims, Critic};
 use marie::graph::ops::ppo::{value_norm_mean_std, VALUE_NORM_BETA, VALUE_NORM_EPS};
 use marie::graph::reference::RefState;
-use marie::graph::{GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor};
+use marie::graph::{Device, Executor, GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor};
 use marie::rng::Rng;
 
 const STATE_TOL: Tol = Tol {
@@ -76,7 +76,18 @@ fn update_and_maps_match_the_reference_over_updates() {
         (257, 0.9),
         (1021, VALUE_NORM_BETA),
         (8400, 0.99),
+        // Above MIN_PARALLEL_WORK: several reduction blocks on the CPU backend.
+        (20_011, 0.99),
     ] {
+        for device in devices() {
+            update_and_maps_on(&device, &mut rng, n, beta);
+        }
+    }
+}
+
+fn update_and_maps_on(device: &Device, rng: &mut Rng, n: usize, beta: f32) {
+    let on = device_tag(device);
+    {
         let mut store = ParamStore::new();
         let vn = ValueNorm::new(&mut store).unwrap();
         let mut g = Graph::new();
@@ -87,15 +98,14 @@ fn update_and_maps_match_the_reference_over_updates() {
         let z = g.value_normalize(ret, st).unwrap();
         let v = g.value_denormalize(values, st).unwrap();
         let mut state = RefState::from_store(&store);
-        let gpu = gpu();
-        store.attach(&gpu).unwrap();
-        let exe = GpuExecutor::compile(&gpu, &g, &store, &[z, v]).unwrap();
+        store.attach(device).unwrap();
+        let exe = Executor::compile(device, &g, &store, &[z, v]).unwrap();
         // The return distribution drifts between updates, so the running statistics mix batches.
         for (k, (offset, scale)) in [(100.0, 20.0), (130.0, 25.0), (80.0, 10.0), (110.0, 30.0)]
             .into_iter()
             .enumerate()
         {
-            let r = returns(&mut rng, n, offset, scale);
+            let r = returns(rng, n, offset, scale);
             let vals: Vec<f32> = (0..n)
                 .map(|_| rng.uniform_range(-3.0, 3.0) as f32)
                 .collect();
@@ -108,7 +118,7 @@ fn update_and_maps_match_the_reference_over_updates() {
                 ("values".to_string(), HostTensor::from_f32(&[n], &vals)),
             ]);
             let want = RefExecutor::run(&g, &mut state, &inputs, &[z, v]).unwrap();
-            let what = format!("n={n} beta={beta} update {k}");
+            let what = format!("{on} n={n} beta={beta} update {k}");
             let ref_state = &state.values[vn.state.index()].data;
             let (norm_tol, denorm_tol) = map_tols(ref_state);
             assert_close(

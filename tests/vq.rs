@@ -7,26 +7,37 @@
 //! copies, compared exactly. EMA state: f32 against f64 over a few steps, sums of up to a few hundred rows
 //! of order-1 values, so atol 1e-4 + rtol 1e-4; the codebook divides by smoothed counts that can be as
 //! small as eps for dead codes, so it gets rtol 1e-3 (its error is the embed_sum error over that count).
+//!
+//! Every test runs on each device (the wgpu adapter and the native CPU backend). The CPU ranks codes by
+//! the exact squared distance in f32 (fused op) or as the GPU does from the product (composed op), so the
+//! same near-tie allowance covers it. One EMA step worked by hand checks the recipe itself.
 
 mod common;
 use common::*;
 
 use std::collections::HashMap;
 
-use marie::graph::ops::vq::{nearest_ref, VqEmaState, MARIE_VQ_DECAY, MARIE_VQ_EPS};
+use marie::graph::ops::vq::{nearest_ref, VqEmaState, VqEmaUpdate, MARIE_VQ_DECAY, MARIE_VQ_EPS};
 use marie::graph::reference::RefState;
-use marie::graph::{DType, GpuExecutor, Graph, HostTensor, Meta, ParamStore, RefExecutor};
+use marie::graph::{DType, Device, Executor, Graph, HostTensor, Meta, ParamStore, RefExecutor};
 use marie::rng::Rng;
 
 fn uniform(rng: &mut Rng, n: usize, lo: f64, hi: f64) -> Vec<f32> {
     (0..n).map(|_| rng.uniform_range(lo, hi) as f32).collect()
 }
 
-/// Runs `vq_nearest` (matmul + argmin) and `vq_nearest_fused` on the GPU; checks they agree and returns
+/// Runs `vq_nearest` (matmul + argmin) and `vq_nearest_fused` on `device`; checks they agree and returns
 /// (indices, quantized).
-fn gpu_nearest(z: &[f32], cb: &[f32], m: usize, n: usize, d: usize) -> (Vec<u32>, Vec<f32>) {
-    let a = gpu_nearest_variant(z, cb, m, n, d, false);
-    let b = gpu_nearest_variant(z, cb, m, n, d, true);
+fn nearest_on(
+    device: &Device,
+    z: &[f32],
+    cb: &[f32],
+    m: usize,
+    n: usize,
+    d: usize,
+) -> (Vec<u32>, Vec<f32>) {
+    let a = nearest_variant(device, z, cb, m, n, d, false);
+    let b = nearest_variant(device, z, cb, m, n, d, true);
     for r in 0..m {
         if a.0[r] != b.0[r] {
             // Only a near-tie may split them (different f32 rounding of the distance).
@@ -46,7 +57,8 @@ fn gpu_nearest(z: &[f32], cb: &[f32], m: usize, n: usize, d: usize) -> (Vec<u32>
     a
 }
 
-fn gpu_nearest_variant(
+fn nearest_variant(
+    device: &Device,
     z: &[f32],
     cb: &[f32],
     m: usize,
@@ -63,7 +75,7 @@ fn gpu_nearest_variant(
         g.vq_nearest(zt, ct).unwrap()
     };
     let store = ParamStore::new();
-    let exe = GpuExecutor::compile(&gpu(), &g, &store, &[idx, q]).unwrap();
+    let exe = Executor::compile(device, &g, &store, &[idx, q]).unwrap();
     exe.set_input_f32("z", z).unwrap();
     exe.set_input_f32("cb", cb).unwrap();
     exe.run().unwrap();
@@ -103,14 +115,17 @@ fn nearest_matches_reference_when_separated() {
             &cb.iter().map(|&x| x as f64).collect::<Vec<_>>(),
             d,
         );
-        let (idx, q) = gpu_nearest(&z, &cb, m, n, d);
-        for r in 0..m {
-            assert_eq!(idx[r] as usize, want[r], "M={m} N={n} D={d}: row {r}");
-            assert_eq!(
-                &q[r * d..(r + 1) * d],
-                &cb[want[r] * d..(want[r] + 1) * d],
-                "quantized row {r}"
-            );
+        for device in devices() {
+            let on = device_tag(&device);
+            let (idx, q) = nearest_on(&device, &z, &cb, m, n, d);
+            for r in 0..m {
+                assert_eq!(idx[r] as usize, want[r], "{on} M={m} N={n} D={d}: row {r}");
+                assert_eq!(
+                    &q[r * d..(r + 1) * d],
+                    &cb[want[r] * d..(want[r] + 1) * d],
+                    "{on} quantized row {r}"
+                );
+            }
         }
     }
 }
@@ -121,23 +136,26 @@ fn nearest_on_random_data_is_nearest_within_rounding() {
     for (m, n, d) in [(200usize, 512usize, 128usize), (97, 61, 16), (513, 7, 3)] {
         let cb = uniform(&mut rng, n * d, -1.0, 1.0);
         let z = uniform(&mut rng, m * d, -1.0, 1.0);
-        let (idx, _) = gpu_nearest(&z, &cb, m, n, d);
-        let mut exact = 0;
-        for r in 0..m {
-            let zr = &z[r * d..(r + 1) * d];
-            let all: Vec<f64> = (0..n).map(|k| dist(zr, &cb[k * d..(k + 1) * d])).collect();
-            let best = all.iter().cloned().fold(f64::INFINITY, f64::min);
-            let got = all[idx[r] as usize];
+        for device in devices() {
+            let on = device_tag(&device);
+            let (idx, _) = nearest_on(&device, &z, &cb, m, n, d);
+            let mut exact = 0;
+            for r in 0..m {
+                let zr = &z[r * d..(r + 1) * d];
+                let all: Vec<f64> = (0..n).map(|k| dist(zr, &cb[k * d..(k + 1) * d])).collect();
+                let best = all.iter().cloned().fold(f64::INFINITY, f64::min);
+                let got = all[idx[r] as usize];
+                assert!(
+                    got <= best + 1e-4 * (1.0 + best),
+                    "{on} row {r}: chose distance {got}, min {best}"
+                );
+                exact += (got == best) as usize;
+            }
             assert!(
-                got <= best + 1e-4 * (1.0 + best),
-                "row {r}: chose distance {got}, min {best}"
+                exact * 100 >= m * 99,
+                "{on}: only {exact} of {m} rows picked the exact nearest"
             );
-            exact += (got == best) as usize;
         }
-        assert!(
-            exact * 100 >= m * 99,
-            "only {exact} of {m} rows picked the exact nearest"
-        );
     }
 }
 
@@ -156,8 +174,10 @@ fn nearest_breaks_ties_to_the_lowest_index() {
     for &t in &targets {
         z.extend(cb[t * d..(t + 1) * d].iter().map(|&x| x + 0.001));
     }
-    let (idx, _) = gpu_nearest(&z, &cb, targets.len(), n, d);
-    assert_eq!(idx, vec![3, 3, 3, 130, 130, 5]);
+    for device in devices() {
+        let (idx, _) = nearest_on(&device, &z, &cb, targets.len(), n, d);
+        assert_eq!(idx, vec![3, 3, 3, 130, 130, 5], "{}", device_tag(&device));
+    }
 }
 
 #[test]
@@ -202,26 +222,32 @@ fn straight_through_passes_the_gradient_to_z() {
     let p = g.mul(o.straight_through, w).unwrap();
     let loss = g.sum_all(p).unwrap();
     let dz = g.backward(loss, &[z]).unwrap()[0];
-    let exe = GpuExecutor::compile(
-        &gpu(),
-        &g,
-        &ParamStore::new(),
-        &[o.straight_through, o.quantized, dz],
-    )
-    .unwrap();
     let ws = uniform(&mut rng, m * d, -1.0, 1.0);
-    exe.set_input_f32("z", &uniform(&mut rng, m * d, -1.0, 1.0))
+    let zs = uniform(&mut rng, m * d, -1.0, 1.0);
+    let cbs = uniform(&mut rng, n * d, -1.0, 1.0);
+    for device in devices() {
+        let on = device_tag(&device);
+        let exe = Executor::compile(
+            &device,
+            &g,
+            &ParamStore::new(),
+            &[o.straight_through, o.quantized, dz],
+        )
         .unwrap();
-    exe.set_input_f32("cb", &uniform(&mut rng, n * d, -1.0, 1.0))
-        .unwrap();
-    exe.set_input_f32("w", &ws).unwrap();
-    exe.run().unwrap();
-    let out = exe.read(&[o.straight_through, o.quantized, dz]).unwrap();
-    assert_eq!(
-        out[0], out[1],
-        "straight-through forward is the quantized value"
-    );
-    assert_eq!(out[2], ws, "straight-through gradient is the identity");
+        exe.set_input_f32("z", &zs).unwrap();
+        exe.set_input_f32("cb", &cbs).unwrap();
+        exe.set_input_f32("w", &ws).unwrap();
+        exe.run().unwrap();
+        let out = exe.read(&[o.straight_through, o.quantized, dz]).unwrap();
+        assert_eq!(
+            out[0], out[1],
+            "{on}: straight-through forward is the quantized value"
+        );
+        assert_eq!(
+            out[2], ws,
+            "{on}: straight-through gradient is the identity"
+        );
+    }
 }
 
 struct EmaSetup {
@@ -288,59 +314,62 @@ fn ema_update_matches_reference_over_steps() {
         (1000, 512, 128),
         (300, 2100, 4),
     ] {
-        let init = uniform(&mut rng, n * d, -1.0, 1.0);
-        let mut s = ema_graph(m, n, d, &init);
-        let mut state = RefState::from_store(&s.store);
-        s.store.attach(&gpu()).unwrap();
-        let exe = GpuExecutor::compile(&gpu(), &s.g, &s.store, &[s.idx]).unwrap();
-        for step in 0..3 {
-            // Queries near a few codes, so the assignment is unambiguous and some codes stay dead.
-            let live = n.min(25);
-            let z: Vec<f32> = (0..m)
-                .flat_map(|_| {
-                    let k = rng.below(live);
-                    (0..d)
-                        .map(|j| init[k * d + j] + rng.uniform_range(-0.05, 0.05) as f32)
-                        .collect::<Vec<_>>()
-                })
-                .collect();
-            exe.set_input_f32("z", &z).unwrap();
-            exe.run().unwrap();
-            let mut inputs = HashMap::new();
-            inputs.insert("z".to_string(), HostTensor::from_f32(&[m, d], &z));
-            let ref_idx = RefExecutor::run(&s.g, &mut state, &inputs, &[s.idx]).unwrap();
-            let gpu_idx = exe.read_one(s.idx).unwrap();
-            assert_eq!(
-                gpu_idx,
-                ref_idx[0].to_f32(),
-                "M={m} N={n} D={d} step {step}: indices"
-            );
-            for (k, (&id, tol)) in s
-                .ids
-                .iter()
-                .zip([
-                    Tol {
-                        atol: 1e-4,
-                        rtol: 1e-4,
-                    },
-                    Tol {
-                        atol: 1e-4,
-                        rtol: 1e-4,
-                    },
-                    Tol {
-                        atol: 1e-4,
-                        rtol: 1e-3,
-                    },
-                ])
-                .enumerate()
-            {
-                let got = s.store.read_f32(id).unwrap();
-                assert_close(
-                    &format!("M={m} N={n} D={d} step {step} state {k}"),
-                    &got,
-                    &state.values[s.store.ids().position(|x| x == id).unwrap()].data,
-                    tol,
+        for device in devices() {
+            let on = device_tag(&device);
+            let init = uniform(&mut rng, n * d, -1.0, 1.0);
+            let mut s = ema_graph(m, n, d, &init);
+            let mut state = RefState::from_store(&s.store);
+            s.store.attach(&device).unwrap();
+            let exe = Executor::compile(&device, &s.g, &s.store, &[s.idx]).unwrap();
+            for step in 0..3 {
+                // Queries near a few codes, so the assignment is unambiguous and some codes stay dead.
+                let live = n.min(25);
+                let z: Vec<f32> = (0..m)
+                    .flat_map(|_| {
+                        let k = rng.below(live);
+                        (0..d)
+                            .map(|j| init[k * d + j] + rng.uniform_range(-0.05, 0.05) as f32)
+                            .collect::<Vec<_>>()
+                    })
+                    .collect();
+                exe.set_input_f32("z", &z).unwrap();
+                exe.run().unwrap();
+                let mut inputs = HashMap::new();
+                inputs.insert("z".to_string(), HostTensor::from_f32(&[m, d], &z));
+                let ref_idx = RefExecutor::run(&s.g, &mut state, &inputs, &[s.idx]).unwrap();
+                let got_idx = exe.read_one(s.idx).unwrap();
+                assert_eq!(
+                    got_idx,
+                    ref_idx[0].to_f32(),
+                    "{on} M={m} N={n} D={d} step {step}: indices"
                 );
+                for (k, (&id, tol)) in s
+                    .ids
+                    .iter()
+                    .zip([
+                        Tol {
+                            atol: 1e-4,
+                            rtol: 1e-4,
+                        },
+                        Tol {
+                            atol: 1e-4,
+                            rtol: 1e-4,
+                        },
+                        Tol {
+                            atol: 1e-4,
+                            rtol: 1e-3,
+                        },
+                    ])
+                    .enumerate()
+                {
+                    let got = s.store.read_f32(id).unwrap();
+                    assert_close(
+                        &format!("{on} M={m} N={n} D={d} step {step} state {k}"),
+                        &got,
+                        &state.values[s.store.ids().position(|x| x == id).unwrap()].data,
+                        tol,
+                    );
+                }
             }
         }
     }
@@ -352,27 +381,31 @@ fn ema_update_is_deterministic() {
     let (m, n, d) = (777usize, 64usize, 32usize);
     let init = uniform(&mut rng, n * d, -1.0, 1.0);
     let z = uniform(&mut rng, m * d, -1.0, 1.0);
-    let mut results = vec![];
-    for _ in 0..2 {
-        let mut s = ema_graph(m, n, d, &init);
-        s.store.attach(&gpu()).unwrap();
-        let exe = GpuExecutor::compile(&gpu(), &s.g, &s.store, &[s.idx]).unwrap();
+    for device in devices() {
+        let mut results = vec![];
         for _ in 0..2 {
-            exe.set_input_f32("z", &z).unwrap();
-            exe.run().unwrap();
+            let mut s = ema_graph(m, n, d, &init);
+            s.store.attach(&device).unwrap();
+            let exe = Executor::compile(&device, &s.g, &s.store, &[s.idx]).unwrap();
+            for _ in 0..2 {
+                exe.set_input_f32("z", &z).unwrap();
+                exe.run().unwrap();
+            }
+            s.store.pull().unwrap();
+            results.push(
+                s.ids
+                    .iter()
+                    .map(|&id| s.store.host_words(id).to_vec())
+                    .collect::<Vec<_>>(),
+            );
         }
-        s.store.pull().unwrap();
-        results.push(
-            s.ids
-                .iter()
-                .map(|&id| s.store.host_words(id).to_vec())
-                .collect::<Vec<_>>(),
+        assert_eq!(
+            results[0],
+            results[1],
+            "{}: EMA state must be bitwise reproducible",
+            device_tag(&device)
         );
     }
-    assert_eq!(
-        results[0], results[1],
-        "EMA state must be bitwise reproducible"
-    );
 }
 
 #[test]
@@ -389,27 +422,109 @@ fn usage_statistics() {
         let it = g.input("idx", &[m], DType::U32).unwrap();
         let u = g.vq_usage(it, n).unwrap();
         let store = ParamStore::new();
-        let exe = GpuExecutor::compile(&gpu(), &g, &store, &[u]).unwrap();
+        for device in devices() {
+            let on = device_tag(&device);
+            let exe = Executor::compile(&device, &g, &store, &[u]).unwrap();
+            exe.set_input_u32("idx", &idx).unwrap();
+            exe.run().unwrap();
+            let got = exe.read_one(u).unwrap();
+            let mut inputs = HashMap::new();
+            inputs.insert(
+                "idx".to_string(),
+                HostTensor::new(&[m], idx.iter().map(|&x| x as f64).collect()),
+            );
+            let want =
+                RefExecutor::run(&g, &mut RefState::from_store(&store), &inputs, &[u]).unwrap();
+            assert_close(
+                &format!("{on} usage M={m} N={n}"),
+                &got,
+                &want[0].data,
+                Tol {
+                    atol: 1e-4,
+                    rtol: 1e-4,
+                },
+            );
+            let distinct = idx.iter().collect::<std::collections::HashSet<_>>().len();
+            assert_eq!(got[1] as usize, n - distinct, "{on}: dead codes");
+            assert_eq!(got[2] as usize, distinct, "{on}: used codes");
+        }
+    }
+}
+
+/// One EMA step worked by hand: N = 3 codes of D = 2, MARIE's decay 0.8 and eps 1e-5, a batch of four
+/// rows given with their codes (code 1 unused, so only Laplace smoothing keeps its divisor away from 0).
+/// Indices are inputs here, so the step checks the update alone. Tolerance: f32 state against these f64
+/// numbers, order-1 values and a handful of roundings: 1e-6 relative (the dead code's row is es / ~3e-5,
+/// still one division: relative error a few ulps).
+#[test]
+fn ema_update_one_step_by_hand() {
+    let (m, n, d) = (4usize, 3usize, 2usize);
+    let (decay, eps) = (0.8f64, 1e-5f64);
+    let cs0 = [0.5f32, 0.0, 2.0];
+    let es0 = [1.0f32, -1.0, 0.25, 0.5, -2.0, 4.0];
+    let cb0 = [9.0f32; 6]; // overwritten: the new codebook depends only on the EMA state
+    let z = [1.0f32, 2.0, 3.0, -1.0, 0.5, 0.5, -1.5, 3.5];
+    let idx = [2u32, 0, 2, 2];
+    // Counts [1, 0, 3]; row sums: code 0 = z1 = (3, -1); code 2 = z0 + z2 + z3 = (0, 6).
+    let cs = [
+        decay * 0.5 + (1.0 - decay) * 1.0, // 0.6
+        0.0,                               // decay * 0 + 0.2 * 0
+        decay * 2.0 + (1.0 - decay) * 3.0, // 2.2
+    ];
+    let es = [
+        decay * 1.0 + (1.0 - decay) * 3.0,  // 1.4
+        -decay - (1.0 - decay),             // -1.0
+        decay * 0.25,                       // 0.2
+        decay * 0.5,                        // 0.4
+        decay * -2.0 + (1.0 - decay) * 0.0, // -1.6
+        decay * 4.0 + (1.0 - decay) * 6.0,  // 4.4
+    ];
+    let total = cs[0] + cs[1] + cs[2]; // 2.8
+    let smoothed = |k: usize| (cs[k] + eps) / (total + 3.0 * eps) * total;
+    let cb: Vec<f64> = (0..6).map(|t| es[t] / smoothed(t / d)).collect();
+    assert!((cb[0] - 1.4 / 0.6).abs() < 1e-4, "hand arithmetic: {cb:?}");
+
+    for device in devices() {
+        let on = device_tag(&device);
+        let mut store = ParamStore::new();
+        let words = |x: &[f32]| Some(bytemuck::cast_slice(x).to_vec());
+        let ids = [
+            store.add_state("cs", Meta::f32(&[n]), words(&cs0)).unwrap(),
+            store
+                .add_state("es", Meta::f32(&[n, d]), words(&es0))
+                .unwrap(),
+            store
+                .add_state("cb", Meta::f32(&[n, d]), words(&cb0))
+                .unwrap(),
+        ];
+        let mut g = Graph::new();
+        let zt = g.input_f32("z", &[m, d]).unwrap();
+        let it = g.input("idx", &[m], DType::U32).unwrap();
+        let p: Vec<_> = ids.iter().map(|&id| g.param(&store, id)).collect();
+        g.apply(
+            VqEmaUpdate {
+                decay: decay as f32,
+                eps: eps as f32,
+            },
+            &[zt, it, p[0], p[1], p[2]],
+        )
+        .unwrap();
+        store.attach(&device).unwrap();
+        let exe = Executor::compile(&device, &g, &store, &[]).unwrap();
+        exe.set_input_f32("z", &z).unwrap();
         exe.set_input_u32("idx", &idx).unwrap();
         exe.run().unwrap();
-        let got = exe.read_one(u).unwrap();
-        let mut inputs = HashMap::new();
-        inputs.insert(
-            "idx".to_string(),
-            HostTensor::new(&[m], idx.iter().map(|&x| x as f64).collect()),
-        );
-        let want = RefExecutor::run(&g, &mut RefState::from_store(&store), &inputs, &[u]).unwrap();
-        assert_close(
-            &format!("usage M={m} N={n}"),
-            &got,
-            &want[0].data,
-            Tol {
-                atol: 1e-4,
-                rtol: 1e-4,
-            },
-        );
-        let distinct = idx.iter().collect::<std::collections::HashSet<_>>().len();
-        assert_eq!(got[1] as usize, n - distinct, "dead codes");
-        assert_eq!(got[2] as usize, distinct, "used codes");
+        let tol = Tol {
+            atol: 1e-7,
+            rtol: 1e-6,
+        };
+        for (k, want) in [&cs[..], &es[..], &cb[..]].into_iter().enumerate() {
+            assert_close(
+                &format!("{on} one EMA step, state {k}"),
+                &store.read_f32(ids[k]).unwrap(),
+                want,
+                tol,
+            );
+        }
     }
 }
