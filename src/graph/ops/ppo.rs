@@ -202,7 +202,9 @@ impl Op for NormalizeAdvantages {
             (ss / (n - 1) as f64).sqrt()
         };
         let den = std + self.eps as f64;
-        rl::par_fill(f32s_mut(io.outs[0]), |i| ((x[i] as f64 - mean) / den) as f32);
+        rl::par_fill(f32s_mut(io.outs[0]), |i| {
+            ((x[i] as f64 - mean) / den) as f32
+        });
         Ok(())
     }
     fn native_cpu(&self) -> bool {
