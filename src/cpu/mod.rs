@@ -12,6 +12,7 @@ use std::sync::Arc;
 use rayon::prelude::*;
 
 pub mod norm;
+pub mod rl;
 
 /// The CPU device: a rayon pool of `threads` workers.
 pub struct Cpu {
