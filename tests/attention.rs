@@ -17,7 +17,7 @@ mod common;
 use common::*;
 
 use marie::graph::ops::attention::{Attention, AttentionDropout};
-use marie::graph::{GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
+use marie::graph::{Device, Executor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
 
 const GRAD_TOL: Tol = Tol {
     atol: 5e-4,
@@ -45,6 +45,8 @@ fn causal_attention_shapes() {
         (1, 37, 1, 64),
         (3, 9, 4, 64),
         (2, 20, 1, 8),
+        // More sequences than threads, a prime T past several 32-key blocks, heads of 64.
+        (5, 41, 2, 64),
     ] {
         check_op(
             &format!("causal B{b} T{t} H{h} Dh{dh}"),
@@ -144,7 +146,7 @@ fn shape_errors_are_reported() {
     assert!(e.contains("segment ids"), "{e}");
 }
 
-/// Decodes T tokens in blocks of n through the KV cache (GPU) and compares with full causal attention
+/// Decodes T tokens in blocks of n through the KV cache (each device) and compares with full causal attention
 /// (f64 reference) on the same q, k, v.
 fn kv_cache_matches_full(b: usize, t: usize, n: usize, tmax: usize, h: usize, dh: usize) {
     let c = h * dh;
@@ -174,63 +176,67 @@ fn kv_cache_matches_full(b: usize, t: usize, n: usize, tmax: usize, h: usize, dh
         .remove(0);
 
     // One decode step: append n rows of K and V, attend n queries, advance the counter.
-    let gpu = gpu();
-    let mut store = ParamStore::new();
-    let kc = store
-        .add_state("kcache", marie::graph::Meta::f32(&[b, tmax, c]), None)
-        .unwrap();
-    let vc = store
-        .add_state("vcache", marie::graph::Meta::f32(&[b, tmax, c]), None)
-        .unwrap();
-    let pc = store
-        .add_state("pos", marie::graph::Meta::u32(&[1]), None)
-        .unwrap();
-    store.attach(&gpu).unwrap();
-    let mut g = Graph::new();
-    let (sq, sk, sv) = (
-        g.input_f32("q", &[b, n, c]).unwrap(),
-        g.input_f32("k", &[b, n, c]).unwrap(),
-        g.input_f32("v", &[b, n, c]).unwrap(),
-    );
-    let (kc, vc, pos) = (
-        g.param(&store, kc),
-        g.param(&store, vc),
-        g.param(&store, pc),
-    );
-    let kc = g.kv_append(kc, sk, pos).unwrap();
-    let vc = g.kv_append(vc, sv, pos).unwrap();
-    let o = g.kv_attention(sq, kc, vc, pos, h).unwrap();
-    g.increment(pos, n as u32).unwrap();
-    let exe = GpuExecutor::compile(&gpu, &g, &store, &[o]).unwrap();
+    for device in devices() {
+        let mut store = ParamStore::new();
+        let kc = store
+            .add_state("kcache", marie::graph::Meta::f32(&[b, tmax, c]), None)
+            .unwrap();
+        let vc = store
+            .add_state("vcache", marie::graph::Meta::f32(&[b, tmax, c]), None)
+            .unwrap();
+        let pc = store
+            .add_state("pos", marie::graph::Meta::u32(&[1]), None)
+            .unwrap();
+        store.attach(&device).unwrap();
+        let mut g = Graph::new();
+        let (sq, sk, sv) = (
+            g.input_f32("q", &[b, n, c]).unwrap(),
+            g.input_f32("k", &[b, n, c]).unwrap(),
+            g.input_f32("v", &[b, n, c]).unwrap(),
+        );
+        let (kc, vc, pos) = (
+            g.param(&store, kc),
+            g.param(&store, vc),
+            g.param(&store, pc),
+        );
+        let kc = g.kv_append(kc, sk, pos).unwrap();
+        let vc = g.kv_append(vc, sv, pos).unwrap();
+        let o = g.kv_attention(sq, kc, vc, pos, h).unwrap();
+        g.increment(pos, n as u32).unwrap();
+        let exe = Executor::compile(&device, &g, &store, &[o]).unwrap();
 
-    let rows = |x: &HostTensor, s: usize| -> Vec<f32> {
-        (0..b)
-            .flat_map(|bi| {
-                x.data[(bi * t + s) * c..(bi * t + s + n) * c]
-                    .iter()
-                    .map(|&y| y as f32)
-                    .collect::<Vec<_>>()
-            })
-            .collect()
-    };
-    let mut got = vec![0f32; b * t * c];
-    for s in (0..t).step_by(n) {
-        exe.set_input_f32("q", &rows(&q, s)).unwrap();
-        exe.set_input_f32("k", &rows(&k, s)).unwrap();
-        exe.set_input_f32("v", &rows(&v, s)).unwrap();
-        exe.run().unwrap();
-        let out = exe.read_one(o).unwrap();
-        for bi in 0..b {
-            got[(bi * t + s) * c..(bi * t + s + n) * c]
-                .copy_from_slice(&out[bi * n * c..(bi + 1) * n * c]);
+        let rows = |x: &HostTensor, s: usize| -> Vec<f32> {
+            (0..b)
+                .flat_map(|bi| {
+                    x.data[(bi * t + s) * c..(bi * t + s + n) * c]
+                        .iter()
+                        .map(|&y| y as f32)
+                        .collect::<Vec<_>>()
+                })
+                .collect()
+        };
+        let mut got = vec![0f32; b * t * c];
+        for s in (0..t).step_by(n) {
+            exe.set_input_f32("q", &rows(&q, s)).unwrap();
+            exe.set_input_f32("k", &rows(&k, s)).unwrap();
+            exe.set_input_f32("v", &rows(&v, s)).unwrap();
+            exe.run().unwrap();
+            let out = exe.read_one(o).unwrap();
+            for bi in 0..b {
+                got[(bi * t + s) * c..(bi * t + s + n) * c]
+                    .copy_from_slice(&out[bi * n * c..(bi + 1) * n * c]);
+            }
         }
+        assert_close(
+            &format!(
+                "kv cache B{b} T{t} n{n} vs full causal attention ({})",
+                device_tag(&device)
+            ),
+            &got,
+            &want.data,
+            F32_TOL,
+        );
     }
-    assert_close(
-        &format!("kv cache B{b} T{t} n{n} vs full causal attention"),
-        &got,
-        &want.data,
-        F32_TOL,
-    );
 }
 
 #[test]
@@ -359,11 +365,12 @@ fn cross_attention_dropout_matches_reference() {
     }
 }
 
-/// Runs `o = attention(q, k, v)` on the GPU for each seed, with `v` one-hot per key within each head
+/// Runs `o = attention(q, k, v)` on `device` for each seed, with `v` one-hot per key within each head
 /// (key j has a 1 in column j of every head, Tk = Dh), so `o[b, i, h*Dh + j] = D[b,h,i,j] P / (1-p)` and
 /// the kept set is read off exactly: `P > 0` for every pair (random q, k give O(1) scores). Returns the
 /// outputs and the masks of the two attention calls in the graph (each call draws its own salt) per seed.
 fn dropout_masks(
+    device: &Device,
     b: usize,
     tq: usize,
     h: usize,
@@ -390,7 +397,7 @@ fn dropout_masks(
                 .0
         })
         .collect();
-    let exe = GpuExecutor::compile(&gpu(), &g, &ParamStore::new(), &outs).unwrap();
+    let exe = Executor::compile(device, &g, &ParamStore::new(), &outs).unwrap();
     exe.set_input_f32("q", &q).unwrap();
     exe.set_input_f32("k", &k).unwrap();
     exe.set_input_f32("v", &v).unwrap();
@@ -416,16 +423,20 @@ fn dropout_masks(
 fn attention_dropout_mask_is_the_hash_and_keeps_one_minus_p() {
     // 8 x 4 heads x 300 queries x 64 keys = 614400 mask elements per call.
     let (b, tq, h, dh) = (8, 300, 4, 64);
-    for p in [0.1f32, 0.5] {
+    for (p, device) in [0.1f32, 0.5]
+        .into_iter()
+        .flat_map(|p| devices().into_iter().map(move |d| (p, d)))
+    {
+        let on = device_tag(&device);
         let seeds = [7u32, 7, 8];
-        let (o, m) = dropout_masks(b, tq, h, dh, p, &seeds);
+        let (o, m) = dropout_masks(&device, b, tq, h, dh, p, &seeds);
         let n = m[0].len() as f64;
         // Same seed: bitwise the same outputs; the two calls have different salts.
         let bits = |x: &[f32]| x.iter().map(|y| y.to_bits()).collect::<Vec<_>>();
         for (x, y) in [(0, 2), (1, 3)] {
             assert!(
                 bits(&o[x]) == bits(&o[y]),
-                "p {p}: the same seed gave other outputs"
+                "p {p} ({on}): the same seed gave other outputs"
             );
         }
         for (x, y, what) in [(0, 1, "two calls in one graph"), (0, 4, "seeds 7 and 8")] {
@@ -434,7 +445,7 @@ fn attention_dropout_mask_is_the_hash_and_keeps_one_minus_p() {
             let want = (1.0 - p as f64).powi(2) + (p as f64).powi(2);
             assert!(
                 (agree - want).abs() < 0.01,
-                "p {p}: {what} agree on {agree}, independent masks would on {want}"
+                "p {p} ({on}): {what} agree on {agree}, independent masks would on {want}"
             );
         }
         // The first call's mask is exactly the host draw the reference uses (salt of the first call).
@@ -443,7 +454,7 @@ fn attention_dropout_mask_is_the_hash_and_keeps_one_minus_p() {
             let want = marie::graph::ops::elementwise::uniform01(7, salt, x as u32) >= p;
             assert_eq!(
                 kept, want,
-                "p {p}: mask element {x} differs from the host hash"
+                "p {p} ({on}): mask element {x} differs from the host hash"
             );
         }
         // Keep rate: binomial, sd sqrt(p(1-p)/n) <= 6.4e-4 here; 5 sd.
@@ -451,9 +462,56 @@ fn attention_dropout_mask_is_the_hash_and_keeps_one_minus_p() {
         let sd = (p as f64 * (1.0 - p as f64) / n).sqrt();
         assert!(
             (kept - (1.0 - p as f64)).abs() < 5.0 * sd,
-            "p {p}: keep rate {kept}, want {} +- {}",
+            "p {p} ({on}): keep rate {kept}, want {} +- {}",
             1.0 - p,
             5.0 * sd
+        );
+    }
+}
+
+#[test]
+fn attention_dropout_cpu_equals_gpu() {
+    // The same graph, inputs and seed on both backends: with dropout on, the outputs agree within f32
+    // rounding only if every mask element agrees (a flipped element moves an output by P / (1-p) ~ 1/Tk,
+    // far above F32_TOL). Causal with segments at T = 270, heads of 64, more sequences than threads.
+    let (b, t, h, dh, p) = (3, 270, 2, 64, 0.25f32);
+    let c = h * dh;
+    let mut rng = marie::rng::Rng::new(seed("dropout cpu vs gpu"));
+    let data = [0, 1, 2].map(|_| draw(&f(&[b, t, c], Gen::Uniform(-1.0, 1.0)), &mut rng).to_f32());
+    let segs: Vec<u32> = (0..b * t).map(|i| (i % t / 97) as u32).collect();
+    let mut g = Graph::new();
+    let q = g.input_f32("q", &[b, t, c]).unwrap();
+    let k = g.input_f32("k", &[b, t, c]).unwrap();
+    let v = g.input_f32("v", &[b, t, c]).unwrap();
+    let sd = g.input_u32("seed", &[1]).unwrap();
+    let seg = g.constant_u32(&[b, t], &segs).unwrap();
+    let (o, _) = g
+        .attention_full(q, k, v, h, true, Some(seg), Some((p, sd)))
+        .unwrap();
+    let loss = g.sum_all(o).unwrap();
+    let mut wanted = vec![o];
+    wanted.extend(g.backward(loss, &[q, k, v]).unwrap());
+    let outs: Vec<Vec<Vec<f32>>> = devices()
+        .iter()
+        .map(|device| {
+            let exe = Executor::compile(device, &g, &ParamStore::new(), &wanted).unwrap();
+            for (name, x) in ["q", "k", "v"].iter().zip(&data) {
+                exe.set_input_f32(name, x).unwrap();
+            }
+            exe.set_input_u32("seed", &[4242]).unwrap();
+            exe.run().unwrap();
+            exe.read(&wanted).unwrap()
+        })
+        .collect();
+    for (x, what) in ["o", "dq", "dk", "dv"].iter().enumerate() {
+        let gpu: Vec<f64> = outs[0][x].iter().map(|&y| y as f64).collect();
+        // Both sides are f32 kernels: the forward within F32_TOL, gradients within the long-T tolerance.
+        let tol = if x == 0 { F32_TOL } else { LONG_TOL };
+        assert_close(
+            &format!("dropout {what}: cpu vs gpu"),
+            &outs[1][x],
+            &gpu,
+            tol,
         );
     }
 }
@@ -495,23 +553,26 @@ fn attention_dropout_p0_is_bitwise_the_plain_kernel() {
             wanted.push(o);
             wanted.extend(g.backward(loss, &[q, k, v]).unwrap());
         }
-        let exe = GpuExecutor::compile(&gpu(), &g, &ParamStore::new(), &wanted).unwrap();
-        for (name, x) in ["q", "k", "v", "w"].iter().zip(&data) {
-            exe.set_input_f32(name, x).unwrap();
-        }
-        exe.run().unwrap();
-        let out = exe.read(&wanted).unwrap();
-        for (x, what) in ["o", "dq", "dk", "dv"].iter().enumerate() {
-            let (plain, dropped) = (&out[x], &out[4 + x]);
-            assert!(plain.iter().any(|&y| y != 0.0), "{what} is all zeros");
-            let same = plain
-                .iter()
-                .zip(dropped)
-                .all(|(a, b)| a.to_bits() == b.to_bits());
-            assert!(
-                same,
-                "causal {causal}: {what} with p = 0 differs from the plain kernel"
-            );
+        for device in devices() {
+            let exe = Executor::compile(&device, &g, &ParamStore::new(), &wanted).unwrap();
+            for (name, x) in ["q", "k", "v", "w"].iter().zip(&data) {
+                exe.set_input_f32(name, x).unwrap();
+            }
+            exe.run().unwrap();
+            let out = exe.read(&wanted).unwrap();
+            let on = device_tag(&device);
+            for (x, what) in ["o", "dq", "dk", "dv"].iter().enumerate() {
+                let (plain, dropped) = (&out[x], &out[4 + x]);
+                assert!(plain.iter().any(|&y| y != 0.0), "{what} is all zeros");
+                let same = plain
+                    .iter()
+                    .zip(dropped)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(
+                    same,
+                    "causal {causal} ({on}): {what} with p = 0 differs from the plain kernel"
+                );
+            }
         }
     }
 }

@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use common::*;
 use marie::graph::params::Init;
 use marie::graph::reference::RefState;
-use marie::graph::{GpuExecutor, Graph, Meta, ParamStore, RefExecutor};
+use marie::graph::{Executor, Graph, Meta, ParamStore, RefExecutor};
 use marie::nn::blocks::GptBlock;
 use marie::nn::LayerNorm;
 use marie::rng::Rng;
@@ -95,27 +95,33 @@ fn check(c: &Case) {
     let mut state = RefState::from_store(&store);
     let want = RefExecutor::run(&g, &mut state, &inputs, &wanted).unwrap();
 
-    let gpu = gpu();
-    store.attach(&gpu).unwrap();
-    let exe = GpuExecutor::compile(&gpu, &g, &store, &wanted).unwrap();
-    assert_eq!(exe.dispatch_count(), 1, "{tag}: one dispatch per block");
-    exe.set_input_f32("x", &x_data.to_f32()).unwrap();
-    exe.run().unwrap();
-    let got = exe.read(&wanted).unwrap();
-    // f32 sums of up to 4W products and a softmax over <= Tmax keys, vs f64: F32_TOL (1e-4 + 1e-3 |ref|).
-    assert_close(&format!("{tag}: output"), &got[0], &want[0].data, F32_TOL);
-    assert_close(
-        &format!("{tag}: key cache"),
-        &got[1],
-        &want[1].data,
-        F32_TOL,
-    );
-    assert_close(
-        &format!("{tag}: value cache"),
-        &got[2],
-        &want[2].data,
-        F32_TOL,
-    );
+    // Each device from the same host values (attach uploads the store's entries, not a device's state).
+    for device in devices() {
+        let on = device_tag(&device);
+        store.attach(&device).unwrap();
+        let exe = Executor::compile(&device, &g, &store, &wanted).unwrap();
+        if device.is_cpu() {
+            let slow = exe.fallback_ops();
+            assert!(
+                !slow.iter().any(|o| o.contains("decode_block")),
+                "{tag}: {slow:?}"
+            );
+        } else {
+            assert_eq!(exe.dispatch_count(), 1, "{tag}: one dispatch per block");
+        }
+        exe.set_input_f32("x", &x_data.to_f32()).unwrap();
+        exe.run().unwrap();
+        let got = exe.read(&wanted).unwrap();
+        // f32 sums of up to 4W products and a softmax over <= Tmax keys, vs f64: F32_TOL (1e-4 + 1e-3 |ref|).
+        for (k, what) in ["output", "key cache", "value cache"].iter().enumerate() {
+            assert_close(
+                &format!("{tag}: {what} ({on})"),
+                &got[k],
+                &want[k].data,
+                F32_TOL,
+            );
+        }
+    }
 }
 
 #[test]

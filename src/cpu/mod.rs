@@ -11,6 +11,9 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
+pub mod attention;
+pub mod gemm;
+
 /// The CPU device: a rayon pool of `threads` workers.
 pub struct Cpu {
     pool: rayon::ThreadPool,

@@ -28,9 +28,11 @@
 
 use super::elementwise::dropout_scale;
 use super::f;
+use crate::cpu::attention as cpu_attn;
+use crate::cpu::{f32s, f32s_mut, par_for, SharedMut};
 use crate::gpu::AdapterProfile;
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -401,6 +403,35 @@ impl Attention {
             seed: i[self.seed_input()].data[0] as u32,
         })
     }
+    /// The CPU kernels' shape, mask and dropout from the node's inputs (checked by infer).
+    fn cpu_call<'a>(
+        &self,
+        metas: &[Meta],
+        ins: &[&'a [u32]],
+    ) -> (
+        cpu_attn::Shape,
+        cpu_attn::Mask<'a>,
+        Option<cpu_attn::Dropout>,
+    ) {
+        let (q, k) = (&metas[0].shape, &metas[1].shape);
+        let sh = cpu_attn::Shape {
+            b: q[0],
+            h: self.heads,
+            tq: q[1],
+            krows: k[1],
+            dh: q[2] / self.heads,
+        };
+        let mask = cpu_attn::Mask {
+            causal: self.causal,
+            seg: self.segmented.then(|| ins[3]),
+            qoff: 0,
+            tk: k[1],
+        };
+        let drop = self
+            .dropout
+            .map(|x| cpu_attn::Dropout::new(ins[self.seed_input()][0], x.salt, x.p));
+        (sh, mask, drop)
+    }
     fn mask<'a>(&self, d: &Dims, seg: Option<&'a HostTensor>) -> Mask<'a> {
         Mask {
             causal: self.causal,
@@ -518,6 +549,18 @@ impl Op for Attention {
                 .writes(&[Bind::Out(0), Bind::Out(1)]),
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (sh, mask, drop) = self.cpu_call(io.in_metas, &io.ins);
+        let scale = self.scale(sh.dh);
+        let (o, lse) = io.outs.split_at_mut(1);
+        let (q, k, v) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        let (o, lse) = (f32s_mut(o[0]), f32s_mut(lse[0]));
+        cpu_attn::forward(&sh, scale, &mask, drop, q, k, v, o, Some(lse));
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// Fused attention backward: inputs `q, k, v[, seg][, seed], o, lse, dout`, outputs `dq, dk, dv`.
@@ -629,6 +672,36 @@ impl Op for AttentionGrad {
             steps: vec![PlanStep::Dispatch(dq), PlanStep::Dispatch(dkv)],
         })
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let a = &self.0;
+        let (sh, mask, drop) = a.cpu_call(io.in_metas, &io.ins);
+        let n = a.inputs();
+        let (q, k, v) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        let (o, lse, dout) = (f32s(io.ins[n]), f32s(io.ins[n + 1]), f32s(io.ins[n + 2]));
+        let [dq, dk, dv] = &mut io.outs[..] else {
+            unreachable!("three outputs")
+        };
+        let (dq, dk, dv) = (f32s_mut(dq), f32s_mut(dk), f32s_mut(dv));
+        cpu_attn::backward(
+            &sh,
+            a.scale(sh.dh),
+            &mask,
+            drop,
+            q,
+            k,
+            v,
+            o,
+            lse,
+            dout,
+            dq,
+            dk,
+            dv,
+        );
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 fn check_pos(op: &str, pos: &Meta) -> Result<()> {
@@ -728,6 +801,36 @@ impl Op for KvAppend {
                 .threads(b * n * c),
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (b, tmax, c) = (
+            io.in_metas[0].shape[0],
+            io.in_metas[0].shape[1],
+            io.in_metas[0].shape[2],
+        );
+        let n = io.in_metas[1].shape[1];
+        let pos = io.ins[2][0] as usize;
+        let new = f32s(io.ins[1]);
+        // The cache input is updated in place: its value is the output's.
+        let rows = n.min(tmax.saturating_sub(pos));
+        if rows == 0 {
+            return Ok(());
+        }
+        let cache = SharedMut::new(f32s_mut(io.outs[0]));
+        let copy = |bi: usize| {
+            // SAFETY: stream bi's cache rows belong to this task alone.
+            let dst = unsafe { cache.slice((bi * tmax + pos) * c, rows * c) };
+            dst.copy_from_slice(&new[bi * n * c..(bi * n + rows) * c]);
+        };
+        if b * rows * c < crate::cpu::MIN_PARALLEL_WORK {
+            (0..b).for_each(copy);
+        } else {
+            par_for(b, copy);
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
         vec![(0, 0)]
     }
@@ -801,6 +904,41 @@ impl Op for KvAttention {
                 .writes(&[Bind::Out(0), Bind::Scratch(0)]),
             )],
         })
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (q, kc) = (&io.in_metas[0].shape, &io.in_metas[1].shape);
+        let dh = q[2] / self.heads;
+        let pos = io.ins[3][0] as usize;
+        let sh = cpu_attn::Shape {
+            b: q[0],
+            h: self.heads,
+            tq: q[1],
+            krows: kc[1],
+            dh,
+        };
+        let mask = cpu_attn::Mask {
+            causal: true,
+            seg: None,
+            qoff: pos,
+            tk: (pos + q[1]).min(kc[1]),
+        };
+        let scale = self.scale.unwrap_or(1.0 / (dh as f32).sqrt());
+        let (qv, k, v) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        cpu_attn::forward(
+            &sh,
+            scale,
+            &mask,
+            None,
+            qv,
+            k,
+            v,
+            f32s_mut(io.outs[0]),
+            None,
+        );
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 

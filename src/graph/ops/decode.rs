@@ -17,8 +17,11 @@ use super::elementwise::UnaryKind;
 use super::f;
 use super::layernorm::layer_norm_ref;
 use super::matmul::{gemm_ref, Gemm};
+use crate::cpu::attention as cpu_attn;
+use crate::cpu::gemm::{sgemm, sgemm_rows, Activation, Epilogue, MatRef};
+use crate::cpu::{f32s, f32s_mut, par_rows};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -361,12 +364,168 @@ impl Op for DecodeBlock {
             steps: vec![PlanStep::Dispatch(launch)],
         })
     }
+    /// Batched across streams: the four matmuls are GEMMs over all R * n new rows (`cpu::gemm`), the
+    /// attention runs per (stream, head) over that stream's cache rows, read linearly (`cpu::attention`).
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let m = io.in_metas;
+        let (r, n, c) = (m[X].shape[0], m[X].shape[1], m[X].shape[2]);
+        let f = m[FC1].shape[1];
+        let tmax = m[KCACHE].shape[1];
+        let dh = c / self.heads;
+        let rows = r * n;
+        let pos = io.ins[POS][0] as usize;
+        let w = |k: usize| f32s(io.ins[k]);
+        let [y, kc, vc] = &mut io.outs[..] else {
+            unreachable!("three outputs")
+        };
+        let (y, kc, vc) = (f32s_mut(y), f32s_mut(kc), f32s_mut(vc));
+        DECODE_SCRATCH.with(|scr| {
+            let mut scr = scr.borrow_mut();
+            let need = rows * (5 * c + f);
+            if scr.len() < need {
+                scr.resize(need, 0.0);
+            }
+            let (hbuf, rest) = scr.split_at_mut(rows * c);
+            let (qkv, rest) = rest.split_at_mut(rows * 3 * c);
+            let (qbuf, rest) = rest.split_at_mut(rows * c);
+            let hid = &mut rest[..rows * f];
+            // y = x (+ the positional row of each token's absolute position).
+            let x = w(X);
+            par_rows(y, c, |r0, ys| {
+                for (k, yr) in ys.chunks_mut(c).enumerate() {
+                    let row = r0 + k;
+                    yr.copy_from_slice(&x[row * c..(row + 1) * c]);
+                    if self.positional {
+                        let pe_rows = m[OPTIONAL].shape[0];
+                        let p = (pos + row % n).min(pe_rows - 1);
+                        let pe = &w(OPTIONAL)[p * c..(p + 1) * c];
+                        yr.iter_mut().zip(pe).for_each(|(a, b)| *a += b);
+                    }
+                }
+            });
+            layer_norm_rows(y, hbuf, c, w(LN1), w(LN1 + 1), self.eps[0]);
+            let bias = |k: usize| Epilogue {
+                bias: Some(w(k)),
+                act: Activation::Identity,
+            };
+            sgemm_rows(rows, 3 * c, c, hbuf, w(QKV), qkv, bias(QKV + 1));
+            // Queries to their own rows; keys and values to the caches at pos + t (dropped at or past Tmax).
+            for row in 0..rows {
+                let (s, t) = (row / n, row % n);
+                let src = &qkv[row * 3 * c..(row + 1) * 3 * c];
+                qbuf[row * c..(row + 1) * c].copy_from_slice(&src[..c]);
+                if pos + t < tmax {
+                    let at = (s * tmax + pos + t) * c;
+                    kc[at..at + c].copy_from_slice(&src[c..2 * c]);
+                    vc[at..at + c].copy_from_slice(&src[2 * c..]);
+                }
+            }
+            let sh = cpu_attn::Shape {
+                b: r,
+                h: self.heads,
+                tq: n,
+                krows: tmax,
+                dh,
+            };
+            let mask = cpu_attn::Mask {
+                causal: true,
+                seg: None,
+                qoff: pos,
+                tk: (pos + n).min(tmax),
+            };
+            cpu_attn::forward(
+                &sh,
+                self.scale(&Dims {
+                    r,
+                    n,
+                    c,
+                    f,
+                    tmax,
+                    dh,
+                    pe_rows: 0,
+                }),
+                &mask,
+                None,
+                qbuf,
+                kc,
+                vc,
+                hbuf,
+                None,
+            );
+            // y += attn proj; y += fc2(gelu(fc1(ln2 y))).
+            let acc = |m: usize,
+                       n: usize,
+                       k: usize,
+                       a: &[f32],
+                       b: &[f32],
+                       y: &mut [f32],
+                       bias: Epilogue| {
+                sgemm(
+                    1,
+                    m,
+                    n,
+                    k,
+                    MatRef::new(a, m, k, false),
+                    MatRef::new(b, k, n, false),
+                    y,
+                    n,
+                    0,
+                    true,
+                    bias,
+                )
+            };
+            acc(rows, c, c, hbuf, w(PROJ), y, bias(PROJ + 1));
+            layer_norm_rows(y, hbuf, c, w(LN2), w(LN2 + 1), self.eps[1]);
+            sgemm_rows(
+                rows,
+                f,
+                c,
+                hbuf,
+                w(FC1),
+                hid,
+                Epilogue {
+                    bias: Some(w(FC1 + 1)),
+                    act: Activation::Gelu,
+                },
+            );
+            acc(rows, c, f, hid, w(FC2), y, bias(FC2 + 1));
+            if let Some(eps) = self.final_norm {
+                let at = self.final_at();
+                hbuf.copy_from_slice(y);
+                layer_norm_rows(hbuf, y, c, w(at), w(at + 1), eps);
+            }
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
         vec![(1, KCACHE), (2, VCACHE)]
     }
     fn has_side_effects(&self) -> bool {
         true
     }
+}
+
+thread_local! {
+    /// The decode kernel's per-row intermediates (normed rows, qkv, queries, MLP hidden), grown once.
+    static DECODE_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `out = ln(x)` row by row in f32, two passes as layernorm.wgsl: mean, then 1/sqrt(var + eps).
+fn layer_norm_rows(x: &[f32], out: &mut [f32], c: usize, g: &[f32], b: &[f32], eps: f32) {
+    par_rows(out, c, |r0, os| {
+        for (k, orow) in os.chunks_mut(c).enumerate() {
+            let xr = &x[(r0 + k) * c..(r0 + k + 1) * c];
+            let mean = xr.iter().sum::<f32>() / c as f32;
+            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / c as f32;
+            let rs = 1.0 / (var + eps).sqrt();
+            for j in 0..c {
+                orow[j] = (xr[j] - mean) * rs * g[j] + b[j];
+            }
+        }
+    });
 }
 
 /// Inputs of one fused decode block (see the module docs).

@@ -26,10 +26,12 @@
 use std::sync::Arc;
 
 use super::elementwise::{UnaryGrad, UnaryKind};
+use crate::cpu::gemm::{sgemm, Activation, Epilogue, MatRef};
+use crate::cpu::{f32s, f32s_mut};
 use crate::gpu::{autotune, timing, AdapterProfile, Gpu};
 use crate::graph::exec::GpuExecutor;
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, FlatTexture, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, FlatTexture, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::params::ParamStore;
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
@@ -350,6 +352,43 @@ impl Act {
     pub fn eval(self, x: f64) -> f64 {
         self.unary().map_or(x, |u| u.eval(x))
     }
+    /// The CPU backend's f32 form.
+    pub fn cpu(self) -> Activation {
+        match self {
+            Act::None => Activation::Identity,
+            Act::Relu => Activation::Relu,
+            Act::Tanh => Activation::Tanh,
+            Act::Sigmoid => Activation::Sigmoid,
+        }
+    }
+}
+
+/// The CPU kernel of a matmul node: one `cpu::gemm::sgemm` over the node's `Gemm` (batch strides and
+/// transposes become operand strides; C is the contiguous `[batch, m, n]` output).
+pub fn cpu_matmul(
+    g: &Gemm,
+    trans_a: bool,
+    trans_b: bool,
+    a: &[f32],
+    b: &[f32],
+    c: &mut [f32],
+    epi: Epilogue,
+) {
+    let am = MatRef::new(a, g.m, g.k, trans_a).batched(g.a_batch_stride);
+    let bm = MatRef::new(b, g.k, g.n, trans_b).batched(g.b_batch_stride);
+    sgemm(
+        g.batch,
+        g.m,
+        g.n,
+        g.k,
+        am,
+        bm,
+        c,
+        g.n,
+        g.m * g.n,
+        false,
+        epi,
+    );
 }
 
 /// The autotune key of a GEMM: shape class (dims rounded up to powers of two, batched or not, 4-aligned or
@@ -631,6 +670,16 @@ impl Op for Matmul {
         let (g, _) = self.gemm(&i[0].shape, &i[1].shape)?;
         Ok(matmul_plan(cx, &g, self.trans_a, self.trans_b))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (g, _) = self.gemm(&io.in_metas[0].shape, &io.in_metas[1].shape)?;
+        let (a, b) = (f32s(io.ins[0]), f32s(io.ins[1]));
+        let c = f32s_mut(io.outs[0]);
+        cpu_matmul(&g, self.trans_a, self.trans_b, a, b, c, Epilogue::NONE);
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 fn matmul_backward(
@@ -811,6 +860,23 @@ impl Op for MatmulEx {
             self.bias,
             self.act,
         ))
+    }
+    /// The forced GPU variant does not apply here: one GEMM with the bias and activation fused.
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (g, _) = self
+            .mm()
+            .gemm(&io.in_metas[0].shape, &io.in_metas[1].shape)?;
+        let (a, b) = (f32s(io.ins[0]), f32s(io.ins[1]));
+        let epi = Epilogue {
+            bias: self.bias.then(|| f32s(io.ins[2])),
+            act: self.act.cpu(),
+        };
+        let c = f32s_mut(io.outs[0]);
+        cpu_matmul(&g, self.trans_a, self.trans_b, a, b, c, epi);
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 

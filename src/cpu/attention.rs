@@ -1,0 +1,572 @@
+//! Fused attention kernels of the CPU backend, flash-style as shaders/attention.wgsl.in: blocks of KB keys
+//! with an online softmax (no T x T matrix), forward over (batch, head, query block) tasks, backward as two
+//! passes that recompute the probabilities per block: dQ per query block, dK/dV per key block, each output
+//! row written by one task in a fixed order (deterministic, no atomics).
+//!
+//! Layout as the op: `q [B, Tq, H*Dh]`, `k, v [B, krows, H*Dh]` (krows = Tk, or Tmax for a KV cache),
+//! `lse [B, H, Tq]`. Scores are `(q * scale) . k`; query i sees key j iff `j < tk`, and `j <= i + qoff` when
+//! causal, and `seg[b, i] == seg[b, j]` when segmented. Dropout keeps `(b, h, i, j)` iff
+//! `uniform01_in(stream, (bh * Tq + i) * tk + j) >= p`, the GPU's draw.
+//!
+//! Inner loops run over a key block of KB lanes with the block's K (and V) transposed to `[Dh][KB]` in a
+//! thread-local scratch that grows once; with AVX2+FMA detected at run time the same code is compiled for
+//! it (`#[target_feature]`), and exp is a vectorisable polynomial (`exp_poly`, ~2 ulp).
+
+use std::cell::RefCell;
+
+use super::{par_for, SharedMut};
+
+/// Keys per block (lanes of the inner loops).
+pub const KB: usize = 32;
+/// Queries per forward / dQ task.
+pub const QB: usize = 16;
+/// The GPU's masked score (attention.wgsl.in).
+const MASKED: f32 = -3.0e38;
+
+/// Sizes of one attention call.
+#[derive(Clone, Copy, Debug)]
+pub struct Shape {
+    pub b: usize,
+    pub h: usize,
+    pub tq: usize,
+    /// Rows per batch of k and v (Tk, or the cache's Tmax).
+    pub krows: usize,
+    pub dh: usize,
+}
+
+/// Which keys each query sees.
+#[derive(Clone, Copy, Debug)]
+pub struct Mask<'a> {
+    pub causal: bool,
+    /// Segment ids `[B, T]` (Tq == Tk).
+    pub seg: Option<&'a [u32]>,
+    /// Absolute position of query 0 (KV cache), 0 otherwise.
+    pub qoff: usize,
+    /// Keys visible: `[0, tk)`.
+    pub tk: usize,
+}
+
+/// Dropout on the probabilities: the GPU's stream (`random_stream(seed, salt)`), p and `1 / (1 - p)` in f32.
+#[derive(Clone, Copy, Debug)]
+pub struct Dropout {
+    pub stream: u32,
+    pub p: f32,
+    pub inv_keep: f32,
+}
+
+impl Dropout {
+    pub fn new(seed: u32, salt: u32, p: f32) -> Dropout {
+        use crate::graph::ops::elementwise::hash_u32;
+        Dropout {
+            stream: hash_u32(hash_u32(seed) ^ salt),
+            p,
+            inv_keep: 1.0 / (1.0 - p),
+        }
+    }
+    #[inline(always)]
+    fn kept(&self, index: usize) -> bool {
+        let h = crate::graph::ops::elementwise::hash_u32(self.stream.wrapping_add(index as u32));
+        (h >> 8) as f32 * (1.0 / 16_777_216.0) >= self.p
+    }
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` with this thread's scratch of at least `n` floats (grown once, reused).
+fn with_scratch<R>(n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    SCRATCH.with(|s| {
+        let mut s = s.borrow_mut();
+        if s.len() < n {
+            s.resize(n, 0.0);
+        }
+        f(&mut s[..n])
+    })
+}
+
+/// `e^x` in f32 by range reduction and Cephes' degree-6 polynomial, branch-free so loops over it
+/// vectorise; 0 below -87 (so masked scores give exactly 0), inputs above 88 saturate.
+#[inline(always)]
+fn exp_poly<const F: bool>(x: f32) -> f32 {
+    let xc = x.clamp(-87.0, 88.0);
+    // Round to nearest by the 1.5 * 2^23 trick (|t| < 2^22).
+    let t = xc * std::f32::consts::LOG2_E;
+    let n = (t + 12_582_912.0) - 12_582_912.0;
+    let r = madd::<F>(n, -0.693_359_4, xc);
+    let r = madd::<F>(n, 2.121_944_4e-4, r);
+    let mut p = 1.987_569_1e-4f32;
+    p = madd::<F>(p, r, 1.398_2e-3);
+    p = madd::<F>(p, r, 8.333_452e-3);
+    p = madd::<F>(p, r, 4.166_579_6e-2);
+    p = madd::<F>(p, r, 0.166_666_65);
+    p = madd::<F>(p, r, 0.5);
+    let y = madd::<F>(p * r, r, r) + 1.0;
+    let scale = f32::from_bits(((n as i32 + 127) << 23) as u32);
+    if x < -87.0 {
+        0.0
+    } else {
+        y * scale
+    }
+}
+
+/// `a * b + c`, fused where the kernel was compiled for FMA.
+#[inline(always)]
+fn madd<const F: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if F {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+#[inline(always)]
+fn dot<const F: bool>(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ar, br) = (ac.remainder(), bc.remainder());
+    for (x, y) in ac.zip(bc) {
+        for l in 0..8 {
+            acc[l] = madd::<F>(x[l], y[l], acc[l]);
+        }
+    }
+    for (l, (x, y)) in ar.iter().zip(br).enumerate() {
+        acc[l] = madd::<F>(*x, *y, acc[l]);
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+}
+
+/// `s[j] = sum_d x[d] * t[d][j]` over a transposed block `t [dh][KB]`.
+#[inline(always)]
+fn block_dot<const F: bool>(x: &[f32], t: &[f32], s: &mut [f32; KB]) {
+    *s = [0.0; KB];
+    for (d, &xd) in x.iter().enumerate() {
+        let row: &[f32; KB] = t[d * KB..(d + 1) * KB].try_into().unwrap();
+        for j in 0..KB {
+            s[j] = madd::<F>(xd, row[j], s[j]);
+        }
+    }
+}
+
+/// `t[d][j] = rows[j][d] * mul` for the block's `kn` rows (row j at `src[j * stride..]`), zero past kn.
+#[inline(always)]
+fn transpose_in(src: &[f32], stride: usize, kn: usize, dh: usize, mul: f32, t: &mut [f32]) {
+    for j in 0..KB {
+        if j < kn {
+            let row = &src[j * stride..j * stride + dh];
+            for d in 0..dh {
+                t[d * KB + j] = row[d] * mul;
+            }
+        } else {
+            for d in 0..dh {
+                t[d * KB + j] = 0.0;
+            }
+        }
+    }
+}
+
+fn has_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `fn $name(args)` calling `$body::<true>` compiled for AVX2+FMA when the CPU has them, else
+/// `$body::<false>` (plain code, no fused multiply-adds).
+macro_rules! multiversion {
+    ($name:ident => $body:ident($($arg:ident: $ty:ty),* $(,)?)) => {
+        #[allow(clippy::too_many_arguments)]
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn fast($($arg: $ty),*) {
+                    $body::<true>($($arg),*)
+                }
+                if has_fma() {
+                    // SAFETY: the features were detected at run time.
+                    return unsafe { fast($($arg),*) };
+                }
+            }
+            $body::<false>($($arg),*)
+        }
+    };
+}
+
+multiversion!(forward_one => forward_task(s: &Shape, scale: f32, mask: &Mask, drop: Option<Dropout>, q: &[f32],
+    k: &[f32], v: &[f32], o: &SharedMut<f32>, lse: Option<&SharedMut<f32>>, bh: usize, qb: usize));
+multiversion!(dq_one => dq_task(s: &Shape, scale: f32, mask: &Mask, drop: Option<Dropout>, q: &[f32], k: &[f32],
+    v: &[f32], o: &[f32], lse: &[f32], dout: &[f32], dq: &SharedMut<f32>, bh: usize, qb: usize));
+multiversion!(dkv_one => dkv_task(s: &Shape, scale: f32, mask: &Mask, drop: Option<Dropout>, q: &[f32], k: &[f32],
+    v: &[f32], o: &[f32], lse: &[f32], dout: &[f32], dk: &SharedMut<f32>, dv: &SharedMut<f32>, bh: usize,
+    kb: usize));
+
+/// Forward: `o [B, Tq, H*Dh]` and, if given, `lse [B, H, Tq]`.
+#[allow(clippy::too_many_arguments)]
+pub fn forward(
+    s: &Shape,
+    scale: f32,
+    mask: &Mask,
+    drop: Option<Dropout>,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    o: &mut [f32],
+    lse: Option<&mut [f32]>,
+) {
+    let c = s.h * s.dh;
+    assert!(q.len() >= s.b * s.tq * c && o.len() >= s.b * s.tq * c);
+    assert!(k.len() >= s.b * s.krows * c && v.len() >= s.b * s.krows * c);
+    assert!(mask.tk <= s.krows);
+    let op = SharedMut::new(o);
+    let lp = lse.map(|l| {
+        assert!(l.len() >= s.b * s.h * s.tq);
+        SharedMut::new(l)
+    });
+    let qblocks = s.tq.div_ceil(QB);
+    par_for(s.b * s.h * qblocks, |t| {
+        let (bh, qb) = (t / qblocks, t % qblocks);
+        forward_one(s, scale, mask, drop, q, k, v, &op, lp.as_ref(), bh, qb);
+    });
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn forward_task<const F: bool>(
+    s: &Shape,
+    scale: f32,
+    mask: &Mask,
+    drop: Option<Dropout>,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    o: &SharedMut<f32>,
+    lse: Option<&SharedMut<f32>>,
+    bh: usize,
+    qb: usize,
+) {
+    let (b, h, dh, c) = (bh / s.h, bh % s.h, s.dh, s.h * s.dh);
+    let i0 = qb * QB;
+    let qn = QB.min(s.tq - i0);
+    let kend = if mask.causal {
+        mask.tk.min(i0 + qn + mask.qoff)
+    } else {
+        mask.tk
+    };
+    with_scratch(2 * QB * dh + dh * KB, |scr| {
+        let (qs, rest) = scr.split_at_mut(QB * dh);
+        let (acc, kt) = rest.split_at_mut(QB * dh);
+        let mut m = [-1.0e30f32; QB];
+        let mut l = [0.0f32; QB];
+        for qi in 0..qn {
+            let row = &q[((b * s.tq + i0 + qi) * s.h + h) * dh..][..dh];
+            for d in 0..dh {
+                qs[qi * dh + d] = row[d] * scale;
+            }
+        }
+        acc[..qn * dh].fill(0.0);
+        let kbase = (b * s.krows * s.h + h) * dh;
+        let mut sc = [0.0f32; KB];
+        for j0 in (0..kend).step_by(KB) {
+            let kn = KB.min(kend - j0);
+            transpose_in(&k[kbase + j0 * c..], c, kn, dh, 1.0, kt);
+            for qi in 0..qn {
+                let i = i0 + qi;
+                block_dot::<F>(&qs[qi * dh..(qi + 1) * dh], kt, &mut sc);
+                let mut mb = m[qi];
+                for (jj, x) in sc.iter_mut().enumerate() {
+                    let j = j0 + jj;
+                    let mut ok = jj < kn;
+                    if mask.causal {
+                        ok &= j <= i + mask.qoff;
+                    }
+                    if let Some(seg) = mask.seg {
+                        ok &= jj < kn && seg[b * s.tq + i] == seg[b * mask.tk + j];
+                    }
+                    if !ok {
+                        *x = MASKED;
+                    }
+                    mb = mb.max(*x);
+                }
+                let alpha = (m[qi] - mb).exp();
+                m[qi] = mb;
+                let arow = &mut acc[qi * dh..(qi + 1) * dh];
+                if alpha != 1.0 {
+                    arow.iter_mut().for_each(|x| *x *= alpha);
+                }
+                for x in sc.iter_mut() {
+                    *x = exp_poly::<F>(*x - mb);
+                }
+                let mut lsum = l[qi] * alpha;
+                for &p in &sc[..kn] {
+                    lsum += p;
+                }
+                l[qi] = lsum;
+                let mrow = (bh * s.tq + i) * mask.tk + j0;
+                for (jj, &p) in sc[..kn].iter().enumerate() {
+                    let pw = match drop {
+                        Some(dr) if !dr.kept(mrow + jj) => 0.0,
+                        _ => p,
+                    };
+                    if pw == 0.0 {
+                        continue;
+                    }
+                    let vrow = &v[kbase + (j0 + jj) * c..][..dh];
+                    for d in 0..dh {
+                        arow[d] = madd::<F>(pw, vrow[d], arow[d]);
+                    }
+                }
+            }
+        }
+        for qi in 0..qn {
+            let i = i0 + qi;
+            let mut inv = if l[qi] > 0.0 { 1.0 / l[qi] } else { 0.0 };
+            if let Some(dr) = drop {
+                inv *= dr.inv_keep;
+            }
+            // SAFETY: row (b, i, h) of o and entry (bh, i) of lse belong to this task alone.
+            let orow = unsafe { o.slice(((b * s.tq + i) * s.h + h) * dh, dh) };
+            for d in 0..dh {
+                orow[d] = acc[qi * dh + d] * inv;
+            }
+            if let Some(lp) = lse {
+                unsafe { lp.write(bh * s.tq + i, m[qi] + l[qi].ln()) };
+            }
+        }
+    });
+}
+
+/// Backward from the saved `o` and `lse`: `dq` (per query block) then `dk`, `dv` (per key block).
+#[allow(clippy::too_many_arguments)]
+pub fn backward(
+    s: &Shape,
+    scale: f32,
+    mask: &Mask,
+    drop: Option<Dropout>,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    o: &[f32],
+    lse: &[f32],
+    dout: &[f32],
+    dq: &mut [f32],
+    dk: &mut [f32],
+    dv: &mut [f32],
+) {
+    let c = s.h * s.dh;
+    assert_eq!(s.krows, mask.tk, "the backward has no KV-cache form");
+    assert!(q.len() >= s.b * s.tq * c && o.len() >= s.b * s.tq * c && dout.len() >= s.b * s.tq * c);
+    assert!(dq.len() >= s.b * s.tq * c && lse.len() >= s.b * s.h * s.tq);
+    assert!(k.len() >= s.b * s.krows * c && v.len() >= s.b * s.krows * c);
+    assert!(dk.len() >= s.b * s.krows * c && dv.len() >= s.b * s.krows * c);
+    let dqp = SharedMut::new(dq);
+    let qblocks = s.tq.div_ceil(QB);
+    par_for(s.b * s.h * qblocks, |t| {
+        let (bh, qb) = (t / qblocks, t % qblocks);
+        dq_one(s, scale, mask, drop, q, k, v, o, lse, dout, &dqp, bh, qb);
+    });
+    let (dkp, dvp) = (SharedMut::new(dk), SharedMut::new(dv));
+    let kblocks = s.krows.div_ceil(KB);
+    par_for(s.b * s.h * kblocks, |t| {
+        let (bh, kb) = (t / kblocks, t % kblocks);
+        dkv_one(
+            s, scale, mask, drop, q, k, v, o, lse, dout, &dkp, &dvp, bh, kb,
+        );
+    });
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn dq_task<const F: bool>(
+    s: &Shape,
+    scale: f32,
+    mask: &Mask,
+    drop: Option<Dropout>,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    o: &[f32],
+    lse: &[f32],
+    dout: &[f32],
+    dq: &SharedMut<f32>,
+    bh: usize,
+    qb: usize,
+) {
+    let (b, h, dh, c) = (bh / s.h, bh % s.h, s.dh, s.h * s.dh);
+    let i0 = qb * QB;
+    let qn = QB.min(s.tq - i0);
+    let kend = if mask.causal {
+        mask.tk.min(i0 + qn)
+    } else {
+        mask.tk
+    };
+    with_scratch(2 * QB * dh + 2 * dh * KB, |scr| {
+        let (qs, rest) = scr.split_at_mut(QB * dh);
+        let (acc, rest) = rest.split_at_mut(QB * dh);
+        let (kt, vt) = rest.split_at_mut(dh * KB);
+        let mut delta = [0.0f32; QB];
+        for qi in 0..qn {
+            let at = ((b * s.tq + i0 + qi) * s.h + h) * dh;
+            for d in 0..dh {
+                qs[qi * dh + d] = q[at + d] * scale;
+            }
+            delta[qi] = dot::<F>(&dout[at..at + dh], &o[at..at + dh]);
+        }
+        acc[..qn * dh].fill(0.0);
+        let kbase = (b * s.krows * s.h + h) * dh;
+        let (mut sc, mut e) = ([0.0f32; KB], [0.0f32; KB]);
+        for j0 in (0..kend).step_by(KB) {
+            let kn = KB.min(kend - j0);
+            transpose_in(&k[kbase + j0 * c..], c, kn, dh, 1.0, kt);
+            transpose_in(&v[kbase + j0 * c..], c, kn, dh, 1.0, vt);
+            for qi in 0..qn {
+                let i = i0 + qi;
+                let at = ((b * s.tq + i) * s.h + h) * dh;
+                block_dot::<F>(&qs[qi * dh..(qi + 1) * dh], kt, &mut sc);
+                block_dot::<F>(&dout[at..at + dh], vt, &mut e);
+                let big_l = lse[bh * s.tq + i];
+                let mrow = (bh * s.tq + i) * mask.tk + j0;
+                for jj in 0..KB {
+                    let j = j0 + jj;
+                    let mut ok = jj < kn;
+                    if mask.causal {
+                        ok &= j <= i + mask.qoff;
+                    }
+                    if let Some(seg) = mask.seg {
+                        ok &= jj < kn && seg[b * s.tq + i] == seg[b * mask.tk + j];
+                    }
+                    let p = exp_poly::<F>(if ok { sc[jj] - big_l } else { MASKED });
+                    sc[jj] = p;
+                }
+                for jj in 0..kn {
+                    let mut dp = e[jj];
+                    if let Some(dr) = drop {
+                        dp = if dr.kept(mrow + jj) {
+                            dp * dr.inv_keep
+                        } else {
+                            0.0
+                        };
+                    }
+                    let ds = sc[jj] * (dp - delta[qi]);
+                    if ds == 0.0 {
+                        continue;
+                    }
+                    let arow = &mut acc[qi * dh..(qi + 1) * dh];
+                    let krow = &k[kbase + (j0 + jj) * c..][..dh];
+                    for d in 0..dh {
+                        arow[d] = madd::<F>(ds, krow[d], arow[d]);
+                    }
+                }
+            }
+        }
+        for qi in 0..qn {
+            // SAFETY: row (b, i, h) of dq belongs to this task alone.
+            let row = unsafe { dq.slice(((b * s.tq + i0 + qi) * s.h + h) * dh, dh) };
+            for d in 0..dh {
+                row[d] = acc[qi * dh + d] * scale;
+            }
+        }
+    });
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn dkv_task<const F: bool>(
+    s: &Shape,
+    scale: f32,
+    mask: &Mask,
+    drop: Option<Dropout>,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    o: &[f32],
+    lse: &[f32],
+    dout: &[f32],
+    dk: &SharedMut<f32>,
+    dv: &SharedMut<f32>,
+    bh: usize,
+    kb: usize,
+) {
+    let (b, h, dh, c) = (bh / s.h, bh % s.h, s.dh, s.h * s.dh);
+    let j0 = kb * KB;
+    let kn = KB.min(s.krows - j0);
+    let istart = if mask.causal { j0 } else { 0 };
+    with_scratch(4 * dh * KB, |scr| {
+        let (kt, rest) = scr.split_at_mut(dh * KB);
+        let (vt, rest) = rest.split_at_mut(dh * KB);
+        let (dkt, dvt) = rest.split_at_mut(dh * KB);
+        let kbase = (b * s.krows * s.h + h) * dh;
+        transpose_in(&k[kbase + j0 * c..], c, kn, dh, scale, kt);
+        transpose_in(&v[kbase + j0 * c..], c, kn, dh, 1.0, vt);
+        dkt.fill(0.0);
+        dvt.fill(0.0);
+        let (mut sc, mut e, mut pw) = ([0.0f32; KB], [0.0f32; KB], [0.0f32; KB]);
+        for i in istart..s.tq {
+            let at = ((b * s.tq + i) * s.h + h) * dh;
+            let (qrow, dorow) = (&q[at..at + dh], &dout[at..at + dh]);
+            let delta = dot::<F>(dorow, &o[at..at + dh]);
+            block_dot::<F>(qrow, kt, &mut sc);
+            block_dot::<F>(dorow, vt, &mut e);
+            let big_l = lse[bh * s.tq + i];
+            let r = bh * s.tq + i;
+            let mut any = false;
+            for jj in 0..KB {
+                let j = j0 + jj;
+                let mut ok = jj < kn;
+                if mask.causal {
+                    ok &= j <= i;
+                }
+                if let Some(seg) = mask.seg {
+                    ok &= jj < kn && seg[b * s.tq + i] == seg[b * mask.tk + j];
+                }
+                any |= ok;
+                sc[jj] = exp_poly::<F>(if ok { sc[jj] - big_l } else { MASKED });
+            }
+            if !any {
+                continue;
+            }
+            for jj in 0..KB {
+                let p = sc[jj];
+                let mut dp = e[jj];
+                let mut w = p;
+                if let Some(dr) = drop {
+                    if jj < kn && dr.kept(r * mask.tk + j0 + jj) {
+                        dp *= dr.inv_keep;
+                        w = p * dr.inv_keep;
+                    } else {
+                        dp = 0.0;
+                        w = 0.0;
+                    }
+                }
+                pw[jj] = w;
+                sc[jj] = p * (dp - delta);
+            }
+            for d in 0..dh {
+                let (qd, dod) = (qrow[d], dorow[d]);
+                let dkr: &mut [f32; KB] = (&mut dkt[d * KB..(d + 1) * KB]).try_into().unwrap();
+                for jj in 0..KB {
+                    dkr[jj] = madd::<F>(sc[jj], qd, dkr[jj]);
+                }
+                let dvr: &mut [f32; KB] = (&mut dvt[d * KB..(d + 1) * KB]).try_into().unwrap();
+                for jj in 0..KB {
+                    dvr[jj] = madd::<F>(pw[jj], dod, dvr[jj]);
+                }
+            }
+        }
+        for jj in 0..kn {
+            let at = ((b * s.krows + j0 + jj) * s.h + h) * dh;
+            // SAFETY: row (b, j, h) of dk and dv belongs to this task alone.
+            let (dkr, dvr) = unsafe { (dk.slice(at, dh), dv.slice(at, dh)) };
+            for d in 0..dh {
+                dkr[d] = dkt[d * KB + jj] * scale;
+                dvr[d] = dvt[d * KB + jj];
+            }
+        }
+    });
+}
