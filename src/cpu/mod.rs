@@ -11,6 +11,8 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
+pub mod attention;
+pub mod gemm;
 pub mod norm;
 pub mod rl;
 
