@@ -12,6 +12,9 @@
 //! thread-local scratch that grows once; with AVX2+FMA detected at run time the same code is compiled for
 //! it (`#[target_feature]`), and exp is a vectorisable polynomial (`exp_poly`, ~2 ulp).
 
+// Index loops over fixed-size blocks on purpose: they are what vectorises.
+#![allow(clippy::needless_range_loop)]
+
 use std::cell::RefCell;
 
 use super::{par_for, SharedMut};
@@ -88,7 +91,7 @@ fn with_scratch<R>(n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
 /// `e^x` in f32 by range reduction and Cephes' degree-6 polynomial, branch-free so loops over it
 /// vectorise; 0 below -87 (so masked scores give exactly 0), inputs above 88 saturate.
 #[inline(always)]
-fn exp_poly<const F: bool>(x: f32) -> f32 {
+pub(crate) fn exp_poly<const F: bool>(x: f32) -> f32 {
     let xc = x.clamp(-87.0, 88.0);
     // Round to nearest by the 1.5 * 2^23 trick (|t| < 2^22).
     let t = xc * std::f32::consts::LOG2_E;
@@ -112,7 +115,7 @@ fn exp_poly<const F: bool>(x: f32) -> f32 {
 
 /// `a * b + c`, fused where the kernel was compiled for FMA.
 #[inline(always)]
-fn madd<const F: bool>(a: f32, b: f32, c: f32) -> f32 {
+pub(crate) fn madd<const F: bool>(a: f32, b: f32, c: f32) -> f32 {
     if F {
         a.mul_add(b, c)
     } else {
@@ -165,7 +168,7 @@ fn transpose_in(src: &[f32], stride: usize, kn: usize, dh: usize, mul: f32, t: &
     }
 }
 
-fn has_fma() -> bool {
+pub(crate) fn has_fma() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
@@ -176,36 +179,42 @@ fn has_fma() -> bool {
     }
 }
 
-/// `fn $name(args)` calling `$body::<true>` compiled for AVX2+FMA when the CPU has them, else
-/// `$body::<false>` (plain code, no fused multiply-adds).
+/// `fn $name(args)` running `$body::<true>(args, scratch)` compiled for AVX2+FMA when the CPU has them,
+/// else `$body::<false>` (plain code, no fused multiply-adds), with this thread's scratch of `$len` floats
+/// borrowed outside the target-feature function (a closure there would be compiled without the features).
 macro_rules! multiversion {
-    ($name:ident => $body:ident($($arg:ident: $ty:ty),* $(,)?)) => {
+    ($name:ident => $body:ident($($arg:ident: $ty:ty),* $(,)?), $len:expr) => {
         #[allow(clippy::too_many_arguments)]
         fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx2,fma")]
-                #[allow(clippy::too_many_arguments)]
-                unsafe fn fast($($arg: $ty),*) {
-                    $body::<true>($($arg),*)
-                }
-                if has_fma() {
-                    // SAFETY: the features were detected at run time.
-                    return unsafe { fast($($arg),*) };
-                }
+            #[target_feature(enable = "avx2,fma")]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn fast($($arg: $ty,)* scr: &mut [f32]) {
+                $body::<true>($($arg,)* scr)
             }
-            $body::<false>($($arg),*)
+            let fma = has_fma();
+            with_scratch($len, |scr| {
+                #[cfg(target_arch = "x86_64")]
+                if fma {
+                    // SAFETY: the features were detected at run time.
+                    return unsafe { fast($($arg,)* scr) };
+                }
+                let _ = fma;
+                $body::<false>($($arg,)* scr)
+            })
         }
     };
 }
 
 multiversion!(forward_one => forward_task(s: &Shape, scale: f32, mask: &Mask, drop: Option<Dropout>, q: &[f32],
-    k: &[f32], v: &[f32], o: &SharedMut<f32>, lse: Option<&SharedMut<f32>>, bh: usize, qb: usize));
+    k: &[f32], v: &[f32], o: &SharedMut<f32>, lse: Option<&SharedMut<f32>>, bh: usize, qb: usize),
+    2 * QB * s.dh + s.dh * KB);
 multiversion!(dq_one => dq_task(s: &Shape, scale: f32, mask: &Mask, drop: Option<Dropout>, q: &[f32], k: &[f32],
-    v: &[f32], o: &[f32], lse: &[f32], dout: &[f32], dq: &SharedMut<f32>, bh: usize, qb: usize));
+    v: &[f32], o: &[f32], lse: &[f32], dout: &[f32], dq: &SharedMut<f32>, bh: usize, qb: usize),
+    2 * QB * s.dh + 2 * s.dh * KB);
 multiversion!(dkv_one => dkv_task(s: &Shape, scale: f32, mask: &Mask, drop: Option<Dropout>, q: &[f32], k: &[f32],
     v: &[f32], o: &[f32], lse: &[f32], dout: &[f32], dk: &SharedMut<f32>, dv: &SharedMut<f32>, bh: usize,
-    kb: usize));
+    kb: usize), 4 * s.dh * KB);
 
 /// Forward: `o [B, Tq, H*Dh]` and, if given, `lse [B, H, Tq]`.
 #[allow(clippy::too_many_arguments)]
@@ -250,6 +259,7 @@ fn forward_task<const F: bool>(
     lse: Option<&SharedMut<f32>>,
     bh: usize,
     qb: usize,
+    scr: &mut [f32],
 ) {
     let (b, h, dh, c) = (bh / s.h, bh % s.h, s.dh, s.h * s.dh);
     let i0 = qb * QB;
@@ -259,7 +269,7 @@ fn forward_task<const F: bool>(
     } else {
         mask.tk
     };
-    with_scratch(2 * QB * dh + dh * KB, |scr| {
+    {
         let (qs, rest) = scr.split_at_mut(QB * dh);
         let (acc, kt) = rest.split_at_mut(QB * dh);
         let mut m = [-1.0e30f32; QB];
@@ -339,7 +349,7 @@ fn forward_task<const F: bool>(
                 unsafe { lp.write(bh * s.tq + i, m[qi] + l[qi].ln()) };
             }
         }
-    });
+    }
 }
 
 /// Backward from the saved `o` and `lse`: `dq` (per query block) then `dk`, `dv` (per key block).
@@ -397,6 +407,7 @@ fn dq_task<const F: bool>(
     dq: &SharedMut<f32>,
     bh: usize,
     qb: usize,
+    scr: &mut [f32],
 ) {
     let (b, h, dh, c) = (bh / s.h, bh % s.h, s.dh, s.h * s.dh);
     let i0 = qb * QB;
@@ -406,7 +417,7 @@ fn dq_task<const F: bool>(
     } else {
         mask.tk
     };
-    with_scratch(2 * QB * dh + 2 * dh * KB, |scr| {
+    {
         let (qs, rest) = scr.split_at_mut(QB * dh);
         let (acc, rest) = rest.split_at_mut(QB * dh);
         let (kt, vt) = rest.split_at_mut(dh * KB);
@@ -472,7 +483,7 @@ fn dq_task<const F: bool>(
                 row[d] = acc[qi * dh + d] * scale;
             }
         }
-    });
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -492,12 +503,13 @@ fn dkv_task<const F: bool>(
     dv: &SharedMut<f32>,
     bh: usize,
     kb: usize,
+    scr: &mut [f32],
 ) {
     let (b, h, dh, c) = (bh / s.h, bh % s.h, s.dh, s.h * s.dh);
     let j0 = kb * KB;
     let kn = KB.min(s.krows - j0);
     let istart = if mask.causal { j0 } else { 0 };
-    with_scratch(4 * dh * KB, |scr| {
+    {
         let (kt, rest) = scr.split_at_mut(dh * KB);
         let (vt, rest) = rest.split_at_mut(dh * KB);
         let (dkt, dvt) = rest.split_at_mut(dh * KB);
@@ -568,5 +580,5 @@ fn dkv_task<const F: bool>(
                 dvr[d] = dvt[d * KB + jj];
             }
         }
-    });
+    }
 }

@@ -29,6 +29,7 @@
 
 use gemm::Parallelism;
 
+use super::attention::{exp_poly, has_fma};
 use super::{par_for, SharedMut};
 
 /// A strided, optionally batched matrix operand: element (r, c) of batch b is
@@ -81,7 +82,8 @@ impl<'a> MatRef<'a> {
     }
 }
 
-/// The elementwise function of an epilogue, in f32 exactly as the shaders write it.
+/// The elementwise function of an epilogue, in f32 as the shaders write it (`eval` with libm; the
+/// epilogue itself uses a vectorisable exp for tanh and the sigmoid, within ~1e-7).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Activation {
     Identity,
@@ -263,36 +265,82 @@ pub fn sgemm(
     }
 }
 
-/// `act(c + bias)` on `rows` rows of `n` from row `r0` (row stride `ldc`).
+/// `tanh` from the vectorisable exp: `1 - 2 / (e^{2|v|} + 1)` with v's sign (absolute error ~1e-7).
+#[inline(always)]
+fn tanh_fast<const F: bool>(v: f32) -> f32 {
+    let e = exp_poly::<F>(2.0 * v.abs().min(44.0));
+    (1.0 - 2.0 / (e + 1.0)).copysign(v)
+}
+
+/// `act(c + bias)` on `rows` rows of `n` from row `r0` (row stride `ldc`), compiled for AVX2+FMA where
+/// the CPU has them; the activations go through the vectorisable exp (libm's tanh per element cost 5x
+/// the GEMM at the MLP's shape).
 fn epilogue(c: &mut [f32], r0: usize, rows: usize, n: usize, ldc: usize, epi: Epilogue) {
     if epi.is_none() {
         return;
     }
-    // One monomorphic loop per activation, so the match is not inside the element loop.
-    fn run(
-        c: &mut [f32],
-        r0: usize,
-        rows: usize,
-        n: usize,
-        ldc: usize,
-        bias: Option<&[f32]>,
-        f: impl Fn(f32) -> f32,
-    ) {
-        for r in r0..r0 + rows {
-            let row = &mut c[r * ldc..r * ldc + n];
-            match bias {
-                Some(b) => row.iter_mut().zip(b).for_each(|(x, &bb)| *x = f(*x + bb)),
-                None => row.iter_mut().for_each(|x| *x = f(*x)),
-            }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn fast(c: &mut [f32], r0: usize, rows: usize, n: usize, ldc: usize, epi: Epilogue) {
+            epilogue_body::<true>(c, r0, rows, n, ldc, epi)
+        }
+        if has_fma() {
+            // SAFETY: the features were detected at run time.
+            return unsafe { fast(c, r0, rows, n, ldc, epi) };
         }
     }
-    let b = epi.bias;
+    epilogue_body::<false>(c, r0, rows, n, ldc, epi)
+}
+
+#[inline(always)]
+fn epilogue_body<const F: bool>(
+    c: &mut [f32],
+    r0: usize,
+    rows: usize,
+    n: usize,
+    ldc: usize,
+    epi: Epilogue,
+) {
+    // One loop per activation (no match, no closure inside the element loop).
+    macro_rules! each {
+        (|$v:ident| $e:expr) => {
+            for r in r0..r0 + rows {
+                let row = &mut c[r * ldc..r * ldc + n];
+                match epi.bias {
+                    Some(b) => {
+                        for (x, &bb) in row.iter_mut().zip(&b[..n]) {
+                            let $v = *x + bb;
+                            *x = $e;
+                        }
+                    }
+                    None => {
+                        for x in row.iter_mut() {
+                            let $v = *x;
+                            *x = $e;
+                        }
+                    }
+                }
+            }
+        };
+    }
     match epi.act {
-        Activation::Identity => run(c, r0, rows, n, ldc, b, |v| v),
-        Activation::Relu => run(c, r0, rows, n, ldc, b, |v| Activation::Relu.eval(v)),
-        Activation::Tanh => run(c, r0, rows, n, ldc, b, |v| Activation::Tanh.eval(v)),
-        Activation::Sigmoid => run(c, r0, rows, n, ldc, b, |v| Activation::Sigmoid.eval(v)),
-        Activation::Gelu => run(c, r0, rows, n, ldc, b, |v| Activation::Gelu.eval(v)),
+        Activation::Identity => {
+            // Bias only (no bias and no activation returned above).
+            if let Some(b) = epi.bias {
+                for r in r0..r0 + rows {
+                    let row = &mut c[r * ldc..r * ldc + n];
+                    row.iter_mut().zip(&b[..n]).for_each(|(x, &bb)| *x += bb);
+                }
+            }
+        }
+        Activation::Relu => each!(|v| v.max(0.0)),
+        Activation::Tanh => each!(|v| tanh_fast::<F>(v)),
+        Activation::Sigmoid => each!(|v| 1.0 / (1.0 + exp_poly::<F>(-v))),
+        Activation::Gelu => each!(|v| {
+            let u = (GELU_C * (v + 0.044715 * v * v * v)).clamp(-15.0, 15.0);
+            0.5 * v * (1.0 + tanh_fast::<F>(u))
+        }),
     }
 }
 

@@ -1,0 +1,335 @@
+//! The CPU backend's hot kernels directly: `cpu::gemm::sgemm` (strides, batches, accumulate, epilogues)
+//! against an f64 product, the fused linear op through the CPU executor against its reference, and
+//! bitwise determinism of GEMM and attention (forward and backward) over 1, 2 and 3 threads.
+//!
+//! Tolerances: inputs U(-1, 1), sums of K <= 300 products in f32 (relative rounding ~ sqrt(K) * 6e-8):
+//! F32_TOL (1e-4 + 1e-3 |ref|) has wide slack.
+
+mod common;
+use common::*;
+
+use std::collections::HashMap;
+
+use marie::cpu::attention::{self as attn, Dropout, Mask, Shape};
+use marie::cpu::gemm::{sgemm, Activation, Epilogue, MatRef};
+use marie::cpu::Cpu;
+use marie::graph::ops::matmul::Act;
+use marie::graph::reference::RefState;
+use marie::graph::{Executor, Graph, ParamStore, RefExecutor};
+use marie::rng::Rng;
+
+fn rand(rng: &mut Rng, n: usize) -> Vec<f32> {
+    (0..n)
+        .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+        .collect()
+}
+
+fn bits(x: &[f32]) -> Vec<u32> {
+    x.iter().map(|v| v.to_bits()).collect()
+}
+
+/// One GEMM case: batch x [m, k] x [k, n], transposes, C with a padded row stride, accumulate, epilogue.
+#[allow(clippy::too_many_arguments)]
+fn gemm_case(
+    rng: &mut Rng,
+    batch: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    ta: bool,
+    tb: bool,
+    accumulate: bool,
+    act: Activation,
+) {
+    let ldc = n + 3;
+    let a = rand(rng, batch * m * k);
+    let b = rand(rng, batch * k * n);
+    let bias = rand(rng, n);
+    let c0 = rand(rng, batch * m * ldc);
+    let mut c = c0.clone();
+    let am = MatRef::new(&a, m, k, ta).batched(m * k);
+    let bm = MatRef::new(&b, k, n, tb).batched(k * n);
+    let epi = Epilogue {
+        bias: Some(&bias),
+        act,
+    };
+    sgemm(
+        batch,
+        m,
+        n,
+        k,
+        am,
+        bm,
+        &mut c,
+        ldc,
+        m * ldc,
+        accumulate,
+        epi,
+    );
+    let mut got = Vec::new();
+    let mut want = Vec::new();
+    for bi in 0..batch {
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = 0.0f64;
+                for kk in 0..k {
+                    let av = if ta {
+                        a[bi * m * k + kk * m + i]
+                    } else {
+                        a[bi * m * k + i * k + kk]
+                    };
+                    let bv = if tb {
+                        b[bi * k * n + j * k + kk]
+                    } else {
+                        b[bi * k * n + kk * n + j]
+                    };
+                    s += av as f64 * bv as f64;
+                }
+                let at = bi * m * ldc + i * ldc + j;
+                if accumulate {
+                    s += c0[at] as f64;
+                }
+                want.push(act.eval((s + bias[j] as f64) as f32) as f64);
+                got.push(c[at]);
+            }
+        }
+        // The padding between rows is untouched.
+        for i in 0..m {
+            for j in n..ldc {
+                let at = bi * m * ldc + i * ldc + j;
+                assert_eq!(c[at].to_bits(), c0[at].to_bits(), "padding written");
+            }
+        }
+    }
+    assert_close(
+        &format!("sgemm b{batch} {m}x{k}x{n} ta{ta} tb{tb} acc{accumulate} {act:?}"),
+        &got,
+        &want,
+        F32_TOL,
+    );
+}
+
+#[test]
+fn sgemm_matches_f64_on_every_path() {
+    let mut rng = Rng::new(seed("sgemm paths"));
+    let cpu = Cpu::new(Some(2));
+    cpu.install(|| {
+        // Single products (crate-parallel), fused row blocks (m >= 512 with an epilogue), small batches.
+        gemm_case(
+            &mut rng,
+            1,
+            1,
+            1,
+            1,
+            false,
+            false,
+            false,
+            Activation::Identity,
+        );
+        gemm_case(&mut rng, 1, 67, 71, 129, true, true, true, Activation::Tanh);
+        gemm_case(
+            &mut rng,
+            1,
+            601,
+            37,
+            29,
+            false,
+            true,
+            false,
+            Activation::Gelu,
+        );
+        gemm_case(
+            &mut rng,
+            1,
+            530,
+            9,
+            300,
+            true,
+            false,
+            true,
+            Activation::Relu,
+        );
+        gemm_case(
+            &mut rng,
+            5,
+            13,
+            7,
+            11,
+            true,
+            false,
+            false,
+            Activation::Sigmoid,
+        );
+        gemm_case(
+            &mut rng,
+            3,
+            17,
+            19,
+            1,
+            false,
+            false,
+            true,
+            Activation::Identity,
+        );
+        gemm_case(&mut rng, 2, 9, 4, 0, false, false, false, Activation::Gelu);
+    });
+}
+
+#[test]
+fn linear_op_on_the_cpu_matches_reference() {
+    // MatmulEx with a bias and each activation; 600 rows take the fused row-block path.
+    for (m, k, n, act) in [
+        (600, 33, 70, Act::Relu),
+        (5, 8, 68, Act::Tanh),
+        (600, 20, 13, Act::Sigmoid),
+        (7, 3, 5, Act::None),
+    ] {
+        let mut rng = Rng::new(seed(&format!("linear {m} {act:?}")));
+        let mut g = Graph::new();
+        let x = g.input_f32("x", &[m, k]).unwrap();
+        let w = g.input_f32("w", &[k, n]).unwrap();
+        let b = g.input_f32("b", &[n]).unwrap();
+        let y = g.linear(x, w, Some(b), act).unwrap();
+        let vals =
+            [("x", m * k), ("w", k * n), ("b", n)].map(|(name, len)| (name, rand(&mut rng, len)));
+        let store = ParamStore::new();
+        let exe = Executor::compile(&cpu(), &g, &store, &[y]).unwrap();
+        assert!(exe.fallback_ops().is_empty(), "{:?}", exe.fallback_ops());
+        let mut inputs = HashMap::new();
+        for (name, v) in &vals {
+            exe.set_input_f32(name, v).unwrap();
+            let shape = g.shape(match *name {
+                "x" => x,
+                "w" => w,
+                _ => b,
+            });
+            let host = marie::graph::HostTensor::new(shape, v.iter().map(|&z| z as f64).collect());
+            inputs.insert(name.to_string(), host);
+        }
+        exe.run().unwrap();
+        let got = exe.read_one(y).unwrap();
+        let mut st = RefState::from_store(&store);
+        let want = RefExecutor::run(&g, &mut st, &inputs, &[y]).unwrap();
+        assert_close(
+            &format!("linear {m}x{k}x{n} {act:?}"),
+            &got,
+            &want[0].data,
+            F32_TOL,
+        );
+    }
+}
+
+/// `f` on pools of 1, 2 and 3 threads; every result bitwise the same.
+fn same_bits_over_threads(what: &str, f: impl Fn() -> Vec<Vec<f32>> + Sync + Send) {
+    let runs: Vec<Vec<Vec<u32>>> = [1, 2, 3]
+        .iter()
+        .map(|&t| Cpu::new(Some(t)).install(|| f().iter().map(|x| bits(x)).collect()))
+        .collect();
+    for (t, r) in runs.iter().enumerate().skip(1) {
+        for (x, (a, b)) in r.iter().zip(&runs[0]).enumerate() {
+            assert!(
+                a == b,
+                "{what}: output {x} with {} threads differs from 1 thread",
+                t + 1
+            );
+        }
+    }
+}
+
+#[test]
+fn gemm_is_deterministic_over_thread_counts() {
+    let mut rng = Rng::new(seed("gemm determinism"));
+    // A long K (the dW shape's, scaled down) where a K split would show, a fused-epilogue shape, a batch.
+    let (m, k, n) = (64, 8192, 96);
+    let a = rand(&mut rng, m * k);
+    let b = rand(&mut rng, k * n);
+    let bias = rand(&mut rng, n);
+    same_bits_over_threads("gemm", || {
+        let mut c1 = vec![0.0; m * n];
+        sgemm(
+            1,
+            m,
+            n,
+            k,
+            MatRef::new(&a, m, k, true),
+            MatRef::new(&b, k, n, false),
+            &mut c1,
+            n,
+            0,
+            false,
+            Epilogue::NONE,
+        );
+        let (m2, k2) = (1024, 96);
+        let mut c2 = vec![0.0; m2 * n];
+        let epi = Epilogue {
+            bias: Some(&bias),
+            act: Activation::Gelu,
+        };
+        sgemm(
+            1,
+            m2,
+            n,
+            k2,
+            MatRef::new(&a[..m2 * k2], m2, k2, false),
+            MatRef::new(&b[..k2 * n], k2, n, false),
+            &mut c2,
+            n,
+            0,
+            false,
+            epi,
+        );
+        let mut c3 = vec![0.0; 8 * 16 * n];
+        sgemm(
+            8,
+            16,
+            n,
+            64,
+            MatRef::new(&a, 16, 64, false).batched(16 * 64),
+            MatRef::new(&b, 64, n, true).batched(0),
+            &mut c3,
+            n,
+            16 * n,
+            false,
+            Epilogue::NONE,
+        );
+        vec![c1, c2, c3]
+    });
+}
+
+#[test]
+fn attention_is_deterministic_over_thread_counts() {
+    // Causal with segments and dropout at T = 270, heads of 64, more sequences than threads.
+    let (b, t, h, dh) = (5, 270, 2, 64);
+    let c = h * dh;
+    let mut rng = Rng::new(seed("attention determinism"));
+    let q = rand(&mut rng, b * t * c);
+    let k = rand(&mut rng, b * t * c);
+    let v = rand(&mut rng, b * t * c);
+    let dout = rand(&mut rng, b * t * c);
+    let seg: Vec<u32> = (0..b * t).map(|i| (i % t / 50) as u32).collect();
+    let s = Shape {
+        b,
+        h,
+        tq: t,
+        krows: t,
+        dh,
+    };
+    let mask = Mask {
+        causal: true,
+        seg: Some(&seg),
+        qoff: 0,
+        tk: t,
+    };
+    let drop = Some(Dropout::new(99, 7, 0.1));
+    let scale = 1.0 / (dh as f32).sqrt();
+    same_bits_over_threads("attention", || {
+        let n = b * t * c;
+        let (mut o, mut lse) = (vec![0.0; n], vec![0.0; b * h * t]);
+        attn::forward(&s, scale, &mask, drop, &q, &k, &v, &mut o, Some(&mut lse));
+        let (mut dq, mut dk, mut dv) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        attn::backward(
+            &s, scale, &mask, drop, &q, &k, &v, &o, &lse, &dout, &mut dq, &mut dk, &mut dv,
+        );
+        vec![o, lse, dq, dk, dv]
+    });
+}
