@@ -14,7 +14,11 @@
 //! | 30 x 64 x 64           |           36.1 |      52.8 |
 //! | 30 x 256 x 768         |           35.8 |      54.6 |
 //!
-//! Equal on the big row-major shapes, ahead on the transposed (backward) and the small (decode) ones; and
+//! A second run at lower load (same order of shapes, matrixmultiply / gemm): 83.5/77.0, 73.3/77.2,
+//! 83.7/75.1, 74.6/83.0, 78.4/85.5, 80.0/77.8, 57.6/89.1, 57.8/76.3; the box is shared, so absolute
+//! numbers move 2x between runs, the ratios much less.
+//!
+//! Equal (within +-10%, either way) on the big row-major shapes, ahead on the transposed (backward) and the small (decode) ones; and
 //! it runs on the *caller's* rayon pool with a per-call thread count (`Parallelism::Rayon`), so the
 //! `Cpu` pool's size is honoured and nothing else spins, where matrixmultiply reads MATMUL_NUM_THREADS
 //! once per process and keeps its own threads.
