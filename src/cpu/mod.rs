@@ -6,6 +6,8 @@
 //! order, and reductions go by fixed-size blocks summed in block order, so results are bitwise the
 //! same whatever the thread count.
 
+pub mod elementwise;
+
 use std::cell::UnsafeCell;
 use std::sync::Arc;
 

@@ -1,8 +1,10 @@
 //! Unary maps, broadcasting binary maps (with the pointwise losses), expand, fill and dropout.
 
 use super::{broadcast_mode, broadcast_words, check_rank, f};
+use crate::cpu::elementwise::{strided_copy, Walk};
+use crate::cpu::{f32s, f32s_mut, par_chunks, MIN_PARALLEL_WORK};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx};
 use crate::graph::tensor::{broadcast_shapes, broadcast_strides, DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -103,6 +105,263 @@ impl UnaryKind {
 
 const GELU_C: f64 = 0.797_884_560_802_865_4;
 
+// ---- CPU kernels: the f32 twins of shaders/elementwise.wgsl, op by op (const generics, so each op
+// is its own monomorphized loop, as each is its own pipeline on the GPU).
+
+const GELU_C32: f32 = GELU_C as f32;
+
+/// WGSL's `sign`: 0 at 0 (Rust's `signum` gives 1).
+#[inline(always)]
+fn sign32(x: f32) -> f32 {
+    if x > 0.0 {
+        1.0
+    } else if x < 0.0 {
+        -1.0
+    } else {
+        0.0
+    }
+}
+
+/// WGSL's `clamp(x, lo, hi)` = `min(max(x, lo), hi)` (never panics, unlike `f32::clamp`).
+#[inline(always)]
+fn clamp32(x: f32, lo: f32, hi: f32) -> f32 {
+    x.max(lo).min(hi)
+}
+
+#[inline(always)]
+fn unary_f32<const K: u32>(x: f32, a: f32, b: f32) -> f32 {
+    match K {
+        0 => x.max(0.0),
+        1 => {
+            let u = clamp32(GELU_C32 * (x + 0.044715 * x * x * x), -15.0, 15.0);
+            0.5 * x * (1.0 + u.tanh())
+        }
+        2 => 1.0 / (1.0 + (-x).exp()),
+        3 => clamp32(x, -15.0, 15.0).tanh(),
+        4 => x.exp(),
+        5 => x.ln(),
+        6 => -x,
+        7 => a * x + b,
+        8 => x * x,
+        9 => x.sqrt(),
+        10 => x.abs(),
+        // ln(1 + |x|) as ln_1p: the same function, rounded better near 0.
+        11 => sign32(x) * x.abs().ln_1p(),
+        12 => clamp32(x, a, b),
+        13 => (x > 0.0) as u8 as f32,
+        _ => x,
+    }
+}
+
+#[inline(always)]
+fn unary_df32<const K: u32>(x: f32, y: f32, a: f32, b: f32) -> f32 {
+    match K {
+        0 => (x > 0.0) as u8 as f32,
+        1 => {
+            let u = clamp32(GELU_C32 * (x + 0.044715 * x * x * x), -15.0, 15.0);
+            let t = u.tanh();
+            0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C32 * (1.0 + 3.0 * 0.044715 * x * x)
+        }
+        2 => y * (1.0 - y),
+        3 => 1.0 - y * y,
+        4 => y,
+        5 => 1.0 / x,
+        6 => -1.0,
+        7 => a,
+        8 => 2.0 * x,
+        9 => 0.5 / y,
+        10 => sign32(x),
+        11 => 1.0 / (1.0 + x.abs()),
+        12 => (x > a && x < b) as u8 as f32,
+        13 => 0.0,
+        _ => 1.0,
+    }
+}
+
+#[inline(always)]
+fn binary_f32<const K: u32>(a: f32, b: f32) -> f32 {
+    match K {
+        0 => a + b,
+        1 => a - b,
+        2 => a * b,
+        3 => a / b,
+        4 => {
+            let d = a - b;
+            d * d
+        }
+        5 => (a - b).abs(),
+        6 => {
+            let d = (a - b).abs();
+            if d < 1.0 {
+                0.5 * d * d
+            } else {
+                d - 0.5
+            }
+        }
+        7 => a.max(0.0) - a * b + (-a.abs()).exp().ln_1p(),
+        8 => a.max(b),
+        9 => a.min(b),
+        _ => a,
+    }
+}
+
+/// d op / d a (`FIRST`) or d op / d b.
+#[inline(always)]
+fn binary_df32<const K: u32, const FIRST: bool>(a: f32, b: f32) -> f32 {
+    let s = if FIRST { 1.0 } else { -1.0 };
+    match K {
+        0 => 1.0,
+        1 => s,
+        2 => {
+            if FIRST {
+                b
+            } else {
+                a
+            }
+        }
+        3 => {
+            if FIRST {
+                1.0 / b
+            } else {
+                -a / (b * b)
+            }
+        }
+        4 => s * (2.0 * (a - b)),
+        5 => s * sign32(a - b),
+        6 => {
+            let d = a - b;
+            s * if d.abs() < 1.0 { d } else { sign32(d) }
+        }
+        7 => {
+            if FIRST {
+                1.0 / (1.0 + (-a).exp()) - b
+            } else {
+                -a
+            }
+        }
+        8 => {
+            let ga = (a >= b) as u8 as f32;
+            if FIRST {
+                ga
+            } else {
+                1.0 - ga
+            }
+        }
+        9 => {
+            let ga = (a <= b) as u8 as f32;
+            if FIRST {
+                ga
+            } else {
+                1.0 - ga
+            }
+        }
+        _ => 0.0,
+    }
+}
+
+/// Calls `$f::<CODE>($args)` for a runtime op code (unary 0..=13, binary 0..=9).
+macro_rules! by_code {
+    ($code:expr, $f:ident $(::<$($g:tt),*>)?, ($($arg:expr),*)) => {
+        match $code {
+            0 => $f::<0 $($(, $g)*)?>($($arg),*),
+            1 => $f::<1 $($(, $g)*)?>($($arg),*),
+            2 => $f::<2 $($(, $g)*)?>($($arg),*),
+            3 => $f::<3 $($(, $g)*)?>($($arg),*),
+            4 => $f::<4 $($(, $g)*)?>($($arg),*),
+            5 => $f::<5 $($(, $g)*)?>($($arg),*),
+            6 => $f::<6 $($(, $g)*)?>($($arg),*),
+            7 => $f::<7 $($(, $g)*)?>($($arg),*),
+            8 => $f::<8 $($(, $g)*)?>($($arg),*),
+            9 => $f::<9 $($(, $g)*)?>($($arg),*),
+            10 => $f::<10 $($(, $g)*)?>($($arg),*),
+            11 => $f::<11 $($(, $g)*)?>($($arg),*),
+            12 => $f::<12 $($(, $g)*)?>($($arg),*),
+            13 => $f::<13 $($(, $g)*)?>($($arg),*),
+            c => unreachable!("op code {c}"),
+        }
+    };
+}
+
+fn unary_cpu<const K: u32>(x: &[f32], y: &mut [f32], a: f32, b: f32) {
+    par_chunks(y, MIN_PARALLEL_WORK, |c, o| {
+        let xs = &x[c * MIN_PARALLEL_WORK..][..o.len()];
+        for (d, &v) in o.iter_mut().zip(xs) {
+            *d = unary_f32::<K>(v, a, b);
+        }
+    });
+}
+
+fn unary_grad_cpu<const K: u32>(x: &[f32], y: &[f32], dy: &[f32], dx: &mut [f32], a: f32, b: f32) {
+    par_chunks(dx, MIN_PARALLEL_WORK, |c, o| {
+        let at = c * MIN_PARALLEL_WORK;
+        let (xs, ys, gs) = (
+            &x[at..][..o.len()],
+            &y[at..][..o.len()],
+            &dy[at..][..o.len()],
+        );
+        for (j, d) in o.iter_mut().enumerate() {
+            *d = gs[j] * unary_df32::<K>(xs[j], ys[j], a, b);
+        }
+    });
+}
+
+/// `out[i] = f(a[.], b[.], i)` over a broadcast walk, with the inner loop specialised to the
+/// contiguous / repeated strides of same-shape, scalar and row-broadcast operands.
+#[inline(always)]
+fn bcast_map(
+    w: &Walk,
+    a: &[f32],
+    b: &[f32],
+    out: &mut [f32],
+    f: impl Fn(f32, f32, usize) -> f32 + Sync + Send,
+) {
+    let (sa, sb) = w.inner();
+    w.for_runs(out, |o, i0, [oa, ob]| {
+        let n = o.len();
+        match (sa, sb) {
+            (1, 1) => {
+                let (a, b) = (&a[oa..oa + n], &b[ob..ob + n]);
+                for (j, y) in o.iter_mut().enumerate() {
+                    *y = f(a[j], b[j], i0 + j);
+                }
+            }
+            (1, 0) => {
+                let (a, b) = (&a[oa..oa + n], b[ob]);
+                for (j, y) in o.iter_mut().enumerate() {
+                    *y = f(a[j], b, i0 + j);
+                }
+            }
+            (0, 1) => {
+                let (a, b) = (a[oa], &b[ob..ob + n]);
+                for (j, y) in o.iter_mut().enumerate() {
+                    *y = f(a, b[j], i0 + j);
+                }
+            }
+            _ => {
+                for (j, y) in o.iter_mut().enumerate() {
+                    *y = f(a[oa + j * sa], b[ob + j * sb], i0 + j);
+                }
+            }
+        }
+    });
+}
+
+fn binary_cpu<const K: u32>(w: &Walk, a: &[f32], b: &[f32], out: &mut [f32]) {
+    bcast_map(w, a, b, out, |x, y, _| binary_f32::<K>(x, y));
+}
+
+fn binary_grad_cpu<const K: u32, const FIRST: bool>(
+    w: &Walk,
+    a: &[f32],
+    b: &[f32],
+    dy: &[f32],
+    out: &mut [f32],
+) {
+    bcast_map(w, a, b, out, |x, y, i| {
+        dy[i] * binary_df32::<K, FIRST>(x, y)
+    });
+}
+
 #[derive(Debug)]
 pub struct Unary(pub UnaryKind);
 
@@ -147,6 +406,16 @@ impl Op for Unary {
                 .writes(&[Bind::Out(0)])
                 .threads(n),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (a, b) = self.0.ab();
+        let x = f32s(io.ins[0]);
+        let y = f32s_mut(&mut io.outs[0]);
+        by_code!(self.0.code(), unary_cpu, (x, y, a, b));
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -196,6 +465,16 @@ impl Op for UnaryGrad {
                 .writes(&[Bind::Out(0)])
                 .threads(n),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (a, b) = self.0.ab();
+        let (x, y, dy) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        let dx = f32s_mut(&mut io.outs[0]);
+        by_code!(self.0.code(), unary_grad_cpu, (x, y, dy, dx, a, b));
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -386,6 +665,20 @@ impl Op for Binary {
                 .threads(n),
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let w = Walk::broadcast(
+            &io.out_metas[0].shape,
+            &io.in_metas[0].shape,
+            &io.in_metas[1].shape,
+        );
+        let (a, b) = (f32s(io.ins[0]), f32s(io.ins[1]));
+        let out = f32s_mut(&mut io.outs[0]);
+        by_code!(self.0.code(), binary_cpu, (&w, a, b, out));
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `dy * d op(a, b) / d a` (or `/ d b`) at the broadcast output shape.
@@ -453,6 +746,32 @@ impl Op for BinaryGrad {
                 .threads(n),
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let w = Walk::broadcast(
+            &io.out_metas[0].shape,
+            &io.in_metas[0].shape,
+            &io.in_metas[1].shape,
+        );
+        let (a, b, dy) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
+        let out = f32s_mut(&mut io.outs[0]);
+        if self.first {
+            by_code!(
+                self.kind.code(),
+                binary_grad_cpu::<true>,
+                (&w, a, b, dy, out)
+            );
+        } else {
+            by_code!(
+                self.kind.code(),
+                binary_grad_cpu::<false>,
+                (&w, a, b, dy, out)
+            );
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// Broadcasts a tensor to a larger shape (the adjoint of `sum_to`).
@@ -511,6 +830,16 @@ impl Op for Expand {
                 .threads(n),
         ))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Words, so u32 tensors expand too.
+        let out_shape = &io.out_metas[0].shape;
+        let st = broadcast_strides(&io.in_metas[0].shape, out_shape);
+        strided_copy(io.outs[0], &Walk::new(out_shape, &st, &st), io.ins[0]);
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// A tensor filled with one value.
@@ -551,6 +880,16 @@ impl Op for Fill {
                 .writes(&[Bind::Out(0)])
                 .threads(n),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let v = self.value;
+        par_chunks(f32s_mut(&mut io.outs[0]), MIN_PARALLEL_WORK, |_, o| {
+            o.fill(v)
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -644,6 +983,26 @@ impl Op for Dropout {
                 .writes(&[Bind::Out(0)])
                 .threads(n),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // The shader's mask bit for bit: uniform01(seed, salt, i) >= p keeps, scaled by the f32
+        // 1 / (1 - p) the plan passes.
+        let stream = hash_u32(hash_u32(io.ins[1][0]) ^ self.salt);
+        let (p, scale) = (self.p, 1.0f32 / (1.0 - self.p));
+        let x = f32s(io.ins[0]);
+        par_chunks(f32s_mut(&mut io.outs[0]), MIN_PARALLEL_WORK, |c, o| {
+            let at = c * MIN_PARALLEL_WORK;
+            let xs = &x[at..][..o.len()];
+            for (j, y) in o.iter_mut().enumerate() {
+                let i = (at + j) as u32;
+                let u = (hash_u32(stream.wrapping_add(i)) >> 8) as f32 * (1.0 / 16_777_216.0);
+                *y = if u >= p { xs[j] * scale } else { 0.0 };
+            }
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -834,6 +1193,31 @@ impl Op for Cast {
                 .at(dst, Bind::Out(0))
                 .threads(n),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let src = io.ins[0];
+        match self.to {
+            // WGSL `u32(max(round(x), 0.0))`: round half to even, saturating (NaN -> 0).
+            DType::U32 => {
+                let x = f32s(src);
+                par_chunks(io.outs[0], MIN_PARALLEL_WORK, |c, o| {
+                    let xs = &x[c * MIN_PARALLEL_WORK..][..o.len()];
+                    for (d, &v) in o.iter_mut().zip(xs) {
+                        *d = v.round_ties_even().max(0.0) as u32;
+                    }
+                })
+            }
+            DType::F32 => par_chunks(f32s_mut(&mut io.outs[0]), MIN_PARALLEL_WORK, |c, o| {
+                let xs = &src[c * MIN_PARALLEL_WORK..][..o.len()];
+                for (d, &v) in o.iter_mut().zip(xs) {
+                    *d = v as f32;
+                }
+            }),
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 

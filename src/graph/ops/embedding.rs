@@ -1,9 +1,24 @@
 //! Embedding lookup (gather rows) and its deterministic scatter-add backward.
 
+use crate::cpu::elementwise::with_scratch;
+use crate::cpu::{f32s, f32s_mut, par_rows};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
+
+/// `out[i, :] = table[min(ids[i], V - 1), :]` on words (f32 or u32 tables), rows in parallel.
+fn gather_rows_cpu(table: &[u32], v: usize, d: usize, ids: &[u32], out: &mut [u32]) {
+    if d == 0 {
+        return;
+    }
+    par_rows(out, d, |r0, rows| {
+        for (k, o) in rows.chunks_mut(d).enumerate() {
+            let r = (ids[r0 + k] as usize).min(v - 1);
+            o.copy_from_slice(&table[r * d..(r + 1) * d]);
+        }
+    });
+}
 
 /// `table [V, D]`, `indices u32 [..]` -> `[.., D]`. Indices at or above V read row V - 1.
 #[derive(Debug)]
@@ -69,6 +84,14 @@ impl Op for Gather {
                 .writes(&[Bind::Out(0)])
                 .threads(n * d),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (v, d) = (io.in_metas[0].shape[0], io.in_metas[0].shape[1]);
+        gather_rows_cpu(io.ins[0], v, d, io.ins[1], io.outs[0]);
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -152,6 +175,54 @@ impl Op for ScatterAdd {
             ],
         })
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // The shader's counting sort (count per row, exclusive scan, sources in index order), then
+        // destination rows in parallel, each summing its sources in index order from 0: the same
+        // additions in the same order as `scatter_sum`, no atomics.
+        let (d, v) = (io.in_metas[0].last(), self.vocab);
+        let (dy, ids) = (f32s(io.ins[0]), io.ins[1]);
+        let out = f32s_mut(&mut io.outs[0]);
+        if d == 0 {
+            return Ok(());
+        }
+        with_scratch(v + 1 + ids.len(), |s| {
+            let (offsets, order) = s.split_at_mut(v + 1);
+            offsets.fill(0);
+            for &i in ids {
+                offsets[(i as usize).min(v - 1) + 1] += 1;
+            }
+            for r in 0..v {
+                offsets[r + 1] += offsets[r];
+            }
+            // offsets[r] is now where row r's sources begin; fill in index order, then shift back.
+            for (k, &i) in ids.iter().enumerate() {
+                let r = (i as usize).min(v - 1);
+                order[offsets[r] as usize] = k as u32;
+                offsets[r] += 1;
+            }
+            for r in (1..=v).rev() {
+                offsets[r] = offsets[r - 1];
+            }
+            offsets[0] = 0;
+            let (offsets, order) = (&*offsets, &*order);
+            par_rows(out, d, |r0, rows| {
+                for (k, o) in rows.chunks_mut(d).enumerate() {
+                    let r = r0 + k;
+                    o.fill(0.0);
+                    for &src in &order[offsets[r] as usize..offsets[r + 1] as usize] {
+                        let src = &dy[src as usize * d..][..d];
+                        for (y, &g) in o.iter_mut().zip(src) {
+                            *y += g;
+                        }
+                    }
+                }
+            });
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `table[ids[slot, i]]` for `ids u32 [slots, n]` and the block `slot = (counter * scale + offset) % slots`:
@@ -209,6 +280,21 @@ impl Op for GatherAt {
                 .at(8, Bind::Out(0))
                 .threads(n * d),
         ))
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let (v, d) = (io.in_metas[0].shape[0], io.in_metas[0].shape[1]);
+        let (slots, n) = (io.in_metas[1].shape[0], io.in_metas[1].shape[1]);
+        // The shader's u32 arithmetic: (counter * scale + offset) % slots, wrapping.
+        let slot = io.ins[2][0]
+            .wrapping_mul(self.0.scale)
+            .wrapping_add(self.0.offset)
+            % slots as u32;
+        let ids = &io.ins[1][slot as usize * n..(slot as usize + 1) * n];
+        gather_rows_cpu(io.ins[0], v, d, ids, io.outs[0]);
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 

@@ -1,8 +1,12 @@
 //! Sums and means over axes, all through one op: `SumTo`, which reduces a tensor to a shape it broadcasts from.
 
 use super::{check_rank, f, padded, row_major, MAX_RANK};
+use crate::cpu::elementwise::{sum_run, tasks, with_scratch};
+use crate::cpu::{
+    f32s, f32s_mut, par_chunks, par_rows, SharedMut, MIN_PARALLEL_WORK, REDUCE_BLOCK,
+};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{broadcast_shapes, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -43,6 +47,203 @@ fn layout(x: &[usize], target: &[usize]) -> Layout {
         red_dims,
         red_strides,
     }
+}
+
+/// x's non-unit axes as groups of adjacent kept or reduced axes (each group contiguous in x),
+/// outermost first: `(reduced, size)`.
+struct Groups {
+    n: usize,
+    reduced: [bool; MAX_RANK],
+    size: [usize; MAX_RANK],
+    stride: [usize; MAX_RANK],
+}
+
+fn groups(x: &[usize], target: &[usize]) -> Groups {
+    let r = x.len();
+    let lead = r - target.len();
+    let mut g = Groups {
+        n: 0,
+        reduced: [false; MAX_RANK],
+        size: [1; MAX_RANK],
+        stride: [1; MAX_RANK],
+    };
+    for k in 0..r {
+        if x[k] == 1 {
+            continue;
+        }
+        let red = k < lead || target[k - lead] == 1;
+        if g.n > 0 && g.reduced[g.n - 1] == red {
+            g.size[g.n - 1] *= x[k];
+        } else {
+            g.reduced[g.n] = red;
+            g.size[g.n] = x[k];
+            g.n += 1;
+        }
+    }
+    let mut st = 1;
+    for k in (0..g.n).rev() {
+        g.stride[k] = st;
+        st *= g.size[k];
+    }
+    g
+}
+
+/// Columns per task of the column-sum path.
+const SUM_COLS: usize = 1024;
+
+/// `out[p, q] = alpha * sum_r x[p, r, q]` for x `[P, R, Q]`, Q > 1: tasks of (p, block of rows,
+/// block of columns) add whole rows into their columns (vectorized), rows in order; with several
+/// row blocks the block partials are summed in block order in f64.
+fn sum_columns(x: &[f32], out: &mut [f32], (p, r, q): (usize, usize, usize), alpha: f32) {
+    let ncq = q.div_ceil(SUM_COLS);
+    let rb = (4 * REDUCE_BLOCK / q.min(SUM_COLS)).clamp(1, REDUCE_BLOCK);
+    let nb = r.div_ceil(rb);
+    let run = |dst: &SharedMut<f32>, dst_row: usize, t: usize| {
+        let (pi, b, c) = (t / (nb * ncq), (t / ncq) % nb, t % ncq);
+        let (q0, q1) = (c * SUM_COLS, ((c + 1) * SUM_COLS).min(q));
+        // SAFETY: task t alone writes columns q0..q1 of destination row `dst_row(pi, b)`.
+        let d = unsafe { dst.slice(dst_row * q + q0, q1 - q0) };
+        d.fill(0.0);
+        for ri in b * rb..((b + 1) * rb).min(r) {
+            let at = (pi * r + ri) * q;
+            for (y, &v) in d.iter_mut().zip(&x[at + q0..at + q1]) {
+                *y += v;
+            }
+        }
+        if nb == 1 {
+            d.iter_mut().for_each(|y| *y *= alpha);
+        }
+    };
+    let n_tasks = p * nb * ncq;
+    if nb == 1 {
+        let dst = SharedMut::new(out);
+        tasks(n_tasks, x.len(), |t| run(&dst, t / ncq, t));
+        return;
+    }
+    with_scratch(p * nb * q, |tmp| {
+        let tmp = f32s_mut(tmp);
+        let dst = SharedMut::new(tmp);
+        tasks(n_tasks, x.len(), |t| run(&dst, t / ncq, t));
+        let tmp = &*tmp;
+        par_rows(out, q, |p0, rows| {
+            for (k, row) in rows.chunks_mut(q).enumerate() {
+                let base = (p0 + k) * nb * q;
+                for (j, y) in row.iter_mut().enumerate() {
+                    let mut acc = 0.0f64;
+                    for b in 0..nb {
+                        acc += tmp[base + b * q + j] as f64;
+                    }
+                    *y = (acc * alpha as f64) as f32;
+                }
+            }
+        });
+    });
+}
+
+/// The f32 sum of reduced elements `lo..hi` of the output at `base`, in reduced-index order.
+fn sum_reduced(x: &[f32], base: usize, g: &Groups, lo: usize, hi: usize) -> f32 {
+    // Reduced groups, outermost first.
+    let mut dims = [0usize; MAX_RANK];
+    let mut st = [0usize; MAX_RANK];
+    let mut n = 0;
+    for k in 0..g.n {
+        if g.reduced[k] {
+            dims[n] = g.size[k];
+            st[n] = g.stride[k];
+            n += 1;
+        }
+    }
+    let last = n - 1;
+    let mut idx = [0usize; MAX_RANK];
+    let mut off = base;
+    let mut rem = lo;
+    for k in (0..n).rev() {
+        idx[k] = rem % dims[k];
+        rem /= dims[k];
+        off += idx[k] * st[k];
+    }
+    let mut acc = 0.0f32;
+    let mut pos = lo;
+    while pos < hi {
+        let len = (dims[last] - idx[last]).min(hi - pos);
+        if st[last] == 1 {
+            acc += sum_run(&x[off..off + len]);
+        } else {
+            for j in 0..len {
+                acc += x[off + j * st[last]];
+            }
+        }
+        pos += len;
+        idx[last] += len;
+        off += len * st[last];
+        let mut k = last;
+        while idx[k] == dims[k] && k > 0 {
+            idx[k] = 0;
+            off -= dims[k] * st[k];
+            k -= 1;
+            idx[k] += 1;
+            off += st[k];
+        }
+    }
+    acc
+}
+
+/// Offset in x of output element `o` (the kept groups' multi-index).
+fn kept_base(g: &Groups, mut o: usize) -> usize {
+    let mut off = 0;
+    for k in (0..g.n).rev() {
+        if !g.reduced[k] {
+            off += (o % g.size[k]) * g.stride[k];
+            o /= g.size[k];
+        }
+    }
+    off
+}
+
+/// Any reduction: each output sums its reduced elements in blocks of `REDUCE_BLOCK` (f32 inside a
+/// block), block sums added in block order in f64.
+fn sum_general(x: &[f32], out: &mut [f32], g: &Groups, alpha: f32) {
+    let red_total: usize = (0..g.n)
+        .filter(|&k| g.reduced[k])
+        .map(|k| g.size[k])
+        .product();
+    let nb = red_total.div_ceil(REDUCE_BLOCK);
+    if nb <= 1 {
+        let per_task = (MIN_PARALLEL_WORK / red_total.max(1)).max(1);
+        par_chunks(out, per_task, |c, o| {
+            for (j, y) in o.iter_mut().enumerate() {
+                let base = kept_base(g, c * per_task + j);
+                *y = sum_reduced(x, base, g, 0, red_total) * alpha;
+            }
+        });
+        return;
+    }
+    with_scratch(out.len() * nb, |tmp| {
+        let tmp = f32s_mut(tmp);
+        // Four blocks per task: about MIN_PARALLEL_WORK elements.
+        par_chunks(tmp, 4, |c, parts| {
+            for (j, y) in parts.iter_mut().enumerate() {
+                let t = c * 4 + j;
+                let (o, b) = (t / nb, t % nb);
+                let lo = b * REDUCE_BLOCK;
+                *y = sum_reduced(
+                    x,
+                    kept_base(g, o),
+                    g,
+                    lo,
+                    (lo + REDUCE_BLOCK).min(red_total),
+                );
+            }
+        });
+        let tmp = &*tmp;
+        par_chunks(out, MIN_PARALLEL_WORK, |c, o| {
+            for (j, y) in o.iter_mut().enumerate() {
+                let at = (c * MIN_PARALLEL_WORK + j) * nb;
+                let acc: f64 = tmp[at..at + nb].iter().map(|&v| v as f64).sum();
+                *y = (acc * alpha as f64) as f32;
+            }
+        });
+    });
 }
 
 impl Op for SumTo {
@@ -187,6 +388,43 @@ impl Op for SumTo {
                 ),
             ],
         })
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let x = f32s(io.ins[0]);
+        let out = f32s_mut(&mut io.outs[0]);
+        let alpha = self.alpha;
+        if out.is_empty() {
+            return Ok(());
+        }
+        if x.is_empty() {
+            out.fill(0.0);
+            return Ok(());
+        }
+        let g = groups(&io.in_metas[0].shape, &self.shape);
+        let n_red = (0..g.n).filter(|&k| g.reduced[k]).count();
+        if n_red == 0 {
+            // Nothing summed (axes of size 1): a scaled copy.
+            par_chunks(out, MIN_PARALLEL_WORK, |c, o| {
+                let xs = &x[c * MIN_PARALLEL_WORK..][..o.len()];
+                for (y, &v) in o.iter_mut().zip(xs) {
+                    *y = v * alpha;
+                }
+            });
+            return Ok(());
+        }
+        // One reduced group followed by kept axes: [P, R, Q] with Q > 1 sums whole rows.
+        let red = (0..g.n).find(|&k| g.reduced[k]).unwrap();
+        if n_red == 1 && red + 1 < g.n {
+            let p: usize = g.size[..red].iter().product();
+            let q: usize = g.size[red + 1..g.n].iter().product();
+            sum_columns(x, out, (p, g.size[red], q), alpha);
+        } else {
+            sum_general(x, out, &g, alpha);
+        }
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 

@@ -1,8 +1,10 @@
 //! Reshape and stop-gradient (views), permute, slice, concat (strided copies).
 
 use super::{check_rank, padded, row_major};
+use crate::cpu::elementwise::{strided_copy, Walk};
+use crate::cpu::par_rows;
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, Launch, Op, Plan, PlanCtx, PlanStep};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
@@ -46,6 +48,13 @@ impl Op for Reshape {
     fn plan(&self, _: &PlanCtx, _: &[Meta], _: &[Meta]) -> Result<Plan> {
         Ok(Plan::empty())
     }
+    /// A view: the executor never runs it (its output is its input's memory).
+    fn cpu(&self, _: &CpuCtx, _: &mut CpuIo) -> Result<()> {
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
         vec![(0, 0)]
     }
@@ -77,6 +86,13 @@ impl Op for StopGradient {
     }
     fn plan(&self, _: &PlanCtx, _: &[Meta], _: &[Meta]) -> Result<Plan> {
         Ok(Plan::empty())
+    }
+    /// A view: the executor never runs it (its output is its input's memory).
+    fn cpu(&self, _: &CpuCtx, _: &mut CpuIo) -> Result<()> {
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
     fn shares_buffer(&self) -> Vec<(usize, usize)> {
         vec![(0, 0)]
@@ -164,6 +180,16 @@ impl Op for Permute {
             Bind::Out(0),
         )))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Words (any dtype); axes that stay adjacent are copied as contiguous runs.
+        let st = self.in_strides(&io.in_metas[0].shape);
+        let w = Walk::new(&io.out_metas[0].shape, &st, &st);
+        strided_copy(io.outs[0], &w, io.ins[0]);
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// `x[.., start..start+len, ..]` along `axis`.
@@ -233,6 +259,16 @@ impl Op for Slice {
             Bind::Out(0),
         )))
     }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        let st = row_major(&io.in_metas[0].shape);
+        let base = self.start * st[self.axis];
+        let w = Walk::new(&io.out_metas[0].shape, &st, &st);
+        strided_copy(io.outs[0], &w, &io.ins[0][base..]);
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
+    }
 }
 
 /// The adjoint of `Slice`: zeros with the slice placed at `start` on `axis`.
@@ -294,6 +330,24 @@ impl Op for PadSlice {
                 )),
             ],
         })
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Rows of the full tensor at `axis`: zeros, the slice's row, zeros.
+        let inner: usize = self.full[self.axis + 1..].iter().product();
+        let row = self.full[self.axis] * inner;
+        let (at, len) = (self.start * inner, io.in_metas[0].shape[self.axis] * inner);
+        let src = io.ins[0];
+        par_rows(io.outs[0], row, |r0, rows| {
+            for (k, out) in rows.chunks_mut(row).enumerate() {
+                out[..at].fill(0);
+                out[at..at + len].copy_from_slice(&src[(r0 + k) * len..][..len]);
+                out[at + len..].fill(0);
+            }
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 
@@ -390,6 +444,27 @@ impl Op for Concat {
             scratch: vec![],
             steps,
         })
+    }
+    fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
+        // Rows of the output at the axis: each input's row in turn.
+        let shape = &io.out_metas[0].shape;
+        let inner: usize = shape[self.0 + 1..].iter().product();
+        let row = shape[self.0] * inner;
+        let (ins, metas, axis) = (&io.ins, io.in_metas, self.0);
+        par_rows(io.outs[0], row, |r0, rows| {
+            for (k, out) in rows.chunks_mut(row).enumerate() {
+                let mut pos = 0;
+                for (src, m) in ins.iter().zip(metas) {
+                    let len = m.shape[axis] * inner;
+                    out[pos..pos + len].copy_from_slice(&src[(r0 + k) * len..][..len]);
+                    pos += len;
+                }
+            }
+        });
+        Ok(())
+    }
+    fn native_cpu(&self) -> bool {
+        true
     }
 }
 

@@ -1,0 +1,245 @@
+//! Loops shared by the elementwise, reduction, shape and embedding kernels of the CPU backend:
+//! broadcast/strided walks over an output in runs along its last axis, fixed-block sums, and a
+//! per-thread scratch buffer that grows once.
+//!
+//! Every loop here splits the output into pieces whose values depend only on the shapes (never on
+//! the thread count), so results are bitwise the same however many workers run them.
+
+use std::cell::Cell;
+
+use super::{par_chunks, par_for, MIN_PARALLEL_WORK};
+
+/// Highest rank of a walk (the graph's `MAX_RANK`).
+pub const WALK_RANK: usize = 6;
+
+/// An output of `dims` (row-major, contiguous) read from one or two operands at `strides` (0 on
+/// broadcast axes), with size-1 axes dropped and adjacent axes merged where every operand allows.
+#[derive(Clone, Copy, Debug)]
+pub struct Walk {
+    pub rank: usize,
+    pub dims: [usize; WALK_RANK],
+    pub strides: [[usize; WALK_RANK]; 2],
+}
+
+impl Walk {
+    /// A walk over `dims` with operand strides `sa` and `sb` (pass `sa` twice for one operand).
+    pub fn new(dims: &[usize], sa: &[usize], sb: &[usize]) -> Walk {
+        assert!(dims.len() <= WALK_RANK && sa.len() == dims.len() && sb.len() == dims.len());
+        // Collapse from the innermost axis out: axis k joins the group to its right when, for both
+        // operands, stepping axis k equals stepping the whole group.
+        let mut rd = [0usize; WALK_RANK];
+        let mut rs = [[0usize; WALK_RANK]; 2];
+        let mut n = 0; // groups so far, stored innermost first
+        for k in (0..dims.len()).rev() {
+            if dims[k] == 1 {
+                continue;
+            }
+            if n > 0 {
+                let g = n - 1;
+                if sa[k] == rs[0][g] * rd[g] && sb[k] == rs[1][g] * rd[g] {
+                    rd[g] *= dims[k];
+                    continue;
+                }
+            }
+            rd[n] = dims[k];
+            rs[0][n] = sa[k];
+            rs[1][n] = sb[k];
+            n += 1;
+        }
+        let mut w = Walk {
+            rank: n.max(1),
+            dims: [1; WALK_RANK],
+            strides: [[0; WALK_RANK]; 2],
+        };
+        if n == 0 {
+            // A single element: strides are irrelevant.
+            return w;
+        }
+        for g in 0..n {
+            w.dims[n - 1 - g] = rd[g];
+            w.strides[0][n - 1 - g] = rs[0][g];
+            w.strides[1][n - 1 - g] = rs[1][g];
+        }
+        w
+    }
+
+    /// The broadcast of operands of shapes `a` and `b` to `out`.
+    pub fn broadcast(out: &[usize], a: &[usize], b: &[usize]) -> Walk {
+        use crate::graph::tensor::broadcast_strides;
+        Walk::new(out, &broadcast_strides(a, out), &broadcast_strides(b, out))
+    }
+
+    pub fn numel(&self) -> usize {
+        self.dims[..self.rank].iter().product()
+    }
+
+    /// Strides of the innermost axis (the step inside a run).
+    pub fn inner(&self) -> (usize, usize) {
+        let r = self.rank - 1;
+        (self.strides[0][r], self.strides[1][r])
+    }
+
+    /// Calls `run(out_run, first_index, [offset_a, offset_b])` for runs of the output along its
+    /// innermost axis, in parallel over chunks of `MIN_PARALLEL_WORK` elements. A run's operand
+    /// elements are at `offset + j * inner stride`.
+    pub fn for_runs<U: Send>(
+        &self,
+        out: &mut [U],
+        run: impl Fn(&mut [U], usize, [usize; 2]) + Sync + Send,
+    ) {
+        debug_assert_eq!(out.len(), self.numel());
+        par_chunks(out, MIN_PARALLEL_WORK, |c, chunk| {
+            self.runs_from(c * MIN_PARALLEL_WORK, chunk, &run)
+        });
+    }
+
+    fn runs_from<U>(
+        &self,
+        start: usize,
+        out: &mut [U],
+        run: &impl Fn(&mut [U], usize, [usize; 2]),
+    ) {
+        let r = self.rank;
+        let mut idx = [0usize; WALK_RANK];
+        let mut off = [0usize; 2];
+        let mut rem = start;
+        for k in (0..r).rev() {
+            idx[k] = rem % self.dims[k];
+            rem /= self.dims[k];
+            off[0] += idx[k] * self.strides[0][k];
+            off[1] += idx[k] * self.strides[1][k];
+        }
+        let last = r - 1;
+        let mut pos = 0;
+        while pos < out.len() {
+            let len = (self.dims[last] - idx[last]).min(out.len() - pos);
+            run(&mut out[pos..pos + len], start + pos, off);
+            pos += len;
+            idx[last] += len;
+            off[0] += len * self.strides[0][last];
+            off[1] += len * self.strides[1][last];
+            let mut k = last;
+            while idx[k] == self.dims[k] && k > 0 {
+                idx[k] = 0;
+                off[0] -= self.dims[k] * self.strides[0][k];
+                off[1] -= self.dims[k] * self.strides[1][k];
+                k -= 1;
+                idx[k] += 1;
+                off[0] += self.strides[0][k];
+                off[1] += self.strides[1][k];
+            }
+        }
+    }
+}
+
+/// `out[i] = src[offset of i]` for a walk whose first operand is `src` (permutes, slices, expands).
+pub fn strided_copy<T: Copy + Send + Sync>(out: &mut [T], w: &Walk, src: &[T]) {
+    let (s, _) = w.inner();
+    w.for_runs(out, |o, _, [oa, _]| match s {
+        1 => o.copy_from_slice(&src[oa..oa + o.len()]),
+        0 => o.fill(src[oa]),
+        _ => {
+            for (j, y) in o.iter_mut().enumerate() {
+                *y = src[oa + j * s];
+            }
+        }
+    });
+}
+
+/// `f(i)` for i in 0..n: inline when the whole job (`work` elements) is small, else on the pool.
+pub fn tasks(n: usize, work: usize, f: impl Fn(usize) + Sync + Send) {
+    if work <= MIN_PARALLEL_WORK {
+        (0..n).for_each(f);
+    } else {
+        par_for(n, f);
+    }
+}
+
+/// The f32 sum of a contiguous run in eight interleaved lanes (vectorizes), lanes added pairwise:
+/// a fixed order that depends only on the run.
+pub fn sum_run(x: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for k in 0..8 {
+            acc[k] += c[k];
+        }
+    }
+    for (k, &v) in chunks.remainder().iter().enumerate() {
+        acc[k] += v;
+    }
+    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+}
+
+thread_local! {
+    static SCRATCH: Cell<Vec<u32>> = const { Cell::new(Vec::new()) };
+}
+
+/// Runs `f` on `words` words of this thread's scratch (grown once, kept between runs; contents
+/// unspecified). Re-entrant: a nested call (a worker that picks up another run while waiting)
+/// gets a buffer of its own.
+pub fn with_scratch<R>(words: usize, f: impl FnOnce(&mut [u32]) -> R) -> R {
+    let mut v = SCRATCH.with(|c| c.take());
+    if v.len() < words {
+        v.resize(words, 0);
+    }
+    let r = f(&mut v[..words]);
+    SCRATCH.with(|c| {
+        let other = c.take();
+        c.set(if other.len() > v.len() { other } else { v });
+    });
+    r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn walk_all(w: &Walk) -> Vec<[usize; 2]> {
+        let mut out = vec![[0usize; 2]; w.numel()];
+        let (sa, sb) = w.inner();
+        w.for_runs(&mut out, |o, _, [a, b]| {
+            for (j, y) in o.iter_mut().enumerate() {
+                *y = [a + j * sa, b + j * sb];
+            }
+        });
+        out
+    }
+
+    #[test]
+    fn walk_matches_naive_offsets() {
+        use crate::graph::tensor::broadcast_strides;
+        let cases: Vec<(Vec<usize>, Vec<usize>)> = vec![
+            (vec![3, 5, 7], vec![7]),
+            (vec![3, 1, 7], vec![1, 5, 1]),
+            (vec![2, 300], vec![2, 1]),
+            (vec![13], vec![2, 3, 13]),
+            (vec![1], vec![1]),
+            (vec![5, 1, 4099], vec![5, 3, 1]),
+        ];
+        for (a, b) in cases {
+            let out = crate::graph::tensor::broadcast_shapes(&a, &b).unwrap();
+            let (sa, sb) = (broadcast_strides(&a, &out), broadcast_strides(&b, &out));
+            let w = Walk::broadcast(&out, &a, &b);
+            let got = walk_all(&w);
+            let n: usize = out.iter().product();
+            for (i, g) in got.iter().enumerate().take(n) {
+                let idx = crate::graph::ops::unravel(i, &out);
+                let want = [
+                    crate::graph::ops::offset(&idx, &sa),
+                    crate::graph::ops::offset(&idx, &sb),
+                ];
+                assert_eq!(*g, want, "{a:?} {b:?} at {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn scratch_is_reentrant() {
+        with_scratch(10, |a| {
+            a.fill(1);
+            with_scratch(20, |b| b.fill(2));
+            assert!(a.iter().all(|&x| x == 1));
+        });
+    }
+}
