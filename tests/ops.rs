@@ -20,6 +20,26 @@ const LOOSE: Tol = Tol {
     rtol: 2e-3,
 };
 
+/// Forward tolerance of a mean of `count` terms in [-1, 1): the value is of order 1 / sqrt(count), so
+/// an absolute 1e-4 could not fail; f32 rounding of the sum is ~ sqrt(count) * 6e-8 before the
+/// division, far below 1e-6 / 1e-3 relative.
+fn mean_tol(count: usize) -> Tol {
+    let _ = count;
+    Tol {
+        atol: 1e-6,
+        rtol: 1e-3,
+    }
+}
+
+/// Gradient tolerance of a mean of `count` terms: every gradient is `w / count` (|w| < 1), so the
+/// absolute part scales with 1 / count (GRAD_TOL's 2e-4 would pass a zero gradient at count 9000).
+fn mean_grad_tol(count: usize) -> Tol {
+    Tol {
+        atol: GRAD_TOL.atol / count.max(1) as f64,
+        rtol: GRAD_TOL.rtol,
+    }
+}
+
 #[test]
 fn unary_ops() {
     use UnaryKind::*;
@@ -148,11 +168,12 @@ fn reductions() {
             GRAD_TOL,
             |g, x| g.sum_all(x[0]),
         );
+        let n: usize = s.iter().product();
         check_op(
             &format!("mean_all {s:?}"),
             &[f(&s, Gen::Uniform(-1.0, 1.0))],
-            F32_TOL,
-            GRAD_TOL,
+            mean_tol(n),
+            mean_grad_tol(n),
             |g, x| g.mean_all(x[0]),
         );
         for axis in 0..shape.len() as isize {
@@ -166,11 +187,12 @@ fn reductions() {
                 GRAD_TOL,
                 |g, x| g.sum_axis(x[0], axis, false),
             );
+            let count = s[axis as usize];
             check_op(
                 &format!("mean_axis {s:?} {axis}"),
                 &[f(&s, Gen::Uniform(-1.0, 1.0))],
-                F32_TOL,
-                GRAD_TOL,
+                mean_tol(count),
+                mean_grad_tol(count),
                 |g, x| g.mean_axis(x[0], axis, true),
             );
         }
@@ -314,12 +336,19 @@ fn stop_gradient_blocks_the_gradient() {
     let loss = g.sum_all(p).unwrap();
     let dx = g.backward(loss, &[x]).unwrap()[0];
     let store = marie::graph::ParamStore::new();
-    let exe = marie::graph::GpuExecutor::compile(&gpu(), &g, &store, &[dx]).unwrap();
-    let xs = [0.5f32, -1.25, 2.0, 0.75, -0.125];
-    exe.set_input_f32("x", &xs).unwrap();
-    exe.run().unwrap();
-    // d/dx (x * sg(x)) = sg(x) = x, not 2x.
-    assert_eq!(exe.read_one(dx).unwrap(), xs.to_vec());
+    for device in devices() {
+        let exe = marie::graph::Executor::compile(&device, &g, &store, &[dx]).unwrap();
+        let xs = [0.5f32, -1.25, 2.0, 0.75, -0.125];
+        exe.set_input_f32("x", &xs).unwrap();
+        exe.run().unwrap();
+        // d/dx (x * sg(x)) = sg(x) = x, not 2x.
+        assert_eq!(
+            exe.read_one(dx).unwrap(),
+            xs.to_vec(),
+            "{}",
+            device_tag(&device)
+        );
+    }
 }
 
 #[test]
@@ -400,8 +429,9 @@ fn embedding_gather_and_scatter() {
 #[test]
 fn dropout_mask_matches_reference_and_is_unbiased() {
     use marie::graph::reference::RefState;
-    use marie::graph::{Graph, ParamStore, RefExecutor};
+    use marie::graph::{Executor, Graph, ParamStore, RefExecutor};
     use std::collections::HashMap;
+    // Above MIN_PARALLEL_WORK, so the CPU draws the mask in several chunks (indices offset per chunk).
     let n = 20_011;
     let mut g = Graph::new();
     let x = g.input_f32("x", &[n]).unwrap();
@@ -409,17 +439,20 @@ fn dropout_mask_matches_reference_and_is_unbiased() {
     let y = g.dropout(x, 0.3, seed).unwrap();
     let loss = g.sum_all(y).unwrap();
     let dx = g.backward(loss, &[x]).unwrap()[0];
-    let gpu = gpu();
     let store = ParamStore::new();
-    let exe = marie::graph::GpuExecutor::compile(&gpu, &g, &store, &[y, dx]).unwrap();
     let mut rng = marie::rng::Rng::new(common::seed("dropout"));
     let xs: Vec<f32> = (0..n).map(|_| rng.uniform_range(0.5, 1.5) as f32).collect();
+    let exes: Vec<_> = devices()
+        .iter()
+        .map(|d| {
+            (
+                device_tag(d),
+                Executor::compile(d, &g, &store, &[y, dx]).unwrap(),
+            )
+        })
+        .collect();
     let mut masks = vec![];
     for s in [11u32, 12] {
-        exe.set_input_f32("x", &xs).unwrap();
-        exe.set_input_u32("seed", &[s]).unwrap();
-        exe.run().unwrap();
-        let out = exe.read(&[y, dx]).unwrap();
         let mut inputs = HashMap::new();
         inputs.insert(
             "x".to_string(),
@@ -430,14 +463,30 @@ fn dropout_mask_matches_reference_and_is_unbiased() {
             marie::graph::HostTensor::new(&[1], vec![s as f64]),
         );
         let r = RefExecutor::run(&g, &mut RefState::from_store(&store), &inputs, &[y, dx]).unwrap();
-        assert_close("dropout y", &out[0], &r[0].data, F32_TOL);
-        assert_close("dropout dx", &out[1], &r[1].data, F32_TOL);
-        let kept = out[0].iter().filter(|&&v| v != 0.0).count() as f64 / n as f64;
-        assert!((kept - 0.7).abs() < 0.02, "keep rate {kept}, want 0.7");
-        masks.push(out[0].iter().map(|&v| v != 0.0).collect::<Vec<_>>());
+        let mut words = vec![];
+        for (on, exe) in &exes {
+            exe.set_input_f32("x", &xs).unwrap();
+            exe.set_input_u32("seed", &[s]).unwrap();
+            exe.run().unwrap();
+            let out = exe.read(&[y, dx]).unwrap();
+            assert_close(&format!("dropout y ({on})"), &out[0], &r[0].data, F32_TOL);
+            assert_close(&format!("dropout dx ({on})"), &out[1], &r[1].data, F32_TOL);
+            let kept = out[0].iter().filter(|&&v| v != 0.0).count() as f64 / n as f64;
+            assert!(
+                (kept - 0.7).abs() < 0.02,
+                "keep rate {kept}, want 0.7 ({on})"
+            );
+            words.push(exe.read_words(&[y, dx]).unwrap());
+            masks.push(out[0].iter().map(|&v| v != 0.0).collect::<Vec<_>>());
+        }
+        // Same hash, same f32 product: the CPU's mask and values are the GPU's, bit for bit.
+        assert!(
+            words[0] == words[1],
+            "seed {s}: CPU dropout differs from the GPU's"
+        );
     }
     assert_ne!(
-        masks[0], masks[1],
+        masks[0], masks[2],
         "different seeds must give different masks"
     );
 }
@@ -460,67 +509,70 @@ fn shape_errors_are_clear() {
 fn state_writes_at_a_gpu_counter_across_runs() {
     use marie::graph::ops::state::Slot;
     use marie::graph::{reference::RefState, Graph, Meta, ParamStore, RefExecutor};
-    let mut store = ParamStore::new();
-    let buf = store
-        .add_state("rollout", Meta::f32(&[5, 3]), None)
-        .unwrap();
-    let ctr = store.add_state("step", Meta::u32(&[1]), None).unwrap();
-    let mut g = Graph::new();
-    let x = g.input_f32("x", &[3]).unwrap();
-    let (b, c) = (g.param(&store, buf), g.param(&store, ctr));
-    let read_prev = g
-        .read_at(
+    for device in devices() {
+        let on = device_tag(&device);
+        let mut store = ParamStore::new();
+        let buf = store
+            .add_state("rollout", Meta::f32(&[5, 3]), None)
+            .unwrap();
+        let ctr = store.add_state("step", Meta::u32(&[1]), None).unwrap();
+        let mut g = Graph::new();
+        let x = g.input_f32("x", &[3]).unwrap();
+        let (b, c) = (g.param(&store, buf), g.param(&store, ctr));
+        let read_prev = g
+            .read_at(
+                b,
+                c,
+                Slot {
+                    scale: 1,
+                    offset: 4,
+                },
+            )
+            .unwrap(); // the slot written last run
+        let y = g.scale(x, 2.0).unwrap();
+        g.write_at(
             b,
+            y,
             c,
             Slot {
                 scale: 1,
-                offset: 4,
+                offset: 0,
             },
         )
-        .unwrap(); // the slot written last run
-    let y = g.scale(x, 2.0).unwrap();
-    g.write_at(
-        b,
-        y,
-        c,
-        Slot {
-            scale: 1,
-            offset: 0,
-        },
-    )
-    .unwrap();
-    g.increment(c, 1).unwrap();
-    let mut ref_state = RefState::from_store(&store);
-    store.attach(&gpu()).unwrap();
-    let exe = marie::graph::GpuExecutor::compile(&gpu(), &g, &store, &[read_prev]).unwrap();
-    for run in 0..7u32 {
-        let xs = [run as f32, 1.5, -(run as f32)];
-        exe.set_input_f32("x", &xs).unwrap();
-        exe.run().unwrap();
-        let got = exe.read_one(read_prev).unwrap();
-        let mut inputs = std::collections::HashMap::new();
-        inputs.insert(
-            "x".to_string(),
-            marie::graph::HostTensor::from_f32(&[3], &xs),
-        );
-        let want = RefExecutor::run(&g, &mut ref_state, &inputs, &[read_prev]).unwrap();
-        assert_close("read_at", &got, &want[0].data, F32_TOL);
-        if run > 0 {
-            assert_eq!(
-                got,
-                vec![2.0 * (run - 1) as f32, 3.0, -2.0 * (run - 1) as f32],
-                "run {run} reads the previous run's block"
+        .unwrap();
+        g.increment(c, 1).unwrap();
+        let mut ref_state = RefState::from_store(&store);
+        store.attach(&device).unwrap();
+        let exe = marie::graph::Executor::compile(&device, &g, &store, &[read_prev]).unwrap();
+        for run in 0..7u32 {
+            let xs = [run as f32, 1.5, -(run as f32)];
+            exe.set_input_f32("x", &xs).unwrap();
+            exe.run().unwrap();
+            let got = exe.read_one(read_prev).unwrap();
+            let mut inputs = std::collections::HashMap::new();
+            inputs.insert(
+                "x".to_string(),
+                marie::graph::HostTensor::from_f32(&[3], &xs),
             );
+            let want = RefExecutor::run(&g, &mut ref_state, &inputs, &[read_prev]).unwrap();
+            assert_close(&format!("read_at ({on})"), &got, &want[0].data, F32_TOL);
+            if run > 0 {
+                assert_eq!(
+                    got,
+                    vec![2.0 * (run - 1) as f32, 3.0, -2.0 * (run - 1) as f32],
+                    "run {run} reads the previous run's block ({on})"
+                );
+            }
         }
+        store.pull().unwrap();
+        assert_eq!(store.host_words(ctr), &[7], "{on}");
+        assert_close(
+            &format!("state ({on})"),
+            &store.host_f32(buf),
+            &ref_state.values[buf.index()].data,
+            F32_TOL,
+        );
     }
-    store.pull().unwrap();
-    assert_eq!(store.host_words(ctr), &[7]);
-    assert_close(
-        "state",
-        &store.host_f32(buf),
-        &ref_state.values[buf.index()].data,
-        F32_TOL,
-    );
 }
 
 #[test]
@@ -554,4 +606,307 @@ fn gather_rows_at_a_counter_slot() {
             },
         );
     }
+}
+
+// ---- Sizes above MIN_PARALLEL_WORK (16384 elements), so the CPU kernels split work across tasks
+// and walk broadcasts from chunk starts in the middle of rows; tolerances as at the top of the file.
+
+#[test]
+fn large_binary_broadcasting() {
+    use BinaryKind::*;
+    // Just above MIN_PARALLEL_WORK (the reference and its finite differences dominate the time).
+    let cases: Vec<(BinaryKind, Vec<usize>, Vec<usize>)> = vec![
+        (Mul, vec![3, 5471], vec![3, 5471]),       // same shape
+        (SquaredError, vec![3, 5471], vec![5471]), // row broadcast ([.., N] op [N])
+        (Mul, vec![3, 5471], vec![5471]),
+        (Div, vec![3, 5471], vec![3, 1]),        // column broadcast
+        (SquaredError, vec![131, 127], vec![1]), // scalar
+        (Sub, vec![1], vec![131, 127]),          // scalar first
+        (SquaredError, vec![131, 1, 127], vec![3, 1]), // both broadcast: the general walk
+        (Mul, vec![5471, 1], vec![1, 3]),
+    ];
+    for (k, sa, sb) in cases {
+        let gb = match k {
+            Div => Gen::Uniform(0.5, 2.0),
+            _ => Gen::Uniform(-2.0, 2.0),
+        };
+        // Gradients of broadcast operands sum up to 16413 terms of |dy * other| < 4: rounding
+        // ~ sqrt(n) * 6e-8 * 4 * |terms| stays well below 1e-3 + 2e-3 relative.
+        check_op(
+            &format!("large {k:?} {sa:?} {sb:?}"),
+            &[f(&sa, Gen::Uniform(-2.0, 2.0)), f(&sb, gb)],
+            F32_TOL,
+            Tol {
+                atol: 1e-3,
+                rtol: 2e-3,
+            },
+            |g, x| g.binary(x[0], x[1], k),
+        );
+    }
+}
+
+#[test]
+fn large_unary() {
+    use UnaryKind::*;
+    let cases: Vec<(UnaryKind, Gen)> = vec![
+        (Relu, Gen::AwayFromZero(0.05, 2.0)),
+        (Gelu, Gen::Uniform(-3.0, 3.0)),
+        (Sigmoid, Gen::Uniform(-4.0, 4.0)),
+        (Tanh, Gen::Uniform(-3.0, 3.0)),
+        (Exp, Gen::Uniform(-2.0, 2.0)),
+        (Log, Gen::Uniform(0.2, 3.0)),
+        (Neg, Gen::Uniform(-2.0, 2.0)),
+        (Affine(-1.7, 0.3), Gen::Uniform(-2.0, 2.0)),
+        (Square, Gen::Uniform(-2.0, 2.0)),
+        (Sqrt, Gen::Uniform(0.2, 3.0)),
+        (Abs, Gen::AwayFromZero(0.05, 2.0)),
+        (Symlog, Gen::AwayFromZero(0.05, 5.0)),
+        // Kept 0.1 away from the edges (a finite-difference step cannot cross one).
+        (Clamp(-0.5, 0.5), Gen::AwayFromZero(0.1, 0.4)),
+        (Clamp(-0.5, 0.5), Gen::AwayFromZero(0.6, 0.9)),
+        (Step, Gen::AwayFromZero(0.05, 2.0)),
+    ];
+    for (k, gen) in cases {
+        check_op(
+            &format!("large {k:?} [131, 127]"),
+            &[f(&[131, 127], gen)],
+            F32_TOL,
+            GRAD_TOL,
+            |g, x| g.unary(x[0], k),
+        );
+    }
+}
+
+#[test]
+fn large_reductions() {
+    // Sums of up to 20011 terms in [-1, 1): |sum| ~ 150, f32 rounding ~ sqrt(n) * 6e-8 * 150 < 1e-3.
+    let sum_tol = Tol {
+        atol: 2e-3,
+        rtol: 1e-3,
+    };
+    let cases: Vec<(Vec<usize>, isize)> = vec![
+        (vec![3, 20011], 1),   // long rows to few outputs: blocks summed in block order
+        (vec![3, 20011], 0),   // leading axis, many columns
+        (vec![131, 127], 0),   // leading axis: two row blocks, partials in block order
+        (vec![131, 127], 1),   // trailing axis, many outputs
+        (vec![40, 7, 131], 1), // middle axis
+    ];
+    for (s, axis) in cases {
+        check_op(
+            &format!("large sum_axis {s:?} {axis}"),
+            &[f(&s, Gen::Uniform(-1.0, 1.0))],
+            sum_tol,
+            GRAD_TOL,
+            |g, x| g.sum_axis(x[0], axis, false),
+        );
+        let count = s[axis as usize];
+        check_op(
+            &format!("large mean_axis {s:?} {axis}"),
+            &[f(&s, Gen::Uniform(-1.0, 1.0))],
+            mean_tol(count),
+            mean_grad_tol(count),
+            |g, x| g.mean_axis(x[0], axis, true),
+        );
+    }
+    for s in [vec![131, 127], vec![3, 20011]] {
+        let n: usize = s.iter().product();
+        check_op(
+            &format!("large mean_all {s:?}"),
+            &[f(&s, Gen::Uniform(-1.0, 1.0))],
+            mean_tol(n),
+            mean_grad_tol(n),
+            |g, x| g.mean_all(x[0]),
+        );
+    }
+    // Reduced axes that are not adjacent (the general walk), with more than one block per output.
+    check_op(
+        "large sum_to [5, 7, 1031] -> [7, 1]",
+        &[f(&[5, 7, 1031], Gen::Uniform(-1.0, 1.0))],
+        sum_tol,
+        GRAD_TOL,
+        |g, x| g.sum_to(x[0], &[7, 1]),
+    );
+}
+
+#[test]
+fn large_shape_ops() {
+    check_op(
+        "large permute",
+        &[f(&[7, 31, 5, 23], Gen::Uniform(-1.0, 1.0))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.permute(x[0], &[2, 0, 3, 1]),
+    );
+    check_op(
+        "large transpose",
+        &[f(&[131, 127], Gen::Uniform(-1.0, 1.0))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.transpose(x[0]),
+    );
+    check_op(
+        "large slice (and pad_slice backward)",
+        &[f(&[131, 257], Gen::Uniform(-1.0, 1.0))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.slice(x[0], 1, 3, 200),
+    );
+    check_op(
+        "large concat",
+        &[
+            f(&[131, 2, 67], Gen::Uniform(-1.0, 1.0)),
+            f(&[131, 1, 67], Gen::Uniform(-1.0, 1.0)),
+        ],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.concat(x, 1),
+    );
+    check_op(
+        "large expand",
+        &[f(&[3, 1, 131], Gen::Uniform(-1.0, 1.0))],
+        F32_TOL,
+        GRAD_TOL,
+        |g, x| g.expand(x[0], &[2, 3, 29, 131]),
+    );
+}
+
+#[test]
+fn gather_and_scatter_with_repeated_ids() {
+    // Many more ids than rows (each row gathered, and its gradient summed, ~7-50 times), ids past
+    // the table (they read, and scatter into, the last row), outputs above MIN_PARALLEL_WORK.
+    // Scatter sums up to ~60 gradient terms of |w| < 1: GRAD_TOL holds with a wide margin.
+    for (v, d, idx, ids_below) in [
+        (5usize, 131usize, vec![257usize], 5usize),
+        (300, 64, vec![2, 1000], 303),
+        (17, 33, vec![41, 13], 20),
+    ] {
+        check_op(
+            &format!("gather_rows repeated V={v} D={d} idx={idx:?}"),
+            &[
+                f(&[v, d], Gen::Uniform(-1.0, 1.0)),
+                fixed(&idx, Gen::Index(ids_below)),
+            ],
+            F32_TOL,
+            GRAD_TOL,
+            |g, x| g.gather_rows(x[0], x[1]),
+        );
+    }
+}
+
+#[test]
+fn gather_rows_of_u32_tables_on_every_device() {
+    let (v, n) = (37usize, 20_000usize);
+    let mut rng = marie::rng::Rng::new(common::seed("gather_u32"));
+    let table: Vec<u32> = (0..v).map(|_| rng.below(1 << 30) as u32).collect();
+    let ids: Vec<u32> = (0..n).map(|_| rng.below(v + 4) as u32).collect();
+    let want: Vec<u32> = ids
+        .iter()
+        .map(|&i| table[(i as usize).min(v - 1)])
+        .collect();
+    let mut g = marie::graph::Graph::new();
+    let t = g.input_u32("table", &[v]).unwrap();
+    let i = g.input_u32("ids", &[n]).unwrap();
+    let y = g.gather_rows_u32(t, i).unwrap();
+    let store = marie::graph::ParamStore::new();
+    for device in devices() {
+        let exe = marie::graph::Executor::compile(&device, &g, &store, &[y]).unwrap();
+        exe.set_input_u32("table", &table).unwrap();
+        exe.set_input_u32("ids", &ids).unwrap();
+        exe.run().unwrap();
+        assert!(
+            exe.read_words(&[y]).unwrap()[0] == want,
+            "gather_rows_u32 ({})",
+            device_tag(&device)
+        );
+    }
+}
+
+/// Runs `g` for `outs` on CPU backends of 1, 2 and 3 threads with the same inputs and asserts the
+/// output words are equal bit for bit.
+fn same_bits_on_1_2_3_threads(
+    what: &str,
+    g: &marie::graph::Graph,
+    outs: &[marie::graph::Tensor],
+    inputs: &[(&str, Vec<f32>)],
+    ids: &[(&str, Vec<u32>)],
+) {
+    let store = marie::graph::ParamStore::new();
+    let mut first: Option<Vec<Vec<u32>>> = None;
+    for threads in [1, 2, 3] {
+        let device = marie::graph::Device::cpu(Some(threads));
+        let exe = marie::graph::Executor::compile(&device, g, &store, outs).unwrap();
+        assert!(
+            exe.fallback_ops().is_empty(),
+            "{what}: reference fallbacks {:?}",
+            exe.fallback_ops()
+        );
+        for (name, v) in inputs {
+            exe.set_input_f32(name, v).unwrap();
+        }
+        for (name, v) in ids {
+            exe.set_input_u32(name, v).unwrap();
+        }
+        exe.run().unwrap();
+        let words = exe.read_words(outs).unwrap();
+        match &first {
+            None => first = Some(words),
+            Some(w) => assert!(
+                *w == words,
+                "{what}: {threads} threads give other bits than 1 thread"
+            ),
+        }
+    }
+}
+
+#[test]
+fn sum_to_and_scatter_add_bits_do_not_depend_on_the_thread_count() {
+    use marie::graph::Graph;
+    let mut rng = marie::rng::Rng::new(common::seed("thread determinism"));
+    let draw = |rng: &mut marie::rng::Rng, n: usize| -> Vec<f32> {
+        (0..n)
+            .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+            .collect()
+    };
+    // Reductions on every CPU path: one long sum (many blocks), leading axis with row blocks,
+    // trailing axis, the general walk with several blocks per output, a mean.
+    let mut g = Graph::new();
+    let a = g.input_f32("a", &[200_003]).unwrap();
+    let b = g.input_f32("b", &[5000, 37]).unwrap();
+    let c = g.input_f32("c", &[40, 7, 1031]).unwrap();
+    let outs = vec![
+        g.sum_all(a).unwrap(),
+        g.sum_axis(b, 0, false).unwrap(),
+        g.sum_axis(b, 1, false).unwrap(),
+        g.sum_to(c, &[7, 1]).unwrap(),
+        g.mean_axis(c, 2, false).unwrap(),
+    ];
+    let inputs = vec![
+        ("a", draw(&mut rng, 200_003)),
+        ("b", draw(&mut rng, 5000 * 37)),
+        ("c", draw(&mut rng, 40 * 7 * 1031)),
+    ];
+    same_bits_on_1_2_3_threads("sum_to", &g, &outs, &inputs, &[]);
+
+    // scatter_add (the gather's backward) with many repeats per row, rows split across tasks.
+    let (v, d, n) = (300usize, 67usize, 5000usize);
+    let mut g = Graph::new();
+    let table = g.input_f32("table", &[v, d]).unwrap();
+    let ids = g.input_u32("ids", &[n]).unwrap();
+    let w = g.input_f32("w", &[n, d]).unwrap();
+    let rows = g.gather_rows(table, ids).unwrap();
+    let p = g.mul(rows, w).unwrap();
+    let loss = g.sum_all(p).unwrap();
+    let dtable = g.backward(loss, &[table]).unwrap()[0];
+    let ids_v: Vec<u32> = (0..n).map(|_| rng.below(v + 3) as u32).collect();
+    let inputs = vec![
+        ("table", draw(&mut rng, v * d)),
+        ("w", draw(&mut rng, n * d)),
+    ];
+    same_bits_on_1_2_3_threads(
+        "scatter_add",
+        &g,
+        &[dtable, loss],
+        &inputs,
+        &[("ids", ids_v)],
+    );
 }
