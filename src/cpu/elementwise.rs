@@ -133,8 +133,11 @@ impl Walk {
 }
 
 /// `out[i] = src[offset of i]` for a walk whose first operand is `src` (permutes, slices, expands).
-pub fn strided_copy<T: Copy + Send + Sync>(out: &mut [T], w: &Walk, src: &[T]) {
+pub fn strided_copy(out: &mut [u32], w: &Walk, src: &[u32]) {
     let (s, _) = w.inner();
+    if w.rank >= 2 && s > 1 && w.strides[0][w.rank - 2] == 1 {
+        return transpose_copy(out, w, src);
+    }
     w.for_runs(out, |o, _, [oa, _]| match s {
         1 => o.copy_from_slice(&src[oa..oa + o.len()]),
         0 => o.fill(src[oa]),
@@ -142,6 +145,54 @@ pub fn strided_copy<T: Copy + Send + Sync>(out: &mut [T], w: &Walk, src: &[T]) {
             for (j, y) in o.iter_mut().enumerate() {
                 *y = src[oa + j * s];
             }
+        }
+    });
+}
+
+/// Side of the tiles of `transpose_copy`.
+const TILE: usize = 32;
+
+/// `strided_copy` of a (batched) transpose: the output's last axis steps far in `src` and the axis
+/// before it is contiguous there. Goes by 32 x 32 tiles through a local buffer, reading source rows
+/// and writing output rows whole (strides of a power of two would otherwise thrash the cache sets).
+fn transpose_copy(out: &mut [u32], w: &Walk, src: &[u32]) {
+    let r = w.rank;
+    let (a, b, s) = (w.dims[r - 2], w.dims[r - 1], w.strides[0][r - 1]);
+    // Source offset of the first element of plane `p` (the axes before the last two).
+    let plane = |mut p: usize| -> usize {
+        let mut off = 0;
+        for k in (0..r - 2).rev() {
+            off += (p % w.dims[k]) * w.strides[0][k];
+            p /= w.dims[k];
+        }
+        off
+    };
+    // Whole tiles of rows per task (par_rows would give a wide output only a few rows per task).
+    let rows_per_task = (MIN_PARALLEL_WORK / b).max(1).next_multiple_of(TILE);
+    par_chunks(out, rows_per_task * b, |c, rows| {
+        let row0 = c * rows_per_task;
+        let mut tile = [0u32; TILE * TILE];
+        let n_rows = rows.len() / b;
+        let mut k = 0;
+        while k < n_rows {
+            let (p, i) = ((row0 + k) / a, (row0 + k) % a);
+            let len = (a - i).min(n_rows - k).min(TILE);
+            let base = plane(p) + i;
+            let block = &mut rows[k * b..(k + len) * b];
+            for j0 in (0..b).step_by(TILE) {
+                let j1 = (j0 + TILE).min(b);
+                // Source rows j (contiguous over the output rows ii) into tile[j - j0][ii].
+                for j in j0..j1 {
+                    let at = base + j * s;
+                    tile[(j - j0) * TILE..][..len].copy_from_slice(&src[at..at + len]);
+                }
+                for (ii, o) in block.chunks_mut(b).enumerate() {
+                    for (jj, y) in o[j0..j1].iter_mut().enumerate() {
+                        *y = tile[jj * TILE + ii];
+                    }
+                }
+            }
+            k += len;
         }
     });
 }
@@ -230,6 +281,33 @@ mod tests {
                     crate::graph::ops::offset(&idx, &sb),
                 ];
                 assert_eq!(*g, want, "{a:?} {b:?} at {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn strided_copy_transposes() {
+        // Plain and batched transposes (the tiled path) and a permute that is not one.
+        for (shape, perm) in [
+            (vec![67usize, 131], vec![1usize, 0]),
+            (vec![3, 33, 65], vec![0, 2, 1]),
+            (vec![5, 7, 3, 4], vec![2, 0, 3, 1]),
+            (vec![257, 131], vec![1, 0]),
+        ] {
+            let st = crate::graph::tensor::strides(&shape);
+            let out_shape: Vec<usize> = perm.iter().map(|&p| shape[p]).collect();
+            let pst: Vec<usize> = perm.iter().map(|&p| st[p]).collect();
+            let n: usize = shape.iter().product();
+            let src: Vec<u32> = (0..n as u32).collect();
+            let mut out = vec![0u32; n];
+            strided_copy(&mut out, &Walk::new(&out_shape, &pst, &pst), &src);
+            for (i, &v) in out.iter().enumerate() {
+                let idx = crate::graph::ops::unravel(i, &out_shape);
+                assert_eq!(
+                    v as usize,
+                    crate::graph::ops::offset(&idx, &pst),
+                    "{shape:?} {perm:?}"
+                );
             }
         }
     }

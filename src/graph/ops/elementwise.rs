@@ -122,6 +122,20 @@ fn sign32(x: f32) -> f32 {
     }
 }
 
+/// tanh in f32 from one `exp`, several times faster than libm's `tanhf`: `1 - 2 / (e^2|x| + 1)`
+/// (odd, so at |x|), within ~1e-7 absolute; below |x| = 1/16, where that form loses relative
+/// precision, its Taylor series to x^7 (next term < 3e-13). Callers clamp x to [-15, 15] as the
+/// shaders do.
+#[inline(always)]
+fn tanh32(x: f32) -> f32 {
+    let a = x.abs();
+    if a < 0.0625 {
+        let x2 = x * x;
+        return x * (1.0 + x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0))));
+    }
+    (1.0 - 2.0 / ((2.0 * a).exp() + 1.0)).copysign(x)
+}
+
 /// WGSL's `clamp(x, lo, hi)` = `min(max(x, lo), hi)` (never panics, unlike `f32::clamp`).
 #[inline(always)]
 fn clamp32(x: f32, lo: f32, hi: f32) -> f32 {
@@ -134,10 +148,10 @@ fn unary_f32<const K: u32>(x: f32, a: f32, b: f32) -> f32 {
         0 => x.max(0.0),
         1 => {
             let u = clamp32(GELU_C32 * (x + 0.044715 * x * x * x), -15.0, 15.0);
-            0.5 * x * (1.0 + u.tanh())
+            0.5 * x * (1.0 + tanh32(u))
         }
         2 => 1.0 / (1.0 + (-x).exp()),
-        3 => clamp32(x, -15.0, 15.0).tanh(),
+        3 => tanh32(clamp32(x, -15.0, 15.0)),
         4 => x.exp(),
         5 => x.ln(),
         6 => -x,
@@ -159,7 +173,7 @@ fn unary_df32<const K: u32>(x: f32, y: f32, a: f32, b: f32) -> f32 {
         0 => (x > 0.0) as u8 as f32,
         1 => {
             let u = clamp32(GELU_C32 * (x + 0.044715 * x * x * x), -15.0, 15.0);
-            let t = u.tanh();
+            let t = tanh32(u);
             0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C32 * (1.0 + 3.0 * 0.044715 * x * x)
         }
         2 => y * (1.0 - y),
@@ -410,7 +424,7 @@ impl Op for Unary {
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
         let (a, b) = self.0.ab();
         let x = f32s(io.ins[0]);
-        let y = f32s_mut(&mut io.outs[0]);
+        let y = f32s_mut(io.outs[0]);
         by_code!(self.0.code(), unary_cpu, (x, y, a, b));
         Ok(())
     }
@@ -469,7 +483,7 @@ impl Op for UnaryGrad {
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
         let (a, b) = self.0.ab();
         let (x, y, dy) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
-        let dx = f32s_mut(&mut io.outs[0]);
+        let dx = f32s_mut(io.outs[0]);
         by_code!(self.0.code(), unary_grad_cpu, (x, y, dy, dx, a, b));
         Ok(())
     }
@@ -672,7 +686,7 @@ impl Op for Binary {
             &io.in_metas[1].shape,
         );
         let (a, b) = (f32s(io.ins[0]), f32s(io.ins[1]));
-        let out = f32s_mut(&mut io.outs[0]);
+        let out = f32s_mut(io.outs[0]);
         by_code!(self.0.code(), binary_cpu, (&w, a, b, out));
         Ok(())
     }
@@ -753,7 +767,7 @@ impl Op for BinaryGrad {
             &io.in_metas[1].shape,
         );
         let (a, b, dy) = (f32s(io.ins[0]), f32s(io.ins[1]), f32s(io.ins[2]));
-        let out = f32s_mut(&mut io.outs[0]);
+        let out = f32s_mut(io.outs[0]);
         if self.first {
             by_code!(
                 self.kind.code(),
@@ -883,9 +897,7 @@ impl Op for Fill {
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
         let v = self.value;
-        par_chunks(f32s_mut(&mut io.outs[0]), MIN_PARALLEL_WORK, |_, o| {
-            o.fill(v)
-        });
+        par_chunks(f32s_mut(io.outs[0]), MIN_PARALLEL_WORK, |_, o| o.fill(v));
         Ok(())
     }
     fn native_cpu(&self) -> bool {
@@ -990,7 +1002,7 @@ impl Op for Dropout {
         let stream = hash_u32(hash_u32(io.ins[1][0]) ^ self.salt);
         let (p, scale) = (self.p, 1.0f32 / (1.0 - self.p));
         let x = f32s(io.ins[0]);
-        par_chunks(f32s_mut(&mut io.outs[0]), MIN_PARALLEL_WORK, |c, o| {
+        par_chunks(f32s_mut(io.outs[0]), MIN_PARALLEL_WORK, |c, o| {
             let at = c * MIN_PARALLEL_WORK;
             let xs = &x[at..][..o.len()];
             for (j, y) in o.iter_mut().enumerate() {
@@ -1207,7 +1219,7 @@ impl Op for Cast {
                     }
                 })
             }
-            DType::F32 => par_chunks(f32s_mut(&mut io.outs[0]), MIN_PARALLEL_WORK, |c, o| {
+            DType::F32 => par_chunks(f32s_mut(io.outs[0]), MIN_PARALLEL_WORK, |c, o| {
                 let xs = &src[c * MIN_PARALLEL_WORK..][..o.len()];
                 for (d, &v) in o.iter_mut().zip(xs) {
                     *d = v as f32;

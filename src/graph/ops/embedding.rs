@@ -181,7 +181,7 @@ impl Op for ScatterAdd {
         // additions in the same order as `scatter_sum`, no atomics.
         let (d, v) = (io.in_metas[0].last(), self.vocab);
         let (dy, ids) = (f32s(io.ins[0]), io.ins[1]);
-        let out = f32s_mut(&mut io.outs[0]);
+        let out = f32s_mut(io.outs[0]);
         if d == 0 {
             return Ok(());
         }

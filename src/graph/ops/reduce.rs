@@ -96,7 +96,8 @@ const SUM_COLS: usize = 1024;
 /// row blocks the block partials are summed in block order in f64.
 fn sum_columns(x: &[f32], out: &mut [f32], (p, r, q): (usize, usize, usize), alpha: f32) {
     let ncq = q.div_ceil(SUM_COLS);
-    let rb = (4 * REDUCE_BLOCK / q.min(SUM_COLS)).clamp(1, REDUCE_BLOCK);
+    // About 64K elements per task; at most REDUCE_BLOCK rows summed in f32 before the f64 combine.
+    let rb = (16 * REDUCE_BLOCK / q.min(SUM_COLS)).clamp(1, REDUCE_BLOCK);
     let nb = r.div_ceil(rb);
     let run = |dst: &SharedMut<f32>, dst_row: usize, t: usize| {
         let (pi, b, c) = (t / (nb * ncq), (t / ncq) % nb, t % ncq);
@@ -391,7 +392,7 @@ impl Op for SumTo {
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
         let x = f32s(io.ins[0]);
-        let out = f32s_mut(&mut io.outs[0]);
+        let out = f32s_mut(io.outs[0]);
         let alpha = self.alpha;
         if out.is_empty() {
             return Ok(());
