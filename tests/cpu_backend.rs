@@ -20,7 +20,7 @@ fn metrics(dir: &Path) -> Vec<String> {
         .lines()
         .skip(1)
         .filter(|l| !l.contains("SPS"))
-        .map(|l| l.rsplitn(2, ',').nth(1).unwrap().to_string())
+        .map(|l| l.rsplit_once(',').unwrap().0.to_string())
         .collect()
 }
 

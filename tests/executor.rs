@@ -91,7 +91,7 @@ fn setup(seed: u64, clip: Option<f32>) -> Setup {
 
 fn train(seed: u64, steps: usize) -> (Vec<f32>, ParamStore) {
     let mut s = setup(seed, Some(1.0));
-    s.store.attach(&gpu()).unwrap();
+    s.store.attach(gpu()).unwrap();
     let exe = GpuExecutor::compile(&gpu(), &s.graph, &s.store, &[s.loss]).unwrap();
     exe.set_input_f32("x", &s.x).unwrap();
     exe.set_input_f32("y", &s.y).unwrap();
@@ -139,7 +139,7 @@ fn gpu_training_step_matches_reference_step() {
         ref_losses
             .push(RefExecutor::run(&s.graph, &mut state, &inputs, &[s.loss, s.grad_norm]).unwrap());
     }
-    s.store.attach(&gpu()).unwrap();
+    s.store.attach(gpu()).unwrap();
     let exe = GpuExecutor::compile(&gpu(), &s.graph, &s.store, &[s.loss, s.grad_norm]).unwrap();
     exe.set_input_f32("x", &s.x).unwrap();
     exe.set_input_f32("y", &s.y).unwrap();
@@ -186,7 +186,7 @@ fn gpu_training_step_matches_reference_step() {
 fn intermediate_buffers_are_reused() {
     let s = setup(1, None);
     let mut store = s.store;
-    store.attach(&gpu()).unwrap();
+    store.attach(gpu()).unwrap();
     let exe = GpuExecutor::compile(&gpu(), &s.graph, &store, &[s.loss]).unwrap();
     let total: u64 = s
         .graph
@@ -213,7 +213,7 @@ fn checkpoint_round_trip_is_bitwise_and_bad_files_are_refused() {
     checkpoint::save(&mut store, &path, &meta).unwrap();
 
     let (_, mut other) = train(seed("ckpt-other") ^ 7, 2);
-    other.attach(&gpu()).unwrap();
+    other.attach(gpu()).unwrap();
     let back = checkpoint::load(&mut other, &path).unwrap();
     assert_eq!(back.get("env_steps").map(String::as_str), Some("1234"));
     other.pull().unwrap();
@@ -313,7 +313,7 @@ fn increment_each_bumps_every_counter_in_one_dispatch() {
     for _ in 0..2 {
         RefExecutor::run(&g, &mut st, &Default::default(), &[]).unwrap();
     }
-    store.attach(&gpu()).unwrap();
+    store.attach(gpu()).unwrap();
     let exe = GpuExecutor::compile(&gpu(), &g, &store, &[]).unwrap();
     assert_eq!(exe.dispatch_count(), 1);
     exe.run().unwrap();

@@ -23,7 +23,10 @@ const ARGS: [&str; 7] = [
     "300",
 ];
 
-fn metrics(dir: &Path) -> Vec<(u64, String, String)> {
+/// (env step, metric name, value) rows of a run's metrics.csv, sorted.
+type Metrics = Vec<(u64, String, String)>;
+
+fn metrics(dir: &Path) -> Metrics {
     let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
     let mut rows: Vec<(u64, String, String)> = text
         .lines()
@@ -92,7 +95,7 @@ fn killed_and_resumed(
     extra: &[&str],
     first: Option<&str>,
     resumed: Option<&str>,
-) -> (Vec<(u64, String, String)>, Vec<(u64, String, String)>, u64) {
+) -> (Metrics, Metrics, u64) {
     let root = std::env::temp_dir().join(format!("marie-resume-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let (a, b) = (root.join("a"), root.join("b"));
@@ -187,15 +190,21 @@ fn resumes_across_backends(tag: &str, first: &str, then: &str) {
         last >= 1200,
         "the resumed run stopped at {last}, short of the budget"
     );
-    // The first training metrics after the resume are close to the uninterrupted run's on the same
-    // backend only if the state moved over whole: the tokenizer's loss at the next update is compared
-    // within 5% (the two backends differ in the last bits, not in the weights they trained).
-    let first_after = |m: &[(u64, String, String)], name: &str| -> Option<f64> {
-        m.iter()
-            .find(|r| r.0 > at && r.1 == name)
-            .map(|r| r.2.parse().unwrap())
-    };
-    let _ = first_after;
+    // Right after the resume the run goes on as the uninterrupted one on `then` does: the next 30
+    // metric rows (env returns and the first training losses after the checkpoint) agree within 1%.
+    // Both backends agree to ~1e-6 on small/tiny (same actions, same episodes), so a state that did not
+    // move over (optimizer moments, replay, counters, random streams) shows here; later rows may drift
+    // apart once the last bits change a sampled action, and are not compared.
+    let after =
+        |m: &Metrics| -> Metrics { m.iter().filter(|r| r.0 > at).take(30).cloned().collect() };
+    for ((s1, n1, v1), (s2, n2, v2)) in after(&ma).iter().zip(&after(&mb)) {
+        assert_eq!((s1, n1), (s2, n2), "metric rows after the resume differ");
+        let (x, y): (f64, f64) = (v1.parse().unwrap(), v2.parse().unwrap());
+        assert!(
+            (x - y).abs() <= 1e-2 * (1.0 + x.abs()),
+            "{n1} at {s1}: uninterrupted {x}, resumed across backends {y}"
+        );
+    }
 }
 
 #[test]

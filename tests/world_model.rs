@@ -508,7 +508,7 @@ fn next_mask_at_the_window_edge_is_left_out_of_the_avail_loss() {
     let tokens = g.input("tokens", &[b, n, l, k], DType::U32).unwrap();
     let inp = WindowInputs::declare(&mut g, &d, b, l, tokens).unwrap();
     let losses = dynm.losses(&mut g, &store, &inp, Dropout::OFF).unwrap();
-    store.attach(&gpu()).unwrap();
+    store.attach(gpu()).unwrap();
     let exe = GpuExecutor::compile(&gpu(), &g, &store, &[losses.avail]).unwrap();
     let tokens: Vec<u32> = (0..b * n * l * k)
         .map(|_| rng.below(d.codes) as u32)

@@ -1194,6 +1194,164 @@ pub fn cargo_bench_main(families: &[&str], smoke: &[&str]) -> Result<()> {
     Ok(())
 }
 
+/// The same cases on the native CPU backend: every graph through `CpuExecutor`; each matmul case also
+/// calls the GEMM crate directly on the same operands (`crate::cpu::gemm::sgemm`, no executor), the two
+/// interleaved run by run, and the executor's C is checked against the direct call. `ratio` is the
+/// executor's GFLOP/s over the direct call's (the executor's overhead on a GEMM).
+pub fn run_cpu(
+    cpu: &Arc<crate::cpu::Cpu>,
+    cases: &[BenchCase],
+    opts: &BenchOptions,
+) -> Result<Vec<BenchRow>> {
+    let device = crate::graph::Device::Cpu(cpu.clone());
+    let mut rows = Vec::new();
+    for case in cases {
+        if let Err(e) = run_cpu_case(&device, cpu, case, opts, &mut rows) {
+            println!("{:<10} {:<44} error: {e}", case.kernel, case.name);
+        }
+    }
+    Ok(rows)
+}
+
+fn run_cpu_case(
+    device: &crate::graph::Device,
+    cpu: &Arc<crate::cpu::Cpu>,
+    case: &BenchCase,
+    opts: &BenchOptions,
+    rows: &mut Vec<BenchRow>,
+) -> Result<()> {
+    use crate::cpu::gemm::{sgemm, Epilogue, MatRef};
+    use crate::graph::Executor;
+    let (b, variant, flops_direct) = match &case.kind {
+        CaseKind::Matmul {
+            gemm,
+            trans_a,
+            trans_b,
+        } => {
+            let (g, ta, tb) = (*gemm, *trans_a, *trans_b);
+            let (sa, sb) = gemm_operand_shapes(&g, ta, tb);
+            let mut graph = Graph::new();
+            let a = graph.input_f32("a", &sa)?;
+            let bb = graph.input_f32("b", &sb)?;
+            let c = graph.matmul_t(a, bb, ta, tb)?;
+            let bytes = 4.0
+                * (g.batch * (g.m * g.k + g.m * g.n)
+                    + if g.b_batch_stride > 0 { g.batch } else { 1 } * g.k * g.n)
+                    as f64;
+            let bench = GraphBench {
+                flops: Some(2.0 * (g.batch * g.m * g.n * g.k) as f64),
+                bytes,
+                ..plain(graph, vec![c], shape_text(&g, ta, tb), "cpu gemm")
+            };
+            (bench, "executor", Some((g, ta, tb)))
+        }
+        CaseKind::Graph(build) => (build()?, "", None),
+        CaseKind::Launches { n } => {
+            let mut g = Graph::new();
+            let x = g.input_f32("x", &[4])?;
+            let mut y = x;
+            for _ in 0..*n {
+                y = g.scale(y, 1.0)?;
+            }
+            let bench = plain(g, vec![y], format!("{n} kernel calls x 4 floats"), "scale");
+            (bench, "", None)
+        }
+    };
+    let mut b = b;
+    b.store.attach(device)?;
+    let ex = Executor::compile(device, &b.graph, &b.store, &b.outputs)?;
+    let mut rng = Rng::new(11);
+    let mut inputs: Vec<(String, Vec<f32>)> = Vec::new();
+    for (name, t) in b.graph.inputs() {
+        let n = b.graph.meta(*t).numel();
+        if b.graph.meta(*t).dtype == crate::graph::DType::F32 {
+            let v = match b.f32_inputs.iter().find(|(k, _)| k == name) {
+                Some((_, v)) => v.clone(),
+                None => uniform(&mut rng, n, -1.0, 1.0),
+            };
+            ex.set_input_f32(name, &v)?;
+            inputs.push((name.clone(), v));
+        } else {
+            match b.u32_inputs.iter().find(|(k, _)| k == name) {
+                Some((_, v)) => ex.set_input_u32(name, v)?,
+                None => ex.set_input_u32(name, &vec![0; n])?,
+            }
+        }
+    }
+    let mut run_ex = || {
+        ex.run()
+            .map_err(|e| crate::gpu::GpuError::Validation(e.to_string()))
+    };
+    let (t_ex, direct) = match flops_direct {
+        Some((g, ta, tb)) => {
+            let a = &inputs.iter().find(|(k, _)| k == "a").unwrap().1;
+            let bm = &inputs.iter().find(|(k, _)| k == "b").unwrap().1;
+            let mut c = vec![0f32; g.batch * g.m * g.n];
+            let mut run_direct = || {
+                cpu.install(|| {
+                    sgemm(
+                        g.batch,
+                        g.m,
+                        g.n,
+                        g.k,
+                        MatRef::new(a, g.m, g.k, ta).batched(g.a_batch_stride),
+                        MatRef::new(bm, g.k, g.n, tb).batched(g.b_batch_stride),
+                        &mut c,
+                        g.n,
+                        g.m * g.n,
+                        false,
+                        Epilogue::NONE,
+                    )
+                });
+                Ok(())
+            };
+            let mut timed: Vec<timing::Timed> = vec![&mut run_ex, &mut run_direct];
+            let t = timing::time_interleaved(ROUNDS, opts.budget_s, &mut timed)?;
+            drop(timed);
+            check_against_cpu(&ex.read_one(b.outputs[0])?, &c, "cpu executor")?;
+            (t[0], Some(t[1]))
+        }
+        None => {
+            let mut timed: Vec<timing::Timed> = vec![&mut run_ex];
+            (
+                timing::time_interleaved(ROUNDS, opts.budget_s, &mut timed)?[0],
+                None,
+            )
+        }
+    };
+    let gflops = b.flops.map(|f| f / t_ex.median / 1e9);
+    let direct_gflops = direct.and_then(|d| b.flops.map(|f| f / d.median / 1e9));
+    let launches = matches!(case.kind, CaseKind::Launches { .. });
+    let row = BenchRow {
+        kernel: case.kernel.into(),
+        name: case.name.clone(),
+        shape: b.shape.clone(),
+        variant: if variant.is_empty() {
+            b.variant.clone()
+        } else {
+            variant.into()
+        },
+        ms: t_ex.median * 1e3,
+        gflops,
+        gbps: b.bytes / t_ex.median / 1e9,
+        cpu_sgemm_gflops: direct_gflops,
+        ratio_vs_cpu: gflops.zip(direct_gflops).map(|(x, d)| x / d),
+        dispatches_per_second: launches.then(|| ex.dispatch_count() as f64 / t_ex.median),
+        dispatches: ex.dispatch_count(),
+        runs: t_ex.runs,
+    };
+    print_row(&row);
+    rows.push(row);
+    let slow = ex.fallback_ops();
+    if !slow.is_empty() {
+        println!(
+            "           (through the f64 reference: {})",
+            slow.join(", ")
+        );
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::check_against_cpu;

@@ -150,8 +150,36 @@ pub fn run(args: &BenchArgs, device: &Device) -> Result<()> {
     Ok(())
 }
 
-fn cpu_kernels(_k: &KernelsArgs, _cpu: &Arc<Cpu>) -> Result<()> {
-    anyhow::bail!("bench kernels on the CPU backend: TODO(lead, this session)")
+/// `bench kernels --adapter cpu`: the same cases on the native CPU backend; matmuls against the GEMM
+/// crate called directly.
+fn cpu_kernels(k: &KernelsArgs, cpu: &Arc<Cpu>) -> Result<()> {
+    use marie::bench::kernels;
+    let opts = kernels::BenchOptions {
+        shapes: k.shapes.clone(),
+        all_variants: false,
+        no_cpu: k.no_cpu,
+        budget_s: if k.quick { 0.25 } else { k.budget },
+    };
+    let cases = kernels::select_cases(&opts.shapes);
+    anyhow::ensure!(
+        !cases.is_empty(),
+        "no case matches --shapes {:?}",
+        opts.shapes
+    );
+    println!("adapter: {}", cpu.describe());
+    println!(
+        "(matmul rows: 'CPU GF/s' is the GEMM crate called directly, 'ratio' the executor over it)"
+    );
+    println!("{}", kernels::header());
+    let rows = kernels::run_cpu(cpu, &cases, &opts)?;
+    if k.markdown {
+        println!("\n{}", kernels::markdown(&rows));
+    }
+    if let Some(p) = &k.json {
+        std::fs::write(p, serde_json::to_string_pretty(&rows)?)?;
+        eprintln!("wrote {}", p.display());
+    }
+    Ok(())
 }
 
 fn kernels(k: &KernelsArgs, gpu: &Arc<Gpu>) -> Result<()> {
