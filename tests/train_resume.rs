@@ -141,7 +141,7 @@ fn killed_and_resumed(
     let state = std::fs::read_to_string(b.join("checkpoint/state.json")).unwrap();
     assert!(state.contains("env_steps"), "{state}");
     let v: serde_json::Value = serde_json::from_str(&state).unwrap();
-    let at = v["env_steps"].as_u64().unwrap();
+    let at = v["counters"]["env_steps"].as_u64().unwrap();
     let mut c = bin();
     adapter(&mut c, resumed);
     let st = c.arg("train").arg("--resume").arg(&b).status().unwrap();
