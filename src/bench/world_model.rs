@@ -238,6 +238,34 @@ pub fn run(
             }
         }
     }
+    if std::env::var("MARIE_PROFILE").is_ok() {
+        // Per-kernel times of one run of each imagination graph (each kernel alone).
+        for (im, fused_decode) in paths.iter().zip([true, false]) {
+            for (graph, exe, runs) in [
+                ("start", &im.start, 1),
+                ("act", &im.act, im.shape.transitions()),
+                (
+                    "token",
+                    &im.token,
+                    im.shape.transitions() * (im.tokens_per_obs - 1),
+                ),
+                ("finish", &im.finish, im.shape.transitions()),
+                ("final_value", &im.final_value, 1),
+            ] {
+                let prof = exe.profile()?;
+                let total: f64 = prof.iter().map(|p| p.1).sum();
+                eprintln!(
+                    "imagination ({} decode) {graph}: {total:.2} ms per run x {runs} runs per rollout chunk; slowest:",
+                    if fused_decode { "fused" } else { "unfused" }
+                );
+                let mut prof = prof;
+                prof.sort_by(|a, b| b.1.total_cmp(&a.1));
+                for (label, ms) in prof.iter().take(6) {
+                    eprintln!("{ms:9.3} ms  {label}");
+                }
+            }
+        }
+    }
     let imagination: Vec<ImaginationReport> = paths
         .iter()
         .zip(&mut times)
