@@ -338,7 +338,22 @@ pub fn cpu_sgemm_gflops(device: &Device, m: usize, k: usize, n: usize, reps: usi
     let mut ts = Vec::new();
     for rep in 0..=reps {
         let t = Instant::now();
-        cpu.install(|| raw_sgemm(m, k, n, &a, &b, &mut c));
+        cpu.install(|| {
+            use crate::cpu::gemm::{sgemm, Epilogue, MatRef};
+            sgemm(
+                1,
+                m,
+                n,
+                k,
+                MatRef::new(&a, m, k, false),
+                MatRef::new(&b, k, n, false),
+                &mut c,
+                n,
+                m * n,
+                false,
+                Epilogue::NONE,
+            )
+        });
         if rep > 0 {
             ts.push(t.elapsed().as_secs_f64());
         }
@@ -353,26 +368,4 @@ pub fn peak_rss_mib() -> Option<f64> {
     let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb / 1024.0)
-}
-
-/// `C = A B` row-major through the GEMM crate directly (no executor, no epilogue).
-fn raw_sgemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            k as isize,
-            1,
-            b.as_ptr(),
-            n as isize,
-            1,
-            0.0,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        )
-    }
 }

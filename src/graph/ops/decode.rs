@@ -211,6 +211,13 @@ impl Op for DecodeBlock {
     fn name(&self) -> String {
         "decode_block".into()
     }
+    /// The block's projections (qkv, proj, both MLP layers) over the new rows; the attention over the
+    /// cache is left out (its visible length is a run-time position, and it is bound by the KV reads).
+    fn matmul_flops(&self, i: &[Meta]) -> u64 {
+        let refs: Vec<&Meta> = i.iter().collect();
+        let Ok(d) = self.check(&refs) else { return 0 };
+        2 * (d.r * d.n) as u64 * (4 * d.c * d.c + 2 * d.c * d.f) as u64
+    }
     fn infer(&self, i: &[&Meta]) -> Result<Vec<Meta>> {
         self.check(i)?;
         Ok(vec![i[X].clone(), i[KCACHE].clone(), i[VCACHE].clone()])
