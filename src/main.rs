@@ -46,13 +46,10 @@ enum Command {
 }
 
 fn open_device(choice: &AdapterChoice, threads: Option<usize>) -> Result<Device> {
-    let device = match (choice, threads) {
-        (AdapterChoice::Cpu, Some(n)) => Device::cpu(Some(n)),
-        _ => Device::open(choice).context("opening a device")?,
-    };
-    let device = match (device, threads) {
-        (Device::Cpu(_), Some(n)) => Device::cpu(Some(n)),
-        (d, _) => d,
+    let device = match Device::open(choice).context("opening a device")? {
+        // `--threads` sizes the CPU backend's pool (Device::open takes MARIE_THREADS or every core).
+        Device::Cpu(_) if threads.is_some() => Device::cpu(threads),
+        d => d,
     };
     eprintln!("adapter: {}", device.describe());
     Ok(device)

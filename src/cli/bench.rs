@@ -1,10 +1,6 @@
 //! `marie-gpu bench`: kernel throughput, launch overhead.
 
-use std::sync::Arc;
-
 use anyhow::Result;
-use marie::cpu::Cpu;
-use marie::gpu::Gpu;
 use marie::graph::Device;
 
 #[derive(clap::Args, Debug)]
@@ -142,21 +138,18 @@ pub fn run(args: &BenchArgs, device: &Device) -> Result<()> {
                 std::fs::write(p, serde_json::to_string_pretty(&r)?)?;
             }
         }
-        BenchWhat::Kernels(k) => match device {
-            Device::Gpu(gpu) => kernels(k, gpu)?,
-            Device::Cpu(cpu) => cpu_kernels(k, cpu)?,
-        },
+        BenchWhat::Kernels(k) => kernels(k, device)?,
     }
     Ok(())
 }
 
-/// `bench kernels --adapter cpu`: the same cases on the native CPU backend; matmuls against the GEMM
-/// crate called directly.
-fn cpu_kernels(k: &KernelsArgs, cpu: &Arc<Cpu>) -> Result<()> {
+/// `bench kernels`: the cases on a GPU (autotuned or every variant, matmuls against a CPU sgemm) or on the
+/// native CPU backend (every case through the CPU executor, matmuls against the GEMM crate called directly).
+fn kernels(k: &KernelsArgs, device: &Device) -> Result<()> {
     use marie::bench::kernels;
     let opts = kernels::BenchOptions {
         shapes: k.shapes.clone(),
-        all_variants: false,
+        all_variants: k.all_variants && !device.is_cpu(),
         no_cpu: k.no_cpu,
         budget_s: if k.quick { 0.25 } else { k.budget },
     };
@@ -166,39 +159,17 @@ fn cpu_kernels(k: &KernelsArgs, cpu: &Arc<Cpu>) -> Result<()> {
         "no case matches --shapes {:?}",
         opts.shapes
     );
-    println!("adapter: {}", cpu.describe());
-    println!(
-        "(matmul rows: 'CPU GF/s' is the GEMM crate called directly, 'ratio' the executor over it)"
-    );
+    println!("adapter: {}", device.describe());
+    if device.is_cpu() {
+        println!(
+            "(matmul rows: 'CPU GF/s' is the GEMM crate called directly, 'ratio' the executor over it)"
+        );
+    }
     println!("{}", kernels::header());
-    let rows = kernels::run_cpu(cpu, &cases, &opts)?;
-    if k.markdown {
-        println!("\n{}", kernels::markdown(&rows));
-    }
-    if let Some(p) = &k.json {
-        std::fs::write(p, serde_json::to_string_pretty(&rows)?)?;
-        eprintln!("wrote {}", p.display());
-    }
-    Ok(())
-}
-
-fn kernels(k: &KernelsArgs, gpu: &Arc<Gpu>) -> Result<()> {
-    use marie::bench::kernels;
-    let opts = kernels::BenchOptions {
-        shapes: k.shapes.clone(),
-        all_variants: k.all_variants,
-        no_cpu: k.no_cpu,
-        budget_s: if k.quick { 0.25 } else { k.budget },
+    let rows = match device {
+        Device::Gpu(gpu) => kernels::run(gpu, &cases, &opts)?,
+        Device::Cpu(cpu) => kernels::run_cpu(cpu, &cases, &opts)?,
     };
-    let cases = kernels::select_cases(&opts.shapes);
-    anyhow::ensure!(
-        !cases.is_empty(),
-        "no case matches --shapes {:?}",
-        opts.shapes
-    );
-    println!("adapter: {}", gpu.describe());
-    println!("{}", kernels::header());
-    let rows = kernels::run(gpu, &cases, &opts)?;
     if k.markdown {
         println!("\n{}", kernels::markdown(&rows));
     }
