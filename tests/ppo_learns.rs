@@ -47,17 +47,7 @@ fn bandit(dims: usize, layer_norm: bool, huber_delta: Option<f32>) {
     let mut ppo = None;
     store.attach(&gpu).unwrap();
     let act = ActGraph::build(&dev, &store, &actor, &critic, &d, samples).unwrap();
-    let mut first_acc = None;
-    let mut acc = 0.0;
-    for it in 0..60 {
-        let obs: Vec<f32> = (0..samples * 2 * 4).map(|_| rng.uniform() as f32).collect();
-        let avail: Vec<f32> = (0..samples * 2)
-            .flat_map(|_| [1.0, 1.0, 1.0, 0.0])
-            .collect();
-        let (head, values) = act.run(&obs, &avail).unwrap();
-        let (acts, token_logp) =
-            HeadValues::new(d.policy, &head).sample(&avail, 4, dims, false, &mut rng);
-        let logp: Vec<f32> = token_logp.chunks(dims).map(|c| c.iter().sum()).collect();
+    let score = |obs: &[f32], acts: &[u32]| -> Vec<f32> {
         let mut rew = vec![0f32; samples * 2];
         for r in 0..samples * 2 {
             let o = &obs[r * 4..r * 4 + 3];
@@ -65,13 +55,27 @@ fn bandit(dims: usize, layer_norm: bool, huber_delta: Option<f32>) {
             let (best, worst) = ((0..3).max_by(by).unwrap(), (0..3).min_by(by).unwrap());
             for j in 0..dims {
                 let a = acts[r * dims + j];
-                assert_ne!(a, 3, "a masked action was sampled");
+                assert_ne!(a, 3, "a masked action was chosen");
                 let want = if j % 2 == 0 { best } else { worst };
                 rew[r] += (a as usize == want) as u8 as f32 / dims as f32;
             }
         }
-        acc = rew.iter().sum::<f32>() / rew.len() as f32;
-        first_acc.get_or_insert(acc);
+        rew
+    };
+    let avail: Vec<f32> = (0..samples * 2)
+        .flat_map(|_| [1.0, 1.0, 1.0, 0.0])
+        .collect();
+    let mut first_acc = None;
+    let mut sampled_acc = 0.0;
+    for it in 0..60 {
+        let obs: Vec<f32> = (0..samples * 2 * 4).map(|_| rng.uniform() as f32).collect();
+        let (head, values) = act.run(&obs, &avail).unwrap();
+        let (acts, token_logp) =
+            HeadValues::new(d.policy, &head).sample(&avail, 4, dims, false, &mut rng);
+        let logp: Vec<f32> = token_logp.chunks(dims).map(|c| c.iter().sum()).collect();
+        let rew = score(&obs, &acts);
+        sampled_acc = rew.iter().sum::<f32>() / rew.len() as f32;
+        first_acc.get_or_insert(sampled_acc);
         let mut adv: Vec<f32> = rew.iter().zip(&values).map(|(r, v)| r - v).collect();
         normalize(&mut adv, 1e-4);
         if ppo.is_none() {
@@ -113,11 +117,24 @@ fn bandit(dims: usize, layer_norm: bool, huber_delta: Option<f32>) {
             "non-finite PPO stats {stats:?}"
         );
     }
-    eprintln!("bandit accuracy {:?} -> {acc}", first_acc);
+    // One sampled batch of 128 rows is a noisy measure of what was learned (std ~0.03 near 0.85, and the
+    // policy keeps some entropy): judge the policy by its greedy choices on 512 fresh contexts.
+    let mut greedy_hits = 0.0;
+    for _ in 0..4 {
+        let obs: Vec<f32> = (0..samples * 2 * 4).map(|_| rng.uniform() as f32).collect();
+        let (head, _) = act.run(&obs, &avail).unwrap();
+        let (acts, _) = HeadValues::new(d.policy, &head).sample(&avail, 4, dims, true, &mut rng);
+        greedy_hits += score(&obs, &acts).iter().sum::<f32>();
+    }
+    let greedy_acc = greedy_hits / (4 * samples * 2) as f32;
+    eprintln!("bandit accuracy {first_acc:?} -> sampled {sampled_acc}, greedy {greedy_acc}");
     assert!(
         first_acc.unwrap() < 0.55,
         "a fresh policy should be near 1/3, got {:?}",
         first_acc
     );
-    assert!(acc > 0.8, "PPO did not learn the bandit: accuracy {acc}");
+    assert!(
+        greedy_acc > 0.9,
+        "PPO did not learn the bandit: greedy accuracy {greedy_acc} (sampled {sampled_acc})"
+    );
 }

@@ -60,7 +60,7 @@ pub fn seed(tag: &str) -> u64 {
         ^ tag.bytes().fold(0xcbf29ce484222325u64, |h, b| {
             (h ^ b as u64).wrapping_mul(0x100000001b3)
         });
-    eprintln!("{tag}: seed {s} (set MARIE_TEST_SEED to replay)");
+    eprintln!("{tag}: seed {s} (replay with MARIE_TEST_SEED={base})");
     s
 }
 
