@@ -333,3 +333,94 @@ fn attention_is_deterministic_over_thread_counts() {
         vec![o, lse, dq, dk, dv]
     });
 }
+
+/// f64 causal attention of `tq` new rows per stream at positions `qoff..` over a cache of `krows` rows.
+#[allow(clippy::too_many_arguments)]
+fn cached_attention_f64(
+    s: &Shape,
+    qoff: usize,
+    tk: usize,
+    scale: f64,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+) -> Vec<f64> {
+    let c = s.h * s.dh;
+    let mut o = vec![0.0; s.b * s.tq * c];
+    for b in 0..s.b {
+        for t in 0..s.tq {
+            let n = tk.min(t + qoff + 1);
+            for h in 0..s.h {
+                let qrow = &q[(b * s.tq + t) * c + h * s.dh..][..s.dh];
+                let scores: Vec<f64> = (0..n)
+                    .map(|j| {
+                        let krow = &k[(b * s.krows + j) * c + h * s.dh..][..s.dh];
+                        scale
+                            * qrow
+                                .iter()
+                                .zip(krow)
+                                .map(|(&x, &y)| x as f64 * y as f64)
+                                .sum::<f64>()
+                    })
+                    .collect();
+                let m = scores.iter().cloned().fold(f64::MIN, f64::max);
+                let l: f64 = scores.iter().map(|x| (x - m).exp()).sum();
+                for (j, sc) in scores.iter().enumerate() {
+                    let p = (sc - m).exp() / l;
+                    let vrow = &v[(b * s.krows + j) * c + h * s.dh..][..s.dh];
+                    for d in 0..s.dh {
+                        o[(b * s.tq + t) * c + h * s.dh + d] += p * vrow[d] as f64;
+                    }
+                }
+            }
+        }
+    }
+    o
+}
+
+#[test]
+fn cached_decode_attention_matches_f64_and_is_deterministic() {
+    // The decode kernel (<= DECODE_MAX_ROWS new rows per stream, no dropout, no lse) at awkward sizes: one
+    // stream, head dims that are not a multiple of the 8-lane dot (17, 5), the cache partly filled, the
+    // new rows running past its end (clipped), position 0. Outputs are convex combinations of U(-1, 1)
+    // values from sums of <= 64 products: F32_TOL's 1e-4 + 1e-3 |ref| is ~100x the f32 rounding here.
+    let mut rng = Rng::new(seed("cached decode attention"));
+    for (b, tq, krows, qoff, h, dh) in [
+        (1, 1, 1, 0, 1, 8),
+        (3, 1, 19, 7, 2, 17),
+        (5, 2, 23, 20, 3, 5),
+        (2, 3, 31, 0, 4, 64),
+        (7, 4, 13, 11, 2, 32),
+    ] {
+        assert!(tq <= attn::DECODE_MAX_ROWS);
+        let c = h * dh;
+        let s = Shape {
+            b,
+            h,
+            tq,
+            krows,
+            dh,
+        };
+        let tk = (qoff + tq).min(krows);
+        let mask = Mask {
+            causal: true,
+            seg: None,
+            qoff,
+            tk,
+        };
+        let q = rand(&mut rng, b * tq * c);
+        let k = rand(&mut rng, b * krows * c);
+        let v = rand(&mut rng, b * krows * c);
+        let scale = 1.0 / (dh as f32).sqrt();
+        let want = cached_attention_f64(&s, qoff, tk, scale as f64, &q, &k, &v);
+        let run = || {
+            let mut o = vec![f32::NAN; b * tq * c];
+            attn::forward(&s, scale, &mask, None, &q, &k, &v, &mut o, None);
+            o
+        };
+        let got = run();
+        let what = format!("decode B{b} tq{tq} krows{krows} qoff{qoff} H{h} Dh{dh}");
+        assert_close(&what, &got, &want, F32_TOL);
+        same_bits_over_threads(&what, || vec![run()]);
+    }
+}

@@ -216,6 +216,13 @@ multiversion!(dkv_one => dkv_task(s: &Shape, scale: f32, mask: &Mask, drop: Opti
     v: &[f32], o: &[f32], lse: &[f32], dout: &[f32], dk: &SharedMut<f32>, dv: &SharedMut<f32>, bh: usize,
     kb: usize), 4 * s.dh * KB);
 
+multiversion!(decode_one => decode_task(s: &Shape, scale: f32, mask: &Mask, q: &[f32], k: &[f32], v: &[f32],
+    o: &SharedMut<f32>, b: usize), s.tq * (s.h * mask.tk + s.h * s.dh));
+
+/// New rows per stream up to which `forward` takes the decode kernel (cached decoding feeds 1 to a few
+/// tokens a step; the blocked kernel wins once its 16-query blocks fill).
+pub const DECODE_MAX_ROWS: usize = 4;
+
 /// Forward: `o [B, Tq, H*Dh]` and, if given, `lse [B, H, Tq]`.
 #[allow(clippy::too_many_arguments)]
 pub fn forward(
@@ -234,6 +241,10 @@ pub fn forward(
     assert!(k.len() >= s.b * s.krows * c && v.len() >= s.b * s.krows * c);
     assert!(mask.tk <= s.krows);
     let op = SharedMut::new(o);
+    if s.tq <= DECODE_MAX_ROWS && drop.is_none() && mask.seg.is_none() && lse.is_none() {
+        par_for(s.b, |b| decode_one(s, scale, mask, q, k, v, &op, b));
+        return;
+    }
     let lp = lse.map(|l| {
         assert!(l.len() >= s.b * s.h * s.tq);
         SharedMut::new(l)
@@ -347,6 +358,79 @@ fn forward_task<const F: bool>(
             }
             if let Some(lp) = lse {
                 unsafe { lp.write(bh * s.tq + i, m[qi] + l[qi].ln()) };
+            }
+        }
+    }
+}
+
+/// Attention of a stream's few new rows over its keys (the KV-cache decode): one pass over the stream's key
+/// rows and one over its value rows, each row read whole (every head at once) in memory order, so the
+/// cache streams from memory once per call with no transposition; scores go to scratch (`tq * h * tk`),
+/// then a plain two-pass softmax. Same visibility as the blocked kernel (causal with `qoff`, `j < tk`).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn decode_task<const F: bool>(
+    s: &Shape,
+    scale: f32,
+    mask: &Mask,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    o: &SharedMut<f32>,
+    b: usize,
+    scr: &mut [f32],
+) {
+    let (h, dh, c, tk) = (s.h, s.dh, s.h * s.dh, mask.tk);
+    let visible = |t: usize| {
+        if mask.causal {
+            tk.min(t + mask.qoff + 1)
+        } else {
+            tk
+        }
+    };
+    let (p, qs) = scr.split_at_mut(s.tq * h * tk);
+    let qs = &mut qs[..s.tq * c];
+    for (x, &y) in qs.iter_mut().zip(&q[b * s.tq * c..(b + 1) * s.tq * c]) {
+        *x = y * scale;
+    }
+    let kend = visible(s.tq - 1);
+    let base = b * s.krows * c;
+    for j in 0..kend {
+        let krow = &k[base + j * c..base + (j + 1) * c];
+        for t in (0..s.tq).filter(|&t| j < visible(t)) {
+            for hh in 0..h {
+                let at = hh * dh;
+                p[(t * h + hh) * tk + j] =
+                    dot::<F>(&qs[t * c + at..t * c + at + dh], &krow[at..at + dh]);
+            }
+        }
+    }
+    for t in 0..s.tq {
+        let n = visible(t);
+        for hh in 0..h {
+            let row = &mut p[(t * h + hh) * tk..(t * h + hh) * tk + n];
+            let m = row.iter().fold(MASKED, |a, &x| a.max(x));
+            let mut l = 0.0f32;
+            for x in row.iter_mut() {
+                *x = exp_poly::<F>(*x - m);
+                l += *x;
+            }
+            let inv = if l > 0.0 { 1.0 / l } else { 0.0 };
+            row.iter_mut().for_each(|x| *x *= inv);
+        }
+    }
+    // SAFETY: stream b's output rows belong to this task alone.
+    let out = unsafe { o.slice(b * s.tq * c, s.tq * c) };
+    out.fill(0.0);
+    for j in 0..kend {
+        let vrow = &v[base + j * c..base + (j + 1) * c];
+        for t in (0..s.tq).filter(|&t| j < visible(t)) {
+            for hh in 0..h {
+                let w = p[(t * h + hh) * tk + j];
+                let (at, oat) = (hh * dh, t * c + hh * dh);
+                for (y, &x) in out[oat..oat + dh].iter_mut().zip(&vrow[at..at + dh]) {
+                    *y = madd::<F>(w, x, *y);
+                }
             }
         }
     }
