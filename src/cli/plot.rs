@@ -1,5 +1,6 @@
 //! `marie-gpu plot DIR... [--metric charts/win_rate] [--out FILE.svg|.png]`: learning curves from run
-//! directories (mean and 95% bootstrap band over seeds per config; IQM over maps when several maps are given).
+//! directories (mean and 95% bootstrap band over seeds per config; IQM over maps when several maps are given),
+//! optionally smoothed (`--smooth 0.6`) and on a log-scale y axis (`--log-y`).
 
 use std::path::PathBuf;
 
@@ -23,6 +24,13 @@ pub struct PlotArgs {
     /// Leave out the IQM-over-maps aggregate.
     #[arg(long)]
     pub no_aggregate: bool,
+    /// TensorBoard-style smoothing of each run's curve before the mean over seeds: an exponential moving
+    /// average weight in [0, 1) (0: none; TensorBoard's default slider is 0.6).
+    #[arg(long, default_value_t = 0.0)]
+    pub smooth: f64,
+    /// Log-scale y axis (the metric must be positive, e.g. losses).
+    #[arg(long)]
+    pub log_y: bool,
     #[arg(long, default_value_t = 960)]
     pub width: usize,
     #[arg(long, default_value_t = 540)]
@@ -30,7 +38,17 @@ pub struct PlotArgs {
 }
 
 pub fn run(args: &PlotArgs) -> Result<()> {
-    let runs = plot::load_runs(&args.dirs, &args.metric).context("reading run directories")?;
+    if !(0.0..1.0).contains(&args.smooth) {
+        bail!(
+            "--smooth {} is out of range: it is a moving-average weight in [0, 1) (0: no smoothing)",
+            args.smooth
+        );
+    }
+    let runs: Vec<plot::RunCurve> = plot::load_runs(&args.dirs, &args.metric)
+        .context("reading run directories")?
+        .iter()
+        .map(|r| r.smoothed(args.smooth))
+        .collect();
     if runs.is_empty() {
         bail!(
             "no run under {:?} logged '{}' (looked for metrics.csv)",
@@ -38,7 +56,8 @@ pub fn run(args: &PlotArgs) -> Result<()> {
             args.metric
         );
     }
-    let chart = plot::build_chart(&runs, &args.metric, args.grid, !args.no_aggregate);
+    let mut chart = plot::build_chart(&runs, &args.metric, args.grid, !args.no_aggregate);
+    chart.log_y = args.log_y;
     plot::write_chart(&args.out, &chart, args.width, args.height)
         .with_context(|| format!("writing {}", args.out.display()))?;
     let groups: std::collections::BTreeSet<&str> = runs.iter().map(|r| r.group.as_str()).collect();

@@ -160,6 +160,29 @@ fn summary(v: &[f32]) -> String {
     format!("mean {mean:.4}  sd {sd:.4}  min {mn:.4}  max {mx:.4}")
 }
 
+/// Writes `eval/<step>.json` in the run directory: the summary, the protocol and every episode.
+fn write_eval_json(
+    run_dir: &std::path::Path,
+    step: u64,
+    summary: &serde_json::Value,
+    episodes: &[marie::train::marie::EvalEpisode],
+) -> Result<std::path::PathBuf> {
+    let mut doc = summary.clone();
+    doc["protocol"] = serde_json::json!({
+        "episodes": summary["episodes"],
+        "greedy": summary["greedy"],
+        "actions": if summary["greedy"] == true { "greedy" } else { "sampled" },
+        "env": summary["env"],
+    });
+    doc["per_episode"] = serde_json::to_value(episodes)?;
+    let dir = run_dir.join("eval");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = dir.join(format!("{step}.json"));
+    std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
 pub fn run_eval(args: &EvalArgs, device: &Device) -> Result<()> {
     let mut t = Trainer::load(device.clone(), &args.checkpoint)?;
     if args.imagination {
@@ -189,7 +212,7 @@ pub fn run_eval(args: &EvalArgs, device: &Device) -> Result<()> {
     } else {
         t.cfg.budget.eval_greedy
     };
-    let rec = t.evaluate_episodes(args.episodes, greedy)?;
+    let (rec, each) = t.evaluate_episodes(args.episodes, greedy)?;
     let out = serde_json::json!({
         "checkpoint": args.checkpoint.display().to_string(),
         "env": t.cfg.env.name,
@@ -199,6 +222,7 @@ pub fn run_eval(args: &EvalArgs, device: &Device) -> Result<()> {
         "win_rate": rec.win_rate(),
         "mean_return": rec.mean_return(),
     });
+    let written = write_eval_json(&args.checkpoint, t.counters.env_steps, &out, &each)?;
     if args.json {
         println!("{out}");
     } else {
@@ -211,6 +235,7 @@ pub fn run_eval(args: &EvalArgs, device: &Device) -> Result<()> {
             args.episodes,
             if greedy { "greedy" } else { "sampled actions" }
         );
+        println!("per-episode results: {}", written.display());
     }
     if args.ppo_rounds > 0 {
         if t.cfg.algo != "marie" {

@@ -142,6 +142,16 @@ impl Logger {
         })
     }
 
+    /// Writes the run's configuration into the TensorBoard file: the TOML as text, every key as an hparam.
+    pub fn config(&mut self, cfg: &crate::train::TrainConfig) -> io::Result<()> {
+        if let Some(tb) = self.tb.as_mut() {
+            let json = serde_json::to_value(cfg).map_err(io::Error::other)?;
+            let hparams = crate::train::tensorboard::hparams_from_json(&json);
+            tb.config(&cfg.to_toml(), &hparams)?;
+        }
+        Ok(())
+    }
+
     /// Reopens the logs of `dir` to continue after `step`: drops everything logged at steps `> step`.
     pub fn resume(dir: &Path, run: RunInfo, step: u64, tensorboard: bool) -> io::Result<Logger> {
         let csv_path = dir.join(CSV_NAME);

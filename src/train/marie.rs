@@ -386,6 +386,17 @@ impl crate::env::policy::Policy for CheckpointPolicy {
 }
 
 /// Time spent per phase, for `charts/time_*` and the benchmark split.
+/// One evaluation episode, as `marie-gpu eval` writes it to `eval/<step>.json`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct EvalEpisode {
+    /// The environment's reset seed: `reset(seed)` replays the episode's start.
+    pub seed: u64,
+    #[serde(rename = "return")]
+    pub ret: f64,
+    pub length: usize,
+    pub won: bool,
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct PhaseTimes {
     pub collect: f64,
@@ -574,7 +585,11 @@ impl Trainer {
                     })?;
                     Some(Logger::resume(out, run.clone(), step, true)?)
                 }
-                Mode::Fresh => Some(Logger::create(out, run.clone(), true)?),
+                Mode::Fresh => {
+                    let mut logger = Logger::create(out, run.clone(), true)?;
+                    logger.config(&cfg)?;
+                    Some(logger)
+                }
             },
             cfg,
             device,
@@ -696,14 +711,19 @@ impl Trainer {
 
     /// Runs one episode in `env` with the current actor; returns (return, length, won) and pushes the
     /// transitions into the replay buffer when `record`.
-    fn episode(&mut self, eval: bool) -> Result<(f32, usize, bool)> {
-        let seed = if eval {
+    /// The seed the next training (or evaluation) episode resets its environment with.
+    fn episode_seed(&self, eval: bool) -> u64 {
+        if eval {
             self.counters.eval_rounds.wrapping_mul(7919)
                 ^ 0x5EED_0000_0000
                 ^ (self.cfg.env.seed << 20)
         } else {
             self.counters.episodes ^ (self.cfg.env.seed << 32)
-        };
+        }
+    }
+
+    fn episode(&mut self, eval: bool) -> Result<(f32, usize, bool)> {
+        let seed = self.episode_seed(eval);
         let env: &mut dyn MultiAgentEnv = if eval {
             self.eval_env.as_mut()
         } else {
@@ -759,7 +779,11 @@ impl Trainer {
     }
 
     /// Evaluation episodes with the current policy (sampled actions, or greedy), without logging.
-    pub fn evaluate_episodes(&mut self, episodes: usize, greedy: bool) -> Result<EvalRecord> {
+    pub fn evaluate_episodes(
+        &mut self,
+        episodes: usize,
+        greedy: bool,
+    ) -> Result<(EvalRecord, Vec<EvalEpisode>)> {
         let keep = self.cfg.budget.eval_greedy;
         self.cfg.budget.eval_greedy = greedy;
         let mut rec = EvalRecord {
@@ -767,14 +791,22 @@ impl Trainer {
             returns: vec![],
             wins: vec![],
         };
+        let mut each = Vec::with_capacity(episodes);
         for _ in 0..episodes {
-            let (r, _, w) = self.episode(true)?;
+            let seed = self.episode_seed(true);
+            let (r, length, won) = self.episode(true)?;
             self.counters.eval_rounds += 1;
             rec.returns.push(r as f64);
-            rec.wins.push(w);
+            rec.wins.push(won);
+            each.push(EvalEpisode {
+                seed,
+                ret: r as f64,
+                length,
+                won,
+            });
         }
         self.cfg.budget.eval_greedy = keep;
-        Ok(rec)
+        Ok((rec, each))
     }
 
     /// Actions for one step from the policy on reconstructed observations; `prev` holds each agent's

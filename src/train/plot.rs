@@ -1,5 +1,7 @@
 //! Learning curves from run directories: mean and a 95% bootstrap confidence band over seeds per config, and an
-//! IQM-over-maps aggregate; rendered to SVG (text) or PNG (own rasterizer and a minimal PNG encoder).
+//! IQM-over-maps aggregate; rendered to SVG (text) or PNG (own rasterizer, compressed by the `png` crate).
+//! Options: TensorBoard's smoothing (a debiased exponential moving average per run, [`RunCurve::smoothed`])
+//! and a log-scale y axis ([`Chart::log_y`]).
 //!
 //! A run directory holds `metrics.csv` (see [`crate::train::logger`]) and usually `config.toml`; runs are grouped
 //! by the config's `name` (else the directory's parent name), maps come from `env.map`.
@@ -14,7 +16,6 @@ use std::io;
 use std::path::{Path, PathBuf};
 
 use crate::rng::Rng;
-use crate::train::checksum::{adler32, crc32, crc32_update};
 use crate::train::logger::{read_csv, CSV_NAME};
 
 /// One run's curve for one metric.
@@ -39,6 +40,33 @@ impl RunCurve {
         }
         let i = self.points.partition_point(|p| p.0 <= x);
         Some(self.points[i - 1].1)
+    }
+
+    /// The curve smoothed as TensorBoard's slider does: an exponential moving average with `weight` in
+    /// `[0, 1)` (0: unchanged), debiased so the first points are not pulled towards zero.
+    pub fn smoothed(&self, weight: f64) -> RunCurve {
+        let mut ema = 0.0;
+        let mut debias = 1.0;
+        let points = self
+            .points
+            .iter()
+            .map(|&(x, y)| {
+                ema = ema * weight + (1.0 - weight) * y;
+                debias *= weight;
+                (
+                    x,
+                    if weight == 0.0 {
+                        y
+                    } else {
+                        ema / (1.0 - debias)
+                    },
+                )
+            })
+            .collect();
+        RunCurve {
+            points,
+            ..self.clone()
+        }
     }
 }
 
@@ -148,6 +176,29 @@ pub struct Chart {
     pub x_label: String,
     pub y_label: String,
     pub series: Vec<Series>,
+    /// Log-scale y axis (every mean must be > 0; band edges at or below zero are drawn at the axis floor).
+    pub log_y: bool,
+}
+
+impl Chart {
+    /// Checks that the chart can be drawn as set (a log axis needs positive values).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.log_y {
+            let bad = self
+                .series
+                .iter()
+                .flat_map(|s| s.mean.iter().map(move |&m| (s, m)))
+                .find(|&(_, m)| m <= 0.0 || m.is_nan());
+            if let Some((s, m)) = bad {
+                return Err(format!(
+                    "a log-scale y axis needs positive values, but '{}' has a mean of {m} ({}); plot it \
+                     without --log-y",
+                    s.label, self.y_label
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Mean of the values.
@@ -277,6 +328,7 @@ pub fn build_chart(runs: &[RunCurve], metric: &str, grid: usize, aggregate: bool
         x_label: "environment steps".into(),
         y_label: metric.into(),
         series,
+        log_y: false,
     }
 }
 
@@ -321,6 +373,17 @@ pub fn nice_ticks(lo: f64, hi: f64, target: usize) -> Vec<f64> {
     v
 }
 
+/// Log-axis ticks within `[lo, hi]` (both > 0): the powers of ten, with 2 and 5 times them when the range
+/// spans fewer than three decades.
+pub fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
+    let (a, b) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+    let steps: &[f64] = if b - a < 3 { &[1.0, 2.0, 5.0] } else { &[1.0] };
+    (a..=b)
+        .flat_map(|k| steps.iter().map(move |m| m * 10f64.powi(k)))
+        .filter(|&t| t >= lo * (1.0 - 1e-9) && t <= hi * (1.0 + 1e-9))
+        .collect()
+}
+
 fn fmt_tick(v: f64) -> String {
     let a = v.abs();
     if a >= 1e6 {
@@ -352,8 +415,12 @@ struct Layout {
     bottom: f64,
     x0: f64,
     x1: f64,
+    /// `y0`, `y1`: the axis range, in log10 units when `log`.
     y0: f64,
     y1: f64,
+    log: bool,
+    /// Log axis: values below this (the smallest positive value shown) are drawn at it.
+    floor: f64,
     xticks: Vec<f64>,
     yticks: Vec<f64>,
 }
@@ -362,12 +429,28 @@ impl Layout {
     fn new(chart: &Chart, w: usize, h: usize) -> Layout {
         let mut x1 = 0.0f64;
         let (mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY);
+        let log = chart.log_y;
         for s in &chart.series {
             for i in 0..s.xs.len() {
                 x1 = x1.max(s.xs[i]);
-                y0 = y0.min(s.lo[i]).min(s.mean[i]);
-                y1 = y1.max(s.hi[i]).max(s.mean[i]);
+                for v in [s.lo[i], s.mean[i], s.hi[i]] {
+                    if !log || v > 0.0 {
+                        y0 = y0.min(v);
+                        y1 = y1.max(v);
+                    }
+                }
             }
+        }
+        let floor = y0;
+        let yticks_real = |a: f64, b: f64| {
+            if log {
+                log_ticks(a, b)
+            } else {
+                nice_ticks(a, b, 6)
+            }
+        };
+        if log && y0.is_finite() {
+            (y0, y1) = (y0.log10(), y1.log10());
         }
         if !y0.is_finite() {
             (y0, y1) = (0.0, 1.0);
@@ -378,6 +461,11 @@ impl Layout {
         }
         let pad = (y1 - y0) * 0.05;
         let (y0, y1) = (y0 - pad, y1 + pad);
+        let yticks = if log {
+            yticks_real(10f64.powf(y0), 10f64.powf(y1))
+        } else {
+            yticks_real(y0, y1)
+        };
         let x1 = if x1 <= 0.0 { 1.0 } else { x1 };
         Layout {
             w: w as f64,
@@ -396,14 +484,21 @@ impl Layout {
             x1,
             y0,
             y1,
+            log,
+            floor,
             xticks: nice_ticks(0.0, x1, 6),
-            yticks: nice_ticks(y0, y1, 6),
+            yticks,
         }
     }
     fn px(&self, x: f64) -> f64 {
         self.left + (x - self.x0) / (self.x1 - self.x0) * (self.w - self.left - self.right)
     }
     fn py(&self, y: f64) -> f64 {
+        let y = if self.log {
+            y.max(self.floor).log10()
+        } else {
+            y
+        };
         self.h
             - self.bottom
             - (y - self.y0) / (self.y1 - self.y0) * (self.h - self.top - self.bottom)
@@ -705,6 +800,12 @@ fn glyph(c: char) -> Option<&'static [u8; 15]> {
 
 /// The chart rasterized to RGB and encoded as PNG.
 pub fn render_png(chart: &Chart, w: usize, h: usize) -> Vec<u8> {
+    let cv = render_canvas(chart, w, h);
+    encode_png(w, h, &cv.rgb)
+}
+
+/// The chart rasterized to RGB.
+pub fn render_canvas(chart: &Chart, w: usize, h: usize) -> Canvas {
     let l = Layout::new(chart, w, h);
     let mut cv = Canvas::new(w, h);
     let (pr, pb) = (l.plot_right(), l.plot_bottom());
@@ -793,44 +894,25 @@ pub fn render_png(chart: &Chart, w: usize, h: usize) -> Vec<u8> {
         black,
     );
     cv.text(6.0, l.top - 16.0, &chart.y_label, 2, black);
-    encode_png(w, h, &cv.rgb)
+    cv
 }
 
-/// A PNG of 8-bit RGB pixels (`rgb.len() == w * h * 3`), zlib with stored (uncompressed) deflate blocks.
+/// A PNG of 8-bit RGB pixels (`rgb.len() == w * h * 3`), adaptively filtered and deflated at the `png`
+/// crate's highest compression (flat chart colours compress about 50-fold).
 pub fn encode_png(w: usize, h: usize, rgb: &[u8]) -> Vec<u8> {
     assert_eq!(rgb.len(), w * h * 3);
-    let mut raw = Vec::with_capacity(h * (w * 3 + 1));
-    for row in rgb.chunks_exact(w * 3) {
-        raw.push(0); // filter: none
-        raw.extend_from_slice(row);
-    }
-    let mut z = vec![0x78, 0x01];
-    let blocks: Vec<&[u8]> = raw.chunks(65535).collect();
-    for (i, b) in blocks.iter().enumerate() {
-        z.push((i + 1 == blocks.len()) as u8);
-        let n = b.len() as u16;
-        z.extend_from_slice(&n.to_le_bytes());
-        z.extend_from_slice(&(!n).to_le_bytes());
-        z.extend_from_slice(b);
-    }
-    if blocks.is_empty() {
-        z.extend_from_slice(&[1, 0, 0, 0xFF, 0xFF]);
-    }
-    z.extend_from_slice(&adler32(&raw).to_be_bytes());
-    let mut out = vec![0x89, b'P', b'N', b'G', b'\r', b'\n', 0x1A, b'\n'];
-    let mut chunk = |kind: &[u8; 4], data: &[u8]| {
-        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
-        out.extend_from_slice(kind);
-        out.extend_from_slice(data);
-        out.extend_from_slice(&crc32_update(crc32(kind), data).to_be_bytes());
-    };
-    let mut ihdr = Vec::new();
-    ihdr.extend_from_slice(&(w as u32).to_be_bytes());
-    ihdr.extend_from_slice(&(h as u32).to_be_bytes());
-    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]); // 8-bit, RGB, deflate, filter 0, no interlace
-    chunk(b"IHDR", &ihdr);
-    chunk(b"IDAT", &z);
-    chunk(b"IEND", &[]);
+    let mut out = Vec::new();
+    let mut enc = png::Encoder::new(&mut out, w as u32, h as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.set_compression(png::Compression::High);
+    enc.set_filter(png::Filter::Adaptive);
+    // Writing into a Vec cannot fail, and the sizes match (asserted above).
+    let mut writer = enc.write_header().expect("PNG header into memory");
+    writer
+        .write_image_data(rgb)
+        .expect("PNG image data into memory");
+    writer.finish().expect("PNG end into memory");
     out
 }
 
@@ -841,6 +923,9 @@ pub fn write_chart(path: &Path, chart: &Chart, w: usize, h: usize) -> io::Result
         .and_then(|e| e.to_str())
         .map(|e| e.to_ascii_lowercase())
         .unwrap_or_default();
+    chart
+        .validate()
+        .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e))?;
     let bytes = match ext.as_str() {
         "svg" => render_svg(chart, w, h).into_bytes(),
         "png" => render_png(chart, w, h),

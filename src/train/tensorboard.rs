@@ -4,6 +4,10 @@
 //! Event: `wall_time` (field 1, double), `step` (2, int64), `file_version` (3, string), `summary` (5) holding
 //! `value` (1, repeated) with `tag` (1, string) and `simple_value` (2, float). The first record of a file is
 //! `file_version: "brain.Event:2"`.
+//!
+//! A run's configuration goes in at step 0 as two plugin summaries TensorBoard's dashboards read: the TOML as
+//! a text summary (`config/text_summary`, a string tensor) and every scalar key as an hparam
+//! (`_hparams_/session_start_info`, the hparams plugin's `HParamsPluginData`), see [`EventWriter::config`].
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, BufWriter, Write};
@@ -205,15 +209,18 @@ pub fn decode_event(bytes: &[u8]) -> Result<Event, DecodeError> {
                         continue;
                     }
                     let mut v = Proto { b: &val, pos: 0 };
-                    let (mut tag, mut value) = (String::new(), 0f32);
+                    let (mut tag, mut value) = (String::new(), None);
                     while let Some((f, w, x)) = v.field()? {
                         match (f, w) {
                             (1, 2) => tag = String::from_utf8_lossy(&x).into_owned(),
-                            (2, 5) => value = f32::from_le_bytes(x[..4].try_into().unwrap()),
+                            (2, 5) => value = Some(f32::from_le_bytes(x[..4].try_into().unwrap())),
                             _ => {}
                         }
                     }
-                    e.scalars.push((tag, value));
+                    // Plugin summaries (text, hparams) carry tensors, not simple values.
+                    if let Some(value) = value {
+                        e.scalars.push((tag, value));
+                    }
                 }
             }
             _ => {}
@@ -327,9 +334,118 @@ impl EventWriter {
         self.out.write_all(&frame_record(&encode_event(&e)))
     }
 
+    /// The run's configuration at step 0: `toml` as a text summary and `hparams` (dotted keys) for the
+    /// HParams dashboard.
+    pub fn config(&mut self, toml: &str, hparams: &[(String, HParam)]) -> io::Result<()> {
+        let mut event = Vec::new();
+        event.push(0x09);
+        event.extend_from_slice(&now().to_le_bytes());
+        let mut summary = Vec::new();
+        put_bytes_field(&mut summary, 1, &text_value(TEXT_TAG, toml));
+        put_bytes_field(&mut summary, 1, &hparams_value(hparams));
+        put_bytes_field(&mut event, 5, &summary);
+        self.out.write_all(&frame_record(&event))?;
+        self.out.flush()
+    }
+
     pub fn flush(&mut self) -> io::Result<()> {
         self.out.flush()
     }
+}
+
+/// The text summary's tag (TensorBoard's TEXT tab).
+pub const TEXT_TAG: &str = "config/text_summary";
+/// The tag TensorBoard's hparams plugin reads a session's hparams from.
+pub const HPARAMS_TAG: &str = "_hparams_/session_start_info";
+
+/// One hparam value (`google.protobuf.Value`).
+#[derive(Clone, Debug, PartialEq)]
+pub enum HParam {
+    Number(f64),
+    Text(String),
+    Bool(bool),
+}
+
+/// The scalar leaves of a JSON object as dotted keys (`world_model.layers`), for [`EventWriter::config`];
+/// arrays are written as their JSON text.
+pub fn hparams_from_json(v: &serde_json::Value) -> Vec<(String, HParam)> {
+    fn walk(prefix: &str, v: &serde_json::Value, out: &mut Vec<(String, HParam)>) {
+        let key = |k: &str| {
+            if prefix.is_empty() {
+                k.to_string()
+            } else {
+                format!("{prefix}.{k}")
+            }
+        };
+        match v {
+            serde_json::Value::Object(m) => m.iter().for_each(|(k, x)| walk(&key(k), x, out)),
+            serde_json::Value::Number(n) => out.push((
+                prefix.into(),
+                HParam::Number(n.as_f64().unwrap_or(f64::NAN)),
+            )),
+            serde_json::Value::Bool(b) => out.push((prefix.into(), HParam::Bool(*b))),
+            serde_json::Value::String(s) => out.push((prefix.into(), HParam::Text(s.clone()))),
+            serde_json::Value::Array(_) => out.push((prefix.into(), HParam::Text(v.to_string()))),
+            serde_json::Value::Null => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk("", v, &mut out);
+    out
+}
+
+/// `SummaryMetadata { plugin_data { plugin_name, content } }`.
+fn plugin_metadata(plugin: &str, content: &[u8]) -> Vec<u8> {
+    let mut data = Vec::new();
+    put_bytes_field(&mut data, 1, plugin.as_bytes());
+    put_bytes_field(&mut data, 2, content);
+    let mut meta = Vec::new();
+    put_bytes_field(&mut meta, 1, &data);
+    meta
+}
+
+/// `Summary.Value { tag, metadata (text plugin), tensor: DT_STRING scalar }`.
+fn text_value(tag: &str, text: &str) -> Vec<u8> {
+    let mut tensor = vec![0x08, 7]; // dtype: DT_STRING
+    put_bytes_field(&mut tensor, 2, &[]); // tensor_shape: scalar
+    put_bytes_field(&mut tensor, 8, text.as_bytes()); // string_val
+    let mut value = Vec::new();
+    put_bytes_field(&mut value, 1, tag.as_bytes());
+    // TextPluginData { version: 0 } is all defaults: empty content.
+    put_bytes_field(&mut value, 9, &plugin_metadata("text", &[]));
+    put_bytes_field(&mut value, 8, &tensor);
+    value
+}
+
+/// `Summary.Value { tag: HPARAMS_TAG, metadata (hparams plugin: HParamsPluginData { version: 0,
+/// session_start_info { hparams: map<string, Value> } }), tensor: float 0 }` as TensorBoard's own writer does.
+fn hparams_value(hparams: &[(String, HParam)]) -> Vec<u8> {
+    let mut start = Vec::new();
+    for (key, v) in hparams {
+        let mut val = Vec::new();
+        match v {
+            HParam::Number(x) => {
+                val.push(0x11); // number_value, field 2, 64-bit
+                val.extend_from_slice(&x.to_le_bytes());
+            }
+            HParam::Text(s) => put_bytes_field(&mut val, 3, s.as_bytes()),
+            HParam::Bool(b) => val.extend_from_slice(&[0x20, *b as u8]), // bool_value, field 4
+        }
+        let mut entry = Vec::new();
+        put_bytes_field(&mut entry, 1, key.as_bytes());
+        put_bytes_field(&mut entry, 2, &val);
+        put_bytes_field(&mut start, 1, &entry);
+    }
+    let mut data = Vec::new();
+    put_bytes_field(&mut data, 3, &start); // version 0 is the default: not written
+    let mut tensor = vec![0x08, 1]; // dtype: DT_FLOAT
+    put_bytes_field(&mut tensor, 2, &[]);
+    put_bytes_field(&mut tensor, 5, &0f32.to_le_bytes()); // float_val, packed
+    let mut value = Vec::new();
+    put_bytes_field(&mut value, 1, HPARAMS_TAG.as_bytes());
+    put_bytes_field(&mut value, 9, &plugin_metadata("hparams", &data));
+    put_bytes_field(&mut value, 8, &tensor);
+    value
 }
 
 /// Event files in `dir` (`events.out.tfevents.*`).

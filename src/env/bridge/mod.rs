@@ -51,7 +51,7 @@ pub struct BridgeOptions {
     /// `key=value` pairs handed to the adapter (`--env-arg` on the command line).
     pub args: Vec<String>,
     /// Folder that holds the `marie_bridge` package; default: `$MARIE_BRIDGE_PATH`, else `python/` of
-    /// this crate's source tree.
+    /// this crate's source tree if it is there, else the interpreter's installed `marie_bridge`.
     pub python_path: Option<PathBuf>,
     /// Limit for the process to start and send its handshake (imports of mujoco/jax take seconds).
     pub startup_timeout: Duration,
@@ -170,10 +170,16 @@ pub fn resolve_python(requested: &str) -> String {
     DEFAULT_PYTHON.to_string()
 }
 
-fn default_python_path() -> PathBuf {
+/// Where `marie_bridge` is put on `PYTHONPATH`: `$MARIE_BRIDGE_PATH`, else this crate's `python/` while the
+/// source tree is there (it matches this binary's protocol). `None`: the interpreter's own installed
+/// `marie_bridge` (`pip install "python/marie_bridge[ADAPTER]"` into any environment) serves.
+fn default_python_path() -> Option<PathBuf> {
     match std::env::var_os("MARIE_BRIDGE_PATH") {
-        Some(p) if !p.is_empty() => PathBuf::from(p),
-        _ => Path::new(env!("CARGO_MANIFEST_DIR")).join("python"),
+        Some(p) if !p.is_empty() => Some(PathBuf::from(p)),
+        _ => {
+            let source = Path::new(env!("CARGO_MANIFEST_DIR")).join("python");
+            source.join("marie_bridge").is_dir().then_some(source)
+        }
     }
 }
 
@@ -321,12 +327,17 @@ impl BridgeProcess {
         first_env: Option<usize>,
     ) -> Result<BridgeProcess, EnvError> {
         let python = resolve_python(&opts.python);
-        let pypath = opts.python_path.clone().unwrap_or_else(default_python_path);
-        let mut joined = pypath.clone().into_os_string();
-        if let Some(old) = std::env::var_os("PYTHONPATH").filter(|p| !p.is_empty()) {
-            joined.push(":");
-            joined.push(old);
-        }
+        let pypath = opts.python_path.clone().or_else(default_python_path);
+        let old_path = std::env::var_os("PYTHONPATH").filter(|p| !p.is_empty());
+        let joined = match (pypath, old_path) {
+            (Some(p), Some(old)) => {
+                let mut j = p.into_os_string();
+                j.push(":");
+                j.push(old);
+                Some(j)
+            }
+            (p, old) => p.map(PathBuf::into_os_string).or(old),
+        };
         let mut cmd = Command::new(&python);
         cmd.arg("-m")
             .arg("marie_bridge")
@@ -344,8 +355,10 @@ impl BridgeProcess {
         for a in &opts.args {
             cmd.arg("--arg").arg(a);
         }
+        if let Some(joined) = joined {
+            cmd.env("PYTHONPATH", joined);
+        }
         cmd.envs(opts.env_vars.iter().map(|(k, v)| (k, v)))
-            .env("PYTHONPATH", joined)
             .env("PYTHONUNBUFFERED", "1")
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
@@ -523,10 +536,16 @@ impl BridgeProcess {
                 } else {
                     let mut stderr = self.stderr_section();
                     if stderr.contains("No module named marie_bridge") {
+                        let looked =
+                            match self.opts.python_path.clone().or_else(default_python_path) {
+                                Some(p) => format!("in {} and ", p.display()),
+                                None => String::new(),
+                            };
                         stderr.push_str(&format!(
-                            "\nhint: the marie_bridge package is looked up in {} (set MARIE_BRIDGE_PATH to the \
-                             repository's python/ folder)",
-                            self.opts.python_path.clone().unwrap_or_else(default_python_path).display()
+                            "\nhint: marie_bridge was looked up {looked}in {}'s installed packages; install it \
+                             there (`{} -m pip install \"<repository>/python/marie_bridge[ADAPTER]\"`) or set \
+                             MARIE_BRIDGE_PATH to the repository's python/ folder",
+                            self.python, self.python
                         ));
                     }
                     EnvError::ProcessDied {
