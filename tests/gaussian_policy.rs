@@ -402,9 +402,9 @@ fn ppo_moves_the_gaussian_mean_to_the_rewarded_action() {
 #[test]
 fn imagination_samples_the_gaussian_on_the_gpu() {
     use marie::env::{ActionSpace, EnvSpec};
-    use marie::train::marie::dims_from_config;
+    use marie::imagination::{Imagination, ImagineShape};
+    use marie::train::dims_from_config;
     use marie::train::TrainConfig;
-    use marie::world_model::imagine::{Imagination, ImagineShape};
     use marie::world_model::{Dynamics, ObsTokenizer};
     let gpu = gpu();
     let dev = marie::graph::Device::Gpu(gpu.clone());

@@ -8,10 +8,10 @@ mod common;
 use marie::agent::{Actor, Critic};
 use marie::env::registry::make_env;
 use marie::graph::ParamStore;
+use marie::imagination::{Imagination, ImagineShape};
 use marie::rng::Rng;
-use marie::train::marie::dims_from_config;
+use marie::train::dims_from_config;
 use marie::train::TrainConfig;
-use marie::world_model::imagine::{Imagination, ImagineShape};
 use marie::world_model::{Dynamics, ObsTokenizer};
 
 const STREAMS: usize = 6;

@@ -156,7 +156,7 @@ fn unimplemented_settings_are_errors_that_name_the_key() {
 #[test]
 fn the_policy_must_fit_the_action_space() {
     use marie::env::{ActionSpace, EnvSpec};
-    use marie::train::marie::dims_from_config;
+    use marie::train::dims_from_config;
     let spec = |space: ActionSpace, dims: usize, bins: usize| EnvSpec {
         name: "test-env".into(),
         n_agents: 2,

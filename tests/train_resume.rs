@@ -279,8 +279,8 @@ fn a_fresh_run_refuses_a_directory_that_holds_a_run_unless_forced() {
 /// seed gives the same counters, another seed others.
 #[test]
 fn gpu_random_streams_start_from_the_run_seed() {
-    use marie::train::marie::Trainer;
     use marie::train::TrainConfig;
+    use marie::train::Trainer;
     let gpu = common::gpu();
     let dev = marie::graph::Device::Gpu(gpu.clone());
     let root = std::env::temp_dir().join(format!("marie-gpu-seeds-{}", std::process::id()));

@@ -42,7 +42,7 @@ fn parameter_counts_match_the_reference_code_on_3s_vs_5z() {
 use common::*;
 use marie::graph::reference::RefState;
 use marie::graph::{DType, Executor, GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor};
-use marie::nn::blocks::Dropout;
+use marie::nn::Dropout;
 use marie::rng::Rng;
 use marie::world_model::dynamics::{token_segments, WindowInputs};
 use marie::world_model::{Aggregation, Dynamics};

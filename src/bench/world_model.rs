@@ -8,11 +8,11 @@ use crate::env::registry::make_env;
 
 use crate::graph::ops::optim::AdamWConfig;
 use crate::graph::{Device, ParamStore};
+use crate::imagination::{Imagination, ImagineShape};
 use crate::rng::Rng;
-use crate::train::marie::{dims_from_config, TrainError};
 use crate::train::TrainConfig;
+use crate::train::{dims_from_config, TrainError};
 use crate::world_model::dynamics::token_segments;
-use crate::world_model::imagine::{Imagination, ImagineShape};
 use crate::world_model::train::{WindowShape, WorldModelStep};
 use crate::world_model::{Dynamics, ObsTokenizer};
 

@@ -125,11 +125,11 @@ pub fn run_render(
 ) -> anyhow::Result<()> {
     let (mut actor, map) = match &args.checkpoint {
         Some(dir) => {
-            let t = marie::train::marie::Trainer::load(device()?, dir)?;
+            let t = marie::train::Trainer::load(device()?, dir)?;
             let map = t.cfg.env.name.clone();
             let map = map.strip_prefix("smac:").unwrap_or(&map).to_string();
             (
-                Actor::Policy(Box::new(marie::train::marie::CheckpointPolicy::new(
+                Actor::Policy(Box::new(marie::train::CheckpointPolicy::new(
                     t,
                     args.greedy,
                 ))),

@@ -21,9 +21,9 @@ pub struct InfoArgs {
 
 fn model_info(args: &InfoArgs, config: &str) -> Result<()> {
     let cfg = marie::train::TrainConfig::load(config, &args.set)?;
-    let opts = marie::train::marie::env_options(&cfg)?;
+    let opts = marie::train::env_options(&cfg)?;
     let env = marie::env::registry::make_env_with(&cfg.env.name, &opts)?;
-    let (wm, ad) = marie::train::marie::dims_from_config(&cfg, env.spec())?;
+    let (wm, ad) = marie::train::dims_from_config(&cfg, env.spec())?;
     let pc = marie::world_model::count_params(&wm, &ad)?;
     if args.json {
         let mut v = serde_json::to_value(&pc)?;

@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use marie::graph::Device;
-use marie::train::marie::Trainer;
 use marie::train::TrainConfig;
+use marie::train::Trainer;
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {

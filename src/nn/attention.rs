@@ -4,8 +4,7 @@
 //! `attend` is the one place that turns projected q, k, v into attention outputs, so a fused kernel can
 //! replace the composition here without touching the layers.
 
-use super::blocks::Dropout;
-use super::{Linear, LinearInit};
+use super::{Dropout, Linear, LinearInit};
 use crate::graph::params::ParamStore;
 use crate::graph::{Graph, Result, Tensor};
 use crate::rng::Rng;

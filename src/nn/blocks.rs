@@ -2,28 +2,11 @@
 //! post-norm encoder layer (PyTorch's `TransformerEncoderLayer` defaults) used by the critic.
 
 use super::attention::{CrossAttention, SelfAttention};
-use super::{Activation, LayerNorm, Linear, LinearInit, Mlp};
+use super::{Activation, Dropout, LayerNorm, Linear, LinearInit, Mlp};
 use crate::graph::ops::decode::{DecodeBlockInputs, DecodeBlockOutputs};
 use crate::graph::params::{ParamId, ParamStore};
 use crate::graph::{Graph, GraphError, Result, Tensor};
 use crate::rng::Rng;
-
-/// Dropout settings for one forward pass: probability and the `u32 [1]` seed value (None: eval mode).
-#[derive(Clone, Copy, Debug)]
-pub struct Dropout {
-    pub p: f32,
-    pub seed: Option<Tensor>,
-}
-
-impl Dropout {
-    pub const OFF: Dropout = Dropout { p: 0.0, seed: None };
-    pub fn apply(&self, g: &mut Graph, x: Tensor) -> Result<Tensor> {
-        match self.seed {
-            Some(s) if self.p > 0.0 => g.dropout(x, self.p, s),
-            _ => Ok(x),
-        }
-    }
-}
 
 /// GPT-2 block: `x + attn(ln1 x)`, then `x + mlp(ln2 x)`, GELU MLP of 4x width; `drop` acts on the
 /// attention probabilities and on both residual branches (minGPT's attn_pdrop and resid_pdrop).

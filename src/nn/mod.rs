@@ -8,6 +8,23 @@ use crate::graph::params::{Init, ParamId, ParamStore};
 use crate::graph::{Graph, Result, Tensor};
 use crate::rng::Rng;
 
+/// Dropout settings for one forward pass: probability and the `u32 [1]` seed value (None: eval mode).
+#[derive(Clone, Copy, Debug)]
+pub struct Dropout {
+    pub p: f32,
+    pub seed: Option<Tensor>,
+}
+
+impl Dropout {
+    pub const OFF: Dropout = Dropout { p: 0.0, seed: None };
+    pub fn apply(&self, g: &mut Graph, x: Tensor) -> Result<Tensor> {
+        match self.seed {
+            Some(s) if self.p > 0.0 => g.dropout(x, self.p, s),
+            _ => Ok(x),
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Activation {

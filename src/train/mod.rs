@@ -1,14 +1,25 @@
-//! Host-side training infrastructure: configuration, replay buffer, logging (CSV, TensorBoard, marl-eval JSON),
-//! progress line and learning-curve plots. The GPU training loop builds on these.
+//! Training: configuration, replay buffer, logging (CSV, TensorBoard, marl-eval JSON), progress line and
+//! learning-curve plots; the run harness (`trainer.rs`) and one file per algorithm (`marie.rs`, `mappo.rs`)
+//! behind the `Algorithm` trait.
 
+pub mod acting;
+pub mod algorithm;
 pub mod checksum;
 pub mod config;
+pub mod dims;
+pub mod error;
 pub mod logger;
+pub mod mappo;
 pub mod marie;
 pub mod plot;
 pub mod replay;
 pub mod tensorboard;
+pub mod trainer;
 
+pub use algorithm::PhaseTimes;
 pub use config::TrainConfig;
+pub use dims::{dims_from_config, env_options};
+pub use error::TrainError;
 pub use logger::{Logger, Progress};
 pub use replay::{ReplayBuffer, ReplaySpec, Sampling};
+pub use trainer::{CheckpointPolicy, Counters, Trainer};

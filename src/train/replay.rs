@@ -11,6 +11,8 @@
 //! Sampling is deterministic given the [`Rng`]; [`ReplayBuffer::to_bytes`] / [`ReplayBuffer::from_bytes`]
 //! save and restore everything, visit counts included, for exact resume.
 
+// The window type lives with its consumer, the world model's training step, so that layer need not import this one.
+pub use crate::world_model::train::WindowBatch;
 use thiserror::Error;
 
 use crate::rng::Rng;
@@ -86,37 +88,6 @@ impl std::str::FromStr for Sampling {
             _ => Err(format!("unknown sampling '{s}' (uniform | less_visited)")),
         }
     }
-}
-
-/// Training windows of `len` consecutive steps. Shapes with `B = batch`, `L = len`, `N = n_agents`.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct WindowBatch {
-    pub batch: usize,
-    pub len: usize,
-    /// `[B, L, N, obs_dim]`, zeros where padded.
-    pub obs: Vec<f32>,
-    /// `[B, L, N, n_actions]` as 0/1.
-    pub avail: Vec<f32>,
-    /// `[B, L, N, action_dims]`
-    pub actions: Vec<u32>,
-    /// `[B, L, state_dim]`
-    pub state: Vec<f32>,
-    /// `[B, L]`
-    pub reward: Vec<f32>,
-    /// `[B, L]` 1.0 where the episode ended by the rules at this step.
-    pub terminated: Vec<f32>,
-    /// `[B, L]` 1.0 where the episode hit its time limit at this step.
-    pub truncated: Vec<f32>,
-    /// `[B, L]` 1.0 on the first step of an episode.
-    pub is_first: Vec<f32>,
-    /// `[B, L]` episode segment within the window: 0 for the first step's episode, +1 at every new episode.
-    /// Padded steps get their own id (one past the last real segment). Attention between steps `i` and `j`
-    /// is allowed iff `segment[i] == segment[j]` (and causal).
-    pub segment: Vec<u32>,
-    /// `[B, L]` 1.0 for real steps, 0.0 for padding.
-    pub valid: Vec<f32>,
-    /// `[B]` logical index (0 = oldest stored step) of each window's first step.
-    pub start: Vec<usize>,
 }
 
 /// Imagination start states: the step's observation with the `frame_stack - 1` previous real observations of the

@@ -5,7 +5,8 @@ use super::{Aggregation, RewardLoss, WorldModelDims};
 use crate::graph::params::{Init, ParamId, ParamStore};
 use crate::graph::{Graph, Result, Tensor};
 use crate::nn::attention::sinusoidal;
-use crate::nn::blocks::{CrossBlock, Dropout, GptBlock, LatentBlock};
+use crate::nn::blocks::{CrossBlock, GptBlock, LatentBlock};
+use crate::nn::Dropout;
 use crate::nn::{Activation, Embedding, LayerNorm, LinearInit, Mlp};
 use crate::rng::Rng;
 

@@ -4,7 +4,6 @@
 //! heads for next tokens, reward, discount and next available actions.
 
 pub mod dynamics;
-pub mod imagine;
 pub mod reward;
 pub mod tokenizer;
 pub mod train;
@@ -261,7 +260,7 @@ fn forward_flops(
     let d = &dynm.dims;
     let mut g = Graph::new();
     let ctx = g.input_f32("ctx", &[1, d.sequences(), d.context_tokens(), d.width])?;
-    dynm.aggregate(&mut g, store, ctx, crate::nn::blocks::Dropout::OFF)?;
+    dynm.aggregate(&mut g, store, ctx, crate::nn::Dropout::OFF)?;
     let aggregation = g.matmul_flops();
     let l = d.context_steps;
     let mut g = Graph::new();
@@ -278,7 +277,7 @@ fn forward_flops(
         tokens,
         actions,
         None,
-        crate::nn::blocks::Dropout::OFF,
+        crate::nn::Dropout::OFF,
     )?;
     // Heads as training applies them: next-token logits at obs slots 0..K-1 and at e; the rest at e.
     let he = g.slice(h, 2, d.context_tokens(), 1)?;

@@ -28,7 +28,7 @@ impl Default for TokenizerTraining {
 }
 use crate::graph::params::ParamStore;
 use crate::graph::{Device, Executor, Graph, Meta, Result, Tensor};
-use crate::nn::blocks::Dropout;
+use crate::nn::Dropout;
 
 /// One tokenizer step on `obs [rows, obs_dim]`: L1 reconstruction + beta x commitment, AdamW, EMA codebook.
 pub struct TokenizerStep {
@@ -208,6 +208,37 @@ impl WorldModelStep {
     }
 }
 
+/// Training windows of `len` consecutive steps. Shapes with `B = batch`, `L = len`, `N = n_agents`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct WindowBatch {
+    pub batch: usize,
+    pub len: usize,
+    /// `[B, L, N, obs_dim]`, zeros where padded.
+    pub obs: Vec<f32>,
+    /// `[B, L, N, n_actions]` as 0/1.
+    pub avail: Vec<f32>,
+    /// `[B, L, N, action_dims]`
+    pub actions: Vec<u32>,
+    /// `[B, L, state_dim]`
+    pub state: Vec<f32>,
+    /// `[B, L]`
+    pub reward: Vec<f32>,
+    /// `[B, L]` 1.0 where the episode ended by the rules at this step.
+    pub terminated: Vec<f32>,
+    /// `[B, L]` 1.0 where the episode hit its time limit at this step.
+    pub truncated: Vec<f32>,
+    /// `[B, L]` 1.0 on the first step of an episode.
+    pub is_first: Vec<f32>,
+    /// `[B, L]` episode segment within the window: 0 for the first step's episode, +1 at every new episode.
+    /// Padded steps get their own id (one past the last real segment). Attention between steps `i` and `j`
+    /// is allowed iff `segment[i] == segment[j]` (and causal).
+    pub segment: Vec<u32>,
+    /// `[B, L]` 1.0 for real steps, 0.0 for padding.
+    pub valid: Vec<f32>,
+    /// `[B]` logical index (0 = oldest stored step) of each window's first step.
+    pub start: Vec<usize>,
+}
+
 /// Host inputs of a [`WorldModelStep`] from one replay window batch, in the step's per-agent layout.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct WindowTargets {
@@ -232,7 +263,7 @@ pub struct WindowTargets {
 /// Builds a [`WorldModelStep`]'s host inputs from `w` (`n` agents, `od` obs floats, `a` actions, `dims`
 /// action tokens per agent).
 pub fn window_targets(
-    w: &crate::train::replay::WindowBatch,
+    w: &WindowBatch,
     n: usize,
     od: usize,
     a: usize,

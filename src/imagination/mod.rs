@@ -1,4 +1,5 @@
-//! Imagination: rollouts of the actor inside the world model, all agents of all rollouts as one batch,
+//! Imagination: rollouts of the actor inside the world model (a layer above `world_model` and `agent`: it takes
+//! the tokenizer, the dynamics, the actor and the critic), all agents of all rollouts as one batch,
 //! autoregressive over a KV cache, with every intermediate kept on the GPU. Per imagined step:
 //! - `act`: the actor samples each agent's D action tokens from decoded frames masked by the current
 //!   availability (categorical, or Gaussian snapped to bin tokens: `Actor::sample`), the critic values
@@ -15,9 +16,13 @@
 //! samples). The KV cache then holds `K + (H-1)(K+D+1)` positions, within the position table's
 //! `context_steps * (K+D+1)` rows when H <= context_steps; `build` rejects a longer rollout.
 
-use super::dynamics::{Dynamics, KvCaches};
-use super::tokenizer::ObsTokenizer;
+mod returns;
+
+pub use returns::ImaginedReturns;
+
 use crate::agent::{Actor, AgentDims, Critic};
+use crate::world_model::dynamics::{Dynamics, KvCaches};
+use crate::world_model::tokenizer::ObsTokenizer;
 
 use crate::graph::ops::state::Slot;
 use crate::graph::params::{ParamId, ParamStore};
@@ -238,7 +243,7 @@ impl Imagination {
             let (oe, ae) = dynm.step_embeddings(&mut g, store, cur, acts_r)?;
             let ctx = g.concat(&[oe, ae], 1)?; // [Rq, Kq+Dq, W]
             let ctx = g.reshape(ctx, &[s, nq, kq + dq, w])?;
-            let e = dynm.aggregate(&mut g, store, ctx, crate::nn::blocks::Dropout::OFF)?; // [S, Nq, W]
+            let e = dynm.aggregate(&mut g, store, ctx, crate::nn::Dropout::OFF)?; // [S, Nq, W]
             let e = g.reshape(e, &[rq, 1, w])?;
             let x = g.concat(&[ae, e], 1)?; // [Rq, Dq+1, W]
             let pos = g.param(store, st.pos);

@@ -1,0 +1,196 @@
+//! What a config asks for on an environment: world-model and agent sizes, PPO settings, environment options.
+
+use crate::agent::ppo::PpoConfig;
+use crate::agent::{AgentDims, PolicyKind};
+use crate::env::registry::EnvOptions;
+use crate::env::{ActionSpace, EnvSpec};
+use crate::train::config::TrainConfig;
+use crate::train::error::{Result, TrainError};
+use crate::world_model::{Aggregation, RewardLoss, WorldModelDims};
+
+/// The world-model and agent sizes a config asks for on an environment.
+pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModelDims, AgentDims)> {
+    match (&spec.action_space, cfg.actor.policy.as_str()) {
+        (ActionSpace::Discrete, "categorical") => {
+            let default_bins = crate::train::config::EnvConfig::default().action_bins;
+            if cfg.env.action_bins != default_bins {
+                return Err(TrainError::Unsupported(format!(
+                    "env.action_bins = {} bins continuous actions, but {} has discrete actions: remove \
+                     env.action_bins",
+                    cfg.env.action_bins, spec.name
+                )));
+            }
+        }
+        (ActionSpace::BinnedContinuous { .. }, "binned" | "gaussian") => {
+            if spec.n_actions != cfg.env.action_bins {
+                return Err(TrainError::Unsupported(format!(
+                    "env.action_bins = {} but {} bins each continuous action into {} levels; set \
+                     env.action_bins = {}",
+                    cfg.env.action_bins, spec.name, spec.n_actions, spec.n_actions
+                )));
+            }
+        }
+        (ActionSpace::Discrete, p) => {
+            return Err(TrainError::Unsupported(format!(
+                "actor.policy = '{p}' is for continuous actions, but {} has discrete actions; use \
+                 actor.policy = \"categorical\"",
+                spec.name
+            )))
+        }
+        (ActionSpace::BinnedContinuous { .. }, p) => {
+            return Err(TrainError::Unsupported(format!(
+                "actor.policy = '{p}' does not fit {}: its {} continuous action dimensions per agent are \
+                 binned into {} levels; use actor.policy = \"gaussian\" or \"binned\"",
+                spec.name, spec.action_dims, spec.n_actions
+            )))
+        }
+    }
+    let t = &cfg.tokenizer;
+    let w = &cfg.world_model;
+    let p = &cfg.perceiver;
+    let aggregation = match w.aggregation.as_str() {
+        "perceiver" => Aggregation::Perceiver,
+        "self_attention" => Aggregation::SelfAttention,
+        "none" => Aggregation::None,
+        o => {
+            return Err(TrainError::Unsupported(format!(
+                "world_model.aggregation = '{o}' (perceiver | self_attention | none)"
+            )))
+        }
+    };
+    let reward_loss = match w.reward_loss.as_str() {
+        "smooth_l1" => RewardLoss::SmoothL1,
+        "hl_gauss" => RewardLoss::HlGauss {
+            bins: w.hl_gauss_bins,
+            low: -(w.hl_gauss_range as f32),
+            high: w.hl_gauss_range as f32,
+            sigma_bins: w.hl_gauss_sigma as f32,
+        },
+        o => {
+            return Err(TrainError::Unsupported(format!(
+                "world_model.reward_loss = '{o}' (smooth_l1 | hl_gauss)"
+            )))
+        }
+    };
+    if w.centralized && aggregation != Aggregation::None {
+        return Err(TrainError::Unsupported(format!(
+            "world_model.centralized = true models the joint sequence without aggregation; set world_model.aggregation = \"none\" (it is '{}')",
+            w.aggregation
+        )));
+    }
+    let (tokens, codes, tokenization) = match w.tokenization.as_str() {
+        "vq" => (
+            t.tokens_per_obs,
+            t.codebook_size,
+            crate::world_model::Tokenization::Vq,
+        ),
+        // One token per observation dimension; SMAC observations lie in [-1, 1].
+        "bins" => (
+            spec.obs_dim,
+            t.codebook_size,
+            crate::world_model::Tokenization::Bins {
+                low: -1.0,
+                high: 1.0,
+            },
+        ),
+        o => {
+            return Err(TrainError::Unsupported(format!(
+                "world_model.tokenization = '{o}' (vq | bins)"
+            )))
+        }
+    };
+    let wm = WorldModelDims {
+        n_agents: spec.n_agents,
+        obs_dim: spec.obs_dim,
+        n_actions: spec.n_actions,
+        action_dims: spec.action_dims,
+        tokens,
+        codes,
+        code_dim: t.code_dim,
+        tokenizer_hidden: t.hidden,
+        tokenizer_layers: t.layers,
+        width: w.width,
+        layers: w.layers,
+        heads: w.heads,
+        mlp_mult: w.mlp_mult,
+        dropout: w.dropout as f32,
+        // Imagination of horizon H runs K + (H-1)(K + D + 1) positions, within the table's
+        // context_steps * (K + D + 1) rows (the config requires imagination.horizon <= context_steps).
+        context_steps: w.context_steps,
+        perceiver_cross_heads: p.cross_heads,
+        perceiver_heads: p.heads,
+        perceiver_dropout: p.dropout as f32,
+        perceiver_head_dim: p.head_dim,
+        perceiver_self_blocks: p.self_attn_blocks,
+        perceiver_ff_hidden: p.ff_mult * w.width,
+        aggregation,
+        reward_loss,
+        tokenization,
+        head_hidden: w.width,
+        predict_avail: w.predict_avail,
+        centralized: w.centralized,
+    };
+    let ad = AgentDims {
+        n_agents: spec.n_agents,
+        obs_dim: spec.obs_dim,
+        n_actions: spec.n_actions,
+        action_dims: spec.action_dims,
+        frame_stack: cfg.actor.frame_stack.max(1),
+        policy: match cfg.actor.policy.as_str() {
+            "gaussian" => PolicyKind::Gaussian {
+                std_scale: cfg.actor.std_scale as f32,
+            },
+            _ => PolicyKind::Categorical,
+        },
+        actor_hidden: cfg.actor.hidden.clone(),
+        actor_layer_norm: cfg.actor.layer_norm,
+        critic_width: cfg.critic.hidden,
+        critic_heads: cfg.critic.attn_heads,
+        critic_layers: cfg.critic.attn_layers,
+        critic_ff: cfg.critic.attn_ff,
+    };
+    Ok((wm, ad))
+}
+
+pub fn ppo_config(cfg: &TrainConfig) -> PpoConfig {
+    let p = &cfg.ppo;
+    PpoConfig {
+        gamma: p.gamma as f32,
+        lambda: p.lambda as f32,
+        clip: p.clip as f32,
+        entropy_coef: p.entropy_coef as f32,
+        value_coef: p.value_coef as f32,
+        epochs: p.epochs,
+        minibatches: p.minibatches,
+        lr: p.lr as f32,
+        weight_decay: p.weight_decay as f32,
+        max_grad_norm: p.grad_clip as f32,
+        huber_delta: (cfg.critic.huber_delta > 0.0).then_some(cfg.critic.huber_delta as f32),
+        value_norm: cfg.critic.value_norm,
+    }
+}
+
+/// How the trainer (and `info`) builds its environments from the config.
+pub fn env_options(cfg: &TrainConfig) -> Result<EnvOptions> {
+    let mut opts = EnvOptions {
+        reward_sparse: cfg.env.reward_sparse,
+        // Nothing here reads the global state (the critic sees decoded observations), so a Python
+        // env need not compute or send it.
+        global_state: false,
+        obs_agent_id: cfg.env.obs_agent_id,
+        obs_last_action: cfg.env.obs_last_action,
+        ..EnvOptions::default()
+    };
+    // Bridge adapters bin continuous actions themselves (`bins`); `dims_from_config` checks the result.
+    if cfg.env.action_bins != crate::train::config::EnvConfig::default().action_bins {
+        if !cfg.env.name.starts_with("python:") {
+            return Err(TrainError::Unsupported(format!(
+                "env.action_bins = {} applies to binned continuous actions, which only Python \
+                 bridge environments have; {} has discrete actions: remove env.action_bins",
+                cfg.env.action_bins, cfg.env.name
+            )));
+        }
+        opts.env_args.push(format!("bins={}", cfg.env.action_bins));
+    }
+    Ok(opts)
+}

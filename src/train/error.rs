@@ -1,0 +1,26 @@
+//! The trainer's errors.
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Graph(#[from] crate::graph::GraphError),
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
+    #[error(transparent)]
+    Config(#[from] crate::train::config::ConfigError),
+    #[error("io error: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("{what} became {value} at env step {step}; stopping (the last good checkpoint is kept in {dir})")]
+    NonFinite {
+        what: String,
+        value: f32,
+        step: u64,
+        dir: String,
+    },
+    #[error("cannot resume from {dir}: {msg}")]
+    Resume { dir: String, msg: String },
+    #[error("config: {0}")]
+    Unsupported(String),
+}
+
+pub type Result<T> = std::result::Result<T, TrainError>;

@@ -1,0 +1,585 @@
+//! The run harness: environments, replay buffer, acting, evaluation, logging, checkpoints, progress and
+//! exact resume, around one training [`Algorithm`] (`MarieAlgo`, `MappoAlgo`).
+//!
+//! Collect full episodes with the current actor; every `train_every` new steps (once the buffer holds
+//! `min_buffer`) run one training iteration of the algorithm. Checkpoints are taken between episodes, so a
+//! resumed run replays exactly what the uninterrupted one does.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::agent::{Actor, Critic};
+use crate::env::registry::make_env_with;
+use crate::env::{EnvSpec, MultiAgentEnv};
+use crate::graph::checkpoint;
+use crate::graph::params::ParamStore;
+use crate::graph::Device;
+use crate::rng::Rng;
+use crate::train::acting::PolicyGraph;
+use crate::train::algorithm::{check_finite, Algorithm, Iteration, PhaseTimes, StatSink};
+use crate::train::config::TrainConfig;
+use crate::train::dims::{dims_from_config, env_options, ppo_config};
+use crate::train::error::{Result, TrainError};
+use crate::train::logger::{names, EvalRecord, Logger, Progress, RunInfo};
+use crate::train::mappo::MappoAlgo;
+use crate::train::marie::MarieAlgo;
+use crate::train::replay::{ReplayBuffer, ReplaySpec, Sampling, Transition};
+use crate::world_model::{Dynamics, ObsTokenizer};
+
+/// Everything a run owns. `save_checkpoint()` and `restore()` cover what a checkpoint must hold beyond the
+/// store.
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    pub device: Device,
+    pub store: ParamStore,
+    pub spec: EnvSpec,
+    env: Box<dyn MultiAgentEnv>,
+    eval_env: Box<dyn MultiAgentEnv>,
+    policy: PolicyGraph,
+    algo: Box<dyn Algorithm>,
+    pub replay: ReplayBuffer,
+    rng: Rng,
+    act_rng: Rng,
+    pub counters: Counters,
+    /// None when a checkpoint is only loaded to act (eval, render): the run directory stays untouched.
+    logger: Option<Logger>,
+    progress: Progress,
+    pub out: PathBuf,
+}
+
+/// Loop counters (saved in checkpoints).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Counters {
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub iterations: u64,
+    pub steps_since_train: u64,
+    pub next_eval: u64,
+    pub next_checkpoint: u64,
+    pub eval_rounds: u64,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedState {
+    counters: Counters,
+    rng: u64,
+    act_rng: u64,
+    adapter: String,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Mode {
+    Fresh,
+    Resume,
+    Load,
+}
+
+/// A trained policy as an environment `Policy` (for `marie-gpu render --checkpoint`).
+pub struct CheckpointPolicy {
+    pub trainer: Trainer,
+    pub greedy: bool,
+    prev: Vec<f32>,
+}
+
+impl CheckpointPolicy {
+    pub fn new(trainer: Trainer, greedy: bool) -> CheckpointPolicy {
+        let prev = trainer.fresh_history();
+        CheckpointPolicy {
+            trainer,
+            greedy,
+            prev,
+        }
+    }
+}
+
+impl crate::env::policy::Policy for CheckpointPolicy {
+    fn act(
+        &mut self,
+        obs: &crate::env::Observation,
+        _: &EnvSpec,
+    ) -> std::result::Result<Vec<u32>, crate::env::EnvError> {
+        let mut prev = std::mem::take(&mut self.prev);
+        let acts = self
+            .trainer
+            .act(&obs.obs, &obs.avail_actions, &mut prev, self.greedy)
+            .map_err(|e| crate::env::EnvError::Policy(e.to_string()))?;
+        self.prev = prev;
+        Ok(acts)
+    }
+    fn reset(&mut self) {
+        self.prev = self.trainer.fresh_history();
+    }
+}
+
+impl Trainer {
+    /// Builds every model and graph. `resume` restores a checkpoint from `out` when it has one.
+    pub fn new(device: Device, cfg: TrainConfig, out: &Path, resume: bool) -> Result<Trainer> {
+        Self::build(
+            device,
+            cfg,
+            out,
+            if resume { Mode::Resume } else { Mode::Fresh },
+        )
+    }
+
+    /// Loads the last checkpoint of a run directory to act with its policy (no logging, no training).
+    pub fn load(device: Device, dir: &Path) -> Result<Trainer> {
+        let text = std::fs::read_to_string(dir.join("config.toml"))?;
+        let cfg = TrainConfig::from_toml_str(&text, &[])?;
+        Self::build(device, cfg, dir, Mode::Load)
+    }
+
+    fn build(device: Device, cfg: TrainConfig, out: &Path, mode: Mode) -> Result<Trainer> {
+        cfg.validate()?;
+        let opts = env_options(&cfg)?;
+        let env = make_env_with(&cfg.env.name, &opts)?;
+        let eval_env = make_env_with(&cfg.env.name, &opts)?;
+        let spec = env.spec().clone();
+        let (wmd, ad) = dims_from_config(&cfg, &spec)?;
+        let marie = match cfg.algo.as_str() {
+            "marie" => true,
+            "mappo" => false,
+            o => {
+                return Err(TrainError::Unsupported(format!(
+                    "algo = '{o}' (marie | mappo)"
+                )))
+            }
+        };
+        // Parameters are drawn in a fixed order (tokenizer, dynamics, actor, critic) from one stream.
+        let mut rng = Rng::new(23 + 100 * cfg.env.seed);
+        let mut init_rng = rng.fork(1);
+        let mut store = ParamStore::new();
+        let world_model = if marie {
+            let tok = ObsTokenizer::new(&mut store, &mut init_rng, &wmd)?;
+            Some((tok, Dynamics::new(&mut store, &mut init_rng, &wmd)?))
+        } else {
+            None
+        };
+        let actor = Actor::new(&mut store, &mut init_rng, &ad)?;
+        let critic = Critic::new(&mut store, &mut init_rng, &ad)?;
+        store.attach(&device)?;
+        // MARIE's actor acts on the tokenizer's reconstructions, MAPPO's on the observations.
+        let seen_through = world_model.as_ref().map(|(tok, _)| tok);
+        let clamp = cfg.tokenizer.clamp_recon;
+        let policy = PolicyGraph::build(&device, &store, seen_through, &actor, &ad, clamp)?;
+        let ppo_cfg = ppo_config(&cfg);
+        let algo: Box<dyn Algorithm> = match &world_model {
+            Some((tok, dynamics)) => Box::new(MarieAlgo::build(
+                &device, &mut store, &cfg, tok, dynamics, &actor, &critic, &ad, ppo_cfg,
+            )?),
+            None => Box::new(MappoAlgo::build(
+                &device, &mut store, &cfg, &actor, &critic, &ad, ppo_cfg,
+            )?),
+        };
+        let act_rng = rng.fork(2);
+        // The GPU's random streams (imagination's Gumbel/Box-Muller draws, the world model's dropout masks)
+        // are counters the kernels hash; they start from the run's seed so that seeds differ there too (a
+        // resumed run restores them from the checkpoint).
+        let mut gpu_seeds = rng.fork(3);
+        // (created by `Imagination::build` and the world model's training step)
+        for name in ["imag.seed", "wm.dropout_seed"] {
+            if let Some(id) = store.id(name) {
+                store.set_words(id, &[gpu_seeds.next_u32()])?;
+            }
+        }
+        if device.is_cpu() {
+            let slow = crate::graph::exec_cpu::fallback_ops_compiled();
+            if !slow.is_empty() {
+                eprintln!(
+                    "warning: {} op(s) have no native CPU kernel and run through the f64 reference (slow): {}",
+                    slow.len(),
+                    slow.join(", ")
+                );
+            }
+        }
+        let replay = ReplayBuffer::new(ReplaySpec::from_env(&spec), cfg.replay.capacity);
+        let run = RunInfo::from_config(&cfg);
+        if mode != Mode::Load {
+            std::fs::create_dir_all(out)?;
+        }
+        let logger = match mode {
+            Mode::Load => None,
+            Mode::Resume => {
+                // The real resume point is read in `restore`; the logs are cut back to it.
+                let step = saved_step(out).map_err(|msg| TrainError::Resume {
+                    dir: out.display().to_string(),
+                    msg,
+                })?;
+                Some(Logger::resume(out, run, step, true)?)
+            }
+            Mode::Fresh => Some(Logger::create(out, run, true)?),
+        };
+        let progress = Progress::new(cfg.budget.progress_every_secs, cfg.budget.total_env_steps);
+        let counters = Counters {
+            next_eval: 0,
+            next_checkpoint: cfg.budget.checkpoint_every,
+            ..Counters::default()
+        };
+        let mut t = Trainer {
+            logger,
+            cfg,
+            device,
+            store,
+            spec,
+            env,
+            eval_env,
+            policy,
+            algo,
+            replay,
+            rng,
+            act_rng,
+            counters,
+            progress,
+            out: out.to_path_buf(),
+        };
+        if mode != Mode::Fresh {
+            t.restore()?;
+        }
+        if mode != Mode::Load {
+            std::fs::write(out.join("config.toml"), t.cfg.to_toml())?;
+        }
+        Ok(t)
+    }
+
+    fn ckpt_dir(&self) -> PathBuf {
+        self.out.join("checkpoint")
+    }
+
+    /// Writes weights, optimizer state and every GPU counter (safetensors), the replay buffer, what the
+    /// algorithm keeps, RNG states and counters. Each file is written atomically; `checkpoint/state.json` is
+    /// written last and names the step, so a crash in between leaves the previous complete checkpoint in force.
+    pub fn save_checkpoint(&mut self) -> Result<()> {
+        let dir = self.ckpt_dir();
+        std::fs::create_dir_all(&dir)?;
+        let step = self.counters.env_steps;
+        let mut meta = BTreeMap::new();
+        meta.insert("env_steps".to_string(), step.to_string());
+        meta.insert("config".to_string(), self.cfg.name.clone());
+        checkpoint::save(
+            &mut self.store,
+            &dir.join(format!("model-{step}.safetensors")),
+            &meta,
+        )?;
+        checkpoint::write_atomic(
+            &dir.join(format!("replay-{step}.bin")),
+            &self.replay.to_bytes(),
+        )?;
+        self.algo.save(&dir, step)?;
+        let st = SavedState {
+            counters: self.counters.clone(),
+            rng: self.rng.state(),
+            act_rng: self.act_rng.state(),
+            adapter: self.device.describe(),
+        };
+        checkpoint::write_atomic(
+            &dir.join("state.json"),
+            serde_json::to_string_pretty(&st).unwrap().as_bytes(),
+        )?;
+        // Older snapshots are superseded now that state.json names this one.
+        for e in std::fs::read_dir(&dir)?.flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            let keep = name == "state.json"
+                || name.ends_with(&format!("-{step}.safetensors"))
+                || name.ends_with(&format!("-{step}.bin"));
+            if !keep {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+        Ok(())
+    }
+
+    fn restore(&mut self) -> Result<()> {
+        let dir = self.ckpt_dir();
+        let err = |msg: String| TrainError::Resume {
+            dir: self.out.display().to_string(),
+            msg,
+        };
+        let text = std::fs::read_to_string(dir.join("state.json")).map_err(|e| {
+            err(format!(
+                "no checkpoint/state.json ({e}); was the run started with --checkpoint-every?"
+            ))
+        })?;
+        let st: SavedState = serde_json::from_str(&text)
+            .map_err(|e| err(format!("checkpoint/state.json is not valid: {e}")))?;
+        let step = st.counters.env_steps;
+        checkpoint::load(
+            &mut self.store,
+            &dir.join(format!("model-{step}.safetensors")),
+        )?;
+        let bytes = std::fs::read(dir.join(format!("replay-{step}.bin")))?;
+        self.replay =
+            ReplayBuffer::from_bytes(&bytes).map_err(|e| err(format!("replay-{step}.bin: {e}")))?;
+        self.algo.restore(&dir, step).map_err(err)?;
+        self.rng = Rng::from_state(st.rng);
+        self.act_rng = Rng::from_state(st.act_rng);
+        self.counters = st.counters;
+        if st.adapter != self.device.describe() {
+            eprintln!("note: checkpoint written on '{}', resuming on '{}': results may differ in the last bits", st.adapter, self.device.describe());
+        }
+        eprintln!("restored the checkpoint at env step {step}");
+        Ok(())
+    }
+
+    /// Runs one episode in `env` with the current actor; returns (return, length, won). A training episode
+    /// pushes its transitions into the replay buffer and shows each step to the algorithm.
+    fn episode(&mut self, eval: bool) -> Result<(f32, usize, bool)> {
+        let seed = if eval {
+            self.counters.eval_rounds.wrapping_mul(7919)
+                ^ 0x5EED_0000_0000
+                ^ (self.cfg.env.seed << 20)
+        } else {
+            self.counters.episodes ^ (self.cfg.env.seed << 32)
+        };
+        let env: &mut dyn MultiAgentEnv = if eval {
+            self.eval_env.as_mut()
+        } else {
+            self.env.as_mut()
+        };
+        let mut o = env.reset(seed)?;
+        let mut prev = self.fresh_history();
+        let (mut ret, mut len) = (0f32, 0usize);
+        let greedy = eval && self.cfg.budget.eval_greedy;
+        loop {
+            let (acts, logp) = self.act_logp(&o.obs, &o.avail_actions, &mut prev, greedy)?;
+            let env: &mut dyn MultiAgentEnv = if eval {
+                self.eval_env.as_mut()
+            } else {
+                self.env.as_mut()
+            };
+            let s = env.step(&acts)?;
+            ret += s.reward;
+            len += 1;
+            if !eval {
+                let terminated = s.terminated || (s.truncated && self.cfg.env.time_limit_as_done);
+                let truncated = s.truncated && !terminated;
+                self.replay.push(&Transition {
+                    obs: &o.obs,
+                    avail: &o.avail_actions,
+                    actions: &acts,
+                    state: &[],
+                    reward: s.reward,
+                    terminated,
+                    truncated,
+                });
+                // The bootstrap of a truncated episode: the stacked observation after its last step.
+                let bootstrap =
+                    truncated.then(|| self.policy.stack_next(&prev, &s.observation.obs));
+                self.algo.record_step(logp, bootstrap);
+                self.counters.env_steps += 1;
+                self.counters.steps_since_train += 1;
+            }
+            if s.terminated || s.truncated {
+                return Ok((ret, len, s.info.won));
+            }
+            o = s.observation;
+        }
+    }
+
+    fn log_mut(&mut self) -> Result<&mut Logger> {
+        self.logger.as_mut().ok_or_else(|| {
+            TrainError::Unsupported("this run was loaded to act only; it cannot train".into())
+        })
+    }
+
+    /// Evaluation episodes with the current policy (sampled actions, or greedy), without logging.
+    pub fn evaluate_episodes(&mut self, episodes: usize, greedy: bool) -> Result<EvalRecord> {
+        let keep = self.cfg.budget.eval_greedy;
+        self.cfg.budget.eval_greedy = greedy;
+        let rec = self.eval_round(episodes);
+        self.cfg.budget.eval_greedy = keep;
+        rec
+    }
+
+    /// `episodes` evaluation episodes, each with its own seed.
+    fn eval_round(&mut self, episodes: usize) -> Result<EvalRecord> {
+        let mut rec = EvalRecord {
+            step: self.counters.env_steps,
+            returns: vec![],
+            wins: vec![],
+        };
+        for _ in 0..episodes {
+            let (r, _, w) = self.episode(true)?;
+            self.counters.eval_rounds += 1;
+            rec.returns.push(r as f64);
+            rec.wins.push(w);
+        }
+        Ok(rec)
+    }
+
+    /// The configured evaluation, logged.
+    fn evaluate(&mut self) -> Result<EvalRecord> {
+        let rec = self.eval_round(self.cfg.budget.eval_episodes)?;
+        if let Some(l) = self.logger.as_mut() {
+            l.eval(rec.clone())?;
+        }
+        Ok(rec)
+    }
+
+    /// Actions for one step from the policy on reconstructed observations; `prev` holds each agent's
+    /// earlier reconstructions (`[N, (F-1) * obs_dim]`, oldest first) and is advanced in place.
+    pub fn act(
+        &mut self,
+        obs: &[f32],
+        avail: &[f32],
+        prev: &mut Vec<f32>,
+        greedy: bool,
+    ) -> Result<Vec<u32>> {
+        Ok(self.act_logp(obs, avail, prev, greedy)?.0)
+    }
+
+    /// `act`, with each agent's log-probability of its actions (see [`PolicyGraph::sample`]).
+    pub fn act_logp(
+        &mut self,
+        obs: &[f32],
+        avail: &[f32],
+        prev: &mut Vec<f32>,
+        greedy: bool,
+    ) -> Result<(Vec<u32>, Vec<f32>)> {
+        let acted = self.policy.run(obs, avail, prev)?;
+        // A diverged policy (or world model, whose reconstructions it reads) must stop the run with a
+        // clear error rather than act on NaNs.
+        if let Some(v) = acted.non_finite() {
+            check_finite(
+                "the policy's outputs while acting",
+                v,
+                self.counters.env_steps,
+                &self.ckpt_dir(),
+            )?;
+        }
+        Ok(self
+            .policy
+            .sample(&acted, avail, prev, greedy, &mut self.act_rng))
+    }
+
+    /// MARIE: one batch of imagined rollouts from replay start states, with returns computed (diagnostics:
+    /// read `imag.r_*` from the store afterwards); returns the mean imagined reward per step.
+    pub fn imagine_once(&mut self, sampling: Sampling) -> Result<f32> {
+        marie_algo(&mut self.algo)?.imagine_once(&mut self.replay, &mut self.rng, sampling)
+    }
+
+    /// MARIE diagnostic: `rounds` of imagination + PPO on the current world model, returning per round the
+    /// mean imagined reward per step and the mean lambda-return (both should rise if PPO exploits the model).
+    pub fn improve_in_imagination(&mut self, rounds: usize) -> Result<Vec<(f32, f32)>> {
+        marie_algo(&mut self.algo)?.improve_in_imagination(
+            &self.store,
+            &mut self.replay,
+            &mut self.rng,
+            rounds,
+        )
+    }
+
+    /// Zeroed frame history for `act` at an episode start.
+    pub fn fresh_history(&self) -> Vec<f32> {
+        self.policy.fresh_history()
+    }
+
+    /// One training iteration of the algorithm.
+    fn train_iteration(&mut self, times: &mut PhaseTimes) -> Result<()> {
+        self.counters.iterations += 1;
+        let checkpoint_dir = self.ckpt_dir();
+        let mut it = Iteration {
+            number: self.counters.iterations,
+            cfg: &self.cfg,
+            replay: &mut self.replay,
+            rng: &mut self.rng,
+            policy: &self.policy,
+            stats: StatSink {
+                logger: self.logger.as_mut(),
+                step: self.counters.env_steps,
+                checkpoint_dir: &checkpoint_dir,
+            },
+            times,
+        };
+        self.algo.iterate(&mut it)
+    }
+
+    /// Runs until the step budget is spent (or `stop_after` env steps, for tests), then evaluates once more.
+    pub fn run(&mut self, stop_after: Option<u64>) -> Result<PhaseTimes> {
+        let mut times = PhaseTimes::default();
+        let total = self.cfg.budget.total_env_steps;
+        let lc = self.cfg.train_loop.clone();
+        let mut last_win = f64::NAN;
+        let mut last_ret;
+        let sps_start = (Instant::now(), self.counters.env_steps);
+        if self.counters.env_steps == 0 && self.counters.next_eval == 0 {
+            let rec = self.evaluate()?;
+            last_win = rec.win_rate();
+            self.counters.next_eval = self.cfg.budget.eval_every.max(1);
+        }
+        while self.counters.env_steps < total {
+            let t0 = Instant::now();
+            let (ret, len, won) = self.episode(false)?;
+            times.collect += t0.elapsed().as_secs_f64();
+            self.counters.episodes += 1;
+            last_ret = ret as f64;
+            let step = self.counters.env_steps;
+            let sps = (step - sps_start.1) as f64 / sps_start.0.elapsed().as_secs_f64().max(1e-9);
+            self.log_mut()?.scalars(
+                step,
+                &[
+                    (names::EPISODIC_RETURN, ret as f64),
+                    (names::EPISODIC_LENGTH, len as f64),
+                    (names::TRAIN_WIN_RATE, won as u8 as f64),
+                ],
+            )?;
+            let ready = self.counters.steps_since_train >= lc.train_every
+                && self.replay.len() as u64 >= lc.min_buffer.max(lc.train_every);
+            if ready {
+                self.counters.steps_since_train = 0;
+                self.train_iteration(&mut times)?;
+                self.log_mut()?.scalar(step, names::SPS, sps)?;
+            }
+            // Evaluation and checkpoints close the episode's iteration, so a resumed run starts cleanly
+            // with the next episode.
+            if step >= self.counters.next_eval {
+                let rec = self.evaluate()?;
+                last_win = rec.win_rate();
+                while self.counters.next_eval <= step {
+                    self.counters.next_eval += self.cfg.budget.eval_every.max(1);
+                }
+            }
+            self.progress.tick(
+                step,
+                &[
+                    ("win", last_win),
+                    ("return", last_ret),
+                    ("iter", self.counters.iterations as f64),
+                ],
+            );
+            if self.cfg.budget.checkpoint_every > 0 && step >= self.counters.next_checkpoint {
+                while self.counters.next_checkpoint <= step {
+                    self.counters.next_checkpoint += self.cfg.budget.checkpoint_every;
+                }
+                self.log_mut()?.flush()?;
+                self.save_checkpoint()?;
+            }
+            if stop_after.is_some_and(|s| step >= s) {
+                self.log_mut()?.flush()?;
+                return Ok(times);
+            }
+        }
+        let rec = self.evaluate()?;
+        self.log_mut()?.absolute_metrics(rec)?;
+        self.log_mut()?.flush()?;
+        // A final checkpoint, so `eval` and `render --checkpoint` can use a finished run.
+        self.save_checkpoint()?;
+        Ok(times)
+    }
+}
+
+fn marie_algo(algo: &mut Box<dyn Algorithm>) -> Result<&mut MarieAlgo> {
+    algo.as_any_mut()
+        .downcast_mut::<MarieAlgo>()
+        .ok_or_else(|| TrainError::Unsupported("this run has no world model".into()))
+}
+
+/// The env step a run directory's checkpoint was taken at.
+fn saved_step(out: &Path) -> std::result::Result<u64, String> {
+    let text = std::fs::read_to_string(out.join("checkpoint/state.json")).map_err(|e| {
+        format!("no checkpoint/state.json ({e}); was the run started with --checkpoint-every?")
+    })?;
+    let st: SavedState = serde_json::from_str(&text)
+        .map_err(|e| format!("checkpoint/state.json is not valid: {e}"))?;
+    Ok(st.counters.env_steps)
+}
