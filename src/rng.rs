@@ -52,8 +52,53 @@ impl Rng {
             v.swap(i, j);
         }
     }
+    /// The environments' generator (simulators, random policies): seeded with another scramble and one
+    /// discarded draw, as the environments' own generator was before this one replaced it, so episodes are
+    /// the same as they were.
+    pub fn for_env(seed: u64) -> Rng {
+        let mut r = Rng {
+            state: seed ^ 0x9E37_79B9_7F4A_7C15,
+        };
+        r.next_u64();
+        r
+    }
+    /// Uniform in `[0, 1)` with 24 random bits.
+    pub fn next_f32(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
+    }
+    /// Uniform in `[lo, hi)`, in f32.
+    pub fn uniform_f32(&mut self, lo: f32, hi: f32) -> f32 {
+        lo + (hi - lo) * self.next_f32()
+    }
+    /// The seed of environment `stream` of a vectorized set with base `seed` (see [`Rng::for_env`]).
+    pub fn env_stream_seed(seed: u64, stream: u64) -> u64 {
+        Rng::for_env(seed ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03)).next_u64()
+    }
     /// An independent generator for a sub-stream (e.g. one per env or per layer).
     pub fn fork(&mut self, stream: u64) -> Rng {
         Rng::new(self.next_u64() ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn env_streams_deterministic_and_in_range() {
+        let mut a = Rng::for_env(7);
+        let mut b = Rng::for_env(7);
+        let mut c = Rng::for_env(8);
+        let xa: Vec<u64> = (0..5).map(|_| a.next_u64()).collect();
+        let xb: Vec<u64> = (0..5).map(|_| b.next_u64()).collect();
+        let xc: Vec<u64> = (0..5).map(|_| c.next_u64()).collect();
+        assert_eq!(xa, xb);
+        assert_ne!(xa, xc);
+        let mut counts = [0usize; 4];
+        for _ in 0..4000 {
+            let f = a.next_f32();
+            assert!((0.0..1.0).contains(&f));
+            counts[a.below(4)] += 1;
+        }
+        assert!(counts.iter().all(|&n| n > 800), "{counts:?}");
     }
 }

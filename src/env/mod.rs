@@ -14,7 +14,6 @@ pub mod mpe;
 pub mod policy;
 pub mod registry;
 pub mod render;
-pub mod rng;
 pub mod smac;
 pub mod vec_env;
 

@@ -7,10 +7,10 @@
 
 #![allow(clippy::needless_range_loop)] // index-based loops over units mirror SMAC's code
 
-use super::rng::Rng;
 use super::{
     validate_actions, ActionSpace, EnvError, EnvSpec, MultiAgentEnv, Observation, Step, StepInfo,
 };
+use crate::rng::Rng;
 use glam::Vec2;
 
 const DT: f32 = 0.1;
@@ -111,13 +111,13 @@ impl MultiAgentEnv for SimpleSpread {
     }
 
     fn reset(&mut self, seed: u64) -> Result<Observation, EnvError> {
-        let mut rng = Rng::new(seed);
+        let mut rng = Rng::for_env(seed);
         for i in 0..self.n {
-            self.pos[i] = Vec2::new(rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0));
+            self.pos[i] = Vec2::new(rng.uniform_f32(-1.0, 1.0), rng.uniform_f32(-1.0, 1.0));
             self.vel[i] = Vec2::ZERO;
         }
         for l in self.landmarks.iter_mut() {
-            *l = Vec2::new(rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0));
+            *l = Vec2::new(rng.uniform_f32(-1.0, 1.0), rng.uniform_f32(-1.0, 1.0));
         }
         self.steps = 0;
         self.done = false;

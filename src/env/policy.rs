@@ -1,8 +1,8 @@
 //! Policies that drive an environment: uniform random, the environment's scripted heuristic, and a hook for
 //! learned policies (the trainer implements [`Policy`] for a checkpoint).
 
-use super::rng::Rng;
 use super::{ActionSpace, EnvError, EnvSpec, MultiAgentEnv, Observation};
+use crate::rng::Rng;
 
 /// Chooses every agent's action tokens from an observation: `n_agents * action_dims` tokens.
 pub trait Policy: Send {
@@ -21,7 +21,7 @@ pub struct RandomPolicy {
 impl RandomPolicy {
     pub fn new(seed: u64) -> Self {
         RandomPolicy {
-            rng: Rng::new(seed),
+            rng: Rng::for_env(seed),
         }
     }
 }

@@ -4,8 +4,8 @@
 //! thread count, the envs per process or timing.
 
 use super::bridge::PythonEnvPool;
-use super::rng::Rng;
 use super::{EnvError, EnvSpec, MultiAgentEnv, Observation, Step};
+use crate::rng::Rng;
 
 use std::sync::mpsc::{channel, Receiver, Sender};
 use std::thread::JoinHandle;
@@ -171,7 +171,7 @@ impl VecEnv {
     }
 
     fn seed_for(&self, i: usize, episode: u64) -> u64 {
-        Rng::derive(self.seed, ((i as u64) << 32) ^ episode)
+        Rng::env_stream_seed(self.seed, ((i as u64) << 32) ^ episode)
     }
 
     /// Sends one command per worker (built from its index range) and gathers the replies in order.

@@ -9,10 +9,10 @@ pub mod maps;
 pub mod terrain;
 pub mod units;
 
-use crate::env::rng::Rng;
 use crate::env::{
     validate_actions, ActionSpace, EnvError, EnvSpec, MultiAgentEnv, Observation, Step, StepInfo,
 };
+use crate::rng::Rng;
 use glam::Vec2;
 use maps::{MapDef, Terrain};
 use std::sync::Arc;
@@ -262,7 +262,7 @@ impl SmacEnv {
             shield_enemy: se == 1,
             v2,
             units: vec![],
-            rng: Rng::new(0),
+            rng: Rng::for_env(0),
             loop_count: 0,
             steps: 0,
             last_actions: vec![0; n_agents],
@@ -346,7 +346,10 @@ impl SmacEnv {
             if placed == count {
                 break;
             }
-            let p = p + Vec2::new(self.rng.uniform(-0.05, 0.05), self.rng.uniform(-0.05, 0.05));
+            let p = p + Vec2::new(
+                self.rng.uniform_f32(-0.05, 0.05),
+                self.rng.uniform_f32(-0.05, 0.05),
+            );
             if !air && self.grid_for(kind).clearance(p) < r {
                 continue;
             }
@@ -418,8 +421,8 @@ impl SmacEnv {
                     // Reflect: allies anywhere in the left half, enemies mirrored.
                     for &k in &team {
                         let p = Vec2::new(
-                            self.rng.uniform(1.0, w / 2.0 - 1.0),
-                            self.rng.uniform(1.0, h - 1.0),
+                            self.rng.uniform_f32(1.0, w / 2.0 - 1.0),
+                            self.rng.uniform_f32(1.0, h - 1.0),
                         );
                         self.place_group(k, 0, 1, p);
                     }
@@ -444,7 +447,7 @@ impl SmacEnv {
                         let j = self.rng.below(i + 1);
                         diags.swap(i, j);
                     }
-                    let dist = self.rng.uniform(7.0, 10.0);
+                    let dist = self.rng.uniform_f32(7.0, 10.0);
                     for (i, &k) in team.iter().enumerate() {
                         let d = diags[i % n_groups].normalize() * dist;
                         self.place_group(k, 1, 1, c + d);
@@ -1314,7 +1317,7 @@ impl MultiAgentEnv for SmacEnv {
     }
 
     fn reset(&mut self, seed: u64) -> Result<Observation, EnvError> {
-        self.rng = Rng::new(seed);
+        self.rng = Rng::for_env(seed);
         self.setup_units();
         self.loop_count = 0;
         self.steps = 0;
