@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use marie::graph::Device;
-use marie::train::marie::Trainer;
 use marie::train::TrainConfig;
+use marie::train::Trainer;
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -165,7 +165,7 @@ fn write_eval_json(
     run_dir: &std::path::Path,
     step: u64,
     summary: &serde_json::Value,
-    episodes: &[marie::train::marie::EvalEpisode],
+    episodes: &[marie::train::EvalEpisode],
 ) -> Result<std::path::PathBuf> {
     let mut doc = summary.clone();
     doc["protocol"] = serde_json::json!({

@@ -3,7 +3,7 @@
 //! The Python classes (`marie_sim.StarCraft2Env`, `marie_sim.pettingzoo.parallel_env`, `marie_sim.VecSim`)
 //! are thin layers over [`VecSim`]; every step of every copy runs here with the GIL released.
 
-use marie::env::rng::Rng;
+use marie::rng::Rng;
 use marie::env::smac::{maps, SmacConfig, SmacEnv};
 use marie::env::{registry, EnvError, EnvSpec, MultiAgentEnv};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
@@ -228,7 +228,7 @@ impl VecSim {
         let s = &spec;
         let batch = Batch {
             seed_streams: (0..n_envs as u64)
-                .map(|i| Rng::new(Rng::derive(seed, i)))
+                .map(|i| Rng::for_env(Rng::env_stream_seed(seed, i)))
                 .collect(),
             auto_reset,
             running: vec![false; n_envs],
@@ -286,7 +286,7 @@ impl VecSim {
         let stream = b.seed_streams.get_mut(i).ok_or_else(|| {
             PyValueError::new_err(format!("env copy {i} does not exist (n_envs = {n})"))
         })?;
-        *stream = Rng::new(Rng::derive(seed, i as u64));
+        *stream = Rng::for_env(Rng::env_stream_seed(seed, i as u64));
         Ok(())
     }
 
@@ -423,7 +423,7 @@ fn rust_step_rate(
             sim.reset_copy(i, s)
         })?;
         let (n_agents, n_actions) = (sim.spec.n_agents, sim.spec.n_actions);
-        let mut rng = Rng::new(seed ^ 0xA5A5);
+        let mut rng = Rng::for_env(seed ^ 0xA5A5);
         let mut out = StepOut::new(n_envs);
         let mut steps = 0usize;
         let t0 = Instant::now();
