@@ -43,6 +43,14 @@ enum Command {
     Eval(cli::train::EvalArgs),
     /// Learning curves (PNG or SVG) from run directories' metrics.csv.
     Plot(cli::plot::PlotArgs),
+    /// Run a grid of configs x algorithms x seeds x overrides, locally or as a Slurm job array.
+    Sweep(cli::sweep::SweepArgs),
+    /// One Slurm array task of a sweep (the run named by SLURM_ARRAY_TASK_ID); the sweep's script calls it.
+    SweepTask(cli::sweep::SweepTaskArgs),
+    /// Final-score tables, aggregate statistics with bootstrap CIs and figures from runs or sweeps.
+    Report(cli::report::ReportArgs),
+    /// Merge runs' marl_eval.json into one file for InstaDeep's marl-eval.
+    ExportMarlEval(cli::report::ExportArgs),
 }
 
 fn open_device(choice: &AdapterChoice, threads: Option<usize>) -> Result<Device> {
@@ -67,6 +75,10 @@ fn run(cli: &Cli) -> Result<()> {
         Command::Plot(a) => cli::plot::run(a),
         Command::Train(a) => cli::train::run(a, &open()?),
         Command::Eval(a) => cli::train::run_eval(a, &open()?),
+        Command::Sweep(a) => cli::sweep::run(a, &cli.adapter, cli.threads),
+        Command::SweepTask(a) => cli::sweep::run_task(a, &cli.adapter, cli.threads),
+        Command::Report(a) => cli::report::run(a),
+        Command::ExportMarlEval(a) => cli::report::run_export(a),
     }
 }
 
@@ -79,6 +91,10 @@ fn main() -> std::process::ExitCode {
     match run(&cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
+            if let Some(marie::train::marie::TrainError::Interrupted(i)) = e.downcast_ref() {
+                eprintln!("{i}");
+                return std::process::ExitCode::from(marie::train::signals::INTERRUPTED_EXIT_CODE);
+            }
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }

@@ -3,8 +3,11 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
+use marie::experiment::record::{
+    checkpoint_step, default_run_dir, run_status, RunRecord, RunStatus,
+};
 use marie::graph::Device;
-use marie::train::marie::Trainer;
+use marie::train::marie::{TrainError, Trainer};
 use marie::train::TrainConfig;
 
 #[derive(clap::Args, Debug)]
@@ -26,6 +29,11 @@ pub struct TrainArgs {
     /// Continue the run in this directory from its last checkpoint.
     #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// For requeue scripts: resume the run in DIR from its checkpoint when it has one, else start it there
+    /// (from --config/--set/--seed/--algo; an attempt killed before its first checkpoint starts over); a
+    /// finished run exits 0 at once.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["resume", "out", "force"])]
+    pub resume_or_start: Option<PathBuf>,
     /// Start over in an --out directory that already holds a run (its logs and checkpoints are deleted).
     #[arg(long, conflicts_with = "resume")]
     pub force: bool,
@@ -38,7 +46,18 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: &TrainArgs, device: &Device) -> Result<()> {
-    let (cfg, out, resume) = if let Some(dir) = &args.resume {
+    let resume_dir = match &args.resume_or_start {
+        Some(dir) => match run_status(dir)? {
+            RunStatus::Finished => {
+                println!("{} is finished; nothing to do", dir.display());
+                return Ok(());
+            }
+            _ if checkpoint_step(dir).is_some() => Some(dir),
+            _ => None,
+        },
+        None => args.resume.as_ref(),
+    };
+    let (cfg, out, resume) = if let Some(dir) = resume_dir {
         let text = std::fs::read_to_string(dir.join("config.toml"))
             .with_context(|| format!("reading {}/config.toml", dir.display()))?;
         (
@@ -58,15 +77,10 @@ pub fn run(args: &TrainArgs, device: &Device) -> Result<()> {
             sets.push(format!("budget.checkpoint_every={c}"));
         }
         let cfg = TrainConfig::load(&args.config, &sets)?;
-        let out = args.out.clone().unwrap_or_else(|| {
-            PathBuf::from(format!(
-                "runs/{}-{}-s{}",
-                cfg.name.replace('/', "_"),
-                cfg.algo,
-                cfg.env.seed
-            ))
-        });
-        refuse_to_overwrite(&out, args.force)?;
+        let out = (args.out.clone())
+            .or_else(|| args.resume_or_start.clone())
+            .unwrap_or_else(|| default_run_dir(&cfg));
+        refuse_to_overwrite(&out, args.force || args.resume_or_start.is_some())?;
         (cfg, out, false)
     };
     eprintln!(
@@ -78,8 +92,24 @@ pub fn run(args: &TrainArgs, device: &Device) -> Result<()> {
         out.display()
     );
     let t0 = std::time::Instant::now();
+    marie::train::signals::install().context("trapping SIGTERM/SIGUSR1")?;
     let mut trainer = Trainer::new(device.clone(), cfg, &out, resume)?;
-    let times = trainer.run(args.stop_after)?;
+    let mut record = RunRecord::begin_attempt(
+        &out,
+        &trainer.cfg,
+        &device.describe(),
+        resume.then_some(trainer.counters.env_steps),
+    )?;
+    let result = trainer.run(args.stop_after);
+    let status = match &result {
+        Ok(_) if trainer.counters.env_steps >= trainer.cfg.budget.total_env_steps => {
+            RunStatus::Finished
+        }
+        Ok(_) | Err(TrainError::Interrupted(_)) => RunStatus::Interrupted,
+        Err(_) => RunStatus::Failed,
+    };
+    record.end_attempt(&out, status, trainer.counters.env_steps)?;
+    let times = result?;
     let c = &trainer.counters;
     println!(
         "done: {} env steps, {} episodes, {} iterations in {:.1} s (collect {:.1} s, tokenizer {:.1} s, world model {:.1} s, imagination {:.1} s, ppo {:.1} s); logs in {}",

@@ -7,9 +7,11 @@
 //! - `marl_eval.json`: every evaluation in InstaDeep marl-eval's raw format,
 //!   `{env_name: {task_name: {algo_name: {run_seed: {"step_<k>": {"step_count": int, "return": [per episode],
 //!   "win_rate": [one value]}, ..., "absolute_metrics": {"return": [...], "win_rate": [one value]}}}}}}`
-//!   where `env_name` = `env.family`, `task_name` = `env.map`, `algo_name` = `algo`, `run_seed` = the seed as a
-//!   string, `k` counts evaluations from 0, and `absolute_metrics` (written by [`Logger::absolute_metrics`])
-//!   holds the final policy's evaluation over (typically 10x) more episodes.
+//!   where `env_name` and `task_name` come from the env trained (`env.name`, see [`env_labels`]), `algo_name` =
+//!   `algo`, `run_seed` = the seed as a string, `k` counts evaluations from 0 in step order (keys are written in
+//!   that order: marl-eval reads them in file order), and `absolute_metrics` (written by
+//!   [`Logger::absolute_metrics`]) holds the final policy's evaluation over 10x the episodes of the others
+//!   ([`ABSOLUTE_EVAL_FACTOR`]).
 //!
 //! [`Logger::resume`] reopens a run at a step: CSV rows, TensorBoard events and evaluations after that step are
 //! dropped (they will be produced again), so logs never hold a step twice.
@@ -19,7 +21,7 @@ use std::io::{self, BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use serde_json::{json, Map, Value};
+use serde_json::{json, Value};
 
 use crate::train::tensorboard::EventWriter;
 
@@ -60,13 +62,32 @@ pub struct RunInfo {
 }
 
 impl RunInfo {
+    /// Labels from the env actually trained (`env.name`), so `--set env.name=smac:8m` on a 3m preset is
+    /// labelled 8m: `family:task` gives (family, task), `python:adapter:task` gives (adapter, task). A name
+    /// without a `:` keeps the config's `env.family` and `env.map`.
     pub fn from_config(cfg: &crate::train::TrainConfig) -> RunInfo {
+        let (env_name, task_name) = env_labels(&cfg.env.name)
+            .unwrap_or_else(|| (cfg.env.family.clone(), cfg.env.map.clone()));
         RunInfo {
-            env_name: cfg.env.family.clone(),
-            task_name: cfg.env.map.clone(),
+            env_name,
+            task_name,
             algo_name: cfg.algo.clone(),
             seed: cfg.env.seed,
         }
+    }
+}
+
+/// (benchmark family, task) of a registry env name (`smac:3m`, `python:mamujoco:HalfCheetah-2x3`).
+pub fn env_labels(env: &str) -> Option<(String, String)> {
+    let parts: Vec<&str> = env.split(':').collect();
+    match parts.as_slice() {
+        ["python", family, task @ ..] if !task.is_empty() => {
+            Some((family.to_string(), task.join(":")))
+        }
+        [family, task @ ..] if !task.is_empty() && !family.is_empty() => {
+            Some((family.to_string(), task.join(":")))
+        }
+        _ => None,
     }
 }
 
@@ -100,6 +121,8 @@ impl EvalRecord {
 pub const CSV_NAME: &str = "metrics.csv";
 pub const CSV_HEADER: &str = "step,name,value,wall_time";
 pub const MARL_EVAL_NAME: &str = "marl_eval.json";
+/// The final evaluation (`absolute_metrics`) runs this many times `budget.eval_episodes` (marl-eval's protocol).
+pub const ABSOLUTE_EVAL_FACTOR: usize = 10;
 
 /// CSV + TensorBoard + marl-eval writer for one run directory.
 pub struct Logger {
@@ -225,8 +248,7 @@ impl Logger {
     }
 
     fn write_marl_eval(&self) -> io::Result<()> {
-        let v = marl_eval_json(&self.run, &self.evals, self.absolute.as_ref());
-        let text = serde_json::to_string_pretty(&v).map_err(io::Error::other)?;
+        let text = marl_eval_json(&self.run, &self.evals, self.absolute.as_ref()).to_json_pretty();
         crate::graph::checkpoint::write_atomic(&self.dir.join(MARL_EVAL_NAME), text.as_bytes())
             .map_err(|e| io::Error::other(e.to_string()))
     }
@@ -238,72 +260,210 @@ impl Drop for Logger {
     }
 }
 
-/// The marl-eval document for one run (see the module docs for the shape).
-pub fn marl_eval_json(run: &RunInfo, evals: &[EvalRecord], absolute: Option<&EvalRecord>) -> Value {
-    let mut steps = Map::new();
+/// A JSON object that keeps its keys in insertion order (`serde_json::Map` sorts them, and marl-eval reads
+/// `step_<k>` entries in file order, so `step_10` must not come before `step_2`).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct OrderedObject(pub Vec<(String, OrderedValue)>);
+
+/// A value in an [`OrderedObject`]: a nested object or a leaf.
+#[derive(Clone, Debug, PartialEq)]
+pub enum OrderedValue {
+    Object(OrderedObject),
+    Leaf(Value),
+}
+
+impl OrderedObject {
+    /// The value under `key`, inserted at the end if absent.
+    pub fn entry(&mut self, key: &str) -> &mut OrderedValue {
+        let i = match self.0.iter().position(|(k, _)| k == key) {
+            Some(i) => i,
+            None => {
+                self.0.push((
+                    key.to_string(),
+                    OrderedValue::Object(OrderedObject::default()),
+                ));
+                self.0.len() - 1
+            }
+        };
+        &mut self.0[i].1
+    }
+
+    /// The nested object under `key` (created if absent; a leaf there is replaced).
+    pub fn object(&mut self, key: &str) -> &mut OrderedObject {
+        let v = self.entry(key);
+        if !matches!(v, OrderedValue::Object(_)) {
+            *v = OrderedValue::Object(OrderedObject::default());
+        }
+        match v {
+            OrderedValue::Object(o) => o,
+            OrderedValue::Leaf(_) => unreachable!("replaced above"),
+        }
+    }
+
+    pub fn insert(&mut self, key: &str, value: Value) {
+        *self.entry(key) = OrderedValue::Leaf(value);
+    }
+
+    /// Pretty JSON with the keys in insertion order.
+    pub fn to_json_pretty(&self) -> String {
+        serde_json::to_string_pretty(self).expect("JSON values always serialize")
+    }
+}
+
+impl serde::Serialize for OrderedObject {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let mut m = s.serialize_map(Some(self.0.len()))?;
+        for (k, v) in &self.0 {
+            match v {
+                OrderedValue::Object(o) => m.serialize_entry(k, o)?,
+                OrderedValue::Leaf(l) => m.serialize_entry(k, l)?,
+            }
+        }
+        m.end()
+    }
+}
+
+/// Adds one run's evaluations to a marl-eval document (see the module docs for the shape): `step_<k>` in
+/// step order, then `absolute_metrics`.
+pub fn add_marl_eval_run(
+    doc: &mut OrderedObject,
+    run: &RunInfo,
+    evals: &[EvalRecord],
+    absolute: Option<&EvalRecord>,
+) {
+    let steps = doc
+        .object(&run.env_name)
+        .object(&run.task_name)
+        .object(&run.algo_name)
+        .object(&run.seed.to_string());
     let mut sorted: Vec<&EvalRecord> = evals.iter().collect();
     sorted.sort_by_key(|e| e.step);
     for (k, e) in sorted.iter().enumerate() {
         steps.insert(
-            format!("step_{k}"),
+            &format!("step_{k}"),
             json!({"step_count": e.step, "return": e.returns, "win_rate": [e.win_rate()]}),
         );
     }
     if let Some(a) = absolute {
         steps.insert(
-            "absolute_metrics".into(),
+            "absolute_metrics",
             json!({"return": a.returns, "win_rate": [a.win_rate()]}),
         );
     }
-    json!({ &run.env_name: { &run.task_name: { &run.algo_name: { run.seed.to_string(): steps } } } })
+}
+
+/// The marl-eval document for one run.
+pub fn marl_eval_json(
+    run: &RunInfo,
+    evals: &[EvalRecord],
+    absolute: Option<&EvalRecord>,
+) -> OrderedObject {
+    let mut doc = OrderedObject::default();
+    add_marl_eval_run(&mut doc, run, evals, absolute);
+    doc
+}
+
+/// A run's evaluations and final evaluation as read back from its `marl_eval.json`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MarlEvalRun {
+    pub run: RunInfo,
+    pub evals: Vec<EvalRecord>,
+    pub absolute: Option<EvalRecord>,
+}
+
+/// Every run in a marl-eval file (one for a run directory's own file, many for a merged one).
+pub fn read_marl_eval_runs(path: &Path) -> io::Result<Vec<MarlEvalRun>> {
+    let text = std::fs::read_to_string(path)?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| {
+        io::Error::new(
+            io::ErrorKind::InvalidData,
+            format!("{}: not JSON: {e}", path.display()),
+        )
+    })?;
+    let mut out = Vec::new();
+    let objects = |v: &Value| -> Vec<(String, Value)> {
+        v.as_object()
+            .map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
+            .unwrap_or_default()
+    };
+    for (env_name, tasks) in objects(&v) {
+        for (task_name, algos) in objects(&tasks) {
+            for (algo_name, seeds) in objects(&algos) {
+                for (seed, steps) in objects(&seeds) {
+                    let Ok(seed) = seed.parse::<u64>() else {
+                        continue;
+                    };
+                    let run = RunInfo {
+                        env_name: env_name.clone(),
+                        task_name: task_name.clone(),
+                        algo_name: algo_name.clone(),
+                        seed,
+                    };
+                    let (evals, absolute) = parse_marl_eval_steps(&steps);
+                    out.push(MarlEvalRun {
+                        run,
+                        evals,
+                        absolute,
+                    });
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn parse_eval_entry(s: &Value, step: u64) -> EvalRecord {
+    let returns: Vec<f64> = s
+        .get("return")
+        .and_then(|x| x.as_array())
+        .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+        .unwrap_or_default();
+    // Only the rate is stored; rebuild per-episode wins with the same rate over the returns' count.
+    let rate = s
+        .get("win_rate")
+        .and_then(|x| x.as_array())
+        .and_then(|a| a.first())
+        .and_then(|x| x.as_f64())
+        .unwrap_or(0.0);
+    let n = returns.len().max(1);
+    let won = (rate * n as f64).round() as usize;
+    EvalRecord {
+        step,
+        returns,
+        wins: (0..n).map(|i| i < won).collect(),
+    }
+}
+
+fn parse_marl_eval_steps(steps: &Value) -> (Vec<EvalRecord>, Option<EvalRecord>) {
+    let Some(steps) = steps.as_object() else {
+        return (Vec::new(), None);
+    };
+    let mut evals = Vec::new();
+    let mut absolute = None;
+    for (k, s) in steps {
+        if k == "absolute_metrics" {
+            absolute = Some(parse_eval_entry(s, u64::MAX));
+        } else if k.starts_with("step_") {
+            let step = s.get("step_count").and_then(|x| x.as_u64()).unwrap_or(0);
+            evals.push(parse_eval_entry(s, step));
+        }
+    }
+    evals.sort_by_key(|e| e.step);
+    (evals, absolute)
 }
 
 /// Reads the evaluations of `run` back from a marl-eval file (none if the file is missing).
 pub fn read_marl_eval(path: &Path, run: &RunInfo) -> io::Result<Vec<EvalRecord>> {
-    let text = match std::fs::read_to_string(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(Vec::new()),
-        Err(e) => return Err(e),
-    };
-    let v: Value =
-        serde_json::from_str(&text).map_err(|e| io::Error::new(io::ErrorKind::InvalidData, e))?;
-    let Some(steps) = v
-        .get(&run.env_name)
-        .and_then(|x| x.get(&run.task_name))
-        .and_then(|x| x.get(&run.algo_name))
-        .and_then(|x| x.get(run.seed.to_string()))
-        .and_then(|x| x.as_object())
-    else {
-        return Ok(Vec::new());
-    };
-    let mut out = Vec::new();
-    for (k, s) in steps {
-        if !k.starts_with("step_") {
-            continue;
-        }
-        let step = s.get("step_count").and_then(|x| x.as_u64()).unwrap_or(0);
-        let returns: Vec<f64> = s
-            .get("return")
-            .and_then(|x| x.as_array())
-            .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
-            .unwrap_or_default();
-        // Only the rate is stored; rebuild per-episode wins with the same rate over the returns' count.
-        let rate = s
-            .get("win_rate")
-            .and_then(|x| x.as_array())
-            .and_then(|a| a.first())
-            .and_then(|x| x.as_f64())
-            .unwrap_or(0.0);
-        let n = returns.len().max(1);
-        let won = (rate * n as f64).round() as usize;
-        out.push(EvalRecord {
-            step,
-            returns,
-            wins: (0..n).map(|i| i < won).collect(),
-        });
+    match read_marl_eval_runs(path) {
+        Ok(runs) => Ok(runs
+            .into_iter()
+            .find(|r| &r.run == run)
+            .map(|r| r.evals)
+            .unwrap_or_default()),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(Vec::new()),
+        Err(e) => Err(e),
     }
-    out.sort_by_key(|e| e.step);
-    Ok(out)
 }
 
 /// Keeps the header and the rows with `step <= step` of a metrics CSV (and drops a line cut short by a crash);

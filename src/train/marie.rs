@@ -52,6 +52,8 @@ pub enum TrainError {
     Resume { dir: String, msg: String },
     #[error("config: {0}")]
     Unsupported(String),
+    #[error(transparent)]
+    Interrupted(#[from] crate::train::signals::Interrupted),
 }
 
 pub type Result<T> = std::result::Result<T, TrainError>;
@@ -1315,12 +1317,24 @@ impl Trainer {
                 self.log_mut()?.flush()?;
                 self.save_checkpoint()?;
             }
+            if let Some(signal) = crate::train::signals::stop_requested() {
+                self.log_mut()?.flush()?;
+                self.save_checkpoint()?;
+                return Err(crate::train::signals::Interrupted {
+                    signal,
+                    env_steps: step,
+                }
+                .into());
+            }
             if stop_after.is_some_and(|s| step >= s) {
                 self.log_mut()?.flush()?;
                 return Ok(times);
             }
         }
-        let rec = self.evaluate()?;
+        self.evaluate()?;
+        // marl-eval's absolute metrics: the final policy over 10x the episodes of an evaluation.
+        let episodes = self.cfg.budget.eval_episodes * crate::train::logger::ABSOLUTE_EVAL_FACTOR;
+        let rec = self.evaluate_episodes(episodes, self.cfg.budget.eval_greedy)?;
         self.log_mut()?.absolute_metrics(rec)?;
         self.log_mut()?.flush()?;
         // A final checkpoint, so `eval` and `render --checkpoint` can use a finished run.

@@ -7,6 +7,7 @@ pub mod logger;
 pub mod marie;
 pub mod plot;
 pub mod replay;
+pub mod signals;
 pub mod tensorboard;
 
 pub use config::TrainConfig;

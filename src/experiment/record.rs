@@ -1,0 +1,242 @@
+//! `run.json`: where a run came from (version, git commit, command line, host, adapter) and each attempt at it
+//! (a requeued or resumed run has several), plus the default run directory name.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::{fnv1a64, ExperimentError, Result};
+use crate::train::TrainConfig;
+
+pub const RECORD_NAME: &str = "run.json";
+
+/// A run's state as its record and checkpoint tell it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunStatus {
+    /// Not started (no record).
+    Pending,
+    /// An attempt is running, or died without saying (killed, crashed machine).
+    Running,
+    /// Stopped by a signal after writing its checkpoint.
+    Interrupted,
+    /// Ended with an error.
+    Failed,
+    /// Spent its budget and wrote its final evaluation.
+    Finished,
+}
+
+impl RunStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunStatus::Pending => "pending",
+            RunStatus::Running => "running",
+            RunStatus::Interrupted => "interrupted",
+            RunStatus::Failed => "failed",
+            RunStatus::Finished => "finished",
+        }
+    }
+}
+
+/// One process's go at a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Attempt {
+    pub command_line: Vec<String>,
+    pub host: String,
+    pub adapter: String,
+    pub started_unix: u64,
+    pub ended_unix: Option<u64>,
+    /// The checkpoint step it resumed from (None: started from scratch).
+    pub resumed_from_step: Option<u64>,
+    pub env_steps_at_end: Option<u64>,
+    pub status: RunStatus,
+    /// Slurm job and array task, when run by Slurm.
+    pub slurm_job: Option<String>,
+}
+
+/// The contents of `run.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunRecord {
+    pub version: String,
+    /// `git rev-parse HEAD` of the source tree this binary was built from, when it is still there.
+    pub git_commit: Option<String>,
+    pub git_dirty: Option<bool>,
+    pub config: String,
+    pub algo: String,
+    pub seed: u64,
+    pub env: String,
+    /// Hash of the resolved config (see [`config_hash`]).
+    pub config_hash: String,
+    pub status: RunStatus,
+    pub attempts: Vec<Attempt>,
+}
+
+/// Short hash of the resolved config (every key after overrides), so two runs differing in any value get
+/// different directories and the same config always gets the same one.
+pub fn config_hash(cfg: &TrainConfig) -> String {
+    format!("{:08x}", fnv1a64(cfg.to_toml().as_bytes()) >> 32)
+}
+
+/// The default run directory: `runs/<config>-<algo>-s<seed>-<hash>`.
+pub fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
+    PathBuf::from("runs").join(run_dir_name(cfg))
+}
+
+/// `<config>-<algo>-s<seed>-<hash>` with `/` in the config name as `_`.
+pub fn run_dir_name(cfg: &TrainConfig) -> String {
+    format!(
+        "{}-{}-s{}-{}",
+        cfg.name.replace('/', "_"),
+        cfg.algo,
+        cfg.env.seed,
+        config_hash(cfg)
+    )
+}
+
+pub fn unix_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+}
+
+/// The host name (`/proc/sys/kernel/hostname`, else `$HOSTNAME`, else `unknown`).
+pub fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// HEAD of the source tree the binary was built from and whether it had uncommitted changes; None when that
+/// tree or `git` is gone (an installed binary).
+pub fn git_commit() -> (Option<String>, Option<bool>) {
+    let dir = env!("CARGO_MANIFEST_DIR");
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .arg("-C")
+            .arg(dir)
+            .args(args)
+            .stderr(std::process::Stdio::null())
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    let commit = git(&["rev-parse", "HEAD"]).filter(|c| !c.is_empty());
+    let dirty = commit
+        .as_ref()
+        .and_then(|_| git(&["status", "--porcelain", "--untracked-files=no"]))
+        .map(|s| !s.is_empty());
+    (commit, dirty)
+}
+
+/// The Slurm job of this process (`JOBID_TASK` for an array task).
+pub fn slurm_job() -> Option<String> {
+    let var = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
+    match (var("SLURM_ARRAY_JOB_ID"), var("SLURM_ARRAY_TASK_ID")) {
+        (Some(j), Some(t)) => Some(format!("{j}_{t}")),
+        _ => var("SLURM_JOB_ID"),
+    }
+}
+
+impl RunRecord {
+    pub fn read(dir: &Path) -> Result<Option<RunRecord>> {
+        let path = dir.join(RECORD_NAME);
+        match std::fs::read_to_string(&path) {
+            Ok(t) => serde_json::from_str(&t).map(Some).map_err(|e| {
+                ExperimentError::invalid(
+                    path.display().to_string(),
+                    format!("not a run record ({e}); delete it to start the record afresh"),
+                )
+            }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(ExperimentError::io(&path, e)),
+        }
+    }
+
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        let path = dir.join(RECORD_NAME);
+        let text = serde_json::to_string_pretty(self).expect("records serialize");
+        crate::graph::checkpoint::write_atomic(&path, text.as_bytes())
+            .map_err(|e| ExperimentError::io(&path, std::io::Error::other(e.to_string())))
+    }
+
+    /// Opens a new attempt in `dir`'s record (a fresh record for a fresh run) and writes it.
+    pub fn begin_attempt(
+        dir: &Path,
+        cfg: &TrainConfig,
+        adapter: &str,
+        resumed_from_step: Option<u64>,
+    ) -> Result<RunRecord> {
+        let existing = if resumed_from_step.is_some() {
+            RunRecord::read(dir)?
+        } else {
+            None
+        };
+        let (git_commit, git_dirty) = git_commit();
+        let mut rec = existing.unwrap_or_else(|| RunRecord {
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            git_commit: git_commit.clone(),
+            git_dirty,
+            config: cfg.name.clone(),
+            algo: cfg.algo.clone(),
+            seed: cfg.env.seed,
+            env: cfg.env.name.clone(),
+            config_hash: config_hash(cfg),
+            status: RunStatus::Running,
+            attempts: Vec::new(),
+        });
+        // A resumed run keeps its first build's provenance; a different build resuming it is worth seeing.
+        if rec.git_commit != git_commit {
+            eprintln!(
+                "note: {} was started by commit {:?}, resumed by {:?}",
+                dir.display(),
+                rec.git_commit,
+                git_commit
+            );
+        }
+        rec.status = RunStatus::Running;
+        rec.attempts.push(Attempt {
+            command_line: std::env::args().collect(),
+            host: host_name(),
+            adapter: adapter.to_string(),
+            started_unix: unix_now(),
+            ended_unix: None,
+            resumed_from_step,
+            env_steps_at_end: None,
+            status: RunStatus::Running,
+            slurm_job: slurm_job(),
+        });
+        std::fs::create_dir_all(dir).map_err(|e| ExperimentError::io(dir, e))?;
+        rec.write(dir)?;
+        Ok(rec)
+    }
+
+    /// Closes the last attempt with `status` and writes the record.
+    pub fn end_attempt(&mut self, dir: &Path, status: RunStatus, env_steps: u64) -> Result<()> {
+        self.status = status;
+        if let Some(a) = self.attempts.last_mut() {
+            a.status = status;
+            a.ended_unix = Some(unix_now());
+            a.env_steps_at_end = Some(env_steps);
+        }
+        self.write(dir)
+    }
+}
+
+/// A run directory's status: its record's, `pending` without one.
+pub fn run_status(dir: &Path) -> Result<RunStatus> {
+    Ok(RunRecord::read(dir)?
+        .map(|r| r.status)
+        .unwrap_or(RunStatus::Pending))
+}
+
+/// The env step of a run directory's last complete checkpoint, if it has one.
+pub fn checkpoint_step(dir: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(dir.join("checkpoint/state.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v.get("counters")?.get("env_steps")?.as_u64()
+}

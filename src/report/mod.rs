@@ -1,0 +1,414 @@
+//! `marie-gpu report`: results of finished runs in the paper's form and rliable's aggregates.
+//!
+//! A run's score is its win rate at the budget: `absolute_metrics` of its `marl_eval.json` (the final policy over
+//! 10x the evaluation episodes), else its last evaluation. Runs are grouped by task (map) and algorithm from
+//! the labels in `marl_eval.json`, seeds within a group. See `docs/experiments.md` for the protocol assumed.
+
+pub mod render;
+pub mod stats;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use crate::experiment::record::RunRecord;
+use crate::experiment::sweep::Manifest;
+use crate::train::logger::{read_marl_eval_runs, MARL_EVAL_NAME};
+use stats::{Aggregate, Bootstrap, Estimate};
+
+/// A report input that is neither a run nor a sweep, or unreadable.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("{path}: {reason}")]
+    Input { path: String, reason: String },
+    #[error(transparent)]
+    Experiment(#[from] crate::experiment::ExperimentError),
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+fn input_error(path: &Path, reason: impl Into<String>) -> ReportError {
+    ReportError::Input {
+        path: path.display().to_string(),
+        reason: reason.into(),
+    }
+}
+
+/// One evaluation point of a run.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalPoint {
+    pub step: u64,
+    pub win_rate: f64,
+    pub mean_return: f64,
+}
+
+/// One run's results.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RunResult {
+    pub dir: PathBuf,
+    pub task: String,
+    pub algo: String,
+    pub seed: u64,
+    pub evals: Vec<EvalPoint>,
+    /// Win rate at the budget (see the module docs).
+    pub score: f64,
+    /// Episodes behind `score`.
+    pub score_episodes: usize,
+    pub final_step: u64,
+    /// Processes that ran it (more than one: resumed or requeued), and the checkpoint steps they resumed from.
+    pub attempts: usize,
+    pub resumed_from: Vec<u64>,
+}
+
+/// Reads one run directory.
+pub fn load_run(dir: &Path) -> Result<RunResult, ReportError> {
+    let path = dir.join(MARL_EVAL_NAME);
+    let runs = read_marl_eval_runs(&path).map_err(|e| input_error(&path, e.to_string()))?;
+    let [run] = runs.as_slice() else {
+        return Err(input_error(
+            &path,
+            format!(
+                "holds {} runs; a run directory's file holds one",
+                runs.len()
+            ),
+        ));
+    };
+    let last = run
+        .evals
+        .last()
+        .ok_or_else(|| input_error(&path, "has no evaluation yet; is the run started?"))?;
+    let (score, score_episodes) = match &run.absolute {
+        Some(a) => (a.win_rate(), a.returns.len()),
+        None => (last.win_rate(), last.returns.len()),
+    };
+    let record = RunRecord::read(dir)?;
+    Ok(RunResult {
+        dir: dir.to_path_buf(),
+        task: run.run.task_name.clone(),
+        algo: run.run.algo_name.clone(),
+        seed: run.run.seed,
+        evals: run
+            .evals
+            .iter()
+            .map(|e| EvalPoint {
+                step: e.step,
+                win_rate: e.win_rate(),
+                mean_return: e.mean_return(),
+            })
+            .collect(),
+        score,
+        score_episodes,
+        final_step: last.step,
+        attempts: record.as_ref().map_or(1, |r| r.attempts.len()),
+        resumed_from: record
+            .map(|r| {
+                r.attempts
+                    .iter()
+                    .filter_map(|a| a.resumed_from_step)
+                    .collect()
+            })
+            .unwrap_or_default(),
+    })
+}
+
+/// Runs of every input: a sweep directory (its manifest's runs; unfinished ones are listed in the second
+/// value) or a run directory.
+pub fn load_inputs(paths: &[PathBuf]) -> Result<(Vec<RunResult>, Vec<String>), ReportError> {
+    let (mut runs, mut missing) = (Vec::new(), Vec::new());
+    for p in paths {
+        if let Some(m) = Manifest::read(p)? {
+            for r in &m.runs {
+                let dir = p.join(&r.dir);
+                match load_run(&dir) {
+                    Ok(run)
+                        if crate::experiment::record::run_status(&dir)?
+                            == crate::experiment::record::RunStatus::Finished =>
+                    {
+                        runs.push(run)
+                    }
+                    _ => missing.push(dir.display().to_string()),
+                }
+            }
+        } else if p.join(MARL_EVAL_NAME).exists() {
+            runs.push(load_run(p)?);
+        } else {
+            return Err(input_error(
+                p,
+                format!("neither a sweep (sweep.json) nor a run ({MARL_EVAL_NAME})"),
+            ));
+        }
+    }
+    if runs.is_empty() {
+        return Err(ReportError::Input {
+            path: paths
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(" "),
+            reason: "no finished runs to report".into(),
+        });
+    }
+    Ok((runs, missing))
+}
+
+/// One (task, algorithm) cell of the final-score table.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Cell {
+    pub task: String,
+    pub algo: String,
+    pub seeds: usize,
+    pub mean: f64,
+    pub std: f64,
+    pub budget: u64,
+    /// First step at which each seed's evaluation reached the threshold; None for seeds that never did.
+    pub first_reach: Vec<Option<u64>>,
+}
+
+impl Cell {
+    /// Mean first-reach step over the seeds that reached it, with how many did.
+    pub fn reach_summary(&self) -> (Option<f64>, usize) {
+        let hit: Vec<f64> = self
+            .first_reach
+            .iter()
+            .flatten()
+            .map(|s| *s as f64)
+            .collect();
+        ((!hit.is_empty()).then(|| stats::mean(&hit)), hit.len())
+    }
+}
+
+/// A band over env steps.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Curve {
+    pub algo: String,
+    pub steps: Vec<u64>,
+    pub iqm: Vec<Estimate>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct AggregateRow {
+    pub algo: String,
+    pub tasks: usize,
+    pub metrics: Vec<(Aggregate, Estimate)>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Improvement {
+    pub x: String,
+    pub y: String,
+    /// Tasks both ran.
+    pub tasks: Vec<String>,
+    pub probability: Estimate,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Profile {
+    pub algo: String,
+    pub taus: Vec<f64>,
+    pub fraction: Vec<Estimate>,
+}
+
+/// Everything a report shows.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Report {
+    pub threshold: f64,
+    pub bootstrap: Bootstrap,
+    pub tasks: Vec<String>,
+    pub algos: Vec<String>,
+    pub cells: Vec<Cell>,
+    pub aggregates: Vec<AggregateRow>,
+    pub improvements: Vec<Improvement>,
+    pub curves: Vec<Curve>,
+    pub profiles: Vec<Profile>,
+    pub runs: Vec<RunResult>,
+    /// Runs of the inputs' sweeps that are not finished (left out).
+    pub unfinished: Vec<String>,
+}
+
+/// `scores[task][run]` of one algorithm over `tasks` (tasks it lacks are skipped).
+fn score_matrix(runs: &[RunResult], algo: &str, tasks: &[String]) -> Vec<Vec<f64>> {
+    tasks
+        .iter()
+        .map(|t| {
+            runs.iter()
+                .filter(|r| r.algo == algo && &r.task == t)
+                .map(|r| r.score)
+                .collect::<Vec<f64>>()
+        })
+        .filter(|v| !v.is_empty())
+        .collect()
+}
+
+/// A run's win rate at `step`: its latest evaluation at or before it.
+fn value_at(run: &RunResult, step: u64) -> Option<f64> {
+    run.evals
+        .iter()
+        .take_while(|e| e.step <= step)
+        .last()
+        .map(|e| e.win_rate)
+}
+
+/// Builds the report. `threshold` is the win rate for the first-reach column.
+pub fn build(
+    runs: Vec<RunResult>,
+    unfinished: Vec<String>,
+    threshold: f64,
+    boot: Bootstrap,
+) -> Report {
+    let tasks: Vec<String> = runs
+        .iter()
+        .map(|r| r.task.clone())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    let algos: Vec<String> = runs
+        .iter()
+        .map(|r| r.algo.clone())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    let mut cells = Vec::new();
+    for t in &tasks {
+        for a in &algos {
+            let group: Vec<&RunResult> = runs
+                .iter()
+                .filter(|r| &r.task == t && &r.algo == a)
+                .collect();
+            if group.is_empty() {
+                continue;
+            }
+            let scores: Vec<f64> = group.iter().map(|r| r.score).collect();
+            cells.push(Cell {
+                task: t.clone(),
+                algo: a.clone(),
+                seeds: group.len(),
+                mean: stats::mean(&scores),
+                std: stats::std_dev(&scores),
+                budget: group.iter().map(|r| r.final_step).max().unwrap_or(0),
+                first_reach: group
+                    .iter()
+                    .map(|r| {
+                        r.evals
+                            .iter()
+                            .find(|e| e.win_rate >= threshold)
+                            .map(|e| e.step)
+                    })
+                    .collect(),
+            });
+        }
+    }
+    let aggregates = algos
+        .iter()
+        .map(|a| {
+            let m = score_matrix(&runs, a, &tasks);
+            AggregateRow {
+                algo: a.clone(),
+                tasks: m.len(),
+                metrics: Aggregate::ALL
+                    .iter()
+                    .map(|g| (*g, stats::bootstrap_ci(&m, |s| g.of(s), boot)))
+                    .collect(),
+            }
+        })
+        .collect();
+    let mut improvements = Vec::new();
+    for x in &algos {
+        for y in &algos {
+            if x == y {
+                continue;
+            }
+            let both: Vec<String> = tasks
+                .iter()
+                .filter(|t| {
+                    runs.iter().any(|r| &r.task == *t && &r.algo == x)
+                        && runs.iter().any(|r| &r.task == *t && &r.algo == y)
+                })
+                .cloned()
+                .collect();
+            if both.is_empty() {
+                continue;
+            }
+            let (mx, my) = (score_matrix(&runs, x, &both), score_matrix(&runs, y, &both));
+            improvements.push(Improvement {
+                x: x.clone(),
+                y: y.clone(),
+                tasks: both,
+                probability: stats::bootstrap_ci_pair(
+                    &mx,
+                    &my,
+                    stats::probability_of_improvement,
+                    boot,
+                ),
+            });
+        }
+    }
+    let curves = algos
+        .iter()
+        .map(|a| {
+            let mine: Vec<&RunResult> = runs.iter().filter(|r| &r.algo == a).collect();
+            let steps: Vec<u64> = mine
+                .iter()
+                .flat_map(|r| r.evals.iter().map(|e| e.step))
+                .collect::<BTreeSet<_>>()
+                .into_iter()
+                .collect();
+            let iqm = steps
+                .iter()
+                .map(|&s| {
+                    // Runs that got this far, grouped by task for the stratified band.
+                    let by_task: BTreeMap<&str, Vec<f64>> = mine
+                        .iter()
+                        .filter(|r| r.final_step >= s)
+                        .fold(BTreeMap::new(), |mut m, r| {
+                            if let Some(v) = value_at(r, s) {
+                                m.entry(r.task.as_str()).or_insert_with(Vec::new).push(v);
+                            }
+                            m
+                        });
+                    let m: Vec<Vec<f64>> = by_task.into_values().collect();
+                    stats::bootstrap_ci(&m, |x| Aggregate::Iqm.of(x), boot)
+                })
+                .collect();
+            Curve {
+                algo: a.clone(),
+                steps,
+                iqm,
+            }
+        })
+        .collect();
+    let taus: Vec<f64> = (0..=20).map(|i| i as f64 / 20.0).collect();
+    let profiles = algos
+        .iter()
+        .map(|a| {
+            let m = score_matrix(&runs, a, &tasks);
+            Profile {
+                algo: a.clone(),
+                taus: taus.clone(),
+                fraction: taus
+                    .iter()
+                    .map(|t| {
+                        stats::bootstrap_ci(&m, |s| stats::performance_profile(s, &[*t])[0], boot)
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
+    Report {
+        threshold,
+        bootstrap: boot,
+        tasks,
+        algos,
+        cells,
+        aggregates,
+        improvements,
+        curves,
+        profiles,
+        runs,
+        unfinished,
+    }
+}

@@ -1,0 +1,500 @@
+//! Experiment tooling: marl-eval output, run directory names, sweep grids, the Slurm script, and the report's
+//! statistics checked against values worked by hand or computed independently here.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use marie::experiment::record::{config_hash, run_dir_name};
+use marie::experiment::slurm::{array_spec, render, SlurmOptions, DEFAULT_TEMPLATE};
+use marie::experiment::sweep::{parse_seeds, split_alternatives, Grid};
+use marie::report::stats::{self, Aggregate, Bootstrap};
+use marie::rng::Rng;
+use marie::train::logger::{EvalRecord, Logger, RunInfo, MARL_EVAL_NAME};
+use marie::train::TrainConfig;
+
+mod common;
+
+fn tmpdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("marie-exp-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn record(step: u64, wins: &[bool], rng: &mut Rng) -> EvalRecord {
+    EvalRecord {
+        step,
+        returns: wins.iter().map(|_| rng.uniform_range(0.0, 20.0)).collect(),
+        wins: wins.to_vec(),
+    }
+}
+
+// ---------------------------------------------------------------- marl-eval
+
+#[test]
+fn marl_eval_steps_are_in_insertion_order_in_the_raw_file() {
+    let dir = tmpdir("order");
+    let mut rng = Rng::new(common::seed("order"));
+    let run = RunInfo {
+        env_name: "smac".into(),
+        task_name: "3m".into(),
+        algo_name: "marie".into(),
+        seed: 4,
+    };
+    let mut l = Logger::create(&dir, run, false).unwrap();
+    for k in 0..12u64 {
+        l.eval(record(500 * k, &[k % 2 == 0, true, false], &mut rng))
+            .unwrap();
+    }
+    l.absolute_metrics(record(5500, &[true; 30], &mut rng))
+        .unwrap();
+    let text = std::fs::read_to_string(dir.join(MARL_EVAL_NAME)).unwrap();
+    let pos = |k: &str| {
+        text.find(&format!("\"{k}\""))
+            .unwrap_or_else(|| panic!("{k} missing"))
+    };
+    for k in 0..11 {
+        assert!(
+            pos(&format!("step_{k}")) < pos(&format!("step_{}", k + 1)),
+            "step_{k} is not before step_{} in the file",
+            k + 1
+        );
+    }
+    assert!(pos("step_2") < pos("step_10"));
+    assert!(pos("step_11") < pos("absolute_metrics"));
+}
+
+#[test]
+fn marl_eval_labels_come_from_the_env_trained() {
+    let cfg = TrainConfig::load("small/3m", &["env.name=\"smac:8m\"".into()]).unwrap();
+    let run = RunInfo::from_config(&cfg);
+    assert_eq!(
+        (run.env_name.as_str(), run.task_name.as_str()),
+        ("smac", "8m")
+    );
+    let cfg = TrainConfig::load("small/tiny", &[]).unwrap();
+    assert_eq!(RunInfo::from_config(&cfg).task_name, "3m");
+    assert_eq!(
+        marie::train::logger::env_labels("python:mamujoco:HalfCheetah-2x3"),
+        Some(("mamujoco".into(), "HalfCheetah-2x3".into()))
+    );
+    assert_eq!(marie::train::logger::env_labels("nocolon"), None);
+}
+
+fn fake_run(dir: &Path, task: &str, algo: &str, seed: u64, curve: &[f64], final_rate: f64) {
+    let run = RunInfo {
+        env_name: "smac".into(),
+        task_name: task.into(),
+        algo_name: algo.into(),
+        seed,
+    };
+    let mut l = Logger::create(dir, run, false).unwrap();
+    let mut rng = Rng::new(seed);
+    for (k, &rate) in curve.iter().enumerate() {
+        let wins: Vec<bool> = (0..10).map(|i| (i as f64) < rate * 10.0).collect();
+        l.eval(record(500 * k as u64, &wins, &mut rng)).unwrap();
+    }
+    let wins: Vec<bool> = (0..100).map(|i| (i as f64) < final_rate * 100.0).collect();
+    l.absolute_metrics(record(500 * (curve.len() as u64 - 1), &wins, &mut rng))
+        .unwrap();
+    // A finished run's record, as `train` leaves it.
+    std::fs::write(
+        dir.join("run.json"),
+        format!(
+            r#"{{"version":"0","git_commit":null,"git_dirty":null,"config":"c","algo":"{algo}","seed":{seed},
+            "env":"smac:{task}","config_hash":"0","status":"finished","attempts":[]}}"#
+        ),
+    )
+    .unwrap();
+}
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_marie-gpu"))
+}
+
+#[test]
+fn export_marl_eval_merges_runs_and_refuses_duplicates() {
+    let root = tmpdir("export");
+    fake_run(&root.join("a"), "3m", "marie", 0, &[0.0, 0.3, 0.6], 0.62);
+    fake_run(&root.join("b"), "3m", "mappo", 0, &[0.0, 0.1, 0.2], 0.18);
+    fake_run(&root.join("c"), "8m", "marie", 1, &[0.0, 0.2, 0.5], 0.47);
+    let out = root.join("all.json");
+    let st = bin()
+        .args(["export-marl-eval"])
+        .args([root.join("a"), root.join("b"), root.join("c")])
+        .arg("--out")
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let runs = marie::train::logger::read_marl_eval_runs(&out).unwrap();
+    assert_eq!(runs.len(), 3);
+    let a = runs.iter().find(|r| r.run.algo_name == "mappo").unwrap();
+    assert_eq!(a.evals.len(), 3);
+    assert!((a.absolute.as_ref().unwrap().win_rate() - 0.18).abs() < 1e-12);
+    // one file marl-eval reads: its steps in order in the merged text too
+    let text = std::fs::read_to_string(&out).unwrap();
+    assert!(text.contains("\"8m\"") && text.find("\"step_1\"") < text.find("\"step_2\""));
+    // the same (task, algo, seed) twice is refused, naming both directories
+    fake_run(&root.join("d"), "3m", "marie", 0, &[0.0, 0.1], 0.1);
+    let o = bin()
+        .args(["export-marl-eval"])
+        .args([root.join("a"), root.join("d")])
+        .arg("--out")
+        .arg(root.join("dup.json"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("seed 0") && err.contains("/d"), "{err}");
+}
+
+#[test]
+fn marl_eval_package_loads_our_file() {
+    let py = std::env::var("MARIE_MARL_EVAL_PYTHON").unwrap_or_else(|_| "python3".into());
+    let probe = Command::new(&py).args(["-c", "import marl_eval"]).output();
+    if !probe.is_ok_and(|o| o.status.success()) {
+        eprintln!(
+            "SKIPPED marl_eval_package_loads_our_file: `{py} -c 'import marl_eval'` fails (set \
+             MARIE_MARL_EVAL_PYTHON to a python with the marl-eval package)"
+        );
+        return;
+    }
+    let root = tmpdir("marl-eval-py");
+    // 12 evaluations, rising: marl-eval reads steps in file order, so step_10 after step_2 keeps them rising.
+    let rising: Vec<f64> = (0..12).map(|k| k as f64 / 12.0).collect();
+    let flat: Vec<f64> = (0..12).map(|k| (k % 2) as f64 / 10.0).collect();
+    fake_run(&root.join("a"), "3m", "marie", 0, &rising, 0.62);
+    fake_run(&root.join("b"), "3m", "marie", 1, &rising, 0.71);
+    fake_run(&root.join("c"), "3m", "mappo", 0, &flat, 0.18);
+    fake_run(&root.join("d"), "3m", "mappo", 1, &flat, 0.28);
+    let out = root.join("all.json");
+    assert!(bin()
+        .arg("export-marl-eval")
+        .args(["a", "b", "c", "d"].map(|d| root.join(d)))
+        .arg("--out")
+        .arg(&out)
+        .status()
+        .unwrap()
+        .success());
+    let script = format!(
+        r#"
+import json
+import numpy as np
+from marl_eval.utils.data_processing_utils import data_process_pipeline, create_matrices_for_rliable
+raw = json.load(open({path:?}))
+processed = data_process_pipeline(raw_data=raw, metrics_to_normalize=[])
+final, curves = create_matrices_for_rliable(data_dictionary=processed, environment_name="smac", metrics_to_normalize=[])[:2]
+wr = final["mean_win_rate"]
+print("ALGOS", sorted(wr.keys()))
+print("MARIE", sorted(round(float(x), 4) for x in wr["marie"].flatten()))
+curve = np.asarray(curves["mean_win_rate"]["marie"]).reshape(-1, 12)
+print("RISING", bool(np.all(np.diff(curve, axis=-1) >= 0) and np.all(curve[:, -1] > curve[:, 0] + 0.5)))
+"#,
+        path = out.display().to_string()
+    );
+    let o = Command::new(&py).args(["-c", &script]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "marl-eval failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(stdout.contains("ALGOS ['mappo', 'marie']"), "{stdout}");
+    // absolute metrics: 0.62 and 0.71
+    assert!(stdout.contains("MARIE [0.62, 0.71]"), "{stdout}");
+    assert!(
+        stdout.contains("RISING True"),
+        "marl-eval read the steps out of order: {stdout}"
+    );
+}
+
+// ---------------------------------------------------------------- run directories, grids, Slurm
+
+#[test]
+fn run_directories_differ_by_every_override_and_repeat_for_the_same_config() {
+    let a = TrainConfig::load("small/tiny", &["ppo.lr=3e-4".into()]).unwrap();
+    let b = TrainConfig::load("small/tiny", &["ppo.lr=1e-4".into()]).unwrap();
+    let a2 = TrainConfig::load("small/tiny", &["ppo.lr=3e-4".into()]).unwrap();
+    assert_ne!(run_dir_name(&a), run_dir_name(&b));
+    assert_eq!(run_dir_name(&a), run_dir_name(&a2));
+    assert_eq!(config_hash(&a).len(), 8);
+    assert!(
+        run_dir_name(&a).starts_with("small_tiny-marie-s0-"),
+        "{}",
+        run_dir_name(&a)
+    );
+}
+
+#[test]
+fn seeds_and_alternatives_parse() {
+    assert_eq!(parse_seeds("0-4").unwrap(), vec![0, 1, 2, 3, 4]);
+    assert_eq!(parse_seeds("0-2,9").unwrap(), vec![0, 1, 2, 9]);
+    assert_eq!(parse_seeds("7").unwrap(), vec![7]);
+    for bad in ["4-0", "x", "", "1,1"] {
+        let e = parse_seeds(bad).unwrap_err().to_string();
+        assert!(e.contains("--seeds"), "{e}");
+    }
+    assert_eq!(split_alternatives("3e-4,1e-4"), vec!["3e-4", "1e-4"]);
+    assert_eq!(split_alternatives("[16,16],[32]"), vec!["[16,16]", "[32]"]);
+    assert_eq!(split_alternatives("\"a,b\",c"), vec!["\"a,b\"", "c"]);
+}
+
+#[test]
+fn a_grid_is_the_product_of_its_axes_with_distinct_directories() {
+    let g = Grid {
+        configs: vec!["small/tiny".into(), "small/3m".into()],
+        algos: vec!["marie".into(), "mappo".into()],
+        seeds: vec![0, 1, 2],
+        sets: vec!["ppo.lr=3e-4,1e-4".into(), "ppo.epochs=2,3,4".into()],
+    };
+    let runs = g.expand().unwrap();
+    assert_eq!(runs.len(), 2 * 2 * 3 * 2 * 3);
+    let dirs: std::collections::BTreeSet<_> = runs.iter().map(|r| r.dir.clone()).collect();
+    assert_eq!(dirs.len(), runs.len());
+    assert!(runs.iter().enumerate().all(|(i, r)| r.id == i));
+    assert_eq!(runs[0].sets, vec!["ppo.lr=3e-4", "ppo.epochs=2"]);
+    let bad = Grid {
+        sets: vec!["ppo.lr=3e-4,3e-4".into()],
+        ..g.clone()
+    };
+    assert!(bad
+        .expand()
+        .unwrap_err()
+        .to_string()
+        .contains("same config"));
+    let bad = Grid {
+        sets: vec!["nope.key=1".into()],
+        ..g
+    };
+    assert!(bad.expand().is_err());
+}
+
+#[test]
+fn slurm_script_names_the_array_and_the_options() {
+    assert_eq!(array_spec(&[0, 1, 2, 5, 7, 8], 0), "0-2,5,7-8");
+    assert_eq!(array_spec(&[3], 2), "3%2");
+    let opts = SlurmOptions {
+        partition: Some("gpu".into()),
+        time: "1:00:00".into(),
+        cpus_per_task: 8,
+        gpus_per_task: 1,
+        warn_seconds: 120,
+        max_parallel: 0,
+        adapter: "cpu".into(),
+    };
+    let s = render(
+        DEFAULT_TEMPLATE,
+        Path::new("/sw"),
+        Path::new("/bin/mg"),
+        &[0, 1, 3],
+        &opts,
+    )
+    .unwrap();
+    for want in [
+        "#SBATCH --array=0-1,3",
+        "#SBATCH --partition=gpu",
+        "#SBATCH --gpus-per-task=1",
+        "#SBATCH --cpus-per-task=8",
+        "#SBATCH --time=1:00:00",
+        "#SBATCH --signal=USR1@120",
+        "\"/bin/mg\" --adapter cpu --threads 8 sweep-task \"/sw\"",
+    ] {
+        assert!(s.contains(want), "missing {want}:\n{s}");
+    }
+    assert!(!s.contains("{{"));
+    let e = render("x {{NOPE}}", Path::new("/sw"), Path::new("/b"), &[0], &opts).unwrap_err();
+    assert!(e.to_string().contains("{{NOPE}}"), "{e}");
+}
+
+// ---------------------------------------------------------------- statistics
+
+#[test]
+fn aggregates_match_values_worked_by_hand() {
+    // IQM of 8 values: floor(8/4) = 2 cut from each end, mean of 3, 4, 5, 6.
+    assert_eq!(stats::iqm(&[8.0, 1.0, 7.0, 2.0, 6.0, 3.0, 5.0, 4.0]), 4.5);
+    // 5 values: 1 cut from each end.
+    assert!((stats::iqm(&[0.1, 0.9, 0.5, 0.3, 0.7]) - 0.5).abs() < 1e-12);
+    assert_eq!(stats::median(&[3.0, 1.0, 2.0]), 2.0);
+    assert_eq!(stats::median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+    assert!((stats::std_dev(&[1.0, 2.0, 3.0, 4.0]) - (5.0f64 / 3.0).sqrt()).abs() < 1e-12);
+    // two tasks, unequal runs: task means 0.5 and 0.2
+    let scores = vec![vec![0.2, 0.8, 0.5], vec![0.1, 0.3]];
+    assert!((Aggregate::Mean.of(&scores) - 0.35).abs() < 1e-12);
+    assert!((Aggregate::Median.of(&scores) - 0.35).abs() < 1e-12);
+    // pooled sorted 0.1 0.2 0.3 0.5 0.8: IQM cuts one each end -> mean(0.2, 0.3, 0.5)
+    assert!((Aggregate::Iqm.of(&scores) - 1.0 / 3.0).abs() < 1e-12);
+    // optimality gap: 1 - mean(min(x, 1)) over every score = 1 - 1.9/5
+    assert!((Aggregate::OptimalityGap.of(&scores) - (1.0 - 1.9 / 5.0)).abs() < 1e-12);
+    assert!((Aggregate::OptimalityGap.of(&[vec![1.0, 1.0]])).abs() < 1e-12);
+    // P(X > Y): task 1 pairs (1>0, 1<2, 2>0, 2=2) = 2.5/4, task 2 (0.5 > 0.25) = 1 -> mean 0.8125
+    let x = vec![vec![1.0, 2.0], vec![0.5]];
+    let y = vec![vec![0.0, 2.0], vec![0.25]];
+    assert!((stats::probability_of_improvement(&x, &y) - 0.8125).abs() < 1e-12);
+    assert!((stats::probability_of_improvement(&y, &x) - 0.1875).abs() < 1e-12);
+    // profile: fraction strictly above tau over the 5 pooled scores
+    assert_eq!(
+        stats::performance_profile(&scores, &[0.0, 0.25, 0.5, 0.9]),
+        vec![1.0, 0.6, 0.2, 0.0]
+    );
+    // numpy-style linear quantiles of 1..=5
+    let s = [1.0, 2.0, 3.0, 4.0, 5.0];
+    assert_eq!(stats::quantile_sorted(&s, 0.5), 3.0);
+    assert!((stats::quantile_sorted(&s, 0.025) - 1.1).abs() < 1e-12);
+}
+
+#[test]
+fn stratified_bootstrap_resamples_within_tasks() {
+    // Task 0 is all 0s, task 1 all 1s: any within-task resample keeps the mean of task means at 0.5, so the
+    // interval is a point; an unstratified bootstrap would mix the tasks and spread it.
+    let scores = vec![vec![0.0; 5], vec![1.0; 3]];
+    let e = stats::bootstrap_ci(&scores, |s| Aggregate::Mean.of(s), Bootstrap::default());
+    assert_eq!((e.value, e.lo, e.hi), (0.5, 0.5, 0.5));
+    // same seed, same interval
+    let data = vec![vec![0.1, 0.4, 0.9, 0.3], vec![0.5, 0.7]];
+    let b = Bootstrap {
+        resamples: 500,
+        seed: 3,
+    };
+    assert_eq!(
+        stats::bootstrap_ci(&data, |s| Aggregate::Iqm.of(s), b),
+        stats::bootstrap_ci(&data, |s| Aggregate::Iqm.of(s), b)
+    );
+}
+
+#[test]
+fn bootstrap_intervals_cover_a_known_mean_about_95_percent_of_the_time() {
+    // 4 tasks x 12 runs of N(0.5 + task offset, 0.1); the mean of task means is known exactly.
+    let mut rng = Rng::new(common::seed("coverage"));
+    let offsets = [-0.1, 0.0, 0.05, 0.2];
+    let truth = 0.5 + offsets.iter().sum::<f64>() / 4.0;
+    let trials = 300;
+    let mut covered = 0;
+    for t in 0..trials {
+        let scores: Vec<Vec<f64>> = offsets
+            .iter()
+            .map(|o| (0..12).map(|_| 0.5 + o + 0.1 * rng.normal()).collect())
+            .collect();
+        let e = stats::bootstrap_ci(
+            &scores,
+            |s| Aggregate::Mean.of(s),
+            Bootstrap {
+                resamples: 400,
+                seed: t,
+            },
+        );
+        assert!(e.lo <= e.value && e.value <= e.hi);
+        covered += (e.lo <= truth && truth <= e.hi) as usize;
+    }
+    let rate = covered as f64 / trials as f64;
+    // Binomial sd at 0.95 over 300 trials is 0.0126; percentile intervals at n = 12 per task run a little
+    // narrow (about 0.93), so accept 0.88..0.99.
+    assert!((0.88..=0.99).contains(&rate), "coverage {rate}");
+}
+
+// ---------------------------------------------------------------- report
+
+#[test]
+fn report_tables_match_the_runs() {
+    let root = tmpdir("report");
+    let mut dirs = Vec::new();
+    // 3m: marie seeds reach 0.5 at steps 1000, 1500 and never; mappo never.
+    let curves: [(&str, &str, u64, [f64; 4], f64); 6] = [
+        ("3m", "marie", 0, [0.0, 0.2, 0.5, 0.6], 0.61),
+        ("3m", "marie", 1, [0.0, 0.1, 0.3, 0.8], 0.79),
+        ("3m", "marie", 2, [0.0, 0.1, 0.2, 0.4], 0.37),
+        ("3m", "mappo", 0, [0.0, 0.0, 0.1, 0.2], 0.21),
+        ("3m", "mappo", 1, [0.0, 0.1, 0.1, 0.1], 0.12),
+        ("8m", "marie", 0, [0.0, 0.6, 0.7, 0.9], 0.88),
+    ];
+    for (i, (task, algo, seed, curve, fin)) in curves.iter().enumerate() {
+        let d = root.join(format!("r{i}"));
+        fake_run(&d, task, algo, *seed, curve, *fin);
+        dirs.push(d);
+    }
+    let (runs, missing) = marie::report::load_inputs(&dirs).unwrap();
+    assert!(missing.is_empty());
+    let r = marie::report::build(
+        runs,
+        vec![],
+        0.5,
+        Bootstrap {
+            resamples: 300,
+            seed: 1,
+        },
+    );
+    let cell = r
+        .cells
+        .iter()
+        .find(|c| c.task == "3m" && c.algo == "marie")
+        .unwrap();
+    let fin = [0.61, 0.79, 0.37];
+    let m = fin.iter().sum::<f64>() / 3.0;
+    let sd = (fin.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / 2.0).sqrt();
+    assert!((cell.mean - m).abs() < 1e-9 && (cell.std - sd).abs() < 1e-9);
+    assert_eq!(cell.first_reach, vec![Some(1000), Some(1500), None]);
+    assert_eq!(cell.reach_summary(), (Some(1250.0), 2));
+    assert_eq!(cell.budget, 1500);
+    let mappo = r.aggregates.iter().find(|a| a.algo == "mappo").unwrap();
+    assert_eq!(mappo.tasks, 1);
+    let (_, mean) = mappo
+        .metrics
+        .iter()
+        .find(|(g, _)| *g == Aggregate::Mean)
+        .unwrap();
+    assert!((mean.value - 0.165).abs() < 1e-9);
+    // P(marie > mappo) on 3m: every marie final beats every mappo final
+    let pi = r
+        .improvements
+        .iter()
+        .find(|i| i.x == "marie" && i.y == "mappo")
+        .unwrap();
+    assert_eq!(pi.tasks, vec!["3m".to_string()]);
+    assert_eq!(pi.probability.value, 1.0);
+    // curve at step 500: marie over 3m (0.2, 0.1, 0.1) and 8m (0.6): IQM of 4 pooled cuts one each end
+    let c = r.curves.iter().find(|c| c.algo == "marie").unwrap();
+    assert_eq!(c.steps, vec![0, 500, 1000, 1500]);
+    assert!((c.iqm[1].value - 0.15).abs() < 1e-9, "{:?}", c.iqm[1]);
+    let out = root.join("out");
+    let written = marie::report::render::write_all(&r, &out).unwrap();
+    assert_eq!(written.len(), 8);
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    // columns in name order (mappo, marie); mappo on 3m: finals 0.21 and 0.12, sample std 0.0636
+    assert!(
+        md.contains("| 3m | 0.165 ± 0.064 (n=2, 1500 steps) | "),
+        "{md}"
+    );
+    assert!(md.contains("1250 (2/3)"), "{md}");
+    assert!(md.contains("300 resamples, seed 1"), "{md}");
+    let tex = std::fs::read_to_string(out.join("report.tex")).unwrap();
+    assert!(tex.contains(&format!("${m:.2} \\pm {sd:.2}$")), "{tex}");
+    let csv = std::fs::read_to_string(out.join("report.csv")).unwrap();
+    assert!(
+        csv.lines().any(|l| l.starts_with("final,3m,marie,seeds,3")),
+        "{csv}"
+    );
+    let svg = std::fs::read_to_string(out.join("curves.svg")).unwrap();
+    assert!(svg.contains("<svg") && svg.contains("marie") && svg.contains("mappo"));
+    assert!(std::fs::read(out.join("profiles.png"))
+        .unwrap()
+        .starts_with(b"\x89PNG"));
+    // the CLI reports the same directories, and refuses a directory that is neither run nor sweep
+    let o = bin()
+        .arg("report")
+        .args(&dirs)
+        .arg("--out")
+        .arg(root.join("cli"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("1250 (2/3)"));
+    let o = bin()
+        .arg("report")
+        .arg(&root)
+        .arg("--out")
+        .arg(root.join("x"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("neither a sweep"));
+}

@@ -1,0 +1,136 @@
+//! SIGTERM to a real `marie-gpu train` child: it writes a checkpoint at its next safe point and exits 75; then
+//! `train --resume-or-start` continues it, and the finished run's metrics equal an uninterrupted run's (CPU
+//! backend, same seed; wall-clock metrics left out). A finished run is not run again.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use marie::train::signals::INTERRUPTED_EXIT_CODE;
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_marie-gpu"));
+    c.args(["--adapter", "cpu", "--threads", "1"]);
+    c
+}
+
+fn train_args(dir: &Path) -> Vec<String> {
+    [
+        "train",
+        "--resume-or-start",
+        &dir.display().to_string(),
+        "--config",
+        "small/tiny",
+        "--set",
+        "budget.total_env_steps=900",
+        "--set",
+        "budget.checkpoint_every=0",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+/// (step, name, value) rows of metrics.csv without wall-clock ones, sorted.
+fn metrics(dir: &Path) -> Vec<(u64, String, String)> {
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let mut rows: Vec<_> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f.len() >= 3 && !f[1].contains("SPS"))
+                .then(|| Some((f[0].parse().ok()?, f[1].to_string(), f[2].to_string())))?
+        })
+        .collect();
+    rows.sort();
+    rows
+}
+
+fn episodes_logged(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("metrics.csv"))
+        .map(|t| t.lines().filter(|l| l.contains("episodic_return")).count())
+        .unwrap_or(0)
+}
+
+#[test]
+fn sigterm_checkpoints_exits_75_and_the_resumed_run_matches_an_uninterrupted_one() {
+    let root = std::env::temp_dir().join(format!("marie-signals-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let (a, b) = (root.join("a"), root.join("b"));
+    assert!(bin()
+        .args(train_args(&a))
+        .stderr(Stdio::null())
+        .status()
+        .unwrap()
+        .success());
+
+    // No periodic checkpoints: the only one is the signal's.
+    let mut child = bin()
+        .args(train_args(&b))
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while episodes_logged(&b) < 8 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(300),
+            "the run logged no episodes"
+        );
+        if let Some(s) = child.try_wait().unwrap() {
+            panic!("run ended ({s}) before it could be signalled");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let kill = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let st = child.wait().unwrap();
+    assert_eq!(st.code(), Some(INTERRUPTED_EXIT_CODE as i32), "{st}");
+    let at = marie::experiment::record::checkpoint_step(&b).expect("no checkpoint after SIGTERM");
+    assert!(at > 0 && at < 900, "checkpoint at {at}");
+    let rec = marie::experiment::record::RunRecord::read(&b)
+        .unwrap()
+        .unwrap();
+    assert_eq!(rec.status.as_str(), "interrupted");
+
+    let st = bin()
+        .args(train_args(&b))
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success(), "resumed run failed: {st}");
+    let rec = marie::experiment::record::RunRecord::read(&b)
+        .unwrap()
+        .unwrap();
+    assert_eq!(rec.status.as_str(), "finished");
+    assert_eq!(rec.attempts.len(), 2);
+    assert_eq!(rec.attempts[0].resumed_from_step, None);
+    assert_eq!(rec.attempts[1].resumed_from_step, Some(at));
+    assert!(rec
+        .attempts
+        .iter()
+        .all(|x| !x.host.is_empty() && !x.adapter.is_empty() && !x.command_line.is_empty()));
+
+    let (ma, mb) = (metrics(&a), metrics(&b));
+    assert!(ma.len() > 50, "too few metrics: {}", ma.len());
+    assert_eq!(ma, mb, "metrics differ after SIGTERM and resume");
+    let ea = std::fs::read_to_string(a.join("marl_eval.json")).unwrap();
+    let eb = std::fs::read_to_string(b.join("marl_eval.json")).unwrap();
+    assert_eq!(ea, eb, "marl_eval.json differs after SIGTERM and resume");
+
+    // A finished run is left alone.
+    let o = bin().args(train_args(&b)).output().unwrap();
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stdout).contains("finished"));
+    assert_eq!(
+        marie::experiment::record::RunRecord::read(&b)
+            .unwrap()
+            .unwrap()
+            .attempts
+            .len(),
+        2
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}
