@@ -97,16 +97,28 @@ fn a_slurm_array_sweep_survives_a_signalled_and_requeued_task() {
         std::thread::sleep(Duration::from_millis(20));
     }
     let task = format!("{job}_{}", victim.id);
-    let st = Command::new("scancel")
+    // scancel may report "Job can not be altered now" when the task ends (checkpoint, exit 75, requeue)
+    // before it answers; what counts is the run's record below.
+    let o = Command::new("scancel")
         .args(["--signal=TERM", &task])
-        .status()
+        .output()
         .unwrap();
-    assert!(st.success(), "scancel failed");
+    eprintln!(
+        "scancel: {:?} {}",
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr).trim()
+    );
     let t0 = Instant::now();
     loop {
         let q = squeue(&job);
         if q.trim().is_empty() {
             break;
+        }
+        // Slurm holds a requeued job back for a while (Reason=BeginTime); release it so the test does not wait.
+        if q.lines().any(|l| l.starts_with(&format!("{task} PENDING"))) {
+            let _ = Command::new("scontrol")
+                .args(["update", &format!("JobId={task}"), "StartTime=now"])
+                .output();
         }
         assert!(
             t0.elapsed() < Duration::from_secs(600),
