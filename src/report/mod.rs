@@ -116,8 +116,8 @@ pub fn load_run(dir: &Path) -> Result<RunResult, ReportError> {
     })
 }
 
-/// Runs of every input: a sweep directory (its manifest's runs; unfinished ones are listed in the second
-/// value) or a run directory.
+/// Runs of every input: a sweep directory (its manifest's runs, labelled `algo key=value ...` when the grid
+/// has override axes; unfinished ones are listed in the second value) or a run directory.
 pub fn load_inputs(paths: &[PathBuf]) -> Result<(Vec<RunResult>, Vec<String>), ReportError> {
     let (mut runs, mut missing) = (Vec::new(), Vec::new());
     for p in paths {
@@ -125,10 +125,14 @@ pub fn load_inputs(paths: &[PathBuf]) -> Result<(Vec<RunResult>, Vec<String>), R
             for r in &m.runs {
                 let dir = p.join(&r.dir);
                 match load_run(&dir) {
-                    Ok(run)
+                    Ok(mut run)
                         if crate::experiment::record::run_status(&dir)?
                             == crate::experiment::record::RunStatus::Finished =>
                     {
+                        // Points of an override axis are separate arms: `marie ppo.lr=1e-4`.
+                        if !r.sets.is_empty() {
+                            run.algo = format!("{} {}", run.algo, r.sets.join(" "));
+                        }
                         runs.push(run)
                     }
                     _ => missing.push(dir.display().to_string()),
