@@ -1,7 +1,8 @@
 //! marie-gpu: MARIE, a sample-efficient multi-agent world model, on wgpu compute shaders.
 //!
 //! Layers, lowest first: `gpu` (adapters, device, pipelines) and `cpu` (the native backend's pool and buffers), `graph` (ops, autodiff, executors),
-//! `nn`, `world_model`, `agent`, `imagination`, `env`, `train`. A lower layer never imports a higher one.
+//! `nn`, `world_model`, `agent`, `imagination`, `env`, `train`, then `experiment` (sweeps, run records) and
+//! `report` (statistics over runs). A lower layer never imports a higher one.
 //!
 //! `env` (and the host `rng`) build alone: without the default `trainer` feature the crate is just the
 //! simulators and the Python bridge, with no wgpu (the `marie-sim` Python package links this).
@@ -14,6 +15,8 @@ pub mod bench;
 pub mod cpu;
 pub mod env;
 #[cfg(feature = "trainer")]
+pub mod experiment;
+#[cfg(feature = "trainer")]
 pub mod gpu;
 #[cfg(feature = "trainer")]
 pub mod graph;
@@ -21,6 +24,8 @@ pub mod graph;
 pub mod imagination;
 #[cfg(feature = "trainer")]
 pub mod nn;
+#[cfg(feature = "trainer")]
+pub mod report;
 pub mod rng;
 #[cfg(feature = "trainer")]
 pub mod train;

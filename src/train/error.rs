@@ -21,6 +21,8 @@ pub enum TrainError {
     Resume { dir: String, msg: String },
     #[error("config: {0}")]
     Unsupported(String),
+    #[error(transparent)]
+    Interrupted(#[from] crate::train::signals::Interrupted),
 }
 
 pub type Result<T> = std::result::Result<T, TrainError>;

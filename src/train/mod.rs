@@ -13,6 +13,7 @@ pub mod mappo;
 pub mod marie;
 pub mod plot;
 pub mod replay;
+pub mod signals;
 pub mod tensorboard;
 pub mod trainer;
 

@@ -586,12 +586,24 @@ impl Trainer {
                 self.log_mut()?.flush()?;
                 self.save_checkpoint()?;
             }
+            if let Some(signal) = crate::train::signals::stop_requested() {
+                self.log_mut()?.flush()?;
+                self.save_checkpoint()?;
+                return Err(crate::train::signals::Interrupted {
+                    signal,
+                    env_steps: step,
+                }
+                .into());
+            }
             if stop_after.is_some_and(|s| step >= s) {
                 self.log_mut()?.flush()?;
                 return Ok(times);
             }
         }
-        let rec = self.evaluate()?;
+        self.evaluate()?;
+        // marl-eval's absolute metrics: the final policy over 10x the episodes of an evaluation.
+        let episodes = self.cfg.budget.eval_episodes * crate::train::logger::ABSOLUTE_EVAL_FACTOR;
+        let (rec, _) = self.evaluate_episodes(episodes, self.cfg.budget.eval_greedy)?;
         self.log_mut()?.absolute_metrics(rec)?;
         self.log_mut()?.flush()?;
         // A final checkpoint, so `eval` and `render --checkpoint` can use a finished run.
