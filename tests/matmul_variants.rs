@@ -240,6 +240,11 @@ fn software_texture_variants() {
 /// The 16-lane kernels need llvmpipe with 512-bit vectors, which Mesa sets up once per process from
 /// `LP_NATIVE_VECTOR_WIDTH`: on an 8-lane llvmpipe this test reruns itself in a child process with
 /// `LP_NATIVE_VECTOR_WIDTH=512` (LLVM splits the vectors where the CPU has no AVX-512: slower, same results).
+/// Compiling the unrolled kernels at 512 bits is slow (all six with every case: 1,224 s on a 2-core 2.0 GHz
+/// machine), so by default one representative runs: the 16-lane heuristic's kernel (texture operands,
+/// uniform-address C stores: the most 16-lane-specific code) on a ragged batched case and its epilogue.
+/// `MARIE_TEST_ALL_16_LANE=1` runs every 16-lane kernel on every case (opt-in; the 512-bit path is opt-in
+/// at run time too).
 #[test]
 fn software_16_lane_variants() {
     const CHILD: &str = "MARIE_TEST_16_LANE_CHILD";
@@ -267,6 +272,15 @@ fn software_16_lane_variants() {
             !text.contains("skipping"),
             "16-lane child skipped variants:\n{text}"
         );
+        return;
+    }
+    if std::env::var("MARIE_TEST_ALL_16_LANE").map_or(true, |v| v != "1") {
+        let v = MatmulVariant::Sw16SgTUs64x64;
+        if sw_available(v) {
+            // Clamped rows and columns of several tiles in each direction, batched, B^T (store addresses).
+            run_forced(v, &[c(&[3, 131, 12], &[3, 139, 12], false, true)]);
+            run_forced_linear(v, 67, 20, 132, Act::Relu);
+        }
         return;
     }
     for v in [

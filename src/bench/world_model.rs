@@ -1,6 +1,7 @@
 //! World-model benchmark: one training step (time, tokens per second, memory) and imagination
 //! (agent-steps per second, dispatches per generated token) at a config's sizes.
 
+use crate::graph::ops::decode::{decode_tune_key, record_decode_choice};
 use std::time::Instant;
 
 use crate::agent::{Actor, Critic};
@@ -283,6 +284,13 @@ pub fn run(
             }
         })
         .collect();
+    // The measured faster cached-decoding path at this shape, for training runs (`choose_fused_decode`).
+    let key = decode_tune_key(r, wmd.width, wmd.heads, wmd.layers, ic.horizon);
+    record_decode_choice(
+        device,
+        &key,
+        imagination[0].rollout_ms <= imagination[1].rollout_ms,
+    );
     let store_bytes: u64 = store.entries().iter().map(|e| e.meta.bytes()).sum();
     let default_path = imagination
         .iter()

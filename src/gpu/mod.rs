@@ -3,6 +3,7 @@
 //! Nothing here knows about graphs or MARIE; `graph::exec` builds on it.
 
 pub mod autotune;
+pub mod shadergen;
 mod shaders;
 pub mod timing;
 
@@ -40,6 +41,8 @@ pub enum GpuError {
     Readback(String),
     #[error("GPU device was lost or polling failed: {0}")]
     Poll(String),
+    #[error("MARIE_LIMITS='{0}' is not a limits mode: use `adapter` (the adapter's own limits, the default) or `webgpu` (wgpu::Limits::default(), what every WebGPU implementation offers)")]
+    BadLimits(String),
     #[error("tensor of {bytes} bytes exceeds this adapter's max storage binding of {max} bytes")]
     TooLarge { bytes: u64, max: u64 },
 }
@@ -119,6 +122,38 @@ pub fn describe(info: &wgpu::AdapterInfo) -> String {
     )
 }
 
+/// Which limits the device is opened with (`MARIE_LIMITS`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LimitsMode {
+    /// The adapter's own limits (compute wants the big ones).
+    Adapter,
+    /// `wgpu::Limits::default()`: the WebGPU defaults (8 storage buffers per stage, 128 MiB storage
+    /// bindings, 16 KiB workgroup memory, no immediates), so plans are checked to fit any WebGPU device.
+    WebGpu,
+}
+
+impl LimitsMode {
+    /// `MARIE_LIMITS` (`adapter` when unset).
+    pub fn from_env() -> Result<Self, GpuError> {
+        match std::env::var("MARIE_LIMITS") {
+            Err(_) => Ok(LimitsMode::Adapter),
+            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
+                "" | "adapter" => Ok(LimitsMode::Adapter),
+                "webgpu" => Ok(LimitsMode::WebGpu),
+                _ => Err(GpuError::BadLimits(v)),
+            },
+        }
+    }
+
+    /// The limits to request from `adapter`.
+    pub fn limits(self, adapter: &wgpu::Limits) -> wgpu::Limits {
+        match self {
+            LimitsMode::Adapter => adapter.clone(),
+            LimitsMode::WebGpu => wgpu::Limits::default(),
+        }
+    }
+}
+
 /// What kernels may assume about the adapter, used to pick kernel variants.
 #[derive(Clone, Debug)]
 pub struct AdapterProfile {
@@ -163,7 +198,7 @@ struct PipelineKey {
 }
 
 impl Gpu {
-    /// Picks an adapter and opens a device with the adapter's own limits (compute wants the big ones).
+    /// Picks an adapter and opens a device with the limits `MARIE_LIMITS` asks for (see `LimitsMode`).
     pub fn new(choice: &AdapterChoice) -> Result<Gpu, GpuError> {
         let adapters = enumerate_adapters();
         if adapters.is_empty() {
@@ -210,9 +245,10 @@ impl Gpu {
         Self::from_adapter(adapter)
     }
 
+    /// Opens the adapter with the limits `MARIE_LIMITS` asks for (its own by default).
     pub fn from_adapter(adapter: wgpu::Adapter) -> Result<Gpu, GpuError> {
         let info = adapter.get_info();
-        let limits = adapter.limits();
+        let limits = LimitsMode::from_env()?.limits(&adapter.limits());
         let wanted = wgpu::Features::SUBGROUP
             | wgpu::Features::IMMEDIATES
             | wgpu::Features::TIMESTAMP_QUERY

@@ -1,4 +1,8 @@
-//! WGSL sources, one file per kernel family, each with `shaders/common.wgsl` prepended.
+//! WGSL sources, one file (or generated text, `shadergen`) per kernel family, each with
+//! `shaders/common.wgsl` prepended.
+
+use super::shadergen;
+use std::sync::OnceLock;
 
 macro_rules! shader {
     ($file:literal) => {
@@ -16,9 +20,6 @@ pub fn shader_source(name: &str) -> Option<&'static str> {
         "elementwise" => shader!("elementwise.wgsl"),
         "reduce" => shader!("reduce.wgsl"),
         "matmul" => shader!("matmul.wgsl"),
-        "matmul_sw" => shader!("matmul_sw.wgsl"),
-        "matmul_sw_us" => shader!("matmul_sw_us.wgsl"),
-        "matmul_swu" => shader!("matmul_swu.wgsl"),
         "shape" => shader!("shape.wgsl"),
         "softmax" => shader!("softmax.wgsl"),
         "layernorm" => shader!("layernorm.wgsl"),
@@ -27,11 +28,21 @@ pub fn shader_source(name: &str) -> Option<&'static str> {
         "vq" => shader!("vq.wgsl"),
         "sample" => shader!("sample.wgsl"),
         "ppo" => shader!("ppo.wgsl"),
-        "attention" => shader!("attention.wgsl"),
-        "attention_sg" => shader!("attention_sg.wgsl"),
-        "decode" => shader!("decode.wgsl"),
-        _ => return None,
+        _ => return generated_source(name),
     })
+}
+
+/// A generated family's text with the prelude, made once per process.
+fn generated_source(name: &str) -> Option<&'static str> {
+    static TEXT: [OnceLock<String>; shadergen::GENERATED_SHADERS.len()] =
+        [const { OnceLock::new() }; shadergen::GENERATED_SHADERS.len()];
+    let i = shadergen::GENERATED_SHADERS
+        .iter()
+        .position(|s| *s == name)?;
+    Some(TEXT[i].get_or_init(|| {
+        let body = shadergen::generate(name).expect("every GENERATED_SHADERS entry generates");
+        format!("{}\n{body}", include_str!("../../shaders/common.wgsl"))
+    }))
 }
 
 /// Every shader family, for `marie-gpu info --shaders` and the shader validation test.

@@ -6,11 +6,13 @@ use std::sync::Arc;
 
 use super::graph::{Graph, Source, Tensor};
 use super::memory::{BufferPool, MemoryPlan};
-use super::op::{Bind, FlatTexture, PlanCtx, PlanStep, TEXTURE_ROW_TEXELS, WRITE_BINDING_BASE};
+use super::op::{
+    Bind, FlatTexture, Launch, PlanCtx, PlanStep, TEXTURE_ROW_TEXELS, WRITE_BINDING_BASE,
+};
 use super::params::ParamStore;
 use super::tensor::{DType, Meta};
 use super::{GraphError, Result};
-use crate::gpu::Gpu;
+use crate::gpu::{AdapterProfile, Gpu};
 
 enum Step {
     Dispatch {
@@ -30,6 +32,29 @@ enum Step {
 
 /// Records the copy of a buffer's first `texels` vec4s into a texture in the flat layout
 /// (`op::TEXTURE_ROW_TEXELS` per row): the whole rows in one copy, the last partial row in another.
+/// Every dispatch the graph's nodes plan on an adapter with this profile, in node order: what a compile
+/// there would run (all nodes, none pruned). Needs no device: the cross-backend shader test checks these
+/// launches against each target's compiler and limits.
+pub fn planned_launches(graph: &Graph, profile: &AdapterProfile) -> Result<Vec<Launch>> {
+    let cx = PlanCtx { profile };
+    let mut out = Vec::new();
+    for node in &graph.nodes {
+        let metas = |ts: &[Tensor]| {
+            ts.iter()
+                .map(|&t| graph.meta(t).clone())
+                .collect::<Vec<_>>()
+        };
+        let plan = node
+            .op
+            .plan(&cx, &metas(&node.inputs), &metas(&node.outputs))?;
+        out.extend(plan.steps.into_iter().filter_map(|s| match s {
+            PlanStep::Dispatch(l) => Some(l),
+            _ => None,
+        }));
+    }
+    Ok(out)
+}
+
 fn record_fill(
     enc: &mut wgpu::CommandEncoder,
     src: &wgpu::Buffer,

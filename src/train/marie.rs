@@ -6,6 +6,7 @@
 //! (after `wm_warmup_iters`), then imagination + PPO rounds (after `actor_warmup_iters`).
 //! Checkpoints are taken between episodes, so a resumed run replays exactly what the uninterrupted one does.
 
+use crate::graph::ops::decode::{choose_fused_decode, decode_tune_key};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -483,7 +484,20 @@ impl Trainer {
                 clamp_obs: clamp,
                 max_chunk_streams: 0,
             };
-            let im = Imagination::build(&device, &mut store, t, d, &actor, &critic, &ad, ishape)?;
+            // Fused or unfused cached decoding: the measured faster one at this shape (ops::decode).
+            let mut imag_dyn = d.clone();
+            let dims = &d.dims;
+            let key = decode_tune_key(
+                ic.n_rollouts * n,
+                dims.width,
+                dims.heads,
+                dims.layers,
+                ic.horizon,
+            );
+            imag_dyn.fused_decode &= choose_fused_decode(&device, &key, dims.width);
+            let im = Imagination::build(
+                &device, &mut store, t, &imag_dyn, &actor, &critic, &ad, ishape,
+            )?;
             if im.chunks > 1 {
                 eprintln!(
                     "imagination: {} rollouts in {} chunks (one chunk's KV cache must fit the adapter's {} MiB storage binding)",

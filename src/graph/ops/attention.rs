@@ -30,14 +30,15 @@ use super::elementwise::dropout_scale;
 use super::f;
 use crate::cpu::attention as cpu_attn;
 use crate::cpu::{f32s, f32s_mut, par_for, SharedMut};
+use crate::gpu::shadergen::{self, MAX_HEAD_DIM};
 use crate::gpu::AdapterProfile;
 use crate::graph::graph::{Graph, Tensor};
 use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
 
-/// Queries (or keys) per workgroup: one per invocation.
-const WG: usize = 8;
+/// Queries (or keys) per workgroup: one per invocation; with lane loads a workgroup is one key block.
+const WG: usize = shadergen::KEY_BLOCK;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Dims {
@@ -70,9 +71,9 @@ fn dims(op: &str, heads: usize, q: &Meta, k: &Meta, v: &Meta) -> Result<Dims> {
         return Err(bad(format!("width {c} is not a multiple of {heads} heads")));
     }
     let dh = c / heads;
-    if !dh.is_multiple_of(4) || dh > 64 || dh == 0 {
+    if !dh.is_multiple_of(4) || dh > MAX_HEAD_DIM || dh == 0 {
         return Err(bad(format!(
-            "head dim {dh} must be a multiple of 4 in 4..=64"
+            "head dim {dh} must be a multiple of 4 in 4..={MAX_HEAD_DIM}"
         )));
     }
     if tq == 0 || k.shape[1] == 0 || b == 0 {

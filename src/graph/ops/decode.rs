@@ -20,15 +20,18 @@ use super::matmul::{gemm_ref, Gemm};
 use crate::cpu::attention as cpu_attn;
 use crate::cpu::gemm::{sgemm, sgemm_rows, Activation, Epilogue, MatRef};
 use crate::cpu::{f32s, f32s_mut, par_rows};
+use crate::gpu::shadergen::{MAX_HEAD_DIM, ROW_TILE};
+use crate::gpu::{autotune, AdapterProfile};
 use crate::graph::graph::{Graph, Tensor};
 use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{DType, HostTensor, Meta};
+use crate::graph::Device;
 use crate::graph::{GraphError, Result};
 
 /// Invocations per workgroup (`WG` in decode.wgsl).
 const WG: usize = 64;
-/// Workgroup memory of the kernel: the MLP hidden chunk, RT (8) rows x WG vec4s.
-const WORKGROUP_BYTES: u32 = 8 * WG as u32 * 16;
+/// Workgroup memory of the kernel: the MLP hidden chunk, RT rows x WG vec4s.
+const WORKGROUP_BYTES: u32 = (ROW_TILE * WG * 16) as u32;
 /// Storage buffers the kernel binds (22 bindings besides the uniform).
 const STORAGE_BUFFERS: u32 = 22;
 
@@ -116,9 +119,9 @@ impl DecodeBlock {
             )));
         }
         let dh = c / self.heads;
-        if !c.is_multiple_of(4) || !dh.is_multiple_of(4) || dh > 64 {
+        if !c.is_multiple_of(4) || !dh.is_multiple_of(4) || dh > MAX_HEAD_DIM {
             return Err(bad(format!(
-                "width {c} and head dim {dh} must be multiples of 4, head dim at most 64"
+                "width {c} and head dim {dh} must be multiples of 4, head dim at most {MAX_HEAD_DIM}"
             )));
         }
         let f = i[FC1].shape.get(1).copied().unwrap_or(0);
@@ -292,9 +295,7 @@ impl Op for DecodeBlock {
         let refs: Vec<&Meta> = i.iter().collect();
         let d = self.check(&refs)?;
         let p = cx.profile;
-        if p.max_storage_buffers_per_stage < STORAGE_BUFFERS
-            || p.max_workgroup_storage < WORKGROUP_BYTES
-        {
+        if !fused_decode_fits(p) {
             return Err(GraphError::Op {
                 op: self.name(),
                 msg: format!(
@@ -555,6 +556,51 @@ pub struct DecodeBlockOutputs {
     pub y: Tensor,
     pub kcache: Tensor,
     pub vcache: Tensor,
+}
+
+/// Whether the fused block kernel fits this adapter's limits (22 storage buffers per stage, 8 KiB of
+/// workgroup memory): under WebGPU's defaults it does not, and cached decoding runs unfused.
+pub fn fused_decode_fits(p: &AdapterProfile) -> bool {
+    p.max_storage_buffers_per_stage >= STORAGE_BUFFERS && p.max_workgroup_storage >= WORKGROUP_BYTES
+}
+
+/// The autotune key of cached decoding at a run's shape (streams of all agents, model width, heads,
+/// layers, imagination horizon).
+pub fn decode_tune_key(
+    streams: usize,
+    width: usize,
+    heads: usize,
+    layers: usize,
+    horizon: usize,
+) -> String {
+    format!("decode r{streams} w{width} h{heads} l{layers} H{horizon}")
+}
+
+/// Whether cached decoding at this shape (`decode_tune_key`) runs the fused block kernel: never where it does
+/// not fit; else the faster path as `bench world-model` measured it on this adapter at this shape (the
+/// autotune cache), else the heuristic: fused, except on llvmpipe at widths >= 256, where the fused kernel
+/// measured 2x slower than the unfused graph ops (its per-row phases serialise on few lanes). The CPU
+/// backend always fuses (one GEMM per projection over every stream either way, fewer passes).
+pub fn choose_fused_decode(device: &Device, key: &str, width: usize) -> bool {
+    let Device::Gpu(gpu) = device else {
+        return true;
+    };
+    let p = &gpu.profile;
+    if !fused_decode_fits(p) {
+        return false;
+    }
+    match autotune::lookup(p, key).as_deref() {
+        Some("fused") => true,
+        Some("unfused") => false,
+        _ => !(p.is_llvmpipe() && width >= 256),
+    }
+}
+
+/// Records the measured faster cached-decoding path for `key` on this adapter (`bench world-model`).
+pub fn record_decode_choice(device: &Device, key: &str, fused: bool) {
+    if let (Device::Gpu(gpu), true) = (device, autotune::enabled()) {
+        let _ = autotune::record(&gpu.profile, key, if fused { "fused" } else { "unfused" });
+    }
 }
 
 impl Graph {

@@ -5,7 +5,7 @@
 //! - `portable`: 64x64 shared-memory tiles, 4x4 per invocation (the reference variant; any shape).
 //! - `regblock`: real GPUs; 128x128 shared-memory tiles, 8x8 per invocation, vec4 loads when aligned.
 //! - `sw_sg_*`: the software adapter (llvmpipe): one 8-lane subgroup per workgroup, vec4 loads, rows of A by
-//!   `subgroupBroadcast`, big register tiles (see shaders/matmul_sw_gen.py). Need N and K multiples of 4
+//!   `subgroupBroadcast`, big register tiles (see shaders/matmul_sw.wgsl.in and `gpu::shadergen`). Need N and K multiples of 4
 //!   (and M when A is transposed) and the SUBGROUP feature.
 //! - `sw_u_32x64`: the same without subgroups (A by uniform-address loads), for software adapters without them.
 //! - `sw_sgt_*`, `sw_ut_32x64`: texture twins of those: A and B copied into rgba32float textures in the same
@@ -28,6 +28,7 @@ use std::sync::Arc;
 use super::elementwise::{UnaryGrad, UnaryKind};
 use crate::cpu::gemm::{sgemm, Activation, Epilogue, MatRef};
 use crate::cpu::{f32s, f32s_mut};
+use crate::gpu::shadergen::{sw_matmul_kernel, CStore, Operands, SwMatmulKernel};
 use crate::gpu::{autotune, timing, AdapterProfile, Gpu};
 use crate::graph::exec::GpuExecutor;
 use crate::graph::graph::{Graph, Tensor};
@@ -210,83 +211,66 @@ impl MatmulVariant {
         Self::ALL.into_iter().find(|v| v.name() == s)
     }
 
+    /// The generated kernel of a software variant (its entry in `gpu::shadergen::SW_MATMUL_KERNELS`).
+    pub fn sw_kernel(self) -> Option<&'static SwMatmulKernel> {
+        let entry = match self {
+            MatmulVariant::Portable | MatmulVariant::RegBlock => return None,
+            MatmulVariant::SwSg64x64 => "mm_sg_64x64",
+            MatmulVariant::SwSg16x64 => "mm_sg_16x64",
+            MatmulVariant::SwSg32x128 => "mm_sg_32x128",
+            MatmulVariant::SwU32x64 => "mm_u_32x64",
+            MatmulVariant::SwSgT64x64 => "mm_sgt_64x64",
+            MatmulVariant::SwSgT32x128 => "mm_sgt_32x128",
+            MatmulVariant::SwSgT8x64x64 => "mm_sgt8_64x64",
+            MatmulVariant::SwUT32x64 => "mm_ut_32x64",
+            MatmulVariant::Sw16Sg64x64 => "mm_sg16_64x64",
+            MatmulVariant::Sw16Sg64x128 => "mm_sg16_64x128",
+            MatmulVariant::Sw16SgT64x64 => "mm_sgt16_64x64",
+            MatmulVariant::Sw16SgT64x128 => "mm_sgt16_64x128",
+            MatmulVariant::SwSgTUs64x64 => "mm_sgtus_64x64",
+            MatmulVariant::Sw16SgTUs64x64 => "mm_sgt16us_64x64",
+            MatmulVariant::Sw16SgTUs128x64 => "mm_sgt16us_128x64",
+        };
+        Some(sw_matmul_kernel(entry).expect("every software variant has a SW_MATMUL_KERNELS entry"))
+    }
+
     /// (shader, entry, tile rows, tile columns)
-    fn kernel(self) -> (&'static str, &'static str, usize, usize) {
-        match self {
-            MatmulVariant::Portable => ("matmul", "matmul_tiled", 64, 64),
-            MatmulVariant::RegBlock => ("matmul", "matmul_rb", 128, 128),
-            MatmulVariant::SwSg64x64 => ("matmul_sw", "mm_sg_64x64", 64, 64),
-            MatmulVariant::SwSg16x64 => ("matmul_sw", "mm_sg_16x64", 16, 64),
-            MatmulVariant::SwSg32x128 => ("matmul_sw", "mm_sg_32x128", 32, 128),
-            MatmulVariant::SwU32x64 => ("matmul_swu", "mm_u_32x64", 32, 64),
-            MatmulVariant::SwSgT64x64 => ("matmul_sw", "mm_sgt_64x64", 64, 64),
-            MatmulVariant::SwSgT32x128 => ("matmul_sw", "mm_sgt_32x128", 32, 128),
-            MatmulVariant::SwSgT8x64x64 => ("matmul_sw", "mm_sgt8_64x64", 64, 64),
-            MatmulVariant::SwUT32x64 => ("matmul_swu", "mm_ut_32x64", 32, 64),
-            MatmulVariant::Sw16Sg64x64 => ("matmul_sw", "mm_sg16_64x64", 64, 64),
-            MatmulVariant::Sw16Sg64x128 => ("matmul_sw", "mm_sg16_64x128", 64, 128),
-            MatmulVariant::Sw16SgT64x64 => ("matmul_sw", "mm_sgt16_64x64", 64, 64),
-            MatmulVariant::Sw16SgT64x128 => ("matmul_sw", "mm_sgt16_64x128", 64, 128),
-            MatmulVariant::SwSgTUs64x64 => ("matmul_sw_us", "mm_sgtus_64x64", 64, 64),
-            MatmulVariant::Sw16SgTUs64x64 => ("matmul_sw_us", "mm_sgt16us_64x64", 64, 64),
-            MatmulVariant::Sw16SgTUs128x64 => ("matmul_sw_us", "mm_sgt16us_128x64", 128, 64),
+    pub fn kernel(self) -> (&'static str, &'static str, usize, usize) {
+        match (self, self.sw_kernel()) {
+            (MatmulVariant::Portable, _) => ("matmul", "matmul_tiled", 64, 64),
+            (MatmulVariant::RegBlock, _) => ("matmul", "matmul_rb", 128, 128),
+            (_, Some(k)) => (k.shader, k.entry, k.rows, k.cols()),
+            (_, None) => unreachable!("software variants have kernels"),
         }
     }
 
     fn is_sw(self) -> bool {
-        !matches!(self, MatmulVariant::Portable | MatmulVariant::RegBlock)
+        self.sw_kernel().is_some()
     }
 
     pub fn uses_subgroups(self) -> bool {
-        self.is_sw() && !matches!(self, MatmulVariant::SwU32x64 | MatmulVariant::SwUT32x64)
+        self.sw_kernel().is_some_and(|k| k.uses_subgroups())
     }
 
     /// Reads A and B from texture copies (`PlanStep::FillTexture`) instead of storage buffers.
     pub fn uses_textures(self) -> bool {
-        matches!(
-            self,
-            MatmulVariant::SwSgT64x64
-                | MatmulVariant::SwSgT32x128
-                | MatmulVariant::SwSgT8x64x64
-                | MatmulVariant::SwUT32x64
-                | MatmulVariant::Sw16SgT64x64
-                | MatmulVariant::Sw16SgT64x128
-                | MatmulVariant::SwSgTUs64x64
-                | MatmulVariant::Sw16SgTUs64x64
-                | MatmulVariant::Sw16SgTUs128x64
-        )
+        self.sw_kernel()
+            .is_some_and(|k| k.operands == Operands::Textures)
     }
 
     /// Stores C from lane 0 at addresses llvmpipe sees as uniform (needs IMMEDIATES).
     pub fn stores_uniform(self) -> bool {
-        matches!(
-            self,
-            MatmulVariant::SwSgTUs64x64
-                | MatmulVariant::Sw16SgTUs64x64
-                | MatmulVariant::Sw16SgTUs128x64
-        )
+        self.sw_kernel().is_some_and(|k| k.store == CStore::Uniform)
     }
 
     /// The subgroup width the kernel is written for (its workgroup is one subgroup).
     pub fn lanes(self) -> u32 {
-        match self {
-            MatmulVariant::Sw16Sg64x64
-            | MatmulVariant::Sw16Sg64x128
-            | MatmulVariant::Sw16SgT64x64
-            | MatmulVariant::Sw16SgT64x128
-            | MatmulVariant::Sw16SgTUs64x64
-            | MatmulVariant::Sw16SgTUs128x64 => 16,
-            _ => 8,
-        }
+        self.sw_kernel().map_or(8, |k| k.lanes as u32)
     }
 
     /// k-steps per loop trip of the software kernels (K must be a multiple).
     fn k_step(self) -> usize {
-        if self == MatmulVariant::SwSgT8x64x64 {
-            8
-        } else {
-            4
-        }
+        self.sw_kernel().map_or(4, |k| k.k_step())
     }
 
     /// Whether this variant can run this GEMM on this adapter (features, alignment, grid limits).
@@ -580,7 +564,7 @@ pub fn variant_plan(
                 .at(4, Bind::Texture(0))
                 .at(5, Bind::Texture(1));
             if v.stores_uniform() {
-                // [M, N, batch, 0] and the identity table 0..15 (see shaders/matmul_sw_gen.py).
+                // [M, N, batch, 0] and the identity table 0..15 (see shaders/matmul_sw_uniform.wgsl.in).
                 let mut words = vec![g.m as u32, g.n as u32, g.batch as u32, 0];
                 words.extend(0..16u32);
                 l = l.immediates(words);
