@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use crate::agent::ppo::{PpoConfig, PpoSource, PpoStep, PPO_STATS};
 use crate::agent::{Actor, AgentDims, Critic};
+use crate::graph::ops::decode::{choose_fused_decode, decode_tune_key};
 use crate::graph::ops::optim::AdamWConfig;
 use crate::graph::params::ParamStore;
 use crate::graph::Device;
@@ -87,8 +88,13 @@ impl MarieAlgo {
             clamp_obs: cfg.tokenizer.clamp_recon,
             max_chunk_streams: 0,
         };
+        // Fused or unfused cached decoding: the measured faster one at this shape (ops::decode).
+        let mut imag_dyn = dynamics.clone();
+        let dd = &dynamics.dims;
+        let key = decode_tune_key(ic.n_rollouts * n, dd.width, dd.heads, dd.layers, ic.horizon);
+        imag_dyn.fused_decode &= choose_fused_decode(device, &key, dd.width);
         let imagination =
-            Imagination::build(device, store, tok, dynamics, actor, critic, ad, ishape)?;
+            Imagination::build(device, store, tok, &imag_dyn, actor, critic, ad, ishape)?;
         if imagination.chunks > 1 {
             eprintln!(
                 "imagination: {} rollouts in {} chunks (one chunk's KV cache must fit the adapter's {} MiB storage binding)",
