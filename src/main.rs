@@ -70,6 +70,21 @@ fn run(cli: &Cli) -> Result<()> {
     }
 }
 
+/// The error and its causes joined by ": ", leaving out a cause whose text the message before it already
+/// contains (an error that prints its source, e.g. `io error: {0}`, would otherwise repeat it).
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.is_empty() {
+            out = text;
+        } else if !out.ends_with(&text) {
+            out = format!("{out}: {text}");
+        }
+    }
+    out
+}
+
 fn main() -> std::process::ExitCode {
     // Mesa's device-select layer prints XDG_RUNTIME_DIR warnings on headless machines; it picks nothing for us.
     if std::env::var_os("NODEVICE_SELECT").is_none() {
@@ -79,7 +94,7 @@ fn main() -> std::process::ExitCode {
     match run(&cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             std::process::ExitCode::FAILURE
         }
     }

@@ -125,7 +125,9 @@ pub fn run_render(
 ) -> anyhow::Result<()> {
     let (mut actor, map) = match &args.checkpoint {
         Some(dir) => {
-            let t = marie::train::marie::Trainer::load(device()?, dir)?;
+            super::train::check_run_dir(dir)?;
+            let t = marie::train::marie::Trainer::load(device()?, dir)
+                .with_context(|| format!("loading the run in {}", dir.display()))?;
             let map = t.cfg.env.name.clone();
             let map = map.strip_prefix("smac:").unwrap_or(&map).to_string();
             (

@@ -32,9 +32,11 @@ pub struct PlotArgs {
 pub fn run(args: &PlotArgs) -> Result<()> {
     let runs = plot::load_runs(&args.dirs, &args.metric).context("reading run directories")?;
     if runs.is_empty() {
+        let dirs: Vec<String> = args.dirs.iter().map(|d| d.display().to_string()).collect();
         bail!(
-            "no run under {:?} logged '{}' (looked for metrics.csv)",
-            args.dirs,
+            "no run under {} logged '{}' (looked for metrics.csv up to 3 levels down): pass run \
+             directories written by `train --out`, or a --metric they log (see a metrics.csv's second column)",
+            dirs.join(", "),
             args.metric
         );
     }

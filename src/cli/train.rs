@@ -9,9 +9,9 @@ use marie::train::TrainConfig;
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
-    /// A config file, or an embedded preset name (small/3m, small/tiny, smac/3m, ...).
-    #[arg(long, default_value = "small/3m")]
-    pub config: String,
+    /// A config file, or an embedded preset name (small/3m, small/tiny, smac/3m, ...) [default: small/3m].
+    #[arg(long)]
+    pub config: Option<String>,
     /// Override a config value, e.g. --set ppo.lr=3e-4 (repeatable).
     #[arg(long = "set")]
     pub set: Vec<String>,
@@ -23,9 +23,13 @@ pub struct TrainArgs {
     /// Run directory (logs, config, checkpoints). Default: runs/<config>-<algo>-s<seed>.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Continue the run in this directory from its last checkpoint.
+    /// Continue the run in this directory from its last checkpoint, as configured in its config.toml.
     #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// With --resume: change a value of the resumed run, e.g. --resume-set budget.total_env_steps=2000
+    /// (repeatable; written to the run's config.toml and appended to its resume-overrides.txt).
+    #[arg(long = "resume-set", requires = "resume")]
+    pub resume_set: Vec<String>,
     /// Start over in an --out directory that already holds a run (its logs and checkpoints are deleted).
     #[arg(long, conflicts_with = "resume")]
     pub force: bool,
@@ -38,14 +42,19 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: &TrainArgs, device: &Device) -> Result<()> {
-    let (cfg, out, resume) = if let Some(dir) = &args.resume {
-        let text = std::fs::read_to_string(dir.join("config.toml"))
-            .with_context(|| format!("reading {}/config.toml", dir.display()))?;
-        (
-            TrainConfig::from_toml_str(&text, &args.set)?,
-            dir.clone(),
-            true,
-        )
+    let (cfg, out, resume, _lock) = if let Some(dir) = &args.resume {
+        refuse_flags_on_resume(args, dir)?;
+        let text = std::fs::read_to_string(dir.join("config.toml")).with_context(|| {
+            format!(
+                "reading {}/config.toml: is {} a run directory (made by `train --out`)?",
+                dir.display(),
+                dir.display()
+            )
+        })?;
+        let lock = RunLock::acquire(dir)?;
+        let cfg = TrainConfig::from_toml_str(&text, &args.resume_set)
+            .with_context(|| format!("{}/config.toml with --resume-set", dir.display()))?;
+        (cfg, dir.clone(), true, lock)
     } else {
         let mut sets = args.set.clone();
         if let Some(a) = &args.algo {
@@ -57,7 +66,7 @@ pub fn run(args: &TrainArgs, device: &Device) -> Result<()> {
         if let Some(c) = args.checkpoint_every {
             sets.push(format!("budget.checkpoint_every={c}"));
         }
-        let cfg = TrainConfig::load(&args.config, &sets)?;
+        let cfg = TrainConfig::load(args.config.as_deref().unwrap_or("small/3m"), &sets)?;
         let out = args.out.clone().unwrap_or_else(|| {
             PathBuf::from(format!(
                 "runs/{}-{}-s{}",
@@ -66,8 +75,9 @@ pub fn run(args: &TrainArgs, device: &Device) -> Result<()> {
                 cfg.env.seed
             ))
         });
+        let lock = RunLock::acquire(&out)?;
         refuse_to_overwrite(&out, args.force)?;
-        (cfg, out, false)
+        (cfg, out, false, lock)
     };
     eprintln!(
         "training {} ({}) on {} for {} env steps -> {}",
@@ -79,6 +89,9 @@ pub fn run(args: &TrainArgs, device: &Device) -> Result<()> {
     );
     let t0 = std::time::Instant::now();
     let mut trainer = Trainer::new(device.clone(), cfg, &out, resume)?;
+    if resume {
+        record_resume_overrides(&out, &args.resume_set)?;
+    }
     let times = trainer.run(args.stop_after)?;
     let c = &trainer.counters;
     println!(
@@ -95,6 +108,85 @@ pub fn run(args: &TrainArgs, device: &Device) -> Result<()> {
         out.display()
     );
     Ok(())
+}
+
+/// `--resume` continues a run as its config.toml says, so a flag that would configure it otherwise is an
+/// error naming the flag rather than ignored; `--resume-set` is the explicit way to change a value.
+fn refuse_flags_on_resume(args: &TrainArgs, dir: &std::path::Path) -> Result<()> {
+    let given: Vec<&str> = [
+        ("--config", args.config.is_some()),
+        ("--set", !args.set.is_empty()),
+        ("--algo", args.algo.is_some()),
+        ("--seed", args.seed.is_some()),
+        ("--out", args.out.is_some()),
+        ("--checkpoint-every", args.checkpoint_every.is_some()),
+    ]
+    .into_iter()
+    .filter_map(|(flag, set)| set.then_some(flag))
+    .collect();
+    if given.is_empty() {
+        return Ok(());
+    }
+    anyhow::bail!(
+        "--resume {} continues that run as configured in its config.toml, so {} would not apply: drop {}, \
+         or change a value of the resumed run explicitly with --resume-set KEY=VALUE (e.g. \
+         --resume-set budget.checkpoint_every=500; recorded in the run)",
+        dir.display(),
+        given.join(", "),
+        if given.len() == 1 { "it" } else { "them" }
+    )
+}
+
+/// Appends the `--resume-set` overrides to `DIR/resume-overrides.txt` with the checkpoint step they start
+/// from, so a run's history says which values changed when (config.toml holds the latest values).
+fn record_resume_overrides(dir: &std::path::Path, sets: &[String]) -> Result<()> {
+    if sets.is_empty() {
+        return Ok(());
+    }
+    let step = std::fs::read_to_string(dir.join("checkpoint/state.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["counters"]["env_steps"].as_u64())
+        .map_or("no checkpoint".to_string(), |s| format!("env step {s}"));
+    let path = dir.join("resume-overrides.txt");
+    let mut text = std::fs::read_to_string(&path).unwrap_or_default();
+    for s in sets {
+        text.push_str(&format!("resumed from {step}: {s}\n"));
+    }
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// An exclusive advisory lock on `DIR/.lock`, held while a run writes into DIR, so a second `train` on the same
+/// directory is refused instead of interleaving its logs and checkpoints with the first. The kernel drops the
+/// lock when the process dies (kill -9 included), so a killed run resumes without cleanup.
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
+impl RunLock {
+    pub fn acquire(dir: &std::path::Path) -> Result<RunLock> {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating the run directory {}", dir.display()))?;
+        let path = dir.join(".lock");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        match file.try_lock() {
+            Ok(()) => Ok(RunLock { _file: file }),
+            Err(std::fs::TryLockError::WouldBlock) => anyhow::bail!(
+                "another marie-gpu process is writing into {} (it holds {}): wait for it to finish, stop it, \
+                 or choose another --out",
+                dir.display(),
+                path.display()
+            ),
+            Err(std::fs::TryLockError::Error(e)) => {
+                Err(e).with_context(|| format!("locking {}", path.display()))
+            }
+        }
+    }
 }
 
 /// A fresh run replaces the logs in its directory, so one that already holds a run (metrics or a
@@ -160,8 +252,37 @@ fn summary(v: &[f32]) -> String {
     format!("mean {mean:.4}  sd {sd:.4}  min {mn:.4}  max {mx:.4}")
 }
 
+/// What a run directory must hold to be loaded (`eval`), checked first so that a wrong path is named with
+/// what to pass instead.
+pub fn check_run_dir(dir: &std::path::Path) -> Result<()> {
+    if !dir.is_dir() {
+        anyhow::bail!(
+            "{} is not a directory: pass the run directory a `train --out DIR` wrote (it holds config.toml \
+             and checkpoint/)",
+            dir.display()
+        );
+    }
+    for (file, what) in [
+        ("config.toml", "the run's config"),
+        (
+            "checkpoint/state.json",
+            "a checkpoint (train with --checkpoint-every N, or let the run finish)",
+        ),
+    ] {
+        if !dir.join(file).is_file() {
+            anyhow::bail!(
+                "{} has no {file}, so it holds no {what}: pass the run directory a `train --out DIR` wrote",
+                dir.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 pub fn run_eval(args: &EvalArgs, device: &Device) -> Result<()> {
-    let mut t = Trainer::load(device.clone(), &args.checkpoint)?;
+    check_run_dir(&args.checkpoint)?;
+    let mut t = Trainer::load(device.clone(), &args.checkpoint)
+        .with_context(|| format!("loading the run in {}", args.checkpoint.display()))?;
     if args.imagination {
         t.imagine_once(marie::train::Sampling::Uniform)?;
         for name in [

@@ -74,6 +74,15 @@ fn make_base_env(name: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgentEnv>
         reward_sparse: opts.reward_sparse,
         ..SmacConfig::default()
     };
+    let native_smac =
+        !name.starts_with("mpe:") && name != "simple_spread" && !name.starts_with("python:");
+    if opts.reward_sparse && !native_smac {
+        return Err(EnvError::BadArgument(format!(
+            "env.reward_sparse (+1 win / -1 loss) is the native SMAC simulator's reward; {name} has no \
+             wins or losses this build can reward sparsely: remove env.reward_sparse (a Python env's own \
+             reward options are adapter arguments, `marie-gpu env --env-arg key=value`)"
+        )));
+    }
     if let Some(rest) = name.strip_prefix("mpe:") {
         return match rest {
             "simple_spread" | "simple_spread_v3" => Ok(Box::new(SimpleSpread::new(3, 25))),

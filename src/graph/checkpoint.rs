@@ -19,27 +19,69 @@ fn err(path: &Path, msg: impl Into<String>) -> GraphError {
 }
 
 /// Writes `bytes` to `path` atomically: a sibling temporary file, fsync, rename, fsync of the directory.
+/// A failure (a full disk, a read-only directory) names the path, removes the temporary file and leaves
+/// whatever `path` held before untouched.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)?;
+    let failed = |what: &str, e: std::io::Error| {
+        err(
+            path,
+            format!("{what} failed: {e} (is the disk full or the directory read-only?)"),
+        )
+    };
+    std::fs::create_dir_all(dir).map_err(|e| failed("creating the directory", e))?;
     let tmp = dir.join(format!(
         ".{}.tmp-{}",
         path.file_name().and_then(|n| n.to_str()).unwrap_or("ckpt"),
         std::process::id()
     ));
-    {
+    let written = (|| {
         let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
+        let half = bytes.len() / 2;
+        f.write_all(&bytes[..half])?;
+        fault_point("write.partial", path);
+        f.write_all(&bytes[half..])?;
         f.sync_all()?;
+        fault_point("write.before_rename", path);
+        std::fs::rename(&tmp, path)
+    })();
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(failed("writing", e));
     }
-    std::fs::rename(&tmp, path)?;
+    fault_point("write.after_rename", path);
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }
     Ok(())
+}
+
+/// Test hook for crash tests: with `MARIE_FAULT_AT=<point>[@<name part>]:<n>` the process aborts (as kill -9
+/// would stop it, with no cleanup) the n-th time (from 1) it reaches `point` for a file whose name contains
+/// `<name part>`. Points: `write.partial` (half of a file's bytes written to its temporary file),
+/// `write.before_rename`, `write.after_rename` (in [`write_atomic`]), `checkpoint.before_state` (a
+/// checkpoint's data files written, `state.json` not yet) and `checkpoint.cleanup` (in the middle of
+/// deleting superseded files). Unset, it costs one env lookup.
+pub fn fault_point(point: &str, file: &Path) {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static HITS: AtomicU64 = AtomicU64::new(0);
+    let Ok(spec) = std::env::var("MARIE_FAULT_AT") else {
+        return;
+    };
+    let (at, nth) = spec.split_once(':').unwrap_or((spec.as_str(), "1"));
+    let (at, part) = at.split_once('@').unwrap_or((at, ""));
+    let name = file.file_name().and_then(|n| n.to_str()).unwrap_or("");
+    if at != point || !name.contains(part) {
+        return;
+    }
+    let nth: u64 = nth.parse().unwrap_or(1);
+    if HITS.fetch_add(1, Ordering::SeqCst) + 1 == nth {
+        eprintln!("MARIE_FAULT_AT: aborting at {point} (hit {nth})");
+        std::process::abort();
+    }
 }
 
 /// Serializes every persistent entry of the store (pulling from the GPU first; scratch is left out) plus

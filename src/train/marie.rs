@@ -645,6 +645,7 @@ impl Trainer {
             act_rng: self.act_rng.state(),
             adapter: self.device.describe(),
         };
+        checkpoint::fault_point("checkpoint.before_state", &dir.join("state.json"));
         checkpoint::write_atomic(
             &dir.join("state.json"),
             serde_json::to_string_pretty(&st).unwrap().as_bytes(),
@@ -657,6 +658,7 @@ impl Trainer {
                 || name.ends_with(&format!("-{step}.bin"));
             if !keep {
                 let _ = std::fs::remove_file(e.path());
+                checkpoint::fault_point("checkpoint.cleanup", &e.path());
             }
         }
         Ok(())
@@ -680,7 +682,8 @@ impl Trainer {
             &mut self.store,
             &dir.join(format!("model-{step}.safetensors")),
         )?;
-        let bytes = std::fs::read(dir.join(format!("replay-{step}.bin")))?;
+        let bytes = std::fs::read(dir.join(format!("replay-{step}.bin")))
+            .map_err(|e| err(format!("checkpoint/replay-{step}.bin: {e}")))?;
         self.replay =
             ReplayBuffer::from_bytes(&bytes).map_err(|e| err(format!("replay-{step}.bin: {e}")))?;
         self.restore_mappo_pending(&dir, step)?;
