@@ -17,6 +17,10 @@
 //! interleaved, best run counts), BRIDGE_BENCH_ENVS (envs per process to compare, default "1,8"),
 //! BRIDGE_BENCH_CASES (comma-separated `adapter:name`, default MPE simple_spread and the paper's three
 //! MaMuJoCo tasks).
+//!
+//! Under `cargo test --all-targets` (no `--bench` argument) it is a smoke test: 200 steps, one run, one MPE
+//! and one MaMuJoCo case and a counter env whose 7-step episodes end, so batched resets run; it asserts every
+//! figure finite and positive and every copy's episodes ended and reset. Full length only under `cargo bench`.
 
 use std::process::Command;
 use std::time::Instant;
@@ -100,7 +104,7 @@ fn through_bridge(
     envs: usize,
     steps: usize,
     global_state: bool,
-) -> (f64, f64) {
+) -> (f64, f64, u64) {
     let mut o = BridgeOptions::new(adapter, name)
         .python(py)
         .envs_per_process(envs)
@@ -159,22 +163,47 @@ fn through_bridge(
         rust / env_steps / 1e3,
         python / env_steps / 1e3
     );
-    (wall, (rust + python) / env_steps / 1e3)
+    let resets = episodes.iter().copied().min().unwrap_or(0);
+    (wall, (rust + python) / env_steps / 1e3, resets)
+}
+
+/// `cargo bench` passes `--bench`; `cargo test` runs the binary without it.
+fn smoke() -> bool {
+    !std::env::args().any(|a| a == "--bench")
+}
+
+fn sane(what: &str, v: f64) -> f64 {
+    assert!(
+        v.is_finite() && v > 0.0,
+        "{what}: {v} us/step is not a time"
+    );
+    v
 }
 
 fn main() {
+    let smoke = smoke();
+    let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
     let Some(py) = python() else {
+        assert!(
+            !ci,
+            "CI=true but no .venv-bridge: run `bash python/install.sh ci` first"
+        );
         eprintln!("bridge bench SKIPPED: no .venv-bridge; run `bash python/install.sh ci`");
         return;
     };
     let var = |k: &str, d: &str| std::env::var(k).unwrap_or_else(|_| d.to_string());
-    let steps: usize = var("BRIDGE_BENCH_STEPS", "5000")
+    let (default_steps, default_repeats, default_envs) = if smoke {
+        ("200", "1", "1,4")
+    } else {
+        ("5000", "3", "1,8")
+    };
+    let steps: usize = var("BRIDGE_BENCH_STEPS", default_steps)
         .parse()
         .expect("BRIDGE_BENCH_STEPS");
-    let repeats: usize = var("BRIDGE_BENCH_REPEATS", "3")
+    let repeats: usize = var("BRIDGE_BENCH_REPEATS", default_repeats)
         .parse()
         .expect("BRIDGE_BENCH_REPEATS");
-    let per_process: Vec<usize> = var("BRIDGE_BENCH_ENVS", "1,8")
+    let per_process: Vec<usize> = var("BRIDGE_BENCH_ENVS", default_envs)
         .split(',')
         .map(|m| {
             m.trim()
@@ -187,7 +216,11 @@ fn main() {
     );
     let cases = var(
         "BRIDGE_BENCH_CASES",
-        "pettingzoo:mpe2.simple_spread_v3,mamujoco:HalfCheetah-2x3,mamujoco:HalfCheetah-3x2,mamujoco:Walker2d-2x3",
+        if smoke {
+            "pettingzoo:mpe2.simple_spread_v3,mamujoco:HalfCheetah-2x3"
+        } else {
+            "pettingzoo:mpe2.simple_spread_v3,mamujoco:HalfCheetah-2x3,mamujoco:HalfCheetah-3x2,mamujoco:Walker2d-2x3"
+        },
     );
     let cases: Vec<(&str, &str)> = cases
         .split(',')
@@ -200,24 +233,25 @@ fn main() {
     println!("| env | envs per process | measure | python alone (us/step) | adapter, no IPC (us/step) | through bridge (us/step) | overhead vs python alone | transport (bridge vs adapter) | bridge with state (us/step) | overhead with state |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
     let min2 = |a: (f64, f64), b: (f64, f64)| (a.0.min(b.0), a.1.min(b.1));
+    let times = |r: (f64, f64, u64)| (r.0, r.1);
+    // Smoke runs end the counter env's episodes every 7 steps, so every copy resets several times.
+    let limit = if smoke { "limit=7" } else { "limit=1000000000" };
     let inf = (f64::INFINITY, f64::INFINITY);
     for &m in &per_process {
         let mut null = inf;
         for _ in 0..repeats {
-            null = min2(
-                null,
-                through_bridge(
-                    &py,
-                    "test",
-                    "counter",
-                    &["limit=1000000000"],
-                    m,
-                    steps,
-                    false,
-                ),
-            );
+            let r = through_bridge(&py, "test", "counter", &[limit], m, steps, false);
+            if smoke {
+                assert!(
+                    r.2 >= (steps / m / 7 / 2) as u64,
+                    "counter x{m}: a copy reset only {} times in {steps} steps",
+                    r.2
+                );
+            }
+            null = min2(null, times(r));
         }
         for (measure, v) in [("wall", null.0), ("cpu", null.1)] {
+            sane(&format!("counter x{m} {measure}"), v);
             println!("| python:test:counter (near-empty env: the round trip itself) | {m} | {measure} | - | - | {v:.1} | - | - | - | - |");
         }
     }
@@ -227,16 +261,27 @@ fn main() {
             for _ in 0..repeats {
                 raw = min2(raw, python_alone(&py, adapter, name, "raw", m, steps));
                 ad = min2(ad, python_alone(&py, adapter, name, "adapter", m, steps));
-                br = min2(br, through_bridge(&py, adapter, name, &[], m, steps, false));
+                br = min2(
+                    br,
+                    times(through_bridge(&py, adapter, name, &[], m, steps, false)),
+                );
                 br_state = min2(
                     br_state,
-                    through_bridge(&py, adapter, name, &[], m, steps, true),
+                    times(through_bridge(&py, adapter, name, &[], m, steps, true)),
                 );
             }
             for (measure, r, a, b, bs) in [
                 ("wall", raw.0, ad.0, br.0, br_state.0),
                 ("cpu", raw.1, ad.1, br.1, br_state.1),
             ] {
+                for (what, v) in [
+                    ("python alone", r),
+                    ("adapter", a),
+                    ("bridge", b),
+                    ("bridge with state", bs),
+                ] {
+                    sane(&format!("{adapter}:{name} x{m} {measure} {what}"), v);
+                }
                 println!(
                     "| python:{adapter}:{name} | {m} | {measure} | {r:.1} | {a:.1} | {b:.1} | {:+.1}% | {:+.1}% | {bs:.1} | {:+.1}% |",
                     (b - r) / r * 100.0,

@@ -25,8 +25,9 @@ struct Setup {
 const N: usize = 64;
 const IN: usize = 5;
 
-/// A 2-hidden-layer MLP regressing a fixed random teacher network's outputs.
-fn setup(seed: u64, clip: Option<f32>) -> Setup {
+/// A 2-hidden-layer MLP regressing a fixed random teacher network's outputs, trained by AdamW (lr 3e-3)
+/// with decoupled weight decay `weight_decay` on the weight matrices.
+fn setup(seed: u64, clip: Option<f32>, weight_decay: f32) -> Setup {
     let mut rng = Rng::new(seed);
     let mut teacher_store = ParamStore::new();
     let teacher = Mlp::new(
@@ -74,7 +75,7 @@ fn setup(seed: u64, clip: Option<f32>) -> Setup {
     let grads = g.backward(loss, &params).unwrap();
     let cfg = AdamWConfig {
         lr: 3e-3,
-        weight_decay: 1e-4,
+        weight_decay,
         max_grad_norm: clip,
         ..Default::default()
     };
@@ -90,7 +91,7 @@ fn setup(seed: u64, clip: Option<f32>) -> Setup {
 }
 
 fn train(seed: u64, steps: usize) -> (Vec<f32>, ParamStore) {
-    let mut s = setup(seed, Some(1.0));
+    let mut s = setup(seed, Some(1.0), 1e-4);
     s.store.attach(gpu()).unwrap();
     let exe = GpuExecutor::compile(&gpu(), &s.graph, &s.store, &[s.loss]).unwrap();
     exe.set_input_f32("x", &s.x).unwrap();
@@ -129,7 +130,10 @@ fn mlp_regression_cuts_loss_100x_and_is_bitwise_deterministic() {
 
 #[test]
 fn gpu_training_step_matches_reference_step() {
-    let mut s = setup(seed("step"), Some(0.5));
+    // Weight decay 0.5: each step shrinks every weight by lr * 0.5 = 0.15% of itself, 0.45% over the three
+    // steps, 4.5x the parameter tolerance below (and 2x its absolute part for |w| >= 0.1), so a GPU step
+    // that drops the decay fails; at the regression test's 1e-4 the decay was 1/3000 of the tolerance.
+    let mut s = setup(seed("step"), Some(0.5), 0.5);
     let mut state = RefState::from_store(&s.store);
     let mut inputs = std::collections::HashMap::new();
     inputs.insert("x".to_string(), HostTensor::from_f32(&[N, IN], &s.x));
@@ -184,7 +188,7 @@ fn gpu_training_step_matches_reference_step() {
 
 #[test]
 fn intermediate_buffers_are_reused() {
-    let s = setup(1, None);
+    let s = setup(1, None, 1e-4);
     let mut store = s.store;
     store.attach(gpu()).unwrap();
     let exe = GpuExecutor::compile(&gpu(), &s.graph, &store, &[s.loss]).unwrap();

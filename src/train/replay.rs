@@ -604,11 +604,12 @@ impl ReplayBuffer {
                 "capacity {capacity}, slots {slots}, len {len}, head {head}"
             )));
         }
-        let per_slot = spec
-            .obs_len()
-            .checked_mul(4)
-            .and_then(|x| x.checked_add(spec.avail_len()))
-            .and_then(|x| x.checked_add(spec.act_len().checked_mul(4)?))
+        // Header fields are untrusted: every product is checked (obs_len() and friends would overflow).
+        let per_agent = |d: usize| n_agents.checked_mul(d);
+        let per_slot = per_agent(obs_dim)
+            .and_then(|x| x.checked_mul(4))
+            .and_then(|x| x.checked_add(per_agent(n_actions)?))
+            .and_then(|x| x.checked_add(per_agent(action_dims)?.checked_mul(4)?))
             .and_then(|x| x.checked_add(state_dim.checked_mul(4)?))
             .and_then(|x| x.checked_add(17))
             .ok_or_else(|| ReplayError::Inconsistent("sizes overflow".into()))?;

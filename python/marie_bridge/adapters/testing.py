@@ -18,6 +18,10 @@ protocol and error paths. Modes:
   oversized      answers a step with a header announcing a 3 GiB frame
   wrong_size     answers a step with a STEP_RESULTS frame of the wrong length
   chatty         prints to stdout on every step (must not corrupt the protocol)
+  nan_reward     counter, but the reward of step ``at`` (default 3) is NaN
+  inf_obs        counter, but observation value [1, 2] of step ``at`` (default 3) is +inf
+  nan_reset      counter, but the reset observation holds a NaN
+  hang_on_init   sleeps forever in the constructor (start-up timeout)
 """
 
 import os
@@ -31,7 +35,7 @@ from marie_bridge.adapters.base import DEFAULT_BINS, Adapter, tokens_to_continuo
 
 MODES = ("counter", "box", "raise_on_init", "raise_on_step", "missing", "hang_on_step", "die_on_step",
          "garbage", "oversized", "wrong_size", "chatty", "wrong_envs", "wrong_state",
-         "wrong_avail", "wrong_avail_box")
+         "wrong_avail", "wrong_avail_box", "nan_reward", "inf_obs", "nan_reset", "hang_on_init")
 
 
 class TestEnv(Adapter):
@@ -46,6 +50,9 @@ class TestEnv(Adapter):
         self.limit = int(args.get("limit", 10))
         self.episode_limit = self.limit
         self.raw_out = None  # set by the server for the misbehaving modes
+        if mode == "hang_on_init":
+            while True:
+                time.sleep(3600)
         if mode == "wrong_envs":
             self.hello_override = {"n_envs": 99}
         if mode == "wrong_state":
@@ -92,6 +99,8 @@ class TestEnv(Adapter):
         obs = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
         if self.mode != "box":
             obs[:, 0] = self.seed % 1000
+        if self.mode == "nan_reset":
+            obs[0, 1] = np.nan
         return obs, self._state(), self._avail()
 
     def step(self, tokens):
@@ -130,6 +139,11 @@ class TestEnv(Adapter):
         obs[:, 1] = self.t
         obs[:, 2] = np.asarray(tokens, dtype=np.float32)
         reward = float(np.sum(tokens)) + 0.25
+        bad_step = self.t == int(self.args.get("at", 3))
+        if m == "nan_reward" and bad_step:
+            reward = float("nan")
+        if m == "inf_obs" and bad_step:
+            obs[1, 2] = np.inf
         terminated = self.t >= self.limit
         return reward, terminated, False, terminated, 0, 1, obs, self._state(), self._avail()
 

@@ -306,6 +306,8 @@ struct BridgeProcess {
     dead: Option<String>,
     /// Per copy: an episode is running (else it needs a reset).
     running: Vec<bool>,
+    /// Per copy: steps of its current episode (errors about a step name it).
+    episode_steps: Vec<u64>,
     avail: Vec<Vec<f32>>,
     /// Copies named by the request in flight.
     pending: Vec<u32>,
@@ -397,6 +399,7 @@ impl BridgeProcess {
             },
             dead: None,
             running: vec![false; n_envs],
+            episode_steps: vec![0; n_envs],
             avail: vec![Vec::new(); n_envs],
             pending: Vec::new(),
             wbuf: Vec::new(),
@@ -459,6 +462,23 @@ impl BridgeProcess {
         self.running.iter_mut().for_each(|r| *r = false);
         self.kill();
         e
+    }
+
+    /// A NaN or infinity from Python would poison every later gradient, so it stops the process: the
+    /// error names the env (its pool index) and the step.
+    fn non_finite_error(&mut self, local: u32, what: &str, at: &str) -> EnvError {
+        let env = match self.first_env {
+            Some(f) => format!(
+                "{} (env {} of the pool)",
+                self.spec.name,
+                f + local as usize
+            ),
+            None => self.spec.name.clone(),
+        };
+        self.fail(EnvError::Bridge(format!(
+            "{env} returned {what} at {at}; fix the environment (a Python env must return finite \
+             observations, states and rewards)"
+        )))
     }
 
     fn malformed(&mut self, m: String) -> EnvError {
@@ -633,6 +653,12 @@ impl BridgeProcess {
                 });
         let obs = blocks.map_err(|m| self.malformed(m))?;
         for (&e, o) in pending.iter().zip(&obs) {
+            self.episode_steps[e as usize] = 0;
+            if let Some(what) = non_finite(o, None) {
+                return Err(self.non_finite_error(e, &what, "reset"));
+            }
+        }
+        for (&e, o) in pending.iter().zip(&obs) {
             self.avail[e as usize].clone_from(&o.avail_actions);
             self.running[e as usize] = true;
         }
@@ -697,6 +723,13 @@ impl BridgeProcess {
         });
         let steps = steps.map_err(|m| self.malformed(m))?;
         for (&e, st) in pending.iter().zip(&steps) {
+            self.episode_steps[e as usize] += 1;
+            if let Some(what) = non_finite(&st.observation, Some(st.reward)) {
+                let at = format!("step {} of its episode", self.episode_steps[e as usize]);
+                return Err(self.non_finite_error(e, &what, &at));
+            }
+        }
+        for (&e, st) in pending.iter().zip(&steps) {
             self.avail[e as usize].clone_from(&st.observation.avail_actions);
             self.running[e as usize] = !(st.terminated || st.truncated);
         }
@@ -741,6 +774,19 @@ impl Drop for BridgeProcess {
     fn drop(&mut self) {
         self.shutdown();
     }
+}
+
+/// The first non-finite value of an observation (or reward), described, if there is one.
+fn non_finite(o: &Observation, reward: Option<f32>) -> Option<String> {
+    if let Some(r) = reward.filter(|r| !r.is_finite()) {
+        return Some(format!("reward {r}"));
+    }
+    for (what, v) in [("observation", &o.obs), ("state", &o.state)] {
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Some(format!("{what} value {} at index {i}", v[i]));
+        }
+    }
+    None
 }
 
 /// What is wrong with a handshake, if anything.
