@@ -246,7 +246,7 @@ fn a_full_disk_while_checkpointing_stops_the_run_and_keeps_the_last_checkpoint()
         "the error should name the file and the cause: {err}"
     );
     let at = checkpoint_step(&dir).expect("the previous checkpoint is kept");
-    assert!(at >= 150 && at < 600, "{at}");
+    assert!((150..600).contains(&at), "{at}");
     let tmp: Vec<_> = std::fs::read_dir(dir.join("checkpoint"))
         .unwrap()
         .flatten()

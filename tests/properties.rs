@@ -188,7 +188,7 @@ fn replay_bytes(state_dim: usize) -> (ReplaySpec, Vec<u8>) {
         action_dims: 1,
         state_dim,
     };
-    let mut r = ReplayBuffer::new(spec.clone(), 7);
+    let mut r = ReplayBuffer::new(spec, 7);
     for t in 0..9u32 {
         let obs: Vec<f32> = (0..6).map(|k| (k as f32 - t as f32) * 0.1).collect();
         let state: Vec<f32> = (0..state_dim).map(|k| k as f32).collect();
