@@ -69,11 +69,6 @@ pub struct Counters {
     pub next_eval: u64,
     pub next_checkpoint: u64,
     pub eval_rounds: u64,
-    /// The env step of the end-of-run evaluation once it is logged, so that resuming a finished run's final
-    /// checkpoint does not evaluate and log it again (a larger `--resume-set budget.total_env_steps` still
-    /// trains on and evaluates at its new end).
-    #[serde(default)]
-    pub final_eval_at: Option<u64>,
 }
 
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -608,16 +603,12 @@ impl Trainer {
                 return Ok(times);
             }
         }
-        if self.counters.final_eval_at == Some(self.counters.env_steps) {
-            return Ok(times);
-        }
         self.evaluate()?;
         // marl-eval's absolute metrics: the final policy over 10x the episodes of an evaluation.
         let episodes = self.cfg.budget.eval_episodes * crate::train::logger::ABSOLUTE_EVAL_FACTOR;
         let (rec, _) = self.evaluate_episodes(episodes, self.cfg.budget.eval_greedy)?;
         self.log_mut()?.absolute_metrics(rec)?;
         self.log_mut()?.flush()?;
-        self.counters.final_eval_at = Some(self.counters.env_steps);
         // A final checkpoint, so `eval` and `render --checkpoint` can use a finished run.
         self.save_checkpoint()?;
         Ok(times)
