@@ -122,6 +122,20 @@ pub fn load_inputs(paths: &[PathBuf]) -> Result<(Vec<RunResult>, Vec<String>), R
     let (mut runs, mut missing) = (Vec::new(), Vec::new());
     for p in paths {
         if let Some(m) = Manifest::read(p)? {
+            // Only the override axes with more than one value make arms; a value every run shares (a
+            // budget, say) labels nothing.
+            let mut values: std::collections::BTreeMap<&str, std::collections::BTreeSet<&str>> =
+                Default::default();
+            for r in &m.runs {
+                for kv in &r.sets {
+                    let (k, v) = kv.split_once('=').unwrap_or((kv.as_str(), ""));
+                    values.entry(k).or_default().insert(v);
+                }
+            }
+            let varies = |kv: &String| {
+                let k = kv.split_once('=').map_or(kv.as_str(), |(k, _)| k);
+                values.get(k).is_some_and(|v| v.len() > 1)
+            };
             for r in &m.runs {
                 let dir = p.join(&r.dir);
                 match load_run(&dir) {
@@ -130,8 +144,14 @@ pub fn load_inputs(paths: &[PathBuf]) -> Result<(Vec<RunResult>, Vec<String>), R
                             == crate::experiment::record::RunStatus::Finished =>
                     {
                         // Points of an override axis are separate arms: `marie ppo.lr=1e-4`.
-                        if !r.sets.is_empty() {
-                            run.algo = format!("{} {}", run.algo, r.sets.join(" "));
+                        let arm: Vec<&str> = r
+                            .sets
+                            .iter()
+                            .filter(|kv| varies(kv))
+                            .map(|kv| kv.as_str())
+                            .collect();
+                        if !arm.is_empty() {
+                            run.algo = format!("{} {}", run.algo, arm.join(" "));
                         }
                         runs.push(run)
                     }
