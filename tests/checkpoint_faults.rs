@@ -5,6 +5,7 @@
 //! uninterrupted run's: nothing is lost and nothing is doubled.
 
 mod common;
+use common::{run_metrics, Metrics};
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -27,26 +28,6 @@ const ARGS: [&str; 7] = [
     "150",
 ];
 
-type Metrics = Vec<(u64, String, String)>;
-
-/// (env step, metric, value) rows of metrics.csv without wall-clock rates, sorted.
-fn metrics(dir: &Path) -> Metrics {
-    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
-    let mut rows: Metrics = text
-        .lines()
-        .skip(1)
-        .filter_map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            if f.len() < 3 || f[1].contains("SPS") {
-                return None;
-            }
-            Some((f[0].parse().ok()?, f[1].to_string(), f[2].to_string()))
-        })
-        .collect();
-    rows.sort();
-    rows
-}
-
 fn root(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("marie-ckfault-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -62,7 +43,7 @@ fn uninterrupted(root: &Path) -> Metrics {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let m = metrics(&a);
+    let m = run_metrics(&a);
     assert!(m.len() > 50, "too few metrics: {}", m.len());
     m
 }
@@ -90,7 +71,7 @@ fn resume_matches(dir: &Path, want: &Metrics, what: &str) -> u64 {
         String::from_utf8_lossy(&out.stderr)
     );
     assert_eq!(
-        &metrics(dir),
+        &run_metrics(dir),
         want,
         "{what}: metrics after resuming from step {at} differ from the uninterrupted run"
     );
@@ -175,7 +156,7 @@ fn kill_9_at_random_moments_loses_nothing() {
         child.wait().unwrap();
         if finished {
             before_first += 1; // the run ended before the kill: nothing to check but the metrics
-            assert_eq!(metrics(&dir), want);
+            assert_eq!(run_metrics(&dir), want);
             continue;
         }
         // KNOWN BUG (reported, not fixed here: src/train is another helper's): a kill after the run's final

@@ -1,11 +1,11 @@
 //! Kill -9 in the middle of a run, resume it, and the metrics after resuming equal the uninterrupted
 //! run's (same adapter, same seed). Wall-clock metrics (SPS) and the wall_time column are left out.
 
-use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
 mod common;
+use common::{run_metrics, Metrics};
 
 fn bin() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_marie-gpu"));
@@ -22,26 +22,6 @@ const ARGS: [&str; 7] = [
     "--checkpoint-every",
     "300",
 ];
-
-/// (env step, metric name, value) rows of a run's metrics.csv, sorted.
-type Metrics = Vec<(u64, String, String)>;
-
-fn metrics(dir: &Path) -> Metrics {
-    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
-    let mut rows: Vec<(u64, String, String)> = text
-        .lines()
-        .skip(1)
-        .filter_map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            if f.len() < 3 || f[1].contains("SPS") {
-                return None;
-            }
-            Some((f[0].parse().ok()?, f[1].to_string(), f[2].to_string()))
-        })
-        .collect();
-    rows.sort();
-    rows
-}
 
 #[test]
 fn killed_and_resumed_run_matches_the_uninterrupted_run() {
@@ -147,7 +127,7 @@ fn killed_and_resumed(
     let st = c.arg("train").arg("--resume").arg(&b).status().unwrap();
     assert!(st.success(), "resumed run failed");
 
-    let (ma, mb) = (metrics(&a), metrics(&b));
+    let (ma, mb) = (run_metrics(&a), run_metrics(&b));
     assert!(ma.len() > 100, "too few metrics: {}", ma.len());
     let _ = std::fs::remove_dir_all(&root);
     (ma, mb, at)

@@ -2,6 +2,9 @@
 //! `train --resume-or-start` continues it, and the finished run's metrics equal an uninterrupted run's (CPU
 //! backend, same seed; wall-clock metrics left out). A finished run is not run again.
 
+mod common;
+use common::run_metrics;
+
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -28,22 +31,6 @@ fn train_args(dir: &Path) -> Vec<String> {
     ]
     .map(String::from)
     .to_vec()
-}
-
-/// (step, name, value) rows of metrics.csv without wall-clock ones, sorted.
-fn metrics(dir: &Path) -> Vec<(u64, String, String)> {
-    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
-    let mut rows: Vec<_> = text
-        .lines()
-        .skip(1)
-        .filter_map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (f.len() >= 3 && !f[1].contains("SPS"))
-                .then(|| Some((f[0].parse().ok()?, f[1].to_string(), f[2].to_string())))?
-        })
-        .collect();
-    rows.sort();
-    rows
 }
 
 fn episodes_logged(dir: &Path) -> usize {
@@ -113,7 +100,7 @@ fn sigterm_checkpoints_exits_75_and_the_resumed_run_matches_an_uninterrupted_one
         .iter()
         .all(|x| !x.host.is_empty() && !x.adapter.is_empty() && !x.command_line.is_empty()));
 
-    let (ma, mb) = (metrics(&a), metrics(&b));
+    let (ma, mb) = (run_metrics(&a), run_metrics(&b));
     assert!(ma.len() > 50, "too few metrics: {}", ma.len());
     assert_eq!(ma, mb, "metrics differ after SIGTERM and resume");
     let ea = std::fs::read_to_string(a.join("marl_eval.json")).unwrap();

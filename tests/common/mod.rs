@@ -302,3 +302,24 @@ pub fn small_agents(
         critic_ff: 16,
     }
 }
+
+/// (env step, metric name, value) rows of a run's metrics.csv without wall-clock rates (SPS), sorted:
+/// equal for two runs that computed the same things, whatever order or timing they logged them in.
+pub type Metrics = Vec<(u64, String, String)>;
+
+pub fn run_metrics(dir: &std::path::Path) -> Metrics {
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let mut rows: Metrics = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            if f.len() < 3 || f[1].contains("SPS") {
+                return None;
+            }
+            Some((f[0].parse().ok()?, f[1].to_string(), f[2].to_string()))
+        })
+        .collect();
+    rows.sort();
+    rows
+}
