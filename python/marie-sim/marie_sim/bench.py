@@ -47,16 +47,22 @@ def smax_rate(name, n_envs, seconds):
 
     @jax.jit
     def step(keys, state):
+        # One compiled function for the whole step (a fresh key per copy included): a Python-level
+        # `jax.vmap(lambda ...)` per call would be traced again every time and measure the tracer.
+        keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
         acts = {a: jax.vmap(env.action_space(a).sample)(keys) for a in env.agents}
         _, state, _, _, _ = jax.vmap(env.step)(keys, state, acts)
-        return state
+        return keys, state
 
-    state = step(keys, state)  # compile
+    # Compile: twice, since the state `reset` returns differs from the one `step` returns in weak types, so
+    # the second call traces again (12-15 s each here).
+    for _ in range(2):
+        keys, state = step(keys, state)
+    jax.block_until_ready(state)
     steps = 0
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
-        state = step(keys, state)
+        keys, state = step(keys, state)
         steps += n_envs
     jax.block_until_ready(state)
     return steps / (time.perf_counter() - t0)
