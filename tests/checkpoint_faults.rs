@@ -92,7 +92,7 @@ fn resume_matches(dir: &Path, want: &Metrics, what: &str) -> u64 {
 fn crashes_inside_the_checkpoint_writer_lose_nothing() {
     let root = root("points");
     let want = uninterrupted(&root);
-    // Each point at the second or third checkpoint (the first has no previous one to fall back on).
+    // Each point at a later checkpoint than the first (which has no previous one to fall back on).
     let faults = [
         "write.partial@model:2",
         "write.before_rename@replay:3",
@@ -101,6 +101,11 @@ fn crashes_inside_the_checkpoint_writer_lose_nothing() {
         "write.after_rename@state.json:2",
         "checkpoint.before_state:3",
         "checkpoint.cleanup:2",
+        // The fifth checkpoint is the run's last, after its end-of-run evaluations: a crash before its
+        // state.json resumes from the fourth (at the same step) and must log those evaluations once; a
+        // crash once its state.json is in place resumes a finished run, which must log nothing.
+        "checkpoint.before_state:5",
+        "write.after_rename@state.json:5",
     ];
     for (i, fault) in faults.iter().enumerate() {
         let dir = root.join(format!("fault{i}"));
@@ -159,20 +164,18 @@ fn kill_9_at_random_moments_loses_nothing() {
             assert_eq!(run_metrics(&dir), want);
             continue;
         }
-        // KNOWN BUG (reported, not fixed here: src/train is another helper's): a kill after the run's final
-        // checkpoint (the budget reached) resumes into the end-of-run evaluation again and logs its rows a
-        // second time at the same step. Such kills are counted, not compared, until that is fixed.
+        // A kill after the last periodic checkpoint (the budget reached) lands before or inside the
+        // end-of-run evaluations or their checkpoint: the resume must log them exactly once.
         if checkpoint_step(&dir).is_some_and(|s| s >= 600) {
             after_last += 1;
-            continue;
         }
         let at = resume_matches(&dir, &want, &format!("kill {i} after {delay:.2} s"));
         eprintln!("kill {i}: {delay:.2} s after the first checkpoint, resumed from step {at}");
         survived += 1;
     }
     eprintln!(
-        "{survived} kills survived; {before_first} runs ended before their kill, {after_last} killed after \
-         the final checkpoint"
+        "{survived} kills survived ({after_last} of them after the last periodic checkpoint); {before_first} \
+         runs ended before their kill"
     );
     assert!(survived >= 2, "too few kills landed inside the run");
     let _ = std::fs::remove_dir_all(&root);

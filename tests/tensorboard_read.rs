@@ -4,7 +4,7 @@
 
 mod bridge_common;
 
-use marie::train::logger::{Logger, RunInfo};
+use marie::train::logger::{LogCut, Logger, RunInfo};
 use marie::train::tensorboard::{event_files, hparams_from_json, EventWriter, HParam};
 use marie::train::TrainConfig;
 use std::process::Command;
@@ -142,7 +142,7 @@ fn config_event_survives_a_resume_and_is_no_scalar() {
     w.scalars(9, &[("x", 2.5)]).unwrap();
     w.flush().unwrap();
     drop(w);
-    let w = EventWriter::resume(&dir, 6).unwrap();
+    let w = EventWriter::resume(&dir, LogCut::AfterStep(6)).unwrap();
     let events = marie::train::tensorboard::read_events(w.path()).unwrap();
     // header, config, the step-5 scalar; the config event decodes with no scalars.
     assert_eq!(events.len(), 3, "{events:?}");

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use marie::rng::Rng;
 use marie::train::config::{ConfigError, TrainConfig, EMBEDDED};
-use marie::train::logger::{self, EvalRecord, Logger, RunInfo};
+use marie::train::logger::{self, EvalRecord, LogCut, Logger, RunInfo};
 use marie::train::plot;
 use marie::train::replay::{ReplayBuffer, ReplayError, ReplaySpec, Sampling, Transition};
 use marie::train::tensorboard::{self, EventWriter};
@@ -589,7 +589,7 @@ fn tfevents_decode_with_valid_crcs() {
     );
     drop(w);
     // Resume at step 10 keeps the header and the step-10 event only.
-    let mut w = EventWriter::resume(&dir, 10).unwrap();
+    let mut w = EventWriter::resume(&dir, LogCut::AfterStep(10)).unwrap();
     w.scalars(11, &[("x", 1.0)]).unwrap();
     w.flush().unwrap();
     let evs = tensorboard::read_events(w.path()).unwrap();
@@ -664,7 +664,7 @@ fn csv_and_logs_resume_without_duplicates() {
         write!(f, "500,charts/S").unwrap();
     }
     {
-        let mut l = Logger::resume(&dir, run_info(), 200, true).unwrap();
+        let mut l = Logger::resume(&dir, run_info(), LogCut::AfterStep(200), true).unwrap();
         assert_eq!(l.evals().len(), 2);
         l.scalar(300, logger::names::SPS, 3.5).unwrap();
         l.eval(EvalRecord {
@@ -705,7 +705,7 @@ fn csv_and_logs_resume_without_duplicates() {
         .collect();
     assert_eq!(sps_steps, vec![100, 200, 300]);
     // absolute metrics
-    let mut l = Logger::resume(&dir, run_info(), 300, false).unwrap();
+    let mut l = Logger::resume(&dir, run_info(), LogCut::AfterStep(300), false).unwrap();
     l.absolute_metrics(EvalRecord {
         step: 300,
         returns: vec![1.0; 20],
@@ -718,6 +718,75 @@ fn csv_and_logs_resume_without_duplicates() {
     assert_eq!(
         v["smac"]["3m"]["marie"]["2"]["absolute_metrics"]["win_rate"],
         serde_json::json!([1.0])
+    );
+}
+
+/// A checkpoint's log mark cuts the logs back exactly, even past rows logged at the mark's own step (the
+/// end-of-run evaluation shares its step with the last periodic checkpoint), and keeps `absolute_metrics`.
+#[test]
+fn logs_resume_exactly_at_a_mark() {
+    let dir = tmpdir("mark");
+    let eval = |step: u64, won: bool| EvalRecord {
+        step,
+        returns: vec![step as f64, 1.5],
+        wins: vec![won, false],
+    };
+    let (mark, with_absolute) = {
+        let mut l = Logger::create(&dir, run_info(), true).unwrap();
+        l.scalar(100, logger::names::SPS, 1.0).unwrap();
+        l.eval(eval(100, false)).unwrap();
+        l.scalar(200, logger::names::SPS, 2.0).unwrap();
+        let mark = l.mark().unwrap();
+        // After the mark, at the same step: what a kill there must not leave twice.
+        l.eval(eval(200, true)).unwrap();
+        l.absolute_metrics(eval(200, true)).unwrap();
+        (mark, l.mark().unwrap())
+    };
+    assert_eq!((mark.csv_rows, mark.tb_events, mark.evals), (4, 3, 1));
+    assert!(!mark.absolute && with_absolute.absolute);
+    let csv_rows = |dir: &Path| logger::read_csv(&dir.join(logger::CSV_NAME)).unwrap();
+    {
+        let l = Logger::resume(&dir, run_info(), LogCut::Mark(mark), true).unwrap();
+        assert_eq!(l.evals().len(), 1);
+    }
+    let rows = csv_rows(&dir);
+    assert_eq!(rows.len(), 4, "{rows:?}");
+    assert_eq!(rows.last().unwrap().step, 200);
+    let evs = tensorboard::read_events(&tensorboard::event_files(&dir).unwrap()[0]).unwrap();
+    assert_eq!(
+        evs.len(),
+        1 + 3,
+        "header + the three events before the mark"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join(logger::MARL_EVAL_NAME)).unwrap())
+            .unwrap();
+    assert!(v["smac"]["3m"]["marie"]["2"].get("step_1").is_none());
+    assert!(v["smac"]["3m"]["marie"]["2"]
+        .get("absolute_metrics")
+        .is_none());
+
+    // A mark past the end of the logs (they were lost or edited) is refused, naming the file.
+    let err = Logger::resume(&dir, run_info(), LogCut::Mark(with_absolute), true)
+        .err()
+        .expect("a mark beyond the logs must be refused");
+    assert!(err.to_string().contains(logger::CSV_NAME), "{err}");
+
+    // A mark that includes absolute_metrics keeps them.
+    {
+        let mut l = Logger::create(&dir, run_info(), false).unwrap();
+        l.eval(eval(100, true)).unwrap();
+        l.absolute_metrics(eval(100, true)).unwrap();
+        let mark = l.mark().unwrap();
+        drop(l);
+        Logger::resume(&dir, run_info(), LogCut::Mark(mark), false).unwrap();
+    }
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join(logger::MARL_EVAL_NAME)).unwrap())
+            .unwrap();
+    assert_eq!(
+        v["smac"]["3m"]["marie"]["2"]["absolute_metrics"]["return"],
+        serde_json::json!([100.0, 1.5])
     );
 }
 

@@ -44,6 +44,12 @@ pub struct TrainArgs {
     /// Checkpoint every N env steps (overrides budget.checkpoint_every).
     #[arg(long)]
     pub checkpoint_every: Option<u64>,
+    /// Start from another run's trained model (weights and model state; the optimizer, counters and random
+    /// streams start fresh): a run directory (its last checkpoint), a run's best/ directory, or a
+    /// .safetensors file. Every tensor must match this run's model. With --resume-or-start it applies
+    /// when the run starts, not when it resumes.
+    #[arg(long, value_name = "PATH", conflicts_with = "resume")]
+    pub init_from: Option<PathBuf>,
     /// Stop after this many env steps (the budget stays as configured; for interrupted-run tests).
     #[arg(long, hide = true)]
     pub stop_after: Option<u64>,
@@ -110,6 +116,12 @@ pub fn run(args: &TrainArgs, device: &Device) -> Result<()> {
     let t0 = std::time::Instant::now();
     marie::train::signals::install().context("trapping SIGTERM/SIGUSR1")?;
     let mut trainer = Trainer::new(device.clone(), cfg, &out, resume)?;
+    if let (Some(from), false) = (&args.init_from, resume) {
+        trainer
+            .init_from(from)
+            .with_context(|| format!("--init-from {}", from.display()))?;
+        std::fs::write(out.join("init-from.txt"), format!("{}\n", from.display()))?;
+    }
     if resume && args.resume.is_some() {
         record_resume_overrides(&out, &args.resume_set)?;
     }
@@ -245,9 +257,11 @@ fn refuse_to_overwrite(out: &std::path::Path, force: bool) -> Result<()> {
             out.display()
         );
     }
-    let ckpt = out.join("checkpoint");
-    if ckpt.exists() {
-        std::fs::remove_dir_all(&ckpt).with_context(|| format!("removing {}", ckpt.display()))?;
+    for held in ["checkpoint", marie::train::trainer::BEST_DIR, "eval"] {
+        let dir = out.join(held);
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
+        }
     }
     Ok(())
 }
@@ -257,6 +271,10 @@ pub struct EvalArgs {
     /// Run directory with a checkpoint (from `train --checkpoint-every` or the end of a run).
     #[arg(long)]
     pub checkpoint: PathBuf,
+    /// Evaluate the run's best policy so far (kept in its best/ at each evaluation that beat the ones
+    /// before) instead of its last checkpoint.
+    #[arg(long)]
+    pub best: bool,
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,
     /// Take the most likely action (the mean action of a Gaussian policy). Default: the run's
@@ -288,10 +306,11 @@ fn summary(v: &[f32]) -> String {
     format!("mean {mean:.4}  sd {sd:.4}  min {mn:.4}  max {mx:.4}")
 }
 
-/// Writes `eval/<step>.json` in the run directory: the summary, the protocol and every episode.
+/// Writes `eval/<stem>.json` in the run directory (`<step>`, or `best-<step>` for the best policy): the
+/// summary, the protocol and every episode.
 fn write_eval_json(
     run_dir: &std::path::Path,
-    step: u64,
+    stem: &str,
     summary: &serde_json::Value,
     episodes: &[marie::train::EvalEpisode],
 ) -> Result<std::path::PathBuf> {
@@ -305,7 +324,7 @@ fn write_eval_json(
     doc["per_episode"] = serde_json::to_value(episodes)?;
     let dir = run_dir.join("eval");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let path = dir.join(format!("{step}.json"));
+    let path = dir.join(format!("{stem}.json"));
     std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
@@ -342,6 +361,16 @@ pub fn run_eval(args: &EvalArgs, device: &Device) -> Result<()> {
     check_run_dir(&args.checkpoint)?;
     let mut t = Trainer::load(device.clone(), &args.checkpoint)
         .with_context(|| format!("loading the run in {}", args.checkpoint.display()))?;
+    let best = if args.best {
+        let b = t.load_best()?;
+        eprintln!(
+            "evaluating the best policy, from env step {} (win rate {:.3}, mean return {:.3} over {} episodes then)",
+            b.step, b.win_rate, b.mean_return, b.episodes
+        );
+        Some(b)
+    } else {
+        None
+    };
     if args.imagination {
         t.imagine_once(marie::train::Sampling::Uniform)?;
         for name in [
@@ -370,23 +399,31 @@ pub fn run_eval(args: &EvalArgs, device: &Device) -> Result<()> {
         t.cfg.budget.eval_greedy
     };
     let (rec, each) = t.evaluate_episodes(args.episodes, greedy)?;
+    let env_steps = best.as_ref().map_or(t.counters.env_steps, |b| b.step);
     let out = serde_json::json!({
         "checkpoint": args.checkpoint.display().to_string(),
+        "policy": if best.is_some() { "best" } else { "last" },
         "env": t.cfg.env.name,
-        "env_steps": t.counters.env_steps,
+        "env_steps": env_steps,
         "episodes": args.episodes,
         "greedy": greedy,
         "win_rate": rec.win_rate(),
         "mean_return": rec.mean_return(),
     });
-    let written = write_eval_json(&args.checkpoint, t.counters.env_steps, &out, &each)?;
+    let stem = if best.is_some() {
+        format!("best-{env_steps}")
+    } else {
+        env_steps.to_string()
+    };
+    let written = write_eval_json(&args.checkpoint, &stem, &out, &each)?;
     if args.json {
         println!("{out}");
     } else {
         println!(
-            "{} after {} env steps: win rate {:.3}, mean return {:.3} over {} episodes ({})",
+            "{} after {} env steps{}: win rate {:.3}, mean return {:.3} over {} episodes ({})",
             t.cfg.env.name,
-            t.counters.env_steps,
+            env_steps,
+            if best.is_some() { " (best policy)" } else { "" },
             rec.win_rate(),
             rec.mean_return(),
             args.episodes,

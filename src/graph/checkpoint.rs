@@ -84,16 +84,40 @@ pub fn fault_point(point: &str, file: &Path) {
     }
 }
 
+/// Which entries of a store a file holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Contents {
+    /// Every persistent entry: what a resume needs (a run's `checkpoint/`).
+    Everything,
+    /// The trained model only (weights and model state, no optimizer moments or random-stream counters):
+    /// a run's `best/`, and what `train --init-from` takes from another run.
+    Model,
+}
+
+impl Contents {
+    fn holds(self, kind: ParamKind) -> bool {
+        match self {
+            Contents::Everything => kind != ParamKind::Scratch,
+            Contents::Model => matches!(kind, ParamKind::Weight | ParamKind::State),
+        }
+    }
+}
+
 /// Serializes every persistent entry of the store (pulling from the GPU first; scratch is left out) plus
 /// string metadata.
 pub fn to_bytes(store: &mut ParamStore, metadata: &BTreeMap<String, String>) -> Result<Vec<u8>> {
+    to_bytes_of(store, metadata, Contents::Everything)
+}
+
+/// Serializes the entries `contents` names (pulling from the GPU first) plus string metadata.
+pub fn to_bytes_of(
+    store: &mut ParamStore,
+    metadata: &BTreeMap<String, String>,
+    contents: Contents,
+) -> Result<Vec<u8>> {
     store.pull()?;
     let mut bytes: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
-    for e in store
-        .entries()
-        .iter()
-        .filter(|e| e.kind != ParamKind::Scratch)
-    {
+    for e in store.entries().iter().filter(|e| contents.holds(e.kind)) {
         let dt = match e.meta.dtype {
             DType::F32 => Dtype::F32,
             DType::U32 => Dtype::U32,
@@ -132,21 +156,50 @@ pub fn save(
     path: &Path,
     metadata: &BTreeMap<String, String>,
 ) -> Result<()> {
-    let bytes = to_bytes(store, metadata)?;
+    save_of(store, path, metadata, Contents::Everything)
+}
+
+/// Writes the entries `contents` names to `path` atomically.
+pub fn save_of(
+    store: &mut ParamStore,
+    path: &Path,
+    metadata: &BTreeMap<String, String>,
+    contents: Contents,
+) -> Result<()> {
+    let bytes = to_bytes_of(store, metadata, contents)?;
     write_atomic(path, &bytes)
 }
 
 /// Loads every persistent entry of the store (scratch is not in checkpoints) from `path`; a missing, mis-shaped or mistyped tensor is an error naming
 /// it. Returns the file's metadata.
 pub fn load(store: &mut ParamStore, path: &Path) -> Result<BTreeMap<String, String>> {
+    load_of(store, path, Contents::Everything)
+}
+
+/// Loads the entries `contents` names from `path` (a file may hold more: a full checkpoint read for its
+/// model); a missing, mis-shaped or mistyped tensor is an error naming it, and leaves the store as it was.
+pub fn load_of(
+    store: &mut ParamStore,
+    path: &Path,
+    contents: Contents,
+) -> Result<BTreeMap<String, String>> {
     let bytes = std::fs::read(path).map_err(|e| err(path, format!("cannot read: {e}")))?;
-    load_bytes(store, &bytes, path)
+    load_bytes_of(store, &bytes, path, contents)
 }
 
 pub fn load_bytes(
     store: &mut ParamStore,
     bytes: &[u8],
     path: &Path,
+) -> Result<BTreeMap<String, String>> {
+    load_bytes_of(store, bytes, path, Contents::Everything)
+}
+
+fn load_bytes_of(
+    store: &mut ParamStore,
+    bytes: &[u8],
+    path: &Path,
+    contents: Contents,
 ) -> Result<BTreeMap<String, String>> {
     let st = SafeTensors::deserialize(bytes).map_err(|e| {
         err(
@@ -155,7 +208,10 @@ pub fn load_bytes(
         )
     })?;
     let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| err(path, e.to_string()))?;
-    let ids: Vec<_> = store.ids().filter(|&id| store.is_persistent(id)).collect();
+    let ids: Vec<_> = store
+        .ids()
+        .filter(|&id| contents.holds(store.entry(id).kind))
+        .collect();
     // Check everything before changing anything, so a bad file leaves the store as it was.
     let mut staged = Vec::with_capacity(ids.len());
     for id in ids {

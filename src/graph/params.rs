@@ -42,12 +42,17 @@ pub enum Init {
     Data(Vec<f32>),
 }
 
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ParamKind {
     /// Trained by an optimizer.
     Weight,
-    /// Persistent state that is not a weight: optimizer moments, counters, EMA statistics.
+    /// Persistent model state that is not a weight: the VQ codebook and its EMA statistics, the value
+    /// normalizer. Part of a trained model.
     State,
+    /// Persistent state of training itself: optimizer moments and step counts, the random streams'
+    /// counters. In checkpoints, so a resume continues exactly, but not part of a trained model: a new run
+    /// started from another run's weights (`train --init-from`) keeps its own.
+    TrainingState,
     /// GPU working memory that every use writes before it reads (imagination's KV caches and rollout
     /// arrays): no host copy, never read back by `pull`, not checkpointed. At the paper's sizes the KV
     /// caches alone are about 10 GB, which a checkpoint or a host mirror must not carry.
@@ -165,19 +170,32 @@ impl ParamStore {
         })
     }
 
-    /// The state with this name, created zeroed if it does not exist yet (optimizer moments).
+    /// The model state with this name, created zeroed if it does not exist yet.
     pub fn state_or_zeros(&mut self, name: &str, meta: Meta) -> Result<ParamId> {
+        self.persistent_or_zeros(name, meta, ParamKind::State)
+    }
+
+    /// The training state with this name (optimizer moments, step and seed counters; see
+    /// [`ParamKind::TrainingState`]), created zeroed if it does not exist yet.
+    pub fn training_state_or_zeros(&mut self, name: &str, meta: Meta) -> Result<ParamId> {
+        self.persistent_or_zeros(name, meta, ParamKind::TrainingState)
+    }
+
+    fn persistent_or_zeros(&mut self, name: &str, meta: Meta, kind: ParamKind) -> Result<ParamId> {
         if let Some(id) = self.id(name) {
-            if self.meta(id) != &meta {
+            let e = self.entry(id);
+            if e.meta != meta || e.kind != kind {
                 return Err(GraphError::Shape(format!(
-                    "state '{name}' exists with {:?}, wanted {:?}",
-                    self.meta(id),
-                    meta
+                    "state '{name}' exists as {:?} {:?}, wanted {kind:?} {meta:?}",
+                    e.kind, e.meta
                 )));
             }
             return Ok(id);
         }
-        self.add_state(name, meta, None)
+        self.add_state(name, meta, None)?;
+        let id = self.id(name).expect("just added");
+        self.entries[id.index()].kind = kind;
+        Ok(id)
     }
 
     /// GPU scratch memory with this name (zeroed when created), created if it does not exist yet;

@@ -153,7 +153,7 @@ impl Imagination {
             pos: store.scratch("imag.pos", u1.clone())?,
             tok_ctr: store.scratch("imag.tok_ctr", u1.clone())?,
             step: store.scratch("imag.step", u1.clone())?,
-            seed: store.state_or_zeros("imag.seed", u1)?,
+            seed: store.training_state_or_zeros("imag.seed", u1)?,
             cur_tokens: store.scratch("imag.cur_tokens", Meta::u32(&[kq, rq]))?,
             frames: store.scratch("imag.frames", Meta::f32(&[r, f, od]))?,
             avail: store.scratch("imag.avail", Meta::f32(&[r, a]))?,

@@ -19,6 +19,8 @@ pub enum TrainError {
     },
     #[error("cannot resume from {dir}: {msg}")]
     Resume { dir: String, msg: String },
+    #[error("cannot load a model from {path}: {msg}")]
+    Model { path: String, msg: String },
     #[error("config: {0}")]
     Unsupported(String),
     #[error(transparent)]

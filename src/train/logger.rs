@@ -13,8 +13,10 @@
 //!   [`Logger::absolute_metrics`]) holds the final policy's evaluation over 10x the episodes of the others
 //!   ([`ABSOLUTE_EVAL_FACTOR`]).
 //!
-//! [`Logger::resume`] reopens a run at a step: CSV rows, TensorBoard events and evaluations after that step are
-//! dropped (they will be produced again), so logs never hold a step twice.
+//! [`Logger::resume`] reopens a run where its checkpoint was written: a checkpoint records a [`LogMark`] (how
+//! many CSV rows, TensorBoard events and evaluations had been logged), and everything logged after it is
+//! dropped (it will be produced again), so logs never hold an entry twice. Checkpoints from before marks
+//! existed are cut by step instead ([`LogCut::AfterStep`]).
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, BufRead, BufReader, BufWriter, Write};
@@ -124,11 +126,34 @@ pub const MARL_EVAL_NAME: &str = "marl_eval.json";
 /// The final evaluation (`absolute_metrics`) runs this many times `budget.eval_episodes` (marl-eval's protocol).
 pub const ABSOLUTE_EVAL_FACTOR: usize = 10;
 
+/// How far a run's logs had got when a checkpoint was written (saved in its `state.json`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct LogMark {
+    /// Data rows of `metrics.csv` (the header not counted).
+    pub csv_rows: u64,
+    /// TensorBoard events after the file-version header.
+    pub tb_events: u64,
+    /// Evaluations in `marl_eval.json`.
+    pub evals: usize,
+    /// Whether `marl_eval.json` held the final evaluation (`absolute_metrics`).
+    pub absolute: bool,
+}
+
+/// Where [`Logger::resume`] cuts the logs back to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LogCut {
+    /// Exactly to a checkpoint's mark.
+    Mark(LogMark),
+    /// Everything logged at steps `<= step` (for checkpoints written before marks existed).
+    AfterStep(u64),
+}
+
 /// CSV + TensorBoard + marl-eval writer for one run directory.
 pub struct Logger {
     dir: PathBuf,
     run: RunInfo,
     csv: BufWriter<File>,
+    csv_rows: u64,
     tb: Option<EventWriter>,
     evals: Vec<EvalRecord>,
     absolute: Option<EvalRecord>,
@@ -158,6 +183,7 @@ impl Logger {
             dir: dir.to_path_buf(),
             run,
             csv,
+            csv_rows: 0,
             tb,
             evals: Vec::new(),
             absolute: None,
@@ -175,29 +201,69 @@ impl Logger {
         Ok(())
     }
 
-    /// Reopens the logs of `dir` to continue after `step`: drops everything logged at steps `> step`.
-    pub fn resume(dir: &Path, run: RunInfo, step: u64, tensorboard: bool) -> io::Result<Logger> {
+    /// Reopens the logs of `dir` to continue from `cut`: drops everything logged after it.
+    pub fn resume(dir: &Path, run: RunInfo, cut: LogCut, tensorboard: bool) -> io::Result<Logger> {
         let csv_path = dir.join(CSV_NAME);
-        truncate_csv(&csv_path, step)?;
+        let csv_rows = truncate_csv(&csv_path, cut)?;
         let csv = BufWriter::new(OpenOptions::new().append(true).open(&csv_path)?);
         let tb = if tensorboard {
-            Some(EventWriter::resume(dir, step)?)
+            Some(EventWriter::resume(dir, cut)?)
         } else {
             None
         };
-        let mut evals = read_marl_eval(&dir.join(MARL_EVAL_NAME), &run)?;
-        evals.retain(|e| e.step <= step);
+        let logged = match read_marl_eval_runs(&dir.join(MARL_EVAL_NAME)) {
+            Ok(runs) => runs.into_iter().find(|r| r.run == run),
+            Err(e) if e.kind() == io::ErrorKind::NotFound => None,
+            Err(e) => return Err(e),
+        };
+        let (mut evals, absolute) = logged.map(|r| (r.evals, r.absolute)).unwrap_or_default();
+        let absolute = match cut {
+            LogCut::Mark(mark) => {
+                if evals.len() < mark.evals || (mark.absolute && absolute.is_none()) {
+                    return Err(short_log(
+                        &dir.join(MARL_EVAL_NAME),
+                        format!(
+                            "{} evaluations{}",
+                            mark.evals,
+                            if mark.absolute {
+                                " and absolute_metrics"
+                            } else {
+                                ""
+                            }
+                        ),
+                    ));
+                }
+                evals.truncate(mark.evals);
+                absolute.filter(|_| mark.absolute)
+            }
+            LogCut::AfterStep(step) => {
+                evals.retain(|e| e.step <= step);
+                None
+            }
+        };
         let logger = Logger {
             dir: dir.to_path_buf(),
             run,
             csv,
+            csv_rows,
             tb,
             evals,
-            absolute: None,
+            absolute,
             start: Instant::now(),
         };
         logger.write_marl_eval()?;
         Ok(logger)
+    }
+
+    /// Flushes the logs and says how far they have got (for a checkpoint's `state.json`).
+    pub fn mark(&mut self) -> io::Result<LogMark> {
+        self.flush()?;
+        Ok(LogMark {
+            csv_rows: self.csv_rows,
+            tb_events: self.tb.as_ref().map_or(0, |tb| tb.events()),
+            evals: self.evals.len(),
+            absolute: self.absolute.is_some(),
+        })
     }
 
     pub fn dir(&self) -> &Path {
@@ -214,6 +280,7 @@ impl Logger {
         let wall = self.start.elapsed().as_secs_f64();
         for (name, v) in values {
             writeln!(self.csv, "{step},{name},{v},{wall:.3}")?;
+            self.csv_rows += 1;
         }
         if let Some(tb) = &mut self.tb {
             tb.scalars(step, values)?;
@@ -463,24 +530,12 @@ fn parse_marl_eval_steps(steps: &Value) -> (Vec<EvalRecord>, Option<EvalRecord>)
     (evals, absolute)
 }
 
-/// Reads the evaluations of `run` back from a marl-eval file (none if the file is missing).
-pub fn read_marl_eval(path: &Path, run: &RunInfo) -> io::Result<Vec<EvalRecord>> {
-    match read_marl_eval_runs(path) {
-        Ok(runs) => Ok(runs
-            .into_iter()
-            .find(|r| &r.run == run)
-            .map(|r| r.evals)
-            .unwrap_or_default()),
-        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(Vec::new()),
-        Err(e) => Err(e),
-    }
-}
-
-/// Keeps the header and the rows with `step <= step` of a metrics CSV (and drops a line cut short by a crash);
-/// rewrites the file atomically. A missing file is created with just the header.
-pub fn truncate_csv(path: &Path, step: u64) -> io::Result<()> {
+/// Keeps the header and the rows `cut` keeps of a metrics CSV (and drops a line cut short by a crash);
+/// rewrites the file atomically and returns the rows kept. A missing file is created with just the header.
+pub fn truncate_csv(path: &Path, cut: LogCut) -> io::Result<u64> {
     let mut out = String::from(CSV_HEADER);
     out.push('\n');
+    let mut kept = 0u64;
     if let Ok(f) = File::open(path) {
         let text_ends_newline = std::fs::read(path)?.last() == Some(&b'\n');
         let lines: Vec<String> = BufReader::new(f).lines().collect::<Result<_, _>>()?;
@@ -492,17 +547,38 @@ pub fn truncate_csv(path: &Path, step: u64) -> io::Result<()> {
             if i + 1 == n && !text_ends_newline {
                 continue; // partial last line
             }
-            match parse_csv_row(&line) {
-                Some(row) if row.step <= step => {
-                    out.push_str(&line);
-                    out.push('\n');
-                }
-                _ => {}
+            let keep = match (cut, parse_csv_row(&line)) {
+                (LogCut::Mark(mark), Some(_)) => kept < mark.csv_rows,
+                (LogCut::AfterStep(step), Some(row)) => row.step <= step,
+                (_, None) => false,
+            };
+            if keep {
+                out.push_str(&line);
+                out.push('\n');
+                kept += 1;
             }
         }
     }
+    if let LogCut::Mark(mark) = cut {
+        if kept < mark.csv_rows {
+            return Err(short_log(path, format!("{} rows", mark.csv_rows)));
+        }
+    }
     crate::graph::checkpoint::write_atomic(path, out.as_bytes())
-        .map_err(|e| io::Error::other(e.to_string()))
+        .map_err(|e| io::Error::other(e.to_string()))?;
+    Ok(kept)
+}
+
+/// A log holds less than the checkpoint says was written before it (the logs were edited or lost).
+pub(crate) fn short_log(path: &Path, wanted: String) -> io::Error {
+    io::Error::new(
+        io::ErrorKind::InvalidData,
+        format!(
+            "{} holds less than its checkpoint recorded ({wanted}); restore the run directory's logs or \
+             start the run again with --force",
+            path.display()
+        ),
+    )
 }
 
 /// One parsed row of `metrics.csv`.

@@ -14,6 +14,7 @@ use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use crate::train::checksum::masked_crc32c;
+use crate::train::logger::LogCut;
 
 /// A decoded event (only the fields this module writes).
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -249,6 +250,8 @@ fn now() -> f64 {
 pub struct EventWriter {
     path: PathBuf,
     out: BufWriter<File>,
+    /// Events written after the file-version header (a log mark counts them).
+    events: u64,
 }
 
 impl EventWriter {
@@ -265,15 +268,27 @@ impl EventWriter {
         };
         out.write_all(&frame_record(&encode_event(&header)))?;
         out.flush()?;
-        Ok(EventWriter { path, out })
+        Ok(EventWriter {
+            path,
+            out,
+            events: 0,
+        })
     }
 
     /// Reopens the run's event file(s) for a resume at `step`: the newest file is rewritten keeping only events
     /// with `step <= step` (and dropping a record cut short by a crash); older event files in `dir` are merged
     /// into it and removed, so TensorBoard sees each step once. Creates a file if there is none.
-    pub fn resume(dir: &Path, step: u64) -> io::Result<EventWriter> {
+    pub fn resume(dir: &Path, cut: LogCut) -> io::Result<EventWriter> {
         let mut files = event_files(dir)?;
         if files.is_empty() {
+            if let LogCut::Mark(mark) = cut {
+                if mark.tb_events > 0 {
+                    return Err(crate::train::logger::short_log(
+                        &dir.join("events.out.tfevents.*"),
+                        format!("{} events", mark.tb_events),
+                    ));
+                }
+            }
             return EventWriter::create(dir);
         }
         files.sort();
@@ -288,9 +303,23 @@ impl EventWriter {
                     if header.is_none() {
                         header = Some(r);
                     }
-                } else if e.step <= step as i64 {
-                    kept.push(r);
+                } else {
+                    let keep = match cut {
+                        LogCut::Mark(mark) => (kept.len() as u64) < mark.tb_events,
+                        LogCut::AfterStep(step) => e.step <= step as i64,
+                    };
+                    if keep {
+                        kept.push(r);
+                    }
                 }
+            }
+        }
+        if let LogCut::Mark(mark) = cut {
+            if (kept.len() as u64) < mark.tb_events {
+                return Err(crate::train::logger::short_log(
+                    files.last().unwrap(),
+                    format!("{} events", mark.tb_events),
+                ));
             }
         }
         let path = files.last().unwrap().clone();
@@ -313,11 +342,20 @@ impl EventWriter {
             std::fs::remove_file(f)?;
         }
         let out = BufWriter::new(OpenOptions::new().append(true).open(&path)?);
-        Ok(EventWriter { path, out })
+        Ok(EventWriter {
+            path,
+            out,
+            events: kept.len() as u64,
+        })
     }
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Events written after the file-version header.
+    pub fn events(&self) -> u64 {
+        self.events
     }
 
     /// One event holding several scalars at `step`.
@@ -331,6 +369,7 @@ impl EventWriter {
                 .map(|(t, v)| (t.to_string(), *v as f32))
                 .collect(),
         };
+        self.events += 1;
         self.out.write_all(&frame_record(&encode_event(&e)))
     }
 
@@ -344,6 +383,7 @@ impl EventWriter {
         put_bytes_field(&mut summary, 1, &text_value(TEXT_TAG, toml));
         put_bytes_field(&mut summary, 1, &hparams_value(hparams));
         put_bytes_field(&mut event, 5, &summary);
+        self.events += 1;
         self.out.write_all(&frame_record(&event))?;
         self.out.flush()
     }

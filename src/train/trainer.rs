@@ -12,7 +12,7 @@ use std::time::Instant;
 use crate::agent::{Actor, Critic};
 use crate::env::registry::make_env_with;
 use crate::env::{EnvSpec, MultiAgentEnv};
-use crate::graph::checkpoint;
+use crate::graph::checkpoint::{self, Contents};
 use crate::graph::params::ParamStore;
 use crate::graph::Device;
 use crate::rng::Rng;
@@ -21,7 +21,7 @@ use crate::train::algorithm::{check_finite, Algorithm, Iteration, PhaseTimes, St
 use crate::train::config::TrainConfig;
 use crate::train::dims::{dims_from_config, env_options, ppo_config};
 use crate::train::error::{Result, TrainError};
-use crate::train::logger::{names, EvalRecord, Logger, Progress, RunInfo};
+use crate::train::logger::{names, EvalRecord, LogCut, LogMark, Logger, Progress, RunInfo};
 use crate::train::mappo::MappoAlgo;
 use crate::train::marie::MarieAlgo;
 use crate::train::replay::{ReplayBuffer, ReplaySpec, Sampling, Transition};
@@ -69,6 +69,10 @@ pub struct Counters {
     pub next_eval: u64,
     pub next_checkpoint: u64,
     pub eval_rounds: u64,
+    /// The run reached its budget and logged its end-of-run evaluations (a resume has nothing left to do
+    /// unless the budget was raised).
+    #[serde(default)]
+    pub finished: bool,
 }
 
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -77,6 +81,9 @@ struct SavedState {
     rng: u64,
     act_rng: u64,
     adapter: String,
+    /// How far the logs had got; absent in checkpoints written before marks existed.
+    #[serde(default)]
+    logs: Option<LogMark>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -213,11 +220,11 @@ impl Trainer {
             Mode::Load => None,
             Mode::Resume => {
                 // The real resume point is read in `restore`; the logs are cut back to it.
-                let step = saved_step(out).map_err(|msg| TrainError::Resume {
+                let cut = saved_log_cut(out).map_err(|msg| TrainError::Resume {
                     dir: out.display().to_string(),
                     msg,
                 })?;
-                Some(Logger::resume(out, run, step, true)?)
+                Some(Logger::resume(out, run, cut, true)?)
             }
             Mode::Fresh => {
                 let mut logger = Logger::create(out, run, true)?;
@@ -281,11 +288,16 @@ impl Trainer {
             &self.replay.to_bytes(),
         )?;
         self.algo.save(&dir, step)?;
+        let logs = match self.logger.as_mut() {
+            Some(l) => Some(l.mark()?),
+            None => None,
+        };
         let st = SavedState {
             counters: self.counters.clone(),
             rng: self.rng.state(),
             act_rng: self.act_rng.state(),
             adapter: self.device.describe(),
+            logs,
         };
         checkpoint::fault_point("checkpoint.before_state", &dir.join("state.json"));
         checkpoint::write_atomic(
@@ -442,13 +454,87 @@ impl Trainer {
         Ok((rec, each))
     }
 
-    /// The configured evaluation, logged.
+    /// The configured evaluation, logged; the policy is kept in `best/` when it is the best so far.
     fn evaluate(&mut self) -> Result<EvalRecord> {
         let (rec, _) = self.eval_round(self.cfg.budget.eval_episodes)?;
         if let Some(l) = self.logger.as_mut() {
             l.eval(rec.clone())?;
+            self.keep_if_best(&rec)?;
         }
         Ok(rec)
+    }
+
+    /// Writes the model to `best/` when `rec` beats the best evaluation so far (by win rate, then mean
+    /// return: return alone where the env has no wins). The model file is written first and `best.json`,
+    /// which names it, last, so a crash in between leaves the previous best in force.
+    fn keep_if_best(&mut self, rec: &EvalRecord) -> Result<()> {
+        let dir = self.out.join(BEST_DIR);
+        let best = read_best(&self.out).map_err(|msg| TrainError::Model {
+            path: dir.display().to_string(),
+            msg,
+        })?;
+        let score = (rec.win_rate(), rec.mean_return());
+        if best.is_some_and(|b| (b.win_rate, b.mean_return) >= score) {
+            return Ok(());
+        }
+        std::fs::create_dir_all(&dir)?;
+        let step = rec.step;
+        let model = format!("best-{step}.safetensors");
+        let mut meta = BTreeMap::new();
+        meta.insert("env_steps".to_string(), step.to_string());
+        meta.insert("config".to_string(), self.cfg.name.clone());
+        checkpoint::save_of(&mut self.store, &dir.join(&model), &meta, Contents::Model)?;
+        let record = BestModel {
+            step,
+            win_rate: score.0,
+            mean_return: score.1,
+            episodes: rec.returns.len(),
+            model: model.clone(),
+        };
+        checkpoint::write_atomic(
+            &dir.join(BEST_JSON),
+            serde_json::to_string_pretty(&record).unwrap().as_bytes(),
+        )?;
+        for e in std::fs::read_dir(&dir)?.flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            if name != BEST_JSON && name != model {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+        Ok(())
+    }
+
+    /// Replaces the model's weights and model state (not the optimizer's or the random streams') with those
+    /// in `path`: a run's directory (its last checkpoint), a run's `best/` directory, or a `.safetensors`
+    /// file. Every tensor must match this run's model in name, shape and type.
+    pub fn init_from(&mut self, path: &Path) -> Result<()> {
+        let file = model_file(path).map_err(|msg| TrainError::Model {
+            path: path.display().to_string(),
+            msg,
+        })?;
+        checkpoint::load_of(&mut self.store, &file, Contents::Model)?;
+        eprintln!("initialised the model from {}", file.display());
+        Ok(())
+    }
+
+    /// Loads the model kept in the run's `best/` (see [`Trainer::init_from`]) and returns its record.
+    pub fn load_best(&mut self) -> Result<BestModel> {
+        let err = |msg: String| TrainError::Model {
+            path: self.out.join(BEST_DIR).display().to_string(),
+            msg,
+        };
+        let best = read_best(&self.out).map_err(err)?.ok_or_else(|| {
+            err(format!(
+                "no {BEST_DIR}/{BEST_JSON}: the run has not been evaluated yet (it keeps its best policy \
+                 from its first evaluation on)"
+            ))
+        })?;
+        checkpoint::load_of(
+            &mut self.store,
+            &self.out.join(BEST_DIR).join(&best.model),
+            Contents::Model,
+        )?;
+        Ok(best)
     }
 
     /// Actions for one step from the policy on reconstructed observations; `prev` holds each agent's
@@ -537,6 +623,9 @@ impl Trainer {
         let mut last_win = f64::NAN;
         let mut last_ret;
         let sps_start = (Instant::now(), self.counters.env_steps);
+        if self.counters.finished && self.counters.env_steps >= total {
+            return Ok(times);
+        }
         if self.counters.env_steps == 0 && self.counters.next_eval == 0 {
             let rec = self.evaluate()?;
             last_win = rec.win_rate();
@@ -608,8 +697,9 @@ impl Trainer {
         let episodes = self.cfg.budget.eval_episodes * crate::train::logger::ABSOLUTE_EVAL_FACTOR;
         let (rec, _) = self.evaluate_episodes(episodes, self.cfg.budget.eval_greedy)?;
         self.log_mut()?.absolute_metrics(rec)?;
-        self.log_mut()?.flush()?;
-        // A final checkpoint, so `eval` and `render --checkpoint` can use a finished run.
+        // A final checkpoint, so `eval` and `render --checkpoint` can use a finished run, and a resume after
+        // it (or after a kill before it) logs the end-of-run evaluations once.
+        self.counters.finished = true;
         self.save_checkpoint()?;
         Ok(times)
     }
@@ -621,12 +711,70 @@ fn marie_algo(algo: &mut Box<dyn Algorithm>) -> Result<&mut MarieAlgo> {
         .ok_or_else(|| TrainError::Unsupported("this run has no world model".into()))
 }
 
-/// The env step a run directory's checkpoint was taken at.
-fn saved_step(out: &Path) -> std::result::Result<u64, String> {
+/// The directory in a run that holds its best evaluated model.
+pub const BEST_DIR: &str = "best";
+const BEST_JSON: &str = "best.json";
+
+/// The record of a run's best evaluated model (`best/best.json`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BestModel {
+    pub step: u64,
+    pub win_rate: f64,
+    pub mean_return: f64,
+    pub episodes: usize,
+    /// The model file in `best/`.
+    pub model: String,
+}
+
+fn read_best(run: &Path) -> std::result::Result<Option<BestModel>, String> {
+    let path = run.join(BEST_DIR).join(BEST_JSON);
+    match std::fs::read_to_string(&path) {
+        Ok(text) => serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| format!("{} is not valid: {e}", path.display())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(format!("{}: {e}", path.display())),
+    }
+}
+
+/// The model file `--init-from` names: a `.safetensors` file as given; a run's `best/` directory's model; a
+/// run directory's last checkpoint.
+fn model_file(path: &Path) -> std::result::Result<PathBuf, String> {
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if path.join(BEST_JSON).is_file() {
+        let parent = path.parent().unwrap_or(Path::new("."));
+        let best = read_best(parent)?.ok_or("best.json vanished")?;
+        return Ok(path.join(best.model));
+    }
+    if path.join("checkpoint/state.json").is_file() {
+        let text = std::fs::read_to_string(path.join("checkpoint/state.json"))
+            .map_err(|e| e.to_string())?;
+        let st: SavedState = serde_json::from_str(&text)
+            .map_err(|e| format!("checkpoint/state.json is not valid: {e}"))?;
+        return Ok(path.join(format!(
+            "checkpoint/model-{}.safetensors",
+            st.counters.env_steps
+        )));
+    }
+    Err(format!(
+        "{} is neither a .safetensors file, a run's best/ directory, nor a run directory with a checkpoint \
+         (checkpoint/state.json)",
+        path.display()
+    ))
+}
+
+/// Where a run directory's logs are cut back to on resume: its checkpoint's log mark, or (for a checkpoint
+/// written before marks existed) the step it was taken at.
+fn saved_log_cut(out: &Path) -> std::result::Result<LogCut, String> {
     let text = std::fs::read_to_string(out.join("checkpoint/state.json")).map_err(|e| {
         format!("no checkpoint/state.json ({e}); was the run started with --checkpoint-every?")
     })?;
     let st: SavedState = serde_json::from_str(&text)
         .map_err(|e| format!("checkpoint/state.json is not valid: {e}"))?;
-    Ok(st.counters.env_steps)
+    Ok(match st.logs {
+        Some(mark) => LogCut::Mark(mark),
+        None => LogCut::AfterStep(st.counters.env_steps),
+    })
 }

@@ -175,7 +175,7 @@ impl WorldModelStep {
         let tokens = tok.tokenize(&mut g, store, obs)?;
         let tokens = g.reshape(tokens, &[b, n, l, k])?;
         let inp = WindowInputs::declare(&mut g, d, b, l, tokens)?;
-        let seed_id = store.state_or_zeros("wm.dropout_seed", Meta::u32(&[1]))?;
+        let seed_id = store.training_state_or_zeros("wm.dropout_seed", Meta::u32(&[1]))?;
         let seed_p = g.param(store, seed_id);
         let seed = g.increment(seed_p, 1)?;
         let drop = Dropout {

@@ -318,7 +318,7 @@ impl Graph {
         )?;
         let scale = self.slice(clip, 0, 0, 1)?;
         let grad_norm = self.slice(clip, 0, 1, 1)?;
-        let step_id = store.state_or_zeros(&format!("{name}.step"), Meta::u32(&[1]))?;
+        let step_id = store.training_state_or_zeros(&format!("{name}.step"), Meta::u32(&[1]))?;
         let step_param = self.param(store, step_id);
         let step = self.increment(step_param, 1)?;
         for (&p, &g) in params.iter().zip(grads) {
@@ -333,8 +333,8 @@ impl Graph {
             } else {
                 0.0
             };
-            let m = store.state_or_zeros(&format!("{name}.m.{pname}"), meta.clone())?;
-            let v = store.state_or_zeros(&format!("{name}.v.{pname}"), meta)?;
+            let m = store.training_state_or_zeros(&format!("{name}.m.{pname}"), meta.clone())?;
+            let v = store.training_state_or_zeros(&format!("{name}.v.{pname}"), meta)?;
             let (m, v) = (self.param(store, m), self.param(store, v));
             self.apply(
                 AdamW {
