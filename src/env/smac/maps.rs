@@ -108,13 +108,59 @@ pub struct Terrain {
     pub level: Vec<u8>,
 }
 
+/// Units of one type that start together.
 pub struct Group {
     pub kind: UnitKind,
     pub count: usize,
     pub at: Vec2,
+    /// One unit exactly at `at` (hand-built battles), instead of `count` units spread around it with a seeded
+    /// jitter (the maps' spawns).
+    pub exact: bool,
+    /// Starting health, shield and (medivac) energy instead of full health and shield and 50 energy.
+    pub health: Option<f32>,
+    pub shield: Option<f32>,
+    pub energy: Option<f32>,
 }
 
-/// One SMAC map, parsed.
+impl Group {
+    /// One unit placed exactly at `at`, at full health and shield.
+    pub fn unit(kind: UnitKind, at: Vec2) -> Group {
+        Group {
+            kind,
+            count: 1,
+            at,
+            exact: true,
+            health: None,
+            shield: None,
+            energy: None,
+        }
+    }
+
+    /// Starts damaged (a battle joined mid-fight). Counts as hit just before the first loop, so protoss shields
+    /// regenerate only after the usual delay.
+    pub fn with_health(self, health: f32) -> Group {
+        Group {
+            health: Some(health),
+            ..self
+        }
+    }
+
+    pub fn with_shield(self, shield: f32) -> Group {
+        Group {
+            shield: Some(shield),
+            ..self
+        }
+    }
+
+    pub fn with_energy(self, energy: f32) -> Group {
+        Group {
+            energy: Some(energy),
+            ..self
+        }
+    }
+}
+
+/// One SMAC map, parsed, or a battle built by hand ([`MapDef::custom`]).
 pub struct MapDef {
     pub name: String,
     pub limit: usize,
@@ -124,6 +170,43 @@ pub struct MapDef {
     pub enemy_order: Option<Vec2>,
     pub type_list: Vec<UnitKind>,
     pub terrain: Arc<Terrain>,
+}
+
+impl MapDef {
+    /// A hand-built battle on `terrain` (e.g. [`flat_terrain`]) ending after `limit` steps: add units with
+    /// [`MapDef::ally`] and [`MapDef::enemy`], then run it with [`SmacEnv::from_map`](super::SmacEnv::from_map).
+    /// The enemies have no scripted order (they attack-move on the nearest ally, as after a map's order); when
+    /// more than one unit type takes part, each gets a type bit, in [`UnitKind`]'s order.
+    pub fn custom(name: &str, terrain: Arc<Terrain>, limit: usize) -> MapDef {
+        MapDef {
+            name: name.to_string(),
+            limit,
+            allies: vec![],
+            enemies: vec![],
+            enemy_order: None,
+            type_list: vec![],
+            terrain,
+        }
+    }
+
+    pub fn ally(mut self, group: Group) -> MapDef {
+        self.note_type(group.kind);
+        self.allies.push(group);
+        self
+    }
+
+    pub fn enemy(mut self, group: Group) -> MapDef {
+        self.note_type(group.kind);
+        self.enemies.push(group);
+        self
+    }
+
+    fn note_type(&mut self, kind: UnitKind) {
+        if !self.type_list.contains(&kind) {
+            self.type_list.push(kind);
+            self.type_list.sort();
+        }
+    }
 }
 
 fn parse_rows(rows: &[String], w: usize, h: usize) -> Vec<u8> {
@@ -210,9 +293,9 @@ pub fn load_smac(name: &str) -> Result<MapDef, EnvError> {
         let kind = UnitKind::from_map_name(&s.unit)
             .ok_or_else(|| EnvError::BadArgument(format!("map {name}: unknown unit {}", s.unit)))?;
         let g = Group {
-            kind,
             count: s.count,
-            at: Vec2::new(s.at[0], s.at[1]),
+            exact: false,
+            ..Group::unit(kind, Vec2::new(s.at[0], s.at[1]))
         };
         if s.player == 1 {
             allies.push(g)

@@ -188,51 +188,102 @@ impl SmacEnv {
     /// `name`: one of the paper's maps ("3m", "corridor", ...) or a SMACv2 scenario ("protoss_5_vs_5").
     pub fn new(name: &str, cfg: SmacConfig) -> Result<SmacEnv, EnvError> {
         let bare = name.strip_prefix("smacv2:").unwrap_or(name);
-        let (
-            scenario,
+        let Some(&(v2name, kinds, probs)) = maps::SMACV2_MAPS.iter().find(|m| m.0 == bare) else {
+            return Self::from_map(maps::load_smac(bare)?, cfg);
+        };
+        let protoss = kinds[0].stats().race == Race::Protoss;
+        Ok(Self::assemble(
+            cfg,
+            Scenario::V2 { kinds, probs, n: 5 },
+            maps::flat_terrain()?,
+            kinds.to_vec(),
+            (5, 5),
+            (protoss, protoss),
+            200,
+            true,
+            format!("smacv2:{v2name}"),
+        ))
+    }
+
+    /// A battle from a map definition: one of the paper's maps ([`maps::load_smac`]) or one built by hand
+    /// ([`MapDef::custom`], units at exact positions, e.g. to check a combat rule). A side's units carry shields
+    /// in the observation and state when any of them is protoss. Refuses a side without units and a unit placed
+    /// off the map or on ground its kind cannot stand on.
+    pub fn from_map(def: MapDef, cfg: SmacConfig) -> Result<SmacEnv, EnvError> {
+        let name = def.name.clone();
+        if def.allies.is_empty() || def.enemies.is_empty() {
+            return Err(EnvError::BadArgument(format!(
+                "battle {name}: needs at least one ally and one enemy"
+            )));
+        }
+        let terrain = def.terrain.clone();
+        for g in def.allies.iter().chain(&def.enemies).filter(|g| g.exact) {
+            let s = g.kind.stats();
+            let (w, h) = (terrain.w as f32, terrain.h as f32);
+            let grid = if g.kind == UnitKind::Colossus {
+                &terrain.cliff
+            } else {
+                &terrain.ground
+            };
+            let inside = (0.0..=w).contains(&g.at.x) && (0.0..=h).contains(&g.at.y);
+            if !inside || (!s.air && !grid.walkable(g.at)) {
+                return Err(EnvError::BadArgument(format!(
+                    "battle {name}: a {:?} at ({}, {}) is off the map or on unpathable ground",
+                    g.kind, g.at.x, g.at.y
+                )));
+            }
+        }
+        for g in def.allies.iter().chain(&def.enemies) {
+            let s = g.kind.stats();
+            let bad = g.health.is_some_and(|v| !(v > 0.0 && v <= s.health))
+                || g.shield.is_some_and(|v| !(0.0..=s.shield).contains(&v))
+                || g.energy
+                    .is_some_and(|v| !(0.0..=MEDIVAC_ENERGY_MAX).contains(&v));
+            if bad {
+                return Err(EnvError::BadArgument(format!(
+                    "battle {name}: a {:?} must start with health in (0, {}], shield in [0, {}] and energy \
+                     in [0, {MEDIVAC_ENERGY_MAX}]",
+                    g.kind, s.health, s.shield
+                )));
+            }
+        }
+        let count = |gs: &[maps::Group]| gs.iter().map(|g| g.count).sum::<usize>();
+        let protoss = |gs: &[maps::Group]| gs.iter().any(|g| g.kind.stats().race == Race::Protoss);
+        let sizes = (count(&def.allies), count(&def.enemies));
+        let shields = (protoss(&def.allies), protoss(&def.enemies));
+        let (type_list, limit) = (def.type_list.clone(), def.limit);
+        Ok(Self::assemble(
+            cfg,
+            Scenario::Smac(def),
             terrain,
             type_list,
-            n_agents,
-            n_enemies,
-            ally_race,
-            enemy_race,
+            sizes,
+            shields,
             limit,
-            v2,
-            spec_name,
-        ) = if let Some(&(v2name, kinds, probs)) = maps::SMACV2_MAPS.iter().find(|m| m.0 == bare) {
-            let race = kinds[0].stats().race;
-            let terrain = maps::flat_terrain()?;
-            (
-                Scenario::V2 { kinds, probs, n: 5 },
-                terrain,
-                kinds.to_vec(),
-                5,
-                5,
-                race,
-                race,
-                200,
-                true,
-                format!("smacv2:{v2name}"),
-            )
-        } else {
-            let def = maps::load_smac(bare)?;
-            let na: usize = def.allies.iter().map(|g| g.count).sum();
-            let ne: usize = def.enemies.iter().map(|g| g.count).sum();
-            let ar = def.allies[0].kind.stats().race;
-            let er = def.enemies[0].kind.stats().race;
-            let t = def.terrain.clone();
-            let tl = def.type_list.clone();
-            let limit = def.limit;
-            let n = def.name.clone();
-            (Scenario::Smac(def), t, tl, na, ne, ar, er, limit, false, n)
-        };
+            false,
+            name,
+        ))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn assemble(
+        cfg: SmacConfig,
+        scenario: Scenario,
+        terrain: Arc<Terrain>,
+        type_list: Vec<UnitKind>,
+        (n_agents, n_enemies): (usize, usize),
+        (shield_ally, shield_enemy): (bool, bool),
+        limit: usize,
+        v2: bool,
+        spec_name: String,
+    ) -> SmacEnv {
         let bits = if type_list.len() > 1 {
             type_list.len()
         } else {
             0
         };
-        let sa = (ally_race == Race::Protoss) as usize;
-        let se = (enemy_race == Race::Protoss) as usize;
+        let sa = shield_ally as usize;
+        let se = shield_enemy as usize;
         let n_actions = 6 + n_enemies;
         let nf_en = 5 + se + bits;
         let nf_al = 5 + sa + bits;
@@ -250,7 +301,7 @@ impl SmacEnv {
             episode_limit: limit,
             action_space: ActionSpace::Discrete,
         };
-        Ok(SmacEnv {
+        SmacEnv {
             spec,
             cfg,
             scenario,
@@ -258,8 +309,8 @@ impl SmacEnv {
             type_list,
             n_agents,
             n_enemies,
-            shield_ally: sa == 1,
-            shield_enemy: se == 1,
+            shield_ally,
+            shield_enemy,
             v2,
             units: vec![],
             rng: Rng::for_env(0),
@@ -279,7 +330,7 @@ impl SmacEnv {
             hits: vec![],
             heals: vec![],
             explosions: vec![],
-        })
+        }
     }
 
     pub fn units(&self) -> &[Unit] {
@@ -382,18 +433,34 @@ impl SmacEnv {
         self.units.clear();
         match &self.scenario {
             Scenario::Smac(def) => {
-                let allies: Vec<(UnitKind, usize, Vec2)> =
-                    def.allies.iter().map(|g| (g.kind, g.count, g.at)).collect();
-                let enemies: Vec<(UnitKind, usize, Vec2)> = def
-                    .enemies
+                let spawn = |team: u8, g: &maps::Group| {
+                    (
+                        team,
+                        g.kind,
+                        g.count,
+                        g.at,
+                        g.exact,
+                        [g.health, g.shield, g.energy],
+                    )
+                };
+                let groups: Vec<_> = def
+                    .allies
                     .iter()
-                    .map(|g| (g.kind, g.count, g.at))
+                    .map(|g| spawn(0, g))
+                    .chain(def.enemies.iter().map(|g| spawn(1, g)))
                     .collect();
-                for (k, n, at) in allies {
-                    self.place_group(k, 0, n, at);
-                }
-                for (k, n, at) in enemies {
-                    self.place_group(k, 1, n, at);
+                for (team, kind, count, at, exact, [health, shield, energy]) in groups {
+                    let first = self.units.len();
+                    if exact {
+                        self.units.push(Unit::new(kind, team, at));
+                    } else {
+                        self.place_group(kind, team, count, at);
+                    }
+                    for u in &mut self.units[first..] {
+                        u.health = health.unwrap_or(u.health);
+                        u.shield = shield.unwrap_or(u.shield);
+                        u.energy = energy.unwrap_or(u.energy);
+                    }
                 }
             }
             Scenario::V2 { kinds, probs, n } => {
