@@ -85,6 +85,8 @@ pub struct Unit {
     /// Target picked by auto-acquisition (attack-move, idle).
     pub auto_target: Option<u16>,
     pub last_attacker: Option<u16>,
+    /// The game loop count when the last damage landed (damage lands at the end of a loop; 0: before the
+    /// first loop). Shields regenerate in loops that begin 160 loops (10 s) or more after it.
     pub last_hit_loop: u32,
     /// Unit fired at or healed during the last step (for replays).
     pub last_target: Option<u16>,
@@ -925,12 +927,16 @@ impl SmacEnv {
         }
     }
 
+    /// One loop of healing: up to 9 HP/s, no more than the target is missing, paid at 1 energy per 3 HP
+    /// healed (with too little energy, what the energy pays for).
     fn heal(&mut self, i: usize, j: u16) {
-        let per_loop = self.units[i].stats.damage / LOOPS_PER_S;
-        let cost = per_loop / HP_PER_ENERGY;
-        if self.units[i].energy >= cost {
-            self.units[i].energy -= cost;
-            self.heals.push((j, per_loop));
+        let t = &self.units[j as usize];
+        let amount = (self.units[i].stats.damage / LOOPS_PER_S)
+            .min(t.max_health - t.health)
+            .min(self.units[i].energy * HP_PER_ENERGY);
+        if amount > 0.0 {
+            self.units[i].energy = (self.units[i].energy - amount / HP_PER_ENERGY).max(0.0);
+            self.heals.push((j, amount));
             self.units[i].last_target = Some(j);
         }
     }
@@ -956,7 +962,12 @@ impl SmacEnv {
         }
         if u.cooldown <= 0.0 {
             let s = u.stats;
-            let cd = s.cooldown_s * LOOPS_PER_S;
+            // A weapon that came ready part-way through the last loop fires now, a fraction of a loop late;
+            // carrying that fraction keeps the rate of fire at the table's cooldown (the hydralisk's 13.2
+            // loops: shots 14, 13, 13, 13, 13, 14, ... loops apart, not every 14). One ready for longer (no
+            // target in reach) starts a fresh cycle.
+            let late = if u.cooldown > -1.0 { u.cooldown } else { 0.0 };
+            let cd = s.cooldown_s * LOOPS_PER_S + late;
             if u.kind == UnitKind::Colossus {
                 // Line splash perpendicular to the firing direction, centred on the target.
                 let dir = (tu.pos - u.pos).normalize_or_zero();
@@ -1019,7 +1030,8 @@ impl SmacEnv {
             }
             t.health -= (dmg - t.stats.armor).max(0.5);
         }
-        t.last_hit_loop = loop_count;
+        // Damage lands at the end of the loop.
+        t.last_hit_loop = loop_count + 1;
         t.last_attacker = Some(h.attacker);
         if t.health <= 0.0 {
             t.health = 0.0;
@@ -1224,7 +1236,8 @@ impl SmacEnv {
             u.cooldown -= 1.0;
             if u.max_shield > 0.0
                 && u.shield < u.max_shield
-                && lc.saturating_sub(u.last_hit_loop) >= SHIELD_DELAY_LOOPS
+                // This loop regenerates only if it began 10 s or more after the last damage landed.
+                && lc.saturating_sub(u.last_hit_loop) > SHIELD_DELAY_LOOPS
             {
                 u.shield = (u.shield + SHIELD_REGEN / LOOPS_PER_S).min(u.max_shield);
             }
