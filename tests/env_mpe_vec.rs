@@ -6,8 +6,10 @@ use marie::env::registry::make_env;
 use marie::env::vec_env::VecEnv;
 use marie::env::MultiAgentEnv;
 
+/// Sizes and the first steps' velocities worked by hand from PettingZoo's constants; the comparison with
+/// PettingZoo itself, step by step from the same state, is tests/mpe_pettingzoo.rs.
 #[test]
-fn simple_spread_follows_pettingzoo() {
+fn simple_spread_sizes_and_first_steps() {
     let mut env = SimpleSpread::new(3, 25);
     let s = env.spec().clone();
     assert_eq!(
@@ -26,8 +28,14 @@ fn simple_spread_follows_pettingzoo() {
     let (agents, landmarks) = env.positions();
     let (p0, l0) = (agents[0], landmarks[0]);
     assert!((o.obs[4] - (l0.x - p0.x)).abs() < 1e-6 && (o.obs[5] - (l0.y - p0.y)).abs() < 1e-6);
-    // Action 2 (right) accelerates +x: v = 5 * 0.1 = 0.5 after one step, then damped by 0.75.
+    // Action 2 (right) accelerates +x: v = 5 * 0.1 = 0.5 after one step, then damped by 0.75. The position
+    // moves with the velocity from before the step (mpe2's order): not at all in step 1, 0.5 * 0.1 in step 2.
+    let x0 = o.obs[2];
     let st = env.step(&[2, 0, 0]).unwrap();
+    assert_eq!(
+        st.observation.obs[2], x0,
+        "no move on the first step from rest"
+    );
     assert!(
         (st.observation.obs[0] - 0.5).abs() < 1e-3,
         "{}",
@@ -35,6 +43,7 @@ fn simple_spread_follows_pettingzoo() {
     );
     let st2 = env.step(&[0, 0, 0]).unwrap();
     assert!((st2.observation.obs[0] - 0.375).abs() < 1e-3);
+    assert!((st2.observation.obs[2] - (x0 + 0.05)).abs() < 1e-6);
     assert!(st.reward < 0.0);
     let mut n = 2;
     loop {

@@ -2,8 +2,10 @@
 //!
 //! N agents must cover N landmarks while avoiding collisions. Physics, observations and rewards follow
 //! PettingZoo (dt 0.1, damping 0.25, sensitivity 5, contact force 100 with margin 0.001, agent size 0.15,
-//! local_ratio 0.5). Differences: the team reward is the mean of PettingZoo's per-agent rewards (they differ
-//! only in the local collision term); the RNG differs, so episodes for a seed differ from PettingZoo's.
+//! local_ratio 0.5), in mpe2's order: a step moves each agent with the velocity it had, then damps that velocity and
+//! adds force * dt. Differences: the team reward is the mean of PettingZoo's per-agent rewards (they differ only
+//! in the local collision term); the RNG differs, so episodes for a seed differ from PettingZoo's, but from the
+//! same state ([`SimpleSpread::set_state`]) and actions the two agree step by step (tests/mpe_pettingzoo.rs).
 
 #![allow(clippy::needless_range_loop)] // index-based loops over units mirror SMAC's code
 
@@ -58,6 +60,36 @@ impl SimpleSpread {
 
     pub fn positions(&self) -> (&[Vec2], &[Vec2]) {
         (&self.pos, &self.landmarks)
+    }
+
+    pub fn velocities(&self) -> &[Vec2] {
+        &self.vel
+    }
+
+    /// Starts an episode from a given world state instead of a seeded draw: agent positions and velocities and
+    /// landmark positions (e.g. read from PettingZoo's `env.unwrapped.world` after its reset, to compare the two
+    /// step by step). Returns the first observation, as `reset` does.
+    pub fn set_state(
+        &mut self,
+        agent_pos: &[Vec2],
+        agent_vel: &[Vec2],
+        landmarks: &[Vec2],
+    ) -> Result<Observation, EnvError> {
+        let n = self.n;
+        if agent_pos.len() != n || agent_vel.len() != n || landmarks.len() != n {
+            return Err(EnvError::BadArgument(format!(
+                "simple_spread state: {n} agent positions, velocities and landmarks expected, got {}, {} and {}",
+                agent_pos.len(),
+                agent_vel.len(),
+                landmarks.len()
+            )));
+        }
+        self.pos.copy_from_slice(agent_pos);
+        self.vel.copy_from_slice(agent_vel);
+        self.landmarks.copy_from_slice(landmarks);
+        self.steps = 0;
+        self.done = false;
+        Ok(self.observation())
     }
 
     fn observation(&self) -> Observation {
@@ -159,9 +191,10 @@ impl MultiAgentEnv for SimpleSpread {
                 force[j] -= f;
             }
         }
+        // mpe2's World.integrate_state: the position advances with the velocity from before this step's force.
         for i in 0..self.n {
-            self.vel[i] = self.vel[i] * (1.0 - DAMPING) + force[i] * DT;
             self.pos[i] += self.vel[i] * DT;
+            self.vel[i] = self.vel[i] * (1.0 - DAMPING) + force[i] * DT;
         }
         self.steps += 1;
         let truncated = self.steps >= self.spec.episode_limit;
