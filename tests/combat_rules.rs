@@ -479,3 +479,27 @@ fn regeneration() {
         s.shield
     );
 }
+
+#[test]
+fn only_a_medivac_left_is_a_loss_even_with_no_enemy_left() {
+    // A marine at 10 HP beside a baneling (0.2 edge to edge) and a medivac above them: the marine's shot (6)
+    // leaves the baneling alive, it explodes (35 on the light marine) and both die. SMAC counts a side with only
+    // medivacs as beaten whatever the other side has left: the episode ends, not won.
+    let mut env = battle(
+        vec![
+            at(Marine, 16.95, 16.0).with_health(10.0),
+            at(Medivac, 16.0, 18.0),
+        ],
+        vec![at(Baneling, 16.0, 16.0)],
+    );
+    let st = step_all(&mut env, 1);
+    assert!(!unit(&env, 0, Marine).alive && !unit(&env, 1, Baneling).alive);
+    assert!(unit(&env, 0, Medivac).alive);
+    assert!(
+        st.terminated && !st.truncated && !st.info.won,
+        "{:?}",
+        (st.terminated, st.info)
+    );
+    // The baneling's 30 HP + 10 for its death, over (10 + 200 + 30) / 20.
+    assert!(close(st.reward, 40.0 / 12.0), "reward {}", st.reward);
+}

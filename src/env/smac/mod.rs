@@ -1473,7 +1473,9 @@ impl MultiAgentEnv for SmacEnv {
         }
         let (ally_alive, ally_fighters) = self.side_alive(0);
         let (enemy_alive, enemy_fighters) = self.side_alive(1);
-        let lost = ally_fighters == 0 && enemy_alive > 0;
+        // SMAC: a side with only medivacs left is beaten, whatever the other side has left (so allies reduced
+        // to a medivac lose even when the last enemies fell in the same step); all dead is a draw.
+        let lost = (ally_fighters == 0 && ally_alive > 0) || (ally_alive == 0 && enemy_alive > 0);
         let won = ally_fighters > 0 && enemy_fighters == 0;
         let draw = ally_alive == 0 && enemy_alive == 0;
         let terminated = won || lost || draw;
