@@ -235,6 +235,36 @@ fn weapons_fire_at_the_tables_cooldown() {
 }
 
 #[test]
+fn melee_weapons_fire_at_the_tables_cooldown() {
+    // An enemy melee unit, 0.05 from an ally, hits it for 10 steps = 80 loops while the ally fires at an enemy
+    // medivac hovering beside the attacker (which the melee unit cannot hit, and which stays idle within 2.5
+    // of its friend). Shot k lands in loop ceil(k * cooldown_loops):
+    // zergling 0.696 s = 11.136 loops: 0 12 23 34 45 56 67 78 = 8 x 5 on a marine: 45 - 40 = 5
+    // (rounded up to 12 loops: 0 12 24 ... 72 = 7 shots, 10 HP left);
+    // zealot 1.2 s = 19.2 loops: 0 20 39 58 77 = 5 x (2 x 8) on a stalker's shield: 80 - 80 = 0
+    // (rounded up to 20 loops: 4 attacks, 16 shield left).
+    for (target, attacker, gap, want_health, want_shield) in [
+        (Marine, Zergling, 0.375 + 0.375 + 0.05, 5.0, 0.0),
+        (Stalker, Zealot, 0.625 + 0.5 + 0.05, 80.0, 0.0),
+    ] {
+        let mut env = battle(
+            vec![at(target, 16.0, 16.0)],
+            vec![at(attacker, 16.0 + gap, 16.0), at(Medivac, 17.5, 17.5)],
+        );
+        for _ in 0..10 {
+            step_all(&mut env, 7);
+        }
+        let t = unit(&env, 0, target);
+        assert!(
+            close(t.health, want_health) && close(t.shield, want_shield),
+            "{attacker:?} on {target:?}: health {} shield {}, want {want_health} {want_shield}",
+            t.health,
+            t.shield
+        );
+    }
+}
+
+#[test]
 fn attacks_need_range() {
     // Attack slots: centre distance at most 6. A marine 6.5 from its enemy cannot pick it.
     let mut env = battle(vec![at(Marine, 10.0, 16.0)], vec![at(Marine, 16.5, 16.0)]);
