@@ -7,9 +7,10 @@
 //! dead agent may only no-op and sees zeros; live agents may always stop and never no-op; the reward is the
 //! one recomputed from the units (enemy health and shield lost, 10 per kill, 200 for a win, over
 //! max_reward / 20), at least 0 and clamped so the episode return stays within 20; an episode ends by the
-//! rules or exactly at the map's limit, never later. 3 episodes per map (2 on the 400-step maps with
-//! 30-66 units); random play loses well before any map's limit, so each SMAC map also runs one episode with
-//! its limit cut to 12 steps, which ends by the limit. About 5 s in all (test profile, loaded 2-core machine).
+//! rules or exactly at the map's limit, never later. Per map: 3 episodes of random actions (2 on the
+//! 400-step maps with 30-66 units) and one of SMAC's scripted ally policy (wins, heals, kiting); random play
+//! loses well before any map's limit, so each SMAC map also runs one random episode with its limit cut to 12
+//! steps, which ends by the limit. 3-5 s in all (test profile, loaded 2-core machine).
 
 use marie::env::smac::maps::{known_names, load_smac, SMAC_MAPS};
 use marie::env::smac::units::UnitKind;
@@ -35,8 +36,9 @@ fn random_available(avail: &[f32], n_agents: usize, n_actions: usize, rng: &mut 
 }
 
 /// Runs one episode, checking every invariant after every step; returns its length and whether it was
-/// truncated.
-fn check_episode(name: &str, env: &mut SmacEnv, seed: u64, rng: &mut Rng) -> (usize, bool) {
+/// truncated. `rng`: random available actions; `None`: SMAC's scripted ally policy (`SmacEnv::heuristic`).
+fn check_episode(name: &str, env: &mut SmacEnv, seed: u64, rng: Option<&mut Rng>) -> (usize, bool) {
+    let mut rng = rng;
     let spec = env.spec().clone();
     let (na, n_act) = (spec.n_agents, spec.n_actions);
     let cap = SmacConfig::default().reward_scale_rate;
@@ -55,7 +57,10 @@ fn check_episode(name: &str, env: &mut SmacEnv, seed: u64, rng: &mut Rng) -> (us
     let mut episode_return = 0.0f32;
     for step in 1.. {
         let ctx = format!("{name} seed {seed} step {step}");
-        let actions = random_available(&obs.avail_actions, na, n_act, rng);
+        let actions = match rng.as_deref_mut() {
+            Some(rng) => random_available(&obs.avail_actions, na, n_act, rng),
+            None => env.heuristic(),
+        };
         let st = env.step(&actions).unwrap();
         obs = st.observation.clone();
 
@@ -217,10 +222,11 @@ fn invariants_hold_under_random_actions_on_every_map() {
         let episodes = if long { 2 } else { 3 };
         let mut steps = vec![];
         for k in 0..episodes {
-            steps.push(check_episode(name, &mut env, 1000 + k, &mut rng).0);
+            steps.push(check_episode(name, &mut env, 1000 + k, Some(&mut rng)).0);
         }
+        let (scripted, _) = check_episode(name, &mut env, 2000, None);
         eprintln!(
-            "{name}: episodes of {steps:?} steps (limit {}) in {:.1} s",
+            "{name}: random episodes of {steps:?} steps, scripted {scripted} (limit {}) in {:.1} s",
             env.spec().episode_limit,
             started.elapsed().as_secs_f32()
         );
@@ -230,7 +236,7 @@ fn invariants_hold_under_random_actions_on_every_map() {
         let mut def = load_smac(name).unwrap();
         def.limit = 12;
         let mut env = SmacEnv::from_map(def, SmacConfig::default()).unwrap();
-        let (steps, cut) = check_episode(name, &mut env, 7, &mut rng);
+        let (steps, cut) = check_episode(name, &mut env, 7, Some(&mut rng));
         assert!(steps <= 12, "{name}: {steps} steps past a limit of 12");
         truncated += cut as usize;
     }
