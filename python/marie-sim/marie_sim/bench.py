@@ -41,7 +41,11 @@ def smax_rate(name, n_envs, seconds):
         from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
     except ImportError:
         return None
-    env = HeuristicEnemySMAX(scenario=map_name_to_scenario(name))
+    try:
+        scenario = map_name_to_scenario(name)
+    except KeyError:
+        return "no such map"  # MPE, and SMAC maps SMAX does not have
+    env = HeuristicEnemySMAX(scenario=scenario)
     keys = jax.random.split(jax.random.PRNGKey(0), n_envs)
     obs, state = jax.vmap(env.reset)(keys)
 
@@ -83,7 +87,12 @@ def main():
         rust = float(np.median([r for r, _ in rounds]))
         py = float(np.median([rate for _, rate in rounds]))
         smax = smax_rate(name, a.envs, a.seconds)
-        smax_s = f"{smax:>14.0f}" if smax is not None else f"{'(no jaxmarl)':>14}"
+        if smax is None:
+            smax_s = f"{'(no jaxmarl)':>14}"
+        elif isinstance(smax, str):
+            smax_s = f"{'(' + smax + ')':>14}"
+        else:
+            smax_s = f"{smax:>14.0f}"
         print(f"{name:<12}{rust:>14.0f}{py:>16.0f}{py / rust:>13.2f}{smax_s}")
 
 
