@@ -241,3 +241,154 @@ fn a_full_disk_while_checkpointing_stops_the_run_and_keeps_the_last_checkpoint()
     resume_matches(&dir, &want, "full disk");
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn a_damaged_state_json_is_refused_and_changes_no_log() {
+    let root = root("state");
+    let dir = root.join("run");
+    let out = bin()
+        .args(ARGS)
+        .arg("--out")
+        .arg(&dir)
+        .args(["--stop-after", "300"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let state = dir.join("checkpoint/state.json");
+    let good = std::fs::read_to_string(&state).unwrap();
+    let logs = std::fs::read(dir.join("metrics.csv")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&good).unwrap();
+    // A counter that would overflow the catch-up loop, and a file cut in half.
+    let mut overflow = v;
+    overflow["counters"]["next_eval"] = u64::MAX.into();
+    let damaged = [
+        (
+            "next_eval = u64::MAX",
+            overflow.to_string(),
+            "not consistent",
+        ),
+        (
+            "half a file",
+            good[..good.len() / 2].to_string(),
+            "not valid",
+        ),
+    ];
+    for (what, text, says) in damaged {
+        std::fs::write(&state, text).unwrap();
+        let out = bin()
+            .arg("train")
+            .arg("--resume")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{what}: {err}");
+        assert!(
+            err.contains("state.json") && err.contains(says),
+            "{what}: {err}"
+        );
+        assert_eq!(
+            std::fs::read(dir.join("metrics.csv")).unwrap(),
+            logs,
+            "{what}: the logs changed"
+        );
+    }
+    // The good state still resumes: the refusals above left everything as it was.
+    std::fs::write(&state, good).unwrap();
+    let out = bin()
+        .arg("train")
+        .arg("--resume")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// As a user whose permission bits apply: nobody (65534) when the tests run as root (root writes through
+/// read-only bits, and CI runs as root), else the current user.
+fn unprivileged(mut c: Command, home: &Path) -> Command {
+    use std::os::unix::process::CommandExt;
+    let probe = home.join("probe-ro");
+    std::fs::write(&probe, b"x").unwrap();
+    let mut perms = std::fs::metadata(&probe).unwrap().permissions();
+    use std::os::unix::fs::PermissionsExt;
+    perms.set_mode(0o444);
+    std::fs::set_permissions(&probe, perms).unwrap();
+    let privileged = std::fs::OpenOptions::new().write(true).open(&probe).is_ok();
+    std::fs::remove_file(&probe).unwrap();
+    if privileged {
+        c.uid(65534).gid(65534);
+    }
+    c.env("HOME", home);
+    c
+}
+
+fn set_mode_all(dir: &Path, mode: u32) {
+    use std::os::unix::fs::PermissionsExt;
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(mode & 0o666)).unwrap();
+    }
+    std::fs::set_permissions(dir, std::fs::Permissions::from_mode(mode)).unwrap();
+}
+
+#[test]
+fn a_read_only_checkpoint_directory_stops_the_run_and_keeps_the_last_checkpoint() {
+    let root = root("readonly");
+    let want = uninterrupted(&root);
+    let dir = root.join("run");
+    std::fs::create_dir_all(&dir).unwrap();
+    for d in [&root, &dir] {
+        std::os::unix::fs::chown(d, Some(65534), Some(65534)).unwrap();
+    }
+    // A copy of the binary nobody can run, wherever the build tree is (CI's may sit under a private home).
+    let exe = root.join("marie-gpu");
+    std::fs::copy(env!("CARGO_BIN_EXE_marie-gpu"), &exe).unwrap();
+    let as_user = |args: &[&str]| {
+        let mut c = Command::new(&exe);
+        c.env("MARIE_AUTOTUNE", "off")
+            .args(["--adapter", "cpu"])
+            .args(args);
+        unprivileged(c, &root).output().unwrap()
+    };
+    let out_flag = dir.to_str().unwrap();
+    let mut first: Vec<&str> = ARGS.to_vec();
+    first.extend(["--out", out_flag, "--stop-after", "300"]);
+    let out = as_user(&first);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let at = checkpoint_step(&dir).unwrap();
+    // The checkpoint directory made read-only: the next checkpoint cannot be written.
+    set_mode_all(&dir.join("checkpoint"), 0o555);
+    let out = as_user(&["train", "--resume", out_flag]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    let line = err.lines().find(|l| l.starts_with("error:")).unwrap_or("");
+    assert!(
+        line.contains("checkpoint/")
+            && line.contains("Permission denied")
+            && line.contains("read-only"),
+        "the error should name the file and the cause: {err}"
+    );
+    assert_eq!(
+        checkpoint_step(&dir),
+        Some(at),
+        "the previous checkpoint is still in force"
+    );
+    // Writable again, the kept checkpoint resumes to the uninterrupted run's metrics.
+    set_mode_all(&dir.join("checkpoint"), 0o755);
+    resume_matches(&dir, &want, "read-only directory");
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -451,3 +451,134 @@ fn config_parser_loads_or_refuses_any_text_and_overrides() {
         })
         .unwrap();
 }
+
+/// A checkpoint's state.json as a tiny run writes it.
+const STATE_JSON: &str = r#"{
+  "counters": {
+    "env_steps": 324,
+    "episodes": 14,
+    "iterations": 5,
+    "steps_since_train": 24,
+    "next_eval": 400,
+    "next_checkpoint": 450,
+    "eval_rounds": 6,
+    "finished": false
+  },
+  "rng": 1234567890123,
+  "act_rng": 987654321,
+  "adapter": "cpu (2 threads)",
+  "logs": {
+    "csv_rows": 120,
+    "tb_events": 50,
+    "evals": 2,
+    "absolute": false
+  }
+}"#;
+
+/// What the loop does with a restored state's counters, with checked arithmetic: the catch-up loops for the
+/// next evaluation and checkpoint, and one more episode, env step and evaluation round.
+fn continue_from(c: &marie::train::Counters, eval_every: u64, checkpoint_every: u64) -> bool {
+    let catch_up = |mut next: u64, every: u64| {
+        let mut rounds = 0u32;
+        while next <= c.env_steps + 1000 {
+            match next.checked_add(every) {
+                Some(n) if rounds < 1_000_000 => next = n,
+                _ => return false,
+            }
+            rounds += 1;
+        }
+        true
+    };
+    catch_up(c.next_eval, eval_every.max(1))
+        && (checkpoint_every == 0 || catch_up(c.next_checkpoint, checkpoint_every))
+        && [
+            c.env_steps,
+            c.episodes,
+            c.iterations,
+            c.steps_since_train,
+            c.eval_rounds,
+        ]
+        .iter()
+        .all(|v| v.checked_add(1 << 20).is_some())
+}
+
+#[test]
+fn state_json_loads_or_is_refused() {
+    let cfg = TrainConfig::load("small/tiny", &[]).unwrap();
+    let budget = &cfg.budget;
+    let good = marie::train::trainer::parse_state_json(STATE_JSON, budget).unwrap();
+    assert_eq!(good.counters.env_steps, 324);
+    let check = |text: &str| -> Result<bool, TestCaseError> {
+        match marie::train::trainer::parse_state_json(text, budget) {
+            Ok(st) => {
+                prop_assert!(
+                    continue_from(&st.counters, budget.eval_every, budget.checkpoint_every),
+                    "accepted counters the loop cannot continue from: {:?}",
+                    st.counters
+                );
+                Ok(true)
+            }
+            Err(e) => {
+                prop_assert!(e.contains("state.json"), "{e}");
+                Ok(false)
+            }
+        }
+    };
+    // Raw bytes: truncations, bit flips, overwrites, appends.
+    let accepted = Cell::new(0u32);
+    runner("state.json bytes", 1500)
+        .run(
+            &prop::collection::vec(mutation(STATE_JSON.len()), 1..3),
+            |ms| {
+                let bytes = apply(STATE_JSON.as_bytes(), &ms);
+                if check(&String::from_utf8_lossy(&bytes))? {
+                    accepted.set(accepted.get() + 1);
+                }
+                Ok(())
+            },
+        )
+        .unwrap();
+    // Each counter set to anything (a hand edit, or a flip that still parses): overflowing or runaway
+    // values are refused, sane ones load.
+    let fields = [
+        "env_steps",
+        "episodes",
+        "iterations",
+        "steps_since_train",
+        "next_eval",
+        "next_checkpoint",
+        "eval_rounds",
+    ];
+    let refused = Cell::new(0u32);
+    runner("state.json counters", 1500)
+        .run(
+            &(
+                0..fields.len(),
+                prop_oneof![
+                    any::<u64>(),
+                    0u64..2000,
+                    Just(u64::MAX),
+                    Just(u64::MAX - 1),
+                    Just(1u64 << 62)
+                ],
+            ),
+            |(field, value)| {
+                let mut v: serde_json::Value = serde_json::from_str(STATE_JSON).unwrap();
+                v["counters"][fields[field]] = value.into();
+                if !check(&v.to_string())? {
+                    refused.set(refused.get() + 1);
+                }
+                Ok(())
+            },
+        )
+        .unwrap();
+    eprintln!(
+        "state.json: {} of 1500 byte mutations accepted; {} of 1500 counter values refused",
+        accepted.get(),
+        refused.get()
+    );
+    assert!(
+        refused.get() > 300,
+        "the counter checks refused almost nothing"
+    );
+}

@@ -75,15 +75,16 @@ pub struct Counters {
     pub finished: bool,
 }
 
-#[derive(serde::Serialize, serde::Deserialize)]
-struct SavedState {
-    counters: Counters,
-    rng: u64,
-    act_rng: u64,
-    adapter: String,
+/// A checkpoint's `state.json`: what a resume restores beyond the tensors and the replay buffer.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub struct SavedState {
+    pub counters: Counters,
+    pub rng: u64,
+    pub act_rng: u64,
+    pub adapter: String,
     /// How far the logs had got; absent in checkpoints written before marks existed.
     #[serde(default)]
-    logs: Option<LogMark>,
+    pub logs: Option<LogMark>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -217,17 +218,11 @@ impl Trainer {
             std::fs::create_dir_all(out)?;
         }
         let logger = match mode {
-            Mode::Load => None,
-            Mode::Resume => {
-                // The real resume point is read in `restore`; the logs are cut back to it.
-                let cut = saved_log_cut(out).map_err(|msg| TrainError::Resume {
-                    dir: out.display().to_string(),
-                    msg,
-                })?;
-                Some(Logger::resume(out, run, cut, true)?)
-            }
+            // A resumed run's logs are opened once `restore` has checked the checkpoint, so a damaged one
+            // changes no log.
+            Mode::Load | Mode::Resume => None,
             Mode::Fresh => {
-                let mut logger = Logger::create(out, run, true)?;
+                let mut logger = Logger::create(out, run.clone(), true)?;
                 logger.config(&cfg)?;
                 Some(logger)
             }
@@ -256,7 +251,10 @@ impl Trainer {
             out: out.to_path_buf(),
         };
         if mode != Mode::Fresh {
-            t.restore()?;
+            let cut = t.restore()?;
+            if mode == Mode::Resume {
+                t.logger = Some(Logger::resume(out, run, cut, true)?);
+            }
         }
         if mode != Mode::Load {
             std::fs::write(out.join("config.toml"), t.cfg.to_toml())?;
@@ -318,7 +316,9 @@ impl Trainer {
         Ok(())
     }
 
-    fn restore(&mut self) -> Result<()> {
+    /// Restores the checkpoint in `out`; returns where the run's logs are to be cut back to (its log mark, or
+    /// for a checkpoint written before marks existed, its step).
+    fn restore(&mut self) -> Result<LogCut> {
         let dir = self.ckpt_dir();
         let err = |msg: String| TrainError::Resume {
             dir: self.out.display().to_string(),
@@ -329,8 +329,7 @@ impl Trainer {
                 "no checkpoint/state.json ({e}); was the run started with --checkpoint-every?"
             ))
         })?;
-        let st: SavedState = serde_json::from_str(&text)
-            .map_err(|e| err(format!("checkpoint/state.json is not valid: {e}")))?;
+        let st = parse_state_json(&text, &self.cfg.budget).map_err(err)?;
         let step = st.counters.env_steps;
         checkpoint::load(
             &mut self.store,
@@ -348,7 +347,10 @@ impl Trainer {
             eprintln!("note: checkpoint written on '{}', resuming on '{}': results may differ in the last bits", st.adapter, self.device.describe());
         }
         eprintln!("restored the checkpoint at env step {step}");
-        Ok(())
+        Ok(match st.logs {
+            Some(mark) => LogCut::Mark(mark),
+            None => LogCut::AfterStep(step),
+        })
     }
 
     /// The seed the next training (or evaluation) episode resets its environment with.
@@ -765,16 +767,47 @@ fn model_file(path: &Path) -> std::result::Result<PathBuf, String> {
     ))
 }
 
-/// Where a run directory's logs are cut back to on resume: its checkpoint's log mark, or (for a checkpoint
-/// written before marks existed) the step it was taken at.
-fn saved_log_cut(out: &Path) -> std::result::Result<LogCut, String> {
-    let text = std::fs::read_to_string(out.join("checkpoint/state.json")).map_err(|e| {
-        format!("no checkpoint/state.json ({e}); was the run started with --checkpoint-every?")
-    })?;
-    let st: SavedState = serde_json::from_str(&text)
+/// Parses a checkpoint's `state.json` and checks its counters against the run's budget, so that any text is
+/// either a state the loop can continue from (no counter that would overflow or make a catch-up loop run
+/// for ages) or an error saying what is wrong.
+pub fn parse_state_json(
+    text: &str,
+    budget: &crate::train::config::BudgetConfig,
+) -> std::result::Result<SavedState, String> {
+    let st: SavedState = serde_json::from_str(text)
         .map_err(|e| format!("checkpoint/state.json is not valid: {e}"))?;
-    Ok(match st.logs {
-        Some(mark) => LogCut::Mark(mark),
-        None => LogCut::AfterStep(st.counters.env_steps),
-    })
+    let c = &st.counters;
+    // Every counter below moves by at most one per env step (evaluation rounds: by the episodes of one
+    // evaluation), so a value past these bounds was not written by a run.
+    let steps = c.env_steps;
+    let ahead = |next: u64, every: u64| every > 0 && next > steps.saturating_add(every);
+    let problem = if steps > 1 << 48 {
+        Some(format!("env_steps = {steps} is beyond any run"))
+    } else if c.episodes > steps || c.iterations > steps || c.steps_since_train > steps {
+        Some(format!(
+            "episodes = {}, iterations = {}, steps_since_train = {} exceed env_steps = {steps}",
+            c.episodes, c.iterations, c.steps_since_train
+        ))
+    } else if c.eval_rounds > 1 << 48 {
+        Some(format!("eval_rounds = {} is beyond any run", c.eval_rounds))
+    } else if ahead(c.next_eval, budget.eval_every.max(1)) {
+        Some(format!(
+            "next_eval = {} is more than eval_every = {} past env_steps = {steps}",
+            c.next_eval, budget.eval_every
+        ))
+    } else if ahead(c.next_checkpoint, budget.checkpoint_every) {
+        Some(format!(
+            "next_checkpoint = {} is more than checkpoint_every = {} past env_steps = {steps}",
+            c.next_checkpoint, budget.checkpoint_every
+        ))
+    } else {
+        None
+    };
+    match problem {
+        Some(p) => Err(format!(
+            "checkpoint/state.json is not consistent ({p}): it was damaged or edited; restore it or \
+             start the run again with --force"
+        )),
+        None => Ok(st),
+    }
 }
