@@ -28,6 +28,27 @@ const ARGS: [&str; 7] = [
     "150",
 ];
 
+/// Runs `c` and asserts it succeeded (its stderr in the message otherwise).
+fn succeeds(c: &mut Command) {
+    let out = c.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Starts the tiny run in `dir` and stops it after `steps` env steps (checkpoints every 150).
+fn start(dir: &Path, steps: u64) {
+    succeeds(
+        bin()
+            .args(ARGS)
+            .arg("--out")
+            .arg(dir)
+            .args(["--stop-after", &steps.to_string()]),
+    );
+}
+
 fn root(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("marie-ckfault-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -189,14 +210,7 @@ fn a_full_disk_while_checkpointing_stops_the_run_and_keeps_the_last_checkpoint()
     // replay sizes makes the second checkpoint's write fail (EFBIG, with SIGXFSZ ignored so that the write
     // returns the error instead of killing the process), as a full disk would.
     let probe = root.join("probe");
-    let out = bin()
-        .args(ARGS)
-        .arg("--out")
-        .arg(&probe)
-        .args(["--stop-after", "150"])
-        .output()
-        .unwrap();
-    assert!(out.status.success());
+    start(&probe, 150);
     let size = |dir: &Path, prefix: &str| {
         std::fs::read_dir(dir.join("checkpoint"))
             .unwrap()
@@ -246,18 +260,7 @@ fn a_full_disk_while_checkpointing_stops_the_run_and_keeps_the_last_checkpoint()
 fn a_damaged_state_json_is_refused_and_changes_no_log() {
     let root = root("state");
     let dir = root.join("run");
-    let out = bin()
-        .args(ARGS)
-        .arg("--out")
-        .arg(&dir)
-        .args(["--stop-after", "300"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    start(&dir, 300);
     let state = dir.join("checkpoint/state.json");
     let good = std::fs::read_to_string(&state).unwrap();
     let logs = std::fs::read(dir.join("metrics.csv")).unwrap();
@@ -299,17 +302,7 @@ fn a_damaged_state_json_is_refused_and_changes_no_log() {
     }
     // The good state still resumes: the refusals above left everything as it was.
     std::fs::write(&state, good).unwrap();
-    let out = bin()
-        .arg("train")
-        .arg("--resume")
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeds(bin().arg("train").arg("--resume").arg(&dir));
     let _ = std::fs::remove_dir_all(&root);
 }
 
