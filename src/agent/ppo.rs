@@ -12,41 +12,85 @@ use crate::graph::ops::ppo::{VALUE_NORM_BETA, VALUE_NORM_STATE_LEN};
 use crate::graph::params::{ParamId, ParamStore};
 use crate::graph::{DType, Device, Executor, Graph, Meta, Result, Tensor};
 
+/// PPO's settings, for MARIE's imagination and for MAPPO alike: the config file's `[ppo]` section (every
+/// key has a default: the MARIE reference's SMAC settings, its `GRAD_CLIP_POLICY = 100` as `grad_clip`),
+/// plus the value loss's shape, which the config keeps with the critic (`critic.huber_delta`,
+/// `critic.value_norm`; `train::dims::ppo_config` fills them in).
+///
+/// Numbers are f32 (what the graphs take); in a config file they are written in their shortest decimal
+/// form and read back to the same bits.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
+    #[serde(with = "decimal_f32")]
     pub gamma: f32,
+    #[serde(with = "decimal_f32")]
     pub lambda: f32,
+    #[serde(with = "decimal_f32")]
     pub clip: f32,
+    #[serde(with = "decimal_f32")]
     pub entropy_coef: f32,
+    #[serde(with = "decimal_f32")]
     pub value_coef: f32,
     pub epochs: usize,
     pub minibatches: usize,
+    /// Actor and critic learning rate (Adam).
+    #[serde(with = "decimal_f32")]
     pub lr: f32,
+    #[serde(with = "decimal_f32")]
     pub weight_decay: f32,
-    pub max_grad_norm: f32,
-    /// Huber delta of the value loss (> 0), or `None` for `0.5 * MSE`.
+    /// Max global gradient norm of each network's update (the reference's `GRAD_CLIP_POLICY`).
+    #[serde(with = "decimal_f32")]
+    pub grad_clip: f32,
+    /// Advantage normalisation epsilon (A - mean) / (std + eps).
+    #[serde(with = "decimal_f32")]
+    pub adv_eps: f32,
+    /// Huber delta of the value loss (> 0), or `None` for `0.5 * MSE` (config: `critic.huber_delta`).
+    #[serde(skip)]
     pub huber_delta: Option<f32>,
-    /// MAPPO's value normalisation (see [`ValueNorm`]).
+    /// MAPPO's value normalisation (see [`ValueNorm`]; config: `critic.value_norm`).
+    #[serde(skip)]
     pub value_norm: bool,
 }
 
 impl Default for PpoConfig {
     fn default() -> Self {
-        // The MARIE reference's SMAC settings.
+        // The MARIE reference's SMAC settings. Written as f64 and rounded once, as a config file's
+        // numbers are read (`decimal_f32`).
+        let f = |x: f64| x as f32;
         PpoConfig {
-            gamma: 0.99,
-            lambda: 0.95,
-            clip: 0.2,
-            entropy_coef: 0.001,
-            value_coef: 0.5,
+            gamma: f(0.99),
+            lambda: f(0.95),
+            clip: f(0.2),
+            entropy_coef: f(0.001),
+            value_coef: f(0.5),
             epochs: 5,
             minibatches: 5,
-            lr: 5e-4,
-            weight_decay: 1e-5,
-            max_grad_norm: 100.0,
+            lr: f(5e-4),
+            weight_decay: f(1e-5),
+            grad_clip: f(100.0),
+            adv_eps: f(1e-4),
             huber_delta: None,
             value_norm: false,
         }
+    }
+}
+
+/// An f32 read from a config number (an f64, rounded once) and written as the f64 of its shortest
+/// decimal form, so `5e-4` stays `0.0005` in a written config and reads back to the same f32.
+mod decimal_f32 {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f32, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_f64(
+            v.to_string()
+                .parse::<f64>()
+                .expect("an f32 prints as a number"),
+        )
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<f32, D::Error> {
+        Ok(f64::deserialize(d)? as f32)
     }
 }
 
@@ -313,7 +357,7 @@ impl PpoStep {
         let opt = AdamWConfig {
             lr: cfg.lr,
             weight_decay: cfg.weight_decay,
-            max_grad_norm: Some(cfg.max_grad_norm),
+            max_grad_norm: Some(cfg.grad_clip),
             eps: 1e-5,
             ..Default::default()
         };

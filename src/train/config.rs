@@ -54,6 +54,99 @@ fn suggestion(nearest: &Option<String>) -> String {
     }
 }
 
+/// A config choice: an enum whose TOML spelling is its variants' snake_case names, with the one list of
+/// allowed values (`ALL`) that loading checks and its error message names (see [`CHOICE_KEYS`]).
+macro_rules! choice {
+    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $v:ident = $s:literal),+ $(,)? }) => {
+        $(#[$m])*
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+        #[serde(rename_all = "snake_case")]
+        pub enum $name {
+            $($(#[$vm])* $v),+
+        }
+
+        impl $name {
+            /// Every value, as a config file spells it.
+            pub const ALL: &'static [&'static str] = &[$($s),+];
+
+            pub fn as_str(self) -> &'static str {
+                match self {
+                    $($name::$v => $s),+
+                }
+            }
+        }
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+
+        impl std::str::FromStr for $name {
+            type Err = String;
+            fn from_str(v: &str) -> Result<Self, String> {
+                match v {
+                    $($s => Ok($name::$v),)+
+                    _ => Err(not_one_of(v, Self::ALL)),
+                }
+            }
+        }
+
+        impl PartialEq<&str> for $name {
+            fn eq(&self, other: &&str) -> bool {
+                self.as_str() == *other
+            }
+        }
+    };
+}
+
+/// The reason of an unknown choice: the value and the allowed ones.
+fn not_one_of(v: &str, allowed: &[&str]) -> String {
+    format!("'{v}' is not one of {}", allowed.join(", "))
+}
+
+choice!(
+    /// `algo`.
+    Algo { Marie = "marie", Mappo = "mappo" }
+);
+choice!(
+    /// `tokenizer.kind`.
+    TokenizerKind { Vq = "vq", Fsq = "fsq" }
+);
+choice!(
+    /// `world_model.reward_loss`.
+    RewardLossKind { SmoothL1 = "smooth_l1", HlGauss = "hl_gauss" }
+);
+choice!(
+    /// `world_model.aggregation`.
+    AggregationKind { Perceiver = "perceiver", SelfAttention = "self_attention", None = "none" }
+);
+choice!(
+    /// `world_model.tokenization`.
+    TokenizationKind { Vq = "vq", Bins = "bins" }
+);
+choice!(
+    /// `imagination.start_sampling`.
+    StartSampling { LessVisited = "less_visited", Uniform = "uniform" }
+);
+choice!(
+    /// `actor.policy`.
+    PolicyChoice { Categorical = "categorical", Gaussian = "gaussian", Binned = "binned" }
+);
+
+/// Every key whose value is a choice, with its allowed values: loading checks a file's and an override's
+/// value against it before anything else reads it, so an unknown value is an error naming the key, the
+/// value and the allowed ones.
+pub const CHOICE_KEYS: &[(&str, &[&str])] = &[
+    ("algo", Algo::ALL),
+    ("tokenizer.kind", TokenizerKind::ALL),
+    ("world_model.reward_loss", RewardLossKind::ALL),
+    ("world_model.aggregation", AggregationKind::ALL),
+    ("world_model.tokenization", TokenizationKind::ALL),
+    ("imagination.start_sampling", StartSampling::ALL),
+    ("actor.policy", PolicyChoice::ALL),
+];
+
 /// Which real environment, and how it is run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -67,7 +160,8 @@ pub struct EnvConfig {
     pub family: String,
     /// Run seed: the trainer's generator starts from 23 + 100 * seed, as the reference's.
     pub seed: u64,
-    /// Parallel environments for collection (the reference: one worker).
+    /// Parallel environments for collection: MAPPO only (the reference MAPPO's `n_rollout_threads`;
+    /// rollouts of `loop.train_every / n_envs` steps of each); MARIE's reference collects with one worker.
     pub n_envs: usize,
     /// SMAC: +1 win / -1 loss instead of the dense shaped reward.
     pub reward_sparse: bool,
@@ -104,7 +198,7 @@ pub struct BudgetConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct TokenizerConfig {
     /// `vq` (VQ-VAE with EMA codebook) or `fsq`.
-    pub kind: String,
+    pub kind: TokenizerKind,
     /// Tokens per observation K.
     pub tokens_per_obs: usize,
     /// Codebook size N.
@@ -152,7 +246,7 @@ pub struct WorldModelConfig {
     /// Std of the normal init of weights.
     pub init_std: f64,
     /// `smooth_l1` (raw reward regression) or `hl_gauss` (symlog two-hot HL-Gauss, reference `--ce_for_r`).
-    pub reward_loss: String,
+    pub reward_loss: RewardLossKind,
     pub hl_gauss_bins: usize,
     /// HL-Gauss support [-range, range] in symlog space.
     pub hl_gauss_range: f64,
@@ -161,9 +255,9 @@ pub struct WorldModelConfig {
     /// Predict the next available-action mask (SMAC, reference `--ce_for_av`).
     pub predict_avail: bool,
     /// `perceiver`, `self_attention` or `none` (agent-wise aggregation).
-    pub aggregation: String,
+    pub aggregation: AggregationKind,
     /// `vq` (tokenizer codes) or `bins` (per-dimension uniform bins, an ablation).
-    pub tokenization: String,
+    pub tokenization: TokenizationKind,
     /// Centralized ablation: one sequence of the joint observation-action, no aggregation.
     pub centralized: bool,
 }
@@ -200,7 +294,7 @@ pub struct ImaginationConfig {
     /// Temperature of observation-token sampling.
     pub obs_temperature: f64,
     /// `less_visited` (reference: prob ~ 1 - visits/total, without replacement) or `uniform`.
-    pub start_sampling: String,
+    pub start_sampling: StartSampling,
 }
 
 /// Policy network.
@@ -215,7 +309,7 @@ pub struct ActorConfig {
     /// `categorical` (masked, discrete actions); for continuous actions `gaussian` (the reference's
     /// MaMuJoCo policy: a diagonal Gaussian snapped to bin tokens) or `binned` (a 256-bin categorical per
     /// dimension).
-    pub policy: String,
+    pub policy: PolicyChoice,
     /// Gaussian std = std_scale * sigmoid(log_std) (only with `policy = "gaussian"`).
     pub std_scale: f64,
 }
@@ -234,24 +328,8 @@ pub struct CriticConfig {
     pub huber_delta: f64,
 }
 
-/// PPO in imagination.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PpoConfig {
-    pub gamma: f64,
-    pub lambda: f64,
-    pub clip: f64,
-    pub entropy_coef: f64,
-    pub value_coef: f64,
-    pub epochs: usize,
-    pub minibatches: usize,
-    /// Actor and critic learning rate (Adam).
-    pub lr: f64,
-    pub weight_decay: f64,
-    pub grad_clip: f64,
-    /// Advantage normalisation epsilon (A - mean) / (std + eps).
-    pub adv_eps: f64,
-}
+/// PPO, in imagination (MARIE) and on real steps (MAPPO): one struct, `agent::ppo::PpoConfig`.
+pub use crate::agent::ppo::PpoConfig;
 
 /// Algorithm 1's schedule.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -283,7 +361,8 @@ pub struct ReplayConfig {
 pub struct TrainConfig {
     /// Config name (`smac/3m`, `small/3m`): groups runs in plots and names marl-eval's algorithm entry.
     pub name: String,
-    /// `marie` or `mappo` (the model-free baseline).
+    /// `marie` or `mappo` (the model-free baseline): an [`Algo`] spelling (kept a string here because
+    /// the logs and sweep records carry it as one; [`TrainConfig::algorithm`] gives the enum).
     pub algo: String,
     pub env: EnvConfig,
     pub budget: BudgetConfig,
@@ -332,7 +411,7 @@ impl Default for BudgetConfig {
 impl Default for TokenizerConfig {
     fn default() -> Self {
         TokenizerConfig {
-            kind: "vq".into(),
+            kind: TokenizerKind::Vq,
             tokens_per_obs: 16,
             codebook_size: 512,
             code_dim: 128,
@@ -364,13 +443,13 @@ impl Default for WorldModelConfig {
             grad_clip: 10.0,
             batch: 30,
             init_std: 0.02,
-            reward_loss: "smooth_l1".into(),
+            reward_loss: RewardLossKind::SmoothL1,
             hl_gauss_bins: 128,
             hl_gauss_range: 3.0,
             hl_gauss_sigma: 0.75,
             predict_avail: true,
-            aggregation: "perceiver".into(),
-            tokenization: "vq".into(),
+            aggregation: AggregationKind::Perceiver,
+            tokenization: TokenizationKind::Vq,
             centralized: false,
         }
     }
@@ -396,7 +475,7 @@ impl Default for ImaginationConfig {
             n_rollouts: 600,
             rollouts_per_iter: 5,
             obs_temperature: 1.0,
-            start_sampling: "less_visited".into(),
+            start_sampling: StartSampling::LessVisited,
         }
     }
 }
@@ -407,7 +486,7 @@ impl Default for ActorConfig {
             frame_stack: 5,
             hidden: vec![256, 256],
             layer_norm: false,
-            policy: "categorical".into(),
+            policy: PolicyChoice::Categorical,
             std_scale: 0.5,
         }
     }
@@ -422,24 +501,6 @@ impl Default for CriticConfig {
             attn_ff: 256,
             value_norm: false,
             huber_delta: 0.0,
-        }
-    }
-}
-
-impl Default for PpoConfig {
-    fn default() -> Self {
-        PpoConfig {
-            gamma: 0.99,
-            lambda: 0.95,
-            clip: 0.2,
-            entropy_coef: 0.001,
-            value_coef: 0.5,
-            epochs: 5,
-            minibatches: 5,
-            lr: 5e-4,
-            weight_decay: 1e-5,
-            grad_clip: 100.0,
-            adv_eps: 1e-4,
         }
     }
 }
@@ -606,6 +667,8 @@ impl TrainConfig {
         for ov in overrides {
             apply_override(&mut value, &schema, ov)?;
         }
+        // The overrides' values against the allowed choices.
+        check_table(&value, &schema, "")?;
         coerce_table(&mut value, &schema);
         let cfg: TrainConfig =
             toml::Value::Table(value)
@@ -624,6 +687,11 @@ impl TrainConfig {
         toml::to_string(self).expect("TrainConfig always serializes")
     }
 
+    /// `algo` as the enum (`validate` has checked it).
+    pub fn algorithm(&self) -> Algo {
+        self.algo.parse().unwrap_or(Algo::Marie)
+    }
+
     /// Every valid dotted key path (`world_model.lr`, ...), in file order.
     pub fn key_paths() -> Vec<String> {
         let mut out = Vec::new();
@@ -633,16 +701,6 @@ impl TrainConfig {
 
     /// Checks value ranges and enumerations; `load` calls it.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        fn one_of(key: &str, v: &str, allowed: &[&str]) -> Result<(), ConfigError> {
-            if allowed.contains(&v) {
-                Ok(())
-            } else {
-                Err(ConfigError::Invalid {
-                    key: key.into(),
-                    reason: format!("'{v}' is not one of {}", allowed.join(", ")),
-                })
-            }
-        }
         fn positive(key: &str, v: usize) -> Result<(), ConfigError> {
             if v > 0 {
                 Ok(())
@@ -663,35 +721,14 @@ impl TrainConfig {
                 })
             }
         }
-        one_of("algo", &self.algo, &["marie", "mappo"])?;
-        one_of("tokenizer.kind", &self.tokenizer.kind, &["vq", "fsq"])?;
-        one_of(
-            "world_model.reward_loss",
-            &self.world_model.reward_loss,
-            &["smooth_l1", "hl_gauss"],
-        )?;
-        one_of(
-            "world_model.aggregation",
-            &self.world_model.aggregation,
-            &["perceiver", "self_attention", "none"],
-        )?;
-        one_of(
-            "world_model.tokenization",
-            &self.world_model.tokenization,
-            &["vq", "bins"],
-        )?;
-        one_of(
-            "imagination.start_sampling",
-            &self.imagination.start_sampling,
-            &["less_visited", "uniform"],
-        )?;
-        one_of(
-            "actor.policy",
-            &self.actor.policy,
-            &["categorical", "gaussian", "binned"],
-        )?;
+        self.algo
+            .parse::<Algo>()
+            .map_err(|reason| ConfigError::Invalid {
+                key: "algo".into(),
+                reason,
+            })?;
         self.reject_unimplemented()?;
-        if self.actor.policy == "gaussian"
+        if self.actor.policy == PolicyChoice::Gaussian
             && !(self.actor.std_scale > 0.0 && self.actor.std_scale.is_finite())
         {
             return Err(ConfigError::Invalid {
@@ -702,7 +739,7 @@ impl TrainConfig {
                 ),
             });
         }
-        if self.actor.policy != "gaussian"
+        if self.actor.policy != PolicyChoice::Gaussian
             && self.actor.std_scale != ActorConfig::default().std_scale
         {
             return Err(ConfigError::Invalid {
@@ -715,6 +752,7 @@ impl TrainConfig {
             });
         }
         positive("env.n_envs", self.env.n_envs)?;
+        self.check_n_envs()?;
         positive("budget.eval_episodes", self.budget.eval_episodes)?;
         positive("tokenizer.tokens_per_obs", self.tokenizer.tokens_per_obs)?;
         positive("tokenizer.codebook_size", self.tokenizer.codebook_size)?;
@@ -772,10 +810,10 @@ impl TrainConfig {
         unit("tokenizer.ema_decay", self.tokenizer.ema_decay)?;
         unit("world_model.dropout", self.world_model.dropout)?;
         unit("perceiver.dropout", self.perceiver.dropout)?;
-        unit("ppo.gamma", self.ppo.gamma)?;
-        unit("ppo.lambda", self.ppo.lambda)?;
+        unit("ppo.gamma", self.ppo.gamma as f64)?;
+        unit("ppo.lambda", self.ppo.lambda as f64)?;
         let (h, ctx) = (self.imagination.horizon, self.world_model.context_steps);
-        if self.algo == "marie" && (h < 2 || h > ctx) {
+        if self.algorithm() == Algo::Marie && (h < 2 || h > ctx) {
             return Err(ConfigError::Invalid {
                 key: "imagination.horizon".into(),
                 reason: format!(
@@ -807,6 +845,38 @@ impl TrainConfig {
 }
 
 impl TrainConfig {
+    /// `env.n_envs > 1` is MAPPO's vectorized collection (the reference MAPPO's `n_rollout_threads`):
+    /// rollouts of `loop.train_every / n_envs` steps of every copy. The reference MARIE collects with one
+    /// worker (a full episode, then a learner step), so MARIE keeps one env.
+    fn check_n_envs(&self) -> Result<(), ConfigError> {
+        let e = self.env.n_envs;
+        if e == 1 {
+            return Ok(());
+        }
+        if self.algorithm() == Algo::Marie {
+            return Err(ConfigError::Invalid {
+                key: "env.n_envs".into(),
+                reason: format!(
+                    "{e} parallel environments with algo = \"marie\" are not implemented: the reference \
+                     MARIE collects from one worker (a full episode, then a training step), and so does \
+                     this build; set \
+                     env.n_envs = 1 (vectorized collection is MAPPO's, algo = \"mappo\")"
+                ),
+            });
+        }
+        if !self.train_loop.train_every.is_multiple_of(e as u64) {
+            return Err(ConfigError::Invalid {
+                key: "loop.train_every".into(),
+                reason: format!(
+                    "{} is not a multiple of env.n_envs = {e}: a rollout is loop.train_every / \
+                     env.n_envs steps of every env copy",
+                    self.train_loop.train_every
+                ),
+            });
+        }
+        Ok(())
+    }
+
     /// Keys whose non-default values this build does not implement: an error naming the key and the
     /// value to use, never a silently ignored setting.
     fn reject_unimplemented(&self) -> Result<(), ConfigError> {
@@ -815,13 +885,6 @@ impl TrainConfig {
             key: key.into(),
             reason: format!("{value} is not implemented yet; {fix}"),
         };
-        if self.env.n_envs != d.env.n_envs {
-            return Err(not_yet(
-                "env.n_envs",
-                format!("{} parallel environments", self.env.n_envs),
-                "collection runs one environment: set env.n_envs = 1",
-            ));
-        }
         if self.tokenizer.kind != d.tokenizer.kind {
             return Err(not_yet(
                 "tokenizer.kind",
@@ -1009,7 +1072,7 @@ fn check_table(t: &toml::Table, schema: &toml::Table, prefix: &str) -> Result<()
         };
         match (expected, v) {
             (toml::Value::Table(es), toml::Value::Table(vs)) => check_table(vs, es, &p)?,
-            _ if types_match(expected, v) => {}
+            _ if types_match(expected, v) => check_choice(&p, v)?,
             _ => {
                 return Err(ConfigError::WrongType {
                     key: p,
@@ -1020,6 +1083,21 @@ fn check_table(t: &toml::Table, schema: &toml::Table, prefix: &str) -> Result<()
         }
     }
     Ok(())
+}
+
+/// A choice key's value must be one of its allowed values (`CHOICE_KEYS`).
+fn check_choice(path: &str, v: &toml::Value) -> Result<(), ConfigError> {
+    let (Some((_, allowed)), Some(v)) = (CHOICE_KEYS.iter().find(|c| c.0 == path), v.as_str())
+    else {
+        return Ok(());
+    };
+    if allowed.contains(&v) {
+        return Ok(());
+    }
+    Err(ConfigError::Invalid {
+        key: path.into(),
+        reason: not_one_of(v, allowed),
+    })
 }
 
 /// Integers given for float keys become floats, so that serde accepts `lr = 1` as 1.0.

@@ -4,14 +4,16 @@ use crate::agent::ppo::PpoConfig;
 use crate::agent::{AgentDims, PolicyKind};
 use crate::env::registry::EnvOptions;
 use crate::env::{ActionSpace, EnvSpec};
-use crate::train::config::TrainConfig;
+use crate::train::config::{
+    AggregationKind, PolicyChoice, RewardLossKind, TokenizationKind, TrainConfig,
+};
 use crate::train::error::{Result, TrainError};
 use crate::world_model::{Aggregation, RewardLoss, WorldModelDims};
 
 /// The world-model and agent sizes a config asks for on an environment.
 pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModelDims, AgentDims)> {
-    match (&spec.action_space, cfg.actor.policy.as_str()) {
-        (ActionSpace::Discrete, "categorical") => {
+    match (&spec.action_space, cfg.actor.policy) {
+        (ActionSpace::Discrete, PolicyChoice::Categorical) => {
             let default_bins = crate::train::config::EnvConfig::default().action_bins;
             if cfg.env.action_bins != default_bins {
                 return Err(TrainError::Unsupported(format!(
@@ -21,7 +23,7 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
                 )));
             }
         }
-        (ActionSpace::BinnedContinuous { .. }, "binned" | "gaussian") => {
+        (ActionSpace::BinnedContinuous { .. }, PolicyChoice::Binned | PolicyChoice::Gaussian) => {
             if spec.n_actions != cfg.env.action_bins {
                 return Err(TrainError::Unsupported(format!(
                     "env.action_bins = {} but {} bins each continuous action into {} levels; set \
@@ -48,29 +50,19 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
     let t = &cfg.tokenizer;
     let w = &cfg.world_model;
     let p = &cfg.perceiver;
-    let aggregation = match w.aggregation.as_str() {
-        "perceiver" => Aggregation::Perceiver,
-        "self_attention" => Aggregation::SelfAttention,
-        "none" => Aggregation::None,
-        o => {
-            return Err(TrainError::Unsupported(format!(
-                "world_model.aggregation = '{o}' (perceiver | self_attention | none)"
-            )))
-        }
+    let aggregation = match w.aggregation {
+        AggregationKind::Perceiver => Aggregation::Perceiver,
+        AggregationKind::SelfAttention => Aggregation::SelfAttention,
+        AggregationKind::None => Aggregation::None,
     };
-    let reward_loss = match w.reward_loss.as_str() {
-        "smooth_l1" => RewardLoss::SmoothL1,
-        "hl_gauss" => RewardLoss::HlGauss {
+    let reward_loss = match w.reward_loss {
+        RewardLossKind::SmoothL1 => RewardLoss::SmoothL1,
+        RewardLossKind::HlGauss => RewardLoss::HlGauss {
             bins: w.hl_gauss_bins,
             low: -(w.hl_gauss_range as f32),
             high: w.hl_gauss_range as f32,
             sigma_bins: w.hl_gauss_sigma as f32,
         },
-        o => {
-            return Err(TrainError::Unsupported(format!(
-                "world_model.reward_loss = '{o}' (smooth_l1 | hl_gauss)"
-            )))
-        }
     };
     if w.centralized && aggregation != Aggregation::None {
         return Err(TrainError::Unsupported(format!(
@@ -78,14 +70,14 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
             w.aggregation
         )));
     }
-    let (tokens, codes, tokenization) = match w.tokenization.as_str() {
-        "vq" => (
+    let (tokens, codes, tokenization) = match w.tokenization {
+        TokenizationKind::Vq => (
             t.tokens_per_obs,
             t.codebook_size,
             crate::world_model::Tokenization::Vq,
         ),
         // One token per observation dimension; SMAC observations lie in [-1, 1].
-        "bins" => (
+        TokenizationKind::Bins => (
             spec.obs_dim,
             t.codebook_size,
             crate::world_model::Tokenization::Bins {
@@ -93,11 +85,6 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
                 high: 1.0,
             },
         ),
-        o => {
-            return Err(TrainError::Unsupported(format!(
-                "world_model.tokenization = '{o}' (vq | bins)"
-            )))
-        }
     };
     let wm = WorldModelDims {
         n_agents: spec.n_agents,
@@ -136,11 +123,11 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
         n_actions: spec.n_actions,
         action_dims: spec.action_dims,
         frame_stack: cfg.actor.frame_stack.max(1),
-        policy: match cfg.actor.policy.as_str() {
-            "gaussian" => PolicyKind::Gaussian {
+        policy: match cfg.actor.policy {
+            PolicyChoice::Gaussian => PolicyKind::Gaussian {
                 std_scale: cfg.actor.std_scale as f32,
             },
-            _ => PolicyKind::Categorical,
+            PolicyChoice::Categorical | PolicyChoice::Binned => PolicyKind::Categorical,
         },
         actor_hidden: cfg.actor.hidden.clone(),
         actor_layer_norm: cfg.actor.layer_norm,
@@ -152,21 +139,12 @@ pub fn dims_from_config(cfg: &TrainConfig, spec: &EnvSpec) -> Result<(WorldModel
     Ok((wm, ad))
 }
 
+/// The `[ppo]` section with the value loss's shape from `[critic]`.
 pub fn ppo_config(cfg: &TrainConfig) -> PpoConfig {
-    let p = &cfg.ppo;
     PpoConfig {
-        gamma: p.gamma as f32,
-        lambda: p.lambda as f32,
-        clip: p.clip as f32,
-        entropy_coef: p.entropy_coef as f32,
-        value_coef: p.value_coef as f32,
-        epochs: p.epochs,
-        minibatches: p.minibatches,
-        lr: p.lr as f32,
-        weight_decay: p.weight_decay as f32,
-        max_grad_norm: p.grad_clip as f32,
         huber_delta: (cfg.critic.huber_delta > 0.0).then_some(cfg.critic.huber_delta as f32),
         value_norm: cfg.critic.value_norm,
+        ..cfg.ppo.clone()
     }
 }
 

@@ -29,6 +29,9 @@ pub struct MappoAlgo {
     /// replay buffer's newest steps.
     pending: Vec<PendingStep>,
     ad: AgentDims,
+    /// Env copies collected from together (`env.n_envs`): the replay buffer holds each one's steps at
+    /// this stride (`train::collect`).
+    n_envs: usize,
 }
 
 impl MappoAlgo {
@@ -53,7 +56,7 @@ impl MappoAlgo {
             &ppo_cfg,
             &PpoSource::Inputs,
         )?;
-        let adv_eps = cfg.ppo.adv_eps as f32;
+        let adv_eps = cfg.ppo.adv_eps;
         let returns = MappoReturns::build(device, store, critic, ad, samples, &ppo_cfg, adv_eps)?;
         Ok(MappoAlgo {
             ppo,
@@ -61,6 +64,7 @@ impl MappoAlgo {
             returns,
             pending: vec![],
             ad: ad.clone(),
+            n_envs: cfg.env.n_envs,
         })
     }
 }
@@ -143,6 +147,12 @@ impl Algorithm for MappoAlgo {
 impl MappoAlgo {
     /// The batch of the last `samples` real steps; what stays on the host is gathering it from the replay
     /// buffer and the masks. Consumes the pending records.
+    ///
+    /// With one env the batch is the buffer's last `samples` steps, in order; it ends where an episode
+    /// ends (iterations start right after one). With `n_envs` copies it is copy by copy (copy `e`'s `T =
+    /// samples / n_envs` steps of the rollout, in order, at rows `e T .. (e + 1) T`), read from the buffer
+    /// at stride `n_envs`; a copy's last step that does not end its episode is cut there and bootstrapped
+    /// (the rollout's end, `train::collect`).
     fn gather(&mut self, it: &Iteration) -> Result<Batch> {
         let (n, od, a, f) = (
             self.ad.n_agents,
@@ -156,16 +166,29 @@ impl MappoAlgo {
         let end = replay.len();
         let start = end - samples;
         let inp = self.ad.input_dim();
+        let stride = self.n_envs;
+        let steps = samples / stride;
+        // Batch row `k` -> (replay index, pending record index).
+        let at = |k: usize| -> (usize, usize) {
+            let (e, t) = (k / steps, k % steps);
+            (start + t * stride + e, t * stride + e)
+        };
         // Stacked raw observations per step (zero before the episode start), plus one step for bootstrap.
         let stacked = |rb: &ReplayBuffer, i: usize| -> Vec<f32> {
             let mut frames: Vec<Vec<f32>> = vec![];
             let mut j = i;
             for _ in 0..f {
                 frames.push(rb.obs(j).to_vec());
-                if rb.is_first(j) || j == 0 {
+                // The copy's previous step is `stride` back; one env's buffer marks episode starts.
+                let first = if stride == 1 {
+                    rb.is_first(j)
+                } else {
+                    j < stride || rb.terminated(j - stride) || rb.truncated(j - stride)
+                };
+                if first || j < stride {
                     break;
                 }
-                j -= 1;
+                j -= stride;
             }
             while frames.len() < f {
                 frames.push(vec![0.0; n * od]);
@@ -180,16 +203,20 @@ impl MappoAlgo {
             out
         };
         let mut obs = Vec::with_capacity((samples + 1) * n * inp);
-        for i in start..end {
-            obs.extend(stacked(replay, i));
+        for k in 0..samples {
+            obs.extend(stacked(replay, at(k).0));
         }
         // Row `samples` is read only if the last step did not end an episode, which cannot happen:
-        // iterations start right after an episode ends.
+        // iterations start right after an episode ends (or cut every copy at the rollout's end).
         obs.extend(stacked(replay, end - 1));
         // The pending records of the batch's steps; a run resumed from a checkpoint written without them
-        // lacks the first `missing`.
+        // lacks the first `missing` (one env only: vectorized runs do not resume).
         let have = self.pending.len().min(samples);
         let missing = samples - have;
+        assert!(
+            missing == 0 || stride == 1,
+            "MAPPO: a vectorized batch without its acting records"
+        );
         let pending = &self.pending[self.pending.len() - have..];
         let mut rewards = vec![0f32; samples * n];
         let mut cont = vec![0f32; samples * n];
@@ -197,8 +224,10 @@ impl MappoAlgo {
         let mut boot_obs = vec![0f32; samples * n * inp];
         let mut avail = Vec::with_capacity(samples * n * a);
         let mut actions = Vec::with_capacity(samples * n * dims);
-        for (k, i) in (start..end).enumerate() {
-            let (done, cut) = (replay.terminated(i), replay.truncated(i));
+        for k in 0..samples {
+            let (i, p) = at(k);
+            let done = replay.terminated(i);
+            let cut = replay.truncated(i) || (k % steps + 1 == steps && !done);
             for ag in 0..n {
                 rewards[k * n + ag] = replay.reward(i);
                 cont[k * n + ag] = (!done && !cut) as u8 as f32;
@@ -206,7 +235,7 @@ impl MappoAlgo {
             }
             if cut {
                 let row = &mut boot_obs[k * n * inp..(k + 1) * n * inp];
-                match k
+                match p
                     .checked_sub(missing)
                     .and_then(|p| pending[p].boot_obs.as_ref())
                 {
@@ -227,8 +256,8 @@ impl MappoAlgo {
         } else {
             Vec::with_capacity(samples * n)
         };
-        for p in pending {
-            old_logp.extend_from_slice(&p.logp);
+        for k in missing..samples {
+            old_logp.extend_from_slice(&pending[at(k).1 - missing].logp);
         }
         self.pending.clear();
         if cfg!(debug_assertions) && missing == 0 {

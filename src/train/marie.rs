@@ -16,7 +16,7 @@ use crate::graph::Device;
 use crate::imagination::{Imagination, ImagineShape, ImaginedReturns};
 use crate::rng::Rng;
 use crate::train::algorithm::{Algorithm, Iteration};
-use crate::train::config::TrainConfig;
+use crate::train::config::{StartSampling, TrainConfig};
 use crate::train::error::Result;
 use crate::train::logger::names;
 use crate::train::replay::{ReplayBuffer, Sampling};
@@ -103,13 +103,8 @@ impl MarieAlgo {
                 device.max_binding_bytes() >> 20
             );
         }
-        let returns = ImaginedReturns::build(
-            device,
-            store,
-            &imagination,
-            &ppo_cfg,
-            cfg.ppo.adv_eps as f32,
-        )?;
+        let returns =
+            ImaginedReturns::build(device, store, &imagination, &ppo_cfg, cfg.ppo.adv_eps)?;
         let a = &imagination.arrays;
         let source = PpoSource::State {
             obs: a.obs,
@@ -222,7 +217,10 @@ impl MarieAlgo {
     /// Imagination + PPO rounds; logs the last round's PPO statistics and mean imagined reward.
     fn train_agent(&mut self, it: &mut Iteration) -> Result<()> {
         let ic = &it.cfg.imagination;
-        let sampling: Sampling = ic.start_sampling.parse().unwrap_or(Sampling::Uniform);
+        let sampling = match ic.start_sampling {
+            StartSampling::LessVisited => Sampling::LessVisited,
+            StartSampling::Uniform => Sampling::Uniform,
+        };
         let mut stats = vec![];
         let mut imagined = 0.0;
         for _ in 0..ic.rollouts_per_iter {

@@ -5,6 +5,7 @@
 pub mod acting;
 pub mod algorithm;
 pub mod checksum;
+pub mod collect;
 pub mod config;
 pub mod dims;
 pub mod error;

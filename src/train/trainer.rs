@@ -18,6 +18,7 @@ use crate::graph::Device;
 use crate::rng::Rng;
 use crate::train::acting::PolicyGraph;
 use crate::train::algorithm::{check_finite, Algorithm, Iteration, PhaseTimes, StatSink};
+use crate::train::collect::{Finished, VecCollector};
 use crate::train::config::TrainConfig;
 use crate::train::dims::{dims_from_config, env_options, ppo_config};
 use crate::train::error::{Result, TrainError};
@@ -36,6 +37,8 @@ pub struct Trainer {
     pub spec: EnvSpec,
     env: Box<dyn MultiAgentEnv>,
     eval_env: Box<dyn MultiAgentEnv>,
+    /// `env.n_envs > 1` (MAPPO): the copies training collects from, stepped together.
+    vec: Option<VecCollector>,
     policy: PolicyGraph,
     algo: Box<dyn Algorithm>,
     pub replay: ReplayBuffer,
@@ -148,15 +151,7 @@ impl Trainer {
         let eval_env = make_env_with(&cfg.env.name, &opts)?;
         let spec = env.spec().clone();
         let (wmd, ad) = dims_from_config(&cfg, &spec)?;
-        let marie = match cfg.algo.as_str() {
-            "marie" => true,
-            "mappo" => false,
-            o => {
-                return Err(TrainError::Unsupported(format!(
-                    "algo = '{o}' (marie | mappo)"
-                )))
-            }
-        };
+        let marie = cfg.algorithm() == crate::train::config::Algo::Marie;
         // Parameters are drawn in a fixed order (tokenizer, dynamics, actor, critic) from one stream.
         let mut rng = Rng::new(23 + 100 * cfg.env.seed);
         let mut init_rng = rng.fork(1);
@@ -184,6 +179,24 @@ impl Trainer {
             )?),
         };
         let act_rng = rng.fork(2);
+        let vec = if cfg.env.n_envs > 1 && mode != Mode::Load {
+            if mode == Mode::Resume {
+                return Err(TrainError::Resume {
+                    dir: out.display().to_string(),
+                    msg: format!(
+                        "env.n_envs = {}: a checkpoint does not hold the env copies' running episodes, \
+                         so a vectorized run cannot resume exactly; start it again (or train with \
+                         env.n_envs = 1)",
+                        cfg.env.n_envs
+                    ),
+                });
+            }
+            Some(VecCollector::new(
+                &device, &store, &cfg, &spec, &actor, &ad,
+            )?)
+        } else {
+            None
+        };
         // The GPU's random streams (imagination's Gumbel/Box-Muller draws, the world model's dropout masks)
         // are counters the kernels hash; they start from the run's seed so that seeds differ there too (a
         // resumed run restores them from the checkpoint).
@@ -239,6 +252,7 @@ impl Trainer {
             spec,
             env,
             eval_env,
+            vec,
             policy,
             algo,
             replay,
@@ -399,6 +413,37 @@ impl Trainer {
         }
     }
 
+    /// One training episode (one env), or one rollout of `train_every / n_envs` steps of every env copy:
+    /// the episodes that ended.
+    fn collect(&mut self) -> Result<Vec<Finished>> {
+        let dir = self.ckpt_dir();
+        match self.vec.as_mut() {
+            Some(v) => {
+                let steps = self.cfg.train_loop.train_every as usize / v.n_envs();
+                let algo = self.algo.as_mut();
+                v.rollout(
+                    steps,
+                    &mut self.replay,
+                    algo,
+                    &mut self.act_rng,
+                    &mut self.counters,
+                    &dir,
+                )
+            }
+            None => {
+                let (ret, len, won) = self.episode(false)?;
+                self.counters.episodes += 1;
+                let step = self.counters.env_steps;
+                Ok(vec![Finished {
+                    ret,
+                    len,
+                    won,
+                    step,
+                }])
+            }
+        }
+    }
+
     fn log_mut(&mut self) -> Result<&mut Logger> {
         self.logger.as_mut().ok_or_else(|| {
             TrainError::Unsupported("this run was loaded to act only; it cannot train".into())
@@ -535,7 +580,7 @@ impl Trainer {
         let total = self.cfg.budget.total_env_steps;
         let lc = self.cfg.train_loop.clone();
         let mut last_win = f64::NAN;
-        let mut last_ret;
+        let mut last_ret = f64::NAN;
         let sps_start = (Instant::now(), self.counters.env_steps);
         if self.counters.env_steps == 0 && self.counters.next_eval == 0 {
             let rec = self.evaluate()?;
@@ -544,20 +589,21 @@ impl Trainer {
         }
         while self.counters.env_steps < total {
             let t0 = Instant::now();
-            let (ret, len, won) = self.episode(false)?;
+            let finished = self.collect()?;
             times.collect += t0.elapsed().as_secs_f64();
-            self.counters.episodes += 1;
-            last_ret = ret as f64;
             let step = self.counters.env_steps;
             let sps = (step - sps_start.1) as f64 / sps_start.0.elapsed().as_secs_f64().max(1e-9);
-            self.log_mut()?.scalars(
-                step,
-                &[
-                    (names::EPISODIC_RETURN, ret as f64),
-                    (names::EPISODIC_LENGTH, len as f64),
-                    (names::TRAIN_WIN_RATE, won as u8 as f64),
-                ],
-            )?;
+            for f in finished {
+                last_ret = f.ret as f64;
+                self.log_mut()?.scalars(
+                    f.step,
+                    &[
+                        (names::EPISODIC_RETURN, f.ret as f64),
+                        (names::EPISODIC_LENGTH, f.len as f64),
+                        (names::TRAIN_WIN_RATE, f.won as u8 as f64),
+                    ],
+                )?;
+            }
             let ready = self.counters.steps_since_train >= lc.train_every
                 && self.replay.len() as u64 >= lc.min_buffer.max(lc.train_every);
             if ready {
