@@ -69,6 +69,16 @@ fn row_plan(
     Plan::one(l)
 }
 
+/// A masked op's backward: the mask (input `mask`) takes no gradient; asking for one is an error.
+pub(crate) fn no_grad_through_mask(op: &str, needs: &[bool], mask: usize) -> Result<()> {
+    if needs[mask] {
+        return Err(GraphError::NotDifferentiable(format!(
+            "{op} with respect to its mask"
+        )));
+    }
+    Ok(())
+}
+
 fn check_logits_mask(op: &str, i: &[&Meta]) -> Result<Vec<usize>> {
     if i[0].dtype != DType::F32
         || i[0].rank() == 0
@@ -82,6 +92,18 @@ fn check_logits_mask(op: &str, i: &[&Meta]) -> Result<Vec<usize>> {
         )));
     }
     Ok(i[0].shape[..i[0].rank() - 1].to_vec())
+}
+
+/// The rows of a masked op's logits `[.., V]` and mask (same shape) in the f64 reference: `(row index,
+/// logits row, available columns)`, the setup each masked reference kernel starts from.
+fn masked_rows<'a>(
+    logits: &'a HostTensor,
+    mask: &'a HostTensor,
+) -> impl Iterator<Item = (usize, &'a [f64], Vec<bool>)> + 'a {
+    let v = logits.last();
+    (logits.data.chunks(v).zip(mask.data.chunks(v)))
+        .enumerate()
+        .map(|(r, (row, m))| (r, row, avail(m)))
 }
 
 /// Available columns of a row (all of them if none is).
@@ -234,8 +256,7 @@ impl Op for SampleCategorical {
         let seed = i[2].data[0] as u32;
         let scale = self.inv_temp() as f64;
         let (mut acts, mut logps) = (vec![], vec![]);
-        for (r, (row, mrow)) in i[0].data.chunks(v).zip(i[1].data.chunks(v)).enumerate() {
-            let av = avail(mrow);
+        for (r, row, av) in masked_rows(i[0], i[1]) {
             let mut best = (f64::NEG_INFINITY, usize::MAX);
             for j in 0..v {
                 if !av[j] {
@@ -356,12 +377,8 @@ impl Op for MaskedEntropy {
         Ok(vec![Meta::f32(&check_logits_mask("masked_entropy", i)?)])
     }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
-        let v = i[0].last();
-        let d = i[0]
-            .data
-            .chunks(v)
-            .zip(i[1].data.chunks(v))
-            .map(|(row, m)| entropy_row(row, &avail(m)).1)
+        let d = masked_rows(i[0], i[1])
+            .map(|(_, row, av)| entropy_row(row, &av).1)
             .collect();
         vec![HostTensor::new(&o[0].shape, d)]
     }
@@ -373,11 +390,7 @@ impl Op for MaskedEntropy {
         gr: &[Option<Tensor>],
         needs: &[bool],
     ) -> Result<Vec<Option<Tensor>>> {
-        if needs[1] {
-            return Err(GraphError::NotDifferentiable(
-                "masked_entropy with respect to its mask".into(),
-            ));
-        }
+        no_grad_through_mask("masked_entropy", needs, 1)?;
         Ok(vec![
             Some(g.apply1(
                 MaskedEntropyGrad { tpr: self.tpr },
@@ -424,10 +437,8 @@ impl Op for MaskedEntropyGrad {
         Ok(vec![i[0].clone()])
     }
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
-        let v = i[0].last();
         let mut d = Vec::with_capacity(i[0].numel());
-        for (r, (row, m)) in i[0].data.chunks(v).zip(i[1].data.chunks(v)).enumerate() {
-            let av = avail(m);
+        for (r, row, av) in masked_rows(i[0], i[1]) {
             let (l, h) = entropy_row(row, &av);
             let gy = i[2].data[r];
             d.extend(row.iter().zip(&av).map(|(x, &a)| {
@@ -498,12 +509,8 @@ impl Op for MaskedLogProb {
     }
     fn reference(&self, i: &[&HostTensor], o: &[Meta]) -> Vec<HostTensor> {
         let v = i[0].last();
-        let d = i[0]
-            .data
-            .chunks(v)
-            .zip(i[1].data.chunks(v))
-            .enumerate()
-            .map(|(r, (row, m))| row[(i[2].data[r] as usize).min(v - 1)] - lse(row, &avail(m), 1.0))
+        let d = masked_rows(i[0], i[1])
+            .map(|(r, row, av)| row[(i[2].data[r] as usize).min(v - 1)] - lse(row, &av, 1.0))
             .collect();
         vec![HostTensor::new(&o[0].shape, d)]
     }
@@ -515,11 +522,7 @@ impl Op for MaskedLogProb {
         gr: &[Option<Tensor>],
         needs: &[bool],
     ) -> Result<Vec<Option<Tensor>>> {
-        if needs[1] {
-            return Err(GraphError::NotDifferentiable(
-                "masked_log_prob with respect to its mask".into(),
-            ));
-        }
+        no_grad_through_mask("masked_log_prob", needs, 1)?;
         Ok(vec![
             Some(g.apply1(
                 MaskedLogProbGrad { tpr: self.tpr },
@@ -570,8 +573,7 @@ impl Op for MaskedLogProbGrad {
     fn reference(&self, i: &[&HostTensor], _: &[Meta]) -> Vec<HostTensor> {
         let v = i[0].last();
         let mut d = Vec::with_capacity(i[0].numel());
-        for (r, (row, m)) in i[0].data.chunks(v).zip(i[1].data.chunks(v)).enumerate() {
-            let av = avail(m);
+        for (r, row, av) in masked_rows(i[0], i[1]) {
             let l = lse(row, &av, 1.0);
             let a = (i[2].data[r] as usize).min(v - 1);
             let gy = i[3].data[r];
