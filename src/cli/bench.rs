@@ -24,6 +24,19 @@ pub enum BenchWhat {
     /// sampling, PPO, launch overhead), with the CPU sgemm (matrixmultiply, 2 threads) of the same matmuls
     /// timed interleaved with them, and the ratio. Matmuls use the autotuned variant (cached per adapter).
     Kernels(KernelsArgs),
+    /// MAPPO env steps per second (training loop, and collection alone) against `env.n_envs`.
+    Mappo {
+        /// n_envs values to measure.
+        #[arg(long, value_delimiter = ',', default_value = "1,4,8")]
+        envs: Vec<usize>,
+        /// Env steps of each run.
+        #[arg(long, default_value_t = 4000)]
+        steps: u64,
+        #[arg(long, default_value = "small/3m")]
+        config: String,
+        #[arg(long)]
+        json: Option<std::path::PathBuf>,
+    },
     /// World-model training step and imagination at a config's sizes.
     WorldModel {
         /// Training configs to measure (embedded names or files).
@@ -120,6 +133,21 @@ pub fn run(args: &BenchArgs, device: &Device) -> Result<()> {
                 );
                 rows.push(r);
             }
+            if let Some(p) = json {
+                std::fs::write(p, serde_json::to_string_pretty(&rows)?)?;
+            }
+        }
+        BenchWhat::Mappo {
+            envs,
+            steps,
+            config,
+            json,
+        } => {
+            let dir =
+                std::env::temp_dir().join(format!("marie-bench-mappo-{}", std::process::id()));
+            let rows = marie::bench::mappo::run(device, config, envs, *steps, &dir)?;
+            let _ = std::fs::remove_dir_all(&dir);
+            println!("{}", marie::bench::mappo::markdown(&rows));
             if let Some(p) = json {
                 std::fs::write(p, serde_json::to_string_pretty(&rows)?)?;
             }
