@@ -728,6 +728,7 @@ impl TrainConfig {
                 reason,
             })?;
         self.reject_unimplemented()?;
+        self.reject_unread()?;
         if self.actor.policy == PolicyChoice::Gaussian
             && !(self.actor.std_scale > 0.0 && self.actor.std_scale.is_finite())
         {
@@ -873,6 +874,40 @@ impl TrainConfig {
                     self.train_loop.train_every
                 ),
             });
+        }
+        Ok(())
+    }
+
+    /// Keys that nothing reads under the rest of the config: an error naming the key, never a silently
+    /// ignored setting (`tests/config_keys.rs` checks every key).
+    fn reject_unread(&self) -> Result<(), ConfigError> {
+        let (w, d) = (&self.world_model, WorldModelConfig::default());
+        if w.reward_loss != RewardLossKind::HlGauss {
+            for (key, set) in [
+                (
+                    "world_model.hl_gauss_bins",
+                    w.hl_gauss_bins != d.hl_gauss_bins,
+                ),
+                (
+                    "world_model.hl_gauss_range",
+                    w.hl_gauss_range != d.hl_gauss_range,
+                ),
+                (
+                    "world_model.hl_gauss_sigma",
+                    w.hl_gauss_sigma != d.hl_gauss_sigma,
+                ),
+            ] {
+                if set {
+                    return Err(ConfigError::Invalid {
+                        key: key.into(),
+                        reason: format!(
+                            "shapes the HL-Gauss reward head, but world_model.reward_loss = \"{}\": \
+                             remove the key or set world_model.reward_loss = \"hl_gauss\"",
+                            w.reward_loss
+                        ),
+                    });
+                }
+            }
         }
         Ok(())
     }
