@@ -3,6 +3,7 @@
 //! counters, environment options or model sizes differ) or is rejected by validation with an error naming
 //! it. A key that changes nothing is a silently ignored setting: the test names it.
 
+mod bridge_common;
 mod common;
 
 use common::run_metrics;
@@ -168,5 +169,27 @@ fn every_key_changes_an_mpe_run_or_is_rejected() {
         ],
         &[],
         "mpe",
+    );
+}
+
+/// A Python env through the bridge (PettingZoo's MPE simple_spread), skipped without the bridge's Python
+/// (`$MARIE_PYTHON` or `.venv-bridge`). Slow (each run starts the env's processes: 320 s on the 2-core
+/// sandbox, 2026-12-21, where it passed), so not in the default run: `cargo test --test config_keys --
+/// --ignored`.
+#[test]
+#[ignore = "slow: starts the bridge's Python processes for every key"]
+fn every_key_changes_a_python_run_or_is_rejected() {
+    let Some(py) = bridge_common::python("every_key_changes_a_python_run_or_is_rejected") else {
+        return;
+    };
+    std::env::set_var("MARIE_PYTHON", py);
+    family_keys_change_the_run_or_are_rejected(
+        &[
+            "env.name=python:pettingzoo:mpe2.simple_spread_v3",
+            "env.map=simple_spread_v3",
+            "env.family=pettingzoo",
+        ],
+        &[],
+        "python",
     );
 }
