@@ -6,8 +6,9 @@ use std::process::Command;
 
 use marie::experiment::record::{config_hash, run_dir_name};
 use marie::experiment::slurm::{array_spec, render, SlurmOptions, DEFAULT_TEMPLATE};
-use marie::experiment::sweep::{parse_seeds, split_alternatives, Grid};
+use marie::experiment::sweep::{parse_seeds, split_alternatives, Grid, Manifest};
 use marie::report::stats::{self, Aggregate, Bootstrap};
+use marie::report::Metric;
 use marie::rng::Rng;
 use marie::train::logger::{EvalRecord, Logger, RunInfo, MARL_EVAL_NAME};
 use marie::train::TrainConfig;
@@ -82,6 +83,66 @@ fn marl_eval_labels_come_from_the_env_trained() {
 }
 
 fn fake_run(dir: &Path, task: &str, algo: &str, seed: u64, curve: &[f64], final_rate: f64) {
+    let mut rng = Rng::new(seed);
+    let evals: Vec<EvalRecord> = curve
+        .iter()
+        .enumerate()
+        .map(|(k, &rate)| {
+            let wins: Vec<bool> = (0..10).map(|i| (i as f64) < rate * 10.0).collect();
+            record(500 * k as u64, &wins, &mut rng)
+        })
+        .collect();
+    let wins: Vec<bool> = (0..100).map(|i| (i as f64) < final_rate * 100.0).collect();
+    let absolute = record(500 * (curve.len() as u64 - 1), &wins, &mut rng);
+    fake_run_records(dir, task, algo, seed, &evals, absolute);
+}
+
+/// `n` episodes winning `rate` of them with returns averaging exactly `mean_return` (alternately 1 below and
+/// above it).
+fn eval_with(step: u64, n: usize, rate: f64, mean_return: f64) -> EvalRecord {
+    EvalRecord {
+        step,
+        returns: (0..n)
+            .map(|i| mean_return + if i % 2 == 0 { -1.0 } else { 1.0 })
+            .collect(),
+        wins: (0..n).map(|i| (i as f64) < rate * n as f64).collect(),
+    }
+}
+
+/// A finished run with evaluations every 500 steps of `(win rate, mean return)` and a final evaluation over
+/// 100 episodes.
+fn fake_run_with_returns(
+    dir: &Path,
+    task: &str,
+    algo: &str,
+    seed: u64,
+    curve: &[(f64, f64)],
+    fin: (f64, f64),
+) {
+    let evals: Vec<EvalRecord> = curve
+        .iter()
+        .enumerate()
+        .map(|(k, &(rate, ret))| eval_with(500 * k as u64, 10, rate, ret))
+        .collect();
+    let last = 500 * (curve.len() as u64 - 1);
+    fake_run_records(
+        dir,
+        task,
+        algo,
+        seed,
+        &evals,
+        eval_with(last, 100, fin.0, fin.1),
+    );
+}
+
+fn fake_run_records(
+    dir: &Path,
+    task: &str,
+    algo: &str,
+    seed: u64,
+    evals: &[EvalRecord],
+    absolute: EvalRecord,
+) {
     let run = RunInfo {
         env_name: "smac".into(),
         task_name: task.into(),
@@ -89,14 +150,10 @@ fn fake_run(dir: &Path, task: &str, algo: &str, seed: u64, curve: &[f64], final_
         seed,
     };
     let mut l = Logger::create(dir, run, false).unwrap();
-    let mut rng = Rng::new(seed);
-    for (k, &rate) in curve.iter().enumerate() {
-        let wins: Vec<bool> = (0..10).map(|i| (i as f64) < rate * 10.0).collect();
-        l.eval(record(500 * k as u64, &wins, &mut rng)).unwrap();
+    for e in evals {
+        l.eval(e.clone()).unwrap();
     }
-    let wins: Vec<bool> = (0..100).map(|i| (i as f64) < final_rate * 100.0).collect();
-    l.absolute_metrics(record(500 * (curve.len() as u64 - 1), &wins, &mut rng))
-        .unwrap();
+    l.absolute_metrics(absolute).unwrap();
     // A finished run's record, as `train` leaves it.
     std::fs::write(
         dir.join("run.json"),
@@ -417,6 +474,7 @@ fn report_tables_match_the_runs() {
     let r = marie::report::build(
         runs,
         vec![],
+        Metric::WinRate,
         0.5,
         Bootstrap {
             resamples: 300,
@@ -497,4 +555,269 @@ fn report_tables_match_the_runs() {
         .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("neither a sweep"));
+}
+
+/// Two algorithms whose win-rate and return orderings disagree: marie wins more, mappo scores higher returns.
+/// Per run: task, algo, seed, evaluations (win rate, mean return) at steps 0, 500, 1000, 1500, final evaluation.
+type ReturnRun = (&'static str, &'static str, u64, [(f64, f64); 4], (f64, f64));
+const RETURN_RUNS: [ReturnRun; 6] = [
+    (
+        "t1",
+        "marie",
+        0,
+        [(0.0, 0.0), (0.5, 4.0), (0.9, 8.0), (0.9, 10.0)],
+        (0.9, 10.5),
+    ),
+    (
+        "t1",
+        "marie",
+        1,
+        [(0.0, 1.0), (0.6, 6.0), (0.8, 9.0), (0.8, 12.0)],
+        (0.8, 12.5),
+    ),
+    (
+        "t1",
+        "mappo",
+        0,
+        [(0.0, 0.0), (0.1, 10.0), (0.1, 20.0), (0.1, 30.0)],
+        (0.1, 31.0),
+    ),
+    (
+        "t1",
+        "mappo",
+        1,
+        [(0.0, 2.0), (0.1, 12.0), (0.2, 25.0), (0.2, 34.0)],
+        (0.2, 35.0),
+    ),
+    (
+        "t2",
+        "marie",
+        0,
+        [(0.0, 0.0), (0.3, 2.0), (0.6, 4.0), (0.7, 5.0)],
+        (0.7, 5.0),
+    ),
+    (
+        "t2",
+        "mappo",
+        0,
+        [(0.0, 0.0), (0.1, 20.0), (0.2, 40.0), (0.3, 50.0)],
+        (0.3, 50.0),
+    ),
+];
+
+fn aggregate(r: &marie::report::Report, algo: &str, g: Aggregate) -> Option<f64> {
+    let row = r.aggregates.iter().find(|a| a.algo == algo).unwrap();
+    row.metrics
+        .iter()
+        .find(|(h, _)| *h == g)
+        .map(|(_, e)| e.value)
+}
+
+#[test]
+fn report_on_returns_scores_by_return_not_win_rate() {
+    let root = tmpdir("report-return");
+    let dirs: Vec<PathBuf> = RETURN_RUNS
+        .iter()
+        .enumerate()
+        .map(|(i, (task, algo, seed, curve, fin))| {
+            let d = root.join(format!("r{i}"));
+            fake_run_with_returns(&d, task, algo, *seed, curve, *fin);
+            d
+        })
+        .collect();
+    let boot = Bootstrap {
+        resamples: 200,
+        seed: 2,
+    };
+    let (runs, _) = marie::report::load_inputs(&dirs).unwrap();
+    let ret = marie::report::build(runs.clone(), vec![], Metric::Return, 9.0, boot);
+    let win = marie::report::build(runs, vec![], Metric::WinRate, 0.5, boot);
+    let cell = |r: &marie::report::Report, t: &str, a: &str| {
+        r.cells
+            .iter()
+            .find(|c| c.task == t && c.algo == a)
+            .unwrap()
+            .clone()
+    };
+    // Final scores from absolute_metrics' returns (10.5, 12.5), not the last evaluations' (10, 12).
+    let c = cell(&ret, "t1", "marie");
+    assert!((c.mean - 11.5).abs() < 1e-9, "{c:?}");
+    assert!((c.std - 2f64.sqrt()).abs() < 1e-9, "{c:?}");
+    assert!((cell(&ret, "t1", "mappo").mean - 33.0).abs() < 1e-9);
+    assert!((cell(&win, "t1", "marie").mean - 0.85).abs() < 1e-9);
+    // The orderings disagree: mean of task means marie (11.5 + 5) / 2 vs mappo (33 + 50) / 2 on returns,
+    // (0.85 + 0.7) / 2 vs (0.15 + 0.3) / 2 on win rates.
+    let mean = |r, a| aggregate(r, a, Aggregate::Mean).unwrap();
+    assert!((mean(&ret, "marie") - 8.25).abs() < 1e-9);
+    assert!((mean(&ret, "mappo") - 41.5).abs() < 1e-9);
+    assert!((mean(&win, "marie") - 0.775).abs() < 1e-9);
+    let pi = |r: &marie::report::Report| {
+        r.improvements
+            .iter()
+            .find(|i| i.x == "marie" && i.y == "mappo")
+            .unwrap()
+            .probability
+            .value
+    };
+    assert_eq!((pi(&ret), pi(&win)), (0.0, 1.0));
+    // First reach of return 9: marie seed 0 at 1500 (10), seed 1 at 1000 (9); mappo both at 500.
+    assert_eq!(c.first_reach, vec![Some(1500), Some(1000)]);
+    assert_eq!(
+        cell(&ret, "t1", "mappo").first_reach,
+        vec![Some(500), Some(500)]
+    );
+    assert_eq!(
+        cell(&win, "t1", "marie").first_reach,
+        vec![Some(500), Some(500)]
+    );
+    // Curves on returns: marie at 1500 pools 10, 12 and 5 (IQM of 3 cuts none).
+    let curve = ret.curves.iter().find(|c| c.algo == "marie").unwrap();
+    assert!((curve.iqm[3].value - 9.0).abs() < 1e-9, "{:?}", curve.iqm);
+    // Profiles span the scores' range, 5 to 50, not [0, 1]; above 5: every mappo run, 2 of 3 marie runs.
+    let p = ret.profiles.iter().find(|p| p.algo == "marie").unwrap();
+    assert_eq!(p.taus.len(), 21);
+    assert_eq!((p.taus[0], p.taus[20]), (5.0, 50.0));
+    assert!((p.taus[1] - 7.25).abs() < 1e-9);
+    assert!((p.fraction[0].value - 2.0 / 3.0).abs() < 1e-9);
+    let win_taus = &win.profiles[0].taus;
+    assert_eq!((win_taus[0], win_taus[20]), (0.0, 1.0));
+    // The optimality gap needs normalised scores: there for win rates, absent (and said so) for returns.
+    assert!(aggregate(&win, "marie", Aggregate::OptimalityGap).is_some());
+    assert_eq!(aggregate(&ret, "marie", Aggregate::OptimalityGap), None);
+    let md = marie::report::render::markdown(&ret);
+    assert!(
+        md.contains(marie::report::render::NOT_DEFINED) && md.contains("mean return 9"),
+        "{md}"
+    );
+    assert!(!marie::report::render::markdown(&win).contains(marie::report::render::NOT_DEFINED));
+
+    // The CLI: every output names the metric.
+    let out = root.join("cli");
+    let o = bin()
+        .arg("report")
+        .args(&dirs)
+        .args([
+            "--metric",
+            "return",
+            "--threshold",
+            "9",
+            "--resamples",
+            "200",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(json["metric"], "return");
+    assert_eq!(json["threshold"], 9.0);
+    let csv = std::fs::read_to_string(out.join("report.csv")).unwrap();
+    assert!(csv.contains("meta,,,metric,return,,"), "{csv}");
+    assert!(csv.contains("final,t1,marie,return_mean,11.5,,"), "{csv}");
+    let tex = std::fs::read_to_string(out.join("report.tex")).unwrap();
+    assert!(
+        tex.contains("mean return at the budget") && tex.contains("n/a"),
+        "{tex}"
+    );
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains("--metric return") && md.contains("| t1 | 33.000 ± "),
+        "{md}"
+    );
+    for fig in ["curves.svg", "profiles.svg"] {
+        let svg = std::fs::read_to_string(out.join(fig)).unwrap();
+        assert!(
+            svg.contains("mean return"),
+            "{fig} axis does not say the metric"
+        );
+    }
+}
+
+#[test]
+fn report_refuses_a_bad_metric_or_threshold() {
+    let root = tmpdir("report-metric-cli");
+    let (task, algo, seed, curve, fin) = RETURN_RUNS[0];
+    fake_run_with_returns(&root.join("a"), task, algo, seed, &curve, fin);
+    let fails = |args: &[&str]| {
+        let o = bin()
+            .arg("report")
+            .arg(root.join("a"))
+            .arg("--out")
+            .arg(root.join("out"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{args:?} succeeded");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let e = fails(&["--metric", "score"]);
+    assert!(e.contains("win-rate") && e.contains("return"), "{e}");
+    // A return threshold has no default, and a win-rate threshold stays in [0, 1].
+    let e = fails(&["--metric", "return"]);
+    assert!(e.contains("needs --threshold"), "{e}");
+    let e = fails(&["--threshold", "9"]);
+    assert!(e.contains("[0, 1]"), "{e}");
+    // ... which a return threshold need not (MPE's returns are negative).
+    let o = bin()
+        .arg("report")
+        .arg(root.join("a"))
+        .arg("--out")
+        .arg(root.join("out"))
+        .args([
+            "--metric",
+            "return",
+            "--threshold",
+            "-3",
+            "--resamples",
+            "100",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn sweep_arms_are_labelled_by_the_axes_that_vary() {
+    let root = tmpdir("sweep-arms");
+    // One axis with two values, one with a single value every run shares.
+    let grid = Grid {
+        configs: vec!["small/tiny".into()],
+        algos: vec!["marie".into(), "mappo".into()],
+        seeds: vec![0, 1],
+        sets: vec!["ppo.lr=3e-4,1e-4".into(), "ppo.epochs=3".into()],
+    };
+    let m = Manifest::open_or_create(&root, Some(&grid)).unwrap();
+    assert_eq!(m.runs.len(), 8);
+    m.write(&root).unwrap();
+    for r in &m.runs {
+        // Scores differ by seed and by lr, so arms that merged wrongly would show in the means.
+        let lr_bonus = if r.sets.contains(&"ppo.lr=1e-4".to_string()) {
+            0.25
+        } else {
+            0.0
+        };
+        let fin = 0.25 + lr_bonus + 0.25 * r.seed as f64;
+        fake_run(&root.join(&r.dir), "3m", &r.algo, r.seed, &[0.0, fin], fin);
+    }
+    let (runs, missing) = marie::report::load_inputs(std::slice::from_ref(&root)).unwrap();
+    assert!(missing.is_empty(), "{missing:?}");
+    assert_eq!(runs.len(), 8);
+    let r = marie::report::build(runs, vec![], Metric::WinRate, 0.5, Bootstrap::default());
+    assert_eq!(
+        r.algos,
+        [
+            "mappo ppo.lr=1e-4",
+            "mappo ppo.lr=3e-4",
+            "marie ppo.lr=1e-4",
+            "marie ppo.lr=3e-4"
+        ]
+    );
+    for c in &r.cells {
+        // seeds 0 and 1 in one arm: finals base and base + 0.25
+        let base = if c.algo.ends_with("1e-4") { 0.5 } else { 0.25 };
+        assert_eq!(c.seeds, 2, "{c:?}");
+        assert!((c.mean - (base + 0.125)).abs() < 1e-9, "{c:?}");
+    }
 }

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use marie::experiment::sweep::Manifest;
 use marie::report::stats::Bootstrap;
+use marie::report::Metric;
 use marie::train::logger::{add_marl_eval_run, read_marl_eval_runs, OrderedObject, MARL_EVAL_NAME};
 
 #[derive(clap::Args, Debug)]
@@ -15,9 +16,15 @@ pub struct ReportArgs {
     /// Directory for report.{md,csv,json,tex} and the figures (curves, profiles as SVG and PNG).
     #[arg(long)]
     pub out: PathBuf,
-    /// Win rate for the "first step reaching it" column.
-    #[arg(long, default_value_t = 0.5)]
-    pub threshold: f64,
+    /// What runs are scored by: win rate (SMAC) or mean episode return (for envs without wins: MaMuJoCo, MPE).
+    /// The optimality gap needs scores in [0, 1] and is left out for returns.
+    #[arg(long, value_enum, default_value_t = Metric::WinRate)]
+    pub metric: Metric,
+    /// Value of the metric for the "first step reaching it" column. Defaults to 0.5 with --metric win-rate,
+    /// where it must lie in [0, 1]; with --metric return it is a return and must be given (returns have no
+    /// scale a default could fit; it may be negative, as MPE's returns are).
+    #[arg(long, allow_negative_numbers = true)]
+    pub threshold: Option<f64>,
     /// Bootstrap resamples for every confidence interval.
     #[arg(long, default_value_t = 2000)]
     pub resamples: usize,
@@ -27,11 +34,18 @@ pub struct ReportArgs {
 }
 
 pub fn run(args: &ReportArgs) -> Result<()> {
-    anyhow::ensure!(
-        (0.0..=1.0).contains(&args.threshold),
-        "--threshold is a win rate: give a value in [0, 1], not {}",
-        args.threshold
-    );
+    let threshold = match (args.threshold, args.metric.default_threshold()) {
+        (Some(t), _) | (None, Some(t)) => t,
+        (None, None) => anyhow::bail!(
+            "--metric {} needs --threshold: a {} for the first-reach column, on the env's own scale \
+             (there is no default that fits every env)",
+            args.metric.arg_name(),
+            args.metric.label()
+        ),
+    };
+    args.metric
+        .check_threshold(threshold)
+        .map_err(anyhow::Error::msg)?;
     anyhow::ensure!(
         args.resamples >= 100,
         "--resamples must be at least 100 for a 95% interval"
@@ -43,7 +57,8 @@ pub fn run(args: &ReportArgs) -> Result<()> {
     let report = marie::report::build(
         runs,
         unfinished,
-        args.threshold,
+        args.metric,
+        threshold,
         Bootstrap {
             resamples: args.resamples,
             seed: args.bootstrap_seed,

@@ -1,8 +1,9 @@
 //! `marie-gpu report`: results of finished runs in the paper's form and rliable's aggregates.
 //!
-//! A run's score is its win rate at the budget: `absolute_metrics` of its `marl_eval.json` (the final policy over
-//! 10x the evaluation episodes), else its last evaluation. Runs are grouped by task (map) and algorithm from
-//! the labels in `marl_eval.json`, seeds within a group. See `docs/experiments.md` for the protocol assumed.
+//! A run's score is its [`Metric`] (win rate, or mean episode return) at the budget: `absolute_metrics` of its
+//! `marl_eval.json` (the final policy over 10x the evaluation episodes), else its last evaluation. Runs are
+//! grouped by task (map) and algorithm from the labels in `marl_eval.json`, seeds within a group. See
+//! `docs/experiments.md` for the protocol assumed.
 
 pub mod render;
 pub mod stats;
@@ -47,6 +48,124 @@ pub struct EvalPoint {
     pub mean_return: f64,
 }
 
+/// What a report scores runs by. Everything that differs between metrics follows from [`Metric::value`] and
+/// [`Metric::bounded`]: a bounded metric lies in [0, 1] with 1 the target (a win rate), so thresholds are
+/// checked against [0, 1], profiles run tau over [0, 1] and the optimality gap (gamma = 1) is defined; an
+/// unbounded one (a return) has thresholds on its own scale, profiles over the observed range and no
+/// optimality gap, since that needs scores normalised to a target.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Metric {
+    /// Fraction of evaluation episodes won.
+    #[default]
+    WinRate,
+    /// Mean episode return (team reward summed over an episode).
+    Return,
+}
+
+/// Points of a performance profile.
+pub const PROFILE_POINTS: usize = 21;
+
+impl Metric {
+    /// This metric's value at one evaluation.
+    pub fn value(self, e: &EvalPoint) -> f64 {
+        match self {
+            Metric::WinRate => e.win_rate,
+            Metric::Return => e.mean_return,
+        }
+    }
+
+    /// Scores lie in [0, 1] with 1 the target.
+    pub fn bounded(self) -> bool {
+        match self {
+            Metric::WinRate => true,
+            Metric::Return => false,
+        }
+    }
+
+    /// Words for tables and axes: `win rate`, `mean return`.
+    pub fn label(self) -> &'static str {
+        match self {
+            Metric::WinRate => "win rate",
+            Metric::Return => "mean return",
+        }
+    }
+
+    /// The name `--metric` takes: `win-rate`, `return`.
+    pub fn arg_name(self) -> String {
+        clap::ValueEnum::to_possible_value(&self)
+            .expect("every metric is a --metric value")
+            .get_name()
+            .to_string()
+    }
+
+    /// The identifier in the CSV's metric names and the JSON: `win_rate`, `return`.
+    pub fn key(self) -> &'static str {
+        match self {
+            Metric::WinRate => "win_rate",
+            Metric::Return => "return",
+        }
+    }
+
+    /// The first-reach threshold when none is given: 0.5 for a bounded metric; none for returns, whose scale
+    /// depends on the env (a default would give a meaningless column).
+    pub fn default_threshold(self) -> Option<f64> {
+        self.bounded().then_some(0.5)
+    }
+
+    /// Why `threshold` cannot be used with this metric, if it cannot.
+    pub fn check_threshold(self, threshold: f64) -> Result<(), String> {
+        if !threshold.is_finite() {
+            return Err(format!("--threshold must be a number, not {threshold}"));
+        }
+        if self.bounded() && !(0.0..=1.0).contains(&threshold) {
+            return Err(format!(
+                "--threshold is a {} with --metric {}: give a value in [0, 1], not {threshold}",
+                self.label(),
+                self.arg_name()
+            ));
+        }
+        Ok(())
+    }
+
+    /// The aggregates defined on this metric's scores (no optimality gap for unbounded ones).
+    pub fn aggregates(self) -> Vec<Aggregate> {
+        Aggregate::ALL
+            .into_iter()
+            .filter(|g| self.bounded() || *g != Aggregate::OptimalityGap)
+            .collect()
+    }
+
+    /// Performance-profile thresholds: [`PROFILE_POINTS`] from 0 to 1 for a bounded metric, else from the
+    /// lowest to the highest of `scores` (widened by 0.5 each way when they are all equal).
+    pub fn profile_taus(self, scores: impl IntoIterator<Item = f64>) -> Vec<f64> {
+        let (lo, hi) = if self.bounded() {
+            (0.0, 1.0)
+        } else {
+            let (lo, hi) = scores
+                .into_iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
+                    (lo.min(s), hi.max(s))
+                });
+            match (lo.is_finite(), hi > lo) {
+                (false, _) => (0.0, 1.0),
+                (true, false) => (lo - 0.5, lo + 0.5),
+                (true, true) => (lo, hi),
+            }
+        };
+        let n = (PROFILE_POINTS - 1) as f64;
+        (0..PROFILE_POINTS)
+            .map(|i| {
+                if i + 1 == PROFILE_POINTS {
+                    hi
+                } else {
+                    lo + (hi - lo) * i as f64 / n
+                }
+            })
+            .collect()
+    }
+}
+
 /// One run's results.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RunResult {
@@ -55,14 +174,22 @@ pub struct RunResult {
     pub algo: String,
     pub seed: u64,
     pub evals: Vec<EvalPoint>,
-    /// Win rate at the budget (see the module docs).
-    pub score: f64,
-    /// Episodes behind `score`.
+    /// The evaluation at the budget: `absolute_metrics` when present, else the last evaluation (see the module
+    /// docs); its step is the last evaluation's.
+    pub at_budget: EvalPoint,
+    /// Episodes behind `at_budget`.
     pub score_episodes: usize,
     pub final_step: u64,
     /// Processes that ran it (more than one: resumed or requeued), and the checkpoint steps they resumed from.
     pub attempts: usize,
     pub resumed_from: Vec<u64>,
+}
+
+impl RunResult {
+    /// The run's score: `metric` at the budget.
+    pub fn score(&self, metric: Metric) -> f64 {
+        metric.value(&self.at_budget)
+    }
 }
 
 /// Reads one run directory.
@@ -82,9 +209,11 @@ pub fn load_run(dir: &Path) -> Result<RunResult, ReportError> {
         .evals
         .last()
         .ok_or_else(|| input_error(&path, "has no evaluation yet; is the run started?"))?;
-    let (score, score_episodes) = match &run.absolute {
-        Some(a) => (a.win_rate(), a.returns.len()),
-        None => (last.win_rate(), last.returns.len()),
+    let budget = run.absolute.as_ref().unwrap_or(last);
+    let at_budget = EvalPoint {
+        step: last.step,
+        win_rate: budget.win_rate(),
+        mean_return: budget.mean_return(),
     };
     let record = RunRecord::read(dir)?;
     Ok(RunResult {
@@ -101,8 +230,8 @@ pub fn load_run(dir: &Path) -> Result<RunResult, ReportError> {
                 mean_return: e.mean_return(),
             })
             .collect(),
-        score,
-        score_episodes,
+        at_budget,
+        score_episodes: budget.returns.len(),
         final_step: last.step,
         attempts: record.as_ref().map_or(1, |r| r.attempts.len()),
         resumed_from: record
@@ -240,6 +369,9 @@ pub struct Profile {
 /// Everything a report shows.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Report {
+    /// What the runs are scored by (every table, curve and profile).
+    pub metric: Metric,
+    /// The first-reach threshold, in `metric`'s units.
     pub threshold: f64,
     pub bootstrap: Bootstrap,
     pub tasks: Vec<String>,
@@ -255,32 +387,34 @@ pub struct Report {
 }
 
 /// `scores[task][run]` of one algorithm over `tasks` (tasks it lacks are skipped).
-fn score_matrix(runs: &[RunResult], algo: &str, tasks: &[String]) -> Vec<Vec<f64>> {
+fn score_matrix(runs: &[RunResult], algo: &str, tasks: &[String], metric: Metric) -> Vec<Vec<f64>> {
     tasks
         .iter()
         .map(|t| {
             runs.iter()
                 .filter(|r| r.algo == algo && &r.task == t)
-                .map(|r| r.score)
+                .map(|r| r.score(metric))
                 .collect::<Vec<f64>>()
         })
         .filter(|v| !v.is_empty())
         .collect()
 }
 
-/// A run's win rate at `step`: its latest evaluation at or before it.
-fn value_at(run: &RunResult, step: u64) -> Option<f64> {
+/// A run's `metric` at `step`: its latest evaluation at or before it.
+fn value_at(run: &RunResult, step: u64, metric: Metric) -> Option<f64> {
     run.evals
         .iter()
         .take_while(|e| e.step <= step)
         .last()
-        .map(|e| e.win_rate)
+        .map(|e| metric.value(e))
 }
 
-/// Builds the report. `threshold` is the win rate for the first-reach column.
+/// Builds the report, scoring runs by `metric`. `threshold` is the first-reach column's, in `metric`'s units
+/// (callers check it with [`Metric::check_threshold`]).
 pub fn build(
     runs: Vec<RunResult>,
     unfinished: Vec<String>,
+    metric: Metric,
     threshold: f64,
     boot: Bootstrap,
 ) -> Report {
@@ -306,7 +440,7 @@ pub fn build(
             if group.is_empty() {
                 continue;
             }
-            let scores: Vec<f64> = group.iter().map(|r| r.score).collect();
+            let scores: Vec<f64> = group.iter().map(|r| r.score(metric)).collect();
             cells.push(Cell {
                 task: t.clone(),
                 algo: a.clone(),
@@ -319,7 +453,7 @@ pub fn build(
                     .map(|r| {
                         r.evals
                             .iter()
-                            .find(|e| e.win_rate >= threshold)
+                            .find(|e| metric.value(e) >= threshold)
                             .map(|e| e.step)
                     })
                     .collect(),
@@ -329,11 +463,12 @@ pub fn build(
     let aggregates = algos
         .iter()
         .map(|a| {
-            let m = score_matrix(&runs, a, &tasks);
+            let m = score_matrix(&runs, a, &tasks, metric);
             AggregateRow {
                 algo: a.clone(),
                 tasks: m.len(),
-                metrics: Aggregate::ALL
+                metrics: metric
+                    .aggregates()
                     .iter()
                     .map(|g| (*g, stats::bootstrap_ci(&m, |s| g.of(s), boot)))
                     .collect(),
@@ -357,7 +492,10 @@ pub fn build(
             if both.is_empty() {
                 continue;
             }
-            let (mx, my) = (score_matrix(&runs, x, &both), score_matrix(&runs, y, &both));
+            let (mx, my) = (
+                score_matrix(&runs, x, &both, metric),
+                score_matrix(&runs, y, &both, metric),
+            );
             improvements.push(Improvement {
                 x: x.clone(),
                 y: y.clone(),
@@ -389,7 +527,7 @@ pub fn build(
                         .iter()
                         .filter(|r| r.final_step >= s)
                         .fold(BTreeMap::new(), |mut m, r| {
-                            if let Some(v) = value_at(r, s) {
+                            if let Some(v) = value_at(r, s, metric) {
                                 m.entry(r.task.as_str()).or_insert_with(Vec::new).push(v);
                             }
                             m
@@ -405,11 +543,11 @@ pub fn build(
             }
         })
         .collect();
-    let taus: Vec<f64> = (0..=20).map(|i| i as f64 / 20.0).collect();
+    let taus = metric.profile_taus(runs.iter().map(|r| r.score(metric)));
     let profiles = algos
         .iter()
         .map(|a| {
-            let m = score_matrix(&runs, a, &tasks);
+            let m = score_matrix(&runs, a, &tasks, metric);
             Profile {
                 algo: a.clone(),
                 taus: taus.clone(),
@@ -423,6 +561,7 @@ pub fn build(
         })
         .collect();
     Report {
+        metric,
         threshold,
         bootstrap: boot,
         tasks,

@@ -4,6 +4,7 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+use super::stats::Aggregate;
 use super::{Report, ReportError};
 use crate::train::plot::{write_chart, Chart, Series};
 
@@ -26,6 +27,22 @@ fn cell<'a>(r: &'a Report, task: &str, algo: &str) -> Option<&'a super::Cell> {
     r.cells.iter().find(|c| c.task == task && c.algo == algo)
 }
 
+/// What a table shows for an aggregate the metric does not define.
+pub const NOT_DEFINED: &str = "n/a for unnormalised returns";
+
+/// Each of [`Aggregate::ALL`] for one row, `None` where the report's metric does not define it.
+fn aggregate_cells(a: &super::AggregateRow) -> impl Iterator<Item = Option<&super::Estimate>> {
+    Aggregate::ALL
+        .into_iter()
+        .map(|g| a.metrics.iter().find(|(h, _)| *h == g).map(|(_, e)| e))
+}
+
+/// `Win rate`, `Mean return`.
+fn capitalised(r: &Report) -> String {
+    let l = r.metric.label();
+    l[..1].to_uppercase() + &l[1..]
+}
+
 pub fn markdown(r: &Report) -> String {
     let mut s = String::new();
     let head = |s: &mut String, first: &str| {
@@ -35,8 +52,15 @@ pub fn markdown(r: &Report) -> String {
     let _ = writeln!(s, "# Results\n");
     let _ = writeln!(
         s,
-        "Win rate at the budget (final policy, 10x the evaluation episodes), mean ± std over seeds (n seeds, \
-         budget in env steps):\n"
+        "Metric: {} (`--metric {}`).\n",
+        r.metric.label(),
+        r.metric.arg_name()
+    );
+    let _ = writeln!(
+        s,
+        "{} at the budget (final policy, 10x the evaluation episodes), mean ± std over seeds (n seeds, \
+         budget in env steps):\n",
+        capitalised(r)
     );
     head(&mut s, "map");
     for t in &r.tasks {
@@ -52,8 +76,9 @@ pub fn markdown(r: &Report) -> String {
     }
     let _ = writeln!(
         s,
-        "\nFirst env step at which an evaluation reached win rate {:.2}: mean over the seeds that did (seeds that \
+        "\nFirst env step at which an evaluation reached {} {}: mean over the seeds that did (seeds that \
          did / seeds):\n",
+        r.metric.label(),
         r.threshold
     );
     head(&mut s, "map");
@@ -77,7 +102,9 @@ pub fn markdown(r: &Report) -> String {
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|");
     for a in &r.aggregates {
-        let m: Vec<String> = a.metrics.iter().map(|(_, e)| ci(e)).collect();
+        let m: Vec<String> = aggregate_cells(a)
+            .map(|e| e.map_or_else(|| NOT_DEFINED.to_string(), ci))
+            .collect();
         let _ = writeln!(s, "| {} | {} | {} |", a.algo, a.tasks, m.join(" | "));
     }
     if !r.improvements.is_empty() {
@@ -99,7 +126,11 @@ pub fn markdown(r: &Report) -> String {
         }
     }
     let _ = writeln!(s, "\nRuns:\n");
-    let _ = writeln!(s, "| run | map | algorithm | seed | final step | score | episodes | attempts | resumed from |");
+    let _ = writeln!(
+        s,
+        "| run | map | algorithm | seed | final step | {} | episodes | attempts | resumed from |",
+        r.metric.label()
+    );
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
     for run in &r.runs {
         let resumed: Vec<String> = run.resumed_from.iter().map(|s| s.to_string()).collect();
@@ -111,7 +142,7 @@ pub fn markdown(r: &Report) -> String {
             run.algo,
             run.seed,
             run.final_step,
-            run.score,
+            run.score(r.metric),
             run.score_episodes,
             run.attempts,
             if resumed.is_empty() {
@@ -130,9 +161,12 @@ pub fn markdown(r: &Report) -> String {
 /// Long format: `section,task,algo,metric,value,lo,hi`.
 pub fn csv(r: &Report) -> String {
     let mut s = String::from("section,task,algo,metric,value,lo,hi\n");
+    let key = r.metric.key();
+    let _ = writeln!(s, "meta,,,metric,{key},,");
+    let _ = writeln!(s, "meta,,,threshold,{},,", r.threshold);
     for c in &r.cells {
-        let _ = writeln!(s, "final,{},{},win_rate_mean,{},,", c.task, c.algo, c.mean);
-        let _ = writeln!(s, "final,{},{},win_rate_std,{},,", c.task, c.algo, c.std);
+        let _ = writeln!(s, "final,{},{},{key}_mean,{},,", c.task, c.algo, c.mean);
+        let _ = writeln!(s, "final,{},{},{key}_std,{},,", c.task, c.algo, c.std);
         let _ = writeln!(s, "final,{},{},seeds,{},,", c.task, c.algo, c.seeds);
         let (m, k) = c.reach_summary();
         let _ = writeln!(
@@ -196,7 +230,8 @@ pub fn latex(r: &Report) -> String {
     let algos: Vec<String> = r.algos.iter().map(|a| tex(a)).collect();
     let _ = writeln!(
         s,
-        "% marie-gpu report: win rate at the budget, mean $\\pm$ std over seeds"
+        "% marie-gpu report: {} at the budget, mean $\\pm$ std over seeds",
+        r.metric.label()
     );
     let _ = writeln!(
         s,
@@ -222,14 +257,13 @@ pub fn latex(r: &Report) -> String {
     );
     let _ = writeln!(s, "\\begin{{tabular}}{{lcccc}}\n\\toprule\nAlgorithm & IQM & Mean & Median & Optimality gap \\\\\n\\midrule");
     for a in &r.aggregates {
-        let m: Vec<String> = a
-            .metrics
-            .iter()
-            .map(|(_, e)| {
-                format!(
+        let m: Vec<String> = aggregate_cells(a)
+            .map(|e| match e {
+                Some(e) => format!(
                     "${:.2}$ \\scriptsize{{[{:.2}, {:.2}]}}",
                     e.value, e.lo, e.hi
-                )
+                ),
+                None => format!("\\scriptsize{{{NOT_DEFINED}}}"),
             })
             .collect();
         let _ = writeln!(s, "{} & {} \\\\", tex(&a.algo), m.join(" & "));
@@ -240,9 +274,12 @@ pub fn latex(r: &Report) -> String {
 
 pub fn curves_chart(r: &Report) -> Chart {
     Chart {
-        title: "Sample efficiency: IQM win rate over maps and seeds (95% CI)".into(),
+        title: format!(
+            "Sample efficiency: IQM {} over maps and seeds (95% CI)",
+            r.metric.label()
+        ),
         x_label: "env steps".into(),
-        y_label: "win rate".into(),
+        y_label: r.metric.label().into(),
         log_y: false,
         series: r
             .curves
@@ -261,8 +298,11 @@ pub fn curves_chart(r: &Report) -> Chart {
 
 pub fn profile_chart(r: &Report) -> Chart {
     Chart {
-        title: "Performance profile: fraction of runs with win rate > tau (95% CI)".into(),
-        x_label: "win rate threshold tau".into(),
+        title: format!(
+            "Performance profile: fraction of runs with {} > tau (95% CI)",
+            r.metric.label()
+        ),
+        x_label: format!("{} threshold tau", r.metric.label()),
         y_label: "fraction of runs".into(),
         log_y: false,
         series: r
