@@ -59,7 +59,7 @@ pub enum Metric {
     /// Fraction of evaluation episodes won.
     #[default]
     WinRate,
-    /// Mean episode return (team reward summed over an episode).
+    /// Mean episode return (the reward summed over an episode, as evaluations record it).
     Return,
 }
 
