@@ -33,6 +33,9 @@ const OTHER: &[(&str, &str)] = &[
     ("env.seed", "1"),
     // Larger: a decay of lr * 1e-8 per step is below f32's resolution of the weights.
     ("ppo.weight_decay", "0.1"),
+    // Larger: at 1e-3 x the default (1e-6) the entropy term's share of the update can vanish in f32 on
+    // a 200-step run (seen on SMAC after the 2026-12-21 combat-rule fixes changed the episodes).
+    ("ppo.entropy_coef", "0.5"),
     ("env.n_envs", "2"),
     ("actor.hidden", "[8, 8]"),
     ("imagination.horizon", "4"),
