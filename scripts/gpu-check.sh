@@ -99,6 +99,20 @@ if isinstance(summary["kernels"], list):
         rows.append(f"| {r['name']} | {r['shape']} | {r['variant']} | {r['ms']:.3f} | "
                     f"{'' if g is None else f'{g:.1f}'} | {pct} |")
     (out / "gpu-check.json").write_text(json.dumps(summary, indent=1))
+# Peak GPU memory (bytes of live wgpu buffers and textures, gpu::MemoryCounter) per world-model config.
+wm = summary["world_model"] if isinstance(summary["world_model"], list) else []
+peaks = [r.get("peak_gpu_bytes") for r in wm if r.get("peak_gpu_bytes") is not None]
+summary["peak_gpu_bytes"] = max(peaks) if peaks else None
+summary["peak_gpu_mib"] = round(max(peaks) / 2**20, 1) if peaks else None
+if wm:
+    rows += ["", "| world model | train step ms | tokens/s | imagination agent-steps/s (fused / unfused) | peak GPU MiB |",
+             "|---|---|---|---|---|"]
+    for r in wm:
+        im = {i["fused_decode"]: i["agent_steps_per_second"] for i in r.get("imagination", [])}
+        f = lambda v, p=1: "-" if v is None else f"{v:.{p}f}"
+        rows.append(f"| {r['config']} | {f(r.get('train_step_ms'))} | {f(r.get('tokens_per_second'), 0)} | "
+                    f"{f(im.get(True), 0)} / {f(im.get(False), 0)} | {f(r.get('peak_gpu_mib'))} |")
+(out / "gpu-check.json").write_text(json.dumps(summary, indent=1))
 if summary["train"]:
     rows += ["", "train: " + summary["train"]]
 (out / "gpu-check.md").write_text("\n".join(rows) + "\n")

@@ -172,13 +172,14 @@ fn fill(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     out[i] = prmf(1u);
 }
 
-// Dropout with a counter-based mask; bindings: x, seed (u32 bits in in1[0]), y. P: [n, p, scale, salt].
+// Dropout with a counter-based mask; bindings: x, seed (u32 bits in in1[0]), y. P: [n, p, scale, salt,
+// first]: `first` is the global index of item 0 (non-zero in the windows of a chunked dispatch).
 @compute @workgroup_size(256)
 fn dropout(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = linear_id(gid, nwg, 256u);
     if i >= prm(0u) { return; }
     let seed = bitcast<u32>(in1[0]);
-    let keep = uniform01(seed, prm(3u), i) >= prmf(1u);
+    let keep = uniform01(seed, prm(3u), i + prm(4u)) >= prmf(1u);
     out[i] = select(0.0, in0[i] * prmf(2u), keep);
 }
 

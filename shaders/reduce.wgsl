@@ -94,3 +94,18 @@ fn sum_leading_chunks(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(nu
     }
     out[o] = acc * prmf(2u);
 }
+
+// out[o] = alpha * sum_c x[c * stride + o]: partial sums whose rows start at aligned offsets (the windows of
+// a chunked dispatch, see src/graph/ops/chunk.rs). P: [n_out, chunks, alpha, stride]
+@compute @workgroup_size(256)
+fn sum_strided_chunks(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let o = linear_id(gid, nwg, 256u);
+    let n_out = prm(0u);
+    if o >= n_out { return; }
+    let stride = prm(3u);
+    var acc = 0.0;
+    for (var c = 0u; c < prm(1u); c++) {
+        acc += x[c * stride + o];
+    }
+    out[o] = acc * prmf(2u);
+}

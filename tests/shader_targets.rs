@@ -58,6 +58,8 @@ fn limits_profile(name: &str, l: &wgpu::Limits) -> AdapterProfile {
         max_workgroup_storage: l.max_compute_workgroup_storage_size,
         max_invocations: l.max_compute_invocations_per_workgroup,
         max_storage_binding: l.max_storage_buffer_binding_size,
+        max_buffer_size: l.max_buffer_size,
+        storage_offset_alignment: l.min_storage_buffer_offset_alignment,
         max_storage_buffers_per_stage: l.max_storage_buffers_per_shader_stage,
         max_texture_2d: l.max_texture_dimension_2d,
         immediates: l.max_immediate_size >= 128,

@@ -1,7 +1,7 @@
 //! World-model benchmark: one training step (time, tokens per second, memory) and imagination
 //! (agent-steps per second, dispatches per generated token) at a config's sizes.
 
-use crate::graph::ops::decode::{decode_tune_key, record_decode_choice};
+use crate::graph::ops::decode::{decode_tune_key, fused_decode_fits, record_decode_choice};
 use std::time::Instant;
 
 use crate::agent::{Actor, Critic};
@@ -37,7 +37,8 @@ pub struct WorldModelReport {
     pub imagination_streams: usize,
     /// Rollout horizon H: observations per rollout, H - 1 imagined transitions.
     pub imagination_horizon: usize,
-    /// Fused decode first, then unfused; their rollouts alternate, so both see the same load.
+    /// Fused decode first (where its kernel fits the device), then unfused; their rollouts alternate, so
+    /// both see the same load.
     pub imagination: Vec<ImaginationReport>,
     /// A CPU sgemm (the CPU backend's GEMM crate called directly, every thread of the run) at a
     /// world-model shape (rows of the training step x embed x 4 embed), measured in this run: the
@@ -51,6 +52,12 @@ pub struct WorldModelReport {
     pub imagination_efficiency: f64,
     /// Peak resident memory of the process so far (Linux VmHWM), MiB.
     pub peak_rss_mib: Option<f64>,
+    /// Peak bytes of live wgpu buffers and textures over this benchmark (`gpu::MemoryCounter`: parameters,
+    /// optimizer state, pooled intermediates, uniforms, staging, plan textures of the training step and
+    /// both imagination paths, which are built side by side); None on the CPU backend.
+    pub peak_gpu_bytes: Option<u64>,
+    /// `peak_gpu_bytes` in MiB.
+    pub peak_gpu_mib: Option<f64>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -89,6 +96,10 @@ pub fn run(
     opts: &WorldModelBench,
 ) -> Result<WorldModelReport, TrainError> {
     let reps = opts.reps;
+    // The peak of this benchmark, not of an earlier one in the same process.
+    if let Some(g) = device.as_gpu() {
+        g.memory().reset_peak();
+    }
     let mut cfg = TrainConfig::load(config, &[])?;
     if let Some(b) = opts.batch {
         cfg.world_model.batch = b;
@@ -209,17 +220,26 @@ pub fn run(
     };
     let mut unfused = dynm.clone();
     unfused.fused_decode = false;
-    let default_fused = dynm.fused_decode;
+    // The fused decode only where its kernel fits the device (not under MARIE_LIMITS=webgpu: 22 storage
+    // buffers per stage); then the unfused path alone is measured and is the default.
+    let fused_fits = device
+        .as_gpu()
+        .is_none_or(|g| fused_decode_fits(&g.profile));
+    let default_fused = dynm.fused_decode && fused_fits;
     let mut fused = dynm;
     fused.fused_decode = true;
-    let paths = [
-        Imagination::build(
+    let mut paths = Vec::new();
+    let mut kinds = Vec::new();
+    if fused_fits {
+        paths.push(Imagination::build(
             device, &mut store, &tok, &fused, &actor, &critic, &ad, ishape,
-        )?,
-        Imagination::build(
-            device, &mut store, &tok, &unfused, &actor, &critic, &ad, ishape,
-        )?,
-    ];
+        )?);
+        kinds.push(true);
+    }
+    paths.push(Imagination::build(
+        device, &mut store, &tok, &unfused, &actor, &critic, &ad, ishape,
+    )?);
+    kinds.push(false);
     let f = ad.frame_stack;
     let r = ic.n_rollouts * n;
     let frames: Vec<f32> = (0..r * f * od)
@@ -227,7 +247,7 @@ pub fn run(
         .collect();
     let fv = vec![1.0; r * f];
     let av = vec![1.0; r * a];
-    let mut times: [Vec<f64>; 2] = [vec![], vec![]];
+    let mut times: Vec<Vec<f64>> = vec![vec![]; paths.len()];
     // A warm-up rollout each (shader compilation), then alternating timed rollouts.
     for rep in 0..=reps.max(1) {
         for (im, ts) in paths.iter().zip(&mut times) {
@@ -241,7 +261,7 @@ pub fn run(
     }
     if std::env::var("MARIE_PROFILE").is_ok() {
         // Per-kernel times of one run of each imagination graph (each kernel alone).
-        for (im, fused_decode) in paths.iter().zip([true, false]) {
+        for (im, &fused_decode) in paths.iter().zip(&kinds) {
             for (graph, exe, runs) in [
                 ("start", &im.start, 1),
                 ("act", &im.act, im.shape.transitions()),
@@ -270,7 +290,7 @@ pub fn run(
     let imagination: Vec<ImaginationReport> = paths
         .iter()
         .zip(&mut times)
-        .zip([true, false])
+        .zip(kinds.iter().copied())
         .map(|((im, ts), fused_decode)| {
             ts.sort_by(|x, y| x.partial_cmp(y).unwrap());
             let rollout_ms = ts[ts.len() / 2];
@@ -286,11 +306,13 @@ pub fn run(
         .collect();
     // The measured faster cached-decoding path at this shape, for training runs (`choose_fused_decode`).
     let key = decode_tune_key(r, wmd.width, wmd.heads, wmd.layers, ic.horizon);
-    record_decode_choice(
-        device,
-        &key,
-        imagination[0].rollout_ms <= imagination[1].rollout_ms,
-    );
+    if imagination.len() == 2 {
+        record_decode_choice(
+            device,
+            &key,
+            imagination[0].rollout_ms <= imagination[1].rollout_ms,
+        );
+    }
     let store_bytes: u64 = store.entries().iter().map(|e| e.meta.bytes()).sum();
     let default_path = imagination
         .iter()
@@ -325,6 +347,10 @@ pub fn run(
         train_step_efficiency: train_eff,
         imagination_efficiency: imag_eff,
         peak_rss_mib: peak_rss_mib(),
+        peak_gpu_bytes: device.as_gpu().map(|g| g.memory().peak_bytes()),
+        peak_gpu_mib: device
+            .as_gpu()
+            .map(|g| g.memory().peak_bytes() as f64 / (1 << 20) as f64),
     })
 }
 

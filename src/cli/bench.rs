@@ -109,7 +109,7 @@ pub fn run(args: &BenchArgs, device: &Device) -> Result<()> {
                     );
                 }
                 println!(
-                    "{}: cpu sgemm {:.1} GFLOP/s; efficiency (matmul FLOP rate / cpu sgemm): train step {} ({:.3} TFLOP), imagination {:.3} ({:.3} TFLOP per rollout); peak RSS {}",
+                    "{}: cpu sgemm {:.1} GFLOP/s; efficiency (matmul FLOP rate / cpu sgemm): train step {} ({:.3} TFLOP), imagination {:.3} ({:.3} TFLOP per rollout); peak RSS {}; peak GPU memory {}",
                     r.config,
                     r.cpu_sgemm_gflops,
                     r.train_step_efficiency.map_or("-".into(), |e| format!("{e:.3}")),
@@ -117,6 +117,10 @@ pub fn run(args: &BenchArgs, device: &Device) -> Result<()> {
                     r.imagination_efficiency,
                     r.imagination_matmul_flops as f64 / 1e12,
                     r.peak_rss_mib.map_or("-".into(), |m| format!("{m:.0} MiB")),
+                    r.peak_gpu_bytes.map_or("- (CPU backend)".into(), |b| format!(
+                        "{:.1} MiB ({b} bytes of live wgpu buffers and textures)",
+                        b as f64 / (1 << 20) as f64
+                    )),
                 );
                 rows.push(r);
             }

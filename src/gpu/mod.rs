@@ -8,7 +8,8 @@ mod shaders;
 pub mod timing;
 
 use std::collections::HashMap;
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 
 pub use shaders::{shader_source, SHADERS};
 use thiserror::Error;
@@ -43,8 +44,14 @@ pub enum GpuError {
     Poll(String),
     #[error("MARIE_LIMITS='{0}' is not a limits mode: use `adapter` (the adapter's own limits, the default) or `webgpu` (wgpu::Limits::default(), what every WebGPU implementation offers)")]
     BadLimits(String),
-    #[error("tensor of {bytes} bytes exceeds this adapter's max storage binding of {max} bytes")]
-    TooLarge { bytes: u64, max: u64 },
+    #[error(
+        "a buffer '{label}' of {bytes} bytes exceeds this device's max_buffer_size of {max} bytes"
+    )]
+    TooLarge { label: String, bytes: u64, max: u64 },
+    #[error(
+        "MARIE_MAX_BINDING='{0}' is not a byte count (a positive multiple of 256, e.g. 65536)"
+    )]
+    BadMaxBinding(String),
 }
 
 /// Which adapter to use. For `Gpu::new`, `auto` prefers a discrete, then an integrated GPU, else the
@@ -154,6 +161,19 @@ impl LimitsMode {
     }
 }
 
+/// `MARIE_MAX_BINDING`: a lower storage-binding limit than the device's, so tests reach the chunked
+/// dispatches of big tensors with small ones (a multiple of 256 bytes, the offset alignment).
+fn max_binding_override() -> Result<Option<u64>, GpuError> {
+    match std::env::var("MARIE_MAX_BINDING") {
+        Err(_) => Ok(None),
+        Ok(v) if v.trim().is_empty() => Ok(None),
+        Ok(v) => match v.trim().parse::<u64>() {
+            Ok(m) if m > 0 && m.is_multiple_of(256) => Ok(Some(m)),
+            _ => Err(GpuError::BadMaxBinding(v)),
+        },
+    }
+}
+
 /// What kernels may assume about the adapter, used to pick kernel variants.
 #[derive(Clone, Debug)]
 pub struct AdapterProfile {
@@ -163,7 +183,14 @@ pub struct AdapterProfile {
     pub subgroups: bool,
     pub max_workgroup_storage: u32,
     pub max_invocations: u32,
+    /// The largest storage binding plans may use: the device's `max_storage_buffer_binding_size`, or less
+    /// with `MARIE_MAX_BINDING` (tests force chunked dispatches with it). Plans whose buffers are bigger
+    /// bind sub-ranges (see `graph::exec`).
     pub max_storage_binding: u64,
+    /// The largest buffer the device makes (`max_buffer_size`): a value bigger than this cannot be held.
+    pub max_buffer_size: u64,
+    /// `min_storage_buffer_offset_alignment`: a sub-range binding starts at a multiple of it.
+    pub storage_offset_alignment: u32,
     pub max_storage_buffers_per_stage: u32,
     pub max_texture_2d: u32,
     /// Immediates (push constants) of at least 128 bytes (the software matmuls' uniform-address stores).
@@ -180,6 +207,103 @@ impl AdapterProfile {
     }
 }
 
+/// Bytes of the wgpu buffers and textures made through one `Gpu` that are still alive, and the peak of
+/// that sum. wgpu reports no device memory use, so this is what `bench world-model` and `gpu-check.sh`
+/// call the peak GPU memory: every storage buffer (parameters, optimizer state, inputs, outputs, pooled
+/// intermediates, scratch), uniform, readback staging buffer and plan texture, at its allocated size
+/// (the driver's own overheads and alignment padding are not counted).
+#[derive(Debug, Default)]
+pub struct MemoryCounter {
+    live: AtomicU64,
+    peak: AtomicU64,
+}
+
+impl MemoryCounter {
+    fn add(&self, bytes: u64) {
+        let now = self.live.fetch_add(bytes, Ordering::SeqCst) + bytes;
+        self.peak.fetch_max(now, Ordering::SeqCst);
+    }
+    fn sub(&self, bytes: u64) {
+        self.live.fetch_sub(bytes, Ordering::SeqCst);
+    }
+    /// Bytes alive now.
+    pub fn live_bytes(&self) -> u64 {
+        self.live.load(Ordering::SeqCst)
+    }
+    /// The most bytes alive at once since the device opened (or the last `reset_peak`).
+    pub fn peak_bytes(&self) -> u64 {
+        self.peak.load(Ordering::SeqCst)
+    }
+    /// Starts a new peak from what is alive now.
+    pub fn reset_peak(&self) {
+        self.peak.store(self.live_bytes(), Ordering::SeqCst);
+    }
+}
+
+/// Counts `bytes` in a `MemoryCounter` while it lives.
+#[derive(Debug)]
+struct MemoryGuard {
+    counter: Arc<MemoryCounter>,
+    bytes: u64,
+}
+
+impl MemoryGuard {
+    fn new(counter: &Arc<MemoryCounter>, bytes: u64) -> Arc<MemoryGuard> {
+        counter.add(bytes);
+        Arc::new(MemoryGuard {
+            counter: counter.clone(),
+            bytes,
+        })
+    }
+}
+
+impl Drop for MemoryGuard {
+    fn drop(&mut self) {
+        self.counter.sub(self.bytes);
+    }
+}
+
+/// A wgpu buffer counted in its `Gpu`'s `MemoryCounter` while any clone of this handle lives (it derefs to
+/// the `wgpu::Buffer`). Whoever binds it must keep a handle for as long as the binding is used.
+#[derive(Clone, Debug)]
+pub struct Buffer {
+    raw: wgpu::Buffer,
+    _mem: Arc<MemoryGuard>,
+}
+
+impl std::ops::Deref for Buffer {
+    type Target = wgpu::Buffer;
+    fn deref(&self) -> &wgpu::Buffer {
+        &self.raw
+    }
+}
+
+impl Buffer {
+    pub fn raw(&self) -> &wgpu::Buffer {
+        &self.raw
+    }
+}
+
+/// A wgpu texture counted like [`Buffer`].
+#[derive(Clone, Debug)]
+pub struct Texture {
+    raw: wgpu::Texture,
+    _mem: Arc<MemoryGuard>,
+}
+
+impl std::ops::Deref for Texture {
+    type Target = wgpu::Texture;
+    fn deref(&self) -> &wgpu::Texture {
+        &self.raw
+    }
+}
+
+impl Texture {
+    pub fn raw(&self) -> &wgpu::Texture {
+        &self.raw
+    }
+}
+
 /// A device and queue with a cache of shader modules and compute pipelines.
 pub struct Gpu {
     pub info: wgpu::AdapterInfo,
@@ -188,6 +312,7 @@ pub struct Gpu {
     pub profile: AdapterProfile,
     modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
     pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
+    memory: Arc<MemoryCounter>,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
@@ -279,7 +404,12 @@ impl Gpu {
                 && limits.max_immediate_size >= 128,
             max_workgroup_storage: limits.max_compute_workgroup_storage_size,
             max_invocations: limits.max_compute_invocations_per_workgroup,
-            max_storage_binding: limits.max_storage_buffer_binding_size,
+            max_storage_binding: max_binding_override()?
+                .map_or(limits.max_storage_buffer_binding_size, |m| {
+                    m.min(limits.max_storage_buffer_binding_size)
+                }),
+            max_buffer_size: limits.max_buffer_size,
+            storage_offset_alignment: limits.min_storage_buffer_offset_alignment,
             max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
             max_texture_2d: limits.max_texture_dimension_2d,
             subgroup_size: if info.subgroup_min_size == info.subgroup_max_size {
@@ -295,11 +425,36 @@ impl Gpu {
             profile,
             modules: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
+            memory: Arc::new(MemoryCounter::default()),
         })
     }
 
     pub fn describe(&self) -> String {
         describe(&self.info)
+    }
+
+    /// Live and peak bytes of the buffers and textures made through this device (see `MemoryCounter`).
+    pub fn memory(&self) -> &MemoryCounter {
+        &self.memory
+    }
+
+    /// A buffer of `size` bytes, counted in `memory()` while a handle lives.
+    pub fn buffer(&self, desc: &wgpu::BufferDescriptor) -> Buffer {
+        Buffer {
+            raw: self.device.create_buffer(desc),
+            _mem: MemoryGuard::new(&self.memory, desc.size),
+        }
+    }
+
+    /// A texture, counted in `memory()` (at its texels times the format's block size) while a handle lives.
+    pub fn texture(&self, desc: &wgpu::TextureDescriptor) -> Texture {
+        let texel = desc.format.block_copy_size(None).unwrap_or(4) as u64;
+        let e = desc.size;
+        let bytes = e.width as u64 * e.height as u64 * e.depth_or_array_layers as u64 * texel;
+        Texture {
+            raw: self.device.create_texture(desc),
+            _mem: MemoryGuard::new(&self.memory, bytes),
+        }
     }
 
     /// A compute pipeline for `entry` of the named shader, specialised by override constants; made once.
@@ -377,15 +532,16 @@ impl Gpu {
     }
 
     /// A storage buffer of at least 4 bytes (wgpu rejects empty bindings), copyable both ways.
-    pub fn storage_buffer(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer, GpuError> {
+    pub fn storage_buffer(&self, label: &str, bytes: u64) -> Result<Buffer, GpuError> {
         let size = bytes.max(4).div_ceil(4) * 4;
-        if size > self.profile.max_storage_binding {
+        if size > self.profile.max_buffer_size {
             return Err(GpuError::TooLarge {
+                label: label.into(),
                 bytes: size,
-                max: self.profile.max_storage_binding,
+                max: self.profile.max_buffer_size,
             });
         }
-        Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
+        Ok(self.buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size,
             usage: wgpu::BufferUsages::STORAGE
@@ -395,11 +551,11 @@ impl Gpu {
         }))
     }
 
-    pub fn uniform_buffer(&self, label: &str, words: &[u32]) -> wgpu::Buffer {
+    pub fn uniform_buffer(&self, label: &str, words: &[u32]) -> Buffer {
         // Every shader declares the same 64-word uniform, so every buffer has that size.
         let mut data = words.to_vec();
         data.resize(64, 0);
-        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+        let buf = self.buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size: (data.len() * 4) as u64,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
@@ -424,7 +580,7 @@ impl Gpu {
         if total == 0 {
             return Ok(parts.iter().map(|_| Vec::new()).collect());
         }
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+        let staging = self.buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size: total,
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,

@@ -12,7 +12,7 @@ use super::op::{
 use super::params::ParamStore;
 use super::tensor::{DType, Meta};
 use super::{GraphError, Result};
-use crate::gpu::{AdapterProfile, Gpu};
+use crate::gpu::{self, AdapterProfile, Gpu};
 
 enum Step {
     Dispatch {
@@ -53,6 +53,101 @@ pub fn planned_launches(graph: &Graph, profile: &AdapterProfile) -> Result<Vec<L
         }));
     }
     Ok(out)
+}
+
+/// Why a graph's plans do not fit a device: each value bigger than the device's largest buffer, and each
+/// binding bigger than its storage-binding limit that the op's plan does not chunk. Empty when it fits.
+/// Needs no device (a profile is enough), so tests can check plans at the paper's dims.
+pub fn plan_misfits(
+    graph: &Graph,
+    outputs: &[Tensor],
+    profile: &AdapterProfile,
+) -> Result<Vec<String>> {
+    let mem = MemoryPlan::new(graph, outputs)?;
+    let cx = PlanCtx { profile };
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    let mut out: Vec<String> = Vec::new();
+    let producer = |t: Tensor| match &graph.values[t.index()].source {
+        Source::Node { node, .. } => format!("output of {}", graph.nodes[*node].op.name()),
+        Source::Input(n) => format!("input '{n}'"),
+        Source::Param(_) => "a parameter".to_string(),
+        Source::Constant(_) => "a constant".to_string(),
+    };
+    for (ni, node) in graph.nodes.iter().enumerate() {
+        if !mem.live[ni] {
+            continue;
+        }
+        for &t in node.inputs.iter().chain(&node.outputs) {
+            let m = graph.meta(t);
+            // Views share their root's buffer: name the root only.
+            if mem.root[t.index()] == t.index() && m.bytes() > profile.max_buffer_size {
+                let msg = format!(
+                    "{} {:?} is {:.1} MiB, over the device's max_buffer_size of {:.1} MiB: no buffer can hold \
+                     it; make it smaller (a smaller batch, or fewer imagination streams per chunk) or open \
+                     the device with its own limits (MARIE_LIMITS=adapter)",
+                    producer(t),
+                    m.shape,
+                    mib(m.bytes()),
+                    mib(profile.max_buffer_size)
+                );
+                if !out.contains(&msg) {
+                    out.push(msg);
+                }
+            }
+        }
+        let in_metas: Vec<Meta> = node.inputs.iter().map(|&t| graph.meta(t).clone()).collect();
+        let out_metas: Vec<Meta> = node
+            .outputs
+            .iter()
+            .map(|&t| graph.meta(t).clone())
+            .collect();
+        let plan = node.op.plan(&cx, &in_metas, &out_metas)?;
+        for step in &plan.steps {
+            let PlanStep::Dispatch(l) = step else {
+                continue;
+            };
+            for (k, b) in l.bindings() {
+                let (bytes, what) = match l.ranges.iter().find(|r| r.0 == k) {
+                    Some(&(_, _, size)) => (size, "a window".to_string()),
+                    None => match b {
+                        Bind::In(i) => (in_metas[i].bytes(), producer(node.inputs[i])),
+                        Bind::Out(i) => (out_metas[i].bytes(), producer(node.outputs[i])),
+                        Bind::Scratch(i) => (plan.scratch[i], "scratch".to_string()),
+                        Bind::Texture(_) => continue,
+                    },
+                };
+                if bytes > profile.max_storage_binding {
+                    let shape = match b {
+                        Bind::In(i) => format!(" {:?}", in_metas[i].shape),
+                        Bind::Out(i) => format!(" {:?}", out_metas[i].shape),
+                        _ => String::new(),
+                    };
+                    out.push(format!(
+                        "{}: {}::{} binds {what}{shape} of {:.1} MiB at binding {k}, over the storage-binding \
+                         limit of {:.1} MiB, and its plan does not chunk this case; make the tensor smaller \
+                         or open the device with its own limits (MARIE_LIMITS=adapter)",
+                        node.op.name(),
+                        l.shader,
+                        l.entry,
+                        mib(bytes),
+                        mib(profile.max_storage_binding)
+                    ));
+                }
+            }
+        }
+    }
+    // The same misfit in every layer: once, with a count.
+    let mut counted: Vec<(String, usize)> = Vec::new();
+    for m in out {
+        match counted.iter_mut().find(|c| c.0 == m) {
+            Some(c) => c.1 += 1,
+            None => counted.push((m, 1)),
+        }
+    }
+    Ok(counted
+        .into_iter()
+        .map(|(m, n)| if n > 1 { format!("{m} ({n} nodes)") } else { m })
+        .collect())
 }
 
 fn record_fill(
@@ -110,6 +205,9 @@ struct Home {
 
 pub struct GpuExecutor {
     gpu: Arc<Gpu>,
+    /// Handles of every buffer and texture this executor made (inputs, constants, outputs, pooled
+    /// intermediates, uniforms, plan textures): they keep them counted in `Gpu::memory` while it lives.
+    _held: (Vec<gpu::Buffer>, Vec<gpu::Texture>),
     steps: Vec<Step>,
     homes: HashMap<Tensor, Home>,
     inputs: HashMap<String, Home>,
@@ -127,8 +225,21 @@ impl GpuExecutor {
         store: &ParamStore,
         outputs: &[Tensor],
     ) -> Result<GpuExecutor> {
+        let misfits = plan_misfits(graph, outputs, &gpu.profile)?;
+        if !misfits.is_empty() {
+            return Err(GraphError::Op {
+                op: "compile".into(),
+                msg: format!(
+                    "the graph does not fit {} ({}):\n  {}",
+                    gpu.profile.name,
+                    limits_note(&gpu.profile),
+                    misfits.join("\n  ")
+                ),
+            });
+        }
         let mem = MemoryPlan::new(graph, outputs)?;
         let (live, root) = (&mem.live, &mem.root);
+        let mut held: Vec<gpu::Buffer> = Vec::new();
         // Persistent homes: inputs, params, constants, and requested outputs.
         let mut homes: HashMap<usize, Home> = HashMap::new();
         let mut inputs = HashMap::new();
@@ -138,10 +249,12 @@ impl GpuExecutor {
             }
             match &v.source {
                 Source::Input(name) => {
+                    let buffer = gpu.storage_buffer(name, v.meta.bytes())?;
                     let h = Home {
-                        buffer: gpu.storage_buffer(name, v.meta.bytes())?,
+                        buffer: buffer.raw().clone(),
                         meta: v.meta.clone(),
                     };
+                    held.push(buffer);
                     inputs.insert(name.clone(), h.clone());
                     homes.insert(vi, h);
                 }
@@ -168,10 +281,11 @@ impl GpuExecutor {
                     homes.insert(
                         vi,
                         Home {
-                            buffer,
+                            buffer: buffer.raw().clone(),
                             meta: v.meta.clone(),
                         },
                     );
+                    held.push(buffer);
                 }
                 Source::Node { .. } => {}
             }
@@ -180,22 +294,24 @@ impl GpuExecutor {
             let r = root[t.index()];
             if let std::collections::hash_map::Entry::Vacant(e) = homes.entry(r) {
                 let meta = graph.values[r].meta.clone();
+                let buffer = gpu.storage_buffer("output", meta.bytes())?;
                 e.insert(Home {
-                    buffer: gpu.storage_buffer("output", meta.bytes())?,
+                    buffer: buffer.raw().clone(),
                     meta,
                 });
+                held.push(buffer);
             }
         }
         let last_use = &mem.last_use;
-        let mut pool: BufferPool<wgpu::Buffer> = BufferPool::new();
-        let take = |bytes: u64, gpu: &Gpu, pool: &mut BufferPool<wgpu::Buffer>| -> Result<usize> {
+        let mut pool: BufferPool<gpu::Buffer> = BufferPool::new();
+        let take = |bytes: u64, gpu: &Gpu, pool: &mut BufferPool<gpu::Buffer>| -> Result<usize> {
             pool.take(bytes, |b| Ok(gpu.storage_buffer("intermediate", b)?))
         };
         let mut pool_of_root: HashMap<usize, usize> = HashMap::new();
         // Scratch textures, reused by later nodes that ask for the same size.
         struct PoolTexture {
             size: FlatTexture,
-            texture: wgpu::Texture,
+            texture: gpu::Texture,
             view: wgpu::TextureView,
             free: bool,
         }
@@ -250,11 +366,14 @@ impl GpuExecutor {
                     textures.push(i);
                 }
             }
+            // What a binding points at, and the bytes of the value or scratch it binds.
             let resource_of = |b: Bind| -> Result<Resource> {
                 let t = match b {
                     Bind::In(i) => node.inputs[i],
                     Bind::Out(i) => node.outputs[i],
-                    Bind::Scratch(i) => return Ok(Resource::Buffer(pool.get(scratch[i]).clone())),
+                    Bind::Scratch(i) => {
+                        return Ok(Resource::Buffer(pool.get(scratch[i]).raw().clone()))
+                    }
                     Bind::Texture(i) => {
                         let p = textures.get(i).ok_or_else(|| GraphError::Op {
                             op: node.op.name(),
@@ -266,8 +385,16 @@ impl GpuExecutor {
                 let r = root[t.index()];
                 Ok(Resource::Buffer(match homes.get(&r) {
                     Some(h) => h.buffer.clone(),
-                    None => pool.get(pool_of_root[&r]).clone(),
+                    None => pool.get(pool_of_root[&r]).raw().clone(),
                 }))
+            };
+            let bound_bytes = |b: Bind| -> u64 {
+                match b {
+                    Bind::In(i) => in_metas[i].bytes(),
+                    Bind::Out(i) => out_metas[i].bytes(),
+                    Bind::Scratch(i) => plan.scratch[i],
+                    Bind::Texture(_) => 0,
+                }
             };
             let buffer_of = |b: Bind| -> Result<wgpu::Buffer> {
                 match resource_of(b)? {
@@ -296,7 +423,7 @@ impl GpuExecutor {
                         }
                         steps.push(Step::FillTexture {
                             src,
-                            texture: texture_pool[textures[fills]].texture.clone(),
+                            texture: texture_pool[textures[fills]].texture.raw().clone(),
                             texels: texture.texels,
                         });
                         fills += 1;
@@ -310,31 +437,49 @@ impl GpuExecutor {
                                 msg: "launch has too many params or reads".into(),
                             });
                         }
-                        let resources: Vec<(u32, Resource)> = l
-                            .reads
-                            .iter()
-                            .enumerate()
-                            .map(|(k, &b)| (k as u32 + 1, b))
-                            .chain(
-                                l.writes
-                                    .iter()
-                                    .enumerate()
-                                    .map(|(k, &b)| (k as u32 + WRITE_BINDING_BASE, b)),
-                            )
-                            .chain(l.at.iter().copied())
-                            .map(|(k, b)| Ok((k, resource_of(b)?)))
+                        let resources: Vec<(u32, Bind, Resource)> = l
+                            .bindings()
+                            .into_iter()
+                            .map(|(k, b)| Ok((k, b, resource_of(b)?)))
                             .collect::<Result<_>>()?;
                         let mut entries = vec![wgpu::BindGroupEntry {
                             binding: 0,
                             resource: uniform.as_entire_binding(),
                         }];
-                        for (k, r) in &resources {
+                        let max_binding = gpu.profile.max_storage_binding;
+                        for (k, b, r) in &resources {
+                            let resource = match r {
+                                Resource::Texture(v) => wgpu::BindingResource::TextureView(v),
+                                Resource::Buffer(buf) => {
+                                    // A window the plan chose (a chunked dispatch); else the whole buffer,
+                                    // or just the value's bytes where a pooled buffer is bigger than the
+                                    // binding limit (plan_misfits checked the value fits).
+                                    let window =
+                                        l.ranges.iter().find(|w| w.0 == *k).map(|w| (w.1, w.2));
+                                    let window = window.or_else(|| {
+                                        (buf.size() > max_binding).then(|| {
+                                            (
+                                                0,
+                                                (bound_bytes(*b).max(4).div_ceil(16) * 16)
+                                                    .min(buf.size()),
+                                            )
+                                        })
+                                    });
+                                    match window {
+                                        None => buf.as_entire_binding(),
+                                        Some((offset, size)) => {
+                                            wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                                                buffer: buf,
+                                                offset,
+                                                size: std::num::NonZeroU64::new(size),
+                                            })
+                                        }
+                                    }
+                                }
+                            };
                             entries.push(wgpu::BindGroupEntry {
                                 binding: *k,
-                                resource: match r {
-                                    Resource::Buffer(b) => b.as_entire_binding(),
-                                    Resource::Texture(v) => wgpu::BindingResource::TextureView(v),
-                                },
+                                resource,
                             });
                         }
                         let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
@@ -352,6 +497,7 @@ impl GpuExecutor {
                                 ),
                             });
                         }
+                        held.push(uniform);
                         dispatches += 1;
                         steps.push(Step::Dispatch {
                             pipeline,
@@ -379,6 +525,8 @@ impl GpuExecutor {
             }
         }
         let intermediate_bytes = pool.total_bytes();
+        held.extend(pool.into_buffers());
+        let held_textures = texture_pool.into_iter().map(|t| t.texture).collect();
         let homes_by_tensor: HashMap<Tensor, Home> = outputs
             .iter()
             .map(|&t| {
@@ -395,6 +543,7 @@ impl GpuExecutor {
             .collect();
         Ok(GpuExecutor {
             gpu: gpu.clone(),
+            _held: (held, held_textures),
             steps,
             homes: homes_by_tensor,
             inputs,
@@ -417,6 +566,17 @@ impl GpuExecutor {
     /// Bytes of pooled intermediate buffers (after reuse by liveness).
     pub fn intermediate_bytes(&self) -> u64 {
         self.intermediate_bytes
+    }
+
+    /// Bytes of the buffers and textures this executor made and holds (its part of `Gpu::memory`: inputs,
+    /// constants, outputs, pooled intermediates and scratch, uniforms, plan textures; not the parameters).
+    pub fn held_bytes(&self) -> u64 {
+        let tex = |t: &gpu::Texture| {
+            let s = t.size();
+            s.width as u64 * s.height as u64 * 16
+        };
+        self._held.0.iter().map(|b| b.size()).sum::<u64>()
+            + self._held.1.iter().map(tex).sum::<u64>()
     }
 
     fn input_home(&self, name: &str, dtype: DType, len: usize) -> Result<&Home> {
@@ -616,8 +776,22 @@ impl GpuExecutor {
     }
 }
 
+/// The limits a misfit is measured against, in words.
+fn limits_note(p: &AdapterProfile) -> String {
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    format!(
+        "storage bindings up to {:.1} MiB, buffers up to {:.1} MiB{}",
+        mib(p.max_storage_binding),
+        mib(p.max_buffer_size),
+        match crate::gpu::LimitsMode::from_env() {
+            Ok(crate::gpu::LimitsMode::WebGpu) => ", MARIE_LIMITS=webgpu",
+            _ => "",
+        }
+    )
+}
+
 /// An rgba32float texture for `textureLoad` in the flat layout; its size is checked against the device.
-fn flat_texture(gpu: &Gpu, size: FlatTexture, op: &str) -> Result<wgpu::Texture> {
+fn flat_texture(gpu: &Gpu, size: FlatTexture, op: &str) -> Result<gpu::Texture> {
     let (width, height) = size.size();
     let max = gpu.device.limits().max_texture_dimension_2d;
     if height > max {
@@ -630,7 +804,7 @@ fn flat_texture(gpu: &Gpu, size: FlatTexture, op: &str) -> Result<wgpu::Texture>
             ),
         });
     }
-    Ok(gpu.device.create_texture(&wgpu::TextureDescriptor {
+    Ok(gpu.texture(&wgpu::TextureDescriptor {
         label: Some(op),
         size: wgpu::Extent3d {
             width,

@@ -120,6 +120,11 @@ impl<B> BufferPool<B> {
         &self.bufs[i].0
     }
 
+    /// The pooled buffers, to keep them alive (and counted) after planning.
+    pub fn into_buffers(self) -> Vec<B> {
+        self.bufs.into_iter().map(|b| b.0).collect()
+    }
+
     pub fn total_bytes(&self) -> u64 {
         self.bufs.iter().map(|b| b.1).sum()
     }

@@ -128,6 +128,10 @@ pub struct Launch {
     /// Immediate (push-constant) words, set before the dispatch; empty for most shaders.
     pub immediates: Vec<u32>,
     pub workgroups: [u32; 3],
+    /// Bindings that see a window of their buffer, as (binding number, byte offset, byte size): a
+    /// dispatch chunked because a tensor is bigger than the storage-binding limit binds one window of it
+    /// per launch. The offset is a multiple of the device's storage offset alignment (256 bytes).
+    pub ranges: Vec<(u32, u64, u64)>,
 }
 
 /// First binding number of written buffers.
@@ -145,7 +149,28 @@ impl Launch {
             at: vec![],
             immediates: vec![],
             workgroups: [1, 1, 1],
+            ranges: vec![],
         }
+    }
+    /// Binds only `bytes` bytes from `offset` at binding number `binding` (see `ranges`).
+    pub fn range(mut self, binding: u32, offset: u64, bytes: u64) -> Launch {
+        self.ranges.push((binding, offset, bytes));
+        self
+    }
+    /// The binding number of each bound buffer or texture, with what it binds.
+    pub fn bindings(&self) -> Vec<(u32, Bind)> {
+        self.reads
+            .iter()
+            .enumerate()
+            .map(|(k, &b)| (k as u32 + 1, b))
+            .chain(
+                self.writes
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &b)| (k as u32 + WRITE_BINDING_BASE, b)),
+            )
+            .chain(self.at.iter().copied())
+            .collect()
     }
     pub fn constant(mut self, name: &'static str, v: f64) -> Launch {
         self.constants.push((name, v));

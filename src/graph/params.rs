@@ -76,7 +76,8 @@ pub struct ParamStore {
 
 /// Where an entry's device copy lives.
 enum Storage {
-    Gpu(wgpu::Buffer),
+    /// Counted in `Gpu::memory` while the store holds it.
+    Gpu(crate::gpu::Buffer),
     Cpu(CpuBuffer),
 }
 
@@ -243,7 +244,7 @@ impl ParamStore {
     /// The entry's GPU buffer (when attached to a GPU).
     pub fn buffer(&self, id: ParamId) -> Option<&wgpu::Buffer> {
         match &self.buffers[id.0 as usize] {
-            Some(Storage::Gpu(b)) => Some(b),
+            Some(Storage::Gpu(b)) => Some(b.raw()),
             _ => None,
         }
     }
@@ -276,7 +277,7 @@ impl ParamStore {
                     .zip(&self.buffers)
                     .filter(|(e, _)| kept(e))
                     .map(|(e, b)| match b {
-                        Some(Storage::Gpu(b)) => (b, e.meta.bytes()),
+                        Some(Storage::Gpu(b)) => (b.raw(), e.meta.bytes()),
                         _ => unreachable!("every entry has a buffer once attached"),
                     })
                     .collect();

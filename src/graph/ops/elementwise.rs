@@ -4,9 +4,44 @@ use super::{broadcast_mode, broadcast_words, check_rank, f};
 use crate::cpu::elementwise::{strided_copy, Walk};
 use crate::cpu::{f32s, f32s_mut, par_chunks, MIN_PARALLEL_WORK};
 use crate::graph::graph::{Graph, Tensor};
-use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx};
+use crate::graph::op::{Bind, CpuCtx, CpuIo, Launch, Op, Plan, PlanCtx, PlanStep};
 use crate::graph::tensor::{broadcast_shapes, broadcast_strides, DType, HostTensor, Meta};
 use crate::graph::{GraphError, Result};
+
+/// `launch` as one dispatch, or as windows of it when a flat binding is over the binding limit
+/// (`chunk::flat`).
+fn flat_plan(
+    cx: &PlanCtx,
+    launch: Launch,
+    n: usize,
+    period: usize,
+    flat: &[Bind],
+    index_param: Option<usize>,
+) -> Plan {
+    match super::chunk::flat(cx, &launch, n, period, flat, index_param) {
+        None => Plan::one(launch),
+        Some(ls) => Plan {
+            scratch: vec![],
+            steps: ls.into_iter().map(PlanStep::Dispatch).collect(),
+        },
+    }
+}
+
+/// The bindings of a broadcast binary launch indexed by the output index (`MODE` 1-3), and the period
+/// of the other operand; None for the general walk (mode 0), which is not chunked.
+fn binary_flat(mode: u32, rep: u32, grad: bool) -> Option<(Vec<Bind>, usize)> {
+    let mut b = match mode {
+        1 => vec![Bind::In(0), Bind::In(1)],
+        2 => vec![Bind::In(0)],
+        3 => vec![Bind::In(1)],
+        _ => return None,
+    };
+    b.push(Bind::Out(0));
+    if grad {
+        b.push(Bind::In(2));
+    }
+    Some((b, (rep as usize).max(1)))
+}
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum UnaryKind {
@@ -409,17 +444,16 @@ impl Op for Unary {
         };
         Ok(vec![Some(dx)])
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (a, b) = self.0.ab();
         let n = i[0].numel();
-        Ok(Plan::one(
-            Launch::new("elementwise", "unary")
-                .constant("OP", self.0.code() as f64)
-                .params(vec![n as u32, f(a), f(b)])
-                .reads(&[Bind::In(0)])
-                .writes(&[Bind::Out(0)])
-                .threads(n),
-        ))
+        let l = Launch::new("elementwise", "unary")
+            .constant("OP", self.0.code() as f64)
+            .params(vec![n as u32, f(a), f(b)])
+            .reads(&[Bind::In(0)])
+            .writes(&[Bind::Out(0)])
+            .threads(n);
+        Ok(flat_plan(cx, l, n, 1, &[Bind::In(0), Bind::Out(0)], None))
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
         let (a, b) = self.0.ab();
@@ -468,17 +502,17 @@ impl Op for UnaryGrad {
         let ddy = g.apply1(UnaryGrad(self.0), &[i[0], i[1], gr[0].unwrap()])?;
         Ok(vec![None, None, Some(ddy)])
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (a, b) = self.0.ab();
         let n = i[0].numel();
-        Ok(Plan::one(
-            Launch::new("elementwise", "unary_grad")
-                .constant("OP", self.0.code() as f64)
-                .params(vec![n as u32, f(a), f(b)])
-                .reads(&[Bind::In(0), Bind::In(1), Bind::In(2)])
-                .writes(&[Bind::Out(0)])
-                .threads(n),
-        ))
+        let l = Launch::new("elementwise", "unary_grad")
+            .constant("OP", self.0.code() as f64)
+            .params(vec![n as u32, f(a), f(b)])
+            .reads(&[Bind::In(0), Bind::In(1), Bind::In(2)])
+            .writes(&[Bind::Out(0)])
+            .threads(n);
+        let flat = [Bind::In(0), Bind::In(1), Bind::In(2), Bind::Out(0)];
+        Ok(flat_plan(cx, l, n, 1, &flat, None))
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
         let (a, b) = self.0.ab();
@@ -663,21 +697,23 @@ impl Op for Binary {
         }
         Ok(out)
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
         let n = o[0].numel();
         let mut p = vec![n as u32];
         p.extend(broadcast_words(&o[0].shape, &i[0].shape, &i[1].shape));
         let (mode, rep) = broadcast_mode(&o[0].shape, &i[0].shape, &i[1].shape);
         p.push(rep);
-        Ok(Plan::one(
-            Launch::new("elementwise", "binary")
-                .constant("OP", self.0.code() as f64)
-                .constant("MODE", mode as f64)
-                .params(p)
-                .reads(&[Bind::In(0), Bind::In(1)])
-                .writes(&[Bind::Out(0)])
-                .threads(n),
-        ))
+        let l = Launch::new("elementwise", "binary")
+            .constant("OP", self.0.code() as f64)
+            .constant("MODE", mode as f64)
+            .params(p)
+            .reads(&[Bind::In(0), Bind::In(1)])
+            .writes(&[Bind::Out(0)])
+            .threads(n);
+        Ok(match binary_flat(mode, rep, false) {
+            Some((flat, period)) => flat_plan(cx, l, n, period, &flat, None),
+            None => Plan::one(l),
+        })
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
         let w = Walk::broadcast(
@@ -743,22 +779,24 @@ impl Op for BinaryGrad {
         )?;
         Ok(vec![None, None, Some(d)])
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
         let n = o[0].numel();
         let mut p = vec![n as u32];
         p.extend(broadcast_words(&o[0].shape, &i[0].shape, &i[1].shape));
         let (mode, rep) = broadcast_mode(&o[0].shape, &i[0].shape, &i[1].shape);
         p.push(rep);
-        Ok(Plan::one(
-            Launch::new("elementwise", "binary_grad")
-                .constant("MODE", mode as f64)
-                .constant("OP", self.kind.code() as f64)
-                .constant("WHICH", if self.first { 0.0 } else { 1.0 })
-                .params(p)
-                .reads(&[Bind::In(0), Bind::In(1), Bind::In(2)])
-                .writes(&[Bind::Out(0)])
-                .threads(n),
-        ))
+        let l = Launch::new("elementwise", "binary_grad")
+            .constant("MODE", mode as f64)
+            .constant("OP", self.kind.code() as f64)
+            .constant("WHICH", if self.first { 0.0 } else { 1.0 })
+            .params(p)
+            .reads(&[Bind::In(0), Bind::In(1), Bind::In(2)])
+            .writes(&[Bind::Out(0)])
+            .threads(n);
+        Ok(match binary_flat(mode, rep, true) {
+            Some((flat, period)) => flat_plan(cx, l, n, period, &flat, None),
+            None => Plan::one(l),
+        })
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
         let w = Walk::broadcast(
@@ -981,19 +1019,26 @@ impl Op for Dropout {
         )?;
         Ok(vec![Some(dx), None])
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let n = i[0].numel();
-        Ok(Plan::one(
-            Launch::new("elementwise", "dropout")
-                .params(vec![
-                    n as u32,
-                    f(self.p),
-                    f(1.0 / (1.0 - self.p)),
-                    self.salt,
-                ])
-                .reads(&[Bind::In(0), Bind::In(1)])
-                .writes(&[Bind::Out(0)])
-                .threads(n),
+        let l = Launch::new("elementwise", "dropout")
+            .params(vec![
+                n as u32,
+                f(self.p),
+                f(1.0 / (1.0 - self.p)),
+                self.salt,
+            ])
+            .reads(&[Bind::In(0), Bind::In(1)])
+            .writes(&[Bind::Out(0)])
+            .threads(n);
+        // P[4]: the window's first index, so the mask hashes the global index.
+        Ok(flat_plan(
+            cx,
+            l,
+            n,
+            1,
+            &[Bind::In(0), Bind::Out(0)],
+            Some(4),
         ))
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {

@@ -591,6 +591,127 @@ pub fn variant_plan(
     Plan::one(l)
 }
 
+/// A buffer-operand variant for one window of a chunked GEMM (a window binds a sub-range of a buffer,
+/// which a texture copy of the whole operand would not follow): the usual choice unless it reads
+/// textures, else the register-blocked or the portable kernel.
+fn window_variant(p: &AdapterProfile, g: &Gemm, trans_a: bool, trans_b: bool) -> MatmulVariant {
+    let v = choose(p, g, trans_a, trans_b);
+    if !v.uses_textures() {
+        v
+    } else if MatmulVariant::RegBlock.supports(p, g, trans_a, trans_b) {
+        MatmulVariant::RegBlock
+    } else {
+        MatmulVariant::Portable
+    }
+}
+
+/// The single dispatch of a buffer variant's plan.
+fn one_launch(p: Plan) -> Launch {
+    match p.steps.into_iter().next() {
+        Some(PlanStep::Dispatch(l)) => l,
+        _ => unreachable!("buffer matmul variants plan one dispatch"),
+    }
+}
+
+/// A GEMM whose A or C (or, for `A^T B`, B) is bigger than the storage-binding limit, as dispatches over
+/// windows (`chunk`): by rows of A and C when A is not transposed (B and the bias bound whole), or, for
+/// `A^T B` with A `[K, M]` and B `[K, N]` (the weight gradients, K = tokens), by K into partial products
+/// in scratch summed in order by `reduce::sum_strided_chunks`. None when every operand fits (the one-
+/// dispatch plan, unchanged) or neither split applies (the misfit stays and compile names it).
+pub fn chunked_gemm_plan(
+    cx: &PlanCtx,
+    g: &Gemm,
+    trans_a: bool,
+    trans_b: bool,
+    bias: bool,
+    act: Act,
+) -> Option<Plan> {
+    use super::chunk::{align, gcd, lcm, max_binding, too_big, window};
+    let (m, n, k) = (g.m as u64, g.n as u64, g.k as u64);
+    let (a, b, c) = (4 * m * k, 4 * k * n, 4 * m * n);
+    if g.batch != 1 || !(too_big(cx, a) || too_big(cx, b) || too_big(cx, c)) {
+        return None;
+    }
+    let al = align(cx);
+    // Items (rows) whose bytes at `row_bytes` per row are a multiple of the alignment.
+    let unit = |row_bytes: u64| al / gcd(al, row_bytes);
+    let max = max_binding(cx);
+    if !trans_a && !too_big(cx, b) {
+        let step = lcm(unit(4 * k), unit(4 * n));
+        let per = (max / (4 * k.max(n))) / step * step;
+        if per == 0 {
+            return None;
+        }
+        let mut steps = vec![];
+        let mut m0 = 0;
+        while m0 < m {
+            let rows = per.min(m - m0);
+            let gw = Gemm {
+                m: rows as usize,
+                ..*g
+            };
+            let v = window_variant(cx.profile, &gw, trans_a, trans_b);
+            let l = one_launch(variant_plan(v, &gw, trans_a, trans_b, bias, act));
+            let l = window(l, Bind::In(0), 4 * m0 * k, 4 * rows * k);
+            let l = window(l, Bind::Out(0), 4 * m0 * n, 4 * rows * n);
+            steps.push(PlanStep::Dispatch(l));
+            m0 += rows;
+        }
+        return Some(Plan {
+            scratch: vec![],
+            steps,
+        });
+    }
+    if trans_a && !trans_b && !bias && act == Act::None && !too_big(cx, c) {
+        // K steps of 8 keep every window a multiple of the software kernels' k-step where K allows.
+        let step = lcm(lcm(unit(4 * m), unit(4 * n)), 8);
+        let per = (max / (4 * m.max(n))) / step * step;
+        if per == 0 {
+            return None;
+        }
+        let chunks = k.div_ceil(per);
+        // Partial products at aligned offsets `stride` bytes apart.
+        let stride = c.div_ceil(al) * al;
+        if too_big(cx, chunks * stride) {
+            return None;
+        }
+        let mut steps = vec![];
+        for j in 0..chunks {
+            let k0 = j * per;
+            let len = per.min(k - k0);
+            let gw = Gemm {
+                k: len as usize,
+                ..*g
+            };
+            let v = window_variant(cx.profile, &gw, trans_a, trans_b);
+            let mut l = one_launch(variant_plan(v, &gw, trans_a, trans_b, bias, act));
+            l.writes = vec![Bind::Scratch(0)];
+            let l = window(l, Bind::In(0), 4 * k0 * m, 4 * len * m);
+            let l = window(l, Bind::In(1), 4 * k0 * n, 4 * len * n);
+            let l = window(l, Bind::Scratch(0), j * stride, c);
+            steps.push(PlanStep::Dispatch(l));
+        }
+        let mn = (m * n) as usize;
+        steps.push(PlanStep::Dispatch(
+            Launch::new("reduce", "sum_strided_chunks")
+                .params(vec![
+                    mn as u32,
+                    chunks as u32,
+                    1f32.to_bits(),
+                    (stride / 4) as u32,
+                ])
+                .reads(&[Bind::Scratch(0)])
+                .writes(&[Bind::Out(0)])
+                .threads(mn),
+        ));
+        return Some(Plan {
+            scratch: vec![chunks * stride],
+            steps,
+        });
+    }
+    None
+}
+
 /// Chooses the kernel variant for a GEMM on this adapter (no epilogue).
 pub fn matmul_plan(cx: &PlanCtx, g: &Gemm, trans_a: bool, trans_b: bool) -> Plan {
     variant_plan(
@@ -652,6 +773,9 @@ impl Op for Matmul {
     }
     fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let (g, _) = self.gemm(&i[0].shape, &i[1].shape)?;
+        if let Some(p) = chunked_gemm_plan(cx, &g, self.trans_a, self.trans_b, false, Act::None) {
+            return Ok(p);
+        }
         Ok(matmul_plan(cx, &g, self.trans_a, self.trans_b))
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
@@ -834,7 +958,14 @@ impl Op for MatmulEx {
                 })
             }
             Some(v) => v,
-            None => choose(cx.profile, &gm, self.trans_a, self.trans_b),
+            None => {
+                if let Some(p) =
+                    chunked_gemm_plan(cx, &gm, self.trans_a, self.trans_b, self.bias, self.act)
+                {
+                    return Ok(p);
+                }
+                choose(cx.profile, &gm, self.trans_a, self.trans_b)
+            }
         };
         Ok(variant_plan(
             v,

@@ -2,6 +2,7 @@
 //! and the `Graph` builder methods that create them.
 
 pub mod attention;
+pub mod chunk;
 pub mod decode;
 pub mod elementwise;
 pub mod embedding;

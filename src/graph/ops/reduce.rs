@@ -297,7 +297,7 @@ impl Op for SumTo {
         };
         Ok(vec![Some(g.expand(dy, &s)?)])
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
         let l = layout(&i[0].shape, &self.shape);
         let n_out = o[0].numel();
         let red_total: usize = l.red_dims.iter().product();
@@ -309,6 +309,9 @@ impl Op for SumTo {
             (k < first_kept) == (l.out_keep[k] == 1 && i[0].shape[k] != 1) || i[0].shape[k] == 1
         });
         if leading && n_out > 1 && red_total > 1 {
+            if let Some(p) = leading_windows(cx, n_out, red_total, self.alpha) {
+                return Ok(p);
+            }
             let chunks = (red_total / 64).clamp(1, (16384 / n_out).max(1));
             let leading_launch =
                 |entry: &'static str, p: Vec<u32>, src: Bind, dst: Bind, threads: usize| {
@@ -508,4 +511,75 @@ pub fn normalize_axis(axis: isize, rank: usize) -> Result<usize> {
         )));
     }
     Ok(a as usize)
+}
+
+/// A leading-axes sum whose input `[rows, n_out]` is bigger than the storage-binding limit: each window
+/// of rows sums into partial sums in scratch (`sum_leading`), then `sum_strided_chunks` adds all of them in
+/// order and scales by `alpha`. Where a row of `n_out` floats is a multiple of the offset alignment, a
+/// window writes several partial rows (about one per 64 input rows, as the unchunked plan); else one, at an
+/// aligned stride. None when the input fits (the usual plan).
+fn leading_windows(cx: &PlanCtx, n_out: usize, rows: usize, alpha: f32) -> Option<Plan> {
+    use super::chunk::{align, gcd, max_binding, too_big, window};
+    let row_bytes = n_out as u64 * 4;
+    if !too_big(cx, rows as u64 * row_bytes) {
+        return None;
+    }
+    let al = align(cx);
+    // Input rows per window: a multiple of the rows that make an aligned offset.
+    let unit = (al / gcd(al, row_bytes)) as usize;
+    let per = (max_binding(cx) / row_bytes) as usize / unit * unit;
+    if per == 0 {
+        return None;
+    }
+    let windows = rows.div_ceil(per);
+    let (cw, stride) = if row_bytes.is_multiple_of(al) {
+        let cw = (per / 64).clamp(1, (16384 / (n_out * windows)).max(1));
+        (cw, row_bytes)
+    } else {
+        (1, row_bytes.div_ceil(al) * al)
+    };
+    // Partial rows are `stride` bytes apart, a window's `cw` of them contiguous.
+    let region = cw as u64 * stride;
+    let chunks = windows * cw;
+    if too_big(cx, windows as u64 * region) {
+        return None;
+    }
+    let mut steps = vec![];
+    for w in 0..windows {
+        let (r0, len) = (w * per, per.min(rows - w * per));
+        let l = Launch::new("reduce", "sum_leading")
+            .params(vec![n_out as u32, len as u32, cw as u32, f(1.0)])
+            .reads(&[Bind::In(0)])
+            .writes(&[Bind::Scratch(0)])
+            .threads(n_out * cw);
+        let l = window(
+            l,
+            Bind::In(0),
+            r0 as u64 * row_bytes,
+            len as u64 * row_bytes,
+        );
+        let l = window(
+            l,
+            Bind::Scratch(0),
+            w as u64 * region,
+            cw as u64 * row_bytes,
+        );
+        steps.push(PlanStep::Dispatch(l));
+    }
+    steps.push(PlanStep::Dispatch(
+        Launch::new("reduce", "sum_strided_chunks")
+            .params(vec![
+                n_out as u32,
+                chunks as u32,
+                f(alpha),
+                (stride / 4) as u32,
+            ])
+            .reads(&[Bind::Scratch(0)])
+            .writes(&[Bind::Out(0)])
+            .threads(n_out),
+    ));
+    Some(Plan {
+        scratch: vec![windows as u64 * region],
+        steps,
+    })
 }

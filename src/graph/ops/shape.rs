@@ -119,6 +119,63 @@ fn strided_launch(
         .threads(n)
 }
 
+/// `strided_launch`, split into windows of rows of the walked shape's first axis when either side is over
+/// the storage-binding limit (`chunk`): a window of rows `r0..r0 + rows` binds those rows' words of the
+/// contiguous side and of the strided side (whose first-axis stride is `strides[0]`; whole rows of `base`
+/// move into the window's offset). The contiguous side is the destination for `gather_strided`, the source
+/// for `scatter_strided`. One launch when everything fits or no aligned window fits.
+fn strided_plan(
+    cx: &PlanCtx,
+    entry: &'static str,
+    dims: &[usize],
+    strides: &[usize],
+    base: usize,
+    src: Bind,
+    dst: Bind,
+) -> Vec<Launch> {
+    use super::chunk::{align, lcm, max_binding, too_big, window};
+    let whole = || vec![strided_launch(entry, dims, strides, base, src, dst)];
+    let n: usize = dims.iter().product();
+    if dims.is_empty() || n == 0 {
+        return whole();
+    }
+    let (rows, st0) = (dims[0] as u64, strides[0] as u64);
+    let inner = n as u64 / rows;
+    let lead = base as u64 / st0.max(1);
+    // The strided side's footprint: rows lead.. of st0 words (its last row may be cut short by the slice).
+    let strided_words = (lead + rows) * st0;
+    if st0 == 0 || !(too_big(cx, 4 * n as u64) || too_big(cx, 4 * strided_words)) {
+        return whole();
+    }
+    let al = align(cx);
+    let unit = |row_bytes: u64| al / super::chunk::gcd(al, row_bytes);
+    let step = lcm(unit(4 * inner), unit(4 * st0));
+    let per = (max_binding(cx) / (4 * inner.max(st0))) / step * step;
+    if per == 0 {
+        return whole();
+    }
+    let (contiguous, strided) = if entry == "gather_strided" {
+        (dst, src)
+    } else {
+        (src, dst)
+    };
+    let mut out = vec![];
+    let mut r0 = 0;
+    while r0 < rows {
+        let len = per.min(rows - r0);
+        let mut d = dims.to_vec();
+        d[0] = len as usize;
+        let l = strided_launch(entry, &d, strides, base % st0 as usize, src, dst);
+        let l = window(l, contiguous, 4 * r0 * inner, 4 * len * inner);
+        // The strided rows this window touches, clipped to the tensor (a slice's last row may end early).
+        let from = (lead + r0) * st0;
+        let words = (len * st0).min(strided_words - from);
+        out.push(window(l, strided, 4 * from, 4 * words));
+        r0 += len;
+    }
+    out
+}
+
 /// Output axis k is input axis `perm[k]`.
 #[derive(Debug)]
 pub struct Permute(pub Vec<usize>);
@@ -248,16 +305,21 @@ impl Op for Slice {
             &[gr[0].unwrap()],
         )?)])
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
         let st = row_major(&i[0].shape);
-        Ok(Plan::one(strided_launch(
+        let steps = strided_plan(
+            cx,
             "gather_strided",
             &o[0].shape,
             &st,
             self.start * st[self.axis],
             Bind::In(0),
             Bind::Out(0),
-        )))
+        );
+        Ok(Plan {
+            scratch: vec![],
+            steps: steps.into_iter().map(PlanStep::Dispatch).collect(),
+        })
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
         let st = row_major(&io.in_metas[0].shape);
@@ -314,21 +376,25 @@ impl Op for PadSlice {
             len,
         )?)])
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], _: &[Meta]) -> Result<Plan> {
         let st = row_major(&self.full);
+        let mut steps = vec![PlanStep::Clear(Bind::Out(0))];
+        steps.extend(
+            strided_plan(
+                cx,
+                "scatter_strided",
+                &i[0].shape,
+                &st,
+                self.start * st[self.axis],
+                Bind::In(0),
+                Bind::Out(0),
+            )
+            .into_iter()
+            .map(PlanStep::Dispatch),
+        );
         Ok(Plan {
             scratch: vec![],
-            steps: vec![
-                PlanStep::Clear(Bind::Out(0)),
-                PlanStep::Dispatch(strided_launch(
-                    "scatter_strided",
-                    &i[0].shape,
-                    &st,
-                    self.start * st[self.axis],
-                    Bind::In(0),
-                    Bind::Out(0),
-                )),
-            ],
+            steps,
         })
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
@@ -423,20 +489,25 @@ impl Op for Concat {
         }
         Ok(out)
     }
-    fn plan(&self, _: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
+    fn plan(&self, cx: &PlanCtx, i: &[Meta], o: &[Meta]) -> Result<Plan> {
         let st = row_major(&o[0].shape);
         let mut start = 0;
         let mut steps = vec![];
         for (k, m) in i.iter().enumerate() {
             if m.numel() > 0 {
-                steps.push(PlanStep::Dispatch(strided_launch(
-                    "scatter_strided",
-                    &m.shape,
-                    &st,
-                    start * st[self.0],
-                    Bind::In(k),
-                    Bind::Out(0),
-                )));
+                steps.extend(
+                    strided_plan(
+                        cx,
+                        "scatter_strided",
+                        &m.shape,
+                        &st,
+                        start * st[self.0],
+                        Bind::In(k),
+                        Bind::Out(0),
+                    )
+                    .into_iter()
+                    .map(PlanStep::Dispatch),
+                );
             }
             start += m.shape[self.0];
         }
