@@ -50,7 +50,8 @@ run info "$bin" info
 if [ $quick = 1 ]; then
     # The shader and plan checks need no GPU; the op tests on this adapter are CI's own job.
     run tests cargo test --test shader_targets
-    run kernels "$bin" bench kernels --quick --no-cpu --shapes 64,256,attention,layernorm --json "$out/kernels.json"
+    # Small shapes only: the attention cases run at the paper's dims (about 4 minutes on llvmpipe).
+    run kernels "$bin" bench kernels --quick --no-cpu --shapes 64,256,layernorm --json "$out/kernels.json"
     run world_model "$bin" bench world-model --configs small/tiny --reps 1 --streams 8 --json "$out/world_model.json"
     run train "$bin" train --config small/tiny --out "$out/train" --force \
         --set budget.total_env_steps=40 --set loop.train_every=20 --set loop.min_buffer=20 \
