@@ -15,7 +15,7 @@
 // Index loops over fixed-size blocks on purpose: they are what vectorises.
 #![allow(clippy::needless_range_loop)]
 
-use std::cell::RefCell;
+use std::cell::Cell;
 
 use super::{par_for, SharedMut};
 
@@ -74,18 +74,12 @@ impl Dropout {
 }
 
 thread_local! {
-    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static SCRATCH: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
 }
 
-/// Runs `f` with this thread's scratch of at least `n` floats (grown once, reused).
+/// Runs `f` with this thread's scratch of at least `n` floats ([`super::with_thread_scratch`]).
 fn with_scratch<R>(n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    SCRATCH.with(|s| {
-        let mut s = s.borrow_mut();
-        if s.len() < n {
-            s.resize(n, 0.0);
-        }
-        f(&mut s[..n])
-    })
+    super::with_thread_scratch(&SCRATCH, n, f)
 }
 
 /// `e^x` in f32 by range reduction and Cephes' degree-6 polynomial, branch-free so loops over it

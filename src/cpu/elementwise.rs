@@ -230,16 +230,7 @@ thread_local! {
 /// unspecified). Re-entrant: a nested call (a worker that picks up another run while waiting)
 /// gets a buffer of its own.
 pub fn with_scratch<R>(words: usize, f: impl FnOnce(&mut [u32]) -> R) -> R {
-    let mut v = SCRATCH.with(|c| c.take());
-    if v.len() < words {
-        v.resize(words, 0);
-    }
-    let r = f(&mut v[..words]);
-    SCRATCH.with(|c| {
-        let other = c.take();
-        c.set(if other.len() > v.len() { other } else { v });
-    });
-    r
+    super::with_thread_scratch(&SCRATCH, words, f)
 }
 
 #[cfg(test)]

@@ -253,6 +253,27 @@ impl<T> SharedMut<T> {
 }
 
 /// f32 view of words.
+/// Runs `f` on `len` elements of this thread's scratch vector in `key` (grown once and kept between runs,
+/// contents unspecified), so steady-state runs do not allocate. Re-entrant: while `f` waits on its own
+/// parallel work, rayon may run another task on this thread that asks for the same scratch; that task
+/// gets a vector of its own, and the larger of the two is kept.
+pub fn with_thread_scratch<T: Copy + Default, R>(
+    key: &'static std::thread::LocalKey<std::cell::Cell<Vec<T>>>,
+    len: usize,
+    f: impl FnOnce(&mut [T]) -> R,
+) -> R {
+    let mut v = key.with(|c| c.take());
+    if v.len() < len {
+        v.resize(len, T::default());
+    }
+    let r = f(&mut v[..len]);
+    key.with(|c| {
+        let other = c.take();
+        c.set(if other.len() > v.len() { other } else { v });
+    });
+    r
+}
+
 pub fn f32s(w: &[u32]) -> &[f32] {
     bytemuck::cast_slice(w)
 }

@@ -7,7 +7,7 @@
 //! the thread count), and the layer-norm parameter gradients are summed over fixed chunks of rows
 //! (`chunk_rows`, the GPU's chunking) whose partial sums are then added in chunk order.
 
-use std::cell::RefCell;
+use std::cell::Cell;
 
 use super::{par_chunks, par_for, par_rows, SharedMut, MIN_PARALLEL_WORK};
 
@@ -78,22 +78,13 @@ pub(crate) fn lane_sum3(a: &[f32], b: &[f32], c: &[f32], f: impl Fn(f32, f32, f3
     fold_lanes(acc)
 }
 
-/// A scratch `[f32]` of `len` elements (contents unspecified) from a per-thread buffer that grows
-/// once, so steady-state runs do not allocate. If this thread's buffer is already in use (a worker
-/// that stole another kernel while waiting), a fresh one is allocated for this call.
+/// A scratch `[f32]` of `len` elements (contents unspecified) from a per-thread buffer
+/// ([`super::with_thread_scratch`]).
 pub(crate) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     thread_local! {
-        static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+        static SCRATCH: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
     }
-    SCRATCH.with(|s| match s.try_borrow_mut() {
-        Ok(mut v) => {
-            if v.len() < len {
-                v.resize(len, 0.0);
-            }
-            f(&mut v[..len])
-        }
-        Err(_) => f(&mut vec![0.0; len]),
-    })
+    super::with_thread_scratch(&SCRATCH, len, f)
 }
 
 /// `(mean, 1 / sqrt(biased variance + eps))` of a row, two passes as in the shader.

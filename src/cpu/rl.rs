@@ -6,7 +6,7 @@
 //! Everything is deterministic whatever the thread count: a row's values depend only on the row, and
 //! sums go by fixed blocks combined in block order.
 
-use std::cell::RefCell;
+use std::cell::Cell;
 
 use super::{par_for, SharedMut, MIN_PARALLEL_WORK, REDUCE_BLOCK};
 
@@ -32,9 +32,9 @@ pub fn par_fill<T: Send>(out: &mut [T], f: impl Fn(usize) -> T + Sync + Send) {
 }
 
 thread_local! {
-    static SUMS: RefCell<Vec<f64>> = const { RefCell::new(Vec::new()) };
-    static SCRATCH_U32: RefCell<Vec<u32>> = const { RefCell::new(Vec::new()) };
-    static SCRATCH_F32: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static SUMS: Cell<Vec<f64>> = const { Cell::new(Vec::new()) };
+    static SCRATCH_U32: Cell<Vec<u32>> = const { Cell::new(Vec::new()) };
+    static SCRATCH_F32: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
 }
 
 /// The sums over `0..n` of the `K` terms `term(i)`, in f64: blocks of `REDUCE_BLOCK` summed in order,
@@ -58,12 +58,8 @@ pub fn blocked_sums<const K: usize>(
     if blocks <= 1 {
         return block(0);
     }
-    SUMS.with(|cell| {
-        let mut partial = cell.borrow_mut();
-        if partial.len() < blocks * K {
-            partial.resize(blocks * K, 0.0);
-        }
-        let out = SharedMut::new(&mut partial[..]);
+    super::with_thread_scratch(&SUMS, blocks * K, |partial| {
+        let out = SharedMut::new(partial);
         par_for(blocks, |b| {
             let s = block(b);
             // SAFETY: block b writes only its own K entries.
@@ -103,28 +99,14 @@ pub fn workgroup_tree_sum(n: usize, x: impl Fn(usize) -> f32) -> f32 {
     red[0]
 }
 
-/// Runs `f` with this thread's u32 scratch of at least `len` words (grown once, contents unspecified).
-/// Not reentrant: `f` must not call it again.
+/// Runs `f` with this thread's u32 scratch of at least `len` words ([`super::with_thread_scratch`]).
 pub fn with_scratch_u32<R>(len: usize, f: impl FnOnce(&mut [u32]) -> R) -> R {
-    SCRATCH_U32.with(|cell| {
-        let mut v = cell.borrow_mut();
-        if v.len() < len {
-            v.resize(len, 0);
-        }
-        f(&mut v[..len])
-    })
+    super::with_thread_scratch(&SCRATCH_U32, len, f)
 }
 
-/// Runs `f` with this thread's f32 scratch of at least `len` values (grown once, contents unspecified).
-/// Not reentrant: `f` must not call it again.
+/// Runs `f` with this thread's f32 scratch of at least `len` values ([`super::with_thread_scratch`]).
 pub fn with_scratch_f32<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    SCRATCH_F32.with(|cell| {
-        let mut v = cell.borrow_mut();
-        if v.len() < len {
-            v.resize(len, 0.0);
-        }
-        f(&mut v[..len])
-    })
+    super::with_thread_scratch(&SCRATCH_F32, len, f)
 }
 
 #[cfg(test)]

@@ -387,12 +387,7 @@ impl Op for DecodeBlock {
             unreachable!("three outputs")
         };
         let (y, kc, vc) = (f32s_mut(y), f32s_mut(kc), f32s_mut(vc));
-        DECODE_SCRATCH.with(|scr| {
-            let mut scr = scr.borrow_mut();
-            let need = rows * (5 * c + f);
-            if scr.len() < need {
-                scr.resize(need, 0.0);
-            }
+        crate::cpu::with_thread_scratch(&DECODE_SCRATCH, rows * (5 * c + f), |scr| {
             let (hbuf, rest) = scr.split_at_mut(rows * c);
             let (qkv, rest) = rest.split_at_mut(rows * 3 * c);
             let (qbuf, rest) = rest.split_at_mut(rows * c);
@@ -518,7 +513,7 @@ impl Op for DecodeBlock {
 
 thread_local! {
     /// The decode kernel's per-row intermediates (normed rows, qkv, queries, MLP hidden), grown once.
-    static DECODE_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    static DECODE_SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
 /// `out = ln(x)` row by row in f32, two passes as layernorm.wgsl: mean, then 1/sqrt(var + eps).
