@@ -39,20 +39,20 @@ pub fn planned_launches(graph: &Graph, profile: &AdapterProfile) -> Result<Vec<L
     let cx = PlanCtx { profile };
     let mut out = Vec::new();
     for node in &graph.nodes {
-        let metas = |ts: &[Tensor]| {
-            ts.iter()
-                .map(|&t| graph.meta(t).clone())
-                .collect::<Vec<_>>()
-        };
-        let plan = node
-            .op
-            .plan(&cx, &metas(&node.inputs), &metas(&node.outputs))?;
+        let (in_metas, out_metas) = node_metas(graph, node);
+        let plan = node.op.plan(&cx, &in_metas, &out_metas)?;
         out.extend(plan.steps.into_iter().filter_map(|s| match s {
             PlanStep::Dispatch(l) => Some(l),
             _ => None,
         }));
     }
     Ok(out)
+}
+
+/// The metas of a node's inputs and outputs, as its op's `plan` takes them.
+fn node_metas(graph: &Graph, node: &super::graph::Node) -> (Vec<Meta>, Vec<Meta>) {
+    let metas = |ts: &[Tensor]| ts.iter().map(|&t| graph.meta(t).clone()).collect();
+    (metas(&node.inputs), metas(&node.outputs))
 }
 
 /// Why a graph's plans do not fit a device: each value bigger than the device's largest buffer, and each
@@ -95,12 +95,7 @@ pub fn plan_misfits(
                 }
             }
         }
-        let in_metas: Vec<Meta> = node.inputs.iter().map(|&t| graph.meta(t).clone()).collect();
-        let out_metas: Vec<Meta> = node
-            .outputs
-            .iter()
-            .map(|&t| graph.meta(t).clone())
-            .collect();
+        let (in_metas, out_metas) = node_metas(graph, node);
         let plan = node.op.plan(&cx, &in_metas, &out_metas)?;
         for step in &plan.steps {
             let PlanStep::Dispatch(l) = step else {
@@ -332,12 +327,7 @@ impl GpuExecutor {
                     pool_of_root.insert(r, idx);
                 }
             }
-            let in_metas: Vec<Meta> = node.inputs.iter().map(|&t| graph.meta(t).clone()).collect();
-            let out_metas: Vec<Meta> = node
-                .outputs
-                .iter()
-                .map(|&t| graph.meta(t).clone())
-                .collect();
+            let (in_metas, out_metas) = node_metas(graph, node);
             let plan = node.op.plan(&cx, &in_metas, &out_metas)?;
             let scratch: Vec<usize> = plan
                 .scratch
