@@ -263,46 +263,31 @@ impl Drop for MemoryGuard {
     }
 }
 
-/// A wgpu buffer counted in its `Gpu`'s `MemoryCounter` while any clone of this handle lives (it derefs to
-/// the `wgpu::Buffer`). Whoever binds it must keep a handle for as long as the binding is used.
+/// A wgpu resource counted in its `Gpu`'s `MemoryCounter` while any clone of this handle lives (it derefs to
+/// the resource). Whoever binds it must keep a handle for as long as the binding is used.
 #[derive(Clone, Debug)]
-pub struct Buffer {
-    raw: wgpu::Buffer,
+pub struct Counted<T> {
+    raw: T,
     _mem: Arc<MemoryGuard>,
 }
 
-impl std::ops::Deref for Buffer {
-    type Target = wgpu::Buffer;
-    fn deref(&self) -> &wgpu::Buffer {
+impl<T> std::ops::Deref for Counted<T> {
+    type Target = T;
+    fn deref(&self) -> &T {
         &self.raw
     }
 }
 
-impl Buffer {
-    pub fn raw(&self) -> &wgpu::Buffer {
+impl<T> Counted<T> {
+    pub fn raw(&self) -> &T {
         &self.raw
     }
 }
 
-/// A wgpu texture counted like [`Buffer`].
-#[derive(Clone, Debug)]
-pub struct Texture {
-    raw: wgpu::Texture,
-    _mem: Arc<MemoryGuard>,
-}
-
-impl std::ops::Deref for Texture {
-    type Target = wgpu::Texture;
-    fn deref(&self) -> &wgpu::Texture {
-        &self.raw
-    }
-}
-
-impl Texture {
-    pub fn raw(&self) -> &wgpu::Texture {
-        &self.raw
-    }
-}
+/// A counted wgpu buffer.
+pub type Buffer = Counted<wgpu::Buffer>;
+/// A counted wgpu texture.
+pub type Texture = Counted<wgpu::Texture>;
 
 /// A device and queue with a cache of shader modules and compute pipelines.
 pub struct Gpu {
