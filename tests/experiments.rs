@@ -821,3 +821,41 @@ fn sweep_arms_are_labelled_by_the_axes_that_vary() {
         assert!((c.mean - (base + 0.125)).abs() < 1e-9, "{c:?}");
     }
 }
+
+#[test]
+fn env_overrides_in_a_sweep_are_maps_not_arms() {
+    let root = tmpdir("sweep-maps");
+    let grid = Grid {
+        configs: vec!["small/tiny".into()],
+        algos: vec!["marie".into(), "mappo".into()],
+        seeds: vec![0, 1],
+        sets: vec![
+            "env.name=smac:3m,smac:2m_vs_1z".into(),
+            "ppo.epochs=3".into(),
+        ],
+    };
+    let m = Manifest::open_or_create(&root, Some(&grid)).unwrap();
+    assert_eq!(m.runs.len(), 8);
+    m.write(&root).unwrap();
+    for r in &m.runs {
+        let task = if r.sets.iter().any(|s| s.ends_with("smac:3m")) {
+            "3m"
+        } else {
+            "2m_vs_1z"
+        };
+        // Quarters: fake_run's 100 final episodes represent them exactly.
+        let bonus = if task == "3m" { 0.25 } else { 0.0 };
+        let fin = 0.25 + bonus + 0.25 * r.seed as f64;
+        fake_run(&root.join(&r.dir), task, &r.algo, r.seed, &[0.0, fin], fin);
+    }
+    let (runs, missing) = marie::report::load_inputs(std::slice::from_ref(&root)).unwrap();
+    assert!(missing.is_empty(), "{missing:?}");
+    let r = marie::report::build(runs, vec![], Metric::WinRate, 0.5, Bootstrap::default());
+    assert_eq!(r.algos, ["mappo", "marie"]);
+    assert_eq!(r.cells.len(), 4, "{:?}", r.cells);
+    for c in &r.cells {
+        let mean = if c.task == "3m" { 0.625 } else { 0.375 };
+        assert_eq!(c.seeds, 2, "{c:?}");
+        assert!((c.mean - mean).abs() < 1e-9, "{c:?}");
+    }
+}

@@ -107,6 +107,45 @@ pub(crate) fn exp_poly<const F: bool>(x: f32) -> f32 {
     }
 }
 
+/// `tanh` from the vectorisable exp, branch-free (a select, so loops over it vectorise): below
+/// |v| = 1/16, where `1 - 2 / (e^{2|v|} + 1)` loses relative precision, its Taylor series to v^7
+/// (next term < 3e-13); absolute error ~1e-7 elsewhere.
+#[inline(always)]
+pub(crate) fn tanh_fast<const F: bool>(v: f32) -> f32 {
+    let a = v.abs();
+    let v2 = v * v;
+    let series = v * (1.0 + v2 * (-1.0 / 3.0 + v2 * (2.0 / 15.0 + v2 * (-17.0 / 315.0))));
+    let e = exp_poly::<F>(2.0 * a.min(44.0));
+    let big = (1.0 - 2.0 / (e + 1.0)).copysign(v);
+    if a < 0.0625 {
+        series
+    } else {
+        big
+    }
+}
+
+/// GPT-2's tanh GELU `(x, tanh u)`, u = c (x + 0.044715 x^3) clamped to +-15 as the shaders do.
+#[inline(always)]
+pub(crate) fn gelu_tanh<const F: bool>(x: f32) -> f32 {
+    let u = (GELU_C * (x + 0.044715 * x * x * x)).max(-15.0).min(15.0);
+    tanh_fast::<F>(u)
+}
+
+/// `gelu(x)` (GPT-2's tanh form).
+#[inline(always)]
+pub(crate) fn gelu_fast<const F: bool>(x: f32) -> f32 {
+    0.5 * x * (1.0 + gelu_tanh::<F>(x))
+}
+
+/// `d gelu / dx`.
+#[inline(always)]
+pub(crate) fn gelu_grad_fast<const F: bool>(x: f32) -> f32 {
+    let t = gelu_tanh::<F>(x);
+    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C * (1.0 + 3.0 * 0.044715 * x * x)
+}
+
+pub(crate) const GELU_C: f32 = 0.797_884_6;
+
 /// `a * b + c`, fused where the kernel was compiled for FMA.
 #[inline(always)]
 pub(crate) fn madd<const F: bool>(a: f32, b: f32, c: f32) -> f32 {

@@ -33,7 +33,7 @@
 
 use gemm::Parallelism;
 
-use super::attention::{exp_poly, has_fma};
+use super::attention::{exp_poly, gelu_fast, has_fma, tanh_fast, GELU_C};
 use super::{par_for, SharedMut};
 
 /// A strided, optionally batched matrix operand: element (r, c) of batch b is
@@ -97,8 +97,6 @@ pub enum Activation {
     /// GPT-2's tanh approximation, argument clamped to +-15 (elementwise.wgsl, decode.wgsl).
     Gelu,
 }
-
-const GELU_C: f32 = 0.797_884_6;
 
 impl Activation {
     #[inline(always)]
@@ -269,13 +267,6 @@ pub fn sgemm(
     }
 }
 
-/// `tanh` from the vectorisable exp: `1 - 2 / (e^{2|v|} + 1)` with v's sign (absolute error ~1e-7).
-#[inline(always)]
-fn tanh_fast<const F: bool>(v: f32) -> f32 {
-    let e = exp_poly::<F>(2.0 * v.abs().min(44.0));
-    (1.0 - 2.0 / (e + 1.0)).copysign(v)
-}
-
 /// `act(c + bias)` on `rows` rows of `n` from row `r0` (row stride `ldc`), compiled for AVX2+FMA where
 /// the CPU has them; the activations go through the vectorisable exp (libm's tanh per element cost 5x
 /// the GEMM at the MLP's shape).
@@ -341,10 +332,7 @@ fn epilogue_body<const F: bool>(
         Activation::Relu => each!(|v| v.max(0.0)),
         Activation::Tanh => each!(|v| tanh_fast::<F>(v)),
         Activation::Sigmoid => each!(|v| 1.0 / (1.0 + exp_poly::<F>(-v))),
-        Activation::Gelu => each!(|v| {
-            let u = (GELU_C * (v + 0.044715 * v * v * v)).clamp(-15.0, 15.0);
-            0.5 * v * (1.0 + tanh_fast::<F>(u))
-        }),
+        Activation::Gelu => each!(|v| gelu_fast::<F>(v)),
     }
 }
 

@@ -245,6 +245,9 @@ pub fn load_run(dir: &Path) -> Result<RunResult, ReportError> {
     })
 }
 
+/// Override keys that pick the task rather than the algorithm's settings.
+const ENV_KEYS: [&str; 3] = ["env.name", "env.map", "env.family"];
+
 /// Runs of every input: a sweep directory (its manifest's runs, labelled `algo key=value ...` when the grid
 /// has override axes; unfinished ones are listed in the second value) or a run directory.
 pub fn load_inputs(paths: &[PathBuf]) -> Result<(Vec<RunResult>, Vec<String>), ReportError> {
@@ -261,9 +264,11 @@ pub fn load_inputs(paths: &[PathBuf]) -> Result<(Vec<RunResult>, Vec<String>), R
                     values.entry(k).or_default().insert(v);
                 }
             }
+            // Keys that choose the environment are the table's map axis (each run's task label comes
+            // from the env it trained), so `--set env.name=smac:3m,smac:8m` gives rows, not arms.
             let varies = |kv: &String| {
-                let k = kv.split_once('=').map_or(kv.as_str(), |(k, _)| k);
-                values.get(k).is_some_and(|v| v.len() > 1)
+                let k = kv.split_once('=').map_or(kv.as_str(), |(k, _)| k).trim();
+                !ENV_KEYS.contains(&k) && values.get(k).is_some_and(|v| v.len() > 1)
             };
             for r in &m.runs {
                 let dir = p.join(&r.dir);

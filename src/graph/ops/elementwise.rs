@@ -1,6 +1,7 @@
 //! Unary maps, broadcasting binary maps (with the pointwise losses), expand, fill and dropout.
 
 use super::{broadcast_mode, broadcast_words, check_rank, f};
+use crate::cpu::attention::{exp_poly, gelu_fast, gelu_grad_fast, has_fma, tanh_fast};
 use crate::cpu::elementwise::{strided_copy, Walk};
 use crate::cpu::{f32s, f32s_mut, par_chunks, MIN_PARALLEL_WORK};
 use crate::graph::graph::{Graph, Tensor};
@@ -143,8 +144,6 @@ const GELU_C: f64 = 0.797_884_560_802_865_4;
 // ---- CPU kernels: the f32 twins of shaders/elementwise.wgsl, op by op (const generics, so each op
 // is its own monomorphized loop, as each is its own pipeline on the GPU).
 
-const GELU_C32: f32 = GELU_C as f32;
-
 /// WGSL's `sign`: 0 at 0 (Rust's `signum` gives 1).
 #[inline(always)]
 fn sign32(x: f32) -> f32 {
@@ -157,36 +156,21 @@ fn sign32(x: f32) -> f32 {
     }
 }
 
-/// tanh in f32 from one `exp`, several times faster than libm's `tanhf`: `1 - 2 / (e^2|x| + 1)`
-/// (odd, so at |x|), within ~1e-7 absolute; below |x| = 1/16, where that form loses relative
-/// precision, its Taylor series to x^7 (next term < 3e-13). Callers clamp x to [-15, 15] as the
-/// shaders do.
-#[inline(always)]
-fn tanh32(x: f32) -> f32 {
-    let a = x.abs();
-    if a < 0.0625 {
-        let x2 = x * x;
-        return x * (1.0 + x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0))));
-    }
-    (1.0 - 2.0 / ((2.0 * a).exp() + 1.0)).copysign(x)
-}
-
 /// WGSL's `clamp(x, lo, hi)` = `min(max(x, lo), hi)` (never panics, unlike `f32::clamp`).
 #[inline(always)]
 fn clamp32(x: f32, lo: f32, hi: f32) -> f32 {
     x.max(lo).min(hi)
 }
 
+/// Op `K` on one value; the transcendental ones through the vectorisable polynomial exp (`F`: compiled
+/// with FMA), so the loops over them vectorise (libm's `expf` per element cost 3x the memory traffic).
 #[inline(always)]
-fn unary_f32<const K: u32>(x: f32, a: f32, b: f32) -> f32 {
+fn unary_f32<const K: u32, const F: bool>(x: f32, a: f32, b: f32) -> f32 {
     match K {
         0 => x.max(0.0),
-        1 => {
-            let u = clamp32(GELU_C32 * (x + 0.044715 * x * x * x), -15.0, 15.0);
-            0.5 * x * (1.0 + tanh32(u))
-        }
-        2 => 1.0 / (1.0 + (-x).exp()),
-        3 => tanh32(clamp32(x, -15.0, 15.0)),
+        1 => gelu_fast::<F>(x),
+        2 => 1.0 / (1.0 + exp_poly::<F>(-x)),
+        3 => tanh_fast::<F>(clamp32(x, -15.0, 15.0)),
         4 => x.exp(),
         5 => x.ln(),
         6 => -x,
@@ -203,14 +187,10 @@ fn unary_f32<const K: u32>(x: f32, a: f32, b: f32) -> f32 {
 }
 
 #[inline(always)]
-fn unary_df32<const K: u32>(x: f32, y: f32, a: f32, b: f32) -> f32 {
+fn unary_df32<const K: u32, const F: bool>(x: f32, y: f32, a: f32, b: f32) -> f32 {
     match K {
         0 => (x > 0.0) as u8 as f32,
-        1 => {
-            let u = clamp32(GELU_C32 * (x + 0.044715 * x * x * x), -15.0, 15.0);
-            let t = tanh32(u);
-            0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C32 * (1.0 + 3.0 * 0.044715 * x * x)
-        }
+        1 => gelu_grad_fast::<F>(x),
         2 => y * (1.0 - y),
         3 => 1.0 - y * y,
         4 => y,
@@ -334,24 +314,75 @@ macro_rules! by_code {
 fn unary_cpu<const K: u32>(x: &[f32], y: &mut [f32], a: f32, b: f32) {
     par_chunks(y, MIN_PARALLEL_WORK, |c, o| {
         let xs = &x[c * MIN_PARALLEL_WORK..][..o.len()];
-        for (d, &v) in o.iter_mut().zip(xs) {
-            *d = unary_f32::<K>(v, a, b);
-        }
+        unary_run::<K>(xs, o, a, b);
     });
 }
 
 fn unary_grad_cpu<const K: u32>(x: &[f32], y: &[f32], dy: &[f32], dx: &mut [f32], a: f32, b: f32) {
     par_chunks(dx, MIN_PARALLEL_WORK, |c, o| {
         let at = c * MIN_PARALLEL_WORK;
-        let (xs, ys, gs) = (
-            &x[at..][..o.len()],
-            &y[at..][..o.len()],
-            &dy[at..][..o.len()],
-        );
-        for (j, d) in o.iter_mut().enumerate() {
-            *d = gs[j] * unary_df32::<K>(xs[j], ys[j], a, b);
-        }
+        let n = o.len();
+        unary_grad_run::<K>(&x[at..][..n], &y[at..][..n], &dy[at..][..n], o, a, b);
     });
+}
+
+#[inline(always)]
+fn unary_body<const K: u32, const F: bool>(xs: &[f32], o: &mut [f32], a: f32, b: f32) {
+    for (d, &v) in o.iter_mut().zip(xs) {
+        *d = unary_f32::<K, F>(v, a, b);
+    }
+}
+
+#[inline(always)]
+fn unary_grad_body<const K: u32, const F: bool>(
+    xs: &[f32],
+    ys: &[f32],
+    gs: &[f32],
+    o: &mut [f32],
+    a: f32,
+    b: f32,
+) {
+    for (j, d) in o.iter_mut().enumerate() {
+        *d = gs[j] * unary_df32::<K, F>(xs[j], ys[j], a, b);
+    }
+}
+
+/// One chunk of op `K`, compiled for AVX2+FMA where the CPU has them.
+fn unary_run<const K: u32>(xs: &[f32], o: &mut [f32], a: f32, b: f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn fast<const K: u32>(xs: &[f32], o: &mut [f32], a: f32, b: f32) {
+            unary_body::<K, true>(xs, o, a, b)
+        }
+        if has_fma() {
+            // SAFETY: the features were detected at run time.
+            return unsafe { fast::<K>(xs, o, a, b) };
+        }
+    }
+    unary_body::<K, false>(xs, o, a, b)
+}
+
+fn unary_grad_run<const K: u32>(xs: &[f32], ys: &[f32], gs: &[f32], o: &mut [f32], a: f32, b: f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn fast<const K: u32>(
+            xs: &[f32],
+            ys: &[f32],
+            gs: &[f32],
+            o: &mut [f32],
+            a: f32,
+            b: f32,
+        ) {
+            unary_grad_body::<K, true>(xs, ys, gs, o, a, b)
+        }
+        if has_fma() {
+            // SAFETY: the features were detected at run time.
+            return unsafe { fast::<K>(xs, ys, gs, o, a, b) };
+        }
+    }
+    unary_grad_body::<K, false>(xs, ys, gs, o, a, b)
 }
 
 /// `out[i] = f(a[.], b[.], i)` over a broadcast walk, with the inner loop specialised to the
