@@ -126,6 +126,7 @@ pub(crate) fn tanh_fast<const F: bool>(v: f32) -> f32 {
 
 /// GPT-2's tanh GELU `(x, tanh u)`, u = c (x + 0.044715 x^3) clamped to +-15 as the shaders do.
 #[inline(always)]
+#[allow(clippy::manual_clamp)] // WGSL's clamp, min(max(x, lo), hi): no panic path, vectorises
 pub(crate) fn gelu_tanh<const F: bool>(x: f32) -> f32 {
     let u = (GELU_C * (x + 0.044715 * x * x * x)).max(-15.0).min(15.0);
     tanh_fast::<F>(u)
