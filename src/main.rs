@@ -15,7 +15,8 @@ use marie::graph::Device;
 )]
 struct Cli {
     /// auto (a hardware GPU, else the native CPU backend) | cpu (the native CPU backend) | hardware |
-    /// software (wgpu's software adapter, lavapipe) | <adapter name substring>
+    /// software (wgpu's software adapter, lavapipe) | reference (the f64 interpreter, for checking tiny
+    /// configs) | <adapter name substring>
     #[arg(long, global = true, env = "MARIE_ADAPTER", default_value = "auto")]
     adapter: String,
     /// Threads of the CPU backend (default: every core)

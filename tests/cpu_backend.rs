@@ -82,6 +82,52 @@ fn train_on_the_cpu_backend_runs_no_op_through_the_reference() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
+/// The whole loop on `--adapter reference` (every op the f64 interpreter, behind the same `Executor`):
+/// it runs every phase, and its first tokenizer loss (the first 100 env steps' observations, collected
+/// by the same untrained policy with the same draws) matches the CPU backend's to f32 accuracy.
+#[test]
+fn train_runs_on_the_reference_device_and_agrees_with_the_cpu() {
+    let root = std::env::temp_dir().join(format!("marie-ref-train-{}", std::process::id()));
+    let out = bin()
+        .args(["--adapter", "reference", "train", "--config", "small/tiny"])
+        .args(["--set", "budget.total_env_steps=400", "--out"])
+        .arg(root.join("ref"))
+        .arg("--force")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "reference run failed: {err}");
+    assert!(err.contains("adapter: reference"), "{err}");
+    train_cpu(&root.join("cpu"), 2, &[]);
+    let first = |run: &str, key: &str| -> f64 {
+        metrics(&root.join(run))
+            .iter()
+            .find(|l| l.split(',').nth(1) == Some(key))
+            .unwrap_or_else(|| panic!("{run}: no {key}"))
+            .rsplit(',')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    for key in [
+        "losses/tokenizer_recon",
+        "losses/world_model_obs",
+        "losses/policy_loss",
+    ] {
+        first("ref", key);
+    }
+    let (r, c) = (
+        first("ref", "losses/tokenizer_recon"),
+        first("cpu", "losses/tokenizer_recon"),
+    );
+    assert!(
+        (r - c).abs() <= 1e-4 * r.abs().max(1e-3),
+        "first tokenizer loss: reference {r} vs cpu {c}"
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}
+
 /// A PPO update (4 minibatch steps of forward, backward, clipping, AdamW) from the same weights and
 /// batch on the wgpu adapter and on the CPU backend: the same statistics and weights after it. Both are
 /// f32 with different summation orders; the update moves weights by ~lr = 1e-3 per step, so a 2e-5

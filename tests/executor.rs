@@ -9,7 +9,9 @@ use std::collections::BTreeMap;
 use marie::graph::checkpoint;
 use marie::graph::ops::optim::AdamWConfig;
 use marie::graph::reference::RefState;
-use marie::graph::{GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
+use marie::graph::{
+    Device, Executor, GpuExecutor, Graph, HostTensor, ParamStore, RefExecutor, Tensor,
+};
 use marie::nn::{Activation, LinearInit, Mlp};
 use marie::rng::Rng;
 
@@ -184,6 +186,93 @@ fn gpu_training_step_matches_reference_step() {
         );
     }
     assert_eq!(s.store.host_words(s.store.id("opt.step").unwrap()), &[3]);
+}
+
+#[test]
+fn the_reference_runs_behind_the_executor_interface() {
+    // The same three AdamW steps: the f64 interpreter called directly (state in f64 throughout), the
+    // reference device through `Executor` (state rounded to f32 in the store between runs, as every
+    // backend keeps it), and the CPU backend through `Executor`.
+    let seed = seed("ref-exec");
+    let s = setup(seed, Some(0.5), 0.5);
+    let mut state = RefState::from_store(&s.store);
+    let mut inputs = std::collections::HashMap::new();
+    inputs.insert("x".to_string(), HostTensor::from_f32(&[N, IN], &s.x));
+    inputs.insert("y".to_string(), HostTensor::from_f32(&[N, 1], &s.y));
+    let direct: Vec<Vec<HostTensor>> = (0..3)
+        .map(|_| RefExecutor::run(&s.graph, &mut state, &inputs, &[s.loss, s.grad_norm]).unwrap())
+        .collect();
+    let run_on = |device: Device| {
+        let mut store = setup(seed, Some(0.5), 0.5).store;
+        store.attach(device.clone()).unwrap();
+        let exe = Executor::compile(&device, &s.graph, &store, &[s.loss, s.grad_norm]).unwrap();
+        exe.set_input_f32("x", &s.x).unwrap();
+        exe.set_input_f32("y", &s.y).unwrap();
+        let outs: Vec<Vec<Vec<f32>>> = (0..3)
+            .map(|_| {
+                exe.run().unwrap();
+                exe.read(&[s.loss, s.grad_norm]).unwrap()
+            })
+            .collect();
+        store.pull().unwrap();
+        (outs, store, exe.profile().unwrap())
+    };
+    let (ref_outs, ref_store, prof) = run_on(Device::Reference);
+    let (cpu_outs, _, _) = run_on(cpu());
+    // f32 weights between steps move the loss by ~1e-7 relative; the CPU's f32 kernels by up to 1e-4.
+    let (tight, loose) = (
+        Tol {
+            atol: 1e-6,
+            rtol: 1e-5,
+        },
+        Tol {
+            atol: 1e-5,
+            rtol: 1e-3,
+        },
+    );
+    for (k, d) in direct.iter().enumerate() {
+        assert_close(
+            &format!("reference loss {k}"),
+            &ref_outs[k][0],
+            &d[0].data,
+            tight,
+        );
+        assert_close(
+            &format!("reference grad norm {k}"),
+            &ref_outs[k][1],
+            &d[1].data,
+            tight,
+        );
+        assert_close(&format!("cpu loss {k}"), &cpu_outs[k][0], &d[0].data, loose);
+        assert_close(
+            &format!("cpu grad norm {k}"),
+            &cpu_outs[k][1],
+            &d[1].data,
+            loose,
+        );
+    }
+    // The steps updated the store's weights and moments in place, and the step counter counted to 3.
+    for id in ref_store.ids() {
+        assert_close(
+            ref_store.name(id),
+            &ref_store.host_f32(id),
+            &state.values[id.index()].data,
+            Tol {
+                atol: 1e-6,
+                rtol: 1e-4,
+            },
+        );
+    }
+    assert_eq!(
+        ref_store.host_words(ref_store.id("opt.step").unwrap()),
+        &[3]
+    );
+    assert!(prof.iter().any(|(op, _)| op == "adamw"), "{prof:?}");
+    // Bad input is named, as on the other backends.
+    let exe = Executor::compile(&Device::Reference, &s.graph, &ref_store, &[s.loss]).unwrap();
+    let err = exe.set_input_f32("x", &[1.0; 3]).unwrap_err().to_string();
+    assert!(err.contains("'x'") || err.contains("x"), "{err}");
+    assert!(err.contains("graph wants shape"), "{err}");
 }
 
 #[test]

@@ -367,7 +367,7 @@ pub fn cpu_sgemm_gflops(device: &Device, m: usize, k: usize, n: usize, reps: usi
     let mut c = vec![0f32; m * n];
     let cpu = match device {
         Device::Cpu(c) => c.clone(),
-        Device::Gpu(_) => std::sync::Arc::new(crate::cpu::Cpu::new(None)),
+        Device::Gpu(_) | Device::Reference => std::sync::Arc::new(crate::cpu::Cpu::new(None)),
     };
     let mut ts = Vec::new();
     for rep in 0..=reps {

@@ -201,6 +201,10 @@ fn kernels(k: &KernelsArgs, device: &Device) -> Result<()> {
     let rows = match device {
         Device::Gpu(gpu) => kernels::run(gpu, &cases, &opts)?,
         Device::Cpu(cpu) => kernels::run_cpu(cpu, &cases, &opts)?,
+        Device::Reference => anyhow::bail!(
+            "bench kernels times the GPU or CPU kernels; the reference interpreter has none to time (use \
+             --adapter cpu or a GPU)"
+        ),
     };
     if k.markdown {
         println!("\n{}", kernels::markdown(&rows));

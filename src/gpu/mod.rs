@@ -61,6 +61,8 @@ pub enum GpuError {
 pub enum AdapterChoice {
     Auto,
     Cpu,
+    /// The f64 reference interpreter, not a wgpu adapter.
+    Reference,
     Hardware,
     Software,
     Name(String),
@@ -74,6 +76,7 @@ impl std::str::FromStr for AdapterChoice {
             "hardware" | "gpu" => AdapterChoice::Hardware,
             "software" => AdapterChoice::Software,
             "cpu" => AdapterChoice::Cpu,
+            "reference" | "ref" => AdapterChoice::Reference,
             _ => AdapterChoice::Name(s.trim().to_string()),
         })
     }
@@ -321,9 +324,16 @@ impl Gpu {
         let infos: Vec<wgpu::AdapterInfo> = adapters.iter().map(|a| a.get_info()).collect();
         let available = infos.iter().map(describe).collect::<Vec<_>>().join("; ");
         let pick = match choice {
-            AdapterChoice::Cpu => {
+            AdapterChoice::Cpu | AdapterChoice::Reference => {
                 return Err(GpuError::NoMatchingAdapter {
-                    wanted: "cpu (the native CPU backend is not a wgpu adapter; open it with graph::Device::open)".into(),
+                    wanted: format!(
+                        "{} (not a wgpu adapter; open it with graph::Device::open)",
+                        if *choice == AdapterChoice::Cpu {
+                            "cpu"
+                        } else {
+                            "reference"
+                        }
+                    ),
                     available,
                 })
             }
@@ -345,6 +355,7 @@ impl Gpu {
             let wanted = match choice {
                 AdapterChoice::Auto => "auto".to_string(),
                 AdapterChoice::Cpu => "cpu".to_string(),
+                AdapterChoice::Reference => "reference".to_string(),
                 AdapterChoice::Hardware => "hardware".to_string(),
                 AdapterChoice::Software => "software".to_string(),
                 AdapterChoice::Name(n) => n.clone(),

@@ -1,7 +1,6 @@
-//! One interface over the backends: a `Device` (a wgpu GPU, or the native CPU backend) and an
-//! `Executor` compiled for it. World model, imagination, agent, trainer, benches and CLI use these and
-//! never name a backend. (The f64 `RefExecutor` is the third way to run a graph; tests compare both
-//! devices against it.)
+//! One interface over the backends: a `Device` (a wgpu GPU, the native CPU backend, or the f64 reference
+//! interpreter) and an `Executor` compiled for it. World model, imagination, agent, trainer, benches and CLI
+//! use these and never name a backend. Tests compare the GPU and CPU against the reference.
 
 use std::sync::Arc;
 
@@ -9,6 +8,7 @@ use super::exec::GpuExecutor;
 use super::exec_cpu::CpuExecutor;
 use super::graph::{Graph, Tensor};
 use super::params::ParamStore;
+use super::reference::RefGraphExecutor;
 use super::Result;
 use crate::cpu::Cpu;
 use crate::gpu::{AdapterChoice, Gpu, GpuError};
@@ -17,6 +17,8 @@ use crate::gpu::{AdapterChoice, Gpu, GpuError};
 pub enum Device {
     Gpu(Arc<Gpu>),
     Cpu(Arc<Cpu>),
+    /// The f64 reference interpreter (`--adapter reference`): weights in host memory, one thread.
+    Reference,
 }
 
 impl Device {
@@ -25,6 +27,7 @@ impl Device {
     pub fn open(choice: &AdapterChoice) -> Result<Device, GpuError> {
         match choice {
             AdapterChoice::Cpu => Ok(Device::Cpu(Arc::new(Cpu::new(None)))),
+            AdapterChoice::Reference => Ok(Device::Reference),
             AdapterChoice::Auto => match Gpu::new(&AdapterChoice::Hardware) {
                 Ok(gpu) => Ok(Device::Gpu(Arc::new(gpu))),
                 Err(_) => Ok(Device::Cpu(Arc::new(Cpu::new(None)))),
@@ -41,6 +44,11 @@ impl Device {
         match self {
             Device::Gpu(g) => g.describe(),
             Device::Cpu(c) => c.describe(),
+            Device::Reference => {
+                "reference (the f64 interpreter of every op, one thread; for checking: hundreds of times \
+                 slower than cpu)"
+                    .to_string()
+            }
         }
     }
 
@@ -48,7 +56,7 @@ impl Device {
     pub fn wait(&self) -> Result<(), GpuError> {
         match self {
             Device::Gpu(g) => g.wait(),
-            Device::Cpu(_) => Ok(()),
+            Device::Cpu(_) | Device::Reference => Ok(()),
         }
     }
 
@@ -56,19 +64,24 @@ impl Device {
     pub fn max_binding_bytes(&self) -> u64 {
         match self {
             Device::Gpu(g) => g.profile.max_storage_binding,
-            Device::Cpu(_) => u64::MAX / 4,
+            Device::Cpu(_) | Device::Reference => u64::MAX / 4,
         }
     }
 
     pub fn as_gpu(&self) -> Option<&Arc<Gpu>> {
         match self {
             Device::Gpu(g) => Some(g),
-            Device::Cpu(_) => None,
+            Device::Cpu(_) | Device::Reference => None,
         }
     }
 
     pub fn is_cpu(&self) -> bool {
         matches!(self, Device::Cpu(_))
+    }
+
+    /// Weights live in host buffers (`CpuBuffer`): the CPU backend and the reference.
+    pub fn is_host(&self) -> bool {
+        matches!(self, Device::Cpu(_) | Device::Reference)
     }
 }
 
@@ -94,6 +107,7 @@ impl From<&Device> for Device {
 pub enum Executor {
     Gpu(GpuExecutor),
     Cpu(CpuExecutor),
+    Reference(RefGraphExecutor),
 }
 
 macro_rules! both {
@@ -101,6 +115,7 @@ macro_rules! both {
         match $self {
             Executor::Gpu($e) => $body,
             Executor::Cpu($e) => $body,
+            Executor::Reference($e) => $body,
         }
     };
 }
@@ -117,6 +132,9 @@ impl Executor {
         Ok(match device {
             Device::Gpu(g) => Executor::Gpu(GpuExecutor::compile(g, graph, store, outputs)?),
             Device::Cpu(c) => Executor::Cpu(CpuExecutor::compile(c, graph, store, outputs)?),
+            Device::Reference => {
+                Executor::Reference(RefGraphExecutor::compile(graph, store, outputs)?)
+            }
         })
     }
 
@@ -160,10 +178,11 @@ impl Executor {
     pub fn step_labels(&self) -> Vec<String> {
         both!(self, e => e.step_labels())
     }
-    /// Nodes that ran through the f64 reference (CPU ops without a native kernel); empty on a GPU.
+    /// Nodes that ran through the f64 reference (CPU ops without a native kernel); empty on a GPU and on
+    /// the reference itself (every node is the reference there, by choice).
     pub fn fallback_ops(&self) -> Vec<String> {
         match self {
-            Executor::Gpu(_) => vec![],
+            Executor::Gpu(_) | Executor::Reference(_) => vec![],
             Executor::Cpu(e) => e.fallback_ops().to_vec(),
         }
     }

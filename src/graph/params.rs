@@ -280,7 +280,7 @@ impl ParamStore {
         let kept = |e: &ParamEntry| e.kind != ParamKind::Scratch;
         match self.device.clone() {
             None => Ok(()),
-            Some(Device::Cpu(_)) => {
+            Some(Device::Cpu(_) | Device::Reference) => {
                 for (e, b) in self.entries.iter_mut().zip(&self.buffers) {
                     if let (true, Some(Storage::Cpu(b))) = (kept(e), b) {
                         e.data = b.read(e.meta.numel());
@@ -380,7 +380,7 @@ fn upload(device: &Device, e: &ParamEntry) -> Result<Storage> {
             }
             Ok(Storage::Gpu(buf))
         }
-        Device::Cpu(_) => {
+        Device::Cpu(_) | Device::Reference => {
             let buf = CpuBuffer::zeroed(e.meta.numel());
             if !e.data.is_empty() {
                 buf.write(&e.data);

@@ -3,10 +3,13 @@
 
 use std::collections::HashMap;
 
+use std::cell::RefCell;
+
 use super::graph::{Graph, Source, Tensor};
-use super::params::ParamStore;
-use super::tensor::{DType, HostTensor};
+use super::params::{ParamId, ParamStore};
+use super::tensor::{DType, HostTensor, Meta};
 use super::{GraphError, Result};
+use crate::cpu::CpuBuffer;
 
 /// Parameter values in f64, indexed like the store.
 #[derive(Clone, Debug)]
@@ -60,6 +63,17 @@ impl RefExecutor {
         state: &mut RefState,
         inputs: &HashMap<String, HostTensor>,
         wanted: &[Tensor],
+    ) -> Result<Vec<HostTensor>> {
+        Self::run_timed(graph, state, inputs, wanted, None)
+    }
+
+    /// [`RefExecutor::run`], pushing (op name, ms) of every node it runs to `timings` when given.
+    fn run_timed(
+        graph: &Graph,
+        state: &mut RefState,
+        inputs: &HashMap<String, HostTensor>,
+        wanted: &[Tensor],
+        mut timings: Option<&mut Vec<(String, f64)>>,
     ) -> Result<Vec<HostTensor>> {
         let live = live_nodes(graph, wanted);
         let mut vals: HashMap<Tensor, HostTensor> = HashMap::new();
@@ -118,7 +132,11 @@ impl RefExecutor {
                 .iter()
                 .map(|&o| graph.meta(o).clone())
                 .collect();
+            let started = std::time::Instant::now();
             let outs = node.op.reference(&refs, &metas);
+            if let Some(t) = timings.as_deref_mut() {
+                t.push((node.op.name(), started.elapsed().as_secs_f64() * 1e3));
+            }
             assert_eq!(
                 outs.len(),
                 node.outputs.len(),
@@ -146,5 +164,236 @@ impl RefExecutor {
             }
         }
         wanted.iter().map(|&t| fetch(t, &vals, state)).collect()
+    }
+}
+
+/// The reference interpreter behind the [`super::Executor`] interface (`--adapter reference`): the graph
+/// runs op by op in f64 on one thread, with weights and state in the store's host buffers (as the CPU
+/// backend keeps them: f32 words between runs, so a run moves between the reference and the other backends
+/// like any checkpoint), for checking a whole model or loop against the kernels. Hundreds of times slower
+/// than the CPU backend: tiny configs only.
+pub struct RefGraphExecutor {
+    graph: Graph,
+    /// Every parameter the graph reads, with its host buffer.
+    params: Vec<(ParamId, Meta, CpuBuffer)>,
+    /// Parameters an in-place node updates (written back after each run).
+    updated: Vec<ParamId>,
+    inputs: RefCell<HashMap<String, HostTensor>>,
+    outputs: Vec<Tensor>,
+    results: RefCell<HashMap<Tensor, HostTensor>>,
+    live: Vec<bool>,
+    params_total: usize,
+}
+
+impl RefGraphExecutor {
+    pub fn compile(
+        graph: &Graph,
+        store: &ParamStore,
+        outputs: &[Tensor],
+    ) -> Result<RefGraphExecutor> {
+        let live = live_nodes(graph, outputs);
+        let mut params = Vec::new();
+        let mut inputs = HashMap::new();
+        for v in &graph.values {
+            match &v.source {
+                Source::Param(id) => {
+                    let buf = store.cpu_buffer(*id).cloned().ok_or_else(|| GraphError::Op {
+                        op: "compile".into(),
+                        msg: format!(
+                            "parameter '{}' has no host buffer; call ParamStore::attach with the reference device \
+                             first",
+                            store.name(*id)
+                        ),
+                    })?;
+                    params.push((*id, v.meta.clone(), buf));
+                }
+                Source::Input(name) => {
+                    inputs.insert(
+                        name.clone(),
+                        HostTensor::new(&v.meta.shape, vec![0.0; v.meta.numel()]),
+                    );
+                }
+                _ => {}
+            }
+        }
+        let mut updated = Vec::new();
+        for (ni, node) in graph.nodes.iter().enumerate() {
+            if !live[ni] || !node.op.has_side_effects() {
+                continue;
+            }
+            for &(_, i) in &node.op.shares_buffer() {
+                if let Source::Param(id) = graph.values[node.inputs[i].index()].source {
+                    if !updated.contains(&id) {
+                        updated.push(id);
+                    }
+                }
+            }
+        }
+        Ok(RefGraphExecutor {
+            graph: graph.clone(),
+            params,
+            updated,
+            inputs: RefCell::new(inputs),
+            outputs: outputs.to_vec(),
+            results: RefCell::new(HashMap::new()),
+            live,
+            params_total: store.len(),
+        })
+    }
+
+    fn set_input(&self, name: &str, dtype: DType, data: Vec<f64>) -> Result<()> {
+        let mut inputs = self.inputs.borrow_mut();
+        let t = inputs.get_mut(name).ok_or_else(|| GraphError::Input {
+            name: name.into(),
+            msg: "no such input".into(),
+        })?;
+        let meta = self
+            .graph
+            .values
+            .iter()
+            .find(|v| matches!(&v.source, Source::Input(n) if n == name))
+            .map(|v| v.meta.clone())
+            .expect("listed at compile");
+        if meta.dtype != dtype || meta.numel() != data.len() {
+            return Err(GraphError::Input {
+                name: name.into(),
+                msg: format!(
+                    "given {} {dtype:?} values, graph wants shape {:?} of {:?}",
+                    data.len(),
+                    meta.shape,
+                    meta.dtype
+                ),
+            });
+        }
+        t.data = data;
+        Ok(())
+    }
+
+    pub fn set_input_f32(&self, name: &str, data: &[f32]) -> Result<()> {
+        self.set_input(name, DType::F32, data.iter().map(|&x| x as f64).collect())
+    }
+
+    pub fn set_input_u32(&self, name: &str, data: &[u32]) -> Result<()> {
+        self.set_input(name, DType::U32, data.iter().map(|&x| x as f64).collect())
+    }
+
+    fn run_with(&self, timings: Option<&mut Vec<(String, f64)>>) -> Result<()> {
+        // State in f64 for the run, from the host buffers' f32 (or u32) words.
+        let mut values: Vec<HostTensor> = (0..self.params_total)
+            .map(|_| HostTensor::new(&[0], vec![]))
+            .collect();
+        for (id, meta, buf) in &self.params {
+            let words = buf.read(meta.numel());
+            values[id.0 as usize] = HostTensor::new(&meta.shape, words_to_f64(&words, meta.dtype));
+        }
+        let mut state = RefState { values };
+        let outs = RefExecutor::run_timed(
+            &self.graph,
+            &mut state,
+            &self.inputs.borrow(),
+            &self.outputs,
+            timings,
+        )?;
+        for id in &self.updated {
+            let (_, meta, buf) = self
+                .params
+                .iter()
+                .find(|p| p.0 == *id)
+                .expect("a graph param");
+            buf.write(&f64_to_words(&state.values[id.0 as usize].data, meta.dtype));
+        }
+        *self.results.borrow_mut() = self.outputs.iter().copied().zip(outs).collect();
+        Ok(())
+    }
+
+    pub fn run(&self) -> Result<()> {
+        self.run_with(None)
+    }
+
+    /// Every node run once, timed alone (the whole graph runs, as one `run`).
+    pub fn profile(&self) -> Result<Vec<(String, f64)>> {
+        let mut t = Vec::new();
+        self.run_with(Some(&mut t))?;
+        Ok(t)
+    }
+
+    pub fn read_words(&self, ts: &[Tensor]) -> Result<Vec<Vec<u32>>> {
+        let results = self.results.borrow();
+        ts.iter()
+            .map(|t| {
+                let v = results.get(t).ok_or_else(|| GraphError::Op {
+                    op: "read".into(),
+                    msg: format!("{t:?} was not listed as an output at compile time, or the graph has not run"),
+                })?;
+                Ok(f64_to_words(&v.data, self.graph.meta(*t).dtype))
+            })
+            .collect()
+    }
+
+    pub fn read(&self, ts: &[Tensor]) -> Result<Vec<Vec<f32>>> {
+        let results = self.results.borrow();
+        ts.iter()
+            .map(|t| {
+                let v = results.get(t).ok_or_else(|| GraphError::Op {
+                    op: "read".into(),
+                    msg: format!("{t:?} was not listed as an output at compile time, or the graph has not run"),
+                })?;
+                Ok(v.data.iter().map(|&x| x as f32).collect())
+            })
+            .collect()
+    }
+
+    pub fn outputs(&self) -> &[Tensor] {
+        &self.outputs
+    }
+
+    pub fn step_labels(&self) -> Vec<String> {
+        self.live_nodes().map(|n| n.op.name()).collect()
+    }
+
+    pub fn dispatch_count(&self) -> usize {
+        self.live_nodes().count()
+    }
+
+    pub fn matmul_flops(&self) -> u64 {
+        self.live_nodes()
+            .map(|n| {
+                let ins: Vec<Meta> = n
+                    .inputs
+                    .iter()
+                    .map(|&t| self.graph.meta(t).clone())
+                    .collect();
+                n.op.matmul_flops(&ins)
+            })
+            .sum()
+    }
+
+    /// Intermediates live only inside a run (as f64 host tensors): none between runs.
+    pub fn intermediate_bytes(&self) -> u64 {
+        0
+    }
+
+    fn live_nodes(&self) -> impl Iterator<Item = &super::graph::Node> {
+        self.graph
+            .nodes
+            .iter()
+            .zip(&self.live)
+            .filter(|(_, &l)| l)
+            .map(|(n, _)| n)
+    }
+}
+
+fn words_to_f64(words: &[u32], dtype: DType) -> Vec<f64> {
+    match dtype {
+        DType::F32 => words.iter().map(|&w| f32::from_bits(w) as f64).collect(),
+        DType::U32 => words.iter().map(|&w| w as f64).collect(),
+    }
+}
+
+/// Rounds to the backends' f32 (u32 ids and counters exactly: the reference keeps them integral).
+fn f64_to_words(data: &[f64], dtype: DType) -> Vec<u32> {
+    match dtype {
+        DType::F32 => data.iter().map(|&x| (x as f32).to_bits()).collect(),
+        DType::U32 => data.iter().map(|&x| x as u32).collect(),
     }
 }
