@@ -16,7 +16,8 @@
 mod common;
 use common::*;
 
-use marie::graph::ops::attention::{Attention, AttentionDropout};
+use marie::graph::exec::planned_launches;
+use marie::graph::ops::attention::{fused_backward_fits, Attention, AttentionDropout};
 use marie::graph::{Device, Executor, Graph, HostTensor, ParamStore, RefExecutor, Tensor};
 
 const GRAD_TOL: Tol = Tol {
@@ -595,35 +596,86 @@ fn attention_dropout_errors_are_reported() {
     assert!(e.contains("dropout seed must be a u32 [1]"), "{e}");
 }
 
-/// Where the adapter has subgroups (llvmpipe) the kernels read the other side's rows one per lane and
-/// share them by subgroup broadcasts; the plain kernels (no SUBGROUP feature: GL, other adapters) are
-/// checked by rerunning this file's tests in a child process with `MARIE_NO_SUBGROUPS=1`.
+/// The backward kernels this device's plans run: the fused pair where the storage-buffer limit allows them,
+/// else the split kernels (each within WebGPU's 8), so a run under `MARIE_LIMITS=webgpu` checks the split
+/// path against the f64 reference with the tests above.
 #[test]
-fn attention_tests_pass_without_subgroups() {
-    const CHILD: &str = "MARIE_TEST_NO_SUBGROUPS_CHILD";
-    if std::env::var_os(CHILD).is_some() || !gpu().profile.subgroups {
-        return; // the child itself, or already the plain kernels
-    }
+fn backward_kernels_follow_the_storage_buffer_limit() {
+    let gpu = gpu();
+    let mut g = Graph::new();
+    let x = g.input_f32("x", &[2, 13, 64]).unwrap();
+    let y = g.causal_attention(x, x, x, 2, None).unwrap();
+    let loss = g.sum_all(y).unwrap();
+    g.backward(loss, &[x]).unwrap();
+    let entries: Vec<&str> = planned_launches(&g, &gpu.profile)
+        .unwrap()
+        .iter()
+        .map(|l| l.entry)
+        .filter(|e| e.starts_with("attn_bwd"))
+        .collect();
+    let want: &[&str] = if fused_backward_fits(&gpu.profile) {
+        &["attn_bwd_dq", "attn_bwd_dkv"]
+    } else {
+        &[
+            "attn_bwd_stats",
+            "attn_bwd_dq_st",
+            "attn_bwd_dk",
+            "attn_bwd_dv",
+        ]
+    };
+    assert_eq!(
+        entries, want,
+        "{} storage buffers per stage",
+        gpu.profile.max_storage_buffers_per_stage
+    );
+    eprintln!(
+        "backward kernels at {} storage buffers per stage: {entries:?}",
+        gpu.profile.max_storage_buffers_per_stage
+    );
+}
+
+/// Reruns this file's tests in a child process with `env` set (skipping the child-run tests), expecting them
+/// to pass, at least 15 of them.
+fn child_run_passes(what: &str, env: (&str, &str)) {
+    const CHILD: &str = "MARIE_TEST_ATTENTION_CHILD";
     let out = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["--skip", "attention_tests_pass_without_subgroups"])
-        .env("MARIE_NO_SUBGROUPS", "1")
+        .args(["--skip", "attention_tests_pass_"])
+        .env(env.0, env.1)
         .env(CHILD, "1")
         .output()
         .expect("running the test binary again");
     let text =
         String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "no-subgroup child run failed:\n{text}"
-    );
+    assert!(out.status.success(), "{what} child run failed:\n{text}");
     let passed: usize = text
         .split("test result: ok. ")
         .nth(1)
         .and_then(|t| t.split(' ').next())
         .and_then(|n| n.parse().ok())
         .unwrap_or(0);
-    assert!(
-        passed >= 15,
-        "no-subgroup child ran {passed} tests:\n{text}"
-    );
+    assert!(passed >= 15, "{what} child ran {passed} tests:\n{text}");
+}
+
+/// Where the adapter has subgroups (llvmpipe) the kernels read the other side's rows one per lane and
+/// share them by subgroup broadcasts; the plain kernels (no SUBGROUP feature: GL, other adapters) are
+/// checked by rerunning this file's tests in a child process with `MARIE_NO_SUBGROUPS=1`.
+#[test]
+fn attention_tests_pass_without_subgroups() {
+    if std::env::var_os("MARIE_TEST_ATTENTION_CHILD").is_some() || !gpu().profile.subgroups {
+        return; // a child run, or already the plain kernels
+    }
+    child_run_passes("no-subgroup", ("MARIE_NO_SUBGROUPS", "1"));
+}
+
+/// The split backward kernels (a device allowing fewer storage buffers per stage than the fused ones bind):
+/// this file's tests rerun in a child process with `MARIE_LIMITS=webgpu` (8 per stage), the same shapes and
+/// tolerances against the f64 reference.
+#[test]
+fn attention_tests_pass_under_webgpu_limits() {
+    if std::env::var_os("MARIE_TEST_ATTENTION_CHILD").is_some()
+        || !fused_backward_fits(&gpu().profile)
+    {
+        return; // a child run, or already the split kernels
+    }
+    child_run_passes("MARIE_LIMITS=webgpu", ("MARIE_LIMITS", "webgpu"));
 }

@@ -250,3 +250,34 @@ fn misfits_are_clear_errors() {
         "{err}"
     );
 }
+
+/// A dispatch binding more storage buffers than the device allows per stage is a compile error naming the
+/// op, the shader entry and both numbers, before wgpu would refuse the pipeline: attention's split backward
+/// binds 8 (`attn_bwd_dq_st`), so a profile allowing 6 must name it; the same graph fits WebGPU's 8.
+#[test]
+fn too_many_storage_buffers_is_a_clear_error() {
+    let gpu = gpu();
+    let mut g = Graph::new();
+    let x = g.input_f32("x", &[2, 9, 32]).unwrap();
+    let y = g.causal_attention(x, x, x, 2, None).unwrap();
+    let loss = g.sum_all(y).unwrap();
+    let dx = g.backward(loss, &[x]).unwrap()[0];
+    assert_eq!(gpu.profile.max_storage_buffers_per_stage, 8);
+    assert_eq!(
+        plan_misfits(&g, &[dx], &gpu.profile).unwrap(),
+        Vec::<String>::new()
+    );
+    let mut small = gpu.profile.clone();
+    small.max_storage_buffers_per_stage = 6;
+    let misfits = plan_misfits(&g, &[dx], &small).unwrap().join("\n");
+    for want in [
+        "attention_causal_grad: attention_sg::attn_bwd_dq_st binds 8 storage buffers, over the device's limit of 6",
+        "attn_bwd_dk binds 8",
+        "attn_bwd_dv binds 7",
+        "attn_fwd binds 8",
+    ] {
+        let want = if gpu.profile.subgroups { want.to_string() } else { want.replace("attention_sg::", "attention::") };
+        assert!(misfits.contains(&want), "{want} not in:\n{misfits}");
+    }
+    assert!(!misfits.contains("attn_bwd_stats"), "{misfits}");
+}

@@ -6,9 +6,10 @@ mod common;
 use std::collections::HashMap;
 
 use common::*;
+use marie::graph::ops::decode::fused_decode_fits;
 use marie::graph::params::Init;
 use marie::graph::reference::RefState;
-use marie::graph::{Executor, Graph, Meta, ParamStore, RefExecutor};
+use marie::graph::{Device, Executor, Graph, Meta, ParamStore, RefExecutor};
 use marie::nn::blocks::GptBlock;
 use marie::nn::LayerNorm;
 use marie::rng::Rng;
@@ -98,6 +99,24 @@ fn check(c: &Case) {
     // Each device from the same host values (attach uploads the store's entries, not a device's state).
     for device in devices() {
         let on = device_tag(&device);
+        if let Device::Gpu(gpu) = &device {
+            if !fused_decode_fits(&gpu.profile) {
+                // The plan refuses the fused kernel and names the unfused path; the CPU run below still
+                // checks the block, and tests/world_model.rs checks the unfused decode on this GPU.
+                store.attach(&device).unwrap();
+                let err = Executor::compile(&device, &g, &store, &wanted)
+                    .err()
+                    .expect("the fused decode compiled over the device's limits")
+                    .to_string();
+                assert!(err.contains("MARIE_FUSED_DECODE=0"), "{tag}: {err}");
+                eprintln!(
+                    "SKIPPING {tag} on the GPU: the fused decode kernel binds 22 storage buffers and this \
+                     device allows {} per stage (MARIE_LIMITS=webgpu?); cached decoding runs unfused here",
+                    gpu.profile.max_storage_buffers_per_stage
+                );
+                continue;
+            }
+        }
         store.attach(&device).unwrap();
         let exe = Executor::compile(&device, &g, &store, &wanted).unwrap();
         if device.is_cpu() {

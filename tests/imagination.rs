@@ -7,6 +7,7 @@ mod common;
 
 use marie::agent::{Actor, Critic};
 use marie::env::registry::make_env;
+use marie::graph::ops::decode::fused_decode_fits;
 use marie::graph::ParamStore;
 use marie::imagination::{Imagination, ImagineShape};
 use marie::rng::Rng;
@@ -32,7 +33,10 @@ fn imagine(
     let mut rng = Rng::new(7);
     let mut store = ParamStore::new();
     let tok = ObsTokenizer::new(&mut store, &mut rng, &wmd).unwrap();
-    let dynm = Dynamics::new(&mut store, &mut rng, &wmd).unwrap();
+    let mut dynm = Dynamics::new(&mut store, &mut rng, &wmd).unwrap();
+    // As training chooses (`choose_fused_decode`): unfused where the fused kernel does not fit the device
+    // (22 storage buffers per stage; MARIE_LIMITS=webgpu allows 8).
+    dynm.fused_decode &= fused_decode_fits(&gpu.profile);
     let actor = Actor::new(&mut store, &mut rng, &ad).unwrap();
     let critic = Critic::new(&mut store, &mut rng, &ad).unwrap();
     store.attach(&gpu).unwrap();

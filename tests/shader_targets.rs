@@ -18,7 +18,8 @@ use std::sync::{Mutex, OnceLock};
 
 use marie::gpu::shadergen::{GENERATED_SHADERS, SW_MATMUL_KERNELS};
 use marie::gpu::{shader_source, AdapterProfile, SHADERS};
-use marie::graph::exec::planned_launches;
+use marie::graph::exec::{planned_launches, storage_bindings};
+use marie::graph::ops::attention::FUSED_BACKWARD_BUFFERS;
 use marie::graph::ops::matmul::{variant_plan, Act, Gemm, MatmulVariant};
 use marie::graph::{Graph, Launch, ParamStore, PlanStep};
 use marie::nn::blocks::GptBlock;
@@ -259,13 +260,17 @@ fn matmul_launches(p: &AdapterProfile) -> Vec<Launch> {
     out
 }
 
-/// Every pipeline the plans emit on this profile (decode's fused kernel, where the profile's limits rule
-/// it out, is the plan's error, checked by `fused_decode_is_chosen_out_under_webgpu_limits`).
-fn launches(p: &AdapterProfile) -> BTreeSet<Key> {
-    let mut keys: BTreeSet<Key> = matmul_launches(p).iter().map(key).collect();
+/// Every pipeline the plans emit on this profile, with the storage buffers its launches bind (decode's fused
+/// kernel, where the profile's limits rule it out, is the plan's error, checked by
+/// `fused_decode_is_chosen_out_under_webgpu_limits`).
+fn launches(p: &AdapterProfile) -> BTreeMap<Key, u32> {
+    let mut keys: BTreeMap<Key, u32> = matmul_launches(p)
+        .iter()
+        .map(|l| (key(l), storage_bindings(l)))
+        .collect();
     for g in graphs() {
         match planned_launches(&g, p) {
-            Ok(ls) => keys.extend(ls.iter().map(key)),
+            Ok(ls) => keys.extend(ls.iter().map(|l| (key(l), storage_bindings(l)))),
             Err(e) => {
                 let msg = e.to_string();
                 assert!(
@@ -308,8 +313,23 @@ fn parse(shader: &'static str) -> &'static Parsed {
     p
 }
 
-/// Storage buffers, workgroup bytes and invocations of one entry point of a module with overrides applied.
-fn entry_usage(m: &naga::Module, info: &naga::valid::ModuleInfo, entry: &str) -> (u32, u32, u32) {
+/// Storage buffers of one entry point as wgpu's derived pipeline layout counts them: every storage global
+/// the entry references statically (itself or through the functions it calls), whatever the override
+/// constants, from the module as written (before `process_overrides`, which drops code that constant
+/// branches rule out and would undercount).
+fn static_storage_buffers(m: &naga::Module, info: &naga::valid::ModuleInfo, entry: &str) -> u32 {
+    let i = m.entry_points.iter().position(|e| e.name == entry).unwrap();
+    let fi = info.get_entry_point(i);
+    m.global_variables
+        .iter()
+        .filter(|(h, g)| {
+            !fi[*h].is_empty() && matches!(g.space, naga::AddressSpace::Storage { .. })
+        })
+        .count() as u32
+}
+
+/// Workgroup bytes and invocations of one entry point of a module with overrides applied.
+fn entry_usage(m: &naga::Module, info: &naga::valid::ModuleInfo, entry: &str) -> (u32, u32) {
     let (i, ep) = m
         .entry_points
         .iter()
@@ -319,18 +339,13 @@ fn entry_usage(m: &naga::Module, info: &naga::valid::ModuleInfo, entry: &str) ->
     let fi = info.get_entry_point(i);
     let mut layouter = naga::proc::Layouter::default();
     layouter.update(m.to_ctx()).unwrap();
-    let (mut storage, mut wg_bytes) = (0, 0);
+    let mut wg_bytes = 0;
     for (h, g) in m.global_variables.iter() {
-        if fi[h].is_empty() {
-            continue;
-        }
-        match g.space {
-            naga::AddressSpace::Storage { .. } => storage += 1,
-            naga::AddressSpace::WorkGroup => wg_bytes += layouter[g.ty].size,
-            _ => {}
+        if !fi[h].is_empty() && g.space == naga::AddressSpace::WorkGroup {
+            wg_bytes += layouter[g.ty].size;
         }
     }
-    (storage, wg_bytes, ep.workgroup_size.iter().product())
+    (wg_bytes, ep.workgroup_size.iter().product())
 }
 
 /// What one compile gives: SPIR-V words and GLSL text for the external validators, and the entry's
@@ -340,7 +355,7 @@ type Compiled = (Option<Vec<u32>>, Option<String>, (u32, u32, u32));
 /// Validates `k` for target `t` and writes it.
 fn compile(parsed: &Parsed, k: &Key, t: Target) -> Result<Compiled, String> {
     let (shader, entry, constants) = k;
-    let info = parsed.info[&t].as_ref().map_err(|e| e.clone())?;
+    let written = parsed.info[&t].as_ref().map_err(|e| e.clone())?;
     let consts: naga::back::PipelineConstants = constants
         .iter()
         .map(|(n, b)| (n.to_string(), f64::from_bits(*b)))
@@ -348,12 +363,17 @@ fn compile(parsed: &Parsed, k: &Key, t: Target) -> Result<Compiled, String> {
     let stage = naga::ShaderStage::Compute;
     let (m, info) = naga::back::pipeline_constants::process_overrides(
         &parsed.module,
-        info,
+        written,
         Some((stage, entry)),
         &consts,
     )
     .map_err(|e| format!("overrides {constants:?}: {e}"))?;
-    let usage = entry_usage(&m, &info, entry);
+    let (wg_bytes, invocations) = entry_usage(&m, &info, entry);
+    let usage = (
+        static_storage_buffers(&parsed.module, written, entry),
+        wg_bytes,
+        invocations,
+    );
     let err = |e: &dyn std::fmt::Display| format!("{shader}/{entry} {t:?}: {e}");
     match t {
         Target::Spv => {
@@ -467,7 +487,7 @@ fn every_planned_kernel_compiles_for_every_target() {
     for (p, targets) in profiles() {
         let keys = launches(&p);
         assert!(!keys.is_empty());
-        for k in keys {
+        for (k, bound) in keys {
             used_entries.insert((k.0, k.1));
             let m = parse(k.0);
             for &t in &targets {
@@ -485,6 +505,13 @@ fn every_planned_kernel_compiles_for_every_target() {
                     k.0,
                     k.1,
                     p.name
+                );
+                // The bind group the executor makes has the plan's bindings, the derived layout the
+                // shader's: wgpu refuses a pipeline whose counts differ.
+                assert_eq!(
+                    bound, storage,
+                    "{}/{} on {}: the plan binds {bound} storage buffers, the entry point references {storage}",
+                    k.0, k.1, p.name
                 );
                 let n = done.len();
                 // The external validators once per (module, entry, target): the other constant combinations
@@ -565,7 +592,7 @@ fn kernels_a_target_cannot_compile_are_chosen_out() {
         if p.subgroups && p.immediates {
             continue;
         }
-        for (shader, entry, _) in launches(&p) {
+        for (shader, entry, _) in launches(&p).into_keys() {
             assert!(
                 !needs.contains(shader),
                 "{} (subgroups {}, immediates {}) plans {shader}/{entry}",
@@ -574,6 +601,73 @@ fn kernels_a_target_cannot_compile_are_chosen_out() {
                 p.immediates
             );
         }
+    }
+}
+
+/// Attention's backward runs the fused kernels where the storage-buffer limit allows them (the plan's
+/// `FUSED_BACKWARD_BUFFERS`, which must be their static count), else the split ones, each within 8.
+#[test]
+fn attention_backward_kernels_fit_the_storage_limit() {
+    let fused = ["attn_bwd_dq", "attn_bwd_dkv"];
+    let split = [
+        "attn_bwd_stats",
+        "attn_bwd_dq_st",
+        "attn_bwd_dk",
+        "attn_bwd_dv",
+    ];
+    let with_limit = |n: u32| {
+        let mut p = limits_profile(&format!("{n} storage buffers"), &gpu_limits());
+        p.max_storage_buffers_per_stage = n;
+        p
+    };
+    let cases: [(AdapterProfile, &[&str], &[&str]); 4] = [
+        (
+            limits_profile("WebGPU defaults", &wgpu::Limits::default()),
+            &split,
+            &fused,
+        ),
+        (with_limit(FUSED_BACKWARD_BUFFERS - 1), &split, &fused),
+        (with_limit(FUSED_BACKWARD_BUFFERS), &fused, &split),
+        (with_limit(64), &fused, &split),
+    ];
+    for (p, want, not) in &cases {
+        let entries: BTreeMap<&str, u32> = launches(p)
+            .into_iter()
+            .filter(|(k, _)| k.0.starts_with("attention"))
+            .map(|(k, n)| (k.1, n))
+            .collect();
+        eprintln!(
+            "{}: attention entries and their storage buffers {entries:?}",
+            p.name
+        );
+        for e in *want {
+            assert!(entries.contains_key(e), "{}: no {e} in {entries:?}", p.name);
+        }
+        for e in *not {
+            assert!(!entries.contains_key(e), "{}: {e} planned", p.name);
+        }
+        for (e, n) in &entries {
+            assert!(
+                *n <= p.max_storage_buffers_per_stage,
+                "{}: {e} binds {n}",
+                p.name
+            );
+        }
+    }
+    for shader in ["attention", "attention_sg"] {
+        let m = parse(shader);
+        let info = m.info[&Target::Spv].as_ref().unwrap();
+        let count = |e: &str| static_storage_buffers(&m.module, info, e);
+        assert_eq!(fused.map(count), [FUSED_BACKWARD_BUFFERS; 2], "{shader}");
+        assert!(split.iter().all(|e| count(e) <= 8), "{shader}");
+        eprintln!(
+            "{shader}: static storage buffers {:?}",
+            fused
+                .iter()
+                .chain(&split)
+                .map(|e| (*e, count(e)))
+                .collect::<Vec<_>>()
+        );
     }
 }
 

@@ -4,6 +4,7 @@
 mod common;
 
 use marie::agent::AgentDims;
+use marie::graph::ops::decode::fused_decode_fits;
 use marie::world_model::{count_params, WorldModelDims};
 
 #[test]
@@ -344,7 +345,23 @@ fn kv_cached_passes_equal_the_full_sequence_forward_with(
     for device in common::devices() {
         let on = common::device_tag(&device);
         store.attach(&device).unwrap();
-        let exe = Executor::compile(&device, &g, &store, &outs).unwrap();
+        let compiled = Executor::compile(&device, &g, &store, &outs);
+        let too_many = match &device {
+            marie::graph::Device::Gpu(gpu) => !fused_decode_fits(&gpu.profile),
+            _ => false,
+        };
+        if fused && too_many {
+            // Where the fused kernel does not fit (22 storage buffers; WebGPU allows 8) its plan is an error
+            // naming the unfused path, which `unfused_kv_cached_passes_equal_the_full_sequence_forward` runs.
+            let err = compiled
+                .err()
+                .expect("fused decode over the limit")
+                .to_string();
+            assert!(err.contains("MARIE_FUSED_DECODE=0"), "{err}");
+            eprintln!("SKIPPING the fused decode on the GPU (D={agent_dims} centralized {centralized}): over this device's storage-buffer limit");
+            continue;
+        }
+        let exe = compiled.unwrap();
         exe.run().unwrap();
         let got = exe.read(&outs).unwrap();
         let full_v = &got[0];

@@ -292,7 +292,7 @@ pub fn generate(shader: &str) -> Option<String> {
     Some(match shader {
         "matmul_sw" | "matmul_sw_us" | "matmul_swu" => matmul_sw_file(shader),
         "attention" => {
-            let out = unroll(ATTENTION_IN);
+            let out = unroll(&instantiate(ATTENTION_IN));
             format!(
                 "{}{}{LANE_STANDINS}{out}",
                 generated_note("attention.wgsl.in"),
@@ -300,7 +300,7 @@ pub fn generate(shader: &str) -> Option<String> {
             )
         }
         "attention_sg" => {
-            let out = subgroup_broadcasts(&unroll(ATTENTION_IN));
+            let out = subgroup_broadcasts(&unroll(&instantiate(ATTENTION_IN)));
             format!(
                 "{}{}{out}",
                 generated_note("attention.wgsl.in"),
@@ -625,6 +625,70 @@ pub fn unroll(src: &str) -> String {
     }
 }
 
+/// Expands a template's kernel families: a run of `//#kernel NAME FLAG...` lines, then the body up to
+/// `//#end`, gives one copy of the body per `//#kernel` line, with the word `KERNEL` replaced by its NAME
+/// and each line tagged `//? WORD...` kept only where every WORD holds (`FLAG`: the entry has it, `!FLAG`:
+/// it has not), its tag removed. So entry points that share one computation but bind different buffers
+/// (a pipeline's layout holds every binding its entry references) have one body in the template.
+/// Panics on a malformed family or a tag naming no flag of the family (a typo would drop lines silently).
+pub fn instantiate(src: &str) -> String {
+    const HEAD: &str = "//#kernel ";
+    let mut out = String::with_capacity(src.len() * 2);
+    let mut lines = src.lines();
+    while let Some(line) = lines.next() {
+        if !line.starts_with(HEAD) {
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        }
+        let mut heads = vec![line];
+        let mut body = vec![];
+        for l in lines.by_ref() {
+            if l.trim() == "//#end" {
+                break;
+            }
+            if l.starts_with(HEAD) && body.is_empty() {
+                heads.push(l);
+            } else {
+                assert!(!l.starts_with(HEAD), "{l}: //#kernel inside a body");
+                body.push(l);
+            }
+        }
+        let entries: Vec<(&str, Vec<&str>)> = heads
+            .iter()
+            .map(|h| {
+                let mut words = h[HEAD.len()..].split_whitespace();
+                let name = words.next().unwrap_or_else(|| panic!("{h}: no name"));
+                (name, words.collect())
+            })
+            .collect();
+        for (name, flags) in &entries {
+            for l in &body {
+                let (code, keep) = match l.find("//? ") {
+                    Some(at) => {
+                        let keep = l[at + 4..].split_whitespace().all(|w| {
+                            let (want, flag) =
+                                w.strip_prefix('!').map_or((true, w), |f| (false, f));
+                            assert!(
+                                entries.iter().any(|(_, fs)| fs.contains(&flag)),
+                                "{l}: the tag names no flag of {heads:?}"
+                            );
+                            flags.contains(&flag) == want
+                        });
+                        (l[..at].trim_end(), keep)
+                    }
+                    None => (*l, true),
+                };
+                if keep {
+                    out.push_str(&replace_word(code, "KERNEL", name));
+                    out.push('\n');
+                }
+            }
+        }
+    }
+    out
+}
+
 fn is_word(c: u8) -> bool {
     c.is_ascii_alphanumeric() || c == b'_'
 }
@@ -709,6 +773,30 @@ mod tests {
             subgroup_broadcasts("bcast4(a, 1u) + xbcast1(b) + bcastf(c)"),
             "subgroupBroadcast(a, 1u) + xbcast1(b) + subgroupBroadcast(c)"
         );
+    }
+
+    #[test]
+    fn instantiate_copies_families_and_keeps_tagged_lines() {
+        let src = "a\n//#kernel k1 X\n//#kernel k2 Y\nfn KERNEL() {\n  x;   //? X\n  y; //? Y\n  \
+                   n; //? !X\n  both; //? X Y\n}\n//#end\nb\n";
+        assert_eq!(
+            instantiate(src),
+            "a\nfn k1() {\n  x;\n}\nfn k2() {\n  y;\n  n;\n}\nb\n"
+        );
+        let typo = std::panic::catch_unwind(|| instantiate("//#kernel k X\nz; //? Z\n//#end\n"));
+        assert!(typo.is_err(), "a tag naming no flag is refused");
+        // The attention template: every backward entry point, each once.
+        let out = instantiate(ATTENTION_IN);
+        for e in [
+            "attn_bwd_dq",
+            "attn_bwd_dq_st",
+            "attn_bwd_dkv",
+            "attn_bwd_dk",
+            "attn_bwd_dv",
+        ] {
+            assert_eq!(out.matches(&format!("fn {e}(")).count(), 1, "{e}");
+        }
+        assert!(!out.contains("//?") && !out.contains("KERNEL") && !out.contains("//#"));
     }
 
     #[test]

@@ -101,6 +101,18 @@ pub fn plan_misfits(
             let PlanStep::Dispatch(l) = step else {
                 continue;
             };
+            // wgpu's derived layout holds every binding the entry references, and the bind group the plan's:
+            // more than the device allows per stage fails at pipeline creation (a validation panic).
+            let storage = storage_bindings(l);
+            if storage > profile.max_storage_buffers_per_stage {
+                out.push(format!(
+                    "{}: {}::{} binds {storage} storage buffers, over the device's limit of {} per shader                      stage (max_storage_buffers_per_shader_stage), and its plan has no variant within it;                      split the kernel (as attention's backward does) or open the device with its own limits                      (MARIE_LIMITS=adapter)",
+                    node.op.name(),
+                    l.shader,
+                    l.entry,
+                    profile.max_storage_buffers_per_stage
+                ));
+            }
             for (k, b) in l.bindings() {
                 let (bytes, what) = match l.ranges.iter().find(|r| r.0 == k) {
                     Some(&(_, _, size)) => (size, "a window".to_string()),
@@ -143,6 +155,14 @@ pub fn plan_misfits(
         .into_iter()
         .map(|(m, n)| if n > 1 { format!("{m} ({n} nodes)") } else { m })
         .collect())
+}
+
+/// Storage buffers one dispatch binds: every binding but its textures (the params are a uniform).
+pub fn storage_bindings(l: &Launch) -> u32 {
+    l.bindings()
+        .iter()
+        .filter(|(_, b)| !matches!(b, Bind::Texture(_)))
+        .count() as u32
 }
 
 fn record_fill(
@@ -770,9 +790,10 @@ impl GpuExecutor {
 fn limits_note(p: &AdapterProfile) -> String {
     let mib = |b: u64| b as f64 / (1 << 20) as f64;
     format!(
-        "storage bindings up to {:.1} MiB, buffers up to {:.1} MiB{}",
+        "storage bindings up to {:.1} MiB, buffers up to {:.1} MiB, {} storage buffers per stage{}",
         mib(p.max_storage_binding),
         mib(p.max_buffer_size),
+        p.max_storage_buffers_per_stage,
         match crate::gpu::LimitsMode::from_env() {
             Ok(crate::gpu::LimitsMode::WebGpu) => ", MARIE_LIMITS=webgpu",
             _ => "",

@@ -22,7 +22,9 @@
 //! an extra `u32 [1]` seed input and an override constant: without it the kernels are the plain ones.
 //!
 //! Backward (deterministic, no atomics): one kernel per query row computes dQ (and delta = rowsum(dO*O)),
-//! a second per key row computes dK and dV. With dropout (FlashAttention-2): dV = (D*P/(1-p))^T dO,
+//! a second per key row computes dK and dV (10 storage buffers each). On a device allowing fewer storage
+//! buffers per stage (WebGPU's default: 8) the split kernels run instead, at most 8 each: (lse, delta) per
+//! query row into one buffer, then dQ, dK and dV by three kernels (see `FUSED_BACKWARD_BUFFERS`). With dropout (FlashAttention-2): dV = (D*P/(1-p))^T dO,
 //! dP = D * (dO V^T) / (1-p), dS = P * (dP - delta), where delta = rowsum(dO * O) of the dropped O
 //! still equals sum_j P dP.
 
@@ -254,6 +256,15 @@ fn lane_loads(p: &AdapterProfile) -> bool {
     p.subgroups && p.subgroup_size as usize >= WG && p.is_llvmpipe()
 }
 
+/// The attention module a profile's plans use: the subgroup build where lane loads apply.
+fn module(profile: &AdapterProfile) -> &'static str {
+    if lane_loads(profile) {
+        "attention_sg"
+    } else {
+        "attention"
+    }
+}
+
 /// A launch over `rows` query (or key) rows per (batch, head); `d.tk` is Tk, or Tmax for the KV cache.
 /// `seed` is the dropout seed's binding (any buffer when there is no dropout: the shader never reads it).
 fn launch(
@@ -267,29 +278,45 @@ fn launch(
 ) -> Launch {
     let (wg, gy) = grid(d, rows);
     let (p, salt) = var.dropout.map_or((0.0, 0), |x| (x.p, x.salt));
-    let lanes = lane_loads(profile);
-    Launch::new(if lanes { "attention_sg" } else { "attention" }, entry)
+    Launch::new(module(profile), entry)
         .constant("DV", (d.dh / 4) as f64)
         .constant("CAUSAL", var.causal as u8 as f64)
         .constant("SEGMENTED", var.segmented as u8 as f64)
         .constant("KV", var.kv as u8 as f64)
         .constant("WG", WG as f64)
         .constant("DROPOUT", var.dropout.is_some() as u8 as f64)
-        .constant("LANE_LOADS", lanes as u8 as f64)
-        .params(vec![
-            d.b as u32,
-            d.h as u32,
-            d.tq as u32,
-            d.tk as u32,
-            f(scale),
-            (d.b * d.h) as u32,
-            gy,
-            f(p),
-            f(1.0 / (1.0 - p)),
-            salt,
-        ])
+        .constant("LANE_LOADS", lane_loads(profile) as u8 as f64)
+        .params(params(d, scale, gy, p, salt))
         .at(18, seed)
         .grid(wg)
+}
+
+/// The attention kernels' params (see the shader's P).
+fn params(d: &Dims, scale: f32, gy: u32, p: f32, salt: u32) -> Vec<u32> {
+    vec![
+        d.b as u32,
+        d.h as u32,
+        d.tq as u32,
+        d.tk as u32,
+        f(scale),
+        (d.b * d.h) as u32,
+        gy,
+        f(p),
+        f(1.0 / (1.0 - p)),
+        salt,
+    ]
+}
+
+/// Storage buffers per stage the fused backward kernels bind (`attn_bwd_dq`: q, k, v, seg, seed, o, lse, dO,
+/// delta, dQ; `attn_bwd_dkv`: q, k, v, seg, seed, lse, dO, delta, dK, dV). On a device allowing fewer
+/// (WebGPU's default is 8) the backward takes the split kernels, at most 8 each: `attn_bwd_stats` (o, lse, dO,
+/// stats), `attn_bwd_dq_st` (q, k, v, seg, seed, stats, dO, dQ), `attn_bwd_dk` (the same with dK) and
+/// `attn_bwd_dv` (no V). tests/shader_targets.rs checks these counts against naga's static usage.
+pub const FUSED_BACKWARD_BUFFERS: u32 = 10;
+
+/// Whether a device's attention backward runs the fused kernels (else the split ones).
+pub fn fused_backward_fits(p: &AdapterProfile) -> bool {
+    p.max_storage_buffers_per_stage >= FUSED_BACKWARD_BUFFERS
 }
 
 /// Dropout on the attention probabilities: probability `p` in [0, 1) and the mask's salt (from
@@ -635,42 +662,57 @@ impl Op for AttentionGrad {
             Bind::In(0)
         };
         let scale = a.scale(d.dh);
-        let common = |l: Launch| {
-            l.at(1, Bind::In(0))
+        let seed = a.seed_bind();
+        let kernel = |entry, rows| {
+            launch(entry, &d, scale, a.variant(), rows, seed, ctx.profile)
+                .at(1, Bind::In(0))
                 .at(2, Bind::In(1))
-                .at(3, Bind::In(2))
                 .at(4, seg)
-                .at(7, Bind::In(n + 1))
                 .at(10, Bind::In(n + 2))
         };
-        let seed = a.seed_bind();
-        let dq = common(launch(
-            "attn_bwd_dq",
-            &d,
-            scale,
-            a.variant(),
-            d.tq,
-            seed,
-            ctx.profile,
-        ))
-        .at(6, Bind::In(n))
-        .at(11, Bind::Scratch(0))
-        .at(13, Bind::Out(0));
-        let dkv = common(launch(
-            "attn_bwd_dkv",
-            &d,
-            scale,
-            a.variant(),
-            d.tk,
-            seed,
-            ctx.profile,
-        ))
-        .at(12, Bind::Scratch(0))
-        .at(14, Bind::Out(1))
-        .at(15, Bind::Out(2));
+        let rows = d.b * d.h * d.tq;
+        if fused_backward_fits(ctx.profile) {
+            // dQ and delta, then dK and dV (delta through the scratch buffer).
+            let dq = kernel("attn_bwd_dq", d.tq)
+                .at(3, Bind::In(2))
+                .at(7, Bind::In(n + 1))
+                .at(6, Bind::In(n))
+                .at(11, Bind::Scratch(0))
+                .at(13, Bind::Out(0));
+            let dkv = kernel("attn_bwd_dkv", d.tk)
+                .at(3, Bind::In(2))
+                .at(7, Bind::In(n + 1))
+                .at(12, Bind::Scratch(0))
+                .at(14, Bind::Out(1))
+                .at(15, Bind::Out(2));
+            return Ok(Plan {
+                scratch: vec![(rows * 4) as u64],
+                steps: vec![PlanStep::Dispatch(dq), PlanStep::Dispatch(dkv)],
+            });
+        }
+        // Split: (lse, delta) per query row into the scratch buffer, then dQ, dK and dV apart.
+        let stats = Launch::new(module(ctx.profile), "attn_bwd_stats")
+            .constant("DV", (d.dh / 4) as f64)
+            .params(params(&d, scale, 0, 0.0, 0))
+            .at(6, Bind::In(n))
+            .at(7, Bind::In(n + 1))
+            .at(10, Bind::In(n + 2))
+            .at(19, Bind::Scratch(0))
+            .threads(rows);
+        let dq = kernel("attn_bwd_dq_st", d.tq)
+            .at(3, Bind::In(2))
+            .at(20, Bind::Scratch(0))
+            .at(13, Bind::Out(0));
+        let dk = kernel("attn_bwd_dk", d.tk)
+            .at(3, Bind::In(2))
+            .at(20, Bind::Scratch(0))
+            .at(14, Bind::Out(1));
+        let dv = kernel("attn_bwd_dv", d.tk)
+            .at(20, Bind::Scratch(0))
+            .at(15, Bind::Out(2));
         Ok(Plan {
-            scratch: vec![(d.b * d.h * d.tq * 4) as u64],
-            steps: vec![PlanStep::Dispatch(dq), PlanStep::Dispatch(dkv)],
+            scratch: vec![(rows * 8) as u64],
+            steps: [stats, dq, dk, dv].map(PlanStep::Dispatch).to_vec(),
         })
     }
     fn cpu(&self, _: &CpuCtx, io: &mut CpuIo) -> Result<()> {
