@@ -158,3 +158,41 @@ fn chunked_rollout_case(sets: &[String]) {
     assert_eq!(again.3, r3);
     assert_eq!(again.4, a3);
 }
+
+/// The stream chunks keep one chunk's KV cache per layer (`streams/chunk x sequences x Tmax x width` f32)
+/// within the storage-binding limit: WebGPU's 128 MiB at the paper's 600 rollouts of 3 agents (width 512,
+/// K = 16, H = 15: Tmax = 16 + 14 * 18 = 268), with the fewest chunks that divide the streams.
+#[test]
+fn stream_chunks_keep_the_kv_cache_within_the_binding_limit() {
+    const WEBGPU_BINDING: u64 = 128 << 20;
+    for (streams, seqs, tmax, width, limit, want) in [
+        (600, 3, 268, 512, WEBGPU_BINDING, 8), // 75 streams, 117.8 MiB per chunk (7 chunks do not divide 600)
+        (600, 1, 268, 512, WEBGPU_BINDING, 3), // centralized: one sequence per stream
+        (600, 3, 78, 64, WEBGPU_BINDING, 1),   // small/3m: 35.9 MB for all of them
+        (601, 3, 268, 512, WEBGPU_BINDING, 601), // a prime count: one stream per chunk
+        (600, 3, 268, 512, 2 << 30, 1),        // a desktop GPU's 2 GiB binding
+    ] {
+        let shape = ImagineShape {
+            streams,
+            horizon: 15,
+            obs_temperature: 1.0,
+            clamp_obs: true,
+            max_chunk_streams: 0,
+        };
+        let chunks = shape.chunks(seqs, tmax, width, limit);
+        let bytes = (streams / chunks * seqs * tmax * width * 4) as u64;
+        assert_eq!(
+            chunks, want,
+            "{streams} streams x {seqs} at Tmax {tmax}, width {width}"
+        );
+        assert!(
+            streams % chunks == 0 && bytes <= limit,
+            "{bytes} B per chunk over {limit}"
+        );
+        if chunks > 1 {
+            let fewer = (1..chunks).filter(|c| streams % c == 0).max().unwrap();
+            let over = (streams / fewer * seqs * tmax * width * 4) as u64;
+            assert!(over > limit, "{fewer} chunks would fit ({over} B)");
+        }
+    }
+}

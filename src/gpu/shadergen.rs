@@ -796,7 +796,12 @@ mod tests {
         ] {
             assert_eq!(out.matches(&format!("fn {e}(")).count(), 1, "{e}");
         }
-        assert!(!out.contains("//?") && !out.contains("KERNEL") && !out.contains("//#"));
+        // No directive, tag or template name is left in the code (the template's comments mention them).
+        let code = out.lines().filter(|l| !l.trim_start().starts_with("// "));
+        assert!(code
+            .clone()
+            .all(|l| !l.contains("//#") && !l.contains("//?") && !l.contains("KERNEL")));
+        assert!(code.clone().count() > 100);
     }
 
     #[test]
