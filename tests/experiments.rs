@@ -211,9 +211,15 @@ fn marl_eval_package_loads_our_file() {
     let py = std::env::var("MARIE_MARL_EVAL_PYTHON").unwrap_or_else(|_| "python3".into());
     let probe = Command::new(&py).args(["-c", "import marl_eval"]).output();
     if !probe.is_ok_and(|o| o.status.success()) {
+        // CI installs it (python/marl-eval.sh): there a missing package is a failure, not a skip.
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI=true but `{py} -c 'import marl_eval'` fails: run `bash python/marl-eval.sh` and set \
+             MARIE_MARL_EVAL_PYTHON to the interpreter it prints"
+        );
         eprintln!(
-            "SKIPPED marl_eval_package_loads_our_file: `{py} -c 'import marl_eval'` fails (set \
-             MARIE_MARL_EVAL_PYTHON to a python with the marl-eval package)"
+            "SKIPPED marl_eval_package_loads_our_file: `{py} -c 'import marl_eval'` fails (run `bash \
+             python/marl-eval.sh` and set MARIE_MARL_EVAL_PYTHON to the interpreter it prints)"
         );
         return;
     }
