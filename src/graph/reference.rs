@@ -317,7 +317,12 @@ impl RefGraphExecutor {
         Ok(t)
     }
 
-    pub fn read_words(&self, ts: &[Tensor]) -> Result<Vec<Vec<u32>>> {
+    /// `convert(value, dtype)` of each of `ts` from the last run.
+    fn read_with<T>(
+        &self,
+        ts: &[Tensor],
+        convert: impl Fn(&[f64], DType) -> Vec<T>,
+    ) -> Result<Vec<Vec<T>>> {
         let results = self.results.borrow();
         ts.iter()
             .map(|t| {
@@ -325,22 +330,17 @@ impl RefGraphExecutor {
                     op: "read".into(),
                     msg: format!("{t:?} was not listed as an output at compile time, or the graph has not run"),
                 })?;
-                Ok(f64_to_words(&v.data, self.graph.meta(*t).dtype))
+                Ok(convert(&v.data, self.graph.meta(*t).dtype))
             })
             .collect()
     }
 
+    pub fn read_words(&self, ts: &[Tensor]) -> Result<Vec<Vec<u32>>> {
+        self.read_with(ts, f64_to_words)
+    }
+
     pub fn read(&self, ts: &[Tensor]) -> Result<Vec<Vec<f32>>> {
-        let results = self.results.borrow();
-        ts.iter()
-            .map(|t| {
-                let v = results.get(t).ok_or_else(|| GraphError::Op {
-                    op: "read".into(),
-                    msg: format!("{t:?} was not listed as an output at compile time, or the graph has not run"),
-                })?;
-                Ok(v.data.iter().map(|&x| x as f32).collect())
-            })
-            .collect()
+        self.read_with(ts, |data, _| data.iter().map(|&x| x as f32).collect())
     }
 
     pub fn outputs(&self) -> &[Tensor] {

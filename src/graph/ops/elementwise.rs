@@ -347,42 +347,31 @@ fn unary_grad_body<const K: u32, const F: bool>(
     }
 }
 
-/// One chunk of op `K`, compiled for AVX2+FMA where the CPU has them.
+/// `$body::<K, true>(args)` compiled for AVX2+FMA where the CPU has them, else `$body::<K, false>`.
+macro_rules! fma_dispatch {
+    ($body:ident::<$k:ident>($($arg:ident: $ty:ty),*)) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn fast<const $k: u32>($($arg: $ty),*) {
+                $body::<$k, true>($($arg),*)
+            }
+            if has_fma() {
+                // SAFETY: the features were detected at run time.
+                return unsafe { fast::<$k>($($arg),*) };
+            }
+        }
+        $body::<$k, false>($($arg),*)
+    }};
+}
+
+/// One chunk of op `K`.
 fn unary_run<const K: u32>(xs: &[f32], o: &mut [f32], a: f32, b: f32) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn fast<const K: u32>(xs: &[f32], o: &mut [f32], a: f32, b: f32) {
-            unary_body::<K, true>(xs, o, a, b)
-        }
-        if has_fma() {
-            // SAFETY: the features were detected at run time.
-            return unsafe { fast::<K>(xs, o, a, b) };
-        }
-    }
-    unary_body::<K, false>(xs, o, a, b)
+    fma_dispatch!(unary_body::<K>(xs: &[f32], o: &mut [f32], a: f32, b: f32))
 }
 
 fn unary_grad_run<const K: u32>(xs: &[f32], ys: &[f32], gs: &[f32], o: &mut [f32], a: f32, b: f32) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn fast<const K: u32>(
-            xs: &[f32],
-            ys: &[f32],
-            gs: &[f32],
-            o: &mut [f32],
-            a: f32,
-            b: f32,
-        ) {
-            unary_grad_body::<K, true>(xs, ys, gs, o, a, b)
-        }
-        if has_fma() {
-            // SAFETY: the features were detected at run time.
-            return unsafe { fast::<K>(xs, ys, gs, o, a, b) };
-        }
-    }
-    unary_grad_body::<K, false>(xs, ys, gs, o, a, b)
+    fma_dispatch!(unary_grad_body::<K>(xs: &[f32], ys: &[f32], gs: &[f32], o: &mut [f32], a: f32, b: f32))
 }
 
 /// `out[i] = f(a[.], b[.], i)` over a broadcast walk, with the inner loop specialised to the
