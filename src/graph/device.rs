@@ -78,11 +78,6 @@ impl Device {
     pub fn is_cpu(&self) -> bool {
         matches!(self, Device::Cpu(_))
     }
-
-    /// Weights live in host buffers (`CpuBuffer`): the CPU backend and the reference.
-    pub fn is_host(&self) -> bool {
-        matches!(self, Device::Cpu(_) | Device::Reference)
-    }
 }
 
 impl From<Arc<Gpu>> for Device {
