@@ -179,6 +179,7 @@ pub struct RefGraphExecutor {
     /// Parameters an in-place node updates (written back after each run).
     updated: Vec<ParamId>,
     inputs: RefCell<HashMap<String, HostTensor>>,
+    input_dtypes: HashMap<String, DType>,
     outputs: Vec<Tensor>,
     results: RefCell<HashMap<Tensor, HostTensor>>,
     live: Vec<bool>,
@@ -194,6 +195,7 @@ impl RefGraphExecutor {
         let live = live_nodes(graph, outputs);
         let mut params = Vec::new();
         let mut inputs = HashMap::new();
+        let mut input_dtypes = HashMap::new();
         for v in &graph.values {
             match &v.source {
                 Source::Param(id) => {
@@ -208,6 +210,7 @@ impl RefGraphExecutor {
                     params.push((*id, v.meta.clone(), buf));
                 }
                 Source::Input(name) => {
+                    input_dtypes.insert(name.clone(), v.meta.dtype);
                     inputs.insert(
                         name.clone(),
                         HostTensor::new(&v.meta.shape, vec![0.0; v.meta.numel()]),
@@ -234,6 +237,7 @@ impl RefGraphExecutor {
             params,
             updated,
             inputs: RefCell::new(inputs),
+            input_dtypes,
             outputs: outputs.to_vec(),
             results: RefCell::new(HashMap::new()),
             live,
@@ -247,21 +251,14 @@ impl RefGraphExecutor {
             name: name.into(),
             msg: "no such input".into(),
         })?;
-        let meta = self
-            .graph
-            .values
-            .iter()
-            .find(|v| matches!(&v.source, Source::Input(n) if n == name))
-            .map(|v| v.meta.clone())
-            .expect("listed at compile");
-        if meta.dtype != dtype || meta.numel() != data.len() {
+        let want = self.input_dtypes[name];
+        if want != dtype || t.data.len() != data.len() {
             return Err(GraphError::Input {
                 name: name.into(),
                 msg: format!(
-                    "given {} {dtype:?} values, graph wants shape {:?} of {:?}",
+                    "given {} {dtype:?} values, graph wants shape {:?} of {want:?}",
                     data.len(),
-                    meta.shape,
-                    meta.dtype
+                    t.shape
                 ),
             });
         }
