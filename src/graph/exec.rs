@@ -106,7 +106,9 @@ pub fn plan_misfits(
             let storage = storage_bindings(l);
             if storage > profile.max_storage_buffers_per_stage {
                 out.push(format!(
-                    "{}: {}::{} binds {storage} storage buffers, over the device's limit of {} per shader                      stage (max_storage_buffers_per_shader_stage), and its plan has no variant within it;                      split the kernel (as attention's backward does) or open the device with its own limits                      (MARIE_LIMITS=adapter)",
+                    "{}: {}::{} binds {storage} storage buffers, over the device's limit of {} per shader \
+                     stage (max_storage_buffers_per_shader_stage), and its plan has no variant within it; \
+                     split the kernel (as attention's backward does) or open the device with its own limits (MARIE_LIMITS=adapter)",
                     node.op.name(),
                     l.shader,
                     l.entry,
