@@ -282,10 +282,23 @@ fn run_directories_differ_by_every_override_and_repeat_for_the_same_config() {
     assert_ne!(run_dir_name(&a), run_dir_name(&b));
     assert_eq!(run_dir_name(&a), run_dir_name(&a2));
     assert_eq!(config_hash(&a).len(), 8);
+    // small/tiny trains on 3m: the map is named after the config.
     assert!(
-        run_dir_name(&a).starts_with("small_tiny-marie-s0-"),
+        run_dir_name(&a).starts_with("small_tiny-3m-marie-s0-"),
         "{}",
         run_dir_name(&a)
+    );
+    let own = TrainConfig::load("small/3m", &[]).unwrap();
+    assert!(
+        run_dir_name(&own).starts_with("small_3m-marie-s0-"),
+        "{}",
+        run_dir_name(&own)
+    );
+    let other = TrainConfig::load("small/3m", &["env.name=\"smac:2m_vs_1z\"".into()]).unwrap();
+    assert!(
+        run_dir_name(&other).starts_with("small_3m-2m_vs_1z-marie-s0-"),
+        "{}",
+        run_dir_name(&other)
     );
 }
 

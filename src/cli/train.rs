@@ -23,7 +23,7 @@ pub struct TrainArgs {
     pub algo: Option<String>,
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Run directory (logs, config, checkpoints). Default: runs/<config>-<algo>-s<seed>.
+    /// Run directory (logs, config, checkpoints). Default: runs/<config>[-<map>]-<algo>-s<seed>-<hash>.
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Continue the run in this directory from its last checkpoint, as configured in its config.toml.

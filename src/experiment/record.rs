@@ -77,16 +77,38 @@ pub fn config_hash(cfg: &TrainConfig) -> String {
     format!("{:08x}", fnv1a64(cfg.to_toml().as_bytes()) >> 32)
 }
 
-/// The default run directory: `runs/<config>-<algo>-s<seed>-<hash>`.
+/// The default run directory: `runs/<config>[-<env>]-<algo>-s<seed>-<hash>` (see [`run_dir_name`]).
 pub fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
     PathBuf::from("runs").join(run_dir_name(cfg))
 }
 
-/// `<config>-<algo>-s<seed>-<hash>` with `/` in the config name as `_`.
+/// `<config>-<algo>-s<seed>-<hash>` with `/` in the config name as `_`, and the trained environment's map
+/// after the config when the config's name does not already end in it: `small/3m` on `smac:2m_vs_1z` is
+/// `small_3m-2m_vs_1z-marie-s0-<hash>`, so a sweep over maps can be read from its directory listing.
 pub fn run_dir_name(cfg: &TrainConfig) -> String {
+    let map: String = cfg
+        .env
+        .name
+        .rsplit(':')
+        .next()
+        .unwrap_or_default()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let config = cfg.name.replace('/', "_");
+    let env = if map.is_empty() || cfg.name.rsplit('/').next() == Some(map.as_str()) {
+        String::new()
+    } else {
+        format!("-{map}")
+    };
     format!(
-        "{}-{}-s{}-{}",
-        cfg.name.replace('/', "_"),
+        "{config}{env}-{}-s{}-{}",
         cfg.algo,
         cfg.env.seed,
         config_hash(cfg)

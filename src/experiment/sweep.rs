@@ -1,7 +1,7 @@
 //! Sweep grids and their manifest, `sweep.json`.
 //!
 //! A grid is configs x algorithms x seeds x the values of each `--set key=v1,v2` (cartesian over keys). Every
-//! point is one run in `DIR/runs/<config>-<algo>-s<seed>-<hash>` ([`super::record::run_dir_name`]: the hash is
+//! point is one run in `DIR/runs/<config>[-<map>]-<algo>-s<seed>-<hash>` ([`super::record::run_dir_name`]: the hash is
 //! of the resolved config, so points never share a directory). The manifest keeps the grid and each run's last
 //! known status; statuses are refreshed from the runs' own `run.json`, which is what a run writes itself
 //! (locally or as a Slurm array task), so the manifest never has to be written by two processes at once.
