@@ -25,7 +25,7 @@ const ARGS: [&str; 7] = [
 
 #[test]
 fn killed_and_resumed_run_matches_the_uninterrupted_run() {
-    killed_and_resumed_matches("plain", &[]);
+    assert!(killed_and_resumed_matches("plain", &[]).is_none());
 }
 
 #[test]
@@ -58,24 +58,56 @@ fn killed_and_resumed_mappo_run_matches() {
     );
 }
 
-fn killed_and_resumed_matches(tag: &str, extra: &[&str]) {
-    let (ma, mb, at) = killed_and_resumed(tag, extra, None, None);
+#[test]
+fn killed_and_resumed_vectorized_mappo_run_matches() {
+    // Four env copies whose episodes run across rollouts (12 steps of each per rollout, 3m's episodes are
+    // longer): the checkpoint at step 336 falls inside running episodes, which the resumed run replays.
+    let vec_state = killed_and_resumed_matches(
+        "mappo-vec",
+        &[
+            "--algo",
+            "mappo",
+            "--set",
+            "env.n_envs=4",
+            "--set",
+            "loop.train_every=48",
+            "--set",
+            "loop.min_buffer=48",
+        ],
+    )
+    .expect("a vectorized checkpoint holds its env copies' state");
+    let v: serde_json::Value = serde_json::from_str(&vec_state).unwrap();
+    let running: Vec<u64> = (v["len"].as_array().unwrap().iter())
+        .map(|l| l.as_u64().unwrap())
+        .collect();
+    assert_eq!(running.len(), 4);
+    assert!(
+        running.iter().any(|&l| l > 0),
+        "no copy was inside an episode at the checkpoint ({running:?}): the replay went untested"
+    );
+}
+
+/// The killed-and-resumed run logs the same metrics as the uninterrupted one; returns the killed
+/// checkpoint's env-copy state (`vec-STEP.json`) when it has one.
+fn killed_and_resumed_matches(tag: &str, extra: &[&str]) -> Option<String> {
+    let (ma, mb, at, vec_state) = killed_and_resumed(tag, extra, None, None);
     assert!(at > 0);
     assert_eq!(ma.len(), mb.len(), "row counts differ");
     for (x, y) in ma.iter().zip(&mb) {
         assert_eq!(x, y, "metrics differ after resume");
     }
+    vec_state
 }
 
 /// One uninterrupted run (on `resumed` or the default adapter) and one killed with SIGKILL right after
 /// its first checkpoint (on `first`) and resumed (on `resumed`): both runs' metrics and the checkpoint's
-/// env step.
+/// env step, and the checkpoint's env-copy state of a vectorized run.
 fn killed_and_resumed(
     tag: &str,
     extra: &[&str],
     first: Option<&str>,
     resumed: Option<&str>,
-) -> (Metrics, Metrics, u64) {
+) -> (Metrics, Metrics, u64, Option<String>) {
     let root = std::env::temp_dir().join(format!("marie-resume-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let (a, b) = (root.join("a"), root.join("b"));
@@ -122,6 +154,7 @@ fn killed_and_resumed(
     assert!(state.contains("env_steps"), "{state}");
     let v: serde_json::Value = serde_json::from_str(&state).unwrap();
     let at = v["counters"]["env_steps"].as_u64().unwrap();
+    let vec_state = std::fs::read_to_string(b.join(format!("checkpoint/vec-{at}.json"))).ok();
     let mut c = bin();
     adapter(&mut c, resumed);
     let st = c.arg("train").arg("--resume").arg(&b).status().unwrap();
@@ -130,13 +163,13 @@ fn killed_and_resumed(
     let (ma, mb) = (run_metrics(&a), run_metrics(&b));
     assert!(ma.len() > 100, "too few metrics: {}", ma.len());
     let _ = std::fs::remove_dir_all(&root);
-    (ma, mb, at)
+    (ma, mb, at, vec_state)
 }
 
 #[test]
 fn killed_and_resumed_cpu_run_matches_the_uninterrupted_run() {
     // The native CPU backend: same seed, same bits, across a kill -9 and resume.
-    let (ma, mb, _) = killed_and_resumed("cpu", &[], Some("cpu"), Some("cpu"));
+    let (ma, mb, _, _) = killed_and_resumed("cpu", &[], Some("cpu"), Some("cpu"));
     assert_eq!(ma, mb, "metrics differ after resume on the CPU backend");
 }
 
@@ -145,7 +178,7 @@ fn killed_and_resumed_cpu_run_matches_the_uninterrupted_run() {
 /// uninterrupted run on the second backend (every step and metric present, finite), equal where the
 /// two backends agree (the env's own metrics until the policies' last bits diverge are not asserted).
 fn resumes_across_backends(tag: &str, first: &str, then: &str) {
-    let (ma, mb, at) = killed_and_resumed(tag, &[], Some(first), Some(then));
+    let (ma, mb, at, _) = killed_and_resumed(tag, &[], Some(first), Some(then));
     assert!(at > 0 && at < 1200, "checkpoint at {at}");
     for (s, n, v) in &mb {
         let x: f64 = v.parse().unwrap_or_else(|_| panic!("{n} at {s}: {v}"));

@@ -13,6 +13,8 @@ use std::thread::JoinHandle;
 enum Cmd {
     Reset(Vec<u64>),
     Step(Vec<Vec<u32>>, Vec<u64>, bool),
+    /// Reset with each seed, then step with each action list (one step per `n_agents * action_dims`).
+    Replay(Vec<u64>, Vec<Vec<u32>>),
     Heuristic,
 }
 
@@ -53,10 +55,48 @@ fn serve(envs: &mut [Box<dyn MultiAgentEnv>], cmd: Cmd) -> Reply {
                 })
                 .collect(),
         ),
+        Cmd::Replay(seeds, actions) => Reply::Obs(
+            envs.iter_mut()
+                .zip(seeds.into_iter().zip(actions))
+                .map(|(env, (seed, actions))| replay_episode(env.as_mut(), seed, &actions))
+                .collect(),
+        ),
         Cmd::Heuristic => {
             Reply::Heuristic(envs.iter_mut().map(|e| e.heuristic_actions()).collect())
         }
     }
+}
+
+/// Resets `env` with `seed` and steps it through `actions` (whole steps, in order): the observation the
+/// running episode had reached. The recorded episode was still running after its last action, so one that
+/// ends during the replay is not the same episode.
+fn replay_episode(
+    env: &mut dyn MultiAgentEnv,
+    seed: u64,
+    actions: &[u32],
+) -> Result<Observation, EnvError> {
+    let spec = env.spec();
+    let per = spec.n_agents * spec.action_dims;
+    if !actions.len().is_multiple_of(per) {
+        return Err(EnvError::BadArgument(format!(
+            "replay: {} action tokens are not whole steps of {per}",
+            actions.len()
+        )));
+    }
+    let steps = actions.len() / per;
+    let mut obs = env.reset(seed)?;
+    for (k, a) in actions.chunks(per).enumerate() {
+        let s = env.step(a)?;
+        if s.terminated || s.truncated {
+            return Err(EnvError::BadArgument(format!(
+                "replay: the episode (seed {seed}) ended after {} of its {steps} recorded steps; the \
+                 environment did not repeat itself (is it deterministic for a seed?)",
+                k + 1
+            )));
+        }
+        obs = s.observation;
+    }
+    Ok(obs)
 }
 
 pub struct VecEnv {
@@ -252,6 +292,58 @@ impl VecEnv {
         }) {
             match r {
                 Reply::Steps(o) => out.extend(o?),
+                _ => unreachable!(),
+            }
+        }
+        Ok(out)
+    }
+
+    /// Each environment's current episode index (its seed is derived from `(seed, env, episode)`).
+    pub fn episodes(&self) -> &[u64] {
+        &self.episodes
+    }
+
+    /// The base seed of the last [`VecEnv::reset`].
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// Puts every environment back into a running episode: environment `i` is reset into its episode
+    /// `episodes[i]` of base seed `seed` and stepped through `actions[i]`, the actions taken in it so far.
+    /// Returns the observations reached. Environments are deterministic for a seed, so this restores the
+    /// state exactly without serialising it (a resumed vectorized run uses it). Python pools step all their
+    /// envs in lockstep and cannot replay episodes of different lengths: an error.
+    pub fn replay(
+        &mut self,
+        seed: u64,
+        episodes: &[u64],
+        actions: &[Vec<u32>],
+    ) -> Result<Vec<Observation>, EnvError> {
+        if episodes.len() != self.n || actions.len() != self.n {
+            return Err(EnvError::BadArgument(format!(
+                "replay: {} episode indices and {} action lists for {} environments",
+                episodes.len(),
+                actions.len(),
+                self.n
+            )));
+        }
+        if self.python.is_some() {
+            return Err(EnvError::BadArgument(
+                "a pool of Python environments cannot replay its running episodes (its envs step in \
+                 lockstep), so a vectorized run on one cannot resume; train with env.n_envs = 1 to \
+                 resume, or start the run again"
+                    .into(),
+            ));
+        }
+        self.seed = seed;
+        self.episodes = episodes.to_vec();
+        let seeds: Vec<u64> = (0..self.n).map(|i| self.seed_for(i, episodes[i])).collect();
+        let mut out = Vec::with_capacity(self.n);
+        for r in
+            self.dispatch(|s, l| Cmd::Replay(seeds[s..s + l].to_vec(), actions[s..s + l].to_vec()))
+        {
+            match r {
+                Reply::Obs(o) => out.extend(o?),
                 _ => unreachable!(),
             }
         }

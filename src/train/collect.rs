@@ -34,6 +34,19 @@ pub struct Finished {
     pub step: u64,
 }
 
+/// What the env copies carry between rollouts, saved with a checkpoint (`vec-STEP.json`): each copy's
+/// episode index and the actions of its running episode (replayed on resume instead of serialising the
+/// environments), its frame history, and its running return and length.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct VecState {
+    pub seed: u64,
+    pub episodes: Vec<u64>,
+    pub actions: Vec<Vec<u32>>,
+    pub prev: Vec<f32>,
+    pub ret: Vec<f32>,
+    pub len: Vec<usize>,
+}
+
 /// The env copies and what each carries between steps: its current observation, frame history and the
 /// return and length of its running episode.
 pub struct VecCollector {
@@ -45,6 +58,8 @@ pub struct VecCollector {
     prev: Vec<f32>,
     ret: Vec<f32>,
     len: Vec<usize>,
+    /// Each copy's actions since its running episode began: what a resumed run replays (see [`VecState`]).
+    episode_actions: Vec<Vec<u32>>,
     n_agents: usize,
     action_dims: usize,
     time_limit_as_done: bool,
@@ -91,6 +106,7 @@ impl VecCollector {
             prev,
             ret: vec![0.0; n_envs],
             len: vec![0; n_envs],
+            episode_actions: vec![vec![]; n_envs],
             n_agents: ad.n_agents,
             action_dims: ad.action_dims,
             time_limit_as_done: cfg.env.time_limit_as_done,
@@ -99,6 +115,58 @@ impl VecCollector {
 
     pub fn n_envs(&self) -> usize {
         self.venv.len()
+    }
+
+    /// What the copies carry between rollouts, for a checkpoint.
+    pub fn state(&self) -> VecState {
+        VecState {
+            seed: self.venv.seed(),
+            episodes: self.venv.episodes().to_vec(),
+            actions: self.episode_actions.clone(),
+            prev: self.prev.clone(),
+            ret: self.ret.clone(),
+            len: self.len.clone(),
+        }
+    }
+
+    /// Puts the copies back where a checkpoint's [`VecState`] left them: each copy's running episode is
+    /// replayed from its seed with the actions it took (the environments are deterministic for a seed), so
+    /// the resumed run continues as the uninterrupted one would. Refuses a state of another shape.
+    pub fn restore(&mut self, st: VecState) -> std::result::Result<(), String> {
+        let n = self.venv.len();
+        let lens = [
+            st.episodes.len(),
+            st.actions.len(),
+            st.ret.len(),
+            st.len.len(),
+        ];
+        if lens.iter().any(|&l| l != n) || st.prev.len() != self.prev.len() {
+            return Err(format!(
+                "the env copies' state is for another shape (episodes/actions/returns/lengths {lens:?}, \
+                 frame history {}), this run has {n} copies and a frame history of {}",
+                st.prev.len(),
+                self.prev.len()
+            ));
+        }
+        let per = self.n_agents * self.action_dims;
+        for (e, a) in st.actions.iter().enumerate() {
+            if a.len() != st.len[e] * per {
+                return Err(format!(
+                    "copy {e}: {} recorded action tokens for an episode of {} steps of {per}",
+                    a.len(),
+                    st.len[e]
+                ));
+            }
+        }
+        self.obs = self
+            .venv
+            .replay(st.seed, &st.episodes, &st.actions)
+            .map_err(|e| format!("replaying the env copies' running episodes: {e}"))?;
+        self.episode_actions = st.actions;
+        self.prev = st.prev;
+        self.ret = st.ret;
+        self.len = st.len;
+        Ok(())
     }
 
     /// `steps` steps of every copy with the current actor (sampled actions): each transition into the
@@ -147,6 +215,7 @@ impl VecCollector {
             let mut after: Option<Vec<f32>> = None;
             for (e, vs) in out.into_iter().enumerate() {
                 let s = vs.step;
+                self.episode_actions[e].extend_from_slice(&actions[e]);
                 self.ret[e] += s.reward;
                 self.len[e] += 1;
                 let terminated = s.terminated || (s.truncated && self.time_limit_as_done);
@@ -181,6 +250,7 @@ impl VecCollector {
                     counters.episodes += 1;
                     self.ret[e] = 0.0;
                     self.len[e] = 0;
+                    self.episode_actions[e].clear();
                     self.prev[e * inp_rows..(e + 1) * inp_rows].fill(0.0);
                     self.obs[e] = vs.reset_obs.ok_or_else(|| {
                         TrainError::Unsupported("a vectorized env ended without a reset".into())

@@ -210,7 +210,8 @@ impl MappoAlgo {
         // iterations start right after an episode ends (or cut every copy at the rollout's end).
         obs.extend(stacked(replay, end - 1));
         // The pending records of the batch's steps; a run resumed from a checkpoint written without them
-        // lacks the first `missing` (one env only: vectorized runs do not resume).
+        // lacks the first `missing` (one env only: a vectorized checkpoint always holds them, beside its
+        // env copies' state).
         let have = self.pending.len().min(samples);
         let missing = samples - have;
         assert!(

@@ -187,18 +187,8 @@ impl Trainer {
             )?),
         };
         let act_rng = rng.fork(2);
+        // A resumed vectorized run replays its copies' running episodes in `restore`.
         let vec = if cfg.env.n_envs > 1 && mode != Mode::Load {
-            if mode == Mode::Resume {
-                return Err(TrainError::Resume {
-                    dir: out.display().to_string(),
-                    msg: format!(
-                        "env.n_envs = {}: a checkpoint does not hold the env copies' running episodes, \
-                         so a vectorized run cannot resume exactly; start it again (or train with \
-                         env.n_envs = 1)",
-                        cfg.env.n_envs
-                    ),
-                });
-            }
             Some(VecCollector::new(
                 &device, &store, &cfg, &spec, &actor, &ad,
             )?)
@@ -300,6 +290,12 @@ impl Trainer {
             &self.replay.to_bytes(),
         )?;
         self.algo.save(&dir, step)?;
+        if let Some(v) = &self.vec {
+            checkpoint::write_atomic(
+                &dir.join(format!("vec-{step}.json")),
+                serde_json::to_string(&v.state()).unwrap().as_bytes(),
+            )?;
+        }
         let logs = match self.logger.as_mut() {
             Some(l) => Some(l.mark()?),
             None => None,
@@ -321,7 +317,8 @@ impl Trainer {
             let name = e.file_name().to_string_lossy().to_string();
             let keep = name == "state.json"
                 || name.ends_with(&format!("-{step}.safetensors"))
-                || name.ends_with(&format!("-{step}.bin"));
+                || name.ends_with(&format!("-{step}.bin"))
+                || name.ends_with(&format!("-{step}.json"));
             if !keep {
                 let _ = std::fs::remove_file(e.path());
                 checkpoint::fault_point("checkpoint.cleanup", &e.path());
@@ -354,6 +351,18 @@ impl Trainer {
         self.replay =
             ReplayBuffer::from_bytes(&bytes).map_err(|e| err(format!("replay-{step}.bin: {e}")))?;
         self.algo.restore(&dir, step).map_err(err)?;
+        if let Some(v) = self.vec.as_mut() {
+            let name = format!("vec-{step}.json");
+            let text = std::fs::read_to_string(dir.join(&name)).map_err(|e| {
+                err(format!(
+                    "checkpoint/{name}: {e}; a vectorized run (env.n_envs = {}) resumes from its env copies' \
+                     running episodes, which this checkpoint does not hold",
+                    self.cfg.env.n_envs
+                ))
+            })?;
+            let state = serde_json::from_str(&text).map_err(|e| err(format!("{name}: {e}")))?;
+            v.restore(state).map_err(|e| err(format!("{name}: {e}")))?;
+        }
         self.rng = Rng::from_state(st.rng);
         self.act_rng = Rng::from_state(st.act_rng);
         self.counters = st.counters;
