@@ -841,6 +841,58 @@ fn sweep_arms_are_labelled_by_the_axes_that_vary() {
     }
 }
 
+/// A finished sweep of `algo` on 3m over `seeds` whose runs wrote `config` (resolved, with the seed) as
+/// their config.toml; final win rates `base + 0.1 * seed`.
+fn fake_sweep(root: &Path, algo: &str, seeds: &[u64], config: &[&str], base: f64) {
+    let grid = Grid {
+        configs: vec!["small/tiny".into()],
+        algos: vec![algo.into()],
+        seeds: seeds.to_vec(),
+        sets: config.iter().map(|s| s.to_string()).collect(),
+    };
+    let m = Manifest::open_or_create(root, Some(&grid)).unwrap();
+    m.write(root).unwrap();
+    for r in &m.runs {
+        let fin = base + 0.1 * r.seed as f64;
+        let dir = root.join(&r.dir);
+        fake_run(&dir, "3m", &r.algo, r.seed, &[0.0, fin], fin);
+        let mut sets: Vec<String> = config.iter().map(|s| s.to_string()).collect();
+        sets.push(format!("algo=\"{algo}\""));
+        sets.push(format!("env.seed={}", r.seed));
+        let cfg = TrainConfig::load("small/tiny", &sets).unwrap();
+        std::fs::write(dir.join("config.toml"), cfg.to_toml()).unwrap();
+    }
+}
+
+#[test]
+fn one_label_from_two_sweeps_with_other_settings_is_two_arms() {
+    let root = tmpdir("two-sweeps");
+    let (a, b, c) = (root.join("base"), root.join("ref"), root.join("more-seeds"));
+    fake_sweep(&a, "mappo", &[0, 1], &[], 0.5);
+    fake_sweep(&b, "mappo", &[0, 1], &["ppo.epochs=7"], 0.0);
+    // The same config as `base` with other seeds: the same arm.
+    fake_sweep(&c, "mappo", &[2], &[], 0.5);
+    let inputs = [a, b, c];
+    let (runs, missing) = marie::report::load_inputs(&inputs).unwrap();
+    assert!(missing.is_empty(), "{missing:?}");
+    let r = marie::report::build(runs, vec![], Metric::WinRate, 0.5, Bootstrap::default());
+    // base and more-seeds share a config: one arm of 3 seeds, named after the first input.
+    assert_eq!(r.algos, ["mappo (base)", "mappo (ref)"]);
+    let cell = |algo: &str| r.cells.iter().find(|c| c.algo == algo).unwrap().clone();
+    assert_eq!(
+        (cell("mappo (base)").seeds, cell("mappo (ref)").seeds),
+        (3, 2)
+    );
+    assert!((cell("mappo (base)").mean - 0.6).abs() < 1e-9);
+    assert!((cell("mappo (ref)").mean - 0.05).abs() < 1e-9);
+    // Without `ref`, nothing needs telling apart: the plain label.
+    let (runs, _) = marie::report::load_inputs(&[inputs[0].clone(), inputs[2].clone()]).unwrap();
+    let r = marie::report::build(runs, vec![], Metric::WinRate, 0.5, Bootstrap::default());
+    assert_eq!(r.algos, ["mappo"]);
+    assert_eq!(r.cells[0].seeds, 3);
+    assert!((r.cells[0].mean - 0.6).abs() < 1e-9, "{:?}", r.cells[0]);
+}
+
 #[test]
 fn env_overrides_in_a_sweep_are_maps_not_arms() {
     let root = tmpdir("sweep-maps");

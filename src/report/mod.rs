@@ -248,11 +248,73 @@ pub fn load_run(dir: &Path) -> Result<RunResult, ReportError> {
 /// Override keys that pick the task rather than the algorithm's settings.
 const ENV_KEYS: [&str; 3] = ["env.name", "env.map", "env.family"];
 
+/// A run's resolved config (`config.toml`, as the run wrote it) without the keys that pick the task and
+/// the seed: two runs with the same fingerprint are seeds of one arm. `None` when the run has no config.
+fn arm_fingerprint(dir: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(dir.join("config.toml")).ok()?;
+    let mut section = String::new();
+    let mut kept = String::new();
+    for line in text.lines() {
+        let t = line.trim();
+        if t.starts_with('[') {
+            section = t.trim_matches(|c| c == '[' || c == ']').to_string();
+        } else if section == "env" {
+            let key = t.split('=').next().unwrap_or("").trim();
+            if key == "seed" || ENV_KEYS.contains(&format!("env.{key}").as_str()) {
+                continue;
+            }
+        }
+        kept.push_str(t);
+        kept.push('\n');
+    }
+    Some(kept)
+}
+
+/// Runs with one label from several inputs whose configs differ are different arms: the runs are grouped by
+/// config (without task and seed), and each group is labelled with the directory name of the first input it
+/// came from (`mappo (study-ref)`), so two sweeps of one algorithm with other settings never pool into one
+/// cell, while seeds of one config spread over inputs (a second sweep with more seeds, or run directories)
+/// still do. Runs without a config.toml (not written by `train`) form one group of their own.
+fn separate_arms_across_inputs(
+    runs: &mut [RunResult],
+    origin: &[(usize, Option<String>)],
+    paths: &[PathBuf],
+) {
+    let mut by_label: std::collections::BTreeMap<String, Vec<usize>> = Default::default();
+    for (i, r) in runs.iter().enumerate() {
+        by_label.entry(r.algo.clone()).or_default().push(i);
+    }
+    for members in by_label.values() {
+        let group = |i: usize| origin[i].1.clone();
+        let groups: std::collections::BTreeSet<_> = members.iter().map(|&i| group(i)).collect();
+        if groups.len() < 2 {
+            continue;
+        }
+        let mut first_input = std::collections::BTreeMap::new();
+        for &i in members {
+            let input = origin[i].0;
+            let e = first_input.entry(group(i)).or_insert(input);
+            *e = (*e).min(input);
+        }
+        for &i in members {
+            let input = &paths[first_input[&group(i)]];
+            let name = input
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_else(|| input.display().to_string());
+            runs[i].algo = format!("{} ({name})", runs[i].algo);
+        }
+    }
+}
+
 /// Runs of every input: a sweep directory (its manifest's runs, labelled `algo key=value ...` when the grid
-/// has override axes; unfinished ones are listed in the second value) or a run directory.
+/// has override axes; unfinished ones are listed in the second value) or a run directory. One label from
+/// several inputs with different configs is split by input ([`separate_arms_across_inputs`]).
 pub fn load_inputs(paths: &[PathBuf]) -> Result<(Vec<RunResult>, Vec<String>), ReportError> {
     let (mut runs, mut missing) = (Vec::new(), Vec::new());
-    for p in paths {
+    // Per run: the input it came from and its config's fingerprint.
+    let mut origin: Vec<(usize, Option<String>)> = Vec::new();
+    for (input, p) in paths.iter().enumerate() {
         if let Some(m) = Manifest::read(p)? {
             // Only the override axes with more than one value make arms; a value every run shares (a
             // budget, say) labels nothing.
@@ -287,12 +349,14 @@ pub fn load_inputs(paths: &[PathBuf]) -> Result<(Vec<RunResult>, Vec<String>), R
                         if !arm.is_empty() {
                             run.algo = format!("{} {}", run.algo, arm.join(" "));
                         }
+                        origin.push((input, arm_fingerprint(&dir)));
                         runs.push(run)
                     }
                     _ => missing.push(dir.display().to_string()),
                 }
             }
         } else if p.join(MARL_EVAL_NAME).exists() {
+            origin.push((input, arm_fingerprint(p)));
             runs.push(load_run(p)?);
         } else {
             return Err(input_error(
@@ -301,6 +365,7 @@ pub fn load_inputs(paths: &[PathBuf]) -> Result<(Vec<RunResult>, Vec<String>), R
             ));
         }
     }
+    separate_arms_across_inputs(&mut runs, &origin, paths);
     if runs.is_empty() {
         return Err(ReportError::Input {
             path: paths
