@@ -77,7 +77,7 @@ pub fn config_hash(cfg: &TrainConfig) -> String {
     format!("{:08x}", fnv1a64(cfg.to_toml().as_bytes()) >> 32)
 }
 
-/// The default run directory: `runs/<config>[-<env>]-<algo>-s<seed>-<hash>` (see [`run_dir_name`]).
+/// The default run directory: `runs/<config>[-<map>]-<algo>-s<seed>-<hash>` (see [`run_dir_name`]).
 pub fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
     PathBuf::from("runs").join(run_dir_name(cfg))
 }

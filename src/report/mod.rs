@@ -290,11 +290,10 @@ fn separate_arms_across_inputs(
         if groups.len() < 2 {
             continue;
         }
+        // Members are in input order, so a group's first member is from its first input.
         let mut first_input = std::collections::BTreeMap::new();
         for &i in members {
-            let input = origin[i].0;
-            let e = first_input.entry(group(i)).or_insert(input);
-            *e = (*e).min(input);
+            first_input.entry(group(i)).or_insert(origin[i].0);
         }
         for &i in members {
             let input = &paths[first_input[&group(i)]];
