@@ -77,8 +77,9 @@ fn killed_and_resumed_vectorized_mappo_run_matches() {
     )
     .expect("a vectorized checkpoint holds its env copies' state");
     let v: serde_json::Value = serde_json::from_str(&vec_state).unwrap();
-    let running: Vec<u64> = (v["len"].as_array().unwrap().iter())
-        .map(|l| l.as_u64().unwrap())
+    // Each copy's recorded actions of its running episode (3m: 3 agents x 1 token per step).
+    let running: Vec<usize> = (v["actions"].as_array().unwrap().iter())
+        .map(|a| a.as_array().unwrap().len() / 3)
         .collect();
     assert_eq!(running.len(), 4);
     assert!(

@@ -36,7 +36,7 @@ pub struct Finished {
 
 /// What the env copies carry between rollouts, saved with a checkpoint (`vec-STEP.json`): each copy's
 /// episode index and the actions of its running episode (replayed on resume instead of serialising the
-/// environments), its frame history, and its running return and length.
+/// environments; they also give its length), its frame history, and its running return.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct VecState {
     pub seed: u64,
@@ -44,7 +44,6 @@ pub struct VecState {
     pub actions: Vec<Vec<u32>>,
     pub prev: Vec<f32>,
     pub ret: Vec<f32>,
-    pub len: Vec<usize>,
 }
 
 /// The env copies and what each carries between steps: its current observation, frame history and the
@@ -57,8 +56,8 @@ pub struct VecCollector {
     /// `[n_envs * N, (F-1) * od]`: copy `e`'s agents are rows `e * N .. (e + 1) * N`.
     prev: Vec<f32>,
     ret: Vec<f32>,
-    len: Vec<usize>,
-    /// Each copy's actions since its running episode began: what a resumed run replays (see [`VecState`]).
+    /// Each copy's actions since its running episode began (its length in steps is this over
+    /// `n_agents * action_dims`): what a resumed run replays (see [`VecState`]).
     episode_actions: Vec<Vec<u32>>,
     n_agents: usize,
     action_dims: usize,
@@ -105,7 +104,6 @@ impl VecCollector {
             obs,
             prev,
             ret: vec![0.0; n_envs],
-            len: vec![0; n_envs],
             episode_actions: vec![vec![]; n_envs],
             n_agents: ad.n_agents,
             action_dims: ad.action_dims,
@@ -125,7 +123,6 @@ impl VecCollector {
             actions: self.episode_actions.clone(),
             prev: self.prev.clone(),
             ret: self.ret.clone(),
-            len: self.len.clone(),
         }
     }
 
@@ -134,15 +131,10 @@ impl VecCollector {
     /// the resumed run continues as the uninterrupted one would. Refuses a state of another shape.
     pub fn restore(&mut self, st: VecState) -> std::result::Result<(), String> {
         let n = self.venv.len();
-        let lens = [
-            st.episodes.len(),
-            st.actions.len(),
-            st.ret.len(),
-            st.len.len(),
-        ];
+        let lens = [st.episodes.len(), st.actions.len(), st.ret.len()];
         if lens.iter().any(|&l| l != n) || st.prev.len() != self.prev.len() {
             return Err(format!(
-                "the env copies' state is for another shape (episodes/actions/returns/lengths {lens:?}, \
+                "the env copies' state is for another shape (episodes/actions/returns {lens:?}, \
                  frame history {}), this run has {n} copies and a frame history of {}",
                 st.prev.len(),
                 self.prev.len()
@@ -150,11 +142,10 @@ impl VecCollector {
         }
         let per = self.n_agents * self.action_dims;
         for (e, a) in st.actions.iter().enumerate() {
-            if a.len() != st.len[e] * per {
+            if !a.len().is_multiple_of(per) {
                 return Err(format!(
-                    "copy {e}: {} recorded action tokens for an episode of {} steps of {per}",
-                    a.len(),
-                    st.len[e]
+                    "copy {e}: {} recorded action tokens are not whole steps of {per}",
+                    a.len()
                 ));
             }
         }
@@ -165,7 +156,6 @@ impl VecCollector {
         self.episode_actions = st.actions;
         self.prev = st.prev;
         self.ret = st.ret;
-        self.len = st.len;
         Ok(())
     }
 
@@ -217,7 +207,6 @@ impl VecCollector {
                 let s = vs.step;
                 self.episode_actions[e].extend_from_slice(&actions[e]);
                 self.ret[e] += s.reward;
-                self.len[e] += 1;
                 let terminated = s.terminated || (s.truncated && self.time_limit_as_done);
                 let truncated = s.truncated && !terminated;
                 let o = &self.obs[e];
@@ -243,13 +232,12 @@ impl VecCollector {
                 if s.terminated || s.truncated {
                     finished.push(Finished {
                         ret: self.ret[e],
-                        len: self.len[e],
+                        len: self.episode_actions[e].len() / (n * dims),
                         won: s.info.won,
                         step: counters.env_steps,
                     });
                     counters.episodes += 1;
                     self.ret[e] = 0.0;
-                    self.len[e] = 0;
                     self.episode_actions[e].clear();
                     self.prev[e * inp_rows..(e + 1) * inp_rows].fill(0.0);
                     self.obs[e] = vs.reset_obs.ok_or_else(|| {
