@@ -1,13 +1,17 @@
-//! Generated WGSL: the software-adapter matmul kernels (register tiles written out per spec entry) and the
-//! loop-unrolled attention and decode kernels, made from the hand-written templates in `shaders/*.wgsl.in`
-//! when a module is first needed (`gpu::shader_source` caches the text; `Gpu` caches the module).
+//! Generated WGSL: the software-adapter matmul kernels (register tiles, one entry point per entry of the
+//! kernel table) and the loop-unrolled attention and decode kernels, made from the hand-written templates
+//! in `shaders/*.wgsl.in` when a module is first needed (`gpu::shader_source` caches the text; `Gpu` caches
+//! the module).
 //!
-//! One table, `SW_MATMUL_KERNELS`, describes every generated matmul entry point: the generator writes them,
-//! `MatmulVariant` reads tile sizes, lanes and operand sources from it, and the cross-backend shader test
-//! enumerates it. Design of the kernels: see `/shaders/matmul_sw.wgsl.in` and BENCHMARKS.md.
+//! One way to make WGSL from a template (`expand`): kernel families (`//#kernel NAME FLAG... KEY=VALUE...`
+//! lines over one body, lines tagged `//? FLAG` kept per entry, `instantiate`), then loops bounded by a
+//! known count unrolled (`unroll`). What a pipeline sets at creation (transposes, bias, activation, head
+//! dim) stays WGSL override constants. One table, `SW_MATMUL_KERNELS`, describes every generated matmul
+//! entry point: the generator writes its `//#kernel` lines, `MatmulVariant` reads tile sizes, lanes and
+//! operand sources from it, and the cross-backend shader test enumerates it. Design of the kernels: see
+//! `/shaders/matmul_sw.wgsl.in`, `/shaders/matmul_sw_kernel.wgsl.in` and BENCHMARKS.md.
 
 use super::shader_id::Shader;
-use std::fmt::Write;
 
 /// Where a software matmul reads A and B.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -275,6 +279,7 @@ pub fn sw_matmul_kernel(entry: &str) -> Option<&'static SwMatmulKernel> {
 const MATMUL_SW_COMMON: &str = include_str!("../../shaders/matmul_sw.wgsl.in");
 const MATMUL_SW_PER_LANE: &str = include_str!("../../shaders/matmul_sw_per_lane.wgsl.in");
 const MATMUL_SW_UNIFORM: &str = include_str!("../../shaders/matmul_sw_uniform.wgsl.in");
+const MATMUL_SW_KERNEL: &str = include_str!("../../shaders/matmul_sw_kernel.wgsl.in");
 const ATTENTION_IN: &str = include_str!("../../shaders/attention.wgsl.in");
 const DECODE_IN: &str = include_str!("../../shaders/decode.wgsl.in");
 
@@ -283,27 +288,23 @@ const DECODE_IN: &str = include_str!("../../shaders/decode.wgsl.in");
 pub fn generate(shader: Shader) -> Option<String> {
     Some(match shader {
         Shader::MatmulSw | Shader::MatmulSwUs | Shader::MatmulSwu => matmul_sw_file(shader),
-        Shader::Attention => {
-            let out = unroll(&instantiate(ATTENTION_IN));
-            format!(
-                "{}{}{LANE_STANDINS}{out}",
-                generated_note("attention.wgsl.in"),
-                unroll_consts()
-            )
-        }
-        Shader::AttentionSg => {
-            let out = subgroup_broadcasts(&unroll(&instantiate(ATTENTION_IN)));
-            format!(
-                "{}{}{out}",
-                generated_note("attention.wgsl.in"),
-                unroll_consts()
-            )
-        }
+        Shader::Attention => format!(
+            "{}{}{LANE_STANDINS}{}",
+            generated_note("attention.wgsl.in"),
+            count_consts(),
+            expand(ATTENTION_IN)
+        ),
+        Shader::AttentionSg => format!(
+            "{}{}{}",
+            generated_note("attention.wgsl.in"),
+            count_consts(),
+            subgroup_broadcasts(&expand(ATTENTION_IN))
+        ),
         Shader::Decode => format!(
             "{}{}{}",
             generated_note("decode.wgsl.in"),
-            unroll_consts(),
-            unroll(DECODE_IN)
+            count_consts(),
+            expand(DECODE_IN)
         ),
         Shader::Elementwise
         | Shader::Reduce
@@ -342,223 +343,52 @@ fn matmul_sw_file(shader: Shader) -> String {
     } else {
         MATMUL_SW_PER_LANE
     };
-    let mut out = generated_note("matmul_sw.wgsl.in and the kernel table SW_MATMUL_KERNELS");
-    out += &texture_row_consts();
-    out += MATMUL_SW_COMMON;
-    out += store;
-    out += "\n";
-    let kernels: Vec<String> = SW_MATMUL_KERNELS
+    let heads: String = SW_MATMUL_KERNELS
         .iter()
         .filter(|k| k.shader == shader)
-        .map(matmul_sw_kernel)
+        .map(matmul_sw_head)
         .collect();
-    out += &kernels.join("\n");
-    out
+    let table = "//#table SW_MATMUL_KERNELS\n";
+    assert!(
+        MATMUL_SW_KERNEL.contains(table),
+        "matmul_sw_kernel.wgsl.in lost its {table}"
+    );
+    let kernels = expand(&MATMUL_SW_KERNEL.replace(table, &heads));
+    format!(
+        "{}{}{}{}{}\n{kernels}",
+        generated_note(
+            "matmul_sw.wgsl.in, matmul_sw_kernel.wgsl.in and the kernel table SW_MATMUL_KERNELS"
+        ),
+        texture_row_consts(),
+        count_consts(),
+        MATMUL_SW_COMMON,
+        store
+    )
 }
 
-const COMPS: [&str; 4] = ["x", "y", "z", "w"];
-
-/// One software matmul entry point: an `rows x cols` tile per workgroup of `lanes` invocations; lane l owns
-/// 4 adjacent columns per column block (vec4 loads of B, vec4 accumulators); rows of A reach the lanes by
-/// `subgroupBroadcast` of one vec4 load per 8 rows (or uniform-address loads); the FMA loop runs row by row
-/// so one row's accumulators stay in registers while the B block (4 k-steps) is read from the stack.
-/// Requirements (checked by `MatmulVariant::supports`): K % k_step == 0, N % 4 == 0 unless TRANS_B (then C
-/// by scalars), M % 4 == 0 when TRANS_A. Rows and columns past M / N are clamped for loads and skipped (or,
-/// for uniform stores, rewritten with the clamped duplicate) for stores.
-fn matmul_sw_kernel(k: &SwMatmulKernel) -> String {
-    let mut s = String::new();
-    macro_rules! w {
-        ($($t:tt)*) => {{ writeln!(s, $($t)*).unwrap(); }};
-    }
-    let (rm, cv, ks, lanes) = (k.rows, k.col_vecs, k.k_groups, k.lanes);
-    let sg = k.uses_subgroups();
-    let us = k.store == Uniform;
+/// The `//#kernel` line of one table entry (parameters and flags: see `matmul_sw_kernel.wgsl.in`).
+fn matmul_sw_head(k: &SwMatmulKernel) -> String {
     let src = if k.operands == Textures { "tex" } else { "buf" };
-    let (la, lb) = (format!("la_{src}"), format!("lb_{src}"));
-    let wcols = 4 * lanes;
-    let g4 = lanes / 4;
-    w!(
-        "// {rm} x {} tile per workgroup of {lanes} lanes{}{}{}{}",
-        wcols * cv,
-        if sg {
-            " (A rows by subgroupBroadcast)"
+    let flag = |on: bool, name: &str| {
+        if on {
+            name.to_string()
         } else {
-            " (A by uniform-address loads)"
-        },
-        if k.operands == Textures {
-            ", A and B from textures"
-        } else {
-            ""
-        },
-        if ks > 1 {
-            format!(", {} k-steps per loop trip", 4 * ks)
-        } else {
-            String::new()
-        },
-        if us {
-            ", C by uniform-address stores (one per lane and vec4, from lane 0)"
-        } else {
-            ""
-        }
-    );
-    w!("@compute @workgroup_size({lanes})");
-    w!(
-        "fn {}(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>) {{",
-        k.entry
-    );
-    w!("    let M = prm(0u); let N = prm(1u); let K = prm(2u);");
-    w!("    let abase = wid.z * prm(4u); let bbase = wid.z * prm(5u); let cbase = wid.z * M * N;");
-    w!(
-        "    let m0 = wid.y * {rm}u; let n0 = wid.x * {}u;",
-        wcols * cv
-    );
-    for c in 0..cv {
-        w!("    let nq{c} = n0 + {}u + 4u * l;", wcols * c);
-        w!("    let nc{c} = min(nq{c}, max(N, 4u) - 4u);");
-    }
-    if sg {
-        for q in 0..rm / lanes {
-            w!("    var ra{q}: u32;");
-            w!(
-                "    if TRANS_A {{ ra{q} = min(m0 + {}u + 4u * (l % {g4}u), M - 4u); }} else {{ ra{q} = min(m0 + {}u + l, M - 1u); }}",
-                lanes * q,
-                lanes * q
-            );
-        }
-    } else {
-        for r in 0..rm {
-            w!("    let ra{r} = min(m0 + {r}u, M - 1u);");
-        }
-    }
-    for r in 0..rm {
-        for c in 0..cv {
-            w!("    var acc_{r}_{c} = vec4<f32>(0.0);");
-        }
-    }
-    w!("    for (var k = 0u; k < K; k += {}u) {{", 4 * ks);
-    let kg = |g: usize| {
-        if g > 0 {
-            format!("(k + {}u)", 4 * g)
-        } else {
-            "k".to_string()
+            format!("!{name}")
         }
     };
-    for g in 0..ks {
-        let kg = kg(g);
-        for c in 0..cv {
-            for kk in 0..4 {
-                w!("        var b{g}{kk}_{c}: vec4<f32>;");
-            }
-            w!("        if TRANS_B {{");
-            for j in 0..4 {
-                w!("            let t{j} = {lb}((bbase + min(nq{c} + {j}u, N - 1u) * K + {kg}) >> 2u);");
-            }
-            for (kk, cc) in COMPS.iter().enumerate() {
-                w!("            b{g}{kk}_{c} = vec4<f32>(t0.{cc}, t1.{cc}, t2.{cc}, t3.{cc});");
-            }
-            w!("        }} else {{");
-            for kk in 0..4 {
-                w!("            b{g}{kk}_{c} = {lb}((bbase + ({kg} + {kk}u) * N + nc{c}) >> 2u);");
-            }
-            w!("        }}");
-        }
-        if sg {
-            for q in 0..rm / lanes {
-                w!("        var av{g}_{q}: vec4<f32>;");
-                w!(
-                    "        if TRANS_A {{ av{g}_{q} = {la}((abase + ({kg} + l / {g4}u) * M + ra{q}) >> 2u); }} else {{ av{g}_{q} = {la}((abase + ra{q} * K + {kg}) >> 2u); }}"
-                );
-            }
-        }
-    }
-    for r in 0..rm {
-        let (q, i) = (r / lanes, r % lanes);
-        for g in 0..ks {
-            let kg = kg(g);
-            w!("        var s{g}_{r}: vec4<f32>;");
-            if sg {
-                let cc = COMPS[i % 4];
-                let tr: Vec<String> = (0..4)
-                    .map(|kk| format!("subgroupBroadcast(av{g}_{q}.{cc}, {}u)", g4 * kk + i / 4))
-                    .collect();
-                w!(
-                    "        if TRANS_A {{ s{g}_{r} = vec4<f32>({}); }} else {{ s{g}_{r} = subgroupBroadcast(av{g}_{q}, {i}u); }}",
-                    tr.join(", ")
-                );
-            } else {
-                let tr: Vec<String> = (0..4)
-                    .map(|kk| {
-                        format!("{la}((abase + ({kg} + {kk}u) * M + ra{r}) >> 2u)[ra{r} & 3u]")
-                    })
-                    .collect();
-                w!(
-                    "        if TRANS_A {{ s{g}_{r} = vec4<f32>({}); }} else {{ s{g}_{r} = {la}((abase + ra{r} * K + {kg}) >> 2u); }}",
-                    tr.join(", ")
-                );
-            }
-            for (kk, cc) in COMPS.iter().enumerate() {
-                for c in 0..cv {
-                    w!("        acc_{r}_{c} = fma(vec4<f32>(s{g}_{r}.{cc}), b{g}{kk}_{c}, acc_{r}_{c});");
-                }
-            }
-        }
-    }
-    w!("    }}");
-    if us {
-        // Rows and columns past M / N are clamped exactly as the loads clamped them (B by 4-column block,
-        // B^T by column), so each store writes a correct value (a duplicate of the last row or column) and
-        // no branch is needed; the bias is read per stored column (uniform loads).
-        w!("    let Mu = IM.dims.x; let Nu = IM.dims.y;");
-        w!(
-            "    let cb = uni(wid.z) * Mu * Nu; let m0u = uni(wid.y) * {rm}u; let n0u = uni(wid.x) * {}u;",
-            wcols * cv
-        );
-        for r in 0..rm {
-            w!(
-                "    let row{r} = cb + select(min(m0u + {r}u, Mu - 1u), min(m0u + {}u, Mu - 4u) + {}u, TRANS_A) * Nu;",
-                r - r % 4,
-                r % 4
-            );
-        }
-        for c in 0..cv {
-            for j in 0..lanes {
-                for t in 0..4 {
-                    let q = wcols * c + 4 * j;
-                    w!(
-                        "    let col{c}_{j}_{t} = select(min(n0u + {q}u, Nu - 4u) + {t}u, min(n0u + {}u, Nu - 1u), TRANS_B);",
-                        q + t
-                    );
-                    w!("    var bs{c}_{j}_{t} = 0.0;");
-                    w!("    if BIAS {{ bs{c}_{j}_{t} = bias4[col{c}_{j}_{t} >> 2u][col{c}_{j}_{t} & 3u]; }}");
-                }
-            }
-        }
-        for r in 0..rm {
-            for c in 0..cv {
-                for j in 0..lanes {
-                    w!("    let o{r}_{c}_{j} = subgroupBroadcast(acc_{r}_{c}, {j}u);");
-                    for (t, cc) in COMPS.iter().enumerate() {
-                        w!("    c1[row{r} + col{c}_{j}_{t}] = act1(o{r}_{c}_{j}.{cc} + bs{c}_{j}_{t});");
-                    }
-                }
-            }
-        }
-        w!("}}");
-        return s;
-    }
-    for c in 0..cv {
-        w!("    var bv{c} = vec4<f32>(0.0);");
-        w!("    if BIAS {{ bv{c} = ldbias(nq{c}, N); }}");
-    }
-    for r in 0..rm {
-        for c in 0..cv {
-            w!(
-                "    if m0 + {r}u < M && nq{c} < N {{ st(cbase + (m0 + {r}u) * N + nq{c}, N - nq{c}, act4(acc_{r}_{c} + bv{c})); }}"
-            );
-        }
-    }
-    w!("}}");
-    s
+    format!(
+        "//#kernel {} {} {} RM={} LANES={} CV={} COLS={} KS={} RQ={} G4={} LA=la_{src} LB=lb_{src}\n",
+        k.entry,
+        flag(k.uses_subgroups(), "SG"),
+        flag(k.store == Uniform, "US"),
+        k.rows,
+        k.lanes,
+        k.col_vecs,
+        k.cols(),
+        k.k_groups,
+        k.rows / k.lanes,
+        k.lanes / 4,
+    )
 }
 
 /// Head-dim vec4s the unrolled attention and decode kernels hold in registers (`override DV <= 16`): the
@@ -570,68 +400,108 @@ pub const KEY_BLOCK: usize = 8;
 /// Rows per register tile of the decode kernel's matmuls (`RT`).
 pub const ROW_TILE: usize = 8;
 
-/// The loops the attention and decode templates unroll: (loop variable, loop header, copies, whether each
-/// copy is guarded by `if N < DV`). The head-dim loop's copies are constant-folded once the DV override is
-/// set. With constant indices the per-invocation arrays of vec4 become registers: llvmpipe does not unroll
-/// these loops itself and lowers dynamically indexed private arrays to slow per-lane memory.
-const UNROLLED_LOOPS: [(&str, &str, usize, bool); 3] = [
-    (
-        "d",
-        "for (var d = 0u; d < DV; d++) {",
-        UNROLLED_HEAD_VECS,
-        true,
-    ),
-    ("jj", "for (var jj = 0u; jj < KB; jj++) {", KEY_BLOCK, false),
-    ("rr", "for (var rr = 0u; rr < RT; rr++) {", ROW_TILE, false),
+/// One count a template's loops may be bounded by: the name, the copies an unrolled loop gets, and whether
+/// each copy is guarded by `if N < NAME` (a bound set at pipeline creation, at most `copies`).
+type Count<'a> = (&'a str, usize, bool);
+
+/// The counts every template knows (a kernel family adds its numeric parameters): the head-dim loop
+/// (`override DV`, its copies constant-folded once DV is set), the key block, the decode row tile and the 4
+/// components of a vec4. With constant indices the per-invocation arrays of vec4 become registers:
+/// llvmpipe does not unroll these loops itself and lowers dynamically indexed private arrays to slow
+/// per-lane memory.
+const COUNTS: [Count<'static>; 4] = [
+    ("DV", UNROLLED_HEAD_VECS, true),
+    ("KB", KEY_BLOCK, false),
+    ("RT", ROW_TILE, false),
+    ("V4", 4, false),
 ];
 
-/// The block sizes the unrolled loops run to, as the WGSL constants the templates use.
-fn unroll_consts() -> String {
-    format!("const KB: u32 = {KEY_BLOCK}u;\nconst RT: u32 = {ROW_TILE}u;\n")
+/// The unguarded counts as the WGSL constants the templates use outside the unrolled loops.
+fn count_consts() -> String {
+    COUNTS
+        .iter()
+        .filter(|c| !c.2)
+        .map(|(name, n, _)| format!("const {name}: u32 = {n}u;\n"))
+        .collect()
 }
 
-/// Unrolls every `UNROLLED_LOOPS` loop (outermost first, nested ones inside each copy).
-pub fn unroll(src: &str) -> String {
-    let mut src = src.to_string();
-    loop {
-        let first = UNROLLED_LOOPS
-            .iter()
-            .filter_map(|l| src.find(l.1).map(|at| (at, l)))
-            .min_by_key(|(at, _)| *at);
-        let Some((start, &(var, header, copies, guarded))) = first else {
-            return src;
+/// The one way templates (`shaders/*.wgsl.in`) become WGSL: kernel families instantiated (`instantiate`),
+/// then every loop bounded by a count unrolled (`unroll`).
+pub fn expand(src: &str) -> String {
+    unroll(&instantiate(src), &COUNTS)
+}
+
+/// Unrolls every loop written `for (var X = 0u; X < NAME; X++) {` whose NAME is one of `counts`, outermost
+/// first (nested ones inside each copy): one `{ body }` per copy with the word X replaced by the copy's
+/// number. Other loops are left alone.
+pub fn unroll(src: &str, counts: &[Count]) -> String {
+    const FOR: &str = "for (var ";
+    let mut out = String::with_capacity(src.len() * 4);
+    let mut rest = src;
+    while let Some(at) = rest.find(FOR) {
+        let Some((var, count, header_len)) = unrolled_loop(&rest[at..], counts) else {
+            out.push_str(&rest[..at + FOR.len()]);
+            rest = &rest[at + FOR.len()..];
+            continue;
         };
-        let body_start = start + header.len();
-        let bytes = src.as_bytes();
+        let body_start = at + header_len;
+        let bytes = rest.as_bytes();
         let (mut i, mut depth) = (body_start, 1);
         while depth > 0 {
-            match bytes[i] {
-                b'{' => depth += 1,
-                b'}' => depth -= 1,
-                _ => {}
+            match bytes.get(i) {
+                Some(b'{') => depth += 1,
+                Some(b'}') => depth -= 1,
+                Some(_) => {}
+                None => panic!("unbalanced braces in the loop `{}`", &rest[at..body_start]),
             }
             i += 1;
         }
-        let body = unroll(&src[body_start..i - 1]);
-        let unrolled: Vec<String> = (0..copies)
+        let body = unroll(&rest[body_start..i - 1], counts);
+        let (name, copies, guarded) = count;
+        let unrolled: Vec<String> = (0..*copies)
             .map(|n| {
                 let b = replace_word(&body, var, &format!("{n}u"));
-                if guarded {
-                    format!("if {n}u < DV {{{b}}}")
+                if *guarded {
+                    format!("if {n}u < {name} {{{b}}}")
                 } else {
                     format!("{{{b}}}")
                 }
             })
             .collect();
-        src = format!("{}{}{}", &src[..start], unrolled.join("\n"), &src[i..]);
+        out.push_str(&rest[..at]);
+        out.push_str(&unrolled.join("\n"));
+        rest = &rest[i..];
     }
+    out.push_str(rest);
+    out
 }
 
-/// Expands a template's kernel families: a run of `//#kernel NAME FLAG...` lines, then the body up to
-/// `//#end`, gives one copy of the body per `//#kernel` line, with the word `KERNEL` replaced by its NAME
-/// and each line tagged `//? WORD...` kept only where every WORD holds (`FLAG`: the entry has it, `!FLAG`:
-/// it has not), its tag removed. So entry points that share one computation but bind different buffers
-/// (a pipeline's layout holds every binding its entry references) have one body in the template.
+/// If `text` starts with a loop `for (var X = 0u; X < NAME; X++) {` over one of `counts`: X, its count and
+/// the header's length.
+fn unrolled_loop<'a, 'c>(
+    text: &'a str,
+    counts: &'c [Count<'c>],
+) -> Option<(&'a str, &'c Count<'c>, usize)> {
+    let line = &text[..text.find('\n').unwrap_or(text.len())];
+    let after = line.strip_prefix("for (var ")?;
+    let var = &after[..after.find(' ')?];
+    let rest = after[var.len()..].strip_prefix(" = 0u; ")?;
+    let rest = rest.strip_prefix(var)?.strip_prefix(" < ")?;
+    let bound = &rest[..rest.find(';')?];
+    let tail = format!("; {var}++) {{");
+    rest[bound.len()..].starts_with(&tail).then_some(())?;
+    let count = counts.iter().find(|c| c.0 == bound)?;
+    let header_len = line.len() - rest.len() + bound.len() + tail.len();
+    Some((var, count, header_len))
+}
+
+/// Expands a template's kernel families: a run of `//#kernel NAME WORD...` lines, then the body up to
+/// `//#end`, gives one copy of the body per `//#kernel` line. A WORD is a flag (`FLAG` on, `!FLAG` off) or
+/// a parameter `KEY=VALUE`. In each copy, lines tagged `//? FLAG...` are kept only where every tag holds
+/// (`FLAG`: the entry has it on, `!FLAG`: not), their tag removed; loops bounded by a numeric parameter (or a
+/// `COUNTS` name) are unrolled; then every whole word KEY becomes its VALUE (a number `N` as `Nu`) and
+/// `KERNEL` the entry's NAME. So entry points that share one computation but differ in tile sizes or
+/// bindings (a pipeline's layout holds every binding its entry references) have one body in the template.
 /// Panics on a malformed family or a tag naming no flag of the family (a typo would drop lines silently).
 pub fn instantiate(src: &str) -> String {
     const HEAD: &str = "//#kernel ";
@@ -656,39 +526,91 @@ pub fn instantiate(src: &str) -> String {
                 body.push(l);
             }
         }
-        let entries: Vec<(&str, Vec<&str>)> = heads
+        let entries: Vec<KernelHead> = heads
             .iter()
-            .map(|h| {
-                let mut words = h[HEAD.len()..].split_whitespace();
-                let name = words.next().unwrap_or_else(|| panic!("{h}: no name"));
-                (name, words.collect())
-            })
+            .map(|h| KernelHead::parse(&h[HEAD.len()..]))
             .collect();
-        for (name, flags) in &entries {
+        let known = |flag: &str| {
+            entries
+                .iter()
+                .any(|e| e.on.contains(&flag) || e.off.contains(&flag))
+        };
+        for entry in &entries {
+            let mut text = String::new();
             for l in &body {
                 let (code, keep) = match l.find("//? ") {
                     Some(at) => {
                         let keep = l[at + 4..].split_whitespace().all(|w| {
                             let (want, flag) =
                                 w.strip_prefix('!').map_or((true, w), |f| (false, f));
-                            assert!(
-                                entries.iter().any(|(_, fs)| fs.contains(&flag)),
-                                "{l}: the tag names no flag of {heads:?}"
-                            );
-                            flags.contains(&flag) == want
+                            assert!(known(flag), "{l}: the tag names no flag of {heads:?}");
+                            entry.on.contains(&flag) == want
                         });
                         (l[..at].trim_end(), keep)
                     }
                     None => (*l, true),
                 };
                 if keep {
-                    out.push_str(&replace_word(code, "KERNEL", name));
-                    out.push('\n');
+                    text.push_str(code);
+                    text.push('\n');
                 }
             }
+            let mut counts = COUNTS.to_vec();
+            for (key, value) in &entry.params {
+                if let Ok(n) = value.parse::<usize>() {
+                    counts.push((key, n, false));
+                }
+            }
+            let mut text = unroll(&text, &counts);
+            for (key, value) in &entry.params {
+                let with = if value.parse::<usize>().is_ok() {
+                    format!("{value}u")
+                } else {
+                    value.to_string()
+                };
+                text = replace_word(&text, key, &with);
+            }
+            out.push_str(&replace_word(&text, "KERNEL", entry.name));
         }
     }
     out
+}
+
+/// One `//#kernel` line: the entry's name, its flags on and off, its parameters.
+struct KernelHead<'a> {
+    name: &'a str,
+    on: Vec<&'a str>,
+    off: Vec<&'a str>,
+    params: Vec<(&'a str, &'a str)>,
+}
+
+impl<'a> KernelHead<'a> {
+    fn parse(words: &'a str) -> Self {
+        let mut words = words.split_whitespace();
+        let name = words
+            .next()
+            .unwrap_or_else(|| panic!("//#kernel {words:?}: no name"));
+        let mut head = KernelHead {
+            name,
+            on: vec![],
+            off: vec![],
+            params: vec![],
+        };
+        for w in words {
+            if let Some((key, value)) = w.split_once('=') {
+                assert!(
+                    !key.is_empty() && !value.is_empty(),
+                    "{name}: malformed parameter {w}"
+                );
+                head.params.push((key, value));
+            } else if let Some(flag) = w.strip_prefix('!') {
+                head.off.push(flag);
+            } else {
+                head.on.push(w);
+            }
+        }
+        head
+    }
 }
 
 fn is_word(c: u8) -> bool {
@@ -759,7 +681,7 @@ mod tests {
     #[test]
     fn unroll_nests_and_guards() {
         let src = "a; for (var d = 0u; d < DV; d++) { x[d] += y; for (var jj = 0u; jj < KB; jj++) { z(d, jj); } } b;";
-        let out = unroll(src);
+        let out = unroll(src, &COUNTS);
         assert!(!out.contains("for (var"), "{out}");
         assert!(
             out.starts_with("a; if 0u < DV { x[0u] += y; { z(0u, 0u); }\n{ z(0u, 1u); }"),
@@ -804,6 +726,66 @@ mod tests {
             .clone()
             .all(|l| !l.contains("//#") && !l.contains("//?") && !l.contains("KERNEL")));
         assert!(code.clone().count() > 100);
+    }
+
+    #[test]
+    fn instantiate_takes_parameters_and_flags_off() {
+        let src = "//#kernel a !F N=2 LD=la_tex\n//#kernel b F N=3 LD=la_buf\nfn KERNEL() {\n  \
+                   for (var i = 0u; i < N; i++) { LD(i * N); }\n  f; //? F\n  g; //? !F\n}\n//#end\n";
+        assert_eq!(
+            instantiate(src),
+            "fn a() {\n  { la_tex(0u * 2u); }\n{ la_tex(1u * 2u); }\n  g;\n}\n\
+             fn b() {\n  { la_buf(0u * 3u); }\n{ la_buf(1u * 3u); }\n{ la_buf(2u * 3u); }\n  f;\n}\n"
+        );
+        // A loop over an unknown bound is left alone.
+        let kept = "for (var j = 0u; j < n; j++) { x(j); }";
+        assert_eq!(unroll(kept, &COUNTS), kept);
+    }
+
+    #[test]
+    fn matmul_modules_leave_no_template_word() {
+        for shader in [Shader::MatmulSw, Shader::MatmulSwUs, Shader::MatmulSwu] {
+            let out = generate(shader).unwrap();
+            for k in SW_MATMUL_KERNELS.iter().filter(|k| k.shader == shader) {
+                assert_eq!(
+                    out.matches(&format!("fn {}(", k.entry)).count(),
+                    1,
+                    "{}",
+                    k.entry
+                );
+            }
+            let code: String = out
+                .lines()
+                .filter(|l| !l.trim_start().starts_with("//") && !l.starts_with("const "))
+                .collect::<Vec<_>>()
+                .join("\n");
+            for word in [
+                "RM", "LANES", "CV", "COLS", "KS", "RQ", "G4", "LA", "LB", "V4", "KERNEL",
+            ] {
+                assert!(
+                    !code.contains(&format!(" {word}")),
+                    "{shader:?}: {word} left"
+                );
+            }
+            assert!(!code.contains("//?") && !code.contains("//#"), "{shader:?}");
+            // Rolled: the k loop of each kernel and the hand-written parts' loops.
+            let kernels = SW_MATMUL_KERNELS
+                .iter()
+                .filter(|k| k.shader == shader)
+                .count();
+            let hand = [MATMUL_SW_COMMON, MATMUL_SW_PER_LANE, MATMUL_SW_UNIFORM];
+            let rolled = |s: &str| s.matches("for (var").count();
+            let store = if shader == Shader::MatmulSwUs {
+                hand[2]
+            } else {
+                hand[1]
+            };
+            assert_eq!(
+                rolled(&code),
+                kernels + rolled(hand[0]) + rolled(store),
+                "{shader:?}"
+            );
+        }
     }
 
     #[test]
