@@ -570,9 +570,170 @@ pub fn instantiate(src: &str) -> String {
                 };
                 text = replace_word(&text, key, &with);
             }
+            let text = registers(&fold_literals(&text));
             out.push_str(&replace_word(&text, "KERNEL", entry.name));
         }
     }
+    out
+}
+
+/// Every delimited expression made of `u32` literals alone (between `(`, `[` or `,` and `,`, `)` or `]`,
+/// e.g. an index `[13u / 8u]` or a broadcast lane `, 2u * 1u + 5u / 4u)`) replaced by its value. WGSL would
+/// fold them too, but naga's front end types a function's expressions in time quadratic in their number, so
+/// an unrolled body must not carry them (measured: 5x the parse time of the matmul module).
+fn fold_literals(src: &str) -> String {
+    let mut out = String::with_capacity(src.len());
+    let mut rest = src;
+    while let Some(open) = rest.find(['(', '[', ',']) {
+        out.push_str(&rest[..=open]);
+        rest = &rest[open + 1..];
+        let Some(close) = rest.find(['(', '[', ',', ')', ']']) else {
+            continue;
+        };
+        let span = &rest[..close];
+        let ends = matches!(rest.as_bytes()[close], b',' | b')' | b']');
+        if ends && span.contains(['+', '-', '*', '/', '%']) {
+            if let Some(v) = eval_u32(span) {
+                let lead = &span[..span.len() - span.trim_start().len()];
+                out.push_str(&format!("{lead}{v}u"));
+                rest = &rest[close..];
+            }
+        }
+    }
+    out.push_str(rest);
+    out
+}
+
+/// The value of `a op b op ...` over `u32` literals (`13u`) and `+ - * / %` with WGSL's precedence, or None
+/// if `text` is anything else. Panics on overflow or division by zero (a template bug).
+fn eval_u32(text: &str) -> Option<u64> {
+    let mut terms: Vec<u64> = vec![];
+    let mut adds: Vec<char> = vec![];
+    let mut product: Option<u64> = None;
+    let mut mul = '*';
+    let mut want_number = true;
+    for tok in text.split_whitespace() {
+        if want_number {
+            let n: u64 = tok.strip_suffix('u')?.parse().ok()?;
+            product = Some(match (product, mul) {
+                (None, _) => n,
+                (Some(p), '*') => p.checked_mul(n).filter(|&v| v <= u32::MAX as u64)?,
+                (Some(p), '/') => p.checked_div(n).expect("literal division by zero"),
+                (Some(p), _) => p.checked_rem(n).expect("literal remainder by zero"),
+            });
+        } else {
+            match tok {
+                "*" | "/" | "%" => mul = tok.chars().next().unwrap(),
+                "+" | "-" => {
+                    terms.push(product.take()?);
+                    adds.push(tok.chars().next().unwrap());
+                    mul = '*';
+                }
+                _ => return None,
+            }
+        }
+        want_number = !want_number;
+    }
+    if want_number {
+        return None;
+    }
+    terms.push(product?);
+    let mut v = terms[0];
+    for (t, op) in terms[1..].iter().zip(adds) {
+        v = if op == '+' {
+            v + t
+        } else {
+            v.checked_sub(*t).expect("literal underflow")
+        };
+    }
+    Some(v)
+}
+
+/// Private arrays declared on a line ending `//#registers` (`var NAME: array<...>;`, literal sizes) become
+/// one variable per element (`NAME_i_j`), every use `NAME[i][j]` with literal indices its variable: what
+/// llvmpipe needs them to be (registers) and what naga parses fastest. A non-literal index panics.
+fn registers(src: &str) -> String {
+    const MARK: &str = "//#registers";
+    let mut arrays: Vec<(String, Vec<usize>)> = vec![];
+    let mut out = String::with_capacity(src.len());
+    for line in src.lines() {
+        let Some(decl) = line.strip_suffix(MARK) else {
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        };
+        let decl = decl.trim();
+        let parse = || -> Option<(String, Vec<usize>, String)> {
+            let (name, mut ty) = decl
+                .strip_prefix("var ")?
+                .strip_suffix(';')?
+                .split_once(": ")?;
+            let mut dims = vec![];
+            while let Some(inner) = ty.strip_prefix("array<") {
+                let inner = inner.strip_suffix('>')?;
+                let (elem, n) = inner.rsplit_once(", ")?;
+                dims.push(n.trim_end_matches('u').parse().ok()?);
+                ty = elem;
+            }
+            Some((name.to_string(), dims, ty.to_string()))
+        };
+        let (name, dims, elem) =
+            parse().unwrap_or_else(|| panic!("{line}: not `var NAME: array<T, N>;`"));
+        let indent = &line[..line.len() - line.trim_start().len()];
+        let vars: Vec<String> = element_suffixes(&dims)
+            .iter()
+            .map(|sfx| format!("var {name}{sfx}: {elem};"))
+            .collect();
+        out.push_str(&format!("{indent}{}\n", vars.join(" ")));
+        arrays.push((name, dims));
+    }
+    for (name, dims) in &arrays {
+        out = replace_indexed(&out, name, dims.len());
+    }
+    out
+}
+
+/// `_i_j...` for every index tuple of an array of `dims` (outermost first).
+fn element_suffixes(dims: &[usize]) -> Vec<String> {
+    dims.iter().fold(vec![String::new()], |acc, &n| {
+        acc.iter()
+            .flat_map(|p| (0..n).map(move |i| format!("{p}_{i}")))
+            .collect()
+    })
+}
+
+/// Every `name[i]...[k]` (`depth` literal indices) as `name_i_..._k`.
+fn replace_indexed(text: &str, name: &str, depth: usize) -> String {
+    let b = text.as_bytes();
+    let mut out = String::with_capacity(text.len());
+    let (mut last, mut from) = (0, 0);
+    while let Some(off) = text[from..].find(name) {
+        let at = from + off;
+        let mut end = at + name.len();
+        from = end;
+        if (at > 0 && is_word(b[at - 1])) || b.get(end) != Some(&b'[') {
+            continue;
+        }
+        let mut var = name.to_string();
+        for k in 0..depth {
+            assert!(
+                b.get(end) == Some(&b'['),
+                "{name}: indexed with {k} of its {depth} indices"
+            );
+            let close = end + text[end..].find(']').unwrap();
+            let idx = text[end + 1..close].trim().trim_end_matches('u');
+            let i: usize = idx.parse().unwrap_or_else(|_| {
+                panic!("{name}[{idx}]: a register array takes literal indices only")
+            });
+            var += &format!("_{i}");
+            end = close + 1;
+        }
+        out.push_str(&text[last..at]);
+        out.push_str(&var);
+        last = end;
+        from = end;
+    }
+    out.push_str(&text[last..]);
     out
 }
 
@@ -734,12 +895,36 @@ mod tests {
                    for (var i = 0u; i < N; i++) { LD(i * N); }\n  f; //? F\n  g; //? !F\n}\n//#end\n";
         assert_eq!(
             instantiate(src),
-            "fn a() {\n  { la_tex(0u * 2u); }\n{ la_tex(1u * 2u); }\n  g;\n}\n\
-             fn b() {\n  { la_buf(0u * 3u); }\n{ la_buf(1u * 3u); }\n{ la_buf(2u * 3u); }\n  f;\n}\n"
+            "fn a() {\n  { la_tex(0u); }\n{ la_tex(2u); }\n  g;\n}\n\
+             fn b() {\n  { la_buf(0u); }\n{ la_buf(3u); }\n{ la_buf(6u); }\n  f;\n}\n"
         );
         // A loop over an unknown bound is left alone.
         let kept = "for (var j = 0u; j < n; j++) { x(j); }";
         assert_eq!(unroll(kept, &COUNTS), kept);
+    }
+
+    #[test]
+    fn literals_fold_and_register_arrays_split() {
+        assert_eq!(
+            fold_literals("f(a[13u / 8u], 2u * 1u + 13u % 8u / 4u, x - 2u + 3u, (2u - 1u) * x)"),
+            "f(a[1u], 3u, x - 2u + 3u, (1u) * x)"
+        );
+        assert_eq!(eval_u32("7u - 2u - 1u"), Some(4));
+        assert_eq!(eval_u32("2u + 3u * 4u % 5u"), Some(4));
+        assert_eq!(eval_u32("2 * 3u"), None);
+        let src = "  var acc: array<array<vec4<f32>, 2u>, 3u>; //#registers\n  acc[2u][1u] = acc[0u][0u] + xacc[1u];\n";
+        assert_eq!(
+            registers(src),
+            "  var acc_0_0: vec4<f32>; var acc_0_1: vec4<f32>; var acc_1_0: vec4<f32>; var acc_1_1: vec4<f32>; \
+             var acc_2_0: vec4<f32>; var acc_2_1: vec4<f32>;\n  acc_2_1 = acc_0_0 + xacc[1u];\n"
+        );
+        let dynamic = std::panic::catch_unwind(|| {
+            registers("var r: array<u32, 2u>; //#registers\nr[i] = 0u;\n")
+        });
+        assert!(
+            dynamic.is_err(),
+            "a register array indexed at run time is refused"
+        );
     }
 
     #[test]
