@@ -425,8 +425,10 @@ fn count_consts() -> String {
         .collect()
 }
 
-/// The one way templates (`shaders/*.wgsl.in`) become WGSL: kernel families instantiated (`instantiate`),
-/// then every loop bounded by a count unrolled (`unroll`).
+/// The one way templates (`shaders/*.wgsl.in`) become WGSL: kernel families instantiated (`instantiate`:
+/// per entry its tagged lines, loops over its parameters unrolled, parameters substituted, literal
+/// expressions folded, `//#registers` arrays split, all within the entry's function), then every remaining
+/// loop bounded by a `COUNTS` name unrolled (`unroll`: the text outside families, e.g. decode's).
 pub fn expand(src: &str) -> String {
     unroll(&instantiate(src), &COUNTS)
 }
@@ -499,8 +501,9 @@ fn unrolled_loop<'a, 'c>(
 /// `//#end`, gives one copy of the body per `//#kernel` line. A WORD is a flag (`FLAG` on, `!FLAG` off) or
 /// a parameter `KEY=VALUE`. In each copy, lines tagged `//? FLAG...` are kept only where every tag holds
 /// (`FLAG`: the entry has it on, `!FLAG`: not), their tag removed; loops bounded by a numeric parameter (or a
-/// `COUNTS` name) are unrolled; then every whole word KEY becomes its VALUE (a number `N` as `Nu`) and
-/// `KERNEL` the entry's NAME. So entry points that share one computation but differ in tile sizes or
+/// `COUNTS` name) are unrolled; then every whole word KEY becomes its VALUE (a number `N` as `Nu`), literal
+/// expressions are folded (`fold_literals`), register arrays split (`registers`, scoped to the entry's own
+/// function) and `KERNEL` becomes the entry's NAME. So entry points that share one computation but differ in tile sizes or
 /// bindings (a pipeline's layout holds every binding its entry references) have one body in the template.
 /// Panics on a malformed family or a tag naming no flag of the family (a typo would drop lines silently).
 pub fn instantiate(src: &str) -> String {
